@@ -1,0 +1,181 @@
+"""The tessellator's front door: :func:`tessellate` for one surface or a multi-patch object."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from tessellator import global_spacing
+from tessellator.bounds import derivative_bounds
+from tessellator.mesh import (
+    Mesh,
+    boundary_mask,
+    fill_missing_normals,
+    grid_faces,
+    triangle_quality,
+    weld,
+)
+from tessellator.surface import NurbsSurface, as_surfaces
+
+DEFAULT_MAX_TRIANGLES = 5_000_000
+GRID_METHODS = ("global", "paper")
+METHODS = GRID_METHODS
+#: Relative distance (to the object's size) under which boundary vertices are welded.
+WELD_TOLERANCE = 1e-9
+
+
+class TessellationError(ValueError):
+    """Bad tessellation arguments; the message names the argument and the limit."""
+
+
+class TriangleBudgetError(TessellationError):
+    """The mesh would exceed the triangle budget; ``smallest_eps`` would fit."""
+
+    def __init__(self, predicted: int, budget: int, eps: float, smallest_eps: float) -> None:
+        self.predicted, self.budget, self.smallest_eps = predicted, budget, smallest_eps
+        super().__init__(
+            f"eps: {eps:g} needs about {predicted:,} triangles, over the budget of "
+            f"{budget:,} (max_triangles); the smallest eps that fits is {smallest_eps:.4g}"
+        )
+
+
+def check_eps(eps: Any) -> float:
+    try:
+        value = float(eps)
+    except (TypeError, ValueError):
+        raise TessellationError(f"eps: must be a number, got {eps!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise TessellationError(f"eps: must be a finite number > 0, got {eps!r}")
+    return value
+
+
+def smallest_fitting_eps(count: Callable[[float], int], eps: float, budget: int) -> float:
+    """Smallest tolerance whose predicted triangle count fits ``budget`` (bisection in log eps).
+
+    ``count`` must be non-increasing in eps; the returned value is verified to fit.
+    """
+    hi = eps
+    while count(hi) > budget:
+        hi *= 4.0
+        if hi > 1e12:
+            return math.inf
+    lo = eps
+    for _ in range(60):
+        mid = math.sqrt(lo * hi)
+        if count(mid) > budget:
+            lo = mid
+        else:
+            hi = mid
+        if hi / lo < 1.0005:
+            break
+    # report 4 significant digits, rounded up so that the printed value fits
+    digits = 10 ** (math.floor(math.log10(hi)) - 3)
+    rounded = math.ceil(hi / digits) * digits
+    return rounded if count(rounded) <= budget else hi
+
+
+def _grid_mesh(
+    surfaces: list[NurbsSurface], eps: float, method: str, max_triangles: int
+) -> tuple[Mesh, dict[str, Any]]:
+    bounds = [derivative_bounds(s) for s in surfaces]
+
+    def predicted(e: float) -> int:
+        return 2 * sum(
+            global_spacing.predicted_cells(s, e, method, b)
+            for s, b in zip(surfaces, bounds, strict=True)
+        )
+
+    need = predicted(eps)
+    if need > max_triangles:
+        raise TriangleBudgetError(
+            need, max_triangles, eps, smallest_fitting_eps(predicted, eps, max_triangles)
+        )
+    verts, faces, norms, border = [], [], [], []
+    offset = 0
+    plans = []
+    for s, b in zip(surfaces, bounds, strict=True):
+        plan = global_spacing.plan_grid(s, eps, method, b)
+        pts, nrm = global_spacing.grid_vertices(s, plan)
+        rows, cols = pts.shape[:2]
+        verts.append(pts.reshape(-1, 3))
+        norms.append(nrm.reshape(-1, 3))
+        faces.append(grid_faces(rows, cols, pts, offset))
+        border.append(boundary_mask(rows, cols))
+        offset += rows * cols
+        plans.append(plan)
+    v, f, n = np.concatenate(verts), np.concatenate(faces), np.concatenate(norms)
+    scale = float(np.linalg.norm(v.max(0) - v.min(0))) or 1.0
+    v, f, n = weld(v, f, n, np.concatenate(border), WELD_TOLERANCE * scale)
+    n = fill_missing_normals(v, f, n)
+    bound = max(p.error_bound for p in plans)
+    extra = {
+        "error_bound": bound,
+        "certified": method == "global" and bound <= eps,
+        "derivative_bounds": [[b.d_uu, b.d_uv, b.d_vv] for b in bounds],
+        "steps": [[p.step_u, p.step_v] for p in plans],
+    }
+    if method == "paper":
+        extra["note"] = (
+            "paper's step 3*sqrt(eps/(D1+2D2+D3)) used as grid step: "
+            "not certified; error_bound is the rectangle theorem at that step"
+        )
+    return Mesh(v, f, n), extra
+
+
+def tessellate(
+    surface: Any,
+    eps: float,
+    method: str = "global",
+    max_triangles: int = DEFAULT_MAX_TRIANGLES,
+    measure: bool = False,
+) -> Mesh:
+    """Tessellate a NURBS surface (or a list of surfaces, into one mesh) to tolerance ``eps``.
+
+    Parameters
+    ----------
+    surface : NurbsSurface, protocol.SurfaceModel, wire-format dict, or a list of them
+    eps : float > 0, the tolerance in model units
+    method : "global" (certified global spacing) or "paper" (the study's step, not certified)
+    max_triangles : int, budget checked before any mesh array is allocated
+    measure : also run :func:`tessellator.measure.measure` and add ``measured_error``
+
+    Returns
+    -------
+    Mesh whose ``stats["error_bound"]`` bounds the two-sided Hausdorff distance
+    to the surface by theorem (``stats["certified"]`` says whether it is <= eps).
+
+    Raises
+    ------
+    TessellationError (bad eps / method), TriangleBudgetError (over budget).
+    """
+    eps = check_eps(eps)
+    if method not in METHODS:
+        raise TessellationError(
+            f"method: unknown method {method!r}; choose from {', '.join(METHODS)}"
+        )
+    if not isinstance(max_triangles, int) or max_triangles < 1:
+        raise TessellationError(f"max_triangles: must be a positive integer, got {max_triangles!r}")
+    surfaces = as_surfaces(surface)
+    start = time.perf_counter()
+    mesh, extra = _grid_mesh(surfaces, eps, method, max_triangles)
+    seconds = time.perf_counter() - start
+    mesh.stats = {
+        "method": method,
+        "eps": eps,
+        "triangles": mesh.triangles,
+        "vertices": int(mesh.vertices.shape[0]),
+        **extra,
+        "seconds": seconds,
+        **triangle_quality(mesh.vertices, mesh.faces),
+    }
+    if measure:
+        from tessellator.measure import measure as measure_error
+
+        report = measure_error(surfaces, mesh)
+        mesh.stats["measured_error"] = report.hausdorff
+        mesh.stats["measure"] = report.to_dict()
+    return mesh

@@ -1,0 +1,259 @@
+"""Knot operations: insertion, refinement, Bezier extraction, degree elevation.
+
+All work on homogeneous control points ``(w x, w y, w z, w)``, so they are
+exact for rational surfaces, and all preserve the surface on its valid span
+(checked to 1e-12 by the tests).
+
+Bezier extraction uses blossoms: the Bezier points of the polynomial piece on a
+non-empty span ``[U_i, U_{i+1}]`` are ``b_k = P(U_i^{p-k}, U_{i+1}^k)`` (the
+blossom with ``p-k`` copies of ``U_i`` and ``k`` copies of ``U_{i+1}``), each
+computed by de Boor's recurrence on that span's ``p+1`` control points. This is
+local and vectorised over spans, so it costs ``O(p^3)`` per span instead of
+the global knot insertions it replaces, and it works unchanged for unclamped
+knot vectors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from math import comb
+
+import numpy as np
+
+from tessellator.basis import find_spans
+from tessellator.surface import NurbsSurface
+
+
+# -- curves (control points along axis 0, anything trailing) ------------------
+def _blossom(
+    knots: np.ndarray, degree: int, spans: np.ndarray, ctrl: np.ndarray, args: np.ndarray
+) -> np.ndarray:
+    """Blossom of the piece on each span at ``args``.
+
+    spans : (s,) int; ctrl : (n, ...); args : (s, degree) float.
+    Returns (s, ...) values ``b_span(args[0], ..., args[degree-1])``.
+    """
+    p = degree
+    idx = spans[:, None] - p + np.arange(p + 1)[None, :]  # (s, p+1)
+    d = ctrl[idx].copy()  # (s, p+1, ...)
+    extra = (1,) * (ctrl.ndim - 1)
+    for r in range(1, p + 1):
+        for j in range(p, r - 1, -1):
+            lo = knots[spans - p + j]
+            hi = knots[spans + j + 1 - r]
+            alpha = ((args[:, r - 1] - lo) / (hi - lo)).reshape((-1,) + extra)
+            d[:, j] = (1.0 - alpha) * d[:, j - 1] + alpha * d[:, j]
+    return d[:, p]
+
+
+def nonempty_spans(knots: np.ndarray, degree: int, n_ctrl: int) -> np.ndarray:
+    """Indices ``i`` of the non-empty spans ``[knots[i], knots[i+1]]`` in the valid range."""
+    i = np.arange(degree, n_ctrl)
+    return i[knots[i] < knots[i + 1]]
+
+
+def bezier_segments(
+    knots: np.ndarray, degree: int, ctrl: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Split a spline at every interior knot into Bezier segments.
+
+    Parameters
+    ----------
+    ctrl : (n, ...) control points (homogeneous for rational curves)
+
+    Returns
+    -------
+    segments : (s, degree + 1, ...) Bezier control points, one segment per non-empty span
+    intervals : (s, 2) the parameter interval of each segment
+    """
+    p = degree
+    spans = nonempty_spans(knots, p, ctrl.shape[0])
+    a, b = knots[spans], knots[spans + 1]
+    out = np.empty((spans.size, p + 1) + ctrl.shape[1:])
+    for k in range(p + 1):
+        args = np.concatenate([np.repeat(a[:, None], p - k, 1), np.repeat(b[:, None], k, 1)], 1)
+        out[:, k] = _blossom(knots, p, spans, ctrl, args)
+    return out, np.stack([a, b], axis=1)
+
+
+def insert_knot_curve(
+    knots: np.ndarray, degree: int, ctrl: np.ndarray, u: float, times: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
+    """Boehm's knot insertion (P&T A5.1), ``times`` copies of ``u``.
+
+    ``u`` must lie in the valid span; the total multiplicity may not exceed ``degree``.
+    Returns the new knot vector and control points.
+    """
+    p = degree
+    n = ctrl.shape[0]
+    lo, hi = knots[p], knots[n]
+    if not lo <= u <= hi:
+        raise ValueError(f"knot {u} lies outside the valid span [{lo}, {hi}]")
+    k = int(find_spans(knots, p, n, np.array([u]))[0])
+    # multiplicity of u among knots[..k]; zero when u is the right end of span k
+    s = int(np.sum(knots[: k + 1] == u))
+    if s + times > p:
+        raise ValueError(f"inserting knot {u} {times} time(s) exceeds multiplicity {p}")
+    if times <= 0:
+        return knots.copy(), ctrl.copy()
+    new_knots = np.concatenate([knots[: k + 1], np.full(times, u), knots[k + 1 :]])
+    q = np.empty((n + times,) + ctrl.shape[1:])
+    q[: k - p + 1] = ctrl[: k - p + 1]
+    q[k - s + times :] = ctrl[k - s :]
+    r = ctrl[k - p : k - s + 1].copy()
+    last = k - p
+    for j in range(1, times + 1):
+        last = k - p + j
+        for i in range(p - j - s + 1):
+            alpha = (u - knots[last + i]) / (knots[i + k + 1] - knots[last + i])
+            r[i] = alpha * r[i + 1] + (1.0 - alpha) * r[i]
+        q[last] = r[0]
+        q[k + times - j - s] = r[p - j - s]
+    for i in range(last + 1, k - s):
+        q[i] = r[i - last]
+    return new_knots, q
+
+
+def elevate_bezier(segments: np.ndarray, times: int, axis: int = 1) -> np.ndarray:
+    """Raise the degree of Bezier control points along ``axis`` by ``times`` (exact)."""
+    if times == 0:
+        return segments
+    b = np.moveaxis(segments, axis, 0)
+    p = b.shape[0] - 1
+    out = np.zeros((p + times + 1,) + b.shape[1:])
+    for i in range(p + times + 1):
+        for j in range(max(0, i - times), min(p, i) + 1):
+            out[i] += comb(p, j) * comb(times, i - j) / comb(p + times, i) * b[j]
+    return np.moveaxis(out, 0, axis)
+
+
+# -- surfaces -----------------------------------------------------------------
+def _direction_data(surface: NurbsSurface, direction: str):
+    if direction not in ("u", "v"):
+        raise ValueError(f"direction must be 'u' or 'v', got {direction!r}")
+    if direction == "u":
+        return surface.knots_u, surface.degree_u, surface.homogeneous
+    return surface.knots_v, surface.degree_v, surface.homogeneous.transpose(1, 0, 2)
+
+
+def _rebuild(
+    surface: NurbsSurface,
+    direction: str,
+    knots: np.ndarray,
+    pw: np.ndarray,
+    degree: int | None = None,
+) -> NurbsSurface:
+    if direction == "u":
+        return NurbsSurface.from_homogeneous(
+            degree or surface.degree_u, surface.degree_v, knots, surface.knots_v, pw, surface.name
+        )
+    return NurbsSurface.from_homogeneous(
+        surface.degree_u,
+        degree or surface.degree_v,
+        surface.knots_u,
+        knots,
+        pw.transpose(1, 0, 2),
+        surface.name,
+    )
+
+
+def insert_knot(
+    surface: NurbsSurface, value: float, direction: str = "u", times: int = 1
+) -> NurbsSurface:
+    """The same surface with knot ``value`` inserted ``times`` times in ``direction``."""
+    knots, p, pw = _direction_data(surface, direction)
+    new_knots, new_pw = insert_knot_curve(knots, p, pw, float(value), times)
+    return _rebuild(surface, direction, new_knots, new_pw)
+
+
+def refine_knots(
+    surface: NurbsSurface, values: np.ndarray | list[float], direction: str = "u"
+) -> NurbsSurface:
+    """Knot refinement: insert every value of ``values`` (repeats allowed) in ``direction``.
+
+    Implemented as successive Boehm insertions: ``O(r n)`` for ``r`` new knots.
+    """
+    knots, p, pw = _direction_data(surface, direction)
+    for value in np.sort(np.asarray(values, dtype=float)):
+        knots, pw = insert_knot_curve(knots, p, pw, float(value), 1)
+    return _rebuild(surface, direction, knots, pw)
+
+
+@dataclass(frozen=True)
+class BezierPatches:
+    """A surface split at every interior knot into rational Bezier patches.
+
+    Attributes
+    ----------
+    nets : (s_u, s_v, p + 1, q + 1, 4) homogeneous control nets
+    u_intervals : (s_u, 2) parameter interval of each patch row
+    v_intervals : (s_v, 2) parameter interval of each patch column
+    """
+
+    nets: np.ndarray
+    u_intervals: np.ndarray
+    v_intervals: np.ndarray
+
+    @property
+    def degree_u(self) -> int:
+        return self.nets.shape[2] - 1
+
+    @property
+    def degree_v(self) -> int:
+        return self.nets.shape[3] - 1
+
+
+def bezier_patches(surface: NurbsSurface) -> BezierPatches:
+    """Bezier extraction of a surface: split at every interior knot in u and v."""
+    pw = surface.homogeneous  # (n_u, n_v, 4)
+    seg_u, iu = bezier_segments(surface.knots_u, surface.degree_u, pw)  # (su, p+1, n_v, 4)
+    moved = np.moveaxis(seg_u, 2, 0)  # (n_v, su, p+1, 4)
+    seg_v, iv = bezier_segments(surface.knots_v, surface.degree_v, moved)  # (sv, q+1, su, p+1, 4)
+    nets = np.transpose(seg_v, (2, 0, 3, 1, 4))  # (su, sv, p+1, q+1, 4)
+    return BezierPatches(np.ascontiguousarray(nets), iu, iv)
+
+
+def _assemble(
+    segments: np.ndarray, intervals: np.ndarray, degree: int, share: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Join Bezier segments (s, degree+1, ...) into one clamped spline.
+
+    ``share[i]`` says whether segment ``i`` and ``i + 1`` meet continuously (then
+    they share their common control point and the knot gets multiplicity
+    ``degree``; otherwise ``degree + 1``).
+    """
+    p = degree
+    knots = [intervals[0, 0]] * (p + 1)
+    ctrl = [segments[0]]
+    for i in range(1, segments.shape[0]):
+        mult = p if share[i - 1] else p + 1
+        knots += [intervals[i, 0]] * mult
+        ctrl.append(segments[i][1:] if share[i - 1] else segments[i])
+    knots += [intervals[-1, 1]] * (p + 1)
+    return np.asarray(knots), np.concatenate(ctrl, axis=0)
+
+
+def elevate_degree(surface: NurbsSurface, du: int = 0, dv: int = 0) -> NurbsSurface:
+    """The same surface with degrees raised by ``du`` in u and ``dv`` in v.
+
+    Works through Bezier extraction: each segment is elevated exactly, and the
+    segments are joined again with interior knots of multiplicity equal to the
+    new degree (one more at knots where the original was discontinuous). The
+    result is clamped to the valid span.
+    """
+    out = surface
+    for direction, times in (("u", du), ("v", dv)):
+        if times < 0:
+            raise ValueError(f"degree elevation must be >= 0, got {times}")
+        if times == 0:
+            continue
+        knots, p, pw = _direction_data(out, direction)
+        segs, intervals = bezier_segments(knots, p, pw)
+        mult = {
+            float(v): int(c) for v, c in zip(*np.unique(knots, return_counts=True), strict=True)
+        }
+        share = np.array([mult[float(b)] <= p for b in intervals[:-1, 1]], dtype=bool)
+        elevated = elevate_bezier(segs, times, axis=1)
+        new_knots, new_pw = _assemble(elevated, intervals, p + times, share)
+        out = _rebuild(out, direction, new_knots, new_pw, degree=p + times)
+    return out

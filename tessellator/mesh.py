@@ -1,0 +1,198 @@
+"""Triangle meshes out of the tessellator: the :class:`Mesh` container, welding,
+quality statistics and export through trimesh.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+EXPORT_FORMATS = ("obj", "stl", "ply", "glb")
+
+
+@dataclass
+class Mesh:
+    """A triangle mesh with exact surface normals.
+
+    Attributes
+    ----------
+    vertices : (n, 3) float64, model units
+    faces : (m, 3) int64, counter-clockwise seen from outside (normals point out)
+    normals : (n, 3) float64, unit surface normals at the vertices (exact NURBS
+        normals, used for force shading)
+    stats : dict, what the tessellator knows about the mesh (``triangles``,
+        ``vertices``, ``error_bound``, ``eps``, ``method``, ``seconds``, ...)
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def triangles(self) -> int:
+        return int(self.faces.shape[0])
+
+    def to_trimesh(self):
+        """A ``trimesh.Trimesh`` sharing these arrays (no re-processing)."""
+        import trimesh
+
+        return trimesh.Trimesh(
+            self.vertices, self.faces, vertex_normals=self.normals, process=False, validate=False
+        )
+
+    def export(self, path: str | Path) -> Path:
+        """Write OBJ (with normals), STL, PLY or GLB, chosen by the file suffix."""
+        p = Path(path)
+        fmt = p.suffix.lower().lstrip(".")
+        if fmt not in EXPORT_FORMATS:
+            raise ValueError(
+                f"output format {p.suffix!r} is not one of "
+                f"{', '.join('.' + f for f in EXPORT_FORMATS)}"
+            )
+        tm = self.to_trimesh()
+        if fmt == "obj":
+            header = "mmt tessellator: " + ", ".join(
+                f"{k}={self.stats[k]}"
+                for k in ("method", "eps", "error_bound", "measured_error")
+                if k in self.stats
+            )
+            data = tm.export(file_type="obj", include_normals=True, header=header)
+            p.write_text(data)
+        else:
+            p.write_bytes(tm.export(file_type=fmt))
+        return p
+
+
+def weld(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    normals: np.ndarray,
+    candidates: np.ndarray | None = None,
+    tol: float = 1e-9,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Merge vertices closer than ``tol`` and drop faces that collapse.
+
+    Parameters
+    ----------
+    candidates : (n,) bool, optional
+        Only these vertices may merge (e.g. patch boundaries): interior grid
+        vertices are distinct by construction and need no search.
+    tol : float, absolute distance
+
+    Returns
+    -------
+    vertices, faces, normals with merged vertices; a merged vertex's normal is
+    the normalised mean of its members' normals (the axis at a pole, the common
+    normal on a seam). Faces with a repeated vertex are removed.
+    """
+    n = vertices.shape[0]
+    idx = np.arange(n) if candidates is None else np.nonzero(candidates)[0]
+    pairs = cKDTree(vertices[idx]).query_pairs(tol, output_type="ndarray")
+    if pairs.size:
+        a, b = idx[pairs[:, 0]], idx[pairs[:, 1]]
+        graph = sp.coo_matrix((np.ones(a.size), (a, b)), shape=(n, n))
+        _, label = connected_components(graph, directed=False)
+        # representative = smallest index in each group, keeps vertex order stable
+        rep = np.full(label.max() + 1, n)
+        np.minimum.at(rep, label, np.arange(n))
+        keep = rep[label] == np.arange(n)
+        new_index = np.cumsum(keep) - 1
+        remap = new_index[rep[label]]
+        summed = np.zeros((keep.sum(), 3))
+        np.add.at(summed, remap, normals)
+        length = np.linalg.norm(summed, axis=1, keepdims=True)
+        merged_normals = np.where(length > 1e-12, summed / np.maximum(length, 1e-300), 0.0)
+        vertices, normals, faces = vertices[keep], merged_normals, remap[faces]
+    ok = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    return vertices, faces[ok], normals
+
+
+def fill_missing_normals(
+    vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray
+) -> np.ndarray:
+    """Replace zero normals (undefined on the surface) by area-weighted face normals."""
+    bad = np.linalg.norm(normals, axis=1) < 0.5
+    if not np.any(bad):
+        return normals
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    acc = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(acc, faces[:, k], fn)
+    length = np.linalg.norm(acc, axis=1, keepdims=True)
+    out = normals.copy()
+    out[bad] = (acc / np.maximum(length, 1e-300))[bad]
+    return out
+
+
+def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float]:
+    """Minimum angle, aspect ratios and degenerate count of a triangle set.
+
+    Aspect ratio is longest edge over the smallest altitude times
+    ``sqrt(3)/2`` (1 for an equilateral triangle). A triangle is degenerate if
+    its area is below 1e-12 of its longest edge squared.
+    """
+    if faces.shape[0] == 0:
+        return {
+            "min_angle_deg": 0.0,
+            "aspect_ratio_p50": 0.0,
+            "aspect_ratio_p99": 0.0,
+            "aspect_ratio_max": 0.0,
+            "degenerate_triangles": 0,
+        }
+    tri = vertices[faces]
+    e = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]], axis=1)
+    length = np.linalg.norm(e, axis=2)
+    area2 = np.linalg.norm(np.cross(e[:, 0], -e[:, 2]), axis=1)  # twice the area
+    longest = length.max(axis=1)
+    degenerate = area2 <= 1e-12 * longest**2
+    # angle at each vertex from the two edges leaving it
+    cos = np.empty((faces.shape[0], 3))
+    for k in range(3):
+        a, b = -e[:, (k + 2) % 3], e[:, k]
+        cos[:, k] = np.einsum("ij,ij->i", a, b) / np.maximum(
+            length[:, (k + 2) % 3] * length[:, k], 1e-300
+        )
+    angles = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    aspect = longest**2 / np.maximum(area2, 1e-300) * (np.sqrt(3) / 2)
+    good = ~degenerate
+    return {
+        "min_angle_deg": float(angles[good].min()) if good.any() else 0.0,
+        "aspect_ratio_p50": float(np.median(aspect[good])) if good.any() else 0.0,
+        "aspect_ratio_p99": float(np.percentile(aspect[good], 99)) if good.any() else 0.0,
+        "aspect_ratio_max": float(aspect[good].max()) if good.any() else 0.0,
+        "degenerate_triangles": int(degenerate.sum()),
+    }
+
+
+def grid_faces(n_rows: int, n_cols: int, points: np.ndarray, offset: int = 0) -> np.ndarray:
+    """Two triangles per cell of an ``n_rows x n_cols`` vertex grid.
+
+    ``points`` is (n_rows, n_cols, 3); each cell is split along its shorter 3-D
+    diagonal (better-shaped triangles; the error theorems hold for either).
+    Winding follows increasing (u, v), i.e. ``S_u x S_v``.
+    """
+    idx = np.arange(n_rows * n_cols).reshape(n_rows, n_cols) + offset
+    i00, i10 = idx[:-1, :-1], idx[1:, :-1]
+    i11, i01 = idx[1:, 1:], idx[:-1, 1:]
+    d_main = np.linalg.norm(points[1:, 1:] - points[:-1, :-1], axis=-1)
+    d_anti = np.linalg.norm(points[1:, :-1] - points[:-1, 1:], axis=-1)
+    main = d_main <= d_anti
+    t1 = np.where(main[..., None], np.stack([i00, i10, i11], -1), np.stack([i00, i10, i01], -1))
+    t2 = np.where(main[..., None], np.stack([i00, i11, i01], -1), np.stack([i10, i11, i01], -1))
+    return np.concatenate([t1.reshape(-1, 3), t2.reshape(-1, 3)]).astype(np.int64)
+
+
+def boundary_mask(n_rows: int, n_cols: int) -> np.ndarray:
+    """(n_rows * n_cols,) True on the outer rows and columns of a vertex grid."""
+    m = np.zeros((n_rows, n_cols), dtype=bool)
+    m[[0, -1], :] = True
+    m[:, [0, -1]] = True
+    return m.ravel()
