@@ -80,17 +80,32 @@ def ndarray_type(
     *,
     integer: bool = False,
     max_elements: int = MAX_ARRAY_ELEMENTS,
+    item_name: str = "elements",
+    item_size: int = 1,
 ) -> Any:
     """An ``Annotated[np.ndarray, ...]`` field type of fixed rank and dtype.
 
     Accepts nested lists, a packed dict (see :func:`pack_array`) or an ndarray.
     Rejects ragged lists, wrong rank, non-numbers and too many elements with a
-    message that says which.
+    message that says which; sizes are reported in ``item_name`` units of
+    ``item_size`` numbers (e.g. "control points" of 3 coordinates).
     """
+
+    def too_many(count: int) -> PydanticCustomError:
+        return PydanticCustomError(
+            "array_size",
+            "has {n} {items}, the limit is {limit}",
+            {"n": count // item_size, "items": item_name, "limit": max_elements // item_size},
+        )
+
     np_dtype = np.dtype(dtype)
 
     def validate(value: Any) -> np.ndarray:
         if isinstance(value, dict):
+            shape = value.get("shape")
+            if isinstance(shape, list) and all(isinstance(x, int) and x >= 0 for x in shape):
+                if int(np.prod(shape, dtype=np.float64)) > max_elements:
+                    raise too_many(int(np.prod(shape, dtype=np.float64)))
             try:
                 arr = unpack_array(value, max_elements)
             except ValueError as exc:
@@ -119,11 +134,7 @@ def ndarray_type(
                 {"ndim": ndim, "got": arr.ndim, "shape": list(arr.shape)},
             )
         if arr.size > max_elements:
-            raise PydanticCustomError(
-                "array_size",
-                "has {n} elements, the limit is {limit}",
-                {"n": int(arr.size), "limit": max_elements},
-            )
+            raise too_many(int(arr.size))
         if integer and arr.dtype.kind == "f":
             if arr.size and (not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr))):
                 raise PydanticCustomError("array_integer", "must contain integers only", {})

@@ -28,9 +28,11 @@ MAX_DEGREE = 10
 MAX_CONTROL_POINTS = 1_000_000
 MAX_NAME_LENGTH = 200
 
-Knots = ndarray_type(1, max_elements=MAX_CONTROL_POINTS + MAX_DEGREE + 1)
-ControlNet = ndarray_type(3, max_elements=3 * MAX_CONTROL_POINTS)
-WeightNet = ndarray_type(2, max_elements=MAX_CONTROL_POINTS)
+Knots = ndarray_type(1, max_elements=MAX_CONTROL_POINTS + MAX_DEGREE + 1, item_name="knots")
+ControlNet = ndarray_type(
+    3, max_elements=3 * MAX_CONTROL_POINTS, item_name="control points", item_size=3
+)
+WeightNet = ndarray_type(2, max_elements=MAX_CONTROL_POINTS, item_name="weights")
 
 
 def _fail(code: str, message: str, **ctx: object) -> PydanticCustomError:
