@@ -9,11 +9,13 @@ from typing import Any
 
 import numpy as np
 
-from tessellator import global_spacing
+from tessellator import adaptive, global_spacing
 from tessellator.bounds import derivative_bounds
+from tessellator.evaluate import points as points_at
 from tessellator.mesh import (
     Mesh,
     boundary_mask,
+    drop_unreferenced,
     fill_missing_normals,
     grid_faces,
     triangle_quality,
@@ -23,7 +25,7 @@ from tessellator.surface import NurbsSurface, as_surfaces
 
 DEFAULT_MAX_TRIANGLES = 5_000_000
 GRID_METHODS = ("global", "paper")
-METHODS = GRID_METHODS
+METHODS = ("adaptive", *GRID_METHODS)
 #: Relative distance (to the object's size) under which boundary vertices are welded.
 WELD_TOLERANCE = 1e-9
 
@@ -35,11 +37,15 @@ class TessellationError(ValueError):
 class TriangleBudgetError(TessellationError):
     """The mesh would exceed the triangle budget; ``smallest_eps`` would fit."""
 
-    def __init__(self, predicted: int, budget: int, eps: float, smallest_eps: float) -> None:
+    def __init__(
+        self, predicted: int, budget: int, eps: float, smallest_eps: float, about: bool = False
+    ) -> None:
         self.predicted, self.budget, self.smallest_eps = predicted, budget, smallest_eps
+        more = "at least" if about else "about"
+        fits = "a safe eps that fits" if about else "the smallest eps that fits"
         super().__init__(
-            f"eps: {eps:g} needs about {predicted:,} triangles, over the budget of "
-            f"{budget:,} (max_triangles); the smallest eps that fits is {smallest_eps:.4g}"
+            f"eps: {eps:g} needs {more} {predicted:,} triangles, over the budget of "
+            f"{budget:,} (max_triangles); {fits} is {smallest_eps:.4g}"
         )
 
 
@@ -111,7 +117,7 @@ def _grid_mesh(
     scale = float(np.linalg.norm(v.max(0) - v.min(0))) or 1.0
     v, f, n = weld(v, f, n, np.concatenate(border), WELD_TOLERANCE * scale)
     n = fill_missing_normals(v, f, n)
-    bound = max(p.error_bound for p in plans)
+    bound = max(p.error_bound for p in plans) + WELD_TOLERANCE * scale
     extra = {
         "error_bound": bound,
         "certified": method == "global" and bound <= eps,
@@ -126,10 +132,118 @@ def _grid_mesh(
     return Mesh(v, f, n), extra
 
 
+def _adaptive_mesh(
+    surfaces: list[NurbsSurface], eps: float, max_triangles: int
+) -> tuple[Mesh, dict[str, Any]]:
+    def build(s: NurbsSurface, forced=None, transposed=None):
+        try:
+            return adaptive.adaptive_rows(s, eps, max_triangles, forced, transposed)
+        except adaptive.OverBudget as exc:
+            # the adaptive count is only known by building it; the global-spacing count
+            # is exact and cheap, and adaptive meshes have fewer triangles in practice
+            bounds = [derivative_bounds(t) for t in surfaces]
+
+            def estimate(e: float) -> int:
+                return 2 * sum(
+                    global_spacing.predicted_cells(t, e, "global", b)
+                    for t, b in zip(surfaces, bounds, strict=True)
+                )
+
+            raise TriangleBudgetError(
+                exc.triangles,
+                max_triangles,
+                eps,
+                smallest_fitting_eps(estimate, eps, max_triangles),
+                about=True,
+            ) from None
+
+    results = [build(s) for s in surfaces]
+    if len(surfaces) > 1:
+        results = _conform_boundaries(surfaces, results, build)
+    verts, faces, norms, border = [], [], [], []
+    offset, bound, details = 0, 0.0, []
+    for s, (rm, transposed) in zip(surfaces, results, strict=True):
+        u, v = rm.params[:, 0], rm.params[:, 1]
+        (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+        verts.append(points_at(s, u, v))
+        norms.append(adaptive.vertex_normals(s, rm.params))
+        faces.append(rm.faces + offset)
+        border.append((u == u0) | (u == u1) | (v == v0) | (v == v1))
+        offset += len(u)
+        bound = max(bound, float(rm.bounds.max()))
+        details.append(
+            {
+                "rows": rm.rows,
+                "refinement_rounds": rm.rounds,
+                "fill": rm.fill,
+                "rows_along": "u" if transposed else "v",
+            }
+        )
+    v, f, n = np.concatenate(verts), np.concatenate(faces), np.concatenate(norms)
+    scale = float(np.linalg.norm(v.max(0) - v.min(0))) or 1.0
+    v, f, n = weld(v, f, n, np.concatenate(border), WELD_TOLERANCE * scale)
+    v, f, n = drop_unreferenced(v, f, n)
+    n = fill_missing_normals(v, f, n)
+    bound += WELD_TOLERANCE * scale  # welding moves vertices by at most this much
+    return Mesh(v, f, n), {"error_bound": bound, "certified": bound <= eps, "surfaces": details}
+
+
+SIDES = ("u0", "u1", "v0", "v1")
+
+
+def _side_values(s: NurbsSurface, params: np.ndarray, side: str) -> np.ndarray:
+    (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+    if side[0] == "u":
+        return params[params[:, 0] == (u0 if side == "u0" else u1), 1]
+    return params[params[:, 1] == (v0 if side == "v0" else v1), 0]
+
+
+def _conform_boundaries(surfaces, results, build, rounds: int = 4):
+    """Make patches that share boundary curves share their boundary vertices.
+
+    Every boundary vertex of one patch that lies on a boundary side of another
+    (within the weld tolerance, found by Newton on the side curve) becomes a
+    forced vertex of that side, and the patch is rebuilt (and re-proven) with
+    it, until no side gains a vertex: then the shared curves carry the same
+    vertices from both sides and welding closes them without T-junctions.
+    """
+    scale = max(s.scale() for s in surfaces)
+    tol = WELD_TOLERANCE * scale
+    forced: list[dict[str, np.ndarray]] = [{} for _ in surfaces]
+    for _ in range(rounds):
+        boundary = []
+        for s, (rm, _) in zip(surfaces, results, strict=True):
+            (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+            p = rm.params
+            on = (p[:, 0] == u0) | (p[:, 0] == u1) | (p[:, 1] == v0) | (p[:, 1] == v1)
+            boundary.append(points_at(s, p[on, 0], p[on, 1]))
+        changed = False
+        for i, s in enumerate(surfaces):
+            others = np.concatenate([b for j, b in enumerate(boundary) if j != i])
+            span = max(s.domain_u[1] - s.domain_u[0], s.domain_v[1] - s.domain_v[0])
+            grew = False
+            for side in SIDES:
+                t = adaptive.boundary_side_params(s, side, others, tol)
+                have = np.concatenate(
+                    [_side_values(s, results[i][0].params, side), forced[i].get(side, np.empty(0))]
+                )
+                if t.size and have.size:
+                    t = t[np.abs(t[:, None] - have[None, :]).min(axis=1) > 1e-12 * span]
+                if t.size:
+                    forced[i][side] = np.unique(np.concatenate([forced[i].get(side, []), t]))
+                    grew = True
+            if grew:
+                results[i] = build(s, forced[i], results[i][1])
+                changed = True
+        if not changed:
+            break
+    return results
+
+
 def tessellate(
     surface: Any,
     eps: float,
-    method: str = "global",
+    method: str = "adaptive",
     max_triangles: int = DEFAULT_MAX_TRIANGLES,
     measure: bool = False,
 ) -> Mesh:
@@ -139,7 +253,9 @@ def tessellate(
     ----------
     surface : NurbsSurface, protocol.SurfaceModel, wire-format dict, or a list of them
     eps : float > 0, the tolerance in model units
-    method : "global" (certified global spacing) or "paper" (the study's step, not certified)
+    method : "adaptive" (certified adaptive rows, :mod:`tessellator.adaptive`), "global"
+        (certified global spacing, :mod:`tessellator.global_spacing`) or "paper" (the
+        study's step, not certified)
     max_triangles : int, budget checked before any mesh array is allocated
     measure : also run :func:`tessellator.measure.measure` and add ``measured_error``
 
@@ -161,7 +277,10 @@ def tessellate(
         raise TessellationError(f"max_triangles: must be a positive integer, got {max_triangles!r}")
     surfaces = as_surfaces(surface)
     start = time.perf_counter()
-    mesh, extra = _grid_mesh(surfaces, eps, method, max_triangles)
+    if method == "adaptive":
+        mesh, extra = _adaptive_mesh(surfaces, eps, max_triangles)
+    else:
+        mesh, extra = _grid_mesh(surfaces, eps, method, max_triangles)
     seconds = time.perf_counter() - start
     mesh.stats = {
         "method": method,

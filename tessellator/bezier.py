@@ -146,3 +146,26 @@ def max_norm(poly: np.ndarray) -> np.ndarray:
 def min_value(poly: np.ndarray) -> np.ndarray:
     """Lower bound of a scalar patch (c = 1) on the square: (...,)."""
     return np.min(poly[..., 0], axis=(-2, -1))
+
+
+def restriction_matrices(m: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, m + 1, m + 1) matrices restricting degree-m Bernstein coefficients on [0, 1]
+    to each ``[a_k, b_k]`` (blossoms ``P(a^(m-i), b^i)``, batched)."""
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    out = np.empty((a.size, m + 1, m + 1))
+    for i in range(m + 1):
+        d = np.broadcast_to(np.eye(m + 1), (a.size, m + 1, m + 1)).copy()
+        for r in range(1, m + 1):
+            t = (a if r <= m - i else b)[:, None, None]
+            d[:, : m + 1 - r] = (1.0 - t) * d[:, : m + 1 - r] + t * d[:, 1 : m + 2 - r]
+        out[:, i] = d[:, 0]
+    return out
+
+
+def restrict_many(polys: np.ndarray, su: np.ndarray, sv: np.ndarray) -> np.ndarray:
+    """Restrict patch k of ``polys`` (N, m+1, n+1, c) to ``su[k] x sv[k]`` (intervals in [0, 1])."""
+    m, n = degree(polys)
+    ru = restriction_matrices(m, su[:, 0], su[:, 1])
+    rv = restriction_matrices(n, sv[:, 0], sv[:, 1])
+    return np.einsum("nij,njkc,nlk->nilc", ru, polys, rv)

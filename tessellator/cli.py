@@ -131,7 +131,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         required=True,
         help="tolerance in model units (e.g. 0.002 = 0.05 mm at 25 mm/unit)",
     )
-    p.add_argument("--method", choices=METHODS, default="global")
+    p.add_argument(
+        "--method",
+        choices=METHODS,
+        default="adaptive",
+        help="adaptive (default: certified, fewest triangles), global (certified global "
+        "spacing) or paper (the study's step, not certified)",
+    )
     p.add_argument("-o", "--output", metavar="OUT", help="write .obj, .stl, .ply or .glb")
     p.add_argument("--measure", action="store_true", help="measure the two-sided Hausdorff error")
     p.add_argument("--samples", type=_count, default=10_000, help="area-uniform samples (10000)")

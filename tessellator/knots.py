@@ -257,3 +257,29 @@ def elevate_degree(surface: NurbsSurface, du: int = 0, dv: int = 0) -> NurbsSurf
         new_knots, new_pw = _assemble(elevated, intervals, p + times, share)
         out = _rebuild(out, direction, new_knots, new_pw, degree=p + times)
     return out
+
+
+def split_surface(
+    surface: NurbsSurface, value: float, direction: str = "u"
+) -> tuple[NurbsSurface, NurbsSurface]:
+    """Cut a surface along the parameter line ``direction = value`` into two surfaces.
+
+    The knot is raised to multiplicity ``degree`` (the curve then passes through
+    one control row, shared by both parts); the parts are clamped at the cut and
+    together are exactly the original surface. ``value`` must lie strictly inside
+    the valid span.
+    """
+    knots, p, _ = _direction_data(surface, direction)
+    lo, hi = surface.domain_u if direction == "u" else surface.domain_v
+    if not lo < value < hi:
+        raise ValueError(f"split value {value} must lie inside ({lo}, {hi})")
+    have = int(np.sum(knots == value))
+    s = insert_knot(surface, value, direction, p - have) if have < p else surface
+    knots, p, pw = _direction_data(s, direction)
+    k = int(np.searchsorted(knots, value, side="left"))
+    left_knots = np.concatenate([knots[: k + p], [value]])
+    right_knots = np.concatenate([[value], knots[k:]])
+    return (
+        _rebuild(s, direction, left_knots, pw[:k]),
+        _rebuild(s, direction, right_knots, pw[k - 1 :]),
+    )

@@ -141,11 +141,25 @@ def project(
     q = np.asarray(queries, float)
     u, v = u.copy(), v.copy()
     (ul, uh), (vl, vh) = surface.domain_u, surface.domain_v
+    span = (uh - ul) + (vh - vl)
     d = derivatives(surface, u, v, 2)
+    # a start where S_u x S_v vanishes (a pole) cannot turn towards the query: move it
+    # a little into the domain first (the start is only a guess)
+    n = np.linalg.norm(np.cross(d[(1, 0)], d[(0, 1)]), axis=1)
+    stuck = n <= 1e-9 * (
+        np.einsum("ij,ij->i", d[(1, 0)], d[(1, 0)])
+        + np.einsum("ij,ij->i", d[(0, 1)], d[(0, 1)])
+        + 1e-300
+    )
+    if np.any(stuck):
+        u[stuck] += np.where(u[stuck] < 0.5 * (ul + uh), 1e-3, -1e-3) * (uh - ul)
+        v[stuck] += np.where(v[stuck] < 0.5 * (vl + vh), 1e-3, -1e-3) * (vh - vl)
+        d = derivatives(surface, u, v, 2)
     r = d[(0, 0)] - q
     dist = np.linalg.norm(r, axis=1)
+    step = np.ones(q.shape[0])  # backtracking factor per point
     active = np.arange(q.shape[0])
-    for _ in range(iterations):
+    for _ in range(iterations * 2):
         if active.size == 0:
             break
         su, sv = d[(1, 0)][active], d[(0, 1)][active]
@@ -163,8 +177,9 @@ def project(
         damp = 1e-9 * (a + c) + 1e-300
         ha, hb, hc = np.where(pd, ha, a + damp), np.where(pd, hb, b), np.where(pd, hc, c + damp)
         det = ha * hc - hb * hb
-        du = -(hc * g0 - hb * g1) / det
-        dv = -(ha * g1 - hb * g0) / det
+        alpha = step[active]
+        du = -alpha * (hc * g0 - hb * g1) / det
+        dv = -alpha * (ha * g1 - hb * g0) / det
         nu = np.clip(u[active] + du, ul, uh)
         nv = np.clip(v[active] + dv, vl, vh)
         nd = derivatives(surface, nu, nv, 2)
@@ -172,12 +187,14 @@ def project(
         ndist = np.linalg.norm(nr, axis=1)
         better = ndist < dist[active]
         idx = active[better]
+        moved = np.abs(nu - u[active]) + np.abs(nv - v[active])
         u[idx], v[idx], dist[idx], r[idx] = nu[better], nv[better], ndist[better], nr[better]
         for key in d:
             d[key][idx] = nd[key][better]
-        moved = np.abs(nu - u[active]) + np.abs(nv - v[active])
-        span = (uh - ul) + (vh - vl)
-        keep = better & (moved > 1e-13 * span) & (dist[active] > 1e-15)
+        # accepted steps grow back to full Newton; rejected ones shrink and retry
+        step[idx] = np.minimum(1.0, 2.0 * step[idx])
+        step[active[~better]] *= 0.25
+        keep = (moved > 1e-14 * span) & (dist[active] > 1e-15) & (step[active] > 1e-4)
         active = active[keep]
     return dist, u, v
 
@@ -190,23 +207,45 @@ def distance_to_surfaces(
     seeds, owner, su, sv = [], [], [], []
     for k, s in enumerate(surfaces):
         u, v = _cell_grid(s, seeds_per_side)
-        pts = grid_points(s, u, v)
+        pts = grid_points(s, u, v).reshape(-1, 3)
         uu, vv = np.meshgrid(u, v, indexing="ij")
-        seeds.append(pts.reshape(-1, 3))
-        owner.append(np.full(uu.size, k))
-        su.append(uu.ravel())
-        sv.append(vv.ravel())
+        # one seed per distinct point: a pole row would otherwise fill every k-nearest list
+        _, first = np.unique(np.round(pts / (s.scale() * 1e-12)), axis=0, return_index=True)
+        first.sort()
+        seeds.append(pts[first])
+        owner.append(np.full(first.size, k))
+        su.append(uu.ravel()[first])
+        sv.append(vv.ravel()[first])
     tree = cKDTree(np.concatenate(seeds))
-    seed_d, nearest = tree.query(queries, k=1, workers=-1)
     owner_all, su_all, sv_all = np.concatenate(owner), np.concatenate(su), np.concatenate(sv)
-    best = np.minimum(best, seed_d)
-    for k, s in enumerate(surfaces):
-        mine = np.nonzero(owner_all[nearest] == k)[0]
-        if mine.size == 0:
-            continue
-        seed = nearest[mine]
-        dist, _, _ = project(s, queries[mine], su_all[seed], sv_all[seed])
-        best[mine] = np.minimum(best[mine], dist)
+
+    def refine(which: np.ndarray, k: int) -> None:
+        seed_d, nearest = tree.query(queries[which], k=k, workers=-1)
+        seed_d, nearest = seed_d.reshape(len(which), k), nearest.reshape(len(which), k)
+        best[which] = np.minimum(best[which], seed_d[:, 0])
+        for col in range(k):
+            for si, s in enumerate(surfaces):
+                mine = np.nonzero(owner_all[nearest[:, col]] == si)[0]
+                if mine.size == 0:
+                    continue
+                seed = nearest[mine, col]
+                dist, _, _ = project(s, queries[which[mine]], su_all[seed], sv_all[seed])
+                best[which[mine]] = np.minimum(best[which[mine]], dist)
+
+    refine(np.arange(queries.shape[0]), 1)
+    # Newton from the nearest seed can stall (e.g. a seed on a pole, where S_v = 0 and
+    # no step turns towards the query): the worst points get more seeds until the
+    # maximum, which is what the meter reports, no longer drops
+    for _ in range(4):
+        top = best.max() if best.size else 0.0
+        worst = np.nonzero(best >= 0.5 * top)[0]
+        if worst.size == 0 or top == 0.0:
+            break
+        if worst.size > max(1000, queries.shape[0] // 50):
+            worst = worst[np.argsort(best[worst])[-max(1000, queries.shape[0] // 50) :]]
+        refine(worst, 8)
+        if best.max() >= 0.999 * top:
+            break
     return best
 
 

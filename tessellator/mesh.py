@@ -114,6 +114,18 @@ def weld(
     return vertices, faces[ok], normals
 
 
+def drop_unreferenced(
+    vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Remove vertices no face uses (e.g. the spare points of a collapsed pole row)."""
+    used = np.zeros(vertices.shape[0], dtype=bool)
+    used[faces.ravel()] = True
+    if used.all():
+        return vertices, faces, normals
+    remap = np.cumsum(used) - 1
+    return vertices[used], remap[faces], normals[used]
+
+
 def fill_missing_normals(
     vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray
 ) -> np.ndarray:

@@ -52,9 +52,10 @@ def test_tessellate_multi_patch_array(shapes, tmp_path):
     both = [json.loads((shapes / f"{n}.json").read_text()) for n in ("sphere", "torus")]
     path = tmp_path / "two.json"
     path.write_text(json.dumps(both))
-    r = mmt("tessellate", str(path), "--eps", "0.05", "--json")
-    assert r.returncode == 0, r.stderr
-    assert len(json.loads(r.stdout)["steps"]) == 2
+    for method, key in (("global", "steps"), ("adaptive", "surfaces")):
+        r = mmt("tessellate", str(path), "--eps", "0.05", "--json", "--method", method)
+        assert r.returncode == 0, r.stderr
+        assert len(json.loads(r.stdout)[key]) == 2
 
 
 def test_measure_command(shapes, tmp_path):
@@ -88,7 +89,7 @@ BAD_SURFACE = {
         (["tessellate", "{shapes}/missing.json", "--eps", "0.1"], "cannot read"),
         (["tessellate", "{bad}", "--eps", "0.1"], "knots_u"),
         (["tessellate", "{garbage}", "--eps", "0.1"], "malformed JSON"),
-        (["tessellate", "{shapes}/sphere.json", "--eps", "1e-7"], "smallest eps that fits"),
+        (["tessellate", "{shapes}/sphere.json", "--eps", "1e-7"], "eps that fits"),
         (["tessellate", "{shapes}/sphere.json", "--eps", "0.1", "-o", "x.xyz"], "format"),
         (["measure", "{shapes}/sphere.json", "{garbage}"], "MESH"),
     ],

@@ -23,21 +23,23 @@ from tessellator.aabb import build_aabb_tree, closest_points
 from tessellator.evaluate import grid_points
 
 
-def certified_mesh(surface, rel_eps: float, budget: int = 60_000) -> tuple[Mesh, float]:
-    """Tessellate at rel_eps of the surface size, or at the smallest eps that fits the budget."""
+def certified_mesh(
+    surface, rel_eps: float, budget: int = 60_000, method: str = "global"
+) -> tuple[Mesh, float]:
+    """Tessellate at rel_eps of the surface size, or at the eps the budget error names."""
     eps = rel_eps * surface.scale()
     try:
-        return tessellate(surface, eps, max_triangles=budget), eps
+        return tessellate(surface, eps, method=method, max_triangles=budget), eps
     except TriangleBudgetError as exc:
         eps = exc.smallest_eps
-        mesh = tessellate(surface, eps, max_triangles=budget)  # the reported eps must fit
+        mesh = tessellate(surface, eps, method=method, max_triangles=budget)  # it must fit
         return mesh, eps
 
 
 @settings(max_examples=30)
 @given(nurbs_surfaces())
 def test_measured_error_never_exceeds_the_certified_bound(surface):
-    mesh, eps = certified_mesh(surface, 0.02)
+    mesh, eps = certified_mesh(surface, 0.02, method="global")
     bound = mesh.stats["error_bound"]
     assert mesh.stats["certified"] and bound <= eps
     report = measure(surface, mesh, samples=2000, grid=60)
@@ -48,7 +50,7 @@ def test_measured_error_never_exceeds_the_certified_bound(surface):
 @pytest.mark.parametrize("eps", [0.05, 0.01])
 def test_study_shapes_measured_within_bound_within_eps(name, eps):
     s = STUDY_SHAPES[name]()
-    mesh = tessellate(s, eps)
+    mesh = tessellate(s, eps, method="global")
     report = measure(s, mesh)
     assert report.hausdorff <= mesh.stats["error_bound"] <= eps
     assert report.surface_to_mesh.points >= 10_000
@@ -63,7 +65,7 @@ def exact_inscribed_sphere_error(mesh: Mesh) -> float:
 
 
 def test_meter_matches_the_exact_error_on_the_sphere():
-    mesh = tessellate(sphere(), 0.01)
+    mesh = tessellate(sphere(), 0.01, method="global")
     report = measure(sphere(), mesh)
     # every face's worst point is its point nearest the centre; take the max over faces
     tri = mesh.vertices[mesh.faces]
@@ -78,7 +80,7 @@ def test_meter_matches_the_exact_error_on_the_sphere():
 @pytest.mark.parametrize("name", list(STUDY_SHAPES))
 def test_closed_shapes_are_watertight_with_outward_normals(name):
     s = STUDY_SHAPES[name]()
-    mesh = tessellate(s, 0.01)
+    mesh = tessellate(s, 0.01, method="global")
     tm = mesh.to_trimesh()
     assert tm.is_watertight and tm.is_winding_consistent
     assert tm.euler_number == (0 if name == "torus" else 2)
@@ -92,7 +94,7 @@ def test_closed_shapes_are_watertight_with_outward_normals(name):
 
 
 def test_poles_collapse_to_one_vertex_with_the_axis_normal():
-    mesh = tessellate(sphere(), 0.05)
+    mesh = tessellate(sphere(), 0.05, method="global")
     poles = np.nonzero(np.abs(np.abs(mesh.vertices[:, 2]) - 1.0) < 1e-12)[0]
     assert len(poles) == 2
     np.testing.assert_allclose(np.abs(mesh.normals[poles, 2]), 1.0, atol=1e-9)
@@ -103,7 +105,7 @@ def test_poles_collapse_to_one_vertex_with_the_axis_normal():
 
 def test_c0_knot_lines_are_grid_lines():
     s = STUDY_SHAPES["bullet"]()  # crease between side and base at the doubled knot
-    mesh = tessellate(s, 0.05)
+    mesh = tessellate(s, 0.05, method="global")
     u_knot = s.breakpoints("u")[2]  # start of the base disk
     v = np.linspace(*s.domain_v, 200)
     crease = grid_points(s, np.array([u_knot]), v)[0]
@@ -128,17 +130,18 @@ def test_anisotropic_steps_and_paper_method_reporting():
     assert p.stats["steps"][0][0] == pytest.approx(p.stats["steps"][0][1], rel=0.2)
 
 
-def test_budget_is_checked_before_allocating_and_names_the_smallest_eps():
+@pytest.mark.parametrize("method", ["global", "adaptive"])
+def test_budget_is_checked_before_allocating_and_names_an_eps_that_fits(method):
     with pytest.raises(TriangleBudgetError) as info:
-        tessellate(sphere(), 1e-7, max_triangles=5_000_000)
+        tessellate(sphere(), 1e-7, method=method, max_triangles=5_000_000)
     err = info.value
-    assert err.predicted > 5_000_000 and "smallest eps that fits" in str(err)
-    mesh = tessellate(sphere(), err.smallest_eps * 10, max_triangles=5_000_000)
-    assert mesh.triangles <= 5_000_000
-    small = tessellate(sphere(), 0.01, max_triangles=1_000_000)
+    assert err.predicted > 5_000_000 and "eps that fits" in str(err)
+    small = tessellate(sphere(), 0.01, method=method, max_triangles=1_000_000)
     with pytest.raises(TriangleBudgetError) as info:
-        tessellate(sphere(), 0.01, max_triangles=small.triangles // 2)
-    fits = tessellate(sphere(), info.value.smallest_eps, max_triangles=small.triangles // 2)
+        tessellate(sphere(), 0.01, method=method, max_triangles=small.triangles // 2)
+    fits = tessellate(
+        sphere(), info.value.smallest_eps, method=method, max_triangles=small.triangles // 2
+    )
     assert fits.triangles <= small.triangles // 2
 
 
@@ -181,7 +184,7 @@ def test_multi_patch_object_is_welded_into_one_mesh():
                 2, 2, [0, 0, 0, 0.5, 0.5, 1, 1, 1], [a, a, a, m, m, b, b, b], pw
             )
         )
-    mesh = tessellate(halves, 0.01)
+    mesh = tessellate(halves, 0.01, method="global")
     tm = mesh.to_trimesh()
     assert tm.is_watertight and tm.euler_number == 2
     assert measure(halves, mesh).hausdorff <= mesh.stats["error_bound"]

@@ -1,0 +1,297 @@
+"""Certified error bound of one flat triangle against the rational patch above it.
+
+Theorem (convex hull of the rational error polynomial). Let a parameter triangle
+``T = (x0, x1, x2)`` lie inside one rational Bezier patch ``S = A / w`` of
+degree ``(p, q)``, and let ``L`` be the affine map of T onto the flat triangle
+``(S(x0), S(x1), S(x2))``. Then
+
+* ``N = A - w L`` (3 components) is a polynomial of total degree ``n = p + q + 1``
+  on T, and ``w`` one of degree ``p + q <= n``;
+* written in the triangular Bernstein basis of degree n on T,
+  ``N = sum_l C_l B_l`` and ``w = sum_l W_l B_l`` with ``B_l >= 0``, ``sum B_l = 1``;
+* if every ``W_l > 0``, then ``S - L = N / w`` is a convex combination of the
+  ``C_l / W_l`` (weights ``W_l B_l / sum_m W_m B_m``), so for every x in T
+
+      |S(x) - L(x)| <= max_l |C_l| / W_l =: bound(T).
+
+Every surface point ``S(x)`` has the mesh point ``L(x)`` within ``bound(T)`` and
+vice versa, so if the parameter triangles tile the domain, the two-sided
+Hausdorff distance between surface and mesh is at most ``max_T bound(T)``.
+Unlike Taylor bounds from global second-derivative suprema, this bound is
+local and converges to ``max_T |S - L|`` as T shrinks (Bernstein coefficients
+converge to function values at O(h^2)).
+
+The coefficients are exact in real arithmetic: ``N`` and ``w`` are sampled at
+the ``(n + 1)(n + 2) / 2`` lattice points ``(i x0 + j x1 + k x2) / n`` and the
+Bernstein collocation matrix is inverted (a polynomial of degree n is fixed by
+those values). Float64 rounding of the samples is amplified at most by
+``|inverse|_inf``; that amount is added to every bound (:data:`ROUNDING`).
+If some ``W_l <= 0`` (a large triangle over a strongly varying weight), the
+bound is infinite and the caller must refine.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from math import factorial
+
+import numba as nb
+import numpy as np
+
+from tessellator.knots import BezierPatches
+
+#: unit round-off multiple covering evaluation and collocation rounding per sample
+ROUNDING = 64 * np.finfo(float).eps
+
+
+@lru_cache(maxsize=32)
+def lattice(n: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """Barycentric lattice of degree n, inverse collocation matrix and its inf-norm.
+
+    Returns ``(bary (K, 3), inverse (K, K), norm)`` with K = (n+1)(n+2)/2; row l
+    of ``inverse @ values`` is the coefficient of ``B_l`` (same index order as bary).
+    """
+    idx = np.array([(i, j, n - i - j) for i in range(n, -1, -1) for j in range(n - i, -1, -1)])
+    bary = idx / n
+    coef = np.array(
+        [factorial(n) / (factorial(a) * factorial(b) * factorial(c)) for a, b, c in idx]
+    )
+    with np.errstate(invalid="ignore"):
+        # 0 ** 0 = 1 as the Bernstein polynomials need
+        powers = np.prod(
+            np.where(idx[None, :, :] == 0, 1.0, bary[:, None, :] ** idx[None, :, :]), axis=2
+        )
+    colloc = powers * coef[None, :]
+    inverse = np.linalg.inv(colloc)
+    return bary, inverse, float(np.abs(inverse).sum(axis=1).max())
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv):  # pragma: no cover - compiled
+    """A and w of patch (iu, iv) at local (s, r) in [0, 1]^2 (Bernstein sums)."""
+    p = bu.shape[0] - 1
+    q = bv.shape[0] - 1
+    a, b = 1.0, 1.0
+    for i in range(p + 1):  # s^i and (1 - s)^(p - i) by running products
+        bu[i] = a
+        a *= s
+    for i in range(p, -1, -1):
+        bu[i] *= cu[i] * b
+        b *= 1.0 - s
+    a, b = 1.0, 1.0
+    for j in range(q + 1):
+        bv[j] = a
+        a *= r
+    for j in range(q, -1, -1):
+        bv[j] *= cv[j] * b
+        b *= 1.0 - r
+    hx = hy = hz = hw = 0.0
+    for i in range(p + 1):
+        for j in range(q + 1):
+            c = bu[i] * bv[j]
+            hx += c * nets[iu, iv, i, j, 0]
+            hy += c * nets[iu, iv, i, j, 1]
+            hz += c * nets[iu, iv, i, j, 2]
+            hw += c * nets[iu, iv, i, j, 3]
+    return hx, hy, hz, hw
+
+
+@nb.njit(cache=True, nogil=True)
+def _bounds_kernel(
+    nets,
+    u_int,
+    v_int,
+    patch_u,
+    patch_v,
+    params,
+    corners,
+    bary,
+    inverse,
+    inv_norm,
+    rounding,
+    reparam,
+):  # pragma: no cover - compiled
+    p = nets.shape[2] - 1
+    q = nets.shape[3] - 1
+    k_count = bary.shape[0]
+    cu = np.empty(p + 1)
+    cv = np.empty(q + 1)
+    for i in range(p + 1):
+        cu[i] = 1.0
+        for j in range(i):
+            cu[i] = cu[i] * (p - j) / (j + 1)
+    for i in range(q + 1):
+        cv[i] = 1.0
+        for j in range(i):
+            cv[i] = cv[i] * (q - j) / (j + 1)
+    bu = np.empty(p + 1)
+    bv = np.empty(q + 1)
+    values = np.empty((k_count, 4))
+    edge_t = np.empty(3)
+    out = np.empty(params.shape[0])
+    for t in range(params.shape[0]):
+        iu, iv = patch_u[t], patch_v[t]
+        u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
+        v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
+        # reparametrisation psi: where along each edge the surface point over the
+        # parameter midpoint projects, clamped to [1/4, 3/4] (keeps psi inside T)
+        for e in range(3):
+            k, l = e, (e + 1) % 3
+            edge_t[e] = 0.5
+            if reparam:
+                x = 0.5 * (params[t, k, 0] + params[t, l, 0])
+                y = 0.5 * (params[t, k, 1] + params[t, l, 1])
+                s = min(1.0, max(0.0, (x - u0) / du))
+                r = min(1.0, max(0.0, (y - v0) / dv))
+                hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
+                ex = corners[t, l, 0] - corners[t, k, 0]
+                ey = corners[t, l, 1] - corners[t, k, 1]
+                ez = corners[t, l, 2] - corners[t, k, 2]
+                ee = ex * ex + ey * ey + ez * ez
+                if ee > 0.0:
+                    tt = (
+                        (hx / hw - corners[t, k, 0]) * ex
+                        + (hy / hw - corners[t, k, 1]) * ey
+                        + (hz / hw - corners[t, k, 2]) * ez
+                    ) / ee
+                    edge_t[e] = min(0.75, max(0.25, tt))
+        magnitude = 0.0
+        wmax = 0.0
+        for k in range(k_count):
+            b0, b1, b2 = bary[k, 0], bary[k, 1], bary[k, 2]
+            x = b0 * params[t, 0, 0] + b1 * params[t, 1, 0] + b2 * params[t, 2, 0]
+            y = b0 * params[t, 0, 1] + b1 * params[t, 1, 1] + b2 * params[t, 2, 1]
+            s = min(1.0, max(0.0, (x - u0) / du))
+            r = min(1.0, max(0.0, (y - v0) / dv))
+            hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
+            # psi(b): quadratic map of the reference triangle, vertices fixed, edge
+            # midpoints sent to (1 - t) e_k + t e_l
+            g0 = b0 * (2 * b0 - 1) + 4 * b0 * b1 * (1 - edge_t[0]) + 4 * b2 * b0 * edge_t[2]
+            g1 = b1 * (2 * b1 - 1) + 4 * b0 * b1 * edge_t[0] + 4 * b1 * b2 * (1 - edge_t[1])
+            g2 = b2 * (2 * b2 - 1) + 4 * b1 * b2 * edge_t[1] + 4 * b2 * b0 * (1 - edge_t[2])
+            lx = g0 * corners[t, 0, 0] + g1 * corners[t, 1, 0] + g2 * corners[t, 2, 0]
+            ly = g0 * corners[t, 0, 1] + g1 * corners[t, 1, 1] + g2 * corners[t, 2, 1]
+            lz = g0 * corners[t, 0, 2] + g1 * corners[t, 1, 2] + g2 * corners[t, 2, 2]
+            values[k, 0] = hx - hw * lx
+            values[k, 1] = hy - hw * ly
+            values[k, 2] = hz - hw * lz
+            values[k, 3] = hw
+            m = max(abs(hx), abs(hy), abs(hz)) + abs(hw) * max(abs(lx), abs(ly), abs(lz))
+            magnitude = max(magnitude, m)
+            wmax = max(wmax, abs(hw))
+        slack = rounding * inv_norm * magnitude
+        wslack = rounding * inv_norm * wmax
+        worst = 0.0
+        for l in range(k_count):
+            c0 = c1 = c2 = cw = 0.0
+            for k in range(k_count):
+                a = inverse[l, k]
+                c0 += a * values[k, 0]
+                c1 += a * values[k, 1]
+                c2 += a * values[k, 2]
+                cw += a * values[k, 3]
+            cw -= wslack
+            if cw <= 0.0:
+                worst = np.inf
+                break
+            ratio = (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw
+            worst = max(worst, ratio)
+        out[t] = worst
+    return out
+
+
+def triangle_bounds(
+    patches: BezierPatches,
+    patch_u: np.ndarray,
+    patch_v: np.ndarray,
+    params: np.ndarray,
+    corners: np.ndarray,
+    reparam: bool = True,
+) -> np.ndarray:
+    """Certified ``max |S - L|`` over each parameter triangle (see module docstring).
+
+    Parameters
+    ----------
+    patches : the surface's Bezier patches
+    patch_u, patch_v : (T,) int, the patch that contains each triangle
+    params : (T, 3, 2) float, parameter corners (u, v) of each triangle
+    corners : (T, 3, 3) float, the flat triangle's vertices (usually ``S`` at the corners)
+    reparam : use the quadratic edge reparametrisation psi (tighter); False: affine L
+
+    Returns
+    -------
+    (T,) float, rigorous upper bounds (inf where the weight test fails).
+    """
+    n = patches.degree_u + patches.degree_v + (2 if reparam else 1)
+    bary, inverse, inv_norm = lattice(n)
+    return _bounds_kernel(
+        np.ascontiguousarray(patches.nets),
+        np.ascontiguousarray(patches.u_intervals),
+        np.ascontiguousarray(patches.v_intervals),
+        np.ascontiguousarray(patch_u, np.int64),
+        np.ascontiguousarray(patch_v, np.int64),
+        np.ascontiguousarray(params, np.float64),
+        np.ascontiguousarray(corners, np.float64),
+        bary,
+        inverse,
+        inv_norm,
+        ROUNDING,
+        reparam,
+    )
+
+
+def fan_bounds(
+    patches: BezierPatches,
+    patch_u: np.ndarray,
+    patch_v: np.ndarray,
+    cells: np.ndarray,
+    pole: np.ndarray,
+    rim: np.ndarray,
+    pole_low: np.ndarray,
+) -> np.ndarray:
+    """Certified error of pole-fan triangles, one parameter *rectangle* each.
+
+    Next to a collapsed row (a pole P) the parameter cell
+    ``[u_a, u_b] x [v_j, v_j+1]`` is mapped onto the flat fan triangle
+    ``(P, B_j, B_j+1)`` by the collapsed bilinear map
+    ``L(s, t) = (1 - s) P + s ((1 - t) B_j + t B_j+1)`` (s measured from the pole
+    row). It covers the triangle, the cells tile the pole strip, and
+    ``N = A - w L`` is a tensor polynomial of degree ``(p + 1, q + 1)``; with the
+    patch restricted to the cell (exact blossoming) the rational convex hull gives
+    ``|S - L| <= max_ij |N_ij| / W_ij`` as for triangles. (An affine map would
+    send half of every pole cell onto a segment, whose parametric distance is
+    about half the rim chord however fine the mesh.)
+
+    Parameters
+    ----------
+    cells : (F, 2, 2) float, ``[[u_a, u_b], [v_j, v_j1]]`` per cell
+    pole : (F, 3) float, P; rim : (F, 2, 3) float, (B_j, B_j+1)
+    pole_low : (F,) bool, True if the pole row is at ``u_a``
+    """
+    from tessellator import bezier
+
+    if cells.shape[0] == 0:
+        return np.empty(0)
+    u0, u1 = patches.u_intervals[patch_u, 0], patches.u_intervals[patch_u, 1]
+    v0, v1 = patches.v_intervals[patch_v, 0], patches.v_intervals[patch_v, 1]
+    su = (cells[:, 0] - u0[:, None]) / (u1 - u0)[:, None]
+    sv = (cells[:, 1] - v0[:, None]) / (v1 - v0)[:, None]
+    net = bezier.restrict_many(patches.nets[patch_u, patch_v], np.clip(su, 0, 1), np.clip(sv, 0, 1))
+    # bilinear L in Bernstein form: coefficient [i, j] is the corner (s = i, t = j)
+    lin = np.empty((cells.shape[0], 2, 2, 3))
+    lo = np.where(pole_low[:, None, None], pole[:, None, :], rim)  # row at s = 0
+    hi = np.where(pole_low[:, None, None], rim, pole[:, None, :])  # row at s = 1
+    lin[:, 0] = lo
+    lin[:, 1] = hi
+    w = net[..., 3:4]
+    m, n = bezier.degree(net)
+    numer = bezier.add((1.0, net[..., :3]), (-1.0, bezier.product(w, lin)))
+    weight = bezier.elevate(w, m + 1, n + 1)
+    magnitude = np.abs(net[..., :3]).max(axis=(1, 2, 3)) + np.abs(lin).max(axis=(1, 2, 3)) * (
+        np.abs(w).max(axis=(1, 2, 3))
+    )
+    slack = ROUNDING * 4 * magnitude
+    wlow = weight[..., 0] - ROUNDING * 4 * np.abs(w).max(axis=(1, 2, 3))[:, None, None]
+    ok = np.all(wlow > 0, axis=(1, 2))
+    ratio = (np.linalg.norm(numer, axis=-1) + slack[:, None, None]) / np.where(wlow > 0, wlow, 1)
+    return np.where(ok, ratio.max(axis=(1, 2)), np.inf)
