@@ -15,8 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mmt.bench import BenchResult, Column, median_seconds
-from tessellator import METHODS, STUDY_SHAPES, measure, tessellate
+from mmt.bench import BenchResult, Column, _occ, median_seconds
+from tessellator import METHODS, STUDY_SHAPES, Mesh, measure, tessellate
+from tessellator.mesh import triangle_quality
 
 HELP = "tessellation: triangles, certified bound, measured error and time per method and eps"
 DEFAULT_EPS = (0.5, 0.2, 0.1, 0.05, 0.02, 0.01, 0.005, 0.002)
@@ -46,7 +47,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shapes", nargs="+", default=list(STUDY_SHAPES), choices=list(STUDY_SHAPES))
     p.add_argument("--eps", nargs="+", type=float, default=list(DEFAULT_EPS))
     p.add_argument(
-        "--methods", nargs="+", default=[m for m in ("global", "paper", "adaptive") if m in METHODS]
+        "--methods",
+        nargs="+",
+        default=["global", "paper", "adaptive", "occ"],
+        help="occ rows need the optional cadquery-ocp wheel (pip install '.[occ]'); they are "
+        "skipped with a note when it is missing",
     )
     p.add_argument("--repeat", type=int, default=3, help="timing repeats; the median is quoted")
     p.add_argument("--samples", type=int, default=10_000, help="meter samples per mesh")
@@ -55,14 +60,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _mesh(method: str, surface, eps: float, repeat: int) -> tuple[float, Mesh]:
+    if method == "occ":
+        verts, faces, seconds = _occ.occ_mesh(surface, eps, repeat)
+        stats = {"error_bound": None, "certified": False, **triangle_quality(verts, faces)}
+        return seconds, Mesh(verts, faces, np.zeros_like(verts), stats)
+    return median_seconds(lambda: tessellate(surface, eps, method), repeat)
+
+
 def run(args: argparse.Namespace) -> BenchResult:
     methods = list(dict.fromkeys(["global", *args.methods]))  # the baseline always runs
-    unknown = [m for m in methods if m not in METHODS]
+    notes: list[str] = []
+    if "occ" in methods and not _occ.available():
+        methods.remove("occ")
+        notes.append("occ: skipped, OCP is not installed (pip install '.[occ]').")
+    unknown = [m for m in methods if m not in (*METHODS, "occ")]
     if unknown:
         from mmt.errors import UsageError
 
         raise UsageError(
-            f"--methods: unknown {', '.join(unknown)}; choose from {', '.join(METHODS)}"
+            f"--methods: unknown {', '.join(unknown)}; choose from {', '.join(METHODS)}, occ"
         )
     rows = []
     jobs = [(s, e, m) for s in args.shapes for e in args.eps for m in methods]
@@ -71,9 +88,7 @@ def run(args: argparse.Namespace) -> BenchResult:
     baseline: dict[tuple[str, float], int] = {}
     for shape, eps, method in tqdm(jobs, desc="bench tessellate", file=sys.stderr, leave=False):
         surface = STUDY_SHAPES[shape]()
-        seconds, mesh = median_seconds(
-            lambda s=surface, e=eps, m=method: tessellate(s, e, m), args.repeat
-        )
+        seconds, mesh = _mesh(method, surface, eps, args.repeat)
         report = measure(surface, mesh, samples=args.samples)
         st = mesh.stats
         if method == "global":
@@ -95,11 +110,14 @@ def run(args: argparse.Namespace) -> BenchResult:
         if shape == "sphere":
             row["vs_lower_bound"] = mesh.triangles / sphere_lower_bound(eps)
         rows.append(row)
-    notes = [
+    notes += summary(rows)
+    notes += [
         "x global: triangles / certified global-spacing triangles (same shape, eps, run).",
         "x LB: triangles / inscribed lower bound 4*pi/Omega_eq (unit sphere only).",
-        f"time: median of {args.repeat} runs; measured: two-sided Hausdorff estimate "
-        f"({args.samples} area samples + 200x200 grid + vertices/midpoints/centroids).",
+        f"time: median of {args.repeat} runs, one process; measured: two-sided Hausdorff "
+        f"estimate ({args.samples} area samples + 200x200 grid + vertices/midpoints/centroids).",
+        "occ: BRepMesh_IncrementalMesh(face, linear deflection = eps, angular 0.5 rad); its "
+        "error is measured, it claims no bound.",
     ]
     if args.plot:
         notes.append(f"plot: {plot(rows, args.plot)}")
@@ -113,11 +131,37 @@ def run(args: argparse.Namespace) -> BenchResult:
         Column("measured_error", "measured", "{:.3g}"),
         Column("measured_over_eps", "meas/eps", "{:.3f}"),
         Column("seconds", "time s", "{:.4f}"),
+        Column("triangles_per_s", "tri/s", "{:,.0f}"),
         Column("vs_global", "x global", "{:.3f}"),
         Column("vs_lower_bound", "x LB", "{:.2f}"),
         Column("min_angle_deg", "min angle", "{:.1f}"),
     ]
     return BenchResult("mmt bench tessellate", columns, rows, notes)
+
+
+def summary(rows: list[dict]) -> list[str]:
+    """The ratios the adaptive-tessellation targets are stated in (same run)."""
+    out = []
+    for method in sorted({r["method"] for r in rows} - {"global"}):
+        mine = [r for r in rows if r["method"] == method]
+        key = [r["vs_global"] for r in mine if r["eps"] in (0.05, 0.01, 0.002)]
+        if key:
+            out.append(
+                f"{method}: median triangles / global over eps in {{0.05, 0.01, 0.002}} "
+                f"= {np.median(key):.3f} ({len(key)} rows)"
+            )
+        lb = [f"{r['eps']:g}: {r['vs_lower_bound']:.2f}" for r in mine if "vs_lower_bound" in r]
+        if lb:
+            out.append(f"{method}: unit sphere triangles / inscribed lower bound: " + ", ".join(lb))
+        over = [r for r in mine if r["measured_error"] > r["eps"]]
+        out.append(f"{method}: meshes with measured error > eps: {len(over)} of {len(mine)}")
+        speed = [r["triangles_per_s"] for r in mine if r["triangles"] >= 5000]
+        if speed:
+            out.append(
+                f"{method}: median output triangles/s (meshes >= 5000 triangles) "
+                f"= {np.median(speed):,.0f}"
+            )
+    return out
 
 
 def plot(rows: list[dict], path: str) -> str:
