@@ -53,4 +53,5 @@ def test_bench_writes_json_rows(tmp_path, args, keys):
     if args[0] == "tessellate":
         assert (tmp_path / "t.png").stat().st_size > 1000
         for row in rows:
-            assert row["measured_error"] <= row["error_bound"] * (1 + 1e-9)
+            if row["certified"]:
+                assert row["measured_error"] <= row["error_bound"] <= row["eps"]
