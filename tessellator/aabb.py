@@ -153,45 +153,11 @@ def build_aabb_tree(
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def closest_point_on_triangle(p, a, b, c):  # pragma: no cover - compiled
-    """Closest point to ``p`` on triangle ``abc`` (Ericson, Real-Time Collision Detection 5.1.5).
-
-    Returns (x, y, z, region) with region 0 inside, 1-3 at a vertex, 4-6 on an edge.
-    """
-    abx, aby, abz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
-    acx, acy, acz = c[0] - a[0], c[1] - a[1], c[2] - a[2]
-    apx, apy, apz = p[0] - a[0], p[1] - a[1], p[2] - a[2]
-    d1 = abx * apx + aby * apy + abz * apz
-    d2 = acx * apx + acy * apy + acz * apz
-    if d1 <= 0.0 and d2 <= 0.0:
-        return a[0], a[1], a[2], 1
-    bpx, bpy, bpz = p[0] - b[0], p[1] - b[1], p[2] - b[2]
-    d3 = abx * bpx + aby * bpy + abz * bpz
-    d4 = acx * bpx + acy * bpy + acz * bpz
-    if d3 >= 0.0 and d4 <= d3:
-        return b[0], b[1], b[2], 2
-    vc = d1 * d4 - d3 * d2
-    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
-        t = d1 / (d1 - d3)
-        return a[0] + t * abx, a[1] + t * aby, a[2] + t * abz, 4
-    cpx, cpy, cpz = p[0] - c[0], p[1] - c[1], p[2] - c[2]
-    d5 = abx * cpx + aby * cpy + abz * cpz
-    d6 = acx * cpx + acy * cpy + acz * cpz
-    if d6 >= 0.0 and d5 <= d6:
-        return c[0], c[1], c[2], 3
-    vb = d5 * d2 - d1 * d6
-    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
-        t = d2 / (d2 - d6)
-        return a[0] + t * acx, a[1] + t * acy, a[2] + t * acz, 6
-    va = d3 * d6 - d5 * d4
-    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
-        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        return (b[0] + t * (c[0] - b[0]), b[1] + t * (c[1] - b[1]), b[2] + t * (c[2] - b[2]), 5)
-    denom = va + vb + vc
-    if denom == 0.0:  # zero-area triangle: fall back to its first vertex
-        return a[0], a[1], a[2], 1
-    v = vb / denom
-    w = vc / denom
-    return (a[0] + abx * v + acx * w, a[1] + aby * v + acy * w, a[2] + abz * v + acz * w, 0)
+    """Closest point to ``p`` on triangle ``abc`` (arrays of 3); see
+    :func:`closest_point_on_triangle_xyz` for the algorithm and the return value."""
+    return closest_point_on_triangle_xyz(
+        p[0], p[1], p[2], a[0], a[1], a[2], b[0], b[1], b[2], c[0], c[1], c[2]
+    )
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -277,3 +243,72 @@ def closest_points(tree: AABBTree, points: np.ndarray) -> tuple[np.ndarray, np.n
     """
     pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
     return _closest_points(pts, *tree.arrays())
+
+
+@nb.njit(cache=True, nogil=True)
+def closest_point_on_triangle_xyz(
+    px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz
+):  # pragma: no cover - compiled
+    """Closest point to ``p`` on triangle ``abc`` (Ericson, Real-Time Collision Detection 5.1.5).
+
+    Scalar arguments: all six dot products are computed up front and no array views are made,
+    which lets LLVM keep everything in registers; in a tight loop (the haptic
+    kernels) it is several times faster than the array form.
+    Returns (x, y, z, region) with region 0 inside, 1-3 at a vertex, 4-6 on an edge.
+    """
+    abx, aby, abz = bx - ax, by - ay, bz - az
+    acx, acy, acz = cx - ax, cy - ay, cz - az
+    apx, apy, apz = px - ax, py - ay, pz - az
+    bpx, bpy, bpz = px - bx, py - by, pz - bz
+    cpx, cpy, cpz = px - cx, py - cy, pz - cz
+    d1 = abx * apx + aby * apy + abz * apz
+    d2 = acx * apx + acy * apy + acz * apz
+    d3 = abx * bpx + aby * bpy + abz * bpz
+    d4 = acx * bpx + acy * bpy + acz * bpz
+    d5 = abx * cpx + aby * cpy + abz * cpz
+    d6 = acx * cpx + acy * cpy + acz * cpz
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    if d1 <= 0.0 and d2 <= 0.0:
+        return ax, ay, az, 1
+    if d3 >= 0.0 and d4 <= d3:
+        return bx, by, bz, 2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        t = d1 / (d1 - d3) if d1 != d3 else 0.0  # equal only for a zero-length edge
+        return ax + t * abx, ay + t * aby, az + t * abz, 4
+    if d6 >= 0.0 and d5 <= d6:
+        return cx, cy, cz, 3
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        t = d2 / (d2 - d6) if d2 != d6 else 0.0
+        return ax + t * acx, ay + t * acy, az + t * acz, 6
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        den = (d4 - d3) + (d5 - d6)
+        t = (d4 - d3) / den if den != 0.0 else 0.0
+        return bx + t * (cx - bx), by + t * (cy - by), bz + t * (cz - bz), 5
+    denom = va + vb + vc
+    if denom == 0.0:  # zero-area triangle: fall back to its first vertex
+        return ax, ay, az, 1
+    v = vb / denom
+    w = vc / denom
+    return ax + abx * v + acx * w, ay + aby * v + acy * w, az + abz * v + acz * w, 0
+
+
+@nb.njit(cache=True, nogil=True)
+def closest_point_on_mesh_triangle(p, tri, t):  # pragma: no cover - compiled
+    """:func:`closest_point_on_triangle_xyz` for ``p (3,)`` and triangle ``t`` of
+    ``tri (m, 3, 3)``. Returns (x, y, z, region)."""
+    return closest_point_on_triangle_xyz(
+        p[0],
+        p[1],
+        p[2],
+        tri[t, 0, 0],
+        tri[t, 0, 1],
+        tri[t, 0, 2],
+        tri[t, 1, 0],
+        tri[t, 1, 1],
+        tri[t, 1, 2],
+        tri[t, 2, 0],
+        tri[t, 2, 1],
+        tri[t, 2, 2],
+    )

@@ -1,0 +1,374 @@
+"""``mmt bench haptics``: proxy-rendering compute time vs mesh size, and loop lateness.
+
+1. **Compute** - a simulated hand strokes across a sphere (radius 25 mm,
+   force shading on) meshed at 1k, 10k, 100k and 1M triangles; every tick's
+   ``ProxyRenderer.step`` is timed (virtual-time simulation, real-time
+   measurement of the step only). Two strokes: across the *side* (equator),
+   where the mesh has its typical density, and over the *pole*, where the
+   global-spacing grid converges and triangles are ~10x denser and thinner.
+   Ratios are against the 1k row of the same stroke.
+2. **Loop** - the real haptic process (own process, absolute deadlines,
+   sleep + 150 us spin, gc off, SCHED_FIFO / pinning / mlockall when
+   permitted) renders the 100k mesh for ``--loop-seconds`` while this process
+   drains its state ring and a worker process tessellates continuously; the
+   same run then measures plain sleep-only pacing (no spin, no real-time
+   settings) as the baseline.
+
+Targets (issue 5): compute p99 <= 25 us at 100k and <= 50 us at 1M
+triangles; <= 0.1 % of ticks more than 100 us late over 60 s on an
+otherwise idle core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import os
+import sys
+import time
+
+import numpy as np
+
+from mmt.bench import BenchResult, Column
+
+HELP = "haptic proxy compute time vs mesh size (1k-1M) and 1 kHz loop lateness"
+
+#: sphere triangles ~= 20.8 / eps for the global method (measured on this tessellator)
+TRIANGLES_PER_INVERSE_EPS = 20.8
+SIZES = (1_000, 10_000, 100_000, 1_000_000)
+RADIUS_M = 0.025
+PROXY_RADIUS = 0.001
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--loop-seconds",
+        type=float,
+        default=60.0,
+        help="duration of the real-time loop run (default 60)",
+    )
+    parser.add_argument(
+        "--baseline-seconds",
+        type=float,
+        default=None,
+        help="duration of the sleep-only baseline (default: --loop-seconds)",
+    )
+    parser.add_argument(
+        "--sizes",
+        default=",".join(str(s) for s in SIZES),
+        help="triangle counts for the compute rows (comma separated)",
+    )
+    parser.add_argument("--rate", type=float, default=1000.0, help="loop rate, Hz")
+    parser.add_argument(
+        "--no-load", action="store_true", help="no tessellating worker process during the loop runs"
+    )
+    parser.add_argument("--skip-loop", action="store_true", help="compute rows only")
+
+
+def _progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def sphere_world(triangles: int):
+    from operator_client.world import Material, World
+    from tessellator import sphere, tessellate
+
+    eps = TRIANGLES_PER_INVERSE_EPS / triangles
+    mesh = tessellate(sphere(), eps, method="global", max_triangles=4 * triangles)
+    world = World.from_meshes([mesh], Material(800.0, 0.5, 0.2, 0.15, True), metres=RADIUS_M)
+    return world, mesh
+
+
+#: where the compute strokes run: across the side (equator), and over the pole
+STROKE_PATHS = {
+    "side": {"point": [RADIUS_M, 0.0, 0.0], "normal": [1, 0, 0], "direction": [0, 1, 0]},
+    "pole": {"point": [0.0, 0.0, RADIUS_M], "normal": [0, 0, 1], "direction": [1, 0, 0]},
+}
+
+
+def stroke_args(path: str = "side") -> dict:
+    """Scripted stroke (metres): 30 mm across the sphere, 6 mm intended depth, 50 mm/s."""
+    return {**STROKE_PATHS[path], "length": 0.03, "depth": 0.006, "speed": 0.05}
+
+
+def compute_row(world, mesh, path: str, build: float) -> dict:
+    from operator_client.devices.sim import SimDevice, stroke
+    from operator_client.proxy import ProxyRenderer
+
+    renderer = ProxyRenderer(world, PROXY_RADIUS)
+    script = stroke(**stroke_args(path))
+    device = SimDevice(script, dt=0.001, seed=1)
+    clock = time.perf_counter_ns
+    renderer.step(device.read().position, 0.001)  # load the kernels
+    ticks = int(script.duration * 1000)
+    times = np.empty(ticks)
+    contact = np.zeros(ticks, bool)
+    tests = np.empty(ticks)
+    for i in range(ticks):
+        state = device.read()
+        start = clock()
+        force = renderer.step(state.position, 0.001, state.velocity)
+        times[i] = clock() - start
+        device.set_force(force)
+        contact[i] = renderer.in_contact
+        tests[i] = renderer.io[13]
+    us = times / 1e3
+    return {
+        "run": f"compute {path}",
+        "path": path,
+        "triangles": int(mesh.triangles),
+        "eps": float(mesh.stats["eps"]),
+        "ticks": ticks,
+        "compute_p50_us": float(np.percentile(us, 50)),
+        "compute_p99_us": float(np.percentile(us, 99)),
+        "compute_max_us": float(us.max()),
+        "contact_fraction": float(contact.mean()),
+        "tests_p99": float(np.percentile(tests, 99)),
+        "build_s": build,
+    }
+
+
+def _load_worker(stop_at: float, cpus: list[int]) -> None:  # pragma: no cover - subprocess
+    """Keep a CPU busy the way the client's other work would: tessellation."""
+    try:
+        os.sched_setaffinity(0, set(cpus))
+    except (AttributeError, OSError):
+        pass
+    from tessellator import sphere, tessellate
+
+    while time.time() < stop_at:
+        tessellate(sphere(), 0.002, method="global")
+
+
+def loop_row(
+    label: str,
+    world,
+    triangles: int,
+    seconds: float,
+    rate: float,
+    realtime: bool,
+    spin: bool,
+    load: bool,
+) -> dict:
+    from operator_client.loop import (
+        EV_DONE,
+        EV_ERROR,
+        EV_READY,
+        STATE_WIDTH,
+        HapticProcessConfig,
+        LoopConfig,
+        ObjectSpec,
+        haptic_main,
+    )
+    from operator_client.metrics import TickLog, summarize
+    from operator_client.shm import MESSAGE_DTYPE, GeometryPublisher, SPSCRing, float_ring_dtype
+
+    pub = GeometryPublisher()
+    commands = SPSCRing.create(64, MESSAGE_DTYPE)
+    events = SPSCRing.create(64, MESSAGE_DTYPE)
+    states = SPSCRing.create(int(rate * 30), float_ring_dtype(STATE_WIDTH))
+    ctx = multiprocessing.get_context("spawn")
+    workers = []
+    log = TickLog()
+    ready = ""
+    try:
+        obj = world.objects[0]
+        m = obj.material
+        spec = ObjectSpec(
+            obj.name,
+            (1, 0, 0, 0),
+            (0, 0, 0),
+            {
+                "stiffness": m.stiffness,
+                "damping": m.damping,
+                "static_friction": m.static_friction,
+                "dynamic_friction": m.dynamic_friction,
+                "force_shading": m.force_shading,
+            },
+            pub.publish(obj.geometry),
+        )
+        loop = LoopConfig(
+            rate_hz=rate, duration_s=seconds, realtime=realtime, spin_s=150e-6 if spin else 0.0
+        )
+        cfg = HapticProcessConfig(
+            objects=[spec],
+            radius=PROXY_RADIUS,
+            device={
+                "kind": "sim",
+                "script": "strokes",
+                "script_args": stroke_args("side"),
+                "seed": 1,
+            },
+            command_ring=commands.name,
+            state_ring=states.name,
+            event_ring=events.name,
+            loop=loop,
+        )
+        proc = ctx.Process(target=haptic_main, args=(cfg,), daemon=True)
+        proc.start()
+        done = None
+        next_status = None
+        started = None
+        while True:
+            for ev in events.pop_many():
+                kind = int(ev["kind"])
+                if kind == EV_READY:
+                    ready = ev["text"].decode()
+                    started = time.perf_counter()
+                    next_status = started + 5
+                    _progress(f"  {label}: running {seconds:g} s ({ready})")
+                    if load:
+                        ncpu = os.cpu_count() or 1
+                        others = list(range(max(ncpu - 1, 1)))
+                        w = ctx.Process(
+                            target=_load_worker, args=(time.time() + seconds, others), daemon=True
+                        )
+                        w.start()
+                        workers.append(w)
+                elif kind == EV_ERROR:
+                    raise RuntimeError(ev["text"].decode())
+                elif kind == EV_DONE:
+                    done = ev["values"][:3].copy()
+            log.extend(states.pop_many())
+            if next_status is not None and time.perf_counter() >= next_status:
+                s = summarize(log.rows)
+                _progress(
+                    f"  {label}: {time.perf_counter() - started:5.1f} s, {s['ticks']} ticks, "
+                    f"late p99 {s['lateness_us_p99']:.1f} us, "
+                    f">100us {100 * s['late_over_100us_fraction']:.3f}%"
+                )
+                next_status += 5
+            if done is not None or not proc.is_alive():
+                break
+            time.sleep(0.02)
+        proc.join(timeout=10)
+        log.extend(states.pop_many())
+    finally:
+        for w in workers:
+            w.terminate()
+            w.join()
+        pub.close()
+        for ring in (commands, events, states):
+            ring.close()
+            ring.unlink()
+    s = summarize(log.rows, rate)
+    return {
+        "run": label,
+        "triangles": world.objects[0].geometry.triangles,
+        "ticks": s["ticks"],
+        "compute_p50_us": s["compute_us_p50"],
+        "compute_p99_us": s["compute_us_p99"],
+        "compute_max_us": s["compute_us_max"],
+        "lateness_p50_us": s["lateness_us_p50"],
+        "lateness_p99_us": s["lateness_us_p99"],
+        "lateness_p99_9_us": s["lateness_us_p99_9"],
+        "lateness_max_us": s["lateness_us_max"],
+        "late_over_100us_fraction": s["late_over_100us_fraction"],
+        "missed": s["missed_deadlines"],
+        "contact_fraction": s["contact_fraction"],
+        "realtime": ready,
+    }
+
+
+def run(args: argparse.Namespace) -> BenchResult:
+    from mmt.errors import UsageError
+
+    try:
+        sizes = [int(x) for x in args.sizes.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"--sizes: comma-separated integers, got {args.sizes!r}") from None
+    if not sizes or min(sizes) < 100 or max(sizes) > 5_000_000:
+        raise UsageError("--sizes: triangle counts between 100 and 5,000,000")
+    if not 0 < args.rate <= 4000:
+        raise UsageError(f"--rate: must be in (0, 4000] Hz, got {args.rate:g}")
+    if not args.loop_seconds > 0:
+        raise UsageError("--loop-seconds: must be > 0")
+    baseline_s = args.baseline_seconds if args.baseline_seconds is not None else args.loop_seconds
+    if not baseline_s > 0:
+        raise UsageError("--baseline-seconds: must be > 0")
+
+    rows = []
+    for n in sizes:
+        _progress(f"compute: sphere with ~{n:,} triangles ...")
+        t0 = time.perf_counter()
+        world, mesh = sphere_world(n)
+        build = time.perf_counter() - t0
+        for path in STROKE_PATHS:
+            row = compute_row(world, mesh, path, build)
+            _progress(
+                f"  {row['triangles']:,} triangles, {path}: p50 {row['compute_p50_us']:.1f} us, "
+                f"p99 {row['compute_p99_us']:.1f} us, max {row['compute_max_us']:.0f} us"
+            )
+            rows.append(row)
+        del world, mesh
+    for path in STROKE_PATHS:
+        mine = [r for r in rows if r["path"] == path]
+        for row in mine:
+            row["p50_ratio"] = row["compute_p50_us"] / mine[0]["compute_p50_us"]
+            row["p99_ratio"] = row["compute_p99_us"] / mine[0]["compute_p99_us"]
+    rows.sort(key=lambda r: (r["path"] != "side", r["triangles"]))
+    notes = [
+        f"compute: {rows[0]['ticks']} ticks of a scripted stroke (sim hand, 6 mm intended depth, "
+        f"50 mm/s, 30 mm long) across a {1e3 * RADIUS_M:g} mm sphere (global-spacing mesh), "
+        f"proxy radius {1e3 * PROXY_RADIUS:g} mm, force shading and friction on; ratios vs the "
+        "smallest mesh, same stroke. 'side' crosses the equator, 'pole' the grid's pole.",
+    ]
+    if not args.skip_loop:
+        n_loop = 100_000 if 100_000 in sizes else sizes[-1]
+        world, _ = sphere_world(n_loop)
+        load = not args.no_load
+        _progress(
+            f"loop: {args.loop_seconds:g} s at {args.rate:g} Hz (hybrid sleep+spin, "
+            f"real-time settings){' with a tessellating worker' if load else ''} ..."
+        )
+        hybrid = loop_row(
+            "loop hybrid", world, n_loop, args.loop_seconds, args.rate, True, True, load
+        )
+        _progress(f"loop: {baseline_s:g} s baseline, plain sleep to the deadline ...")
+        plain = loop_row(
+            "loop sleep-only", world, n_loop, baseline_s, args.rate, False, False, load
+        )
+        for row in (hybrid, plain):
+            row["p99_ratio"] = row["lateness_p99_us"] / max(plain["lateness_p99_us"], 1e-9)
+        rows += [hybrid, plain]
+        notes.append(
+            f"loop: real haptic process, sim hand stroking the {n_loop:,}-triangle "
+            f"sphere back and forth (side); hybrid realtime status: {hybrid['realtime']}; "
+            "lateness ratio vs the sleep-only row (same run). Load: "
+            + ("a worker process tessellating on the other CPU(s)." if load else "none.")
+        )
+        verdict = "met" if hybrid["late_over_100us_fraction"] <= 0.001 else "NOT met"
+        notes.append(
+            f"target <= 0.1% of ticks > 100 us late: {verdict} "
+            f"({100 * hybrid['late_over_100us_fraction']:.3f}% over "
+            f"{hybrid['ticks']} ticks)."
+        )
+    for path in STROKE_PATHS:
+        by_size = {r["triangles"]: r for r in rows if r.get("path") == path}
+        for target, limit in ((100_000, 25.0), (1_000_000, 50.0)):
+            near = [r for n, r in by_size.items() if 0.7 * target <= n <= 1.5 * target]
+            if near:
+                r = near[0]
+                verdict = "met" if r["compute_p99_us"] <= limit else "NOT met"
+                notes.append(
+                    f"target compute p99 <= {limit:g} us at {target:,} ({path}): {verdict} "
+                    f"({r['compute_p99_us']:.1f} us at {r['triangles']:,})."
+                )
+    notes.append("Shared, noisy machine: quote medians/ratios from one run, not absolutes.")
+    columns = [
+        Column("run", "run"),
+        Column("triangles", "triangles", "{:,}"),
+        Column("compute_p50_us", "compute p50 us", "{:.1f}"),
+        Column("compute_p99_us", "compute p99 us", "{:.1f}"),
+        Column("compute_max_us", "compute max us", "{:.0f}"),
+        Column("p50_ratio", "p50 x", "{:.2f}"),
+        Column("lateness_p50_us", "late p50 us", "{:.1f}"),
+        Column("lateness_p99_us", "late p99 us", "{:.1f}"),
+        Column("lateness_p99_9_us", "late p99.9 us", "{:.0f}"),
+        Column("lateness_max_us", "late max us", "{:.0f}"),
+        Column("late_over_100us_fraction", ">100us late", "{:.4%}"),
+        Column("missed", "missed"),
+        Column("p99_ratio", "p99 x", "{:.3f}"),
+        Column("contact_fraction", "contact", "{:.0%}"),
+    ]
+    return BenchResult("Haptic rendering and loop timing", columns, rows, notes)

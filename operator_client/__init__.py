@@ -1,0 +1,19 @@
+"""The operator's half of the testbed: a local 1 kHz haptic model on meshes.
+
+CHAI3D-like small concepts, one module each:
+
+* :mod:`.world` - objects: mesh (+ AABB tree) in metres, rigid pose, material.
+* :mod:`.collision` - numba queries on the trees: swept sphere, nearby triangles.
+* :mod:`.proxy` - finger-proxy (god-object) rendering with friction and force
+  shading: ``ProxyRenderer.step(device_position, dt) -> force``.
+* :mod:`.blend` - model updates without force jumps.
+* :mod:`.safety` - clamp, slew limit, NaN guard, watchdog, latching e-stop.
+* :mod:`.devices` - device interface, simulated hand, SpaceMouse (hidapi).
+* :mod:`.loop` - the haptic process: absolute-deadline pacing, metrics.
+* :mod:`.shm` - shared-memory meshes (double-buffered) and SPSC ring buffers.
+* :mod:`.model_source` - local tessellation or the HTTP tessellation service.
+* :mod:`.client` / :mod:`.cli` - ``mmt operator``.
+
+Units: SI (m, N, s) everywhere in here; meshes arrive in model units and are
+converted once (:mod:`protocol.units`).
+"""

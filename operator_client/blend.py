@@ -1,0 +1,220 @@
+"""Model updates without force jumps: pose interpolation, force-continuous mesh swaps.
+
+New meshes and poses arrive while the user may be touching the object. The
+rules (``shared/research/mmt.md`` §1.3):
+
+* **Not in contact** (and the update would not put the object onto the
+  proxy): applied at once.
+* **Pose of a touched object**: interpolated (translation lerp, rotation
+  slerp) so the surface point under the proxy moves at most
+  ``pose_share * allowance / stiffness`` per tick; the proxy is pushed by
+  the moving surface, so the force changes by at most ``pose_share * allowance``.
+* **Mesh of a touched object**: swapped at once (the proxy is pushed out of
+  the new mesh if needed, so it is never left inside), and the force step
+  that causes is absorbed into an *offset*: the tick is rendered with the old
+  and the new mesh, ``offset += F_old - F_new``, and the offset is then
+  reduced by at most ``decay_share * allowance`` per tick.
+
+``allowance = max(fraction * |F|, floor)`` with the last output force, i.e.
+10 % of the current force or 0.1 N (about the force JND of 7-10 %). With the
+device held still, every update-induced step is therefore at most
+``(pose_share + decay_share) * allowance < allowance``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from operator_client.proxy import ProxyRenderer
+from operator_client.world import F_PRESENT, F_STIFFNESS, ObjectGeometry, Pose, World
+
+
+@dataclass(frozen=True)
+class BlendConfig:
+    fraction: float = 0.10  # of the current force
+    floor: float = 0.10  # N
+    pose_share: float = 0.4  # of the allowance, spent on moving a touched object
+    decay_share: float = 0.5  # of the allowance, spent on removing the offset
+    contact_margin: float = 2e-4  # m: an update closer than this to the proxy counts as touching
+
+    def __post_init__(self) -> None:
+        if not (0 < self.fraction and 0 < self.floor):
+            raise ValueError("fraction and floor: must be > 0")
+        if not (
+            0 < self.pose_share and 0 < self.decay_share and self.pose_share + self.decay_share < 1
+        ):
+            raise ValueError("pose_share, decay_share: must be > 0 with a sum below 1")
+
+    def allowance(self, force_magnitude: float) -> float:
+        """Largest force step (N) an update may cause this tick."""
+        return max(self.fraction * force_magnitude, self.floor)
+
+
+class ModelUpdater:
+    """Runs the renderer each tick and applies pending updates to the world.
+
+    ``step(goal, dt) -> force`` replaces ``renderer.step`` in the haptic loop.
+    ``on_release(k, geometry)`` is called with every geometry taken out of the
+    world (the loop frees its shared memory).
+    """
+
+    def __init__(
+        self,
+        renderer: ProxyRenderer,
+        config: BlendConfig | None = None,
+        on_release: Callable[[int, ObjectGeometry], None] | None = None,
+    ) -> None:
+        self.renderer = renderer
+        self.world: World = renderer.world
+        self.config = config or BlendConfig()
+        self.on_release = on_release
+        self.offset = np.zeros(3)
+        self._offset_active = False
+        self.output = np.zeros(3)
+        self._pose_targets: dict[int, Pose] = {}
+        self._geometry: dict[int, ObjectGeometry | None] = {}
+        self.applied_instantly = 0
+        self.blended = 0
+
+    # -- requests (from the command stream) ------------------------------------
+    def request_pose(self, k: int, pose: Pose) -> None:
+        self._pose_targets[k] = pose
+
+    def request_geometry(self, k: int, geometry: ObjectGeometry | None) -> None:
+        """Replace object ``k``'s mesh (None removes it: the mesh is then missing)."""
+        previous = self._geometry.pop(k, None)
+        if previous is not None and self.on_release is not None:
+            self.on_release(k, previous)  # superseded before it was ever used
+        self._geometry[k] = geometry
+
+    @property
+    def pending(self) -> bool:
+        return bool(self._pose_targets or self._geometry)
+
+    def blending(self, k: int) -> bool:
+        return k in self._pose_targets
+
+    # -- the tick --------------------------------------------------------------
+    def _touching(
+        self, k: int, pose: Pose | None = None, geometry: ObjectGeometry | None = None
+    ) -> bool:
+        """Object ``k`` is in contact, or would be with the given pose / geometry."""
+        r = self.renderer
+        if not r.initialized:
+            return False
+        if r.touching(k):
+            return True
+        world = self.world
+        saved_frame = world.frames[k].copy()
+        saved_row = world.table[k].copy()
+        try:  # evaluate the candidate in place, then put the tables back
+            if pose is not None:
+                world.write_pose_row(k, pose)
+            if geometry is not None:
+                world.table[k] = geometry.row
+                world.frames[k, F_PRESENT] = 1.0
+            if world.frames[k, F_PRESENT] == 0.0:
+                return False
+            clearance = r.clearances()[k]
+        finally:
+            world.frames[k] = saved_frame
+            world.table[k] = saved_row
+        return clearance < self.config.contact_margin
+
+    def step(self, goal: np.ndarray, dt: float, velocity: np.ndarray | None = None) -> np.ndarray:
+        """One tick with updates applied; returns the force (N), a view reused next tick."""
+        cfg = self.config
+        r = self.renderer
+        goal = np.ascontiguousarray(goal, np.float64)
+        if not r.initialized:
+            r.reset(goal)
+        o = self.output
+        allowance = cfg.allowance(math.sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2]))
+        if self._pose_targets:
+            self._step_poses(allowance)
+        raw = None
+        if self._geometry:
+            raw = self._swap_geometries(goal, dt, velocity)
+        if raw is None:
+            raw = r.step(goal, dt, velocity)
+        # let the offset go, at most decay_share * allowance per tick
+        if self._offset_active:
+            m = self.offset_magnitude
+            keep = max(0.0, m - cfg.decay_share * allowance)
+            if keep == 0.0:
+                self.offset[:] = 0.0
+                self._offset_active = False
+            else:
+                self.offset *= keep / m
+            np.add(raw, self.offset, out=self.output)
+        else:
+            self.output[:] = raw
+        return self.output
+
+    def _step_poses(self, allowance: float) -> None:
+        proxy = self.renderer.proxy
+        for k in list(self._pose_targets):
+            target = self._pose_targets[k]
+            current = self.world.objects[k].pose
+            if not self._touching(k) and not self._touching(k, pose=target):
+                self.world.set_pose(k, target)
+                del self._pose_targets[k]
+                self.applied_instantly += 1
+                continue
+            stiffness = max(float(self.world.frames[k, F_STIFFNESS]), 1e-9)
+            max_move = self.config.pose_share * allowance / stiffness
+            # the point under the proxy moves about as far as the proxy centre would
+            # (rotation: lever arm within r of it; 10 % margin covers that)
+            move = current.displacement(target, proxy) * 1.1
+            if move <= max_move:
+                self.world.set_pose(k, target)
+                del self._pose_targets[k]
+            else:
+                self.world.set_pose(k, current.interpolate(target, max_move / move))
+            self.blended += 1
+        # a touched object moves by less than a tick's allowance: the proxy's
+        # next gather sees the (shallow) overlap and is pushed out along the surface
+
+    def _swap_geometries(
+        self, goal: np.ndarray, dt: float, velocity: np.ndarray | None
+    ) -> np.ndarray | None:
+        """Apply pending meshes; returns this tick's raw force if it was rendered here."""
+        r = self.renderer
+        touching = {
+            k: g is not None and (self._touching(k) or self._touching(k, geometry=g))
+            for k, g in self._geometry.items()
+        }
+        touching = {
+            k: t or (self._geometry[k] is None and r.touching(k)) for k, t in touching.items()
+        }
+        raw = None
+        if any(touching.values()):
+            snap = r.snapshot()
+            before = r.step(goal, dt, velocity).copy()
+            r.restore(snap)
+        for k, g in self._geometry.items():
+            old = self.world.set_geometry(k, g)
+            if old is not None and self.on_release is not None:
+                self.on_release(k, old)
+            if touching[k]:
+                self.blended += 1
+            else:
+                self.applied_instantly += 1
+        self._geometry.clear()
+        r.depenetrate()
+        if any(touching.values()):
+            raw = r.step(goal, dt, velocity)
+            self.offset += before - raw
+            if not np.all(np.isfinite(self.offset)):
+                self.offset[:] = 0.0
+            self._offset_active = self.offset_magnitude > 0.0
+        return raw
+
+    @property
+    def offset_magnitude(self) -> float:
+        o = self.offset
+        return math.sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2])

@@ -1,0 +1,177 @@
+"""``mmt operator``: run the operator client on a scene with a simulated or HID device."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+from mmt.errors import UsageError
+from operator_client.loop import MAX_RATE_HZ, LoopConfig
+
+
+def _positive(name: str, value: float) -> float:
+    if not (math.isfinite(value) and value > 0):
+        raise UsageError(f"{name}: must be a number > 0, got {value:g}")
+    return value
+
+
+def cmd_operator(args: argparse.Namespace) -> int:
+    from operator_client.client import OperatorClient, OperatorError, RunOptions, script_target
+    from operator_client.devices.base import DeviceConfigError, DeviceError
+    from operator_client.model_source import ModelSourceError, make_source
+    from protocol.scene import load_scene
+
+    rate = _positive("--rate", args.rate)
+    if rate > MAX_RATE_HZ:
+        raise UsageError(f"--rate: at most {MAX_RATE_HZ:g} Hz, got {rate:g}")
+    duration = _positive("--duration", args.duration) if args.duration is not None else None
+    report = _positive("--report-every", args.report_every)
+    if args.device != "sim" and args.script is not None:
+        raise UsageError("--script: only with --device sim")
+    if args.hid_replay and not Path(args.hid_replay).is_file():
+        raise UsageError(f"--hid-replay: file not found: {args.hid_replay}")
+    scene = load_scene(args.scene)
+    target_name = args.target
+    if target_name is not None:
+        try:
+            scene.index(target_name)
+        except KeyError as exc:
+            raise UsageError(f"--target: {exc.args[0]}") from None
+    if args.device == "hid" and not args.hid_replay:
+        try:
+            from operator_client.devices.hid import find_spacemouse
+
+            find_spacemouse()
+        except DeviceError as exc:
+            raise UsageError(f"--device hid: {exc}") from None
+    try:
+        source = make_source(args.tessellator)
+        client = OperatorClient(scene, source)
+        world = client.load_meshes()
+    except ModelSourceError as exc:
+        raise UsageError(str(exc)) from None
+    if args.device == "sim":
+        if target_name is None:
+            shaped = [o.name for o in scene.objects if o.shape is not None]
+            target_name = shaped[0] if shaped else scene.objects[0].name
+        target = script_target(world, scene.index(target_name))
+        script = args.script or "stroke"
+        script_args = {"point": target["point"], "normal": target["normal"]}
+        if script in ("stroke", "strokes"):
+            script_args.update(direction=target["direction"], length=target["length"])
+        device = {"kind": "sim", "script": script, "script_args": script_args, "seed": args.seed}
+        from operator_client.devices.sim import SCRIPTS
+
+        if duration is None:
+            duration = SCRIPTS[script](**script_args).duration + 0.5
+    else:
+        device = {"kind": "hid", "mode": args.hid_mode, "replay": args.hid_replay}
+    try:
+        loop = LoopConfig(rate_hz=rate, duration_s=duration, realtime=not args.no_realtime)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    out = Path(args.out) if args.out else Path("runs") / time.strftime("operator-%Y%m%d-%H%M%S")
+    if not args.no_realtime:
+        _pin_away_from_haptic_cpu()
+    options = RunOptions(device=device, loop=loop, report_every_s=report, out_dir=out)
+    try:
+        summary = client.run(options)
+    except (OperatorError, DeviceConfigError) as exc:
+        print(f"mmt operator: {exc}")
+        return 1
+    print(
+        f"done: {summary['ticks']} ticks at {summary['measured_rate_hz']:.1f} Hz measured; "
+        f"lateness p50/p99/p99.9/max {summary['lateness_us_p50']:.1f}/"
+        f"{summary['lateness_us_p99']:.1f}/{summary['lateness_us_p99_9']:.1f}/"
+        f"{summary['lateness_us_max']:.0f} us; compute p99 {summary['compute_us_p99']:.1f} us; "
+        f"missed {summary['missed_deadlines']}"
+    )
+    for kind, path in summary.get("files", {}).items():
+        print(f"{kind:>5}: {path}")
+    return 0
+
+
+def _pin_away_from_haptic_cpu() -> None:
+    """Keep this (client) process off the CPU the haptic process pins itself to."""
+    import os
+
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) > 1:
+            os.sched_setaffinity(0, set(cpus[:-1]))
+    except (AttributeError, OSError):
+        pass
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "operator",
+        help="run the operator client: 1 kHz haptic rendering of a scene",
+        description="Tessellate (or fetch) the scene's meshes, run the haptic loop in its own "
+        "process with a simulated hand or a SpaceMouse, print timing every few seconds and "
+        "save metrics.json, ticks.csv and timing.png.",
+    )
+    p.add_argument(
+        "--device",
+        choices=("sim", "hid"),
+        default="sim",
+        help="sim: scripted virtual hand; hid: 3Dconnexion SpaceMouse (no force)",
+    )
+    p.add_argument("--scene", default="scenes/demo.yaml", help="scene file (YAML)")
+    p.add_argument(
+        "--tessellator",
+        metavar="URL",
+        help="fetch meshes from this tessellation service instead of tessellating",
+    )
+    p.add_argument(
+        "--script",
+        choices=("stroke", "strokes", "press", "tap"),
+        help="sim hand script: stroke across the target (default), strokes (back and forth, "
+        "endlessly: use --duration), press and hold, tap",
+    )
+    p.add_argument(
+        "--target",
+        metavar="OBJECT",
+        help="object the sim hand touches (default: the first built-in shape)",
+    )
+    p.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="seconds to run (default: the script's length; hid: until Ctrl-C)",
+    )
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=1000.0,
+        metavar="HZ",
+        help=f"haptic rate, at most {MAX_RATE_HZ:g} (default 1000)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="sim hand seed (tremor)")
+    p.add_argument("--out", metavar="DIR", help="metrics directory (default runs/operator-TIME)")
+    p.add_argument(
+        "--report-every",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="seconds between timing lines (default 2)",
+    )
+    p.add_argument(
+        "--no-realtime",
+        action="store_true",
+        help="no SCHED_FIFO / CPU pinning / mlockall for the haptic process",
+    )
+    p.add_argument(
+        "--hid-mode",
+        choices=("rate", "position"),
+        default="rate",
+        help="SpaceMouse mapping: deflection as velocity (rate) or position",
+    )
+    p.add_argument(
+        "--hid-replay",
+        metavar="FILE",
+        help="replay recorded SpaceMouse reports (hex lines) instead of a device",
+    )
+    p.set_defaults(func=cmd_operator)

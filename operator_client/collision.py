@@ -1,0 +1,578 @@
+"""Mesh queries the finger-proxy needs, as numba kernels on :mod:`tessellator.aabb` trees.
+
+* :func:`sweep_sphere_triangle` - exact time of impact of a moving sphere on a
+  triangle (the Minkowski sum of triangle and ball: two offset faces, three
+  edge cylinders, three vertex spheres, as CHAI3D's ``cTriangleArray``).
+* :func:`sweep_sphere_tree` - the earliest impact over a whole mesh.
+* :func:`near_triangles` - the triangles within a radius of a point, nearest first.
+* :func:`shaded_normal` - interpolated vertex normal at a point of a triangle.
+
+All work on the plain arrays of one object's :class:`ObjectGeometry` (local
+frame, metres). A haptic tick must not pay Python's per-argument cost for
+every object, so the per-object arrays are passed to kernels as a row of raw
+addresses (``geometry_table``) and turned back into arrays by
+:func:`object_arrays`; the :class:`operator_client.world.World` keeps the
+arrays alive for as long as their addresses are in its table.
+
+Guarantees of the sweep: if the sphere at ``p0`` is at distance >= r from every
+triangle, the returned time ``t`` is the first time the sphere touches the mesh
+(up to float rounding), so placing the sphere at any ``t' < t`` keeps it out.
+A sphere that already overlaps a triangle is stopped (t = 0) only if it moves
+towards that triangle, so a proxy pushed slightly inside can always leave.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+from numba import types
+from numba.extending import intrinsic
+
+from tessellator.aabb import (
+    box_distance_sq,
+    closest_point_on_mesh_triangle,
+    closest_point_on_triangle_xyz,
+    closest_point_single,
+)
+
+#: Columns of a geometry-table row: addresses of these arrays, then m and nodes.
+ARRAY_FIELDS = (
+    "tri",  # (m, 3, 3) f8 corners
+    "face_normals",  # (m, 3) f8 unit face normals
+    "corner_normals",  # (m, 3, 3) f8 unit vertex normals at each corner
+    "box_lo",  # (k, 3) f8
+    "box_hi",  # (k, 3) f8
+    "left",  # (k,) i8
+    "right",  # (k,) i8
+    "start",  # (k,) i8
+    "count",  # (k,) i8
+    "order",  # (m,) i8
+)
+TABLE_TRIANGLES = len(ARRAY_FIELDS)
+TABLE_NODES = TABLE_TRIANGLES + 1
+TABLE_WIDTH = TABLE_NODES + 1
+STACK_SIZE = 128  # tree depth is ~log2(m / 4) < 24 for 20M triangles; both children pushed
+
+
+@intrinsic
+def _address_as_pointer(typingctx, address):  # pragma: no cover - compiled
+    """int64 address -> void pointer (for ``numba.carray``)."""
+    if not isinstance(address, types.Integer):
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], context.get_value_type(types.voidptr))
+
+    return types.voidptr(address), codegen
+
+
+@nb.njit((types.int64[:, ::1], types.int64), cache=True, nogil=True)
+def object_arrays(table, k):  # pragma: no cover - compiled
+    """The arrays of object ``k`` from its geometry-table row (see ``ARRAY_FIELDS``)."""
+    row = table[k]
+    m, n = row[TABLE_TRIANGLES], row[TABLE_NODES]
+    tri = nb.carray(_address_as_pointer(row[0]), (m, 3, 3), np.float64)
+    fn = nb.carray(_address_as_pointer(row[1]), (m, 3), np.float64)
+    cn = nb.carray(_address_as_pointer(row[2]), (m, 3, 3), np.float64)
+    lo = nb.carray(_address_as_pointer(row[3]), (n, 3), np.float64)
+    hi = nb.carray(_address_as_pointer(row[4]), (n, 3), np.float64)
+    left = nb.carray(_address_as_pointer(row[5]), (n,), np.int64)
+    right = nb.carray(_address_as_pointer(row[6]), (n,), np.int64)
+    start = nb.carray(_address_as_pointer(row[7]), (n,), np.int64)
+    count = nb.carray(_address_as_pointer(row[8]), (n,), np.int64)
+    order = nb.carray(_address_as_pointer(row[9]), (m,), np.int64)
+    return tri, fn, cn, lo, hi, left, right, start, count, order
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _root_disc(a, b, c):  # pragma: no cover - compiled
+    """Smaller root of a t^2 + 2 b t + c = 0 (a > 0), or inf if none."""
+    disc = b * b - a * c
+    if disc < 0.0:
+        return np.inf
+    return (-b - math.sqrt(disc)) / a
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _edge_hit(px, py, pz, dx, dy, dz, dd, r, reach2, ux, uy, uz, vx, vy, vz):  # pragma: no cover
+    """Entry time into the (capless) cylinder of radius r around segment uv; inf if none.
+
+    Works with the unnormalised edge (no square root unless there is a hit);
+    ``reach2 = (r + |d|)^2`` rejects edges the segment cannot reach.
+    """
+    ex, ey, ez = vx - ux, vy - uy, vz - uz
+    ee = ex * ex + ey * ey + ez * ez
+    if ee <= 0.0:
+        return np.inf
+    mx, my, mz = px - ux, py - uy, pz - uz
+    me = mx * ex + my * ey + mz * ez
+    de = dx * ex + dy * ey + dz * ez
+    mm = mx * mx + my * my + mz * mz
+    # squared distance to the edge's line, times ee: must be reachable and not inside
+    qc = mm * ee - me * me
+    if qc > reach2 * ee or qc < r * r * ee:
+        return np.inf  # out of reach, or already inside the infinite cylinder (ends decide)
+    qb = (mx * dx + my * dy + mz * dz) * ee - me * de
+    if qb >= 0.0:
+        return np.inf  # moving away from the axis
+    qa = dd * ee - de * de
+    if qa <= 1e-30 * dd * ee:
+        return np.inf  # moving along the edge: the end spheres decide
+    qc -= r * r * ee
+    disc = qb * qb - qa * qc
+    if disc < 0.0:
+        return np.inf
+    t = (-qb - math.sqrt(disc)) / qa
+    if t < 0.0:
+        return np.inf
+    along = me + t * de
+    if 0.0 <= along <= ee:
+        return t
+    return np.inf
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _vertex_hit(px, py, pz, dx, dy, dz, dd, r, reach2, vx, vy, vz):  # pragma: no cover
+    """Entry time into the sphere of radius r around v; inf if none."""
+    mx, my, mz = px - vx, py - vy, pz - vz
+    mm = mx * mx + my * my + mz * mz
+    if mm > reach2 or mm < r * r:
+        return np.inf  # out of reach, or already overlapping (handled by the caller)
+    qb = mx * dx + my * dy + mz * dz
+    if qb >= 0.0:
+        return np.inf  # moving away
+    disc = qb * qb - dd * (mm - r * r)
+    if disc < 0.0:
+        return np.inf
+    t = (-qb - math.sqrt(disc)) / dd
+    return t if t >= 0.0 else np.inf
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _box_distance_sq_xyz(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):  # pragma: no cover
+    """Squared distance from p to the bounding box of triangle abc (a lower bound)."""
+    dist = 0.0
+    lo, hi = min(ax, min(bx, cx)), max(ax, max(bx, cx))
+    dist += (lo - px) ** 2 if px < lo else ((px - hi) ** 2 if px > hi else 0.0)
+    lo, hi = min(ay, min(by, cy)), max(ay, max(by, cy))
+    dist += (lo - py) ** 2 if py < lo else ((py - hi) ** 2 if py > hi else 0.0)
+    lo, hi = min(az, min(bz, cz)), max(az, max(bz, cz))
+    dist += (lo - pz) ** 2 if pz < lo else ((pz - hi) ** 2 if pz > hi else 0.0)
+    return dist
+
+
+@nb.njit(cache=True, nogil=True)
+def sweep_sphere_triangle(p0, d, r, tri, fn, t, t_max):  # pragma: no cover - compiled
+    """First time ``s`` in [0, t_max) at which the sphere ``p0 + s d`` of radius ``r``
+    touches triangle ``t`` of ``tri (m, 3, 3)`` (unit normals ``fn (m, 3)``); ``inf``
+    if it does not.
+
+    A sphere already closer than ``r`` returns 0 if it moves towards the
+    triangle's closest point and ``inf`` otherwise (the distance to a convex set
+    is convex along a line, so it can only grow then).
+    """
+    px, py, pz = p0[0], p0[1], p0[2]
+    dx, dy, dz = d[0], d[1], d[2]
+    ax, ay, az = tri[t, 0, 0], tri[t, 0, 1], tri[t, 0, 2]
+    bx, by, bz = tri[t, 1, 0], tri[t, 1, 1], tri[t, 1, 2]
+    cx, cy, cz = tri[t, 2, 0], tri[t, 2, 1], tri[t, 2, 2]
+    nx, ny, nz = fn[t, 0], fn[t, 1], fn[t, 2]
+    s0 = (px - ax) * nx + (py - ay) * ny + (pz - az) * nz
+    sd = dx * nx + dy * ny + dz * nz
+    s1 = s0 + t_max * sd
+    if (s0 >= r and s1 >= r) or (s0 <= -r and s1 <= -r):
+        return np.inf  # never enters the slab |plane distance| < r
+    if abs(s0) < r and _box_distance_sq_xyz(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz) < r * r:
+        qx, qy, qz, _ = closest_point_on_triangle_xyz(
+            px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz
+        )
+        ex, ey, ez = px - qx, py - qy, pz - qz
+        if ex * ex + ey * ey + ez * ez < r * r:
+            if ex * dx + ey * dy + ez * dz < 0.0:
+                return 0.0
+            return np.inf
+    # the two faces offset by +-r: if hit inside the triangle, that is the entry
+    if (s0 >= r and sd < 0.0) or (s0 <= -r and sd > 0.0):
+        side = 1.0 if s0 > 0.0 else -1.0
+        s = (side * r - s0) / sd
+        if 0.0 <= s < t_max:
+            x = px + s * dx - side * r * nx
+            y = py + s * dy - side * r * ny
+            z = pz + s * dz - side * r * nz
+            # same side of all three edges (edge x (point - edge start) . n >= 0)
+            e0 = (
+                ((by - ay) * (z - az) - (bz - az) * (y - ay)) * nx
+                + ((bz - az) * (x - ax) - (bx - ax) * (z - az)) * ny
+                + ((bx - ax) * (y - ay) - (by - ay) * (x - ax)) * nz
+            )
+            e1 = (
+                ((cy - by) * (z - bz) - (cz - bz) * (y - by)) * nx
+                + ((cz - bz) * (x - bx) - (cx - bx) * (z - bz)) * ny
+                + ((cx - bx) * (y - by) - (cy - by) * (x - bx)) * nz
+            )
+            e2 = (
+                ((ay - cy) * (z - cz) - (az - cz) * (y - cy)) * nx
+                + ((az - cz) * (x - cx) - (ax - cx) * (z - cz)) * ny
+                + ((ax - cx) * (y - cy) - (ay - cy) * (x - cx)) * nz
+            )
+            if e0 >= 0.0 and e1 >= 0.0 and e2 >= 0.0:
+                return s
+    dd = dx * dx + dy * dy + dz * dz
+    if dd <= 0.0:
+        return np.inf
+    reach = r + t_max * math.sqrt(dd)
+    reach2 = reach * reach
+    best = _edge_hit(px, py, pz, dx, dy, dz, dd, r, reach2, ax, ay, az, bx, by, bz)
+    best = min(best, _edge_hit(px, py, pz, dx, dy, dz, dd, r, reach2, bx, by, bz, cx, cy, cz))
+    best = min(best, _edge_hit(px, py, pz, dx, dy, dz, dd, r, reach2, cx, cy, cz, ax, ay, az))
+    best = min(best, _vertex_hit(px, py, pz, dx, dy, dz, dd, r, reach2, ax, ay, az))
+    best = min(best, _vertex_hit(px, py, pz, dx, dy, dz, dd, r, reach2, bx, by, bz))
+    best = min(best, _vertex_hit(px, py, pz, dx, dy, dz, dd, r, reach2, cx, cy, cz))
+    return best if best < t_max else np.inf
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _slab_entry(p0, d, lo, hi, node, r, t_max):  # pragma: no cover - compiled
+    """Entry time in [0, t_max] of the segment ``p0 + t d`` into box ``node`` inflated by
+    ``r``; inf if it misses."""
+    t0, t1 = 0.0, t_max
+    for k in range(3):
+        blo = lo[node, k] - r
+        bhi = hi[node, k] + r
+        if d[k] == 0.0:
+            if p0[k] < blo or p0[k] > bhi:
+                return np.inf
+        else:
+            inv = 1.0 / d[k]
+            ta = (blo - p0[k]) * inv
+            tb = (bhi - p0[k]) * inv
+            if ta > tb:
+                ta, tb = tb, ta
+            t0 = max(t0, ta)
+            t1 = min(t1, tb)
+            if t0 > t1:
+                return np.inf
+    return t0
+
+
+#: the swept capsule is covered by at most this many balls for the L2 culls below
+CAPSULE_BALLS = 8
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _capsule_balls(dlen, t_end, r):  # pragma: no cover - compiled
+    """How many balls cover the capsule of length ``t_end * dlen``: about one per r / 4."""
+    return min(CAPSULE_BALLS, 1 + int(t_end * dlen / (0.25 * r)))
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _capsule_may_touch_box(p0, d, dlen, t_end, r, lo, hi):  # pragma: no cover - compiled
+    """False only if the capsule (segment ``p0 + [0, t_end] d``, radius r) misses the box.
+
+    The capsule is covered by k balls, one per piece of the segment, of radius
+    ``r + half the piece`` (exact L2 culls, much tighter than the box inflated
+    by r when the sweep is short, e.g. sliding along a surface).
+    """
+    k = _capsule_balls(dlen, t_end, r)
+    piece = t_end / k
+    reach = r + 0.5 * piece * dlen
+    reach2 = reach * reach
+    for i in range(k):
+        s = (i + 0.5) * piece
+        dist = 0.0
+        for a in range(3):
+            c = p0[a] + s * d[a]
+            if c < lo[a]:
+                dist += (lo[a] - c) ** 2
+            elif c > hi[a]:
+                dist += (c - hi[a]) ** 2
+        if dist < reach2:
+            return True
+    return False
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _capsule_may_touch_triangle(p0, d, dlen, t_end, r, tri, t):  # pragma: no cover - compiled
+    """:func:`_capsule_may_touch_box` for the bounding box of triangle ``t``."""
+    k = _capsule_balls(dlen, t_end, r)
+    piece = t_end / k
+    reach = r + 0.5 * piece * dlen
+    reach2 = reach * reach
+    for i in range(k):
+        s = (i + 0.5) * piece
+        dist = 0.0
+        for a in range(3):
+            c = p0[a] + s * d[a]
+            x0, x1, x2 = tri[t, 0, a], tri[t, 1, a], tri[t, 2, a]
+            lo = min(x0, min(x1, x2))
+            hi = max(x0, max(x1, x2))
+            if c < lo:
+                dist += (lo - c) ** 2
+            elif c > hi:
+                dist += (c - hi) ** 2
+        if dist < reach2:
+            return True
+    return False
+
+
+@nb.njit(cache=True, nogil=True)
+def sweep_sphere_tree(
+    p0, d, r, t_max, tri, fn, lo, hi, left, right, start, count, order, budget
+):  # pragma: no cover - compiled
+    """Earliest impact of the sphere ``p0 + t d`` (radius ``r``, ``t`` in [0, t_max)).
+
+    Children are visited in order of entry time, so the first hit is found
+    early and prunes everything behind it. Returns (t, triangle, tests):
+    ``t = inf`` and triangle -1 if nothing is hit; ``tests`` triangle tests were
+    done. Stops early (returning tests > budget) if more than ``budget``
+    triangles would be tested; the caller must then not move the sphere.
+    """
+    stack = np.empty(STACK_SIZE, np.int64)
+    entry = np.empty(STACK_SIZE)
+    best = t_max
+    best_tri = -1
+    tests = 0
+    t_root = _slab_entry(p0, d, lo, hi, 0, r, best)
+    if t_root == np.inf:
+        return np.inf, -1, 0
+    stack[0] = 0
+    entry[0] = t_root
+    top = 1
+    dlen = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        if entry[top] >= best:
+            continue  # entered only after the best hit so far
+        if not _capsule_may_touch_box(p0, d, dlen, best, r, lo[node], hi[node]):
+            continue
+        if left[node] < 0:
+            for j in range(start[node], start[node] + count[node]):
+                t = order[j]
+                tests += 1
+                if not _capsule_may_touch_triangle(p0, d, dlen, best, r, tri, t):
+                    continue
+                th = sweep_sphere_triangle(p0, d, r, tri, fn, t, best)
+                if th < best:
+                    best, best_tri = th, t
+            if tests > budget:
+                return best, best_tri, tests
+            continue
+        a, b = left[node], right[node]
+        ta = _slab_entry(p0, d, lo, hi, a, r, best)
+        tb = _slab_entry(p0, d, lo, hi, b, r, best)
+        if ta > tb:
+            a, b, ta, tb = b, a, tb, ta
+        # push the later child first, so the earlier one is searched first
+        if tb < best:
+            stack[top], entry[top] = b, tb
+            top += 1
+        if ta < best:
+            stack[top], entry[top] = a, ta
+            top += 1
+    if best_tri < 0:
+        return np.inf, -1, tests
+    return best, best_tri, tests
+
+
+@nb.njit(cache=True, nogil=True)
+def near_triangles(
+    p, radius, tri, fn, lo, hi, left, right, start, count, order, out_tri, out_d2, out_q
+):  # pragma: no cover - compiled
+    """Triangles closer than ``radius`` to ``p``, nearest first.
+
+    Fills ``out_tri (n,)``, ``out_d2 (n,)`` (squared distances) and ``out_q (n, 3)``
+    (closest points) with at most ``n = len(out_tri)`` nearest; returns
+    (found, tests).
+    """
+    cap = out_tri.shape[0]
+    stack = np.empty(STACK_SIZE, np.int64)
+    stack[0] = 0
+    top = 1
+    found = 0
+    tests = 0
+    r2 = radius * radius
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        limit = r2 if found < cap else out_d2[cap - 1]
+        if box_distance_sq(p, lo[node], hi[node]) >= limit:
+            continue
+        if left[node] < 0:
+            for j in range(start[node], start[node] + count[node]):
+                t = order[j]
+                tests += 1
+                s = (
+                    (p[0] - tri[t, 0, 0]) * fn[t, 0]
+                    + (p[1] - tri[t, 0, 1]) * fn[t, 1]
+                    + (p[2] - tri[t, 0, 2]) * fn[t, 2]
+                )
+                limit = r2 if found < cap else out_d2[cap - 1]
+                if s * s >= limit:
+                    continue  # the plane alone is too far
+                x, y, z, _ = closest_point_on_mesh_triangle(p, tri, t)
+                dist2 = (x - p[0]) ** 2 + (y - p[1]) ** 2 + (z - p[2]) ** 2
+                if dist2 >= limit:
+                    continue
+                # insertion into the sorted buffer (the largest falls off when full)
+                i = found if found < cap else cap - 1
+                while i > 0 and out_d2[i - 1] > dist2:
+                    out_d2[i] = out_d2[i - 1]
+                    out_tri[i] = out_tri[i - 1]
+                    out_q[i, 0] = out_q[i - 1, 0]
+                    out_q[i, 1] = out_q[i - 1, 1]
+                    out_q[i, 2] = out_q[i - 1, 2]
+                    i -= 1
+                out_d2[i] = dist2
+                out_tri[i] = t
+                out_q[i, 0], out_q[i, 1], out_q[i, 2] = x, y, z
+                if found < cap:
+                    found += 1
+            continue
+        l, rr = left[node], right[node]
+        # nearer child on top of the stack: the buffer fills with near triangles first
+        if box_distance_sq(p, lo[l], hi[l]) <= box_distance_sq(p, lo[rr], hi[rr]):
+            stack[top], stack[top + 1] = rr, l
+        else:
+            stack[top], stack[top + 1] = l, rr
+        top += 2
+    return found, tests
+
+
+@nb.njit(cache=True, nogil=True)
+def shaded_normal(q, a, b, c, fn, ca, cb, cc, cos_gate):  # pragma: no cover - compiled
+    """Force-shading normal at point ``q`` of triangle ``abc``.
+
+    Barycentric (sub-area) blend of the corner normals ``ca, cb, cc``, each
+    replaced by the face normal ``fn`` when it is more than ``acos(cos_gate)``
+    away from it, so a sharp edge is not smoothed. (CHAI3D gates whole
+    triangles at 0.75 rad instead, which makes the normal jump at the gate.)
+
+    Returns (nx, ny, nz, shaded): the unit normal and the share of the blend
+    that came from (ungated) vertex normals; 0 means the face is flat shaded.
+    """
+    w0, w1, w2 = 0.0, 0.0, 0.0
+    for i in range(3):
+        u = b if i == 0 else (c if i == 1 else a)
+        v = c if i == 0 else (a if i == 1 else b)
+        ux, uy, uz = u[0] - q[0], u[1] - q[1], u[2] - q[2]
+        vx, vy, vz = v[0] - q[0], v[1] - q[1], v[2] - q[2]
+        cx = uy * vz - uz * vy
+        cy = uz * vx - ux * vz
+        cz = ux * vy - uy * vx
+        wi = max(0.0, cx * fn[0] + cy * fn[1] + cz * fn[2])  # twice the sub-area opposite i
+        if i == 0:
+            w0 = wi
+        elif i == 1:
+            w1 = wi
+        else:
+            w2 = wi
+    total = w0 + w1 + w2
+    if total <= 0.0:
+        return fn[0], fn[1], fn[2], 0.0
+    nx, ny, nz, shaded = 0.0, 0.0, 0.0, 0.0
+    for i in range(3):
+        cn = ca if i == 0 else (cb if i == 1 else cc)
+        wi = (w0 if i == 0 else (w1 if i == 1 else w2)) / total
+        dot = cn[0] * fn[0] + cn[1] * fn[1] + cn[2] * fn[2]
+        if dot >= cos_gate:
+            nx += wi * cn[0]
+            ny += wi * cn[1]
+            nz += wi * cn[2]
+            if dot < 1.0 - 1e-12:
+                shaded += wi
+        else:
+            nx += wi * fn[0]
+            ny += wi * fn[1]
+            nz += wi * fn[2]
+    length = math.sqrt(nx * nx + ny * ny + nz * nz)
+    if length <= 0.0:
+        return fn[0], fn[1], fn[2], 0.0
+    return nx / length, ny / length, nz / length, shaded
+
+
+@nb.njit(cache=True, nogil=True)
+def signed_clearance(
+    p, r, tri, fn, cn, lo, hi, left, right, start, count, order
+):  # pragma: no cover - compiled
+    """Clearance of a sphere at ``p`` from one mesh.
+
+    Returns (clearance, qx, qy, qz, ox, oy, oz): distance from the sphere to the
+    mesh (negative if overlapping, and below ``-r`` if the centre is behind the
+    surface, i.e. inside the solid), the closest mesh point and the outward
+    direction at it (from ``q`` towards where the sphere centre should be).
+    Inside/outside is the side of the closest point's interpolated vertex
+    normal, so a closed mesh with outward normals is treated as a solid.
+    """
+    d2, qx, qy, qz, t, _ = closest_point_single(
+        p, lo, hi, left, right, start, count, order, tri, np.inf
+    )
+    if t < 0:
+        return np.inf, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0
+    q = np.empty(3)
+    q[0], q[1], q[2] = qx, qy, qz
+    nx, ny, nz, _ = shaded_normal(
+        q, tri[t, 0], tri[t, 1], tri[t, 2], fn[t], cn[t, 0], cn[t, 1], cn[t, 2], -2.0
+    )
+    ex, ey, ez = p[0] - qx, p[1] - qy, p[2] - qz
+    dist = math.sqrt(d2)
+    side = ex * nx + ey * ny + ez * nz
+    if side < 0.0:
+        return -dist - r, qx, qy, qz, nx, ny, nz
+    if dist > 0.0:
+        return dist - r, qx, qy, qz, ex / dist, ey / dist, ez / dist
+    return -r, qx, qy, qz, nx, ny, nz
+
+
+def geometry_row(arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """The geometry-table row (int64, ``TABLE_WIDTH``) of one object's arrays.
+
+    Every array must be C-contiguous with the dtype the kernels expect; the
+    caller must keep ``arrays`` alive while the row is in use.
+    """
+    row = np.zeros(TABLE_WIDTH, np.int64)
+    for i, key in enumerate(ARRAY_FIELDS):
+        arr = arrays[key]
+        want = np.int64 if key in ("left", "right", "start", "count", "order") else np.float64
+        if arr.dtype != want or not arr.flags.c_contiguous:
+            raise ValueError(f"{key}: must be a C-contiguous {np.dtype(want)} array")
+        row[i] = arr.ctypes.data
+    row[TABLE_TRIANGLES] = arrays["tri"].shape[0]
+    row[TABLE_NODES] = arrays["left"].shape[0]
+    return row
+
+
+@nb.njit(cache=True, nogil=True)
+def _sweep_one(table, k, p0, d, r, t_max, budget):  # pragma: no cover - compiled
+    tri, fn, cn, lo, hi, left, right, start, count, order = object_arrays(table, k)
+    return sweep_sphere_tree(
+        p0, d, r, t_max, tri, fn, lo, hi, left, right, start, count, order, budget
+    )
+
+
+@nb.njit(cache=True, nogil=True)
+def _clearance_one(table, k, p, r):  # pragma: no cover - compiled
+    tri, fn, cn, lo, hi, left, right, start, count, order = object_arrays(table, k)
+    return signed_clearance(p, r, tri, fn, cn, lo, hi, left, right, start, count, order)
+
+
+def sweep_sphere(
+    table: np.ndarray, k: int, p0: np.ndarray, p1: np.ndarray, radius: float
+) -> tuple[float, int]:
+    """Python entry: first impact ``t`` in [0, 1) of the sphere moving ``p0 -> p1``
+    (object ``k``'s local frame) and the triangle hit (``inf, -1`` if none)."""
+    p0 = np.ascontiguousarray(p0, np.float64)
+    d = np.ascontiguousarray(p1, np.float64) - p0
+    t, tri, _ = _sweep_one(table, int(k), p0, d, float(radius), 1.0, 1 << 62)
+    return float(t), int(tri)
+
+
+def clearance(table: np.ndarray, k: int, p: np.ndarray, radius: float) -> tuple[float, np.ndarray]:
+    """Python entry: signed clearance of a sphere from object ``k`` (local frame) and the
+    outward direction at the closest point (see :func:`signed_clearance`)."""
+    c, qx, qy, qz, ox, oy, oz = _clearance_one(
+        table, int(k), np.ascontiguousarray(p, np.float64), float(radius)
+    )
+    return float(c), np.array([ox, oy, oz])

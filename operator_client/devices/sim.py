@@ -1,0 +1,346 @@
+"""A simulated haptic device: a virtual hand on a virtual handle, in virtual time.
+
+The hand is a point mass held by a spring-damper (the arm's impedance) to an
+*intended* position that follows a scripted trajectory; the rendered force
+pushes back on it, so contact behaves like a person pressing on a real
+device (the hand gives way a little, then holds). A small tremor (three
+sinusoids at 8-12 Hz with random phases) makes runs with different seeds
+differ; the same seed gives bit-identical runs.
+
+Each :meth:`SimDevice.read` advances the simulation by exactly ``dt`` using
+the last force from :meth:`SimDevice.set_force`: the device's clock is
+virtual, whatever the wall clock does.
+
+Scripts (all in metres, device frame): :func:`stroke` (approach, press,
+slide across, lift), :func:`strokes` (the same back and forth, endlessly),
+:func:`press` (press and hold), :func:`tap` (repeated taps). Each takes the
+surface point and its outward normal.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from operator_client.devices.base import DeviceConfigError, DeviceState, HapticDevice
+
+
+@nb.njit(cache=True, nogil=True)
+def _path_point(times, points, t, out):  # pragma: no cover - compiled
+    """Minimum-jerk interpolation of the waypoints at time ``t`` into ``out (3,)``."""
+    n = times.shape[0]
+    if t <= times[0]:
+        i, s = 0, 0.0
+    elif t >= times[n - 1]:
+        i, s = n - 2, 1.0
+    else:
+        i = np.searchsorted(times, t, side="right") - 1
+        s = (t - times[i]) / (times[i + 1] - times[i])
+    if n == 1:
+        out[:] = points[0]
+        return
+    s = s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+    for k in range(3):
+        out[k] = points[i, k] + s * (points[i + 1, k] - points[i, k])
+
+
+@nb.njit(cache=True, nogil=True)
+def _hand_step(pos, vel, target, target_v, force, k, b, m, dt, substeps):  # pragma: no cover
+    """Semi-implicit Euler of m x'' = k (target - x) + b (target_v - x') + force, in place."""
+    h = dt / substeps
+    for _ in range(substeps):
+        for j in range(3):
+            acc = (k * (target[j] - pos[j]) + b * (target_v[j] - vel[j]) + force[j]) / m
+            vel[j] += h * acc
+            pos[j] += h * vel[j]
+
+
+@dataclass(frozen=True)
+class HandParams:
+    """The virtual hand: mass (kg), arm stiffness (N/m), damping ratio, tremor (m, Hz)."""
+
+    mass: float = 0.1
+    stiffness: float = 300.0
+    damping_ratio: float = 0.8
+    tremor: float = 2e-5
+    tremor_band: tuple[float, float] = (8.0, 12.0)
+
+    def __post_init__(self) -> None:
+        for name in ("mass", "stiffness", "damping_ratio"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise DeviceConfigError(f"hand {name}: must be a finite number > 0, got {v!r}")
+        if not (math.isfinite(self.tremor) and self.tremor >= 0):
+            raise DeviceConfigError(f"hand tremor: must be >= 0 m, got {self.tremor!r}")
+
+    @property
+    def damping(self) -> float:
+        return 2.0 * self.damping_ratio * math.sqrt(self.stiffness * self.mass)
+
+
+class Trajectory:
+    """Intended hand positions: waypoints ``(time s, position m)`` joined by
+    minimum-jerk (smoothstep-5) segments, constant after the last one (or, with
+    ``periodic``, starting over: for long runs; the first and last waypoint
+    should then be the same point)."""
+
+    def __init__(
+        self,
+        waypoints: Sequence[tuple[float, Sequence[float]]],
+        name: str = "path",
+        periodic: bool = False,
+    ):
+        if not waypoints:
+            raise DeviceConfigError("trajectory: needs at least one waypoint")
+        times = np.array([w[0] for w in waypoints], dtype=np.float64)
+        points = np.array([w[1] for w in waypoints], dtype=np.float64).reshape(-1, 3)
+        if np.any(np.diff(times) <= 0) or not np.all(np.isfinite(points)):
+            raise DeviceConfigError("trajectory: times must increase and positions be finite")
+        self.times, self.points, self.name = times, points, name
+        self.periodic = periodic
+
+    @property
+    def duration(self) -> float:
+        return float(self.times[-1])
+
+    def __call__(self, t: float, out: np.ndarray | None = None) -> np.ndarray:
+        """Intended position (3,) at time ``t`` (written into ``out`` if given)."""
+        out = np.empty(3) if out is None else out
+        if self.periodic and self.duration > 0:
+            t = t % self.duration
+        _path_point(self.times, self.points, float(t), out)
+        return out
+
+
+def _frame(
+    normal: Sequence[float], direction: Sequence[float] | None
+) -> tuple[np.ndarray, np.ndarray]:
+    n = np.asarray(normal, dtype=np.float64)
+    n = n / np.linalg.norm(n)
+    d = np.array([1.0, 0.0, 0.0]) if direction is None else np.asarray(direction, np.float64)
+    d = d - (d @ n) * n
+    if np.linalg.norm(d) < 1e-9:
+        d = np.cross(n, [0.0, 1.0, 0.0])
+    return n, d / np.linalg.norm(d)
+
+
+def stroke(
+    point: Sequence[float],
+    normal: Sequence[float] = (0, 0, 1),
+    direction: Sequence[float] | None = None,
+    length: float = 0.02,
+    depth: float = 0.006,
+    approach: float = 0.01,
+    speed: float = 0.04,
+    hold: float = 0.3,
+) -> Trajectory:
+    """Approach above ``point``, press ``depth`` (intended, m) in, slide ``length`` (m)
+    along ``direction`` through ``point`` at ``speed`` (m/s), lift off."""
+    p = np.asarray(point, dtype=np.float64)
+    n, d = _frame(normal, direction)
+    a = p - 0.5 * length * d
+    b = p + 0.5 * length * d
+    slide = length / speed
+    return Trajectory(
+        [
+            (0.0, a + approach * n),
+            (0.5, a + approach * n),
+            (1.0, a - depth * n),
+            (1.0 + hold, a - depth * n),
+            (1.0 + hold + slide, b - depth * n),
+            (1.0 + 2 * hold + slide, b - depth * n),
+            (1.5 + 2 * hold + slide, b + approach * n),
+        ],
+        "stroke",
+    )
+
+
+def strokes(
+    point: Sequence[float],
+    normal: Sequence[float] = (0, 0, 1),
+    direction: Sequence[float] | None = None,
+    length: float = 0.02,
+    depth: float = 0.006,
+    approach: float = 0.01,
+    speed: float = 0.04,
+) -> Trajectory:
+    """Endless back-and-forth strokes (press, slide there, slide back, lift, repeat)."""
+    p = np.asarray(point, dtype=np.float64)
+    n, d = _frame(normal, direction)
+    a, b = p - 0.5 * length * d, p + 0.5 * length * d
+    slide = length / speed
+    up = a + approach * n
+    return Trajectory(
+        [
+            (0.0, up),
+            (0.5, a - depth * n),
+            (0.5 + slide, b - depth * n),
+            (0.5 + 2 * slide, a - depth * n),
+            (1.0 + 2 * slide, up),
+        ],
+        "strokes",
+        periodic=True,
+    )
+
+
+def press(
+    point: Sequence[float],
+    normal: Sequence[float] = (0, 0, 1),
+    depth: float = 0.006,
+    approach: float = 0.01,
+    hold: float = 2.0,
+) -> Trajectory:
+    """Approach, press ``depth`` in over 0.5 s, hold for ``hold`` s, lift off."""
+    p = np.asarray(point, dtype=np.float64)
+    n, _ = _frame(normal, None)
+    return Trajectory(
+        [
+            (0.0, p + approach * n),
+            (0.5, p + approach * n),
+            (1.0, p - depth * n),
+            (1.0 + hold, p - depth * n),
+            (1.5 + hold, p + approach * n),
+        ],
+        "press",
+    )
+
+
+def tap(
+    point: Sequence[float],
+    normal: Sequence[float] = (0, 0, 1),
+    depth: float = 0.004,
+    approach: float = 0.008,
+    taps: int = 5,
+    period: float = 0.4,
+) -> Trajectory:
+    """``taps`` quick presses, one every ``period`` s."""
+    if taps < 1:
+        raise DeviceConfigError("taps: must be >= 1")
+    p = np.asarray(point, dtype=np.float64)
+    n, _ = _frame(normal, None)
+    up, down = p + approach * n, p - depth * n
+    pts: list[tuple[float, np.ndarray]] = [(0.0, up), (0.5, up)]
+    for i in range(taps):
+        t0 = 0.5 + i * period
+        pts += [(t0 + 0.3 * period, down), (t0 + 0.45 * period, down), (t0 + period, up)]
+    return Trajectory(pts, "tap")
+
+
+SCRIPTS: dict[str, Callable[..., Trajectory]] = {
+    "stroke": stroke,
+    "strokes": strokes,
+    "press": press,
+    "tap": tap,
+}
+
+
+class SimDevice(HapticDevice):
+    """The virtual hand on a virtual device (see module docstring).
+
+    Parameters
+    ----------
+    trajectory : Trajectory (or callable t -> (3,) m) the hand intends to follow
+    dt : s per :meth:`read` (the haptic period)
+    seed : int, tremor phases/frequencies
+    hand : HandParams
+    max_force : N, forces beyond it are saturated like a real device (Falcon 8 N)
+    workspace_radius : m; the handle stops at this sphere (Falcon: 0.05)
+    """
+
+    name = "sim"
+
+    def __init__(
+        self,
+        trajectory: Trajectory | Callable[[float], np.ndarray],
+        dt: float = 0.001,
+        seed: int = 0,
+        hand: HandParams | None = None,
+        max_force: float = 8.0,
+        workspace_radius: float = 0.05,
+        substeps: int = 4,
+    ) -> None:
+        if not (math.isfinite(dt) and 0 < dt <= 0.1):
+            raise DeviceConfigError(f"dt: must be in (0, 0.1] s, got {dt!r}")
+        if not (math.isfinite(max_force) and max_force > 0):
+            raise DeviceConfigError(f"max_force: must be > 0 N, got {max_force!r}")
+        if not (math.isfinite(workspace_radius) and workspace_radius > 0):
+            raise DeviceConfigError(f"workspace_radius: must be > 0 m, got {workspace_radius!r}")
+        self.trajectory = trajectory
+        self.dt = float(dt)
+        self.hand = hand or HandParams()
+        self.max_force = float(max_force)
+        self.workspace_radius = float(workspace_radius)
+        self.substeps = max(1, int(substeps))
+        rng = np.random.default_rng(seed)
+        lo, hi = self.hand.tremor_band
+        self._tremor_freq = rng.uniform(lo, hi, size=3)
+        self._tremor_phase = rng.uniform(0.0, 2 * math.pi, size=3)
+        self.time = 0.0
+        self.position = np.asarray(trajectory(0.0), dtype=np.float64).copy()
+        self.velocity = np.zeros(3)
+        self.force = np.zeros(3)
+        self.forces_received = 0
+        self._now, self._target, self._target_v = np.zeros(3), np.zeros(3), np.zeros(3)
+
+    @property
+    def duration(self) -> float:
+        return float(getattr(self.trajectory, "duration", 0.0))
+
+    def intended(self, t: float, out: np.ndarray | None = None) -> np.ndarray:
+        """Where the hand wants to be at ``t`` (trajectory + tremor), m."""
+        if isinstance(self.trajectory, Trajectory):
+            p = self.trajectory(t, out)
+        else:
+            p = np.asarray(self.trajectory(t), dtype=np.float64).copy()
+            if out is not None:
+                out[:] = p
+                p = out
+        if self.hand.tremor:
+            for j in range(3):
+                p[j] += self.hand.tremor * math.sin(
+                    2 * math.pi * self._tremor_freq[j] * t + self._tremor_phase[j]
+                )
+        return p
+
+    def read(self) -> DeviceState:
+        """Advance the hand by ``dt`` under the last force, then sample it."""
+        h = self.hand
+        self.intended(self.time, self._now)
+        self.intended(self.time + self.dt, self._target)
+        np.subtract(self._target, self._now, out=self._target_v)
+        self._target_v /= self.dt
+        _hand_step(
+            self.position,
+            self.velocity,
+            self._target,
+            self._target_v,
+            self.force,
+            h.stiffness,
+            h.damping,
+            h.mass,
+            self.dt,
+            self.substeps,
+        )
+        r = math.sqrt(float(self.position @ self.position))
+        if r > self.workspace_radius:  # the mechanism's end stop
+            u = self.position / r
+            self.position[:] = u * self.workspace_radius
+            self.velocity -= max(0.0, float(self.velocity @ u)) * u
+        self.time += self.dt
+        return DeviceState(self.position.copy(), self.velocity.copy(), 0, self.time, True)
+
+    def set_force(self, force: np.ndarray) -> None:
+        fx, fy, fz = float(force[0]), float(force[1]), float(force[2])
+        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
+            raise ValueError("set_force: non-finite force reached the device")
+        m = math.sqrt(fx * fx + fy * fy + fz * fz)
+        s = 1.0 if m <= self.max_force else self.max_force / m
+        self.force[0], self.force[1], self.force[2] = fx * s, fy * s, fz * s
+        self.forces_received += 1
+
+    def close(self) -> None:
+        self.force[:] = 0.0

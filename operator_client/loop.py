@@ -1,0 +1,463 @@
+"""The haptic loop and its process: 1 kHz (up to 4 kHz) on absolute deadlines.
+
+Pacing (``shared/research/haptics.md`` §4): sleep until ``spin`` (150 us)
+before the deadline, then spin; deadlines are ``start + k * period``, so
+nothing drifts, and after an overrun the loop skips to the next future
+deadline (the skipped ticks are counted as missed) instead of bursting.
+
+Each tick, in this fixed order: read the device, render (proxy + model
+updates), pass the safety stage, command the force, record lateness and
+compute time. Commands from the client (mesh swaps, poses, e-stop, stop) are
+handled *after* the force is out, in the tick's slack.
+
+The process (:func:`haptic_main`) runs nothing else: networking,
+tessellation and logging live in other processes; meshes arrive through
+shared memory (:mod:`operator_client.shm`). It disables the garbage
+collector in the loop and, best effort, pins itself to a CPU, asks for
+SCHED_FIFO, locks its current memory (``mlockall(MCL_CURRENT)`` only: with
+MCL_FUTURE, mapping a 200 MB mesh would fault in and lock every page inside
+a tick) and lowers its timer slack; whatever is not permitted is reported
+and skipped.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import gc
+import math
+import os
+import sys
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from operator_client.blend import BlendConfig, ModelUpdater
+from operator_client.devices.base import DeviceError, HapticDevice
+from operator_client.safety import SafetyConfig, SafetyFilter
+
+MAX_RATE_HZ = 4000.0
+
+# per-tick state record (float64 row)
+STATE_FIELDS = (
+    "tick",
+    "time_s",
+    "lateness_us",
+    "compute_us",
+    "x",
+    "y",
+    "z",
+    "fx",
+    "fy",
+    "fz",
+    "proxy_x",
+    "proxy_y",
+    "proxy_z",
+    "flags",
+    "contacts",
+    "tests",
+    "offset_n",
+    "missed",
+)
+STATE_WIDTH = len(STATE_FIELDS)
+S = {name: i for i, name in enumerate(STATE_FIELDS)}
+
+# command kinds (client -> loop)
+CMD_STOP = 1
+CMD_ESTOP = 2
+CMD_RESET_ESTOP = 3
+CMD_SET_POSE = 4  # values[0:4] quaternion (w, x, y, z), values[4:7] translation m
+CMD_SET_MATERIAL = 5  # values[0:5] stiffness, damping, static, dynamic, shading
+CMD_SET_GEOMETRY = 6  # text = segment name ("" removes the mesh)
+
+# event kinds (loop -> client)
+EV_READY = 101  # text = realtime status
+EV_RELEASED = 102  # text = segment name the loop no longer reads
+EV_STATUS = 103
+EV_ERROR = 104
+EV_DONE = 105  # values[0] ticks, [1] missed
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float = 1000.0
+    spin_s: float = 150e-6
+    duration_s: float | None = None
+    realtime: bool = True
+    rt_priority: int = 80
+    cpu: int | None = None  # default: the last CPU
+    estop_button: int | None = None  # device button (bit) that latches the e-stop
+    deadman_button: int | None = None  # device button that must be held
+    max_commands_per_tick: int = 4
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate_hz) and 0 < self.rate_hz <= MAX_RATE_HZ):
+            raise ValueError(f"rate_hz: must be in (0, {MAX_RATE_HZ:g}] Hz, got {self.rate_hz!r}")
+        if not (0 <= self.spin_s < 1.0 / self.rate_hz):
+            raise ValueError("spin_s: must be >= 0 and shorter than the period")
+        if self.duration_s is not None and not (self.duration_s > 0):
+            raise ValueError("duration_s: must be > 0")
+
+    @property
+    def period_ns(self) -> int:
+        return int(round(1e9 / self.rate_hz))
+
+
+class Pacer:
+    """Absolute-deadline pacing: ``sleep`` until ``spin_ns`` before, then spin.
+
+    ``clock`` (ns) and ``sleep`` (s) are injectable, so tests run it in virtual time.
+    """
+
+    def __init__(
+        self,
+        period_ns: int,
+        spin_ns: int = 150_000,
+        clock: Callable[[], int] = time.perf_counter_ns,
+        sleep: Callable[[float], None] = time.sleep,
+        spin: bool = True,
+    ) -> None:
+        self.period_ns = int(period_ns)
+        self.spin_ns = int(spin_ns) if spin else 0
+        self.clock = clock
+        self.sleep = sleep
+        self.next_deadline = 0
+        self.missed = 0
+
+    def start(self) -> None:
+        self.next_deadline = self.clock() + self.period_ns
+
+    def wait(self) -> int:
+        """Block until the next deadline; returns the lateness in ns (>= 0 unless early)."""
+        deadline = self.next_deadline
+        remaining = deadline - self.clock() - self.spin_ns
+        if remaining > 0:
+            self.sleep(remaining * 1e-9)
+        if self.spin_ns:
+            while self.clock() < deadline:
+                pass
+        return self.clock() - deadline
+
+    def advance(self) -> int:
+        """Set the next deadline; after an overrun skip to the next future one.
+
+        Returns the number of deadlines skipped (missed) by this tick.
+        """
+        self.next_deadline += self.period_ns
+        now = self.clock()
+        if now < self.next_deadline:
+            return 0
+        skipped = (now - self.next_deadline) // self.period_ns + 1
+        self.next_deadline += skipped * self.period_ns
+        self.missed += int(skipped)
+        return int(skipped)
+
+
+def configure_realtime(priority: int = 80, cpu: int | None = None) -> dict[str, str]:
+    """Best-effort real-time setup of the calling process; returns what worked."""
+    status: dict[str, str] = {}
+    try:
+        # the last online CPU, even if the parent already moved itself off it
+        target = (os.cpu_count() or 1) - 1 if cpu is None else cpu
+        os.sched_setaffinity(0, {target})
+        status["affinity"] = f"cpu {target}"
+    except (AttributeError, OSError, ValueError) as exc:
+        status["affinity"] = f"not set ({exc})"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        status["scheduler"] = f"SCHED_FIFO {priority}"
+    except (AttributeError, OSError) as exc:
+        status["scheduler"] = f"SCHED_OTHER ({exc.__class__.__name__}: {exc})"
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(1) == 0:  # MCL_CURRENT
+            status["mlockall"] = "MCL_CURRENT"
+        else:
+            status["mlockall"] = f"failed (errno {ctypes.get_errno()})"
+        if libc.prctl(29, 1, 0, 0, 0) == 0:  # PR_SET_TIMERSLACK, 1 ns
+            status["timerslack"] = "1 ns"
+    except (OSError, AttributeError) as exc:
+        status["mlockall"] = f"not available ({exc})"
+    return status
+
+
+class HapticLoop:
+    """Device -> renderer -> safety -> device, once per tick.
+
+    :meth:`tick` is one tick and reads no clock itself (lateness and compute
+    time are measured by :meth:`run`), so tests can drive it in virtual time.
+    """
+
+    def __init__(
+        self,
+        device: HapticDevice,
+        updater: ModelUpdater,
+        safety: SafetyFilter,
+        config: LoopConfig,
+        record: Callable[[np.ndarray], Any] | None = None,
+    ) -> None:
+        self.device = device
+        self.updater = updater
+        self.safety = safety
+        self.config = config
+        self.record = record
+        self.dt = 1.0 / config.rate_hz
+        self.ticks = 0
+        self.position = np.zeros(3)
+        self.velocity: np.ndarray | None = None
+        self._last_fresh = 0.0
+        self._time = 0.0
+        self.row = np.zeros(STATE_WIDTH)
+        self.force = np.zeros(3)
+        self.estop_requested = False
+        self.device_errors = 0
+        self.last_device_error = ""
+
+    def _buttons_estop(self, buttons: int) -> bool:
+        cfg = self.config
+        pressed = cfg.estop_button is not None and bool(buttons >> cfg.estop_button & 1)
+        released = cfg.deadman_button is not None and not (buttons >> cfg.deadman_button & 1)
+        return pressed or released
+
+    def tick(self, lateness_s: float = 0.0) -> np.ndarray:
+        """One tick; returns the force sent to the device (N)."""
+        self._time += self.dt
+        device_ok = True
+        estop_input = self.estop_requested
+        try:
+            state = self.device.read()
+            pos = state.position
+            if math.isfinite(pos[0]) and math.isfinite(pos[1]) and math.isfinite(pos[2]):
+                self.position = state.position
+                self.velocity = state.velocity
+            else:
+                device_ok = False
+            if state.fresh:
+                self._last_fresh = self._time
+            estop_input = estop_input or self._buttons_estop(state.buttons)
+        except DeviceError as exc:
+            device_ok = False
+            self.device_errors += 1
+            self.last_device_error = str(exc)
+        if self._time - self._last_fresh > self.safety.config.device_timeout:
+            device_ok = False
+        world = self.updater.world
+        mesh_ok = not world.missing
+        raw = self.updater.step(self.position, self.dt, self.velocity)
+        out = self.safety.filter(
+            (raw[0], raw[1], raw[2]), self.dt, lateness_s, mesh_ok, device_ok, estop_input
+        )
+        self.force[0], self.force[1], self.force[2] = out
+        self.estop_requested = False  # latched inside the safety stage
+        try:
+            self.device.set_force(self.force)
+        except DeviceError as exc:
+            self.device_errors += 1
+            self.last_device_error = str(exc)
+        self.ticks += 1
+        return self.force
+
+    def fill_row(self, lateness_us: float, compute_us: float, missed: int) -> np.ndarray:
+        r = self.row
+        rend = self.updater.renderer
+        r[0] = self.ticks
+        r[1] = self._time
+        r[2] = lateness_us
+        r[3] = compute_us
+        r[4:7] = self.position
+        r[7:10] = self.force
+        r[10:13] = rend.io[0:3]
+        r[13] = self.safety.flags
+        r[14] = rend.io[7]
+        r[15] = rend.io[13]
+        r[16] = self.updater.offset_magnitude
+        r[17] = missed
+        return r
+
+    def run(
+        self,
+        pacer: Pacer,
+        max_ticks: int | None = None,
+        housekeeping: Callable[[], bool] | None = None,
+    ) -> int:
+        """Tick on ``pacer`` until ``max_ticks`` or ``housekeeping()`` returns False."""
+        clock = pacer.clock
+        pacer.start()
+        while max_ticks is None or self.ticks < max_ticks:
+            lateness = pacer.wait()
+            wake = clock()
+            self.tick(lateness * 1e-9)
+            compute = clock() - wake
+            pacer.advance()
+            if self.record is not None:
+                self.record(self.fill_row(lateness * 1e-3, compute * 1e-3, pacer.missed))
+            if housekeeping is not None and not housekeeping():
+                break
+        return self.ticks
+
+
+# -- the haptic process ------------------------------------------------------------
+
+
+@dataclass
+class ObjectSpec:
+    """What the haptic process needs of one object (picklable)."""
+
+    name: str
+    quaternion: tuple[float, float, float, float]
+    translation: tuple[float, float, float]  # m
+    material: dict[str, Any]
+    segment: str | None  # shared-memory name of its geometry
+
+
+@dataclass
+class HapticProcessConfig:
+    objects: list[ObjectSpec]
+    radius: float
+    device: dict[str, Any]  # see operator_client.devices.make_device
+    command_ring: str
+    state_ring: str
+    event_ring: str
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    blend: BlendConfig = field(default_factory=BlendConfig)
+    warmup_ticks: int = 0
+
+
+def _emit(
+    ring: Any, kind: int, text: str = "", values: tuple[float, ...] = (), obj: int = -1
+) -> None:
+    v = np.zeros(12)
+    v[: len(values)] = values
+    ring.push((kind, obj, v, text.encode()[:96]))
+
+
+def haptic_main(config: HapticProcessConfig) -> int:
+    """Entry point of the haptic process (``multiprocessing`` target)."""
+    from operator_client.devices import make_device
+    from operator_client.proxy import ProxyRenderer
+    from operator_client.shm import MESSAGE_DTYPE, SPSCRing, attach_geometry, float_ring_dtype
+    from operator_client.world import Material, Pose, World, WorldObject
+
+    events = SPSCRing.attach(config.event_ring, MESSAGE_DTYPE)
+    commands = SPSCRing.attach(config.command_ring, MESSAGE_DTYPE)
+    states = SPSCRing.attach(config.state_ring, float_ring_dtype(STATE_WIDTH))
+    handles: dict[int, Any] = {}  # id(geometry) -> SharedArrays
+    device = None
+    try:
+        objects = []
+        for spec in config.objects:
+            geometry = None
+            if spec.segment:
+                geometry, handle = attach_geometry(spec.segment)
+                handles[id(geometry)] = handle
+            objects.append(
+                WorldObject(
+                    spec.name,
+                    Pose.from_quaternion(spec.quaternion, spec.translation),
+                    Material(**spec.material),
+                    geometry,
+                )
+            )
+        world = World(objects)
+        renderer = ProxyRenderer(world, config.radius)
+
+        def release(k: int, geometry: Any) -> None:
+            handle = handles.pop(id(geometry), None)
+            if handle is not None:
+                name = handle.name
+                geometry.arrays = {}
+                handle.close()
+                _emit(events, EV_RELEASED, name, obj=k)
+
+        updater = ModelUpdater(renderer, config.blend, on_release=release)
+        safety = SafetyFilter(config.safety)
+        device = make_device(config.device, 1.0 / config.loop.rate_hz)
+        device.open()
+        loop = HapticLoop(device, updater, safety, config.loop, record=states.push)
+        # compile/load every kernel before the clock starts
+        start = device.read().position
+        renderer.reset(start)
+        renderer.step(start, loop.dt)
+        renderer.clearances()
+        renderer.reset(start)
+        status = (
+            configure_realtime(config.loop.rt_priority, config.loop.cpu)
+            if (config.loop.realtime)
+            else {"realtime": "off"}
+        )
+        _emit(events, EV_READY, "; ".join(f"{k}: {v}" for k, v in status.items()))
+        parent = os.getppid()
+        max_ticks = (
+            int(round(config.loop.duration_s * config.loop.rate_hz))
+            if config.loop.duration_s is not None
+            else None
+        )
+        stop = False
+
+        def housekeeping() -> bool:
+            nonlocal stop
+            for _ in range(config.loop.max_commands_per_tick):
+                cmd = commands.pop()
+                if cmd is None:
+                    break
+                kind, k = int(cmd["kind"]), int(cmd["object"])
+                v = cmd["values"]
+                if kind == CMD_STOP:
+                    stop = True
+                elif kind == CMD_ESTOP:
+                    loop.estop_requested = True
+                elif kind == CMD_RESET_ESTOP:
+                    ok = safety.reset_estop()
+                    _emit(events, EV_STATUS, "e-stop reset" if ok else "e-stop reset refused")
+                elif kind == CMD_SET_POSE and 0 <= k < len(world):
+                    updater.request_pose(k, Pose.from_quaternion(v[0:4], v[4:7]))
+                elif kind == CMD_SET_MATERIAL and 0 <= k < len(world):
+                    world.set_material(k, Material(v[0], v[1], v[2], v[3], bool(v[4])))
+                elif kind == CMD_SET_GEOMETRY and 0 <= k < len(world):
+                    name = cmd["text"].decode()
+                    if not name:
+                        updater.request_geometry(k, None)
+                        continue
+                    try:
+                        geometry, handle = attach_geometry(name)
+                    except (OSError, ValueError) as exc:
+                        _emit(events, EV_ERROR, f"mesh {name}: {exc}", obj=k)
+                        continue
+                    handles[id(geometry)] = handle
+                    updater.request_geometry(k, geometry)
+            if loop.ticks % 1000 == 0 and os.getppid() != parent:
+                stop = True  # the client died: do not run on alone
+            return not stop
+
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        pacer = Pacer(config.loop.period_ns, int(config.loop.spin_s * 1e9))
+        try:
+            loop.run(pacer, max_ticks, housekeeping)
+        finally:
+            gc.enable()
+        device.set_force(np.zeros(3))
+        _emit(events, EV_DONE, values=(loop.ticks, pacer.missed, states.dropped))
+        return 0
+    except Exception as exc:  # report, never hang the client
+        text = f"{exc.__class__.__name__}: {exc}"
+        _emit(events, EV_ERROR, text)
+        traceback.print_exc(file=sys.stderr)
+        return 1
+    finally:
+        if device is not None:
+            try:
+                device.set_force(np.zeros(3))
+                device.close()
+            except Exception:  # noqa: BLE001 - shutting down anyway
+                pass
+        for handle in handles.values():
+            handle.close()
+        commands.close()
+        states.close()
+        events.close()

@@ -1,0 +1,249 @@
+"""The last stage before a device: clamp, slew limit, NaN guard, watchdog, e-stop.
+
+Order applied by :meth:`SafetyFilter.filter` every tick (each stage is also a
+plain function or a small class of its own):
+
+1. **NaN guard** - a non-finite force is replaced by the last finite one and
+   trips the watchdog, so NaN/inf never reach a device.
+2. **Engage gate** - after start (or an e-stop reset) forces are passed only
+   once the commanded force has stayed below ``engage_force`` for
+   ``engage_ticks`` ticks (CHAI3D's ``setWaitForSmallForce``): a device that
+   starts inside an object is not kicked.
+3. **Watchdog** - a tick later than ``late_bound``, a missing mesh or a device
+   that stops answering ramps the force gain to zero over ``ramp_time``; the
+   gain ramps back only after the conditions stayed clear for ``recover_time``.
+4. **Clamp** the magnitude to the device maximum (direction kept).
+5. **Slew limit** the change per tick to ``slew_rate * dt``.
+6. **E-stop / dead-man** - a latched stop forces zero immediately until reset.
+
+All in SI (N, s); no clock is read here, time comes in as ``dt``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+Vec = tuple[float, float, float]
+ZERO: Vec = (0.0, 0.0, 0.0)
+
+# flag bits reported per tick
+FLAG_NAN = 1
+FLAG_CLAMPED = 2
+FLAG_SLEWED = 4
+FLAG_WATCHDOG = 8
+FLAG_ESTOP = 16
+FLAG_NOT_ENGAGED = 32
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Limits of the safety stage (defaults: Novint Falcon, CHAI3D's figures)."""
+
+    max_force: float = 8.0  # N, the Falcon's maximum
+    slew_rate: float = 2000.0  # N/s: 2 N per 1 ms tick
+    late_bound: float = 0.002  # s: a tick later than this trips the watchdog
+    ramp_time: float = 0.05  # s: force gain 1 -> 0 (and back) over this
+    recover_time: float = 0.1  # s: conditions clear this long before ramping back
+    device_timeout: float = 0.01  # s: no fresh device sample for this long trips
+    engage_force: float = 0.2  # N
+    engage_ticks: int = 3
+
+    def __post_init__(self) -> None:
+        for name in ("max_force", "slew_rate", "late_bound", "ramp_time", "device_timeout"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
+        if not (math.isfinite(self.recover_time) and self.recover_time >= 0):
+            raise ValueError(f"recover_time: must be >= 0, got {self.recover_time!r}")
+        if self.engage_ticks < 0:
+            raise ValueError("engage_ticks: must be >= 0")
+
+
+def is_finite(f: Vec) -> bool:
+    return math.isfinite(f[0]) and math.isfinite(f[1]) and math.isfinite(f[2])
+
+
+def magnitude(f: Vec) -> float:
+    return math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+
+
+def clamp_magnitude(f: Vec, limit: float) -> tuple[Vec, bool]:
+    """``f`` scaled down to ``|f| <= limit`` (direction kept); and whether it was."""
+    m = magnitude(f)
+    if m <= limit:
+        return f, False
+    s = limit / m
+    return (f[0] * s, f[1] * s, f[2] * s), True
+
+
+def slew_limit(previous: Vec, target: Vec, max_step: float) -> tuple[Vec, bool]:
+    """Move from ``previous`` towards ``target`` by at most ``max_step`` (N)."""
+    d = (target[0] - previous[0], target[1] - previous[1], target[2] - previous[2])
+    m = magnitude(d)
+    if m <= max_step:
+        return target, False
+    s = max_step / m
+    return (previous[0] + d[0] * s, previous[1] + d[1] * s, previous[2] + d[2] * s), True
+
+
+class Watchdog:
+    """Force gain in [0, 1] that ramps down while any fault is present.
+
+    ``update(dt, faults)`` with ``faults`` a tuple of reason strings (empty:
+    all fine) returns the gain for this tick.
+    """
+
+    def __init__(self, ramp_time: float, recover_time: float) -> None:
+        self.ramp_time = ramp_time
+        self.recover_time = recover_time
+        self.gain = 1.0
+        self.clear_for = math.inf
+        self.trips = 0
+        self.reasons: tuple[str, ...] = ()
+
+    @property
+    def tripped(self) -> bool:
+        return self.clear_for < self.recover_time or bool(self.reasons)
+
+    def update(self, dt: float, faults: tuple[str, ...]) -> float:
+        step = dt / self.ramp_time
+        if faults:
+            if not self.reasons:
+                self.trips += 1
+            self.reasons = faults
+            self.clear_for = 0.0
+            self.gain = max(0.0, self.gain - step)
+        else:
+            self.reasons = ()
+            self.clear_for += dt
+            if self.clear_for >= self.recover_time:
+                self.gain = min(1.0, self.gain + step)
+            else:
+                self.gain = max(0.0, self.gain - step)
+        return self.gain
+
+
+class EStop:
+    """Latching emergency stop / dead-man.
+
+    Any assertion (button, command, released dead-man) latches; only
+    :meth:`reset` clears it, and only while no input is asserted.
+    """
+
+    def __init__(self) -> None:
+        self.latched = False
+        self.reason = ""
+        self._asserted = False
+
+    def update(self, asserted: bool, reason: str = "e-stop input") -> bool:
+        self._asserted = asserted
+        if asserted and not self.latched:
+            self.latched = True
+            self.reason = reason
+        return self.latched
+
+    def trip(self, reason: str) -> None:
+        self.latched = True
+        self.reason = reason
+
+    def reset(self) -> bool:
+        """Clear the latch; refused (False) while the input is still asserted."""
+        if self._asserted:
+            return False
+        self.latched = False
+        self.reason = ""
+        return True
+
+
+@dataclass
+class SafetyCounters:
+    nan: int = 0
+    clamped: int = 0
+    slewed: int = 0
+    estop_ticks: int = 0
+    watchdog_ticks: int = 0
+    reasons: dict[str, int] = field(default_factory=dict)
+
+
+class SafetyFilter:
+    """All stages in order (see module docstring); one call per tick."""
+
+    def __init__(self, config: SafetyConfig | None = None) -> None:
+        self.config = config or SafetyConfig()
+        self.watchdog = Watchdog(self.config.ramp_time, self.config.recover_time)
+        self.estop = EStop()
+        self.counters = SafetyCounters()
+        self.output: Vec = ZERO
+        self._last_finite: Vec = ZERO
+        self._small_ticks = 0
+        self.engaged = self.config.engage_ticks == 0
+        self.flags = 0
+
+    def reset_estop(self) -> bool:
+        ok = self.estop.reset()
+        if ok:
+            self.engaged = self.config.engage_ticks == 0
+            self._small_ticks = 0
+        return ok
+
+    def filter(
+        self,
+        force: Vec,
+        dt: float,
+        lateness: float = 0.0,
+        mesh_ok: bool = True,
+        device_ok: bool = True,
+        estop_input: bool = False,
+    ) -> Vec:
+        """The force to send this tick (N), always finite and within the limits."""
+        cfg = self.config
+        flags = 0
+        faults: list[str] = []
+        f = (float(force[0]), float(force[1]), float(force[2]))
+        if not is_finite(f):
+            flags |= FLAG_NAN
+            self.counters.nan += 1
+            faults.append("non-finite force")
+            f = self._last_finite
+        else:
+            self._last_finite = f
+        if lateness > cfg.late_bound:
+            faults.append("late tick")
+        if not mesh_ok:
+            faults.append("mesh missing")
+        if not device_ok:
+            faults.append("device not answering")
+        for r in faults:
+            self.counters.reasons[r] = self.counters.reasons.get(r, 0) + 1
+        gain = self.watchdog.update(dt, tuple(faults))
+        if gain < 1.0:
+            flags |= FLAG_WATCHDOG
+            self.counters.watchdog_ticks += 1
+        if not self.engaged:
+            if magnitude(f) < cfg.engage_force:
+                self._small_ticks += 1
+                self.engaged = self._small_ticks >= cfg.engage_ticks
+            else:
+                self._small_ticks = 0
+        if not self.engaged:
+            flags |= FLAG_NOT_ENGAGED
+            f = ZERO
+        f = (f[0] * gain, f[1] * gain, f[2] * gain)
+        f, clamped = clamp_magnitude(f, cfg.max_force)
+        if clamped:
+            flags |= FLAG_CLAMPED
+            self.counters.clamped += 1
+        f, slewed = slew_limit(self.output, f, cfg.slew_rate * max(dt, 0.0))
+        if slewed:
+            flags |= FLAG_SLEWED
+            self.counters.slewed += 1
+        if self.estop.update(estop_input):
+            flags |= FLAG_ESTOP
+            self.counters.estop_ticks += 1
+            f = ZERO
+        if not is_finite(f):  # cannot happen after the guard; never let it through anyway
+            f = ZERO
+        self.output = f
+        self.flags = flags
+        return f
