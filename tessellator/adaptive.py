@@ -63,6 +63,7 @@ from tessellator.surface import NurbsSurface
 MAX_STRETCH = 3.0
 GRADATION = 0.4
 CORRECTION_MARGIN = 1.1
+SPREAD = 1  # fine samples beyond a failed piece that its correction also covers
 FILL_FACTORS = (1.1,)
 MAX_ROUNDS = 30
 _SAMPLES_PER_SPAN = 24
@@ -526,10 +527,10 @@ class _RowBuilder:
         )
         height = np.linalg.norm(apex - (a + t[:, None] * ab), axis=1)
         along = np.linalg.norm(ab, axis=1) >= 1.15 * height
-        iu0 = np.clip(np.searchsorted(c.u_fine, u_lines[strip]) - 1, 0, None)
-        iu1 = np.searchsorted(c.u_fine, u_lines[strip + 1]) + 1
-        iv0 = np.clip(np.searchsorted(c.v_fine, corners[:, :, 1].min(axis=1)) - 1, 0, None)
-        iv1 = np.searchsorted(c.v_fine, corners[:, :, 1].max(axis=1)) + 1
+        iu0 = np.clip(np.searchsorted(c.u_fine, u_lines[strip]) - SPREAD, 0, None)
+        iu1 = np.searchsorted(c.u_fine, u_lines[strip + 1]) + SPREAD
+        iv0 = np.clip(np.searchsorted(c.v_fine, corners[:, :, 1].min(axis=1)) - SPREAD, 0, None)
+        iv1 = np.searchsorted(c.v_fine, corners[:, :, 1].max(axis=1)) + SPREAD
         fu = np.ones(self.corr_u.shape)
         fv = np.ones(self.corr_v.shape)
         for k in range(len(faces)):
@@ -581,10 +582,13 @@ def adaptive_rows(
         ctx = _Context(transpose(surface) if flip else surface)
         sides = {(_SWAP[k] if flip else k): v for k, v in (forced or {}).items()}
         for fill in FILL_FACTORS:
+            # a candidate is abandoned as soon as it cannot beat the best one so far
+            limit = max_triangles if best is None else min(max_triangles, len(best[0].faces))
             try:
-                mesh = _RowBuilder(ctx, eps, fill, sides).build(max_triangles)
+                mesh = _RowBuilder(ctx, eps, fill, sides).build(limit)
             except OverBudget as exc:
-                over = exc if over is None or exc.triangles < over.triangles else over
+                if best is None:
+                    over = exc if over is None or exc.triangles < over.triangles else over
                 continue
             if not np.all(mesh.bounds <= eps):
                 continue
