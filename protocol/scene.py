@@ -22,7 +22,7 @@ in the same format. Example (``scenes/demo.yaml``)::
           orientation: [1, 0, 0, 0]       # unit quaternion (w, x, y, z)
         scale: 0.5                        # uniform, applied to the mesh (about the object origin)
         eps: 0.005                        # tessellation tolerance, surface units
-        method: global
+        method: adaptive         # or global, paper (tessellator.METHODS)
         material:
           stiffness: 800                  # N/m
           damping: 0.5                    # N s/m (normal direction, in contact)
@@ -153,7 +153,7 @@ class SceneObject(BaseModel):
     pose: PoseModel = Field(default_factory=PoseModel)
     scale: float = Field(1.0, gt=0, le=1e3, description="Uniform scale of the mesh.")
     eps: float = Field(..., gt=0, le=10.0, description="Tessellation tolerance, surface units.")
-    method: str = Field("global", description="Tessellation method (tessellator.METHODS).")
+    method: str = Field("adaptive", description="Tessellation method (tessellator.METHODS).")
     material: MaterialModel
 
     @field_validator("name")
