@@ -27,6 +27,13 @@ from protocol.arrays import ndarray_type
 MAX_DEGREE = 10
 MAX_CONTROL_POINTS = 1_000_000
 MAX_NAME_LENGTH = 200
+#: Numeric ranges the float64 geometry code is built for; beyond them certified
+#: bounds lose their meaning (overflow, or knot spans below rounding), so they are refused.
+MAX_COORDINATE = 1e12
+WEIGHT_RANGE = (1e-8, 1e8)
+MAX_WEIGHT_RATIO = 1e8
+MAX_KNOT = 1e12
+MIN_RELATIVE_SPAN = 1e-12
 
 Knots = ndarray_type(1, max_elements=MAX_CONTROL_POINTS + MAX_DEGREE + 1, item_name="knots")
 ControlNet = ndarray_type(
@@ -77,6 +84,13 @@ class SurfaceModel(BaseModel):
             )
         if not np.all(np.isfinite(net)):
             raise _fail("net_finite", "contains NaN or infinite coordinates")
+        if np.abs(net).max() > MAX_COORDINATE:
+            raise _fail(
+                "net_range",
+                "coordinates must lie within +-{lim}, found {v}",
+                lim=f"{MAX_COORDINATE:g}",
+                v=f"{np.abs(net).max():g}",
+            )
         for axis, key in ((0, "degree_u"), (1, "degree_v")):
             degree = info.data.get(key)
             if degree is not None and net.shape[axis] < degree + 1:
@@ -109,6 +123,23 @@ class SurfaceModel(BaseModel):
             raise _fail(
                 "weights_positive", "every weight must be > 0, found {w}", w=float(weights.min())
             )
+        lo, hi = WEIGHT_RANGE
+        if weights.size and (weights.min() < lo or weights.max() > hi):
+            raise _fail(
+                "weights_range",
+                "weights must lie in [{lo}, {hi}], found [{a}, {b}]",
+                lo=f"{lo:g}",
+                hi=f"{hi:g}",
+                a=f"{weights.min():g}",
+                b=float(weights.max()),
+            )
+        if weights.size and weights.max() / weights.min() > MAX_WEIGHT_RATIO:
+            raise _fail(
+                "weights_ratio",
+                "largest / smallest weight must be <= {lim}, found {r}",
+                lim=f"{MAX_WEIGHT_RATIO:g}",
+                r=f"{weights.max() / weights.min():g}",
+            )
         return weights
 
     @field_validator("knots_u", "knots_v")
@@ -119,6 +150,13 @@ class SurfaceModel(BaseModel):
         net = info.data.get("control_points")
         if not np.all(np.isfinite(knots)):
             raise _fail("knots_finite", "contains NaN or infinite knots")
+        if knots.size and np.abs(knots).max() > MAX_KNOT:
+            raise _fail(
+                "knots_range",
+                "knots must lie within +-{lim}, found {v}",
+                lim=f"{MAX_KNOT:g}",
+                v=f"{np.abs(knots).max():g}",
+            )
         if knots.size > 1 and np.any(np.diff(knots) < 0):
             i = int(np.argmax(np.diff(knots) < 0))
             raise _fail(
@@ -161,6 +199,26 @@ class SurfaceModel(BaseModel):
                 n=n,
                 a=float(knots[degree]),
                 b=float(knots[n]),
+            )
+        width = float(knots[n] - knots[degree])
+        if width < MIN_RELATIVE_SPAN * max(1.0, float(np.abs(knots).max())):
+            raise _fail(
+                "knots_width",
+                "the valid span [knots[{p}], knots[{n}]] has width {w}, below {rel} of "
+                "max(1, |knot|): rescale the knot vector",
+                p=degree,
+                n=n,
+                w=f"{width:g}",
+                rel=f"{MIN_RELATIVE_SPAN:g}",
+            )
+        gaps = np.diff(values)
+        if gaps.size and gaps.min() < MIN_RELATIVE_SPAN * float(values[-1] - values[0]):
+            raise _fail(
+                "knots_gap",
+                "distinct knots closer than {rel} of the knot range ({g}): merge "
+                "them into one knot of higher multiplicity",
+                rel=f"{MIN_RELATIVE_SPAN:g}",
+                g=f"{gaps.min():g}",
             )
         return knots
 

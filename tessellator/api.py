@@ -28,6 +28,8 @@ GRID_METHODS = ("global", "paper")
 METHODS = ("adaptive", *GRID_METHODS)
 #: Relative distance (to the object's size) under which boundary vertices are welded.
 WELD_TOLERANCE = 1e-9
+#: Smallest eps relative to the object's size (1000 x the weld tolerance).
+MIN_RELATIVE_EPS = 1e-6
 
 
 class TessellationError(ValueError):
@@ -276,6 +278,19 @@ def tessellate(
     if not isinstance(max_triangles, int) or max_triangles < 1:
         raise TessellationError(f"max_triangles: must be a positive integer, got {max_triangles!r}")
     surfaces = as_surfaces(surface)
+    size = max(
+        float(np.linalg.norm(np.ptp(s.control_points.reshape(-1, 3), axis=0))) for s in surfaces
+    )
+    if size == 0.0:
+        raise TessellationError(
+            "control_points: all control points coincide; the surface is "
+            "a single point and has no triangles"
+        )
+    if eps < MIN_RELATIVE_EPS * size:
+        raise TessellationError(
+            f"eps: {eps:g} is below {MIN_RELATIVE_EPS:g} of the object's size "
+            f"({size:g}); float64 geometry cannot certify that"
+        )
     start = time.perf_counter()
     if method == "adaptive":
         mesh, extra = _adaptive_mesh(surfaces, eps, max_triangles)

@@ -56,18 +56,30 @@ class Mesh:
                 f"output format {p.suffix!r} is not one of "
                 f"{', '.join('.' + f for f in EXPORT_FORMATS)}"
             )
-        tm = self.to_trimesh()
-        if fmt == "obj":
-            header = "mmt tessellator: " + ", ".join(
-                f"{k}={self.stats[k]}"
-                for k in ("method", "eps", "error_bound", "measured_error")
-                if k in self.stats
-            )
-            data = tm.export(file_type="obj", include_normals=True, header=header)
-            p.write_text(data)
-        else:
-            p.write_bytes(tm.export(file_type=fmt))
+        header = "mmt tessellator: " + ", ".join(
+            f"{k}={self.stats[k]}"
+            for k in ("method", "eps", "error_bound", "measured_error")
+            if k in self.stats
+        )
+        p.write_bytes(mesh_file_bytes(self.vertices, self.faces, self.normals, fmt, header))
         return p
+
+
+def mesh_file_bytes(
+    vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, fmt: str, header: str = ""
+) -> bytes:
+    """A mesh file in memory: ``fmt`` in :data:`EXPORT_FORMATS`; normals kept where the
+    format has them (OBJ, PLY, GLB); ``header`` becomes the OBJ comment line."""
+    import trimesh  # the file writers (OBJ, STL, PLY, GLB), reloadable by trimesh itself
+
+    if fmt not in EXPORT_FORMATS:
+        raise ValueError(f"format {fmt!r} is not one of {', '.join(EXPORT_FORMATS)}")
+    tm = trimesh.Trimesh(vertices, faces, vertex_normals=normals, process=False, validate=False)
+    if fmt == "obj":
+        return tm.export(file_type="obj", include_normals=True, header=header).encode()
+    if fmt == "glb":
+        return trimesh.exchange.gltf.export_glb(tm, include_normals=True)
+    return tm.export(file_type=fmt)
 
 
 def weld(

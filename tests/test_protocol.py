@@ -103,6 +103,26 @@ def test_weights_are_optional_and_default_to_one():
         ({"degree_v": 11}, "degree_v", "less than or equal to 10"),
         ({"degree_u": 2}, "control_points", "at least degree_u + 1"),
         ({"wieghts": [[1, 1], [1, 1]]}, "wieghts", "Extra inputs"),
+        (
+            {"control_points": [[[0, 0, 0], [0, 1, 0]], [[1, 0, 0], [1, 1, 2e12]]]},
+            "control_points",
+            "within +-1e+12",
+        ),
+        ({"weights": [[1, 1], [1, 1e-9]]}, "weights", "[1e-08, 1e+08]"),
+        ({"weights": [[1e-5, 1], [1, 1e4]]}, "weights", "<= 1e+08"),
+        ({"knots_u": [0, 0, 2e12, 2e12]}, "knots_u", "within +-1e+12"),
+        ({"knots_u": [0, 0, 1e-15, 1e-15]}, "knots_u", "width"),
+        (
+            {
+                "control_points": [
+                    [[0, 0, 0], [0, 1, 0], [0, 2, 0]],
+                    [[1, 0, 0], [1, 1, 1], [1, 2, 0]],
+                ],
+                "knots_v": [0, 0, 0.5, 0.5 + 1e-14, 1],
+            },
+            "knots_v",
+            "closer than",
+        ),
     ],
 )
 def test_every_validation_error_names_the_field(change, field, words):

@@ -133,9 +133,9 @@ def test_anisotropic_steps_and_paper_method_reporting():
 @pytest.mark.parametrize("method", ["global", "adaptive"])
 def test_budget_is_checked_before_allocating_and_names_an_eps_that_fits(method):
     with pytest.raises(TriangleBudgetError) as info:
-        tessellate(sphere(), 1e-7, method=method, max_triangles=5_000_000)
+        tessellate(sphere(), 1e-5, method=method, max_triangles=100_000)
     err = info.value
-    assert err.predicted > 5_000_000 and "eps that fits" in str(err)
+    assert err.predicted > 100_000 and "eps that fits" in str(err)
     small = tessellate(sphere(), 0.01, method=method, max_triangles=1_000_000)
     with pytest.raises(TriangleBudgetError) as info:
         tessellate(sphere(), 0.01, method=method, max_triangles=small.triangles // 2)
@@ -143,6 +143,17 @@ def test_budget_is_checked_before_allocating_and_names_an_eps_that_fits(method):
         sphere(), info.value.smallest_eps, method=method, max_triangles=small.triangles // 2
     )
     assert fits.triangles <= small.triangles // 2
+
+
+def test_degenerate_or_unresolvable_requests_are_refused():
+    point = sphere()
+    point = type(point)(
+        2, 2, point.knots_u, point.knots_v, np.zeros_like(point.control_points), point.weights
+    )
+    with pytest.raises(TessellationError, match="coincide"):
+        tessellate(point, 0.01)
+    with pytest.raises(TessellationError, match="below 1e-06 of the object's size"):
+        tessellate(sphere(), 1e-9)
 
 
 @pytest.mark.parametrize("eps", [0, -1, float("nan"), float("inf"), "x", None])
