@@ -1,0 +1,176 @@
+"""Requests and errors of the tessellation service (``POST /v1/tessellate``).
+
+Request, JSON or msgpack (in msgpack the surface arrays may travel packed, see
+:mod:`protocol.arrays`)::
+
+    {"surface": {...}  |  "surfaces": [{...}, ...],     # the fixed surface format
+     "eps": 0.002,                                      # tolerance, model units, > 0
+     "method": "adaptive" | "global" | "paper",         # one of tessellator.METHODS
+     "measure": false,                                  # also measure the Hausdorff error
+     "version": 1}                                      # optional
+
+The response is a :class:`protocol.mesh.MeshModel`; every error is an
+:class:`ErrorResponse` ``{"error": {"status", "field", "message", ...}}``.
+
+The valid methods are read from :data:`tessellator.METHODS` when a request is
+validated (never copied here), so a method added to the tessellator is
+accepted by the service without touching this file.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, Field, field_validator, model_validator
+from pydantic_core import PydanticCustomError
+
+from protocol.codec import ProtocolError, validate
+from protocol.messages import Message
+from protocol.surface import SurfaceModel
+
+#: Most patches one request may carry (same as :class:`protocol.SurfaceSetModel`).
+MAX_SURFACES = 10_000
+
+#: The two ways a request names its geometry; exactly one must be present.
+GEOMETRY_FIELDS = ("surface", "surfaces")
+
+
+def available_methods() -> tuple[str, ...]:
+    """The tessellator's method names, read at call time."""
+    from tessellator.api import METHODS  # late import: the tessellator imports protocol
+
+    return tuple(METHODS)
+
+
+def default_method() -> str:
+    """``"adaptive"`` once the tessellator has it, else ``"global"`` (certified grid)."""
+    methods = available_methods()
+    for name in ("adaptive", "global"):
+        if name in methods:
+            return name
+    return methods[0]
+
+
+def _method_schema(schema: dict[str, Any]) -> None:
+    schema["enum"] = list(available_methods())
+    schema["default"] = default_method()
+
+
+class TessellateRequest(Message):
+    """Tessellate one surface or a multi-patch object (one mesh) to tolerance ``eps``."""
+
+    surface: SurfaceModel | None = Field(
+        None, description="One NURBS surface. Give exactly one of `surface` and `surfaces`."
+    )
+    surfaces: list[SurfaceModel] | None = Field(
+        None,
+        min_length=1,
+        max_length=MAX_SURFACES,
+        description="Several patches, written into one welded mesh.",
+    )
+    eps: float = Field(
+        ...,
+        gt=0,
+        allow_inf_nan=False,
+        strict=True,
+        description="Tolerance in model units (finite, > 0): the certified bound on the "
+        "two-sided Hausdorff distance between mesh and surface.",
+        examples=[0.002],
+    )
+    method: str = Field(
+        default_factory=default_method,
+        description="Tessellation method, one of tessellator.METHODS.",
+        json_schema_extra=_method_schema,
+    )
+    measure: bool = Field(
+        False,
+        strict=True,
+        description="Also measure the two-sided Hausdorff error (stats.measured_error); slower.",
+    )
+
+    @field_validator("method")
+    @classmethod
+    def _check_method(cls, method: str) -> str:
+        methods = available_methods()
+        if method not in methods:
+            raise PydanticCustomError(
+                "method",
+                "unknown method {m}; choose from {choices}",
+                {"m": repr(method), "choices": ", ".join(methods)},
+            )
+        return method
+
+    @model_validator(mode="after")
+    def _exactly_one(self) -> TessellateRequest:
+        given = [name for name in GEOMETRY_FIELDS if getattr(self, name) is not None]
+        if len(given) != 1:
+            raise ValueError(_geometry_message(given))
+        return self
+
+    @property
+    def surface_list(self) -> list[SurfaceModel]:
+        """The geometry as a list (one entry for ``surface``)."""
+        return [self.surface] if self.surface is not None else list(self.surfaces or [])
+
+    def surface_path(self, index: int) -> str:
+        """Field path of patch ``index`` for error messages (``surface`` or ``surfaces[i]``)."""
+        return "surface" if self.surface is not None else f"surfaces[{index}]"
+
+
+def _geometry_message(given: list[str]) -> str:
+    if not given:
+        return "the request needs a 'surface' object or a 'surfaces' array"
+    return "give exactly one of 'surface' and 'surfaces', not both"
+
+
+def parse_tessellate_request(doc: Any) -> TessellateRequest:
+    """Validate a decoded request document; :class:`ProtocolError` names the field.
+
+    The geometry check runs first so that a request with neither or both of
+    ``surface``/``surfaces`` reports ``field="surface"`` instead of a
+    whole-document error.
+    """
+    if not isinstance(doc, dict):
+        raise ProtocolError(
+            f"the request must be an object, got {type(doc).__name__}", field="", kind="invalid"
+        )
+    given = [name for name in GEOMETRY_FIELDS if doc.get(name) is not None]
+    if len(given) != 1:
+        raise ProtocolError(_geometry_message(given), field="surface")
+    return validate(TessellateRequest, doc)
+
+
+class ErrorDetail(BaseModel):
+    """What went wrong, for people and programs."""
+
+    status: int = Field(..., description="The HTTP status code, repeated.")
+    field: str = Field(
+        ...,
+        description="Dotted path of the offending field or header ('' for the whole request).",
+    )
+    message: str = Field(..., description="One line naming the field and the rule or limit.")
+    limit: float | int | str | None = Field(None, description="The limit that was exceeded.")
+    smallest_eps: float | None = Field(
+        None, description="Triangle budget errors: the smallest eps whose mesh fits the budget."
+    )
+
+
+class ErrorResponse(BaseModel):
+    """Body of every error response of the service."""
+
+    error: ErrorDetail
+
+
+class HealthResponse(BaseModel):
+    """``GET /healthz``: the process answers and its worker pool is up."""
+
+    status: str = Field(..., description="'ok', or 'starting' while the pool warms up.")
+    version: str
+    methods: list[str]
+    workers: int
+    jobs_running: int
+    jobs_waiting: int
+    queue_capacity: int
+    cache_entries: int
+    cache_bytes: int
+    cache_max_bytes: int
