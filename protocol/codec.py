@@ -9,6 +9,7 @@ names the field and the rule (``knots_u: expected ... knots, got 11``).
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any, TypeVar
 
 import msgpack
@@ -65,6 +66,23 @@ def _check_size(data: bytes, max_bytes: int) -> None:
         raise ProtocolError(
             f"message is {len(data)} bytes, the limit is {max_bytes}", kind="too_large"
         )
+
+
+def read_limited(path: str | Path, max_bytes: int = DEFAULT_MAX_BYTES, what: str = "file") -> bytes:
+    """A file's bytes, refusing it before reading when it is over ``max_bytes``.
+
+    Errors are :class:`ProtocolError` lines that start with the path.
+    """
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+        if size > max_bytes:
+            raise ProtocolError(
+                f"{p}: file is {size} bytes, the limit is {max_bytes}", kind="too_large"
+            )
+        return p.read_bytes()
+    except OSError as exc:
+        raise ProtocolError(f"{p}: cannot read {what}: {exc.strerror or exc}") from None
 
 
 def validate(model: type[T], obj: Any, prefix: str = "") -> T:

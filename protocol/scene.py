@@ -52,7 +52,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, field_validator, model_validator
 
-from protocol.codec import ProtocolError, validate
+from protocol.codec import ProtocolError, read_limited, validate
 from protocol.messages import Message, surfaces_from_document
 from protocol.surface import SurfaceModel
 from protocol.units import WorkspaceMapping
@@ -304,15 +304,7 @@ def parse_scene(
 def load_scene(path: str | Path, max_bytes: int = MAX_SCENE_BYTES) -> SceneModel:
     """Read and validate a scene file; relative surface paths resolve next to it."""
     p = Path(path)
-    try:
-        size = p.stat().st_size
-        if size > max_bytes:
-            raise ProtocolError(
-                f"{p}: file is {size} bytes, the limit is {max_bytes}", kind="too_large"
-            )
-        data = p.read_bytes()
-    except OSError as exc:
-        raise ProtocolError(f"{p}: cannot read scene file: {exc.strerror or exc}") from None
+    data = read_limited(p, max_bytes, "scene file")
     return parse_scene(data, base_dir=p.parent, source=str(p), max_bytes=max_bytes)
 
 

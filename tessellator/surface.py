@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from protocol import SurfaceModel, load_json, surfaces_from_document
-from protocol.codec import DEFAULT_MAX_BYTES, ProtocolError
+from protocol.codec import DEFAULT_MAX_BYTES, ProtocolError, read_limited
 
 
 @dataclass(frozen=True)
@@ -166,15 +166,7 @@ def load_surfaces(path: str | Path, max_bytes: int = DEFAULT_MAX_BYTES) -> list[
     Raises :class:`protocol.ProtocolError` for unreadable or invalid files.
     """
     p = Path(path)
-    try:
-        size = p.stat().st_size
-        if size > max_bytes:
-            raise ProtocolError(
-                f"{p}: file is {size} bytes, the limit is {max_bytes}", kind="too_large"
-            )
-        data = p.read_bytes()
-    except OSError as exc:
-        raise ProtocolError(f"{p}: cannot read file: {exc.strerror or exc}") from None
+    data = read_limited(p, max_bytes)
     try:
         doc = load_json(data, max_bytes)
         return [NurbsSurface.from_model(m) for m in surfaces_from_document(doc)]

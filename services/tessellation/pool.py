@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from tessellator.surface import NurbsSurface
+
 log = logging.getLogger("mmt.tessellation")
 
 #: Stats keys that must be finite numbers for a mesh to be served.
@@ -38,22 +40,10 @@ FINITE_STATS = ("error_bound", "eps")
 
 
 @dataclass(frozen=True)
-class SurfaceArrays:
-    """One validated NURBS patch as plain arrays (what crosses into a worker)."""
-
-    degree_u: int
-    degree_v: int
-    knots_u: np.ndarray
-    knots_v: np.ndarray
-    control_points: np.ndarray
-    weights: np.ndarray
-
-
-@dataclass(frozen=True)
 class JobSpec:
     """One tessellation job. ``field`` names the geometry in error messages."""
 
-    surfaces: tuple[SurfaceArrays, ...]
+    surfaces: tuple[NurbsSurface, ...]  # validated plain arrays: cheap to pickle
     eps: float
     method: str
     max_triangles: int
@@ -142,13 +132,9 @@ def time_limit(seconds: float | None) -> Iterator[None]:
 def run_job(spec: JobSpec) -> JobOutcome:
     """Tessellate ``spec`` (in a worker process). Never raises."""
     from tessellator.api import TessellationError, TriangleBudgetError, tessellate
-    from tessellator.surface import NurbsSurface
 
     start = time.perf_counter()
-    surfaces = [
-        NurbsSurface(s.degree_u, s.degree_v, s.knots_u, s.knots_v, s.control_points, s.weights)
-        for s in spec.surfaces
-    ]
+    surfaces = list(spec.surfaces)
     try:
         # numerically extreme (but valid) input overflows somewhere; it is caught below
         with time_limit(spec.time_limit_s), warnings.catch_warnings(), np.errstate(all="ignore"):

@@ -21,8 +21,6 @@ from __future__ import annotations
 import asyncio
 import logging
 
-import numpy as np
-
 from protocol.mesh import MeshModel
 from protocol.tessellation import TessellateRequest, default_method
 from services.tessellation.cache import CachedMesh, MeshCache, ValidatedRequests
@@ -34,10 +32,10 @@ from services.tessellation.pool import (
     JobOutcome,
     JobSpec,
     QueueFull,
-    SurfaceArrays,
     TessellationPool,
 )
 from services.tessellation.settings import Settings
+from tessellator.surface import NurbsSurface
 
 log = logging.getLogger("mmt.tessellation")
 
@@ -210,17 +208,7 @@ class TessellationService:
     def _spec(self, req: TessellateRequest) -> JobSpec:
         s = self.settings
         budget = min(s.max_triangles, s.max_measure_triangles) if req.measure else s.max_triangles
-        arrays = tuple(
-            SurfaceArrays(
-                m.degree_u,
-                m.degree_v,
-                np.asarray(m.knots_u, dtype=np.float64),
-                np.asarray(m.knots_v, dtype=np.float64),
-                np.asarray(m.control_points, dtype=np.float64),
-                np.asarray(m.weights_or_ones, dtype=np.float64),
-            )
-            for m in req.surface_list
-        )
+        arrays = tuple(NurbsSurface.from_model(m) for m in req.surface_list)
         field = "surface" if req.surface is not None else "surfaces"
         return JobSpec(arrays, req.eps, req.method, budget, req.measure, field, s.job_time_limit_s)
 
