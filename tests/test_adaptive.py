@@ -7,7 +7,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from strategies import nurbs_surfaces
-from test_tessellate import certified_mesh
 
 from tessellator import STUDY_SHAPES, bezier_patches, measure, sphere, tessellate, torus
 from tessellator.certify import fan_bounds, triangle_bounds
@@ -18,16 +17,6 @@ from tessellator.surface import NurbsSurface
 
 def tessellate_adaptive(surface, eps, **kw):
     return tessellate(surface, eps, method="adaptive", **kw)
-
-
-@settings(max_examples=25)
-@given(nurbs_surfaces())
-def test_measured_error_never_exceeds_the_certified_bound(surface):
-    mesh, eps = certified_mesh(surface, 0.02, method="adaptive")
-    bound = mesh.stats["error_bound"]
-    assert mesh.stats["certified"] and bound <= eps
-    report = measure(surface, mesh, samples=2000, grid=60)
-    assert report.hausdorff <= bound * (1 + 1e-9) + 1e-12 * surface.scale(), (report, bound)
 
 
 def _random_triangles(rng, bp, n):

@@ -89,8 +89,10 @@ BAD_SURFACE = {
         (["tessellate", "{shapes}/missing.json", "--eps", "0.1"], "cannot read"),
         (["tessellate", "{bad}", "--eps", "0.1"], "knots_u"),
         (["tessellate", "{garbage}", "--eps", "0.1"], "malformed JSON"),
-        (["tessellate", "{shapes}/sphere.json", "--eps", "1e-5", "--max-triangles", "1000"],
-         "eps that fits"),
+        (
+            ["tessellate", "{shapes}/sphere.json", "--eps", "1e-5", "--max-triangles", "1000"],
+            "eps that fits",
+        ),
         (["tessellate", "{shapes}/sphere.json", "--eps", "1e-9"], "below 1e-06"),
         (["tessellate", "{shapes}/sphere.json", "--eps", "0.1", "-o", "x.xyz"], "format"),
         (["measure", "{shapes}/sphere.json", "{garbage}"], "MESH"),

@@ -36,10 +36,12 @@ def certified_mesh(
         return mesh, eps
 
 
-@settings(max_examples=30)
-@given(nurbs_surfaces())
-def test_measured_error_never_exceeds_the_certified_bound(surface):
-    mesh, eps = certified_mesh(surface, 0.02, method="global")
+@pytest.mark.parametrize("method", ["global", "adaptive"])
+@settings(max_examples=25)
+@given(surface=nurbs_surfaces())
+def test_measured_error_never_exceeds_the_certified_bound(method, surface):
+    """Random rational and non-rational surfaces, clamped and not: measured <= bound <= eps."""
+    mesh, eps = certified_mesh(surface, 0.02, method=method)
     bound = mesh.stats["error_bound"]
     assert mesh.stats["certified"] and bound <= eps
     report = measure(surface, mesh, samples=2000, grid=60)
