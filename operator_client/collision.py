@@ -268,8 +268,9 @@ def _capsule_balls(dlen, t_end, r):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _capsule_may_touch_box(p0, d, dlen, t_end, r, lo, hi):  # pragma: no cover - compiled
-    """False only if the capsule (segment ``p0 + [0, t_end] d``, radius r) misses the box.
+def _capsule_may_touch_bounds(p0, d, dlen, t_end, r, lx, ly, lz, hx, hy, hz):  # pragma: no cover
+    """False only if the capsule (segment ``p0 + [0, t_end] d``, radius r) misses the
+    box ``[lx, hx] x [ly, hy] x [lz, hz]``.
 
     The capsule is covered by k balls, one per piece of the segment, of radius
     ``r + half the piece`` (exact L2 culls, much tighter than the box inflated
@@ -282,32 +283,11 @@ def _capsule_may_touch_box(p0, d, dlen, t_end, r, lo, hi):  # pragma: no cover -
     for i in range(k):
         s = (i + 0.5) * piece
         dist = 0.0
-        for a in range(3):
-            c = p0[a] + s * d[a]
-            if c < lo[a]:
-                dist += (lo[a] - c) ** 2
-            elif c > hi[a]:
-                dist += (c - hi[a]) ** 2
-        if dist < reach2:
-            return True
-    return False
-
-
-@nb.njit(cache=True, nogil=True, inline="always")
-def _capsule_may_touch_triangle(p0, d, dlen, t_end, r, tri, t):  # pragma: no cover - compiled
-    """:func:`_capsule_may_touch_box` for the bounding box of triangle ``t``."""
-    k = _capsule_balls(dlen, t_end, r)
-    piece = t_end / k
-    reach = r + 0.5 * piece * dlen
-    reach2 = reach * reach
-    for i in range(k):
-        s = (i + 0.5) * piece
-        dist = 0.0
-        for a in range(3):
-            c = p0[a] + s * d[a]
-            x0, x1, x2 = tri[t, 0, a], tri[t, 1, a], tri[t, 2, a]
-            lo = min(x0, min(x1, x2))
-            hi = max(x0, max(x1, x2))
+        for c, lo, hi in (
+            (p0[0] + s * d[0], lx, hx),
+            (p0[1] + s * d[1], ly, hy),
+            (p0[2] + s * d[2], lz, hz),
+        ):
             if c < lo:
                 dist += (lo - c) ** 2
             elif c > hi:
@@ -315,6 +295,32 @@ def _capsule_may_touch_triangle(p0, d, dlen, t_end, r, tri, t):  # pragma: no co
         if dist < reach2:
             return True
     return False
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _capsule_may_touch_box(p0, d, dlen, t_end, r, lo, hi):  # pragma: no cover - compiled
+    """:func:`_capsule_may_touch_bounds` for a node box ``lo, hi`` (arrays of 3)."""
+    return _capsule_may_touch_bounds(
+        p0, d, dlen, t_end, r, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
+    )
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _capsule_may_touch_triangle(p0, d, dlen, t_end, r, tri, t):  # pragma: no cover - compiled
+    """:func:`_capsule_may_touch_bounds` for the bounding box of triangle ``t``."""
+    return _capsule_may_touch_bounds(
+        p0,
+        d,
+        dlen,
+        t_end,
+        r,
+        min(tri[t, 0, 0], min(tri[t, 1, 0], tri[t, 2, 0])),
+        min(tri[t, 0, 1], min(tri[t, 1, 1], tri[t, 2, 1])),
+        min(tri[t, 0, 2], min(tri[t, 1, 2], tri[t, 2, 2])),
+        max(tri[t, 0, 0], max(tri[t, 1, 0], tri[t, 2, 0])),
+        max(tri[t, 0, 1], max(tri[t, 1, 1], tri[t, 2, 1])),
+        max(tri[t, 0, 2], max(tri[t, 1, 2], tri[t, 2, 2])),
+    )
 
 
 @nb.njit(cache=True, nogil=True)
