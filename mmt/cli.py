@@ -13,8 +13,8 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from mmt import __version__
-from mmt.errors import user_errors
+from protocol.errors import USER_ERRORS
+from protocol.version import __version__
 
 #: Modules that contribute subcommands; a component that is not present is skipped.
 COMMAND_MODULES = ("tessellator.cli", "services.cli", "operator_client.cli", "mmt.bench")
@@ -44,7 +44,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except user_errors() as exc:
+    except USER_ERRORS as exc:
         print(f"mmt {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

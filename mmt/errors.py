@@ -1,16 +1,9 @@
-"""Errors the command line reports as one line with exit status 2 (never a traceback)."""
+"""Re-export: the user errors live in the bottom layer, :mod:`protocol.errors`.
 
-from __future__ import annotations
+Kept so that ``from mmt.errors import UsageError`` (the benchmarks) keeps
+working; new code imports :mod:`protocol.errors`, which every layer may use.
+"""
 
-from protocol import ProtocolError
+from protocol.errors import USER_ERRORS, UsageError, UserError, user_errors
 
-
-class UsageError(ValueError):
-    """Bad command-line input; the message names the argument and the limit."""
-
-
-def user_errors() -> tuple[type[BaseException], ...]:
-    """Exception types whose message is meant for the user as it stands."""
-    from tessellator.api import TessellationError
-
-    return (UsageError, ProtocolError, TessellationError)
+__all__ = ["USER_ERRORS", "UsageError", "UserError", "user_errors"]

@@ -7,8 +7,8 @@ import math
 import time
 from pathlib import Path
 
-from mmt.errors import UsageError
 from operator_client.loop import MAX_RATE_HZ, LoopConfig
+from protocol.errors import UsageError
 
 
 def _positive(name: str, value: float) -> float:

@@ -15,6 +15,8 @@ from typing import Any, TypeVar
 import msgpack
 from pydantic import BaseModel, ValidationError
 
+from protocol.errors import UserError
+
 T = TypeVar("T", bound=BaseModel)
 
 #: Default ceiling for one encoded message (a 1,000,000-point control net in
@@ -22,7 +24,7 @@ T = TypeVar("T", bound=BaseModel)
 DEFAULT_MAX_BYTES = 128 * 1024 * 1024
 
 
-class ProtocolError(ValueError):
+class ProtocolError(UserError):
     """A message could not be decoded or failed validation.
 
     ``field`` is the dotted path of the first offending field ('' if the whole

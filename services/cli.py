@@ -14,7 +14,7 @@ import socket
 import sys
 from collections.abc import Callable
 
-from mmt.errors import UsageError
+from protocol.errors import UsageError
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_TESSELLATION_PORT = 8000

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from protocol.errors import UserError
 from tessellator import adaptive, global_spacing
 from tessellator.bounds import derivative_bounds
 from tessellator.evaluate import points as points_at
@@ -32,7 +33,7 @@ WELD_TOLERANCE = 1e-9
 MIN_RELATIVE_EPS = 1e-6
 
 
-class TessellationError(ValueError):
+class TessellationError(UserError):
     """Bad tessellation arguments; the message names the argument and the limit."""
 
 

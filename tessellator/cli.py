@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from mmt.errors import UsageError
+from protocol.errors import UsageError
 from tessellator.api import DEFAULT_MAX_TRIANGLES, METHODS, tessellate
 from tessellator.mesh import EXPORT_FORMATS
 from tessellator.shapes import STUDY_SHAPES

@@ -36,7 +36,6 @@ from fastapi import FastAPI, Path, Query, Request
 from fastapi.openapi.utils import get_openapi
 from starlette.responses import Response
 
-from mmt import __version__
 from protocol.codec import ProtocolError, load_json, load_msgpack
 from protocol.mesh import MeshModel
 from protocol.tessellation import (
@@ -46,6 +45,7 @@ from protocol.tessellation import (
     available_methods,
     parse_tessellate_request,
 )
+from protocol.version import __version__
 from services.tessellation.auth import BearerAuthMiddleware
 from services.tessellation.cache import CachedMesh
 from services.tessellation.digest import DIGEST_PATTERN

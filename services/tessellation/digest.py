@@ -18,9 +18,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from mmt import __version__
 from protocol.messages import PROTOCOL_VERSION
 from protocol.surface import SurfaceModel
+from protocol.version import __version__
 
 #: Length of a digest in hex characters (blake2b with 32-byte output).
 DIGEST_HEX_LENGTH = 64
