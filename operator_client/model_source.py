@@ -25,9 +25,10 @@ import numpy as np
 
 from protocol.codec import ProtocolError, decode_msgpack
 from protocol.mesh import MeshModel
-from protocol.scene import SceneModel, SceneObject, scene_surfaces
+from protocol.scene import SceneModel, SceneObject
 from tessellator.api import DEFAULT_MAX_TRIANGLES, tessellate
 from tessellator.mesh import Mesh
+from tessellator.scene import scene_surfaces
 
 #: Largest mesh reply accepted from the service (a 5M-triangle mesh is ~90 MB packed).
 DEFAULT_MAX_REPLY_BYTES = 256 * 1024 * 1024

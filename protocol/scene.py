@@ -22,7 +22,7 @@ in the same format. Example (``scenes/demo.yaml``)::
           orientation: [1, 0, 0, 0]       # unit quaternion (w, x, y, z)
         scale: 0.5                        # uniform, applied to the mesh (about the object origin)
         eps: 0.005                        # tessellation tolerance, surface units
-        method: adaptive         # or global, paper (tessellator.METHODS)
+        method: adaptive         # or global, paper (protocol.tessellation.METHOD_NAMES)
         material:
           stiffness: 800                  # N/m
           damping: 0.5                    # N s/m (normal direction, in contact)
@@ -55,6 +55,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, field_validator,
 from protocol.codec import ProtocolError, read_limited, validate
 from protocol.messages import Message, surfaces_from_document
 from protocol.surface import SurfaceModel
+from protocol.tessellation import DEFAULT_METHOD, check_method
 from protocol.units import WorkspaceMapping
 
 #: Scene files are small; anything bigger is refused before parsing.
@@ -62,12 +63,15 @@ MAX_SCENE_BYTES = 1024 * 1024
 MAX_OBJECTS = 64
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
+#: Names accepted by ``shape:``: the reference study's surfaces. Plain data, so the
+#: wire layer imports nothing from the tessellator; ``tessellator.shapes.STUDY_SHAPES``
+#: builds exactly these (it refuses to import otherwise).
+SHAPE_NAMES: tuple[str, ...] = ("sphere", "torus", "bullet", "hourglass")
+
 
 def builtin_shapes() -> tuple[str, ...]:
-    """Names accepted by ``shape:`` (the tessellator's study shapes)."""
-    from tessellator.shapes import STUDY_SHAPES  # late import: tessellator imports protocol
-
-    return tuple(STUDY_SHAPES)
+    """Names accepted by ``shape:`` (:data:`SHAPE_NAMES`)."""
+    return SHAPE_NAMES
 
 
 def _finite(values: tuple[float, ...]) -> tuple[float, ...]:
@@ -153,7 +157,9 @@ class SceneObject(BaseModel):
     pose: PoseModel = Field(default_factory=PoseModel)
     scale: float = Field(1.0, gt=0, le=1e3, description="Uniform scale of the mesh.")
     eps: float = Field(..., gt=0, le=10.0, description="Tessellation tolerance, surface units.")
-    method: str = Field("adaptive", description="Tessellation method (tessellator.METHODS).")
+    method: str = Field(
+        DEFAULT_METHOD, description="Tessellation method (protocol.tessellation.METHOD_NAMES)."
+    )
     material: MaterialModel
 
     @field_validator("name")
@@ -189,11 +195,7 @@ class SceneObject(BaseModel):
     @field_validator("method")
     @classmethod
     def _check_method(cls, v: str) -> str:
-        from tessellator.api import METHODS  # late import, see builtin_shapes
-
-        if v not in METHODS:
-            raise ValueError(f"unknown method {v!r}; choose from {', '.join(METHODS)}")
-        return v
+        return check_method(v)
 
     @model_validator(mode="after")
     def _one_source(self) -> SceneObject:
@@ -308,23 +310,6 @@ def load_scene(path: str | Path, max_bytes: int = MAX_SCENE_BYTES) -> SceneModel
     return parse_scene(data, base_dir=p.parent, source=str(p), max_bytes=max_bytes)
 
 
-def scene_surfaces(scene: SceneModel, obj: SceneObject) -> list[Any]:
-    """The NURBS surfaces of ``obj`` (as ``tessellator.NurbsSurface``), *before* ``scale``.
-
-    A built-in shape, the surfaces of the file, or the inline surfaces. ``eps``
-    is meant for these unscaled surfaces; the mesh is scaled afterwards (so a
-    tessellation service can cache one mesh per surface and eps).
-    """
-    from tessellator.shapes import study_shape
-    from tessellator.surface import NurbsSurface, load_surfaces
-
-    if obj.shape is not None:
-        return [study_shape(obj.shape)]
-    if obj.surface is not None:
-        return load_surfaces(scene.surface_path(obj))
-    return [NurbsSurface.from_model(m) for m in obj.nurbs or []]
-
-
 __all__ = [
     "MAX_OBJECTS",
     "MAX_SCENE_BYTES",
@@ -332,10 +317,10 @@ __all__ = [
     "PoseModel",
     "SceneModel",
     "SceneObject",
+    "SHAPE_NAMES",
     "ToolModel",
     "builtin_shapes",
     "load_scene",
     "parse_scene",
-    "scene_surfaces",
     "surfaces_from_document",
 ]

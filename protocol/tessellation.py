@@ -5,16 +5,19 @@ Request, JSON or msgpack (in msgpack the surface arrays may travel packed, see
 
     {"surface": {...}  |  "surfaces": [{...}, ...],     # the fixed surface format
      "eps": 0.002,                                      # tolerance, model units, > 0
-     "method": "adaptive" | "global" | "paper",         # one of tessellator.METHODS
+     "method": "adaptive" | "global" | "paper",         # METHOD_NAMES, default "adaptive"
      "measure": false,                                  # also measure the Hausdorff error
      "version": 1}                                      # optional
 
 The response is a :class:`protocol.mesh.MeshModel`; every error is an
 :class:`ErrorResponse` ``{"error": {"status", "field", "message", ...}}``.
 
-The valid methods are read from :data:`tessellator.METHODS` when a request is
-validated (never copied here), so a method added to the tessellator is
-accepted by the service without touching this file.
+The method names are part of the wire contract and live here, as plain data
+(:data:`METHOD_NAMES`, :data:`DEFAULT_METHOD`, one validator :func:`check_method`):
+the wire layer imports nothing from the tessellator. The tessellator registers
+its implementations under exactly these names (:data:`tessellator.api.METHODS`)
+and refuses to import if the two differ, so a new method is added in both places
+or in neither.
 """
 
 from __future__ import annotations
@@ -35,25 +38,35 @@ MAX_SURFACES = 10_000
 GEOMETRY_FIELDS = ("surface", "surfaces")
 
 
-def available_methods() -> tuple[str, ...]:
-    """The tessellator's method names, read at call time."""
-    from tessellator.api import METHODS  # late import: the tessellator imports protocol
+#: The tessellation methods a request, a scene or the command line may name, in the
+#: order they are listed to users. ``tessellator.api.METHODS`` implements exactly these.
+METHOD_NAMES: tuple[str, ...] = ("adaptive", "global", "paper")
 
-    return tuple(METHODS)
+#: The method used when none is named: certified adaptive rows, fewest triangles.
+DEFAULT_METHOD = "adaptive"
+
+
+def check_method(method: Any) -> str:
+    """``method`` if it is one of :data:`METHOD_NAMES`.
+
+    The one validator of method names (requests, scenes, the service's query
+    parameter, :func:`tessellator.tessellate`). Raises ``ValueError``
+    ``"unknown method 'x'; choose from adaptive, global, paper"``; callers add
+    the field name.
+    """
+    if not isinstance(method, str) or method not in METHOD_NAMES:
+        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHOD_NAMES)}")
+    return method
+
+
+def available_methods() -> tuple[str, ...]:
+    """:data:`METHOD_NAMES` (kept for callers of the old function)."""
+    return METHOD_NAMES
 
 
 def default_method() -> str:
-    """``"adaptive"`` once the tessellator has it, else ``"global"`` (certified grid)."""
-    methods = available_methods()
-    for name in ("adaptive", "global"):
-        if name in methods:
-            return name
-    return methods[0]
-
-
-def _method_schema(schema: dict[str, Any]) -> None:
-    schema["enum"] = list(available_methods())
-    schema["default"] = default_method()
+    """:data:`DEFAULT_METHOD` (kept for callers of the old function)."""
+    return DEFAULT_METHOD
 
 
 class TessellateRequest(Message):
@@ -78,9 +91,9 @@ class TessellateRequest(Message):
         examples=[0.002],
     )
     method: str = Field(
-        default_factory=default_method,
+        DEFAULT_METHOD,
         description="Tessellation method, one of tessellator.METHODS.",
-        json_schema_extra=_method_schema,
+        json_schema_extra={"enum": list(METHOD_NAMES)},
     )
     measure: bool = Field(
         False,
@@ -91,14 +104,10 @@ class TessellateRequest(Message):
     @field_validator("method")
     @classmethod
     def _check_method(cls, method: str) -> str:
-        methods = available_methods()
-        if method not in methods:
-            raise PydanticCustomError(
-                "method",
-                "unknown method {m}; choose from {choices}",
-                {"m": repr(method), "choices": ", ".join(methods)},
-            )
-        return method
+        try:
+            return check_method(method)
+        except ValueError as exc:  # the text goes in as context: no template braces
+            raise PydanticCustomError("method", "{message}", {"message": str(exc)}) from None
 
     @model_validator(mode="after")
     def _exactly_one(self) -> TessellateRequest:

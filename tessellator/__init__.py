@@ -27,6 +27,7 @@ from tessellator.knots import (
 )
 from tessellator.measure import ErrorReport, load_mesh, measure
 from tessellator.mesh import Mesh
+from tessellator.scene import scene_surfaces
 from tessellator.shapes import STUDY_SHAPES, bullet, hourglass, sphere, study_shape, torus
 from tessellator.surface import NurbsSurface, as_surfaces, load_surfaces, save_surfaces
 
@@ -58,6 +59,7 @@ __all__ = [
     "points",
     "refine_knots",
     "save_surfaces",
+    "scene_surfaces",
     "sphere",
     "study_shape",
     "tessellate",

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from protocol.errors import UserError
+from protocol.tessellation import DEFAULT_METHOD, METHOD_NAMES, check_method
 from tessellator import adaptive, global_spacing
 from tessellator.bounds import derivative_bounds
 from tessellator.evaluate import points as points_at
@@ -26,7 +27,6 @@ from tessellator.surface import NurbsSurface, as_surfaces
 
 DEFAULT_MAX_TRIANGLES = 5_000_000
 GRID_METHODS = ("global", "paper")
-METHODS = ("adaptive", *GRID_METHODS)
 #: Relative distance (to the object's size) under which boundary vertices are welded.
 WELD_TOLERANCE = 1e-9
 #: Smallest eps relative to the object's size (1000 x the weld tolerance).
@@ -191,6 +191,21 @@ def _adaptive_mesh(
     return Mesh(v, f, n), {"error_bound": bound, "certified": bound <= eps, "surfaces": details}
 
 
+#: The tessellation methods: name -> builder ``(surfaces, eps, max_triangles) -> (Mesh, stats)``.
+#: The names are the wire contract :data:`protocol.tessellation.METHOD_NAMES`.
+BUILDERS: dict[str, Callable[[list[NurbsSurface], float, int], tuple[Mesh, dict[str, Any]]]] = {
+    "adaptive": _adaptive_mesh,
+    "global": lambda surfaces, eps, budget: _grid_mesh(surfaces, eps, "global", budget),
+    "paper": lambda surfaces, eps, budget: _grid_mesh(surfaces, eps, "paper", budget),
+}
+#: The method names, in the order users see them (``METHODS[0]`` is the default).
+METHODS = tuple(BUILDERS)
+if METHODS != METHOD_NAMES or METHODS[0] != DEFAULT_METHOD:
+    raise ImportError(
+        f"tessellator.api: METHODS {METHODS} must equal protocol.tessellation.METHOD_NAMES "
+        f"{METHOD_NAMES} and start with DEFAULT_METHOD {DEFAULT_METHOD!r}"
+    )
+
 SIDES = ("u0", "u1", "v0", "v1")
 
 
@@ -246,7 +261,7 @@ def _conform_boundaries(surfaces, results, build, rounds: int = 4):
 def tessellate(
     surface: Any,
     eps: float,
-    method: str = "adaptive",
+    method: str = DEFAULT_METHOD,
     max_triangles: int = DEFAULT_MAX_TRIANGLES,
     measure: bool = False,
 ) -> Mesh:
@@ -272,10 +287,10 @@ def tessellate(
     TessellationError (bad eps / method), TriangleBudgetError (over budget).
     """
     eps = check_eps(eps)
-    if method not in METHODS:
-        raise TessellationError(
-            f"method: unknown method {method!r}; choose from {', '.join(METHODS)}"
-        )
+    try:
+        check_method(method)
+    except ValueError as exc:
+        raise TessellationError(f"method: {exc}") from None
     if not isinstance(max_triangles, int) or max_triangles < 1:
         raise TessellationError(f"max_triangles: must be a positive integer, got {max_triangles!r}")
     surfaces = as_surfaces(surface)
@@ -293,10 +308,7 @@ def tessellate(
             f"({size:g}); float64 geometry cannot certify that"
         )
     start = time.perf_counter()
-    if method == "adaptive":
-        mesh, extra = _adaptive_mesh(surfaces, eps, max_triangles)
-    else:
-        mesh, extra = _grid_mesh(surfaces, eps, method, max_triangles)
+    mesh, extra = BUILDERS[method](surfaces, eps, max_triangles)
     seconds = time.perf_counter() - start
     mesh.stats = {
         "method": method,

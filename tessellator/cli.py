@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from protocol.errors import UsageError
+from protocol.tessellation import DEFAULT_METHOD
 from tessellator.api import DEFAULT_MAX_TRIANGLES, METHODS, tessellate
 from tessellator.mesh import EXPORT_FORMATS
 from tessellator.shapes import STUDY_SHAPES
@@ -134,7 +135,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--method",
         choices=METHODS,
-        default="adaptive",
+        default=DEFAULT_METHOD,
         help="adaptive (default: certified, fewest triangles), global (certified global "
         "spacing) or paper (the study's step, not certified)",
     )

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from protocol.scene import SHAPE_NAMES
 from tessellator.surface import NurbsSurface
 
 R2 = np.sqrt(0.5)
@@ -103,7 +104,14 @@ def hourglass() -> NurbsSurface:
     return revolve(profile, np.ones(len(profile)), knots, 3, "hourglass")
 
 
+#: The study's shapes by name: exactly the names scene files may use
+#: (:data:`protocol.scene.SHAPE_NAMES`), in the same order.
 STUDY_SHAPES = {"sphere": sphere, "torus": torus, "bullet": bullet, "hourglass": hourglass}
+if tuple(STUDY_SHAPES) != SHAPE_NAMES:
+    raise ImportError(
+        f"tessellator.shapes: STUDY_SHAPES {tuple(STUDY_SHAPES)} must equal "
+        f"protocol.scene.SHAPE_NAMES {SHAPE_NAMES}: add a shape to both or to neither"
+    )
 
 
 def study_shape(name: str) -> NurbsSurface:

@@ -16,9 +16,9 @@ from protocol.scene import (
     SceneModel,
     load_scene,
     parse_scene,
-    scene_surfaces,
 )
 from protocol.units import WorkspaceMapping
+from tessellator.scene import scene_surfaces
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "scenes" / "demo.yaml"

@@ -43,6 +43,7 @@ from protocol.tessellation import (
     HealthResponse,
     TessellateRequest,
     available_methods,
+    check_method,
     parse_tessellate_request,
 )
 from protocol.version import __version__
@@ -397,12 +398,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         ] = None,
     ) -> Response:
         media = response_media_type(request)
-        if method is not None and method not in available_methods():
-            raise ServiceError(
-                422,
-                "method",
-                f"method: unknown method {method!r}; choose from {', '.join(available_methods())}",
-            )
+        if method is not None:
+            try:
+                check_method(method)
+            except ValueError as exc:
+                raise ServiceError(422, "method", f"method: {exc}") from None
         entry = service.lookup(digest, eps, method)
         if entry is None:
             asked = "".join(
