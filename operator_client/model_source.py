@@ -21,8 +21,6 @@ import json
 import os
 from typing import Protocol
 
-import numpy as np
-
 from protocol.codec import ProtocolError, decode_msgpack
 from protocol.mesh import MeshModel
 from protocol.scene import SceneModel, SceneObject
@@ -55,16 +53,6 @@ class LocalTessellation:
     def mesh(self, scene: SceneModel, obj: SceneObject) -> Mesh:
         surfaces = scene_surfaces(scene, obj)
         return tessellate(surfaces, obj.eps, method=obj.method, max_triangles=self.max_triangles)
-
-
-def mesh_from_model(model: MeshModel) -> Mesh:
-    """A :class:`tessellator.Mesh` (float64/int64) from the wire model."""
-    return Mesh(
-        np.asarray(model.vertices, np.float64),
-        np.asarray(model.faces, np.int64),
-        np.asarray(model.normals, np.float64),
-        model.stats.model_dump(exclude_none=True),
-    )
 
 
 class HttpTessellation:
@@ -135,7 +123,7 @@ class HttpTessellation:
             model = decode_msgpack(data, MeshModel, max_bytes=self.max_bytes)
         except ProtocolError as exc:
             raise ModelSourceError(f"{obj.name}: bad mesh from {endpoint}: {exc}") from None
-        return mesh_from_model(model)
+        return Mesh.from_model(model)
 
 
 def _error_text(data: bytes, ctype: str) -> str:

@@ -20,14 +20,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
 from operator_client.collision import ARRAY_FIELDS, TABLE_WIDTH, geometry_row
+from protocol.codec import validate
+from protocol.rotation import matrix_to_quaternion, quaternion_to_matrix
 from protocol.scene import MaterialModel, PoseModel, SceneModel
 from protocol.units import WorkspaceMapping
 from tessellator.aabb import build_aabb_tree
+from tessellator.mesh import Mesh
 
 # frames columns
 F_ROT = 0  # 9 values, row-major, object -> world
@@ -43,7 +46,12 @@ FRAME_WIDTH = 18
 
 @dataclass(frozen=True)
 class Material:
-    """Stiffness (N/m), normal damping (N s/m), friction coefficients, force shading."""
+    """Stiffness (N/m), normal damping (N s/m), friction coefficients, force shading.
+
+    The rules are the scene format's, :class:`protocol.scene.MaterialModel` (one
+    set of limits for files, the wire and the haptic world): a bad value raises
+    :class:`protocol.ProtocolError` (a ``ValueError``) naming the field and the limit.
+    """
 
     stiffness: float
     damping: float = 0.0
@@ -52,47 +60,11 @@ class Material:
     force_shading: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("stiffness", "damping", "static_friction", "dynamic_friction"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name}: must be a finite number >= 0, got {v!r}")
-        if self.dynamic_friction > self.static_friction:
-            raise ValueError("dynamic_friction: must not exceed static_friction")
+        validate(MaterialModel, {f.name: getattr(self, f.name) for f in fields(self)})
 
     @classmethod
     def from_model(cls, m: MaterialModel) -> Material:
         return cls(m.stiffness, m.damping, m.static_friction, m.dynamic_friction, m.force_shading)
-
-
-def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def _matrix_to_quat(m: np.ndarray) -> np.ndarray:
-    """(w, x, y, z) of a rotation matrix (Shepperd's method), w >= 0."""
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
 
 
 @dataclass(frozen=True)
@@ -105,7 +77,7 @@ class Pose:
     @classmethod
     def from_quaternion(cls, quaternion: Sequence[float], translation: Sequence[float]) -> Pose:
         """Quaternion (w, x, y, z) and translation in metres."""
-        return cls(_quat_to_matrix(np.asarray(quaternion, float)), np.asarray(translation, float))
+        return cls(quaternion_to_matrix(quaternion), np.asarray(translation, float))
 
     @classmethod
     def from_scene(cls, pose: PoseModel, mapping: WorkspaceMapping) -> Pose:
@@ -114,7 +86,7 @@ class Pose:
 
     @property
     def quaternion(self) -> np.ndarray:
-        return _matrix_to_quat(self.rotation)
+        return matrix_to_quaternion(self.rotation)
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         """Object-frame points ``(..., 3)`` -> world."""
@@ -139,7 +111,7 @@ class Pose:
                 theta
             )
         t = self.translation + alpha * (other.translation - self.translation)
-        return Pose(_quat_to_matrix(q), t)
+        return Pose(quaternion_to_matrix(q), t)
 
     def displacement(self, other: Pose, point: np.ndarray) -> float:
         """How far a point rigidly attached to the object moves from ``self`` to ``other``."""
@@ -259,14 +231,22 @@ class ObjectGeometry:
         return np.stack([self.arrays["box_lo"][0], self.arrays["box_hi"][0]])
 
 
-def geometry_from_mesh(mesh, scale: float, mapping: WorkspaceMapping) -> ObjectGeometry:
-    """:class:`ObjectGeometry` of a ``tessellator.Mesh`` or ``protocol.mesh.MeshModel``
-    (model units) scaled by ``scale``; the one model-units -> metres step."""
+def geometry_from_mesh(mesh: Mesh, scale: float, mapping: WorkspaceMapping) -> ObjectGeometry:
+    """:class:`ObjectGeometry` of a :class:`tessellator.Mesh` (model units) scaled by
+    ``scale``; the one model-units -> metres step.
+
+    A mesh off the wire (:class:`protocol.mesh.MeshModel`) becomes a ``Mesh`` first,
+    with :meth:`tessellator.Mesh.from_model`.
+    """
+    if not isinstance(mesh, Mesh):
+        raise TypeError(
+            f"geometry_from_mesh: expected a tessellator.Mesh, got {type(mesh).__name__} "
+            "(convert a protocol.mesh.MeshModel with Mesh.from_model)"
+        )
     metres = float(mapping.length_to_metres(float(scale)))
-    stats = getattr(mesh, "stats", {}) or {}
-    if not isinstance(stats, dict):
-        stats = stats.model_dump(exclude_none=True)
-    info = {k: stats[k] for k in ("eps", "error_bound", "method", "triangles") if k in stats}
+    info = {
+        k: mesh.stats[k] for k in ("eps", "error_bound", "method", "triangles") if k in mesh.stats
+    }
     info["metres_per_unit"] = metres
     return ObjectGeometry.from_mesh(mesh.vertices, mesh.faces, mesh.normals, metres, info)
 
@@ -316,7 +296,7 @@ class World:
         poses: Sequence[Pose] | None = None,
         metres: float = 1.0,
     ) -> World:
-        """A world of ``tessellator.Mesh`` objects (vertices times ``metres`` = m);
+        """A world of :class:`tessellator.Mesh` objects (vertices times ``metres`` = m);
         default material 1000 N/m, no friction; default pose identity."""
         n = len(meshes)
         if materials is None or isinstance(materials, Material):

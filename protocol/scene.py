@@ -54,6 +54,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, field_validator,
 
 from protocol.codec import ProtocolError, read_limited, validate
 from protocol.messages import Message, surfaces_from_document
+from protocol.rotation import quaternion_to_matrix
 from protocol.surface import SurfaceModel
 from protocol.tessellation import DEFAULT_METHOD, check_method
 from protocol.units import WorkspaceMapping
@@ -126,15 +127,9 @@ class PoseModel(BaseModel):
         return tuple(x / norm for x in q)  # type: ignore[return-value]
 
     def rotation_matrix(self) -> np.ndarray:
-        """(3, 3) rotation taking object coordinates to scene coordinates."""
-        w, x, y, z = self.orientation
-        return np.array(
-            [
-                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-            ]
-        )
+        """(3, 3) rotation taking object coordinates to scene coordinates
+        (:func:`protocol.rotation.quaternion_to_matrix`)."""
+        return quaternion_to_matrix(self.orientation)
 
 
 class ToolModel(BaseModel):

@@ -13,6 +13,8 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from protocol.mesh import MeshModel
+
 EXPORT_FORMATS = ("obj", "stl", "ply", "glb")
 
 
@@ -38,6 +40,22 @@ class Mesh:
     @property
     def triangles(self) -> int:
         return int(self.faces.shape[0])
+
+    # -- the wire form (protocol.mesh.MeshModel): the one place the two convert ----
+    @classmethod
+    def from_model(cls, model: MeshModel) -> Mesh:
+        """The mesh of a wire :class:`protocol.mesh.MeshModel`: float64 vertices and
+        normals, int64 faces, the stats as a dict (fields that are ``None`` left out)."""
+        return cls(
+            np.asarray(model.vertices, np.float64),
+            np.asarray(model.faces, np.int64),
+            np.asarray(model.normals, np.float64),
+            model.stats.model_dump(exclude_none=True),
+        )
+
+    def to_model(self) -> MeshModel:
+        """The wire form: float32 vertices and normals, uint32 faces, the stats."""
+        return MeshModel.from_arrays(self.vertices, self.faces, self.normals, self.stats)
 
     def to_trimesh(self):
         """A ``trimesh.Trimesh`` sharing these arrays (no re-processing)."""
