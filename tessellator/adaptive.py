@@ -57,7 +57,7 @@ import numpy as np
 
 from tessellator.certify import fan_bounds, triangle_bounds
 from tessellator.evaluate import grid_derivatives, normals, points
-from tessellator.knots import bezier_patches
+from tessellator.knots import bezier_patches, span_params
 from tessellator.surface import NurbsSurface
 
 MAX_STRETCH = 3.0
@@ -100,13 +100,6 @@ def transpose(s: NurbsSurface) -> NurbsSurface:
         s.weights.T.copy(),
         s.name,
     )
-
-
-def _span_samples(breaks: np.ndarray, per_span: int) -> np.ndarray:
-    parts = [
-        np.linspace(a, b, per_span + 1)[:-1] for a, b in zip(breaks[:-1], breaks[1:], strict=True)
-    ]
-    return np.concatenate(parts + [breaks[-1:]])
 
 
 def placement_metric(
@@ -298,8 +291,8 @@ class _Context:
         self.patches = bezier_patches(surface)
         self.u_breaks = surface.breakpoints("u")
         self.v_breaks = surface.breakpoints("v")
-        self.v_fine = _span_samples(self.v_breaks, _SAMPLES_PER_SPAN)
-        self.u_fine = _span_samples(self.u_breaks, 4 * _SAMPLES_PER_SPAN)
+        self.v_fine = span_params(self.v_breaks, _SAMPLES_PER_SPAN)
+        self.u_fine = span_params(self.u_breaks, 4 * _SAMPLES_PER_SPAN)
         self.scale = surface.scale()
         d = grid_derivatives(surface, self.u_fine, self.v_fine, 1)
         self.sqrt_e = np.linalg.norm(d[(1, 0)], axis=-1)
@@ -616,7 +609,7 @@ def boundary_side_params(
     fixed = {"u0": u0, "u1": u1, "v0": v0, "v1": v1}[side]
     lo, hi = (v0, v1) if side[0] == "u" else (u0, u1)
     breaks = surface.breakpoints("v" if side[0] == "u" else "u")
-    t = _span_samples(breaks, 64)
+    t = span_params(breaks, 64)
 
     def curve(x: np.ndarray, order: int):
         if side[0] == "u":

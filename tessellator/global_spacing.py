@@ -45,6 +45,7 @@ import numpy as np
 
 from tessellator.bounds import DerivativeBounds, derivative_bounds
 from tessellator.evaluate import grid_derivatives, grid_normals
+from tessellator.knots import span_params
 from tessellator.surface import NurbsSurface
 
 
@@ -138,8 +139,8 @@ def plan_grid(
         hu, hv = choose_steps(b, lu, lv, eps)
     else:
         raise ValueError(f"unknown grid method {method!r}")
-    u = _grid_params(surface.breakpoints("u"), _count(lu, hu))
-    v = _grid_params(surface.breakpoints("v"), _count(lv, hv))
+    u = span_params(surface.breakpoints("u"), _count(lu, hu))
+    v = span_params(surface.breakpoints("v"), _count(lv, hv))
     su, sv = _actual_step(lu, hu), _actual_step(lv, hv)
     return GridPlan(u, v, su, sv, rectangle_bound(b, su, sv), b)
 
@@ -154,14 +155,6 @@ def predicted_cells(
     else:
         hu, hv = choose_steps(bounds, lu, lv, eps)
     return int(_count(lu, hu).sum()) * int(_count(lv, hv).sum())
-
-
-def _grid_params(breaks: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    parts = [
-        np.linspace(a, b, n + 1)[:-1]
-        for a, b, n in zip(breaks[:-1], breaks[1:], counts, strict=True)
-    ]
-    return np.concatenate(parts + [breaks[-1:]])
 
 
 def grid_vertices(surface: NurbsSurface, plan: GridPlan) -> tuple[np.ndarray, np.ndarray]:

@@ -46,6 +46,28 @@ def _blossom(
     return d[:, p]
 
 
+def span_params(breaks: np.ndarray, counts: int | np.ndarray) -> np.ndarray:
+    """Parameters that cut every knot span into equal cells: the one knot-span sampler.
+
+    Parameters
+    ----------
+    breaks : (k + 1,) float, increasing: the distinct knots of one direction
+        (:meth:`NurbsSurface.breakpoints`)
+    counts : int or (k,) int >= 1, cells per span (one number for every span)
+
+    Returns
+    -------
+    (sum(counts) + 1,) float, increasing. Every break is included exactly, so no
+    cell straddles a knot (the surface is polynomial on every cell).
+    """
+    per_span = np.broadcast_to(np.asarray(counts, dtype=np.int64), (len(breaks) - 1,))
+    parts = [
+        np.linspace(a, b, n + 1)[:-1]
+        for a, b, n in zip(breaks[:-1], breaks[1:], per_span, strict=True)
+    ]
+    return np.concatenate(parts + [breaks[-1:]])
+
+
 def nonempty_spans(knots: np.ndarray, degree: int, n_ctrl: int) -> np.ndarray:
     """Indices ``i`` of the non-empty spans ``[knots[i], knots[i+1]]`` in the valid range."""
     i = np.arange(degree, n_ctrl)

@@ -24,6 +24,7 @@ from scipy.spatial import cKDTree
 
 from tessellator.aabb import build_aabb_tree, closest_points
 from tessellator.evaluate import derivatives, grid_derivatives, grid_points
+from tessellator.knots import span_params
 from tessellator.mesh import Mesh
 from tessellator.surface import NurbsSurface, as_surfaces
 
@@ -83,11 +84,7 @@ def _span_extent(surface: NurbsSurface, direction: str) -> np.ndarray:
 
 def _cell_params(breaks: np.ndarray, extent: np.ndarray, n: int, minimum: int = 4) -> np.ndarray:
     counts = np.maximum(minimum, np.round(n * extent / extent.sum())).astype(int)
-    parts = [
-        np.linspace(a, b, c + 1)[:-1]
-        for a, b, c in zip(breaks[:-1], breaks[1:], counts, strict=True)
-    ]
-    return np.concatenate(parts + [breaks[-1:]])
+    return span_params(breaks, counts)
 
 
 def _cell_grid(surface: NurbsSurface, n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -52,6 +52,7 @@ from services.tessellation.cache import CachedMesh
 from services.tessellation.digest import DIGEST_PATTERN
 from services.tessellation.errors import ServiceError, install_handlers
 from services.tessellation.formats import (
+    FILE_SUFFIXES,
     GLB,
     JSON,
     MESH_MEDIA_TYPES,
@@ -84,8 +85,6 @@ out whose two-sided Hausdorff distance to the surface is bounded by `stats.error
 
 #: Request body media types.
 REQUEST_MEDIA_TYPES = (JSON, MSGPACK)
-
-_FILE_SUFFIX = {OBJ: "obj", STL: "stl", GLB: "glb"}
 
 _ERRORS = {
     400: "Malformed JSON or msgpack body.",
@@ -191,8 +190,8 @@ async def mesh_response(
 ) -> Response:
     body = await service.body(entry, media)
     headers = {**entry.headers, "X-Cache": state}
-    if media in _FILE_SUFFIX:
-        name = f"mesh-{entry.digest[:16]}.{_FILE_SUFFIX[media]}"
+    if media in FILE_SUFFIXES:
+        name = f"mesh-{entry.digest[:16]}.{FILE_SUFFIXES[media]}"
         headers["Content-Disposition"] = f'attachment; filename="{name}"'
     return Response(body, media_type=media, headers=headers)
 

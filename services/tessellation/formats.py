@@ -29,6 +29,10 @@ GLB = "model/gltf-binary"
 #: Offered media types, in the order preferred for a wildcard ``Accept``.
 MESH_MEDIA_TYPES = (JSON, MSGPACK, OBJ, STL, GLB)
 
+#: Mesh file formats: media type -> file suffix (a ``tessellator.mesh.EXPORT_FORMATS``
+#: name), for the encoder and the download file name.
+FILE_SUFFIXES = {OBJ: "obj", STL: "stl", GLB: "glb"}
+
 #: Other spellings clients use for msgpack.
 MSGPACK_ALIASES = ("application/x-msgpack", "application/vnd.msgpack")
 
@@ -107,10 +111,9 @@ def encode_mesh(mesh: MeshModel, media_type: str) -> bytes:
         return encode_json(mesh)
     if media_type == MSGPACK:
         return encode_msgpack(mesh)
-    files = {OBJ: "obj", STL: "stl", GLB: "glb"}
-    if media_type in files:
+    if media_type in FILE_SUFFIXES:
         return mesh_file_bytes(
-            mesh.vertices, mesh.faces, mesh.normals, files[media_type], _obj_header(mesh)
+            mesh.vertices, mesh.faces, mesh.normals, FILE_SUFFIXES[media_type], _obj_header(mesh)
         )
     raise NotAcceptable(f"Accept: {media_type!r} is not offered")
 
