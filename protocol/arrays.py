@@ -27,8 +27,12 @@ from pydantic_core import PydanticCustomError
 #: dtypes a packed array may carry on the wire (all little-endian).
 WIRE_DTYPES = ("<f8", "<f4", "<u4", "<i4", "<u1")
 
-#: Hard ceiling on elements of one array, whatever the field: a decoder never
-#: allocates more than this (8 bytes each: 512 MiB).
+#: Default limit on the elements of one array (8 bytes each: 512 MiB). Only a
+#: default, not a ceiling: a field may set its own with
+#: ``ndarray_type(max_elements=...)``, and every field of the surface and mesh
+#: formats does (tighter for surfaces, looser for meshes, see
+#: :data:`protocol.mesh.Vertices`). A packed array's declared shape is checked
+#: against the field's limit before its data is copied.
 MAX_ARRAY_ELEMENTS = 64 * 1024 * 1024
 
 

@@ -71,9 +71,6 @@ class WorkspaceMapping(BaseModel):
         """A length (or array of lengths / object-frame coordinates) in metres."""
         return value * self.metres_per_model_unit
 
-    def length_to_model(self, value: float | np.ndarray) -> float | np.ndarray:
-        return value / self.metres_per_model_unit
-
     def point_to_metres(self, points: np.ndarray) -> np.ndarray:
         """Model-space points ``(..., 3)`` to device-frame metres (``center`` -> origin)."""
         return (np.asarray(points, dtype=np.float64) - np.asarray(self.center)) * (

@@ -546,11 +546,6 @@ def predicted_triangles(rows: list[np.ndarray]) -> int:
     return int(np.sum(sizes[:-1] + sizes[1:] - 2))
 
 
-def initial_triangles(surface: NurbsSurface, eps: float, fill: float = min(FILL_FACTORS)) -> int:
-    """Triangles of the initial placement (no proof, no refinement): a cheap size estimate."""
-    return predicted_triangles(_RowBuilder(_Context(surface), eps, fill).place()[1])
-
-
 _SWAP = {"u0": "v0", "u1": "v1", "v0": "u0", "v1": "u1"}
 
 

@@ -105,10 +105,6 @@ class NurbsSurface:
         return self._cache["pw"]
 
     @property
-    def is_rational(self) -> bool:
-        return not np.all(self.weights == self.weights.flat[0])
-
-    @property
     def domain_u(self) -> tuple[float, float]:
         """The valid parameter span ``[knots_u[p], knots_u[n_u]]``."""
         return float(self.knots_u[self.degree_u]), float(self.knots_u[self.shape[0]])

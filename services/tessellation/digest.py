@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import hashlib
-import re
 import struct
 from collections.abc import Sequence
 
@@ -25,7 +24,6 @@ from protocol.version import __version__
 #: Length of a digest in hex characters (blake2b with 32-byte output).
 DIGEST_HEX_LENGTH = 64
 DIGEST_PATTERN = f"^[0-9a-f]{{{DIGEST_HEX_LENGTH}}}$"
-_DIGEST_RE = re.compile(DIGEST_PATTERN)
 
 
 def _canonical_f8(array: np.ndarray) -> bytes:
@@ -54,8 +52,3 @@ def mesh_digest(surfaces_hex: str, eps: float, method: str) -> str:
     h.update(method.encode())
     h.update(f"\0mmt {__version__} protocol {PROTOCOL_VERSION}".encode())
     return h.hexdigest()
-
-
-def is_digest(text: str) -> bool:
-    """True for a well-formed digest (64 lower-case hex characters)."""
-    return bool(_DIGEST_RE.match(text))
