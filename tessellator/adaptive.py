@@ -18,10 +18,13 @@ Method ("adaptive rows")
    identical first and last rows, so its seam welds exactly.
 3. **Proof per piece.** Each triangle gets the bound of
    :func:`tessellator.certify.triangle_bounds` and each fan cell that of
-   :func:`tessellator.certify.fan_bounds`: ``|S - L| <= max_l |C_l| / W_l`` from
-   the Bernstein coefficients of ``A - w L`` and ``w`` (rational convex hull
-   property) for a surjective map L of the piece onto its flat triangle. So the
-   two-sided Hausdorff distance is at most the largest bound (theorem, not sampling).
+   :func:`tessellator.certify.fan_bounds`: ``|S - M| <= max_l |C_l| / W_l`` from
+   the Bernstein coefficients of ``A - w M`` and ``w`` (rational convex hull
+   property) for a map M of the piece onto its flat triangle (for triangles the
+   quadratic edge reparametrisation, proven into and onto in
+   :mod:`tessellator.certify`). So the two-sided Hausdorff distance is at most the
+   largest bound (theorem in exact arithmetic, not sampling; see certify's note on
+   floating point).
 4. **Refine until proven.** Where a piece's bound exceeds eps by a factor r,
    the target size is divided by ``1.1 sqrt(r)`` over that piece's parameter
    box (along the row if its row edge is its long side, else across the strip;

@@ -1,33 +1,101 @@
 """Certified error bound of one flat triangle against the rational patch above it.
 
-Theorem (convex hull of the rational error polynomial). Let a parameter triangle
-``T = (x0, x1, x2)`` lie inside one rational Bezier patch ``S = A / w`` of
-degree ``(p, q)``, and let ``L`` be the affine map of T onto the flat triangle
-``(S(x0), S(x1), S(x2))``. Then
+What runs by default (``triangle_bounds(..., reparam=True)``, used by
+:mod:`tessellator.adaptive`) is the *quadratic reparametrisation* below; the
+affine map is its special case ``t = 1/2`` (``reparam=False``).
 
-* ``N = A - w L`` (3 components) is a polynomial of total degree ``n = p + q + 1``
-  on T, and ``w`` one of degree ``p + q <= n``;
-* written in the triangular Bernstein basis of degree n on T,
-  ``N = sum_l C_l B_l`` and ``w = sum_l W_l B_l`` with ``B_l >= 0``, ``sum B_l = 1``;
-* if every ``W_l > 0``, then ``S - L = N / w`` is a convex combination of the
-  ``C_l / W_l`` (weights ``W_l B_l / sum_m W_m B_m``), so for every x in T
+Setting
+-------
+A parameter triangle ``T = (x0, x1, x2)`` lies inside one rational Bezier patch
+``S = A / w`` of bidegree ``(p, q)`` (``A``: 3 components, ``w``: the weight).
+``b = (b0, b1, b2)`` are the barycentric coordinates of ``x`` in T (affine in x,
+``b_i >= 0`` on T, ``sum b_i = 1``). The flat triangle is ``F = conv(c0, c1, c2)``
+with the mesh vertices ``c_i`` (usually ``S(x_i)``; the theorem does not need it).
+Each edge ``(k, l)`` in ``(0, 1), (1, 2), (2, 0)`` gets a number ``t_kl`` in
+``[1/4, 3/4]``; the kernel takes the projection of ``S`` at the edge's parameter
+midpoint onto the chord ``c_k c_l``, clamped to that interval, but any values in
+it will do. The map ``g`` is quadratic Lagrange interpolation on the simplex
+that fixes the vertices and sends the midpoint of edge ``(k, l)`` to
+``(1 - t_kl) e_k + t_kl e_l``::
 
-      |S(x) - L(x)| <= max_l |C_l| / W_l =: bound(T).
+    g0 = b0 (2 b0 - 1) + 4 b0 b1 (1 - t01) + 4 b2 b0 t20
+    g1 = b1 (2 b1 - 1) + 4 b0 b1 t01       + 4 b1 b2 (1 - t12)
+    g2 = b2 (2 b2 - 1) + 4 b1 b2 t12       + 4 b2 b0 (1 - t20)
 
-Every surface point ``S(x)`` has the mesh point ``L(x)`` within ``bound(T)`` and
-vice versa, so if the parameter triangles tile the domain, the two-sided
+and the mesh point paired with ``x`` is ``M(x) = sum_i g_i(b(x)) c_i``. With every
+``t = 1/2``, ``g = b`` and ``M`` is the affine map L of T onto F.
+
+Theorem
+-------
+Let ``n = p + q + 2`` (``p + q + 1`` for the affine map) and write, in the
+triangular Bernstein basis of degree n on T (``B_l >= 0``, ``sum_l B_l = 1``,
+``K = (n + 1)(n + 2) / 2`` functions), ``N = A - w M = sum_l C_l B_l`` and
+``w = sum_l W_l B_l``. If every ``W_l > 0``, then
+
+    |S(x) - M(x)| <= max_l |C_l| / W_l =: bound(T)     for every x in T,
+
+and the Hausdorff distance between the surface piece ``S(T)`` and ``F`` is at most
+``bound(T)``. If the parameter triangles tile the domain, the two-sided
 Hausdorff distance between surface and mesh is at most ``max_T bound(T)``.
-Unlike Taylor bounds from global second-derivative suprema, this bound is
-local and converges to ``max_T |S - L|`` as T shrinks (Bernstein coefficients
-converge to function values at O(h^2)).
 
-The coefficients are exact in real arithmetic: ``N`` and ``w`` are sampled at
-the ``(n + 1)(n + 2) / 2`` lattice points ``(i x0 + j x1 + k x2) / n`` and the
-Bernstein collocation matrix is inverted (a polynomial of degree n is fixed by
-those values). Float64 rounding of the samples is amplified at most by
-``|inverse|_inf``; that amount is added to every bound (:data:`ROUNDING`).
-If some ``W_l <= 0`` (a large triangle over a strongly varying weight), the
-bound is infinite and the caller must refine.
+Proof
+-----
+1. *Degrees.* ``b`` and the patch's local coordinates are affine in ``x``, so A
+   and w have total degree ``<= p + q`` on T and M (quadratic in b) degree 2:
+   ``N`` has degree ``<= p + q + 2 = n`` and w degree ``<= n``. Both are exactly
+   polynomials of degree n, hence exactly ``sum C_l B_l`` and ``sum W_l B_l``, and
+   the coefficients are the solution of the collocation system at the K lattice
+   points ``b = (i, j, k) / n`` (unisolvent for degree n, so the matrix is
+   invertible; :func:`lattice`). For the affine map N has degree ``p + q + 1``.
+2. *Convex hull.* For x in T, ``w(x) = sum W_l B_l(x) > 0`` and
+   ``S - M = N / w = sum_l lambda_l C_l / W_l`` with
+   ``lambda_l = W_l B_l / sum_m W_m B_m >= 0``, ``sum lambda_l = 1``: a convex
+   combination of the points ``C_l / W_l``, so its length is at most their largest.
+3. *M maps T into F.* ``sum g_i = 2 (sum b_i)^2 - 1 = 1``, and, using
+   ``b0 = 1 - b1 - b2``, ``g0 = b0 (1 + (2 - 4 t01) b1 + (4 t20 - 2) b2)``. For
+   ``t`` in ``[1/4, 3/4]``, ``|2 - 4 t| <= 1``, so ``g0 >= b0 (1 - b1 - b2) = b0^2 >= 0``;
+   likewise ``g1 >= b1^2`` and ``g2 >= b2^2``. So ``g(b)`` is a barycentric point and
+   ``M(x)`` lies in F. (This is why t is clamped: ``[1/4, 3/4]`` is exactly where
+   ``|2 - 4 t| <= 1``; at ``t01 = 0.9``, ``b = (0.05, 0.95, 0)`` gives ``g0 < 0``.)
+4. *M maps T onto F.* Every term of ``g_k`` has the factor ``b_k``, so g maps each
+   edge of the simplex into itself and fixes the vertices; on an edge,
+   ``(1 - s) g + s id`` stays on that edge, so ``g`` restricted to the boundary is
+   homotopic to the identity of the boundary, which winds once around every
+   interior point y. If some interior y were not in ``g(simplex)``, g would map
+   the simplex into the simplex minus y and its boundary loop would be
+   null-homotopic there: a contradiction. Boundary points are hit edge by edge
+   (intermediate values). So ``M(T) = F``.
+5. *Hausdorff.* By 3 every ``S(x)`` has the point ``M(x)`` of F within
+   ``bound(T)`` (2); by 4 every point of F is some ``M(x)``, within ``bound(T)``
+   of ``S(x)``. The surface and the mesh are the unions of the ``S(T)`` and of the
+   F; a point of either union lies in one piece and is within ``bound(T)`` of the
+   matching piece. (Neighbouring triangles need not use the same ``t`` on their
+   shared edge.) QED.
+
+The bound is local and converges to ``max_T |S - M|`` as T shrinks (Bernstein
+coefficients converge to function values at O(h^2)). The quadratic map is
+tighter than the affine one because it pairs ``x`` with a flat point near the
+projection of ``S(x)`` along each edge, so a non-uniform parametrisation's
+tangential offset does not count as error. If some ``W_l <= 0`` (a large
+triangle over a strongly varying weight) the bound is infinite and the caller
+must refine.
+
+Floating point: not proven
+--------------------------
+The theorem is in exact arithmetic. The kernel evaluates A, w and M at the
+lattice points in float64, multiplies by the float64 inverse of the collocation
+matrix, adds ``ROUNDING * |inverse|_inf * m`` to every ``|C_l|`` (``m``: the
+largest ``max_i |A_i| + |w| max_i |M_i|`` over the samples) and subtracts
+``ROUNDING * |inverse|_inf * max |w|`` from every ``W_l``, with
+``ROUNDING = 64 * 2.2e-16``. That allowance is an engineering margin, not part of
+the proof: it assumes every sample is within ``ROUNDING * m`` of its exact value,
+which is not shown (``m`` uses computed values, which can be smaller than the
+sum of the Bernstein terms when a large patch's control points cancel near T;
+the inverse matrix, the lattice points, ``t`` and ``g`` are rounded too). It is
+about 1e-14 of the object's size, below every tolerance the tessellator accepts
+(``tessellator.api.MIN_RELATIVE_EPS = 1e-6`` of the size); a bound that is
+rigorous in floating point would need interval arithmetic. :func:`fan_bounds`
+has the same status.
 """
 
 from __future__ import annotations
@@ -133,8 +201,9 @@ def _bounds_kernel(
         iu, iv = patch_u[t], patch_v[t]
         u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
         v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
-        # reparametrisation psi: where along each edge the surface point over the
-        # parameter midpoint projects, clamped to [1/4, 3/4] (keeps psi inside T)
+        # the t of each edge (module docstring): where the surface point over the
+        # parameter midpoint projects onto the chord, clamped to [1/4, 3/4] so that
+        # M maps T into F (proof, step 3)
         for e in range(3):
             k, l = e, (e + 1) % 3
             edge_t[e] = 0.5
@@ -164,7 +233,7 @@ def _bounds_kernel(
             s = min(1.0, max(0.0, (x - u0) / du))
             r = min(1.0, max(0.0, (y - v0) / dv))
             hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
-            # psi(b): quadratic map of the reference triangle, vertices fixed, edge
+            # g(b): quadratic map of the reference triangle, vertices fixed, edge
             # midpoints sent to (1 - t) e_k + t e_l
             g0 = b0 * (2 * b0 - 1) + 4 * b0 * b1 * (1 - edge_t[0]) + 4 * b2 * b0 * edge_t[2]
             g1 = b1 * (2 * b1 - 1) + 4 * b0 * b1 * edge_t[0] + 4 * b1 * b2 * (1 - edge_t[1])
@@ -208,7 +277,7 @@ def triangle_bounds(
     corners: np.ndarray,
     reparam: bool = True,
 ) -> np.ndarray:
-    """Certified ``max |S - L|`` over each parameter triangle (see module docstring).
+    """Certified ``max |S - M|`` over each parameter triangle (see module docstring).
 
     Parameters
     ----------
@@ -216,11 +285,13 @@ def triangle_bounds(
     patch_u, patch_v : (T,) int, the patch that contains each triangle
     params : (T, 3, 2) float, parameter corners (u, v) of each triangle
     corners : (T, 3, 3) float, the flat triangle's vertices (usually ``S`` at the corners)
-    reparam : use the quadratic edge reparametrisation psi (tighter); False: affine L
+    reparam : use the quadratic edge reparametrisation M (tighter, the default);
+        False: the affine map L (every t = 1/2)
 
     Returns
     -------
-    (T,) float, rigorous upper bounds (inf where the weight test fails).
+    (T,) float, upper bounds by the module's theorem (in exact arithmetic; see its
+    note on floating point), inf where the weight test fails.
     """
     n = patches.degree_u + patches.degree_v + (2 if reparam else 1)
     bary, inverse, inv_norm = lattice(n)
