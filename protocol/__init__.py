@@ -1,9 +1,17 @@
 """Wire formats of the MMT testbed: pydantic models with JSON and msgpack encodings.
 
+The bottom layer: it imports nothing from the other packages, and holds what
+every layer shares (errors, the version, the method and shape names).
+
 * :mod:`protocol.surface` - the fixed NURBS surface format.
+* :mod:`protocol.mesh` - the mesh format; :mod:`protocol.scene` - scene files.
+* :mod:`protocol.tessellation` - tessellation requests, the method names and their validator.
 * :mod:`protocol.arrays` - numpy arrays as nested lists (JSON) or raw bytes (msgpack).
 * :mod:`protocol.codec` - size-limited decoders, one-line :class:`ProtocolError`.
 * :mod:`protocol.messages` - the versioned :class:`Message` base.
+* :mod:`protocol.units` - model units <-> SI; :mod:`protocol.rotation` - quaternions <-> matrices.
+* :mod:`protocol.errors` - user errors (:class:`UsageError`, ``USER_ERRORS``).
+* :mod:`protocol.version` - the package version, from its metadata.
 """
 
 from protocol.codec import (

@@ -26,7 +26,6 @@ from tessellator.mesh import (
 from tessellator.surface import NurbsSurface, as_surfaces
 
 DEFAULT_MAX_TRIANGLES = 5_000_000
-GRID_METHODS = ("global", "paper")
 #: Relative distance (to the object's size) under which boundary vertices are welded.
 WELD_TOLERANCE = 1e-9
 #: Smallest eps relative to the object's size (1000 x the weld tolerance).
