@@ -4,10 +4,30 @@
   trajectories, deterministic with a seed: tests, demos, experiments.
 * :mod:`.hid` - 3Dconnexion SpaceMouse (position input, no force) through hidapi.
 
-The Falcon driver plugs in as another :class:`.base.HapticDevice`.
+Each kind of device has a typed spec, a frozen dataclass derived from
+:class:`.base.DeviceConfig` (:class:`.sim.SimConfig`, :class:`.hid.HidConfig`):
+picklable (it crosses into the haptic process, where ``spec.build(dt)``
+makes the device), validated when it is made (a :class:`DeviceConfigError`
+names the field and the limit), and registered here by its ``kind``.
+
+Adding a kind (e.g. ``falcon``):
+
+1. in the driver's module, write ``@dataclass(frozen=True) class FalconConfig(DeviceConfig)``
+   with ``kind: ClassVar[str] = "falcon"``, its fields with defaults, the checks in
+   ``__post_init__`` (:func:`.base.check_positive` / :func:`.base.check_int` help) and
+   ``build(self, dt) -> HapticDevice``; keep imports of optional packages (pyusb, ftdi)
+   inside ``build`` or the transport, so this package imports without them;
+2. import it below and add it to :data:`DEVICE_KINDS` (one line).
+
+``make_device`` and :func:`device_config` then accept ``FalconConfig(...)`` or
+``{"kind": "falcon", ...}``, and the haptic process can run it.
 """
 
+from collections.abc import Mapping
+from typing import Any
+
 from operator_client.devices.base import (
+    DeviceConfig,
     DeviceConfigError,
     DeviceError,
     DeviceNotFoundError,
@@ -15,51 +35,46 @@ from operator_client.devices.base import (
     DeviceTimeoutError,
     HapticDevice,
 )
+from operator_client.devices.hid import HidConfig
+from operator_client.devices.sim import SimConfig
 
 __all__ = [
+    "DEVICE_KINDS",
+    "device_config",
     "make_device",
+    "DeviceConfig",
     "DeviceConfigError",
     "DeviceError",
     "DeviceNotFoundError",
     "DeviceState",
     "DeviceTimeoutError",
     "HapticDevice",
+    "HidConfig",
+    "SimConfig",
 ]
 
+#: Every device kind the haptic process can run, by ``kind``.
+DEVICE_KINDS: dict[str, type[DeviceConfig]] = {
+    SimConfig.kind: SimConfig,
+    HidConfig.kind: HidConfig,
+}
 
-def make_device(spec: dict, dt: float) -> HapticDevice:
-    """A device from a plain (picklable) spec, for the haptic process.
 
-    ``{"kind": "sim", "script": "stroke", "script_args": {...}, "seed": 0,
-    "max_force": 8.0, "workspace_radius": 0.05}`` or
-    ``{"kind": "hid", "mode": "rate", "replay": None | path, "max_speed": 0.05,
-    "workspace_radius": 0.05}``.
-    """
+def device_config(spec: DeviceConfig | Mapping[str, Any]) -> DeviceConfig:
+    """The typed spec of ``spec``: a :class:`DeviceConfig` as it is, or a plain mapping
+    ``{"kind": ..., field: value}`` checked against that kind's fields."""
+    if isinstance(spec, DeviceConfig):
+        return spec
+    if not isinstance(spec, Mapping):
+        raise DeviceConfigError(f"device: must be a DeviceConfig or a mapping, got {spec!r}")
     kind = spec.get("kind")
-    if kind == "sim":
-        from operator_client.devices.sim import SCRIPTS, SimDevice
-
-        script = spec.get("script", "stroke")
-        if script not in SCRIPTS:
-            raise DeviceConfigError(f"script: unknown {script!r}; choose from {', '.join(SCRIPTS)}")
-        trajectory = SCRIPTS[script](**spec.get("script_args", {}))
-        return SimDevice(
-            trajectory,
-            dt=dt,
-            seed=int(spec.get("seed", 0)),
-            max_force=float(spec.get("max_force", 8.0)),
-            workspace_radius=float(spec.get("workspace_radius", 0.05)),
+    if kind not in DEVICE_KINDS:
+        raise DeviceConfigError(
+            f"device kind: unknown {kind!r}; choose from {', '.join(sorted(DEVICE_KINDS))}"
         )
-    if kind == "hid":
-        from operator_client.devices.hid import RecordedTransport, SpaceMouseDevice
+    return DEVICE_KINDS[kind].from_dict(spec)
 
-        replay = spec.get("replay")
-        transport = RecordedTransport.from_file(replay) if replay else None
-        return SpaceMouseDevice(
-            transport,
-            dt=dt,
-            mode=spec.get("mode", "rate"),
-            max_speed=float(spec.get("max_speed", 0.05)),
-            workspace_radius=float(spec.get("workspace_radius", 0.05)),
-        )
-    raise DeviceConfigError(f"device: unknown kind {kind!r}; choose from sim, hid")
+
+def make_device(spec: DeviceConfig | Mapping[str, Any], dt: float) -> HapticDevice:
+    """A device (not yet opened) from its spec, for a loop ticking every ``dt`` s."""
+    return device_config(spec).build(dt)

@@ -13,8 +13,12 @@ and grip are the device's own replaceable parts).
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from numbers import Integral, Real
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
@@ -88,3 +92,65 @@ class HapticDevice(ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+# -- typed device specs ---------------------------------------------------------------
+
+_C = TypeVar("_C", bound="DeviceConfig")
+
+
+@dataclass(frozen=True)
+class DeviceConfig(ABC):
+    """A typed, picklable, validated spec of one device kind (built in the haptic process).
+
+    Subclasses are frozen dataclasses that set the class variable ``kind``,
+    check their fields in ``__post_init__`` (errors: :class:`DeviceConfigError`
+    naming the field and the limit) and implement :meth:`build`. They are
+    registered by kind in :data:`operator_client.devices.DEVICE_KINDS`.
+    """
+
+    kind: ClassVar[str] = ""
+
+    @abstractmethod
+    def build(self, dt: float) -> HapticDevice:
+        """The device, for a loop ticking every ``dt`` s (not yet opened)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"kind": ..., field: value, ...}`` (JSON-friendly; :meth:`from_dict` reads it back)."""
+        out: dict[str, Any] = {"kind": self.kind}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = dict(value) if isinstance(value, Mapping) else value
+        return out
+
+    @classmethod
+    def from_dict(cls: type[_C], values: Mapping[str, Any]) -> _C:
+        """Build from plain values (``kind`` ignored); unknown keys are an error naming them."""
+        names = [f.name for f in fields(cls)]
+        unknown = sorted(set(values) - set(names) - {"kind"})
+        if unknown:
+            raise DeviceConfigError(
+                f"{unknown[0]}: not a {cls.kind} device parameter; known: {', '.join(names)}"
+            )
+        return cls(**{k: v for k, v in values.items() if k != "kind"})
+
+
+def check_positive(name: str, value: Any, unit: str) -> float:
+    """``value`` as a float, or :class:`DeviceConfigError` unless it is a finite number > 0."""
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, Real)
+        or not math.isfinite(value)
+        or value <= 0
+    ):
+        raise DeviceConfigError(f"{name}: must be a finite number > 0 {unit}, got {value!r}")
+    return float(value)
+
+
+def check_int(name: str, value: Any, lo: int, hi: int | None = None) -> int:
+    """``value`` as an int in ``[lo, hi]``, or :class:`DeviceConfigError`."""
+    ok = isinstance(value, Integral) and not isinstance(value, bool)
+    if not ok or value < lo or (hi is not None and value > hi):
+        limit = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        raise DeviceConfigError(f"{name}: must be an integer {limit}, got {value!r}")
+    return int(value)

@@ -31,17 +31,21 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 import numpy as np
 
 from operator_client.devices.base import (
+    DeviceConfig,
     DeviceConfigError,
     DeviceError,
     DeviceNotFoundError,
     DeviceState,
     HapticDevice,
+    check_int,
+    check_positive,
 )
 
 VENDOR_IDS = (0x046D, 0x256F)
@@ -239,16 +243,12 @@ class SpaceMouseDevice(HapticDevice):
             raise DeviceConfigError(f"mode: must be 'rate' or 'position', got {mode!r}")
         if not (math.isfinite(dt) and 0 < dt <= 0.1):
             raise DeviceConfigError(f"dt: must be in (0, 0.1] s, got {dt!r}")
-        if not (math.isfinite(max_speed) and max_speed > 0):
-            raise DeviceConfigError(f"max_speed: must be > 0 m/s, got {max_speed!r}")
-        if not (math.isfinite(workspace_radius) and workspace_radius > 0):
-            raise DeviceConfigError(f"workspace_radius: must be > 0 m, got {workspace_radius!r}")
         self._transport = transport
         self.dt = float(dt)
         self.mode = mode
-        self.max_speed = float(max_speed)
-        self.workspace_radius = float(workspace_radius)
-        self.deadband = int(deadband)
+        self.max_speed = check_positive("max_speed", max_speed, "m/s")
+        self.workspace_radius = check_positive("workspace_radius", workspace_radius, "m")
+        self.deadband = check_int("deadband", deadband, 0, int(AXIS_RANGE) - 1)
         self.parser = SpaceMouseParser()
         self.position = np.asarray(start, dtype=np.float64).copy()
         self.velocity = np.zeros(3)
@@ -301,3 +301,51 @@ class SpaceMouseDevice(HapticDevice):
         if not np.all(np.isfinite(f)):
             raise ValueError("set_force: non-finite force reached the device")
         self.last_force = f
+
+
+@dataclass(frozen=True)
+class HidConfig(DeviceConfig):
+    """Spec of a :class:`SpaceMouseDevice` (position input, no force).
+
+    mode : "rate" or "position" (see the module docstring)
+    replay : path of recorded reports (hex lines) to replay instead of a device, or None
+    max_speed : m/s at full deflection (rate mode); workspace_radius : m
+    deadband : axis counts treated as zero, in [0, AXIS_RANGE)
+    """
+
+    kind: ClassVar[str] = "hid"
+    mode: str = "rate"
+    replay: str | None = None
+    max_speed: float = 0.05
+    workspace_radius: float = 0.05
+    deadband: int = 10
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("rate", "position"):
+            raise DeviceConfigError(f"mode: must be 'rate' or 'position', got {self.mode!r}")
+        if self.replay is not None:
+            if not isinstance(self.replay, str | Path):
+                raise DeviceConfigError(f"replay: must be a file path, got {self.replay!r}")
+            if not Path(self.replay).is_file():
+                raise DeviceConfigError(f"replay: file not found: {self.replay}")
+            object.__setattr__(self, "replay", str(self.replay))
+        object.__setattr__(self, "max_speed", check_positive("max_speed", self.max_speed, "m/s"))
+        object.__setattr__(
+            self,
+            "workspace_radius",
+            check_positive("workspace_radius", self.workspace_radius, "m"),
+        )
+        object.__setattr__(
+            self, "deadband", check_int("deadband", self.deadband, 0, int(AXIS_RANGE) - 1)
+        )
+
+    def build(self, dt: float) -> SpaceMouseDevice:
+        transport = RecordedTransport.from_file(self.replay) if self.replay else None
+        return SpaceMouseDevice(
+            transport,
+            dt=dt,
+            mode=self.mode,
+            max_speed=self.max_speed,
+            workspace_radius=self.workspace_radius,
+            deadband=self.deadband,
+        )

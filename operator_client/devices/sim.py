@@ -19,14 +19,23 @@ surface point and its outward normal.
 
 from __future__ import annotations
 
+import inspect
 import math
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 import numba as nb
 import numpy as np
 
-from operator_client.devices.base import DeviceConfigError, DeviceState, HapticDevice
+from operator_client.devices.base import (
+    DeviceConfig,
+    DeviceConfigError,
+    DeviceState,
+    HapticDevice,
+    check_int,
+    check_positive,
+)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -265,15 +274,11 @@ class SimDevice(HapticDevice):
     ) -> None:
         if not (math.isfinite(dt) and 0 < dt <= 0.1):
             raise DeviceConfigError(f"dt: must be in (0, 0.1] s, got {dt!r}")
-        if not (math.isfinite(max_force) and max_force > 0):
-            raise DeviceConfigError(f"max_force: must be > 0 N, got {max_force!r}")
-        if not (math.isfinite(workspace_radius) and workspace_radius > 0):
-            raise DeviceConfigError(f"workspace_radius: must be > 0 m, got {workspace_radius!r}")
         self.trajectory = trajectory
         self.dt = float(dt)
         self.hand = hand or HandParams()
-        self.max_force = float(max_force)
-        self.workspace_radius = float(workspace_radius)
+        self.max_force = check_positive("max_force", max_force, "N")
+        self.workspace_radius = check_positive("workspace_radius", workspace_radius, "m")
         self.substeps = max(1, int(substeps))
         rng = np.random.default_rng(seed)
         lo, hi = self.hand.tremor_band
@@ -344,3 +349,82 @@ class SimDevice(HapticDevice):
 
     def close(self) -> None:
         self.force[:] = 0.0
+
+
+def _plain(value: Any) -> Any:
+    """numpy arrays and scalars as lists and Python numbers (JSON-friendly, small pickles)."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+@dataclass(frozen=True)
+class SimConfig(DeviceConfig):
+    """Spec of a :class:`SimDevice`: a scripted virtual hand.
+
+    script : a name of :data:`SCRIPTS`
+    script_args : keyword arguments of that script (m, m/s, s), e.g. ``point``, ``normal``
+    seed : int >= 0, tremor phases/frequencies
+    max_force : N; workspace_radius : m
+    """
+
+    kind: ClassVar[str] = "sim"
+    script: str = "stroke"
+    script_args: Mapping[str, Any] = field(default_factory=dict)
+    seed: int = 0
+    max_force: float = 8.0
+    workspace_radius: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.script not in SCRIPTS:
+            raise DeviceConfigError(
+                f"script: unknown {self.script!r}; choose from {', '.join(SCRIPTS)}"
+            )
+        if not isinstance(self.script_args, Mapping):
+            raise DeviceConfigError(
+                f"script_args: must be a mapping of keyword arguments, got {self.script_args!r}"
+            )
+        args = {str(k): _plain(v) for k, v in self.script_args.items()}
+        signature = inspect.signature(SCRIPTS[self.script])
+        unknown = sorted(set(args) - set(signature.parameters))
+        if unknown:
+            raise DeviceConfigError(
+                f"script_args.{unknown[0]}: not a parameter of {self.script}(); "
+                f"known: {', '.join(signature.parameters)}"
+            )
+        try:
+            signature.bind(**args)
+        except TypeError as exc:
+            raise DeviceConfigError(f"script_args: {self.script}(): {exc}") from None
+        object.__setattr__(self, "script_args", args)
+        object.__setattr__(self, "seed", check_int("seed", self.seed, 0))
+        object.__setattr__(self, "max_force", check_positive("max_force", self.max_force, "N"))
+        object.__setattr__(
+            self,
+            "workspace_radius",
+            check_positive("workspace_radius", self.workspace_radius, "m"),
+        )
+        self.trajectory()  # the script's own checks (finite points, increasing times, ...)
+
+    def trajectory(self) -> Trajectory:
+        """The scripted intended path."""
+        try:
+            with np.errstate(invalid="ignore", divide="ignore"):  # reported as not finite
+                return SCRIPTS[self.script](**self.script_args)
+        except DeviceConfigError as exc:
+            raise DeviceConfigError(f"script_args: {exc}") from None
+        except (TypeError, ValueError, ZeroDivisionError) as exc:
+            raise DeviceConfigError(f"script_args: {self.script}(): {exc}") from None
+
+    def build(self, dt: float) -> SimDevice:
+        return SimDevice(
+            self.trajectory(),
+            dt=dt,
+            seed=self.seed,
+            max_force=self.max_force,
+            workspace_radius=self.workspace_radius,
+        )
