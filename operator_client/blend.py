@@ -1,7 +1,9 @@
 """Model updates without force jumps: pose interpolation, force-continuous mesh swaps.
 
-New meshes and poses arrive while the user may be touching the object. The
-rules (``shared/research/mmt.md`` §1.3):
+New meshes, poses and materials arrive while the user may be touching the
+object. Replacing a parameter naively makes the force jump (Song et al.
+2018): with penetration ``d`` a stiffness step ``dk`` changes the force by
+``dk * d`` at once, and a surface moved by ``dx`` by ``k * dx``. The rules:
 
 * **Not in contact** (and the update would not put the object onto the
   proxy): applied at once.
@@ -9,11 +11,11 @@ rules (``shared/research/mmt.md`` §1.3):
   slerp) so the surface point under the proxy moves at most
   ``pose_share * allowance / stiffness`` per tick; the proxy is pushed by
   the moving surface, so the force changes by at most ``pose_share * allowance``.
-* **Mesh of a touched object**: swapped at once (the proxy is pushed out of
-  the new mesh if needed, so it is never left inside), and the force step
-  that causes is absorbed into an *offset*: the tick is rendered with the old
-  and the new mesh, ``offset += F_old - F_new``, and the offset is then
-  reduced by at most ``decay_share * allowance`` per tick.
+* **Mesh or material of a touched object**: swapped at once (the proxy is
+  pushed out of a new mesh if needed, so it is never left inside), and the
+  force step that causes is absorbed into an *offset*: the tick is rendered
+  with the old and the new model, ``offset += F_old - F_new``, and the offset
+  is then reduced by at most ``decay_share * allowance`` per tick.
 
 ``allowance = max(fraction * |F|, floor)`` with the last output force, i.e.
 10 % of the current force or 0.1 N (about the force JND of 7-10 %). With the
@@ -30,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from operator_client.proxy import ProxyRenderer
-from operator_client.world import F_PRESENT, F_STIFFNESS, ObjectGeometry, Pose, World
+from operator_client.world import F_PRESENT, F_STIFFNESS, Material, ObjectGeometry, Pose, World
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,7 @@ class ModelUpdater:
         self.output = np.zeros(3)
         self._pose_targets: dict[int, Pose] = {}
         self._geometry: dict[int, ObjectGeometry | None] = {}
+        self._material: dict[int, Material] = {}
         self.applied_instantly = 0
         self.blended = 0
 
@@ -91,9 +94,13 @@ class ModelUpdater:
             self.on_release(k, previous)  # superseded before it was ever used
         self._geometry[k] = geometry
 
+    def request_material(self, k: int, material: Material) -> None:
+        """Replace object ``k``'s material (stiffness, damping, friction, shading)."""
+        self._material[k] = material
+
     @property
     def pending(self) -> bool:
-        return bool(self._pose_targets or self._geometry)
+        return bool(self._pose_targets or self._geometry or self._material)
 
     def blending(self, k: int) -> bool:
         return k in self._pose_targets
@@ -137,8 +144,8 @@ class ModelUpdater:
         if self._pose_targets:
             self._step_poses(allowance)
         raw = None
-        if self._geometry:
-            raw = self._swap_geometries(goal, dt, velocity)
+        if self._geometry or self._material:
+            raw = self._swap_models(goal, dt, velocity)
         if raw is None:
             raw = r.step(goal, dt, velocity)
         # let the offset go, at most decay_share * allowance per tick
@@ -179,18 +186,20 @@ class ModelUpdater:
         # a touched object moves by less than a tick's allowance: the proxy's
         # next gather sees the (shallow) overlap and is pushed out along the surface
 
-    def _swap_geometries(
+    def _swap_models(
         self, goal: np.ndarray, dt: float, velocity: np.ndarray | None
     ) -> np.ndarray | None:
-        """Apply pending meshes; returns this tick's raw force if it was rendered here."""
+        """Apply pending meshes and materials; returns this tick's raw force if it was
+        rendered here."""
         r = self.renderer
-        touching = {
-            k: g is not None and (self._touching(k) or self._touching(k, geometry=g))
-            for k, g in self._geometry.items()
-        }
-        touching = {
-            k: t or (self._geometry[k] is None and r.touching(k)) for k, t in touching.items()
-        }
+        touching: dict[tuple[str, int], bool] = {}
+        for k, g in self._geometry.items():
+            if g is None:  # removing a touched mesh: the force goes, smoothly
+                touching[("geometry", k)] = r.touching(k)
+            else:
+                touching[("geometry", k)] = self._touching(k) or self._touching(k, geometry=g)
+        for k in self._material:
+            touching[("material", k)] = self._touching(k)
         raw = None
         if any(touching.values()):
             snap = r.snapshot()
@@ -200,12 +209,17 @@ class ModelUpdater:
             old = self.world.set_geometry(k, g)
             if old is not None and self.on_release is not None:
                 self.on_release(k, old)
-            if touching[k]:
+        for k, m in self._material.items():
+            self.world.set_material(k, m)
+        for t in touching.values():
+            if t:
                 self.blended += 1
             else:
                 self.applied_instantly += 1
+        if self._geometry:
+            r.depenetrate()
         self._geometry.clear()
-        r.depenetrate()
+        self._material.clear()
         if any(touching.values()):
             raw = r.step(goal, dt, velocity)
             self.offset += before - raw

@@ -1,9 +1,13 @@
 """The haptic loop and its process: 1 kHz (up to 4 kHz) on absolute deadlines.
 
-Pacing (``shared/research/haptics.md`` §4): sleep until ``spin`` (150 us)
-before the deadline, then spin; deadlines are ``start + k * period``, so
-nothing drifts, and after an overrun the loop skips to the next future
-deadline (the skipped ticks are counted as missed) instead of bursting.
+Pacing: sleep until ``spin`` (150 us) before the deadline, then spin.
+``time.sleep`` wakes late by the kernel's timer slack (50 us by default for
+SCHED_OTHER, see ``prctl(2)``) plus the wake-up latency, so a sleep straight
+to the deadline is late by tens of microseconds on every tick; the short
+spin absorbs that. Deadlines are ``start + k * period``, so nothing drifts
+(relative sleeps accumulate every tick's overshoot), and after an overrun
+the loop skips to the next future deadline (the skipped ticks are counted
+as missed) instead of bursting.
 
 Each tick, in this fixed order: read the device, render (proxy + model
 updates), pass the safety stage, command the force, record lateness and
@@ -36,49 +40,43 @@ from typing import Any
 import numpy as np
 
 from operator_client.blend import BlendConfig, ModelUpdater
+from operator_client.devices import DeviceConfig, device_config
 from operator_client.devices.base import DeviceError, HapticDevice
+from operator_client.proxy import IO_ACTIVE, IO_PROXY, IO_TESTS, ProxyRenderer
+from operator_client.records import (
+    MESSAGE_DTYPE,
+    STATE_DTYPE,
+    STATE_FIELDS,
+    STATE_WIDTH,
+    Command,
+    Done,
+    Event,
+    S,
+    done_message,
+    message,
+    message_text,
+    read_material,
+    read_pose,
+)
 from operator_client.safety import SafetyConfig, SafetyFilter
+from operator_client.shm import SharedArrays, SPSCRing, attach_geometry
+from operator_client.world import Material, ObjectGeometry, Pose, World, WorldObject
 
 MAX_RATE_HZ = 4000.0
 
-# per-tick state record (float64 row)
-STATE_FIELDS = (
-    "tick",
-    "time_s",
-    "lateness_us",
-    "compute_us",
-    "x",
-    "y",
-    "z",
-    "fx",
-    "fy",
-    "fz",
-    "proxy_x",
-    "proxy_y",
-    "proxy_z",
-    "flags",
-    "contacts",
-    "tests",
-    "offset_n",
-    "missed",
-)
-STATE_WIDTH = len(STATE_FIELDS)
-S = {name: i for i, name in enumerate(STATE_FIELDS)}
-
-# command kinds (client -> loop)
-CMD_STOP = 1
-CMD_ESTOP = 2
-CMD_RESET_ESTOP = 3
-CMD_SET_POSE = 4  # values[0:4] quaternion (w, x, y, z), values[4:7] translation m
-CMD_SET_MATERIAL = 5  # values[0:5] stiffness, damping, static, dynamic, shading
-CMD_SET_GEOMETRY = 6  # text = segment name ("" removes the mesh)
-
-# event kinds (loop -> client)
-EV_READY = 101  # text = realtime status
-EV_RELEASED = 102  # text = segment name the loop no longer reads
-EV_STATUS = 103
-EV_ERROR = 104
-EV_DONE = 105  # values[0] ticks, [1] missed
+# Older names of the message kinds (operator_client.records.Command / Event).
+CMD_STOP = Command.STOP
+CMD_ESTOP = Command.ESTOP
+CMD_RESET_ESTOP = Command.RESET_ESTOP
+CMD_SET_POSE = Command.SET_POSE
+CMD_SET_MATERIAL = Command.SET_MATERIAL
+CMD_SET_GEOMETRY = Command.SET_GEOMETRY
+EV_READY = Event.READY
+EV_RELEASED = Event.RELEASED
+EV_STATUS = Event.STATUS
+EV_ERROR = Event.ERROR
+EV_DONE = Event.DONE
+__all__ = ["STATE_FIELDS", "STATE_WIDTH", "S"]  # re-exported from operator_client.records
 
 
 @dataclass(frozen=True)
@@ -210,7 +208,7 @@ class HapticLoop:
         self.velocity: np.ndarray | None = None
         self._last_fresh = 0.0
         self._time = 0.0
-        self.row = np.zeros(STATE_WIDTH)
+        self.row = np.zeros((), STATE_DTYPE)
         self.force = np.zeros(3)
         self.estop_requested = False
         self.device_errors = 0
@@ -261,20 +259,24 @@ class HapticLoop:
         return self.force
 
     def fill_row(self, lateness_us: float, compute_us: float, missed: int) -> np.ndarray:
+        """This tick's state record (0-d :data:`STATE_DTYPE`, reused every tick)."""
         r = self.row
-        rend = self.updater.renderer
-        r[0] = self.ticks
-        r[1] = self._time
-        r[2] = lateness_us
-        r[3] = compute_us
-        r[4:7] = self.position
-        r[7:10] = self.force
-        r[10:13] = rend.io[0:3]
-        r[13] = self.safety.flags
-        r[14] = rend.io[7]
-        r[15] = rend.io[13]
-        r[16] = self.updater.offset_magnitude
-        r[17] = missed
+        io = self.updater.renderer.io
+        position, force = self.position, self.force
+        r["tick"] = self.ticks
+        r["time_s"] = self._time
+        r["lateness_us"] = lateness_us
+        r["compute_us"] = compute_us
+        r["x"], r["y"], r["z"] = position[0], position[1], position[2]
+        r["fx"], r["fy"], r["fz"] = force[0], force[1], force[2]
+        r["proxy_x"] = io[IO_PROXY]
+        r["proxy_y"] = io[IO_PROXY + 1]
+        r["proxy_z"] = io[IO_PROXY + 2]
+        r["flags"] = self.safety.flags
+        r["contacts"] = io[IO_ACTIVE]
+        r["tests"] = io[IO_TESTS]
+        r["offset_n"] = self.updater.offset_magnitude
+        r["missed"] = missed
         return r
 
     def run(
@@ -307,45 +309,39 @@ class ObjectSpec:
     """What the haptic process needs of one object (picklable)."""
 
     name: str
-    quaternion: tuple[float, float, float, float]
-    translation: tuple[float, float, float]  # m
-    material: dict[str, Any]
-    segment: str | None  # shared-memory name of its geometry
+    pose: Pose  # object -> device frame, m
+    material: Material
+    segment: str | None  # shared-memory name of its geometry (None: no mesh yet)
 
 
 @dataclass
 class HapticProcessConfig:
+    """Everything the haptic process is started with (pickled into it by ``spawn``)."""
+
     objects: list[ObjectSpec]
-    radius: float
-    device: dict[str, Any]  # see operator_client.devices.make_device
+    radius: float  # proxy radius, m
+    device: DeviceConfig  # or a plain mapping, see operator_client.devices.device_config
     command_ring: str
     state_ring: str
     event_ring: str
     loop: LoopConfig = field(default_factory=LoopConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     blend: BlendConfig = field(default_factory=BlendConfig)
-    warmup_ticks: int = 0
+
+    def __post_init__(self) -> None:
+        self.device = device_config(self.device)
 
 
-def _emit(
-    ring: Any, kind: int, text: str = "", values: tuple[float, ...] = (), obj: int = -1
-) -> None:
-    v = np.zeros(12)
-    v[: len(values)] = values
-    ring.push((kind, obj, v, text.encode()[:96]))
+def _emit(ring: SPSCRing, kind: Event, text: str = "", obj: int = -1) -> None:
+    ring.push(message(kind, obj, text))
 
 
 def haptic_main(config: HapticProcessConfig) -> int:
     """Entry point of the haptic process (``multiprocessing`` target)."""
-    from operator_client.devices import make_device
-    from operator_client.proxy import ProxyRenderer
-    from operator_client.shm import MESSAGE_DTYPE, SPSCRing, attach_geometry, float_ring_dtype
-    from operator_client.world import Material, Pose, World, WorldObject
-
     events = SPSCRing.attach(config.event_ring, MESSAGE_DTYPE)
     commands = SPSCRing.attach(config.command_ring, MESSAGE_DTYPE)
-    states = SPSCRing.attach(config.state_ring, float_ring_dtype(STATE_WIDTH))
-    handles: dict[int, Any] = {}  # id(geometry) -> SharedArrays
+    states = SPSCRing.attach(config.state_ring, STATE_DTYPE)
+    handles: dict[int, SharedArrays] = {}  # id(geometry) -> its segment
     device = None
     try:
         objects = []
@@ -354,28 +350,21 @@ def haptic_main(config: HapticProcessConfig) -> int:
             if spec.segment:
                 geometry, handle = attach_geometry(spec.segment)
                 handles[id(geometry)] = handle
-            objects.append(
-                WorldObject(
-                    spec.name,
-                    Pose.from_quaternion(spec.quaternion, spec.translation),
-                    Material(**spec.material),
-                    geometry,
-                )
-            )
+            objects.append(WorldObject(spec.name, spec.pose, spec.material, geometry))
         world = World(objects)
         renderer = ProxyRenderer(world, config.radius)
 
-        def release(k: int, geometry: Any) -> None:
+        def release(k: int, geometry: ObjectGeometry) -> None:
             handle = handles.pop(id(geometry), None)
             if handle is not None:
                 name = handle.name
                 geometry.arrays = {}
                 handle.close()
-                _emit(events, EV_RELEASED, name, obj=k)
+                _emit(events, Event.RELEASED, name, obj=k)
 
         updater = ModelUpdater(renderer, config.blend, on_release=release)
         safety = SafetyFilter(config.safety)
-        device = make_device(config.device, 1.0 / config.loop.rate_hz)
+        device = config.device.build(1.0 / config.loop.rate_hz)
         device.open()
         loop = HapticLoop(device, updater, safety, config.loop, record=states.push)
         # compile/load every kernel before the clock starts
@@ -389,7 +378,7 @@ def haptic_main(config: HapticProcessConfig) -> int:
             if (config.loop.realtime)
             else {"realtime": "off"}
         )
-        _emit(events, EV_READY, "; ".join(f"{k}: {v}" for k, v in status.items()))
+        _emit(events, Event.READY, "; ".join(f"{k}: {v}" for k, v in status.items()))
         parent = os.getppid()
         max_ticks = (
             int(round(config.loop.duration_s * config.loop.rate_hz))
@@ -405,27 +394,31 @@ def haptic_main(config: HapticProcessConfig) -> int:
                 if cmd is None:
                     break
                 kind, k = int(cmd["kind"]), int(cmd["object"])
-                v = cmd["values"]
-                if kind == CMD_STOP:
+                if kind == Command.STOP:
                     stop = True
-                elif kind == CMD_ESTOP:
+                elif kind == Command.ESTOP:
                     loop.estop_requested = True
-                elif kind == CMD_RESET_ESTOP:
+                elif kind == Command.RESET_ESTOP:
                     ok = safety.reset_estop()
-                    _emit(events, EV_STATUS, "e-stop reset" if ok else "e-stop reset refused")
-                elif kind == CMD_SET_POSE and 0 <= k < len(world):
-                    updater.request_pose(k, Pose.from_quaternion(v[0:4], v[4:7]))
-                elif kind == CMD_SET_MATERIAL and 0 <= k < len(world):
-                    world.set_material(k, Material(v[0], v[1], v[2], v[3], bool(v[4])))
-                elif kind == CMD_SET_GEOMETRY and 0 <= k < len(world):
-                    name = cmd["text"].decode()
+                    _emit(events, Event.STATUS, "e-stop reset" if ok else "e-stop reset refused")
+                elif not 0 <= k < len(world):
+                    _emit(events, Event.ERROR, f"command {kind}: no object {k}", obj=k)
+                elif kind == Command.SET_POSE:
+                    updater.request_pose(k, read_pose(cmd))
+                elif kind == Command.SET_MATERIAL:
+                    try:
+                        updater.request_material(k, read_material(cmd))
+                    except ValueError as exc:
+                        _emit(events, Event.ERROR, f"material of object {k}: {exc}", obj=k)
+                elif kind == Command.SET_GEOMETRY:
+                    name = message_text(cmd)
                     if not name:
                         updater.request_geometry(k, None)
                         continue
                     try:
                         geometry, handle = attach_geometry(name)
                     except (OSError, ValueError) as exc:
-                        _emit(events, EV_ERROR, f"mesh {name}: {exc}", obj=k)
+                        _emit(events, Event.ERROR, f"mesh {name}: {exc}", obj=k)
                         continue
                     handles[id(geometry)] = handle
                     updater.request_geometry(k, geometry)
@@ -442,11 +435,11 @@ def haptic_main(config: HapticProcessConfig) -> int:
         finally:
             gc.enable()
         device.set_force(np.zeros(3))
-        _emit(events, EV_DONE, values=(loop.ticks, pacer.missed, states.dropped))
+        events.push(done_message(Done(loop.ticks, pacer.missed, states.dropped)))
         return 0
     except Exception as exc:  # report, never hang the client
         text = f"{exc.__class__.__name__}: {exc}"
-        _emit(events, EV_ERROR, text)
+        _emit(events, Event.ERROR, text)
         traceback.print_exc(file=sys.stderr)
         return 1
     finally:

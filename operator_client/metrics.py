@@ -1,8 +1,9 @@
 """Per-tick records of the haptic loop: summaries, periodic report lines, files, plot.
 
-A record is one row of :data:`operator_client.loop.STATE_FIELDS` (lateness
-and compute time in microseconds, position m, force N, ...). The client
-collects them from the state ring into a :class:`TickLog`.
+A record is one :data:`operator_client.records.STATE_DTYPE` (lateness and
+compute time in microseconds, position m, force N, ...). The client
+collects them from the state ring into a :class:`TickLog`; every function
+here also takes plain ``(n, STATE_WIDTH)`` float rows (the ``ticks.csv`` columns).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from operator_client.loop import STATE_FIELDS, STATE_WIDTH, S
+from operator_client.records import STATE_DTYPE, STATE_FIELDS, state_matrix, state_records
 from operator_client.safety import (
     FLAG_CLAMPED,
     FLAG_ESTOP,
@@ -46,14 +47,19 @@ def percentiles(values: np.ndarray, prefix: str) -> dict[str, float]:
     }
 
 
+def force_magnitude(records: np.ndarray) -> np.ndarray:
+    """(n,) |force| of each record, N."""
+    return np.sqrt(records["fx"] ** 2 + records["fy"] ** 2 + records["fz"] ** 2)
+
+
 def summarize(rows: np.ndarray, rate_hz: float | None = None) -> dict[str, Any]:
-    """Timing and rendering summary of ``rows (n, STATE_WIDTH)``."""
-    rows = np.asarray(rows, dtype=np.float64).reshape(-1, STATE_WIDTH)
+    """Timing and rendering summary of ``rows``: (n,) state records or (n, STATE_WIDTH) floats."""
+    rows = state_records(rows)
     n = rows.shape[0]
-    late = rows[:, S["lateness_us"]]
-    comp = rows[:, S["compute_us"]]
-    force = np.linalg.norm(rows[:, S["fx"] : S["fz"] + 1], axis=1)
-    flags = rows[:, S["flags"]].astype(np.int64)
+    late = rows["lateness_us"]
+    comp = rows["compute_us"]
+    force = force_magnitude(rows)
+    flags = rows["flags"].astype(np.int64)
     out: dict[str, Any] = {"ticks": n}
     if rate_hz:
         out["rate_hz"] = rate_hz
@@ -61,9 +67,9 @@ def summarize(rows: np.ndarray, rate_hz: float | None = None) -> dict[str, Any]:
     out.update(percentiles(comp, "compute_us"))
     out["late_over_100us"] = int(np.count_nonzero(late > LATE_THRESHOLD_US))
     out["late_over_100us_fraction"] = float(out["late_over_100us"] / n) if n else float("nan")
-    out["missed_deadlines"] = int(rows[-1, S["missed"]]) if n else 0
+    out["missed_deadlines"] = int(rows[-1]["missed"]) if n else 0
     out["force_max_n"] = float(force.max()) if n else 0.0
-    out["contact_fraction"] = float(np.mean(rows[:, S["contacts"]] > 0)) if n else 0.0
+    out["contact_fraction"] = float(np.mean(rows["contacts"] > 0)) if n else 0.0
     for name, bit in (
         ("nan", FLAG_NAN),
         ("clamped", FLAG_CLAMPED),
@@ -89,17 +95,17 @@ def report_line(summary: dict[str, Any], elapsed_s: float) -> str:
 
 
 class TickLog:
-    """Growing store of tick records (amortised appends)."""
+    """Growing store of state records (amortised appends)."""
 
     def __init__(self, capacity: int = 1 << 16) -> None:
-        self._rows = np.empty((capacity, STATE_WIDTH))
+        self._rows = np.empty(capacity, STATE_DTYPE)
         self.n = 0
 
     def extend(self, rows: np.ndarray) -> None:
-        rows = np.asarray(rows).reshape(-1, STATE_WIDTH)
+        rows = state_records(rows)
         need = self.n + rows.shape[0]
         if need > self._rows.shape[0]:
-            grown = np.empty((max(need, 2 * self._rows.shape[0]), STATE_WIDTH))
+            grown = np.empty(max(need, 2 * self._rows.shape[0]), STATE_DTYPE)
             grown[: self.n] = self._rows[: self.n]
             self._rows = grown
         self._rows[self.n : need] = rows
@@ -107,6 +113,7 @@ class TickLog:
 
     @property
     def rows(self) -> np.ndarray:
+        """(n,) state records so far (a view)."""
         return self._rows[: self.n]
 
     def since(self, start: int) -> np.ndarray:
@@ -126,7 +133,7 @@ def save_run(
     with paths["csv"].open("w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(STATE_FIELDS)
-        for row in rows:
+        for row in state_matrix(rows):
             writer.writerow([f"{v:.9g}" for v in row])
     plot_timing(rows, paths["png"], title=str(meta.get("title", "haptic loop")))
     return paths
@@ -147,11 +154,11 @@ def plot_timing(rows: np.ndarray, path: str | Path, title: str = "haptic loop") 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # plots for people who would rather look than read
 
-    rows = np.asarray(rows).reshape(-1, STATE_WIDTH)
-    t = rows[:, S["time_s"]]
-    late = rows[:, S["lateness_us"]]
-    comp = rows[:, S["compute_us"]]
-    force = np.linalg.norm(rows[:, S["fx"] : S["fz"] + 1], axis=1)
+    rows = state_records(rows)
+    t = rows["time_s"]
+    late = rows["lateness_us"]
+    comp = rows["compute_us"]
+    force = force_magnitude(rows)
     fig, ax = plt.subplots(2, 2, figsize=(11, 7))
     for a, values, label in ((ax[0, 0], late, "lateness"), (ax[0, 1], comp, "compute time")):
         if values.size:

@@ -12,11 +12,33 @@
   the client unlinks it. :class:`GeometryPublisher` is the client's half.
 * :class:`SPSCRing` - a lock-free single-producer/single-consumer ring of
   fixed-size records in shared memory (commands in, per-tick state out,
-  events out). The producer writes the record, then publishes it by storing
-  ``head``; the consumer reads ``head``, the record, then stores ``tail``.
-  Each index is an aligned 8-byte word written by one side only, on its own
-  cache line; on x86-64 (total store order) that is all the ordering needed.
-  A full ring drops the new record (counted), it never blocks the producer.
+  events out). A full ring drops the new record (counted), it never blocks
+  the producer.
+
+Memory ordering of the ring (why it is correct on any CPU, not only x86-64):
+each index is an aligned 8-byte word written by one side only, on its own
+cache line. The producer writes the record, then publishes it by storing
+``head``; the consumer loads ``head``, reads the record, then stores
+``tail``; the producer loads ``tail`` before it overwrites a slot. On x86-64
+(total store order) plain loads and stores already keep that order, but on
+weakly ordered CPUs (ARMv8 laptops, Jetson boards, POWER) a plain store of
+``head`` may become visible before the record's bytes, and a consumer may
+read a slot before its ``head`` load. So every index access goes through
+:func:`load_acquire` / :func:`store_release`: numba intrinsics that emit
+LLVM ``load atomic ... acquire`` and ``store atomic ... release`` on the
+index word (a single-copy-atomic 64-bit access). Release orders *all* of the
+thread's earlier loads and stores (the numpy copy of the record included:
+it is an opaque call that completes before the store in program order)
+before the index store; acquire orders all later accesses after the load.
+That is the C11 release/acquire pairing: a consumer that sees ``head = h``
+sees every byte of the records before ``h``, and a producer that sees
+``tail = t`` overwrites no slot before the consumer has finished reading
+it. LLVM lowers these to plain ``mov`` on x86-64 (no cost), ``stlr`` /
+``ldar`` on AArch64, ``lwsync`` + ``isync`` sequences on POWER and
+``dmb ish`` on 32-bit ARM. A context switch in between is a full barrier
+in the kernel. Each side caches the other's index and reloads it only when
+the ring looks full (producer) or empty (consumer); indices only grow, so a
+stale cached value is conservative.
 """
 
 from __future__ import annotations
@@ -28,7 +50,12 @@ import secrets
 from multiprocessing import shared_memory
 from typing import Any
 
+import numba as nb
 import numpy as np
+from numba import types
+from numba.extending import intrinsic
+
+from operator_client.world import ObjectGeometry
 
 try:  # POSIX shared memory without the resource tracker, for attaching
     import _posixshmem
@@ -193,15 +220,13 @@ class SharedArrays:
         self._segment.unlink()
 
 
-def publish_geometry(geometry: Any, name: str | None = None) -> SharedArrays:
+def publish_geometry(geometry: ObjectGeometry, name: str | None = None) -> SharedArrays:
     """Put an :class:`operator_client.world.ObjectGeometry` into shared memory."""
     return SharedArrays.create(geometry.arrays, geometry.info, name)
 
 
-def attach_geometry(name: str) -> tuple[Any, SharedArrays]:
+def attach_geometry(name: str) -> tuple[ObjectGeometry, SharedArrays]:
     """The :class:`ObjectGeometry` in segment ``name`` (zero-copy views) and its handle."""
-    from operator_client.world import ObjectGeometry
-
     shared = SharedArrays.attach(name)
     try:
         return ObjectGeometry(shared.arrays, shared.info), shared
@@ -220,7 +245,7 @@ class GeometryPublisher:
     def __init__(self) -> None:
         self.segments: dict[str, SharedArrays] = {}
 
-    def publish(self, geometry: Any) -> str:
+    def publish(self, geometry: ObjectGeometry) -> str:
         shared = publish_geometry(geometry)
         self.segments[shared.name] = shared
         return shared.name
@@ -236,6 +261,48 @@ class GeometryPublisher:
     def close(self) -> None:
         for name in list(self.segments):
             self.release(name)
+
+
+@intrinsic
+def _load_acquire_word(typingctx, word):  # pragma: no cover - compiled
+    """``load atomic i64 acquire`` of ``word[0]`` (an aligned int64 array)."""
+    if not (isinstance(word, types.Array) and word.dtype == types.int64):
+        return None
+
+    def codegen(context, builder, signature, args):
+        array = context.make_array(signature.args[0])(context, builder, value=args[0])
+        return builder.load_atomic(array.data, "acquire", 8)
+
+    return types.int64(word), codegen
+
+
+@intrinsic
+def _store_release_word(typingctx, word, value):  # pragma: no cover - compiled
+    """``store atomic i64 release`` of ``value`` into ``word[0]``."""
+    if not (isinstance(word, types.Array) and word.dtype == types.int64):
+        return None
+
+    def codegen(context, builder, signature, args):
+        array = context.make_array(signature.args[0])(context, builder, value=args[0])
+        builder.store_atomic(args[1], array.data, "release", 8)
+        return context.get_dummy_value()
+
+    return types.void(word, types.int64), codegen
+
+
+_WORD = types.int64[::1]
+
+
+@nb.njit(types.int64(_WORD), cache=True, nogil=True)
+def load_acquire(word):  # pragma: no cover - compiled
+    """``word[0]``, loaded with acquire ordering (see the module docstring)."""
+    return _load_acquire_word(word)
+
+
+@nb.njit(types.void(_WORD, types.int64), cache=True, nogil=True)
+def store_release(word, value):  # pragma: no cover - compiled
+    """``word[0] = value`` with release ordering (see the module docstring)."""
+    _store_release_word(word, value)
 
 
 _HEAD = 0  # producer's index (bytes 0-7)
@@ -265,6 +332,9 @@ class SPSCRing:
             )
         self._data = np.ndarray((self.capacity,), self.dtype, buffer=buf, offset=_DATA)
         self.dropped = 0
+        # each side's view of the other's index (refreshed only when needed)
+        self._seen_tail = load_acquire(self._tail)
+        self._seen_head = load_acquire(self._head)
 
     @property
     def name(self) -> str:
@@ -278,8 +348,8 @@ class SPSCRing:
         segment = _Segment(name or new_name("ring"), _DATA + capacity * dtype.itemsize, create=True)
         meta = np.ndarray((2,), np.int64, buffer=segment.buf, offset=_META)
         meta[0], meta[1] = capacity, dtype.itemsize
-        np.ndarray((1,), np.int64, buffer=segment.buf, offset=_HEAD)[0] = 0
-        np.ndarray((1,), np.int64, buffer=segment.buf, offset=_TAIL)[0] = 0
+        store_release(np.ndarray((1,), np.int64, buffer=segment.buf, offset=_HEAD), 0)
+        store_release(np.ndarray((1,), np.int64, buffer=segment.buf, offset=_TAIL), 0)
         del meta
         return cls(segment, dtype)
 
@@ -288,31 +358,39 @@ class SPSCRing:
         return cls(_Segment(name), dtype)
 
     def __len__(self) -> int:
-        return int(self._head[0] - self._tail[0])
+        return int(load_acquire(self._head) - load_acquire(self._tail))
 
     def push(self, record: Any) -> bool:
-        """Append one record; False (and ``dropped += 1``) if the ring is full."""
-        head = int(self._head[0])
-        if head - int(self._tail[0]) >= self.capacity:
-            self.dropped += 1
-            return False
+        """Append one record; False (and ``dropped += 1``) if the ring is full. Producer only."""
+        head = int(self._head[0])  # only this side writes it
+        if head - self._seen_tail >= self.capacity:
+            self._seen_tail = load_acquire(self._tail)
+            if head - self._seen_tail >= self.capacity:
+                self.dropped += 1
+                return False
         self._data[head % self.capacity] = record
-        self._head[0] = head + 1  # publish after the record is written
+        store_release(self._head, head + 1)  # publish after the record is written
         return True
 
+    def _available(self, tail: int) -> int:
+        if self._seen_head == tail:
+            self._seen_head = load_acquire(self._head)
+        return self._seen_head - tail
+
     def pop(self) -> Any | None:
-        """The oldest record (a copy), or None if empty."""
-        tail = int(self._tail[0])
-        if int(self._head[0]) == tail:
+        """The oldest record (a copy), or None if empty. Consumer only."""
+        tail = int(self._tail[0])  # only this side writes it
+        if self._available(tail) <= 0:
             return None
         record = self._data[tail % self.capacity].copy()
-        self._tail[0] = tail + 1
+        store_release(self._tail, tail + 1)  # the slot may be reused after this
         return record
 
     def pop_many(self, limit: int | None = None) -> np.ndarray:
         """Up to ``limit`` oldest records as a new array (shape (n,) + record shape)."""
         tail = int(self._tail[0])
-        n = int(self._head[0]) - tail
+        self._seen_head = load_acquire(self._head)
+        n = self._seen_head - tail
         if limit is not None:
             n = min(n, limit)
         if n <= 0:
@@ -320,7 +398,7 @@ class SPSCRing:
         start = tail % self.capacity
         first = min(n, self.capacity - start)
         out = np.concatenate([self._data[start : start + first], self._data[: n - first]])
-        self._tail[0] = tail + n
+        store_release(self._tail, tail + n)
         return out
 
     def close(self) -> None:
@@ -334,9 +412,3 @@ class SPSCRing:
 def float_ring_dtype(width: int) -> np.dtype:
     """Record dtype of a ring of ``width`` float64 values."""
     return np.dtype((np.float64, (width,)))
-
-
-#: Commands (client -> loop) and events (loop -> client).
-MESSAGE_DTYPE = np.dtype(
-    [("kind", "<i4"), ("object", "<i4"), ("values", "<f8", (12,)), ("text", "S96")]
-)

@@ -8,7 +8,7 @@ import pytest
 from operator_client.blend import BlendConfig, ModelUpdater
 from operator_client.meshes import box
 from operator_client.proxy import ProxyRenderer
-from operator_client.world import Material, ObjectGeometry, Pose, World
+from operator_client.world import F_SHADING, F_STIFFNESS, Material, ObjectGeometry, Pose, World
 from tessellator import sphere, tessellate
 
 DT = 0.001
@@ -152,3 +152,29 @@ def test_materials_change_takes_effect():
     world.set_material(0, Material(500.0))
     f = updater.step(np.array([0, 0, 0.009]), DT)
     assert f[2] == pytest.approx(500 * (0.011 + updater.renderer.gap - 0.009))
+
+
+def test_stiffness_change_in_contact_is_blended_then_exact():
+    world = World.from_meshes([box((0.02, 0.02, 0.01))], Material(1000.0))
+    updater = pressed(world, [0, 0, 0.03], [0, 0, 0.009])
+    depth = 0.011 + updater.renderer.gap - 0.009  # proxy on the top (z = 0.01 + r), goal below
+    assert updater.output[2] == pytest.approx(1000.0 * depth)
+    updater.request_material(0, Material(2000.0, static_friction=0.3, dynamic_friction=0.2))
+    forces = run(updater, [0, 0, 0.009], 300)  # asserts every step <= the allowance
+    assert updater.blended == 1 and updater.applied_instantly == 0
+    assert world.objects[0].material.stiffness == 2000.0
+    assert world.objects[0].material.static_friction == 0.3
+    assert np.linalg.norm(forces[1] - forces[0]) <= 0.2  # not the 2 N jump of a plain swap
+    assert forces[-1][2] == pytest.approx(2000.0 * depth)
+    assert updater.offset_magnitude == 0.0
+
+
+def test_material_change_out_of_contact_applies_at_once():
+    world = World.from_meshes([box((0.01, 0.01, 0.01))])
+    r = ProxyRenderer(world, RADIUS)
+    r.reset([0, 0, 0.05])
+    updater = ModelUpdater(r)
+    updater.request_material(0, Material(123.0, force_shading=False))
+    updater.step(np.array([0, 0, 0.05]), DT)
+    assert not updater.pending and updater.applied_instantly == 1
+    assert world.frames[0, F_STIFFNESS] == 123.0 and world.frames[0, F_SHADING] == 0.0

@@ -11,30 +11,30 @@ import pytest
 
 from operator_client.blend import ModelUpdater
 from operator_client.devices.base import DeviceState, DeviceTimeoutError, HapticDevice
-from operator_client.devices.sim import SimDevice, press
+from operator_client.devices.sim import SimConfig, SimDevice, press
 from operator_client.loop import (
-    CMD_ESTOP,
-    CMD_SET_GEOMETRY,
-    CMD_STOP,
-    EV_DONE,
-    EV_ERROR,
-    EV_READY,
-    EV_RELEASED,
-    STATE_WIDTH,
     HapticLoop,
     HapticProcessConfig,
     LoopConfig,
     ObjectSpec,
     Pacer,
-    S,
     haptic_main,
 )
 from operator_client.meshes import box
 from operator_client.metrics import summarize
 from operator_client.proxy import ProxyRenderer
+from operator_client.records import (
+    MESSAGE_DTYPE,
+    STATE_DTYPE,
+    Command,
+    Event,
+    message,
+    message_text,
+    read_done,
+)
 from operator_client.safety import FLAG_ESTOP, SafetyConfig, SafetyFilter
-from operator_client.shm import MESSAGE_DTYPE, GeometryPublisher, SPSCRing, float_ring_dtype
-from operator_client.world import ObjectGeometry, World
+from operator_client.shm import GeometryPublisher, SPSCRing
+from operator_client.world import Material, ObjectGeometry, Pose, World
 
 
 class FakeClock:
@@ -201,8 +201,10 @@ def test_run_records_lateness_and_compute_in_virtual_time():
     loop.record = lambda row: rows.append(row.copy())
     loop.run(Pacer(1_000_000, 150_000, clock=fc.clock, sleep=fc.sleep), max_ticks=1500)
     rows = np.array(rows)
-    assert rows.shape == (1500, STATE_WIDTH)
-    assert np.all(rows[:, S["lateness_us"]] < 1.0)  # fake clock: spin lands on the deadline
+    assert rows.shape == (1500,) and rows.dtype == STATE_DTYPE
+    assert np.all(rows["lateness_us"] < 1.0)  # fake clock: spin lands on the deadline
+    np.testing.assert_array_equal(rows["tick"], np.arange(1, 1501))
+    np.testing.assert_allclose(rows["time_s"], np.arange(1, 1501) * 1e-3)
     summary = summarize(rows)
     assert summary["ticks"] == 1500 and summary["missed_deadlines"] == 0
     assert summary["contact_fraction"] > 0.3
@@ -219,8 +221,10 @@ def _drain(ring, kind, timeout=120.0):
     seen = []
     while time.monotonic() < end:
         for ev in ring.pop_many():
-            seen.append((int(ev["kind"]), ev["text"].decode()))
-            if int(ev["kind"]) in (kind, EV_ERROR):
+            seen.append((int(ev["kind"]), message_text(ev)))
+            if int(ev["kind"]) == Event.DONE:
+                seen[-1] = (Event.DONE, read_done(ev))
+            if int(ev["kind"]) in (kind, Event.ERROR):
                 return seen
         time.sleep(0.01)
     raise AssertionError(f"no event {kind}: {seen}")
@@ -232,20 +236,16 @@ def test_haptic_process_swaps_meshes_and_stops():
     pub = GeometryPublisher()
     commands = SPSCRing.create(64, MESSAGE_DTYPE)
     events = SPSCRing.create(64, MESSAGE_DTYPE)
-    states = SPSCRing.create(20_000, float_ring_dtype(STATE_WIDTH))
+    states = SPSCRing.create(20_000, STATE_DTYPE)
     small, big = box((0.02, 0.02, 0.01)), box((0.02, 0.02, 0.012))
     try:
         first = pub.publish(
             ObjectGeometry.from_mesh(small.vertices, small.faces, small.normals, 1.0)
         )
         cfg = HapticProcessConfig(
-            objects=[ObjectSpec("box", (1, 0, 0, 0), (0, 0, 0), {"stiffness": 800.0}, first)],
+            objects=[ObjectSpec("box", Pose(), Material(800.0), first)],
             radius=0.001,
-            device={
-                "kind": "sim",
-                "script": "press",
-                "script_args": {"point": [0, 0, 0.01], "depth": 0.004, "hold": 30.0},
-            },
+            device=SimConfig("press", {"point": [0, 0, 0.01], "depth": 0.004, "hold": 30.0}),
             command_ring=commands.name,
             state_ring=states.name,
             event_ring=events.name,
@@ -254,28 +254,41 @@ def test_haptic_process_swaps_meshes_and_stops():
         p = multiprocessing.get_context("spawn").Process(target=haptic_main, args=(cfg,))
         p.start()
         try:
-            seen = _drain(events, EV_READY)
-            assert seen[-1][0] == EV_READY, seen
+            seen = _drain(events, Event.READY)
+            assert seen[-1][0] == Event.READY, seen
             second = pub.publish(
                 ObjectGeometry.from_mesh(big.vertices, big.faces, big.normals, 1.0)
             )
-            commands.push((CMD_SET_GEOMETRY, 0, np.zeros(12), second.encode()))
-            seen = _drain(events, EV_RELEASED)
-            assert seen[-1] == (EV_RELEASED, first)
+            commands.push(message(Command.SET_GEOMETRY, 0, second))
+            seen = _drain(events, Event.RELEASED)
+            assert seen[-1] == (Event.RELEASED, first)
             assert pub.release(first)
-            commands.push((CMD_ESTOP, -1, np.zeros(12), b""))
-            commands.push((CMD_STOP, -1, np.zeros(12), b""))
-            seen = _drain(events, EV_DONE)
-            assert seen[-1][0] == EV_DONE
+            commands.push(message(Command.SET_POSE, 7))  # no object 7: reported, not fatal
+            seen = _drain(events, Event.ERROR)
+            assert seen[-1] == (Event.ERROR, "command 4: no object 7")
+            commands.push(message(Command.ESTOP))
+            rows = [states.pop_many()]
+            end = time.monotonic() + 60
+            while not (rows[-1]["flags"].astype(int) & FLAG_ESTOP).any():
+                assert time.monotonic() < end, "the e-stop never reached the loop"
+                time.sleep(0.01)
+                rows.append(states.pop_many())
+            commands.push(message(Command.STOP))
+            seen = _drain(events, Event.DONE)
+            assert seen[-1][0] == Event.DONE
+            done = seen[-1][1]
             p.join(timeout=30)
             assert p.exitcode == 0
         finally:
             if p.is_alive():
                 p.terminate()
                 p.join()
-        rows = states.pop_many()
-        assert rows.shape[0] > 0 and np.all(np.isfinite(rows))
-        assert np.all(np.diff(rows[:, S["tick"]]) == 1)  # every tick recorded, in order
+        rows = np.concatenate([*rows, states.pop_many()])
+        assert rows.shape[0] == done.ticks and done.ring_dropped == 0
+        assert np.all(np.isfinite(rows.view(np.float64)))
+        assert np.all(np.diff(rows["tick"]) == 1)  # every tick recorded, in order
+        assert rows[-1]["flags"].astype(int) & FLAG_ESTOP  # latched to the end
+        assert rows[-1]["missed"] == done.missed
     finally:
         pub.close()
         for ring in (commands, events, states):

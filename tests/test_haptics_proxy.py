@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from operator_client import collision
 from operator_client.meshes import box, plate
-from operator_client.proxy import ProxyRenderer
+from operator_client.proxy import IO_OVER_BUDGET, IO_SHADED, ProxyRenderer
 from operator_client.world import Material, Pose, World
 from tessellator import sphere, tessellate, torus
 from tessellator.aabb import build_aabb_tree, closest_points
@@ -99,7 +99,7 @@ def test_shading_is_per_object_and_off_for_flat_faces():
     r.reset([0.003, 0.002, 0.02])
     f = settle(r, [0.004, 0.002, 0.009])
     assert f[0] == pytest.approx(0.0, abs=1e-6) and f[1] == pytest.approx(0.0, abs=1e-6)
-    assert r.io[24] == 0.0  # flat faces: the shading stage had nothing to bend
+    assert r.io[IO_SHADED] == 0.0  # flat faces: the shading stage had nothing to bend
 
 
 def _stroke_cube_paths():
@@ -256,7 +256,7 @@ def test_budget_exhausted_keeps_the_proxy_still():
     r.reset([0, 0, R + 0.01])
     before = r.proxy
     r.step(np.array([0.0, 0.0, 0.0]), DT)  # a long sweep through many triangles
-    assert r.io[14] == 1.0  # over budget
+    assert r.io[IO_OVER_BUDGET] == 1.0  # over budget
     assert np.array_equal(r.proxy, before)
     assert r.clearances()[0] > 0
 

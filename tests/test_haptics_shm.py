@@ -3,14 +3,26 @@
 from __future__ import annotations
 
 import multiprocessing
+import re
 
+import numba as nb
 import numpy as np
 import pytest
 
+from operator_client import shm
 from operator_client.meshes import box
 from operator_client.proxy import ProxyRenderer
-from operator_client.shm import (
+from operator_client.records import (
     MESSAGE_DTYPE,
+    Command,
+    material_message,
+    message,
+    message_text,
+    pose_message,
+    read_material,
+    read_pose,
+)
+from operator_client.shm import (
     GeometryPublisher,
     SharedArrays,
     SPSCRing,
@@ -123,12 +135,25 @@ def test_ring_checks_record_size():
 def test_message_ring_records():
     ring = SPSCRing.create(8, MESSAGE_DTYPE)
     try:
-        v = np.arange(12.0)
-        ring.push((6, 2, v, b"mmt_segment"))
+        ring.push(message(Command.SET_GEOMETRY, 2, "mmt_segment"))
+        pose = Pose.from_quaternion((0.5, 0.5, -0.5, 0.5), (0.01, -0.02, 0.03))
+        ring.push(pose_message(1, pose))
+        material = Material(1234.0, 2.5, 0.4, 0.3, False)
+        ring.push(material_message(3, material))
         rec = ring.pop()
-        assert int(rec["kind"]) == 6 and int(rec["object"]) == 2
-        assert rec["text"] == b"mmt_segment"
-        np.testing.assert_array_equal(rec["values"], v)
+        assert int(rec["kind"]) == Command.SET_GEOMETRY and int(rec["object"]) == 2
+        assert message_text(rec) == "mmt_segment"
+        rec = ring.pop()
+        assert int(rec["kind"]) == Command.SET_POSE and int(rec["object"]) == 1
+        got = read_pose(rec)
+        np.testing.assert_allclose(got.rotation, pose.rotation, atol=1e-12)
+        np.testing.assert_array_equal(got.translation, [0.01, -0.02, 0.03])
+        # first column of R(w, x, y, z): (1 - 2(y^2 + z^2), 2(xy + wz), 2(xz - wy)) = (0, 0, 1)
+        np.testing.assert_allclose(got.rotation[:, 0], [0, 0, 1], atol=1e-12)
+        rec = ring.pop()
+        assert int(rec["kind"]) == Command.SET_MATERIAL and int(rec["object"]) == 3
+        assert read_material(rec) == material
+        assert ring.pop() is None
     finally:
         ring.close()
         ring.unlink()
@@ -159,6 +184,151 @@ def test_ring_across_processes_loses_and_reorders_nothing():
                 break
         p.join(timeout=30)
         assert got == list(range(n))
+    finally:
+        ring.close()
+        ring.unlink()
+
+
+# -- memory ordering of the ring -----------------------------------------------------
+
+
+def _fresh_ir(func, signature) -> str:
+    """LLVM IR of ``func`` compiled anew (the cached build cannot be inspected)."""
+    fresh = nb.njit(signature, cache=False)(func.py_func)
+    return fresh.inspect_llvm(fresh.signatures[0])
+
+
+def _atomic_lines(ir: str) -> list[str]:
+    return [
+        line.strip()
+        for line in ir.splitlines()
+        if re.search(r"\batomic\b.*(acquire|release)", line)
+    ]
+
+
+def test_ring_indices_are_release_stores_and_acquire_loads():
+    word = nb.types.int64[::1]
+    loads = _atomic_lines(_fresh_ir(shm.load_acquire, nb.types.int64(word)))
+    stores = _atomic_lines(_fresh_ir(shm.store_release, nb.types.void(word, nb.types.int64)))
+    assert len(loads) == 1 and re.match(
+        r"%\S+ = load atomic i64, ptr %\S+ acquire, align 8", loads[0]
+    )
+    assert len(stores) == 1 and re.match(
+        r"store atomic i64 %\S+, ptr %\S+ release, align 8", stores[0]
+    )
+    a = np.zeros(1, np.int64)
+    shm.store_release(a, 41)
+    assert shm.load_acquire(a) == 41 and a[0] == 41
+
+
+@pytest.mark.parametrize(
+    ("triple", "store", "load"),
+    [
+        ("aarch64-unknown-linux-gnu", r"\bstlr\b", r"\bldar\b"),  # ARMv8: Apple, Jetson, Graviton
+        ("powerpc64le-unknown-linux-gnu", r"\blwsync\b", r"\bisync\b"),
+    ],
+)
+def test_the_same_instructions_are_ordered_on_weak_memory_cpus(triple, store, load):
+    """The ring's exact atomic instructions, lowered for weakly ordered CPUs, carry the
+    barriers that plain stores would not (x86-64 needs none: its loads and stores are
+    already ordered this way)."""
+    import llvmlite.binding as llvm
+
+    word = nb.types.int64[::1]
+    (ld,) = _atomic_lines(_fresh_ir(shm.load_acquire, nb.types.int64(word)))
+    (st,) = _atomic_lines(_fresh_ir(shm.store_release, nb.types.void(word, nb.types.int64)))
+    ld = re.sub(r"ptr %\S+", "ptr %p", re.sub(r"^%\S+ =", "%x =", ld))
+    st = re.sub(r"i64 %\S+,", "i64 %v,", re.sub(r"ptr %\S+", "ptr %p", st))
+    module = (
+        f"define void @publish(ptr %p, i64 %v) {{\n  {st}\n  ret void\n}}\n"
+        f"define i64 @observe(ptr %p) {{\n  {ld}\n  ret i64 %x\n}}\n"
+    )
+    llvm.initialize_all_targets()
+    llvm.initialize_all_asmprinters()
+    try:
+        target = llvm.Target.from_triple(triple)
+    except RuntimeError:
+        pytest.skip(f"this LLVM has no {triple} back end")
+    parsed = llvm.parse_assembly(module)
+    parsed.triple = triple
+    asm = target.create_target_machine().emit_assembly(parsed)
+    publish, observe = asm.split("observe:")[0], asm.split("observe:")[1]
+    assert re.search(store, publish), publish
+    assert re.search(load, observe), observe
+    plain = llvm.parse_assembly(
+        module.replace(" atomic", "").replace(" release", "").replace(" acquire", "")
+    )
+    plain.triple = triple
+    plain_asm = target.create_target_machine().emit_assembly(plain)
+    assert not re.search(store, plain_asm.split("observe:")[0])  # the barrier is the atomics'
+
+
+def test_every_push_and_pop_goes_through_the_ordered_accesses(monkeypatch):
+    calls = {"load": 0, "store": 0}
+    real_load, real_store = shm.load_acquire, shm.store_release
+
+    def load(word):
+        calls["load"] += 1
+        return real_load(word)
+
+    def store(word, value):
+        calls["store"] += 1
+        real_store(word, value)
+
+    monkeypatch.setattr(shm, "load_acquire", load)
+    monkeypatch.setattr(shm, "store_release", store)
+    ring = SPSCRing.create(2, float_ring_dtype(1))
+    try:
+        calls.update(load=0, store=0)
+        assert ring.push(np.ones(1)) and calls["store"] == 1  # publish head
+        assert ring.pop() is not None and calls == {"load": 1, "store": 2}  # see head, free slot
+        assert ring.pop() is None and calls["load"] == 2  # empty: head looked at again
+        ring.push(np.ones(1))
+        ring.push(np.ones(1))
+        loads = calls["load"]
+        assert not ring.push(np.ones(1)) and calls["load"] == loads + 1  # full: tail re-read
+    finally:
+        ring.close()
+        ring.unlink()
+
+
+RECORD = np.dtype([("seq", "<i8"), ("payload", "<f8", (30,)), ("check", "<f8")])
+
+
+def _stress_producer(name: str, n: int) -> None:
+    ring = SPSCRing.attach(name, RECORD)
+    rec = np.zeros((), RECORD)
+    i = 0
+    while i < n:
+        rec["seq"] = i
+        rec["payload"] = np.arange(30) + i
+        rec["check"] = float(np.sum(np.arange(30) + i)) + i
+        if ring.push(rec):
+            i += 1
+    ring.close()
+
+
+def test_ring_stress_two_processes_wide_records():
+    """256-byte records through a 16-slot ring: every record arrives once, in order, whole
+    (a consumer that saw ``head`` before the bytes would find a torn or stale record)."""
+    n = 30_000
+    ring = SPSCRing.create(16, RECORD)
+    try:
+        p = multiprocessing.get_context("spawn").Process(
+            target=_stress_producer, args=(ring.name, n)
+        )
+        p.start()
+        expected = 0
+        while expected < n:
+            for rec in ring.pop_many():
+                assert rec["seq"] == expected
+                np.testing.assert_array_equal(rec["payload"], np.arange(30) + expected)
+                assert rec["check"] == float(np.sum(rec["payload"])) + expected
+                expected += 1
+            if not p.is_alive() and len(ring) == 0:
+                break
+        p.join(timeout=60)
+        assert expected == n and p.exitcode == 0
     finally:
         ring.close()
         ring.unlink()

@@ -93,7 +93,7 @@ def stroke_args(path: str = "side") -> dict:
 
 def compute_row(world, mesh, path: str, build: float) -> dict:
     from operator_client.devices.sim import SimDevice, stroke
-    from operator_client.proxy import ProxyRenderer
+    from operator_client.proxy import IO_TESTS, ProxyRenderer
 
     renderer = ProxyRenderer(world, PROXY_RADIUS)
     script = stroke(**stroke_args(path))
@@ -111,7 +111,7 @@ def compute_row(world, mesh, path: str, build: float) -> dict:
         times[i] = clock() - start
         device.set_force(force)
         contact[i] = renderer.in_contact
-        tests[i] = renderer.io[13]
+        tests[i] = renderer.io[IO_TESTS]
     us = times / 1e3
     return {
         "run": f"compute {path}",
@@ -150,108 +150,43 @@ def loop_row(
     spin: bool,
     load: bool,
 ) -> dict:
-    from operator_client.loop import (
-        EV_DONE,
-        EV_ERROR,
-        EV_READY,
-        STATE_WIDTH,
-        HapticProcessConfig,
-        LoopConfig,
-        ObjectSpec,
-        haptic_main,
-    )
-    from operator_client.metrics import TickLog, summarize
-    from operator_client.shm import MESSAGE_DTYPE, GeometryPublisher, SPSCRing, float_ring_dtype
+    from operator_client.devices.sim import SimConfig
+    from operator_client.loop import LoopConfig
+    from operator_client.metrics import summarize
+    from operator_client.session import HapticSession
 
-    pub = GeometryPublisher()
-    commands = SPSCRing.create(64, MESSAGE_DTYPE)
-    events = SPSCRing.create(64, MESSAGE_DTYPE)
-    states = SPSCRing.create(int(rate * 30), float_ring_dtype(STATE_WIDTH))
+    loop = LoopConfig(
+        rate_hz=rate, duration_s=seconds, realtime=realtime, spin_s=150e-6 if spin else 0.0
+    )
+    device = SimConfig("strokes", stroke_args("side"), seed=1)
+    session = HapticSession(
+        world, PROXY_RADIUS, device, loop, log=lambda msg: _progress(f"  {label}: {msg}")
+    )
     ctx = multiprocessing.get_context("spawn")
     workers = []
-    log = TickLog()
-    ready = ""
+
+    def start_load(s: HapticSession) -> None:
+        if load and not workers:
+            ncpu = os.cpu_count() or 1
+            others = list(range(max(ncpu - 1, 1)))
+            w = ctx.Process(target=_load_worker, args=(time.time() + seconds, others), daemon=True)
+            w.start()
+            workers.append(w)
+
+    def progress(s: HapticSession, new_rows, elapsed: float) -> None:
+        t = summarize(s.ticks.rows)
+        _progress(
+            f"  {label}: {elapsed:5.1f} s, {t['ticks']} ticks, "
+            f"late p99 {t['lateness_us_p99']:.1f} us, "
+            f">100us {100 * t['late_over_100us_fraction']:.3f}%"
+        )
+
     try:
-        obj = world.objects[0]
-        m = obj.material
-        spec = ObjectSpec(
-            obj.name,
-            (1, 0, 0, 0),
-            (0, 0, 0),
-            {
-                "stiffness": m.stiffness,
-                "damping": m.damping,
-                "static_friction": m.static_friction,
-                "dynamic_friction": m.dynamic_friction,
-                "force_shading": m.force_shading,
-            },
-            pub.publish(obj.geometry),
-        )
-        loop = LoopConfig(
-            rate_hz=rate, duration_s=seconds, realtime=realtime, spin_s=150e-6 if spin else 0.0
-        )
-        cfg = HapticProcessConfig(
-            objects=[spec],
-            radius=PROXY_RADIUS,
-            device={
-                "kind": "sim",
-                "script": "strokes",
-                "script_args": stroke_args("side"),
-                "seed": 1,
-            },
-            command_ring=commands.name,
-            state_ring=states.name,
-            event_ring=events.name,
-            loop=loop,
-        )
-        proc = ctx.Process(target=haptic_main, args=(cfg,), daemon=True)
-        proc.start()
-        done = None
-        next_status = None
-        started = None
-        while True:
-            for ev in events.pop_many():
-                kind = int(ev["kind"])
-                if kind == EV_READY:
-                    ready = ev["text"].decode()
-                    started = time.perf_counter()
-                    next_status = started + 5
-                    _progress(f"  {label}: running {seconds:g} s ({ready})")
-                    if load:
-                        ncpu = os.cpu_count() or 1
-                        others = list(range(max(ncpu - 1, 1)))
-                        w = ctx.Process(
-                            target=_load_worker, args=(time.time() + seconds, others), daemon=True
-                        )
-                        w.start()
-                        workers.append(w)
-                elif kind == EV_ERROR:
-                    raise RuntimeError(ev["text"].decode())
-                elif kind == EV_DONE:
-                    done = ev["values"][:3].copy()
-            log.extend(states.pop_many())
-            if next_status is not None and time.perf_counter() >= next_status:
-                s = summarize(log.rows)
-                _progress(
-                    f"  {label}: {time.perf_counter() - started:5.1f} s, {s['ticks']} ticks, "
-                    f"late p99 {s['lateness_us_p99']:.1f} us, "
-                    f">100us {100 * s['late_over_100us_fraction']:.3f}%"
-                )
-                next_status += 5
-            if done is not None or not proc.is_alive():
-                break
-            time.sleep(0.02)
-        proc.join(timeout=10)
-        log.extend(states.pop_many())
+        s = session.run(start_load, report_every_s=5.0, on_report=progress)
     finally:
         for w in workers:
             w.terminate()
             w.join()
-        pub.close()
-        for ring in (commands, events, states):
-            ring.close()
-            ring.unlink()
-    s = summarize(log.rows, rate)
     return {
         "run": label,
         "triangles": world.objects[0].geometry.triangles,
@@ -266,7 +201,7 @@ def loop_row(
         "late_over_100us_fraction": s["late_over_100us_fraction"],
         "missed": s["missed_deadlines"],
         "contact_fraction": s["contact_fraction"],
-        "realtime": ready,
+        "realtime": session.realtime_status,
     }
 
 
