@@ -10,8 +10,8 @@
 All work on the plain arrays of one object's :class:`ObjectGeometry` (local
 frame, metres). A haptic tick must not pay Python's per-argument cost for
 every object, so the per-object arrays are passed to kernels as a row of raw
-addresses (``geometry_table``) and turned back into arrays by
-:func:`object_arrays`; the :class:`operator_client.world.World` keeps the
+addresses (:func:`geometry_row`, one row of the world's table) and turned back
+into arrays by :func:`object_arrays`; the :class:`operator_client.world.World` keeps the
 arrays alive for as long as their addresses are in its table.
 
 Guarantees of the sweep: if the sphere at ``p0`` is at distance >= r from every
@@ -84,15 +84,6 @@ def object_arrays(table, k):  # pragma: no cover - compiled
     count = nb.carray(_address_as_pointer(row[8]), (n,), np.int64)
     order = nb.carray(_address_as_pointer(row[9]), (m,), np.int64)
     return tri, fn, cn, lo, hi, left, right, start, count, order
-
-
-@nb.njit(cache=True, nogil=True, inline="always")
-def _root_disc(a, b, c):  # pragma: no cover - compiled
-    """Smaller root of a t^2 + 2 b t + c = 0 (a > 0), or inf if none."""
-    disc = b * b - a * c
-    if disc < 0.0:
-        return np.inf
-    return (-b - math.sqrt(disc)) / a
 
 
 @nb.njit(cache=True, nogil=True, inline="always")

@@ -102,10 +102,6 @@ class Watchdog:
         self.trips = 0
         self.reasons: tuple[str, ...] = ()
 
-    @property
-    def tripped(self) -> bool:
-        return self.clear_for < self.recover_time or bool(self.reasons)
-
     def update(self, dt: float, faults: tuple[str, ...]) -> float:
         step = dt / self.ramp_time
         if faults:
