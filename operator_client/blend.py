@@ -1,9 +1,10 @@
-"""Model updates without force jumps: pose interpolation, force-continuous mesh swaps.
+"""Model updates without force jumps: pose interpolation, force-continuous mesh and material swaps.
 
 New meshes, poses and materials arrive while the user may be touching the
-object. Replacing a parameter naively makes the force jump (Song et al.
-2018): with penetration ``d`` a stiffness step ``dk`` changes the force by
-``dk * d`` at once, and a surface moved by ``dx`` by ``k * dx``. The rules:
+object. Replacing a parameter naively makes the force jump (Song, Ding,
+Shang, Liang, "Model-mediated teleoperation with improved stability",
+IJARS 2018): with penetration ``d`` a stiffness step ``dk`` changes the force
+by ``dk * d`` at once, and a surface moved by ``dx`` by ``k * dx``. The rules:
 
 * **Not in contact** (and the update would not put the object onto the
   proxy): applied at once.
