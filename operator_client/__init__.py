@@ -10,6 +10,8 @@ CHAI3D-like small concepts, one module each:
 * :mod:`.safety` - clamp, slew limit, NaN guard, watchdog, latching e-stop.
 * :mod:`.devices` - device interface, simulated hand, SpaceMouse (hidapi).
 * :mod:`.loop` - the haptic process: absolute-deadline pacing, metrics.
+* :mod:`.records` - the records that cross the process boundary (state, commands, events).
+* :mod:`.session` - :class:`HapticSession`: runs the haptic process, start to teardown.
 * :mod:`.shm` - shared-memory meshes (double-buffered) and SPSC ring buffers.
 * :mod:`.model_source` - local tessellation or the HTTP tessellation service.
 * :mod:`.client` / :mod:`.cli` - ``mmt operator``.
