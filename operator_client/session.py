@@ -319,7 +319,7 @@ class HapticSession:
         self._closed = True
         process = self.process
         try:
-            if process is not None:
+            if process is not None and process.pid is not None:  # started
                 if self.done is None and process.is_alive():
                     self.stop()
                 process.join(timeout=10)

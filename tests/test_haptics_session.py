@@ -12,12 +12,16 @@ import pytest
 from operator_client.devices import DeviceConfigError, HidConfig, SimConfig
 from operator_client.loop import LoopConfig
 from operator_client.meshes import box
+from operator_client.safety import SafetyConfig
 from operator_client.session import HapticProcessError, HapticSession
 from operator_client.shm import SharedArrays, SPSCRing
 from operator_client.world import Material, ObjectGeometry, Pose, World
 
 BOX = (0.02, 0.02, 0.01)  # half-sizes, m: the top face is z = 0.01
 PRESS = SimConfig("press", {"point": [0, 0, 0.01], "depth": 0.004, "hold": 60.0})
+LOOP = LoopConfig(realtime=False, duration_s=60.0)
+#: a loaded test machine wakes the loop milliseconds late; here that must not trip the watchdog
+TIMING_BLIND = SafetyConfig(late_bound=10.0)
 
 
 def box_world(material: Material) -> World:
@@ -36,9 +40,7 @@ def stiffness_seen(records: np.ndarray) -> np.ndarray:
 
 
 def test_material_change_reaches_the_running_loop():
-    session = HapticSession(
-        box_world(Material(800.0)), 0.001, PRESS, LoopConfig(realtime=False, duration_s=60.0)
-    )
+    session = HapticSession(box_world(Material(800.0)), 0.001, PRESS, LOOP, TIMING_BLIND)
     sent_at: list[int] = []
 
     def on_poll(s: HapticSession) -> None:
@@ -64,7 +66,7 @@ def test_material_change_reaches_the_running_loop():
 
 def test_pose_and_mesh_updates_and_teardown():
     world = box_world(Material(800.0))
-    session = HapticSession(world, 0.001, PRESS, LoopConfig(realtime=False, duration_s=60.0))
+    session = HapticSession(world, 0.001, PRESS, LOOP, TIMING_BLIND)
     with pytest.raises(HapticProcessError, match="not running"):
         session.update_pose(0, Pose())
     taller = box((0.02, 0.02, 0.012))
@@ -131,3 +133,28 @@ def test_session_argument_errors():
     s = HapticSession(world, 0.001, PRESS)
     with pytest.raises(TypeError, match="Material"):
         s.update_material(0, {"stiffness": 1.0})
+
+
+def test_a_process_that_cannot_start_frees_the_rings(monkeypatch):
+    import multiprocessing.context
+
+    created = []
+    real_create = SPSCRing.create
+
+    def create(*args, **kwargs):
+        ring = real_create(*args, **kwargs)
+        created.append(ring.name)
+        return ring
+
+    def no_process(self):
+        raise OSError("fork: resource temporarily unavailable")
+
+    monkeypatch.setattr(SPSCRing, "create", staticmethod(create))
+    monkeypatch.setattr(multiprocessing.context.SpawnProcess, "start", no_process)
+    session = HapticSession(box_world(Material(800.0)), 0.001, PRESS)
+    with pytest.raises(OSError, match="resource temporarily unavailable"):
+        session.start()
+    assert len(created) == 3 and session.publisher.segments == {}
+    for name in created:
+        with pytest.raises(FileNotFoundError):
+            SPSCRing.attach(name, np.dtype(np.float64))
