@@ -46,18 +46,20 @@ from operator_client.proxy import IO_ACTIVE, IO_PROXY, IO_TESTS, ProxyRenderer
 from operator_client.records import (
     MESSAGE_DTYPE,
     STATE_DTYPE,
-    STATE_FIELDS,
-    STATE_WIDTH,
     Command,
     Done,
     Event,
-    S,
     done_message,
     message,
     message_text,
     read_material,
     read_pose,
 )
+
+# re-exported: the state record's names used to live here
+from operator_client.records import STATE_FIELDS as STATE_FIELDS
+from operator_client.records import STATE_WIDTH as STATE_WIDTH
+from operator_client.records import S as S
 from operator_client.safety import SafetyConfig, SafetyFilter
 from operator_client.shm import SharedArrays, SPSCRing, attach_geometry
 from operator_client.world import Material, ObjectGeometry, Pose, World, WorldObject
@@ -76,7 +78,6 @@ EV_RELEASED = Event.RELEASED
 EV_STATUS = Event.STATUS
 EV_ERROR = Event.ERROR
 EV_DONE = Event.DONE
-__all__ = ["STATE_FIELDS", "STATE_WIDTH", "S"]  # re-exported from operator_client.records
 
 
 @dataclass(frozen=True)
