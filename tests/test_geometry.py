@@ -129,7 +129,8 @@ def test_knot_insertion_leaves_the_surface_unchanged(surface, where, times, dire
 @given(nurbs_surfaces(), st.lists(st.floats(0, 1), min_size=1, max_size=6))
 def test_knot_refinement_leaves_the_surface_unchanged(surface, where):
     lo, hi = surface.domain_v
-    values = [lo + w * (hi - lo) for w in where]
+    # lo + 1.0 * (hi - lo) can round one ulp past hi: keep the knots inside the domain
+    values = [min(hi, lo + w * (hi - lo)) for w in where]
     # keep multiplicities within the degree
     q = surface.degree_v
     allowed = []
