@@ -183,4 +183,4 @@ def test_make_device_replays_a_report_file():
         dev.read()
     assert np.all(np.isfinite(dev.position))
     with pytest.raises(DeviceConfigError, match="kind"):
-        make_device({"kind": "falcon"}, 0.001)
+        make_device({"kind": "teapot"}, 0.001)

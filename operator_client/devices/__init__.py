@@ -4,7 +4,8 @@
   trajectories, deterministic with a seed: tests, demos, experiments.
 * :mod:`.hid` - 3Dconnexion SpaceMouse (position input, no force) through hidapi.
 
-The Falcon driver plugs in as another :class:`.base.HapticDevice`.
+* :mod:`.falcon` - Novint Falcon (FTDI transport, firmware upload, packets,
+  Stamper kinematics, homing) and an emulated Falcon for trying it without one.
 """
 
 from operator_client.devices.base import (
@@ -33,7 +34,8 @@ def make_device(spec: dict, dt: float) -> HapticDevice:
     ``{"kind": "sim", "script": "stroke", "script_args": {...}, "seed": 0,
     "max_force": 8.0, "workspace_radius": 0.05}`` or
     ``{"kind": "hid", "mode": "rate", "replay": None | path, "max_speed": 0.05,
-    "workspace_radius": 0.05}``.
+    "workspace_radius": 0.05}`` or a Falcon spec (``"falcon"`` / ``"falcon-emulated"``,
+    see :func:`operator_client.devices.falcon.make_falcon`).
     """
     kind = spec.get("kind")
     if kind == "sim":
@@ -62,4 +64,10 @@ def make_device(spec: dict, dt: float) -> HapticDevice:
             max_speed=float(spec.get("max_speed", 0.05)),
             workspace_radius=float(spec.get("workspace_radius", 0.05)),
         )
-    raise DeviceConfigError(f"device: unknown kind {kind!r}; choose from sim, hid")
+    if kind in ("falcon", "falcon-emulated"):
+        from operator_client.devices.falcon import make_falcon
+
+        return make_falcon(spec, dt)
+    raise DeviceConfigError(
+        f"device: unknown kind {kind!r}; choose from sim, hid, falcon, falcon-emulated"
+    )
