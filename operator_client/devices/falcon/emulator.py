@@ -18,7 +18,8 @@ What it simulates
   like the real firmware's resync on '<') advances the mechanism by ``dt``
   (virtual time: one packet = one haptic tick, deterministic) and queues one
   16-byte reply: encoder counts, grip buttons, homed flags.
-* **Mechanism** (numba, ``substeps`` semi-implicit Euler steps per packet):
+* **Mechanism** (numba, ``substeps`` semi-implicit Euler steps per packet,
+  Jacobian and inertia evaluated once per packet):
   three motors with inertia ``motor_inertia`` (kg m^2 at the arm) and
   viscous + Coulomb friction, driven by ``tau = -word / 10000`` N*m (words
   saturate at +-4095, as Novint's driver does), through Stamper's closed-form
@@ -167,14 +168,19 @@ def _step(words, homing, state, params, target_dev, target_v_dev, reply, buttons
     n = int(params[_SUBSTEPS])
     h = dt / n
     mh, kh, bh, inertia = params[_HAND_M], params[_HAND_K], params[_HAND_B], params[_INERTIA]
+    # the Jacobian and the inertia are held over the packet (the grip moves < 1 mm per ms)
+    pos = state[_P : _P + 3]
+    if not kin._ik(pos, angles):
+        for j in range(3):
+            state[_V + j] = 0.0
+        n = 0
+    _numeric_angle_jacobian(pos, m)
+    for a in range(3):  # inertia: m_hand I + I_m M^T M
+        for b in range(3):
+            s = m[0, a] * m[0, b] + m[1, a] * m[1, b] + m[2, a] * m[2, b]
+            lam[a, b] = inertia * s + (mh if a == b else 0.0)
+    kin._inv3(lam, lam_inv)
     for _ in range(n):
-        p0, p1, p2 = state[_P], state[_P + 1], state[_P + 2]
-        pos = state[_P : _P + 3]
-        if not kin._ik(pos, angles):
-            for j in range(3):
-                state[_V + j] = 0.0
-            break
-        _numeric_angle_jacobian(pos, m)
         # joint rates, friction, net joint torque
         for j in range(3):
             rate[j] = m[j, 0] * state[_V] + m[j, 1] * state[_V + 1] + m[j, 2] * state[_V + 2]
@@ -187,9 +193,9 @@ def _step(words, homing, state, params, target_dev, target_v_dev, reply, buttons
         for c in range(3):
             force[c] = m[0, c] * rate[0] + m[1, c] * rate[1] + m[2, c] * rate[2]
             force[c] += kh * (target[c] - state[_P + c]) + bh * (target_v[c] - state[_V + c])
-        d0 = p0 - kin.WORKSPACE_CENTRE[0]
-        d1 = p1 - kin.WORKSPACE_CENTRE[1]
-        d2 = p2 - kin.WORKSPACE_CENTRE[2]
+        d0 = state[_P] - kin.WORKSPACE_CENTRE[0]
+        d1 = state[_P + 1] - kin.WORKSPACE_CENTRE[1]
+        d2 = state[_P + 2] - kin.WORKSPACE_CENTRE[2]
         r = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         if r > params[_STOP_R]:
             n0, n1, n2 = d0 / r, d1 / r, d2 / r
@@ -198,12 +204,6 @@ def _step(words, homing, state, params, target_dev, target_v_dev, reply, buttons
             force[0] -= push * n0
             force[1] -= push * n1
             force[2] -= push * n2
-        # inertia: m_hand I + I_m M^T M
-        for a in range(3):
-            for b in range(3):
-                s = m[0, a] * m[0, b] + m[1, a] * m[1, b] + m[2, a] * m[2, b]
-                lam[a, b] = inertia * s + (mh if a == b else 0.0)
-        kin._inv3(lam, lam_inv)
         for c in range(3):
             acc = lam_inv[c, 0] * force[0] + lam_inv[c, 1] * force[1] + lam_inv[c, 2] * force[2]
             state[_V + c] += h * acc
@@ -517,6 +517,11 @@ class EmulatedFalcon:
             self.received += data
             self._emit(data)
         elif self.boot == "running" and _near(self.baud, fw.BAUD_NORMAL):
+            if not self._inbuf and len(data) == 16:  # the per-tick case: one whole frame
+                self._frame[:] = np.frombuffer(data, dtype=np.uint8)
+                if _decode_command(self._frame, self._cmd):
+                    self._packet()
+                    return
             self._inbuf += data
             self._run_commands()
         # anything else: wrong baud rate or no firmware - the bytes are lost
