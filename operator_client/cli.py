@@ -28,8 +28,12 @@ def cmd_operator(args: argparse.Namespace) -> int:
         raise UsageError(f"--rate: at most {MAX_RATE_HZ:g} Hz, got {rate:g}")
     duration = _positive("--duration", args.duration) if args.duration is not None else None
     report = _positive("--report-every", args.report_every)
-    if args.device != "sim" and args.script is not None:
-        raise UsageError("--script: only with --device sim")
+    if args.device not in ("sim", "falcon-emulated") and args.script is not None:
+        raise UsageError("--script: only with --device sim or falcon-emulated")
+    if args.firmware and not args.device.startswith("falcon"):
+        raise UsageError("--firmware: only with --device falcon or falcon-emulated")
+    if args.firmware and not Path(args.firmware).is_file():
+        raise UsageError(f"--firmware: file not found: {args.firmware}")
     if args.hid_replay and not Path(args.hid_replay).is_file():
         raise UsageError(f"--hid-replay: file not found: {args.hid_replay}")
     scene = load_scene(args.scene)
@@ -46,13 +50,21 @@ def cmd_operator(args: argparse.Namespace) -> int:
             find_spacemouse()
         except DeviceError as exc:
             raise UsageError(f"--device hid: {exc}") from None
+    if args.device == "falcon":
+        from operator_client.devices.falcon.comm import find_falcons
+
+        try:
+            if not find_falcons():
+                raise UsageError("--device falcon: no Novint Falcon found; run 'mmt falcon probe'")
+        except DeviceError as exc:
+            raise UsageError(f"--device falcon: {exc}") from None
     try:
         source = make_source(args.tessellator)
         client = OperatorClient(scene, source)
         world = client.load_meshes()
     except ModelSourceError as exc:
         raise UsageError(str(exc)) from None
-    if args.device == "sim":
+    if args.device in ("sim", "falcon-emulated"):
         if target_name is None:
             shaped = [o.name for o in scene.objects if o.shape is not None]
             target_name = shaped[0] if shaped else scene.objects[0].name
@@ -66,6 +78,15 @@ def cmd_operator(args: argparse.Namespace) -> int:
 
         if duration is None:
             duration = SCRIPTS[script](**script_args).duration + 0.5
+        if args.device == "falcon-emulated":
+            from operator_client.devices.falcon.emulator import HomingThen
+
+            # the emulated hand homes the Falcon first, then runs the script
+            device.update(kind="falcon-emulated", firmware=args.firmware)
+            if args.duration is None:
+                duration += HomingThen(SCRIPTS[script](**script_args)).homing_time
+    elif args.device == "falcon":
+        device = {"kind": "falcon", "firmware": args.firmware}
     else:
         device = {"kind": "hid", "mode": args.hid_mode, "replay": args.hid_replay}
     try:
@@ -115,9 +136,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--device",
-        choices=("sim", "hid"),
+        choices=("sim", "hid", "falcon", "falcon-emulated"),
         default="sim",
-        help="sim: scripted virtual hand; hid: 3Dconnexion SpaceMouse (no force)",
+        help="sim: scripted virtual hand; hid: 3Dconnexion SpaceMouse (no force); falcon: "
+        "Novint Falcon; falcon-emulated: the Falcon driver on an emulated Falcon whose hand "
+        "homes it, then runs --script",
+    )
+    p.add_argument(
+        "--firmware",
+        metavar="FILE",
+        help="Falcon firmware to upload after power-up (default: $MMT_FALCON_FIRMWARE)",
     )
     p.add_argument("--scene", default="scenes/demo.yaml", help="scene file (YAML)")
     p.add_argument(
@@ -128,8 +156,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--script",
         choices=("stroke", "strokes", "press", "tap"),
-        help="sim hand script: stroke across the target (default), strokes (back and forth, "
-        "endlessly: use --duration), press and hold, tap",
+        help="sim / falcon-emulated hand script: stroke across the target (default), strokes "
+        "(back and forth, endlessly: use --duration), press and hold, tap",
     )
     p.add_argument(
         "--target",
