@@ -120,3 +120,23 @@ def test_operator_runs_the_demo_on_the_emulated_falcon(tmp_path):
         rows = list(csv.DictReader(f))
     forces = [abs(float(r["fz"])) for r in rows]
     assert max(forces) > 0.2  # after homing, the stroke's press reached the table / sphere
+
+
+def test_bench_falcon_writes_json_rows(tmp_path):
+    out = tmp_path / "rows.json"
+    r = subprocess.run(
+        [sys.executable, "-m", "mmt.cli", "bench", "falcon", "--ticks", "300"]
+        + ["--operator-seconds", "0", "--json", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(out.read_text())
+    runs = {row["run"]: row for row in rows}
+    assert {"driver tick", "baseline tick (numpy)", "device tick on emulator"} <= set(runs)
+    assert all("cost_p99_us" in row and "cost_p50_us" in row for row in rows)
+    tick = runs["driver tick"]
+    # accuracy (not timing): the exact Newton FK does not lag; libnifalcon's scheme does
+    assert tick["fk_error_p99_um"] < 0.01 < 50 < tick["libnifalcon_fk_error_p99_um"]
