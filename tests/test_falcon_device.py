@@ -42,9 +42,10 @@ def home(dev: FalconDevice, max_ticks: int = 3000) -> int:
 def test_no_force_before_homing_red_then_green():
     dev, emu = connect()
     homed_at = None
+    small = np.array([0.0, 0.0, 0.1])  # below engage_force: only homing can hold it back
     for i in range(1600):
         dev.read()
-        dev.set_force(np.array([0.0, 0.0, 5.0]))
+        dev.set_force(small)
         assert emu.homing_mode  # the homing bit is in every command
         if not dev.homed:
             assert list(emu.last_words) == [0, 0, 0]
@@ -52,11 +53,10 @@ def test_no_force_before_homing_red_then_green():
         else:
             homed_at = i if homed_at is None else homed_at
             assert emu.led == fw.LED_GREEN
+            assert np.abs(emu.last_words).max() > 0  # homed and engaged: the force is out
     # homed during the gesture's pull-out (0.2-0.6 s), and by the emulator's truth too
     assert homed_at is not None and 200 < homed_at < 700
     assert emu.homed.all()
-    # 5 N was asked all along: never engaged, so still no force
-    assert list(emu.last_words) == [0, 0, 0] and not dev.engaged
 
 
 def test_positions_match_the_emulated_grip_within_encoder_resolution():

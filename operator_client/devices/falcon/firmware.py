@@ -364,6 +364,7 @@ class FalconIO:
                 return self.parser.last
             if time.perf_counter() >= deadline:
                 break
+            time.sleep(2e-4)  # a transport that returns at once (the emulator): do not spin
         if self.parser.pending:
             raise ShortReadError(
                 f"Falcon reply: {self.parser.pending} of {FRAME_SIZE} bytes within "
