@@ -352,7 +352,9 @@ def run(args: argparse.Namespace) -> BenchResult:
     tick = next(r for r in rows if r["run"] == "driver tick")
     notes = [
         f"per tick: {args.ticks} ticks of a grip on a 20 mm circle at {args.speed:g} m/s; "
-        "ratios against the numpy baseline tick of the same run.",
+        "ratios against the numpy baseline tick of the same run. Compare p50: a baseline tick "
+        "takes ~0.2 ms, so on a loaded machine ~1% of them catch another process's time "
+        "slice, which sets its p99.",
         f"target driver tick p99 <= {TARGET_P99_US:g} us: "
         f"{'met' if tick['cost_p99_us'] <= TARGET_P99_US else 'NOT met'} "
         f"({tick['cost_p99_us']:.1f} us).",
