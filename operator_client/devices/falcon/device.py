@@ -164,9 +164,20 @@ class FalconDevice(HapticDevice):
                 t, blob, self.upload, self.sleep, self.log, self.event_char
             )
         t.purge()
+        self._warm_up()
         self.io = fw.FalconIO(t)
         self.log(f"connected; to home it, {HOMING_HELP} (LEDs turn from red to green)")
         self._send()
+
+    def _warm_up(self) -> None:
+        """Load every per-tick kernel now: the first force after homing must not wait ~20 ms
+        for numba to load a cached kernel inside a tick."""
+        p = kin.WORKSPACE_CENTRE.copy()
+        jac = np.empty((3, 3))
+        out = np.empty(3)
+        kin._encoders_to_device(np.zeros(3, dtype=np.int64), p, jac, out, 1e-12, 50)
+        kin._device_force_to_words(jac, np.zeros(3), self.max_force, np.zeros(3, dtype=np.int64))
+        fw.ReplyParser().feed(b"<AAAAAAAAAAAAAA>")
 
     def close(self) -> None:
         """Zero force (a few times: the firmware may not zero the motors on its own), disconnect."""
