@@ -77,7 +77,8 @@ def test_hid_spec_checks_and_builds():
 
 def test_unknown_kind_and_non_specs():
     with pytest.raises(
-        DeviceConfigError, match="device kind: unknown 'teapot'; choose from hid, sim"
+        DeviceConfigError,
+        match="device kind: unknown 'teapot'; choose from falcon, falcon-emulated, hid, sim",
     ):
         device_config({"kind": "teapot"})
     with pytest.raises(DeviceConfigError, match="device: must be a DeviceConfig or a mapping"):

@@ -3,6 +3,8 @@
 * :mod:`.sim` - a virtual hand (mass-spring-damper) following scripted
   trajectories, deterministic with a seed: tests, demos, experiments.
 * :mod:`.hid` - 3Dconnexion SpaceMouse (position input, no force) through hidapi.
+* :mod:`.falcon` - Novint Falcon (FTDI transport, firmware upload, packets,
+  Stamper kinematics, homing) and an emulated Falcon for trying it without one.
 
 Each kind of device has a typed spec, a frozen dataclass derived from
 :class:`.base.DeviceConfig` (:class:`.sim.SimConfig`, :class:`.hid.HidConfig`):
@@ -35,6 +37,7 @@ from operator_client.devices.base import (
     DeviceTimeoutError,
     HapticDevice,
 )
+from operator_client.devices.falcon import FalconConfig, FalconEmulatedConfig
 from operator_client.devices.hid import HidConfig
 from operator_client.devices.sim import SimConfig
 
@@ -49,6 +52,8 @@ __all__ = [
     "DeviceState",
     "DeviceTimeoutError",
     "HapticDevice",
+    "FalconConfig",
+    "FalconEmulatedConfig",
     "HidConfig",
     "SimConfig",
 ]
@@ -57,6 +62,8 @@ __all__ = [
 DEVICE_KINDS: dict[str, type[DeviceConfig]] = {
     SimConfig.kind: SimConfig,
     HidConfig.kind: HidConfig,
+    FalconConfig.kind: FalconConfig,
+    FalconEmulatedConfig.kind: FalconEmulatedConfig,
 }
 
 
