@@ -54,22 +54,54 @@ def _bspline_face(s: NurbsSurface):
     return BRepBuilderAPI_MakeFace(surf, 1e-7).Face()
 
 
-def occ_mesh(s: NurbsSurface, eps: float, repeat: int = 3) -> tuple[np.ndarray, np.ndarray, float]:
-    """Mesh with linear deflection ``eps``; returns vertices, faces and the median seconds."""
+def _shape(surfaces: list[NurbsSurface]):
+    """One face, or a compound of one face per patch (not sewn: OCC meshes each face)."""
+    if len(surfaces) == 1:
+        face = _bspline_face(surfaces[0])
+        return face, [face]
+    from OCP.BRep import BRep_Builder
+    from OCP.TopoDS import TopoDS_Compound
+
+    builder = BRep_Builder()
+    compound = TopoDS_Compound()
+    builder.MakeCompound(compound)
+    faces = [_bspline_face(s) for s in surfaces]
+    for f in faces:
+        builder.Add(compound, f)
+    return compound, faces
+
+
+def occ_mesh(
+    s: NurbsSurface | list[NurbsSurface], eps: float, repeat: int = 3
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Mesh with linear deflection ``eps``; returns vertices, faces and the median seconds.
+
+    A list of surfaces is meshed as one compound of faces in one call.
+    """
     from OCP.BRep import BRep_Tool
     from OCP.BRepMesh import BRepMesh_IncrementalMesh
     from OCP.TopLoc import TopLoc_Location
 
+    surfaces = s if isinstance(s, list) else [s]
     times = []
-    face = None
+    faces: list = []
     for _ in range(max(1, repeat)):
-        face = _bspline_face(s)  # a fresh face: BRepMesh caches its result on the shape
+        shape, faces = _shape(surfaces)  # fresh faces: BRepMesh caches its result on the shape
         t0 = time.perf_counter()
-        BRepMesh_IncrementalMesh(face, eps, False, 0.5, False)
+        BRepMesh_IncrementalMesh(shape, eps, False, 0.5, False)
         times.append(time.perf_counter() - t0)
-    tri = BRep_Tool.Triangulation_s(face, TopLoc_Location())
-    verts = np.array(
-        [[tri.Node(i).X(), tri.Node(i).Y(), tri.Node(i).Z()] for i in range(1, tri.NbNodes() + 1)]
+    verts_all, faces_all, offset = [], [], 0
+    for face in faces:
+        tri = BRep_Tool.Triangulation_s(face, TopLoc_Location())
+        n = tri.NbNodes()
+        verts_all.append(
+            np.array([[tri.Node(i).X(), tri.Node(i).Y(), tri.Node(i).Z()] for i in range(1, n + 1)])
+        )
+        tris = np.array([tri.Triangle(i).Get() for i in range(1, tri.NbTriangles() + 1)]) - 1
+        faces_all.append(tris + offset)
+        offset += n
+    return (
+        np.concatenate(verts_all),
+        np.concatenate(faces_all).astype(np.int64),
+        float(np.median(times)),
     )
-    faces = np.array([tri.Triangle(i).Get() for i in range(1, tri.NbTriangles() + 1)]) - 1
-    return verts, faces.astype(np.int64), float(np.median(times))
