@@ -55,9 +55,11 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from tessellator.basis import basis_derivatives, find_spans
+from tessellator.bezier_eval import patch_normals, patch_points
 from tessellator.certify import fan_bounds, triangle_bounds
-from tessellator.evaluate import grid_derivatives, normals, points
-from tessellator.knots import bezier_patches
+from tessellator.evaluate import grid_derivatives
+from tessellator.knots import BezierPatches, bezier_patches
 from tessellator.surface import NurbsSurface
 
 MAX_STRETCH = 3.0
@@ -66,7 +68,8 @@ CORRECTION_MARGIN = 1.1
 SPREAD = 1  # fine samples beyond a failed piece that its correction also covers
 FILL_FACTORS = (1.1,)
 MAX_ROUNDS = 30
-_SAMPLES_PER_SPAN = 24
+_SAMPLES_PER_SPAN = 24  # fine samples per knot span along a row (4x as many across rows)
+_CHOICE_SAMPLES = 16  # per knot span, both directions: the grid that picks the row direction
 
 
 @dataclass
@@ -110,16 +113,27 @@ def _span_samples(breaks: np.ndarray, per_span: int) -> np.ndarray:
 
 
 def placement_metric(
-    surface: NurbsSurface, u: np.ndarray, v: np.ndarray
+    surface: NurbsSurface, u: np.ndarray, v: np.ndarray, d: dict | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Diagonal ``(H_uu, H_vv)`` of the placement metric on the grid ``u x v``.
 
-    Both are (len(u), len(v)).
+    Both are (len(u), len(v)). ``d`` may pass the grid derivatives up to order 2.
 
     Points where the normal is undefined (a collapsed boundary) take the largest
     value of their row.
     """
-    d = grid_derivatives(surface, u, v, 2)
+    h_uu, h_vv, ok = _raw_metric(grid_derivatives(surface, u, v, 2) if d is None else d)
+    return _fill_undefined(h_uu, ok), _fill_undefined(h_vv, ok)
+
+
+def _fill_undefined(h: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """``h`` with its undefined entries replaced by the largest defined value of their row."""
+    row_max = np.where(ok, h, 0.0).max(axis=1, keepdims=True)
+    return np.where(ok, h, row_max)
+
+
+def _raw_metric(d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(H_uu, H_vv, defined)`` from grid derivatives (see :func:`placement_metric`)."""
     su, sv = d[(1, 0)], d[(0, 1)]
     e = np.einsum("...i,...i", su, su)
     f = np.einsum("...i,...i", su, sv)
@@ -154,10 +168,163 @@ def placement_metric(
     wa22 = np.where(split, a1 * p22 + a2 * (1 - p22), a1)
     h_uu = np.abs(e * wa11 + f * wa21)
     h_vv = np.abs(f * wa12 + g * wa22)
-    for h in (h_uu, h_vv):
-        row_max = np.where(ok, h, 0.0).max(axis=1, keepdims=True)
-        h[:] = np.where(ok, h, row_max)
-    return h_uu, h_vv
+    return h_uu, h_vv, ok
+
+
+def grid_samples(surface: NurbsSurface, u: np.ndarray, v: np.ndarray):
+    """:func:`_sample_kernel` on the tensor grid ``u x v`` (basis values by Cox-de Boor)."""
+    n_u, n_v = surface.shape
+    p, q = surface.degree_u, surface.degree_v
+    su = find_spans(surface.knots_u, p, n_u, u)
+    sv = find_spans(surface.knots_v, q, n_v, v)
+    bu = basis_derivatives(surface.knots_u, p, su, np.clip(u, *surface.domain_u), 2)
+    bv = basis_derivatives(surface.knots_v, q, sv, np.clip(v, *surface.domain_v), 2)
+    return _sample_kernel(
+        np.ascontiguousarray(surface.homogeneous),
+        su - p,
+        sv - q,
+        np.ascontiguousarray(bu),
+        np.ascontiguousarray(bv),
+        MAX_STRETCH,
+    )
+
+
+@nb.njit(cache=True, nogil=True)
+def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover - compiled
+    """Per grid sample ``(u_i, v_j)``: the placement metric and what the placement needs.
+
+    pw : (n_u, n_v, 4) homogeneous control points; first_u (nu,), first_v (nv,):
+    first control index of each sample's span; bu (nu, 3, p+1), bv (nv, 3, q+1):
+    basis functions and their first two derivatives.
+
+    Returns the points, ``|S_u|``, ``|S_v|``, ``H_uu``, ``H_vv`` and "normal defined"
+    (as :func:`_raw_metric`), and the principal curvatures ``k1 >= k2`` (signed
+    along ``S_u x S_v``; 0 where the normal is undefined), in one pass.
+    """
+    nu, nv = first_u.shape[0], first_v.shape[0]
+    p1, q1 = bu.shape[2], bv.shape[2]
+    n_rows = pw.shape[0]
+    # contract v first: t[l, r, j, :] = sum_b N_b^(l)(v_j) Pw[r, first_v[j] + b]
+    t = np.zeros((3, n_rows, nv, 4))
+    for l in range(3):
+        for r in range(n_rows):
+            for j in range(nv):
+                for b in range(q1):
+                    c = bv[j, l, b]
+                    for k in range(4):
+                        t[l, r, j, k] += c * pw[r, first_v[j] + b, k]
+    h = np.empty((6, 4))
+    pts = np.empty((nu, nv, 3))
+    sqrt_e = np.empty((nu, nv))
+    sqrt_g = np.empty((nu, nv))
+    h_uu = np.empty((nu, nv))
+    h_vv = np.empty((nu, nv))
+    ok = np.empty((nu, nv), np.bool_)
+    k_hi = np.zeros((nu, nv))
+    k_lo = np.zeros((nu, nv))
+    p = np.empty(3)
+    su = np.empty(3)
+    sv = np.empty(3)
+    suu = np.empty(3)
+    suv = np.empty(3)
+    svv = np.empty(3)
+    inv_s2 = 1.0 / (stretch * stretch)
+    # derivative orders (k, l) of the six homogeneous values per sample
+    order_u = (0, 1, 0, 2, 1, 0)
+    order_v = (0, 0, 1, 0, 1, 2)
+    for i in range(nu):
+        for j in range(nv):
+            for o in range(6):
+                ku, lv = order_u[o], order_v[o]
+                for k in range(4):
+                    acc = 0.0
+                    for a in range(p1):
+                        acc += bu[i, ku, a] * t[lv, first_u[i] + a, j, k]
+                    h[o, k] = acc
+            w = h[0, 3]
+            wu, wv = h[1, 3], h[2, 3]
+            wuu, wuv, wvv = h[3, 3], h[4, 3], h[5, 3]
+            for c in range(3):
+                p[c] = h[0, c] / w
+                su[c] = (h[1, c] - wu * p[c]) / w
+                sv[c] = (h[2, c] - wv * p[c]) / w
+            for c in range(3):
+                suu[c] = (h[3, c] - 2 * wu * su[c] - wuu * p[c]) / w
+                suv[c] = (h[4, c] - wu * sv[c] - wv * su[c] - wuv * p[c]) / w
+                svv[c] = (h[5, c] - 2 * wv * sv[c] - wvv * p[c]) / w
+                pts[i, j, c] = p[c]
+            e = su[0] * su[0] + su[1] * su[1] + su[2] * su[2]
+            f = su[0] * sv[0] + su[1] * sv[1] + su[2] * sv[2]
+            g = sv[0] * sv[0] + sv[1] * sv[1] + sv[2] * sv[2]
+            sqrt_e[i, j] = math.sqrt(e)
+            sqrt_g[i, j] = math.sqrt(g)
+            n0 = su[1] * sv[2] - su[2] * sv[1]
+            n1 = su[2] * sv[0] - su[0] * sv[2]
+            n2_ = su[0] * sv[1] - su[1] * sv[0]
+            length = math.sqrt(n0 * n0 + n1 * n1 + n2_ * n2_)
+            good = length > 1e-9 * (e + g + 1e-300)
+            ok[i, j] = good
+            if not good:
+                h_uu[i, j] = 0.0
+                h_vv[i, j] = 0.0
+                continue
+            n0 /= length
+            n1 /= length
+            n2_ /= length
+            l2 = suu[0] * n0 + suu[1] * n1 + suu[2] * n2_
+            m2 = suv[0] * n0 + suv[1] * n1 + suv[2] * n2_
+            nn2 = svv[0] * n0 + svv[1] * n1 + svv[2] * n2_
+            det = e * g - f * f
+            w11 = (g * l2 - f * m2) / det
+            w12 = (g * m2 - f * nn2) / det
+            w21 = (e * m2 - f * l2) / det
+            w22 = (e * nn2 - f * m2) / det
+            tr = w11 + w22
+            dt = w11 * w22 - w12 * w21
+            disc = math.sqrt(max(tr * tr / 4 - dt, 0.0))
+            k1 = tr / 2 + disc
+            k2 = tr / 2 - disc
+            k_hi[i, j] = k1
+            k_lo[i, j] = k2
+            kmax = max(abs(k1), abs(k2))
+            a1 = abs(k1) + kmax * inv_s2
+            a2 = abs(k2) + kmax * inv_s2
+            if (k1 - k2) > 1e-12 * (kmax + 1e-300):
+                den = k1 - k2
+                p11 = (w11 - k2) / den
+                p22 = (w22 - k2) / den
+                wa11 = a1 * p11 + a2 * (1 - p11)
+                wa12 = (a1 - a2) * w12 / den
+                wa21 = (a1 - a2) * w21 / den
+                wa22 = a1 * p22 + a2 * (1 - p22)
+            else:
+                wa11, wa12, wa21, wa22 = a1, 0.0, 0.0, a1
+            h_uu[i, j] = abs(e * wa11 + f * wa21)
+            h_vv[i, j] = abs(f * wa12 + g * wa22)
+    du_len = np.empty((nu - 1, nv))
+    dv_len = np.empty((nu, nv - 1))
+    spread = np.zeros(nu)  # largest coordinate range along each row (0: a pole)
+    for i in range(nu):
+        for j in range(nv):
+            if i + 1 < nu:
+                du_len[i, j] = math.sqrt(
+                    (pts[i + 1, j, 0] - pts[i, j, 0]) ** 2
+                    + (pts[i + 1, j, 1] - pts[i, j, 1]) ** 2
+                    + (pts[i + 1, j, 2] - pts[i, j, 2]) ** 2
+                )
+            if j + 1 < nv:
+                dv_len[i, j] = math.sqrt(
+                    (pts[i, j + 1, 0] - pts[i, j, 0]) ** 2
+                    + (pts[i, j + 1, 1] - pts[i, j, 1]) ** 2
+                    + (pts[i, j + 1, 2] - pts[i, j, 2]) ** 2
+                )
+        for c in range(3):
+            lo = hi = pts[i, 0, c]
+            for j in range(nv):
+                lo = min(lo, pts[i, j, c])
+                hi = max(hi, pts[i, j, c])
+            spread[i] = max(spread[i], hi - lo)
+    return pts, sqrt_e, sqrt_g, h_uu, h_vv, ok, k_hi, k_lo, du_len, dv_len, spread
 
 
 @nb.njit(cache=True)
@@ -288,37 +455,98 @@ def _zip_all(offsets, v, xyz, collapsed, v_breaks):  # pragma: no cover - compil
 class _Context:
     """What every candidate mesh of one surface orientation shares (fill-independent).
 
-    A fine sample grid (24 samples per knot span in v, 96 in u) carries the
-    placement metric, the first fundamental form and 3-D distances between
-    neighbouring samples (for size gradation).
+    A fine sample grid (``per_span`` samples per knot span in v, ``across``
+    times as many in u: rows need their u-lines placed more finely than their
+    points) carries the placement metric, the first fundamental form and 3-D
+    distances between neighbouring samples (for size gradation). With
+    ``across = 1`` the same samples serve both row directions:
+    :meth:`transposed` is the context of the transposed surface without
+    evaluating anything again.
     """
 
-    def __init__(self, surface: NurbsSurface):
+    def __init__(
+        self,
+        surface: NurbsSurface,
+        _from: _Context | None = None,
+        per_span: int = _SAMPLES_PER_SPAN,
+        across: int = 4,
+    ):
+        if _from is not None:
+            self._init_transposed(surface, _from)
+            return
         self.s = surface
         self.patches = bezier_patches(surface)
         self.u_breaks = surface.breakpoints("u")
         self.v_breaks = surface.breakpoints("v")
-        self.v_fine = _span_samples(self.v_breaks, _SAMPLES_PER_SPAN)
-        self.u_fine = _span_samples(self.u_breaks, 4 * _SAMPLES_PER_SPAN)
+        self.v_fine = _span_samples(self.v_breaks, per_span)
+        self.u_fine = _span_samples(self.u_breaks, across * per_span)
         self.scale = surface.scale()
-        d = grid_derivatives(surface, self.u_fine, self.v_fine, 1)
-        self.sqrt_e = np.linalg.norm(d[(1, 0)], axis=-1)
-        self.sqrt_g = np.linalg.norm(d[(0, 1)], axis=-1)
-        self.h_uu, self.h_vv = placement_metric(surface, self.u_fine, self.v_fine)
-        pts = d[(0, 0)]
-        self.du_len = np.linalg.norm(np.diff(pts, axis=0), axis=-1)
-        self.dv_len = np.linalg.norm(np.diff(pts, axis=1), axis=-1)
-        tiny = 1e-12 * self.scale
-        self.fine_collapsed = np.ptp(pts, axis=1).max(axis=1) <= tiny
+        (
+            pts,
+            self.sqrt_e,
+            self.sqrt_g,
+            self._h_uu,
+            self._h_vv,
+            self._ok,
+            self.k1,
+            self.k2,
+            self.du_len,
+            self.dv_len,
+            spread,
+        ) = grid_samples(surface, self.u_fine, self.v_fine)
+        self.h_uu = _fill_undefined(self._h_uu, self._ok)
+        self.h_vv = _fill_undefined(self._h_vv, self._ok)
+        self.pts = pts
+        self.fine_collapsed = spread <= 1e-12 * self.scale
         # closed across the u boundary: first and last rows must be identical
         self.closed_u = bool(np.abs(pts[0] - pts[-1]).max() <= 1e-9 * self.scale)
         self.closed_v = bool(np.abs(pts[:, 0] - pts[:, -1]).max() <= 1e-9 * self.scale)
 
+    def _init_transposed(self, surface: NurbsSurface, c: _Context) -> None:
+        self.s = surface
+        nets = c.patches.nets.transpose(1, 0, 3, 2, 4)
+        self.patches = BezierPatches(
+            np.ascontiguousarray(nets), c.patches.v_intervals, c.patches.u_intervals
+        )
+        self.u_breaks, self.v_breaks = c.v_breaks, c.u_breaks
+        self.u_fine, self.v_fine = c.v_fine, c.u_fine
+        self.scale = c.scale
+        self.sqrt_e, self.sqrt_g = c.sqrt_g.T, c.sqrt_e.T
+        self._h_uu, self._h_vv, self._ok = c._h_vv.T, c._h_uu.T, c._ok.T
+        # swapping u and v flips the normal, and with it the sign of the curvatures
+        self.k1, self.k2 = -c.k2.T, -c.k1.T
+        self.h_uu = _fill_undefined(self._h_uu, self._ok)
+        self.h_vv = _fill_undefined(self._h_vv, self._ok)
+        self.pts = pts = c.pts.transpose(1, 0, 2)
+        self.du_len, self.dv_len = c.dv_len.T, c.du_len.T
+        self.fine_collapsed = np.ptp(pts, axis=1).max(axis=1) <= 1e-12 * self.scale
+        self.closed_u, self.closed_v = c.closed_v, c.closed_u
+
+    def transposed(self) -> _Context:
+        """The context of :func:`transpose` (surface) from the same samples."""
+        return _Context(transpose(self.s), _from=self)
+
     def collapsed(self, u_lines: np.ndarray) -> np.ndarray:
-        """(len(u_lines),) True where the whole row maps to one point (a pole)."""
-        n = self.v_fine.size
-        pts = points(self.s, np.repeat(u_lines, n), np.tile(self.v_fine, len(u_lines)))
-        return np.ptp(pts.reshape(len(u_lines), n, 3), axis=1).max(axis=1) <= 1e-12 * self.scale
+        """(len(u_lines),) True where the whole row maps to one point (a pole).
+
+        Only u-lines next to a collapsed fine sample are evaluated (a row between two
+        rows that are not single points is not one either in any surface we meet; if
+        it were, it would be zipped instead of fanned and its proofs would say so).
+        """
+        k = np.clip(np.searchsorted(self.u_fine, u_lines), 0, len(self.u_fine) - 1)
+        exact = self.u_fine[k] == u_lines
+        out = np.where(exact, self.fine_collapsed[k], False)
+        near = ~exact & (self.fine_collapsed[k] | self.fine_collapsed[np.maximum(k - 1, 0)])
+        if np.any(near):
+            lines = u_lines[near]
+            n = self.v_fine.size
+            pts = patch_points(
+                self.patches,
+                np.column_stack([np.repeat(lines, n), np.tile(self.v_fine, len(lines))]),
+            )
+            spread = np.ptp(pts.reshape(len(lines), n, 3), axis=1).max(axis=1)
+            out[near] = spread <= 1e-12 * self.scale
+        return out
 
 
 @nb.njit(cache=True)
@@ -432,7 +660,7 @@ class _RowBuilder:
         offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64)
         v = np.concatenate(rows)
         u = np.repeat(u_lines, [len(r) for r in rows])
-        xyz = points(self.s, u, v)
+        xyz = patch_points(self.patches, np.column_stack([u, v]))
         faces, interval, strip, fan = _zip_all(offsets, v, xyz, collapsed, self.v_breaks)
         u_patch = np.minimum(
             np.searchsorted(self.u_breaks, u_lines[strip], side="right") - 1, len(self.u_breaks) - 2
@@ -568,24 +796,46 @@ def adaptive_rows(
     forced: dict[str, np.ndarray] | None = None,
     transposed: bool | None = None,
 ) -> tuple[RowMesh, bool]:
-    """The certified row mesh with fewer triangles over both row directions.
+    """The certified row mesh in the row direction predicted to need fewer triangles.
 
     ``forced`` lists parameters that must be vertices on the boundary sides
     ("u0", "u1": v-values on the rows u = u_min, u_max; "v0", "v1": u-values on
-    the sides v = v_min, v_max); ``transposed`` pins the row direction. Returns
-    the mesh (in the surface's own parameters and orientation) and whether its
-    rows run along u. Raises :class:`OverBudget` when no candidate fits.
+    the sides v = v_min, v_max); ``transposed`` pins the row direction. Without
+    it, both directions are *placed* (no zipping, no proof) and the one whose
+    initial placement has fewer triangles is built; the other is built only if
+    the first does not fit the budget. Returns the mesh (in the surface's own
+    parameters and orientation) and whether its rows run along u. Raises
+    :class:`OverBudget` when no candidate fits.
     """
+
+    def context(flip: bool) -> _Context:
+        return surface_context(transpose_of(surface) if flip else surface)
+
+    def sides(flip: bool) -> dict[str, np.ndarray]:
+        return {(_SWAP[k] if flip else k): v for k, v in (forced or {}).items()}
+
+    if transposed is None:
+        fill = min(FILL_FACTORS)
+        coarse = surface._cache.get("adaptive_choice")
+        if coarse is None:
+            coarse = _Context(surface, per_span=_CHOICE_SAMPLES, across=1)
+            surface._cache["adaptive_choice"] = coarse
+        views = {False: coarse, True: coarse.transposed()}
+        guess = {
+            flip: predicted_triangles(_RowBuilder(views[flip], eps, fill, sides(flip)).place()[1])
+            for flip in (False, True)
+        }
+        order = sorted((False, True), key=lambda f: guess[f])
+    else:
+        order = [transposed]
     best: tuple[RowMesh, bool] | None = None
     over: OverBudget | None = None
-    for flip in (False, True) if transposed is None else (transposed,):
-        ctx = _Context(transpose(surface) if flip else surface)
-        sides = {(_SWAP[k] if flip else k): v for k, v in (forced or {}).items()}
+    for flip in order:
         for fill in FILL_FACTORS:
             # a candidate is abandoned as soon as it cannot beat the best one so far
             limit = max_triangles if best is None else min(max_triangles, len(best[0].faces))
             try:
-                mesh = _RowBuilder(ctx, eps, fill, sides).build(limit)
+                mesh = _RowBuilder(context(flip), eps, fill, sides(flip)).build(limit)
             except OverBudget as exc:
                 if best is None:
                     over = exc if over is None or exc.triangles < over.triangles else over
@@ -594,6 +844,8 @@ def adaptive_rows(
                 continue
             if best is None or len(mesh.faces) < len(best[0].faces):
                 best = (mesh, flip)
+        if best is not None:
+            break
     if best is None:
         raise over if over is not None else OverBudget(max_triangles + 1)
     mesh, flip = best
@@ -601,6 +853,27 @@ def adaptive_rows(
         mesh.params = mesh.params[:, ::-1].copy()
         mesh.faces = mesh.faces[:, [0, 2, 1]].copy()
     return mesh, flip
+
+
+def transpose_of(surface: NurbsSurface) -> NurbsSurface:
+    """:func:`transpose`, kept on the surface object (so its own caches are reused)."""
+    t = surface._cache.get("transposed")
+    if t is None:
+        t = surface._cache["transposed"] = transpose(surface)
+    return t
+
+
+def surface_context(surface: NurbsSurface) -> _Context:
+    """The placement context of ``surface``, kept on the surface object for later calls.
+
+    It depends on the surface only (not on eps), so tessellating the same object
+    again (another eps, a conformity rebuild, a budget search) skips the sampling.
+    A new or corrected surface is a new object and gets a new context.
+    """
+    ctx = surface._cache.get("adaptive_context")
+    if ctx is None:
+        ctx = surface._cache["adaptive_context"] = _Context(surface)
+    return ctx
 
 
 def boundary_side_params(
@@ -650,4 +923,6 @@ def boundary_side_params(
 
 def vertex_normals(surface: NurbsSurface, params: np.ndarray) -> np.ndarray:
     """(n, 3) exact unit normals at parameter pairs (pole-safe, see :func:`evaluate.normals`)."""
-    return normals(surface, params[:, 0], params[:, 1])
+    return patch_normals(
+        surface_context(surface).patches, params, surface.domain_u, surface.domain_v
+    )

@@ -98,7 +98,7 @@ def patches32() -> list[NurbsSurface]:
     # the circle as 4 cubic arcs: 13 points (x, y), the last equal to the first
     c = np.array([[1, 0], [1, _KAPPA], [_KAPPA, 1], [0, 1]])
     quarter = [c]
-    for k in range(1, 4):
+    for _ in range(3):
         rot = np.array([[0, -1], [1, 0]]) @ quarter[-1].T
         quarter.append(rot.T)
     circle = np.concatenate([quarter[0]] + [q[1:] for q in quarter[1:]])  # (13, 2)
