@@ -68,6 +68,8 @@ CORRECTION_MARGIN = 1.1
 SPREAD = 1  # fine samples beyond a failed piece that its correction also covers
 FILL_FACTORS = (1.1,)
 MAX_ROUNDS = 30
+GLOBAL_ROUNDS = 5  # rounds that place every row again; later rounds insert locally
+LOCAL_FRACTION = 0.02  # ... or earlier, once at most this share of the pieces fails
 _SAMPLES_PER_SPAN = 24  # fine samples per knot span along a row (4x as many across rows)
 _CHOICE_SAMPLES = 16  # per knot span, both directions: the grid that picks the row direction
 
@@ -698,75 +700,137 @@ class _RowBuilder:
             )
         return bounds
 
+    def _round(self, u_lines, rows, collapsed, max_triangles, cache):
+        """Zip the rows and prove every piece that is not in ``cache`` (keys, bounds)."""
+        count = predicted_triangles(rows)
+        if count > max_triangles:  # checked before the zipper allocates anything
+            raise OverBudget(count)
+        params, xyz, faces, pu, pv, strip, fan = self.zip_rows(u_lines, rows, collapsed)
+        keys = _piece_keys(params, faces, fan)
+        bounds = np.empty(len(faces))
+        known = np.zeros(len(faces), dtype=bool)
+        if cache is not None:  # pieces unchanged since the last round keep their proof
+            order = np.argsort(cache[0])
+            pos = np.clip(np.searchsorted(cache[0][order], keys), 0, len(order) - 1)
+            known = cache[0][order][pos] == keys
+            bounds[known] = cache[1][order][pos][known]
+        todo = ~known
+        bounds[todo] = self.prove(
+            params, xyz, faces[todo], pu[todo], pv[todo], strip[todo], fan[todo], u_lines, collapsed
+        )
+        return params, xyz, faces, strip, bounds, (keys, bounds)
+
     def build(self, max_triangles: int) -> RowMesh:
+        """Place, zip and prove until every piece is proven.
+
+        The first rounds place all rows again from the corrected size field (the
+        bulk of the corrections); once few pieces fail (:data:`LOCAL_FRACTION`) or
+        after :data:`GLOBAL_ROUNDS`, the rows are kept and each failing piece gets
+        a point inserted locally (the midpoint of its row edge) or its strip split
+        (a new row in the middle): only the strips around an insertion are zipped
+        and proven again.
+        """
         rounds = 0
         cache: tuple[np.ndarray, np.ndarray] | None = None
+        local = False
+        u_lines, rows, collapsed = self.place()
         while True:
-            u_lines, rows, collapsed = self.place()
-            count = predicted_triangles(rows)
-            if count > max_triangles:  # checked before the zipper allocates anything
-                raise OverBudget(count)
-            params, xyz, faces, pu, pv, strip, fan = self.zip_rows(u_lines, rows, collapsed)
-            keys = _piece_keys(params, faces, fan)
-            bounds = np.empty(len(faces))
-            known = np.zeros(len(faces), dtype=bool)
-            if cache is not None:  # pieces unchanged since the last round keep their proof
-                order = np.argsort(cache[0])
-                pos = np.clip(np.searchsorted(cache[0][order], keys), 0, len(order) - 1)
-                known = cache[0][order][pos] == keys
-                bounds[known] = cache[1][order][pos][known]
-            todo = ~known
-            bounds[todo] = self.prove(
-                params,
-                xyz,
-                faces[todo],
-                pu[todo],
-                pv[todo],
-                strip[todo],
-                fan[todo],
-                u_lines,
-                collapsed,
+            params, xyz, faces, strip, bounds, cache = self._round(
+                u_lines, rows, collapsed, max_triangles, cache
             )
-            cache = (keys, bounds)
             bad = bounds > self.eps
             if not bad.any() or rounds >= MAX_ROUNDS:
                 return RowMesh(params, faces, bounds, len(rows), rounds, self.fill)
             rounds += 1
-            self._correct(u_lines, params, xyz, faces[bad], strip[bad], bounds[bad])
+            along, row_of_edge, edge_v = _row_edges(u_lines, params, xyz, faces[bad], strip[bad])
+            local = local or rounds > GLOBAL_ROUNDS or bad.sum() <= LOCAL_FRACTION * len(faces)
+            if local:
+                u_lines, rows, collapsed = self._insert(
+                    u_lines, rows, collapsed, along, strip[bad], row_of_edge, edge_v
+                )
+            else:
+                self._correct(u_lines, params, faces[bad], strip[bad], bounds[bad], along)
+                u_lines, rows, collapsed = self.place()
 
-    def _correct(self, u_lines, params, xyz, faces, strip, bounds) -> None:
+    def _insert(self, u_lines, rows, collapsed, along, strip, row_of_edge, edge_v):
+        """Local refinement: row-edge midpoints into their rows, new rows splitting strips."""
+        rows = list(rows)
+        mid = 0.5 * (edge_v[:, 0] + edge_v[:, 1])
+        for r in np.unique(row_of_edge[along]):
+            if not collapsed[r]:
+                rows[r] = np.union1d(rows[r], mid[along & (row_of_edge == r)])
+        if self.ctx.closed_u and len(rows) > 1:  # the seam's two copies stay identical
+            both = np.union1d(rows[0], rows[-1])
+            rows[0], rows[-1] = both, both.copy()
+        split = np.unique(strip[~along])
+        if split.size:
+            lines = list(u_lines)
+            flags = list(collapsed)
+            for k in split[::-1]:  # from the top: lower indices stay valid
+                a, b = rows[k], rows[k + 1]
+                if collapsed[k] or collapsed[k + 1]:
+                    new = b if collapsed[k] else a
+                else:
+                    new = a if len(a) >= len(b) else b
+                lines.insert(k + 1, 0.5 * (u_lines[k] + u_lines[k + 1]))
+                rows.insert(k + 1, new.copy())
+                flags.insert(k + 1, False)
+            u_lines, collapsed = np.array(lines), np.array(flags)
+        return u_lines, rows, collapsed
+
+    def _correct(self, u_lines, params, faces, strip, bounds, along) -> None:
         """Raise the local density where proofs failed: along the row edge or across the strip."""
         c = self.ctx
         factor = np.minimum(np.sqrt(bounds / self.eps), 1e3) * CORRECTION_MARGIN
         corners = params[faces]  # (f, 3, 2)
-        on_low = corners[:, :, 0] == u_lines[strip][:, None]
-        # the two corners that share a row form the piece's row edge
-        pair = np.where((on_low.sum(axis=1) == 2)[:, None], on_low, ~on_low)
-        e = np.nonzero(pair)[1].reshape(-1, 2)
-        a = xyz[np.take_along_axis(faces, e[:, :1], 1)[:, 0]]
-        b = xyz[np.take_along_axis(faces, e[:, 1:], 1)[:, 0]]
-        apex_i = 3 - e.sum(axis=1)
-        apex = xyz[np.take_along_axis(faces, apex_i[:, None], 1)[:, 0]]
-        ab = b - a
-        t = np.clip(
-            np.einsum("ij,ij->i", apex - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300),
-            0,
-            1,
-        )
-        height = np.linalg.norm(apex - (a + t[:, None] * ab), axis=1)
-        along = np.linalg.norm(ab, axis=1) >= 1.15 * height
         iu0 = np.clip(np.searchsorted(c.u_fine, u_lines[strip]) - SPREAD, 0, None)
         iu1 = np.searchsorted(c.u_fine, u_lines[strip + 1]) + SPREAD
         iv0 = np.clip(np.searchsorted(c.v_fine, corners[:, :, 1].min(axis=1)) - SPREAD, 0, None)
         iv1 = np.searchsorted(c.v_fine, corners[:, :, 1].max(axis=1)) + SPREAD
         fu = np.ones(self.corr_u.shape)
         fv = np.ones(self.corr_v.shape)
-        for k in range(len(faces)):
-            target = fv if along[k] else fu
-            region = target[iu0[k] : iu1[k], iv0[k] : iv1[k]]
-            np.maximum(region, factor[k], out=region)
+        _raise_regions(fu, fv, along, iu0, iu1, iv0, iv1, factor)
         self.corr_u *= fu
         self.corr_v *= fv
+
+
+@nb.njit(cache=True)
+def _raise_regions(fu, fv, along, iu0, iu1, iv0, iv1, factor):  # pragma: no cover - compiled
+    for k in range(along.shape[0]):
+        target = fv if along[k] else fu
+        for i in range(iu0[k], min(iu1[k], target.shape[0])):
+            for j in range(iv0[k], min(iv1[k], target.shape[1])):
+                target[i, j] = max(target[i, j], factor[k])
+
+
+def _row_edges(u_lines, params, xyz, faces, strip):
+    """Per piece: is its row edge its long side (``along``), that edge's row and its v-ends.
+
+    The two corners of a piece that lie on the same row form its row edge; the
+    third is the apex on the other row. ``along`` is True where the row edge is
+    at least 1.15 times the apex height (refine along the row), False where the
+    strip is too high (split the strip).
+    """
+    corners = params[faces]  # (f, 3, 2)
+    on_low = corners[:, :, 0] == u_lines[strip][:, None]
+    low_edge = on_low.sum(axis=1) == 2
+    pair = np.where(low_edge[:, None], on_low, ~on_low)
+    e = np.nonzero(pair)[1].reshape(-1, 2)
+    ia = np.take_along_axis(faces, e[:, :1], 1)[:, 0]
+    ib = np.take_along_axis(faces, e[:, 1:], 1)[:, 0]
+    apex_i = 3 - e.sum(axis=1)
+    apex = xyz[np.take_along_axis(faces, apex_i[:, None], 1)[:, 0]]
+    a, b = xyz[ia], xyz[ib]
+    ab = b - a
+    t = np.clip(
+        np.einsum("ij,ij->i", apex - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300),
+        0,
+        1,
+    )
+    height = np.linalg.norm(apex - (a + t[:, None] * ab), axis=1)
+    along = np.linalg.norm(ab, axis=1) >= 1.15 * height
+    row = np.where(low_edge, strip, strip + 1)
+    return along, row, np.stack([params[ia, 1], params[ib, 1]], 1)
 
 
 def _piece_keys(params: np.ndarray, faces: np.ndarray, fan: np.ndarray) -> np.ndarray:

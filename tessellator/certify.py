@@ -22,10 +22,15 @@ local and converges to ``max_T |S - L|`` as T shrinks (Bernstein coefficients
 converge to function values at O(h^2)).
 
 The coefficients are exact in real arithmetic: ``N`` and ``w`` are sampled at
-the ``(n + 1)(n + 2) / 2`` lattice points ``(i x0 + j x1 + k x2) / n`` and the
+the ``K = (n + 1)(n + 2) / 2`` lattice points ``(i x0 + j x1 + k x2) / n`` and the
 Bernstein collocation matrix is inverted (a polynomial of degree n is fixed by
-those values). Float64 rounding of the samples is amplified at most by
-``|inverse|_inf``; that amount is added to every bound (:data:`ROUNDING`).
+those values). Float64 rounding: each sample carries a relative error below
+:data:`ROUNDING` (of the sample's magnitude), which the inverse amplifies at
+most by ``|inverse|_inf``; the ``K``-term sums of the inverse multiplication
+are computed in any order (the kernel lets the compiler reorder and fuse them),
+which adds at most ``K u |inverse|_inf`` times the largest sample (u the unit
+round-off, the standard bound for a sum in any order). Both amounts are added
+to every bound (``rounding = ROUNDING + (K + 8) u`` in :func:`triangle_bounds`).
 If some ``W_l <= 0`` (a large triangle over a strongly varying weight), the
 bound is infinite and the caller must refine.
 """
@@ -96,7 +101,101 @@ def _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv):  # pragma: no cover - comp
     return hx, hy, hz, hw
 
 
-@nb.njit(cache=True, nogil=True)
+_FAST = {"reassoc", "contract", "nsz"}  # reorder sums, fuse multiply-adds: see ROUNDING
+_CHUNK = 64  # triangles per parallel task (each task has its own scratch arrays)
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FAST)
+def _bound_one(
+    nets,
+    u_int,
+    v_int,
+    iu,
+    iv,
+    prm,
+    cor,
+    bary,
+    inverse,
+    inv_norm,
+    rounding,
+    reparam,
+    cu,
+    cv,
+    bu,
+    bv,
+    values,
+    edge_t,
+):  # pragma: no cover - compiled
+    """The bound of one triangle (see :func:`triangle_bounds`); scratch arrays passed in."""
+    k_count = bary.shape[0]
+    u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
+    v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
+    # reparametrisation psi: where along each edge the surface point over the
+    # parameter midpoint projects, clamped to [1/4, 3/4] (keeps psi inside T)
+    for e in range(3):
+        k, l = e, (e + 1) % 3
+        edge_t[e] = 0.5
+        if reparam:
+            x = 0.5 * (prm[k, 0] + prm[l, 0])
+            y = 0.5 * (prm[k, 1] + prm[l, 1])
+            s = min(1.0, max(0.0, (x - u0) / du))
+            r = min(1.0, max(0.0, (y - v0) / dv))
+            hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
+            ex = cor[l, 0] - cor[k, 0]
+            ey = cor[l, 1] - cor[k, 1]
+            ez = cor[l, 2] - cor[k, 2]
+            ee = ex * ex + ey * ey + ez * ez
+            if ee > 0.0:
+                tt = (
+                    (hx / hw - cor[k, 0]) * ex
+                    + (hy / hw - cor[k, 1]) * ey
+                    + (hz / hw - cor[k, 2]) * ez
+                ) / ee
+                edge_t[e] = min(0.75, max(0.25, tt))
+    magnitude = 0.0
+    wmax = 0.0
+    for k in range(k_count):
+        b0, b1, b2 = bary[k, 0], bary[k, 1], bary[k, 2]
+        x = b0 * prm[0, 0] + b1 * prm[1, 0] + b2 * prm[2, 0]
+        y = b0 * prm[0, 1] + b1 * prm[1, 1] + b2 * prm[2, 1]
+        s = min(1.0, max(0.0, (x - u0) / du))
+        r = min(1.0, max(0.0, (y - v0) / dv))
+        hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
+        # psi(b): quadratic map of the reference triangle, vertices fixed, edge
+        # midpoints sent to (1 - t) e_k + t e_l
+        g0 = b0 * (2 * b0 - 1) + 4 * b0 * b1 * (1 - edge_t[0]) + 4 * b2 * b0 * edge_t[2]
+        g1 = b1 * (2 * b1 - 1) + 4 * b0 * b1 * edge_t[0] + 4 * b1 * b2 * (1 - edge_t[1])
+        g2 = b2 * (2 * b2 - 1) + 4 * b1 * b2 * edge_t[1] + 4 * b2 * b0 * (1 - edge_t[2])
+        lx = g0 * cor[0, 0] + g1 * cor[1, 0] + g2 * cor[2, 0]
+        ly = g0 * cor[0, 1] + g1 * cor[1, 1] + g2 * cor[2, 1]
+        lz = g0 * cor[0, 2] + g1 * cor[1, 2] + g2 * cor[2, 2]
+        values[0, k] = hx - hw * lx
+        values[1, k] = hy - hw * ly
+        values[2, k] = hz - hw * lz
+        values[3, k] = hw
+        m = max(abs(hx), abs(hy), abs(hz)) + abs(hw) * max(abs(lx), abs(ly), abs(lz))
+        magnitude = max(magnitude, m)
+        wmax = max(wmax, abs(hw))
+    slack = rounding * inv_norm * magnitude
+    wslack = rounding * inv_norm * wmax
+    worst = 0.0
+    for l in range(k_count):
+        c0 = c1 = c2 = cw = 0.0
+        for k in range(k_count):
+            a = inverse[l, k]
+            c0 += a * values[0, k]
+            c1 += a * values[1, k]
+            c2 += a * values[2, k]
+            cw += a * values[3, k]
+        cw -= wslack
+        if cw <= 0.0:
+            return np.inf
+        ratio = (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw
+        worst = max(worst, ratio)
+    return worst
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
 def _bounds_kernel(
     nets,
     u_int,
@@ -124,79 +223,35 @@ def _bounds_kernel(
         cv[i] = 1.0
         for j in range(i):
             cv[i] = cv[i] * (q - j) / (j + 1)
-    bu = np.empty(p + 1)
-    bv = np.empty(q + 1)
-    values = np.empty((k_count, 4))
-    edge_t = np.empty(3)
-    out = np.empty(params.shape[0])
-    for t in range(params.shape[0]):
-        iu, iv = patch_u[t], patch_v[t]
-        u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
-        v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
-        # reparametrisation psi: where along each edge the surface point over the
-        # parameter midpoint projects, clamped to [1/4, 3/4] (keeps psi inside T)
-        for e in range(3):
-            k, l = e, (e + 1) % 3
-            edge_t[e] = 0.5
-            if reparam:
-                x = 0.5 * (params[t, k, 0] + params[t, l, 0])
-                y = 0.5 * (params[t, k, 1] + params[t, l, 1])
-                s = min(1.0, max(0.0, (x - u0) / du))
-                r = min(1.0, max(0.0, (y - v0) / dv))
-                hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
-                ex = corners[t, l, 0] - corners[t, k, 0]
-                ey = corners[t, l, 1] - corners[t, k, 1]
-                ez = corners[t, l, 2] - corners[t, k, 2]
-                ee = ex * ex + ey * ey + ez * ez
-                if ee > 0.0:
-                    tt = (
-                        (hx / hw - corners[t, k, 0]) * ex
-                        + (hy / hw - corners[t, k, 1]) * ey
-                        + (hz / hw - corners[t, k, 2]) * ez
-                    ) / ee
-                    edge_t[e] = min(0.75, max(0.25, tt))
-        magnitude = 0.0
-        wmax = 0.0
-        for k in range(k_count):
-            b0, b1, b2 = bary[k, 0], bary[k, 1], bary[k, 2]
-            x = b0 * params[t, 0, 0] + b1 * params[t, 1, 0] + b2 * params[t, 2, 0]
-            y = b0 * params[t, 0, 1] + b1 * params[t, 1, 1] + b2 * params[t, 2, 1]
-            s = min(1.0, max(0.0, (x - u0) / du))
-            r = min(1.0, max(0.0, (y - v0) / dv))
-            hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
-            # psi(b): quadratic map of the reference triangle, vertices fixed, edge
-            # midpoints sent to (1 - t) e_k + t e_l
-            g0 = b0 * (2 * b0 - 1) + 4 * b0 * b1 * (1 - edge_t[0]) + 4 * b2 * b0 * edge_t[2]
-            g1 = b1 * (2 * b1 - 1) + 4 * b0 * b1 * edge_t[0] + 4 * b1 * b2 * (1 - edge_t[1])
-            g2 = b2 * (2 * b2 - 1) + 4 * b1 * b2 * edge_t[1] + 4 * b2 * b0 * (1 - edge_t[2])
-            lx = g0 * corners[t, 0, 0] + g1 * corners[t, 1, 0] + g2 * corners[t, 2, 0]
-            ly = g0 * corners[t, 0, 1] + g1 * corners[t, 1, 1] + g2 * corners[t, 2, 1]
-            lz = g0 * corners[t, 0, 2] + g1 * corners[t, 1, 2] + g2 * corners[t, 2, 2]
-            values[k, 0] = hx - hw * lx
-            values[k, 1] = hy - hw * ly
-            values[k, 2] = hz - hw * lz
-            values[k, 3] = hw
-            m = max(abs(hx), abs(hy), abs(hz)) + abs(hw) * max(abs(lx), abs(ly), abs(lz))
-            magnitude = max(magnitude, m)
-            wmax = max(wmax, abs(hw))
-        slack = rounding * inv_norm * magnitude
-        wslack = rounding * inv_norm * wmax
-        worst = 0.0
-        for l in range(k_count):
-            c0 = c1 = c2 = cw = 0.0
-            for k in range(k_count):
-                a = inverse[l, k]
-                c0 += a * values[k, 0]
-                c1 += a * values[k, 1]
-                c2 += a * values[k, 2]
-                cw += a * values[k, 3]
-            cw -= wslack
-            if cw <= 0.0:
-                worst = np.inf
-                break
-            ratio = (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw
-            worst = max(worst, ratio)
-        out[t] = worst
+    n = params.shape[0]
+    out = np.empty(n)
+    chunks = (n + _CHUNK - 1) // _CHUNK
+    for c in nb.prange(chunks):
+        bu = np.empty(p + 1)
+        bv = np.empty(q + 1)
+        values = np.empty((4, k_count))
+        edge_t = np.empty(3)
+        for t in range(c * _CHUNK, min(n, (c + 1) * _CHUNK)):
+            out[t] = _bound_one(
+                nets,
+                u_int,
+                v_int,
+                patch_u[t],
+                patch_v[t],
+                params[t],
+                corners[t],
+                bary,
+                inverse,
+                inv_norm,
+                rounding,
+                reparam,
+                cu,
+                cv,
+                bu,
+                bv,
+                values,
+                edge_t,
+            )
     return out
 
 
@@ -224,6 +279,8 @@ def triangle_bounds(
     """
     n = patches.degree_u + patches.degree_v + (2 if reparam else 1)
     bary, inverse, inv_norm = lattice(n)
+    # per-sample rounding plus the reordered K-term sums (module docstring)
+    rounding = ROUNDING + (bary.shape[0] + 8) * np.finfo(float).eps
     return _bounds_kernel(
         np.ascontiguousarray(patches.nets),
         np.ascontiguousarray(patches.u_intervals),
@@ -235,7 +292,7 @@ def triangle_bounds(
         bary,
         inverse,
         inv_norm,
-        ROUNDING,
+        rounding,
         reparam,
     )
 
