@@ -55,6 +55,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from tessellator import two_sided
 from tessellator.basis import basis_derivatives, find_spans
 from tessellator.bezier_eval import patch_normals, patch_points
 from tessellator.certify import fan_bounds, triangle_bounds
@@ -69,6 +70,8 @@ SPREAD = 1  # fine samples beyond a failed piece that its correction also covers
 FILL_FACTORS = (1.1,)
 MAX_ROUNDS = 30
 GLOBAL_ROUNDS = 5  # rounds that place every row again; later rounds insert locally
+CALIBRATE = True  # rescale the size field once after the first proofs
+CALIBRATION_MARGIN = 1.05
 LOCAL_FRACTION = 0.02  # ... or earlier, once at most this share of the pieces fails
 _SAMPLES_PER_SPAN = 24  # fine samples per knot span along a row (4x as many across rows)
 _CHOICE_SAMPLES = 16  # per knot span, both directions: the grid that picks the row direction
@@ -84,6 +87,7 @@ class RowMesh:
     rows: int
     rounds: int
     fill: float
+    vertices: np.ndarray  # (n, 3) the positions the bounds were proven for
 
 
 class OverBudget(Exception):
@@ -329,7 +333,7 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover -
     return pts, sqrt_e, sqrt_g, h_uu, h_vv, ok, k_hi, k_lo, du_len, dv_len, spread
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _equidistribute(x, density, breaks, step):  # pragma: no cover - compiled
     """Points between consecutive breaks, ``integral(density) <= step`` between neighbours.
 
@@ -389,7 +393,7 @@ def _constrained(
     return _equidistribute(xs, np.interp(xs, x, density), np.union1d(breaks, extra), 1.0)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _zip_all(offsets, v, xyz, collapsed, v_breaks):  # pragma: no cover - compiled
     """Zip every strip.
 
@@ -524,6 +528,26 @@ class _Context:
         self.fine_collapsed = np.ptp(pts, axis=1).max(axis=1) <= 1e-12 * self.scale
         self.closed_u, self.closed_v = c.closed_v, c.closed_u
 
+    @property
+    def sigma(self) -> np.ndarray:
+        """Two-sided offset side ``sigma`` on the fine grid (:func:`two_sided.offset_sign`)."""
+        if getattr(self, "_sigma", None) is None:
+            self._sigma = two_sided.offset_sign(self.k1, self.k2, self._ok)
+        return self._sigma
+
+    @property
+    def creases_u(self) -> np.ndarray:
+        """u-values of crease lines (two-sided vertices on them stay on the surface)."""
+        if getattr(self, "_creases_u", None) is None:
+            self._creases_u = two_sided.crease_values(self.s, "u")
+        return self._creases_u
+
+    @property
+    def creases_v(self) -> np.ndarray:
+        if getattr(self, "_creases_v", None) is None:
+            self._creases_v = two_sided.crease_values(self.s, "v")
+        return self._creases_v
+
     def transposed(self) -> _Context:
         """The context of :func:`transpose` (surface) from the same samples."""
         return _Context(transpose(self.s), _from=self)
@@ -551,7 +575,7 @@ class _Context:
         return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _grade(h, du_len, dv_len, rate, periodic_v):  # pragma: no cover - compiled
     """Limit size growth: ``h(x) <= h(y) + rate * |x - y|`` between grid neighbours (3-D)."""
     h = h.copy()
@@ -587,9 +611,17 @@ class _RowBuilder:
     """
 
     def __init__(
-        self, ctx: _Context, eps: float, fill: float, forced: dict[str, np.ndarray] | None = None
+        self,
+        ctx: _Context,
+        eps: float,
+        fill: float,
+        forced: dict[str, np.ndarray] | None = None,
+        two_sided: bool = False,
+        pinned: bool = False,
     ):
         self.ctx = ctx
+        self.two_sided = two_sided
+        self.pinned = pinned  # two-sided: boundary vertices stay on the surface
         self.forced = {k: np.asarray(v, float) for k, v in (forced or {}).items() if len(v)}
         self.s = ctx.s
         self.patches = ctx.patches
@@ -610,6 +642,9 @@ class _RowBuilder:
             )
         h_u = np.minimum(h_u, big) / self.corr_u
         h_v = np.minimum(h_v, big) / self.corr_v
+        if self.two_sided:  # a straddling triangle may sag by (1 + OFFSET |sigma|) eps
+            grow = np.sqrt(1.0 + two_sided.OFFSET * np.abs(c.sigma))
+            h_u, h_v = h_u * grow, h_v * grow
         # where a parameter direction collapses (poles) the sizes mean nothing: let the
         # gradation below fill them in from the neighbours
         degenerate = np.minimum(c.sqrt_e, c.sqrt_g) <= 1e-9 * (c.sqrt_e + c.sqrt_g + 1e-300)
@@ -662,18 +697,43 @@ class _RowBuilder:
         offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64)
         v = np.concatenate(rows)
         u = np.repeat(u_lines, [len(r) for r in rows])
-        xyz = patch_points(self.patches, np.column_stack([u, v]))
+        uv = np.column_stack([u, v])
+        xyz = patch_points(self.patches, uv)
+        if self.two_sided:
+            xyz = self._offset(uv, xyz, offsets, collapsed)
         faces, interval, strip, fan = _zip_all(offsets, v, xyz, collapsed, self.v_breaks)
         u_patch = np.minimum(
             np.searchsorted(self.u_breaks, u_lines[strip], side="right") - 1, len(self.u_breaks) - 2
         )
-        return np.column_stack([u, v]), xyz, faces, u_patch, interval, strip, fan
+        return uv, xyz, faces, u_patch, interval, strip, fan
+
+    def _offset(self, uv, xyz, offsets, collapsed) -> np.ndarray:
+        """Vertices moved by ``OFFSET eps sigma`` along the exact normal (:mod:`two_sided`)."""
+        c, s = self.ctx, self.s
+        sigma = two_sided.interpolate(c.sigma, c.u_fine, c.v_fine, uv)
+        (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+        keep = np.isin(uv[:, 0], c.creases_u) | np.isin(uv[:, 1], c.creases_v)
+        if self.pinned:
+            keep |= (uv[:, 0] == u0) | (uv[:, 0] == u1) | (uv[:, 1] == v0) | (uv[:, 1] == v1)
+        delta = np.where(keep, 0.0, two_sided.OFFSET * self.eps * sigma)
+        n = patch_normals(self.patches, uv, s.domain_u, s.domain_v)
+        for r in np.nonzero(collapsed)[0]:  # every copy of a pole: one normal, one offset
+            n[offsets[r] : offsets[r + 1]] = n[offsets[r]]
+            delta[offsets[r] : offsets[r + 1]] = delta[offsets[r]]
+        self._delta = np.abs(delta)
+        return xyz + delta[:, None] * n
 
     def prove(self, params, xyz, faces, u_patch, v_patch, strip, fan, u_lines, collapsed):
         bounds = np.empty(len(faces))
         tri = ~fan
         bounds[tri] = triangle_bounds(
-            self.patches, u_patch[tri], v_patch[tri], params[faces[tri]], xyz[faces[tri]]
+            self.patches,
+            u_patch[tri],
+            v_patch[tri],
+            params[faces[tri]],
+            xyz[faces[tri]],
+            bubble=self.two_sided,
+            split_above=self.eps,
         )
         if fan.any():
             f = faces[fan]
@@ -740,8 +800,17 @@ class _RowBuilder:
             )
             bad = bounds > self.eps
             if not bad.any() or rounds >= MAX_ROUNDS:
-                return RowMesh(params, faces, bounds, len(rows), rounds, self.fill)
+                return RowMesh(params, faces, bounds, len(rows), rounds, self.fill, xyz)
             rounds += 1
+            if rounds == 1 and CALIBRATE:
+                # the metric's sag estimate is off by a shape-dependent factor: rescale
+                # the whole size field by the median ratio of proven to intended sag first
+                d = self._delta[faces].mean(axis=1) if self.two_sided else 0.0
+                ratio = float(np.median((bounds + d) / (self.eps + d)))
+                if ratio > 1.0:
+                    self.radius /= math.sqrt(ratio) * CALIBRATION_MARGIN
+                    u_lines, rows, collapsed = self.place()
+                    continue
             along, row_of_edge, edge_v = _row_edges(u_lines, params, xyz, faces[bad], strip[bad])
             local = local or rounds > GLOBAL_ROUNDS or bad.sum() <= LOCAL_FRACTION * len(faces)
             if local:
@@ -781,7 +850,10 @@ class _RowBuilder:
     def _correct(self, u_lines, params, faces, strip, bounds, along) -> None:
         """Raise the local density where proofs failed: along the row edge or across the strip."""
         c = self.ctx
-        factor = np.minimum(np.sqrt(bounds / self.eps), 1e3) * CORRECTION_MARGIN
+        # the sag of a piece shrinks as h^2; a two-sided piece's bound is about its
+        # sag minus its vertices' offset d, so h must shrink by sqrt((b + d) / (eps + d))
+        d = self._delta[faces].mean(axis=1) if self.two_sided else 0.0
+        factor = np.minimum(np.sqrt((bounds + d) / (self.eps + d)), 1e3) * CORRECTION_MARGIN
         corners = params[faces]  # (f, 3, 2)
         iu0 = np.clip(np.searchsorted(c.u_fine, u_lines[strip]) - SPREAD, 0, None)
         iu1 = np.searchsorted(c.u_fine, u_lines[strip + 1]) + SPREAD
@@ -794,7 +866,7 @@ class _RowBuilder:
         self.corr_v *= fv
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _raise_regions(fu, fv, along, iu0, iu1, iv0, iv1, factor):  # pragma: no cover - compiled
     for k in range(along.shape[0]):
         target = fv if along[k] else fu
@@ -859,8 +931,13 @@ def adaptive_rows(
     max_triangles: int,
     forced: dict[str, np.ndarray] | None = None,
     transposed: bool | None = None,
+    two_sided: bool = False,
+    pinned: bool = False,
 ) -> tuple[RowMesh, bool]:
     """The certified row mesh in the row direction predicted to need fewer triangles.
+
+    ``two_sided`` moves vertices off the surface (:mod:`tessellator.two_sided`);
+    ``pinned`` keeps boundary vertices on it (multi-patch objects).
 
     ``forced`` lists parameters that must be vertices on the boundary sides
     ("u0", "u1": v-values on the rows u = u_min, u_max; "v0", "v1": u-values on
@@ -886,7 +963,9 @@ def adaptive_rows(
             surface._cache["adaptive_choice"] = coarse
         views = {False: coarse, True: coarse.transposed()}
         guess = {
-            flip: predicted_triangles(_RowBuilder(views[flip], eps, fill, sides(flip)).place()[1])
+            flip: predicted_triangles(
+                _RowBuilder(views[flip], eps, fill, sides(flip), two_sided, pinned).place()[1]
+            )
             for flip in (False, True)
         }
         order = sorted((False, True), key=lambda f: guess[f])
@@ -899,7 +978,8 @@ def adaptive_rows(
             # a candidate is abandoned as soon as it cannot beat the best one so far
             limit = max_triangles if best is None else min(max_triangles, len(best[0].faces))
             try:
-                mesh = _RowBuilder(context(flip), eps, fill, sides(flip)).build(limit)
+                builder = _RowBuilder(context(flip), eps, fill, sides(flip), two_sided, pinned)
+                mesh = builder.build(limit)
             except OverBudget as exc:
                 if best is None:
                     over = exc if over is None or exc.triangles < over.triangles else over

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -135,11 +136,19 @@ def _grid_mesh(
 
 
 def _adaptive_mesh(
-    surfaces: list[NurbsSurface], eps: float, max_triangles: int
+    surfaces: list[NurbsSurface],
+    eps: float,
+    max_triangles: int,
+    two_sided: bool = False,
+    threads: int = 1,
 ) -> tuple[Mesh, dict[str, Any]]:
+    pinned = len(surfaces) > 1  # two-sided: shared patch boundaries stay on the surface
+
     def build(s: NurbsSurface, forced=None, transposed=None):
         try:
-            return adaptive.adaptive_rows(s, eps, max_triangles, forced, transposed)
+            return adaptive.adaptive_rows(
+                s, eps, max_triangles, forced, transposed, two_sided, pinned
+            )
         except adaptive.OverBudget as exc:
             # the adaptive count is only known by building it; the global-spacing count
             # is exact and cheap, and adaptive meshes have fewer triangles in practice
@@ -159,15 +168,15 @@ def _adaptive_mesh(
                 about=True,
             ) from None
 
-    results = [build(s) for s in surfaces]
+    results = parallel_map(build, [(s,) for s in surfaces], threads)
     if len(surfaces) > 1:
-        results = _conform_boundaries(surfaces, results, build)
+        results = _conform_boundaries(surfaces, results, build, threads=threads)
     verts, faces, norms, border = [], [], [], []
     offset, bound, details = 0, 0.0, []
     for s, (rm, transposed) in zip(surfaces, results, strict=True):
         u, v = rm.params[:, 0], rm.params[:, 1]
         (u0, u1), (v0, v1) = s.domain_u, s.domain_v
-        verts.append(points_at(s, u, v))
+        verts.append(rm.vertices)  # the positions the bounds were proven for
         norms.append(adaptive.vertex_normals(s, rm.params))
         faces.append(rm.faces + offset)
         border.append((u == u0) | (u == u1) | (v == v0) | (v == v1))
@@ -187,7 +196,8 @@ def _adaptive_mesh(
     v, f, n = drop_unreferenced(v, f, n)
     n = fill_missing_normals(v, f, n)
     bound += WELD_TOLERANCE * scale  # welding moves vertices by at most this much
-    return Mesh(v, f, n), {"error_bound": bound, "certified": bound <= eps, "surfaces": details}
+    extra = {"error_bound": bound, "certified": bound <= eps, "surfaces": details}
+    return Mesh(v, f, n), {**extra, "two_sided": two_sided}
 
 
 SIDES = ("u0", "u1", "v0", "v1")
@@ -200,7 +210,7 @@ def _side_values(s: NurbsSurface, params: np.ndarray, side: str) -> np.ndarray:
     return params[params[:, 1] == (v0 if side == "v0" else v1), 0]
 
 
-def _conform_boundaries(surfaces, results, build, rounds: int = 4):
+def _conform_boundaries(surfaces, results, build, rounds: int = 4, threads: int = 1):
     """Make patches that share boundary curves share their boundary vertices.
 
     Every boundary vertex of one patch that lies on a boundary side of another
@@ -219,7 +229,7 @@ def _conform_boundaries(surfaces, results, build, rounds: int = 4):
             p = rm.params
             on = (p[:, 0] == u0) | (p[:, 0] == u1) | (p[:, 1] == v0) | (p[:, 1] == v1)
             boundary.append(points_at(s, p[on, 0], p[on, 1]))
-        changed = False
+        rebuild = []
         for i, s in enumerate(surfaces):
             others = np.concatenate([b for j, b in enumerate(boundary) if j != i])
             span = max(s.domain_u[1] - s.domain_u[0], s.domain_v[1] - s.domain_v[0])
@@ -235,11 +245,34 @@ def _conform_boundaries(surfaces, results, build, rounds: int = 4):
                     forced[i][side] = np.unique(np.concatenate([forced[i].get(side, []), t]))
                     grew = True
             if grew:
-                results[i] = build(s, forced[i], results[i][1])
-                changed = True
-        if not changed:
+                rebuild.append(i)
+        if not rebuild:
             break
+        # every rebuild of a round uses the boundaries from before it: independent
+        redone = parallel_map(
+            build, [(surfaces[i], forced[i], results[i][1]) for i in rebuild], threads
+        )
+        for i, r in zip(rebuild, redone, strict=True):
+            results[i] = r
     return results
+
+
+def parallel_map(fn: Callable[..., Any], args: list[tuple], threads: int) -> list[Any]:
+    """``[fn(*a) for a in args]``, on up to ``threads`` threads (the kernels release the GIL)."""
+    if threads <= 1 or len(args) <= 1:
+        return [fn(*a) for a in args]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=min(threads, len(args))) as pool:
+        return list(pool.map(lambda a: fn(*a), args))
+
+
+def default_threads() -> int:
+    """Threads for the patches of a multi-patch object: the machine's cores (at most 8).
+
+    The HTTP service passes ``threads=1``: its worker processes take one core each.
+    """
+    return max(1, min(8, os.cpu_count() or 1))
 
 
 def tessellate(
@@ -248,6 +281,8 @@ def tessellate(
     method: str = "adaptive",
     max_triangles: int = DEFAULT_MAX_TRIANGLES,
     measure: bool = False,
+    two_sided: bool = False,
+    threads: int | None = None,
 ) -> Mesh:
     """Tessellate a NURBS surface (or a list of surfaces, into one mesh) to tolerance ``eps``.
 
@@ -260,6 +295,11 @@ def tessellate(
         study's step, not certified)
     max_triangles : int, budget checked before any mesh array is allocated
     measure : also run :func:`tessellator.measure.measure` and add ``measured_error``
+    two_sided : adaptive only: move vertices off the surface along the normal so the
+        triangles straddle it (about half the triangles; the bound stays two-sided and
+        certified, see :mod:`tessellator.two_sided`)
+    threads : patches of a multi-patch object tessellated in parallel on this many
+        threads (default :func:`default_threads`; 1 = sequential)
 
     Returns
     -------
@@ -291,9 +331,16 @@ def tessellate(
             f"eps: {eps:g} is below {MIN_RELATIVE_EPS:g} of the object's size "
             f"({size:g}); float64 geometry cannot certify that"
         )
+    if two_sided and method != "adaptive":
+        raise TessellationError(
+            f"two_sided: only the adaptive method moves vertices off the surface, got {method!r}"
+        )
+    threads = default_threads() if threads is None else threads
+    if not isinstance(threads, int) or threads < 1:
+        raise TessellationError(f"threads: must be a positive integer, got {threads!r}")
     start = time.perf_counter()
     if method == "adaptive":
-        mesh, extra = _adaptive_mesh(surfaces, eps, max_triangles)
+        mesh, extra = _adaptive_mesh(surfaces, eps, max_triangles, bool(two_sided), threads)
     else:
         mesh, extra = _grid_mesh(surfaces, eps, method, max_triangles)
     seconds = time.perf_counter() - start

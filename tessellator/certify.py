@@ -103,6 +103,16 @@ def _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv):  # pragma: no cover - comp
 
 _FAST = {"reassoc", "contract", "nsz"}  # reorder sums, fuse multiply-adds: see ROUNDING
 _CHUNK = 64  # triangles per parallel task (each task has its own scratch arrays)
+_WHOLE = np.eye(3)
+#: the four midpoint sub-triangles of the reference triangle (barycentric corners)
+_SUBS = np.array(
+    [
+        [[1, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5]],
+        [[0.5, 0.5, 0], [0, 1, 0], [0, 0.5, 0.5]],
+        [[0.5, 0, 0.5], [0, 0.5, 0.5], [0, 0, 1]],
+        [[0.5, 0.5, 0], [0, 0.5, 0.5], [0.5, 0, 0.5]],
+    ]
+)
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FAST)
@@ -119,6 +129,8 @@ def _bound_one(
     inv_norm,
     rounding,
     reparam,
+    bubble,
+    split_above,
     cu,
     cv,
     bu,
@@ -127,7 +139,6 @@ def _bound_one(
     edge_t,
 ):  # pragma: no cover - compiled
     """The bound of one triangle (see :func:`triangle_bounds`); scratch arrays passed in."""
-    k_count = bary.shape[0]
     u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
     v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
     # reparametrisation psi: where along each edge the surface point over the
@@ -152,10 +163,144 @@ def _bound_one(
                     + (hz / hw - cor[k, 2]) * ez
                 ) / ee
                 edge_t[e] = min(0.75, max(0.25, tt))
+    # cubic centroid bubble 27 b0 b1 b2 beta: psi(centroid) moves to the barycentric
+    # coordinates of the surface point over the centroid, projected on the triangle's
+    # plane; beta is scaled down until psi's cubic Bernstein coefficients are >= 0
+    beta0 = beta1 = beta2 = 0.0
+    if bubble:
+        x = (prm[0, 0] + prm[1, 0] + prm[2, 0]) / 3.0
+        y = (prm[0, 1] + prm[1, 1] + prm[2, 1]) / 3.0
+        s = min(1.0, max(0.0, (x - u0) / du))
+        r = min(1.0, max(0.0, (y - v0) / dv))
+        hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
+        e1x, e1y, e1z = cor[1, 0] - cor[0, 0], cor[1, 1] - cor[0, 1], cor[1, 2] - cor[0, 2]
+        e2x, e2y, e2z = cor[2, 0] - cor[0, 0], cor[2, 1] - cor[0, 1], cor[2, 2] - cor[0, 2]
+        dx, dy, dz = hx / hw - cor[0, 0], hy / hw - cor[0, 1], hz / hw - cor[0, 2]
+        a11 = e1x * e1x + e1y * e1y + e1z * e1z
+        a12 = e1x * e2x + e1y * e2y + e1z * e2z
+        a22 = e2x * e2x + e2y * e2y + e2z * e2z
+        r1 = dx * e1x + dy * e1y + dz * e1z
+        r2 = dx * e2x + dy * e2y + dz * e2z
+        det = a11 * a22 - a12 * a12
+        if det > 1e-12 * (a11 * a22 + 1e-300):
+            l1 = (r1 * a22 - r2 * a12) / det
+            l2 = (r2 * a11 - r1 * a12) / det
+            t0, t1, t2 = edge_t[0], edge_t[1], edge_t[2]
+            # psi at the centroid without the bubble, and psi's cubic B_111 coefficients
+            c0 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t0 + t2)
+            c1 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t1 + t0)
+            c2 = 1.0 - c0 - c1
+            beta0, beta1, beta2 = 1.0 - l1 - l2 - c0, l1 - c1, l2 - c2
+            m0 = ((3.0 - 4.0 * t0) + (4.0 * t2 - 1.0)) / 6.0
+            m1 = ((4.0 * t0 - 1.0) + (3.0 - 4.0 * t1)) / 6.0
+            m2 = ((4.0 * t1 - 1.0) + (3.0 - 4.0 * t2)) / 6.0
+            scale = 1.0
+            for beta, m in ((beta0, m0), (beta1, m1), (beta2, m2)):
+                if m + 4.5 * beta * scale < 0.0:
+                    scale = min(scale, m / (-4.5 * beta))
+            scale *= 0.999  # stay strictly inside: the check below is exact in reals
+            beta0, beta1, beta2 = beta0 * scale, beta1 * scale, -(beta0 + beta1) * scale
+    worst = _hull(
+        nets,
+        iu,
+        iv,
+        u0,
+        du,
+        v0,
+        dv,
+        prm,
+        cor,
+        bary,
+        inverse,
+        inv_norm,
+        rounding,
+        cu,
+        cv,
+        bu,
+        bv,
+        values,
+        edge_t,
+        bubble,
+        beta0,
+        beta1,
+        beta2,
+        _WHOLE,
+    )
+    if worst > split_above:
+        # tighter: the same function on the four midpoint sub-triangles (the hull gap
+        # shrinks 4x); the sub-triangles cover T, so the largest of their bounds holds
+        worst = 0.0
+        for j in range(4):
+            worst = max(
+                worst,
+                _hull(
+                    nets,
+                    iu,
+                    iv,
+                    u0,
+                    du,
+                    v0,
+                    dv,
+                    prm,
+                    cor,
+                    bary,
+                    inverse,
+                    inv_norm,
+                    rounding,
+                    cu,
+                    cv,
+                    bu,
+                    bv,
+                    values,
+                    edge_t,
+                    bubble,
+                    beta0,
+                    beta1,
+                    beta2,
+                    _SUBS[j],
+                ),
+            )
+    return worst
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FAST)
+def _hull(
+    nets,
+    iu,
+    iv,
+    u0,
+    du,
+    v0,
+    dv,
+    prm,
+    cor,
+    bary,
+    inverse,
+    inv_norm,
+    rounding,
+    cu,
+    cv,
+    bu,
+    bv,
+    values,
+    edge_t,
+    bubble,
+    beta0,
+    beta1,
+    beta2,
+    sub,
+):  # pragma: no cover - compiled
+    """``max_l |C_l| / W_l`` of ``N = A - w L o psi`` on the sub-triangle ``sub`` of T.
+
+    sub : (3, 3) barycentric coordinates (in T) of the sub-triangle's corners.
+    """
+    k_count = bary.shape[0]
     magnitude = 0.0
     wmax = 0.0
     for k in range(k_count):
-        b0, b1, b2 = bary[k, 0], bary[k, 1], bary[k, 2]
+        b0 = bary[k, 0] * sub[0, 0] + bary[k, 1] * sub[1, 0] + bary[k, 2] * sub[2, 0]
+        b1 = bary[k, 0] * sub[0, 1] + bary[k, 1] * sub[1, 1] + bary[k, 2] * sub[2, 1]
+        b2 = bary[k, 0] * sub[0, 2] + bary[k, 1] * sub[1, 2] + bary[k, 2] * sub[2, 2]
         x = b0 * prm[0, 0] + b1 * prm[1, 0] + b2 * prm[2, 0]
         y = b0 * prm[0, 1] + b1 * prm[1, 1] + b2 * prm[2, 1]
         s = min(1.0, max(0.0, (x - u0) / du))
@@ -166,6 +311,11 @@ def _bound_one(
         g0 = b0 * (2 * b0 - 1) + 4 * b0 * b1 * (1 - edge_t[0]) + 4 * b2 * b0 * edge_t[2]
         g1 = b1 * (2 * b1 - 1) + 4 * b0 * b1 * edge_t[0] + 4 * b1 * b2 * (1 - edge_t[1])
         g2 = b2 * (2 * b2 - 1) + 4 * b1 * b2 * edge_t[1] + 4 * b2 * b0 * (1 - edge_t[2])
+        if bubble:
+            cube = 27.0 * b0 * b1 * b2
+            g0 += cube * beta0
+            g1 += cube * beta1
+            g2 += cube * beta2
         lx = g0 * cor[0, 0] + g1 * cor[1, 0] + g2 * cor[2, 0]
         ly = g0 * cor[0, 1] + g1 * cor[1, 1] + g2 * cor[2, 1]
         lz = g0 * cor[0, 2] + g1 * cor[1, 2] + g2 * cor[2, 2]
@@ -209,6 +359,8 @@ def _bounds_kernel(
     inv_norm,
     rounding,
     reparam,
+    bubble,
+    split_above,
 ):  # pragma: no cover - compiled
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
@@ -245,6 +397,8 @@ def _bounds_kernel(
                 inv_norm,
                 rounding,
                 reparam,
+                bubble,
+                split_above,
                 cu,
                 cv,
                 bu,
@@ -262,6 +416,8 @@ def triangle_bounds(
     params: np.ndarray,
     corners: np.ndarray,
     reparam: bool = True,
+    bubble: bool = False,
+    split_above: float = np.inf,
 ) -> np.ndarray:
     """Certified ``max |S - L|`` over each parameter triangle (see module docstring).
 
@@ -272,12 +428,17 @@ def triangle_bounds(
     params : (T, 3, 2) float, parameter corners (u, v) of each triangle
     corners : (T, 3, 3) float, the flat triangle's vertices (usually ``S`` at the corners)
     reparam : use the quadratic edge reparametrisation psi (tighter); False: affine L
+    bubble : add the cubic centroid bubble to psi (tighter still where the vertices are
+        off the surface: the tangential part of ``S - L o psi`` shrinks in the interior)
+    split_above : where the bound exceeds this, bound the same ``S - L o psi`` on the
+        four midpoint sub-triangles instead and take the largest (tighter, 4x the work)
 
     Returns
     -------
     (T,) float, rigorous upper bounds (inf where the weight test fails).
     """
-    n = patches.degree_u + patches.degree_v + (2 if reparam else 1)
+    bubble = bool(bubble and reparam)
+    n = patches.degree_u + patches.degree_v + (2 if reparam else 1) + (1 if bubble else 0)
     bary, inverse, inv_norm = lattice(n)
     # per-sample rounding plus the reordered K-term sums (module docstring)
     rounding = ROUNDING + (bary.shape[0] + 8) * np.finfo(float).eps
@@ -294,6 +455,8 @@ def triangle_bounds(
         inv_norm,
         rounding,
         reparam,
+        bubble,
+        float(split_above),
     )
 
 

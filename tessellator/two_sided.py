@@ -1,0 +1,125 @@
+"""Two-sided meshes: vertices moved off the surface along the normal, certified both ways.
+
+An inscribed mesh (every vertex on the surface) lies on one side of a convex
+piece of surface, so only half of the tolerance band ``[-eps, +eps]`` is used.
+Moving each vertex by ``delta = OFFSET * eps * sigma`` along the exact unit normal
+(``sigma`` in [-1, 1] says on which side the surface bends, below) lets the flat
+triangles straddle the surface: a triangle may then sag by about
+``(1 + OFFSET) eps`` instead of ``eps``, i.e. about ``1 + OFFSET`` times the area.
+
+Theorem (two-sided Hausdorff bound for vertices anywhere). Let parameter
+triangles ``T`` tile the parameter domain D (they cover D), and for each T let
+``F_T`` be its flat mesh triangle ``conv(V_0, V_1, V_2)`` with *arbitrary*
+vertices ``V_k``. Let ``phi_T : T -> F_T`` be continuous with ``phi_T(T) = F_T``
+(into and onto), and let ``b_T >= sup_{x in T} |S(x) - phi_T(x)|``. Then, with
+``b = max_T b_T``, the two-sided Hausdorff distance between the surface S(D) and
+the mesh (the union of the F_T) is at most b:
+
+* surface -> mesh: a surface point ``S(x)`` has x in some T (the T cover D), and
+  ``phi_T(x)`` is a mesh point (phi_T maps *into* F_T), so
+  ``dist(S(x), mesh) <= |S(x) - phi_T(x)| <= b``;
+* mesh -> surface: a mesh point y lies in some F_T, and ``y = phi_T(x)`` for
+  some x in T (phi_T maps *onto* F_T), so ``dist(y, S) <= |phi_T(x) - S(x)| <= b``.
+
+So a per-triangle bound on ``|S - phi_T|`` gives the surface -> mesh half only
+if the parameter triangles cover the domain and phi_T lands in the flat
+triangle, and the mesh -> surface half only if phi_T is onto the flat triangle.
+Neither half needs ``V_k = S(x_k)``: the vertices may be anywhere.
+
+What the proof machinery supplies (:mod:`tessellator.certify`): for a
+triangle, ``phi_T = L o psi`` with L the affine map of T onto ``F_T`` (onto for any
+vertices: an affine image of a triangle is the convex hull of the images of
+its corners) and psi the quadratic edge reparametrisation of T. psi fixes the
+corners and maps each edge onto itself monotonically (along an edge,
+``g(s) = s (2 s - 1) + 4 s (1 - s) t`` has ``g' >= 0`` for ``t`` in [1/4, 3/4]) and T
+into T, so its boundary map has degree 1 and psi is onto T (a missed interior
+point would give a retraction of T onto its boundary). For a pole fan cell,
+phi is the collapsed bilinear map ``(1 - s) P + s ((1 - t) B_j + t B_j+1)``, onto
+the fan triangle for any P, B. The rational convex hull bound
+``max_l |C_l| / W_l`` holds for any affine L, so it is ``b_T`` here unchanged.
+
+Watertight: a vertex's position is computed once, from its parameters, and
+shared by every triangle that uses it; copies of one surface point (a seam,
+a pole) get identical positions (a pole row takes one normal and one offset),
+so the mesh closes exactly where the inscribed one does. Vertices on C0 knot
+lines (creases, where the normal jumps) and, for multi-patch objects, on
+patch boundaries stay on the surface (offset 0), so shared boundaries still
+conform. Normals are the exact surface normals at each vertex's parameters
+(the normal of the surface point the vertex was moved from).
+
+``sigma = -(k1 + k2) / (|k1| + |k2|)`` from the principal curvatures (signed along
+the normal ``S_u x S_v``): +1 / -1 where both bend the same way (the chord lies
+on the side the surface bends towards, the offset goes the other way), 0 on
+saddles with ``k1 = -k2`` and on flat pieces. It only places vertices; the
+bound is always the proof's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: vertex offset as a fraction of eps (the proof needs room: every bound is >= the offset)
+OFFSET = 0.8
+
+
+def offset_sign(k1: np.ndarray, k2: np.ndarray, defined: np.ndarray) -> np.ndarray:
+    """``sigma`` in [-1, 1] on a sample grid (see the module docstring); (nu, nv).
+
+    Rows where no sample is defined (a pole) take the mean of the nearest row
+    that has defined samples, so every copy of a pole gets the same value.
+    """
+    total = np.abs(k1) + np.abs(k2)
+    scale = float(total.max()) if total.size else 0.0
+    flat = total <= 1e-9 * scale + 1e-300
+    sigma = np.where(flat | ~defined, 0.0, -(k1 + k2) / np.where(flat, 1.0, total))
+    good_rows = np.nonzero(defined.any(axis=1))[0]
+    if good_rows.size:
+        for i in np.nonzero(~defined.any(axis=1))[0]:
+            nearest = good_rows[np.argmin(np.abs(good_rows - i))]
+            sigma[i, :] = sigma[nearest, defined[nearest]].mean()
+    return sigma
+
+
+def interpolate(grid: np.ndarray, u_fine: np.ndarray, v_fine: np.ndarray, uv: np.ndarray):
+    """Bilinear interpolation of a sample grid (nu, nv) at parameters uv (m, 2)."""
+    iu = np.clip(np.searchsorted(u_fine, uv[:, 0]) - 1, 0, len(u_fine) - 2)
+    iv = np.clip(np.searchsorted(v_fine, uv[:, 1]) - 1, 0, len(v_fine) - 2)
+    tu = np.clip((uv[:, 0] - u_fine[iu]) / (u_fine[iu + 1] - u_fine[iu]), 0, 1)
+    tv = np.clip((uv[:, 1] - v_fine[iv]) / (v_fine[iv + 1] - v_fine[iv]), 0, 1)
+    return (
+        (1 - tu) * (1 - tv) * grid[iu, iv]
+        + tu * (1 - tv) * grid[iu + 1, iv]
+        + (1 - tu) * tv * grid[iu, iv + 1]
+        + tu * tv * grid[iu + 1, iv + 1]
+    )
+
+
+def crease_values(surface, direction: str) -> np.ndarray:
+    """Interior knot lines in ``direction`` across which the normal jumps (creases).
+
+    Only knots of multiplicity >= degree can be creases (elsewhere the surface is
+    C1); of those, a line counts as a crease if the unit normals just before and
+    just after it (1e-9 of the span away, at 33 points along it) differ by more
+    than 1e-4 anywhere. A double knot of the exact circle, for example, is C0 in
+    its parametrisation but has a continuous normal, so it is no crease.
+    """
+    from tessellator.evaluate import normals
+
+    knots = surface.knots_u if direction == "u" else surface.knots_v
+    degree = surface.degree_u if direction == "u" else surface.degree_v
+    lo, hi = surface.domain_u if direction == "u" else surface.domain_v
+    olo, ohi = surface.domain_v if direction == "u" else surface.domain_u
+    values, counts = np.unique(knots, return_counts=True)
+    candidates = values[(counts >= degree) & (values > lo) & (values < hi)]
+    out = []
+    t = np.linspace(olo, ohi, 35)[1:-1]
+    for x in candidates:
+        step = 1e-9 * (hi - lo)
+        sides = []
+        for y in (x - step, x + step):
+            uv = (np.full_like(t, y), t) if direction == "u" else (t, np.full_like(t, y))
+            sides.append(normals(surface, *uv))
+        ok = (np.linalg.norm(sides[0], axis=1) > 0.5) & (np.linalg.norm(sides[1], axis=1) > 0.5)
+        if np.any(np.linalg.norm(sides[0] - sides[1], axis=1)[ok] > 1e-4):
+            out.append(x)
+    return np.asarray(out, float)
