@@ -57,7 +57,7 @@ import numpy as np
 
 from tessellator import two_sided
 from tessellator.basis import basis_derivatives, find_spans
-from tessellator.bezier_eval import patch_normals, patch_points
+from tessellator.bezier_eval import patch_first_derivatives, patch_normals, patch_points
 from tessellator.certify import fan_bounds, triangle_bounds
 from tessellator.evaluate import grid_derivatives
 from tessellator.knots import BezierPatches, bezier_patches
@@ -88,6 +88,9 @@ class RowMesh:
     rounds: int
     fill: float
     vertices: np.ndarray  # (n, 3) the positions the bounds were proven for
+    # what an incremental update starts from (builder orientation, see incremental.py):
+    structure: tuple | None = None  # (u_lines, rows, collapsed)
+    proofs: tuple | None = None  # (keys, bounds, patch_u, patch_v) of every piece
 
 
 class OverBudget(Exception):
@@ -766,10 +769,10 @@ class _RowBuilder:
         if count > max_triangles:  # checked before the zipper allocates anything
             raise OverBudget(count)
         params, xyz, faces, pu, pv, strip, fan = self.zip_rows(u_lines, rows, collapsed)
-        keys = _piece_keys(params, faces, fan)
+        keys = _piece_keys(params, xyz, faces, fan)
         bounds = np.empty(len(faces))
         known = np.zeros(len(faces), dtype=bool)
-        if cache is not None:  # pieces unchanged since the last round keep their proof
+        if cache is not None and len(cache[0]):  # unchanged pieces keep their proof
             order = np.argsort(cache[0])
             pos = np.clip(np.searchsorted(cache[0][order], keys), 0, len(order) - 1)
             known = cache[0][order][pos] == keys
@@ -778,9 +781,9 @@ class _RowBuilder:
         bounds[todo] = self.prove(
             params, xyz, faces[todo], pu[todo], pv[todo], strip[todo], fan[todo], u_lines, collapsed
         )
-        return params, xyz, faces, strip, bounds, (keys, bounds)
+        return params, xyz, faces, strip, bounds, (keys, bounds, pu, pv)
 
-    def build(self, max_triangles: int) -> RowMesh:
+    def build(self, max_triangles: int, start: tuple | None = None, cache=None) -> RowMesh:
         """Place, zip and prove until every piece is proven.
 
         The first rounds place all rows again from the corrected size field (the
@@ -789,20 +792,33 @@ class _RowBuilder:
         a point inserted locally (the midpoint of its row edge) or its strip split
         (a new row in the middle): only the strips around an insertion are zipped
         and proven again.
+
+        ``start`` (u_lines, rows, collapsed) skips the placement and refines those
+        rows locally from the first round; ``cache`` (keys, bounds, ...) lists pieces
+        whose proofs still hold (an incremental update after a correction).
         """
         rounds = 0
-        cache: tuple[np.ndarray, np.ndarray] | None = None
-        local = False
-        u_lines, rows, collapsed = self.place()
+        local = start is not None
+        u_lines, rows, collapsed = self.place() if start is None else start
         while True:
             params, xyz, faces, strip, bounds, cache = self._round(
                 u_lines, rows, collapsed, max_triangles, cache
             )
             bad = bounds > self.eps
             if not bad.any() or rounds >= MAX_ROUNDS:
-                return RowMesh(params, faces, bounds, len(rows), rounds, self.fill, xyz)
+                return RowMesh(
+                    params,
+                    faces,
+                    bounds,
+                    len(rows),
+                    rounds,
+                    self.fill,
+                    xyz,
+                    (u_lines, rows, collapsed),
+                    cache,
+                )
             rounds += 1
-            if rounds == 1 and CALIBRATE:
+            if rounds == 1 and CALIBRATE and not local:
                 # the metric's sag estimate is off by a shape-dependent factor: rescale
                 # the whole size field by the median ratio of proven to intended sag first
                 d = self._delta[faces].mean(axis=1) if self.two_sided else 0.0
@@ -905,10 +921,21 @@ def _row_edges(u_lines, params, xyz, faces, strip):
     return along, row, np.stack([params[ia, 1], params[ib, 1]], 1)
 
 
-def _piece_keys(params: np.ndarray, faces: np.ndarray, fan: np.ndarray) -> np.ndarray:
-    """Exact identity of each piece (its corner parameters and kind) as sortable bytes."""
-    raw = np.concatenate([params[faces].reshape(len(faces), 6), fan[:, None].astype(float)], 1)
-    return np.ascontiguousarray(raw).view(np.dtype((np.void, 56))).ravel()
+def _piece_keys(
+    params: np.ndarray, xyz: np.ndarray, faces: np.ndarray, fan: np.ndarray
+) -> np.ndarray:
+    """Exact identity of each piece's proof inputs (corner parameters, corner positions,
+    kind) as sortable bytes; with the surface over it unchanged, equal keys mean equal
+    proofs."""
+    raw = np.concatenate(
+        [
+            params[faces].reshape(len(faces), 6),
+            xyz[faces].reshape(len(faces), 9),
+            fan[:, None].astype(float),
+        ],
+        1,
+    )
+    return np.ascontiguousarray(raw).view(np.dtype((np.void, 128))).ravel()
 
 
 def predicted_triangles(rows: list[np.ndarray]) -> int:
@@ -999,6 +1026,41 @@ def adaptive_rows(
     return mesh, flip
 
 
+def refine_previous(
+    surface: NurbsSurface,
+    previous: RowMesh,
+    flip: bool,
+    eps: float,
+    max_triangles: int,
+    changed: np.ndarray,
+    two_sided: bool = False,
+    pinned: bool = False,
+) -> tuple[RowMesh, bool]:
+    """A certified row mesh of ``surface`` that starts from the rows of ``previous``.
+
+    For a correction that changed some Bezier patches (``changed`` (s_u, s_v) bool,
+    the knot vectors and degrees unchanged): pieces over unchanged patches whose
+    corners did not move keep their proofs (their surface and vertices are the same),
+    the others are proven again, and failing pieces are refined locally (points only
+    get added: a flattened region keeps its density). Raises :class:`OverBudget`
+    if the result does not fit or does not converge.
+    """
+    s = transpose_of(surface) if flip else surface
+    chg = changed.T if flip else changed
+    keys, bounds, pu, pv = previous.proofs
+    keep = ~chg[pu, pv]
+    cache = (keys[keep], bounds[keep], pu[keep], pv[keep])
+    u_lines, rows, collapsed = previous.structure
+    builder = _RowBuilder(surface_context(s), eps, previous.fill, None, two_sided, pinned)
+    mesh = builder.build(max_triangles, start=(u_lines, list(rows), collapsed), cache=cache)
+    if not np.all(mesh.bounds <= eps):
+        raise OverBudget(len(mesh.faces))
+    if flip:
+        mesh.params = mesh.params[:, ::-1].copy()
+        mesh.faces = mesh.faces[:, [0, 2, 1]].copy()
+    return mesh, flip
+
+
 def transpose_of(surface: NurbsSurface) -> NurbsSurface:
     """:func:`transpose`, kept on the surface object (so its own caches are reused)."""
     t = surface._cache.get("transposed")
@@ -1034,34 +1096,40 @@ def boundary_side_params(
     lo, hi = (v0, v1) if side[0] == "u" else (u0, u1)
     breaks = surface.breakpoints("v" if side[0] == "u" else "u")
     t = _span_samples(breaks, 64)
+    patches = surface_context(surface).patches
+    along = 1 if side[0] == "u" else 0
 
-    def curve(x: np.ndarray, order: int):
-        if side[0] == "u":
-            return grid_derivatives(surface, np.array([fixed]), x, order), (0, 1)
-        return grid_derivatives(surface, x, np.array([fixed]), order), (1, 0)
+    def curve(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        uv = np.empty((len(x), 2))
+        uv[:, along] = x
+        uv[:, 1 - along] = fixed
+        p, du, dv = patch_first_derivatives(patches, uv)
+        return p, (dv if along else du)
 
-    d, key = curve(t, 0)
-    pts = d[(0, 0)].reshape(-1, 3)
+    pts, _ = curve(t)
+    if len(queries) == 0:
+        return np.empty(0)
+    # only points near the side's box can lie on it (most of the object is far away)
+    spacing = np.linalg.norm(np.diff(pts, axis=0), axis=1).max() if len(pts) > 1 else 0.0
+    reach = spacing + tol
+    near = np.all((queries >= pts.min(0) - reach) & (queries <= pts.max(0) + reach), axis=1)
+    if not near.any():
+        return np.empty(0)
     from scipy.spatial import cKDTree
 
-    spacing = np.linalg.norm(np.diff(pts, axis=0), axis=1).max() if len(pts) > 1 else 0.0
-    dist, idx = cKDTree(pts).query(queries)
-    cand = np.nonzero(dist <= spacing + tol)[0]
+    sub = queries[near]
+    dist, idx = cKDTree(pts).query(sub)
+    cand = np.nonzero(dist <= reach)[0]
     if cand.size == 0:
         return np.empty(0)
     x = t[idx[cand]]
-    q = queries[cand]
-    for _ in range(8):
-        d, key = curve(x, 2)
-        p = d[(0, 0)].reshape(-1, 3)
-        dp = d[key].reshape(-1, 3)
-        ddp = d[(0, 2) if key == (0, 1) else (2, 0)].reshape(-1, 3)
-        r = p - q
-        g = np.einsum("ij,ij->i", r, dp)
-        h = np.einsum("ij,ij->i", dp, dp) + np.einsum("ij,ij->i", r, ddp)
-        x = np.clip(x - g / np.where(np.abs(h) > 1e-300, h, 1e-300), lo, hi)
-    d, _ = curve(x, 0)
-    final = np.linalg.norm(d[(0, 0)].reshape(-1, 3) - q, axis=1)
+    q = sub[cand]
+    for _ in range(12):  # Gauss-Newton on |C(x) - q|^2 (zero residual for points on C)
+        p, dp = curve(x)
+        g = np.einsum("ij,ij->i", p - q, dp)
+        h = np.einsum("ij,ij->i", dp, dp)
+        x = np.clip(x - g / np.where(h > 1e-300, h, 1e-300), lo, hi)
+    final = np.linalg.norm(curve(x)[0] - q, axis=1)
     return x[final <= tol]
 
 

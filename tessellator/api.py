@@ -6,6 +6,7 @@ import math
 import os
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -141,8 +142,16 @@ def _adaptive_mesh(
     max_triangles: int,
     two_sided: bool = False,
     threads: int = 1,
+    first: dict[int, Callable[[], Any]] | None = None,
 ) -> tuple[Mesh, dict[str, Any]]:
+    """Adaptive rows per patch, conforming boundaries, one welded mesh.
+
+    ``first`` maps a patch index to a function giving that patch's first result
+    (an incremental update: unchanged patches keep theirs, changed ones refine
+    their previous rows); the others are built from scratch.
+    """
     pinned = len(surfaces) > 1  # two-sided: shared patch boundaries stay on the surface
+    first = first or {}
 
     def build(s: NurbsSurface, forced=None, transposed=None):
         try:
@@ -168,7 +177,10 @@ def _adaptive_mesh(
                 about=True,
             ) from None
 
-    results = parallel_map(build, [(s,) for s in surfaces], threads)
+    def start(i: int):
+        return first[i]() if i in first else build(surfaces[i])
+
+    results = parallel_map(start, [(i,) for i in range(len(surfaces))], threads)
     if len(surfaces) > 1:
         results = _conform_boundaries(surfaces, results, build, threads=threads)
     verts, faces, norms, border = [], [], [], []
@@ -197,7 +209,20 @@ def _adaptive_mesh(
     n = fill_missing_normals(v, f, n)
     bound += WELD_TOLERANCE * scale  # welding moves vertices by at most this much
     extra = {"error_bound": bound, "certified": bound <= eps, "surfaces": details}
-    return Mesh(v, f, n), {**extra, "two_sided": two_sided}
+    mesh = Mesh(v, f, n)
+    mesh.parts = AdaptiveParts(results, eps, two_sided, max_triangles)
+    return mesh, {**extra, "two_sided": two_sided}
+
+
+@dataclass(frozen=True)
+class AdaptiveParts:
+    """Per-patch row meshes behind an adaptive mesh (what :mod:`tessellator.incremental`
+    starts from): ``results[i] = (RowMesh, rows_along_u)`` for patch i."""
+
+    results: list
+    eps: float
+    two_sided: bool
+    max_triangles: int
 
 
 SIDES = ("u0", "u1", "v0", "v1")
@@ -343,7 +368,19 @@ def tessellate(
         mesh, extra = _adaptive_mesh(surfaces, eps, max_triangles, bool(two_sided), threads)
     else:
         mesh, extra = _grid_mesh(surfaces, eps, method, max_triangles)
-    seconds = time.perf_counter() - start
+    return finish(mesh, extra, surfaces, method, eps, time.perf_counter() - start, measure)
+
+
+def finish(
+    mesh: Mesh,
+    extra: dict[str, Any],
+    surfaces: list[NurbsSurface],
+    method: str,
+    eps: float,
+    seconds: float,
+    measure: bool = False,
+) -> Mesh:
+    """Attach the statistics every tessellation reports (and the measured error)."""
     mesh.stats = {
         "method": method,
         "eps": eps,

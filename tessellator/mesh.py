@@ -28,12 +28,15 @@ class Mesh:
         normals, used for force shading)
     stats : dict, what the tessellator knows about the mesh (``triangles``,
         ``vertices``, ``error_bound``, ``eps``, ``method``, ``seconds``, ...)
+    parts : optional, what :mod:`tessellator.incremental` reuses (not exported)
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     normals: np.ndarray
     stats: dict[str, Any] = field(default_factory=dict)
+    #: what built the mesh, for incremental updates (adaptive: per-patch row meshes)
+    parts: Any = field(default=None, repr=False, compare=False)
 
     @property
     def triangles(self) -> int:
