@@ -53,7 +53,13 @@ class LocalTessellation:
 
     def mesh(self, scene: SceneModel, obj: SceneObject) -> Mesh:
         surfaces = scene_surfaces(scene, obj)
-        return tessellate(surfaces, obj.eps, method=obj.method, max_triangles=self.max_triangles)
+        return tessellate(
+            surfaces,
+            obj.eps,
+            method=obj.method,
+            max_triangles=self.max_triangles,
+            two_sided=obj.two_sided,
+        )
 
 
 def mesh_from_model(model: MeshModel) -> Mesh:
@@ -104,6 +110,8 @@ class HttpTessellation:
         body: dict = {"surface": docs[0]} if len(docs) == 1 else {"surfaces": docs}
         body["eps"] = obj.eps
         body["method"] = obj.method
+        if obj.two_sided:
+            body["two_sided"] = True
         return body
 
     def mesh(self, scene: SceneModel, obj: SceneObject) -> Mesh:

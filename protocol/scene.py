@@ -23,6 +23,7 @@ in the same format. Example (``scenes/demo.yaml``)::
         scale: 0.5                        # uniform, applied to the mesh (about the object origin)
         eps: 0.005                        # tessellation tolerance, surface units
         method: adaptive         # or global, paper (tessellator.METHODS)
+        two_sided: false         # adaptive: vertices off the surface, straddling it
         material:
           stiffness: 800                  # N/m
           damping: 0.5                    # N s/m (normal direction, in contact)
@@ -154,6 +155,9 @@ class SceneObject(BaseModel):
     scale: float = Field(1.0, gt=0, le=1e3, description="Uniform scale of the mesh.")
     eps: float = Field(..., gt=0, le=10.0, description="Tessellation tolerance, surface units.")
     method: str = Field("adaptive", description="Tessellation method (tessellator.METHODS).")
+    two_sided: bool = Field(
+        False, description="Adaptive only: vertices off the surface (tessellator.two_sided)."
+    )
     material: MaterialModel
 
     @field_validator("name")

@@ -7,6 +7,7 @@ Request, JSON or msgpack (in msgpack the surface arrays may travel packed, see
      "eps": 0.002,                                      # tolerance, model units, > 0
      "method": "adaptive" | "global" | "paper",         # one of tessellator.METHODS
      "measure": false,                                  # also measure the Hausdorff error
+     "two_sided": false,                                # adaptive: vertices off the surface
      "version": 1}                                      # optional
 
 The response is a :class:`protocol.mesh.MeshModel`; every error is an
@@ -86,6 +87,12 @@ class TessellateRequest(Message):
         False,
         strict=True,
         description="Also measure the two-sided Hausdorff error (stats.measured_error); slower.",
+    )
+    two_sided: bool = Field(
+        False,
+        strict=True,
+        description="Adaptive only: vertices moved off the surface along the normal so the "
+        "triangles straddle it; the bound stays certified both ways.",
     )
 
     @field_validator("method")

@@ -37,7 +37,15 @@ def cmd_tessellate(args: argparse.Namespace) -> int:
             + ", ".join("." + f for f in EXPORT_FORMATS)
         )
     surfaces = load_surfaces(args.surface)
-    mesh = tessellate(surfaces, args.eps, method=args.method, max_triangles=args.max_triangles)
+    if args.two_sided and args.method != "adaptive":
+        raise UsageError("--two-sided: only the adaptive method moves vertices off the surface")
+    mesh = tessellate(
+        surfaces,
+        args.eps,
+        method=args.method,
+        max_triangles=args.max_triangles,
+        two_sided=args.two_sided,
+    )
     st = mesh.stats
     if args.measure:
         from tessellator.measure import measure
@@ -52,7 +60,7 @@ def cmd_tessellate(args: argparse.Namespace) -> int:
         return 0
     names = ", ".join(s.name for s in surfaces)
     print(_report_line("surface", f"{names} ({len(surfaces)} patch{'es' * (len(surfaces) > 1)})"))
-    print(_report_line("method", st["method"]))
+    print(_report_line("method", st["method"] + (" (two-sided)" if st.get("two_sided") else "")))
     print(_report_line("eps", f"{st['eps']:g}"))
     print(_report_line("triangles", f"{st['triangles']:,}"))
     print(_report_line("vertices", f"{st['vertices']:,}"))
@@ -137,6 +145,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="adaptive",
         help="adaptive (default: certified, fewest triangles), global (certified global "
         "spacing) or paper (the study's step, not certified)",
+    )
+    p.add_argument(
+        "--two-sided",
+        action="store_true",
+        help="adaptive: move vertices off the surface so triangles straddle it (certified)",
     )
     p.add_argument("-o", "--output", metavar="OUT", help="write .obj, .stl, .ply or .glb")
     p.add_argument("--measure", action="store_true", help="measure the two-sided Hausdorff error")

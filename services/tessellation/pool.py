@@ -50,6 +50,7 @@ class JobSpec:
     measure: bool
     field: str = "surface"
     time_limit_s: float | None = None
+    two_sided: bool = False  # vertices off the surface (tessellator.two_sided)
 
 
 @dataclass(frozen=True)
@@ -140,7 +141,13 @@ def run_job(spec: JobSpec) -> JobOutcome:
         with time_limit(spec.time_limit_s), warnings.catch_warnings(), np.errstate(all="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)
             mesh = tessellate(
-                surfaces, spec.eps, spec.method, spec.max_triangles, measure=spec.measure
+                surfaces,
+                spec.eps,
+                spec.method,
+                spec.max_triangles,
+                measure=spec.measure,
+                two_sided=spec.two_sided,
+                threads=1,  # each worker process keeps to its one core
             )
     except JobTimeout:
         return JobOutcome(

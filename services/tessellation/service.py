@@ -123,7 +123,9 @@ class TessellationService:
     def digests(req: TessellateRequest) -> tuple[str, str]:
         """``(surfaces_digest, mesh_digest)`` of a validated request."""
         surfaces_hex = surface_digest(req.surface_list)
-        return surfaces_hex, mesh_digest(surfaces_hex, req.eps, req.method)
+        # a two-sided mesh is another mesh of the same surfaces: its own cache key
+        method = req.method + ("+two_sided" if req.two_sided else "")
+        return surfaces_hex, mesh_digest(surfaces_hex, req.eps, method)
 
     # -- meshes --------------------------------------------------------------
     def known_hit(self, key: bytes | None) -> CachedMesh | None:
@@ -210,7 +212,16 @@ class TessellationService:
         budget = min(s.max_triangles, s.max_measure_triangles) if req.measure else s.max_triangles
         arrays = tuple(NurbsSurface.from_model(m) for m in req.surface_list)
         field = "surface" if req.surface is not None else "surfaces"
-        return JobSpec(arrays, req.eps, req.method, budget, req.measure, field, s.job_time_limit_s)
+        return JobSpec(
+            arrays,
+            req.eps,
+            req.method,
+            budget,
+            req.measure,
+            field,
+            s.job_time_limit_s,
+            two_sided=req.two_sided,
+        )
 
     async def _compute(self, req: TessellateRequest, surfaces_hex: str, digest: str) -> CachedMesh:
         spec = self._spec(req)
