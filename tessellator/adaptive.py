@@ -723,6 +723,17 @@ class _RowBuilder:
         for r in np.nonzero(collapsed)[0]:  # every copy of a pole: one normal, one offset
             n[offsets[r] : offsets[r + 1]] = n[offsets[r]]
             delta[offsets[r] : offsets[r + 1]] = delta[offsets[r]]
+        # copies across a closed seam take the first copy's normal and offset: identical
+        # positions even where the seam is a crease (the normal differs on its two sides)
+        if c.closed_v:
+            first, last = offsets[:-1], offsets[1:] - 1
+            n[last], delta[last] = n[first], delta[first]
+        if (
+            c.closed_u
+            and len(offsets) > 2
+            and np.array_equal(uv[offsets[-2] :, 1], uv[: offsets[1], 1])
+        ):
+            n[offsets[-2] :], delta[offsets[-2] :] = n[: offsets[1]], delta[: offsets[1]]
         self._delta = np.abs(delta)
         return xyz + delta[:, None] * n
 
