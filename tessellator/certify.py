@@ -33,6 +33,21 @@ round-off, the standard bound for a sum in any order). Both amounts are added
 to every bound (``rounding = ROUNDING + (K + 8) u`` in :func:`triangle_bounds`).
 If some ``W_l <= 0`` (a large triangle over a strongly varying weight), the
 bound is infinite and the caller must refine.
+
+Variants used by the kernel (each keeps the theorem):
+
+* ``L o psi`` instead of L, psi a polynomial map of the reference triangle into
+  and onto itself that fixes the corners: the quadratic edge reparametrisation
+  (degree ``n = p + q + 2``) and, with ``bubble``, the cubic centroid bubble
+  ``27 b0 b1 b2 beta`` on top (``n = p + q + 3``; beta is scaled so that psi's
+  cubic Bernstein coefficients stay >= 0, i.e. psi stays inside T). ``N = A - w
+  L o psi`` is still a polynomial of degree n, so ``|S - L o psi| <= max_l |C_l| /
+  W_l``; psi onto T makes ``L o psi`` onto the flat triangle, which the
+  mesh -> surface half of the Hausdorff bound needs (:mod:`tessellator.two_sided`).
+* Subdivision (``split_above``): on each of the four midpoint sub-triangles of T
+  the same N and w have their own Bernstein coefficients (collocation on the
+  sub-triangle's lattice); the sub-triangles cover T, so the largest of their
+  bounds bounds ``sup_T |S - L o psi|``. The hull gap shrinks about 4x.
 """
 
 from __future__ import annotations
