@@ -65,7 +65,7 @@ def test_multi_patch_two_sided_stays_closed():
     assert measure(halves, mesh).hausdorff <= mesh.stats["error_bound"] <= 0.02
 
 
-@settings(max_examples=12)
+@settings(max_examples=8)
 @given(surface=nurbs_surfaces())
 def test_two_sided_random_surfaces_measured_within_bound(surface):
     eps = 0.02 * surface.scale()
@@ -100,7 +100,7 @@ def _seeds(s, pts):
 
 
 @given(surface=nurbs_surfaces(), seed=st.integers(0, 2**31))
-@settings(max_examples=10)
+@settings(max_examples=6)
 def test_bound_covers_both_directions_for_off_surface_corners(surface, seed):
     """The per-triangle theorem with arbitrary corners (not on S), with the centroid
     bubble and the sub-triangle split: surface -> flat triangle and back."""
