@@ -23,6 +23,7 @@ in the same format. Example (``scenes/demo.yaml``)::
         scale: 0.5                        # uniform, applied to the mesh (about the object origin)
         eps: 0.005                        # tessellation tolerance, surface units
         method: adaptive         # or global, paper (protocol.tessellation.METHOD_NAMES)
+        two_sided: false         # adaptive: vertices off the surface, straddling it
         material:
           stiffness: 800                  # N/m
           damping: 0.5                    # N s/m (normal direction, in contact)
@@ -154,6 +155,9 @@ class SceneObject(BaseModel):
     eps: float = Field(..., gt=0, le=10.0, description="Tessellation tolerance, surface units.")
     method: str = Field(
         DEFAULT_METHOD, description="Tessellation method (protocol.tessellation.METHOD_NAMES)."
+    )
+    two_sided: bool = Field(
+        False, description="Adaptive only: vertices off the surface (tessellator.two_sided)."
     )
     material: MaterialModel
 

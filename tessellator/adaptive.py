@@ -58,9 +58,12 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from tessellator import two_sided
+from tessellator.basis import basis_derivatives, find_spans
+from tessellator.bezier_eval import patch_first_derivatives, patch_normals, patch_points
 from tessellator.certify import fan_bounds, triangle_bounds
-from tessellator.evaluate import grid_derivatives, normals, points
-from tessellator.knots import bezier_patches, span_params
+from tessellator.evaluate import grid_derivatives
+from tessellator.knots import BezierPatches, bezier_patches, span_params
 from tessellator.surface import NurbsSurface
 
 MAX_STRETCH = 3.0
@@ -69,7 +72,12 @@ CORRECTION_MARGIN = 1.1
 SPREAD = 1  # fine samples beyond a failed piece that its correction also covers
 FILL_FACTORS = (1.1,)
 MAX_ROUNDS = 30
-_SAMPLES_PER_SPAN = 24
+GLOBAL_ROUNDS = 5  # rounds that place every row again; later rounds insert locally
+CALIBRATE = True  # rescale the size field once after the first proofs
+CALIBRATION_MARGIN = 1.05
+LOCAL_FRACTION = 0.02  # ... or earlier, once at most this share of the pieces fails
+_SAMPLES_PER_SPAN = 24  # fine samples per knot span along a row (4x as many across rows)
+_CHOICE_SAMPLES = 16  # per knot span, both directions: the grid that picks the row direction
 
 
 @dataclass
@@ -82,6 +90,10 @@ class RowMesh:
     rows: int
     rounds: int
     fill: float
+    vertices: np.ndarray  # (n, 3) the positions the bounds were proven for
+    # what an incremental update starts from (builder orientation, see incremental.py):
+    structure: tuple | None = None  # (u_lines, rows, collapsed)
+    proofs: tuple | None = None  # (keys, bounds, patch_u, patch_v) of every piece
 
 
 class OverBudget(Exception):
@@ -106,16 +118,27 @@ def transpose(s: NurbsSurface) -> NurbsSurface:
 
 
 def placement_metric(
-    surface: NurbsSurface, u: np.ndarray, v: np.ndarray
+    surface: NurbsSurface, u: np.ndarray, v: np.ndarray, d: dict | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Diagonal ``(H_uu, H_vv)`` of the placement metric on the grid ``u x v``.
 
-    Both are (len(u), len(v)).
+    Both are (len(u), len(v)). ``d`` may pass the grid derivatives up to order 2.
 
     Points where the normal is undefined (a collapsed boundary) take the largest
     value of their row.
     """
-    d = grid_derivatives(surface, u, v, 2)
+    h_uu, h_vv, ok = _raw_metric(grid_derivatives(surface, u, v, 2) if d is None else d)
+    return _fill_undefined(h_uu, ok), _fill_undefined(h_vv, ok)
+
+
+def _fill_undefined(h: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """``h`` with its undefined entries replaced by the largest defined value of their row."""
+    row_max = np.where(ok, h, 0.0).max(axis=1, keepdims=True)
+    return np.where(ok, h, row_max)
+
+
+def _raw_metric(d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(H_uu, H_vv, defined)`` from grid derivatives (see :func:`placement_metric`)."""
     su, sv = d[(1, 0)], d[(0, 1)]
     e = np.einsum("...i,...i", su, su)
     f = np.einsum("...i,...i", su, sv)
@@ -150,13 +173,166 @@ def placement_metric(
     wa22 = np.where(split, a1 * p22 + a2 * (1 - p22), a1)
     h_uu = np.abs(e * wa11 + f * wa21)
     h_vv = np.abs(f * wa12 + g * wa22)
-    for h in (h_uu, h_vv):
-        row_max = np.where(ok, h, 0.0).max(axis=1, keepdims=True)
-        h[:] = np.where(ok, h, row_max)
-    return h_uu, h_vv
+    return h_uu, h_vv, ok
 
 
-@nb.njit(cache=True)
+def grid_samples(surface: NurbsSurface, u: np.ndarray, v: np.ndarray):
+    """:func:`_sample_kernel` on the tensor grid ``u x v`` (basis values by Cox-de Boor)."""
+    n_u, n_v = surface.shape
+    p, q = surface.degree_u, surface.degree_v
+    su = find_spans(surface.knots_u, p, n_u, u)
+    sv = find_spans(surface.knots_v, q, n_v, v)
+    bu = basis_derivatives(surface.knots_u, p, su, np.clip(u, *surface.domain_u), 2)
+    bv = basis_derivatives(surface.knots_v, q, sv, np.clip(v, *surface.domain_v), 2)
+    return _sample_kernel(
+        np.ascontiguousarray(surface.homogeneous),
+        su - p,
+        sv - q,
+        np.ascontiguousarray(bu),
+        np.ascontiguousarray(bv),
+        MAX_STRETCH,
+    )
+
+
+@nb.njit(cache=True, nogil=True)
+def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover - compiled
+    """Per grid sample ``(u_i, v_j)``: the placement metric and what the placement needs.
+
+    pw : (n_u, n_v, 4) homogeneous control points; first_u (nu,), first_v (nv,):
+    first control index of each sample's span; bu (nu, 3, p+1), bv (nv, 3, q+1):
+    basis functions and their first two derivatives.
+
+    Returns the points, ``|S_u|``, ``|S_v|``, ``H_uu``, ``H_vv`` and "normal defined"
+    (as :func:`_raw_metric`), and the principal curvatures ``k1 >= k2`` (signed
+    along ``S_u x S_v``; 0 where the normal is undefined), in one pass.
+    """
+    nu, nv = first_u.shape[0], first_v.shape[0]
+    p1, q1 = bu.shape[2], bv.shape[2]
+    n_rows = pw.shape[0]
+    # contract v first: t[l, r, j, :] = sum_b N_b^(l)(v_j) Pw[r, first_v[j] + b]
+    t = np.zeros((3, n_rows, nv, 4))
+    for l in range(3):
+        for r in range(n_rows):
+            for j in range(nv):
+                for b in range(q1):
+                    c = bv[j, l, b]
+                    for k in range(4):
+                        t[l, r, j, k] += c * pw[r, first_v[j] + b, k]
+    h = np.empty((6, 4))
+    pts = np.empty((nu, nv, 3))
+    sqrt_e = np.empty((nu, nv))
+    sqrt_g = np.empty((nu, nv))
+    h_uu = np.empty((nu, nv))
+    h_vv = np.empty((nu, nv))
+    ok = np.empty((nu, nv), np.bool_)
+    k_hi = np.zeros((nu, nv))
+    k_lo = np.zeros((nu, nv))
+    p = np.empty(3)
+    su = np.empty(3)
+    sv = np.empty(3)
+    suu = np.empty(3)
+    suv = np.empty(3)
+    svv = np.empty(3)
+    inv_s2 = 1.0 / (stretch * stretch)
+    # derivative orders (k, l) of the six homogeneous values per sample
+    order_u = (0, 1, 0, 2, 1, 0)
+    order_v = (0, 0, 1, 0, 1, 2)
+    for i in range(nu):
+        for j in range(nv):
+            for o in range(6):
+                ku, lv = order_u[o], order_v[o]
+                for k in range(4):
+                    acc = 0.0
+                    for a in range(p1):
+                        acc += bu[i, ku, a] * t[lv, first_u[i] + a, j, k]
+                    h[o, k] = acc
+            w = h[0, 3]
+            wu, wv = h[1, 3], h[2, 3]
+            wuu, wuv, wvv = h[3, 3], h[4, 3], h[5, 3]
+            for c in range(3):
+                p[c] = h[0, c] / w
+                su[c] = (h[1, c] - wu * p[c]) / w
+                sv[c] = (h[2, c] - wv * p[c]) / w
+            for c in range(3):
+                suu[c] = (h[3, c] - 2 * wu * su[c] - wuu * p[c]) / w
+                suv[c] = (h[4, c] - wu * sv[c] - wv * su[c] - wuv * p[c]) / w
+                svv[c] = (h[5, c] - 2 * wv * sv[c] - wvv * p[c]) / w
+                pts[i, j, c] = p[c]
+            e = su[0] * su[0] + su[1] * su[1] + su[2] * su[2]
+            f = su[0] * sv[0] + su[1] * sv[1] + su[2] * sv[2]
+            g = sv[0] * sv[0] + sv[1] * sv[1] + sv[2] * sv[2]
+            sqrt_e[i, j] = math.sqrt(e)
+            sqrt_g[i, j] = math.sqrt(g)
+            n0 = su[1] * sv[2] - su[2] * sv[1]
+            n1 = su[2] * sv[0] - su[0] * sv[2]
+            n2_ = su[0] * sv[1] - su[1] * sv[0]
+            length = math.sqrt(n0 * n0 + n1 * n1 + n2_ * n2_)
+            good = length > 1e-9 * (e + g + 1e-300)
+            ok[i, j] = good
+            if not good:
+                h_uu[i, j] = 0.0
+                h_vv[i, j] = 0.0
+                continue
+            n0 /= length
+            n1 /= length
+            n2_ /= length
+            l2 = suu[0] * n0 + suu[1] * n1 + suu[2] * n2_
+            m2 = suv[0] * n0 + suv[1] * n1 + suv[2] * n2_
+            nn2 = svv[0] * n0 + svv[1] * n1 + svv[2] * n2_
+            det = e * g - f * f
+            w11 = (g * l2 - f * m2) / det
+            w12 = (g * m2 - f * nn2) / det
+            w21 = (e * m2 - f * l2) / det
+            w22 = (e * nn2 - f * m2) / det
+            tr = w11 + w22
+            dt = w11 * w22 - w12 * w21
+            disc = math.sqrt(max(tr * tr / 4 - dt, 0.0))
+            k1 = tr / 2 + disc
+            k2 = tr / 2 - disc
+            k_hi[i, j] = k1
+            k_lo[i, j] = k2
+            kmax = max(abs(k1), abs(k2))
+            a1 = abs(k1) + kmax * inv_s2
+            a2 = abs(k2) + kmax * inv_s2
+            if (k1 - k2) > 1e-12 * (kmax + 1e-300):
+                den = k1 - k2
+                p11 = (w11 - k2) / den
+                p22 = (w22 - k2) / den
+                wa11 = a1 * p11 + a2 * (1 - p11)
+                wa12 = (a1 - a2) * w12 / den
+                wa21 = (a1 - a2) * w21 / den
+                wa22 = a1 * p22 + a2 * (1 - p22)
+            else:
+                wa11, wa12, wa21, wa22 = a1, 0.0, 0.0, a1
+            h_uu[i, j] = abs(e * wa11 + f * wa21)
+            h_vv[i, j] = abs(f * wa12 + g * wa22)
+    du_len = np.empty((nu - 1, nv))
+    dv_len = np.empty((nu, nv - 1))
+    spread = np.zeros(nu)  # largest coordinate range along each row (0: a pole)
+    for i in range(nu):
+        for j in range(nv):
+            if i + 1 < nu:
+                du_len[i, j] = math.sqrt(
+                    (pts[i + 1, j, 0] - pts[i, j, 0]) ** 2
+                    + (pts[i + 1, j, 1] - pts[i, j, 1]) ** 2
+                    + (pts[i + 1, j, 2] - pts[i, j, 2]) ** 2
+                )
+            if j + 1 < nv:
+                dv_len[i, j] = math.sqrt(
+                    (pts[i, j + 1, 0] - pts[i, j, 0]) ** 2
+                    + (pts[i, j + 1, 1] - pts[i, j, 1]) ** 2
+                    + (pts[i, j + 1, 2] - pts[i, j, 2]) ** 2
+                )
+        for c in range(3):
+            lo = hi = pts[i, 0, c]
+            for j in range(nv):
+                lo = min(lo, pts[i, j, c])
+                hi = max(hi, pts[i, j, c])
+            spread[i] = max(spread[i], hi - lo)
+    return pts, sqrt_e, sqrt_g, h_uu, h_vv, ok, k_hi, k_lo, du_len, dv_len, spread
+
+
+@nb.njit(cache=True, nogil=True)
 def _equidistribute(x, density, breaks, step):  # pragma: no cover - compiled
     """Points between consecutive breaks, ``integral(density) <= step`` between neighbours.
 
@@ -216,7 +392,7 @@ def _constrained(
     return _equidistribute(xs, np.interp(xs, x, density), np.union1d(breaks, extra), 1.0)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _zip_all(offsets, v, xyz, collapsed, v_breaks):  # pragma: no cover - compiled
     """Zip every strip.
 
@@ -284,40 +460,121 @@ def _zip_all(offsets, v, xyz, collapsed, v_breaks):  # pragma: no cover - compil
 class _Context:
     """What every candidate mesh of one surface orientation shares (fill-independent).
 
-    A fine sample grid (24 samples per knot span in v, 96 in u) carries the
-    placement metric, the first fundamental form and 3-D distances between
-    neighbouring samples (for size gradation).
+    A fine sample grid (``per_span`` samples per knot span in v, ``across``
+    times as many in u: rows need their u-lines placed more finely than their
+    points) carries the placement metric, the first fundamental form and 3-D
+    distances between neighbouring samples (for size gradation). With
+    ``across = 1`` the same samples serve both row directions:
+    :meth:`transposed` is the context of the transposed surface without
+    evaluating anything again.
     """
 
-    def __init__(self, surface: NurbsSurface):
+    def __init__(
+        self,
+        surface: NurbsSurface,
+        _from: _Context | None = None,
+        per_span: int = _SAMPLES_PER_SPAN,
+        across: int = 4,
+    ):
+        if _from is not None:
+            self._init_transposed(surface, _from)
+            return
         self.s = surface
         self.patches = bezier_patches(surface)
         self.u_breaks = surface.breakpoints("u")
         self.v_breaks = surface.breakpoints("v")
-        self.v_fine = span_params(self.v_breaks, _SAMPLES_PER_SPAN)
-        self.u_fine = span_params(self.u_breaks, 4 * _SAMPLES_PER_SPAN)
+        self.v_fine = span_params(self.v_breaks, per_span)
+        self.u_fine = span_params(self.u_breaks, across * per_span)
         self.scale = surface.scale()
-        d = grid_derivatives(surface, self.u_fine, self.v_fine, 1)
-        self.sqrt_e = np.linalg.norm(d[(1, 0)], axis=-1)
-        self.sqrt_g = np.linalg.norm(d[(0, 1)], axis=-1)
-        self.h_uu, self.h_vv = placement_metric(surface, self.u_fine, self.v_fine)
-        pts = d[(0, 0)]
-        self.du_len = np.linalg.norm(np.diff(pts, axis=0), axis=-1)
-        self.dv_len = np.linalg.norm(np.diff(pts, axis=1), axis=-1)
-        tiny = 1e-12 * self.scale
-        self.fine_collapsed = np.ptp(pts, axis=1).max(axis=1) <= tiny
+        (
+            pts,
+            self.sqrt_e,
+            self.sqrt_g,
+            self._h_uu,
+            self._h_vv,
+            self._ok,
+            self.k1,
+            self.k2,
+            self.du_len,
+            self.dv_len,
+            spread,
+        ) = grid_samples(surface, self.u_fine, self.v_fine)
+        self.h_uu = _fill_undefined(self._h_uu, self._ok)
+        self.h_vv = _fill_undefined(self._h_vv, self._ok)
+        self.pts = pts
+        self.fine_collapsed = spread <= 1e-12 * self.scale
         # closed across the u boundary: first and last rows must be identical
         self.closed_u = bool(np.abs(pts[0] - pts[-1]).max() <= 1e-9 * self.scale)
         self.closed_v = bool(np.abs(pts[:, 0] - pts[:, -1]).max() <= 1e-9 * self.scale)
 
+    def _init_transposed(self, surface: NurbsSurface, c: _Context) -> None:
+        self.s = surface
+        nets = c.patches.nets.transpose(1, 0, 3, 2, 4)
+        self.patches = BezierPatches(
+            np.ascontiguousarray(nets), c.patches.v_intervals, c.patches.u_intervals
+        )
+        self.u_breaks, self.v_breaks = c.v_breaks, c.u_breaks
+        self.u_fine, self.v_fine = c.v_fine, c.u_fine
+        self.scale = c.scale
+        self.sqrt_e, self.sqrt_g = c.sqrt_g.T, c.sqrt_e.T
+        self._h_uu, self._h_vv, self._ok = c._h_vv.T, c._h_uu.T, c._ok.T
+        # swapping u and v flips the normal, and with it the sign of the curvatures
+        self.k1, self.k2 = -c.k2.T, -c.k1.T
+        self.h_uu = _fill_undefined(self._h_uu, self._ok)
+        self.h_vv = _fill_undefined(self._h_vv, self._ok)
+        self.pts = pts = c.pts.transpose(1, 0, 2)
+        self.du_len, self.dv_len = c.dv_len.T, c.du_len.T
+        self.fine_collapsed = np.ptp(pts, axis=1).max(axis=1) <= 1e-12 * self.scale
+        self.closed_u, self.closed_v = c.closed_v, c.closed_u
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """Two-sided offset side ``sigma`` on the fine grid (:func:`two_sided.offset_sign`)."""
+        if getattr(self, "_sigma", None) is None:
+            self._sigma = two_sided.offset_sign(self.k1, self.k2, self._ok)
+        return self._sigma
+
+    @property
+    def creases_u(self) -> np.ndarray:
+        """u-values of crease lines (two-sided vertices on them stay on the surface)."""
+        if getattr(self, "_creases_u", None) is None:
+            self._creases_u = two_sided.crease_values(self.s, "u")
+        return self._creases_u
+
+    @property
+    def creases_v(self) -> np.ndarray:
+        if getattr(self, "_creases_v", None) is None:
+            self._creases_v = two_sided.crease_values(self.s, "v")
+        return self._creases_v
+
+    def transposed(self) -> _Context:
+        """The context of :func:`transpose` (surface) from the same samples."""
+        return _Context(transpose(self.s), _from=self)
+
     def collapsed(self, u_lines: np.ndarray) -> np.ndarray:
-        """(len(u_lines),) True where the whole row maps to one point (a pole)."""
-        n = self.v_fine.size
-        pts = points(self.s, np.repeat(u_lines, n), np.tile(self.v_fine, len(u_lines)))
-        return np.ptp(pts.reshape(len(u_lines), n, 3), axis=1).max(axis=1) <= 1e-12 * self.scale
+        """(len(u_lines),) True where the whole row maps to one point (a pole).
+
+        Only u-lines next to a collapsed fine sample are evaluated (a row between two
+        rows that are not single points is not one either in any surface we meet; if
+        it were, it would be zipped instead of fanned and its proofs would say so).
+        """
+        k = np.clip(np.searchsorted(self.u_fine, u_lines), 0, len(self.u_fine) - 1)
+        exact = self.u_fine[k] == u_lines
+        out = np.where(exact, self.fine_collapsed[k], False)
+        near = ~exact & (self.fine_collapsed[k] | self.fine_collapsed[np.maximum(k - 1, 0)])
+        if np.any(near):
+            lines = u_lines[near]
+            n = self.v_fine.size
+            pts = patch_points(
+                self.patches,
+                np.column_stack([np.repeat(lines, n), np.tile(self.v_fine, len(lines))]),
+            )
+            spread = np.ptp(pts.reshape(len(lines), n, 3), axis=1).max(axis=1)
+            out[near] = spread <= 1e-12 * self.scale
+        return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _grade(h, du_len, dv_len, rate, periodic_v):  # pragma: no cover - compiled
     """Limit size growth: ``h(x) <= h(y) + rate * |x - y|`` between grid neighbours (3-D)."""
     h = h.copy()
@@ -353,9 +610,17 @@ class _RowBuilder:
     """
 
     def __init__(
-        self, ctx: _Context, eps: float, fill: float, forced: dict[str, np.ndarray] | None = None
+        self,
+        ctx: _Context,
+        eps: float,
+        fill: float,
+        forced: dict[str, np.ndarray] | None = None,
+        two_sided: bool = False,
+        pinned: bool = False,
     ):
         self.ctx = ctx
+        self.two_sided = two_sided
+        self.pinned = pinned  # two-sided: boundary vertices stay on the surface
         self.forced = {k: np.asarray(v, float) for k, v in (forced or {}).items() if len(v)}
         self.s = ctx.s
         self.patches = ctx.patches
@@ -376,6 +641,9 @@ class _RowBuilder:
             )
         h_u = np.minimum(h_u, big) / self.corr_u
         h_v = np.minimum(h_v, big) / self.corr_v
+        if self.two_sided:  # a straddling triangle may sag by (1 + OFFSET |sigma|) eps
+            grow = np.sqrt(1.0 + two_sided.OFFSET * np.abs(c.sigma))
+            h_u, h_v = h_u * grow, h_v * grow
         # where a parameter direction collapses (poles) the sizes mean nothing: let the
         # gradation below fill them in from the neighbours
         degenerate = np.minimum(c.sqrt_e, c.sqrt_g) <= 1e-9 * (c.sqrt_e + c.sqrt_g + 1e-300)
@@ -428,18 +696,54 @@ class _RowBuilder:
         offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64)
         v = np.concatenate(rows)
         u = np.repeat(u_lines, [len(r) for r in rows])
-        xyz = points(self.s, u, v)
+        uv = np.column_stack([u, v])
+        xyz = patch_points(self.patches, uv)
+        if self.two_sided:
+            xyz = self._offset(uv, xyz, offsets, collapsed)
         faces, interval, strip, fan = _zip_all(offsets, v, xyz, collapsed, self.v_breaks)
         u_patch = np.minimum(
             np.searchsorted(self.u_breaks, u_lines[strip], side="right") - 1, len(self.u_breaks) - 2
         )
-        return np.column_stack([u, v]), xyz, faces, u_patch, interval, strip, fan
+        return uv, xyz, faces, u_patch, interval, strip, fan
+
+    def _offset(self, uv, xyz, offsets, collapsed) -> np.ndarray:
+        """Vertices moved by ``OFFSET eps sigma`` along the exact normal (:mod:`two_sided`)."""
+        c, s = self.ctx, self.s
+        sigma = two_sided.interpolate(c.sigma, c.u_fine, c.v_fine, uv)
+        (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+        keep = np.isin(uv[:, 0], c.creases_u) | np.isin(uv[:, 1], c.creases_v)
+        if self.pinned:
+            keep |= (uv[:, 0] == u0) | (uv[:, 0] == u1) | (uv[:, 1] == v0) | (uv[:, 1] == v1)
+        delta = np.where(keep, 0.0, two_sided.OFFSET * self.eps * sigma)
+        n = patch_normals(self.patches, uv, s.domain_u, s.domain_v)
+        for r in np.nonzero(collapsed)[0]:  # every copy of a pole: one normal, one offset
+            n[offsets[r] : offsets[r + 1]] = n[offsets[r]]
+            delta[offsets[r] : offsets[r + 1]] = delta[offsets[r]]
+        # copies across a closed seam take the first copy's normal and offset: identical
+        # positions even where the seam is a crease (the normal differs on its two sides)
+        if c.closed_v:
+            first, last = offsets[:-1], offsets[1:] - 1
+            n[last], delta[last] = n[first], delta[first]
+        if (
+            c.closed_u
+            and len(offsets) > 2
+            and np.array_equal(uv[offsets[-2] :, 1], uv[: offsets[1], 1])
+        ):
+            n[offsets[-2] :], delta[offsets[-2] :] = n[: offsets[1]], delta[: offsets[1]]
+        self._delta = np.abs(delta)
+        return xyz + delta[:, None] * n
 
     def prove(self, params, xyz, faces, u_patch, v_patch, strip, fan, u_lines, collapsed):
         bounds = np.empty(len(faces))
         tri = ~fan
         bounds[tri] = triangle_bounds(
-            self.patches, u_patch[tri], v_patch[tri], params[faces[tri]], xyz[faces[tri]]
+            self.patches,
+            u_patch[tri],
+            v_patch[tri],
+            params[faces[tri]],
+            xyz[faces[tri]],
+            bubble=self.two_sided,
+            split_above=self.eps,
         )
         if fan.any():
             f = faces[fan]
@@ -466,81 +770,179 @@ class _RowBuilder:
             )
         return bounds
 
-    def build(self, max_triangles: int) -> RowMesh:
+    def _round(self, u_lines, rows, collapsed, max_triangles, cache):
+        """Zip the rows and prove every piece that is not in ``cache`` (keys, bounds)."""
+        count = predicted_triangles(rows)
+        if count > max_triangles:  # checked before the zipper allocates anything
+            raise OverBudget(count)
+        params, xyz, faces, pu, pv, strip, fan = self.zip_rows(u_lines, rows, collapsed)
+        keys = _piece_keys(params, xyz, faces, fan)
+        bounds = np.empty(len(faces))
+        known = np.zeros(len(faces), dtype=bool)
+        if cache is not None and len(cache[0]):  # unchanged pieces keep their proof
+            order = np.argsort(cache[0])
+            pos = np.clip(np.searchsorted(cache[0][order], keys), 0, len(order) - 1)
+            known = cache[0][order][pos] == keys
+            bounds[known] = cache[1][order][pos][known]
+        todo = ~known
+        bounds[todo] = self.prove(
+            params, xyz, faces[todo], pu[todo], pv[todo], strip[todo], fan[todo], u_lines, collapsed
+        )
+        return params, xyz, faces, strip, bounds, (keys, bounds, pu, pv)
+
+    def build(self, max_triangles: int, start: tuple | None = None, cache=None) -> RowMesh:
+        """Place, zip and prove until every piece is proven.
+
+        The first rounds place all rows again from the corrected size field (the
+        bulk of the corrections); once few pieces fail (:data:`LOCAL_FRACTION`) or
+        after :data:`GLOBAL_ROUNDS`, the rows are kept and each failing piece gets
+        a point inserted locally (the midpoint of its row edge) or its strip split
+        (a new row in the middle): only the strips around an insertion are zipped
+        and proven again.
+
+        ``start`` (u_lines, rows, collapsed) skips the placement and refines those
+        rows locally from the first round; ``cache`` (keys, bounds, ...) lists pieces
+        whose proofs still hold (an incremental update after a correction).
+        """
         rounds = 0
-        cache: tuple[np.ndarray, np.ndarray] | None = None
+        local = start is not None
+        u_lines, rows, collapsed = self.place() if start is None else start
         while True:
-            u_lines, rows, collapsed = self.place()
-            count = predicted_triangles(rows)
-            if count > max_triangles:  # checked before the zipper allocates anything
-                raise OverBudget(count)
-            params, xyz, faces, pu, pv, strip, fan = self.zip_rows(u_lines, rows, collapsed)
-            keys = _piece_keys(params, faces, fan)
-            bounds = np.empty(len(faces))
-            known = np.zeros(len(faces), dtype=bool)
-            if cache is not None:  # pieces unchanged since the last round keep their proof
-                order = np.argsort(cache[0])
-                pos = np.clip(np.searchsorted(cache[0][order], keys), 0, len(order) - 1)
-                known = cache[0][order][pos] == keys
-                bounds[known] = cache[1][order][pos][known]
-            todo = ~known
-            bounds[todo] = self.prove(
-                params,
-                xyz,
-                faces[todo],
-                pu[todo],
-                pv[todo],
-                strip[todo],
-                fan[todo],
-                u_lines,
-                collapsed,
+            params, xyz, faces, strip, bounds, cache = self._round(
+                u_lines, rows, collapsed, max_triangles, cache
             )
-            cache = (keys, bounds)
             bad = bounds > self.eps
             if not bad.any() or rounds >= MAX_ROUNDS:
-                return RowMesh(params, faces, bounds, len(rows), rounds, self.fill)
+                return RowMesh(
+                    params,
+                    faces,
+                    bounds,
+                    len(rows),
+                    rounds,
+                    self.fill,
+                    xyz,
+                    (u_lines, rows, collapsed),
+                    cache,
+                )
             rounds += 1
-            self._correct(u_lines, params, xyz, faces[bad], strip[bad], bounds[bad])
+            if rounds == 1 and CALIBRATE and not local:
+                # the metric's sag estimate is off by a shape-dependent factor: rescale
+                # the whole size field by the median ratio of proven to intended sag first
+                d = self._delta[faces].mean(axis=1) if self.two_sided else 0.0
+                ratio = float(np.median((bounds + d) / (self.eps + d)))
+                if ratio > 1.0:
+                    self.radius /= math.sqrt(ratio) * CALIBRATION_MARGIN
+                    u_lines, rows, collapsed = self.place()
+                    continue
+            along, row_of_edge, edge_v = _row_edges(u_lines, params, xyz, faces[bad], strip[bad])
+            local = local or rounds > GLOBAL_ROUNDS or bad.sum() <= LOCAL_FRACTION * len(faces)
+            if local:
+                u_lines, rows, collapsed = self._insert(
+                    u_lines, rows, collapsed, along, strip[bad], row_of_edge, edge_v
+                )
+            else:
+                self._correct(u_lines, params, faces[bad], strip[bad], bounds[bad], along)
+                u_lines, rows, collapsed = self.place()
 
-    def _correct(self, u_lines, params, xyz, faces, strip, bounds) -> None:
+    def _insert(self, u_lines, rows, collapsed, along, strip, row_of_edge, edge_v):
+        """Local refinement: row-edge midpoints into their rows, new rows splitting strips."""
+        rows = list(rows)
+        mid = 0.5 * (edge_v[:, 0] + edge_v[:, 1])
+        for r in np.unique(row_of_edge[along]):
+            if not collapsed[r]:
+                rows[r] = np.union1d(rows[r], mid[along & (row_of_edge == r)])
+        if self.ctx.closed_u and len(rows) > 1:  # the seam's two copies stay identical
+            both = np.union1d(rows[0], rows[-1])
+            rows[0], rows[-1] = both, both.copy()
+        split = np.unique(strip[~along])
+        if split.size:
+            lines = list(u_lines)
+            flags = list(collapsed)
+            for k in split[::-1]:  # from the top: lower indices stay valid
+                a, b = rows[k], rows[k + 1]
+                if collapsed[k] or collapsed[k + 1]:
+                    new = b if collapsed[k] else a
+                else:
+                    new = a if len(a) >= len(b) else b
+                lines.insert(k + 1, 0.5 * (u_lines[k] + u_lines[k + 1]))
+                rows.insert(k + 1, new.copy())
+                flags.insert(k + 1, False)
+            u_lines, collapsed = np.array(lines), np.array(flags)
+        return u_lines, rows, collapsed
+
+    def _correct(self, u_lines, params, faces, strip, bounds, along) -> None:
         """Raise the local density where proofs failed: along the row edge or across the strip."""
         c = self.ctx
-        factor = np.minimum(np.sqrt(bounds / self.eps), 1e3) * CORRECTION_MARGIN
+        # the sag of a piece shrinks as h^2; a two-sided piece's bound is about its
+        # sag minus its vertices' offset d, so h must shrink by sqrt((b + d) / (eps + d))
+        d = self._delta[faces].mean(axis=1) if self.two_sided else 0.0
+        factor = np.minimum(np.sqrt((bounds + d) / (self.eps + d)), 1e3) * CORRECTION_MARGIN
         corners = params[faces]  # (f, 3, 2)
-        on_low = corners[:, :, 0] == u_lines[strip][:, None]
-        # the two corners that share a row form the piece's row edge
-        pair = np.where((on_low.sum(axis=1) == 2)[:, None], on_low, ~on_low)
-        e = np.nonzero(pair)[1].reshape(-1, 2)
-        a = xyz[np.take_along_axis(faces, e[:, :1], 1)[:, 0]]
-        b = xyz[np.take_along_axis(faces, e[:, 1:], 1)[:, 0]]
-        apex_i = 3 - e.sum(axis=1)
-        apex = xyz[np.take_along_axis(faces, apex_i[:, None], 1)[:, 0]]
-        ab = b - a
-        t = np.clip(
-            np.einsum("ij,ij->i", apex - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300),
-            0,
-            1,
-        )
-        height = np.linalg.norm(apex - (a + t[:, None] * ab), axis=1)
-        along = np.linalg.norm(ab, axis=1) >= 1.15 * height
         iu0 = np.clip(np.searchsorted(c.u_fine, u_lines[strip]) - SPREAD, 0, None)
         iu1 = np.searchsorted(c.u_fine, u_lines[strip + 1]) + SPREAD
         iv0 = np.clip(np.searchsorted(c.v_fine, corners[:, :, 1].min(axis=1)) - SPREAD, 0, None)
         iv1 = np.searchsorted(c.v_fine, corners[:, :, 1].max(axis=1)) + SPREAD
         fu = np.ones(self.corr_u.shape)
         fv = np.ones(self.corr_v.shape)
-        for k in range(len(faces)):
-            target = fv if along[k] else fu
-            region = target[iu0[k] : iu1[k], iv0[k] : iv1[k]]
-            np.maximum(region, factor[k], out=region)
+        _raise_regions(fu, fv, along, iu0, iu1, iv0, iv1, factor)
         self.corr_u *= fu
         self.corr_v *= fv
 
 
-def _piece_keys(params: np.ndarray, faces: np.ndarray, fan: np.ndarray) -> np.ndarray:
-    """Exact identity of each piece (its corner parameters and kind) as sortable bytes."""
-    raw = np.concatenate([params[faces].reshape(len(faces), 6), fan[:, None].astype(float)], 1)
-    return np.ascontiguousarray(raw).view(np.dtype((np.void, 56))).ravel()
+@nb.njit(cache=True, nogil=True)
+def _raise_regions(fu, fv, along, iu0, iu1, iv0, iv1, factor):  # pragma: no cover - compiled
+    for k in range(along.shape[0]):
+        target = fv if along[k] else fu
+        for i in range(iu0[k], min(iu1[k], target.shape[0])):
+            for j in range(iv0[k], min(iv1[k], target.shape[1])):
+                target[i, j] = max(target[i, j], factor[k])
+
+
+def _row_edges(u_lines, params, xyz, faces, strip):
+    """Per piece: is its row edge its long side (``along``), that edge's row and its v-ends.
+
+    The two corners of a piece that lie on the same row form its row edge; the
+    third is the apex on the other row. ``along`` is True where the row edge is
+    at least 1.15 times the apex height (refine along the row), False where the
+    strip is too high (split the strip).
+    """
+    corners = params[faces]  # (f, 3, 2)
+    on_low = corners[:, :, 0] == u_lines[strip][:, None]
+    low_edge = on_low.sum(axis=1) == 2
+    pair = np.where(low_edge[:, None], on_low, ~on_low)
+    e = np.nonzero(pair)[1].reshape(-1, 2)
+    ia = np.take_along_axis(faces, e[:, :1], 1)[:, 0]
+    ib = np.take_along_axis(faces, e[:, 1:], 1)[:, 0]
+    apex_i = 3 - e.sum(axis=1)
+    apex = xyz[np.take_along_axis(faces, apex_i[:, None], 1)[:, 0]]
+    a, b = xyz[ia], xyz[ib]
+    ab = b - a
+    t = np.clip(
+        np.einsum("ij,ij->i", apex - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300),
+        0,
+        1,
+    )
+    height = np.linalg.norm(apex - (a + t[:, None] * ab), axis=1)
+    along = np.linalg.norm(ab, axis=1) >= 1.15 * height
+    row = np.where(low_edge, strip, strip + 1)
+    return along, row, np.stack([params[ia, 1], params[ib, 1]], 1)
+
+
+def _piece_keys(
+    params: np.ndarray, xyz: np.ndarray, faces: np.ndarray, fan: np.ndarray
+) -> np.ndarray:
+    """Exact identity of each piece's proof inputs (corner parameters, corner positions,
+    kind) as sortable bytes; with the surface over it unchanged, equal keys mean equal
+    proofs."""
+    raw = np.concatenate(
+        [
+            params[faces].reshape(len(faces), 6),
+            xyz[faces].reshape(len(faces), 9),
+            fan[:, None].astype(float),
+        ],
+        1,
+    )
+    return np.ascontiguousarray(raw).view(np.dtype((np.void, 128))).ravel()
 
 
 def predicted_triangles(rows: list[np.ndarray]) -> int:
@@ -558,25 +960,55 @@ def adaptive_rows(
     max_triangles: int,
     forced: dict[str, np.ndarray] | None = None,
     transposed: bool | None = None,
+    two_sided: bool = False,
+    pinned: bool = False,
 ) -> tuple[RowMesh, bool]:
-    """The certified row mesh with fewer triangles over both row directions.
+    """The certified row mesh in the row direction predicted to need fewer triangles.
+
+    ``two_sided`` moves vertices off the surface (:mod:`tessellator.two_sided`);
+    ``pinned`` keeps boundary vertices on it (multi-patch objects).
 
     ``forced`` lists parameters that must be vertices on the boundary sides
     ("u0", "u1": v-values on the rows u = u_min, u_max; "v0", "v1": u-values on
-    the sides v = v_min, v_max); ``transposed`` pins the row direction. Returns
-    the mesh (in the surface's own parameters and orientation) and whether its
-    rows run along u. Raises :class:`OverBudget` when no candidate fits.
+    the sides v = v_min, v_max); ``transposed`` pins the row direction. Without
+    it, both directions are *placed* (no zipping, no proof) and the one whose
+    initial placement has fewer triangles is built; the other is built only if
+    the first does not fit the budget. Returns the mesh (in the surface's own
+    parameters and orientation) and whether its rows run along u. Raises
+    :class:`OverBudget` when no candidate fits.
     """
+
+    def context(flip: bool) -> _Context:
+        return surface_context(transpose_of(surface) if flip else surface)
+
+    def sides(flip: bool) -> dict[str, np.ndarray]:
+        return {(_SWAP[k] if flip else k): v for k, v in (forced or {}).items()}
+
+    if transposed is None:
+        fill = min(FILL_FACTORS)
+        coarse = surface._cache.get("adaptive_choice")
+        if coarse is None:
+            coarse = _Context(surface, per_span=_CHOICE_SAMPLES, across=1)
+            surface._cache["adaptive_choice"] = coarse
+        views = {False: coarse, True: coarse.transposed()}
+        guess = {
+            flip: predicted_triangles(
+                _RowBuilder(views[flip], eps, fill, sides(flip), two_sided, pinned).place()[1]
+            )
+            for flip in (False, True)
+        }
+        order = sorted((False, True), key=lambda f: guess[f])
+    else:
+        order = [transposed]
     best: tuple[RowMesh, bool] | None = None
     over: OverBudget | None = None
-    for flip in (False, True) if transposed is None else (transposed,):
-        ctx = _Context(transpose(surface) if flip else surface)
-        sides = {(_SWAP[k] if flip else k): v for k, v in (forced or {}).items()}
+    for flip in order:
         for fill in FILL_FACTORS:
             # a candidate is abandoned as soon as it cannot beat the best one so far
             limit = max_triangles if best is None else min(max_triangles, len(best[0].faces))
             try:
-                mesh = _RowBuilder(ctx, eps, fill, sides).build(limit)
+                builder = _RowBuilder(context(flip), eps, fill, sides(flip), two_sided, pinned)
+                mesh = builder.build(limit)
             except OverBudget as exc:
                 if best is None:
                     over = exc if over is None or exc.triangles < over.triangles else over
@@ -585,6 +1017,8 @@ def adaptive_rows(
                 continue
             if best is None or len(mesh.faces) < len(best[0].faces):
                 best = (mesh, flip)
+        if best is not None:
+            break
     if best is None:
         raise over if over is not None else OverBudget(max_triangles + 1)
     mesh, flip = best
@@ -592,6 +1026,62 @@ def adaptive_rows(
         mesh.params = mesh.params[:, ::-1].copy()
         mesh.faces = mesh.faces[:, [0, 2, 1]].copy()
     return mesh, flip
+
+
+def refine_previous(
+    surface: NurbsSurface,
+    previous: RowMesh,
+    flip: bool,
+    eps: float,
+    max_triangles: int,
+    changed: np.ndarray,
+    two_sided: bool = False,
+    pinned: bool = False,
+) -> tuple[RowMesh, bool]:
+    """A certified row mesh of ``surface`` that starts from the rows of ``previous``.
+
+    For a correction that changed some Bezier patches (``changed`` (s_u, s_v) bool,
+    the knot vectors and degrees unchanged): pieces over unchanged patches whose
+    corners did not move keep their proofs (their surface and vertices are the same),
+    the others are proven again, and failing pieces are refined locally (points only
+    get added: a flattened region keeps its density). Raises :class:`OverBudget`
+    if the result does not fit or does not converge.
+    """
+    s = transpose_of(surface) if flip else surface
+    chg = changed.T if flip else changed
+    keys, bounds, pu, pv = previous.proofs
+    keep = ~chg[pu, pv]
+    cache = (keys[keep], bounds[keep], pu[keep], pv[keep])
+    u_lines, rows, collapsed = previous.structure
+    builder = _RowBuilder(surface_context(s), eps, previous.fill, None, two_sided, pinned)
+    mesh = builder.build(max_triangles, start=(u_lines, list(rows), collapsed), cache=cache)
+    if not np.all(mesh.bounds <= eps):
+        raise OverBudget(len(mesh.faces))
+    if flip:
+        mesh.params = mesh.params[:, ::-1].copy()
+        mesh.faces = mesh.faces[:, [0, 2, 1]].copy()
+    return mesh, flip
+
+
+def transpose_of(surface: NurbsSurface) -> NurbsSurface:
+    """:func:`transpose`, kept on the surface object (so its own caches are reused)."""
+    t = surface._cache.get("transposed")
+    if t is None:
+        t = surface._cache["transposed"] = transpose(surface)
+    return t
+
+
+def surface_context(surface: NurbsSurface) -> _Context:
+    """The placement context of ``surface``, kept on the surface object for later calls.
+
+    It depends on the surface only (not on eps), so tessellating the same object
+    again (another eps, a conformity rebuild, a budget search) skips the sampling.
+    A new or corrected surface is a new object and gets a new context.
+    """
+    ctx = surface._cache.get("adaptive_context")
+    if ctx is None:
+        ctx = surface._cache["adaptive_context"] = _Context(surface)
+    return ctx
 
 
 def boundary_side_params(
@@ -608,37 +1098,45 @@ def boundary_side_params(
     lo, hi = (v0, v1) if side[0] == "u" else (u0, u1)
     breaks = surface.breakpoints("v" if side[0] == "u" else "u")
     t = span_params(breaks, 64)
+    patches = surface_context(surface).patches
+    along = 1 if side[0] == "u" else 0
 
-    def curve(x: np.ndarray, order: int):
-        if side[0] == "u":
-            return grid_derivatives(surface, np.array([fixed]), x, order), (0, 1)
-        return grid_derivatives(surface, x, np.array([fixed]), order), (1, 0)
+    def curve(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        uv = np.empty((len(x), 2))
+        uv[:, along] = x
+        uv[:, 1 - along] = fixed
+        p, du, dv = patch_first_derivatives(patches, uv)
+        return p, (dv if along else du)
 
-    d, key = curve(t, 0)
-    pts = d[(0, 0)].reshape(-1, 3)
+    pts, _ = curve(t)
+    if len(queries) == 0:
+        return np.empty(0)
+    # only points near the side's box can lie on it (most of the object is far away)
+    spacing = np.linalg.norm(np.diff(pts, axis=0), axis=1).max() if len(pts) > 1 else 0.0
+    reach = spacing + tol
+    near = np.all((queries >= pts.min(0) - reach) & (queries <= pts.max(0) + reach), axis=1)
+    if not near.any():
+        return np.empty(0)
     from scipy.spatial import cKDTree
 
-    spacing = np.linalg.norm(np.diff(pts, axis=0), axis=1).max() if len(pts) > 1 else 0.0
-    dist, idx = cKDTree(pts).query(queries)
-    cand = np.nonzero(dist <= spacing + tol)[0]
+    sub = queries[near]
+    dist, idx = cKDTree(pts).query(sub)
+    cand = np.nonzero(dist <= reach)[0]
     if cand.size == 0:
         return np.empty(0)
     x = t[idx[cand]]
-    q = queries[cand]
-    for _ in range(8):
-        d, key = curve(x, 2)
-        p = d[(0, 0)].reshape(-1, 3)
-        dp = d[key].reshape(-1, 3)
-        ddp = d[(0, 2) if key == (0, 1) else (2, 0)].reshape(-1, 3)
-        r = p - q
-        g = np.einsum("ij,ij->i", r, dp)
-        h = np.einsum("ij,ij->i", dp, dp) + np.einsum("ij,ij->i", r, ddp)
-        x = np.clip(x - g / np.where(np.abs(h) > 1e-300, h, 1e-300), lo, hi)
-    d, _ = curve(x, 0)
-    final = np.linalg.norm(d[(0, 0)].reshape(-1, 3) - q, axis=1)
+    q = sub[cand]
+    for _ in range(12):  # Gauss-Newton on |C(x) - q|^2 (zero residual for points on C)
+        p, dp = curve(x)
+        g = np.einsum("ij,ij->i", p - q, dp)
+        h = np.einsum("ij,ij->i", dp, dp)
+        x = np.clip(x - g / np.where(h > 1e-300, h, 1e-300), lo, hi)
+    final = np.linalg.norm(curve(x)[0] - q, axis=1)
     return x[final <= tol]
 
 
 def vertex_normals(surface: NurbsSurface, params: np.ndarray) -> np.ndarray:
     """(n, 3) exact unit normals at parameter pairs (pole-safe, see :func:`evaluate.normals`)."""
-    return normals(surface, params[:, 0], params[:, 1])
+    return patch_normals(
+        surface_context(surface).patches, params, surface.domain_u, surface.domain_v
+    )

@@ -80,14 +80,32 @@ tangential offset does not count as error. If some ``W_l <= 0`` (a large
 triangle over a strongly varying weight) the bound is infinite and the caller
 must refine.
 
+Variants used by the kernel (each keeps the theorem):
+
+* ``L o psi`` instead of L, psi a polynomial map of the reference triangle into
+  and onto itself that fixes the corners: the quadratic edge reparametrisation
+  (degree ``n = p + q + 2``) and, with ``bubble``, the cubic centroid bubble
+  ``27 b0 b1 b2 beta`` on top (``n = p + q + 3``; beta is scaled so that psi's
+  cubic Bernstein coefficients stay >= 0, i.e. psi stays inside T). ``N = A - w
+  L o psi`` is still a polynomial of degree n, so ``|S - L o psi| <= max_l |C_l| /
+  W_l``; psi onto T makes ``L o psi`` onto the flat triangle, which the
+  mesh -> surface half of the Hausdorff bound needs (:mod:`tessellator.two_sided`).
+* Subdivision (``split_above``): on each of the four midpoint sub-triangles of T
+  the same N and w have their own Bernstein coefficients (collocation on the
+  sub-triangle's lattice); the sub-triangles cover T, so the largest of their
+  bounds bounds ``sup_T |S - L o psi|``. The hull gap shrinks about 4x.
+
 Floating point: not proven
 --------------------------
 The theorem is in exact arithmetic. The kernel evaluates A, w and M at the
 lattice points in float64, multiplies by the float64 inverse of the collocation
-matrix, adds ``ROUNDING * |inverse|_inf * m`` to every ``|C_l|`` (``m``: the
+matrix, adds ``rounding * |inverse|_inf * m`` to every ``|C_l|`` (``m``: the
 largest ``max_i |A_i| + |w| max_i |M_i|`` over the samples) and subtracts
 ``ROUNDING * |inverse|_inf * max |w|`` from every ``W_l``, with
-``ROUNDING = 64 * 2.2e-16``. That allowance is an engineering margin, not part of
+``rounding = ROUNDING + (K + 8) u`` (``ROUNDING = 64 * 2.2e-16``; the ``(K + 8) u``
+term, u the unit round-off, covers the K-term sums of the inverse multiplication
+computed in any order, as the kernel lets the compiler reorder and fuse them).
+That allowance is an engineering margin, not part of
 the proof: it assumes every sample is within ``ROUNDING * m`` of its exact value,
 which is not shown (``m`` uses computed values, which can be smaller than the
 sum of the Bernstein terms when a large patch's control points cancel near T;
@@ -164,7 +182,251 @@ def _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv):  # pragma: no cover - comp
     return hx, hy, hz, hw
 
 
-@nb.njit(cache=True, nogil=True)
+_FAST = {"reassoc", "contract", "nsz"}  # reorder sums, fuse multiply-adds: see ROUNDING
+_CHUNK = 64  # triangles per parallel task (each task has its own scratch arrays)
+_WHOLE = np.eye(3)
+#: the four midpoint sub-triangles of the reference triangle (barycentric corners)
+_SUBS = np.array(
+    [
+        [[1, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5]],
+        [[0.5, 0.5, 0], [0, 1, 0], [0, 0.5, 0.5]],
+        [[0.5, 0, 0.5], [0, 0.5, 0.5], [0, 0, 1]],
+        [[0.5, 0.5, 0], [0, 0.5, 0.5], [0.5, 0, 0.5]],
+    ]
+)
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FAST)
+def _bound_one(
+    nets,
+    u_int,
+    v_int,
+    iu,
+    iv,
+    prm,
+    cor,
+    bary,
+    inverse,
+    inv_norm,
+    rounding,
+    reparam,
+    bubble,
+    split_above,
+    cu,
+    cv,
+    bu,
+    bv,
+    values,
+    edge_t,
+):  # pragma: no cover - compiled
+    """The bound of one triangle (see :func:`triangle_bounds`); scratch arrays passed in."""
+    u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
+    v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
+    # reparametrisation psi: where along each edge the surface point over the
+    # parameter midpoint projects, clamped to [1/4, 3/4] (keeps psi inside T)
+    for e in range(3):
+        k, l = e, (e + 1) % 3
+        edge_t[e] = 0.5
+        if reparam:
+            x = 0.5 * (prm[k, 0] + prm[l, 0])
+            y = 0.5 * (prm[k, 1] + prm[l, 1])
+            s = min(1.0, max(0.0, (x - u0) / du))
+            r = min(1.0, max(0.0, (y - v0) / dv))
+            hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
+            ex = cor[l, 0] - cor[k, 0]
+            ey = cor[l, 1] - cor[k, 1]
+            ez = cor[l, 2] - cor[k, 2]
+            ee = ex * ex + ey * ey + ez * ez
+            if ee > 0.0:
+                tt = (
+                    (hx / hw - cor[k, 0]) * ex
+                    + (hy / hw - cor[k, 1]) * ey
+                    + (hz / hw - cor[k, 2]) * ez
+                ) / ee
+                edge_t[e] = min(0.75, max(0.25, tt))
+    # cubic centroid bubble 27 b0 b1 b2 beta: psi(centroid) moves to the barycentric
+    # coordinates of the surface point over the centroid, projected on the triangle's
+    # plane; beta is scaled down until psi's cubic Bernstein coefficients are >= 0
+    beta0 = beta1 = beta2 = 0.0
+    if bubble:
+        x = (prm[0, 0] + prm[1, 0] + prm[2, 0]) / 3.0
+        y = (prm[0, 1] + prm[1, 1] + prm[2, 1]) / 3.0
+        s = min(1.0, max(0.0, (x - u0) / du))
+        r = min(1.0, max(0.0, (y - v0) / dv))
+        hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
+        e1x, e1y, e1z = cor[1, 0] - cor[0, 0], cor[1, 1] - cor[0, 1], cor[1, 2] - cor[0, 2]
+        e2x, e2y, e2z = cor[2, 0] - cor[0, 0], cor[2, 1] - cor[0, 1], cor[2, 2] - cor[0, 2]
+        dx, dy, dz = hx / hw - cor[0, 0], hy / hw - cor[0, 1], hz / hw - cor[0, 2]
+        a11 = e1x * e1x + e1y * e1y + e1z * e1z
+        a12 = e1x * e2x + e1y * e2y + e1z * e2z
+        a22 = e2x * e2x + e2y * e2y + e2z * e2z
+        r1 = dx * e1x + dy * e1y + dz * e1z
+        r2 = dx * e2x + dy * e2y + dz * e2z
+        det = a11 * a22 - a12 * a12
+        if det > 1e-12 * (a11 * a22 + 1e-300):
+            l1 = (r1 * a22 - r2 * a12) / det
+            l2 = (r2 * a11 - r1 * a12) / det
+            t0, t1, t2 = edge_t[0], edge_t[1], edge_t[2]
+            # psi at the centroid without the bubble, and psi's cubic B_111 coefficients
+            c0 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t0 + t2)
+            c1 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t1 + t0)
+            c2 = 1.0 - c0 - c1
+            beta0, beta1, beta2 = 1.0 - l1 - l2 - c0, l1 - c1, l2 - c2
+            m0 = ((3.0 - 4.0 * t0) + (4.0 * t2 - 1.0)) / 6.0
+            m1 = ((4.0 * t0 - 1.0) + (3.0 - 4.0 * t1)) / 6.0
+            m2 = ((4.0 * t1 - 1.0) + (3.0 - 4.0 * t2)) / 6.0
+            scale = 1.0
+            for beta, m in ((beta0, m0), (beta1, m1), (beta2, m2)):
+                if m + 4.5 * beta * scale < 0.0:
+                    scale = min(scale, m / (-4.5 * beta))
+            scale *= 0.999  # stay strictly inside: the check below is exact in reals
+            beta0, beta1, beta2 = beta0 * scale, beta1 * scale, -(beta0 + beta1) * scale
+    worst = _hull(
+        nets,
+        iu,
+        iv,
+        u0,
+        du,
+        v0,
+        dv,
+        prm,
+        cor,
+        bary,
+        inverse,
+        inv_norm,
+        rounding,
+        cu,
+        cv,
+        bu,
+        bv,
+        values,
+        edge_t,
+        bubble,
+        beta0,
+        beta1,
+        beta2,
+        _WHOLE,
+    )
+    if worst > split_above:
+        # tighter: the same function on the four midpoint sub-triangles (the hull gap
+        # shrinks 4x); the sub-triangles cover T, so the largest of their bounds holds
+        worst = 0.0
+        for j in range(4):
+            worst = max(
+                worst,
+                _hull(
+                    nets,
+                    iu,
+                    iv,
+                    u0,
+                    du,
+                    v0,
+                    dv,
+                    prm,
+                    cor,
+                    bary,
+                    inverse,
+                    inv_norm,
+                    rounding,
+                    cu,
+                    cv,
+                    bu,
+                    bv,
+                    values,
+                    edge_t,
+                    bubble,
+                    beta0,
+                    beta1,
+                    beta2,
+                    _SUBS[j],
+                ),
+            )
+    return worst
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FAST)
+def _hull(
+    nets,
+    iu,
+    iv,
+    u0,
+    du,
+    v0,
+    dv,
+    prm,
+    cor,
+    bary,
+    inverse,
+    inv_norm,
+    rounding,
+    cu,
+    cv,
+    bu,
+    bv,
+    values,
+    edge_t,
+    bubble,
+    beta0,
+    beta1,
+    beta2,
+    sub,
+):  # pragma: no cover - compiled
+    """``max_l |C_l| / W_l`` of ``N = A - w L o psi`` on the sub-triangle ``sub`` of T.
+
+    sub : (3, 3) barycentric coordinates (in T) of the sub-triangle's corners.
+    """
+    k_count = bary.shape[0]
+    magnitude = 0.0
+    wmax = 0.0
+    for k in range(k_count):
+        b0 = bary[k, 0] * sub[0, 0] + bary[k, 1] * sub[1, 0] + bary[k, 2] * sub[2, 0]
+        b1 = bary[k, 0] * sub[0, 1] + bary[k, 1] * sub[1, 1] + bary[k, 2] * sub[2, 1]
+        b2 = bary[k, 0] * sub[0, 2] + bary[k, 1] * sub[1, 2] + bary[k, 2] * sub[2, 2]
+        x = b0 * prm[0, 0] + b1 * prm[1, 0] + b2 * prm[2, 0]
+        y = b0 * prm[0, 1] + b1 * prm[1, 1] + b2 * prm[2, 1]
+        s = min(1.0, max(0.0, (x - u0) / du))
+        r = min(1.0, max(0.0, (y - v0) / dv))
+        hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
+        # psi(b): quadratic map of the reference triangle, vertices fixed, edge
+        # midpoints sent to (1 - t) e_k + t e_l
+        g0 = b0 * (2 * b0 - 1) + 4 * b0 * b1 * (1 - edge_t[0]) + 4 * b2 * b0 * edge_t[2]
+        g1 = b1 * (2 * b1 - 1) + 4 * b0 * b1 * edge_t[0] + 4 * b1 * b2 * (1 - edge_t[1])
+        g2 = b2 * (2 * b2 - 1) + 4 * b1 * b2 * edge_t[1] + 4 * b2 * b0 * (1 - edge_t[2])
+        if bubble:
+            cube = 27.0 * b0 * b1 * b2
+            g0 += cube * beta0
+            g1 += cube * beta1
+            g2 += cube * beta2
+        lx = g0 * cor[0, 0] + g1 * cor[1, 0] + g2 * cor[2, 0]
+        ly = g0 * cor[0, 1] + g1 * cor[1, 1] + g2 * cor[2, 1]
+        lz = g0 * cor[0, 2] + g1 * cor[1, 2] + g2 * cor[2, 2]
+        values[0, k] = hx - hw * lx
+        values[1, k] = hy - hw * ly
+        values[2, k] = hz - hw * lz
+        values[3, k] = hw
+        m = max(abs(hx), abs(hy), abs(hz)) + abs(hw) * max(abs(lx), abs(ly), abs(lz))
+        magnitude = max(magnitude, m)
+        wmax = max(wmax, abs(hw))
+    slack = rounding * inv_norm * magnitude
+    wslack = rounding * inv_norm * wmax
+    worst = 0.0
+    for l in range(k_count):
+        c0 = c1 = c2 = cw = 0.0
+        for k in range(k_count):
+            a = inverse[l, k]
+            c0 += a * values[0, k]
+            c1 += a * values[1, k]
+            c2 += a * values[2, k]
+            cw += a * values[3, k]
+        cw -= wslack
+        if cw <= 0.0:
+            return np.inf
+        ratio = (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw
+        worst = max(worst, ratio)
+    return worst
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
 def _bounds_kernel(
     nets,
     u_int,
@@ -178,6 +440,8 @@ def _bounds_kernel(
     inv_norm,
     rounding,
     reparam,
+    bubble,
+    split_above,
 ):  # pragma: no cover - compiled
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
@@ -192,80 +456,37 @@ def _bounds_kernel(
         cv[i] = 1.0
         for j in range(i):
             cv[i] = cv[i] * (q - j) / (j + 1)
-    bu = np.empty(p + 1)
-    bv = np.empty(q + 1)
-    values = np.empty((k_count, 4))
-    edge_t = np.empty(3)
-    out = np.empty(params.shape[0])
-    for t in range(params.shape[0]):
-        iu, iv = patch_u[t], patch_v[t]
-        u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
-        v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
-        # the t of each edge (module docstring): where the surface point over the
-        # parameter midpoint projects onto the chord, clamped to [1/4, 3/4] so that
-        # M maps T into F (proof, step 3)
-        for e in range(3):
-            k, l = e, (e + 1) % 3
-            edge_t[e] = 0.5
-            if reparam:
-                x = 0.5 * (params[t, k, 0] + params[t, l, 0])
-                y = 0.5 * (params[t, k, 1] + params[t, l, 1])
-                s = min(1.0, max(0.0, (x - u0) / du))
-                r = min(1.0, max(0.0, (y - v0) / dv))
-                hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
-                ex = corners[t, l, 0] - corners[t, k, 0]
-                ey = corners[t, l, 1] - corners[t, k, 1]
-                ez = corners[t, l, 2] - corners[t, k, 2]
-                ee = ex * ex + ey * ey + ez * ez
-                if ee > 0.0:
-                    tt = (
-                        (hx / hw - corners[t, k, 0]) * ex
-                        + (hy / hw - corners[t, k, 1]) * ey
-                        + (hz / hw - corners[t, k, 2]) * ez
-                    ) / ee
-                    edge_t[e] = min(0.75, max(0.25, tt))
-        magnitude = 0.0
-        wmax = 0.0
-        for k in range(k_count):
-            b0, b1, b2 = bary[k, 0], bary[k, 1], bary[k, 2]
-            x = b0 * params[t, 0, 0] + b1 * params[t, 1, 0] + b2 * params[t, 2, 0]
-            y = b0 * params[t, 0, 1] + b1 * params[t, 1, 1] + b2 * params[t, 2, 1]
-            s = min(1.0, max(0.0, (x - u0) / du))
-            r = min(1.0, max(0.0, (y - v0) / dv))
-            hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
-            # g(b): quadratic map of the reference triangle, vertices fixed, edge
-            # midpoints sent to (1 - t) e_k + t e_l
-            g0 = b0 * (2 * b0 - 1) + 4 * b0 * b1 * (1 - edge_t[0]) + 4 * b2 * b0 * edge_t[2]
-            g1 = b1 * (2 * b1 - 1) + 4 * b0 * b1 * edge_t[0] + 4 * b1 * b2 * (1 - edge_t[1])
-            g2 = b2 * (2 * b2 - 1) + 4 * b1 * b2 * edge_t[1] + 4 * b2 * b0 * (1 - edge_t[2])
-            lx = g0 * corners[t, 0, 0] + g1 * corners[t, 1, 0] + g2 * corners[t, 2, 0]
-            ly = g0 * corners[t, 0, 1] + g1 * corners[t, 1, 1] + g2 * corners[t, 2, 1]
-            lz = g0 * corners[t, 0, 2] + g1 * corners[t, 1, 2] + g2 * corners[t, 2, 2]
-            values[k, 0] = hx - hw * lx
-            values[k, 1] = hy - hw * ly
-            values[k, 2] = hz - hw * lz
-            values[k, 3] = hw
-            m = max(abs(hx), abs(hy), abs(hz)) + abs(hw) * max(abs(lx), abs(ly), abs(lz))
-            magnitude = max(magnitude, m)
-            wmax = max(wmax, abs(hw))
-        slack = rounding * inv_norm * magnitude
-        wslack = rounding * inv_norm * wmax
-        worst = 0.0
-        for l in range(k_count):
-            c0 = c1 = c2 = cw = 0.0
-            for k in range(k_count):
-                a = inverse[l, k]
-                c0 += a * values[k, 0]
-                c1 += a * values[k, 1]
-                c2 += a * values[k, 2]
-                cw += a * values[k, 3]
-            cw -= wslack
-            if cw <= 0.0:
-                worst = np.inf
-                break
-            ratio = (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw
-            worst = max(worst, ratio)
-        out[t] = worst
+    n = params.shape[0]
+    out = np.empty(n)
+    chunks = (n + _CHUNK - 1) // _CHUNK
+    for c in nb.prange(chunks):
+        bu = np.empty(p + 1)
+        bv = np.empty(q + 1)
+        values = np.empty((4, k_count))
+        edge_t = np.empty(3)
+        for t in range(c * _CHUNK, min(n, (c + 1) * _CHUNK)):
+            out[t] = _bound_one(
+                nets,
+                u_int,
+                v_int,
+                patch_u[t],
+                patch_v[t],
+                params[t],
+                corners[t],
+                bary,
+                inverse,
+                inv_norm,
+                rounding,
+                reparam,
+                bubble,
+                split_above,
+                cu,
+                cv,
+                bu,
+                bv,
+                values,
+                edge_t,
+            )
     return out
 
 
@@ -276,6 +497,8 @@ def triangle_bounds(
     params: np.ndarray,
     corners: np.ndarray,
     reparam: bool = True,
+    bubble: bool = False,
+    split_above: float = np.inf,
 ) -> np.ndarray:
     """Certified ``max |S - M|`` over each parameter triangle (see module docstring).
 
@@ -285,16 +508,22 @@ def triangle_bounds(
     patch_u, patch_v : (T,) int, the patch that contains each triangle
     params : (T, 3, 2) float, parameter corners (u, v) of each triangle
     corners : (T, 3, 3) float, the flat triangle's vertices (usually ``S`` at the corners)
-    reparam : use the quadratic edge reparametrisation M (tighter, the default);
-        False: the affine map L (every t = 1/2)
+    reparam : use the quadratic edge reparametrisation psi (tighter); False: affine L
+    bubble : add the cubic centroid bubble to psi (tighter still where the vertices are
+        off the surface: the tangential part of ``S - L o psi`` shrinks in the interior)
+    split_above : where the bound exceeds this, bound the same ``S - L o psi`` on the
+        four midpoint sub-triangles instead and take the largest (tighter, 4x the work)
 
     Returns
     -------
     (T,) float, upper bounds by the module's theorem (in exact arithmetic; see its
     note on floating point), inf where the weight test fails.
     """
-    n = patches.degree_u + patches.degree_v + (2 if reparam else 1)
+    bubble = bool(bubble and reparam)
+    n = patches.degree_u + patches.degree_v + (2 if reparam else 1) + (1 if bubble else 0)
     bary, inverse, inv_norm = lattice(n)
+    # per-sample rounding plus the reordered K-term sums (module docstring)
+    rounding = ROUNDING + (bary.shape[0] + 8) * np.finfo(float).eps
     return _bounds_kernel(
         np.ascontiguousarray(patches.nets),
         np.ascontiguousarray(patches.u_intervals),
@@ -306,8 +535,10 @@ def triangle_bounds(
         bary,
         inverse,
         inv_norm,
-        ROUNDING,
+        rounding,
         reparam,
+        bubble,
+        float(split_above),
     )
 
 
