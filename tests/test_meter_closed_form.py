@@ -181,3 +181,115 @@ def test_mean_and_percentile_are_of_the_same_samples():
     for half in (report.surface_to_mesh, report.mesh_to_surface):
         assert 0 < half.mean <= half.p99 <= half.max
     assert report.surface_to_mesh.points >= 10_000 + 200 * 200
+
+
+def torus_distance(p: np.ndarray, major: float = 1.0, minor: float = 0.5) -> np.ndarray:
+    """Exact distance to the torus of :func:`tessellator.torus`: ``| |(rho - R, z)| - r |``."""
+    return np.abs(np.hypot(np.hypot(p[:, 0], p[:, 1]) - major, p[:, 2]) - minor)
+
+
+def hard_queries(rng: np.random.Generator) -> np.ndarray:
+    """Points everywhere: a box around both shapes, near the surfaces, and the awkward
+    places (the torus axis and centre, where the nearest points form a circle; the
+    sphere's poles and its centre's neighbourhood; exactly on the surfaces)."""
+    box = rng.uniform(-2, 2, size=(1500, 3))
+    axis = np.column_stack([rng.normal(size=(50, 2)) * 1e-6, rng.uniform(-1, 1, 50)])
+    direction = rng.normal(size=(400, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    shells = direction * rng.uniform(0.9, 1.1, size=(400, 1))
+    poles = np.array([[0, 0, 1.3], [0, 0, -0.7], [1e-7, 0, 1.0], [0, -1e-5, -1.2]])
+    return np.concatenate([box, axis, shells, poles])
+
+
+SEAM_DEG = 3.0  # two seed spacings of the meter (256 cells per direction: 1.4 degrees)
+#: Newton's tolerance per query: on the axis of a shape of revolution S_v vanishes and the
+#: iteration converges only linearly into the pole (2e-10 seen); elsewhere it is ~1e-16
+NEWTON = 1e-9
+
+
+def exact_distance_and_seam(shape: str, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closed-form distance to the shape and whether the nearest surface point lies within
+    ``SEAM_DEG`` of a closed parameter seam (v = 0 = 1 at azimuth 0; the torus also closes
+    in u, on its outer equator)."""
+    azimuth = np.degrees(np.arctan2(q[:, 1], q[:, 0]))
+    near_seam = np.abs(azimuth) < SEAM_DEG
+    if shape == "sphere":
+        return np.abs(np.linalg.norm(q, axis=1) - 1), near_seam
+    tube = np.degrees(np.arctan2(q[:, 2], np.hypot(q[:, 0], q[:, 1]) - 1.0))
+    return torus_distance(q), near_seam | (np.abs(tube) < SEAM_DEG)
+
+
+def _meter_distances(shape: str, q: np.ndarray) -> np.ndarray:
+    from tessellator import torus
+    from tessellator.measure import distance_to_surfaces
+
+    return distance_to_surfaces([SPHERE if shape == "sphere" else torus()], q)
+
+
+@pytest.mark.parametrize("shape", ["sphere", "torus"])
+def test_distance_to_surfaces_is_exact_for_every_query_away_from_seams(shape):
+    """The meter's mesh -> surface half point by point: Newton must converge everywhere,
+    never report less than the true distance, and get the maximum exactly."""
+    q = hard_queries(np.random.default_rng(41))
+    want, near_seam = exact_distance_and_seam(shape, q)
+    got = _meter_distances(shape, q)
+    assert np.all(got >= want - EXACT)  # a surface point actually found
+    np.testing.assert_allclose(got[~near_seam], want[~near_seam], rtol=0, atol=NEWTON)
+    assert got.max() == pytest.approx(want.max(), abs=NEWTON)
+    # next to a seam the distances may be over-estimated (see the xfail below), but little
+    np.testing.assert_allclose(got[near_seam], want[near_seam], rtol=1e-2, atol=NEWTON)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="meter: Newton steps are clamped to the parameter domain and never wrap across "
+    "a closed seam, so a query whose nearest seed is across the seam from its nearest "
+    "surface point keeps an over-estimate (up to 1.9e-4 at distance 0.058 here); only the "
+    "worst points are re-seeded, so max is right but mean and p99 can be high",
+)
+@pytest.mark.parametrize("shape", ["sphere", "torus"])
+def test_distance_to_surfaces_is_exact_next_to_a_closed_seam(shape):
+    q = hard_queries(np.random.default_rng(41))
+    want, near_seam = exact_distance_and_seam(shape, q)
+    got = _meter_distances(shape, q)
+    np.testing.assert_allclose(got[near_seam], want[near_seam], rtol=0, atol=NEWTON)
+
+
+def test_torus_mesh_stats_are_those_of_the_exact_probe_distances():
+    """A torus mesh with displaced vertices: the max of mesh -> surface equals that of the
+    closed-form distances of the documented probes; mean and p99 may only be over-estimated
+    a little, by the probes next to the seams (the xfail above: 0.06 % on the mean here)."""
+    from tessellator import torus
+
+    mesh = tessellate(torus(), 0.01, method="global")
+    rng = np.random.default_rng(42)
+    v = mesh.vertices + rng.normal(size=mesh.vertices.shape) * 0.02
+    f = mesh.faces
+    edges = np.unique(
+        np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1), axis=0
+    )
+    probes = np.concatenate([v, v[edges].mean(axis=1), v[f].mean(axis=1)])
+    exact = torus_distance(probes)
+    half = measure(torus(), mesh_of(v, f)).mesh_to_surface
+    assert half.points == len(probes)
+    assert half.max == pytest.approx(exact.max(), abs=NEWTON)
+    for got, want in ((half.mean, exact.mean()), (half.p99, np.percentile(exact, 99))):
+        assert want - EXACT <= got <= want * (1 + 2e-3)
+
+
+def test_surface_samples_are_uniform_by_area():
+    """Archimedes: on the unit sphere z is uniform on [-1, 1] for area-uniform points, and
+    so is the longitude on [-pi, pi]; both by the Kolmogorov-Smirnov distance (fixed seed,
+    20,000 points: the 0.1 % critical value is 1.95 / sqrt(n) = 0.014)."""
+    from scipy.stats import kstest
+
+    from tessellator import points
+    from tessellator.measure import area_samples
+
+    u, v, area = area_samples(SPHERE, 20_000, np.random.default_rng(43))
+    assert area == pytest.approx(4 * np.pi, rel=1e-3)
+    p = points(SPHERE, u, v)
+    assert kstest(p[:, 2], "uniform", args=(-1, 2)).statistic < 0.014
+    assert (
+        kstest(np.arctan2(p[:, 1], p[:, 0]), "uniform", args=(-np.pi, 2 * np.pi)).statistic < 0.014
+    )
