@@ -2,8 +2,9 @@
 
 Jobs run in the real process pool. Tests that need a job to stay on a worker
 (identical concurrent requests, a full queue) use :func:`gated_job`, which
-waits for a gate file before tessellating: the test decides when the job ends,
-so nothing depends on timing.
+waits for a gate file before tessellating, and the time-limit test uses
+:func:`stalled_job`, which never finishes on its own: the test decides when
+(or whether) the job ends, so nothing depends on timing.
 """
 
 from __future__ import annotations
@@ -602,14 +603,40 @@ def test_degenerate_geometry_gets_422_not_500(app):
         assert "coincide" in err["message"] or "1e+12" in err["message"], err
 
 
+#: eps that :func:`stalled_job` never finishes (any eps the service accepts would do)
+STALL_EPS = 0.0123
+
+
+def stalled_job(spec):
+    """The real job, except that a request at ``STALL_EPS`` tessellates forever (in Python,
+    so the service's SIGALRM time limit can interrupt it): it ends by the limit only,
+    however fast or loaded the machine is."""
+    if spec.eps != STALL_EPS:
+        return run_job(spec)
+    import tessellator.api
+
+    real = tessellator.api.tessellate
+
+    def stalled(*args, **kwargs):
+        deadline = time.monotonic() + WAIT_S
+        while time.monotonic() < deadline:
+            time.sleep(0.01)
+        raise AssertionError("the job's time limit never fired")
+
+    tessellator.api.tessellate = stalled
+    try:
+        return run_job(spec)
+    finally:
+        tessellator.api.tessellate = real
+
+
 def test_job_over_the_time_limit_gets_422_and_the_worker_carries_on():
-    # ~4 million triangles take seconds, the small request milliseconds (warm worker)
-    timed = create_app(SETTINGS.with_(max_triangles=10_000_000, job_time_limit_s=0.5))
+    timed = create_app(SETTINGS.with_(job_time_limit_s=0.5, job=stalled_job))
     run(timed.state.service.start())
 
     async def go():
         async with client(timed) as c:
-            slow = await post(c, sphere_request(5e-6))
+            slow = await post(c, sphere_request(STALL_EPS))
             quick = await post(c, sphere_request(0.05))
         return slow, quick
 
@@ -620,7 +647,7 @@ def test_job_over_the_time_limit_gets_422_and_the_worker_carries_on():
     assert slow.status_code == 422
     err = error_of(slow)
     assert err["field"] == "surface" and err["limit"] == 0.5 and "0.5 s" in err["message"]
-    assert quick.status_code == 200, quick.text
+    assert quick.status_code == 200, quick.text  # the same (only) worker, still serving
     assert sample(timed, "mmt_jobs_total", outcome="timeout") == 1
 
 
@@ -661,7 +688,10 @@ def test_measure_adds_measured_error_and_upgrades_the_cache_entry(app):
     assert plain.json()["stats"].get("measured_error") is None
     assert measured.headers["x-cache"] == "miss"  # computed again, with the meter
     stats = measured.json()["stats"]
-    assert 0 < stats["measured_error"] <= stats["error_bound"] * 1.05
+    # a certified bound is never exceeded: no slack beyond float rounding, which is far
+    # below the weld tolerance (1e-9 x size) the bound already includes and the meter's
+    # distances (float64 differences of O(1) coordinates, error ~1e-16) cannot use
+    assert 0 < stats["measured_error"] <= stats["error_bound"]
     assert float(measured.headers["x-measured-error"]) == pytest.approx(stats["measured_error"])
     assert measured.headers["etag"] == plain.headers["etag"]  # same mesh, same digest
     assert plain_again.headers["x-cache"] == "hit"
