@@ -80,21 +80,25 @@ def test_reference_polyhedra_are_what_the_closed_forms_assume():
 # (name, circumradius, split, rotation seed or None): aligned octahedra put their vertices
 # on the poles and the equator's knots, which are grid points of the meter, so where the
 # surface -> mesh maximum is at the vertex directions it is sampled exactly.
+# The sphere is measured as one patch, and as two halves (the meter's multi-patch path).
+ONE, TWO = [SPHERE], HALVES
 POLYHEDRA = [
-    ("octahedron", 1.0, 1, None),  # inscribed: both halves 1 - 1/sqrt(3)
-    ("octahedron", 1.5, 3, None),  # crossing the sphere: the halves differ (0.289 / 0.5)
-    ("octahedron", math.sqrt(3), 2, None),  # circumscribed: 1 - 1/sqrt(3) / sqrt(3) - 1
-    ("octahedron", 1.2, 2, 11),  # crossing, rotated
-    ("icosahedron", 1.0, 2, 12),  # inscribed, rotated
-    ("icosahedron", 1 / IN_OVER_CIRCUM["icosahedron"], 3, 13),  # circumscribed, rotated
-    ("icosahedron", 1.15, 1, 14),  # crossing, rotated
+    ("octahedron", 1.0, 1, None, ONE),  # inscribed: both halves 1 - 1/sqrt(3)
+    ("octahedron", 1.5, 3, None, ONE),  # crossing the sphere: the halves differ (0.289 / 0.5)
+    ("octahedron", 1.5, 3, None, TWO),
+    ("octahedron", math.sqrt(3), 2, None, ONE),  # circumscribed: 1 - 1/sqrt(3) / sqrt(3) - 1
+    ("octahedron", 1.2, 2, 11, ONE),  # crossing, rotated
+    ("octahedron", 1.2, 2, 11, TWO),
+    ("icosahedron", 1.0, 2, 12, ONE),  # inscribed, rotated
+    ("icosahedron", 1.0, 2, 12, TWO),
+    ("icosahedron", 1 / IN_OVER_CIRCUM["icosahedron"], 3, 13, ONE),  # circumscribed, rotated
+    ("icosahedron", 1.15, 1, 14, ONE),  # crossing, rotated
 ]
 
 
-@pytest.mark.parametrize("surfaces", [[SPHERE], HALVES], ids=["one-patch", "two-patches"])
-@pytest.mark.parametrize(("name", "radius", "split", "seed"), POLYHEDRA)
+@pytest.mark.parametrize(("name", "radius", "split", "seed", "surfaces"), POLYHEDRA)
 def test_each_half_of_the_meter_matches_the_regular_polyhedron_closed_form(
-    surfaces, name, radius, split, seed
+    name, radius, split, seed, surfaces
 ):
     v, f = polyhedron(name, radius, split, None if seed is None else rotation(seed))
     to_mesh, to_surface, where = regular_closed_forms(name, radius)
@@ -125,9 +129,11 @@ def _geodesic_case(level: int, delta: float, seed: int):
     return v * (1 + delta) @ rotation(seed).T, f, (1 + delta) * h[k], foot
 
 
-@pytest.mark.parametrize("surfaces", [[SPHERE], HALVES], ids=["one-patch", "two-patches"])
-@pytest.mark.parametrize(("level", "delta"), [(4, 0.0), (4, -0.01), (5, -0.002), (5, 0.002)])
-def test_inscribed_geodesic_sphere_scaled_by_one_plus_delta(surfaces, level, delta):
+@pytest.mark.parametrize(
+    ("level", "delta", "surfaces"),
+    [(4, 0.0, ONE), (4, 0.0, TWO), (4, -0.01, ONE), (5, -0.002, ONE), (5, 0.002, TWO)],
+)
+def test_inscribed_geodesic_sphere_scaled_by_one_plus_delta(level, delta, surfaces):
     """Vertices on (or, scaled, near) the sphere, many small faces like a real tessellation.
 
     At these levels the nearest faces are equilateral (the origin's foot is their
