@@ -96,7 +96,14 @@ POLYHEDRA = [
 ]
 
 
-@pytest.mark.parametrize(("name", "radius", "split", "seed", "surfaces"), POLYHEDRA)
+@pytest.mark.parametrize(
+    ("name", "radius", "split", "seed", "surfaces"),
+    POLYHEDRA,
+    ids=[
+        f"{n}-R{r:.4g}-split{k}-{'aligned' if seed is None else 'rotated'}-{len(p)}-patch"
+        for n, r, k, seed, p in POLYHEDRA
+    ],
+)
 def test_each_half_of_the_meter_matches_the_regular_polyhedron_closed_form(
     name, radius, split, seed, surfaces
 ):
@@ -129,9 +136,13 @@ def _geodesic_case(level: int, delta: float, seed: int):
     return v * (1 + delta) @ rotation(seed).T, f, (1 + delta) * h[k], foot
 
 
+GEODESIC = [(4, 0.0, ONE), (4, 0.0, TWO), (4, -0.01, ONE), (5, -0.002, ONE), (5, 0.002, TWO)]
+
+
 @pytest.mark.parametrize(
     ("level", "delta", "surfaces"),
-    [(4, 0.0, ONE), (4, 0.0, TWO), (4, -0.01, ONE), (5, -0.002, ONE), (5, 0.002, TWO)],
+    GEODESIC,
+    ids=[f"level{k}-delta{d:g}-{len(p)}-patch" for k, d, p in GEODESIC],
 )
 def test_inscribed_geodesic_sphere_scaled_by_one_plus_delta(level, delta, surfaces):
     """Vertices on (or, scaled, near) the sphere, many small faces like a real tessellation.
