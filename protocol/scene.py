@@ -30,6 +30,10 @@ in the same format. Example (``scenes/demo.yaml``)::
           dynamic_friction: 0.2           # <= static_friction
           force_shading: true
 
+The remote site also reads ``perception:`` (scene defaults and per-object
+overrides) and per-object ``dynamics:`` (fixed, or free with a mass); see
+:mod:`protocol.site_scene`.
+
 Units: lengths of geometry (positions, ``eps``, surfaces) are model units,
 converted to metres only by :mod:`protocol.units`; material and tool values
 are SI. ``eps`` applies to the surface before ``scale``: the physical tolerance
@@ -54,6 +58,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, field_validator,
 
 from protocol.codec import ProtocolError, read_limited, validate
 from protocol.messages import Message, surfaces_from_document
+from protocol.site_scene import DynamicsModel, PerceptionModel
 from protocol.surface import SurfaceModel
 from protocol.units import WorkspaceMapping
 
@@ -155,6 +160,9 @@ class SceneObject(BaseModel):
     eps: float = Field(..., gt=0, le=10.0, description="Tessellation tolerance, surface units.")
     method: str = Field("adaptive", description="Tessellation method (tessellator.METHODS).")
     material: MaterialModel
+    # read by the remote site only (protocol.site_scene)
+    perception: PerceptionModel | None = Field(None, description="Overrides scene perception.")
+    dynamics: DynamicsModel = Field(default_factory=DynamicsModel)
 
     @field_validator("name")
     @classmethod
@@ -213,6 +221,9 @@ class SceneModel(Message):
     workspace: WorkspaceMapping = Field(default_factory=WorkspaceMapping)
     tool: ToolModel = Field(default_factory=ToolModel)
     objects: list[SceneObject] = Field(..., min_length=1, max_length=MAX_OBJECTS)
+    perception: PerceptionModel = Field(
+        default_factory=PerceptionModel, description="Remote site: default perception errors."
+    )
 
     _base_dir: Path | None = PrivateAttr(None)
 

@@ -1,0 +1,527 @@
+"""Estimation: where the published model is wrong, from the robot's contacts.
+
+Per discovered object, an :class:`ObjectEstimator` keeps
+
+* a **stiffness** estimate by recursive least squares with forgetting
+  (:class:`StiffnessRLS`) on ``f = k d + b d' + c``: measured normal force
+  against the tool's travel ``d`` along the measured contact normal since the
+  contact episode began (a gap, or 2 mm of travel, starts a new one) and its
+  rate ``d'``. The intercept ``c`` is the force at the episode's start (a new
+  unknown each episode), so no surface model enters: the slope ``k`` is right
+  before the pose is known.
+  Only samples that bring new information (the penetration moved by at least
+  ``rls_min_step_m`` since the last one) are used, so holding still does not
+  wind the covariance up.
+* a **pose** (and scale) correction by Levenberg-Marquardt, point-to-plane
+  plus normals: contact samples are turned into points on the undeformed
+  surface (tool centre moved back along the measured normal by
+  ``radius - f / k``) and the similarity ``G`` that brings them onto the
+  published surface, with the measured normals matching its normals, is
+  fitted (:func:`fit_similarity`), with a weak prior towards "no correction"
+  so directions the contacts do not constrain (a sphere's rotation, a table's
+  in-plane position) stay where perception put them. The samples are kept
+  in the perceived object frame, so a free object may move between them.
+
+The estimate is ``T_est = T_perceived ∘ G^-1``; :class:`CorrectionPolicy`
+decides when it differs enough from what was published to send a correction:
+a deadband (default 1 mm of normal surface displacement anywhere on the
+object, :func:`surface_shift`, or 10 % stiffness), plus a *settled*
+refinement: once the estimate has stopped moving (less than 10 % of the
+deadband over ``settle_s``) it is sent if it is off by more than
+``settle_fraction`` of the deadband, so the published model ends within that
+(0.25 mm, 2.5 % by default) of the estimate instead of anywhere inside the
+deadband.
+
+Units: site frame SI (m, N, s) at the interface; the pose fit works in the
+object's local (surface) units internally.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.remote_site.contact import ROW, ContactMesh
+from services.remote_site.frames import Similarity, matrix_rotation_vector, rotation_vector_matrix
+from services.remote_site.robot import ContactReading
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Estimation and correction settings (SI unless named)."""
+
+    forgetting: float = 0.999  # RLS forgetting factor per used sample
+    episode_gap_s: float = 0.05  # contact lost this long: a new episode (new intercept)
+    episode_travel_m: float = 2e-3  # ... or the tool moved this far since it began
+    rls_min_step_m: float = 2e-6  # penetration change that makes a sample informative
+    min_force_n: float = 0.1  # contacts below this are not used (the spring's clamp)
+    min_rls_samples: int = 100
+    min_excitation_m: float = 3e-4  # penetration range the RLS must have seen
+    min_fit_samples: int = 20
+    max_samples: int = 600  # pose-fit samples kept per object (FIFO)
+    fit_points: int = 150  # at most this many of them enter one fit
+    sample_spacing_m: float = 1e-4  # a new pose sample every 0.1 mm of travel ...
+    sample_interval_s: float = 0.02  # ... or every 20 ms
+    fit_interval_s: float = 0.05
+    fit_iterations: int = 3
+    measurement_sigma_m: float = 1e-4
+    stiffness_sigma: float = 0.05  # relative uncertainty of k assumed for the pose samples
+    use_normals: bool = True  # fit the measured contact normals too
+    normal_sigma_rad: float = 0.02  # their uncertainty (sensor noise and model error)
+    huber_m: float = 1e-3
+    prior_translation_m: float = 0.02
+    prior_rotation_rad: float = 0.2
+    prior_scale: float = 0.2
+    estimate_scale: bool = True
+    association_m: float = 0.01  # a contact belongs to an object whose surface is this close
+    deadband_m: float = 1e-3
+    deadband_stiffness: float = 0.10
+    settle_fraction: float = 0.25
+    settle_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not 0.9 <= self.forgetting <= 1.0:
+            raise ValueError("estimation.forgetting: must be in [0.9, 1]")
+        for name in ("deadband_m", "deadband_stiffness", "fit_interval_s", "measurement_sigma_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"estimation.{name}: must be > 0")
+        if not 0 < self.settle_fraction <= 1:
+            raise ValueError("estimation.settle_fraction: must be in (0, 1]")
+
+
+class StiffnessRLS:
+    """Recursive least squares with forgetting on ``f = k d + b d' + c``.
+
+    Regressors are normalised (``d`` by 1 mm, ``d'`` by 10 mm/s) so the
+    covariance is well conditioned; :attr:`stiffness` is in N/m.
+    """
+
+    D0 = 1e-3
+    V0 = 1e-2
+    C0 = 100.0  # prior variance of the intercept, N^2
+
+    def __init__(self, stiffness: float, forgetting: float = 0.999) -> None:
+        self.theta = np.array([stiffness * self.D0, 0.0, 0.0])
+        self.P = np.diag([(stiffness * self.D0) ** 2 + 1.0, 1.0, self.C0]) * 4.0
+        self.P_max = float(np.trace(self.P))
+        self.forgetting = forgetting
+        self.samples = 0
+        self.d_min = math.inf
+        self.d_max = -math.inf
+        self.excitation = 0.0  # largest penetration range seen within one episode, m
+        self.last_d: float | None = None
+
+    @property
+    def stiffness(self) -> float:
+        return float(self.theta[0] / self.D0)
+
+    @property
+    def damping(self) -> float:
+        return float(self.theta[1] / self.V0)
+
+    def new_episode(self) -> None:
+        """Forget the intercept (a new contact episode): its covariance is reset and
+        decoupled, the stiffness and damping information is kept."""
+        self.P[2, :] = 0.0
+        self.P[:, 2] = 0.0
+        self.P[2, 2] = self.C0
+        self.last_d = None
+        self.d_min, self.d_max = math.inf, -math.inf
+
+    def update(self, depth: float, rate: float, force: float) -> None:
+        phi = np.array([depth / self.D0, rate / self.V0, 1.0])
+        p_phi = self.P @ phi
+        gain = p_phi / (self.forgetting + float(phi @ p_phi))
+        self.theta = self.theta + gain * (force - float(phi @ self.theta))
+        self.P = (self.P - np.outer(gain, p_phi)) / self.forgetting
+        tr = float(np.trace(self.P))
+        if tr > self.P_max:  # forgetting without excitation must not blow the covariance up
+            self.P *= self.P_max / tr
+        self.samples += 1
+        self.d_min = min(self.d_min, depth)
+        self.d_max = max(self.d_max, depth)
+        self.excitation = max(self.excitation, self.d_max - self.d_min)
+        self.last_d = depth
+
+
+def _apply_update(g: Similarity, delta: np.ndarray) -> Similarity:
+    """``w -> (1 + ds) R(dtheta) w + dt`` composed after ``g``; delta = (dtheta, dt, ds)."""
+    r = rotation_vector_matrix(delta[0:3])
+    s = math.exp(delta[6])
+    return Similarity(r @ g.rotation, s * (r @ g.translation) + delta[3:6], g.scale * s)
+
+
+def _log_params(g: Similarity, scale: bool) -> np.ndarray:
+    tail = [math.log(g.scale)] if scale else []
+    return np.concatenate([matrix_rotation_vector(g.rotation), g.translation, tail])
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) cross-product matrices: ``_skew(v) @ x == cross(v, x)``."""
+    k = np.zeros(v.shape[:-1] + (3, 3))
+    k[..., 0, 1], k[..., 0, 2] = -v[..., 2], v[..., 1]
+    k[..., 1, 0], k[..., 1, 2] = v[..., 2], -v[..., 0]
+    k[..., 2, 0], k[..., 2, 1] = -v[..., 1], v[..., 0]
+    return k
+
+
+def _huber(a: np.ndarray, limit: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Huber weights and losses (in units of the squared residual) for residuals ``a >= 0``."""
+    weight = np.ones_like(a)
+    rho = a * a
+    if limit is not None:
+        big = a > limit
+        weight[big] = limit / a[big]
+        rho[big] = 2 * limit * a[big] - limit * limit
+    return weight, rho
+
+
+def fit_similarity(
+    mesh: ContactMesh,
+    points: np.ndarray,
+    start: Similarity,
+    sigma: float | np.ndarray,
+    prior: tuple[float, float, float],
+    iterations: int = 4,
+    huber: float | None = None,
+    scale: bool = True,
+    normals: np.ndarray | None = None,
+    normal_sigma: float = 0.02,
+    normal_huber: float | None = 0.2,
+) -> tuple[Similarity, float]:
+    """Similarity ``G`` that puts ``points (n, 3)`` onto the surface of ``mesh`` (local units).
+
+    Minimises, by Levenberg-Marquardt (a step is kept only if it lowers the cost),
+
+        sum_i rho(dist(G p_i, M) / sigma_i)                 point-to-plane
+      + sum_i rho(|R_G m_i - n_M(G p_i)| / normal_sigma)     measured normals m_i
+      + |log G / prior|^2
+
+    with ``rho`` quadratic, linear beyond the Huber limits, ``dist`` the signed
+    distance to the mesh (re-projected at every step) and ``n_M`` its normal
+    there. The normal term is what makes one contact informative on a curved
+    surface (where a sphere is, not only how far along one normal); its
+    Jacobian uses the mesh's normal gradient (a discrete shape operator).
+    ``prior`` is (translation, rotation in radians, relative scale): the prior
+    standard deviations of ``G`` around the identity; ``sigma`` a number or one
+    per point. Returns ``G`` and the RMS distance residual.
+    """
+    n_pts = points.shape[0]
+    sigmas = np.broadcast_to(np.asarray(sigma, float), (n_pts,))
+    n_par = 7 if scale else 6
+    sig_t, sig_r, sig_s = prior
+    lam = np.diag([1 / sig_r**2] * 3 + [1 / sig_t**2] * 3 + ([1 / sig_s**2] if scale else []))
+
+    def evaluate(g: Similarity) -> tuple[float, tuple[np.ndarray, ...]]:
+        w = g.apply(points)
+        d, _, n, grad = mesh.query_many(w)
+        ok = np.isfinite(d)
+        w, d, n, grad, sig = w[ok], d[ok], n[ok], grad[ok], sigmas[ok]
+        wd, rho = _huber(np.abs(d), huber)
+        cost = float(np.sum(rho / sig**2))
+        e = m = wn = None
+        if normals is not None:
+            m = g.apply_direction(normals[ok])
+            e = m - n
+            wn, rho_n = _huber(np.linalg.norm(e, axis=1), normal_huber)
+            cost += float(np.sum(rho_n) / normal_sigma**2)
+        params = _log_params(g, scale)
+        cost += float(params @ lam @ params)
+        return cost, (w, d, n, grad, wd / sig**2, e, m, wn)
+
+    g = start
+    cost, state = evaluate(g)
+    mu = 1e-4
+    for _ in range(max(1, iterations)):
+        w, d, n, grad, weight, e, m, wn = state
+        if d.size == 0:
+            break
+        # the point's motion for a step delta = (dtheta, dt, ds): dw = J_w delta
+        j_w = np.zeros((w.shape[0], 3, n_par))
+        j_w[:, :, 0:3] = -_skew(w)
+        j_w[:, :, 3:6] = np.eye(3)
+        if scale:
+            j_w[:, :, 6] = w
+        jac = np.einsum("ij,ijk->ik", n, j_w)
+        jw = jac * weight[:, None]
+        h = jw.T @ jac + lam
+        rhs = -(jw.T @ d + lam @ _log_params(g, scale))
+        if e is not None:
+            # e = R_G m - n(w): de = -[m]x dtheta - S J_w delta
+            j_e = -np.einsum("iab,ibk->iak", grad, j_w)
+            j_e[:, :, 0:3] -= _skew(m)
+            we = wn / normal_sigma**2
+            j_e_flat = j_e.reshape(-1, n_par)
+            we_flat = np.repeat(we, 3)
+            h += (j_e_flat * we_flat[:, None]).T @ j_e_flat
+            rhs -= (j_e_flat * we_flat[:, None]).T @ e.reshape(-1)
+        improved = False
+        delta = np.zeros(7)
+        for _ in range(3):
+            try:
+                step = np.linalg.solve(h + mu * np.diag(np.diag(h)), rhs)
+            except np.linalg.LinAlgError:
+                break
+            delta = step if scale else np.concatenate([step, [0.0]])
+            candidate = _apply_update(g, delta)
+            new_cost, new_state = evaluate(candidate)
+            if new_cost < cost:
+                g, cost, state = candidate, new_cost, new_state
+                mu = max(mu / 3.0, 1e-7)
+                improved = True
+                break
+            mu *= 10.0
+        if not improved or float(np.max(np.abs(delta))) < 1e-12:
+            break
+    d = state[1]
+    rms = float(np.sqrt(np.mean(d * d))) if d.size else math.inf
+    return g, rms
+
+
+def surface_probes(mesh: ContactMesh, count: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Up to ``count`` local points spread over the mesh (triangle corners, in face order)
+    and their unit normals: ``(k, 3)``, ``(k, 3)``."""
+    corners = mesh.tree.triangles.reshape(-1, 3)
+    normals = mesh.corner_normals.reshape(-1, 3)
+    idx = np.unique(np.linspace(0, corners.shape[0] - 1, min(count, corners.shape[0])).astype(int))
+    return corners[idx].copy(), normals[idx].copy()
+
+
+def surface_shift(a: Similarity, b: Similarity, probes: tuple[np.ndarray, np.ndarray]) -> float:
+    """Largest *normal* displacement (outer units) of the probed surface points from pose
+    ``a`` to pose ``b``: how far the surface moves where it can be felt (sliding a
+    surface along itself, e.g. turning a sphere about its centre, moves it by 0)."""
+    pts, nrm = probes
+    d = b.apply(pts) - a.apply(pts)
+    n = a.apply_direction(nrm)
+    return float(np.max(np.abs(np.einsum("ij,ij->i", d, n))))
+
+
+@dataclass
+class _Sample:
+    tool: np.ndarray  # tool centre, perceived local units
+    normal: np.ndarray  # measured outward normal, perceived local frame (unit)
+    force: float
+    rate: float
+
+
+class ObjectEstimator:
+    """Estimates of one object's pose, scale and stiffness (see module docstring).
+
+    Parameters
+    ----------
+    mesh : ContactMesh of the *published* (believed) surfaces in local units
+    perceived : Similarity, T_perceived (local -> site metres) at the start
+    stiffness : published stiffness, N/m (the RLS starts there)
+    radius : tool radius, m
+    """
+
+    def __init__(
+        self,
+        mesh: ContactMesh,
+        perceived: Similarity,
+        stiffness: float,
+        radius: float,
+        config: EstimatorConfig,
+    ) -> None:
+        self.mesh = mesh
+        self.perceived = perceived
+        self.radius = radius
+        self.config = config
+        self.rls = StiffnessRLS(stiffness, config.forgetting)
+        self.g = Similarity()  # perceived local -> published-surface local
+        self.samples: deque[_Sample] = deque(maxlen=config.max_samples)
+        self.new_samples = 0
+        self.total_samples = 0
+        self._last_sample_at = -math.inf
+        self._last_sample_tool: np.ndarray | None = None
+        self._last_reading_at = -math.inf
+        self._episode_tool: np.ndarray | None = None
+        self.residual_m: float | None = None
+        self._estimate: Similarity | None = None
+        self._row = np.empty(ROW)
+        self.probes = surface_probes(mesh)
+
+    # -- the estimate ------------------------------------------------------------
+    def estimate(self) -> Similarity:
+        """T_est (local -> site metres) = T_perceived ∘ G^-1."""
+        if self._estimate is None:
+            self._estimate = self.perceived.compose(self.g.inverse())
+        return self._estimate
+
+    def set_perceived(self, perceived: Similarity) -> None:
+        """The perceived pose moved (a free object tracked by perception)."""
+        self.perceived = perceived
+        self._estimate = None
+
+    def near(self, p: np.ndarray, margin: float) -> bool:
+        """Whether site point ``p`` is within ``margin`` (m) of the estimated bounding sphere."""
+        est = self.estimate()
+        c = est.apply(self.mesh.centre)
+        reach = self.mesh.radius * est.scale + margin
+        return float(np.sum((np.asarray(p) - c) ** 2)) <= reach * reach
+
+    @property
+    def stiffness(self) -> float:
+        return self.rls.stiffness
+
+    @property
+    def stiffness_ready(self) -> bool:
+        c = self.config
+        return self.rls.samples >= c.min_rls_samples and self.rls.excitation >= c.min_excitation_m
+
+    @property
+    def pose_ready(self) -> bool:
+        return self.total_samples >= self.config.min_fit_samples and self.residual_m is not None
+
+    # -- measurements ----------------------------------------------------------------
+    def signed_distance(self, p: np.ndarray) -> float:
+        """Signed distance (m) of site point ``p`` to the currently estimated surface."""
+        est = self.estimate()
+        self.mesh.query(est.inverse_apply(p), self._row)
+        return float(self._row[0]) * est.scale
+
+    def observe(self, reading: ContactReading) -> None:
+        """Use one contact reading of this object."""
+        cfg = self.config
+        if reading.force < cfg.min_force_n:
+            return
+        # a new contact episode (a gap, or the tool travelled along the surface): the
+        # local offset of the perceived surface - the intercept - is a new unknown
+        if (
+            self._episode_tool is None
+            or reading.time_s - self._last_reading_at > cfg.episode_gap_s
+            or float(np.linalg.norm(reading.tool - self._episode_tool)) > cfg.episode_travel_m
+        ):
+            self.rls.new_episode()
+            self._episode_tool = reading.tool.copy()
+        self._last_reading_at = reading.time_s
+        # penetration since the episode began, along the measured normal: no surface
+        # model enters the slope (a tilted model surface would scale it by a cosine)
+        depth = -float((reading.tool - self._episode_tool) @ reading.normal)
+        last = self.rls.last_d
+        if last is None or abs(depth - last) >= cfg.rls_min_step_m:
+            self.rls.update(depth, reading.speed, reading.force)
+        moved = (
+            math.inf
+            if self._last_sample_tool is None
+            else float(np.linalg.norm(reading.tool - self._last_sample_tool))
+        )
+        if (
+            moved >= cfg.sample_spacing_m
+            or reading.time_s - self._last_sample_at >= cfg.sample_interval_s
+        ):
+            p = self.perceived
+            self.samples.append(
+                _Sample(
+                    p.inverse_apply(reading.tool),
+                    reading.normal @ p.rotation,
+                    reading.force,
+                    reading.speed,
+                )
+            )
+            self._last_sample_at = reading.time_s
+            self._last_sample_tool = reading.tool.copy()
+            self.new_samples += 1
+            self.total_samples += 1
+
+    def fit(self) -> bool:
+        """Refit the pose from the kept samples if there are new ones; True if it ran."""
+        cfg = self.config
+        # the surface points need the penetration f / k: no pose fit before k is known
+        if not self.stiffness_ready:
+            return False
+        if self.new_samples == 0 or len(self.samples) < cfg.min_fit_samples:
+            return False
+        self.new_samples = 0
+        k = self.rls.stiffness
+        scale = self.perceived.scale  # metres per perceived-local unit
+        # at most fit_points samples, spread evenly over the kept ones (the newest included)
+        kept = list(self.samples)
+        stride = max(1, math.ceil(len(kept) / cfg.fit_points))
+        used = kept[::-1][::stride]
+        tools = np.array([s.tool for s in used])
+        normals = np.array([s.normal for s in used])
+        forces = np.array([s.force for s in used])
+        rates = np.array([s.rate for s in used])
+        b = max(self.rls.damping, 0.0)
+        depth = np.clip((forces - b * rates) / max(k, 1e-9), 0.0, None)
+        points = tools - ((self.radius - depth) / scale)[:, None] * normals
+        # a relative stiffness error e moves a point by e * depth: deep samples count less
+        sigma = np.hypot(cfg.measurement_sigma_m, cfg.stiffness_sigma * depth) / scale
+        prior = (
+            cfg.prior_translation_m / scale,
+            cfg.prior_rotation_rad,
+            cfg.prior_scale,
+        )
+        self.g, rms = fit_similarity(
+            self.mesh,
+            points,
+            self.g,
+            sigma,
+            prior,
+            cfg.fit_iterations,
+            cfg.huber_m / scale,
+            cfg.estimate_scale,
+            normals if cfg.use_normals else None,
+            cfg.normal_sigma_rad,
+        )
+        self.residual_m = rms * scale / self.g.scale
+        self._estimate = None
+        return True
+
+
+@dataclass
+class Published:
+    """What was last published for an object (site frame)."""
+
+    pose: Similarity
+    stiffness: float
+
+
+class CorrectionPolicy:
+    """Deadband + settled refinement (see module docstring)."""
+
+    def __init__(self, config: EstimatorConfig, probes: tuple[np.ndarray, np.ndarray]) -> None:
+        self.config = config
+        self.probes = probes  # surface points and normals (local), see surface_shift
+        self.history: deque[tuple[float, Similarity, float]] = deque()
+
+    def _differs(self, a: Similarity, ka: float, b: Similarity, kb: float, fraction: float) -> bool:
+        cfg = self.config
+        moved = surface_shift(a, b, self.probes)
+        dk = abs(ka - kb) / max(kb, 1e-9)
+        return moved >= fraction * cfg.deadband_m or dk >= fraction * cfg.deadband_stiffness
+
+    def decide(
+        self, now: float, published: Published, pose: Similarity, stiffness: float
+    ) -> str | None:
+        """``"deadband"``, ``"settled"`` or None (nothing to send)."""
+        cfg = self.config
+        self.history.append((now, pose, stiffness))
+        while len(self.history) > 2 and self.history[1][0] <= now - cfg.settle_s:
+            self.history.popleft()
+        if self._differs(pose, stiffness, published.pose, published.stiffness, 1.0):
+            return "deadband"
+        t0, p0, k0 = self.history[0]
+        if now - t0 >= cfg.settle_s and not self._differs(pose, stiffness, p0, k0, 0.1):
+            if self._differs(
+                pose, stiffness, published.pose, published.stiffness, cfg.settle_fraction
+            ):
+                return "settled"
+        return None
+
+
+__all__ = [
+    "CorrectionPolicy",
+    "EstimatorConfig",
+    "ObjectEstimator",
+    "Published",
+    "StiffnessRLS",
+    "fit_similarity",
+    "surface_probes",
+    "surface_shift",
+]

@@ -1,0 +1,150 @@
+"""Similarity transforms: where an object is, in the site frame (metres).
+
+An object's surfaces live in their own *local* coordinates (surface / model
+units, before ``scale``). A :class:`Similarity` places them in the site frame::
+
+    x_site = scale * rotation @ x_local + translation        # metres
+
+``scale`` therefore includes the unit change: ``object scale * metres per
+model unit``. The wire carries poses in model units in the scene frame; the
+one conversion is :meth:`Similarity.from_scene` / :meth:`Similarity.to_scene`
+(through :class:`protocol.units.WorkspaceMapping`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.scene import PoseModel
+from protocol.units import WorkspaceMapping
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation of a quaternion (w, x, y, z) (normalised here)."""
+    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def matrix_to_quat(m: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (Shepperd's method)."""
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = math.sqrt(tr + 1.0) * 2
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def rotation_vector_matrix(v: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation by angle |v| (radians) about v (Rodrigues)."""
+    v = np.asarray(v, float)
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-15:
+        return np.eye(3)
+    k = v / angle
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * (kx @ kx)
+
+
+def matrix_rotation_vector(r: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`rotation_vector_matrix` (angle in [0, pi])."""
+    c = min(1.0, max(-1.0, (np.trace(r) - 1.0) / 2.0))
+    angle = math.acos(c)
+    if angle < 1e-12:
+        return 0.5 * np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if angle > math.pi - 1e-6:
+        # near pi: the axis is the eigenvector of eigenvalue 1
+        w, vecs = np.linalg.eigh(0.5 * (r + r.T))
+        axis = vecs[:, int(np.argmax(w))]
+        return axis * angle
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / (
+        2 * math.sin(angle)
+    )
+    return axis * angle
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """``x -> scale * rotation @ x + translation`` (see module docstring)."""
+
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    scale: float = 1.0
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """Local points ``(..., 3)`` -> outer frame."""
+        return self.scale * (np.asarray(points, float) @ self.rotation.T) + self.translation
+
+    def inverse_apply(self, points: np.ndarray) -> np.ndarray:
+        """Outer-frame points ``(..., 3)`` -> local."""
+        return ((np.asarray(points, float) - self.translation) @ self.rotation) / self.scale
+
+    def apply_direction(self, vectors: np.ndarray) -> np.ndarray:
+        """Rotate local directions (no scale, no translation)."""
+        return np.asarray(vectors, float) @ self.rotation.T
+
+    def compose(self, inner: Similarity) -> Similarity:
+        """``self ∘ inner``: first ``inner``, then ``self``."""
+        return Similarity(
+            self.rotation @ inner.rotation,
+            self.apply(inner.translation),
+            self.scale * inner.scale,
+        )
+
+    def inverse(self) -> Similarity:
+        rt = self.rotation.T
+        return Similarity(rt, -(rt @ self.translation) / self.scale, 1.0 / self.scale)
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        return matrix_to_quat(self.rotation)
+
+    def displacement(self, other: Similarity, points: np.ndarray) -> float:
+        """Largest distance a local point of ``points (n, 3)`` moves from ``self`` to ``other``."""
+        return float(np.max(np.linalg.norm(self.apply(points) - other.apply(points), axis=-1)))
+
+    @classmethod
+    def from_scene(cls, pose: PoseModel, scale: float, mapping: WorkspaceMapping) -> Similarity:
+        """A scene pose (model units) and object scale -> site frame (metres)."""
+        return cls(
+            pose.rotation_matrix(),
+            np.asarray(mapping.point_to_metres(np.asarray(pose.position)), float),
+            float(scale) * mapping.metres_per_model_unit,
+        )
+
+    def to_scene(self, mapping: WorkspaceMapping) -> tuple[PoseModel, float]:
+        """The scene pose (model units) and object scale of this transform."""
+        position = mapping.point_to_model(self.translation)
+        pose = PoseModel(
+            position=tuple(float(x) for x in position),
+            orientation=tuple(float(x) for x in self.quaternion),
+        )
+        return pose, self.scale / mapping.metres_per_model_unit
+
+
+__all__ = [
+    "Similarity",
+    "matrix_rotation_vector",
+    "matrix_to_quat",
+    "quat_to_matrix",
+    "rotation_vector_matrix",
+]

@@ -1,0 +1,431 @@
+"""The remote site's simulation core, in virtual time (no clock, no sockets).
+
+Contact distances are checked against closed forms and Newton projection, the
+robot against the equilibrium of its PD and the contact spring, estimation
+against the scene's truth (never against the estimator itself).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from protocol.scene import parse_scene
+from protocol.site_scene import PerceptionModel
+from services.remote_site.contact import ContactMesh
+from services.remote_site.estimation import StiffnessRLS
+from services.remote_site.frames import (
+    Similarity,
+    matrix_rotation_vector,
+    quat_to_matrix,
+    rotation_vector_matrix,
+)
+from services.remote_site.perception import perceive
+from services.remote_site.site import RemoteSite, SiteConfig
+from tessellator import sphere, tessellate, torus
+from tessellator.measure import distance_to_surfaces
+
+MM = 1e-3
+R_BALL = 0.5 * 0.025  # the sphere at scale 0.5 with 25 mm per model unit
+
+
+def ball_scene(perception: str = "", extra: str = "", material: str = "") -> str:
+    material = (
+        material or "{stiffness: 800, damping: 0.5, static_friction: 0.2, dynamic_friction: 0.15}"
+    )
+    return f"""
+name: t
+workspace: {{center: [0, 0, 0]}}
+objects:
+  - name: ball
+    shape: sphere
+    pose: {{position: [0, 0, 0]}}
+    scale: 0.5
+    eps: 0.02
+    material: {material}
+    {perception}
+{extra}
+"""
+
+
+def press_script(site: RemoteSite, directions, radius: float, depth: float = 4 * MM) -> list:
+    """Approach each direction from outside, press ``depth`` past the surface, hold, retract."""
+    updates = []
+    for d in directions:
+        d = np.asarray(d, float) / np.linalg.norm(d)
+        for target, seconds in (
+            (d * (radius + 6 * MM), 0.25),
+            (d * (radius - depth), 0.45),
+            (d * (radius + 6 * MM), 0.2),
+        ):
+            site.command(target)
+            updates += site.step(seconds)
+    return updates
+
+
+FIVE = [(0, 0, 1), (1, 0, 1), (-1, 0, 1), (0, 1, 1), (0, -1, 1)]
+
+
+# -- frames -------------------------------------------------------------------------------
+
+
+def test_similarity_compose_inverse_and_scene_round_trip():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        a = Similarity(rotation_vector_matrix(rng.normal(size=3)), rng.normal(size=3), 0.5)
+        b = Similarity(rotation_vector_matrix(rng.normal(size=3)), rng.normal(size=3), 2.0)
+        x = rng.normal(size=(5, 3))
+        np.testing.assert_allclose(a.compose(b).apply(x), a.apply(b.apply(x)), atol=1e-12)
+        np.testing.assert_allclose(a.inverse().apply(a.apply(x)), x, atol=1e-12)
+        v = rng.normal(size=3) * 3
+        np.testing.assert_allclose(matrix_rotation_vector(rotation_vector_matrix(v)).size, 3)
+        r = quat_to_matrix(a.quaternion)
+        np.testing.assert_allclose(r, a.rotation, atol=1e-12)
+    from protocol.scene import PoseModel
+    from protocol.units import WorkspaceMapping
+
+    mapping = WorkspaceMapping(center=(1.0, 0.0, 0.5))
+    pose = PoseModel(position=(2.0, 1.0, 0.5), orientation=(0.9, 0.1, 0.2, 0.3))
+    sim = Similarity.from_scene(pose, 0.5, mapping)
+    # local (1, 0, 0): scene = position + 0.5 R x; site = (scene - centre) * 0.025
+    scene_pt = np.array(pose.position) + 0.5 * pose.rotation_matrix() @ [1.0, 0, 0]
+    np.testing.assert_allclose(sim.apply([1.0, 0, 0]), (scene_pt - [1.0, 0, 0.5]) * 0.025)
+    back, scale = sim.to_scene(mapping)
+    assert scale == pytest.approx(0.5)
+    np.testing.assert_allclose(back.position, pose.position, atol=1e-12)
+    np.testing.assert_allclose(
+        quat_to_matrix(np.array(back.orientation)), pose.rotation_matrix(), atol=1e-12
+    )
+
+
+# -- contact distances -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("shape", "exact"),
+    [
+        (sphere, lambda p: np.linalg.norm(p, axis=1) - 1.0),
+        (torus, lambda p: np.hypot(np.hypot(p[:, 0], p[:, 1]) - 1.0, p[:, 2]) - 0.5),
+    ],
+)
+def test_contact_mesh_signed_distance_is_within_the_certified_bound(shape, exact):
+    surface = shape()
+    mesh = tessellate(surface, 0.002)
+    bound = mesh.stats["error_bound"]
+    cm = ContactMesh.from_mesh(mesh.vertices, mesh.faces, mesh.normals, bound)
+    rng = np.random.default_rng(7)
+    pts = rng.uniform(-1.6, 1.6, size=(400, 3))
+    d, c, n, _ = cm.query_many(pts)
+    truth = exact(pts)
+    # the guarantee: |dist(p, mesh) - dist(p, surface)| <= Hausdorff bound, sign included
+    # wherever the point is farther than the bound from the surface
+    assert np.max(np.abs(np.abs(d) - np.abs(truth))) <= bound * (1 + 1e-9)
+    clear = np.abs(truth) > 2 * bound
+    assert np.all(np.sign(d[clear]) == np.sign(truth[clear]))
+    # and an independent estimate of the NURBS distance (Newton projection) agrees
+    newton = distance_to_surfaces([surface], pts[:50])
+    assert np.max(np.abs(np.abs(d[:50]) - newton)) <= bound * (1 + 1e-9) + 1e-9
+
+
+def test_contact_normal_and_shape_operator_on_the_sphere():
+    mesh = tessellate(sphere(), 0.001)
+    cm = ContactMesh.from_mesh(mesh.vertices, mesh.faces, mesh.normals, mesh.stats["error_bound"])
+    rng = np.random.default_rng(1)
+    dirs = rng.normal(size=(200, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    for r in (0.97, 1.0, 1.03):  # 3 % inside, on, 3 % outside (contact depths)
+        _, _, n, grad = cm.query_many(dirs * r)
+        # the exact outward normal is the direction itself: interpolated vertex normals
+        # get it to 0.1 degrees (a facet's own normal is off by ~1.5 degrees here)
+        assert np.max(np.degrees(np.arccos(np.clip(np.sum(n * dirs, 1), -1, 1)))) < 0.1
+        # the shape operator of the unit sphere is the tangential projector I - n n^T
+        proj = np.eye(3) - dirs[:, :, None] * dirs[:, None, :]
+        assert np.max(np.abs(grad - proj)) < 0.05
+
+
+# -- the robot -----------------------------------------------------------------------------
+
+
+TABLE = """
+name: table
+workspace: {center: [0, 0, 0]}
+objects:
+  - name: table
+    surface: TABLE
+    scale: 2.5
+    eps: 0.01
+    material: {stiffness: 600, damping: 0.5, static_friction: 0.4, dynamic_friction: 0.3}
+"""
+
+
+def table_site(tmp_path, extra: str = "", **kw) -> RemoteSite:
+    from pathlib import Path
+
+    table = Path(__file__).resolve().parents[1] / "scenes" / "table.json"
+    scene = parse_scene(TABLE.replace("TABLE", str(table)) + extra, base_dir=tmp_path)
+    return RemoteSite.from_scene(scene, **kw)
+
+
+def test_robot_reaches_free_targets_within_its_limits(tmp_path):
+    site = table_site(tmp_path)
+    start = site.robot.position.copy()
+    assert start[2] > 0  # started clear of the table, above the workspace centre
+    target = start + [0.02, -0.01, 0.03]
+    site.command(target)
+    peak_speed = 0.0
+    for _ in range(1500):
+        site.step(0.001)
+        peak_speed = max(peak_speed, float(np.linalg.norm(site.robot.velocity)))
+    assert np.linalg.norm(site.robot.position - target) < 1e-5
+    assert peak_speed <= site.config.robot.max_speed + 1e-12
+    # far targets saturate the PD force: the acceleration never exceeds max_force / mass
+    site.command(target + [0.3, 0, 0])
+    v0 = site.robot.velocity.copy()
+    site.step(0.001)
+    accel = np.linalg.norm(site.robot.velocity - v0) / 0.001
+    cfg = site.config.robot
+    assert accel <= cfg.max_force / cfg.mass_kg * (1 + 1e-9)
+
+
+def test_pressing_the_table_settles_at_the_series_spring_equilibrium(tmp_path):
+    site = table_site(tmp_path)
+    cfg = site.config.robot
+    r, kp, k = cfg.radius_m, cfg.kp, 600.0
+    site.command([0.0, 0.0, r - 3 * MM])  # 3 mm below touching
+    site.step(1.5)
+    # PD and contact spring in series: kp (x_c - x) = k (r - x), x the tool-centre height
+    x_expected = (kp * (r - 3 * MM) + k * r) / (kp + k)
+    assert site.robot.position[2] == pytest.approx(x_expected, abs=1e-7)
+    assert site.robot.force[2] == pytest.approx(k * (r - x_expected), rel=1e-4)
+    assert site.robot_state()["contact_object"] == "table"
+
+
+def test_sliding_on_the_table_has_coulomb_friction(tmp_path):
+    site = table_site(tmp_path)
+    r = site.config.robot.radius_m
+    site.command([0.0, 0.0, r - 3 * MM])
+    site.step(1.0)
+    # slide along +x at a steady commanded velocity
+    ratios = []
+    for i in range(600):
+        x = 0.01 * i / 600
+        site.command([x, 0.0, r - 3 * MM], [0.01 / 0.6, 0.0, 0.0])
+        site.step(0.001)
+        f = site.robot.force
+        if i > 200:
+            ratios.append(-f[0] / f[2])
+    assert np.median(ratios) == pytest.approx(0.3, abs=0.01)  # dynamic friction
+    # at rest, below the static cone, it sticks: no creep
+    site.command([0.012, 0.0, r - 3 * MM])
+    site.step(0.5)
+    p0 = site.robot.position.copy()
+    site.step(0.5)
+    assert np.linalg.norm(site.robot.position - p0) < 1e-9
+
+
+def test_free_objects_move_when_pushed_and_fixed_ones_do_not(tmp_path):
+    extra = """
+  - name: puck
+    shape: sphere
+    pose: {position: [1.0, 0, 0.5]}
+    scale: 0.5
+    eps: 0.02
+    material: {stiffness: 800}
+    dynamics: {kind: free, mass_kg: 0.05, ground_friction: 0.2}
+  - name: post
+    shape: sphere
+    pose: {position: [-1.0, 0, 0.5]}
+    scale: 0.5
+    eps: 0.02
+    material: {stiffness: 800}
+"""
+    site = table_site(tmp_path, extra)
+    puck0 = site.truth_pose("puck").translation.copy()
+    post0 = site.truth_pose("post").translation.copy()
+    h = 0.5 * 0.025  # sphere centres 12.5 mm above the table
+    for x0 in (puck0[0], post0[0]):
+        side = np.sign(x0)
+        site.command([x0 - side * 0.03, 0, h])
+        site.step(0.4)
+        site.command([x0 + side * 0.005, 0, h])  # push through the centre, outwards
+        site.step(0.6)
+        site.command([x0 - side * 0.03, 0, h])
+        site.step(0.6)
+    moved = site.truth_pose("puck").translation - puck0
+    assert moved[0] > 5 * MM and abs(moved[2]) < 1e-12  # slid outwards, in the plane
+    assert np.all(site.truth_pose("post").translation == post0)
+    # once released, ground friction stops it
+    p = site.truth_pose("puck").translation.copy()
+    site.step(0.3)
+    assert np.linalg.norm(site.truth_pose("puck").translation - p) < 1e-9
+
+
+# -- perception ----------------------------------------------------------------------------
+
+
+def test_perception_errors_are_as_configured_and_seeded():
+    scene = parse_scene(ball_scene())
+    site = RemoteSite.from_scene(scene, seed=5)
+    truth = site.objects[0].truth
+    cfg = PerceptionModel(
+        position_error_mm=3.0,
+        rotation_error_deg=2.0,
+        scale_error_pct=-4.0,
+        stiffness_error_pct=25,
+        control_point_noise_mm=0.3,
+    )
+    a, b, c = perceive(truth, cfg, 1), perceive(truth, cfg, 1), perceive(truth, cfg, 2)
+    perceived = truth.pose.compose(a.error)
+    offset = perceived.translation - truth.pose.translation
+    assert np.linalg.norm(offset) == pytest.approx(3 * MM)
+    angle = np.linalg.norm(matrix_rotation_vector(perceived.rotation @ truth.pose.rotation.T))
+    assert math.degrees(angle) == pytest.approx(2.0)
+    assert perceived.scale / truth.pose.scale == pytest.approx(0.96)
+    assert a.material.stiffness == pytest.approx(1000.0)
+    np.testing.assert_array_equal(a.surfaces[0].control_points, b.surfaces[0].control_points)
+    assert not np.array_equal(a.surfaces[0].control_points, c.surfaces[0].control_points)
+    # the noise is ~0.3 mm per coordinate, and the sphere stays closed (its pole rows
+    # and seam columns still coincide)
+    noise = (a.surfaces[0].control_points - truth.surfaces[0].control_points) * truth.pose.scale
+    assert 0.15 * MM < np.std(noise) < 0.45 * MM
+    cp = a.surfaces[0].control_points
+    assert np.ptp(cp[0], axis=0).max() == 0 and np.ptp(cp[-1], axis=0).max() == 0
+    np.testing.assert_array_equal(cp[:, 0], cp[:, -1])
+    exact = PerceptionModel(position_error_mm=(1.0, -2.0, 0.5))
+    e = perceive(truth, exact, 9)
+    np.testing.assert_allclose(
+        truth.pose.compose(e.error).translation - truth.pose.translation, [1e-3, -2e-3, 0.5e-3]
+    )
+
+
+def test_objects_are_discovered_one_by_one():
+    extra = """
+  - name: late
+    shape: sphere
+    pose: {position: [2, 0, 0]}
+    scale: 0.5
+    eps: 0.02
+    material: {stiffness: 500}
+    perception: {discovery_s: 0.5}
+"""
+    site = RemoteSite.from_scene(parse_scene(ball_scene(extra=extra)))
+    first = site.step(0.01)
+    assert [(u.kind, u.fields["object"].id) for u in first] == [("object_upsert", "ball")]
+    assert [o.id for o in site.snapshot()[1]] == ["ball"]
+    assert site.step(0.48) == []
+    later = site.step(0.02)
+    assert [(u.kind, u.fields["object"].id) for u in later] == [("object_upsert", "late")]
+    assert [u.seq for u in first + later] == [1, 2]
+
+
+# -- estimation ------------------------------------------------------------------------------
+
+
+def test_stiffness_rls_recovers_a_line_under_noise_and_intercept_changes():
+    rng = np.random.default_rng(0)
+    rls = StiffnessRLS(1200.0)
+    for _ in range(6):
+        rls.new_episode()
+        c = rng.uniform(-3, 3)  # each episode has its own offset
+        for i in range(150):
+            d = 4e-3 * math.sin(math.pi * i / 150)
+            rate = 4e-3 * math.pi / 0.15 * math.cos(math.pi * i / 150)
+            f = 750.0 * d + 0.8 * rate + c + rng.normal(0, 0.005)
+            rls.update(d, rate, f)
+    assert rls.stiffness == pytest.approx(750.0, rel=0.01)
+    assert rls.damping == pytest.approx(0.8, abs=0.2)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_estimation_converges_to_the_truth_after_a_few_contacts(seed):
+    """A 4.1 mm offset and +25 % stiffness are corrected to within 0.5 mm and 5 %."""
+    perception = "perception: {position_error_mm: [3, -2, 2], stiffness_error_pct: 25}"
+    site = RemoteSite.from_scene(parse_scene(ball_scene(perception)), seed=seed)
+    site.step(0.001)
+    before = site.model_error("ball")
+    assert before["surface_mm"] == pytest.approx(math.sqrt(17), rel=0.02)
+    assert before["stiffness"] == pytest.approx(0.25)
+    updates = press_script(site, FIVE, R_BALL)
+    after = site.model_error("ball")
+    assert after["surface_mm"] <= 0.5 and after["stiffness"] <= 0.05, after
+    corrections = [u for u in updates if u.kind == "model_correction"]
+    assert corrections and all(u.fields["id"] == "ball" for u in corrections)
+    # the snapshot carries the corrected model (what a late joiner sees)
+    seq, objects = site.snapshot()
+    assert seq == corrections[-1].seq
+    state = objects[0]
+    assert state.revision == 1 + len(corrections)
+    assert state.material.stiffness == pytest.approx(800.0, rel=0.05)
+    truth_position = site.truth_pose("ball").translation
+    published = site.workspace.point_to_metres(np.array(state.pose.position))
+    # the published sphere centre (its local origin) is where the true one is
+    assert np.linalg.norm(published - truth_position) <= 0.5 * MM
+
+
+def test_small_errors_stay_inside_the_deadband():
+    perception = "perception: {position_error_mm: [0.1, 0, 0.1], stiffness_error_pct: 2}"
+    site = RemoteSite.from_scene(parse_scene(ball_scene(perception)), seed=0)
+    updates = press_script(site, FIVE[:3], R_BALL)
+    assert [u.kind for u in updates] == ["object_upsert"]  # nothing worth feeling
+
+
+def test_a_table_offset_tilt_and_stiffness_error_are_corrected(tmp_path):
+    site = table_site(
+        tmp_path,
+        "    perception: {position_error_mm: [0, 0, 3], rotation_error_deg: 1.5, "
+        "stiffness_error_pct: -20}\n",
+        seed=4,
+    )
+    r = site.config.robot.radius_m
+    site.step(0.001)
+    assert site.model_error("table")["surface_mm"] > 3.0
+    for x, y in ((0, 0), (0.02, 0.01), (-0.015, 0.02), (0.01, -0.02)):
+        for z, seconds in ((r + 0.006, 0.3), (r - 0.004, 0.45), (r + 0.006, 0.2)):
+            site.command([x, y, z])
+            site.step(seconds)
+    err = site.model_error("table")
+    assert err["surface_mm"] <= 0.5 and err["stiffness"] <= 0.05, err
+
+
+def test_the_core_is_deterministic_for_a_seed():
+    perception = (
+        "perception: {position_error_mm: 3, stiffness_error_pct: 20, control_point_noise_mm: 0.05}"
+    )
+
+    def run(seed):
+        site = RemoteSite.from_scene(parse_scene(ball_scene(perception)), seed=seed)
+        ups = press_script(site, FIVE[:2], R_BALL)
+        return [(u.seq, u.kind, repr(sorted(u.fields.items()))) for u in ups], site.robot.position
+
+    a, pa = run(3)
+    b, pb = run(3)
+    c, _ = run(4)
+    assert a == b and np.array_equal(pa, pb)
+    assert a != c
+
+
+def test_clone_invariant_snapshot_plus_later_updates_is_the_current_model():
+    perception = "perception: {position_error_mm: [2, 2, 0], stiffness_error_pct: 25}"
+    site = RemoteSite.from_scene(parse_scene(ball_scene(perception)), seed=0)
+    site.step(0.001)
+    seq0, objects0 = site.snapshot()
+    model = {o.id: o for o in objects0}
+    for u in press_script(site, FIVE[:3], R_BALL):
+        assert u.seq > seq0
+        if u.kind == "model_correction":
+            o = model[u.fields["id"]]
+            upd = {k: u.fields[k] for k in ("pose", "scale", "material") if k in u.fields}
+            model[o.id] = o.model_copy(update={**upd, "revision": u.fields["revision"]})
+    seq, objects = site.snapshot()
+    assert seq > seq0
+    for o in objects:
+        assert model[o.id].model_dump() == o.model_dump()
+
+
+def test_site_config_refuses_bad_values():
+    with pytest.raises(ValueError, match="tick_s"):
+        SiteConfig(tick_s=0.0)
+    with pytest.raises(ValueError, match="truth_eps_factor"):
+        SiteConfig(truth_eps_factor=2.0)
