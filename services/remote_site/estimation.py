@@ -4,11 +4,13 @@ Per discovered object, an :class:`ObjectEstimator` keeps
 
 * a **stiffness** estimate by recursive least squares with forgetting
   (:class:`StiffnessRLS`) on ``f = k d + b d' + c``: measured normal force
-  against the tool's travel ``d`` along the measured contact normal since the
-  contact episode began (a gap, or 2 mm of travel, starts a new one) and its
-  rate ``d'``. The intercept ``c`` is the force at the episode's start (a new
-  unknown each episode), so no surface model enters: the slope ``k`` is right
-  before the pose is known.
+  against the penetration ``d`` and its rate ``d'``. Until the first pose fit
+  ``d`` is the tool's travel along the measured normal since the contact
+  episode began (no model surface enters, so a wrong, tilted one cannot scale
+  the slope by a cosine); afterwards it is the penetration into the estimated
+  surface (which follows the surface's curvature when the tool slides). The
+  intercept ``c`` is a new unknown in every episode (after a gap, 2 mm of
+  travel, or a fit that moved the surface under the tool).
   Only samples that bring new information (the penetration moved by at least
   ``rls_min_step_m`` since the last one) are used, so holding still does not
   wind the covariance up.
@@ -56,9 +58,10 @@ class EstimatorConfig:
     forgetting: float = 0.999  # RLS forgetting factor per used sample
     episode_gap_s: float = 0.05  # contact lost this long: a new episode (new intercept)
     episode_travel_m: float = 2e-3  # ... or the tool moved this far since it began
+    episode_shift_m: float = 1e-5  # ... or a fit moved the surface under the tool this much
     rls_min_step_m: float = 2e-6  # penetration change that makes a sample informative
     min_force_n: float = 0.1  # contacts below this are not used (the spring's clamp)
-    min_rls_samples: int = 100
+    min_rls_samples: int = 30
     min_excitation_m: float = 3e-4  # penetration range the RLS must have seen
     min_fit_samples: int = 20
     max_samples: int = 600  # pose-fit samples kept per object (FIFO)
@@ -340,6 +343,7 @@ class ObjectEstimator:
         self._last_sample_tool: np.ndarray | None = None
         self._last_reading_at = -math.inf
         self._episode_tool: np.ndarray | None = None
+        self._last_tool: np.ndarray | None = None
         self.residual_m: float | None = None
         self._estimate: Similarity | None = None
         self._row = np.empty(ROW)
@@ -384,13 +388,14 @@ class ObjectEstimator:
         self.mesh.query(est.inverse_apply(p), self._row)
         return float(self._row[0]) * est.scale
 
-    def observe(self, reading: ContactReading) -> None:
-        """Use one contact reading of this object."""
+    def observe(self, reading: ContactReading, distance: float | None = None) -> None:
+        """Use one contact reading of this object; ``distance`` is the tool centre's signed
+        distance (m) to the estimated surface (:meth:`signed_distance`), if known."""
         cfg = self.config
         if reading.force < cfg.min_force_n:
             return
-        # a new contact episode (a gap, or the tool travelled along the surface): the
-        # local offset of the perceived surface - the intercept - is a new unknown
+        # a new contact episode (a gap, the tool travelled along the surface, or the
+        # estimate moved): the intercept - the local offset - is a new unknown
         if (
             self._episode_tool is None
             or reading.time_s - self._last_reading_at > cfg.episode_gap_s
@@ -399,9 +404,15 @@ class ObjectEstimator:
             self.rls.new_episode()
             self._episode_tool = reading.tool.copy()
         self._last_reading_at = reading.time_s
-        # penetration since the episode began, along the measured normal: no surface
-        # model enters the slope (a tilted model surface would scale it by a cosine)
-        depth = -float((reading.tool - self._episode_tool) @ reading.normal)
+        self._last_tool = reading.tool
+        if self.residual_m is None or distance is None:
+            # before any pose fit: the travel along the measured normal since the episode
+            # began (a wrong, tilted model surface would scale the slope by a cosine)
+            depth = -float((reading.tool - self._episode_tool) @ reading.normal)
+        else:
+            # with a fitted pose: penetration into the estimated surface, which follows
+            # its curvature when the tool slides
+            depth = self.radius - distance
         last = self.rls.last_d
         if last is None or abs(depth - last) >= cfg.rls_min_step_m:
             self.rls.update(depth, reading.speed, reading.force)
@@ -469,8 +480,13 @@ class ObjectEstimator:
             normals if cfg.use_normals else None,
             cfg.normal_sigma_rad,
         )
+        first = self.residual_m is None
         self.residual_m = rms * scale / self.g.scale
+        before = self.signed_distance(self._last_tool) if self._last_tool is not None else 0.0
         self._estimate = None
+        after = self.signed_distance(self._last_tool) if self._last_tool is not None else 0.0
+        if first or abs(after - before) > cfg.episode_shift_m:
+            self._episode_tool = None  # the depth reference moved: a new episode
         return True
 
 

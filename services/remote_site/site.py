@@ -307,7 +307,7 @@ class RemoteSite:
         if best is None or abs(best_d - self.config.robot.radius_m) > cfg.association_m:
             self.counters["unassociated"] += 1
             return
-        best.estimator.observe(reading)
+        best.estimator.observe(reading, best_d)
 
     def _fit_and_publish(self, now: float) -> None:
         for obj in self.objects:
