@@ -17,7 +17,13 @@ from mmt import __version__
 from mmt.errors import user_errors
 
 #: Modules that contribute subcommands; a component that is not present is skipped.
-COMMAND_MODULES = ("tessellator.cli", "services.cli", "operator_client.cli", "mmt.bench")
+COMMAND_MODULES = (
+    "tessellator.cli",
+    "services.cli",
+    "operator_client.cli",
+    "mmt.keys",
+    "mmt.bench",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -10,6 +10,8 @@ from pathlib import Path
 from mmt.errors import UsageError
 from operator_client.loop import MAX_RATE_HZ, LoopConfig
 
+DEFAULT_SCENE = "scenes/demo.yaml"
+
 
 def _positive(name: str, value: float) -> float:
     if not (math.isfinite(value) and value > 0):
@@ -32,12 +34,18 @@ def cmd_operator(args: argparse.Namespace) -> int:
         raise UsageError("--script: only with --device sim")
     if args.hid_replay and not Path(args.hid_replay).is_file():
         raise UsageError(f"--hid-replay: file not found: {args.hid_replay}")
-    scene = load_scene(args.scene)
+    remote = None
+    if args.remote:
+        remote, scene = _join_remote(args)
+    else:
+        scene = load_scene(args.scene or DEFAULT_SCENE)
     target_name = args.target
     if target_name is not None:
         try:
             scene.index(target_name)
         except KeyError as exc:
+            if remote is not None:
+                remote.close()
             raise UsageError(f"--target: {exc.args[0]}") from None
     if args.device == "hid" and not args.hid_replay:
         try:
@@ -47,14 +55,18 @@ def cmd_operator(args: argparse.Namespace) -> int:
         except DeviceError as exc:
             raise UsageError(f"--device hid: {exc}") from None
     try:
-        source = make_source(args.tessellator)
+        source = remote if remote is not None else make_source(args.tessellator)
         client = OperatorClient(scene, source)
         world = client.load_meshes()
     except ModelSourceError as exc:
+        if remote is not None:
+            remote.close()
         raise UsageError(str(exc)) from None
     if args.device == "sim":
         if target_name is None:
             shaped = [o.name for o in scene.objects if o.shape is not None]
+            if remote is not None:  # remote objects arrive as NURBS: the first real one
+                shaped = [o.name for o in scene.objects if not o.name.startswith("_slot")]
             target_name = shaped[0] if shaped else scene.objects[0].name
         target = script_target(world, scene.index(target_name))
         script = args.script or "stroke"
@@ -77,10 +89,22 @@ def cmd_operator(args: argparse.Namespace) -> int:
         _pin_away_from_haptic_cpu()
     options = RunOptions(device=device, loop=loop, report_every_s=report, out_dir=out)
     try:
-        summary = client.run(options)
+        summary = client.run(options, on_tick=remote.on_tick if remote is not None else None)
     except (OperatorError, DeviceConfigError) as exc:
         print(f"mmt operator: {exc}")
         return 1
+    finally:
+        if remote is not None:
+            remote.close()
+    if remote is not None:
+        c, lc = remote.counters, remote.link.counters
+        print(
+            f"remote: {c['meshes']} meshes, {c['poses']} poses, {c['materials']} materials, "
+            f"{c['removed']} removed, {c['commands']} commands sent; link: "
+            f"{lc['snapshots']} snapshots, {lc['updates']} updates, {lc['resyncs']} resyncs, "
+            f"{lc['restarts']} restarts, {lc['robot_states']} robot states, "
+            f"{remote.link.dropped.total} dropped"
+        )
     print(
         f"done: {summary['ticks']} ticks at {summary['measured_rate_hz']:.1f} Hz measured; "
         f"lateness p50/p99/p99.9/max {summary['lateness_us_p50']:.1f}/"
@@ -91,6 +115,34 @@ def cmd_operator(args: argparse.Namespace) -> int:
     for kind, path in summary.get("files", {}).items():
         print(f"{kind:>5}: {path}")
     return 0
+
+
+def _join_remote(args: argparse.Namespace):  # -> (RemoteModelSource, SceneModel)
+    """Join the site at ``--remote`` (snapshot + subscribe) and build the scene from it."""
+    from operator_client.model_source import ModelSourceError, make_source
+    from operator_client.remote_source import RemoteModelSource, SiteLink
+    from protocol.keys import client_keys
+    from protocol.remote import SiteEndpoints
+
+    if args.scene is not None:
+        raise UsageError("--scene: not with --remote (the site publishes the scene)")
+    if not 0 <= args.capacity <= 32:
+        raise UsageError(f"--capacity: must be in [0, 32], got {args.capacity}")
+    join_timeout = _positive("--join-timeout", args.join_timeout)
+    endpoints = SiteEndpoints.from_base(args.remote, "--remote")
+    keys = client_keys(args.keys, args.key_name) if args.keys else None
+    link = SiteLink(endpoints, keys)
+    try:
+        inner = make_source(args.tessellator)
+    except ModelSourceError as exc:
+        raise UsageError(str(exc)) from None
+    source = RemoteModelSource(link, inner, capacity=args.capacity)
+    try:
+        scene = source.join(join_timeout)
+    except ModelSourceError as exc:
+        source.close()
+        raise UsageError(str(exc)) from None
+    return source, scene
 
 
 def _pin_away_from_haptic_cpu() -> None:
@@ -119,7 +171,32 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="sim",
         help="sim: scripted virtual hand; hid: 3Dconnexion SpaceMouse (no force)",
     )
-    p.add_argument("--scene", default="scenes/demo.yaml", help="scene file (YAML)")
+    p.add_argument("--scene", help=f"scene file (YAML; default {DEFAULT_SCENE})")
+    p.add_argument(
+        "--remote",
+        metavar="tcp://HOST:P",
+        help="join the remote site at P (snapshot), P+1 (updates), P+2 (commands) instead of "
+        "a scene file: its objects are tessellated here (or by --tessellator) and its model "
+        "corrections applied while the loop runs",
+    )
+    p.add_argument("--keys", metavar="DIR", help="with --remote: CURVE keys (mmt keys generate)")
+    p.add_argument(
+        "--key-name", default="operator", help="with --keys: the client certificate's name"
+    )
+    p.add_argument(
+        "--capacity",
+        type=int,
+        default=8,
+        metavar="N",
+        help="with --remote: slots kept free for objects the site discovers later (default 8)",
+    )
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="with --remote: seconds to wait for the site's snapshot (default 30)",
+    )
     p.add_argument(
         "--tessellator",
         metavar="URL",

@@ -31,6 +31,7 @@ from operator_client.loop import (
     CMD_ESTOP,
     CMD_RESET_ESTOP,
     CMD_SET_GEOMETRY,
+    CMD_SET_MATERIAL,
     CMD_SET_POSE,
     CMD_STOP,
     EV_DONE,
@@ -48,7 +49,7 @@ from operator_client.metrics import TickLog, report_line, save_run, summarize
 from operator_client.model_source import ModelSource
 from operator_client.safety import SafetyConfig
 from operator_client.shm import MESSAGE_DTYPE, GeometryPublisher, SPSCRing, float_ring_dtype
-from operator_client.world import ObjectGeometry, Pose, World, geometry_from_mesh
+from operator_client.world import Material, ObjectGeometry, Pose, World, geometry_from_mesh
 from protocol.scene import SceneModel
 
 
@@ -107,6 +108,8 @@ class OperatorClient:
         self.publisher = GeometryPublisher()
         self._commands: SPSCRing | None = None
         self.mesh_stats: list[dict[str, Any]] = []
+        #: the newest per-tick state row (loop.STATE_FIELDS) while running, for on_tick
+        self.last_state: np.ndarray | None = None
 
     # -- meshes -----------------------------------------------------------------
     def load_meshes(self) -> World:
@@ -154,6 +157,16 @@ class OperatorClient:
 
     def update_pose(self, k: int, pose: Pose) -> None:
         self._command(CMD_SET_POSE, k, (*pose.quaternion, *pose.translation))
+
+    def update_material(self, k: int, material: Material) -> None:
+        """Set object ``k``'s material at once (callers ramp stiffness changes themselves)."""
+        m = material
+        shading = 1.0 if m.force_shading else 0.0
+        self._command(
+            CMD_SET_MATERIAL,
+            k,
+            (m.stiffness, m.damping, m.static_friction, m.dynamic_friction, shading),
+        )
 
     def estop(self) -> None:
         self._command(CMD_ESTOP)
@@ -244,6 +257,7 @@ class OperatorClient:
                     rows = states.pop_many()
                     if rows.shape[0]:
                         log.extend(rows)
+                        self.last_state = rows[-1].copy()
                     now = time.perf_counter()
                     if ready_at is None and now - started > options.start_timeout_s:
                         raise OperatorError(

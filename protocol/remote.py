@@ -382,12 +382,13 @@ class SiteEndpoints:
         return SiteEndpoints(fix(self.snapshot), fix(self.updates), fix(self.commands))
 
 
-def parse_tcp(endpoint: str, flag: str = "endpoint") -> tuple[str, int]:
+def parse_tcp(endpoint: str, flag: str = "endpoint", allow_zero: bool = False) -> tuple[str, int]:
+    """``tcp://HOST:PORT`` -> (HOST, PORT); port 0 ("any free") only with ``allow_zero``."""
     m = _TCP.match(endpoint or "")
     if m is None:
         raise ProtocolError(f"{flag}: {endpoint!r} must look like tcp://HOST:PORT", field=flag)
     port = int(m["port"])
-    if not 1 <= port <= 65535:
+    if not (1 <= port <= 65535 or (allow_zero and port == 0)):
         raise ProtocolError(f"{flag}: port {port} must be in [1, 65535]", field=flag)
     return m["host"], port
 

@@ -15,6 +15,7 @@ import sys
 from collections.abc import Callable
 
 from mmt.errors import UsageError
+from services.remote_site.cli import add_remote_site
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_TESSELLATION_PORT = 8000
@@ -194,13 +195,16 @@ def add_tessellation(serve_sub: argparse._SubParsersAction) -> None:
 
 
 #: One function per service, each adding its ``mmt serve NAME`` parser.
-SERVICE_PARSERS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (add_tessellation,)
+SERVICE_PARSERS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
+    add_tessellation,
+    add_remote_site,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser(
         "serve",
-        help="run a testbed service (tessellation)",
+        help="run a testbed service (tessellation, remote-site)",
         description="Run one of the testbed's network services; each binds 127.0.0.1 "
         "unless --host says otherwise.",
     )
