@@ -89,6 +89,7 @@ from tessellator.mesh import Mesh
 
 DEFAULT_CAPACITY = 8
 RESCALE_TOLERANCE = 1e-3
+RETRY_S = 0.05  # a snapshot request that found no connection is retried this soon
 SLOT_PREFIX = "_slot"
 #: The haptic loop's state row: device position x, y, z (operator_client.loop.STATE_FIELDS).
 _X, _TIME, _FLAGS = 4, 1, 13
@@ -271,8 +272,8 @@ class SiteLink:
         try:
             dealer.send(encode_message(req), zmq.NOBLOCK)
             self.counters["snapshot_requests"] += 1
-        except zmq.Again:  # no live connection yet: retried after snapshot_timeout_s
-            pass
+        except zmq.Again:  # no live connection yet: try again in 50 ms
+            self._requested_at = time.monotonic() - self.snapshot_timeout_s + RETRY_S
 
     def _resync(self, dealer: zmq.Socket, count: bool = True) -> None:
         if count:
@@ -522,6 +523,8 @@ class RemoteModelSource:
             "tessellation_errors": 0,
             "commands": 0,
         }
+        #: updates put into the running loop, per object id
+        self.applied: dict[str, int] = {}
         self._meshes: dict[str, tuple[str, Mesh]] = {}  # id -> (surfaces digest, mesh)
         self._scales: dict[str, float] = {}  # id -> scale its haptic geometry was built at
         self._results: queue.SimpleQueue[tuple] = queue.SimpleQueue()
@@ -681,6 +684,7 @@ class RemoteModelSource:
 
     def _apply(self, client: Any, result: tuple) -> None:
         kind, oid = result[0], result[1]
+        self.applied[oid] = self.applied.get(oid, 0) + 1
         k = self.slot_of(oid)
         if kind == "mesh":
             _, _, geometry, pose, material = result

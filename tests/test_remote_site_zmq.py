@@ -538,3 +538,39 @@ def test_operator_remote_flag_errors_are_one_line(tmp_path, capsys):
         assert main(["operator", *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and message in err[0], err
+
+
+def readme_client() -> str:
+    text = (ROOT / "README.md").read_text()
+    after = text.split("<!-- remote-site-client -->", 1)[1]
+    return after.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def test_the_readme_client_fetches_the_snapshot_and_prints_each_object(tmp_path):
+    code = readme_client()
+    lines = code.strip().splitlines()
+    assert len(lines) <= 30
+    imported = {
+        line.split()[1].split(".")[0] for line in lines if line.startswith(("import ", "from "))
+    }
+    assert imported <= {"sys", "time", "msgpack", "zmq"}  # plain pyzmq + msgpack
+    s = Site(BALL + late("cube", 2, 0.0))
+    try:
+        assert wait_until(lambda: len(s.core.snapshot()[1]) == 2)
+        script = tmp_path / "client.py"
+        script.write_text(code)
+        out = subprocess.run(
+            [sys.executable, str(script), s.endpoints.snapshot],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=tmp_path,
+        )
+        assert out.returncode == 0, out.stderr
+        printed = out.stdout.splitlines()
+        assert printed[0].startswith(f"{s.server.sender}: model seq 2, 2 objects")
+        assert printed[1].startswith("  ball (revision 1, fixed): 45 control points")
+        assert "stiffness 1000 N/m" in printed[1]  # the believed stiffness (+25 %)
+        assert printed[2].startswith("  cube (revision 1, fixed): 45 control points")
+    finally:
+        s.close()

@@ -1,4 +1,4 @@
-"""``mmt bench NAME``: benchmarks, each a module ``mmt.bench.NAME``.
+"""``mmt bench NAME``: benchmarks, each a module ``mmt.bench.NAME`` (``_`` -> ``-``).
 
 A benchmark module provides ``HELP`` (one line), ``add_arguments(parser)`` and
 ``run(args) -> BenchResult``. The shared runner here prints the table and, with
@@ -94,7 +94,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     bench_sub = parser.add_subparsers(dest="bench", metavar="NAME", required=True)
     for name in available():
         module = importlib.import_module(f"mmt.bench.{name}")
-        p = bench_sub.add_parser(name, help=module.HELP, description=module.HELP)
+        # module remote_site is `mmt bench remote-site` (command names use hyphens)
+        p = bench_sub.add_parser(name.replace("_", "-"), help=module.HELP, description=module.HELP)
         p.add_argument("--json", metavar="FILE", help="also write the rows as a JSON list")
         module.add_arguments(p)
         p.set_defaults(func=_runner(module))

@@ -1,0 +1,532 @@
+"""``mmt bench remote-site``: the remote site over ZeroMQ on loopback.
+
+1. **Robot tick** - the clock-free core (:class:`RemoteSite`, demo sphere with
+   28k-triangle contact meshes) stepped tick by tick in free motion and while
+   pressing (contacts, RLS, pose fits every 50 ms): CPU time per 1 ms tick
+   (thread time: a shared machine's preemption is not counted; the wall-clock
+   median is in the case column); the ratio is the *mean* CPU per tick over the
+   1000 us budget of a 1 kHz loop, i.e. the share of a core the robot loop needs.
+2. **Snapshot** - a site of 1 (baseline), 10 and 100 objects served from a thread;
+   a plain REQ client requests the snapshot and decodes/validates it; median and
+   p99 round trip over ``--repeats``.
+3. **Streams** - a site in its own process (``mmt serve remote-site`` on a bench
+   scene), this process joins with :class:`operator_client.remote_source.SiteLink`
+   and, phase by phase (``--seconds`` each): listens only (robot states at 200 Hz +
+   heartbeats), sends 1 kHz operator commands in free motion, then pushes a free
+   puck across the table (contacts, estimation, and a ``model_correction`` for
+   every millimetre the puck moves). Measured: robot-state rate published by the
+   site and received here, CPU of the site process and of the link thread
+   (``/proc``), and the site -> operator latency of each correction (``sent`` to
+   decoded here; both clocks are this machine's). Baseline: a bare pyzmq PUB in
+   another process sending a message of the same size at the same rate.
+
+Targets (issue 11): correction latency p50/p99 (goal <= 1 ms), robot state >= 100 Hz.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mmt.bench import BenchResult, Column
+
+HELP = (
+    "remote site: robot tick cost, snapshot time (10/100 objects), correction latency, rates, CPU"
+)
+CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seconds", type=float, default=5.0, help="per stream phase (default 5)")
+    parser.add_argument("--repeats", type=int, default=30, help="snapshot requests per size")
+    parser.add_argument("--objects", default="10,100", help="snapshot sizes (comma separated)")
+
+
+def _progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _cpu_seconds(stat_path: str) -> float:
+    """utime + stime of a process or thread from its /proc stat file, seconds."""
+    with open(stat_path) as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def _pct(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values), q)) if values else float("nan")
+
+
+# -- 1. the robot tick -------------------------------------------------------------------------
+
+TICK_SCENE = """
+name: tick
+workspace: {center: [0, 0, 0]}
+objects:
+  - name: ball
+    shape: sphere
+    scale: 0.5
+    eps: 0.005
+    material: {stiffness: 800, damping: 0.5, static_friction: 0.2, dynamic_friction: 0.15}
+    perception: {position_error_mm: [3, -2, 2], stiffness_error_pct: 25}
+"""
+
+
+def robot_tick_rows() -> list[dict]:
+    from protocol.scene import parse_scene
+    from services.remote_site.site import RemoteSite
+
+    site = RemoteSite.from_scene(parse_scene(TICK_SCENE), seed=0)
+    radius = 0.0125
+    site.step(0.01)
+    rows = []
+    phases = [
+        ("free motion", [(np.array([0.0, 0.03, radius + 0.01]), 2.0)]),
+        (
+            "pressing (contact, RLS, fits)",
+            [
+                (d * (radius + s), t)
+                for d in (np.array([0, 0, 1.0]), np.array([0.7071, 0, 0.7071]))
+                for s, t in ((0.006, 0.3), (-0.004, 0.6), (0.006, 0.2))
+            ],
+        ),
+    ]
+    for name, script in phases:
+        cpu, wall = [], []
+        for target, seconds in script:
+            site.command(target)
+            for _ in range(int(seconds * 1000)):
+                t0, c0 = time.perf_counter(), time.thread_time()
+                site.step(0.001)
+                cpu.append((time.thread_time() - c0) * 1e6)
+                wall.append((time.perf_counter() - t0) * 1e6)
+        mean = float(np.mean(cpu))
+        rows.append(
+            {
+                "measure": "robot tick CPU (core)",
+                "case": f"{name}; wall p50 {_pct(wall, 50):.0f} us",
+                "value": _pct(cpu, 50),
+                "unit": "us p50",
+                "p99": _pct(cpu, 99),
+                "max": float(np.max(cpu)),
+                "baseline": 1000.0,
+                "ratio": mean / 1000.0,
+                "mean": mean,
+            }
+        )
+    return rows
+
+
+# -- 2. snapshots ------------------------------------------------------------------------------
+
+
+def _grid_scene(n: int) -> str:
+    side = int(np.ceil(np.sqrt(n)))
+    objs = []
+    for i in range(n):
+        x, y = (i % side - side / 2) * 0.3, (i // side - side / 2) * 0.3
+        objs.append(
+            f"  - {{name: s{i}, shape: sphere, pose: {{position: [{x:.3f}, {y:.3f}, 0.1]}}, "
+            "scale: 0.1, eps: 0.05, material: {stiffness: 500}}"
+        )
+    return "name: grid\nobjects:\n" + "\n".join(objs) + "\n"
+
+
+def snapshot_rows(sizes: list[int], repeats: int) -> list[dict]:
+    import msgpack
+    import zmq
+
+    from protocol.remote import MAX_SNAPSHOT_BYTES, decode_message
+    from protocol.scene import parse_scene
+    from services.remote_site.server import ServerConfig, SiteServer, serve_in_thread
+    from services.remote_site.site import RemoteSite, SiteConfig, specs_from_scene
+
+    rows = []
+    base = None
+    for n in [1, *sizes]:
+        # more objects than a scene file may hold (64): build the specs from chunks
+        specs = []
+        for start in range(0, n, 64):
+            chunk = parse_scene(_grid_scene(min(64, n - start)))
+            for spec in specs_from_scene(chunk):
+                specs.append(type(spec)(**{**spec.__dict__, "name": f"o{len(specs)}"}))
+        site = RemoteSite(specs, config=SiteConfig(truth_eps_factor=1.0), name="bench")
+        server = SiteServer(site, ServerConfig(bind="tcp://127.0.0.1:0", status_every_s=0))
+        thread = serve_in_thread(server)
+        ctx = zmq.Context.instance()
+        times, size = [], 0
+        try:
+            i = 0
+            while len(times) < repeats:
+                i += 1
+                s = ctx.socket(zmq.REQ)
+                s.setsockopt(zmq.LINGER, 0)
+                s.setsockopt(zmq.MAXMSGSIZE, MAX_SNAPSHOT_BYTES)
+                s.connect(server.endpoints.snapshot)
+                req = {"type": "snapshot_request", "version": 1, "sender": "bench", "seq": i}
+                req["sent"] = time.time()
+                t0 = time.perf_counter()
+                s.send(msgpack.packb(req))
+                if not s.poll(30000):
+                    raise RuntimeError("no snapshot within 30 s")
+                data = s.recv()
+                snap = decode_message(data, MAX_SNAPSHOT_BYTES, ("snapshot",))
+                dt = time.perf_counter() - t0
+                s.close(0)
+                if len(snap.objects) < n or i <= 2:
+                    continue  # objects still being discovered; the first ones warm up
+                size = len(data)
+                times.append(dt * 1e3)
+        finally:
+            server.stop()
+            thread.join(10)
+        p50 = _pct(times, 50)
+        base = base or p50
+        rows.append(
+            {
+                "measure": "snapshot round trip",
+                "case": f"{n} objects, {size / 1024:.0f} KiB",
+                "value": p50,
+                "unit": "ms p50",
+                "p99": _pct(times, 99),
+                "max": float(np.max(times)),
+                "baseline": base,
+                "ratio": p50 / base,
+            }
+        )
+        _progress(f"snapshot {n} objects: p50 {p50:.2f} ms")
+    return rows
+
+
+# -- 3. streams ----------------------------------------------------------------------------------
+
+STREAM_SCENE = """
+name: bench
+workspace: {center: [0, 0, 0]}
+objects:
+  - name: table
+    surface: TABLE
+    scale: 2.5
+    eps: 0.01
+    material: {stiffness: 600, damping: 0.5, static_friction: 0.4, dynamic_friction: 0.3}
+  - name: puck
+    shape: sphere
+    pose: {position: [-1.0, 0, 0.25]}
+    scale: 0.25
+    eps: 0.01
+    material: {stiffness: 800, damping: 0.5, static_friction: 0.1, dynamic_friction: 0.1}
+    dynamics: {kind: free, mass_kg: 0.05, ground_friction: 0.2}
+"""
+
+BASELINE_PUBLISHER = """
+import sys, time, zmq
+ctx = zmq.Context(); pub = ctx.socket(zmq.PUB); pub.setsockopt(zmq.LINGER, 0)
+port = pub.bind_to_random_port("tcp://127.0.0.1"); print(port, flush=True)
+size, rate, seconds = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+pad = b"x" * size
+time.sleep(0.5)
+end = time.time() + seconds
+while time.time() < end:
+    pub.send_multipart([b"model", repr(time.time()).encode().ljust(24) + pad])
+    time.sleep(1.0 / rate)
+"""
+
+
+def _baseline_latency(size: int, rate: float, seconds: float) -> list[float]:
+    import zmq
+
+    proc = subprocess.Popen(
+        [sys.executable, "-c", BASELINE_PUBLISHER, str(size), str(rate), str(seconds)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        port = int(proc.stdout.readline())
+        ctx = zmq.Context.instance()
+        sub = ctx.socket(zmq.SUB)
+        sub.setsockopt(zmq.LINGER, 0)
+        sub.setsockopt(zmq.SUBSCRIBE, b"model")
+        sub.connect(f"tcp://127.0.0.1:{port}")
+        lat = []
+        end = time.time() + seconds + 2.0
+        while time.time() < end and proc.poll() is None:
+            if sub.poll(100):
+                _, payload = sub.recv_multipart()
+                lat.append(time.time() - float(payload[:24]))
+        sub.close(0)
+        return lat[5:]
+    finally:
+        proc.kill()
+        proc.wait(10)
+
+
+def stream_rows(seconds: float) -> list[dict]:
+    from operator_client.remote_source import RemoteModelSource, SiteLink
+    from protocol.remote import SiteEndpoints
+
+    root = Path(__file__).resolve().parents[2]
+    tmp = Path(tempfile.mkdtemp(prefix="mmt-bench-site-"))
+    scene = tmp / "bench.yaml"
+    scene.write_text(STREAM_SCENE.replace("TABLE", str(root / "scenes" / "table.json")))
+    base = _free_base_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mmt.cli",
+            "serve",
+            "remote-site",
+            "--scene",
+            str(scene),
+            "--bind",
+            f"tcp://127.0.0.1:{base}",
+            "--status-every",
+            "0",
+        ],
+        cwd=root,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    rows: list[dict] = []
+    link = SiteLink(SiteEndpoints.from_base(f"tcp://127.0.0.1:{base}"), log=lambda m: None)
+    source = RemoteModelSource(link, capacity=0, log=lambda m: None)
+    try:
+        link.start()
+        if not link.wait_joined(180):
+            raise RuntimeError(f"the bench site did not answer: {proc.stderr.read()[-500:]}")
+        site_stat = f"/proc/{proc.pid}/stat"
+        link_stat = f"/proc/self/task/{link._thread.native_id}/stat"
+        _, objects = link.model()
+        puck0 = np.array(objects["puck"].pose.position) * 0.025  # site frame, m
+        r = 0.25 * 0.025
+
+        def phase(name: str, command) -> dict:
+            t0, c0, l0 = time.perf_counter(), _cpu_seconds(site_stat), _cpu_seconds(link_stat)
+            robot0 = link.counters["robot_states"]
+            lat0 = len(link.latencies)
+            sent = 0
+            while (t := time.perf_counter() - t0) < seconds:
+                target = command(t)
+                if target is not None:
+                    sent += source.send_command(target)
+                time.sleep(0.001)
+            wall = time.perf_counter() - t0
+            return {
+                "phase": name,
+                "site_cpu": (_cpu_seconds(site_stat) - c0) / wall * 100,
+                "link_cpu": (_cpu_seconds(link_stat) - l0) / wall * 100,
+                "robot_hz": (link.counters["robot_states"] - robot0) / wall,
+                "commands_hz": sent / wall,
+                "latencies": list(link.latencies)[lat0:],
+            }
+
+        _progress("streams: listening ...")
+        idle = phase("listening (robot 200 Hz + heartbeat)", lambda t: None)
+        _progress("streams: 1 kHz commands ...")
+        free = phase("+ commands ~1 kHz, free motion", lambda t: [0.0, 0.03, 0.02 + 0.005 * t])
+        # approach behind the puck, then push it along +x at 20 mm/s
+        _progress("streams: pushing the puck ...")
+        start = puck0 + [-(r + 0.003), 0.0, 0.0]
+        for waypoint in (start + [0.0, 0.0, 0.03], start):  # over the puck, then behind it
+            for _ in range(800):
+                source.send_command(waypoint)
+                time.sleep(0.001)
+        push = phase(
+            "+ pushing a free puck (contact, corrections)",
+            lambda t: start + [0.02 * t, 0.0, 0.0],
+        )
+        metrics = _site_metrics(link)
+        for p in (idle, free, push):
+            rows.append(
+                {
+                    "measure": "CPU per stream",
+                    "case": p["phase"],
+                    "value": p["site_cpu"],
+                    "unit": "% site",
+                    "p99": None,
+                    "max": None,
+                    "baseline": idle["site_cpu"],
+                    "ratio": p["site_cpu"] / idle["site_cpu"] if idle["site_cpu"] else None,
+                    "link_cpu_pct": p["link_cpu"],
+                    "commands_hz": p["commands_hz"],
+                }
+            )
+        for p in (idle, free, push):
+            rows.append(
+                {
+                    "measure": "robot_state rate received",
+                    "case": p["phase"],
+                    "value": p["robot_hz"],
+                    "unit": "Hz",
+                    "p99": None,
+                    "max": None,
+                    "baseline": 200.0,
+                    "ratio": p["robot_hz"] / 200.0,
+                }
+            )
+        lat = [x * 1e3 for x in push["latencies"]]
+        _progress(f"streams: {len(lat)} corrections; baseline publisher ...")
+        rate = max(len(lat) / seconds, 1.0)
+        size = len(_correction_bytes())
+        base_lat = [x * 1e3 for x in _baseline_latency(size, rate, seconds)]
+        b50 = _pct(base_lat, 50)
+        rows.append(
+            {
+                "measure": "correction latency site->operator",
+                "case": f"{len(lat)} corrections while pushing",
+                "value": _pct(lat, 50),
+                "unit": "ms p50",
+                "p99": _pct(lat, 99),
+                "max": float(np.max(lat)) if lat else None,
+                "baseline": b50,
+                "ratio": _pct(lat, 50) / b50 if base_lat else None,
+            }
+        )
+        rows.append(
+            {
+                "measure": "bare pyzmq PUB->SUB (baseline)",
+                "case": f"{len(base_lat)} msgs of {size} B at {rate:.0f}/s",
+                "value": b50,
+                "unit": "ms p50",
+                "p99": _pct(base_lat, 99),
+                "max": float(np.max(base_lat)) if base_lat else None,
+                "baseline": b50,
+                "ratio": 1.0,
+            }
+        )
+        if metrics:
+            rows.append(
+                {
+                    "measure": "site step (real time)",
+                    "case": "all phases, per wake-up",
+                    "value": metrics.get("step_us_p50"),
+                    "unit": "us p50",
+                    "p99": metrics.get("step_us_p99"),
+                    "max": None,
+                    "baseline": 1000.0,
+                    "ratio": (metrics.get("step_us_p50") or 0) / 1000.0,
+                }
+            )
+            rows.append(
+                {
+                    "measure": "robot_state rate published",
+                    "case": f"whole run, {metrics.get('overruns', 0):.0f} overruns",
+                    "value": metrics["robot_messages"] / max(metrics["time_s"], 1e-9),
+                    "unit": "Hz",
+                    "p99": None,
+                    "max": None,
+                    "baseline": 200.0,
+                    "ratio": metrics["robot_messages"] / max(metrics["time_s"], 1e-9) / 200.0,
+                }
+            )
+    finally:
+        source.close()
+        proc.kill()
+        proc.wait(30)
+    return rows
+
+
+def _correction_bytes() -> bytes:
+    """A typical model_correction (pose, scale, material) as sent."""
+    from protocol.remote import ModelCorrection, encode_message
+    from protocol.scene import MaterialModel, PoseModel
+
+    msg = ModelCorrection(
+        sender="bench/00000000",
+        seq=123,
+        sent=time.time(),
+        id="puck",
+        revision=7,
+        pose=PoseModel(position=(-0.93, 0.0012, 0.25), orientation=(0.99, 0.01, 0.02, 0.03)),
+        scale=0.2501,
+        material=MaterialModel(stiffness=812.5, damping=0.5),
+        contacts=240,
+        residual_mm=0.01,
+        reason="tracking",
+    )
+    return encode_message(msg)
+
+
+def _site_metrics(link) -> dict:
+    import msgpack
+    import zmq
+
+    s = zmq.Context.instance().socket(zmq.REQ)
+    s.setsockopt(zmq.LINGER, 0)
+    s.connect(link.endpoints.snapshot)
+    s.send(
+        msgpack.packb(
+            {"type": "metrics_request", "version": 1, "sender": "bench", "seq": 1, "sent": 0.0}
+        )
+    )
+    try:
+        if not s.poll(10000):
+            return {}
+        return msgpack.unpackb(s.recv())["counters"]
+    finally:
+        s.close(0)
+
+
+def _free_base_port() -> int:
+    import zmq
+
+    ctx = zmq.Context.instance()
+    rng = np.random.default_rng()
+    for _ in range(100):
+        base = int(rng.integers(20000, 60000))
+        socks = []
+        try:
+            for i in range(3):
+                s = ctx.socket(zmq.PUB)
+                s.setsockopt(zmq.LINGER, 0)
+                socks.append(s)
+                s.bind(f"tcp://127.0.0.1:{base + i}")
+            return base
+        except zmq.ZMQError:
+            continue
+        finally:
+            for s in socks:
+                s.close(0)
+    raise RuntimeError("no three free consecutive ports")
+
+
+def run(args: argparse.Namespace) -> BenchResult:
+    sizes = [int(x) for x in str(args.objects).split(",") if x.strip()]
+    _progress("robot tick (core) ...")
+    rows = robot_tick_rows()
+    rows += snapshot_rows(sizes, max(3, args.repeats))
+    rows += stream_rows(max(1.0, args.seconds))
+    columns = [
+        Column("measure", "measure"),
+        Column("case", "case"),
+        Column("value", "value", "{:.3g}"),
+        Column("unit", "unit"),
+        Column("p99", "p99", "{:.3g}"),
+        Column("max", "max", "{:.3g}"),
+        Column("baseline", "baseline", "{:.3g}"),
+        Column("ratio", "ratio", "{:.2f}"),
+        Column("link_cpu_pct", "link CPU %", "{:.1f}"),
+        Column("commands_hz", "cmds/s", "{:.0f}"),
+    ]
+    notes = textwrap.dedent(
+        """\
+        Ratios: robot tick (mean CPU) and site step against the 1000 us of a 1 kHz tick;
+        snapshots against the 1-object snapshot; CPU against the listening phase; robot
+        rate against the configured 200 Hz; correction latency against a bare pyzmq
+        PUB->SUB of the same size and rate between two processes, measured in this run.
+        Goals (issue 11): correction latency <= 1 ms, robot_state >= 100 Hz sustained.
+        The machine is shared: quote medians, rerun for p99."""
+    ).splitlines()
+    return BenchResult("mmt bench remote-site", columns, rows, notes)
+
+
+__all__ = ["HELP", "add_arguments", "run"]
