@@ -762,6 +762,7 @@ class RemoteModelSource:
             self._push_ctx = zmq.Context()
             s = self._push_ctx.socket(zmq.PUSH)
             s.setsockopt(zmq.LINGER, 0)
+            s.setsockopt(zmq.MAXMSGSIZE, 1024)  # a PUSH receives nothing; every socket has one
             s.setsockopt(zmq.CONFLATE, 1)  # only the newest command waits, never a queue
             apply_curve(s, self.link.keys, server=False)
             s.connect(self.link.endpoints.commands)

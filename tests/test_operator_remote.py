@@ -86,3 +86,82 @@ def test_capacity_is_checked():
     link = SiteLink.__new__(SiteLink)
     with pytest.raises(ValueError, match="capacity"):
         RemoteModelSource(link, capacity=64)
+
+
+class FakeClient:
+    """Records the update calls a RemoteModelSource makes (the loop's command ring)."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple] = []
+        self.last_state = None
+
+    def update_mesh(self, k, geometry):
+        self.calls.append(("mesh", k, geometry.triangles))
+
+    def update_pose(self, k, pose):
+        self.calls.append(("pose", k, tuple(np.round(pose.translation, 6))))
+
+    def update_material(self, k, material):
+        self.calls.append(("material", k, material.stiffness))
+
+
+def offline_source(capacity: int = 2) -> RemoteModelSource:
+    """A source whose slots are set up as after a join with one object, without a site."""
+    from operator_client.remote_source import _Slot
+    from operator_client.world import Material, geometry_from_mesh
+    from protocol.scene import SceneModel, SceneObject
+
+    link = SiteLink.__new__(SiteLink)
+    link.log = lambda m: None
+    src = RemoteModelSource(link, capacity=capacity, log=lambda m: None)
+    ws = WorkspaceMapping()
+    src.scene = SceneModel(
+        objects=[
+            SceneObject(name="a", nurbs=[PLACEHOLDER_SURFACE], eps=1.0, material={"stiffness": 500})
+        ]
+    )
+    src.slots = [_Slot("a", Material(500.0))] + [
+        _Slot(None, Material(1000.0)) for _ in range(capacity)
+    ]
+    src._placeholder_geometry = geometry_from_mesh(placeholder_mesh(ws), 1.0, ws)
+    return src
+
+
+def test_new_objects_take_free_slots_in_place_and_removed_ones_give_them_back():
+    from operator_client.world import Material, ObjectGeometry, Pose
+    from tessellator import sphere, tessellate
+
+    src = offline_source(capacity=1)
+    client = FakeClient()
+    mesh = tessellate(sphere(), 0.05)
+    geometry = ObjectGeometry.from_mesh(mesh.vertices, mesh.faces, mesh.normals, 0.01)
+    pose = Pose(np.eye(3), np.array([0.01, 0.0, 0.0]))
+    src._apply(client, ("mesh", "b", geometry, pose, Material(700.0)))
+    # material and pose first (the slot's placeholder is far away), then the mesh
+    assert [c[0] for c in client.calls] == ["material", "pose", "mesh"]
+    assert {c[1] for c in client.calls} == {1} and src.slot_of("b") == 1
+    src._apply(client, ("mesh", "c", geometry, pose, Material(700.0)))  # no slot left
+    assert src.counters["no_free_slot"] == 1 and src.slot_of("c") is None
+    client.calls.clear()
+    src._apply(client, ("remove", "b"))
+    assert client.calls == [("mesh", 1, 1)]  # the one-triangle placeholder
+    assert src.slot_of("b") is None and src.counters["removed"] == 1
+    src._apply(client, ("mesh", "c", geometry, pose, Material(700.0)))
+    assert src.slot_of("c") == 1
+
+
+def test_stiffness_changes_are_ramped_in_small_steps():
+    from operator_client.world import Material
+
+    src = offline_source()
+    client = FakeClient()
+    src._apply(client, ("material", "a", Material(800.0, 0.5)))  # from 500 N/m: +60 %
+    steps = []
+    for _ in range(50):
+        client.calls.clear()
+        src._ramp_materials(client)
+        steps += [c[2] for c in client.calls]
+    assert steps[-1] == 800.0 and len(steps) > 5
+    ratios = np.array(steps[1:]) / np.array(steps[:-1])
+    assert np.all(ratios <= 1.05 + 1e-12) and steps[0] / 500.0 <= 1.05 + 1e-12
+    assert np.all(np.diff(steps) > 0)  # monotone, no overshoot

@@ -429,3 +429,55 @@ def test_site_config_refuses_bad_values():
         SiteConfig(tick_s=0.0)
     with pytest.raises(ValueError, match="truth_eps_factor"):
         SiteConfig(truth_eps_factor=2.0)
+
+
+PUCK = """
+  - name: puck
+    shape: sphere
+    pose: {position: [-1.0, 0, 0.25]}
+    scale: 0.25
+    eps: 0.02
+    material: {stiffness: 800, static_friction: 0.1, dynamic_friction: 0.1}
+    dynamics: {kind: free, mass_kg: 0.05, ground_friction: 0.2}
+    perception: {position_error_mm: [0, 1.5, 0]}
+"""
+
+
+def test_a_pushed_free_object_is_tracked_and_its_pose_published(tmp_path):
+    site = table_site(tmp_path, PUCK)
+    site.step(0.01)
+    puck0 = site.truth_pose("puck").translation.copy()
+    r = 0.25 * 0.025
+    start = puck0 + [-(r + 0.003), 0, 0]
+    site.command(start + [0, 0, 0.03])  # over the puck, then behind it
+    site.step(0.8)
+    site.command(start)
+    site.step(0.8)
+    updates = []
+    for i in range(2000):  # push along +x at 20 mm/s for 2 s
+        site.command(start + [0.02 * i / 1000, 0, 0])
+        updates += site.step(0.001)
+    moved = site.truth_pose("puck").translation - puck0
+    assert moved[0] > 0.03  # it slid about 40 mm
+    tracking = [u for u in updates if u.kind == "model_correction" and u.fields["id"] == "puck"]
+    assert len(tracking) >= 20  # one per millimetre or so (deadband 1 mm, fits at 20 Hz)
+    # the published pose followed the truth, keeping (or correcting) the 1.5 mm perception
+    # error, and is never more than the deadband plus one fit interval of motion behind
+    err = site.model_error("puck")["surface_mm"]
+    assert err <= 1.5 + 1.0 + 1.0, err
+    published = site.published_pose("puck").translation
+    assert published[0] - puck0[0] == pytest.approx(moved[0], abs=2e-3)
+
+
+def test_forgotten_objects_are_removed_and_rediscovered_with_a_new_revision():
+    site = RemoteSite.from_scene(parse_scene(ball_scene()))
+    site.step(0.01)
+    site.forget("ball")
+    (u,) = site.step(0.001)
+    assert (u.kind, u.fields) == ("object_remove", {"id": "ball", "revision": 2})
+    assert site.snapshot() == (2, [])
+    assert math.isnan(site.model_error("ball")["surface_mm"])
+    site.rediscover("ball")
+    (u,) = site.step(0.001)
+    assert u.kind == "object_upsert" and u.fields["object"].revision == 3
+    assert [o.id for o in site.snapshot()[1]] == ["ball"]
