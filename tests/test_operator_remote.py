@@ -58,7 +58,7 @@ def test_operator_renders_remote_objects_sends_commands_and_applies_updates(tmp_
 
             options = RunOptions(
                 device=device,
-                loop=LoopConfig(duration_s=6.0, realtime=False),
+                loop=LoopConfig(duration_s=8.0, realtime=False),
                 report_every_s=100.0,
                 out_dir=tmp_path / "run",
             )

@@ -298,8 +298,10 @@ class DroppingRelay:
 
 @pytest.mark.parametrize("drop", [2, 4])  # a middle update (seq gap) and the last (heartbeat)
 def test_dropped_updates_are_detected_and_healed(drop):
-    # three objects discovered after the client has joined: model seq 2, 3, 4
-    scene = BALL + late("b", 2, 3.0) + late("c", -2, 3.5) + late("d", 0, 4.0)
+    # three objects discovered after the client has joined: model seq 2 and 3 in the same
+    # tick (back to back: only the seq check can see 2 missing before 3), 4 later (the last:
+    # only the heartbeat's model_seq shows it is missing)
+    scene = BALL + late("b", 2, 3.0) + late("c", -2, 3.0) + late("d", 0, 4.0)
     s = Site(scene)
     try:
         relay = DroppingRelay(s.endpoints.updates, drop)
