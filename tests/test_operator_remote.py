@@ -78,6 +78,7 @@ def test_operator_renders_remote_objects_sends_commands_and_applies_updates(tmp_
         # the site's corrections of the ball came back and went into the loop
         assert site.core.counters["corrections"] >= 1
         assert source.applied.get("ball", 0) >= 1
+        assert source.link.dropped.total == 0  # everything the site sent was valid
     finally:
         site.close()
 

@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 
+from protocol.remote import LIMITS, decode_message, encode_message
 from protocol.scene import parse_scene
 from protocol.site_scene import PerceptionModel
 from services.remote_site.contact import ContactMesh
@@ -336,6 +337,15 @@ def test_stiffness_rls_recovers_a_line_under_noise_and_intercept_changes():
             rls.update(d, rate, f)
     assert rls.stiffness == pytest.approx(750.0, rel=0.01)
     assert rls.damping == pytest.approx(0.8, abs=0.2)
+    std = rls.stiffness_std
+    assert std < 0.01 * 750.0
+    # then a contact without information (constant penetration, noisy force): the
+    # estimate stays put within its standard error, which grows (forgetting)
+    rls.new_episode()
+    for _ in range(3000):
+        rls.update(1e-3 + rng.normal(0, 3e-6), 0.0, 0.75 + rng.normal(0, 0.05))
+    assert rls.stiffness_std > 2 * std
+    assert abs(rls.stiffness - 750.0) <= 3 * rls.stiffness_std
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -459,6 +469,9 @@ def test_a_pushed_free_object_is_tracked_and_its_pose_published(tmp_path):
         updates += site.step(0.001)
     moved = site.truth_pose("puck").translation - puck0
     assert moved[0] > 0.03  # it slid about 40 mm
+    # every message the site would send decodes at a peer (no invalid estimate leaks out)
+    for u in updates:
+        decode_message(encode_message(u.to_message("t/1", 1.0)), LIMITS[u.kind])
     tracking = [u for u in updates if u.kind == "model_correction" and u.fields["id"] == "puck"]
     assert len(tracking) >= 20  # one per millimetre or so (deadband 1 mm, fits at 20 Hz)
     # the published pose followed the truth, keeping (or correcting) the 1.5 mm perception

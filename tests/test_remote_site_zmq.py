@@ -250,6 +250,7 @@ def test_a_late_joiner_receives_the_full_state_and_both_stay_in_step(site):
             _, objects = late_link.model()
             assert objects["ball"].revision >= 2  # the corrected model, not the first one
             assert early.counters["updates"] >= 1 and early.counters["resyncs"] == 0
+            assert early.dropped.total == 0 and late_link.dropped.total == 0
             kinds = []
             while not early.changes.empty():
                 kinds.append(early.changes.get().kind)

@@ -50,6 +50,10 @@ from services.remote_site.contact import ROW, ContactMesh
 from services.remote_site.frames import Similarity, matrix_rotation_vector, rotation_vector_matrix
 from services.remote_site.robot import ContactReading
 
+#: Stiffness estimates outside protocol.scene.MaterialModel's range are never used.
+MIN_STIFFNESS = 1.0  # N/m
+MAX_STIFFNESS = 1e5
+
 
 @dataclass(frozen=True)
 class EstimatorConfig:
@@ -63,6 +67,7 @@ class EstimatorConfig:
     min_force_n: float = 0.1  # contacts below this are not used (the spring's clamp)
     min_rls_samples: int = 30
     min_excitation_m: float = 3e-4  # penetration range the RLS must have seen
+    max_stiffness_std: float = 0.03  # relative standard error below which k is used
     min_fit_samples: int = 20
     max_samples: int = 600  # pose-fit samples kept per object (FIFO)
     fit_points: int = 150  # at most this many of them enter one fit
@@ -116,10 +121,18 @@ class StiffnessRLS:
         self.d_max = -math.inf
         self.excitation = 0.0  # largest penetration range seen within one episode, m
         self.last_d: float | None = None
+        self.noise = 0.05**2  # running variance of the prediction error, N^2
 
     @property
     def stiffness(self) -> float:
         return float(self.theta[0] / self.D0)
+
+    @property
+    def stiffness_std(self) -> float:
+        """Standard error of :attr:`stiffness` (N/m): ``sqrt(P_kk * noise)``. It grows
+        again while the data carry no information (forgetting), e.g. when the tool
+        pushes a free object at constant penetration."""
+        return float(math.sqrt(max(self.P[0, 0], 0.0) * self.noise) / self.D0)
 
     @property
     def damping(self) -> float:
@@ -138,7 +151,9 @@ class StiffnessRLS:
         phi = np.array([depth / self.D0, rate / self.V0, 1.0])
         p_phi = self.P @ phi
         gain = p_phi / (self.forgetting + float(phi @ p_phi))
-        self.theta = self.theta + gain * (force - float(phi @ self.theta))
+        error = force - float(phi @ self.theta)
+        self.noise = self.forgetting * self.noise + (1 - self.forgetting) * error * error
+        self.theta = self.theta + gain * error
         self.P = (self.P - np.outer(gain, p_phi)) / self.forgetting
         tr = float(np.trace(self.P))
         if tr > self.P_max:  # forgetting without excitation must not blow the covariance up
@@ -346,6 +361,7 @@ class ObjectEstimator:
         self._last_tool: np.ndarray | None = None
         self.residual_m: float | None = None
         self._estimate: Similarity | None = None
+        self.trusted_stiffness: float | None = None  # the last stiffness that was ready
         self._row = np.empty(ROW)
         self.probes = surface_probes(mesh)
 
@@ -374,8 +390,15 @@ class ObjectEstimator:
 
     @property
     def stiffness_ready(self) -> bool:
-        c = self.config
-        return self.rls.samples >= c.min_rls_samples and self.rls.excitation >= c.min_excitation_m
+        """Enough informative samples, a positive slope, and a small standard error."""
+        c, rls = self.config, self.rls
+        k = rls.stiffness
+        return (
+            rls.samples >= c.min_rls_samples
+            and rls.excitation >= c.min_excitation_m
+            and MIN_STIFFNESS <= k <= MAX_STIFFNESS
+            and rls.stiffness_std <= c.max_stiffness_std * k
+        )
 
     @property
     def pose_ready(self) -> bool:
@@ -396,19 +419,23 @@ class ObjectEstimator:
             return
         # a new contact episode (a gap, the tool travelled along the surface, or the
         # estimate moved): the intercept - the local offset - is a new unknown
+        # the tool in the object's (perceived) frame, metres: a free object may move
+        per = self.perceived
+        tool = (reading.tool - per.translation) @ per.rotation
         if (
             self._episode_tool is None
             or reading.time_s - self._last_reading_at > cfg.episode_gap_s
-            or float(np.linalg.norm(reading.tool - self._episode_tool)) > cfg.episode_travel_m
+            or float(np.linalg.norm(tool - self._episode_tool)) > cfg.episode_travel_m
         ):
             self.rls.new_episode()
-            self._episode_tool = reading.tool.copy()
+            self._episode_tool = tool
         self._last_reading_at = reading.time_s
         self._last_tool = reading.tool
         if self.residual_m is None or distance is None:
-            # before any pose fit: the travel along the measured normal since the episode
-            # began (a wrong, tilted model surface would scale the slope by a cosine)
-            depth = -float((reading.tool - self._episode_tool) @ reading.normal)
+            # before any pose fit: the travel along the measured normal, relative to the
+            # object, since the episode began (a wrong, tilted model surface would scale
+            # the slope by a cosine; a pushed object moving away is no penetration)
+            depth = -float((tool - self._episode_tool) @ (reading.normal @ per.rotation))
         else:
             # with a fitted pose: penetration into the estimated surface, which follows
             # its curvature when the tool slides
@@ -443,12 +470,15 @@ class ObjectEstimator:
         """Refit the pose from the kept samples if there are new ones; True if it ran."""
         cfg = self.config
         # the surface points need the penetration f / k: no pose fit before k is known
-        if not self.stiffness_ready:
+        # (afterwards the last trusted value stands in while the RLS is uncertain)
+        if self.stiffness_ready:
+            self.trusted_stiffness = self.rls.stiffness
+        if self.trusted_stiffness is None:
             return False
         if self.new_samples == 0 or len(self.samples) < cfg.min_fit_samples:
             return False
         self.new_samples = 0
-        k = self.rls.stiffness
+        k = self.trusted_stiffness
         scale = self.perceived.scale  # metres per perceived-local unit
         # at most fit_points samples, spread evenly over the kept ones (the newest included)
         kept = list(self.samples)

@@ -329,7 +329,8 @@ class RemoteSite:
     # -- the published model ---------------------------------------------------------------
     def _state(self, obj: _SiteObject, pose: Similarity, stiffness: float) -> ObjectState:
         scene_pose, scale = pose.to_scene(self.workspace)
-        material = obj.belief.material.model_copy(update={"stiffness": float(stiffness)})
+        # validated (not copied): a published material must decode at every peer
+        material = MaterialModel(**{**obj.belief.material.model_dump(), "stiffness": stiffness})
         return ObjectState.model_construct(
             id=obj.truth.name,
             revision=obj.revision,
