@@ -4,16 +4,16 @@ Per discovered object, an :class:`ObjectEstimator` keeps
 
 * a **stiffness** estimate by recursive least squares with forgetting
   (:class:`StiffnessRLS`) on ``f = k d + b d' + c``: measured normal force
-  against the penetration ``d`` and its rate ``d'``. Until the first pose fit
-  ``d`` is the tool's travel along the measured normal since the contact
-  episode began (no model surface enters, so a wrong, tilted one cannot scale
-  the slope by a cosine); afterwards it is the penetration into the estimated
-  surface (which follows the surface's curvature when the tool slides). The
-  intercept ``c`` is a new unknown in every episode (after a gap, 2 mm of
-  travel, or a fit that moved the surface under the tool).
-  Only samples that bring new information (the penetration moved by at least
-  ``rls_min_step_m`` since the last one) are used, so holding still does not
-  wind the covariance up.
+  against the penetration change ``d`` since the contact episode began and its
+  rate ``d'``. ``d`` is the tool's motion along the measured normal, relative to
+  the object, summed tick by tick: exact for sliding on a curved surface and for
+  a pushed object that moves away, and independent of any model surface (so the
+  stiffness is right before the pose is, and the two estimates do not feed each
+  other's errors). The intercept ``c`` - the force at the episode's start - is
+  a new unknown in every episode (after a gap, or 20 mm of sliding). Only
+  samples that bring new information (``d`` moved by at least
+  ``rls_min_step_m``) are used, so holding still does not wind the covariance
+  up, and the estimate is used only while its standard error is small.
 * a **pose** (and scale) correction by Levenberg-Marquardt, point-to-plane
   plus normals: contact samples are turned into points on the undeformed
   surface (tool centre moved back along the measured normal by
@@ -61,8 +61,7 @@ class EstimatorConfig:
 
     forgetting: float = 0.999  # RLS forgetting factor per used sample
     episode_gap_s: float = 0.05  # contact lost this long: a new episode (new intercept)
-    episode_travel_m: float = 2e-3  # ... or the tool moved this far since it began
-    episode_shift_m: float = 1e-5  # ... or a fit moved the surface under the tool this much
+    episode_travel_m: float = 0.02  # ... or the tool slid this far since it began
     rls_min_step_m: float = 2e-6  # penetration change that makes a sample informative
     min_force_n: float = 0.1  # contacts below this are not used (the spring's clamp)
     min_rls_samples: int = 30
@@ -85,6 +84,8 @@ class EstimatorConfig:
     prior_scale: float = 0.2
     estimate_scale: bool = True
     association_m: float = 0.01  # a contact belongs to an object whose surface is this close
+    association_cos: float = 0.7  # ... and whose normal there is within 45 deg of the measured
+    max_residual_m: float = 5e-4  # a pose fit with a larger RMS residual is not published
     deadband_m: float = 1e-3
     deadband_stiffness: float = 0.10
     settle_fraction: float = 0.25
@@ -357,7 +358,10 @@ class ObjectEstimator:
         self._last_sample_at = -math.inf
         self._last_sample_tool: np.ndarray | None = None
         self._last_reading_at = -math.inf
-        self._episode_tool: np.ndarray | None = None
+        self._episode_start: np.ndarray | None = None
+        self._prev_tool: np.ndarray | None = None
+        self._prev_normal = np.zeros(3)
+        self._episode_depth = 0.0
         self._last_tool: np.ndarray | None = None
         self.residual_m: float | None = None
         self._estimate: Similarity | None = None
@@ -411,35 +415,45 @@ class ObjectEstimator:
         self.mesh.query(est.inverse_apply(p), self._row)
         return float(self._row[0]) * est.scale
 
-    def observe(self, reading: ContactReading, distance: float | None = None) -> None:
-        """Use one contact reading of this object; ``distance`` is the tool centre's signed
-        distance (m) to the estimated surface (:meth:`signed_distance`), if known."""
+    def surface_near(self, p: np.ndarray) -> tuple[float, np.ndarray]:
+        """Signed distance (m) of site point ``p`` to the estimated surface and the outward
+        unit normal (site frame) at its closest point."""
+        d = self.signed_distance(p)
+        return d, self.estimate().rotation @ self._row[4:7]
+
+    def observe(self, reading: ContactReading) -> None:
+        """Use one contact reading of this object."""
         cfg = self.config
         if reading.force < cfg.min_force_n:
             return
-        # a new contact episode (a gap, the tool travelled along the surface, or the
-        # estimate moved): the intercept - the local offset - is a new unknown
         # the tool in the object's (perceived) frame, metres: a free object may move
         per = self.perceived
         tool = (reading.tool - per.translation) @ per.rotation
+        normal = reading.normal @ per.rotation
         if (
-            self._episode_tool is None
+            self._episode_start is None
             or reading.time_s - self._last_reading_at > cfg.episode_gap_s
-            or float(np.linalg.norm(tool - self._episode_tool)) > cfg.episode_travel_m
+            or float(np.linalg.norm(tool - self._episode_start)) > cfg.episode_travel_m
         ):
+            # a new contact episode: its penetration at the start (the intercept) is unknown
             self.rls.new_episode()
-            self._episode_tool = tool
+            self._episode_start = tool
+            self._episode_depth = 0.0
+        else:
+            # penetration change = the tool's motion along the measured normal, relative to
+            # the object, summed step by step (midpoint normal: exact to third order):
+            # sliding along a curved surface adds nothing (a single projection of the whole
+            # travel would), a pushed object moving away is no penetration, and no model
+            # surface enters (a wrong, tilted one would scale the slope by a cosine and
+            # couple stiffness to the pose estimate)
+            mid = normal + self._prev_normal
+            mid /= max(float(np.linalg.norm(mid)), 1e-12)
+            self._episode_depth -= float((tool - self._prev_tool) @ mid)
+        self._prev_tool = tool
+        self._prev_normal = normal
         self._last_reading_at = reading.time_s
         self._last_tool = reading.tool
-        if self.residual_m is None or distance is None:
-            # before any pose fit: the travel along the measured normal, relative to the
-            # object, since the episode began (a wrong, tilted model surface would scale
-            # the slope by a cosine; a pushed object moving away is no penetration)
-            depth = -float((tool - self._episode_tool) @ (reading.normal @ per.rotation))
-        else:
-            # with a fitted pose: penetration into the estimated surface, which follows
-            # its curvature when the tool slides
-            depth = self.radius - distance
+        depth = self._episode_depth
         last = self.rls.last_d
         if last is None or abs(depth - last) >= cfg.rls_min_step_m:
             self.rls.update(depth, reading.speed, reading.force)
@@ -510,13 +524,8 @@ class ObjectEstimator:
             normals if cfg.use_normals else None,
             cfg.normal_sigma_rad,
         )
-        first = self.residual_m is None
         self.residual_m = rms * scale / self.g.scale
-        before = self.signed_distance(self._last_tool) if self._last_tool is not None else 0.0
         self._estimate = None
-        after = self.signed_distance(self._last_tool) if self._last_tool is not None else 0.0
-        if first or abs(after - before) > cfg.episode_shift_m:
-            self._episode_tool = None  # the depth reference moved: a new episode
         return True
 
 

@@ -296,18 +296,23 @@ class RemoteSite:
     def _associate(self, reading: Any) -> None:
         cfg = self.config.estimation
         best, best_d = None, math.inf
+        r = self.config.robot.radius_m
         for obj in self.objects:
             est = obj.estimator
             if est is None or not est.near(reading.tool, cfg.association_m):
                 continue
-            d = est.signed_distance(reading.tool)
-            if abs(d - self.config.robot.radius_m) < abs(best_d - self.config.robot.radius_m):
+            d, normal = est.surface_near(reading.tool)
+            # the estimated surface must face the way the measured contact does: under a
+            # sphere resting on the table, a table contact is nearer the sphere's bottom
+            if float(normal @ reading.normal) < cfg.association_cos:
+                continue
+            if abs(d - r) < abs(best_d - r):
                 best, best_d = obj, d
         self.counters["contacts"] += 1
         if best is None or abs(best_d - self.config.robot.radius_m) > cfg.association_m:
             self.counters["unassociated"] += 1
             return
-        best.estimator.observe(reading, best_d)
+        best.estimator.observe(reading)
 
     def _fit_and_publish(self, now: float) -> None:
         for obj in self.objects:
@@ -317,7 +322,11 @@ class RemoteSite:
             fitted = est.fit()
             if fitted:
                 self.counters["fits"] += 1
-            pose = est.estimate()
+            fit_ok = (
+                est.residual_m is None or est.residual_m <= self.config.estimation.max_residual_m
+            )
+            # an inconsistent fit (contacts that no pose explains) is not published
+            pose = est.estimate() if fit_ok else obj.published.pose
             stiffness = est.stiffness if est.stiffness_ready else obj.published.stiffness
             reason = obj.policy.decide(now, obj.published, pose, stiffness)
             if reason is None:
