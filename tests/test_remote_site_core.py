@@ -494,3 +494,61 @@ def test_forgotten_objects_are_removed_and_rediscovered_with_a_new_revision():
     (u,) = site.step(0.001)
     assert u.kind == "object_upsert" and u.fields["object"].revision == 3
     assert [o.id for o in site.snapshot()[1]] == ["ball"]
+
+
+def test_strokes_across_a_sphere_on_a_table_estimate_both_without_mixing_them(tmp_path):
+    """Sliding on a curved surface, with excursions onto the table under it: each contact
+    goes to the object it touches and the stiffness is right for both."""
+    sphere_on_table = """    perception: {position_error_mm: [0, 0, 2], stiffness_error_pct: -20}
+  - name: ball
+    shape: sphere
+    pose: {position: [0, 0, 0.5]}
+    scale: 0.5
+    eps: 0.02
+    material: {stiffness: 800, damping: 0.5, static_friction: 0.2, dynamic_friction: 0.15}
+    perception: {position_error_mm: [2, -2, 2], stiffness_error_pct: 25}
+"""
+    site = table_site(tmp_path, sphere_on_table, seed=2)
+    site.step(0.01)
+    top = site.truth_pose("ball").translation + [0, 0, R_BALL]
+    updates = []
+    for stroke in range(3):
+        for s in np.linspace(0, 1, 60):  # press 5 mm in, slide across the top at ~40 mm/s
+            x = (-0.008 + 0.016 * s) * (1 if stroke % 2 == 0 else -1)
+            site.command(top + [x, 0, -0.005])
+            updates += site.step(0.007)
+        # onto the table beside the ball, then slide in under its bottom: the tool is
+        # nearer the ball's surface there, but the contact faces up - it is the table's
+        sign = 1 if stroke % 2 == 0 else -1
+        for target, seconds in (
+            ([0.03 * sign, 0, 0.02], 0.4),
+            ([0.03 * sign, 0, -0.003], 0.4),
+            ([0.005 * sign, 0, -0.003], 0.8),
+            ([0.03 * sign, 0, -0.003], 0.6),
+            ([0.03 * sign, 0, 0.02], 0.3),
+        ):
+            site.command(target)
+            updates += site.step(seconds)
+    assert site.counters["misassociated"] == 0
+    assert site.counters["contacts"] - site.counters["unassociated"] > 1500
+    ball, table = site.model_error("ball"), site.model_error("table")
+    assert ball["stiffness"] <= 0.05 and table["stiffness"] <= 0.05, (ball, table)
+    assert table["surface_mm"] <= 0.5, table  # its 2 mm offset corrected, not corrupted
+    for u in updates:
+        if u.kind == "model_correction" and "residual_mm" in u.fields:
+            assert u.fields["residual_mm"] <= 0.5
+
+
+def test_a_fit_no_pose_explains_is_not_published():
+    """A badly perceived shape (2 mm control-point noise on a 12.5 mm ball): the pose fit
+    cannot explain the contacts, so no pose correction goes out - only the stiffness."""
+    perception = "perception: {control_point_noise_mm: 2.0, stiffness_error_pct: 25}"
+    site = RemoteSite.from_scene(parse_scene(ball_scene(perception)), seed=3)
+    updates = press_script(site, FIVE, R_BALL)
+    corrections = [u.fields for u in updates if u.kind == "model_correction"]
+    assert any("material" in f for f in corrections)  # the stiffness was corrected
+    assert site.model_error("ball")["stiffness"] <= 0.05
+    for f in corrections:
+        assert "pose" not in f or f["residual_mm"] <= 0.5, f
+    # the gate really acted: corrections were sent whose fit could not explain the contacts
+    assert any(f.get("residual_mm", 0) > 0.5 for f in corrections)

@@ -196,7 +196,15 @@ class RemoteSite:
         self._pending_dt = 0.0
         self._next_fit = self.config.estimation.fit_interval_s
         self._queue: list[ModelUpdate] = []
-        self.counters = {"contacts": 0, "unassociated": 0, "corrections": 0, "fits": 0}
+        #: contacts (readings), unassociated ones, ones given to the wrong object (judged
+        #: against the truth, which the estimator never sees), fits, corrections sent
+        self.counters = {
+            "contacts": 0,
+            "unassociated": 0,
+            "misassociated": 0,
+            "corrections": 0,
+            "fits": 0,
+        }
 
     @classmethod
     def from_scene(
@@ -312,6 +320,8 @@ class RemoteSite:
         if best is None or abs(best_d - self.config.robot.radius_m) > cfg.association_m:
             self.counters["unassociated"] += 1
             return
+        if self.objects.index(best) != reading.true_index:  # diagnostics only: truth
+            self.counters["misassociated"] += 1
         best.estimator.observe(reading)
 
     def _fit_and_publish(self, now: float) -> None:
