@@ -550,5 +550,5 @@ def test_a_fit_no_pose_explains_is_not_published():
     assert site.model_error("ball")["stiffness"] <= 0.05
     for f in corrections:
         assert "pose" not in f or f["residual_mm"] <= 0.5, f
-    # the gate really acted: corrections were sent whose fit could not explain the contacts
-    assert any(f.get("residual_mm", 0) > 0.5 for f in corrections)
+    # the gate really acted: fits were made whose residual kept their pose back
+    assert site.counters["withheld_fits"] > 0

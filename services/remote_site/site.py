@@ -204,6 +204,7 @@ class RemoteSite:
             "misassociated": 0,
             "corrections": 0,
             "fits": 0,
+            "withheld_fits": 0,  # fits whose residual was too large to publish their pose
         }
 
     @classmethod
@@ -337,6 +338,8 @@ class RemoteSite:
             )
             # an inconsistent fit (contacts that no pose explains) is not published
             pose = est.estimate() if fit_ok else obj.published.pose
+            if fitted and not fit_ok:
+                self.counters["withheld_fits"] += 1
             stiffness = est.stiffness if est.stiffness_ready else obj.published.stiffness
             reason = obj.policy.decide(now, obj.published, pose, stiffness)
             if reason is None:
