@@ -480,6 +480,10 @@ def test_a_pushed_free_object_is_tracked_and_its_pose_published(tmp_path):
     assert err <= 1.5 + 1.0 + 1.0, err
     published = site.published_pose("puck").translation
     assert published[0] - puck0[0] == pytest.approx(moved[0], abs=2e-3)
+    # pushing at a steady ~0.1 N, the puck moving away, is no penetration: the stiffness
+    # regression saw next to no excitation (it would see 40 mm if it ignored the motion)
+    puck = site.objects[site.env.index("puck")].estimator
+    assert puck.rls.excitation < 0.3e-3 and not puck.stiffness_ready
 
 
 def test_forgotten_objects_are_removed_and_rediscovered_with_a_new_revision():
@@ -552,3 +556,12 @@ def test_a_fit_no_pose_explains_is_not_published():
         assert "pose" not in f or f["residual_mm"] <= 0.5, f
     # the gate really acted: fits were made whose residual kept their pose back
     assert site.counters["withheld_fits"] > 0
+
+
+def test_one_press_corrects_a_lateral_offset_on_a_curved_surface():
+    """Measured normals make a single contact informative: pressing the top of a sphere
+    that is believed 3 mm to the side tells where it is (a point alone would not)."""
+    perception = "perception: {position_error_mm: [3, 0, 0]}"
+    site = RemoteSite.from_scene(parse_scene(ball_scene(perception)), seed=0)
+    press_script(site, [(0, 0, 1)], R_BALL)
+    assert site.model_error("ball")["surface_mm"] < 1.0
