@@ -54,7 +54,7 @@ from services.remote_site.estimation import (
 )
 from services.remote_site.frames import Similarity
 from services.remote_site.perception import Belief, perceive
-from services.remote_site.robot import Robot, RobotConfig
+from services.remote_site.robot import ContactReading, Robot, RobotConfig
 from services.remote_site.world import Environment, TrueObject
 from tessellator.api import tessellate
 from tessellator.surface import NurbsSurface
@@ -302,7 +302,7 @@ class RemoteSite:
             self._next_fit += self.config.estimation.fit_interval_s
             self._fit_and_publish(now)
 
-    def _associate(self, reading: Any) -> None:
+    def _associate(self, reading: ContactReading) -> None:
         cfg = self.config.estimation
         best, best_d = None, math.inf
         r = self.config.robot.radius_m
