@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "services.cli",
     "operator_client.cli",
     "operator_client.devices.falcon.cli",
+    "mmt.keys",
     "mmt.bench",
 )
 

@@ -91,6 +91,15 @@ class OperatorClient:
         self.session: HapticSession | None = None  # while run() runs
         self.mesh_stats: list[dict[str, Any]] = []
 
+    @property
+    def last_state(self) -> np.void | None:
+        """The newest per-tick state record (:data:`operator_client.records.STATE_DTYPE`)
+        while running, for ``on_tick`` callbacks; None before the first tick."""
+        session = self.session
+        if session is None or session.ticks.n == 0:
+            return None
+        return session.ticks.rows[-1].copy()
+
     # -- meshes -----------------------------------------------------------------
     def load_meshes(self) -> World:
         """Fetch / tessellate every object (progress on stderr) and build the world."""
