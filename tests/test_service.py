@@ -631,7 +631,11 @@ def stalled_job(spec):
 
 
 def test_job_over_the_time_limit_gets_422_and_the_worker_carries_on():
-    timed = create_app(SETTINGS.with_(job_time_limit_s=0.5, job=stalled_job))
+    # the limit must leave a real job (the quick one, the worker's first real tessellation,
+    # which loads the numba kernels) time to finish on a loaded machine; the stalled job
+    # ends by the limit whatever it is
+    limit = 5.0
+    timed = create_app(SETTINGS.with_(job_time_limit_s=limit, job=stalled_job))
     run(timed.state.service.start())
 
     async def go():
@@ -646,7 +650,7 @@ def test_job_over_the_time_limit_gets_422_and_the_worker_carries_on():
         timed.state.service.pool.shutdown()
     assert slow.status_code == 422
     err = error_of(slow)
-    assert err["field"] == "surface" and err["limit"] == 0.5 and "0.5 s" in err["message"]
+    assert err["field"] == "surface" and err["limit"] == limit and "5 s" in err["message"]
     assert quick.status_code == 200, quick.text  # the same (only) worker, still serving
     assert sample(timed, "mmt_jobs_total", outcome="timeout") == 1
 
