@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "operator_client.cli",
     "operator_client.devices.falcon.cli",
     "mmt.bench",
+    "mmt.reproduce",
 )
 
 
