@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "services.cli",
     "operator_client.cli",
     "operator_client.devices.falcon.cli",
+    "operator_client.survey.cli",
     "mmt.bench",
     "mmt.reproduce",
 )

@@ -79,7 +79,7 @@ def height_distributions(
     """Per shape: ``area_z`` (heights of area-uniform surface samples), ``profile`` ((k, 2)
     radius and height along the profile) and each kept method's vertex heights at the
     fig. 9 tolerance."""
-    from mmt.reproduce.study import FIG9_EPS, nearest_eps
+    from mmt.reproduce.common import FIG9_EPS, nearest_eps
 
     e9 = nearest_eps(run.eps, FIG9_EPS)
     rng = np.random.default_rng(seed)

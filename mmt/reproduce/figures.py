@@ -58,7 +58,7 @@ def _frame3d(ax, lim: float = 1.0, height: float = 1.0) -> None:
 
 def fig5(run, out: Path) -> Path:
     """Renders of the hourglass meshes at the study's four eps, and the true surface."""
-    from mmt.reproduce.study import FIG5_EPS, figure_eps
+    from mmt.reproduce.common import FIG5_EPS, figure_eps
 
     shape = "hourglass" if "hourglass" in run.shapes else run.shapes[0]
     eps = figure_eps(run.eps, FIG5_EPS)[:4]

@@ -22,15 +22,13 @@ a few meshes, which the workers send back.
 from __future__ import annotations
 
 import csv
-import math
 import os
 import platform
 import resource
 import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -38,59 +36,18 @@ import numpy as np
 
 from mmt.bench import _occ
 from mmt.bench.tessellate import sphere_lower_bound
+from mmt.reproduce import claims, figures, report
+from mmt.reproduce.common import (
+    FIG9_EPS,
+    METHODS,
+    SAMPLES,
+    STUDY_EPS,
+    MeshResult,
+    StudyRun,
+    nearest_eps,
+)
 from tessellator import STUDY_SHAPES, Mesh, measure, tessellate
 from tessellator.mesh import triangle_quality
-
-#: The study's tolerances (its §4.2 and Table 1), model units.
-STUDY_EPS = (0.5, 0.2, 0.1, 0.05, 0.02, 0.01, 0.005, 0.002)
-#: The methods compared; "occ" joins where OCP is installed.
-METHODS = ("paper", "global", "adaptive")
-#: Fig. 5's tolerances (the study's panels a-d).
-FIG5_EPS = (0.5, 0.05, 0.01, 0.005)
-#: Fig. 9's tolerance (the study's caption).
-FIG9_EPS = 0.01
-#: The meter's area samples per mesh (the study used 10,000).
-SAMPLES = 10_000
-
-
-@dataclass
-class MeshResult:
-    """One tessellated and measured mesh; ``mesh`` only where a figure needs it."""
-
-    row: dict[str, Any]
-    mesh: Mesh | None = None
-
-
-@dataclass
-class StudyRun:
-    """Everything one run measured (input of the figures, claims and report)."""
-
-    shapes: list[str]
-    eps: list[float]
-    methods: list[str]
-    rows: list[dict[str, Any]]
-    meshes: dict[tuple[str, str, float], Mesh]
-    evidence: dict[str, Any] = field(default_factory=dict)
-    notes: list[str] = field(default_factory=list)
-    timing: dict[str, float] = field(default_factory=dict)
-
-    def row(self, shape: str, method: str, eps: float) -> dict[str, Any] | None:
-        for r in self.rows:
-            if r["shape"] == shape and r["method"] == method and r["eps"] == eps:
-                return r
-        return None
-
-
-def figure_eps(available: Iterable[float], wanted: Iterable[float]) -> list[float]:
-    """The wanted tolerances that were run, else all that were (largest first)."""
-    have = sorted(set(available), reverse=True)
-    picked = [e for e in wanted if e in have]
-    return picked or have
-
-
-def nearest_eps(available: Iterable[float], target: float) -> float:
-    """The run's tolerance closest to ``target`` in log scale."""
-    return min(available, key=lambda e: abs(math.log(e / target)))
 
 
 def kept_meshes(shapes: list[str], eps: list[float], methods: list[str]) -> set[tuple]:
@@ -200,8 +157,6 @@ def run_study(
 ) -> StudyRun:
     """Run the whole reproduction into ``out`` (see the module docstring)."""
     from tqdm import tqdm
-
-    from mmt.reproduce import claims, figures, report
 
     shapes = list(shapes or STUDY_SHAPES)
     eps = sorted(set(eps or STUDY_EPS), reverse=True)

@@ -1,0 +1,1 @@
+"""Browser views of haptic scenes (viser): :mod:`.scene_view`."""
