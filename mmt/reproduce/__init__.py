@@ -72,7 +72,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(if installed); measure every mesh; draw figures 5-9; write numbers.csv, "
         "meshes.csv and report.md (each claim of the study next to what was measured).",
     )
-    from mmt.reproduce.study import METHODS
+    from mmt.reproduce.common import METHODS
     from tessellator import STUDY_SHAPES
 
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")

@@ -201,8 +201,45 @@ def fit_logistic(eps_r_mm: np.ndarray, smooth: np.ndarray) -> LogisticFit | None
         return None
     # separation: every smooth answer at a smaller eps_R than every non-smooth one
     separated = x[y == 1].max() < x[y == 0].min() or x[y == 0].max() < x[y == 1].min()
+
+    if separated:
+        # no finite estimate: the step of the data is all that is known, the threshold
+        # lies between the two tested levels on either side of it
+        smooth_side = x[y == 1]
+        other_side = x[y == 0]
+        if smooth_side.max() < other_side.min():
+            lo, hi = smooth_side.max(), other_side.min()
+        else:
+            lo, hi = other_side.max(), smooth_side.min()
+        nan = math.nan
+        return LogisticFit(
+            n=int(x.size),
+            smooth=int(y.sum()),
+            a=nan,
+            b=nan,
+            a_ci=(nan, nan),
+            b_ci=(nan, nan),
+            threshold_mm=float(10 ** (0.5 * (lo + hi))),
+            threshold_ci_mm=(float(10**lo), float(10**hi)),
+            covariance=np.full((2, 2), nan),
+            converged=False,
+            note="perfectly separated: no finite maximum-likelihood estimate; the threshold "
+            "lies between the two tested levels given as its interval",
+        )
+
+    def hess(theta: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        p = 1.0 / (1.0 + np.exp(-(theta[0] + theta[1] * x)))
+        w = p * (1 - p)
+        return np.array([[w.sum(), (w * x).sum()], [(w * x).sum(), (w * x * x).sum()]])
+
     res = optimize.minimize(
-        _nll, np.zeros(2), args=(x, y), jac=True, method="BFGS", options={"gtol": 1e-9}
+        _nll,
+        np.zeros(2),
+        args=(x, y),
+        jac=True,
+        hess=hess,
+        method="trust-exact",
+        options={"gtol": 1e-10},
     )
     a, b = (float(v) for v in res.x)
     p = 1.0 / (1.0 + np.exp(-(a + b * x)))
@@ -217,10 +254,10 @@ def fit_logistic(eps_r_mm: np.ndarray, smooth: np.ndarray) -> LogisticFit | None
     # delta method: d x50 / d(a, b) = (-1 / b, a / b^2)
     g = np.array([-1.0 / b, a / (b * b)]) if b != 0 else np.array([math.nan, math.nan])
     se_x50 = float(math.sqrt(max(g @ cov @ g, 0)))
-    note = ""
-    converged = bool(res.success) and not separated and math.isfinite(se_x50)
-    if separated:
-        note = "perfectly separated: no finite maximum-likelihood estimate"
+    # the score equations hold at the estimate (relative to the sample size)
+    stationary = bool(np.max(np.abs(_nll(res.x, x, y)[1])) < 1e-6 * x.size)
+    converged = stationary and math.isfinite(se_x50)
+    note = "" if converged else "the optimiser did not reach a stationary point"
     return LogisticFit(
         n=int(x.size),
         smooth=int(y.sum()),
@@ -228,12 +265,17 @@ def fit_logistic(eps_r_mm: np.ndarray, smooth: np.ndarray) -> LogisticFit | None
         b=b,
         a_ci=(a - Z95 * se_a, a + Z95 * se_a),
         b_ci=(b - Z95 * se_b, b + Z95 * se_b),
-        threshold_mm=10**x50,
-        threshold_ci_mm=(10 ** (x50 - Z95 * se_x50), 10 ** (x50 + Z95 * se_x50)),
+        threshold_mm=_pow10(x50),
+        threshold_ci_mm=(_pow10(x50 - Z95 * se_x50), _pow10(x50 + Z95 * se_x50)),
         covariance=cov,
         converged=converged,
         note=note,
     )
+
+
+def _pow10(v: float) -> float:
+    with np.errstate(over="ignore"):
+        return float(np.power(10.0, v))
 
 
 def fits_by_group(rows: list[ResultRow]) -> dict[str, LogisticFit | None]:

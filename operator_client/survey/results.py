@@ -8,7 +8,8 @@ machine or user names.
 Durability: :meth:`ResultsFile.append` writes one complete line, flushes and
 ``fsync`` s before it returns, so a participant who stops (or a crash) never loses
 an answer already given; rows are never rewritten. A half-written last line (power
-loss mid-write) is skipped with a warning when the file is read.
+loss mid-write) is skipped when the file is read and cut off when it is opened for
+appending (that answer was never confirmed to the participant).
 """
 
 from __future__ import annotations
@@ -151,13 +152,11 @@ class ResultsFile:
         self.path = Path(path)
         if self.path.exists() and not self.path.is_file():
             raise UsageError(f"results: {self.path} exists and is not a file")
+        #: bytes of an unconfirmed, cut-short last line removed when the file was opened
+        self.dropped_bytes = 0
         if self.path.is_file() and self.path.stat().st_size > 0:
             read_rows(self.path)  # refuses a file of another kind before anything is added
-            with open(self.path, "rb") as fh:
-                fh.seek(-1, os.SEEK_END)
-                self._needs_newline = fh.read(1) != b"\n"
-        else:
-            self._needs_newline = False
+            self.dropped_bytes = _drop_torn_tail(self.path)
 
     def rows(self) -> list[ResultRow]:
         return read_rows(self.path) if self.path.is_file() else []
@@ -190,13 +189,26 @@ class ResultsFile:
         values = asdict(row)
         writer.writerow([_fmt(values[c]) for c in COLUMNS])
         data = buf.getvalue()
-        if self._needs_newline:
-            data = "\n" + data  # a previous write was cut short: start on a fresh line
-            self._needs_newline = False
         with open(self.path, "a", encoding="utf-8", newline="") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+
+
+def _drop_torn_tail(path: Path) -> int:
+    """Cut a last line that has no newline (a write cut short: its answer was never
+    confirmed, :meth:`ResultsFile.append` had not returned); returns the bytes cut."""
+    with open(path, "rb+") as fh:
+        size = fh.seek(0, os.SEEK_END)
+        fh.seek(max(0, size - 65536))
+        tail = fh.read()
+        if tail.endswith(b"\n"):
+            return 0
+        keep = size - len(tail) + tail.rfind(b"\n") + 1
+        fh.truncate(keep)
+        fh.flush()
+        os.fsync(fh.fileno())
+        return size - keep
 
 
 def _fmt(value: object) -> str:
