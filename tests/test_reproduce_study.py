@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import csv
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from mmt.cli import main
 from mmt.reproduce import claims, evidence
 from mmt.reproduce.figures import section
 from mmt.reproduce.study import StudyRun, run_study
@@ -268,12 +267,8 @@ def test_shape_ratio_verdicts():
     assert claims.claim_shape_ratios(fake_run(rows(bad))).verdict == claims.NOT_REPRODUCED
 
 
-def test_cli_rejects_bad_input(tmp_path):
+def test_cli_rejects_bad_input(tmp_path, capsys):
     for args in (["--eps", "0"], ["--eps", "nan"], ["--jobs", "0"], ["--survey", "missing.csv"]):
-        proc = subprocess.run(
-            [sys.executable, "-m", "mmt.cli", "reproduce", "study", "--out", str(tmp_path), *args],
-            capture_output=True,
-            text=True,
-        )
-        assert proc.returncode == 2, (args, proc.stderr)
-        assert len(proc.stderr.strip().splitlines()) == 1
+        assert main(["reproduce", "study", "--out", str(tmp_path), *args]) == 2, args
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and err.startswith("mmt reproduce: error:")

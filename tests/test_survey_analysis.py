@@ -4,12 +4,11 @@ Fig. 10 and ``mmt survey analyse``."""
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
+from mmt.cli import main
 from operator_client.survey.analysis import (
     fit_logistic,
     participant_thresholds,
@@ -123,7 +122,7 @@ def test_shares_and_fig10(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_analyse_command(tmp_path):
+def test_analyse_command(tmp_path, capsys):
     rng = np.random.default_rng(4)
     people = {}
     for k in range(12):
@@ -135,23 +134,13 @@ def test_analyse_command(tmp_path):
         people[f"P-{k}"] = r
     path = answers(tmp_path, people)
     out = tmp_path / "analysis"
-    proc = subprocess.run(
-        [sys.executable, "-m", "mmt.cli", "survey", "analyse", str(path), "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 0, proc.stderr
-    assert "psychometric fit" in proc.stdout and "P-0 sphere" in proc.stdout
+    assert main(["survey", "analyse", str(path), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "psychometric fit" in printed and "P-0 sphere" in printed
     for name in ("fig10_survey.png", "psychometric.png", "thresholds.csv", "fits.csv"):
         assert (out / name).stat().st_size > 0
     bad = tmp_path / "bad.csv"
     bad.write_text("x,y\n1,2\n")
-    proc = subprocess.run(
-        [sys.executable, "-m", "mmt.cli", "survey", "analyse", str(bad)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert proc.returncode == 2 and "missing column" in proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1
+    assert main(["survey", "analyse", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "missing column" in err and len(err.strip().splitlines()) == 1

@@ -85,6 +85,12 @@ def cmd_survey(args: argparse.Namespace) -> int:
     participant = check_participant(args.participant or new_participant_id())
     design = _design(args, participant)
     results = ResultsFile(args.results)
+    if results.dropped_bytes:
+        print(
+            f"survey: {results.path} ended in a line cut short ({results.dropped_bytes} bytes, "
+            "an answer that was never confirmed); removed it",
+            file=sys.stderr,
+        )
     state = SurveyState(design, participant, results, args.device)
     if not state.remaining:
         print(f"survey: participant {participant} has answered all {state.n_trials} trials")
@@ -139,6 +145,11 @@ def cmd_analyse(args: argparse.Namespace) -> int:
     print(
         f"{len(rows)} answers from {len({r.participant for r in rows})} participants "
         f"in {args.results_csv}"
+    )
+    late = [r for r in rows if r.missed_deadlines > 0.01 * 1000 * max(r.response_s, 1e-3)]
+    print(
+        f"haptic loop: {len(late)} of {len(rows)} answers were given while more than 1 % of "
+        "the loop's deadlines were missed (column missed_deadlines; consider excluding them)"
     )
     print("psychometric fit, P(Smooth) = 1 / (1 + exp(-(a + b log10 eps_R/mm))):")
     print(f"  {'group':<40} {'n':>5} {'eps_R at P=0.5 (95 % CI), mm':>34}  slope b (95 % CI)")

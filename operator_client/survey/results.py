@@ -54,6 +54,7 @@ class ResultRow:
     method: str  # tessellation method of the felt mesh
     triangles: int  # of the felt mesh
     device: str  # device kind (falcon, falcon-emulated, sim)
+    missed_deadlines: int  # haptic ticks late during this trial (exclude trials with many)
     order: str
     seed: int
 
@@ -223,6 +224,7 @@ def make_row(
     response_s: float,
     triangles: int,
     device: str,
+    missed_deadlines: int = 0,
 ) -> ResultRow:
     """The row of one answer."""
     return ResultRow(
@@ -240,6 +242,7 @@ def make_row(
         method=design.method,
         triangles=int(triangles),
         device=device,
+        missed_deadlines=int(missed_deadlines),
         order=design.order,
         seed=design.seed,
     )

@@ -150,6 +150,7 @@ def run_survey(
     shown_shape: list[str | None] = [None]
     presented: list[Any] = [None]
     counts = LoopCounts()
+    missed = {"now": 0, "trial_start": 0}  # cumulative missed deadlines of the loop
 
     def show_shape(shape: str) -> None:
         if shown_shape[0] == shape:
@@ -174,7 +175,11 @@ def run_survey(
             except queue.Empty:
                 break
             try:
-                state.apply(cmd, lambda t: meshes.triangles[(t.shape, t.eps)])
+                state.apply(
+                    cmd,
+                    lambda t: meshes.triangles[(t.shape, t.eps)],
+                    lambda: missed["now"] - missed["trial_start"],
+                )
             except (SurveyStateError, ValueError) as exc:  # a click the phase does not allow
                 log(f"survey: {exc}")
         t = state.current
@@ -184,11 +189,13 @@ def run_survey(
             s.update_material(0, material_for(material, t.force_shading))
             show_shape(t.shape)
             presented[0] = t
+            missed["trial_start"] = missed["now"]
         ui.render(state)
         n = s.ticks.n
         if n:
             last = s.ticks.rows[-1]
             proxy.move((last["proxy_x"], last["proxy_y"], last["proxy_z"]))
+            missed["now"] = int(last["missed"])
         if n > MAX_TICKS_IN_MEMORY:
             counts.fold(s.ticks.rows)
             s.ticks = TickLog()

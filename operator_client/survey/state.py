@@ -106,8 +106,11 @@ class SurveyState:
         self._go(TRIAL if self.remaining else DONE)
         self.started_at = self.clock()
 
-    def rate(self, rating: str, triangles: int) -> ResultRow:
-        """Record ``rating`` for the current trial (synced to disk), then advance."""
+    def rate(self, rating: str, triangles: int, missed_deadlines: int = 0) -> ResultRow:
+        """Record ``rating`` for the current trial (synced to disk), then advance.
+
+        ``triangles``: of the felt mesh; ``missed_deadlines``: haptic ticks that came
+        late while the trial ran (both recorded with the answer)."""
         self._need(TRIAL)
         if rating not in RATINGS:
             raise ValueError(f"rating: choose from {', '.join(RATINGS)}, got {rating!r}")
@@ -121,6 +124,7 @@ class SurveyState:
             now - (self.started_at if self.started_at is not None else now),
             triangles,
             self.device,
+            missed_deadlines,
         )
         self.results.append(row)  # on disk before the state moves on
         self.answers.append(row)
@@ -129,7 +133,12 @@ class SurveyState:
         self._go(TRIAL if self.remaining else DONE)
         return row
 
-    def apply(self, cmd: Command, triangles: Callable[[Trial], int]) -> ResultRow | None:
+    def apply(
+        self,
+        cmd: Command,
+        triangles: Callable[[Trial], int],
+        missed_deadlines: Callable[[], int] = lambda: 0,
+    ) -> ResultRow | None:
         """Carry out a UI command if the phase allows it; returns the row a rating wrote.
 
         A rating for another trial than the current one (a second click that arrived
@@ -142,7 +151,7 @@ class SurveyState:
         elif cmd.kind == "rate":
             t = self.current
             if t is not None and cmd.trial == t.index:
-                return self.rate(str(cmd.value), triangles(t))
+                return self.rate(str(cmd.value), triangles(t), missed_deadlines())
         elif cmd.kind == "stop":
             self.stop()
         else:

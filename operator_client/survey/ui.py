@@ -117,9 +117,10 @@ class SurveyUI:
         self.end_text.visible = ended
         if ended:
             saved = state.answered_total
+            answers = "1 answer is" if saved == 1 else f"{saved} answers are"
             self.end_text.content = {
                 DONE: f"## Thank you!\n\nAll {saved} answers are saved. You can let go of the "
                 "device now.",
-                STOPPED: f"## Stopped\n\nThank you. Your {saved} answers so far are saved.",
+                STOPPED: f"## Stopped\n\nThank you. Your {answers} saved.",
                 DECLINED: "## No problem\n\nNothing was recorded. Thank you for your time.",
             }[state.phase]
