@@ -144,3 +144,18 @@ def test_analyse_command(tmp_path, capsys):
     assert main(["survey", "analyse", str(bad)]) == 2
     err = capsys.readouterr().err
     assert "missing column" in err and len(err.strip().splitlines()) == 1
+
+
+def test_repeats_ties_count_as_the_worse_rating_and_consistency(tmp_path):
+    path = tmp_path / "results.csv"
+    f = ResultsFile(path)
+    d = SurveyDesign(shapes=("sphere",), eps=(0.05, 0.01, 0.002), repeats=2)
+    # both presentations smooth at 0.05 and 0.25 mm; split smooth/coarse at 1.25 mm
+    ratings = {(0.002, 0): "smooth", (0.002, 1): "smooth", (0.01, 0): "smooth"}
+    ratings |= {(0.01, 1): "smooth", (0.05, 0): "smooth", (0.05, 1): "coarse"}
+    for t in trial_sequence(d):
+        f.append(make_row("P-R", d, t, ratings[(t.eps, t.repeat)], 1.0, 10, "sim"))
+    (th,) = participant_thresholds(read_rows(path))
+    assert th.smooth_mm == pytest.approx(0.25)  # the tie at 1.25 mm is not counted smooth
+    assert th.shape_only_mm == pytest.approx(1.25)
+    assert th.consistency == pytest.approx(2 / 3)  # two of three levels rated alike twice

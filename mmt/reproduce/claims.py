@@ -423,7 +423,10 @@ def claim_smooth_at_50um(run) -> Claim:
             NOT_TESTABLE,
             nums,
         )
-    share = survey["smooth_share"].get(0.05)
+    share = next(
+        (v for k, v in survey["smooth_share"].items() if math.isclose(k, 0.05, rel_tol=1e-9)),
+        None,
+    )
     if share is None:
         text += f"; the survey CSV ({survey['path']}) has no ratings at 0.05 mm"
         return Claim(

@@ -78,8 +78,11 @@ def plot_fig10(rows: list[ResultRow], path: str | Path) -> Path:
                 ax.plot(xs, ys, styles[shape], color=colors[rating], marker="o", ms=3)
         ax.axvline(SMOOTH_THRESHOLD_MM, color="k", lw=0.8)
         ax.axvline(SHAPE_ONLY_THRESHOLD_MM, color="k", lw=0.8, ls="--")
-        ax.text(SMOOTH_THRESHOLD_MM, 102, " 0.05 mm: smooth (study)", fontsize=7, va="bottom")
-        ax.text(SHAPE_ONLY_THRESHOLD_MM, 95, " 0.25 mm: shape only", fontsize=7)
+        for x, label in (
+            (SMOOTH_THRESHOLD_MM, "0.05 mm: smooth (study)"),
+            (SHAPE_ONLY_THRESHOLD_MM, "0.25 mm: shape only (study)"),
+        ):
+            ax.text(x, 55, label, fontsize=7, rotation=90, ha="right", va="center")
         ax.set_xscale("log")
         ax.invert_xaxis()
         ax.set_ylim(0, 110)
