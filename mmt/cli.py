@@ -23,7 +23,9 @@ COMMAND_MODULES = (
     "operator_client.cli",
     "operator_client.devices.falcon.cli",
     "mmt.keys",
+    "operator_client.survey.cli",
     "mmt.bench",
+    "mmt.reproduce",
 )
 
 
