@@ -5,7 +5,10 @@ Sockets, from a base endpoint ``tcp://HOST:P`` (default P = 5560):
 * **P**   ROUTER (site) - ``snapshot_request`` -> ``snapshot``, ``metrics_request`` ->
   ``metrics``; answers REQ and DEALER clients alike (the reply echoes the envelope).
 * **P+1** PUB (site) - two frames, topic then message: ``model`` (``object_upsert``,
-  ``object_remove``, ``model_correction``), ``robot`` (``robot_state``), ``heartbeat``.
+  ``object_remove``, ``model_correction``), ``robot`` (``robot_state``), ``heartbeat``;
+  and, only from a simulated site started with ``--publish-truth``, ``truth``
+  (``site_truth``: where the objects really are, for viewers and recordings; no
+  operator subscribes to it, MMT never sees it).
 * **P+2** PULL (site) - ``operator_command`` from the operator.
 
 Every message is one msgpack map with ``type``, ``version`` (1), ``sender`` (the
@@ -48,6 +51,7 @@ DEFAULT_PORT = 5560
 TOPIC_MODEL = b"model"
 TOPIC_ROBOT = b"robot"
 TOPIC_HEARTBEAT = b"heartbeat"
+TOPIC_TRUTH = b"truth"  # opt-in, simulation only: see SiteTruth
 TOPICS = (TOPIC_MODEL, TOPIC_ROBOT, TOPIC_HEARTBEAT)
 
 #: Objects a site may publish, and surface patches per object.
@@ -63,6 +67,7 @@ LIMITS: dict[str, int] = {
     "operator_command": 1024,
     "robot_state": 4096,
     "heartbeat": 64 * 1024,
+    "site_truth": 1024 * 1024,
     "metrics": 64 * 1024,
     "object_remove": 4096,
     "model_correction": 64 * 1024,
@@ -214,6 +219,60 @@ class Heartbeat(Envelope):
     dropped: dict[str, int] = Field(default_factory=dict, max_length=32)
 
 
+# -- the opt-in truth topic of a simulated site -----------------------------------------
+
+
+def _optional_finite(v: float | None) -> float | None:
+    if v is not None and not math.isfinite(v):
+        raise ValueError("must be a finite number")
+    return v
+
+
+class TruthObject(BaseModel):
+    """Where one object really is, and how far the published model is from it.
+
+    Site frame, SI (the frame of robot states and commands, which is the
+    operator's device frame): ``x_site = scale_m * R(orientation) x_local +
+    position`` for a point ``x_local`` of the object's surfaces in their own
+    (local, model) units - the same local coordinates the published surfaces
+    use, so an operator mesh built at ``m`` metres per local unit sits at its
+    true place under rotation ``orientation``, translation ``position`` and
+    uniform scale ``scale_m / m``.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    id: ObjectId
+    position: Vec3 = Field(..., description="Translation, m, site frame.")
+    orientation: tuple[float, float, float, float] = Field(
+        ..., description="Unit quaternion (w, x, y, z), local -> site."
+    )
+    scale_m: float = Field(..., gt=0, le=1e3, description="Metres per local (model) unit.")
+    stiffness: float = Field(..., ge=0, le=1e7, description="True stiffness, N/m.")
+    discovered: bool = Field(False, description="The site publishes a model of it.")
+    surface_mm: float | None = Field(None, ge=0, description="Published vs true surface, mm.")
+    pose_mm: float | None = Field(None, ge=0, description="Published vs true box corners, mm.")
+    stiffness_error: float | None = Field(None, ge=0, description="|k_pub - k| / k.")
+
+    @field_validator("orientation")
+    @classmethod
+    def _unit(cls, v: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+        if not all(math.isfinite(x) for x in v) or abs(math.sqrt(sum(x * x for x in v)) - 1) > 1e-3:
+            raise ValueError("must be a unit quaternion (w, x, y, z)")
+        return v
+
+    _finite = field_validator("surface_mm", "pose_mm", "stiffness_error")(_optional_finite)
+
+
+class SiteTruth(Envelope):
+    """The truth of a simulated site (topic ``truth``, opt-in; see :class:`TruthObject`)."""
+
+    type: Literal["site_truth"] = "site_truth"
+    time_s: Seconds = Field(..., description="Site simulation time.")
+    model_seq: int = Field(0, ge=0, description="Model seq the errors refer to.")
+    objects: list[TruthObject] = Field(default_factory=list, max_length=MAX_SITE_OBJECTS)
+
+
 # -- operator -> site (P+2) ---------------------------------------------------------------
 
 
@@ -235,6 +294,7 @@ MESSAGE_TYPES: dict[str, type[Envelope]] = {
         ModelCorrection,
         RobotState,
         Heartbeat,
+        SiteTruth,
         OperatorCommand,
     )
 }
@@ -407,6 +467,7 @@ __all__ = [
     "TOPIC_HEARTBEAT",
     "TOPIC_MODEL",
     "TOPIC_ROBOT",
+    "TOPIC_TRUTH",
     "DropCounter",
     "Envelope",
     "Heartbeat",
@@ -420,8 +481,10 @@ __all__ = [
     "RemoteMessageError",
     "RobotState",
     "SiteEndpoints",
+    "SiteTruth",
     "Snapshot",
     "SnapshotRequest",
+    "TruthObject",
     "decode_message",
     "encode_message",
     "encode_robot_state",

@@ -80,6 +80,9 @@ def cmd_remote_site(args: argparse.Namespace) -> int:
         status_every_s=args.status_every,
         keys=keys,
         instance=args.instance,
+        truth_rate_hz=_float("--publish-truth", args.publish_truth, 0.0, 100.0)
+        if args.publish_truth
+        else 0.0,
     )
     server = SiteServer(site, config)
     try:
@@ -139,6 +142,15 @@ def add_remote_site(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--instance", help="sender suffix (default: random per start)")
+    p.add_argument(
+        "--publish-truth",
+        type=float,
+        nargs="?",
+        const=10.0,
+        metavar="HZ",
+        help="also publish the simulation's truth (true poses, model error) on topic 'truth' "
+        "at HZ (10) for viewers and recordings; the operator never uses it",
+    )
     p.set_defaults(func=cmd_remote_site)
 
 

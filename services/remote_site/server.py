@@ -9,7 +9,8 @@ thread-safe, and one owner keeps the core deterministic in its inputs):
 * it publishes every model update at once on P+1 (topic ``model``),
   ``robot_state`` at ``robot_rate_hz`` (``robot``) and a ``heartbeat`` every
   ``heartbeat_s`` carrying the latest model seq (so a subscriber that missed
-  the last update notices);
+  the last update notices); with ``truth_rate_hz`` > 0 (opt-in) also the
+  simulation's truth (``truth``, :mod:`services.remote_site.truth`);
 * between ticks it polls P (ROUTER: ``snapshot_request`` / ``metrics_request``)
   and drains P+2 (PULL: ``operator_command``; the newest valid one wins,
   older ones from the same sender are dropped as stale).
@@ -46,6 +47,7 @@ from protocol.remote import (
     TOPIC_HEARTBEAT,
     TOPIC_MODEL,
     TOPIC_ROBOT,
+    TOPIC_TRUTH,
     DropCounter,
     Heartbeat,
     Metrics,
@@ -61,6 +63,7 @@ from protocol.remote import (
     parse_tcp,
 )
 from services.remote_site.site import RemoteSite
+from services.remote_site.truth import truth_message
 
 #: libzmq drops (and disconnects) peers sending more than this on the inbound sockets;
 #: messages between the protocol limit and this are received, counted and dropped.
@@ -81,12 +84,15 @@ class ServerConfig:
     keys: Path | None = None  # CURVE key directory (protocol.keys)
     instance: str | None = None  # sender suffix; default: 8 random hex digits
     pub_hwm: int = 1000
+    truth_rate_hz: float = 0.0  # > 0: publish the simulation's truth (topic truth), opt-in
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.robot_rate_hz) and 1 <= self.robot_rate_hz <= 1000):
             raise ValueError(f"robot_rate_hz: must be in [1, 1000], got {self.robot_rate_hz!r}")
         if not (0 < self.heartbeat_s <= 60):
             raise ValueError("heartbeat_s: must be in (0, 60]")
+        if not (math.isfinite(self.truth_rate_hz) and 0 <= self.truth_rate_hz <= 100):
+            raise ValueError(f"truth_rate_hz: must be in [0, 100], got {self.truth_rate_hz!r}")
 
 
 class SiteServer:
@@ -112,6 +118,7 @@ class SiteServer:
             "model_messages": 0,
             "robot_messages": 0,
             "heartbeats": 0,
+            "truth_messages": 0,
             "overruns": 0,
         }
         self.step_us: deque[float] = deque(maxlen=5000)
@@ -121,6 +128,7 @@ class SiteServer:
         self._sockets: list[zmq.Socket] = []
         self._robot_seq = 0
         self._heartbeat_seq = 0
+        self._truth_seq = 0
         self._last_command: dict[str, int] = {}
         self._stop = threading.Event()
         self._started = threading.Event()
@@ -214,6 +222,7 @@ class SiteServer:
         robot_every = 1.0 / cfg.robot_rate_hz
         next_robot = start
         next_heartbeat = start
+        next_truth = start if cfg.truth_rate_hz > 0 else math.inf
         next_status = start + cfg.status_every_s if cfg.status_every_s > 0 else math.inf
         self._started.set()
         self.log(
@@ -247,6 +256,9 @@ class SiteServer:
             if now >= next_heartbeat:
                 self._publish_heartbeat()
                 next_heartbeat += cfg.heartbeat_s
+            if now >= next_truth:
+                self._publish_truth()
+                next_truth = max(next_truth + 1.0 / cfg.truth_rate_hz, now)
             if now >= next_status:
                 self.log(self.status_line())
                 next_status += cfg.status_every_s
@@ -300,6 +312,12 @@ class SiteServer:
         )
         self._publish(TOPIC_HEARTBEAT, encode_message(hb))
         self.counts["heartbeats"] += 1
+
+    def _publish_truth(self) -> None:
+        self._truth_seq += 1
+        msg = truth_message(self.site, self.sender, self._truth_seq, time.time())
+        self._publish(TOPIC_TRUTH, encode_message(msg))
+        self.counts["truth_messages"] += 1
 
     # -- inputs -------------------------------------------------------------------------------
     def _serve_requests(self) -> None:
