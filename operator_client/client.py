@@ -90,6 +90,16 @@ class OperatorClient:
         self.world: World | None = None
         self.session: HapticSession | None = None  # while run() runs
         self.mesh_stats: list[dict[str, Any]] = []
+        #: session observers (recording, telemetry: operator_client.recording.SessionRecorder):
+        #: any of on_poll(client, session), on_update(client, kind, k, value),
+        #: on_end(client, session, summary), called from the main thread
+        self.observers: list[Any] = []
+
+    def _notify(self, method: str, *args: Any) -> None:
+        for observer in self.observers:
+            fn = getattr(observer, method, None)
+            if fn is not None:
+                fn(self, *args)
 
     @property
     def last_state(self) -> np.void | None:
@@ -135,15 +145,19 @@ class OperatorClient:
 
     def update_mesh(self, k: int, geometry: ObjectGeometry) -> str:
         """Send a new mesh for object ``k`` (double-buffered: the old one is freed on RELEASED)."""
-        return self._running().update_mesh(k, geometry)
+        name = self._running().update_mesh(k, geometry)
+        self._notify("on_update", "mesh", k, geometry)
+        return name
 
     def update_pose(self, k: int, pose: Pose) -> None:
         """Move object ``k`` (device frame, m); interpolated while it is touched."""
         self._running().update_pose(k, pose)
+        self._notify("on_update", "pose", k, pose)
 
     def update_material(self, k: int, material: Material) -> None:
         """Change object ``k``'s material (stiffness, friction, ...); blended while touched."""
         self._running().update_material(k, material)
+        self._notify("on_update", "material", k, material)
 
     def estop(self) -> None:
         self._running().estop()
@@ -176,6 +190,7 @@ class OperatorClient:
         )
 
         def on_poll(s: HapticSession) -> None:
+            self._notify("on_poll", s)
             if on_tick is not None:
                 on_tick(self, s.elapsed_s)
 
@@ -189,6 +204,7 @@ class OperatorClient:
             )
         finally:
             self.session = None
+            self._notify("on_end", session, session.summary())
         meta = {
             "title": f"mmt operator: {self.scene.name}, {device.kind} device, {rate:g} Hz",
             "scene": self.scene.name,

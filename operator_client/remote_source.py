@@ -163,6 +163,9 @@ class SiteLink:
         #: seconds from a model message's ``sent`` to its arrival here (same clock on loopback)
         self.latencies: deque[float] = deque(maxlen=100_000)
         self.robot: RobotState | None = None
+        #: (direction, t, wire bytes, topic) of every message sent or received, or None;
+        #: e.g. operator_client.recording.Recorder.record_message (must not block)
+        self.tap: Callable[[str, float, bytes, str], None] | None = None
         self.workspace = WorkspaceMapping()
         self.tool_radius_m = 0.001
         self.sender: str | None = None
@@ -269,8 +272,11 @@ class SiteLink:
         req = SnapshotRequest(sender=self.name, seq=self._request_seq, sent=time.time())
         self._requested_at = time.monotonic()
         try:
-            dealer.send(encode_message(req), zmq.NOBLOCK)
+            data = encode_message(req)
+            dealer.send(data, zmq.NOBLOCK)
             self.counters["snapshot_requests"] += 1
+            if self.tap is not None:
+                self.tap("to_site", req.sent, data, "")
         except zmq.Again:  # no live connection yet: try again in 50 ms
             self._requested_at = time.monotonic() - self.snapshot_timeout_s + RETRY_S
 
@@ -287,6 +293,8 @@ class SiteLink:
                 data = dealer.recv(zmq.NOBLOCK)
             except zmq.Again:
                 return
+            if self.tap is not None:
+                self.tap("from_site", time.time(), data, "")
             try:
                 snap = decode_message(data, self.max_snapshot_bytes, ("snapshot",))
             except RemoteMessageError as exc:
@@ -306,6 +314,8 @@ class SiteLink:
                 self.dropped.drop("model topic: expected [topic, message]", "malformed")
                 continue
             topic, data = frames
+            if self.tap is not None:
+                self.tap("from_site", time.time(), data, topic.decode(errors="replace"))
             accept = ("heartbeat",) if topic == TOPIC_HEARTBEAT else MODEL_TYPES
             try:
                 msg = decode_message(data, MAX_UPDATE_BYTES, accept)
@@ -329,6 +339,8 @@ class SiteLink:
             if len(frames) != 2:
                 self.dropped.drop("robot topic: expected [topic, message]", "malformed")
                 continue
+            if self.tap is not None:
+                self.tap("from_site", time.time(), frames[1], "robot")
             try:
                 latest = decode_message(frames[1], 4096, ("robot_state",))
             except RemoteMessageError as exc:
@@ -777,11 +789,14 @@ class RemoteModelSource:
             )
         except ValueError:
             return False  # a non-finite device sample: not worth sending
+        data = encode_message(cmd)
         try:
-            self._push.send(encode_message(cmd), zmq.NOBLOCK)
+            self._push.send(data, zmq.NOBLOCK)
         except zmq.Again:
             return False
         self.counters["commands"] += 1
+        if self.link.tap is not None:
+            self.link.tap("to_site", cmd.sent, data, "")
         return True
 
 
