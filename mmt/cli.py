@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "tessellator.cli",
     "services.cli",
     "operator_client.cli",
+    "operator_client.viewer.cli",
     "operator_client.devices.falcon.cli",
     "mmt.keys",
     "mmt.bench",

@@ -109,6 +109,7 @@ def cmd_operator(args: argparse.Namespace) -> int:
     if not args.no_realtime:
         _pin_away_from_haptic_cpu()
     options = RunOptions(device=device, loop=loop, report_every_s=report, out_dir=out)
+    outputs = _session_outputs(args, client, remote, out, device)
     try:
         summary = client.run(options, on_tick=remote.on_tick if remote is not None else None)
     except (OperatorError, DeviceConfigError) as exc:
@@ -117,6 +118,8 @@ def cmd_operator(args: argparse.Namespace) -> int:
     finally:
         if remote is not None:
             remote.close()
+        for line in outputs.close():
+            print(line)
     if remote is not None:
         c, lc = remote.counters, remote.link.counters
         print(
@@ -136,6 +139,38 @@ def cmd_operator(args: argparse.Namespace) -> int:
     for kind, path in summary.get("files", {}).items():
         print(f"{kind:>5}: {path}")
     return 0
+
+
+def _session_outputs(args: argparse.Namespace, client, remote, out: Path, device: dict):
+    """--record, --telemetry, --site-truth (operator_client.session_outputs)."""
+    from operator_client.session_outputs import attach_outputs
+    from protocol.remote import SiteEndpoints, parse_tcp
+
+    record = None
+    if args.record is not None:
+        record = Path(args.record) if args.record else out / "session.mmtrec"
+    truth = args.site_truth
+    if truth == "":
+        if remote is None:
+            raise UsageError("--site-truth: give the site's tcp://HOST:P+1 (no --remote)")
+        truth = SiteEndpoints.from_base(args.remote, "--remote").updates
+    if truth is not None:
+        parse_tcp(truth, "--site-truth")
+    outputs = attach_outputs(
+        client,
+        remote,
+        record=record,
+        telemetry=args.telemetry,
+        site_truth=truth,
+        meta={"scene": client.scene.name, "device": device, "remote": args.remote},
+    )
+    if outputs.telemetry is not None:
+        print(
+            f"telemetry: {outputs.telemetry.endpoint} "
+            f"(mmt viewer --telemetry {outputs.telemetry.endpoint})",
+            flush=True,
+        )
+    return outputs
 
 
 def _join_remote(args: argparse.Namespace):  # -> (RemoteModelSource, SceneModel)
@@ -256,6 +291,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="sim hand seed (tremor)")
     p.add_argument("--out", metavar="DIR", help="metrics directory (default runs/operator-TIME)")
+    p.add_argument(
+        "--record",
+        nargs="?",
+        const="",
+        metavar="FILE",
+        help="record the session at full rate (loop state, site messages, model, truth) to "
+        "FILE (default DIR/session.mmtrec); see mmt plot / mmt replay",
+    )
+    p.add_argument(
+        "--telemetry",
+        nargs="?",
+        const="tcp://127.0.0.1:0",
+        metavar="tcp://HOST:PORT",
+        help="publish live telemetry for mmt viewer (default tcp://127.0.0.1:0: a free port, "
+        "printed)",
+    )
+    p.add_argument(
+        "--site-truth",
+        nargs="?",
+        const="",
+        metavar="tcp://HOST:P+1",
+        help="subscribe to a simulated site's truth (mmt serve remote-site --publish-truth) "
+        "for the recording and the viewer (default with --remote: its P+1)",
+    )
     p.add_argument(
         "--report-every",
         type=float,

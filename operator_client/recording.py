@@ -186,9 +186,10 @@ class Recorder:
     def bytes_written(self) -> int:
         return self._writer.bytes
 
-    def set_time_origin(self, time_origin: float) -> None:
-        """The clock reading at loop time 0 (state ``time_s``): aligns states with the rest."""
-        self._submit(Kind.CLOCK, {"time_origin": float(time_origin)}, 64)
+    def set_time_origin(self, time_origin: float, at: float = 0.0) -> None:
+        """The clock reading at loop time 0 (state ``time_s``), measured at loop time ``at``:
+        aligns the states with everything else (repeat it if the loop can fall behind)."""
+        self._submit(Kind.CLOCK, {"time_origin": float(time_origin), "at": float(at)}, 64)
 
     def record_state(self, rows: np.ndarray) -> None:
         """State rows: ``(n,)`` :data:`~operator_client.records.STATE_DTYPE` records or
@@ -473,13 +474,25 @@ class SessionRecorder:
     on the first poll after the loop got ready it records the clock origin and
     every object the world started with; then the new state rows of every poll,
     every model update the client sends to the loop, and at the end the summary.
-    Times are Unix seconds (the recorder's clock "unix").
+    Times are Unix seconds (the recorder's clock "unix"). ``close_on_end``: close
+    the recorder when the session ends (else its owner closes it later, e.g. after
+    the site link has stopped, with :meth:`close`).
     """
 
-    def __init__(self, recorder: Recorder, clock: Callable[[], float] = time.time) -> None:
+    def __init__(
+        self,
+        recorder: Recorder,
+        clock: Callable[[], float] = time.time,
+        close_on_end: bool = True,
+    ) -> None:
         self.recorder = recorder
         self.clock = clock
+        self.close_on_end = close_on_end
         self.time_origin: float | None = None
+        self.summary: dict[str, Any] = {}
+        self.end_t: float | None = None
+        self.sync_every_s = 0.25
+        self._next_sync = 0.0
         self._drained = 0
 
     def _start(self, client: Any, session: Any) -> None:
@@ -505,6 +518,11 @@ class SessionRecorder:
         if n > self._drained:
             self.recorder.record_state(session.ticks.since(self._drained))
             self._drained = n
+            now = self.clock()
+            if now >= self._next_sync:  # a loop that misses deadlines falls behind the clock
+                self._next_sync = now + self.sync_every_s
+                loop_t = float(session.ticks.rows[-1]["time_s"])
+                self.recorder.set_time_origin(now - loop_t, at=loop_t)
 
     def on_poll(self, client: Any, session: Any) -> None:
         if self.time_origin is None:
@@ -529,8 +547,14 @@ class SessionRecorder:
         self._drain(session)
         for text in session.errors:
             self.recorder.record_event(self.clock(), text, "error")
-        end = self.time_origin + session.elapsed_s if self.time_origin is not None else None
-        self.recorder.close(summary, end)
+        self.summary = summary
+        self.end_t = self.time_origin + session.elapsed_s if self.time_origin is not None else None
+        if self.close_on_end:
+            self.close()
+
+    def close(self) -> dict[str, Any]:
+        """Close the recorder with the session's summary (idempotent); returns its stats."""
+        return self.recorder.close(self.summary, self.end_t)
 
 
 def _scene_eps(client: Any, k: int) -> float | None:

@@ -41,7 +41,9 @@ says which clock reading is loop time 0):
   ``faces`` (uint32 bytes, (m, 3)), ``n_vertices``, ``n_faces``, optional ``eps``,
   ``error_bound``, ``metres_per_unit``.
 * ``TRUTH`` - ``t``, ``objects``: :class:`protocol.remote.TruthObject` maps.
-* ``CLOCK`` - ``time_origin``: the clock reading at loop time 0 (state ``time_s``).
+* ``CLOCK`` - ``time_origin``: the clock reading at loop time 0 (state ``time_s``),
+  as measured at loop time ``at``; repeated while the session runs, because a
+  loop that misses deadlines falls behind the clock (readers interpolate).
 * ``EVENT`` - ``t``, ``level`` "status" | "error" | "note", ``text``.
 * ``END`` - ``t``, ``counts`` and ``dropped`` (frames per kind written / left out),
   ``limit_reached`` (the size limit stopped full-rate records), ``summary``.
@@ -190,8 +192,9 @@ class Truth(_Body):
 
 class Clock(_Body):
     time_origin: float
+    at: float = Field(0.0, ge=0, description="Loop time of the measurement, s.")
 
-    _t = field_validator("time_origin")(_finite)
+    _t = field_validator("time_origin", "at")(_finite)
 
 
 class Event(_Body):
@@ -505,7 +508,8 @@ class Recording:
     meshes: dict[str, MeshRecord] = field(default_factory=dict)
     truth: list[Truth] = field(default_factory=list)
     events: list[Event] = field(default_factory=list)
-    time_origin: float | None = None
+    clocks: list[Clock] = field(default_factory=list)
+    time_origin: float | None = None  # of the first CLOCK record
     end: End | None = None
     complete: bool = False
     error: str | None = None
@@ -588,7 +592,10 @@ def _add(rec: Recording, frame: Frame, blocks: list[np.ndarray]) -> None:
     elif kind == Kind.TRUTH:
         rec.truth.append(validate(Truth, body))
     elif kind == Kind.CLOCK:
-        rec.time_origin = validate(Clock, body).time_origin
+        clock = validate(Clock, body)
+        rec.clocks.append(clock)
+        if rec.time_origin is None:
+            rec.time_origin = clock.time_origin
     elif kind == Kind.EVENT:
         rec.events.append(validate(Event, body))
     elif kind == Kind.END:
