@@ -232,9 +232,11 @@ class Recorder:
         mesh: ObjectGeometry | tuple[np.ndarray, np.ndarray] | None = None,
         revision: int | None = None,
         eps: float | None = None,
+        metres_per_unit: float | None = None,
     ) -> None:
         """A change of slot ``k`` of the rendered model: pose (device frame, m), material,
-        mesh (a haptic geometry, or ``(vertices (n, 3) m, faces (m, 3))``), site revision."""
+        mesh (a haptic geometry, or ``(vertices (n, 3) m, faces (m, 3))``), site revision;
+        ``eps`` and ``metres_per_unit`` (of the mesh's surfaces) override the geometry's."""
         body: dict[str, Any] = {"t": float(t), "k": int(k), "name": str(name)}
         if pose is not None:
             body["pose"] = _pose7(pose)
@@ -245,7 +247,7 @@ class Recorder:
         size = 256
         if mesh is not None:
             size += mesh.nbytes // 4 if isinstance(mesh, ObjectGeometry) else mesh[0].nbytes * 3
-        self._submit(Kind.OBJECT, (body, mesh, eps), size)
+        self._submit(Kind.OBJECT, (body, mesh, (eps, metres_per_unit)), size)
 
     def record_truth(self, t: float, objects: SiteTruth | Iterable[TruthObject]) -> None:
         """Where the objects really are (:class:`protocol.remote.TruthObject`, site frame)."""
@@ -336,9 +338,9 @@ class Recorder:
                 self._row_count += item.shape[0]
                 self._flush_rows(force=False)
             elif kind == Kind.OBJECT:
-                body, mesh, eps = item
+                body, mesh, (eps, metres) = item
                 if mesh is not None:
-                    body["mesh"] = self._write_mesh(body["name"], mesh, eps)
+                    body["mesh"] = self._write_mesh(body["name"], mesh, eps, metres)
                 self._write(Kind.OBJECT, body)
             else:
                 self._write(kind, item)
@@ -365,7 +367,9 @@ class Recorder:
         self._writer.write_frame(kind, frame)
         return True
 
-    def _write_mesh(self, name: str, mesh: Any, eps: float | None) -> str:
+    def _write_mesh(
+        self, name: str, mesh: Any, eps: float | None, metres: float | None = None
+    ) -> str:
         info: dict[str, Any] = {}
         if isinstance(mesh, ObjectGeometry):
             info = mesh.info
@@ -383,7 +387,7 @@ class Recorder:
                 faces,
                 eps=eps if eps is not None else info.get("eps"),
                 error_bound=info.get("error_bound"),
-                metres_per_unit=info.get("metres_per_unit"),
+                metres_per_unit=metres if metres is not None else info.get("metres_per_unit"),
             )
             if self._write(Kind.MESH, body):
                 self._meshes_written.add(mesh_id)

@@ -37,6 +37,7 @@ ROBOT_COLOR = (30, 170, 60)
 FORCE_M_PER_N = 0.005
 PLOT_WINDOW_S = 10.0
 XSCALE = {"x": {"time": False}}  # seconds of session time, not dates
+AXES = ({}, {"size": 60})  # room for the y labels (10,000 us)
 
 
 @dataclass
@@ -107,13 +108,15 @@ class SessionView:
             self.plots["force"] = gui.add_uplot(
                 empty,
                 ({"label": "t (s)"}, {"label": "|F| (N)", "stroke": "green"}),
-                title="force", scales=XSCALE,
+                title="force",
+                scales=XSCALE, axes=AXES,
                 aspect=2.0,
             )
             self.plots["lateness"] = gui.add_uplot(
                 empty,
                 ({"label": "t (s)"}, {"label": "lateness max (us)", "stroke": "blue"}),
-                title="loop lateness", scales=XSCALE,
+                title="loop lateness",
+                scales=XSCALE, axes=AXES,
                 aspect=2.0,
             )
             self.plots["link"] = gui.add_uplot(
@@ -123,7 +126,8 @@ class SessionView:
                     {"label": "down (ms)", "stroke": "purple"},
                     {"label": "round trip (ms)", "stroke": "black"},
                 ),
-                title="link delay", scales=XSCALE,
+                title="link delay",
+                scales=XSCALE, axes=AXES,
                 aspect=2.0,
             )
 
