@@ -205,3 +205,55 @@ def test_a_remote_session_is_recorded_and_published(tmp_path):
     assert live.received > 50 and live.state is not None and live.state.ticks > 1000
     assert live.objects[0].name == "ball" and live.objects[0].mesh is not None
     assert live.truth is not None and live.link is not None and live.link.messages > 50
+
+
+def _truth_messages(endpoint: str, seconds: float) -> list:
+    import zmq
+
+    from protocol.remote import TOPIC_HEARTBEAT, TOPIC_TRUTH, decode_message
+
+    ctx = zmq.Context.instance()
+    sock = ctx.socket(zmq.SUB)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.SUBSCRIBE, TOPIC_TRUTH)
+    sock.setsockopt(zmq.SUBSCRIBE, TOPIC_HEARTBEAT)
+    sock.connect(endpoint)
+    out = []
+    deadline = time.monotonic() + seconds
+    try:
+        while time.monotonic() < deadline:
+            if sock.poll(50):
+                topic, data = sock.recv_multipart()
+                out.append((topic, decode_message(data, 1 << 20)))
+    finally:
+        sock.close(0)
+    return out
+
+
+def test_the_site_publishes_its_truth_only_when_asked():
+    """Truth of the test ball: at the origin, radius 12.5 mm, believed e = (3, -2, 2) mm off
+    (|e| = sqrt(17) mm), stiffness believed +25 %."""
+    site = Site(BALL, truth_rate_hz=20.0)
+    try:
+        got = _truth_messages(site.endpoints.updates, 1.5)
+    finally:
+        site.close()
+    truths = [m for topic, m in got if topic == b"truth"]
+    assert len(truths) >= 10
+    (ball,) = truths[-1].objects
+    assert ball.id == "ball" and ball.discovered
+    assert ball.position == pytest.approx((0, 0, 0), abs=1e-12)
+    assert ball.orientation == pytest.approx((1, 0, 0, 0))
+    assert ball.scale_m == pytest.approx(0.5 * 0.025)  # object scale x 25 mm per model unit
+    assert ball.stiffness == 800
+    # a pure translation moves every box corner by |e|; the surface along its normals by at
+    # most |e| (exactly |e| where the normal is parallel to e; the site samples probes)
+    assert ball.pose_mm == pytest.approx(np.sqrt(17.0), rel=1e-9)
+    assert 0.97 * np.sqrt(17.0) <= ball.surface_mm <= np.sqrt(17.0) + 1e-9
+    assert ball.stiffness_error == pytest.approx(0.25)
+    plain = Site(BALL)
+    try:
+        got = _truth_messages(plain.endpoints.updates, 1.5)
+    finally:
+        plain.close()
+    assert [t for t, _ in got if t == b"truth"] == [] and any(t == b"heartbeat" for t, _ in got)

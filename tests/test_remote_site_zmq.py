@@ -171,6 +171,7 @@ def test_every_message_type_round_trips_and_the_fast_robot_path_matches():
         "model_correction",
         "robot_state",
         "heartbeat",
+        "site_truth",
         "operator_command",
     }
     fast = encode_robot_state("s/1", 7, 1.5, 0.25, (1, 2, 3), (0, 0, 0.5), (0, 0, 1.25), "ball")
