@@ -30,6 +30,7 @@ def cmd_operator(args: argparse.Namespace) -> int:
         raise UsageError(f"--rate: at most {MAX_RATE_HZ:g} Hz, got {rate:g}")
     duration = _positive("--duration", args.duration) if args.duration is not None else None
     report = _positive("--report-every", args.report_every)
+    _check_outputs(args)
     if args.device not in ("sim", "falcon-emulated") and args.script is not None:
         raise UsageError("--script: only with --device sim or falcon-emulated")
     if args.firmware and not args.device.startswith("falcon"):
@@ -141,21 +142,31 @@ def cmd_operator(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_outputs(args: argparse.Namespace) -> None:
+    """--record / --telemetry / --site-truth errors before anything is tessellated."""
+    from protocol.remote import parse_tcp
+
+    if args.site_truth == "" and not args.remote:
+        raise UsageError("--site-truth: give the site's tcp://HOST:P+1 (no --remote)")
+    if args.site_truth:
+        parse_tcp(args.site_truth, "--site-truth")
+    if args.telemetry is not None:
+        parse_tcp(args.telemetry, "--telemetry", allow_zero=True)
+    if args.record and Path(args.record).is_dir():
+        raise UsageError(f"--record: {args.record} is a folder; give a file name")
+
+
 def _session_outputs(args: argparse.Namespace, client, remote, out: Path, device: dict):
     """--record, --telemetry, --site-truth (operator_client.session_outputs)."""
     from operator_client.session_outputs import attach_outputs
-    from protocol.remote import SiteEndpoints, parse_tcp
+    from protocol.remote import SiteEndpoints
 
     record = None
     if args.record is not None:
         record = Path(args.record) if args.record else out / "session.mmtrec"
     truth = args.site_truth
     if truth == "":
-        if remote is None:
-            raise UsageError("--site-truth: give the site's tcp://HOST:P+1 (no --remote)")
         truth = SiteEndpoints.from_base(args.remote, "--remote").updates
-    if truth is not None:
-        parse_tcp(truth, "--site-truth")
     outputs = attach_outputs(
         client,
         remote,
