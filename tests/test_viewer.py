@@ -74,7 +74,7 @@ def orange_centroid(image: np.ndarray) -> tuple[float, float, int]:
     return float(xs.mean()), float(ys.mean()), int(xs.size)
 
 
-def wait_for(page, predicate, timeout: float = 60.0, interval: float = 0.5) -> np.ndarray:
+def wait_for(page, predicate, timeout: float = 120.0, interval: float = 0.5) -> np.ndarray:
     deadline = time.monotonic() + timeout
     while True:
         image = shot(page)
@@ -121,7 +121,10 @@ def small_recording(path: Path, seconds: float = 4.0) -> np.ndarray:
 
 def view_page(browser, url: str):
     page = browser.new_page(viewport={"width": WIDTH, "height": HEIGHT})
-    page.goto(url)
+    page.set_default_timeout(180_000)  # screenshots wait for fonts: slow on a loaded machine
+    # the scene arrives over the websocket after the page: wait_for() polls the pixels; a
+    # loaded machine (the suite on 2 shared cores) may take long to load the client
+    page.goto(url, wait_until="commit", timeout=180_000)
     return page
 
 
@@ -151,14 +154,14 @@ def test_replay_page_shows_the_object_and_the_proxy_moves(browser, tmp_path):
         assert count0 > 10, "the proxy marker never appeared on the page"
         # the object is drawn: hiding its mesh changes many pixels
         view.meshes["/meshes/ball"].visible = False
-        hidden = wait_for(page, lambda im: changed_pixels(first, im) > 2000, timeout=20)
+        hidden = wait_for(page, lambda im: changed_pixels(first, im) > 2000, timeout=60)
         assert changed_pixels(first, hidden) > 2000, "hiding the mesh changed nothing"
         view.meshes["/meshes/ball"].visible = True
         # play to near the end: the proxy marker moves right (+x)
         replay.seek(3.7)
         replay.step(0.0)
         assert session.proxy.position[0] > 0.02
-        moved = wait_for(page, lambda im: orange_centroid(im)[0] > x0 + 40, timeout=20)
+        moved = wait_for(page, lambda im: orange_centroid(im)[0] > x0 + 40, timeout=60)
         x1, _, _ = orange_centroid(moved)
         view.meshes["/truth/ball"].visible = True  # the picture shows it
         time.sleep(1.0)
@@ -215,7 +218,8 @@ def test_live_viewer_shows_a_running_sim_session(browser, tmp_path):
             "length": 0.02,
         },
     }
-    options = RunOptions(device=device, loop=LoopConfig(duration_s=30.0, realtime=False))
+    # long enough for a slow page load; the test stops the loop once it has seen enough
+    options = RunOptions(device=device, loop=LoopConfig(duration_s=240.0, realtime=False))
     result: dict = {}
 
     def haptics() -> None:
@@ -240,12 +244,12 @@ def test_live_viewer_shows_a_running_sim_session(browser, tmp_path):
         assert "/meshes/ball" in view.meshes, "the viewer never got the scene"
         assert orange_centroid(first)[2] > 8, "the proxy marker never appeared"
         view.meshes["/meshes/ball"].visible = False
-        hidden = wait_for(page, lambda im: changed_pixels(first, im) > 1500, timeout=20)
+        hidden = wait_for(page, lambda im: changed_pixels(first, im) > 1500, timeout=60)
         assert changed_pixels(first, hidden) > 1500, "hiding the mesh changed nothing"
         view.meshes["/meshes/ball"].visible = True
         # the proxy strokes back and forth over the ball: its marker moves on the page
         xs = []
-        deadline = time.monotonic() + 25
+        deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             x, _, count = orange_centroid(shot(page))
             if count > 8:
@@ -261,9 +265,12 @@ def test_live_viewer_shows_a_running_sim_session(browser, tmp_path):
         assert live.state is not None and live.state.ticks > 100
         page.close()
     finally:
-        if client.session is not None:
-            client.session.stop()
-        loop.join(timeout=60)
+        deadline = time.monotonic() + 120  # stop the loop, also if it was still starting
+        while loop.is_alive() and time.monotonic() < deadline:
+            session = client.session
+            if session is not None and session.ready:
+                session.stop()
+            loop.join(timeout=0.5)
         stop.set()
         drawer.join(timeout=10)
         subscriber.close()

@@ -109,14 +109,16 @@ class SessionView:
                 empty,
                 ({"label": "t (s)"}, {"label": "|F| (N)", "stroke": "green"}),
                 title="force",
-                scales=XSCALE, axes=AXES,
+                scales=XSCALE,
+                axes=AXES,
                 aspect=2.0,
             )
             self.plots["lateness"] = gui.add_uplot(
                 empty,
                 ({"label": "t (s)"}, {"label": "lateness max (us)", "stroke": "blue"}),
                 title="loop lateness",
-                scales=XSCALE, axes=AXES,
+                scales=XSCALE,
+                axes=AXES,
                 aspect=2.0,
             )
             self.plots["link"] = gui.add_uplot(
@@ -127,7 +129,8 @@ class SessionView:
                     {"label": "round trip (ms)", "stroke": "black"},
                 ),
                 title="link delay",
-                scales=XSCALE, axes=AXES,
+                scales=XSCALE,
+                axes=AXES,
                 aspect=2.0,
             )
 
