@@ -15,6 +15,7 @@ import sys
 from collections.abc import Callable
 
 from protocol.errors import UsageError
+from services.link.cli import add_link
 from services.remote_site.cli import add_remote_site
 
 DEFAULT_HOST = "127.0.0.1"
@@ -198,13 +199,14 @@ def add_tessellation(serve_sub: argparse._SubParsersAction) -> None:
 SERVICE_PARSERS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
     add_tessellation,
     add_remote_site,
+    add_link,
 )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser(
         "serve",
-        help="run a testbed service (tessellation, remote-site)",
+        help="run a testbed service (tessellation, remote-site, link)",
         description="Run one of the testbed's network services; each binds 127.0.0.1 "
         "unless --host says otherwise.",
     )
