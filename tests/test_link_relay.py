@@ -145,7 +145,7 @@ def test_replies_reach_the_requester_that_asked(relay):
     finally:
         for d in dealers:
             d.close(0)
-    assert relay.metrics()["clients"] >= 3
+    assert relay.metrics()["clients"] >= 3 and relay.metrics()["clients_seen"] >= 3
 
 
 def subscribe(endpoint: str, topic: bytes) -> zmq.Socket:
@@ -296,7 +296,8 @@ def test_cli_serves_reports_and_stops_on_sigterm(site):
     assert proc.returncode == 0
     # the final status line counts the request (up) and the snapshot reply (down)
     last = err.strip().splitlines()[-1]
-    assert last.startswith("link rtt-20ms: up 1 forwarded") and "lost" in last, last
+    assert last.startswith("link rtt-20ms: up 1 in, 1 forwarded"), last
+    assert "1 requesters" in last
 
 
 @pytest.mark.parametrize(

@@ -141,6 +141,7 @@ class LinkRelay:
         }
         self.queued = 0
         self.queued_bytes = 0
+        self.clients_seen = 0
         self.clients_evicted = 0
         #: seconds each message left after its release time (the emulator's own error)
         self.late_s: deque[float] = deque(maxlen=20_000)
@@ -209,6 +210,7 @@ class LinkRelay:
         sock.connect(self.site.connectable().snapshot)
         self._dealers[identity] = (sock, is_req)
         self._dealer_of[sock] = identity
+        self.clients_seen += 1
         self._poller.register(sock, zmq.POLLIN)
         return sock
 
@@ -362,6 +364,7 @@ class LinkRelay:
         out["queued"] = float(self.queued)
         out["queued_bytes"] = float(self.queued_bytes)
         out["clients"] = float(len(self._dealers))
+        out["clients_seen"] = float(self.clients_seen)
         out["clients_evicted"] = float(self.clients_evicted)
         if self.late_s:
             late = np.asarray(self.late_s) * 1e3
@@ -373,16 +376,17 @@ class LinkRelay:
         m = self.metrics()
 
         def direction(a: str, b: str) -> str:
+            got = int(m[f"{a}_received"] + m[f"{b}_received"])
             fwd = int(m[f"{a}_forwarded"] + m[f"{b}_forwarded"])
             lost = int(m[f"{a}_lost"] + m[f"{b}_lost"])
             dropped = int(m[f"{a}_dropped"] + m[f"{b}_dropped"])
             kib = (m[f"{a}_bytes"] + m[f"{b}_bytes"]) / 1024
-            return f"{fwd} forwarded ({kib:.0f} KiB), {lost} lost, {dropped} dropped"
+            return f"{got} in, {fwd} forwarded ({kib:.0f} KiB), {lost} lost, {dropped} dropped"
 
         return (
             f"link {self.profile.name}: up {direction('requests', 'commands')}; down "
             f"{direction('replies', 'updates')}; queued {int(m['queued'])} "
-            f"({m['queued_bytes'] / 1024:.0f} KiB), {int(m['clients'])} requesters; late "
+            f"({m['queued_bytes'] / 1024:.0f} KiB), {int(m['clients_seen'])} requesters; late "
             f"p50/p99 {m.get('late_ms_p50', 0):.2f}/{m.get('late_ms_p99', 0):.2f} ms"
         )
 
