@@ -229,6 +229,27 @@ def test_the_operator_client_joins_through_the_link(relay):
         link.stop()
 
 
+def test_jitter_keeps_the_order_through_the_relay(site):
+    jittery = symmetric("jittery", "", delay_ms=20.0, jitter_ms=10.0)
+    relay, thread = start_relay(site, jittery, status_every_s=0, seed=5)
+    sub = subscribe(relay.endpoints.updates, b"robot")
+    seqs, late = [], []
+    try:
+        deadline = time.monotonic() + 20
+        while len(seqs) < 200 and time.monotonic() < deadline:
+            if sub.poll(100):
+                msg = msgpack.unpackb(sub.recv_multipart()[1])
+                seqs.append(msg["seq"])
+                late.append(time.time() - msg["sent"])
+    finally:
+        sub.close(0)
+        relay.stop()
+        thread.join(5)
+    assert len(seqs) == 200
+    assert np.all(np.diff(seqs) > 0)  # 200 Hz with 10 ms jitter would reorder without the rule
+    assert np.std(late) > 0.003  # and the jitter is there
+
+
 def test_loss_drops_and_counts(site):
     lossy = symmetric("lossy", "", delay_ms=5.0, loss=0.5)
     relay, thread = start_relay(site, lossy, status_every_s=0, seed=3)
