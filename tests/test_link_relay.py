@@ -13,10 +13,8 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
-import sys
+import threading
 import time
-from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -37,7 +35,6 @@ from services.remote_site.server import SOCKET_MAX_BYTES, ServerConfig, SiteServ
 from services.remote_site.server import serve_in_thread as serve_site
 from services.remote_site.site import RemoteSite
 
-ROOT = Path(__file__).resolve().parents[1]
 ONE_WAY_S = 0.05
 
 BALL = """
@@ -277,48 +274,44 @@ def test_bad_endpoints_are_one_line_errors(site):
         taken.bind()
 
 
-def test_cli_serves_reports_and_stops_on_sigterm(site):
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "mmt.cli",
-            "serve",
-            "link",
-            "--rtt",
-            "20",
-            "--site",
-            site.endpoints.snapshot,
-            "--bind",
-            "tcp://127.0.0.1:0",
-            "--status-every",
-            "0.5",
-        ],
-        cwd=ROOT,
-        env=env,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        lines = []
-        for line in proc.stderr:
-            lines.append(line)
-            if line.startswith("link rtt-20ms ("):  # the relay's loop runs
-                break
-        banner = next(line for line in lines if "mmt operator --remote" in line)
-        endpoint = banner.rsplit("--remote ", 1)[1].strip()
-        reply, elapsed = ask(endpoint, envelope("snapshot_request"))
-        assert reply["type"] == "snapshot" and elapsed >= 0.02
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=10)
-    finally:
-        proc.kill()
-    assert proc.returncode == 0
+def test_cli_serves_reports_and_stops_on_sigterm(site, monkeypatch, capsys):
+    """``mmt serve link`` in this process; a real SIGTERM stops it (exit 0, final status)."""
+    import services.link.relay as relay_module
+    from mmt.cli import main
+
+    made: list[LinkRelay] = []
+    bind = relay_module.LinkRelay.bind
+
+    def recording_bind(self):
+        made.append(self)
+        return bind(self)
+
+    monkeypatch.setattr(relay_module.LinkRelay, "bind", recording_bind)
+    result: dict = {}
+
+    def operator() -> None:
+        if wait_until(lambda: bool(made) and made[0].wait_started(0), 10):
+            result["reply"], result["elapsed"] = ask(
+                made[0].endpoints.snapshot, envelope("snapshot_request")
+            )
+        os.kill(os.getpid(), signal.SIGTERM)  # the relay's handler stops it
+
+    thread = threading.Thread(target=operator, daemon=True)
+    thread.start()
+    argv = ["serve", "link", "--rtt", "20", "--site", site.endpoints.snapshot]
+    argv += ["--bind", "tcp://127.0.0.1:0", "--status-every", "0", "--duration", "30"]
+    t0 = time.monotonic()
+    assert main(argv) == 0
+    assert time.monotonic() - t0 < 15  # stopped by the signal, not by --duration
+    thread.join(5)
+    assert result["reply"]["type"] == "snapshot" and result["elapsed"] >= 0.02
+    err = capsys.readouterr().err
+    assert f"mmt operator --remote {made[0].endpoints.snapshot}" in err
     # the final status line counts the request (up) and the snapshot reply (down)
     last = err.strip().splitlines()[-1]
     assert last.startswith("link rtt-20ms: up 1 in, 1 forwarded"), last
-    assert "1 requesters" in last
+    assert "1 requesters" in last, last
+    assert made[0].counts["replies"]["forwarded"] == 1
 
 
 @pytest.mark.parametrize(

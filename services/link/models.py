@@ -42,6 +42,7 @@ jitter settings leaves the loss pattern as it was, and vice versa.
 
 from __future__ import annotations
 
+import bisect
 import csv
 import math
 from collections.abc import Sequence
@@ -206,19 +207,20 @@ class _Stream:
     def __init__(self, rng: np.random.Generator, kind: str) -> None:
         self.rng = rng
         self.kind = kind
-        self.buf = np.empty(0)
+        self.buf: list[float] = []
         self.i = 0
 
     def next(self) -> float:
         if self.i >= len(self.buf):
+            # a Python list: indexing it is several times faster than a numpy array
             if self.kind == "normal":
-                self.buf = self.rng.standard_normal(_BLOCK)
+                self.buf = self.rng.standard_normal(_BLOCK).tolist()
             else:
-                self.buf = self.rng.random(_BLOCK)
+                self.buf = self.rng.random(_BLOCK).tolist()
             self.i = 0
         v = self.buf[self.i]
         self.i += 1
-        return float(v)
+        return v
 
 
 def jitter_from_uniform(u: float, distribution: str) -> float:
@@ -258,11 +260,13 @@ class DelayLine:
         self._bad = False
         self._busy_until = -math.inf
         self._last_release = -math.inf
-        self._step_at = np.asarray([a for a, _ in config.steps], float)
-        self._step_ms = np.asarray([d for _, d in config.steps], float)
-        self._trace: tuple[np.ndarray, np.ndarray] | None = None
+        # plain lists and bisect: per-message lookups without numpy's per-call overhead
+        self._step_at = [float(a) for a, _ in config.steps]
+        self._step_ms = [float(d) for _, d in config.steps]
+        self._trace: tuple[list[float], list[float]] | None = None
         if config.trace_csv is not None:
-            self._trace = load_trace(config.trace_csv)
+            ts, ds = load_trace(config.trace_csv)
+            self._trace = (ts.tolist(), ds.tolist())
         self.counters = dict.fromkeys(
             ("sent", "lost_random", "lost_burst", "dropped_queue", "delivered"), 0
         )
@@ -274,14 +278,17 @@ class DelayLine:
         rel = t_s - self.origin_s
         if self._trace is not None:
             ts, ds = self._trace
-            if cfg.trace_interpolation == "linear":
-                return float(np.interp(rel, ts, ds))
-            i = int(np.searchsorted(ts, rel, side="right")) - 1
-            return float(ds[max(i, 0)])
-        if len(self._step_at):
-            i = int(np.searchsorted(self._step_at, rel, side="right")) - 1
+            i = bisect.bisect_right(ts, rel) - 1  # the last row at or before rel
+            if i < 0:
+                return ds[0]
+            if i >= len(ts) - 1 or cfg.trace_interpolation == "step":
+                return ds[i]
+            w = (rel - ts[i]) / (ts[i + 1] - ts[i])
+            return ds[i] + w * (ds[i + 1] - ds[i])
+        if self._step_at:
+            i = bisect.bisect_right(self._step_at, rel) - 1
             if i >= 0:
-                return float(self._step_ms[i])
+                return self._step_ms[i]
         return cfg.delay_ms
 
     def _jitter_ms(self) -> float:
@@ -352,11 +359,12 @@ class DelayLine:
         """
         times = np.asarray(send_times_s, float)
         sizes = np.zeros(len(times), int) if sizes_bytes is None else np.asarray(sizes_bytes)
-        out = np.empty(len(times))
-        for i, (t, n) in enumerate(zip(times, sizes, strict=True)):
-            r = self.release_time(float(t), int(n))
-            out[i] = np.nan if r is None else r
-        return out
+        if len(sizes) != len(times):
+            raise ValueError(f"sizes_bytes: {len(sizes)} sizes for {len(times)} send times")
+        release = self.release_time
+        pairs = zip(times.tolist(), sizes.astype(int).tolist(), strict=True)
+        out = [release(t, n) for t, n in pairs]
+        return np.array([math.nan if r is None else r for r in out], float)
 
 
 __all__ = [
