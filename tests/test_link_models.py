@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.stats import spearmanr
 
 from protocol.codec import ProtocolError
 from protocol.errors import UserError
@@ -228,10 +229,42 @@ def test_shipped_profiles_have_their_rtt():
     rtt = rtt[np.isfinite(rtt)]
     assert np.mean(rtt) == pytest.approx(10, abs=0.1)
     assert np.std(rtt) == pytest.approx(3, rel=0.05)
-    # at 1 kHz a message waits behind a later-drawn predecessor: the mean rises (documented)
+
+
+def test_correlated_jitter_keeps_the_marginal_and_the_order_cheap():
+    """Independent jitter with no overtaking inflates the mean at 1 kHz; drifting jitter not."""
     dense = np.arange(N) * 1e-3
-    up = DelayLine(PROFILES["5g"].up, 1).release_times(dense) - dense
-    assert 5.5 < np.nanmean(up) * 1000 < 8
+    drifting = PROFILES["intercontinental"].down
+    assert drifting.jitter_correlation_ms == 100
+    independent = drifting.model_copy(update={"jitter_correlation_ms": 0.0})
+    d_ind = (DelayLine(independent, 1).release_times(dense) - dense) * 1000
+    d_drift = (DelayLine(drifting, 1).release_times(dense) - dense) * 1000
+    assert np.mean(d_ind) > 90 + 15  # a message waits behind a slower predecessor
+    assert np.mean(d_drift) == pytest.approx(90, abs=4)
+
+
+@pytest.mark.parametrize("dist", ["normal", "uniform", "pareto", "exponential"])
+def test_correlated_jitter_statistics(dist):
+    tau_ms, period = 20.0, 0.01
+    cfg = DirectionConfig(
+        delay_ms=100.0,
+        jitter_ms=10.0,
+        jitter_distribution=dist,
+        jitter_correlation_ms=tau_ms,
+        reorder=True,
+    )
+    d, _ = delays_ms(cfg, 40_000, period_s=period)
+    rho = math.exp(-period * 1000 / tau_ms)  # 0.61; effective samples ~ N (1 - rho)/(1 + rho)
+    # effective n ~ 9700: standard error of the mean 0.1 ms
+    assert d.mean() == pytest.approx(100.0, abs=0.5)
+    assert d.std() == pytest.approx(10.0, rel=0.08 if dist == "pareto" else 0.04)
+    # a Gaussian copula with correlation rho has Spearman's rank correlation
+    # (6 / pi) asin(rho / 2), whatever the marginals (0.59 here; standard error ~0.01)
+    lag1 = spearmanr(d[:-1], d[1:]).statistic
+    assert lag1 == pytest.approx(6 / math.pi * math.asin(rho / 2), abs=0.03)
+    if dist == "uniform":
+        assert d.min() >= 100 - 10 * math.sqrt(3) - 1e-9
+        assert d.max() <= 100 + 10 * math.sqrt(3) + 1e-9
 
 
 def test_lte_loss_rate():
@@ -247,6 +280,7 @@ def test_profile_for_rtt():
     assert p.up.loss == 0.01
     with pytest.raises(ProtocolError, match="rtt_ms"):
         profile_for_rtt(-1)
+    assert profile_for_rtt(100, 10, jitter_correlation_ms=0).up.jitter_correlation_ms == 0
 
 
 def test_load_profile_names_and_files(tmp_path):

@@ -88,6 +88,13 @@ class DirectionConfig(BaseModel):
         description="normal; uniform (half-width sqrt(3) x jitter); pareto (shape 3, "
         "heavy right tail) or exponential, both shifted to zero mean. Clipped at delay 0.",
     )
+    jitter_correlation_ms: Ms = Field(
+        0.0,
+        description="0: independent jitter per message. > 0: the jitter is a stationary "
+        "Gauss-Markov (Ornstein-Uhlenbeck) process in send time with this time constant, "
+        "mapped to the named distribution (Gaussian copula): same mean and spread, but "
+        "messages sent close together see similar delays, as on a real path.",
+    )
     loss: Probability = Field(0.0, description="Bernoulli loss probability per message.")
     ge_p_good_to_bad: Probability = Field(0.0, description="Gilbert–Elliott p (good -> bad).")
     ge_p_bad_to_good: Probability = Field(
@@ -255,8 +262,11 @@ class DelayLine:
         )
         self._loss = _Stream(loss_rng, "uniform")
         self._ge = _Stream(ge_rng, "uniform")
-        dist = "normal" if config.jitter_distribution == "normal" else "uniform"
+        correlated = config.jitter_correlation_ms > 0
+        dist = "normal" if config.jitter_distribution == "normal" or correlated else "uniform"
         self._jitter = _Stream(jitter_rng, dist)
+        self._z: float | None = None  # the correlated jitter's standard-normal state
+        self._z_time = 0.0
         self._bad = False
         self._busy_until = -math.inf
         self._last_release = -math.inf
@@ -291,12 +301,26 @@ class DelayLine:
                 return self._step_ms[i]
         return cfg.delay_ms
 
-    def _jitter_ms(self) -> float:
+    def _jitter_ms(self, t_s: float) -> float:
         cfg = self.config
         if cfg.jitter_ms == 0:
             return 0.0
         v = self._jitter.next()
-        if cfg.jitter_distribution != "normal":
+        if cfg.jitter_correlation_ms > 0:
+            # exact OU step: z(t) = rho z(t0) + sqrt(1 - rho^2) N(0, 1), rho = exp(-dt / tau);
+            # stationary N(0, 1) at every step, so the marginal below is the named one
+            if self._z is None:
+                self._z = v
+            else:
+                dt = max(0.0, t_s - self._z_time)
+                rho = math.exp(-dt * 1000.0 / cfg.jitter_correlation_ms)
+                self._z = rho * self._z + math.sqrt(1.0 - rho * rho) * v
+            self._z_time = t_s
+            v = self._z
+            if cfg.jitter_distribution != "normal":
+                u = 0.5 * math.erfc(-v / math.sqrt(2.0))  # standard normal CDF
+                v = jitter_from_uniform(min(u, 1.0 - 1e-16), cfg.jitter_distribution)
+        elif cfg.jitter_distribution != "normal":
             v = jitter_from_uniform(v, cfg.jitter_distribution)
         return cfg.jitter_ms * v
 
@@ -339,7 +363,7 @@ class DelayLine:
             self._busy_until = ready
         why = self._lost()
         # drawn for lost messages too, so the jitter sequence does not depend on the losses
-        delay = max(0.0, self.base_delay_ms(t) + self._jitter_ms())
+        delay = max(0.0, self.base_delay_ms(t) + self._jitter_ms(t))
         if why is not None:
             self.counters[why] += 1
             return None

@@ -59,7 +59,11 @@ class LinkProfile(BaseModel):
         """One line: RTT, jitter, loss, bandwidth, distribution."""
         parts = [f"RTT {self.rtt_ms:g} ms"]
         if self.rtt_jitter_ms:
-            parts.append(f"+- {self.rtt_jitter_ms:.3g} ms ({self.down.jitter_distribution})")
+            drift = self.down.jitter_correlation_ms
+            parts.append(
+                f"+- {self.rtt_jitter_ms:.3g} ms ({self.down.jitter_distribution}"
+                + (f", drifting over {drift:g} ms)" if drift else ")")
+            )
         loss = max(self.up.mean_loss(), self.down.mean_loss())
         if loss:
             burst = self.down.ge_p_good_to_bad > 0 or self.up.ge_p_good_to_bad > 0
@@ -88,6 +92,10 @@ def symmetric(name: str, description: str, **direction: object) -> LinkProfile:
 
 
 _S2 = math.sqrt(2.0)
+#: Time constant of the shipped profiles' jitter (our choice, not a measurement): the delay
+#: drifts over ~100 ms instead of jumping per message, so that "no overtaking" at 1 kHz
+#: does not inflate the mean delay (independent jitter of 15 ms at 1 kHz: +21 ms; this: +2 ms).
+DRIFT_MS = 100.0
 
 #: The shipped profiles (``mmt serve link --list-profiles`` prints them).
 PROFILES: dict[str, LinkProfile] = {
@@ -106,6 +114,7 @@ PROFILES: dict[str, LinkProfile] = {
             "public 5G: 10 +- 3 ms RTT, normal jitter, 0.01 % loss",
             delay_ms=5.0,
             jitter_ms=3.0 / _S2,
+            jitter_correlation_ms=DRIFT_MS,
             loss=1e-4,
         ),
         symmetric(
@@ -115,6 +124,7 @@ PROFILES: dict[str, LinkProfile] = {
             delay_ms=25.0,
             jitter_ms=20.0 / _S2,
             jitter_distribution="pareto",
+            jitter_correlation_ms=DRIFT_MS,
             ge_p_good_to_bad=0.00125,
             ge_p_bad_to_good=0.25,
         ),
@@ -123,12 +133,14 @@ PROFILES: dict[str, LinkProfile] = {
             "intercontinental WAN (NL-India 179 ms): 180 +- 21 ms RTT, normal jitter",
             delay_ms=90.0,
             jitter_ms=15.0,
+            jitter_correlation_ms=DRIFT_MS,
         ),
         symmetric(
             "geo-satellite",
             "geostationary satellite: 600 +- 14 ms RTT, 0.1 % loss, 10 Mbit/s",
             delay_ms=300.0,
             jitter_ms=10.0,
+            jitter_correlation_ms=DRIFT_MS,
             loss=1e-3,
             bandwidth_kbps=10_000.0,
         ),
@@ -138,23 +150,31 @@ PROFILES: dict[str, LinkProfile] = {
             "real Earth-Mars light time is minutes), 1 Mbit/s",
             delay_ms=2500.0,
             jitter_ms=50.0,
+            jitter_correlation_ms=DRIFT_MS,
             bandwidth_kbps=1000.0,
         ),
     )
 }
 
 
-def profile_for_rtt(rtt_ms: float, jitter_ms: float = 0.0, loss: float = 0.0) -> LinkProfile:
+def profile_for_rtt(
+    rtt_ms: float,
+    jitter_ms: float = 0.0,
+    loss: float = 0.0,
+    jitter_correlation_ms: float = DRIFT_MS,
+) -> LinkProfile:
     """A symmetric profile with round trip ``rtt_ms`` +- ``jitter_ms`` (standard deviations).
 
-    Each direction gets ``rtt_ms / 2`` and ``jitter_ms / sqrt(2)`` (normal) and
-    the Bernoulli ``loss`` per message. :class:`ProtocolError` naming the
-    argument if a value is out of range.
+    Each direction gets ``rtt_ms / 2`` and ``jitter_ms / sqrt(2)`` (normal,
+    drifting with time constant ``jitter_correlation_ms`` like the shipped
+    profiles; 0 = independent per message) and the Bernoulli ``loss`` per
+    message. :class:`ProtocolError` naming the argument if a value is out of range.
     """
     for name, value, high in (
         ("rtt_ms", rtt_ms, 2 * MAX_DELAY_MS),
         ("jitter_ms", jitter_ms, 2 * MAX_DELAY_MS),
         ("loss", loss, 1.0),
+        ("jitter_correlation_ms", jitter_correlation_ms, MAX_DELAY_MS),
     ):
         if not (isinstance(value, int | float) and math.isfinite(value) and 0 <= value <= high):
             raise ProtocolError(f"{name}: must be in [0, {high:g}], got {value!r}", name)
@@ -163,6 +183,7 @@ def profile_for_rtt(rtt_ms: float, jitter_ms: float = 0.0, loss: float = 0.0) ->
         f"{rtt_ms:g} +- {jitter_ms:g} ms RTT, loss {loss:g}",
         delay_ms=float(rtt_ms) / 2,
         jitter_ms=float(jitter_ms) / _S2,
+        jitter_correlation_ms=float(jitter_correlation_ms),
         loss=float(loss),
     )
 
