@@ -247,6 +247,32 @@ def test_jitter_keeps_the_order_through_the_relay(site):
     assert np.std(late) > 0.003  # and the jitter is there
 
 
+def test_a_delay_step_counts_from_the_relay_start(site):
+    stepped = symmetric("step", "", delay_ms=10.0, steps=[(1.0, 120.0)])
+    relay, thread = start_relay(site, stepped, status_every_s=0)
+    t_start = time.time()
+    sub = subscribe(relay.endpoints.updates, b"robot")
+    before, after = [], []
+    try:
+        deadline = time.monotonic() + 20
+        while len(after) < 20 and time.monotonic() < deadline:
+            if sub.poll(100):
+                msg = msgpack.unpackb(sub.recv_multipart()[1])
+                late = time.time() - msg["sent"]
+                # sent well before / after the step at 1 s (0.1 s margin for clock reading)
+                if msg["sent"] < t_start + 0.9:
+                    before.append(late)
+                elif msg["sent"] > t_start + 1.1:
+                    after.append(late)
+    finally:
+        sub.close(0)
+        relay.stop()
+        thread.join(5)
+    assert before and len(after) == 20
+    assert 0.010 <= np.median(before) < 0.03
+    assert 0.120 <= np.median(after) < 0.14
+
+
 def test_loss_drops_and_counts(site):
     lossy = symmetric("lossy", "", delay_ms=5.0, loss=0.5)
     relay, thread = start_relay(site, lossy, status_every_s=0, seed=3)
