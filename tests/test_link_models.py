@@ -7,6 +7,7 @@ Tolerances are a few standard errors of the estimate for the sample size used
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -303,3 +304,10 @@ def test_load_profile_names_and_files(tmp_path):
     (tmp_path / "m.yaml").write_text("name: m\nboth: {trace_csv: missing.csv}\n")
     with pytest.raises(ProtocolError, match="cannot read"):
         load_profile(tmp_path / "m.yaml")
+
+
+def test_the_readme_example_runs(capsys):
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    code = text.split("<!-- link-api -->", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    exec(compile(code, "README.md", "exec"), {})
+    assert "RTT 180 ms" in capsys.readouterr().out
