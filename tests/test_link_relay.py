@@ -11,10 +11,13 @@ bounds leave room for a loaded 2-core machine.
 
 from __future__ import annotations
 
+import http.server
 import os
 import signal
+import socket
 import threading
 import time
+import urllib.request
 
 import msgpack
 import numpy as np
@@ -300,8 +303,25 @@ def test_bad_endpoints_are_one_line_errors(site):
         taken.bind()
 
 
+class Hello(http.server.BaseHTTPRequestHandler):
+    def do_GET(self) -> None:  # noqa: N802 - http.server's name
+        self.send_response(200)
+        self.send_header("Content-Length", "5")
+        self.end_headers()
+        self.wfile.write(b"hello")
+
+    def log_message(self, *args) -> None:
+        pass
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def test_cli_serves_reports_and_stops_on_sigterm(site, monkeypatch, capsys):
-    """``mmt serve link`` in this process; a real SIGTERM stops it (exit 0, final status)."""
+    """``mmt serve link`` in this process, with the HTTP proxy; a real SIGTERM stops both."""
     import services.link.relay as relay_module
     from mmt.cli import main
 
@@ -315,22 +335,33 @@ def test_cli_serves_reports_and_stops_on_sigterm(site, monkeypatch, capsys):
     monkeypatch.setattr(relay_module.LinkRelay, "bind", recording_bind)
     result: dict = {}
 
+    upstream = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Hello)
+    threading.Thread(target=upstream.serve_forever, daemon=True).start()
+    http_port = free_port()
+
     def operator() -> None:
         if wait_until(lambda: bool(made) and made[0].wait_started(0), 10):
             result["reply"], result["elapsed"] = ask(
                 made[0].endpoints.snapshot, envelope("snapshot_request")
             )
+            t0 = time.monotonic()
+            with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/", timeout=10) as r:
+                result["http"] = (r.read(), time.monotonic() - t0)
         os.kill(os.getpid(), signal.SIGTERM)  # the relay's handler stops it
 
     thread = threading.Thread(target=operator, daemon=True)
     thread.start()
     argv = ["serve", "link", "--rtt", "20", "--site", site.endpoints.snapshot]
     argv += ["--bind", "tcp://127.0.0.1:0", "--status-every", "0", "--duration", "30"]
+    argv += ["--http-upstream", f"http://127.0.0.1:{upstream.server_address[1]}"]
+    argv += ["--http-bind", f"127.0.0.1:{http_port}"]
     t0 = time.monotonic()
     assert main(argv) == 0
     assert time.monotonic() - t0 < 15  # stopped by the signal, not by --duration
     thread.join(5)
+    upstream.shutdown()
     assert result["reply"]["type"] == "snapshot" and result["elapsed"] >= 0.02
+    assert result["http"][0] == b"hello" and result["http"][1] >= 0.02  # request up, reply down
     err = capsys.readouterr().err
     assert f"mmt operator --remote {made[0].endpoints.snapshot}" in err
     # the final status line counts the request (up) and the snapshot reply (down)
