@@ -544,12 +544,6 @@ def test_strokes_across_a_sphere_on_a_table_estimate_both_without_mixing_them(tm
             assert u.fields["residual_mm"] <= 0.5
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="estimator defect under control-point noise: with 2 mm noise on the 12.5 mm ball, "
-    "seed 3, every pose fit has a residual below 0.3 mm (so the gate never acts) while the "
-    "published surface ends 7.5 mm from the truth (20-50 mm with other seeds and noise levels)",
-)
 def test_a_fit_no_pose_explains_is_not_published():
     """A badly perceived shape (2 mm control-point noise on a 12.5 mm ball): the pose fit
     cannot explain the contacts, so no pose correction goes out - only the stiffness."""
@@ -561,8 +555,75 @@ def test_a_fit_no_pose_explains_is_not_published():
     assert site.model_error("ball")["stiffness"] <= 0.05
     for f in corrections:
         assert "pose" not in f or f["residual_mm"] <= 0.5, f
-    # the gate really acted: fits were made whose residual kept their pose back
-    assert site.counters["withheld_fits"] > 0
+    # the gate really acted: fits were made that explained the contacts no better than
+    # chance (the shape's own error), and the published pose stayed where it was right
+    assert site.counters["withheld_fits"] > 0 and site.counters["chance_fits"] > 0
+    assert site.model_error("ball")["surface_mm"] <= 0.1
+
+
+#: A published correction never makes the pose worse than this (mm) beyond the start error.
+NEVER_WORSE_MM = 0.25
+
+
+@pytest.mark.parametrize(
+    ("noise_mm", "offset", "seed"),
+    [(0.3, "[3, -2, 2]", 5), (1.0, "0", 6), (1.0, "[-2, 3, 2]", 7), (2.0, "[2, 2, -3]", 8)],
+)
+def test_published_corrections_never_make_the_pose_worse_under_shape_noise(noise_mm, offset, seed):
+    """Property (fixed seeds, noise levels and offsets): the true surface error of the
+    published model, checked every 50 ms, never exceeds its start value by more than
+    NEVER_WORSE_MM; and where the noise is small against the offset it is corrected
+    (to within the 1 mm deadband: a shape 0.3 mm off biases the fit by up to ~0.5 mm)."""
+    perception = (
+        f"perception: {{control_point_noise_mm: {noise_mm}, position_error_mm: {offset}, "
+        "stiffness_error_pct: 25}"
+    )
+    site = RemoteSite.from_scene(parse_scene(ball_scene(perception)), seed=seed)
+    site.step(0.001)
+    start = site.model_error("ball")["surface_mm"]
+    worst = start
+    for d in FIVE:
+        d = np.asarray(d, float) / np.linalg.norm(d)
+        for target, seconds in (
+            (d * (R_BALL + 6 * MM), 0.25),
+            (d * (R_BALL - 4 * MM), 0.45),
+            (d * (R_BALL + 6 * MM), 0.2),
+        ):
+            site.command(target)
+            for _ in range(round(seconds / 0.05)):
+                site.step(0.05)
+                worst = max(worst, site.model_error("ball")["surface_mm"])
+    assert worst <= start + NEVER_WORSE_MM, (start, worst)
+    if noise_mm <= 0.3 and start > 1.0:  # corrected to within the deadband (1 mm)
+        assert site.model_error("ball")["surface_mm"] <= 1.0
+
+
+def test_the_stated_shape_error_of_control_point_noise_is_what_it_does():
+    """perception.SHAPE_SIGMA_FACTOR / SHAPE_CORRELATION_FACTOR against the real normal
+    error of noisy spheres (independent: distances to their fine meshes)."""
+    from services.remote_site.perception import (
+        SHAPE_SIGMA_FACTOR,
+        noisy_surfaces,
+        shape_correlation,
+    )
+
+    ball = sphere()
+    corr = shape_correlation([ball])
+    rng = np.random.default_rng(0)
+    dirs = rng.normal(size=(150, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    sigma = 0.02
+    errors = []
+    for k in range(10):
+        mesh = tessellate(noisy_surfaces([ball], sigma, np.random.default_rng(k)), 0.002)
+        cm = ContactMesh.from_mesh(mesh.vertices, mesh.faces, mesh.normals, 0.002)
+        errors.append(cm.query_many(dirs)[0])  # the true surface point's distance
+    errors = np.array(errors)
+    assert errors.std() / sigma == pytest.approx(SHAPE_SIGMA_FACTOR, rel=0.25)
+    # correlation of the error at pairs about one correlation length apart: exp(-1/2)
+    dist = np.linalg.norm(dirs[:, None] - dirs[None], axis=2)
+    near = (dist > 0.8 * corr) & (dist < 1.2 * corr)
+    assert np.corrcoef(errors.T)[near].mean() == pytest.approx(math.exp(-0.5), abs=0.15)
 
 
 def test_one_press_corrects_a_lateral_offset_on_a_curved_surface():

@@ -23,8 +23,21 @@ Per discovered object, an :class:`ObjectEstimator` keeps
   so directions the contacts do not constrain (a sphere's rotation, a table's
   in-plane position) stay where perception put them. The samples are kept
   in the perceived object frame, so a free object may move between them.
+* a **gate** on every fit: the published surface has its own shape error
+  (perception's control-point noise, ``model_sigma``), the same for all
+  contacts within its correlation length, so it enters each sample's sigma
+  once per neighbourhood (:meth:`ObjectEstimator.sigmas`), not once per
+  sample; a fit is *accepted* only if its RMS residual is below
+  ``max_residual_m`` and it lowers the cost below that of the last accepted
+  pose by more than the chi-square quantile of ``significance`` (a fit of 7
+  parameters lowers it by chi2(7) by chance alone). Otherwise the accepted
+  pose stands (``verdict`` ``"residual"`` / ``"chance"``). Before, a fit
+  of 7 parameters to a few bumps of a noisy shape (2 mm noise on a 12.5 mm
+  ball) "explained" the contacts to 0.3 mm with the surface 8-26 mm from the
+  truth; with the gate no correction made the pose worse (tests: the fit no
+  pose explains, the never-worse property over noise levels and offsets).
 
-The estimate is ``T_est = T_perceived ∘ G^-1``; :class:`CorrectionPolicy`
+The estimate is ``T_est = T_perceived ∘ G^-1`` of the accepted ``G``; :class:`CorrectionPolicy`
 decides when it differs enough from what was published to send a correction:
 a deadband (default 1 mm of normal surface displacement anywhere on the
 object, :func:`surface_shift`, or 10 % stiffness), plus a *settled*
@@ -45,6 +58,7 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import chi2
 
 from services.remote_site.contact import ROW, ContactMesh
 from services.remote_site.frames import Similarity, matrix_rotation_vector, rotation_vector_matrix
@@ -86,6 +100,10 @@ class EstimatorConfig:
     association_m: float = 0.01  # a contact belongs to an object whose surface is this close
     association_cos: float = 0.7  # ... and whose normal there is within 45 deg of the measured
     max_residual_m: float = 5e-4  # a pose fit with a larger RMS residual is not published
+    # a fit is published only if it explains the contacts better than the pose published
+    # before by more than chance would (chi-square test on the cost drop, this false-alarm
+    # probability with as many degrees of freedom as fitted parameters)
+    significance: float = 1e-3
     deadband_m: float = 1e-3
     deadband_stiffness: float = 0.10
     settle_fraction: float = 0.25
@@ -99,6 +117,8 @@ class EstimatorConfig:
                 raise ValueError(f"estimation.{name}: must be > 0")
         if not 0 < self.settle_fraction <= 1:
             raise ValueError("estimation.settle_fraction: must be in (0, 1]")
+        if not 0 < self.significance < 1:
+            raise ValueError("estimation.significance: must be in (0, 1)")
 
 
 class StiffnessRLS:
@@ -198,6 +218,52 @@ def _huber(a: np.ndarray, limit: float | None) -> tuple[np.ndarray, np.ndarray]:
     return weight, rho
 
 
+def _data_cost(
+    mesh: ContactMesh,
+    points: np.ndarray,
+    g: Similarity,
+    sigmas: np.ndarray,
+    normals: np.ndarray | None,
+    normal_sigmas: np.ndarray,
+    huber: float | None,
+    normal_huber: float | None,
+) -> tuple[float, tuple[np.ndarray | None, ...]]:
+    """The data terms of :func:`fit_similarity`'s cost at ``g`` and what its step needs."""
+    w = g.apply(points)
+    d, _, n, grad = mesh.query_many(w)
+    ok = np.isfinite(d)
+    w, d, n, grad, sig = w[ok], d[ok], n[ok], grad[ok], sigmas[ok]
+    wd, rho = _huber(np.abs(d), huber)
+    cost = float(np.sum(rho / sig**2))
+    e = m = wn = None
+    if normals is not None:
+        m = g.apply_direction(normals[ok])
+        e = m - n
+        nsig = normal_sigmas[ok]
+        wn, rho_n = _huber(np.linalg.norm(e, axis=1), normal_huber)
+        cost += float(np.sum(rho_n / nsig**2))
+        wn = wn / nsig**2
+    return cost, (w, d, n, grad, wd / sig**2, e, m, wn)
+
+
+def similarity_cost(
+    mesh: ContactMesh,
+    points: np.ndarray,
+    g: Similarity,
+    sigma: float | np.ndarray,
+    huber: float | None = None,
+    normals: np.ndarray | None = None,
+    normal_sigma: float | np.ndarray = 0.02,
+    normal_huber: float | None = 0.2,
+) -> float:
+    """The data part of :func:`fit_similarity`'s cost (no prior) at ``g``: a chi-square
+    statistic when the sigmas are the residuals' real standard deviations."""
+    n_pts = points.shape[0]
+    sigmas = np.broadcast_to(np.asarray(sigma, float), (n_pts,))
+    nsig = np.broadcast_to(np.asarray(normal_sigma, float), (n_pts,))
+    return _data_cost(mesh, points, g, sigmas, normals, nsig, huber, normal_huber)[0]
+
+
 def fit_similarity(
     mesh: ContactMesh,
     points: np.ndarray,
@@ -208,7 +274,7 @@ def fit_similarity(
     huber: float | None = None,
     scale: bool = True,
     normals: np.ndarray | None = None,
-    normal_sigma: float = 0.02,
+    normal_sigma: float | np.ndarray = 0.02,
     normal_huber: float | None = 0.2,
 ) -> tuple[Similarity, float]:
     """Similarity ``G`` that puts ``points (n, 3)`` onto the surface of ``mesh`` (local units).
@@ -216,7 +282,7 @@ def fit_similarity(
     Minimises, by Levenberg-Marquardt (a step is kept only if it lowers the cost),
 
         sum_i rho(dist(G p_i, M) / sigma_i)                 point-to-plane
-      + sum_i rho(|R_G m_i - n_M(G p_i)| / normal_sigma)     measured normals m_i
+      + sum_i rho(|R_G m_i - n_M(G p_i)| / normal_sigma_i)   measured normals m_i
       + |log G / prior|^2
 
     with ``rho`` quadratic, linear beyond the Huber limits, ``dist`` the signed
@@ -225,31 +291,21 @@ def fit_similarity(
     surface (where a sphere is, not only how far along one normal); its
     Jacobian uses the mesh's normal gradient (a discrete shape operator).
     ``prior`` is (translation, rotation in radians, relative scale): the prior
-    standard deviations of ``G`` around the identity; ``sigma`` a number or one
-    per point. Returns ``G`` and the RMS distance residual.
+    standard deviations of ``G`` around the identity; ``sigma`` and
+    ``normal_sigma`` a number or one per point. Returns ``G`` and the RMS
+    distance residual.
     """
     n_pts = points.shape[0]
     sigmas = np.broadcast_to(np.asarray(sigma, float), (n_pts,))
+    nsigmas = np.broadcast_to(np.asarray(normal_sigma, float), (n_pts,))
     n_par = 7 if scale else 6
     sig_t, sig_r, sig_s = prior
     lam = np.diag([1 / sig_r**2] * 3 + [1 / sig_t**2] * 3 + ([1 / sig_s**2] if scale else []))
 
     def evaluate(g: Similarity) -> tuple[float, tuple[np.ndarray, ...]]:
-        w = g.apply(points)
-        d, _, n, grad = mesh.query_many(w)
-        ok = np.isfinite(d)
-        w, d, n, grad, sig = w[ok], d[ok], n[ok], grad[ok], sigmas[ok]
-        wd, rho = _huber(np.abs(d), huber)
-        cost = float(np.sum(rho / sig**2))
-        e = m = wn = None
-        if normals is not None:
-            m = g.apply_direction(normals[ok])
-            e = m - n
-            wn, rho_n = _huber(np.linalg.norm(e, axis=1), normal_huber)
-            cost += float(np.sum(rho_n) / normal_sigma**2)
+        cost, state = _data_cost(mesh, points, g, sigmas, normals, nsigmas, huber, normal_huber)
         params = _log_params(g, scale)
-        cost += float(params @ lam @ params)
-        return cost, (w, d, n, grad, wd / sig**2, e, m, wn)
+        return cost + float(params @ lam @ params), state
 
     g = start
     cost, state = evaluate(g)
@@ -272,7 +328,7 @@ def fit_similarity(
             # e = R_G m - n(w): de = -[m]x dtheta - S J_w delta
             j_e = -np.einsum("iab,ibk->iak", grad, j_w)
             j_e[:, :, 0:3] -= _skew(m)
-            we = wn / normal_sigma**2
+            we = wn  # Huber weight / normal_sigma_i^2
             j_e_flat = j_e.reshape(-1, n_par)
             we_flat = np.repeat(we, 3)
             h += (j_e_flat * we_flat[:, None]).T @ j_e_flat
@@ -336,6 +392,10 @@ class ObjectEstimator:
     perceived : Similarity, T_perceived (local -> site metres) at the start
     stiffness : published stiffness, N/m (the RLS starts there)
     radius : tool radius, m
+    model_sigma : standard deviation of the published surface's own shape error
+        (perception's control-point noise), local units; 0 for an exact shape
+    correlation : the distance over which that shape error is correlated (the
+        control-point spacing), local units
     """
 
     def __init__(
@@ -345,13 +405,24 @@ class ObjectEstimator:
         stiffness: float,
         radius: float,
         config: EstimatorConfig,
+        model_sigma: float = 0.0,
+        correlation: float = 1.0,
     ) -> None:
+        if not (math.isfinite(model_sigma) and model_sigma >= 0):
+            raise ValueError(f"model_sigma: must be a finite number >= 0, got {model_sigma!r}")
+        if not (math.isfinite(correlation) and correlation > 0):
+            raise ValueError(f"correlation: must be a finite number > 0, got {correlation!r}")
         self.mesh = mesh
+        self.model_sigma = float(model_sigma)
+        self.correlation = float(correlation)
         self.perceived = perceived
         self.radius = radius
         self.config = config
         self.rls = StiffnessRLS(stiffness, config.forgetting)
-        self.g = Similarity()  # perceived local -> published-surface local
+        self.g = Similarity()  # the latest fit: perceived local -> published-surface local
+        self.accepted = Similarity()  # the latest fit that passed the gate (what is published)
+        self.verdict: str | None = None  # the latest fit's: "accepted", "residual", "chance"
+        self.fit_residual_m: float | None = None  # the latest fit's RMS residual
         self.samples: deque[_Sample] = deque(maxlen=config.max_samples)
         self.new_samples = 0
         self.total_samples = 0
@@ -363,7 +434,7 @@ class ObjectEstimator:
         self._prev_normal = np.zeros(3)
         self._episode_depth = 0.0
         self._last_tool: np.ndarray | None = None
-        self.residual_m: float | None = None
+        self.residual_m: float | None = None  # RMS residual of the accepted fit, m
         self._estimate: Similarity | None = None
         self.trusted_stiffness: float | None = None  # the last stiffness that was ready
         self._row = np.empty(ROW)
@@ -371,9 +442,9 @@ class ObjectEstimator:
 
     # -- the estimate ------------------------------------------------------------
     def estimate(self) -> Similarity:
-        """T_est (local -> site metres) = T_perceived ∘ G^-1."""
+        """T_est (local -> site metres) = T_perceived ∘ G^-1, G the accepted fit."""
         if self._estimate is None:
-            self._estimate = self.perceived.compose(self.g.inverse())
+            self._estimate = self.perceived.compose(self.accepted.inverse())
         return self._estimate
 
     def set_perceived(self, perceived: Similarity) -> None:
@@ -505,13 +576,14 @@ class ObjectEstimator:
         b = max(self.rls.damping, 0.0)
         depth = np.clip((forces - b * rates) / max(k, 1e-9), 0.0, None)
         points = tools - ((self.radius - depth) / scale)[:, None] * normals
-        # a relative stiffness error e moves a point by e * depth: deep samples count less
-        sigma = np.hypot(cfg.measurement_sigma_m, cfg.stiffness_sigma * depth) / scale
+        sigma, normal_sigma = self.sigmas(points, depth)
         prior = (
             cfg.prior_translation_m / scale,
             cfg.prior_rotation_rad,
             cfg.prior_scale,
         )
+        huber = cfg.huber_m / scale
+        fit_normals = normals if cfg.use_normals else None
         self.g, rms = fit_similarity(
             self.mesh,
             points,
@@ -519,14 +591,60 @@ class ObjectEstimator:
             sigma,
             prior,
             cfg.fit_iterations,
-            cfg.huber_m / scale,
+            huber,
             cfg.estimate_scale,
-            normals if cfg.use_normals else None,
-            cfg.normal_sigma_rad,
+            fit_normals,
+            normal_sigma,
         )
-        self.residual_m = rms * scale / self.g.scale
-        self._estimate = None
+        self.fit_residual_m = rms * scale / self.g.scale
+        # the gate: a fit is published only if it explains the contacts, and explains
+        # them better than the accepted pose by more than chance (noise, shape error) would
+        args = (huber, fit_normals, normal_sigma)
+        drop = similarity_cost(self.mesh, points, self.accepted, sigma, *args) - similarity_cost(
+            self.mesh, points, self.g, sigma, *args
+        )
+        if self.fit_residual_m > cfg.max_residual_m:
+            self.verdict = "residual"
+        elif drop <= chance_drop(cfg.significance, 7 if cfg.estimate_scale else 6):
+            self.verdict = "chance"
+        else:
+            self.verdict = "accepted"
+            self.accepted = self.g
+            self.residual_m = self.fit_residual_m
+            self._estimate = None
         return True
+
+    def sigmas(self, points: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Standard deviations of the distance (local units) and normal (rad) residuals of
+        the surface points ``points (n, 3)`` (local) at penetrations ``depth (n,)`` (m).
+
+        Distance: measurement noise, and a relative stiffness error ``e`` moving a point
+        by ``e * depth`` (deep samples count less). Shape error of the published surface
+        (``model_sigma``) is the same for every contact within ``correlation`` of each
+        other: ``m`` samples of one place carry one observation of it, not ``m``, so each
+        gets ``m * model_sigma^2`` (``m`` a Gaussian-kernel count of its neighbours), and
+        the normals ``m * (model_sigma / correlation)^2``. Without that, many contacts on
+        a few bumps of a noisy surface look like overwhelming evidence for a pose that
+        fits the bumps.
+        """
+        cfg = self.config
+        scale = self.perceived.scale
+        var = (cfg.measurement_sigma_m**2 + (cfg.stiffness_sigma * depth) ** 2) / scale**2
+        nvar = np.full(points.shape[0], cfg.normal_sigma_rad**2)
+        if self.model_sigma > 0:
+            d2 = np.sum((points[:, None, :] - points[None, :, :]) ** 2, axis=2)
+            m = np.sum(np.exp(-0.5 * d2 / self.correlation**2), axis=1)
+            var = var + m * self.model_sigma**2
+            nvar = nvar + m * (self.model_sigma / self.correlation) ** 2
+        return np.sqrt(var), np.sqrt(nvar)
+
+
+def chance_drop(probability: float, parameters: int) -> float:
+    """The cost drop a fit of ``parameters`` parameters exceeds by chance with ``probability``
+    when the old pose is right: the chi-square quantile (cost = sum of squared normalised
+    residuals, so the drop of a least-squares fit is chi-square with that many degrees of
+    freedom, Wilks)."""
+    return float(chi2.isf(probability, parameters))
 
 
 @dataclass
@@ -576,7 +694,9 @@ __all__ = [
     "ObjectEstimator",
     "Published",
     "StiffnessRLS",
+    "chance_drop",
     "fit_similarity",
+    "similarity_cost",
     "surface_probes",
     "surface_shift",
 ]

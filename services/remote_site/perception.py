@@ -37,6 +37,12 @@ from services.remote_site.world import TrueObject
 from tessellator.surface import NurbsSurface
 
 MAX_STIFFNESS = 1e5  # protocol.scene.MaterialModel's limit: a belief must stay publishable
+#: Control-point noise sigma moves a degree-2 surface along its normal by about
+#: SHAPE_SIGMA_FACTOR * sigma (std dev; the basis functions average the noise), and the
+#: error at two points correlates like exp(-d^2 / 2L^2), L = SHAPE_CORRELATION_FACTOR times
+#: the control-point spacing. Measured on the rational sphere (0.54, 0.5; test_remote_site_core).
+SHAPE_SIGMA_FACTOR = 0.55
+SHAPE_CORRELATION_FACTOR = 0.5
 
 
 @dataclass(frozen=True)
@@ -49,6 +55,9 @@ class Belief:
     material: MaterialModel
     discovery_s: float
     noisy: bool  # surfaces differ from the truth
+    #: std dev of the published surface's normal error, local units: what perception
+    #: states as the uncertainty of its shape (the estimator's residual floor)
+    shape_sigma: float = 0.0
 
 
 def object_rng(seed: int, name: str) -> np.random.Generator:
@@ -109,7 +118,37 @@ def perceive(obj: TrueObject, config: PerceptionModel, seed: int) -> Belief:
     m = obj.material
     believed_k = min(m.stiffness * (1 + config.stiffness_error_pct / 100), MAX_STIFFNESS)
     material = m.model_copy(update={"stiffness": believed_k})
-    return Belief(obj.name, surfaces, error, material, float(config.discovery_s), sigma_local > 0)
+    return Belief(
+        obj.name,
+        surfaces,
+        error,
+        material,
+        float(config.discovery_s),
+        sigma_local > 0,
+        SHAPE_SIGMA_FACTOR * sigma_local,
+    )
 
 
-__all__ = ["Belief", "noisy_surfaces", "object_rng", "perceive"]
+def shape_correlation(surfaces: list[NurbsSurface]) -> float:
+    """Distance (local units) over which control-point noise moves the surface together:
+    ``SHAPE_CORRELATION_FACTOR`` times the median distance between neighbouring distinct
+    control points."""
+    gaps = []
+    for s in surfaces:
+        cp = s.control_points
+        for axis in (0, 1):
+            d = np.linalg.norm(np.diff(cp, axis=axis), axis=-1).ravel()
+            gaps.append(d[d > 1e-12 * max(float(np.max(d, initial=0.0)), 1e-300)])
+    gaps = np.concatenate(gaps) if gaps else np.zeros(0)
+    return SHAPE_CORRELATION_FACTOR * (float(np.median(gaps)) if gaps.size else 1.0)
+
+
+__all__ = [
+    "Belief",
+    "SHAPE_CORRELATION_FACTOR",
+    "SHAPE_SIGMA_FACTOR",
+    "shape_correlation",
+    "noisy_surfaces",
+    "object_rng",
+    "perceive",
+]

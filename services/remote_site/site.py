@@ -53,7 +53,7 @@ from services.remote_site.estimation import (
     surface_shift,
 )
 from services.remote_site.frames import Similarity
-from services.remote_site.perception import Belief, perceive
+from services.remote_site.perception import Belief, perceive, shape_correlation
 from services.remote_site.robot import ContactReading, Robot, RobotConfig
 from services.remote_site.world import Environment, TrueObject
 from tessellator.api import tessellate
@@ -205,7 +205,10 @@ class RemoteSite:
             "misassociated": 0,
             "corrections": 0,
             "fits": 0,
-            "withheld_fits": 0,  # fits whose residual was too large to publish their pose
+            # fits whose pose was not published: too large a residual, or no better than
+            # the accepted pose by more than chance (see ObjectEstimator.fit)
+            "withheld_fits": 0,
+            "chance_fits": 0,  # ... of them, the latter
         }
 
     @classmethod
@@ -334,13 +337,12 @@ class RemoteSite:
             fitted = est.fit()
             if fitted:
                 self.counters["fits"] += 1
-            fit_ok = (
-                est.residual_m is None or est.residual_m <= self.config.estimation.max_residual_m
-            )
-            # an inconsistent fit (contacts that no pose explains) is not published
-            pose = est.estimate() if fit_ok else obj.published.pose
-            if fitted and not fit_ok:
-                self.counters["withheld_fits"] += 1
+                if est.verdict != "accepted":
+                    self.counters["withheld_fits"] += 1
+                    self.counters["chance_fits"] += est.verdict == "chance"
+            # the accepted fit only: one that no pose explains, or that explains the
+            # contacts no better than chance, is not published
+            pose = est.estimate()
             stiffness = est.stiffness if est.stiffness_ready else obj.published.stiffness
             reason = obj.policy.decide(now, obj.published, pose, stiffness)
             if reason is None:
@@ -375,7 +377,13 @@ class RemoteSite:
         k = obj.belief.material.stiffness
         if obj.estimator is None:
             obj.estimator = ObjectEstimator(
-                obj.belief_mesh, perceived, k, self.config.robot.radius_m, self.config.estimation
+                obj.belief_mesh,
+                perceived,
+                k,
+                self.config.robot.radius_m,
+                self.config.estimation,
+                model_sigma=obj.belief.shape_sigma,
+                correlation=shape_correlation(obj.belief.surfaces),
             )
             obj.policy = CorrectionPolicy(self.config.estimation, obj.estimator.probes)
         else:
