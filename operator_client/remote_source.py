@@ -17,6 +17,12 @@ is a process of its own and never waits on any of them):
   HTTP service: any :class:`operator_client.model_source.ModelSource`) at the
   object's ``eps``; a scale correction rescales the cached mesh; poses and
   materials are converted to the device frame (:mod:`protocol.units`).
+  Local tessellation runs in a child process (:class:`MeshProcess`; the thread
+  only waits for it): a tessellation holding this process's GIL for seconds
+  starved ``mmt-site-link`` (it got the GIL back only every switch interval,
+  5 ms, per socket call), so robot states overflowed their high-water mark and
+  corrections waited. ``SiteLink.counters["robot_dropped"]`` counts the robot
+  states lost (gaps in their ``seq``).
 * :meth:`RemoteModelSource.on_tick` runs on the client's main thread (the
   ``on_tick`` callback of :meth:`OperatorClient.run`, the only producer of the
   command ring): it sends the device position to the site as an
@@ -40,16 +46,22 @@ appears in place); a removed one gives its slot back to a placeholder.
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import math
+import os
+import pickle
 import queue
 import secrets
+import struct
+import subprocess
 import sys
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -158,11 +170,16 @@ class SiteLink:
             "stale_updates": 0,
             "buffer_overflow": 0,
             "robot_states": 0,
+            # robot states the site sent that never arrived (gaps in their seq): a reader
+            # too slow for the robot SUB's high-water mark drops them (by design: only
+            # fresh ones), so this counts how often reception fell behind
+            "robot_dropped": 0,
             "heartbeats": 0,
         }
         #: seconds from a model message's ``sent`` to its arrival here (same clock on loopback)
         self.latencies: deque[float] = deque(maxlen=100_000)
         self.robot: RobotState | None = None
+        self._robot_seq: tuple[str, int] | None = None  # (sender, seq) of the last robot state
         #: (direction, t, wire bytes, topic) of every message sent or received, or None;
         #: e.g. operator_client.recording.Recorder.record_message (must not block)
         self.tap: Callable[[str, float, bytes, str], None] | None = None
@@ -347,6 +364,10 @@ class SiteLink:
                 self.dropped.drop(exc)
                 continue
             self.counters["robot_states"] += 1
+            last = self._robot_seq
+            if last is not None and last[0] == latest.sender and latest.seq > last[1] + 1:
+                self.counters["robot_dropped"] += latest.seq - last[1] - 1
+            self._robot_seq = (latest.sender, latest.seq)
         if latest is not None:
             self.robot = latest
             self._last_heard = time.monotonic()
@@ -413,6 +434,9 @@ class SiteLink:
             self.workspace = snap.workspace
             self.tool_radius_m = snap.tool_radius_m
         self.counters["snapshots"] += 1
+        # the model (nested lists of control points: many objects) is long-lived: out of
+        # the cyclic collector's way, so its full collections do not stall this thread
+        gc.freeze()
         self._synced = True
         self._last_heard = time.monotonic()
         buffered, self._buffer = self._buffer, []
@@ -483,6 +507,143 @@ def scene_object(state: ObjectState, eps: float | None = None) -> SceneObject:
     )
 
 
+class MeshProcessError(RuntimeError):
+    """The mesh process is gone (it died, or could not start)."""
+
+
+def _send_frame(stream: Any, obj: Any) -> None:
+    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    stream.write(struct.pack("<Q", len(data)) + data)
+    stream.flush()
+
+
+def _read_exact(stream: Any, n: int) -> bytes | None:
+    chunks, got = [], 0
+    while got < n:
+        chunk = stream.read(n - got)
+        if not chunk:
+            return None
+        chunks.append(chunk)
+        got += len(chunk)
+    return b"".join(chunks)
+
+
+def _recv_frame(stream: Any) -> Any:
+    head = _read_exact(stream, 8)
+    if head is None:
+        raise MeshProcessError("the mesh process closed its pipe")
+    data = _read_exact(stream, struct.unpack("<Q", head)[0])
+    if data is None:
+        raise MeshProcessError("the mesh process closed its pipe")
+    return pickle.loads(data)
+
+
+def _geometry_job(
+    inner: ModelSource, scene: SceneModel, obj: SceneObject, scale: float
+) -> tuple[Mesh, ObjectGeometry]:
+    mesh = inner.mesh(scene, obj)
+    return mesh, geometry_from_mesh(mesh, scale, scene.workspace)
+
+
+def _mesh_job(inner: ModelSource, scene: SceneModel, obj: SceneObject) -> Mesh:
+    return inner.mesh(scene, obj)
+
+
+_JOBS = {"mesh": _mesh_job, "geometry": _geometry_job}
+
+
+def mesh_worker_main() -> None:
+    """The mesh process: read ``(job, args)`` frames on stdin, answer ``(ok, value)`` on
+    stdout (pickles between this package's two processes only, over an inherited pipe)."""
+    stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
+    sys.stdout = sys.stderr  # a stray print must not corrupt the frames
+    _send_frame(stdout, (True, os.getpid()))  # imported: ready
+    while True:
+        try:
+            job, args = _recv_frame(stdin)
+        except MeshProcessError:
+            return  # the parent closed the pipe: done
+        try:
+            reply = (True, _JOBS[job](*args))
+        except Exception as exc:  # sent back and raised there
+            reply = (False, exc)
+        _send_frame(stdout, reply)
+
+
+class MeshProcess:
+    """Runs ``inner.mesh`` (and the conversion to haptic geometry) in a child Python
+    process, so tessellating never holds this process's GIL (see module docstring).
+
+    A plain ``python -c`` child on two pipes rather than ``multiprocessing``: nothing
+    re-imports the parent's main script, nothing forks a process with ZeroMQ threads.
+    ``inner`` must pickle (:class:`LocalTessellation` does). One job at a time.
+    """
+
+    def __init__(self, inner: ModelSource) -> None:
+        self.inner = inner
+        package_root = str(Path(__file__).resolve().parents[1])
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(
+            p for p in (package_root, env.get("PYTHONPATH", "")) if p
+        )
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-c",
+                "from operator_client.remote_source import mesh_worker_main; mesh_worker_main()",
+            ],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            env=env,
+        )
+        self._lock = threading.Lock()
+        self._ready = False
+
+    def wait_ready(self) -> int:
+        """Block until the child has imported everything; its pid."""
+        with self._lock:
+            return self._wait_ready()
+
+    def _wait_ready(self) -> int:
+        if not self._ready:
+            ok, pid = _recv_frame(self.proc.stdout)
+            self._ready = True
+            return pid
+        return self.proc.pid
+
+    def _call(self, job: str, *args: Any) -> Any:
+        with self._lock:
+            try:
+                self._wait_ready()
+                _send_frame(self.proc.stdin, (job, args))
+                ok, value = _recv_frame(self.proc.stdout)
+            except (OSError, ValueError) as exc:  # a broken or closed pipe
+                raise MeshProcessError(f"the mesh process is gone: {exc}") from exc
+        if not ok:
+            raise value
+        return value
+
+    def mesh(self, scene: SceneModel, obj: SceneObject) -> Mesh:
+        return self._call("mesh", self.inner, scene, obj)
+
+    def geometry(
+        self, scene: SceneModel, obj: SceneObject, scale: float
+    ) -> tuple[Mesh, ObjectGeometry]:
+        return self._call("geometry", self.inner, scene, obj, scale)
+
+    def close(self) -> None:
+        for stream in (self.proc.stdin, self.proc.stdout):
+            try:
+                stream.close()
+            except OSError:
+                pass
+        try:
+            self.proc.wait(2)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(10)
+
+
 @dataclass
 class _Slot:
     id: str | None  # None: free (placeholder)
@@ -513,6 +674,7 @@ class RemoteModelSource:
         max_updates_per_tick: int = 2,
         stiffness_step: float = 0.05,
         log: Callable[[str], None] | None = None,
+        mesh_process: bool = True,
     ) -> None:
         if not 0 <= capacity < MAX_OBJECTS:
             raise ValueError(f"capacity: must be in [0, {MAX_OBJECTS - 1}], got {capacity}")
@@ -546,6 +708,9 @@ class RemoteModelSource:
         self._command_seq = 0
         self._last_row: np.ndarray | None = None
         self._placeholder_geometry: ObjectGeometry | None = None
+        #: local tessellation in a child process (see module docstring); False: in the thread
+        self.mesh_process = mesh_process and isinstance(self.inner, LocalTessellation)
+        self._mesher: MeshProcess | None = None
 
     # -- joining ----------------------------------------------------------------------------
     def join(self, timeout: float = 30.0, tool: ToolModel | None = None) -> SceneModel:
@@ -589,6 +754,9 @@ class RemoteModelSource:
         self._placeholder_geometry = geometry_from_mesh(placeholder_mesh(workspace), 1.0, workspace)
         self.counters["no_free_slot"] += len(objects) - len(states)
         self._stop.clear()
+        if self.mesh_process and self._mesher is None:
+            self._mesher = MeshProcess(self.inner)
+        gc.freeze()  # the scene and model are long-lived (see SiteLink._apply_snapshot)
         self._worker = threading.Thread(target=self._work, name="mmt-remote-mesh", daemon=True)
         self._worker.start()
         self.log(
@@ -602,6 +770,9 @@ class RemoteModelSource:
         if self._worker is not None:
             self._worker.join(timeout=10)
         self.link.stop()
+        if self._mesher is not None:
+            self._mesher.close()
+            self._mesher = None
         if self._push is not None:
             self._push.close(0)
             self._push = None
@@ -617,7 +788,7 @@ class RemoteModelSource:
         """The mesh of ``obj`` (model units, before scale): tessellated, or a placeholder."""
         if obj.name.startswith(SLOT_PREFIX):
             return placeholder_mesh(scene.workspace)
-        mesh = self.inner.mesh(scene, obj)
+        mesh = self._run_mesher(lambda m: m.mesh(scene, obj), lambda: self.inner.mesh(scene, obj))
         _, objects = self.link.model()
         state = objects.get(obj.name)
         if state is not None:
@@ -641,15 +812,37 @@ class RemoteModelSource:
     def _geometry(self, state: ObjectState) -> ObjectGeometry:
         digest = surfaces_digest(state)
         cached = self._meshes.get(state.id)
+        ws = self.scene.workspace
         if cached is None or cached[0] != digest:
             t0 = time.perf_counter()
-            mesh = self.inner.mesh(self.scene, scene_object(state, self.eps))
+            obj = scene_object(state, self.eps)
+
+            def here() -> tuple[Mesh, ObjectGeometry]:
+                mesh = self.inner.mesh(self.scene, obj)
+                return mesh, geometry_from_mesh(mesh, state.scale, ws)
+
+            mesh, geometry = self._run_mesher(
+                lambda m: m.geometry(self.scene, obj, state.scale), here
+            )
             self._meshes[state.id] = (digest, mesh)
+            where = "mesh process" if self._mesher is not None else "thread"
             self.log(
                 f"remote object {state.id}: {mesh.faces.shape[0]:,} triangles "
-                f"({self.inner.name}, {time.perf_counter() - t0:.2f} s)"
+                f"({self.inner.name}, {where}, {time.perf_counter() - t0:.2f} s)"
             )
-        return geometry_from_mesh(self._meshes[state.id][1], state.scale, self.scene.workspace)
+            return geometry
+        return geometry_from_mesh(cached[1], state.scale, ws)
+
+    def _run_mesher(self, in_child: Callable[[MeshProcess], Any], here: Callable[[], Any]) -> Any:
+        """``in_child(mesher)`` if there is a mesh process, else (or if it died) ``here()``."""
+        if self._mesher is not None:
+            try:
+                return in_child(self._mesher)
+            except MeshProcessError as exc:
+                self.log(f"remote meshes: {exc}; tessellating in this process from now on")
+                self._mesher.close()
+                self._mesher = None
+        return here()
 
     def _process(self, change: Change) -> None:
         ws = self.scene.workspace
@@ -803,9 +996,12 @@ class RemoteModelSource:
 __all__ = [
     "DEFAULT_CAPACITY",
     "Change",
+    "MeshProcess",
+    "MeshProcessError",
     "RemoteModelSource",
     "SiteLink",
     "placeholder_mesh",
     "scene_object",
+    "mesh_worker_main",
     "surfaces_digest",
 ]

@@ -578,3 +578,44 @@ def test_the_readme_client_fetches_the_snapshot_and_prints_each_object(tmp_path)
         assert printed[2].startswith("  cube (revision 1, fixed): 45 control points")
     finally:
         s.close()
+
+
+# -- reception under load ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mesh_process", [True, False])
+def test_tessellating_a_large_object_does_not_starve_robot_reception(tmp_path, mesh_process):
+    """The site streams robot states at 200 Hz to a SUB with a high-water mark of 8 (40 ms):
+    while the operator tessellates a ~30k-triangle object for seconds, the link thread
+    still receives them all but a small fraction (gaps in their seq are counted)."""
+    from operator_client.model_source import LocalTessellation
+    from operator_client.remote_source import Change, RemoteModelSource
+
+    scene = tmp_path / "site.yaml"
+    scene.write_text(BALL)
+    base = free_base_port()
+    proc = start_site_process(scene, base)
+    link = SiteLink(SiteEndpoints.from_base(f"tcp://127.0.0.1:{base}"), log=lambda m: None)
+    source = RemoteModelSource(
+        link, LocalTessellation(), capacity=1, log=lambda m: None, mesh_process=mesh_process
+    )
+    try:
+        source.join(timeout=120)
+        if source._mesher is not None:
+            source._mesher.wait_ready()  # the child is up (imports done)
+        assert wait_until(lambda: link.counters["robot_states"] > 50, 60)
+        _, objects = link.model()
+        big = objects["ball"].model_copy(update={"id": "big", "eps": 0.0004})
+        received0, dropped0 = link.counters["robot_states"], link.counters["robot_dropped"]
+        link.changes.put(Change("upsert", "big", big))
+        assert wait_until(lambda: not source._results.empty(), 120)
+        result = source._results.get()
+        assert result[0] == "mesh" and result[2].triangles > 20_000
+        received = link.counters["robot_states"] - received0
+        dropped = link.counters["robot_dropped"] - dropped0
+        assert received + dropped >= 100, (received, dropped)  # it took >= 0.5 s at 200 Hz
+        assert dropped <= 0.03 * (received + dropped), (received, dropped)
+    finally:
+        source.close()
+        proc.kill()
+        proc.wait(30)

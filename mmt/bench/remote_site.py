@@ -17,8 +17,16 @@
    every millimetre the puck moves). Measured: robot-state rate published by the
    site and received here, CPU of the site process and of the link thread
    (``/proc``), and the site -> operator latency of each correction (``sent`` to
-   decoded here; both clocks are this machine's). Baseline: a bare pyzmq PUB in
-   another process sending a message of the same size at the same rate.
+   decoded here; both clocks are this machine's). Baseline, *at the same time*
+   (so it sees the same machine load): a bare pyzmq PUB process sending a message
+   of the same size at a similar rate to a bare pyzmq SUB process; the ratio
+   columns compare p50 and p99 with it.
+4. **Reception while tessellating** - robot states keep arriving while the
+   operator tessellates a ~30k-triangle object: the age of the newest robot
+   state (now - its ``sent``), sampled every millisecond by the main thread, and
+   robot states lost (``seq`` gaps), with the tessellation in a thread of this
+   process (baseline: what the operator did before) and in the mesh process
+   (:class:`operator_client.remote_source.MeshProcess`, what it does now).
 
 Targets (issue 11): correction latency p50/p99 (goal <= 1 ms), robot state >= 100 Hz.
 """
@@ -26,6 +34,7 @@ Targets (issue 11): correction latency p50/p99 (goal <= 1 ms), robot state >= 10
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -232,43 +241,63 @@ ctx = zmq.Context(); pub = ctx.socket(zmq.PUB); pub.setsockopt(zmq.LINGER, 0)
 port = pub.bind_to_random_port("tcp://127.0.0.1"); print(port, flush=True)
 size, rate, seconds = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
 pad = b"x" * size
-time.sleep(0.5)
+sys.stdin.readline()  # the subscriber is connected: go
 end = time.time() + seconds
 while time.time() < end:
     pub.send_multipart([b"model", repr(time.time()).encode().ljust(24) + pad])
     time.sleep(1.0 / rate)
 """
 
+BASELINE_SUBSCRIBER = """
+import json, sys, time, zmq
+ctx = zmq.Context(); sub = ctx.socket(zmq.SUB); sub.setsockopt(zmq.LINGER, 0)
+sub.setsockopt(zmq.SUBSCRIBE, b"model"); sub.connect(sys.argv[1])
+lat = []
+print("ready", flush=True)
+end = time.time() + float(sys.argv[2]) + 3.0  # it starts before the publisher
+while time.time() < end:
+    if sub.poll(100):
+        _, payload = sub.recv_multipart()
+        lat.append(time.time() - float(payload[:24]))
+print(json.dumps(lat[3:]), flush=True)
+"""
 
-def _baseline_latency(size: int, rate: float, seconds: float) -> list[float]:
-    import zmq
 
-    proc = subprocess.Popen(
-        [sys.executable, "-c", BASELINE_PUBLISHER, str(size), str(rate), str(seconds)],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        port = int(proc.stdout.readline())
-        ctx = zmq.Context.instance()
-        sub = ctx.socket(zmq.SUB)
-        sub.setsockopt(zmq.LINGER, 0)
-        sub.setsockopt(zmq.SUBSCRIBE, b"model")
-        sub.connect(f"tcp://127.0.0.1:{port}")
-        lat = []
-        end = time.time() + seconds + 2.0
-        while time.time() < end and proc.poll() is None:
-            if sub.poll(100):
-                _, payload = sub.recv_multipart()
-                lat.append(time.time() - float(payload[:24]))
-        sub.close(0)
-        return lat[5:]
-    finally:
-        proc.kill()
-        proc.wait(10)
+class BaselinePair:
+    """A bare pyzmq PUB process and SUB process (no project code), run alongside a
+    measurement: the same message size and rate on the same loaded machine."""
+
+    def __init__(self, size: int, rate: float, seconds: float) -> None:
+        self.pub = subprocess.Popen(
+            [sys.executable, "-c", BASELINE_PUBLISHER, str(size), str(rate), str(seconds)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        port = int(self.pub.stdout.readline())
+        self.sub = subprocess.Popen(
+            [sys.executable, "-c", BASELINE_SUBSCRIBER, f"tcp://127.0.0.1:{port}", str(seconds)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        self.sub.stdout.readline()  # connected (a SUB joining late misses only the first)
+        time.sleep(0.3)
+        self.pub.stdin.write("go\n")
+        self.pub.stdin.flush()
+
+    def latencies(self) -> list[float]:
+        """Seconds, once both are done."""
+        try:
+            out = self.sub.stdout.readline()
+            return json.loads(out) if out.strip() else []
+        finally:
+            for proc in (self.pub, self.sub):
+                proc.kill()
+                proc.wait(10)
 
 
 def stream_rows(seconds: float) -> list[dict]:
+    from operator_client.model_source import ModelSourceError
     from operator_client.remote_source import RemoteModelSource, SiteLink
     from protocol.remote import SiteEndpoints
 
@@ -300,9 +329,11 @@ def stream_rows(seconds: float) -> list[dict]:
     link = SiteLink(SiteEndpoints.from_base(f"tcp://127.0.0.1:{base}"), log=lambda m: None)
     source = RemoteModelSource(link, capacity=0, log=lambda m: None)
     try:
-        link.start()
-        if not link.wait_joined(180):
-            raise RuntimeError(f"the bench site did not answer: {proc.stderr.read()[-500:]}")
+        try:
+            source.join(180)  # the link, the mesh worker and the mesh process
+        except ModelSourceError as exc:
+            tail = proc.stderr.read()[-500:]
+            raise RuntimeError(f"the bench site did not answer: {tail}") from exc
         site_stat = f"/proc/{proc.pid}/stat"
         link_stat = f"/proc/self/task/{link._thread.native_id}/stat"
         _, objects = link.model()
@@ -312,6 +343,7 @@ def stream_rows(seconds: float) -> list[dict]:
         def phase(name: str, command) -> dict:
             t0, c0, l0 = time.perf_counter(), _cpu_seconds(site_stat), _cpu_seconds(link_stat)
             robot0 = link.counters["robot_states"]
+            dropped0 = link.counters["robot_dropped"]
             lat0 = len(link.latencies)
             sent = 0
             while (t := time.perf_counter() - t0) < seconds:
@@ -325,6 +357,7 @@ def stream_rows(seconds: float) -> list[dict]:
                 "site_cpu": (_cpu_seconds(site_stat) - c0) / wall * 100,
                 "link_cpu": (_cpu_seconds(link_stat) - l0) / wall * 100,
                 "robot_hz": (link.counters["robot_states"] - robot0) / wall,
+                "robot_dropped": link.counters["robot_dropped"] - dropped0,
                 "commands_hz": sent / wall,
                 "latencies": list(link.latencies)[lat0:],
             }
@@ -340,10 +373,15 @@ def stream_rows(seconds: float) -> list[dict]:
             for _ in range(800):
                 source.send_command(waypoint)
                 time.sleep(0.001)
+        size = len(_correction_bytes())
+        baseline = BaselinePair(size, 20.0, seconds)  # about the corrections' rate
         push = phase(
             "+ pushing a free puck (contact, corrections)",
             lambda t: start + [0.02 * t, 0.0, 0.0],
         )
+        base_lat = [x * 1e3 for x in baseline.latencies()]
+        _progress("streams: receiving while tessellating (thread, then mesh process) ...")
+        tess = [_tessellating_phase(link, source, in_process) for in_process in (False, True)]
         metrics = _site_metrics(link)
         for p in (idle, free, push):
             rows.append(
@@ -371,14 +409,11 @@ def stream_rows(seconds: float) -> list[dict]:
                     "max": None,
                     "baseline": 200.0,
                     "ratio": p["robot_hz"] / 200.0,
+                    "robot_dropped": p["robot_dropped"],
                 }
             )
         lat = [x * 1e3 for x in push["latencies"]]
-        _progress(f"streams: {len(lat)} corrections; baseline publisher ...")
-        rate = max(len(lat) / seconds, 1.0)
-        size = len(_correction_bytes())
-        base_lat = [x * 1e3 for x in _baseline_latency(size, rate, seconds)]
-        b50 = _pct(base_lat, 50)
+        b50, b99 = _pct(base_lat, 50), _pct(base_lat, 99)
         rows.append(
             {
                 "measure": "correction latency site->operator",
@@ -389,20 +424,38 @@ def stream_rows(seconds: float) -> list[dict]:
                 "max": float(np.max(lat)) if lat else None,
                 "baseline": b50,
                 "ratio": _pct(lat, 50) / b50 if base_lat else None,
+                "p99_ratio": _pct(lat, 99) / b99 if base_lat else None,
             }
         )
         rows.append(
             {
                 "measure": "bare pyzmq PUB->SUB (baseline)",
-                "case": f"{len(base_lat)} msgs of {size} B at {rate:.0f}/s",
+                "case": f"{len(base_lat)} msgs of {size} B at 20/s, meanwhile",
                 "value": b50,
                 "unit": "ms p50",
-                "p99": _pct(base_lat, 99),
+                "p99": b99,
                 "max": float(np.max(base_lat)) if base_lat else None,
                 "baseline": b50,
                 "ratio": 1.0,
+                "p99_ratio": 1.0,
             }
         )
+        thread_age = tess[0]
+        for t in tess:
+            rows.append(
+                {
+                    "measure": "robot_state age while tessellating",
+                    "case": f"{t['triangles']:,} triangles in {t['where']}, {t['seconds']:.1f} s",
+                    "value": _pct(t["ages"], 50),
+                    "unit": "ms p50",
+                    "p99": _pct(t["ages"], 99),
+                    "max": float(np.max(t["ages"])) if t["ages"] else None,
+                    "baseline": _pct(thread_age["ages"], 50),
+                    "ratio": _pct(t["ages"], 50) / _pct(thread_age["ages"], 50),
+                    "p99_ratio": _pct(t["ages"], 99) / _pct(thread_age["ages"], 99),
+                    "robot_dropped": t["robot_dropped"],
+                }
+            )
         if metrics:
             rows.append(
                 {
@@ -433,6 +486,49 @@ def stream_rows(seconds: float) -> list[dict]:
         proc.kill()
         proc.wait(30)
     return rows
+
+
+def _tessellating_phase(link, source, in_process: bool) -> dict:
+    """Sample the newest robot state's age every 1 ms while a ~30k-triangle object is
+    tessellated in a thread of this process or in the mesh process."""
+    import threading
+
+    from operator_client.remote_source import scene_object
+    from operator_client.world import geometry_from_mesh
+
+    _, objects = link.model()
+    big = objects["puck"].model_copy(update={"id": "big", "eps": 0.0004})
+    obj = scene_object(big)
+    scene = source.scene
+    done: dict = {}
+
+    def work() -> None:
+        if in_process:
+            _, geometry = source._mesher.geometry(scene, obj, big.scale)
+        else:
+            geometry = geometry_from_mesh(source.inner.mesh(scene, obj), big.scale, scene.workspace)
+        done["triangles"] = geometry.triangles
+
+    if in_process:
+        source._mesher.wait_ready()
+    dropped0 = link.counters["robot_dropped"]
+    worker = threading.Thread(target=work, name="bench-tessellate")
+    t0 = time.perf_counter()
+    worker.start()
+    ages = []
+    while worker.is_alive():
+        robot = link.robot
+        if robot is not None:
+            ages.append((time.time() - robot.sent) * 1e3)
+        time.sleep(0.001)
+    worker.join()
+    return {
+        "where": "the mesh process" if in_process else "a thread (before)",
+        "seconds": time.perf_counter() - t0,
+        "triangles": done.get("triangles", 0),
+        "ages": ages,
+        "robot_dropped": link.counters["robot_dropped"] - dropped0,
+    }
 
 
 def _correction_bytes() -> bytes:
@@ -514,6 +610,8 @@ def run(args: argparse.Namespace) -> BenchResult:
         Column("max", "max", "{:.3g}"),
         Column("baseline", "baseline", "{:.3g}"),
         Column("ratio", "ratio", "{:.2f}"),
+        Column("p99_ratio", "p99 ratio", "{:.2f}"),
+        Column("robot_dropped", "robot lost", "{:.0f}"),
         Column("link_cpu_pct", "link CPU %", "{:.1f}"),
         Column("commands_hz", "cmds/s", "{:.0f}"),
     ]
@@ -522,7 +620,8 @@ def run(args: argparse.Namespace) -> BenchResult:
         Ratios: robot tick (mean CPU) and site step against the 1000 us of a 1 kHz tick;
         snapshots against the 1-object snapshot; CPU against the listening phase; robot
         rate against the configured 200 Hz; correction latency against a bare pyzmq
-        PUB->SUB of the same size and rate between two processes, measured in this run.
+        PUB->SUB of the same size and rate between two processes, run at the same time;
+        robot_state age while tessellating against tessellating in a thread (before).
         Goals (issue 11): correction latency <= 1 ms, robot_state >= 100 Hz sustained.
         The machine is shared: quote medians, rerun for p99."""
     ).splitlines()

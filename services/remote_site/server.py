@@ -6,7 +6,9 @@ thread-safe, and one owner keeps the core deterministic in its inputs):
 * it steps the core in real time - as many ``tick_s`` ticks as the monotonic
   clock says are due, at most ``max_catch_up_s`` at once (a longer stall is
   counted as an overrun and skipped, never replayed as a burst);
-* it publishes every model update at once on P+1 (topic ``model``),
+* it publishes every model update on P+1 (topic ``model``) the moment the
+  core queues it (:attr:`RemoteSite.on_update`, within the tick that decided
+  it, ``sent`` stamped then), not after the rest of a catch-up step;
   ``robot_state`` at ``robot_rate_hz`` (``robot``) and a ``heartbeat`` every
   ``heartbeat_s`` carrying the latest model seq (so a subscriber that missed
   the last update notices); with ``truth_rate_hz`` > 0 (opt-in) also the
@@ -25,6 +27,7 @@ and the periodic status line. Wall-clock time appears only here: ``sent`` is
 
 from __future__ import annotations
 
+import gc
 import math
 import secrets
 import sys
@@ -62,7 +65,7 @@ from protocol.remote import (
     encode_robot_state,
     parse_tcp,
 )
-from services.remote_site.site import RemoteSite
+from services.remote_site.site import ModelUpdate, RemoteSite
 from services.remote_site.truth import truth_message
 
 #: libzmq drops (and disconnects) peers sending more than this on the inbound sockets;
@@ -208,6 +211,8 @@ class SiteServer:
             self.error = exc
             raise
         finally:
+            if self.site.on_update == self._publish_update:
+                self.site.on_update = None  # the socket closes: nothing more to publish on
             self.close()
 
     def _loop(self, duration: float | None) -> None:
@@ -224,6 +229,11 @@ class SiteServer:
         next_heartbeat = start
         next_truth = start if cfg.truth_rate_hz > 0 else math.inf
         next_status = start + cfg.status_every_s if cfg.status_every_s > 0 else math.inf
+        # the site's model and meshes live as long as the process: out of the cyclic
+        # collector's way, so a full collection does not stall the 1 kHz loop
+        gc.collect()
+        gc.freeze()
+        site.on_update = self._publish_update
         self._started.set()
         self.log(
             f"remote site {self.sender}: ROUTER {self.endpoints.snapshot}, PUB "
@@ -241,13 +251,8 @@ class SiteServer:
                     origin += behind - tick  # skip the stall instead of replaying it
                     behind = tick
                 t0 = time.perf_counter()
-                updates = site.step(behind)
+                site.step(behind)  # its updates went out as they were queued
                 self.step_us.append((time.perf_counter() - t0) * 1e6)
-                for u in updates:
-                    self._publish(
-                        TOPIC_MODEL, encode_message(u.to_message(self.sender, time.time()))
-                    )
-                    self.counts["model_messages"] += 1
             if now >= next_robot:
                 self._publish_robot()
                 next_robot += robot_every
@@ -274,6 +279,10 @@ class SiteServer:
                     self._drain_commands()
 
     # -- outputs ----------------------------------------------------------------------------
+    def _publish_update(self, update: ModelUpdate) -> None:
+        self._publish(TOPIC_MODEL, encode_message(update.to_message(self.sender, time.time())))
+        self.counts["model_messages"] += 1
+
     def _publish(self, topic: bytes, payload: bytes) -> None:
         try:
             self.pub.send_multipart([topic, payload], flags=zmq.NOBLOCK)

@@ -197,6 +197,10 @@ class RemoteSite:
         self._pending_dt = 0.0
         self._next_fit = self.config.estimation.fit_interval_s
         self._queue: list[ModelUpdate] = []
+        #: called with each model update the moment it is queued (inside ``step``), e.g. by
+        #: the server to publish a correction at once instead of after a catch-up of many
+        #: ticks; ``step`` still returns every update
+        self.on_update: Callable[[ModelUpdate], None] | None = None
         #: contacts (readings), unassociated ones, ones given to the wrong object (judged
         #: against the truth, which the estimator never sees), fits, corrections sent
         self.counters = {
@@ -369,7 +373,10 @@ class RemoteSite:
 
     def _queue_update(self, kind: str, fields: dict[str, Any]) -> None:
         self.model_seq += 1
-        self._queue.append(ModelUpdate(self.model_seq, kind, fields))
+        update = ModelUpdate(self.model_seq, kind, fields)
+        self._queue.append(update)
+        if self.on_update is not None:
+            self.on_update(update)
 
     def _discover(self, obj: _SiteObject) -> None:
         obj.discovered = True
