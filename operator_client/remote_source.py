@@ -174,6 +174,9 @@ class SiteLink:
             # too slow for the robot SUB's high-water mark drops them (by design: only
             # fresh ones), so this counts how often reception fell behind
             "robot_dropped": 0,
+            # robot states read together with a newer one: they waited here for at least a
+            # robot period (the site sends one per period, never a burst) - a late reader
+            "robot_superseded": 0,
             "heartbeats": 0,
         }
         #: seconds from a model message's ``sent`` to its arrival here (same clock on loopback)
@@ -348,6 +351,7 @@ class SiteLink:
 
     def _read_robot(self, sock: zmq.Socket) -> None:
         latest = None
+        fresh = 0
         while True:
             try:
                 frames = sock.recv_multipart(zmq.NOBLOCK)
@@ -364,11 +368,13 @@ class SiteLink:
                 self.dropped.drop(exc)
                 continue
             self.counters["robot_states"] += 1
+            fresh += 1
             last = self._robot_seq
             if last is not None and last[0] == latest.sender and latest.seq > last[1] + 1:
                 self.counters["robot_dropped"] += latest.seq - last[1] - 1
             self._robot_seq = (latest.sender, latest.seq)
         if latest is not None:
+            self.counters["robot_superseded"] += fresh - 1
             self.robot = latest
             self._last_heard = time.monotonic()
 
@@ -557,6 +563,10 @@ def mesh_worker_main() -> None:
     stdout (pickles between this package's two processes only, over an inherited pipe)."""
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # a stray print must not corrupt the frames
+    try:  # background work: on a busy machine reception and the haptic loop go first
+        os.nice(10)
+    except (AttributeError, OSError):
+        pass
     _send_frame(stdout, (True, os.getpid()))  # imported: ready
     while True:
         try:

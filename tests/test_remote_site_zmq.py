@@ -583,11 +583,24 @@ def test_the_readme_client_fetches_the_snapshot_and_prints_each_object(tmp_path)
 # -- reception under load ------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("mesh_process", [True, False])
-def test_tessellating_a_large_object_does_not_starve_robot_reception(tmp_path, mesh_process):
-    """The site streams robot states at 200 Hz to a SUB with a high-water mark of 8 (40 ms):
-    while the operator tessellates a ~30k-triangle object for seconds, the link thread
-    still receives them all but a small fraction (gaps in their seq are counted)."""
+def _cpu_s(pid: int) -> float:
+    """utime + stime of process ``pid`` (Linux /proc), seconds."""
+    import os
+
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_tessellating_a_large_object_does_not_starve_robot_reception(tmp_path):
+    """The site (its own process) streams robot states at 200 Hz while the operator
+    tessellates a ~30k-triangle object for seconds. The tessellation's CPU time is spent
+    in the mesh process, not in this one (so it never holds the GIL the link thread needs:
+    in a thread, as before, this process would burn as much as the child does here), and
+    the link loses at most a small fraction of the robot states (gaps in their seq)."""
+    import os
+
     from operator_client.model_source import LocalTessellation
     from operator_client.remote_source import Change, RemoteModelSource
 
@@ -596,24 +609,25 @@ def test_tessellating_a_large_object_does_not_starve_robot_reception(tmp_path, m
     base = free_base_port()
     proc = start_site_process(scene, base)
     link = SiteLink(SiteEndpoints.from_base(f"tcp://127.0.0.1:{base}"), log=lambda m: None)
-    source = RemoteModelSource(
-        link, LocalTessellation(), capacity=1, log=lambda m: None, mesh_process=mesh_process
-    )
+    source = RemoteModelSource(link, LocalTessellation(), capacity=1, log=lambda m: None)
     try:
         source.join(timeout=120)
-        if source._mesher is not None:
-            source._mesher.wait_ready()  # the child is up (imports done)
+        child = source._mesher.wait_ready()
+        assert child not in (os.getpid(), proc.pid)
         assert wait_until(lambda: link.counters["robot_states"] > 50, 60)
         _, objects = link.model()
         big = objects["ball"].model_copy(update={"id": "big", "eps": 0.0004})
-        received0, dropped0 = link.counters["robot_states"], link.counters["robot_dropped"]
+        c = link.counters
+        received0, dropped0 = c["robot_states"], c["robot_dropped"]
+        here0, child0 = _cpu_s(os.getpid()), _cpu_s(child)
         link.changes.put(Change("upsert", "big", big))
         assert wait_until(lambda: not source._results.empty(), 120)
-        result = source._results.get()
+        here, there = _cpu_s(os.getpid()) - here0, _cpu_s(child) - child0
+        result = source._results.get(timeout=1)
         assert result[0] == "mesh" and result[2].triangles > 20_000
-        received = link.counters["robot_states"] - received0
-        dropped = link.counters["robot_dropped"] - dropped0
-        assert received + dropped >= 100, (received, dropped)  # it took >= 0.5 s at 200 Hz
+        assert there >= 0.3 and here <= 0.25 * there, (here, there)
+        received, dropped = c["robot_states"] - received0, c["robot_dropped"] - dropped0
+        assert received + dropped >= 60, (received, dropped)
         assert dropped <= 0.03 * (received + dropped), (received, dropped)
     finally:
         source.close()

@@ -381,6 +381,12 @@ def stream_rows(seconds: float) -> list[dict]:
         )
         base_lat = [x * 1e3 for x in baseline.latencies()]
         _progress("streams: receiving while tessellating (thread, then mesh process) ...")
+        # the robot lifted off into free space first: the site's steps are cheap (no contact,
+        # no fits), so it publishes robot states steadily and their age is the reception's
+        lift = start + [0.02 * seconds, 0.0, 0.03]
+        for _ in range(800):
+            source.send_command(lift)
+            time.sleep(0.001)
         tess = [_tessellating_phase(link, source, in_process) for in_process in (False, True)]
         metrics = _site_metrics(link)
         for p in (idle, free, push):
