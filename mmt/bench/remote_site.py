@@ -20,7 +20,9 @@
    decoded here; both clocks are this machine's). Baseline, *at the same time*
    (so it sees the same machine load): a bare pyzmq PUB process sending a message
    of the same size at a similar rate to a bare pyzmq SUB process; the ratio
-   columns compare p50 and p99 with it.
+   columns compare p50 and p99 with it. A bare SUB process on the site's own
+   ``model`` topic receives the same corrections: the site's part of the latency
+   (stamp to the bytes leaving the site), without this process's threads.
 4. **Reception while tessellating** - robot states keep arriving while the
    operator tessellates a ~30k-triangle object: the age of the newest robot
    state (now - its ``sent``), sampled every millisecond by the main thread, and
@@ -263,6 +265,23 @@ print(json.dumps(lat[3:]), flush=True)
 """
 
 
+SITE_SUBSCRIBER = """
+import json, sys, time, msgpack, zmq
+ctx = zmq.Context(); sub = ctx.socket(zmq.SUB); sub.setsockopt(zmq.LINGER, 0)
+sub.setsockopt(zmq.SUBSCRIBE, b"model"); sub.connect(sys.argv[1])
+lat = []
+print("ready", flush=True)
+end = time.time() + float(sys.argv[2])
+while time.time() < end:
+    if sub.poll(100):
+        _, payload = sub.recv_multipart()
+        msg = msgpack.unpackb(payload, strict_map_key=False)
+        if msg.get("type") == "model_correction":
+            lat.append(time.time() - msg["sent"])
+print(json.dumps(lat), flush=True)
+"""
+
+
 class BaselinePair:
     """A bare pyzmq PUB process and SUB process (no project code), run alongside a
     measurement: the same message size and rate on the same loaded machine."""
@@ -375,11 +394,24 @@ def stream_rows(seconds: float) -> list[dict]:
                 time.sleep(0.001)
         size = len(_correction_bytes())
         baseline = BaselinePair(size, 20.0, seconds)  # about the corrections' rate
+        # the same corrections, received by a bare pyzmq SUB process (no GIL shared with
+        # other threads): splits the latency into the site's part and the receiver's
+        bare = subprocess.Popen(
+            [sys.executable, "-c", SITE_SUBSCRIBER, link.endpoints.updates, str(seconds + 0.5)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        bare.stdout.readline()
+        time.sleep(0.3)  # its subscription reaches the site
         push = phase(
             "+ pushing a free puck (contact, corrections)",
             lambda t: start + [0.02 * t, 0.0, 0.0],
         )
         base_lat = [x * 1e3 for x in baseline.latencies()]
+        out = bare.stdout.readline()
+        bare.kill()
+        bare.wait(10)
+        bare_lat = [x * 1e3 for x in json.loads(out)] if out.strip() else []
         _progress("streams: receiving while tessellating (thread, then mesh process) ...")
         # the robot lifted off into free space first: the site's steps are cheap (no contact,
         # no fits), so it publishes robot states steadily and their age is the reception's
@@ -435,6 +467,19 @@ def stream_rows(seconds: float) -> list[dict]:
         )
         rows.append(
             {
+                "measure": "  the same, to a bare SUB process",
+                "case": f"{len(bare_lat)} corrections (the site's part)",
+                "value": _pct(bare_lat, 50),
+                "unit": "ms p50",
+                "p99": _pct(bare_lat, 99),
+                "max": float(np.max(bare_lat)) if bare_lat else None,
+                "baseline": b50,
+                "ratio": _pct(bare_lat, 50) / b50 if base_lat else None,
+                "p99_ratio": _pct(bare_lat, 99) / b99 if base_lat else None,
+            }
+        )
+        rows.append(
+            {
                 "measure": "bare pyzmq PUB->SUB (baseline)",
                 "case": f"{len(base_lat)} msgs of {size} B at 20/s, meanwhile",
                 "value": b50,
@@ -460,6 +505,8 @@ def stream_rows(seconds: float) -> list[dict]:
                     "ratio": _pct(t["ages"], 50) / _pct(thread_age["ages"], 50),
                     "p99_ratio": _pct(t["ages"], 99) / _pct(thread_age["ages"], 99),
                     "robot_dropped": t["robot_dropped"],
+                    "robot_late": t["robot_late"],
+                    "robot_received": t["robot_received"],
                 }
             )
         if metrics:
@@ -517,7 +564,8 @@ def _tessellating_phase(link, source, in_process: bool) -> dict:
 
     if in_process:
         source._mesher.wait_ready()
-    dropped0 = link.counters["robot_dropped"]
+    c = link.counters
+    dropped0, late0, received0 = c["robot_dropped"], c["robot_superseded"], c["robot_states"]
     worker = threading.Thread(target=work, name="bench-tessellate")
     t0 = time.perf_counter()
     worker.start()
@@ -533,7 +581,9 @@ def _tessellating_phase(link, source, in_process: bool) -> dict:
         "seconds": time.perf_counter() - t0,
         "triangles": done.get("triangles", 0),
         "ages": ages,
-        "robot_dropped": link.counters["robot_dropped"] - dropped0,
+        "robot_dropped": c["robot_dropped"] - dropped0,
+        "robot_late": c["robot_superseded"] - late0,
+        "robot_received": c["robot_states"] - received0,
     }
 
 
@@ -618,6 +668,7 @@ def run(args: argparse.Namespace) -> BenchResult:
         Column("ratio", "ratio", "{:.2f}"),
         Column("p99_ratio", "p99 ratio", "{:.2f}"),
         Column("robot_dropped", "robot lost", "{:.0f}"),
+        Column("robot_late", "robot late", "{:.0f}"),
         Column("link_cpu_pct", "link CPU %", "{:.1f}"),
         Column("commands_hz", "cmds/s", "{:.0f}"),
     ]
@@ -627,7 +678,8 @@ def run(args: argparse.Namespace) -> BenchResult:
         snapshots against the 1-object snapshot; CPU against the listening phase; robot
         rate against the configured 200 Hz; correction latency against a bare pyzmq
         PUB->SUB of the same size and rate between two processes, run at the same time;
-        robot_state age while tessellating against tessellating in a thread (before).
+        robot_state age while tessellating against tessellating in a thread (before);
+        robot lost = seq gaps, robot late = read together with a newer one (>= 5 ms late).
         Goals (issue 11): correction latency <= 1 ms, robot_state >= 100 Hz sustained.
         The machine is shared: quote medians, rerun for p99."""
     ).splitlines()
