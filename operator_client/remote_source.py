@@ -576,8 +576,22 @@ def mesh_worker_main() -> None:
         try:
             reply = (True, _JOBS[job](*args))
         except Exception as exc:  # sent back and raised there
-            reply = (False, exc)
+            reply = (False, _portable_error(exc))
         _send_frame(stdout, reply)
+
+
+def _portable_error(exc: Exception) -> BaseException:
+    """``exc`` if it survives pickling, else the nearest class in its MRO that does with
+    the same message (an exception whose ``__init__`` takes other arguments than its
+    ``args``, e.g. ``TriangleBudgetError``, does not unpickle)."""
+    for candidate in (exc, *(c for c in type(exc).__mro__ if issubclass(c, BaseException))):
+        try:
+            error = candidate if isinstance(candidate, BaseException) else candidate(str(exc))
+            pickle.loads(pickle.dumps(error))
+            return error
+        except Exception:  # noqa: BLE001 - any failure: try the next, plainer class
+            continue
+    return RuntimeError(str(exc))
 
 
 class MeshProcess:
@@ -641,17 +655,24 @@ class MeshProcess:
     ) -> tuple[Mesh, ObjectGeometry]:
         return self._call("geometry", self.inner, scene, obj, scale)
 
-    def close(self) -> None:
-        for stream in (self.proc.stdin, self.proc.stdout):
-            try:
-                stream.close()
-            except OSError:
-                pass
+    def close(self, timeout: float = 1.0) -> None:
+        """End the child: EOF on its stdin ends it between jobs; a job still running after
+        ``timeout`` s is killed (a thread waiting for it then gets :class:`MeshProcessError`).
+        The pipe it reads from is closed only once the child is gone (closing it under a
+        blocked reader would wait for that reader)."""
         try:
-            self.proc.wait(2)
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait(10)
+        try:
+            self.proc.stdout.close()
+        except (OSError, ValueError):
+            pass
 
 
 @dataclass
@@ -777,12 +798,12 @@ class RemoteModelSource:
 
     def close(self) -> None:
         self._stop.set()
+        mesher, self._mesher = self._mesher, None
+        if mesher is not None:
+            mesher.close()  # first: a tessellation in flight is abandoned, not waited for
         if self._worker is not None:
             self._worker.join(timeout=10)
         self.link.stop()
-        if self._mesher is not None:
-            self._mesher.close()
-            self._mesher = None
         if self._push is not None:
             self._push.close(0)
             self._push = None
@@ -845,12 +866,15 @@ class RemoteModelSource:
 
     def _run_mesher(self, in_child: Callable[[MeshProcess], Any], here: Callable[[], Any]) -> Any:
         """``in_child(mesher)`` if there is a mesh process, else (or if it died) ``here()``."""
-        if self._mesher is not None:
+        mesher = self._mesher
+        if mesher is not None:
             try:
-                return in_child(self._mesher)
+                return in_child(mesher)
             except MeshProcessError as exc:
+                if self._stop.is_set():
+                    raise ModelSourceError("closing: tessellation abandoned") from exc
                 self.log(f"remote meshes: {exc}; tessellating in this process from now on")
-                self._mesher.close()
+                mesher.close()
                 self._mesher = None
         return here()
 

@@ -166,3 +166,52 @@ def test_stiffness_changes_are_ramped_in_small_steps():
     ratios = np.array(steps[1:]) / np.array(steps[:-1])
     assert np.all(ratios <= 1.05 + 1e-12) and steps[0] / 500.0 <= 1.05 + 1e-12
     assert np.all(np.diff(steps) > 0)  # monotone, no overshoot
+
+
+def test_the_mesh_process_matches_local_tessellation_reports_errors_and_can_be_abandoned():
+    """MeshProcess against LocalTessellation in this process (the same mesh, bit for bit);
+    an error there is raised here; closing it under a long job ends the job at once."""
+    import threading
+    import time
+
+    from operator_client.remote_source import MeshProcess, MeshProcessError
+    from protocol.scene import parse_scene
+    from tessellator.api import TessellationError
+
+    scene = parse_scene(
+        "name: m\nobjects:\n"
+        "  - {name: ball, shape: sphere, eps: 0.01, material: {stiffness: 500}}\n"
+    )
+    obj = scene.objects[0]
+    mesher = MeshProcess(LocalTessellation())
+    try:
+        child = mesher.wait_ready()
+        assert child != __import__("os").getpid()
+        here = LocalTessellation().mesh(scene, obj)
+        there = mesher.mesh(scene, obj)
+        np.testing.assert_array_equal(there.faces, here.faces)
+        np.testing.assert_array_equal(there.vertices, here.vertices)
+        mesher.inner = LocalTessellation(max_triangles=10)  # sent along with every job
+        with pytest.raises(TessellationError, match="max_triangles"):
+            mesher.mesh(scene, obj)
+        mesher.inner = LocalTessellation()
+        # a long job, abandoned: the waiting thread gets MeshProcessError, close is quick
+        fine = obj.model_copy(update={"eps": 0.0002})
+        errors = []
+
+        def wait_for_it():
+            try:
+                mesher.mesh(scene, fine)
+            except MeshProcessError as exc:
+                errors.append(exc)
+
+        waiter = threading.Thread(target=wait_for_it)
+        waiter.start()
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        mesher.close(timeout=0.2)
+        waiter.join(10)
+        assert time.monotonic() - t0 < 5 and not waiter.is_alive() and errors
+        assert mesher.proc.poll() is not None  # the child is gone
+    finally:
+        mesher.close()
