@@ -578,3 +578,59 @@ def test_the_readme_client_fetches_the_snapshot_and_prints_each_object(tmp_path)
         assert printed[2].startswith("  cube (revision 1, fixed): 45 control points")
     finally:
         s.close()
+
+
+# -- reception under load ------------------------------------------------------------------------
+
+
+def _cpu_s(pid: int) -> float:
+    """utime + stime of process ``pid`` (Linux /proc), seconds."""
+    import os
+
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_tessellating_a_large_object_does_not_starve_robot_reception(tmp_path):
+    """The site (its own process) streams robot states at 200 Hz while the operator
+    tessellates a ~30k-triangle object for seconds. The tessellation's CPU time is spent
+    in the mesh process, not in this one (so it never holds the GIL the link thread needs:
+    in a thread, as before, this process would burn as much as the child does here), and
+    the link loses at most a small fraction of the robot states (gaps in their seq)."""
+    import os
+
+    from operator_client.model_source import LocalTessellation
+    from operator_client.remote_source import Change, RemoteModelSource
+
+    scene = tmp_path / "site.yaml"
+    scene.write_text(BALL)
+    base = free_base_port()
+    proc = start_site_process(scene, base)
+    link = SiteLink(SiteEndpoints.from_base(f"tcp://127.0.0.1:{base}"), log=lambda m: None)
+    source = RemoteModelSource(link, LocalTessellation(), capacity=1, log=lambda m: None)
+    try:
+        source.join(timeout=120)
+        child = source._mesher.wait_ready()
+        assert child not in (os.getpid(), proc.pid)
+        assert wait_until(lambda: link.counters["robot_states"] > 50, 60)
+        _, objects = link.model()
+        big = objects["ball"].model_copy(update={"id": "big", "eps": 0.0004})
+        c = link.counters
+        received0, dropped0 = c["robot_states"], c["robot_dropped"]
+        here0, child0 = _cpu_s(os.getpid()), _cpu_s(child)
+        link.changes.put(Change("upsert", "big", big))
+        assert wait_until(lambda: not source._results.empty(), 120)
+        here, there = _cpu_s(os.getpid()) - here0, _cpu_s(child) - child0
+        result = source._results.get(timeout=1)
+        assert result[0] == "mesh" and result[2].triangles > 20_000
+        # (this process still unpickles the result and runs its own threads)
+        assert there >= 0.3 and here <= 0.5 * there, (here, there)
+        received, dropped = c["robot_states"] - received0, c["robot_dropped"] - dropped0
+        assert received + dropped >= 60, (received, dropped)
+        assert dropped <= 0.03 * (received + dropped), (received, dropped)
+    finally:
+        source.close()
+        proc.kill()
+        proc.wait(30)
