@@ -196,6 +196,11 @@ class SiteLink:
         self._synced = False
         self._buffer: list[Any] = []
         self._request_seq = 0
+        # the first request of the current join: a reply to it or to any later request is
+        # current (the SUB was subscribed before it was sent), so on a link slower than
+        # snapshot_timeout_s the join completes instead of chasing its own retries
+        self._join_first_seq = 1
+        self._retry_s = snapshot_timeout_s
         self._requested_at = -math.inf
         self._last_heard = time.monotonic()
         self._stop = threading.Event()
@@ -281,7 +286,9 @@ class SiteLink:
                         f"{self.endpoints.snapshot}"
                     )
                     self._resync(dealer, count=False)
-                if not self._synced and now - self._requested_at > self.snapshot_timeout_s:
+                if not self._synced and now - self._requested_at > self._retry_s:
+                    # unanswered: ask again, waiting twice as long each time (up to 60 s)
+                    self._retry_s = min(2.0 * self._retry_s, 60.0)
                     self._request(dealer)
         finally:
             for s in (model, robot, dealer):
@@ -298,13 +305,16 @@ class SiteLink:
             if self.tap is not None:
                 self.tap("to_site", req.sent, data, "")
         except zmq.Again:  # no live connection yet: try again in 50 ms
-            self._requested_at = time.monotonic() - self.snapshot_timeout_s + RETRY_S
+            self._retry_s = self.snapshot_timeout_s  # nothing was sent: no back-off
+            self._requested_at = time.monotonic() - self._retry_s + RETRY_S
 
     def _resync(self, dealer: zmq.Socket, count: bool = True) -> None:
         if count:
             self.counters["resyncs"] += 1
         self._synced = False
         self._buffer = []
+        self._join_first_seq = self._request_seq + 1
+        self._retry_s = self.snapshot_timeout_s
         self._request(dealer)
 
     def _read_replies(self, dealer: zmq.Socket) -> None:
@@ -320,8 +330,8 @@ class SiteLink:
             except RemoteMessageError as exc:
                 self.dropped.drop(exc)
                 continue
-            if snap.request_seq != self._request_seq or self._synced:
-                continue  # an answer to an earlier request: a newer one is on its way
+            if self._synced or not self._join_first_seq <= snap.request_seq <= self._request_seq:
+                continue  # already joined, or an answer to a request of an earlier join
             self._apply_snapshot(snap)
 
     def _read_model(self, sock: zmq.Socket, dealer: zmq.Socket) -> None:

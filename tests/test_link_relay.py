@@ -229,6 +229,23 @@ def test_the_operator_client_joins_through_the_link(relay):
         link.stop()
 
 
+def test_the_operator_joins_when_the_round_trip_exceeds_its_retry_time(site):
+    """A snapshot round trip of 2.6 s against the client's 2 s retry: the reply to the first
+    request is still current and must be taken (it used to be dropped as an answer to an
+    earlier request, and the client never joined past a 2 s round trip)."""
+    relay, thread = start_relay(site, profile_for_rtt(2600.0), status_every_s=0)
+    link = SiteLink(relay.endpoints, snapshot_timeout_s=2.0, log=lambda m: None).start()
+    try:
+        t0 = time.monotonic()
+        assert link.wait_joined(15)
+        assert 2.6 <= time.monotonic() - t0 < 4.5  # the first reply, not a retry's
+        assert "ball" in link.model()[1]
+    finally:
+        link.stop()
+        relay.stop()
+        thread.join(5)
+
+
 def test_jitter_keeps_the_order_through_the_relay(site):
     jittery = symmetric("jittery", "", delay_ms=20.0, jitter_ms=10.0)
     relay, thread = start_relay(site, jittery, status_every_s=0, seed=5)
