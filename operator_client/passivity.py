@@ -1,0 +1,247 @@
+"""Time-domain passivity observer (PO) and controller (PC), Hannaford & Ryu 2002.
+
+A one-port is *passive* when the energy that has flowed into it is never
+negative: ``E(n) = sum_k f(k) . v(k) dt >= 0`` with ``f`` the force applied
+*into* the port and ``v`` its velocity (both 3-vectors or scalars, SI). The
+**observer** sums that energy online; the **controller** adds, in any tick
+where the sum has gone negative, a variable damper
+
+    alpha = -E / (v . v  dt)        (N s/m, only while E < 0)
+
+on the port's output force, which dissipates exactly the deficit in that tick
+(``alpha v.v dt = -E``), so the observed energy is brought back to zero
+(Hannaford & Ryu, IEEE T-RA 18(1), 2002, eqs. 8-11). ``alpha`` is capped at
+``max_damping`` (a damper larger than about ``2 m / T`` would itself be
+unstable in sampled time); an uncancelled deficit is carried over.
+
+Guarantees (checked by tests/test_passivity.py):
+
+* :class:`PassivityPort` (force and velocity of the same tick, H&R's form):
+  with ``max_damping = inf`` the observed energy after every tick in which the
+  port moves is ``>= 0`` up to float rounding (``1e-12 |E|``); with a cap, the
+  deficit left is ``min(0, E + max_damping v.v dt)``.
+* :class:`PassivityController` (device port): the observed energy is the
+  exact work of the held force on the sampled positions; a deficit seen at
+  tick n is removed by the damper during interval n -> n+1 up to the error of
+  predicting that interval's displacement with the filtered velocity, so the
+  energy stays above ``-(one tick's deficit + that error)``; tested on a
+  sampled 2000 N/m wall with quantised positions (net energy >= -1 mJ, against
+  the tens of mJ the same wall generates without the controller).
+
+**Device port** (:class:`PassivityController`, impedance causality: position
+in, force out). A real device gives encoder positions, not velocities. The
+force a tick commands is held (zero-order hold) until the next tick, so the
+energy the renderer put into the hand over that interval is exactly
+``F(n-1) . (x(n) - x(n-1))``: the observer uses the *held* force and the raw
+backward-difference velocity (then ``f . v dt`` is that product exactly), and
+the damper uses a first-order-filtered backward difference (time constant
+``velocity_tau``; quantised positions make the raw difference a train of
+spikes). Sign convention there: ``force`` is what the renderer applies *to the
+device*, so the power *into* the renderer is ``-force . v``.
+
+Public API (stable; the ``experiments`` branch builds a bilateral TDPA on it):
+
+* :func:`observe_energy` ``(energy, force, velocity, dt) -> energy`` - scalar port.
+* :func:`observe_energy3` ``(energy, f0, f1, f2, v0, v1, v2, dt) -> energy`` - 3-vector port.
+* :func:`pc_damping` ``(energy, v_squared, dt, max_damping) -> alpha`` (>= 0).
+* :func:`filtered_velocity` ``(v_prev, x_prev, x, dt, tau) -> v`` - one axis.
+* :class:`PassivityPort` - observer + controller for a port whose force and
+  velocity you already have (``step(force_in, velocity, dt) -> corrected
+  force_in``; scalars or (3,) arrays).
+* :class:`PassivityController` - the device port: ``step(force, position, dt)
+  -> force to send``, velocity estimated from positions; ``energy``,
+  ``dissipated`` (J), ``alpha`` (N s/m of the last tick), ``active_ticks``.
+
+The scalar kernels are ``numba.njit`` functions, callable from Python and from
+other compiled kernels.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+#: Default cap of the controller's damper, N s/m. The Falcon is specified for
+#: 20 N s/m of rendered damping (CHAI3D); well below 2 m / T for a 0.1 kg hand at 1 kHz.
+MAX_DAMPING = 20.0
+#: Default time constant of the velocity filter, s (2 ms: 80 Hz corner at 1 kHz).
+VELOCITY_TAU = 0.002
+
+
+@nb.njit(cache=True, nogil=True)
+def observe_energy(energy: float, force: float, velocity: float, dt: float) -> float:
+    """Observer step of a scalar port: ``energy + force * velocity * dt`` (J).
+
+    ``force`` is the force applied into the port (N), ``velocity`` its velocity (m/s).
+    """
+    return energy + force * velocity * dt
+
+
+@nb.njit(cache=True, nogil=True)
+def observe_energy3(
+    energy: float, f0: float, f1: float, f2: float, v0: float, v1: float, v2: float, dt: float
+) -> float:
+    """Observer step of a 3-vector port: ``energy + (f . v) dt`` (J)."""
+    return energy + (f0 * v0 + f1 * v1 + f2 * v2) * dt
+
+
+@nb.njit(cache=True, nogil=True)
+def pc_damping(energy: float, v_squared: float, dt: float, max_damping: float) -> float:
+    """Controller damper (N s/m): ``-energy / (v_squared dt)`` while ``energy < 0``, else 0,
+    capped at ``max_damping``; 0 when the port does not move (``v_squared`` ~ 0)."""
+    if energy >= 0.0 or dt <= 0.0 or v_squared <= 1e-30:
+        return 0.0
+    alpha = -energy / (v_squared * dt)
+    if alpha > max_damping:
+        return max_damping
+    return alpha
+
+
+@nb.njit(cache=True, nogil=True)
+def filtered_velocity(v_prev: float, x_prev: float, x: float, dt: float, tau: float) -> float:
+    """Backward difference ``(x - x_prev) / dt`` through a first-order low-pass (tau, s):
+    ``v = v_prev + dt / (dt + tau) * ((x - x_prev) / dt - v_prev)``; ``tau = 0`` gives the
+    raw difference."""
+    if dt <= 0.0:
+        return v_prev
+    a = dt / (dt + tau)
+    return v_prev + a * ((x - x_prev) / dt - v_prev)
+
+
+def _vec(value: float | np.ndarray) -> np.ndarray:
+    return np.atleast_1d(np.asarray(value, dtype=np.float64))
+
+
+class PassivityPort:
+    """Observer + controller on a port whose force and velocity are known.
+
+    ``step(force_in, velocity, dt)`` with ``force_in`` the force applied *into*
+    the port (scalar or (3,)) returns the corrected force ``force_in + alpha v``:
+    the damper makes the port absorb the deficit. The observed energy includes
+    the damper's work, so ``energy >= 0`` after every tick unless ``alpha``
+    hit ``max_damping`` or the port did not move.
+    """
+
+    def __init__(self, max_damping: float = math.inf, enabled: bool = True) -> None:
+        if not (max_damping > 0):
+            raise ValueError(f"max_damping: must be > 0 N s/m, got {max_damping!r}")
+        self.max_damping = float(max_damping)
+        self.enabled = bool(enabled)
+        self.energy = 0.0
+        self.dissipated = 0.0
+        self.alpha = 0.0
+        self.active_ticks = 0
+
+    def reset(self) -> None:
+        self.energy = self.dissipated = self.alpha = 0.0
+        self.active_ticks = 0
+
+    def step(self, force_in: float | np.ndarray, velocity: float | np.ndarray, dt: float):
+        f = _vec(force_in)
+        v = _vec(velocity)
+        e = self.energy + float(f @ v) * dt
+        alpha = pc_damping(e, float(v @ v), dt, self.max_damping) if self.enabled else 0.0
+        if alpha > 0.0:
+            work = alpha * float(v @ v) * dt
+            e += work
+            self.dissipated += work
+            self.active_ticks += 1
+            f = f + alpha * v
+        self.energy, self.alpha = e, alpha
+        return float(f[0]) if np.ndim(force_in) == 0 else f
+
+
+class PassivityController:
+    """Passivity observer + controller at the device port (position in, force out).
+
+    Parameters
+    ----------
+    dim : 1 or 3, the port's dimension
+    max_damping : cap of the damper, N s/m (:data:`MAX_DAMPING`)
+    velocity_tau : time constant of the damper's velocity filter, s
+    enabled : False keeps observing (``energy`` is still reported) but never damps
+
+    ``step(force, position, dt) -> force_out`` (N; scalars or (dim,) arrays):
+    ``force`` is what the renderer wants to apply *to the device* this tick,
+    ``position`` the device's (possibly quantised) position sample, m. The
+    energy of the previous interval is ``-F_sent(n-1) . (x(n) - x(n-1))``
+    (held force times displacement; >= 0 means the renderer absorbed energy);
+    when the total is negative, ``force_out = force - alpha v_f`` with
+    ``alpha = pc_damping(E, |v_f|^2, dt, max_damping)``; its expected work
+    ``alpha |v_f|^2 dt`` is added to ``dissipated`` (J) but not to ``energy``:
+    the next tick's observation measures what the corrected force really did,
+    so a misprediction (filter lag, quantisation) is corrected next tick, never
+    accumulated.
+    """
+
+    def __init__(
+        self,
+        dim: int = 3,
+        max_damping: float = MAX_DAMPING,
+        velocity_tau: float = VELOCITY_TAU,
+        enabled: bool = True,
+    ) -> None:
+        if dim not in (1, 3):
+            raise ValueError(f"dim: must be 1 or 3, got {dim!r}")
+        if not (max_damping > 0):
+            raise ValueError(f"max_damping: must be > 0 N s/m, got {max_damping!r}")
+        if not (math.isfinite(velocity_tau) and velocity_tau >= 0):
+            raise ValueError(f"velocity_tau: must be >= 0 s, got {velocity_tau!r}")
+        self.dim = dim
+        self.max_damping = float(max_damping)
+        self.velocity_tau = float(velocity_tau)
+        self.enabled = bool(enabled)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the history (energy, velocity, last force)."""
+        self.energy = 0.0
+        self.dissipated = 0.0
+        self.alpha = 0.0
+        self.active_ticks = 0
+        self.velocity = np.zeros(self.dim)
+        self._last_position = np.zeros(self.dim)
+        self._last_force = np.zeros(self.dim)
+        self._out = np.zeros(self.dim)
+        self._has_position = False
+
+    def sent(self, force: float | np.ndarray) -> None:
+        """Tell the observer what was finally sent (after clamps downstream), if it
+        differs from what :meth:`step` returned; the energy uses the held force."""
+        self._last_force[:] = _vec(force)
+
+    def step(self, force: float | np.ndarray, position: float | np.ndarray, dt: float):
+        f = _vec(force)
+        x = _vec(position)
+        if f.shape != (self.dim,) or x.shape != (self.dim,):
+            raise ValueError(f"force, position: must have {self.dim} components")
+        out = self._out
+        if not (np.all(np.isfinite(x)) and math.isfinite(dt) and dt > 0):
+            out[:] = f  # nothing to observe this tick; never damp on a bad sample
+            self._last_force[:] = out
+            self.alpha = 0.0
+            return float(out[0]) if np.ndim(force) == 0 else out.copy()
+        e = self.energy
+        v2 = 0.0
+        if self._has_position:
+            for j in range(self.dim):
+                dx = x[j] - self._last_position[j]
+                e -= self._last_force[j] * dx  # held force times displacement
+                self.velocity[j] = filtered_velocity(
+                    self.velocity[j], self._last_position[j], x[j], dt, self.velocity_tau
+                )
+                v2 += self.velocity[j] * self.velocity[j]
+        self._last_position[:] = x
+        self._has_position = True
+        alpha = pc_damping(e, v2, dt, self.max_damping) if self.enabled else 0.0
+        out[:] = f
+        if alpha > 0.0:
+            out -= alpha * self.velocity
+            # not credited to `energy`: the next observation measures the damper's real work
+            self.dissipated += alpha * v2 * dt
+            self.active_ticks += 1
+        self.energy, self.alpha = e, alpha
+        self._last_force[:] = out
+        return float(out[0]) if np.ndim(force) == 0 else out.copy()
