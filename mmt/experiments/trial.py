@@ -1,0 +1,588 @@
+"""One latency trial in virtual time: operator, emulated link and remote site in lockstep.
+
+:func:`run_trial` runs the standard trial (free motion, contact with the table,
+hold, slide, release - repeated every :data:`CYCLE_S` seconds) with the scripted
+sim hand on the demo scene, in one of three modes:
+
+* ``direct`` - position-force bilateral: the operator sends the device position
+  (``operator_command``), the site returns its robot state (``robot_state``,
+  1 kHz) and the operator renders the *measured remote contact force*. No
+  passivity control.
+* ``tdpa`` - the same with the time-domain passivity observer/controller of
+  :mod:`operator_client.passivity` on both ports: at the operator's device
+  (position in, force out: the delayed loop seen from the device is one
+  one-port, so its observer sees the energy the delay generates) and at the
+  site's command port (the commanded position's energy against the measured
+  force; its damper force ``-alpha v`` becomes a target shift ``-alpha v / kp``
+  through the robot's PD gain).
+* ``mmt`` - model-mediated: the operator renders the *local model* (meshes
+  tessellated from the NURBS the site publishes, at each object's eps) with the
+  finger-proxy renderer; the site's ``object_upsert`` / ``model_correction``
+  messages are applied through :class:`operator_client.blend.ModelUpdater`
+  (force-continuous). No force comes over the link.
+
+Time: one tick ``dt`` (1 ms) advances, in this order, (1) delivery of the
+up-link messages whose release time has come to the site, (2) the site
+(``RemoteSite.step(dt)``), whose messages enter the down link, (3) delivery of
+the down-link messages due, (4) the operator (sim hand, renderer, command into
+the up link, optionally thinned by the perceptual deadband). Every message
+crosses the link as its wire bytes (:mod:`protocol.remote` envelopes,
+``encode_message`` / ``decode_message``); a message sent at ``t`` with release
+time ``r`` (:class:`services.link.models.DelayLine`) is handed over at the
+first tick ``>= r``. Nothing reads a clock: equal configs give equal results,
+bit for bit.
+
+**Truth.** The displayed force is compared with the force of the *true*
+environment at the same device position: a second proxy renderer on the scene
+file's objects (true poses and stiffnesses; the site's perception error is
+applied on top of these), stepped with the same device positions, zero delay.
+
+Units: SI, site frame (= device frame: metres from the workspace centre).
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from operator_client.blend import ModelUpdater
+from operator_client.devices.sim import HandParams, SimDevice, Trajectory
+from operator_client.model_source import LocalTessellation
+from operator_client.passivity import PassivityController
+from operator_client.proxy import ProxyRenderer
+from operator_client.remote_source import (
+    RESCALE_TOLERANCE,
+    scene_object,
+    surfaces_digest,
+)
+from operator_client.world import (
+    Material,
+    ObjectGeometry,
+    Pose,
+    World,
+    WorldObject,
+    geometry_from_mesh,
+)
+from protocol.deadband import DeadbandEncoder, HoldReconstructor, check_deadband
+from protocol.errors import UsageError
+from protocol.remote import (
+    LIMITS,
+    MAX_COMMAND_BYTES,
+    ModelCorrection,
+    ObjectRemove,
+    ObjectUpsert,
+    OperatorCommand,
+    decode_message,
+    encode_message,
+    encode_robot_state,
+)
+from protocol.scene import SceneModel, load_scene
+from services.link.models import DelayLine
+from services.link.profiles import LinkProfile, profile_for_rtt
+from services.remote_site.estimation import surface_shift
+from services.remote_site.frames import Similarity
+from services.remote_site.site import RemoteSite
+
+MODES = ("direct", "tdpa", "mmt")
+DEMO_SCENE = Path(__file__).resolve().parents[2] / "scenes" / "demo.yaml"
+CYCLE_S = 5.0  # one press-hold-slide-release cycle
+CONTACT_OBJECT = "table"
+#: the standard trial on the table (site frame, m): slide from A to B at y = 0, clear of
+#: the four shapes (nearest, the sphere, is 19 mm away)
+SLIDE_FROM = (-0.008, 0.0)
+SLIDE_TO = (0.008, 0.0)
+ABOVE_M = 0.006  # free-motion height above the (true) table surface
+PRESS_M = 0.008  # the hand intends to be this far below the surface: ~1.5-3 N on the table
+#: convergence: the operator's model of the contact object within these of the truth
+CONVERGED_SURFACE_MM = 0.5
+CONVERGED_STIFFNESS = 0.10
+#: stability: energy generated at the operator's device port beyond this (J) = unstable
+ENERGY_LIMIT_J = 0.02
+#: ... or the force oscillation (RMS of its 5-50 Hz band) grows 2x from the first to the
+#: last quarter of the trial and exceeds this (N) there
+OSCILLATION_LIMIT_N = 0.3
+SENDER_OP = "operator/exp"
+SENDER_SITE = "site/exp"
+
+
+@dataclass(frozen=True)
+class TrialConfig:
+    """One run. ``seed`` drives the hand's tremor, the link's jitter/loss and the site's
+    sensor noise (the site's perception error is the scene's, fixed); ``trial`` is the
+    repetition index that, with ``base_seed``, makes it."""
+
+    mode: str
+    rtt_ms: float
+    trial: int = 0
+    duration_s: float = 20.0
+    deadband: float = 0.0
+    profile: LinkProfile | None = None  # jitter/loss/bandwidth shape; delays set from rtt_ms
+    scene: str = str(DEMO_SCENE)
+    base_seed: int = 0
+    dt: float = 0.001
+    record: bool = False  # keep the per-tick series (plots)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise UsageError(f"mode: must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if not (math.isfinite(self.rtt_ms) and 0 <= self.rtt_ms <= 600_000):
+            raise UsageError(f"rtt: must be in [0, 600000] ms, got {self.rtt_ms!r}")
+        if not (math.isfinite(self.duration_s) and 1.0 <= self.duration_s <= 3600):
+            raise UsageError(f"duration: must be in [1, 3600] s, got {self.duration_s!r}")
+        check_deadband(self.deadband)
+
+    @property
+    def seed(self) -> int:
+        return int(np.random.SeedSequence([self.base_seed, self.trial]).generate_state(1)[0])
+
+    def link(self) -> LinkProfile:
+        """The link: the profile's shape with each direction's delay set to ``rtt_ms / 2``."""
+        if self.profile is None:
+            return profile_for_rtt(self.rtt_ms)
+        half = self.rtt_ms / 2
+        return self.profile.model_copy(
+            update={
+                "up": self.profile.up.model_copy(update={"delay_ms": half}),
+                "down": self.profile.down.model_copy(update={"delay_ms": half}),
+            }
+        )
+
+
+@dataclass
+class TrialResult:
+    config: TrialConfig
+    metrics: dict[str, Any]
+    series: dict[str, np.ndarray] = field(default_factory=dict)
+    wall_s: float = 0.0
+
+
+# -- per-process caches (deterministic: they change speed, never results) -------------------
+
+
+@functools.lru_cache(maxsize=4)
+def _scene(path: str) -> SceneModel:
+    return load_scene(path)
+
+
+@functools.lru_cache(maxsize=4)
+def _site_template(path: str) -> RemoteSite:
+    return RemoteSite.from_scene(_scene(path), seed=0)
+
+
+_MESHES: dict[tuple[str, str], Any] = {}
+
+
+def _mesh(path: str, state: Any) -> Any:
+    """The operator's mesh of a published object (model units), tessellated once per
+    process for each distinct surface set and eps (``surfaces_digest``)."""
+    key = (path, surfaces_digest(state))
+    if key not in _MESHES:
+        if len(_MESHES) > 64:
+            _MESHES.clear()
+        _MESHES[key] = LocalTessellation().mesh(_scene(path), scene_object(state))
+    return _MESHES[key]
+
+
+@functools.lru_cache(maxsize=4)
+def _truth_geometries(path: str) -> tuple[ObjectGeometry, ...]:
+    scene = _scene(path)
+    tess = LocalTessellation()
+    return tuple(
+        geometry_from_mesh(tess.mesh(scene, o), o.scale, scene.workspace) for o in scene.objects
+    )
+
+
+def truth_world(path: str) -> World:
+    """The scene file's objects where they really are, with their true materials."""
+    return World.from_scene(_scene(path), list(_truth_geometries(path)))
+
+
+# -- the script ---------------------------------------------------------------------------------
+
+
+def standard_trajectory(surface_z: float, duration_s: float, start: np.ndarray) -> Trajectory:
+    """Free motion, contact, hold, slide, release, repeated every :data:`CYCLE_S` s.
+
+    ``surface_z`` is the true table height of the tool-sphere *centre* at contact (m).
+    """
+    ax, ay = SLIDE_FROM
+    bx, by = SLIDE_TO
+    up_a = (ax, ay, surface_z + ABOVE_M)
+    dn_a = (ax, ay, surface_z - PRESS_M)
+    dn_b = (bx, by, surface_z - PRESS_M)
+    up_b = (bx, by, surface_z + ABOVE_M)
+    pts: list[tuple[float, tuple[float, ...]]] = [(0.0, tuple(start)), (0.4, up_a)]
+    cycles = max(1, math.ceil(duration_s / CYCLE_S))
+    for c in range(cycles):
+        t0 = c * CYCLE_S
+        pts += [
+            (t0 + 0.5, up_a),  # free motion ends above A
+            (t0 + 1.0, dn_a),  # contact
+            (t0 + 2.0, dn_a),  # hold
+            (t0 + 3.5, dn_b),  # slide
+            (t0 + 4.0, dn_b),  # hold
+            (t0 + 4.4, up_b),  # release
+            (t0 + 4.9, up_a),  # free motion back
+        ]
+    return Trajectory(pts, "latency-trial")
+
+
+# -- the operator side ---------------------------------------------------------------------------
+
+
+class _LocalModel:
+    """The operator's model of the remote site (mmt): slots in a haptic world, fed by
+    the model topic, rendered through a :class:`ModelUpdater`."""
+
+    def __init__(self, path: str, scene: SceneModel, capacity: int, radius: float) -> None:
+        self.path = path
+        self.ws = scene.workspace
+        # empty slots have no mesh (not remote_source's far-away placeholder triangle: a
+        # single-sided triangle counts everything behind it as inside, and the proxy's
+        # depenetration would push it there)
+        self.world = World(
+            [WorldObject(f"_slot{i}", Pose(), Material(1000.0), None) for i in range(capacity)]
+        )
+        self.renderer = ProxyRenderer(self.world, radius)
+        self.updater = ModelUpdater(self.renderer)
+        self.slots: dict[str, int] = {}
+        self.states: dict[str, dict[str, Any]] = {}  # id -> pose, scale, material, eps, surfaces
+        self.built_scale: dict[str, float] = {}
+
+    def _geometry(self, oid: str) -> ObjectGeometry:
+        s = self.states[oid]
+        state = s["state"]
+        mesh = _mesh(self.path, state)
+        self.built_scale[oid] = s["scale"]
+        return geometry_from_mesh(mesh, s["scale"], self.ws)
+
+    def apply(self, msg: Any) -> None:
+        u = self.updater
+        if isinstance(msg, ObjectUpsert):
+            st = msg.object
+            self.states[st.id] = {
+                "state": st,
+                "pose": st.pose,
+                "scale": st.scale,
+                "material": st.material,
+            }
+            k = self.slots.get(st.id)
+            if k is None:
+                k = len(self.slots)
+                if k >= len(self.world):
+                    return
+                self.slots[st.id] = k
+            u.request_material(k, Material.from_model(st.material))
+            u.request_pose(k, Pose.from_scene(st.pose, self.ws))
+            u.request_geometry(k, self._geometry(st.id))
+        elif isinstance(msg, ModelCorrection):
+            k = self.slots.get(msg.id)
+            s = self.states.get(msg.id)
+            if k is None or s is None:
+                return
+            if msg.pose is not None:
+                s["pose"] = msg.pose
+            if msg.scale is not None:
+                s["scale"] = msg.scale
+            if msg.material is not None:
+                s["material"] = msg.material
+                u.request_material(k, Material.from_model(msg.material))
+            if msg.scale is not None and (
+                abs(msg.scale / self.built_scale[msg.id] - 1.0) > RESCALE_TOLERANCE
+            ):
+                u.request_geometry(k, self._geometry(msg.id))
+            if msg.pose is not None:
+                u.request_pose(k, Pose.from_scene(s["pose"], self.ws))
+        elif isinstance(msg, ObjectRemove):
+            k = self.slots.get(msg.id)
+            if k is not None:
+                u.request_geometry(k, None)
+                self.states.pop(msg.id, None)
+
+    def pose_of(self, oid: str) -> Similarity | None:
+        s = self.states.get(oid)
+        if s is None:
+            return None
+        return Similarity.from_scene(s["pose"], s["scale"], self.ws)
+
+    def stiffness_of(self, oid: str) -> float | None:
+        s = self.states.get(oid)
+        return None if s is None else float(s["material"].stiffness)
+
+
+class _Link:
+    """One direction: wire bytes held until their release time (send order kept)."""
+
+    def __init__(self, line: DelayLine) -> None:
+        self.line = line
+        self.queue: list[tuple[float, int, bytes]] = []
+        self.sent = 0
+        self._n = 0
+
+    def send(self, t: float, data: bytes) -> None:
+        self.sent += 1
+        r = self.line.release_time(t, len(data))
+        if r is None:
+            return
+        self._n += 1
+        q = self.queue
+        if not q or q[-1][0] <= r:
+            q.append((r, self._n, data))
+        else:  # reordering links: keep the queue sorted by release time
+            import bisect
+
+            bisect.insort(q, (r, self._n, data))
+
+    def due(self, t: float) -> list[bytes]:
+        q = self.queue
+        n = 0
+        while n < len(q) and q[n][0] <= t + 1e-12:
+            n += 1
+        if n == 0:
+            return []
+        out = [d for _, _, d in q[:n]]
+        del q[:n]
+        return out
+
+
+def _oscillation(force: np.ndarray, dt: float) -> float:
+    """RMS (N) of the 5-50 Hz band of a force magnitude series (FFT band-pass)."""
+    if force.size < 16:
+        return 0.0
+    spec = np.fft.rfft(force - force.mean())
+    freq = np.fft.rfftfreq(force.size, dt)
+    spec[(freq < 5.0) | (freq > 50.0)] = 0.0
+    return float(np.sqrt(np.mean(np.fft.irfft(spec, force.size) ** 2)))
+
+
+def run_trial(config: TrialConfig) -> TrialResult:
+    """Run one trial (see the module docstring); metrics as :func:`trial_metrics` defines."""
+    import time
+
+    wall0 = time.perf_counter()
+    cfg = config
+    dt = cfg.dt
+    n_ticks = int(round(cfg.duration_s / dt))
+    rng_seeds = np.random.SeedSequence(cfg.seed).generate_state(4)
+    scene = _scene(cfg.scene)
+    site = copy.deepcopy(_site_template(cfg.scene))
+    site.robot.rng = np.random.default_rng([int(rng_seeds[0]), 0x520B07])  # sensor noise
+    ws = scene.workspace
+    radius = site.config.robot.radius_m
+    kp = site.config.robot.kp
+    contact = site.object_names().index(CONTACT_OBJECT)
+    table = scene.objects[[o.name for o in scene.objects].index(CONTACT_OBJECT)]
+    surface_z = float(ws.point_to_metres(np.array(table.pose.position))[2]) + radius
+    k_true = float(table.material.stiffness)
+    truth_pose = site.truth_pose(CONTACT_OBJECT)
+    start = site.robot.position.copy()
+
+    link = cfg.link()
+    up = _Link(DelayLine(link.up, int(rng_seeds[1])))
+    down = _Link(DelayLine(link.down, int(rng_seeds[2])))
+    hand = SimDevice(
+        standard_trajectory(surface_z, cfg.duration_s, start), dt, int(rng_seeds[3]), HandParams()
+    )
+    truth = ProxyRenderer(truth_world(cfg.scene), radius)
+    mode = cfg.mode
+    model = (
+        _LocalModel(cfg.scene, scene, len(site.object_names()), radius) if mode == "mmt" else None
+    )
+    probes = None
+    # operator-port observer for every mode (reported); it only damps in tdpa
+    op_pc = PassivityController(3, enabled=(mode == "tdpa"))
+    site_pc = PassivityController(3, enabled=True) if mode == "tdpa" else None
+    deadband = DeadbandEncoder(cfg.deadband) if cfg.deadband > 0 else None
+    hold = HoldReconstructor()
+    remote_force = np.zeros(3)
+    robot_seq = cmd_seq = 0
+    accept_cmd = frozenset({"operator_command"})
+    down_types = frozenset({"robot_state", "object_upsert", "object_remove", "model_correction"})
+    limit_down = max(LIMITS[t] for t in down_types)
+
+    keys = (
+        "t op_x op_y op_z rob_x rob_y rob_z f_disp f_true f_disp_z f_true_z pen_mm energy "
+        "f_err up down model_mm model_k"
+    ).split()
+    S = {k: np.zeros(n_ticks) for k in keys}
+    model_mm = model_k = math.nan
+    first_contact_s = math.nan
+
+    for i in range(n_ticks):
+        t = (i + 1) * dt
+        # (1) commands reach the site
+        for data in up.due(t):
+            msg = decode_message(data, MAX_COMMAND_BYTES, accept_cmd)
+            hold.receive(msg.position)
+        target = hold.value
+        if target is not None:
+            if site_pc is not None:
+                # site port: power into the network from the site is -F . v_cmd; the damper
+                # force the PC wants on the command side becomes a target shift through kp
+                f = site.robot.measured_force
+                corrected = site_pc.step(-f, target, dt)
+                target = target + (corrected - (-f)) / kp
+            site.command(target)
+        # (2) the site
+        updates = site.step(dt)
+        n_down = 0
+        for upd in updates:
+            down.send(t, encode_message(upd.to_message(SENDER_SITE, t)))
+            n_down += 1
+        rob = site.robot
+        if mode != "mmt":
+            robot_seq += 1
+            down.send(
+                t,
+                encode_robot_state(
+                    SENDER_SITE,
+                    robot_seq,
+                    t,
+                    site.time_s,
+                    rob.position,
+                    rob.velocity,
+                    rob.measured_force,
+                ),
+            )
+            n_down += 1
+        # (3) messages reach the operator
+        changed = False
+        for data in down.due(t):
+            msg = decode_message(data, limit_down, down_types)
+            if msg.type == "robot_state":
+                remote_force[:] = msg.force
+            elif model is not None:
+                model.apply(msg)
+                changed = True
+        if model is not None and changed:
+            pose = model.pose_of(CONTACT_OBJECT)
+            if pose is not None:
+                if probes is None:
+                    probes = site.objects[contact].estimator.probes
+                model_mm = surface_shift(truth_pose, pose, probes) * 1e3
+                model_k = abs(model.stiffness_of(CONTACT_OBJECT) - k_true) / k_true
+        # (4) the operator
+        state = hand.read()
+        x = state.position
+        if model is not None:
+            force = model.updater.step(x, dt)
+        else:
+            force = remote_force
+        out = op_pc.step(force, x, dt)
+        hand.set_force(out)
+        f_true = truth.step(x, dt)
+        send = True
+        if deadband is not None:
+            send = deadband.offer(x)
+        if send:
+            cmd_seq += 1
+            cmd = OperatorCommand.model_construct(
+                type="operator_command",
+                version=1,
+                sender=SENDER_OP,
+                seq=cmd_seq,
+                sent=t,
+                position=(float(x[0]), float(x[1]), float(x[2])),
+                velocity=None,
+            )
+            up.send(t, encode_message(cmd))
+        # record
+        pen = 0.0
+        if rob.contact_index >= 0:
+            k_c = site.objects[rob.contact_index].truth.material.stiffness
+            pen = float(np.linalg.norm(rob.force)) / k_c * 1e3
+            if math.isnan(first_contact_s):
+                first_contact_s = t
+        S["t"][i] = t
+        S["op_x"][i], S["op_y"][i], S["op_z"][i] = x
+        S["rob_x"][i], S["rob_y"][i], S["rob_z"][i] = rob.position
+        S["f_disp"][i] = math.sqrt(float(out @ out))
+        S["f_true"][i] = math.sqrt(float(f_true @ f_true))
+        S["f_disp_z"][i] = out[2]
+        S["f_true_z"][i] = f_true[2]
+        d = out - f_true
+        S["f_err"][i] = math.sqrt(float(d @ d))
+        S["pen_mm"][i] = pen
+        S["energy"][i] = op_pc.energy
+        S["up"][i] = 1.0 if send else 0.0
+        S["down"][i] = n_down
+        S["model_mm"][i] = model_mm
+        S["model_k"][i] = model_k
+
+    metrics = trial_metrics(S, cfg, first_contact_s)
+    metrics["site_pc_dissipated_j"] = site_pc.dissipated if site_pc is not None else 0.0
+    metrics["op_pc_dissipated_j"] = op_pc.dissipated
+    metrics["lost_up"] = up.sent - up.line.counters["delivered"]
+    metrics["lost_down"] = down.sent - down.line.counters["delivered"]
+    wall = time.perf_counter() - wall0
+    return TrialResult(cfg, metrics, S if cfg.record else {}, wall)
+
+
+def trial_metrics(S: dict[str, np.ndarray], cfg: TrialConfig, first_contact_s: float) -> dict:
+    """The results.csv row of one trial from its per-tick series.
+
+    * ``force_rmse_n``: RMS of |F_displayed - F_true| over the ticks where either is > 0.05 N
+      (contact on either side), N.
+    * ``convergence_s``: mmt: first time after which the operator's model of the table
+      stays within :data:`CONVERGED_SURFACE_MM` and :data:`CONVERGED_STIFFNESS` of the
+      truth (NaN if never); other modes: NaN (no model).
+    * ``force_rmse_converged_n``: the same RMS from ``convergence_s`` on (mmt), or from
+      the end of the first cycle (:data:`CYCLE_S`) on (direct, tdpa: nothing converges).
+    * ``stable``: energy generated at the operator's device port (the lowest value of
+      the passivity observer, negated) <= :data:`ENERGY_LIMIT_J`, and the 5-50 Hz force
+      oscillation in the last quarter is not both above :data:`OSCILLATION_LIMIT_N` and
+      twice that of the first quarter, and the displayed force never saturates 8 N.
+    """
+    t = S["t"]
+    dt = cfg.dt
+    contact = (S["f_disp"] > 0.05) | (S["f_true"] > 0.05)
+    err = S["f_err"]
+
+    def rmse(mask: np.ndarray) -> float:
+        m = mask & contact
+        return float(np.sqrt(np.mean(err[m] ** 2))) if np.any(m) else math.nan
+
+    conv = math.nan
+    if cfg.mode == "mmt":
+        ok = (S["model_mm"] <= CONVERGED_SURFACE_MM) & (S["model_k"] <= CONVERGED_STIFFNESS)
+        bad = np.nonzero(~ok)[0]
+        if bad.size == 0:
+            conv = float(t[0])
+        elif bad[-1] + 1 < t.size:
+            conv = float(t[bad[-1] + 1])
+        conv_from = conv
+    else:
+        conv_from = CYCLE_S
+    energy_generated = max(0.0, -float(np.min(S["energy"])))
+    q = max(1, t.size // 4)
+    osc_first = _oscillation(S["f_disp"][:q], dt)
+    osc_last = _oscillation(S["f_disp"][-q:], dt)
+    growing = osc_last > OSCILLATION_LIMIT_N and osc_last > 2.0 * osc_first
+    peak = float(np.max(S["f_disp"]))
+    stable = energy_generated <= ENERGY_LIMIT_J and not growing and peak < 8.0 - 1e-9
+    duration = t[-1]
+    return {
+        "mode": cfg.mode,
+        "rtt_ms": cfg.rtt_ms,
+        "trial": cfg.trial,
+        "deadband": cfg.deadband,
+        "stable": bool(stable),
+        "force_rmse_n": rmse(np.ones_like(contact)),
+        "force_rmse_converged_n": rmse(t >= conv_from) if math.isfinite(conv_from) else math.nan,
+        "peak_force_n": peak,
+        "peak_true_force_n": float(np.max(S["f_true"])),
+        "max_penetration_mm": float(np.max(S["pen_mm"])),
+        "convergence_s": conv,
+        "packets_up_per_s": float(np.sum(S["up"]) / duration),
+        "packets_down_per_s": float(np.sum(S["down"]) / duration),
+        "energy_generated_j": energy_generated,
+        "oscillation_first_n": osc_first,
+        "oscillation_last_n": osc_last,
+        "first_remote_contact_s": first_contact_s,
+    }
