@@ -39,7 +39,7 @@ DEFAULT_FLOOR = 5e-4
 
 
 def check_deadband(fraction: float, floor: float = DEFAULT_FLOOR) -> None:
-    """Raise :class:`UsageError` naming the field unless ``0 <= fraction <= 1`` and ``floor >= 0``."""
+    """:class:`UsageError` naming the field unless ``0 <= fraction <= 1`` and ``floor >= 0``."""
     if not (isinstance(fraction, int | float) and math.isfinite(fraction) and 0 <= fraction <= 1):
         raise UsageError(f"deadband: the Weber fraction must be in [0, 1], got {fraction!r}")
     if not (isinstance(floor, int | float) and math.isfinite(floor) and floor >= 0):

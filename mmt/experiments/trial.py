@@ -107,6 +107,10 @@ ENERGY_LIMIT_J = 0.02
 #: ... or the force oscillation (RMS of its 5-50 Hz band) grows 2x from the first to the
 #: last quarter of the trial and exceeds this (N) there
 OSCILLATION_LIMIT_N = 0.3
+#: the tdpa damper cap, N s/m: below 2 m / T = 200 N s/m for the 0.1 kg sim hand at 1 kHz
+#: (a larger sampled damper is itself unstable); operator_client.passivity's 20 N s/m
+#: default (the Falcon's rendering spec) cannot absorb what a 200 ms loop generates
+TDPA_MAX_DAMPING = 100.0
 SENDER_OP = "operator/exp"
 SENDER_SITE = "site/exp"
 
@@ -395,9 +399,13 @@ def run_trial(config: TrialConfig) -> TrialResult:
         _LocalModel(cfg.scene, scene, len(site.object_names()), radius) if mode == "mmt" else None
     )
     probes = None
-    # operator-port observer for every mode (reported); it only damps in tdpa
-    op_pc = PassivityController(3, enabled=(mode == "tdpa"))
-    site_pc = PassivityController(3, enabled=True) if mode == "tdpa" else None
+    # the operator-port observer, every mode (reported): E = -sum F_held . dx (J), the
+    # energy the hand put into the rest of the system; only tdpa damps (PassivityController)
+    op_pc = PassivityController(3, TDPA_MAX_DAMPING) if mode == "tdpa" else None
+    energy = 0.0
+    held = np.zeros(3)
+    x_prev = None
+    site_pc = PassivityController(3, TDPA_MAX_DAMPING) if mode == "tdpa" else None
     deadband = DeadbandEncoder(cfg.deadband) if cfg.deadband > 0 else None
     hold = HoldReconstructor()
     remote_force = np.zeros(3)
@@ -474,7 +482,15 @@ def run_trial(config: TrialConfig) -> TrialResult:
             force = model.updater.step(x, dt)
         else:
             force = remote_force
-        out = op_pc.step(force, x, dt)
+        if op_pc is not None:
+            out = op_pc.step(force, x, dt)
+            energy = op_pc.energy
+        else:
+            if x_prev is not None:
+                energy -= float(held @ (x - x_prev))
+            out = force
+            held[:] = out
+            x_prev = x
         hand.set_force(out)
         f_true = truth.step(x, dt)
         send = True
@@ -509,7 +525,7 @@ def run_trial(config: TrialConfig) -> TrialResult:
         d = out - f_true
         S["f_err"][i] = math.sqrt(float(d @ d))
         S["pen_mm"][i] = pen
-        S["energy"][i] = op_pc.energy
+        S["energy"][i] = energy
         S["up"][i] = 1.0 if send else 0.0
         S["down"][i] = n_down
         S["model_mm"][i] = model_mm
@@ -517,7 +533,7 @@ def run_trial(config: TrialConfig) -> TrialResult:
 
     metrics = trial_metrics(S, cfg, first_contact_s)
     metrics["site_pc_dissipated_j"] = site_pc.dissipated if site_pc is not None else 0.0
-    metrics["op_pc_dissipated_j"] = op_pc.dissipated
+    metrics["op_pc_dissipated_j"] = op_pc.dissipated if op_pc is not None else 0.0
     metrics["lost_up"] = up.sent - up.line.counters["delivered"]
     metrics["lost_down"] = down.sent - down.line.counters["delivered"]
     wall = time.perf_counter() - wall0
