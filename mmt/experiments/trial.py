@@ -416,14 +416,28 @@ def run_trial(config: TrialConfig) -> TrialResult:
 
     keys = (
         "t op_x op_y op_z rob_x rob_y rob_z f_disp f_true f_disp_z f_true_z pen_mm energy "
-        "f_err up down model_mm model_k"
+        "f_err up down model_rx model_mm model_k"
     ).split()
     S = {k: np.zeros(n_ticks) for k in keys}
     model_mm = model_k = math.nan
     first_contact_s = math.nan
 
-    for i in range(n_ticks):
-        t = (i + 1) * dt
+    # the operator joins when the site's first message reaches it (its model, or the robot
+    # state it renders): the hand starts the script then, and the series run from there
+    joined_at = -1
+    join_limit = int(round((link.rtt_ms / 1000 + 60.0) / dt))
+    i = -1
+    g = 0
+    while i < n_ticks - 1:
+        g += 1
+        t = g * dt
+        if joined_at >= 0:
+            i += 1
+        elif g > join_limit:
+            raise UsageError(
+                "link: the operator heard nothing from the site within 60 s + RTT "
+                "(is every message lost?)"
+            )
         # (1) commands reach the site
         for data in up.due(t):
             msg = decode_message(data, MAX_COMMAND_BYTES, accept_cmd)
@@ -439,7 +453,7 @@ def run_trial(config: TrialConfig) -> TrialResult:
             site.command(target)
         # (2) the site
         updates = site.step(dt)
-        n_down = 0
+        n_down = 0  # messages the site sent this tick (recorded once the operator joined)
         for upd in updates:
             down.send(t, encode_message(upd.to_message(SENDER_SITE, t)))
             n_down += 1
@@ -460,14 +474,19 @@ def run_trial(config: TrialConfig) -> TrialResult:
             )
             n_down += 1
         # (3) messages reach the operator
-        changed = False
-        for data in down.due(t):
+        changed = 0
+        arrivals = down.due(t)
+        if joined_at < 0:
+            if not arrivals:
+                continue
+            joined_at, i = g, 0
+        for data in arrivals:
             msg = decode_message(data, limit_down, down_types)
             if msg.type == "robot_state":
                 remote_force[:] = msg.force
             elif model is not None:
                 model.apply(msg)
-                changed = True
+                changed += 1
         if model is not None and changed:
             pose = model.pose_of(CONTACT_OBJECT)
             if pose is not None:
@@ -514,8 +533,8 @@ def run_trial(config: TrialConfig) -> TrialResult:
             k_c = site.objects[rob.contact_index].truth.material.stiffness
             pen = float(np.linalg.norm(rob.force)) / k_c * 1e3
             if math.isnan(first_contact_s):
-                first_contact_s = t
-        S["t"][i] = t
+                first_contact_s = (i + 1) * dt
+        S["t"][i] = (i + 1) * dt  # operator session time
         S["op_x"][i], S["op_y"][i], S["op_z"][i] = x
         S["rob_x"][i], S["rob_y"][i], S["rob_z"][i] = rob.position
         S["f_disp"][i] = math.sqrt(float(out @ out))
@@ -528,10 +547,12 @@ def run_trial(config: TrialConfig) -> TrialResult:
         S["energy"][i] = energy
         S["up"][i] = 1.0 if send else 0.0
         S["down"][i] = n_down
+        S["model_rx"][i] = changed
         S["model_mm"][i] = model_mm
         S["model_k"][i] = model_k
 
     metrics = trial_metrics(S, cfg, first_contact_s)
+    metrics["join_s"] = joined_at * dt
     metrics["site_pc_dissipated_j"] = site_pc.dissipated if site_pc is not None else 0.0
     metrics["op_pc_dissipated_j"] = op_pc.dissipated if op_pc is not None else 0.0
     metrics["lost_up"] = up.sent - up.line.counters["delivered"]
@@ -548,8 +569,9 @@ def trial_metrics(S: dict[str, np.ndarray], cfg: TrialConfig, first_contact_s: f
     * ``convergence_s``: mmt: first time after which the operator's model of the table
       stays within :data:`CONVERGED_SURFACE_MM` and :data:`CONVERGED_STIFFNESS` of the
       truth (NaN if never); other modes: NaN (no model).
-    * ``force_rmse_converged_n``: the same RMS from ``convergence_s`` on (mmt), or from
-      the end of the first cycle (:data:`CYCLE_S`) on (direct, tdpa: nothing converges).
+    * ``force_rmse_converged_n``: the same RMS over the whole cycles that start after
+      ``convergence_s`` (mmt; NaN if none does), or from the end of the first cycle
+      (:data:`CYCLE_S`) on (direct, tdpa: nothing converges).
     * ``stable``: energy generated at the operator's device port (the lowest value of
       the passivity observer, negated) <= :data:`ENERGY_LIMIT_J`, and the 5-50 Hz force
       oscillation in the last quarter is not both above :data:`OSCILLATION_LIMIT_N` and
@@ -572,7 +594,8 @@ def trial_metrics(S: dict[str, np.ndarray], cfg: TrialConfig, first_contact_s: f
             conv = float(t[0])
         elif bad[-1] + 1 < t.size:
             conv = float(t[bad[-1] + 1])
-        conv_from = conv
+        # whole cycles only: the first cycle that starts after convergence, on
+        conv_from = math.ceil(conv / CYCLE_S - 1e-9) * CYCLE_S if math.isfinite(conv) else conv
     else:
         conv_from = CYCLE_S
     energy_generated = max(0.0, -float(np.min(S["energy"])))
