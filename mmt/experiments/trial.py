@@ -42,9 +42,11 @@ Units: SI, site frame (= device frame: metres from the workspace centre).
 
 from __future__ import annotations
 
+import bisect
 import copy
 import functools
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -339,8 +341,6 @@ class _Link:
         if not q or q[-1][0] <= r:
             q.append((r, self._n, data))
         else:  # reordering links: keep the queue sorted by release time
-            import bisect
-
             bisect.insort(q, (r, self._n, data))
 
     def due(self, t: float) -> list[bytes]:
@@ -367,8 +367,6 @@ def _oscillation(force: np.ndarray, dt: float) -> float:
 
 def run_trial(config: TrialConfig) -> TrialResult:
     """Run one trial (see the module docstring); metrics as :func:`trial_metrics` defines."""
-    import time
-
     wall0 = time.perf_counter()
     cfg = config
     dt = cfg.dt
@@ -445,11 +443,13 @@ def run_trial(config: TrialConfig) -> TrialResult:
         target = hold.value
         if target is not None:
             if site_pc is not None:
-                # site port: power into the network from the site is -F . v_cmd; the damper
-                # force the PC wants on the command side becomes a target shift through kp
+                # site port: whoever drives the commanded position feels the contact force f
+                # back through the robot's PD, so the port's observed energy is
+                # -sum f . dx_cmd (>= 0 for a passive remote); the damper force -alpha v the
+                # PC adds becomes a target shift -alpha v / kp through the PD gain
                 f = site.robot.measured_force
-                corrected = site_pc.step(-f, target, dt)
-                target = target + (corrected - (-f)) / kp
+                corrected = site_pc.step(f, target, dt)
+                target = target + (corrected - f) / kp
             site.command(target)
         # (2) the site
         updates = site.step(dt)
