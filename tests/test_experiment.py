@@ -46,6 +46,7 @@ def test_equal_seeds_give_identical_results_csv(table_scene, tmp_path):
     )
     c = _csv(run_sweep(other), tmp_path / "c.csv")
     assert c != a  # the seed reaches the trial (tremor, noise): the check can fail
+    assert run_sweep([], jobs=2) == []
     rows = read_csv(tmp_path / "a.csv")
     assert [(r["mode"], r["rtt_ms"]) for r in rows] == [
         ("direct", 0),

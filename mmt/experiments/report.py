@@ -342,7 +342,8 @@ def write_report(
         f"oscillation (> {OSCILLATION_LIMIT_N} N and 2x the first quarter), no 8 N "
         "saturation. `convergence_s`: the operator's model of the table within "
         f"{CONVERGED_SURFACE_MM} mm and {CONVERGED_STIFFNESS:.0%} stiffness of the truth "
-        "from then on; `_converged` RMSE from then on (direct/tdpa: after the first 5 s cycle).",
+        "from then on; `_converged` RMSE over the whole 5 s cycles after that (direct/tdpa: "
+        "after the first cycle).",
         "",
         "## Targets",
         "",

@@ -59,6 +59,8 @@ def run_sweep(
     progress : called with each result as it completes (any order)
     """
     configs = list(configs)
+    if not configs:
+        return []
     out: list[TrialResult | None] = [None] * len(configs)
 
     def done(i: int, r: TrialResult) -> None:
