@@ -9,11 +9,18 @@ plain function or a small class of its own):
    once the commanded force has stayed below ``engage_force`` for
    ``engage_ticks`` ticks (CHAI3D's ``setWaitForSmallForce``): a device that
    starts inside an object is not kicked.
-3. **Watchdog** - a tick later than ``late_bound``, a missing mesh or a device
-   that stops answering ramps the force gain to zero over ``ramp_time``; the
-   gain ramps back only after the conditions stayed clear for ``recover_time``.
+3. **Watchdog** - for a *stalled* loop, model or device, not for one late tick
+   on a shared machine: ``late_ticks`` consecutive ticks later than
+   ``late_bound``, one tick later than ``stall_time``, a missing mesh or a
+   device that stops answering ramps the force gain to zero over
+   ``ramp_time``; once the conditions are clear the gain is *held* (it does not
+   keep dropping) for ``recover_time``, then ramps back over ``ramp_time``. A
+   single late tick (2.5 ms on a loaded VM) therefore costs no force at all.
 4. **Clamp** the magnitude to the device maximum (direction kept).
-5. **Slew limit** the change per tick to ``slew_rate * dt``.
+5. **Slew limit** the *rise* per tick to ``slew_rate * dt``: the output stays
+   within ``slew_rate * dt`` of the segment from zero to the last output, so a
+   release towards zero (lift-off, e-stop) is immediate while an increase or a
+   change of direction is limited (:func:`slew_limit`).
 6. **E-stop / dead-man** - a latched stop forces zero immediately until reset.
 
 All in SI (N, s); no clock is read here, time comes in as ``dt``.
@@ -42,7 +49,9 @@ class SafetyConfig:
 
     max_force: float = 8.0  # N, the Falcon's maximum
     slew_rate: float = 2000.0  # N/s: 2 N per 1 ms tick
-    late_bound: float = 0.002  # s: a tick later than this trips the watchdog
+    late_bound: float = 0.002  # s: a tick later than this counts as late
+    late_ticks: int = 10  # consecutive late ticks that trip the watchdog (a stall)
+    stall_time: float = 0.02  # s: one tick later than this (and late_bound) trips it at once
     ramp_time: float = 0.05  # s: force gain 1 -> 0 (and back) over this
     recover_time: float = 0.1  # s: conditions clear this long before ramping back
     device_timeout: float = 0.01  # s: no fresh device sample for this long trips
@@ -50,7 +59,14 @@ class SafetyConfig:
     engage_ticks: int = 3
 
     def __post_init__(self) -> None:
-        for name in ("max_force", "slew_rate", "late_bound", "ramp_time", "device_timeout"):
+        for name in (
+            "max_force",
+            "slew_rate",
+            "late_bound",
+            "stall_time",
+            "ramp_time",
+            "device_timeout",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
@@ -58,6 +74,8 @@ class SafetyConfig:
             raise ValueError(f"recover_time: must be >= 0, got {self.recover_time!r}")
         if self.engage_ticks < 0:
             raise ValueError("engage_ticks: must be >= 0")
+        if self.late_ticks < 1:
+            raise ValueError(f"late_ticks: must be >= 1, got {self.late_ticks!r}")
 
 
 def is_finite(f: Vec) -> bool:
@@ -78,13 +96,24 @@ def clamp_magnitude(f: Vec, limit: float) -> tuple[Vec, bool]:
 
 
 def slew_limit(previous: Vec, target: Vec, max_step: float) -> tuple[Vec, bool]:
-    """Move from ``previous`` towards ``target`` by at most ``max_step`` (N)."""
-    d = (target[0] - previous[0], target[1] - previous[1], target[2] - previous[2])
+    """``target`` limited to within ``max_step`` (N) of the segment ``[0, previous]``.
+
+    The point of that capsule nearest to ``target``: releasing towards zero (any
+    ``s * previous``, 0 <= s <= 1) is never delayed, a rise or a change of
+    direction moves at most ``max_step`` beyond it. Returns (force, limited).
+    """
+    pp = previous[0] * previous[0] + previous[1] * previous[1] + previous[2] * previous[2]
+    s = 0.0
+    if pp > 0.0:
+        s = (target[0] * previous[0] + target[1] * previous[1] + target[2] * previous[2]) / pp
+        s = min(1.0, max(0.0, s))
+    c = (previous[0] * s, previous[1] * s, previous[2] * s)
+    d = (target[0] - c[0], target[1] - c[1], target[2] - c[2])
     m = magnitude(d)
     if m <= max_step:
         return target, False
-    s = max_step / m
-    return (previous[0] + d[0] * s, previous[1] + d[1] * s, previous[2] + d[2] * s), True
+    k = max_step / m
+    return (c[0] + d[0] * k, c[1] + d[1] * k, c[2] + d[2] * k), True
 
 
 class Watchdog:
@@ -115,8 +144,7 @@ class Watchdog:
             self.clear_for += dt
             if self.clear_for >= self.recover_time:
                 self.gain = min(1.0, self.gain + step)
-            else:
-                self.gain = max(0.0, self.gain - step)
+            # else: hold - a cleared fault must not keep taking force away
         return self.gain
 
 
@@ -175,6 +203,7 @@ class SafetyFilter:
         self._small_ticks = 0
         self.engaged = self.config.engage_ticks == 0
         self.flags = 0
+        self.late_run = 0  # consecutive late ticks so far
 
     def reset_estop(self) -> bool:
         ok = self.estop.reset()
@@ -204,8 +233,9 @@ class SafetyFilter:
             f = self._last_finite
         else:
             self._last_finite = f
-        if lateness > cfg.late_bound:
-            faults.append("late tick")
+        self.late_run = self.late_run + 1 if lateness > cfg.late_bound else 0
+        if self.late_run >= cfg.late_ticks or lateness > max(cfg.stall_time, cfg.late_bound):
+            faults.append("loop stalled")
         if not mesh_ok:
             faults.append("mesh missing")
         if not device_ok:

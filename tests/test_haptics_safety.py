@@ -66,18 +66,20 @@ def test_nan_never_reaches_the_output(bad):
     assert outputs[0][2] <= 3.0 and outputs[-1] == (0.0, 0.0, 0.0)
 
 
-def test_watchdog_ramps_to_zero_on_a_late_tick_and_recovers():
+def test_watchdog_ramps_to_zero_on_a_stall_and_recovers():
     cfg = SafetyConfig(slew_rate=1e9, late_bound=0.002, ramp_time=0.05, recover_time=0.1)
     f = engaged(cfg)
     f.filter((0.0, 0.0, 4.0), DT)
-    late = f.filter((0.0, 0.0, 4.0), DT, lateness=0.0025)  # one tick 2.5 ms late
-    assert f.flags & FLAG_WATCHDOG and late[2] == pytest.approx(4.0 * (1 - DT / 0.05))
+    # a stalled loop: every tick late for 80 ms
+    stalled = [f.filter((0.0, 0.0, 4.0), DT, lateness=0.0025)[2] / 4.0 for _ in range(80)]
+    assert stalled[cfg.late_ticks - 2] == 1.0  # the first late ticks cost nothing
+    assert stalled[cfg.late_ticks - 1] == pytest.approx(1 - DT / 0.05)
+    assert stalled[-1] == 0.0 and f.flags & FLAG_WATCHDOG
     gains = [f.filter((0.0, 0.0, 4.0), DT)[2] / 4.0 for _ in range(200)]
-    # keeps ramping down while the recovery time runs, never steps
-    steps = np.abs(np.diff([late[2] / 4.0] + gains))
+    # never steps; held at zero until 100 ms passed without a fault, back up in 50
+    steps = np.abs(np.diff(stalled + gains))
     assert steps.max() <= DT / 0.05 + 1e-12
-    # down to zero (50 ticks), held until 100 ms passed without a fault, back up in 50
-    assert gains[48] == 0.0 and gains[98] == 0.0
+    assert gains[98] == 0.0
     assert 0.0 < gains[120] < 1.0
     assert gains[-1] == pytest.approx(1.0)
     assert f.watchdog.trips == 1
