@@ -16,7 +16,12 @@ by ``dk * d`` at once, and a surface moved by ``dx`` by ``k * dx``. The rules:
   pushed out of a new mesh if needed, so it is never left inside), and the
   force step that causes is absorbed into an *offset*: the tick is rendered
   with the old and the new model, ``offset += F_old - F_new``, and the offset
-  is then reduced by at most ``decay_share * allowance`` per tick.
+  is then reduced by at most ``decay_share * allowance`` per tick. The offset
+  acts only while the hand presses (it is dropped at lift-off: no contact and
+  the device no longer behind the last contact plane, so free space is
+  force-free; a removed mesh still lets its force go gradually) and never
+  turns the contact force into a pull (the output's component against the
+  contact normal is removed).
 
 ``allowance = max(fraction * |F|, floor)`` with the last output force, i.e.
 10 % of the current force or 0.1 N (about the force JND of 7-10 %). With the
@@ -32,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from operator_client.proxy import ProxyRenderer
+from operator_client.proxy import IO_NORMAL, IO_PROXY, ProxyRenderer, check_step_inputs
 from operator_client.world import F_PRESENT, F_STIFFNESS, Material, ObjectGeometry, Pose, World
 
 
@@ -77,6 +82,8 @@ class ModelUpdater:
         self.on_release = on_release
         self.offset = np.zeros(3)
         self._offset_active = False
+        self._contact_normal = np.zeros(3)  # of the last tick in contact
+        self._contact_proxy = np.zeros(3)
         self.output = np.zeros(3)
         self._pose_targets: dict[int, Pose] = {}
         self._geometry: dict[int, ObjectGeometry | None] = {}
@@ -137,7 +144,7 @@ class ModelUpdater:
         """One tick with updates applied; returns the force (N), a view reused next tick."""
         cfg = self.config
         r = self.renderer
-        goal = np.ascontiguousarray(goal, np.float64)
+        goal, dt, velocity = check_step_inputs(goal, dt, velocity)
         if not r.initialized:
             r.reset(goal)
         o = self.output
@@ -149,7 +156,19 @@ class ModelUpdater:
             raw = self._swap_models(goal, dt, velocity)
         if raw is None:
             raw = r.step(goal, dt, velocity)
-        # let the offset go, at most decay_share * allowance per tick
+        # let the offset go, at most decay_share * allowance per tick; it exists only to
+        # smooth a contact force, so it goes at once when the hand lifts off (no contact,
+        # the device no longer behind the last contact plane). A contact that ended
+        # because its mesh was removed keeps it: that force goes gradually.
+        if r.in_contact:
+            self._contact_normal[:] = r.io[IO_NORMAL : IO_NORMAL + 3]
+            self._contact_proxy[:] = r.io[IO_PROXY : IO_PROXY + 3]
+        elif (
+            self._offset_active
+            and float((goal - self._contact_proxy) @ self._contact_normal) >= -r.radius
+        ):
+            self.offset[:] = 0.0
+            self._offset_active = False
         if self._offset_active:
             m = self.offset_magnitude
             keep = max(0.0, m - cfg.decay_share * allowance)
@@ -158,7 +177,13 @@ class ModelUpdater:
                 self._offset_active = False
             else:
                 self.offset *= keep / m
-            np.add(raw, self.offset, out=self.output)
+            out = self.output
+            np.add(raw, self.offset, out=out)
+            # ... and never makes the contact pull: no component into the surface
+            n = self._contact_normal
+            push = float(out[0] * n[0] + out[1] * n[1] + out[2] * n[2])
+            if push < 0.0:
+                out -= push * n
         else:
             self.output[:] = raw
         return self.output

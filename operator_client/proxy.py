@@ -24,7 +24,8 @@ numba call for all objects):
 4. **Friction cone**: with penetration depth ``|x - goal|`` and tangential
    travel ``|x - proxy|``, the proxy sticks while travel <= mu_s * depth;
    once slipping it trails ``x`` on the dynamic cone (mu_d * depth) and
-   sticks again below ``hysteresis * mu_d * depth``.
+   sticks again as soon as it stops (the goal is inside the dynamic cone),
+   so restarting after a rest takes mu_s * N again.
 5. **Sweep** the proxy sphere to that target against every mesh (exact
    continuous collision, :mod:`operator_client.collision`); on a hit, stop
    ``gap`` short of it, add the new plane and repeat (at most ``iterations``
@@ -64,10 +65,12 @@ from operator_client.world import (
     F_STIFFNESS,
     World,
 )
+from protocol.errors import UserError
 from tessellator.aabb import closest_point_on_mesh_triangle
 
 MAX_CONSTRAINTS = 6  # planes kept per tick (3 are enough for a point; more for fine meshes)
 NEAR_MAX = 8  # triangles gathered per object per tick
+STILL = 1e-3  # of the gap: a proxy move shorter than this is no move
 
 # params
 P_RADIUS = 0
@@ -514,13 +517,15 @@ def proxy_step(goal, vel_in, use_vel, dt, io, table, frames, params, mask):  # p
                         slipping = 1.0
                 if slipping != 0.0:
                     limit = mud * depth
-                    if travel > limit:
+                    # (a proxy resting on the cone's edge has travel == limit up to rounding)
+                    if travel > limit + STILL * gap:
                         f = limit / travel
                         tx = x0 + (p[0] - x0) * f
                         ty = x1 + (p[1] - x1) * f
                         tz = x2 + (p[2] - x2) * f
-                    else:
+                    else:  # inside the dynamic cone: the proxy stops, and sticks again
                         tx, ty, tz = p[0], p[1], p[2]
+                        slipping = 0.0
                     if travel < hysteresis * limit:
                         slipping = 0.0
         else:
@@ -528,7 +533,7 @@ def proxy_step(goal, vel_in, use_vel, dt, io, table, frames, params, mask):  # p
         # 5. sweep the proxy towards the target
         d0, d1, d2 = tx - p[0], ty - p[1], tz - p[2]
         length = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        if length <= 1e-3 * gap:
+        if length <= STILL * gap:
             break
         dv[0], dv[1], dv[2] = d0, d1, d2
         best = 1.0
@@ -720,6 +725,30 @@ def clearances(p, table, frames, r, out):  # pragma: no cover - compiled
         out[k] = signed_clearance(pl, r, tri, fn, cnr, lo, hi, left, right, start, count, order)[0]
 
 
+def check_step_inputs(
+    device_position: np.ndarray, dt: float, device_velocity: np.ndarray | None = None
+) -> tuple[np.ndarray, float, np.ndarray | None]:
+    """Validated ``(goal (3,) m, dt s, velocity (3,) m/s or None)`` for a renderer tick.
+
+    Raises :class:`protocol.errors.UserError` (a ``ValueError``) naming the field when a
+    value is not finite, has the wrong shape, or ``dt <= 0``; nothing is changed then, so a
+    NaN from a device never reaches the renderer's state (its velocity filter, the proxy).
+    """
+    goal = np.ascontiguousarray(device_position, np.float64).reshape(-1)
+    if goal.shape != (3,) or not np.all(np.isfinite(goal)):
+        raise UserError(f"device_position: must be 3 finite numbers (m), got {goal!r}")
+    dt = float(dt)
+    if not (math.isfinite(dt) and dt > 0.0):
+        raise UserError(f"dt: must be a finite number > 0 s, got {dt!r}")
+    if device_velocity is not None:
+        device_velocity = np.ascontiguousarray(device_velocity, np.float64).reshape(-1)
+        if device_velocity.shape != (3,) or not np.all(np.isfinite(device_velocity)):
+            raise UserError(
+                f"device_velocity: must be 3 finite numbers (m/s), got {device_velocity!r}"
+            )
+    return goal, dt, device_velocity
+
+
 class ProxyRenderer:
     """Tick-steppable finger-proxy renderer over a :class:`World`.
 
@@ -834,9 +863,10 @@ class ProxyRenderer:
 
         ``device_velocity`` (m/s) feeds the damping; without it a filtered finite
         difference of the positions is used. The returned array is a view that
-        the next call overwrites.
+        the next call overwrites. A non-finite position or velocity, or ``dt <= 0``,
+        raises :class:`protocol.errors.UserError` and leaves the state as it was.
         """
-        goal = np.ascontiguousarray(device_position, np.float64)
+        goal, dt, device_velocity = check_step_inputs(device_position, dt, device_velocity)
         if not self.initialized:
             self.reset(goal)
         if device_velocity is None:
@@ -852,10 +882,9 @@ class ProxyRenderer:
                 self.mask,
             )
         else:
-            vel = np.ascontiguousarray(device_velocity, np.float64)
             proxy_step(
                 goal,
-                vel,
+                device_velocity,
                 True,
                 float(dt),
                 self.io,

@@ -7,7 +7,11 @@ import math
 import numpy as np
 import pytest
 
+from operator_client.blend import ModelUpdater
+from operator_client.meshes import box
+from operator_client.proxy import ProxyRenderer
 from operator_client.safety import FLAG_WATCHDOG, SafetyConfig, SafetyFilter, slew_limit
+from operator_client.world import Material, ObjectGeometry, World
 
 DT = 0.001
 
@@ -84,3 +88,95 @@ def test_slew_limit_never_moves_further_than_the_capsule_random():
         # and never farther from the target than the unlimited-release rule needs
         gap = np.min(np.linalg.norm(seg - t, axis=1))
         assert np.linalg.norm(o - t) <= max(0.0, gap - 1.0) + 1e-3
+
+
+# -- defects 4-6: the renderer and the model-update blend ------------------------------------
+
+RADIUS = 0.001
+
+
+def _box_updater(material=None):
+    world = World.from_meshes([box((0.02, 0.02, 0.01))], material)
+    r = ProxyRenderer(world, RADIUS)
+    r.reset([0, 0, 0.03])
+    u = ModelUpdater(r)
+    for _ in range(60):
+        u.step(np.array([0.0, 0.0, 0.009]), DT)
+    assert r.in_contact
+    return world, r, u
+
+
+@pytest.mark.parametrize("move", [0.001, -0.001])
+def test_blend_offset_does_not_act_after_lift_off(move):
+    world, r, u = _box_updater()
+    for _ in range(60):
+        u.step(np.array([0.0, 0.0, 0.007]), DT)  # 4 N
+    # the surface moves 1 mm towards (or away from) the pressing hand: a new mesh, whose
+    # force step is absorbed into an offset; then the hand lifts off at 0.5 m/s
+    u.request_geometry(0, ObjectGeometry.from_mesh(*_box_arrays(0.01 + move)))
+    u.step(np.array([0.0, 0.0, 0.007]), DT)
+    assert u.offset_magnitude > 0.5
+    z = 0.007
+    outputs, clear = [], []
+    for _ in range(40):
+        z += 5e-4
+        outputs.append(u.step(np.array([0.0, 0.0, z]), DT).copy())
+        clear.append(z - (0.01 + move + RADIUS))  # clearance of the tool sphere
+    outputs, clear = np.array(outputs), np.array(clear)
+    free = clear > 2e-4
+    assert free.sum() > 10
+    # main: pulled at 0.55 N while 4 mm clear / pushed at 0.86 N in free space
+    assert np.abs(outputs[free]).max() == 0.0
+    # the force never pulls the hand towards the surface
+    assert outputs[:, 2].min() >= 0.0
+
+
+def _box_arrays(top: float):
+    m = box((0.02, 0.02, top))
+    return m.vertices, m.faces, m.normals, 1.0
+
+
+@pytest.mark.parametrize("where", ["renderer", "updater"])
+def test_nan_position_is_refused_and_the_state_stays_finite(where):
+    world, r, u = _box_updater(Material(1000.0, 0.5))
+    step = r.step if where == "renderer" else u.step
+    before = r.proxy
+    with pytest.raises(ValueError, match="device_position"):
+        step(np.array([np.nan, 0.0, 0.009]), DT)
+    with pytest.raises(ValueError, match="device_velocity"):
+        step(np.array([0.0, 0.0, 0.009]), DT, np.array([0.0, np.inf, 0.0]))
+    with pytest.raises(ValueError, match="dt"):
+        step(np.array([0.0, 0.0, 0.009]), float("nan"))
+    assert np.array_equal(r.proxy, before)  # main: the proxy jumps behind the table
+    forces = [step(np.array([0.0, 0.0, 0.009]), DT).copy() for _ in range(20)]
+    assert np.all(np.isfinite(forces)) and np.all(np.isfinite(r.io))
+    assert forces[-1][2] == pytest.approx(1000.0 * (0.011 + r.gap - 0.009), rel=1e-6)
+
+
+def test_static_friction_re_engages_after_a_stop():
+    mu_s, mu_d = 0.6, 0.2
+    world = World.from_meshes(
+        [box((0.05, 0.05, 0.01), divisions=4)], Material(1000.0, 0.0, mu_s, mu_d)
+    )
+    r = ProxyRenderer(world, RADIUS)
+    r.reset([0, 0, 0.02])
+    depth = 0.002
+    z = 0.01 + RADIUS + r.gap - depth
+    x = 0.0
+    for _ in range(20):
+        r.step(np.array([x, 0.0, z]), DT)
+    for _ in range(100):  # slide at 0.1 m/s
+        x += 1e-4
+        r.step(np.array([x, 0.0, z]), DT)
+    for _ in range(500):  # rest 500 ms
+        r.step(np.array([x, 0.0, z]), DT)
+    # pull on slowly: the largest tangential / normal ratio before the proxy moves
+    p0 = r.proxy[0]
+    ratio = 0.0
+    for _ in range(2000):
+        x += 1e-6
+        f = r.step(np.array([x, 0.0, z]), DT)
+        if r.proxy[0] != p0:
+            break
+        ratio = max(ratio, abs(f[0]) / f[2])
+    assert ratio == pytest.approx(mu_s, abs=0.01)  # main: mu_d (0.2)
