@@ -10,7 +10,10 @@ the loop skips to the next future deadline (the skipped ticks are counted
 as missed) instead of bursting.
 
 Each tick, in this fixed order: read the device, render (proxy + model
-updates), pass the safety stage, command the force, record lateness and
+updates), the passivity observer/controller at the device port
+(:mod:`operator_client.passivity`, on by default: velocity from the device's
+positions, a variable damper whenever the port has given out more energy than
+it took in), pass the safety stage, command the force, record lateness and
 compute time. Commands from the client (mesh swaps, poses, e-stop, stop) are
 handled *after* the force is out, in the tick's slack.
 
@@ -42,6 +45,7 @@ import numpy as np
 from operator_client.blend import BlendConfig, ModelUpdater
 from operator_client.devices import DeviceConfig, device_config
 from operator_client.devices.base import DeviceError, HapticDevice
+from operator_client.passivity import MAX_DAMPING, PassivityController
 from operator_client.proxy import IO_ACTIVE, IO_PROXY, IO_TESTS, ProxyRenderer
 from operator_client.records import (
     MESSAGE_DTYPE,
@@ -91,6 +95,8 @@ class LoopConfig:
     estop_button: int | None = None  # device button (bit) that latches the e-stop
     deadman_button: int | None = None  # device button that must be held
     max_commands_per_tick: int = 4
+    passivity: bool = True  # passivity controller at the device port (observed either way)
+    passivity_max_damping: float = MAX_DAMPING  # N s/m, cap of its damper
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and 0 < self.rate_hz <= MAX_RATE_HZ):
@@ -99,6 +105,10 @@ class LoopConfig:
             raise ValueError("spin_s: must be >= 0 and shorter than the period")
         if self.duration_s is not None and not (self.duration_s > 0):
             raise ValueError("duration_s: must be > 0")
+        if not (math.isfinite(self.passivity_max_damping) and self.passivity_max_damping > 0):
+            raise ValueError(
+                f"passivity_max_damping: must be > 0 N s/m, got {self.passivity_max_damping!r}"
+            )
 
     @property
     def period_ns(self) -> int:
@@ -214,6 +224,9 @@ class HapticLoop:
         self.estop_requested = False
         self.device_errors = 0
         self.last_device_error = ""
+        self.passivity = PassivityController(
+            3, config.passivity_max_damping, enabled=config.passivity
+        )
 
     def _buttons_estop(self, buttons: int) -> bool:
         cfg = self.config
@@ -246,10 +259,12 @@ class HapticLoop:
         world = self.updater.world
         mesh_ok = not world.missing
         raw = self.updater.step(self.position, self.dt, self.velocity)
+        raw = self.passivity.step(raw, self.position, self.dt)
         out = self.safety.filter(
             (raw[0], raw[1], raw[2]), self.dt, lateness_s, mesh_ok, device_ok, estop_input
         )
         self.force[0], self.force[1], self.force[2] = out
+        self.passivity.sent(self.force)  # the energy uses what the device really got
         self.estop_requested = False  # latched inside the safety stage
         try:
             self.device.set_force(self.force)
@@ -278,6 +293,7 @@ class HapticLoop:
         r["tests"] = io[IO_TESTS]
         r["offset_n"] = self.updater.offset_magnitude
         r["missed"] = missed
+        r["dissipated_j"] = self.passivity.dissipated
         return r
 
     def run(

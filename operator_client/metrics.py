@@ -70,6 +70,7 @@ def summarize(rows: np.ndarray, rate_hz: float | None = None) -> dict[str, Any]:
     out["missed_deadlines"] = int(rows[-1]["missed"]) if n else 0
     out["force_max_n"] = float(force.max()) if n else 0.0
     out["contact_fraction"] = float(np.mean(rows["contacts"] > 0)) if n else 0.0
+    out["passivity_dissipated_j"] = float(rows[-1]["dissipated_j"]) if n else 0.0
     for name, bit in (
         ("nan", FLAG_NAN),
         ("clamped", FLAG_CLAMPED),

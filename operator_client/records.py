@@ -52,6 +52,7 @@ STATE_DTYPE = np.dtype(
         ("tests", "<f8"),  # triangle tests of the renderer this tick
         ("offset_n", "<f8"),  # |force offset| still being blended out, N
         ("missed", "<f8"),  # deadlines missed so far
+        ("dissipated_j", "<f8"),  # energy the passivity controller dissipated so far, J
     ]
 )
 STATE_FIELDS: tuple[str, ...] = STATE_DTYPE.names

@@ -14,7 +14,8 @@ def positions(dev: SimDevice, ticks: int, force=(0.0, 0.0, 0.0)) -> np.ndarray:
     out = []
     for _ in range(ticks):
         dev.set_force(np.asarray(force))
-        out.append(dev.read().position)
+        dev.read()
+        out.append(dev.position.copy())  # the true hand (samples are quantised)
     return np.array(out)
 
 

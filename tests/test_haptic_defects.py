@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from operator_client.blend import ModelUpdater
+from operator_client.devices.sim import FALCON_RESOLUTION, HandParams, SimDevice, press
+from operator_client.loop import HapticLoop, LoopConfig
 from operator_client.meshes import box
 from operator_client.proxy import ProxyRenderer
 from operator_client.safety import FLAG_WATCHDOG, SafetyConfig, SafetyFilter, slew_limit
@@ -180,3 +182,57 @@ def test_static_friction_re_engages_after_a_stop():
             break
         ratio = max(ratio, abs(f[0]) / f[2])
     assert ratio == pytest.approx(mu_s, abs=0.01)  # main: mu_d (0.2)
+
+
+# -- defect 3: stability with a loose grip, no wall damping, quantised positions -----------
+
+
+def _loose_grip_run(passivity: bool, seconds: float = 3.0):
+    """A loose-grip sim hand (damping ratio 0.02) pressing a 2000 N/m box top, zero wall
+    damping, through the haptic loop (virtual time); returns true hand heights (m) and loop."""
+    world = World.from_meshes([box((0.02, 0.02, 0.01))], Material(2000.0, 0.0))
+    device = SimDevice(
+        press([0, 0, 0.01], depth=0.006, hold=10.0), seed=3, hand=HandParams(damping_ratio=0.02)
+    )
+    loop = HapticLoop(
+        device,
+        ModelUpdater(ProxyRenderer(world, 0.001)),
+        SafetyFilter(),
+        LoopConfig(passivity=passivity),
+    )
+    z = []
+    for _ in range(int(seconds * 1000)):
+        loop.tick()
+        z.append(device.position[2])
+    return np.array(z), loop
+
+
+def _p2p(z: np.ndarray, start: float, stop: float) -> float:
+    w = z[int(start * 1000) : int(stop * 1000)]
+    return float(w.max() - w.min())
+
+
+def test_sim_device_reports_quantised_positions_and_no_velocity():
+    dev = SimDevice(press([0.001, 0.002, 0.003]), seed=1)
+    for _ in range(700):
+        state = dev.read()
+    assert state.velocity is None
+    counts = state.position / FALCON_RESOLUTION
+    assert np.allclose(counts, np.round(counts), atol=1e-6)
+    assert np.abs(state.position - dev.position).max() <= FALCON_RESOLUTION / 2 + 1e-12
+
+
+def test_loose_grip_on_a_stiff_wall_is_stable_with_passivity_on_by_default():
+    assert LoopConfig().passivity
+    z, loop = _loose_grip_run(passivity=True)
+    # contact from ~1 s on; the oscillation decays instead of growing
+    assert _p2p(z, 2.5, 3.0) < 0.5 * _p2p(z, 1.0, 1.5)
+    assert _p2p(z, 2.5, 3.0) < 0.2e-3
+    assert loop.passivity.dissipated > 0.0
+    row = loop.fill_row(0.0, 0.0, 0)
+    assert row["dissipated_j"] == loop.passivity.dissipated
+
+
+def test_loose_grip_on_a_stiff_wall_oscillates_without_passivity():
+    z, _ = _loose_grip_run(passivity=False)
+    assert _p2p(z, 2.5, 3.0) > 1e-3  # the sampled wall pumps energy into the hand

@@ -30,7 +30,7 @@ from operator_client.world import Material
 
 
 def test_state_record_is_a_row_of_named_floats():
-    assert STATE_WIDTH == 18 and STATE_DTYPE.itemsize == 8 * STATE_WIDTH
+    assert STATE_WIDTH == 19 and STATE_DTYPE.itemsize == 8 * STATE_WIDTH
     rows = np.arange(3 * STATE_WIDTH, dtype=np.float64).reshape(3, STATE_WIDTH)
     recs = state_records(rows)
     assert recs.shape == (3,)
@@ -38,8 +38,8 @@ def test_state_record_is_a_row_of_named_floats():
         np.testing.assert_array_equal(recs[name], rows[:, i])
     np.testing.assert_array_equal(state_matrix(recs), rows)
     assert state_records(recs) is recs or np.shares_memory(state_records(recs), recs)
-    with pytest.raises(ValueError, match="multiple of 18"):
-        state_records(np.zeros(17))
+    with pytest.raises(ValueError, match="multiple of 19"):
+        state_records(np.zeros(18))
 
 
 def test_summaries_read_the_fields_by_name(tmp_path):

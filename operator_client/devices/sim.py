@@ -11,6 +11,15 @@ Each :meth:`SimDevice.read` advances the simulation by exactly ``dt`` using
 the last force from :meth:`SimDevice.set_force`: the device's clock is
 virtual, whatever the wall clock does.
 
+Like a real device, a sample carries an **encoder-quantised position and no
+velocity**: each coordinate is rounded to a multiple of ``resolution``
+(default :data:`FALCON_RESOLUTION`, 38 um, one Falcon encoder count at the
+workspace centre; ``resolution=0`` gives exact positions), and
+``DeviceState.velocity`` is None, so anything that needs a velocity (wall
+damping, the passivity controller) estimates it from positions, as it must
+with a Falcon. The true hand state stays in ``SimDevice.position`` /
+``SimDevice.velocity``.
+
 Scripts (all in metres, device frame): :func:`stroke` (approach, press,
 slide across, lift), :func:`strokes` (the same back and forth, endlessly),
 :func:`press` (press and hold), :func:`tap` (repeated taps). Each takes the
@@ -23,6 +32,7 @@ import inspect
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from numbers import Real
 from typing import Any, ClassVar
 
 import numba as nb
@@ -66,6 +76,10 @@ def _hand_step(pos, vel, target, target_v, force, k, b, m, dt, substeps):  # pra
             acc = (k * (target[j] - pos[j]) + b * (target_v[j] - vel[j]) + force[j]) / m
             vel[j] += h * acc
             pos[j] += h * vel[j]
+
+
+#: m per encoder count: the Falcon's 0.0364 deg per count at the workspace centre (haptics.md)
+FALCON_RESOLUTION = 38e-6
 
 
 @dataclass(frozen=True)
@@ -258,6 +272,7 @@ class SimDevice(HapticDevice):
     hand : HandParams
     max_force : N, forces beyond it are saturated like a real device (Falcon 8 N)
     workspace_radius : m; the handle stops at this sphere (Falcon: 0.05)
+    resolution : m per encoder count of the reported position (0: exact)
     """
 
     name = "sim"
@@ -271,7 +286,11 @@ class SimDevice(HapticDevice):
         max_force: float = 8.0,
         workspace_radius: float = 0.05,
         substeps: int = 4,
+        resolution: float = FALCON_RESOLUTION,
     ) -> None:
+        if not (math.isfinite(resolution) and resolution >= 0):
+            raise DeviceConfigError(f"resolution: must be >= 0 m, got {resolution!r}")
+        self.resolution = float(resolution)
         if not (math.isfinite(dt) and 0 < dt <= 0.1):
             raise DeviceConfigError(f"dt: must be in (0, 0.1] s, got {dt!r}")
         self.trajectory = trajectory
@@ -336,7 +355,11 @@ class SimDevice(HapticDevice):
             self.position[:] = u * self.workspace_radius
             self.velocity -= max(0.0, float(self.velocity @ u)) * u
         self.time += self.dt
-        return DeviceState(self.position.copy(), self.velocity.copy(), 0, self.time, True)
+        sample = self.position.copy()
+        if self.resolution > 0.0:  # the encoders: whole counts only
+            np.round(sample / self.resolution, out=sample)
+            sample *= self.resolution
+        return DeviceState(sample, None, 0, self.time, True)
 
     def set_force(self, force: np.ndarray) -> None:
         fx, fy, fz = float(force[0]), float(force[1]), float(force[2])
@@ -370,6 +393,8 @@ class SimConfig(DeviceConfig):
     script_args : keyword arguments of that script (m, m/s, s), e.g. ``point``, ``normal``
     seed : int >= 0, tremor phases/frequencies
     max_force : N; workspace_radius : m
+    resolution : m per encoder count of the reported positions (0: exact)
+    damping_ratio : of the hand's grip (0.8 firm; 0.02 a loose grip, for stability tests)
     """
 
     kind: ClassVar[str] = "sim"
@@ -378,6 +403,8 @@ class SimConfig(DeviceConfig):
     seed: int = 0
     max_force: float = 8.0
     workspace_radius: float = 0.05
+    resolution: float = FALCON_RESOLUTION
+    damping_ratio: float = HandParams.damping_ratio
 
     def __post_init__(self) -> None:
         if self.script not in SCRIPTS:
@@ -408,6 +435,13 @@ class SimConfig(DeviceConfig):
             "workspace_radius",
             check_positive("workspace_radius", self.workspace_radius, "m"),
         )
+        res = self.resolution
+        if isinstance(res, bool) or not isinstance(res, Real) or not 0 <= res < 1e-3:
+            raise DeviceConfigError(f"resolution: must be in [0, 1e-3) m, got {res!r}")
+        object.__setattr__(self, "resolution", float(res))
+        object.__setattr__(
+            self, "damping_ratio", check_positive("damping_ratio", self.damping_ratio, "")
+        )
         self.trajectory()  # the script's own checks (finite points, increasing times, ...)
 
     def trajectory(self) -> Trajectory:
@@ -427,4 +461,6 @@ class SimConfig(DeviceConfig):
             seed=self.seed,
             max_force=self.max_force,
             workspace_radius=self.workspace_radius,
+            resolution=float(self.resolution),
+            hand=HandParams(damping_ratio=float(self.damping_ratio)),
         )
