@@ -635,12 +635,14 @@ def advance_to_hit(p, d, frac, k, t, table, frames, r, gap, row):  # pragma: no 
 def contact_force(p, goal, v, cs, nc, frames, gap, mask, out):  # pragma: no cover - compiled
     """Stage 6: ``out[:3]`` = force (N), ``out[3:6]`` = mean active normal; marks touched
     objects in ``mask``. Active: planes the proxy rests on (residual <= TOUCH gap) with
-    the goal behind. Returns (active planes, stiffness, depth)."""
+    the goal behind (``mask`` is cleared first). Returns (active planes, stiffness, depth)."""
     nact = 0
     kobj = 0
     ksum = 0.0
     bsum = 0.0
     m0, m1, m2 = 0.0, 0.0, 0.0
+    for k in range(mask.shape[0]):
+        mask[k] = 0
     for i in range(nc):
         if residual(cs, i, p[0], p[1], p[2]) <= TOUCH * gap and (
             residual(cs, i, goal[0], goal[1], goal[2]) < 0.0
@@ -724,8 +726,6 @@ def proxy_step(goal, vel_in, use_vel, dt, io, table, frames, params, mask):  # p
     cs = np.empty((MAX_CONSTRAINTS, C_WIDTH))
     row = np.empty(C_WIDTH)
     d = np.empty(3)
-    for k in range(mask.shape[0]):
-        mask[k] = 0
     slipping = io[IO_SLIPPING]
     shaded = 0.0
     tests = 0
