@@ -91,7 +91,8 @@ def test_projection_is_the_constrained_minimum():
         g = rng.normal(size=3) * 0.02
         ok, *x = project_onto_constraints(*g, cs, nc, -1, 1e-12)
         cons = [
-            {"type": "ineq", "fun": (lambda y, i=i, cs=cs: cs[i, :3] @ y - cs[i, C_D])} for i in range(nc)
+            {"type": "ineq", "fun": (lambda y, i=i, c=cs: c[i, :3] @ y - c[i, C_D])}
+            for i in range(nc)
         ]
         ref = minimize(
             lambda y, g=g: np.sum((y - g) ** 2),
