@@ -350,3 +350,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="replay recorded SpaceMouse reports (hex lines) instead of a device",
     )
     p.set_defaults(func=cmd_operator)
+
+    from operator_client.render_offline import register as register_render
+
+    register_render(sub)  # mmt render

@@ -162,6 +162,10 @@ class PassivityController:
     max_damping : cap of the damper, N s/m (:data:`MAX_DAMPING`)
     velocity_tau : time constant of the damper's velocity filter, s
     enabled : False keeps observing (``energy`` is still reported) but never damps
+    bound_to_force : True (the loop's default): the damper acts only along the
+        commanded force and only takes force away - never a force in free space,
+        never a harder push, never a pull; ``alpha`` then uses the velocity along
+        the force. False: the plain H&R damper on the whole velocity.
 
     ``step(force, position, dt) -> force_out`` (N; scalars or (dim,) arrays):
     ``force`` is what the renderer wants to apply *to the device* this tick,
@@ -169,7 +173,9 @@ class PassivityController:
     energy of the previous interval is ``-F_sent(n-1) . (x(n) - x(n-1))``
     (held force times displacement; >= 0 means the renderer absorbed energy);
     when the total is negative, ``force_out = force - alpha v_f`` with
-    ``alpha = pc_damping(E, |v_f|^2, dt, max_damping)``; its expected work
+    ``alpha = pc_damping(E, |v_f|^2, dt, max_damping)`` (with ``bound_to_force``:
+    ``v_f`` is its component along the force, and the cut is clipped to
+    ``[0, |force|]``); its expected work
     ``alpha |v_f|^2 dt`` is added to ``dissipated`` (J) but not to ``energy``:
     the next tick's observation measures what the corrected force really did,
     so a misprediction (filter lag, quantisation) is corrected next tick, never
@@ -182,6 +188,7 @@ class PassivityController:
         max_damping: float = MAX_DAMPING,
         velocity_tau: float = VELOCITY_TAU,
         enabled: bool = True,
+        bound_to_force: bool = True,
     ) -> None:
         if dim not in (1, 3):
             raise ValueError(f"dim: must be 1 or 3, got {dim!r}")
@@ -193,6 +200,7 @@ class PassivityController:
         self.max_damping = float(max_damping)
         self.velocity_tau = float(velocity_tau)
         self.enabled = bool(enabled)
+        self.bound_to_force = bool(bound_to_force)
         self.reset()
 
     def reset(self) -> None:
@@ -235,13 +243,30 @@ class PassivityController:
                 v2 += self.velocity[j] * self.velocity[j]
         self._last_position[:] = x
         self._has_position = True
-        alpha = pc_damping(e, v2, dt, self.max_damping) if self.enabled else 0.0
         out[:] = f
-        if alpha > 0.0:
-            out -= alpha * self.velocity
-            # not credited to `energy`: the next observation measures the damper's real work
-            self.dissipated += alpha * v2 * dt
-            self.active_ticks += 1
+        alpha = 0.0
+        if self.enabled and e < 0.0:
+            if self.bound_to_force:
+                fm = math.sqrt(float(f @ f))
+                if fm > 0.0:
+                    u = f / fm
+                    vn = float(self.velocity @ u)  # > 0: moving along the force (releasing)
+                    alpha = pc_damping(e, vn * vn, dt, self.max_damping)
+                    # only take force away: at most all of it, never push harder
+                    cut = min(alpha * vn, fm) if vn > 0.0 else 0.0
+                    if cut > 0.0:
+                        out -= cut * u
+                        self.dissipated += cut * vn * dt
+                        self.active_ticks += 1
+                    else:
+                        alpha = 0.0
+            else:
+                alpha = pc_damping(e, v2, dt, self.max_damping)
+                if alpha > 0.0:
+                    out -= alpha * self.velocity
+                    self.dissipated += alpha * v2 * dt
+                    self.active_ticks += 1
+        # the damper's work is not credited to `energy`: the next observation measures it
         self.energy, self.alpha = e, alpha
         self._last_force[:] = out
         return float(out[0]) if np.ndim(force) == 0 else out.copy()

@@ -892,7 +892,8 @@ class ProxyRenderer:
     world : World (SI)
     radius : proxy radius, m
     gap : how far outside ``radius`` the proxy is kept, m (default 1e-4 radius)
-    iterations : max sweeps per tick (bounds the work per tick)
+    iterations : max iterations (gather, project, sweep) per tick; a tick stops as soon as
+        the proxy has converged (usually 1-2), saddles take up to ~10
     shading_angle : vertex normals further than this (rad) from the face normal
         are not interpolated (CHAI3D's 0.75 rad)
     friction_hysteresis : slip stops below this fraction of the dynamic cone
@@ -906,7 +907,7 @@ class ProxyRenderer:
         radius: float = 0.001,
         *,
         gap: float | None = None,
-        iterations: int = 4,
+        iterations: int = 16,
         shading_angle: float = 0.75,
         friction_hysteresis: float = 0.6,
         budget: int = 20_000,

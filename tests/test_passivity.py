@@ -87,7 +87,7 @@ def test_device_port_observes_the_held_force_work_of_a_sampled_spring():
     assert pc.dissipated == 0.0
 
 
-def _wall(passive: bool, seconds: float = 2.0, quantise: bool = True):
+def _wall(passive: bool, seconds: float = 2.0, quantise: bool = True, bound: bool = True):
     """Loose-grip hand (damping ratio 0.02) pushing into a 2000 N/m wall at x = 0
     (zero wall damping), 1 kHz, force held between ticks, positions quantised.
 
@@ -96,7 +96,7 @@ def _wall(passive: bool, seconds: float = 2.0, quantise: bool = True):
     bh = 2 * zeta * math.sqrt(kh * m)
     target = -0.004
     x, v = 0.002, -0.05
-    pc = PassivityController(dim=1, enabled=passive)
+    pc = PassivityController(dim=1, enabled=passive, bound_to_force=bound)
     energy, xs = [], []
     force = 0.0
     h = dt / sub
@@ -128,13 +128,15 @@ def test_sampled_wall_generates_energy_and_oscillates_without_the_controller():
     assert _peak_to_peak(xs, 1.5, 2.0) > _peak_to_peak(xs, 0.3, 0.8)  # growing
 
 
-def test_controller_keeps_the_wall_passive_and_the_hand_settles():
-    energy, xs, pc, true_energy = _wall(passive=True)
+@pytest.mark.parametrize("bound", [False, True])
+def test_controller_keeps_the_wall_passive_and_the_hand_settles(bound):
+    energy, xs, pc, true_energy = _wall(passive=True, bound=bound)
     assert energy.min() > -1e-3  # net observed energy >= -tolerance
     assert true_energy > -1e-3  # the real energy flow, integrated exactly
     assert pc.dissipated > 0.0
     assert _peak_to_peak(xs, 1.5, 2.0) < 0.5 * _peak_to_peak(xs, 0.0, 0.5)  # decays
-    assert _peak_to_peak(xs, 1.5, 2.0) < 3 * COUNT
+    # to a limit cycle of a few encoder counts (the bound damper only takes force away)
+    assert _peak_to_peak(xs, 1.5, 2.0) < (3 if not bound else 8) * COUNT
 
 
 def test_controller_passes_the_force_through_when_passive_and_on_bad_samples():
