@@ -155,7 +155,7 @@ class ModelUpdater:
         if self._geometry or self._material:
             raw = self._swap_models(goal, dt, velocity)
         if raw is None:
-            raw = r.step(goal, dt, velocity)
+            raw = r.step_unchecked(goal, dt, velocity)
         # let the offset go, at most decay_share * allowance per tick; it exists only to
         # smooth a contact force, so it goes at once when the hand lifts off (no contact,
         # the device no longer behind the last contact plane). A contact that ended
@@ -229,7 +229,7 @@ class ModelUpdater:
         raw = None
         if any(touching.values()):
             snap = r.snapshot()
-            before = r.step(goal, dt, velocity).copy()
+            before = r.step_unchecked(goal, dt, velocity).copy()
             r.restore(snap)
         for k, g in self._geometry.items():
             old = self.world.set_geometry(k, g)
@@ -247,7 +247,7 @@ class ModelUpdater:
         self._geometry.clear()
         self._material.clear()
         if any(touching.values()):
-            raw = r.step(goal, dt, velocity)
+            raw = r.step_unchecked(goal, dt, velocity)
             self.offset += before - raw
             if not np.all(np.isfinite(self.offset)):
                 self.offset[:] = 0.0

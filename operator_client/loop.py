@@ -64,7 +64,7 @@ from operator_client.records import (
 from operator_client.records import STATE_FIELDS as STATE_FIELDS
 from operator_client.records import STATE_WIDTH as STATE_WIDTH
 from operator_client.records import S as S
-from operator_client.safety import SafetyConfig, SafetyFilter
+from operator_client.safety import FLAG_PASSIVITY, SafetyConfig, SafetyFilter
 from operator_client.shm import SharedArrays, SPSCRing, attach_geometry
 from operator_client.world import Material, ObjectGeometry, Pose, World, WorldObject
 
@@ -288,7 +288,7 @@ class HapticLoop:
         r["proxy_x"] = io[IO_PROXY]
         r["proxy_y"] = io[IO_PROXY + 1]
         r["proxy_z"] = io[IO_PROXY + 2]
-        r["flags"] = self.safety.flags
+        r["flags"] = self.safety.flags | (FLAG_PASSIVITY if self.passivity.alpha > 0.0 else 0)
         r["contacts"] = io[IO_ACTIVE]
         r["tests"] = io[IO_TESTS]
         r["offset_n"] = self.updater.offset_magnitude

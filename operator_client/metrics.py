@@ -21,6 +21,7 @@ from operator_client.safety import (
     FLAG_ESTOP,
     FLAG_NAN,
     FLAG_NOT_ENGAGED,
+    FLAG_PASSIVITY,
     FLAG_SLEWED,
     FLAG_WATCHDOG,
 )
@@ -78,6 +79,7 @@ def summarize(rows: np.ndarray, rate_hz: float | None = None) -> dict[str, Any]:
         ("watchdog", FLAG_WATCHDOG),
         ("estop", FLAG_ESTOP),
         ("not_engaged", FLAG_NOT_ENGAGED),
+        ("passivity", FLAG_PASSIVITY),
     ):
         out[f"ticks_{name}"] = int(np.count_nonzero(flags & bit))
     return out

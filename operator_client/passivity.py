@@ -110,6 +110,83 @@ def filtered_velocity(v_prev: float, x_prev: float, x: float, dt: float, tau: fl
     return v_prev + a * ((x - x_prev) / dt - v_prev)
 
 
+# device-port state vector (PassivityController.state)
+S_ENERGY = 0
+S_DISSIPATED = 1
+S_ALPHA = 2
+S_ACTIVE = 3
+S_HAS_POSITION = 4
+S_VELOCITY = 5  # 3
+S_LAST_POSITION = 8  # 3
+S_LAST_FORCE = 11  # 3
+S_WIDTH = 14
+
+
+@nb.njit(cache=True, nogil=True)
+def device_port_step(
+    state, force, position, dt, max_damping, tau, enabled, bound, out
+):  # pragma: no cover - compiled
+    """One tick of :class:`PassivityController` on ``state (S_WIDTH,)``, ``dim = len(force)``:
+    writes the force to send into ``out``. A non-finite position or ``dt <= 0`` passes the
+    force through unobserved."""
+    dim = force.shape[0]
+    for j in range(dim):
+        out[j] = force[j]
+    state[S_ALPHA] = 0.0
+    ok = math.isfinite(dt) and dt > 0.0
+    for j in range(dim):
+        ok = ok and math.isfinite(position[j])
+    if not ok:
+        for j in range(dim):
+            state[S_LAST_FORCE + j] = out[j]
+        return
+    e = state[S_ENERGY]
+    v2 = 0.0
+    if state[S_HAS_POSITION] != 0.0:
+        for j in range(dim):
+            x_prev = state[S_LAST_POSITION + j]
+            e -= state[S_LAST_FORCE + j] * (position[j] - x_prev)  # held force x displacement
+            v = filtered_velocity(state[S_VELOCITY + j], x_prev, position[j], dt, tau)
+            state[S_VELOCITY + j] = v
+            v2 += v * v
+    for j in range(dim):
+        state[S_LAST_POSITION + j] = position[j]
+    state[S_HAS_POSITION] = 1.0
+    alpha = 0.0
+    if enabled and e < 0.0:
+        if bound:
+            fm = 0.0
+            for j in range(dim):
+                fm += force[j] * force[j]
+            fm = math.sqrt(fm)
+            if fm > 0.0:
+                vn = 0.0
+                for j in range(dim):
+                    vn += state[S_VELOCITY + j] * force[j] / fm  # > 0: moving along the force
+                if vn > 0.0:
+                    alpha = pc_damping(e, vn * vn, dt, max_damping)
+                    cut = min(alpha * vn, fm)  # only take force away, at most all of it
+                    if cut > 0.0:
+                        for j in range(dim):
+                            out[j] -= cut * force[j] / fm
+                        state[S_DISSIPATED] += cut * vn * dt
+                        state[S_ACTIVE] += 1.0
+                    else:
+                        alpha = 0.0
+        else:
+            alpha = pc_damping(e, v2, dt, max_damping)
+            if alpha > 0.0:
+                for j in range(dim):
+                    out[j] -= alpha * state[S_VELOCITY + j]
+                state[S_DISSIPATED] += alpha * v2 * dt
+                state[S_ACTIVE] += 1.0
+    # the damper's work is not credited to the energy: the next observation measures it
+    state[S_ENERGY] = e
+    state[S_ALPHA] = alpha
+    for j in range(dim):
+        state[S_LAST_FORCE + j] = out[j]
+
+
 def _vec(value: float | np.ndarray) -> np.ndarray:
     return np.atleast_1d(np.asarray(value, dtype=np.float64))
 
@@ -205,68 +282,58 @@ class PassivityController:
 
     def reset(self) -> None:
         """Forget the history (energy, velocity, last force)."""
-        self.energy = 0.0
-        self.dissipated = 0.0
-        self.alpha = 0.0
-        self.active_ticks = 0
-        self.velocity = np.zeros(self.dim)
-        self._last_position = np.zeros(self.dim)
-        self._last_force = np.zeros(self.dim)
+        self.state = np.zeros(S_WIDTH)
+        self._force = np.zeros(self.dim)
+        self._position = np.zeros(self.dim)
         self._out = np.zeros(self.dim)
-        self._has_position = False
+
+    @property
+    def energy(self) -> float:
+        """Observed energy so far, J (>= 0: the renderer absorbed at least what it gave)."""
+        return float(self.state[S_ENERGY])
+
+    @property
+    def dissipated(self) -> float:
+        """Energy the controller's damper took out so far, J."""
+        return float(self.state[S_DISSIPATED])
+
+    @property
+    def alpha(self) -> float:
+        """The damper of the last tick, N s/m (0: it did not act)."""
+        return float(self.state[S_ALPHA])
+
+    @property
+    def active_ticks(self) -> int:
+        return int(self.state[S_ACTIVE])
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """(dim,) the filtered velocity estimate, m/s (a copy)."""
+        return self.state[S_VELOCITY : S_VELOCITY + self.dim].copy()
 
     def sent(self, force: float | np.ndarray) -> None:
         """Tell the observer what was finally sent (after clamps downstream), if it
         differs from what :meth:`step` returned; the energy uses the held force."""
-        self._last_force[:] = _vec(force)
+        f = np.atleast_1d(np.asarray(force, dtype=np.float64))
+        self.state[S_LAST_FORCE : S_LAST_FORCE + self.dim] = f
 
     def step(self, force: float | np.ndarray, position: float | np.ndarray, dt: float):
-        f = _vec(force)
-        x = _vec(position)
-        if f.shape != (self.dim,) or x.shape != (self.dim,):
-            raise ValueError(f"force, position: must have {self.dim} components")
-        out = self._out
-        if not (np.all(np.isfinite(x)) and math.isfinite(dt) and dt > 0):
-            out[:] = f  # nothing to observe this tick; never damp on a bad sample
-            self._last_force[:] = out
-            self.alpha = 0.0
-            return float(out[0]) if np.ndim(force) == 0 else out.copy()
-        e = self.energy
-        v2 = 0.0
-        if self._has_position:
-            for j in range(self.dim):
-                dx = x[j] - self._last_position[j]
-                e -= self._last_force[j] * dx  # held force times displacement
-                self.velocity[j] = filtered_velocity(
-                    self.velocity[j], self._last_position[j], x[j], dt, self.velocity_tau
-                )
-                v2 += self.velocity[j] * self.velocity[j]
-        self._last_position[:] = x
-        self._has_position = True
-        out[:] = f
-        alpha = 0.0
-        if self.enabled and e < 0.0:
-            if self.bound_to_force:
-                fm = math.sqrt(float(f @ f))
-                if fm > 0.0:
-                    u = f / fm
-                    vn = float(self.velocity @ u)  # > 0: moving along the force (releasing)
-                    alpha = pc_damping(e, vn * vn, dt, self.max_damping)
-                    # only take force away: at most all of it, never push harder
-                    cut = min(alpha * vn, fm) if vn > 0.0 else 0.0
-                    if cut > 0.0:
-                        out -= cut * u
-                        self.dissipated += cut * vn * dt
-                        self.active_ticks += 1
-                    else:
-                        alpha = 0.0
-            else:
-                alpha = pc_damping(e, v2, dt, self.max_damping)
-                if alpha > 0.0:
-                    out -= alpha * self.velocity
-                    self.dissipated += alpha * v2 * dt
-                    self.active_ticks += 1
-        # the damper's work is not credited to `energy`: the next observation measures it
-        self.energy, self.alpha = e, alpha
-        self._last_force[:] = out
-        return float(out[0]) if np.ndim(force) == 0 else out.copy()
+        scalar = np.ndim(force) == 0
+        f, x = self._force, self._position
+        try:
+            f[:] = force
+            x[:] = position
+        except ValueError:
+            raise ValueError(f"force, position: must have {self.dim} components") from None
+        device_port_step(
+            self.state,
+            f,
+            x,
+            float(dt),
+            self.max_damping,
+            self.velocity_tau,
+            self.enabled,
+            self.bound_to_force,
+            self._out,
+        )
+        return float(self._out[0]) if scalar else self._out.copy()

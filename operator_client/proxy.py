@@ -867,7 +867,9 @@ def check_step_inputs(
     NaN from a device never reaches the renderer's state (its velocity filter, the proxy).
     """
     goal = np.ascontiguousarray(device_position, np.float64).reshape(-1)
-    if goal.shape != (3,) or not np.all(np.isfinite(goal)):
+    if goal.shape != (3,) or not (
+        math.isfinite(goal[0]) and math.isfinite(goal[1]) and math.isfinite(goal[2])
+    ):
         raise UserError(f"device_position: must be 3 finite numbers (m), got {goal!r}")
     dt = float(dt)
     if not (math.isfinite(dt) and dt > 0.0):
@@ -1000,30 +1002,25 @@ class ProxyRenderer:
         raises :class:`protocol.errors.UserError` and leaves the state as it was.
         """
         goal, dt, device_velocity = check_step_inputs(device_position, dt, device_velocity)
+        return self.step_unchecked(goal, dt, device_velocity)
+
+    def step_unchecked(
+        self, goal: np.ndarray, dt: float, velocity: np.ndarray | None = None
+    ) -> np.ndarray:
+        """:meth:`step` for inputs :func:`check_step_inputs` already returned (the model
+        updater checks once per tick)."""
         if not self.initialized:
             self.reset(goal)
-        if device_velocity is None:
-            proxy_step(
-                goal,
-                self._no_velocity,
-                False,
-                float(dt),
-                self.io,
-                self.world.table,
-                self.world.frames,
-                self.params,
-                self.mask,
-            )
-        else:
-            proxy_step(
-                goal,
-                device_velocity,
-                True,
-                float(dt),
-                self.io,
-                self.world.table,
-                self.world.frames,
-                self.params,
-                self.mask,
-            )
+        use = velocity is not None
+        proxy_step(
+            goal,
+            velocity if use else self._no_velocity,
+            use,
+            dt,
+            self.io,
+            self.world.table,
+            self.world.frames,
+            self.params,
+            self.mask,
+        )
         return self.io[IO_FORCE : IO_FORCE + 3]

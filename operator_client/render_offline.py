@@ -16,7 +16,8 @@ seconds and device-frame metres; ``t`` must increase by a constant step
 ``OUT.csv`` columns (:data:`OUTPUT_COLUMNS`): ``t,x,y,z`` as given; ``fx,fy,fz``
 the force sent to the device (N, after passivity and safety); ``px,py,pz`` the
 proxy centre (m); ``contact`` 0/1; ``rfx,rfy,rfz`` the renderer's own force
-before passivity and safety (N); ``flags`` the safety FLAG_* bits;
+before passivity and safety (N); ``flags`` the safety FLAG_* bits (and
+FLAG_PASSIVITY when the passivity controller changed the force);
 ``dissipated_j`` the energy the passivity controller has dissipated so far (J).
 """
 
@@ -32,7 +33,7 @@ from operator_client.blend import ModelUpdater
 from operator_client.devices.base import DeviceState, HapticDevice
 from operator_client.loop import MAX_RATE_HZ, HapticLoop, LoopConfig
 from operator_client.proxy import IO_ACTIVE, IO_PROXY, ProxyRenderer
-from operator_client.safety import SafetyConfig, SafetyFilter
+from operator_client.safety import FLAG_PASSIVITY, SafetyConfig, SafetyFilter
 from operator_client.world import World
 from protocol.errors import UsageError, UserError
 
@@ -162,7 +163,7 @@ def render_trajectory(
         row[7:10] = io[IO_PROXY : IO_PROXY + 3]
         row[10] = 1.0 if io[IO_ACTIVE] > 0 else 0.0
         row[11:14] = raw
-        row[14] = loop.safety.flags
+        row[14] = loop.safety.flags | (FLAG_PASSIVITY if loop.passivity.alpha > 0.0 else 0)
         row[15] = loop.passivity.dissipated
         if progress and (i + 1) % report == 0:
             print(f"render: {i + 1}/{n} ticks", file=sys.stderr, flush=True)

@@ -41,6 +41,7 @@ FLAG_SLEWED = 4
 FLAG_WATCHDOG = 8
 FLAG_ESTOP = 16
 FLAG_NOT_ENGAGED = 32
+FLAG_PASSIVITY = 64  # set by the loop: the passivity controller changed the force this tick
 
 
 @dataclass(frozen=True)

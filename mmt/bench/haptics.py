@@ -88,7 +88,32 @@ STROKE_PATHS = {
 
 def stroke_args(path: str = "side") -> dict:
     """Scripted stroke (metres): 30 mm across the sphere, 6 mm intended depth, 50 mm/s."""
+    if path == "torus-saddle":
+        return dict(TORUS_SADDLE)
     return {**STROKE_PATHS[path], "length": 0.03, "depth": 0.006, "speed": 0.05}
+
+
+#: torus (major 25 mm, tube 12.5 mm): a 10 mm stroke along the inner, saddle-shaped equator
+TORUS_SADDLE = {
+    "point": [RADIUS_M - 0.5 * RADIUS_M, 0.0, 0.0],
+    "normal": [-1, 0, 0],
+    "direction": [0, 1, 0],
+    "length": 0.01,
+    "depth": 0.004,
+    "speed": 0.05,
+}
+#: torus triangles ~= 29.4 / eps for the global method (measured: 14,688 at eps 0.002)
+TORUS_TRIANGLES_PER_INVERSE_EPS = 29.4
+
+
+def torus_world(triangles: int):
+    from operator_client.world import Material, World
+    from tessellator import tessellate, torus
+
+    eps = TORUS_TRIANGLES_PER_INVERSE_EPS / triangles
+    mesh = tessellate(torus(), eps, method="global", max_triangles=4 * triangles)
+    world = World.from_meshes([mesh], Material(800.0, 0.5, 0.2, 0.15, True), metres=RADIUS_M)
+    return world, mesh
 
 
 def compute_row(world, mesh, path: str, build: float) -> dict:
@@ -109,6 +134,7 @@ def compute_row(world, mesh, path: str, build: float) -> dict:
         start = clock()
         force = renderer.step(state.position, 0.001, state.velocity)
         times[i] = clock() - start
+        force = force.copy()
         device.set_force(force)
         contact[i] = renderer.in_contact
         tests[i] = renderer.io[IO_TESTS]
@@ -116,6 +142,7 @@ def compute_row(world, mesh, path: str, build: float) -> dict:
     return {
         "run": f"compute {path}",
         "path": path,
+        "stroke": path,
         "triangles": int(mesh.triangles),
         "eps": float(mesh.stats["eps"]),
         "ticks": ticks,
@@ -205,6 +232,140 @@ def loop_row(
     }
 
 
+def demo_tick_row(ticks: int = 5000, scene_path: str = "scenes/demo.yaml") -> dict:
+    """The whole loop tick (device read, renderer + blend, passivity, safety, state row)
+    on the README's demo scene, in this process and virtual time, timed per tick."""
+    from operator_client.blend import ModelUpdater
+    from operator_client.client import OperatorClient, script_target
+    from operator_client.devices.sim import SimDevice, strokes
+    from operator_client.loop import HapticLoop, LoopConfig
+    from operator_client.model_source import LocalTessellation
+    from operator_client.proxy import ProxyRenderer
+    from operator_client.safety import SafetyFilter
+    from protocol.scene import load_scene
+
+    scene = load_scene(scene_path)
+    world = OperatorClient(scene, LocalTessellation(), log=lambda m: None).load_meshes()
+    target = script_target(world, scene.index("sphere"))
+    device = SimDevice(strokes(**target), seed=1)
+    renderer = ProxyRenderer(world, scene.tool.radius_m)
+    loop = HapticLoop(device, ModelUpdater(renderer), SafetyFilter(), LoopConfig(realtime=False))
+    clock = time.perf_counter_ns
+    for _ in range(200):  # load the kernels
+        loop.tick()
+        loop.fill_row(0.0, 0.0, 0)
+    times = np.empty(ticks)
+    contact = np.zeros(ticks, bool)
+    for i in range(ticks):
+        start = clock()
+        loop.tick()
+        loop.fill_row(0.0, 0.0, 0)
+        times[i] = clock() - start
+        contact[i] = renderer.in_contact
+    us = times / 1e3
+    return {
+        "run": "demo tick",
+        "path": "demo-tick",
+        "stroke": "demo-tick",
+        "triangles": int(sum(o.geometry.triangles for o in world.objects if o.geometry)),
+        "ticks": ticks,
+        "compute_p50_us": float(np.percentile(us, 50)),
+        "compute_p99_us": float(np.percentile(us, 99)),
+        "compute_max_us": float(us.max()),
+        "contact_fraction": float(contact.mean()),
+    }
+
+
+#: The compiled reference loop: the haptic loop's pacing (absolute deadlines, sleep to
+#: deadline - spin, then spin) and real-time settings, with no work in the tick.
+REFERENCE_C = r"""
+#define _GNU_SOURCE
+#include <sched.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <sys/mman.h>
+#include <sys/prctl.h>
+#include <time.h>
+static long long now(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t);
+  return t.tv_sec * 1000000000LL + t.tv_nsec; }
+static int cmp(const void *a, const void *b) { long long x = *(const long long *)a,
+  y = *(const long long *)b; return (x > y) - (x < y); }
+int main(int argc, char **argv) {
+  double rate = atof(argv[1]), seconds = atof(argv[2]); long long spin = atoll(argv[3]);
+  int cpu = atoi(argv[4]); long long period = (long long)(1e9 / rate + 0.5);
+  long n = (long)(seconds * rate); long long *late = malloc(sizeof(long long) * n);
+  cpu_set_t set; CPU_ZERO(&set); CPU_SET(cpu, &set); sched_setaffinity(0, sizeof set, &set);
+  struct sched_param sp = {80}; int rt = sched_setscheduler(0, SCHED_FIFO, &sp) == 0;
+  mlockall(MCL_CURRENT); prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0);
+  long long deadline = now() + period; long over = 0, missed = 0;
+  for (long i = 0; i < n; i++) {
+    long long wake = deadline - spin;
+    if (wake > now()) { struct timespec t = {wake / 1000000000LL, wake % 1000000000LL};
+      clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &t, NULL); }
+    while (now() < deadline) {}
+    late[i] = now() - deadline; if (late[i] > 100000) over++;
+    deadline += period; long long t = now();
+    if (t >= deadline) { long long k = (t - deadline) / period + 1; deadline += k * period;
+      missed += k; }
+  }
+  qsort(late, n, sizeof(long long), cmp);
+  printf("%ld %ld %ld %.3f %.3f %.3f %d
+", n, over, missed, late[n / 2] / 1e3,
+         late[(long)(0.99 * (n - 1))] / 1e3, late[n - 1] / 1e3, rt);
+  return 0;
+}
+"""
+
+
+def reference_loop_row(seconds: float, rate: float, load: bool) -> dict | None:
+    """Run :data:`REFERENCE_C` (compiled with cc -O2) beside the same load; None without a
+    compiler."""
+    import shutil
+    import subprocess
+    import tempfile
+
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        src, exe = os.path.join(tmp, "ref.c"), os.path.join(tmp, "ref")
+        with open(src, "w") as fh:
+            fh.write(REFERENCE_C)
+        built = subprocess.run([cc, "-O2", "-o", exe, src], capture_output=True, text=True)
+        if built.returncode != 0:
+            return None
+        ncpu = os.cpu_count() or 1
+        workers = []
+        if load:
+            ctx = multiprocessing.get_context("spawn")
+            others = list(range(max(ncpu - 1, 1)))
+            w = ctx.Process(target=_load_worker, args=(time.time() + seconds, others), daemon=True)
+            w.start()
+            workers.append(w)
+        try:
+            res = subprocess.run(
+                [exe, str(rate), str(seconds), "150000", str(ncpu - 1)],
+                capture_output=True,
+                text=True,
+                timeout=seconds + 60,
+            )
+        finally:
+            for w in workers:
+                w.terminate()
+                w.join()
+    n, over, missed, p50, p99, mx, rt = res.stdout.split()
+    return {
+        "run": "loop reference (C)",
+        "ticks": int(n),
+        "lateness_p50_us": float(p50),
+        "lateness_p99_us": float(p99),
+        "lateness_max_us": float(mx),
+        "late_over_100us_fraction": int(over) / max(int(n), 1),
+        "missed": int(missed),
+        "realtime": "SCHED_FIFO 80" if rt == "1" else "SCHED_OTHER",
+    }
+
+
 def run(args: argparse.Namespace) -> BenchResult:
     from mmt.errors import UsageError
 
@@ -236,12 +397,28 @@ def run(args: argparse.Namespace) -> BenchResult:
             )
             rows.append(row)
         del world, mesh
-    for path in STROKE_PATHS:
-        mine = [r for r in rows if r["path"] == path]
+        _progress(f"compute: torus with ~{n:,} triangles ...")
+        t0 = time.perf_counter()
+        world, mesh = torus_world(n)
+        row = compute_row(world, mesh, "torus-saddle", time.perf_counter() - t0)
+        _progress(
+            f"  {row['triangles']:,} triangles, torus-saddle: p50 {row['compute_p50_us']:.1f} us,"
+            f" p99 {row['compute_p99_us']:.1f} us, max {row['compute_max_us']:.0f} us"
+        )
+        rows.append(row)
+        del world, mesh
+    rows.append(demo_tick_row())
+    _progress(
+        f"demo-tick: whole tick p50 {rows[-1]['compute_p50_us']:.1f} us, "
+        f"p99 {rows[-1]['compute_p99_us']:.1f} us"
+    )
+    for path in (*STROKE_PATHS, "torus-saddle"):
+        mine = [r for r in rows if r.get("path") == path]
         for row in mine:
             row["p50_ratio"] = row["compute_p50_us"] / mine[0]["compute_p50_us"]
             row["p99_ratio"] = row["compute_p99_us"] / mine[0]["compute_p99_us"]
-    rows.sort(key=lambda r: (r["path"] != "side", r["triangles"]))
+    order = {"side": 0, "pole": 1, "torus-saddle": 2, "demo-tick": 3}
+    rows.sort(key=lambda r: (order[r["path"]], r["triangles"]))
     notes = [
         f"compute: {rows[0]['ticks']} ticks of a scripted stroke (sim hand, 6 mm intended depth, "
         f"50 mm/s, 30 mm long) across a {1e3 * RADIUS_M:g} mm sphere (global-spacing mesh), "
@@ -263,9 +440,24 @@ def run(args: argparse.Namespace) -> BenchResult:
         plain = loop_row(
             "loop sleep-only", world, n_loop, baseline_s, args.rate, False, False, load
         )
+        _progress(f"loop: {args.loop_seconds:g} s compiled reference loop (C), same pacing ...")
+        reference = reference_loop_row(args.loop_seconds, args.rate, load)
         for row in (hybrid, plain):
             row["p99_ratio"] = row["lateness_p99_us"] / max(plain["lateness_p99_us"], 1e-9)
         rows += [hybrid, plain]
+        if reference is not None:
+            rows.append(reference)
+            ref = max(reference["late_over_100us_fraction"], 1.0 / max(reference["ticks"], 1))
+            for row in (hybrid, plain):
+                row["late_ratio_to_reference"] = row["late_over_100us_fraction"] / ref
+            verdict = "met" if hybrid["late_ratio_to_reference"] <= 1.5 else "NOT met"
+            notes.append(
+                f"loop vs compiled reference (C, same pacing, same load): "
+                f"{hybrid['late_ratio_to_reference']:.2f}x the reference's late fraction "
+                f"(goal <= 1.5x: {verdict}); the reference's fraction is floored at 1 tick."
+            )
+        else:
+            notes.append("no C compiler: the compiled reference loop was skipped.")
         notes.append(
             f"loop: real haptic process, sim hand stroking the {n_loop:,}-triangle "
             f"sphere back and forth (side); hybrid realtime status: {hybrid['realtime']}; "
@@ -278,7 +470,7 @@ def run(args: argparse.Namespace) -> BenchResult:
             f"({100 * hybrid['late_over_100us_fraction']:.3f}% over "
             f"{hybrid['ticks']} ticks)."
         )
-    for path in STROKE_PATHS:
+    for path in (*STROKE_PATHS, "torus-saddle"):
         by_size = {r["triangles"]: r for r in rows if r.get("path") == path}
         for target, limit in ((100_000, 25.0), (1_000_000, 50.0)):
             near = [r for n, r in by_size.items() if 0.7 * target <= n <= 1.5 * target]
@@ -292,6 +484,7 @@ def run(args: argparse.Namespace) -> BenchResult:
     notes.append("Shared, noisy machine: quote medians/ratios from one run, not absolutes.")
     columns = [
         Column("run", "run"),
+        Column("stroke", "stroke"),
         Column("triangles", "triangles", "{:,}"),
         Column("compute_p50_us", "compute p50 us", "{:.1f}"),
         Column("compute_p99_us", "compute p99 us", "{:.1f}"),
@@ -304,6 +497,7 @@ def run(args: argparse.Namespace) -> BenchResult:
         Column("late_over_100us_fraction", ">100us late", "{:.4%}"),
         Column("missed", "missed"),
         Column("p99_ratio", "p99 x", "{:.3f}"),
+        Column("late_ratio_to_reference", "late x ref", "{:.2f}"),
         Column("contact_fraction", "contact", "{:.0%}"),
     ]
     return BenchResult("Haptic rendering and loop timing", columns, rows, notes)
