@@ -46,7 +46,14 @@ def test_operator_renders_remote_objects_sends_commands_and_applies_updates(tmp_
             device = {
                 "kind": "sim",
                 "script": "press",
-                "script_args": {"point": target["point"], "normal": target["normal"]},
+                # the operator's model is 2 mm above the true ball: the hand presses deep
+                # enough to reach it while the local model pushes back (it no longer sinks
+                # in through watchdog drop-outs)
+                "script_args": {
+                    "point": target["point"],
+                    "normal": target["normal"],
+                    "depth": 0.012,
+                },
                 "seed": 0,
             }
             seen = {"late_slot_at": None}
