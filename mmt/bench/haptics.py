@@ -309,8 +309,7 @@ int main(int argc, char **argv) {
       missed += k; }
   }
   qsort(late, n, sizeof(long long), cmp);
-  printf("%ld %ld %ld %.3f %.3f %.3f %d
-", n, over, missed, late[n / 2] / 1e3,
+  printf("%ld %ld %ld %.3f %.3f %.3f %d\n", n, over, missed, late[n / 2] / 1e3,
          late[(long)(0.99 * (n - 1))] / 1e3, late[n - 1] / 1e3, rt);
   return 0;
 }
@@ -333,6 +332,7 @@ def reference_loop_row(seconds: float, rate: float, load: bool) -> dict | None:
             fh.write(REFERENCE_C)
         built = subprocess.run([cc, "-O2", "-o", exe, src], capture_output=True, text=True)
         if built.returncode != 0:
+            _progress(f"reference loop: {cc} failed: {built.stderr.strip()[:200]}")
             return None
         ncpu = os.cpu_count() or 1
         workers = []
@@ -457,7 +457,7 @@ def run(args: argparse.Namespace) -> BenchResult:
                 f"(goal <= 1.5x: {verdict}); the reference's fraction is floored at 1 tick."
             )
         else:
-            notes.append("no C compiler: the compiled reference loop was skipped.")
+            notes.append("no working C compiler: the compiled reference loop was skipped.")
         notes.append(
             f"loop: real haptic process, sim hand stroking the {n_loop:,}-triangle "
             f"sphere back and forth (side); hybrid realtime status: {hybrid['realtime']}; "
