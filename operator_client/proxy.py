@@ -22,15 +22,16 @@ stops moving or ``iterations`` is reached:
    primary plane, the goal is first projected onto the plane through the
    proxy whose normal is the interpolated vertex normal, then (step 3) onto
    the true plane - the two projections of Ruspini / CHAI3D.
-3. **Project** (:func:`project_onto_constraints` then
-   :func:`settle_target`): the exact minimum-distance point to the goal
-   subject to the planes (active sets of at most 3: plane, edge line, vertex
-   point); then, where that target lies inside the offset surface (a concave
-   curve rising ahead of a tangent plane), the plane of the target's own
-   closest feature is added and the goal projected again, up to
-   ``SETTLE_ROUNDS`` times until the target moves less than ``STILL gap``: the
-   target lands on the offset surface, so one sweep covers a whole tick's
-   travel instead of the ``sqrt(2 rho gap)`` a tangent plane allows.
+3. **Project** (:func:`project_onto_constraints`, and :func:`settle_target`
+   when the sweep of step 5 finds the target blocked): the exact
+   minimum-distance point to the goal subject to the planes (active sets of
+   at most 3: plane, edge line, vertex point); where that target lies inside
+   the offset surface (a concave curve rising ahead of a tangent plane), the
+   plane of the target's own closest feature is added and the goal projected
+   again, up to ``SETTLE_ROUNDS`` times until the target moves less than
+   ``STILL gap``, and the settled target is swept again: it lies on the
+   offset surface, so one sweep covers a whole tick's travel instead of the
+   ``sqrt(2 rho gap)`` a tangent plane allows.
 4. **Friction** (:func:`friction_target`): with penetration depth
    ``|x - goal|`` and tangential travel ``|x - proxy|``, the proxy sticks
    while travel <= mu_s * depth; once slipping it trails ``x`` on the dynamic
@@ -748,23 +749,41 @@ def proxy_step(goal, vel_in, use_vel, dt, io, table, frames, params, mask):  # p
             break  # no consistent target: stay put this tick
         if bent:
             shaded = 1.0
-        x0, x1, x2, nc, nt = settle_target(x0, x1, x2, goal, p, cs, nc, table, frames, r, gap)
-        tests += nt
-        if nc > 0 and residual(cs, 0, p[0], p[1], p[2]) <= TOUCH * gap:
-            k0 = int(cs[0, C_OBJ])
-            mus, mud = frames[k0, F_STATIC], frames[k0, F_DYNAMIC]
-            tx, ty, tz, slipping = friction_target(
-                x0, x1, x2, goal, p, slipping, mus, mud, hysteresis, gap
-            )
-        else:  # (a lifted proxy keeps its slip state; losing contact ends it, below)
-            tx, ty, tz = x0, x1, x2
-        d[0], d[1], d[2] = tx - p[0], ty - p[1], tz - p[2]
-        length = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-        if length <= STILL * gap:
+        # friction and the sweep; a target the sweep finds inside the surface (concave
+        # ahead) is settled onto the offset surface once and swept again (the settle
+        # query is only paid where it is needed)
+        slip_before = slipping
+        settled = False
+        still = False
+        tx, ty, tz, length = x0, x1, x2, 0.0
+        frac, hit_k, hit_t = 1.0, -1, -1
+        while True:
+            if nc > 0 and residual(cs, 0, p[0], p[1], p[2]) <= TOUCH * gap:
+                k0 = int(cs[0, C_OBJ])
+                mus, mud = frames[k0, F_STATIC], frames[k0, F_DYNAMIC]
+                tx, ty, tz, slipping = friction_target(
+                    x0, x1, x2, goal, p, slip_before, mus, mud, hysteresis, gap
+                )
+            else:  # (a lifted proxy keeps its slip state; losing contact ends it, below)
+                tx, ty, tz = x0, x1, x2
+            d[0], d[1], d[2] = tx - p[0], ty - p[1], tz - p[2]
+            length = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+            if length <= STILL * gap:
+                still = True
+                break
+            frac, hit_k, hit_t, nt = sweep_proxy(p, d, table, frames, r, budget - tests)
+            tests += nt
+            if hit_k < 0 or settled:
+                break
+            settled = True
+            y0, y1, y2, nc, nt = settle_target(x0, x1, x2, goal, p, cs, nc, table, frames, r, gap)
+            tests += nt
+            if (y0 - x0) ** 2 + (y1 - x1) ** 2 + (y2 - x2) ** 2 <= (STILL * gap) ** 2:
+                break
+            x0, x1, x2 = y0, y1, y2
+        if still:
             converged = 1
             break
-        frac, hit_k, hit_t, nt = sweep_proxy(p, d, table, frames, r, budget - tests)
-        tests += nt
         if hit_k == -2:
             over = 1
             break
