@@ -27,6 +27,7 @@ COMMAND_MODULES = (
     "operator_client.survey.cli",
     "mmt.bench",
     "mmt.reproduce",
+    "mmt.demo",
 )
 
 
