@@ -1,5 +1,14 @@
-# One image for every testbed process; docker-compose.yml picks the command.
+# One image for every testbed process; docker-compose.yml picks the command (mmt container ...).
+# Build with the host's network (pip, apt): docker build --network host -t mmt-testbed:local .
 FROM python:3.11-slim
+ENV PYTHONUNBUFFERED=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    NUMBA_CACHE_DIR=/app/.numba-cache \
+    MPLCONFIGDIR=/tmp/matplotlib \
+    MPLBACKEND=Agg
+# haproxy (Debian's): the round-robin front of the scaled tessellation service
+RUN apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends haproxy \
+    && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY protocol protocol
@@ -7,10 +16,13 @@ COPY tessellator tessellator
 COPY services services
 COPY operator_client operator_client
 COPY mmt mmt
+RUN pip install --no-cache-dir . && useradd --uid 1000 --create-home mmt
 COPY scenes scenes
-RUN pip install --no-cache-dir . && useradd --create-home mmt
+COPY docker docker
+# compile and cache the numba kernels now (tessellator, remote site, haptic loop), not at every
+# container start; any uid may read (and add to) the cache: compose runs as MMT_UID
+RUN python docker/warm.py && mkdir -p /app/runs && chown mmt:mmt /app/runs \
+    && chmod -R a+rwX /app/.numba-cache
 USER mmt
-# compile and cache the numba kernels at build time, not at the first request
-RUN mmt tessellate --help > /dev/null && python -c "from tessellator import tessellate, sphere; tessellate(sphere(), 0.05)"
-EXPOSE 8000
+EXPOSE 8000 5560 5561 5562 5570 5571 5572 5590 8080
 CMD ["mmt", "--help"]

@@ -1,35 +1,101 @@
-# The testbed's processes on one machine. Untested here (no Docker engine on the
-# development machines); every command below is the same `mmt` command the README runs.
+# The MMT pipeline in containers: remote site -> link -> operator, meshes from the tessellation
+# service (any number of replicas behind haproxy), the web viewer on the host's loopback.
 #
-#   docker compose up tessellation          # the HTTP tessellation service on 127.0.0.1:8000
-#   docker compose run --rm operator-demo   # the sim-device demo, meshes fetched from it
+#   MMT_UID=$(id -u) MMT_GID=$(id -g) docker-compose up --scale tessellation=3
+#   (or: docker compose up ...)   then open http://127.0.0.1:8080 while the operator runs
 #
-# The remote site (ZeroMQ) and the link emulator come with their own issues.
+# Every service runs `mmt container NAME`, configured by MMT_* environment variables
+# (mmt/demo/settings.py; README "The demo"). The operator (headless, sim hand, no real-time
+# scheduling) runs MMT_OPERATOR_DURATION seconds, then writes session.mmtrec, summary.json and
+# plots/ to ${MMT_RUNS_DIR:-./runs}/compose and exits. Containers run as MMT_UID:MMT_GID
+# (default 1000, the image's user `mmt`) so that the bind-mounted runs folder is writable.
+x-mmt: &mmt
+  image: mmt-testbed:local
+  build: {context: ., network: host}
+  init: true                      # signals reach mmt; zombies are reaped
+  user: "${MMT_UID:-1000}:${MMT_GID:-1000}"
+  stop_signal: SIGINT             # every mmt command stops cleanly on Ctrl-C
+  stop_grace_period: 20s
+
+x-health: &health
+  interval: 5s
+  timeout: 10s
+  retries: 5
+  start_period: 300s              # first start on a slow machine: site contact meshes
+
 services:
-  tessellation:
-    build: .
-    command: mmt serve tessellation --host 0.0.0.0 --port 8000 --workers 2 --cache-mb 512
-    ports:
-      - "127.0.0.1:8000:8000"        # published on the host's loopback only
+  remote-site:
+    <<: *mmt
+    command: ["mmt", "container", "remote-site"]
+    environment:
+      MMT_SITE_SEED: ${MMT_SITE_SEED:-0}
+      MMT_SITE_PUBLISH_TRUTH_HZ: ${MMT_SITE_PUBLISH_TRUTH_HZ:-10}
+    healthcheck:
+      <<: *health
+      test: ["CMD", "mmt", "container", "remote-site", "--check"]
+
+  tessellation:                   # scale it: --scale tessellation=3 (no fixed host port)
+    <<: *mmt
+    command: ["mmt", "container", "tessellation"]
     environment:
       MMT_API_TOKEN: ${MMT_API_TOKEN:-}
+      MMT_TESSELLATION_WORKERS: ${MMT_TESSELLATION_WORKERS:-1}
     healthcheck:
-      test: ["CMD", "python", "-c", "import sys,urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=3).status != 200)"]
-      interval: 10s
-      timeout: 5s
-      retries: 3
-      start_period: 60s
-    stop_signal: SIGTERM
-    stop_grace_period: 20s
-    restart: unless-stopped
+      <<: *health
+      test: ["CMD", "mmt", "container", "tessellation", "--check"]
 
-  operator-demo:
-    build: .
-    # containers get no real-time scheduling by default: --no-realtime
-    command: mmt operator --device sim --scene scenes/demo.yaml --tessellator http://tessellation:8000 --no-realtime --out /app/runs/demo
+  tessellation-lb:                # Debian's haproxy: round robin over every replica
+    <<: *mmt
+    command: ["haproxy", "-db", "-f", "/app/docker/haproxy.cfg"]
+    stop_signal: SIGTERM
     depends_on:
-      tessellation:
-        condition: service_healthy
+      tessellation: {condition: service_healthy}
+    ports:
+      - "127.0.0.1:8000:8000"     # the host's loopback only
+    healthcheck:
+      <<: *health
+      start_period: 30s
+      test: ["CMD", "python", "-c", "import urllib.request as u; u.urlopen('http://127.0.0.1:8000/healthz', timeout=5)"]
+
+  link:
+    <<: *mmt
+    command: ["mmt", "container", "link"]
+    environment:
+      MMT_LINK_PROFILE: ${MMT_LINK_PROFILE:-intercontinental}
+      MMT_LINK_SITE: tcp://remote-site:5560
+    depends_on:
+      remote-site: {condition: service_healthy}
+    healthcheck:
+      <<: *health
+      test: ["CMD", "mmt", "container", "link", "--check"]
+
+  operator:
+    <<: *mmt
+    command: ["mmt", "container", "operator"]
+    environment:
+      MMT_API_TOKEN: ${MMT_API_TOKEN:-}
+      MMT_OPERATOR_REMOTE: tcp://link:5570
+      MMT_OPERATOR_SITE_TRUTH: tcp://remote-site:5561
+      MMT_OPERATOR_TESSELLATOR: http://tessellation-lb:8000
+      MMT_OPERATOR_DURATION: ${MMT_OPERATOR_DURATION:-30}
+      MMT_OPERATOR_OUT: /app/runs/compose
+    depends_on:
+      link: {condition: service_healthy}
+      tessellation-lb: {condition: service_healthy}
     volumes:
-      - ./runs:/app/runs
-    profiles: ["demo"]
+      - ${MMT_RUNS_DIR:-./runs}:/app/runs
+    restart: "no"
+
+  viewer:
+    <<: *mmt
+    command: ["mmt", "container", "viewer"]
+    environment:
+      MMT_VIEWER_TELEMETRY: tcp://operator:5590
+    depends_on:
+      operator: {condition: service_started}
+    ports:
+      - "127.0.0.1:8080:8080"     # the web viewer, on the host's loopback only
+    healthcheck:
+      <<: *health
+      start_period: 60s
+      test: ["CMD", "mmt", "container", "viewer", "--check"]
