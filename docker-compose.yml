@@ -51,7 +51,7 @@ services:
     depends_on:
       tessellation: {condition: service_healthy}
     ports:
-      - "127.0.0.1:8000:8000"     # the host's loopback only
+      - "127.0.0.1:${MMT_TESSELLATION_HOST_PORT:-8000}:8000"   # the host's loopback only
     healthcheck:
       <<: *health
       start_period: 30s
@@ -94,7 +94,7 @@ services:
     depends_on:
       operator: {condition: service_started}
     ports:
-      - "127.0.0.1:8080:8080"     # the web viewer, on the host's loopback only
+      - "127.0.0.1:${MMT_VIEWER_HOST_PORT:-8080}:8080"   # the web viewer, host loopback only
     healthcheck:
       <<: *health
       start_period: 60s
