@@ -159,9 +159,10 @@ def summary_lines(s: dict[str, Any]) -> list[str]:
     else:
         lines.append(f"{s['target']}: converged {conv}")
     rtt = f"{s['rtt_ms']:.0f} ms" if s["rtt_ms"] is not None else "n/a"
+    after = err(s["force_error_after"]) if s["converged_at_s"] is not None else "not converged"
     lines.append(
         f"force error (felt vs the site's, shifted by the round trip {rtt}): before "
-        f"{err(s['force_error_before'])}; after {err(s['force_error_after'])}"
+        f"convergence {err(s['force_error_before'])}; after {after}"
     )
     return lines
 
