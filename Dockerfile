@@ -10,13 +10,18 @@ ENV PYTHONUNBUFFERED=1 \
 RUN apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends haproxy \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
-COPY pyproject.toml README.md ./
+# the dependencies first, in their own layer: a source change does not reinstall them
+COPY pyproject.toml ./
+RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" \
+        > /tmp/requirements.txt \
+    && pip install --no-cache-dir -r /tmp/requirements.txt && useradd --uid 1000 --create-home mmt
+COPY README.md ./
 COPY protocol protocol
 COPY tessellator tessellator
 COPY services services
 COPY operator_client operator_client
 COPY mmt mmt
-RUN pip install --no-cache-dir . && useradd --uid 1000 --create-home mmt
+RUN pip install --no-cache-dir --no-deps .
 COPY scenes scenes
 COPY docker docker
 # compile and cache the numba kernels now (tessellator, remote site, haptic loop), not at every
