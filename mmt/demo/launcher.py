@@ -240,11 +240,16 @@ class Demo:
                 live.stop()
 
     def stop_all(self) -> list[str]:
-        """Stop every child; one report line per child."""
+        """Stop every child, the last started first; one report line per child.
+
+        In that order each one's peers are still there while it shuts down (an
+        operator whose site vanished first waits for it at exit).
+        """
         if self.subscriber is not None:
             self.subscriber.close()
             self.subscriber = None
-        self.sup.stop()
+        for child in reversed(self.sup.children):
+            self.sup.stop([child])
         lines = []
         for c in self.sup.children:
             how = ", ".join(c.signals) if c.signals else "ended by itself"

@@ -4,8 +4,11 @@ Each child is ``sys.executable -m mmt ...`` in its **own session** (so its own
 process group, ``start_new_session=True``): a terminal's Ctrl-C reaches only
 the supervisor, which then stops the children itself, group by group - the
 operator's haptic process and the tessellation workers are in their parent's
-group and go with it. Stopping is SIGINT (every ``mmt`` command treats it as
-Ctrl-C and shuts down cleanly), then SIGTERM, then SIGKILL after grace periods.
+group and go with it. Stopping is SIGINT to the child itself (every ``mmt``
+command treats it as Ctrl-C and shuts down its own helpers: the operator stops
+its haptic process, uvicorn its workers), then SIGTERM and SIGKILL to the whole
+group after grace periods. SIGINT goes to the leader only because a haptic
+process that got it too would die mid-tick instead of being stopped.
 
 Output: two reader threads per child keep the last lines of stdout and stderr
 (what a crash report shows), copy everything into ``LOG_DIR/NAME.log`` and hand
@@ -27,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 #: Seconds a child gets after SIGINT, then after SIGTERM, before the next signal.
-GRACE_INT_S = 8.0
+GRACE_INT_S = 20.0  # the operator writes its metrics, recording and timing plot on the way out
 GRACE_TERM_S = 3.0
 
 LineCallback = Callable[[str, str, str], None]  # (child name, "out" | "err", line)
@@ -181,7 +184,7 @@ class Supervisor:
         for sig, grace in zip((signal.SIGINT, signal.SIGTERM), self.grace, strict=True):
             alive = [c for c in todo if c.returncode is None]
             for c in alive:
-                _signal_group(c, sig)
+                _signal_group(c, sig, leader_only=sig == signal.SIGINT)
             deadline = time.monotonic() + grace
             while any(c.returncode is None for c in alive) and time.monotonic() < deadline:
                 time.sleep(0.05)
@@ -199,9 +202,12 @@ class Supervisor:
                 c._log = None
 
 
-def _signal_group(child: Child, sig: int, quiet: bool = False) -> None:
+def _signal_group(child: Child, sig: int, quiet: bool = False, leader_only: bool = False) -> None:
     try:
-        os.killpg(child.process.pid, sig)  # session leader: pgid == pid
+        if leader_only:
+            os.kill(child.process.pid, sig)
+        else:
+            os.killpg(child.process.pid, sig)  # session leader: pgid == pid
     except (ProcessLookupError, PermissionError):
         return
     if not quiet:
