@@ -23,11 +23,12 @@ COPY operator_client operator_client
 COPY mmt mmt
 RUN pip install --no-cache-dir --no-deps .
 COPY scenes scenes
-COPY docker docker
+COPY docker/warm.py docker/
 # compile and cache the numba kernels now (tessellator, remote site, haptic loop), not at every
 # container start; any uid may read (and add to) the cache: compose runs as MMT_UID
 RUN python docker/warm.py && mkdir -p /app/runs && chown mmt:mmt /app/runs \
     && chmod -R a+rwX /app/.numba-cache
+COPY docker docker
 USER mmt
 EXPOSE 8000 5560 5561 5562 5570 5571 5572 5590 8080
 CMD ["mmt", "--help"]

@@ -17,11 +17,11 @@ x-mmt: &mmt
   stop_signal: SIGINT             # every mmt command stops cleanly on Ctrl-C
   stop_grace_period: 20s
 
-x-health: &health
-  interval: 5s
-  timeout: 10s
-  retries: 5
-  start_period: 300s              # first start on a slow machine: site contact meshes
+x-health: &health                 # docker/health.py: plain pyzmq / urllib, no project imports
+  interval: 10s
+  timeout: 30s
+  retries: 3
+  start_period: 600s              # first start on a slow machine: site contact meshes
 
 services:
   remote-site:
@@ -32,7 +32,7 @@ services:
       MMT_SITE_PUBLISH_TRUTH_HZ: ${MMT_SITE_PUBLISH_TRUTH_HZ:-10}
     healthcheck:
       <<: *health
-      test: ["CMD", "mmt", "container", "remote-site", "--check"]
+      test: ["CMD", "python", "/app/docker/health.py", "snapshot", "5560"]
 
   tessellation:                   # scale it: --scale tessellation=3 (no fixed host port)
     <<: *mmt
@@ -42,7 +42,7 @@ services:
       MMT_TESSELLATION_WORKERS: ${MMT_TESSELLATION_WORKERS:-1}
     healthcheck:
       <<: *health
-      test: ["CMD", "mmt", "container", "tessellation", "--check"]
+      test: ["CMD", "python", "/app/docker/health.py", "http", "8000", "/healthz"]
 
   tessellation-lb:                # Debian's haproxy: round robin over every replica
     <<: *mmt
@@ -55,7 +55,7 @@ services:
     healthcheck:
       <<: *health
       start_period: 30s
-      test: ["CMD", "python", "-c", "import urllib.request as u; u.urlopen('http://127.0.0.1:8000/healthz', timeout=5)"]
+      test: ["CMD", "python", "/app/docker/health.py", "http", "8000", "/healthz"]
 
   link:
     <<: *mmt
@@ -67,7 +67,7 @@ services:
       remote-site: {condition: service_healthy}
     healthcheck:
       <<: *health
-      test: ["CMD", "mmt", "container", "link", "--check"]
+      test: ["CMD", "python", "/app/docker/health.py", "snapshot", "5570"]
 
   operator:
     <<: *mmt
@@ -98,4 +98,4 @@ services:
     healthcheck:
       <<: *health
       start_period: 60s
-      test: ["CMD", "mmt", "container", "viewer", "--check"]
+      test: ["CMD", "python", "/app/docker/health.py", "http", "8080", "/"]

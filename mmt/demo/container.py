@@ -1,10 +1,10 @@
-"""``mmt container SERVICE [--check]``: one docker-compose service, configured by ``MMT_*``.
+"""``mmt container SERVICE``: one docker-compose service, configured by ``MMT_*``.
 
 Every service in ``docker-compose.yml`` runs this: it reads the service's
 settings (:mod:`mmt.demo.settings`, pydantic-settings) and runs the same
 ``mmt`` command a user would type (``exec``: the command becomes the
-container's process). ``--check`` is the service's healthcheck: the site and
-the link answer a snapshot, the tessellation service and the viewer answer HTTP.
+container's process). The healthchecks are ``docker/health.py`` (no project
+imports: they run every few seconds).
 
 The operator runs as a child instead, so that after its session it can write
 the summary and plots next to the recording (``MMT_OPERATOR_OUT``). Before it
@@ -83,31 +83,6 @@ def check_writable(folder: Path) -> None:
         ) from None
 
 
-def check(service: str) -> int:
-    """Healthcheck of ``service`` in this container: 0 healthy, 1 not."""
-    from mmt.demo.launcher import healthz_ok, snapshot_ok
-
-    try:
-        if service == "remote-site":
-            snapshot_ok(f"tcp://127.0.0.1:{cfg.load(cfg.SiteSettings).port}", timeout_s=5.0)
-        elif service == "link":
-            snapshot_ok(f"tcp://127.0.0.1:{cfg.load(cfg.LinkSettings).port}", timeout_s=5.0)
-        elif service == "tessellation":
-            port = cfg.load(cfg.TessellationSettings).port
-            healthz_ok(f"http://127.0.0.1:{port}", timeout_s=5.0)
-        elif service == "viewer":
-            import httpx
-
-            port = cfg.load(cfg.ViewerSettings).port
-            httpx.get(f"http://127.0.0.1:{port}/", timeout=5.0).raise_for_status()
-        else:  # the operator: its process is alive (the container's state says so)
-            return 0
-    except Exception as exc:  # any failure is "unhealthy" with one line for docker inspect
-        print(f"{service}: unhealthy: {exc}", file=sys.stderr)
-        return 1
-    return 0
-
-
 def run_operator(argv: list[str]) -> int:
     """``mmt operator`` as a child; then the summary and plots beside its recording."""
     o = cfg.load(cfg.OperatorSettings)
@@ -139,8 +114,6 @@ def run_operator(argv: list[str]) -> int:
 def cmd_container(args: argparse.Namespace) -> int:
     if args.service not in SERVICES:
         raise UsageError(f"SERVICE: one of {', '.join(SERVICES)}, got {args.service!r}")
-    if args.check:
-        return check(args.service)
     argv = service_argv(args.service)
     print(f"mmt container {args.service}: mmt {' '.join(argv)}", file=sys.stderr, flush=True)
     if args.service == "operator":
@@ -155,11 +128,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="run one docker-compose service, configured by MMT_* environment variables",
         description="The entry point of docker-compose.yml's services: builds the service's "
         "mmt command from MMT_SITE_*, MMT_TESSELLATION_*, MMT_LINK_*, MMT_OPERATOR_*, "
-        "MMT_VIEWER_* (README: The demo) and runs it; --check is its healthcheck.",
+        "MMT_VIEWER_* (README: The demo) and runs it.",
     )
     p.add_argument("service", metavar="SERVICE", help=" | ".join(SERVICES))
-    p.add_argument("--check", action="store_true", help="healthcheck: exit 0 when it answers")
     p.set_defaults(func=cmd_container)
 
 
-__all__ = ["SERVICES", "add_parser", "check", "check_writable", "service_argv"]
+__all__ = ["SERVICES", "add_parser", "check_writable", "service_argv"]
