@@ -79,6 +79,8 @@ services:
       MMT_OPERATOR_TESSELLATOR: http://tessellation-lb:8000
       MMT_OPERATOR_DURATION: ${MMT_OPERATOR_DURATION:-30}
       MMT_OPERATOR_OUT: /app/runs/compose
+      MMT_OPERATOR_NICE: ${MMT_OPERATOR_NICE:--10}
+    cap_add: [SYS_NICE]           # for the nice value only: containers get no SCHED_FIFO here
     depends_on:
       link: {condition: service_healthy}
       tessellation-lb: {condition: service_healthy}

@@ -88,6 +88,15 @@ def run_operator(argv: list[str]) -> int:
     o = cfg.load(cfg.OperatorSettings)
     out = Path(o.out)
     check_writable(out)
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, o.nice)  # the operator and its haptic process inherit it
+    except OSError as exc:
+        print(
+            f"mmt container operator: MMT_OPERATOR_NICE={o.nice} not applied ({exc.strerror}; "
+            "compose: cap_add SYS_NICE)",
+            file=sys.stderr,
+            flush=True,
+        )
     child = subprocess.Popen([sys.executable, "-m", "mmt", *argv])
 
     def forward(signum, frame) -> None:  # noqa: ARG001 - signal handler signature

@@ -85,6 +85,9 @@ class OperatorSettings(_Env):
     out: str = "/app/runs/compose"
     telemetry_port: int = Field(5590, ge=1, le=65535)
     join_timeout: float = Field(120.0, gt=0)
+    # containers get no SCHED_FIFO; a lower nice value (needs cap_add SYS_NICE) keeps a busy
+    # host from starving the haptic loop into its watchdog
+    nice: int = Field(-10, ge=-20, le=19)
 
 
 class ViewerSettings(_Env):
