@@ -144,11 +144,6 @@ def test_compose_demo_with_three_tessellation_replicas(tmp_path):
     finally:
         down = run("down", "-v", "--remove-orphans", check=False, timeout=300)
     out = runs / "compose"
-    log = session_log(out / "session.mmtrec")
-    s = log.states
-    force = np.linalg.norm(np.stack([s["fx"], s["fy"], s["fz"]], axis=1), axis=1)
-    assert force.max() > 0.1, "the operator felt nothing"
-    assert log.corrections, "no correction arrived"
     summary = json.loads((out / "summary.json").read_text())
     # requests per replica (access log lines, prefixed by the container's name)
     served: dict[str, int] = {}
@@ -156,7 +151,12 @@ def test_compose_demo_with_three_tessellation_replicas(tmp_path):
         m = re.match(r"(\S+)\s*\|.*\"POST /v1/tessellate", line)
         if m:
             served[m[1]] = served.get(m[1], 0) + 1
-    assert len(served) >= 2, f"one replica did all the work: {served}"
     print(json.dumps({"timings_s": timings, "served": served, "summary": summary}, indent=1))
     print(logs[-2500:])
+    log = session_log(out / "session.mmtrec")
+    s = log.states
+    force = np.linalg.norm(np.stack([s["fx"], s["fy"], s["fz"]], axis=1), axis=1)
+    assert force.max() > 0.1, "the operator felt nothing"
+    assert log.corrections, "no correction arrived"
+    assert len(served) >= 2, f"one replica did all the work: {served}"
     assert down.returncode == 0
