@@ -157,3 +157,25 @@ def test_an_unwritable_output_folder_is_one_line(tmp_path):
     assert len(lines) == 2 and lines[0].startswith("mmt container operator: mmt operator ")
     assert lines[1].startswith(f"mmt container: error: MMT_OPERATOR_OUT: cannot write {blocker}")
     assert "MMT_UID=$(id -u)" in lines[1]
+
+
+@pytest.mark.parametrize(
+    ("argv", "env", "message"),
+    [
+        (["--profile", "moon"], {}, "mmt demo: error: --profile: unknown profile 'moon'; known: "),
+        (["--duration", "0"], {}, "mmt demo: error: --duration: must be in (0, 86400] seconds"),
+        (["--scene", "nope.yaml"], {}, "mmt demo: error: --scene: file not found: nope.yaml"),
+        ([], {"MMT_DEMO_DURATION": "soon"}, "mmt demo: error: MMT_DEMO_DURATION: "),
+    ],
+)
+def test_bad_demo_input_is_one_line_before_anything_starts(
+    argv, env, message, capsys, monkeypatch, tmp_path
+):
+    from mmt.cli import main
+
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    assert main(["demo", "--out", str(tmp_path / "run"), *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(message), err
+    assert not (tmp_path / "run" / "logs").exists()  # no child was started

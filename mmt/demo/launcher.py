@@ -101,6 +101,14 @@ class Demo:
         if not 0 < self.duration <= 86400:
             raise UsageError(f"--duration: must be in (0, 86400] seconds, got {self.duration:g}")
         self.profile = args.profile or settings.profile
+        if self.profile != "none":
+            from protocol.codec import ProtocolError
+            from services.link.profiles import load_profile
+
+            try:
+                load_profile(self.profile)  # a typo is one line now, not a crashed child later
+            except ProtocolError as exc:
+                raise UsageError(f"--{exc}") from None
         self.device = args.device or settings.device
         self.target = args.target or settings.target
         self.scene = args.scene or settings.scene
