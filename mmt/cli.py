@@ -28,6 +28,7 @@ COMMAND_MODULES = (
     "mmt.bench",
     "mmt.reproduce",
     "mmt.experiments.cli",
+    "mmt.demo",
 )
 
 
