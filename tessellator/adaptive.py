@@ -104,6 +104,13 @@ class OverBudget(Exception):
         self.triangles = triangles
 
 
+class NotConverged(OverBudget):
+    """Every candidate fit the budget but some piece was still unproven after
+    :data:`MAX_ROUNDS` rounds. A subclass of :class:`OverBudget` so that callers
+    that rebuild on either (incremental updates) keep doing so; callers that report
+    to users catch it first: it is no budget problem."""
+
+
 def transpose(s: NurbsSurface) -> NurbsSurface:
     """The same surface with u and v swapped (its normal flips)."""
     return NurbsSurface(
@@ -1020,7 +1027,7 @@ def adaptive_rows(
         if best is not None:
             break
     if best is None:
-        raise over if over is not None else OverBudget(max_triangles + 1)
+        raise over if over is not None else NotConverged(max_triangles + 1)
     mesh, flip = best
     if flip:  # back to the surface's (u, v); swapping the axes flips the orientation
         mesh.params = mesh.params[:, ::-1].copy()
@@ -1056,7 +1063,7 @@ def refine_previous(
     builder = _RowBuilder(surface_context(s), eps, previous.fill, None, two_sided, pinned)
     mesh = builder.build(max_triangles, start=(u_lines, list(rows), collapsed), cache=cache)
     if not np.all(mesh.bounds <= eps):
-        raise OverBudget(len(mesh.faces))
+        raise NotConverged(len(mesh.faces))
     if flip:
         mesh.params = mesh.params[:, ::-1].copy()
         mesh.faces = mesh.faces[:, [0, 2, 1]].copy()

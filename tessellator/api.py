@@ -45,12 +45,17 @@ class TriangleBudgetError(TessellationError):
         self, predicted: int, budget: int, eps: float, smallest_eps: float, about: bool = False
     ) -> None:
         self.predicted, self.budget, self.smallest_eps = predicted, budget, smallest_eps
-        more = "at least" if about else "about"
+        more = "at least" if about else "exactly"
         fits = "a safe eps that fits" if about else "the smallest eps that fits"
         super().__init__(
             f"eps: {eps:g} needs {more} {predicted:,} triangles, over the budget of "
             f"{budget:,} (max_triangles); {fits} is {smallest_eps:.4g}"
         )
+
+
+class AdaptiveNotConverged(TessellationError):
+    """The adaptive method could not prove every piece within its rounds (no budget
+    problem: the global method, which certifies by construction, is the fallback)."""
 
 
 def check_eps(eps: Any) -> float:
@@ -158,6 +163,11 @@ def _adaptive_mesh(
             return adaptive.adaptive_rows(
                 s, eps, max_triangles, forced, transposed, two_sided, pinned
             )
+        except adaptive.NotConverged:
+            raise AdaptiveNotConverged(
+                f"eps: the adaptive method left pieces unproven after {adaptive.MAX_ROUNDS} "
+                f"refinement rounds at eps {eps:g}; method 'global' certifies by construction"
+            ) from None
         except adaptive.OverBudget as exc:
             # the adaptive count is only known by building it; the global-spacing count
             # is exact and cheap, and adaptive meshes have fewer triangles in practice

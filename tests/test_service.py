@@ -180,7 +180,7 @@ def test_json_mesh_is_the_tessellators_mesh_and_second_request_is_a_cache_hit(ap
     assert st_["error_bound"] <= 0.003
     np.testing.assert_allclose(np.array(doc["vertices"]), expected.vertices, atol=1e-6)
     np.testing.assert_array_equal(np.array(doc["faces"]), expected.faces)
-    assert first.headers["etag"] == f'"{st_["digest"]}"'
+    assert first.headers["etag"] == f'"{st_["digest"]}.json"'  # digest + representation
     assert first.headers["x-triangles"] == str(expected.triangles)
     assert float(first.headers["x-error-bound"]) == pytest.approx(st_["error_bound"], rel=1e-8)
     assert first.headers["vary"] == "Accept"
@@ -236,7 +236,9 @@ def test_msgpack_round_trip_equals_json_and_msgpack_request_has_same_digest(app)
     assert mesh.stats.triangles == ref["stats"]["triangles"]
     # packed surface arrays in msgpack describe the same geometry: same digest, a cache hit
     assert msgpack_body.status_code == 200
-    assert msgpack_body.headers["etag"] == as_json.headers["etag"]
+    # one mesh, two representations: the digest is shared, the ETag is not
+    assert msgpack_body.headers["x-digest"] == as_json.headers["x-digest"]
+    assert msgpack_body.headers["etag"] == f'"{as_json.headers["x-digest"]}.msgpack"'
     assert msgpack_body.headers["x-cache"] == "hit"
     assert msgpack_body.content == as_msgpack.content
 
@@ -274,7 +276,7 @@ def test_file_formats_reload_with_trimesh_and_carry_stats_headers(app, media, fi
     triangles = int(r.headers["x-triangles"])
     assert float(r.headers["x-error-bound"]) <= 0.004
     assert r.headers["x-method"] == METHOD
-    assert r.headers["etag"].strip('"') == r.headers["x-digest"]
+    assert r.headers["etag"].strip('"').split(".")[0] == r.headers["x-digest"]
     loaded = trimesh.load(io.BytesIO(r.content), file_type=file_type, force="mesh", process=False)
     assert len(loaded.faces) == triangles
     expected = tessellate(sphere(), 0.004, method=METHOD)
@@ -323,7 +325,7 @@ def test_if_none_match_gives_304_on_post_and_get(app):
                 ),
                 "other": await post(c, sphere_request(0.005), **{"If-None-Match": '"nope"'}),
                 "get": await c.get(
-                    f"/v1/meshes/{tag.strip(chr(34))}", headers={"If-None-Match": tag}
+                    f"/v1/meshes/{r.headers['x-digest']}", headers={"If-None-Match": tag}
                 ),
             }
         return tag, out
@@ -335,6 +337,7 @@ def test_if_none_match_gives_304_on_post_and_get(app):
         assert out[key].headers["etag"] == tag and out[key].content == b""
     assert out["other"].status_code == 200 and out["other"].headers["etag"] == tag
     digest = tag.strip('"')
+    assert etag_matches(f'"{digest}"', digest, exists=True)
     assert etag_matches("*", digest, exists=True) and not etag_matches("*", digest, exists=False)
     assert not etag_matches(None, digest, exists=True)
 
@@ -361,7 +364,7 @@ def test_get_mesh_by_mesh_digest_or_surface_digest_with_eps(app):
     async def go():
         async with client(app) as c:
             made = await post(c, sphere_request(0.006))
-            digest = made.headers["etag"].strip('"')
+            digest = made.headers["x-digest"]
             surf = made.headers["x-surface-digest"]
             out = {
                 "by_digest": await c.get(f"/v1/meshes/{digest}"),
@@ -679,7 +682,7 @@ def test_unknown_route_and_method_use_the_error_shape(app):
 
 
 # -- measure -------------------------------------------------------------------------
-def test_measure_adds_measured_error_and_upgrades_the_cache_entry(app):
+def test_measure_adds_measured_error_and_keeps_the_plain_entry(app):
     async def go():
         async with client(app) as c:
             plain = await post(c, sphere_request(0.02))
@@ -697,9 +700,13 @@ def test_measure_adds_measured_error_and_upgrades_the_cache_entry(app):
     # distances (float64 differences of O(1) coordinates, error ~1e-16) cannot use
     assert 0 < stats["measured_error"] <= stats["error_bound"]
     assert float(measured.headers["x-measured-error"]) == pytest.approx(stats["measured_error"])
-    assert measured.headers["etag"] == plain.headers["etag"]  # same mesh, same digest
+    # same mesh (same digest), different bytes: the measured form has its own ETag, and
+    # it does not replace the plain entry (same bytes, same ETag as before)
+    assert measured.headers["x-digest"] == plain.headers["x-digest"]
+    assert measured.headers["etag"] != plain.headers["etag"]
     assert plain_again.headers["x-cache"] == "hit"
-    assert plain_again.json()["stats"]["measured_error"] == stats["measured_error"]
+    assert plain_again.headers["etag"] == plain.headers["etag"]
+    assert plain_again.content == plain.content
     # the meter has its own (smaller) triangle budget
     assert over.status_code == 422
     err = error_of(over)

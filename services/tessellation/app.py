@@ -34,9 +34,9 @@ from typing import Annotated, Any
 
 from fastapi import FastAPI, Path, Query, Request
 from fastapi.openapi.utils import get_openapi
+from starlette.requests import ClientDisconnect
 from starlette.responses import Response
 
-from protocol.codec import ProtocolError, load_json, load_msgpack
 from protocol.mesh import MeshModel
 from protocol.tessellation import (
     ErrorResponse,
@@ -44,7 +44,6 @@ from protocol.tessellation import (
     TessellateRequest,
     available_methods,
     check_method,
-    parse_tessellate_request,
 )
 from protocol.version import __version__
 from services.tessellation.auth import BearerAuthMiddleware
@@ -64,11 +63,9 @@ from services.tessellation.formats import (
     negotiate,
 )
 from services.tessellation.metrics import MetricsMiddleware
+from services.tessellation.requests import prepare
 from services.tessellation.service import TessellationService
 from services.tessellation.settings import Settings
-
-#: Bodies above this size are decoded on a helper thread (the loop keeps serving).
-THREAD_DECODE_BYTES = 256 * 1024
 
 API_DESCRIPTION = """\
 NURBS surfaces in (the testbed's fixed surface format, JSON or msgpack), a triangle mesh
@@ -103,8 +100,17 @@ def _error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
 
 
 # -- request helpers -----------------------------------------------------------
-async def read_body(request: Request, limit: int) -> bytes:
-    """The request body, refusing more than ``limit`` bytes before reading them."""
+class ClientGone(Exception):
+    """The client went away before its request body was complete (nothing to answer)."""
+
+
+async def read_body(request: Request, limit: int, timeout_s: float | None = None) -> bytes:
+    """The request body, refusing more than ``limit`` bytes before reading them.
+
+    A body that does not arrive within ``timeout_s`` (a Content-Length larger than
+    what is sent, a stalled upload) is a ``408``; a client that disconnects mid-body
+    raises :class:`ClientGone`.
+    """
     declared = request.headers.get("content-length")
     if declared is not None:
         try:
@@ -116,13 +122,35 @@ async def read_body(request: Request, limit: int) -> bytes:
                 413, "body", f"body: {size} bytes, the limit is {limit} bytes", limit=limit
             )
     chunks, total = [], 0
-    async for chunk in request.stream():
-        total += len(chunk)
-        if total > limit:
-            raise ServiceError(
-                413, "body", f"body: over {limit} bytes, the limit is {limit} bytes", limit=limit
-            )
-        chunks.append(chunk)
+
+    async def receive() -> None:
+        nonlocal total
+        async for chunk in request.stream():
+            total += len(chunk)
+            if total > limit:
+                raise ServiceError(
+                    413,
+                    "body",
+                    f"body: over {limit} bytes, the limit is {limit} bytes",
+                    limit=limit,
+                )
+            chunks.append(chunk)
+
+    try:
+        async with asyncio.timeout(timeout_s):
+            await receive()
+    except TimeoutError:
+        raise ServiceError(
+            408,
+            "body",
+            f"body: {total} bytes arrived in {timeout_s:g} s"
+            + (f" of the {declared} declared" if declared is not None else "")
+            + f"; the limit is {timeout_s:g} s per body",
+            headers={"Connection": "close"},
+            limit=timeout_s,
+        ) from None
+    except ClientDisconnect:
+        raise ClientGone from None
     return b"".join(chunks)
 
 
@@ -146,10 +174,15 @@ def response_media_type(request: Request) -> str:
         raise ServiceError(406, "Accept", str(exc)) from None
 
 
-def etag_matches(header: str | None, digest: str, exists: bool) -> bool:
-    """Does ``If-None-Match`` name ``digest`` (or ``*`` while the mesh exists)?"""
+def etag_matches(header: str | None, tags: str | tuple[str, ...], exists: bool) -> bool:
+    """Does ``If-None-Match`` name one of ``tags`` (or ``*`` while the mesh exists)?
+
+    ``tags`` are the representation's ETag and the bare mesh digest (a client that
+    knows ``stats.digest`` names the mesh in any format), without quotes.
+    """
     if not header:
         return False
+    wanted = (tags,) if isinstance(tags, str) else tags
     for tag in header.split(","):
         tag = tag.strip()
         if tag == "*":
@@ -158,38 +191,32 @@ def etag_matches(header: str | None, digest: str, exists: bool) -> bool:
             continue
         if tag.startswith("W/"):
             tag = tag[2:]
-        if tag.strip('"') == digest:
+        if tag.strip('"') in wanted:
             return True
     return False
 
 
-def not_modified(digest: str, surfaces_hex: str | None = None) -> Response:
-    headers = {"ETag": f'"{digest}"', "Vary": "Accept"}
+def entry_tags(entry: CachedMesh, media: str) -> tuple[str, ...]:
+    return (entry.etag(media).strip('"'), entry.digest)
+
+
+def not_modified(etag: str, surfaces_hex: str | None = None) -> Response:
+    headers = {"ETag": etag, "Vary": "Accept"}
     if surfaces_hex:
         headers["X-Surface-Digest"] = surfaces_hex
     return Response(status_code=304, headers=headers)
 
 
-def decode_request(
-    service: TessellationService, body: bytes, media: str
-) -> tuple[TessellateRequest, str, str]:
-    """Decode, validate, check limits, digest. Raises :class:`ServiceError`."""
-    limit = service.settings.max_body_bytes
-    try:
-        doc = load_msgpack(body, limit) if media == MSGPACK else load_json(body, limit)
-        req = parse_tessellate_request(doc)
-    except ProtocolError as exc:
-        raise ServiceError.from_protocol(exc) from None
-    service.check_limits(req)
-    surfaces_hex, digest = service.digests(req)
-    return req, surfaces_hex, digest
+def decode_request(service: TessellationService, body: bytes, media: str):
+    """Decode, validate, check limits, digest (inline). Raises :class:`ServiceError`."""
+    return prepare(body, media, service.settings)
 
 
 async def mesh_response(
     service: TessellationService, entry: CachedMesh, media: str, state: str
 ) -> Response:
     body = await service.body(entry, media)
-    headers = {**entry.headers, "X-Cache": state}
+    headers = {**entry.headers, "ETag": entry.etag(media), "X-Cache": state}
     if media in FILE_SUFFIXES:
         name = f"mesh-{entry.digest[:16]}.{FILE_SUFFIXES[media]}"
         headers["Content-Disposition"] = f'attachment; filename="{name}"'
@@ -349,24 +376,27 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def tessellate(request: Request) -> Response:
         media = response_media_type(request)
         body_media = request_media_type(request)
-        body = await read_body(request, settings.max_body_bytes)
+        try:
+            body = await read_body(request, settings.max_body_bytes, settings.body_timeout_s)
+        except ClientGone:
+            service.metrics.client_gone.inc()
+            return Response(status_code=499)  # nobody reads it; counted apart from errors
         inm = request.headers.get("if-none-match")
         key = service.validated.key(body, body_media)
         entry = service.known_hit(key)
         if entry is not None:
-            if etag_matches(inm, entry.digest, True):
-                return not_modified(entry.digest, entry.surfaces_digest)
+            if etag_matches(inm, entry_tags(entry, media), True):
+                return not_modified(entry.etag(media), entry.surfaces_digest)
             return await mesh_response(service, entry, media, "hit")
-        if len(body) > THREAD_DECODE_BYTES:
-            req, surfaces_hex, digest = await asyncio.to_thread(
-                decode_request, service, body, body_media
-            )
-        else:
-            req, surfaces_hex, digest = decode_request(service, body, body_media)
-        service.validated.put(key, (surfaces_hex, digest, req.measure))
-        if etag_matches(inm, digest, digest in service.cache):
-            return not_modified(digest, surfaces_hex)
-        entry, state = await service.mesh(req, surfaces_hex, digest)
+        prep = await service.prepare(body, body_media)
+        del body
+        service.validated.put(key, (prep.surfaces_digest, prep.digest, prep.measure))
+        known = service.cached_quietly(prep.digest, prep.measure)
+        tags = (known.etag(media).strip('"'),) if known is not None else ()
+        if etag_matches(inm, (*tags, prep.digest), service.exists(prep.digest)):
+            etag = known.etag(media) if known is not None else f'"{prep.digest}"'
+            return not_modified(etag, prep.surfaces_digest)
+        entry, state = await service.mesh(prep, media)
         return await mesh_response(service, entry, media, state)
 
     @app.get(
@@ -412,8 +442,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 "digest",
                 f"digest: no cached mesh for {digest}{asked}; POST /v1/tessellate computes it",
             )
-        if etag_matches(request.headers.get("if-none-match"), entry.digest, True):
-            return not_modified(entry.digest, entry.surfaces_digest)
+        if etag_matches(request.headers.get("if-none-match"), entry_tags(entry, media), True):
+            return not_modified(entry.etag(media), entry.surfaces_digest)
         return await mesh_response(service, entry, media, "hit")
 
     @app.get("/healthz", summary="Liveness and pool/cache state", response_model=HealthResponse)

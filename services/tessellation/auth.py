@@ -22,12 +22,15 @@ class BearerAuthMiddleware:
 
     def __init__(self, app: Any, token: str) -> None:
         self.app = app
-        self._expected = f"Bearer {token}".encode()
+        self._expected = token.encode()
 
     def _authorized(self, scope: dict) -> bool:
         for name, value in scope.get("headers", ()):
             if name == b"authorization":
-                return hmac.compare_digest(value.strip(), self._expected)
+                # the scheme is case-insensitive (RFC 9110 11.1); the token is not
+                scheme, _, credentials = value.strip().partition(b" ")
+                ok = hmac.compare_digest(credentials.strip(), self._expected)
+                return scheme.lower() == b"bearer" and ok
         return False
 
     async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:

@@ -17,6 +17,19 @@ from dataclasses import dataclass, field
 
 from protocol.mesh import MeshModel
 
+#: Media type -> the suffix of its ETag.
+FORMAT_TAGS = {
+    "application/json": "json",
+    "application/msgpack": "msgpack",
+    "model/obj": "obj",
+    "model/stl": "stl",
+    "model/gltf-binary": "glb",
+}
+
+
+def entry_key(digest: str, measured: bool) -> str:
+    return digest + ("+measured" if measured else "")
+
 
 @dataclass
 class CachedMesh:
@@ -40,6 +53,17 @@ class CachedMesh:
         return self.mesh.stats.measured_error is not None
 
     @property
+    def key(self) -> str:
+        """Cache key: the measured and the plain response of one mesh differ in their
+        stats, so each is its own entry (and its own ETag)."""
+        return entry_key(self.digest, self.measured)
+
+    def etag(self, media_type: str) -> str:
+        """Strong ETag of one representation: the key plus the format (a JSON body
+        and an STL body of the same mesh are different bytes)."""
+        return f'"{self.key}.{FORMAT_TAGS.get(media_type, "bin")}"'
+
+    @property
     def mesh_bytes(self) -> int:
         m = self.mesh
         return int(m.vertices.nbytes + m.faces.nbytes + m.normals.nbytes) + 1024
@@ -61,39 +85,39 @@ class MeshCache:
     def __len__(self) -> int:
         return len(self._entries)
 
-    def __contains__(self, digest: str) -> bool:
-        return digest in self._entries
+    def __contains__(self, key: str) -> bool:
+        return key in self._entries
 
     @property
     def nbytes(self) -> int:
         return self._bytes
 
-    def get(self, digest: str) -> CachedMesh | None:
-        """The entry (now most recently used) or ``None``."""
-        entry = self._entries.get(digest)
+    def get(self, key: str) -> CachedMesh | None:
+        """The entry under ``key`` (:func:`entry_key`; now most recently used) or ``None``."""
+        entry = self._entries.get(key)
         if entry is not None:
-            self._entries.move_to_end(digest)
+            self._entries.move_to_end(key)
         return entry
 
     def put(self, entry: CachedMesh) -> bool:
         """Store or replace ``entry``; False if it alone exceeds the budget (not stored)."""
-        self._drop(entry.digest)
+        self._drop(entry.key)
         size = entry.nbytes
         if size > self.max_bytes:
             return False
         self._make_room(size)
-        self._entries[entry.digest] = entry
+        self._entries[entry.key] = entry
         self._bytes += size
         return True
 
     def add_encoding(self, entry: CachedMesh, media_type: str, body: bytes) -> None:
         """Keep ``body`` as the ``media_type`` response of ``entry`` if the budget allows."""
-        if self._entries.get(entry.digest) is not entry or media_type in entry.encodings:
+        if self._entries.get(entry.key) is not entry or media_type in entry.encodings:
             return
         if entry.nbytes + len(body) > self.max_bytes:
             return  # serving it is fine, keeping it would evict everything else
-        self._entries.move_to_end(entry.digest)
-        self._make_room(len(body), keep=entry.digest)
+        self._entries.move_to_end(entry.key)
+        self._make_room(len(body), keep=entry.key)
         entry.encodings[media_type] = body
         self._bytes += len(body)
 
@@ -105,8 +129,8 @@ class MeshCache:
             self._drop(oldest)
             self.evictions += 1
 
-    def _drop(self, digest: str) -> None:
-        old = self._entries.pop(digest, None)
+    def _drop(self, key: str) -> None:
+        old = self._entries.pop(key, None)
         if old is not None:
             self._bytes -= old.nbytes
 

@@ -121,7 +121,9 @@ def encode_mesh(mesh: MeshModel, media_type: str) -> bytes:
 def _fmt(value: float | int | None) -> str | None:
     if value is None:
         return None
-    return f"{value:.9g}" if isinstance(value, float) else str(value)
+    # repr: the shortest text that reads back as the same float (a bound printed
+    # with fewer digits could round below itself)
+    return repr(float(value)) if isinstance(value, float) else str(value)
 
 
 def stats_headers(mesh: MeshModel) -> dict[str, str]:

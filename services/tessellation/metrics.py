@@ -89,6 +89,11 @@ class ServiceMetrics:
         )
         self.jobs_running = Gauge("mmt_jobs_running", "Jobs on a worker", registry=r)
         self.queue_depth = Gauge("mmt_queue_depth", "Jobs waiting for a worker", registry=r)
+        self.client_gone = Counter(
+            "mmt_client_disconnects",
+            "Requests whose client went away before the body was complete (status 499)",
+            registry=r,
+        )
         self.triangles = Counter(
             "mmt_triangles_produced", "Triangles of all computed meshes", registry=r
         )

@@ -1,60 +1,84 @@
-"""The service's core, free of HTTP: limits, digests, cache, identical-job sharing, pool.
+"""The service's core, free of HTTP: requests, cache, identical-job sharing, pool, codec.
 
-:class:`TessellationService` turns a validated :class:`TessellateRequest`
-into a :class:`CachedMesh`:
+:class:`TessellationService` turns request bytes into a :class:`CachedMesh`:
 
 0. :meth:`known_hit` - a byte-identical repeat of a request that already
    validated, whose mesh is cached, skips decoding and validation.
-1. :meth:`check_limits` - the service's own limits (patches, degree, control points).
-2. :meth:`digests` - canonical surface digest and mesh digest (the ``ETag``).
-3. :meth:`mesh` - cache hit, or join an identical job already running, or
-   admit a new job into the pool (``503`` when the queue is full).
-4. :meth:`body` - the encoded response, computed once per format and cached.
+1. :meth:`prepare` - decode, pre-check, validate, limits, digests
+   (:func:`services.tessellation.requests.prepare`): inline for small bodies, in
+   the codec process for large ones.
+2. :meth:`mesh` - cache hit, or join an identical job already running, or
+   admit a new job into the pool (``503`` when the queue is full). The worker
+   returns the arrays *and* the body encoded as the first client asked.
+3. :meth:`body` - the encoded response, computed once per format and cached;
+   large meshes are encoded in the codec process.
 
-:meth:`lookup` serves ``GET /v1/meshes/{digest}``. Everything here runs on the
-event-loop thread, except the pool's workers and, for large inputs, steps 1-2
-and the encoding (helper threads, so the loop keeps answering).
+The measured (``measure=true``) and plain forms of one mesh are separate cache
+entries with their own ETags; a plain request can be answered from a measured
+entry by dropping the measurement (same arrays, no recomputation).
+
+Nothing that takes the GIL for long runs on the event-loop thread: JSON and
+msgpack work on large inputs happens in the codec process, tessellation in the
+pool's workers. After a burst (nothing admitted for a moment) the main process
+gives freed memory back to the OS (:func:`services.tessellation.pool.trim_memory`).
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import time
 
 from protocol.mesh import MeshModel
-from protocol.tessellation import TessellateRequest, default_method
-from services.tessellation.cache import CachedMesh, MeshCache, ValidatedRequests
-from services.tessellation.digest import mesh_digest, surface_digest
+from protocol.tessellation import default_method
+from services.tessellation.cache import CachedMesh, MeshCache, ValidatedRequests, entry_key
+from services.tessellation.digest import mesh_digest
 from services.tessellation.errors import ServiceError
 from services.tessellation.formats import encode_mesh, stats_headers
 from services.tessellation.metrics import ServiceMetrics
 from services.tessellation.pool import (
+    CodecPool,
     JobOutcome,
     JobSpec,
     QueueFull,
     TessellationPool,
+    trim_memory,
 )
+from services.tessellation.requests import Prepared, check_limits, digests, prepare
 from services.tessellation.settings import Settings
-from tessellator.surface import NurbsSurface
 
 log = logging.getLogger("mmt.tessellation")
 
-#: Meshes above this many triangles are encoded on a helper thread.
-THREAD_ENCODE_TRIANGLES = 20_000
+#: Bodies above this size are decoded in the codec process (the loop keeps serving).
+CODEC_DECODE_BYTES = 256 * 1024
+#: Meshes above this many triangles are encoded in the codec process.
+CODEC_ENCODE_TRIANGLES = 20_000
+#: Stats keys of a measurement, dropped to answer a plain request from a measured mesh.
+MEASURE_KEYS = ("measured_error", "measure")
+#: Seconds with nothing admitted after which freed memory is given back to the OS.
+TRIM_IDLE_S = 0.5
 
 
 def entry_headers(entry: CachedMesh) -> dict[str, str]:
-    """Headers every response about ``entry`` carries (ETag, digests, stats)."""
+    """Headers every response about ``entry`` carries (digests, stats); the ETag is
+    per representation (:meth:`CachedMesh.etag`)."""
     return {
-        "ETag": f'"{entry.digest}"',
         "Vary": "Accept",
         "X-Surface-Digest": entry.surfaces_digest,
         **stats_headers(entry.mesh),
     }
 
 
+def raise_codec_error(result: tuple) -> object:
+    """The value of a :func:`services.tessellation.pool.codec_call` result, or its error."""
+    if result[0] == "ok":
+        return result[1]
+    _, status, field, message, headers, extra = result
+    raise ServiceError(status, field, message, headers, **extra)
+
+
 class TessellationService:
-    """Cache + pool + metrics for one app."""
+    """Cache + pool + codec + metrics for one app."""
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
@@ -63,6 +87,7 @@ class TessellationService:
         self.pool = TessellationPool(
             settings.workers, settings.queue_depth, job=settings.job, warm=settings.warm
         )
+        self.codec = CodecPool(settings.codec_workers)
         self.metrics = ServiceMetrics()
         self.metrics.bind_gauges(
             cache_bytes=lambda: self.cache.nbytes,
@@ -72,62 +97,80 @@ class TessellationService:
         )
         self._inflight: dict[tuple[str, bool], asyncio.Future[CachedMesh]] = {}
         self._evictions_seen = 0
+        self._busy = 0  # requests doing heavy work (decode, job, encode) right now
+        self._trim: asyncio.TimerHandle | None = None
+        self.trims = 0
 
     # -- lifecycle -----------------------------------------------------------
     async def start(self) -> None:
-        await self.pool.start()
+        await asyncio.gather(self.pool.start(), self.codec.start())
 
     async def stop(self) -> None:
-        await asyncio.to_thread(self.pool.shutdown)
+        await asyncio.gather(
+            asyncio.to_thread(self.pool.shutdown), asyncio.to_thread(self.codec.shutdown)
+        )
+
+    # -- memory --------------------------------------------------------------
+    def _enter(self) -> None:
+        self._busy += 1
+        if self._trim is not None:
+            self._trim.cancel()
+            self._trim = None
+
+    def _leave(self) -> None:
+        self._busy -= 1
+        if self._busy == 0 and self._trim is None:
+            loop = asyncio.get_running_loop()
+            self._trim = loop.call_later(TRIM_IDLE_S, self._trim_now)
+
+    def _trim_now(self) -> None:
+        self._trim = None
+        if self._busy == 0 and trim_memory():
+            self.trims += 1
 
     # -- request checks ------------------------------------------------------
-    def check_limits(self, req: TessellateRequest) -> None:
-        """The service's limits, each a 422 naming the field and the limit."""
-        s = self.settings
-        surfaces = req.surface_list
-        if len(surfaces) > s.max_surfaces:
-            raise ServiceError(
-                422,
-                "surfaces",
-                f"surfaces: {len(surfaces)} patches, the limit is {s.max_surfaces}",
-                limit=s.max_surfaces,
-            )
-        total = 0
-        for i, surface in enumerate(surfaces):
-            path = req.surface_path(i)
-            for key in ("degree_u", "degree_v"):
-                degree = getattr(surface, key)
-                if degree > s.max_degree:
-                    raise ServiceError(
-                        422,
-                        f"{path}.{key}",
-                        f"{path}.{key}: degree {degree}, the limit is {s.max_degree}",
-                        limit=s.max_degree,
-                    )
-            n = int(surface.control_points.shape[0] * surface.control_points.shape[1])
-            total += n
-            if total > s.max_control_points:
-                where = (
-                    f"{path}.control_points: {n} control points"
-                    if total == n
-                    else f"{path}.control_points: {total} control points in patches 0..{i}"
-                )
-                raise ServiceError(
-                    422,
-                    f"{path}.control_points",
-                    f"{where}, the limit is {s.max_control_points} per request",
-                    limit=s.max_control_points,
-                )
+    def check_limits(self, req) -> None:
+        check_limits(req, self.settings)
 
     @staticmethod
-    def digests(req: TessellateRequest) -> tuple[str, str]:
-        """``(surfaces_digest, mesh_digest)`` of a validated request."""
-        surfaces_hex = surface_digest(req.surface_list)
-        # a two-sided mesh is another mesh of the same surfaces: its own cache key
-        method = req.method + ("+two_sided" if req.two_sided else "")
-        return surfaces_hex, mesh_digest(surfaces_hex, req.eps, method)
+    def digests(req) -> tuple[str, str]:
+        return digests(req)
+
+    async def prepare(self, body: bytes, media: str) -> Prepared:
+        """Decoded, validated, limit-checked request (large bodies in the codec process)."""
+        if len(body) <= CODEC_DECODE_BYTES:
+            return prepare(body, media, self.settings)
+        self._enter()
+        try:
+            result = await self.codec.call(prepare, body, media, self.settings)
+        finally:
+            self._leave()
+        return raise_codec_error(result)
 
     # -- meshes --------------------------------------------------------------
+    def _find(self, digest: str, measure: bool) -> CachedMesh | None:
+        """The cached entry answering (digest, measure): a plain request takes the
+        plain entry, or a plain view of the measured one (stored for next time)."""
+        entry = self.cache.get(entry_key(digest, measure))
+        if entry is not None or measure:
+            return entry
+        measured = self.cache.get(entry_key(digest, True))
+        return None if measured is None else self._plain_of(measured)
+
+    def _plain_of(self, measured: CachedMesh) -> CachedMesh:
+        stats = measured.mesh.stats.model_dump(exclude_none=True)
+        for key in MEASURE_KEYS:
+            stats.pop(key, None)
+        m = measured.mesh
+        mesh = MeshModel.from_arrays(m.vertices, m.faces, m.normals, stats)
+        entry = CachedMesh(
+            measured.digest, measured.surfaces_digest, measured.eps, measured.method, mesh
+        )
+        entry.headers = entry_headers(entry)
+        self.cache.put(entry)
+        self._count_evictions()
+        return entry
+
     def known_hit(self, key: bytes | None) -> CachedMesh | None:
         """Fast path: a byte-identical repeat of a validated request whose mesh is
         cached (counted as a hit). None means: take the full path."""
@@ -135,55 +178,67 @@ class TessellationService:
         if known is None:
             return None
         _, digest, measure = known
-        entry = self.cache.get(digest)
-        if entry is None or (measure and not entry.measured):
+        entry = self._find(digest, measure)
+        if entry is None:
             return None
         self.metrics.cache_hits.inc()
         return entry
 
     def cached(self, digest: str, measure: bool = False) -> CachedMesh | None:
-        """A cache hit that satisfies ``measure`` (counted), else None (counted as a miss)."""
-        entry = self.cache.get(digest)
-        if entry is not None and (entry.measured or not measure):
-            self.metrics.cache_hits.inc()
-            return entry
-        self.metrics.cache_misses.inc()
-        return None
+        """A cache hit for (digest, measure) (counted), else None (counted as a miss)."""
+        entry = self._find(digest, measure)
+        (self.metrics.cache_hits if entry is not None else self.metrics.cache_misses).inc()
+        return entry
+
+    def cached_quietly(self, digest: str, measure: bool = False) -> CachedMesh | None:
+        """Like :meth:`cached`, not counted (for the ``If-None-Match`` check)."""
+        return self._find(digest, measure)
+
+    def exists(self, digest: str) -> bool:
+        return entry_key(digest, False) in self.cache or entry_key(digest, True) in self.cache
 
     def lookup(
         self, digest: str, eps: float | None = None, method: str | None = None
     ) -> CachedMesh | None:
         """A cached mesh by mesh digest (``eps``/``method``, if given, must agree), or
-        by surface digest with ``eps`` (and ``method``, default the default method)."""
-        entry = self.cache.get(digest)
+        by surface digest with ``eps`` (and ``method``, default the default method).
+        The plain entry if there is one, else the measured one."""
+
+        def find(d: str) -> CachedMesh | None:
+            return self.cache.get(entry_key(d, False)) or self.cache.get(entry_key(d, True))
+
+        entry = find(digest)
         if entry is not None and (
             (eps is not None and eps != entry.eps)
             or (method is not None and method != entry.method)
         ):
             entry = None
         if entry is None and eps is not None:
-            entry = self.cache.get(mesh_digest(digest, eps, method or default_method()))
+            entry = find(mesh_digest(digest, eps, method or default_method()))
         (self.metrics.cache_hits if entry is not None else self.metrics.cache_misses).inc()
         return entry
 
-    async def mesh(
-        self, req: TessellateRequest, surfaces_hex: str, digest: str
-    ) -> tuple[CachedMesh, str]:
-        """The mesh for ``req`` and how it was obtained: 'hit', 'joined' or 'miss'.
+    async def mesh(self, prep: Prepared, media: str | None = None) -> tuple[CachedMesh, str]:
+        """The mesh for ``prep`` and how it was obtained: 'hit', 'joined' or 'miss'.
 
         Identical requests in flight share one job: the first admits it, the
         others await the same future (a measured job also serves unmeasured
-        requests). A waiter that goes away does not cancel the job.
+        requests, as a plain view). A waiter that goes away does not cancel the
+        job. ``media``: the format the worker also encodes the new mesh as.
         """
-        entry = self.cached(digest, req.measure)
+        digest = prep.digest
+        entry = self.cached(digest, prep.measure)
         if entry is not None:
             return entry, "hit"
-        keys = [(digest, True)] if req.measure else [(digest, False), (digest, True)]
+        keys = [(digest, True)] if prep.measure else [(digest, False), (digest, True)]
         for key in keys:
             future = self._inflight.get(key)
             if future is not None:
                 self.metrics.jobs_joined.inc()
-                return await asyncio.shield(future), "joined"
+                found = await asyncio.shield(future)
+                if found.measured and not prep.measure:
+                    found = self._find(digest, False) or self._plain_of(found)
+                return found, "joined"
         key = keys[0]
         try:
             self.pool.admit()
@@ -196,7 +251,7 @@ class TessellationService:
                 headers={"Retry-After": str(exc.retry_after)},
                 limit=exc.capacity,
             ) from None
-        task = asyncio.ensure_future(self._compute(req, surfaces_hex, digest))
+        task = asyncio.ensure_future(self._compute(prep, media))
         self._inflight[key] = task
         task.add_done_callback(lambda t: self._job_done(key, t))
         return await asyncio.shield(task), "miss"
@@ -207,38 +262,39 @@ class TessellationService:
         if not task.cancelled():
             task.exception()  # retrieved here so an unawaited failure is not logged as lost
 
-    def _spec(self, req: TessellateRequest) -> JobSpec:
-        s = self.settings
-        budget = min(s.max_triangles, s.max_measure_triangles) if req.measure else s.max_triangles
-        arrays = tuple(NurbsSurface.from_model(m) for m in req.surface_list)
-        field = "surface" if req.surface is not None else "surfaces"
-        return JobSpec(
-            arrays,
-            req.eps,
-            req.method,
-            budget,
-            req.measure,
-            field,
-            s.job_time_limit_s,
-            two_sided=req.two_sided,
+    def _spec(self, prep: Prepared, media: str | None) -> JobSpec:
+        from dataclasses import replace
+
+        return replace(
+            prep.spec,
+            cpu_budget_s=self.settings.cpu_budget_s,
+            encode=media,
+            stats_extra=(("digest", prep.digest), ("surfaces_digest", prep.surfaces_digest)),
         )
 
-    async def _compute(self, req: TessellateRequest, surfaces_hex: str, digest: str) -> CachedMesh:
-        spec = self._spec(req)
+    async def _compute(self, prep: Prepared, media: str | None) -> CachedMesh:
+        spec = self._spec(prep, media)
+        self._enter()
         try:
             outcome = await self.pool.run(spec)
         finally:
             self.pool.release()
+            self._leave()
         if outcome.error is not None:
             self.metrics.jobs.labels(outcome.error.kind).inc()
             raise self._job_error(spec, outcome)
         self.metrics.jobs.labels("ok").inc()
-        stats = {**outcome.stats, "digest": digest, "surfaces_digest": surfaces_hex}
-        mesh = MeshModel.from_arrays(outcome.vertices, outcome.faces, outcome.normals, stats)
+        mesh = MeshModel.from_arrays(
+            outcome.vertices, outcome.faces, outcome.normals, outcome.stats
+        )
         self.metrics.triangles.inc(int(mesh.faces.shape[0]))
-        entry = CachedMesh(digest, surfaces_hex, req.eps, req.method, mesh)
+        entry = CachedMesh(prep.digest, prep.surfaces_digest, prep.eps, prep.method, mesh)
         entry.headers = entry_headers(entry)
-        self.cache.put(entry)
+        if outcome.body is not None and media is not None:
+            entry.encodings[media] = outcome.body
+        if not self.cache.put(entry) and entry.encodings:
+            entry.encodings.clear()  # too large to keep with its body: keep the mesh alone
+            self.cache.put(entry)
         self._count_evictions()
         return entry
 
@@ -252,11 +308,23 @@ class TessellationService:
                 if err.smallest_eps is not None
                 else "no eps fits"
             )
+            # the global grid's count is exact; the adaptive one is where a candidate
+            # passed the budget, and refinement only adds triangles
+            count = f"{err.predicted:,}" if err.exact else f"at least {err.predicted:,}"
             message = (
-                f"eps: {spec.eps:g} needs about {err.predicted:,} triangles, over the "
+                f"eps: {spec.eps:g} needs {count} triangles, over the "
                 f"service's budget of {err.limit:,} triangles{measured}; {fits}"
             )
             return ServiceError(422, "eps", message, limit=err.limit, smallest_eps=err.smallest_eps)
+        if err.kind == "cost":
+            return ServiceError(
+                422, "eps", err.message, limit=err.limit, smallest_eps=err.smallest_eps
+            )
+        if err.kind == "memory":
+            return ServiceError(507, err.field, err.message)
+        if err.kind == "lost":
+            retry = self.pool.retry_after()
+            return ServiceError(503, "", err.message, headers={"Retry-After": str(retry)})
         return ServiceError(422, err.field, err.message, limit=err.limit)
 
     def _count_evictions(self) -> None:
@@ -271,8 +339,14 @@ class TessellationService:
         body = entry.encodings.get(media_type)
         if body is not None:
             return body
-        if entry.mesh.faces.shape[0] > THREAD_ENCODE_TRIANGLES:
-            body = await asyncio.to_thread(encode_mesh, entry.mesh, media_type)
+        if entry.mesh.faces.shape[0] > CODEC_ENCODE_TRIANGLES:
+            self._enter()
+            try:
+                started = time.perf_counter()
+                body = raise_codec_error(await self.codec.call(encode_mesh, entry.mesh, media_type))
+                log.debug("encoded %s in %.3f s", media_type, time.perf_counter() - started)
+            finally:
+                self._leave()
         else:
             body = encode_mesh(entry.mesh, media_type)
         self.cache.add_encoding(entry, media_type, body)

@@ -45,7 +45,11 @@ class Settings:
     max_control_points : control points of one request, all patches together
     max_degree : highest degree accepted in u and v
     max_surfaces : most patches in one request
-    job_time_limit_s : wall time one job may take on a worker (``422`` above)
+    job_time_limit_s : wall time one job may take on a worker (``422`` above): the last line
+    cpu_budget_s : estimated CPU seconds one job may need (``422`` naming an eps that fits,
+        before the job runs; :mod:`services.tessellation.cost`); 0 switches the estimate off
+    body_timeout_s : seconds a request body may take to arrive (``408`` after)
+    codec_workers : processes that decode large bodies and encode large meshes
     api_token : bearer token required on ``/v1/*`` and ``/metrics`` when set
     warm : warm each worker at start (imports, numba kernels) so no request pays for it
     job : the function the pool runs, ``job(JobSpec) -> JobOutcome``; module level
@@ -62,6 +66,9 @@ class Settings:
     max_degree: int = MAX_DEGREE
     max_surfaces: int = 1_000
     job_time_limit_s: float = 300.0
+    cpu_budget_s: float = 10.0
+    body_timeout_s: float = 30.0
+    codec_workers: int = 1
     api_token: str | None = None
     warm: bool = True
     job: Callable[..., Any] = field(default_factory=_default_job)
@@ -77,6 +84,7 @@ class Settings:
             ("max_control_points", self.max_control_points, 1),
             ("max_degree", self.max_degree, 1),
             ("max_surfaces", self.max_surfaces, 1),
+            ("codec_workers", self.codec_workers, 1),
         )
         for name, value, low in checks:
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
@@ -84,6 +92,12 @@ class Settings:
         limit = self.job_time_limit_s
         if not isinstance(limit, int | float) or not 0 < limit < float("inf"):
             raise ValueError(f"job_time_limit_s: must be a number > 0, got {limit!r}")
+        for name in ("cpu_budget_s", "body_timeout_s"):
+            value = getattr(self, name)
+            if not isinstance(value, int | float) or not 0 <= value < float("inf"):
+                raise ValueError(f"{name}: must be a number >= 0, got {value!r}")
+        if not self.body_timeout_s:
+            raise ValueError("body_timeout_s: must be > 0")
         if self.max_degree > MAX_DEGREE:
             raise ValueError(f"max_degree: the surface format allows at most {MAX_DEGREE}")
         if self.max_control_points > MAX_CONTROL_POINTS:
