@@ -121,7 +121,9 @@ def test_http_source_posts_the_documented_request_and_decodes_msgpack(service):
     local = LocalTessellation().mesh(SCENE, SCENE.objects[0])
     assert mesh.faces.shape == local.faces.shape
     np.testing.assert_allclose(mesh.vertices, local.vertices, atol=1e-6)  # float32 on the wire
-    assert mesh.stats["error_bound"] == pytest.approx(local.stats["error_bound"])
+    # the service adds the wire's float32 rounding to the tessellator's float64 bound
+    assert mesh.stats["error_bound_float64"] == pytest.approx(local.stats["error_bound"])
+    assert mesh.stats["error_bound"] >= local.stats["error_bound"]
     assert mesh.stats["method"] == local.stats["method"] and mesh.stats["certified"]
     geometry = geometry_from_mesh(mesh, 0.5, SCENE.workspace)
     world = World.from_scene(SCENE, [geometry])
@@ -139,7 +141,7 @@ def test_service_errors_are_one_line_naming_the_object_and_the_services_message(
         src.mesh(scene, obj)
     text = str(info.value)
     assert text == f"ball: {BASE}/v1/tessellate answered 422: {' '.join(err['message'].split())}"
-    assert "\n" not in text and "needs about" in text and f"{BUDGET:,}" in text
+    assert "\n" not in text and "needs at least" in text and f"{BUDGET:,}" in text
 
 
 def test_token_is_sent_and_a_missing_one_is_reported(private_service):
