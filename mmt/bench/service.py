@@ -10,6 +10,11 @@ row). Rows:
 * **one request**: end-to-end time (send, tessellate or hit, transfer, decode
   into arrays) of the sphere at eps 0.002 as msgpack, JSON and OBJ, cached and cold.
 * **codec**: in-process encode + decode of a ~100k-triangle mesh, msgpack vs JSON.
+* **/healthz during large requests**: /healthz every 20 ms on its own connection
+  while one large JSON reply (``--large-triangles``) and one large JSON body
+  (``--large-net``) are served: p50/p99/max.
+* **RSS after a burst**: the event-loop process's RSS after 7 large requests at
+  once, polled until it is within 1.5x its idle RSS (or ``--settle`` s pass).
 
 Baselines are measured in the same run: load rows compare requests/s to the
 same scenario at 1 client; format and codec rows divide the JSON time by
@@ -60,6 +65,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--workers", type=int, default=None, help="server workers (cores - 1)")
     p.add_argument(
+        "--large-triangles",
+        type=int,
+        default=1_000_000,
+        help="triangles of the large JSON reply during which /healthz is timed (1000000; "
+        "the service accepts up to 2000000)",
+    )
+    p.add_argument(
+        "--large-net",
+        type=int,
+        default=700,
+        help="n of the n x n control net of the large request body (700: ~30 MB of JSON)",
+    )
+    p.add_argument(
+        "--settle",
+        type=float,
+        default=60.0,
+        help="seconds to wait for the server's RSS to settle after the burst (60)",
+    )
+    p.add_argument(
         "--method",
         default="global",
         help="tessellation method asked for (global: the certified grid, cost known)",
@@ -96,6 +120,17 @@ def _rss_bytes(pid: int) -> int:
         except OSError:
             pass
     return total
+
+
+def _own_rss_bytes(pid: int) -> int:
+    """VmRSS of one process (the server's event-loop process, without its workers)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
 
 
 class RssSampler(threading.Thread):
@@ -311,6 +346,107 @@ def _scaled(rows: list[dict[str, Any]]) -> None:
         r["vs_baseline"] = r["requests_per_s"] / base if base else None
 
 
+# -- /healthz while the service does something large -------------------------------------
+async def _healthz_during(port: int, request: tuple, period: float = 0.02) -> dict[str, Any]:
+    """Latency of /healthz, asked every ``period`` s on its own connection, while one
+    ``request`` (verb, path, body, headers) runs on another; and that request's status
+    and time."""
+    latencies: list[float] = []
+    done = asyncio.Event()
+
+    async def probe() -> None:
+        async with RawHttpConnection("127.0.0.1", port) as conn:
+            while not done.is_set():
+                t0 = time.perf_counter()
+                await conn.request("GET", "/healthz", None, {})
+                latencies.append(time.perf_counter() - t0)
+                await asyncio.sleep(period)
+
+    async def big() -> tuple[int, int, float]:
+        async with RawHttpConnection("127.0.0.1", port) as conn:
+            t0 = time.perf_counter()
+            status, data = await conn.request(*request)
+            seconds = time.perf_counter() - t0
+        done.set()
+        return status, len(data), seconds
+
+    probing = asyncio.create_task(probe())
+    status, size, seconds = await big()
+    await probing
+    lat = np.array(latencies) * 1e3
+    return {
+        "requests": len(latencies),
+        "p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
+        "p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
+        "max_ms": float(lat.max()) if lat.size else None,
+        "status": status,
+        "reply_bytes": size,
+        "request_s": seconds,
+    }
+
+
+def eps_for_triangles(triangles: int) -> float:
+    """Unit-sphere eps whose certified grid has about ``triangles`` triangles (count ~ 1/eps)."""
+    from tessellator import global_spacing
+    from tessellator.bounds import derivative_bounds
+    from tessellator.shapes import sphere
+
+    s = sphere()
+    b = derivative_bounds(s)
+    eps = 0.01
+    count = 2 * global_spacing.predicted_cells(s, eps, "global", b)
+    for _ in range(4):  # count is close to proportional to 1 / eps
+        eps *= count / triangles
+        count = 2 * global_spacing.predicted_cells(s, eps, "global", b)
+    return eps
+
+
+def large_net_body(n: int) -> bytes:
+    """A flat degree-1 n x n control net, eps 0.01: a large body cheap to tessellate."""
+    import json
+
+    g = np.linspace(0.0, 1.0, n)
+    x, y = np.meshgrid(g, g, indexing="ij")
+    net = np.stack([x, y, 0.01 * np.sin(7 * x) * np.cos(5 * y)], axis=-1)
+    knots = np.r_[0.0, g, 1.0].tolist()
+    doc = {
+        "surface": {
+            "degree_u": 1,
+            "degree_v": 1,
+            "control_points": net.round(6).tolist(),
+            "knots_u": knots,
+            "knots_v": knots,
+        },
+        "eps": 0.01,
+        "method": "global",
+    }
+    return json.dumps(doc).encode()
+
+
+async def _burst(port: int, bodies: list[bytes]) -> dict[int, int]:
+    statuses: dict[int, int] = {}
+
+    async def one(body: bytes) -> None:
+        async with RawHttpConnection("127.0.0.1", port) as conn:
+            status, _ = await conn.request(
+                "POST", "/v1/tessellate", body, {"Content-Type": JSON, "Accept": JSON}
+            )
+            statuses[status] = statuses.get(status, 0) + 1
+
+    await asyncio.gather(*(one(b) for b in bodies))
+    return statuses
+
+
+def _settled_rss(pid: int, idle: int, seconds: float) -> tuple[int, float]:
+    """Poll the process's RSS until it is within 1.5x ``idle`` or ``seconds`` pass."""
+    start = time.monotonic()
+    rss = _own_rss_bytes(pid)
+    while rss > 1.5 * idle and time.monotonic() - start < seconds:
+        time.sleep(0.5)
+        rss = _own_rss_bytes(pid)
+    return rss, time.monotonic() - start
+
+
 # -- one request per format --------------------------------------------------------------
 def _decoder(media: str):
     from protocol.codec import decode_json, decode_msgpack
@@ -416,7 +552,7 @@ def run(args: argparse.Namespace) -> BenchResult:
             timeout=120,
         )
         first.raise_for_status()
-        digest = first.headers["etag"].strip('"')
+        digest = first.headers["x-digest"]  # the ETag also names the representation
         triangles = int(first.headers["x-triangles"])
         post_cached = (
             "POST",
@@ -514,6 +650,63 @@ def run(args: argparse.Namespace) -> BenchResult:
             fmt_rows += group
         one_client.close()
         rows += fmt_rows
+        # /healthz during the largest requests: a large JSON reply, a large JSON body
+        idle_main = _own_rss_bytes(server.proc.pid)
+        large_eps = eps_for_triangles(args.large_triangles)
+        progress.show(f"/healthz during a ~{args.large_triangles:,}-triangle JSON reply", True)
+        reply = asyncio.run(
+            _healthz_during(
+                server.port,
+                (
+                    "POST",
+                    "/v1/tessellate",
+                    sphere_body(large_eps, "global"),
+                    {"Content-Type": JSON, "Accept": JSON},
+                ),
+            )
+        )
+        reply.update(
+            scenario=f"/healthz during a {args.large_triangles / 1e6:.2g}M-triangle JSON reply "
+            f"({reply['reply_bytes'] / 2**20:.0f} MiB, status {reply['status']}, "
+            f"{reply['request_s']:.1f} s)",
+            format=JSON,
+            clients=1,
+        )
+        big_body = large_net_body(args.large_net)
+        progress.show(f"/healthz during a {len(big_body) / 2**20:.0f} MiB JSON body", True)
+        body_row = asyncio.run(
+            _healthz_during(
+                server.port,
+                ("POST", "/v1/tessellate", big_body, {"Content-Type": JSON, "Accept": MSGPACK}),
+            )
+        )
+        body_row.update(
+            scenario=f"/healthz during a {len(big_body) / 2**20:.0f} MiB JSON body "
+            f"({args.large_net}x{args.large_net} net, status {body_row['status']}, "
+            f"{body_row['request_s']:.1f} s)",
+            format=JSON,
+            clients=1,
+        )
+        rows += [reply, body_row]
+
+        # RSS of the event-loop process after a burst of large requests
+        progress.show("burst of large requests, then RSS", force=True)
+        burst_bodies = [big_body] + [sphere_body(large_eps * (4 + k), "global") for k in range(6)]
+        statuses = asyncio.run(_burst(server.port, burst_bodies))
+        after_burst = _own_rss_bytes(server.proc.pid)
+        settled, waited = _settled_rss(server.proc.pid, idle_main, args.settle)
+        rows.append(
+            {
+                "scenario": f"event-loop process RSS after a burst of {len(burst_bodies)} large "
+                f"requests (statuses {statuses}), settled {waited:.0f} s; x = settled / idle",
+                "format": "-",
+                "requests": len(burst_bodies),
+                "peak_rss_mb": after_burst / 2**20,
+                "rss_settled_mb": settled / 2**20,
+                "rss_idle_mb": idle_main / 2**20,
+                "vs_baseline": settled / idle_main if idle_main else None,
+            }
+        )
         peak = server.sampler.peak
         metrics = httpx.get(f"{base}/metrics", timeout=10).text
 
@@ -535,7 +728,8 @@ def run(args: argparse.Namespace) -> BenchResult:
         f"peak RSS of the server process tree: {peak / 2**20:.0f} MiB "
         f"(idle after warm-up: {idle_rss / 2**20:.0f} MiB), sampled every 50 ms from /proc.",
         "targets: cached mesh p50 <= 2 ms at 1 client; msgpack encode+decode >= 10x faster "
-        "than JSON at ~100k triangles.",
+        "than JSON at ~100k triangles; /healthz p99 <= 50 ms during the large requests; "
+        "event-loop RSS within 1.5x idle after the burst.",
     ]
     hits = [
         ln
@@ -553,7 +747,9 @@ def run(args: argparse.Namespace) -> BenchResult:
         Column("p50_ms", "p50 ms", "{:.2f}"),
         Column("p99_ms", "p99 ms", "{:.2f}"),
         Column("vs_baseline", "x baseline", "{:.2f}"),
+        Column("max_ms", "max ms", "{:.1f}"),
         Column("bytes", "bytes", "{:,}"),
         Column("peak_rss_mb", "peak RSS MiB", "{:.0f}"),
+        Column("rss_settled_mb", "settled RSS MiB", "{:.0f}"),
     ]
     return BenchResult("mmt bench service (loopback)", columns, rows, notes)

@@ -9,8 +9,8 @@ minute of proofs. :func:`check_cost` refuses a job whose estimated time is over
    the adaptive method makes fewer triangles than the grid. Per triangle, the cost
    grows with the control points of a Bezier patch, ``(p+1)(q+1)``; per knot span
    there is a fixed cost. With constants measured as an upper envelope on this
-   machine class (:data:`ADAPTIVE_S_PER_TRIANGLE`, :data:`SPAN_S`, see
-   ``mmt bench service``), ``static = T_grid * (p+1)(q+1) * c + spans * (p+1)(q+1) * c_s``.
+   machine class (:data:`ADAPTIVE_S_PER_TRIANGLE`, :data:`ADAPTIVE_SPAN_S`, ...),
+   ``static = T_grid * (p+1)(q+1) * c + spans * (p+1)(q+1) * c_s``.
    A job under the budget by this estimate runs at once (no overhead).
 2. **Pilot.** Otherwise (adaptive only) the same job runs at ``F * eps`` with
    ``F = static / (budget / 8)`` (at least 16), under a time limit of half the
@@ -38,8 +38,11 @@ from services.tessellation.pool import JobError, JobSpec, JobTimeout, time_limit
 ADAPTIVE_S_PER_TRIANGLE = 4e-6
 #: Grid seconds per triangle per Bezier control point (measured 0.13-0.22 us).
 GLOBAL_S_PER_TRIANGLE = 0.4e-6
-#: Seconds per knot span per Bezier control point (derivative bounds, row placement).
-SPAN_S = 20e-6
+#: Seconds per knot span per Bezier control point (derivative bounds, row placement,
+#: proofs per patch): a 100 x 100 degree-1 net (10^4 spans) took 7.2 s on the grid and
+#: 93 s adaptive on the shared 2-core machine at a load of ~9 (so ~8x the idle figures).
+GLOBAL_SPAN_S = 40e-6
+ADAPTIVE_SPAN_S = 300e-6
 #: Smallest pilot factor.
 MIN_PILOT_FACTOR = 16.0
 
@@ -65,8 +68,13 @@ def static_estimate(spec: JobSpec, eps: float | None = None) -> float:
     """Seconds, an upper estimate from the grid count (see the module docstring)."""
     eps = spec.eps if eps is None else eps
     _, tri_weight, span_weight = _surface_terms(spec, eps)
-    per_triangle = ADAPTIVE_S_PER_TRIANGLE if spec.method == "adaptive" else GLOBAL_S_PER_TRIANGLE
-    return tri_weight * per_triangle + span_weight * SPAN_S
+    return _static(spec, tri_weight, span_weight)
+
+
+def _static(spec: JobSpec, tri_weight: float, span_weight: float) -> float:
+    if spec.method == "adaptive":
+        return tri_weight * ADAPTIVE_S_PER_TRIANGLE + span_weight * ADAPTIVE_SPAN_S
+    return tri_weight * GLOBAL_S_PER_TRIANGLE + span_weight * GLOBAL_SPAN_S
 
 
 def _round_up(value: float) -> float:
@@ -121,8 +129,7 @@ def check_cost(spec: JobSpec) -> JobError | None:
     triangles, tri_weight, span_weight = _surface_terms(spec, spec.eps)
     if spec.method != "adaptive" and triangles > spec.max_triangles:
         return None  # the exact triangle budget error comes first (and names its eps)
-    per_triangle = ADAPTIVE_S_PER_TRIANGLE if spec.method == "adaptive" else GLOBAL_S_PER_TRIANGLE
-    static = tri_weight * per_triangle + span_weight * SPAN_S
+    static = _static(spec, tri_weight, span_weight)
     if static <= budget:
         return None
     if spec.method != "adaptive":
