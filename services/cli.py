@@ -101,6 +101,8 @@ def cmd_tessellation(args: argparse.Namespace) -> int:
             max_body_bytes=args.max_body_mb,
             max_triangles=args.max_triangles,
             job_time_limit_s=args.job_time_limit,
+            cpu_budget_s=args.cpu_budget,
+            body_timeout_s=args.body_timeout,
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -186,6 +188,21 @@ def add_tessellation(serve_sub: argparse._SubParsersAction) -> None:
         default=defaults["job_time_limit_s"].default,
         metavar="SECONDS",
         help=f"wall time one job may take ({defaults['job_time_limit_s'].default:g} s)",
+    )
+    p.add_argument(
+        "--cpu-budget",
+        type=_seconds,
+        default=defaults["cpu_budget_s"].default,
+        metavar="SECONDS",
+        help="estimated CPU time one job may need; more gets 422 naming an eps that fits "
+        f"({defaults['cpu_budget_s'].default:g} s)",
+    )
+    p.add_argument(
+        "--body-timeout",
+        type=_seconds,
+        default=defaults["body_timeout_s"].default,
+        metavar="SECONDS",
+        help=f"time a request body may take to arrive ({defaults['body_timeout_s'].default:g} s)",
     )
     p.add_argument(
         "--log-level", choices=("critical", "error", "warning", "info", "debug"), default="info"

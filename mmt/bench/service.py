@@ -74,8 +74,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--large-net",
         type=int,
-        default=700,
-        help="n of the n x n control net of the large request body (700: ~30 MB of JSON)",
+        default=1000,
+        help="n of the n x n control net of the large request body (1000: the 1,000,000 "
+        "control-point limit, ~30 MiB of JSON)",
     )
     p.add_argument(
         "--settle",
