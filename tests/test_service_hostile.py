@@ -27,6 +27,7 @@ from services.tessellation import Settings, create_app
 from services.tessellation.formats import GLB, JSON, MSGPACK, OBJ, STL
 from services.tessellation.pool import JobSpec, run_job
 from tessellator import adaptive, sphere
+from tessellator.surface import NurbsSurface
 
 SETTINGS = Settings(
     workers=1,
@@ -297,7 +298,7 @@ def test_huge_integer_literals_are_a_client_error_not_500(app, body):
 
 # -- 4. CPU cost estimated before the job runs --------------------------------------------
 def test_a_job_over_the_cpu_budget_is_refused_early_naming_an_eps_that_fits():
-    """Adaptive sphere at eps 3e-4 takes seconds of proofs; with a 0.3 s budget the job is
+    """Adaptive sphere at eps 3e-4 takes seconds of proofs; with a 1 s budget the job is
     refused after a short pilot (less than half the full run) with a larger eps."""
     import time
 
@@ -310,11 +311,11 @@ def test_a_job_over_the_cpu_budget_is_refused_early_naming_an_eps_that_fits():
     from dataclasses import replace
 
     started = time.perf_counter()
-    refused = run_job(replace(full_spec, cpu_budget_s=0.3))
+    refused = run_job(replace(full_spec, cpu_budget_s=1.0))
     refused_s = time.perf_counter() - started
     err = refused.error
     assert err is not None and err.kind == "cost" and err.field == "eps", err
-    assert err.limit == 0.3 and err.smallest_eps > 3e-4
+    assert err.limit == 1.0 and err.smallest_eps > 3e-4
     assert f"eps {err.smallest_eps:.2g} fits" in err.message
     assert refused_s < full_s / 2
 
@@ -327,6 +328,25 @@ def test_a_job_within_the_cpu_budget_runs_without_a_pilot(monkeypatch):
     monkeypatch.setattr(cost, "_pilot_seconds", lambda *a: pytest.fail("pilot ran"))
     spec = replace(JobSpec((sphere(),), 0.01, "adaptive", 400_000, False), cpu_budget_s=10.0)
     assert run_job(spec).error is None
+
+
+def test_many_knot_spans_are_refused_at_once_whatever_the_eps(monkeypatch):
+    """A 70 x 70 degree-1 net has 4,761 knot spans: their work does not shrink with eps, so
+    over the budget the job is refused without a pilot and without derivative bounds."""
+    from dataclasses import replace
+
+    import services.tessellation.cost as cost
+
+    monkeypatch.setattr(cost, "_pilot_seconds", lambda *a: pytest.fail("pilot ran"))
+    monkeypatch.setattr(cost, "_surface_terms", lambda *a: pytest.fail("bounds computed"))
+    g = np.linspace(0.0, 1.0, 70)
+    x, y = np.meshgrid(g, g, indexing="ij")
+    knots = np.r_[0.0, g, 1.0]
+    net = NurbsSurface(1, 1, knots, knots, np.stack([x, y, 0 * x], -1), np.ones((70, 70)))
+    spec = replace(JobSpec((net,), 1.0, "adaptive", 400_000, False), cpu_budget_s=1.0)
+    err = run_job(spec).error
+    assert err is not None and err.kind == "cost" and err.smallest_eps is None
+    assert "4,761 knot spans" in err.message and "no eps fits" in err.message
 
 
 # -- 5. out of memory is the server's failure ------------------------------------------------

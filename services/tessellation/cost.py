@@ -16,8 +16,9 @@ minute of proofs. :func:`check_cost` refuses a job whose estimated time is over
    ``F = static / (budget / 8)`` (at least 16), under a time limit of half the
    budget: adaptive time is proportional to ``1 / eps`` (triangle count ~ area /
    eps), so ``estimate = F * pilot seconds``; the fixed overheads make this an
-   overestimate for small jobs. A pilot over its time limit means the job cannot
-   fit at any eps near this one (the per-span work alone is too much): no eps fits.
+   overestimate for small jobs. A pilot over its time limit means no eps up to
+   ``F * eps`` fits. Before all this, the knot-span part alone is checked: it does
+   not shrink with eps, so over the budget no eps fits (and nothing is piloted).
 3. **Refusal.** ``eps_fit = eps * estimate / budget`` (time ~ 1/eps), rounded up to
    two significant digits.
 
@@ -30,6 +31,8 @@ from __future__ import annotations
 import math
 import time
 from typing import Any
+
+import numpy as np
 
 from services.tessellation.pool import JobError, JobSpec, JobTimeout, time_limit
 
@@ -57,7 +60,7 @@ def _surface_terms(spec: JobSpec, eps: float) -> tuple[int, float, float]:
         weight = (s.degree_u + 1) * (s.degree_v + 1)
         method = "paper" if spec.method == "paper" else "global"
         cells = 2 * int(global_spacing.predicted_cells(s, eps, method, derivative_bounds(s)))
-        spans = len(set(s.knots_u.tolist())) * len(set(s.knots_v.tolist()))
+        spans = (np.unique(s.knots_u).size - 1) * (np.unique(s.knots_v).size - 1)
         triangles += cells
         tri_weight += cells * weight
         span_weight += spans * weight
@@ -82,12 +85,14 @@ def _round_up(value: float) -> float:
     return math.ceil(value / digits) * digits
 
 
-def _refuse(spec: JobSpec, estimate: float, eps_fit: float | None, how: str) -> JobError:
+def _refuse(
+    spec: JobSpec, estimate: float, eps_fit: float | None, how: str, none_fits: str = ""
+) -> JobError:
     budget = float(spec.cpu_budget_s or 0.0)
     fits = (
         f"eps {eps_fit:.2g} fits"
         if eps_fit is not None
-        else "no eps near this one fits; send fewer control points or knot spans"
+        else none_fits or "no eps fits; send fewer control points or knot spans"
     )
     return JobError(
         kind="cost",
@@ -121,23 +126,50 @@ def _pilot_seconds(spec: JobSpec, eps: float, limit: float) -> float | None:
     return time.perf_counter() - start
 
 
+def span_weight(spec: JobSpec) -> float:
+    """Sum over patches of knot spans x (p+1)(q+1): the eps-independent part of the work."""
+    total = 0.0
+    for s in spec.surfaces:
+        spans = (np.unique(s.knots_u).size - 1) * (np.unique(s.knots_v).size - 1)
+        total += spans * (s.degree_u + 1) * (s.degree_v + 1)
+    return total
+
+
 def check_cost(spec: JobSpec) -> JobError | None:
-    """A kind 'cost' :class:`JobError` if ``spec`` is estimated over its CPU budget."""
+    """A kind 'cost' :class:`JobError` if ``spec`` is estimated over its CPU budget.
+
+    The knot-span part comes first and alone: it does not shrink with a larger eps,
+    so over the budget nothing else is computed (nor piloted: a pilot on a million
+    spans allocates gigabytes inside single numpy calls no alarm can interrupt).
+    """
     budget = spec.cpu_budget_s
     if not budget:
         return None
-    triangles, tri_weight, span_weight = _surface_terms(spec, spec.eps)
+    per_span = ADAPTIVE_SPAN_S if spec.method == "adaptive" else GLOBAL_SPAN_S
+    spans_s = span_weight(spec) * per_span
+    if spans_s > budget:
+        spans = sum(
+            (np.unique(s.knots_u).size - 1) * (np.unique(s.knots_v).size - 1) for s in spec.surfaces
+        )
+        return _refuse(spec, spans_s, None, f"its {spans:,} knot spans alone, at any eps")
+    triangles, tri_weight, span_weight_ = _surface_terms(spec, spec.eps)
     if spec.method != "adaptive" and triangles > spec.max_triangles:
         return None  # the exact triangle budget error comes first (and names its eps)
-    static = _static(spec, tri_weight, span_weight)
+    static = _static(spec, tri_weight, span_weight_)
     if static <= budget:
         return None
     if spec.method != "adaptive":
         return _refuse(spec, static, _round_up(spec.eps * static / budget), "exact grid count")
     factor = max(MIN_PILOT_FACTOR, static / (budget / 8.0))
     pilot = _pilot_seconds(spec, spec.eps * factor, budget / 2.0)
-    if pilot is None:
-        return _refuse(spec, factor * budget / 2.0, None, f"a pilot at {factor:.3g} x eps")
+    if pilot is None:  # over budget / 2 even at factor x eps: larger than that, if any
+        return _refuse(
+            spec,
+            factor * budget / 2.0,
+            None,
+            f"more than {budget / 2.0:g} s for a pilot at {factor:.3g} x eps",
+            f"no eps up to {spec.eps * factor:.2g} fits",
+        )
     estimate = pilot * factor
     if estimate <= budget:
         return None
