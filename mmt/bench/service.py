@@ -696,10 +696,16 @@ def run(args: argparse.Namespace) -> BenchResult:
         statuses = asyncio.run(_burst(server.port, burst_bodies))
         after_burst = _own_rss_bytes(server.proc.pid)
         settled, waited = _settled_rss(server.proc.pid, idle_main, args.settle)
+        cache_mib = httpx.get(f"{base}/healthz", timeout=30).json()["cache_bytes"] / 2**20
         rows.append(
             {
                 "scenario": f"event-loop process RSS after a burst of {len(burst_bodies)} large "
-                f"requests (statuses {statuses}), settled {waited:.0f} s; x = settled / idle",
+                f"requests (statuses {statuses}), settled {waited:.0f} s, of which the mesh "
+                f"cache {cache_mib:.0f} MiB; x = settled / idle",
+                "cache_mb": cache_mib,
+                "settled_minus_cache_vs_idle": (settled / 2**20 - cache_mib) / (idle_main / 2**20)
+                if idle_main
+                else None,
                 "format": "-",
                 "requests": len(burst_bodies),
                 "peak_rss_mb": after_burst / 2**20,
