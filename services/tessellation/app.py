@@ -5,7 +5,7 @@ Routes
 ``POST /v1/tessellate``
     JSON or msgpack :class:`protocol.tessellation.TessellateRequest` in; the mesh
     out in the format the ``Accept`` header asks for (see
-    :mod:`services.tessellation.formats`). ``ETag`` = mesh digest; a matching
+    :mod:`services.tessellation.formats`). ``ETag`` = mesh digest + representation; a matching
     ``If-None-Match`` gets ``304`` without any work. (The POST is a safe,
     idempotent query with a body, which is why it answers 304 like a GET.)
 ``GET /v1/meshes/{digest}``
@@ -20,9 +20,10 @@ Routes
     The OpenAPI description.
 
 Every error is ``{"error": {"status", "field", "message", ...}}``: 400 malformed
-body, 401 token, 404 unknown mesh, 406 ``Accept``, 413 body size, 415
-``Content-Type``, 422 invalid field or limit (a triangle budget error carries
-``smallest_eps``), 503 queue full (``Retry-After``).
+body, 401 token, 404 unknown mesh, 406 ``Accept``, 408 body timeout, 413 body
+size, 415 ``Content-Type``, 422 invalid field or limit (triangle budget and CPU
+budget errors carry ``smallest_eps``), 503 queue full or job lost twice
+(``Retry-After``), 507 a worker out of memory. A client gone mid-body: 499.
 """
 
 from __future__ import annotations
@@ -74,7 +75,10 @@ out whose two-sided Hausdorff distance to the surface is bounded by `stats.error
 * The response format follows `Accept`: `application/json`, `application/msgpack`
   (arrays as raw little-endian bytes: float32 vertices/normals, uint32 faces, plus shapes),
   `model/obj`, `model/stl`, `model/gltf-binary` (stats in `X-*` headers).
-* `ETag` is the digest of the canonical surfaces + eps + method; `If-None-Match` gets 304.
+* `ETag` is the digest of the canonical surfaces + eps + method, plus the representation
+  (`"<digest>.json"`, `.msgpack`, `.obj`, `.stl`, `.glb`; `+measured` for a measured mesh), with
+  `Vary: Accept`; `If-None-Match` with that tag or the bare digest gets 304.
+* `stats.error_bound` includes the float32 / OBJ rounding of the served vertices.
 * Errors are always `{"error": {"status", "field", "message", ...}}`.
 * With `MMT_API_TOKEN` set, everything but `/healthz` and these docs needs
   `Authorization: Bearer <token>`.
@@ -88,10 +92,13 @@ _ERRORS = {
     401: "Missing or wrong bearer token (only when MMT_API_TOKEN is set).",
     404: "No cached mesh under this digest.",
     406: "No offered media type matches Accept.",
+    408: "The request body did not arrive within the body timeout.",
     413: "Request body over the size limit.",
     415: "Content-Type is neither application/json nor application/msgpack.",
     422: "A field is invalid or over a limit; triangle budget errors carry smallest_eps.",
-    503: "Every worker is busy and the queue is full; see Retry-After.",
+    503: "Every worker is busy and the queue is full, or a worker died under the job twice; "
+    "see Retry-After.",
+    507: "A worker ran out of memory on this job (the server's failure; retry later).",
 }
 
 
@@ -370,7 +377,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.post(
         "/v1/tessellate",
         summary="Tessellate NURBS surfaces to tolerance eps",
-        responses=_error_responses(400, 401, 406, 413, 415, 422, 503),
+        responses=_error_responses(400, 401, 406, 408, 413, 415, 422, 503, 507),
         response_class=Response,
     )
     async def tessellate(request: Request) -> Response:

@@ -35,7 +35,7 @@ def entry_key(digest: str, measured: bool) -> str:
 class CachedMesh:
     """One tessellation result.
 
-    ``digest`` is the mesh digest (the ``ETag``); ``surfaces_digest`` the
+    ``digest`` is the mesh digest (the ``ETag`` adds the representation); ``surfaces_digest`` the
     digest of the geometry alone; ``encodings`` maps a media type to its body;
     ``headers`` are the response headers every answer about this mesh carries.
     """
