@@ -7,6 +7,9 @@ in a byte-bounded LRU cache keyed by the canonical digest.
 * :mod:`~services.tessellation.app` - routes and ``create_app(settings)``
 * :mod:`~services.tessellation.service` - limits, cache, identical-job sharing
 * :mod:`~services.tessellation.pool` - worker processes and admission
+* :mod:`~services.tessellation.jobs` (job data), :mod:`~services.tessellation.cost`
+  (CPU estimate), :mod:`~services.tessellation.codec` (decode/encode process),
+  :mod:`~services.tessellation.requests` (request bytes to a job)
 * :mod:`~services.tessellation.cache`, :mod:`~services.tessellation.digest`
 * :mod:`~services.tessellation.formats` - Accept negotiation and encoders
 * :mod:`~services.tessellation.metrics`, :mod:`~services.tessellation.auth`,

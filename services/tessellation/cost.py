@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from services.tessellation.pool import JobError, JobSpec, JobTimeout, time_limit
+from services.tessellation.jobs import JobError, JobSpec, JobTimeout, time_limit
 
 #: Upper envelope of adaptive seconds per grid triangle per Bezier control point
 #: (measured: 30 us per grid triangle for the rational sphere, 77 us for a degree-10 patch).

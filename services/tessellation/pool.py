@@ -23,67 +23,30 @@ import multiprocessing
 import signal
 import time
 import warnings
-from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from contextlib import contextmanager
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from tessellator.surface import NurbsSurface
+from services.tessellation.cost import check_cost
+from services.tessellation.jobs import JobError, JobOutcome, JobSpec, JobTimeout, time_limit
+
+__all__ = [
+    "JobError",
+    "JobOutcome",
+    "JobSpec",
+    "JobTimeout",
+    "QueueFull",
+    "TessellationPool",
+    "run_job",
+    "time_limit",
+]
 
 log = logging.getLogger("mmt.tessellation")
 
 #: Stats keys that must be finite numbers for a mesh to be served.
 FINITE_STATS = ("error_bound", "eps")
-
-
-@dataclass(frozen=True)
-class JobSpec:
-    """One tessellation job. ``field`` names the geometry in error messages."""
-
-    surfaces: tuple[NurbsSurface, ...]  # validated plain arrays: cheap to pickle
-    eps: float
-    method: str
-    max_triangles: int
-    measure: bool
-    field: str = "surface"
-    time_limit_s: float | None = None
-    two_sided: bool = False  # vertices off the surface (tessellator.two_sided)
-    cpu_budget_s: float | None = None  # refuse (kind 'cost') what is estimated above it
-    encode: str | None = None  # media type the worker also encodes the mesh as
-    stats_extra: tuple[tuple[str, str], ...] = ()  # digests, added to stats before encoding
-
-
-@dataclass(frozen=True)
-class JobError:
-    """A job that produced no mesh. ``kind``: 'budget', 'invalid', 'timeout', 'memory',
-    'cost' (over the CPU budget), 'crashed' (its worker died), 'lost' (a worker died
-    under it, twice) or 'failed'. ``exact``: the budget error's count is exact (the
-    global grid), not a lower bound (adaptive)."""
-
-    kind: str
-    field: str
-    message: str
-    limit: float | None = None
-    smallest_eps: float | None = None
-    predicted: int | None = None
-    exact: bool = False
-
-
-@dataclass
-class JobOutcome:
-    """What a worker returns: the mesh arrays (float32 / uint32) and stats, or an error."""
-
-    vertices: np.ndarray | None = None
-    faces: np.ndarray | None = None
-    normals: np.ndarray | None = None
-    stats: dict[str, Any] = field(default_factory=dict)
-    error: JobError | None = None
-    seconds: float = 0.0
-    body: bytes | None = None  # the mesh encoded as ``spec.encode``
 
 
 def _json_safe(value: Any) -> Any:
@@ -109,34 +72,6 @@ def _failed(spec: JobSpec, detail: str) -> JobOutcome:
             message=f"{spec.field}: cannot be tessellated: {detail}",
         )
     )
-
-
-class JobTimeout(BaseException):
-    """Raised inside a worker when a job passes its time limit (a BaseException, so
-    no ``except Exception`` in the tessellator swallows it)."""
-
-
-@contextmanager
-def time_limit(seconds: float | None) -> Iterator[None]:
-    """Raise :class:`JobTimeout` in this (main) thread after ``seconds`` of wall time.
-
-    Uses ``SIGALRM``: checked between Python bytecodes, so a single long numpy or
-    numba call finishes first. Without ``setitimer`` (Windows) there is no limit.
-    """
-    if not seconds or not hasattr(signal, "setitimer"):
-        yield
-        return
-
-    def expire(signum: int, frame: Any) -> None:
-        raise JobTimeout
-
-    previous = signal.signal(signal.SIGALRM, expire)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, previous)
 
 
 #: What the OBJ writer's fixed 8 decimals may move a float32 vertex by (half a unit in
@@ -208,8 +143,6 @@ def run_job(spec: JobSpec) -> JobOutcome:
     start = time.perf_counter()
     fallback = None
     if spec.cpu_budget_s:
-        from services.tessellation.cost import check_cost
-
         refused = check_cost(spec)
         if refused is not None:
             return JobOutcome(error=refused, seconds=time.perf_counter() - start)
@@ -579,69 +512,3 @@ def _dead_jobs(processes: list[Any], slots: Any) -> set[int]:
     return {
         int(values[i + 1]) for i in range(0, len(values), 2) if values[i] in dead and values[i + 1]
     }
-
-
-class CodecPool:
-    """One or more plain worker processes that decode large request bodies and encode
-    large responses, so that neither holds the event loop's GIL (``json.loads`` of
-    30 MB holds it for seconds). A crash restarts it; the call is tried once more."""
-
-    def __init__(self, workers: int = 1) -> None:
-        self.workers = workers
-        self._executor: ProcessPoolExecutor | None = None
-
-    def executor(self) -> ProcessPoolExecutor:
-        if self._executor is None:
-            self._executor = ProcessPoolExecutor(
-                max_workers=self.workers,
-                mp_context=multiprocessing.get_context("spawn"),
-                initializer=init_codec,
-            )
-        return self._executor
-
-    async def start(self) -> None:
-        loop = asyncio.get_running_loop()
-        executor = self.executor()
-        await asyncio.gather(*(loop.run_in_executor(executor, ping) for _ in range(self.workers)))
-
-    async def call(self, fn: Any, *args: Any) -> Any:
-        loop = asyncio.get_running_loop()
-        for attempt in (1, 2):
-            executor = self.executor()
-            try:
-                return await loop.run_in_executor(executor, codec_call, fn, *args)
-            except BrokenProcessPool:
-                if self._executor is executor:
-                    self._executor = None
-                    executor.shutdown(wait=False, cancel_futures=True)
-                if attempt == 2:
-                    raise
-        raise AssertionError("unreachable")
-
-    def shutdown(self) -> None:
-        if self._executor is not None:
-            self._executor.shutdown(wait=True, cancel_futures=True)
-            self._executor = None
-
-
-def init_codec() -> None:
-    """Codec worker initializer: ignore SIGINT, import the request models once."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    import services.tessellation.formats  # noqa: F401  (imports the encoders up front)
-    import services.tessellation.requests  # noqa: F401
-
-
-def codec_call(fn: Any, *args: Any) -> Any:
-    """``fn(*args)`` in a codec worker, memory trimmed afterwards. Exceptions with
-    custom constructors do not survive pickling: a ServiceError comes back as
-    ``("error", status, field, message, headers, extra)`` (see :func:`raise_codec_error`)."""
-    from services.tessellation.errors import ServiceError
-
-    try:
-        return ("ok", fn(*args))
-    except ServiceError as exc:
-        return ("error", exc.status, exc.field, exc.message, exc.headers, exc.extra)
-    except MemoryError:
-        return ("error", 507, "", "the server ran out of memory decoding this request", {}, {})
-    finally:
-        trim_memory()

@@ -33,7 +33,7 @@ from protocol.surface import SurfaceModel
 from protocol.tessellation import TessellateRequest, parse_tessellate_request
 from services.tessellation.digest import mesh_digest, surface_digest
 from services.tessellation.errors import ServiceError
-from services.tessellation.pool import JobSpec
+from services.tessellation.jobs import JobSpec
 from services.tessellation.settings import Settings
 from tessellator.surface import NurbsSurface
 

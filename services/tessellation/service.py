@@ -32,12 +32,12 @@ import time
 from protocol.mesh import MeshModel
 from protocol.tessellation import default_method
 from services.tessellation.cache import CachedMesh, MeshCache, ValidatedRequests, entry_key
+from services.tessellation.codec import CodecPool
 from services.tessellation.digest import mesh_digest
 from services.tessellation.errors import ServiceError
 from services.tessellation.formats import encode_mesh, stats_headers
 from services.tessellation.metrics import ServiceMetrics
 from services.tessellation.pool import (
-    CodecPool,
     JobOutcome,
     JobSpec,
     QueueFull,
