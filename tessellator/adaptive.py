@@ -75,6 +75,10 @@ MAX_ROUNDS = 30
 GLOBAL_ROUNDS = 5  # rounds that place every row again; later rounds insert locally
 CALIBRATE = True  # rescale the size field once after the first proofs
 CALIBRATION_MARGIN = 1.05
+CALIBRATION_SAMPLE = 256  # triangles of the first placement whose proofs calibrate the sizes
+#: a failing triangle whose split bound is estimated above this times eps is not split
+#: (certify.triangle_bounds' estimate_above: it fails either way; measured within 5 %)
+ESTIMATE_ABOVE = 1.15
 LOCAL_FRACTION = 0.02  # ... or earlier, once at most this share of the pieces fails
 _SAMPLES_PER_SPAN = 24  # fine samples per knot span along a row (4x as many across rows)
 _CHOICE_SAMPLES = 16  # per knot span, both directions: the grid that picks the row direction
@@ -93,7 +97,7 @@ class RowMesh:
     vertices: np.ndarray  # (n, 3) the positions the bounds were proven for
     # what an incremental update starts from (builder orientation, see incremental.py):
     structure: tuple | None = None  # (u_lines, rows, collapsed)
-    proofs: tuple | None = None  # (keys, bounds, patch_u, patch_v) of every piece
+    proofs: tuple | None = None  # (keys, bounds, patch_u, patch_v, hashes) of every piece
 
 
 class OverBudget(Exception):
@@ -617,8 +621,10 @@ class _RowBuilder:
         forced: dict[str, np.ndarray] | None = None,
         two_sided: bool = False,
         pinned: bool = False,
+        threads: int | None = None,
     ):
         self.ctx = ctx
+        self.threads = threads  # numba threads of the proof kernel (None: numba's setting)
         self.two_sided = two_sided
         self.pinned = pinned  # two-sided: boundary vertices stay on the surface
         self.forced = {k: np.asarray(v, float) for k, v in (forced or {}).items() if len(v)}
@@ -744,6 +750,8 @@ class _RowBuilder:
             xyz[faces[tri]],
             bubble=self.two_sided,
             split_above=self.eps,
+            estimate_above=ESTIMATE_ABOVE,
+            threads=self.threads,
         )
         if fan.any():
             f = faces[fan]
@@ -776,19 +784,17 @@ class _RowBuilder:
         if count > max_triangles:  # checked before the zipper allocates anything
             raise OverBudget(count)
         params, xyz, faces, pu, pv, strip, fan = self.zip_rows(u_lines, rows, collapsed)
-        keys = _piece_keys(params, xyz, faces, fan)
+        keys, hashes = _piece_keys(params, xyz, faces, fan)
         bounds = np.empty(len(faces))
         known = np.zeros(len(faces), dtype=bool)
         if cache is not None and len(cache[0]):  # unchanged pieces keep their proof
-            order = np.argsort(cache[0])
-            pos = np.clip(np.searchsorted(cache[0][order], keys), 0, len(order) - 1)
-            known = cache[0][order][pos] == keys
-            bounds[known] = cache[1][order][pos][known]
+            known, index = _lookup(cache[0], cache[4], keys, hashes)
+            bounds[known] = cache[1][index[known]]
         todo = ~known
         bounds[todo] = self.prove(
             params, xyz, faces[todo], pu[todo], pv[todo], strip[todo], fan[todo], u_lines, collapsed
         )
-        return params, xyz, faces, strip, bounds, (keys, bounds, pu, pv)
+        return params, xyz, faces, strip, bounds, (keys, bounds, pu, pv, hashes)
 
     def build(self, max_triangles: int, start: tuple | None = None, cache=None) -> RowMesh:
         """Place, zip and prove until every piece is proven.
@@ -807,6 +813,11 @@ class _RowBuilder:
         rounds = 0
         local = start is not None
         u_lines, rows, collapsed = self.place() if start is None else start
+        calibrate = CALIBRATE and not local
+        if calibrate and self._calibrate(u_lines, rows, collapsed, max_triangles):
+            # the first placement only served to measure the size field's error
+            rounds, calibrate = 1, False
+            u_lines, rows, collapsed = self.place()
         while True:
             params, xyz, faces, strip, bounds, cache = self._round(
                 u_lines, rows, collapsed, max_triangles, cache
@@ -825,15 +836,6 @@ class _RowBuilder:
                     cache,
                 )
             rounds += 1
-            if rounds == 1 and CALIBRATE and not local:
-                # the metric's sag estimate is off by a shape-dependent factor: rescale
-                # the whole size field by the median ratio of proven to intended sag first
-                d = self._delta[faces].mean(axis=1) if self.two_sided else 0.0
-                ratio = float(np.median((bounds + d) / (self.eps + d)))
-                if ratio > 1.0:
-                    self.radius /= math.sqrt(ratio) * CALIBRATION_MARGIN
-                    u_lines, rows, collapsed = self.place()
-                    continue
             along, row_of_edge, edge_v = _row_edges(u_lines, params, xyz, faces[bad], strip[bad])
             local = local or rounds > GLOBAL_ROUNDS or bad.sum() <= LOCAL_FRACTION * len(faces)
             if local:
@@ -843,6 +845,31 @@ class _RowBuilder:
             else:
                 self._correct(u_lines, params, faces[bad], strip[bad], bounds[bad], along)
                 u_lines, rows, collapsed = self.place()
+
+    def _calibrate(self, u_lines, rows, collapsed, max_triangles: int) -> bool:
+        """Rescale the size field once by the first placement's error (True if it did).
+
+        The metric's sag estimate is off by a shape-dependent factor: the whole size
+        field is rescaled by the median ratio of proven to intended sag. The median
+        comes from an evenly strided sample of :data:`CALIBRATION_SAMPLE` triangles
+        (the rest of that placement is thrown away, so it is not proven).
+        """
+        if predicted_triangles(rows) > max_triangles:
+            raise OverBudget(predicted_triangles(rows))
+        params, xyz, faces, pu, pv, strip, fan = self.zip_rows(u_lines, rows, collapsed)
+        pick = np.nonzero(~fan)[0]
+        if pick.size == 0:
+            return False
+        pick = pick[np.linspace(0, pick.size - 1, min(pick.size, CALIBRATION_SAMPLE)).astype(int)]
+        bounds = self.prove(
+            params, xyz, faces[pick], pu[pick], pv[pick], strip[pick], fan[pick], u_lines, collapsed
+        )
+        d = self._delta[faces[pick]].mean(axis=1) if self.two_sided else 0.0
+        ratio = float(np.median((bounds + d) / (self.eps + d)))
+        if ratio <= 1.0:
+            return False
+        self.radius /= math.sqrt(ratio) * CALIBRATION_MARGIN
+        return True
 
     def _insert(self, u_lines, rows, collapsed, along, strip, row_of_edge, edge_v):
         """Local refinement: row-edge midpoints into their rows, new rows splitting strips."""
@@ -928,21 +955,40 @@ def _row_edges(u_lines, params, xyz, faces, strip):
     return along, row, np.stack([params[ia, 1], params[ib, 1]], 1)
 
 
-def _piece_keys(
-    params: np.ndarray, xyz: np.ndarray, faces: np.ndarray, fan: np.ndarray
-) -> np.ndarray:
+@nb.njit(cache=True, nogil=True)
+def _piece_keys(params, xyz, faces, fan):  # pragma: no cover - compiled
     """Exact identity of each piece's proof inputs (corner parameters, corner positions,
-    kind) as sortable bytes; with the surface over it unchanged, equal keys mean equal
-    proofs."""
-    raw = np.concatenate(
-        [
-            params[faces].reshape(len(faces), 6),
-            xyz[faces].reshape(len(faces), 9),
-            fan[:, None].astype(float),
-        ],
-        1,
-    )
-    return np.ascontiguousarray(raw).view(np.dtype((np.void, 128))).ravel()
+    kind): ``(keys (m, 16) float, hashes (m,) uint64)``; with the surface over it
+    unchanged, equal keys mean equal proofs. The hash only finds candidates
+    (:func:`_lookup` compares the keys themselves)."""
+    m = faces.shape[0]
+    keys = np.empty((m, 16))
+    hashes = np.empty(m, np.uint64)
+    for t in range(m):
+        for c in range(3):
+            i = faces[t, c]
+            keys[t, 2 * c] = params[i, 0]
+            keys[t, 2 * c + 1] = params[i, 1]
+            for d in range(3):
+                keys[t, 6 + 3 * c + d] = xyz[i, d]
+        keys[t, 15] = 1.0 if fan[t] else 0.0
+    bits = keys.view(np.uint64)
+    for t in range(m):
+        h = np.uint64(1469598103934665603)
+        for k in range(16):
+            h = (h ^ bits[t, k]) * np.uint64(1099511628211)
+            h ^= h >> np.uint64(29)
+        hashes[t] = h
+    return keys, hashes
+
+
+def _lookup(cache_keys, cache_hashes, keys, hashes) -> tuple[np.ndarray, np.ndarray]:
+    """``(known (m,) bool, index (m,) into the cache)``: which pieces have a cached proof."""
+    order = np.argsort(cache_hashes)
+    pos = np.clip(np.searchsorted(cache_hashes[order], hashes), 0, len(order) - 1)
+    index = order[pos]
+    known = (cache_hashes[index] == hashes) & np.all(cache_keys[index] == keys, axis=1)
+    return known, index
 
 
 def predicted_triangles(rows: list[np.ndarray]) -> int:
@@ -962,11 +1008,13 @@ def adaptive_rows(
     transposed: bool | None = None,
     two_sided: bool = False,
     pinned: bool = False,
+    threads: int | None = None,
 ) -> tuple[RowMesh, bool]:
     """The certified row mesh in the row direction predicted to need fewer triangles.
 
     ``two_sided`` moves vertices off the surface (:mod:`tessellator.two_sided`);
-    ``pinned`` keeps boundary vertices on it (multi-patch objects).
+    ``pinned`` keeps boundary vertices on it (multi-patch objects); ``threads``
+    caps the proof kernel's numba threads (None: ``NUMBA_NUM_THREADS``).
 
     ``forced`` lists parameters that must be vertices on the boundary sides
     ("u0", "u1": v-values on the rows u = u_min, u_max; "v0", "v1": u-values on
@@ -1007,7 +1055,9 @@ def adaptive_rows(
             # a candidate is abandoned as soon as it cannot beat the best one so far
             limit = max_triangles if best is None else min(max_triangles, len(best[0].faces))
             try:
-                builder = _RowBuilder(context(flip), eps, fill, sides(flip), two_sided, pinned)
+                builder = _RowBuilder(
+                    context(flip), eps, fill, sides(flip), two_sided, pinned, threads
+                )
                 mesh = builder.build(limit)
             except OverBudget as exc:
                 if best is None:
@@ -1037,6 +1087,7 @@ def refine_previous(
     changed: np.ndarray,
     two_sided: bool = False,
     pinned: bool = False,
+    threads: int | None = None,
 ) -> tuple[RowMesh, bool]:
     """A certified row mesh of ``surface`` that starts from the rows of ``previous``.
 
@@ -1049,11 +1100,11 @@ def refine_previous(
     """
     s = transpose_of(surface) if flip else surface
     chg = changed.T if flip else changed
-    keys, bounds, pu, pv = previous.proofs
+    keys, bounds, pu, pv, hashes = previous.proofs
     keep = ~chg[pu, pv]
-    cache = (keys[keep], bounds[keep], pu[keep], pv[keep])
+    cache = (keys[keep], bounds[keep], pu[keep], pv[keep], hashes[keep])
     u_lines, rows, collapsed = previous.structure
-    builder = _RowBuilder(surface_context(s), eps, previous.fill, None, two_sided, pinned)
+    builder = _RowBuilder(surface_context(s), eps, previous.fill, None, two_sided, pinned, threads)
     mesh = builder.build(max_triangles, start=(u_lines, list(rows), collapsed), cache=cache)
     if not np.all(mesh.bounds <= eps):
         raise OverBudget(len(mesh.faces))

@@ -152,11 +152,12 @@ def _adaptive_mesh(
     """
     pinned = len(surfaces) > 1  # two-sided: shared patch boundaries stay on the surface
     first = first or {}
+    kernel = proof_threads(len(surfaces), threads)
 
     def build(s: NurbsSurface, forced=None, transposed=None):
         try:
             return adaptive.adaptive_rows(
-                s, eps, max_triangles, forced, transposed, two_sided, pinned
+                s, eps, max_triangles, forced, transposed, two_sided, pinned, kernel
             )
         except adaptive.OverBudget as exc:
             # the adaptive count is only known by building it; the global-spacing count
@@ -307,6 +308,12 @@ def parallel_map(fn: Callable[..., Any], args: list[tuple], threads: int) -> lis
         return list(pool.map(lambda a: fn(*a), args))
 
 
+def proof_threads(patches: int, threads: int) -> int:
+    """numba threads for the proof kernel of one patch: all ``threads`` for a one-patch
+    object, 1 when ``threads`` already run the patches side by side (no nesting)."""
+    return threads if patches <= 1 else 1
+
+
 def default_threads() -> int:
     """Threads for the patches of a multi-patch object: the machine's cores (at most 8).
 
@@ -339,7 +346,9 @@ def tessellate(
         triangles straddle it (about half the triangles; the bound stays two-sided and
         certified, see :mod:`tessellator.two_sided`)
     threads : patches of a multi-patch object tessellated in parallel on this many
-        threads (default :func:`default_threads`; 1 = sequential)
+        threads, or a one-patch object's proofs on this many numba threads (default
+        :func:`default_threads`, capped by ``NUMBA_NUM_THREADS``; 1 = sequential: the
+        service's one-core workers)
 
     Returns
     -------

@@ -212,6 +212,7 @@ def _bound_one(
     reparam,
     bubble,
     split_above,
+    estimate_above,
     cu,
     cv,
     bu,
@@ -281,7 +282,7 @@ def _bound_one(
                     scale = min(scale, m / (-4.5 * beta))
             scale *= 0.999  # stay strictly inside: the check below is exact in reals
             beta0, beta1, beta2 = beta0 * scale, beta1 * scale, -(beta0 + beta1) * scale
-    worst = _hull(
+    worst, sampled = _hull(
         nets,
         iu,
         iv,
@@ -308,6 +309,13 @@ def _bound_one(
         _WHOLE,
     )
     if worst > split_above:
+        if worst < np.inf and estimate_above > 0.0:
+            # what the split below would give, about: the hull gap over the true error
+            # shrinks about 4x; far above the limit, the estimate is returned instead
+            # (the piece fails either way; only the size of its correction depends on it)
+            guess = sampled + 0.25 * (worst - sampled)
+            if guess > estimate_above * split_above:
+                return guess
         # tighter: the same function on the four midpoint sub-triangles (the hull gap
         # shrinks 4x); the sub-triangles cover T, so the largest of their bounds holds
         worst = 0.0
@@ -339,7 +347,7 @@ def _bound_one(
                     beta1,
                     beta2,
                     _SUBS[j],
-                ),
+                )[0],
             )
     return worst
 
@@ -371,13 +379,15 @@ def _hull(
     beta2,
     sub,
 ):  # pragma: no cover - compiled
-    """``max_l |C_l| / W_l`` of ``N = A - w L o psi`` on the sub-triangle ``sub`` of T.
+    """``max_l |C_l| / W_l`` of ``N = A - w L o psi`` on the sub-triangle ``sub`` of T,
+    and ``max_k |N / w|`` at its lattice points (the true error there, a lower bound).
 
     sub : (3, 3) barycentric coordinates (in T) of the sub-triangle's corners.
     """
     k_count = bary.shape[0]
     magnitude = 0.0
     wmax = 0.0
+    sampled = 0.0
     for k in range(k_count):
         b0 = bary[k, 0] * sub[0, 0] + bary[k, 1] * sub[1, 0] + bary[k, 2] * sub[2, 0]
         b1 = bary[k, 0] * sub[0, 1] + bary[k, 1] * sub[1, 1] + bary[k, 2] * sub[2, 1]
@@ -404,6 +414,11 @@ def _hull(
         values[1, k] = hy - hw * ly
         values[2, k] = hz - hw * lz
         values[3, k] = hw
+        if hw > 0.0:  # the true error at this lattice point (a lower bound of the sup)
+            sampled = max(
+                sampled,
+                np.sqrt(values[0, k] ** 2 + values[1, k] ** 2 + values[2, k] ** 2) / hw,
+            )
         m = max(abs(hx), abs(hy), abs(hz)) + abs(hw) * max(abs(lx), abs(ly), abs(lz))
         magnitude = max(magnitude, m)
         wmax = max(wmax, abs(hw))
@@ -420,14 +435,27 @@ def _hull(
             cw += a * values[3, k]
         cw -= wslack
         if cw <= 0.0:
-            return np.inf
+            return np.inf, sampled
         ratio = (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw
         worst = max(worst, ratio)
-    return worst
+    return worst, sampled
 
 
-@nb.njit(cache=True, nogil=True, parallel=True)
-def _bounds_kernel(
+@nb.njit(cache=True, nogil=True, inline="always")
+def _binomials(n):  # pragma: no cover - compiled
+    out = np.empty(n + 1)
+    for i in range(n + 1):
+        out[i] = 1.0
+        for j in range(i):
+            out[i] = out[i] * (n - j) / (j + 1)
+    return out
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _bounds_range(
+    out,
+    first,
+    last,
     nets,
     u_int,
     v_int,
@@ -442,52 +470,133 @@ def _bounds_kernel(
     reparam,
     bubble,
     split_above,
+    estimate_above,
 ):  # pragma: no cover - compiled
+    """``out[t]`` for triangles ``first <= t < last`` (own scratch arrays)."""
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
-    k_count = bary.shape[0]
-    cu = np.empty(p + 1)
-    cv = np.empty(q + 1)
-    for i in range(p + 1):
-        cu[i] = 1.0
-        for j in range(i):
-            cu[i] = cu[i] * (p - j) / (j + 1)
-    for i in range(q + 1):
-        cv[i] = 1.0
-        for j in range(i):
-            cv[i] = cv[i] * (q - j) / (j + 1)
+    cu = _binomials(p)
+    cv = _binomials(q)
+    bu = np.empty(p + 1)
+    bv = np.empty(q + 1)
+    values = np.empty((4, bary.shape[0]))
+    edge_t = np.empty(3)
+    for t in range(first, last):
+        out[t] = _bound_one(
+            nets,
+            u_int,
+            v_int,
+            patch_u[t],
+            patch_v[t],
+            params[t],
+            corners[t],
+            bary,
+            inverse,
+            inv_norm,
+            rounding,
+            reparam,
+            bubble,
+            split_above,
+            estimate_above,
+            cu,
+            cv,
+            bu,
+            bv,
+            values,
+            edge_t,
+        )
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _bounds_parallel(
+    nets,
+    u_int,
+    v_int,
+    patch_u,
+    patch_v,
+    params,
+    corners,
+    bary,
+    inverse,
+    inv_norm,
+    rounding,
+    reparam,
+    bubble,
+    split_above,
+    estimate_above,
+):  # pragma: no cover - compiled
     n = params.shape[0]
     out = np.empty(n)
     chunks = (n + _CHUNK - 1) // _CHUNK
     for c in nb.prange(chunks):
-        bu = np.empty(p + 1)
-        bv = np.empty(q + 1)
-        values = np.empty((4, k_count))
-        edge_t = np.empty(3)
-        for t in range(c * _CHUNK, min(n, (c + 1) * _CHUNK)):
-            out[t] = _bound_one(
-                nets,
-                u_int,
-                v_int,
-                patch_u[t],
-                patch_v[t],
-                params[t],
-                corners[t],
-                bary,
-                inverse,
-                inv_norm,
-                rounding,
-                reparam,
-                bubble,
-                split_above,
-                cu,
-                cv,
-                bu,
-                bv,
-                values,
-                edge_t,
-            )
+        _bounds_range(
+            out,
+            c * _CHUNK,
+            min(n, (c + 1) * _CHUNK),
+            nets,
+            u_int,
+            v_int,
+            patch_u,
+            patch_v,
+            params,
+            corners,
+            bary,
+            inverse,
+            inv_norm,
+            rounding,
+            reparam,
+            bubble,
+            split_above,
+            estimate_above,
+        )
     return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _bounds_serial(
+    nets,
+    u_int,
+    v_int,
+    patch_u,
+    patch_v,
+    params,
+    corners,
+    bary,
+    inverse,
+    inv_norm,
+    rounding,
+    reparam,
+    bubble,
+    split_above,
+    estimate_above,
+):  # pragma: no cover - compiled
+    out = np.empty(params.shape[0])
+    _bounds_range(
+        out,
+        0,
+        params.shape[0],
+        nets,
+        u_int,
+        v_int,
+        patch_u,
+        patch_v,
+        params,
+        corners,
+        bary,
+        inverse,
+        inv_norm,
+        rounding,
+        reparam,
+        bubble,
+        split_above,
+        estimate_above,
+    )
+    return out
+
+
+#: batches smaller than this run on the calling thread: waking the thread pool costs
+#: more than it saves (measured: 80 triangles, 0.65 ms serial against 2.4 ms on 2 threads)
+PARALLEL_MIN = 1024
 
 
 def triangle_bounds(
@@ -499,6 +608,8 @@ def triangle_bounds(
     reparam: bool = True,
     bubble: bool = False,
     split_above: float = np.inf,
+    estimate_above: float = 0.0,
+    threads: int | None = None,
 ) -> np.ndarray:
     """Certified ``max |S - M|`` over each parameter triangle (see module docstring).
 
@@ -513,18 +624,28 @@ def triangle_bounds(
         off the surface: the tangential part of ``S - L o psi`` shrinks in the interior)
     split_above : where the bound exceeds this, bound the same ``S - L o psi`` on the
         four midpoint sub-triangles instead and take the largest (tighter, 4x the work)
+    estimate_above : > 0: a triangle whose split bound is *estimated* (sampled error
+        plus a quarter of the whole triangle's hull gap) above ``estimate_above *
+        split_above`` is not split; its entry is that estimate, not a bound (it is
+        only ever > ``split_above``: such a triangle fails a test against
+        ``split_above`` either way). 0 (default): every entry is a bound.
+    threads : at most this many numba threads (default: numba's setting,
+        ``NUMBA_NUM_THREADS``); 1 or a batch under :data:`PARALLEL_MIN` runs serially
 
     Returns
     -------
     (T,) float, upper bounds by the module's theorem (in exact arithmetic; see its
-    note on floating point), inf where the weight test fails.
+    note on floating point), inf where the weight test fails; with ``estimate_above``,
+    entries above ``estimate_above * split_above`` may be estimates (see above).
     """
     bubble = bool(bubble and reparam)
     n = patches.degree_u + patches.degree_v + (2 if reparam else 1) + (1 if bubble else 0)
     bary, inverse, inv_norm = lattice(n)
+    if estimate_above and estimate_above < 1.0:
+        raise ValueError(f"estimate_above: must be 0 or >= 1, got {estimate_above}")
     # per-sample rounding plus the reordered K-term sums (module docstring)
     rounding = ROUNDING + (bary.shape[0] + 8) * np.finfo(float).eps
-    return _bounds_kernel(
+    args = (
         np.ascontiguousarray(patches.nets),
         np.ascontiguousarray(patches.u_intervals),
         np.ascontiguousarray(patches.v_intervals),
@@ -539,7 +660,19 @@ def triangle_bounds(
         reparam,
         bubble,
         float(split_above),
+        float(estimate_above),
     )
+    limit = nb.config.NUMBA_NUM_THREADS
+    if threads is not None:
+        limit = min(threads, limit)
+    if limit <= 1 or len(params) < PARALLEL_MIN:
+        return _bounds_serial(*args)
+    previous = nb.get_num_threads()
+    nb.set_num_threads(limit)
+    try:
+        return _bounds_parallel(*args)
+    finally:
+        nb.set_num_threads(previous)
 
 
 def fan_bounds(

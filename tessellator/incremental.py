@@ -29,7 +29,14 @@ from typing import Any
 import numpy as np
 
 from tessellator import adaptive
-from tessellator.api import AdaptiveParts, _adaptive_mesh, finish, tessellate
+from tessellator.api import (
+    AdaptiveParts,
+    _adaptive_mesh,
+    default_threads,
+    finish,
+    proof_threads,
+    tessellate,
+)
 from tessellator.knots import bezier_patches
 from tessellator.mesh import Mesh
 from tessellator.surface import NurbsSurface, as_surfaces
@@ -121,6 +128,8 @@ def after_control_points(
         mesh = tessellate(new, eps, method, two_sided=two_sided, threads=threads)
         mesh.stats["update"] = "full"
         return mesh
+    threads = default_threads() if threads is None else threads
+    kernel = proof_threads(len(new), threads)
     start = time.perf_counter()
     pinned = len(new) > 1
     first: dict[int, Any] = {}
@@ -134,26 +143,17 @@ def after_control_points(
         def refine(i=i, d=d, rm=rm, flip=flip):
             try:
                 return adaptive.refine_previous(
-                    new[i], rm, flip, eps, parts.max_triangles, d, two_sided, pinned
+                    new[i], rm, flip, eps, parts.max_triangles, d, two_sided, pinned, kernel
                 )
             except adaptive.OverBudget:  # did not converge locally: build this patch anew
                 return adaptive.adaptive_rows(
-                    new[i], eps, parts.max_triangles, None, flip, two_sided, pinned
+                    new[i], eps, parts.max_triangles, None, flip, two_sided, pinned, kernel
                 )
 
         first[i] = refine
     if touched == 0:
         return previous_mesh
-    from tessellator.api import default_threads
-
-    mesh, extra = _adaptive_mesh(
-        new,
-        eps,
-        parts.max_triangles,
-        two_sided,
-        default_threads() if threads is None else threads,
-        first,
-    )
+    mesh, extra = _adaptive_mesh(new, eps, parts.max_triangles, two_sided, threads, first)
     mesh = finish(mesh, extra, new, method, eps, time.perf_counter() - start)
     mesh.stats["update"] = "partial"
     mesh.stats["patches_rebuilt"] = touched

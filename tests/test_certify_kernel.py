@@ -1,0 +1,66 @@
+"""The proof kernel's shortcuts keep every pass/fail decision and every bound it returns as one.
+
+* ``estimate_above``: a failing triangle may get an estimate instead of its split bound;
+  every entry <= ``split_above`` must still be the exact bound, and estimates must stay
+  above ``split_above`` (a shortcut never turns a failing triangle into a passing one).
+* serial (``threads=1`` or a small batch) and parallel kernels: the same numbers.
+* the calibration sample: the mesh is still certified and its bound holds by the meter.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tessellator import STUDY_SHAPES, adaptive, certify, measure, tessellate
+
+
+def _first_placement(shape: str, eps: float, two_sided: bool):
+    s = STUDY_SHAPES[shape]()
+    b = adaptive._RowBuilder(adaptive.surface_context(s), eps, 1.1, two_sided=two_sided)
+    u_lines, rows, collapsed = b.place()
+    params, xyz, faces, pu, pv, _, fan = b.zip_rows(u_lines, rows, collapsed)
+    tri = ~fan
+    return b.patches, pu[tri], pv[tri], params[faces[tri]], xyz[faces[tri]]
+
+
+@pytest.mark.parametrize(("shape", "two_sided"), [("torus", False), ("hourglass", True)])
+def test_estimates_only_replace_failing_bounds(shape, two_sided):
+    eps = 0.01
+    patches, pu, pv, prm, cor = _first_placement(shape, eps, two_sided)
+    kw = {"bubble": two_sided, "split_above": eps}
+    exact = certify.triangle_bounds(patches, pu, pv, prm, cor, **kw)
+    quick = certify.triangle_bounds(patches, pu, pv, prm, cor, estimate_above=1.15, **kw)
+    estimated = quick != exact
+    assert estimated.any() and (exact <= eps).any()  # both kinds occur in this placement
+    # a passing entry is the exact bound; an estimate is above the limit (fails as it should)
+    np.testing.assert_array_equal(quick[quick <= eps], exact[quick <= eps])
+    assert np.all(quick[estimated] > 1.15 * eps)
+    # and no triangle that the exact bound passes is failed by an estimate
+    assert not np.any(estimated & (exact <= eps))
+
+
+def test_estimate_above_below_one_is_refused():
+    patches, pu, pv, prm, cor = _first_placement("torus", 0.01, False)
+    with pytest.raises(ValueError, match="estimate_above"):
+        certify.triangle_bounds(patches, pu, pv, prm, cor, split_above=0.01, estimate_above=0.5)
+
+
+def test_serial_and_parallel_kernels_agree():
+    patches, pu, pv, prm, cor = _first_placement("hourglass", 0.002, False)
+    assert len(prm) >= certify.PARALLEL_MIN  # big enough for the parallel kernel
+    kw = {"split_above": 0.002, "estimate_above": 1.15}
+    one = certify.triangle_bounds(patches, pu, pv, prm, cor, threads=1, **kw)
+    many = certify.triangle_bounds(patches, pu, pv, prm, cor, threads=2, **kw)
+    np.testing.assert_allclose(one, many, rtol=1e-12)
+
+
+@pytest.mark.parametrize("two_sided", [False, True])
+def test_single_threaded_mesh_is_certified_by_the_meter(two_sided):
+    """threads=1 (the service's workers): the same certified mesh as the default."""
+    s = STUDY_SHAPES["bullet"]()
+    mesh = tessellate(s, 0.005, two_sided=two_sided, threads=1)
+    assert mesh.stats["certified"] and mesh.stats["error_bound"] <= 0.005
+    assert measure(s, mesh, samples=3000).hausdorff <= mesh.stats["error_bound"]
+    again = tessellate(STUDY_SHAPES["bullet"](), 0.005, two_sided=two_sided)
+    assert again.triangles == mesh.triangles
