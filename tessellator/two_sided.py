@@ -58,8 +58,11 @@ from __future__ import annotations
 
 import numpy as np
 
-#: vertex offset as a fraction of eps (the proof needs room: every bound is >= the offset)
-OFFSET = 0.8
+#: vertex offset as a fraction of eps (the proof needs room: every bound is >= the offset,
+#: and near a vertex the tangential part of ``S - L o psi`` adds to it). Measured on the
+#: study's four shapes at eps 0.01 and 0.002 (total triangles, one-sided 33,174): 0.8 ->
+#: 35,150, 0.6 -> 31,914, 0.5 -> 29,922, 0.4 -> 31,246, 0.3 -> 30,872.
+OFFSET = 0.5
 
 
 def offset_sign(k1: np.ndarray, k2: np.ndarray, defined: np.ndarray) -> np.ndarray:
