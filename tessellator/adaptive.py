@@ -75,6 +75,7 @@ MAX_ROUNDS = 30
 GLOBAL_ROUNDS = 5  # rounds that place every row again; later rounds insert locally
 CALIBRATE = True  # rescale the size field once after the first proofs
 CALIBRATION_MARGIN = 1.05
+CALIBRATION_QUANTILE = 0.5  # of the sample's proven-to-intended sag ratios
 CALIBRATION_SAMPLE = 256  # triangles of the first placement whose proofs calibrate the sizes
 #: a failing triangle whose split bound is estimated above this times eps is not split
 #: (certify.triangle_bounds' estimate_above: it fails either way; measured within 5 %)
@@ -865,7 +866,7 @@ class _RowBuilder:
             params, xyz, faces[pick], pu[pick], pv[pick], strip[pick], fan[pick], u_lines, collapsed
         )
         d = self._delta[faces[pick]].mean(axis=1) if self.two_sided else 0.0
-        ratio = float(np.median((bounds + d) / (self.eps + d)))
+        ratio = float(np.quantile((bounds + d) / (self.eps + d), CALIBRATION_QUANTILE))
         if ratio <= 1.0:
             return False
         self.radius /= math.sqrt(ratio) * CALIBRATION_MARGIN

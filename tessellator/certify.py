@@ -91,9 +91,10 @@ Variants used by the kernel (each keeps the theorem):
   W_l``; psi onto T makes ``L o psi`` onto the flat triangle, which the
   mesh -> surface half of the Hausdorff bound needs (:mod:`tessellator.two_sided`).
 * Subdivision (``split_above``): on each of the four midpoint sub-triangles of T
-  the same N and w have their own Bernstein coefficients (collocation on the
-  sub-triangle's lattice); the sub-triangles cover T, so the largest of their
-  bounds bounds ``sup_T |S - L o psi|``. The hull gap shrinks about 4x.
+  the same N and w have their own Bernstein coefficients, obtained from T's by
+  de Casteljau subdivision (:func:`subdivision`: exact float64 matrices with convex
+  rows); the sub-triangles cover T, so the largest of their bounds bounds
+  ``sup_T |S - L o psi|``. The hull gap shrinks about 4x.
 
 Floating point: not proven
 --------------------------
@@ -104,7 +105,9 @@ largest ``max_i |A_i| + |w| max_i |M_i|`` over the samples) and subtracts
 ``ROUNDING * |inverse|_inf * max |w|`` from every ``W_l``, with
 ``rounding = ROUNDING + (K + 8) u`` (``ROUNDING = 64 * 2.2e-16``; the ``(K + 8) u``
 term, u the unit round-off, covers the K-term sums of the inverse multiplication
-computed in any order, as the kernel lets the compiler reorder and fuse them).
+computed in any order, as the kernel lets the compiler reorder and fuse them);
+sub-triangle coefficients (convex combinations of T's) carry T's allowance plus
+``(K + 8) u`` of the largest coefficient for their own sums.
 That allowance is an engineering margin, not part of
 the proof: it assumes every sample is within ``ROUNDING * m`` of its exact value,
 which is not shown (``m`` uses computed values, which can be smaller than the
@@ -150,6 +153,39 @@ def lattice(n: int) -> tuple[np.ndarray, np.ndarray, float]:
     colloc = powers * coef[None, :]
     inverse = np.linalg.inv(colloc)
     return bary, inverse, float(np.abs(inverse).sum(axis=1).max())
+
+
+@lru_cache(maxsize=32)
+def subdivision(n: int) -> np.ndarray:
+    """Midpoint-subdivision matrices of the degree-n triangular Bernstein basis.
+
+    Returns (4, K, K): row l of ``subdivision(n)[j]`` holds the weights that turn the
+    coefficients on T (index order of :func:`lattice`) into coefficient l on the
+    sub-triangle ``_SUBS[j]``: the blossom ``P(a^i, b^j, c^k)`` at its corners a, b, c,
+    computed by de Casteljau steps on unit coefficient vectors. Every weight is a
+    dyadic rational with denominator <= 2^n, and every intermediate of the steps too,
+    so the float64 matrices are exact (n <= 50); the rows are convex weights.
+    """
+    idx = [(i, j, n - i - j) for i in range(n, -1, -1) for j in range(n - i, -1, -1)]
+    k_count = len(idx)
+    out = np.empty((4, k_count, k_count))
+    for s_j, corners in enumerate(_SUBS):
+        for row, counts in enumerate(idx):
+            # coefficient arrays by multi-index, every one a K-vector of weights
+            level = {m: np.eye(k_count)[l] for l, m in enumerate(idx)}
+            degree = n
+            for corner, times in zip(corners, counts, strict=True):
+                for _ in range(times):  # one de Casteljau step at this corner
+                    degree -= 1
+                    level = {
+                        (i, j, degree - i - j): corner[0] * level[(i + 1, j, degree - i - j)]
+                        + corner[1] * level[(i, j + 1, degree - i - j)]
+                        + corner[2] * level[(i, j, degree - i - j + 1)]
+                        for i in range(degree + 1)
+                        for j in range(degree - i + 1)
+                    }
+            out[s_j, row] = level[(0, 0, 0)]
+    return out
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -213,12 +249,14 @@ def _bound_one(
     bubble,
     split_above,
     estimate_above,
+    subdivision,
     cu,
     cv,
     bu,
     bv,
     values,
     edge_t,
+    coef,
 ):  # pragma: no cover - compiled
     """The bound of one triangle (see :func:`triangle_bounds`); scratch arrays passed in."""
     u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
@@ -282,7 +320,7 @@ def _bound_one(
                     scale = min(scale, m / (-4.5 * beta))
             scale *= 0.999  # stay strictly inside: the check below is exact in reals
             beta0, beta1, beta2 = beta0 * scale, beta1 * scale, -(beta0 + beta1) * scale
-    worst, sampled = _hull(
+    worst, sampled, slack, wslack = _hull(
         nets,
         iu,
         iv,
@@ -307,6 +345,7 @@ def _bound_one(
         beta1,
         beta2,
         _WHOLE,
+        coef,
     )
     if worst > split_above:
         if worst < np.inf and estimate_above > 0.0:
@@ -318,37 +357,7 @@ def _bound_one(
                 return guess
         # tighter: the same function on the four midpoint sub-triangles (the hull gap
         # shrinks 4x); the sub-triangles cover T, so the largest of their bounds holds
-        worst = 0.0
-        for j in range(4):
-            worst = max(
-                worst,
-                _hull(
-                    nets,
-                    iu,
-                    iv,
-                    u0,
-                    du,
-                    v0,
-                    dv,
-                    prm,
-                    cor,
-                    bary,
-                    inverse,
-                    inv_norm,
-                    rounding,
-                    cu,
-                    cv,
-                    bu,
-                    bv,
-                    values,
-                    edge_t,
-                    bubble,
-                    beta0,
-                    beta1,
-                    beta2,
-                    _SUBS[j],
-                )[0],
-            )
+        worst = _split_hull(coef, subdivision, slack, wslack)
     return worst
 
 
@@ -378,11 +387,14 @@ def _hull(
     beta1,
     beta2,
     sub,
+    coef,
 ):  # pragma: no cover - compiled
     """``max_l |C_l| / W_l`` of ``N = A - w L o psi`` on the sub-triangle ``sub`` of T,
-    and ``max_k |N / w|`` at its lattice points (the true error there, a lower bound).
+    ``max_k |N / w|`` at its lattice points (the true error there, a lower bound) and
+    the rounding allowances of the coefficients (on ``|C_l|`` and on ``W_l``).
 
-    sub : (3, 3) barycentric coordinates (in T) of the sub-triangle's corners.
+    sub : (3, 3) barycentric coordinates (in T) of the sub-triangle's corners;
+    coef : (4, K) scratch, filled with the Bernstein coefficients of N and w.
     """
     k_count = bary.shape[0]
     magnitude = 0.0
@@ -433,12 +445,53 @@ def _hull(
             c1 += a * values[1, k]
             c2 += a * values[2, k]
             cw += a * values[3, k]
+        coef[0, l] = c0
+        coef[1, l] = c1
+        coef[2, l] = c2
+        coef[3, l] = cw
         cw -= wslack
         if cw <= 0.0:
-            return np.inf, sampled
-        ratio = (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw
-        worst = max(worst, ratio)
-    return worst, sampled
+            worst = np.inf
+        elif worst < np.inf:
+            worst = max(worst, (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw)
+    return worst, sampled, slack, wslack
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FAST)
+def _split_hull(coef, subdivision, slack, wslack):  # pragma: no cover - compiled
+    """``max_l |C_l| / W_l`` over the four midpoint sub-triangles, from T's coefficients.
+
+    coef : (4, K) Bernstein coefficients of N (3 components) and w on T;
+    subdivision : (4, K, K) the exact midpoint-subdivision matrices (:func:`subdivision`),
+    so ``subdivision[j] @ coef[c]`` are the coefficients on sub-triangle j. Their rows
+    are convex weights (de Casteljau), so the coefficients' own error (``slack``,
+    ``wslack``) carries over unamplified; the K-term sums add ``(K + 8) u`` of the
+    largest coefficient.
+    """
+    k_count = coef.shape[1]
+    cmax = 0.0
+    wcmax = 0.0
+    for l in range(k_count):
+        cmax = max(cmax, np.sqrt(coef[0, l] ** 2 + coef[1, l] ** 2 + coef[2, l] ** 2))
+        wcmax = max(wcmax, abs(coef[3, l]))
+    sums = (k_count + 8) * 2.220446049250313e-16
+    slack = slack + sums * cmax
+    wslack = wslack + sums * wcmax
+    worst = 0.0
+    for j in range(4):
+        for l in range(k_count):
+            c0 = c1 = c2 = cw = 0.0
+            for m in range(k_count):
+                a = subdivision[j, l, m]
+                c0 += a * coef[0, m]
+                c1 += a * coef[1, m]
+                c2 += a * coef[2, m]
+                cw += a * coef[3, m]
+            cw -= wslack
+            if cw <= 0.0:
+                return np.inf
+            worst = max(worst, (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw)
+    return worst
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -471,6 +524,7 @@ def _bounds_range(
     bubble,
     split_above,
     estimate_above,
+    subdivision,
 ):  # pragma: no cover - compiled
     """``out[t]`` for triangles ``first <= t < last`` (own scratch arrays)."""
     p = nets.shape[2] - 1
@@ -480,6 +534,7 @@ def _bounds_range(
     bu = np.empty(p + 1)
     bv = np.empty(q + 1)
     values = np.empty((4, bary.shape[0]))
+    coef = np.empty((4, bary.shape[0]))
     edge_t = np.empty(3)
     for t in range(first, last):
         out[t] = _bound_one(
@@ -498,12 +553,14 @@ def _bounds_range(
             bubble,
             split_above,
             estimate_above,
+            subdivision,
             cu,
             cv,
             bu,
             bv,
             values,
             edge_t,
+            coef,
         )
 
 
@@ -524,6 +581,7 @@ def _bounds_parallel(
     bubble,
     split_above,
     estimate_above,
+    subdivision,
 ):  # pragma: no cover - compiled
     n = params.shape[0]
     out = np.empty(n)
@@ -548,6 +606,7 @@ def _bounds_parallel(
             bubble,
             split_above,
             estimate_above,
+            subdivision,
         )
     return out
 
@@ -569,6 +628,7 @@ def _bounds_serial(
     bubble,
     split_above,
     estimate_above,
+    subdivision,
 ):  # pragma: no cover - compiled
     out = np.empty(params.shape[0])
     _bounds_range(
@@ -590,6 +650,7 @@ def _bounds_serial(
         bubble,
         split_above,
         estimate_above,
+        subdivision,
     )
     return out
 
@@ -661,6 +722,7 @@ def triangle_bounds(
         bubble,
         float(split_above),
         float(estimate_above),
+        subdivision(n),
     )
     limit = nb.config.NUMBA_NUM_THREADS
     if threads is not None:

@@ -64,3 +64,22 @@ def test_single_threaded_mesh_is_certified_by_the_meter(two_sided):
     assert measure(s, mesh, samples=3000).hausdorff <= mesh.stats["error_bound"]
     again = tessellate(STUDY_SHAPES["bullet"](), 0.005, two_sided=two_sided)
     assert again.triangles == mesh.triangles
+
+
+@pytest.mark.parametrize("n", [1, 2, 6, 9])
+def test_subdivision_matrices_match_collocation_on_the_sub_triangles(n):
+    """subdivision(n)[j] @ C == the coefficients fitted to the polynomial's values at the
+    sub-triangle's own lattice (an independent route: evaluate, then invert)."""
+    from math import factorial
+
+    bary, inverse, _ = certify.lattice(n)
+    idx = np.rint(bary * n).astype(int)
+    multinomial = np.array([factorial(n) / np.prod([factorial(x) for x in m]) for m in idx])
+    subs = certify.subdivision(n)
+    rng = np.random.default_rng(7)
+    coef = rng.normal(size=(len(idx), 3))
+    for j, corners in enumerate(certify._SUBS):
+        points = bary @ corners  # the sub-triangle's lattice, in T's barycentrics
+        basis = multinomial * np.prod(points[:, None, :] ** idx[None, :, :], axis=2)
+        np.testing.assert_allclose(subs[j] @ coef, inverse @ (basis @ coef), atol=1e-9)
+        assert np.all(subs[j] >= 0) and np.allclose(subs[j].sum(axis=1), 1.0, atol=0)
