@@ -580,6 +580,40 @@ class _Context:
 
 
 @nb.njit(cache=True, nogil=True)
+def _size_field(
+    sqrt_e, sqrt_g, h_uu, h_vv, radius, big, corr_u, corr_v, sigma, offset, stretch
+):  # pragma: no cover - compiled
+    """Target 3-D sizes (h_u, h_v) on the fine grid before gradation, in one pass.
+
+    Strip height ``1.5 R`` and row spacing ``sqrt(3) R`` in the metric, capped at the
+    object's size, divided by the correction factors; two-sided (``offset`` > 0):
+    times ``sqrt(1 + offset |sigma|)`` (a straddling triangle may sag by that much
+    more); where a parameter direction collapses (poles) the sizes mean nothing and
+    are set to ``big`` (the gradation fills them in from the neighbours); finally
+    each is kept within ``stretch`` of the other (no slivers).
+    """
+    nu, nv = sqrt_e.shape
+    h_u = np.empty((nu, nv))
+    h_v = np.empty((nu, nv))
+    root3 = math.sqrt(3.0)
+    for i in range(nu):
+        for j in range(nv):
+            a = sqrt_e[i, j] * 1.5 * radius / math.sqrt(h_uu[i, j]) if h_uu[i, j] > 0 else big
+            b = sqrt_g[i, j] * root3 * radius / math.sqrt(h_vv[i, j]) if h_vv[i, j] > 0 else big
+            a = min(a, big) / corr_u[i, j]
+            b = min(b, big) / corr_v[i, j]
+            if offset > 0.0:
+                grow = math.sqrt(1.0 + offset * abs(sigma[i, j]))
+                a, b = a * grow, b * grow
+            se, sg = sqrt_e[i, j], sqrt_g[i, j]
+            if min(se, sg) <= 1e-9 * (se + sg + 1e-300):
+                a, b = big, big
+            h_u[i, j] = min(a, stretch * b)
+            h_v[i, j] = min(b, stretch * a)
+    return h_u, h_v
+
+
+@nb.njit(cache=True, nogil=True)
 def _grade(h, du_len, dv_len, rate, periodic_v):  # pragma: no cover - compiled
     """Limit size growth: ``h(x) <= h(y) + rate * |x - y|`` between grid neighbours (3-D)."""
     h = h.copy()
@@ -640,23 +674,20 @@ class _RowBuilder:
 
     def _sizes(self) -> tuple[np.ndarray, np.ndarray]:
         c = self.ctx
-        big = c.scale
-        with np.errstate(divide="ignore", invalid="ignore"):
-            h_u = np.where(c.h_uu > 0, c.sqrt_e * 1.5 * self.radius / np.sqrt(c.h_uu), big)
-            h_v = np.where(
-                c.h_vv > 0, c.sqrt_g * math.sqrt(3.0) * self.radius / np.sqrt(c.h_vv), big
-            )
-        h_u = np.minimum(h_u, big) / self.corr_u
-        h_v = np.minimum(h_v, big) / self.corr_v
-        if self.two_sided:  # a straddling triangle may sag by (1 + OFFSET |sigma|) eps
-            grow = np.sqrt(1.0 + two_sided.OFFSET * np.abs(c.sigma))
-            h_u, h_v = h_u * grow, h_v * grow
-        # where a parameter direction collapses (poles) the sizes mean nothing: let the
-        # gradation below fill them in from the neighbours
-        degenerate = np.minimum(c.sqrt_e, c.sqrt_g) <= 1e-9 * (c.sqrt_e + c.sqrt_g + 1e-300)
-        h_u = np.where(degenerate, big, h_u)
-        h_v = np.where(degenerate, big, h_v)
-        h_u, h_v = np.minimum(h_u, MAX_STRETCH * h_v), np.minimum(h_v, MAX_STRETCH * h_u)
+        sigma = c.sigma if self.two_sided else np.zeros((1, 1))
+        h_u, h_v = _size_field(
+            c.sqrt_e,
+            c.sqrt_g,
+            c.h_uu,
+            c.h_vv,
+            self.radius,
+            c.scale,
+            self.corr_u,
+            self.corr_v,
+            sigma,
+            two_sided.OFFSET if self.two_sided else 0.0,
+            MAX_STRETCH,
+        )
         h_u = _grade(h_u, c.du_len, c.dv_len, GRADATION, c.closed_v)
         h_v = _grade(h_v, c.du_len, c.dv_len, GRADATION, c.closed_v)
         return h_u, h_v
