@@ -161,31 +161,44 @@ def subdivision(n: int) -> np.ndarray:
 
     Returns (4, K, K): row l of ``subdivision(n)[j]`` holds the weights that turn the
     coefficients on T (index order of :func:`lattice`) into coefficient l on the
-    sub-triangle ``_SUBS[j]``: the blossom ``P(a^i, b^j, c^k)`` at its corners a, b, c,
-    computed by de Casteljau steps on unit coefficient vectors. Every weight is a
-    dyadic rational with denominator <= 2^n, and every intermediate of the steps too,
-    so the float64 matrices are exact (n <= 50); the rows are convex weights.
+    sub-triangle ``_SUBS[j]`` (the blossom at its corners, i.e. de Casteljau
+    subdivision). Every weight is a dyadic rational ``k / 2^n`` (the corners'
+    barycentric coordinates are 0, 1/2 or 1), so the matrices are computed as
+    ``inverse @ basis`` (values of the basis on the sub-triangle's lattice, then the
+    collocation inverse) and rounded to the nearest multiple of ``2^-n``: exact as
+    long as the float error stays below ``2^-(n+1)``, which is checked (it is below
+    1e-9 of that for every degree the tessellator uses). The rows are convex weights.
     """
-    idx = [(i, j, n - i - j) for i in range(n, -1, -1) for j in range(n - i, -1, -1)]
-    k_count = len(idx)
-    out = np.empty((4, k_count, k_count))
-    for s_j, corners in enumerate(_SUBS):
-        for row, counts in enumerate(idx):
-            # coefficient arrays by multi-index, every one a K-vector of weights
-            level = {m: np.eye(k_count)[l] for l, m in enumerate(idx)}
-            degree = n
-            for corner, times in zip(corners, counts, strict=True):
-                for _ in range(times):  # one de Casteljau step at this corner
-                    degree -= 1
-                    level = {
-                        (i, j, degree - i - j): corner[0] * level[(i + 1, j, degree - i - j)]
-                        + corner[1] * level[(i, j + 1, degree - i - j)]
-                        + corner[2] * level[(i, j, degree - i - j + 1)]
-                        for i in range(degree + 1)
-                        for j in range(degree - i + 1)
-                    }
-            out[s_j, row] = level[(0, 0, 0)]
+    bary, inverse, _ = lattice(n)
+    idx = np.rint(bary * n).astype(int)
+    coef = np.array(
+        [factorial(n) / (factorial(a) * factorial(b) * factorial(c)) for a, b, c in idx]
+    )
+    out = np.empty((4, len(idx), len(idx)))
+    grid = float(2**n)
+    for j, corners in enumerate(_SUBS):
+        points = bary @ corners  # the sub-triangle's lattice in T's barycentrics
+        with np.errstate(invalid="ignore"):
+            powers = np.prod(
+                np.where(idx[None, :, :] == 0, 1.0, points[:, None, :] ** idx[None, :, :]), axis=2
+            )
+        scaled = (inverse @ (powers * coef[None, :])) * grid
+        exact = np.rint(scaled)
+        if np.abs(scaled - exact).max() > 0.25 or np.any(exact < 0):
+            raise ArithmeticError(f"subdivision: degree {n} is too high for float64")
+        out[j] = exact / grid
+    if np.any(out.sum(axis=2) != 1.0):
+        raise ArithmeticError(f"subdivision: degree {n} rows do not sum to 1")
     return out
+
+
+def _subdivision_or_none(n: int) -> np.ndarray:
+    """:func:`subdivision`, or a (4, 0, 0) placeholder where float64 cannot hold it
+    exactly (the kernel then re-collocates on each sub-triangle, as it always may)."""
+    try:
+        return subdivision(n)
+    except ArithmeticError:
+        return np.zeros((4, 0, 0))
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -357,7 +370,40 @@ def _bound_one(
                 return guess
         # tighter: the same function on the four midpoint sub-triangles (the hull gap
         # shrinks 4x); the sub-triangles cover T, so the largest of their bounds holds
-        worst = _split_hull(coef, subdivision, slack, wslack)
+        if subdivision.shape[1] == coef.shape[1]:  # from T's coefficients
+            return _split_hull(coef, subdivision, slack, wslack)
+        worst = 0.0  # no exact matrices at this degree: collocation on each sub-triangle
+        for j in range(4):
+            worst = max(
+                worst,
+                _hull(
+                    nets,
+                    iu,
+                    iv,
+                    u0,
+                    du,
+                    v0,
+                    dv,
+                    prm,
+                    cor,
+                    bary,
+                    inverse,
+                    inv_norm,
+                    rounding,
+                    cu,
+                    cv,
+                    bu,
+                    bv,
+                    values,
+                    edge_t,
+                    bubble,
+                    beta0,
+                    beta1,
+                    beta2,
+                    _SUBS[j],
+                    coef,
+                )[0],
+            )
     return worst
 
 
@@ -722,7 +768,7 @@ def triangle_bounds(
         bubble,
         float(split_above),
         float(estimate_above),
-        subdivision(n),
+        _subdivision_or_none(n),
     )
     limit = nb.config.NUMBA_NUM_THREADS
     if threads is not None:

@@ -66,7 +66,7 @@ def test_single_threaded_mesh_is_certified_by_the_meter(two_sided):
     assert again.triangles == mesh.triangles
 
 
-@pytest.mark.parametrize("n", [1, 2, 6, 9])
+@pytest.mark.parametrize("n", [1, 2, 6, 9, 14])
 def test_subdivision_matrices_match_collocation_on_the_sub_triangles(n):
     """subdivision(n)[j] @ C == the coefficients fitted to the polynomial's values at the
     sub-triangle's own lattice (an independent route: evaluate, then invert)."""
@@ -83,3 +83,16 @@ def test_subdivision_matrices_match_collocation_on_the_sub_triangles(n):
         basis = multinomial * np.prod(points[:, None, :] ** idx[None, :, :], axis=2)
         np.testing.assert_allclose(subs[j] @ coef, inverse @ (basis @ coef), atol=1e-9)
         assert np.all(subs[j] >= 0) and np.allclose(subs[j].sum(axis=1), 1.0, atol=0)
+
+
+def test_degrees_without_exact_matrices_fall_back_to_collocation(monkeypatch):
+    """Too high a degree for exact float64 matrices: refused by subdivision(), and the
+    kernel re-collocates on the sub-triangles instead, with the same bounds."""
+    with pytest.raises(ArithmeticError, match="degree 25"):
+        certify.subdivision(25)
+    patches, pu, pv, prm, cor = _first_placement("hourglass", 0.01, True)
+    kw = {"bubble": True, "split_above": 0.0, "threads": 1}
+    fast = certify.triangle_bounds(patches, pu, pv, prm, cor, **kw)
+    monkeypatch.setattr(certify, "_subdivision_or_none", lambda n: np.zeros((4, 0, 0)))
+    slow = certify.triangle_bounds(patches, pu, pv, prm, cor, **kw)
+    np.testing.assert_allclose(fast, slow, rtol=1e-8)
