@@ -91,9 +91,10 @@ Variants used by the kernel (each keeps the theorem):
   W_l``; psi onto T makes ``L o psi`` onto the flat triangle, which the
   mesh -> surface half of the Hausdorff bound needs (:mod:`tessellator.two_sided`).
 * Subdivision (``split_above``): on each of the four midpoint sub-triangles of T
-  the same N and w have their own Bernstein coefficients (collocation on the
-  sub-triangle's lattice); the sub-triangles cover T, so the largest of their
-  bounds bounds ``sup_T |S - L o psi|``. The hull gap shrinks about 4x.
+  the same N and w have their own Bernstein coefficients, obtained from T's by
+  de Casteljau subdivision (:func:`subdivision`: exact float64 matrices with convex
+  rows); the sub-triangles cover T, so the largest of their bounds bounds
+  ``sup_T |S - L o psi|``. The hull gap shrinks about 4x.
 
 Floating point: not proven
 --------------------------
@@ -104,7 +105,9 @@ largest ``max_i |A_i| + |w| max_i |M_i|`` over the samples) and subtracts
 ``ROUNDING * |inverse|_inf * max |w|`` from every ``W_l``, with
 ``rounding = ROUNDING + (K + 8) u`` (``ROUNDING = 64 * 2.2e-16``; the ``(K + 8) u``
 term, u the unit round-off, covers the K-term sums of the inverse multiplication
-computed in any order, as the kernel lets the compiler reorder and fuse them).
+computed in any order, as the kernel lets the compiler reorder and fuse them);
+sub-triangle coefficients (convex combinations of T's) carry T's allowance plus
+``(K + 8) u`` of the largest coefficient for their own sums.
 That allowance is an engineering margin, not part of
 the proof: it assumes every sample is within ``ROUNDING * m`` of its exact value,
 which is not shown (``m`` uses computed values, which can be smaller than the
@@ -150,6 +153,52 @@ def lattice(n: int) -> tuple[np.ndarray, np.ndarray, float]:
     colloc = powers * coef[None, :]
     inverse = np.linalg.inv(colloc)
     return bary, inverse, float(np.abs(inverse).sum(axis=1).max())
+
+
+@lru_cache(maxsize=32)
+def subdivision(n: int) -> np.ndarray:
+    """Midpoint-subdivision matrices of the degree-n triangular Bernstein basis.
+
+    Returns (4, K, K): row l of ``subdivision(n)[j]`` holds the weights that turn the
+    coefficients on T (index order of :func:`lattice`) into coefficient l on the
+    sub-triangle ``_SUBS[j]`` (the blossom at its corners, i.e. de Casteljau
+    subdivision). Every weight is a dyadic rational ``k / 2^n`` (the corners'
+    barycentric coordinates are 0, 1/2 or 1), so the matrices are computed as
+    ``inverse @ basis`` (values of the basis on the sub-triangle's lattice, then the
+    collocation inverse) and rounded to the nearest multiple of ``2^-n``: exact as
+    long as the float error stays below ``2^-(n+1)``, which is checked (it is below
+    1e-9 of that for every degree the tessellator uses). The rows are convex weights.
+    """
+    bary, inverse, _ = lattice(n)
+    idx = np.rint(bary * n).astype(int)
+    coef = np.array(
+        [factorial(n) / (factorial(a) * factorial(b) * factorial(c)) for a, b, c in idx]
+    )
+    out = np.empty((4, len(idx), len(idx)))
+    grid = float(2**n)
+    for j, corners in enumerate(_SUBS):
+        points = bary @ corners  # the sub-triangle's lattice in T's barycentrics
+        with np.errstate(invalid="ignore"):
+            powers = np.prod(
+                np.where(idx[None, :, :] == 0, 1.0, points[:, None, :] ** idx[None, :, :]), axis=2
+            )
+        scaled = (inverse @ (powers * coef[None, :])) * grid
+        exact = np.rint(scaled)
+        if np.abs(scaled - exact).max() > 0.25 or np.any(exact < 0):
+            raise ArithmeticError(f"subdivision: degree {n} is too high for float64")
+        out[j] = exact / grid
+    if np.any(out.sum(axis=2) != 1.0):
+        raise ArithmeticError(f"subdivision: degree {n} rows do not sum to 1")
+    return out
+
+
+def _subdivision_or_none(n: int) -> np.ndarray:
+    """:func:`subdivision`, or a (4, 0, 0) placeholder where float64 cannot hold it
+    exactly (the kernel then re-collocates on each sub-triangle, as it always may)."""
+    try:
+        return subdivision(n)
+    except ArithmeticError:
+        return np.zeros((4, 0, 0))
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -212,12 +261,15 @@ def _bound_one(
     reparam,
     bubble,
     split_above,
+    estimate_above,
+    subdivision,
     cu,
     cv,
     bu,
     bv,
     values,
     edge_t,
+    coef,
 ):  # pragma: no cover - compiled
     """The bound of one triangle (see :func:`triangle_bounds`); scratch arrays passed in."""
     u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
@@ -281,7 +333,7 @@ def _bound_one(
                     scale = min(scale, m / (-4.5 * beta))
             scale *= 0.999  # stay strictly inside: the check below is exact in reals
             beta0, beta1, beta2 = beta0 * scale, beta1 * scale, -(beta0 + beta1) * scale
-    worst = _hull(
+    worst, sampled, slack, wslack = _hull(
         nets,
         iu,
         iv,
@@ -306,11 +358,21 @@ def _bound_one(
         beta1,
         beta2,
         _WHOLE,
+        coef,
     )
     if worst > split_above:
+        if worst < np.inf and estimate_above > 0.0:
+            # what the split below would give, about: the hull gap over the true error
+            # shrinks about 4x; far above the limit, the estimate is returned instead
+            # (the piece fails either way; only the size of its correction depends on it)
+            guess = sampled + 0.25 * (worst - sampled)
+            if guess > estimate_above * split_above:
+                return guess
         # tighter: the same function on the four midpoint sub-triangles (the hull gap
         # shrinks 4x); the sub-triangles cover T, so the largest of their bounds holds
-        worst = 0.0
+        if subdivision.shape[1] == coef.shape[1]:  # from T's coefficients
+            return _split_hull(coef, subdivision, slack, wslack)
+        worst = 0.0  # no exact matrices at this degree: collocation on each sub-triangle
         for j in range(4):
             worst = max(
                 worst,
@@ -339,7 +401,8 @@ def _bound_one(
                     beta1,
                     beta2,
                     _SUBS[j],
-                ),
+                    coef,
+                )[0],
             )
     return worst
 
@@ -370,14 +433,19 @@ def _hull(
     beta1,
     beta2,
     sub,
+    coef,
 ):  # pragma: no cover - compiled
-    """``max_l |C_l| / W_l`` of ``N = A - w L o psi`` on the sub-triangle ``sub`` of T.
+    """``max_l |C_l| / W_l`` of ``N = A - w L o psi`` on the sub-triangle ``sub`` of T,
+    ``max_k |N / w|`` at its lattice points (the true error there, a lower bound) and
+    the rounding allowances of the coefficients (on ``|C_l|`` and on ``W_l``).
 
-    sub : (3, 3) barycentric coordinates (in T) of the sub-triangle's corners.
+    sub : (3, 3) barycentric coordinates (in T) of the sub-triangle's corners;
+    coef : (4, K) scratch, filled with the Bernstein coefficients of N and w.
     """
     k_count = bary.shape[0]
     magnitude = 0.0
     wmax = 0.0
+    sampled = 0.0
     for k in range(k_count):
         b0 = bary[k, 0] * sub[0, 0] + bary[k, 1] * sub[1, 0] + bary[k, 2] * sub[2, 0]
         b1 = bary[k, 0] * sub[0, 1] + bary[k, 1] * sub[1, 1] + bary[k, 2] * sub[2, 1]
@@ -404,6 +472,11 @@ def _hull(
         values[1, k] = hy - hw * ly
         values[2, k] = hz - hw * lz
         values[3, k] = hw
+        if hw > 0.0:  # the true error at this lattice point (a lower bound of the sup)
+            sampled = max(
+                sampled,
+                np.sqrt(values[0, k] ** 2 + values[1, k] ** 2 + values[2, k] ** 2) / hw,
+            )
         m = max(abs(hx), abs(hy), abs(hz)) + abs(hw) * max(abs(lx), abs(ly), abs(lz))
         magnitude = max(magnitude, m)
         wmax = max(wmax, abs(hw))
@@ -418,16 +491,70 @@ def _hull(
             c1 += a * values[1, k]
             c2 += a * values[2, k]
             cw += a * values[3, k]
+        coef[0, l] = c0
+        coef[1, l] = c1
+        coef[2, l] = c2
+        coef[3, l] = cw
         cw -= wslack
         if cw <= 0.0:
-            return np.inf
-        ratio = (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw
-        worst = max(worst, ratio)
+            worst = np.inf
+        elif worst < np.inf:
+            worst = max(worst, (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw)
+    return worst, sampled, slack, wslack
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FAST)
+def _split_hull(coef, subdivision, slack, wslack):  # pragma: no cover - compiled
+    """``max_l |C_l| / W_l`` over the four midpoint sub-triangles, from T's coefficients.
+
+    coef : (4, K) Bernstein coefficients of N (3 components) and w on T;
+    subdivision : (4, K, K) the exact midpoint-subdivision matrices (:func:`subdivision`),
+    so ``subdivision[j] @ coef[c]`` are the coefficients on sub-triangle j. Their rows
+    are convex weights (de Casteljau), so the coefficients' own error (``slack``,
+    ``wslack``) carries over unamplified; the K-term sums add ``(K + 8) u`` of the
+    largest coefficient.
+    """
+    k_count = coef.shape[1]
+    cmax = 0.0
+    wcmax = 0.0
+    for l in range(k_count):
+        cmax = max(cmax, np.sqrt(coef[0, l] ** 2 + coef[1, l] ** 2 + coef[2, l] ** 2))
+        wcmax = max(wcmax, abs(coef[3, l]))
+    sums = (k_count + 8) * 2.220446049250313e-16
+    slack = slack + sums * cmax
+    wslack = wslack + sums * wcmax
+    worst = 0.0
+    for j in range(4):
+        for l in range(k_count):
+            c0 = c1 = c2 = cw = 0.0
+            for m in range(k_count):
+                a = subdivision[j, l, m]
+                c0 += a * coef[0, m]
+                c1 += a * coef[1, m]
+                c2 += a * coef[2, m]
+                cw += a * coef[3, m]
+            cw -= wslack
+            if cw <= 0.0:
+                return np.inf
+            worst = max(worst, (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw)
     return worst
 
 
-@nb.njit(cache=True, nogil=True, parallel=True)
-def _bounds_kernel(
+@nb.njit(cache=True, nogil=True, inline="always")
+def _binomials(n):  # pragma: no cover - compiled
+    out = np.empty(n + 1)
+    for i in range(n + 1):
+        out[i] = 1.0
+        for j in range(i):
+            out[i] = out[i] * (n - j) / (j + 1)
+    return out
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _bounds_range(
+    out,
+    first,
+    last,
     nets,
     u_int,
     v_int,
@@ -442,52 +569,141 @@ def _bounds_kernel(
     reparam,
     bubble,
     split_above,
+    estimate_above,
+    subdivision,
 ):  # pragma: no cover - compiled
+    """``out[t]`` for triangles ``first <= t < last`` (own scratch arrays)."""
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
-    k_count = bary.shape[0]
-    cu = np.empty(p + 1)
-    cv = np.empty(q + 1)
-    for i in range(p + 1):
-        cu[i] = 1.0
-        for j in range(i):
-            cu[i] = cu[i] * (p - j) / (j + 1)
-    for i in range(q + 1):
-        cv[i] = 1.0
-        for j in range(i):
-            cv[i] = cv[i] * (q - j) / (j + 1)
+    cu = _binomials(p)
+    cv = _binomials(q)
+    bu = np.empty(p + 1)
+    bv = np.empty(q + 1)
+    values = np.empty((4, bary.shape[0]))
+    coef = np.empty((4, bary.shape[0]))
+    edge_t = np.empty(3)
+    for t in range(first, last):
+        out[t] = _bound_one(
+            nets,
+            u_int,
+            v_int,
+            patch_u[t],
+            patch_v[t],
+            params[t],
+            corners[t],
+            bary,
+            inverse,
+            inv_norm,
+            rounding,
+            reparam,
+            bubble,
+            split_above,
+            estimate_above,
+            subdivision,
+            cu,
+            cv,
+            bu,
+            bv,
+            values,
+            edge_t,
+            coef,
+        )
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _bounds_parallel(
+    nets,
+    u_int,
+    v_int,
+    patch_u,
+    patch_v,
+    params,
+    corners,
+    bary,
+    inverse,
+    inv_norm,
+    rounding,
+    reparam,
+    bubble,
+    split_above,
+    estimate_above,
+    subdivision,
+):  # pragma: no cover - compiled
     n = params.shape[0]
     out = np.empty(n)
     chunks = (n + _CHUNK - 1) // _CHUNK
     for c in nb.prange(chunks):
-        bu = np.empty(p + 1)
-        bv = np.empty(q + 1)
-        values = np.empty((4, k_count))
-        edge_t = np.empty(3)
-        for t in range(c * _CHUNK, min(n, (c + 1) * _CHUNK)):
-            out[t] = _bound_one(
-                nets,
-                u_int,
-                v_int,
-                patch_u[t],
-                patch_v[t],
-                params[t],
-                corners[t],
-                bary,
-                inverse,
-                inv_norm,
-                rounding,
-                reparam,
-                bubble,
-                split_above,
-                cu,
-                cv,
-                bu,
-                bv,
-                values,
-                edge_t,
-            )
+        _bounds_range(
+            out,
+            c * _CHUNK,
+            min(n, (c + 1) * _CHUNK),
+            nets,
+            u_int,
+            v_int,
+            patch_u,
+            patch_v,
+            params,
+            corners,
+            bary,
+            inverse,
+            inv_norm,
+            rounding,
+            reparam,
+            bubble,
+            split_above,
+            estimate_above,
+            subdivision,
+        )
     return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _bounds_serial(
+    nets,
+    u_int,
+    v_int,
+    patch_u,
+    patch_v,
+    params,
+    corners,
+    bary,
+    inverse,
+    inv_norm,
+    rounding,
+    reparam,
+    bubble,
+    split_above,
+    estimate_above,
+    subdivision,
+):  # pragma: no cover - compiled
+    out = np.empty(params.shape[0])
+    _bounds_range(
+        out,
+        0,
+        params.shape[0],
+        nets,
+        u_int,
+        v_int,
+        patch_u,
+        patch_v,
+        params,
+        corners,
+        bary,
+        inverse,
+        inv_norm,
+        rounding,
+        reparam,
+        bubble,
+        split_above,
+        estimate_above,
+        subdivision,
+    )
+    return out
+
+
+#: batches smaller than this run on the calling thread: waking the thread pool costs
+#: more than it saves (measured: 80 triangles, 0.65 ms serial against 2.4 ms on 2 threads)
+PARALLEL_MIN = 1024
 
 
 def triangle_bounds(
@@ -499,6 +715,8 @@ def triangle_bounds(
     reparam: bool = True,
     bubble: bool = False,
     split_above: float = np.inf,
+    estimate_above: float = 0.0,
+    threads: int | None = None,
 ) -> np.ndarray:
     """Certified ``max |S - M|`` over each parameter triangle (see module docstring).
 
@@ -513,18 +731,28 @@ def triangle_bounds(
         off the surface: the tangential part of ``S - L o psi`` shrinks in the interior)
     split_above : where the bound exceeds this, bound the same ``S - L o psi`` on the
         four midpoint sub-triangles instead and take the largest (tighter, 4x the work)
+    estimate_above : > 0: a triangle whose split bound is *estimated* (sampled error
+        plus a quarter of the whole triangle's hull gap) above ``estimate_above *
+        split_above`` is not split; its entry is that estimate, not a bound (it is
+        only ever > ``split_above``: such a triangle fails a test against
+        ``split_above`` either way). 0 (default): every entry is a bound.
+    threads : at most this many numba threads (default: numba's setting,
+        ``NUMBA_NUM_THREADS``); 1 or a batch under :data:`PARALLEL_MIN` runs serially
 
     Returns
     -------
     (T,) float, upper bounds by the module's theorem (in exact arithmetic; see its
-    note on floating point), inf where the weight test fails.
+    note on floating point), inf where the weight test fails; with ``estimate_above``,
+    entries above ``estimate_above * split_above`` may be estimates (see above).
     """
     bubble = bool(bubble and reparam)
     n = patches.degree_u + patches.degree_v + (2 if reparam else 1) + (1 if bubble else 0)
     bary, inverse, inv_norm = lattice(n)
+    if estimate_above and estimate_above < 1.0:
+        raise ValueError(f"estimate_above: must be 0 or >= 1, got {estimate_above}")
     # per-sample rounding plus the reordered K-term sums (module docstring)
     rounding = ROUNDING + (bary.shape[0] + 8) * np.finfo(float).eps
-    return _bounds_kernel(
+    args = (
         np.ascontiguousarray(patches.nets),
         np.ascontiguousarray(patches.u_intervals),
         np.ascontiguousarray(patches.v_intervals),
@@ -539,7 +767,20 @@ def triangle_bounds(
         reparam,
         bubble,
         float(split_above),
+        float(estimate_above),
+        _subdivision_or_none(n),
     )
+    limit = nb.config.NUMBA_NUM_THREADS
+    if threads is not None:
+        limit = min(threads, limit)
+    if limit <= 1 or len(params) < PARALLEL_MIN:
+        return _bounds_serial(*args)
+    previous = nb.get_num_threads()
+    nb.set_num_threads(limit)
+    try:
+        return _bounds_parallel(*args)
+    finally:
+        nb.set_num_threads(previous)
 
 
 def fan_bounds(
