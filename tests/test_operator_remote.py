@@ -45,10 +45,11 @@ def test_operator_renders_remote_objects_sends_commands_and_applies_updates(tmp_
             target = script_target(world, 0)
             device = {
                 "kind": "sim",
-                "script": "press",
-                # the operator's model is 2 mm above the true ball: the hand presses deep
+                "script": "strokes",
+                # the operator's model is 2 mm above the true ball: the hand strokes deep
                 # enough to reach it while the local model pushes back (it no longer sinks
-                # in through watchdog drop-outs)
+                # in through watchdog drop-outs); pressing and sliding gives the site's
+                # stiffness estimate the penetration range it needs (one held press did not)
                 "script_args": {
                     "point": target["point"],
                     "normal": target["normal"],

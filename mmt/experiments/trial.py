@@ -113,6 +113,11 @@ OSCILLATION_LIMIT_N = 0.3
 #: (a larger sampled damper is itself unstable); operator_client.passivity's 20 N s/m
 #: default (the Falcon's rendering spec) cannot absorb what a 200 ms loop generates
 TDPA_MAX_DAMPING = 100.0
+#: the sim hand reports exact positions here (the loop's sim device rounds them to a Falcon
+#: encoder count, 38 um): the baselines were calibrated on exact positions, and with 38 um
+#: counts the tdpa baseline's velocity estimate lets it generate 30 mJ at 100 ms RTT (judged
+#: unstable) against 3.6 mJ exact (measured, 4 s trial on the table): a known limit
+HAND_RESOLUTION_M = 0.0
 SENDER_OP = "operator/exp"
 SENDER_SITE = "site/exp"
 
@@ -389,7 +394,11 @@ def run_trial(config: TrialConfig) -> TrialResult:
     up = _Link(DelayLine(link.up, int(rng_seeds[1])))
     down = _Link(DelayLine(link.down, int(rng_seeds[2])))
     hand = SimDevice(
-        standard_trajectory(surface_z, cfg.duration_s, start), dt, int(rng_seeds[3]), HandParams()
+        standard_trajectory(surface_z, cfg.duration_s, start),
+        dt,
+        int(rng_seeds[3]),
+        HandParams(),
+        resolution=HAND_RESOLUTION_M,
     )
     truth = ProxyRenderer(truth_world(cfg.scene), radius)
     mode = cfg.mode
@@ -399,11 +408,14 @@ def run_trial(config: TrialConfig) -> TrialResult:
     probes = None
     # the operator-port observer, every mode (reported): E = -sum F_held . dx (J), the
     # energy the hand put into the rest of the system; only tdpa damps (PassivityController)
-    op_pc = PassivityController(3, TDPA_MAX_DAMPING) if mode == "tdpa" else None
+    tdpa = mode == "tdpa"
+    # the classic H&R damper on the whole velocity (bound_to_force=False): the baseline as
+    # the literature has it, not the haptic loop's force-bounded variant
+    op_pc = PassivityController(3, TDPA_MAX_DAMPING, bound_to_force=False) if tdpa else None
     energy = 0.0
     held = np.zeros(3)
     x_prev = None
-    site_pc = PassivityController(3, TDPA_MAX_DAMPING) if mode == "tdpa" else None
+    site_pc = PassivityController(3, TDPA_MAX_DAMPING, bound_to_force=False) if tdpa else None
     deadband = DeadbandEncoder(cfg.deadband) if cfg.deadband > 0 else None
     hold = HoldReconstructor()
     remote_force = np.zeros(3)
