@@ -135,6 +135,8 @@ def test_adaptive_non_convergence_falls_back_to_global_and_says_so(monkeypatch):
     """With no refinement rounds allowed the adaptive proofs cannot finish: the job is no
     budget error, it is served by the global method, certified, with the reason in stats."""
     monkeypatch.setattr(adaptive, "MAX_ROUNDS", 0)
+    # and no calibrating first placement, whose corrected rows may already hold at round 1
+    monkeypatch.setattr(adaptive, "CALIBRATE", False)
     spec = JobSpec((sphere(),), 0.003, "adaptive", 200_000, False)
     outcome = run_job(spec)
     assert outcome.error is None, outcome.error

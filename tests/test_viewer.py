@@ -75,9 +75,19 @@ def orange_centroid(image: np.ndarray) -> tuple[float, float, int]:
 
 
 def wait_for(page, predicate, timeout: float = 120.0, interval: float = 0.5) -> np.ndarray:
+    from playwright.sync_api import Error as PlaywrightError
+
     deadline = time.monotonic() + timeout
     while True:
-        image = shot(page)
+        try:
+            image = shot(page)
+        except PlaywrightError:
+            # "Unable to capture screenshot" happens now and then while a busy machine's
+            # renderer is between frames: try again until the deadline
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(interval)
+            continue
         if predicate(image) or time.monotonic() > deadline:
             return image
         time.sleep(interval)
