@@ -33,6 +33,7 @@ import ctypes
 import gc
 import math
 import os
+import signal
 import sys
 import time
 import traceback
@@ -355,6 +356,10 @@ def _emit(ring: SPSCRing, kind: Event, text: str = "", obj: int = -1) -> None:
 
 def haptic_main(config: HapticProcessConfig) -> int:
     """Entry point of the haptic process (``multiprocessing`` target)."""
+    # a terminal's Ctrl-C goes to the whole process group: the loop must not die mid-tick
+    # (force left on the device, a traceback); its parent stops it with Command.STOP and,
+    # failing that, terminates it (HapticSession.close)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     events = SPSCRing.attach(config.event_ring, MESSAGE_DTYPE)
     commands = SPSCRing.attach(config.command_ring, MESSAGE_DTYPE)
     states = SPSCRing.attach(config.state_ring, STATE_DTYPE)

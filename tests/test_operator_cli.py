@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -109,3 +110,38 @@ def test_hid_without_a_device_is_a_clear_error(capsys, monkeypatch):
     monkeypatch.setattr(hidmod, "find_spacemouse", none)
     assert main(["operator", "--scene", str(DEMO), "--device", "hid"]) == 2
     assert "--device hid: no SpaceMouse found" in capsys.readouterr().err
+
+
+def test_ctrl_c_to_the_process_group_stops_the_loop_cleanly(tmp_path):
+    """A terminal's Ctrl-C reaches every process of the group, the haptic process too: it
+    must not die mid-tick (it used to: a traceback and 'haptic process exited with status
+    1'); the operator stops the loop and still writes its files."""
+    import os
+    import signal
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mmt.cli", "operator", "--device", "sim", "--scene", str(DEMO)]
+        + ["--duration", "60", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+        start_new_session=True,
+        # a shell's background job ignores SIGINT, and so would its children: restore it
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    try:
+        for line in proc.stderr:
+            if "haptic loop running" in line:
+                break
+        time.sleep(0.5)
+        os.killpg(proc.pid, signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert "Traceback" not in stderr and "haptic process exited" not in stdout + stderr
+    assert proc.returncode == 0, stdout + stderr
+    doc = json.loads((out / "metrics.json").read_text())
+    assert 0 < doc["summary"]["ticks"] < 60_000
