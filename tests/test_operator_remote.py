@@ -204,7 +204,8 @@ def test_the_mesh_process_matches_local_tessellation_reports_errors_and_can_be_a
             mesher.mesh(scene, obj)
         mesher.inner = LocalTessellation()
         # a long job, abandoned: the waiting thread gets MeshProcessError, close is quick
-        fine = obj.model_copy(update={"eps": 0.0002})
+        # (eps 5e-5: 273k triangles, about 3 s here; 2e-4 now finishes within the wait)
+        fine = obj.model_copy(update={"eps": 0.00005})
         errors = []
 
         def wait_for_it():
@@ -215,7 +216,7 @@ def test_the_mesh_process_matches_local_tessellation_reports_errors_and_can_be_a
 
         waiter = threading.Thread(target=wait_for_it)
         waiter.start()
-        time.sleep(0.5)
+        time.sleep(0.3)
         t0 = time.monotonic()
         mesher.close(timeout=0.2)
         waiter.join(10)
