@@ -300,8 +300,10 @@ def test_huge_integer_literals_are_a_client_error_not_500(app, body):
 
 # -- 4. CPU cost estimated before the job runs --------------------------------------------
 def test_a_job_over_the_cpu_budget_is_refused_early_naming_an_eps_that_fits():
-    """Adaptive sphere at eps 3e-4 takes seconds of proofs; with a 1 s budget the job is
-    refused after a short pilot (less than half the full run) with a larger eps."""
+    """Adaptive sphere at eps 3e-4 takes a while of proofs; with a quarter of that as the
+    budget the job is refused after a short pilot (less than half the full run) with a
+    larger eps. (The budget is relative: a fixed 1 s failed once the tessellator got
+    faster than that.)"""
     import time
 
     full_spec = JobSpec((sphere(),), 3e-4, "adaptive", 400_000, False)
@@ -313,11 +315,12 @@ def test_a_job_over_the_cpu_budget_is_refused_early_naming_an_eps_that_fits():
     from dataclasses import replace
 
     started = time.perf_counter()
-    refused = run_job(replace(full_spec, cpu_budget_s=1.0))
+    budget = full_s / 4
+    refused = run_job(replace(full_spec, cpu_budget_s=budget))
     refused_s = time.perf_counter() - started
     err = refused.error
     assert err is not None and err.kind == "cost" and err.field == "eps", err
-    assert err.limit == 1.0 and err.smallest_eps > 3e-4
+    assert err.limit == pytest.approx(budget) and err.smallest_eps > 3e-4
     assert f"eps {err.smallest_eps:.2g} fits" in err.message
     assert refused_s < full_s / 2
 
