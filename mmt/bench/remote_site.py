@@ -452,31 +452,31 @@ def stream_rows(seconds: float) -> list[dict]:
             )
         lat = [x * 1e3 for x in push["latencies"]]
         b50, b99 = _pct(base_lat, 50), _pct(base_lat, 99)
-        rows.append(
-            {
-                "measure": "correction latency site->operator",
-                "case": f"{len(lat)} corrections while pushing",
-                "value": _pct(lat, 50),
+
+        def latency_row(measure: str, case: str, ms: list[float]) -> dict:
+            return {
+                "measure": measure,
+                "case": case,
+                "value": _pct(ms, 50),
                 "unit": "ms p50",
-                "p99": _pct(lat, 99),
-                "max": float(np.max(lat)) if lat else None,
+                "p99": _pct(ms, 99),
+                "max": float(np.max(ms)) if ms else None,
                 "baseline": b50,
-                "ratio": _pct(lat, 50) / b50 if base_lat else None,
-                "p99_ratio": _pct(lat, 99) / b99 if base_lat else None,
+                "ratio": _pct(ms, 50) / b50 if base_lat else None,
+                "p99_ratio": _pct(ms, 99) / b99 if base_lat else None,
             }
+
+        rows.append(
+            latency_row(
+                "correction latency site->operator", f"{len(lat)} corrections while pushing", lat
+            )
         )
         rows.append(
-            {
-                "measure": "  the same, to a bare SUB process",
-                "case": f"{len(bare_lat)} corrections (the site's part)",
-                "value": _pct(bare_lat, 50),
-                "unit": "ms p50",
-                "p99": _pct(bare_lat, 99),
-                "max": float(np.max(bare_lat)) if bare_lat else None,
-                "baseline": b50,
-                "ratio": _pct(bare_lat, 50) / b50 if base_lat else None,
-                "p99_ratio": _pct(bare_lat, 99) / b99 if base_lat else None,
-            }
+            latency_row(
+                "  the same, to a bare SUB process",
+                f"{len(bare_lat)} corrections (the site's part)",
+                bare_lat,
+            )
         )
         rows.append(
             {
