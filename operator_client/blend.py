@@ -37,7 +37,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from operator_client.proxy import IO_NORMAL, IO_PROXY, ProxyRenderer, check_step_inputs
+from operator_client.proxy import (
+    IO_ACTIVE,
+    IO_NORMAL,
+    IO_PROXY,
+    ProxyRenderer,
+    check_step_inputs,
+)
 from operator_client.world import F_PRESENT, F_STIFFNESS, Material, ObjectGeometry, Pose, World
 
 
@@ -142,9 +148,31 @@ class ModelUpdater:
 
     def step(self, goal: np.ndarray, dt: float, velocity: np.ndarray | None = None) -> np.ndarray:
         """One tick with updates applied; returns the force (N), a view reused next tick."""
-        cfg = self.config
-        r = self.renderer
         goal, dt, velocity = check_step_inputs(goal, dt, velocity)
+        return self.step_checked(goal, dt, velocity)
+
+    def step_checked(
+        self, goal: np.ndarray, dt: float, velocity: np.ndarray | None = None
+    ) -> np.ndarray:
+        """:meth:`step` for inputs :func:`check_step_inputs` already returned (or that the
+        caller checked: ``goal`` a finite float64 ``(3,)``, ``dt > 0``): the haptic loop's
+        per-tick path. With nothing pending and no offset it is the renderer's tick alone."""
+        r = self.renderer
+        if not (
+            self._offset_active
+            or self._pose_targets
+            or self._geometry
+            or self._material
+            or not r.initialized
+        ):
+            raw = r.step_unchecked(goal, dt, velocity)
+            io = r.io
+            if io[IO_ACTIVE] > 0:
+                self._contact_normal[:] = io[IO_NORMAL : IO_NORMAL + 3]
+                self._contact_proxy[:] = io[IO_PROXY : IO_PROXY + 3]
+            self.output[:] = raw
+            return self.output
+        cfg = self.config
         if not r.initialized:
             r.reset(goal)
         o = self.output

@@ -41,12 +41,19 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numba as nb
 import numpy as np
 
 from operator_client.blend import BlendConfig, ModelUpdater
 from operator_client.devices import DeviceConfig, device_config
 from operator_client.devices.base import DeviceError, HapticDevice
-from operator_client.passivity import MAX_DAMPING, PassivityController
+from operator_client.passivity import (
+    MAX_DAMPING,
+    S_ALPHA,
+    S_DISSIPATED,
+    S_LAST_FORCE,
+    PassivityController,
+)
 from operator_client.proxy import IO_ACTIVE, IO_PROXY, IO_TESTS, ProxyRenderer
 from operator_client.records import (
     MESSAGE_DTYPE,
@@ -114,6 +121,53 @@ class LoopConfig:
     @property
     def period_ns(self) -> int:
         return int(round(1e9 / self.rate_hz))
+
+
+# the state record's columns as constants (compiled into fill_state_row)
+_R_TICK = S["tick"]
+_R_TIME_S = S["time_s"]
+_R_LATENESS_US = S["lateness_us"]
+_R_COMPUTE_US = S["compute_us"]
+_R_X = S["x"]
+_R_Y = S["y"]
+_R_Z = S["z"]
+_R_FX = S["fx"]
+_R_FY = S["fy"]
+_R_FZ = S["fz"]
+_R_PROXY_X = S["proxy_x"]
+_R_PROXY_Y = S["proxy_y"]
+_R_PROXY_Z = S["proxy_z"]
+_R_FLAGS = S["flags"]
+_R_CONTACTS = S["contacts"]
+_R_TESTS = S["tests"]
+_R_OFFSET_N = S["offset_n"]
+_R_MISSED = S["missed"]
+_R_DISSIPATED_J = S["dissipated_j"]
+
+
+@nb.njit(cache=True, nogil=True)
+def fill_state_row(
+    row, ticks, time_s, lateness_us, compute_us, position, force, io, flags, offset, missed, port
+):  # pragma: no cover - compiled
+    """Write one tick's :data:`STATE_DTYPE` record as its ``(STATE_WIDTH,)`` floats ``row``
+    (``io``: the renderer's, ``offset``: the blend's (3,), ``port``: the passivity state)."""
+    row[_R_TICK] = ticks
+    row[_R_TIME_S] = time_s
+    row[_R_LATENESS_US] = lateness_us
+    row[_R_COMPUTE_US] = compute_us
+    row[_R_X], row[_R_Y], row[_R_Z] = position[0], position[1], position[2]
+    row[_R_FX], row[_R_FY], row[_R_FZ] = force[0], force[1], force[2]
+    row[_R_PROXY_X] = io[IO_PROXY]
+    row[_R_PROXY_Y] = io[IO_PROXY + 1]
+    row[_R_PROXY_Z] = io[IO_PROXY + 2]
+    row[_R_FLAGS] = flags | (FLAG_PASSIVITY if port[S_ALPHA] > 0.0 else 0)
+    row[_R_CONTACTS] = io[IO_ACTIVE]
+    row[_R_TESTS] = io[IO_TESTS]
+    row[_R_OFFSET_N] = math.sqrt(
+        offset[0] * offset[0] + offset[1] * offset[1] + offset[2] * offset[2]
+    )
+    row[_R_MISSED] = missed
+    row[_R_DISSIPATED_J] = port[S_DISSIPATED]
 
 
 class Pacer:
@@ -228,6 +282,40 @@ class HapticLoop:
         self.passivity = PassivityController(
             3, config.passivity_max_damping, enabled=config.passivity
         )
+        # the per-tick path allocates nothing: a device with read_position (no velocity,
+        # no buttons) reads into one of two buffers; a finite sample becomes the position
+        self._read_position = getattr(device, "read_position", None)
+        self._watch_buttons = config.estop_button is not None or config.deadman_button is not None
+        self._sample = np.zeros(3)
+        self._row_floats = self.row.reshape(1).view(np.float64)
+
+    def _read_device(self) -> tuple[bool, bool]:
+        """Read the device; returns (device ok, e-stop input from its buttons)."""
+        try:
+            if self._read_position is not None:
+                sample = self._sample
+                fresh = self._read_position(sample)
+                buttons = 0
+            else:
+                state = self.device.read()
+                sample = state.position
+                fresh = state.fresh
+                buttons = state.buttons
+            ok = math.isfinite(sample[0]) and math.isfinite(sample[1]) and math.isfinite(sample[2])
+            if ok:
+                if self._read_position is not None:  # swap the buffers: no copy
+                    self._sample = self.position
+                    self.velocity = None
+                else:
+                    self.velocity = state.velocity
+                self.position = sample
+            if fresh:
+                self._last_fresh = self._time
+            return ok, self._watch_buttons and self._buttons_estop(buttons)
+        except DeviceError as exc:
+            self.device_errors += 1
+            self.last_device_error = str(exc)
+            return False, False
 
     def _buttons_estop(self, buttons: int) -> bool:
         cfg = self.config
@@ -236,66 +324,46 @@ class HapticLoop:
         return pressed or released
 
     def tick(self, lateness_s: float = 0.0) -> np.ndarray:
-        """One tick; returns the force sent to the device (N)."""
+        """One tick; returns the force sent to the device (N), an array reused every tick."""
         self._time += self.dt
-        device_ok = True
-        estop_input = self.estop_requested
-        try:
-            state = self.device.read()
-            pos = state.position
-            if math.isfinite(pos[0]) and math.isfinite(pos[1]) and math.isfinite(pos[2]):
-                self.position = state.position
-                self.velocity = state.velocity
-            else:
-                device_ok = False
-            if state.fresh:
-                self._last_fresh = self._time
-            estop_input = estop_input or self._buttons_estop(state.buttons)
-        except DeviceError as exc:
-            device_ok = False
-            self.device_errors += 1
-            self.last_device_error = str(exc)
+        device_ok, estop_buttons = self._read_device()
+        estop_input = self.estop_requested or estop_buttons
         if self._time - self._last_fresh > self.safety.config.device_timeout:
             device_ok = False
-        world = self.updater.world
-        mesh_ok = not world.missing
-        raw = self.updater.step(self.position, self.dt, self.velocity)
-        raw = self.passivity.step(raw, self.position, self.dt)
-        out = self.safety.filter(
-            (raw[0], raw[1], raw[2]), self.dt, lateness_s, mesh_ok, device_ok, estop_input
-        )
-        self.force[0], self.force[1], self.force[2] = out
-        self.passivity.sent(self.force)  # the energy uses what the device really got
+        updater = self.updater
+        mesh_ok = updater.world.complete
+        position = self.position
+        raw = updater.step_checked(position, self.dt, self.velocity)
+        raw = self.passivity.step_into(raw, position, self.dt)
+        force = self.force
+        self.safety.filter_into(raw, self.dt, lateness_s, mesh_ok, device_ok, estop_input, force)
+        self.passivity.state[S_LAST_FORCE : S_LAST_FORCE + 3] = force  # what the device got
         self.estop_requested = False  # latched inside the safety stage
         try:
-            self.device.set_force(self.force)
+            self.device.set_force(force)
         except DeviceError as exc:
             self.device_errors += 1
             self.last_device_error = str(exc)
         self.ticks += 1
-        return self.force
+        return force
 
     def fill_row(self, lateness_us: float, compute_us: float, missed: int) -> np.ndarray:
         """This tick's state record (0-d :data:`STATE_DTYPE`, reused every tick)."""
-        r = self.row
-        io = self.updater.renderer.io
-        position, force = self.position, self.force
-        r["tick"] = self.ticks
-        r["time_s"] = self._time
-        r["lateness_us"] = lateness_us
-        r["compute_us"] = compute_us
-        r["x"], r["y"], r["z"] = position[0], position[1], position[2]
-        r["fx"], r["fy"], r["fz"] = force[0], force[1], force[2]
-        r["proxy_x"] = io[IO_PROXY]
-        r["proxy_y"] = io[IO_PROXY + 1]
-        r["proxy_z"] = io[IO_PROXY + 2]
-        r["flags"] = self.safety.flags | (FLAG_PASSIVITY if self.passivity.alpha > 0.0 else 0)
-        r["contacts"] = io[IO_ACTIVE]
-        r["tests"] = io[IO_TESTS]
-        r["offset_n"] = self.updater.offset_magnitude
-        r["missed"] = missed
-        r["dissipated_j"] = self.passivity.dissipated
-        return r
+        fill_state_row(
+            self._row_floats,
+            self.ticks,
+            self._time,
+            lateness_us,
+            compute_us,
+            self.position,
+            self.force,
+            self.updater.renderer.io,
+            self.safety.flags,
+            self.updater.offset,
+            missed,
+            self.passivity.state,
+        )
+        return self.row
 
     def run(
         self,

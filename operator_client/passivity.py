@@ -317,6 +317,23 @@ class PassivityController:
         f = np.atleast_1d(np.asarray(force, dtype=np.float64))
         self.state[S_LAST_FORCE : S_LAST_FORCE + self.dim] = f
 
+    def step_into(self, force: np.ndarray, position: np.ndarray, dt: float) -> np.ndarray:
+        """:meth:`step` for ``(dim,)`` float64 arrays, without copies: returns the
+        controller's own output array, which the next call overwrites (the haptic loop's
+        per-tick path; same numbers as :meth:`step`)."""
+        device_port_step(
+            self.state,
+            force,
+            position,
+            dt,
+            self.max_damping,
+            self.velocity_tau,
+            self.enabled,
+            self.bound_to_force,
+            self._out,
+        )
+        return self._out
+
     def step(self, force: float | np.ndarray, position: float | np.ndarray, dt: float):
         scalar = np.ndim(force) == 0
         f, x = self._force, self._position

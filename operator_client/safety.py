@@ -31,6 +31,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba as nb
+import numpy as np
+
 Vec = tuple[float, float, float]
 ZERO: Vec = (0.0, 0.0, 0.0)
 
@@ -117,6 +120,41 @@ def slew_limit(previous: Vec, target: Vec, max_step: float) -> tuple[Vec, bool]:
     return (c[0] + d[0] * k, c[1] + d[1] * k, c[2] + d[2] * k), True
 
 
+@nb.njit(cache=True, nogil=True)
+def _clamp_and_slew(force, previous, last_finite, max_force, max_step, out):  # pragma: no cover
+    """The clamp and slew stages of a nominal tick (no fault, engaged, no e-stop) on arrays:
+    :func:`clamp_magnitude` then :func:`slew_limit` against ``previous``, operation for
+    operation (the same bits), into ``out`` and ``previous``; ``last_finite`` = ``force``.
+    Returns the FLAG_CLAMPED | FLAG_SLEWED bits, or -1 (nothing written) when ``force`` is
+    not finite."""
+    f0, f1, f2 = force[0], force[1], force[2]
+    if not (math.isfinite(f0) and math.isfinite(f1) and math.isfinite(f2)):
+        return -1
+    last_finite[0], last_finite[1], last_finite[2] = f0, f1, f2
+    flags = 0
+    m = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+    if m > max_force:
+        s = max_force / m
+        f0, f1, f2 = f0 * s, f1 * s, f2 * s
+        flags |= FLAG_CLAMPED
+    p0, p1, p2 = previous[0], previous[1], previous[2]
+    pp = p0 * p0 + p1 * p1 + p2 * p2
+    s = 0.0
+    if pp > 0.0:
+        s = (f0 * p0 + f1 * p1 + f2 * p2) / pp
+        s = min(1.0, max(0.0, s))
+    c0, c1, c2 = p0 * s, p1 * s, p2 * s
+    d0, d1, d2 = f0 - c0, f1 - c1, f2 - c2
+    md = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    if md > max_step:
+        k = max_step / md
+        f0, f1, f2 = c0 + d0 * k, c1 + d1 * k, c2 + d2 * k
+        flags |= FLAG_SLEWED
+    out[0], out[1], out[2] = f0, f1, f2
+    previous[0], previous[1], previous[2] = f0, f1, f2
+    return flags
+
+
 class Watchdog:
     """Force gain in [0, 1] that ramps down while any fault is present.
 
@@ -199,12 +237,74 @@ class SafetyFilter:
         self.watchdog = Watchdog(self.config.ramp_time, self.config.recover_time)
         self.estop = EStop()
         self.counters = SafetyCounters()
-        self.output: Vec = ZERO
-        self._last_finite: Vec = ZERO
+        self._output = np.zeros(3)  # the last output (slew reference), as an array
+        self._last = np.zeros(3)  # the last finite input
         self._small_ticks = 0
         self.engaged = self.config.engage_ticks == 0
         self.flags = 0
         self.late_run = 0  # consecutive late ticks so far
+
+    @property
+    def output(self) -> Vec:
+        """The force sent last tick (N)."""
+        o = self._output
+        return (float(o[0]), float(o[1]), float(o[2]))
+
+    @output.setter
+    def output(self, f: Vec) -> None:
+        self._output[0], self._output[1], self._output[2] = f[0], f[1], f[2]
+
+    @property
+    def _last_finite(self) -> Vec:
+        o = self._last
+        return (float(o[0]), float(o[1]), float(o[2]))
+
+    @_last_finite.setter
+    def _last_finite(self, f: Vec) -> None:
+        self._last[0], self._last[1], self._last[2] = f[0], f[1], f[2]
+
+    def filter_into(
+        self,
+        force: np.ndarray,
+        dt: float,
+        lateness: float,
+        mesh_ok: bool,
+        device_ok: bool,
+        estop_input: bool,
+        out: np.ndarray,
+    ) -> None:
+        """:meth:`filter` of a ``(3,)`` array into ``out (3,)``, the same numbers. A
+        nominal tick (engaged, no fault, no e-stop, watchdog at full gain) is one compiled
+        call (:func:`_clamp_and_slew`); any other goes through :meth:`filter`."""
+        cfg = self.config
+        wd = self.watchdog
+        if (
+            self.engaged
+            and mesh_ok
+            and device_ok
+            and not estop_input
+            and lateness <= cfg.late_bound
+            and wd.gain == 1.0
+            and not wd.reasons
+            and not self.estop.latched
+        ):
+            flags = _clamp_and_slew(
+                force, self._output, self._last, cfg.max_force, cfg.slew_rate * max(dt, 0.0), out
+            )
+            if flags >= 0:
+                self.late_run = 0
+                wd.clear_for += dt
+                self.estop._asserted = False
+                if flags:
+                    if flags & FLAG_CLAMPED:
+                        self.counters.clamped += 1
+                    if flags & FLAG_SLEWED:
+                        self.counters.slewed += 1
+                self.flags = flags
+                return
+        out[0], out[1], out[2] = self.filter(
+            (force[0], force[1], force[2]), dt, lateness, mesh_ok, device_ok, estop_input
+        )
 
     def reset_estop(self) -> bool:
         ok = self.estop.reset()

@@ -328,6 +328,12 @@ class World:
         """Names of objects that have no mesh yet."""
         return [o.name for o in self.objects if o.geometry is None]
 
+    @property
+    def complete(self) -> bool:
+        """Every object has a mesh (``not missing`` without building a list: read per tick;
+        kept by :meth:`set_geometry`, the one place a mesh changes)."""
+        return self._absent == 0
+
     def set_geometry(self, k: int, geometry: ObjectGeometry | None) -> ObjectGeometry | None:
         """Swap object ``k``'s mesh (O(1): one table row); returns the old one.
 
@@ -336,6 +342,7 @@ class World:
         """
         old = self.objects[k].geometry
         self.objects[k].geometry = geometry
+        self._absent = sum(o.geometry is None for o in self.objects)
         if geometry is None:
             self.frames[k, F_PRESENT] = 0.0
             self.table[k] = 0

@@ -78,6 +78,60 @@ def _hand_step(pos, vel, target, target_v, force, k, b, m, dt, substeps):  # pra
             pos[j] += h * vel[j]
 
 
+@nb.njit(cache=True, nogil=True)
+def _intended_point(times, points, periodic, tremor, wave, t, out):  # pragma: no cover
+    """The trajectory at ``t`` (``periodic``: modulo its duration) plus the tremor
+    ``tremor * sin(2 pi f_j t + phase_j)`` (``wave = [f_0, f_1, f_2, phase_0, ...]``), into
+    ``out (3,)``: :meth:`SimDevice.intended` for a :class:`Trajectory`, operation for
+    operation (so the results are the same bits)."""
+    duration = times[times.shape[0] - 1]
+    tp = t % duration if periodic and duration > 0 else t
+    _path_point(times, points, tp, out)
+    if tremor != 0.0:
+        for j in range(3):
+            out[j] += tremor * math.sin(2 * math.pi * wave[j] * t + wave[3 + j])
+
+
+#: SimDevice._params columns (the scalars of one read, packed: one argument, not ten)
+_P_PERIODIC, _P_TREMOR, _P_DT, _P_K, _P_B, _P_M, _P_SUBSTEPS, _P_WORKSPACE, _P_RES = range(9)
+
+
+@nb.njit(cache=True, nogil=True)
+def _sim_read(
+    times, points, wave, params, t, pos, vel, force, now, target, target_v, sample
+):  # pragma: no cover - compiled
+    """One :meth:`SimDevice.read` of a :class:`Trajectory` hand in one call: the intended
+    positions at ``t`` and ``t + dt``, the hand step, the encoder rounding into ``sample``.
+    Returns False (the end stop not applied) when the handle is within 0.1 % of the
+    workspace sphere or beyond: the caller applies it exactly as before."""
+    periodic = params[_P_PERIODIC] != 0.0
+    tremor = params[_P_TREMOR]
+    dt = params[_P_DT]
+    _intended_point(times, points, periodic, tremor, wave, t, now)
+    _intended_point(times, points, periodic, tremor, wave, t + dt, target)
+    for j in range(3):
+        target_v[j] = (target[j] - now[j]) / dt
+    _hand_step(
+        pos,
+        vel,
+        target,
+        target_v,
+        force,
+        params[_P_K],
+        params[_P_B],
+        params[_P_M],
+        dt,
+        int(params[_P_SUBSTEPS]),
+    )
+    r = math.sqrt(pos[0] * pos[0] + pos[1] * pos[1] + pos[2] * pos[2])
+    if r > 0.999 * params[_P_WORKSPACE]:
+        return False
+    res = params[_P_RES]
+    for j in range(3):
+        sample[j] = np.rint(pos[j] / res) * res if res > 0.0 else pos[j]
+    return True
+
+
 #: m per encoder count: the Falcon's 0.0364 deg per count at the workspace centre (haptics.md)
 FALCON_RESOLUTION = 38e-6
 
@@ -309,6 +363,22 @@ class SimDevice(HapticDevice):
         self.force = np.zeros(3)
         self.forces_received = 0
         self._now, self._target, self._target_v = np.zeros(3), np.zeros(3), np.zeros(3)
+        self._sample = np.zeros(3)
+        self._wave = np.concatenate([self._tremor_freq, self._tremor_phase])
+        h = self._packed_hand = self.hand  # (HandParams is frozen; a new one is re-read)
+        self._params = np.array(
+            [
+                float(getattr(trajectory, "periodic", False)),
+                h.tremor,
+                self.dt,
+                h.stiffness,
+                h.damping,
+                h.mass,
+                self.substeps,
+                self.workspace_radius,
+                self.resolution,
+            ]
+        )
 
     @property
     def duration(self) -> float:
@@ -332,6 +402,40 @@ class SimDevice(HapticDevice):
 
     def read(self) -> DeviceState:
         """Advance the hand by ``dt`` under the last force, then sample it."""
+        sample = np.empty(3)
+        self.read_position(sample)
+        return DeviceState(sample, None, 0, self.time, True)
+
+    def read_position(self, out: np.ndarray) -> bool:
+        """:meth:`read` into ``out (3,)`` (m; no velocity, no buttons, like :meth:`read`),
+        without building a :class:`DeviceState`: the haptic loop's per-tick path. A
+        :class:`Trajectory` hand is one compiled call; returns True (the sample is fresh)."""
+        traj = self.trajectory
+        if type(traj) is Trajectory and self.hand is self._packed_hand:
+            if _sim_read(
+                traj.times,
+                traj.points,
+                self._wave,
+                self._params,
+                self.time,
+                self.position,
+                self.velocity,
+                self.force,
+                self._now,
+                self._target,
+                self._target_v,
+                out,
+            ):
+                self.time += self.dt
+            else:
+                self._end_stop_and_sample(out)
+            return True
+        self._advance_hand()
+        self._end_stop_and_sample(out)
+        return True
+
+    def _advance_hand(self) -> None:
+        """The hand step of any trajectory callable (the compiled path does the same)."""
         h = self.hand
         self.intended(self.time, self._now)
         self.intended(self.time + self.dt, self._target)
@@ -349,6 +453,9 @@ class SimDevice(HapticDevice):
             self.dt,
             self.substeps,
         )
+
+    def _end_stop_and_sample(self, out: np.ndarray) -> None:
+        """The workspace end stop, the clock, the encoder rounding into ``out (3,)``."""
         r = math.sqrt(float(self.position @ self.position))
         if r > self.workspace_radius:  # the mechanism's end stop
             u = self.position / r
@@ -359,7 +466,7 @@ class SimDevice(HapticDevice):
         if self.resolution > 0.0:  # the encoders: whole counts only
             np.round(sample / self.resolution, out=sample)
             sample *= self.resolution
-        return DeviceState(sample, None, 0, self.time, True)
+        out[:] = sample
 
     def set_force(self, force: np.ndarray) -> None:
         fx, fy, fz = float(force[0]), float(force[1]), float(force[2])
