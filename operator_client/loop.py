@@ -47,14 +47,24 @@ import numpy as np
 from operator_client.blend import BlendConfig, ModelUpdater
 from operator_client.devices import DeviceConfig, device_config
 from operator_client.devices.base import DeviceError, HapticDevice
+from operator_client.devices.sim import SimDevice, Trajectory, _saturate, _sim_read
 from operator_client.passivity import (
     MAX_DAMPING,
     S_ALPHA,
     S_DISSIPATED,
     S_LAST_FORCE,
     PassivityController,
+    device_port_step,
 )
-from operator_client.proxy import IO_ACTIVE, IO_PROXY, IO_TESTS, ProxyRenderer
+from operator_client.proxy import (
+    IO_ACTIVE,
+    IO_FORCE,
+    IO_NORMAL,
+    IO_PROXY,
+    IO_TESTS,
+    ProxyRenderer,
+    proxy_step,
+)
 from operator_client.records import (
     MESSAGE_DTYPE,
     STATE_DTYPE,
@@ -72,7 +82,14 @@ from operator_client.records import (
 from operator_client.records import STATE_FIELDS as STATE_FIELDS
 from operator_client.records import STATE_WIDTH as STATE_WIDTH
 from operator_client.records import S as S
-from operator_client.safety import FLAG_PASSIVITY, SafetyConfig, SafetyFilter
+from operator_client.safety import (
+    FLAG_CLAMPED,
+    FLAG_PASSIVITY,
+    FLAG_SLEWED,
+    SafetyConfig,
+    SafetyFilter,
+    _clamp_and_slew,
+)
 from operator_client.shm import SharedArrays, SPSCRing, attach_geometry
 from operator_client.world import Material, ObjectGeometry, Pose, World, WorldObject
 
@@ -168,6 +185,93 @@ def fill_state_row(
     )
     row[_R_MISSED] = missed
     row[_R_DISSIPATED_J] = port[S_DISSIPATED]
+
+
+#: fused_sim_tick's results: handed back before the end stop / with a non-finite sample /
+#: with a non-finite force for the safety stage; FUSED_DONE + safety flags: done
+FUSED_END_STOP = 1
+FUSED_NOT_FINITE = 2
+FUSED_FORCE_NOT_FINITE = 3
+FUSED_DONE = 256
+
+
+@nb.njit(cache=True, nogil=True)
+def fused_sim_tick(
+    times,
+    points,
+    wave,
+    dparams,
+    hand_pos,
+    hand_vel,
+    hand_force,
+    now,
+    target,
+    target_v,
+    device_max_force,
+    dt,
+    io,
+    table,
+    frames,
+    rparams,
+    mask,
+    no_velocity,
+    blend_out,
+    contact_normal,
+    contact_proxy,
+    max_damping,
+    tau,
+    enabled,
+    bound,
+    port_out,
+    safety_out,
+    safety_last,
+    max_force,
+    max_step,
+    force,
+    device_time,
+    position,
+    sample,
+    port,
+):  # pragma: no cover - compiled
+    """A nominal tick of :class:`HapticLoop` with a scripted :class:`SimDevice`, in one
+    call: the sim read (:func:`operator_client.devices.sim._sim_read`), the renderer
+    (:func:`proxy_step`) and the blend's bookkeeping, the passivity controller
+    (:func:`device_port_step`), clamp and slew (:func:`safety._clamp_and_slew`), the force
+    to the hand. The same kernels in the same order as the stages, so the same bits.
+    Returns ``FUSED_DONE + flags``, or a ``FUSED_*`` code where Python takes over."""
+    if not _sim_read(
+        times,
+        points,
+        wave,
+        dparams,
+        device_time,
+        hand_pos,
+        hand_vel,
+        hand_force,
+        now,
+        target,
+        target_v,
+        sample,
+    ):
+        return FUSED_END_STOP
+    if not (math.isfinite(sample[0]) and math.isfinite(sample[1]) and math.isfinite(sample[2])):
+        return FUSED_NOT_FINITE
+    position[0], position[1], position[2] = sample[0], sample[1], sample[2]
+    proxy_step(position, no_velocity, False, dt, io, table, frames, rparams, mask)
+    if io[IO_ACTIVE] > 0:
+        for j in range(3):
+            contact_normal[j] = io[IO_NORMAL + j]
+            contact_proxy[j] = io[IO_PROXY + j]
+    for j in range(3):
+        blend_out[j] = io[IO_FORCE + j]
+    device_port_step(port, blend_out, position, dt, max_damping, tau, enabled, bound, port_out)
+    flags = _clamp_and_slew(port_out, safety_out, safety_last, max_force, max_step, force)
+    if flags < 0:
+        return FUSED_FORCE_NOT_FINITE
+    for j in range(3):
+        port[S_LAST_FORCE + j] = force[j]
+    _saturate(force, device_max_force, hand_force)
+    return FUSED_DONE + flags
 
 
 class Pacer:
@@ -288,34 +392,91 @@ class HapticLoop:
         self._watch_buttons = config.estop_button is not None or config.deadman_button is not None
         self._sample = np.zeros(3)
         self._row_floats = self.row.reshape(1).view(np.float64)
+        self._port_out = self.passivity._out
+        self._fused = self._fused_arguments()
+
+    def _fused_arguments(self) -> tuple | None:
+        """The fixed arguments of :func:`fused_sim_tick` for this loop, or None when its
+        ticks cannot be fused (not a scripted sim hand, buttons watched, a device timeout
+        shorter than a tick)."""
+        d = self.device
+        traj = getattr(d, "trajectory", None)
+        if (
+            not isinstance(d, SimDevice)
+            or type(traj) is not Trajectory
+            or d.hand is not d._packed_hand
+            or self._watch_buttons
+            or self.dt > self.safety.config.device_timeout
+        ):
+            return None
+        self._fused_trajectory, self._fused_hand = traj, d._packed_hand
+        r = self.updater.renderer
+        w = self.updater.world
+        u = self.updater
+        p = self.passivity
+        cfg = self.safety.config
+        return (
+            traj.times,
+            traj.points,
+            d._wave,
+            d._params,
+            d.position,
+            d.velocity,
+            d.force,
+            d._now,
+            d._target,
+            d._target_v,
+            d.max_force,
+            self.dt,
+            r.io,
+            w.table,
+            w.frames,
+            r.params,
+            r.mask,
+            r._no_velocity,
+            u.output,
+            u._contact_normal,
+            u._contact_proxy,
+            p.max_damping,
+            p.velocity_tau,
+            p.enabled,
+            p.bound_to_force,
+            p._out,
+            self.safety._output,
+            self.safety._last,
+            cfg.max_force,
+            cfg.slew_rate * self.dt,
+            self.force,
+        )
 
     def _read_device(self) -> tuple[bool, bool]:
         """Read the device; returns (device ok, e-stop input from its buttons)."""
         try:
             if self._read_position is not None:
-                sample = self._sample
-                fresh = self._read_position(sample)
-                buttons = 0
-            else:
-                state = self.device.read()
-                sample = state.position
-                fresh = state.fresh
-                buttons = state.buttons
-            ok = math.isfinite(sample[0]) and math.isfinite(sample[1]) and math.isfinite(sample[2])
-            if ok:
-                if self._read_position is not None:  # swap the buffers: no copy
-                    self._sample = self.position
-                    self.velocity = None
-                else:
-                    self.velocity = state.velocity
-                self.position = sample
-            if fresh:
-                self._last_fresh = self._time
-            return ok, self._watch_buttons and self._buttons_estop(buttons)
+                fresh = self._read_position(self._sample)
+                return self._accept_sample(self._sample, fresh, 0, None), False
+            state = self.device.read()
+            ok = self._accept_sample(state.position, state.fresh, state.buttons, state.velocity)
+            return ok, self._watch_buttons and self._buttons_estop(state.buttons)
         except DeviceError as exc:
             self.device_errors += 1
             self.last_device_error = str(exc)
             return False, False
+
+    def _accept_sample(
+        self, sample: np.ndarray, fresh: bool, buttons: int, velocity: np.ndarray | None
+    ) -> bool:
+        """Take a device sample: a finite one becomes the position (the loop's own read
+        buffer is swapped in, not copied); returns whether it was finite."""
+        ok = math.isfinite(sample[0]) and math.isfinite(sample[1]) and math.isfinite(sample[2])
+        if ok:
+            if sample is self._sample:
+                self._sample = self.position
+            self.position = sample
+            self.velocity = velocity
+        if fresh:
+            self._last_fresh = self._time
+        return ok
 
     def _buttons_estop(self, buttons: int) -> bool:
         cfg = self.config
@@ -323,10 +484,83 @@ class HapticLoop:
         released = cfg.deadman_button is not None and not (buttons >> cfg.deadman_button & 1)
         return pressed or released
 
+    def _fused_ready(self, lateness_s: float) -> bool:
+        """Whether this tick is nominal, so :func:`fused_sim_tick` gives what the stages
+        would: a scripted sim hand, nothing pending in the updater, no fault, engaged."""
+        u = self.updater
+        sf = self.safety
+        wd = sf.watchdog
+        return (
+            self.device.trajectory is self._fused_trajectory
+            and self.device.hand is self._fused_hand
+            and not (u._offset_active or u._pose_targets or u._geometry or u._material)
+            and u.renderer.initialized
+            and u.world.complete
+            and not self.estop_requested
+            and sf.engaged
+            and lateness_s <= sf.config.late_bound
+            and wd.gain == 1.0
+            and not wd.reasons
+            and not sf.estop.latched
+        )
+
     def tick(self, lateness_s: float = 0.0) -> np.ndarray:
-        """One tick; returns the force sent to the device (N), an array reused every tick."""
+        """One tick; returns the force sent to the device (N), an array reused every tick.
+
+        A nominal tick of a scripted sim hand is one compiled call (:func:`fused_sim_tick`,
+        the same stage kernels in the same order: the same numbers); any other tick, or
+        one that call hands back, goes through the stages one by one."""
+        if self._fused is not None and self._fused_ready(lateness_s):
+            device = self.device
+            port = self.passivity.state
+            code = fused_sim_tick(*self._fused, device.time, self.position, self._sample, port)
+            self._time += self.dt
+            if code == FUSED_END_STOP:  # the hand was stepped; the end stop is Python's
+                device._end_stop_and_sample(self._sample)
+                return self._tick_rest(
+                    lateness_s, self._accept_sample(self._sample, True, 0, None), False
+                )
+            device.time += self.dt
+            if code == FUSED_NOT_FINITE:
+                return self._tick_rest(
+                    lateness_s, self._accept_sample(self._sample, True, 0, None), False
+                )
+            self._last_fresh = self._time
+            self.velocity = None
+            force = self.force
+            if code == FUSED_FORCE_NOT_FINITE:  # the safety stage's own NaN handling
+                out = self.safety.filter(
+                    (self._port_out[0], self._port_out[1], self._port_out[2]),
+                    self.dt,
+                    lateness_s,
+                    True,
+                    True,
+                    False,
+                )
+                force[0], force[1], force[2] = out
+                port[S_LAST_FORCE : S_LAST_FORCE + 3] = force
+                device.set_force(force)
+                self.ticks += 1
+                return force
+            sf = self.safety
+            sf.late_run = 0
+            sf.watchdog.clear_for += self.dt
+            flags = code - FUSED_DONE
+            if flags:
+                if flags & FLAG_CLAMPED:
+                    sf.counters.clamped += 1
+                if flags & FLAG_SLEWED:
+                    sf.counters.slewed += 1
+            sf.flags = flags
+            device.forces_received += 1
+            self.ticks += 1
+            return force
         self._time += self.dt
         device_ok, estop_buttons = self._read_device()
+        return self._tick_rest(lateness_s, device_ok, estop_buttons)
+
+    def _tick_rest(self, lateness_s: float, device_ok: bool, estop_buttons: bool) -> np.ndarray:
+        """The tick after the device read: render, passivity, safety, send."""
         estop_input = self.estop_requested or estop_buttons
         if self._time - self._last_fresh > self.safety.config.device_timeout:
             device_ok = False
