@@ -122,6 +122,9 @@ class LoopConfig:
     max_commands_per_tick: int = 4
     passivity: bool = True  # passivity controller at the device port (observed either way)
     passivity_max_damping: float = MAX_DAMPING  # N s/m, cap of its damper
+    # in the spin before each deadline, run the tick's kernels once on scratch state, so the
+    # tick itself finds its code and mesh data in the caches (HapticLoop.warm)
+    warm: bool = True
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and 0 < self.rate_hz <= MAX_RATE_HZ):
@@ -186,6 +189,10 @@ def fill_state_row(
     row[_R_MISSED] = missed
     row[_R_DISSIPATED_J] = port[S_DISSIPATED]
 
+
+#: HapticLoop.warm runs only when more than this is left before the deadline (it takes
+#: ~10-40 us; the spin is 150 us)
+WARM_MARGIN_NS = 60_000
 
 #: fused_sim_tick's results: handed back before the end stop / with a non-finite sample /
 #: with a non-finite force for the safety stage; FUSED_DONE + safety flags: done
@@ -298,12 +305,18 @@ class Pacer:
     def start(self) -> None:
         self.next_deadline = self.clock() + self.period_ns
 
-    def wait(self) -> int:
-        """Block until the next deadline; returns the lateness in ns (>= 0 unless early)."""
+    def wait(self, before_spin: Callable[[], object] | None = None, margin_ns: int = 0) -> int:
+        """Block until the next deadline; returns the lateness in ns (>= 0 unless early).
+
+        ``before_spin()`` runs after the sleep when more than ``margin_ns`` are left
+        before the deadline (work for the slack: it never makes the tick late by design,
+        only if it runs longer than ``margin_ns``)."""
         deadline = self.next_deadline
         remaining = deadline - self.clock() - self.spin_ns
         if remaining > 0:
             self.sleep(remaining * 1e-9)
+        if before_spin is not None and deadline - self.clock() > margin_ns:
+            before_spin()
         if self.spin_ns:
             while self.clock() < deadline:
                 pass
@@ -394,6 +407,72 @@ class HapticLoop:
         self._row_floats = self.row.reshape(1).view(np.float64)
         self._port_out = self.passivity._out
         self._fused = self._fused_arguments()
+        self._warm_state()
+
+    def warm(self) -> None:
+        """Bring the next tick's code and data into the caches, changing nothing.
+
+        Between ticks the core runs other processes (the loop sleeps ~85 % of the
+        period), which evict the tick's kernels and the mesh around the proxy from the
+        L1/L2 caches: measured here, the same demo-scene tick took 14 us back to back
+        and 45 us paced at 1 kHz. So in the spin before the deadline the tick's kernels
+        run once on *scratch copies* of every array they write (device, renderer, blend,
+        passivity and safety state); the world tables and meshes are only read. Nothing
+        the loop outputs depends on it (tests/test_loop_fused.py: rows equal with and
+        without). For a device without a fused tick, only the renderer is warmed.
+        """
+        scratch = self._warm_scratch
+        scratch[0][:] = self.position  # (the loop swaps its read buffers: taken each time)
+        scratch[1][:] = self._sample
+        scratch[2][:] = self.passivity.state
+        for src, dst in self._warm_pairs:
+            dst[:] = src
+        if self._fused is not None:
+            fused_sim_tick(*self._warm_fused, self.device.time, scratch[0], scratch[1], scratch[2])
+        else:
+            r = self.updater.renderer
+            w = r.world
+            io, mask = scratch[3], scratch[4]
+            proxy_step(
+                self.position, r._no_velocity, False, self.dt, io, w.table, w.frames, r.params, mask
+            )
+
+    def preload(self) -> None:
+        """Compile or load from the cache every kernel a tick may call (the fused tick, the
+        stages' own, the state row), changing no state: before the clock starts, so that
+        no tick pays for it (a kernel loaded in a tick stalls it for tens of ms)."""
+        self.warm()
+        f = np.zeros(3)
+        _clamp_and_slew(f, f.copy(), f.copy(), 1.0, 1.0, f.copy())
+        _saturate(f, 1.0, f.copy())
+        scratch = PassivityController(3)
+        scratch.step_into(f, f, self.dt)
+        self.fill_row(0.0, 0.0, 0)  # (the row is rewritten by every tick)
+
+    def _warm_state(self) -> None:
+        """The scratch arrays of :meth:`warm` and what they are copied from."""
+        r = self.updater.renderer
+        sources = [self.position, self._sample, self.passivity.state, r.io, r.mask]
+        scratch = [np.empty_like(a) for a in sources]
+        pairs = [(r.io, scratch[3]), (r.mask, scratch[4])]
+        fused = None
+        if self._fused is not None:
+            fixed = list(self._fused)
+            # every array fused_sim_tick writes gets a scratch copy; the rest is shared
+            written = (4, 5, 6, 7, 8, 9, 12, 16, 18, 19, 20, 25, 26, 27, 30)
+            for i in written:
+                copy = np.empty_like(fixed[i])
+                if fixed[i] is r.io:
+                    copy = scratch[3]
+                elif fixed[i] is r.mask:
+                    copy = scratch[4]
+                else:
+                    pairs.append((fixed[i], copy))
+                fixed[i] = copy
+            fused = tuple(fixed)
+        self._warm_pairs = pairs
+        self._warm_scratch = scratch
+        self._warm_fused = fused
 
     def _fused_arguments(self) -> tuple | None:
         """The fixed arguments of :func:`fused_sim_tick` for this loop, or None when its
@@ -608,8 +687,9 @@ class HapticLoop:
         """Tick on ``pacer`` until ``max_ticks`` or ``housekeeping()`` returns False."""
         clock = pacer.clock
         pacer.start()
+        warm = self.warm if self.config.warm and pacer.spin_ns > WARM_MARGIN_NS else None
         while max_ticks is None or self.ticks < max_ticks:
-            lateness = pacer.wait()
+            lateness = pacer.wait(warm, WARM_MARGIN_NS)
             wake = clock()
             self.tick(lateness * 1e-9)
             compute = clock() - wake
@@ -697,6 +777,7 @@ def haptic_main(config: HapticProcessConfig) -> int:
         renderer.step(start, loop.dt)
         renderer.clearances()
         renderer.reset(start)
+        loop.preload()
         status = (
             configure_realtime(config.loop.rt_priority, config.loop.cpu)
             if (config.loop.realtime)

@@ -14,7 +14,7 @@ import numpy as np
 
 from operator_client.blend import ModelUpdater
 from operator_client.devices.sim import HandParams, SimDevice, Trajectory, press, strokes
-from operator_client.loop import HapticLoop, LoopConfig, fused_sim_tick
+from operator_client.loop import HapticLoop, LoopConfig, Pacer, fused_sim_tick
 from operator_client.meshes import box
 from operator_client.proxy import ProxyRenderer
 from operator_client.safety import SafetyConfig, SafetyFilter
@@ -126,3 +126,57 @@ def test_fused_is_used_only_for_scripted_sim_hands():
     slow = SafetyFilter(SafetyConfig(device_timeout=0.0005))
     assert HapticLoop(SimDevice(press((0, 0, 0))), updater(), slow, LoopConfig())._fused is None
     assert fused_sim_tick is not None
+
+
+class _Clock:
+    """Virtual ns; each read costs 1 us, a sleep lands 20 us early of the spin start."""
+
+    def __init__(self) -> None:
+        self.now = 10**9
+
+    def clock(self) -> int:
+        self.now += 1000
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += int(seconds * 1e9)
+
+
+def _paced_rows(warm: bool, fused: bool) -> tuple[np.ndarray, int]:
+    world = _world()
+    device = SimDevice(strokes((0.0, 0.0, 0.01), (0, 0, 1), (1, 0, 0), length=0.015), seed=2)
+    rows: list[list[float]] = []
+    loop = HapticLoop(
+        device,
+        ModelUpdater(ProxyRenderer(world, 0.001)),
+        SafetyFilter(),
+        LoopConfig(realtime=False, warm=warm),
+        record=lambda r: rows.append(r.tolist()),
+    )
+    if not fused:
+        loop._fused = None
+        loop._warm_state()
+    warmed = [0]
+    real_warm = loop.warm
+
+    def counting_warm() -> None:
+        warmed[0] += 1
+        real_warm()
+
+    loop.warm = counting_warm
+    c = _Clock()
+    loop.run(Pacer(1_000_000, 150_000, clock=c.clock, sleep=c.sleep), 2000)
+    out = np.array(rows)
+    out[:, 2:4] = 0.0  # lateness and compute: virtual clock reads, differ by the warm's reads
+    state = np.concatenate(
+        [loop.passivity.state, loop.updater.renderer.io, device.position, device.velocity]
+    )
+    return np.concatenate([out.ravel(), state]), warmed[0]
+
+
+def test_warming_in_the_spin_changes_nothing():
+    for fused in (True, False):
+        cold, n_cold = _paced_rows(False, fused)
+        warm, n_warm = _paced_rows(True, fused)
+        assert n_cold == 0 and n_warm == 2000
+        np.testing.assert_array_equal(cold, warm)
