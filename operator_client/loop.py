@@ -221,6 +221,8 @@ def fused_sim_tick(
     frames,
     rparams,
     mask,
+    gcache,
+    gtable,
     no_velocity,
     blend_out,
     contact_normal,
@@ -264,7 +266,7 @@ def fused_sim_tick(
     if not (math.isfinite(sample[0]) and math.isfinite(sample[1]) and math.isfinite(sample[2])):
         return FUSED_NOT_FINITE
     position[0], position[1], position[2] = sample[0], sample[1], sample[2]
-    proxy_step(position, no_velocity, False, dt, io, table, frames, rparams, mask)
+    proxy_step(position, no_velocity, False, dt, io, table, frames, rparams, mask, gcache, gtable)
     if io[IO_ACTIVE] > 0:
         for j in range(3):
             contact_normal[j] = io[IO_NORMAL + j]
@@ -432,9 +434,18 @@ class HapticLoop:
         else:
             r = self.updater.renderer
             w = r.world
-            io, mask = scratch[3], scratch[4]
             proxy_step(
-                self.position, r._no_velocity, False, self.dt, io, w.table, w.frames, r.params, mask
+                self.position,
+                r._no_velocity,
+                False,
+                self.dt,
+                scratch[3],
+                w.table,
+                w.frames,
+                r.params,
+                scratch[4],
+                scratch[5],
+                scratch[6],
             )
 
     def preload(self) -> None:
@@ -452,20 +463,26 @@ class HapticLoop:
     def _warm_state(self) -> None:
         """The scratch arrays of :meth:`warm` and what they are copied from."""
         r = self.updater.renderer
-        sources = [self.position, self._sample, self.passivity.state, r.io, r.mask]
+        sources = [
+            self.position,
+            self._sample,
+            self.passivity.state,
+            r.io,
+            r.mask,
+            r.gather_cache,
+            r.gather_table,
+        ]
         scratch = [np.empty_like(a) for a in sources]
-        pairs = [(r.io, scratch[3]), (r.mask, scratch[4])]
+        pairs = [(a, b) for a, b in zip(sources[3:], scratch[3:], strict=True)]
         fused = None
         if self._fused is not None:
             fixed = list(self._fused)
             # every array fused_sim_tick writes gets a scratch copy; the rest is shared
-            written = (4, 5, 6, 7, 8, 9, 12, 16, 18, 19, 20, 25, 26, 27, 30)
-            for i in written:
+            for i in self._fused_written:
                 copy = np.empty_like(fixed[i])
-                if fixed[i] is r.io:
-                    copy = scratch[3]
-                elif fixed[i] is r.mask:
-                    copy = scratch[4]
+                shared = [j for j in range(3, len(sources)) if fixed[i] is sources[j]]
+                if shared:
+                    copy = scratch[shared[0]]
                 else:
                     pairs.append((fixed[i], copy))
                 fixed[i] = copy
@@ -494,39 +511,44 @@ class HapticLoop:
         u = self.updater
         p = self.passivity
         cfg = self.safety.config
-        return (
-            traj.times,
-            traj.points,
-            d._wave,
-            d._params,
-            d.position,
-            d.velocity,
-            d.force,
-            d._now,
-            d._target,
-            d._target_v,
-            d.max_force,
-            self.dt,
-            r.io,
-            w.table,
-            w.frames,
-            r.params,
-            r.mask,
-            r._no_velocity,
-            u.output,
-            u._contact_normal,
-            u._contact_proxy,
-            p.max_damping,
-            p.velocity_tau,
-            p.enabled,
-            p.bound_to_force,
-            p._out,
-            self.safety._output,
-            self.safety._last,
-            cfg.max_force,
-            cfg.slew_rate * self.dt,
-            self.force,
-        )
+        written = True  # (fused_sim_tick writes these: HapticLoop.warm gives it copies)
+        arguments = [
+            (traj.times, False),
+            (traj.points, False),
+            (d._wave, False),
+            (d._params, False),
+            (d.position, written),
+            (d.velocity, written),
+            (d.force, written),
+            (d._now, written),
+            (d._target, written),
+            (d._target_v, written),
+            (d.max_force, False),
+            (self.dt, False),
+            (r.io, written),
+            (w.table, False),
+            (w.frames, False),
+            (r.params, False),
+            (r.mask, written),
+            (r.gather_cache, written),
+            (r.gather_table, written),
+            (r._no_velocity, False),
+            (u.output, written),
+            (u._contact_normal, written),
+            (u._contact_proxy, written),
+            (p.max_damping, False),
+            (p.velocity_tau, False),
+            (p.enabled, False),
+            (p.bound_to_force, False),
+            (p._out, written),
+            (self.safety._output, written),
+            (self.safety._last, written),
+            (cfg.max_force, False),
+            (cfg.slew_rate * self.dt, False),
+            (self.force, written),
+        ]
+        self._fused_written = tuple(i for i, (_, w) in enumerate(arguments) if w)
+        return tuple(a for a, _ in arguments)
 
     def _read_device(self) -> tuple[bool, bool]:
         """Read the device; returns (device ok, e-stop input from its buttons)."""

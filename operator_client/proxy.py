@@ -73,6 +73,7 @@ from operator_client.collision import (
 from operator_client.world import (
     F_DAMPING,
     F_DYNAMIC,
+    F_POS,
     F_PRESENT,
     F_SHADING,
     F_STATIC,
@@ -269,12 +270,21 @@ def _signed_clearance(m, pl, r):  # pragma: no cover - compiled
 def gather_constraints(p, table, frames, r, gap, reach, cs):  # pragma: no cover - compiled
     """Stage 1: the constraint set at proxy centre ``p`` (world, m), written to ``cs``.
 
+    (:func:`_gather`, without its third result.) Returns (count, tests)."""
+    nc, tests, _ = _gather(p, table, frames, r, gap, reach, cs)
+    return nc, tests
+
+
+@nb.njit(cache=True, nogil=True)
+def _gather(p, table, frames, r, gap, reach, cs):  # pragma: no cover - compiled
+    """Stage 1: the constraint set at proxy centre ``p`` (world, m), written to ``cs``.
+
     Slot 0 is the primary: the nearest triangle of any object within ``r + reach``.
     Then every triangle the sphere overlaps (closer than ``r``: a model update moved
     it into the proxy), at most ``NEAR_MAX`` per object, duplicates merged. Only
     planes that block are added later (swept hits, :func:`settle_target`): the
     planes of every *touching* triangle of a finely meshed convex surface would
-    box the proxy in. Returns (count, tests).
+    box the proxy in. Returns (count, tests, squared distance of the primary or inf).
     """
     buf_tri = np.empty(NEAR_MAX, np.int64)
     buf_d2 = np.empty(NEAR_MAX)
@@ -305,7 +315,7 @@ def gather_constraints(p, table, frames, r, gap, reach, cs):  # pragma: no cover
             # slot 0 is kept free for the primary
             nc = add_plane(cs[1:], nc, row, False, DUPLICATE * gap, p)
     if best == np.inf:
-        return 0, tests
+        return 0, tests, best
     # the primary goes first; a touching copy of it is removed
     for j in range(nc):
         dot = cs[1 + j, 0] * primary[0] + cs[1 + j, 1] * primary[1] + cs[1 + j, 2] * primary[2]
@@ -314,7 +324,85 @@ def gather_constraints(p, table, frames, r, gap, reach, cs):  # pragma: no cover
             nc -= 1
             break
     cs[0, :] = primary
-    return nc + 1, tests
+    return nc + 1, tests, best
+
+
+# the gather cache (ProxyRenderer.gather_cache): the last gather's result and its key
+G_VALID = 0
+G_P = 1  # 3, where it was gathered (world)
+G_RADIUS = 4  # its search radius r + max(reach, TOUCH gap)
+G_COUNT = 5
+G_BEST = 6  # squared distance of its primary (inf: none)
+G_CS = 8  # MAX_CONSTRAINTS * C_WIDTH, its constraint rows
+G_FRAMES = G_CS + MAX_CONSTRAINTS * C_WIDTH  # K * G_FRAME_WIDTH, the frames' geometry columns
+G_FRAME_WIDTH = F_PRESENT + 1  # rotation, translation, ..., present
+
+
+def gather_cache_size(objects: int) -> int:
+    """Length of the gather cache of a world of ``objects`` objects."""
+    return G_FRAMES + objects * G_FRAME_WIDTH
+
+
+@nb.njit(cache=True, nogil=True)
+def _gather_key_matches(cache, ctable, table, frames):  # pragma: no cover - compiled
+    """Whether the world's poses, presence and meshes are those the cache was filled with."""
+    for k in range(table.shape[0]):
+        for j in range(table.shape[1]):
+            if ctable[k, j] != table[k, j]:
+                return False
+        base = G_FRAMES + k * G_FRAME_WIDTH
+        for j in range(F_POS + 3):
+            if cache[base + j] != frames[k, j]:
+                return False
+        if cache[base + F_PRESENT] != frames[k, F_PRESENT]:
+            return False
+    return True
+
+
+@nb.njit(cache=True, nogil=True)
+def gather_cached(p, table, frames, r, gap, reach, cs, cache, ctable):  # pragma: no cover
+    """:func:`gather_constraints`, answered from the last gather when it was at the same
+    ``p`` (bit for bit) with a search radius at least as large, on the same world (poses,
+    presence and mesh rows equal): a tick starts where the last one ended, so its first
+    gather is that last one again. The answer is exactly the one a new query would give:
+    the primary is the nearest triangle (found with the smaller radius iff its distance is
+    below it) and the overlapping triangles (closer than ``r``) do not depend on the
+    radius. Every real gather refills the cache. Returns (count, tests); a reused answer
+    counts no tests."""
+    radius = r + max(reach, TOUCH * gap)
+    if (
+        cache[G_VALID] != 0.0
+        and cache[G_P] == p[0]
+        and cache[G_P + 1] == p[1]
+        and cache[G_P + 2] == p[2]
+        and radius <= cache[G_RADIUS]
+        and cache.shape[0] == G_FRAMES + table.shape[0] * G_FRAME_WIDTH
+        and _gather_key_matches(cache, ctable, table, frames)
+    ):
+        if not cache[G_BEST] < radius * radius:
+            return 0, 0
+        nc = int(cache[G_COUNT])
+        for i in range(nc):
+            for j in range(C_WIDTH):
+                cs[i, j] = cache[G_CS + i * C_WIDTH + j]
+        return nc, 0
+    nc, tests, best = _gather(p, table, frames, r, gap, reach, cs)
+    if cache.shape[0] == G_FRAMES + table.shape[0] * G_FRAME_WIDTH:
+        cache[G_VALID] = 1.0
+        cache[G_P], cache[G_P + 1], cache[G_P + 2] = p[0], p[1], p[2]
+        cache[G_RADIUS] = radius
+        cache[G_COUNT] = nc
+        cache[G_BEST] = best
+        for i in range(nc):
+            for j in range(C_WIDTH):
+                cache[G_CS + i * C_WIDTH + j] = cs[i, j]
+        for k in range(table.shape[0]):
+            for j in range(table.shape[1]):
+                ctable[k, j] = table[k, j]
+            base = G_FRAMES + k * G_FRAME_WIDTH
+            for j in range(G_FRAME_WIDTH):
+                cache[base + j] = frames[k, j]
+    return nc, tests
 
 
 @nb.njit(cache=True, nogil=True)
@@ -705,12 +793,15 @@ def goal_velocity(goal, vel_in, use_vel, dt, io, tau):  # pragma: no cover - com
 
 
 @nb.njit(cache=True, nogil=True)
-def proxy_step(goal, vel_in, use_vel, dt, io, table, frames, params, mask):  # pragma: no cover
+def proxy_step(
+    goal, vel_in, use_vel, dt, io, table, frames, params, mask, cache, ctable
+):  # pragma: no cover - compiled
     """One haptic tick (see the module docstring). Reads/writes ``io``; ``mask[k]`` = 1
     for objects in contact afterwards.
 
     goal, vel_in : (3,) device position (m) and velocity (m/s, used if ``use_vel``)
     io : (IO_SIZE,) state + outputs; table, frames : the world tables; params : (N_PARAMS,)
+    cache, ctable : the gather cache (:func:`gather_cached`; length 0: none)
     """
     r = params[P_RADIUS]
     gap = params[P_GAP]
@@ -732,7 +823,7 @@ def proxy_step(goal, vel_in, use_vel, dt, io, table, frames, params, mask):  # p
     tests = 0
     over = 0
     converged = 0
-    nc, nt = gather_constraints(p, table, frames, r, gap, near, cs)
+    nc, nt = gather_cached(p, table, frames, r, gap, near, cs, cache, ctable)
     tests += nt
     it = 0
     while it < iterations:
@@ -796,7 +887,7 @@ def proxy_step(goal, vel_in, use_vel, dt, io, table, frames, params, mask):  # p
             # most the distance moved: look that far for the primary
             reach = max(near, length)
         # re-derive the constraints where the proxy now is: planes it left are dropped
-        nc, nt = gather_constraints(p, table, frames, r, gap, reach, cs)
+        nc, nt = gather_cached(p, table, frames, r, gap, reach, cs, cache, ctable)
         tests += nt
         if hit_k >= 0:
             nc = add_plane(cs, nc, row, False, DUPLICATE * gap, p)
@@ -954,6 +1045,9 @@ class ProxyRenderer:
         self.params[P_NEAR] = max(3.0 * self.gap, 0.05 * self.radius)
         self.io = np.zeros(IO_SIZE)
         self.mask = np.zeros(len(world), np.int64)
+        # the last gather and its key (world poses and meshes), see gather_cached
+        self.gather_cache = np.zeros(gather_cache_size(len(world)))
+        self.gather_table = np.zeros(world.table.shape, np.int64)
         self._no_velocity = np.zeros(3)
         self.initialized = False
 
@@ -989,6 +1083,7 @@ class ProxyRenderer:
         if not np.all(np.isfinite(p)):
             raise ValueError("position: must be finite")
         self.io[:] = 0.0
+        self.gather_cache[G_VALID] = 0.0
         self.io[IO_PRIMARY] = -1
         self.io[IO_PROXY : IO_PROXY + 3] = p
         self.mask[:] = 0
@@ -997,6 +1092,7 @@ class ProxyRenderer:
 
     def depenetrate(self) -> int:
         """Push the proxy out of any object it overlaps (after a model update)."""
+        self.gather_cache[G_VALID] = 0.0  # (after a mesh swap: a new mesh may reuse an address)
         p = self.io[IO_PROXY : IO_PROXY + 3].copy()
         moves = depenetrate(p, self.world.table, self.world.frames, self.radius, self.gap, 4)
         self.io[IO_PROXY : IO_PROXY + 3] = p
@@ -1041,5 +1137,7 @@ class ProxyRenderer:
             self.world.frames,
             self.params,
             self.mask,
+            self.gather_cache,
+            self.gather_table,
         )
         return self.io[IO_FORCE : IO_FORCE + 3]
