@@ -276,6 +276,66 @@ def demo_tick_row(ticks: int = 5000, scene_path: str = "scenes/demo.yaml") -> di
     }
 
 
+def demo_tick_paced_row(
+    ticks: int = 5000, scene_path: str = "scenes/demo.yaml", warm: bool = True
+) -> dict:
+    """The demo-scene tick as the loop runs it: paced at 1 kHz (sleep + 150 us spin,
+    absolute deadlines; this process, no real-time settings), timed by the loop itself
+    (wake-up to force out, the ``compute_us`` of ``ticks.csv``). Between paced ticks other
+    processes evict the tick's code and data from the caches, so this is slower than the
+    back-to-back ``demo-tick`` row unless the loop warms them in its spin
+    (``LoopConfig.warm``)."""
+    import gc
+
+    from operator_client.blend import ModelUpdater
+    from operator_client.client import OperatorClient, script_target
+    from operator_client.devices.sim import SimDevice, strokes
+    from operator_client.loop import HapticLoop, LoopConfig, Pacer
+    from operator_client.model_source import LocalTessellation
+    from operator_client.proxy import ProxyRenderer
+    from operator_client.safety import SafetyFilter
+    from protocol.scene import load_scene
+
+    scene = load_scene(scene_path)
+    world = OperatorClient(scene, LocalTessellation(), log=lambda m: None).load_meshes()
+    target = script_target(world, scene.index("sphere"))
+    device = SimDevice(strokes(**target), seed=1)
+    renderer = ProxyRenderer(world, scene.tool.radius_m)
+    compute = np.empty(ticks)
+    contact = np.zeros(ticks, bool)
+
+    def record(row: np.ndarray) -> None:
+        i = int(row["tick"]) - 1
+        compute[i] = row["compute_us"]
+        contact[i] = row["contacts"] > 0
+
+    loop = HapticLoop(
+        device,
+        ModelUpdater(renderer),
+        SafetyFilter(),
+        LoopConfig(realtime=False, warm=warm),
+        record=record,
+    )
+    loop.preload()
+    gc.collect()
+    gc.disable()
+    try:
+        loop.run(Pacer(1_000_000, 150_000), ticks)
+    finally:
+        gc.enable()
+    return {
+        "run": "demo tick, 1 kHz" + ("" if warm else " (no warming)"),
+        "path": "demo-tick-paced" if warm else "demo-tick-paced-cold",
+        "stroke": "demo-tick-paced" if warm else "demo-tick-paced-cold",
+        "triangles": int(sum(o.geometry.triangles for o in world.objects if o.geometry)),
+        "ticks": ticks,
+        "compute_p50_us": float(np.percentile(compute, 50)),
+        "compute_p99_us": float(np.percentile(compute, 99)),
+        "compute_max_us": float(compute.max()),
+        "contact_fraction": float(contact.mean()),
+    }
+
+
 #: The compiled reference loop: the haptic loop's pacing (absolute deadlines, sleep to
 #: deadline - spin, then spin) and real-time settings, with no work in the tick.
 REFERENCE_C = r"""
@@ -412,12 +472,25 @@ def run(args: argparse.Namespace) -> BenchResult:
         f"demo-tick: whole tick p50 {rows[-1]['compute_p50_us']:.1f} us, "
         f"p99 {rows[-1]['compute_p99_us']:.1f} us"
     )
+    for warm in (True, False):
+        rows.append(demo_tick_paced_row(warm=warm))
+        _progress(
+            f"{rows[-1]['stroke']}: whole tick at 1 kHz p50 {rows[-1]['compute_p50_us']:.1f} us,"
+            f" p99 {rows[-1]['compute_p99_us']:.1f} us"
+        )
     for path in (*STROKE_PATHS, "torus-saddle"):
         mine = [r for r in rows if r.get("path") == path]
         for row in mine:
             row["p50_ratio"] = row["compute_p50_us"] / mine[0]["compute_p50_us"]
             row["p99_ratio"] = row["compute_p99_us"] / mine[0]["compute_p99_us"]
-    order = {"side": 0, "pole": 1, "torus-saddle": 2, "demo-tick": 3}
+    order = {
+        "side": 0,
+        "pole": 1,
+        "torus-saddle": 2,
+        "demo-tick": 3,
+        "demo-tick-paced": 4,
+        "demo-tick-paced-cold": 5,
+    }
     rows.sort(key=lambda r: (order[r["path"]], r["triangles"]))
     notes = [
         f"compute: {rows[0]['ticks']} ticks of a scripted stroke (sim hand, 6 mm intended depth, "
@@ -436,6 +509,28 @@ def run(args: argparse.Namespace) -> BenchResult:
         hybrid = loop_row(
             "loop hybrid", world, n_loop, args.loop_seconds, args.rate, True, True, load
         )
+        isolated = None
+        if load:
+            _progress(f"loop: {args.loop_seconds:g} s hybrid, isolated (no worker) ...")
+            isolated = loop_row(
+                "loop hybrid isolated",
+                world,
+                n_loop,
+                args.loop_seconds,
+                args.rate,
+                True,
+                True,
+                False,
+            )
+            hybrid["compute_p99_ratio_to_isolated"] = hybrid["compute_p99_us"] / max(
+                isolated["compute_p99_us"], 1e-9
+            )
+            verdict = "met" if hybrid["compute_p99_ratio_to_isolated"] <= 2.0 else "NOT met"
+            notes.append(
+                f"compute beside a tessellating worker vs isolated (same run): p99 "
+                f"{hybrid['compute_p99_us']:.1f} vs {isolated['compute_p99_us']:.1f} us, "
+                f"{hybrid['compute_p99_ratio_to_isolated']:.2f}x (goal <= 2x: {verdict})."
+            )
         _progress(f"loop: {baseline_s:g} s baseline, plain sleep to the deadline ...")
         plain = loop_row(
             "loop sleep-only", world, n_loop, baseline_s, args.rate, False, False, load
@@ -444,7 +539,7 @@ def run(args: argparse.Namespace) -> BenchResult:
         reference = reference_loop_row(args.loop_seconds, args.rate, load)
         for row in (hybrid, plain):
             row["p99_ratio"] = row["lateness_p99_us"] / max(plain["lateness_p99_us"], 1e-9)
-        rows += [hybrid, plain]
+        rows += [hybrid, plain] + ([isolated] if isolated is not None else [])
         if reference is not None:
             rows.append(reference)
             ref = max(reference["late_over_100us_fraction"], 1.0 / max(reference["ticks"], 1))
@@ -481,6 +576,14 @@ def run(args: argparse.Namespace) -> BenchResult:
                     f"target compute p99 <= {limit:g} us at {target:,} ({path}): {verdict} "
                     f"({r['compute_p99_us']:.1f} us at {r['triangles']:,})."
                 )
+    for r in rows:
+        if r.get("path") in ("demo-tick", "demo-tick-paced"):
+            verdict = "met" if r["compute_p99_us"] <= 50.0 else "NOT met"
+            notes.append(
+                f"target whole demo-scene tick p99 <= 50 us ({r['stroke']}): {verdict} "
+                f"({r['compute_p99_us']:.1f} us; the haptic process's own figure is "
+                "`mmt operator --device sim --scene scenes/demo.yaml`'s compute p99)."
+            )
     notes.append("Shared, noisy machine: quote medians/ratios from one run, not absolutes.")
     columns = [
         Column("run", "run"),
@@ -498,6 +601,7 @@ def run(args: argparse.Namespace) -> BenchResult:
         Column("missed", "missed"),
         Column("p99_ratio", "p99 x", "{:.3f}"),
         Column("late_ratio_to_reference", "late x ref", "{:.2f}"),
+        Column("compute_p99_ratio_to_isolated", "p99 x isolated", "{:.2f}"),
         Column("contact_fraction", "contact", "{:.0%}"),
     ]
     return BenchResult("Haptic rendering and loop timing", columns, rows, notes)
