@@ -154,6 +154,11 @@ def _box_distance_sq_xyz(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):  # pra
     return dist
 
 
+#: relative margin of sweep_sphere_triangle's convexity rejection (1e-9 r = 1 pm at r = 1 mm,
+#: orders of magnitude above the rounding of the bound)
+CONVEX_MARGIN = 1e-9
+
+
 @nb.njit(cache=True, nogil=True)
 def sweep_sphere_triangle(p0, d, r, tri, fn, t, t_max):  # pragma: no cover - compiled
     """First time ``s`` in [0, t_max) at which the sphere ``p0 + s d`` of radius ``r``
@@ -175,14 +180,24 @@ def sweep_sphere_triangle(p0, d, r, tri, fn, t, t_max):  # pragma: no cover - co
     s1 = s0 + t_max * sd
     if (s0 >= r and s1 >= r) or (s0 <= -r and s1 <= -r):
         return np.inf  # never enters the slab |plane distance| < r
-    if abs(s0) < r and _box_distance_sq_xyz(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz) < r * r:
+    if abs(s0) < r:
+        # the closest point q: the overlap case, and a convexity bound that rejects most
+        # triangles of a fan under a sliding sphere without the edge and vertex tests
         qx, qy, qz, _ = closest_point_on_triangle_xyz(
             px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz
         )
         ex, ey, ez = px - qx, py - qy, pz - qz
-        if ex * ex + ey * ey + ez * ez < r * r:
+        e2 = ex * ex + ey * ey + ez * ez
+        if e2 < r * r:
             if ex * dx + ey * dy + ez * dz < 0.0:
                 return 0.0
+            return np.inf
+        # the distance from p + s d to the (convex) triangle is a convex function of s, so
+        # it is above its tangent at 0: dist(s) >= |e| + s (d . e) / |e|. Clear of r over
+        # [0, t_max] (with a margin far above rounding) means no contact at all.
+        dist0 = math.sqrt(e2)
+        slope = (ex * dx + ey * dy + ez * dz) / dist0
+        if dist0 + t_max * min(slope, 0.0) > r * (1.0 + CONVEX_MARGIN):
             return np.inf
     # the two faces offset by +-r: if hit inside the triangle, that is the entry
     if (s0 >= r and sd < 0.0) or (s0 <= -r and sd > 0.0):

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+
+import numba as nb
 import numpy as np
 import pytest
 from scipy.optimize import minimize
@@ -182,3 +185,98 @@ def test_contact_force_is_spring_plus_damping_and_never_pulls(slab):
     above = goal + [0, 0, 0.003]  # goal in front of the plane: no contact
     assert contact_force(p, above, v, cs, nc, slab.frames, GAP, mask, out)[0] == 0
     assert STILL < 1.0
+
+
+def test_sweep_triangle_convexity_rejection_keeps_every_contact():
+    """sweep_sphere_triangle rejects a triangle when the tangent bound of the (convex)
+    distance along the path stays above r; on grazing slides over a fan of slivers (the
+    pole case it is for) the first contact must still be found: against the exact
+    distance sampled densely along the path and refined by bisection."""
+    from operator_client.collision import sweep_sphere_triangle
+    from tessellator.aabb import closest_point_on_triangle_xyz
+
+    rng = np.random.default_rng(11)
+    r = 1e-3
+    n = 400
+    # a fan of n slivers around the origin, tilted like the pole of a 25 mm sphere
+    ang = np.linspace(0.0, 2 * np.pi, n + 1)
+    rim = 1.5e-4
+    drop = rim * rim / (2 * 0.025)
+    tri = np.zeros((n, 3, 3))
+    tri[:, 1] = np.c_[rim * np.cos(ang[:-1]), rim * np.sin(ang[:-1]), -np.full(n, drop)]
+    tri[:, 2] = np.c_[rim * np.cos(ang[1:]), rim * np.sin(ang[1:]), -np.full(n, drop)]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fn = np.ascontiguousarray(cross / np.linalg.norm(cross, axis=1, keepdims=True))
+    tri = np.ascontiguousarray(tri)
+
+    @nb.njit
+    def distances(tri, t, p0, d, s):  # exact distance at p0 + s d, for each s
+        out = np.empty(s.shape[0])
+        a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
+        for i in range(s.shape[0]):
+            x, y, z = p0[0] + s[i] * d[0], p0[1] + s[i] * d[1], p0[2] + s[i] * d[2]
+            q0, q1, q2, _ = closest_point_on_triangle_xyz(
+                x, y, z, a[0], a[1], a[2], b[0], b[1], b[2], c[0], c[1], c[2]
+            )
+            out[i] = math.sqrt((x - q0) ** 2 + (y - q1) ** 2 + (z - q2) ** 2)
+        return out
+
+    def dist(t, p):
+        return distances(tri, t, p, np.zeros(3), np.zeros(1))[0]
+
+    s = np.linspace(0.0, 1.0, 201)
+    hits = rejected = 0
+    for _ in range(60):
+        # a sphere resting 0-2 um above the fan, sliding 20-80 um nearly tangentially
+        foot = rng.uniform(-1.2e-4, 1.2e-4, 2)
+        p0 = np.array([foot[0], foot[1], r + rng.uniform(0.0, 1e-6)])
+        u = rng.normal(size=2)
+        u /= np.linalg.norm(u)
+        d = np.r_[u * rng.uniform(2e-5, 8e-5), rng.uniform(-3e-6, 1e-6)]
+        for t in range(n):
+            if dist(t, p0) < r:
+                continue  # overlapping at the start: the caller's case, not this one
+            got = sweep_sphere_triangle(p0, d, r, tri, fn, t, 1.0)
+            ds = distances(tri, t, p0, d, s)
+            below = np.nonzero(ds < r - 1e-12)[0]
+            if below.size == 0:
+                assert got == np.inf or ds.min() < r + 1e-9  # no contact, or a graze
+                rejected += got == np.inf
+                continue
+            lo, hi = s[below[0] - 1], s[below[0]]
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (lo, mid) if dist(t, p0 + mid * d) < r else (mid, hi)
+            assert abs(got - hi) < 1e-6, (t, got, hi)
+            hits += 1
+    assert hits >= 50 and rejected >= 1000
+    # and beside single random triangles: edge and vertex contacts from within the slab
+    edge_hits = 0
+    for _ in range(1500):
+        one = np.ascontiguousarray(rng.uniform(-1e-3, 1e-3, (1, 3, 3)))
+        c = np.cross(one[0, 1] - one[0, 0], one[0, 2] - one[0, 0])
+        if np.linalg.norm(c) < 1e-8:
+            continue
+        one_fn = np.ascontiguousarray((c / np.linalg.norm(c))[None])
+        e = rng.integers(3)
+        a, b = one[0, e], one[0, (e + 1) % 3]
+        m = a + rng.uniform(0, 1) * (b - a)  # a point of an edge
+        away = rng.normal(size=3)
+        away /= np.linalg.norm(away)
+        p0 = m + away * (r + rng.uniform(0.0, 3e-5))
+        if abs((p0 - one[0, 0]) @ one_fn[0]) >= r or distances(one, 0, p0, p0 * 0, s[:1])[0] < r:
+            continue  # only starts beside the triangle, within its slab, clear of it
+        d = -away * rng.uniform(1e-5, 6e-5) + rng.normal(size=3) * 2e-5
+        got = sweep_sphere_triangle(p0, d, r, one, one_fn, 0, 1.0)
+        ds = distances(one, 0, p0, d, s)
+        below = np.nonzero(ds < r - 1e-12)[0]
+        if below.size == 0:
+            assert got == np.inf or ds.min() < r + 1e-9
+            continue
+        lo, hi = s[below[0] - 1], s[below[0]]
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if distances(one, 0, p0, d, np.array([mid]))[0] < r else (mid, hi)
+        assert abs(got - hi) < 1e-6, (got, hi)
+        edge_hits += 1
+    assert edge_hits >= 100
