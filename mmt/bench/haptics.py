@@ -276,11 +276,39 @@ def demo_tick_row(ticks: int = 5000, scene_path: str = "scenes/demo.yaml") -> di
     }
 
 
+def _realtime_for_a_while():
+    """The haptic process's pinning and SCHED_FIFO for this process, where permitted (no
+    mlockall: this process holds the big meshes); returns the function that undoes it."""
+    undo = []
+    try:
+        affinity = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {(os.cpu_count() or 1) - 1})
+        undo.append(lambda: os.sched_setaffinity(0, affinity))
+    except (AttributeError, OSError):
+        pass
+    try:
+        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(80))
+        undo.append(lambda: os.sched_setscheduler(0, policy, param))
+    except (AttributeError, OSError):
+        pass
+
+    def restore() -> None:
+        for step in reversed(undo):
+            try:
+                step()
+            except OSError:
+                pass
+
+    return restore
+
+
 def demo_tick_paced_row(
     ticks: int = 5000, scene_path: str = "scenes/demo.yaml", warm: bool = True
 ) -> dict:
     """The demo-scene tick as the loop runs it: paced at 1 kHz (sleep + 150 us spin,
-    absolute deadlines; this process, no real-time settings), timed by the loop itself
+    absolute deadlines; this process, pinned and SCHED_FIFO where permitted like the haptic
+    process, no mlockall), timed by the loop itself
     (wake-up to force out, the ``compute_us`` of ``ticks.csv``). Between paced ticks other
     processes evict the tick's code and data from the caches, so this is slower than the
     back-to-back ``demo-tick`` row unless the loop warms them in its spin
@@ -319,9 +347,11 @@ def demo_tick_paced_row(
     loop.preload()
     gc.collect()
     gc.disable()
+    restore = _realtime_for_a_while()
     try:
         loop.run(Pacer(1_000_000, 150_000), ticks)
     finally:
+        restore()
         gc.enable()
     return {
         "run": "demo tick, 1 kHz" + ("" if warm else " (no warming)"),
