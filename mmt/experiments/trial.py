@@ -87,7 +87,7 @@ from protocol.remote import (
 from protocol.scene import SceneModel, load_scene
 from services.link.models import DelayLine
 from services.link.profiles import LinkProfile, profile_for_rtt
-from services.remote_site.estimation import surface_shift
+from services.remote_site.estimation import surface_probes, surface_shift
 from services.remote_site.frames import Similarity
 from services.remote_site.site import RemoteSite
 
@@ -370,66 +370,208 @@ def _oscillation(force: np.ndarray, dt: float) -> float:
     return float(np.sqrt(np.mean(np.fft.irfft(spec, force.size) ** 2)))
 
 
+SERIES_KEYS = (
+    "t op_x op_y op_z rob_x rob_y rob_z f_disp f_true f_disp_z f_true_z pen_mm energy "
+    "f_err up down model_rx model_mm model_k"
+).split()
+#: the types the operator accepts from the site (the heartbeat only in real time)
+DOWN_TYPES = frozenset({"robot_state", "object_upsert", "object_remove", "model_correction"})
+LIMIT_DOWN = max(LIMITS[t] for t in DOWN_TYPES)
+
+
+@dataclass(frozen=True)
+class TrialSetup:
+    """What both sides of a trial derive from its config (seeds, the scene, the script)."""
+
+    rng_seeds: np.ndarray  # (4,) uint32: site sensor noise, up link, down link, hand
+    radius: float
+    kp: float
+    contact: int  # index of CONTACT_OBJECT in the site's objects
+    surface_z: float
+    k_true: float
+    truth_pose: Similarity
+    probes: tuple[np.ndarray, np.ndarray]  # surface probes of the contact object (local)
+    start: np.ndarray  # (3,) the robot's (and the hand's) start, m
+    n_objects: int
+
+
+def trial_setup(cfg: TrialConfig) -> TrialSetup:
+    """The trial's seeds and geometry, from the site template (no site is stepped)."""
+    scene = _scene(cfg.scene)
+    site = _site_template(cfg.scene)
+    ws = scene.workspace
+    radius = site.config.robot.radius_m
+    contact = site.object_names().index(CONTACT_OBJECT)
+    table = scene.objects[[o.name for o in scene.objects].index(CONTACT_OBJECT)]
+    return TrialSetup(
+        rng_seeds=np.random.SeedSequence(cfg.seed).generate_state(4),
+        radius=radius,
+        kp=site.config.robot.kp,
+        contact=contact,
+        surface_z=float(ws.point_to_metres(np.array(table.pose.position))[2]) + radius,
+        k_true=float(table.material.stiffness),
+        truth_pose=site.truth_pose(CONTACT_OBJECT),
+        # = the site estimator's probes (surface_probes of the same belief mesh)
+        probes=surface_probes(site.objects[contact].belief_mesh),
+        start=site.robot.position.copy(),
+        n_objects=len(site.object_names()),
+    )
+
+
+def make_site(cfg: TrialConfig, setup: TrialSetup) -> RemoteSite:
+    """The trial's remote site: the scene's template with the trial's sensor-noise seed."""
+    site = copy.deepcopy(_site_template(cfg.scene))
+    site.robot.rng = np.random.default_rng([int(setup.rng_seeds[0]), 0x520B07])
+    return site
+
+
+class OperatorSide:
+    """The operator's side of a trial, one tick at a time: the one implementation that the
+    virtual-time loop (:func:`run_trial`) and the real-time run
+    (:mod:`mmt.experiments.realtime`) both drive.
+
+    Per tick the driver hands over the site's messages that arrived
+    (:meth:`receive`, wire bytes), then calls :meth:`tick`, which steps the sim hand,
+    the renderer (mmt: the local model; direct/tdpa: the last remote force), the
+    operator-port passivity observer (tdpa: and controller), the truth renderer and
+    the deadband, records row ``i`` of the per-tick series and returns the command's
+    wire bytes (or None when the deadband holds it back). Nothing here reads a clock.
+    """
+
+    def __init__(self, cfg: TrialConfig, setup: TrialSetup, n_ticks: int) -> None:
+        self.cfg = cfg
+        self.setup = setup
+        self.dt = cfg.dt
+        self.mode = cfg.mode
+        scene = _scene(cfg.scene)
+        self.hand = SimDevice(
+            standard_trajectory(setup.surface_z, cfg.duration_s, setup.start),
+            cfg.dt,
+            int(setup.rng_seeds[3]),
+            HandParams(),
+            resolution=HAND_RESOLUTION_M,
+        )
+        self.truth = ProxyRenderer(truth_world(cfg.scene), setup.radius)
+        self.model = (
+            _LocalModel(cfg.scene, scene, setup.n_objects, setup.radius)
+            if cfg.mode == "mmt"
+            else None
+        )
+        # the operator-port observer, every mode (reported): E = -sum F_held . dx (J), the
+        # energy the hand put into the rest of the system; only tdpa damps
+        # (PassivityController); the classic H&R damper on the whole velocity
+        # (bound_to_force=False): the baseline as the literature has it, not the haptic
+        # loop's force-bounded variant
+        self.op_pc = (
+            PassivityController(3, TDPA_MAX_DAMPING, bound_to_force=False)
+            if cfg.mode == "tdpa"
+            else None
+        )
+        self.energy = 0.0
+        self.held = np.zeros(3)
+        self.x_prev: np.ndarray | None = None
+        self.deadband = DeadbandEncoder(cfg.deadband) if cfg.deadband > 0 else None
+        self.remote_force = np.zeros(3)
+        self.cmd_seq = 0
+        self.model_mm = self.model_k = math.nan
+        self.changed = 0
+        self.S = {k: np.zeros(n_ticks) for k in SERIES_KEYS}
+
+    def receive(self, arrivals: list[bytes]) -> None:
+        """Apply this tick's messages from the site (robot state or model updates)."""
+        changed = 0
+        model = self.model
+        for data in arrivals:
+            msg = decode_message(data, LIMIT_DOWN, DOWN_TYPES)
+            if msg.type == "robot_state":
+                self.remote_force[:] = msg.force
+            elif model is not None:
+                model.apply(msg)
+                changed += 1
+        self.changed = changed
+        if model is not None and changed:
+            pose = model.pose_of(CONTACT_OBJECT)
+            if pose is not None:
+                st = self.setup
+                self.model_mm = surface_shift(st.truth_pose, pose, st.probes) * 1e3
+                self.model_k = abs(model.stiffness_of(CONTACT_OBJECT) - st.k_true) / st.k_true
+
+    def tick(self, i: int, t: float) -> bytes | None:
+        """Operator tick ``i`` (session time ``(i + 1) dt``) at link time ``t``: see the class."""
+        dt = self.dt
+        state = self.hand.read()
+        x = state.position
+        if self.model is not None:
+            force = self.model.updater.step(x, dt)
+        else:
+            force = self.remote_force
+        if self.op_pc is not None:
+            out = self.op_pc.step(force, x, dt)
+            self.energy = self.op_pc.energy
+        else:
+            if self.x_prev is not None:
+                self.energy -= float(self.held @ (x - self.x_prev))
+            out = force
+            self.held[:] = out
+            self.x_prev = x
+        self.hand.set_force(out)
+        f_true = self.truth.step(x, dt)
+        send = True
+        if self.deadband is not None:
+            send = self.deadband.offer(x)
+        data = None
+        if send:
+            self.cmd_seq += 1
+            cmd = OperatorCommand.model_construct(
+                type="operator_command",
+                version=1,
+                sender=SENDER_OP,
+                seq=self.cmd_seq,
+                sent=t,
+                position=(float(x[0]), float(x[1]), float(x[2])),
+                velocity=None,
+            )
+            data = encode_message(cmd)
+        S = self.S
+        S["t"][i] = (i + 1) * dt  # operator session time
+        S["op_x"][i], S["op_y"][i], S["op_z"][i] = x
+        S["f_disp"][i] = math.sqrt(float(out @ out))
+        S["f_true"][i] = math.sqrt(float(f_true @ f_true))
+        S["f_disp_z"][i] = out[2]
+        S["f_true_z"][i] = f_true[2]
+        d = out - f_true
+        S["f_err"][i] = math.sqrt(float(d @ d))
+        S["energy"][i] = self.energy
+        S["up"][i] = 1.0 if send else 0.0
+        S["model_rx"][i] = self.changed
+        S["model_mm"][i] = self.model_mm
+        S["model_k"][i] = self.model_k
+        return data
+
+
 def run_trial(config: TrialConfig) -> TrialResult:
     """Run one trial (see the module docstring); metrics as :func:`trial_metrics` defines."""
     wall0 = time.perf_counter()
     cfg = config
     dt = cfg.dt
     n_ticks = int(round(cfg.duration_s / dt))
-    rng_seeds = np.random.SeedSequence(cfg.seed).generate_state(4)
-    scene = _scene(cfg.scene)
-    site = copy.deepcopy(_site_template(cfg.scene))
-    site.robot.rng = np.random.default_rng([int(rng_seeds[0]), 0x520B07])  # sensor noise
-    ws = scene.workspace
-    radius = site.config.robot.radius_m
-    kp = site.config.robot.kp
-    contact = site.object_names().index(CONTACT_OBJECT)
-    table = scene.objects[[o.name for o in scene.objects].index(CONTACT_OBJECT)]
-    surface_z = float(ws.point_to_metres(np.array(table.pose.position))[2]) + radius
-    k_true = float(table.material.stiffness)
-    truth_pose = site.truth_pose(CONTACT_OBJECT)
-    start = site.robot.position.copy()
+    setup = trial_setup(cfg)
+    site = make_site(cfg, setup)
+    kp = setup.kp
+    rng_seeds = setup.rng_seeds
 
     link = cfg.link()
     up = _Link(DelayLine(link.up, int(rng_seeds[1])))
     down = _Link(DelayLine(link.down, int(rng_seeds[2])))
-    hand = SimDevice(
-        standard_trajectory(surface_z, cfg.duration_s, start),
-        dt,
-        int(rng_seeds[3]),
-        HandParams(),
-        resolution=HAND_RESOLUTION_M,
-    )
-    truth = ProxyRenderer(truth_world(cfg.scene), radius)
+    op = OperatorSide(cfg, setup, n_ticks)
+    S = op.S
     mode = cfg.mode
-    model = (
-        _LocalModel(cfg.scene, scene, len(site.object_names()), radius) if mode == "mmt" else None
+    site_pc = (
+        PassivityController(3, TDPA_MAX_DAMPING, bound_to_force=False) if mode == "tdpa" else None
     )
-    probes = None
-    # the operator-port observer, every mode (reported): E = -sum F_held . dx (J), the
-    # energy the hand put into the rest of the system; only tdpa damps (PassivityController)
-    tdpa = mode == "tdpa"
-    # the classic H&R damper on the whole velocity (bound_to_force=False): the baseline as
-    # the literature has it, not the haptic loop's force-bounded variant
-    op_pc = PassivityController(3, TDPA_MAX_DAMPING, bound_to_force=False) if tdpa else None
-    energy = 0.0
-    held = np.zeros(3)
-    x_prev = None
-    site_pc = PassivityController(3, TDPA_MAX_DAMPING, bound_to_force=False) if tdpa else None
-    deadband = DeadbandEncoder(cfg.deadband) if cfg.deadband > 0 else None
     hold = HoldReconstructor()
-    remote_force = np.zeros(3)
-    robot_seq = cmd_seq = 0
+    robot_seq = 0
     accept_cmd = frozenset({"operator_command"})
-    down_types = frozenset({"robot_state", "object_upsert", "object_remove", "model_correction"})
-    limit_down = max(LIMITS[t] for t in down_types)
-
-    keys = (
-        "t op_x op_y op_z rob_x rob_y rob_z f_disp f_true f_disp_z f_true_z pen_mm energy "
-        "f_err up down model_rx model_mm model_k"
-    ).split()
-    S = {k: np.zeros(n_ticks) for k in keys}
-    model_mm = model_k = math.nan
     first_contact_s = math.nan
 
     # the operator joins when the site's first message reaches it (its model, or the robot
@@ -486,87 +628,31 @@ def run_trial(config: TrialConfig) -> TrialResult:
             )
             n_down += 1
         # (3) messages reach the operator
-        changed = 0
         arrivals = down.due(t)
         if joined_at < 0:
             if not arrivals:
                 continue
             joined_at, i = g, 0
-        for data in arrivals:
-            msg = decode_message(data, limit_down, down_types)
-            if msg.type == "robot_state":
-                remote_force[:] = msg.force
-            elif model is not None:
-                model.apply(msg)
-                changed += 1
-        if model is not None and changed:
-            pose = model.pose_of(CONTACT_OBJECT)
-            if pose is not None:
-                if probes is None:
-                    probes = site.objects[contact].estimator.probes
-                model_mm = surface_shift(truth_pose, pose, probes) * 1e3
-                model_k = abs(model.stiffness_of(CONTACT_OBJECT) - k_true) / k_true
+        op.receive(arrivals)
         # (4) the operator
-        state = hand.read()
-        x = state.position
-        if model is not None:
-            force = model.updater.step(x, dt)
-        else:
-            force = remote_force
-        if op_pc is not None:
-            out = op_pc.step(force, x, dt)
-            energy = op_pc.energy
-        else:
-            if x_prev is not None:
-                energy -= float(held @ (x - x_prev))
-            out = force
-            held[:] = out
-            x_prev = x
-        hand.set_force(out)
-        f_true = truth.step(x, dt)
-        send = True
-        if deadband is not None:
-            send = deadband.offer(x)
-        if send:
-            cmd_seq += 1
-            cmd = OperatorCommand.model_construct(
-                type="operator_command",
-                version=1,
-                sender=SENDER_OP,
-                seq=cmd_seq,
-                sent=t,
-                position=(float(x[0]), float(x[1]), float(x[2])),
-                velocity=None,
-            )
-            up.send(t, encode_message(cmd))
-        # record
+        data = op.tick(i, t)
+        if data is not None:
+            up.send(t, data)
+        # record the site's side
         pen = 0.0
         if rob.contact_index >= 0:
             k_c = site.objects[rob.contact_index].truth.material.stiffness
             pen = float(np.linalg.norm(rob.force)) / k_c * 1e3
             if math.isnan(first_contact_s):
                 first_contact_s = (i + 1) * dt
-        S["t"][i] = (i + 1) * dt  # operator session time
-        S["op_x"][i], S["op_y"][i], S["op_z"][i] = x
         S["rob_x"][i], S["rob_y"][i], S["rob_z"][i] = rob.position
-        S["f_disp"][i] = math.sqrt(float(out @ out))
-        S["f_true"][i] = math.sqrt(float(f_true @ f_true))
-        S["f_disp_z"][i] = out[2]
-        S["f_true_z"][i] = f_true[2]
-        d = out - f_true
-        S["f_err"][i] = math.sqrt(float(d @ d))
         S["pen_mm"][i] = pen
-        S["energy"][i] = energy
-        S["up"][i] = 1.0 if send else 0.0
         S["down"][i] = n_down
-        S["model_rx"][i] = changed
-        S["model_mm"][i] = model_mm
-        S["model_k"][i] = model_k
 
     metrics = trial_metrics(S, cfg, first_contact_s)
     metrics["join_s"] = joined_at * dt
     metrics["site_pc_dissipated_j"] = site_pc.dissipated if site_pc is not None else 0.0
-    metrics["op_pc_dissipated_j"] = op_pc.dissipated if op_pc is not None else 0.0
+    metrics["op_pc_dissipated_j"] = op.op_pc.dissipated if op.op_pc is not None else 0.0
     metrics["lost_up"] = up.sent - up.line.counters["delivered"]
     metrics["lost_down"] = down.sent - down.line.counters["delivered"]
     wall = time.perf_counter() - wall0
