@@ -549,6 +549,41 @@ class OperatorSide:
         return data
 
 
+class SitePort:
+    """The site's side of the command port, once per site tick: the held command (zero-order
+    hold of the last ``operator_command``) and, in tdpa, the site-port passivity controller.
+    The virtual loop and the real-time site (:mod:`mmt.experiments.realtime`) both use it.
+    """
+
+    def __init__(self, cfg: TrialConfig, kp: float) -> None:
+        self.kp = kp
+        self.hold = HoldReconstructor()
+        self.pc = (
+            PassivityController(3, TDPA_MAX_DAMPING, bound_to_force=False)
+            if cfg.mode == "tdpa"
+            else None
+        )
+
+    def receive(self, position: Any) -> None:
+        """A command's position reached the site (m, site frame)."""
+        self.hold.receive(position)
+
+    def apply(self, site: RemoteSite, dt: float) -> None:
+        """Command ``site`` for its next tick (before ``site.step``)."""
+        target = self.hold.value
+        if target is None:
+            return
+        if self.pc is not None:
+            # site port: whoever drives the commanded position feels the contact force f
+            # back through the robot's PD, so the port's observed energy is
+            # -sum f . dx_cmd (>= 0 for a passive remote); the damper force -alpha v the
+            # PC adds becomes a target shift -alpha v / kp through the PD gain
+            f = site.robot.measured_force
+            corrected = self.pc.step(f, target, dt)
+            target = target + (corrected - f) / self.kp
+        site.command(target)
+
+
 def run_trial(config: TrialConfig) -> TrialResult:
     """Run one trial (see the module docstring); metrics as :func:`trial_metrics` defines."""
     wall0 = time.perf_counter()
@@ -557,7 +592,6 @@ def run_trial(config: TrialConfig) -> TrialResult:
     n_ticks = int(round(cfg.duration_s / dt))
     setup = trial_setup(cfg)
     site = make_site(cfg, setup)
-    kp = setup.kp
     rng_seeds = setup.rng_seeds
 
     link = cfg.link()
@@ -566,10 +600,7 @@ def run_trial(config: TrialConfig) -> TrialResult:
     op = OperatorSide(cfg, setup, n_ticks)
     S = op.S
     mode = cfg.mode
-    site_pc = (
-        PassivityController(3, TDPA_MAX_DAMPING, bound_to_force=False) if mode == "tdpa" else None
-    )
-    hold = HoldReconstructor()
+    port = SitePort(cfg, setup.kp)
     robot_seq = 0
     accept_cmd = frozenset({"operator_command"})
     first_contact_s = math.nan
@@ -592,19 +623,8 @@ def run_trial(config: TrialConfig) -> TrialResult:
             )
         # (1) commands reach the site
         for data in up.due(t):
-            msg = decode_message(data, MAX_COMMAND_BYTES, accept_cmd)
-            hold.receive(msg.position)
-        target = hold.value
-        if target is not None:
-            if site_pc is not None:
-                # site port: whoever drives the commanded position feels the contact force f
-                # back through the robot's PD, so the port's observed energy is
-                # -sum f . dx_cmd (>= 0 for a passive remote); the damper force -alpha v the
-                # PC adds becomes a target shift -alpha v / kp through the PD gain
-                f = site.robot.measured_force
-                corrected = site_pc.step(f, target, dt)
-                target = target + (corrected - f) / kp
-            site.command(target)
+            port.receive(decode_message(data, MAX_COMMAND_BYTES, accept_cmd).position)
+        port.apply(site, dt)
         # (2) the site
         updates = site.step(dt)
         n_down = 0  # messages the site sent this tick (recorded once the operator joined)
@@ -651,7 +671,7 @@ def run_trial(config: TrialConfig) -> TrialResult:
 
     metrics = trial_metrics(S, cfg, first_contact_s)
     metrics["join_s"] = joined_at * dt
-    metrics["site_pc_dissipated_j"] = site_pc.dissipated if site_pc is not None else 0.0
+    metrics["site_pc_dissipated_j"] = port.pc.dissipated if port.pc is not None else 0.0
     metrics["op_pc_dissipated_j"] = op.op_pc.dissipated if op.op_pc is not None else 0.0
     metrics["lost_up"] = up.sent - up.line.counters["delivered"]
     metrics["lost_down"] = down.sent - down.line.counters["delivered"]
