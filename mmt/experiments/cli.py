@@ -64,6 +64,51 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scene", default=None, help="scene file (default scenes/demo.yaml)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.set_defaults(func=run_latency)
+    a = esub.add_parser(
+        "agreement",
+        help="the same trials in virtual and in real time (processes, sockets); RMSE compared",
+        description="Each mode x RTT trial first in virtual time, then in real time (the site "
+        "server and the link relay as child processes, the operator paced at 1 kHz over "
+        "ZeroMQ); writes agreement.csv and agreement.md (force RMSE both ways, relative "
+        "difference, pacing lateness). Real-time runs take their duration of wall time each.",
+    )
+    a.add_argument("--rtt", default="0,100,1000", help="round trips, ms (default 0,100,1000)")
+    a.add_argument("--mode", default="mmt,direct,tdpa", help="modes (default mmt,direct,tdpa)")
+    a.add_argument("--duration", type=float, default=10.0, help="seconds per trial (default 10)")
+    a.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    a.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    a.set_defaults(func=run_agreement_cmd)
+
+
+def run_agreement_cmd(args: argparse.Namespace) -> int:
+    from mmt.experiments.agreement import run_agreement, write_agreement
+    from mmt.experiments.trial import MODES, TrialConfig
+
+    rtts = _floats(args.rtt, "--rtt")
+    modes = [m.strip() for m in args.mode.split(",") if m.strip()]
+    for m in modes:
+        if m not in MODES:
+            raise UsageError(f"--mode: {m!r} is not one of {', '.join(MODES)}")
+    configs = [
+        TrialConfig(mode=m, rtt_ms=r, duration_s=args.duration, base_seed=args.seed)
+        for m in modes
+        for r in rtts
+    ]
+    n = len(configs)
+    done = [0]
+
+    def status(text: str) -> None:
+        if text.endswith("virtual"):
+            done[0] += 1
+        print(f"[{done[0]}/{n}] {text}", file=sys.stderr, flush=True)
+
+    rows = run_agreement(configs, status)
+    argv = sys.argv[1:]
+    command = "mmt " + " ".join(shlex.quote(a) for a in argv)
+    csv_path, md_path = write_agreement(rows, Path(args.out), command)
+    print(md_path.read_text())
+    print(f"wrote {csv_path} and {md_path}")
+    return 0
 
 
 def run_latency(args: argparse.Namespace) -> int:

@@ -1,0 +1,94 @@
+"""Real-time trials: the site server, the link relay and the paced operator over sockets.
+
+The fast tests check the pieces the real-time run adds to the virtual trial's
+code (the site port applied per tick under the server's catch-up steps, the
+agreement arithmetic). The real-time run itself takes its duration of wall
+time plus ~10-20 s of process start-up, so it runs only with
+``MMT_REALTIME_TESTS=1``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from mmt.experiments.agreement import relative_difference
+from mmt.experiments.realtime import _PortedSite, run_realtime_trial
+from mmt.experiments.trial import SitePort, TrialConfig, make_site, run_trial, trial_setup
+
+ROOT = Path(__file__).resolve().parents[1]
+
+realtime = pytest.mark.skipif(
+    os.environ.get("MMT_REALTIME_TESTS") != "1",
+    reason="set MMT_REALTIME_TESTS=1 (a real-time trial: ~30 s wall, two child processes)",
+)
+
+
+@pytest.fixture(scope="module")
+def table_scene(tmp_path_factory) -> str:
+    doc = yaml.safe_load((ROOT / "scenes" / "demo.yaml").read_text())
+    doc["objects"] = [o for o in doc["objects"] if o["name"] == "table"]
+    doc["objects"][0]["surface"] = str(ROOT / "scenes" / "table.json")
+    path = tmp_path_factory.mktemp("scene") / "table.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return str(path)
+
+
+def _pressed_sites(table_scene: str, chunks: list[int]):
+    """The tdpa site pressed into the table by a held command, stepped per tick (reference)
+    and through _PortedSite in the server's catch-up chunks of ``chunks`` ticks."""
+    cfg = TrialConfig(mode="tdpa", rtt_ms=0.0, scene=table_scene)
+    setup = trial_setup(cfg)
+    ref, port_ref = make_site(cfg, setup), SitePort(cfg, setup.kp)
+    ported = _PortedSite(make_site(cfg, setup), SitePort(cfg, setup.kp))
+    target = setup.start.copy()
+    target[2] = setup.surface_z - 0.006
+    traj_ref, traj = [], []
+    for n in chunks:
+        port_ref.receive(target)
+        ported.command(target, None)
+        for _ in range(n):
+            port_ref.apply(ref, cfg.dt)
+            ref.step(cfg.dt)
+            traj_ref.append(ref.robot.position.copy())
+        ported.step(n * cfg.dt)
+        traj.append(ported.robot.position.copy())
+        target = target + np.array([0.0005, 0.0, -0.0002])
+    return np.array(traj_ref), np.array(traj), port_ref, ported, np.cumsum(chunks) - 1
+
+
+def test_ported_site_applies_the_port_every_tick_of_a_catch_up_step(table_scene):
+    chunks = [1, 3, 7, 1, 50, 2, 200, 5]
+    ref, got, port_ref, ported, ends = _pressed_sites(table_scene, chunks)
+    np.testing.assert_array_equal(got, ref[ends])  # bit for bit: the same per-tick calls
+    assert ported.time_s == pytest.approx(sum(chunks) * 1e-3)
+    # the site port's controller really ran (tdpa): the press made it observe energy
+    assert port_ref.pc.energy != 0.0
+    assert ported._port.pc.energy == port_ref.pc.energy
+
+
+def test_relative_difference():
+    assert relative_difference(1.1, 1.0) == pytest.approx(0.1)
+    assert relative_difference(0.9, 1.0) == pytest.approx(0.1)
+    assert math.isnan(relative_difference(1.0, 0.0))
+    assert math.isnan(relative_difference(math.nan, 1.0))
+
+
+@realtime
+def test_realtime_trial_agrees_with_virtual_time(table_scene):
+    # mmt over a 100 ms link: the operator renders its local model, so the force error
+    # depends on when the corrections arrive, which real time shifts by the sockets' and
+    # the pacing's milliseconds; measured 0.1 % (10 s, demo scene) on the loaded 2-core box
+    cfg = TrialConfig(mode="mmt", rtt_ms=100.0, duration_s=4.0, scene=table_scene)
+    virtual = run_trial(cfg)
+    real = run_realtime_trial(cfg)
+    v, r = virtual.metrics["force_rmse_n"], real.metrics["force_rmse_n"]
+    assert v > 0.05  # there was contact and an error to compare
+    assert relative_difference(r, v) <= 0.10, (v, r, real.metrics)
+    assert real.metrics["rt_wall_s"] == pytest.approx(4.0, abs=0.5)
+    assert real.metrics["stable"] and virtual.metrics["stable"]
