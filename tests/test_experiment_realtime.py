@@ -92,3 +92,17 @@ def test_realtime_trial_agrees_with_virtual_time(table_scene):
     assert relative_difference(r, v) <= 0.10, (v, r, real.metrics)
     assert real.metrics["rt_wall_s"] == pytest.approx(4.0, abs=0.5)
     assert real.metrics["stable"] and virtual.metrics["stable"]
+
+
+def test_fast_operator_command_bytes_equal_the_models():
+    from mmt.experiments.trial import encode_operator_command
+    from protocol.remote import OperatorCommand, decode_message, encode_message
+
+    rng = np.random.default_rng(5)
+    for seq in range(50):
+        x = rng.normal(scale=0.05, size=3)
+        sent = float(rng.uniform(0, 1e4))
+        fast = encode_operator_command("operator/exp", seq, sent, x)
+        model = OperatorCommand(sender="operator/exp", seq=seq, sent=sent, position=tuple(x))
+        assert fast == encode_message(model)
+        assert decode_message(fast, 1024).position == tuple(x)

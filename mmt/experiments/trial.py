@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 
 from operator_client.blend import ModelUpdater
@@ -73,13 +74,13 @@ from operator_client.world import (
 )
 from protocol.deadband import DeadbandEncoder, HoldReconstructor, check_deadband
 from protocol.errors import UsageError
+from protocol.messages import PROTOCOL_VERSION
 from protocol.remote import (
     LIMITS,
     MAX_COMMAND_BYTES,
     ModelCorrection,
     ObjectRemove,
     ObjectUpsert,
-    OperatorCommand,
     decode_message,
     encode_message,
     encode_robot_state,
@@ -425,6 +426,23 @@ def make_site(cfg: TrialConfig, setup: TrialSetup) -> RemoteSite:
     return site
 
 
+def encode_operator_command(sender: str, seq: int, sent: float, position: np.ndarray) -> bytes:
+    """The bytes of an :class:`OperatorCommand` without a velocity, without building the
+    model (the 1 kHz path): the same bytes as ``encode_message(OperatorCommand(...))``
+    (tested), like :func:`protocol.remote.encode_robot_state` for the robot state."""
+    return msgpack.packb(
+        {
+            "version": PROTOCOL_VERSION,
+            "type": "operator_command",
+            "sender": sender,
+            "seq": seq,
+            "sent": sent,
+            "position": [float(position[0]), float(position[1]), float(position[2])],
+        },
+        use_bin_type=True,
+    )
+
+
 class OperatorSide:
     """The operator's side of a trial, one tick at a time: the one implementation that the
     virtual-time loop (:func:`run_trial`) and the real-time run
@@ -522,16 +540,7 @@ class OperatorSide:
         data = None
         if send:
             self.cmd_seq += 1
-            cmd = OperatorCommand.model_construct(
-                type="operator_command",
-                version=1,
-                sender=SENDER_OP,
-                seq=self.cmd_seq,
-                sent=t,
-                position=(float(x[0]), float(x[1]), float(x[2])),
-                velocity=None,
-            )
-            data = encode_message(cmd)
+            data = encode_operator_command(SENDER_OP, self.cmd_seq, t, x)
         S = self.S
         S["t"][i] = (i + 1) * dt  # operator session time
         S["op_x"][i], S["op_y"][i], S["op_z"][i] = x

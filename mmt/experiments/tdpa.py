@@ -1,0 +1,109 @@
+"""The tdpa baseline's operator-port passivity controller: predictive, force-limiting.
+
+Why not :class:`operator_client.passivity.PassivityController` alone: its damper
+``-alpha v`` acts *after* the observer has seen a deficit and is capped
+(``alpha <= max_damping``, about ``2 m / T`` for a sampled damper to stay stable).
+In the position-force loop over a long delay the remote force arrives while the
+hand is nearly still and pushes it away slowly (measured at 2000 ms RTT: 3 N
+moving the 0.1 kg sim hand 12 mm at ~15 mm/s): the capped damper then opposes
+with at most ``100 N s/m x 15 mm/s = 1.5 N`` and the force keeps doing work on
+the hand - 37.6 mJ generated over a 20 s trial (the observer was right; the
+controller could not act on it).
+
+:class:`PredictivePortController` keeps the same observer (the exact work of the
+held force on the sampled positions, :mod:`operator_client.passivity`'s device
+port convention) and changes the controller: before a force goes out it predicts
+the power that force will deliver to the hand over the next tick with the
+velocity estimate ``v`` and subtracts ``lambda v`` so that this power stays
+within the energy the port has in store,
+
+    (F - lambda v) . v  <=  E / T,   lambda >= 0, smallest such,
+
+with ``lambda`` capped at ``max(F . v, 0) / |v|^2 + max_damping``: it may remove
+all of the force's component along the motion (taking force away never makes a
+sampled loop unstable) plus at most the classic damper's ``max_damping``. So the
+force stops doing net work on the hand as soon as the store is empty, at any
+speed, instead of only as fast as a capped damper allows.
+
+Velocity: the difference over the last ``window`` samples, ``(x(n) - x(n-N)) /
+(N T)``: with encoder counts of ``q`` metres its error is at most ``q / (N T)``
+(38 um counts, N = 8, T = 1 ms: 4.75 mm/s), against ``q / T`` (38 mm/s) for the
+backward difference, so the controller can run on the device's real resolution.
+
+Guarantee (tested, tests/test_experiment_tdpa.py): if the velocity over the next
+tick equals the prediction, the observed energy after the tick is
+``>= min(E, 0) - max_damping``-limited residue only when the cap binds, i.e.
+``E(n+1) >= min(E(n), 0)`` whenever ``lambda`` is below its cap; the energy
+generated in a tick beyond the store is otherwise at most ``|F_out| |dx - v T|``
+(the prediction error).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: velocity window, samples (8 ms at 1 kHz)
+VELOCITY_WINDOW = 8
+
+
+class PredictivePortController:
+    """Observer + predictive force-limiting controller at a device port (3 axes).
+
+    ``step(force, position, dt) -> force to send``: ``force`` is what the renderer
+    wants to apply to the device (N), ``position`` the device's sampled position (m).
+    ``energy`` (J) is the observer: ``-sum F_held . dx``, the energy the hand put in;
+    ``dissipated`` (J) sums the predicted work the correction removed.
+    """
+
+    def __init__(self, max_damping: float, window: int = VELOCITY_WINDOW, tau: float = 0.0) -> None:
+        self.tau = float(tau)
+        self._v = (0.0, 0.0, 0.0)
+        if not (max_damping >= 0 and window >= 1):
+            raise ValueError("max_damping: must be >= 0; window: must be >= 1")
+        self.max_damping = float(max_damping)
+        self.window = int(window)
+        self.energy = 0.0
+        self.dissipated = 0.0
+        self.active_ticks = 0
+        self._held = (0.0, 0.0, 0.0)
+        self._last: tuple[float, float, float] | None = None
+        self._hist: list[tuple[float, float, float]] = []
+
+    def step(self, force: np.ndarray, position: np.ndarray, dt: float) -> np.ndarray:
+        fx, fy, fz = float(force[0]), float(force[1]), float(force[2])
+        x = (float(position[0]), float(position[1]), float(position[2]))
+        last = self._last
+        if last is not None:
+            hx, hy, hz = self._held
+            self.energy -= hx * (x[0] - last[0]) + hy * (x[1] - last[1]) + hz * (x[2] - last[2])
+        self._last = x
+        hist = self._hist
+        hist.append(x)
+        if len(hist) > self.window + 1:
+            del hist[0]
+        lam = 0.0
+        vx = vy = vz = 0.0
+        n = len(hist) - 1
+        if n >= 1 and dt > 0:
+            x0 = hist[0]
+            s = 1.0 / (n * dt)
+            vx, vy, vz = (x[0] - x0[0]) * s, (x[1] - x0[1]) * s, (x[2] - x0[2]) * s
+            if self.tau > 0:
+                a = dt / (dt + self.tau)
+                px, py, pz = self._v
+                vx, vy, vz = px + a * (vx - px), py + a * (vy - py), pz + a * (vz - pz)
+                self._v = (vx, vy, vz)
+            v2 = vx * vx + vy * vy + vz * vz
+            if v2 > 1e-18:
+                p = fx * vx + fy * vy + fz * vz  # power the force would deliver to the hand
+                budget = self.energy / dt
+                if p > budget:
+                    lam = min((p - budget) / v2, max(p, 0.0) / v2 + self.max_damping)
+        if lam > 0.0:
+            fx -= lam * vx
+            fy -= lam * vy
+            fz -= lam * vz
+            self.dissipated += lam * (vx * vx + vy * vy + vz * vz) * dt
+            self.active_ticks += 1
+        self._held = (fx, fy, fz)
+        return np.array([fx, fy, fz])
