@@ -27,23 +27,31 @@ speed, instead of only as fast as a capped damper allows.
 
 Velocity: the difference over the last ``window`` samples, ``(x(n) - x(n-N)) /
 (N T)``: with encoder counts of ``q`` metres its error is at most ``q / (N T)``
-(38 um counts, N = 8, T = 1 ms: 4.75 mm/s), against ``q / T`` (38 mm/s) for the
-backward difference, so the controller can run on the device's real resolution.
+(38 um counts, N = 8, T = 1 ms: 4.75 mm/s, against ``q / T`` = 38 mm/s for the
+backward difference), at the price of ``N T / 2`` of lag - which, measured, costs more
+than the noise saves (trial.TDPA_OP_WINDOW).
 
-Guarantee (tested, tests/test_experiment_tdpa.py): if the velocity over the next
-tick equals the prediction, the observed energy after the tick is
-``>= min(E, 0) - max_damping``-limited residue only when the cap binds, i.e.
-``E(n+1) >= min(E(n), 0)`` whenever ``lambda`` is below its cap; the energy
-generated in a tick beyond the store is otherwise at most ``|F_out| |dx - v T|``
-(the prediction error).
+Guarantee (tested, tests/test_experiment_tdpa.py): the prediction is exact when
+the next tick's displacement equals ``v T``; then the observed energy after the
+tick is ``>= 0`` when ``lambda`` is below its cap, and ``>= E`` (no new deficit)
+when the cap binds: ``E(n+1) >= min(E(n), 0)``. Otherwise the tick's energy
+differs from the prediction by ``|F_out| |dx - v T|`` (the prediction error,
+which ``window = 1`` keeps smallest on exact positions).
+
+Measured (20 s standard trials, exact hand positions; energy generated at the
+device port, before -> after: the H&R damper capped at 100 N s/m -> this with 20
+N s/m and ``window = 1``): 0 ms 0 -> 0 mJ, 100 ms 3.65 -> 4.75, 500 ms 14.6 -> 9.0,
+1000 ms 17.9 -> 11.2, 2000 ms 37.6 -> 12.2, 5000 ms 17.2 -> 15.5 mJ (all stable
+against the 20 mJ limit). With 38 um encoder counts it does not hold (see
+``trial.HAND_RESOLUTION_M``).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-#: velocity window, samples (8 ms at 1 kHz)
-VELOCITY_WINDOW = 8
+#: velocity window, samples
+VELOCITY_WINDOW = 1
 
 
 class PredictivePortController:

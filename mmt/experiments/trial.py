@@ -8,10 +8,12 @@ sim hand on the demo scene, in one of three modes:
   (``operator_command``), the site returns its robot state (``robot_state``,
   1 kHz) and the operator renders the *measured remote contact force*. No
   passivity control.
-* ``tdpa`` - the same with the time-domain passivity observer/controller of
-  :mod:`operator_client.passivity` on both ports: at the operator's device
-  (position in, force out: the delayed loop seen from the device is one
-  one-port, so its observer sees the energy the delay generates) and at the
+* ``tdpa`` - the same with a time-domain passivity observer/controller on both
+  ports: at the operator's device (position in, force out: the delayed loop seen
+  from the device is one one-port, so its observer sees the energy the delay
+  generates; the predictive force-limiting controller of
+  :mod:`mmt.experiments.tdpa`) and, with :mod:`operator_client.passivity`'s
+  H&R controller, at the
   site's command port (the commanded position's energy against the measured
   force; its damper force ``-alpha v`` becomes a target shift ``-alpha v / kp``
   through the robot's PD gain).
@@ -54,6 +56,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from mmt.experiments.tdpa import PredictivePortController
 from operator_client.blend import ModelUpdater
 from operator_client.devices.sim import HandParams, SimDevice, Trajectory
 from operator_client.model_source import LocalTessellation
@@ -110,14 +113,21 @@ ENERGY_LIMIT_J = 0.02
 #: ... or the force oscillation (RMS of its 5-50 Hz band) grows 2x from the first to the
 #: last quarter of the trial and exceeds this (N) there
 OSCILLATION_LIMIT_N = 0.3
-#: the tdpa damper cap, N s/m: below 2 m / T = 200 N s/m for the 0.1 kg sim hand at 1 kHz
-#: (a larger sampled damper is itself unstable); operator_client.passivity's 20 N s/m
-#: default (the Falcon's rendering spec) cannot absorb what a 200 ms loop generates
+#: the tdpa site port's damper cap, N s/m: below 2 m / T = 200 N s/m for the 0.1 kg sim
+#: hand at 1 kHz (a larger sampled damper is itself unstable)
 TDPA_MAX_DAMPING = 100.0
+#: the tdpa operator port (mmt.experiments.tdpa.PredictivePortController): damping beyond
+#: taking the force's along-motion component away, N s/m (the Falcon's rendering spec,
+#: operator_client.passivity.MAX_DAMPING), and its velocity window (1: backward difference;
+#: longer windows lag and, measured, generate more: 8 samples gave 267 mJ at 2 s RTT)
+TDPA_OP_DAMPING = 20.0
+TDPA_OP_WINDOW = 1
 #: the sim hand reports exact positions here (the loop's sim device rounds them to a Falcon
 #: encoder count, 38 um): the baselines were calibrated on exact positions, and with 38 um
 #: counts the tdpa baseline's velocity estimate lets it generate 30 mJ at 100 ms RTT (judged
-#: unstable) against 3.6 mJ exact (measured, 4 s trial on the table): a known limit
+#: unstable) against 3.6 mJ exact (measured, 4 s trial on the table): a known limit; the
+#: predictive controller does not lift it (20 s, 38 um: 125 mJ at 100 ms with the backward
+#: difference, 16 mJ at 100 ms but 146 mJ at 2 s with a 4-sample window)
 HAND_RESOLUTION_M = 0.0
 SENDER_OP = "operator/exp"
 SENDER_SITE = "site/exp"
@@ -476,12 +486,11 @@ class OperatorSide:
             else None
         )
         # the operator-port observer, every mode (reported): E = -sum F_held . dx (J), the
-        # energy the hand put into the rest of the system; only tdpa damps
-        # (PassivityController); the classic H&R damper on the whole velocity
-        # (bound_to_force=False): the baseline as the literature has it, not the haptic
-        # loop's force-bounded variant
+        # energy the hand put into the rest of the system; only tdpa controls it, with the
+        # predictive force-limiting controller (mmt.experiments.tdpa: H&R's capped damper
+        # acting after the deficit let the delayed force push the hand, 37.6 mJ at 2 s RTT)
         self.op_pc = (
-            PassivityController(3, TDPA_MAX_DAMPING, bound_to_force=False)
+            PredictivePortController(TDPA_OP_DAMPING, TDPA_OP_WINDOW)
             if cfg.mode == "tdpa"
             else None
         )
