@@ -169,6 +169,36 @@ def _signed_many(
     return res
 
 
+@nb.njit(cache=True, nogil=True)
+def query_packed(
+    k, p, box_lo, box_hi, left, right, start, count, order, tri, corner_normals, offsets, out
+):  # pragma: no cover - compiled
+    """:func:`_signed_query` (no distance limit) of local point ``p`` against mesh ``k`` of a
+    :class:`PackedMeshes` (its arrays, in :meth:`PackedMeshes.arrays` order); fills ``out``."""
+    n0, n1, o0, o1, t0, t1 = (
+        offsets[k, 0],
+        offsets[k, 1],
+        offsets[k, 2],
+        offsets[k, 3],
+        offsets[k, 4],
+        offsets[k, 5],
+    )
+    _signed_query(
+        p,
+        box_lo[n0:n1],
+        box_hi[n0:n1],
+        left[n0:n1],
+        right[n0:n1],
+        start[n0:n1],
+        count[n0:n1],
+        order[o0:o1],
+        tri[t0:t1],
+        corner_normals[t0:t1],
+        np.inf,
+        out,
+    )
+
+
 @dataclass(frozen=True)
 class ContactMesh:
     """A fine mesh with its tree, in local coordinates multiplied by ``unit`` (see module doc).
@@ -208,6 +238,11 @@ class ContactMesh:
         centre = 0.5 * (lo + hi)
         radius = float(np.max(np.linalg.norm(v - centre, axis=1)))
         return cls(tree, cn, float(bound) * float(unit), centre, radius)
+
+    def __deepcopy__(self, memo: dict) -> ContactMesh:
+        # immutable (nothing writes into its arrays): copies share it, e.g. the trials'
+        # deep copies of one template site
+        return self
 
     def query(self, p: np.ndarray, out: np.ndarray, max_distance: float = math.inf) -> np.ndarray:
         """Signed distance etc. of one local point ``p (3,)`` into ``out (ROW,)`` (see
@@ -251,4 +286,69 @@ class ContactMesh:
         return res[:, 0], res[:, 1:4], res[:, 4:7], res[:, 8:17].reshape(-1, 3, 3)
 
 
-__all__ = ["ContactMesh"]
+@dataclass(frozen=True)
+class PackedMeshes:
+    """Several :class:`ContactMesh` trees in one set of arrays, for kernels that loop over
+    objects (one call with a few arrays instead of one call per object): mesh ``k`` is
+    the slices ``offsets[k] = (node from, to, order from, to, triangle from, to)``; each
+    slice is that mesh's own tree, unchanged (node and triangle indices are relative to
+    its slices), so :func:`query_packed` gives exactly :meth:`ContactMesh.query`."""
+
+    box_lo: np.ndarray
+    box_hi: np.ndarray
+    left: np.ndarray
+    right: np.ndarray
+    start: np.ndarray
+    count: np.ndarray
+    order: np.ndarray
+    triangles: np.ndarray
+    corner_normals: np.ndarray
+    offsets: np.ndarray  # (n, 6) int64
+
+    @classmethod
+    def from_meshes(cls, meshes: list[ContactMesh]) -> PackedMeshes:
+        trees = [m.tree for m in meshes]
+        offsets = np.zeros((len(meshes), 6), np.int64)
+        n = o = t = 0
+        for k, tree in enumerate(trees):
+            dn, do, dt = tree.left.shape[0], tree.order.shape[0], tree.triangles.shape[0]
+            offsets[k] = (n, n + dn, o, o + do, t, t + dt)
+            n, o, t = n + dn, o + do, t + dt
+
+        def cat(parts: list[np.ndarray], empty: np.ndarray) -> np.ndarray:
+            return np.ascontiguousarray(np.concatenate(parts)) if parts else empty
+
+        f3, f33, i1 = np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, np.int64)
+        return cls(
+            cat([tr.box_lo for tr in trees], f3),
+            cat([tr.box_hi for tr in trees], f3),
+            cat([tr.left for tr in trees], i1),
+            cat([tr.right for tr in trees], i1),
+            cat([tr.start for tr in trees], i1),
+            cat([tr.count for tr in trees], i1),
+            cat([tr.order for tr in trees], i1),
+            cat([tr.triangles for tr in trees], f33),
+            cat([m.corner_normals for m in meshes], f33),
+            offsets,
+        )
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The arrays in :func:`query_packed`'s order (after ``k, p``; before ``out``)."""
+        return (
+            self.box_lo,
+            self.box_hi,
+            self.left,
+            self.right,
+            self.start,
+            self.count,
+            self.order,
+            self.triangles,
+            self.corner_normals,
+            self.offsets,
+        )
+
+    def __deepcopy__(self, memo: dict) -> PackedMeshes:
+        return self  # immutable, like ContactMesh
+
+
+__all__ = ["ContactMesh", "PackedMeshes", "query_packed"]

@@ -22,6 +22,13 @@ material (1e5 N/m) that is 0.71 at 1 ms. :class:`RobotConfig` checks it.
 What the robot *measures* (:class:`ContactReading`, for the estimator): its
 tool position (exact kinematics), the contact normal (true normal plus seeded
 angular noise) and the normal force (plus seeded noise) - not which object it touched.
+
+Speed. A tick (and :meth:`Robot.advance`'s sub-steps with the free objects'
+integration) is one numba kernel call (:func:`_advance`) over the
+environment's packed arrays (:mod:`.world`). The sensor noise is drawn from
+``rng`` in blocks of standard normals (``normal(0, s) = 0 + s z`` for the same
+``z`` in the same order as one draw at a time, so the values are the same);
+assigning ``rng`` starts a new block.
 """
 
 from __future__ import annotations
@@ -29,11 +36,25 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
-from services.remote_site.world import Environment
+from services.remote_site.world import (
+    P_DAMPING,
+    P_DYNAMIC,
+    P_STATIC,
+    P_STIFFNESS,
+    Environment,
+    find_contacts,
+    integrate_objects,
+    point_velocity,
+    push,
+)
 
 MAX_MATERIAL_STIFFNESS = 1e5  # protocol.scene.MaterialModel's limit
+NOISE_BLOCK = 4096  # standard normals drawn from the rng at a time
+#: columns of a reading row (see _advance)
+READING_COLUMNS = 10
 
 
 @dataclass(frozen=True)
@@ -85,6 +106,189 @@ class ContactReading:
     true_index: int  # which true object it was (for diagnostics only, never for estimation)
 
 
+@nb.njit(cache=True, nogil=True)
+def _advance(
+    dt,
+    substeps,
+    move_objects,
+    time_s,
+    rp,
+    x_in,
+    v_in,
+    target,
+    target_velocity,
+    noise,
+    cursor,
+    pose,
+    params,
+    motion,
+    changed,
+    box_lo,
+    box_hi,
+    left,
+    right,
+    start,
+    count,
+    order,
+    tri,
+    cn,
+    offsets,
+    row,
+    found,
+    fn_rate,
+    readings,
+    state,
+    info,
+):  # pragma: no cover - compiled
+    """``substeps`` robot steps of ``dt`` (see the module docstring), each followed by the
+    free objects' integration if ``move_objects``.
+
+    ``rp``: mass, kp, kd, max_force, max_speed, radius, force noise (N), normal noise (rad).
+    Consumes standard normals ``noise[cursor:]``. Writes the contact readings as rows
+    ``[time, tool (3), normal (3), force, speed, index]`` of ``readings``, the final
+    position, velocity, contact force and measured force as the rows of ``state (4, 3)``,
+    and ``info = [contact index, cursor, readings, readings before the last sub-step]``;
+    returns the robot's time.
+    """
+    m, kp, kd, f_max, v_max, radius, f_sigma, n_sigma = (
+        rp[0],
+        rp[1],
+        rp[2],
+        rp[3],
+        rp[4],
+        rp[5],
+        rp[6],
+        rp[7],
+    )
+    x = x_in.copy()
+    v = v_in.copy()
+    f_pd = np.empty(3)
+    v_pred = np.empty(3)
+    total = np.empty(3)
+    f_c = np.empty(3)
+    vt = np.empty(3)
+    nrm = np.empty(3)
+    n_read = 0
+    last_start = 0
+    best = -1
+    for _ in range(substeps):
+        last_start = n_read
+        for i in range(3):
+            f_pd[i] = kp * (target[i] - x[i]) + kd * (target_velocity[i] - v[i])
+        mag = math.sqrt(f_pd[0] * f_pd[0] + f_pd[1] * f_pd[1] + f_pd[2] * f_pd[2])
+        if mag > f_max:
+            scale = f_max / mag
+            for i in range(3):
+                f_pd[i] *= scale
+        nc = find_contacts(
+            x,
+            radius,
+            pose,
+            params,
+            box_lo,
+            box_hi,
+            left,
+            right,
+            start,
+            count,
+            order,
+            tri,
+            cn,
+            offsets,
+            row,
+            found,
+        )
+        for i in range(3):
+            total[i] = 0.0
+            v_pred[i] = v[i] + dt * f_pd[i] / m
+        for j in range(nc):  # the normal forces, from the velocity at the start of the tick
+            c = found[j]
+            k = int(c[0])
+            pv0, pv1, pv2 = point_velocity(pose, params, motion, k, c[2], c[3], c[4])
+            rate = -((v[0] - pv0) * c[5] + (v[1] - pv1) * c[6] + (v[2] - pv2) * c[7])
+            fn = params[k, P_STIFFNESS] * c[1] + params[k, P_DAMPING] * rate
+            fn = fn if fn > 0.0 else 0.0
+            fn_rate[j, 0], fn_rate[j, 1] = fn, rate
+            for i in range(3):
+                f = fn * c[5 + i]
+                total[i] += f
+                v_pred[i] += dt * f / m
+        best_fn = 0.0
+        best = -1
+        for j in range(nc):  # friction impulses, in turn, on the predicted velocity
+            c = found[j]
+            k = int(c[0])
+            fn, rate = fn_rate[j, 0], fn_rate[j, 1]
+            for i in range(3):
+                f_c[i] = fn * c[5 + i]
+            if fn > 0.0:
+                pv0, pv1, pv2 = point_velocity(pose, params, motion, k, c[2], c[3], c[4])
+                vr0, vr1, vr2 = v_pred[0] - pv0, v_pred[1] - pv1, v_pred[2] - pv2
+                along = vr0 * c[5] + vr1 * c[6] + vr2 * c[7]
+                vt[0] = vr0 - along * c[5]
+                vt[1] = vr1 - along * c[6]
+                vt[2] = vr2 - along * c[7]
+                st = math.sqrt(vt[0] * vt[0] + vt[1] * vt[1] + vt[2] * vt[2])
+                if st > 0.0:
+                    static = m * st <= params[k, P_STATIC] * fn * dt
+                    coef = -m if static else -(params[k, P_DYNAMIC] * fn * dt / st)
+                    for i in range(3):
+                        impulse = coef * vt[i]
+                        v_pred[i] += impulse / m
+                        f_c[i] = f_c[i] + impulse / dt
+                        total[i] += impulse / dt
+            push(pose, params, motion, k, -f_c[0], -f_c[1], -f_c[2], c[2], c[3], c[4])
+            if fn > best_fn:
+                best, best_fn = k, fn
+            if fn > 0.0:  # the reading: tilted normal, noisy force
+                for i in range(3):
+                    nrm[i] = c[5 + i]
+                if n_sigma > 0:
+                    for i in range(3):
+                        nrm[i] = nrm[i] + (0.0 + n_sigma * noise[cursor])
+                        cursor += 1
+                    along = nrm[0] * c[5] + nrm[1] * c[6] + nrm[2] * c[7]
+                    for i in range(3):  # tilt only, keep unit-ish
+                        nrm[i] = nrm[i] - along * c[5 + i] + c[5 + i]
+                    length = math.sqrt(nrm[0] * nrm[0] + nrm[1] * nrm[1] + nrm[2] * nrm[2])
+                    for i in range(3):
+                        nrm[i] = nrm[i] / length
+                f_meas = fn + 0.0
+                if f_sigma > 0:
+                    f_meas = fn + (0.0 + f_sigma * noise[cursor])
+                    cursor += 1
+                out = readings[n_read]
+                out[0] = time_s
+                for i in range(3):
+                    out[1 + i] = x[i]
+                    out[4 + i] = nrm[i]
+                out[7], out[8], out[9] = f_meas, rate, k
+                n_read += 1
+        speed = math.sqrt(v_pred[0] * v_pred[0] + v_pred[1] * v_pred[1] + v_pred[2] * v_pred[2])
+        if speed > v_max:
+            scale = v_max / speed
+            for i in range(3):
+                v_pred[i] *= scale
+        for i in range(3):
+            v[i] = v_pred[i]
+            x[i] = x[i] + dt * v_pred[i]
+        time_s += dt
+        for i in range(3):  # the force sensor, every sub-step
+            if f_sigma > 0:
+                state[3, i] = total[i] + (0.0 + f_sigma * noise[cursor])
+                cursor += 1
+            else:
+                state[3, i] = total[i]
+        if move_objects:
+            integrate_objects(dt, pose, params, motion, changed)
+    for i in range(3):
+        state[0, i] = x[i]
+        state[1, i] = v[i]
+        state[2, i] = total[i]
+    info[0], info[1], info[2], info[3] = best, cursor, n_read, last_start
+    return time_s
+
+
 class Robot:
     """Tool-tip dynamics (see module docstring). ``rng`` seeds the sensor noise."""
 
@@ -100,6 +304,30 @@ class Robot:
         self.contact_index = -1  # object with the largest normal force, -1 if none
         self.readings: list[ContactReading] = []
         self.time_s = 0.0
+        self._params = np.array(
+            [
+                config.mass_kg,
+                config.kp,
+                config.damping,
+                config.max_force,
+                config.max_speed,
+                config.radius_m,
+                config.force_noise_n,
+                math.radians(config.normal_noise_deg),
+            ]
+        )
+        self._info = np.zeros(4, np.int64)
+        self._buffers: tuple[np.ndarray, ...] = ()
+
+    @property
+    def rng(self) -> np.random.Generator:
+        return self._rng
+
+    @rng.setter
+    def rng(self, rng: np.random.Generator) -> None:
+        self._rng = rng
+        self._noise = np.zeros(0)  # standard normals drawn from rng, used from _cursor on
+        self._cursor = 0
 
     def place(self, position: np.ndarray) -> None:
         """Put the tool at ``position`` (m), at rest, commanded to stay there."""
@@ -111,7 +339,9 @@ class Robot:
     def command(self, position: np.ndarray, velocity: np.ndarray | None = None) -> None:
         """The operator's latest commanded tool position (m) and optional velocity (m/s)."""
         p = np.asarray(position, float)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
+        if p.shape != (3,) or not (
+            math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
+        ):
             raise ValueError("command: position must be 3 finite numbers")
         self.target = p.copy()
         if velocity is None:
@@ -123,76 +353,73 @@ class Robot:
             self.target_velocity = v.copy()
 
     def step(self, dt: float, env: Environment) -> list[ContactReading]:
-        """One control tick of ``dt`` seconds; returns this tick's contact readings."""
-        cfg = self.config
-        m = cfg.mass_kg
-        x, v = self.position, self.velocity
-        f_pd = cfg.kp * (self.target - x) + cfg.damping * (self.target_velocity - v)
-        mag = float(np.linalg.norm(f_pd))
-        if mag > cfg.max_force:
-            f_pd *= cfg.max_force / mag
-        contacts = env.contacts(x, cfg.radius_m)
-        total = np.zeros(3)
-        v_pred = v + dt * f_pd / m
-        normals_force = []
-        for c in contacts:
-            obj = env.objects[c.index]
-            vr = v - obj.point_velocity(c.point)
-            rate = -float(vr @ c.normal)
-            fn = max(0.0, obj.material.stiffness * c.depth + obj.material.damping * rate)
-            normals_force.append((fn, rate))
-            f = fn * c.normal
-            total += f
-            v_pred += dt * f / m
-        best, best_fn = -1, 0.0
-        readings = []
-        for c, (fn, rate) in zip(contacts, normals_force, strict=True):
-            obj = env.objects[c.index]
-            f_contact = fn * c.normal
-            if fn > 0.0:
-                mat = obj.material
-                vr = v_pred - obj.point_velocity(c.point)
-                vt = vr - float(vr @ c.normal) * c.normal
-                st = float(np.linalg.norm(vt))
-                if st > 0.0:
-                    if m * st <= mat.static_friction * fn * dt:
-                        impulse = -m * vt
-                    else:
-                        impulse = -(mat.dynamic_friction * fn * dt / st) * vt
-                    v_pred += impulse / m
-                    f_contact = f_contact + impulse / dt
-                    total += impulse / dt
-            obj.push(-f_contact, c.point)
-            if fn > best_fn:
-                best, best_fn = c.index, fn
-            if fn > 0.0:
-                readings.append(self._reading(c.index, x, c.normal, fn, rate))
-        speed = float(np.linalg.norm(v_pred))
-        if speed > cfg.max_speed:
-            v_pred *= cfg.max_speed / speed
-        self.velocity = v_pred
-        self.position = x + dt * v_pred
-        self.force = total
-        self.contact_index = best
-        self.time_s += dt
-        if cfg.force_noise_n > 0:
-            self.measured_force = total + self.rng.normal(0.0, cfg.force_noise_n, 3)
-        else:
-            self.measured_force = total.copy()
-        self.readings = readings
-        return readings
+        """One control tick of ``dt`` seconds; returns this tick's contact readings.
+        Forces on free objects are pushed for the environment's next step."""
+        return self.advance(dt, env, 1, move_objects=False)
 
-    def _reading(
-        self, index: int, tool: np.ndarray, normal: np.ndarray, fn: float, rate: float
-    ) -> ContactReading:
+    def advance(
+        self, dt: float, env: Environment, substeps: int = 1, move_objects: bool = True
+    ) -> list[ContactReading]:
+        """``substeps`` steps of ``dt`` seconds, each followed by ``env.step(dt)`` if
+        ``move_objects``: the same as calling those in turn, in one kernel call. Returns
+        the readings of all the sub-steps (:attr:`readings`: the last one's)."""
+        env.sync()
+        n_obj = len(env.objects)
+        rows = max(1, n_obj) * substeps
+        if not self._buffers or self._buffers[3].shape[0] < rows:
+            self._buffers = (
+                np.empty(17),  # a query row (contact.ROW)
+                np.empty((max(1, n_obj), 8)),  # contacts of one sub-step
+                np.empty((max(1, n_obj), 2)),  # their normal force and rate
+                np.empty((rows, READING_COLUMNS)),
+            )
         cfg = self.config
-        n = normal
-        if cfg.normal_noise_deg > 0:
-            n = n + self.rng.normal(0.0, math.radians(cfg.normal_noise_deg), 3)
-            n = n - float(n @ normal) * normal + normal  # tilt only, keep unit-ish
-            n = n / np.linalg.norm(n)
-        f = fn + (self.rng.normal(0.0, cfg.force_noise_n) if cfg.force_noise_n > 0 else 0.0)
-        return ContactReading(self.time_s, tool.copy(), n, float(f), rate, index)
+        if cfg.force_noise_n > 0 or cfg.normal_noise_deg > 0:
+            need = substeps * (4 * n_obj + 3)
+            if self._noise.shape[0] - self._cursor < need:
+                fresh = self._rng.standard_normal(max(NOISE_BLOCK, need))
+                self._noise = np.concatenate([self._noise[self._cursor :], fresh])
+                self._cursor = 0
+        state = np.empty((4, 3))
+        info = self._info
+        row, found, fn_rate, buf = self._buffers
+        self.time_s = _advance(
+            float(dt),
+            int(substeps),
+            bool(move_objects),
+            float(self.time_s),
+            self._params,
+            self.position,
+            self.velocity,
+            self.target,
+            self.target_velocity,
+            self._noise,
+            self._cursor,
+            env.pose,
+            env.params,
+            env.motion,
+            env.changed,
+            *env.geometry,
+            row,
+            found,
+            fn_rate,
+            buf,
+            state,
+            info,
+        )
+        best, self._cursor, n_read, last = info.tolist()
+        self.position, self.velocity, self.force, self.measured_force = state
+        self.contact_index = best
+        if move_objects:
+            env.publish()
+        readings = []
+        for i in range(n_read):
+            t, x0, x1, x2, n0, n1, n2, f, rate, k = buf[i].tolist()
+            readings.append(
+                ContactReading(t, np.array((x0, x1, x2)), np.array((n0, n1, n2)), f, rate, int(k))
+            )
+        self.readings = readings[last:]
+        return readings
 
 
 __all__ = ["ContactReading", "Robot", "RobotConfig"]

@@ -296,11 +296,8 @@ class RemoteSite:
         for obj in self.objects:
             if not obj.discovered and obj.belief.discovery_s <= now + 1e-12:
                 self._discover(obj)
-        sub = tick / self.substeps
-        readings = []
-        for _ in range(self.substeps):
-            readings.extend(self.robot.step(sub, self.env))
-            self.env.step(sub)
+        # the robot's sub-steps, each followed by the free objects' (one kernel call)
+        readings = self.robot.advance(tick / self.substeps, self.env, self.substeps)
         for obj in self.objects:
             if obj.estimator is not None and obj.truth.free:
                 obj.estimator.set_perceived(obj.truth.pose.compose(obj.belief.error))
