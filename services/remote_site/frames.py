@@ -16,7 +16,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba as nb
 import numpy as np
+from llvmlite import ir
+from numba.core import cgutils, types
+from numba.core.extending import intrinsic
 
 from protocol.rotation import matrix_to_quaternion, quaternion_to_matrix
 from protocol.scene import PoseModel
@@ -25,6 +29,43 @@ from protocol.units import WorkspaceMapping
 # the one quaternion <-> matrix conversion (protocol.rotation), under the site's short names
 quat_to_matrix = quaternion_to_matrix
 matrix_to_quat = matrix_to_quaternion
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):  # pragma: no cover - compiled
+    """``a * b + c`` rounded once (LLVM's fma)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        double = ir.DoubleType()
+        fnty = ir.FunctionType(double, [double, double, double])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.fma.f64")
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def fma(a, b, c):  # pragma: no cover - compiled
+    """``a * b + c`` with one rounding."""
+    return _fma(float(a), float(b), float(c))
+
+
+# Kernels do 3 x 3 products in scalars, in the order numpy's (OpenBLAS, x86-64) products
+# of C-ordered arrays use, so they give the numpy code's results bit for bit (measured:
+# tests/test_remote_site_kernels.py); any other order would be as accurate, within an ulp.
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def matvec_row(m, i, x0, x1, x2):  # pragma: no cover - compiled
+    """Row ``i`` of ``M @ x`` for ``M`` flat ``(9,)`` row-major (numpy's order)."""
+    return fma(m[3 * i + 2], x2, fma(m[3 * i], x0, m[3 * i + 1] * x1))
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def vecmat_col(m, j, x0, x1, x2):  # pragma: no cover - compiled
+    """Column ``j`` of ``x @ M`` (= ``M.T @ x``) for ``M`` flat ``(9,)`` row-major."""
+    return x0 * m[j] + x1 * m[3 + j] + x2 * m[6 + j]
 
 
 def rotation_vector_matrix(v: np.ndarray) -> np.ndarray:
@@ -116,6 +157,9 @@ class Similarity:
 
 __all__ = [
     "Similarity",
+    "fma",
+    "matvec_row",
+    "vecmat_col",
     "matrix_rotation_vector",
     "matrix_to_quat",
     "quat_to_matrix",

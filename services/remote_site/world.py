@@ -41,7 +41,7 @@ import numpy as np
 from protocol.scene import MaterialModel
 from protocol.site_scene import DynamicsModel
 from services.remote_site.contact import ROW, ContactMesh, PackedMeshes, query_packed
-from services.remote_site.frames import Similarity
+from services.remote_site.frames import Similarity, fma, matvec_row, vecmat_col
 
 GRAVITY = 9.81
 
@@ -155,9 +155,9 @@ def object_centre(pose, params, k):  # pragma: no cover - compiled
     r = pose[k]
     c0, c1, c2 = params[k, P_CENTRE], params[k, P_CENTRE + 1], params[k, P_CENTRE + 2]
     return (
-        r[0] * c0 + r[1] * c1 + r[2] * c2 + r[9],
-        r[3] * c0 + r[4] * c1 + r[5] * c2 + r[10],
-        r[6] * c0 + r[7] * c1 + r[8] * c2 + r[11],
+        matvec_row(r, 0, c0, c1, c2) + r[9],
+        matvec_row(r, 1, c0, c1, c2) + r[10],
+        matvec_row(r, 2, c0, c1, c2) + r[11],
     )
 
 
@@ -192,9 +192,8 @@ def find_contacts(
             continue
         r = pose[k]
         qx, qy, qz = p[0] - r[9], p[1] - r[10], p[2] - r[11]
-        local[0] = qx * r[0] + qy * r[3] + qz * r[6]  # (p - t) @ R
-        local[1] = qx * r[1] + qy * r[4] + qz * r[7]
-        local[2] = qx * r[2] + qy * r[5] + qz * r[8]
+        for i in range(3):  # (p - t) @ R
+            local[i] = vecmat_col(r, i, qx, qy, qz)
         query_packed(
             k, local, box_lo, box_hi, left, right, start, count, order, tri, cn, offsets, row
         )
@@ -207,8 +206,8 @@ def find_contacts(
         o[0] = k
         o[1] = depth
         for i in range(3):
-            o[2 + i] = r[3 * i] * row[1] + r[3 * i + 1] * row[2] + r[3 * i + 2] * row[3] + r[9 + i]
-            o[5 + i] = r[3 * i] * row[4] + r[3 * i + 1] * row[5] + r[3 * i + 2] * row[6]
+            o[2 + i] = matvec_row(r, i, row[1], row[2], row[3]) + r[9 + i]
+            o[5 + i] = matvec_row(r, i, row[4], row[5], row[6])
         found += 1
     return found
 
@@ -269,15 +268,18 @@ def integrate_objects(dt, pose, params, motion, changed):  # pragma: no cover - 
         cx, cy, cz = object_centre(pose, params, k)
         angle = w * dt
         ca, sa = math.cos(angle), math.sin(angle)
+        rz = np.array([ca, -sa, 0.0, sa, ca, 0.0, 0.0, 0.0, 1.0])
         r = pose[k]
-        for j in range(3):  # R <- Rz R
-            r0, r1 = r[j], r[3 + j]
-            r[j] = ca * r0 - sa * r1
-            r[3 + j] = sa * r0 + ca * r1
-        dx, dy, dz = r[9] - cx, r[10] - cy, r[11] - cz  # t <- Rz (t - c) + c + v dt
-        r[9] = ca * dx - sa * dy + cx + vx * dt
-        r[10] = sa * dx + ca * dy + cy + vy * dt
-        r[11] = dz + cz
+        rot = r[:9].copy()
+        for i in range(3):  # R <- Rz R (numpy's order, see frames)
+            for j in range(3):
+                acc = rz[3 * i] * rot[j]
+                acc = fma(rz[3 * i + 1], rot[3 + j], acc)
+                r[3 * i + j] = fma(rz[3 * i + 2], rot[6 + j], acc)
+        d0, d1, d2 = r[9] - cx, r[10] - cy, r[11] - cz  # t <- Rz (t - c) + c + v dt
+        r[9] = matvec_row(rz, 0, d0, d1, d2) + cx + vx * dt
+        r[10] = matvec_row(rz, 1, d0, d1, d2) + cy + vy * dt
+        r[11] = matvec_row(rz, 2, d0, d1, d2) + cz + 0.0 * dt
 
 
 class Environment:
