@@ -57,11 +57,18 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 from scipy.stats import chi2
 
-from services.remote_site.contact import ROW, ContactMesh
-from services.remote_site.frames import Similarity, matrix_rotation_vector, rotation_vector_matrix
+from services.remote_site.contact import ROW, ContactMesh, _signed_query
+from services.remote_site.frames import (
+    Similarity,
+    matrix_rotation_vector,
+    matvec_row,
+    rotation_vector_matrix,
+    vecmat_col,
+)
 from services.remote_site.robot import ContactReading
 
 #: Stiffness estimates outside protocol.scene.MaterialModel's range are never used.
@@ -169,21 +176,64 @@ class StiffnessRLS:
         self.d_min, self.d_max = math.inf, -math.inf
 
     def update(self, depth: float, rate: float, force: float) -> None:
-        phi = np.array([depth / self.D0, rate / self.V0, 1.0])
-        p_phi = self.P @ phi
-        gain = p_phi / (self.forgetting + float(phi @ p_phi))
-        error = force - float(phi @ self.theta)
-        self.noise = self.forgetting * self.noise + (1 - self.forgetting) * error * error
-        self.theta = self.theta + gain * error
-        self.P = (self.P - np.outer(gain, p_phi)) / self.forgetting
-        tr = float(np.trace(self.P))
-        if tr > self.P_max:  # forgetting without excitation must not blow the covariance up
-            self.P *= self.P_max / tr
+        self.noise = _rls_update(
+            self.theta, self.P, depth / self.D0, rate / self.V0, force, self.forgetting,
+            self.P_max, self.noise,
+        )  # fmt: skip
         self.samples += 1
         self.d_min = min(self.d_min, depth)
         self.d_max = max(self.d_max, depth)
         self.excitation = max(self.excitation, self.d_max - self.d_min)
         self.last_d = depth
+
+
+@nb.njit(cache=True, nogil=True)
+def _rls_update(theta, p, phi0, phi1, force, forgetting, p_max, noise):  # pragma: no cover
+    """One RLS step on ``theta (3,)`` and ``P (3, 3)`` in place, regressor ``(phi0, phi1, 1)``
+    (numpy's order of operations, see frames); returns the new prediction-error variance."""
+    pf = p.reshape(9)
+    pp0 = matvec_row(pf, 0, phi0, phi1, 1.0)  # P phi
+    pp1 = matvec_row(pf, 1, phi0, phi1, 1.0)
+    pp2 = matvec_row(pf, 2, phi0, phi1, 1.0)
+    denom = forgetting + (phi0 * pp0 + phi1 * pp1 + 1.0 * pp2)
+    g0, g1, g2 = pp0 / denom, pp1 / denom, pp2 / denom
+    error = force - (phi0 * theta[0] + phi1 * theta[1] + 1.0 * theta[2])
+    noise = forgetting * noise + (1 - forgetting) * error * error
+    theta[0] = theta[0] + g0 * error
+    theta[1] = theta[1] + g1 * error
+    theta[2] = theta[2] + g2 * error
+    gain = (g0, g1, g2)
+    p_phi = (pp0, pp1, pp2)
+    for i in range(3):
+        for j in range(3):
+            p[i, j] = (p[i, j] - gain[i] * p_phi[j]) / forgetting
+    tr = p[0, 0] + p[1, 1] + p[2, 2]
+    if tr > p_max:  # forgetting without excitation must not blow the covariance up
+        scale = p_max / tr
+        for i in range(3):
+            for j in range(3):
+                p[i, j] *= scale
+    return noise
+
+
+@nb.njit(cache=True, nogil=True)
+def _surface_near(
+    p, rot, trans, scale, box_lo, box_hi, left, right, start, count, order, tri, cn, row
+):  # pragma: no cover - compiled
+    """Signed distance (outer units) of outer point ``p`` to a mesh placed by the similarity
+    ``(rot (9,) row-major, trans, scale)`` and the outer normal at its closest point; the
+    mesh's query row in ``row``."""
+    q0, q1, q2 = p[0] - trans[0], p[1] - trans[1], p[2] - trans[2]
+    local = np.empty(3)
+    for j in range(3):  # ((p - t) @ R) / s
+        local[j] = vecmat_col(rot, j, q0, q1, q2) / scale
+    _signed_query(local, box_lo, box_hi, left, right, start, count, order, tri, cn, np.inf, row)
+    return (
+        row[0] * scale,
+        matvec_row(rot, 0, row[4], row[5], row[6]),
+        matvec_row(rot, 1, row[4], row[5], row[6]),
+        matvec_row(rot, 2, row[4], row[5], row[6]),
+    )
 
 
 def _apply_update(g: Similarity, delta: np.ndarray) -> Similarity:
@@ -427,17 +477,20 @@ class ObjectEstimator:
         self.new_samples = 0
         self.total_samples = 0
         self._last_sample_at = -math.inf
-        self._last_sample_tool: np.ndarray | None = None
+        self._last_sample_tool: tuple[float, float, float] | None = None
         self._last_reading_at = -math.inf
-        self._episode_start: np.ndarray | None = None
-        self._prev_tool: np.ndarray | None = None
-        self._prev_normal = np.zeros(3)
+        self._episode_start: tuple[float, float, float] | None = None
+        self._prev_tool: tuple[float, float, float] | None = None
+        self._prev_normal: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._episode_depth = 0.0
         self._last_tool: np.ndarray | None = None
         self.residual_m: float | None = None  # RMS residual of the accepted fit, m
         self._estimate: Similarity | None = None
         self.trusted_stiffness: float | None = None  # the last stiffness that was ready
         self._row = np.empty(ROW)
+        self._placement: tuple | None = None  # see _placed
+        self._frame_of: Similarity | None = None  # see _perceived_frame
+        self._frame: tuple[list[float], list[float]] = ([], [])
         self.probes = surface_probes(mesh)
 
     # -- the estimate ------------------------------------------------------------
@@ -452,12 +505,26 @@ class ObjectEstimator:
         self.perceived = perceived
         self._estimate = None
 
+    def _placed(self) -> tuple:
+        """The estimate as kernel arguments, and its bounding sphere (cached per estimate):
+        ``(estimate, rotation (9,), translation (3,), scale, (cx, cy, cz), radius)``."""
+        est = self.estimate()
+        placed = self._placement
+        if placed is None or placed[0] is not est:
+            rot = np.ascontiguousarray(est.rotation, float).reshape(9)
+            trans = np.ascontiguousarray(est.translation, float)
+            centre = tuple(est.apply(self.mesh.centre).tolist())
+            radius = self.mesh.radius * est.scale
+            placed = self._placement = (est, rot, trans, float(est.scale), centre, radius)
+        return placed
+
     def near(self, p: np.ndarray, margin: float) -> bool:
         """Whether site point ``p`` is within ``margin`` (m) of the estimated bounding sphere."""
-        est = self.estimate()
-        c = est.apply(self.mesh.centre)
-        reach = self.mesh.radius * est.scale + margin
-        return float(np.sum((np.asarray(p) - c) ** 2)) <= reach * reach
+        _, _, _, _, (cx, cy, cz), radius = self._placed()
+        x, y, z = p.tolist() if isinstance(p, np.ndarray) else p
+        reach = radius + margin
+        dx, dy, dz = x - cx, y - cy, z - cz
+        return dx * dx + dy * dy + dz * dz <= reach * reach
 
     @property
     def stiffness(self) -> float:
@@ -480,32 +547,68 @@ class ObjectEstimator:
         return self.total_samples >= self.config.min_fit_samples and self.residual_m is not None
 
     # -- measurements ----------------------------------------------------------------
+    def _surface(self, p: np.ndarray) -> tuple[float, float, float, float]:
+        _, rot, trans, scale, _, _ = self._placed()
+        t = self.mesh.tree
+        return _surface_near(
+            p, rot, trans, scale, t.box_lo, t.box_hi, t.left, t.right, t.start, t.count,
+            t.order, t.triangles, self.mesh.corner_normals, self._row,
+        )  # fmt: skip
+
     def signed_distance(self, p: np.ndarray) -> float:
         """Signed distance (m) of site point ``p`` to the currently estimated surface."""
-        est = self.estimate()
-        self.mesh.query(est.inverse_apply(p), self._row)
-        return float(self._row[0]) * est.scale
+        return self._surface(np.asarray(p, float))[0]
 
     def surface_near(self, p: np.ndarray) -> tuple[float, np.ndarray]:
         """Signed distance (m) of site point ``p`` to the estimated surface and the outward
         unit normal (site frame) at its closest point."""
-        d = self.signed_distance(p)
-        return d, self.estimate().rotation @ self._row[4:7]
+        d, nx, ny, nz = self._surface(np.asarray(p, float))
+        return d, np.array((nx, ny, nz))
+
+    def surface_agreement(self, p: np.ndarray, normal: np.ndarray) -> tuple[float, float]:
+        """:meth:`surface_near` for a measured contact: the signed distance (m) of ``p`` and
+        the cosine between the estimated surface normal there and ``normal (3,)`` (unit)."""
+        d, nx, ny, nz = self._surface(p)
+        m0, m1, m2 = normal.tolist()
+        return d, nx * m0 + ny * m1 + nz * m2
+
+    def _perceived_frame(self) -> tuple[list[float], list[float]]:
+        """T_perceived's rotation (row-major) and translation as floats (cached)."""
+        per = self.perceived
+        if self._frame_of is not per:
+            self._frame_of = per
+            self._frame = (per.rotation.reshape(9).tolist(), per.translation.tolist())
+        return self._frame
 
     def observe(self, reading: ContactReading) -> None:
         """Use one contact reading of this object."""
         cfg = self.config
-        if reading.force < cfg.min_force_n:
+        force = reading.force
+        if force < cfg.min_force_n:
             return
-        # the tool in the object's (perceived) frame, metres: a free object may move
-        per = self.perceived
-        tool = (reading.tool - per.translation) @ per.rotation
-        normal = reading.normal @ per.rotation
-        if (
-            self._episode_start is None
-            or reading.time_s - self._last_reading_at > cfg.episode_gap_s
-            or float(np.linalg.norm(tool - self._episode_start)) > cfg.episode_travel_m
-        ):
+        # the tool and the normal in the object's (perceived) frame, metres: a free object
+        # may move. (p - t) @ R and n @ R in scalars (numpy's order: the same values)
+        r, t = self._perceived_frame()
+        px, py, pz = reading.tool.tolist()
+        n0, n1, n2 = reading.normal.tolist()
+        q0, q1, q2 = px - t[0], py - t[1], pz - t[2]
+        tool = (
+            q0 * r[0] + q1 * r[3] + q2 * r[6],
+            q0 * r[1] + q1 * r[4] + q2 * r[7],
+            q0 * r[2] + q1 * r[5] + q2 * r[8],
+        )
+        normal = (
+            n0 * r[0] + n1 * r[3] + n2 * r[6],
+            n0 * r[1] + n1 * r[4] + n2 * r[7],
+            n0 * r[2] + n1 * r[5] + n2 * r[8],
+        )
+        now = reading.time_s
+        start = self._episode_start
+        new_episode = start is None or now - self._last_reading_at > cfg.episode_gap_s
+        if not new_episode:
+            d0, d1, d2 = tool[0] - start[0], tool[1] - start[1], tool[2] - start[2]
+            new_episode = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) > cfg.episode_travel_m
+        if new_episode:
             # a new contact episode: its penetration at the start (the intercept) is unknown
             self.rls.new_episode()
             self._episode_start = tool
@@ -517,37 +620,33 @@ class ObjectEstimator:
             # travel would), a pushed object moving away is no penetration, and no model
             # surface enters (a wrong, tilted one would scale the slope by a cosine and
             # couple stiffness to the pose estimate)
-            mid = normal + self._prev_normal
-            mid /= max(float(np.linalg.norm(mid)), 1e-12)
-            self._episode_depth -= float((tool - self._prev_tool) @ mid)
+            pn, pt = self._prev_normal, self._prev_tool
+            m0, m1, m2 = normal[0] + pn[0], normal[1] + pn[1], normal[2] + pn[2]
+            length = max(math.sqrt(m0 * m0 + m1 * m1 + m2 * m2), 1e-12)
+            m0, m1, m2 = m0 / length, m1 / length, m2 / length
+            self._episode_depth -= (
+                (tool[0] - pt[0]) * m0 + (tool[1] - pt[1]) * m1 + (tool[2] - pt[2]) * m2
+            )
         self._prev_tool = tool
         self._prev_normal = normal
-        self._last_reading_at = reading.time_s
+        self._last_reading_at = now
         self._last_tool = reading.tool
         depth = self._episode_depth
         last = self.rls.last_d
         if last is None or abs(depth - last) >= cfg.rls_min_step_m:
-            self.rls.update(depth, reading.speed, reading.force)
-        moved = (
-            math.inf
-            if self._last_sample_tool is None
-            else float(np.linalg.norm(reading.tool - self._last_sample_tool))
-        )
-        if (
-            moved >= cfg.sample_spacing_m
-            or reading.time_s - self._last_sample_at >= cfg.sample_interval_s
-        ):
-            p = self.perceived
-            self.samples.append(
-                _Sample(
-                    p.inverse_apply(reading.tool),
-                    reading.normal @ p.rotation,
-                    reading.force,
-                    reading.speed,
-                )
-            )
-            self._last_sample_at = reading.time_s
-            self._last_sample_tool = reading.tool.copy()
+            self.rls.update(depth, reading.speed, force)
+        lst = self._last_sample_tool
+        if lst is None:
+            moved = math.inf
+        else:
+            d0, d1, d2 = px - lst[0], py - lst[1], pz - lst[2]
+            moved = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if moved >= cfg.sample_spacing_m or now - self._last_sample_at >= cfg.sample_interval_s:
+            s = self.perceived.scale  # inverse_apply: ((p - t) @ R) / s
+            local = np.array((tool[0] / s, tool[1] / s, tool[2] / s))
+            self.samples.append(_Sample(local, np.array(normal), force, reading.speed))
+            self._last_sample_at = now
+            self._last_sample_tool = (px, py, pz)
             self.new_samples += 1
             self.total_samples += 1
 

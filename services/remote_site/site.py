@@ -138,6 +138,7 @@ class _SiteObject:
     published: Published | None = None
     state: ObjectState | None = None
     revision: int = 0
+    tracked: tuple | None = None  # (truth pose, estimator) last given to the estimator
 
 
 class RemoteSite:
@@ -299,8 +300,14 @@ class RemoteSite:
         # the robot's sub-steps, each followed by the free objects' (one kernel call)
         readings = self.robot.advance(tick / self.substeps, self.env, self.substeps)
         for obj in self.objects:
-            if obj.estimator is not None and obj.truth.free:
-                obj.estimator.set_perceived(obj.truth.pose.compose(obj.belief.error))
+            est = obj.estimator
+            # perception tracks a free object: only a new pose changes what it perceives
+            if est is None or not obj.truth.free:
+                continue
+            tracked = obj.tracked
+            if tracked is None or tracked[0] is not obj.truth.pose or tracked[1] is not est:
+                est.set_perceived(obj.truth.pose.compose(obj.belief.error))
+                obj.tracked = (obj.truth.pose, est)
         for reading in readings:
             self._associate(reading)
         if now + 1e-12 >= self._next_fit:
@@ -315,10 +322,10 @@ class RemoteSite:
             est = obj.estimator
             if est is None or not est.near(reading.tool, cfg.association_m):
                 continue
-            d, normal = est.surface_near(reading.tool)
+            d, cos = est.surface_agreement(reading.tool, reading.normal)
             # the estimated surface must face the way the measured contact does: under a
             # sphere resting on the table, a table contact is nearer the sphere's bottom
-            if float(normal @ reading.normal) < cfg.association_cos:
+            if cos < cfg.association_cos:
                 continue
             if abs(d - r) < abs(best_d - r):
                 best, best_d = obj, d
