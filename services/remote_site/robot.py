@@ -119,6 +119,7 @@ def _advance(
     target_velocity,
     noise,
     cursor,
+    state,
     pose,
     params,
     motion,
@@ -137,7 +138,6 @@ def _advance(
     found,
     fn_rate,
     readings,
-    state,
     info,
 ):  # pragma: no cover - compiled
     """``substeps`` robot steps of ``dt`` (see the module docstring), each followed by the
@@ -147,8 +147,8 @@ def _advance(
     Consumes standard normals ``noise[cursor:]``. Writes the contact readings as rows
     ``[time, tool (3), normal (3), force, speed, index]`` of ``readings``, the final
     position, velocity, contact force and measured force as the rows of ``state (4, 3)``,
-    and ``info = [contact index, cursor, readings, readings before the last sub-step]``;
-    returns the robot's time.
+    and ``info = [contact index, cursor, readings, readings before the last sub-step,
+    objects changed]``; returns the robot's time.
     """
     m, kp, kd, f_max, v_max, radius, f_sigma, n_sigma = (
         rp[0],
@@ -285,7 +285,10 @@ def _advance(
         state[0, i] = x[i]
         state[1, i] = v[i]
         state[2, i] = total[i]
-    info[0], info[1], info[2], info[3] = best, cursor, n_read, last_start
+    n_changed = 0
+    for k in range(changed.shape[0]):
+        n_changed += changed[k]
+    info[0], info[1], info[2], info[3], info[4] = best, cursor, n_read, last_start, n_changed
     return time_s
 
 
@@ -316,8 +319,8 @@ class Robot:
                 math.radians(config.normal_noise_deg),
             ]
         )
-        self._info = np.zeros(4, np.int64)
-        self._buffers: tuple[np.ndarray, ...] = ()
+        self._noise_on = config.force_noise_n > 0 or config.normal_noise_deg > 0
+        self._bound: tuple | None = None  # see _bind
 
     @property
     def rng(self) -> np.random.Generator:
@@ -357,37 +360,51 @@ class Robot:
         Forces on free objects are pushed for the environment's next step."""
         return self.advance(dt, env, 1, move_objects=False)
 
+    def _bind(self, env: Environment, substeps: int) -> tuple:
+        """The kernel's arguments that stay the same from call to call (the environment's
+        packed arrays and this robot's buffers), for ``env`` and up to ``substeps``."""
+        n_obj = max(1, len(env.objects))
+        buffers = (
+            np.empty(17),  # a query row (contact.ROW)
+            np.empty((n_obj, 8)),  # contacts of one sub-step
+            np.empty((n_obj, 2)),  # their normal force and rate
+            np.empty((n_obj * substeps, READING_COLUMNS)),
+            np.zeros(5, np.int64),  # info
+        )
+        args = (env.pose, env.params, env.motion, env.changed, *env.geometry, *buffers)
+        # standard normals one call may use: 4 per reading (normal, force) and 3 (force
+        # sensor) per sub-step
+        need = substeps * (4 * len(env.objects) + 3)
+        self._bound = (env, env.geometry, substeps, need, args, buffers[3], buffers[4])
+        return self._bound
+
     def advance(
         self, dt: float, env: Environment, substeps: int = 1, move_objects: bool = True
     ) -> list[ContactReading]:
         """``substeps`` steps of ``dt`` seconds, each followed by ``env.step(dt)`` if
         ``move_objects``: the same as calling those in turn, in one kernel call. Returns
         the readings of all the sub-steps (:attr:`readings`: the last one's)."""
-        env.sync()
-        n_obj = len(env.objects)
-        rows = max(1, n_obj) * substeps
-        if not self._buffers or self._buffers[3].shape[0] < rows:
-            self._buffers = (
-                np.empty(17),  # a query row (contact.ROW)
-                np.empty((max(1, n_obj), 8)),  # contacts of one sub-step
-                np.empty((max(1, n_obj), 2)),  # their normal force and rate
-                np.empty((rows, READING_COLUMNS)),
-            )
-        cfg = self.config
-        if cfg.force_noise_n > 0 or cfg.normal_noise_deg > 0:
-            need = substeps * (4 * n_obj + 3)
-            if self._noise.shape[0] - self._cursor < need:
-                fresh = self._rng.standard_normal(max(NOISE_BLOCK, need))
-                self._noise = np.concatenate([self._noise[self._cursor :], fresh])
-                self._cursor = 0
-        state = np.empty((4, 3))
-        info = self._info
-        row, found, fn_rate, buf = self._buffers
+        if env._dirty:
+            env.sync()
+        bound = self._bound
+        if (
+            bound is None
+            or bound[0] is not env
+            or bound[1] is not env.geometry
+            or bound[2] < substeps
+        ):
+            bound = self._bind(env, substeps)
+        _, _, _, need, args, buf, info = bound
+        if self._noise_on and self._noise.shape[0] - self._cursor < need:
+            fresh = self._rng.standard_normal(max(NOISE_BLOCK, need))
+            self._noise = np.concatenate([self._noise[self._cursor :], fresh])
+            self._cursor = 0
+        state = np.empty((4, 3))  # new arrays every call: earlier states stay as they were
         self.time_s = _advance(
             float(dt),
             int(substeps),
             bool(move_objects),
-            float(self.time_s),
+            self.time_s,
             self._params,
             self.position,
             self.velocity,
@@ -395,22 +412,13 @@ class Robot:
             self.target_velocity,
             self._noise,
             self._cursor,
-            env.pose,
-            env.params,
-            env.motion,
-            env.changed,
-            *env.geometry,
-            row,
-            found,
-            fn_rate,
-            buf,
             state,
-            info,
+            *args,
         )
-        best, self._cursor, n_read, last = info.tolist()
+        best, self._cursor, n_read, last, n_changed = info.tolist()
         self.position, self.velocity, self.force, self.measured_force = state
         self.contact_index = best
-        if move_objects:
+        if n_changed:
             env.publish()
         readings = []
         for i in range(n_read):
@@ -418,7 +426,7 @@ class Robot:
             readings.append(
                 ContactReading(t, np.array((x0, x1, x2)), np.array((n0, n1, n2)), f, rate, int(k))
             )
-        self.readings = readings[last:]
+        self.readings = readings[last:] if last else readings
         return readings
 
 

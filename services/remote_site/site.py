@@ -197,6 +197,7 @@ class RemoteSite:
         self.model_seq = 0
         self._pending_dt = 0.0
         self._next_fit = self.config.estimation.fit_interval_s
+        self._next_discovery = -math.inf  # the earliest discovery_s still to come
         self._queue: list[ModelUpdate] = []
         #: called with each model update the moment it is queued (inside ``step``), e.g. by
         #: the server to publish a correction at once instead of after a catch-up of many
@@ -294,9 +295,13 @@ class RemoteSite:
         self.ticks += 1
         self.time_s = self.ticks * tick
         now = self.time_s
-        for obj in self.objects:
-            if not obj.discovered and obj.belief.discovery_s <= now + 1e-12:
-                self._discover(obj)
+        if now + 1e-12 >= self._next_discovery:
+            for obj in self.objects:
+                if not obj.discovered and obj.belief.discovery_s <= now + 1e-12:
+                    self._discover(obj)
+            self._next_discovery = min(
+                (o.belief.discovery_s for o in self.objects if not o.discovered), default=math.inf
+            )
         # the robot's sub-steps, each followed by the free objects' (one kernel call)
         readings = self.robot.advance(tick / self.substeps, self.env, self.substeps)
         for obj in self.objects:
@@ -442,6 +447,7 @@ class RemoteSite:
         if obj.discovered:
             return
         obj.belief = dataclasses.replace(obj.belief, discovery_s=self.time_s)
+        self._next_discovery = min(self._next_discovery, self.time_s)
 
     def snapshot(self) -> tuple[int, list[ObjectState]]:
         """``(model_seq, objects)``: the published model, current to that sequence number."""

@@ -338,7 +338,9 @@ class Environment:
 
     def publish(self) -> None:
         """Give every object the kernels changed (``changed``) its new pose and velocity."""
-        for k in np.flatnonzero(self.changed):
+        for k, flag in enumerate(self.changed.tolist()):
+            if not flag:
+                continue
             obj = self.objects[k]
             r = self.pose[k]
             pose = Similarity(r[:9].reshape(3, 3).copy(), r[9:].copy(), obj.pose.scale)
