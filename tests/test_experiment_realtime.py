@@ -106,3 +106,40 @@ def test_fast_operator_command_bytes_equal_the_models():
         model = OperatorCommand(sender="operator/exp", seq=seq, sent=sent, position=tuple(x))
         assert fast == encode_message(model)
         assert decode_message(fast, 1024).position == tuple(x)
+
+
+def test_fast_vec3_equals_decode_message_and_rejects_what_it_rejects():
+    import msgpack
+
+    from mmt.experiments.trial import encode_operator_command, fast_vec3
+    from protocol.remote import (
+        MAX_COMMAND_BYTES,
+        RemoteMessageError,
+        decode_message,
+        encode_robot_state,
+    )
+
+    rng = np.random.default_rng(7)
+    for seq in range(50):
+        x, f = rng.normal(scale=0.05, size=3), rng.normal(scale=3.0, size=3)
+        cmd = encode_operator_command("operator/exp", seq, 0.1 * seq, x)
+        got = fast_vec3(cmd, "operator_command", "position", MAX_COMMAND_BYTES)
+        assert got == decode_message(cmd, MAX_COMMAND_BYTES).position
+        rob = encode_robot_state("site/exp", seq, 0.1, 0.1, x, x, f)
+        assert fast_vec3(rob, "robot_state", "force", 4096) == decode_message(rob, 4096).force
+    good = msgpack.unpackb(encode_operator_command("operator/exp", 1, 0.5, np.zeros(3)))
+    bad = [
+        {**good, "position": [float("nan"), 0.0, 0.0]},
+        {**good, "position": [2e3, 0.0, 0.0]},  # beyond MAX_COORDINATE
+        {**good, "position": [0.0, 0.0]},
+        {**good, "version": 99},
+        {**good, "type": "robot_state"},
+    ]
+    for obj in bad:
+        data = msgpack.packb(obj)
+        with pytest.raises(RemoteMessageError):
+            decode_message(data, MAX_COMMAND_BYTES, ("operator_command",))
+        with pytest.raises(RemoteMessageError):
+            fast_vec3(data, "operator_command", "position", MAX_COMMAND_BYTES)
+    with pytest.raises(RemoteMessageError):
+        fast_vec3(b"\xc1 not msgpack", "operator_command", "position", MAX_COMMAND_BYTES)

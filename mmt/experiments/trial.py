@@ -81,6 +81,7 @@ from protocol.messages import PROTOCOL_VERSION
 from protocol.remote import (
     LIMITS,
     MAX_COMMAND_BYTES,
+    MAX_COORDINATE,
     ModelCorrection,
     ObjectRemove,
     ObjectUpsert,
@@ -453,6 +454,50 @@ def encode_operator_command(sender: str, seq: int, sent: float, position: np.nda
     )
 
 
+def _well_formed_vec3(
+    data: bytes, kind: str, name: str, max_bytes: int
+) -> tuple[float, float, float] | None:
+    """Field ``name`` of a well-formed ``kind`` message (see :func:`fast_vec3`), else None."""
+    if len(data) > max_bytes:
+        return None
+    try:
+        obj = msgpack.unpackb(data, raw=False, max_str_len=max_bytes, max_ext_len=0)
+    except (ValueError, msgpack.UnpackException, TypeError):
+        return None
+    if not (
+        type(obj) is dict
+        and obj.get("type") == kind
+        and type(obj.get("version")) is int
+        and obj["version"] == PROTOCOL_VERSION
+    ):
+        return None
+    v = obj.get(name)
+    if not (type(v) is list and len(v) == 3):
+        return None
+    a, b, c = v
+    if not (type(a) is float and type(b) is float and type(c) is float):
+        return None
+    if abs(a) <= MAX_COORDINATE and abs(b) <= MAX_COORDINATE and abs(c) <= MAX_COORDINATE:
+        return (a, b, c)  # (NaN fails the comparison)
+    return None
+
+
+def fast_vec3(data: bytes, kind: str, name: str, max_bytes: int) -> tuple[float, float, float]:
+    """Field ``name`` (a 3-vector) of a ``kind`` message's wire bytes, for the two 1 kHz
+    streams (``operator_command`` position, ``robot_state`` force).
+
+    A well-formed message (the trial's own encoders make only those) takes a short path:
+    bounded unpack, type, version and the field's three finite numbers checked (the
+    pydantic validation of every envelope field costs more than the rest of a tick);
+    anything else goes through :func:`protocol.remote.decode_message`, so a message it
+    would reject raises the same :class:`RemoteMessageError`.
+    """
+    v = _well_formed_vec3(data, kind, name, max_bytes)
+    if v is not None:
+        return v
+    return getattr(decode_message(data, max_bytes, (kind,)), name)
+
+
 class OperatorSide:
     """The operator's side of a trial, one tick at a time: the one implementation that the
     virtual-time loop (:func:`run_trial`) and the real-time run
@@ -509,6 +554,10 @@ class OperatorSide:
         changed = 0
         model = self.model
         for data in arrivals:
+            force = _well_formed_vec3(data, "robot_state", "force", LIMIT_DOWN)
+            if force is not None:  # the 1 kHz stream's short path (fast_vec3)
+                self.remote_force[:] = force
+                continue
             msg = decode_message(data, LIMIT_DOWN, DOWN_TYPES)
             if msg.type == "robot_state":
                 self.remote_force[:] = msg.force
@@ -620,7 +669,6 @@ def run_trial(config: TrialConfig) -> TrialResult:
     mode = cfg.mode
     port = SitePort(cfg, setup.kp)
     robot_seq = 0
-    accept_cmd = frozenset({"operator_command"})
     first_contact_s = math.nan
 
     # the operator joins when the site's first message reaches it (its model, or the robot
@@ -641,7 +689,7 @@ def run_trial(config: TrialConfig) -> TrialResult:
             )
         # (1) commands reach the site
         for data in up.due(t):
-            port.receive(decode_message(data, MAX_COMMAND_BYTES, accept_cmd).position)
+            port.receive(fast_vec3(data, "operator_command", "position", MAX_COMMAND_BYTES))
         port.apply(site, dt)
         # (2) the site
         updates = site.step(dt)
