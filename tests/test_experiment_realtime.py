@@ -151,3 +151,21 @@ def test_fast_vec3_equals_decode_message_and_rejects_what_it_rejects():
             fast_vec3(data, "operator_command", "position", MAX_COMMAND_BYTES)
     with pytest.raises(RemoteMessageError):
         fast_vec3(b"\xc1 not msgpack", "operator_command", "position", MAX_COMMAND_BYTES)
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--mode", "wave"], "--mode"),
+        (["--rtt", "1,x"], "--rtt"),
+        (["--rtt", "-5"], "rtt"),
+        (["--duration", "0.2"], "duration"),
+    ],
+)
+def test_agreement_cli_bad_input_is_one_line(argv, needle, tmp_path, capsys):
+    from mmt.cli import main
+
+    code = main(["experiment", "agreement", "--out", str(tmp_path), *argv])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1 and needle in err
