@@ -27,6 +27,7 @@ TIMING = (
     "rt_late_p50_ms",
     "rt_late_p99_ms",
     "rt_late_ticks_frac",
+    "rt_echo_ms_p50",
     "rt_site_overruns",
     "rt_relay_late_p99_ms",
 )
@@ -96,8 +97,8 @@ def write_agreement(rows: list[dict[str, Any]], out: Path, command: str) -> tupl
         f" {pct(AGREEMENT_TOLERANCE)}. Lateness: operator tick start minus its deadline.",
         "",
         "| mode | RTT ms | RMSE virtual | RMSE real | diff | converged virtual | converged real"
-        " | diff | late p50/p99 ms | ticks > 1 ms late | site overruns |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        " | diff | late p50/p99 ms | ticks > 1 ms late | echo RTT ms | site overruns |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
@@ -106,6 +107,7 @@ def write_agreement(rows: list[dict[str, Any]], out: Path, command: str) -> tupl
             f"{r['virtual_force_rmse_converged_n']:.4f} | {r['real_force_rmse_converged_n']:.4f}"
             f" | {pct(r['rel_diff_force_rmse_converged_n'])} | {r['rt_late_p50_ms']:.2f}/"
             f"{r['rt_late_p99_ms']:.1f} | {pct(r['rt_late_ticks_frac'])} | "
+            f"{r['rt_echo_ms_p50']:.0f} | "
             f"{r['rt_site_overruns']:g} |"
         )
     md_path.write_text("\n".join(lines) + "\n")

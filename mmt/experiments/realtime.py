@@ -27,8 +27,9 @@ is lost to ZeroMQ's slow-joiner window. Metrics are the virtual trial's
 virtual time (robot position, penetration) is NaN here. The extra ``rt_*``
 metrics say how well the wall clock kept time: the pacing's lateness (p50/p99/max
 of tick start minus its deadline, ms), the share of ticks more than one tick
-late, the site server's overruns and step p99, and the relay's own release
-error (``late`` p50/p99).
+late, the loop's real round trip (``rt_echo_ms_p50``: a command sent -> the robot
+state that echoes it back, direct/tdpa), the site server's overruns and step p99,
+and the relay's own release error (``late`` p50/p99).
 
 Differences that remain by construction: ZeroMQ and the relay add their own
 latency (tens to hundreds of microseconds idle, milliseconds on a loaded
@@ -63,11 +64,13 @@ from mmt.experiments.trial import (
     trial_setup,
 )
 from protocol.errors import UsageError
-from protocol.remote import TOPIC_MODEL, TOPIC_ROBOT, SiteEndpoints
+from protocol.remote import TOPIC_MODEL, TOPIC_ROBOT, SiteEndpoints, decode_message
 from services.remote_site.site import RemoteSite
 
 #: seconds between connecting every socket and starting the site (subscriptions travel)
 SETTLE_S = 1.0
+#: every this many ticks the operator decodes a robot state fully for its command echo
+ECHO_EVERY = 50
 #: seconds a child process may take to build its site / bind its sockets
 START_TIMEOUT_S = 120.0
 
@@ -211,6 +214,8 @@ def run_realtime_trial(config: TrialConfig) -> TrialResult:
             raise UsageError("realtime: the operator heard nothing from the site within 60 s + RTT")
         t_join = clock()
         late = np.zeros(n_ticks)
+        sent_ticks: dict[tuple[float, float, float], int] = {}
+        echoes: list[int] = []
         for i in range(n_ticks):
             deadline = t_join + i * dt
             now = clock()
@@ -225,10 +230,19 @@ def run_realtime_trial(config: TrialConfig) -> TrialResult:
                 except zmq.Again:
                     break
             op.receive(arrivals)
+            if arrivals and i % ECHO_EVERY == 0 and cfg.mode != "mmt":
+                # the command echo: which tick's command the newest robot state follows
+                echo = decode_message(arrivals[-1], LIMIT_DOWN, ("robot_state",)).commanded
+                sent_at = sent_ticks.get(echo) if echo is not None else None
+                if sent_at is not None:
+                    echoes.append(i - sent_at)
             op.S["down"][i] = len(arrivals)
             data = op.tick(i, now - t_go)
             if data is not None:
                 push.send(data, zmq.NOBLOCK)
+                if cfg.mode != "mmt":
+                    S = op.S
+                    sent_ticks[(S["op_x"][i], S["op_y"][i], S["op_z"][i])] = i
         wall = clock() - t_join
         site_pipe.send("stop")
         relay_pipe.send("stop")
@@ -260,6 +274,9 @@ def run_realtime_trial(config: TrialConfig) -> TrialResult:
             "rt_late_p99_ms": float(np.percentile(ms, 99)),
             "rt_late_max_ms": float(ms.max()),
             "rt_late_ticks_frac": float(np.mean(late > dt)),
+            # the loop's real round trip (ms; direct/tdpa): command sent -> its echo in the
+            # robot state the operator received (virtual time: RTT + 1 tick)
+            "rt_echo_ms_p50": float(np.median(echoes)) * dt * 1e3 if echoes else math.nan,
             "rt_site_overruns": site_m.get("overruns", math.nan),
             "rt_site_step_p99_us": site_m.get("step_us_p99", math.nan),
             "rt_relay_late_p50_ms": relay_m.get("late_ms_p50", math.nan),
