@@ -8,10 +8,12 @@ sim hand on the demo scene, in one of three modes:
   (``operator_command``), the site returns its robot state (``robot_state``,
   1 kHz) and the operator renders the *measured remote contact force*. No
   passivity control.
-* ``tdpa`` - the same with the time-domain passivity observer/controller of
-  :mod:`operator_client.passivity` on both ports: at the operator's device
-  (position in, force out: the delayed loop seen from the device is one
-  one-port, so its observer sees the energy the delay generates) and at the
+* ``tdpa`` - the same with a time-domain passivity observer/controller on both
+  ports: at the operator's device (position in, force out: the delayed loop seen
+  from the device is one one-port, so its observer sees the energy the delay
+  generates; the predictive force-limiting controller of
+  :mod:`mmt.experiments.tdpa`) and, with :mod:`operator_client.passivity`'s
+  H&R controller, at the
   site's command port (the commanded position's energy against the measured
   force; its damper force ``-alpha v`` becomes a target shift ``-alpha v / kp``
   through the robot's PD gain).
@@ -51,8 +53,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 
+from mmt.experiments.tdpa import PredictivePortController
 from operator_client.blend import ModelUpdater
 from operator_client.devices.sim import HandParams, SimDevice, Trajectory
 from operator_client.model_source import LocalTessellation
@@ -73,13 +77,14 @@ from operator_client.world import (
 )
 from protocol.deadband import DeadbandEncoder, HoldReconstructor, check_deadband
 from protocol.errors import UsageError
+from protocol.messages import PROTOCOL_VERSION
 from protocol.remote import (
     LIMITS,
     MAX_COMMAND_BYTES,
+    MAX_COORDINATE,
     ModelCorrection,
     ObjectRemove,
     ObjectUpsert,
-    OperatorCommand,
     decode_message,
     encode_message,
     encode_robot_state,
@@ -87,7 +92,7 @@ from protocol.remote import (
 from protocol.scene import SceneModel, load_scene
 from services.link.models import DelayLine
 from services.link.profiles import LinkProfile, profile_for_rtt
-from services.remote_site.estimation import surface_shift
+from services.remote_site.estimation import surface_probes, surface_shift
 from services.remote_site.frames import Similarity
 from services.remote_site.site import RemoteSite
 
@@ -109,14 +114,21 @@ ENERGY_LIMIT_J = 0.02
 #: ... or the force oscillation (RMS of its 5-50 Hz band) grows 2x from the first to the
 #: last quarter of the trial and exceeds this (N) there
 OSCILLATION_LIMIT_N = 0.3
-#: the tdpa damper cap, N s/m: below 2 m / T = 200 N s/m for the 0.1 kg sim hand at 1 kHz
-#: (a larger sampled damper is itself unstable); operator_client.passivity's 20 N s/m
-#: default (the Falcon's rendering spec) cannot absorb what a 200 ms loop generates
+#: the tdpa site port's damper cap, N s/m: below 2 m / T = 200 N s/m for the 0.1 kg sim
+#: hand at 1 kHz (a larger sampled damper is itself unstable)
 TDPA_MAX_DAMPING = 100.0
+#: the tdpa operator port (mmt.experiments.tdpa.PredictivePortController): damping beyond
+#: taking the force's along-motion component away, N s/m (the Falcon's rendering spec,
+#: operator_client.passivity.MAX_DAMPING), and its velocity window (1: backward difference;
+#: longer windows lag and, measured, generate more: 8 samples gave 267 mJ at 2 s RTT)
+TDPA_OP_DAMPING = 20.0
+TDPA_OP_WINDOW = 1
 #: the sim hand reports exact positions here (the loop's sim device rounds them to a Falcon
 #: encoder count, 38 um): the baselines were calibrated on exact positions, and with 38 um
 #: counts the tdpa baseline's velocity estimate lets it generate 30 mJ at 100 ms RTT (judged
-#: unstable) against 3.6 mJ exact (measured, 4 s trial on the table): a known limit
+#: unstable) against 3.6 mJ exact (measured, 4 s trial on the table): a known limit; the
+#: predictive controller does not lift it (20 s, 38 um: 125 mJ at 100 ms with the backward
+#: difference, 16 mJ at 100 ms but 146 mJ at 2 s with a 4-sample window)
 HAND_RESOLUTION_M = 0.0
 SENDER_OP = "operator/exp"
 SENDER_SITE = "site/exp"
@@ -370,66 +382,293 @@ def _oscillation(force: np.ndarray, dt: float) -> float:
     return float(np.sqrt(np.mean(np.fft.irfft(spec, force.size) ** 2)))
 
 
+SERIES_KEYS = (
+    "t op_x op_y op_z rob_x rob_y rob_z f_disp f_true f_disp_z f_true_z pen_mm energy "
+    "f_err up down model_rx model_mm model_k"
+).split()
+#: the types the operator accepts from the site (the heartbeat only in real time)
+DOWN_TYPES = frozenset({"robot_state", "object_upsert", "object_remove", "model_correction"})
+LIMIT_DOWN = max(LIMITS[t] for t in DOWN_TYPES)
+
+
+@dataclass(frozen=True)
+class TrialSetup:
+    """What both sides of a trial derive from its config (seeds, the scene, the script)."""
+
+    rng_seeds: np.ndarray  # (4,) uint32: site sensor noise, up link, down link, hand
+    radius: float
+    kp: float
+    contact: int  # index of CONTACT_OBJECT in the site's objects
+    surface_z: float
+    k_true: float
+    truth_pose: Similarity
+    probes: tuple[np.ndarray, np.ndarray]  # surface probes of the contact object (local)
+    start: np.ndarray  # (3,) the robot's (and the hand's) start, m
+    n_objects: int
+
+
+def trial_setup(cfg: TrialConfig) -> TrialSetup:
+    """The trial's seeds and geometry, from the site template (no site is stepped)."""
+    scene = _scene(cfg.scene)
+    site = _site_template(cfg.scene)
+    ws = scene.workspace
+    radius = site.config.robot.radius_m
+    contact = site.object_names().index(CONTACT_OBJECT)
+    table = scene.objects[[o.name for o in scene.objects].index(CONTACT_OBJECT)]
+    return TrialSetup(
+        rng_seeds=np.random.SeedSequence(cfg.seed).generate_state(4),
+        radius=radius,
+        kp=site.config.robot.kp,
+        contact=contact,
+        surface_z=float(ws.point_to_metres(np.array(table.pose.position))[2]) + radius,
+        k_true=float(table.material.stiffness),
+        truth_pose=site.truth_pose(CONTACT_OBJECT),
+        # = the site estimator's probes (surface_probes of the same belief mesh)
+        probes=surface_probes(site.objects[contact].belief_mesh),
+        start=site.robot.position.copy(),
+        n_objects=len(site.object_names()),
+    )
+
+
+def make_site(cfg: TrialConfig, setup: TrialSetup) -> RemoteSite:
+    """The trial's remote site: the scene's template with the trial's sensor-noise seed."""
+    site = copy.deepcopy(_site_template(cfg.scene))
+    site.robot.rng = np.random.default_rng([int(setup.rng_seeds[0]), 0x520B07])
+    return site
+
+
+def encode_operator_command(sender: str, seq: int, sent: float, position: np.ndarray) -> bytes:
+    """The bytes of an :class:`OperatorCommand` without a velocity, without building the
+    model (the 1 kHz path): the same bytes as ``encode_message(OperatorCommand(...))``
+    (tested), like :func:`protocol.remote.encode_robot_state` for the robot state."""
+    return msgpack.packb(
+        {
+            "version": PROTOCOL_VERSION,
+            "type": "operator_command",
+            "sender": sender,
+            "seq": seq,
+            "sent": sent,
+            "position": [float(position[0]), float(position[1]), float(position[2])],
+        },
+        use_bin_type=True,
+    )
+
+
+def _well_formed_vec3(
+    data: bytes, kind: str, name: str, max_bytes: int
+) -> tuple[float, float, float] | None:
+    """Field ``name`` of a well-formed ``kind`` message (see :func:`fast_vec3`), else None."""
+    if len(data) > max_bytes:
+        return None
+    try:
+        obj = msgpack.unpackb(data, raw=False, max_str_len=max_bytes, max_ext_len=0)
+    except (ValueError, msgpack.UnpackException, TypeError):
+        return None
+    if not (
+        type(obj) is dict
+        and obj.get("type") == kind
+        and type(obj.get("version")) is int
+        and obj["version"] == PROTOCOL_VERSION
+    ):
+        return None
+    v = obj.get(name)
+    if not (type(v) is list and len(v) == 3):
+        return None
+    a, b, c = v
+    if not (type(a) is float and type(b) is float and type(c) is float):
+        return None
+    if abs(a) <= MAX_COORDINATE and abs(b) <= MAX_COORDINATE and abs(c) <= MAX_COORDINATE:
+        return (a, b, c)  # (NaN fails the comparison)
+    return None
+
+
+def fast_vec3(data: bytes, kind: str, name: str, max_bytes: int) -> tuple[float, float, float]:
+    """Field ``name`` (a 3-vector) of a ``kind`` message's wire bytes, for the two 1 kHz
+    streams (``operator_command`` position, ``robot_state`` force).
+
+    A well-formed message (the trial's own encoders make only those) takes a short path:
+    bounded unpack, type, version and the field's three finite numbers checked (the
+    pydantic validation of every envelope field costs more than the rest of a tick);
+    anything else goes through :func:`protocol.remote.decode_message`, so a message it
+    would reject raises the same :class:`RemoteMessageError`.
+    """
+    v = _well_formed_vec3(data, kind, name, max_bytes)
+    if v is not None:
+        return v
+    return getattr(decode_message(data, max_bytes, (kind,)), name)
+
+
+class OperatorSide:
+    """The operator's side of a trial, one tick at a time: the one implementation that the
+    virtual-time loop (:func:`run_trial`) and the real-time run
+    (:mod:`mmt.experiments.realtime`) both drive.
+
+    Per tick the driver hands over the site's messages that arrived
+    (:meth:`receive`, wire bytes), then calls :meth:`tick`, which steps the sim hand,
+    the renderer (mmt: the local model; direct/tdpa: the last remote force), the
+    operator-port passivity observer (tdpa: and controller), the truth renderer and
+    the deadband, records row ``i`` of the per-tick series and returns the command's
+    wire bytes (or None when the deadband holds it back). Nothing here reads a clock.
+    """
+
+    def __init__(self, cfg: TrialConfig, setup: TrialSetup, n_ticks: int) -> None:
+        self.cfg = cfg
+        self.setup = setup
+        self.dt = cfg.dt
+        self.mode = cfg.mode
+        scene = _scene(cfg.scene)
+        self.hand = SimDevice(
+            standard_trajectory(setup.surface_z, cfg.duration_s, setup.start),
+            cfg.dt,
+            int(setup.rng_seeds[3]),
+            HandParams(),
+            resolution=HAND_RESOLUTION_M,
+        )
+        self.truth = ProxyRenderer(truth_world(cfg.scene), setup.radius)
+        self.model = (
+            _LocalModel(cfg.scene, scene, setup.n_objects, setup.radius)
+            if cfg.mode == "mmt"
+            else None
+        )
+        # the operator-port observer, every mode (reported): E = -sum F_held . dx (J), the
+        # energy the hand put into the rest of the system; only tdpa controls it, with the
+        # predictive force-limiting controller (mmt.experiments.tdpa: H&R's capped damper
+        # acting after the deficit let the delayed force push the hand, 37.6 mJ at 2 s RTT)
+        self.op_pc = (
+            PredictivePortController(TDPA_OP_DAMPING, TDPA_OP_WINDOW)
+            if cfg.mode == "tdpa"
+            else None
+        )
+        self.energy = 0.0
+        self.held = np.zeros(3)
+        self.x_prev: np.ndarray | None = None
+        self.deadband = DeadbandEncoder(cfg.deadband) if cfg.deadband > 0 else None
+        self.remote_force = np.zeros(3)
+        self.cmd_seq = 0
+        self.model_mm = self.model_k = math.nan
+        self.changed = 0
+        self.S = {k: np.zeros(n_ticks) for k in SERIES_KEYS}
+
+    def receive(self, arrivals: list[bytes]) -> None:
+        """Apply this tick's messages from the site (robot state or model updates)."""
+        changed = 0
+        model = self.model
+        for data in arrivals:
+            force = _well_formed_vec3(data, "robot_state", "force", LIMIT_DOWN)
+            if force is not None:  # the 1 kHz stream's short path (fast_vec3)
+                self.remote_force[:] = force
+                continue
+            msg = decode_message(data, LIMIT_DOWN, DOWN_TYPES)
+            if msg.type == "robot_state":
+                self.remote_force[:] = msg.force
+            elif model is not None:
+                model.apply(msg)
+                changed += 1
+        self.changed = changed
+        if model is not None and changed:
+            pose = model.pose_of(CONTACT_OBJECT)
+            if pose is not None:
+                st = self.setup
+                self.model_mm = surface_shift(st.truth_pose, pose, st.probes) * 1e3
+                self.model_k = abs(model.stiffness_of(CONTACT_OBJECT) - st.k_true) / st.k_true
+
+    def tick(self, i: int, t: float) -> bytes | None:
+        """Operator tick ``i`` (session time ``(i + 1) dt``) at link time ``t``: see the class."""
+        dt = self.dt
+        state = self.hand.read()
+        x = state.position
+        if self.model is not None:
+            force = self.model.updater.step(x, dt)
+        else:
+            force = self.remote_force
+        if self.op_pc is not None:
+            out = self.op_pc.step(force, x, dt)
+            self.energy = self.op_pc.energy
+        else:
+            if self.x_prev is not None:
+                self.energy -= float(self.held @ (x - self.x_prev))
+            out = force
+            self.held[:] = out
+            self.x_prev = x
+        self.hand.set_force(out)
+        f_true = self.truth.step(x, dt)
+        send = True
+        if self.deadband is not None:
+            send = self.deadband.offer(x)
+        data = None
+        if send:
+            self.cmd_seq += 1
+            data = encode_operator_command(SENDER_OP, self.cmd_seq, t, x)
+        S = self.S
+        S["t"][i] = (i + 1) * dt  # operator session time
+        S["op_x"][i], S["op_y"][i], S["op_z"][i] = x
+        S["f_disp"][i] = math.sqrt(float(out @ out))
+        S["f_true"][i] = math.sqrt(float(f_true @ f_true))
+        S["f_disp_z"][i] = out[2]
+        S["f_true_z"][i] = f_true[2]
+        d = out - f_true
+        S["f_err"][i] = math.sqrt(float(d @ d))
+        S["energy"][i] = self.energy
+        S["up"][i] = 1.0 if send else 0.0
+        S["model_rx"][i] = self.changed
+        S["model_mm"][i] = self.model_mm
+        S["model_k"][i] = self.model_k
+        return data
+
+
+class SitePort:
+    """The site's side of the command port, once per site tick: the held command (zero-order
+    hold of the last ``operator_command``) and, in tdpa, the site-port passivity controller.
+    The virtual loop and the real-time site (:mod:`mmt.experiments.realtime`) both use it.
+    """
+
+    def __init__(self, cfg: TrialConfig, kp: float) -> None:
+        self.kp = kp
+        self.hold = HoldReconstructor()
+        self.pc = (
+            PassivityController(3, TDPA_MAX_DAMPING, bound_to_force=False)
+            if cfg.mode == "tdpa"
+            else None
+        )
+
+    def receive(self, position: Any) -> None:
+        """A command's position reached the site (m, site frame)."""
+        self.hold.receive(position)
+
+    def apply(self, site: RemoteSite, dt: float) -> None:
+        """Command ``site`` for its next tick (before ``site.step``)."""
+        target = self.hold.value
+        if target is None:
+            return
+        if self.pc is not None:
+            # site port: whoever drives the commanded position feels the contact force f
+            # back through the robot's PD, so the port's observed energy is
+            # -sum f . dx_cmd (>= 0 for a passive remote); the damper force -alpha v the
+            # PC adds becomes a target shift -alpha v / kp through the PD gain
+            f = site.robot.measured_force
+            corrected = self.pc.step(f, target, dt)
+            target = target + (corrected - f) / self.kp
+        site.command(target)
+
+
 def run_trial(config: TrialConfig) -> TrialResult:
     """Run one trial (see the module docstring); metrics as :func:`trial_metrics` defines."""
     wall0 = time.perf_counter()
     cfg = config
     dt = cfg.dt
     n_ticks = int(round(cfg.duration_s / dt))
-    rng_seeds = np.random.SeedSequence(cfg.seed).generate_state(4)
-    scene = _scene(cfg.scene)
-    site = copy.deepcopy(_site_template(cfg.scene))
-    site.robot.rng = np.random.default_rng([int(rng_seeds[0]), 0x520B07])  # sensor noise
-    ws = scene.workspace
-    radius = site.config.robot.radius_m
-    kp = site.config.robot.kp
-    contact = site.object_names().index(CONTACT_OBJECT)
-    table = scene.objects[[o.name for o in scene.objects].index(CONTACT_OBJECT)]
-    surface_z = float(ws.point_to_metres(np.array(table.pose.position))[2]) + radius
-    k_true = float(table.material.stiffness)
-    truth_pose = site.truth_pose(CONTACT_OBJECT)
-    start = site.robot.position.copy()
+    setup = trial_setup(cfg)
+    site = make_site(cfg, setup)
+    rng_seeds = setup.rng_seeds
 
     link = cfg.link()
     up = _Link(DelayLine(link.up, int(rng_seeds[1])))
     down = _Link(DelayLine(link.down, int(rng_seeds[2])))
-    hand = SimDevice(
-        standard_trajectory(surface_z, cfg.duration_s, start),
-        dt,
-        int(rng_seeds[3]),
-        HandParams(),
-        resolution=HAND_RESOLUTION_M,
-    )
-    truth = ProxyRenderer(truth_world(cfg.scene), radius)
+    op = OperatorSide(cfg, setup, n_ticks)
+    S = op.S
     mode = cfg.mode
-    model = (
-        _LocalModel(cfg.scene, scene, len(site.object_names()), radius) if mode == "mmt" else None
-    )
-    probes = None
-    # the operator-port observer, every mode (reported): E = -sum F_held . dx (J), the
-    # energy the hand put into the rest of the system; only tdpa damps (PassivityController)
-    tdpa = mode == "tdpa"
-    # the classic H&R damper on the whole velocity (bound_to_force=False): the baseline as
-    # the literature has it, not the haptic loop's force-bounded variant
-    op_pc = PassivityController(3, TDPA_MAX_DAMPING, bound_to_force=False) if tdpa else None
-    energy = 0.0
-    held = np.zeros(3)
-    x_prev = None
-    site_pc = PassivityController(3, TDPA_MAX_DAMPING, bound_to_force=False) if tdpa else None
-    deadband = DeadbandEncoder(cfg.deadband) if cfg.deadband > 0 else None
-    hold = HoldReconstructor()
-    remote_force = np.zeros(3)
-    robot_seq = cmd_seq = 0
-    accept_cmd = frozenset({"operator_command"})
-    down_types = frozenset({"robot_state", "object_upsert", "object_remove", "model_correction"})
-    limit_down = max(LIMITS[t] for t in down_types)
-
-    keys = (
-        "t op_x op_y op_z rob_x rob_y rob_z f_disp f_true f_disp_z f_true_z pen_mm energy "
-        "f_err up down model_rx model_mm model_k"
-    ).split()
-    S = {k: np.zeros(n_ticks) for k in keys}
-    model_mm = model_k = math.nan
+    port = SitePort(cfg, setup.kp)
+    robot_seq = 0
     first_contact_s = math.nan
 
     # the operator joins when the site's first message reaches it (its model, or the robot
@@ -450,19 +689,8 @@ def run_trial(config: TrialConfig) -> TrialResult:
             )
         # (1) commands reach the site
         for data in up.due(t):
-            msg = decode_message(data, MAX_COMMAND_BYTES, accept_cmd)
-            hold.receive(msg.position)
-        target = hold.value
-        if target is not None:
-            if site_pc is not None:
-                # site port: whoever drives the commanded position feels the contact force f
-                # back through the robot's PD, so the port's observed energy is
-                # -sum f . dx_cmd (>= 0 for a passive remote); the damper force -alpha v the
-                # PC adds becomes a target shift -alpha v / kp through the PD gain
-                f = site.robot.measured_force
-                corrected = site_pc.step(f, target, dt)
-                target = target + (corrected - f) / kp
-            site.command(target)
+            port.receive(fast_vec3(data, "operator_command", "position", MAX_COMMAND_BYTES))
+        port.apply(site, dt)
         # (2) the site
         updates = site.step(dt)
         n_down = 0  # messages the site sent this tick (recorded once the operator joined)
@@ -486,87 +714,31 @@ def run_trial(config: TrialConfig) -> TrialResult:
             )
             n_down += 1
         # (3) messages reach the operator
-        changed = 0
         arrivals = down.due(t)
         if joined_at < 0:
             if not arrivals:
                 continue
             joined_at, i = g, 0
-        for data in arrivals:
-            msg = decode_message(data, limit_down, down_types)
-            if msg.type == "robot_state":
-                remote_force[:] = msg.force
-            elif model is not None:
-                model.apply(msg)
-                changed += 1
-        if model is not None and changed:
-            pose = model.pose_of(CONTACT_OBJECT)
-            if pose is not None:
-                if probes is None:
-                    probes = site.objects[contact].estimator.probes
-                model_mm = surface_shift(truth_pose, pose, probes) * 1e3
-                model_k = abs(model.stiffness_of(CONTACT_OBJECT) - k_true) / k_true
+        op.receive(arrivals)
         # (4) the operator
-        state = hand.read()
-        x = state.position
-        if model is not None:
-            force = model.updater.step(x, dt)
-        else:
-            force = remote_force
-        if op_pc is not None:
-            out = op_pc.step(force, x, dt)
-            energy = op_pc.energy
-        else:
-            if x_prev is not None:
-                energy -= float(held @ (x - x_prev))
-            out = force
-            held[:] = out
-            x_prev = x
-        hand.set_force(out)
-        f_true = truth.step(x, dt)
-        send = True
-        if deadband is not None:
-            send = deadband.offer(x)
-        if send:
-            cmd_seq += 1
-            cmd = OperatorCommand.model_construct(
-                type="operator_command",
-                version=1,
-                sender=SENDER_OP,
-                seq=cmd_seq,
-                sent=t,
-                position=(float(x[0]), float(x[1]), float(x[2])),
-                velocity=None,
-            )
-            up.send(t, encode_message(cmd))
-        # record
+        data = op.tick(i, t)
+        if data is not None:
+            up.send(t, data)
+        # record the site's side
         pen = 0.0
         if rob.contact_index >= 0:
             k_c = site.objects[rob.contact_index].truth.material.stiffness
             pen = float(np.linalg.norm(rob.force)) / k_c * 1e3
             if math.isnan(first_contact_s):
                 first_contact_s = (i + 1) * dt
-        S["t"][i] = (i + 1) * dt  # operator session time
-        S["op_x"][i], S["op_y"][i], S["op_z"][i] = x
         S["rob_x"][i], S["rob_y"][i], S["rob_z"][i] = rob.position
-        S["f_disp"][i] = math.sqrt(float(out @ out))
-        S["f_true"][i] = math.sqrt(float(f_true @ f_true))
-        S["f_disp_z"][i] = out[2]
-        S["f_true_z"][i] = f_true[2]
-        d = out - f_true
-        S["f_err"][i] = math.sqrt(float(d @ d))
         S["pen_mm"][i] = pen
-        S["energy"][i] = energy
-        S["up"][i] = 1.0 if send else 0.0
         S["down"][i] = n_down
-        S["model_rx"][i] = changed
-        S["model_mm"][i] = model_mm
-        S["model_k"][i] = model_k
 
     metrics = trial_metrics(S, cfg, first_contact_s)
     metrics["join_s"] = joined_at * dt
-    metrics["site_pc_dissipated_j"] = site_pc.dissipated if site_pc is not None else 0.0
-    metrics["op_pc_dissipated_j"] = op_pc.dissipated if op_pc is not None else 0.0
+    metrics["site_pc_dissipated_j"] = port.pc.dissipated if port.pc is not None else 0.0
+    metrics["op_pc_dissipated_j"] = op.op_pc.dissipated if op.op_pc is not None else 0.0
     metrics["lost_up"] = up.sent - up.line.counters["delivered"]
     metrics["lost_down"] = down.sent - down.line.counters["delivered"]
     wall = time.perf_counter() - wall0

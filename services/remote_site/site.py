@@ -138,6 +138,7 @@ class _SiteObject:
     published: Published | None = None
     state: ObjectState | None = None
     revision: int = 0
+    tracked: tuple | None = None  # (truth pose, estimator) last given to the estimator
 
 
 class RemoteSite:
@@ -196,6 +197,7 @@ class RemoteSite:
         self.model_seq = 0
         self._pending_dt = 0.0
         self._next_fit = self.config.estimation.fit_interval_s
+        self._next_discovery = -math.inf  # the earliest discovery_s still to come
         self._queue: list[ModelUpdate] = []
         #: called with each model update the moment it is queued (inside ``step``), e.g. by
         #: the server to publish a correction at once instead of after a catch-up of many
@@ -293,17 +295,24 @@ class RemoteSite:
         self.ticks += 1
         self.time_s = self.ticks * tick
         now = self.time_s
+        if now + 1e-12 >= self._next_discovery:
+            for obj in self.objects:
+                if not obj.discovered and obj.belief.discovery_s <= now + 1e-12:
+                    self._discover(obj)
+            self._next_discovery = min(
+                (o.belief.discovery_s for o in self.objects if not o.discovered), default=math.inf
+            )
+        # the robot's sub-steps, each followed by the free objects' (one kernel call)
+        readings = self.robot.advance(tick / self.substeps, self.env, self.substeps)
         for obj in self.objects:
-            if not obj.discovered and obj.belief.discovery_s <= now + 1e-12:
-                self._discover(obj)
-        sub = tick / self.substeps
-        readings = []
-        for _ in range(self.substeps):
-            readings.extend(self.robot.step(sub, self.env))
-            self.env.step(sub)
-        for obj in self.objects:
-            if obj.estimator is not None and obj.truth.free:
-                obj.estimator.set_perceived(obj.truth.pose.compose(obj.belief.error))
+            est = obj.estimator
+            # perception tracks a free object: only a new pose changes what it perceives
+            if est is None or not obj.truth.free:
+                continue
+            tracked = obj.tracked
+            if tracked is None or tracked[0] is not obj.truth.pose or tracked[1] is not est:
+                est.set_perceived(obj.truth.pose.compose(obj.belief.error))
+                obj.tracked = (obj.truth.pose, est)
         for reading in readings:
             self._associate(reading)
         if now + 1e-12 >= self._next_fit:
@@ -318,10 +327,10 @@ class RemoteSite:
             est = obj.estimator
             if est is None or not est.near(reading.tool, cfg.association_m):
                 continue
-            d, normal = est.surface_near(reading.tool)
+            d, cos = est.surface_agreement(reading.tool, reading.normal)
             # the estimated surface must face the way the measured contact does: under a
             # sphere resting on the table, a table contact is nearer the sphere's bottom
-            if float(normal @ reading.normal) < cfg.association_cos:
+            if cos < cfg.association_cos:
                 continue
             if abs(d - r) < abs(best_d - r):
                 best, best_d = obj, d
@@ -438,6 +447,7 @@ class RemoteSite:
         if obj.discovered:
             return
         obj.belief = dataclasses.replace(obj.belief, discovery_s=self.time_s)
+        self._next_discovery = min(self._next_discovery, self.time_s)
 
     def snapshot(self) -> tuple[int, list[ObjectState]]:
         """``(model_seq, objects)``: the published model, current to that sequence number."""
