@@ -236,6 +236,86 @@ def _surface_near(
     )
 
 
+#: columns of a row of :func:`nearest_estimate`'s ``placed``
+PLACED_COLUMNS = 18  # active, rotation (9, row-major), translation (3), scale, centre (3), radius
+
+
+def placement_row(estimator: ObjectEstimator | None) -> np.ndarray:
+    """``estimator``'s row of :func:`nearest_estimate`'s ``placed`` (inactive for None)."""
+    row = np.zeros(PLACED_COLUMNS)
+    if estimator is not None:
+        _, rot, trans, scale, centre, radius = estimator.placement()
+        row[0] = 1.0
+        row[1:10], row[10:13], row[13], row[14:17], row[17] = rot, trans, scale, centre, radius
+    return row
+
+
+@nb.njit(cache=True, nogil=True)
+def nearest_estimate(
+    tool,
+    normal,
+    radius,
+    margin,
+    min_cos,
+    placed,
+    box_lo,
+    box_hi,
+    left,
+    right,
+    start,
+    count,
+    order,
+    tri,
+    cn,
+    offsets,
+    row,
+):  # pragma: no cover - compiled
+    """The estimated surface a contact at tool centre ``tool`` with measured normal
+    ``normal`` belongs to: among the active rows of ``placed (n, PLACED_COLUMNS)`` (each an
+    estimate placing mesh ``k`` of the packed meshes, see :func:`placement_row`) whose
+    bounding sphere is within ``margin`` of the tool and whose normal at the closest point
+    is within ``acos(min_cos)`` of the measured one, the one whose signed distance is
+    nearest the tool ``radius``. Returns ``(index or -1, its signed distance)``."""
+    best, best_d = -1, np.inf
+    for k in range(placed.shape[0]):
+        pk = placed[k]
+        if pk[0] == 0.0:
+            continue
+        reach = pk[17] + margin  # ObjectEstimator.near
+        dx, dy, dz = tool[0] - pk[14], tool[1] - pk[15], tool[2] - pk[16]
+        if not dx * dx + dy * dy + dz * dz <= reach * reach:
+            continue
+        n0, n1, o0, o1, t0, t1 = (
+            offsets[k, 0],
+            offsets[k, 1],
+            offsets[k, 2],
+            offsets[k, 3],
+            offsets[k, 4],
+            offsets[k, 5],
+        )
+        d, nx, ny, nz = _surface_near(
+            tool,
+            pk[1:10],
+            pk[10:13],
+            pk[13],
+            box_lo[n0:n1],
+            box_hi[n0:n1],
+            left[n0:n1],
+            right[n0:n1],
+            start[n0:n1],
+            count[n0:n1],
+            order[o0:o1],
+            tri[t0:t1],
+            cn[t0:t1],
+            row,
+        )
+        if nx * normal[0] + ny * normal[1] + nz * normal[2] < min_cos:
+            continue
+        if abs(d - radius) < abs(best_d - radius):
+            best, best_d = k, d
+    return best, best_d
+
+
 def _apply_update(g: Similarity, delta: np.ndarray) -> Similarity:
     """``w -> (1 + ds) R(dtheta) w + dt`` composed after ``g``; delta = (dtheta, dt, ds)."""
     r = rotation_vector_matrix(delta[0:3])
@@ -488,7 +568,7 @@ class ObjectEstimator:
         self._estimate: Similarity | None = None
         self.trusted_stiffness: float | None = None  # the last stiffness that was ready
         self._row = np.empty(ROW)
-        self._placement: tuple | None = None  # see _placed
+        self._placement: tuple | None = None  # see placement
         self._frame_of: Similarity | None = None  # see _perceived_frame
         self._frame: tuple[list[float], list[float]] = ([], [])
         self.probes = surface_probes(mesh)
@@ -505,7 +585,7 @@ class ObjectEstimator:
         self.perceived = perceived
         self._estimate = None
 
-    def _placed(self) -> tuple:
+    def placement(self) -> tuple:
         """The estimate as kernel arguments, and its bounding sphere (cached per estimate):
         ``(estimate, rotation (9,), translation (3,), scale, (cx, cy, cz), radius)``."""
         est = self.estimate()
@@ -520,7 +600,7 @@ class ObjectEstimator:
 
     def near(self, p: np.ndarray, margin: float) -> bool:
         """Whether site point ``p`` is within ``margin`` (m) of the estimated bounding sphere."""
-        _, _, _, _, (cx, cy, cz), radius = self._placed()
+        _, _, _, _, (cx, cy, cz), radius = self.placement()
         x, y, z = p.tolist() if isinstance(p, np.ndarray) else p
         reach = radius + margin
         dx, dy, dz = x - cx, y - cy, z - cz
@@ -548,7 +628,7 @@ class ObjectEstimator:
 
     # -- measurements ----------------------------------------------------------------
     def _surface(self, p: np.ndarray) -> tuple[float, float, float, float]:
-        _, rot, trans, scale, _, _ = self._placed()
+        _, rot, trans, scale, _, _ = self.placement()
         t = self.mesh.tree
         return _surface_near(
             p, rot, trans, scale, t.box_lo, t.box_hi, t.left, t.right, t.start, t.count,
@@ -793,7 +873,10 @@ __all__ = [
     "ObjectEstimator",
     "Published",
     "StiffnessRLS",
+    "PLACED_COLUMNS",
     "chance_drop",
+    "nearest_estimate",
+    "placement_row",
     "fit_similarity",
     "similarity_cost",
     "surface_probes",

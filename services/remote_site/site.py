@@ -44,12 +44,15 @@ from protocol.scene import MaterialModel, PoseModel, SceneModel
 from protocol.site_scene import DynamicsModel, PerceptionModel
 from protocol.surface import SurfaceModel
 from protocol.units import WorkspaceMapping
-from services.remote_site.contact import ContactMesh
+from services.remote_site.contact import ROW, ContactMesh, PackedMeshes
 from services.remote_site.estimation import (
+    PLACED_COLUMNS,
     CorrectionPolicy,
     EstimatorConfig,
     ObjectEstimator,
     Published,
+    nearest_estimate,
+    placement_row,
     surface_shift,
 )
 from services.remote_site.frames import Similarity
@@ -185,6 +188,11 @@ class RemoteSite:
                 tris = int(obj.truth.mesh.tree.triangles.shape[0])
                 progress(i, len(specs), spec.name, tris, time.perf_counter() - t0)
         self.env = Environment([o.truth for o in self.objects])
+        # association (see _associate): the published meshes packed, and each estimate's row
+        self._belief_meshes = PackedMeshes.from_meshes([o.belief_mesh for o in self.objects])
+        self._placed = np.zeros((len(self.objects), PLACED_COLUMNS))
+        self._placed_for: list[Similarity | None] = [None] * len(self.objects)
+        self._row = np.empty(ROW)
         self.robot = Robot(self.config.robot, np.random.default_rng([self.seed, 0x520B07]))
         if self.config.robot.start is None:
             self.robot.place(self.clear_start())
@@ -319,28 +327,36 @@ class RemoteSite:
             self._next_fit += self.config.estimation.fit_interval_s
             self._fit_and_publish(now)
 
-    def _associate(self, reading: ContactReading) -> None:
-        cfg = self.config.estimation
-        best, best_d = None, math.inf
-        r = self.config.robot.radius_m
-        for obj in self.objects:
+    def _place_estimates(self) -> None:
+        """Refresh the estimates' rows of the association kernel's arrays (a row changes
+        only when its estimate does)."""
+        for k, obj in enumerate(self.objects):
             est = obj.estimator
-            if est is None or not est.near(reading.tool, cfg.association_m):
+            placed = est.estimate() if est is not None else None
+            if placed is self._placed_for[k]:
                 continue
-            d, cos = est.surface_agreement(reading.tool, reading.normal)
-            # the estimated surface must face the way the measured contact does: under a
-            # sphere resting on the table, a table contact is nearer the sphere's bottom
-            if cos < cfg.association_cos:
-                continue
-            if abs(d - r) < abs(best_d - r):
-                best, best_d = obj, d
+            if est is not None and est.mesh is not obj.belief_mesh:  # never in this module
+                raise RuntimeError(f"{obj.truth.name}: the estimator has another mesh")
+            self._placed[k] = placement_row(est)
+            self._placed_for[k] = placed
+
+    def _associate(self, reading: ContactReading) -> None:
+        """Give ``reading`` to the estimator of the object whose estimated surface it is
+        nearest (:func:`nearest_estimate`), if it is within ``association_m``."""
+        cfg = self.config.estimation
+        r = self.config.robot.radius_m
+        self._place_estimates()
+        k, best_d = nearest_estimate(
+            reading.tool, reading.normal, r, cfg.association_m, cfg.association_cos,
+            self._placed, *self._belief_meshes.arrays(), self._row,
+        )  # fmt: skip
         self.counters["contacts"] += 1
-        if best is None or abs(best_d - self.config.robot.radius_m) > cfg.association_m:
+        if k < 0 or abs(best_d - r) > cfg.association_m:
             self.counters["unassociated"] += 1
             return
-        if self.objects.index(best) != reading.true_index:  # diagnostics only: truth
+        if k != reading.true_index:  # diagnostics only: truth
             self.counters["misassociated"] += 1
-        best.estimator.observe(reading)
+        self.objects[k].estimator.observe(reading)
 
     def _fit_and_publish(self, now: float) -> None:
         for obj in self.objects:
