@@ -406,6 +406,7 @@ def fit_similarity(
     normals: np.ndarray | None = None,
     normal_sigma: float | np.ndarray = 0.02,
     normal_huber: float | None = 0.2,
+    data_costs: list[float] | None = None,
 ) -> tuple[Similarity, float]:
     """Similarity ``G`` that puts ``points (n, 3)`` onto the surface of ``mesh`` (local units).
 
@@ -423,7 +424,8 @@ def fit_similarity(
     ``prior`` is (translation, rotation in radians, relative scale): the prior
     standard deviations of ``G`` around the identity; ``sigma`` and
     ``normal_sigma`` a number or one per point. Returns ``G`` and the RMS
-    distance residual.
+    distance residual; ``data_costs``, if given, gets the data part of the cost
+    (:func:`similarity_cost`, the same value) at ``start`` and at ``G`` appended.
     """
     n_pts = points.shape[0]
     sigmas = np.broadcast_to(np.asarray(sigma, float), (n_pts,))
@@ -432,8 +434,11 @@ def fit_similarity(
     sig_t, sig_r, sig_s = prior
     lam = np.diag([1 / sig_r**2] * 3 + [1 / sig_t**2] * 3 + ([1 / sig_s**2] if scale else []))
 
+    data_cost = {}
+
     def evaluate(g: Similarity) -> tuple[float, tuple[np.ndarray, ...]]:
         cost, state = _data_cost(mesh, points, g, sigmas, normals, nsigmas, huber, normal_huber)
+        data_cost[id(g)] = cost
         params = _log_params(g, scale)
         return cost + float(params @ lam @ params), state
 
@@ -483,6 +488,8 @@ def fit_similarity(
             break
     d = state[1]
     rms = float(np.sqrt(np.mean(d * d))) if d.size else math.inf
+    if data_costs is not None:
+        data_costs += [data_cost[id(start)], data_cost[id(g)]]
     return g, rms
 
 
@@ -500,9 +507,13 @@ def surface_shift(a: Similarity, b: Similarity, probes: tuple[np.ndarray, np.nda
     ``a`` to pose ``b``: how far the surface moves where it can be felt (sliding a
     surface along itself, e.g. turning a sphere about its centre, moves it by 0)."""
     pts, nrm = probes
-    d = b.apply(pts) - a.apply(pts)
-    n = a.apply_direction(nrm)
-    return float(np.max(np.abs(np.einsum("ij,ij->i", d, n))))
+    return placed_shift(a.apply(pts), a.apply_direction(nrm), b.apply(pts))
+
+
+def placed_shift(points_a: np.ndarray, normals_a: np.ndarray, points_b: np.ndarray) -> float:
+    """:func:`surface_shift` of probes already placed: ``points_a``, ``normals_a (k, 3)``
+    by pose ``a``, ``points_b`` by pose ``b``."""
+    return float(np.max(np.abs(np.einsum("ij,ij->i", points_b - points_a, normals_a))))
 
 
 @dataclass
@@ -763,10 +774,12 @@ class ObjectEstimator:
         )
         huber = cfg.huber_m / scale
         fit_normals = normals if cfg.use_normals else None
+        start = self.g
+        costs: list[float] = []
         self.g, rms = fit_similarity(
             self.mesh,
             points,
-            self.g,
+            start,
             sigma,
             prior,
             cfg.fit_iterations,
@@ -774,14 +787,18 @@ class ObjectEstimator:
             cfg.estimate_scale,
             fit_normals,
             normal_sigma,
+            data_costs=costs,
         )
         self.fit_residual_m = rms * scale / self.g.scale
         # the gate: a fit is published only if it explains the contacts, and explains
         # them better than the accepted pose by more than chance (noise, shape error) would
-        args = (huber, fit_normals, normal_sigma)
-        drop = similarity_cost(self.mesh, points, self.accepted, sigma, *args) - similarity_cost(
-            self.mesh, points, self.g, sigma, *args
-        )
+        # (the fit computed the costs at its start, often the accepted pose, and its end)
+        if self.accepted is start:
+            accepted_cost = costs[0]
+        else:
+            args = (huber, fit_normals, normal_sigma)
+            accepted_cost = similarity_cost(self.mesh, points, self.accepted, sigma, *args)
+        drop = accepted_cost - costs[1]
         if self.fit_residual_m > cfg.max_residual_m:
             self.verdict = "residual"
         elif drop <= chance_drop(cfg.significance, 7 if cfg.estimate_scale else 6):
@@ -841,10 +858,28 @@ class CorrectionPolicy:
         self.config = config
         self.probes = probes  # surface points and normals (local), see surface_shift
         self.history: deque[tuple[float, Similarity, float]] = deque()
+        # the probes placed by recent poses (id -> pose, points, normals): decide compares
+        # the same few poses many times; surface_shift's arithmetic on cached operands
+        self._placed: dict[int, tuple[Similarity, np.ndarray, np.ndarray]] = {}
+
+    def _probes_at(self, pose: Similarity) -> tuple[np.ndarray, np.ndarray]:
+        hit = self._placed.get(id(pose))
+        if hit is None or hit[0] is not pose:
+            if len(self._placed) > 32:
+                self._placed.clear()
+            pts, nrm = self.probes
+            hit = (pose, pose.apply(pts), pose.apply_direction(nrm))
+            self._placed[id(pose)] = hit
+        return hit[1], hit[2]
+
+    def _shift(self, a: Similarity, b: Similarity) -> float:
+        """:func:`surface_shift` ``(a, b, probes)``, from cached placements."""
+        pa, na = self._probes_at(a)
+        return placed_shift(pa, na, self._probes_at(b)[0])
 
     def _differs(self, a: Similarity, ka: float, b: Similarity, kb: float, fraction: float) -> bool:
         cfg = self.config
-        moved = surface_shift(a, b, self.probes)
+        moved = self._shift(a, b)
         dk = abs(ka - kb) / max(kb, 1e-9)
         return moved >= fraction * cfg.deadband_m or dk >= fraction * cfg.deadband_stiffness
 
@@ -876,6 +911,7 @@ __all__ = [
     "PLACED_COLUMNS",
     "chance_drop",
     "nearest_estimate",
+    "placed_shift",
     "placement_row",
     "fit_similarity",
     "similarity_cost",
