@@ -59,6 +59,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=5.0, help="per stream phase (default 5)")
     parser.add_argument("--repeats", type=int, default=30, help="snapshot requests per size")
     parser.add_argument("--objects", default="10,100", help="snapshot sizes (comma separated)")
+    parser.add_argument(
+        "--trial-seconds",
+        type=float,
+        default=5.0,
+        help="virtual-time trial per mode for the site-step rows (default 5; 0: skip)",
+    )
+    parser.add_argument(
+        "--only-trial", action="store_true", help="only the site-step-in-a-trial rows"
+    )
 
 
 def _progress(msg: str) -> None:
@@ -131,6 +140,58 @@ def robot_tick_rows() -> list[dict]:
                 "baseline": 1000.0,
                 "ratio": mean / 1000.0,
                 "mean": mean,
+            }
+        )
+    return rows
+
+
+#: the per-tick budget of a virtual-time trial (20 s in <= 2 s: 100 us for the whole tick)
+TRIAL_TICK_BUDGET_US = 100.0
+
+
+def trial_tick_rows(seconds: float) -> list[dict]:
+    """``RemoteSite.step`` as the virtual-time latency trial drives it (demo scene, 100 ms
+    RTT, each mode): CPU (thread time) and wall time per 1 ms tick, and the trial's wall."""
+    from mmt.experiments import trial as trial_mod
+
+    site_cls = trial_mod.RemoteSite
+    step = site_cls.step
+    cpu: list[float] = []
+    wall: list[float] = []
+
+    def timed(self, dt):  # noqa: ANN001, ANN202 - the wrapped method's signature
+        t0, c0 = time.perf_counter(), time.thread_time()
+        out = step(self, dt)
+        cpu.append((time.thread_time() - c0) * 1e6)
+        wall.append((time.perf_counter() - t0) * 1e6)
+        return out
+
+    trial_mod.run_trial(trial_mod.TrialConfig(mode="mmt", rtt_ms=100, duration_s=1.0))  # warm
+    rows = []
+    for mode in trial_mod.MODES:
+        cpu.clear()
+        wall.clear()
+        site_cls.step = timed
+        try:
+            res = trial_mod.run_trial(
+                trial_mod.TrialConfig(mode=mode, rtt_ms=100, duration_s=seconds)
+            )
+        finally:
+            site_cls.step = step
+        p50 = _pct(cpu, 50)
+        rows.append(
+            {
+                "measure": "site step in a trial (CPU)",
+                "case": (
+                    f"{mode}, {seconds:g} s at 100 ms RTT; wall p50 {_pct(wall, 50):.0f} us, "
+                    f"mean {float(np.mean(cpu)):.0f} us; trial {res.wall_s:.2f} s"
+                ),
+                "value": p50,
+                "unit": "us p50",
+                "p99": _pct(cpu, 99),
+                "max": float(np.max(cpu)),
+                "baseline": TRIAL_TICK_BUDGET_US,
+                "ratio": p50 / TRIAL_TICK_BUDGET_US,
             }
         )
     return rows
@@ -653,10 +714,15 @@ def _free_base_port() -> int:
 
 def run(args: argparse.Namespace) -> BenchResult:
     sizes = [int(x) for x in str(args.objects).split(",") if x.strip()]
-    _progress("robot tick (core) ...")
-    rows = robot_tick_rows()
-    rows += snapshot_rows(sizes, max(3, args.repeats))
-    rows += stream_rows(max(1.0, args.seconds))
+    rows: list[dict] = []
+    if args.trial_seconds > 0:
+        _progress(f"site step in {args.trial_seconds:g} s virtual-time trials ...")
+        rows += trial_tick_rows(max(1.0, args.trial_seconds))
+    if not args.only_trial:
+        _progress("robot tick (core) ...")
+        rows += robot_tick_rows()
+        rows += snapshot_rows(sizes, max(3, args.repeats))
+        rows += stream_rows(max(1.0, args.seconds))
     columns = [
         Column("measure", "measure"),
         Column("case", "case"),
@@ -674,7 +740,9 @@ def run(args: argparse.Namespace) -> BenchResult:
     ]
     notes = textwrap.dedent(
         """\
-        Ratios: robot tick (mean CPU) and site step against the 1000 us of a 1 kHz tick;
+        Ratios: site step in a trial (p50 CPU) against the 100 us a whole tick may take
+        for a 20 s virtual-time trial to run in 2 s (issue 12);
+        robot tick (mean CPU) and site step against the 1000 us of a 1 kHz tick;
         snapshots against the 1-object snapshot; CPU against the listening phase; robot
         rate against the configured 200 Hz; correction latency against a bare pyzmq
         PUB->SUB of the same size and rate between two processes, run at the same time;

@@ -53,6 +53,7 @@ object's local (surface) units internally.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -835,6 +836,7 @@ class ObjectEstimator:
         return np.sqrt(var), np.sqrt(nvar)
 
 
+@functools.lru_cache(maxsize=64)  # a handful of (probability, parameters) pairs per run
 def chance_drop(probability: float, parameters: int) -> float:
     """The cost drop a fit of ``parameters`` parameters exceeds by chance with ``probability``
     when the old pose is right: the chi-square quantile (cost = sum of squared normalised
