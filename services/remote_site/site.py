@@ -193,6 +193,7 @@ class RemoteSite:
         self._placed = np.zeros((len(self.objects), PLACED_COLUMNS))
         self._placed_for: list[Similarity | None] = [None] * len(self.objects)
         self._row = np.empty(ROW)
+        self._free = [o for o in self.objects if o.truth.free]  # dynamics are fixed
         self.robot = Robot(self.config.robot, np.random.default_rng([self.seed, 0x520B07]))
         if self.config.robot.start is None:
             self.robot.place(self.clear_start())
@@ -312,17 +313,19 @@ class RemoteSite:
             )
         # the robot's sub-steps, each followed by the free objects' (one kernel call)
         readings = self.robot.advance(tick / self.substeps, self.env, self.substeps)
-        for obj in self.objects:
+        for obj in self._free:
             est = obj.estimator
             # perception tracks a free object: only a new pose changes what it perceives
-            if est is None or not obj.truth.free:
+            if est is None:
                 continue
             tracked = obj.tracked
             if tracked is None or tracked[0] is not obj.truth.pose or tracked[1] is not est:
                 est.set_perceived(obj.truth.pose.compose(obj.belief.error))
                 obj.tracked = (obj.truth.pose, est)
-        for reading in readings:
-            self._associate(reading)
+        if readings:
+            self._place_estimates()
+            for reading in readings:
+                self._associate(reading)
         if now + 1e-12 >= self._next_fit:
             self._next_fit += self.config.estimation.fit_interval_s
             self._fit_and_publish(now)
@@ -342,10 +345,10 @@ class RemoteSite:
 
     def _associate(self, reading: ContactReading) -> None:
         """Give ``reading`` to the estimator of the object whose estimated surface it is
-        nearest (:func:`nearest_estimate`), if it is within ``association_m``."""
+        nearest (:func:`nearest_estimate`), if it is within ``association_m``
+        (:meth:`_place_estimates` first if an estimate changed)."""
         cfg = self.config.estimation
         r = self.config.robot.radius_m
-        self._place_estimates()
         k, best_d = nearest_estimate(
             reading.tool, reading.normal, r, cfg.association_m, cfg.association_cos,
             self._placed, *self._belief_meshes.arrays(), self._row,
