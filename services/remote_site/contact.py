@@ -169,22 +169,15 @@ def _signed_many(
     return res
 
 
-@nb.njit(cache=True, nogil=True)
-def query_packed(
-    k, p, box_lo, box_hi, left, right, start, count, order, tri, corner_normals, offsets, out
+@nb.njit(cache=True, nogil=True, inline="always")
+def packed_mesh(
+    k, box_lo, box_hi, left, right, start, count, order, tri, corner_normals, offsets
 ):  # pragma: no cover - compiled
-    """:func:`_signed_query` (no distance limit) of local point ``p`` against mesh ``k`` of a
-    :class:`PackedMeshes` (its arrays, in :meth:`PackedMeshes.arrays` order); fills ``out``."""
-    n0, n1, o0, o1, t0, t1 = (
-        offsets[k, 0],
-        offsets[k, 1],
-        offsets[k, 2],
-        offsets[k, 3],
-        offsets[k, 4],
-        offsets[k, 5],
-    )
-    _signed_query(
-        p,
+    """Mesh ``k`` of a :class:`PackedMeshes` (its arrays, in :meth:`PackedMeshes.arrays`
+    order): its own tree's arrays (views), in :func:`_signed_query`'s order."""
+    n0, n1, o0, o1 = offsets[k, 0], offsets[k, 1], offsets[k, 2], offsets[k, 3]
+    t0, t1 = offsets[k, 4], offsets[k, 5]
+    return (
         box_lo[n0:n1],
         box_hi[n0:n1],
         left[n0:n1],
@@ -194,9 +187,19 @@ def query_packed(
         order[o0:o1],
         tri[t0:t1],
         corner_normals[t0:t1],
-        np.inf,
-        out,
     )
+
+
+@nb.njit(cache=True, nogil=True)
+def query_packed(
+    k, p, box_lo, box_hi, left, right, start, count, order, tri, corner_normals, offsets, out
+):  # pragma: no cover - compiled
+    """:func:`_signed_query` (no distance limit) of local point ``p`` against mesh ``k`` of a
+    :class:`PackedMeshes` (its arrays, in :meth:`PackedMeshes.arrays` order); fills ``out``."""
+    lo, hi, le, ri, st, co, od, tr, cn = packed_mesh(
+        k, box_lo, box_hi, left, right, start, count, order, tri, corner_normals, offsets
+    )
+    _signed_query(p, lo, hi, le, ri, st, co, od, tr, cn, np.inf, out)
 
 
 @dataclass(frozen=True)
@@ -351,4 +354,4 @@ class PackedMeshes:
         return self  # immutable, like ContactMesh
 
 
-__all__ = ["ContactMesh", "PackedMeshes", "query_packed"]
+__all__ = ["ContactMesh", "PackedMeshes", "packed_mesh", "query_packed"]

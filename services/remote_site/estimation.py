@@ -62,7 +62,7 @@ import numba as nb
 import numpy as np
 from scipy.stats import chi2
 
-from services.remote_site.contact import ROW, ContactMesh, _signed_query
+from services.remote_site.contact import ROW, ContactMesh, _signed_query, packed_mesh
 from services.remote_site.frames import (
     Similarity,
     matrix_rotation_vector,
@@ -286,29 +286,11 @@ def nearest_estimate(
         dx, dy, dz = tool[0] - pk[14], tool[1] - pk[15], tool[2] - pk[16]
         if not dx * dx + dy * dy + dz * dz <= reach * reach:
             continue
-        n0, n1, o0, o1, t0, t1 = (
-            offsets[k, 0],
-            offsets[k, 1],
-            offsets[k, 2],
-            offsets[k, 3],
-            offsets[k, 4],
-            offsets[k, 5],
+        lo, hi, le, ri, st, co, od, tr, cn_k = packed_mesh(
+            k, box_lo, box_hi, left, right, start, count, order, tri, cn, offsets
         )
         d, nx, ny, nz = _surface_near(
-            tool,
-            pk[1:10],
-            pk[10:13],
-            pk[13],
-            box_lo[n0:n1],
-            box_hi[n0:n1],
-            left[n0:n1],
-            right[n0:n1],
-            start[n0:n1],
-            count[n0:n1],
-            order[o0:o1],
-            tri[t0:t1],
-            cn[t0:t1],
-            row,
+            tool, pk[1:10], pk[10:13], pk[13], lo, hi, le, ri, st, co, od, tr, cn_k, row
         )
         if nx * normal[0] + ny * normal[1] + nz * normal[2] < min_cos:
             continue
