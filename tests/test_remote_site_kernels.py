@@ -435,3 +435,37 @@ def test_sensor_noise_blocks_draw_the_same_values_as_single_draws(tmp_path):
         for _ in range(5000):  # more than one block
             site.step(0.001)
             np.testing.assert_array_equal(robot.measured_force, single.normal(0.0, s, 3))
+
+
+def test_rls_kernel_is_the_numpy_update_bit_for_bit():
+    """The RLS step (a numba kernel) against the numpy update it replaced, over a seeded
+    stream of contacts with episodes; and it recovers the stiffness of a noiseless spring."""
+    from services.remote_site.estimation import StiffnessRLS
+
+    rng = np.random.default_rng(11)
+    rls = StiffnessRLS(500.0, 0.999)
+    theta, p = rls.theta.copy(), rls.P.copy()
+    noise, f = rls.noise, rls.forgetting
+    for i in range(3000):
+        if i % 400 == 0:
+            rls.new_episode()
+            p[2, :] = 0.0
+            p[:, 2] = 0.0
+            p[2, 2] = rls.C0
+        depth, rate = rng.uniform(0, 3e-3), rng.normal(0, 0.01)
+        force = 800.0 * depth + 0.5 * rate + 0.2 * (i // 400) + rng.normal(0, 0.01)
+        rls.update(depth, rate, force)
+        phi = np.array([depth / rls.D0, rate / rls.V0, 1.0])
+        p_phi = p @ phi
+        gain = p_phi / (f + float(phi @ p_phi))
+        error = force - float(phi @ theta)
+        noise = f * noise + (1 - f) * error * error
+        theta = theta + gain * error
+        p = (p - np.outer(gain, p_phi)) / f
+        tr = float(np.trace(p))
+        if tr > rls.P_max:
+            p *= rls.P_max / tr
+        np.testing.assert_array_equal(rls.theta, theta)
+        np.testing.assert_array_equal(rls.P, p)
+        assert rls.noise == noise
+    assert rls.stiffness == pytest.approx(800.0, rel=0.01)

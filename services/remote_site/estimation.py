@@ -639,13 +639,6 @@ class ObjectEstimator:
         d, nx, ny, nz = self._surface(np.asarray(p, float))
         return d, np.array((nx, ny, nz))
 
-    def surface_agreement(self, p: np.ndarray, normal: np.ndarray) -> tuple[float, float]:
-        """:meth:`surface_near` for a measured contact: the signed distance (m) of ``p`` and
-        the cosine between the estimated surface normal there and ``normal (3,)`` (unit)."""
-        d, nx, ny, nz = self._surface(p)
-        m0, m1, m2 = normal.tolist()
-        return d, nx * m0 + ny * m1 + nz * m2
-
     def _perceived_frame(self) -> tuple[list[float], list[float]]:
         """T_perceived's rotation (row-major) and translation as floats (cached)."""
         per = self.perceived
