@@ -75,6 +75,36 @@ PUSHED = f"""
 # -- the slow reference: the numpy implementation the kernels replaced ------------------------
 
 
+def numpy_sums_like_the_kernels() -> bool:
+    """Whether this numpy's 3 x 3 products round like the kernels' (services.remote_site.frames:
+    OpenBLAS's order on x86-64, measured): then the kernels must match the reference bit for
+    bit; on a BLAS that sums in another order, to rounding (1e-12 relative)."""
+    import numba as nb
+
+    from services.remote_site.frames import matvec_row
+
+    @nb.njit
+    def matvec(m, x, out):  # pragma: no cover - compiled
+        for i in range(3):
+            out[i] = matvec_row(m, i, x[0], x[1], x[2])
+
+    rng = np.random.default_rng(0)
+    out = np.empty(3)
+    for _ in range(200):
+        m, x = rng.normal(size=(3, 3)), rng.normal(size=3)
+        matvec(m.reshape(9), x, out)
+        if not np.array_equal(out, m @ x):
+            return False
+    return True
+
+
+def assert_same(got, want, exact: bool, msg: str = "") -> None:
+    if exact:
+        np.testing.assert_array_equal(got, want, msg)
+    else:
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15, err_msg=msg)
+
+
 @dataclass
 class RefObject:
     pose: Similarity
@@ -245,7 +275,9 @@ def ref_objects(env: Environment) -> list[RefObject]:
 def test_kernels_match_the_numpy_reference_bit_for_bit(tmp_path):
     """A scripted run that pushes a yawed free bullet off its centre (it slides and turns),
     presses a tilted torus and slides on the table, in 1 ms ticks and in 2 sub-steps:
-    every position, velocity, force, reading and object pose is the reference's, exactly."""
+    every position, velocity, force, reading and object pose is the reference's, exactly
+    (where numpy's BLAS rounds as the kernels do, see numpy_sums_like_the_kernels)."""
+    exact = numpy_sums_like_the_kernels()
     site = make_site(tmp_path, PUSHED)
     robot, env = site.robot, site.env
     robot.rng = np.random.default_rng(7)
@@ -279,18 +311,19 @@ def test_kernels_match_the_numpy_reference_bit_for_bit(tmp_path):
                     o.integrate(0.001 / sub)
             assert len(got) == len(want)
             for g, w in zip(got, want, strict=True):
-                assert (g.time_s, g.force, g.speed, g.true_index) == (w[0], w[3], w[4], w[5])
-                np.testing.assert_array_equal(g.tool, w[1])
-                np.testing.assert_array_equal(g.normal, w[2])
+                assert (g.time_s, g.true_index) == (w[0], w[5])
+                assert_same([g.force, g.speed], [w[3], w[4]], exact)
+                assert_same(g.tool, w[1], exact)
+                assert_same(g.normal, w[2], exact)
                 n_readings[env.objects[g.true_index].name] += 1
             for name in ("position", "velocity", "force", "measured_force"):
-                np.testing.assert_array_equal(getattr(robot, name), getattr(ref, name), name)
+                assert_same(getattr(robot, name), getattr(ref, name), exact, name)
             assert robot.contact_index == ref.contact_index and robot.time_s == ref.time_s
             for o, want_o in zip(env.objects, objs, strict=True):
-                np.testing.assert_array_equal(o.pose.rotation, want_o.pose.rotation)
-                np.testing.assert_array_equal(o.pose.translation, want_o.pose.translation)
-                np.testing.assert_array_equal(o.velocity, want_o.velocity)
-                assert o.yaw_rate == want_o.yaw_rate
+                assert_same(o.pose.rotation, want_o.pose.rotation, exact)
+                assert_same(o.pose.translation, want_o.pose.translation, exact)
+                assert_same(o.velocity, want_o.velocity, exact)
+                assert_same(o.yaw_rate, want_o.yaw_rate, exact)
     # the script did what it is for: it touched all three, and the bullet slid and turned
     assert n_readings["bullet"] >= 10 and min(n_readings.values()) >= 10, n_readings
     moved = bullet.pose.translation - np.asarray(cb)
@@ -439,9 +472,10 @@ def test_sensor_noise_blocks_draw_the_same_values_as_single_draws(tmp_path):
 
 def test_rls_kernel_is_the_numpy_update_bit_for_bit():
     """The RLS step (a numba kernel) against the numpy update it replaced, over a seeded
-    stream of contacts with episodes; and it recovers the stiffness of a noiseless spring."""
+    stream of contacts with episodes (exactly, as above); and it recovers the stiffness."""
     from services.remote_site.estimation import StiffnessRLS
 
+    exact = numpy_sums_like_the_kernels()
     rng = np.random.default_rng(11)
     rls = StiffnessRLS(500.0, 0.999)
     theta, p = rls.theta.copy(), rls.P.copy()
@@ -465,7 +499,7 @@ def test_rls_kernel_is_the_numpy_update_bit_for_bit():
         tr = float(np.trace(p))
         if tr > rls.P_max:
             p *= rls.P_max / tr
-        np.testing.assert_array_equal(rls.theta, theta)
-        np.testing.assert_array_equal(rls.P, p)
-        assert rls.noise == noise
+        assert_same(rls.theta, theta, exact)
+        assert_same(rls.P, p, exact)
+        assert_same(rls.noise, noise, exact)
     assert rls.stiffness == pytest.approx(800.0, rel=0.01)
