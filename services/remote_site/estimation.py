@@ -53,6 +53,7 @@ object's local (surface) units internally.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -61,7 +62,7 @@ import numba as nb
 import numpy as np
 from scipy.stats import chi2
 
-from services.remote_site.contact import ROW, ContactMesh, _signed_query
+from services.remote_site.contact import ROW, ContactMesh, _signed_query, packed_mesh
 from services.remote_site.frames import (
     Similarity,
     matrix_rotation_vector,
@@ -236,6 +237,68 @@ def _surface_near(
     )
 
 
+#: columns of a row of :func:`nearest_estimate`'s ``placed``
+PLACED_COLUMNS = 18  # active, rotation (9, row-major), translation (3), scale, centre (3), radius
+
+
+def placement_row(estimator: ObjectEstimator | None) -> np.ndarray:
+    """``estimator``'s row of :func:`nearest_estimate`'s ``placed`` (inactive for None)."""
+    row = np.zeros(PLACED_COLUMNS)
+    if estimator is not None:
+        _, rot, trans, scale, centre, radius = estimator.placement()
+        row[0] = 1.0
+        row[1:10], row[10:13], row[13], row[14:17], row[17] = rot, trans, scale, centre, radius
+    return row
+
+
+@nb.njit(cache=True, nogil=True)
+def nearest_estimate(
+    tool,
+    normal,
+    radius,
+    margin,
+    min_cos,
+    placed,
+    box_lo,
+    box_hi,
+    left,
+    right,
+    start,
+    count,
+    order,
+    tri,
+    cn,
+    offsets,
+    row,
+):  # pragma: no cover - compiled
+    """The estimated surface a contact at tool centre ``tool`` with measured normal
+    ``normal`` belongs to: among the active rows of ``placed (n, PLACED_COLUMNS)`` (each an
+    estimate placing mesh ``k`` of the packed meshes, see :func:`placement_row`) whose
+    bounding sphere is within ``margin`` of the tool and whose normal at the closest point
+    is within ``acos(min_cos)`` of the measured one, the one whose signed distance is
+    nearest the tool ``radius``. Returns ``(index or -1, its signed distance)``."""
+    best, best_d = -1, np.inf
+    for k in range(placed.shape[0]):
+        pk = placed[k]
+        if pk[0] == 0.0:
+            continue
+        reach = pk[17] + margin  # ObjectEstimator.near
+        dx, dy, dz = tool[0] - pk[14], tool[1] - pk[15], tool[2] - pk[16]
+        if not dx * dx + dy * dy + dz * dz <= reach * reach:
+            continue
+        lo, hi, le, ri, st, co, od, tr, cn_k = packed_mesh(
+            k, box_lo, box_hi, left, right, start, count, order, tri, cn, offsets
+        )
+        d, nx, ny, nz = _surface_near(
+            tool, pk[1:10], pk[10:13], pk[13], lo, hi, le, ri, st, co, od, tr, cn_k, row
+        )
+        if nx * normal[0] + ny * normal[1] + nz * normal[2] < min_cos:
+            continue
+        if abs(d - radius) < abs(best_d - radius):
+            best, best_d = k, d
+    return best, best_d
+
+
 def _apply_update(g: Similarity, delta: np.ndarray) -> Similarity:
     """``w -> (1 + ds) R(dtheta) w + dt`` composed after ``g``; delta = (dtheta, dt, ds)."""
     r = rotation_vector_matrix(delta[0:3])
@@ -326,6 +389,7 @@ def fit_similarity(
     normals: np.ndarray | None = None,
     normal_sigma: float | np.ndarray = 0.02,
     normal_huber: float | None = 0.2,
+    data_costs: list[float] | None = None,
 ) -> tuple[Similarity, float]:
     """Similarity ``G`` that puts ``points (n, 3)`` onto the surface of ``mesh`` (local units).
 
@@ -343,7 +407,8 @@ def fit_similarity(
     ``prior`` is (translation, rotation in radians, relative scale): the prior
     standard deviations of ``G`` around the identity; ``sigma`` and
     ``normal_sigma`` a number or one per point. Returns ``G`` and the RMS
-    distance residual.
+    distance residual; ``data_costs``, if given, gets the data part of the cost
+    (:func:`similarity_cost`, the same value) at ``start`` and at ``G`` appended.
     """
     n_pts = points.shape[0]
     sigmas = np.broadcast_to(np.asarray(sigma, float), (n_pts,))
@@ -352,8 +417,11 @@ def fit_similarity(
     sig_t, sig_r, sig_s = prior
     lam = np.diag([1 / sig_r**2] * 3 + [1 / sig_t**2] * 3 + ([1 / sig_s**2] if scale else []))
 
+    data_cost = {}
+
     def evaluate(g: Similarity) -> tuple[float, tuple[np.ndarray, ...]]:
         cost, state = _data_cost(mesh, points, g, sigmas, normals, nsigmas, huber, normal_huber)
+        data_cost[id(g)] = cost
         params = _log_params(g, scale)
         return cost + float(params @ lam @ params), state
 
@@ -403,6 +471,8 @@ def fit_similarity(
             break
     d = state[1]
     rms = float(np.sqrt(np.mean(d * d))) if d.size else math.inf
+    if data_costs is not None:
+        data_costs += [data_cost[id(start)], data_cost[id(g)]]
     return g, rms
 
 
@@ -420,9 +490,13 @@ def surface_shift(a: Similarity, b: Similarity, probes: tuple[np.ndarray, np.nda
     ``a`` to pose ``b``: how far the surface moves where it can be felt (sliding a
     surface along itself, e.g. turning a sphere about its centre, moves it by 0)."""
     pts, nrm = probes
-    d = b.apply(pts) - a.apply(pts)
-    n = a.apply_direction(nrm)
-    return float(np.max(np.abs(np.einsum("ij,ij->i", d, n))))
+    return placed_shift(a.apply(pts), a.apply_direction(nrm), b.apply(pts))
+
+
+def placed_shift(points_a: np.ndarray, normals_a: np.ndarray, points_b: np.ndarray) -> float:
+    """:func:`surface_shift` of probes already placed: ``points_a``, ``normals_a (k, 3)``
+    by pose ``a``, ``points_b`` by pose ``b``."""
+    return float(np.max(np.abs(np.einsum("ij,ij->i", points_b - points_a, normals_a))))
 
 
 @dataclass
@@ -488,7 +562,7 @@ class ObjectEstimator:
         self._estimate: Similarity | None = None
         self.trusted_stiffness: float | None = None  # the last stiffness that was ready
         self._row = np.empty(ROW)
-        self._placement: tuple | None = None  # see _placed
+        self._placement: tuple | None = None  # see placement
         self._frame_of: Similarity | None = None  # see _perceived_frame
         self._frame: tuple[list[float], list[float]] = ([], [])
         self.probes = surface_probes(mesh)
@@ -505,7 +579,7 @@ class ObjectEstimator:
         self.perceived = perceived
         self._estimate = None
 
-    def _placed(self) -> tuple:
+    def placement(self) -> tuple:
         """The estimate as kernel arguments, and its bounding sphere (cached per estimate):
         ``(estimate, rotation (9,), translation (3,), scale, (cx, cy, cz), radius)``."""
         est = self.estimate()
@@ -520,7 +594,7 @@ class ObjectEstimator:
 
     def near(self, p: np.ndarray, margin: float) -> bool:
         """Whether site point ``p`` is within ``margin`` (m) of the estimated bounding sphere."""
-        _, _, _, _, (cx, cy, cz), radius = self._placed()
+        _, _, _, _, (cx, cy, cz), radius = self.placement()
         x, y, z = p.tolist() if isinstance(p, np.ndarray) else p
         reach = radius + margin
         dx, dy, dz = x - cx, y - cy, z - cz
@@ -548,7 +622,7 @@ class ObjectEstimator:
 
     # -- measurements ----------------------------------------------------------------
     def _surface(self, p: np.ndarray) -> tuple[float, float, float, float]:
-        _, rot, trans, scale, _, _ = self._placed()
+        _, rot, trans, scale, _, _ = self.placement()
         t = self.mesh.tree
         return _surface_near(
             p, rot, trans, scale, t.box_lo, t.box_hi, t.left, t.right, t.start, t.count,
@@ -564,13 +638,6 @@ class ObjectEstimator:
         unit normal (site frame) at its closest point."""
         d, nx, ny, nz = self._surface(np.asarray(p, float))
         return d, np.array((nx, ny, nz))
-
-    def surface_agreement(self, p: np.ndarray, normal: np.ndarray) -> tuple[float, float]:
-        """:meth:`surface_near` for a measured contact: the signed distance (m) of ``p`` and
-        the cosine between the estimated surface normal there and ``normal (3,)`` (unit)."""
-        d, nx, ny, nz = self._surface(p)
-        m0, m1, m2 = normal.tolist()
-        return d, nx * m0 + ny * m1 + nz * m2
 
     def _perceived_frame(self) -> tuple[list[float], list[float]]:
         """T_perceived's rotation (row-major) and translation as floats (cached)."""
@@ -683,10 +750,12 @@ class ObjectEstimator:
         )
         huber = cfg.huber_m / scale
         fit_normals = normals if cfg.use_normals else None
+        start = self.g
+        costs: list[float] = []
         self.g, rms = fit_similarity(
             self.mesh,
             points,
-            self.g,
+            start,
             sigma,
             prior,
             cfg.fit_iterations,
@@ -694,14 +763,18 @@ class ObjectEstimator:
             cfg.estimate_scale,
             fit_normals,
             normal_sigma,
+            data_costs=costs,
         )
         self.fit_residual_m = rms * scale / self.g.scale
         # the gate: a fit is published only if it explains the contacts, and explains
         # them better than the accepted pose by more than chance (noise, shape error) would
-        args = (huber, fit_normals, normal_sigma)
-        drop = similarity_cost(self.mesh, points, self.accepted, sigma, *args) - similarity_cost(
-            self.mesh, points, self.g, sigma, *args
-        )
+        # (the fit computed the costs at its start, often the accepted pose, and its end)
+        if self.accepted is start:
+            accepted_cost = costs[0]
+        else:
+            args = (huber, fit_normals, normal_sigma)
+            accepted_cost = similarity_cost(self.mesh, points, self.accepted, sigma, *args)
+        drop = accepted_cost - costs[1]
         if self.fit_residual_m > cfg.max_residual_m:
             self.verdict = "residual"
         elif drop <= chance_drop(cfg.significance, 7 if cfg.estimate_scale else 6):
@@ -738,6 +811,7 @@ class ObjectEstimator:
         return np.sqrt(var), np.sqrt(nvar)
 
 
+@functools.lru_cache(maxsize=64)  # a handful of (probability, parameters) pairs per run
 def chance_drop(probability: float, parameters: int) -> float:
     """The cost drop a fit of ``parameters`` parameters exceeds by chance with ``probability``
     when the old pose is right: the chi-square quantile (cost = sum of squared normalised
@@ -761,10 +835,28 @@ class CorrectionPolicy:
         self.config = config
         self.probes = probes  # surface points and normals (local), see surface_shift
         self.history: deque[tuple[float, Similarity, float]] = deque()
+        # the probes placed by recent poses (id -> pose, points, normals): decide compares
+        # the same few poses many times; surface_shift's arithmetic on cached operands
+        self._placed: dict[int, tuple[Similarity, np.ndarray, np.ndarray]] = {}
+
+    def _probes_at(self, pose: Similarity) -> tuple[np.ndarray, np.ndarray]:
+        hit = self._placed.get(id(pose))
+        if hit is None or hit[0] is not pose:
+            if len(self._placed) > 32:
+                self._placed.clear()
+            pts, nrm = self.probes
+            hit = (pose, pose.apply(pts), pose.apply_direction(nrm))
+            self._placed[id(pose)] = hit
+        return hit[1], hit[2]
+
+    def _shift(self, a: Similarity, b: Similarity) -> float:
+        """:func:`surface_shift` ``(a, b, probes)``, from cached placements."""
+        pa, na = self._probes_at(a)
+        return placed_shift(pa, na, self._probes_at(b)[0])
 
     def _differs(self, a: Similarity, ka: float, b: Similarity, kb: float, fraction: float) -> bool:
         cfg = self.config
-        moved = surface_shift(a, b, self.probes)
+        moved = self._shift(a, b)
         dk = abs(ka - kb) / max(kb, 1e-9)
         return moved >= fraction * cfg.deadband_m or dk >= fraction * cfg.deadband_stiffness
 
@@ -793,7 +885,11 @@ __all__ = [
     "ObjectEstimator",
     "Published",
     "StiffnessRLS",
+    "PLACED_COLUMNS",
     "chance_drop",
+    "nearest_estimate",
+    "placed_shift",
+    "placement_row",
     "fit_similarity",
     "similarity_cost",
     "surface_probes",
