@@ -386,6 +386,10 @@ SERIES_KEYS = (
     "t op_x op_y op_z rob_x rob_y rob_z f_disp f_true f_disp_z f_true_z pen_mm energy "
     "f_err up down model_rx model_mm model_k"
 ).split()
+#: the series :meth:`OperatorSide.tick` writes, in its row's order
+_OPERATOR_COLUMNS = (
+    "t op_x op_y op_z f_disp f_true f_disp_z f_true_z f_err energy up model_rx model_mm model_k"
+).split()
 #: the types the operator accepts from the site (the heartbeat only in real time)
 DOWN_TYPES = frozenset({"robot_state", "object_upsert", "object_remove", "model_correction"})
 LIMIT_DOWN = max(LIMITS[t] for t in DOWN_TYPES)
@@ -541,13 +545,20 @@ class OperatorSide:
         )
         self.energy = 0.0
         self.held = np.zeros(3)
-        self.x_prev: np.ndarray | None = None
+        self._x = np.zeros(3)  # the device sample, reused every tick
+        self._x_prev: tuple[float, float, float] | None = None
         self.deadband = DeadbandEncoder(cfg.deadband) if cfg.deadband > 0 else None
         self.remote_force = np.zeros(3)
         self.cmd_seq = 0
         self.model_mm = self.model_k = math.nan
         self.changed = 0
+        # the operator's per-tick columns in one table, one row write per tick; S holds
+        # every series (these as column views) under its name
+        self._table = np.zeros((n_ticks, len(_OPERATOR_COLUMNS)))
+        self._row = [0.0] * len(_OPERATOR_COLUMNS)
         self.S = {k: np.zeros(n_ticks) for k in SERIES_KEYS}
+        for j, k in enumerate(_OPERATOR_COLUMNS):
+            self.S[k] = self._table[:, j]
 
     def receive(self, arrivals: list[bytes]) -> None:
         """Apply this tick's messages from the site (robot state or model updates)."""
@@ -575,23 +586,34 @@ class OperatorSide:
     def tick(self, i: int, t: float) -> bytes | None:
         """Operator tick ``i`` (session time ``(i + 1) dt``) at link time ``t``: see the class."""
         dt = self.dt
-        state = self.hand.read()
-        x = state.position
+        x = self._x
+        self.hand.read_position(x)  # the loop's per-tick read (one compiled call)
+        x0, x1, x2 = float(x[0]), float(x[1]), float(x[2])
+        finite = math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2)
         if self.model is not None:
-            force = self.model.updater.step(x, dt)
+            updater = self.model.updater
+            # a finite float64 (3,) sample needs no re-check (step() raises on anything else)
+            force = updater.step_checked(x, dt) if finite else updater.step(x, dt)
         else:
             force = self.remote_force
         if self.op_pc is not None:
             out = self.op_pc.step(force, x, dt)
             self.energy = self.op_pc.energy
         else:
-            if self.x_prev is not None:
-                self.energy -= float(self.held @ (x - self.x_prev))
+            xp = self._x_prev
+            if xp is not None:
+                h = self.held
+                self.energy -= (
+                    float(h[0]) * (x0 - xp[0])
+                    + float(h[1]) * (x1 - xp[1])
+                    + float(h[2]) * (x2 - xp[2])
+                )
             out = force
             self.held[:] = out
-            self.x_prev = x
+            self._x_prev = (x0, x1, x2)
         self.hand.set_force(out)
-        f_true = self.truth.step(x, dt)
+        truth = self.truth
+        f_true = truth.step_unchecked(x, dt) if finite else truth.step(x, dt)
         send = True
         if self.deadband is not None:
             send = self.deadband.offer(x)
@@ -599,20 +621,21 @@ class OperatorSide:
         if send:
             self.cmd_seq += 1
             data = encode_operator_command(SENDER_OP, self.cmd_seq, t, x)
-        S = self.S
-        S["t"][i] = (i + 1) * dt  # operator session time
-        S["op_x"][i], S["op_y"][i], S["op_z"][i] = x
-        S["f_disp"][i] = math.sqrt(float(out @ out))
-        S["f_true"][i] = math.sqrt(float(f_true @ f_true))
-        S["f_disp_z"][i] = out[2]
-        S["f_true_z"][i] = f_true[2]
-        d = out - f_true
-        S["f_err"][i] = math.sqrt(float(d @ d))
-        S["energy"][i] = self.energy
-        S["up"][i] = 1.0 if send else 0.0
-        S["model_rx"][i] = self.changed
-        S["model_mm"][i] = self.model_mm
-        S["model_k"][i] = self.model_k
+        o0, o1, o2 = float(out[0]), float(out[1]), float(out[2])
+        g0, g1, g2 = float(f_true[0]), float(f_true[1]), float(f_true[2])
+        d0, d1, d2 = o0 - g0, o1 - g1, o2 - g2
+        row = self._row
+        row[0] = (i + 1) * dt  # operator session time
+        row[1], row[2], row[3] = x0, x1, x2
+        row[4] = math.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
+        row[5] = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+        row[6], row[7] = o2, g2
+        row[8] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        row[9] = self.energy
+        row[10] = 1.0 if send else 0.0
+        row[11] = self.changed
+        row[12], row[13] = self.model_mm, self.model_k
+        self._table[i] = row
         return data
 
 
