@@ -81,7 +81,7 @@ CALIBRATION_SAMPLE = 256  # triangles of the first placement whose proofs calibr
 #: (certify.triangle_bounds' estimate_above: it fails either way; measured within 5 %)
 ESTIMATE_ABOVE = 1.15
 LOCAL_FRACTION = 0.02  # ... or earlier, once at most this share of the pieces fails
-_SAMPLES_PER_SPAN = 24  # fine samples per knot span along a row (4x as many across rows)
+_SAMPLES_PER_SPAN = 16  # fine samples per knot span along a row (4x as many across rows)
 _CHOICE_SAMPLES = 16  # per knot span, both directions: the grid that picks the row direction
 
 
@@ -1174,18 +1174,19 @@ def surface_context(surface: NurbsSurface) -> _Context:
     return ctx
 
 
-def boundary_side_params(
-    surface: NurbsSurface, side: str, queries: np.ndarray, tol: float
-) -> np.ndarray:
-    """Parameters along one boundary side of the points of ``queries`` that lie on it.
+def _side_curve(surface: NurbsSurface, side: str):
+    """Samples of one boundary side curve, kept on the surface object (they depend on the
+    surface only): ``(t, points, lo, hi, reach0, tree, curve)`` with the parameters t,
+    their points, the points' box, the largest sample spacing, a KD-tree of the points
+    and ``curve(x) -> (C(x), C'(x))``."""
+    key = f"side_curve_{side}"
+    cached = surface._cache.get(key)
+    if cached is not None:
+        return cached
+    from scipy.spatial import cKDTree
 
-    side : "u0", "u1" (rows u = u_min / u_max, parameter v) or "v0", "v1" (parameter u).
-    Returns the parameters of the points within ``tol`` of that side (others dropped);
-    each is refined by Newton's method on the side curve.
-    """
     (u0, u1), (v0, v1) = surface.domain_u, surface.domain_v
     fixed = {"u0": u0, "u1": u1, "v0": v0, "v1": v1}[side]
-    lo, hi = (v0, v1) if side[0] == "u" else (u0, u1)
     breaks = surface.breakpoints("v" if side[0] == "u" else "u")
     t = span_params(breaks, 64)
     patches = surface_context(surface).patches
@@ -1199,18 +1200,33 @@ def boundary_side_params(
         return p, (dv if along else du)
 
     pts, _ = curve(t)
+    spacing = np.linalg.norm(np.diff(pts, axis=0), axis=1).max() if len(pts) > 1 else 0.0
+    cached = (t, pts, pts.min(0), pts.max(0), spacing, cKDTree(pts), curve)
+    surface._cache[key] = cached
+    return cached
+
+
+def boundary_side_params(
+    surface: NurbsSurface, side: str, queries: np.ndarray, tol: float
+) -> np.ndarray:
+    """Parameters along one boundary side of the points of ``queries`` that lie on it.
+
+    side : "u0", "u1" (rows u = u_min / u_max, parameter v) or "v0", "v1" (parameter u).
+    Returns the parameters of the points within ``tol`` of that side (others dropped);
+    each is refined by Newton's method on the side curve.
+    """
+    (u0, u1), (v0, v1) = surface.domain_u, surface.domain_v
+    lo, hi = (v0, v1) if side[0] == "u" else (u0, u1)
     if len(queries) == 0:
         return np.empty(0)
+    t, _, box_lo, box_hi, spacing, tree, curve = _side_curve(surface, side)
     # only points near the side's box can lie on it (most of the object is far away)
-    spacing = np.linalg.norm(np.diff(pts, axis=0), axis=1).max() if len(pts) > 1 else 0.0
     reach = spacing + tol
-    near = np.all((queries >= pts.min(0) - reach) & (queries <= pts.max(0) + reach), axis=1)
+    near = np.all((queries >= box_lo - reach) & (queries <= box_hi + reach), axis=1)
     if not near.any():
         return np.empty(0)
-    from scipy.spatial import cKDTree
-
     sub = queries[near]
-    dist, idx = cKDTree(pts).query(sub)
+    dist, idx = tree.query(sub)
     cand = np.nonzero(dist <= reach)[0]
     if cand.size == 0:
         return np.empty(0)
@@ -1220,9 +1236,70 @@ def boundary_side_params(
         p, dp = curve(x)
         g = np.einsum("ij,ij->i", p - q, dp)
         h = np.einsum("ij,ij->i", dp, dp)
-        x = np.clip(x - g / np.where(h > 1e-300, h, 1e-300), lo, hi)
+        step = g / np.where(h > 1e-300, h, 1e-300)
+        x = np.clip(x - step, lo, hi)
+        if np.abs(step).max() <= 1e-15 * (hi - lo):  # converged to float resolution
+            break
     final = np.linalg.norm(curve(x)[0] - q, axis=1)
     return x[final <= tol]
+
+
+def with_forced(
+    surface: NurbsSurface,
+    previous: RowMesh,
+    flip: bool,
+    forced: dict[str, np.ndarray],
+    eps: float,
+    max_triangles: int,
+    two_sided: bool = False,
+    pinned: bool = False,
+    threads: int | None = None,
+) -> tuple[RowMesh, bool]:
+    """``previous`` (built by :func:`adaptive_rows` in direction ``flip``) with the
+    boundary vertices ``forced`` added (same keys as in :func:`adaptive_rows`).
+
+    The rows are kept: a forced v-value joins its boundary row, a forced u-value on a
+    ``v`` side becomes a new u-line (a copy of the denser neighbouring row, as a local
+    strip split). Pieces whose corners did not move keep their proofs; new and failing
+    pieces are proven and refined locally, as in the later rounds of
+    :meth:`_RowBuilder.build`. Raises :class:`OverBudget` (also :class:`NotConverged`)
+    like :func:`refine_previous`; callers then build from scratch.
+    """
+    s = transpose_of(surface) if flip else surface
+    ctx = surface_context(s)
+    side = {(_SWAP[k] if flip else k): np.asarray(v, float) for k, v in forced.items() if len(v)}
+    u_lines, rows, collapsed = previous.structure
+    rows = list(rows)
+    (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+    for key, index in (("u0", 0), ("u1", -1)):
+        if key in side and not collapsed[index]:
+            rows[index] = np.union1d(rows[index], np.clip(side[key], v0, v1))
+    new_u = np.concatenate([side.get("v0", np.empty(0)), side.get("v1", np.empty(0))])
+    new_u = np.setdiff1d(np.clip(new_u, u0, u1), u_lines)
+    if new_u.size:
+        lines, flags = list(u_lines), list(collapsed)
+        for u in new_u:
+            k = int(np.searchsorted(lines, u)) - 1  # strip k: lines[k] < u < lines[k + 1]
+            a, b = rows[k], rows[k + 1]
+            if flags[k] or flags[k + 1]:
+                row = b if flags[k] else a
+            else:
+                row = a if len(a) >= len(b) else b
+            lines.insert(k + 1, float(u))
+            rows.insert(k + 1, row.copy())
+            flags.insert(k + 1, False)
+        u_lines, collapsed = np.array(lines), np.array(flags)
+    if ctx.closed_u and len(rows) > 1:  # the seam's two copies stay identical
+        both = np.union1d(rows[0], rows[-1])
+        rows[0], rows[-1] = both, both.copy()
+    builder = _RowBuilder(ctx, eps, previous.fill, side, two_sided, pinned, threads)
+    mesh = builder.build(max_triangles, start=(u_lines, rows, collapsed), cache=previous.proofs)
+    if not np.all(mesh.bounds <= eps):
+        raise NotConverged(len(mesh.faces))
+    if flip:
+        mesh.params = mesh.params[:, ::-1].copy()
+        mesh.faces = mesh.faces[:, [0, 2, 1]].copy()
+    return mesh, flip
 
 
 def vertex_normals(surface: NurbsSurface, params: np.ndarray) -> np.ndarray:

@@ -191,9 +191,18 @@ def _adaptive_mesh(
     def start(i: int):
         return first[i]() if i in first else build(surfaces[i])
 
+    def refit(s: NurbsSurface, forced, previous):
+        # the previous rows with the new boundary vertices; from scratch if that fails
+        try:
+            return adaptive.with_forced(
+                s, *previous, forced, eps, max_triangles, two_sided, pinned, kernel
+            )
+        except adaptive.OverBudget:
+            return build(s, forced, previous[1])
+
     results = parallel_map(start, [(i,) for i in range(len(surfaces))], threads)
     if len(surfaces) > 1:
-        results = _conform_boundaries(surfaces, results, build, threads=threads)
+        results = _conform_boundaries(surfaces, results, refit, threads=threads)
     verts, faces, norms, border = [], [], [], []
     offset, bound, details = 0, 0.0, []
     for s, (rm, transposed) in zip(surfaces, results, strict=True):
@@ -261,28 +270,43 @@ def _side_values(s: NurbsSurface, params: np.ndarray, side: str) -> np.ndarray:
     return params[params[:, 1] == (v0 if side == "v0" else v1), 0]
 
 
-def _conform_boundaries(surfaces, results, build, rounds: int = 4, threads: int = 1):
+def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int = 1):
     """Make patches that share boundary curves share their boundary vertices.
 
     Every boundary vertex of one patch that lies on a boundary side of another
     (within the weld tolerance, found by Newton on the side curve) becomes a
-    forced vertex of that side, and the patch is rebuilt (and re-proven) with
-    it, until no side gains a vertex: then the shared curves carry the same
-    vertices from both sides and welding closes them without T-junctions.
+    forced vertex of that side, and the patch is refitted with it
+    (``refit(surface, forced, previous result)``: its rows with the forced vertices
+    added, re-proven where they changed), until no side gains a vertex: then the
+    shared curves carry the same vertices from both sides and welding closes them
+    without T-junctions. After the first round only the boundary vertices of patches
+    refitted in the previous round can be new, so only those are looked up.
     """
     scale = max(s.scale() for s in surfaces)
     tol = WELD_TOLERANCE * scale
     forced: list[dict[str, np.ndarray]] = [{} for _ in surfaces]
+    boundary: list[np.ndarray] = [np.empty((0, 3))] * len(surfaces)
+    fresh = list(range(len(surfaces)))  # patches whose boundary vertices are new
     for _ in range(rounds):
-        boundary = []
-        for s, (rm, _) in zip(surfaces, results, strict=True):
+        for i in fresh:
+            s, rm = surfaces[i], results[i][0]
             (u0, u1), (v0, v1) = s.domain_u, s.domain_v
             p = rm.params
             on = (p[:, 0] == u0) | (p[:, 0] == u1) | (p[:, 1] == v0) | (p[:, 1] == v1)
-            boundary.append(points_at(s, p[on, 0], p[on, 1]))
+            boundary[i] = points_at(s, p[on, 0], p[on, 1])
+        empty = (np.full(3, np.inf), np.full(3, -np.inf))  # meets no box
+        boxes = [(b.min(0) - tol, b.max(0) + tol) if len(b) else empty for b in boundary]
         rebuild = []
         for i, s in enumerate(surfaces):
-            others = np.concatenate([b for j, b in enumerate(boundary) if j != i])
+            lo, hi = boxes[i]
+            near = [
+                boundary[j]
+                for j in fresh
+                if j != i and np.all(boxes[j][0] <= hi) and np.all(boxes[j][1] >= lo)
+            ]
+            if not near:
+                continue
+            others = np.concatenate(near)
             span = max(s.domain_u[1] - s.domain_u[0], s.domain_v[1] - s.domain_v[0])
             grew = False
             for side in SIDES:
@@ -299,12 +323,13 @@ def _conform_boundaries(surfaces, results, build, rounds: int = 4, threads: int 
                 rebuild.append(i)
         if not rebuild:
             break
-        # every rebuild of a round uses the boundaries from before it: independent
+        # every refit of a round uses the boundaries from before it: independent
         redone = parallel_map(
-            build, [(surfaces[i], forced[i], results[i][1]) for i in rebuild], threads
+            refit, [(surfaces[i], forced[i], results[i]) for i in rebuild], threads
         )
         for i, r in zip(rebuild, redone, strict=True):
             results[i] = r
+        fresh = rebuild
     return results
 
 
