@@ -80,7 +80,7 @@ CALIBRATION_SAMPLE = 256  # triangles of the first placement whose proofs calibr
 #: a failing triangle whose split bound is estimated above this times eps is not split
 #: (certify.triangle_bounds' estimate_above: it fails either way; measured within 5 %)
 ESTIMATE_ABOVE = 1.15
-LOCAL_FRACTION = 0.02  # ... or earlier, once at most this share of the pieces fails
+LOCAL_FRACTION = 0.05  # ... or earlier, once at most this share of the pieces fails
 _SAMPLES_PER_SPAN = 16  # fine samples per knot span along a row (4x as many across rows)
 _CHOICE_SAMPLES = 16  # per knot span, both directions: the grid that picks the row direction
 
@@ -1021,12 +1021,42 @@ def _piece_keys(params, xyz, faces, fan):  # pragma: no cover - compiled
     return keys, hashes
 
 
-def _lookup(cache_keys, cache_hashes, keys, hashes) -> tuple[np.ndarray, np.ndarray]:
-    """``(known (m,) bool, index (m,) into the cache)``: which pieces have a cached proof."""
-    order = np.argsort(cache_hashes)
-    pos = np.clip(np.searchsorted(cache_hashes[order], hashes), 0, len(order) - 1)
-    index = order[pos]
-    known = (cache_hashes[index] == hashes) & np.all(cache_keys[index] == keys, axis=1)
+@nb.njit(cache=True, nogil=True)
+def _lookup(cache_keys, cache_hashes, keys, hashes):  # pragma: no cover - compiled
+    """``(known (m,) bool, index (m,) into the cache)``: which pieces have a cached proof.
+
+    An open-addressing table of the cache's hashes (linear probing); a query is known
+    only where some cached entry has the same hash *and* the same 16 key values.
+    """
+    n = cache_hashes.shape[0]
+    size = 1
+    while size < 2 * n + 1:
+        size *= 2
+    mask = np.uint64(size - 1)
+    slots = np.full(size, -1, np.int64)
+    for c in range(n):
+        h = cache_hashes[c] & mask
+        while slots[h] >= 0:
+            h = (h + np.uint64(1)) & mask
+        slots[h] = c
+    m = hashes.shape[0]
+    known = np.zeros(m, np.bool_)
+    index = np.zeros(m, np.int64)
+    for t in range(m):
+        h = hashes[t] & mask
+        while slots[h] >= 0:
+            c = slots[h]
+            if cache_hashes[c] == hashes[t]:
+                same = True
+                for k in range(keys.shape[1]):
+                    if cache_keys[c, k] != keys[t, k]:
+                        same = False
+                        break
+                if same:
+                    known[t] = True
+                    index[t] = c
+                    break
+            h = (h + np.uint64(1)) & mask
     return known, index
 
 

@@ -121,6 +121,7 @@ has the same status.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 from math import factorial
 
@@ -811,30 +812,112 @@ def fan_bounds(
     pole : (F, 3) float, P; rim : (F, 2, 3) float, (B_j, B_j+1)
     pole_low : (F,) bool, True if the pole row is at ``u_a``
     """
-    from tessellator import bezier
-
     if cells.shape[0] == 0:
         return np.empty(0)
     u0, u1 = patches.u_intervals[patch_u, 0], patches.u_intervals[patch_u, 1]
     v0, v1 = patches.v_intervals[patch_v, 0], patches.v_intervals[patch_v, 1]
     su = (cells[:, 0] - u0[:, None]) / (u1 - u0)[:, None]
     sv = (cells[:, 1] - v0[:, None]) / (v1 - v0)[:, None]
-    net = bezier.restrict_many(patches.nets[patch_u, patch_v], np.clip(su, 0, 1), np.clip(sv, 0, 1))
     # bilinear L in Bernstein form: coefficient [i, j] is the corner (s = i, t = j)
-    lin = np.empty((cells.shape[0], 2, 2, 3))
     lo = np.where(pole_low[:, None, None], pole[:, None, :], rim)  # row at s = 0
     hi = np.where(pole_low[:, None, None], rim, pole[:, None, :])  # row at s = 1
-    lin[:, 0] = lo
-    lin[:, 1] = hi
-    w = net[..., 3:4]
-    m, n = bezier.degree(net)
-    numer = bezier.add((1.0, net[..., :3]), (-1.0, bezier.product(w, lin)))
-    weight = bezier.elevate(w, m + 1, n + 1)
-    magnitude = np.abs(net[..., :3]).max(axis=(1, 2, 3)) + np.abs(lin).max(axis=(1, 2, 3)) * (
-        np.abs(w).max(axis=(1, 2, 3))
+    return _fan_kernel(
+        np.ascontiguousarray(patches.nets),
+        np.ascontiguousarray(patch_u, np.int64),
+        np.ascontiguousarray(patch_v, np.int64),
+        np.ascontiguousarray(np.clip(su, 0, 1)),
+        np.ascontiguousarray(np.clip(sv, 0, 1)),
+        np.ascontiguousarray(lo, np.float64),
+        np.ascontiguousarray(hi, np.float64),
+        ROUNDING * 4,
     )
-    slack = ROUNDING * 4 * magnitude
-    wlow = weight[..., 0] - ROUNDING * 4 * np.abs(w).max(axis=(1, 2, 3))[:, None, None]
-    ok = np.all(wlow > 0, axis=(1, 2))
-    ratio = (np.linalg.norm(numer, axis=-1) + slack[:, None, None]) / np.where(wlow > 0, wlow, 1)
-    return np.where(ok, ratio.max(axis=(1, 2)), np.inf)
+
+
+@nb.njit(cache=True, nogil=True)
+def _restrict_1d(c, a, b, out, work):  # pragma: no cover - compiled
+    """Degree-m Bernstein coefficients ``c`` (m + 1,) on [0, 1] restricted to [a, b]:
+    ``out[i]`` = the blossom ``P(a^(m - i), b^i)`` (de Casteljau)."""
+    m = c.shape[0] - 1
+    for i in range(m + 1):
+        for k in range(m + 1):
+            work[k] = c[k]
+        for r in range(1, m + 1):
+            t = a if r <= m - i else b
+            for k in range(m + 1 - r):
+                work[k] = (1.0 - t) * work[k] + t * work[k + 1]
+        out[i] = work[0]
+
+
+@nb.njit(cache=True, nogil=True)
+def _fan_kernel(nets, patch_u, patch_v, su, sv, lo, hi, rounding):  # pragma: no cover
+    """:func:`fan_bounds` per cell: restrict the patch to the cell (blossoms in u, then
+    v), ``N = elevate(A) - w L`` and ``W = elevate(w)`` by the tensor Bernstein product
+    with the bilinear L (weights ``(p + 1 - i) / (p + 1)`` or ``i / (p + 1)`` per
+    direction), then ``max |N_ij| / W_ij`` with the rounding allowance
+    ``rounding * (max |A| + max |L| max |w|)`` on N and ``rounding * max |w|`` on W."""
+    count = patch_u.shape[0]
+    p = nets.shape[2] - 1
+    q = nets.shape[3] - 1
+    out = np.empty(count)
+    tmp = np.empty((p + 1, q + 1, 4))
+    net = np.empty((p + 1, q + 1, 4))
+    col_in = np.empty(max(p, q) + 1)
+    col_out = np.empty(max(p, q) + 1)
+    work = np.empty(max(p, q) + 1)
+    for f in range(count):
+        iu, iv = patch_u[f], patch_v[f]
+        for j in range(q + 1):  # restrict along u
+            for d in range(4):
+                for i in range(p + 1):
+                    col_in[i] = nets[iu, iv, i, j, d]
+                _restrict_1d(col_in[: p + 1], su[f, 0], su[f, 1], col_out[: p + 1], work)
+                for i in range(p + 1):
+                    tmp[i, j, d] = col_out[i]
+        for i in range(p + 1):  # then along v
+            for d in range(4):
+                for j in range(q + 1):
+                    col_in[j] = tmp[i, j, d]
+                _restrict_1d(col_in[: q + 1], sv[f, 0], sv[f, 1], col_out[: q + 1], work)
+                for j in range(q + 1):
+                    net[i, j, d] = col_out[j]
+        amax = 0.0
+        wmax = 0.0
+        for i in range(p + 1):
+            for j in range(q + 1):
+                for d in range(3):
+                    amax = max(amax, abs(net[i, j, d]))
+                wmax = max(wmax, abs(net[i, j, 3]))
+        lmax = 0.0
+        for j in range(2):
+            for d in range(3):
+                lmax = max(lmax, abs(lo[f, j, d]), abs(hi[f, j, d]))
+        slack = rounding * (amax + lmax * wmax)
+        wslack = rounding * wmax
+        worst = 0.0
+        for i in range(p + 2):
+            for j in range(q + 2):
+                n0 = n1 = n2 = ww = 0.0
+                for a in range(2):
+                    ii = i - a
+                    if ii < 0 or ii > p:
+                        continue
+                    fa = (p + 1 - i) / (p + 1) if a == 0 else i / (p + 1)
+                    for b in range(2):
+                        jj = j - b
+                        if jj < 0 or jj > q:
+                            continue
+                        fb = (q + 1 - j) / (q + 1) if b == 0 else j / (q + 1)
+                        c = fa * fb
+                        w = net[ii, jj, 3]
+                        corner = lo[f, b] if a == 0 else hi[f, b]
+                        n0 += c * (net[ii, jj, 0] - w * corner[0])
+                        n1 += c * (net[ii, jj, 1] - w * corner[1])
+                        n2 += c * (net[ii, jj, 2] - w * corner[2])
+                        ww += c * w
+                ww -= wslack
+                if ww <= 0.0:
+                    worst = np.inf
+                elif worst < np.inf:
+                    worst = max(worst, (math.sqrt(n0 * n0 + n1 * n1 + n2 * n2) + slack) / ww)
+        out[f] = worst
+    return out
