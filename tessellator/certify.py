@@ -271,6 +271,7 @@ def _bound_one(
     values,
     edge_t,
     coef,
+    work,
 ):  # pragma: no cover - compiled
     """The bound of one triangle (see :func:`triangle_bounds`); scratch arrays passed in."""
     u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
@@ -360,6 +361,7 @@ def _bound_one(
         beta2,
         _WHOLE,
         coef,
+        work,
     )
     if worst > split_above:
         if worst < np.inf and estimate_above > 0.0:
@@ -403,6 +405,7 @@ def _bound_one(
                     beta2,
                     _SUBS[j],
                     coef,
+                    work,
                 )[0],
             )
     return worst
@@ -435,27 +438,33 @@ def _hull(
     beta2,
     sub,
     coef,
+    work,
 ):  # pragma: no cover - compiled
     """``max_l |C_l| / W_l`` of ``N = A - w L o psi`` on the sub-triangle ``sub`` of T,
     ``max_k |N / w|`` at its lattice points (the true error there, a lower bound) and
     the rounding allowances of the coefficients (on ``|C_l|`` and on ``W_l``).
 
     sub : (3, 3) barycentric coordinates (in T) of the sub-triangle's corners;
-    coef : (4, K) scratch, filled with the Bernstein coefficients of N and w.
+    coef : (4, K) scratch, filled with the Bernstein coefficients of N and w;
+    work : (p + q + 12, K) scratch. A and w are evaluated at all K lattice points at
+    once (basis rows, then one pass per control point over the points: the same sums
+    in the same order as :func:`_homogeneous`, laid out so that they vectorise).
     """
     k_count = bary.shape[0]
-    magnitude = 0.0
-    wmax = 0.0
-    sampled = 0.0
+    p = nets.shape[2] - 1
+    q = nets.shape[3] - 1
+    ss, rr, lxs, lys, lzs = work[0], work[1], work[2], work[3], work[4]
+    hxs, hys, hzs, hws, run = work[5], work[6], work[7], work[8], work[9]
+    basis_u = work[10 : 11 + p]
+    basis_v = work[11 + p : 12 + p + q]
     for k in range(k_count):
         b0 = bary[k, 0] * sub[0, 0] + bary[k, 1] * sub[1, 0] + bary[k, 2] * sub[2, 0]
         b1 = bary[k, 0] * sub[0, 1] + bary[k, 1] * sub[1, 1] + bary[k, 2] * sub[2, 1]
         b2 = bary[k, 0] * sub[0, 2] + bary[k, 1] * sub[1, 2] + bary[k, 2] * sub[2, 2]
         x = b0 * prm[0, 0] + b1 * prm[1, 0] + b2 * prm[2, 0]
         y = b0 * prm[0, 1] + b1 * prm[1, 1] + b2 * prm[2, 1]
-        s = min(1.0, max(0.0, (x - u0) / du))
-        r = min(1.0, max(0.0, (y - v0) / dv))
-        hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
+        ss[k] = min(1.0, max(0.0, (x - u0) / du))
+        rr[k] = min(1.0, max(0.0, (y - v0) / dv))
         # psi(b): quadratic map of the reference triangle, vertices fixed, edge
         # midpoints sent to (1 - t) e_k + t e_l
         g0 = b0 * (2 * b0 - 1) + 4 * b0 * b1 * (1 - edge_t[0]) + 4 * b2 * b0 * edge_t[2]
@@ -466,9 +475,42 @@ def _hull(
             g0 += cube * beta0
             g1 += cube * beta1
             g2 += cube * beta2
-        lx = g0 * cor[0, 0] + g1 * cor[1, 0] + g2 * cor[2, 0]
-        ly = g0 * cor[0, 1] + g1 * cor[1, 1] + g2 * cor[2, 1]
-        lz = g0 * cor[0, 2] + g1 * cor[1, 2] + g2 * cor[2, 2]
+        lxs[k] = g0 * cor[0, 0] + g1 * cor[1, 0] + g2 * cor[2, 0]
+        lys[k] = g0 * cor[0, 1] + g1 * cor[1, 1] + g2 * cor[2, 1]
+        lzs[k] = g0 * cor[0, 2] + g1 * cor[1, 2] + g2 * cor[2, 2]
+    # Bernstein basis values at every point: s^i by running products, then times
+    # C(p, i) (1 - s)^(p - i) from the top (as _homogeneous does per point)
+    for basis, t, deg, binom in ((basis_u, ss, p, cu), (basis_v, rr, q, cv)):
+        for k in range(k_count):
+            basis[0, k] = 1.0
+            run[k] = 1.0
+        for i in range(1, deg + 1):
+            for k in range(k_count):
+                basis[i, k] = basis[i - 1, k] * t[k]
+        for i in range(deg, -1, -1):
+            for k in range(k_count):
+                basis[i, k] *= binom[i] * run[k]
+                run[k] *= 1.0 - t[k]
+    for k in range(k_count):
+        hxs[k] = hys[k] = hzs[k] = hws[k] = 0.0
+    for i in range(p + 1):
+        for j in range(q + 1):
+            px = nets[iu, iv, i, j, 0]
+            py = nets[iu, iv, i, j, 1]
+            pz = nets[iu, iv, i, j, 2]
+            pw = nets[iu, iv, i, j, 3]
+            for k in range(k_count):
+                c = basis_u[i, k] * basis_v[j, k]
+                hxs[k] += c * px
+                hys[k] += c * py
+                hzs[k] += c * pz
+                hws[k] += c * pw
+    magnitude = 0.0
+    wmax = 0.0
+    sampled = 0.0
+    for k in range(k_count):
+        hx, hy, hz, hw = hxs[k], hys[k], hzs[k], hws[k]
+        lx, ly, lz = lxs[k], lys[k], lzs[k]
         values[0, k] = hx - hw * lx
         values[1, k] = hy - hw * ly
         values[2, k] = hz - hw * lz
@@ -583,6 +625,7 @@ def _bounds_range(
     values = np.empty((4, bary.shape[0]))
     coef = np.empty((4, bary.shape[0]))
     edge_t = np.empty(3)
+    work = np.empty((p + q + 12, bary.shape[0]))
     for t in range(first, last):
         out[t] = _bound_one(
             nets,
@@ -608,6 +651,7 @@ def _bounds_range(
             values,
             edge_t,
             coef,
+            work,
         )
 
 
