@@ -492,7 +492,7 @@ class _Context:
             self._init_transposed(surface, _from)
             return
         self.s = surface
-        self.patches = bezier_patches(surface)
+        self.patches = surface_patches(surface)
         self.u_breaks = surface.breakpoints("u")
         self.v_breaks = surface.breakpoints("v")
         self.v_fine = span_params(self.v_breaks, per_span)
@@ -1191,6 +1191,15 @@ def transpose_of(surface: NurbsSurface) -> NurbsSurface:
     return t
 
 
+def surface_patches(surface: NurbsSurface) -> BezierPatches:
+    """:func:`bezier_patches` of ``surface``, kept on the surface object (normals and
+    boundary curves need only these, not the whole placement context)."""
+    bp = surface._cache.get("bezier_patches")
+    if bp is None:
+        bp = surface._cache["bezier_patches"] = bezier_patches(surface)
+    return bp
+
+
 def surface_context(surface: NurbsSurface) -> _Context:
     """The placement context of ``surface``, kept on the surface object for later calls.
 
@@ -1219,7 +1228,7 @@ def _side_curve(surface: NurbsSurface, side: str):
     fixed = {"u0": u0, "u1": u1, "v0": v0, "v1": v1}[side]
     breaks = surface.breakpoints("v" if side[0] == "u" else "u")
     t = span_params(breaks, 64)
-    patches = surface_context(surface).patches
+    patches = surface_patches(surface)
     along = 1 if side[0] == "u" else 0
 
     def curve(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1334,6 +1343,4 @@ def with_forced(
 
 def vertex_normals(surface: NurbsSurface, params: np.ndarray) -> np.ndarray:
     """(n, 3) exact unit normals at parameter pairs (pole-safe, see :func:`evaluate.normals`)."""
-    return patch_normals(
-        surface_context(surface).patches, params, surface.domain_u, surface.domain_v
-    )
+    return patch_normals(surface_patches(surface), params, surface.domain_u, surface.domain_v)
