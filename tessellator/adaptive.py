@@ -1188,6 +1188,10 @@ def transpose_of(surface: NurbsSurface) -> NurbsSurface:
     t = surface._cache.get("transposed")
     if t is None:
         t = surface._cache["transposed"] = transpose(surface)
+        bp = surface_patches(surface)  # the same Bezier nets with their axes swapped
+        t._cache["bezier_patches"] = BezierPatches(
+            np.ascontiguousarray(bp.nets.transpose(1, 0, 3, 2, 4)), bp.v_intervals, bp.u_intervals
+        )
     return t
 
 

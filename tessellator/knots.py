@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from math import comb
 
+import numba as nb
 import numpy as np
 
 from tessellator.basis import find_spans
@@ -33,17 +34,38 @@ def _blossom(
     spans : (s,) int; ctrl : (n, ...); args : (s, degree) float.
     Returns (s, ...) values ``b_span(args[0], ..., args[degree-1])``.
     """
-    p = degree
-    idx = spans[:, None] - p + np.arange(p + 1)[None, :]  # (s, p+1)
-    d = ctrl[idx].copy()  # (s, p+1, ...)
-    extra = (1,) * (ctrl.ndim - 1)
-    for r in range(1, p + 1):
-        for j in range(p, r - 1, -1):
-            lo = knots[spans - p + j]
-            hi = knots[spans + j + 1 - r]
-            alpha = ((args[:, r - 1] - lo) / (hi - lo)).reshape((-1,) + extra)
-            d[:, j] = (1.0 - alpha) * d[:, j - 1] + alpha * d[:, j]
-    return d[:, p]
+    flat = np.ascontiguousarray(ctrl.reshape(ctrl.shape[0], -1), dtype=np.float64)
+    out = _blossom_kernel(
+        np.ascontiguousarray(knots, np.float64),
+        degree,
+        np.ascontiguousarray(spans, np.int64),
+        flat,
+        np.ascontiguousarray(args, np.float64),
+    )
+    return out.reshape((len(spans),) + ctrl.shape[1:])
+
+
+@nb.njit(cache=True, nogil=True)
+def _blossom_kernel(knots, p, spans, ctrl, args):  # pragma: no cover - compiled
+    """:func:`_blossom` on (n, m) control values: de Casteljau-de Boor per span."""
+    s, m = spans.shape[0], ctrl.shape[1]
+    out = np.empty((s, m))
+    d = np.empty((p + 1, m))
+    for k in range(s):
+        span = spans[k]
+        for j in range(p + 1):
+            for c in range(m):
+                d[j, c] = ctrl[span - p + j, c]
+        for r in range(1, p + 1):
+            for j in range(p, r - 1, -1):
+                lo = knots[span - p + j]
+                hi = knots[span + j + 1 - r]
+                alpha = (args[k, r - 1] - lo) / (hi - lo)
+                for c in range(m):
+                    d[j, c] = (1.0 - alpha) * d[j - 1, c] + alpha * d[j, c]
+        for c in range(m):
+            out[k, c] = d[p, c]
+    return out
 
 
 def span_params(breaks: np.ndarray, counts: int | np.ndarray) -> np.ndarray:
