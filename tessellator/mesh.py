@@ -4,10 +4,12 @@ quality statistics and export through trimesh.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numba as nb
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
@@ -192,29 +194,61 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float
             "aspect_ratio_max": 0.0,
             "degenerate_triangles": 0,
         }
-    tri = vertices[faces]
-    e = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]], axis=1)
-    length = np.linalg.norm(e, axis=2)
-    area2 = np.linalg.norm(np.cross(e[:, 0], -e[:, 2]), axis=1)  # twice the area
-    longest = length.max(axis=1)
-    degenerate = area2 <= 1e-12 * longest**2
-    # angle at each vertex from the two edges leaving it
-    cos = np.empty((faces.shape[0], 3))
-    for k in range(3):
-        a, b = -e[:, (k + 2) % 3], e[:, k]
-        cos[:, k] = np.einsum("ij,ij->i", a, b) / np.maximum(
-            length[:, (k + 2) % 3] * length[:, k], 1e-300
-        )
-    angles = np.degrees(np.arccos(np.clip(cos, -1, 1)))
-    aspect = longest**2 / np.maximum(area2, 1e-300) * (np.sqrt(3) / 2)
+    max_cos, aspect, degenerate = _quality_kernel(
+        np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int64)
+    )
     good = ~degenerate
+    if not good.any():
+        return {
+            "min_angle_deg": 0.0,
+            "aspect_ratio_p50": 0.0,
+            "aspect_ratio_p99": 0.0,
+            "aspect_ratio_max": 0.0,
+            "degenerate_triangles": int(degenerate.sum()),
+        }
+    ok = aspect[good]
     return {
-        "min_angle_deg": float(angles[good].min()) if good.any() else 0.0,
-        "aspect_ratio_p50": float(np.median(aspect[good])) if good.any() else 0.0,
-        "aspect_ratio_p99": float(np.percentile(aspect[good], 99)) if good.any() else 0.0,
-        "aspect_ratio_max": float(aspect[good].max()) if good.any() else 0.0,
+        # the smallest angle of a triangle is the arccos of its largest cosine
+        "min_angle_deg": float(np.degrees(np.arccos(np.clip(max_cos[good].max(), -1, 1)))),
+        "aspect_ratio_p50": float(np.median(ok)),
+        "aspect_ratio_p99": float(np.percentile(ok, 99)),
+        "aspect_ratio_max": float(ok.max()),
         "degenerate_triangles": int(degenerate.sum()),
     }
+
+
+@nb.njit(cache=True, nogil=True)
+def _quality_kernel(vertices, faces):  # pragma: no cover - compiled
+    """Per triangle: the largest cosine of its angles, its aspect ratio and "degenerate"
+    (see :func:`triangle_quality`)."""
+    m = faces.shape[0]
+    max_cos = np.empty(m)
+    aspect = np.empty(m)
+    degenerate = np.empty(m, np.bool_)
+    e = np.empty((3, 3))
+    length = np.empty(3)
+    root3_2 = math.sqrt(3.0) / 2.0
+    for t in range(m):
+        for k in range(3):
+            a, b = faces[t, k], faces[t, (k + 1) % 3]
+            for d in range(3):
+                e[k, d] = vertices[b, d] - vertices[a, d]
+            length[k] = math.sqrt(e[k, 0] ** 2 + e[k, 1] ** 2 + e[k, 2] ** 2)
+        # twice the area: |e0 x (-e2)|
+        cx = e[0, 1] * -e[2, 2] - e[0, 2] * -e[2, 1]
+        cy = e[0, 2] * -e[2, 0] - e[0, 0] * -e[2, 2]
+        cz = e[0, 0] * -e[2, 1] - e[0, 1] * -e[2, 0]
+        area2 = math.sqrt(cx * cx + cy * cy + cz * cz)
+        longest = max(length[0], length[1], length[2])
+        degenerate[t] = area2 <= 1e-12 * longest * longest
+        best = -1.0
+        for k in range(3):  # the angle at vertex k, between -e[k - 1] and e[k]
+            j = (k + 2) % 3
+            dot = -(e[j, 0] * e[k, 0] + e[j, 1] * e[k, 1] + e[j, 2] * e[k, 2])
+            best = max(best, dot / max(length[j] * length[k], 1e-300))
+        max_cos[t] = best
+        aspect[t] = longest * longest / max(area2, 1e-300) * root3_2
+    return max_cos, aspect, degenerate
 
 
 def grid_faces(n_rows: int, n_cols: int, points: np.ndarray, offset: int = 0) -> np.ndarray:

@@ -158,3 +158,48 @@ def test_patches32_is_closed_and_certified(two_sided):
     tm = mesh.to_trimesh()
     assert tm.is_watertight and tm.euler_number == 2
     assert measure(s, mesh, samples=3000).hausdorff <= mesh.stats["error_bound"] <= 0.01
+
+
+def _reference_quality(vertices, faces):
+    """The numpy route the quality kernel replaced."""
+    tri = vertices[faces]
+    e = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]], axis=1)
+    length = np.linalg.norm(e, axis=2)
+    area2 = np.linalg.norm(np.cross(e[:, 0], -e[:, 2]), axis=1)
+    longest = length.max(axis=1)
+    degenerate = area2 <= 1e-12 * longest**2
+    cos = np.empty((faces.shape[0], 3))
+    for k in range(3):
+        a, b = -e[:, (k + 2) % 3], e[:, k]
+        cos[:, k] = np.einsum("ij,ij->i", a, b) / np.maximum(
+            length[:, (k + 2) % 3] * length[:, k], 1e-300
+        )
+    angles = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    aspect = longest**2 / np.maximum(area2, 1e-300) * (np.sqrt(3) / 2)
+    good = ~degenerate
+    return {
+        "min_angle_deg": float(angles[good].min()),
+        "aspect_ratio_p50": float(np.median(aspect[good])),
+        "aspect_ratio_p99": float(np.percentile(aspect[good], 99)),
+        "aspect_ratio_max": float(aspect[good].max()),
+        "degenerate_triangles": int(degenerate.sum()),
+    }
+
+
+def test_triangle_quality_matches_the_numpy_route():
+    from tessellator.mesh import triangle_quality
+
+    rng = np.random.default_rng(2)
+    vertices = rng.normal(size=(300, 3))
+    faces = rng.integers(0, 300, (1000, 3))
+    faces[:20, 2] = faces[:20, 1]  # zero-area triangles
+    vertices[5] = 0.5 * (vertices[6] + vertices[7])
+    faces[20] = [5, 6, 7]  # collinear
+    fast, slow = triangle_quality(vertices, faces), _reference_quality(vertices, faces)
+    assert fast["degenerate_triangles"] == slow["degenerate_triangles"] >= 21
+    for key in ("min_angle_deg", "aspect_ratio_p50", "aspect_ratio_p99", "aspect_ratio_max"):
+        assert fast[key] == pytest.approx(slow[key], rel=1e-9), key
+    mesh = tessellate(STUDY_SHAPES["sphere"](), 0.01)
+    assert triangle_quality(mesh.vertices, mesh.faces) == pytest.approx(
+        _reference_quality(mesh.vertices, mesh.faces), rel=1e-9
+    )
