@@ -15,7 +15,6 @@ from protocol.errors import UserError
 from protocol.tessellation import DEFAULT_METHOD, METHOD_NAMES, check_method
 from tessellator import adaptive, global_spacing
 from tessellator.bounds import derivative_bounds
-from tessellator.evaluate import points as points_at
 from tessellator.mesh import (
     Mesh,
     boundary_mask,
@@ -279,30 +278,40 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     (``refit(surface, forced, previous result)``: its rows with the forced vertices
     added, re-proven where they changed), until no side gains a vertex: then the
     shared curves carry the same vertices from both sides and welding closes them
-    without T-junctions. After the first round only the boundary vertices of patches
-    refitted in the previous round can be new, so only those are looked up.
+    without T-junctions. Every boundary vertex is looked up once: after the first
+    round only the vertices that refitted patches gained are new (the ones seen
+    before are in the forced sets already, and refits only add vertices).
     """
     scale = max(s.scale() for s in surfaces)
     tol = WELD_TOLERANCE * scale
     forced: list[dict[str, np.ndarray]] = [{} for _ in surfaces]
     boundary: list[np.ndarray] = [np.empty((0, 3))] * len(surfaces)
+    new: list[np.ndarray] = [np.empty((0, 3))] * len(surfaces)  # not yet looked up
+    seen: list[set] = [set() for _ in surfaces]
     fresh = list(range(len(surfaces)))  # patches whose boundary vertices are new
+    empty = (np.full(3, np.inf), np.full(3, -np.inf))  # meets no box
     for _ in range(rounds):
         for i in fresh:
             s, rm = surfaces[i], results[i][0]
             (u0, u1), (v0, v1) = s.domain_u, s.domain_v
             p = rm.params
             on = (p[:, 0] == u0) | (p[:, 0] == u1) | (p[:, 1] == v0) | (p[:, 1] == v1)
-            boundary[i] = points_at(s, p[on, 0], p[on, 1])
-        empty = (np.full(3, np.inf), np.full(3, -np.inf))  # meets no box
+            # boundary vertices lie on the surface (two-sided meshes of several patches
+            # pin them there): the proven positions are the surface points
+            boundary[i] = rm.vertices[on]
+            rows = [tuple(x) for x in boundary[i].tolist()]
+            unseen = np.array([x not in seen[i] for x in rows], bool)
+            new[i] = boundary[i][unseen] if len(rows) else boundary[i]
+            seen[i].update(rows)
         boxes = [(b.min(0) - tol, b.max(0) + tol) if len(b) else empty for b in boundary]
+        new_boxes = [(b.min(0) - tol, b.max(0) + tol) if len(b) else empty for b in new]
         rebuild = []
         for i, s in enumerate(surfaces):
             lo, hi = boxes[i]
             near = [
-                boundary[j]
+                new[j]
                 for j in fresh
-                if j != i and np.all(boxes[j][0] <= hi) and np.all(boxes[j][1] >= lo)
+                if j != i and np.all(new_boxes[j][0] <= hi) and np.all(new_boxes[j][1] >= lo)
             ]
             if not near:
                 continue
