@@ -1175,9 +1175,15 @@ def refine_previous(
     u_lines, rows, collapsed = previous.structure
     builder = _RowBuilder(surface_context(s), eps, previous.fill, None, two_sided, pinned, threads)
     mesh = builder.build(max_triangles, start=(u_lines, list(rows), collapsed), cache=cache)
+    return _proven_in_surface_order(mesh, eps, flip)
+
+
+def _proven_in_surface_order(mesh: RowMesh, eps: float, flip: bool) -> tuple[RowMesh, bool]:
+    """``(mesh, flip)`` in the surface's own (u, v) and orientation; raises
+    :class:`NotConverged` unless every piece is proven within eps."""
     if not np.all(mesh.bounds <= eps):
         raise NotConverged(len(mesh.faces))
-    if flip:
+    if flip:  # swapping the axes flips the orientation
         mesh.params = mesh.params[:, ::-1].copy()
         mesh.faces = mesh.faces[:, [0, 2, 1]].copy()
     return mesh, flip
@@ -1337,12 +1343,7 @@ def with_forced(
         rows[0], rows[-1] = both, both.copy()
     builder = _RowBuilder(ctx, eps, previous.fill, side, two_sided, pinned, threads)
     mesh = builder.build(max_triangles, start=(u_lines, rows, collapsed), cache=previous.proofs)
-    if not np.all(mesh.bounds <= eps):
-        raise NotConverged(len(mesh.faces))
-    if flip:
-        mesh.params = mesh.params[:, ::-1].copy()
-        mesh.faces = mesh.faces[:, [0, 2, 1]].copy()
-    return mesh, flip
+    return _proven_in_surface_order(mesh, eps, flip)
 
 
 def vertex_normals(surface: NurbsSurface, params: np.ndarray) -> np.ndarray:
