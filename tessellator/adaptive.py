@@ -80,8 +80,8 @@ CALIBRATION_SAMPLE = 256  # triangles of the first placement whose proofs calibr
 #: a failing triangle whose split bound is estimated above this times eps is not split
 #: (certify.triangle_bounds' estimate_above: it fails either way; measured within 5 %)
 ESTIMATE_ABOVE = 1.15
-LOCAL_FRACTION = 0.02  # ... or earlier, once at most this share of the pieces fails
-_SAMPLES_PER_SPAN = 24  # fine samples per knot span along a row (4x as many across rows)
+LOCAL_FRACTION = 0.05  # ... or earlier, once at most this share of the pieces fails
+_SAMPLES_PER_SPAN = 16  # fine samples per knot span along a row (4x as many across rows)
 _CHOICE_SAMPLES = 16  # per knot span, both directions: the grid that picks the row direction
 
 
@@ -492,7 +492,7 @@ class _Context:
             self._init_transposed(surface, _from)
             return
         self.s = surface
-        self.patches = bezier_patches(surface)
+        self.patches = surface_patches(surface)
         self.u_breaks = surface.breakpoints("u")
         self.v_breaks = surface.breakpoints("v")
         self.v_fine = span_params(self.v_breaks, per_span)
@@ -1021,12 +1021,42 @@ def _piece_keys(params, xyz, faces, fan):  # pragma: no cover - compiled
     return keys, hashes
 
 
-def _lookup(cache_keys, cache_hashes, keys, hashes) -> tuple[np.ndarray, np.ndarray]:
-    """``(known (m,) bool, index (m,) into the cache)``: which pieces have a cached proof."""
-    order = np.argsort(cache_hashes)
-    pos = np.clip(np.searchsorted(cache_hashes[order], hashes), 0, len(order) - 1)
-    index = order[pos]
-    known = (cache_hashes[index] == hashes) & np.all(cache_keys[index] == keys, axis=1)
+@nb.njit(cache=True, nogil=True)
+def _lookup(cache_keys, cache_hashes, keys, hashes):  # pragma: no cover - compiled
+    """``(known (m,) bool, index (m,) into the cache)``: which pieces have a cached proof.
+
+    An open-addressing table of the cache's hashes (linear probing); a query is known
+    only where some cached entry has the same hash *and* the same 16 key values.
+    """
+    n = cache_hashes.shape[0]
+    size = 1
+    while size < 2 * n + 1:
+        size *= 2
+    mask = np.uint64(size - 1)
+    slots = np.full(size, -1, np.int64)
+    for c in range(n):
+        h = cache_hashes[c] & mask
+        while slots[h] >= 0:
+            h = (h + np.uint64(1)) & mask
+        slots[h] = c
+    m = hashes.shape[0]
+    known = np.zeros(m, np.bool_)
+    index = np.zeros(m, np.int64)
+    for t in range(m):
+        h = hashes[t] & mask
+        while slots[h] >= 0:
+            c = slots[h]
+            if cache_hashes[c] == hashes[t]:
+                same = True
+                for k in range(keys.shape[1]):
+                    if cache_keys[c, k] != keys[t, k]:
+                        same = False
+                        break
+                if same:
+                    known[t] = True
+                    index[t] = c
+                    break
+            h = (h + np.uint64(1)) & mask
     return known, index
 
 
@@ -1145,9 +1175,15 @@ def refine_previous(
     u_lines, rows, collapsed = previous.structure
     builder = _RowBuilder(surface_context(s), eps, previous.fill, None, two_sided, pinned, threads)
     mesh = builder.build(max_triangles, start=(u_lines, list(rows), collapsed), cache=cache)
+    return _proven_in_surface_order(mesh, eps, flip)
+
+
+def _proven_in_surface_order(mesh: RowMesh, eps: float, flip: bool) -> tuple[RowMesh, bool]:
+    """``(mesh, flip)`` in the surface's own (u, v) and orientation; raises
+    :class:`NotConverged` unless every piece is proven within eps."""
     if not np.all(mesh.bounds <= eps):
         raise NotConverged(len(mesh.faces))
-    if flip:
+    if flip:  # swapping the axes flips the orientation
         mesh.params = mesh.params[:, ::-1].copy()
         mesh.faces = mesh.faces[:, [0, 2, 1]].copy()
     return mesh, flip
@@ -1158,7 +1194,20 @@ def transpose_of(surface: NurbsSurface) -> NurbsSurface:
     t = surface._cache.get("transposed")
     if t is None:
         t = surface._cache["transposed"] = transpose(surface)
+        bp = surface_patches(surface)  # the same Bezier nets with their axes swapped
+        t._cache["bezier_patches"] = BezierPatches(
+            np.ascontiguousarray(bp.nets.transpose(1, 0, 3, 2, 4)), bp.v_intervals, bp.u_intervals
+        )
     return t
+
+
+def surface_patches(surface: NurbsSurface) -> BezierPatches:
+    """:func:`bezier_patches` of ``surface``, kept on the surface object (normals and
+    boundary curves need only these, not the whole placement context)."""
+    bp = surface._cache.get("bezier_patches")
+    if bp is None:
+        bp = surface._cache["bezier_patches"] = bezier_patches(surface)
+    return bp
 
 
 def surface_context(surface: NurbsSurface) -> _Context:
@@ -1174,21 +1223,22 @@ def surface_context(surface: NurbsSurface) -> _Context:
     return ctx
 
 
-def boundary_side_params(
-    surface: NurbsSurface, side: str, queries: np.ndarray, tol: float
-) -> np.ndarray:
-    """Parameters along one boundary side of the points of ``queries`` that lie on it.
+def _side_curve(surface: NurbsSurface, side: str):
+    """Samples of one boundary side curve, kept on the surface object (they depend on the
+    surface only): ``(t, points, lo, hi, reach0, tree, curve)`` with the parameters t,
+    their points, the points' box, the largest sample spacing, a KD-tree of the points
+    and ``curve(x) -> (C(x), C'(x))``."""
+    key = f"side_curve_{side}"
+    cached = surface._cache.get(key)
+    if cached is not None:
+        return cached
+    from scipy.spatial import cKDTree
 
-    side : "u0", "u1" (rows u = u_min / u_max, parameter v) or "v0", "v1" (parameter u).
-    Returns the parameters of the points within ``tol`` of that side (others dropped);
-    each is refined by Newton's method on the side curve.
-    """
     (u0, u1), (v0, v1) = surface.domain_u, surface.domain_v
     fixed = {"u0": u0, "u1": u1, "v0": v0, "v1": v1}[side]
-    lo, hi = (v0, v1) if side[0] == "u" else (u0, u1)
     breaks = surface.breakpoints("v" if side[0] == "u" else "u")
     t = span_params(breaks, 64)
-    patches = surface_context(surface).patches
+    patches = surface_patches(surface)
     along = 1 if side[0] == "u" else 0
 
     def curve(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1199,18 +1249,33 @@ def boundary_side_params(
         return p, (dv if along else du)
 
     pts, _ = curve(t)
+    spacing = np.linalg.norm(np.diff(pts, axis=0), axis=1).max() if len(pts) > 1 else 0.0
+    cached = (t, pts, pts.min(0), pts.max(0), spacing, cKDTree(pts), curve)
+    surface._cache[key] = cached
+    return cached
+
+
+def boundary_side_params(
+    surface: NurbsSurface, side: str, queries: np.ndarray, tol: float
+) -> np.ndarray:
+    """Parameters along one boundary side of the points of ``queries`` that lie on it.
+
+    side : "u0", "u1" (rows u = u_min / u_max, parameter v) or "v0", "v1" (parameter u).
+    Returns the parameters of the points within ``tol`` of that side (others dropped);
+    each is refined by Newton's method on the side curve.
+    """
+    (u0, u1), (v0, v1) = surface.domain_u, surface.domain_v
+    lo, hi = (v0, v1) if side[0] == "u" else (u0, u1)
     if len(queries) == 0:
         return np.empty(0)
+    t, _, box_lo, box_hi, spacing, tree, curve = _side_curve(surface, side)
     # only points near the side's box can lie on it (most of the object is far away)
-    spacing = np.linalg.norm(np.diff(pts, axis=0), axis=1).max() if len(pts) > 1 else 0.0
     reach = spacing + tol
-    near = np.all((queries >= pts.min(0) - reach) & (queries <= pts.max(0) + reach), axis=1)
+    near = np.all((queries >= box_lo - reach) & (queries <= box_hi + reach), axis=1)
     if not near.any():
         return np.empty(0)
-    from scipy.spatial import cKDTree
-
     sub = queries[near]
-    dist, idx = cKDTree(pts).query(sub)
+    dist, idx = tree.query(sub)
     cand = np.nonzero(dist <= reach)[0]
     if cand.size == 0:
         return np.empty(0)
@@ -1220,13 +1285,67 @@ def boundary_side_params(
         p, dp = curve(x)
         g = np.einsum("ij,ij->i", p - q, dp)
         h = np.einsum("ij,ij->i", dp, dp)
-        x = np.clip(x - g / np.where(h > 1e-300, h, 1e-300), lo, hi)
+        step = g / np.where(h > 1e-300, h, 1e-300)
+        x = np.clip(x - step, lo, hi)
+        if np.abs(step).max() <= 1e-15 * (hi - lo):  # converged to float resolution
+            break
     final = np.linalg.norm(curve(x)[0] - q, axis=1)
     return x[final <= tol]
 
 
+def with_forced(
+    surface: NurbsSurface,
+    previous: RowMesh,
+    flip: bool,
+    forced: dict[str, np.ndarray],
+    eps: float,
+    max_triangles: int,
+    two_sided: bool = False,
+    pinned: bool = False,
+    threads: int | None = None,
+) -> tuple[RowMesh, bool]:
+    """``previous`` (built by :func:`adaptive_rows` in direction ``flip``) with the
+    boundary vertices ``forced`` added (same keys as in :func:`adaptive_rows`).
+
+    The rows are kept: a forced v-value joins its boundary row, a forced u-value on a
+    ``v`` side becomes a new u-line (a copy of the denser neighbouring row, as a local
+    strip split). Pieces whose corners did not move keep their proofs; new and failing
+    pieces are proven and refined locally, as in the later rounds of
+    :meth:`_RowBuilder.build`. Raises :class:`OverBudget` (also :class:`NotConverged`)
+    like :func:`refine_previous`; callers then build from scratch.
+    """
+    s = transpose_of(surface) if flip else surface
+    ctx = surface_context(s)
+    side = {(_SWAP[k] if flip else k): np.asarray(v, float) for k, v in forced.items() if len(v)}
+    u_lines, rows, collapsed = previous.structure
+    rows = list(rows)
+    (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+    for key, index in (("u0", 0), ("u1", -1)):
+        if key in side and not collapsed[index]:
+            rows[index] = np.union1d(rows[index], np.clip(side[key], v0, v1))
+    new_u = np.concatenate([side.get("v0", np.empty(0)), side.get("v1", np.empty(0))])
+    new_u = np.setdiff1d(np.clip(new_u, u0, u1), u_lines)
+    if new_u.size:
+        lines, flags = list(u_lines), list(collapsed)
+        for u in new_u:
+            k = int(np.searchsorted(lines, u)) - 1  # strip k: lines[k] < u < lines[k + 1]
+            a, b = rows[k], rows[k + 1]
+            if flags[k] or flags[k + 1]:
+                row = b if flags[k] else a
+            else:
+                row = a if len(a) >= len(b) else b
+            lines.insert(k + 1, float(u))
+            rows.insert(k + 1, row.copy())
+            flags.insert(k + 1, False)
+        u_lines, collapsed = np.array(lines), np.array(flags)
+    if ctx.closed_u and len(rows) > 1:  # the seam's two copies stay identical
+        both = np.union1d(rows[0], rows[-1])
+        rows[0], rows[-1] = both, both.copy()
+    builder = _RowBuilder(ctx, eps, previous.fill, side, two_sided, pinned, threads)
+    mesh = builder.build(max_triangles, start=(u_lines, rows, collapsed), cache=previous.proofs)
+    return _proven_in_surface_order(mesh, eps, flip)
+
+
 def vertex_normals(surface: NurbsSurface, params: np.ndarray) -> np.ndarray:
     """(n, 3) exact unit normals at parameter pairs (pole-safe, see :func:`evaluate.normals`)."""
-    return patch_normals(
-        surface_context(surface).patches, params, surface.domain_u, surface.domain_v
-    )
+    return patch_normals(surface_patches(surface), params, surface.domain_u, surface.domain_v)

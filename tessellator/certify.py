@@ -121,6 +121,7 @@ has the same status.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 from math import factorial
 
@@ -270,6 +271,7 @@ def _bound_one(
     values,
     edge_t,
     coef,
+    work,
 ):  # pragma: no cover - compiled
     """The bound of one triangle (see :func:`triangle_bounds`); scratch arrays passed in."""
     u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
@@ -359,6 +361,7 @@ def _bound_one(
         beta2,
         _WHOLE,
         coef,
+        work,
     )
     if worst > split_above:
         if worst < np.inf and estimate_above > 0.0:
@@ -402,6 +405,7 @@ def _bound_one(
                     beta2,
                     _SUBS[j],
                     coef,
+                    work,
                 )[0],
             )
     return worst
@@ -434,27 +438,33 @@ def _hull(
     beta2,
     sub,
     coef,
+    work,
 ):  # pragma: no cover - compiled
     """``max_l |C_l| / W_l`` of ``N = A - w L o psi`` on the sub-triangle ``sub`` of T,
     ``max_k |N / w|`` at its lattice points (the true error there, a lower bound) and
     the rounding allowances of the coefficients (on ``|C_l|`` and on ``W_l``).
 
     sub : (3, 3) barycentric coordinates (in T) of the sub-triangle's corners;
-    coef : (4, K) scratch, filled with the Bernstein coefficients of N and w.
+    coef : (4, K) scratch, filled with the Bernstein coefficients of N and w;
+    work : (p + q + 12, K) scratch. A and w are evaluated at all K lattice points at
+    once (basis rows, then one pass per control point over the points: the same sums
+    in the same order as :func:`_homogeneous`, laid out so that they vectorise).
     """
     k_count = bary.shape[0]
-    magnitude = 0.0
-    wmax = 0.0
-    sampled = 0.0
+    p = nets.shape[2] - 1
+    q = nets.shape[3] - 1
+    ss, rr, lxs, lys, lzs = work[0], work[1], work[2], work[3], work[4]
+    hxs, hys, hzs, hws, run = work[5], work[6], work[7], work[8], work[9]
+    basis_u = work[10 : 11 + p]
+    basis_v = work[11 + p : 12 + p + q]
     for k in range(k_count):
         b0 = bary[k, 0] * sub[0, 0] + bary[k, 1] * sub[1, 0] + bary[k, 2] * sub[2, 0]
         b1 = bary[k, 0] * sub[0, 1] + bary[k, 1] * sub[1, 1] + bary[k, 2] * sub[2, 1]
         b2 = bary[k, 0] * sub[0, 2] + bary[k, 1] * sub[1, 2] + bary[k, 2] * sub[2, 2]
         x = b0 * prm[0, 0] + b1 * prm[1, 0] + b2 * prm[2, 0]
         y = b0 * prm[0, 1] + b1 * prm[1, 1] + b2 * prm[2, 1]
-        s = min(1.0, max(0.0, (x - u0) / du))
-        r = min(1.0, max(0.0, (y - v0) / dv))
-        hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
+        ss[k] = min(1.0, max(0.0, (x - u0) / du))
+        rr[k] = min(1.0, max(0.0, (y - v0) / dv))
         # psi(b): quadratic map of the reference triangle, vertices fixed, edge
         # midpoints sent to (1 - t) e_k + t e_l
         g0 = b0 * (2 * b0 - 1) + 4 * b0 * b1 * (1 - edge_t[0]) + 4 * b2 * b0 * edge_t[2]
@@ -465,9 +475,42 @@ def _hull(
             g0 += cube * beta0
             g1 += cube * beta1
             g2 += cube * beta2
-        lx = g0 * cor[0, 0] + g1 * cor[1, 0] + g2 * cor[2, 0]
-        ly = g0 * cor[0, 1] + g1 * cor[1, 1] + g2 * cor[2, 1]
-        lz = g0 * cor[0, 2] + g1 * cor[1, 2] + g2 * cor[2, 2]
+        lxs[k] = g0 * cor[0, 0] + g1 * cor[1, 0] + g2 * cor[2, 0]
+        lys[k] = g0 * cor[0, 1] + g1 * cor[1, 1] + g2 * cor[2, 1]
+        lzs[k] = g0 * cor[0, 2] + g1 * cor[1, 2] + g2 * cor[2, 2]
+    # Bernstein basis values at every point: s^i by running products, then times
+    # C(p, i) (1 - s)^(p - i) from the top (as _homogeneous does per point)
+    for basis, t, deg, binom in ((basis_u, ss, p, cu), (basis_v, rr, q, cv)):
+        for k in range(k_count):
+            basis[0, k] = 1.0
+            run[k] = 1.0
+        for i in range(1, deg + 1):
+            for k in range(k_count):
+                basis[i, k] = basis[i - 1, k] * t[k]
+        for i in range(deg, -1, -1):
+            for k in range(k_count):
+                basis[i, k] *= binom[i] * run[k]
+                run[k] *= 1.0 - t[k]
+    for k in range(k_count):
+        hxs[k] = hys[k] = hzs[k] = hws[k] = 0.0
+    for i in range(p + 1):
+        for j in range(q + 1):
+            px = nets[iu, iv, i, j, 0]
+            py = nets[iu, iv, i, j, 1]
+            pz = nets[iu, iv, i, j, 2]
+            pw = nets[iu, iv, i, j, 3]
+            for k in range(k_count):
+                c = basis_u[i, k] * basis_v[j, k]
+                hxs[k] += c * px
+                hys[k] += c * py
+                hzs[k] += c * pz
+                hws[k] += c * pw
+    magnitude = 0.0
+    wmax = 0.0
+    sampled = 0.0
+    for k in range(k_count):
+        hx, hy, hz, hw = hxs[k], hys[k], hzs[k], hws[k]
+        lx, ly, lz = lxs[k], lys[k], lzs[k]
         values[0, k] = hx - hw * lx
         values[1, k] = hy - hw * ly
         values[2, k] = hz - hw * lz
@@ -582,6 +625,7 @@ def _bounds_range(
     values = np.empty((4, bary.shape[0]))
     coef = np.empty((4, bary.shape[0]))
     edge_t = np.empty(3)
+    work = np.empty((p + q + 12, bary.shape[0]))
     for t in range(first, last):
         out[t] = _bound_one(
             nets,
@@ -607,6 +651,7 @@ def _bounds_range(
             values,
             edge_t,
             coef,
+            work,
         )
 
 
@@ -811,30 +856,112 @@ def fan_bounds(
     pole : (F, 3) float, P; rim : (F, 2, 3) float, (B_j, B_j+1)
     pole_low : (F,) bool, True if the pole row is at ``u_a``
     """
-    from tessellator import bezier
-
     if cells.shape[0] == 0:
         return np.empty(0)
     u0, u1 = patches.u_intervals[patch_u, 0], patches.u_intervals[patch_u, 1]
     v0, v1 = patches.v_intervals[patch_v, 0], patches.v_intervals[patch_v, 1]
     su = (cells[:, 0] - u0[:, None]) / (u1 - u0)[:, None]
     sv = (cells[:, 1] - v0[:, None]) / (v1 - v0)[:, None]
-    net = bezier.restrict_many(patches.nets[patch_u, patch_v], np.clip(su, 0, 1), np.clip(sv, 0, 1))
     # bilinear L in Bernstein form: coefficient [i, j] is the corner (s = i, t = j)
-    lin = np.empty((cells.shape[0], 2, 2, 3))
     lo = np.where(pole_low[:, None, None], pole[:, None, :], rim)  # row at s = 0
     hi = np.where(pole_low[:, None, None], rim, pole[:, None, :])  # row at s = 1
-    lin[:, 0] = lo
-    lin[:, 1] = hi
-    w = net[..., 3:4]
-    m, n = bezier.degree(net)
-    numer = bezier.add((1.0, net[..., :3]), (-1.0, bezier.product(w, lin)))
-    weight = bezier.elevate(w, m + 1, n + 1)
-    magnitude = np.abs(net[..., :3]).max(axis=(1, 2, 3)) + np.abs(lin).max(axis=(1, 2, 3)) * (
-        np.abs(w).max(axis=(1, 2, 3))
+    return _fan_kernel(
+        np.ascontiguousarray(patches.nets),
+        np.ascontiguousarray(patch_u, np.int64),
+        np.ascontiguousarray(patch_v, np.int64),
+        np.ascontiguousarray(np.clip(su, 0, 1)),
+        np.ascontiguousarray(np.clip(sv, 0, 1)),
+        np.ascontiguousarray(lo, np.float64),
+        np.ascontiguousarray(hi, np.float64),
+        ROUNDING * 4,
     )
-    slack = ROUNDING * 4 * magnitude
-    wlow = weight[..., 0] - ROUNDING * 4 * np.abs(w).max(axis=(1, 2, 3))[:, None, None]
-    ok = np.all(wlow > 0, axis=(1, 2))
-    ratio = (np.linalg.norm(numer, axis=-1) + slack[:, None, None]) / np.where(wlow > 0, wlow, 1)
-    return np.where(ok, ratio.max(axis=(1, 2)), np.inf)
+
+
+@nb.njit(cache=True, nogil=True)
+def _restrict_1d(c, a, b, out, work):  # pragma: no cover - compiled
+    """Degree-m Bernstein coefficients ``c`` (m + 1,) on [0, 1] restricted to [a, b]:
+    ``out[i]`` = the blossom ``P(a^(m - i), b^i)`` (de Casteljau)."""
+    m = c.shape[0] - 1
+    for i in range(m + 1):
+        for k in range(m + 1):
+            work[k] = c[k]
+        for r in range(1, m + 1):
+            t = a if r <= m - i else b
+            for k in range(m + 1 - r):
+                work[k] = (1.0 - t) * work[k] + t * work[k + 1]
+        out[i] = work[0]
+
+
+@nb.njit(cache=True, nogil=True)
+def _fan_kernel(nets, patch_u, patch_v, su, sv, lo, hi, rounding):  # pragma: no cover
+    """:func:`fan_bounds` per cell: restrict the patch to the cell (blossoms in u, then
+    v), ``N = elevate(A) - w L`` and ``W = elevate(w)`` by the tensor Bernstein product
+    with the bilinear L (weights ``(p + 1 - i) / (p + 1)`` or ``i / (p + 1)`` per
+    direction), then ``max |N_ij| / W_ij`` with the rounding allowance
+    ``rounding * (max |A| + max |L| max |w|)`` on N and ``rounding * max |w|`` on W."""
+    count = patch_u.shape[0]
+    p = nets.shape[2] - 1
+    q = nets.shape[3] - 1
+    out = np.empty(count)
+    tmp = np.empty((p + 1, q + 1, 4))
+    net = np.empty((p + 1, q + 1, 4))
+    col_in = np.empty(max(p, q) + 1)
+    col_out = np.empty(max(p, q) + 1)
+    work = np.empty(max(p, q) + 1)
+    for f in range(count):
+        iu, iv = patch_u[f], patch_v[f]
+        for j in range(q + 1):  # restrict along u
+            for d in range(4):
+                for i in range(p + 1):
+                    col_in[i] = nets[iu, iv, i, j, d]
+                _restrict_1d(col_in[: p + 1], su[f, 0], su[f, 1], col_out[: p + 1], work)
+                for i in range(p + 1):
+                    tmp[i, j, d] = col_out[i]
+        for i in range(p + 1):  # then along v
+            for d in range(4):
+                for j in range(q + 1):
+                    col_in[j] = tmp[i, j, d]
+                _restrict_1d(col_in[: q + 1], sv[f, 0], sv[f, 1], col_out[: q + 1], work)
+                for j in range(q + 1):
+                    net[i, j, d] = col_out[j]
+        amax = 0.0
+        wmax = 0.0
+        for i in range(p + 1):
+            for j in range(q + 1):
+                for d in range(3):
+                    amax = max(amax, abs(net[i, j, d]))
+                wmax = max(wmax, abs(net[i, j, 3]))
+        lmax = 0.0
+        for j in range(2):
+            for d in range(3):
+                lmax = max(lmax, abs(lo[f, j, d]), abs(hi[f, j, d]))
+        slack = rounding * (amax + lmax * wmax)
+        wslack = rounding * wmax
+        worst = 0.0
+        for i in range(p + 2):
+            for j in range(q + 2):
+                n0 = n1 = n2 = ww = 0.0
+                for a in range(2):
+                    ii = i - a
+                    if ii < 0 or ii > p:
+                        continue
+                    fa = (p + 1 - i) / (p + 1) if a == 0 else i / (p + 1)
+                    for b in range(2):
+                        jj = j - b
+                        if jj < 0 or jj > q:
+                            continue
+                        fb = (q + 1 - j) / (q + 1) if b == 0 else j / (q + 1)
+                        c = fa * fb
+                        w = net[ii, jj, 3]
+                        corner = lo[f, b] if a == 0 else hi[f, b]
+                        n0 += c * (net[ii, jj, 0] - w * corner[0])
+                        n1 += c * (net[ii, jj, 1] - w * corner[1])
+                        n2 += c * (net[ii, jj, 2] - w * corner[2])
+                        ww += c * w
+                ww -= wslack
+                if ww <= 0.0:
+                    worst = np.inf
+                elif worst < np.inf:
+                    worst = max(worst, (math.sqrt(n0 * n0 + n1 * n1 + n2 * n2) + slack) / ww)
+        out[f] = worst
+    return out
