@@ -97,7 +97,17 @@ from services.remote_site.frames import Similarity
 from services.remote_site.site import RemoteSite
 
 MODES = ("direct", "tdpa", "mmt")
-DEMO_SCENE = Path(__file__).resolve().parents[2] / "scenes" / "demo.yaml"
+
+
+def _demo_scene() -> Path:
+    """``scenes/demo.yaml``: beside the packages in a source checkout (editable install),
+    else in the working directory (an installed wheel has no ``scenes/``; the README's
+    commands run from the repository root, like ``mmt demo``'s relative default)."""
+    beside = Path(__file__).resolve().parents[2] / "scenes" / "demo.yaml"
+    return beside if beside.is_file() else Path("scenes", "demo.yaml").resolve()
+
+
+DEMO_SCENE = _demo_scene()
 CYCLE_S = 5.0  # one press-hold-slide-release cycle
 CONTACT_OBJECT = "table"
 #: the standard trial on the table (site frame, m): slide from A to B at y = 0, clear of
