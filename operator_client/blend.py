@@ -35,14 +35,17 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 from operator_client.proxy import (
     IO_ACTIVE,
+    IO_FORCE,
     IO_NORMAL,
     IO_PROXY,
     ProxyRenderer,
     check_step_inputs,
+    proxy_step,
 )
 from operator_client.world import F_PRESENT, F_STIFFNESS, Material, ObjectGeometry, Pose, World
 
@@ -66,6 +69,49 @@ class BlendConfig:
     def allowance(self, force_magnitude: float) -> float:
         """Largest force step (N) an update may cause this tick."""
         return max(self.fraction * force_magnitude, self.floor)
+
+
+@nb.njit(cache=True, nogil=True)
+def render_quiet(
+    goal,
+    velocity,
+    use_velocity,
+    dt,
+    io,
+    table,
+    frames,
+    params,
+    mask,
+    gather_cache,
+    gather_table,
+    output,
+    contact_normal,
+    contact_proxy,
+):  # pragma: no cover - compiled
+    """A :meth:`ModelUpdater.step_checked` tick with nothing pending and no offset
+    (:attr:`ModelUpdater.quiet`), compiled: the renderer's tick (:func:`proxy_step` on the
+    renderer's arrays, ``goal (3,)`` m), the last contact's normal and proxy ``(3,)`` kept
+    while in contact, the force into ``output (3,)`` N. Used by the updater itself and
+    inside the haptic loop's nominal kernel: one place for this bookkeeping."""
+    proxy_step(
+        goal,
+        velocity,
+        use_velocity,
+        dt,
+        io,
+        table,
+        frames,
+        params,
+        mask,
+        gather_cache,
+        gather_table,
+    )
+    if io[IO_ACTIVE] > 0:
+        for j in range(3):
+            contact_normal[j] = io[IO_NORMAL + j]
+            contact_proxy[j] = io[IO_PROXY + j]
+    for j in range(3):
+        output[j] = io[IO_FORCE + j]
 
 
 class ModelUpdater:
@@ -113,6 +159,14 @@ class ModelUpdater:
         self._material[k] = material
 
     @property
+    def quiet(self) -> bool:
+        """Nothing pending, no offset, the renderer initialised: a tick is the renderer's
+        alone (:func:`render_quiet`)."""
+        return self.renderer.initialized and not (
+            self._offset_active or self._pose_targets or self._geometry or self._material
+        )
+
+    @property
     def pending(self) -> bool:
         return bool(self._pose_targets or self._geometry or self._material)
 
@@ -158,19 +212,24 @@ class ModelUpdater:
         caller checked: ``goal`` a finite float64 ``(3,)``, ``dt > 0``): the haptic loop's
         per-tick path. With nothing pending and no offset it is the renderer's tick alone."""
         r = self.renderer
-        if not (
-            self._offset_active
-            or self._pose_targets
-            or self._geometry
-            or self._material
-            or not r.initialized
-        ):
-            raw = r.step_unchecked(goal, dt, velocity)
-            io = r.io
-            if io[IO_ACTIVE] > 0:
-                self._contact_normal[:] = io[IO_NORMAL : IO_NORMAL + 3]
-                self._contact_proxy[:] = io[IO_PROXY : IO_PROXY + 3]
-            self.output[:] = raw
+        if self.quiet:
+            use = velocity is not None
+            render_quiet(
+                goal,
+                velocity if use else r._no_velocity,
+                use,
+                dt,
+                r.io,
+                r.world.table,
+                r.world.frames,
+                r.params,
+                r.mask,
+                r.gather_cache,
+                r.gather_table,
+                self.output,
+                self._contact_normal,
+                self._contact_proxy,
+            )
             return self.output
         cfg = self.config
         if not r.initialized:

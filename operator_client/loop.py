@@ -44,10 +44,10 @@ from typing import Any
 import numba as nb
 import numpy as np
 
-from operator_client.blend import BlendConfig, ModelUpdater
+from operator_client.blend import BlendConfig, ModelUpdater, render_quiet
 from operator_client.devices import DeviceConfig, device_config
 from operator_client.devices.base import DeviceError, HapticDevice
-from operator_client.devices.sim import SimDevice, Trajectory, _saturate, _sim_read
+from operator_client.devices.sim import _saturate
 from operator_client.passivity import (
     MAX_DAMPING,
     S_ALPHA,
@@ -58,12 +58,9 @@ from operator_client.passivity import (
 )
 from operator_client.proxy import (
     IO_ACTIVE,
-    IO_FORCE,
-    IO_NORMAL,
     IO_PROXY,
     IO_TESTS,
     ProxyRenderer,
-    proxy_step,
 )
 from operator_client.records import (
     MESSAGE_DTYPE,
@@ -83,9 +80,7 @@ from operator_client.records import STATE_FIELDS as STATE_FIELDS
 from operator_client.records import STATE_WIDTH as STATE_WIDTH
 from operator_client.records import S as S
 from operator_client.safety import (
-    FLAG_CLAMPED,
     FLAG_PASSIVITY,
-    FLAG_SLEWED,
     SafetyConfig,
     SafetyFilter,
     _clamp_and_slew,
@@ -194,27 +189,9 @@ def fill_state_row(
 #: ~10-40 us; the spin is 150 us)
 WARM_MARGIN_NS = 60_000
 
-#: fused_sim_tick's results: handed back before the end stop / with a non-finite sample /
-#: with a non-finite force for the safety stage; FUSED_DONE + safety flags: done
-FUSED_END_STOP = 1
-FUSED_NOT_FINITE = 2
-FUSED_FORCE_NOT_FINITE = 3
-FUSED_DONE = 256
-
 
 @nb.njit(cache=True, nogil=True)
-def fused_sim_tick(
-    times,
-    points,
-    wave,
-    dparams,
-    hand_pos,
-    hand_vel,
-    hand_force,
-    now,
-    target,
-    target_v,
-    device_max_force,
+def nominal_force_tick(
     dt,
     io,
     table,
@@ -223,10 +200,10 @@ def fused_sim_tick(
     mask,
     gcache,
     gtable,
-    no_velocity,
     blend_out,
     contact_normal,
     contact_proxy,
+    port,
     max_damping,
     tau,
     enabled,
@@ -237,50 +214,36 @@ def fused_sim_tick(
     max_force,
     max_step,
     force,
-    device_time,
     position,
-    sample,
-    port,
+    velocity,
+    use_velocity,
 ):  # pragma: no cover - compiled
-    """A nominal tick of :class:`HapticLoop` with a scripted :class:`SimDevice`, in one
-    call: the sim read (:func:`operator_client.devices.sim._sim_read`), the renderer
-    (:func:`proxy_step`) and the blend's bookkeeping, the passivity controller
-    (:func:`device_port_step`), clamp and slew (:func:`safety._clamp_and_slew`), the force
-    to the hand. The same kernels in the same order as the stages, so the same bits.
-    Returns ``FUSED_DONE + flags``, or a ``FUSED_*`` code where Python takes over."""
-    if not _sim_read(
-        times,
-        points,
-        wave,
-        dparams,
-        device_time,
-        hand_pos,
-        hand_vel,
-        hand_force,
-        now,
-        target,
-        target_v,
-        sample,
-    ):
-        return FUSED_END_STOP
-    if not (math.isfinite(sample[0]) and math.isfinite(sample[1]) and math.isfinite(sample[2])):
-        return FUSED_NOT_FINITE
-    position[0], position[1], position[2] = sample[0], sample[1], sample[2]
-    proxy_step(position, no_velocity, False, dt, io, table, frames, rparams, mask, gcache, gtable)
-    if io[IO_ACTIVE] > 0:
-        for j in range(3):
-            contact_normal[j] = io[IO_NORMAL + j]
-            contact_proxy[j] = io[IO_PROXY + j]
-    for j in range(3):
-        blend_out[j] = io[IO_FORCE + j]
+    """A nominal tick of :class:`HapticLoop` from the accepted device ``position (3,)`` m
+    to the ``force (3,)`` N for the device, in one call, for any device: the model
+    updater's quiet tick (:func:`operator_client.blend.render_quiet`: the renderer and the
+    blend's bookkeeping), the passivity controller at the device port
+    (:func:`device_port_step`), clamp and slew (:func:`safety._clamp_and_slew`). The same
+    kernels in the same order as the stages, so the same bits. Returns the safety flags,
+    or -1 when the force for the safety stage is not finite (``force`` not written:
+    :meth:`SafetyFilter.finish_into` takes over)."""
+    render_quiet(
+        position,
+        velocity,
+        use_velocity,
+        dt,
+        io,
+        table,
+        frames,
+        rparams,
+        mask,
+        gcache,
+        gtable,
+        blend_out,
+        contact_normal,
+        contact_proxy,
+    )
     device_port_step(port, blend_out, position, dt, max_damping, tau, enabled, bound, port_out)
-    flags = _clamp_and_slew(port_out, safety_out, safety_last, max_force, max_step, force)
-    if flags < 0:
-        return FUSED_FORCE_NOT_FINITE
-    for j in range(3):
-        port[S_LAST_FORCE + j] = force[j]
-    _saturate(force, device_max_force, hand_force)
-    return FUSED_DONE + flags
+    return _clamp_and_slew(port_out, safety_out, safety_last, max_force, max_step, force)
 
 
 class Pacer:
@@ -408,7 +371,12 @@ class HapticLoop:
         self._sample = np.zeros(3)
         self._row_floats = self.row.reshape(1).view(np.float64)
         self._port_out = self.passivity._out
-        self._fused = self._fused_arguments()
+        # a nominal tick from the accepted position to the force is one compiled call
+        # (nominal_force_tick) for any device; False: every tick goes stage by stage
+        self.fuse = True
+        self.nominal_ticks = 0  # ticks that took nominal_force_tick
+        self._kernel = self._kernel_arguments()
+        self._warm_device = getattr(device, "warm_read", None)
         self._warm_state()
 
     def warm(self) -> None:
@@ -417,41 +385,24 @@ class HapticLoop:
         Between ticks the core runs other processes (the loop sleeps ~85 % of the
         period), which evict the tick's kernels and the mesh around the proxy from the
         L1/L2 caches: measured here, the same demo-scene tick took 14 us back to back
-        and 45 us paced at 1 kHz. So in the spin before the deadline the tick's kernels
-        run once on *scratch copies* of every array they write (device, renderer, blend,
-        passivity and safety state); the world tables and meshes are only read. Nothing
-        the loop outputs depends on it (tests/test_loop_fused.py: rows equal with and
-        without). For a device without a fused tick, only the renderer is warmed.
+        and 45 us paced at 1 kHz. So in the spin before the deadline the tick's kernel
+        (:func:`nominal_force_tick`) runs once on *scratch copies* of every array it
+        writes (renderer, blend, passivity and safety state), at the current position;
+        the world tables and meshes are only read; a device with ``warm_read()`` (the sim
+        hand) does the same for its read. Nothing the loop outputs depends on it
+        (tests/test_loop_fused.py: rows equal with and without).
         """
-        scratch = self._warm_scratch
-        scratch[0][:] = self.position  # (the loop swaps its read buffers: taken each time)
-        scratch[1][:] = self._sample
-        scratch[2][:] = self.passivity.state
         for src, dst in self._warm_pairs:
             dst[:] = src
-        if self._fused is not None:
-            fused_sim_tick(*self._warm_fused, self.device.time, scratch[0], scratch[1], scratch[2])
-        else:
-            r = self.updater.renderer
-            w = r.world
-            proxy_step(
-                self.position,
-                r._no_velocity,
-                False,
-                self.dt,
-                scratch[3],
-                w.table,
-                w.frames,
-                r.params,
-                scratch[4],
-                scratch[5],
-                scratch[6],
-            )
+        r = self.updater.renderer
+        nominal_force_tick(*self._warm_kernel, self.position, r._no_velocity, False)
+        if self._warm_device is not None:
+            self._warm_device()
 
     def preload(self) -> None:
-        """Compile or load from the cache every kernel a tick may call (the fused tick, the
-        stages' own, the state row), changing no state: before the clock starts, so that
-        no tick pays for it (a kernel loaded in a tick stalls it for tens of ms)."""
+        """Compile or load from the cache every kernel a tick may call (the nominal tick,
+        the stages' own, the state row), changing no state: before the clock starts, so
+        that no tick pays for it (a kernel loaded in a tick stalls it for tens of ms)."""
         self.warm()
         f = np.zeros(3)
         _clamp_and_slew(f, f.copy(), f.copy(), 1.0, 1.0, f.copy())
@@ -461,69 +412,28 @@ class HapticLoop:
         self.fill_row(0.0, 0.0, 0)  # (the row is rewritten by every tick)
 
     def _warm_state(self) -> None:
-        """The scratch arrays of :meth:`warm` and what they are copied from."""
-        r = self.updater.renderer
-        sources = [
-            self.position,
-            self._sample,
-            self.passivity.state,
-            r.io,
-            r.mask,
-            r.gather_cache,
-            r.gather_table,
-        ]
-        scratch = [np.empty_like(a) for a in sources]
-        pairs = [(a, b) for a, b in zip(sources[3:], scratch[3:], strict=True)]
-        fused = None
-        if self._fused is not None:
-            fixed = list(self._fused)
-            # every array fused_sim_tick writes gets a scratch copy; the rest is shared
-            for i in self._fused_written:
-                copy = np.empty_like(fixed[i])
-                shared = [j for j in range(3, len(sources)) if fixed[i] is sources[j]]
-                if shared:
-                    copy = scratch[shared[0]]
-                else:
-                    pairs.append((fixed[i], copy))
-                fixed[i] = copy
-            fused = tuple(fixed)
+        """The arguments of :meth:`warm`: every array :func:`nominal_force_tick` writes is
+        replaced by a scratch copy (refreshed from it before each warm); the rest is
+        shared."""
+        fixed = list(self._kernel)
+        pairs = []
+        for i in self._kernel_written:
+            copy = np.empty_like(fixed[i])
+            pairs.append((fixed[i], copy))
+            fixed[i] = copy
         self._warm_pairs = pairs
-        self._warm_scratch = scratch
-        self._warm_fused = fused
+        self._warm_kernel = tuple(fixed)
 
-    def _fused_arguments(self) -> tuple | None:
-        """The fixed arguments of :func:`fused_sim_tick` for this loop, or None when its
-        ticks cannot be fused (not a scripted sim hand, buttons watched, a device timeout
-        shorter than a tick)."""
-        d = self.device
-        traj = getattr(d, "trajectory", None)
-        if (
-            not isinstance(d, SimDevice)
-            or type(traj) is not Trajectory
-            or d.hand is not d._packed_hand
-            or self._watch_buttons
-            or self.dt > self.safety.config.device_timeout
-        ):
-            return None
-        self._fused_trajectory, self._fused_hand = traj, d._packed_hand
+    def _kernel_arguments(self) -> tuple:
+        """The fixed leading arguments of :func:`nominal_force_tick` for this loop (the
+        per-tick position and velocity follow them)."""
         r = self.updater.renderer
         w = self.updater.world
         u = self.updater
         p = self.passivity
         cfg = self.safety.config
-        written = True  # (fused_sim_tick writes these: HapticLoop.warm gives it copies)
+        written = True  # (the kernel writes these: HapticLoop.warm gives it copies)
         arguments = [
-            (traj.times, False),
-            (traj.points, False),
-            (d._wave, False),
-            (d._params, False),
-            (d.position, written),
-            (d.velocity, written),
-            (d.force, written),
-            (d._now, written),
-            (d._target, written),
-            (d._target_v, written),
-            (d.max_force, False),
             (self.dt, False),
             (r.io, written),
             (w.table, False),
@@ -532,10 +442,10 @@ class HapticLoop:
             (r.mask, written),
             (r.gather_cache, written),
             (r.gather_table, written),
-            (r._no_velocity, False),
             (u.output, written),
             (u._contact_normal, written),
             (u._contact_proxy, written),
+            (p.state, written),
             (p.max_damping, False),
             (p.velocity_tau, False),
             (p.enabled, False),
@@ -547,7 +457,7 @@ class HapticLoop:
             (cfg.slew_rate * self.dt, False),
             (self.force, written),
         ]
-        self._fused_written = tuple(i for i, (_, w) in enumerate(arguments) if w)
+        self._kernel_written = tuple(i for i, (_, w) in enumerate(arguments) if w)
         return tuple(a for a, _ in arguments)
 
     def _read_device(self) -> tuple[bool, bool]:
@@ -585,93 +495,43 @@ class HapticLoop:
         released = cfg.deadman_button is not None and not (buttons >> cfg.deadman_button & 1)
         return pressed or released
 
-    def _fused_ready(self, lateness_s: float) -> bool:
-        """Whether this tick is nominal, so :func:`fused_sim_tick` gives what the stages
-        would: a scripted sim hand, nothing pending in the updater, no fault, engaged."""
-        u = self.updater
-        sf = self.safety
-        wd = sf.watchdog
-        return (
-            self.device.trajectory is self._fused_trajectory
-            and self.device.hand is self._fused_hand
-            and not (u._offset_active or u._pose_targets or u._geometry or u._material)
-            and u.renderer.initialized
-            and u.world.complete
-            and not self.estop_requested
-            and sf.engaged
-            and lateness_s <= sf.config.late_bound
-            and wd.gain == 1.0
-            and not wd.reasons
-            and not sf.estop.latched
-        )
-
     def tick(self, lateness_s: float = 0.0) -> np.ndarray:
         """One tick; returns the force sent to the device (N), an array reused every tick.
 
-        A nominal tick of a scripted sim hand is one compiled call (:func:`fused_sim_tick`,
-        the same stage kernels in the same order: the same numbers); any other tick, or
-        one that call hands back, goes through the stages one by one."""
-        if self._fused is not None and self._fused_ready(lateness_s):
-            device = self.device
-            port = self.passivity.state
-            code = fused_sim_tick(*self._fused, device.time, self.position, self._sample, port)
-            self._time += self.dt
-            if code == FUSED_END_STOP:  # the hand was stepped; the end stop is Python's
-                device._end_stop_and_sample(self._sample)
-                return self._tick_rest(
-                    lateness_s, self._accept_sample(self._sample, True, 0, None), False
-                )
-            device.time += self.dt
-            if code == FUSED_NOT_FINITE:
-                return self._tick_rest(
-                    lateness_s, self._accept_sample(self._sample, True, 0, None), False
-                )
-            self._last_fresh = self._time
-            self.velocity = None
-            force = self.force
-            if code == FUSED_FORCE_NOT_FINITE:  # the safety stage's own NaN handling
-                out = self.safety.filter(
-                    (self._port_out[0], self._port_out[1], self._port_out[2]),
-                    self.dt,
-                    lateness_s,
-                    True,
-                    True,
-                    False,
-                )
-                force[0], force[1], force[2] = out
-                port[S_LAST_FORCE : S_LAST_FORCE + 3] = force
-                device.set_force(force)
-                self.ticks += 1
-                return force
-            sf = self.safety
-            sf.late_run = 0
-            sf.watchdog.clear_for += self.dt
-            flags = code - FUSED_DONE
-            if flags:
-                if flags & FLAG_CLAMPED:
-                    sf.counters.clamped += 1
-                if flags & FLAG_SLEWED:
-                    sf.counters.slewed += 1
-            sf.flags = flags
-            device.forces_received += 1
-            self.ticks += 1
-            return force
+        The device read is the device's (``read_position(out)`` where it has one, else
+        ``read()``); a nominal tick (a finite sample not older than the device timeout,
+        nothing pending in the model updater, no e-stop, no watchdog event) then goes from
+        the accepted position to the force in one compiled call
+        (:func:`nominal_force_tick`: the same stage kernels in the same order, the same
+        numbers), any other stage by stage; the bookkeeping after it and the device write
+        are the same for both."""
         self._time += self.dt
         device_ok, estop_buttons = self._read_device()
-        return self._tick_rest(lateness_s, device_ok, estop_buttons)
-
-    def _tick_rest(self, lateness_s: float, device_ok: bool, estop_buttons: bool) -> np.ndarray:
-        """The tick after the device read: render, passivity, safety, send."""
         estop_input = self.estop_requested or estop_buttons
         if self._time - self._last_fresh > self.safety.config.device_timeout:
             device_ok = False
         updater = self.updater
         mesh_ok = updater.world.complete
         position = self.position
-        raw = updater.step_checked(position, self.dt, self.velocity)
-        raw = self.passivity.step_into(raw, position, self.dt)
         force = self.force
-        self.safety.filter_into(raw, self.dt, lateness_s, mesh_ok, device_ok, estop_input, force)
+        sf = self.safety
+        if self.fuse and updater.quiet and sf.nominal(lateness_s, mesh_ok, device_ok, estop_input):
+            velocity = self.velocity
+            use = velocity is not None
+            flags = nominal_force_tick(
+                *self._kernel,
+                position,
+                velocity if use else updater.renderer._no_velocity,
+                use,
+            )
+            self.nominal_ticks += 1
+            sf.finish_into(
+                flags, self._port_out, self.dt, lateness_s, mesh_ok, device_ok, estop_input, force
+            )
+        else:
+            raw = updater.step_checked(position, self.dt, self.velocity)
+            raw = self.passivity.step_into(raw, position, self.dt)
+            sf.filter_into(raw, self.dt, lateness_s, mesh_ok, device_ok, estop_input, force)
         self.passivity.state[S_LAST_FORCE : S_LAST_FORCE + 3] = force  # what the device got
         self.estop_requested = False  # latched inside the safety stage
         try:

@@ -263,6 +263,53 @@ class SafetyFilter:
     def _last_finite(self, f: Vec) -> None:
         self._last[0], self._last[1], self._last[2] = f[0], f[1], f[2]
 
+    def nominal(self, lateness: float, mesh_ok: bool, device_ok: bool, estop_input: bool) -> bool:
+        """Whether this tick's stages reduce to clamp and slew (:func:`_clamp_and_slew`):
+        engaged, no fault, no e-stop, the watchdog at full gain and clear."""
+        wd = self.watchdog
+        return (
+            self.engaged
+            and mesh_ok
+            and device_ok
+            and not estop_input
+            and lateness <= self.config.late_bound
+            and wd.gain == 1.0
+            and not wd.reasons
+            and not self.estop.latched
+        )
+
+    def finish_into(
+        self,
+        flags: int,
+        force: np.ndarray,
+        dt: float,
+        lateness: float,
+        mesh_ok: bool,
+        device_ok: bool,
+        estop_input: bool,
+        out: np.ndarray,
+    ) -> None:
+        """The rest of a tick whose clamp and slew :func:`_clamp_and_slew` (or a kernel
+        that ends with it) returned ``flags`` for ``force (3,)``: its counters, the
+        watchdog's clear time and the flags; ``flags < 0`` (a non-finite ``force``, nothing
+        written) or a tick that was not :meth:`nominal` goes through :meth:`filter`, into
+        ``out (3,)``. The one place of this bookkeeping, for :meth:`filter_into` and for
+        the haptic loop's compiled nominal tick."""
+        if flags >= 0:
+            self.late_run = 0
+            self.watchdog.clear_for += dt
+            self.estop._asserted = False
+            if flags:
+                if flags & FLAG_CLAMPED:
+                    self.counters.clamped += 1
+                if flags & FLAG_SLEWED:
+                    self.counters.slewed += 1
+            self.flags = flags
+            return
+        out[0], out[1], out[2] = self.filter(
+            (force[0], force[1], force[2]), dt, lateness, mesh_ok, device_ok, estop_input
+        )
+
     def filter_into(
         self,
         force: np.ndarray,
@@ -276,35 +323,13 @@ class SafetyFilter:
         """:meth:`filter` of a ``(3,)`` array into ``out (3,)``, the same numbers. A
         nominal tick (engaged, no fault, no e-stop, watchdog at full gain) is one compiled
         call (:func:`_clamp_and_slew`); any other goes through :meth:`filter`."""
-        cfg = self.config
-        wd = self.watchdog
-        if (
-            self.engaged
-            and mesh_ok
-            and device_ok
-            and not estop_input
-            and lateness <= cfg.late_bound
-            and wd.gain == 1.0
-            and not wd.reasons
-            and not self.estop.latched
-        ):
+        flags = -1
+        if self.nominal(lateness, mesh_ok, device_ok, estop_input):
+            cfg = self.config
             flags = _clamp_and_slew(
                 force, self._output, self._last, cfg.max_force, cfg.slew_rate * max(dt, 0.0), out
             )
-            if flags >= 0:
-                self.late_run = 0
-                wd.clear_for += dt
-                self.estop._asserted = False
-                if flags:
-                    if flags & FLAG_CLAMPED:
-                        self.counters.clamped += 1
-                    if flags & FLAG_SLEWED:
-                        self.counters.slewed += 1
-                self.flags = flags
-                return
-        out[0], out[1], out[2] = self.filter(
-            (force[0], force[1], force[2]), dt, lateness, mesh_ok, device_ok, estop_input
-        )
+        self.finish_into(flags, force, dt, lateness, mesh_ok, device_ok, estop_input, out)
 
     def reset_estop(self) -> bool:
         ok = self.estop.reset()

@@ -374,6 +374,7 @@ class SimDevice(HapticDevice):
         self.forces_received = 0
         self._now, self._target, self._target_v = np.zeros(3), np.zeros(3), np.zeros(3)
         self._sample = np.zeros(3)
+        self._warm_scratch: np.ndarray | None = None  # (warm_read's copies of the hand)
         self._wave = np.concatenate([self._tremor_freq, self._tremor_phase])
         h = self._packed_hand = self.hand  # (HandParams is frozen; a new one is re-read)
         self._params = np.array(
@@ -443,6 +444,35 @@ class SimDevice(HapticDevice):
         self._advance_hand()
         self._end_stop_and_sample(out)
         return True
+
+    def warm_read(self) -> None:
+        """Run :meth:`read_position`'s compiled read once on scratch copies of the hand
+        state, changing nothing: the haptic loop calls it in the spin before a deadline
+        (:meth:`operator_client.loop.HapticLoop.warm`) so the next read finds its code
+        and data in the caches. A hand that is not a :class:`Trajectory` is not warmed."""
+        traj = self.trajectory
+        if type(traj) is not Trajectory or self.hand is not self._packed_hand:
+            return
+        scratch = self._warm_scratch
+        if scratch is None:
+            scratch = self._warm_scratch = np.zeros((7, 3))
+        scratch[0] = self.position
+        scratch[1] = self.velocity
+        scratch[2] = self.force
+        _sim_read(
+            traj.times,
+            traj.points,
+            self._wave,
+            self._params,
+            self.time,
+            scratch[0],
+            scratch[1],
+            scratch[2],
+            scratch[3],
+            scratch[4],
+            scratch[5],
+            scratch[6],
+        )
 
     def _advance_hand(self) -> None:
         """The hand step of any trajectory callable (the compiled path does the same)."""
