@@ -47,7 +47,6 @@ import numpy as np
 from operator_client.blend import BlendConfig, ModelUpdater, render_quiet
 from operator_client.devices import DeviceConfig, device_config
 from operator_client.devices.base import DeviceError, HapticDevice
-from operator_client.devices.sim import _saturate
 from operator_client.passivity import (
     MAX_DAMPING,
     S_ALPHA,
@@ -404,9 +403,13 @@ class HapticLoop:
         the stages' own, the state row), changing no state: before the clock starts, so
         that no tick pays for it (a kernel loaded in a tick stalls it for tens of ms)."""
         self.warm()
+        # the stage path's own compiled calls (an engage, late or updating tick), on
+        # the warm's scratch copies
+        k = self._warm_kernel
+        r = self.updater.renderer
+        render_quiet(self.position, r._no_velocity, False, *k[:8], *k[8:11])
         f = np.zeros(3)
         _clamp_and_slew(f, f.copy(), f.copy(), 1.0, 1.0, f.copy())
-        _saturate(f, 1.0, f.copy())
         scratch = PassivityController(3)
         scratch.step_into(f, f, self.dt)
         self.fill_row(0.0, 0.0, 0)  # (the row is rewritten by every tick)

@@ -132,16 +132,6 @@ def _sim_read(
     return True
 
 
-@nb.njit(cache=True, nogil=True)
-def _saturate(force, max_force, out):  # pragma: no cover - compiled
-    """:meth:`SimDevice.set_force` of a finite ``force (3,)`` into ``out`` (the hand's
-    force): saturated at ``max_force`` like the real mechanism, the same operations."""
-    fx, fy, fz = force[0], force[1], force[2]
-    m = math.sqrt(fx * fx + fy * fy + fz * fz)
-    s = 1.0 if m <= max_force else max_force / m
-    out[0], out[1], out[2] = fx * s, fy * s, fz * s
-
-
 #: m per encoder count: the Falcon's 0.0364 deg per count at the workspace centre (haptics.md)
 FALCON_RESOLUTION = 38e-6
 
@@ -515,7 +505,7 @@ class SimDevice(HapticDevice):
         m = math.sqrt(fx * fx + fy * fy + fz * fz)
         s = 1.0 if m <= self.max_force else self.max_force / m
         self.force[0], self.force[1], self.force[2] = fx * s, fy * s, fz * s
-        self.forces_received += 1  # (the fused loop tick does the same in _saturate)
+        self.forces_received += 1
 
     def close(self) -> None:
         self.force[:] = 0.0
