@@ -365,8 +365,10 @@ class HapticLoop:
         )
         # the per-tick path allocates nothing: a device with read_position (no velocity,
         # no buttons) reads into one of two buffers; a finite sample becomes the position
-        self._read_position = getattr(device, "read_position", None)
         self._watch_buttons = config.estop_button is not None or config.deadman_button is not None
+        # (read_position reports no buttons: with buttons watched, read() is the read)
+        read_position = getattr(device, "read_position", None)
+        self._read_position = None if self._watch_buttons else read_position
         self._sample = np.zeros(3)
         self._row_floats = self.row.reshape(1).view(np.float64)
         self._port_out = self.passivity._out

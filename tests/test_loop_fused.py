@@ -267,6 +267,19 @@ def test_a_nan_force_equals_the_stages():
     assert loop.safety.counters.nan == 10
 
 
+def test_a_watched_deadman_reads_the_buttons_even_where_read_position_exists():
+    # the sim hand has no buttons: a dead-man on it is never held, so the e-stop latches
+    # (read_position reports no buttons; the loop must read() when buttons are watched)
+    loop = HapticLoop(
+        SimDevice(press((0.0, 0.0, 0.01))),
+        ModelUpdater(ProxyRenderer(_world(), 0.001)),
+        SafetyFilter(),
+        LoopConfig(deadman_button=0),
+    )
+    loop.tick()
+    assert loop.safety.estop.latched and loop.nominal_ticks == 0
+
+
 # -- the replay device (mmt render) ---------------------------------------------------------
 
 
