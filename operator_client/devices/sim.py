@@ -132,16 +132,6 @@ def _sim_read(
     return True
 
 
-@nb.njit(cache=True, nogil=True)
-def _saturate(force, max_force, out):  # pragma: no cover - compiled
-    """:meth:`SimDevice.set_force` of a finite ``force (3,)`` into ``out`` (the hand's
-    force): saturated at ``max_force`` like the real mechanism, the same operations."""
-    fx, fy, fz = force[0], force[1], force[2]
-    m = math.sqrt(fx * fx + fy * fy + fz * fz)
-    s = 1.0 if m <= max_force else max_force / m
-    out[0], out[1], out[2] = fx * s, fy * s, fz * s
-
-
 #: m per encoder count: the Falcon's 0.0364 deg per count at the workspace centre (haptics.md)
 FALCON_RESOLUTION = 38e-6
 
@@ -374,6 +364,7 @@ class SimDevice(HapticDevice):
         self.forces_received = 0
         self._now, self._target, self._target_v = np.zeros(3), np.zeros(3), np.zeros(3)
         self._sample = np.zeros(3)
+        self._warm_scratch: np.ndarray | None = None  # (warm_read's copies of the hand)
         self._wave = np.concatenate([self._tremor_freq, self._tremor_phase])
         h = self._packed_hand = self.hand  # (HandParams is frozen; a new one is re-read)
         self._params = np.array(
@@ -444,6 +435,35 @@ class SimDevice(HapticDevice):
         self._end_stop_and_sample(out)
         return True
 
+    def warm_read(self) -> None:
+        """Run :meth:`read_position`'s compiled read once on scratch copies of the hand
+        state, changing nothing: the haptic loop calls it in the spin before a deadline
+        (:meth:`operator_client.loop.HapticLoop.warm`) so the next read finds its code
+        and data in the caches. A hand that is not a :class:`Trajectory` is not warmed."""
+        traj = self.trajectory
+        if type(traj) is not Trajectory or self.hand is not self._packed_hand:
+            return
+        scratch = self._warm_scratch
+        if scratch is None:
+            scratch = self._warm_scratch = np.zeros((7, 3))
+        scratch[0] = self.position
+        scratch[1] = self.velocity
+        scratch[2] = self.force
+        _sim_read(
+            traj.times,
+            traj.points,
+            self._wave,
+            self._params,
+            self.time,
+            scratch[0],
+            scratch[1],
+            scratch[2],
+            scratch[3],
+            scratch[4],
+            scratch[5],
+            scratch[6],
+        )
+
     def _advance_hand(self) -> None:
         """The hand step of any trajectory callable (the compiled path does the same)."""
         h = self.hand
@@ -485,7 +505,7 @@ class SimDevice(HapticDevice):
         m = math.sqrt(fx * fx + fy * fy + fz * fz)
         s = 1.0 if m <= self.max_force else self.max_force / m
         self.force[0], self.force[1], self.force[2] = fx * s, fy * s, fz * s
-        self.forces_received += 1  # (the fused loop tick does the same in _saturate)
+        self.forces_received += 1
 
     def close(self) -> None:
         self.force[:] = 0.0
