@@ -141,7 +141,10 @@ def run_latency(args: argparse.Namespace) -> int:
         profile = load_profile(args.profile)
     scene = str(Path(args.scene).resolve()) if args.scene else str(DEMO_SCENE)
     if not Path(scene).is_file():
-        raise UsageError(f"--scene: no such file {args.scene!r}")
+        raise UsageError(
+            f"--scene: no such file {args.scene or 'scenes/demo.yaml'!r} (the default is read "
+            "from the repository's scenes/: run from its root or pass --scene FILE)"
+        )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     common = dict(
