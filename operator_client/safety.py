@@ -86,10 +86,17 @@ def is_finite(f: Vec) -> bool:
     return math.isfinite(f[0]) and math.isfinite(f[1]) and math.isfinite(f[2])
 
 
+@nb.njit(cache=True, nogil=True)
 def magnitude(f: Vec) -> float:
     return math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
 
 
+# clamp_magnitude and slew_limit are compiled (float 3-tuples in and out) so that the stage
+# path (SafetyFilter.filter) and the nominal tick's kernel (_clamp_and_slew, inside the
+# haptic loop's nominal_force_tick) run the one implementation
+
+
+@nb.njit(cache=True, nogil=True)
 def clamp_magnitude(f: Vec, limit: float) -> tuple[Vec, bool]:
     """``f`` scaled down to ``|f| <= limit`` (direction kept); and whether it was."""
     m = magnitude(f)
@@ -99,6 +106,7 @@ def clamp_magnitude(f: Vec, limit: float) -> tuple[Vec, bool]:
     return (f[0] * s, f[1] * s, f[2] * s), True
 
 
+@nb.njit(cache=True, nogil=True)
 def slew_limit(previous: Vec, target: Vec, max_step: float) -> tuple[Vec, bool]:
     """``target`` limited to within ``max_step`` (N) of the segment ``[0, previous]``.
 
@@ -123,36 +131,18 @@ def slew_limit(previous: Vec, target: Vec, max_step: float) -> tuple[Vec, bool]:
 @nb.njit(cache=True, nogil=True)
 def _clamp_and_slew(force, previous, last_finite, max_force, max_step, out):  # pragma: no cover
     """The clamp and slew stages of a nominal tick (no fault, engaged, no e-stop) on arrays:
-    :func:`clamp_magnitude` then :func:`slew_limit` against ``previous``, operation for
-    operation (the same bits), into ``out`` and ``previous``; ``last_finite`` = ``force``.
-    Returns the FLAG_CLAMPED | FLAG_SLEWED bits, or -1 (nothing written) when ``force`` is
-    not finite."""
+    :func:`clamp_magnitude` then :func:`slew_limit` against ``previous``, into ``out`` and
+    ``previous``; ``last_finite`` = ``force``. Returns the FLAG_CLAMPED | FLAG_SLEWED
+    bits, or -1 (nothing written) when ``force`` is not finite."""
     f0, f1, f2 = force[0], force[1], force[2]
     if not (math.isfinite(f0) and math.isfinite(f1) and math.isfinite(f2)):
         return -1
     last_finite[0], last_finite[1], last_finite[2] = f0, f1, f2
-    flags = 0
-    m = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
-    if m > max_force:
-        s = max_force / m
-        f0, f1, f2 = f0 * s, f1 * s, f2 * s
-        flags |= FLAG_CLAMPED
-    p0, p1, p2 = previous[0], previous[1], previous[2]
-    pp = p0 * p0 + p1 * p1 + p2 * p2
-    s = 0.0
-    if pp > 0.0:
-        s = (f0 * p0 + f1 * p1 + f2 * p2) / pp
-        s = min(1.0, max(0.0, s))
-    c0, c1, c2 = p0 * s, p1 * s, p2 * s
-    d0, d1, d2 = f0 - c0, f1 - c1, f2 - c2
-    md = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-    if md > max_step:
-        k = max_step / md
-        f0, f1, f2 = c0 + d0 * k, c1 + d1 * k, c2 + d2 * k
-        flags |= FLAG_SLEWED
-    out[0], out[1], out[2] = f0, f1, f2
-    previous[0], previous[1], previous[2] = f0, f1, f2
-    return flags
+    f, clamped = clamp_magnitude((f0, f1, f2), max_force)
+    f, slewed = slew_limit((previous[0], previous[1], previous[2]), f, max_step)
+    out[0], out[1], out[2] = f[0], f[1], f[2]
+    previous[0], previous[1], previous[2] = f[0], f[1], f[2]
+    return (FLAG_CLAMPED if clamped else 0) | (FLAG_SLEWED if slewed else 0)
 
 
 class Watchdog:
