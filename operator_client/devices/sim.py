@@ -387,13 +387,17 @@ class SimDevice(HapticDevice):
 
     def intended(self, t: float, out: np.ndarray | None = None) -> np.ndarray:
         """Where the hand wants to be at ``t`` (trajectory + tremor), m."""
-        if isinstance(self.trajectory, Trajectory):
-            p = self.trajectory(t, out)
-        else:
-            p = np.asarray(self.trajectory(t), dtype=np.float64).copy()
-            if out is not None:
-                out[:] = p
-                p = out
+        traj = self.trajectory
+        if isinstance(traj, Trajectory):  # the compiled read's own routine: the same bits
+            p = np.empty(3) if out is None else out
+            _intended_point(
+                traj.times, traj.points, traj.periodic, self.hand.tremor, self._wave, float(t), p
+            )
+            return p
+        p = np.asarray(traj(t), dtype=np.float64).copy()
+        if out is not None:
+            out[:] = p
+            p = out
         if self.hand.tremor:
             for j in range(3):
                 p[j] += self.hand.tremor * math.sin(
