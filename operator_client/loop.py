@@ -412,6 +412,10 @@ class HapticLoop:
         render_quiet(self.position, r._no_velocity, False, *k[:8], *k[8:11])
         f = np.zeros(3)
         _clamp_and_slew(f, f.copy(), f.copy(), 1.0, 1.0, f.copy())
+        # the safety stage's own path (the first ticks, not engaged yet, take it): its
+        # compiled magnitude/clamp/slew are called from Python on float 3-tuples, a
+        # signature of their own (loading it in the first tick made that tick 10-20 ms)
+        SafetyFilter(self.safety.config).filter_into(f, self.dt, 0.0, True, True, False, f.copy())
         scratch = PassivityController(3)
         scratch.step_into(f, f, self.dt)
         self.fill_row(0.0, 0.0, 0)  # (the row is rewritten by every tick)
