@@ -45,6 +45,7 @@ import numba as nb
 import numpy as np
 
 from operator_client.blend import BlendConfig, ModelUpdater, render_quiet
+from operator_client.collision import TABLE_WIDTH, _address_as_pointer
 from operator_client.devices import DeviceConfig, device_config
 from operator_client.devices.base import DeviceError, HapticDevice
 from operator_client.passivity import (
@@ -85,7 +86,14 @@ from operator_client.safety import (
     _clamp_and_slew,
 )
 from operator_client.shm import SharedArrays, SPSCRing, attach_geometry
-from operator_client.world import Material, ObjectGeometry, Pose, World, WorldObject
+from operator_client.world import (
+    FRAME_WIDTH,
+    Material,
+    ObjectGeometry,
+    Pose,
+    World,
+    WorldObject,
+)
 
 MAX_RATE_HZ = 4000.0
 
@@ -189,42 +197,76 @@ def fill_state_row(
 WARM_MARGIN_NS = 60_000
 
 
+#: The nominal kernel's arguments, packed (:meth:`HapticLoop._kernel_arguments`): one int64
+#: array of the addresses of the arrays it reads and writes and their lengths, so that a
+#: tick's call passes 4 arguments, not 25 (numba types and unboxes every argument of every
+#: call: ~1.3 us of the 25-argument call back to back, 3-4 us in a paced tick whose caches
+#: other processes emptied). Float arrays, then int64 arrays (k rows each), then the sizes.
+(
+    _A_IO,
+    _A_FRAMES,
+    _A_RPARAMS,
+    _A_GCACHE,
+    _A_BLEND_OUT,
+    _A_CONTACT_NORMAL,
+    _A_CONTACT_PROXY,
+    _A_PORT,
+    _A_PORT_OUT,
+    _A_SAFETY_OUT,
+    _A_SAFETY_LAST,
+    _A_FORCE,
+    _A_SCALARS,
+    _A_TABLE,
+    _A_MASK,
+    _A_GTABLE,
+    _A_OBJECTS,
+    _A_WIDTH,
+) = range(18)
+#: the float arrays among them (then the int64 ones up to _A_OBJECTS); after _A_WIDTH,
+#: each array's number of elements (for HapticLoop.warm's copies)
+_A_FLOAT_ARRAYS = _A_SCALARS + 1
+#: the scalars' columns (one float64 array): dt, the passivity controller's damping cap,
+#: velocity filter, enabled and bound flags, the safety's max force and max step per tick
+_K_DT, _K_MAX_DAMPING, _K_TAU, _K_ENABLED, _K_BOUND, _K_MAX_FORCE, _K_MAX_STEP = range(7)
+_K_WIDTH = 7
+
+
 @nb.njit(cache=True, nogil=True)
-def nominal_force_tick(
-    dt,
-    io,
-    table,
-    frames,
-    rparams,
-    mask,
-    gcache,
-    gtable,
-    blend_out,
-    contact_normal,
-    contact_proxy,
-    port,
-    max_damping,
-    tau,
-    enabled,
-    bound,
-    port_out,
-    safety_out,
-    safety_last,
-    max_force,
-    max_step,
-    force,
-    position,
-    velocity,
-    use_velocity,
-):  # pragma: no cover - compiled
+def _floats(a, i):  # pragma: no cover - compiled
+    """Packed argument ``i`` of ``a``: a float64 array of ``a[_A_WIDTH + i]`` elements."""
+    return nb.carray(_address_as_pointer(a[i]), (a[_A_WIDTH + i],), np.float64)
+
+
+@nb.njit(cache=True, nogil=True)
+def nominal_force_tick(a, position, velocity, use_velocity):  # pragma: no cover - compiled
     """A nominal tick of :class:`HapticLoop` from the accepted device ``position (3,)`` m
-    to the ``force (3,)`` N for the device, in one call, for any device: the model
-    updater's quiet tick (:func:`operator_client.blend.render_quiet`: the renderer and the
-    blend's bookkeeping), the passivity controller at the device port
-    (:func:`device_port_step`), clamp and slew (:func:`safety._clamp_and_slew`). The same
+    to the force for the device, in one call, for any device; ``a`` is the loop's packed
+    arguments (``_A_*`` above: the renderer's, blend's, passivity's and safety's arrays).
+    The model updater's quiet tick (:func:`operator_client.blend.render_quiet`: the
+    renderer and the blend's bookkeeping), the passivity controller at the device port
+    (:func:`device_port_step`), clamp and slew (:func:`safety._clamp_and_slew`) into the
+    loop's ``force (3,)`` N, and the port's record of the force the device gets: the same
     kernels in the same order as the stages, so the same bits. Returns the safety flags,
-    or -1 when the force for the safety stage is not finite (``force`` not written:
-    :meth:`SafetyFilter.finish_into` takes over)."""
+    or -1 when the force for the safety stage is not finite (nothing written after the
+    passivity stage: :meth:`SafetyFilter.finish_into` takes over)."""
+    k = a[_A_OBJECTS]
+    io = _floats(a, _A_IO)
+    frames = nb.carray(_address_as_pointer(a[_A_FRAMES]), (k, FRAME_WIDTH), np.float64)
+    rparams = _floats(a, _A_RPARAMS)
+    gcache = _floats(a, _A_GCACHE)
+    blend_out = _floats(a, _A_BLEND_OUT)
+    contact_normal = _floats(a, _A_CONTACT_NORMAL)
+    contact_proxy = _floats(a, _A_CONTACT_PROXY)
+    port = _floats(a, _A_PORT)
+    port_out = _floats(a, _A_PORT_OUT)
+    safety_out = _floats(a, _A_SAFETY_OUT)
+    safety_last = _floats(a, _A_SAFETY_LAST)
+    force = _floats(a, _A_FORCE)
+    scalars = _floats(a, _A_SCALARS)
+    table = nb.carray(_address_as_pointer(a[_A_TABLE]), (k, TABLE_WIDTH), np.int64)
+    mask = nb.carray(_address_as_pointer(a[_A_MASK]), (k,), np.int64)
+    gtable = nb.carray(_address_as_pointer(a[_A_GTABLE]), (k, TABLE_WIDTH), np.int64)
+    dt = scalars[_K_DT]
     render_quiet(
         position,
         velocity,
@@ -241,8 +283,45 @@ def nominal_force_tick(
         contact_normal,
         contact_proxy,
     )
-    device_port_step(port, blend_out, position, dt, max_damping, tau, enabled, bound, port_out)
-    return _clamp_and_slew(port_out, safety_out, safety_last, max_force, max_step, force)
+    device_port_step(
+        port,
+        blend_out,
+        position,
+        dt,
+        scalars[_K_MAX_DAMPING],
+        scalars[_K_TAU],
+        scalars[_K_ENABLED] != 0.0,
+        scalars[_K_BOUND] != 0.0,
+        port_out,
+    )
+    flags = _clamp_and_slew(
+        port_out, safety_out, safety_last, scalars[_K_MAX_FORCE], scalars[_K_MAX_STEP], force
+    )
+    if flags >= 0:  # the force the device gets (the observer's held force next tick)
+        for j in range(3):
+            port[S_LAST_FORCE + j] = force[j]
+    return flags
+
+
+@nb.njit(cache=True, nogil=True)
+def warm_nominal_tick(a, scratch, position, velocity, use_velocity):  # pragma: no cover
+    """:func:`nominal_force_tick` on ``scratch``: the packed arguments ``a`` with every
+    array the kernel writes replaced by a scratch copy, refreshed from ``a``'s first (one
+    call for :meth:`HapticLoop.warm`)."""
+    for i in range(_A_FLOAT_ARRAYS):
+        if scratch[i] != a[i]:
+            src = _floats(a, i)
+            dst = _floats(scratch, i)
+            for j in range(src.shape[0]):
+                dst[j] = src[j]
+    for i in range(_A_FLOAT_ARRAYS, _A_OBJECTS):
+        if scratch[i] != a[i]:
+            n = scratch[_A_WIDTH + i]
+            src_i = nb.carray(_address_as_pointer(a[i]), (n,), np.int64)
+            dst_i = nb.carray(_address_as_pointer(scratch[i]), (n,), np.int64)
+            for j in range(n):
+                dst_i[j] = src_i[j]
+    return nominal_force_tick(scratch, position, velocity, use_velocity)
 
 
 class Pacer:
@@ -371,14 +450,12 @@ class HapticLoop:
         self._read_position = None if self._watch_buttons else read_position
         self._sample = np.zeros(3)
         self._row_floats = self.row.reshape(1).view(np.float64)
-        self._port_out = self.passivity._out
         # a nominal tick from the accepted position to the force is one compiled call
         # (nominal_force_tick) for any device; False: every tick goes stage by stage
         self.fuse = True
         self.nominal_ticks = 0  # ticks that took nominal_force_tick
-        self._kernel = self._kernel_arguments()
+        self._kernel, self._scratch, self._keep = self._kernel_arguments()
         self._warm_device = getattr(device, "warm_read", None)
-        self._warm_state()
 
     def warm(self) -> None:
         """Bring the next tick's code and data into the caches, changing nothing.
@@ -388,15 +465,14 @@ class HapticLoop:
         L1/L2 caches: measured here, the same demo-scene tick took 14 us back to back
         and 45 us paced at 1 kHz. So in the spin before the deadline the tick's kernel
         (:func:`nominal_force_tick`) runs once on *scratch copies* of every array it
-        writes (renderer, blend, passivity and safety state), at the current position;
-        the world tables and meshes are only read; a device with ``warm_read()`` (the sim
-        hand) does the same for its read. Nothing the loop outputs depends on it
-        (tests/test_loop_fused.py: rows equal with and without).
+        writes (renderer, blend, passivity and safety state; :func:`warm_nominal_tick`),
+        at the current position; the world tables and meshes are only read; a device
+        with ``warm_read()`` (the sim hand) does the same for its read. Nothing the loop
+        outputs depends on it (tests/test_loop_fused.py: rows equal with and without).
         """
-        for src, dst in self._warm_pairs:
-            dst[:] = src
-        r = self.updater.renderer
-        nominal_force_tick(*self._warm_kernel, self.position, r._no_velocity, False)
+        warm_nominal_tick(
+            self._kernel, self._scratch, self.position, self.updater.renderer._no_velocity, False
+        )
         if self._warm_device is not None:
             self._warm_device()
 
@@ -406,10 +482,26 @@ class HapticLoop:
         that no tick pays for it (a kernel loaded in a tick stalls it for tens of ms)."""
         self.warm()
         # the stage path's own compiled calls (an engage, late or updating tick), on
-        # the warm's scratch copies
-        k = self._warm_kernel
+        # scratch copies
         r = self.updater.renderer
-        render_quiet(self.position, r._no_velocity, False, *k[:8], *k[8:11])
+        u = self.updater
+        w = self.updater.world
+        render_quiet(
+            self.position,
+            r._no_velocity,
+            False,
+            self.dt,
+            r.io.copy(),
+            w.table,
+            w.frames,
+            r.params,
+            r.mask.copy(),
+            r.gather_cache.copy(),
+            r.gather_table.copy(),
+            u.output.copy(),
+            u._contact_normal.copy(),
+            u._contact_proxy.copy(),
+        )
         f = np.zeros(3)
         _clamp_and_slew(f, f.copy(), f.copy(), 1.0, 1.0, f.copy())
         # the safety stage's own path (the first ticks, not engaged yet, take it): its
@@ -420,54 +512,72 @@ class HapticLoop:
         scratch.step_into(f, f, self.dt)
         self.fill_row(0.0, 0.0, 0)  # (the row is rewritten by every tick)
 
-    def _warm_state(self) -> None:
-        """The arguments of :meth:`warm`: every array :func:`nominal_force_tick` writes is
-        replaced by a scratch copy (refreshed from it before each warm); the rest is
-        shared."""
-        fixed = list(self._kernel)
-        pairs = []
-        for i in self._kernel_written:
-            copy = np.empty_like(fixed[i])
-            pairs.append((fixed[i], copy))
-            fixed[i] = copy
-        self._warm_pairs = pairs
-        self._warm_kernel = tuple(fixed)
-
-    def _kernel_arguments(self) -> tuple:
-        """The fixed leading arguments of :func:`nominal_force_tick` for this loop (the
-        per-tick position and velocity follow them)."""
+    def _kernel_arguments(self) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+        """The packed arguments of :func:`nominal_force_tick` for this loop (the per-tick
+        position and velocity are passed beside them), the same for :meth:`warm` with
+        every array the kernel writes replaced by a scratch copy, and the arrays whose
+        addresses they hold (kept alive with the loop). Every array is allocated once by
+        its owner (renderer, world, updater, passivity, safety) and written in place."""
         r = self.updater.renderer
         w = self.updater.world
         u = self.updater
         p = self.passivity
         cfg = self.safety.config
+        scalars = np.zeros(_K_WIDTH)
+        scalars[_K_DT] = self.dt
+        scalars[_K_MAX_DAMPING] = p.max_damping
+        scalars[_K_TAU] = p.velocity_tau
+        scalars[_K_ENABLED] = 1.0 if p.enabled else 0.0
+        scalars[_K_BOUND] = 1.0 if p.bound_to_force else 0.0
+        scalars[_K_MAX_FORCE] = cfg.max_force
+        scalars[_K_MAX_STEP] = cfg.slew_rate * self.dt
         written = True  # (the kernel writes these: HapticLoop.warm gives it copies)
-        arguments = [
-            (self.dt, False),
-            (r.io, written),
-            (w.table, False),
-            (w.frames, False),
-            (r.params, False),
-            (r.mask, written),
-            (r.gather_cache, written),
-            (r.gather_table, written),
-            (u.output, written),
-            (u._contact_normal, written),
-            (u._contact_proxy, written),
-            (p.state, written),
-            (p.max_damping, False),
-            (p.velocity_tau, False),
-            (p.enabled, False),
-            (p.bound_to_force, False),
-            (p._out, written),
-            (self.safety._output, written),
-            (self.safety._last, written),
-            (cfg.max_force, False),
-            (cfg.slew_rate * self.dt, False),
-            (self.force, written),
-        ]
-        self._kernel_written = tuple(i for i, (_, w) in enumerate(arguments) if w)
-        return tuple(a for a, _ in arguments)
+        arrays = {
+            _A_IO: (r.io, written),
+            _A_FRAMES: (w.frames, False),
+            _A_RPARAMS: (r.params, False),
+            _A_GCACHE: (r.gather_cache, written),
+            _A_BLEND_OUT: (u.output, written),
+            _A_CONTACT_NORMAL: (u._contact_normal, written),
+            _A_CONTACT_PROXY: (u._contact_proxy, written),
+            _A_PORT: (p.state, written),
+            _A_PORT_OUT: (p._out, written),
+            _A_SAFETY_OUT: (self.safety._output, written),
+            _A_SAFETY_LAST: (self.safety._last, written),
+            _A_FORCE: (self.force, written),
+            _A_SCALARS: (scalars, False),
+            _A_TABLE: (w.table, False),
+            _A_MASK: (r.mask, written),
+            _A_GTABLE: (r.gather_table, written),
+        }
+        k = w.table.shape[0]
+        shapes = {_A_FRAMES: (k, FRAME_WIDTH), _A_TABLE: (k, TABLE_WIDTH), _A_MASK: (k,)}
+        shapes[_A_GTABLE] = shapes[_A_TABLE]
+        shapes.update({i: (3,) for i in (_A_BLEND_OUT, _A_PORT_OUT, _A_SAFETY_OUT, _A_FORCE)})
+        shapes.update({i: (3,) for i in (_A_CONTACT_NORMAL, _A_CONTACT_PROXY, _A_SAFETY_LAST)})
+        packed = np.zeros(_A_WIDTH + _A_OBJECTS, np.int64)
+        scratch = np.zeros_like(packed)
+        keep = []
+        for i, (array, is_written) in arrays.items():
+            dtype = np.float64 if i < _A_FLOAT_ARRAYS else np.int64
+            expected = shapes.get(i, array.shape[:1])
+            if (
+                array.dtype != dtype
+                or not array.flags.c_contiguous
+                or array.shape != expected
+                or array.ndim != len(expected)
+            ):  # (the kernel reads them by address: a wrong layout would be misread)
+                raise ValueError(
+                    f"haptic loop kernel argument {i}: expected a C-contiguous {dtype.__name__}"
+                    f" array of shape {expected}, got {array.dtype} {array.shape}"
+                )
+            copy = np.empty_like(array) if is_written else array
+            keep += [array, copy]
+            packed[i] = array.ctypes.data
+            scratch[i] = copy.ctypes.data
+            packed[_A_WIDTH + i] = scratch[_A_WIDTH + i] = array.size
+        packed[_A_OBJECTS] = scratch[_A_OBJECTS] = k
+        return packed, scratch, keep
 
     def _read_device(self) -> tuple[bool, bool]:
         """Read the device; returns (device ok, e-stop input from its buttons)."""
@@ -528,20 +638,26 @@ class HapticLoop:
             velocity = self.velocity
             use = velocity is not None
             flags = nominal_force_tick(
-                *self._kernel,
-                position,
-                velocity if use else updater.renderer._no_velocity,
-                use,
+                self._kernel, position, velocity if use else updater.renderer._no_velocity, use
             )
             self.nominal_ticks += 1
             sf.finish_into(
-                flags, self._port_out, self.dt, lateness_s, mesh_ok, device_ok, estop_input, force
+                flags,
+                self.passivity._out,
+                self.dt,
+                lateness_s,
+                mesh_ok,
+                device_ok,
+                estop_input,
+                force,
             )
+            if flags < 0:  # (else the kernel recorded it)
+                self.passivity.state[S_LAST_FORCE : S_LAST_FORCE + 3] = force
         else:
             raw = updater.step_checked(position, self.dt, self.velocity)
             raw = self.passivity.step_into(raw, position, self.dt)
             sf.filter_into(raw, self.dt, lateness_s, mesh_ok, device_ok, estop_input, force)
-        self.passivity.state[S_LAST_FORCE : S_LAST_FORCE + 3] = force  # what the device got
+            self.passivity.state[S_LAST_FORCE : S_LAST_FORCE + 3] = force  # what the device got
         self.estop_requested = False  # latched inside the safety stage
         try:
             self.device.set_force(force)
