@@ -37,6 +37,7 @@ from typing import Any, ClassVar
 
 import numba as nb
 import numpy as np
+from numba import types
 
 from operator_client.devices.base import (
     DeviceConfig,
@@ -96,27 +97,35 @@ def _intended_point(times, points, periodic, tremor, wave, t, out):  # pragma: n
 _P_PERIODIC, _P_TREMOR, _P_DT, _P_K, _P_B, _P_M, _P_SUBSTEPS, _P_WORKSPACE, _P_RES = range(9)
 
 
+#: SimDevice._hand rows (the hand's arrays, one (6, 3) array: the per-read call passes one
+#: argument for them, not six): position, velocity, force, and the read's scratch
+_H_POS, _H_VEL, _H_FORCE, _H_NOW, _H_TARGET, _H_TARGET_V = range(6)
+
+
 @nb.njit(cache=True, nogil=True)
-def _sim_read(
-    times, points, wave, params, t, pos, vel, force, now, target, target_v, sample
-):  # pragma: no cover - compiled
+def _sim_read(times, points, wave, params, t, hand, sample):  # pragma: no cover - compiled
     """One :meth:`SimDevice.read` of a :class:`Trajectory` hand in one call: the intended
-    positions at ``t`` and ``t + dt``, the hand step, the encoder rounding into ``sample``.
-    Returns False (the end stop not applied) when the handle is within 0.1 % of the
-    workspace sphere or beyond: the caller applies it exactly as before."""
+    positions at ``t`` and ``t + dt``, the hand step (``hand``: the ``_H_*`` rows), the
+    encoder rounding into ``sample``. Returns False (the end stop not applied) when the
+    handle is within 0.1 % of the workspace sphere or beyond: the caller applies it
+    exactly as before."""
     periodic = params[_P_PERIODIC] != 0.0
     tremor = params[_P_TREMOR]
     dt = params[_P_DT]
+    now = hand[_H_NOW]
+    target = hand[_H_TARGET]
+    target_v = hand[_H_TARGET_V]
+    pos = hand[_H_POS]
     _intended_point(times, points, periodic, tremor, wave, t, now)
     _intended_point(times, points, periodic, tremor, wave, t + dt, target)
     for j in range(3):
         target_v[j] = (target[j] - now[j]) / dt
     _hand_step(
         pos,
-        vel,
+        hand[_H_VEL],
         target,
         target_v,
-        force,
+        hand[_H_FORCE],
         params[_P_K],
         params[_P_B],
         params[_P_M],
@@ -129,6 +138,21 @@ def _sim_read(
     res = params[_P_RES]
     for j in range(3):
         sample[j] = np.rint(pos[j] / res) * res if res > 0.0 else pos[j]
+    return True
+
+
+# (an explicit signature: anything else is a TypeError, not a new compilation; cheaper than
+# checking the type in Python first)
+@nb.njit((types.float64[:], types.float64[:], types.float64), cache=True, nogil=True)
+def _saturate(force, out, max_force):  # pragma: no cover - compiled
+    """:meth:`SimDevice.set_force` of a float64 array: ``force[:3]`` scaled to at most
+    ``max_force`` into ``out``; False (nothing written) if it is not finite."""
+    fx, fy, fz = force[0], force[1], force[2]
+    if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
+        return False
+    m = math.sqrt(fx * fx + fy * fy + fz * fz)
+    s = 1.0 if m <= max_force else max_force / m
+    out[0], out[1], out[2] = fx * s, fy * s, fz * s
     return True
 
 
@@ -358,13 +382,17 @@ class SimDevice(HapticDevice):
         self._tremor_freq = rng.uniform(lo, hi, size=3)
         self._tremor_phase = rng.uniform(0.0, 2 * math.pi, size=3)
         self.time = 0.0
-        self.position = np.asarray(trajectory(0.0), dtype=np.float64).copy()
-        self.velocity = np.zeros(3)
-        self.force = np.zeros(3)
+        # the hand's state and the read's scratch as rows of one array (_H_*), so that the
+        # per-tick read passes it as one argument; position, velocity, force are its rows
+        self._hand = np.zeros((6, 3))
+        self.position = self._hand[_H_POS]
+        self.velocity = self._hand[_H_VEL]
+        self.force = self._hand[_H_FORCE]
+        self._now, self._target, self._target_v = self._hand[_H_NOW : _H_TARGET_V + 1]
+        self.position[:] = np.asarray(trajectory(0.0), dtype=np.float64).reshape(3)
         self.forces_received = 0
-        self._now, self._target, self._target_v = np.zeros(3), np.zeros(3), np.zeros(3)
         self._sample = np.zeros(3)
-        self._warm_scratch: np.ndarray | None = None  # (warm_read's copies of the hand)
+        self._warm_scratch: np.ndarray | None = None  # (warm_read's copy of the hand)
         self._wave = np.concatenate([self._tremor_freq, self._tremor_phase])
         h = self._packed_hand = self.hand  # (HandParams is frozen; a new one is re-read)
         self._params = np.array(
@@ -418,18 +446,7 @@ class SimDevice(HapticDevice):
         traj = self.trajectory
         if type(traj) is Trajectory and self.hand is self._packed_hand:
             if _sim_read(
-                traj.times,
-                traj.points,
-                self._wave,
-                self._params,
-                self.time,
-                self.position,
-                self.velocity,
-                self.force,
-                self._now,
-                self._target,
-                self._target_v,
-                out,
+                traj.times, traj.points, self._wave, self._params, self.time, self._hand, out
             ):
                 self.time += self.dt
             else:
@@ -449,24 +466,10 @@ class SimDevice(HapticDevice):
             return
         scratch = self._warm_scratch
         if scratch is None:
-            scratch = self._warm_scratch = np.zeros((7, 3))
-        scratch[0] = self.position
-        scratch[1] = self.velocity
-        scratch[2] = self.force
-        _sim_read(
-            traj.times,
-            traj.points,
-            self._wave,
-            self._params,
-            self.time,
-            scratch[0],
-            scratch[1],
-            scratch[2],
-            scratch[3],
-            scratch[4],
-            scratch[5],
-            scratch[6],
-        )
+            scratch = self._warm_scratch = np.zeros((7, 3))  # the hand's rows, a sample
+        hand = scratch[:6]
+        hand[:] = self._hand
+        _sim_read(traj.times, traj.points, self._wave, self._params, self.time, hand, scratch[6])
 
     def _advance_hand(self) -> None:
         """The hand step of any trajectory callable (the compiled path does the same)."""
@@ -503,12 +506,17 @@ class SimDevice(HapticDevice):
         out[:] = sample
 
     def set_force(self, force: np.ndarray) -> None:
-        fx, fy, fz = float(force[0]), float(force[1]), float(force[2])
-        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
+        """The force on the handle from the next read on: ``force (3,)`` N saturated at
+        ``max_force`` like a real device; a non-finite one is a ValueError."""
+        try:  # a float64 array (the haptic loop's)
+            finite = _saturate(force, self.force, self.max_force) if len(force) == 3 else None
+        except TypeError:
+            finite = None
+        if finite is None:  # anything else with three numbers, as floats
+            force = np.array([float(force[0]), float(force[1]), float(force[2])])
+            finite = _saturate(force, self.force, self.max_force)
+        if not finite:
             raise ValueError("set_force: non-finite force reached the device")
-        m = math.sqrt(fx * fx + fy * fy + fz * fz)
-        s = 1.0 if m <= self.max_force else self.max_force / m
-        self.force[0], self.force[1], self.force[2] = fx * s, fy * s, fz * s
         self.forces_received += 1
 
     def close(self) -> None:
