@@ -481,9 +481,12 @@ class HapticLoop:
         the stages' own, the state row), changing no state: before the clock starts, so
         that no tick pays for it (a kernel loaded in a tick stalls it for tens of ms)."""
         self.warm()
+        r = self.updater.renderer
+        # the nominal tick's own entry from Python (warm_nominal_tick calls it compiled),
+        # on the scratch copies the warm left
+        nominal_force_tick(self._scratch, self.position, r._no_velocity, False)
         # the stage path's own compiled calls (an engage, late or updating tick), on
         # scratch copies
-        r = self.updater.renderer
         u = self.updater
         w = self.updater.world
         render_quiet(

@@ -294,3 +294,67 @@ def test_haptic_process_swaps_meshes_and_stops():
         for ring in (commands, events, states):
             ring.close()
             ring.unlink()
+
+
+_NO_LOAD_IN_A_TICK = r"""
+import sys
+import numba
+import numpy as np
+from operator_client.blend import ModelUpdater
+from operator_client.devices.sim import SimDevice, press
+from operator_client.loop import HapticLoop, LoopConfig
+from operator_client.meshes import box
+from operator_client.proxy import ProxyRenderer
+from operator_client.safety import SafetyFilter
+from operator_client.world import World
+
+
+def dispatchers():
+    out = {}
+    for name, module in list(sys.modules.items()):
+        if name.split(".")[0] in ("operator_client", "protocol", "tessellator"):
+            for attr, value in vars(module).items():
+                if isinstance(value, numba.core.registry.CPUDispatcher):
+                    out[f"{name}.{attr}"] = len(value.overloads)
+    return out
+
+
+world = World.from_meshes([box((0.02, 0.02, 0.01))])
+renderer = ProxyRenderer(world, 0.001)
+device = SimDevice(press((0.0, 0.0, 0.01), depth=0.004, hold=0.3), seed=2)
+loop = HapticLoop(device, ModelUpdater(renderer), SafetyFilter(), LoopConfig(realtime=False))
+start = device.read().position  # (as haptic_main: the renderer's own first calls)
+renderer.reset(start)
+renderer.step(start, loop.dt)
+renderer.clearances()
+renderer.reset(start)
+loop.preload()
+before = dispatchers()
+for _ in range(1500):  # engage (the safety stage's path), nominal ticks, contact, release
+    loop.tick()
+    loop.fill_row(0.0, 0.0, 0)
+after = dispatchers()
+assert loop.nominal_ticks > 1000 and loop.updater.renderer.io.any()
+grown = sorted(k for k in after if after[k] != before.get(k, 0))
+print("grown:", ",".join(grown))
+"""
+
+
+def test_preload_leaves_no_compiled_call_to_load_inside_a_tick():
+    # a fresh interpreter (loaded signatures are per process): after preload, no tick
+    # compiles or loads a numba signature (each load stalls a tick for 10-30 ms). Run
+    # twice: the first fills numba's cache (a kernel compiled in preload also compiles
+    # the ones it calls, which would hide a miss), the second loads from it as the
+    # haptic process does
+    import subprocess
+    import sys
+
+    for _ in range(2):
+        out = subprocess.run(
+            [sys.executable, "-c", _NO_LOAD_IN_A_TICK],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert out.returncode == 0, out.stderr[-2000:]
+    assert "grown: \n" in out.stdout, out.stdout
