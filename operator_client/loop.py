@@ -467,14 +467,18 @@ class HapticLoop:
         (:func:`nominal_force_tick`) runs once on *scratch copies* of every array it
         writes (renderer, blend, passivity and safety state; :func:`warm_nominal_tick`),
         at the current position; the world tables and meshes are only read; a device
-        with ``warm_read()`` (the sim hand) does the same for its read. Nothing the loop
-        outputs depends on it (tests/test_loop_fused.py: rows equal with and without).
-        """
-        warm_nominal_tick(
-            self._kernel, self._scratch, self.position, self.updater.renderer._no_velocity, False
-        )
+        with ``warm_read()`` (the sim hand) does the same for its read, and the tick's
+        checks run once (they only read). Nothing the loop outputs depends on it
+        (tests/test_loop_fused.py: rows equal with and without)."""
+        u = self.updater
+        no_velocity = u.renderer._no_velocity
+        warm_nominal_tick(self._kernel, self._scratch, self.position, no_velocity, False)
         if self._warm_device is not None:
             self._warm_device()
+        # the tick's own checks, which only read (their objects and code into the caches:
+        # paced demo tick p99 -2..-10 us, max -30..-130 us in 4 paired runs)
+        ok = u.world.complete and u.quiet and self._time >= self._last_fresh
+        self.safety.nominal(0.0, ok, True, self.estop_requested)
 
     def preload(self) -> None:
         """Compile or load from the cache every kernel a tick may call (the nominal tick,
