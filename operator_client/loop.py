@@ -468,6 +468,10 @@ class HapticLoop:
         self._kernel, self._scratch, self._keep = self._kernel_arguments()
         self._warm_device = getattr(device, "warm_read", None)
         self._warm_goal = np.zeros(3)
+        # (per-tick lookups, kept here: each is allocated once and never replaced)
+        self._no_velocity = updater.renderer._no_velocity
+        self._port_out = self.passivity._out
+        self._device_timeout = safety.config.device_timeout
 
     def warm(self) -> None:
         """Bring the next tick's code and data into the caches, changing nothing.
@@ -649,7 +653,7 @@ class HapticLoop:
         self._time += self.dt
         device_ok, estop_buttons = self._read_device()
         estop_input = self.estop_requested or estop_buttons
-        if self._time - self._last_fresh > self.safety.config.device_timeout:
+        if self._time - self._last_fresh > self._device_timeout:
             device_ok = False
         updater = self.updater
         mesh_ok = updater.world.complete
@@ -660,12 +664,12 @@ class HapticLoop:
             velocity = self.velocity
             use = velocity is not None
             flags = nominal_force_tick(
-                self._kernel, position, velocity if use else updater.renderer._no_velocity, use
+                self._kernel, position, velocity if use else self._no_velocity, use
             )
             self.nominal_ticks += 1
             sf.finish_into(
                 flags,
-                self.passivity._out,
+                self._port_out,
                 self.dt,
                 lateness_s,
                 mesh_ok,
