@@ -465,7 +465,7 @@ class HapticLoop:
         # (nominal_force_tick) for any device; False: every tick goes stage by stage
         self.fuse = True
         self.nominal_ticks = 0  # ticks that took nominal_force_tick
-        self._kernel, self._scratch, self._keep = self._kernel_arguments()
+        self._kernel, self._scratch, self._scratch_arrays = self._kernel_arguments()
         self._warm_device = getattr(device, "warm_read", None)
         self._warm_goal = np.zeros(3)
         # (per-tick lookups, kept here: each is allocated once and never replaced)
@@ -538,12 +538,13 @@ class HapticLoop:
         scratch.step_into(f, f, self.dt)
         self.fill_row(0.0, 0.0, 0)  # (the row is rewritten by every tick)
 
-    def _kernel_arguments(self) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    def _kernel_arguments(self) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """The packed arguments of :func:`nominal_force_tick` for this loop (the per-tick
         position and velocity are passed beside them), the same for :meth:`warm` with
-        every array the kernel writes replaced by a scratch copy, and the arrays whose
-        addresses they hold (kept alive with the loop). Every array is allocated once by
-        its owner (renderer, world, updater, passivity, safety) and written in place."""
+        every array the kernel writes replaced by a scratch copy, and those copies by
+        name. Every array is allocated once by its owner (renderer, world, updater,
+        passivity, safety) and written in place; the loop keeps each one alive too
+        (``_kept``), so that no address in them can dangle."""
         r = self.updater.renderer
         w = self.updater.world
         u = self.updater
@@ -559,22 +560,22 @@ class HapticLoop:
         scalars[_K_MAX_STEP] = cfg.slew_rate * self.dt
         written = True  # (the kernel writes these: HapticLoop.warm gives it copies)
         arrays = {
-            _A_IO: (r.io, written),
-            _A_FRAMES: (w.frames, False),
-            _A_RPARAMS: (r.params, False),
-            _A_GCACHE: (r.gather_cache, written),
-            _A_BLEND_OUT: (u.output, written),
-            _A_CONTACT_NORMAL: (u._contact_normal, written),
-            _A_CONTACT_PROXY: (u._contact_proxy, written),
-            _A_PORT: (p.state, written),
-            _A_PORT_OUT: (p._out, written),
-            _A_SAFETY_OUT: (self.safety._output, written),
-            _A_SAFETY_LAST: (self.safety._last, written),
-            _A_FORCE: (self.force, written),
-            _A_SCALARS: (scalars, False),
-            _A_TABLE: (w.table, False),
-            _A_MASK: (r.mask, written),
-            _A_GTABLE: (r.gather_table, written),
+            _A_IO: ("renderer.io", r.io, written),
+            _A_FRAMES: ("world.frames", w.frames, False),
+            _A_RPARAMS: ("renderer.params", r.params, False),
+            _A_GCACHE: ("renderer.gather_cache", r.gather_cache, written),
+            _A_BLEND_OUT: ("updater.output", u.output, written),
+            _A_CONTACT_NORMAL: ("updater._contact_normal", u._contact_normal, written),
+            _A_CONTACT_PROXY: ("updater._contact_proxy", u._contact_proxy, written),
+            _A_PORT: ("passivity.state", p.state, written),
+            _A_PORT_OUT: ("passivity._out", p._out, written),
+            _A_SAFETY_OUT: ("safety._output", self.safety._output, written),
+            _A_SAFETY_LAST: ("safety._last", self.safety._last, written),
+            _A_FORCE: ("loop.force", self.force, written),
+            _A_SCALARS: ("scalars", scalars, False),
+            _A_TABLE: ("world.table", w.table, False),
+            _A_MASK: ("renderer.mask", r.mask, written),
+            _A_GTABLE: ("renderer.gather_table", r.gather_table, written),
         }
         k = w.table.shape[0]
         shapes = {_A_FRAMES: (k, FRAME_WIDTH), _A_TABLE: (k, TABLE_WIDTH), _A_MASK: (k,)}
@@ -583,8 +584,9 @@ class HapticLoop:
         shapes.update({i: (3,) for i in (_A_CONTACT_NORMAL, _A_CONTACT_PROXY, _A_SAFETY_LAST)})
         packed = np.zeros(_A_WIDTH + _A_OBJECTS, np.int64)
         scratch = np.zeros_like(packed)
-        keep = []
-        for i, (array, is_written) in arrays.items():
+        self._kept = []
+        copies = {}
+        for i, (name, array, is_written) in arrays.items():
             dtype = np.float64 if i < _A_FLOAT_ARRAYS else np.int64
             expected = shapes.get(i, array.shape[:1])
             if (
@@ -593,17 +595,20 @@ class HapticLoop:
                 or array.shape != expected
                 or array.ndim != len(expected)
             ):  # (the kernel reads them by address: a wrong layout would be misread)
+                layout = "C-contiguous" if array.flags.c_contiguous else "not C-contiguous"
                 raise ValueError(
-                    f"haptic loop kernel argument {i}: expected a C-contiguous {dtype.__name__}"
-                    f" array of shape {expected}, got {array.dtype} {array.shape}"
+                    f"{name}: the haptic loop's kernel needs a C-contiguous "
+                    f"{np.dtype(dtype).name} array of shape {expected}, got a {layout} "
+                    f"{array.dtype} {array.shape}"
                 )
             copy = np.empty_like(array) if is_written else array
-            keep += [array, copy]
+            self._kept.append(array)
+            copies[name] = copy
             packed[i] = array.ctypes.data
             scratch[i] = copy.ctypes.data
             packed[_A_WIDTH + i] = scratch[_A_WIDTH + i] = array.size
         packed[_A_OBJECTS] = scratch[_A_OBJECTS] = k
-        return packed, scratch, keep
+        return packed, scratch, copies
 
     def _read_device(self) -> tuple[bool, bool]:
         """Read the device; returns (device ok, e-stop input from its buttons)."""

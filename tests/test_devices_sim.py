@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -54,6 +56,35 @@ def test_device_saturates_forces_and_rejects_nan():
     assert dev.force == pytest.approx([0, 0, 8.0])
     with pytest.raises(ValueError):
         dev.set_force(np.array([np.inf, 0, 0]))
+
+
+def _saturated(f, limit):
+    """The device's saturation in plain Python floats (the reference)."""
+    fx, fy, fz = (float(v) for v in f[:3])
+    m = math.sqrt(fx * fx + fy * fy + fz * fz)
+    s = 1.0 if m <= limit else limit / m
+    return [fx * s, fy * s, fz * s]
+
+
+def test_set_force_takes_any_three_numbers_the_same_way():
+    # the loop's float64 array goes through one compiled call; lists, tuples, float32, int
+    # and strided arrays are taken as three floats: the same bits as plain Python either way
+    rng = np.random.default_rng(3)
+    dev = SimDevice(press([0, 0, 0]), max_force=8.0)
+    for f in rng.normal(0.0, 6.0, size=(200, 3)):
+        f32, ints = f.astype(np.float32), np.rint(f).astype(int)
+        cases = [(f, f), (list(f), f), (tuple(f), f), (np.repeat(f, 2)[::2], f)]
+        cases += [(f32, f32), (ints, ints)]
+        for given, exact in cases:
+            dev.set_force(given)
+            assert dev.force.tolist() == _saturated(exact, 8.0)
+    assert dev.forces_received == 200 * 6
+    before = dev.force.copy()
+    bad = [np.array([0.0, np.nan, 0.0]), [np.inf, 0.0, 0.0], np.array([1, np.nan, 2], np.float32)]
+    for b in bad:
+        with pytest.raises(ValueError, match="non-finite"):
+            dev.set_force(b)
+    np.testing.assert_array_equal(dev.force, before)  # a refused force changes nothing
 
 
 def test_workspace_end_stop():

@@ -24,8 +24,8 @@ from operator_client.devices.falcon.emulator import EmulatedFalcon, dummy_firmwa
 from operator_client.devices.sim import HandParams, SimDevice, Trajectory, press, strokes
 from operator_client.loop import HapticLoop, LoopConfig, Pacer
 from operator_client.meshes import box
-from operator_client.passivity import S_LAST_FORCE
-from operator_client.proxy import ProxyRenderer
+from operator_client.passivity import S_LAST_FORCE, S_VELOCITY
+from operator_client.proxy import IO_PROXY, ProxyRenderer
 from operator_client.render_offline import ReplayDevice
 from operator_client.safety import FLAG_CLAMPED, FLAG_SLEWED, SafetyConfig, SafetyFilter
 from operator_client.world import F_STIFFNESS, Material, Pose, World
@@ -384,3 +384,49 @@ def test_warming_in_the_spin_changes_nothing(kind):
         warm, n_warm = _paced_rows(True, fused, make)
         assert n_cold == 0 and n_warm == 2000
         np.testing.assert_array_equal(cold, warm)
+
+
+def test_the_warm_runs_at_the_predicted_next_position():
+    # the next tick's read, predicted: the position plus one tick of the port's filtered
+    # velocity; the scratch proxy goes where the next tick's will (same bits: the next tick
+    # reads exactly that position here, a replay of the prediction)
+    world = _world()
+    loop = HapticLoop(
+        _sim(press((0.0, 0.0, 0.01), depth=0.004))(),
+        ModelUpdater(ProxyRenderer(world, 0.001)),
+        SafetyFilter(),
+        LoopConfig(realtime=False),
+    )
+    for _ in range(900):
+        loop.tick()
+    velocity = loop.passivity.state[S_VELOCITY : S_VELOCITY + 3]
+    assert np.abs(velocity).max() > 1e-4  # (the hand is moving)
+    expected = [float(x) + float(v) * loop.dt for x, v in zip(loop.position, velocity, strict=True)]
+    loop.warm()
+    assert loop._warm_goal.tolist() == expected
+    warmed_proxy = loop._scratch_arrays["renderer.io"][IO_PROXY : IO_PROXY + 3].copy()
+    twin = _run_at(loop, np.array(expected))
+    np.testing.assert_array_equal(warmed_proxy, twin)
+
+
+def _run_at(loop: HapticLoop, position: np.ndarray) -> np.ndarray:
+    """The proxy after a stage-path tick at ``position`` on a copy of the loop's renderer."""
+    r = loop.updater.renderer
+    snap = r.snapshot()
+    r.step(position, loop.dt)
+    proxy = r.io[IO_PROXY : IO_PROXY + 3].copy()
+    r.restore(snap)
+    return proxy
+
+
+def test_a_kernel_argument_of_the_wrong_layout_is_named():
+    world = _world()
+    renderer = ProxyRenderer(world, 0.001)
+    renderer.io = np.zeros(2 * renderer.io.shape[0])[::2]  # a strided view: not C-contiguous
+    with pytest.raises(ValueError, match=r"renderer\.io: .*not C-contiguous"):
+        HapticLoop(
+            _sim(press((0.0, 0.0, 0.01)))(),
+            ModelUpdater(renderer),
+            SafetyFilter(),
+            LoopConfig(realtime=False),
+        )

@@ -470,6 +470,7 @@ class SimDevice(HapticDevice):
         hand = scratch[:6]
         hand[:] = self._hand
         _sim_read(traj.times, traj.points, self._wave, self._params, self.time, hand, scratch[6])
+        _saturate(hand[_H_FORCE], hand[_H_NOW], self.max_force)  # (set_force's, on scratch)
 
     def _advance_hand(self) -> None:
         """The hand step of any trajectory callable (the compiled path does the same)."""
