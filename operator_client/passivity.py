@@ -278,14 +278,16 @@ class PassivityController:
         self.velocity_tau = float(velocity_tau)
         self.enabled = bool(enabled)
         self.bound_to_force = bool(bound_to_force)
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget the history (energy, velocity, last force)."""
         self.state = np.zeros(S_WIDTH)
         self._force = np.zeros(self.dim)
         self._position = np.zeros(self.dim)
         self._out = np.zeros(self.dim)
+
+    def reset(self) -> None:
+        """Forget the history (energy, velocity, last force). In place: the haptic loop's
+        compiled tick holds these arrays' addresses, so they are never replaced."""
+        for array in (self.state, self._force, self._position, self._out):
+            array[:] = 0.0
 
     @property
     def energy(self) -> float:

@@ -149,3 +149,23 @@ def test_controller_passes_the_force_through_when_passive_and_on_bad_samples():
         pc.step(np.zeros(2), np.zeros(3), 1e-3)
     with pytest.raises(ValueError, match="max_damping"):
         PassivityController(max_damping=0.0)
+
+
+def test_controller_reset_forgets_in_place_and_behaves_like_a_new_one():
+    """The haptic loop's compiled tick holds the controller's arrays by address: reset
+    must zero them in place (a new array would leave the tick on the stale one) and then
+    give what a fresh controller gives."""
+    rng = np.random.default_rng(3)
+    used = PassivityController(max_damping=5.0)
+    arrays = [used.state, used._force, used._position, used._out]
+    for _ in range(50):
+        used.step(rng.normal(size=3), rng.normal(size=3) * 1e-3, 1e-3)
+    assert used.energy != 0.0
+    used.reset()
+    after = [used.state, used._force, used._position, used._out]
+    assert all(a is b for a, b in zip(arrays, after, strict=True))
+    fresh = PassivityController(max_damping=5.0)
+    for _ in range(50):
+        f, p = rng.normal(size=3), rng.normal(size=3) * 1e-3
+        assert np.array_equal(used.step(f, p, 1e-3), fresh.step(f, p, 1e-3))
+    assert used.energy == fresh.energy and used.dissipated == fresh.dissipated
