@@ -59,6 +59,7 @@ import numba as nb
 import numpy as np
 
 from tessellator import two_sided
+from tessellator import two_sided as _two_sided  # where a parameter shadows the name
 from tessellator.basis import basis_derivatives, find_spans
 from tessellator.bezier_eval import patch_first_derivatives, patch_normals, patch_points
 from tessellator.certify import fan_bounds, triangle_bounds
@@ -721,6 +722,8 @@ class _RowBuilder:
             self.v_breaks.copy() if col else _equidistribute(c.v_fine, dens, self.v_breaks, 1.0)
             for col, dens in zip(collapsed, density_v, strict=True)
         ]
+        if self.two_sided and two_sided.STAGGER:  # two-sided only: one-sided rows unchanged
+            two_sided.stagger_rows(rows, self.v_breaks, collapsed)
         # points another patch put on this patch's first / last row
         for side, index in (("u0", 0), ("u1", -1)):
             if side in self.forced and not collapsed[index]:
@@ -1136,7 +1139,7 @@ def adaptive_rows(
                 continue
             if best is None or len(mesh.faces) < len(best[0].faces):
                 best = (mesh, flip)
-        if best is not None:
+        if best is not None and not (two_sided and _two_sided.BOTH_DIRECTIONS):
             break
     if best is None:
         raise over if over is not None else NotConverged(max_triangles + 1)

@@ -63,6 +63,12 @@ import numpy as np
 #: study's four shapes at eps 0.01 and 0.002 (total triangles, one-sided 33,174): 0.8 ->
 #: 35,150, 0.6 -> 31,914, 0.5 -> 29,922, 0.4 -> 31,246, 0.3 -> 30,872.
 OFFSET = 0.5
+#: stagger every other row by half a step (:func:`stagger_rows`; two-sided placement only)
+STAGGER = True
+#: build both row directions and keep the smaller certified mesh (one-sided meshes build
+#: the direction whose first placement is smaller; two-sided ones often prove better in
+#: the other: on the unit sphere the meridian rows beat the latitude rings at eps <= 0.02)
+BOTH_DIRECTIONS = True
 
 
 def offset_sign(k1: np.ndarray, k2: np.ndarray, defined: np.ndarray) -> np.ndarray:
@@ -75,12 +81,21 @@ def offset_sign(k1: np.ndarray, k2: np.ndarray, defined: np.ndarray) -> np.ndarr
     scale = float(total.max()) if total.size else 0.0
     flat = total <= 1e-9 * scale + 1e-300
     sigma = np.where(flat | ~defined, 0.0, -(k1 + k2) / np.where(flat, 1.0, total))
+    _fill_collapsed(sigma, defined)
+    _fill_collapsed(sigma.T, defined.T)
+    return sigma
+
+
+def _fill_collapsed(sigma: np.ndarray, defined: np.ndarray) -> None:
+    """Rows of ``sigma`` with no defined sample take the mean of the nearest row with
+    some (in place). A pole is a collapsed row in one orientation and a collapsed
+    column in the other; without this a pole's 0 would pull the offset of every
+    triangle around it to about a third of the others'."""
     good_rows = np.nonzero(defined.any(axis=1))[0]
     if good_rows.size:
         for i in np.nonzero(~defined.any(axis=1))[0]:
             nearest = good_rows[np.argmin(np.abs(good_rows - i))]
             sigma[i, :] = sigma[nearest, defined[nearest]].mean()
-    return sigma
 
 
 def interpolate(grid: np.ndarray, u_fine: np.ndarray, v_fine: np.ndarray, uv: np.ndarray):
@@ -126,3 +141,31 @@ def crease_values(surface, direction: str) -> np.ndarray:
         if np.any(np.linalg.norm(sides[0] - sides[1], axis=1)[ok] > 1e-4):
             out.append(x)
     return np.asarray(out, float)
+
+
+def stagger_rows(rows: list[np.ndarray], breaks: np.ndarray, collapsed: np.ndarray) -> None:
+    """Shift every odd interior row by half a step, in place (staggered rows).
+
+    rows : list of (k_i,) sorted v-values, each containing every break; breaks : (b,)
+    the v-knots; collapsed : (len(rows),) bool, poles (left alone).
+
+    Rows placed independently by the same density put their points side by side, and
+    the zipper then splits quads into right triangles, whose circumradius (what the
+    sag of a curved piece grows with) is half the quad's diagonal. With every other
+    row shifted by half a step the strips zip into near-isosceles triangles, about
+    equilateral where the metric's strip height and row spacing are: about 1.3 times
+    the area per triangle at the same sag. A shifted row keeps its breaks (knot lines
+    stay mesh edges), so each knot interval gets one more point; intervals with a
+    single step are kept (shifting would double them). The first and last rows are
+    never shifted (patch boundaries, seams, forced vertices). Placement only: every
+    piece is proven as before.
+    """
+    for i in range(1, len(rows) - 1, 2):
+        if collapsed[i]:
+            continue
+        r = rows[i]
+        mids = 0.5 * (r[1:] + r[:-1])
+        interval = np.searchsorted(breaks, mids)
+        steps = np.bincount(interval, minlength=len(breaks) + 1)
+        single = steps[interval] < 2
+        rows[i] = np.union1d(breaks, mids[~single])
