@@ -100,6 +100,7 @@ class RowMesh:
     # what an incremental update starts from (builder orientation, see incremental.py):
     structure: tuple | None = None  # (u_lines, rows, collapsed)
     proofs: tuple | None = None  # (keys, bounds, patch_u, patch_v, hashes) of every piece
+    offset: float = 0.0  # two-sided vertex offset / (eps sigma) it was built with (0: one-sided)
 
 
 class OverBudget(Exception):
@@ -665,8 +666,11 @@ class _RowBuilder:
         two_sided: bool = False,
         pinned: bool = False,
         threads: int | None = None,
+        offset: float | None = None,
     ):
         self.ctx = ctx
+        # two-sided vertex offset as a fraction of eps sigma (None: two_sided.OFFSET)
+        self.offset = (_two_sided.OFFSET if offset is None else offset) if two_sided else 0.0
         self.threads = threads  # numba threads of the proof kernel (None: numba's setting)
         self.two_sided = two_sided
         self.pinned = pinned  # two-sided: boundary vertices stay on the surface
@@ -693,7 +697,7 @@ class _RowBuilder:
             self.corr_u,
             self.corr_v,
             sigma,
-            two_sided.OFFSET if self.two_sided else 0.0,
+            self.offset,
             MAX_STRETCH,
         )
         h_u = _grade(h_u, c.du_len, c.dv_len, GRADATION, c.closed_v)
@@ -762,7 +766,7 @@ class _RowBuilder:
         keep = np.isin(uv[:, 0], c.creases_u) | np.isin(uv[:, 1], c.creases_v)
         if self.pinned:
             keep |= (uv[:, 0] == u0) | (uv[:, 0] == u1) | (uv[:, 1] == v0) | (uv[:, 1] == v1)
-        delta = np.where(keep, 0.0, two_sided.OFFSET * self.eps * sigma)
+        delta = np.where(keep, 0.0, self.offset * self.eps * sigma)
         n = patch_normals(self.patches, uv, s.domain_u, s.domain_v)
         for r in np.nonzero(collapsed)[0]:  # every copy of a pole: one normal, one offset
             n[offsets[r] : offsets[r + 1]] = n[offsets[r]]
@@ -876,6 +880,7 @@ class _RowBuilder:
                     xyz,
                     (u_lines, rows, collapsed),
                     cache,
+                    self.offset,
                 )
             rounds += 1
             along, row_of_edge, edge_v = _row_edges(u_lines, params, xyz, faces[bad], strip[bad])
@@ -1123,12 +1128,12 @@ def adaptive_rows(
     best: tuple[RowMesh, bool] | None = None
     over: OverBudget | None = None
     for flip in order:
-        for fill in FILL_FACTORS:
+        for fill, offset in _candidates(two_sided):
             # a candidate is abandoned as soon as it cannot beat the best one so far
             limit = max_triangles if best is None else min(max_triangles, len(best[0].faces))
             try:
                 builder = _RowBuilder(
-                    context(flip), eps, fill, sides(flip), two_sided, pinned, threads
+                    context(flip), eps, fill, sides(flip), two_sided, pinned, threads, offset
                 )
                 mesh = builder.build(limit)
             except OverBudget as exc:
@@ -1148,6 +1153,15 @@ def adaptive_rows(
         mesh.params = mesh.params[:, ::-1].copy()
         mesh.faces = mesh.faces[:, [0, 2, 1]].copy()
     return mesh, flip
+
+
+def _candidates(two_sided: bool) -> list[tuple[float, float | None]]:
+    """(fill, two-sided offset) of every candidate mesh of one row direction; one-sided:
+    the fill factors alone, two-sided: each also with every offset of
+    :data:`two_sided.OFFSETS` (the proofs decide which needs fewer triangles)."""
+    if not two_sided:
+        return [(fill, None) for fill in FILL_FACTORS]
+    return [(fill, offset) for fill in FILL_FACTORS for offset in _two_sided.OFFSETS]
 
 
 def refine_previous(
@@ -1176,7 +1190,9 @@ def refine_previous(
     keep = ~chg[pu, pv]
     cache = (keys[keep], bounds[keep], pu[keep], pv[keep], hashes[keep])
     u_lines, rows, collapsed = previous.structure
-    builder = _RowBuilder(surface_context(s), eps, previous.fill, None, two_sided, pinned, threads)
+    builder = _RowBuilder(
+        surface_context(s), eps, previous.fill, None, two_sided, pinned, threads, previous.offset
+    )
     mesh = builder.build(max_triangles, start=(u_lines, list(rows), collapsed), cache=cache)
     return _proven_in_surface_order(mesh, eps, flip)
 
@@ -1344,7 +1360,9 @@ def with_forced(
     if ctx.closed_u and len(rows) > 1:  # the seam's two copies stay identical
         both = np.union1d(rows[0], rows[-1])
         rows[0], rows[-1] = both, both.copy()
-    builder = _RowBuilder(ctx, eps, previous.fill, side, two_sided, pinned, threads)
+    builder = _RowBuilder(
+        ctx, eps, previous.fill, side, two_sided, pinned, threads, previous.offset
+    )
     mesh = builder.build(max_triangles, start=(u_lines, rows, collapsed), cache=previous.proofs)
     return _proven_in_surface_order(mesh, eps, flip)
 

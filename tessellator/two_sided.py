@@ -63,6 +63,10 @@ import numpy as np
 #: study's four shapes at eps 0.01 and 0.002 (total triangles, one-sided 33,174): 0.8 ->
 #: 35,150, 0.6 -> 31,914, 0.5 -> 29,922, 0.4 -> 31,246, 0.3 -> 30,872.
 OFFSET = 0.5
+#: the offsets tried per row direction (each a certified candidate; the smallest mesh is
+#: kept): the refinement after the first proofs reacts to the offset erratically (study
+#: shapes, 5 eps: 0.5 alone 34,112 triangles, 0.65 alone 35,668), so two are tried
+OFFSETS = (0.5, 0.65)
 #: stagger every other row by half a step (:func:`stagger_rows`; two-sided placement only)
 STAGGER = True
 #: build both row directions and keep the smaller certified mesh (one-sided meshes build
