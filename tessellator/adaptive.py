@@ -771,6 +771,7 @@ class _RowBuilder:
         for r in np.nonzero(collapsed)[0]:  # every copy of a pole: one normal, one offset
             n[offsets[r] : offsets[r + 1]] = n[offsets[r]]
             delta[offsets[r] : offsets[r + 1]] = delta[offsets[r]]
+        two_sided.share_at_poles(xyz, n, delta, offsets, c.scale)  # rows running into a pole
         # copies across a closed seam take the first copy's normal and offset: identical
         # positions even where the seam is a crease (the normal differs on its two sides)
         if c.closed_v:

@@ -173,3 +173,22 @@ def stagger_rows(rows: list[np.ndarray], breaks: np.ndarray, collapsed: np.ndarr
         steps = np.bincount(interval, minlength=len(breaks) + 1)
         single = steps[interval] < 2
         rows[i] = np.union1d(breaks, mids[~single])
+
+
+def share_at_poles(
+    points: np.ndarray, normals: np.ndarray, delta: np.ndarray, offsets: np.ndarray, scale: float
+) -> None:
+    """Give every copy of a pole at the row ends one normal and one offset, in place.
+
+    points : (n, 3) surface points of the row vertices (before the offset); normals :
+    (n, 3); delta : (n,); offsets : (rows + 1,) start of each row in them.
+
+    With rows running *into* a pole (the other orientation has a collapsed row there),
+    the first (or last) point of every row is the same surface point; its normal is
+    taken at a parameter nudged off the pole (:func:`tessellator.bezier_eval.patch_normals`),
+    which differs from row to row by about 1e-7, so the moved copies would not weld.
+    """
+    for ends in (offsets[:-1], offsets[1:] - 1):
+        if len(ends) > 1 and np.ptp(points[ends], axis=0).max() <= 1e-12 * scale:
+            normals[ends] = normals[ends[0]]
+            delta[ends] = delta[ends[0]]
