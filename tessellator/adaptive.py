@@ -1128,6 +1128,7 @@ def adaptive_rows(
         order = [transposed]
     best: tuple[RowMesh, bool] | None = None
     over: OverBudget | None = None
+    flat: tuple[RowMesh, bool] | None = None
     for flip in order:
         for fill, offset in _candidates(two_sided):
             # a candidate is abandoned as soon as it cannot beat the best one so far
@@ -1143,10 +1144,15 @@ def adaptive_rows(
                 continue
             if not np.all(mesh.bounds <= eps):
                 continue
+            if two_sided and _two_sided.has_flat_triangles(mesh.vertices, mesh.faces):
+                # rows zipped into a flat pole: kept only if no candidate is free of it
+                flat = flat or (mesh, flip)
+                continue
             if best is None or len(mesh.faces) < len(best[0].faces):
                 best = (mesh, flip)
         if best is not None and not (two_sided and _two_sided.BOTH_DIRECTIONS):
             break
+    best = best or flat
     if best is None:
         raise over if over is not None else NotConverged(max_triangles + 1)
     mesh, flip = best

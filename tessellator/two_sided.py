@@ -192,3 +192,23 @@ def share_at_poles(
         if len(ends) > 1 and np.ptp(points[ends], axis=0).max() <= 1e-12 * scale:
             normals[ends] = normals[ends[0]]
             delta[ends] = delta[ends[0]]
+
+
+def has_flat_triangles(vertices: np.ndarray, faces: np.ndarray) -> bool:
+    """True if some triangle with three distinct corners has (almost) no area.
+
+    vertices : (n, 3); faces : (m, 3). Rows running into a pole on a flat piece (the
+    base disk of the bullet) can zip two points of one row with the pole, which lies on
+    that row's straight line: a triangle of three collinear corners, which has no
+    normal (a haptic contact plane needs one). Triangles with two coincident corners
+    (two copies of the pole) are dropped by the weld and do not count. Same test as
+    :func:`tessellator.mesh.triangle_quality`'s degenerate count (area^2 against
+    1e-12 of the longest edge^2).
+    """
+    p = vertices[faces]
+    e = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 1], p[:, 0] - p[:, 2]], 1)
+    length2 = np.einsum("tij,tij->ti", e, e)
+    area2 = np.linalg.norm(np.cross(e[:, 0], -e[:, 2]), axis=1)
+    longest2 = length2.max(axis=1)
+    distinct = length2.min(axis=1) > 1e-24 * longest2
+    return bool(np.any(distinct & (area2 <= 1e-12 * longest2)))
