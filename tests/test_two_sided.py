@@ -137,3 +137,104 @@ def test_bound_covers_both_directions_for_off_surface_corners(surface, seed):
 def test_two_sided_is_refused_for_grid_methods():
     with pytest.raises(TessellationError, match="two_sided"):
         tessellate(STUDY_SHAPES["sphere"](), 0.05, method="global", two_sided=True)
+
+
+# --- the count goal, staggered rows, poles, and a broken claim caught by the meter ---
+
+from tessellator import two_sided  # noqa: E402
+from tessellator.mesh import Mesh, triangle_quality  # noqa: E402
+
+
+def _sphere_lower_bound(eps: float) -> float:
+    """4 pi / Omega_eq(theta), the inscribed-mesh bound, recomputed here from its
+    definition (L'Huilier's theorem for the equilateral spherical triangle of
+    circumradius theta, sin theta = sqrt(2 eps - eps^2)), not imported from the bench."""
+    theta = np.arcsin(np.sqrt(2 * eps - eps * eps))
+    # side a of the equilateral spherical triangle with circumradius theta:
+    # tan(theta) = tan(a / 2) / cos(30 deg)... via the chord: sin(a/2) = sin(theta) cos(30 deg)
+    a = 2 * np.arcsin(np.sin(theta) * np.cos(np.pi / 6))
+    s = 1.5 * a
+    t = np.tan(s / 2) * np.tan((s - a) / 2) ** 3
+    omega = 4 * np.arctan(np.sqrt(t))
+    return 4 * np.pi / omega
+
+
+def test_lower_bound_helper_matches_the_asymptotic_constant():
+    # N ~ 8 pi / (3 sqrt 3) / eps for small eps (research note §4.2); 93.1 at 0.05
+    assert _sphere_lower_bound(1e-5) * 1e-5 == pytest.approx(8 * np.pi / (3 * np.sqrt(3)), 1e-3)
+    assert _sphere_lower_bound(0.05) == pytest.approx(93.1, abs=0.1)
+
+
+@pytest.mark.parametrize("eps", [0.05, 0.02, 0.01, 0.005, 0.002])
+def test_two_sided_sphere_within_1_5_times_the_inscribed_lower_bound(eps):
+    """Issue 15's count goal: a two-sided unit sphere uses at most 1.5x the fewest
+    triangles any *inscribed* mesh within eps can have, and the meter agrees it is
+    within its bound (so the saving is not bought with error)."""
+    s = STUDY_SHAPES["sphere"]()
+    mesh = tessellate(s, eps, two_sided=True)
+    assert mesh.triangles <= 1.5 * _sphere_lower_bound(eps)
+    report = measure(s, mesh, samples=3000, grid=80)
+    assert report.hausdorff <= mesh.stats["error_bound"] <= eps
+    tm = mesh.to_trimesh()
+    assert tm.is_watertight and tm.euler_number == 2
+    assert mesh.stats["degenerate_triangles"] == 0
+
+
+@pytest.mark.parametrize("name", ["sphere", "torus", "bullet", "hourglass"])
+def test_two_sided_is_below_one_sided_on_the_study_shapes_at_fine_eps(name):
+    """Where the band matters (eps 0.005), the two-sided mesh has fewer triangles than
+    the one-sided adaptive one (measured -21 % to -55 %, see the report)."""
+    s = STUDY_SHAPES[name]()
+    one = tessellate(s, 0.005).triangles
+    two = tessellate(STUDY_SHAPES[name](), 0.005, two_sided=True).triangles
+    assert two <= 0.85 * one
+
+
+def test_stagger_rows_shifts_odd_interior_rows_by_half_a_step():
+    breaks = np.array([0.0, 0.5, 1.0])
+    row = np.array([0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 1.0])  # 5 steps, then a single step
+    rows = [row.copy() for _ in range(5)]
+    collapsed = np.array([False, False, False, True, False])
+    two_sided.stagger_rows(rows, breaks, collapsed)
+    for i in (0, 2, 4):  # even and boundary rows unchanged
+        np.testing.assert_array_equal(rows[i], row)
+    np.testing.assert_array_equal(rows[3], row)  # a pole is left alone
+    # row 1: midpoints in the 5-step interval, its ends kept, the single step kept
+    np.testing.assert_allclose(rows[1], [0.0, 0.05, 0.15, 0.25, 0.35, 0.45, 0.5, 1.0])
+    assert set(breaks) <= set(rows[1])
+
+
+def test_pole_copies_share_one_offset_in_both_row_directions():
+    """Rows running into the pole (meridians) and rows around it (rings) both give every
+    copy of a pole one position: the welded mesh is closed in either direction."""
+    from tessellator.adaptive import adaptive_rows
+
+    for transposed in (False, True):
+        s = STUDY_SHAPES["sphere"]()
+        rm, _ = adaptive_rows(s, 0.01, 10**6, transposed=transposed, two_sided=True)
+        top = rm.vertices[rm.params[:, 0] == 0.0]  # u = 0: the north pole, every copy
+        assert len(top) >= 1 and np.ptp(top, axis=0).max() == 0.0
+        assert top[0, 2] >= 1.0 + 0.4 * 0.01  # moved outwards, off the surface
+
+
+def test_flat_triangle_detector():
+    v = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0], [0, 0, 0.0]])
+    assert two_sided.has_flat_triangles(v, np.array([[0, 1, 2]]))  # collinear
+    assert not two_sided.has_flat_triangles(v, np.array([[0, 1, 3]]))
+    assert not two_sided.has_flat_triangles(v, np.array([[0, 4, 1]]))  # two copies of a point
+
+
+def test_doubling_the_offsets_without_a_new_proof_is_caught_by_the_meter():
+    """The broken claim on purpose: the certified mesh with every vertex moved twice as
+    far off the surface (no new proof) is no longer within eps, and the independent
+    meter says so. The certified one is within its bound."""
+    s = STUDY_SHAPES["sphere"]()
+    eps = 0.01
+    mesh = tessellate(s, eps, two_sided=True)
+    d, u, v = project(s, mesh.vertices, *_seeds(s, mesh.vertices))
+    foot = points(s, u, v)
+    assert np.abs(np.linalg.norm(mesh.vertices - foot, axis=1)).max() >= 0.5 * eps
+    moved = Mesh(2 * mesh.vertices - foot, mesh.faces, mesh.normals, dict(mesh.stats))
+    assert measure(s, mesh, samples=3000).hausdorff <= mesh.stats["error_bound"] <= eps
+    assert measure(s, moved, samples=3000).hausdorff > eps
+    assert triangle_quality(moved.vertices, moved.faces)["degenerate_triangles"] == 0
