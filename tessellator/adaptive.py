@@ -667,10 +667,13 @@ class _RowBuilder:
         pinned: bool = False,
         threads: int | None = None,
         offset: float | None = None,
+        geodesic: float | None = None,
     ):
         self.ctx = ctx
-        # two-sided vertex offset as a fraction of eps sigma (None: two_sided.OFFSET)
+        # two-sided vertex offset as a fraction of eps sigma (None: two_sided.OFFSET) and
+        # the share of eps for parameter lines' in-plane bulge (None: two_sided.GEODESIC)
         self.offset = (_two_sided.OFFSET if offset is None else offset) if two_sided else 0.0
+        self.geodesic = _two_sided.GEODESIC if geodesic is None else geodesic
         self.threads = threads  # numba threads of the proof kernel (None: numba's setting)
         self.two_sided = two_sided
         self.pinned = pinned  # two-sided: boundary vertices stay on the surface
@@ -700,6 +703,8 @@ class _RowBuilder:
             self.offset,
             MAX_STRETCH,
         )
+        if self.two_sided:  # two-sided only: one-sided sizes unchanged
+            h_u, h_v = two_sided.limit_by_geodesic_curvature(h_u, h_v, c, self.eps, self.geodesic)
         h_u = _grade(h_u, c.du_len, c.dv_len, GRADATION, c.closed_v)
         h_v = _grade(h_v, c.du_len, c.dv_len, GRADATION, c.closed_v)
         return h_u, h_v
@@ -1130,12 +1135,20 @@ def adaptive_rows(
     over: OverBudget | None = None
     flat: tuple[RowMesh, bool] | None = None
     for flip in order:
-        for fill, offset in _candidates(two_sided):
+        for fill, offset, geodesic in _candidates(two_sided):
             # a candidate is abandoned as soon as it cannot beat the best one so far
             limit = max_triangles if best is None else min(max_triangles, len(best[0].faces))
             try:
                 builder = _RowBuilder(
-                    context(flip), eps, fill, sides(flip), two_sided, pinned, threads, offset
+                    context(flip),
+                    eps,
+                    fill,
+                    sides(flip),
+                    two_sided,
+                    pinned,
+                    threads,
+                    offset,
+                    geodesic,
                 )
                 mesh = builder.build(limit)
             except OverBudget as exc:
@@ -1162,13 +1175,14 @@ def adaptive_rows(
     return mesh, flip
 
 
-def _candidates(two_sided: bool) -> list[tuple[float, float | None]]:
-    """(fill, two-sided offset) of every candidate mesh of one row direction; one-sided:
-    the fill factors alone, two-sided: each also with every offset of
-    :data:`two_sided.OFFSETS` (the proofs decide which needs fewer triangles)."""
+def _candidates(two_sided: bool) -> list[tuple[float, float | None, float | None]]:
+    """(fill, two-sided offset, geodesic share) of every candidate mesh of one row
+    direction; one-sided: the fill factors alone, two-sided: each also with every
+    (offset, geodesic) of :data:`two_sided.CANDIDATES` (the proofs decide which needs
+    fewer triangles)."""
     if not two_sided:
-        return [(fill, None) for fill in FILL_FACTORS]
-    return [(fill, offset) for fill in FILL_FACTORS for offset in _two_sided.OFFSETS]
+        return [(fill, None, None) for fill in FILL_FACTORS]
+    return [(fill, *pair) for fill in FILL_FACTORS for pair in _two_sided.CANDIDATES]
 
 
 def refine_previous(

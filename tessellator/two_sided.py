@@ -63,10 +63,6 @@ import numpy as np
 #: study's four shapes at eps 0.01 and 0.002 (total triangles, one-sided 33,174): 0.8 ->
 #: 35,150, 0.6 -> 31,914, 0.5 -> 29,922, 0.4 -> 31,246, 0.3 -> 30,872.
 OFFSET = 0.5
-#: the offsets tried per row direction (each a certified candidate; the smallest mesh is
-#: kept): the refinement after the first proofs reacts to the offset erratically (study
-#: shapes, 5 eps: 0.5 alone 34,112 triangles, 0.65 alone 35,668), so two are tried
-OFFSETS = (0.5, 0.65)
 #: stagger every other row by half a step (:func:`stagger_rows`; two-sided placement only)
 STAGGER = True
 #: build both row directions and keep the smaller certified mesh (one-sided meshes build
@@ -212,3 +208,75 @@ def has_flat_triangles(vertices: np.ndarray, faces: np.ndarray) -> bool:
     longest2 = length2.max(axis=1)
     distinct = length2.min(axis=1) > 1e-24 * longest2
     return bool(np.any(distinct & (area2 <= 1e-12 * longest2)))
+
+
+def geodesic_curvatures(pts: np.ndarray, t_fine: np.ndarray, breaks: np.ndarray) -> np.ndarray:
+    """Geodesic curvature of the parameter lines along axis 1 of ``pts``; (nu, nv).
+
+    pts : (nu, nv, 3) surface points on the fine grid, the lines run along axis 1 at
+    parameters t_fine (nv,), which contain the knots ``breaks``. Discrete curvature
+    vector (turn of the unit tangent over the mean step) minus its component along the
+    surface normal (estimated from the grid); 0 where the line collapses. At a knot the
+    smaller of its two neighbours is taken (the line may kink there; a kink is no
+    curvature of either side).
+    """
+    d = np.diff(pts, axis=1)  # (nu, nv - 1, 3)
+    length = np.linalg.norm(d, axis=2)
+    tiny = length <= 1e-12 * (length.max() + 1e-300)
+    unit = d / np.where(tiny, 1.0, length)[..., None]
+    k = (
+        2
+        * (unit[:, 1:] - unit[:, :-1])
+        / np.maximum(length[:, 1:] + length[:, :-1], 1e-300)[..., None]
+    )
+    across = np.gradient(pts, axis=0)[:, 1:-1]
+    n = np.cross(across, unit[:, 1:] + unit[:, :-1])
+    n_len = np.linalg.norm(n, axis=2)
+    n = n / np.where(n_len > 0, n_len, 1.0)[..., None]
+    kg = np.linalg.norm(k - np.einsum("ijk,ijk->ij", k, n)[..., None] * n, axis=2)
+    kg[tiny[:, 1:] | tiny[:, :-1] | (n_len <= 0)] = 0.0
+    out = np.zeros(pts.shape[:2])
+    out[:, 1:-1] = kg
+    out[:, 0], out[:, -1] = out[:, 1], out[:, -2]
+    for b in np.nonzero(np.isin(t_fine, breaks))[0]:
+        if 0 < b < len(t_fine) - 1:
+            out[:, b] = np.minimum(out[:, b - 1], out[:, b + 1])
+    return out
+
+
+#: default share of eps a parameter line's in-plane bulge may take (0: no limit;
+#: :data:`CANDIDATES` sets it per candidate). The proof pairs
+#: each parameter triangle with its flat triangle, so a mesh edge whose parameter line
+#: curves *within* the surface (rings near a pole, the rim of a flat disk) costs its
+#: bulge ``h^2 kappa_g / 8`` even where the surface is flat; two-sided sizes are larger,
+#: so this is what first fails near poles without the limit.
+GEODESIC = 0.0
+
+
+def limit_by_geodesic_curvature(h_u, h_v, ctx, eps: float, share: float = GEODESIC):
+    """Sizes (h_u, h_v) on the fine grid capped so ``h^2 kappa_g / 8 <= share eps``.
+
+    h_u (across rows: the u-lines' spacing, bounded by the curvature of the lines
+    along u) and h_v (along rows, by the curvature of the rows). Placement only.
+    """
+    if share <= 0:
+        return h_u, h_v
+    key = "_geodesic_curvatures"
+    kg = getattr(ctx, key, None)
+    if kg is None:
+        kg_v = geodesic_curvatures(ctx.pts, ctx.v_fine, ctx.v_breaks)
+        kg_u = geodesic_curvatures(ctx.pts.transpose(1, 0, 2), ctx.u_fine, ctx.u_breaks).T
+        kg = (kg_u, kg_v)
+        setattr(ctx, key, kg)
+    kg_u, kg_v = kg
+    limit = 8.0 * share * eps
+    cap_u = np.sqrt(limit / np.maximum(kg_u, 1e-300))
+    cap_v = np.sqrt(limit / np.maximum(kg_v, 1e-300))
+    return np.minimum(h_u, cap_u), np.minimum(h_v, cap_v)
+
+
+#: (offset, geodesic share) of the two-sided candidates tried per row direction (each
+#: certified; the smallest mesh is kept). The refinement after the first proofs reacts
+#: to both erratically (a changed first placement can double or halve the refinement),
+#: so several are tried.
+CANDIDATES = ((0.5, 0.0), (0.65, 0.0), (0.5, 0.5), (0.65, 0.5))
