@@ -52,6 +52,31 @@ the normal ``S_u x S_v``): +1 / -1 where both bend the same way (the chord lies
 on the side the surface bends towards, the offset goes the other way), 0 on
 saddles with ``k1 = -k2`` and on flat pieces. It only places vertices; the
 bound is always the proof's.
+
+Placement for the wider band (:mod:`tessellator.adaptive` calls these for two-sided
+meshes only; none of it is part of the certificate, every piece is proven as before):
+
+* sizes grow by ``sqrt(1 + offset |sigma|)`` (a straddling piece may sag that much more);
+* :func:`stagger_rows`: every other row shifted by half a step, so strips zip into
+  near-equilateral triangles rather than split quads (about 1.3x the area per
+  triangle at the same sag);
+* :func:`limit_by_geodesic_curvature`: sizes capped so a mesh edge's in-plane bulge
+  ``h^2 kappa_g / 8`` (kappa_g: geodesic curvature of the parameter line it follows)
+  stays within a share of eps. The proof pairs each parameter triangle with its flat
+  triangle, so that bulge counts as error even where the surface is flat (rings next
+  to a pole, the rim of the bullet's base disk); with two-sided sizes it is what
+  fails first there, and the refinement that follows is wasteful;
+* :data:`CANDIDATES` (offset, bulge share) x both row directions are built and the
+  smallest certified mesh is kept (:data:`BOTH_DIRECTIONS`): the refinement after the
+  first proofs reacts to these erratically;
+* :func:`share_at_poles` and :func:`has_flat_triangles`: rows running into a pole give
+  every copy of it one position, and a candidate with collinear triangles (rows zipped
+  into a flat pole) is kept only if no other is free of them.
+
+Measured (unit sphere, ``tessellate(sphere(), eps, two_sided=True)``): 112 / 328 / 576 /
+1,152 / 2,752 triangles at eps 0.05 / 0.02 / 0.01 / 0.005 / 0.002, i.e. 1.20 / 1.38 /
+1.20 / 1.20 / 1.14 times the inscribed lower bound ``4 pi / Omega_eq`` (the test
+checks <= 1.5 with the meter).
 """
 
 from __future__ import annotations
@@ -61,7 +86,8 @@ import numpy as np
 #: vertex offset as a fraction of eps (the proof needs room: every bound is >= the offset,
 #: and near a vertex the tangential part of ``S - L o psi`` adds to it). Measured on the
 #: study's four shapes at eps 0.01 and 0.002 (total triangles, one-sided 33,174): 0.8 ->
-#: 35,150, 0.6 -> 31,914, 0.5 -> 29,922, 0.4 -> 31,246, 0.3 -> 30,872.
+#: 35,150, 0.6 -> 31,914, 0.5 -> 29,922, 0.4 -> 31,246, 0.3 -> 30,872 (before staggered
+#: rows; now the default where no candidate sets one, :data:`CANDIDATES` try 0.5 and 0.65).
 OFFSET = 0.5
 #: stagger every other row by half a step (:func:`stagger_rows`; two-sided placement only)
 STAGGER = True
