@@ -668,12 +668,14 @@ class _RowBuilder:
         threads: int | None = None,
         offset: float | None = None,
         geodesic: float | None = None,
+        grow: bool = False,
     ):
         self.ctx = ctx
         # two-sided vertex offset as a fraction of eps sigma (None: two_sided.OFFSET) and
         # the share of eps for parameter lines' in-plane bulge (None: two_sided.GEODESIC)
         self.offset = (_two_sided.OFFSET if offset is None else offset) if two_sided else 0.0
         self.geodesic = _two_sided.GEODESIC if geodesic is None else geodesic
+        self.grow = grow and two_sided  # two-sided: the calibration may also enlarge sizes
         self.threads = threads  # numba threads of the proof kernel (None: numba's setting)
         self.two_sided = two_sided
         self.pinned = pinned  # two-sided: boundary vertices stay on the surface
@@ -920,7 +922,10 @@ class _RowBuilder:
         d = self._delta[faces[pick]].mean(axis=1) if self.two_sided else 0.0
         ratio = float(np.quantile((bounds + d) / (self.eps + d), CALIBRATION_QUANTILE))
         if ratio <= 1.0:
-            return False
+            if not (self.grow and ratio * CALIBRATION_MARGIN < _two_sided.GROW_BELOW):
+                return False
+            self.radius /= math.sqrt(ratio * CALIBRATION_MARGIN)
+            return True
         self.radius /= math.sqrt(ratio) * CALIBRATION_MARGIN
         return True
 
@@ -1135,7 +1140,7 @@ def adaptive_rows(
     over: OverBudget | None = None
     flat: tuple[RowMesh, bool] | None = None
     for flip in order:
-        for fill, offset, geodesic in _candidates(two_sided):
+        for fill, offset, geodesic, grow in _candidates(two_sided):
             # a candidate is abandoned as soon as it cannot beat the best one so far
             limit = max_triangles if best is None else min(max_triangles, len(best[0].faces))
             try:
@@ -1149,6 +1154,7 @@ def adaptive_rows(
                     threads,
                     offset,
                     geodesic,
+                    grow,
                 )
                 mesh = builder.build(limit)
             except OverBudget as exc:
@@ -1175,13 +1181,13 @@ def adaptive_rows(
     return mesh, flip
 
 
-def _candidates(two_sided: bool) -> list[tuple[float, float | None, float | None]]:
-    """(fill, two-sided offset, geodesic share) of every candidate mesh of one row
+def _candidates(two_sided: bool) -> list[tuple[float, float | None, float | None, bool]]:
+    """(fill, two-sided offset, geodesic share, grow) of every candidate mesh of one row
     direction; one-sided: the fill factors alone, two-sided: each also with every
-    (offset, geodesic) of :data:`two_sided.CANDIDATES` (the proofs decide which needs
-    fewer triangles)."""
+    (offset, geodesic, grow) of :data:`two_sided.CANDIDATES` (the proofs decide which
+    needs fewer triangles)."""
     if not two_sided:
-        return [(fill, None, None) for fill in FILL_FACTORS]
+        return [(fill, None, None, False) for fill in FILL_FACTORS]
     return [(fill, *pair) for fill in FILL_FACTORS for pair in _two_sided.CANDIDATES]
 
 
