@@ -238,3 +238,22 @@ def test_doubling_the_offsets_without_a_new_proof_is_caught_by_the_meter():
     assert measure(s, mesh, samples=3000).hausdorff <= mesh.stats["error_bound"] <= eps
     assert measure(s, moved, samples=3000).hausdorff > eps
     assert triangle_quality(moved.vertices, moved.faces)["degenerate_triangles"] == 0
+
+
+def test_geodesic_curvature_of_the_sphere_parameter_lines_closed_form():
+    """Latitude circles at polar angle theta: kappa_g = cot(theta) (unit sphere);
+    meridians are great circles: 0. Checked on a grid independent of the tessellator."""
+    theta = np.linspace(0.2, np.pi - 0.2, 41)
+    phi = np.linspace(0, 2 * np.pi, 721)
+    t, p = np.meshgrid(theta, phi, indexing="ij")
+    pts = np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1)
+    rings = two_sided.geodesic_curvatures(pts, phi, np.array([0.0, 2 * np.pi]))
+    # interior lines (the normal at the first and last line comes from one-sided
+    # differences: 1 % there, a placement estimate only)
+    kg = np.abs(1 / np.tan(theta))[1:-1, None]
+    np.testing.assert_allclose(rings[1:-1, 1:-1], kg, rtol=1e-3, atol=1e-6)
+    np.testing.assert_allclose(
+        rings[[0, -1], 1:-1], np.abs(1 / np.tan(theta[[0, -1]]))[:, None], 0.02
+    )
+    meridians = two_sided.geodesic_curvatures(pts.transpose(1, 0, 2), theta, theta[[0, -1]])
+    assert np.abs(meridians).max() <= 1e-6
