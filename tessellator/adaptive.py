@@ -545,7 +545,10 @@ class _Context:
     def sigma(self) -> np.ndarray:
         """Two-sided offset side ``sigma`` on the fine grid (:func:`two_sided.offset_sign`)."""
         if getattr(self, "_sigma", None) is None:
-            self._sigma = two_sided.offset_sign(self.k1, self.k2, self._ok)
+            if two_sided.ROW_MODEL:
+                self._sigma = two_sided.context_offset_sign(self, MAX_STRETCH)
+            else:
+                self._sigma = two_sided.offset_sign(self.k1, self.k2, self._ok)
         return self._sigma
 
     @property

@@ -51,7 +51,11 @@ conform. Normals are the exact surface normals at each vertex's parameters
 the normal ``S_u x S_v``): +1 / -1 where both bend the same way (the chord lies
 on the side the surface bends towards, the offset goes the other way), 0 on
 saddles with ``k1 = -k2`` and on flat pieces. It only places vertices; the
-bound is always the proof's.
+bound is always the proof's. With :data:`ROW_MODEL` (the default) sigma comes from
+the interpolation error of the placement's row triangle instead
+(:func:`row_offset_sign`): the same +-1 on bowls and cylinders, but about -+1/3 on a
+symmetric saddle, signed by the curvature along the row (the row edge's sag dominates),
+where the formula above gives 0; on the torus's inner half it even flips the side.
 
 Placement for the wider band (:mod:`tessellator.adaptive` calls these for two-sided
 meshes only; none of it is part of the certificate, every piece is proven as before):
@@ -80,6 +84,8 @@ checks <= 1.5 with the meter).
 """
 
 from __future__ import annotations
+
+from functools import lru_cache
 
 import numpy as np
 
@@ -236,38 +242,118 @@ def has_flat_triangles(vertices: np.ndarray, faces: np.ndarray) -> bool:
     return bool(np.any(distinct & (area2 <= 1e-12 * longest2)))
 
 
-def geodesic_curvatures(pts: np.ndarray, t_fine: np.ndarray, breaks: np.ndarray) -> np.ndarray:
-    """Geodesic curvature of the parameter lines along axis 1 of ``pts``; (nu, nv).
+def line_curvatures(
+    pts: np.ndarray, t_fine: np.ndarray, breaks: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Geodesic and normal curvature of the parameter lines along axis 1 of ``pts``.
 
     pts : (nu, nv, 3) surface points on the fine grid, the lines run along axis 1 at
-    parameters t_fine (nv,), which contain the knots ``breaks``. Discrete curvature
-    vector (turn of the unit tangent over the mean step) minus its component along the
-    surface normal (estimated from the grid); 0 where the line collapses. At a knot the
-    smaller of its two neighbours is taken (the line may kink there; a kink is no
-    curvature of either side).
+    parameters t_fine (nv,), which contain the knots ``breaks``. Returns ``(kappa_g,
+    kappa_n)``, both (nu, nv): the discrete curvature vector (turn of the unit tangent
+    over the mean step) split into its part along the surface normal (kappa_n, signed
+    along ``S_u x S_v`` estimated from the grid, the sign convention of the principal
+    curvatures) and the length of the rest (kappa_g); 0 where the line collapses. At a
+    knot the neighbour of smaller geodesic curvature is taken (the line may kink there;
+    a kink is no curvature of either side).
     """
     d = np.diff(pts, axis=1)  # (nu, nv - 1, 3)
     length = np.linalg.norm(d, axis=2)
     tiny = length <= 1e-12 * (length.max() + 1e-300)
     unit = d / np.where(tiny, 1.0, length)[..., None]
-    k = (
-        2
-        * (unit[:, 1:] - unit[:, :-1])
-        / np.maximum(length[:, 1:] + length[:, :-1], 1e-300)[..., None]
-    )
+    step = np.maximum(length[:, 1:] + length[:, :-1], 1e-300)[..., None]
+    k = 2 * (unit[:, 1:] - unit[:, :-1]) / step
     across = np.gradient(pts, axis=0)[:, 1:-1]
     n = np.cross(across, unit[:, 1:] + unit[:, :-1])
     n_len = np.linalg.norm(n, axis=2)
     n = n / np.where(n_len > 0, n_len, 1.0)[..., None]
-    kg = np.linalg.norm(k - np.einsum("ijk,ijk->ij", k, n)[..., None] * n, axis=2)
-    kg[tiny[:, 1:] | tiny[:, :-1] | (n_len <= 0)] = 0.0
-    out = np.zeros(pts.shape[:2])
-    out[:, 1:-1] = kg
-    out[:, 0], out[:, -1] = out[:, 1], out[:, -2]
+    kn = np.einsum("ijk,ijk->ij", k, n)
+    kg = np.linalg.norm(k - kn[..., None] * n, axis=2)
+    bad = tiny[:, 1:] | tiny[:, :-1] | (n_len <= 0)
+    kg[bad], kn[bad] = 0.0, 0.0
+    out_g, out_n = np.zeros(pts.shape[:2]), np.zeros(pts.shape[:2])
+    out_g[:, 1:-1], out_n[:, 1:-1] = kg, kn
+    for out in (out_g, out_n):
+        out[:, 0], out[:, -1] = out[:, 1], out[:, -2]
     for b in np.nonzero(np.isin(t_fine, breaks))[0]:
         if 0 < b < len(t_fine) - 1:
-            out[:, b] = np.minimum(out[:, b - 1], out[:, b + 1])
-    return out
+            side = np.where(out_g[:, b - 1] <= out_g[:, b + 1], b - 1, b + 1)
+            rows = np.arange(len(side))
+            out_g[:, b], out_n[:, b] = out_g[rows, side], out_n[rows, side]
+    return out_g, out_n
+
+
+def geodesic_curvatures(pts: np.ndarray, t_fine: np.ndarray, breaks: np.ndarray) -> np.ndarray:
+    """Geodesic curvature of the parameter lines along axis 1 of ``pts`` (nu, nv); see
+    :func:`line_curvatures`."""
+    return line_curvatures(pts, t_fine, breaks)[0]
+
+
+@lru_cache(maxsize=1)
+def _row_triangle_errors(n: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    """Interpolation errors of ``X^2 / 2`` and ``Y^2 / 2`` over an equilateral triangle
+    (circumradius 1) with one edge along X, at barycentric lattice points; (m,) each.
+
+    A row triangle of the placement is about equilateral in the metric with an edge
+    along its row (X), both up and down (a reflection in X leaves both errors alone).
+    """
+    g = np.arange(n + 1) / n
+    bary = np.array([(a, b, 1 - a - b) for a in g for b in g if a + b <= 1 + 1e-12])
+    ang = np.radians([90.0, 210.0, 330.0])
+    corners = np.stack([np.cos(ang), np.sin(ang)], 1)
+    p = bary @ corners
+    return (
+        p[:, 0] ** 2 / 2 - bary @ (corners[:, 0] ** 2 / 2),
+        p[:, 1] ** 2 / 2 - bary @ (corners[:, 1] ** 2 / 2),
+    )
+
+
+def row_offset_sign(
+    k_row: np.ndarray, k_across: np.ndarray, kmax: np.ndarray, stretch: float
+) -> np.ndarray:
+    """``sigma = centre / half-width`` of a row triangle's interpolation error, any shape.
+
+    k_row, k_across : normal curvatures along the row and across it (signed along the
+    normal), kmax : the largest principal curvature magnitude, all (...); stretch : the
+    placement's MAX_STRETCH. In the placement metric (``|k| + kmax / stretch^2`` per
+    direction) the surface is ``(A X^2 + B Y^2) / 2`` over an equilateral triangle, with
+    ``A = k_row / (|k_row| + kmax / stretch^2)`` and B likewise; its interpolation error
+    ranges over ``[lo, hi]`` (:func:`_row_triangle_errors`). Moving the vertices by the
+    centre ``(lo + hi) / 2`` leaves ``(hi - lo) / 2`` of the one-sided ``max(-lo, hi)``:
+    with ``delta = offset eps sigma`` the sizes may grow by ``1 + offset |sigma|`` in
+    area, exactly the placement's rule. +-1 where both bend the same way or one is flat
+    (as :func:`offset_sign`), but about -+1/3 on a symmetric saddle (0 there in
+    :func:`offset_sign`), with the sign of the row's own curvature: the row edge's sag
+    dominates a row triangle's error.
+    """
+    e_x, e_y = _row_triangle_errors()
+    floor = kmax / stretch**2
+    a = k_row / np.maximum(np.abs(k_row) + floor, 1e-300)
+    b = k_across / np.maximum(np.abs(k_across) + floor, 1e-300)
+    flat = np.ravel
+    err = flat(a)[:, None] * e_x[None, :] + flat(b)[:, None] * e_y[None, :]
+    lo, hi = err.min(axis=1), err.max(axis=1)
+    half = (hi - lo) / 2
+    sigma = np.where(half > 1e-12, (lo + hi) / 2 / np.where(half > 1e-12, half, 1.0), 0.0)
+    return np.clip(sigma, -1.0, 1.0).reshape(np.shape(k_row))
+
+
+def context_offset_sign(ctx, stretch: float) -> np.ndarray:
+    """:func:`row_offset_sign` on a placement context's fine grid (rows along v), with
+    poles filled as in :func:`offset_sign`; (nu, nv). Only used when
+    :data:`ROW_MODEL` is set."""
+    _, k_row = line_curvatures(ctx.pts, ctx.v_fine, ctx.v_breaks)
+    k_across = ctx.k1 + ctx.k2 - k_row  # normal curvatures of orthogonal directions add up
+    kmax = np.maximum(np.abs(ctx.k1), np.abs(ctx.k2))
+    defined = ctx._ok
+    sigma = np.where(defined, row_offset_sign(k_row, k_across, kmax, stretch), 0.0)
+    _fill_collapsed(sigma, defined)
+    _fill_collapsed(sigma.T, defined.T)
+    return sigma
+
+
+#: offset side from the row-triangle error model (:func:`row_offset_sign`) instead of the
+#: principal curvatures alone (:func:`offset_sign`)
+ROW_MODEL = True
 
 
 #: default share of eps a parameter line's in-plane bulge may take (0: no limit;

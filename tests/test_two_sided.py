@@ -257,3 +257,29 @@ def test_geodesic_curvature_of_the_sphere_parameter_lines_closed_form():
     meridians = two_sided.geodesic_curvatures(pts.transpose(1, 0, 2), theta, theta[[0, -1]])
     # 0 up to the grid normal's discretisation (the normal curvature is 1: < 1 % leaks)
     assert np.abs(meridians).max() <= 0.01
+
+
+def test_row_offset_sign_centres_the_interpolation_error_of_a_row_triangle():
+    """Closed forms: a bowl or a cylinder (one-signed error) -> -+1 (move the vertices the
+    whole way), a symmetric saddle with its positive curvature along the row -> error in
+    [-3/8, 3/16] -> centre / half-width = -1/3; against a dense random sample of the
+    triangle for a skewed saddle."""
+    big = 1e9  # stretch -> infinity: no metric floor, A and B are +-1 or 0
+    k_row = np.array([1.0, -1.0, 1.0, 0.0, 1.0, -1.0])
+    k_across = np.array([1.0, -1.0, 0.0, 1.0, -1.0, 1.0])
+    sigma = two_sided.row_offset_sign(k_row, k_across, np.ones(6), big)
+    np.testing.assert_allclose(sigma, [-1, 1, -1, -1, -1 / 3, 1 / 3], atol=1e-9)
+    # skewed saddle with the metric floor, brute force
+    rng = np.random.default_rng(3)
+    lam = rng.dirichlet(np.ones(3), 200_000)
+    ang = np.radians([90.0, 210.0, 330.0])
+    corners = np.stack([np.cos(ang), np.sin(ang)], 1)
+    p = lam @ corners
+    kr, ka, kmax, stretch = 2.0, -0.7, 2.0, 3.0
+    a = kr / (abs(kr) + kmax / stretch**2)
+    b = ka / (abs(ka) + kmax / stretch**2)
+    f = lambda q: (a * q[..., 0] ** 2 + b * q[..., 1] ** 2) / 2  # noqa: E731
+    err = f(p) - lam @ f(corners)
+    want = (err.min() + err.max()) / (err.max() - err.min())
+    got = two_sided.row_offset_sign(np.array(kr), np.array(ka), np.array(kmax), stretch)
+    assert abs(float(got) - want) <= 0.01
