@@ -672,6 +672,7 @@ class _RowBuilder:
         offset: float | None = None,
         geodesic: float | None = None,
         grow: bool = False,
+        twist: bool = False,
     ):
         self.ctx = ctx
         # two-sided vertex offset as a fraction of eps sigma (None: two_sided.OFFSET) and
@@ -679,6 +680,7 @@ class _RowBuilder:
         self.offset = (_two_sided.OFFSET if offset is None else offset) if two_sided else 0.0
         self.geodesic = _two_sided.GEODESIC if geodesic is None else geodesic
         self.grow = grow and two_sided  # two-sided: the calibration may also enlarge sizes
+        self.twist = twist and two_sided  # two-sided: rows limited by the diagonals' twist
         self.threads = threads  # numba threads of the proof kernel (None: numba's setting)
         self.two_sided = two_sided
         self.pinned = pinned  # two-sided: boundary vertices stay on the surface
@@ -732,6 +734,10 @@ class _RowBuilder:
         sqrt_g = (1 - t) * c.sqrt_g[k] + t * c.sqrt_g[k + 1]
         hv = np.minimum(h_v[k], h_v[k + 1])
         density_v = sqrt_g / np.maximum(hv, 1e-300)
+        if self.twist:  # two-sided only: one-sided rows unchanged
+            density_v = two_sided.limit_by_twist(
+                density_v, u_lines, k, t, c, self.eps, self.geodesic
+            )
         rows = [
             self.v_breaks.copy() if col else _equidistribute(c.v_fine, dens, self.v_breaks, 1.0)
             for col, dens in zip(collapsed, density_v, strict=True)
@@ -1143,7 +1149,7 @@ def adaptive_rows(
     over: OverBudget | None = None
     flat: tuple[RowMesh, bool] | None = None
     for flip in order:
-        for fill, offset, geodesic, grow in _candidates(two_sided):
+        for fill, offset, geodesic, grow, twist in _candidates(two_sided):
             # a candidate is abandoned as soon as it cannot beat the best one so far
             limit = max_triangles if best is None else min(max_triangles, len(best[0].faces))
             try:
@@ -1158,6 +1164,7 @@ def adaptive_rows(
                     offset,
                     geodesic,
                     grow,
+                    twist,
                 )
                 mesh = builder.build(limit)
             except OverBudget as exc:
@@ -1184,13 +1191,13 @@ def adaptive_rows(
     return mesh, flip
 
 
-def _candidates(two_sided: bool) -> list[tuple[float, float | None, float | None, bool]]:
-    """(fill, two-sided offset, geodesic share, grow) of every candidate mesh of one row
-    direction; one-sided: the fill factors alone, two-sided: each also with every
-    (offset, geodesic, grow) of :data:`two_sided.CANDIDATES` (the proofs decide which
-    needs fewer triangles)."""
+def _candidates(two_sided: bool) -> list[tuple]:
+    """(fill, two-sided offset, geodesic share, grow, twist) of every candidate mesh of
+    one row direction; one-sided: the fill factors alone, two-sided: each also with
+    every (offset, geodesic, grow, twist) of :data:`two_sided.CANDIDATES` (the proofs
+    decide which needs fewer triangles)."""
     if not two_sided:
-        return [(fill, None, None, False) for fill in FILL_FACTORS]
+        return [(fill, None, None, False, False) for fill in FILL_FACTORS]
     return [(fill, *pair) for fill in FILL_FACTORS for pair in _two_sided.CANDIDATES]
 
 

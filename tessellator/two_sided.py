@@ -70,15 +70,18 @@ meshes only; none of it is part of the certificate, every piece is proven as bef
   triangle, so that bulge counts as error even where the surface is flat (rings next
   to a pole, the rim of the bullet's base disk); with two-sided sizes it is what
   fails first there, and the refinement that follows is wasteful;
-* :data:`CANDIDATES` (offset, bulge share) x both row directions are built and the
-  smallest certified mesh is kept (:data:`BOTH_DIRECTIONS`): the refinement after the
-  first proofs reacts to these erratically;
+* :func:`limit_by_twist`: rows next to a pole that rows run into get points close to
+  it (a zipper diagonal there curves within the surface by ``h_v dphi / 4``);
+* :data:`CANDIDATES` (offset, bulge share, growing calibration, twist) x both row
+  directions are built and the smallest certified mesh is kept
+  (:data:`BOTH_DIRECTIONS`): the refinement after the first proofs reacts to these
+  erratically;
 * :func:`share_at_poles` and :func:`has_flat_triangles`: rows running into a pole give
   every copy of it one position, and a candidate with collinear triangles (rows zipped
   into a flat pole) is kept only if no other is free of them.
 
-Measured (unit sphere, ``tessellate(sphere(), eps, two_sided=True)``): 112 / 328 / 576 /
-1,152 / 2,752 triangles at eps 0.05 / 0.02 / 0.01 / 0.005 / 0.002, i.e. 1.20 / 1.38 /
+Measured (unit sphere, ``tessellate(sphere(), eps, two_sided=True)``): 112 / 256 / 576 /
+1,152 / 2,752 triangles at eps 0.05 / 0.02 / 0.01 / 0.005 / 0.002, i.e. 1.20 / 1.07 /
 1.20 / 1.20 / 1.14 times the inscribed lower bound ``4 pi / Omega_eq`` (the test
 checks <= 1.5 with the meter).
 """
@@ -387,15 +390,82 @@ def limit_by_geodesic_curvature(h_u, h_v, ctx, eps: float, share: float = GEODES
     return np.minimum(h_u, cap_u), np.minimum(h_v, cap_v)
 
 
-#: (offset, geodesic share, grow) of the two-sided candidates tried per row direction
-#: (each certified; the smallest mesh is kept); grow: the first calibration may also
-#: enlarge the sizes (when the median proven-to-planned sag ratio is below
-#: :data:`GROW_BELOW`), not only shrink them. The refinement after the first proofs
-#: reacts to all three erratically (a changed first placement can double or halve the
-#: refinement), so several are tried. Chosen as the best 4 of the 8 combinations of
-#: offset {0.5, 0.65} x share {0, 0.5} x grow on the study's four shapes at eps 0.05,
-#: 0.02, 0.01, 0.005, 0.002 (geometric mean of triangles / one-sided adaptive: 0.648; the
-#: best single one 0.706): fitted to the shapes the goal is stated on.
-CANDIDATES = ((0.5, 0.0, True), (0.5, 0.5, False), (0.65, 0.0, False), (0.65, 0.5, True))
+#: (offset, geodesic share, grow, twist) of the two-sided candidates tried per row
+#: direction (each certified; the smallest mesh is kept); grow: the first calibration
+#: may also enlarge the sizes (when the median proven-to-planned sag ratio is below
+#: :data:`GROW_BELOW`), not only shrink them; twist: rows are also limited by the twist
+#: bulge of the zipper's diagonals (:func:`limit_by_twist`, with the geodesic share).
+#: The refinement after the first proofs reacts to all of these erratically (a changed
+#: first placement can double or halve the refinement), so several are tried. Chosen as
+#: the best 4 of 16 combinations (offset {0.5, 0.65, 0.8} x share {0, 0.5} x grow, and
+#: twist for share 0.5) on the study's four shapes at eps 0.05, 0.02, 0.01, 0.005, 0.002
+#: (geometric mean of triangles / one-sided adaptive: 0.634; best single one 0.701): fitted
+#: to the shapes the goal is stated on.
+CANDIDATES = (
+    (0.5, 0.0, True, False),
+    (0.65, 0.0, True, False),
+    (0.65, 0.5, True, False),
+    (0.65, 0.5, True, True),
+)
 #: a growing calibration acts only below this ratio (close to 1 it would only add noise)
 GROW_BELOW = 0.98
+
+
+def twist(ctx) -> np.ndarray:
+    """``|S_uv|`` tangential part on a placement context's fine grid, in parameter units;
+    (nu, nv), kept on the context.
+
+    From the grid's mixed differences; where the normal is undefined (a pole) the
+    nearest defined sample along v is taken (the mixed derivative itself is regular
+    there: at a pole of a surface of revolution it is ``r'(v) phi'(u) e_phi``).
+    """
+    cached = getattr(ctx, "_twist", None)
+    if cached is not None:
+        return cached
+    p = ctx.pts
+    u, v = ctx.u_fine, ctx.v_fine
+    mixed = np.zeros_like(p)
+    du = (u[2:] - u[:-2])[:, None, None]
+    dv = (v[2:] - v[:-2])[None, :, None]
+    mixed[1:-1, 1:-1] = (p[2:, 2:] - p[2:, :-2] - p[:-2, 2:] + p[:-2, :-2]) / (du * dv)
+    for axis in (0, 1):  # edges: copy the neighbouring line
+        idx = [slice(None)] * 3
+        for a, b in ((0, 1), (-1, -2)):
+            idx[axis] = a
+            src = list(idx)
+            src[axis] = b
+            mixed[tuple(idx)] = mixed[tuple(src)]
+    n = np.cross(np.gradient(p, u, axis=0), np.gradient(p, v, axis=1))
+    n_len = np.linalg.norm(n, axis=2)
+    ok = n_len > 1e-12 * (n_len.max() + 1e-300)
+    n = n / np.where(ok, n_len, 1.0)[..., None]
+    tan = mixed - np.einsum("ijk,ijk->ij", mixed, n)[..., None] * n
+    m = np.where(ok, np.linalg.norm(tan, axis=2), np.nan)
+    for row in m:  # undefined samples: nearest defined one along the row
+        bad = np.isnan(row)
+        if bad.any() and not bad.all():
+            good = np.nonzero(~bad)[0]
+            row[bad] = row[good[np.abs(good[None, :] - np.nonzero(bad)[0][:, None]).argmin(1)]]
+    m = np.nan_to_num(m)
+    ctx._twist = m
+    return m
+
+
+def limit_by_twist(density_v, u_lines, k, t, ctx, eps: float, share: float):
+    """Row densities (points per unit v; (rows, nv)) raised so a strip's diagonals bulge
+    by at most ``share eps`` in the tangent plane.
+
+    A zipper diagonal spans ``(du, dv)`` in parameters; its image curves within the
+    surface by ``|S_uv,tan| du dv / 4`` (the twist term of the second derivative along
+    it), which the per-triangle proof pays for. Next to a pole that rows run into it is
+    ``h_v dphi / 4`` (dphi: the angle between neighbouring rows), linear in the step,
+    and no limit on h_u or h_v alone sees it. du is the wider of the row's two strips;
+    so ``dv <= 4 share eps / (|S_uv,tan| du)``. Placement only.
+    """
+    if share <= 0 or len(u_lines) < 2:
+        return density_v
+    m = twist(ctx)
+    m_row = (1 - t) * m[k] + t * m[k + 1]
+    gaps = np.diff(u_lines)
+    du = np.maximum(np.concatenate([[gaps[0]], gaps]), np.concatenate([gaps, [gaps[-1]]]))
+    return np.maximum(density_v, m_row * du[:, None] / (8.0 * share * eps))

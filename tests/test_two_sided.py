@@ -283,3 +283,23 @@ def test_row_offset_sign_centres_the_interpolation_error_of_a_row_triangle():
     want = (err.min() + err.max()) / (err.max() - err.min())
     got = two_sided.row_offset_sign(np.array(kr), np.array(ka), np.array(kmax), stretch)
     assert abs(float(got) - want) <= 0.01
+
+
+def test_twist_of_polar_coordinates_closed_form():
+    """The plane in polar coordinates S(u, v) = v (cos u, sin u, 0): S_uv = (-sin u, cos u, 0),
+    tangential, of length 1 everywhere, also at the pole v = 0 where the normal is
+    undefined; the row limit then follows dv <= 8 share eps / (|S_uv| du)."""
+    from types import SimpleNamespace
+
+    u = np.linspace(0, 2 * np.pi, 65)
+    v = np.linspace(0, 1, 33)
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    pts = np.stack([vv * np.cos(uu), vv * np.sin(uu), np.zeros_like(uu)], -1)
+    ctx = SimpleNamespace(pts=pts, u_fine=u, v_fine=v)
+    m = two_sided.twist(ctx)
+    np.testing.assert_allclose(m, np.ones_like(m), rtol=2e-3)
+    lines = np.array([0.0, 0.1, 0.3])
+    k = np.array([0, 1, 4])
+    t = np.zeros((3, 1))
+    dens = two_sided.limit_by_twist(np.zeros((3, 33)), lines, k, t, ctx, 0.01, 0.5)
+    np.testing.assert_allclose(dens[:, 5], np.array([0.1, 0.2, 0.2]) / (8 * 0.5 * 0.01), rtol=2e-3)
