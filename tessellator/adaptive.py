@@ -1173,9 +1173,10 @@ def adaptive_rows(
                 continue
             if not np.all(mesh.bounds <= eps):
                 continue
-            if two_sided and _two_sided.has_flat_triangles(mesh.vertices, mesh.faces):
-                # rows zipped into a flat pole: kept only if no candidate is free of it
-                flat = flat or (mesh, flip)
+            if two_sided and _two_sided.has_poor_triangles(mesh.vertices, mesh.faces):
+                # collinear or sliver triangles: kept only if no candidate is free of them
+                if flat is None or len(mesh.faces) < len(flat[0].faces):
+                    flat = (mesh, flip)
                 continue
             if best is None or len(mesh.faces) < len(best[0].faces):
                 best = (mesh, flip)

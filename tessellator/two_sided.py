@@ -76,9 +76,10 @@ meshes only; none of it is part of the certificate, every piece is proven as bef
   directions are built and the smallest certified mesh is kept
   (:data:`BOTH_DIRECTIONS`): the refinement after the first proofs reacts to these
   erratically;
-* :func:`share_at_poles` and :func:`has_flat_triangles`: rows running into a pole give
+* :func:`share_at_poles` and :func:`has_poor_triangles`: rows running into a pole give
   every copy of it one position, and a candidate with collinear triangles (rows zipped
-  into a flat pole) is kept only if no other is free of them.
+  into a flat pole) or angles below :data:`MIN_ANGLE_DEG` is kept only if no other is
+  free of them.
 
 Measured (unit sphere, ``tessellate(sphere(), eps, two_sided=True)``): 112 / 256 / 576 /
 1,152 / 2,752 triangles at eps 0.05 / 0.02 / 0.01 / 0.005 / 0.002, i.e. 1.20 / 1.07 /
@@ -223,6 +224,35 @@ def share_at_poles(
         if len(ends) > 1 and np.ptp(points[ends], axis=0).max() <= 1e-12 * scale:
             normals[ends] = normals[ends[0]]
             delta[ends] = delta[ends[0]]
+
+
+#: a candidate mesh with a triangle of three distinct corners and a smaller angle (degrees)
+#: is kept only if no candidate is free of such triangles (slivers are bad contact planes)
+MIN_ANGLE_DEG = 5.0
+
+
+def has_poor_triangles(vertices: np.ndarray, faces: np.ndarray) -> bool:
+    """True if some triangle with three distinct corners has an angle below
+    :data:`MIN_ANGLE_DEG` or no area (:func:`has_flat_triangles`).
+
+    vertices : (n, 3); faces : (m, 3). Triangles with two coincident corners (copies of
+    a pole, dropped by the weld) do not count.
+    """
+    if has_flat_triangles(vertices, faces):
+        return True
+    p = vertices[faces]
+    e = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 1], p[:, 0] - p[:, 2]], 1)
+    length = np.linalg.norm(e, axis=2)
+    distinct = length.min(axis=1) > 1e-12 * length.max(axis=1)
+    if not distinct.any():
+        return False
+    e, length = e[distinct], length[distinct]
+    # angle at each corner between the two edges leaving it
+    cos = [
+        -np.einsum("ij,ij->i", e[:, (k + 2) % 3], e[:, k]) / (length[:, (k + 2) % 3] * length[:, k])
+        for k in range(3)
+    ]
+    return bool(np.max(cos) > np.cos(np.radians(MIN_ANGLE_DEG)))
 
 
 def has_flat_triangles(vertices: np.ndarray, faces: np.ndarray) -> bool:

@@ -44,6 +44,8 @@ def test_study_shapes_two_sided_measured_within_bound_within_eps(name, eps):
     assert tm.is_watertight and tm.is_winding_consistent
     assert tm.euler_number == (0 if name == "torus" else 2)
     assert mesh.stats["degenerate_triangles"] == 0
+    # no slivers (a candidate with one is kept only if every candidate has one)
+    assert mesh.stats["min_angle_deg"] >= 5.0
 
 
 @pytest.mark.parametrize("name", ["bicubic", "rational53", "unclamped"])
@@ -215,6 +217,13 @@ def test_pole_copies_share_one_offset_in_both_row_directions():
         top = rm.vertices[rm.params[:, 0] == 0.0]  # u = 0: the north pole, every copy
         assert len(top) >= 1 and np.ptp(top, axis=0).max() == 0.0
         assert top[0, 2] >= 1.0 + 0.4 * 0.01  # moved outwards, off the surface
+
+
+def test_sliver_detector():
+    v = np.array([[0, 0, 0], [1, 0, 0], [0.5, 0.04, 0], [0.5, 0.5, 0], [0, 0, 0.0]])
+    assert two_sided.has_poor_triangles(v, np.array([[0, 1, 2]]))  # about 4.6 degrees
+    assert not two_sided.has_poor_triangles(v, np.array([[0, 1, 3]]))
+    assert not two_sided.has_poor_triangles(v, np.array([[0, 4, 1]]))  # pole copies
 
 
 def test_flat_triangle_detector():
