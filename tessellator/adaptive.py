@@ -59,6 +59,7 @@ import numba as nb
 import numpy as np
 
 from tessellator import two_sided
+from tessellator import two_sided as _two_sided  # where a parameter shadows the name
 from tessellator.basis import basis_derivatives, find_spans
 from tessellator.bezier_eval import patch_first_derivatives, patch_normals, patch_points
 from tessellator.certify import fan_bounds, triangle_bounds
@@ -99,6 +100,7 @@ class RowMesh:
     # what an incremental update starts from (builder orientation, see incremental.py):
     structure: tuple | None = None  # (u_lines, rows, collapsed)
     proofs: tuple | None = None  # (keys, bounds, patch_u, patch_v, hashes) of every piece
+    offset: float = 0.0  # two-sided vertex offset / (eps sigma) it was built with (0: one-sided)
 
 
 class OverBudget(Exception):
@@ -543,7 +545,10 @@ class _Context:
     def sigma(self) -> np.ndarray:
         """Two-sided offset side ``sigma`` on the fine grid (:func:`two_sided.offset_sign`)."""
         if getattr(self, "_sigma", None) is None:
-            self._sigma = two_sided.offset_sign(self.k1, self.k2, self._ok)
+            if two_sided.ROW_MODEL:
+                self._sigma = two_sided.context_offset_sign(self, MAX_STRETCH)
+            else:
+                self._sigma = two_sided.offset_sign(self.k1, self.k2, self._ok)
         return self._sigma
 
     @property
@@ -664,8 +669,18 @@ class _RowBuilder:
         two_sided: bool = False,
         pinned: bool = False,
         threads: int | None = None,
+        offset: float | None = None,
+        geodesic: float | None = None,
+        grow: bool = False,
+        twist: bool = False,
     ):
         self.ctx = ctx
+        # two-sided vertex offset as a fraction of eps sigma (None: two_sided.OFFSET) and
+        # the share of eps for parameter lines' in-plane bulge (None: two_sided.GEODESIC)
+        self.offset = (_two_sided.OFFSET if offset is None else offset) if two_sided else 0.0
+        self.geodesic = _two_sided.GEODESIC if geodesic is None else geodesic
+        self.grow = grow and two_sided  # two-sided: the calibration may also enlarge sizes
+        self.twist = twist and two_sided  # two-sided: rows limited by the diagonals' twist
         self.threads = threads  # numba threads of the proof kernel (None: numba's setting)
         self.two_sided = two_sided
         self.pinned = pinned  # two-sided: boundary vertices stay on the surface
@@ -692,9 +707,11 @@ class _RowBuilder:
             self.corr_u,
             self.corr_v,
             sigma,
-            two_sided.OFFSET if self.two_sided else 0.0,
+            self.offset,
             MAX_STRETCH,
         )
+        if self.two_sided:  # two-sided only: one-sided sizes unchanged
+            h_u, h_v = two_sided.limit_by_geodesic_curvature(h_u, h_v, c, self.eps, self.geodesic)
         h_u = _grade(h_u, c.du_len, c.dv_len, GRADATION, c.closed_v)
         h_v = _grade(h_v, c.du_len, c.dv_len, GRADATION, c.closed_v)
         return h_u, h_v
@@ -717,10 +734,16 @@ class _RowBuilder:
         sqrt_g = (1 - t) * c.sqrt_g[k] + t * c.sqrt_g[k + 1]
         hv = np.minimum(h_v[k], h_v[k + 1])
         density_v = sqrt_g / np.maximum(hv, 1e-300)
+        if self.twist:  # two-sided only: one-sided rows unchanged
+            density_v = two_sided.limit_by_twist(
+                density_v, u_lines, k, t, c, self.eps, self.geodesic
+            )
         rows = [
             self.v_breaks.copy() if col else _equidistribute(c.v_fine, dens, self.v_breaks, 1.0)
             for col, dens in zip(collapsed, density_v, strict=True)
         ]
+        if self.two_sided and two_sided.STAGGER:  # two-sided only: one-sided rows unchanged
+            two_sided.stagger_rows(rows, self.v_breaks, collapsed)
         # points another patch put on this patch's first / last row
         for side, index in (("u0", 0), ("u1", -1)):
             if side in self.forced and not collapsed[index]:
@@ -759,11 +782,12 @@ class _RowBuilder:
         keep = np.isin(uv[:, 0], c.creases_u) | np.isin(uv[:, 1], c.creases_v)
         if self.pinned:
             keep |= (uv[:, 0] == u0) | (uv[:, 0] == u1) | (uv[:, 1] == v0) | (uv[:, 1] == v1)
-        delta = np.where(keep, 0.0, two_sided.OFFSET * self.eps * sigma)
+        delta = np.where(keep, 0.0, self.offset * self.eps * sigma)
         n = patch_normals(self.patches, uv, s.domain_u, s.domain_v)
         for r in np.nonzero(collapsed)[0]:  # every copy of a pole: one normal, one offset
             n[offsets[r] : offsets[r + 1]] = n[offsets[r]]
             delta[offsets[r] : offsets[r + 1]] = delta[offsets[r]]
+        two_sided.share_at_poles(xyz, n, delta, offsets, c.scale)  # rows running into a pole
         # copies across a closed seam take the first copy's normal and offset: identical
         # positions even where the seam is a crease (the normal differs on its two sides)
         if c.closed_v:
@@ -873,6 +897,7 @@ class _RowBuilder:
                     xyz,
                     (u_lines, rows, collapsed),
                     cache,
+                    self.offset,
                 )
             rounds += 1
             along, row_of_edge, edge_v = _row_edges(u_lines, params, xyz, faces[bad], strip[bad])
@@ -906,7 +931,10 @@ class _RowBuilder:
         d = self._delta[faces[pick]].mean(axis=1) if self.two_sided else 0.0
         ratio = float(np.quantile((bounds + d) / (self.eps + d), CALIBRATION_QUANTILE))
         if ratio <= 1.0:
-            return False
+            if not (self.grow and ratio * CALIBRATION_MARGIN < _two_sided.GROW_BELOW):
+                return False
+            self.radius /= math.sqrt(ratio * CALIBRATION_MARGIN)
+            return True
         self.radius /= math.sqrt(ratio) * CALIBRATION_MARGIN
         return True
 
@@ -1119,13 +1147,24 @@ def adaptive_rows(
         order = [transposed]
     best: tuple[RowMesh, bool] | None = None
     over: OverBudget | None = None
+    flat: tuple[RowMesh, bool] | None = None
     for flip in order:
-        for fill in FILL_FACTORS:
+        for fill, offset, geodesic, grow, twist in _candidates(two_sided):
             # a candidate is abandoned as soon as it cannot beat the best one so far
             limit = max_triangles if best is None else min(max_triangles, len(best[0].faces))
             try:
                 builder = _RowBuilder(
-                    context(flip), eps, fill, sides(flip), two_sided, pinned, threads
+                    context(flip),
+                    eps,
+                    fill,
+                    sides(flip),
+                    two_sided,
+                    pinned,
+                    threads,
+                    offset,
+                    geodesic,
+                    grow,
+                    twist,
                 )
                 mesh = builder.build(limit)
             except OverBudget as exc:
@@ -1134,10 +1173,16 @@ def adaptive_rows(
                 continue
             if not np.all(mesh.bounds <= eps):
                 continue
+            if two_sided and _two_sided.has_poor_triangles(mesh.vertices, mesh.faces):
+                # collinear or sliver triangles: kept only if no candidate is free of them
+                if flat is None or len(mesh.faces) < len(flat[0].faces):
+                    flat = (mesh, flip)
+                continue
             if best is None or len(mesh.faces) < len(best[0].faces):
                 best = (mesh, flip)
-        if best is not None:
+        if best is not None and not (two_sided and _two_sided.BOTH_DIRECTIONS):
             break
+    best = best or flat
     if best is None:
         raise over if over is not None else NotConverged(max_triangles + 1)
     mesh, flip = best
@@ -1145,6 +1190,16 @@ def adaptive_rows(
         mesh.params = mesh.params[:, ::-1].copy()
         mesh.faces = mesh.faces[:, [0, 2, 1]].copy()
     return mesh, flip
+
+
+def _candidates(two_sided: bool) -> list[tuple]:
+    """(fill, two-sided offset, geodesic share, grow, twist) of every candidate mesh of
+    one row direction; one-sided: the fill factors alone, two-sided: each also with
+    every (offset, geodesic, grow, twist) of :data:`two_sided.CANDIDATES` (the proofs
+    decide which needs fewer triangles)."""
+    if not two_sided:
+        return [(fill, None, None, False, False) for fill in FILL_FACTORS]
+    return [(fill, *pair) for fill in FILL_FACTORS for pair in _two_sided.CANDIDATES]
 
 
 def refine_previous(
@@ -1173,7 +1228,9 @@ def refine_previous(
     keep = ~chg[pu, pv]
     cache = (keys[keep], bounds[keep], pu[keep], pv[keep], hashes[keep])
     u_lines, rows, collapsed = previous.structure
-    builder = _RowBuilder(surface_context(s), eps, previous.fill, None, two_sided, pinned, threads)
+    builder = _RowBuilder(
+        surface_context(s), eps, previous.fill, None, two_sided, pinned, threads, previous.offset
+    )
     mesh = builder.build(max_triangles, start=(u_lines, list(rows), collapsed), cache=cache)
     return _proven_in_surface_order(mesh, eps, flip)
 
@@ -1341,7 +1398,9 @@ def with_forced(
     if ctx.closed_u and len(rows) > 1:  # the seam's two copies stay identical
         both = np.union1d(rows[0], rows[-1])
         rows[0], rows[-1] = both, both.copy()
-    builder = _RowBuilder(ctx, eps, previous.fill, side, two_sided, pinned, threads)
+    builder = _RowBuilder(
+        ctx, eps, previous.fill, side, two_sided, pinned, threads, previous.offset
+    )
     mesh = builder.build(max_triangles, start=(u_lines, rows, collapsed), cache=previous.proofs)
     return _proven_in_surface_order(mesh, eps, flip)
 

@@ -51,18 +51,60 @@ conform. Normals are the exact surface normals at each vertex's parameters
 the normal ``S_u x S_v``): +1 / -1 where both bend the same way (the chord lies
 on the side the surface bends towards, the offset goes the other way), 0 on
 saddles with ``k1 = -k2`` and on flat pieces. It only places vertices; the
-bound is always the proof's.
+bound is always the proof's. With :data:`ROW_MODEL` (the default) sigma comes from
+the interpolation error of the placement's row triangle instead
+(:func:`row_offset_sign`): the same +-1 on bowls and cylinders, but about -+1/3 on a
+symmetric saddle, signed by the curvature along the row (the row edge's sag dominates),
+where the formula above gives 0; on the torus's inner half it even flips the side.
+
+Placement for the wider band (:mod:`tessellator.adaptive` calls these for two-sided
+meshes only; none of it is part of the certificate, every piece is proven as before):
+
+* sizes grow by ``sqrt(1 + offset |sigma|)`` (a straddling piece may sag that much more);
+* :func:`stagger_rows`: every other row shifted by half a step, so strips zip into
+  near-equilateral triangles rather than split quads (about 1.3x the area per
+  triangle at the same sag);
+* :func:`limit_by_geodesic_curvature`: sizes capped so a mesh edge's in-plane bulge
+  ``h^2 kappa_g / 8`` (kappa_g: geodesic curvature of the parameter line it follows)
+  stays within a share of eps. The proof pairs each parameter triangle with its flat
+  triangle, so that bulge counts as error even where the surface is flat (rings next
+  to a pole, the rim of the bullet's base disk); with two-sided sizes it is what
+  fails first there, and the refinement that follows is wasteful;
+* :func:`limit_by_twist`: rows next to a pole that rows run into get points close to
+  it (a zipper diagonal there curves within the surface by ``h_v dphi / 4``);
+* :data:`CANDIDATES` (offset, bulge share, growing calibration, twist) x both row
+  directions are built and the smallest certified mesh is kept
+  (:data:`BOTH_DIRECTIONS`): the refinement after the first proofs reacts to these
+  erratically;
+* :func:`share_at_poles` and :func:`has_poor_triangles`: rows running into a pole give
+  every copy of it one position, and a candidate with collinear triangles (rows zipped
+  into a flat pole) or angles below :data:`MIN_ANGLE_DEG` is kept only if no other is
+  free of them.
+
+Measured (unit sphere, ``tessellate(sphere(), eps, two_sided=True)``): 112 / 256 / 576 /
+1,152 / 2,752 triangles at eps 0.05 / 0.02 / 0.01 / 0.005 / 0.002, i.e. 1.20 / 1.07 /
+1.20 / 1.20 / 1.14 times the inscribed lower bound ``4 pi / Omega_eq`` (the test
+checks <= 1.5 with the meter).
 """
 
 from __future__ import annotations
+
+from functools import lru_cache
 
 import numpy as np
 
 #: vertex offset as a fraction of eps (the proof needs room: every bound is >= the offset,
 #: and near a vertex the tangential part of ``S - L o psi`` adds to it). Measured on the
 #: study's four shapes at eps 0.01 and 0.002 (total triangles, one-sided 33,174): 0.8 ->
-#: 35,150, 0.6 -> 31,914, 0.5 -> 29,922, 0.4 -> 31,246, 0.3 -> 30,872.
+#: 35,150, 0.6 -> 31,914, 0.5 -> 29,922, 0.4 -> 31,246, 0.3 -> 30,872 (before staggered
+#: rows; now the default where no candidate sets one, :data:`CANDIDATES` try 0.5 and 0.65).
 OFFSET = 0.5
+#: stagger every other row by half a step (:func:`stagger_rows`; two-sided placement only)
+STAGGER = True
+#: build both row directions and keep the smaller certified mesh (one-sided meshes build
+#: the direction whose first placement is smaller; two-sided ones often prove better in
+#: the other: on the unit sphere the meridian rows beat the latitude rings at eps <= 0.02)
+BOTH_DIRECTIONS = True
 
 
 def offset_sign(k1: np.ndarray, k2: np.ndarray, defined: np.ndarray) -> np.ndarray:
@@ -75,12 +117,21 @@ def offset_sign(k1: np.ndarray, k2: np.ndarray, defined: np.ndarray) -> np.ndarr
     scale = float(total.max()) if total.size else 0.0
     flat = total <= 1e-9 * scale + 1e-300
     sigma = np.where(flat | ~defined, 0.0, -(k1 + k2) / np.where(flat, 1.0, total))
+    _fill_collapsed(sigma, defined)
+    _fill_collapsed(sigma.T, defined.T)
+    return sigma
+
+
+def _fill_collapsed(sigma: np.ndarray, defined: np.ndarray) -> None:
+    """Rows of ``sigma`` with no defined sample take the mean of the nearest row with
+    some (in place). A pole is a collapsed row in one orientation and a collapsed
+    column in the other; without this a pole's 0 would pull the offset of every
+    triangle around it to about a third of the others'."""
     good_rows = np.nonzero(defined.any(axis=1))[0]
     if good_rows.size:
         for i in np.nonzero(~defined.any(axis=1))[0]:
             nearest = good_rows[np.argmin(np.abs(good_rows - i))]
             sigma[i, :] = sigma[nearest, defined[nearest]].mean()
-    return sigma
 
 
 def interpolate(grid: np.ndarray, u_fine: np.ndarray, v_fine: np.ndarray, uv: np.ndarray):
@@ -126,3 +177,325 @@ def crease_values(surface, direction: str) -> np.ndarray:
         if np.any(np.linalg.norm(sides[0] - sides[1], axis=1)[ok] > 1e-4):
             out.append(x)
     return np.asarray(out, float)
+
+
+def stagger_rows(rows: list[np.ndarray], breaks: np.ndarray, collapsed: np.ndarray) -> None:
+    """Shift every odd interior row by half a step, in place (staggered rows).
+
+    rows : list of (k_i,) sorted v-values, each containing every break; breaks : (b,)
+    the v-knots; collapsed : (len(rows),) bool, poles (left alone).
+
+    Rows placed independently by the same density put their points side by side, and
+    the zipper then splits quads into right triangles, whose circumradius (what the
+    sag of a curved piece grows with) is half the quad's diagonal. With every other
+    row shifted by half a step the strips zip into near-isosceles triangles, about
+    equilateral where the metric's strip height and row spacing are: about 1.3 times
+    the area per triangle at the same sag. A shifted row keeps its breaks (knot lines
+    stay mesh edges), so each knot interval gets one more point; intervals with a
+    single step are kept (shifting would double them). The first and last rows are
+    never shifted (patch boundaries, seams, forced vertices). Placement only: every
+    piece is proven as before.
+    """
+    for i in range(1, len(rows) - 1, 2):
+        if collapsed[i]:
+            continue
+        r = rows[i]
+        mids = 0.5 * (r[1:] + r[:-1])
+        interval = np.searchsorted(breaks, mids)
+        steps = np.bincount(interval, minlength=len(breaks) + 1)
+        single = steps[interval] < 2
+        rows[i] = np.union1d(breaks, mids[~single])
+
+
+def share_at_poles(
+    points: np.ndarray, normals: np.ndarray, delta: np.ndarray, offsets: np.ndarray, scale: float
+) -> None:
+    """Give every copy of a pole at the row ends one normal and one offset, in place.
+
+    points : (n, 3) surface points of the row vertices (before the offset); normals :
+    (n, 3); delta : (n,); offsets : (rows + 1,) start of each row in them.
+
+    With rows running *into* a pole (the other orientation has a collapsed row there),
+    the first (or last) point of every row is the same surface point; its normal is
+    taken at a parameter nudged off the pole (:func:`tessellator.bezier_eval.patch_normals`),
+    which differs from row to row by about 1e-7, so the moved copies would not weld.
+    """
+    for ends in (offsets[:-1], offsets[1:] - 1):
+        if len(ends) > 1 and np.ptp(points[ends], axis=0).max() <= 1e-12 * scale:
+            normals[ends] = normals[ends[0]]
+            delta[ends] = delta[ends[0]]
+
+
+#: a candidate mesh with a triangle of three distinct corners and a smaller angle (degrees)
+#: is kept only if no candidate is free of such triangles (slivers are bad contact planes)
+MIN_ANGLE_DEG = 5.0
+
+
+def has_poor_triangles(vertices: np.ndarray, faces: np.ndarray) -> bool:
+    """True if some triangle with three distinct corners has an angle below
+    :data:`MIN_ANGLE_DEG` or no area (:func:`has_flat_triangles`).
+
+    vertices : (n, 3); faces : (m, 3). Triangles with two coincident corners (copies of
+    a pole, dropped by the weld) do not count.
+    """
+    if has_flat_triangles(vertices, faces):
+        return True
+    p = vertices[faces]
+    e = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 1], p[:, 0] - p[:, 2]], 1)
+    length = np.linalg.norm(e, axis=2)
+    distinct = length.min(axis=1) > 1e-12 * length.max(axis=1)
+    if not distinct.any():
+        return False
+    e, length = e[distinct], length[distinct]
+    # angle at each corner between the two edges leaving it
+    cos = [
+        -np.einsum("ij,ij->i", e[:, (k + 2) % 3], e[:, k]) / (length[:, (k + 2) % 3] * length[:, k])
+        for k in range(3)
+    ]
+    return bool(np.max(cos) > np.cos(np.radians(MIN_ANGLE_DEG)))
+
+
+def has_flat_triangles(vertices: np.ndarray, faces: np.ndarray) -> bool:
+    """True if some triangle with three distinct corners has (almost) no area.
+
+    vertices : (n, 3); faces : (m, 3). Rows running into a pole on a flat piece (the
+    base disk of the bullet) can zip two points of one row with the pole, which lies on
+    that row's straight line: a triangle of three collinear corners, which has no
+    normal (a haptic contact plane needs one). Triangles with two coincident corners
+    (two copies of the pole) are dropped by the weld and do not count. Same test as
+    :func:`tessellator.mesh.triangle_quality`'s degenerate count (area^2 against
+    1e-12 of the longest edge^2).
+    """
+    p = vertices[faces]
+    e = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 1], p[:, 0] - p[:, 2]], 1)
+    length2 = np.einsum("tij,tij->ti", e, e)
+    area2 = np.linalg.norm(np.cross(e[:, 0], -e[:, 2]), axis=1)
+    longest2 = length2.max(axis=1)
+    distinct = length2.min(axis=1) > 1e-24 * longest2
+    return bool(np.any(distinct & (area2 <= 1e-12 * longest2)))
+
+
+def line_curvatures(
+    pts: np.ndarray, t_fine: np.ndarray, breaks: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Geodesic and normal curvature of the parameter lines along axis 1 of ``pts``.
+
+    pts : (nu, nv, 3) surface points on the fine grid, the lines run along axis 1 at
+    parameters t_fine (nv,), which contain the knots ``breaks``. Returns ``(kappa_g,
+    kappa_n)``, both (nu, nv): the discrete curvature vector (turn of the unit tangent
+    over the mean step) split into its part along the surface normal (kappa_n, signed
+    along ``S_u x S_v`` estimated from the grid, the sign convention of the principal
+    curvatures) and the length of the rest (kappa_g); 0 where the line collapses. At a
+    knot the neighbour of smaller geodesic curvature is taken (the line may kink there;
+    a kink is no curvature of either side).
+    """
+    d = np.diff(pts, axis=1)  # (nu, nv - 1, 3)
+    length = np.linalg.norm(d, axis=2)
+    tiny = length <= 1e-12 * (length.max() + 1e-300)
+    unit = d / np.where(tiny, 1.0, length)[..., None]
+    step = np.maximum(length[:, 1:] + length[:, :-1], 1e-300)[..., None]
+    k = 2 * (unit[:, 1:] - unit[:, :-1]) / step
+    across = np.gradient(pts, axis=0)[:, 1:-1]
+    n = np.cross(across, unit[:, 1:] + unit[:, :-1])
+    n_len = np.linalg.norm(n, axis=2)
+    n = n / np.where(n_len > 0, n_len, 1.0)[..., None]
+    kn = np.einsum("ijk,ijk->ij", k, n)
+    kg = np.linalg.norm(k - kn[..., None] * n, axis=2)
+    bad = tiny[:, 1:] | tiny[:, :-1] | (n_len <= 0)
+    kg[bad], kn[bad] = 0.0, 0.0
+    out_g, out_n = np.zeros(pts.shape[:2]), np.zeros(pts.shape[:2])
+    out_g[:, 1:-1], out_n[:, 1:-1] = kg, kn
+    for out in (out_g, out_n):
+        out[:, 0], out[:, -1] = out[:, 1], out[:, -2]
+    for b in np.nonzero(np.isin(t_fine, breaks))[0]:
+        if 0 < b < len(t_fine) - 1:
+            side = np.where(out_g[:, b - 1] <= out_g[:, b + 1], b - 1, b + 1)
+            rows = np.arange(len(side))
+            out_g[:, b], out_n[:, b] = out_g[rows, side], out_n[rows, side]
+    return out_g, out_n
+
+
+def geodesic_curvatures(pts: np.ndarray, t_fine: np.ndarray, breaks: np.ndarray) -> np.ndarray:
+    """Geodesic curvature of the parameter lines along axis 1 of ``pts`` (nu, nv); see
+    :func:`line_curvatures`."""
+    return line_curvatures(pts, t_fine, breaks)[0]
+
+
+@lru_cache(maxsize=1)
+def _row_triangle_errors(n: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    """Interpolation errors of ``X^2 / 2`` and ``Y^2 / 2`` over an equilateral triangle
+    (circumradius 1) with one edge along X, at barycentric lattice points; (m,) each.
+
+    A row triangle of the placement is about equilateral in the metric with an edge
+    along its row (X), both up and down (a reflection in X leaves both errors alone).
+    """
+    g = np.arange(n + 1) / n
+    bary = np.array([(a, b, 1 - a - b) for a in g for b in g if a + b <= 1 + 1e-12])
+    ang = np.radians([90.0, 210.0, 330.0])
+    corners = np.stack([np.cos(ang), np.sin(ang)], 1)
+    p = bary @ corners
+    return (
+        p[:, 0] ** 2 / 2 - bary @ (corners[:, 0] ** 2 / 2),
+        p[:, 1] ** 2 / 2 - bary @ (corners[:, 1] ** 2 / 2),
+    )
+
+
+def row_offset_sign(
+    k_row: np.ndarray, k_across: np.ndarray, kmax: np.ndarray, stretch: float
+) -> np.ndarray:
+    """``sigma = centre / half-width`` of a row triangle's interpolation error, any shape.
+
+    k_row, k_across : normal curvatures along the row and across it (signed along the
+    normal), kmax : the largest principal curvature magnitude, all (...); stretch : the
+    placement's MAX_STRETCH. In the placement metric (``|k| + kmax / stretch^2`` per
+    direction) the surface is ``(A X^2 + B Y^2) / 2`` over an equilateral triangle, with
+    ``A = k_row / (|k_row| + kmax / stretch^2)`` and B likewise; its interpolation error
+    ranges over ``[lo, hi]`` (:func:`_row_triangle_errors`). Moving the vertices by the
+    centre ``(lo + hi) / 2`` leaves ``(hi - lo) / 2`` of the one-sided ``max(-lo, hi)``:
+    with ``delta = offset eps sigma`` the sizes may grow by ``1 + offset |sigma|`` in
+    area, exactly the placement's rule. +-1 where both bend the same way or one is flat
+    (as :func:`offset_sign`), but about -+1/3 on a symmetric saddle (0 there in
+    :func:`offset_sign`), with the sign of the row's own curvature: the row edge's sag
+    dominates a row triangle's error.
+    """
+    e_x, e_y = _row_triangle_errors()
+    floor = kmax / stretch**2
+    a = k_row / np.maximum(np.abs(k_row) + floor, 1e-300)
+    b = k_across / np.maximum(np.abs(k_across) + floor, 1e-300)
+    flat = np.ravel
+    err = flat(a)[:, None] * e_x[None, :] + flat(b)[:, None] * e_y[None, :]
+    lo, hi = err.min(axis=1), err.max(axis=1)
+    half = (hi - lo) / 2
+    sigma = np.where(half > 1e-12, (lo + hi) / 2 / np.where(half > 1e-12, half, 1.0), 0.0)
+    return np.clip(sigma, -1.0, 1.0).reshape(np.shape(k_row))
+
+
+def context_offset_sign(ctx, stretch: float) -> np.ndarray:
+    """:func:`row_offset_sign` on a placement context's fine grid (rows along v), with
+    poles filled as in :func:`offset_sign`; (nu, nv). Only used when
+    :data:`ROW_MODEL` is set."""
+    _, k_row = line_curvatures(ctx.pts, ctx.v_fine, ctx.v_breaks)
+    k_across = ctx.k1 + ctx.k2 - k_row  # normal curvatures of orthogonal directions add up
+    kmax = np.maximum(np.abs(ctx.k1), np.abs(ctx.k2))
+    defined = ctx._ok
+    sigma = np.where(defined, row_offset_sign(k_row, k_across, kmax, stretch), 0.0)
+    _fill_collapsed(sigma, defined)
+    _fill_collapsed(sigma.T, defined.T)
+    return sigma
+
+
+#: offset side from the row-triangle error model (:func:`row_offset_sign`) instead of the
+#: principal curvatures alone (:func:`offset_sign`)
+ROW_MODEL = True
+
+
+#: default share of eps a parameter line's in-plane bulge may take (0: no limit;
+#: :data:`CANDIDATES` sets it per candidate). The proof pairs
+#: each parameter triangle with its flat triangle, so a mesh edge whose parameter line
+#: curves *within* the surface (rings near a pole, the rim of a flat disk) costs its
+#: bulge ``h^2 kappa_g / 8`` even where the surface is flat; two-sided sizes are larger,
+#: so this is what first fails near poles without the limit.
+GEODESIC = 0.0
+
+
+def limit_by_geodesic_curvature(h_u, h_v, ctx, eps: float, share: float = GEODESIC):
+    """Sizes (h_u, h_v) on the fine grid capped so ``h^2 kappa_g / 8 <= share eps``.
+
+    h_u (across rows: the u-lines' spacing, bounded by the curvature of the lines
+    along u) and h_v (along rows, by the curvature of the rows). Placement only.
+    """
+    if share <= 0:
+        return h_u, h_v
+    key = "_geodesic_curvatures"
+    kg = getattr(ctx, key, None)
+    if kg is None:
+        kg_v = geodesic_curvatures(ctx.pts, ctx.v_fine, ctx.v_breaks)
+        kg_u = geodesic_curvatures(ctx.pts.transpose(1, 0, 2), ctx.u_fine, ctx.u_breaks).T
+        kg = (kg_u, kg_v)
+        setattr(ctx, key, kg)
+    kg_u, kg_v = kg
+    limit = 8.0 * share * eps
+    cap_u = np.sqrt(limit / np.maximum(kg_u, 1e-300))
+    cap_v = np.sqrt(limit / np.maximum(kg_v, 1e-300))
+    return np.minimum(h_u, cap_u), np.minimum(h_v, cap_v)
+
+
+#: (offset, geodesic share, grow, twist) of the two-sided candidates tried per row
+#: direction (each certified; the smallest mesh is kept); grow: the first calibration
+#: may also enlarge the sizes (when the median proven-to-planned sag ratio is below
+#: :data:`GROW_BELOW`), not only shrink them; twist: rows are also limited by the twist
+#: bulge of the zipper's diagonals (:func:`limit_by_twist`, with the geodesic share).
+#: The refinement after the first proofs reacts to all of these erratically (a changed
+#: first placement can double or halve the refinement), so several are tried. Chosen as
+#: the best 4 of 16 combinations (offset {0.5, 0.65, 0.8} x share {0, 0.5} x grow, and
+#: twist for share 0.5) on the study's four shapes at eps 0.05, 0.02, 0.01, 0.005, 0.002
+#: (geometric mean of triangles / one-sided adaptive: 0.634; best single one 0.701): fitted
+#: to the shapes the goal is stated on.
+CANDIDATES = (
+    (0.5, 0.0, True, False),
+    (0.65, 0.0, True, False),
+    (0.65, 0.5, True, False),
+    (0.65, 0.5, True, True),
+)
+#: a growing calibration acts only below this ratio (close to 1 it would only add noise)
+GROW_BELOW = 0.98
+
+
+def twist(ctx) -> np.ndarray:
+    """``|S_uv|`` tangential part on a placement context's fine grid, in parameter units;
+    (nu, nv), kept on the context.
+
+    From the grid's mixed differences; where the normal is undefined (a pole) the
+    nearest defined sample along v is taken (the mixed derivative itself is regular
+    there: at a pole of a surface of revolution it is ``r'(v) phi'(u) e_phi``).
+    """
+    cached = getattr(ctx, "_twist", None)
+    if cached is not None:
+        return cached
+    p = ctx.pts
+    u, v = ctx.u_fine, ctx.v_fine
+    mixed = np.zeros_like(p)
+    du = (u[2:] - u[:-2])[:, None, None]
+    dv = (v[2:] - v[:-2])[None, :, None]
+    mixed[1:-1, 1:-1] = (p[2:, 2:] - p[2:, :-2] - p[:-2, 2:] + p[:-2, :-2]) / (du * dv)
+    for axis in (0, 1):  # edges: copy the neighbouring line
+        idx = [slice(None)] * 3
+        for a, b in ((0, 1), (-1, -2)):
+            idx[axis] = a
+            src = list(idx)
+            src[axis] = b
+            mixed[tuple(idx)] = mixed[tuple(src)]
+    n = np.cross(np.gradient(p, u, axis=0), np.gradient(p, v, axis=1))
+    n_len = np.linalg.norm(n, axis=2)
+    ok = n_len > 1e-12 * (n_len.max() + 1e-300)
+    n = n / np.where(ok, n_len, 1.0)[..., None]
+    tan = mixed - np.einsum("ijk,ijk->ij", mixed, n)[..., None] * n
+    m = np.where(ok, np.linalg.norm(tan, axis=2), np.nan)
+    for row in m:  # undefined samples: nearest defined one along the row
+        bad = np.isnan(row)
+        if bad.any() and not bad.all():
+            good = np.nonzero(~bad)[0]
+            row[bad] = row[good[np.abs(good[None, :] - np.nonzero(bad)[0][:, None]).argmin(1)]]
+    m = np.nan_to_num(m)
+    ctx._twist = m
+    return m
+
+
+def limit_by_twist(density_v, u_lines, k, t, ctx, eps: float, share: float):
+    """Row densities (points per unit v; (rows, nv)) raised so a strip's diagonals bulge
+    by at most ``share eps`` in the tangent plane.
+
+    A zipper diagonal spans ``(du, dv)`` in parameters; its image curves within the
+    surface by ``|S_uv,tan| du dv / 4`` (the twist term of the second derivative along
+    it), which the per-triangle proof pays for. Next to a pole that rows run into it is
+    ``h_v dphi / 4`` (dphi: the angle between neighbouring rows), linear in the step,
+    and no limit on h_u or h_v alone sees it. du is the wider of the row's two strips;
+    so ``dv <= 4 share eps / (|S_uv,tan| du)``. Placement only.
+    """
+    if share <= 0 or len(u_lines) < 2:
+        return density_v
+    m = twist(ctx)
+    m_row = (1 - t) * m[k] + t * m[k + 1]
+    gaps = np.diff(u_lines)
+    du = np.maximum(np.concatenate([[gaps[0]], gaps]), np.concatenate([gaps, [gaps[-1]]]))
+    return np.maximum(density_v, m_row * du[:, None] / (8.0 * share * eps))
