@@ -269,6 +269,66 @@ def _side_values(s: NurbsSurface, params: np.ndarray, side: str) -> np.ndarray:
     return params[params[:, 1] == (v0 if side == "v0" else v1), 0]
 
 
+def _side_net(s: NurbsSurface, side: str) -> tuple[np.ndarray, np.ndarray]:
+    """The homogeneous Bezier nets ``(segments, degree + 1, 4)`` of one boundary side
+    curve of ``s`` and their parameter intervals ``(segments, 2)`` (the side's own
+    parameter: v on the u-sides, u on the v-sides)."""
+    bp = adaptive.surface_patches(s)
+    nets = bp.nets
+    if side == "u0":
+        return nets[0, :, 0], bp.v_intervals
+    if side == "u1":
+        return nets[-1, :, -1], bp.v_intervals
+    if side == "v0":
+        return nets[:, 0, :, 0], bp.u_intervals
+    return nets[:, -1, :, -1], bp.u_intervals
+
+
+def shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tuple]]:
+    """Boundary sides that are *the same curve* on two patches, found exactly.
+
+    Returns ``{(i, side): [(j, side_j, reversed, lo + hi), ...]}``: side ``side`` of
+    patch i and side ``side_j`` of patch j have bitwise identical homogeneous Bezier
+    nets over identical parameter intervals, in the same order (``reversed`` False:
+    parameter t on j is t on i) or in the opposite order (True: t on j is
+    ``lo + hi - t`` on i, with ``lo + hi`` the sum of the interval ends, and the
+    mirrored intervals are checked to be exactly j's). So every point of j's side is
+    the point of i's side at the mapped parameter (exact arithmetic). Sides whose
+    control points all coincide (collapsed, a pole) are never listed: every parameter
+    gives the same point there.
+    """
+    keys: dict[bytes, list[tuple[int, str]]] = {}
+    nets: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
+    for i, s in enumerate(surfaces):
+        for side in SIDES:
+            net, iv = _side_net(s, side)
+            xyz = net[..., :3] / net[..., 3:]
+            if np.ptp(xyz.reshape(-1, 3), axis=0).max() == 0.0:
+                continue  # collapsed
+            net = np.ascontiguousarray(net)
+            nets[(i, side)] = (net, np.ascontiguousarray(iv))
+            keys.setdefault(net.tobytes() + iv.tobytes(), []).append((i, side))
+    out: dict[tuple[int, str], list[tuple]] = {}
+    for (i, side), (net, iv) in nets.items():
+        total = float(iv[0, 0] + iv[-1, 1])
+        mirrored = np.ascontiguousarray((total - iv)[::-1, ::-1])
+        rev = np.ascontiguousarray(net[::-1, ::-1])
+        same = keys.get(net.tobytes() + iv.tobytes(), [])
+        backwards = keys.get(rev.tobytes() + mirrored.tobytes(), [])
+        found = [(j, sj, False, total) for j, sj in same]
+        found += [(j, sj, True, total) for j, sj in backwards]
+        found = [f for f in found if f[0] != i]
+        if found:
+            out[(i, side)] = found
+    return out
+
+
+def _row_set(points: np.ndarray) -> np.ndarray:
+    """Rows of ``points`` (n, 3) as one void scalar each (exact set operations on rows)."""
+    a = np.ascontiguousarray(points, dtype=np.float64)
+    return a.view(np.dtype((np.void, a.dtype.itemsize * 3))).ravel()
+
+
 def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int = 1):
     """Make patches that share boundary curves share their boundary vertices.
 
@@ -281,13 +341,21 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     without T-junctions. Every boundary vertex is looked up once: after the first
     round only the vertices that refitted patches gained are new (the ones seen
     before are in the forced sets already, and refits only add vertices).
+
+    Two shortcuts give the same forced sets without the search: a side that is
+    bitwise the same curve as a side of another patch (:func:`shared_sides`) takes
+    that patch's vertices on it by their parameters (mapped exactly); and a point
+    that is bitwise one of the patch's own boundary vertices is one of its vertices
+    already. Every other point still goes through the search.
     """
     scale = max(s.scale() for s in surfaces)
     tol = WELD_TOLERANCE * scale
+    partners = shared_sides(surfaces)
     forced: list[dict[str, np.ndarray]] = [{} for _ in surfaces]
     boundary: list[np.ndarray] = [np.empty((0, 3))] * len(surfaces)
     new: list[np.ndarray] = [np.empty((0, 3))] * len(surfaces)  # not yet looked up
-    seen: list[set] = [set() for _ in surfaces]
+    new_params: list[np.ndarray] = [np.empty((0, 2))] * len(surfaces)
+    seen: list[np.ndarray] = [_row_set(np.empty((0, 3)))] * len(surfaces)
     fresh = list(range(len(surfaces)))  # patches whose boundary vertices are new
     empty = (np.full(3, np.inf), np.full(3, -np.inf))  # meets no box
     for _ in range(rounds):
@@ -299,27 +367,48 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             # boundary vertices lie on the surface (two-sided meshes of several patches
             # pin them there): the proven positions are the surface points
             boundary[i] = rm.vertices[on]
-            rows = [tuple(x) for x in boundary[i].tolist()]
-            unseen = np.array([x not in seen[i] for x in rows], bool)
-            new[i] = boundary[i][unseen] if len(rows) else boundary[i]
-            seen[i].update(rows)
+            rows = _row_set(boundary[i])
+            unseen = ~np.isin(rows, seen[i])
+            new[i], new_params[i] = boundary[i][unseen], p[on][unseen]
+            seen[i] = np.union1d(seen[i], rows)
         boxes = [(b.min(0) - tol, b.max(0) + tol) if len(b) else empty for b in boundary]
         new_boxes = [(b.min(0) - tol, b.max(0) + tol) if len(b) else empty for b in new]
+        fresh_set = set(fresh)
         rebuild = []
         for i, s in enumerate(surfaces):
             lo, hi = boxes[i]
             near = [
-                new[j]
+                j
                 for j in fresh
                 if j != i and np.all(new_boxes[j][0] <= hi) and np.all(new_boxes[j][1] >= lo)
             ]
-            if not near:
+            exact_sides = {
+                side: [m for m in partners.get((i, side), []) if m[0] in fresh_set]
+                for side in SIDES
+            }
+            if not near and not any(exact_sides.values()):
                 continue
-            others = np.concatenate(near)
             span = max(s.domain_u[1] - s.domain_u[0], s.domain_v[1] - s.domain_v[0])
             grew = False
             for side in SIDES:
-                t = adaptive.boundary_side_params(s, side, others, tol)
+                found = []
+                handled: dict[int, np.ndarray] = {}
+                for j, side_j, reverse, total in exact_sides[side]:
+                    sj = surfaces[j]
+                    mine = _on_side(sj, new_params[j], side_j)
+                    t = _side_param(new_params[j][mine], side_j)
+                    found.append(total - t if reverse else t)
+                    handled[j] = handled.get(j, np.zeros(len(mine), bool)) | mine
+                queries = [new[j][~handled[j]] if j in handled else new[j] for j in near]
+                others = np.concatenate(queries) if queries else np.empty((0, 3))
+                if len(others):  # bitwise own vertices are vertices already
+                    others = others[~np.isin(_row_set(others), seen[i])]
+                if len(others):
+                    found.append(adaptive.boundary_side_params(s, side, others, tol))
+                t = np.concatenate(found) if found else np.empty(0)
+                if t.size:
+                    lo_t, hi_t = s.domain_v if side[0] == "u" else s.domain_u
+                    t = np.clip(t, lo_t, hi_t)
                 have = np.concatenate(
                     [_side_values(s, results[i][0].params, side), forced[i].get(side, np.empty(0))]
                 )
@@ -340,6 +429,18 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             results[i] = r
         fresh = rebuild
     return results
+
+
+def _on_side(s: NurbsSurface, params: np.ndarray, side: str) -> np.ndarray:
+    """(n,) bool: which parameter pairs (n, 2) lie on boundary side ``side`` of ``s``."""
+    (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+    fixed = {"u0": u0, "u1": u1, "v0": v0, "v1": v1}[side]
+    return params[:, 0 if side[0] == "u" else 1] == fixed
+
+
+def _side_param(params: np.ndarray, side: str) -> np.ndarray:
+    """The parameter along side ``side`` of parameter pairs (n, 2) on it."""
+    return params[:, 1] if side[0] == "u" else params[:, 0]
 
 
 def parallel_map(fn: Callable[..., Any], args: list[tuple], threads: int) -> list[Any]:
