@@ -351,13 +351,15 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     scale = max(s.scale() for s in surfaces)
     tol = WELD_TOLERANCE * scale
     partners = shared_sides(surfaces)
+    side_boxes = {
+        (i, side): _side_box(s, side, tol) for i, s in enumerate(surfaces) for side in SIDES
+    }
     forced: list[dict[str, np.ndarray]] = [{} for _ in surfaces]
     boundary: list[np.ndarray] = [np.empty((0, 3))] * len(surfaces)
     new: list[np.ndarray] = [np.empty((0, 3))] * len(surfaces)  # not yet looked up
     new_params: list[np.ndarray] = [np.empty((0, 2))] * len(surfaces)
     seen: list[np.ndarray] = [_row_set(np.empty((0, 3)))] * len(surfaces)
     fresh = list(range(len(surfaces)))  # patches whose boundary vertices are new
-    empty = (np.full(3, np.inf), np.full(3, -np.inf))  # meets no box
     for _ in range(rounds):
         for i in fresh:
             s, rm = surfaces[i], results[i][0]
@@ -371,17 +373,17 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             unseen = ~np.isin(rows, seen[i])
             new[i], new_params[i] = boundary[i][unseen], p[on][unseen]
             seen[i] = np.union1d(seen[i], rows)
-        boxes = [(b.min(0) - tol, b.max(0) + tol) if len(b) else empty for b in boundary]
-        new_boxes = [(b.min(0) - tol, b.max(0) + tol) if len(b) else empty for b in new]
+        boxes = np.array([_box(b, tol) for b in boundary])  # (n, 2, 3)
+        new_boxes = np.array([_box(new[j], tol) for j in fresh])  # (f, 2, 3)
+        meets = np.all(
+            (new_boxes[None, :, 0] <= boxes[:, None, 1])
+            & (new_boxes[None, :, 1] >= boxes[:, None, 0]),
+            axis=2,
+        )  # (n, f): patch i's boundary box meets fresh patch j's new vertices' box
         fresh_set = set(fresh)
         rebuild = []
         for i, s in enumerate(surfaces):
-            lo, hi = boxes[i]
-            near = [
-                j
-                for j in fresh
-                if j != i and np.all(new_boxes[j][0] <= hi) and np.all(new_boxes[j][1] >= lo)
-            ]
+            near = [j for j, m in zip(fresh, meets[i], strict=True) if m and j != i]
             exact_sides = {
                 side: [m for m in partners.get((i, side), []) if m[0] in fresh_set]
                 for side in SIDES
@@ -401,6 +403,9 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
                     handled[j] = handled.get(j, np.zeros(len(mine), bool)) | mine
                 queries = [new[j][~handled[j]] if j in handled else new[j] for j in near]
                 others = np.concatenate(queries) if queries else np.empty((0, 3))
+                if len(others):  # only points in the side's control hull box can be on it
+                    box_lo, box_hi = side_boxes[(i, side)]
+                    others = others[np.all((others >= box_lo) & (others <= box_hi), axis=1)]
                 if len(others):  # bitwise own vertices are vertices already
                     others = others[~np.isin(_row_set(others), seen[i])]
                 if len(others):
@@ -429,6 +434,25 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             results[i] = r
         fresh = rebuild
     return results
+
+
+def _box(points: np.ndarray, tol: float) -> np.ndarray:
+    """(2, 3) bounding box of points (n, 3) grown by ``tol``; one that meets no box if n = 0."""
+    if len(points) == 0:
+        return np.array([np.full(3, np.inf), np.full(3, -np.inf)])
+    return np.array([points.min(0) - tol, points.max(0) + tol])
+
+
+def _side_box(s: NurbsSurface, side: str, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """A box containing boundary side ``side`` of ``s``, grown by ``tol``: the box of its
+    Bezier control points (rational convex hull property; weights > 0), or all of
+    space if some weight is not positive."""
+    net, _ = _side_net(s, side)
+    w = net[..., 3]
+    if np.any(w <= 0):
+        return np.full(3, -np.inf), np.full(3, np.inf)
+    xyz = (net[..., :3] / w[..., None]).reshape(-1, 3)
+    return xyz.min(0) - tol, xyz.max(0) + tol
 
 
 def _on_side(s: NurbsSurface, params: np.ndarray, side: str) -> np.ndarray:
