@@ -6,6 +6,7 @@ written over numpy arrays of parameters instead of one parameter at a time.
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 import scipy.sparse as sp
 
@@ -47,52 +48,69 @@ def basis_derivatives(
         ``ders[j, k, r]`` is the k-th derivative of ``N_{span_j - degree + r}`` at ``params[j]``.
         Derivatives above ``degree`` are zero.
     """
-    p = degree
-    u = np.asarray(params, dtype=np.float64)
-    m = u.shape[0]
-    left = np.empty((m, p + 1))
-    right = np.empty((m, p + 1))
-    ndu = np.empty((m, p + 1, p + 1))
-    ndu[:, 0, 0] = 1.0
-    for j in range(1, p + 1):
-        left[:, j] = u - knots[spans + 1 - j]
-        right[:, j] = knots[spans + j] - u
-        saved = np.zeros(m)
-        for r in range(j):
-            # lower triangle: knot differences, strictly positive on a non-empty span
-            ndu[:, j, r] = right[:, r + 1] + left[:, j - r]
-            temp = ndu[:, r, j - 1] / ndu[:, j, r]
-            ndu[:, r, j] = saved + right[:, r + 1] * temp
-            saved = left[:, j - r] * temp
-        ndu[:, j, j] = saved
+    return _basis_derivatives(
+        np.ascontiguousarray(knots, dtype=np.float64),
+        int(degree),
+        np.ascontiguousarray(spans, dtype=np.int64),
+        np.ascontiguousarray(params, dtype=np.float64),
+        int(order),
+    )
 
+
+@nb.njit(cache=True, nogil=True)
+def _basis_derivatives(knots, p, spans, u, order):  # pragma: no cover - compiled
+    """:func:`basis_derivatives`, one parameter at a time (P&T A2.3 as printed)."""
+    m = u.shape[0]
     ders = np.zeros((m, order + 1, p + 1))
-    ders[:, 0, :] = ndu[:, :, p]
+    left = np.empty(p + 1)
+    right = np.empty(p + 1)
+    ndu = np.empty((p + 1, p + 1))
+    a = np.empty((2, p + 1))
     top = min(order, p)
-    for r in range(p + 1):
-        a = np.zeros((m, 2, p + 1))
-        s1, s2 = 0, 1
-        a[:, 0, 0] = 1.0
+    for t in range(m):
+        x = u[t]
+        span = spans[t]
+        ndu[0, 0] = 1.0
+        for j in range(1, p + 1):
+            left[j] = x - knots[span + 1 - j]
+            right[j] = knots[span + j] - x
+            saved = 0.0
+            for r in range(j):
+                # lower triangle: knot differences, strictly positive on a non-empty span
+                ndu[j, r] = right[r + 1] + left[j - r]
+                temp = ndu[r, j - 1] / ndu[j, r]
+                ndu[r, j] = saved + right[r + 1] * temp
+                saved = left[j - r] * temp
+            ndu[j, j] = saved
+        for r in range(p + 1):
+            ders[t, 0, r] = ndu[r, p]
+        for r in range(p + 1):
+            s1, s2 = 0, 1
+            for c in range(p + 1):
+                a[0, c] = 0.0
+                a[1, c] = 0.0
+            a[0, 0] = 1.0
+            for k in range(1, top + 1):
+                d = 0.0
+                rk, pk = r - k, p - k
+                if r >= k:
+                    a[s2, 0] = a[s1, 0] / ndu[pk + 1, rk]
+                    d = a[s2, 0] * ndu[rk, pk]
+                j1 = 1 if rk >= -1 else -rk
+                j2 = k - 1 if r - 1 <= pk else p - r
+                for j in range(j1, j2 + 1):
+                    a[s2, j] = (a[s1, j] - a[s1, j - 1]) / ndu[pk + 1, rk + j]
+                    d += a[s2, j] * ndu[rk + j, pk]
+                if r <= pk:
+                    a[s2, k] = -a[s1, k - 1] / ndu[pk + 1, r]
+                    d += a[s2, k] * ndu[r, pk]
+                ders[t, k, r] = d
+                s1, s2 = s2, s1
+        factor = float(p)
         for k in range(1, top + 1):
-            d = np.zeros(m)
-            rk, pk = r - k, p - k
-            if r >= k:
-                a[:, s2, 0] = a[:, s1, 0] / ndu[:, pk + 1, rk]
-                d = a[:, s2, 0] * ndu[:, rk, pk]
-            j1 = 1 if rk >= -1 else -rk
-            j2 = k - 1 if r - 1 <= pk else p - r
-            for j in range(j1, j2 + 1):
-                a[:, s2, j] = (a[:, s1, j] - a[:, s1, j - 1]) / ndu[:, pk + 1, rk + j]
-                d = d + a[:, s2, j] * ndu[:, rk + j, pk]
-            if r <= pk:
-                a[:, s2, k] = -a[:, s1, k - 1] / ndu[:, pk + 1, r]
-                d = d + a[:, s2, k] * ndu[:, r, pk]
-            ders[:, k, r] = d
-            s1, s2 = s2, s1
-    factor = float(p)
-    for k in range(1, top + 1):
-        ders[:, k, :] *= factor
-        factor *= p - k
+            for r in range(p + 1):
+                ders[t, k, r] *= factor
+            factor *= p - k
     return ders
 
 

@@ -1,0 +1,42 @@
+"""The compiled Cox-de Boor kernel (tessellator.basis.basis_derivatives) against
+scipy's B-spline derivatives, on random clamped knot vectors (repeated knots too)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.interpolate import BSpline
+
+from tessellator.basis import basis_derivatives, find_spans
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_basis_derivatives_match_scipy(seed):
+    rng = np.random.default_rng(seed)
+    for trial in range(40):
+        p = int(rng.integers(1, 6))
+        n = int(rng.integers(p + 1, p + 9))
+        inner = np.sort(rng.uniform(0.0, 1.0, n - p - 1))
+        if trial % 3 == 0:
+            inner = np.round(inner * 4) / 4  # repeated knots, up to multiplicity n - p - 1
+            inner = np.sort(inner)
+            _, counts = np.unique(inner, return_counts=True)
+            if counts.max(initial=0) > p:
+                continue
+        knots = np.concatenate([np.zeros(p + 1), inner, np.ones(p + 1)])
+        u = np.concatenate([[0.0, 1.0, 0.5], rng.uniform(0.0, 1.0, 40)])
+        spans = find_spans(knots, p, n, u)
+        order = min(3, p + 1)
+        ders = basis_derivatives(knots, p, spans, u, order)
+        for r in range(p + 1):
+            # N_{span - p + r} for every parameter, by scipy (one coefficient set to 1)
+            for t in range(len(u)):
+                coef = np.zeros(n)
+                coef[spans[t] - p + r] = 1.0
+                spline = BSpline(knots, coef, p, extrapolate=False)
+                # at the right end, scipy's last interval is closed like ours
+                x = min(u[t], np.nextafter(1.0, 0.0)) if u[t] == 1.0 else u[t]
+                for k in range(order + 1):
+                    want = spline(x, nu=k) if k <= p else 0.0
+                    scale = 1.0 + abs(want)
+                    assert abs(ders[t, k, r] - want) <= 1e-9 * scale * (10.0**k), (p, k, r, t)
