@@ -323,10 +323,39 @@ def shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tup
     return out
 
 
-def _row_set(points: np.ndarray) -> np.ndarray:
-    """Rows of ``points`` (n, 3) as one void scalar each (exact set operations on rows)."""
-    a = np.ascontiguousarray(points, dtype=np.float64)
-    return a.view(np.dtype((np.void, a.dtype.itemsize * 3))).ravel()
+class _RowSet:
+    """A set of points (n, 3) for exact membership tests: ``contains(q)`` is True only
+    for rows bitwise equal to a member (a 64-bit hash of the bits finds candidates,
+    then the rows are compared; a hash collision can only give a False)."""
+
+    def __init__(self, points: np.ndarray):
+        self.points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        h = _row_hash(self.points)
+        self.order = np.argsort(h, kind="stable")
+        self.hashes = h[self.order]
+
+    def contains(self, queries: np.ndarray) -> np.ndarray:
+        q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+        if len(self.hashes) == 0 or len(q) == 0:
+            return np.zeros(len(q), bool)
+        h = _row_hash(q)
+        k = np.minimum(np.searchsorted(self.hashes, h), len(self.hashes) - 1)
+        hit = self.hashes[k] == h
+        hit[hit] = np.all(self.points[self.order[k[hit]]] == q[hit], axis=1)
+        return hit
+
+    def union(self, points: np.ndarray) -> _RowSet:
+        return _RowSet(np.concatenate([self.points, points]))
+
+
+def _row_hash(points: np.ndarray) -> np.ndarray:
+    """(n,) uint64 hash of the bit patterns of each row (n, 3) (equal rows, equal hash;
+    -0.0 and 0.0 differ, which only makes a membership test say False)."""
+    bits = points.view(np.uint64)
+    h = bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)
+    h ^= (bits[:, 1] + np.uint64(0x632BE59BD9B4E019)) * np.uint64(0xBF58476D1CE4E5B9)
+    h ^= (bits[:, 2] + np.uint64(0x94D049BB133111EB)) * np.uint64(0x94D049BB133111EB)
+    return h ^ (h >> np.uint64(31))
 
 
 def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int = 1):
@@ -351,14 +380,14 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     scale = max(s.scale() for s in surfaces)
     tol = WELD_TOLERANCE * scale
     partners = shared_sides(surfaces)
-    side_boxes = {
-        (i, side): _side_box(s, side, tol) for i, s in enumerate(surfaces) for side in SIDES
-    }
+    boxes = [[_side_box(s, side, tol) for side in SIDES] for s in surfaces]
+    side_lo = np.array([[b[0] for b in row] for row in boxes])  # (patches, 4, 3)
+    side_hi = np.array([[b[1] for b in row] for row in boxes])
     forced: list[dict[str, np.ndarray]] = [{} for _ in surfaces]
     boundary: list[np.ndarray] = [np.empty((0, 3))] * len(surfaces)
     new: list[np.ndarray] = [np.empty((0, 3))] * len(surfaces)  # not yet looked up
     new_params: list[np.ndarray] = [np.empty((0, 2))] * len(surfaces)
-    seen: list[np.ndarray] = [_row_set(np.empty((0, 3)))] * len(surfaces)
+    seen: list[_RowSet] = [_RowSet(np.empty((0, 3)))] * len(surfaces)
     fresh = list(range(len(surfaces)))  # patches whose boundary vertices are new
     for _ in range(rounds):
         for i in fresh:
@@ -369,56 +398,58 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             # boundary vertices lie on the surface (two-sided meshes of several patches
             # pin them there): the proven positions are the surface points
             boundary[i] = rm.vertices[on]
-            rows = _row_set(boundary[i])
-            unseen = ~np.isin(rows, seen[i])
+            unseen = ~seen[i].contains(boundary[i])
             new[i], new_params[i] = boundary[i][unseen], p[on][unseen]
-            seen[i] = np.union1d(seen[i], rows)
-        boxes = np.array([_box(b, tol) for b in boundary])  # (n, 2, 3)
-        new_boxes = np.array([_box(new[j], tol) for j in fresh])  # (f, 2, 3)
-        meets = np.all(
-            (new_boxes[None, :, 0] <= boxes[:, None, 1])
-            & (new_boxes[None, :, 1] >= boxes[:, None, 0]),
-            axis=2,
-        )  # (n, f): patch i's boundary box meets fresh patch j's new vertices' box
+            seen[i] = seen[i].union(new[i])
+        # every new vertex of the round in one array: position, owner, and on which of
+        # its owner's sides it lies (bit k: SIDES[k])
+        pts = np.concatenate([new[j] for j in fresh])
+        owner = np.repeat(fresh, [len(new[j]) for j in fresh])
+        bits = np.concatenate(
+            [
+                sum(_on_side(surfaces[j], new_params[j], side) << k for k, side in enumerate(SIDES))
+                for j in fresh
+            ]
+        ).astype(np.int64)
+        # (patches, 4, points): which new points lie in each side's control hull box
+        # (only those can be on the side)
+        inbox = np.all(
+            (pts[None, None] >= side_lo[:, :, None]) & (pts[None, None] <= side_hi[:, :, None]),
+            axis=3,
+        )
         fresh_set = set(fresh)
         rebuild = []
         for i, s in enumerate(surfaces):
-            near = [j for j, m in zip(fresh, meets[i], strict=True) if m and j != i]
-            exact_sides = {
-                side: [m for m in partners.get((i, side), []) if m[0] in fresh_set]
-                for side in SIDES
-            }
-            if not near and not any(exact_sides.values()):
-                continue
             span = max(s.domain_u[1] - s.domain_u[0], s.domain_v[1] - s.domain_v[0])
             grew = False
-            for side in SIDES:
+            mine_i = owner == i
+            for k, side in enumerate(SIDES):
                 found = []
-                handled: dict[int, np.ndarray] = {}
-                for j, side_j, reverse, total in exact_sides[side]:
-                    sj = surfaces[j]
-                    mine = _on_side(sj, new_params[j], side_j)
-                    t = _side_param(new_params[j][mine], side_j)
+                # points the exact transfer covers are not searched again
+                skip = mine_i.copy()
+                for j, side_j, reverse, total in partners.get((i, side), []):
+                    if j not in fresh_set:
+                        continue
+                    on_j = _on_side(surfaces[j], new_params[j], side_j)
+                    t = _side_param(new_params[j][on_j], side_j)
                     found.append(total - t if reverse else t)
-                    handled[j] = handled.get(j, np.zeros(len(mine), bool)) | mine
-                queries = [new[j][~handled[j]] if j in handled else new[j] for j in near]
-                others = np.concatenate(queries) if queries else np.empty((0, 3))
-                if len(others):  # only points in the side's control hull box can be on it
-                    box_lo, box_hi = side_boxes[(i, side)]
-                    others = others[np.all((others >= box_lo) & (others <= box_hi), axis=1)]
-                if len(others):  # bitwise own vertices are vertices already
-                    others = others[~np.isin(_row_set(others), seen[i])]
-                if len(others):
-                    found.append(adaptive.boundary_side_params(s, side, others, tol))
+                    skip |= (owner == j) & ((bits >> SIDES.index(side_j)) & 1).astype(bool)
+                cand = inbox[i, k] & ~skip
+                if cand.any():
+                    others = pts[cand]
+                    others = others[~seen[i].contains(others)]  # own: vertices already
+                    if len(others):
+                        found.append(adaptive.boundary_side_params(s, side, others, tol))
                 t = np.concatenate(found) if found else np.empty(0)
-                if t.size:
-                    lo_t, hi_t = s.domain_v if side[0] == "u" else s.domain_u
-                    t = np.clip(t, lo_t, hi_t)
+                if not t.size:
+                    continue
+                lo_t, hi_t = s.domain_v if side[0] == "u" else s.domain_u
+                t = np.clip(t, lo_t, hi_t)
                 have = np.concatenate(
                     [_side_values(s, results[i][0].params, side), forced[i].get(side, np.empty(0))]
                 )
-                if t.size and have.size:
-                    t = t[np.abs(t[:, None] - have[None, :]).min(axis=1) > 1e-12 * span]
+                if have.size:
+                    t = t[_distance_to_sorted(t, np.sort(have)) > 1e-12 * span]
                 if t.size:
                     forced[i][side] = np.unique(np.concatenate([forced[i].get(side, []), t]))
                     grew = True
@@ -436,11 +467,12 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     return results
 
 
-def _box(points: np.ndarray, tol: float) -> np.ndarray:
-    """(2, 3) bounding box of points (n, 3) grown by ``tol``; one that meets no box if n = 0."""
-    if len(points) == 0:
-        return np.array([np.full(3, np.inf), np.full(3, -np.inf)])
-    return np.array([points.min(0) - tol, points.max(0) + tol])
+def _distance_to_sorted(x: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(n,) distance of each x to the nearest entry of the sorted, non-empty ``values``."""
+    k = np.searchsorted(values, x)
+    left = values[np.maximum(k - 1, 0)]
+    right = values[np.minimum(k, len(values) - 1)]
+    return np.minimum(np.abs(x - left), np.abs(x - right))
 
 
 def _side_box(s: NurbsSurface, side: str, tol: float) -> tuple[np.ndarray, np.ndarray]:
