@@ -221,15 +221,16 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover -
     nu, nv = first_u.shape[0], first_v.shape[0]
     p1, q1 = bu.shape[2], bv.shape[2]
     n_rows = pw.shape[0]
-    # contract v first: t[l, r, j, :] = sum_b N_b^(l)(v_j) Pw[r, first_v[j] + b]
-    t = np.zeros((3, n_rows, nv, 4))
-    for l in range(3):
+    # contract v first: t[j, r, l, :] = sum_b N_b^(l)(v_j) Pw[r, first_v[j] + b]
+    # (laid out so that the p + 1 rows a sample needs are one contiguous block)
+    t = np.zeros((nv, n_rows, 3, 4))
+    for j in range(nv):
         for r in range(n_rows):
-            for j in range(nv):
+            for l in range(3):
                 for b in range(q1):
                     c = bv[j, l, b]
                     for k in range(4):
-                        t[l, r, j, k] += c * pw[r, first_v[j] + b, k]
+                        t[j, r, l, k] += c * pw[r, first_v[j] + b, k]
     h = np.empty((6, 4))
     pts = np.empty((nu, nv, 3))
     sqrt_e = np.empty((nu, nv))
@@ -246,18 +247,24 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover -
     suv = np.empty(3)
     svv = np.empty(3)
     inv_s2 = 1.0 / (stretch * stretch)
-    # derivative orders (k, l) of the six homogeneous values per sample
-    order_u = (0, 1, 0, 2, 1, 0)
-    order_v = (0, 0, 1, 0, 1, 2)
     for i in range(nu):
         for j in range(nv):
+            # the six homogeneous values of derivative orders (k, l) = (0, 0), (1, 0),
+            # (0, 1), (2, 0), (1, 1), (0, 2): sums over the p + 1 rows, in row order
             for o in range(6):
-                ku, lv = order_u[o], order_v[o]
                 for k in range(4):
-                    acc = 0.0
-                    for a in range(p1):
-                        acc += bu[i, ku, a] * t[lv, first_u[i] + a, j, k]
-                    h[o, k] = acc
+                    h[o, k] = 0.0
+            for a in range(p1):
+                r = first_u[i] + a
+                b0, b1, b2 = bu[i, 0, a], bu[i, 1, a], bu[i, 2, a]
+                for k in range(4):
+                    t0, t1, t2 = t[j, r, 0, k], t[j, r, 1, k], t[j, r, 2, k]
+                    h[0, k] += b0 * t0
+                    h[1, k] += b1 * t0
+                    h[2, k] += b0 * t1
+                    h[3, k] += b2 * t0
+                    h[4, k] += b1 * t1
+                    h[5, k] += b0 * t2
             w = h[0, 3]
             wu, wv = h[1, 3], h[2, 3]
             wuu, wuv, wvv = h[3, 3], h[4, 3], h[5, 3]
