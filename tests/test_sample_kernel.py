@@ -1,0 +1,32 @@
+"""The placement sample kernel (tessellator.adaptive.grid_samples) against the
+independent matrix evaluation of tessellator.evaluate and the numpy metric."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tessellator import STUDY_SHAPES
+from tessellator.adaptive import _raw_metric, grid_samples
+from tessellator.evaluate import grid_derivatives
+from tessellator.freeform import FREEFORM_SHAPES
+
+SHAPES = {**STUDY_SHAPES, **FREEFORM_SHAPES}
+
+
+@pytest.mark.parametrize("name", ["sphere", "hourglass", "bicubic", "rational53", "unclamped"])
+def test_grid_samples_match_matrix_evaluation(name):
+    s = SHAPES[name]()
+    (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+    u = np.linspace(u0, u1, 37)
+    v = np.linspace(v0, v1, 23)
+    pts, sqrt_e, sqrt_g, h_uu, h_vv, ok, *_ = grid_samples(s, u, v)
+    d = grid_derivatives(s, u, v, 2)
+    scale = s.scale()
+    np.testing.assert_allclose(pts, d[(0, 0)], atol=1e-12 * scale)
+    np.testing.assert_allclose(sqrt_e, np.linalg.norm(d[(1, 0)], axis=-1), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(sqrt_g, np.linalg.norm(d[(0, 1)], axis=-1), rtol=1e-9, atol=1e-12)
+    ref_uu, ref_vv, ref_ok = _raw_metric(d)
+    assert np.array_equal(ok, ref_ok)
+    np.testing.assert_allclose(h_uu[ok], ref_uu[ok], rtol=1e-7, atol=1e-9 * np.abs(ref_uu).max())
+    np.testing.assert_allclose(h_vv[ok], ref_vv[ok], rtol=1e-7, atol=1e-9 * np.abs(ref_vv).max())
