@@ -111,7 +111,12 @@ def bezier_segments(
     intervals : (s, 2) the parameter interval of each segment
     """
     p = degree
-    spans = nonempty_spans(knots, p, ctrl.shape[0])
+    n = ctrl.shape[0]
+    if n == p + 1 and knots[0] == knots[p] < knots[p + 1] == knots[-1]:
+        # already one clamped Bezier segment: its control points (the blossoms below
+        # would weigh them by exactly 0 and 1 and return them unchanged)
+        return ctrl[None].astype(np.float64, copy=True), np.array([[knots[p], knots[p + 1]]])
+    spans = nonempty_spans(knots, p, n)
     a, b = knots[spans], knots[spans + 1]
     out = np.empty((spans.size, p + 1) + ctrl.shape[1:])
     for k in range(p + 1):

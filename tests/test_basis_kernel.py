@@ -40,3 +40,20 @@ def test_basis_derivatives_match_scipy(seed):
                     want = spline(x, nu=k) if k <= p else 0.0
                     scale = 1.0 + abs(want)
                     assert abs(ders[t, k, r] - want) <= 1e-9 * scale * (10.0**k), (p, k, r, t)
+
+
+def test_single_bezier_segment_shortcut_is_the_blossom_route():
+    from tessellator.knots import _blossom, bezier_segments, nonempty_spans
+
+    rng = np.random.default_rng(9)
+    for p in (1, 2, 3, 5):
+        knots = np.array([0.5] * (p + 1) + [2.0] * (p + 1))
+        ctrl = rng.standard_normal((p + 1, 3, 4))
+        segments, intervals = bezier_segments(knots, p, ctrl)
+        spans = nonempty_spans(knots, p, p + 1)
+        want = np.empty_like(segments)
+        for k in range(p + 1):
+            args = np.array([[0.5] * (p - k) + [2.0] * k])
+            want[:, k] = _blossom(knots, p, spans, ctrl, args)
+        assert np.array_equal(segments, want)
+        assert np.array_equal(intervals, [[0.5, 2.0]])
