@@ -494,6 +494,7 @@ class _Context:
         _from: _Context | None = None,
         per_span: int = _SAMPLES_PER_SPAN,
         across: int = 4,
+        coarse: _Context | None = None,
     ):
         if _from is not None:
             self._init_transposed(surface, _from)
@@ -505,6 +506,9 @@ class _Context:
         self.v_fine = span_params(self.v_breaks, per_span)
         self.u_fine = span_params(self.u_breaks, across * per_span)
         self.scale = surface.scale()
+        samples = None if coarse is None else self._reuse(coarse)
+        if samples is None:
+            samples = grid_samples(surface, self.u_fine, self.v_fine)
         (
             pts,
             self.sqrt_e,
@@ -517,7 +521,7 @@ class _Context:
             self.du_len,
             self.dv_len,
             spread,
-        ) = grid_samples(surface, self.u_fine, self.v_fine)
+        ) = samples
         self.h_uu = _fill_undefined(self._h_uu, self._ok)
         self.h_vv = _fill_undefined(self._h_vv, self._ok)
         self.pts = pts
@@ -525,6 +529,51 @@ class _Context:
         # closed across the u boundary: first and last rows must be identical
         self.closed_u = bool(np.abs(pts[0] - pts[-1]).max() <= 1e-9 * self.scale)
         self.closed_v = bool(np.abs(pts[:, 0] - pts[:, -1]).max() <= 1e-9 * self.scale)
+
+    def _reuse(self, coarse: _Context) -> tuple | None:
+        """:func:`grid_samples` on this context's grid, taking the rows that ``coarse`` (a
+        context of the same surface object) sampled already; None unless its grid is
+        exactly every k-th row of this one with the same columns. Every sample depends
+        only on its own (u, v) (the same operations, whichever rows are evaluated with
+        it), and the distances between rows are recomputed as the kernel computes them,
+        so the result is bitwise what :func:`grid_samples` gives on the whole grid."""
+        cu, u = coarse.u_fine, self.u_fine
+        if coarse.s is not self.s or not np.array_equal(coarse.v_fine, self.v_fine):
+            return None
+        if len(cu) < 2 or (len(u) - 1) % (len(cu) - 1):
+            return None
+        k = (len(u) - 1) // (len(cu) - 1)
+        if not np.array_equal(u[::k], cu):
+            return None
+        old = np.zeros(len(u), bool)
+        old[::k] = True
+        (pts, se, sg, huu, hvv, ok, k1, k2, _, dv, spread) = grid_samples(
+            self.s, u[~old], self.v_fine
+        )
+
+        def merge(have: np.ndarray, new: np.ndarray) -> np.ndarray:
+            out = np.empty((len(u),) + have.shape[1:], have.dtype)
+            out[old], out[~old] = have, new
+            return out
+
+        pts_all = merge(coarse.pts, pts)
+        d = pts_all[1:] - pts_all[:-1]
+        du = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
+        # spread only matters through "collapsed": the coarse rows keep their flags
+        spread_all = merge(np.where(coarse.fine_collapsed, 0.0, np.inf), spread)
+        return (
+            pts_all,
+            merge(coarse.sqrt_e, se),
+            merge(coarse.sqrt_g, sg),
+            merge(coarse._h_uu, huu),
+            merge(coarse._h_vv, hvv),
+            merge(coarse._ok, ok),
+            merge(coarse.k1, k1),
+            merge(coarse.k2, k2),
+            du,
+            merge(coarse.dv_len, dv),
+            spread_all,
+        )
 
     def _init_transposed(self, surface: NurbsSurface, c: _Context) -> None:
         self.s = surface
@@ -1226,7 +1275,9 @@ def surface_context(surface: NurbsSurface) -> _Context:
     """
     ctx = surface._cache.get("adaptive_context")
     if ctx is None:
-        ctx = surface._cache["adaptive_context"] = _Context(surface)
+        # the direction choice's coarse samples are rows of this grid: not sampled twice
+        coarse = surface._cache.get("adaptive_choice")
+        ctx = surface._cache["adaptive_context"] = _Context(surface, coarse=coarse)
     return ctx
 
 

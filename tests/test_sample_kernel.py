@@ -30,3 +30,35 @@ def test_grid_samples_match_matrix_evaluation(name):
     assert np.array_equal(ok, ref_ok)
     np.testing.assert_allclose(h_uu[ok], ref_uu[ok], rtol=1e-7, atol=1e-9 * np.abs(ref_uu).max())
     np.testing.assert_allclose(h_vv[ok], ref_vv[ok], rtol=1e-7, atol=1e-9 * np.abs(ref_vv).max())
+
+
+@pytest.mark.parametrize("name", ["sphere", "hourglass", "bicubic", "unclamped"])
+def test_context_from_the_choice_samples_is_bitwise_the_direct_one(name):
+    from tessellator.adaptive import _CHOICE_SAMPLES, _Context
+
+    s = SHAPES[name]()
+    coarse = _Context(s, per_span=_CHOICE_SAMPLES, across=1)
+    reused = _Context(s, coarse=coarse)
+    direct = _Context(SHAPES[name]())
+    for field in (
+        "pts",
+        "sqrt_e",
+        "sqrt_g",
+        "_h_uu",
+        "_h_vv",
+        "_ok",
+        "k1",
+        "k2",
+        "du_len",
+        "dv_len",
+        "fine_collapsed",
+        "h_uu",
+        "h_vv",
+        "u_fine",
+        "v_fine",
+    ):
+        assert np.array_equal(getattr(reused, field), getattr(direct, field)), field
+    assert (reused.closed_u, reused.closed_v) == (direct.closed_u, direct.closed_v)
+    # a coarse grid that is not every k-th row of the fine one is not reused
+    odd = _Context(s, per_span=5, across=1)
+    assert _Context(s, coarse=odd)._reuse(odd) is None
