@@ -380,6 +380,7 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     scale = max(s.scale() for s in surfaces)
     tol = WELD_TOLERANCE * scale
     partners = shared_sides(surfaces)
+    n = len(surfaces)
     boxes = [[_side_box(s, side, tol) for side in SIDES] for s in surfaces]
     side_lo = np.array([[b[0] for b in row] for row in boxes])  # (patches, 4, 3)
     side_hi = np.array([[b[1] for b in row] for row in boxes])
@@ -417,6 +418,9 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             (pts[None, None] >= side_lo[:, :, None]) & (pts[None, None] <= side_hi[:, :, None]),
             axis=3,
         )
+        # sides with anything to look at: another patch's point in the box, or a fresh
+        # exact partner (a point in neither can give the side nothing)
+        others_in_box = np.any(inbox & (owner[None, None, :] != np.arange(n)[:, None, None]), 2)
         fresh_set = set(fresh)
         rebuild = []
         for i, s in enumerate(surfaces):
@@ -424,6 +428,10 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             grew = False
             mine_i = owner == i
             for k, side in enumerate(SIDES):
+                if not others_in_box[i, k] and not any(
+                    m[0] in fresh_set for m in partners.get((i, side), [])
+                ):
+                    continue
                 found = []
                 # points the exact transfer covers are not searched again
                 skip = mine_i.copy()
