@@ -371,11 +371,13 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     round only the vertices that refitted patches gained are new (the ones seen
     before are in the forced sets already, and refits only add vertices).
 
-    Two shortcuts give the same forced sets without the search: a side that is
-    bitwise the same curve as a side of another patch (:func:`shared_sides`) takes
-    that patch's vertices on it by their parameters (mapped exactly); and a point
-    that is bitwise one of the patch's own boundary vertices is one of its vertices
-    already. Every other point still goes through the search.
+    Shortcuts skip the search where its answer is known: a side that is bitwise the
+    same curve as a side of another patch (:func:`shared_sides`) takes that patch's
+    vertices on it by their parameters (mapped exactly); a point outside a side's
+    control-hull box cannot lie on it; and a point that is bitwise one of the patch's
+    own boundary vertices is one of its vertices already (the search could only add a
+    second vertex at the same place, e.g. another parameter of a collapsed pole side,
+    which welding merges anyway). Every other point still goes through the search.
     """
     scale = max(s.scale() for s in surfaces)
     tol = WELD_TOLERANCE * scale
