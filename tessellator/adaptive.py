@@ -223,15 +223,16 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover -
     nu, nv = first_u.shape[0], first_v.shape[0]
     p1, q1 = bu.shape[2], bv.shape[2]
     n_rows = pw.shape[0]
-    # contract v first: t[l, r, j, :] = sum_b N_b^(l)(v_j) Pw[r, first_v[j] + b]
-    t = np.zeros((3, n_rows, nv, 4))
-    for l in range(3):
+    # contract v first: t[j, r, l, :] = sum_b N_b^(l)(v_j) Pw[r, first_v[j] + b]
+    # (laid out so that the p + 1 rows a sample needs are one contiguous block)
+    t = np.zeros((nv, n_rows, 3, 4))
+    for j in range(nv):
         for r in range(n_rows):
-            for j in range(nv):
+            for l in range(3):
                 for b in range(q1):
                     c = bv[j, l, b]
                     for k in range(4):
-                        t[l, r, j, k] += c * pw[r, first_v[j] + b, k]
+                        t[j, r, l, k] += c * pw[r, first_v[j] + b, k]
     h = np.empty((6, 4))
     pts = np.empty((nu, nv, 3))
     sqrt_e = np.empty((nu, nv))
@@ -248,18 +249,24 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover -
     suv = np.empty(3)
     svv = np.empty(3)
     inv_s2 = 1.0 / (stretch * stretch)
-    # derivative orders (k, l) of the six homogeneous values per sample
-    order_u = (0, 1, 0, 2, 1, 0)
-    order_v = (0, 0, 1, 0, 1, 2)
     for i in range(nu):
         for j in range(nv):
+            # the six homogeneous values of derivative orders (k, l) = (0, 0), (1, 0),
+            # (0, 1), (2, 0), (1, 1), (0, 2): sums over the p + 1 rows, in row order
             for o in range(6):
-                ku, lv = order_u[o], order_v[o]
                 for k in range(4):
-                    acc = 0.0
-                    for a in range(p1):
-                        acc += bu[i, ku, a] * t[lv, first_u[i] + a, j, k]
-                    h[o, k] = acc
+                    h[o, k] = 0.0
+            for a in range(p1):
+                r = first_u[i] + a
+                b0, b1, b2 = bu[i, 0, a], bu[i, 1, a], bu[i, 2, a]
+                for k in range(4):
+                    t0, t1, t2 = t[j, r, 0, k], t[j, r, 1, k], t[j, r, 2, k]
+                    h[0, k] += b0 * t0
+                    h[1, k] += b1 * t0
+                    h[2, k] += b0 * t1
+                    h[3, k] += b2 * t0
+                    h[4, k] += b1 * t1
+                    h[5, k] += b0 * t2
             w = h[0, 3]
             wu, wv = h[1, 3], h[2, 3]
             wuu, wuv, wvv = h[3, 3], h[4, 3], h[5, 3]
@@ -489,6 +496,7 @@ class _Context:
         _from: _Context | None = None,
         per_span: int = _SAMPLES_PER_SPAN,
         across: int = 4,
+        coarse: _Context | None = None,
     ):
         if _from is not None:
             self._init_transposed(surface, _from)
@@ -500,6 +508,9 @@ class _Context:
         self.v_fine = span_params(self.v_breaks, per_span)
         self.u_fine = span_params(self.u_breaks, across * per_span)
         self.scale = surface.scale()
+        samples = None if coarse is None else self._reuse(coarse)
+        if samples is None:
+            samples = grid_samples(surface, self.u_fine, self.v_fine)
         (
             pts,
             self.sqrt_e,
@@ -512,7 +523,7 @@ class _Context:
             self.du_len,
             self.dv_len,
             spread,
-        ) = grid_samples(surface, self.u_fine, self.v_fine)
+        ) = samples
         self.h_uu = _fill_undefined(self._h_uu, self._ok)
         self.h_vv = _fill_undefined(self._h_vv, self._ok)
         self.pts = pts
@@ -520,6 +531,51 @@ class _Context:
         # closed across the u boundary: first and last rows must be identical
         self.closed_u = bool(np.abs(pts[0] - pts[-1]).max() <= 1e-9 * self.scale)
         self.closed_v = bool(np.abs(pts[:, 0] - pts[:, -1]).max() <= 1e-9 * self.scale)
+
+    def _reuse(self, coarse: _Context) -> tuple | None:
+        """:func:`grid_samples` on this context's grid, taking the rows that ``coarse`` (a
+        context of the same surface object) sampled already; None unless its grid is
+        exactly every k-th row of this one with the same columns. Every sample depends
+        only on its own (u, v) (the same operations, whichever rows are evaluated with
+        it), and the distances between rows are recomputed as the kernel computes them,
+        so the result is bitwise what :func:`grid_samples` gives on the whole grid."""
+        cu, u = coarse.u_fine, self.u_fine
+        if coarse.s is not self.s or not np.array_equal(coarse.v_fine, self.v_fine):
+            return None
+        if len(cu) < 2 or (len(u) - 1) % (len(cu) - 1):
+            return None
+        k = (len(u) - 1) // (len(cu) - 1)
+        if not np.array_equal(u[::k], cu):
+            return None
+        old = np.zeros(len(u), bool)
+        old[::k] = True
+        (pts, se, sg, huu, hvv, ok, k1, k2, _, dv, spread) = grid_samples(
+            self.s, u[~old], self.v_fine
+        )
+
+        def merge(have: np.ndarray, new: np.ndarray) -> np.ndarray:
+            out = np.empty((len(u),) + have.shape[1:], have.dtype)
+            out[old], out[~old] = have, new
+            return out
+
+        pts_all = merge(coarse.pts, pts)
+        d = pts_all[1:] - pts_all[:-1]
+        du = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
+        # spread only matters through "collapsed": the coarse rows keep their flags
+        spread_all = merge(np.where(coarse.fine_collapsed, 0.0, np.inf), spread)
+        return (
+            pts_all,
+            merge(coarse.sqrt_e, se),
+            merge(coarse.sqrt_g, sg),
+            merge(coarse._h_uu, huu),
+            merge(coarse._h_vv, hvv),
+            merge(coarse._ok, ok),
+            merge(coarse.k1, k1),
+            merge(coarse.k2, k2),
+            du,
+            merge(coarse.dv_len, dv),
+            spread_all,
+        )
 
     def _init_transposed(self, surface: NurbsSurface, c: _Context) -> None:
         self.s = surface
@@ -1276,7 +1332,9 @@ def surface_context(surface: NurbsSurface) -> _Context:
     """
     ctx = surface._cache.get("adaptive_context")
     if ctx is None:
-        ctx = surface._cache["adaptive_context"] = _Context(surface)
+        # the direction choice's coarse samples are rows of this grid: not sampled twice
+        coarse = surface._cache.get("adaptive_choice")
+        ctx = surface._cache["adaptive_context"] = _Context(surface, coarse=coarse)
     return ctx
 
 

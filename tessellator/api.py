@@ -269,6 +269,95 @@ def _side_values(s: NurbsSurface, params: np.ndarray, side: str) -> np.ndarray:
     return params[params[:, 1] == (v0 if side == "v0" else v1), 0]
 
 
+def _side_net(s: NurbsSurface, side: str) -> tuple[np.ndarray, np.ndarray]:
+    """The homogeneous Bezier nets ``(segments, degree + 1, 4)`` of one boundary side
+    curve of ``s`` and their parameter intervals ``(segments, 2)`` (the side's own
+    parameter: v on the u-sides, u on the v-sides)."""
+    bp = adaptive.surface_patches(s)
+    nets = bp.nets
+    if side == "u0":
+        return nets[0, :, 0], bp.v_intervals
+    if side == "u1":
+        return nets[-1, :, -1], bp.v_intervals
+    if side == "v0":
+        return nets[:, 0, :, 0], bp.u_intervals
+    return nets[:, -1, :, -1], bp.u_intervals
+
+
+def shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tuple]]:
+    """Boundary sides that are *the same curve* on two patches, found exactly.
+
+    Returns ``{(i, side): [(j, side_j, reversed, lo + hi), ...]}``: side ``side`` of
+    patch i and side ``side_j`` of patch j have bitwise identical homogeneous Bezier
+    nets over identical parameter intervals, in the same order (``reversed`` False:
+    parameter t on j is t on i) or in the opposite order (True: t on j is
+    ``lo + hi - t`` on i, with ``lo + hi`` the sum of the interval ends, and the
+    mirrored intervals are checked to be exactly j's). So every point of j's side is
+    the point of i's side at the mapped parameter (exact arithmetic). Sides whose
+    control points all coincide (collapsed, a pole) are never listed: every parameter
+    gives the same point there.
+    """
+    keys: dict[bytes, list[tuple[int, str]]] = {}
+    nets: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
+    for i, s in enumerate(surfaces):
+        for side in SIDES:
+            net, iv = _side_net(s, side)
+            xyz = net[..., :3] / net[..., 3:]
+            if np.ptp(xyz.reshape(-1, 3), axis=0).max() == 0.0:
+                continue  # collapsed
+            net = np.ascontiguousarray(net)
+            nets[(i, side)] = (net, np.ascontiguousarray(iv))
+            keys.setdefault(net.tobytes() + iv.tobytes(), []).append((i, side))
+    out: dict[tuple[int, str], list[tuple]] = {}
+    for (i, side), (net, iv) in nets.items():
+        total = float(iv[0, 0] + iv[-1, 1])
+        mirrored = np.ascontiguousarray((total - iv)[::-1, ::-1])
+        rev = np.ascontiguousarray(net[::-1, ::-1])
+        same = keys.get(net.tobytes() + iv.tobytes(), [])
+        backwards = keys.get(rev.tobytes() + mirrored.tobytes(), [])
+        found = [(j, sj, False, total) for j, sj in same]
+        found += [(j, sj, True, total) for j, sj in backwards]
+        found = [f for f in found if f[0] != i]
+        if found:
+            out[(i, side)] = found
+    return out
+
+
+class _RowSet:
+    """A set of points (n, 3) for exact membership tests: ``contains(q)`` is True only
+    for rows bitwise equal to a member (a 64-bit hash of the bits finds candidates,
+    then the rows are compared; a hash collision can only give a False)."""
+
+    def __init__(self, points: np.ndarray):
+        self.points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        h = _row_hash(self.points)
+        self.order = np.argsort(h, kind="stable")
+        self.hashes = h[self.order]
+
+    def contains(self, queries: np.ndarray) -> np.ndarray:
+        q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+        if len(self.hashes) == 0 or len(q) == 0:
+            return np.zeros(len(q), bool)
+        h = _row_hash(q)
+        k = np.minimum(np.searchsorted(self.hashes, h), len(self.hashes) - 1)
+        hit = self.hashes[k] == h
+        hit[hit] = np.all(self.points[self.order[k[hit]]] == q[hit], axis=1)
+        return hit
+
+    def union(self, points: np.ndarray) -> _RowSet:
+        return _RowSet(np.concatenate([self.points, points]))
+
+
+def _row_hash(points: np.ndarray) -> np.ndarray:
+    """(n,) uint64 hash of the bit patterns of each row (n, 3) (equal rows, equal hash;
+    -0.0 and 0.0 differ, which only makes a membership test say False)."""
+    bits = points.view(np.uint64)
+    h = bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)
+    h ^= (bits[:, 1] + np.uint64(0x632BE59BD9B4E019)) * np.uint64(0xBF58476D1CE4E5B9)
+    h ^= (bits[:, 2] + np.uint64(0x94D049BB133111EB)) * np.uint64(0x94D049BB133111EB)
+    return h ^ (h >> np.uint64(31))
+
+
 def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int = 1):
     """Make patches that share boundary curves share their boundary vertices.
 
@@ -281,15 +370,28 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     without T-junctions. Every boundary vertex is looked up once: after the first
     round only the vertices that refitted patches gained are new (the ones seen
     before are in the forced sets already, and refits only add vertices).
+
+    Shortcuts skip the search where its answer is known: a side that is bitwise the
+    same curve as a side of another patch (:func:`shared_sides`) takes that patch's
+    vertices on it by their parameters (mapped exactly); a point outside a side's
+    control-hull box cannot lie on it; and a point that is bitwise one of the patch's
+    own boundary vertices is one of its vertices already (the search could only add a
+    second vertex at the same place, e.g. another parameter of a collapsed pole side,
+    which welding merges anyway). Every other point still goes through the search.
     """
     scale = max(s.scale() for s in surfaces)
     tol = WELD_TOLERANCE * scale
+    partners = shared_sides(surfaces)
+    n = len(surfaces)
+    boxes = [[_side_box(s, side, tol) for side in SIDES] for s in surfaces]
+    side_lo = np.array([[b[0] for b in row] for row in boxes])  # (patches, 4, 3)
+    side_hi = np.array([[b[1] for b in row] for row in boxes])
     forced: list[dict[str, np.ndarray]] = [{} for _ in surfaces]
     boundary: list[np.ndarray] = [np.empty((0, 3))] * len(surfaces)
     new: list[np.ndarray] = [np.empty((0, 3))] * len(surfaces)  # not yet looked up
-    seen: list[set] = [set() for _ in surfaces]
+    new_params: list[np.ndarray] = [np.empty((0, 2))] * len(surfaces)
+    seen: list[_RowSet] = [_RowSet(np.empty((0, 3)))] * len(surfaces)
     fresh = list(range(len(surfaces)))  # patches whose boundary vertices are new
-    empty = (np.full(3, np.inf), np.full(3, -np.inf))  # meets no box
     for _ in range(rounds):
         for i in fresh:
             s, rm = surfaces[i], results[i][0]
@@ -299,32 +401,65 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             # boundary vertices lie on the surface (two-sided meshes of several patches
             # pin them there): the proven positions are the surface points
             boundary[i] = rm.vertices[on]
-            rows = [tuple(x) for x in boundary[i].tolist()]
-            unseen = np.array([x not in seen[i] for x in rows], bool)
-            new[i] = boundary[i][unseen] if len(rows) else boundary[i]
-            seen[i].update(rows)
-        boxes = [(b.min(0) - tol, b.max(0) + tol) if len(b) else empty for b in boundary]
-        new_boxes = [(b.min(0) - tol, b.max(0) + tol) if len(b) else empty for b in new]
+            unseen = ~seen[i].contains(boundary[i])
+            new[i], new_params[i] = boundary[i][unseen], p[on][unseen]
+            seen[i] = seen[i].union(new[i])
+        # every new vertex of the round in one array: position, owner, and on which of
+        # its owner's sides it lies (bit k: SIDES[k])
+        pts = np.concatenate([new[j] for j in fresh])
+        owner = np.repeat(fresh, [len(new[j]) for j in fresh])
+        bits = np.concatenate(
+            [
+                sum(_on_side(surfaces[j], new_params[j], side) << k for k, side in enumerate(SIDES))
+                for j in fresh
+            ]
+        ).astype(np.int64)
+        # (patches, 4, points): which new points lie in each side's control hull box
+        # (only those can be on the side)
+        inbox = np.all(
+            (pts[None, None] >= side_lo[:, :, None]) & (pts[None, None] <= side_hi[:, :, None]),
+            axis=3,
+        )
+        # sides with anything to look at: another patch's point in the box, or a fresh
+        # exact partner (a point in neither can give the side nothing)
+        others_in_box = np.any(inbox & (owner[None, None, :] != np.arange(n)[:, None, None]), 2)
+        fresh_set = set(fresh)
         rebuild = []
         for i, s in enumerate(surfaces):
-            lo, hi = boxes[i]
-            near = [
-                new[j]
-                for j in fresh
-                if j != i and np.all(new_boxes[j][0] <= hi) and np.all(new_boxes[j][1] >= lo)
-            ]
-            if not near:
-                continue
-            others = np.concatenate(near)
             span = max(s.domain_u[1] - s.domain_u[0], s.domain_v[1] - s.domain_v[0])
             grew = False
-            for side in SIDES:
-                t = adaptive.boundary_side_params(s, side, others, tol)
+            mine_i = owner == i
+            for k, side in enumerate(SIDES):
+                if not others_in_box[i, k] and not any(
+                    m[0] in fresh_set for m in partners.get((i, side), [])
+                ):
+                    continue
+                found = []
+                # points the exact transfer covers are not searched again
+                skip = mine_i.copy()
+                for j, side_j, reverse, total in partners.get((i, side), []):
+                    if j not in fresh_set:
+                        continue
+                    on_j = _on_side(surfaces[j], new_params[j], side_j)
+                    t = _side_param(new_params[j][on_j], side_j)
+                    found.append(total - t if reverse else t)
+                    skip |= (owner == j) & ((bits >> SIDES.index(side_j)) & 1).astype(bool)
+                cand = inbox[i, k] & ~skip
+                if cand.any():
+                    others = pts[cand]
+                    others = others[~seen[i].contains(others)]  # own: vertices already
+                    if len(others):
+                        found.append(adaptive.boundary_side_params(s, side, others, tol))
+                t = np.concatenate(found) if found else np.empty(0)
+                if not t.size:
+                    continue
+                lo_t, hi_t = s.domain_v if side[0] == "u" else s.domain_u
+                t = np.clip(t, lo_t, hi_t)
                 have = np.concatenate(
                     [_side_values(s, results[i][0].params, side), forced[i].get(side, np.empty(0))]
                 )
-                if t.size and have.size:
-                    t = t[np.abs(t[:, None] - have[None, :]).min(axis=1) > 1e-12 * span]
+                if have.size:
+                    t = t[_distance_to_sorted(t, np.sort(have)) > 1e-12 * span]
                 if t.size:
                     forced[i][side] = np.unique(np.concatenate([forced[i].get(side, []), t]))
                     grew = True
@@ -340,6 +475,38 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             results[i] = r
         fresh = rebuild
     return results
+
+
+def _distance_to_sorted(x: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(n,) distance of each x to the nearest entry of the sorted, non-empty ``values``."""
+    k = np.searchsorted(values, x)
+    left = values[np.maximum(k - 1, 0)]
+    right = values[np.minimum(k, len(values) - 1)]
+    return np.minimum(np.abs(x - left), np.abs(x - right))
+
+
+def _side_box(s: NurbsSurface, side: str, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """A box containing boundary side ``side`` of ``s``, grown by ``tol``: the box of its
+    Bezier control points (rational convex hull property; weights > 0), or all of
+    space if some weight is not positive."""
+    net, _ = _side_net(s, side)
+    w = net[..., 3]
+    if np.any(w <= 0):
+        return np.full(3, -np.inf), np.full(3, np.inf)
+    xyz = (net[..., :3] / w[..., None]).reshape(-1, 3)
+    return xyz.min(0) - tol, xyz.max(0) + tol
+
+
+def _on_side(s: NurbsSurface, params: np.ndarray, side: str) -> np.ndarray:
+    """(n,) bool: which parameter pairs (n, 2) lie on boundary side ``side`` of ``s``."""
+    (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+    fixed = {"u0": u0, "u1": u1, "v0": v0, "v1": v1}[side]
+    return params[:, 0 if side[0] == "u" else 1] == fixed
+
+
+def _side_param(params: np.ndarray, side: str) -> np.ndarray:
+    """The parameter along side ``side`` of parameter pairs (n, 2) on it."""
+    return params[:, 1] if side[0] == "u" else params[:, 0]
 
 
 def parallel_map(fn: Callable[..., Any], args: list[tuple], threads: int) -> list[Any]:
