@@ -63,13 +63,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from services.remote_site.contact import ROW, ContactMesh, _signed_query, packed_mesh
-from services.remote_site.frames import (
-    Similarity,
-    matrix_rotation_vector,
-    matvec_row,
-    rotation_vector_matrix,
-    vecmat_col,
-)
+from services.remote_site.frames import Similarity, matvec_row, vecmat_col
 from services.remote_site.robot import ContactReading
 
 #: Stiffness estimates outside protocol.scene.MaterialModel's range are never used.
@@ -299,64 +293,424 @@ def nearest_estimate(
     return best, best_d
 
 
-def _apply_update(g: Similarity, delta: np.ndarray) -> Similarity:
-    """``w -> (1 + ds) R(dtheta) w + dt`` composed after ``g``; delta = (dtheta, dt, ds)."""
-    r = rotation_vector_matrix(delta[0:3])
-    s = math.exp(delta[6])
-    return Similarity(r @ g.rotation, s * (r @ g.translation) + delta[3:6], g.scale * s)
+# -- the pose fit, compiled ---------------------------------------------------------------
+#
+# fit_similarity's Levenberg-Marquardt in one kernel call (it was numpy on (150, 3, 7)
+# arrays: ~2.4 ms a fit, a fifth of a virtual-time trial, nearly all of it per-call
+# overhead). The arithmetic is the same; its order is not numpy's (BLAS products, pairwise
+# sums), so results agree with the numpy version to rounding (tests/test_remote_site_core).
 
 
-def _log_params(g: Similarity, scale: bool) -> np.ndarray:
-    tail = [math.log(g.scale)] if scale else []
-    return np.concatenate([matrix_rotation_vector(g.rotation), g.translation, tail])
+@nb.njit(cache=True, nogil=True)
+def _rotvec_to_matrix(v0, v1, v2, r):  # pragma: no cover - compiled
+    """:func:`frames.rotation_vector_matrix` into ``r (3, 3)`` (Rodrigues)."""
+    angle = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    for i in range(3):
+        for j in range(3):
+            r[i, j] = 1.0 if i == j else 0.0
+    if angle < 1e-15:
+        return
+    k0, k1, k2 = v0 / angle, v1 / angle, v2 / angle
+    kx = np.array([[0.0, -k2, k1], [k2, 0.0, -k0], [-k1, k0, 0.0]])
+    sa, ca = math.sin(angle), 1.0 - math.cos(angle)
+    for i in range(3):
+        for j in range(3):
+            kk = kx[i, 0] * kx[0, j] + kx[i, 1] * kx[1, j] + kx[i, 2] * kx[2, j]
+            r[i, j] += sa * kx[i, j] + ca * kk
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(n, 3, 3) cross-product matrices: ``_skew(v) @ x == cross(v, x)``."""
-    k = np.zeros(v.shape[:-1] + (3, 3))
-    k[..., 0, 1], k[..., 0, 2] = -v[..., 2], v[..., 1]
-    k[..., 1, 0], k[..., 1, 2] = v[..., 2], -v[..., 0]
-    k[..., 2, 0], k[..., 2, 1] = -v[..., 1], v[..., 0]
-    return k
+@nb.njit(cache=True, nogil=True)
+def _log_pose(r, t, s, out):  # pragma: no cover - compiled
+    """``out (7,)`` = (rotation vector of ``r``, ``t``, log ``s``): :func:`_log_params`
+    (:func:`frames.matrix_rotation_vector` for the rotation)."""
+    c = min(1.0, max(-1.0, (r[0, 0] + r[1, 1] + r[2, 2] - 1.0) / 2.0))
+    angle = math.acos(c)
+    a0, a1, a2 = r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]
+    if angle < 1e-12:
+        out[0], out[1], out[2] = 0.5 * a0, 0.5 * a1, 0.5 * a2
+    elif angle > math.pi - 1e-6:  # near pi: the axis is the eigenvector of eigenvalue 1
+        w, vecs = np.linalg.eigh(0.5 * (r + r.T))
+        k = np.argmax(w)
+        out[0], out[1], out[2] = vecs[0, k] * angle, vecs[1, k] * angle, vecs[2, k] * angle
+    else:
+        f = angle / (2.0 * math.sin(angle))
+        out[0], out[1], out[2] = a0 * f, a1 * f, a2 * f
+    out[3], out[4], out[5] = t[0], t[1], t[2]
+    out[6] = math.log(s)
 
 
-def _huber(a: np.ndarray, limit: float | None) -> tuple[np.ndarray, np.ndarray]:
-    """Huber weights and losses (in units of the squared residual) for residuals ``a >= 0``."""
-    weight = np.ones_like(a)
-    rho = a * a
-    if limit is not None:
-        big = a > limit
-        weight[big] = limit / a[big]
-        rho[big] = 2 * limit * a[big] - limit * limit
-    return weight, rho
+@nb.njit(cache=True, nogil=True, inline="always")
+def _huber_one(a, limit):  # pragma: no cover - compiled
+    """Huber weight and loss (in units of the squared residual) of a residual ``a >= 0``."""
+    if a > limit:
+        return limit / a, 2.0 * limit * a - limit * limit
+    return 1.0, a * a
 
 
-def _data_cost(
-    mesh: ContactMesh,
+@nb.njit(cache=True, nogil=True)
+def _fit_evaluate(
+    points,
+    sigmas,
+    normals,
+    nsigmas,
+    use_normals,
+    r,
+    t,
+    s,
+    huber,
+    normal_huber,
+    box_lo,
+    box_hi,
+    left,
+    right,
+    start,
+    count,
+    order,
+    tri,
+    cn,
+    row,
+    w,
+    d,
+    nrm,
+    grad,
+    weight,
+    e,
+    m,
+    wn,
+    ok,
+):  # pragma: no cover - compiled
+    """The data part of the fit's cost at ``x -> s r x + t`` (:func:`similarity_cost`), and,
+    per point, what a step needs: placed point ``w``, signed distance ``d``, mesh normal
+    ``nrm`` and its gradient ``grad (n, 9)``, distance weight, normal residual ``e``, the
+    rotated measured normal ``m`` and its weight ``wn``; ``ok`` marks finite distances."""
+    cost = 0.0
+    for i in range(points.shape[0]):
+        p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
+        for a in range(3):
+            w[i, a] = s * (p0 * r[a, 0] + p1 * r[a, 1] + p2 * r[a, 2]) + t[a]
+        _signed_query(w[i], box_lo, box_hi, left, right, start, count, order, tri, cn, np.inf, row)
+        di = row[0]
+        ok[i] = math.isfinite(di)
+        if not ok[i]:
+            continue
+        d[i] = di
+        nrm[i, 0], nrm[i, 1], nrm[i, 2] = row[4], row[5], row[6]
+        for k in range(9):
+            grad[i, k] = row[8 + k]
+        sig2 = sigmas[i] * sigmas[i]
+        wd, rho = _huber_one(abs(di), huber)
+        cost += rho / sig2
+        weight[i] = wd / sig2
+        if use_normals:
+            q0, q1, q2 = normals[i, 0], normals[i, 1], normals[i, 2]
+            for a in range(3):
+                m[i, a] = q0 * r[a, 0] + q1 * r[a, 1] + q2 * r[a, 2]
+                e[i, a] = m[i, a] - nrm[i, a]
+            en = math.sqrt(e[i, 0] * e[i, 0] + e[i, 1] * e[i, 1] + e[i, 2] * e[i, 2])
+            ns2 = nsigmas[i] * nsigmas[i]
+            wni, rho_n = _huber_one(en, normal_huber)
+            cost += rho_n / ns2
+            wn[i] = wni / ns2
+    return cost
+
+
+@nb.njit(cache=True, nogil=True)
+def _solve_in_place(a, b, n):  # pragma: no cover - compiled
+    """Solve ``a[:n, :n] x = b[:n]`` by Gaussian elimination with partial pivoting (LAPACK
+    gesv's method); ``x`` in ``b``. False if a pivot is exactly zero (singular)."""
+    for c in range(n):
+        p = c
+        for i in range(c + 1, n):
+            if abs(a[i, c]) > abs(a[p, c]):
+                p = i
+        if a[p, c] == 0.0:
+            return False
+        if p != c:
+            for j in range(n):
+                a[c, j], a[p, j] = a[p, j], a[c, j]
+            b[c], b[p] = b[p], b[c]
+        for i in range(c + 1, n):
+            f = a[i, c] / a[c, c]
+            for j in range(c, n):
+                a[i, j] -= f * a[c, j]
+            b[i] -= f * b[c]
+    for c in range(n - 1, -1, -1):
+        acc = b[c]
+        for j in range(c + 1, n):
+            acc -= a[c, j] * b[j]
+        b[c] = acc / a[c, c]
+    return True
+
+
+@nb.njit(cache=True, nogil=True)
+def _with_prior(data_cost, r, t, s, lam, n_par, params):  # pragma: no cover - compiled
+    """``data_cost`` plus the prior ``|log G / prior|^2`` (``params (7,)``: scratch)."""
+    _log_pose(r, t, s, params)
+    acc = 0.0
+    for j in range(n_par):
+        acc += params[j] * lam[j] * params[j]
+    return data_cost + acc
+
+
+@nb.njit(cache=True, nogil=True)
+def _fit_kernel(
+    points,
+    sigmas,
+    normals,
+    nsigmas,
+    use_normals,
+    r0,
+    t0,
+    s0,
+    lam,
+    n_par,
+    iterations,
+    huber,
+    normal_huber,
+    box_lo,
+    box_hi,
+    left,
+    right,
+    start,
+    count,
+    order,
+    tri,
+    cn,
+    out_r,
+    out_t,
+    costs,
+):  # pragma: no cover - compiled
+    """:func:`fit_similarity`'s iterations (see there) from ``x -> s0 r0 x + t0``: the fit
+    into ``out_r (3, 3)``, ``out_t (3,)``; returns ``(scale, rms, whether a step was
+    kept)``; ``costs`` gets the data
+    cost at the start and at the fit. ``lam (7,)``: the prior's diagonal (``n_par`` used)."""
+    n = points.shape[0]
+    row = np.empty(ROW)
+    bufs = []
+    for _ in range(2):  # the current state and a candidate's, swapped on acceptance
+        bufs.append(
+            (
+                np.empty((n, 3)),
+                np.empty(n),
+                np.empty((n, 3)),
+                np.empty((n, 9)),
+                np.empty(n),
+                np.empty((n, 3)),
+                np.empty((n, 3)),
+                np.empty(n),
+                np.zeros(n, np.bool_),
+            )
+        )
+    cur, cand = 0, 1
+    params = np.zeros(7)
+
+    r = r0.copy()
+    t = t0.copy()
+    s = s0
+    w, d, nrm, grad, weight, e, m, wn, ok = bufs[cur]
+    data = _fit_evaluate(
+        points,
+        sigmas,
+        normals,
+        nsigmas,
+        use_normals,
+        r,
+        t,
+        s,
+        huber,
+        normal_huber,
+        box_lo,
+        box_hi,
+        left,
+        right,
+        start,
+        count,
+        order,
+        tri,
+        cn,
+        row,
+        w,
+        d,
+        nrm,
+        grad,
+        weight,
+        e,
+        m,
+        wn,
+        ok,
+    )
+    costs[0] = data
+    cost = _with_prior(data, r, t, s, lam, n_par, params)
+    mu = 1e-4
+    h = np.empty((7, 7))
+    rhs = np.empty(7)
+    a = np.empty((7, 7))
+    step = np.empty(7)
+    jac = np.empty(7)
+    je = np.empty((3, 7))
+    dr = np.empty((3, 3))
+    rc = np.empty((3, 3))
+    tc = np.empty(3)
+    moved = False
+    for _ in range(max(1, iterations)):
+        w, d, nrm, grad, weight, e, m, wn, ok = bufs[cur]
+        used = 0
+        h[:, :] = 0.0
+        rhs[:] = 0.0
+        for i in range(n):
+            if not ok[i]:
+                continue
+            used += 1
+            w0, w1, w2 = w[i, 0], w[i, 1], w[i, 2]
+            n0, n1, n2 = nrm[i, 0], nrm[i, 1], nrm[i, 2]
+            # dw = J_w delta for delta = (dtheta, dt, ds): -[w]x dtheta + dt + w ds;
+            # the distance's row n . J_w
+            jac[0], jac[1], jac[2] = w1 * n2 - w2 * n1, w2 * n0 - w0 * n2, w0 * n1 - w1 * n0
+            jac[3], jac[4], jac[5] = n0, n1, n2
+            jac[6] = n0 * w0 + n1 * w1 + n2 * w2
+            wi, di = weight[i], d[i]
+            for p in range(n_par):
+                rhs[p] += wi * jac[p] * di
+                for q in range(n_par):
+                    h[p, q] += wi * jac[p] * jac[q]
+            if use_normals:
+                # e = R_G m - n(w): de = -[m]x dtheta - S J_w delta, S = dn/dx (row-major)
+                g = grad[i]
+                m0, m1, m2 = m[i, 0], m[i, 1], m[i, 2]
+                for b in range(3):
+                    sb0, sb1, sb2 = g[3 * b], g[3 * b + 1], g[3 * b + 2]
+                    # (S [w]x) row b, minus [m]x row b
+                    je[b, 0] = sb1 * w2 - sb2 * w1
+                    je[b, 1] = sb2 * w0 - sb0 * w2
+                    je[b, 2] = sb0 * w1 - sb1 * w0
+                    je[b, 3], je[b, 4], je[b, 5] = -sb0, -sb1, -sb2
+                    je[b, 6] = -(sb0 * w0 + sb1 * w1 + sb2 * w2)
+                je[0, 1] += m2
+                je[0, 2] -= m1
+                je[1, 0] -= m2
+                je[1, 2] += m0
+                je[2, 0] += m1
+                je[2, 1] -= m0
+                wni = wn[i]
+                for b in range(3):
+                    eb = e[i, b]
+                    for p in range(n_par):
+                        rhs[p] += wni * je[b, p] * eb
+                        for q in range(n_par):
+                            h[p, q] += wni * je[b, p] * je[b, q]
+        if used == 0:
+            break
+        _log_pose(r, t, s, params)
+        for p in range(n_par):
+            h[p, p] += lam[p]
+            rhs[p] = -(rhs[p] + lam[p] * params[p])
+        improved = False
+        biggest = 0.0
+        for _ in range(3):
+            for p in range(n_par):
+                for q in range(n_par):
+                    a[p, q] = h[p, q]
+                a[p, p] += mu * h[p, p]
+                step[p] = rhs[p]
+            if not _solve_in_place(a, step, n_par):
+                break
+            for p in range(n_par, 7):
+                step[p] = 0.0
+            biggest = 0.0
+            for p in range(7):
+                biggest = max(biggest, abs(step[p]))
+            # _apply_update: w -> (1 + ds) R(dtheta) w + dt after the current pose
+            _rotvec_to_matrix(step[0], step[1], step[2], dr)
+            grow = math.exp(step[6])
+            for i in range(3):
+                for j in range(3):
+                    rc[i, j] = dr[i, 0] * r[0, j] + dr[i, 1] * r[1, j] + dr[i, 2] * r[2, j]
+                tc[i] = grow * (dr[i, 0] * t[0] + dr[i, 1] * t[1] + dr[i, 2] * t[2]) + step[3 + i]
+            sc = s * grow
+            cw, cd, cnrm, cgrad, cweight, ce, cm, cwn, cok = bufs[cand]
+            cdata = _fit_evaluate(
+                points,
+                sigmas,
+                normals,
+                nsigmas,
+                use_normals,
+                rc,
+                tc,
+                sc,
+                huber,
+                normal_huber,
+                box_lo,
+                box_hi,
+                left,
+                right,
+                start,
+                count,
+                order,
+                tri,
+                cn,
+                row,
+                cw,
+                cd,
+                cnrm,
+                cgrad,
+                cweight,
+                ce,
+                cm,
+                cwn,
+                cok,
+            )
+            new_cost = _with_prior(cdata, rc, tc, sc, lam, n_par, params)
+            if new_cost < cost:
+                r[:, :] = rc
+                t[:] = tc
+                s = sc
+                cost, data = new_cost, cdata
+                cur, cand = cand, cur
+                moved = True
+                mu = max(mu / 3.0, 1e-7)
+                improved = True
+                break
+            mu *= 10.0
+        if not improved or biggest < 1e-12:
+            break
+    costs[1] = data
+    _, d, _, _, _, _, _, _, ok = bufs[cur]
+    acc, used = 0.0, 0
+    for i in range(n):
+        if ok[i]:
+            acc += d[i] * d[i]
+            used += 1
+    out_r[:, :] = r
+    out_t[:] = t
+    return s, (math.sqrt(acc / used) if used else np.inf), moved
+
+
+def _fit_arrays(
     points: np.ndarray,
-    g: Similarity,
-    sigmas: np.ndarray,
+    sigma: float | np.ndarray,
     normals: np.ndarray | None,
-    normal_sigmas: np.ndarray,
-    huber: float | None,
-    normal_huber: float | None,
-) -> tuple[float, tuple[np.ndarray | None, ...]]:
-    """The data terms of :func:`fit_similarity`'s cost at ``g`` and what its step needs."""
-    w = g.apply(points)
-    d, _, n, grad = mesh.query_many(w)
-    ok = np.isfinite(d)
-    w, d, n, grad, sig = w[ok], d[ok], n[ok], grad[ok], sigmas[ok]
-    wd, rho = _huber(np.abs(d), huber)
-    cost = float(np.sum(rho / sig**2))
-    e = m = wn = None
-    if normals is not None:
-        m = g.apply_direction(normals[ok])
-        e = m - n
-        nsig = normal_sigmas[ok]
-        wn, rho_n = _huber(np.linalg.norm(e, axis=1), normal_huber)
-        cost += float(np.sum(rho_n / nsig**2))
-        wn = wn / nsig**2
-    return cost, (w, d, n, grad, wd / sig**2, e, m, wn)
+    normal_sigma: float | np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The kernels' contiguous float arrays: points, sigmas, normals (zeros if None),
+    normal sigmas."""
+    pts = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
+    n = pts.shape[0]
+    sig = np.ascontiguousarray(np.broadcast_to(np.asarray(sigma, np.float64), (n,)))
+    nsig = np.ascontiguousarray(np.broadcast_to(np.asarray(normal_sigma, np.float64), (n,)))
+    nrm = np.zeros((n, 3)) if normals is None else np.ascontiguousarray(normals, np.float64)
+    return pts, sig, nrm, nsig
+
+
+def _mesh_arrays(mesh: ContactMesh) -> tuple:
+    t = mesh.tree
+    return (
+        t.box_lo, t.box_hi, t.left, t.right, t.start, t.count, t.order, t.triangles,
+        mesh.corner_normals,
+    )  # fmt: skip
+
+
+def _limit(huber: float | None) -> float:
+    return math.inf if huber is None else float(huber)
 
 
 def similarity_cost(
@@ -371,10 +725,29 @@ def similarity_cost(
 ) -> float:
     """The data part of :func:`fit_similarity`'s cost (no prior) at ``g``: a chi-square
     statistic when the sigmas are the residuals' real standard deviations."""
-    n_pts = points.shape[0]
-    sigmas = np.broadcast_to(np.asarray(sigma, float), (n_pts,))
-    nsig = np.broadcast_to(np.asarray(normal_sigma, float), (n_pts,))
-    return _data_cost(mesh, points, g, sigmas, normals, nsig, huber, normal_huber)[0]
+    pts, sig, nrm, nsig = _fit_arrays(points, sigma, normals, normal_sigma)
+    n = pts.shape[0]
+    bufs = (
+        np.empty((n, 3)), np.empty(n), np.empty((n, 3)), np.empty((n, 9)), np.empty(n),
+        np.empty((n, 3)), np.empty((n, 3)), np.empty(n), np.zeros(n, np.bool_),
+    )  # fmt: skip
+    return float(
+        _fit_evaluate(
+            pts,
+            sig,
+            nrm,
+            nsig,
+            normals is not None,
+            np.ascontiguousarray(g.rotation, np.float64),
+            np.ascontiguousarray(g.translation, np.float64),
+            float(g.scale),
+            _limit(huber),
+            _limit(normal_huber),
+            *_mesh_arrays(mesh),
+            np.empty(ROW),
+            *bufs,
+        )  # fmt: skip
+    )
 
 
 def fit_similarity(
@@ -409,71 +782,27 @@ def fit_similarity(
     ``normal_sigma`` a number or one per point. Returns ``G`` and the RMS
     distance residual; ``data_costs``, if given, gets the data part of the cost
     (:func:`similarity_cost`, the same value) at ``start`` and at ``G`` appended.
+
+    One compiled call (:func:`_fit_kernel`): the step is the damped Gauss-Newton one,
+    ``(H + mu diag H) delta = -g``, up to 3 damping increases per iteration, stopping
+    when no step lowers the cost or the step is below 1e-12.
     """
-    n_pts = points.shape[0]
-    sigmas = np.broadcast_to(np.asarray(sigma, float), (n_pts,))
-    nsigmas = np.broadcast_to(np.asarray(normal_sigma, float), (n_pts,))
-    n_par = 7 if scale else 6
+    pts, sig, nrm, nsig = _fit_arrays(points, sigma, normals, normal_sigma)
     sig_t, sig_r, sig_s = prior
-    lam = np.diag([1 / sig_r**2] * 3 + [1 / sig_t**2] * 3 + ([1 / sig_s**2] if scale else []))
-
-    data_cost = {}
-
-    def evaluate(g: Similarity) -> tuple[float, tuple[np.ndarray, ...]]:
-        cost, state = _data_cost(mesh, points, g, sigmas, normals, nsigmas, huber, normal_huber)
-        data_cost[id(g)] = cost
-        params = _log_params(g, scale)
-        return cost + float(params @ lam @ params), state
-
-    g = start
-    cost, state = evaluate(g)
-    mu = 1e-4
-    for _ in range(max(1, iterations)):
-        w, d, n, grad, weight, e, m, wn = state
-        if d.size == 0:
-            break
-        # the point's motion for a step delta = (dtheta, dt, ds): dw = J_w delta
-        j_w = np.zeros((w.shape[0], 3, n_par))
-        j_w[:, :, 0:3] = -_skew(w)
-        j_w[:, :, 3:6] = np.eye(3)
-        if scale:
-            j_w[:, :, 6] = w
-        jac = np.einsum("ij,ijk->ik", n, j_w)
-        jw = jac * weight[:, None]
-        h = jw.T @ jac + lam
-        rhs = -(jw.T @ d + lam @ _log_params(g, scale))
-        if e is not None:
-            # e = R_G m - n(w): de = -[m]x dtheta - S J_w delta
-            j_e = -np.einsum("iab,ibk->iak", grad, j_w)
-            j_e[:, :, 0:3] -= _skew(m)
-            we = wn  # Huber weight / normal_sigma_i^2
-            j_e_flat = j_e.reshape(-1, n_par)
-            we_flat = np.repeat(we, 3)
-            h += (j_e_flat * we_flat[:, None]).T @ j_e_flat
-            rhs -= (j_e_flat * we_flat[:, None]).T @ e.reshape(-1)
-        improved = False
-        delta = np.zeros(7)
-        for _ in range(3):
-            try:
-                step = np.linalg.solve(h + mu * np.diag(np.diag(h)), rhs)
-            except np.linalg.LinAlgError:
-                break
-            delta = step if scale else np.concatenate([step, [0.0]])
-            candidate = _apply_update(g, delta)
-            new_cost, new_state = evaluate(candidate)
-            if new_cost < cost:
-                g, cost, state = candidate, new_cost, new_state
-                mu = max(mu / 3.0, 1e-7)
-                improved = True
-                break
-            mu *= 10.0
-        if not improved or float(np.max(np.abs(delta))) < 1e-12:
-            break
-    d = state[1]
-    rms = float(np.sqrt(np.mean(d * d))) if d.size else math.inf
+    lam = np.array([1 / sig_r**2] * 3 + [1 / sig_t**2] * 3 + [1 / sig_s**2 if scale else 0.0])
+    out_r, out_t, costs = np.empty((3, 3)), np.empty(3), np.empty(2)
+    s, rms, moved = _fit_kernel(
+        pts, sig, nrm, nsig, normals is not None,
+        np.ascontiguousarray(start.rotation, np.float64),
+        np.ascontiguousarray(start.translation, np.float64), float(start.scale),
+        lam, 7 if scale else 6, int(iterations), _limit(huber), _limit(normal_huber),
+        *_mesh_arrays(mesh), out_r, out_t, costs,
+    )  # fmt: skip
     if data_costs is not None:
-        data_costs += [data_cost[id(start)], data_cost[id(g)]]
-    return g, rms
+        data_costs += [float(costs[0]), float(costs[1])]
+    if not moved:
+        return start, float(rms)  # no step was kept: the start itself (ObjectEstimator.fit)
+    return Similarity(out_r, out_t, float(s)), float(rms)
 
 
 def surface_probes(mesh: ContactMesh, count: int = 256) -> tuple[np.ndarray, np.ndarray]:
