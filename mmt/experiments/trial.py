@@ -349,6 +349,11 @@ class _LocalModel:
         return None if s is None else float(s["material"].stiffness)
 
 
+#: a message released at r is due at the first tick t with r <= t + this (float slack)
+_DUE_SLACK = 1e-12
+_NOTHING: list[bytes] = []  # no arrivals (never appended to)
+
+
 class _Link:
     """One direction: wire bytes held until their release time (send order kept)."""
 
@@ -373,7 +378,7 @@ class _Link:
     def due(self, t: float) -> list[bytes]:
         q = self.queue
         n = 0
-        while n < len(q) and q[n][0] <= t + 1e-12:
+        while n < len(q) and q[n][0] <= t + _DUE_SLACK:
             n += 1
         if n == 0:
             return []
@@ -663,6 +668,7 @@ class SitePort:
             if cfg.mode == "tdpa"
             else None
         )
+        self._applied: np.ndarray | None = None  # the held value last commanded (direct, mmt)
 
     def receive(self, position: Any) -> None:
         """A command's position reached the site (m, site frame)."""
@@ -673,15 +679,27 @@ class SitePort:
         target = self.hold.value
         if target is None:
             return
-        if self.pc is not None:
-            # site port: whoever drives the commanded position feels the contact force f
-            # back through the robot's PD, so the port's observed energy is
-            # -sum f . dx_cmd (>= 0 for a passive remote); the damper force -alpha v the
-            # PC adds becomes a target shift -alpha v / kp through the PD gain
-            f = site.robot.measured_force
-            corrected = self.pc.step(f, target, dt)
-            target = target + (corrected - f) / self.kp
-        site.command(target)
+        if self.pc is None:
+            # the same held value again commands the same target (the robot keeps it)
+            if target is not self._applied:
+                self._applied = target
+                site.command(target)
+            return
+        # site port: whoever drives the commanded position feels the contact force f
+        # back through the robot's PD, so the port's observed energy is
+        # -sum f . dx_cmd (>= 0 for a passive remote); the damper force -alpha v the
+        # PC adds becomes a target shift -alpha v / kp through the PD gain
+        # (step_into: step's numbers without its copies; f and target are float64 (3,))
+        f = site.robot.measured_force
+        corrected = self.pc.step_into(f, target, dt)
+        kp = self.kp
+        site.command(
+            (
+                float(target[0] + (corrected[0] - f[0]) / kp),
+                float(target[1] + (corrected[1] - f[1]) / kp),
+                float(target[2] + (corrected[2] - f[2]) / kp),
+            )
+        )
 
 
 def run_trial(config: TrialConfig) -> TrialResult:
@@ -708,6 +726,13 @@ def run_trial(config: TrialConfig) -> TrialResult:
     # state it renders): the hand starts the script then, and the series run from there
     joined_at = -1
     join_limit = int(round((link.rtt_ms / 1000 + 60.0) / dt))
+    # per tick, the site's columns (rob_x, rob_y, rob_z, pen_mm, down), into S at the end
+    site_rows: list[tuple[float, float, float, float, int]] = []
+    record = site_rows.append
+    up_q, down_q = up.queue, down.queue
+    send_up, send_down = up.send, down.send
+    stiffness = [o.truth.material.stiffness for o in site.objects]
+    direct = mode != "mmt"
     i = -1
     g = 0
     while i < n_ticks - 1:
@@ -721,33 +746,38 @@ def run_trial(config: TrialConfig) -> TrialResult:
                 "(is every message lost?)"
             )
         # (1) commands reach the site
-        for data in up.due(t):
-            port.receive(fast_vec3(data, "operator_command", "position", MAX_COMMAND_BYTES))
+        if up_q and up_q[0][0] <= t + _DUE_SLACK:
+            for data in up.due(t):
+                port.receive(fast_vec3(data, "operator_command", "position", MAX_COMMAND_BYTES))
         port.apply(site, dt)
         # (2) the site
         updates = site.step(dt)
         n_down = 0  # messages the site sent this tick (recorded once the operator joined)
         for upd in updates:
-            down.send(t, encode_message(upd.to_message(SENDER_SITE, t)))
+            send_down(t, encode_message(upd.to_message(SENDER_SITE, t)))
             n_down += 1
         rob = site.robot
-        if mode != "mmt":
+        position = rob.position.tolist()
+        if direct:
             robot_seq += 1
-            down.send(
+            send_down(
                 t,
                 encode_robot_state(
                     SENDER_SITE,
                     robot_seq,
                     t,
                     site.time_s,
-                    rob.position,
-                    rob.velocity,
-                    rob.measured_force,
+                    position,
+                    rob.velocity.tolist(),
+                    rob.measured_force.tolist(),
                 ),
             )
             n_down += 1
         # (3) messages reach the operator
-        arrivals = down.due(t)
+        if down_q and down_q[0][0] <= t + _DUE_SLACK:
+            arrivals = down.due(t)
+        else:
+            arrivals = _NOTHING
         if joined_at < 0:
             if not arrivals:
                 continue
@@ -756,17 +786,19 @@ def run_trial(config: TrialConfig) -> TrialResult:
         # (4) the operator
         data = op.tick(i, t)
         if data is not None:
-            up.send(t, data)
+            send_up(t, data)
         # record the site's side
         pen = 0.0
-        if rob.contact_index >= 0:
-            k_c = site.objects[rob.contact_index].truth.material.stiffness
-            pen = float(np.linalg.norm(rob.force)) / k_c * 1e3
+        contact = rob.contact_index
+        if contact >= 0:
+            f0, f1, f2 = rob.force.tolist()  # |f| as np.linalg.norm computes it (tested)
+            pen = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2) / stiffness[contact] * 1e3
             if math.isnan(first_contact_s):
                 first_contact_s = (i + 1) * dt
-        S["rob_x"][i], S["rob_y"][i], S["rob_z"][i] = rob.position
-        S["pen_mm"][i] = pen
-        S["down"][i] = n_down
+        record((position[0], position[1], position[2], pen, n_down))
+    table = np.array(site_rows, float).reshape(-1, 5)
+    for j, key in enumerate(("rob_x", "rob_y", "rob_z", "pen_mm", "down")):
+        S[key][:] = table[:, j]
 
     metrics = trial_metrics(S, cfg, first_contact_s)
     metrics["join_s"] = joined_at * dt

@@ -320,6 +320,7 @@ class Robot:
             ]
         )
         self._noise_on = config.force_noise_n > 0 or config.normal_noise_deg > 0
+        self._zero_velocity = np.zeros(3)  # the target velocity of a command without one
         self._bound: tuple | None = None  # see _bind
 
     @property
@@ -341,14 +342,15 @@ class Robot:
 
     def command(self, position: np.ndarray, velocity: np.ndarray | None = None) -> None:
         """The operator's latest commanded tool position (m) and optional velocity (m/s)."""
-        p = np.asarray(position, float)
+        p = np.array(position, float)  # a copy: the caller's array may change
         if p.shape != (3,) or not (
             math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
         ):
             raise ValueError("command: position must be 3 finite numbers")
-        self.target = p.copy()
+        self.target = p
         if velocity is None:
-            self.target_velocity = np.zeros(3)
+            if self.target_velocity is not self._zero_velocity:
+                self.target_velocity = self._zero_velocity  # only the kernel reads it
         else:
             v = np.asarray(velocity, float)
             if v.shape != (3,) or not np.all(np.isfinite(v)):

@@ -280,7 +280,7 @@ class RemoteSite:
     # -- inputs --------------------------------------------------------------------------
     def command(self, position: Sequence[float], velocity: Sequence[float] | None = None) -> None:
         """The operator's commanded tool position (m, site frame) and optional velocity (m/s)."""
-        self.robot.command(np.asarray(position, float), velocity)
+        self.robot.command(position, velocity)
 
     # -- time ------------------------------------------------------------------------------
     def step(self, dt: float) -> list[ModelUpdate]:
