@@ -311,3 +311,23 @@ def test_the_readme_example_runs(capsys):
     code = text.split("<!-- link-api -->", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
     exec(compile(code, "README.md", "exec"), {})
     assert "RTT 180 ms" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("reorder", [False, True])
+@pytest.mark.parametrize("delay_ms", [0.0, 37.5, 2500.0])
+def test_the_pure_delay_short_path_is_the_general_model(reorder, delay_ms):
+    """A pure delay (no bandwidth, loss, jitter, steps, trace) takes release_time's short
+    path: the same release times and counters as the general path (forced on a twin)."""
+    cfg = DirectionConfig(delay_ms=delay_ms, reorder=reorder)
+    fast, general = DelayLine(cfg, seed=4), DelayLine(cfg, seed=4)
+    assert fast._pure_delay_s is not None
+    general._pure_delay_s = None
+    rng = np.random.default_rng(5)
+    # send times out of order now and then: the no-reorder rule must bind
+    sends = np.cumsum(rng.uniform(-0.002, 0.003, 2000))
+    for t, n in zip(sends.tolist(), rng.integers(10, 200, 2000).tolist(), strict=True):
+        assert fast.release_time(t, n) == general.release_time(t, n)
+    assert fast.counters == general.counters
+    # a jittered or lossy link is not pure
+    assert DelayLine(DirectionConfig(delay_ms=5, jitter_ms=1))._pure_delay_s is None
+    assert DelayLine(DirectionConfig(delay_ms=5, loss=0.01))._pure_delay_s is None

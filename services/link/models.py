@@ -280,6 +280,17 @@ class DelayLine:
         self.counters = dict.fromkeys(
             ("sent", "lost_random", "lost_burst", "dropped_queue", "delivered"), 0
         )
+        # a pure delay (no bandwidth, loss, jitter, steps or trace): release_time's short
+        # path, the same arithmetic (each draw it skips would not have been made either)
+        pure = (
+            config.bandwidth_kbps is None
+            and config.loss == 0
+            and config.ge_p_good_to_bad == 0
+            and config.jitter_ms == 0
+            and not config.steps
+            and config.trace_csv is None
+        )
+        self._pure_delay_s = max(0.0, config.delay_ms + 0.0) / 1000.0 if pure else None
 
     # -- pieces --------------------------------------------------------------------------
     def base_delay_ms(self, t_s: float) -> float:
@@ -347,9 +358,18 @@ class DelayLine:
     # -- the model -------------------------------------------------------------------------
     def release_time(self, send_time_s: float, size_bytes: int = 0) -> float | None:
         """When the message sent at ``send_time_s`` arrives, or None if it is lost."""
+        counters = self.counters
+        if self._pure_delay_s is not None:
+            counters["sent"] += 1
+            release = float(send_time_s) + self._pure_delay_s
+            if not self.config.reorder and release < self._last_release:
+                release = self._last_release
+            self._last_release = release
+            counters["delivered"] += 1
+            return release
         cfg = self.config
         t = float(send_time_s)
-        self.counters["sent"] += 1
+        counters["sent"] += 1
         ready = t
         if cfg.bandwidth_kbps is not None:
             start = max(t, self._busy_until)

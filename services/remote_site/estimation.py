@@ -1179,7 +1179,10 @@ class CorrectionPolicy:
         return hit[1], hit[2]
 
     def _shift(self, a: Similarity, b: Similarity) -> float:
-        """:func:`surface_shift` ``(a, b, probes)``, from cached placements."""
+        """:func:`surface_shift` ``(a, b, probes)``, from cached placements (0 for one pose
+        with itself, what the arithmetic gives: the usual case between fits)."""
+        if a is b:
+            return 0.0
         pa, na = self._probes_at(a)
         return placed_shift(pa, na, self._probes_at(b)[0])
 

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba as nb
 import numpy as np
@@ -94,9 +95,9 @@ class RobotConfig:
         return min(1.0 / omega, 1.0 / max(rate, 1e-12))
 
 
-@dataclass(frozen=True)
-class ContactReading:
-    """One measured contact (site frame, SI); what the estimator sees."""
+class ContactReading(NamedTuple):
+    """One measured contact (site frame, SI); what the estimator sees. (A named tuple: one
+    is made per tick in contact, and a frozen dataclass costs three times as much.)"""
 
     time_s: float
     tool: np.ndarray  # (3,) tool-sphere centre, m

@@ -190,6 +190,7 @@ class RemoteSite:
         self.env = Environment([o.truth for o in self.objects])
         # association (see _associate): the published meshes packed, and each estimate's row
         self._belief_meshes = PackedMeshes.from_meshes([o.belief_mesh for o in self.objects])
+        self._belief_arrays = self._belief_meshes.arrays()
         self._placed = np.zeros((len(self.objects), PLACED_COLUMNS))
         self._placed_for: list[Similarity | None] = [None] * len(self.objects)
         self._row = np.empty(ROW)
@@ -351,14 +352,15 @@ class RemoteSite:
         r = self.config.robot.radius_m
         k, best_d = nearest_estimate(
             reading.tool, reading.normal, r, cfg.association_m, cfg.association_cos,
-            self._placed, *self._belief_meshes.arrays(), self._row,
+            self._placed, *self._belief_arrays, self._row,
         )  # fmt: skip
-        self.counters["contacts"] += 1
+        counters = self.counters
+        counters["contacts"] += 1
         if k < 0 or abs(best_d - r) > cfg.association_m:
-            self.counters["unassociated"] += 1
+            counters["unassociated"] += 1
             return
         if k != reading.true_index:  # diagnostics only: truth
-            self.counters["misassociated"] += 1
+            counters["misassociated"] += 1
         self.objects[k].estimator.observe(reading)
 
     def _fit_and_publish(self, now: float) -> None:
