@@ -48,10 +48,63 @@ against the 20 mJ limit). With 38 um encoder counts it does not hold (see
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 
 #: velocity window, samples
 VELOCITY_WINDOW = 1
+
+# the controller's state vector (one float64 array, the kernel's)
+_ENERGY, _DISSIPATED, _ACTIVE, _HELD, _LAST, _HAS_LAST, _V, _COUNT = 0, 1, 2, 3, 6, 9, 10, 13
+_STATE = 14
+
+
+@nb.njit(cache=True, nogil=True)
+def _port_step(st, hist, window, max_damping, tau, force, position, dt, out):  # pragma: no cover
+    """One :meth:`PredictivePortController.step` on the state ``st (_STATE,)`` and the
+    position history ``hist (window + 1, 3)`` (oldest first), the output into ``out (3,)``.
+    Scalar arithmetic in the order of the Python it replaced (the same numbers, tested)."""
+    fx, fy, fz = force[0], force[1], force[2]
+    x0, x1, x2 = position[0], position[1], position[2]
+    if st[_HAS_LAST] != 0.0:
+        hx, hy, hz = st[_HELD], st[_HELD + 1], st[_HELD + 2]
+        l0, l1, l2 = st[_LAST], st[_LAST + 1], st[_LAST + 2]
+        st[_ENERGY] -= hx * (x0 - l0) + hy * (x1 - l1) + hz * (x2 - l2)
+    st[_LAST], st[_LAST + 1], st[_LAST + 2] = x0, x1, x2
+    st[_HAS_LAST] = 1.0
+    count = int(st[_COUNT])
+    if count == window + 1:  # full: drop the oldest
+        for j in range(window):
+            hist[j, 0], hist[j, 1], hist[j, 2] = hist[j + 1, 0], hist[j + 1, 1], hist[j + 1, 2]
+        count -= 1
+    hist[count, 0], hist[count, 1], hist[count, 2] = x0, x1, x2
+    count += 1
+    st[_COUNT] = count
+    lam = 0.0
+    vx = vy = vz = 0.0
+    n = count - 1
+    if n >= 1 and dt > 0:
+        s = 1.0 / (n * dt)
+        vx, vy, vz = (x0 - hist[0, 0]) * s, (x1 - hist[0, 1]) * s, (x2 - hist[0, 2]) * s
+        if tau > 0:
+            a = dt / (dt + tau)
+            px, py, pz = st[_V], st[_V + 1], st[_V + 2]
+            vx, vy, vz = px + a * (vx - px), py + a * (vy - py), pz + a * (vz - pz)
+            st[_V], st[_V + 1], st[_V + 2] = vx, vy, vz
+        v2 = vx * vx + vy * vy + vz * vz
+        if v2 > 1e-18:
+            p = fx * vx + fy * vy + fz * vz  # power the force would deliver to the hand
+            budget = st[_ENERGY] / dt
+            if p > budget:
+                lam = min((p - budget) / v2, max(p, 0.0) / v2 + max_damping)
+    if lam > 0.0:
+        fx -= lam * vx
+        fy -= lam * vy
+        fz -= lam * vz
+        st[_DISSIPATED] += lam * (vx * vx + vy * vy + vz * vz) * dt
+        st[_ACTIVE] += 1.0
+    st[_HELD], st[_HELD + 1], st[_HELD + 2] = fx, fy, fz
+    out[0], out[1], out[2] = fx, fy, fz
 
 
 class PredictivePortController:
@@ -60,58 +113,45 @@ class PredictivePortController:
     ``step(force, position, dt) -> force to send``: ``force`` is what the renderer
     wants to apply to the device (N), ``position`` the device's sampled position (m).
     ``energy`` (J) is the observer: ``-sum F_held . dx``, the energy the hand put in;
-    ``dissipated`` (J) sums the predicted work the correction removed.
+    ``dissipated`` (J) sums the predicted work the correction removed. One compiled
+    call a tick (:func:`_port_step`); :meth:`step_into` skips the copies.
     """
 
     def __init__(self, max_damping: float, window: int = VELOCITY_WINDOW, tau: float = 0.0) -> None:
         self.tau = float(tau)
-        self._v = (0.0, 0.0, 0.0)
         if not (max_damping >= 0 and window >= 1):
             raise ValueError("max_damping: must be >= 0; window: must be >= 1")
         self.max_damping = float(max_damping)
         self.window = int(window)
-        self.energy = 0.0
-        self.dissipated = 0.0
-        self.active_ticks = 0
-        self._held = (0.0, 0.0, 0.0)
-        self._last: tuple[float, float, float] | None = None
-        self._hist: list[tuple[float, float, float]] = []
+        self._state = np.zeros(_STATE)
+        self._hist = np.zeros((self.window + 1, 3))
+        self._out = np.zeros(3)
+        self._force = np.zeros(3)
+        self._position = np.zeros(3)
+
+    @property
+    def energy(self) -> float:
+        return float(self._state[_ENERGY])
+
+    @property
+    def dissipated(self) -> float:
+        return float(self._state[_DISSIPATED])
+
+    @property
+    def active_ticks(self) -> int:
+        return int(self._state[_ACTIVE])
+
+    def step_into(self, force: np.ndarray, position: np.ndarray, dt: float) -> np.ndarray:
+        """:meth:`step` for float64 ``(3,)`` arrays without copies: returns the controller's
+        own output array, which the next call overwrites (the trial's per-tick path)."""
+        _port_step(
+            self._state, self._hist, self.window, self.max_damping, self.tau, force, position,
+            float(dt), self._out,
+        )  # fmt: skip
+        return self._out
 
     def step(self, force: np.ndarray, position: np.ndarray, dt: float) -> np.ndarray:
-        fx, fy, fz = float(force[0]), float(force[1]), float(force[2])
-        x = (float(position[0]), float(position[1]), float(position[2]))
-        last = self._last
-        if last is not None:
-            hx, hy, hz = self._held
-            self.energy -= hx * (x[0] - last[0]) + hy * (x[1] - last[1]) + hz * (x[2] - last[2])
-        self._last = x
-        hist = self._hist
-        hist.append(x)
-        if len(hist) > self.window + 1:
-            del hist[0]
-        lam = 0.0
-        vx = vy = vz = 0.0
-        n = len(hist) - 1
-        if n >= 1 and dt > 0:
-            x0 = hist[0]
-            s = 1.0 / (n * dt)
-            vx, vy, vz = (x[0] - x0[0]) * s, (x[1] - x0[1]) * s, (x[2] - x0[2]) * s
-            if self.tau > 0:
-                a = dt / (dt + self.tau)
-                px, py, pz = self._v
-                vx, vy, vz = px + a * (vx - px), py + a * (vy - py), pz + a * (vz - pz)
-                self._v = (vx, vy, vz)
-            v2 = vx * vx + vy * vy + vz * vz
-            if v2 > 1e-18:
-                p = fx * vx + fy * vy + fz * vz  # power the force would deliver to the hand
-                budget = self.energy / dt
-                if p > budget:
-                    lam = min((p - budget) / v2, max(p, 0.0) / v2 + self.max_damping)
-        if lam > 0.0:
-            fx -= lam * vx
-            fy -= lam * vy
-            fz -= lam * vz
-            self.dissipated += lam * (vx * vx + vy * vy + vz * vz) * dt
-            self.active_ticks += 1
-        self._held = (fx, fy, fz)
-        return np.array([fx, fy, fz])
+        f, x = self._force, self._position
+        f[:] = force
+        x[:] = position
+        return self.step_into(f, x, dt).copy()

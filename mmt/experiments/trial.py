@@ -456,7 +456,7 @@ def make_site(cfg: TrialConfig, setup: TrialSetup) -> RemoteSite:
     return site
 
 
-def encode_operator_command(sender: str, seq: int, sent: float, position: np.ndarray) -> bytes:
+def encode_operator_command(sender: str, seq: int, sent: float, position: Any) -> bytes:
     """The bytes of an :class:`OperatorCommand` without a velocity, without building the
     model (the 1 kHz path): the same bytes as ``encode_message(OperatorCommand(...))``
     (tested), like :func:`protocol.remote.encode_robot_state` for the robot state."""
@@ -559,7 +559,7 @@ class OperatorSide:
             else None
         )
         self.energy = 0.0
-        self.held = np.zeros(3)
+        self._held = (0.0, 0.0, 0.0)  # the force sent last tick (N)
         self._x = np.zeros(3)  # the device sample, reused every tick
         self._x_prev: tuple[float, float, float] | None = None
         self.deadband = DeadbandEncoder(cfg.deadband) if cfg.deadband > 0 else None
@@ -603,7 +603,7 @@ class OperatorSide:
         dt = self.dt
         x = self._x
         self.hand.read_position(x)  # the loop's per-tick read (one compiled call)
-        x0, x1, x2 = float(x[0]), float(x[1]), float(x[2])
+        x0, x1, x2 = x.tolist()
         finite = math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2)
         if self.model is not None:
             updater = self.model.updater
@@ -612,19 +612,18 @@ class OperatorSide:
         else:
             force = self.remote_force
         if self.op_pc is not None:
-            out = self.op_pc.step(force, x, dt)
+            # the renderers' outputs and the sample are float64 (3,): no copies needed
+            out = self.op_pc.step_into(force, x, dt)
             self.energy = self.op_pc.energy
+            o0, o1, o2 = out.tolist()
         else:
             xp = self._x_prev
+            o0, o1, o2 = force.tolist()
             if xp is not None:
-                h = self.held
-                self.energy -= (
-                    float(h[0]) * (x0 - xp[0])
-                    + float(h[1]) * (x1 - xp[1])
-                    + float(h[2]) * (x2 - xp[2])
-                )
+                h0, h1, h2 = self._held
+                self.energy -= h0 * (x0 - xp[0]) + h1 * (x1 - xp[1]) + h2 * (x2 - xp[2])
             out = force
-            self.held[:] = out
+            self._held = (o0, o1, o2)
             self._x_prev = (x0, x1, x2)
         self.hand.set_force(out)
         truth = self.truth
@@ -635,9 +634,8 @@ class OperatorSide:
         data = None
         if send:
             self.cmd_seq += 1
-            data = encode_operator_command(SENDER_OP, self.cmd_seq, t, x)
-        o0, o1, o2 = float(out[0]), float(out[1]), float(out[2])
-        g0, g1, g2 = float(f_true[0]), float(f_true[1]), float(f_true[2])
+            data = encode_operator_command(SENDER_OP, self.cmd_seq, t, (x0, x1, x2))
+        g0, g1, g2 = f_true.tolist()
         d0, d1, d2 = o0 - g0, o1 - g1, o2 - g2
         row = self._row
         row[0] = (i + 1) * dt  # operator session time
