@@ -75,7 +75,7 @@ from operator_client.world import (
     WorldObject,
     geometry_from_mesh,
 )
-from protocol.deadband import DeadbandEncoder, HoldReconstructor, check_deadband
+from protocol.deadband import DeadbandEncoder, check_deadband
 from protocol.errors import UsageError
 from protocol.messages import PROTOCOL_VERSION
 from protocol.remote import (
@@ -460,7 +460,7 @@ def encode_operator_command(sender: str, seq: int, sent: float, position: Any) -
     """The bytes of an :class:`OperatorCommand` without a velocity, without building the
     model (the 1 kHz path): the same bytes as ``encode_message(OperatorCommand(...))``
     (tested), like :func:`protocol.remote.encode_robot_state` for the robot state."""
-    return msgpack.packb(
+    return _PACKER.pack(
         {
             "version": PROTOCOL_VERSION,
             "type": "operator_command",
@@ -468,9 +468,13 @@ def encode_operator_command(sender: str, seq: int, sent: float, position: Any) -
             "seq": seq,
             "sent": sent,
             "position": [float(position[0]), float(position[1]), float(position[2])],
-        },
-        use_bin_type=True,
+        }
     )
+
+
+#: msgpack.packb(..., use_bin_type=True)'s packer, made once (packb makes one a call; pack
+#: runs under the GIL start to end, so threads may share it)
+_PACKER = msgpack.Packer(use_bin_type=True)
 
 
 def _well_formed_vec3(
@@ -660,29 +664,36 @@ class SitePort:
 
     def __init__(self, cfg: TrialConfig, kp: float) -> None:
         self.kp = kp
-        self.hold = HoldReconstructor()
+        #: the zero-order hold (protocol.deadband.HoldReconstructor's, without its copy to an
+        #: array: the robot's command makes one): the last position received, None before
+        self.held: tuple[float, float, float] | None = None
+        self.received = 0
         self.pc = (
             PassivityController(3, TDPA_MAX_DAMPING, bound_to_force=False)
             if cfg.mode == "tdpa"
             else None
         )
-        self._applied: np.ndarray | None = None  # the held value last commanded (direct, mmt)
+        self._applied: Any = None  # the held value last commanded (direct, mmt)
+        self._target = np.zeros(3)  # tdpa: the held value as the controller's float64 input
 
     def receive(self, position: Any) -> None:
         """A command's position reached the site (m, site frame)."""
-        self.hold.receive(position)
+        self.held = (float(position[0]), float(position[1]), float(position[2]))
+        self.received += 1
 
     def apply(self, site: RemoteSite, dt: float) -> None:
         """Command ``site`` for its next tick (before ``site.step``)."""
-        target = self.hold.value
-        if target is None:
+        held = self.held
+        if held is None:
             return
         if self.pc is None:
             # the same held value again commands the same target (the robot keeps it)
-            if target is not self._applied:
-                self._applied = target
-                site.command(target)
+            if held is not self._applied:
+                self._applied = held
+                site.command(held)
             return
+        target = self._target
+        target[0], target[1], target[2] = held
         # site port: whoever drives the commanded position feels the contact force f
         # back through the robot's PD, so the port's observed energy is
         # -sum f . dx_cmd (>= 0 for a passive remote); the damper force -alpha v the

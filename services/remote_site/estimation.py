@@ -828,12 +828,9 @@ def placed_shift(points_a: np.ndarray, normals_a: np.ndarray, points_b: np.ndarr
     return float(np.max(np.abs(np.einsum("ij,ij->i", points_b - points_a, normals_a))))
 
 
-@dataclass
-class _Sample:
-    tool: np.ndarray  # tool centre, perceived local units
-    normal: np.ndarray  # measured outward normal, perceived local frame (unit)
-    force: float
-    rate: float
+#: columns of a kept pose-fit sample (ObjectEstimator): tool centre (3, perceived local
+#: units), measured outward unit normal (3, perceived local frame), force (N), rate (m/s)
+_SAMPLE_COLUMNS = 8
 
 
 class ObjectEstimator:
@@ -876,7 +873,10 @@ class ObjectEstimator:
         self.accepted = Similarity()  # the latest fit that passed the gate (what is published)
         self.verdict: str | None = None  # the latest fit's: "accepted", "residual", "chance"
         self.fit_residual_m: float | None = None  # the latest fit's RMS residual
-        self.samples: deque[_Sample] = deque(maxlen=config.max_samples)
+        # the kept samples, a FIFO of max_samples rows in a ring (oldest at _ring_start)
+        self._ring = np.empty((max(1, config.max_samples), _SAMPLE_COLUMNS))
+        self._ring_start = 0
+        self.kept_samples = 0
         self.new_samples = 0
         self.total_samples = 0
         self._last_sample_at = -math.inf
@@ -1039,8 +1039,18 @@ class ObjectEstimator:
             moved = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         if moved >= cfg.sample_spacing_m or now - self._last_sample_at >= cfg.sample_interval_s:
             s = self.perceived.scale  # inverse_apply: ((p - t) @ R) / s
-            local = np.array((tool[0] / s, tool[1] / s, tool[2] / s))
-            self.samples.append(_Sample(local, np.array(normal), force, reading.speed))
+            ring = self._ring
+            cap = ring.shape[0]
+            if self.kept_samples == cap:  # full: the oldest goes
+                slot = self._ring_start
+                self._ring_start = (slot + 1) % cap
+            else:
+                slot = (self._ring_start + self.kept_samples) % cap
+                self.kept_samples += 1
+            ring[slot] = (
+                tool[0] / s, tool[1] / s, tool[2] / s, normal[0], normal[1], normal[2], force,
+                reading.speed,
+            )  # fmt: skip
             self._last_sample_at = now
             self._last_sample_tool = (px, py, pz)
             self.new_samples += 1
@@ -1055,19 +1065,22 @@ class ObjectEstimator:
             self.trusted_stiffness = self.rls.stiffness
         if self.trusted_stiffness is None:
             return False
-        if self.new_samples == 0 or len(self.samples) < cfg.min_fit_samples:
+        if self.new_samples == 0 or self.kept_samples < cfg.min_fit_samples:
             return False
         self.new_samples = 0
         k = self.trusted_stiffness
         scale = self.perceived.scale  # metres per perceived-local unit
-        # at most fit_points samples, spread evenly over the kept ones (the newest included)
-        kept = list(self.samples)
-        stride = max(1, math.ceil(len(kept) / cfg.fit_points))
-        used = kept[::-1][::stride]
-        tools = np.array([s.tool for s in used])
-        normals = np.array([s.normal for s in used])
-        forces = np.array([s.force for s in used])
-        rates = np.array([s.rate for s in used])
+        # at most fit_points samples, spread evenly over the kept ones (the newest included),
+        # newest first
+        n_kept = self.kept_samples
+        stride = max(1, math.ceil(n_kept / cfg.fit_points))
+        ring = self._ring
+        order = np.arange(n_kept - 1, -1, -stride)  # 0 = the oldest
+        rows = ring[(self._ring_start + order) % ring.shape[0]]
+        tools = rows[:, 0:3]
+        normals = rows[:, 3:6]
+        forces = rows[:, 6]
+        rates = rows[:, 7]
         b = max(self.rls.damping, 0.0)
         depth = np.clip((forces - b * rates) / max(k, 1e-9), 0.0, None)
         points = tools - ((self.radius - depth) / scale)[:, None] * normals
