@@ -484,7 +484,7 @@ def _well_formed_vec3(
     if len(data) > max_bytes:
         return None
     try:
-        obj = msgpack.unpackb(data, raw=False, max_str_len=max_bytes, max_ext_len=0)
+        obj = msgpack.unpackb(data, raw=False, max_str_len=max_bytes, max_ext_len=0, use_list=False)
     except (ValueError, msgpack.UnpackException, TypeError):
         return None
     if not (
@@ -495,7 +495,7 @@ def _well_formed_vec3(
     ):
         return None
     v = obj.get(name)
-    if not (type(v) is list and len(v) == 3):
+    if not (type(v) is tuple and len(v) == 3):  # (arrays unpack as tuples: use_list)
         return None
     a, b, c = v
     if not (type(a) is float and type(b) is float and type(c) is float):

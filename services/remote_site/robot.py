@@ -419,7 +419,9 @@ class Robot:
             *args,
         )
         best, self._cursor, n_read, last, n_changed = info.tolist()
-        self.position, self.velocity, self.force, self.measured_force = state
+        # rows by index (unpacking iterates the array: twice the cost)
+        self.position, self.velocity = state[0], state[1]
+        self.force, self.measured_force = state[2], state[3]
         self.contact_index = best
         if n_changed:
             env.publish()
