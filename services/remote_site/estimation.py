@@ -139,12 +139,26 @@ class StiffnessRLS:
         self.P = np.diag([(stiffness * self.D0) ** 2 + 1.0, 1.0, self.C0]) * 4.0
         self.P_max = float(np.trace(self.P))
         self.forgetting = forgetting
-        self.samples = 0
-        self.d_min = math.inf
-        self.d_max = -math.inf
-        self.excitation = 0.0  # largest penetration range seen within one episode, m
-        self.last_d: float | None = None
-        self.noise = 0.05**2  # running variance of the prediction error, N^2
+        # the scalars the kernels update (_rls_step, ObjectEstimator.observe's kernel): see
+        # the _R* indices; read through the properties below
+        self.state = np.zeros(_RLS_STATE)
+        s = self.state
+        s[_RNOISE] = 0.05**2  # running variance of the prediction error, N^2
+        s[_RDMIN], s[_RDMAX] = math.inf, -math.inf
+        s[_RLASTD] = math.nan  # NaN: none (last_d None)
+        s[_RPMAX], s[_RFORGET] = self.P_max, forgetting
+
+    samples = property(lambda self: int(self.state[_RSAMPLES]))
+    d_min = property(lambda self: float(self.state[_RDMIN]))
+    d_max = property(lambda self: float(self.state[_RDMAX]))
+    #: largest penetration range seen within one episode, m
+    excitation = property(lambda self: float(self.state[_REXC]))
+    noise = property(lambda self: float(self.state[_RNOISE]))
+
+    @property
+    def last_d(self) -> float | None:
+        v = float(self.state[_RLASTD])
+        return None if math.isnan(v) else v
 
     @property
     def stiffness(self) -> float:
@@ -164,22 +178,17 @@ class StiffnessRLS:
     def new_episode(self) -> None:
         """Forget the intercept (a new contact episode): its covariance is reset and
         decoupled, the stiffness and damping information is kept."""
-        self.P[2, :] = 0.0
-        self.P[:, 2] = 0.0
-        self.P[2, 2] = self.C0
-        self.last_d = None
-        self.d_min, self.d_max = math.inf, -math.inf
+        _rls_new_episode(self.P, self.state)
 
     def update(self, depth: float, rate: float, force: float) -> None:
-        self.noise = _rls_update(
-            self.theta, self.P, depth / self.D0, rate / self.V0, force, self.forgetting,
-            self.P_max, self.noise,
-        )  # fmt: skip
-        self.samples += 1
-        self.d_min = min(self.d_min, depth)
-        self.d_max = max(self.d_max, depth)
-        self.excitation = max(self.excitation, self.d_max - self.d_min)
-        self.last_d = depth
+        _rls_step(self.theta, self.P, self.state, float(depth), float(rate), float(force))
+
+
+# StiffnessRLS.state: samples, running noise variance, d_min, d_max, excitation, last d (NaN:
+# none), P_max, forgetting
+_RSAMPLES, _RNOISE, _RDMIN, _RDMAX, _REXC, _RLASTD, _RPMAX, _RFORGET = range(8)
+_RLS_STATE = 8
+_D0, _V0, _C0 = StiffnessRLS.D0, StiffnessRLS.V0, StiffnessRLS.C0  # for the kernels
 
 
 @nb.njit(cache=True, nogil=True)
@@ -229,6 +238,118 @@ def _surface_near(
         matvec_row(rot, 1, row[4], row[5], row[6]),
         matvec_row(rot, 2, row[4], row[5], row[6]),
     )
+
+
+@nb.njit(cache=True, nogil=True)
+def _rls_new_episode(p, st):  # pragma: no cover - compiled
+    """:meth:`StiffnessRLS.new_episode` on ``P`` and the state vector."""
+    for i in range(3):
+        p[2, i] = 0.0
+        p[i, 2] = 0.0
+    p[2, 2] = _C0
+    st[_RLASTD] = np.nan
+    st[_RDMIN], st[_RDMAX] = np.inf, -np.inf
+
+
+@nb.njit(cache=True, nogil=True)
+def _rls_step(theta, p, st, depth, rate, force):  # pragma: no cover - compiled
+    """:meth:`StiffnessRLS.update`: the RLS step and the bookkeeping."""
+    st[_RNOISE] = _rls_update(
+        theta, p, depth / _D0, rate / _V0, force, st[_RFORGET],
+        st[_RPMAX], st[_RNOISE],
+    )  # fmt: skip
+    st[_RSAMPLES] += 1.0
+    st[_RDMIN] = min(st[_RDMIN], depth)
+    st[_RDMAX] = max(st[_RDMAX], depth)
+    st[_REXC] = max(st[_REXC], st[_RDMAX] - st[_RDMIN])
+    st[_RLASTD] = depth
+
+
+# ObjectEstimator's observation state (_observe): episode start (3; NaN: none), last
+# reading time, previous tool (3), previous normal (3), episode depth, last sample's tool
+# (3; NaN: none), last sample time, ring start, kept, new and total samples
+_OSTART, _OLAST_AT, _OPREV_TOOL, _OPREV_N, _ODEPTH, _OSAMPLE_TOOL, _OSAMPLE_AT = (
+    0, 3, 4, 7, 10, 11, 14,
+)  # fmt: skip
+_ORING, _OKEPT, _ONEW, _OTOTAL = 15, 16, 17, 18
+_OBS_STATE = 19
+# EstimatorConfig's numbers _observe uses, in this order
+_OBS_CONFIG = (
+    "min_force_n", "episode_gap_s", "episode_travel_m", "rls_min_step_m", "sample_spacing_m",
+    "sample_interval_s",
+)  # fmt: skip
+
+
+@nb.njit(cache=True, nogil=True)
+def _observe(
+    ob, cfg, rot, trans, scale, now, tool_in, normal_in, force, speed, theta, p, rls, ring
+):  # pragma: no cover - compiled
+    """:meth:`ObjectEstimator.observe` on its state vectors (see there; the same scalar
+    arithmetic as the Python it replaced, in the same order). ``rot (3, 3)``, ``trans``,
+    ``scale``: the perceived pose."""
+    if force < cfg[0]:
+        return
+    # the tool and the normal in the object's (perceived) frame, metres: (p - t) @ R
+    px, py, pz = tool_in[0], tool_in[1], tool_in[2]
+    n0, n1, n2 = normal_in[0], normal_in[1], normal_in[2]
+    q0, q1, q2 = px - trans[0], py - trans[1], pz - trans[2]
+    t0 = q0 * rot[0, 0] + q1 * rot[1, 0] + q2 * rot[2, 0]
+    t1 = q0 * rot[0, 1] + q1 * rot[1, 1] + q2 * rot[2, 1]
+    t2 = q0 * rot[0, 2] + q1 * rot[1, 2] + q2 * rot[2, 2]
+    m0 = n0 * rot[0, 0] + n1 * rot[1, 0] + n2 * rot[2, 0]
+    m1 = n0 * rot[0, 1] + n1 * rot[1, 1] + n2 * rot[2, 1]
+    m2 = n0 * rot[0, 2] + n1 * rot[1, 2] + n2 * rot[2, 2]
+    new_episode = math.isnan(ob[_OSTART]) or now - ob[_OLAST_AT] > cfg[1]
+    if not new_episode:
+        d0, d1, d2 = t0 - ob[_OSTART], t1 - ob[_OSTART + 1], t2 - ob[_OSTART + 2]
+        new_episode = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) > cfg[2]
+    if new_episode:
+        _rls_new_episode(p, rls)
+        ob[_OSTART], ob[_OSTART + 1], ob[_OSTART + 2] = t0, t1, t2
+        ob[_ODEPTH] = 0.0
+    else:
+        a0 = m0 + ob[_OPREV_N]
+        a1 = m1 + ob[_OPREV_N + 1]
+        a2 = m2 + ob[_OPREV_N + 2]
+        length = max(math.sqrt(a0 * a0 + a1 * a1 + a2 * a2), 1e-12)
+        a0, a1, a2 = a0 / length, a1 / length, a2 / length
+        ob[_ODEPTH] -= (
+            (t0 - ob[_OPREV_TOOL]) * a0
+            + (t1 - ob[_OPREV_TOOL + 1]) * a1
+            + (t2 - ob[_OPREV_TOOL + 2]) * a2
+        )
+    ob[_OPREV_TOOL], ob[_OPREV_TOOL + 1], ob[_OPREV_TOOL + 2] = t0, t1, t2
+    ob[_OPREV_N], ob[_OPREV_N + 1], ob[_OPREV_N + 2] = m0, m1, m2
+    ob[_OLAST_AT] = now
+    depth = ob[_ODEPTH]
+    last = rls[_RLASTD]
+    if math.isnan(last) or abs(depth - last) >= cfg[3]:
+        _rls_step(theta, p, rls, depth, speed, force)
+    if math.isnan(ob[_OSAMPLE_TOOL]):
+        moved = np.inf
+    else:
+        d0 = px - ob[_OSAMPLE_TOOL]
+        d1 = py - ob[_OSAMPLE_TOOL + 1]
+        d2 = pz - ob[_OSAMPLE_TOOL + 2]
+        moved = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    if moved >= cfg[4] or now - ob[_OSAMPLE_AT] >= cfg[5]:
+        cap = ring.shape[0]
+        start = int(ob[_ORING])
+        kept = int(ob[_OKEPT])
+        if kept == cap:  # full: the oldest goes
+            slot = start
+            ob[_ORING] = (slot + 1) % cap
+        else:
+            slot = (start + kept) % cap
+            ob[_OKEPT] = kept + 1
+        row = ring[slot]
+        row[0], row[1], row[2] = t0 / scale, t1 / scale, t2 / scale  # inverse_apply
+        row[3], row[4], row[5] = m0, m1, m2
+        row[6], row[7] = force, speed
+        ob[_OSAMPLE_AT] = now
+        ob[_OSAMPLE_TOOL], ob[_OSAMPLE_TOOL + 1], ob[_OSAMPLE_TOOL + 2] = px, py, pz
+        ob[_ONEW] += 1.0
+        ob[_OTOTAL] += 1.0
 
 
 #: columns of a row of :func:`nearest_estimate`'s ``placed``
@@ -873,19 +994,13 @@ class ObjectEstimator:
         self.accepted = Similarity()  # the latest fit that passed the gate (what is published)
         self.verdict: str | None = None  # the latest fit's: "accepted", "residual", "chance"
         self.fit_residual_m: float | None = None  # the latest fit's RMS residual
-        # the kept samples, a FIFO of max_samples rows in a ring (oldest at _ring_start)
+        # the kept samples, a FIFO of max_samples rows in a ring (see _observe)
         self._ring = np.empty((max(1, config.max_samples), _SAMPLE_COLUMNS))
-        self._ring_start = 0
-        self.kept_samples = 0
-        self.new_samples = 0
-        self.total_samples = 0
-        self._last_sample_at = -math.inf
-        self._last_sample_tool: tuple[float, float, float] | None = None
-        self._last_reading_at = -math.inf
-        self._episode_start: tuple[float, float, float] | None = None
-        self._prev_tool: tuple[float, float, float] | None = None
-        self._prev_normal: tuple[float, float, float] = (0.0, 0.0, 0.0)
-        self._episode_depth = 0.0
+        self._obs = np.zeros(_OBS_STATE)  # the observation state (_observe)
+        ob = self._obs
+        ob[_OSTART] = ob[_OSAMPLE_TOOL] = math.nan
+        ob[_OLAST_AT] = ob[_OSAMPLE_AT] = -math.inf
+        self._obs_config = np.array([getattr(config, name) for name in _OBS_CONFIG], float)
         self._last_tool: np.ndarray | None = None
         self.residual_m: float | None = None  # RMS residual of the accepted fit, m
         self._estimate: Similarity | None = None
@@ -893,7 +1008,7 @@ class ObjectEstimator:
         self._row = np.empty(ROW)
         self._placement: tuple | None = None  # see placement
         self._frame_of: Similarity | None = None  # see _perceived_frame
-        self._frame: tuple[list[float], list[float]] = ([], [])
+        self._frame: tuple[np.ndarray, np.ndarray] = (np.eye(3), np.zeros(3))
         self.probes = surface_probes(mesh)
 
     # -- the estimate ------------------------------------------------------------
@@ -968,93 +1083,52 @@ class ObjectEstimator:
         d, nx, ny, nz = self._surface(np.asarray(p, float))
         return d, np.array((nx, ny, nz))
 
-    def _perceived_frame(self) -> tuple[list[float], list[float]]:
-        """T_perceived's rotation (row-major) and translation as floats (cached)."""
+    def _perceived_frame(self) -> tuple[np.ndarray, np.ndarray]:
+        """T_perceived's rotation and translation as contiguous float64 arrays (cached)."""
         per = self.perceived
         if self._frame_of is not per:
             self._frame_of = per
-            self._frame = (per.rotation.reshape(9).tolist(), per.translation.tolist())
+            self._frame = (
+                np.ascontiguousarray(per.rotation, np.float64),
+                np.ascontiguousarray(per.translation, np.float64),
+            )
         return self._frame
 
+    # the sample counts (the observation state's)
+    kept_samples = property(lambda self: int(self._obs[_OKEPT]))
+    total_samples = property(lambda self: int(self._obs[_OTOTAL]))
+
+    @property
+    def new_samples(self) -> int:
+        return int(self._obs[_ONEW])
+
+    @new_samples.setter
+    def new_samples(self, n: int) -> None:
+        self._obs[_ONEW] = n
+
     def observe(self, reading: ContactReading) -> None:
-        """Use one contact reading of this object."""
-        cfg = self.config
-        force = reading.force
-        if force < cfg.min_force_n:
-            return
-        # the tool and the normal in the object's (perceived) frame, metres: a free object
-        # may move. (p - t) @ R and n @ R in scalars (numpy's order: the same values)
-        r, t = self._perceived_frame()
-        px, py, pz = reading.tool.tolist()
-        n0, n1, n2 = reading.normal.tolist()
-        q0, q1, q2 = px - t[0], py - t[1], pz - t[2]
-        tool = (
-            q0 * r[0] + q1 * r[3] + q2 * r[6],
-            q0 * r[1] + q1 * r[4] + q2 * r[7],
-            q0 * r[2] + q1 * r[5] + q2 * r[8],
-        )
-        normal = (
-            n0 * r[0] + n1 * r[3] + n2 * r[6],
-            n0 * r[1] + n1 * r[4] + n2 * r[7],
-            n0 * r[2] + n1 * r[5] + n2 * r[8],
-        )
-        now = reading.time_s
-        start = self._episode_start
-        new_episode = start is None or now - self._last_reading_at > cfg.episode_gap_s
-        if not new_episode:
-            d0, d1, d2 = tool[0] - start[0], tool[1] - start[1], tool[2] - start[2]
-            new_episode = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) > cfg.episode_travel_m
-        if new_episode:
-            # a new contact episode: its penetration at the start (the intercept) is unknown
-            self.rls.new_episode()
-            self._episode_start = tool
-            self._episode_depth = 0.0
-        else:
-            # penetration change = the tool's motion along the measured normal, relative to
-            # the object, summed step by step (midpoint normal: exact to third order):
-            # sliding along a curved surface adds nothing (a single projection of the whole
-            # travel would), a pushed object moving away is no penetration, and no model
-            # surface enters (a wrong, tilted one would scale the slope by a cosine and
-            # couple stiffness to the pose estimate)
-            pn, pt = self._prev_normal, self._prev_tool
-            m0, m1, m2 = normal[0] + pn[0], normal[1] + pn[1], normal[2] + pn[2]
-            length = max(math.sqrt(m0 * m0 + m1 * m1 + m2 * m2), 1e-12)
-            m0, m1, m2 = m0 / length, m1 / length, m2 / length
-            self._episode_depth -= (
-                (tool[0] - pt[0]) * m0 + (tool[1] - pt[1]) * m1 + (tool[2] - pt[2]) * m2
-            )
-        self._prev_tool = tool
-        self._prev_normal = normal
-        self._last_reading_at = now
-        self._last_tool = reading.tool
-        depth = self._episode_depth
-        last = self.rls.last_d
-        if last is None or abs(depth - last) >= cfg.rls_min_step_m:
-            self.rls.update(depth, reading.speed, force)
-        lst = self._last_sample_tool
-        if lst is None:
-            moved = math.inf
-        else:
-            d0, d1, d2 = px - lst[0], py - lst[1], pz - lst[2]
-            moved = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        if moved >= cfg.sample_spacing_m or now - self._last_sample_at >= cfg.sample_interval_s:
-            s = self.perceived.scale  # inverse_apply: ((p - t) @ R) / s
-            ring = self._ring
-            cap = ring.shape[0]
-            if self.kept_samples == cap:  # full: the oldest goes
-                slot = self._ring_start
-                self._ring_start = (slot + 1) % cap
-            else:
-                slot = (self._ring_start + self.kept_samples) % cap
-                self.kept_samples += 1
-            ring[slot] = (
-                tool[0] / s, tool[1] / s, tool[2] / s, normal[0], normal[1], normal[2], force,
-                reading.speed,
-            )  # fmt: skip
-            self._last_sample_at = now
-            self._last_sample_tool = (px, py, pz)
-            self.new_samples += 1
-            self.total_samples += 1
+        """Use one contact reading of this object: the stiffness RLS on the penetration
+        since its contact episode began, and a pose-fit sample every ``sample_spacing_m``
+        of travel or ``sample_interval_s`` (one compiled call, :func:`_observe`).
+
+        An episode ends after ``episode_gap_s`` without contact or ``episode_travel_m`` of
+        sliding (a new intercept). The penetration change is the tool's motion along the
+        measured normal, relative to the object, summed step by step (midpoint normal:
+        exact to third order): sliding along a curved surface adds nothing (a single
+        projection of the whole travel would), a pushed object moving away is no
+        penetration, and no model surface enters (a wrong, tilted one would scale the
+        slope by a cosine and couple stiffness to the pose estimate). The tool and the
+        normal are taken into the object's perceived frame first: a free object may move.
+        """
+        rot, trans = self._perceived_frame()
+        rls = self.rls
+        _observe(
+            self._obs, self._obs_config, rot, trans, float(self.perceived.scale),
+            float(reading.time_s), reading.tool, reading.normal, float(reading.force),
+            float(reading.speed), rls.theta, rls.P, rls.state, self._ring,
+        )  # fmt: skip
+        if reading.force >= self.config.min_force_n:
+            self._last_tool = reading.tool
 
     def fit(self) -> bool:
         """Refit the pose from the kept samples if there are new ones; True if it ran."""
@@ -1076,7 +1150,7 @@ class ObjectEstimator:
         stride = max(1, math.ceil(n_kept / cfg.fit_points))
         ring = self._ring
         order = np.arange(n_kept - 1, -1, -stride)  # 0 = the oldest
-        rows = ring[(self._ring_start + order) % ring.shape[0]]
+        rows = ring[(int(self._obs[_ORING]) + order) % ring.shape[0]]
         tools = rows[:, 0:3]
         normals = rows[:, 3:6]
         forces = rows[:, 6]
