@@ -359,29 +359,33 @@ class _Link:
 
     def __init__(self, line: DelayLine) -> None:
         self.line = line
+        self._release = line.release_time
         self.queue: list[tuple[float, int, bytes]] = []
         self.sent = 0
         self._n = 0
 
     def send(self, t: float, data: bytes) -> None:
         self.sent += 1
-        r = self.line.release_time(t, len(data))
+        r = self._release(t, len(data))
         if r is None:
             return
-        self._n += 1
+        n = self._n = self._n + 1
         q = self.queue
         if not q or q[-1][0] <= r:
-            q.append((r, self._n, data))
+            q.append((r, n, data))
         else:  # reordering links: keep the queue sorted by release time
-            bisect.insort(q, (r, self._n, data))
+            bisect.insort(q, (r, n, data))
 
     def due(self, t: float) -> list[bytes]:
         q = self.queue
-        n = 0
-        while n < len(q) and q[n][0] <= t + _DUE_SLACK:
-            n += 1
-        if n == 0:
+        limit = t + _DUE_SLACK
+        if not q or q[0][0] > limit:
             return []
+        if len(q) == 1 or q[1][0] > limit:  # the usual case: one message
+            return [q.pop(0)[2]]
+        n = 2
+        while n < len(q) and q[n][0] <= limit:
+            n += 1
         out = [d for _, _, d in q[:n]]
         del q[:n]
         return out

@@ -343,12 +343,26 @@ class Robot:
 
     def command(self, position: np.ndarray, velocity: np.ndarray | None = None) -> None:
         """The operator's latest commanded tool position (m) and optional velocity (m/s)."""
-        p = np.array(position, float)  # a copy: the caller's array may change
-        if p.shape != (3,) or not (
-            math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
-        ):
-            raise ValueError("command: position must be 3 finite numbers")
-        self.target = p
+        if type(position) is tuple and len(position) == 3:  # floats: check before the copy
+            x0, x1, x2 = position
+            ok = (
+                type(x0) is float
+                and type(x1) is float
+                and type(x2) is float
+                and math.isfinite(x0)
+                and math.isfinite(x1)
+                and math.isfinite(x2)
+            )
+            if ok:
+                self.target = np.array(position)
+                position = None
+        if position is not None:
+            p = np.array(position, float)  # a copy: the caller's array may change
+            if p.shape != (3,) or not (
+                math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
+            ):
+                raise ValueError("command: position must be 3 finite numbers")
+            self.target = p
         if velocity is None:
             if self.target_velocity is not self._zero_velocity:
                 self.target_velocity = self._zero_velocity  # only the kernel reads it
