@@ -538,7 +538,9 @@ class OperatorSide:
     wire bytes (or None when the deadband holds it back). Nothing here reads a clock.
     """
 
-    def __init__(self, cfg: TrialConfig, setup: TrialSetup, n_ticks: int) -> None:
+    def __init__(
+        self, cfg: TrialConfig, setup: TrialSetup, n_ticks: int, live: bool = True
+    ) -> None:
         self.cfg = cfg
         self.setup = setup
         self.dt = cfg.dt
@@ -579,6 +581,9 @@ class OperatorSide:
         # every series (these as column views) under its name
         self._table = np.zeros((n_ticks, len(_OPERATOR_COLUMNS)))
         self._row = [0.0] * len(_OPERATOR_COLUMNS)
+        # live (real time: the driver reads S as it goes): each row into the table at once;
+        # else (the virtual loop) the rows are kept and written by finish()
+        self._rows: list[tuple[float, ...]] | None = None if live else []
         self.S = {k: np.zeros(n_ticks) for k in SERIES_KEYS}
         for j, k in enumerate(_OPERATOR_COLUMNS):
             self.S[k] = self._table[:, j]
@@ -656,8 +661,19 @@ class OperatorSide:
         row[10] = 1.0 if send else 0.0
         row[11] = self.changed
         row[12], row[13] = self.model_mm, self.model_k
-        self._table[i] = row
+        rows = self._rows
+        if rows is None:
+            self._table[i] = row
+        else:
+            rows.append(tuple(row))
         return data
+
+    def finish(self) -> None:
+        """Write the kept rows into the series (not live: after the last tick)."""
+        rows = self._rows
+        if rows:
+            self._table[: len(rows)] = rows
+            rows.clear()
 
 
 class SitePort:
@@ -728,7 +744,7 @@ def run_trial(config: TrialConfig) -> TrialResult:
     link = cfg.link()
     up = _Link(DelayLine(link.up, int(rng_seeds[1])))
     down = _Link(DelayLine(link.down, int(rng_seeds[2])))
-    op = OperatorSide(cfg, setup, n_ticks)
+    op = OperatorSide(cfg, setup, n_ticks, live=False)
     S = op.S
     mode = cfg.mode
     port = SitePort(cfg, setup.kp)
@@ -809,6 +825,7 @@ def run_trial(config: TrialConfig) -> TrialResult:
             if math.isnan(first_contact_s):
                 first_contact_s = (i + 1) * dt
         record((position[0], position[1], position[2], pen, n_down))
+    op.finish()
     table = np.array(site_rows, float).reshape(-1, 5)
     for j, key in enumerate(("rob_x", "rob_y", "rob_z", "pen_mm", "down")):
         S[key][:] = table[:, j]

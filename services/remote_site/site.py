@@ -289,9 +289,13 @@ class RemoteSite:
 
         Returns the model updates queued meanwhile, in sequence order.
         """
+        tick = self.config.tick_s
+        if dt == tick and self._pending_dt == 0.0:  # one whole tick (the arithmetic below)
+            self._tick(tick)
+            out, self._queue = self._queue, []
+            return out
         if not (math.isfinite(dt) and dt >= 0):
             raise ValueError(f"dt: must be a finite number >= 0, got {dt!r}")
-        tick = self.config.tick_s
         self._pending_dt += dt
         n = int(math.floor(self._pending_dt / tick + 1e-9))
         self._pending_dt -= n * tick
