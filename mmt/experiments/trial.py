@@ -720,15 +720,11 @@ class SitePort:
         # PC adds becomes a target shift -alpha v / kp through the PD gain
         # (step_into: step's numbers without its copies; f and target are float64 (3,))
         f = site.robot.measured_force
-        corrected = self.pc.step_into(f, target, dt)
+        c0, c1, c2 = self.pc.step_into(f, target, dt).tolist()
+        f0, f1, f2 = f.tolist()
+        h0, h1, h2 = held
         kp = self.kp
-        site.command(
-            (
-                float(target[0] + (corrected[0] - f[0]) / kp),
-                float(target[1] + (corrected[1] - f[1]) / kp),
-                float(target[2] + (corrected[2] - f[2]) / kp),
-            )
-        )
+        site.command((h0 + (c0 - f0) / kp, h1 + (c1 - f1) / kp, h2 + (c2 - f2) / kp))
 
 
 def run_trial(config: TrialConfig) -> TrialResult:
