@@ -278,3 +278,117 @@ def test_a_fit_that_keeps_no_step_returns_the_start_itself(ball):
     points = np.zeros((0, 3))
     g, rms = fit_similarity(ball, points, start, 0.01, (0.8, 0.2, 0.2), 3)
     assert g is start and math.isinf(rms)
+
+
+# -- the compiled observation against the Python it replaced -----------------------------------
+
+
+class ReferenceObserver:
+    """ObjectEstimator.observe and StiffnessRLS.update as they were in Python (reference):
+    the episode's penetration, the RLS step and the pose-fit samples."""
+
+    def __init__(self, est) -> None:
+        from services.remote_site.estimation import _rls_update
+
+        self.update_kernel = _rls_update
+        self.cfg = est.config
+        self.theta, self.p = est.rls.theta.copy(), est.rls.P.copy()
+        self.p_max, self.forgetting, self.noise = est.rls.P_max, est.rls.forgetting, 0.05**2
+        self.rls_samples, self.d_min, self.d_max, self.excitation = 0, math.inf, -math.inf, 0.0
+        self.last_d = None
+        self.samples: list[tuple[float, ...]] = []
+        self.episode_start = None
+        self.last_reading_at = self.last_sample_at = -math.inf
+        self.prev_tool = self.prev_normal = (0.0, 0.0, 0.0)
+        self.depth = 0.0
+        self.last_sample_tool = None
+
+    def observe(self, per: Similarity, reading) -> None:
+        cfg = self.cfg
+        force = reading.force
+        if force < cfg.min_force_n:
+            return
+        r, t = per.rotation.reshape(9).tolist(), per.translation.tolist()
+        px, py, pz = reading.tool.tolist()
+        n0, n1, n2 = reading.normal.tolist()
+        q0, q1, q2 = px - t[0], py - t[1], pz - t[2]
+        tool = (
+            q0 * r[0] + q1 * r[3] + q2 * r[6],
+            q0 * r[1] + q1 * r[4] + q2 * r[7],
+            q0 * r[2] + q1 * r[5] + q2 * r[8],
+        )
+        normal = (
+            n0 * r[0] + n1 * r[3] + n2 * r[6],
+            n0 * r[1] + n1 * r[4] + n2 * r[7],
+            n0 * r[2] + n1 * r[5] + n2 * r[8],
+        )
+        now, start = reading.time_s, self.episode_start
+        new = start is None or now - self.last_reading_at > cfg.episode_gap_s
+        if not new:
+            d = [tool[i] - start[i] for i in range(3)]
+            new = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) > cfg.episode_travel_m
+        if new:
+            self.p[2, :] = 0.0
+            self.p[:, 2] = 0.0
+            self.p[2, 2] = 100.0
+            self.last_d, self.d_min, self.d_max = None, math.inf, -math.inf
+            self.episode_start, self.depth = tool, 0.0
+        else:
+            pn, pt = self.prev_normal, self.prev_tool
+            m0, m1, m2 = normal[0] + pn[0], normal[1] + pn[1], normal[2] + pn[2]
+            length = max(math.sqrt(m0 * m0 + m1 * m1 + m2 * m2), 1e-12)
+            m0, m1, m2 = m0 / length, m1 / length, m2 / length
+            self.depth -= (tool[0] - pt[0]) * m0 + (tool[1] - pt[1]) * m1 + (tool[2] - pt[2]) * m2
+        self.prev_tool, self.prev_normal, self.last_reading_at = tool, normal, now
+        depth = self.depth
+        if self.last_d is None or abs(depth - self.last_d) >= cfg.rls_min_step_m:
+            self.noise = self.update_kernel(
+                self.theta, self.p, depth / 1e-3, reading.speed / 1e-2, force,
+                self.forgetting, self.p_max, self.noise,
+            )  # fmt: skip
+            self.rls_samples += 1
+            self.d_min, self.d_max = min(self.d_min, depth), max(self.d_max, depth)
+            self.excitation = max(self.excitation, self.d_max - self.d_min)
+            self.last_d = depth
+        lst = self.last_sample_tool
+        if lst is None:
+            moved = math.inf
+        else:
+            d0, d1, d2 = px - lst[0], py - lst[1], pz - lst[2]
+            moved = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if moved >= cfg.sample_spacing_m or now - self.last_sample_at >= cfg.sample_interval_s:
+            s = per.scale
+            self.samples.append((tool[0] / s, tool[1] / s, tool[2] / s, *normal, force,
+                                 reading.speed))  # fmt: skip
+            self.samples = self.samples[-cfg.max_samples :]
+            self.last_sample_at, self.last_sample_tool = now, (px, py, pz)
+
+
+def test_the_compiled_observation_is_the_python_one_bit_for_bit(ball):
+    """Random contact readings (episodes broken by gaps and by travel, forces below the
+    threshold, a perceived pose with rotation and scale): the kernel's RLS state and
+    kept samples equal the Python reference's exactly, the ring wrapped more than once."""
+    from services.remote_site.estimation import _ORING, EstimatorConfig, ObjectEstimator
+    from services.remote_site.robot import ContactReading
+
+    rng = np.random.default_rng(21)
+    per = Similarity(rotation_vector_matrix(np.array([0.1, -0.2, 0.3])), np.array([0.01, 0, 0]),
+                     0.0125)  # fmt: skip
+    cfg = EstimatorConfig(max_samples=40)
+    est = ObjectEstimator(ball, per, 800.0, 0.001, cfg)
+    ref = ReferenceObserver(est)
+    t, x = 0.0, np.array([0.0, 0.0, 0.0125])
+    for n in range(3000):
+        t += 0.001 if n % 400 else 0.2  # a gap now and then: a new episode
+        x = x + rng.normal(scale=2e-4 if n % 900 else 3e-2, size=3)  # ... or a long slide
+        normal = x / np.linalg.norm(x) + rng.normal(scale=0.01, size=3)
+        force = float(rng.uniform(0.0, 3.0))  # below min_force_n now and then
+        reading = ContactReading(t, x.copy(), normal, force, float(rng.normal(0, 0.01)), 0)
+        est.observe(reading)
+        ref.observe(per, reading)
+    assert np.array_equal(est.rls.theta, ref.theta) and np.array_equal(est.rls.P, ref.p)
+    assert est.rls.noise == ref.noise and est.rls.samples == ref.rls_samples > 100
+    assert est.rls.excitation == ref.excitation and est.rls.last_d == ref.last_d
+    assert est.total_samples > 2 * cfg.max_samples  # the ring wrapped
+    kept = est._ring[(int(est._obs[_ORING]) + np.arange(est.kept_samples)) % cfg.max_samples]
+    assert np.array_equal(kept, np.array(ref.samples))
