@@ -62,8 +62,9 @@ _STATE = 14
 @nb.njit(cache=True, nogil=True)
 def _port_step(st, hist, window, max_damping, tau, force, position, dt, out):  # pragma: no cover
     """One :meth:`PredictivePortController.step` on the state ``st (_STATE,)`` and the
-    position history ``hist (window + 1, 3)`` (oldest first), the output into ``out (3,)``.
-    Scalar arithmetic in the order of the Python it replaced (the same numbers, tested)."""
+    position history ``hist (window + 1, 3)`` (oldest first), the output into ``out (3,)``;
+    returns the observer's energy. Scalar arithmetic in the order of the Python it replaced
+    (the same numbers, tested)."""
     fx, fy, fz = force[0], force[1], force[2]
     x0, x1, x2 = position[0], position[1], position[2]
     if st[_HAS_LAST] != 0.0:
@@ -105,6 +106,7 @@ def _port_step(st, hist, window, max_damping, tau, force, position, dt, out):  #
         st[_ACTIVE] += 1.0
     st[_HELD], st[_HELD + 1], st[_HELD + 2] = fx, fy, fz
     out[0], out[1], out[2] = fx, fy, fz
+    return st[_ENERGY]
 
 
 class PredictivePortController:
@@ -124,14 +126,11 @@ class PredictivePortController:
         self.max_damping = float(max_damping)
         self.window = int(window)
         self._state = np.zeros(_STATE)
+        self.energy = 0.0  # the observer (the state's, returned by every step)
         self._hist = np.zeros((self.window + 1, 3))
         self._out = np.zeros(3)
         self._force = np.zeros(3)
         self._position = np.zeros(3)
-
-    @property
-    def energy(self) -> float:
-        return float(self._state[_ENERGY])
 
     @property
     def dissipated(self) -> float:
@@ -144,7 +143,7 @@ class PredictivePortController:
     def step_into(self, force: np.ndarray, position: np.ndarray, dt: float) -> np.ndarray:
         """:meth:`step` for float64 ``(3,)`` arrays without copies: returns the controller's
         own output array, which the next call overwrites (the trial's per-tick path)."""
-        _port_step(
+        self.energy = _port_step(
             self._state, self._hist, self.window, self.max_damping, self.tau, force, position,
             float(dt), self._out,
         )  # fmt: skip
