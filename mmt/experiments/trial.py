@@ -75,7 +75,7 @@ from operator_client.world import (
     WorldObject,
     geometry_from_mesh,
 )
-from protocol.deadband import DeadbandEncoder, HoldReconstructor, check_deadband
+from protocol.deadband import DeadbandEncoder, check_deadband
 from protocol.errors import UsageError
 from protocol.messages import PROTOCOL_VERSION
 from protocol.remote import (
@@ -349,34 +349,43 @@ class _LocalModel:
         return None if s is None else float(s["material"].stiffness)
 
 
+#: a message released at r is due at the first tick t with r <= t + this (float slack)
+_DUE_SLACK = 1e-12
+_NOTHING: list[bytes] = []  # no arrivals (never appended to)
+
+
 class _Link:
     """One direction: wire bytes held until their release time (send order kept)."""
 
     def __init__(self, line: DelayLine) -> None:
         self.line = line
+        self._release = line.release_time
         self.queue: list[tuple[float, int, bytes]] = []
         self.sent = 0
         self._n = 0
 
     def send(self, t: float, data: bytes) -> None:
         self.sent += 1
-        r = self.line.release_time(t, len(data))
+        r = self._release(t, len(data))
         if r is None:
             return
-        self._n += 1
+        n = self._n = self._n + 1
         q = self.queue
         if not q or q[-1][0] <= r:
-            q.append((r, self._n, data))
+            q.append((r, n, data))
         else:  # reordering links: keep the queue sorted by release time
-            bisect.insort(q, (r, self._n, data))
+            bisect.insort(q, (r, n, data))
 
     def due(self, t: float) -> list[bytes]:
         q = self.queue
-        n = 0
-        while n < len(q) and q[n][0] <= t + 1e-12:
-            n += 1
-        if n == 0:
+        limit = t + _DUE_SLACK
+        if not q or q[0][0] > limit:
             return []
+        if len(q) == 1 or q[1][0] > limit:  # the usual case: one message
+            return [q.pop(0)[2]]
+        n = 2
+        while n < len(q) and q[n][0] <= limit:
+            n += 1
         out = [d for _, _, d in q[:n]]
         del q[:n]
         return out
@@ -451,11 +460,11 @@ def make_site(cfg: TrialConfig, setup: TrialSetup) -> RemoteSite:
     return site
 
 
-def encode_operator_command(sender: str, seq: int, sent: float, position: np.ndarray) -> bytes:
+def encode_operator_command(sender: str, seq: int, sent: float, position: Any) -> bytes:
     """The bytes of an :class:`OperatorCommand` without a velocity, without building the
     model (the 1 kHz path): the same bytes as ``encode_message(OperatorCommand(...))``
     (tested), like :func:`protocol.remote.encode_robot_state` for the robot state."""
-    return msgpack.packb(
+    return _PACKER.pack(
         {
             "version": PROTOCOL_VERSION,
             "type": "operator_command",
@@ -463,9 +472,13 @@ def encode_operator_command(sender: str, seq: int, sent: float, position: np.nda
             "seq": seq,
             "sent": sent,
             "position": [float(position[0]), float(position[1]), float(position[2])],
-        },
-        use_bin_type=True,
+        }
     )
+
+
+#: msgpack.packb(..., use_bin_type=True)'s packer, made once (packb makes one a call; pack
+#: runs under the GIL start to end, so threads may share it)
+_PACKER = msgpack.Packer(use_bin_type=True)
 
 
 def _well_formed_vec3(
@@ -475,7 +488,7 @@ def _well_formed_vec3(
     if len(data) > max_bytes:
         return None
     try:
-        obj = msgpack.unpackb(data, raw=False, max_str_len=max_bytes, max_ext_len=0)
+        obj = msgpack.unpackb(data, raw=False, max_str_len=max_bytes, max_ext_len=0, use_list=False)
     except (ValueError, msgpack.UnpackException, TypeError):
         return None
     if not (
@@ -486,7 +499,7 @@ def _well_formed_vec3(
     ):
         return None
     v = obj.get(name)
-    if not (type(v) is list and len(v) == 3):
+    if not (type(v) is tuple and len(v) == 3):  # (arrays unpack as tuples: use_list)
         return None
     a, b, c = v
     if not (type(a) is float and type(b) is float and type(c) is float):
@@ -525,7 +538,9 @@ class OperatorSide:
     wire bytes (or None when the deadband holds it back). Nothing here reads a clock.
     """
 
-    def __init__(self, cfg: TrialConfig, setup: TrialSetup, n_ticks: int) -> None:
+    def __init__(
+        self, cfg: TrialConfig, setup: TrialSetup, n_ticks: int, live: bool = True
+    ) -> None:
         self.cfg = cfg
         self.setup = setup
         self.dt = cfg.dt
@@ -554,7 +569,7 @@ class OperatorSide:
             else None
         )
         self.energy = 0.0
-        self.held = np.zeros(3)
+        self._held = (0.0, 0.0, 0.0)  # the force sent last tick (N)
         self._x = np.zeros(3)  # the device sample, reused every tick
         self._x_prev: tuple[float, float, float] | None = None
         self.deadband = DeadbandEncoder(cfg.deadband) if cfg.deadband > 0 else None
@@ -566,6 +581,9 @@ class OperatorSide:
         # every series (these as column views) under its name
         self._table = np.zeros((n_ticks, len(_OPERATOR_COLUMNS)))
         self._row = [0.0] * len(_OPERATOR_COLUMNS)
+        # live (real time: the driver reads S as it goes): each row into the table at once;
+        # else (the virtual loop) the rows are kept and written by finish()
+        self._rows: list[tuple[float, ...]] | None = None if live else []
         self.S = {k: np.zeros(n_ticks) for k in SERIES_KEYS}
         for j, k in enumerate(_OPERATOR_COLUMNS):
             self.S[k] = self._table[:, j]
@@ -598,7 +616,7 @@ class OperatorSide:
         dt = self.dt
         x = self._x
         self.hand.read_position(x)  # the loop's per-tick read (one compiled call)
-        x0, x1, x2 = float(x[0]), float(x[1]), float(x[2])
+        x0, x1, x2 = x.tolist()
         finite = math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2)
         if self.model is not None:
             updater = self.model.updater
@@ -607,19 +625,18 @@ class OperatorSide:
         else:
             force = self.remote_force
         if self.op_pc is not None:
-            out = self.op_pc.step(force, x, dt)
+            # the renderers' outputs and the sample are float64 (3,): no copies needed
+            out = self.op_pc.step_into(force, x, dt)
             self.energy = self.op_pc.energy
+            o0, o1, o2 = out.tolist()
         else:
             xp = self._x_prev
+            o0, o1, o2 = force.tolist()
             if xp is not None:
-                h = self.held
-                self.energy -= (
-                    float(h[0]) * (x0 - xp[0])
-                    + float(h[1]) * (x1 - xp[1])
-                    + float(h[2]) * (x2 - xp[2])
-                )
+                h0, h1, h2 = self._held
+                self.energy -= h0 * (x0 - xp[0]) + h1 * (x1 - xp[1]) + h2 * (x2 - xp[2])
             out = force
-            self.held[:] = out
+            self._held = (o0, o1, o2)
             self._x_prev = (x0, x1, x2)
         self.hand.set_force(out)
         truth = self.truth
@@ -630,9 +647,8 @@ class OperatorSide:
         data = None
         if send:
             self.cmd_seq += 1
-            data = encode_operator_command(SENDER_OP, self.cmd_seq, t, x)
-        o0, o1, o2 = float(out[0]), float(out[1]), float(out[2])
-        g0, g1, g2 = float(f_true[0]), float(f_true[1]), float(f_true[2])
+            data = encode_operator_command(SENDER_OP, self.cmd_seq, t, (x0, x1, x2))
+        g0, g1, g2 = f_true.tolist()
         d0, d1, d2 = o0 - g0, o1 - g1, o2 - g2
         row = self._row
         row[0] = (i + 1) * dt  # operator session time
@@ -645,8 +661,19 @@ class OperatorSide:
         row[10] = 1.0 if send else 0.0
         row[11] = self.changed
         row[12], row[13] = self.model_mm, self.model_k
-        self._table[i] = row
+        rows = self._rows
+        if rows is None:
+            self._table[i] = row
+        else:
+            rows.append(tuple(row))
         return data
+
+    def finish(self) -> None:
+        """Write the kept rows into the series (not live: after the last tick)."""
+        rows = self._rows
+        if rows:
+            self._table[: len(rows)] = rows
+            rows.clear()
 
 
 class SitePort:
@@ -657,31 +684,47 @@ class SitePort:
 
     def __init__(self, cfg: TrialConfig, kp: float) -> None:
         self.kp = kp
-        self.hold = HoldReconstructor()
+        #: the zero-order hold (protocol.deadband.HoldReconstructor's, without its copy to an
+        #: array: the robot's command makes one): the last position received, None before
+        self.held: tuple[float, float, float] | None = None
+        self.received = 0
         self.pc = (
             PassivityController(3, TDPA_MAX_DAMPING, bound_to_force=False)
             if cfg.mode == "tdpa"
             else None
         )
+        self._applied: Any = None  # the held value last commanded (direct, mmt)
+        self._target = np.zeros(3)  # tdpa: the held value as the controller's float64 input
 
     def receive(self, position: Any) -> None:
         """A command's position reached the site (m, site frame)."""
-        self.hold.receive(position)
+        self.held = (float(position[0]), float(position[1]), float(position[2]))
+        self.received += 1
 
     def apply(self, site: RemoteSite, dt: float) -> None:
         """Command ``site`` for its next tick (before ``site.step``)."""
-        target = self.hold.value
-        if target is None:
+        held = self.held
+        if held is None:
             return
-        if self.pc is not None:
-            # site port: whoever drives the commanded position feels the contact force f
-            # back through the robot's PD, so the port's observed energy is
-            # -sum f . dx_cmd (>= 0 for a passive remote); the damper force -alpha v the
-            # PC adds becomes a target shift -alpha v / kp through the PD gain
-            f = site.robot.measured_force
-            corrected = self.pc.step(f, target, dt)
-            target = target + (corrected - f) / self.kp
-        site.command(target)
+        if self.pc is None:
+            # the same held value again commands the same target (the robot keeps it)
+            if held is not self._applied:
+                self._applied = held
+                site.command(held)
+            return
+        target = self._target
+        target[0], target[1], target[2] = held
+        # site port: whoever drives the commanded position feels the contact force f
+        # back through the robot's PD, so the port's observed energy is
+        # -sum f . dx_cmd (>= 0 for a passive remote); the damper force -alpha v the
+        # PC adds becomes a target shift -alpha v / kp through the PD gain
+        # (step_into: step's numbers without its copies; f and target are float64 (3,))
+        f = site.robot.measured_force
+        c0, c1, c2 = self.pc.step_into(f, target, dt).tolist()
+        f0, f1, f2 = f.tolist()
+        h0, h1, h2 = held
+        kp = self.kp
+        site.command((h0 + (c0 - f0) / kp, h1 + (c1 - f1) / kp, h2 + (c2 - f2) / kp))
 
 
 def run_trial(config: TrialConfig) -> TrialResult:
@@ -697,7 +740,7 @@ def run_trial(config: TrialConfig) -> TrialResult:
     link = cfg.link()
     up = _Link(DelayLine(link.up, int(rng_seeds[1])))
     down = _Link(DelayLine(link.down, int(rng_seeds[2])))
-    op = OperatorSide(cfg, setup, n_ticks)
+    op = OperatorSide(cfg, setup, n_ticks, live=False)
     S = op.S
     mode = cfg.mode
     port = SitePort(cfg, setup.kp)
@@ -708,6 +751,13 @@ def run_trial(config: TrialConfig) -> TrialResult:
     # state it renders): the hand starts the script then, and the series run from there
     joined_at = -1
     join_limit = int(round((link.rtt_ms / 1000 + 60.0) / dt))
+    # per tick, the site's columns (rob_x, rob_y, rob_z, pen_mm, down), into S at the end
+    site_rows: list[tuple[float, float, float, float, int]] = []
+    record = site_rows.append
+    up_q, down_q = up.queue, down.queue
+    send_up, send_down = up.send, down.send
+    stiffness = [o.truth.material.stiffness for o in site.objects]
+    direct = mode != "mmt"
     i = -1
     g = 0
     while i < n_ticks - 1:
@@ -721,33 +771,38 @@ def run_trial(config: TrialConfig) -> TrialResult:
                 "(is every message lost?)"
             )
         # (1) commands reach the site
-        for data in up.due(t):
-            port.receive(fast_vec3(data, "operator_command", "position", MAX_COMMAND_BYTES))
+        if up_q and up_q[0][0] <= t + _DUE_SLACK:
+            for data in up.due(t):
+                port.receive(fast_vec3(data, "operator_command", "position", MAX_COMMAND_BYTES))
         port.apply(site, dt)
         # (2) the site
         updates = site.step(dt)
         n_down = 0  # messages the site sent this tick (recorded once the operator joined)
         for upd in updates:
-            down.send(t, encode_message(upd.to_message(SENDER_SITE, t)))
+            send_down(t, encode_message(upd.to_message(SENDER_SITE, t)))
             n_down += 1
         rob = site.robot
-        if mode != "mmt":
+        position = rob.position.tolist()
+        if direct:
             robot_seq += 1
-            down.send(
+            send_down(
                 t,
                 encode_robot_state(
                     SENDER_SITE,
                     robot_seq,
                     t,
                     site.time_s,
-                    rob.position,
-                    rob.velocity,
-                    rob.measured_force,
+                    position,
+                    rob.velocity.tolist(),
+                    rob.measured_force.tolist(),
                 ),
             )
             n_down += 1
         # (3) messages reach the operator
-        arrivals = down.due(t)
+        if down_q and down_q[0][0] <= t + _DUE_SLACK:
+            arrivals = down.due(t)
+        else:
+            arrivals = _NOTHING
         if joined_at < 0:
             if not arrivals:
                 continue
@@ -756,17 +811,20 @@ def run_trial(config: TrialConfig) -> TrialResult:
         # (4) the operator
         data = op.tick(i, t)
         if data is not None:
-            up.send(t, data)
+            send_up(t, data)
         # record the site's side
         pen = 0.0
-        if rob.contact_index >= 0:
-            k_c = site.objects[rob.contact_index].truth.material.stiffness
-            pen = float(np.linalg.norm(rob.force)) / k_c * 1e3
+        contact = rob.contact_index
+        if contact >= 0:
+            f0, f1, f2 = rob.force.tolist()  # |f| as np.linalg.norm computes it (tested)
+            pen = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2) / stiffness[contact] * 1e3
             if math.isnan(first_contact_s):
                 first_contact_s = (i + 1) * dt
-        S["rob_x"][i], S["rob_y"][i], S["rob_z"][i] = rob.position
-        S["pen_mm"][i] = pen
-        S["down"][i] = n_down
+        record((position[0], position[1], position[2], pen, n_down))
+    op.finish()
+    table = np.array(site_rows, float).reshape(-1, 5)
+    for j, key in enumerate(("rob_x", "rob_y", "rob_z", "pen_mm", "down")):
+        S[key][:] = table[:, j]
 
     metrics = trial_metrics(S, cfg, first_contact_s)
     metrics["join_s"] = joined_at * dt

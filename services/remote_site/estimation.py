@@ -63,13 +63,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from services.remote_site.contact import ROW, ContactMesh, _signed_query, packed_mesh
-from services.remote_site.frames import (
-    Similarity,
-    matrix_rotation_vector,
-    matvec_row,
-    rotation_vector_matrix,
-    vecmat_col,
-)
+from services.remote_site.frames import Similarity, matvec_row, vecmat_col
 from services.remote_site.robot import ContactReading
 
 #: Stiffness estimates outside protocol.scene.MaterialModel's range are never used.
@@ -145,12 +139,26 @@ class StiffnessRLS:
         self.P = np.diag([(stiffness * self.D0) ** 2 + 1.0, 1.0, self.C0]) * 4.0
         self.P_max = float(np.trace(self.P))
         self.forgetting = forgetting
-        self.samples = 0
-        self.d_min = math.inf
-        self.d_max = -math.inf
-        self.excitation = 0.0  # largest penetration range seen within one episode, m
-        self.last_d: float | None = None
-        self.noise = 0.05**2  # running variance of the prediction error, N^2
+        # the scalars the kernels update (_rls_step, ObjectEstimator.observe's kernel): see
+        # the _R* indices; read through the properties below
+        self.state = np.zeros(_RLS_STATE)
+        s = self.state
+        s[_RNOISE] = 0.05**2  # running variance of the prediction error, N^2
+        s[_RDMIN], s[_RDMAX] = math.inf, -math.inf
+        s[_RLASTD] = math.nan  # NaN: none (last_d None)
+        s[_RPMAX], s[_RFORGET] = self.P_max, forgetting
+
+    samples = property(lambda self: int(self.state[_RSAMPLES]))
+    d_min = property(lambda self: float(self.state[_RDMIN]))
+    d_max = property(lambda self: float(self.state[_RDMAX]))
+    #: largest penetration range seen within one episode, m
+    excitation = property(lambda self: float(self.state[_REXC]))
+    noise = property(lambda self: float(self.state[_RNOISE]))
+
+    @property
+    def last_d(self) -> float | None:
+        v = float(self.state[_RLASTD])
+        return None if math.isnan(v) else v
 
     @property
     def stiffness(self) -> float:
@@ -170,22 +178,17 @@ class StiffnessRLS:
     def new_episode(self) -> None:
         """Forget the intercept (a new contact episode): its covariance is reset and
         decoupled, the stiffness and damping information is kept."""
-        self.P[2, :] = 0.0
-        self.P[:, 2] = 0.0
-        self.P[2, 2] = self.C0
-        self.last_d = None
-        self.d_min, self.d_max = math.inf, -math.inf
+        _rls_new_episode(self.P, self.state)
 
     def update(self, depth: float, rate: float, force: float) -> None:
-        self.noise = _rls_update(
-            self.theta, self.P, depth / self.D0, rate / self.V0, force, self.forgetting,
-            self.P_max, self.noise,
-        )  # fmt: skip
-        self.samples += 1
-        self.d_min = min(self.d_min, depth)
-        self.d_max = max(self.d_max, depth)
-        self.excitation = max(self.excitation, self.d_max - self.d_min)
-        self.last_d = depth
+        _rls_step(self.theta, self.P, self.state, float(depth), float(rate), float(force))
+
+
+# StiffnessRLS.state: samples, running noise variance, d_min, d_max, excitation, last d (NaN:
+# none), P_max, forgetting
+_RSAMPLES, _RNOISE, _RDMIN, _RDMAX, _REXC, _RLASTD, _RPMAX, _RFORGET = range(8)
+_RLS_STATE = 8
+_D0, _V0, _C0 = StiffnessRLS.D0, StiffnessRLS.V0, StiffnessRLS.C0  # for the kernels
 
 
 @nb.njit(cache=True, nogil=True)
@@ -235,6 +238,118 @@ def _surface_near(
         matvec_row(rot, 1, row[4], row[5], row[6]),
         matvec_row(rot, 2, row[4], row[5], row[6]),
     )
+
+
+@nb.njit(cache=True, nogil=True)
+def _rls_new_episode(p, st):  # pragma: no cover - compiled
+    """:meth:`StiffnessRLS.new_episode` on ``P`` and the state vector."""
+    for i in range(3):
+        p[2, i] = 0.0
+        p[i, 2] = 0.0
+    p[2, 2] = _C0
+    st[_RLASTD] = np.nan
+    st[_RDMIN], st[_RDMAX] = np.inf, -np.inf
+
+
+@nb.njit(cache=True, nogil=True)
+def _rls_step(theta, p, st, depth, rate, force):  # pragma: no cover - compiled
+    """:meth:`StiffnessRLS.update`: the RLS step and the bookkeeping."""
+    st[_RNOISE] = _rls_update(
+        theta, p, depth / _D0, rate / _V0, force, st[_RFORGET],
+        st[_RPMAX], st[_RNOISE],
+    )  # fmt: skip
+    st[_RSAMPLES] += 1.0
+    st[_RDMIN] = min(st[_RDMIN], depth)
+    st[_RDMAX] = max(st[_RDMAX], depth)
+    st[_REXC] = max(st[_REXC], st[_RDMAX] - st[_RDMIN])
+    st[_RLASTD] = depth
+
+
+# ObjectEstimator's observation state (_observe): episode start (3; NaN: none), last
+# reading time, previous tool (3), previous normal (3), episode depth, last sample's tool
+# (3; NaN: none), last sample time, ring start, kept, new and total samples
+_OSTART, _OLAST_AT, _OPREV_TOOL, _OPREV_N, _ODEPTH, _OSAMPLE_TOOL, _OSAMPLE_AT = (
+    0, 3, 4, 7, 10, 11, 14,
+)  # fmt: skip
+_ORING, _OKEPT, _ONEW, _OTOTAL = 15, 16, 17, 18
+_OBS_STATE = 19
+# EstimatorConfig's numbers _observe uses, in this order
+_OBS_CONFIG = (
+    "min_force_n", "episode_gap_s", "episode_travel_m", "rls_min_step_m", "sample_spacing_m",
+    "sample_interval_s",
+)  # fmt: skip
+
+
+@nb.njit(cache=True, nogil=True)
+def _observe(
+    ob, cfg, rot, trans, scale, now, tool_in, normal_in, force, speed, theta, p, rls, ring
+):  # pragma: no cover - compiled
+    """:meth:`ObjectEstimator.observe` on its state vectors (see there; the same scalar
+    arithmetic as the Python it replaced, in the same order). ``rot (3, 3)``, ``trans``,
+    ``scale``: the perceived pose."""
+    if force < cfg[0]:
+        return
+    # the tool and the normal in the object's (perceived) frame, metres: (p - t) @ R
+    px, py, pz = tool_in[0], tool_in[1], tool_in[2]
+    n0, n1, n2 = normal_in[0], normal_in[1], normal_in[2]
+    q0, q1, q2 = px - trans[0], py - trans[1], pz - trans[2]
+    t0 = q0 * rot[0, 0] + q1 * rot[1, 0] + q2 * rot[2, 0]
+    t1 = q0 * rot[0, 1] + q1 * rot[1, 1] + q2 * rot[2, 1]
+    t2 = q0 * rot[0, 2] + q1 * rot[1, 2] + q2 * rot[2, 2]
+    m0 = n0 * rot[0, 0] + n1 * rot[1, 0] + n2 * rot[2, 0]
+    m1 = n0 * rot[0, 1] + n1 * rot[1, 1] + n2 * rot[2, 1]
+    m2 = n0 * rot[0, 2] + n1 * rot[1, 2] + n2 * rot[2, 2]
+    new_episode = math.isnan(ob[_OSTART]) or now - ob[_OLAST_AT] > cfg[1]
+    if not new_episode:
+        d0, d1, d2 = t0 - ob[_OSTART], t1 - ob[_OSTART + 1], t2 - ob[_OSTART + 2]
+        new_episode = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) > cfg[2]
+    if new_episode:
+        _rls_new_episode(p, rls)
+        ob[_OSTART], ob[_OSTART + 1], ob[_OSTART + 2] = t0, t1, t2
+        ob[_ODEPTH] = 0.0
+    else:
+        a0 = m0 + ob[_OPREV_N]
+        a1 = m1 + ob[_OPREV_N + 1]
+        a2 = m2 + ob[_OPREV_N + 2]
+        length = max(math.sqrt(a0 * a0 + a1 * a1 + a2 * a2), 1e-12)
+        a0, a1, a2 = a0 / length, a1 / length, a2 / length
+        ob[_ODEPTH] -= (
+            (t0 - ob[_OPREV_TOOL]) * a0
+            + (t1 - ob[_OPREV_TOOL + 1]) * a1
+            + (t2 - ob[_OPREV_TOOL + 2]) * a2
+        )
+    ob[_OPREV_TOOL], ob[_OPREV_TOOL + 1], ob[_OPREV_TOOL + 2] = t0, t1, t2
+    ob[_OPREV_N], ob[_OPREV_N + 1], ob[_OPREV_N + 2] = m0, m1, m2
+    ob[_OLAST_AT] = now
+    depth = ob[_ODEPTH]
+    last = rls[_RLASTD]
+    if math.isnan(last) or abs(depth - last) >= cfg[3]:
+        _rls_step(theta, p, rls, depth, speed, force)
+    if math.isnan(ob[_OSAMPLE_TOOL]):
+        moved = np.inf
+    else:
+        d0 = px - ob[_OSAMPLE_TOOL]
+        d1 = py - ob[_OSAMPLE_TOOL + 1]
+        d2 = pz - ob[_OSAMPLE_TOOL + 2]
+        moved = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    if moved >= cfg[4] or now - ob[_OSAMPLE_AT] >= cfg[5]:
+        cap = ring.shape[0]
+        start = int(ob[_ORING])
+        kept = int(ob[_OKEPT])
+        if kept == cap:  # full: the oldest goes
+            slot = start
+            ob[_ORING] = (slot + 1) % cap
+        else:
+            slot = (start + kept) % cap
+            ob[_OKEPT] = kept + 1
+        row = ring[slot]
+        row[0], row[1], row[2] = t0 / scale, t1 / scale, t2 / scale  # inverse_apply
+        row[3], row[4], row[5] = m0, m1, m2
+        row[6], row[7] = force, speed
+        ob[_OSAMPLE_AT] = now
+        ob[_OSAMPLE_TOOL], ob[_OSAMPLE_TOOL + 1], ob[_OSAMPLE_TOOL + 2] = px, py, pz
+        ob[_ONEW] += 1.0
+        ob[_OTOTAL] += 1.0
 
 
 #: columns of a row of :func:`nearest_estimate`'s ``placed``
@@ -299,64 +414,424 @@ def nearest_estimate(
     return best, best_d
 
 
-def _apply_update(g: Similarity, delta: np.ndarray) -> Similarity:
-    """``w -> (1 + ds) R(dtheta) w + dt`` composed after ``g``; delta = (dtheta, dt, ds)."""
-    r = rotation_vector_matrix(delta[0:3])
-    s = math.exp(delta[6])
-    return Similarity(r @ g.rotation, s * (r @ g.translation) + delta[3:6], g.scale * s)
+# -- the pose fit, compiled ---------------------------------------------------------------
+#
+# fit_similarity's Levenberg-Marquardt in one kernel call (it was numpy on (150, 3, 7)
+# arrays: ~2.4 ms a fit, a fifth of a virtual-time trial, nearly all of it per-call
+# overhead). The arithmetic is the same; its order is not numpy's (BLAS products, pairwise
+# sums), so results agree with the numpy version to rounding (tests/test_remote_site_core).
 
 
-def _log_params(g: Similarity, scale: bool) -> np.ndarray:
-    tail = [math.log(g.scale)] if scale else []
-    return np.concatenate([matrix_rotation_vector(g.rotation), g.translation, tail])
+@nb.njit(cache=True, nogil=True)
+def _rotvec_to_matrix(v0, v1, v2, r):  # pragma: no cover - compiled
+    """:func:`frames.rotation_vector_matrix` into ``r (3, 3)`` (Rodrigues)."""
+    angle = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    for i in range(3):
+        for j in range(3):
+            r[i, j] = 1.0 if i == j else 0.0
+    if angle < 1e-15:
+        return
+    k0, k1, k2 = v0 / angle, v1 / angle, v2 / angle
+    kx = np.array([[0.0, -k2, k1], [k2, 0.0, -k0], [-k1, k0, 0.0]])
+    sa, ca = math.sin(angle), 1.0 - math.cos(angle)
+    for i in range(3):
+        for j in range(3):
+            kk = kx[i, 0] * kx[0, j] + kx[i, 1] * kx[1, j] + kx[i, 2] * kx[2, j]
+            r[i, j] += sa * kx[i, j] + ca * kk
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(n, 3, 3) cross-product matrices: ``_skew(v) @ x == cross(v, x)``."""
-    k = np.zeros(v.shape[:-1] + (3, 3))
-    k[..., 0, 1], k[..., 0, 2] = -v[..., 2], v[..., 1]
-    k[..., 1, 0], k[..., 1, 2] = v[..., 2], -v[..., 0]
-    k[..., 2, 0], k[..., 2, 1] = -v[..., 1], v[..., 0]
-    return k
+@nb.njit(cache=True, nogil=True)
+def _log_pose(r, t, s, out):  # pragma: no cover - compiled
+    """``out (7,)`` = (rotation vector of ``r``, ``t``, log ``s``): :func:`_log_params`
+    (:func:`frames.matrix_rotation_vector` for the rotation)."""
+    c = min(1.0, max(-1.0, (r[0, 0] + r[1, 1] + r[2, 2] - 1.0) / 2.0))
+    angle = math.acos(c)
+    a0, a1, a2 = r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]
+    if angle < 1e-12:
+        out[0], out[1], out[2] = 0.5 * a0, 0.5 * a1, 0.5 * a2
+    elif angle > math.pi - 1e-6:  # near pi: the axis is the eigenvector of eigenvalue 1
+        w, vecs = np.linalg.eigh(0.5 * (r + r.T))
+        k = np.argmax(w)
+        out[0], out[1], out[2] = vecs[0, k] * angle, vecs[1, k] * angle, vecs[2, k] * angle
+    else:
+        f = angle / (2.0 * math.sin(angle))
+        out[0], out[1], out[2] = a0 * f, a1 * f, a2 * f
+    out[3], out[4], out[5] = t[0], t[1], t[2]
+    out[6] = math.log(s)
 
 
-def _huber(a: np.ndarray, limit: float | None) -> tuple[np.ndarray, np.ndarray]:
-    """Huber weights and losses (in units of the squared residual) for residuals ``a >= 0``."""
-    weight = np.ones_like(a)
-    rho = a * a
-    if limit is not None:
-        big = a > limit
-        weight[big] = limit / a[big]
-        rho[big] = 2 * limit * a[big] - limit * limit
-    return weight, rho
+@nb.njit(cache=True, nogil=True, inline="always")
+def _huber_one(a, limit):  # pragma: no cover - compiled
+    """Huber weight and loss (in units of the squared residual) of a residual ``a >= 0``."""
+    if a > limit:
+        return limit / a, 2.0 * limit * a - limit * limit
+    return 1.0, a * a
 
 
-def _data_cost(
-    mesh: ContactMesh,
+@nb.njit(cache=True, nogil=True)
+def _fit_evaluate(
+    points,
+    sigmas,
+    normals,
+    nsigmas,
+    use_normals,
+    r,
+    t,
+    s,
+    huber,
+    normal_huber,
+    box_lo,
+    box_hi,
+    left,
+    right,
+    start,
+    count,
+    order,
+    tri,
+    cn,
+    row,
+    w,
+    d,
+    nrm,
+    grad,
+    weight,
+    e,
+    m,
+    wn,
+    ok,
+):  # pragma: no cover - compiled
+    """The data part of the fit's cost at ``x -> s r x + t`` (:func:`similarity_cost`), and,
+    per point, what a step needs: placed point ``w``, signed distance ``d``, mesh normal
+    ``nrm`` and its gradient ``grad (n, 9)``, distance weight, normal residual ``e``, the
+    rotated measured normal ``m`` and its weight ``wn``; ``ok`` marks finite distances."""
+    cost = 0.0
+    for i in range(points.shape[0]):
+        p0, p1, p2 = points[i, 0], points[i, 1], points[i, 2]
+        for a in range(3):
+            w[i, a] = s * (p0 * r[a, 0] + p1 * r[a, 1] + p2 * r[a, 2]) + t[a]
+        _signed_query(w[i], box_lo, box_hi, left, right, start, count, order, tri, cn, np.inf, row)
+        di = row[0]
+        ok[i] = math.isfinite(di)
+        if not ok[i]:
+            continue
+        d[i] = di
+        nrm[i, 0], nrm[i, 1], nrm[i, 2] = row[4], row[5], row[6]
+        for k in range(9):
+            grad[i, k] = row[8 + k]
+        sig2 = sigmas[i] * sigmas[i]
+        wd, rho = _huber_one(abs(di), huber)
+        cost += rho / sig2
+        weight[i] = wd / sig2
+        if use_normals:
+            q0, q1, q2 = normals[i, 0], normals[i, 1], normals[i, 2]
+            for a in range(3):
+                m[i, a] = q0 * r[a, 0] + q1 * r[a, 1] + q2 * r[a, 2]
+                e[i, a] = m[i, a] - nrm[i, a]
+            en = math.sqrt(e[i, 0] * e[i, 0] + e[i, 1] * e[i, 1] + e[i, 2] * e[i, 2])
+            ns2 = nsigmas[i] * nsigmas[i]
+            wni, rho_n = _huber_one(en, normal_huber)
+            cost += rho_n / ns2
+            wn[i] = wni / ns2
+    return cost
+
+
+@nb.njit(cache=True, nogil=True)
+def _solve_in_place(a, b, n):  # pragma: no cover - compiled
+    """Solve ``a[:n, :n] x = b[:n]`` by Gaussian elimination with partial pivoting (LAPACK
+    gesv's method); ``x`` in ``b``. False if a pivot is exactly zero (singular)."""
+    for c in range(n):
+        p = c
+        for i in range(c + 1, n):
+            if abs(a[i, c]) > abs(a[p, c]):
+                p = i
+        if a[p, c] == 0.0:
+            return False
+        if p != c:
+            for j in range(n):
+                a[c, j], a[p, j] = a[p, j], a[c, j]
+            b[c], b[p] = b[p], b[c]
+        for i in range(c + 1, n):
+            f = a[i, c] / a[c, c]
+            for j in range(c, n):
+                a[i, j] -= f * a[c, j]
+            b[i] -= f * b[c]
+    for c in range(n - 1, -1, -1):
+        acc = b[c]
+        for j in range(c + 1, n):
+            acc -= a[c, j] * b[j]
+        b[c] = acc / a[c, c]
+    return True
+
+
+@nb.njit(cache=True, nogil=True)
+def _with_prior(data_cost, r, t, s, lam, n_par, params):  # pragma: no cover - compiled
+    """``data_cost`` plus the prior ``|log G / prior|^2`` (``params (7,)``: scratch)."""
+    _log_pose(r, t, s, params)
+    acc = 0.0
+    for j in range(n_par):
+        acc += params[j] * lam[j] * params[j]
+    return data_cost + acc
+
+
+@nb.njit(cache=True, nogil=True)
+def _fit_kernel(
+    points,
+    sigmas,
+    normals,
+    nsigmas,
+    use_normals,
+    r0,
+    t0,
+    s0,
+    lam,
+    n_par,
+    iterations,
+    huber,
+    normal_huber,
+    box_lo,
+    box_hi,
+    left,
+    right,
+    start,
+    count,
+    order,
+    tri,
+    cn,
+    out_r,
+    out_t,
+    costs,
+):  # pragma: no cover - compiled
+    """:func:`fit_similarity`'s iterations (see there) from ``x -> s0 r0 x + t0``: the fit
+    into ``out_r (3, 3)``, ``out_t (3,)``; returns ``(scale, rms, whether a step was
+    kept)``; ``costs`` gets the data
+    cost at the start and at the fit. ``lam (7,)``: the prior's diagonal (``n_par`` used)."""
+    n = points.shape[0]
+    row = np.empty(ROW)
+    bufs = []
+    for _ in range(2):  # the current state and a candidate's, swapped on acceptance
+        bufs.append(
+            (
+                np.empty((n, 3)),
+                np.empty(n),
+                np.empty((n, 3)),
+                np.empty((n, 9)),
+                np.empty(n),
+                np.empty((n, 3)),
+                np.empty((n, 3)),
+                np.empty(n),
+                np.zeros(n, np.bool_),
+            )
+        )
+    cur, cand = 0, 1
+    params = np.zeros(7)
+
+    r = r0.copy()
+    t = t0.copy()
+    s = s0
+    w, d, nrm, grad, weight, e, m, wn, ok = bufs[cur]
+    data = _fit_evaluate(
+        points,
+        sigmas,
+        normals,
+        nsigmas,
+        use_normals,
+        r,
+        t,
+        s,
+        huber,
+        normal_huber,
+        box_lo,
+        box_hi,
+        left,
+        right,
+        start,
+        count,
+        order,
+        tri,
+        cn,
+        row,
+        w,
+        d,
+        nrm,
+        grad,
+        weight,
+        e,
+        m,
+        wn,
+        ok,
+    )
+    costs[0] = data
+    cost = _with_prior(data, r, t, s, lam, n_par, params)
+    mu = 1e-4
+    h = np.empty((7, 7))
+    rhs = np.empty(7)
+    a = np.empty((7, 7))
+    step = np.empty(7)
+    jac = np.empty(7)
+    je = np.empty((3, 7))
+    dr = np.empty((3, 3))
+    rc = np.empty((3, 3))
+    tc = np.empty(3)
+    moved = False
+    for _ in range(max(1, iterations)):
+        w, d, nrm, grad, weight, e, m, wn, ok = bufs[cur]
+        used = 0
+        h[:, :] = 0.0
+        rhs[:] = 0.0
+        for i in range(n):
+            if not ok[i]:
+                continue
+            used += 1
+            w0, w1, w2 = w[i, 0], w[i, 1], w[i, 2]
+            n0, n1, n2 = nrm[i, 0], nrm[i, 1], nrm[i, 2]
+            # dw = J_w delta for delta = (dtheta, dt, ds): -[w]x dtheta + dt + w ds;
+            # the distance's row n . J_w
+            jac[0], jac[1], jac[2] = w1 * n2 - w2 * n1, w2 * n0 - w0 * n2, w0 * n1 - w1 * n0
+            jac[3], jac[4], jac[5] = n0, n1, n2
+            jac[6] = n0 * w0 + n1 * w1 + n2 * w2
+            wi, di = weight[i], d[i]
+            for p in range(n_par):
+                rhs[p] += wi * jac[p] * di
+                for q in range(n_par):
+                    h[p, q] += wi * jac[p] * jac[q]
+            if use_normals:
+                # e = R_G m - n(w): de = -[m]x dtheta - S J_w delta, S = dn/dx (row-major)
+                g = grad[i]
+                m0, m1, m2 = m[i, 0], m[i, 1], m[i, 2]
+                for b in range(3):
+                    sb0, sb1, sb2 = g[3 * b], g[3 * b + 1], g[3 * b + 2]
+                    # (S [w]x) row b, minus [m]x row b
+                    je[b, 0] = sb1 * w2 - sb2 * w1
+                    je[b, 1] = sb2 * w0 - sb0 * w2
+                    je[b, 2] = sb0 * w1 - sb1 * w0
+                    je[b, 3], je[b, 4], je[b, 5] = -sb0, -sb1, -sb2
+                    je[b, 6] = -(sb0 * w0 + sb1 * w1 + sb2 * w2)
+                je[0, 1] += m2
+                je[0, 2] -= m1
+                je[1, 0] -= m2
+                je[1, 2] += m0
+                je[2, 0] += m1
+                je[2, 1] -= m0
+                wni = wn[i]
+                for b in range(3):
+                    eb = e[i, b]
+                    for p in range(n_par):
+                        rhs[p] += wni * je[b, p] * eb
+                        for q in range(n_par):
+                            h[p, q] += wni * je[b, p] * je[b, q]
+        if used == 0:
+            break
+        _log_pose(r, t, s, params)
+        for p in range(n_par):
+            h[p, p] += lam[p]
+            rhs[p] = -(rhs[p] + lam[p] * params[p])
+        improved = False
+        biggest = 0.0
+        for _ in range(3):
+            for p in range(n_par):
+                for q in range(n_par):
+                    a[p, q] = h[p, q]
+                a[p, p] += mu * h[p, p]
+                step[p] = rhs[p]
+            if not _solve_in_place(a, step, n_par):
+                break
+            for p in range(n_par, 7):
+                step[p] = 0.0
+            biggest = 0.0
+            for p in range(7):
+                biggest = max(biggest, abs(step[p]))
+            # _apply_update: w -> (1 + ds) R(dtheta) w + dt after the current pose
+            _rotvec_to_matrix(step[0], step[1], step[2], dr)
+            grow = math.exp(step[6])
+            for i in range(3):
+                for j in range(3):
+                    rc[i, j] = dr[i, 0] * r[0, j] + dr[i, 1] * r[1, j] + dr[i, 2] * r[2, j]
+                tc[i] = grow * (dr[i, 0] * t[0] + dr[i, 1] * t[1] + dr[i, 2] * t[2]) + step[3 + i]
+            sc = s * grow
+            cw, cd, cnrm, cgrad, cweight, ce, cm, cwn, cok = bufs[cand]
+            cdata = _fit_evaluate(
+                points,
+                sigmas,
+                normals,
+                nsigmas,
+                use_normals,
+                rc,
+                tc,
+                sc,
+                huber,
+                normal_huber,
+                box_lo,
+                box_hi,
+                left,
+                right,
+                start,
+                count,
+                order,
+                tri,
+                cn,
+                row,
+                cw,
+                cd,
+                cnrm,
+                cgrad,
+                cweight,
+                ce,
+                cm,
+                cwn,
+                cok,
+            )
+            new_cost = _with_prior(cdata, rc, tc, sc, lam, n_par, params)
+            if new_cost < cost:
+                r[:, :] = rc
+                t[:] = tc
+                s = sc
+                cost, data = new_cost, cdata
+                cur, cand = cand, cur
+                moved = True
+                mu = max(mu / 3.0, 1e-7)
+                improved = True
+                break
+            mu *= 10.0
+        if not improved or biggest < 1e-12:
+            break
+    costs[1] = data
+    _, d, _, _, _, _, _, _, ok = bufs[cur]
+    acc, used = 0.0, 0
+    for i in range(n):
+        if ok[i]:
+            acc += d[i] * d[i]
+            used += 1
+    out_r[:, :] = r
+    out_t[:] = t
+    return s, (math.sqrt(acc / used) if used else np.inf), moved
+
+
+def _fit_arrays(
     points: np.ndarray,
-    g: Similarity,
-    sigmas: np.ndarray,
+    sigma: float | np.ndarray,
     normals: np.ndarray | None,
-    normal_sigmas: np.ndarray,
-    huber: float | None,
-    normal_huber: float | None,
-) -> tuple[float, tuple[np.ndarray | None, ...]]:
-    """The data terms of :func:`fit_similarity`'s cost at ``g`` and what its step needs."""
-    w = g.apply(points)
-    d, _, n, grad = mesh.query_many(w)
-    ok = np.isfinite(d)
-    w, d, n, grad, sig = w[ok], d[ok], n[ok], grad[ok], sigmas[ok]
-    wd, rho = _huber(np.abs(d), huber)
-    cost = float(np.sum(rho / sig**2))
-    e = m = wn = None
-    if normals is not None:
-        m = g.apply_direction(normals[ok])
-        e = m - n
-        nsig = normal_sigmas[ok]
-        wn, rho_n = _huber(np.linalg.norm(e, axis=1), normal_huber)
-        cost += float(np.sum(rho_n / nsig**2))
-        wn = wn / nsig**2
-    return cost, (w, d, n, grad, wd / sig**2, e, m, wn)
+    normal_sigma: float | np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The kernels' contiguous float arrays: points, sigmas, normals (zeros if None),
+    normal sigmas."""
+    pts = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
+    n = pts.shape[0]
+    sig = np.ascontiguousarray(np.broadcast_to(np.asarray(sigma, np.float64), (n,)))
+    nsig = np.ascontiguousarray(np.broadcast_to(np.asarray(normal_sigma, np.float64), (n,)))
+    nrm = np.zeros((n, 3)) if normals is None else np.ascontiguousarray(normals, np.float64)
+    return pts, sig, nrm, nsig
+
+
+def _mesh_arrays(mesh: ContactMesh) -> tuple:
+    t = mesh.tree
+    return (
+        t.box_lo, t.box_hi, t.left, t.right, t.start, t.count, t.order, t.triangles,
+        mesh.corner_normals,
+    )  # fmt: skip
+
+
+def _limit(huber: float | None) -> float:
+    return math.inf if huber is None else float(huber)
 
 
 def similarity_cost(
@@ -371,10 +846,29 @@ def similarity_cost(
 ) -> float:
     """The data part of :func:`fit_similarity`'s cost (no prior) at ``g``: a chi-square
     statistic when the sigmas are the residuals' real standard deviations."""
-    n_pts = points.shape[0]
-    sigmas = np.broadcast_to(np.asarray(sigma, float), (n_pts,))
-    nsig = np.broadcast_to(np.asarray(normal_sigma, float), (n_pts,))
-    return _data_cost(mesh, points, g, sigmas, normals, nsig, huber, normal_huber)[0]
+    pts, sig, nrm, nsig = _fit_arrays(points, sigma, normals, normal_sigma)
+    n = pts.shape[0]
+    bufs = (
+        np.empty((n, 3)), np.empty(n), np.empty((n, 3)), np.empty((n, 9)), np.empty(n),
+        np.empty((n, 3)), np.empty((n, 3)), np.empty(n), np.zeros(n, np.bool_),
+    )  # fmt: skip
+    return float(
+        _fit_evaluate(
+            pts,
+            sig,
+            nrm,
+            nsig,
+            normals is not None,
+            np.ascontiguousarray(g.rotation, np.float64),
+            np.ascontiguousarray(g.translation, np.float64),
+            float(g.scale),
+            _limit(huber),
+            _limit(normal_huber),
+            *_mesh_arrays(mesh),
+            np.empty(ROW),
+            *bufs,
+        )  # fmt: skip
+    )
 
 
 def fit_similarity(
@@ -409,71 +903,27 @@ def fit_similarity(
     ``normal_sigma`` a number or one per point. Returns ``G`` and the RMS
     distance residual; ``data_costs``, if given, gets the data part of the cost
     (:func:`similarity_cost`, the same value) at ``start`` and at ``G`` appended.
+
+    One compiled call (:func:`_fit_kernel`): the step is the damped Gauss-Newton one,
+    ``(H + mu diag H) delta = -g``, up to 3 damping increases per iteration, stopping
+    when no step lowers the cost or the step is below 1e-12.
     """
-    n_pts = points.shape[0]
-    sigmas = np.broadcast_to(np.asarray(sigma, float), (n_pts,))
-    nsigmas = np.broadcast_to(np.asarray(normal_sigma, float), (n_pts,))
-    n_par = 7 if scale else 6
+    pts, sig, nrm, nsig = _fit_arrays(points, sigma, normals, normal_sigma)
     sig_t, sig_r, sig_s = prior
-    lam = np.diag([1 / sig_r**2] * 3 + [1 / sig_t**2] * 3 + ([1 / sig_s**2] if scale else []))
-
-    data_cost = {}
-
-    def evaluate(g: Similarity) -> tuple[float, tuple[np.ndarray, ...]]:
-        cost, state = _data_cost(mesh, points, g, sigmas, normals, nsigmas, huber, normal_huber)
-        data_cost[id(g)] = cost
-        params = _log_params(g, scale)
-        return cost + float(params @ lam @ params), state
-
-    g = start
-    cost, state = evaluate(g)
-    mu = 1e-4
-    for _ in range(max(1, iterations)):
-        w, d, n, grad, weight, e, m, wn = state
-        if d.size == 0:
-            break
-        # the point's motion for a step delta = (dtheta, dt, ds): dw = J_w delta
-        j_w = np.zeros((w.shape[0], 3, n_par))
-        j_w[:, :, 0:3] = -_skew(w)
-        j_w[:, :, 3:6] = np.eye(3)
-        if scale:
-            j_w[:, :, 6] = w
-        jac = np.einsum("ij,ijk->ik", n, j_w)
-        jw = jac * weight[:, None]
-        h = jw.T @ jac + lam
-        rhs = -(jw.T @ d + lam @ _log_params(g, scale))
-        if e is not None:
-            # e = R_G m - n(w): de = -[m]x dtheta - S J_w delta
-            j_e = -np.einsum("iab,ibk->iak", grad, j_w)
-            j_e[:, :, 0:3] -= _skew(m)
-            we = wn  # Huber weight / normal_sigma_i^2
-            j_e_flat = j_e.reshape(-1, n_par)
-            we_flat = np.repeat(we, 3)
-            h += (j_e_flat * we_flat[:, None]).T @ j_e_flat
-            rhs -= (j_e_flat * we_flat[:, None]).T @ e.reshape(-1)
-        improved = False
-        delta = np.zeros(7)
-        for _ in range(3):
-            try:
-                step = np.linalg.solve(h + mu * np.diag(np.diag(h)), rhs)
-            except np.linalg.LinAlgError:
-                break
-            delta = step if scale else np.concatenate([step, [0.0]])
-            candidate = _apply_update(g, delta)
-            new_cost, new_state = evaluate(candidate)
-            if new_cost < cost:
-                g, cost, state = candidate, new_cost, new_state
-                mu = max(mu / 3.0, 1e-7)
-                improved = True
-                break
-            mu *= 10.0
-        if not improved or float(np.max(np.abs(delta))) < 1e-12:
-            break
-    d = state[1]
-    rms = float(np.sqrt(np.mean(d * d))) if d.size else math.inf
+    lam = np.array([1 / sig_r**2] * 3 + [1 / sig_t**2] * 3 + [1 / sig_s**2 if scale else 0.0])
+    out_r, out_t, costs = np.empty((3, 3)), np.empty(3), np.empty(2)
+    s, rms, moved = _fit_kernel(
+        pts, sig, nrm, nsig, normals is not None,
+        np.ascontiguousarray(start.rotation, np.float64),
+        np.ascontiguousarray(start.translation, np.float64), float(start.scale),
+        lam, 7 if scale else 6, int(iterations), _limit(huber), _limit(normal_huber),
+        *_mesh_arrays(mesh), out_r, out_t, costs,
+    )  # fmt: skip
     if data_costs is not None:
-        data_costs += [data_cost[id(start)], data_cost[id(g)]]
-    return g, rms
+        data_costs += [float(costs[0]), float(costs[1])]
+    if not moved:
+        return start, float(rms)  # no step was kept: the start itself (ObjectEstimator.fit)
+    return Similarity(out_r, out_t, float(s)), float(rms)
 
 
 def surface_probes(mesh: ContactMesh, count: int = 256) -> tuple[np.ndarray, np.ndarray]:
@@ -499,12 +949,9 @@ def placed_shift(points_a: np.ndarray, normals_a: np.ndarray, points_b: np.ndarr
     return float(np.max(np.abs(np.einsum("ij,ij->i", points_b - points_a, normals_a))))
 
 
-@dataclass
-class _Sample:
-    tool: np.ndarray  # tool centre, perceived local units
-    normal: np.ndarray  # measured outward normal, perceived local frame (unit)
-    force: float
-    rate: float
+#: columns of a kept pose-fit sample (ObjectEstimator): tool centre (3, perceived local
+#: units), measured outward unit normal (3, perceived local frame), force (N), rate (m/s)
+_SAMPLE_COLUMNS = 8
 
 
 class ObjectEstimator:
@@ -547,16 +994,13 @@ class ObjectEstimator:
         self.accepted = Similarity()  # the latest fit that passed the gate (what is published)
         self.verdict: str | None = None  # the latest fit's: "accepted", "residual", "chance"
         self.fit_residual_m: float | None = None  # the latest fit's RMS residual
-        self.samples: deque[_Sample] = deque(maxlen=config.max_samples)
-        self.new_samples = 0
-        self.total_samples = 0
-        self._last_sample_at = -math.inf
-        self._last_sample_tool: tuple[float, float, float] | None = None
-        self._last_reading_at = -math.inf
-        self._episode_start: tuple[float, float, float] | None = None
-        self._prev_tool: tuple[float, float, float] | None = None
-        self._prev_normal: tuple[float, float, float] = (0.0, 0.0, 0.0)
-        self._episode_depth = 0.0
+        # the kept samples, a FIFO of max_samples rows in a ring (see _observe)
+        self._ring = np.empty((max(1, config.max_samples), _SAMPLE_COLUMNS))
+        self._obs = np.zeros(_OBS_STATE)  # the observation state (_observe)
+        ob = self._obs
+        ob[_OSTART] = ob[_OSAMPLE_TOOL] = math.nan
+        ob[_OLAST_AT] = ob[_OSAMPLE_AT] = -math.inf
+        self._obs_config = np.array([getattr(config, name) for name in _OBS_CONFIG], float)
         self._last_tool: np.ndarray | None = None
         self.residual_m: float | None = None  # RMS residual of the accepted fit, m
         self._estimate: Similarity | None = None
@@ -564,7 +1008,7 @@ class ObjectEstimator:
         self._row = np.empty(ROW)
         self._placement: tuple | None = None  # see placement
         self._frame_of: Similarity | None = None  # see _perceived_frame
-        self._frame: tuple[list[float], list[float]] = ([], [])
+        self._frame: tuple[np.ndarray, np.ndarray] = (np.eye(3), np.zeros(3))
         self.probes = surface_probes(mesh)
 
     # -- the estimate ------------------------------------------------------------
@@ -639,83 +1083,52 @@ class ObjectEstimator:
         d, nx, ny, nz = self._surface(np.asarray(p, float))
         return d, np.array((nx, ny, nz))
 
-    def _perceived_frame(self) -> tuple[list[float], list[float]]:
-        """T_perceived's rotation (row-major) and translation as floats (cached)."""
+    def _perceived_frame(self) -> tuple[np.ndarray, np.ndarray]:
+        """T_perceived's rotation and translation as contiguous float64 arrays (cached)."""
         per = self.perceived
         if self._frame_of is not per:
             self._frame_of = per
-            self._frame = (per.rotation.reshape(9).tolist(), per.translation.tolist())
+            self._frame = (
+                np.ascontiguousarray(per.rotation, np.float64),
+                np.ascontiguousarray(per.translation, np.float64),
+            )
         return self._frame
 
+    # the sample counts (the observation state's)
+    kept_samples = property(lambda self: int(self._obs[_OKEPT]))
+    total_samples = property(lambda self: int(self._obs[_OTOTAL]))
+
+    @property
+    def new_samples(self) -> int:
+        return int(self._obs[_ONEW])
+
+    @new_samples.setter
+    def new_samples(self, n: int) -> None:
+        self._obs[_ONEW] = n
+
     def observe(self, reading: ContactReading) -> None:
-        """Use one contact reading of this object."""
-        cfg = self.config
-        force = reading.force
-        if force < cfg.min_force_n:
-            return
-        # the tool and the normal in the object's (perceived) frame, metres: a free object
-        # may move. (p - t) @ R and n @ R in scalars (numpy's order: the same values)
-        r, t = self._perceived_frame()
-        px, py, pz = reading.tool.tolist()
-        n0, n1, n2 = reading.normal.tolist()
-        q0, q1, q2 = px - t[0], py - t[1], pz - t[2]
-        tool = (
-            q0 * r[0] + q1 * r[3] + q2 * r[6],
-            q0 * r[1] + q1 * r[4] + q2 * r[7],
-            q0 * r[2] + q1 * r[5] + q2 * r[8],
-        )
-        normal = (
-            n0 * r[0] + n1 * r[3] + n2 * r[6],
-            n0 * r[1] + n1 * r[4] + n2 * r[7],
-            n0 * r[2] + n1 * r[5] + n2 * r[8],
-        )
-        now = reading.time_s
-        start = self._episode_start
-        new_episode = start is None or now - self._last_reading_at > cfg.episode_gap_s
-        if not new_episode:
-            d0, d1, d2 = tool[0] - start[0], tool[1] - start[1], tool[2] - start[2]
-            new_episode = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) > cfg.episode_travel_m
-        if new_episode:
-            # a new contact episode: its penetration at the start (the intercept) is unknown
-            self.rls.new_episode()
-            self._episode_start = tool
-            self._episode_depth = 0.0
-        else:
-            # penetration change = the tool's motion along the measured normal, relative to
-            # the object, summed step by step (midpoint normal: exact to third order):
-            # sliding along a curved surface adds nothing (a single projection of the whole
-            # travel would), a pushed object moving away is no penetration, and no model
-            # surface enters (a wrong, tilted one would scale the slope by a cosine and
-            # couple stiffness to the pose estimate)
-            pn, pt = self._prev_normal, self._prev_tool
-            m0, m1, m2 = normal[0] + pn[0], normal[1] + pn[1], normal[2] + pn[2]
-            length = max(math.sqrt(m0 * m0 + m1 * m1 + m2 * m2), 1e-12)
-            m0, m1, m2 = m0 / length, m1 / length, m2 / length
-            self._episode_depth -= (
-                (tool[0] - pt[0]) * m0 + (tool[1] - pt[1]) * m1 + (tool[2] - pt[2]) * m2
-            )
-        self._prev_tool = tool
-        self._prev_normal = normal
-        self._last_reading_at = now
-        self._last_tool = reading.tool
-        depth = self._episode_depth
-        last = self.rls.last_d
-        if last is None or abs(depth - last) >= cfg.rls_min_step_m:
-            self.rls.update(depth, reading.speed, force)
-        lst = self._last_sample_tool
-        if lst is None:
-            moved = math.inf
-        else:
-            d0, d1, d2 = px - lst[0], py - lst[1], pz - lst[2]
-            moved = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        if moved >= cfg.sample_spacing_m or now - self._last_sample_at >= cfg.sample_interval_s:
-            s = self.perceived.scale  # inverse_apply: ((p - t) @ R) / s
-            local = np.array((tool[0] / s, tool[1] / s, tool[2] / s))
-            self.samples.append(_Sample(local, np.array(normal), force, reading.speed))
-            self._last_sample_at = now
-            self._last_sample_tool = (px, py, pz)
-            self.new_samples += 1
-            self.total_samples += 1
+        """Use one contact reading of this object: the stiffness RLS on the penetration
+        since its contact episode began, and a pose-fit sample every ``sample_spacing_m``
+        of travel or ``sample_interval_s`` (one compiled call, :func:`_observe`).
+
+        An episode ends after ``episode_gap_s`` without contact or ``episode_travel_m`` of
+        sliding (a new intercept). The penetration change is the tool's motion along the
+        measured normal, relative to the object, summed step by step (midpoint normal:
+        exact to third order): sliding along a curved surface adds nothing (a single
+        projection of the whole travel would), a pushed object moving away is no
+        penetration, and no model surface enters (a wrong, tilted one would scale the
+        slope by a cosine and couple stiffness to the pose estimate). The tool and the
+        normal are taken into the object's perceived frame first: a free object may move.
+        """
+        rot, trans = self._perceived_frame()
+        rls = self.rls
+        _observe(
+            self._obs, self._obs_config, rot, trans, float(self.perceived.scale),
+            float(reading.time_s), reading.tool, reading.normal, float(reading.force),
+            float(reading.speed), rls.theta, rls.P, rls.state, self._ring,
+        )  # fmt: skip
+        if reading.force >= self.config.min_force_n:
+            self._last_tool = reading.tool
 
     def fit(self) -> bool:
         """Refit the pose from the kept samples if there are new ones; True if it ran."""
@@ -726,19 +1139,22 @@ class ObjectEstimator:
             self.trusted_stiffness = self.rls.stiffness
         if self.trusted_stiffness is None:
             return False
-        if self.new_samples == 0 or len(self.samples) < cfg.min_fit_samples:
+        if self.new_samples == 0 or self.kept_samples < cfg.min_fit_samples:
             return False
         self.new_samples = 0
         k = self.trusted_stiffness
         scale = self.perceived.scale  # metres per perceived-local unit
-        # at most fit_points samples, spread evenly over the kept ones (the newest included)
-        kept = list(self.samples)
-        stride = max(1, math.ceil(len(kept) / cfg.fit_points))
-        used = kept[::-1][::stride]
-        tools = np.array([s.tool for s in used])
-        normals = np.array([s.normal for s in used])
-        forces = np.array([s.force for s in used])
-        rates = np.array([s.rate for s in used])
+        # at most fit_points samples, spread evenly over the kept ones (the newest included),
+        # newest first
+        n_kept = self.kept_samples
+        stride = max(1, math.ceil(n_kept / cfg.fit_points))
+        ring = self._ring
+        order = np.arange(n_kept - 1, -1, -stride)  # 0 = the oldest
+        rows = ring[(int(self._obs[_ORING]) + order) % ring.shape[0]]
+        tools = rows[:, 0:3]
+        normals = rows[:, 3:6]
+        forces = rows[:, 6]
+        rates = rows[:, 7]
         b = max(self.rls.damping, 0.0)
         depth = np.clip((forces - b * rates) / max(k, 1e-9), 0.0, None)
         points = tools - ((self.radius - depth) / scale)[:, None] * normals
@@ -850,7 +1266,10 @@ class CorrectionPolicy:
         return hit[1], hit[2]
 
     def _shift(self, a: Similarity, b: Similarity) -> float:
-        """:func:`surface_shift` ``(a, b, probes)``, from cached placements."""
+        """:func:`surface_shift` ``(a, b, probes)``, from cached placements (0 for one pose
+        with itself, what the arithmetic gives: the usual case between fits)."""
+        if a is b:
+            return 0.0
         pa, na = self._probes_at(a)
         return placed_shift(pa, na, self._probes_at(b)[0])
 

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba as nb
 import numpy as np
@@ -94,9 +95,9 @@ class RobotConfig:
         return min(1.0 / omega, 1.0 / max(rate, 1e-12))
 
 
-@dataclass(frozen=True)
-class ContactReading:
-    """One measured contact (site frame, SI); what the estimator sees."""
+class ContactReading(NamedTuple):
+    """One measured contact (site frame, SI); what the estimator sees. (A named tuple: one
+    is made per tick in contact, and a frozen dataclass costs three times as much.)"""
 
     time_s: float
     tool: np.ndarray  # (3,) tool-sphere centre, m
@@ -320,6 +321,7 @@ class Robot:
             ]
         )
         self._noise_on = config.force_noise_n > 0 or config.normal_noise_deg > 0
+        self._zero_velocity = np.zeros(3)  # the target velocity of a command without one
         self._bound: tuple | None = None  # see _bind
 
     @property
@@ -341,14 +343,29 @@ class Robot:
 
     def command(self, position: np.ndarray, velocity: np.ndarray | None = None) -> None:
         """The operator's latest commanded tool position (m) and optional velocity (m/s)."""
-        p = np.asarray(position, float)
-        if p.shape != (3,) or not (
-            math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
-        ):
-            raise ValueError("command: position must be 3 finite numbers")
-        self.target = p.copy()
+        if type(position) is tuple and len(position) == 3:  # floats: check before the copy
+            x0, x1, x2 = position
+            ok = (
+                type(x0) is float
+                and type(x1) is float
+                and type(x2) is float
+                and math.isfinite(x0)
+                and math.isfinite(x1)
+                and math.isfinite(x2)
+            )
+            if ok:
+                self.target = np.array(position)
+                position = None
+        if position is not None:
+            p = np.array(position, float)  # a copy: the caller's array may change
+            if p.shape != (3,) or not (
+                math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
+            ):
+                raise ValueError("command: position must be 3 finite numbers")
+            self.target = p
         if velocity is None:
-            self.target_velocity = np.zeros(3)
+            if self.target_velocity is not self._zero_velocity:
+                self.target_velocity = self._zero_velocity  # only the kernel reads it
         else:
             v = np.asarray(velocity, float)
             if v.shape != (3,) or not np.all(np.isfinite(v)):
@@ -416,7 +433,9 @@ class Robot:
             *args,
         )
         best, self._cursor, n_read, last, n_changed = info.tolist()
-        self.position, self.velocity, self.force, self.measured_force = state
+        # rows by index (unpacking iterates the array: twice the cost)
+        self.position, self.velocity = state[0], state[1]
+        self.force, self.measured_force = state[2], state[3]
         self.contact_index = best
         if n_changed:
             env.publish()

@@ -190,6 +190,7 @@ class RemoteSite:
         self.env = Environment([o.truth for o in self.objects])
         # association (see _associate): the published meshes packed, and each estimate's row
         self._belief_meshes = PackedMeshes.from_meshes([o.belief_mesh for o in self.objects])
+        self._belief_arrays = self._belief_meshes.arrays()
         self._placed = np.zeros((len(self.objects), PLACED_COLUMNS))
         self._placed_for: list[Similarity | None] = [None] * len(self.objects)
         self._row = np.empty(ROW)
@@ -280,7 +281,7 @@ class RemoteSite:
     # -- inputs --------------------------------------------------------------------------
     def command(self, position: Sequence[float], velocity: Sequence[float] | None = None) -> None:
         """The operator's commanded tool position (m, site frame) and optional velocity (m/s)."""
-        self.robot.command(np.asarray(position, float), velocity)
+        self.robot.command(position, velocity)
 
     # -- time ------------------------------------------------------------------------------
     def step(self, dt: float) -> list[ModelUpdate]:
@@ -288,9 +289,13 @@ class RemoteSite:
 
         Returns the model updates queued meanwhile, in sequence order.
         """
+        tick = self.config.tick_s
+        if dt == tick and self._pending_dt == 0.0:  # one whole tick (the arithmetic below)
+            self._tick(tick)
+            out, self._queue = self._queue, []
+            return out
         if not (math.isfinite(dt) and dt >= 0):
             raise ValueError(f"dt: must be a finite number >= 0, got {dt!r}")
-        tick = self.config.tick_s
         self._pending_dt += dt
         n = int(math.floor(self._pending_dt / tick + 1e-9))
         self._pending_dt -= n * tick
@@ -351,14 +356,15 @@ class RemoteSite:
         r = self.config.robot.radius_m
         k, best_d = nearest_estimate(
             reading.tool, reading.normal, r, cfg.association_m, cfg.association_cos,
-            self._placed, *self._belief_meshes.arrays(), self._row,
+            self._placed, *self._belief_arrays, self._row,
         )  # fmt: skip
-        self.counters["contacts"] += 1
+        counters = self.counters
+        counters["contacts"] += 1
         if k < 0 or abs(best_d - r) > cfg.association_m:
-            self.counters["unassociated"] += 1
+            counters["unassociated"] += 1
             return
         if k != reading.true_index:  # diagnostics only: truth
-            self.counters["misassociated"] += 1
+            counters["misassociated"] += 1
         self.objects[k].estimator.observe(reading)
 
     def _fit_and_publish(self, now: float) -> None:
