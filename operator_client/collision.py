@@ -5,6 +5,7 @@
   edge cylinders, three vertex spheres, as CHAI3D's ``cTriangleArray``).
 * :func:`sweep_sphere_tree` - the earliest impact over a whole mesh.
 * :func:`near_triangles` - the triangles within a radius of a point, nearest first.
+* :func:`contact_triangles` - the nearest triangle and the ones closer than a radius.
 * :func:`shaded_normal` - interpolated vertex normal at a point of a triangle.
 
 All work on the plain arrays of one object's :class:`ObjectGeometry` (local
@@ -263,61 +264,107 @@ def _slab_entry(p0, d, lo, hi, node, r, t_max):  # pragma: no cover - compiled
     return t0
 
 
-#: the swept capsule is covered by at most this many balls for the L2 culls below
-CAPSULE_BALLS = 8
+#: relative margin of the capsule-box cull: a box is skipped only when its distance from the
+#: segment is above ``r (1 + CAPSULE_MARGIN)`` (1 pm at r = 1 mm, far above the rounding)
+CAPSULE_MARGIN = 1e-9
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _capsule_balls(dlen, t_end, r):  # pragma: no cover - compiled
-    """How many balls cover the capsule of length ``t_end * dlen``: about one per r / 4."""
-    return min(CAPSULE_BALLS, 1 + int(t_end * dlen / (0.25 * r)))
+def _box_excess_slope(px, py, pz, dx, dy, dz, s, lx, ly, lz, hx, hy, hz):  # pragma: no cover
+    """Half the derivative in ``s`` of the squared distance from ``p + s d`` to the box:
+    ``sum_k e_k d_k`` with ``e_k`` the point's excess over the box along axis k."""
+    g = 0.0
+    for c, dc, lo, hi in (
+        (px + s * dx, dx, lx, hx),
+        (py + s * dy, dy, ly, hy),
+        (pz + s * dz, dz, lz, hz),
+    ):
+        if c < lo:
+            g += (c - lo) * dc
+        elif c > hi:
+            g += (c - hi) * dc
+    return g
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _capsule_may_touch_bounds(p0, d, dlen, t_end, r, lx, ly, lz, hx, hy, hz):  # pragma: no cover
+def _point_box_distance_sq(x, y, z, lx, ly, lz, hx, hy, hz):  # pragma: no cover - compiled
+    dist = 0.0
+    for c, lo, hi in ((x, lx, hx), (y, ly, hy), (z, lz, hz)):
+        if c < lo:
+            dist += (lo - c) ** 2
+        elif c > hi:
+            dist += (c - hi) ** 2
+    return dist
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def segment_box_distance_sq(p0, d, t_end, lx, ly, lz, hx, hy, hz):  # pragma: no cover - compiled
+    """Squared distance from the segment ``p0 + [0, t_end] d`` to the box
+    ``[lx, hx] x [ly, hy] x [lz, hz]`` (exact up to rounding).
+
+    ``f(s) = |p0 + s d - box|^2`` is convex and piecewise quadratic in ``s``; its
+    pieces meet where a coordinate crosses a face plane (at most 6 knots). ``f'`` is
+    nondecreasing, so the minimum lies between the last knot with ``f' < 0`` and the
+    first with ``f' >= 0`` (no knot between them: ``f'`` is linear there), at the
+    root of ``f'``. Cost: at most 8 evaluations of ``f'``, no sort.
+    """
+    px, py, pz = p0[0], p0[1], p0[2]
+    dx, dy, dz = d[0], d[1], d[2]
+    a, b = 0.0, t_end
+    ga = _box_excess_slope(px, py, pz, dx, dy, dz, a, lx, ly, lz, hx, hy, hz)
+    if ga >= 0.0:  # moving away from (or along) the box from the start: the start is nearest
+        return _point_box_distance_sq(px, py, pz, lx, ly, lz, hx, hy, hz)
+    gb = _box_excess_slope(px, py, pz, dx, dy, dz, b, lx, ly, lz, hx, hy, hz)
+    if gb <= 0.0:  # still approaching at the end: the end is nearest
+        return _point_box_distance_sq(px + b * dx, py + b * dy, pz + b * dz, lx, ly, lz, hx, hy, hz)
+    for pc, dc, lo, hi in ((px, dx, lx, hx), (py, dy, ly, hy), (pz, dz, lz, hz)):
+        if dc == 0.0:
+            continue
+        inv = 1.0 / dc
+        for bound in (lo, hi):
+            s = (bound - pc) * inv
+            if a < s < b:
+                gs = _box_excess_slope(px, py, pz, dx, dy, dz, s, lx, ly, lz, hx, hy, hz)
+                if gs < 0.0:
+                    a, ga = s, gs
+                else:
+                    b, gb = s, gs
+    s = a + (b - a) * (-ga / (gb - ga))
+    return _point_box_distance_sq(px + s * dx, py + s * dy, pz + s * dz, lx, ly, lz, hx, hy, hz)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _capsule_may_touch_bounds(p0, d, t_end, r, lx, ly, lz, hx, hy, hz):  # pragma: no cover
     """False only if the capsule (segment ``p0 + [0, t_end] d``, radius r) misses the
     box ``[lx, hx] x [ly, hy] x [lz, hz]``.
 
-    The capsule is covered by k balls, one per piece of the segment, of radius
-    ``r + half the piece`` (exact L2 culls, much tighter than the box inflated
-    by r when the sweep is short, e.g. sliding along a surface).
+    A box within r of the start is touched (the cheap, common case under a resting
+    proxy); the others are decided by the exact segment-box distance
+    (:func:`segment_box_distance_sq`) against ``r`` with a margin ``CAPSULE_MARGIN``.
+    (This was a cover of the capsule by at most 8 balls of radius ``r + piece / 2``: a
+    sliding sweep of 0.3 mm then tested every box within ~0.4 mm of its path, up to
+    20x more triangles than touch the capsule on the dense fans near a pole. Putting
+    the ball cover before the exact test as a quick reject measured slower.)
     """
-    k = _capsule_balls(dlen, t_end, r)
-    piece = t_end / k
-    reach = r + 0.5 * piece * dlen
-    reach2 = reach * reach
-    for i in range(k):
-        s = (i + 0.5) * piece
-        dist = 0.0
-        for c, lo, hi in (
-            (p0[0] + s * d[0], lx, hx),
-            (p0[1] + s * d[1], ly, hy),
-            (p0[2] + s * d[2], lz, hz),
-        ):
-            if c < lo:
-                dist += (lo - c) ** 2
-            elif c > hi:
-                dist += (c - hi) ** 2
-        if dist < reach2:
-            return True
-    return False
+    limit = r * (1.0 + CAPSULE_MARGIN)
+    limit2 = limit * limit
+    if _point_box_distance_sq(p0[0], p0[1], p0[2], lx, ly, lz, hx, hy, hz) <= limit2:
+        return True
+    return segment_box_distance_sq(p0, d, t_end, lx, ly, lz, hx, hy, hz) <= limit2
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _capsule_may_touch_box(p0, d, dlen, t_end, r, lo, hi):  # pragma: no cover - compiled
+def _capsule_may_touch_box(p0, d, t_end, r, lo, hi):  # pragma: no cover - compiled
     """:func:`_capsule_may_touch_bounds` for a node box ``lo, hi`` (arrays of 3)."""
-    return _capsule_may_touch_bounds(
-        p0, d, dlen, t_end, r, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
-    )
+    return _capsule_may_touch_bounds(p0, d, t_end, r, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _capsule_may_touch_triangle(p0, d, dlen, t_end, r, tri, t):  # pragma: no cover - compiled
+def _capsule_may_touch_triangle(p0, d, t_end, r, tri, t):  # pragma: no cover - compiled
     """:func:`_capsule_may_touch_bounds` for the bounding box of triangle ``t``."""
     return _capsule_may_touch_bounds(
         p0,
         d,
-        dlen,
         t_end,
         r,
         min(tri[t, 0, 0], min(tri[t, 1, 0], tri[t, 2, 0])),
@@ -352,19 +399,18 @@ def sweep_sphere_tree(
     stack[0] = 0
     entry[0] = t_root
     top = 1
-    dlen = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
     while top > 0:
         top -= 1
         node = stack[top]
         if entry[top] >= best:
             continue  # entered only after the best hit so far
-        if not _capsule_may_touch_box(p0, d, dlen, best, r, lo[node], hi[node]):
+        if not _capsule_may_touch_box(p0, d, best, r, lo[node], hi[node]):
             continue
         if left[node] < 0:
             for j in range(start[node], start[node] + count[node]):
                 t = order[j]
                 tests += 1
-                if not _capsule_may_touch_triangle(p0, d, dlen, best, r, tri, t):
+                if not _capsule_may_touch_triangle(p0, d, best, r, tri, t):
                     continue
                 th = sweep_sphere_triangle(p0, d, r, tri, fn, t, best)
                 if th < best:
@@ -450,6 +496,105 @@ def near_triangles(
         else:
             stack[top], stack[top + 1] = l, rr
         top += 2
+    return found, tests
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _node_distance_sq(p, lo, hi, node):  # pragma: no cover - compiled
+    """Squared distance from ``p`` to the box of tree node ``node``."""
+    dist = 0.0
+    for k in range(3):
+        if p[k] < lo[node, k]:
+            dist += (lo[node, k] - p[k]) ** 2
+        elif p[k] > hi[node, k]:
+            dist += (p[k] - hi[node, k]) ** 2
+    return dist
+
+
+@nb.njit(cache=True, nogil=True)
+def contact_triangles(
+    p, radius, overlap, tri, fn, lo, hi, left, right, start, count, order, out_tri, out_d2, out_q
+):  # pragma: no cover - compiled
+    """The nearest triangle closer than ``radius`` to ``p``, and the triangles closer than
+    ``overlap``, nearest first: the finger-proxy's gather (its primary contact and the
+    triangles the sphere overlaps).
+
+    Fills ``out_tri (n,)``, ``out_d2 (n,)`` (squared distances), ``out_q (n, 3)``
+    (closest points); returns (found, tests). Guarantee: entry 0 is the nearest
+    triangle within ``radius`` and the entries closer than ``overlap`` are the (at
+    most ``n``) nearest such triangles, exactly those :func:`near_triangles` lists
+    first, ties in the same traversal order. Entries at or beyond ``overlap`` other
+    than entry 0 may be missing (the prune below does not look for them).
+
+    The difference to :func:`near_triangles` is the prune: a subtree is skipped once
+    it is farther than both the nearest triangle so far and ``overlap`` (instead of
+    the ``n``-th nearest), which a fan of equidistant slivers under the proxy does
+    not otherwise reach; and each node's box distance is computed once (kept on the
+    stack with the node).
+    """
+    cap = out_tri.shape[0]
+    stack = np.empty(STACK_SIZE, np.int64)
+    stack_d2 = np.empty(STACK_SIZE)
+    found = 0
+    tests = 0
+    r2 = radius * radius
+    o2 = overlap * overlap
+    limit = r2
+    stack[0] = 0
+    stack_d2[0] = _node_distance_sq(p, lo, hi, 0)
+    top = 1
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        if stack_d2[top] >= limit:
+            continue
+        if left[node] < 0:
+            for j in range(start[node], start[node] + count[node]):
+                t = order[j]
+                tests += 1
+                s = (
+                    (p[0] - tri[t, 0, 0]) * fn[t, 0]
+                    + (p[1] - tri[t, 0, 1]) * fn[t, 1]
+                    + (p[2] - tri[t, 0, 2]) * fn[t, 2]
+                )
+                if s * s >= limit:
+                    continue  # the plane alone is too far
+                x, y, z, _ = closest_point_on_mesh_triangle(p, tri, t)
+                dist2 = (x - p[0]) ** 2 + (y - p[1]) ** 2 + (z - p[2]) ** 2
+                if dist2 >= limit:
+                    continue
+                # insertion into the sorted buffer (the largest falls off when full)
+                i = found if found < cap else cap - 1
+                while i > 0 and out_d2[i - 1] > dist2:
+                    out_d2[i] = out_d2[i - 1]
+                    out_tri[i] = out_tri[i - 1]
+                    out_q[i, 0] = out_q[i - 1, 0]
+                    out_q[i, 1] = out_q[i - 1, 1]
+                    out_q[i, 2] = out_q[i - 1, 2]
+                    i -= 1
+                out_d2[i] = dist2
+                out_tri[i] = t
+                out_q[i, 0], out_q[i, 1], out_q[i, 2] = x, y, z
+                if found < cap:
+                    found += 1
+                # still wanted: a nearer triangle, and overlapping ones while there is room
+                want = max(o2, out_d2[0])
+                if found == cap:
+                    want = min(want, out_d2[cap - 1])
+                limit = min(limit, want)
+            continue
+        a, b = left[node], right[node]
+        da = _node_distance_sq(p, lo, hi, a)
+        db = _node_distance_sq(p, lo, hi, b)
+        if da > db:
+            a, b, da, db = b, a, db, da
+        # the nearer child on top of the stack (searched first)
+        if db < limit:
+            stack[top], stack_d2[top] = b, db
+            top += 1
+        if da < limit:
+            stack[top], stack_d2[top] = a, da
+            top += 1
     return found, tests
 
 

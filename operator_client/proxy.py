@@ -64,7 +64,7 @@ import numpy as np
 from numba import types
 
 from operator_client.collision import (
-    near_triangles,
+    contact_triangles,
     object_arrays,
     shaded_normal,
     signed_clearance,
@@ -240,10 +240,13 @@ def contact_row(x, frames, table, k, t, q, r, gap, row):  # pragma: no cover - c
 
 
 @nb.njit(cache=True, nogil=True)
-def _near(m, pl, radius, buf_tri, buf_d2, buf_q):  # pragma: no cover - compiled
-    return near_triangles(
+def _near(m, pl, radius, overlap, buf_tri, buf_d2, buf_q):  # pragma: no cover - compiled
+    """:func:`collision.contact_triangles` on mesh ``m``: the nearest triangle within
+    ``radius`` of ``pl`` and the ones closer than ``overlap``."""
+    return contact_triangles(
         pl,
         radius,
+        overlap,
         m.tri,
         m.fn,
         m.lo,
@@ -302,7 +305,7 @@ def _gather(p, table, frames, r, gap, reach, cs):  # pragma: no cover - compiled
             continue
         m = mesh_view(table, k)
         _to_local(p, frames, k, pl)
-        found, nt = _near(m, pl, r + max(reach, TOUCH * gap), buf_tri, buf_d2, buf_q)
+        found, nt = _near(m, pl, r + max(reach, TOUCH * gap), r, buf_tri, buf_d2, buf_q)
         tests += nt
         for j in range(found):
             q[0], q[1], q[2] = buf_q[j, 0], buf_q[j, 1], buf_q[j, 2]
@@ -554,7 +557,7 @@ def closest_feature(x, table, frames, radius):  # pragma: no cover - compiled
             continue
         m = mesh_view(table, k)
         _to_local(x, frames, k, xl)
-        found, nt = _near(m, xl, math.sqrt(best), buf_tri, buf_d2, buf_q)
+        found, nt = _near(m, xl, math.sqrt(best), 0.0, buf_tri, buf_d2, buf_q)
         tests += nt
         if found > 0 and buf_d2[0] < best:
             best_k, best_t, best = k, buf_tri[0], buf_d2[0]
