@@ -279,21 +279,18 @@ def _box_excess_slope(px, py, pz, dx, dy, dz, s, lx, ly, lz, hx, hy, hz):  # pra
         (py + s * dy, dy, ly, hy),
         (pz + s * dz, dz, lz, hz),
     ):
-        if c < lo:
-            g += (c - lo) * dc
-        elif c > hi:
-            g += (c - hi) * dc
+        g += (min(c - lo, 0.0) + max(c - hi, 0.0)) * dc  # (branch-free: both are 0 inside)
     return g
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def _point_box_distance_sq(x, y, z, lx, ly, lz, hx, hy, hz):  # pragma: no cover - compiled
+    """Squared distance from ``(x, y, z)`` to the box (branch-free: a box test's
+    branches are unpredictable, and mispredictions cost more than the arithmetic)."""
     dist = 0.0
     for c, lo, hi in ((x, lx, hx), (y, ly, hy), (z, lz, hz)):
-        if c < lo:
-            dist += (lo - c) ** 2
-        elif c > hi:
-            dist += (c - hi) ** 2
+        e = max(max(lo - c, c - hi), 0.0)
+        dist += e * e
     return dist
 
 
@@ -501,13 +498,11 @@ def near_triangles(
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def _node_distance_sq(p, lo, hi, node):  # pragma: no cover - compiled
-    """Squared distance from ``p`` to the box of tree node ``node``."""
+    """Squared distance from ``p`` to the box of tree node ``node`` (branch-free)."""
     dist = 0.0
     for k in range(3):
-        if p[k] < lo[node, k]:
-            dist += (lo[node, k] - p[k]) ** 2
-        elif p[k] > hi[node, k]:
-            dist += (p[k] - hi[node, k]) ** 2
+        e = max(max(lo[node, k] - p[k], p[k] - hi[node, k]), 0.0)
+        dist += e * e
     return dist
 
 

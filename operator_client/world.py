@@ -127,6 +127,8 @@ class ObjectGeometry:
     arrays : dict of C-contiguous arrays named as :data:`collision.ARRAY_FIELDS`:
         ``tri (m, 3, 3)``, ``face_normals (m, 3)``, ``corner_normals (m, 3, 3)``,
         tree ``box_lo, box_hi (k, 3)``, ``left, right, start, count (k,)``, ``order (m,)``.
+        :meth:`from_mesh` stores the triangles in leaf order (``order`` the identity), so
+        a triangle index is not the mesh's face index.
     row : (TABLE_WIDTH,) int64, the geometry-table row (addresses into ``arrays``)
     """
 
@@ -203,17 +205,22 @@ class ObjectGeometry:
             cn = vn[order_faces]
             bad = np.linalg.norm(cn, axis=2) < 0.5
             cn[bad] = np.broadcast_to(fn[:, None, :], cn.shape)[bad]
+        # the triangles are stored in the tree's leaf order (``order`` is then the identity):
+        # a leaf's triangles, and the leaves of one subtree, are neighbours in memory, so
+        # a query near the surface touches a few cache lines instead of one per triangle
+        # (a haptic tick's first query in a new part of a 1M-triangle mesh is cache-cold)
+        leaf = tree.order
         arrays = {
-            "tri": np.ascontiguousarray(tree.triangles),
-            "face_normals": np.ascontiguousarray(fn),
-            "corner_normals": np.ascontiguousarray(cn),
+            "tri": np.ascontiguousarray(tree.triangles[leaf]),
+            "face_normals": np.ascontiguousarray(fn[leaf]),
+            "corner_normals": np.ascontiguousarray(cn[leaf]),
             "box_lo": tree.box_lo,
             "box_hi": tree.box_hi,
             "left": tree.left,
             "right": tree.right,
             "start": tree.start,
             "count": tree.count,
-            "order": tree.order,
+            "order": np.arange(leaf.shape[0], dtype=np.int64),
         }
         return cls(arrays, info)
 
