@@ -50,10 +50,15 @@ ARRAY_FIELDS = (
     "start",  # (k,) i8
     "count",  # (k,) i8
     "order",  # (m,) i8
+    "nodes",  # (k, NODE_WIDTH) f8, the tree packed one node per 64-byte line (pack_nodes)
 )
 TABLE_TRIANGLES = len(ARRAY_FIELDS)
 TABLE_NODES = TABLE_TRIANGLES + 1
 TABLE_WIDTH = TABLE_NODES + 1
+#: a packed node: box lo (3), box hi (3), then left and right child, or for a leaf
+#: ``-1 - start`` and ``count`` (as floats, exact below 2**53)
+NODE_WIDTH = 8
+N_LO, N_HI, N_A, N_B = 0, 3, 6, 7
 STACK_SIZE = 128  # tree depth is ~log2(m / 4) < 24 for 20M triangles; both children pushed
 
 
@@ -84,7 +89,8 @@ def object_arrays(table, k):  # pragma: no cover - compiled
     start = nb.carray(_address_as_pointer(row[7]), (n,), np.int64)
     count = nb.carray(_address_as_pointer(row[8]), (n,), np.int64)
     order = nb.carray(_address_as_pointer(row[9]), (m,), np.int64)
-    return tri, fn, cn, lo, hi, left, right, start, count, order
+    nodes = nb.carray(_address_as_pointer(row[10]), (n, NODE_WIDTH), np.float64)
+    return tri, fn, cn, lo, hi, left, right, start, count, order, nodes
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -241,13 +247,13 @@ def sweep_sphere_triangle(p0, d, r, tri, fn, t, t_max):  # pragma: no cover - co
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _slab_entry(p0, d, lo, hi, node, r, t_max):  # pragma: no cover - compiled
-    """Entry time in [0, t_max] of the segment ``p0 + t d`` into box ``node`` inflated by
-    ``r``; inf if it misses."""
+def _slab_entry(p0, d, nodes, node, r, t_max):  # pragma: no cover - compiled
+    """Entry time in [0, t_max] of the segment ``p0 + t d`` into the box of packed node
+    ``node`` inflated by ``r``; inf if it misses."""
     t0, t1 = 0.0, t_max
     for k in range(3):
-        blo = lo[node, k] - r
-        bhi = hi[node, k] + r
+        blo = nodes[node, N_LO + k] - r
+        bhi = nodes[node, N_HI + k] + r
         if d[k] == 0.0:
             if p0[k] < blo or p0[k] > bhi:
                 return np.inf
@@ -351,9 +357,20 @@ def _capsule_may_touch_bounds(p0, d, t_end, r, lx, ly, lz, hx, hy, hz):  # pragm
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _capsule_may_touch_box(p0, d, t_end, r, lo, hi):  # pragma: no cover - compiled
-    """:func:`_capsule_may_touch_bounds` for a node box ``lo, hi`` (arrays of 3)."""
-    return _capsule_may_touch_bounds(p0, d, t_end, r, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
+def _capsule_may_touch_node(p0, d, t_end, r, nodes, node):  # pragma: no cover - compiled
+    """:func:`_capsule_may_touch_bounds` for the box of packed node ``node``."""
+    return _capsule_may_touch_bounds(
+        p0,
+        d,
+        t_end,
+        r,
+        nodes[node, N_LO],
+        nodes[node, N_LO + 1],
+        nodes[node, N_LO + 2],
+        nodes[node, N_HI],
+        nodes[node, N_HI + 1],
+        nodes[node, N_HI + 2],
+    )
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -374,10 +391,9 @@ def _capsule_may_touch_triangle(p0, d, t_end, r, tri, t):  # pragma: no cover - 
 
 
 @nb.njit(cache=True, nogil=True)
-def sweep_sphere_tree(
-    p0, d, r, t_max, tri, fn, lo, hi, left, right, start, count, order, budget
-):  # pragma: no cover - compiled
-    """Earliest impact of the sphere ``p0 + t d`` (radius ``r``, ``t`` in [0, t_max)).
+def sweep_sphere_tree(p0, d, r, t_max, tri, fn, nodes, order, budget):  # pragma: no cover
+    """Earliest impact of the sphere ``p0 + t d`` (radius ``r``, ``t`` in [0, t_max)) on
+    the mesh ``tri, fn`` with the packed tree ``nodes, order`` (:func:`pack_nodes`).
 
     Children are visited in order of entry time, so the first hit is found
     early and prunes everything behind it. Returns (t, triangle, tests):
@@ -390,7 +406,7 @@ def sweep_sphere_tree(
     best = t_max
     best_tri = -1
     tests = 0
-    t_root = _slab_entry(p0, d, lo, hi, 0, r, best)
+    t_root = _slab_entry(p0, d, nodes, 0, r, best)
     if t_root == np.inf:
         return np.inf, -1, 0
     stack[0] = 0
@@ -401,10 +417,11 @@ def sweep_sphere_tree(
         node = stack[top]
         if entry[top] >= best:
             continue  # entered only after the best hit so far
-        if not _capsule_may_touch_box(p0, d, best, r, lo[node], hi[node]):
+        if not _capsule_may_touch_node(p0, d, best, r, nodes, node):
             continue
-        if left[node] < 0:
-            for j in range(start[node], start[node] + count[node]):
+        a, b = int(nodes[node, N_A]), int(nodes[node, N_B])
+        if a < 0:  # a leaf: triangles order[-1 - a : -1 - a + b]
+            for j in range(-1 - a, -1 - a + b):
                 t = order[j]
                 tests += 1
                 if not _capsule_may_touch_triangle(p0, d, best, r, tri, t):
@@ -415,9 +432,8 @@ def sweep_sphere_tree(
             if tests > budget:
                 return best, best_tri, tests
             continue
-        a, b = left[node], right[node]
-        ta = _slab_entry(p0, d, lo, hi, a, r, best)
-        tb = _slab_entry(p0, d, lo, hi, b, r, best)
+        ta = _slab_entry(p0, d, nodes, a, r, best)
+        tb = _slab_entry(p0, d, nodes, b, r, best)
         if ta > tb:
             a, b, ta, tb = b, a, tb, ta
         # push the later child first, so the earlier one is searched first
@@ -497,18 +513,18 @@ def near_triangles(
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _node_distance_sq(p, lo, hi, node):  # pragma: no cover - compiled
-    """Squared distance from ``p`` to the box of tree node ``node`` (branch-free)."""
+def _node_distance_sq(p, nodes, node):  # pragma: no cover - compiled
+    """Squared distance from ``p`` to the box of packed node ``node`` (branch-free)."""
     dist = 0.0
     for k in range(3):
-        e = max(max(lo[node, k] - p[k], p[k] - hi[node, k]), 0.0)
+        e = max(max(nodes[node, N_LO + k] - p[k], p[k] - nodes[node, N_HI + k]), 0.0)
         dist += e * e
     return dist
 
 
 @nb.njit(cache=True, nogil=True)
 def contact_triangles(
-    p, radius, overlap, tri, fn, lo, hi, left, right, start, count, order, out_tri, out_d2, out_q
+    p, radius, overlap, tri, fn, nodes, order, out_tri, out_d2, out_q
 ):  # pragma: no cover - compiled
     """The nearest triangle closer than ``radius`` to ``p``, and the triangles closer than
     ``overlap``, nearest first: the finger-proxy's gather (its primary contact and the
@@ -536,15 +552,16 @@ def contact_triangles(
     o2 = overlap * overlap
     limit = r2
     stack[0] = 0
-    stack_d2[0] = _node_distance_sq(p, lo, hi, 0)
+    stack_d2[0] = _node_distance_sq(p, nodes, 0)
     top = 1
     while top > 0:
         top -= 1
         node = stack[top]
         if stack_d2[top] >= limit:
             continue
-        if left[node] < 0:
-            for j in range(start[node], start[node] + count[node]):
+        a, b = int(nodes[node, N_A]), int(nodes[node, N_B])
+        if a < 0:  # a leaf: triangles order[-1 - a : -1 - a + b]
+            for j in range(-1 - a, -1 - a + b):
                 t = order[j]
                 tests += 1
                 s = (
@@ -578,9 +595,8 @@ def contact_triangles(
                     want = min(want, out_d2[cap - 1])
                 limit = min(limit, want)
             continue
-        a, b = left[node], right[node]
-        da = _node_distance_sq(p, lo, hi, a)
-        db = _node_distance_sq(p, lo, hi, b)
+        da = _node_distance_sq(p, nodes, a)
+        db = _node_distance_sq(p, nodes, b)
         if da > db:
             a, b, da, db = b, a, db, da
         # the nearer child on top of the stack (searched first)
@@ -678,6 +694,35 @@ def signed_clearance(
     return -r, qx, qy, qz, nx, ny, nz
 
 
+def pack_nodes(
+    lo: np.ndarray,
+    hi: np.ndarray,
+    left: np.ndarray,
+    right: np.ndarray,
+    start: np.ndarray,
+    count: np.ndarray,
+) -> np.ndarray:
+    """The tree's nodes packed for the haptic queries: ``(k, NODE_WIDTH)`` float64, one
+    node per row and each row on its own 64-byte cache line (box lo, box hi, then left
+    and right child, or for a leaf ``-1 - start`` and ``count``).
+
+    A query visits a few hundred nodes; with the six arrays of the tree each visit
+    touched up to six cache lines, most of them cold in a tick's first query in a new
+    part of a big mesh. ``lo, hi (k, 3)``, ``left, right, start, count (k,)`` int.
+    """
+    k = lo.shape[0]
+    # over-allocate by one row and start at the first 64-byte boundary
+    raw = np.empty((k + 1) * NODE_WIDTH, np.float64)
+    skip = (-raw.ctypes.data % 64) // 8
+    nodes = raw[skip : skip + k * NODE_WIDTH].reshape(k, NODE_WIDTH)
+    leaf = np.asarray(left) < 0
+    nodes[:, N_LO : N_LO + 3] = lo
+    nodes[:, N_HI : N_HI + 3] = hi
+    nodes[:, N_A] = np.where(leaf, -1 - np.asarray(start), left)
+    nodes[:, N_B] = np.where(leaf, count, right)
+    return nodes
+
+
 def geometry_row(arrays: dict[str, np.ndarray]) -> np.ndarray:
     """The geometry-table row (int64, ``TABLE_WIDTH``) of one object's arrays.
 
@@ -698,15 +743,13 @@ def geometry_row(arrays: dict[str, np.ndarray]) -> np.ndarray:
 
 @nb.njit(cache=True, nogil=True)
 def _sweep_one(table, k, p0, d, r, t_max, budget):  # pragma: no cover - compiled
-    tri, fn, cn, lo, hi, left, right, start, count, order = object_arrays(table, k)
-    return sweep_sphere_tree(
-        p0, d, r, t_max, tri, fn, lo, hi, left, right, start, count, order, budget
-    )
+    tri, fn, cn, lo, hi, left, right, start, count, order, nodes = object_arrays(table, k)
+    return sweep_sphere_tree(p0, d, r, t_max, tri, fn, nodes, order, budget)
 
 
 @nb.njit(cache=True, nogil=True)
 def _clearance_one(table, k, p, r):  # pragma: no cover - compiled
-    tri, fn, cn, lo, hi, left, right, start, count, order = object_arrays(table, k)
+    tri, fn, cn, lo, hi, left, right, start, count, order, _ = object_arrays(table, k)
     return signed_clearance(p, r, tri, fn, cn, lo, hi, left, right, start, count, order)
 
 

@@ -134,9 +134,10 @@ C_TRI = 5  # triangle index
 C_Q = 6  # 3, closest point in the object's frame
 C_WIDTH = 9
 
-#: The arrays of one object (collision.object_arrays), by name instead of a 10-value unpack.
+#: The arrays of one object (collision.object_arrays), by name instead of an 11-value unpack.
 MeshView = namedtuple(
-    "MeshView", ["tri", "fn", "cnr", "lo", "hi", "left", "right", "start", "count", "order"]
+    "MeshView",
+    ["tri", "fn", "cnr", "lo", "hi", "left", "right", "start", "count", "order", "nodes"],
 )
 
 
@@ -149,8 +150,8 @@ _i8 = types.int64
 @nb.njit(cache=True, nogil=True)
 def mesh_view(table, k):  # pragma: no cover - compiled
     """:class:`MeshView` of object ``k``."""
-    tri, fn, cnr, lo, hi, left, right, start, count, order = object_arrays(table, k)
-    return MeshView(tri, fn, cnr, lo, hi, left, right, start, count, order)
+    tri, fn, cnr, lo, hi, left, right, start, count, order, nodes = object_arrays(table, k)
+    return MeshView(tri, fn, cnr, lo, hi, left, right, start, count, order, nodes)
 
 
 # explicit signatures: stop numba compiling a copy per literal argument (-1, 0, True)
@@ -249,12 +250,7 @@ def _near(m, pl, radius, overlap, buf_tri, buf_d2, buf_q):  # pragma: no cover -
         overlap,
         m.tri,
         m.fn,
-        m.lo,
-        m.hi,
-        m.left,
-        m.right,
-        m.start,
-        m.count,
+        m.nodes,
         m.order,
         buf_tri,
         buf_d2,
@@ -668,12 +664,7 @@ def sweep_proxy(p, d, table, frames, r, budget):  # pragma: no cover - compiled
             best,
             m.tri,
             m.fn,
-            m.lo,
-            m.hi,
-            m.left,
-            m.right,
-            m.start,
-            m.count,
+            m.nodes,
             m.order,
             budget - tests,
         )

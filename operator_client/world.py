@@ -24,7 +24,13 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from operator_client.collision import ARRAY_FIELDS, TABLE_WIDTH, geometry_row
+from operator_client.collision import (
+    ARRAY_FIELDS,
+    NODE_WIDTH,
+    TABLE_WIDTH,
+    geometry_row,
+    pack_nodes,
+)
 from protocol.codec import validate
 from protocol.rotation import matrix_to_quaternion, quaternion_to_matrix
 from protocol.scene import MaterialModel, PoseModel, SceneModel
@@ -119,6 +125,10 @@ class Pose:
         return float(np.linalg.norm(other.apply(local) - np.asarray(point)))
 
 
+#: the tree's arrays, in :func:`collision.pack_nodes` argument order
+_TREE_FIELDS = ("box_lo", "box_hi", "left", "right", "start", "count")
+
+
 class ObjectGeometry:
     """One mesh in its object frame, in metres, with everything the kernels read.
 
@@ -126,13 +136,17 @@ class ObjectGeometry:
     ----------
     arrays : dict of C-contiguous arrays named as :data:`collision.ARRAY_FIELDS`:
         ``tri (m, 3, 3)``, ``face_normals (m, 3)``, ``corner_normals (m, 3, 3)``,
-        tree ``box_lo, box_hi (k, 3)``, ``left, right, start, count (k,)``, ``order (m,)``.
+        tree ``box_lo, box_hi (k, 3)``, ``left, right, start, count (k,)``, ``order (m,)``,
+        and the same tree packed, ``nodes (k, NODE_WIDTH)`` (:func:`collision.pack_nodes`,
+        built here when not given).
         :meth:`from_mesh` stores the triangles in leaf order (``order`` the identity), so
         a triangle index is not the mesh's face index.
     row : (TABLE_WIDTH,) int64, the geometry-table row (addresses into ``arrays``)
     """
 
     def __init__(self, arrays: dict[str, np.ndarray], info: dict | None = None) -> None:
+        if "nodes" not in arrays and all(k in arrays for k in ARRAY_FIELDS if k != "nodes"):
+            arrays = {**arrays, "nodes": pack_nodes(*(arrays[k] for k in _TREE_FIELDS))}
         missing = [k for k in ARRAY_FIELDS if k not in arrays]
         if missing:
             raise ValueError(f"geometry: missing arrays {', '.join(missing)}")
@@ -149,6 +163,7 @@ class ObjectGeometry:
             "start": (k,),
             "count": (k,),
             "order": (m,),
+            "nodes": (k, NODE_WIDTH),
         }
         for key, shape in shapes.items():
             if arrays[key].shape != shape:
