@@ -1,0 +1,227 @@
+"""The haptic mesh queries against brute force: the exact capsule-box cull of the sweep,
+the gather's nearest-or-overlapping query, the packed tree and the leaf-ordered triangles.
+
+The meshes include a global-grid sphere with its pole fan (116 slivers meet at the pole),
+the case these queries were made faster for: every check runs on queries that slide just
+above the surface there, where a loose cull or prune would let through (and a wrong one
+would drop) the most triangles.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+import pytest
+
+from operator_client import collision
+from operator_client.collision import (
+    NODE_WIDTH,
+    contact_triangles,
+    near_triangles,
+    pack_nodes,
+    segment_box_distance_sq,
+    sweep_sphere_tree,
+    sweep_sphere_triangle,
+)
+from operator_client.world import ObjectGeometry, World
+from tessellator import sphere, tessellate, torus
+from tessellator.aabb import closest_point_on_mesh_triangle
+
+R = 0.025  # m per model unit
+RADIUS = 0.001  # proxy radius, m
+GAP = 1e-4 * RADIUS
+
+
+@nb.njit(cache=True)
+def _segment_box(p0, d, t_end, lo, hi):
+    return segment_box_distance_sq(p0, d, t_end, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
+
+
+@nb.njit(cache=True)
+def _all_distances(p, tri):
+    """Distance from ``p`` to every triangle (brute force)."""
+    out = np.empty(tri.shape[0])
+    for t in range(tri.shape[0]):
+        x, y, z, _ = closest_point_on_mesh_triangle(p, tri, t)
+        out[t] = np.sqrt((x - p[0]) ** 2 + (y - p[1]) ** 2 + (z - p[2]) ** 2)
+    return out
+
+
+@nb.njit(cache=True)
+def _all_sweeps(p0, d, r, tri, fn):
+    """Earliest impact over every triangle, one by one (brute force)."""
+    best, best_t = np.inf, -1
+    for t in range(tri.shape[0]):
+        th = sweep_sphere_triangle(p0, d, r, tri, fn, t, 1.0)
+        if th < best:
+            best, best_t = th, t
+    return best, best_t
+
+
+@pytest.fixture(scope="module")
+def pole_sphere():
+    """A 10k-triangle global-grid sphere (radius 25 mm) and its geometry."""
+    mesh = tessellate(sphere(), 0.002, "global")
+    world = World.from_meshes([mesh], metres=R)
+    return world.objects[0].geometry
+
+
+def _near_surface(rng, n, spread):
+    """Points ``RADIUS + [0, 30] gap`` outside the sphere, within ``spread`` rad of the pole
+    (+z); and the tangent directions there."""
+    theta = spread * np.sqrt(rng.uniform(0, 1, n))
+    phi = rng.uniform(0, 2 * np.pi, n)
+    u = np.column_stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)])
+    height = RADIUS + rng.uniform(0, 30, n) * GAP
+    tangent = np.cross(u, rng.normal(size=(n, 3)))
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    return u * (R + height[:, None]), u, tangent
+
+
+def test_segment_box_distance_matches_dense_sampling():
+    """Exact to rounding: never above the sampled minimum, and below it by no more than
+    the sampling step (the distance is 1-Lipschitz along the segment)."""
+    rng = np.random.default_rng(11)
+    samples = np.linspace(0.0, 1.0, 4001)
+    for i in range(400):
+        lo = rng.uniform(-1, 1, 3)
+        hi = lo + rng.uniform(0, 1, 3) * (rng.uniform(0, 1, 3) > 0.15)  # some flat boxes
+        p0 = rng.uniform(-2, 2, 3)
+        d = rng.uniform(-2, 2, 3) * (rng.uniform(0, 1, 3) > 0.2)  # some axis-parallel
+        t_end = rng.uniform(0, 1.5)
+        x = p0 + (t_end * samples)[:, None] * d
+        sampled = np.sqrt((((x - np.clip(x, lo, hi)) ** 2).sum(axis=1)).min())
+        got = np.sqrt(_segment_box(p0, d, t_end, lo, hi))
+        step = t_end * np.linalg.norm(d) / (len(samples) - 1)
+        assert got <= sampled + 1e-12, i
+        assert got >= sampled - 0.5 * step - 1e-12, i
+
+
+def test_segment_box_distance_closed_forms():
+    lo, hi = np.zeros(3), np.ones(3)
+    # passing over the top face at height 0.5: the distance is 0.5
+    p0, d = np.array([-1.0, 0.5, 1.5]), np.array([3.0, 0.0, 0.0])
+    assert _segment_box(p0, d, 1.0, lo, hi) == pytest.approx(0.25, abs=1e-15)
+    # stopping short of the box: the end point is nearest
+    assert _segment_box(p0, d, 0.25, lo, hi) == pytest.approx(0.25**2 + 0.5**2, abs=1e-15)
+    # through the box: 0
+    assert _segment_box(np.array([-1.0, 0.5, 0.5]), d, 1.0, lo, hi) == 0.0
+    # past the corner (1, 1) on the line x + y = 3: squared distance 1/2
+    p0, d = np.array([3.0, 0.0, 0.5]), np.array([-3.0, 3.0, 0.0])
+    assert _segment_box(p0, d, 1.0, lo, hi) == pytest.approx(0.5, abs=1e-15)
+    # a point (no motion)
+    assert _segment_box(np.array([2.0, 2.0, 2.0]), np.zeros(3), 1.0, lo, hi) == 3.0
+
+
+def test_sweep_with_the_exact_cull_finds_the_earliest_impact_of_every_triangle(pole_sphere):
+    """Slides just above the pole fan (tangential, and dipping into the surface), and
+    sweeps from farther out: the tree's answer is the brute-force earliest impact."""
+    a = pole_sphere.arrays
+    tri, fn, nodes, order = a["tri"], a["face_normals"], a["nodes"], a["order"]
+    rng = np.random.default_rng(12)
+    p, u, tangent = _near_surface(rng, 300, 0.15)
+    length = rng.uniform(0.0, 0.6e-3, 300)
+    dip = rng.uniform(-0.02, 0.01, 300)  # slightly into the surface, or away from it
+    hits = 0
+    for i in range(300):
+        d = length[i] * (tangent[i] + dip[i] * u[i])
+        if i % 5 == 0:  # from 2 mm out, aimed at the sphere
+            p0 = u[i] * (R + 2e-3)
+            d = -u[i] * 3e-3 + tangent[i] * 1e-3
+        else:
+            p0 = p[i]
+        want, _ = _all_sweeps(p0, d, RADIUS, tri, fn)
+        got, t, tests = sweep_sphere_tree(p0, d, RADIUS, 1.0, tri, fn, nodes, order, 1 << 40)
+        assert got == want, i
+        if want < np.inf:
+            hits += 1
+            assert sweep_sphere_triangle(p0, d, RADIUS, tri, fn, t, 1.0) == want
+    assert hits >= 60
+
+
+def test_contact_triangles_match_brute_force_and_near_triangles(pole_sphere):
+    """Entry 0 is the nearest triangle; the entries closer than ``overlap`` are the
+    nearest such triangles, in the order near_triangles lists them (same ties)."""
+    a = pole_sphere.arrays
+    tri, fn, nodes, order = a["tri"], a["face_normals"], a["nodes"], a["order"]
+    tree = (a["box_lo"], a["box_hi"], a["left"], a["right"], a["start"], a["count"], order)
+    rng = np.random.default_rng(13)
+    p, u, _ = _near_surface(rng, 200, 0.1)
+    # and some the sphere overlaps by up to 0.2 mm, so that the overlap list is long
+    p[::4] -= u[::4] * rng.uniform(0, 0.2e-3, (50, 1))
+    cap = 8
+    buf = [np.empty(cap, np.int64), np.empty(cap), np.empty((cap, 3))]
+    ref = [np.empty(cap, np.int64), np.empty(cap), np.empty((cap, 3))]
+    overlapping = 0
+    for i in range(200):
+        radius = RADIUS + 0.05e-3
+        dist = _all_distances(p[i], tri)
+        found, _ = contact_triangles(p[i], radius, RADIUS, tri, fn, nodes, order, *buf)
+        assert found >= 1
+        assert np.sqrt(buf[1][0]) == pytest.approx(dist.min(), rel=1e-12)
+        assert dist[buf[0][0]] == pytest.approx(dist.min(), rel=1e-12)
+        np.testing.assert_allclose(np.linalg.norm(buf[2][0] - p[i]), dist.min(), rtol=1e-12)
+        # the overlapping ones: the nearest `cap` triangles closer than RADIUS
+        mine = [j for j in range(found) if buf[1][j] < RADIUS**2]
+        want = np.sort(dist[dist < RADIUS])[:cap]
+        np.testing.assert_allclose(np.sqrt(buf[1][mine]), want, rtol=1e-12)
+        overlapping += len(mine) > 1
+        # and exactly what near_triangles gives (the query the gather used before)
+        ref_found, _ = near_triangles(p[i], radius, tri, fn, *tree, *ref)
+        assert ref[0][0] == buf[0][0] and ref[1][0] == buf[1][0]
+        theirs = [j for j in range(ref_found) if ref[1][j] < RADIUS**2]
+        assert list(ref[0][theirs]) == list(buf[0][mine])
+    assert overlapping >= 30
+    # nothing within the radius: none found
+    far = np.array([0.0, 0.0, R + 3 * RADIUS])
+    assert contact_triangles(far, 1.5 * RADIUS, RADIUS, tri, fn, nodes, order, *buf)[0] == 0
+
+
+def test_packed_nodes_are_the_tree_one_cache_line_per_node(pole_sphere):
+    a = pole_sphere.arrays
+    nodes = a["nodes"]
+    assert nodes.shape == (a["left"].shape[0], NODE_WIDTH) and nodes.flags.c_contiguous
+    assert nodes.ctypes.data % 64 == 0 and NODE_WIDTH * 8 == 64
+    np.testing.assert_array_equal(nodes[:, 0:3], a["box_lo"])
+    np.testing.assert_array_equal(nodes[:, 3:6], a["box_hi"])
+    leaf = a["left"] < 0
+    np.testing.assert_array_equal(nodes[~leaf, 6], a["left"][~leaf])
+    np.testing.assert_array_equal(nodes[~leaf, 7], a["right"][~leaf])
+    np.testing.assert_array_equal(nodes[leaf, 6], -1 - a["start"][leaf])
+    np.testing.assert_array_equal(nodes[leaf, 7], a["count"][leaf])
+    # built from the six arrays when a geometry is made from arrays without it
+    rest = {k: v for k, v in a.items() if k != "nodes"}
+    again = ObjectGeometry(rest)
+    np.testing.assert_array_equal(again.arrays["nodes"], nodes)
+    assert pack_nodes(*(a[k] for k in ("box_lo", "box_hi", "left", "right", "start", "count")))[
+        0, 6
+    ] == float(a["left"][0])
+
+
+def test_triangles_are_stored_in_leaf_order_with_their_own_normals():
+    """The geometry's triangles are the mesh's faces (none lost, none repeated) in the
+    tree's leaf order, each with its face normal and the mesh's normals at its corners."""
+    mesh = tessellate(torus(), 0.01, "global")
+    g = ObjectGeometry.from_mesh(mesh.vertices, mesh.faces, mesh.normals, 2.0)
+    a = g.arrays
+    np.testing.assert_array_equal(a["order"], np.arange(len(a["order"])))
+    assert a["tri"].shape[0] == mesh.triangles
+    want = np.sort((2.0 * mesh.vertices[mesh.faces]).reshape(-1, 9), axis=0)
+    np.testing.assert_array_equal(np.sort(a["tri"].reshape(-1, 9), axis=0), want)
+    # every leaf box holds its triangles
+    leaf = np.nonzero(a["left"] < 0)[0]
+    for node in leaf[:: max(1, len(leaf) // 200)]:
+        ts = a["tri"][a["start"][node] : a["start"][node] + a["count"][node]]
+        assert np.all(ts >= a["box_lo"][node] - 1e-15) and np.all(ts <= a["box_hi"][node])
+    # face normals: unit, perpendicular to the edges, counter-clockwise
+    e1, e2 = a["tri"][:, 1] - a["tri"][:, 0], a["tri"][:, 2] - a["tri"][:, 0]
+    cross = np.cross(e1, e2)
+    np.testing.assert_allclose(a["face_normals"], cross / np.linalg.norm(cross, axis=1)[:, None])
+    # corner normals: the mesh's normal at that corner's vertex
+    by_point = {tuple(2.0 * v): n for v, n in zip(mesh.vertices, mesh.normals, strict=True)}
+    for t in range(0, a["tri"].shape[0], 97):
+        for c in range(3):
+            n = by_point[tuple(a["tri"][t, c])]
+            np.testing.assert_allclose(a["corner_normals"][t, c], n / np.linalg.norm(n))
+    # and the table row points at these arrays
+    assert g.row[collision.ARRAY_FIELDS.index("nodes")] == a["nodes"].ctypes.data
