@@ -522,6 +522,23 @@ def _node_distance_sq(p, nodes, node):  # pragma: no cover - compiled
     return dist
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _triangle_box_distance_sq(p, tri, t):  # pragma: no cover - compiled
+    """Squared distance from ``p`` to the bounding box of triangle ``t`` (a lower bound of
+    its distance, much cheaper than the closest point)."""
+    return _point_box_distance_sq(
+        p[0],
+        p[1],
+        p[2],
+        min(tri[t, 0, 0], min(tri[t, 1, 0], tri[t, 2, 0])),
+        min(tri[t, 0, 1], min(tri[t, 1, 1], tri[t, 2, 1])),
+        min(tri[t, 0, 2], min(tri[t, 1, 2], tri[t, 2, 2])),
+        max(tri[t, 0, 0], max(tri[t, 1, 0], tri[t, 2, 0])),
+        max(tri[t, 0, 1], max(tri[t, 1, 1], tri[t, 2, 1])),
+        max(tri[t, 0, 2], max(tri[t, 1, 2], tri[t, 2, 2])),
+    )
+
+
 @nb.njit(cache=True, nogil=True)
 def contact_triangles(
     p, radius, overlap, tri, fn, nodes, order, out_tri, out_d2, out_q
@@ -571,6 +588,8 @@ def contact_triangles(
                 )
                 if s * s >= limit:
                     continue  # the plane alone is too far
+                if _triangle_box_distance_sq(p, tri, t) >= limit * (1.0 + 1e-12):
+                    continue  # its box is (a margin far above the rounding of both)
                 x, y, z, _ = closest_point_on_mesh_triangle(p, tri, t)
                 dist2 = (x - p[0]) ** 2 + (y - p[1]) ** 2 + (z - p[2]) ** 2
                 if dist2 >= limit:
