@@ -5,6 +5,7 @@
   edge cylinders, three vertex spheres, as CHAI3D's ``cTriangleArray``).
 * :func:`sweep_sphere_tree` - the earliest impact over a whole mesh.
 * :func:`near_triangles` - the triangles within a radius of a point, nearest first.
+* :func:`contact_triangles` - the nearest triangle and the ones closer than a radius.
 * :func:`shaded_normal` - interpolated vertex normal at a point of a triangle.
 
 All work on the plain arrays of one object's :class:`ObjectGeometry` (local
@@ -49,10 +50,15 @@ ARRAY_FIELDS = (
     "start",  # (k,) i8
     "count",  # (k,) i8
     "order",  # (m,) i8
+    "nodes",  # (k, NODE_WIDTH) f8, the tree packed one node per 64-byte line (pack_nodes)
 )
 TABLE_TRIANGLES = len(ARRAY_FIELDS)
 TABLE_NODES = TABLE_TRIANGLES + 1
 TABLE_WIDTH = TABLE_NODES + 1
+#: a packed node: box lo (3), box hi (3), then left and right child, or for a leaf
+#: ``-1 - start`` and ``count`` (as floats, exact below 2**53)
+NODE_WIDTH = 8
+N_LO, N_HI, N_A, N_B = 0, 3, 6, 7
 STACK_SIZE = 128  # tree depth is ~log2(m / 4) < 24 for 20M triangles; both children pushed
 
 
@@ -83,7 +89,8 @@ def object_arrays(table, k):  # pragma: no cover - compiled
     start = nb.carray(_address_as_pointer(row[7]), (n,), np.int64)
     count = nb.carray(_address_as_pointer(row[8]), (n,), np.int64)
     order = nb.carray(_address_as_pointer(row[9]), (m,), np.int64)
-    return tri, fn, cn, lo, hi, left, right, start, count, order
+    nodes = nb.carray(_address_as_pointer(row[10]), (n, NODE_WIDTH), np.float64)
+    return tri, fn, cn, lo, hi, left, right, start, count, order, nodes
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -240,13 +247,13 @@ def sweep_sphere_triangle(p0, d, r, tri, fn, t, t_max):  # pragma: no cover - co
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _slab_entry(p0, d, lo, hi, node, r, t_max):  # pragma: no cover - compiled
-    """Entry time in [0, t_max] of the segment ``p0 + t d`` into box ``node`` inflated by
-    ``r``; inf if it misses."""
+def _slab_entry(p0, d, nodes, node, r, t_max):  # pragma: no cover - compiled
+    """Entry time in [0, t_max] of the segment ``p0 + t d`` into the box of packed node
+    ``node`` inflated by ``r``; inf if it misses."""
     t0, t1 = 0.0, t_max
     for k in range(3):
-        blo = lo[node, k] - r
-        bhi = hi[node, k] + r
+        blo = nodes[node, N_LO + k] - r
+        bhi = nodes[node, N_HI + k] + r
         if d[k] == 0.0:
             if p0[k] < blo or p0[k] > bhi:
                 return np.inf
@@ -263,61 +270,115 @@ def _slab_entry(p0, d, lo, hi, node, r, t_max):  # pragma: no cover - compiled
     return t0
 
 
-#: the swept capsule is covered by at most this many balls for the L2 culls below
-CAPSULE_BALLS = 8
+#: relative margin of the capsule-box cull: a box is skipped only when its distance from the
+#: segment is above ``r (1 + CAPSULE_MARGIN)`` (1 pm at r = 1 mm, far above the rounding)
+CAPSULE_MARGIN = 1e-9
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _capsule_balls(dlen, t_end, r):  # pragma: no cover - compiled
-    """How many balls cover the capsule of length ``t_end * dlen``: about one per r / 4."""
-    return min(CAPSULE_BALLS, 1 + int(t_end * dlen / (0.25 * r)))
+def _box_excess_slope(px, py, pz, dx, dy, dz, s, lx, ly, lz, hx, hy, hz):  # pragma: no cover
+    """Half the derivative in ``s`` of the squared distance from ``p + s d`` to the box:
+    ``sum_k e_k d_k`` with ``e_k`` the point's excess over the box along axis k."""
+    g = 0.0
+    for c, dc, lo, hi in (
+        (px + s * dx, dx, lx, hx),
+        (py + s * dy, dy, ly, hy),
+        (pz + s * dz, dz, lz, hz),
+    ):
+        g += (min(c - lo, 0.0) + max(c - hi, 0.0)) * dc  # (branch-free: both are 0 inside)
+    return g
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _capsule_may_touch_bounds(p0, d, dlen, t_end, r, lx, ly, lz, hx, hy, hz):  # pragma: no cover
+def _point_box_distance_sq(x, y, z, lx, ly, lz, hx, hy, hz):  # pragma: no cover - compiled
+    """Squared distance from ``(x, y, z)`` to the box (branch-free: a box test's
+    branches are unpredictable, and mispredictions cost more than the arithmetic)."""
+    dist = 0.0
+    for c, lo, hi in ((x, lx, hx), (y, ly, hy), (z, lz, hz)):
+        e = max(max(lo - c, c - hi), 0.0)
+        dist += e * e
+    return dist
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def segment_box_distance_sq(p0, d, t_end, lx, ly, lz, hx, hy, hz):  # pragma: no cover - compiled
+    """Squared distance from the segment ``p0 + [0, t_end] d`` to the box
+    ``[lx, hx] x [ly, hy] x [lz, hz]`` (exact up to rounding).
+
+    ``f(s) = |p0 + s d - box|^2`` is convex and piecewise quadratic in ``s``; its
+    pieces meet where a coordinate crosses a face plane (at most 6 knots). ``f'`` is
+    nondecreasing, so the minimum lies between the last knot with ``f' < 0`` and the
+    first with ``f' >= 0`` (no knot between them: ``f'`` is linear there), at the
+    root of ``f'``. Cost: at most 8 evaluations of ``f'``, no sort.
+    """
+    px, py, pz = p0[0], p0[1], p0[2]
+    dx, dy, dz = d[0], d[1], d[2]
+    a, b = 0.0, t_end
+    ga = _box_excess_slope(px, py, pz, dx, dy, dz, a, lx, ly, lz, hx, hy, hz)
+    if ga >= 0.0:  # moving away from (or along) the box from the start: the start is nearest
+        return _point_box_distance_sq(px, py, pz, lx, ly, lz, hx, hy, hz)
+    gb = _box_excess_slope(px, py, pz, dx, dy, dz, b, lx, ly, lz, hx, hy, hz)
+    if gb <= 0.0:  # still approaching at the end: the end is nearest
+        return _point_box_distance_sq(px + b * dx, py + b * dy, pz + b * dz, lx, ly, lz, hx, hy, hz)
+    for pc, dc, lo, hi in ((px, dx, lx, hx), (py, dy, ly, hy), (pz, dz, lz, hz)):
+        if dc == 0.0:
+            continue
+        inv = 1.0 / dc
+        for bound in (lo, hi):
+            s = (bound - pc) * inv
+            if a < s < b:
+                gs = _box_excess_slope(px, py, pz, dx, dy, dz, s, lx, ly, lz, hx, hy, hz)
+                if gs < 0.0:
+                    a, ga = s, gs
+                else:
+                    b, gb = s, gs
+    s = a + (b - a) * (-ga / (gb - ga))
+    return _point_box_distance_sq(px + s * dx, py + s * dy, pz + s * dz, lx, ly, lz, hx, hy, hz)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _capsule_may_touch_bounds(p0, d, t_end, r, lx, ly, lz, hx, hy, hz):  # pragma: no cover
     """False only if the capsule (segment ``p0 + [0, t_end] d``, radius r) misses the
     box ``[lx, hx] x [ly, hy] x [lz, hz]``.
 
-    The capsule is covered by k balls, one per piece of the segment, of radius
-    ``r + half the piece`` (exact L2 culls, much tighter than the box inflated
-    by r when the sweep is short, e.g. sliding along a surface).
+    A box within r of the start is touched (the cheap, common case under a resting
+    proxy); the others are decided by the exact segment-box distance
+    (:func:`segment_box_distance_sq`) against ``r`` with a margin ``CAPSULE_MARGIN``.
+    (This was a cover of the capsule by at most 8 balls of radius ``r + piece / 2``: a
+    sliding sweep of 0.3 mm then tested every box within ~0.4 mm of its path, up to
+    20x more triangles than touch the capsule on the dense fans near a pole. Putting
+    the ball cover before the exact test as a quick reject measured slower.)
     """
-    k = _capsule_balls(dlen, t_end, r)
-    piece = t_end / k
-    reach = r + 0.5 * piece * dlen
-    reach2 = reach * reach
-    for i in range(k):
-        s = (i + 0.5) * piece
-        dist = 0.0
-        for c, lo, hi in (
-            (p0[0] + s * d[0], lx, hx),
-            (p0[1] + s * d[1], ly, hy),
-            (p0[2] + s * d[2], lz, hz),
-        ):
-            if c < lo:
-                dist += (lo - c) ** 2
-            elif c > hi:
-                dist += (c - hi) ** 2
-        if dist < reach2:
-            return True
-    return False
+    limit = r * (1.0 + CAPSULE_MARGIN)
+    limit2 = limit * limit
+    if _point_box_distance_sq(p0[0], p0[1], p0[2], lx, ly, lz, hx, hy, hz) <= limit2:
+        return True
+    return segment_box_distance_sq(p0, d, t_end, lx, ly, lz, hx, hy, hz) <= limit2
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _capsule_may_touch_box(p0, d, dlen, t_end, r, lo, hi):  # pragma: no cover - compiled
-    """:func:`_capsule_may_touch_bounds` for a node box ``lo, hi`` (arrays of 3)."""
+def _capsule_may_touch_node(p0, d, t_end, r, nodes, node):  # pragma: no cover - compiled
+    """:func:`_capsule_may_touch_bounds` for the box of packed node ``node``."""
     return _capsule_may_touch_bounds(
-        p0, d, dlen, t_end, r, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
+        p0,
+        d,
+        t_end,
+        r,
+        nodes[node, N_LO],
+        nodes[node, N_LO + 1],
+        nodes[node, N_LO + 2],
+        nodes[node, N_HI],
+        nodes[node, N_HI + 1],
+        nodes[node, N_HI + 2],
     )
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _capsule_may_touch_triangle(p0, d, dlen, t_end, r, tri, t):  # pragma: no cover - compiled
+def _capsule_may_touch_triangle(p0, d, t_end, r, tri, t):  # pragma: no cover - compiled
     """:func:`_capsule_may_touch_bounds` for the bounding box of triangle ``t``."""
     return _capsule_may_touch_bounds(
         p0,
         d,
-        dlen,
         t_end,
         r,
         min(tri[t, 0, 0], min(tri[t, 1, 0], tri[t, 2, 0])),
@@ -330,10 +391,9 @@ def _capsule_may_touch_triangle(p0, d, dlen, t_end, r, tri, t):  # pragma: no co
 
 
 @nb.njit(cache=True, nogil=True)
-def sweep_sphere_tree(
-    p0, d, r, t_max, tri, fn, lo, hi, left, right, start, count, order, budget
-):  # pragma: no cover - compiled
-    """Earliest impact of the sphere ``p0 + t d`` (radius ``r``, ``t`` in [0, t_max)).
+def sweep_sphere_tree(p0, d, r, t_max, tri, fn, nodes, order, budget):  # pragma: no cover
+    """Earliest impact of the sphere ``p0 + t d`` (radius ``r``, ``t`` in [0, t_max)) on
+    the mesh ``tri, fn`` with the packed tree ``nodes, order`` (:func:`pack_nodes`).
 
     Children are visited in order of entry time, so the first hit is found
     early and prunes everything behind it. Returns (t, triangle, tests):
@@ -346,25 +406,25 @@ def sweep_sphere_tree(
     best = t_max
     best_tri = -1
     tests = 0
-    t_root = _slab_entry(p0, d, lo, hi, 0, r, best)
+    t_root = _slab_entry(p0, d, nodes, 0, r, best)
     if t_root == np.inf:
         return np.inf, -1, 0
     stack[0] = 0
     entry[0] = t_root
     top = 1
-    dlen = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
     while top > 0:
         top -= 1
         node = stack[top]
         if entry[top] >= best:
             continue  # entered only after the best hit so far
-        if not _capsule_may_touch_box(p0, d, dlen, best, r, lo[node], hi[node]):
+        if not _capsule_may_touch_node(p0, d, best, r, nodes, node):
             continue
-        if left[node] < 0:
-            for j in range(start[node], start[node] + count[node]):
+        a, b = int(nodes[node, N_A]), int(nodes[node, N_B])
+        if a < 0:  # a leaf: triangles order[-1 - a : -1 - a + b]
+            for j in range(-1 - a, -1 - a + b):
                 t = order[j]
                 tests += 1
-                if not _capsule_may_touch_triangle(p0, d, dlen, best, r, tri, t):
+                if not _capsule_may_touch_triangle(p0, d, best, r, tri, t):
                     continue
                 th = sweep_sphere_triangle(p0, d, r, tri, fn, t, best)
                 if th < best:
@@ -372,9 +432,8 @@ def sweep_sphere_tree(
             if tests > budget:
                 return best, best_tri, tests
             continue
-        a, b = left[node], right[node]
-        ta = _slab_entry(p0, d, lo, hi, a, r, best)
-        tb = _slab_entry(p0, d, lo, hi, b, r, best)
+        ta = _slab_entry(p0, d, nodes, a, r, best)
+        tb = _slab_entry(p0, d, nodes, b, r, best)
         if ta > tb:
             a, b, ta, tb = b, a, tb, ta
         # push the later child first, so the earlier one is searched first
@@ -450,6 +509,122 @@ def near_triangles(
         else:
             stack[top], stack[top + 1] = l, rr
         top += 2
+    return found, tests
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _node_distance_sq(p, nodes, node):  # pragma: no cover - compiled
+    """Squared distance from ``p`` to the box of packed node ``node`` (branch-free)."""
+    dist = 0.0
+    for k in range(3):
+        e = max(max(nodes[node, N_LO + k] - p[k], p[k] - nodes[node, N_HI + k]), 0.0)
+        dist += e * e
+    return dist
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _triangle_box_distance_sq(p, tri, t):  # pragma: no cover - compiled
+    """Squared distance from ``p`` to the bounding box of triangle ``t`` (a lower bound of
+    its distance, much cheaper than the closest point)."""
+    return _point_box_distance_sq(
+        p[0],
+        p[1],
+        p[2],
+        min(tri[t, 0, 0], min(tri[t, 1, 0], tri[t, 2, 0])),
+        min(tri[t, 0, 1], min(tri[t, 1, 1], tri[t, 2, 1])),
+        min(tri[t, 0, 2], min(tri[t, 1, 2], tri[t, 2, 2])),
+        max(tri[t, 0, 0], max(tri[t, 1, 0], tri[t, 2, 0])),
+        max(tri[t, 0, 1], max(tri[t, 1, 1], tri[t, 2, 1])),
+        max(tri[t, 0, 2], max(tri[t, 1, 2], tri[t, 2, 2])),
+    )
+
+
+@nb.njit(cache=True, nogil=True)
+def contact_triangles(
+    p, radius, overlap, tri, fn, nodes, order, out_tri, out_d2, out_q
+):  # pragma: no cover - compiled
+    """The nearest triangle closer than ``radius`` to ``p``, and the triangles closer than
+    ``overlap``, nearest first: the finger-proxy's gather (its primary contact and the
+    triangles the sphere overlaps).
+
+    Fills ``out_tri (n,)``, ``out_d2 (n,)`` (squared distances), ``out_q (n, 3)``
+    (closest points); returns (found, tests). Guarantee: entry 0 is the nearest
+    triangle within ``radius`` and the entries closer than ``overlap`` are the (at
+    most ``n``) nearest such triangles, exactly those :func:`near_triangles` lists
+    first, ties in the same traversal order. Entries at or beyond ``overlap`` other
+    than entry 0 may be missing (the prune below does not look for them).
+
+    The difference to :func:`near_triangles` is the prune: a subtree is skipped once
+    it is farther than both the nearest triangle so far and ``overlap`` (instead of
+    the ``n``-th nearest), which a fan of equidistant slivers under the proxy does
+    not otherwise reach; and each node's box distance is computed once (kept on the
+    stack with the node).
+    """
+    cap = out_tri.shape[0]
+    stack = np.empty(STACK_SIZE, np.int64)
+    stack_d2 = np.empty(STACK_SIZE)
+    found = 0
+    tests = 0
+    r2 = radius * radius
+    o2 = overlap * overlap
+    limit = r2
+    stack[0] = 0
+    stack_d2[0] = _node_distance_sq(p, nodes, 0)
+    top = 1
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        if stack_d2[top] >= limit:
+            continue
+        a, b = int(nodes[node, N_A]), int(nodes[node, N_B])
+        if a < 0:  # a leaf: triangles order[-1 - a : -1 - a + b]
+            for j in range(-1 - a, -1 - a + b):
+                t = order[j]
+                tests += 1
+                s = (
+                    (p[0] - tri[t, 0, 0]) * fn[t, 0]
+                    + (p[1] - tri[t, 0, 1]) * fn[t, 1]
+                    + (p[2] - tri[t, 0, 2]) * fn[t, 2]
+                )
+                if s * s >= limit:
+                    continue  # the plane alone is too far
+                if _triangle_box_distance_sq(p, tri, t) >= limit * (1.0 + 1e-12):
+                    continue  # its box is (a margin far above the rounding of both)
+                x, y, z, _ = closest_point_on_mesh_triangle(p, tri, t)
+                dist2 = (x - p[0]) ** 2 + (y - p[1]) ** 2 + (z - p[2]) ** 2
+                if dist2 >= limit:
+                    continue
+                # insertion into the sorted buffer (the largest falls off when full)
+                i = found if found < cap else cap - 1
+                while i > 0 and out_d2[i - 1] > dist2:
+                    out_d2[i] = out_d2[i - 1]
+                    out_tri[i] = out_tri[i - 1]
+                    out_q[i, 0] = out_q[i - 1, 0]
+                    out_q[i, 1] = out_q[i - 1, 1]
+                    out_q[i, 2] = out_q[i - 1, 2]
+                    i -= 1
+                out_d2[i] = dist2
+                out_tri[i] = t
+                out_q[i, 0], out_q[i, 1], out_q[i, 2] = x, y, z
+                if found < cap:
+                    found += 1
+                # still wanted: a nearer triangle, and overlapping ones while there is room
+                want = max(o2, out_d2[0])
+                if found == cap:
+                    want = min(want, out_d2[cap - 1])
+                limit = min(limit, want)
+            continue
+        da = _node_distance_sq(p, nodes, a)
+        db = _node_distance_sq(p, nodes, b)
+        if da > db:
+            a, b, da, db = b, a, db, da
+        # the nearer child on top of the stack (searched first)
+        if db < limit:
+            stack[top], stack_d2[top] = b, db
+            top += 1
+        if da < limit:
+            stack[top], stack_d2[top] = a, da
+            top += 1
     return found, tests
 
 
@@ -538,6 +713,35 @@ def signed_clearance(
     return -r, qx, qy, qz, nx, ny, nz
 
 
+def pack_nodes(
+    lo: np.ndarray,
+    hi: np.ndarray,
+    left: np.ndarray,
+    right: np.ndarray,
+    start: np.ndarray,
+    count: np.ndarray,
+) -> np.ndarray:
+    """The tree's nodes packed for the haptic queries: ``(k, NODE_WIDTH)`` float64, one
+    node per row and each row on its own 64-byte cache line (box lo, box hi, then left
+    and right child, or for a leaf ``-1 - start`` and ``count``).
+
+    A query visits a few hundred nodes; with the six arrays of the tree each visit
+    touched up to six cache lines, most of them cold in a tick's first query in a new
+    part of a big mesh. ``lo, hi (k, 3)``, ``left, right, start, count (k,)`` int.
+    """
+    k = lo.shape[0]
+    # over-allocate by one row and start at the first 64-byte boundary
+    raw = np.empty((k + 1) * NODE_WIDTH, np.float64)
+    skip = (-raw.ctypes.data % 64) // 8
+    nodes = raw[skip : skip + k * NODE_WIDTH].reshape(k, NODE_WIDTH)
+    leaf = np.asarray(left) < 0
+    nodes[:, N_LO : N_LO + 3] = lo
+    nodes[:, N_HI : N_HI + 3] = hi
+    nodes[:, N_A] = np.where(leaf, -1 - np.asarray(start), left)
+    nodes[:, N_B] = np.where(leaf, count, right)
+    return nodes
+
+
 def geometry_row(arrays: dict[str, np.ndarray]) -> np.ndarray:
     """The geometry-table row (int64, ``TABLE_WIDTH``) of one object's arrays.
 
@@ -558,15 +762,13 @@ def geometry_row(arrays: dict[str, np.ndarray]) -> np.ndarray:
 
 @nb.njit(cache=True, nogil=True)
 def _sweep_one(table, k, p0, d, r, t_max, budget):  # pragma: no cover - compiled
-    tri, fn, cn, lo, hi, left, right, start, count, order = object_arrays(table, k)
-    return sweep_sphere_tree(
-        p0, d, r, t_max, tri, fn, lo, hi, left, right, start, count, order, budget
-    )
+    tri, fn, cn, lo, hi, left, right, start, count, order, nodes = object_arrays(table, k)
+    return sweep_sphere_tree(p0, d, r, t_max, tri, fn, nodes, order, budget)
 
 
 @nb.njit(cache=True, nogil=True)
 def _clearance_one(table, k, p, r):  # pragma: no cover - compiled
-    tri, fn, cn, lo, hi, left, right, start, count, order = object_arrays(table, k)
+    tri, fn, cn, lo, hi, left, right, start, count, order, _ = object_arrays(table, k)
     return signed_clearance(p, r, tri, fn, cn, lo, hi, left, right, start, count, order)
 
 

@@ -64,7 +64,7 @@ import numpy as np
 from numba import types
 
 from operator_client.collision import (
-    near_triangles,
+    contact_triangles,
     object_arrays,
     shaded_normal,
     signed_clearance,
@@ -134,9 +134,10 @@ C_TRI = 5  # triangle index
 C_Q = 6  # 3, closest point in the object's frame
 C_WIDTH = 9
 
-#: The arrays of one object (collision.object_arrays), by name instead of a 10-value unpack.
+#: The arrays of one object (collision.object_arrays), by name instead of an 11-value unpack.
 MeshView = namedtuple(
-    "MeshView", ["tri", "fn", "cnr", "lo", "hi", "left", "right", "start", "count", "order"]
+    "MeshView",
+    ["tri", "fn", "cnr", "lo", "hi", "left", "right", "start", "count", "order", "nodes"],
 )
 
 
@@ -149,8 +150,8 @@ _i8 = types.int64
 @nb.njit(cache=True, nogil=True)
 def mesh_view(table, k):  # pragma: no cover - compiled
     """:class:`MeshView` of object ``k``."""
-    tri, fn, cnr, lo, hi, left, right, start, count, order = object_arrays(table, k)
-    return MeshView(tri, fn, cnr, lo, hi, left, right, start, count, order)
+    tri, fn, cnr, lo, hi, left, right, start, count, order, nodes = object_arrays(table, k)
+    return MeshView(tri, fn, cnr, lo, hi, left, right, start, count, order, nodes)
 
 
 # explicit signatures: stop numba compiling a copy per literal argument (-1, 0, True)
@@ -240,18 +241,16 @@ def contact_row(x, frames, table, k, t, q, r, gap, row):  # pragma: no cover - c
 
 
 @nb.njit(cache=True, nogil=True)
-def _near(m, pl, radius, buf_tri, buf_d2, buf_q):  # pragma: no cover - compiled
-    return near_triangles(
+def _near(m, pl, radius, overlap, buf_tri, buf_d2, buf_q):  # pragma: no cover - compiled
+    """:func:`collision.contact_triangles` on mesh ``m``: the nearest triangle within
+    ``radius`` of ``pl`` and the ones closer than ``overlap``."""
+    return contact_triangles(
         pl,
         radius,
+        overlap,
         m.tri,
         m.fn,
-        m.lo,
-        m.hi,
-        m.left,
-        m.right,
-        m.start,
-        m.count,
+        m.nodes,
         m.order,
         buf_tri,
         buf_d2,
@@ -302,7 +301,7 @@ def _gather(p, table, frames, r, gap, reach, cs):  # pragma: no cover - compiled
             continue
         m = mesh_view(table, k)
         _to_local(p, frames, k, pl)
-        found, nt = _near(m, pl, r + max(reach, TOUCH * gap), buf_tri, buf_d2, buf_q)
+        found, nt = _near(m, pl, r + max(reach, TOUCH * gap), r, buf_tri, buf_d2, buf_q)
         tests += nt
         for j in range(found):
             q[0], q[1], q[2] = buf_q[j, 0], buf_q[j, 1], buf_q[j, 2]
@@ -554,7 +553,7 @@ def closest_feature(x, table, frames, radius):  # pragma: no cover - compiled
             continue
         m = mesh_view(table, k)
         _to_local(x, frames, k, xl)
-        found, nt = _near(m, xl, math.sqrt(best), buf_tri, buf_d2, buf_q)
+        found, nt = _near(m, xl, math.sqrt(best), 0.0, buf_tri, buf_d2, buf_q)
         tests += nt
         if found > 0 and buf_d2[0] < best:
             best_k, best_t, best = k, buf_tri[0], buf_d2[0]
@@ -665,12 +664,7 @@ def sweep_proxy(p, d, table, frames, r, budget):  # pragma: no cover - compiled
             best,
             m.tri,
             m.fn,
-            m.lo,
-            m.hi,
-            m.left,
-            m.right,
-            m.start,
-            m.count,
+            m.nodes,
             m.order,
             budget - tests,
         )
