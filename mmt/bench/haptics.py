@@ -232,36 +232,55 @@ def loop_row(
     }
 
 
-def demo_tick_row(ticks: int = 5000, scene_path: str = "scenes/demo.yaml") -> dict:
-    """The whole loop tick (device read, renderer + blend, passivity, safety, state row)
-    on the README's demo scene, in this process and virtual time, timed per tick."""
-    from operator_client.blend import ModelUpdater
+def _demo_scene_loop_parts(scene_path: str):
+    """The README demo's world, scripted sim hand and renderer, as both demo-tick rows
+    use them. Returns ``(world, device, renderer)``."""
     from operator_client.client import OperatorClient, script_target
     from operator_client.devices.sim import SimDevice, strokes
-    from operator_client.loop import HapticLoop, LoopConfig
     from operator_client.model_source import LocalTessellation
     from operator_client.proxy import ProxyRenderer
-    from operator_client.safety import SafetyFilter
     from protocol.scene import load_scene
 
     scene = load_scene(scene_path)
     world = OperatorClient(scene, LocalTessellation(), log=lambda m: None).load_meshes()
     target = script_target(world, scene.index("sphere"))
     device = SimDevice(strokes(**target), seed=1)
-    renderer = ProxyRenderer(world, scene.tool.radius_m)
+    return world, device, ProxyRenderer(world, scene.tool.radius_m)
+
+
+def demo_tick_row(ticks: int = 5000, scene_path: str = "scenes/demo.yaml") -> dict:
+    """The whole loop tick (device read, renderer + blend, passivity, safety, state row)
+    on the README's demo scene, in this process and virtual time, timed per tick, back
+    to back; preloaded, GC off and pinned / SCHED_FIFO where permitted, like the haptic
+    process (the scheduler pausing an unpinned process is not the tick's cost)."""
+    import gc
+
+    from operator_client.blend import ModelUpdater
+    from operator_client.loop import HapticLoop, LoopConfig
+    from operator_client.safety import SafetyFilter
+
+    world, device, renderer = _demo_scene_loop_parts(scene_path)
     loop = HapticLoop(device, ModelUpdater(renderer), SafetyFilter(), LoopConfig(realtime=False))
+    loop.preload()
     clock = time.perf_counter_ns
-    for _ in range(200):  # load the kernels
+    for _ in range(200):  # the first ticks' caches
         loop.tick()
         loop.fill_row(0.0, 0.0, 0)
     times = np.empty(ticks)
     contact = np.zeros(ticks, bool)
-    for i in range(ticks):
-        start = clock()
-        loop.tick()
-        loop.fill_row(0.0, 0.0, 0)
-        times[i] = clock() - start
-        contact[i] = renderer.in_contact
+    gc.collect()
+    gc.disable()
+    restore = _realtime_for_a_while()
+    try:
+        for i in range(ticks):
+            start = clock()
+            loop.tick()
+            loop.fill_row(0.0, 0.0, 0)
+            times[i] = clock() - start
+            contact[i] = renderer.in_contact
+    finally:
+        restore()
+        gc.enable()
     us = times / 1e3
     return {
         "run": "demo tick",
@@ -316,19 +335,10 @@ def demo_tick_paced_row(
     import gc
 
     from operator_client.blend import ModelUpdater
-    from operator_client.client import OperatorClient, script_target
-    from operator_client.devices.sim import SimDevice, strokes
     from operator_client.loop import HapticLoop, LoopConfig, Pacer
-    from operator_client.model_source import LocalTessellation
-    from operator_client.proxy import ProxyRenderer
     from operator_client.safety import SafetyFilter
-    from protocol.scene import load_scene
 
-    scene = load_scene(scene_path)
-    world = OperatorClient(scene, LocalTessellation(), log=lambda m: None).load_meshes()
-    target = script_target(world, scene.index("sphere"))
-    device = SimDevice(strokes(**target), seed=1)
-    renderer = ProxyRenderer(world, scene.tool.radius_m)
+    world, device, renderer = _demo_scene_loop_parts(scene_path)
     compute = np.empty(ticks)
     contact = np.zeros(ticks, bool)
 
