@@ -34,8 +34,11 @@ def run(args: argparse.Namespace) -> BenchResult:
 
     scene = str(DEMO_SCENE)
     rows = []
-    site = copy.deepcopy(_site_template(scene))
     n = int(round(args.duration / 0.001))
+    warm = copy.deepcopy(_site_template(scene))
+    for _ in range(1000):  # warm-up: loads (or compiles) the site's kernels, like the trials'
+        warm.step(0.001)
+    site = copy.deepcopy(_site_template(scene))
     c0, w0 = time.thread_time(), time.perf_counter()
     for _ in range(n):
         site.step(0.001)
@@ -80,5 +83,13 @@ def run(args: argparse.Namespace) -> BenchResult:
             Column("vs_site", "CPU / site alone", "{:.2f}"),
         ],
         rows,
-        ["CPU = this thread's time (time.thread_time); demo scene, 1 ms ticks."],
+        [
+            "CPU = this thread's time (time.thread_time); demo scene, 1 ms ticks.",
+            *(
+                f"target {r['case']}: CPU <= duration / 10 = {args.duration / 10:g} s: "
+                + ("met" if r["cpu_s"] <= args.duration / 10 else "NOT met")
+                + f" ({r['cpu_s']:.2f} s)"
+                for r in rows[1:]
+            ),
+        ],
     )
