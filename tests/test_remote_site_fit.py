@@ -392,3 +392,44 @@ def test_the_compiled_observation_is_the_python_one_bit_for_bit(ball):
     assert est.total_samples > 2 * cfg.max_samples  # the ring wrapped
     kept = est._ring[(int(est._obs[_ORING]) + np.arange(est.kept_samples)) % cfg.max_samples]
     assert np.array_equal(kept, np.array(ref.samples))
+
+
+_WARM_CHECK = """
+import json
+from protocol.scene import load_scene
+from services.remote_site import estimation as e
+from services.remote_site.site import RemoteSite
+from mmt.experiments.trial import TrialConfig, run_trial
+
+RemoteSite.from_scene(load_scene("scenes/demo.yaml"))
+kernels = (e._fit_kernel, e._fit_evaluate, e._observe)
+warmed = [len(k.signatures) for k in kernels]
+fits = [0]
+fit = e.fit_similarity
+def counted(*args, **kwargs):
+    fits[0] += 1
+    return fit(*args, **kwargs)
+e.fit_similarity = counted
+run_trial(TrialConfig("mmt", 0, duration_s=6.0))
+print(json.dumps({"warmed": warmed, "after": [len(k.signatures) for k in kernels],
+                  "fits": fits[0]}))
+"""
+
+
+def test_a_new_site_loads_the_estimators_kernels_before_its_first_contact():
+    """On a cold cache the pose fit compiles for ~10 s: inside a live site's first contact
+    that silenced the site. After RemoteSite is built, a trial with contacts and fits must
+    not add a compiled signature (fresh interpreter: this process's other tests may have
+    compiled others)."""
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", _WARM_CHECK], capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["fits"] > 0, got  # the trial did fit poses
+    assert got["warmed"] == [1, 1, 1], got
+    assert got["after"] == got["warmed"], got

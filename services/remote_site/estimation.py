@@ -926,6 +926,26 @@ def fit_similarity(
     return Similarity(out_r, out_t, float(s)), float(rms)
 
 
+def warm_kernels(mesh: ContactMesh, config: EstimatorConfig, radius: float) -> None:
+    """Load the estimator's compiled kernels (the contact observation, the pose fit with and
+    without normals, the cost) with the argument types :class:`ObjectEstimator` gives them,
+    on a throwaway estimator over ``mesh``: on a cold numba cache the fit alone compiles for
+    about 10 s, which inside a live site's first contact silenced it for seconds (the
+    operator re-joined). Changes nothing but numba's caches; cheap once they are warm."""
+    points, normals = surface_probes(mesh, 8)
+    n = points.shape[0]
+    sigma, normal_sigma = np.full(n, 1e-3), np.full(n, 0.02)
+    prior = (config.prior_translation_m, config.prior_rotation_rad, config.prior_scale)
+    for fit_normals in (normals, None):
+        fit_similarity(mesh, points, Similarity(), sigma, prior, 1, 1e-3, True, fit_normals,
+                       normal_sigma)  # fmt: skip
+        similarity_cost(mesh, points, Similarity(), sigma, 1e-3, fit_normals, normal_sigma)
+    throwaway = ObjectEstimator(mesh, Similarity(), 1000.0, radius, config)
+    reading = ContactReading(0.0, np.asarray(points[0], float), np.asarray(normals[0], float),
+                             1.0, 0.0, 0)  # fmt: skip
+    throwaway.observe(reading)
+
+
 def surface_probes(mesh: ContactMesh, count: int = 256) -> tuple[np.ndarray, np.ndarray]:
     """Up to ``count`` local points spread over the mesh (triangle corners, in face order)
     and their unit normals: ``(k, 3)``, ``(k, 3)``."""

@@ -54,6 +54,7 @@ from services.remote_site.estimation import (
     nearest_estimate,
     placement_row,
     surface_shift,
+    warm_kernels,
 )
 from services.remote_site.frames import Similarity
 from services.remote_site.perception import Belief, perceive, shape_correlation
@@ -188,6 +189,9 @@ class RemoteSite:
                 tris = int(obj.truth.mesh.tree.triangles.shape[0])
                 progress(i, len(specs), spec.name, tris, time.perf_counter() - t0)
         self.env = Environment([o.truth for o in self.objects])
+        if self.objects:  # the estimator's kernels loaded now, not in the first contact
+            warm_kernels(self.objects[0].belief_mesh, self.config.estimation,
+                         self.config.robot.radius_m)  # fmt: skip
         # association (see _associate): the published meshes packed, and each estimate's row
         self._belief_meshes = PackedMeshes.from_meshes([o.belief_mesh for o in self.objects])
         self._belief_arrays = self._belief_meshes.arrays()
