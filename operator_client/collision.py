@@ -50,15 +50,21 @@ ARRAY_FIELDS = (
     "start",  # (k,) i8
     "count",  # (k,) i8
     "order",  # (m,) i8
-    "nodes",  # (k, NODE_WIDTH) f8, the tree packed one node per 64-byte line (pack_nodes)
+    "nodes",  # (k, NODE_WIDTH) f8, the tree packed one node per 128-byte pair of lines (pack_nodes)
 )
 TABLE_TRIANGLES = len(ARRAY_FIELDS)
 TABLE_NODES = TABLE_TRIANGLES + 1
 TABLE_WIDTH = TABLE_NODES + 1
 #: a packed node: box lo (3), box hi (3), then left and right child, or for a leaf
-#: ``-1 - start`` and ``count`` (as floats, exact below 2**53)
-NODE_WIDTH = 8
+#: ``-1 - start`` and ``count`` (as floats, exact below 2**53); on the second cache line
+#: the node's plane slab: unit normal (3), min and max offset of its vertices along it
+#: (:func:`node_slabs`), then padding
+NODE_WIDTH = 16
 N_LO, N_HI, N_A, N_B = 0, 3, 6, 7
+N_SN, N_SMIN, N_SMAX = 8, 11, 12
+#: relative widening of a node's slab offsets (times the largest vertex coordinate of the
+#: node: 25 pm on a 25 mm object), far above the rounding of the offsets and of the queries
+SLAB_MARGIN = 1e-9
 STACK_SIZE = 128  # tree depth is ~log2(m / 4) < 24 for 20M triangles; both children pushed
 
 
@@ -374,6 +380,24 @@ def _capsule_may_touch_node(p0, d, t_end, r, nodes, node):  # pragma: no cover -
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
+def _capsule_may_touch_slab(p0, d, t_end, r, nodes, node):  # pragma: no cover - compiled
+    """False only if the capsule (segment ``p0 + [0, t_end] d``, radius r) misses every
+    triangle under packed node ``node``, by its plane slab (see :func:`_slab_distance_sq`).
+
+    Why: the offset ``n . (p0 + s d)`` is linear in ``s``, so the segment's distance from
+    the slab is its smaller excess at the two ends when both ends lie beyond the same
+    face, else 0; that distance bounds the distance from the segment to every triangle
+    under the node from below. Skipped only above ``r (1 + CAPSULE_MARGIN)``.
+    """
+    nx, ny, nz = nodes[node, N_SN], nodes[node, N_SN + 1], nodes[node, N_SN + 2]
+    s0 = p0[0] * nx + p0[1] * ny + p0[2] * nz
+    s1 = s0 + t_end * (d[0] * nx + d[1] * ny + d[2] * nz)
+    lo, hi = nodes[node, N_SMIN], nodes[node, N_SMAX]
+    e = max(min(lo - s0, lo - s1), min(s0 - hi, s1 - hi))
+    return e <= r * (1.0 + CAPSULE_MARGIN)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
 def _capsule_may_touch_triangle(p0, d, t_end, r, tri, t):  # pragma: no cover - compiled
     """:func:`_capsule_may_touch_bounds` for the bounding box of triangle ``t``."""
     return _capsule_may_touch_bounds(
@@ -418,6 +442,8 @@ def sweep_sphere_tree(p0, d, r, t_max, tri, fn, nodes, order, budget):  # pragma
         if entry[top] >= best:
             continue  # entered only after the best hit so far
         if not _capsule_may_touch_node(p0, d, best, r, nodes, node):
+            continue
+        if not _capsule_may_touch_slab(p0, d, best, r, nodes, node):
             continue
         a, b = int(nodes[node, N_A]), int(nodes[node, N_B])
         if a < 0:  # a leaf: triangles order[-1 - a : -1 - a + b]
@@ -510,6 +536,32 @@ def near_triangles(
             stack[top], stack[top + 1] = l, rr
         top += 2
     return found, tests
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _slab_distance_sq(p, nodes, node):  # pragma: no cover - compiled
+    """Squared distance from ``p`` to the plane slab of packed node ``node`` (0 inside):
+    a lower bound of the squared distance from ``p`` to every triangle under the node.
+
+    Why: for the slab's unit normal ``n``, every vertex ``v`` under the node has
+    ``omin <= n . v <= omax``, so every point ``x`` of its triangles (convex combinations
+    of vertices) does too; and ``|p - x| >= |n . (p - x)| >= max(omin - n . p,
+    n . p - omax)`` (Cauchy-Schwarz, ``|n| = 1``). The offsets are widened outwards by
+    ``SLAB_MARGIN`` (:func:`node_slabs`), far above the rounding of both dot products.
+    """
+    s = p[0] * nodes[node, N_SN] + p[1] * nodes[node, N_SN + 1] + p[2] * nodes[node, N_SN + 2]
+    e = max(max(nodes[node, N_SMIN] - s, s - nodes[node, N_SMAX]), 0.0)
+    return e * e
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _node_lower_bound_sq(p, nodes, node, d2_box, limit):  # pragma: no cover - compiled
+    """The larger of the box and the slab lower bound (both bound the squared distance
+    to every triangle under the node, so their max does); the slab is only read when
+    the box alone does not reach ``limit``."""
+    if d2_box >= limit:
+        return d2_box
+    return max(d2_box, _slab_distance_sq(p, nodes, node))
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -618,7 +670,9 @@ def contact_triangles(
         db = _node_distance_sq(p, nodes, b)
         if da > db:
             a, b, da, db = b, a, db, da
-        # the nearer child on top of the stack (searched first)
+        # the nearer child on top of the stack (searched first). (The slab bound,
+        # _node_lower_bound_sq, prunes nothing here: the nodes a gather visits are those
+        # laterally within ~sqrt(2 r gap) of the proxy, which no slab separates.)
         if db < limit:
             stack[top], stack_d2[top] = b, db
             top += 1
@@ -713,6 +767,76 @@ def signed_clearance(
     return -r, qx, qy, qz, nx, ny, nz
 
 
+@nb.njit(cache=True, nogil=True)
+def node_slabs(left, right, start, count, tri, fn, order, out):  # pragma: no cover - compiled
+    """Each node's plane slab into ``out (k, 5)``: unit normal (the normalised sum of the
+    face normals ``fn (m, 3)`` under the node; 0 if that sum vanishes), then the min and
+    max of ``n . v`` over the node's vertices ``tri[order[...]] (m, 3, 3)``, widened
+    outwards by ``SLAB_MARGIN`` times the largest vertex coordinate under the node.
+
+    Any unit ``n`` gives a valid slab (:func:`_slab_distance_sq`); the mean normal
+    makes it thin for a patch of a smooth surface, where the box of a tilted patch is
+    not. Children are done before parents (a node's sum is its children's).
+    """
+    k = left.shape[0]
+    sums = np.zeros((k, 3))
+    big = np.zeros(k)
+    # post-order: children before parents
+    post = np.empty(k, np.int64)
+    stack = np.empty(STACK_SIZE, np.int64)
+    stack[0] = 0
+    top = 1
+    n_post = 0
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        post[n_post] = node
+        n_post += 1
+        if left[node] >= 0:
+            stack[top], stack[top + 1] = left[node], right[node]
+            top += 2
+    for i in range(n_post - 1, -1, -1):
+        node = post[i]
+        if left[node] < 0:
+            for j in range(start[node], start[node] + count[node]):
+                t = order[j]
+                for c in range(3):
+                    sums[node, c] += fn[t, c]
+                    for v in range(3):
+                        big[node] = max(big[node], abs(tri[t, v, c]))
+        else:
+            a, b = left[node], right[node]
+            for c in range(3):
+                sums[node, c] = sums[a, c] + sums[b, c]
+            big[node] = max(big[a], big[b])
+    for i in range(n_post):
+        node = post[i]
+        length = math.sqrt(sums[node, 0] ** 2 + sums[node, 1] ** 2 + sums[node, 2] ** 2)
+        nx, ny, nz = 0.0, 0.0, 0.0
+        if length > 0.0:
+            nx, ny, nz = sums[node, 0] / length, sums[node, 1] / length, sums[node, 2] / length
+        lo, hi = np.inf, -np.inf
+        # the vertices under the node: walk its subtree's leaves
+        stack[0] = node
+        top = 1
+        while top > 0:
+            top -= 1
+            x = stack[top]
+            if left[x] >= 0:
+                stack[top], stack[top + 1] = left[x], right[x]
+                top += 2
+                continue
+            for j in range(start[x], start[x] + count[x]):
+                t = order[j]
+                for v in range(3):
+                    s = tri[t, v, 0] * nx + tri[t, v, 1] * ny + tri[t, v, 2] * nz
+                    lo = min(lo, s)
+                    hi = max(hi, s)
+        margin = SLAB_MARGIN * big[node]
+        out[node, 0], out[node, 1], out[node, 2] = nx, ny, nz
+        out[node, 3], out[node, 4] = lo - margin, hi + margin
+
+
 def pack_nodes(
     lo: np.ndarray,
     hi: np.ndarray,
@@ -720,25 +844,45 @@ def pack_nodes(
     right: np.ndarray,
     start: np.ndarray,
     count: np.ndarray,
+    tri: np.ndarray,
+    fn: np.ndarray,
+    order: np.ndarray,
 ) -> np.ndarray:
     """The tree's nodes packed for the haptic queries: ``(k, NODE_WIDTH)`` float64, one
-    node per row and each row on its own 64-byte cache line (box lo, box hi, then left
-    and right child, or for a leaf ``-1 - start`` and ``count``).
+    node per row and each row on its own 128-byte pair of cache lines (box lo, box hi,
+    then left and right child, or for a leaf ``-1 - start`` and ``count``; on the second
+    line the node's plane slab, :func:`node_slabs`).
 
     A query visits a few hundred nodes; with the six arrays of the tree each visit
     touched up to six cache lines, most of them cold in a tick's first query in a new
-    part of a big mesh. ``lo, hi (k, 3)``, ``left, right, start, count (k,)`` int.
+    part of a big mesh. The slab is read only for nodes whose box does not prune.
+    ``lo, hi (k, 3)``, ``left, right, start, count (k,)`` int, ``tri (m, 3, 3)``,
+    ``fn (m, 3)``, ``order (m,)`` int.
     """
     k = lo.shape[0]
-    # over-allocate by one row and start at the first 64-byte boundary
-    raw = np.empty((k + 1) * NODE_WIDTH, np.float64)
-    skip = (-raw.ctypes.data % 64) // 8
+    # over-allocate by one row and start at the first 128-byte boundary
+    raw = np.zeros((k + 1) * NODE_WIDTH, np.float64)
+    skip = (-raw.ctypes.data % (NODE_WIDTH * 8)) // 8
     nodes = raw[skip : skip + k * NODE_WIDTH].reshape(k, NODE_WIDTH)
     leaf = np.asarray(left) < 0
     nodes[:, N_LO : N_LO + 3] = lo
     nodes[:, N_HI : N_HI + 3] = hi
     nodes[:, N_A] = np.where(leaf, -1 - np.asarray(start), left)
     nodes[:, N_B] = np.where(leaf, count, right)
+    slabs = np.empty((k, 5))
+    node_slabs(
+        np.ascontiguousarray(left, np.int64),
+        np.ascontiguousarray(right, np.int64),
+        np.ascontiguousarray(start, np.int64),
+        np.ascontiguousarray(count, np.int64),
+        np.ascontiguousarray(tri, np.float64),
+        np.ascontiguousarray(fn, np.float64),
+        np.ascontiguousarray(order, np.int64),
+        slabs,
+    )
+    nodes[:, N_SN : N_SN + 3] = slabs[:, 0:3]
+    nodes[:, N_SMIN] = slabs[:, 3]
+    nodes[:, N_SMAX] = slabs[:, 4]
     return nodes
 
 

@@ -126,7 +126,17 @@ class Pose:
 
 
 #: the tree's arrays, in :func:`collision.pack_nodes` argument order
-_TREE_FIELDS = ("box_lo", "box_hi", "left", "right", "start", "count")
+_TREE_FIELDS = (
+    "box_lo",
+    "box_hi",
+    "left",
+    "right",
+    "start",
+    "count",
+    "tri",
+    "face_normals",
+    "order",
+)
 
 
 class ObjectGeometry:

@@ -177,11 +177,11 @@ def test_contact_triangles_match_brute_force_and_near_triangles(pole_sphere):
     assert contact_triangles(far, 1.5 * RADIUS, RADIUS, tri, fn, nodes, order, *buf)[0] == 0
 
 
-def test_packed_nodes_are_the_tree_one_cache_line_per_node(pole_sphere):
+def test_packed_nodes_are_the_tree_one_pair_of_cache_lines_per_node(pole_sphere):
     a = pole_sphere.arrays
     nodes = a["nodes"]
     assert nodes.shape == (a["left"].shape[0], NODE_WIDTH) and nodes.flags.c_contiguous
-    assert nodes.ctypes.data % 64 == 0 and NODE_WIDTH * 8 == 64
+    assert nodes.ctypes.data % 128 == 0 and NODE_WIDTH * 8 == 128
     np.testing.assert_array_equal(nodes[:, 0:3], a["box_lo"])
     np.testing.assert_array_equal(nodes[:, 3:6], a["box_hi"])
     leaf = a["left"] < 0
@@ -193,9 +193,8 @@ def test_packed_nodes_are_the_tree_one_cache_line_per_node(pole_sphere):
     rest = {k: v for k, v in a.items() if k != "nodes"}
     again = ObjectGeometry(rest)
     np.testing.assert_array_equal(again.arrays["nodes"], nodes)
-    assert pack_nodes(*(a[k] for k in ("box_lo", "box_hi", "left", "right", "start", "count")))[
-        0, 6
-    ] == float(a["left"][0])
+    tree = ("box_lo", "box_hi", "left", "right", "start", "count", "tri", "face_normals", "order")
+    np.testing.assert_array_equal(pack_nodes(*(a[k] for k in tree)), nodes)
 
 
 def test_triangles_are_stored_in_leaf_order_with_their_own_normals():
@@ -225,3 +224,83 @@ def test_triangles_are_stored_in_leaf_order_with_their_own_normals():
             np.testing.assert_allclose(a["corner_normals"][t, c], n / np.linalg.norm(n))
     # and the table row points at these arrays
     assert g.row[collision.ARRAY_FIELDS.index("nodes")] == a["nodes"].ctypes.data
+
+
+@nb.njit(cache=True)
+def _slab_bounds(p, nodes):
+    out = np.empty(nodes.shape[0])
+    for n in range(nodes.shape[0]):
+        out[n] = collision._slab_distance_sq(p, nodes, n)
+    return out
+
+
+@nb.njit(cache=True)
+def _capsule_slabs(p0, d, r, nodes):
+    out = np.empty(nodes.shape[0], np.bool_)
+    for n in range(nodes.shape[0]):
+        out[n] = collision._capsule_may_touch_slab(p0, d, 1.0, r, nodes, n)
+    return out
+
+
+def _subtree_triangles(nodes):
+    """``first, last (k,)``: the triangles under each node are ``first..last`` (leaf order),
+    checked to be contiguous."""
+    k = nodes.shape[0]
+    first, last, size = np.empty(k, np.int64), np.empty(k, np.int64), np.empty(k, np.int64)
+    for n in range(k - 1, -1, -1):  # children have larger indices than parents (checked)
+        a, b = int(nodes[n, 6]), int(nodes[n, 7])
+        if a < 0:
+            first[n], last[n], size[n] = -1 - a, -1 - a + b - 1, b
+        else:
+            assert a > n and b > n
+            first[n], last[n] = min(first[a], first[b]), max(last[a], last[b])
+            size[n] = size[a] + size[b]
+    assert np.array_equal(last - first + 1, size)
+    return first, last
+
+
+def test_node_slab_is_a_lower_bound_of_every_triangle_under_it(pole_sphere):
+    """Brute force over every node and triangle: the slab distance never exceeds the
+    distance to a triangle under the node (points just above the pole fan and farther out),
+    and it is a real bound: positive for most small nodes 2 mm out."""
+    a = pole_sphere.arrays
+    tri, nodes = a["tri"], a["nodes"]
+    assert np.array_equal(a["order"], np.arange(tri.shape[0]))
+    first, last = _subtree_triangles(nodes)
+    # every normal is unit (or 0) and every vertex is inside its nodes' slabs
+    norms = np.linalg.norm(nodes[:, 8:11], axis=1)
+    assert np.all(np.abs(norms - 1.0) < 1e-12)
+    rng = np.random.default_rng(5)
+    p, u, _ = _near_surface(rng, 60, 0.2)
+    p = np.vstack([p, u[:20] * (R + 2e-3)])
+    small = (last - first) < 16
+    positive = 0
+    for i in range(p.shape[0]):
+        dist = _all_distances(p[i], tri)
+        # the nearest triangle under each node: a running minimum over leaf order
+        near = np.array([dist[f : l + 1].min() for f, l in zip(first, last, strict=True)])
+        bound = np.sqrt(_slab_bounds(p[i], nodes))
+        assert np.all(bound <= near), (i, np.max(bound - near))
+        if i >= 60:
+            positive += np.mean(bound[small] > 0.5 * near[small])
+    assert positive / 20 > 0.5
+
+
+def test_capsule_slab_cull_keeps_every_node_with_a_triangle_in_reach(pole_sphere):
+    """A node is culled by its slab only if no triangle under it comes within r of the
+    segment (brute force: distances from 65 points along it, which can only overestimate
+    the segment's distance); and the cull does reject nodes."""
+    a = pole_sphere.arrays
+    tri, nodes = a["tri"], a["nodes"]
+    first, last = _subtree_triangles(nodes)
+    rng = np.random.default_rng(8)
+    p, u, tangent = _near_surface(rng, 40, 0.15)
+    culled = 0
+    for i in range(40):
+        d = rng.uniform(0.1e-3, 0.6e-3) * (tangent[i] + rng.uniform(-0.02, 0.01) * u[i])
+        dist = np.min([_all_distances(p[i] + s * d, tri) for s in np.linspace(0, 1, 65)], axis=0)
+        near = np.array([dist[f : l + 1].min() for f, l in zip(first, last, strict=True)])
+        keep = _capsule_slabs(p[i], d, RADIUS, nodes)
+        assert np.all(keep[near <= RADIUS]), i
+        culled += np.count_nonzero(~keep)
+    assert culled > 0
