@@ -555,16 +555,6 @@ def _slab_distance_sq(p, nodes, node):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _node_lower_bound_sq(p, nodes, node, d2_box, limit):  # pragma: no cover - compiled
-    """The larger of the box and the slab lower bound (both bound the squared distance
-    to every triangle under the node, so their max does); the slab is only read when
-    the box alone does not reach ``limit``."""
-    if d2_box >= limit:
-        return d2_box
-    return max(d2_box, _slab_distance_sq(p, nodes, node))
-
-
-@nb.njit(cache=True, nogil=True, inline="always")
 def _node_distance_sq(p, nodes, node):  # pragma: no cover - compiled
     """Squared distance from ``p`` to the box of packed node ``node`` (branch-free)."""
     dist = 0.0
@@ -671,8 +661,8 @@ def contact_triangles(
         if da > db:
             a, b, da, db = b, a, db, da
         # the nearer child on top of the stack (searched first). (The slab bound,
-        # _node_lower_bound_sq, prunes nothing here: the nodes a gather visits are those
-        # laterally within ~sqrt(2 r gap) of the proxy, which no slab separates.)
+        # _slab_distance_sq, measured to prune nothing here: the nodes a gather visits are
+        # those laterally within ~sqrt(2 r gap) of the proxy, which no slab separates.)
         if db < limit:
             stack[top], stack_d2[top] = b, db
             top += 1
