@@ -474,6 +474,26 @@ def sweep_sphere_tree(p0, d, r, t_max, tri, fn, nodes, order, budget):  # pragma
     return best, best_tri, tests
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _insert_nearest(out_d2, out_tri, out_q, found, cap, dist2, t, x, y, z):  # pragma: no cover
+    """Insert triangle ``t`` at squared distance ``dist2`` (closest point ``x, y, z``) into
+    the buffers ``out_d2 (cap,)``, ``out_tri (cap,)``, ``out_q (cap, 3)`` kept sorted by
+    distance, the first ``found`` filled; when full the farthest falls off. Ties keep the
+    earlier one first. Returns the new ``found``."""
+    i = found if found < cap else cap - 1
+    while i > 0 and out_d2[i - 1] > dist2:
+        out_d2[i] = out_d2[i - 1]
+        out_tri[i] = out_tri[i - 1]
+        out_q[i, 0] = out_q[i - 1, 0]
+        out_q[i, 1] = out_q[i - 1, 1]
+        out_q[i, 2] = out_q[i - 1, 2]
+        i -= 1
+    out_d2[i] = dist2
+    out_tri[i] = t
+    out_q[i, 0], out_q[i, 1], out_q[i, 2] = x, y, z
+    return found + 1 if found < cap else found
+
+
 @nb.njit(cache=True, nogil=True)
 def near_triangles(
     p, radius, tri, fn, lo, hi, left, right, start, count, order, out_tri, out_d2, out_q
@@ -513,20 +533,7 @@ def near_triangles(
                 dist2 = (x - p[0]) ** 2 + (y - p[1]) ** 2 + (z - p[2]) ** 2
                 if dist2 >= limit:
                     continue
-                # insertion into the sorted buffer (the largest falls off when full)
-                i = found if found < cap else cap - 1
-                while i > 0 and out_d2[i - 1] > dist2:
-                    out_d2[i] = out_d2[i - 1]
-                    out_tri[i] = out_tri[i - 1]
-                    out_q[i, 0] = out_q[i - 1, 0]
-                    out_q[i, 1] = out_q[i - 1, 1]
-                    out_q[i, 2] = out_q[i - 1, 2]
-                    i -= 1
-                out_d2[i] = dist2
-                out_tri[i] = t
-                out_q[i, 0], out_q[i, 1], out_q[i, 2] = x, y, z
-                if found < cap:
-                    found += 1
+                found = _insert_nearest(out_d2, out_tri, out_q, found, cap, dist2, t, x, y, z)
             continue
         l, rr = left[node], right[node]
         # nearer child on top of the stack: the buffer fills with near triangles first
@@ -636,20 +643,7 @@ def contact_triangles(
                 dist2 = (x - p[0]) ** 2 + (y - p[1]) ** 2 + (z - p[2]) ** 2
                 if dist2 >= limit:
                     continue
-                # insertion into the sorted buffer (the largest falls off when full)
-                i = found if found < cap else cap - 1
-                while i > 0 and out_d2[i - 1] > dist2:
-                    out_d2[i] = out_d2[i - 1]
-                    out_tri[i] = out_tri[i - 1]
-                    out_q[i, 0] = out_q[i - 1, 0]
-                    out_q[i, 1] = out_q[i - 1, 1]
-                    out_q[i, 2] = out_q[i - 1, 2]
-                    i -= 1
-                out_d2[i] = dist2
-                out_tri[i] = t
-                out_q[i, 0], out_q[i, 1], out_q[i, 2] = x, y, z
-                if found < cap:
-                    found += 1
+                found = _insert_nearest(out_d2, out_tri, out_q, found, cap, dist2, t, x, y, z)
                 # still wanted: a nearer triangle, and overlapping ones while there is room
                 want = max(o2, out_d2[0])
                 if found == cap:
