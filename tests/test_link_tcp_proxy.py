@@ -73,3 +73,27 @@ def test_bad_addresses():
         parse_host_port("localhost", "--http-bind")
     with pytest.raises(TcpProxyError, match="--http-upstream"):
         start_proxy(symmetric("t", ""), "ftp://x")
+
+
+def test_stopping_with_a_connection_open_finishes_its_handlers(upstream):
+    """stop() while a connection is open: its handler must run to the end inside the loop,
+    not be left to the garbage collector after the loop closed (it then closed its writers
+    on a closed loop: 'Exception ignored ... Event loop is closed')."""
+    import gc
+    import socket
+    import sys
+
+    proxy = start_proxy(symmetric("t", "", delay_ms=5.0), upstream)
+    client = socket.create_connection(("127.0.0.1", proxy.port), timeout=5)
+    client.sendall(b"GET / HTTP/1.1\r\nHost: x\r\n\r\n")  # keep-alive: stays open
+    time.sleep(0.2)
+    assert proxy.counters["connections"] == 1
+    caught = []
+    hook, sys.unraisablehook = sys.unraisablehook, caught.append
+    try:
+        proxy.stop()
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
+        client.close()
+    assert not caught, [f"{u.exc_type.__name__}: {u.exc_value}" for u in caught]

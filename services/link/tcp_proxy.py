@@ -127,10 +127,14 @@ class TcpProxy:
             loop.run_forever()
         finally:
             self._server.close()
-            for task in asyncio.all_tasks(loop):
+            # the open connections' handlers run to their end (they close their writers)
+            # inside the loop: left to the garbage collector they close them on a closed loop
+            tasks = asyncio.all_tasks(loop)
+            for task in tasks:
                 task.cancel()
             with contextlib.suppress(Exception):
-                loop.run_until_complete(asyncio.sleep(0))
+                loop.run_until_complete(asyncio.gather(*tasks, return_exceptions=True))
+                loop.run_until_complete(asyncio.sleep(0))  # the transports' close callbacks
             loop.close()
 
     # -- one connection ---------------------------------------------------------------------
