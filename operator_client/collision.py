@@ -55,14 +55,17 @@ ARRAY_FIELDS = (
 TABLE_TRIANGLES = len(ARRAY_FIELDS)
 TABLE_NODES = TABLE_TRIANGLES + 1
 TABLE_WIDTH = TABLE_NODES + 1
-#: a packed node: box lo (3), box hi (3), then left and right child, or for a leaf
-#: ``-1 - start`` and ``count`` (as floats, exact below 2**53); on the second cache line
-#: the node's plane slab: unit normal (3), min and max offset of its vertices along it
-#: (:func:`node_slabs`), then padding
+#: a packed node: its box in the node's own orthonormal frame ``(u, v, n)``: lo (3), hi (3)
+#: (the min and max of ``u . x``, ``v . x``, ``n . x`` over its vertices ``x``), then left
+#: and right child, or for a leaf ``-1 - start`` and ``count`` (as floats, exact below
+#: 2**53); on the second cache line the frame's axes ``u`` (3) and ``v`` (3) (``n = u x v``),
+#: then padding. The frame is the node's mean-normal frame or the world axes, whichever
+#: gives the smaller box (:func:`node_frames`): an axis-aligned box of a tilted patch of
+#: slivers reaches far towards a proxy sliding above it, a box in the patch's frame does not.
 NODE_WIDTH = 16
 N_LO, N_HI, N_A, N_B = 0, 3, 6, 7
-N_SN, N_SMIN, N_SMAX = 8, 11, 12
-#: relative widening of a node's slab offsets (times the largest vertex coordinate of the
+N_U, N_V = 8, 11
+#: relative widening of a node's box offsets (times the largest vertex coordinate of the
 #: node: 25 pm on a 25 mm object), far above the rounding of the offsets and of the queries
 SLAB_MARGIN = 1e-9
 STACK_SIZE = 128  # tree depth is ~log2(m / 4) < 24 for 20M triangles; both children pushed
@@ -253,20 +256,37 @@ def sweep_sphere_triangle(p0, d, r, tri, fn, t, t_max):  # pragma: no cover - co
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
+def _node_coords(x, y, z, nodes, node):  # pragma: no cover - compiled
+    """``(u . x, v . x, n . x)``: the vector ``(x, y, z)`` in the frame of packed node
+    ``node`` (``n = u x v``), the coordinates its box is given in."""
+    ux, uy, uz = nodes[node, N_U], nodes[node, N_U + 1], nodes[node, N_U + 2]
+    vx, vy, vz = nodes[node, N_V], nodes[node, N_V + 1], nodes[node, N_V + 2]
+    nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    return (
+        ux * x + uy * y + uz * z,
+        vx * x + vy * y + vz * z,
+        nx * x + ny * y + nz * z,
+    )
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
 def _slab_entry(p0, d, nodes, node, r, t_max):  # pragma: no cover - compiled
     """Entry time in [0, t_max] of the segment ``p0 + t d`` into the box of packed node
-    ``node`` inflated by ``r``; inf if it misses."""
+    ``node`` (in its frame) inflated by ``r``; inf if it misses. (The inflated box holds
+    every point within ``r`` of the box, so no contact under the node comes earlier.)"""
+    pu, pv, pn = _node_coords(p0[0], p0[1], p0[2], nodes, node)
+    du, dv, dn = _node_coords(d[0], d[1], d[2], nodes, node)
     t0, t1 = 0.0, t_max
-    for k in range(3):
+    for k, pk, dk in ((0, pu, du), (1, pv, dv), (2, pn, dn)):
         blo = nodes[node, N_LO + k] - r
         bhi = nodes[node, N_HI + k] + r
-        if d[k] == 0.0:
-            if p0[k] < blo or p0[k] > bhi:
+        if dk == 0.0:
+            if pk < blo or pk > bhi:
                 return np.inf
         else:
-            inv = 1.0 / d[k]
-            ta = (blo - p0[k]) * inv
-            tb = (bhi - p0[k]) * inv
+            inv = 1.0 / dk
+            ta = (blo - pk) * inv
+            tb = (bhi - pk) * inv
             if ta > tb:
                 ta, tb = tb, ta
             t0 = max(t0, ta)
@@ -308,6 +328,16 @@ def _point_box_distance_sq(x, y, z, lx, ly, lz, hx, hy, hz):  # pragma: no cover
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def segment_box_distance_sq(p0, d, t_end, lx, ly, lz, hx, hy, hz):  # pragma: no cover - compiled
+    """:func:`segment_box_distance_sq_xyz` of the segment ``p0 + [0, t_end] d``."""
+    return segment_box_distance_sq_xyz(
+        p0[0], p0[1], p0[2], d[0], d[1], d[2], t_end, lx, ly, lz, hx, hy, hz
+    )
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def segment_box_distance_sq_xyz(
+    px, py, pz, dx, dy, dz, t_end, lx, ly, lz, hx, hy, hz
+):  # pragma: no cover - compiled
     """Squared distance from the segment ``p0 + [0, t_end] d`` to the box
     ``[lx, hx] x [ly, hy] x [lz, hz]`` (exact up to rounding).
 
@@ -317,8 +347,6 @@ def segment_box_distance_sq(p0, d, t_end, lx, ly, lz, hx, hy, hz):  # pragma: no
     first with ``f' >= 0`` (no knot between them: ``f'`` is linear there), at the
     root of ``f'``. Cost: at most 8 evaluations of ``f'``, no sort.
     """
-    px, py, pz = p0[0], p0[1], p0[2]
-    dx, dy, dz = d[0], d[1], d[2]
     a, b = 0.0, t_end
     ga = _box_excess_slope(px, py, pz, dx, dy, dz, a, lx, ly, lz, hx, hy, hz)
     if ga >= 0.0:  # moving away from (or along) the box from the start: the start is nearest
@@ -343,13 +371,15 @@ def segment_box_distance_sq(p0, d, t_end, lx, ly, lz, hx, hy, hz):  # pragma: no
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _capsule_may_touch_bounds(p0, d, t_end, r, lx, ly, lz, hx, hy, hz):  # pragma: no cover
-    """False only if the capsule (segment ``p0 + [0, t_end] d``, radius r) misses the
-    box ``[lx, hx] x [ly, hy] x [lz, hz]``.
+def _capsule_may_touch_bounds(
+    px, py, pz, dx, dy, dz, t_end, r, lx, ly, lz, hx, hy, hz
+):  # pragma: no cover - compiled
+    """False only if the capsule (segment ``p + [0, t_end] d``, radius r) misses the
+    box ``[lx, hx] x [ly, hy] x [lz, hz]`` (all in one orthonormal frame).
 
     A box within r of the start is touched (the cheap, common case under a resting
     proxy); the others are decided by the exact segment-box distance
-    (:func:`segment_box_distance_sq`) against ``r`` with a margin ``CAPSULE_MARGIN``.
+    (:func:`segment_box_distance_sq_xyz`) against ``r`` with a margin ``CAPSULE_MARGIN``.
     (This was a cover of the capsule by at most 8 balls of radius ``r + piece / 2``: a
     sliding sweep of 0.3 mm then tested every box within ~0.4 mm of its path, up to
     20x more triangles than touch the capsule on the dense fans near a pole. Putting
@@ -357,17 +387,26 @@ def _capsule_may_touch_bounds(p0, d, t_end, r, lx, ly, lz, hx, hy, hz):  # pragm
     """
     limit = r * (1.0 + CAPSULE_MARGIN)
     limit2 = limit * limit
-    if _point_box_distance_sq(p0[0], p0[1], p0[2], lx, ly, lz, hx, hy, hz) <= limit2:
+    if _point_box_distance_sq(px, py, pz, lx, ly, lz, hx, hy, hz) <= limit2:
         return True
-    return segment_box_distance_sq(p0, d, t_end, lx, ly, lz, hx, hy, hz) <= limit2
+    return (
+        segment_box_distance_sq_xyz(px, py, pz, dx, dy, dz, t_end, lx, ly, lz, hx, hy, hz) <= limit2
+    )
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def _capsule_may_touch_node(p0, d, t_end, r, nodes, node):  # pragma: no cover - compiled
-    """:func:`_capsule_may_touch_bounds` for the box of packed node ``node``."""
+    """:func:`_capsule_may_touch_bounds` for the box of packed node ``node``, in its frame
+    (distances are the same in every orthonormal frame)."""
+    pu, pv, pn = _node_coords(p0[0], p0[1], p0[2], nodes, node)
+    du, dv, dn = _node_coords(d[0], d[1], d[2], nodes, node)
     return _capsule_may_touch_bounds(
-        p0,
-        d,
+        pu,
+        pv,
+        pn,
+        du,
+        dv,
+        dn,
         t_end,
         r,
         nodes[node, N_LO],
@@ -380,29 +419,15 @@ def _capsule_may_touch_node(p0, d, t_end, r, nodes, node):  # pragma: no cover -
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _capsule_may_touch_slab(p0, d, t_end, r, nodes, node):  # pragma: no cover - compiled
-    """False only if the capsule (segment ``p0 + [0, t_end] d``, radius r) misses every
-    triangle under packed node ``node``, by its plane slab (see :func:`_slab_distance_sq`).
-
-    Why: the offset ``n . (p0 + s d)`` is linear in ``s``, so the segment's distance from
-    the slab is its smaller excess at the two ends when both ends lie beyond the same
-    face, else 0; that distance bounds the distance from the segment to every triangle
-    under the node from below. Skipped only above ``r (1 + CAPSULE_MARGIN)``.
-    """
-    nx, ny, nz = nodes[node, N_SN], nodes[node, N_SN + 1], nodes[node, N_SN + 2]
-    s0 = p0[0] * nx + p0[1] * ny + p0[2] * nz
-    s1 = s0 + t_end * (d[0] * nx + d[1] * ny + d[2] * nz)
-    lo, hi = nodes[node, N_SMIN], nodes[node, N_SMAX]
-    e = max(min(lo - s0, lo - s1), min(s0 - hi, s1 - hi))
-    return e <= r * (1.0 + CAPSULE_MARGIN)
-
-
-@nb.njit(cache=True, nogil=True, inline="always")
 def _capsule_may_touch_triangle(p0, d, t_end, r, tri, t):  # pragma: no cover - compiled
     """:func:`_capsule_may_touch_bounds` for the bounding box of triangle ``t``."""
     return _capsule_may_touch_bounds(
-        p0,
-        d,
+        p0[0],
+        p0[1],
+        p0[2],
+        d[0],
+        d[1],
+        d[2],
         t_end,
         r,
         min(tri[t, 0, 0], min(tri[t, 1, 0], tri[t, 2, 0])),
@@ -420,7 +445,8 @@ def sweep_sphere_tree(p0, d, r, t_max, tri, fn, nodes, order, budget):  # pragma
     the mesh ``tri, fn`` with the packed tree ``nodes, order`` (:func:`pack_nodes`).
 
     Children are visited in order of entry time, so the first hit is found
-    early and prunes everything behind it. Returns (t, triangle, tests):
+    early and prunes everything behind it. Of triangles hit at the same time the one of
+    smallest index is returned, whatever the walk's order. Returns (t, triangle, tests):
     ``t = inf`` and triangle -1 if nothing is hit; ``tests`` triangle tests were
     done. Stops early (returning tests > budget) if more than ``budget``
     triangles would be tested; the caller must then not move the sphere.
@@ -429,6 +455,8 @@ def sweep_sphere_tree(p0, d, r, t_max, tri, fn, nodes, order, budget):  # pragma
     entry = np.empty(STACK_SIZE)
     best = t_max
     best_tri = -1
+    # what is still searched: times before the best hit, and for a tie with it, at it
+    cut = best
     tests = 0
     t_root = _slab_entry(p0, d, nodes, 0, r, best)
     if t_root == np.inf:
@@ -439,34 +467,33 @@ def sweep_sphere_tree(p0, d, r, t_max, tri, fn, nodes, order, budget):  # pragma
     while top > 0:
         top -= 1
         node = stack[top]
-        if entry[top] >= best:
+        if entry[top] >= cut:
             continue  # entered only after the best hit so far
-        if not _capsule_may_touch_node(p0, d, best, r, nodes, node):
-            continue
-        if not _capsule_may_touch_slab(p0, d, best, r, nodes, node):
+        if not _capsule_may_touch_node(p0, d, cut, r, nodes, node):
             continue
         a, b = int(nodes[node, N_A]), int(nodes[node, N_B])
         if a < 0:  # a leaf: triangles order[-1 - a : -1 - a + b]
             for j in range(-1 - a, -1 - a + b):
                 t = order[j]
                 tests += 1
-                if not _capsule_may_touch_triangle(p0, d, best, r, tri, t):
+                if not _capsule_may_touch_triangle(p0, d, cut, r, tri, t):
                     continue
-                th = sweep_sphere_triangle(p0, d, r, tri, fn, t, best)
-                if th < best:
+                th = sweep_sphere_triangle(p0, d, r, tri, fn, t, cut)
+                if th < best or (th == best and t < best_tri):
                     best, best_tri = th, t
+                    cut = np.nextafter(best, np.inf)
             if tests > budget:
                 return best, best_tri, tests
             continue
-        ta = _slab_entry(p0, d, nodes, a, r, best)
-        tb = _slab_entry(p0, d, nodes, b, r, best)
+        ta = _slab_entry(p0, d, nodes, a, r, cut)
+        tb = _slab_entry(p0, d, nodes, b, r, cut)
         if ta > tb:
             a, b, ta, tb = b, a, tb, ta
         # push the later child first, so the earlier one is searched first
-        if tb < best:
+        if tb < cut:
             stack[top], entry[top] = b, tb
             top += 1
-        if ta < best:
+        if ta < cut:
             stack[top], entry[top] = a, ta
             top += 1
     if best_tri < 0:
@@ -478,10 +505,13 @@ def sweep_sphere_tree(p0, d, r, t_max, tri, fn, nodes, order, budget):  # pragma
 def _insert_nearest(out_d2, out_tri, out_q, found, cap, dist2, t, x, y, z):  # pragma: no cover
     """Insert triangle ``t`` at squared distance ``dist2`` (closest point ``x, y, z``) into
     the buffers ``out_d2 (cap,)``, ``out_tri (cap,)``, ``out_q (cap, 3)`` kept sorted by
-    distance, the first ``found`` filled; when full the farthest falls off. Ties keep the
-    earlier one first. Returns the new ``found``."""
+    distance and, at equal distance, by triangle index (so the result does not depend on
+    the order the tree is walked in), the first ``found`` filled; when full the last falls
+    off (or ``t`` is not inserted, if it would be last). Returns the new ``found``."""
     i = found if found < cap else cap - 1
-    while i > 0 and out_d2[i - 1] > dist2:
+    if found == cap and (out_d2[i] < dist2 or (out_d2[i] == dist2 and out_tri[i] < t)):
+        return found
+    while i > 0 and (out_d2[i - 1] > dist2 or (out_d2[i - 1] == dist2 and out_tri[i - 1] > t)):
         out_d2[i] = out_d2[i - 1]
         out_tri[i] = out_tri[i - 1]
         out_q[i, 0] = out_q[i - 1, 0]
@@ -515,7 +545,9 @@ def near_triangles(
         top -= 1
         node = stack[top]
         limit = r2 if found < cap else out_d2[cap - 1]
-        if box_distance_sq(p, lo[node], hi[node]) >= limit:
+        # (prunes and rejects are strict: a triangle as near as the last one kept may
+        # still come first by index)
+        if box_distance_sq(p, lo[node], hi[node]) > limit:
             continue
         if left[node] < 0:
             for j in range(start[node], start[node] + count[node]):
@@ -527,11 +559,11 @@ def near_triangles(
                     + (p[2] - tri[t, 0, 2]) * fn[t, 2]
                 )
                 limit = r2 if found < cap else out_d2[cap - 1]
-                if s * s >= limit:
+                if s * s > limit:
                     continue  # the plane alone is too far
                 x, y, z, _ = closest_point_on_mesh_triangle(p, tri, t)
                 dist2 = (x - p[0]) ** 2 + (y - p[1]) ** 2 + (z - p[2]) ** 2
-                if dist2 >= limit:
+                if dist2 > limit or dist2 >= r2:
                     continue
                 found = _insert_nearest(out_d2, out_tri, out_q, found, cap, dist2, t, x, y, z)
             continue
@@ -546,27 +578,19 @@ def near_triangles(
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _slab_distance_sq(p, nodes, node):  # pragma: no cover - compiled
-    """Squared distance from ``p`` to the plane slab of packed node ``node`` (0 inside):
+def _node_distance_sq(p, nodes, node):  # pragma: no cover - compiled
+    """Squared distance from ``p`` to the box of packed node ``node`` in its frame (branch-free):
     a lower bound of the squared distance from ``p`` to every triangle under the node.
 
-    Why: for the slab's unit normal ``n``, every vertex ``v`` under the node has
-    ``omin <= n . v <= omax``, so every point ``x`` of its triangles (convex combinations
-    of vertices) does too; and ``|p - x| >= |n . (p - x)| >= max(omin - n . p,
-    n . p - omax)`` (Cauchy-Schwarz, ``|n| = 1``). The offsets are widened outwards by
-    ``SLAB_MARGIN`` (:func:`node_slabs`), far above the rounding of both dot products.
+    Why: every vertex of the node's triangles lies in the box (its offsets along the
+    frame's axes are within the box's, widened by ``SLAB_MARGIN``, far above the rounding
+    of the dot products), so every point of them (convex combinations) does, and the
+    distance to a box in an orthonormal frame is the root of the summed squared excesses.
     """
-    s = p[0] * nodes[node, N_SN] + p[1] * nodes[node, N_SN + 1] + p[2] * nodes[node, N_SN + 2]
-    e = max(max(nodes[node, N_SMIN] - s, s - nodes[node, N_SMAX]), 0.0)
-    return e * e
-
-
-@nb.njit(cache=True, nogil=True, inline="always")
-def _node_distance_sq(p, nodes, node):  # pragma: no cover - compiled
-    """Squared distance from ``p`` to the box of packed node ``node`` (branch-free)."""
+    su, sv, sn = _node_coords(p[0], p[1], p[2], nodes, node)
     dist = 0.0
-    for k in range(3):
-        e = max(max(nodes[node, N_LO + k] - p[k], p[k] - nodes[node, N_HI + k]), 0.0)
+    for k, s in ((0, su), (1, sv), (2, sn)):
+        e = max(max(nodes[node, N_LO + k] - s, s - nodes[node, N_HI + k]), 0.0)
         dist += e * e
     return dist
 
@@ -600,7 +624,7 @@ def contact_triangles(
     (closest points); returns (found, tests). Guarantee: entry 0 is the nearest
     triangle within ``radius`` and the entries closer than ``overlap`` are the (at
     most ``n``) nearest such triangles, exactly those :func:`near_triangles` lists
-    first, ties in the same traversal order. Entries at or beyond ``overlap`` other
+    first, ties by triangle index. Entries at or beyond ``overlap`` other
     than entry 0 may be missing (the prune below does not look for them).
 
     The difference to :func:`near_triangles` is the prune: a subtree is skipped once
@@ -623,7 +647,9 @@ def contact_triangles(
     while top > 0:
         top -= 1
         node = stack[top]
-        if stack_d2[top] >= limit:
+        # (prunes and rejects are strict: a triangle exactly as near as the nearest so far
+        # still comes first if its index is smaller, see _insert_nearest)
+        if stack_d2[top] > limit:
             continue
         a, b = int(nodes[node, N_A]), int(nodes[node, N_B])
         if a < 0:  # a leaf: triangles order[-1 - a : -1 - a + b]
@@ -635,13 +661,13 @@ def contact_triangles(
                     + (p[1] - tri[t, 0, 1]) * fn[t, 1]
                     + (p[2] - tri[t, 0, 2]) * fn[t, 2]
                 )
-                if s * s >= limit:
+                if s * s > limit:
                     continue  # the plane alone is too far
-                if _triangle_box_distance_sq(p, tri, t) >= limit * (1.0 + 1e-12):
+                if _triangle_box_distance_sq(p, tri, t) > limit * (1.0 + 1e-12):
                     continue  # its box is (a margin far above the rounding of both)
                 x, y, z, _ = closest_point_on_mesh_triangle(p, tri, t)
                 dist2 = (x - p[0]) ** 2 + (y - p[1]) ** 2 + (z - p[2]) ** 2
-                if dist2 >= limit:
+                if dist2 > limit or dist2 >= r2:
                     continue
                 found = _insert_nearest(out_d2, out_tri, out_q, found, cap, dist2, t, x, y, z)
                 # still wanted: a nearer triangle, and overlapping ones while there is room
@@ -654,13 +680,13 @@ def contact_triangles(
         db = _node_distance_sq(p, nodes, b)
         if da > db:
             a, b, da, db = b, a, db, da
-        # the nearer child on top of the stack (searched first). (The slab bound,
-        # _slab_distance_sq, measured to prune nothing here: the nodes a gather visits are
-        # those laterally within ~sqrt(2 r gap) of the proxy, which no slab separates.)
-        if db < limit:
+        # the nearer child on top of the stack (searched first). (Boxes in the nodes' own
+        # frames: on a tilted patch of slivers near a pole, axis-aligned boxes let 5-20x
+        # more triangles through, measured, and a plane slab alone separated nothing.)
+        if db <= limit:
             stack[top], stack_d2[top] = b, db
             top += 1
-        if da < limit:
+        if da <= limit:
             stack[top], stack_d2[top] = a, da
             top += 1
     return found, tests
@@ -751,21 +777,59 @@ def signed_clearance(
     return -r, qx, qy, qz, nx, ny, nz
 
 
-@nb.njit(cache=True, nogil=True)
-def node_slabs(left, right, start, count, tri, fn, order, out):  # pragma: no cover - compiled
-    """Each node's plane slab into ``out (k, 5)``: unit normal (the normalised sum of the
-    face normals ``fn (m, 3)`` under the node; 0 if that sum vanishes), then the min and
-    max of ``n . v`` over the node's vertices ``tri[order[...]] (m, 3, 3)``, widened
-    outwards by ``SLAB_MARGIN`` times the largest vertex coordinate under the node.
+@nb.njit(cache=True, nogil=True, inline="always")
+def _frame_of_normal(nx, ny, nz):  # pragma: no cover - compiled
+    """Axes ``u, v`` of an orthonormal frame ``(u, v, n)`` for the unit ``n`` (Duff et
+    al. 2017, branch-free but for the sign); ``n = (0, 0, 1)`` gives the world axes."""
+    sign = 1.0 if nz >= 0.0 else -1.0
+    a = -1.0 / (sign + nz)
+    b = nx * ny * a
+    return 1.0 + sign * nx * nx * a, sign * b, -sign * nx, b, sign + ny * ny * a, -ny
 
-    Any unit ``n`` gives a valid slab (:func:`_slab_distance_sq`); the mean normal
-    makes it thin for a patch of a smooth surface, where the box of a tilted patch is
-    not. Children are done before parents (a node's sum is its children's).
+
+@nb.njit(cache=True, nogil=True)
+def _subtree_box(
+    nodes, node, left, right, start, count, tri, order, stack, lo, hi
+):  # pragma: no cover - compiled
+    """Min and max over the vertices under ``node`` of their coordinates in the frame
+    stored in ``nodes[node]``, into ``lo, hi (3,)``."""
+    for c in range(3):
+        lo[c], hi[c] = np.inf, -np.inf
+    stack[0] = node
+    top = 1
+    while top > 0:
+        top -= 1
+        x = stack[top]
+        if left[x] >= 0:
+            stack[top], stack[top + 1] = left[x], right[x]
+            top += 2
+            continue
+        for j in range(start[x], start[x] + count[x]):
+            t = order[j]
+            for w in range(3):
+                s0, s1, s2 = _node_coords(tri[t, w, 0], tri[t, w, 1], tri[t, w, 2], nodes, node)
+                lo[0], hi[0] = min(lo[0], s0), max(hi[0], s0)
+                lo[1], hi[1] = min(lo[1], s1), max(hi[1], s1)
+                lo[2], hi[2] = min(lo[2], s2), max(hi[2], s2)
+
+
+@nb.njit(cache=True, nogil=True)
+def node_frames(left, right, start, count, tri, fn, order, nodes):  # pragma: no cover - compiled
+    """Each node's frame and its box in it, into ``nodes (k, NODE_WIDTH)`` (columns
+    ``N_U, N_V`` and ``N_LO, N_HI``; the children columns are left as they are).
+
+    The frame is the one of the node's mean normal (the normalised sum of the face
+    normals ``fn (m, 3)`` under it, :func:`_frame_of_normal`) or the world axes, whichever
+    gives the box of smaller volume (each extent padded by 1e-3 of the largest, so flat
+    boxes compare by area). The box's offsets are widened outwards by ``SLAB_MARGIN``
+    times the largest vertex coordinate under the node. Any orthonormal frame gives a
+    valid box (:func:`_node_distance_sq`); the mean-normal one is thin for a patch of a
+    smooth surface, where the axis-aligned box of a tilted patch is not.
     """
     k = left.shape[0]
     sums = np.zeros((k, 3))
     big = np.zeros(k)
-    # post-order: children before parents
+    # post-order: children before parents (a node's sum is its children's)
     post = np.empty(k, np.int64)
     stack = np.empty(STACK_SIZE, np.int64)
     stack[0] = 0
@@ -793,32 +857,41 @@ def node_slabs(left, right, start, count, tri, fn, order, out):  # pragma: no co
             for c in range(3):
                 sums[node, c] = sums[a, c] + sums[b, c]
             big[node] = max(big[a], big[b])
+    lo_w, hi_w = np.empty(3), np.empty(3)
+    lo_n, hi_n = np.empty(3), np.empty(3)
     for i in range(n_post):
         node = post[i]
+        # the world axes
+        nodes[node, N_U], nodes[node, N_U + 1], nodes[node, N_U + 2] = 1.0, 0.0, 0.0
+        nodes[node, N_V], nodes[node, N_V + 1], nodes[node, N_V + 2] = 0.0, 1.0, 0.0
+        _subtree_box(nodes, node, left, right, start, count, tri, order, stack, lo_w, hi_w)
+        use_world = True
         length = math.sqrt(sums[node, 0] ** 2 + sums[node, 1] ** 2 + sums[node, 2] ** 2)
-        nx, ny, nz = 0.0, 0.0, 0.0
         if length > 0.0:
-            nx, ny, nz = sums[node, 0] / length, sums[node, 1] / length, sums[node, 2] / length
-        lo, hi = np.inf, -np.inf
-        # the vertices under the node: walk its subtree's leaves
-        stack[0] = node
-        top = 1
-        while top > 0:
-            top -= 1
-            x = stack[top]
-            if left[x] >= 0:
-                stack[top], stack[top + 1] = left[x], right[x]
-                top += 2
-                continue
-            for j in range(start[x], start[x] + count[x]):
-                t = order[j]
-                for v in range(3):
-                    s = tri[t, v, 0] * nx + tri[t, v, 1] * ny + tri[t, v, 2] * nz
-                    lo = min(lo, s)
-                    hi = max(hi, s)
+            ux, uy, uz, vx, vy, vz = _frame_of_normal(
+                sums[node, 0] / length, sums[node, 1] / length, sums[node, 2] / length
+            )
+            nodes[node, N_U], nodes[node, N_U + 1], nodes[node, N_U + 2] = ux, uy, uz
+            nodes[node, N_V], nodes[node, N_V + 1], nodes[node, N_V + 2] = vx, vy, vz
+            _subtree_box(nodes, node, left, right, start, count, tri, order, stack, lo_n, hi_n)
+            pad = 1e-3 * max(
+                max(hi_w[0] - lo_w[0], max(hi_w[1] - lo_w[1], hi_w[2] - lo_w[2])),
+                max(hi_n[0] - lo_n[0], max(hi_n[1] - lo_n[1], hi_n[2] - lo_n[2])),
+            )
+            vol_w, vol_n = 1.0, 1.0
+            for c in range(3):
+                vol_w *= hi_w[c] - lo_w[c] + pad
+                vol_n *= hi_n[c] - lo_n[c] + pad
+            use_world = vol_w <= vol_n
+        if use_world:
+            nodes[node, N_U], nodes[node, N_U + 1], nodes[node, N_U + 2] = 1.0, 0.0, 0.0
+            nodes[node, N_V], nodes[node, N_V + 1], nodes[node, N_V + 2] = 0.0, 1.0, 0.0
+            lo_n[:] = lo_w
+            hi_n[:] = hi_w
         margin = SLAB_MARGIN * big[node]
-        out[node, 0], out[node, 1], out[node, 2] = nx, ny, nz
-        out[node, 3], out[node, 4] = lo - margin, hi + margin
+        for c in range(3):
+            nodes[node, N_LO + c] = lo_n[c] - margin
+            nodes[node, N_HI + c] = hi_n[c] + margin
 
 
 def pack_nodes(
@@ -833,15 +906,15 @@ def pack_nodes(
     order: np.ndarray,
 ) -> np.ndarray:
     """The tree's nodes packed for the haptic queries: ``(k, NODE_WIDTH)`` float64, one
-    node per row and each row on its own 128-byte pair of cache lines (box lo, box hi,
-    then left and right child, or for a leaf ``-1 - start`` and ``count``; on the second
-    line the node's plane slab, :func:`node_slabs`).
+    node per row and each row on its own 128-byte pair of cache lines (the node's box in
+    its own frame, then left and right child, or for a leaf ``-1 - start`` and ``count``;
+    on the second line the frame's axes, :func:`node_frames`).
 
-    A query visits a few hundred nodes; with the six arrays of the tree each visit
+    A query visits a few dozen nodes; with the six arrays of the tree each visit
     touched up to six cache lines, most of them cold in a tick's first query in a new
-    part of a big mesh. The slab is read only for nodes whose box does not prune.
-    ``lo, hi (k, 3)``, ``left, right, start, count (k,)`` int, ``tri (m, 3, 3)``,
-    ``fn (m, 3)``, ``order (m,)`` int.
+    part of a big mesh. ``lo, hi (k, 3)`` (the axis-aligned boxes; unused: each node's
+    box is recomputed in its frame), ``left, right, start, count (k,)`` int,
+    ``tri (m, 3, 3)``, ``fn (m, 3)``, ``order (m,)`` int.
     """
     k = lo.shape[0]
     # over-allocate by one row and start at the first 128-byte boundary
@@ -849,12 +922,9 @@ def pack_nodes(
     skip = (-raw.ctypes.data % (NODE_WIDTH * 8)) // 8
     nodes = raw[skip : skip + k * NODE_WIDTH].reshape(k, NODE_WIDTH)
     leaf = np.asarray(left) < 0
-    nodes[:, N_LO : N_LO + 3] = lo
-    nodes[:, N_HI : N_HI + 3] = hi
     nodes[:, N_A] = np.where(leaf, -1 - np.asarray(start), left)
     nodes[:, N_B] = np.where(leaf, count, right)
-    slabs = np.empty((k, 5))
-    node_slabs(
+    node_frames(
         np.ascontiguousarray(left, np.int64),
         np.ascontiguousarray(right, np.int64),
         np.ascontiguousarray(start, np.int64),
@@ -862,11 +932,8 @@ def pack_nodes(
         np.ascontiguousarray(tri, np.float64),
         np.ascontiguousarray(fn, np.float64),
         np.ascontiguousarray(order, np.int64),
-        slabs,
+        nodes,
     )
-    nodes[:, N_SN : N_SN + 3] = slabs[:, 0:3]
-    nodes[:, N_SMIN] = slabs[:, 3]
-    nodes[:, N_SMAX] = slabs[:, 4]
     return nodes
 
 

@@ -25,7 +25,7 @@ from operator_client.collision import (
 )
 from operator_client.world import ObjectGeometry, World
 from tessellator import sphere, tessellate, torus
-from tessellator.aabb import closest_point_on_mesh_triangle
+from tessellator.aabb import box_distance_sq, closest_point_on_mesh_triangle
 
 R = 0.025  # m per model unit
 RADIUS = 0.001  # proxy radius, m
@@ -48,8 +48,19 @@ def _all_distances(p, tri):
 
 
 @nb.njit(cache=True)
+def _all_distances_sq(p, tri):
+    """Squared distance from ``p`` to every triangle, computed as the kernels do."""
+    out = np.empty(tri.shape[0])
+    for t in range(tri.shape[0]):
+        x, y, z, _ = closest_point_on_mesh_triangle(p, tri, t)
+        out[t] = (x - p[0]) ** 2 + (y - p[1]) ** 2 + (z - p[2]) ** 2
+    return out
+
+
+@nb.njit(cache=True)
 def _all_sweeps(p0, d, r, tri, fn):
-    """Earliest impact over every triangle, one by one (brute force)."""
+    """Earliest impact over every triangle, one by one (brute force); of equal times the
+    smallest triangle index."""
     best, best_t = np.inf, -1
     for t in range(tri.shape[0]):
         th = sweep_sphere_triangle(p0, d, r, tri, fn, t, 1.0)
@@ -130,9 +141,9 @@ def test_sweep_with_the_exact_cull_finds_the_earliest_impact_of_every_triangle(p
             d = -u[i] * 3e-3 + tangent[i] * 1e-3
         else:
             p0 = p[i]
-        want, _ = _all_sweeps(p0, d, RADIUS, tri, fn)
+        want, want_t = _all_sweeps(p0, d, RADIUS, tri, fn)
         got, t, tests = sweep_sphere_tree(p0, d, RADIUS, 1.0, tri, fn, nodes, order, 1 << 40)
-        assert got == want, i
+        assert got == want and t == want_t, i
         if want < np.inf:
             hits += 1
             assert sweep_sphere_triangle(p0, d, RADIUS, tri, fn, t, 1.0) == want
@@ -141,7 +152,8 @@ def test_sweep_with_the_exact_cull_finds_the_earliest_impact_of_every_triangle(p
 
 def test_contact_triangles_match_brute_force_and_near_triangles(pole_sphere):
     """Entry 0 is the nearest triangle; the entries closer than ``overlap`` are the
-    nearest such triangles, in the order near_triangles lists them (same ties)."""
+    nearest such triangles, in the order near_triangles lists them; ties (a fan's shared
+    vertex) by triangle index, as brute force, whatever order the tree is walked in."""
     a = pole_sphere.arrays
     tri, fn, nodes, order = a["tri"], a["face_normals"], a["nodes"], a["order"]
     tree = (a["box_lo"], a["box_hi"], a["left"], a["right"], a["start"], a["count"], order)
@@ -153,6 +165,7 @@ def test_contact_triangles_match_brute_force_and_near_triangles(pole_sphere):
     buf = [np.empty(cap, np.int64), np.empty(cap), np.empty((cap, 3))]
     ref = [np.empty(cap, np.int64), np.empty(cap), np.empty((cap, 3))]
     overlapping = 0
+    ties = 0
     for i in range(200):
         radius = RADIUS + 0.05e-3
         dist = _all_distances(p[i], tri)
@@ -160,6 +173,9 @@ def test_contact_triangles_match_brute_force_and_near_triangles(pole_sphere):
         assert found >= 1
         assert np.sqrt(buf[1][0]) == pytest.approx(dist.min(), rel=1e-12)
         assert dist[buf[0][0]] == pytest.approx(dist.min(), rel=1e-12)
+        d2 = _all_distances_sq(p[i], tri)
+        assert buf[0][0] == np.flatnonzero(d2 == d2.min())[0] and buf[1][0] == d2.min()
+        ties += np.count_nonzero(d2 == d2.min()) > 1
         np.testing.assert_allclose(np.linalg.norm(buf[2][0] - p[i]), dist.min(), rtol=1e-12)
         # the overlapping ones: the nearest `cap` triangles closer than RADIUS
         mine = [j for j in range(found) if buf[1][j] < RADIUS**2]
@@ -172,9 +188,22 @@ def test_contact_triangles_match_brute_force_and_near_triangles(pole_sphere):
         theirs = [j for j in range(ref_found) if ref[1][j] < RADIUS**2]
         assert list(ref[0][theirs]) == list(buf[0][mine])
     assert overlapping >= 30
+    assert ties >= 5  # the tie rule is exercised
     # nothing within the radius: none found
     far = np.array([0.0, 0.0, R + 3 * RADIUS])
     assert contact_triangles(far, 1.5 * RADIUS, RADIUS, tri, fn, nodes, order, *buf)[0] == 0
+
+
+@nb.njit(cache=True)
+def _node_coords_all(x, nodes):
+    """``x (n, 3)`` in every node's frame: ``(k, n, 3)``."""
+    out = np.empty((nodes.shape[0], x.shape[0], 3))
+    for node in range(nodes.shape[0]):
+        for i in range(x.shape[0]):
+            out[node, i, 0], out[node, i, 1], out[node, i, 2] = collision._node_coords(
+                x[i, 0], x[i, 1], x[i, 2], nodes, node
+            )
+    return out
 
 
 def test_packed_nodes_are_the_tree_one_pair_of_cache_lines_per_node(pole_sphere):
@@ -182,13 +211,30 @@ def test_packed_nodes_are_the_tree_one_pair_of_cache_lines_per_node(pole_sphere)
     nodes = a["nodes"]
     assert nodes.shape == (a["left"].shape[0], NODE_WIDTH) and nodes.flags.c_contiguous
     assert nodes.ctypes.data % 128 == 0 and NODE_WIDTH * 8 == 128
-    np.testing.assert_array_equal(nodes[:, 0:3], a["box_lo"])
-    np.testing.assert_array_equal(nodes[:, 3:6], a["box_hi"])
     leaf = a["left"] < 0
     np.testing.assert_array_equal(nodes[~leaf, 6], a["left"][~leaf])
     np.testing.assert_array_equal(nodes[~leaf, 7], a["right"][~leaf])
     np.testing.assert_array_equal(nodes[leaf, 6], -1 - a["start"][leaf])
     np.testing.assert_array_equal(nodes[leaf, 7], a["count"][leaf])
+    # every frame is orthonormal
+    u, v = nodes[:, collision.N_U : collision.N_U + 3], nodes[:, collision.N_V : collision.N_V + 3]
+    np.testing.assert_allclose(np.linalg.norm(u, axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.einsum("ij,ij->i", u, v), 0.0, atol=1e-12)
+    # each box holds the vertices under its node, in its frame, and is never larger than
+    # the axis-aligned box (the world frame is one of the two candidates)
+    first, last = _subtree_triangles(nodes)
+    vol = lambda lo, hi: np.prod(hi - lo + 1e-3 * (hi - lo).max(axis=1, keepdims=True), axis=1)  # noqa: E731
+    for node in range(0, nodes.shape[0], 7):
+        x = a["tri"][a["order"][first[node] : last[node] + 1]].reshape(-1, 3)
+        s = _node_coords_all(x, nodes[node : node + 1])[0]
+        assert np.all(s >= nodes[node, 0:3]) and np.all(s <= nodes[node, 3:6]), node
+    obb = vol(nodes[:, 0:3], nodes[:, 3:6])
+    aabb = vol(a["box_lo"], a["box_hi"])
+    assert np.all(obb <= aabb * (1 + 1e-6))
+    # near the pole the grid's fans are tilted: most small boxes are in their own frames
+    tilted = np.abs(u[:, 0] - 1.0) > 1e-9
+    assert np.mean(tilted[(last - first) < 16]) > 0.5
     # built from the six arrays when a geometry is made from arrays without it
     rest = {k: v for k, v in a.items() if k != "nodes"}
     again = ObjectGeometry(rest)
@@ -227,18 +273,26 @@ def test_triangles_are_stored_in_leaf_order_with_their_own_normals():
 
 
 @nb.njit(cache=True)
-def _slab_bounds(p, nodes):
+def _node_bounds(p, nodes):
     out = np.empty(nodes.shape[0])
     for n in range(nodes.shape[0]):
-        out[n] = collision._slab_distance_sq(p, nodes, n)
+        out[n] = collision._node_distance_sq(p, nodes, n)
     return out
 
 
 @nb.njit(cache=True)
-def _capsule_slabs(p0, d, r, nodes):
+def _aabb_bounds(p, lo, hi):
+    out = np.empty(lo.shape[0])
+    for n in range(lo.shape[0]):
+        out[n] = box_distance_sq(p, lo[n], hi[n])
+    return out
+
+
+@nb.njit(cache=True)
+def _capsule_nodes(p0, d, r, nodes):
     out = np.empty(nodes.shape[0], np.bool_)
     for n in range(nodes.shape[0]):
-        out[n] = collision._capsule_may_touch_slab(p0, d, 1.0, r, nodes, n)
+        out[n] = collision._capsule_may_touch_node(p0, d, 1.0, r, nodes, n)
     return out
 
 
@@ -259,37 +313,46 @@ def _subtree_triangles(nodes):
     return first, last
 
 
-def test_node_slab_is_a_lower_bound_of_every_triangle_under_it(pole_sphere):
-    """Brute force over every node and triangle: the slab distance never exceeds the
-    distance to a triangle under the node (points just above the pole fan and farther out),
-    and it is a real bound: positive for most small nodes 2 mm out."""
+def test_node_box_is_a_lower_bound_of_every_triangle_under_it(pole_sphere):
+    """Brute force over every node and triangle: the distance to a node's box (in its
+    frame) never exceeds the distance to a triangle under the node (points just above the
+    pole fan and farther out); it is a real bound (positive for most small nodes 2 mm
+    out), and just above the surface it separates far more nodes than axis-aligned
+    boxes do (the reason for the frames: on the 1M-triangle sphere's slivers 5-20x fewer
+    triangles were tested, measured)."""
     a = pole_sphere.arrays
     tri, nodes = a["tri"], a["nodes"]
     assert np.array_equal(a["order"], np.arange(tri.shape[0]))
     first, last = _subtree_triangles(nodes)
-    # every normal is unit (or 0) and every vertex is inside its nodes' slabs
-    norms = np.linalg.norm(nodes[:, 8:11], axis=1)
-    assert np.all(np.abs(norms - 1.0) < 1e-12)
     rng = np.random.default_rng(5)
     p, u, _ = _near_surface(rng, 60, 0.2)
     p = np.vstack([p, u[:20] * (R + 2e-3)])
     small = (last - first) < 16
     positive = 0
+    kept, kept_aabb = 0, 0
+    leaf = a["left"] < 0
     for i in range(p.shape[0]):
         dist = _all_distances(p[i], tri)
         # the nearest triangle under each node: a running minimum over leaf order
         near = np.array([dist[f : l + 1].min() for f, l in zip(first, last, strict=True)])
-        bound = np.sqrt(_slab_bounds(p[i], nodes))
+        bound = np.sqrt(_node_bounds(p[i], nodes))
         assert np.all(bound <= near), (i, np.max(bound - near))
         if i >= 60:
             positive += np.mean(bound[small] > 0.5 * near[small])
+        else:  # what a gather at the nearest distance keeps
+            limit = dist.min()
+            kept += np.count_nonzero(leaf & (bound <= limit))
+            aabb = np.sqrt(_aabb_bounds(p[i], a["box_lo"], a["box_hi"]))
+            kept_aabb += np.count_nonzero(leaf & (aabb <= limit))
     assert positive / 20 > 0.5
+    # leaves a gather at the nearest distance opens: 380 vs 644 (measured)
+    assert kept < 0.75 * kept_aabb, (kept, kept_aabb)
 
 
-def test_capsule_slab_cull_keeps_every_node_with_a_triangle_in_reach(pole_sphere):
-    """A node is culled by its slab only if no triangle under it comes within r of the
-    segment (brute force: distances from 65 points along it, which can only overestimate
-    the segment's distance); and the cull does reject nodes."""
+def test_capsule_node_cull_keeps_every_node_with_a_triangle_in_reach(pole_sphere):
+    """A node is culled (its box in its frame) only if no triangle under it comes within r
+    of the segment (brute force: distances from 65 points along it, which can only
+    overestimate the segment's distance); and the cull does reject nodes."""
     a = pole_sphere.arrays
     tri, nodes = a["tri"], a["nodes"]
     first, last = _subtree_triangles(nodes)
@@ -300,7 +363,7 @@ def test_capsule_slab_cull_keeps_every_node_with_a_triangle_in_reach(pole_sphere
         d = rng.uniform(0.1e-3, 0.6e-3) * (tangent[i] + rng.uniform(-0.02, 0.01) * u[i])
         dist = np.min([_all_distances(p[i] + s * d, tri) for s in np.linspace(0, 1, 65)], axis=0)
         near = np.array([dist[f : l + 1].min() for f, l in zip(first, last, strict=True)])
-        keep = _capsule_slabs(p[i], d, RADIUS, nodes)
+        keep = _capsule_nodes(p[i], d, RADIUS, nodes)
         assert np.all(keep[near <= RADIUS]), i
         culled += np.count_nonzero(~keep)
     assert culled > 0
