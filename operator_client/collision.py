@@ -814,9 +814,10 @@ def _subtree_box(
 
 
 @nb.njit(cache=True, nogil=True)
-def node_frames(left, right, start, count, tri, fn, order, nodes):  # pragma: no cover - compiled
+def node_frames(lo, hi, left, right, start, count, tri, fn, order, nodes):  # pragma: no cover
     """Each node's frame and its box in it, into ``nodes (k, NODE_WIDTH)`` (columns
     ``N_U, N_V`` and ``N_LO, N_HI``; the children columns are left as they are).
+    ``lo, hi (k, 3)`` are the nodes' axis-aligned boxes (any boxes holding their vertices).
 
     The frame is the one of the node's mean normal (the normalised sum of the face
     normals ``fn (m, 3)`` under it, :func:`_frame_of_normal`) or the world axes, whichever
@@ -861,10 +862,9 @@ def node_frames(left, right, start, count, tri, fn, order, nodes):  # pragma: no
     lo_n, hi_n = np.empty(3), np.empty(3)
     for i in range(n_post):
         node = post[i]
-        # the world axes
-        nodes[node, N_U], nodes[node, N_U + 1], nodes[node, N_U + 2] = 1.0, 0.0, 0.0
-        nodes[node, N_V], nodes[node, N_V + 1], nodes[node, N_V + 2] = 0.0, 1.0, 0.0
-        _subtree_box(nodes, node, left, right, start, count, tri, order, stack, lo_w, hi_w)
+        # the world axes: the tree's own box
+        lo_w[:] = lo[node]
+        hi_w[:] = hi[node]
         use_world = True
         length = math.sqrt(sums[node, 0] ** 2 + sums[node, 1] ** 2 + sums[node, 2] ** 2)
         if length > 0.0:
@@ -912,8 +912,8 @@ def pack_nodes(
 
     A query visits a few dozen nodes; with the six arrays of the tree each visit
     touched up to six cache lines, most of them cold in a tick's first query in a new
-    part of a big mesh. ``lo, hi (k, 3)`` (the axis-aligned boxes; unused: each node's
-    box is recomputed in its frame), ``left, right, start, count (k,)`` int,
+    part of a big mesh. ``lo, hi (k, 3)`` the axis-aligned boxes (kept where the world
+    frame gives the smaller box), ``left, right, start, count (k,)`` int,
     ``tri (m, 3, 3)``, ``fn (m, 3)``, ``order (m,)`` int.
     """
     k = lo.shape[0]
@@ -925,6 +925,8 @@ def pack_nodes(
     nodes[:, N_A] = np.where(leaf, -1 - np.asarray(start), left)
     nodes[:, N_B] = np.where(leaf, count, right)
     node_frames(
+        np.ascontiguousarray(lo, np.float64),
+        np.ascontiguousarray(hi, np.float64),
         np.ascontiguousarray(left, np.int64),
         np.ascontiguousarray(right, np.int64),
         np.ascontiguousarray(start, np.int64),
