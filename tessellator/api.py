@@ -6,9 +6,12 @@ import math
 import os
 import time
 from collections.abc import Callable
+from concurrent.futures import Executor, ThreadPoolExecutor
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any
 
+import numba as nb
 import numpy as np
 
 from protocol.errors import UserError
@@ -31,6 +34,9 @@ DEFAULT_MAX_TRIANGLES = 5_000_000
 WELD_TOLERANCE = 1e-9
 #: Smallest eps relative to the object's size (1000 x the weld tolerance).
 MIN_RELATIVE_EPS = 1e-6
+#: Multi-patch conformity refits insert a side's forced vertices in two halves
+#: (fewer triangles than all at once, see ``_adaptive_mesh``)
+STAGED_REFIT = True
 
 
 class TessellationError(UserError):
@@ -193,15 +199,26 @@ def _adaptive_mesh(
     def refit(s: NurbsSurface, forced, previous):
         # the previous rows with the new boundary vertices; from scratch if that fails
         try:
+            # every other value first, then all: the first refit refines the rows next to
+            # a side for half its new vertices before the rest arrive (all at once zips a
+            # dense boundary row to a sparse one and ends with more triangles: patches32
+            # at eps 0.01 has 1.4 % fewer this way; the conformity closes a side's whole
+            # set in one round, where rounds used to bring it in steps)
+            if STAGED_REFIT and any(len(v) > 1 for v in forced.values()):
+                half = {k: v[::2] for k, v in forced.items()}
+                previous = adaptive.with_forced(
+                    s, *previous, half, eps, max_triangles, two_sided, pinned, kernel
+                )
             return adaptive.with_forced(
                 s, *previous, forced, eps, max_triangles, two_sided, pinned, kernel
             )
         except adaptive.OverBudget:
             return build(s, forced, previous[1])
 
-    results = parallel_map(start, [(i,) for i in range(len(surfaces))], threads)
-    if len(surfaces) > 1:
-        results = _conform_boundaries(surfaces, results, refit, threads=threads)
+    with thread_pool(threads, len(surfaces)) as pool:
+        results = parallel_map(start, [(i,) for i in range(len(surfaces))], threads, pool)
+        if len(surfaces) > 1:
+            results = _conform_boundaries(surfaces, results, refit, threads=threads, pool=pool)
     verts, faces, norms, border = [], [], [], []
     offset, bound, details = 0, 0.0, []
     for s, (rm, transposed) in zip(surfaces, results, strict=True):
@@ -262,13 +279,6 @@ if METHODS != METHOD_NAMES or METHODS[0] != DEFAULT_METHOD:
 SIDES = ("u0", "u1", "v0", "v1")
 
 
-def _side_values(s: NurbsSurface, params: np.ndarray, side: str) -> np.ndarray:
-    (u0, u1), (v0, v1) = s.domain_u, s.domain_v
-    if side[0] == "u":
-        return params[params[:, 0] == (u0 if side == "u0" else u1), 1]
-    return params[params[:, 1] == (v0 if side == "v0" else v1), 0]
-
-
 def _side_net(s: NurbsSurface, side: str) -> tuple[np.ndarray, np.ndarray]:
     """The homogeneous Bezier nets ``(segments, degree + 1, 4)`` of one boundary side
     curve of ``s`` and their parameter intervals ``(segments, 2)`` (the side's own
@@ -324,18 +334,18 @@ def shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tup
 
 
 class _RowSet:
-    """A set of points (n, 3) for exact membership tests: ``contains(q)`` is True only
+    """A set of rows (n, c) for exact membership tests: ``contains(q)`` is True only
     for rows bitwise equal to a member (a 64-bit hash of the bits finds candidates,
     then the rows are compared; a hash collision can only give a False)."""
 
     def __init__(self, points: np.ndarray):
-        self.points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        self.points = np.ascontiguousarray(points, dtype=np.float64)
         h = _row_hash(self.points)
         self.order = np.argsort(h, kind="stable")
         self.hashes = h[self.order]
 
     def contains(self, queries: np.ndarray) -> np.ndarray:
-        q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
+        q = np.ascontiguousarray(queries, dtype=np.float64)
         if len(self.hashes) == 0 or len(q) == 0:
             return np.zeros(len(q), bool)
         h = _row_hash(q)
@@ -349,132 +359,335 @@ class _RowSet:
 
 
 def _row_hash(points: np.ndarray) -> np.ndarray:
-    """(n,) uint64 hash of the bit patterns of each row (n, 3) (equal rows, equal hash;
+    """(n,) uint64 hash of the bit patterns of each row (n, c) (equal rows, equal hash;
     -0.0 and 0.0 differ, which only makes a membership test say False)."""
     bits = points.view(np.uint64)
     h = bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)
-    h ^= (bits[:, 1] + np.uint64(0x632BE59BD9B4E019)) * np.uint64(0xBF58476D1CE4E5B9)
-    h ^= (bits[:, 2] + np.uint64(0x94D049BB133111EB)) * np.uint64(0x94D049BB133111EB)
+    for c in range(1, bits.shape[1]):
+        h ^= (bits[:, c] + np.uint64(0x632BE59BD9B4E019 + c)) * np.uint64(0xBF58476D1CE4E5B9)
+        h ^= h >> np.uint64(29)
     return h ^ (h >> np.uint64(31))
 
 
-def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int = 1):
+#: Sweeps of the exact-side closure in one conformity round (each passes every exactly
+#: shared side's parameters to its partner and across each patch's lines); a closure
+#: left open only costs another round
+CLOSURE_SWEEPS = 16
+
+
+def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int = 1, pool=None):
     """Make patches that share boundary curves share their boundary vertices.
 
-    Every boundary vertex of one patch that lies on a boundary side of another
-    (within the weld tolerance, found by Newton on the side curve) becomes a
-    forced vertex of that side, and the patch is refitted with it
-    (``refit(surface, forced, previous result)``: its rows with the forced vertices
-    added, re-proven where they changed), until no side gains a vertex: then the
-    shared curves carry the same vertices from both sides and welding closes them
-    without T-junctions. Every boundary vertex is looked up once: after the first
-    round only the vertices that refitted patches gained are new (the ones seen
-    before are in the forced sets already, and refits only add vertices).
+    A round gathers, for every boundary side, the parameters its vertices must have,
+    refits every patch that lacks some (``refit(surface, forced, previous result)``:
+    its rows with the forced vertices added, re-proven where they changed) and starts
+    again until no side lacks a vertex: then the shared curves carry the same vertices
+    from both sides and welding closes them without T-junctions.
 
-    Shortcuts skip the search where its answer is known: a side that is bitwise the
-    same curve as a side of another patch (:func:`shared_sides`) takes that patch's
-    vertices on it by their parameters (mapped exactly); a point outside a side's
-    control-hull box cannot lie on it; and a point that is bitwise one of the patch's
-    own boundary vertices is one of its vertices already (the search could only add a
-    second vertex at the same place, e.g. another parameter of a collapsed pole side,
-    which welding merges anyway). Every other point still goes through the search.
+    What a side must carry:
+
+    * a side that is bitwise the same curve as a side of another patch
+      (:func:`shared_sides`) carries the partner's parameters (mapped exactly), and
+      that closes transitively in one round (:func:`_exact_closure`): a parameter
+      forced onto a side that the refit turns into a whole new line (a u-line reaches
+      both v-sides, in the patch's row direction) is on the opposite side too, and is
+      passed on to that side's partner in the same round instead of the next;
+    * any other boundary vertex of another patch that lies on the side (within the
+      weld tolerance, found by Newton on the side curve). Each boundary vertex is
+      looked up once (later rounds query only the vertices refits added); a point
+      outside the side's control-hull box cannot lie on it, and a point bitwise one of
+      the patch's own boundary vertices is one of its vertices already (the search
+      could only add a second vertex at the same place, e.g. another parameter of a
+      collapsed pole side, which welding merges anyway).
+
+    Values within ``1e-12`` of the side's parameter span of a vertex it has are not
+    forced again. Refits only add vertices, so the rounds end; ``rounds`` bounds them.
     """
+    n = len(surfaces)
     scale = max(s.scale() for s in surfaces)
     tol = WELD_TOLERANCE * scale
     partners = shared_sides(surfaces)
-    n = len(surfaces)
+    pairs = [
+        (i, SIDES.index(side), j, SIDES.index(side_j), reverse, total)
+        for (i, side), found in partners.items()
+        for j, side_j, reverse, total in found
+    ]
+    # covered[i, k, j, m]: j's vertices on its side m reach side k of i by the exact transfer
+    covered = np.zeros((n, 4, n, 4), bool)
+    for i, k, j, m, _, _ in pairs:
+        covered[i, k, j, m] = True
+    fixed = np.array([[*s.domain_u, *s.domain_v] for s in surfaces])  # (n, 4) side values
+    # node 4 i + k: side k of patch i; its parameter range and closeness
+    lo = fixed[:, [2, 2, 0, 0]].ravel()
+    hi = fixed[:, [3, 3, 1, 1]].ravel()
+    close = np.repeat(1e-12 * np.maximum(fixed[:, 1] - fixed[:, 0], fixed[:, 3] - fixed[:, 2]), 4)
     boxes = [[_side_box(s, side, tol) for side in SIDES] for s in surfaces]
     side_lo = np.array([[b[0] for b in row] for row in boxes])  # (patches, 4, 3)
     side_hi = np.array([[b[1] for b in row] for row in boxes])
-    forced: list[dict[str, np.ndarray]] = [{} for _ in surfaces]
-    boundary: list[np.ndarray] = [np.empty((0, 3))] * len(surfaces)
-    new: list[np.ndarray] = [np.empty((0, 3))] * len(surfaces)  # not yet looked up
-    new_params: list[np.ndarray] = [np.empty((0, 2))] * len(surfaces)
-    seen: list[_RowSet] = [_RowSet(np.empty((0, 3)))] * len(surfaces)
-    fresh = list(range(len(surfaces)))  # patches whose boundary vertices are new
+    # refits keep each patch's row direction: its lines (a u-line reaches both v-sides)
+    lines = [(i, (0, 1) if results[i][1] else (2, 3)) for i in range(n)]
+    frames = _side_frames(n, pairs, lines, close)
+    forced: list[np.ndarray] = [np.empty(0)] * (4 * n)  # every value forced so far
+    have: list[np.ndarray] = [np.empty(0)] * (4 * n)  # the vertices' values
+    # every boundary vertex looked up so far, as rows (x, y, z, patch)
+    seen = _RowSet(np.empty((0, 4)))
+    fresh = list(range(n))  # patches whose boundary vertices are new
     for _ in range(rounds):
+        pts, owner, bits = [], [], []
         for i in fresh:
-            s, rm = surfaces[i], results[i][0]
-            (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+            rm = results[i][0]
             p = rm.params
-            on = (p[:, 0] == u0) | (p[:, 0] == u1) | (p[:, 1] == v0) | (p[:, 1] == v1)
+            on = p[:, [0, 0, 1, 1]] == fixed[i]  # (vertices, 4): on which side
+            for k in range(4):
+                have[4 * i + k] = np.sort(p[on[:, k], 1 - k // 2])
+            on_any = on.any(axis=1)
             # boundary vertices lie on the surface (two-sided meshes of several patches
             # pin them there): the proven positions are the surface points
-            boundary[i] = rm.vertices[on]
-            unseen = ~seen[i].contains(boundary[i])
-            new[i], new_params[i] = boundary[i][unseen], p[on][unseen]
-            seen[i] = seen[i].union(new[i])
-        # every new vertex of the round in one array: position, owner, and on which of
-        # its owner's sides it lies (bit k: SIDES[k])
-        pts = np.concatenate([new[j] for j in fresh])
-        owner = np.repeat(fresh, [len(new[j]) for j in fresh])
-        bits = np.concatenate(
-            [
-                sum(_on_side(surfaces[j], new_params[j], side) << k for k, side in enumerate(SIDES))
-                for j in fresh
-            ]
-        ).astype(np.int64)
-        # (patches, 4, points): which new points lie in each side's control hull box
-        # (only those can be on the side)
-        inbox = np.all(
-            (pts[None, None] >= side_lo[:, :, None]) & (pts[None, None] <= side_hi[:, :, None]),
-            axis=3,
+            pts.append(rm.vertices[on_any])
+            owner.append(np.full(int(on_any.sum()), i))
+            bits.append(on[on_any])
+        pts, owner, bits = np.concatenate(pts), np.concatenate(owner), np.concatenate(bits)
+        rows = np.column_stack([pts, owner.astype(float)])
+        unseen = ~seen.contains(rows)
+        pts, owner, bits, rows = pts[unseen], owner[unseen], bits[unseen], rows[unseen]
+        seen = seen.union(rows)
+        extra = _search_sides(
+            surfaces, pts, owner, bits, covered, side_lo, side_hi, seen, tol, have, lo, hi, close
         )
-        # sides with anything to look at: another patch's point in the box, or a fresh
-        # exact partner (a point in neither can give the side nothing)
-        others_in_box = np.any(inbox & (owner[None, None, :] != np.arange(n)[:, None, None]), 2)
-        fresh_set = set(fresh)
-        rebuild = []
-        for i, s in enumerate(surfaces):
-            span = max(s.domain_u[1] - s.domain_u[0], s.domain_v[1] - s.domain_v[0])
-            grew = False
-            mine_i = owner == i
-            for k, side in enumerate(SIDES):
-                if not others_in_box[i, k] and not any(
-                    m[0] in fresh_set for m in partners.get((i, side), [])
-                ):
-                    continue
-                found = []
-                # points the exact transfer covers are not searched again
-                skip = mine_i.copy()
-                for j, side_j, reverse, total in partners.get((i, side), []):
-                    if j not in fresh_set:
-                        continue
-                    on_j = _on_side(surfaces[j], new_params[j], side_j)
-                    t = _side_param(new_params[j][on_j], side_j)
-                    found.append(total - t if reverse else t)
-                    skip |= (owner == j) & ((bits >> SIDES.index(side_j)) & 1).astype(bool)
-                cand = inbox[i, k] & ~skip
-                if cand.any():
-                    others = pts[cand]
-                    others = others[~seen[i].contains(others)]  # own: vertices already
-                    if len(others):
-                        found.append(adaptive.boundary_side_params(s, side, others, tol))
-                t = np.concatenate(found) if found else np.empty(0)
-                if not t.size:
-                    continue
-                lo_t, hi_t = s.domain_v if side[0] == "u" else s.domain_u
-                t = np.clip(t, lo_t, hi_t)
-                have = np.concatenate(
-                    [_side_values(s, results[i][0].params, side), forced[i].get(side, np.empty(0))]
-                )
-                if have.size:
-                    t = t[_distance_to_sorted(t, np.sort(have)) > 1e-12 * span]
-                if t.size:
-                    forced[i][side] = np.unique(np.concatenate([forced[i].get(side, []), t]))
-                    grew = True
-            if grew:
-                rebuild.append(i)
+        for x, t in _exact_closure(have, extra, frames, lo, hi, close).items():
+            extra[x] = np.concatenate([extra[x], t]) if x in extra else t
+        rebuild = set()
+        for x, t in extra.items():
+            if forced[x].size:  # asked for before (and not taken, e.g. on a pole row)
+                t = t[_distance_to_sorted(t, forced[x]) > close[x]]
+            if t.size:
+                forced[x] = np.union1d(forced[x], t)
+                rebuild.add(x // 4)
         if not rebuild:
             break
+        rebuild = sorted(rebuild)
+        args = [
+            (
+                surfaces[i],
+                {SIDES[k]: forced[4 * i + k] for k in range(4) if forced[4 * i + k].size},
+                results[i],
+            )
+            for i in rebuild
+        ]
         # every refit of a round uses the boundaries from before it: independent
-        redone = parallel_map(
-            refit, [(surfaces[i], forced[i], results[i]) for i in rebuild], threads
-        )
-        for i, r in zip(rebuild, redone, strict=True):
+        for i, r in zip(rebuild, parallel_map(refit, args, threads, pool), strict=True):
             results[i] = r
         fresh = rebuild
     return results
+
+
+def _new_values(have: np.ndarray, t: np.ndarray, close: float) -> np.ndarray | None:
+    """The distinct values of ``t`` farther than ``close`` from every value of the
+    sorted ``have`` and from each other (sorted), or None if there are none."""
+    if have.size and t.size:
+        t = t[_distance_to_sorted(t, have) > close]
+    if not t.size:
+        return None
+    t = np.unique(t)
+    if t.size > 1:
+        t = t[np.concatenate([[True], np.diff(t) > close])]
+    return t
+
+
+@dataclass(frozen=True)
+class _SideFrames:
+    """The boundary sides (node ``4 i + k``: side ``SIDES[k]`` of patch i) in groups
+    whose parameters map onto each other exactly (:func:`_side_frames`).
+
+    ``root[x]`` is the group's first node (-1: no group, or a group whose maps do not
+    agree around some cycle: its ``edges`` are closed by sweeps); a parameter t of
+    node x is ``sign[x] t + offset[x]`` on the root; ``close[x]`` is the group's
+    largest closeness; ``edges`` ``(x, y, s, c)``: the value t of y is ``s t + c``
+    on x."""
+
+    root: np.ndarray
+    sign: np.ndarray
+    offset: np.ndarray
+    close: np.ndarray
+    edges: list
+
+
+def _side_frames(n: int, pairs: list, lines: list, close: np.ndarray) -> _SideFrames:
+    """Group the sides that :func:`_exact_closure` closes: exact partners (``pairs``,
+    see :func:`_conform_boundaries`) and a patch's two line sides (``lines``)."""
+    adjacent: list[list[tuple]] = [[] for _ in range(4 * n)]
+    for i, k, j, m, reverse, total in pairs:
+        s, c = (-1.0, total) if reverse else (1.0, 0.0)
+        # t on x = s t on y + c, and back: t on y = s t on x + c (s = -1 or c = 0)
+        adjacent[4 * i + k].append((4 * j + m, s, c))
+        adjacent[4 * j + m].append((4 * i + k, s, c))
+    for i, (a, b) in lines:
+        adjacent[4 * i + a].append((4 * i + b, 1.0, 0.0))
+        adjacent[4 * i + b].append((4 * i + a, 1.0, 0.0))
+    root = np.full(4 * n, -1)
+    sign, offset = np.ones(4 * n), np.zeros(4 * n)
+    group_close = close.copy()
+    edges = []
+    for start in range(4 * n):
+        if root[start] >= 0 or not adjacent[start]:
+            continue
+        group, stack, agree = [start], [start], True
+        root[start] = start
+        while stack:
+            x = stack.pop()
+            for y, s, c in adjacent[x]:
+                # t_root = sign_x t_x + offset_x, t_x = s t_y + c
+                sy, oy = sign[x] * s, sign[x] * c + offset[x]
+                if root[y] < 0:
+                    root[y], sign[y], offset[y] = start, sy, oy
+                    group.append(y)
+                    stack.append(y)
+                elif sign[y] != sy or abs(offset[y] - oy) > close[y]:
+                    agree = False
+        members = np.array(group)
+        if agree:
+            group_close[members] = close[members].max()
+        else:
+            root[members] = -1
+            edges += [(x, y, s, c) for x in group for y, s, c in adjacent[x]]
+    return _SideFrames(root, sign, offset, group_close, edges)
+
+
+def _exact_closure(
+    have: list, extra: dict, frames: _SideFrames, lo: np.ndarray, hi: np.ndarray, close
+) -> dict[int, np.ndarray]:
+    """The values every exactly shared side lacks once it has its partner's values
+    (mapped) and both line sides of each patch have the same values, transitively.
+
+    ``have[x]`` (sorted) and ``extra[x]`` are the values node x has and gets anyway.
+    Each group of :func:`_side_frames` at once: all its values on the root's parameter,
+    distinct within the group's closeness, mapped back to every member and clipped to
+    its range ``[lo[x], hi[x]]``, those not within ``close[x]`` of one it has are new;
+    groups whose maps disagree by sweeps over their edges (at most
+    :data:`CLOSURE_SWEEPS`). Returns ``{node: new values}``."""
+    values = [np.concatenate([h, extra[x]]) if x in extra else h for x, h in enumerate(have)]
+    node = np.repeat(np.arange(len(values)), [len(v) for v in values])
+    flat = np.concatenate(values)
+    grouped = frames.root[node] >= 0
+    node, flat = node[grouped], flat[grouped]
+    out: dict[int, np.ndarray] = {}
+    if node.size:
+        group = frames.root[node]
+        mapped = frames.sign[node] * flat + frames.offset[node]
+        order = np.lexsort((mapped, group))
+        group, mapped = group[order], mapped[order]
+        first = np.ones(len(mapped), bool)
+        first[1:] = (group[1:] != group[:-1]) | (np.diff(mapped) > frames.close[group[1:]])
+        group, mapped = group[first], mapped[first]
+        # every member of a group gets all the group's values
+        members = np.nonzero(frames.root >= 0)[0]
+        start = np.searchsorted(group, frames.root[members], side="left")
+        count = np.searchsorted(group, frames.root[members], side="right") - start
+        to = np.repeat(members, count)
+        pick = np.repeat(start - np.cumsum(count) + count, count) + np.arange(count.sum())
+        t = np.clip(frames.sign[to] * (mapped[pick] - frames.offset[to]), lo[to], hi[to])
+        new = _not_near(node, flat, to, t, close)
+        to, t = to[new], t[new]
+        order = np.lexsort((t, to))
+        to, t = to[order], t[order]
+        if to.size:
+            cuts = np.nonzero(np.diff(to))[0] + 1
+            heads = to[np.concatenate([[0], cuts]).astype(int)]
+            for x, part in zip(heads, np.split(t, cuts), strict=True):
+                out[int(x)] = part
+    if frames.edges:
+        want = {x: values[x] for e in frames.edges for x in e[:2]}
+        want = {x: np.unique(v) for x, v in want.items()}
+        start = {x: len(v) for x, v in want.items()}
+        for _ in range(CLOSURE_SWEEPS):
+            grew = False
+            for x, y, s, c in frames.edges:
+                if want[y].size:
+                    add = _new_values(want[x], np.clip(s * want[y] + c, lo[x], hi[x]), close[x])
+                    if add is not None:
+                        want[x] = np.union1d(want[x], add)
+                        grew = True
+            if not grew:
+                break
+        for x, v in want.items():
+            if len(v) > start[x]:
+                got = _new_values(np.sort(values[x]), v, close[x])
+                if got is not None:
+                    out[x] = got
+    return out
+
+
+def _not_near(
+    node: np.ndarray, values: np.ndarray, to: np.ndarray, t: np.ndarray, close: np.ndarray
+) -> np.ndarray:
+    """(len(t),) bool: candidate ``t`` of node ``to`` is farther than ``close[to]`` from
+    every value that node has (``values`` of ``node``)."""
+    both_node = np.concatenate([node, to])
+    both = np.concatenate([values, t])
+    cand = np.concatenate([np.zeros(len(values), bool), np.ones(len(t), bool)])
+    order = np.lexsort((both, both_node))
+    bn, bv, bc = both_node[order], both[order], cand[order]
+    idx = np.arange(len(bv))
+    prev = np.maximum.accumulate(np.where(bc, -1, idx))
+    nxt = np.minimum.accumulate(np.where(bc, len(bv), idx)[::-1])[::-1]
+    p, q = np.maximum(prev, 0), np.minimum(nxt, len(bv) - 1)
+    far_prev = (prev < 0) | (bn[p] != bn) | (bv - bv[p] > close[bn])
+    far_next = (nxt >= len(bv)) | (bn[q] != bn) | (bv[q] - bv > close[bn])
+    out = np.empty(len(bv), bool)
+    out[order] = bc & far_prev & far_next
+    return out[len(values) :]
+
+
+def _search_sides(
+    surfaces, pts, owner, bits, covered, side_lo, side_hi, seen, tol, have, lo, hi, close
+) -> dict[int, np.ndarray]:
+    """The parameters ``{node 4 i + k: values}`` of the new boundary points ``pts``
+    (p, 3) (of patch ``owner`` (p,), on its sides ``bits`` (p, 4)) that lie on side k
+    of another patch i and are not within ``close`` of a value it has (``have``),
+    except those the exact transfer brings (``covered``, see
+    :func:`_conform_boundaries`) and i's own vertices (``seen`` rows (x, y, z, i))."""
+    out: dict[int, np.ndarray] = {}
+    if not len(pts):
+        return out
+    inbox = _side_candidates(pts, owner, bits, covered, side_lo, side_hi)
+    i_all, k_all, q_all = np.nonzero(inbox)
+    if not i_all.size:
+        return out
+    own = seen.contains(np.column_stack([pts[q_all], i_all.astype(float)]))
+    i_all, k_all, q_all = i_all[~own], k_all[~own], q_all[~own]
+    x_all = 4 * i_all + k_all
+    for x in np.unique(x_all):
+        i, k = divmod(int(x), 4)
+        t = adaptive.boundary_side_params(surfaces[i], SIDES[k], pts[q_all[x_all == x]], tol)
+        if t.size:
+            add = _new_values(have[x], np.clip(t, lo[x], hi[x]), close[x])
+            if add is not None:
+                out[int(x)] = add
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _side_candidates(pts, owner, bits, covered, side_lo, side_hi):  # pragma: no cover - compiled
+    """(patches, 4, points) bool: point p lies in the box of side k of patch i, is not
+    i's own and not brought to (i, k) by the exact transfer (``covered[i, k, owner, m]``
+    for a side m of its owner that it is on, ``bits[p, m]``)."""
+    n, p = side_lo.shape[0], pts.shape[0]
+    out = np.zeros((n, 4, p), np.bool_)
+    for q in range(p):
+        x, y, z, j = pts[q, 0], pts[q, 1], pts[q, 2], owner[q]
+        for i in range(n):
+            if i == j:
+                continue
+            for k in range(4):
+                lo, hi = side_lo[i, k], side_hi[i, k]
+                if x < lo[0] or x > hi[0] or y < lo[1] or y > hi[1] or z < lo[2] or z > hi[2]:
+                    continue
+                brought = False
+                for m in range(4):
+                    if bits[q, m] and covered[i, k, j, m]:
+                        brought = True
+                out[i, k, q] = not brought
+    return out
 
 
 def _distance_to_sorted(x: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -509,14 +722,25 @@ def _side_param(params: np.ndarray, side: str) -> np.ndarray:
     return params[:, 1] if side[0] == "u" else params[:, 0]
 
 
-def parallel_map(fn: Callable[..., Any], args: list[tuple], threads: int) -> list[Any]:
-    """``[fn(*a) for a in args]``, on up to ``threads`` threads (the kernels release the GIL)."""
+def parallel_map(
+    fn: Callable[..., Any], args: list[tuple], threads: int, pool: Executor | None = None
+) -> list[Any]:
+    """``[fn(*a) for a in args]``, on up to ``threads`` threads (the kernels release the
+    GIL); on ``pool`` if given (one pool for all the rounds of a tessellation)."""
     if threads <= 1 or len(args) <= 1:
         return [fn(*a) for a in args]
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(max_workers=min(threads, len(args))) as pool:
+    if pool is not None:
         return list(pool.map(lambda a: fn(*a), args))
+    with ThreadPoolExecutor(max_workers=min(threads, len(args))) as own:
+        return list(own.map(lambda a: fn(*a), args))
+
+
+def thread_pool(threads: int, tasks: int) -> AbstractContextManager[Executor | None]:
+    """A pool of ``min(threads, tasks)`` threads for :func:`parallel_map`, or None (as a
+    context) when that is one thread."""
+    if min(threads, tasks) <= 1:
+        return nullcontext(None)
+    return ThreadPoolExecutor(max_workers=min(threads, tasks))
 
 
 def proof_threads(patches: int, threads: int) -> int:
