@@ -310,13 +310,10 @@ def shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tup
     keys: dict[bytes, list[tuple[int, str]]] = {}
     nets: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
     for i, s in enumerate(surfaces):
-        for side in SIDES:
-            net, iv = _side_net(s, side)
-            xyz = net[..., :3] / net[..., 3:]
-            if np.ptp(xyz.reshape(-1, 3), axis=0).max() == 0.0:
-                continue  # collapsed
-            net = np.ascontiguousarray(net)
-            nets[(i, side)] = (net, np.ascontiguousarray(iv))
+        for side, (net, iv, _, _, collapsed) in zip(SIDES, _side_geometry(s), strict=True):
+            if collapsed:
+                continue
+            nets[(i, side)] = (net, iv)
             keys.setdefault(net.tobytes() + iv.tobytes(), []).append((i, side))
     out: dict[tuple[int, str], list[tuple]] = {}
     for (i, side), (net, iv) in nets.items():
@@ -421,9 +418,9 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     lo = fixed[:, [2, 2, 0, 0]].ravel()
     hi = fixed[:, [3, 3, 1, 1]].ravel()
     close = np.repeat(1e-12 * np.maximum(fixed[:, 1] - fixed[:, 0], fixed[:, 3] - fixed[:, 2]), 4)
-    boxes = [[_side_box(s, side, tol) for side in SIDES] for s in surfaces]
-    side_lo = np.array([[b[0] for b in row] for row in boxes])  # (patches, 4, 3)
-    side_hi = np.array([[b[1] for b in row] for row in boxes])
+    geometry = [_side_geometry(s) for s in surfaces]
+    side_lo = np.array([[g[2] for g in row] for row in geometry]) - tol  # (patches, 4, 3)
+    side_hi = np.array([[g[3] for g in row] for row in geometry]) + tol
     # refits keep each patch's row direction: its lines (a u-line reaches both v-sides)
     lines = [(i, (0, 1) if results[i][1] else (2, 3)) for i in range(n)]
     frames = _side_frames(n, pairs, lines, close)
@@ -649,10 +646,10 @@ def _search_sides(
     out: dict[int, np.ndarray] = {}
     if not len(pts):
         return out
-    inbox = _side_candidates(pts, owner, bits, covered, side_lo, side_hi)
-    i_all, k_all, q_all = np.nonzero(inbox)
-    if not i_all.size:
+    triples = _side_candidates(pts, owner, bits, covered, side_lo, side_hi)
+    if not len(triples):
         return out
+    i_all, k_all, q_all = triples.T
     own = seen.contains(np.column_stack([pts[q_all], i_all.astype(float)]))
     i_all, k_all, q_all = i_all[~own], k_all[~own], q_all[~own]
     x_all = 4 * i_all + k_all
@@ -668,26 +665,40 @@ def _search_sides(
 
 @nb.njit(cache=True, nogil=True)
 def _side_candidates(pts, owner, bits, covered, side_lo, side_hi):  # pragma: no cover - compiled
-    """(patches, 4, points) bool: point p lies in the box of side k of patch i, is not
-    i's own and not brought to (i, k) by the exact transfer (``covered[i, k, owner, m]``
-    for a side m of its owner that it is on, ``bits[p, m]``)."""
-    n, p = side_lo.shape[0], pts.shape[0]
-    out = np.zeros((n, 4, p), np.bool_)
-    for q in range(p):
-        x, y, z, j = pts[q, 0], pts[q, 1], pts[q, 2], owner[q]
-        for i in range(n):
-            if i == j:
-                continue
-            for k in range(4):
-                lo, hi = side_lo[i, k], side_hi[i, k]
-                if x < lo[0] or x > hi[0] or y < lo[1] or y > hi[1] or z < lo[2] or z > hi[2]:
+    """(c, 3) int64 triples (i, k, p): point p lies in the box of side k of patch i, is
+    not i's own and not brought to (i, k) by the exact transfer (``covered[i, k, owner,
+    m]`` for a side m of its owner that it is on, ``bits[p, m]``); sorted by (i, k).
+    Each box looks only at the points in its x-range (binary search on the sorted x)."""
+    n = side_lo.shape[0]
+    order = np.argsort(pts[:, 0])
+    xs = pts[order, 0]
+    out = np.empty((64, 3), np.int64)
+    m = 0
+    for i in range(n):
+        for k in range(4):
+            lo, hi = side_lo[i, k], side_hi[i, k]
+            first = np.searchsorted(xs, lo[0], side="left")
+            last = np.searchsorted(xs, hi[0], side="right")
+            for r in range(first, last):
+                q = order[r]
+                j = owner[q]
+                if j == i or pts[q, 1] < lo[1] or pts[q, 1] > hi[1]:
+                    continue
+                if pts[q, 2] < lo[2] or pts[q, 2] > hi[2]:
                     continue
                 brought = False
-                for m in range(4):
-                    if bits[q, m] and covered[i, k, j, m]:
+                for side in range(4):
+                    if bits[q, side] and covered[i, k, j, side]:
                         brought = True
-                out[i, k, q] = not brought
-    return out
+                if brought:
+                    continue
+                if m == out.shape[0]:
+                    grown = np.empty((2 * m, 3), np.int64)
+                    grown[:m] = out
+                    out = grown
+                out[m, 0], out[m, 1], out[m, 2] = i, k, q
+                m += 1
+    return out[:m]
 
 
 def _distance_to_sorted(x: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -698,16 +709,34 @@ def _distance_to_sorted(x: np.ndarray, values: np.ndarray) -> np.ndarray:
     return np.minimum(np.abs(x - left), np.abs(x - right))
 
 
+def _side_geometry(s: NurbsSurface) -> list[tuple]:
+    """Per side (:data:`SIDES` order): its contiguous homogeneous Bezier nets and
+    intervals (:func:`_side_net`), the box of its control points (all of space if some
+    weight is not positive) and whether they all coincide (collapsed); kept on the
+    surface object (they depend on it only)."""
+    cached = s._cache.get("side_geometry")
+    if cached is None:
+        cached = []
+        for side in SIDES:
+            net, iv = _side_net(s, side)
+            net, iv = np.ascontiguousarray(net), np.ascontiguousarray(iv)
+            w = net[..., 3]
+            xyz = (net[..., :3] / w[..., None]).reshape(-1, 3)
+            lo, hi = xyz.min(0), xyz.max(0)
+            collapsed = bool(np.all(lo == hi))
+            if np.any(w <= 0):
+                lo, hi = np.full(3, -np.inf), np.full(3, np.inf)
+            cached.append((net, iv, lo, hi, collapsed))
+        s._cache["side_geometry"] = cached
+    return cached
+
+
 def _side_box(s: NurbsSurface, side: str, tol: float) -> tuple[np.ndarray, np.ndarray]:
     """A box containing boundary side ``side`` of ``s``, grown by ``tol``: the box of its
     Bezier control points (rational convex hull property; weights > 0), or all of
     space if some weight is not positive."""
-    net, _ = _side_net(s, side)
-    w = net[..., 3]
-    if np.any(w <= 0):
-        return np.full(3, -np.inf), np.full(3, np.inf)
-    xyz = (net[..., :3] / w[..., None]).reshape(-1, 3)
-    return xyz.min(0) - tol, xyz.max(0) + tol
+    _, _, lo, hi, _ = _side_geometry(s)[SIDES.index(side)]
+    return lo - tol, hi + tol
 
 
 def _on_side(s: NurbsSurface, params: np.ndarray, side: str) -> np.ndarray:

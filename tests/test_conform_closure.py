@@ -301,7 +301,10 @@ def test_side_candidates_match_the_broadcast_box_test():
     side_lo = rng.uniform(-1, 0.5, (n, 4, 3))
     side_hi = side_lo + rng.uniform(0, 1.5, (n, 4, 3))
     side_lo[0, 1], side_hi[0, 1] = -np.inf, np.inf  # a side with a non-positive weight
-    got = api._side_candidates(pts, owner, bits, covered, side_lo, side_hi)
+    triples = api._side_candidates(pts, owner, bits, covered, side_lo, side_hi)
+    got = np.zeros((n, 4, p), bool)
+    got[tuple(triples.T)] = True
+    assert len(np.unique(triples, axis=0)) == len(triples)  # each once
     inbox = np.all(
         (pts[None, None] >= side_lo[:, :, None]) & (pts[None, None] <= side_hi[:, :, None]), axis=3
     )
