@@ -716,19 +716,48 @@ def _side_geometry(s: NurbsSurface) -> list[tuple]:
     surface object (they depend on it only)."""
     cached = s._cache.get("side_geometry")
     if cached is None:
+        lo, hi, collapsed = _side_boxes(adaptive.surface_patches(s).nets)
         cached = []
-        for side in SIDES:
+        for k, side in enumerate(SIDES):
             net, iv = _side_net(s, side)
-            net, iv = np.ascontiguousarray(net), np.ascontiguousarray(iv)
-            w = net[..., 3]
-            xyz = (net[..., :3] / w[..., None]).reshape(-1, 3)
-            lo, hi = xyz.min(0), xyz.max(0)
-            collapsed = bool(np.all(lo == hi))
-            if np.any(w <= 0):
-                lo, hi = np.full(3, -np.inf), np.full(3, np.inf)
-            cached.append((net, iv, lo, hi, collapsed))
+            cached.append(
+                (np.ascontiguousarray(net), np.ascontiguousarray(iv), lo[k], hi[k], collapsed[k])
+            )
         s._cache["side_geometry"] = cached
     return cached
+
+
+@nb.njit(cache=True, nogil=True)
+def _side_boxes(nets):  # pragma: no cover - compiled
+    """Boxes (4, 3) lo, hi of the control points of the four boundary sides (SIDES
+    order) of Bezier nets (s_u, s_v, p + 1, q + 1, 4), all of space where a weight is
+    not positive, and (4,) whether each side's control points all coincide."""
+    su, sv, pu, pv = nets.shape[0], nets.shape[1], nets.shape[2], nets.shape[3]
+    lo = np.full((4, 3), np.inf)
+    hi = np.full((4, 3), -np.inf)
+    bad = np.zeros(4, np.bool_)
+    for k in range(4):
+        count = sv * pv if k < 2 else su * pu
+        for c in range(count):
+            if k < 2:  # u0 / u1: the first / last row of the first / last patch row
+                a, b = (0, 0) if k == 0 else (su - 1, pu - 1)
+                w = nets[a, c // pv, b, c % pv]
+            else:  # v0 / v1: the first / last column of the first / last patch column
+                a, b = (0, 0) if k == 2 else (sv - 1, pv - 1)
+                w = nets[c // pu, a, c % pu, b]
+            if w[3] <= 0:
+                bad[k] = True
+            for d in range(3):
+                x = w[d] / w[3]
+                lo[k, d] = min(lo[k, d], x)
+                hi[k, d] = max(hi[k, d], x)
+    collapsed = np.zeros(4, np.bool_)
+    for k in range(4):
+        collapsed[k] = lo[k, 0] == hi[k, 0] and lo[k, 1] == hi[k, 1] and lo[k, 2] == hi[k, 2]
+        if bad[k]:
+            lo[k, :] = -np.inf
+            hi[k, :] = np.inf
+    return lo, hi, collapsed
 
 
 def _side_box(s: NurbsSurface, side: str, tol: float) -> tuple[np.ndarray, np.ndarray]:

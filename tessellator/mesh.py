@@ -131,17 +131,23 @@ def weld(
     idx = np.arange(n) if candidates is None else np.nonzero(candidates)[0]
     pairs = cKDTree(vertices[idx]).query_pairs(tol, output_type="ndarray")
     if pairs.size:
-        a, b = idx[pairs[:, 0]], idx[pairs[:, 1]]
-        graph = sp.coo_matrix((np.ones(a.size), (a, b)), shape=(n, n))
+        # groups among the candidates only (the others are their own group)
+        m = idx.size
+        graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(m, m))
         _, label = connected_components(graph, directed=False)
-        # representative = smallest index in each group, keeps vertex order stable
-        rep = np.full(label.max() + 1, n)
-        np.minimum.at(rep, label, np.arange(n))
-        keep = rep[label] == np.arange(n)
+        # representative = smallest index in each group (idx ascends: the first member),
+        # keeps vertex order stable
+        _, first = np.unique(label, return_index=True)
+        rep = np.arange(n)
+        rep[idx] = idx[first[label]]
+        keep = rep == np.arange(n)
         new_index = np.cumsum(keep) - 1
-        remap = new_index[rep[label]]
-        summed = np.zeros((keep.sum(), 3))
-        np.add.at(summed, remap, normals)
+        remap = new_index[rep]
+        # the members' normals summed in index order (as np.add.at would)
+        count = int(keep.sum())
+        summed = np.column_stack(
+            [np.bincount(remap, weights=normals[:, c], minlength=count) for c in range(3)]
+        )
         length = np.linalg.norm(summed, axis=1, keepdims=True)
         merged_normals = np.where(length > 1e-12, summed / np.maximum(length, 1e-300), 0.0)
         vertices, normals, faces = vertices[keep], merged_normals, remap[faces]

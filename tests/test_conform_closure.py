@@ -312,3 +312,28 @@ def test_side_candidates_match_the_broadcast_box_test():
     inbox &= ~np.any(covered[:, :, owner, :] & bits[None, None], axis=3)
     np.testing.assert_array_equal(got, inbox)
     assert got.any() and not got.all()
+
+
+def _numpy_side_box(s, side):
+    net, _ = api._side_net(s, side)
+    w = net[..., 3]
+    xyz = (net[..., :3] / w[..., None]).reshape(-1, 3)
+    lo, hi = xyz.min(0), xyz.max(0)
+    if np.any(w <= 0):
+        lo, hi = np.full(3, -np.inf), np.full(3, np.inf)
+    return lo, hi, bool(np.ptp(xyz, axis=0).max() == 0.0)
+
+
+def test_side_boxes_match_numpy_on_rational_split_and_pole_surfaces():
+    shapes = FREEFORM_SHAPES["patches32"]() + list(split_surface(sphere(), 0.5, "v"))
+    shapes += [FREEFORM_SHAPES[k]() for k in ("bicubic", "rational53", "unclamped")]
+    collapsed = 0
+    for s in shapes:
+        for k, side in enumerate(SIDES):
+            lo, hi, flat = _numpy_side_box(s, side)
+            _, _, got_lo, got_hi, got_flat = api._side_geometry(s)[k]
+            np.testing.assert_array_equal(got_lo, lo)
+            np.testing.assert_array_equal(got_hi, hi)
+            assert got_flat == flat
+            collapsed += flat
+    assert collapsed >= 8  # the poles of patches32's end rings and the sphere's
