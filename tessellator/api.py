@@ -202,8 +202,8 @@ def _adaptive_mesh(
             # every other value first, then all: the first refit refines the rows next to
             # a side for half its new vertices before the rest arrive (all at once zips a
             # dense boundary row to a sparse one and ends with more triangles: patches32
-            # at eps 0.01 has 1.4 % fewer this way; the conformity closes a side's whole
-            # set in one round, where rounds used to bring it in steps)
+            # has 4,676 at eps 0.01 this way, 4,792 all at once, 4,740 with the previous
+            # round-by-round conformity; it costs about 10 % more time than all at once)
             if STAGED_REFIT and any(len(v) > 1 for v in forced.values()):
                 half = {k: v[::2] for k, v in forced.items()}
                 previous = adaptive.with_forced(
