@@ -765,6 +765,12 @@ def test_full_queue_gives_503_with_retry_after_while_healthz_keeps_answering(gat
     assert slow.status_code == 200
 
 
+def _running_on(service, pid: int) -> bool:
+    """Whether worker ``pid`` has a job id in its slot (pairs of pid, job id)."""
+    values = list(service.pool._slots[:])
+    return any(values[i] == pid and values[i + 1] for i in range(0, len(values), 2))
+
+
 def test_a_worker_that_dies_gives_422_and_the_pool_recovers(gated_app, gate):
     gate.unlink(missing_ok=True)
     service = gated_app.state.service
@@ -775,6 +781,9 @@ def test_a_worker_that_dies_gives_422_and_the_pool_recovers(gated_app, gate):
         async with client(gated_app) as c:
             doomed = asyncio.create_task(post(c, sphere_request(0.0033)))
             await wait_until(lambda: service.pool.admitted == 1, "the job to be admitted")
+            # Kill only once the worker runs the job (its slot holds a job id): a worker
+            # killed before it picks the job up rightly leaves the job innocent and retried.
+            await wait_until(lambda: _running_on(service, worker_pid), "the worker to start it")
             os.kill(worker_pid, signal.SIGKILL)
             died = await doomed
             gate.touch()
