@@ -56,6 +56,7 @@ the interpolation error of the placement's row triangle instead
 (:func:`row_offset_sign`): the same +-1 on bowls and cylinders, but about -+1/3 on a
 symmetric saddle, signed by the curvature along the row (the row edge's sag dominates),
 where the formula above gives 0; on the torus's inner half it even flips the side.
+On saddles it is scaled by :data:`SADDLE_BOOST` (the vertices take the whole centre).
 
 Placement for the wider band (:mod:`tessellator.adaptive` calls these for two-sided
 meshes only; none of it is part of the certificate, every piece is proven as before):
@@ -379,6 +380,8 @@ def context_offset_sign(ctx, stretch: float) -> np.ndarray:
     kmax = np.maximum(np.abs(ctx.k1), np.abs(ctx.k2))
     defined = ctx._ok
     sigma = np.where(defined, row_offset_sign(k_row, k_across, kmax, stretch), 0.0)
+    saddle = defined & (ctx.k1 * ctx.k2 < 0)
+    sigma = np.where(saddle, np.clip(SADDLE_BOOST * sigma, -1.0, 1.0), sigma)
     _fill_collapsed(sigma, defined)
     _fill_collapsed(sigma.T, defined.T)
     return sigma
@@ -387,6 +390,23 @@ def context_offset_sign(ctx, stretch: float) -> np.ndarray:
 #: offset side from the row-triangle error model (:func:`row_offset_sign`) instead of the
 #: principal curvatures alone (:func:`offset_sign`)
 ROW_MODEL = True
+
+#: on saddles (``k1 k2 < 0``) the row-model sigma is multiplied by this (then clipped to
+#: [-1, 1]): ``1 / 0.65`` makes the 0.65-offset candidates move a saddle vertex by the
+#: whole centre of its row triangle's error range (``eps / 3`` on a symmetric saddle)
+#: instead of 0.65 of it. The offset fraction below 1 leaves the proof room where the
+#: offset is near eps (every bound is >= the offset); on a saddle the offset is at most
+#: about a third of eps, far from that limit. Theory (constant Hessian, lattice of
+#: congruent triangles, band [-eps, eps] shared by a constant offset): on a symmetric
+#: saddle the equilateral row triangle with an edge along a principal direction has area
+#: 4.62 eps / sqrt(|K|) when the offset is the full centre, 4.14 at 0.65 of it, 3.46 at
+#: none (error range [-3/8, 3/16] R^2 |k|, see :func:`row_offset_sign`); 4.62 is also the
+#: best over all triangle shapes (the inscribed optimum is 4.47, so on a saddle the band
+#: buys at most 3 % over the best inscribed mesh); rows along an asymptotic direction
+#: reach only 4.0. Measured (``mmt bench tessellate``, torus, eps 0.02 / 0.01 / 0.005):
+#: 608 -> 576, 1,152 -> 1,104, 2,160 -> 2,144 triangles; sphere, bullet and hourglass
+#: unchanged; boosts 1.3 / 1.75 / 2.0 were worse on some rows.
+SADDLE_BOOST = 1.0 / 0.65
 
 
 #: default share of eps a parameter line's in-plane bulge may take (0: no limit;
