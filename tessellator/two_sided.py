@@ -77,6 +77,9 @@ meshes only; none of it is part of the certificate, every piece is proven as bef
   directions are built and the smallest certified mesh is kept
   (:data:`BOTH_DIRECTIONS`): the refinement after the first proofs reacts to these
   erratically;
+* :func:`cap_offsets_by_local_sag`: where the triangles stay far smaller than the
+  curvature allows (nearly flat caps, squeezed rows) the offset is cut to the centre of
+  the local sag, estimated from the placed rows (an offset only adds error there);
 * :func:`share_at_poles` and :func:`has_poor_triangles`: rows running into a pole give
   every copy of it one position, and a candidate with collinear triangles (rows zipped
   into a flat pole) or angles below :data:`MIN_ANGLE_DEG` is kept only if no other is
@@ -220,7 +223,12 @@ def share_at_poles(
     the first (or last) point of every row is the same surface point; its normal is
     taken at a parameter nudged off the pole (:func:`tessellator.bezier_eval.patch_normals`),
     which differs from row to row by about 1e-7, so the moved copies would not weld.
+    First (with :data:`SAG_CAP`) every offset is capped by the local sag
+    (:func:`cap_offsets_by_local_sag`): this is the one hook that sees the placed rows'
+    offsets before they are applied.
     """
+    if SAG_CAP:
+        cap_offsets_by_local_sag(points, normals, delta, offsets, scale)
     for ends in (offsets[:-1], offsets[1:] - 1):
         if len(ends) > 1 and np.ptp(points[ends], axis=0).max() <= 1e-12 * scale:
             normals[ends] = normals[ends[0]]
@@ -519,3 +527,123 @@ def limit_by_twist(density_v, u_lines, k, t, ctx, eps: float, share: float):
     gaps = np.diff(u_lines)
     du = np.maximum(np.concatenate([[gaps[0]], gaps]), np.concatenate([gaps, [gaps[-1]]]))
     return np.maximum(density_v, m_row * du[:, None] / (8.0 * share * eps))
+
+
+#: vertex offsets capped by the centre of the local row triangle's error
+#: (:func:`cap_offsets_by_local_sag`, called through :func:`share_at_poles`). Measured
+#: (``mmt bench tessellate``, eps 0.05 ... 0.002): hourglass 1,456 -> 1,328 and 6,480 ->
+#: 6,000 triangles at eps 0.01 / 0.002, torus 256 -> 216 and 1,104 -> 1,080 at 0.05 /
+#: 0.01, bullet 2,328 -> 2,272 at 0.002, a few rows up by 1-5 %; the sphere unchanged
+SAG_CAP = True
+#: the cap is this times the estimated centre: the estimate only sees the row neighbours
+#: and the nearest points of the neighbouring rows (1.0 lost the sphere's 112 at eps 0.05:
+#: 144; 1.5 lost the hourglass at eps 0.002: 7,664)
+SAG_CAP_SCALE = 1.25
+
+
+@lru_cache(maxsize=1)
+def _row_triangle_parts(n: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """Interpolation errors of ``X^2 / 2`` and ``Y^2 / 2`` over the row triangle with base
+    (-1/2, 0)-(1/2, 0) and apex (0, 1), at barycentric lattice points; (m,) each. Over the
+    triangle of base h and height w the error of ``(A X^2 + B Y^2) / 2`` is
+    ``A h^2 e_x + B w^2 e_y``."""
+    g = np.arange(n + 1) / n
+    bary = np.array([(a, b, 1 - a - b) for a in g for b in g if a + b <= 1 + 1e-12])
+    corners = np.array([[-0.5, 0.0], [0.5, 0.0], [0.0, 1.0]])
+    p = bary @ corners
+    return (
+        p[:, 0] ** 2 / 2 - bary @ (corners[:, 0] ** 2 / 2),
+        p[:, 1] ** 2 / 2 - bary @ (corners[:, 1] ** 2 / 2),
+    )
+
+
+def cap_offsets_by_local_sag(
+    points: np.ndarray, normals: np.ndarray, delta: np.ndarray, offsets: np.ndarray, scale: float
+) -> None:
+    """Cap each vertex offset by the centre of the error of the row triangles around it,
+    in place.
+
+    points : (n, 3) surface points of the row vertices (before the offset); normals :
+    (n, 3); delta : (n,) signed offsets along the normals; offsets : (rows + 1,) start of
+    each row in them.
+
+    ``delta = OFFSET eps sigma`` assumes the triangles are as large as the curvature
+    allows (sag about eps). Where something else keeps them smaller (nearly flat end caps,
+    rows squeezed by the stretch limit, the geodesic or twist limits, gradation) the sag is
+    far below eps, and an offset of 0.65 eps only adds error: every bound is at least the
+    offset. Here the surface's height over each vertex's tangent plane at its row
+    neighbours (``n . (Q - P)``, which is ``k_row h^2 / 2`` to second order) and at the
+    nearest points of the neighbouring rows (less the row curvature's share
+    ``k_row dx^2 / 2`` of their offset dx along the row) gives the row triangle's curvature
+    terms ``A h^2`` and ``B w^2`` (:func:`_row_triangle_parts`), hence the centre c of its
+    interpolation error (the best offset for it). |delta| is capped at
+    :data:`SAG_CAP_SCALE` |c| where c lies on the side of delta, at 0 where it lies on
+    the other side, except on a local saddle (``A h^2`` and ``B w^2`` of opposite signs):
+    there the row model decides and delta is left alone. A pole sees one direction only
+    (its neighbours are copies of it along a collapsed row, or across rows running into
+    it): the surface is taken as curved alike both ways there, and a row of copies gets
+    the smallest cap of its copies. Placement only: every piece is proven for the offsets
+    it ends up with.
+    """
+    from scipy.spatial import cKDTree
+
+    rows = len(offsets) - 1
+    if rows < 2:
+        return
+    e_x, e_y = _row_triangle_parts()
+    along = np.zeros(len(points))
+    across = np.zeros(len(points))
+    trees = []
+    for r in range(rows):
+        p = points[offsets[r] : offsets[r + 1]]
+        trees.append(cKDTree(p) if len(p) else None)
+    for r in range(rows):
+        a, b = offsets[r], offsets[r + 1]
+        p, n = points[a:b], normals[a:b]
+        tangent = np.zeros_like(p)
+        spacing = np.zeros(b - a)
+        if b - a >= 2:
+            d = p[1:] - p[:-1]
+            step = np.linalg.norm(d, axis=1)
+            h, cnt = np.zeros(b - a), np.zeros(b - a)
+            h[:-1] += np.einsum("ij,ij->i", d, n[:-1])  # heights of the row neighbours
+            h[1:] += np.einsum("ij,ij->i", -d, n[1:])
+            cnt[:-1] += 1
+            cnt[1:] += 1
+            along[a:b] = h / cnt
+            spacing[:-1] += step
+            spacing[1:] += step
+            spacing /= cnt
+            tangent[:-1] += d
+            tangent[1:] += d
+            tangent /= np.maximum(np.linalg.norm(tangent, axis=1), 1e-300)[:, None]
+        hs, cnt = np.zeros(b - a), np.zeros(b - a)
+        for q in (r - 1, r + 1):
+            if 0 <= q < rows and trees[q] is not None:
+                _, j = trees[q].query(p)
+                d = points[offsets[q] + j] - p
+                # the neighbour's height less the row curvature's share of it (it sits
+                # dx along the row as well as across: a staggered row's nearest point)
+                dx = np.einsum("ij,ij->i", d, tangent)
+                share = np.where(spacing > 0, (dx / np.where(spacing > 0, spacing, 1.0)) ** 2, 0)
+                # a copy of the same point (rows running into a pole) tells nothing
+                real = np.linalg.norm(d, axis=1) > 1e-12 * scale
+                hs += np.where(real, np.einsum("ij,ij->i", d, n) - along[a:b] * share, 0.0)
+                cnt += real
+        # a pole (a row of copies, or a row end next to copies only) sees one direction
+        # only: take the surface as curved alike both ways there
+        across[a:b] = np.where(cnt > 0, hs / np.maximum(cnt, 1), along[a:b])
+        along[a:b] = np.where(spacing > 1e-12 * scale, along[a:b], across[a:b])
+    err = (2 * along)[:, None] * e_x[None, :] + (2 * across)[:, None] * e_y[None, :]
+    centre = (err.max(axis=1) + err.min(axis=1)) / 2
+    # a local saddle whose centre the estimate puts on the other side keeps its offset
+    # (the row model picks a saddle's side from the row's own curvature); elsewhere the
+    # other side means no offset (a bowl's sign cannot be wrong by more than noise)
+    opposite = np.sign(centre) * np.sign(delta) < 0
+    saddle = along * across < 0
+    cap = np.where(opposite, np.where(saddle, np.inf, 0.0), SAG_CAP_SCALE * np.abs(centre))
+    for r in range(rows):  # a pole row: one offset for every copy
+        a, b = offsets[r], offsets[r + 1]
+        if b - a > 1 and np.ptp(points[a:b], axis=0).max() <= 1e-12 * scale:
+            cap[a:b] = cap[a:b].min()
+    np.copyto(delta, np.sign(delta) * np.minimum(np.abs(delta), cap))

@@ -37,9 +37,11 @@ def test_study_shapes_two_sided_measured_within_bound_within_eps(name, eps):
     assert report.hausdorff <= bound <= eps
     # both halves of the Hausdorff distance are measured and covered
     assert report.surface_to_mesh.max <= bound and report.mesh_to_surface.max <= bound
-    # the vertices really are off the surface (else this would test the inscribed mesh)
+    # the vertices really are off the surface (else this would test the inscribed mesh);
+    # the local sag cap keeps each offset within 1.25x its row triangle's error centre
+    # (the hourglass's largest at eps 0.05: 0.49 eps)
     off = _distance_to_surface(s, mesh.vertices[:: max(1, len(mesh.vertices) // 300)])
-    assert off.max() >= 0.5 * eps
+    assert off.max() >= 0.4 * eps
     tm = mesh.to_trimesh()
     assert tm.is_watertight and tm.is_winding_consistent
     assert tm.euler_number == (0 if name == "torus" else 2)

@@ -105,9 +105,11 @@ def test_saddle_meshes_within_eps_by_dense_sampling_and_closed(name, eps):
     assert _distance_to_revolved_profile(s, pts).max() <= bound + 1e-6
     assert measure(s, mesh, samples=3000, grid=80).hausdorff <= bound
     assert _edges_used_twice(mesh.faces)
-    # the saddle vertices really sit off the surface on the side the model chose
-    far = _inner_offsets(s, mesh)
-    assert far.size and np.median(np.abs(far)) >= 0.2 * eps
+    # the saddle vertices really sit off the surface (the row-triangle centre, at most
+    # eps / 3; less where the local sag cap cuts it: the hourglass's squeezed meridians)
+    far = np.abs(_inner_offsets(s, mesh))
+    assert far.size and far.max() >= 0.25 * eps
+    assert far.max() <= eps / 3 * 1.05
 
 
 def _distance_to_revolved_profile(s, pts: np.ndarray) -> np.ndarray:
@@ -165,3 +167,94 @@ def test_saddle_offsets_follow_the_row_model_side():
     n = normals(s, uv[inner, 0], uv[inner, 1])
     delta = np.einsum("ij,ij->i", rm.vertices[inner] - foot, n)
     np.testing.assert_allclose(delta, -eps / 3, rtol=0.05)
+
+
+# --- offsets capped by the local sag (two_sided.cap_offsets_by_local_sag) ---
+
+
+def _paraboloid_rows(k_x: float, k_y: float, h: float, w: float, rows: int = 5, pts: int = 9):
+    """Staggered rows on z = (k_x x^2 + k_y y^2) / 2 around the origin: row r at y = r w,
+    points h apart along x, odd rows shifted by h / 2; exact unit normals."""
+    out, starts = [], [0]
+    for r in range(rows):
+        x = (np.arange(pts) - pts // 2) * h + (h / 2 if r % 2 else 0.0)
+        y = np.full_like(x, (r - rows // 2) * w)
+        out.append(np.column_stack([x, y, (k_x * x**2 + k_y * y**2) / 2]))
+        starts.append(starts[-1] + pts)
+    p = np.concatenate(out)
+    n = np.column_stack([-k_x * p[:, 0], -k_y * p[:, 1], np.ones(len(p))])
+    return p, n / np.linalg.norm(n, axis=1)[:, None], np.array(starts)
+
+
+def _centre_by_sampling(k_x, k_y, h, w):
+    """Centre of ``S - I S`` over the row triangle (-h/2, 0), (h/2, 0), (0, w) of the
+    quadratic, by dense random sampling (independent of the module's lattice)."""
+    rng = np.random.default_rng(5)
+    lam = rng.dirichlet(np.ones(3), 200_000)
+    c = np.array([[-h / 2, 0], [h / 2, 0], [0, w]])
+    p = lam @ c
+
+    def q(z):
+        return (k_x * z[:, 0] ** 2 + k_y * z[:, 1] ** 2) / 2
+
+    e = q(p) - lam @ q(c)
+    return (e.min() + e.max()) / 2
+
+
+def test_offset_cap_is_the_local_row_triangle_centre_on_a_bowl():
+    """A bowl z = (x^2 + y^2) / 2 with rows 0.2 apart: the centre of a row triangle's error
+    is about -0.0031 (below the chord plane); an initial offset of -0.65 eps with eps 0.05
+    is cut to SAG_CAP_SCALE times that centre at the middle vertex; eps 0.001 (offset
+    smaller than the centre) is left alone."""
+    h, w = 0.2, 0.2 * np.sqrt(3) / 2
+    p, n, starts = _paraboloid_rows(1.0, 1.0, h, w)
+    centre = _centre_by_sampling(1.0, 1.0, h, w)
+    mid = starts[2] + 4  # the middle vertex (at the apex of the bowl)
+    for eps, want in ((0.05, two_sided.SAG_CAP_SCALE * centre), (0.001, -0.65 * 0.001)):
+        delta = np.full(len(p), -0.65 * eps)
+        two_sided.cap_offsets_by_local_sag(p, n, delta, starts, 1.0)
+        assert delta[mid] == pytest.approx(want, rel=0.03)
+        assert np.all(delta <= 0) and np.all(delta >= -0.65 * eps)
+
+
+def test_offset_cap_zeroes_offsets_on_a_plane_and_keeps_saddle_sides():
+    """Flat rows: no sag, so every offset goes to 0 (it could only add error). A saddle
+    whose row-model side disagrees with the local centre keeps its offset."""
+    p, n, starts = _paraboloid_rows(0.0, 0.0, 0.2, 0.17)
+    delta = np.full(len(p), 0.01)
+    two_sided.cap_offsets_by_local_sag(p, n, delta, starts, 1.0)
+    np.testing.assert_array_equal(delta, 0.0)
+    p, n, starts = _paraboloid_rows(2.0, -2.0, 0.2, 0.17)  # row curvature +2: centre < 0
+    delta = np.full(len(p), 0.003)  # the other side: left alone
+    two_sided.cap_offsets_by_local_sag(p, n, delta, starts, 1.0)
+    np.testing.assert_array_equal(delta, 0.003)
+
+
+def test_offset_cap_gives_every_pole_copy_one_offset():
+    """A row of copies of one point (a pole) next to ordinary rows: whatever the cap, all
+    copies keep one offset (else the welded mesh would open at the pole), and the pole,
+    which sees the bowl in one direction only, is not cut to nothing."""
+    p, n, starts = _paraboloid_rows(1.0, 1.0, 0.2, 0.17, rows=3)
+    p[: starts[1]] = p[0]
+    # normals taken just off the pole differ by about 1e-7 from copy to copy
+    rng = np.random.default_rng(2)
+    n[: starts[1]] = n[0] + rng.normal(0, 1e-7, (starts[1], 3))
+    delta = np.full(len(p), -0.03)
+    two_sided.cap_offsets_by_local_sag(p, n, delta, starts, 1.0)
+    assert np.ptp(delta[: starts[1]]) == 0.0
+    assert delta[0] <= -0.003
+
+
+def test_hourglass_caps_get_small_offsets_and_stay_certified():
+    """The hourglass's nearly flat end caps: the cap cuts their vertices' offsets far below
+    the 0.65 eps the curvature sign alone would give; the mesh stays certified, within
+    its bound by the meter, and closed."""
+    s = STUDY_SHAPES["hourglass"]()
+    eps = 0.01
+    mesh = tessellate(s, eps, two_sided=True)
+    assert mesh.stats["certified"] and mesh.stats["error_bound"] <= eps
+    assert measure(s, mesh, samples=3000, grid=80).hausdorff <= mesh.stats["error_bound"]
+    assert _edges_used_twice(mesh.faces)
+    near_top = mesh.vertices[:, 2] >= 0.995  # the cap z > 0.995 (radius < ~0.45)
+    r = _distance_to_revolved_profile(s, mesh.vertices[near_top])
+    assert near_top.sum() >= 5 and np.median(r) <= 0.2 * eps
