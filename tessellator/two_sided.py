@@ -458,12 +458,18 @@ def limit_by_geodesic_curvature(h_u, h_v, ctx, eps: float, share: float = GEODES
 #: the best 4 of 16 combinations (offset {0.5, 0.65, 0.8} x share {0, 0.5} x grow, and
 #: twist for share 0.5) on the study's four shapes at eps 0.05, 0.02, 0.01, 0.005, 0.002
 #: (geometric mean of triangles / one-sided adaptive: 0.634; best single one 0.701): fitted
-#: to the shapes the goal is stated on.
+#: to the shapes the goal is stated on. With the local sag cap (:data:`SAG_CAP`: an offset
+#: never exceeds 1.25x its row triangle's error centre) larger nominal offsets pay off
+#: where the triangles are as large as the curvature allows; re-chosen then among about
+#: 30 four-candidate sets (offsets 0.5 ... 1.0, shares 0 / 0.25 / 0.5, twist) on the same
+#: shapes and eps (``mmt bench tessellate``; rows with >= 35 % fewer triangles than
+#: one-sided adaptive on the torus, bullet and hourglass: 6 -> 8 of 15, the sphere's
+#: 1.07-1.20x the inscribed bound kept): again fitted to those shapes.
 CANDIDATES = (
-    (0.5, 0.0, True, False),
+    (0.9, 0.0, True, False),
     (0.65, 0.0, True, False),
-    (0.65, 0.5, True, False),
-    (0.65, 0.5, True, True),
+    (0.5, 0.5, True, False),
+    (0.8, 0.5, True, True),
 )
 #: a growing calibration acts only below this ratio (close to 1 it would only add noise)
 GROW_BELOW = 0.98

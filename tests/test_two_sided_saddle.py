@@ -105,11 +105,12 @@ def test_saddle_meshes_within_eps_by_dense_sampling_and_closed(name, eps):
     assert _distance_to_revolved_profile(s, pts).max() <= bound + 1e-6
     assert measure(s, mesh, samples=3000, grid=80).hausdorff <= bound
     assert _edges_used_twice(mesh.faces)
-    # the saddle vertices really sit off the surface (the row-triangle centre, at most
-    # eps / 3; less where the local sag cap cuts it: the hourglass's squeezed meridians)
+    # the saddle vertices really sit off the surface (offset eps sigma, |sigma| about
+    # SADDLE_BOOST / 3 on a symmetric saddle; less where the local sag cap cuts it: the
+    # hourglass's squeezed meridians), never by more than the largest offset fraction
     far = np.abs(_inner_offsets(s, mesh))
     assert far.size and far.max() >= 0.25 * eps
-    assert far.max() <= eps / 3 * 1.05
+    assert far.max() <= max(c[0] for c in two_sided.CANDIDATES) * eps * (1 + 1e-6)
 
 
 def _distance_to_revolved_profile(s, pts: np.ndarray) -> np.ndarray:
