@@ -563,6 +563,24 @@ def _row_triangle_parts(n: int = 12) -> tuple[np.ndarray, np.ndarray]:
     )
 
 
+@lru_cache(maxsize=1)
+def _centre_table(samples: int = 1441) -> tuple[np.ndarray, np.ndarray]:
+    """Centre of ``cos(t) e_x + sin(t) e_y`` over the row triangle (:func:`_row_triangle_parts`)
+    at ``samples`` angles t in [-pi, pi]; ``(t, centre)``, each (samples,)."""
+    e_x, e_y = _row_triangle_parts()
+    t = np.linspace(-np.pi, np.pi, samples)
+    err = np.cos(t)[:, None] * e_x[None, :] + np.sin(t)[:, None] * e_y[None, :]
+    return t, (err.max(axis=1) + err.min(axis=1)) / 2
+
+
+def _row_triangle_centre(a_h2: np.ndarray, b_w2: np.ndarray) -> np.ndarray:
+    """Centre of ``a_h2 e_x + b_w2 e_y`` over the row triangle, elementwise (n,): it is
+    homogeneous of degree 1 in (a_h2, b_w2), so ``r c(t)`` with polar coordinates (r, t)
+    of the pair and c tabulated (:func:`_centre_table`, linear between 0.25 degree steps)."""
+    t, c = _centre_table()
+    return np.hypot(a_h2, b_w2) * np.interp(np.arctan2(b_w2, a_h2), t, c)
+
+
 def cap_offsets_by_local_sag(
     points: np.ndarray, normals: np.ndarray, delta: np.ndarray, offsets: np.ndarray, scale: float
 ) -> None:
@@ -591,65 +609,71 @@ def cap_offsets_by_local_sag(
     the smallest cap of its copies. Placement only: every piece is proven for the offsets
     it ends up with.
     """
-    from scipy.spatial import cKDTree
-
     rows = len(offsets) - 1
-    if rows < 2:
+    if rows < 2 or len(points) == 0:
         return
-    e_x, e_y = _row_triangle_parts()
-    along = np.zeros(len(points))
-    across = np.zeros(len(points))
-    trees = []
-    for r in range(rows):
-        p = points[offsets[r] : offsets[r + 1]]
-        trees.append(cKDTree(p) if len(p) else None)
-    for r in range(rows):
-        a, b = offsets[r], offsets[r + 1]
-        p, n = points[a:b], normals[a:b]
-        tangent = np.zeros_like(p)
-        spacing = np.zeros(b - a)
-        if b - a >= 2:
-            d = p[1:] - p[:-1]
-            step = np.linalg.norm(d, axis=1)
-            h, cnt = np.zeros(b - a), np.zeros(b - a)
-            h[:-1] += np.einsum("ij,ij->i", d, n[:-1])  # heights of the row neighbours
-            h[1:] += np.einsum("ij,ij->i", -d, n[1:])
-            cnt[:-1] += 1
-            cnt[1:] += 1
-            along[a:b] = h / cnt
-            spacing[:-1] += step
-            spacing[1:] += step
-            spacing /= cnt
-            tangent[:-1] += d
-            tangent[1:] += d
-            tangent /= np.maximum(np.linalg.norm(tangent, axis=1), 1e-300)[:, None]
-        hs, cnt = np.zeros(b - a), np.zeros(b - a)
-        for q in (r - 1, r + 1):
-            if 0 <= q < rows and trees[q] is not None:
-                _, j = trees[q].query(p)
-                d = points[offsets[q] + j] - p
-                # the neighbour's height less the row curvature's share of it (it sits
-                # dx along the row as well as across: a staggered row's nearest point)
-                dx = np.einsum("ij,ij->i", d, tangent)
-                share = np.where(spacing > 0, (dx / np.where(spacing > 0, spacing, 1.0)) ** 2, 0)
-                # a copy of the same point (rows running into a pole) tells nothing
-                real = np.linalg.norm(d, axis=1) > 1e-12 * scale
-                hs += np.where(real, np.einsum("ij,ij->i", d, n) - along[a:b] * share, 0.0)
-                cnt += real
-        # a pole (a row of copies, or a row end next to copies only) sees one direction
-        # only: take the surface as curved alike both ways there
-        across[a:b] = np.where(cnt > 0, hs / np.maximum(cnt, 1), along[a:b])
-        along[a:b] = np.where(spacing > 1e-12 * scale, along[a:b], across[a:b])
-    err = (2 * along)[:, None] * e_x[None, :] + (2 * across)[:, None] * e_y[None, :]
-    centre = (err.max(axis=1) + err.min(axis=1)) / 2
+    m = len(points)
+    row = np.repeat(np.arange(rows), np.diff(offsets))
+    # row neighbours: the next point of the same row (heights over each one's tangent plane)
+    d = points[1:] - points[:-1]
+    same_row = row[1:] == row[:-1]
+    step = np.linalg.norm(d, axis=1)
+    h, cnt, spacing = np.zeros(m), np.zeros(m), np.zeros(m)
+    tangent = np.zeros((m, 3))
+    w = same_row.astype(float)
+    h[:-1] += w * np.einsum("ij,ij->i", d, normals[:-1])
+    h[1:] += w * np.einsum("ij,ij->i", -d, normals[1:])
+    cnt[:-1] += w
+    cnt[1:] += w
+    spacing[:-1] += w * step
+    spacing[1:] += w * step
+    tangent[:-1] += w[:, None] * d
+    tangent[1:] += w[:, None] * d
+    along = h / np.maximum(cnt, 1)
+    spacing /= np.maximum(cnt, 1)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1), 1e-300)[:, None]
+    # the nearest point of each neighbouring row, searched near the same fraction of the
+    # row's length (rows follow one parameter direction): three candidates, nearest in 3-D
+    arc = np.zeros(m)
+    arc[1:] = np.cumsum(np.where(same_row, step, 0.0))
+    first = offsets[:-1][row]
+    last = (offsets[1:] - 1)[row]
+    length = arc[last] - arc[first]
+    frac = np.where(length > 0, (arc - arc[first]) / np.where(length > 0, length, 1.0), 0.0)
+    key = 2.0 * row + frac  # sorted: rows are consecutive, fractions grow along a row
+    hs, cnt = np.zeros(m), np.zeros(m)
+    for side in (-1, 1):
+        target = row + side
+        ok = (target >= 0) & (target < rows)
+        tq = np.clip(target, 0, rows - 1)
+        k = np.searchsorted(key, 2.0 * tq + frac)
+        lo, hi = offsets[:-1][tq], offsets[1:][tq] - 1
+        cand = np.stack([np.clip(k + c, lo, hi) for c in (-1, 0, 1)], 1)
+        dist = np.linalg.norm(points[cand] - points[:, None, :], axis=2)
+        j = cand[np.arange(m), dist.argmin(axis=1)]
+        d = points[j] - points
+        # the neighbour's height less the row curvature's share of it (it sits dx along
+        # the row as well as across: a staggered row's nearest point)
+        dx = np.einsum("ij,ij->i", d, tangent)
+        share = np.where(spacing > 0, (dx / np.where(spacing > 0, spacing, 1.0)) ** 2, 0)
+        # a copy of the same point (rows running into a pole) tells nothing
+        real = ok & (np.linalg.norm(d, axis=1) > 1e-12 * scale)
+        hs += np.where(real, np.einsum("ij,ij->i", d, normals) - along * share, 0.0)
+        cnt += real
+    # a pole (a row of copies, or a row end next to copies only) sees one direction
+    # only: take the surface as curved alike both ways there
+    across = np.where(cnt > 0, hs / np.maximum(cnt, 1), along)
+    along = np.where(spacing > 1e-12 * scale, along, across)
+    centre = _row_triangle_centre(2 * along, 2 * across)
     # a local saddle whose centre the estimate puts on the other side keeps its offset
     # (the row model picks a saddle's side from the row's own curvature); elsewhere the
     # other side means no offset (a bowl's sign cannot be wrong by more than noise)
     opposite = np.sign(centre) * np.sign(delta) < 0
     saddle = along * across < 0
     cap = np.where(opposite, np.where(saddle, np.inf, 0.0), SAG_CAP_SCALE * np.abs(centre))
-    for r in range(rows):  # a pole row: one offset for every copy
-        a, b = offsets[r], offsets[r + 1]
-        if b - a > 1 and np.ptp(points[a:b], axis=0).max() <= 1e-12 * scale:
-            cap[a:b] = cap[a:b].min()
+    # a pole row (copies of one point): one offset for every copy
+    starts = offsets[:-1]
+    extent = np.maximum.reduceat(points, starts) - np.minimum.reduceat(points, starts)
+    pole = (np.diff(offsets) > 1) & (extent.max(axis=1) <= 1e-12 * scale)
+    cap = np.where(pole[row], np.minimum.reduceat(cap, starts)[row], cap)
     np.copyto(delta, np.sign(delta) * np.minimum(np.abs(delta), cap))
