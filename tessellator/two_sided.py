@@ -349,6 +349,22 @@ def _row_triangle_errors(n: int = 40) -> tuple[np.ndarray, np.ndarray]:
     )
 
 
+@lru_cache(maxsize=4)
+def _hull_points(xs: bytes, ys: bytes) -> np.ndarray:
+    """Indices of the 2-D points (x, y) (given as the bytes of two float arrays) on or
+    within 1e-12 (relative) of their convex hull's boundary: the max and min of any linear
+    form ``a x + b y`` over all the points are taken among them (exactly the same values:
+    the same products and sums, evaluated for a subset that holds every extreme)."""
+    from scipy.spatial import ConvexHull
+
+    p = np.column_stack([np.frombuffer(xs), np.frombuffer(ys)])
+    hull = ConvexHull(p)
+    # facet equations n . x + c <= 0 inside; keep points on (or next to) some facet
+    gap = p @ hull.equations[:, :2].T + hull.equations[:, 2]
+    size = np.abs(p).max()
+    return np.nonzero((gap >= -1e-12 * size).any(axis=1))[0]
+
+
 def row_offset_sign(
     k_row: np.ndarray, k_across: np.ndarray, kmax: np.ndarray, stretch: float
 ) -> np.ndarray:
@@ -368,6 +384,8 @@ def row_offset_sign(
     dominates a row triangle's error.
     """
     e_x, e_y = _row_triangle_errors()
+    on_hull = _hull_points(e_x.tobytes(), e_y.tobytes())
+    e_x, e_y = e_x[on_hull], e_y[on_hull]  # the extremes of a linear form lie on the hull
     floor = kmax / stretch**2
     a = k_row / np.maximum(np.abs(k_row) + floor, 1e-300)
     b = k_across / np.maximum(np.abs(k_across) + floor, 1e-300)
