@@ -482,12 +482,14 @@ def limit_by_geodesic_curvature(h_u, h_v, ctx, eps: float, share: float = GEODES
 #: 30 four-candidate sets (offsets 0.5 ... 1.0, shares 0 / 0.25 / 0.5, twist) on the same
 #: shapes and eps (``mmt bench tessellate``; rows with >= 35 % fewer triangles than
 #: one-sided adaptive on the torus, bullet and hourglass: 6 -> 8 of 15, the sphere's
-#: 1.07-1.20x the inscribed bound kept): again fitted to those shapes.
+#: 1.07-1.20x the inscribed bound kept), and a fifth from the old set added (9 of 15; it
+#: is mostly abandoned early, so it costs little): again fitted to those shapes.
 CANDIDATES = (
     (0.9, 0.0, True, False),
     (0.65, 0.0, True, False),
     (0.5, 0.5, True, False),
     (0.8, 0.5, True, True),
+    (0.65, 0.5, True, True),
 )
 #: a growing calibration acts only below this ratio (close to 1 it would only add noise)
 GROW_BELOW = 0.98
