@@ -330,6 +330,12 @@ def geodesic_curvatures(pts: np.ndarray, t_fine: np.ndarray, breaks: np.ndarray)
     return line_curvatures(pts, t_fine, breaks)[0]
 
 
+def _barycentric_lattice(n: int) -> np.ndarray:
+    """Barycentric coordinates (m, 3) of the lattice with n steps per edge of a triangle."""
+    g = np.arange(n + 1) / n
+    return np.array([(a, b, 1 - a - b) for a in g for b in g if a + b <= 1 + 1e-12])
+
+
 @lru_cache(maxsize=1)
 def _row_triangle_errors(n: int = 40) -> tuple[np.ndarray, np.ndarray]:
     """Interpolation errors of ``X^2 / 2`` and ``Y^2 / 2`` over an equilateral triangle
@@ -338,8 +344,7 @@ def _row_triangle_errors(n: int = 40) -> tuple[np.ndarray, np.ndarray]:
     A row triangle of the placement is about equilateral in the metric with an edge
     along its row (X), both up and down (a reflection in X leaves both errors alone).
     """
-    g = np.arange(n + 1) / n
-    bary = np.array([(a, b, 1 - a - b) for a in g for b in g if a + b <= 1 + 1e-12])
+    bary = _barycentric_lattice(n)
     ang = np.radians([90.0, 210.0, 330.0])
     corners = np.stack([np.cos(ang), np.sin(ang)], 1)
     p = bary @ corners
@@ -429,9 +434,10 @@ ROW_MODEL = True
 #: none (error range [-3/8, 3/16] R^2 |k|, see :func:`row_offset_sign`); 4.62 is also the
 #: best over all triangle shapes (the inscribed optimum is 4.47, so on a saddle the band
 #: buys at most 3 % over the best inscribed mesh); rows along an asymptotic direction
-#: reach only 4.0. Measured (``mmt bench tessellate``, torus, eps 0.02 / 0.01 / 0.005):
-#: 608 -> 576, 1,152 -> 1,104, 2,160 -> 2,144 triangles; sphere, bullet and hourglass
-#: unchanged; boosts 1.3 / 1.75 / 2.0 were worse on some rows.
+#: reach only 4.0. Measured (``mmt bench tessellate``, torus, eps 0.02 / 0.01 / 0.005,
+#: before the sag cap and the new candidates): 608 -> 576, 1,152 -> 1,104, 2,160 -> 2,144
+#: triangles; sphere, bullet and hourglass unchanged; boosts 1.3 / 1.75 / 2.0 were worse
+#: on some rows.
 SADDLE_BOOST = 1.0 / 0.65
 
 
@@ -489,7 +495,7 @@ CANDIDATES = (
     (0.65, 0.0, True, False),
     (0.5, 0.5, True, False),
     (0.8, 0.5, True, True),
-    (0.65, 0.5, True, True),
+    (0.65, 0.5, True, False),
 )
 #: a growing calibration acts only below this ratio (close to 1 it would only add noise)
 GROW_BELOW = 0.98
@@ -557,9 +563,10 @@ def limit_by_twist(density_v, u_lines, k, t, ctx, eps: float, share: float):
 
 #: vertex offsets capped by the centre of the local row triangle's error
 #: (:func:`cap_offsets_by_local_sag`, called through :func:`share_at_poles`). Measured
-#: (``mmt bench tessellate``, eps 0.05 ... 0.002): hourglass 1,456 -> 1,328 and 6,480 ->
-#: 6,000 triangles at eps 0.01 / 0.002, torus 256 -> 216 and 1,104 -> 1,080 at 0.05 /
-#: 0.01, bullet 2,328 -> 2,272 at 0.002, a few rows up by 1-5 %; the sphere unchanged
+#: (``mmt bench tessellate``, eps 0.05 ... 0.002, with the four candidates then in use):
+#: hourglass 1,456 -> 1,328 and 6,480 -> 6,000 triangles at eps 0.01 / 0.002, torus 256 ->
+#: 216 and 1,104 -> 1,080 at 0.05 / 0.01, bullet 2,328 -> 2,272 at 0.002, a few rows up by
+#: 1-5 %; the sphere unchanged. It also lets larger nominal offsets pay (:data:`CANDIDATES`)
 SAG_CAP = True
 #: the cap is this times the estimated centre: the estimate only sees the row neighbours
 #: and the nearest points of the neighbouring rows (1.0 lost the sphere's 112 at eps 0.05:
@@ -573,8 +580,7 @@ def _row_triangle_parts(n: int = 12) -> tuple[np.ndarray, np.ndarray]:
     (-1/2, 0)-(1/2, 0) and apex (0, 1), at barycentric lattice points; (m,) each. Over the
     triangle of base h and height w the error of ``(A X^2 + B Y^2) / 2`` is
     ``A h^2 e_x + B w^2 e_y``."""
-    g = np.arange(n + 1) / n
-    bary = np.array([(a, b, 1 - a - b) for a in g for b in g if a + b <= 1 + 1e-12])
+    bary = _barycentric_lattice(n)
     corners = np.array([[-0.5, 0.0], [0.5, 0.0], [0.0, 1.0]])
     p = bary @ corners
     return (
