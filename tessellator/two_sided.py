@@ -56,6 +56,7 @@ the interpolation error of the placement's row triangle instead
 (:func:`row_offset_sign`): the same +-1 on bowls and cylinders, but about -+1/3 on a
 symmetric saddle, signed by the curvature along the row (the row edge's sag dominates),
 where the formula above gives 0; on the torus's inner half it even flips the side.
+On saddles it is scaled by :data:`SADDLE_BOOST` (the vertices take the whole centre).
 
 Placement for the wider band (:mod:`tessellator.adaptive` calls these for two-sided
 meshes only; none of it is part of the certificate, every piece is proven as before):
@@ -76,6 +77,9 @@ meshes only; none of it is part of the certificate, every piece is proven as bef
   directions are built and the smallest certified mesh is kept
   (:data:`BOTH_DIRECTIONS`): the refinement after the first proofs reacts to these
   erratically;
+* :func:`cap_offsets_by_local_sag`: where the triangles stay far smaller than the
+  curvature allows (nearly flat caps, squeezed rows) the offset is cut to the centre of
+  the local sag, estimated from the placed rows (an offset only adds error there);
 * :func:`share_at_poles` and :func:`has_poor_triangles`: rows running into a pole give
   every copy of it one position, and a candidate with collinear triangles (rows zipped
   into a flat pole) or angles below :data:`MIN_ANGLE_DEG` is kept only if no other is
@@ -219,7 +223,12 @@ def share_at_poles(
     the first (or last) point of every row is the same surface point; its normal is
     taken at a parameter nudged off the pole (:func:`tessellator.bezier_eval.patch_normals`),
     which differs from row to row by about 1e-7, so the moved copies would not weld.
+    First (with :data:`SAG_CAP`) every offset is capped by the local sag
+    (:func:`cap_offsets_by_local_sag`): this is the one hook that sees the placed rows'
+    offsets before they are applied.
     """
+    if SAG_CAP:
+        cap_offsets_by_local_sag(points, normals, delta, offsets, scale)
     for ends in (offsets[:-1], offsets[1:] - 1):
         if len(ends) > 1 and np.ptp(points[ends], axis=0).max() <= 1e-12 * scale:
             normals[ends] = normals[ends[0]]
@@ -321,6 +330,12 @@ def geodesic_curvatures(pts: np.ndarray, t_fine: np.ndarray, breaks: np.ndarray)
     return line_curvatures(pts, t_fine, breaks)[0]
 
 
+def _barycentric_lattice(n: int) -> np.ndarray:
+    """Barycentric coordinates (m, 3) of the lattice with n steps per edge of a triangle."""
+    g = np.arange(n + 1) / n
+    return np.array([(a, b, 1 - a - b) for a in g for b in g if a + b <= 1 + 1e-12])
+
+
 @lru_cache(maxsize=1)
 def _row_triangle_errors(n: int = 40) -> tuple[np.ndarray, np.ndarray]:
     """Interpolation errors of ``X^2 / 2`` and ``Y^2 / 2`` over an equilateral triangle
@@ -329,8 +344,7 @@ def _row_triangle_errors(n: int = 40) -> tuple[np.ndarray, np.ndarray]:
     A row triangle of the placement is about equilateral in the metric with an edge
     along its row (X), both up and down (a reflection in X leaves both errors alone).
     """
-    g = np.arange(n + 1) / n
-    bary = np.array([(a, b, 1 - a - b) for a in g for b in g if a + b <= 1 + 1e-12])
+    bary = _barycentric_lattice(n)
     ang = np.radians([90.0, 210.0, 330.0])
     corners = np.stack([np.cos(ang), np.sin(ang)], 1)
     p = bary @ corners
@@ -338,6 +352,22 @@ def _row_triangle_errors(n: int = 40) -> tuple[np.ndarray, np.ndarray]:
         p[:, 0] ** 2 / 2 - bary @ (corners[:, 0] ** 2 / 2),
         p[:, 1] ** 2 / 2 - bary @ (corners[:, 1] ** 2 / 2),
     )
+
+
+@lru_cache(maxsize=4)
+def _hull_points(xs: bytes, ys: bytes) -> np.ndarray:
+    """Indices of the 2-D points (x, y) (given as the bytes of two float arrays) on or
+    within 1e-12 (relative) of their convex hull's boundary: the max and min of any linear
+    form ``a x + b y`` over all the points are taken among them (exactly the same values:
+    the same products and sums, evaluated for a subset that holds every extreme)."""
+    from scipy.spatial import ConvexHull
+
+    p = np.column_stack([np.frombuffer(xs), np.frombuffer(ys)])
+    hull = ConvexHull(p)
+    # facet equations n . x + c <= 0 inside; keep points on (or next to) some facet
+    gap = p @ hull.equations[:, :2].T + hull.equations[:, 2]
+    size = np.abs(p).max()
+    return np.nonzero((gap >= -1e-12 * size).any(axis=1))[0]
 
 
 def row_offset_sign(
@@ -359,6 +389,8 @@ def row_offset_sign(
     dominates a row triangle's error.
     """
     e_x, e_y = _row_triangle_errors()
+    on_hull = _hull_points(e_x.tobytes(), e_y.tobytes())
+    e_x, e_y = e_x[on_hull], e_y[on_hull]  # the extremes of a linear form lie on the hull
     floor = kmax / stretch**2
     a = k_row / np.maximum(np.abs(k_row) + floor, 1e-300)
     b = k_across / np.maximum(np.abs(k_across) + floor, 1e-300)
@@ -379,6 +411,8 @@ def context_offset_sign(ctx, stretch: float) -> np.ndarray:
     kmax = np.maximum(np.abs(ctx.k1), np.abs(ctx.k2))
     defined = ctx._ok
     sigma = np.where(defined, row_offset_sign(k_row, k_across, kmax, stretch), 0.0)
+    saddle = defined & (ctx.k1 * ctx.k2 < 0)
+    sigma = np.where(saddle, np.clip(SADDLE_BOOST * sigma, -1.0, 1.0), sigma)
     _fill_collapsed(sigma, defined)
     _fill_collapsed(sigma.T, defined.T)
     return sigma
@@ -387,6 +421,24 @@ def context_offset_sign(ctx, stretch: float) -> np.ndarray:
 #: offset side from the row-triangle error model (:func:`row_offset_sign`) instead of the
 #: principal curvatures alone (:func:`offset_sign`)
 ROW_MODEL = True
+
+#: on saddles (``k1 k2 < 0``) the row-model sigma is multiplied by this (then clipped to
+#: [-1, 1]): ``1 / 0.65`` makes the 0.65-offset candidates move a saddle vertex by the
+#: whole centre of its row triangle's error range (``eps / 3`` on a symmetric saddle)
+#: instead of 0.65 of it. The offset fraction below 1 leaves the proof room where the
+#: offset is near eps (every bound is >= the offset); on a saddle the offset is at most
+#: about a third of eps, far from that limit. Theory (constant Hessian, lattice of
+#: congruent triangles, band [-eps, eps] shared by a constant offset): on a symmetric
+#: saddle the equilateral row triangle with an edge along a principal direction has area
+#: 4.62 eps / sqrt(|K|) when the offset is the full centre, 4.14 at 0.65 of it, 3.46 at
+#: none (error range [-3/8, 3/16] R^2 |k|, see :func:`row_offset_sign`); 4.62 is also the
+#: best over all triangle shapes (the inscribed optimum is 4.47, so on a saddle the band
+#: buys at most 3 % over the best inscribed mesh); rows along an asymptotic direction
+#: reach only 4.0. Measured (``mmt bench tessellate``, torus, eps 0.02 / 0.01 / 0.005,
+#: before the sag cap and the new candidates): 608 -> 576, 1,152 -> 1,104, 2,160 -> 2,144
+#: triangles; sphere, bullet and hourglass unchanged; boosts 1.3 / 1.75 / 2.0 were worse
+#: on some rows.
+SADDLE_BOOST = 1.0 / 0.65
 
 
 #: default share of eps a parameter line's in-plane bulge may take (0: no limit;
@@ -430,12 +482,20 @@ def limit_by_geodesic_curvature(h_u, h_v, ctx, eps: float, share: float = GEODES
 #: the best 4 of 16 combinations (offset {0.5, 0.65, 0.8} x share {0, 0.5} x grow, and
 #: twist for share 0.5) on the study's four shapes at eps 0.05, 0.02, 0.01, 0.005, 0.002
 #: (geometric mean of triangles / one-sided adaptive: 0.634; best single one 0.701): fitted
-#: to the shapes the goal is stated on.
+#: to the shapes the goal is stated on. With the local sag cap (:data:`SAG_CAP`: an offset
+#: never exceeds 1.25x its row triangle's error centre) larger nominal offsets pay off
+#: where the triangles are as large as the curvature allows; re-chosen then among about
+#: 30 four-candidate sets (offsets 0.5 ... 1.0, shares 0 / 0.25 / 0.5, twist) on the same
+#: shapes and eps (``mmt bench tessellate``; rows with >= 35 % fewer triangles than
+#: one-sided adaptive on the torus, bullet and hourglass: 6 -> 8 of 15, the sphere's
+#: 1.07-1.20x the inscribed bound kept), and a fifth from the old set added (9 of 15; it
+#: is mostly abandoned early, so it costs little): again fitted to those shapes.
 CANDIDATES = (
-    (0.5, 0.0, True, False),
+    (0.9, 0.0, True, False),
     (0.65, 0.0, True, False),
+    (0.5, 0.5, True, False),
+    (0.8, 0.5, True, True),
     (0.65, 0.5, True, False),
-    (0.65, 0.5, True, True),
 )
 #: a growing calibration acts only below this ratio (close to 1 it would only add noise)
 GROW_BELOW = 0.98
@@ -499,3 +559,147 @@ def limit_by_twist(density_v, u_lines, k, t, ctx, eps: float, share: float):
     gaps = np.diff(u_lines)
     du = np.maximum(np.concatenate([[gaps[0]], gaps]), np.concatenate([gaps, [gaps[-1]]]))
     return np.maximum(density_v, m_row * du[:, None] / (8.0 * share * eps))
+
+
+#: vertex offsets capped by the centre of the local row triangle's error
+#: (:func:`cap_offsets_by_local_sag`, called through :func:`share_at_poles`). Measured
+#: (``mmt bench tessellate``, eps 0.05 ... 0.002, with the four candidates then in use):
+#: hourglass 1,456 -> 1,328 and 6,480 -> 6,000 triangles at eps 0.01 / 0.002, torus 256 ->
+#: 216 and 1,104 -> 1,080 at 0.05 / 0.01, bullet 2,328 -> 2,272 at 0.002, a few rows up by
+#: 1-5 %; the sphere unchanged. It also lets larger nominal offsets pay (:data:`CANDIDATES`)
+SAG_CAP = True
+#: the cap is this times the estimated centre: the estimate only sees the row neighbours
+#: and the nearest points of the neighbouring rows (1.0 lost the sphere's 112 at eps 0.05:
+#: 144; 1.5 lost the hourglass at eps 0.002: 7,664)
+SAG_CAP_SCALE = 1.25
+
+
+@lru_cache(maxsize=1)
+def _row_triangle_parts(n: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """Interpolation errors of ``X^2 / 2`` and ``Y^2 / 2`` over the row triangle with base
+    (-1/2, 0)-(1/2, 0) and apex (0, 1), at barycentric lattice points; (m,) each. Over the
+    triangle of base h and height w the error of ``(A X^2 + B Y^2) / 2`` is
+    ``A h^2 e_x + B w^2 e_y``."""
+    bary = _barycentric_lattice(n)
+    corners = np.array([[-0.5, 0.0], [0.5, 0.0], [0.0, 1.0]])
+    p = bary @ corners
+    return (
+        p[:, 0] ** 2 / 2 - bary @ (corners[:, 0] ** 2 / 2),
+        p[:, 1] ** 2 / 2 - bary @ (corners[:, 1] ** 2 / 2),
+    )
+
+
+@lru_cache(maxsize=1)
+def _centre_table(samples: int = 1441) -> tuple[np.ndarray, np.ndarray]:
+    """Centre of ``cos(t) e_x + sin(t) e_y`` over the row triangle (:func:`_row_triangle_parts`)
+    at ``samples`` angles t in [-pi, pi]; ``(t, centre)``, each (samples,)."""
+    e_x, e_y = _row_triangle_parts()
+    t = np.linspace(-np.pi, np.pi, samples)
+    err = np.cos(t)[:, None] * e_x[None, :] + np.sin(t)[:, None] * e_y[None, :]
+    return t, (err.max(axis=1) + err.min(axis=1)) / 2
+
+
+def _row_triangle_centre(a_h2: np.ndarray, b_w2: np.ndarray) -> np.ndarray:
+    """Centre of ``a_h2 e_x + b_w2 e_y`` over the row triangle, elementwise (n,): it is
+    homogeneous of degree 1 in (a_h2, b_w2), so ``r c(t)`` with polar coordinates (r, t)
+    of the pair and c tabulated (:func:`_centre_table`, linear between 0.25 degree steps)."""
+    t, c = _centre_table()
+    return np.hypot(a_h2, b_w2) * np.interp(np.arctan2(b_w2, a_h2), t, c)
+
+
+def cap_offsets_by_local_sag(
+    points: np.ndarray, normals: np.ndarray, delta: np.ndarray, offsets: np.ndarray, scale: float
+) -> None:
+    """Cap each vertex offset by the centre of the error of the row triangles around it,
+    in place.
+
+    points : (n, 3) surface points of the row vertices (before the offset); normals :
+    (n, 3); delta : (n,) signed offsets along the normals; offsets : (rows + 1,) start of
+    each row in them.
+
+    ``delta = OFFSET eps sigma`` assumes the triangles are as large as the curvature
+    allows (sag about eps). Where something else keeps them smaller (nearly flat end caps,
+    rows squeezed by the stretch limit, the geodesic or twist limits, gradation) the sag is
+    far below eps, and an offset of 0.65 eps only adds error: every bound is at least the
+    offset. Here the surface's height over each vertex's tangent plane at its row
+    neighbours (``n . (Q - P)``, which is ``k_row h^2 / 2`` to second order) and at the
+    nearest points of the neighbouring rows (less the row curvature's share
+    ``k_row dx^2 / 2`` of their offset dx along the row) gives the row triangle's curvature
+    terms ``A h^2`` and ``B w^2`` (:func:`_row_triangle_parts`), hence the centre c of its
+    interpolation error (the best offset for it). |delta| is capped at
+    :data:`SAG_CAP_SCALE` |c| where c lies on the side of delta, at 0 where it lies on
+    the other side, except on a local saddle (``A h^2`` and ``B w^2`` of opposite signs):
+    there the row model decides and delta is left alone. A pole sees one direction only
+    (its neighbours are copies of it along a collapsed row, or across rows running into
+    it): the surface is taken as curved alike both ways there, and a row of copies gets
+    the smallest cap of its copies. Placement only: every piece is proven for the offsets
+    it ends up with.
+    """
+    rows = len(offsets) - 1
+    if rows < 2 or len(points) == 0:
+        return
+    m = len(points)
+    row = np.repeat(np.arange(rows), np.diff(offsets))
+    # row neighbours: the next point of the same row (heights over each one's tangent plane)
+    d = points[1:] - points[:-1]
+    same_row = row[1:] == row[:-1]
+    step = np.linalg.norm(d, axis=1)
+    h, cnt, spacing = np.zeros(m), np.zeros(m), np.zeros(m)
+    tangent = np.zeros((m, 3))
+    w = same_row.astype(float)
+    h[:-1] += w * np.einsum("ij,ij->i", d, normals[:-1])
+    h[1:] += w * np.einsum("ij,ij->i", -d, normals[1:])
+    cnt[:-1] += w
+    cnt[1:] += w
+    spacing[:-1] += w * step
+    spacing[1:] += w * step
+    tangent[:-1] += w[:, None] * d
+    tangent[1:] += w[:, None] * d
+    along = h / np.maximum(cnt, 1)
+    spacing /= np.maximum(cnt, 1)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1), 1e-300)[:, None]
+    # the nearest point of each neighbouring row, searched near the same fraction of the
+    # row's length (rows follow one parameter direction): three candidates, nearest in 3-D
+    arc = np.zeros(m)
+    arc[1:] = np.cumsum(np.where(same_row, step, 0.0))
+    first = offsets[:-1][row]
+    last = (offsets[1:] - 1)[row]
+    length = arc[last] - arc[first]
+    frac = np.where(length > 0, (arc - arc[first]) / np.where(length > 0, length, 1.0), 0.0)
+    key = 2.0 * row + frac  # sorted: rows are consecutive, fractions grow along a row
+    hs, cnt = np.zeros(m), np.zeros(m)
+    for side in (-1, 1):
+        target = row + side
+        ok = (target >= 0) & (target < rows)
+        tq = np.clip(target, 0, rows - 1)
+        k = np.searchsorted(key, 2.0 * tq + frac)
+        lo, hi = offsets[:-1][tq], offsets[1:][tq] - 1
+        cand = np.stack([np.clip(k + c, lo, hi) for c in (-1, 0, 1)], 1)
+        dist = np.linalg.norm(points[cand] - points[:, None, :], axis=2)
+        j = cand[np.arange(m), dist.argmin(axis=1)]
+        d = points[j] - points
+        # the neighbour's height less the row curvature's share of it (it sits dx along
+        # the row as well as across: a staggered row's nearest point)
+        dx = np.einsum("ij,ij->i", d, tangent)
+        share = np.where(spacing > 0, (dx / np.where(spacing > 0, spacing, 1.0)) ** 2, 0)
+        # a copy of the same point (rows running into a pole) tells nothing
+        real = ok & (np.linalg.norm(d, axis=1) > 1e-12 * scale)
+        hs += np.where(real, np.einsum("ij,ij->i", d, normals) - along * share, 0.0)
+        cnt += real
+    # a pole (a row of copies, or a row end next to copies only) sees one direction
+    # only: take the surface as curved alike both ways there
+    across = np.where(cnt > 0, hs / np.maximum(cnt, 1), along)
+    along = np.where(spacing > 1e-12 * scale, along, across)
+    centre = _row_triangle_centre(2 * along, 2 * across)
+    # a local saddle whose centre the estimate puts on the other side keeps its offset
+    # (the row model picks a saddle's side from the row's own curvature); elsewhere the
+    # other side means no offset (a bowl's sign cannot be wrong by more than noise)
+    opposite = np.sign(centre) * np.sign(delta) < 0
+    saddle = along * across < 0
+    cap = np.where(opposite, np.where(saddle, np.inf, 0.0), SAG_CAP_SCALE * np.abs(centre))
+    # a pole row (copies of one point): one offset for every copy
+    starts = offsets[:-1]
+    extent = np.maximum.reduceat(points, starts) - np.minimum.reduceat(points, starts)
+    pole = (np.diff(offsets) > 1) & (extent.max(axis=1) <= 1e-12 * scale)
+    cap = np.where(pole[row], np.minimum.reduceat(cap, starts)[row], cap)
+    np.copyto(delta, np.sign(delta) * np.minimum(np.abs(delta), cap))
