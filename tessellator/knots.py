@@ -206,12 +206,30 @@ def _rebuild(
     )
 
 
+#: A new knot this close to an existing one (relative to the knot vector's range) is
+#: that knot: 5/6 computed as ``5 * (1 / 6)`` is 1 ulp from ``linspace(0, 1, 7)[5]``,
+#: and a 1e-16 span makes the sampled derivatives cancellation noise (the adaptive
+#: placement then asked for 2.5e7 lines). Moving a knot by this much moves the
+#: surface by about ``KNOT_SNAP`` times its control net's size.
+KNOT_SNAP = 1e-12
+
+
+def snap_knot(knots: np.ndarray, value: float) -> float:
+    """``value``, or the existing knot within ``KNOT_SNAP`` of the range of it."""
+    value = float(value)
+    i = int(np.argmin(np.abs(knots - value)))
+    if abs(knots[i] - value) <= KNOT_SNAP * max(float(knots[-1] - knots[0]), 1e-300):
+        return float(knots[i])
+    return value
+
+
 def insert_knot(
     surface: NurbsSurface, value: float, direction: str = "u", times: int = 1
 ) -> NurbsSurface:
-    """The same surface with knot ``value`` inserted ``times`` times in ``direction``."""
+    """The same surface with knot ``value`` inserted ``times`` times in ``direction``
+    (a value within :data:`KNOT_SNAP` of an existing knot is that knot)."""
     knots, p, pw = _direction_data(surface, direction)
-    new_knots, new_pw = insert_knot_curve(knots, p, pw, float(value), times)
+    new_knots, new_pw = insert_knot_curve(knots, p, pw, snap_knot(knots, value), times)
     return _rebuild(surface, direction, new_knots, new_pw)
 
 
@@ -224,7 +242,7 @@ def refine_knots(
     """
     knots, p, pw = _direction_data(surface, direction)
     for value in np.sort(np.asarray(values, dtype=float)):
-        knots, pw = insert_knot_curve(knots, p, pw, float(value), 1)
+        knots, pw = insert_knot_curve(knots, p, pw, snap_knot(knots, value), 1)
     return _rebuild(surface, direction, knots, pw)
 
 
@@ -316,10 +334,11 @@ def split_surface(
     The knot is raised to multiplicity ``degree`` (the curve then passes through
     one control row, shared by both parts); the parts are clamped at the cut and
     together are exactly the original surface. ``value`` must lie strictly inside
-    the valid span.
+    the valid span; within :data:`KNOT_SNAP` of an existing knot it is that knot.
     """
     knots, p, _ = _direction_data(surface, direction)
     lo, hi = surface.domain_u if direction == "u" else surface.domain_v
+    value = snap_knot(knots, value)
     if not lo < value < hi:
         raise ValueError(f"split value {value} must lie inside ({lo}, {hi})")
     have = int(np.sum(knots == value))
