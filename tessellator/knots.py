@@ -21,6 +21,7 @@ from math import comb
 import numba as nb
 import numpy as np
 
+from protocol.surface import MIN_RELATIVE_SPAN
 from tessellator.basis import find_spans
 from tessellator.surface import NurbsSurface
 
@@ -207,11 +208,12 @@ def _rebuild(
 
 
 #: A new knot this close to an existing one (relative to the knot vector's range) is
-#: that knot: 5/6 computed as ``5 * (1 / 6)`` is 1 ulp from ``linspace(0, 1, 7)[5]``,
-#: and a 1e-16 span makes the sampled derivatives cancellation noise (the adaptive
+#: that knot: the wire format refuses distinct knots this close (``knots_gap``), and a
+#: split must not make them either. 5/6 is 1 ulp from ``linspace(0, 1, 7)[5]``; the
+#: 1e-16 span it left made the sampled derivatives cancellation noise (the adaptive
 #: placement then asked for 2.5e7 lines). Moving a knot by this much moves the
 #: surface by about ``KNOT_SNAP`` times its control net's size.
-KNOT_SNAP = 1e-12
+KNOT_SNAP = MIN_RELATIVE_SPAN
 
 
 def snap_knot(knots: np.ndarray, value: float) -> float:
