@@ -933,10 +933,16 @@ class _RowBuilder:
         local = start is not None
         u_lines, rows, collapsed = self.place() if start is None else start
         calibrate = CALIBRATE and not local
-        if calibrate and self._calibrate(u_lines, rows, collapsed, max_triangles):
-            # the first placement only served to measure the size field's error
-            rounds, calibrate = 1, False
-            u_lines, rows, collapsed = self.place()
+        if calibrate:
+            rescaled, sample = self._calibrate(u_lines, rows, collapsed, max_triangles)
+            if rescaled:
+                # the first placement only served to measure the size field's error
+                rounds, calibrate = 1, False
+                u_lines, rows, collapsed = self.place()
+            elif sample is not None:
+                # the same placement is zipped again below: its sampled pieces keep
+                # their proofs (same corners, same surface: the same bounds)
+                cache = sample
         while True:
             params, xyz, faces, strip, bounds, cache = self._round(
                 u_lines, rows, collapsed, max_triangles, cache
@@ -966,20 +972,25 @@ class _RowBuilder:
                 self._correct(u_lines, params, faces[bad], strip[bad], bounds[bad], along)
                 u_lines, rows, collapsed = self.place()
 
-    def _calibrate(self, u_lines, rows, collapsed, max_triangles: int) -> bool:
-        """Rescale the size field once by the first placement's error (True if it did).
+    def _calibrate(self, u_lines, rows, collapsed, max_triangles: int) -> tuple[bool, tuple | None]:
+        """Rescale the size field once by the first placement's error.
 
         The metric's sag estimate is off by a shape-dependent factor: the whole size
         field is rescaled by the median ratio of proven to intended sag. The median
         comes from an evenly strided sample of :data:`CALIBRATION_SAMPLE` triangles
-        (the rest of that placement is thrown away, so it is not proven).
+        (the rest of that placement is not proven).
+
+        Returns ``(rescaled, sample)``: whether the size field changed, and the sample's
+        proofs as a cache ``(keys, bounds, patch_u, patch_v, hashes)`` (None if nothing
+        was proven): when the field is unchanged the same placement is zipped again
+        and those pieces keep their proofs.
         """
         if predicted_triangles(rows) > max_triangles:
             raise OverBudget(predicted_triangles(rows))
         params, xyz, faces, pu, pv, strip, fan = self.zip_rows(u_lines, rows, collapsed)
         pick = np.nonzero(~fan)[0]
         if pick.size == 0:
-            return False
+            return False, None
         pick = pick[np.linspace(0, pick.size - 1, min(pick.size, CALIBRATION_SAMPLE)).astype(int)]
         bounds = self.prove(
             params, xyz, faces[pick], pu[pick], pv[pick], strip[pick], fan[pick], u_lines, collapsed
@@ -988,11 +999,12 @@ class _RowBuilder:
         ratio = float(np.quantile((bounds + d) / (self.eps + d), CALIBRATION_QUANTILE))
         if ratio <= 1.0:
             if not (self.grow and ratio * CALIBRATION_MARGIN < _two_sided.GROW_BELOW):
-                return False
+                keys, hashes = _piece_keys(params, xyz, faces[pick], fan[pick])
+                return False, (keys, bounds, pu[pick], pv[pick], hashes)
             self.radius /= math.sqrt(ratio * CALIBRATION_MARGIN)
-            return True
+            return True, None
         self.radius /= math.sqrt(ratio) * CALIBRATION_MARGIN
-        return True
+        return True, None
 
     def _insert(self, u_lines, rows, collapsed, along, strip, row_of_edge, edge_v):
         """Local refinement: row-edge midpoints into their rows, new rows splitting strips."""
