@@ -747,8 +747,11 @@ def _bounds_serial(
 
 
 #: batches smaller than this run on the calling thread: waking the thread pool costs
-#: more than it saves (measured: 80 triangles, 0.65 ms serial against 2.4 ms on 2 threads)
-PARALLEL_MIN = 1024
+#: more than it saves (measured: 80 triangles, 0.65 ms serial against 2.4 ms on 2 threads);
+#: on the shared 2-core machine (load ~4) 2 threads lost in wall *and* CPU time up to
+#: 8192 triangles (hourglass proofs, median of 21: 1024: 2.6 ms serial / 12 ms on 2
+#: threads; 8192: 35 / 40 ms, CPU 23 / 26 ms), so only very large batches go parallel
+PARALLEL_MIN = 16384
 
 
 def triangle_bounds(

@@ -46,8 +46,9 @@ def test_estimate_above_below_one_is_refused():
         certify.triangle_bounds(patches, pu, pv, prm, cor, split_above=0.01, estimate_above=0.5)
 
 
-def test_serial_and_parallel_kernels_agree():
+def test_serial_and_parallel_kernels_agree(monkeypatch):
     patches, pu, pv, prm, cor = _first_placement("hourglass", 0.002, False)
+    monkeypatch.setattr(certify, "PARALLEL_MIN", 1024)
     assert len(prm) >= certify.PARALLEL_MIN  # big enough for the parallel kernel
     kw = {"split_above": 0.002, "estimate_above": 1.15}
     one = certify.triangle_bounds(patches, pu, pv, prm, cor, threads=1, **kw)
