@@ -1066,28 +1066,61 @@ def _row_edges(u_lines, params, xyz, faces, strip):
     The two corners of a piece that lie on the same row form its row edge; the
     third is the apex on the other row. ``along`` is True where the row edge is
     at least 1.15 times the apex height (refine along the row), False where the
-    strip is too high (split the strip).
+    strip is too high (split the strip). Returns ``(along (f,) bool, row (f,) int,
+    edge_v (f, 2) float)`` (:func:`_row_edges_kernel`, one pass over the pieces).
     """
-    corners = params[faces]  # (f, 3, 2)
-    on_low = corners[:, :, 0] == u_lines[strip][:, None]
-    low_edge = on_low.sum(axis=1) == 2
-    pair = np.where(low_edge[:, None], on_low, ~on_low)
-    e = np.nonzero(pair)[1].reshape(-1, 2)
-    ia = np.take_along_axis(faces, e[:, :1], 1)[:, 0]
-    ib = np.take_along_axis(faces, e[:, 1:], 1)[:, 0]
-    apex_i = 3 - e.sum(axis=1)
-    apex = xyz[np.take_along_axis(faces, apex_i[:, None], 1)[:, 0]]
-    a, b = xyz[ia], xyz[ib]
-    ab = b - a
-    t = np.clip(
-        np.einsum("ij,ij->i", apex - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300),
-        0,
-        1,
+    return _row_edges_kernel(
+        np.ascontiguousarray(u_lines, np.float64),
+        params,
+        xyz,
+        np.ascontiguousarray(faces, np.int64),
+        np.ascontiguousarray(strip, np.int64),
     )
-    height = np.linalg.norm(apex - (a + t[:, None] * ab), axis=1)
-    along = np.linalg.norm(ab, axis=1) >= 1.15 * height
-    row = np.where(low_edge, strip, strip + 1)
-    return along, row, np.stack([params[ia, 1], params[ib, 1]], 1)
+
+
+@nb.njit(cache=True, nogil=True)
+def _row_edges_kernel(u_lines, params, xyz, faces, strip):  # pragma: no cover - compiled
+    """:func:`_row_edges` per piece: the corners on the strip's lower row (u equal to
+    ``u_lines[strip]``) form the row edge if there are two of them, else the two on the
+    upper row do (every piece has corners on both rows); the apex is the third corner
+    and its height over the row edge's segment (the projection clamped to it)."""
+    m = faces.shape[0]
+    along = np.empty(m, np.bool_)
+    row = np.empty(m, np.int64)
+    edge_v = np.empty((m, 2))
+    for f in range(m):
+        low = u_lines[strip[f]]
+        count = 0
+        for c in range(3):
+            if params[faces[f, c], 0] == low:
+                count += 1
+        low_edge = count == 2
+        ia = ib = apex = -1
+        for c in range(3):
+            on_edge = (params[faces[f, c], 0] == low) == low_edge
+            if on_edge and ia < 0:
+                ia = faces[f, c]
+            elif on_edge:
+                ib = faces[f, c]
+            else:
+                apex = faces[f, c]
+        ab0 = xyz[ib, 0] - xyz[ia, 0]
+        ab1 = xyz[ib, 1] - xyz[ia, 1]
+        ab2 = xyz[ib, 2] - xyz[ia, 2]
+        d0 = xyz[apex, 0] - xyz[ia, 0]
+        d1 = xyz[apex, 1] - xyz[ia, 1]
+        d2 = xyz[apex, 2] - xyz[ia, 2]
+        length2 = ab0 * ab0 + ab1 * ab1 + ab2 * ab2
+        t = min(1.0, max(0.0, (d0 * ab0 + d1 * ab1 + d2 * ab2) / max(length2, 1e-300)))
+        h0 = xyz[apex, 0] - (xyz[ia, 0] + t * ab0)
+        h1 = xyz[apex, 1] - (xyz[ia, 1] + t * ab1)
+        h2 = xyz[apex, 2] - (xyz[ia, 2] + t * ab2)
+        height = math.sqrt(h0 * h0 + h1 * h1 + h2 * h2)
+        along[f] = math.sqrt(length2) >= 1.15 * height
+        row[f] = strip[f] if low_edge else strip[f] + 1
+        edge_v[f, 0] = params[ia, 1]
+        edge_v[f, 1] = params[ib, 1]
+    return along, row, edge_v
 
 
 @nb.njit(cache=True, nogil=True)

@@ -65,3 +65,43 @@ def test_reused_calibration_mesh_is_certified_by_the_meter():
     mesh = tessellate(s, 0.01)
     assert mesh.stats["certified"]
     assert measure(s, mesh, samples=4000).hausdorff <= mesh.stats["error_bound"]
+
+
+def _row_edges_numpy(u_lines, params, xyz, faces, strip):
+    """The numpy route :func:`adaptive._row_edges` replaced (kept as the reference)."""
+    corners = params[faces]
+    on_low = corners[:, :, 0] == u_lines[strip][:, None]
+    low_edge = on_low.sum(axis=1) == 2
+    pair = np.where(low_edge[:, None], on_low, ~on_low)
+    e = np.nonzero(pair)[1].reshape(-1, 2)
+    ia = np.take_along_axis(faces, e[:, :1], 1)[:, 0]
+    ib = np.take_along_axis(faces, e[:, 1:], 1)[:, 0]
+    apex_i = 3 - e.sum(axis=1)
+    apex = xyz[np.take_along_axis(faces, apex_i[:, None], 1)[:, 0]]
+    a, b = xyz[ia], xyz[ib]
+    ab = b - a
+    t = np.clip(
+        np.einsum("ij,ij->i", apex - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300),
+        0,
+        1,
+    )
+    height = np.linalg.norm(apex - (a + t[:, None] * ab), axis=1)
+    along = np.linalg.norm(ab, axis=1) >= 1.15 * height
+    row = np.where(low_edge, strip, strip + 1)
+    return along, row, np.stack([params[ia, 1], params[ib, 1]], 1)
+
+
+@pytest.mark.parametrize(("shape", "eps"), [("sphere", 0.01), ("hourglass", 0.002)])
+def test_row_edges_kernel_matches_the_numpy_route(shape, eps):
+    """Every piece of a placement (fans at the sphere's poles included)."""
+    from tessellator import STUDY_SHAPES
+
+    b = adaptive._RowBuilder(adaptive.surface_context(STUDY_SHAPES[shape]()), eps, 1.1)
+    u_lines, rows, collapsed = b.place()
+    params, xyz, faces, _, _, strip, fan = b.zip_rows(u_lines, rows, collapsed)
+    assert fan.any()  # pole fans are pieces too
+    fast = adaptive._row_edges(u_lines, params, xyz, faces, strip)
+    slow = _row_edges_numpy(u_lines, params, xyz, faces, strip)
+    for got, want in zip(fast, slow, strict=True):
+        np.testing.assert_array_equal(got, want)
+    assert 0 < fast[0].sum() < len(faces)  # both refinement kinds occur
