@@ -682,6 +682,56 @@ def _size_field(
 
 
 @nb.njit(cache=True, nogil=True)
+def _row_density(sqrt_e, h_u):  # pragma: no cover - compiled
+    """(nu,) largest ``sqrt_e / max(h_u, 1e-300)`` of each fine row (the u-line density)."""
+    nu, nv = h_u.shape
+    out = np.empty(nu)
+    for i in range(nu):
+        best = sqrt_e[i, 0] / max(h_u[i, 0], 1e-300)
+        for j in range(1, nv):
+            best = max(best, sqrt_e[i, j] / max(h_u[i, j], 1e-300))
+        out[i] = best
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _place_rows(u_fine, v_fine, sqrt_g, h_v, u_lines, collapsed, v_breaks):  # pragma: no cover
+    """The v-points of every u-line, concatenated, and each row's offset (len + 1,).
+
+    A row's density along v is ``sqrt_g / max(h_v, 1e-300)`` with ``sqrt_g``
+    interpolated linearly between the two fine rows around the u-line and ``h_v`` the
+    smaller of theirs (the denser); its points equidistribute that density
+    (:func:`_equidistribute`); a collapsed row is just the v-breaks. The same
+    operations, in the same order, as the numpy route it replaced (so the same bits).
+    """
+    n = u_fine.shape[0]
+    nv = v_fine.shape[0]
+    offsets = np.zeros(u_lines.shape[0] + 1, np.int64)
+    out = np.empty(64)
+    used = 0
+    dens = np.empty(nv)
+    for r in range(u_lines.shape[0]):
+        u = u_lines[r]
+        k = min(max(np.searchsorted(u_fine, u) - 1, 0), n - 2)
+        if collapsed[r]:
+            row = v_breaks.copy()
+        else:
+            t = (u - u_fine[k]) / (u_fine[k + 1] - u_fine[k])
+            for j in range(nv):
+                g = (1 - t) * sqrt_g[k, j] + t * sqrt_g[k + 1, j]
+                dens[j] = g / max(min(h_v[k, j], h_v[k + 1, j]), 1e-300)
+            row = _equidistribute(v_fine, dens, v_breaks, 1.0)
+        if used + row.shape[0] > out.shape[0]:
+            bigger = np.empty(2 * (used + row.shape[0]))
+            bigger[:used] = out[:used]
+            out = bigger
+        out[used : used + row.shape[0]] = row
+        used += row.shape[0]
+        offsets[r + 1] = used
+    return out[:used].copy(), offsets
+
+
+@nb.njit(cache=True, nogil=True)
 def _grade(h, du_len, dv_len, rate, periodic_v):  # pragma: no cover - compiled
     """Limit size growth: ``h(x) <= h(y) + rate * |x - y|`` between grid neighbours (3-D)."""
     h = h.copy()
@@ -776,6 +826,16 @@ class _RowBuilder:
         """u-lines, their rows of v-points and collapse flags from the current size field."""
         c = self.ctx
         h_u, h_v = self._sizes()
+        if not self.two_sided and not self.forced:
+            # one-sided, nothing forced: the same placement in two compiled passes
+            u_lines = _equidistribute(c.u_fine, _row_density(c.sqrt_e, h_u), self.u_breaks, 1.0)
+            collapsed = c.collapsed(u_lines)
+            v, offsets = _place_rows(
+                c.u_fine, c.v_fine, c.sqrt_g, h_v, u_lines, collapsed, self.v_breaks
+            )
+            rows = np.split(v, offsets[1:-1])
+            self._sync_seam(rows)
+            return u_lines, rows, collapsed
         density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)
         u_lines = _constrained(
             c.u_fine,

@@ -105,3 +105,45 @@ def test_row_edges_kernel_matches_the_numpy_route(shape, eps):
     for got, want in zip(fast, slow, strict=True):
         np.testing.assert_array_equal(got, want)
     assert 0 < fast[0].sum() < len(faces)  # both refinement kinds occur
+
+
+def _place_numpy(b: adaptive._RowBuilder):
+    """The numpy route of :meth:`adaptive._RowBuilder.place` (one-sided, nothing forced)
+    that the compiled passes replaced (kept as the reference)."""
+    c = b.ctx
+    h_u, h_v = b._sizes()
+    density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)
+    u_lines = adaptive._constrained(c.u_fine, density_u, b.u_breaks, np.empty(0))
+    collapsed = c.collapsed(u_lines)
+    k = np.clip(np.searchsorted(c.u_fine, u_lines) - 1, 0, len(c.u_fine) - 2)
+    t = ((u_lines - c.u_fine[k]) / (c.u_fine[k + 1] - c.u_fine[k]))[:, None]
+    sqrt_g = (1 - t) * c.sqrt_g[k] + t * c.sqrt_g[k + 1]
+    hv = np.minimum(h_v[k], h_v[k + 1])
+    density_v = sqrt_g / np.maximum(hv, 1e-300)
+    rows = [
+        b.v_breaks.copy() if col else adaptive._equidistribute(c.v_fine, d, b.v_breaks, 1.0)
+        for col, d in zip(collapsed, density_v, strict=True)
+    ]
+    b._sync_seam(rows)
+    return u_lines, rows, collapsed
+
+
+@pytest.mark.parametrize("shape", ["sphere", "torus", "hourglass", "bicubic", "unclamped"])
+def test_compiled_placement_matches_the_numpy_route(shape):
+    """Bit for bit, on the first placement and after a correction (a raised region)."""
+    from tessellator import STUDY_SHAPES
+
+    surfaces = {**STUDY_SHAPES, **FREEFORM_SHAPES}
+    for eps in (0.01, 0.002):
+        b = adaptive._RowBuilder(adaptive.surface_context(surfaces[shape]()), eps, 1.1)
+        for _ in range(2):
+            fast = b.place()
+            slow = _place_numpy(b)
+            np.testing.assert_array_equal(fast[0], slow[0])
+            np.testing.assert_array_equal(fast[2], slow[2])
+            assert len(fast[1]) == len(slow[1])
+            for got, want in zip(fast[1], slow[1], strict=True):
+                np.testing.assert_array_equal(got, want)
+            # a correction: denser rows in one corner of the fine grid
+            b.corr_v[: b.corr_v.shape[0] // 3, : b.corr_v.shape[1] // 2] *= 1.7
+            b.corr_u[b.corr_u.shape[0] // 2 :, :] *= 1.3
