@@ -4,6 +4,9 @@
   round zips the same placement again and the sampled pieces keep their proofs; the
   mesh (parameters, faces, bounds) is the one built without the reuse, with fewer
   proofs.
+* round cache: pieces a later round zips with the same corners keep their proof; the
+  mesh is the one built proving every piece of every round, and every kept bound is
+  the bound a fresh proof of that triangle gives.
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tessellator import adaptive, measure
+from tessellator import adaptive, certify, measure
 from tessellator.freeform import FREEFORM_SHAPES
 
 
@@ -147,3 +150,46 @@ def test_compiled_placement_matches_the_numpy_route(shape):
             # a correction: denser rows in one corner of the fine grid
             b.corr_v[: b.corr_v.shape[0] // 3, : b.corr_v.shape[1] // 2] *= 1.7
             b.corr_u[b.corr_u.shape[0] // 2 :, :] *= 1.3
+
+
+def _no_cache(cache_keys, cache_hashes, keys, hashes):
+    """:func:`adaptive._lookup` that knows nothing: every piece of every round is proven."""
+    return np.zeros(len(keys), dtype=bool), np.zeros(len(keys), dtype=np.int64)
+
+
+@pytest.mark.parametrize(("shape", "eps"), [("sphere", 0.002), ("hourglass", 0.01)])
+def test_round_cache_gives_the_uncached_mesh_with_fewer_proofs(shape, eps, monkeypatch):
+    """Pieces a later round zips with the same corners keep their proof (same surface, same
+    corners: the same bound). The mesh is the one built proving every piece of every round,
+    with fewer proofs, and every kept bound equals a fresh proof of its triangle."""
+    from tessellator import STUDY_SHAPES
+
+    counts = _counting(monkeypatch)
+    builder = adaptive._RowBuilder(adaptive.surface_context(STUDY_SHAPES[shape]()), eps, 1.1)
+    fast = builder.build(10**6)
+    fast_proofs = sum(counts)
+    assert fast.rounds >= 2  # rounds after the first: the cache is used
+    monkeypatch.setattr(adaptive, "_lookup", _no_cache)
+    counts.clear()
+    builder = adaptive._RowBuilder(adaptive.surface_context(STUDY_SHAPES[shape]()), eps, 1.1)
+    slow = builder.build(10**6)
+    np.testing.assert_array_equal(fast.params, slow.params)
+    np.testing.assert_array_equal(fast.faces, slow.faces)
+    np.testing.assert_array_equal(fast.bounds, slow.bounds)
+    assert fast_proofs < 0.8 * sum(counts)
+    # independent of either build's bookkeeping: prove the final triangles afresh
+    keys, bounds, pu, pv, _ = fast.proofs
+    tri = keys[:, 15] == 0.0  # not a pole fan
+    corners = fast.faces[tri]
+    fresh = certify.triangle_bounds(
+        builder.patches,
+        pu[tri],
+        pv[tri],
+        fast.params[corners],
+        fast.vertices[corners],
+        split_above=eps,
+        estimate_above=adaptive.ESTIMATE_ABOVE,
+        threads=1,
+    )
+    np.testing.assert_array_equal(fast.bounds[tri], fresh)
+    assert np.all(fast.bounds <= eps)
