@@ -799,6 +799,10 @@ class _RowBuilder:
         self.radius = math.sqrt(2.0 * eps * fill)
         self.corr_u = np.ones(ctx.h_uu.shape)
         self.corr_v = np.ones(ctx.h_vv.shape)
+        # one-sided, nothing forced: congruent v-spans share proofs (see _congruent_keys)
+        self.turn = 0 if two_sided or self.forced else quarter_turn(self.patches, self.v_breaks)
+        self._congruent: tuple | None = None  # (keys, bounds, hashes) proven this build
+        self._pending: tuple | None = None
 
     def _sizes(self) -> tuple[np.ndarray, np.ndarray]:
         c = self.ctx
@@ -834,6 +838,8 @@ class _RowBuilder:
                 c.u_fine, c.v_fine, c.sqrt_g, h_v, u_lines, collapsed, self.v_breaks
             )
             rows = np.split(v, offsets[1:-1])
+            if self.turn:
+                rows = _periodic_rows(rows, collapsed, self.v_breaks, union=False)
             self._sync_seam(rows)
             return u_lines, rows, collapsed
         density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)
@@ -969,11 +975,36 @@ class _RowBuilder:
         if cache is not None and len(cache[0]):  # unchanged pieces keep their proof
             known, index = _lookup(cache[0], cache[4], keys, hashes)
             bounds[known] = cache[1][index[known]]
-        todo = ~known
+        todo = np.nonzero(~known)[0]
+        if self.turn and todo.size:
+            todo = self._share_congruent(params, xyz, faces, pu, pv, fan, todo, bounds)
         bounds[todo] = self.prove(
             params, xyz, faces[todo], pu[todo], pv[todo], strip[todo], fan[todo], u_lines, collapsed
         )
+        if self.turn and self._pending is not None:
+            members, reps, first, ckeys, chashes = self._pending
+            bounds[members] = bounds[reps]
+            self._congruent = _append_congruent(
+                self._congruent, ckeys[first], bounds[members[first]], chashes[first]
+            )
+            self._pending = None
         return params, xyz, faces, strip, bounds, (keys, bounds, pu, pv, hashes)
+
+    def _share_congruent(self, params, xyz, faces, pu, pv, fan, todo, bounds) -> np.ndarray:
+        """Of the pieces ``todo``, those congruent (:func:`_congruent_keys`) to a piece
+        proven earlier in this build take its bound; of the rest, one per congruence class
+        is returned to be proven (the others copy its bound after the proof, see _round)."""
+        ckeys, chashes = _congruent_keys(
+            params, xyz, faces[todo], fan[todo], pu[todo], pv[todo], self.v_breaks, self.turn
+        )
+        if self._congruent is not None:
+            hit, where = _lookup(self._congruent[0], self._congruent[2], ckeys, chashes)
+            bounds[todo[hit]] = self._congruent[1][where[hit]]
+            todo, ckeys, chashes = todo[~hit], ckeys[~hit], chashes[~hit]
+        first_of = _first_of_each(ckeys, chashes)
+        first = first_of == np.arange(len(todo))
+        self._pending = (todo, todo[first_of], first, ckeys, chashes)
+        return todo[first]
 
     def build(self, max_triangles: int, start: tuple | None = None, cache=None) -> RowMesh:
         """Place, zip and prove until every piece is proven.
@@ -1073,6 +1104,8 @@ class _RowBuilder:
         for r in np.unique(row_of_edge[along]):
             if not collapsed[r]:
                 rows[r] = np.union1d(rows[r], mid[along & (row_of_edge == r)])
+        if self.turn:  # congruent spans stay congruent (the union of their points)
+            rows = _periodic_rows(rows, collapsed, self.v_breaks, union=True)
         if self.ctx.closed_u and len(rows) > 1:  # the seam's two copies stay identical
             both = np.union1d(rows[0], rows[-1])
             rows[0], rows[-1] = both, both.copy()
@@ -1247,6 +1280,195 @@ def _lookup(cache_keys, cache_hashes, keys, hashes):  # pragma: no cover - compi
                     break
             h = (h + np.uint64(1)) & mask
     return known, index
+
+
+def quarter_turn(patches: BezierPatches, v_breaks: np.ndarray) -> int:
+    """+1 (-1) if each of the four v-spans' control nets is exactly the previous one's
+    turned by +90 (-90) degrees about the z axis (a NURBS surface of revolution about z
+    with the four-arc circle), 0 otherwise (or when the v-breaks are not ``k * step``,
+    k = 0..4, which :func:`_congruent_keys` needs for its exact shifts).
+
+    A quarter turn ``(x, y, z, w) -> (-y, x, z, w)`` is exact in floating point, so the
+    comparison is exact too.
+    """
+    nets = patches.nets
+    step = v_breaks[1] if len(v_breaks) == 5 else 0.0
+    if nets.shape[1] != 4 or not np.array_equal(v_breaks, np.arange(5) * step) or step <= 0:
+        return 0
+    for turn in (1, -1):
+        turned = nets[:, 0]
+        for k in range(1, 4):
+            x, y = turned[..., 0], turned[..., 1]
+            turned = np.stack([-turn * y, turn * x, turned[..., 2], turned[..., 3]], -1)
+            if not np.array_equal(nets[:, k], turned):
+                break
+        else:
+            return turn
+    return 0
+
+
+def _periodic_rows(
+    rows: list[np.ndarray], collapsed: np.ndarray, v_breaks: np.ndarray, union: bool
+) -> list[np.ndarray]:
+    """Every row (but collapsed ones) with every span holding the same offsets from its
+    first break: those of the span with the most points (``union``: the union of the
+    spans' offsets), snapped to multiples of the ulp of the last break (so that ``break +
+    offset`` and ``point - break`` are exact) and merged where closer than 1e-9 of a span
+    (congruent points of a symmetric surface differ by rounding only). A row for which
+    that would not be exact stays as it is (:func:`_periodic_kernel`)."""
+    sizes = np.array([len(r) for r in rows], np.int64)
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    v, out_offsets = _periodic_kernel(
+        np.concatenate(rows),
+        offsets,
+        np.asarray(collapsed, np.bool_),
+        np.ascontiguousarray(v_breaks, np.float64),
+        float(np.spacing(v_breaks[-1])),
+        union,
+    )
+    return np.split(v, out_offsets[1:-1])
+
+
+@nb.njit(cache=True, nogil=True)
+def _periodic_kernel(v, offsets, collapsed, v_breaks, quantum, union):  # pragma: no cover
+    spans = v_breaks.shape[0] - 1
+    step = v_breaks[1] - v_breaks[0]
+    out = np.empty(v.shape[0] * spans + spans + 1)
+    out_offsets = np.zeros(offsets.shape[0], np.int64)
+    used = 0
+    for r in range(offsets.shape[0] - 1):
+        row = v[offsets[r] : offsets[r + 1]]
+        new = row
+        if not collapsed[r]:
+            parts = np.empty(row.shape[0] * spans)
+            n = 0
+            best, best_n = -1, -1
+            for k in range(spans):
+                start = n
+                for x in row:
+                    if v_breaks[k] <= x <= v_breaks[k + 1]:
+                        parts[n] = np.round((x - v_breaks[k]) / quantum) * quantum
+                        n += 1
+                if n - start > best_n:
+                    best, best_n = start, n - start
+            local = np.sort(parts[:n]) if union else np.sort(parts[best : best + best_n])
+            keep = np.empty(local.shape[0], np.bool_)
+            keep[0] = True
+            for i in range(1, local.shape[0]):
+                keep[i] = local[i] - local[i - 1] > 1e-9 * step
+            local = local[keep]
+            local[-1] = step  # near-equal values keep the first: the break wins
+            ok = local[0] == 0.0 and local.shape[0] >= 2
+            for i in range(1, local.shape[0]):
+                ok = ok and local[i] > local[i - 1]
+            if ok:
+                m = local.shape[0] - 1
+                new = np.empty(spans * m + 1)
+                for k in range(spans):
+                    for i in range(m):
+                        x = v_breaks[k] + local[i]
+                        ok = ok and x - v_breaks[k] == local[i]
+                        new[k * m + i] = x
+                new[spans * m] = v_breaks[spans]
+                if not ok:
+                    new = row
+        if used + new.shape[0] > out.shape[0]:
+            bigger = np.empty(2 * (used + new.shape[0]))
+            bigger[:used] = out[:used]
+            out = bigger
+        out[used : used + new.shape[0]] = new
+        used += new.shape[0]
+        out_offsets[r + 1] = used
+    return out[:used].copy(), out_offsets
+
+
+@nb.njit(cache=True, nogil=True)
+def _congruent_keys(params, xyz, faces, fan, u_patch, v_patch, v_breaks, turn):  # pragma: no cover
+    """Keys ``(m, 17)`` and hashes ``(m,)`` equal for congruent pieces of a surface whose
+    v-spans are quarter turns of each other (:func:`quarter_turn`).
+
+    Per corner: u, ``v - v_breaks[k]`` (k the piece's v-span; exact: Sterbenz, as the
+    breaks are ``k * step``) and the position turned back by k quarter turns (exact);
+    then the kind and the patch row. Theorem: two pieces with equal keys have equal
+    bounds in exact arithmetic. Their patches' nets are ``R^k`` of each other (R the
+    quarter turn), their corners have the same local parameters and ``R^k``-turned
+    positions, so ``A' = R^k A``, ``w' = w`` and ``M' = R^k M`` at every local point,
+    ``N' = R^k N`` (R is linear and acts on the homogeneous xyz only), the Bernstein
+    coefficients ``C'_l = R^k C_l`` have the same lengths and ``W'_l = W_l``: the same
+    ``max |C_l| / W_l`` (:mod:`tessellator.certify`; the edge parameters t and the bubble
+    are equivariant too; the fan bound likewise). In floating point the kernel rounds the
+    two computations differently: they differ by its own rounding noise (measured
+    <= 2e-14 on the unit-sized study shapes, 2e-12 of the bound), which its rounding
+    allowance covers for either computation alike (:mod:`tessellator.certify`: the
+    allowance holds for any order of the sums; floating point is not proven there).
+    """
+    m = faces.shape[0]
+    keys = np.empty((m, 17))
+    hashes = np.empty(m, np.uint64)
+    for t in range(m):
+        k = v_patch[t]
+        base = v_breaks[k]
+        for c in range(3):
+            i = faces[t, c]
+            keys[t, 2 * c] = params[i, 0]
+            keys[t, 2 * c + 1] = (params[i, 1] - base) + 0.0
+            x, y = xyz[i, 0], xyz[i, 1]
+            for _ in range(k):  # undo one quarter turn: R^-1 (x, y) = turn * (y, -x)
+                x, y = turn * y, -turn * x
+            keys[t, 6 + 3 * c] = x + 0.0  # + 0.0: -0.0 and 0.0 get one key
+            keys[t, 7 + 3 * c] = y + 0.0
+            keys[t, 8 + 3 * c] = xyz[i, 2] + 0.0
+        keys[t, 15] = 1.0 if fan[t] else 0.0
+        keys[t, 16] = float(u_patch[t])
+    bits = keys.view(np.uint64)
+    for t in range(m):
+        h = np.uint64(1469598103934665603)
+        for k in range(17):
+            h = (h ^ bits[t, k]) * np.uint64(1099511628211)
+            h ^= h >> np.uint64(29)
+        hashes[t] = h
+    return keys, hashes
+
+
+@nb.njit(cache=True, nogil=True)
+def _first_of_each(keys, hashes):  # pragma: no cover - compiled
+    """(m,) index of the first row with the same key (hash table; keys compared in full)."""
+    m = hashes.shape[0]
+    size = 1
+    while size < 2 * m + 1:
+        size *= 2
+    mask = np.uint64(size - 1)
+    slots = np.full(size, -1, np.int64)
+    first = np.empty(m, np.int64)
+    for t in range(m):
+        h = hashes[t] & mask
+        first[t] = t
+        while slots[h] >= 0:
+            c = slots[h]
+            if hashes[c] == hashes[t]:
+                same = True
+                for k in range(keys.shape[1]):
+                    if keys[c, k] != keys[t, k]:
+                        same = False
+                        break
+                if same:
+                    first[t] = c
+                    break
+            h = (h + np.uint64(1)) & mask
+        if first[t] == t:
+            slots[h] = t
+    return first
+
+
+def _append_congruent(have: tuple | None, keys, bounds, hashes) -> tuple:
+    """The build's congruence cache with these proven representatives added."""
+    if have is None:
+        return keys, bounds.copy(), hashes
+    return (
+        np.concatenate([have[0], keys]),
+        np.concatenate([have[1], bounds]),
+        np.concatenate([have[2], hashes]),
+    )
 
 
 def predicted_triangles(rows: list[np.ndarray]) -> int:

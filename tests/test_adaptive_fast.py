@@ -7,6 +7,9 @@
 * round cache: pieces a later round zips with the same corners keep their proof; the
   mesh is the one built proving every piece of every round, and every kept bound is
   the bound a fresh proof of that triangle gives.
+* congruent spans: on a surface of revolution whose four v-spans are exact quarter
+  turns of each other, congruent pieces share one proof; fresh proofs of every piece
+  agree with the shared bounds (to rounding) and are within eps.
 """
 
 from __future__ import annotations
@@ -139,6 +142,7 @@ def test_compiled_placement_matches_the_numpy_route(shape):
     surfaces = {**STUDY_SHAPES, **FREEFORM_SHAPES}
     for eps in (0.01, 0.002):
         b = adaptive._RowBuilder(adaptive.surface_context(surfaces[shape]()), eps, 1.1)
+        b.turn = 0  # the numpy route has no periodic spans (tested on their own)
         for _ in range(2):
             fast = b.place()
             slow = _place_numpy(b)
@@ -165,6 +169,7 @@ def test_round_cache_gives_the_uncached_mesh_with_fewer_proofs(shape, eps, monke
     from tessellator import STUDY_SHAPES
 
     counts = _counting(monkeypatch)
+    monkeypatch.setattr(adaptive, "quarter_turn", lambda *args: 0)  # this cache alone
     builder = adaptive._RowBuilder(adaptive.surface_context(STUDY_SHAPES[shape]()), eps, 1.1)
     fast = builder.build(10**6)
     fast_proofs = sum(counts)
@@ -193,3 +198,78 @@ def test_round_cache_gives_the_uncached_mesh_with_fewer_proofs(shape, eps, monke
     )
     np.testing.assert_array_equal(fast.bounds[tri], fresh)
     assert np.all(fast.bounds <= eps)
+
+
+def _fresh_bounds(builder, mesh, eps):
+    """Every non-fan piece of ``mesh`` proven afresh (no cache, no sharing)."""
+    keys, _, pu, pv, _ = mesh.proofs
+    tri = keys[:, 15] == 0.0
+    corners = mesh.faces[tri]
+    return tri, certify.triangle_bounds(
+        builder.patches,
+        pu[tri],
+        pv[tri],
+        mesh.params[corners],
+        mesh.vertices[corners],
+        split_above=eps,
+        estimate_above=adaptive.ESTIMATE_ABOVE,
+        threads=1,
+    )
+
+
+def test_quarter_turn_finds_the_study_shapes_and_nothing_else():
+    from types import SimpleNamespace
+
+    from tessellator import STUDY_SHAPES
+
+    for name in ("sphere", "torus", "hourglass", "bullet"):
+        ctx = adaptive.surface_context(STUDY_SHAPES[name]())
+        assert adaptive.quarter_turn(ctx.patches, ctx.v_breaks) != 0, name
+        nets = ctx.patches.nets.copy()
+        nets[0, 2, 1, 1, 0] += 1e-9  # one control point of the third span moved
+        assert adaptive.quarter_turn(SimpleNamespace(nets=nets), ctx.v_breaks) == 0
+        assert adaptive.quarter_turn(ctx.patches, ctx.v_breaks * 1.1 + 0.1) == 0
+    for name in ("rational53", "bicubic"):
+        ctx = adaptive.surface_context(FREEFORM_SHAPES[name]())
+        assert adaptive.quarter_turn(ctx.patches, ctx.v_breaks) == 0, name
+
+
+@pytest.mark.parametrize(
+    ("shape", "eps"), [("sphere", 0.002), ("hourglass", 0.01), ("torus", 0.01)]
+)
+def test_congruent_pieces_share_proofs_that_fresh_proofs_confirm(shape, eps, monkeypatch):
+    from tessellator import STUDY_SHAPES
+
+    counts = _counting(monkeypatch)
+    builder = adaptive._RowBuilder(adaptive.surface_context(STUDY_SHAPES[shape]()), eps, 1.1)
+    assert builder.turn != 0
+    mesh = builder.build(10**6)
+    shared_proofs = sum(counts)
+    # the rows are exactly periodic: every span has the same offsets from its break
+    b = builder.v_breaks
+    u_lines, rows, collapsed = mesh.structure
+    for row, col in zip(rows, collapsed, strict=True):
+        if not col:
+            local = [row[(row >= b[k]) & (row < b[k + 1])] - b[k] for k in range(4)]
+            for part in local[1:]:
+                np.testing.assert_array_equal(part, local[0])
+    tri, fresh = _fresh_bounds(builder, mesh, eps)
+    # the kernel's own rounding (inside its allowance) differs between congruent copies
+    np.testing.assert_allclose(mesh.bounds[tri], fresh, rtol=0, atol=1e-12 * builder.ctx.scale)
+    assert np.all(fresh <= eps)
+    assert np.all(mesh.bounds <= eps)
+    monkeypatch.setattr(adaptive, "quarter_turn", lambda *args: 0)
+    counts.clear()
+    plain = adaptive._RowBuilder(adaptive.surface_context(STUDY_SHAPES[shape]()), eps, 1.1)
+    unshared = plain.build(10**6)
+    assert shared_proofs < 0.5 * sum(counts)
+    assert len(mesh.faces) <= 1.02 * len(unshared.faces)
+
+
+def test_shared_proofs_mesh_is_certified_by_the_meter():
+    from tessellator import STUDY_SHAPES, tessellate
+
+    s = STUDY_SHAPES["hourglass"]()
+    mesh = tessellate(s, 0.01)
+    assert mesh.stats["certified"]
+    assert measure(s, mesh, samples=4000).hausdorff <= mesh.stats["error_bound"]
