@@ -1224,7 +1224,6 @@ def _piece_keys(params, xyz, faces, fan):  # pragma: no cover - compiled
     (:func:`_lookup` compares the keys themselves)."""
     m = faces.shape[0]
     keys = np.empty((m, 16))
-    hashes = np.empty(m, np.uint64)
     for t in range(m):
         for c in range(3):
             i = faces[t, c]
@@ -1233,14 +1232,48 @@ def _piece_keys(params, xyz, faces, fan):  # pragma: no cover - compiled
             for d in range(3):
                 keys[t, 6 + 3 * c + d] = xyz[i, d]
         keys[t, 15] = 1.0 if fan[t] else 0.0
+    return keys, _hash_rows(keys)
+
+
+@nb.njit(cache=True, nogil=True)
+def _hash_rows(keys):  # pragma: no cover - compiled
+    """(m,) uint64 hash of each row's bits (FNV-1a with a shift mix)."""
     bits = keys.view(np.uint64)
-    for t in range(m):
+    hashes = np.empty(keys.shape[0], np.uint64)
+    for t in range(keys.shape[0]):
         h = np.uint64(1469598103934665603)
-        for k in range(16):
+        for k in range(keys.shape[1]):
             h = (h ^ bits[t, k]) * np.uint64(1099511628211)
             h ^= h >> np.uint64(29)
         hashes[t] = h
-    return keys, hashes
+    return hashes
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _find(slots, mask, table_keys, table_hashes, key, h):  # pragma: no cover - compiled
+    """``(row, slot)``: the table row with this key and hash (-1 if none) and the slot
+    where the probe stopped (linear probing from ``h & mask``)."""
+    slot = h & mask
+    while slots[slot] >= 0:
+        c = slots[slot]
+        if table_hashes[c] == h:
+            same = True
+            for k in range(key.shape[0]):
+                if table_keys[c, k] != key[k]:
+                    same = False
+                    break
+            if same:
+                return c, slot
+        slot = (slot + np.uint64(1)) & mask
+    return -1, slot
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _empty_table(n):  # pragma: no cover - compiled
+    size = 1
+    while size < 2 * n + 1:
+        size *= 2
+    return np.full(size, -1, np.int64), np.uint64(size - 1)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -1248,15 +1281,10 @@ def _lookup(cache_keys, cache_hashes, keys, hashes):  # pragma: no cover - compi
     """``(known (m,) bool, index (m,) into the cache)``: which pieces have a cached proof.
 
     An open-addressing table of the cache's hashes (linear probing); a query is known
-    only where some cached entry has the same hash *and* the same 16 key values.
+    only where some cached entry has the same hash *and* the same key values.
     """
-    n = cache_hashes.shape[0]
-    size = 1
-    while size < 2 * n + 1:
-        size *= 2
-    mask = np.uint64(size - 1)
-    slots = np.full(size, -1, np.int64)
-    for c in range(n):
+    slots, mask = _empty_table(cache_hashes.shape[0])
+    for c in range(cache_hashes.shape[0]):
         h = cache_hashes[c] & mask
         while slots[h] >= 0:
             h = (h + np.uint64(1)) & mask
@@ -1265,20 +1293,10 @@ def _lookup(cache_keys, cache_hashes, keys, hashes):  # pragma: no cover - compi
     known = np.zeros(m, np.bool_)
     index = np.zeros(m, np.int64)
     for t in range(m):
-        h = hashes[t] & mask
-        while slots[h] >= 0:
-            c = slots[h]
-            if cache_hashes[c] == hashes[t]:
-                same = True
-                for k in range(keys.shape[1]):
-                    if cache_keys[c, k] != keys[t, k]:
-                        same = False
-                        break
-                if same:
-                    known[t] = True
-                    index[t] = c
-                    break
-            h = (h + np.uint64(1)) & mask
+        c, _ = _find(slots, mask, cache_keys, cache_hashes, keys[t], hashes[t])
+        if c >= 0:
+            known[t] = True
+            index[t] = c
     return known, index
 
 
@@ -1404,7 +1422,6 @@ def _congruent_keys(params, xyz, faces, fan, u_patch, v_patch, v_breaks, turn): 
     """
     m = faces.shape[0]
     keys = np.empty((m, 17))
-    hashes = np.empty(m, np.uint64)
     for t in range(m):
         k = v_patch[t]
         base = v_breaks[k]
@@ -1420,43 +1437,22 @@ def _congruent_keys(params, xyz, faces, fan, u_patch, v_patch, v_breaks, turn): 
             keys[t, 8 + 3 * c] = xyz[i, 2] + 0.0
         keys[t, 15] = 1.0 if fan[t] else 0.0
         keys[t, 16] = float(u_patch[t])
-    bits = keys.view(np.uint64)
-    for t in range(m):
-        h = np.uint64(1469598103934665603)
-        for k in range(17):
-            h = (h ^ bits[t, k]) * np.uint64(1099511628211)
-            h ^= h >> np.uint64(29)
-        hashes[t] = h
-    return keys, hashes
+    return keys, _hash_rows(keys)
 
 
 @nb.njit(cache=True, nogil=True)
 def _first_of_each(keys, hashes):  # pragma: no cover - compiled
     """(m,) index of the first row with the same key (hash table; keys compared in full)."""
     m = hashes.shape[0]
-    size = 1
-    while size < 2 * m + 1:
-        size *= 2
-    mask = np.uint64(size - 1)
-    slots = np.full(size, -1, np.int64)
+    slots, mask = _empty_table(m)
     first = np.empty(m, np.int64)
     for t in range(m):
-        h = hashes[t] & mask
-        first[t] = t
-        while slots[h] >= 0:
-            c = slots[h]
-            if hashes[c] == hashes[t]:
-                same = True
-                for k in range(keys.shape[1]):
-                    if keys[c, k] != keys[t, k]:
-                        same = False
-                        break
-                if same:
-                    first[t] = c
-                    break
-            h = (h + np.uint64(1)) & mask
-        if first[t] == t:
-            slots[h] = t
+        c, slot = _find(slots, mask, keys, hashes, keys[t], hashes[t])
+        if c >= 0:
+            first[t] = c
+        else:
+            first[t] = t
+            slots[slot] = t
     return first
 
 

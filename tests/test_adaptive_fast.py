@@ -183,19 +183,7 @@ def test_round_cache_gives_the_uncached_mesh_with_fewer_proofs(shape, eps, monke
     np.testing.assert_array_equal(fast.bounds, slow.bounds)
     assert fast_proofs < 0.8 * sum(counts)
     # independent of either build's bookkeeping: prove the final triangles afresh
-    keys, bounds, pu, pv, _ = fast.proofs
-    tri = keys[:, 15] == 0.0  # not a pole fan
-    corners = fast.faces[tri]
-    fresh = certify.triangle_bounds(
-        builder.patches,
-        pu[tri],
-        pv[tri],
-        fast.params[corners],
-        fast.vertices[corners],
-        split_above=eps,
-        estimate_above=adaptive.ESTIMATE_ABOVE,
-        threads=1,
-    )
+    tri, fresh = _fresh_bounds(builder, fast, eps)
     np.testing.assert_array_equal(fast.bounds[tri], fresh)
     assert np.all(fast.bounds <= eps)
 
