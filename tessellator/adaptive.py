@@ -682,6 +682,56 @@ def _size_field(
 
 
 @nb.njit(cache=True, nogil=True)
+def _row_density(sqrt_e, h_u):  # pragma: no cover - compiled
+    """(nu,) largest ``sqrt_e / max(h_u, 1e-300)`` of each fine row (the u-line density)."""
+    nu, nv = h_u.shape
+    out = np.empty(nu)
+    for i in range(nu):
+        best = sqrt_e[i, 0] / max(h_u[i, 0], 1e-300)
+        for j in range(1, nv):
+            best = max(best, sqrt_e[i, j] / max(h_u[i, j], 1e-300))
+        out[i] = best
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _place_rows(u_fine, v_fine, sqrt_g, h_v, u_lines, collapsed, v_breaks):  # pragma: no cover
+    """The v-points of every u-line, concatenated, and each row's offset (len + 1,).
+
+    A row's density along v is ``sqrt_g / max(h_v, 1e-300)`` with ``sqrt_g``
+    interpolated linearly between the two fine rows around the u-line and ``h_v`` the
+    smaller of theirs (the denser); its points equidistribute that density
+    (:func:`_equidistribute`); a collapsed row is just the v-breaks. The same
+    operations, in the same order, as the numpy route it replaced (so the same bits).
+    """
+    n = u_fine.shape[0]
+    nv = v_fine.shape[0]
+    offsets = np.zeros(u_lines.shape[0] + 1, np.int64)
+    out = np.empty(64)
+    used = 0
+    dens = np.empty(nv)
+    for r in range(u_lines.shape[0]):
+        u = u_lines[r]
+        k = min(max(np.searchsorted(u_fine, u) - 1, 0), n - 2)
+        if collapsed[r]:
+            row = v_breaks.copy()
+        else:
+            t = (u - u_fine[k]) / (u_fine[k + 1] - u_fine[k])
+            for j in range(nv):
+                g = (1 - t) * sqrt_g[k, j] + t * sqrt_g[k + 1, j]
+                dens[j] = g / max(min(h_v[k, j], h_v[k + 1, j]), 1e-300)
+            row = _equidistribute(v_fine, dens, v_breaks, 1.0)
+        if used + row.shape[0] > out.shape[0]:
+            bigger = np.empty(2 * (used + row.shape[0]))
+            bigger[:used] = out[:used]
+            out = bigger
+        out[used : used + row.shape[0]] = row
+        used += row.shape[0]
+        offsets[r + 1] = used
+    return out[:used].copy(), offsets
+
+
+@nb.njit(cache=True, nogil=True)
 def _grade(h, du_len, dv_len, rate, periodic_v):  # pragma: no cover - compiled
     """Limit size growth: ``h(x) <= h(y) + rate * |x - y|`` between grid neighbours (3-D)."""
     h = h.copy()
@@ -749,6 +799,10 @@ class _RowBuilder:
         self.radius = math.sqrt(2.0 * eps * fill)
         self.corr_u = np.ones(ctx.h_uu.shape)
         self.corr_v = np.ones(ctx.h_vv.shape)
+        # one-sided, nothing forced: congruent v-spans share proofs (see _congruent_keys)
+        self.turn = 0 if two_sided or self.forced else quarter_turn(self.patches, self.v_breaks)
+        self._congruent: tuple | None = None  # (keys, bounds, hashes) proven this build
+        self._pending: tuple | None = None
 
     def _sizes(self) -> tuple[np.ndarray, np.ndarray]:
         c = self.ctx
@@ -776,6 +830,18 @@ class _RowBuilder:
         """u-lines, their rows of v-points and collapse flags from the current size field."""
         c = self.ctx
         h_u, h_v = self._sizes()
+        if not self.two_sided and not self.forced:
+            # one-sided, nothing forced: the same placement in two compiled passes
+            u_lines = _equidistribute(c.u_fine, _row_density(c.sqrt_e, h_u), self.u_breaks, 1.0)
+            collapsed = c.collapsed(u_lines)
+            v, offsets = _place_rows(
+                c.u_fine, c.v_fine, c.sqrt_g, h_v, u_lines, collapsed, self.v_breaks
+            )
+            rows = np.split(v, offsets[1:-1])
+            if self.turn:
+                rows = _periodic_rows(rows, collapsed, self.v_breaks, union=False)
+            self._sync_seam(rows)
+            return u_lines, rows, collapsed
         density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)
         u_lines = _constrained(
             c.u_fine,
@@ -909,11 +975,36 @@ class _RowBuilder:
         if cache is not None and len(cache[0]):  # unchanged pieces keep their proof
             known, index = _lookup(cache[0], cache[4], keys, hashes)
             bounds[known] = cache[1][index[known]]
-        todo = ~known
+        todo = np.nonzero(~known)[0]
+        if self.turn and todo.size:
+            todo = self._share_congruent(params, xyz, faces, pu, pv, fan, todo, bounds)
         bounds[todo] = self.prove(
             params, xyz, faces[todo], pu[todo], pv[todo], strip[todo], fan[todo], u_lines, collapsed
         )
+        if self.turn and self._pending is not None:
+            members, reps, first, ckeys, chashes = self._pending
+            bounds[members] = bounds[reps]
+            self._congruent = _append_congruent(
+                self._congruent, ckeys[first], bounds[members[first]], chashes[first]
+            )
+            self._pending = None
         return params, xyz, faces, strip, bounds, (keys, bounds, pu, pv, hashes)
+
+    def _share_congruent(self, params, xyz, faces, pu, pv, fan, todo, bounds) -> np.ndarray:
+        """Of the pieces ``todo``, those congruent (:func:`_congruent_keys`) to a piece
+        proven earlier in this build take its bound; of the rest, one per congruence class
+        is returned to be proven (the others copy its bound after the proof, see _round)."""
+        ckeys, chashes = _congruent_keys(
+            params, xyz, faces[todo], fan[todo], pu[todo], pv[todo], self.v_breaks, self.turn
+        )
+        if self._congruent is not None:
+            hit, where = _lookup(self._congruent[0], self._congruent[2], ckeys, chashes)
+            bounds[todo[hit]] = self._congruent[1][where[hit]]
+            todo, ckeys, chashes = todo[~hit], ckeys[~hit], chashes[~hit]
+        first_of = _first_of_each(ckeys, chashes)
+        first = first_of == np.arange(len(todo))
+        self._pending = (todo, todo[first_of], first, ckeys, chashes)
+        return todo[first]
 
     def build(self, max_triangles: int, start: tuple | None = None, cache=None) -> RowMesh:
         """Place, zip and prove until every piece is proven.
@@ -933,10 +1024,16 @@ class _RowBuilder:
         local = start is not None
         u_lines, rows, collapsed = self.place() if start is None else start
         calibrate = CALIBRATE and not local
-        if calibrate and self._calibrate(u_lines, rows, collapsed, max_triangles):
-            # the first placement only served to measure the size field's error
-            rounds, calibrate = 1, False
-            u_lines, rows, collapsed = self.place()
+        if calibrate:
+            rescaled, sample = self._calibrate(u_lines, rows, collapsed, max_triangles)
+            if rescaled:
+                # the first placement only served to measure the size field's error
+                rounds, calibrate = 1, False
+                u_lines, rows, collapsed = self.place()
+            elif sample is not None:
+                # the same placement is zipped again below: its sampled pieces keep
+                # their proofs (same corners, same surface: the same bounds)
+                cache = sample
         while True:
             params, xyz, faces, strip, bounds, cache = self._round(
                 u_lines, rows, collapsed, max_triangles, cache
@@ -966,20 +1063,25 @@ class _RowBuilder:
                 self._correct(u_lines, params, faces[bad], strip[bad], bounds[bad], along)
                 u_lines, rows, collapsed = self.place()
 
-    def _calibrate(self, u_lines, rows, collapsed, max_triangles: int) -> bool:
-        """Rescale the size field once by the first placement's error (True if it did).
+    def _calibrate(self, u_lines, rows, collapsed, max_triangles: int) -> tuple[bool, tuple | None]:
+        """Rescale the size field once by the first placement's error.
 
         The metric's sag estimate is off by a shape-dependent factor: the whole size
         field is rescaled by the median ratio of proven to intended sag. The median
         comes from an evenly strided sample of :data:`CALIBRATION_SAMPLE` triangles
-        (the rest of that placement is thrown away, so it is not proven).
+        (the rest of that placement is not proven).
+
+        Returns ``(rescaled, sample)``: whether the size field changed, and the sample's
+        proofs as a cache ``(keys, bounds, patch_u, patch_v, hashes)`` (None if nothing
+        was proven): when the field is unchanged the same placement is zipped again
+        and those pieces keep their proofs.
         """
         if predicted_triangles(rows) > max_triangles:
             raise OverBudget(predicted_triangles(rows))
         params, xyz, faces, pu, pv, strip, fan = self.zip_rows(u_lines, rows, collapsed)
         pick = np.nonzero(~fan)[0]
         if pick.size == 0:
-            return False
+            return False, None
         pick = pick[np.linspace(0, pick.size - 1, min(pick.size, CALIBRATION_SAMPLE)).astype(int)]
         bounds = self.prove(
             params, xyz, faces[pick], pu[pick], pv[pick], strip[pick], fan[pick], u_lines, collapsed
@@ -988,11 +1090,12 @@ class _RowBuilder:
         ratio = float(np.quantile((bounds + d) / (self.eps + d), CALIBRATION_QUANTILE))
         if ratio <= 1.0:
             if not (self.grow and ratio * CALIBRATION_MARGIN < _two_sided.GROW_BELOW):
-                return False
+                keys, hashes = _piece_keys(params, xyz, faces[pick], fan[pick])
+                return False, (keys, bounds, pu[pick], pv[pick], hashes)
             self.radius /= math.sqrt(ratio * CALIBRATION_MARGIN)
-            return True
+            return True, None
         self.radius /= math.sqrt(ratio) * CALIBRATION_MARGIN
-        return True
+        return True, None
 
     def _insert(self, u_lines, rows, collapsed, along, strip, row_of_edge, edge_v):
         """Local refinement: row-edge midpoints into their rows, new rows splitting strips."""
@@ -1001,6 +1104,8 @@ class _RowBuilder:
         for r in np.unique(row_of_edge[along]):
             if not collapsed[r]:
                 rows[r] = np.union1d(rows[r], mid[along & (row_of_edge == r)])
+        if self.turn:  # congruent spans stay congruent (the union of their points)
+            rows = _periodic_rows(rows, collapsed, self.v_breaks, union=True)
         if self.ctx.closed_u and len(rows) > 1:  # the seam's two copies stay identical
             both = np.union1d(rows[0], rows[-1])
             rows[0], rows[-1] = both, both.copy()
@@ -1054,28 +1159,61 @@ def _row_edges(u_lines, params, xyz, faces, strip):
     The two corners of a piece that lie on the same row form its row edge; the
     third is the apex on the other row. ``along`` is True where the row edge is
     at least 1.15 times the apex height (refine along the row), False where the
-    strip is too high (split the strip).
+    strip is too high (split the strip). Returns ``(along (f,) bool, row (f,) int,
+    edge_v (f, 2) float)`` (:func:`_row_edges_kernel`, one pass over the pieces).
     """
-    corners = params[faces]  # (f, 3, 2)
-    on_low = corners[:, :, 0] == u_lines[strip][:, None]
-    low_edge = on_low.sum(axis=1) == 2
-    pair = np.where(low_edge[:, None], on_low, ~on_low)
-    e = np.nonzero(pair)[1].reshape(-1, 2)
-    ia = np.take_along_axis(faces, e[:, :1], 1)[:, 0]
-    ib = np.take_along_axis(faces, e[:, 1:], 1)[:, 0]
-    apex_i = 3 - e.sum(axis=1)
-    apex = xyz[np.take_along_axis(faces, apex_i[:, None], 1)[:, 0]]
-    a, b = xyz[ia], xyz[ib]
-    ab = b - a
-    t = np.clip(
-        np.einsum("ij,ij->i", apex - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300),
-        0,
-        1,
+    return _row_edges_kernel(
+        np.ascontiguousarray(u_lines, np.float64),
+        params,
+        xyz,
+        np.ascontiguousarray(faces, np.int64),
+        np.ascontiguousarray(strip, np.int64),
     )
-    height = np.linalg.norm(apex - (a + t[:, None] * ab), axis=1)
-    along = np.linalg.norm(ab, axis=1) >= 1.15 * height
-    row = np.where(low_edge, strip, strip + 1)
-    return along, row, np.stack([params[ia, 1], params[ib, 1]], 1)
+
+
+@nb.njit(cache=True, nogil=True)
+def _row_edges_kernel(u_lines, params, xyz, faces, strip):  # pragma: no cover - compiled
+    """:func:`_row_edges` per piece: the corners on the strip's lower row (u equal to
+    ``u_lines[strip]``) form the row edge if there are two of them, else the two on the
+    upper row do (every piece has corners on both rows); the apex is the third corner
+    and its height over the row edge's segment (the projection clamped to it)."""
+    m = faces.shape[0]
+    along = np.empty(m, np.bool_)
+    row = np.empty(m, np.int64)
+    edge_v = np.empty((m, 2))
+    for f in range(m):
+        low = u_lines[strip[f]]
+        count = 0
+        for c in range(3):
+            if params[faces[f, c], 0] == low:
+                count += 1
+        low_edge = count == 2
+        ia = ib = apex = -1
+        for c in range(3):
+            on_edge = (params[faces[f, c], 0] == low) == low_edge
+            if on_edge and ia < 0:
+                ia = faces[f, c]
+            elif on_edge:
+                ib = faces[f, c]
+            else:
+                apex = faces[f, c]
+        ab0 = xyz[ib, 0] - xyz[ia, 0]
+        ab1 = xyz[ib, 1] - xyz[ia, 1]
+        ab2 = xyz[ib, 2] - xyz[ia, 2]
+        d0 = xyz[apex, 0] - xyz[ia, 0]
+        d1 = xyz[apex, 1] - xyz[ia, 1]
+        d2 = xyz[apex, 2] - xyz[ia, 2]
+        length2 = ab0 * ab0 + ab1 * ab1 + ab2 * ab2
+        t = min(1.0, max(0.0, (d0 * ab0 + d1 * ab1 + d2 * ab2) / max(length2, 1e-300)))
+        h0 = xyz[apex, 0] - (xyz[ia, 0] + t * ab0)
+        h1 = xyz[apex, 1] - (xyz[ia, 1] + t * ab1)
+        h2 = xyz[apex, 2] - (xyz[ia, 2] + t * ab2)
+        height = math.sqrt(h0 * h0 + h1 * h1 + h2 * h2)
+        along[f] = math.sqrt(length2) >= 1.15 * height
+        row[f] = strip[f] if low_edge else strip[f] + 1
+        edge_v[f, 0] = params[ia, 1]
+        edge_v[f, 1] = params[ib, 1]
+    return along, row, edge_v
 
 
 @nb.njit(cache=True, nogil=True)
@@ -1086,7 +1224,6 @@ def _piece_keys(params, xyz, faces, fan):  # pragma: no cover - compiled
     (:func:`_lookup` compares the keys themselves)."""
     m = faces.shape[0]
     keys = np.empty((m, 16))
-    hashes = np.empty(m, np.uint64)
     for t in range(m):
         for c in range(3):
             i = faces[t, c]
@@ -1095,14 +1232,48 @@ def _piece_keys(params, xyz, faces, fan):  # pragma: no cover - compiled
             for d in range(3):
                 keys[t, 6 + 3 * c + d] = xyz[i, d]
         keys[t, 15] = 1.0 if fan[t] else 0.0
+    return keys, _hash_rows(keys)
+
+
+@nb.njit(cache=True, nogil=True)
+def _hash_rows(keys):  # pragma: no cover - compiled
+    """(m,) uint64 hash of each row's bits (FNV-1a with a shift mix)."""
     bits = keys.view(np.uint64)
-    for t in range(m):
+    hashes = np.empty(keys.shape[0], np.uint64)
+    for t in range(keys.shape[0]):
         h = np.uint64(1469598103934665603)
-        for k in range(16):
+        for k in range(keys.shape[1]):
             h = (h ^ bits[t, k]) * np.uint64(1099511628211)
             h ^= h >> np.uint64(29)
         hashes[t] = h
-    return keys, hashes
+    return hashes
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _find(slots, mask, table_keys, table_hashes, key, h):  # pragma: no cover - compiled
+    """``(row, slot)``: the table row with this key and hash (-1 if none) and the slot
+    where the probe stopped (linear probing from ``h & mask``)."""
+    slot = h & mask
+    while slots[slot] >= 0:
+        c = slots[slot]
+        if table_hashes[c] == h:
+            same = True
+            for k in range(key.shape[0]):
+                if table_keys[c, k] != key[k]:
+                    same = False
+                    break
+            if same:
+                return c, slot
+        slot = (slot + np.uint64(1)) & mask
+    return -1, slot
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _empty_table(n):  # pragma: no cover - compiled
+    size = 1
+    while size < 2 * n + 1:
+        size *= 2
+    return np.full(size, -1, np.int64), np.uint64(size - 1)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -1110,15 +1281,10 @@ def _lookup(cache_keys, cache_hashes, keys, hashes):  # pragma: no cover - compi
     """``(known (m,) bool, index (m,) into the cache)``: which pieces have a cached proof.
 
     An open-addressing table of the cache's hashes (linear probing); a query is known
-    only where some cached entry has the same hash *and* the same 16 key values.
+    only where some cached entry has the same hash *and* the same key values.
     """
-    n = cache_hashes.shape[0]
-    size = 1
-    while size < 2 * n + 1:
-        size *= 2
-    mask = np.uint64(size - 1)
-    slots = np.full(size, -1, np.int64)
-    for c in range(n):
+    slots, mask = _empty_table(cache_hashes.shape[0])
+    for c in range(cache_hashes.shape[0]):
         h = cache_hashes[c] & mask
         while slots[h] >= 0:
             h = (h + np.uint64(1)) & mask
@@ -1127,21 +1293,178 @@ def _lookup(cache_keys, cache_hashes, keys, hashes):  # pragma: no cover - compi
     known = np.zeros(m, np.bool_)
     index = np.zeros(m, np.int64)
     for t in range(m):
-        h = hashes[t] & mask
-        while slots[h] >= 0:
-            c = slots[h]
-            if cache_hashes[c] == hashes[t]:
-                same = True
-                for k in range(keys.shape[1]):
-                    if cache_keys[c, k] != keys[t, k]:
-                        same = False
-                        break
-                if same:
-                    known[t] = True
-                    index[t] = c
-                    break
-            h = (h + np.uint64(1)) & mask
+        c, _ = _find(slots, mask, cache_keys, cache_hashes, keys[t], hashes[t])
+        if c >= 0:
+            known[t] = True
+            index[t] = c
     return known, index
+
+
+def quarter_turn(patches: BezierPatches, v_breaks: np.ndarray) -> int:
+    """+1 (-1) if each of the four v-spans' control nets is exactly the previous one's
+    turned by +90 (-90) degrees about the z axis (a NURBS surface of revolution about z
+    with the four-arc circle), 0 otherwise (or when the v-breaks are not ``k * step``,
+    k = 0..4, which :func:`_congruent_keys` needs for its exact shifts).
+
+    A quarter turn ``(x, y, z, w) -> (-y, x, z, w)`` is exact in floating point, so the
+    comparison is exact too.
+    """
+    nets = patches.nets
+    step = v_breaks[1] if len(v_breaks) == 5 else 0.0
+    if nets.shape[1] != 4 or not np.array_equal(v_breaks, np.arange(5) * step) or step <= 0:
+        return 0
+    for turn in (1, -1):
+        turned = nets[:, 0]
+        for k in range(1, 4):
+            x, y = turned[..., 0], turned[..., 1]
+            turned = np.stack([-turn * y, turn * x, turned[..., 2], turned[..., 3]], -1)
+            if not np.array_equal(nets[:, k], turned):
+                break
+        else:
+            return turn
+    return 0
+
+
+def _periodic_rows(
+    rows: list[np.ndarray], collapsed: np.ndarray, v_breaks: np.ndarray, union: bool
+) -> list[np.ndarray]:
+    """Every row (but collapsed ones) with every span holding the same offsets from its
+    first break: those of the span with the most points (``union``: the union of the
+    spans' offsets), snapped to multiples of the ulp of the last break (so that ``break +
+    offset`` and ``point - break`` are exact) and merged where closer than 1e-9 of a span
+    (congruent points of a symmetric surface differ by rounding only). A row for which
+    that would not be exact stays as it is (:func:`_periodic_kernel`)."""
+    sizes = np.array([len(r) for r in rows], np.int64)
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    v, out_offsets = _periodic_kernel(
+        np.concatenate(rows),
+        offsets,
+        np.asarray(collapsed, np.bool_),
+        np.ascontiguousarray(v_breaks, np.float64),
+        float(np.spacing(v_breaks[-1])),
+        union,
+    )
+    return np.split(v, out_offsets[1:-1])
+
+
+@nb.njit(cache=True, nogil=True)
+def _periodic_kernel(v, offsets, collapsed, v_breaks, quantum, union):  # pragma: no cover
+    spans = v_breaks.shape[0] - 1
+    step = v_breaks[1] - v_breaks[0]
+    out = np.empty(v.shape[0] * spans + spans + 1)
+    out_offsets = np.zeros(offsets.shape[0], np.int64)
+    used = 0
+    for r in range(offsets.shape[0] - 1):
+        row = v[offsets[r] : offsets[r + 1]]
+        new = row
+        if not collapsed[r]:
+            parts = np.empty(row.shape[0] * spans)
+            n = 0
+            best, best_n = -1, -1
+            for k in range(spans):
+                start = n
+                for x in row:
+                    if v_breaks[k] <= x <= v_breaks[k + 1]:
+                        parts[n] = np.round((x - v_breaks[k]) / quantum) * quantum
+                        n += 1
+                if n - start > best_n:
+                    best, best_n = start, n - start
+            local = np.sort(parts[:n]) if union else np.sort(parts[best : best + best_n])
+            keep = np.empty(local.shape[0], np.bool_)
+            keep[0] = True
+            for i in range(1, local.shape[0]):
+                keep[i] = local[i] - local[i - 1] > 1e-9 * step
+            local = local[keep]
+            local[-1] = step  # near-equal values keep the first: the break wins
+            ok = local[0] == 0.0 and local.shape[0] >= 2
+            for i in range(1, local.shape[0]):
+                ok = ok and local[i] > local[i - 1]
+            if ok:
+                m = local.shape[0] - 1
+                new = np.empty(spans * m + 1)
+                for k in range(spans):
+                    for i in range(m):
+                        x = v_breaks[k] + local[i]
+                        ok = ok and x - v_breaks[k] == local[i]
+                        new[k * m + i] = x
+                new[spans * m] = v_breaks[spans]
+                if not ok:
+                    new = row
+        if used + new.shape[0] > out.shape[0]:
+            bigger = np.empty(2 * (used + new.shape[0]))
+            bigger[:used] = out[:used]
+            out = bigger
+        out[used : used + new.shape[0]] = new
+        used += new.shape[0]
+        out_offsets[r + 1] = used
+    return out[:used].copy(), out_offsets
+
+
+@nb.njit(cache=True, nogil=True)
+def _congruent_keys(params, xyz, faces, fan, u_patch, v_patch, v_breaks, turn):  # pragma: no cover
+    """Keys ``(m, 17)`` and hashes ``(m,)`` equal for congruent pieces of a surface whose
+    v-spans are quarter turns of each other (:func:`quarter_turn`).
+
+    Per corner: u, ``v - v_breaks[k]`` (k the piece's v-span; exact: Sterbenz, as the
+    breaks are ``k * step``) and the position turned back by k quarter turns (exact);
+    then the kind and the patch row. Theorem: two pieces with equal keys have equal
+    bounds in exact arithmetic. Their patches' nets are ``R^k`` of each other (R the
+    quarter turn), their corners have the same local parameters and ``R^k``-turned
+    positions, so ``A' = R^k A``, ``w' = w`` and ``M' = R^k M`` at every local point,
+    ``N' = R^k N`` (R is linear and acts on the homogeneous xyz only), the Bernstein
+    coefficients ``C'_l = R^k C_l`` have the same lengths and ``W'_l = W_l``: the same
+    ``max |C_l| / W_l`` (:mod:`tessellator.certify`; the edge parameters t and the bubble
+    are equivariant too; the fan bound likewise). In floating point the kernel rounds the
+    two computations differently: they differ by its own rounding noise (measured
+    <= 2e-14 on the unit-sized study shapes, 2e-12 of the bound), which its rounding
+    allowance covers for either computation alike (:mod:`tessellator.certify`: the
+    allowance holds for any order of the sums; floating point is not proven there).
+    """
+    m = faces.shape[0]
+    keys = np.empty((m, 17))
+    for t in range(m):
+        k = v_patch[t]
+        base = v_breaks[k]
+        for c in range(3):
+            i = faces[t, c]
+            keys[t, 2 * c] = params[i, 0]
+            keys[t, 2 * c + 1] = (params[i, 1] - base) + 0.0
+            x, y = xyz[i, 0], xyz[i, 1]
+            for _ in range(k):  # undo one quarter turn: R^-1 (x, y) = turn * (y, -x)
+                x, y = turn * y, -turn * x
+            keys[t, 6 + 3 * c] = x + 0.0  # + 0.0: -0.0 and 0.0 get one key
+            keys[t, 7 + 3 * c] = y + 0.0
+            keys[t, 8 + 3 * c] = xyz[i, 2] + 0.0
+        keys[t, 15] = 1.0 if fan[t] else 0.0
+        keys[t, 16] = float(u_patch[t])
+    return keys, _hash_rows(keys)
+
+
+@nb.njit(cache=True, nogil=True)
+def _first_of_each(keys, hashes):  # pragma: no cover - compiled
+    """(m,) index of the first row with the same key (hash table; keys compared in full)."""
+    m = hashes.shape[0]
+    slots, mask = _empty_table(m)
+    first = np.empty(m, np.int64)
+    for t in range(m):
+        c, slot = _find(slots, mask, keys, hashes, keys[t], hashes[t])
+        if c >= 0:
+            first[t] = c
+        else:
+            first[t] = t
+            slots[slot] = t
+    return first
+
+
+def _append_congruent(have: tuple | None, keys, bounds, hashes) -> tuple:
+    """The build's congruence cache with these proven representatives added."""
+    if have is None:
+        return keys, bounds.copy(), hashes
+    return (
+        np.concatenate([have[0], keys]),
+        np.concatenate([have[1], bounds]),
+        np.concatenate([have[2], hashes]),
+    )
 
 
 def predicted_triangles(rows: list[np.ndarray]) -> int:
