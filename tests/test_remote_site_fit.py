@@ -237,11 +237,15 @@ def test_the_compiled_fit_is_the_numpy_fit_to_rounding(ball, scale, normals, ite
 
 def test_with_normals_over_iterations_both_fits_reach_the_same_cost(ball):
     """Several iterations with the normal term: the fits may part (see module docstring),
-    but each lowers the cost and they end within 1 % of each other's data cost and within
-    the noise (2e-3) of each other's pose."""
+    but each lowers the cost, they end within 1 % of each other's data cost, and the
+    compiled fit's pose is no farther from the truth than the reference's plus the noise
+    (2e-3). (Not each other's pose: a sphere's rotation about its centre is held only by
+    the measured normals and the prior, so after 3 steps the two can differ by 0.01 there
+    while both are 0.03 from the truth; a rounding-level change of the ball's mesh made
+    one of these 8 problems do so.)"""
     rng = np.random.default_rng(12)
     for _ in range(8):
-        _, points, nrm, sig = _problem(rng)
+        true, points, nrm, sig = _problem(rng)
         kw = dict(huber=0.04, scale=True, normals=nrm)
         ref_costs: list[float] = []
         costs: list[float] = []
@@ -251,7 +255,7 @@ def test_with_normals_over_iterations_both_fits_reach_the_same_cost(ball):
                               data_costs=costs, **kw)  # fmt: skip
         assert costs[1] < costs[0]
         assert costs[1] == pytest.approx(ref_costs[1], rel=0.01)
-        assert _gap(g, g_ref) <= 2e-3
+        assert _gap(g, true) <= _gap(g_ref, true) + 2e-3
 
 
 @pytest.mark.parametrize("scale", [True, False])

@@ -300,13 +300,14 @@ def test_huge_integer_literals_are_a_client_error_not_500(app, body):
 
 # -- 4. CPU cost estimated before the job runs --------------------------------------------
 def test_a_job_over_the_cpu_budget_is_refused_early_naming_an_eps_that_fits():
-    """Adaptive sphere at eps 3e-4 takes a while of proofs; with a quarter of that as the
+    """Adaptive sphere at eps 1e-4 takes a while of proofs; with a quarter of that as the
     budget the job is refused after a short pilot (less than half the full run) with a
     larger eps. (The budget is relative: a fixed 1 s failed once the tessellator got
-    faster than that.)"""
+    faster than that; and eps 3e-4 became too quick, 0.1 s, against the pilot's fixed
+    0.06 s.)"""
     import time
 
-    full_spec = JobSpec((sphere(),), 3e-4, "adaptive", 400_000, False)
+    full_spec = JobSpec((sphere(),), 1e-4, "adaptive", 400_000, False)
     started = time.perf_counter()
     full = run_job(full_spec)
     full_s = time.perf_counter() - started
@@ -320,7 +321,7 @@ def test_a_job_over_the_cpu_budget_is_refused_early_naming_an_eps_that_fits():
     refused_s = time.perf_counter() - started
     err = refused.error
     assert err is not None and err.kind == "cost" and err.field == "eps", err
-    assert err.limit == pytest.approx(budget) and err.smallest_eps > 3e-4
+    assert err.limit == pytest.approx(budget) and err.smallest_eps > 1e-4
     assert f"eps {err.smallest_eps:.2g} fits" in err.message
     assert refused_s < full_s / 2
 
