@@ -694,6 +694,18 @@ def _row_density(sqrt_e, h_u):  # pragma: no cover - compiled
     return out
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _append(out, used, values):  # pragma: no cover - compiled
+    """``out[:used]`` followed by ``values``, in ``out`` or a buffer twice the needed
+    size; returns (buffer, new used length)."""
+    if used + values.shape[0] > out.shape[0]:
+        bigger = np.empty(2 * (used + values.shape[0]))
+        bigger[:used] = out[:used]
+        out = bigger
+    out[used : used + values.shape[0]] = values
+    return out, used + values.shape[0]
+
+
 @nb.njit(cache=True, nogil=True)
 def _place_rows(u_fine, v_fine, sqrt_g, h_v, u_lines, collapsed, v_breaks):  # pragma: no cover
     """The v-points of every u-line, concatenated, and each row's offset (len + 1,).
@@ -721,12 +733,7 @@ def _place_rows(u_fine, v_fine, sqrt_g, h_v, u_lines, collapsed, v_breaks):  # p
                 g = (1 - t) * sqrt_g[k, j] + t * sqrt_g[k + 1, j]
                 dens[j] = g / max(min(h_v[k, j], h_v[k + 1, j]), 1e-300)
             row = _equidistribute(v_fine, dens, v_breaks, 1.0)
-        if used + row.shape[0] > out.shape[0]:
-            bigger = np.empty(2 * (used + row.shape[0]))
-            bigger[:used] = out[:used]
-            out = bigger
-        out[used : used + row.shape[0]] = row
-        used += row.shape[0]
+        out, used = _append(out, used, row)
         offsets[r + 1] = used
     return out[:used].copy(), offsets
 
@@ -1390,12 +1397,7 @@ def _periodic_kernel(v, offsets, collapsed, v_breaks, quantum, union):  # pragma
                 new[spans * m] = v_breaks[spans]
                 if not ok:
                     new = row
-        if used + new.shape[0] > out.shape[0]:
-            bigger = np.empty(2 * (used + new.shape[0]))
-            bigger[:used] = out[:used]
-            out = bigger
-        out[used : used + new.shape[0]] = new
-        used += new.shape[0]
+        out, used = _append(out, used, new)
         out_offsets[r + 1] = used
     return out[:used].copy(), out_offsets
 

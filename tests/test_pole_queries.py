@@ -12,11 +12,11 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 import pytest
+from test_haptic_queries import _all_distances_sq  # the brute force, computed as the kernels do
 
 from operator_client import collision
 from operator_client.collision import contact_triangles, sweep_sphere_tree, sweep_sphere_triangle
 from operator_client.world import ObjectGeometry
-from tessellator.aabb import closest_point_on_mesh_triangle
 
 RADIUS = 0.001
 
@@ -48,15 +48,6 @@ def soup():
     g = ObjectGeometry.from_mesh(vertices, faces, None, 1.0)
     g.fans = (shared, w)  # (for the query points)
     return g
-
-
-@nb.njit(cache=True)
-def _distances_sq(p, tri):
-    out = np.empty(tri.shape[0])
-    for t in range(tri.shape[0]):
-        x, y, z, _ = closest_point_on_mesh_triangle(p, tri, t)
-        out[t] = (x - p[0]) ** 2 + (y - p[1]) ** 2 + (z - p[2]) ** 2
-    return out
 
 
 @nb.njit(cache=True)
@@ -108,7 +99,7 @@ def test_node_boxes_in_any_frame_bound_every_triangle_under_them(soup):
     rng = np.random.default_rng(22)
     positive = 0
     for p in _query_points(rng, soup, 80):
-        d2 = _distances_sq(p, tri)
+        d2 = _all_distances_sq(p, tri)
         near = np.array([d2[f : e + 1].min() for f, e in zip(first, last, strict=True)])
         bound = _node_bounds(p, nodes)
         assert np.all(bound <= near), np.max(bound - near)
@@ -125,7 +116,7 @@ def test_gather_and_sweep_match_brute_force_ties_by_index(soup):
     ties, hits = 0, 0
     points = _query_points(rng, soup, 300)
     for i, p in enumerate(points):
-        d2 = _distances_sq(p, tri)
+        d2 = _all_distances_sq(p, tri)
         radius = 1.5 * RADIUS
         found, _ = contact_triangles(p, radius, RADIUS, tri, fn, nodes, order, *buf)
         if d2.min() >= radius**2:
