@@ -35,6 +35,18 @@ MAX_WEIGHT_RATIO = 1e8
 MAX_KNOT = 1e12
 MIN_RELATIVE_SPAN = 1e-12
 
+
+def too_close_knots(knots: np.ndarray) -> float | None:
+    """The smallest gap between distinct knots of ``knots (n,)`` if it is below
+    ``MIN_RELATIVE_SPAN`` of their range (the ``knots_gap`` rule), else None. Such a span
+    is below rounding: derivatives sampled in it are cancellation noise."""
+    values = np.unique(knots)
+    gaps = np.diff(values)
+    if gaps.size and gaps.min() < MIN_RELATIVE_SPAN * float(values[-1] - values[0]):
+        return float(gaps.min())
+    return None
+
+
 Knots = ndarray_type(1, max_elements=MAX_CONTROL_POINTS + MAX_DEGREE + 1, item_name="knots")
 ControlNet = ndarray_type(
     3, max_elements=3 * MAX_CONTROL_POINTS, item_name="control points", item_size=3
@@ -211,14 +223,14 @@ class SurfaceModel(BaseModel):
                 w=f"{width:g}",
                 rel=f"{MIN_RELATIVE_SPAN:g}",
             )
-        gaps = np.diff(values)
-        if gaps.size and gaps.min() < MIN_RELATIVE_SPAN * float(values[-1] - values[0]):
+        gap = too_close_knots(knots)
+        if gap is not None:
             raise _fail(
                 "knots_gap",
                 "distinct knots closer than {rel} of the knot range ({g}): merge "
                 "them into one knot of higher multiplicity",
                 rel=f"{MIN_RELATIVE_SPAN:g}",
-                g=f"{gaps.min():g}",
+                g=f"{gap:g}",
             )
         return knots
 

@@ -15,6 +15,7 @@ import numba as nb
 import numpy as np
 
 from protocol.errors import UserError
+from protocol.surface import MIN_RELATIVE_SPAN, too_close_knots
 from protocol.tessellation import DEFAULT_METHOD, METHOD_NAMES, check_method
 from tessellator import adaptive, global_spacing
 from tessellator.bounds import derivative_bounds
@@ -61,6 +62,20 @@ class TriangleBudgetError(TessellationError):
 class AdaptiveNotConverged(TessellationError):
     """The adaptive method could not prove every piece within its rounds (no budget
     problem: the global method, which certifies by construction, is the fallback)."""
+
+
+def check_knot_gaps(s: NurbsSurface, index: int | None = None) -> None:
+    """The wire format's ``knots_gap`` rule for surfaces built in Python (which skip that
+    validation): a 1e-16 span makes the sampled derivatives cancellation noise, and the
+    adaptive placement then asks for millions of rows (memory runs out, not a bound)."""
+    for name, knots in (("knots_u", s.knots_u), ("knots_v", s.knots_v)):
+        gap = too_close_knots(knots)
+        if gap is not None:
+            where = f"surfaces[{index}].{name}" if index is not None else name
+            raise TessellationError(
+                f"{where}: distinct knots closer than {MIN_RELATIVE_SPAN:g} of the knot range "
+                f"({gap:g}): merge them into one knot of higher multiplicity"
+            )
 
 
 def check_eps(eps: Any) -> float:
@@ -868,6 +883,8 @@ def tessellate(
             "control_points: all control points coincide; the surface is "
             "a single point and has no triangles"
         )
+    for i, s in enumerate(surfaces):
+        check_knot_gaps(s, i if len(surfaces) > 1 else None)
     if eps < MIN_RELATIVE_EPS * size:
         raise TessellationError(
             f"eps: {eps:g} is below {MIN_RELATIVE_EPS:g} of the object's size "

@@ -9,10 +9,12 @@ allocation: the process was killed).
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from tessellator import hourglass, measure, tessellate
+from tessellator import TessellationError, hourglass, measure, tessellate
 from tessellator.evaluate import points
 from tessellator.knots import KNOT_SNAP, insert_knot, split_surface
+from tessellator.surface import NurbsSurface
 
 
 def test_a_split_one_ulp_from_a_knot_lands_on_the_knot_and_meshes_within_eps():
@@ -41,3 +43,18 @@ def test_insert_near_a_knot_raises_its_multiplicity_and_a_far_value_is_new():
     far = insert_knot(s, k + 1e-6, "u")
     assert np.sum(far.knots_u == k) == np.sum(s.knots_u == k)
     assert np.any(far.knots_u == k + 1e-6)
+
+
+def test_a_python_built_surface_with_a_one_ulp_span_is_refused_naming_the_knots():
+    """The wire format refuses such knots (knots_gap); tessellate() refuses them for
+    surfaces built in Python too, instead of running out of memory."""
+    s = hourglass()
+    near = np.sort(np.concatenate([s.knots_u, [np.nextafter(s.knots_u[8], 2.0)]]))
+    net = np.concatenate([s.control_points, s.control_points[-1:]], axis=0)
+    weights = np.concatenate([s.weights, s.weights[-1:]], axis=0)
+    bad = NurbsSurface(s.degree_u, s.degree_v, near, s.knots_v, net, weights)
+    for method in ("adaptive", "global"):
+        with pytest.raises(TessellationError, match=r"knots_u: distinct knots closer than 1e-12"):
+            tessellate(bad, 0.05, method)
+    with pytest.raises(TessellationError, match=r"surfaces\[1\]\.knots_u"):
+        tessellate([s, bad], 0.05)
