@@ -419,23 +419,24 @@ def _capsule_may_touch_node(p0, d, t_end, r, nodes, node):  # pragma: no cover -
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _capsule_may_touch_triangle(p0, d, t_end, r, tri, t):  # pragma: no cover - compiled
-    """:func:`_capsule_may_touch_bounds` for the bounding box of triangle ``t``."""
-    return _capsule_may_touch_bounds(
-        p0[0],
-        p0[1],
-        p0[2],
-        d[0],
-        d[1],
-        d[2],
-        t_end,
-        r,
+def _triangle_box(tri, t):  # pragma: no cover - compiled
+    """The bounding box of triangle ``t``: (x, y, z) lows, then (x, y, z) highs."""
+    return (
         min(tri[t, 0, 0], min(tri[t, 1, 0], tri[t, 2, 0])),
         min(tri[t, 0, 1], min(tri[t, 1, 1], tri[t, 2, 1])),
         min(tri[t, 0, 2], min(tri[t, 1, 2], tri[t, 2, 2])),
         max(tri[t, 0, 0], max(tri[t, 1, 0], tri[t, 2, 0])),
         max(tri[t, 0, 1], max(tri[t, 1, 1], tri[t, 2, 1])),
         max(tri[t, 0, 2], max(tri[t, 1, 2], tri[t, 2, 2])),
+    )
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _capsule_may_touch_triangle(p0, d, t_end, r, tri, t):  # pragma: no cover - compiled
+    """:func:`_capsule_may_touch_bounds` for the bounding box of triangle ``t``."""
+    x0, y0, z0, x1, y1, z1 = _triangle_box(tri, t)
+    return _capsule_may_touch_bounds(
+        p0[0], p0[1], p0[2], d[0], d[1], d[2], t_end, r, x0, y0, z0, x1, y1, z1
     )
 
 
@@ -599,17 +600,8 @@ def _node_distance_sq(p, nodes, node):  # pragma: no cover - compiled
 def _triangle_box_distance_sq(p, tri, t):  # pragma: no cover - compiled
     """Squared distance from ``p`` to the bounding box of triangle ``t`` (a lower bound of
     its distance, much cheaper than the closest point)."""
-    return _point_box_distance_sq(
-        p[0],
-        p[1],
-        p[2],
-        min(tri[t, 0, 0], min(tri[t, 1, 0], tri[t, 2, 0])),
-        min(tri[t, 0, 1], min(tri[t, 1, 1], tri[t, 2, 1])),
-        min(tri[t, 0, 2], min(tri[t, 1, 2], tri[t, 2, 2])),
-        max(tri[t, 0, 0], max(tri[t, 1, 0], tri[t, 2, 0])),
-        max(tri[t, 0, 1], max(tri[t, 1, 1], tri[t, 2, 1])),
-        max(tri[t, 0, 2], max(tri[t, 1, 2], tri[t, 2, 2])),
-    )
+    x0, y0, z0, x1, y1, z1 = _triangle_box(tri, t)
+    return _point_box_distance_sq(p[0], p[1], p[2], x0, y0, z0, x1, y1, z1)
 
 
 @nb.njit(cache=True, nogil=True)

@@ -9,13 +9,16 @@ would show.
 
 from __future__ import annotations
 
-import numba as nb
 import numpy as np
 import pytest
-from test_haptic_queries import _all_distances_sq  # the brute force, computed as the kernels do
+from test_haptic_queries import (  # the brute force, computed as the kernels do
+    _all_distances_sq,
+    _all_sweeps,
+    _node_bounds,
+)
 
 from operator_client import collision
-from operator_client.collision import contact_triangles, sweep_sphere_tree, sweep_sphere_triangle
+from operator_client.collision import contact_triangles, sweep_sphere_tree
 from operator_client.world import ObjectGeometry
 
 RADIUS = 0.001
@@ -48,24 +51,6 @@ def soup():
     g = ObjectGeometry.from_mesh(vertices, faces, None, 1.0)
     g.fans = (shared, w)  # (for the query points)
     return g
-
-
-@nb.njit(cache=True)
-def _node_bounds(p, nodes):
-    out = np.empty(nodes.shape[0])
-    for n in range(nodes.shape[0]):
-        out[n] = collision._node_distance_sq(p, nodes, n)
-    return out
-
-
-@nb.njit(cache=True)
-def _first_impact(p0, d, r, tri, fn):
-    best, best_t = np.inf, -1
-    for t in range(tri.shape[0]):
-        th = sweep_sphere_triangle(p0, d, r, tri, fn, t, 1.0)
-        if th < best:
-            best, best_t = th, t
-    return best, best_t
 
 
 def _query_points(rng, g, n):
@@ -130,7 +115,7 @@ def test_gather_and_sweep_match_brute_force_ties_by_index(soup):
             got = [(buf[1][j], buf[0][j]) for j in range(found) if buf[1][j] < RADIUS**2]
             assert got == want, i
         d = rng.normal(0, 2e-3, 3)
-        want_t, want_tri = _first_impact(p, d, RADIUS, tri, fn)
+        want_t, want_tri = _all_sweeps(p, d, RADIUS, tri, fn)
         got_t, got_tri, _ = sweep_sphere_tree(p, d, RADIUS, 1.0, tri, fn, nodes, order, 1 << 40)
         assert got_t == want_t and got_tri == want_tri, i
         hits += want_t < np.inf
