@@ -30,6 +30,8 @@ from protocol.errors import UsageError
 
 #: Seconds each stage may take to become ready (first runs compile numba kernels).
 START_TIMEOUT_S = 600.0
+#: Seconds a started service may take to answer its first request: its first steps
+#: compile kernels (on a loaded 2-core machine with cold caches that took over 10 s)
 HEALTH_TIMEOUT_S = 60.0
 
 
@@ -168,7 +170,7 @@ class Demo:
             ["serve", "tessellation", "--port", "0", "--workers", "1", "--log-level", "warning"],
         )
         site_ep = self._wait(site, r"ROUTER (tcp://[\d.]+:\d+)")[1]
-        objects = snapshot_ok(site_ep)
+        objects = snapshot_ok(site_ep, HEALTH_TIMEOUT_S)
         self._up("remote-site", f"{site_ep} ({objects} objects published at start)")
         host, port = site_ep.rsplit(":", 1)
         truth_ep = f"{host}:{int(port) + 1}"
@@ -184,7 +186,7 @@ class Demo:
             )  # fmt: skip
             remote = self._wait(link, r"--remote (tcp://[\d.]+:\d+)")[1]
             t0 = time.perf_counter()
-            snapshot_ok(remote, timeout_s=30.0)
+            snapshot_ok(remote, HEALTH_TIMEOUT_S)
             self._up(
                 "link",
                 f"{remote}, profile {self.profile} (snapshot through it in "
