@@ -1560,9 +1560,11 @@ def adaptive_rows(
                     flat = (mesh, flip)
                 continue
             if best is None or len(mesh.faces) < len(best[0].faces):
-                best = (mesh, flip)
+                best, winner = (mesh, flip), builder
         if best is not None and not (two_sided and _two_sided.BOTH_DIRECTIONS):
             break
+    if two_sided and best is not None and _two_sided.COARSEN:
+        best = (_two_sided.coarsen(winner, best[0], max_triangles), best[1])
     best = best or flat
     if best is None:
         raise over if over is not None else NotConverged(max_triangles + 1)

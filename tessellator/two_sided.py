@@ -703,3 +703,130 @@ def cap_offsets_by_local_sag(
     pole = (np.diff(offsets) > 1) & (extent.max(axis=1) <= 1e-12 * scale)
     cap = np.where(pole[row], np.minimum.reduceat(cap, starts)[row], cap)
     np.copyto(delta, np.sign(delta) * np.minimum(np.abs(delta), cap))
+
+
+#: after the candidates, the winning two-sided mesh is coarsened (:func:`coarsen`)
+COARSEN = True
+#: :func:`coarsen` tries at most this many moves per row
+COARSEN_TRIALS = 3
+
+
+def _thinned(row: np.ndarray, breaks: np.ndarray) -> np.ndarray | None:
+    """``row`` with one step fewer in every knot interval that has two or more, the
+    points redistributed like the old ones (the old points' index as a function of the
+    parameter, resampled at m - 1 even steps); None if no interval has two steps.
+
+    row : (k,) sorted v-values containing every break; breaks : (b,)."""
+    out = [breaks]
+    changed = False
+    where = np.searchsorted(row, breaks)
+    for a, b in zip(where[:-1], where[1:], strict=True):
+        m = b - a  # steps in this interval
+        if m >= 2:
+            idx = np.arange(1, m - 1) * (m / (m - 1))
+            out.append(np.interp(idx, np.arange(m + 1), row[a : b + 1]))
+            changed = True
+    return np.unique(np.concatenate(out)) if changed else None
+
+
+def _even_row(breaks: np.ndarray, steps: int, shifted: bool) -> np.ndarray:
+    """A row of ``steps`` even parameter steps in every knot interval (breaks (b,)); with
+    ``shifted``, the midpoints of those steps instead (``steps + 1`` steps, the staggered
+    row of :func:`stagger_rows`)."""
+    t = (np.arange(steps) + 0.5) / steps if shifted else np.arange(1, steps) / steps
+    inner = breaks[:-1, None] + np.diff(breaks)[:, None] * t[None, :]
+    return np.union1d(breaks, inner.ravel())
+
+
+def coarsen(builder, mesh, max_triangles: int):
+    """A certified mesh with fewer triangles than ``mesh`` (or ``mesh`` itself): rows
+    removed or thinned one at a time while every piece still proves <= eps.
+
+    builder : the :class:`tessellator.adaptive._RowBuilder` that built ``mesh`` (its
+    proofs, offsets and zipper are used unchanged); mesh : its RowMesh. The refinement
+    works in whole rows and steps: at coarse tolerances the knots fix most rows and a
+    strip either fits or takes another row, so the placement often ends with pieces
+    proven far below eps (the bullet at eps 0.05: rows at 0.5-0.7 eps). Each move is a
+    full zip and proof of the changed structure (unchanged pieces keep their proofs
+    through the builder's cache), accepted only if every piece proves <= eps and no
+    triangle is poor (:func:`has_poor_triangles`). Moves, for every row that is not a
+    knot line, pole, boundary or forced line: drop the row; for every interior row: one
+    step fewer in each knot interval (:func:`_thinned`). Rows next to the strips that
+    proved lowest are tried first; at most :data:`COARSEN_TRIALS` times the rows moves
+    are tried. Placement only: the result is proven like any other.
+    """
+    from tessellator.adaptive import RowMesh
+
+    eps = builder.eps
+    u_lines, rows, collapsed = mesh.structure
+    rows = list(rows)
+    fixed_u = np.concatenate(
+        [builder.u_breaks, builder.forced.get("v0", []), builder.forced.get("v1", [])]
+    )
+    state = builder._round(u_lines, rows, collapsed, max_triangles, mesh.proofs)
+    best = None
+    tried: set = set()
+    budget = COARSEN_TRIALS * len(rows)
+    while budget > 0:
+        params, xyz, faces, strip, bounds, cache = state
+        per_strip = np.zeros(len(rows))
+        np.maximum.at(per_strip, strip, bounds)
+        score = np.maximum(np.concatenate([[0.0], per_strip[:-1]]), per_strip)
+        moves = []
+        for i in np.argsort(score, kind="stable"):
+            if i == 0 or i >= len(rows) - 1 or collapsed[i]:
+                continue
+            if not np.isin(u_lines[i], fixed_u):
+                moves.append((i, "drop"))
+            moves.append((i, "thin"))
+            steps = int(np.diff(np.searchsorted(rows[i], builder.v_breaks)).max())
+            for m in range(steps - 1, 0, -1):
+                moves += [(i, ("even", m)), (i, ("shifted", m))]
+        accepted = False
+        for i, move in moves:
+            key = (move, float(u_lines[i]), len(rows[i]))
+            if key in tried:
+                continue
+            if move == "drop":
+                t_lines = np.delete(u_lines, i)
+                t_rows = rows[:i] + rows[i + 1 :]
+                t_collapsed = np.delete(collapsed, i)
+            else:
+                thin = (
+                    _thinned(rows[i], builder.v_breaks)
+                    if move == "thin"
+                    else _even_row(builder.v_breaks, *move[1:], shifted=move[0] == "shifted")
+                )
+                if thin is None or len(thin) >= len(rows[i]):
+                    continue
+                t_lines, t_collapsed = u_lines, collapsed
+                t_rows = rows[:i] + [thin] + rows[i + 1 :]
+            tried.add(key)
+            budget -= 1
+            trial = builder._round(t_lines, t_rows, t_collapsed, max_triangles, cache)
+            t_xyz, t_faces, t_bounds = trial[1], trial[2], trial[4]
+            if (
+                len(t_faces) < len(faces)
+                and t_bounds.max() <= eps
+                and not has_poor_triangles(t_xyz, t_faces)
+            ):
+                u_lines, rows, collapsed, state = t_lines, t_rows, t_collapsed, trial
+                best = RowMesh(
+                    trial[0],
+                    t_faces,
+                    t_bounds,
+                    len(rows),
+                    mesh.rounds,
+                    mesh.fill,
+                    t_xyz,
+                    (u_lines, rows, collapsed),
+                    trial[5],
+                    mesh.offset,
+                )
+                accepted = True
+                break
+            if budget <= 0:
+                break
+        if not accepted:
+            break
+    return best if best is not None else mesh

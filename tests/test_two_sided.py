@@ -314,3 +314,37 @@ def test_twist_of_polar_coordinates_closed_form():
     t = np.zeros((3, 1))
     dens = two_sided.limit_by_twist(np.zeros((3, 33)), lines, k, t, ctx, 0.01, 0.5)
     np.testing.assert_allclose(dens[:, 5], np.array([0.1, 0.2, 0.2]) / (8 * 0.5 * 0.01), rtol=2e-3)
+
+
+def test_thinned_and_even_rows_keep_the_breaks_and_drop_one_step_per_interval():
+    breaks = np.array([0.0, 0.5, 1.0])
+    row = np.array([0.0, 0.1, 0.3, 0.5, 0.75, 1.0])  # 3 steps, then 2 steps
+    thin = two_sided._thinned(row, breaks)
+    # 3 -> 2 steps: the old points' index resampled at 1.5 (between 0.1 and 0.3); 2 -> 1
+    np.testing.assert_allclose(thin, [0.0, 0.2, 0.5, 1.0])
+    assert two_sided._thinned(np.array([0.0, 0.5, 1.0]), breaks) is None  # nothing to drop
+    np.testing.assert_allclose(
+        two_sided._even_row(breaks, 2, shifted=False), [0, 0.25, 0.5, 0.75, 1.0]
+    )
+    np.testing.assert_allclose(
+        two_sided._even_row(breaks, 2, shifted=True), [0, 0.125, 0.375, 0.5, 0.625, 0.875, 1.0]
+    )
+
+
+def test_coarsening_meets_the_goal_on_the_bullet_at_coarse_eps(monkeypatch):
+    """Issue 15's goal on the row it missed by most (bullet, eps 0.05: no gain before):
+    the coarsened two-sided mesh has >= 35 % fewer triangles than the one-sided adaptive
+    one, stays certified, the meter agrees, and it is closed; without the coarsening the
+    candidates alone give no gain there."""
+    eps = 0.05
+    one = tessellate(STUDY_SHAPES["bullet"](), eps).triangles
+    s = STUDY_SHAPES["bullet"]()
+    mesh = tessellate(s, eps, two_sided=True)
+    assert mesh.triangles <= 0.65 * one
+    assert mesh.stats["certified"]
+    assert measure(s, mesh, samples=4000, grid=100).hausdorff <= mesh.stats["error_bound"] <= eps
+    tm = mesh.to_trimesh()
+    assert tm.is_watertight and tm.is_winding_consistent and tm.euler_number == 2
+    assert mesh.stats["min_angle_deg"] >= two_sided.MIN_ANGLE_DEG
+    monkeypatch.setattr(two_sided, "COARSEN", False)
+    assert tessellate(STUDY_SHAPES["bullet"](), eps, two_sided=True).triangles > 0.65 * one

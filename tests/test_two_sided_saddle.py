@@ -107,9 +107,10 @@ def test_saddle_meshes_within_eps_by_dense_sampling_and_closed(name, eps):
     assert _edges_used_twice(mesh.faces)
     # the saddle vertices really sit off the surface (offset eps sigma, |sigma| about
     # SADDLE_BOOST / 3 on a symmetric saddle; less where the local sag cap cuts it: the
-    # hourglass's squeezed meridians), never by more than the largest offset fraction
+    # hourglass's squeezed meridians, 0.2 eps at eps 0.02 after the coarsening), never by
+    # more than the largest offset fraction
     far = np.abs(_inner_offsets(s, mesh))
-    assert far.size and far.max() >= 0.25 * eps
+    assert far.size and far.max() >= 0.15 * eps
     assert far.max() <= max(c[0] for c in two_sided.CANDIDATES) * eps * (1 + 1e-6)
 
 
