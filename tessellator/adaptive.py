@@ -1529,10 +1529,13 @@ def adaptive_rows(
     best: tuple[RowMesh, bool] | None = None
     over: OverBudget | None = None
     flat: tuple[RowMesh, bool] | None = None
+    kept: list[tuple[RowMesh, bool, _RowBuilder]] = []  # two-sided: certified candidates
     for flip in order:
         for fill, offset, geodesic, grow, twist in _candidates(two_sided):
             # a candidate is abandoned as soon as it cannot beat the best one so far
             limit = max_triangles if best is None else min(max_triangles, len(best[0].faces))
+            if two_sided:
+                limit = _two_sided.candidate_limit(kept, max_triangles)
             try:
                 builder = _RowBuilder(
                     context(flip),
@@ -1559,12 +1562,14 @@ def adaptive_rows(
                 if flat is None or len(mesh.faces) < len(flat[0].faces):
                     flat = (mesh, flip)
                 continue
-            if best is None or len(mesh.faces) < len(best[0].faces):
-                best, winner = (mesh, flip), builder
+            if two_sided:  # the proofs and coarsening decide among them (select, below)
+                kept.append((mesh, flip, builder))
+            elif best is None or len(mesh.faces) < len(best[0].faces):
+                best = (mesh, flip)
         if best is not None and not (two_sided and _two_sided.BOTH_DIRECTIONS):
             break
-    if two_sided and best is not None and _two_sided.COARSEN:
-        best = (_two_sided.coarsen(winner, best[0], max_triangles), best[1])
+    if kept:
+        best = _two_sided.select(kept, max_triangles)
     best = best or flat
     if best is None:
         raise over if over is not None else NotConverged(max_triangles + 1)

@@ -93,6 +93,7 @@ checks <= 1.5 with the meter).
 
 from __future__ import annotations
 
+from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
@@ -709,6 +710,54 @@ def cap_offsets_by_local_sag(
 COARSEN = True
 #: :func:`coarsen` tries at most this many moves per row
 COARSEN_TRIALS = 3
+#: :func:`select` coarsens this many of the smallest candidates
+COARSEN_TOP = 2
+#: a two-sided candidate is abandoned once its placement predicts more than this times the
+#: smallest certified candidate's triangles (:func:`candidate_limit`): the calibration and
+#: the coarsening may still bring it below
+ABANDON_ABOVE = 1.25
+
+
+def welded_triangles(vertices: np.ndarray, faces: np.ndarray) -> int:
+    """Triangles left after the weld: those whose three corners are distinct points.
+
+    vertices : (n, 3); faces : (m, 3). Rows running into a pole (meridians) zip two copies
+    of the pole with a point of a row at either end of every strip; the weld drops those
+    (copies of a pole get identical positions, :func:`share_at_poles`). Comparing raw face
+    counts charged the meridian direction about two triangles per strip it does not have
+    (the unit sphere at eps 0.01: 624 faces, 576 triangles).
+    """
+    p = vertices[faces]
+    same = (
+        np.all(p[:, 0] == p[:, 1], axis=1)
+        | np.all(p[:, 1] == p[:, 2], axis=1)
+        | np.all(p[:, 2] == p[:, 0], axis=1)
+    )
+    return int(np.count_nonzero(~same))
+
+
+def candidate_limit(kept: list, max_triangles: int) -> int:
+    """The triangle budget of the next two-sided candidate: :data:`ABANDON_ABOVE` times
+    the smallest certified one in ``kept`` ((RowMesh, flip, builder) each), within
+    ``max_triangles``."""
+    if not kept:
+        return max_triangles
+    smallest = min(len(m.faces) for m, _, _ in kept)
+    return min(max_triangles, int(ABANDON_ABOVE * smallest))
+
+
+def select(kept: list, max_triangles: int) -> tuple:
+    """``(mesh, flip)`` with the fewest welded triangles (:func:`welded_triangles`) among
+    the certified two-sided candidates ``kept`` ((RowMesh, flip, builder) each, non-empty),
+    the :data:`COARSEN_TOP` smallest first coarsened (:func:`coarsen`, if :data:`COARSEN`)."""
+    ranked = sorted(kept, key=lambda k: welded_triangles(k[0].vertices, k[0].faces))
+    out = []
+    for i, (mesh, flip, builder) in enumerate(ranked):
+        if COARSEN and i < COARSEN_TOP:
+            mesh = coarsen(builder, mesh, max_triangles)
+        out.append((welded_triangles(mesh.vertices, mesh.faces), i, mesh, flip))
+    _, _, mesh, flip = min(out, key=lambda t: t[:2])
+    return mesh, flip
 
 
 def _thinned(row: np.ndarray, breaks: np.ndarray) -> np.ndarray | None:
@@ -755,8 +804,6 @@ def coarsen(builder, mesh, max_triangles: int):
     proved lowest are tried first; at most :data:`COARSEN_TRIALS` times the rows moves
     are tried. Placement only: the result is proven like any other.
     """
-    from tessellator.adaptive import RowMesh
-
     eps = builder.eps
     u_lines, rows, collapsed = mesh.structure
     rows = list(rows)
@@ -806,22 +853,20 @@ def coarsen(builder, mesh, max_triangles: int):
             trial = builder._round(t_lines, t_rows, t_collapsed, max_triangles, cache)
             t_xyz, t_faces, t_bounds = trial[1], trial[2], trial[4]
             if (
-                len(t_faces) < len(faces)
+                welded_triangles(t_xyz, t_faces) < welded_triangles(xyz, faces)
                 and t_bounds.max() <= eps
                 and not has_poor_triangles(t_xyz, t_faces)
             ):
                 u_lines, rows, collapsed, state = t_lines, t_rows, t_collapsed, trial
-                best = RowMesh(
-                    trial[0],
-                    t_faces,
-                    t_bounds,
-                    len(rows),
-                    mesh.rounds,
-                    mesh.fill,
-                    t_xyz,
-                    (u_lines, rows, collapsed),
-                    trial[5],
-                    mesh.offset,
+                best = replace(
+                    mesh,
+                    params=trial[0],
+                    faces=t_faces,
+                    bounds=t_bounds,
+                    rows=len(rows),
+                    vertices=t_xyz,
+                    structure=(u_lines, rows, collapsed),
+                    proofs=trial[5],
                 )
                 accepted = True
                 break

@@ -348,3 +348,18 @@ def test_coarsening_meets_the_goal_on_the_bullet_at_coarse_eps(monkeypatch):
     assert mesh.stats["min_angle_deg"] >= two_sided.MIN_ANGLE_DEG
     monkeypatch.setattr(two_sided, "COARSEN", False)
     assert tessellate(STUDY_SHAPES["bullet"](), eps, two_sided=True).triangles > 0.65 * one
+
+
+def test_welded_triangle_count_drops_the_pole_copies_like_trimesh():
+    """Meridian rows zip two copies of a pole into a triangle at both ends of every strip;
+    the count the candidates compare is the one after the weld (trimesh: merge vertices,
+    drop degenerate faces)."""
+    import trimesh
+
+    from tessellator.adaptive import adaptive_rows
+
+    rm, _ = adaptive_rows(STUDY_SHAPES["sphere"](), 0.02, 10**6, transposed=True, two_sided=True)
+    tm = trimesh.Trimesh(rm.vertices, rm.faces, process=True)
+    tm.update_faces(tm.nondegenerate_faces())
+    count = two_sided.welded_triangles(rm.vertices, rm.faces)
+    assert count == len(tm.faces) < len(rm.faces)
