@@ -784,16 +784,19 @@ class _RowBuilder:
         threads: int | None = None,
         offset: float | None = None,
         geodesic: float | None = None,
-        grow: bool = False,
+        grow: bool | str = False,
         twist: bool = False,
+        stagger: bool = True,
     ):
         self.ctx = ctx
         # two-sided vertex offset as a fraction of eps sigma (None: two_sided.OFFSET) and
         # the share of eps for parameter lines' in-plane bulge (None: two_sided.GEODESIC)
         self.offset = (_two_sided.OFFSET if offset is None else offset) if two_sided else 0.0
         self.geodesic = _two_sided.GEODESIC if geodesic is None else geodesic
-        self.grow = grow and two_sided  # two-sided: the calibration may also enlarge sizes
+        # two-sided: the calibration may also enlarge sizes ("sag": by the chords' own sag)
+        self.grow = grow if two_sided else False
         self.twist = twist and two_sided  # two-sided: rows limited by the diagonals' twist
+        self.stagger = stagger and two_sided and _two_sided.STAGGER  # staggered rows
         self.threads = threads  # numba threads of the proof kernel (None: numba's setting)
         self.two_sided = two_sided
         self.pinned = pinned  # two-sided: boundary vertices stay on the surface
@@ -871,7 +874,7 @@ class _RowBuilder:
             self.v_breaks.copy() if col else _equidistribute(c.v_fine, dens, self.v_breaks, 1.0)
             for col, dens in zip(collapsed, density_v, strict=True)
         ]
-        if self.two_sided and two_sided.STAGGER:  # two-sided only: one-sided rows unchanged
+        if self.stagger:  # two-sided only: one-sided rows unchanged
             two_sided.stagger_rows(rows, self.v_breaks, collapsed)
         # points another patch put on this patch's first / last row
         for side, index in (("u0", 0), ("u1", -1)):
@@ -1093,8 +1096,13 @@ class _RowBuilder:
         bounds = self.prove(
             params, xyz, faces[pick], pu[pick], pv[pick], strip[pick], fan[pick], u_lines, collapsed
         )
-        d = self._delta[faces[pick]].mean(axis=1) if self.two_sided else 0.0
-        ratio = float(np.quantile((bounds + d) / (self.eps + d), CALIBRATION_QUANTILE))
+        if self.grow == "sag":  # two-sided: the chords' own sag against the planned one
+            ratio = _two_sided.calibration_ratio(
+                self, params, faces[pick], pu[pick], pv[pick], CALIBRATION_QUANTILE
+            )
+        else:
+            d = self._delta[faces[pick]].mean(axis=1) if self.two_sided else 0.0
+            ratio = float(np.quantile((bounds + d) / (self.eps + d), CALIBRATION_QUANTILE))
         if ratio <= 1.0:
             if not (self.grow and ratio * CALIBRATION_MARGIN < _two_sided.GROW_BELOW):
                 keys, hashes = _piece_keys(params, xyz, faces[pick], fan[pick])
@@ -1531,7 +1539,7 @@ def adaptive_rows(
     flat: tuple[RowMesh, bool] | None = None
     kept: list[tuple[RowMesh, bool, _RowBuilder]] = []  # two-sided: certified candidates
     for flip in order:
-        for fill, offset, geodesic, grow, twist in _candidates(two_sided):
+        for fill, offset, geodesic, grow, twist, stagger in _candidates(two_sided):
             # a candidate is abandoned as soon as it cannot beat the best one so far
             limit = max_triangles if best is None else min(max_triangles, len(best[0].faces))
             if two_sided:
@@ -1549,6 +1557,7 @@ def adaptive_rows(
                     geodesic,
                     grow,
                     twist,
+                    stagger,
                 )
                 mesh = builder.build(limit)
             except OverBudget as exc:
@@ -1581,12 +1590,12 @@ def adaptive_rows(
 
 
 def _candidates(two_sided: bool) -> list[tuple]:
-    """(fill, two-sided offset, geodesic share, grow, twist) of every candidate mesh of
-    one row direction; one-sided: the fill factors alone, two-sided: each also with
-    every (offset, geodesic, grow, twist) of :data:`two_sided.CANDIDATES` (the proofs
-    decide which needs fewer triangles)."""
+    """(fill, two-sided offset, geodesic share, grow, twist, stagger) of every candidate
+    mesh of one row direction; one-sided: the fill factors alone, two-sided: each also
+    with every (offset, geodesic, grow, twist, stagger) of :data:`two_sided.CANDIDATES`
+    (the proofs decide which needs fewer triangles)."""
     if not two_sided:
-        return [(fill, None, None, False, False) for fill in FILL_FACTORS]
+        return [(fill, None, None, False, False, False) for fill in FILL_FACTORS]
     return [(fill, *pair) for fill in FILL_FACTORS for pair in _two_sided.CANDIDATES]
 
 

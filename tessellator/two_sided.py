@@ -73,7 +73,7 @@ meshes only; none of it is part of the certificate, every piece is proven as bef
   fails first there, and the refinement that follows is wasteful;
 * :func:`limit_by_twist`: rows next to a pole that rows run into get points close to
   it (a zipper diagonal there curves within the surface by ``h_v dphi / 4``);
-* :data:`CANDIDATES` (offset, bulge share, growing calibration, twist) x both row
+* :data:`CANDIDATES` (offset, bulge share, growing calibration, twist, stagger) x both row
   directions are built and the smallest certified mesh is kept
   (:data:`BOTH_DIRECTIONS`): the refinement after the first proofs reacts to these
   erratically;
@@ -97,6 +97,9 @@ from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
+
+from tessellator.bezier_eval import patch_points
+from tessellator.certify import triangle_bounds
 
 #: vertex offset as a fraction of eps (the proof needs room: every bound is >= the offset,
 #: and near a vertex the tangential part of ``S - L o psi`` adds to it). Measured on the
@@ -492,11 +495,11 @@ def limit_by_geodesic_curvature(h_u, h_v, ctx, eps: float, share: float = GEODES
 #: 1.07-1.20x the inscribed bound kept), and a fifth from the old set added (9 of 15; it
 #: is mostly abandoned early, so it costs little): again fitted to those shapes.
 CANDIDATES = (
-    (0.9, 0.0, True, False),
-    (0.65, 0.0, True, False),
-    (0.5, 0.5, True, False),
-    (0.8, 0.5, True, True),
-    (0.65, 0.5, True, False),
+    (0.9, 0.0, True, False, True),
+    (0.65, 0.0, True, False, True),
+    (0.5, 0.5, True, False, True),
+    (0.8, 0.5, True, True, True),
+    (0.65, 0.5, True, False, True),
 )
 #: a growing calibration acts only below this ratio (close to 1 it would only add noise)
 GROW_BELOW = 0.98
@@ -875,3 +878,27 @@ def coarsen(builder, mesh, max_triangles: int):
         if not accepted:
             break
     return best if best is not None else mesh
+
+
+def calibration_ratio(builder, params, faces, patch_u, patch_v, quantile: float) -> float:
+    """The ``quantile`` of the ratios of proven to planned sag of a sample of a two-sided
+    placement's triangles.
+
+    params : (n, 2) vertex parameters; faces : (m, 3) the sample; patch_u, patch_v : (m,).
+    The size field plans every triangle to sag by ``(1 + offset |sigma|) eps`` between its
+    on-surface corners (:func:`tessellator.adaptive._size_field`); the sag is the
+    certified bound of the inscribed triangle (corners on the surface). The two-sided
+    bound is ``max(d, sag - d)`` plus the proof's tangential part, about the offset d
+    wherever the offset dominates: there ``(bound + d) / (eps + d)`` took the triangles
+    as full although they sagged 1.3 eps of the 1.8 eps the band allows (the torus's
+    outer half at eps 0.02: chord error range [-0.51, 0.81] eps). Placement only.
+    """
+    c = builder.ctx
+    corners = params[faces]  # (m, 3, 2)
+    on_surface = patch_points(builder.patches, corners.reshape(-1, 2)).reshape(-1, 3, 3)
+    sag = triangle_bounds(
+        builder.patches, patch_u, patch_v, corners, on_surface, threads=builder.threads
+    )
+    sigma = np.abs(interpolate(c.sigma, c.u_fine, c.v_fine, corners.reshape(-1, 2)))
+    planned = (1.0 + builder.offset * sigma.reshape(-1, 3).mean(axis=1)) * builder.eps
+    return float(np.quantile(sag / planned, quantile))

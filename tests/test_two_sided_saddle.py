@@ -159,7 +159,7 @@ def test_saddle_offsets_follow_the_row_model_side():
     eps = 0.01
     keep = two_sided.CANDIDATES
     try:
-        two_sided.CANDIDATES = ((0.65, 0.0, True, False),)
+        two_sided.CANDIDATES = ((0.65, 0.0, True, False, True),)
         rm, flip = adaptive_rows(s, eps, 10**6, transposed=False, two_sided=True)
     finally:
         two_sided.CANDIDATES = keep
