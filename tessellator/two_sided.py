@@ -205,14 +205,17 @@ def stagger_rows(rows: list[np.ndarray], breaks: np.ndarray, collapsed: np.ndarr
     piece is proven as before.
     """
     for i in range(1, len(rows) - 1, 2):
-        if collapsed[i]:
-            continue
-        r = rows[i]
-        mids = 0.5 * (r[1:] + r[:-1])
-        interval = np.searchsorted(breaks, mids)
-        steps = np.bincount(interval, minlength=len(breaks) + 1)
-        single = steps[interval] < 2
-        rows[i] = np.union1d(breaks, mids[~single])
+        if not collapsed[i]:
+            rows[i] = staggered(rows[i], breaks)
+
+
+def staggered(row: np.ndarray, breaks: np.ndarray) -> np.ndarray:
+    """One row shifted by half a step (:func:`stagger_rows`); row (k,), breaks (b,)."""
+    mids = 0.5 * (row[1:] + row[:-1])
+    interval = np.searchsorted(breaks, mids)
+    steps = np.bincount(interval, minlength=len(breaks) + 1)
+    single = steps[interval] < 2
+    return np.union1d(breaks, mids[~single])
 
 
 def share_at_poles(
