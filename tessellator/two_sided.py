@@ -716,6 +716,9 @@ def cap_offsets_by_local_sag(
 COARSEN = True
 #: :func:`coarsen` tries at most this many moves per row
 COARSEN_TRIALS = 3
+#: :func:`coarsen` descends once per entry: thinning a v-knot interval of every row
+#: tried before (True) or after (False) the single-row moves
+COLUMNS_FIRST = (True, False)
 #: :func:`select` coarsens this many of the smallest candidates
 COARSEN_TOP = 2
 #: a two-sided candidate is abandoned once its placement predicts more than this times the
@@ -766,18 +769,21 @@ def select(kept: list, max_triangles: int) -> tuple:
     return mesh, flip
 
 
-def _thinned(row: np.ndarray, breaks: np.ndarray) -> np.ndarray | None:
+def _thinned(row: np.ndarray, breaks: np.ndarray, only: int | None = None) -> np.ndarray | None:
     """``row`` with one step fewer in every knot interval that has two or more, the
     points redistributed like the old ones (the old points' index as a function of the
     parameter, resampled at m - 1 even steps); None if no interval has two steps.
 
-    row : (k,) sorted v-values containing every break; breaks : (b,)."""
+    row : (k,) sorted v-values containing every break; breaks : (b,); only: thin knot
+    interval ``only`` alone (the others kept)."""
     out = [breaks]
     changed = False
     where = np.searchsorted(row, breaks)
-    for a, b in zip(where[:-1], where[1:], strict=True):
+    for k, (a, b) in enumerate(zip(where[:-1], where[1:], strict=True)):
         m = b - a  # steps in this interval
-        if m >= 2:
+        if only is not None and k != only:
+            out.append(row[a + 1 : b])
+        elif m >= 2:
             idx = np.arange(1, m - 1) * (m / (m - 1))
             out.append(np.interp(idx, np.arange(m + 1), row[a : b + 1]))
             changed = True
@@ -793,7 +799,30 @@ def _even_row(breaks: np.ndarray, steps: int, shifted: bool) -> np.ndarray:
     return np.union1d(breaks, inner.ravel())
 
 
+def _thinned_column(builder, rows: list, collapsed: np.ndarray, k: int) -> list | None:
+    """Every row with one step fewer in v-knot interval k (:func:`_thinned`), poles and
+    rows that carry forced points left alone; None if no row changes. Rows that are
+    copies of each other (a closed seam's first and last) stay copies."""
+    breaks = builder.v_breaks
+    out, changed = [], False
+    for i, r in enumerate(rows):
+        keep = collapsed[i] or (i == 0 and "u0" in builder.forced)
+        keep = keep or (i == len(rows) - 1 and "u1" in builder.forced)
+        thin = None if keep else _thinned(r, breaks, k)
+        changed |= thin is not None
+        out.append(r if thin is None else thin)
+    return out if changed else None
+
+
 def coarsen(builder, mesh, max_triangles: int):
+    """The smaller of :func:`coarsen_once` with the column moves first and last (the
+    greedy descent ends in different places: the hourglass at eps 0.005 gets 2,560
+    triangles with them first, 2,704 last; the bullet at eps 0.05 80 first, 64 last)."""
+    out = [coarsen_once(builder, mesh, max_triangles, first) for first in COLUMNS_FIRST]
+    return min(out, key=lambda m: welded_triangles(m.vertices, m.faces))
+
+
+def coarsen_once(builder, mesh, max_triangles: int, columns_first: bool = True):
     """A certified mesh with fewer triangles than ``mesh`` (or ``mesh`` itself): rows
     removed or thinned one at a time while every piece still proves <= eps.
 
@@ -804,11 +833,16 @@ def coarsen(builder, mesh, max_triangles: int):
     proven far below eps (the bullet at eps 0.05: rows at 0.5-0.7 eps). Each move is a
     full zip and proof of the changed structure (unchanged pieces keep their proofs
     through the builder's cache), accepted only if every piece proves <= eps and no
-    triangle is poor (:func:`has_poor_triangles`). Moves, for every row that is not a
-    knot line, pole, boundary or forced line: drop the row; for every interior row: one
-    step fewer in each knot interval (:func:`_thinned`). Rows next to the strips that
-    proved lowest are tried first; at most :data:`COARSEN_TRIALS` times the rows moves
-    are tried. Placement only: the result is proven like any other.
+    triangle is poor (:func:`has_poor_triangles`); the first accepted move is kept (a
+    greedy descent). Moves: for each v-knot interval, one step fewer there in every row
+    (:func:`_thinned_column`: on a surface of revolution with rows along the profile,
+    one ring fewer); for every row that is not a knot line, pole, boundary or forced
+    line: drop the row; for every interior row: one step fewer in each knot interval
+    (:func:`_thinned`), or even steps (:func:`_even_row`, plain or shifted) with fewer
+    points. Single rows next to the strips that proved lowest are tried first; the
+    column moves before them if ``columns_first``, else after; at most
+    :data:`COARSEN_TRIALS` times the rows moves are tried. Placement only: the result is
+    proven like any other.
     """
     eps = builder.eps
     u_lines, rows, collapsed = mesh.structure
@@ -835,12 +869,21 @@ def coarsen(builder, mesh, max_triangles: int):
             steps = int(np.diff(np.searchsorted(rows[i], builder.v_breaks)).max())
             for m in range(steps - 1, 0, -1):
                 moves += [(i, ("even", m)), (i, ("shifted", m))]
+        columns = [(-1, ("column", k)) for k in range(len(builder.v_breaks) - 1)]
+        moves = columns + moves if columns_first else moves + columns
         accepted = False
         for i, move in moves:
             key = (move, float(u_lines[i]), len(rows[i]))
+            if move[0] == "column":
+                key = (move, sum(len(r) for r in rows))
             if key in tried:
                 continue
-            if move == "drop":
+            if move[0] == "column":
+                t_rows = _thinned_column(builder, rows, collapsed, move[1])
+                if t_rows is None:
+                    continue
+                t_lines, t_collapsed = u_lines, collapsed
+            elif move == "drop":
                 t_lines = np.delete(u_lines, i)
                 t_rows = rows[:i] + rows[i + 1 :]
                 t_collapsed = np.delete(collapsed, i)
