@@ -503,6 +503,7 @@ CANDIDATES = (
     (0.5, 0.5, True, False, True),
     (0.8, 0.5, True, True, True),
     (0.65, 0.5, True, False, True),
+    (0.65, 0.0, "sag", False, True),
 )
 #: a growing calibration acts only below this ratio (close to 1 it would only add noise)
 GROW_BELOW = 0.98
@@ -714,8 +715,11 @@ def cap_offsets_by_local_sag(
 
 #: after the candidates, the winning two-sided mesh is coarsened (:func:`coarsen`)
 COARSEN = True
-#: :func:`coarsen` tries at most this many moves per row
+#: :func:`coarsen` tries at most this many moves per row, up to 3x as many on meshes of
+#: fewer than :data:`COARSEN_PIECES` / 3 triangles (each move zips and proves the changed
+#: pieces; the torus at eps 0.01 goes 1,000 -> 976 with 3 per row, -> 960 with 9)
 COARSEN_TRIALS = 3
+COARSEN_PIECES = 9000
 #: :func:`coarsen` descends once per entry: thinning a v-knot interval of every row
 #: tried before (True) or after (False) the single-row moves
 COLUMNS_FIRST = (True, False)
@@ -853,7 +857,8 @@ def coarsen_once(builder, mesh, max_triangles: int, columns_first: bool = True):
     state = builder._round(u_lines, rows, collapsed, max_triangles, mesh.proofs)
     best = None
     tried: set = set()
-    budget = COARSEN_TRIALS * len(rows)
+    per_row = np.clip(COARSEN_PIECES / max(len(mesh.faces), 1), COARSEN_TRIALS, 3 * COARSEN_TRIALS)
+    budget = int(per_row * len(rows))
     while budget > 0:
         params, xyz, faces, strip, bounds, cache = state
         per_strip = np.zeros(len(rows))
