@@ -919,6 +919,8 @@ class _RowBuilder:
         for r in np.nonzero(collapsed)[0]:  # every copy of a pole: one normal, one offset
             n[offsets[r] : offsets[r + 1]] = n[offsets[r]]
             delta[offsets[r] : offsets[r + 1]] = delta[offsets[r]]
+        if two_sided.SAG_CAP:  # offsets within the placed rows' local sag
+            two_sided.cap_offsets_by_local_sag(xyz, n, delta, offsets, c.scale)
         two_sided.share_at_poles(xyz, n, delta, offsets, c.scale)  # rows running into a pole
         # copies across a closed seam take the first copy's normal and offset: identical
         # positions even where the seam is a crease (the normal differs on its two sides)

@@ -230,12 +230,7 @@ def share_at_poles(
     the first (or last) point of every row is the same surface point; its normal is
     taken at a parameter nudged off the pole (:func:`tessellator.bezier_eval.patch_normals`),
     which differs from row to row by about 1e-7, so the moved copies would not weld.
-    First (with :data:`SAG_CAP`) every offset is capped by the local sag
-    (:func:`cap_offsets_by_local_sag`): this is the one hook that sees the placed rows'
-    offsets before they are applied.
     """
-    if SAG_CAP:
-        cap_offsets_by_local_sag(points, normals, delta, offsets, scale)
     for ends in (offsets[:-1], offsets[1:] - 1):
         if len(ends) > 1 and np.ptp(points[ends], axis=0).max() <= 1e-12 * scale:
             normals[ends] = normals[ends[0]]
@@ -570,8 +565,9 @@ def limit_by_twist(density_v, u_lines, k, t, ctx, eps: float, share: float):
 
 
 #: vertex offsets capped by the centre of the local row triangle's error
-#: (:func:`cap_offsets_by_local_sag`, called through :func:`share_at_poles`). Measured
-#: (``mmt bench tessellate``, eps 0.05 ... 0.002, with the four candidates then in use):
+#: (:func:`cap_offsets_by_local_sag`, called by the placement before
+#: :func:`share_at_poles`). Measured (``mmt bench tessellate``, eps 0.05 ... 0.002, with
+#: the four candidates then in use):
 #: hourglass 1,456 -> 1,328 and 6,480 -> 6,000 triangles at eps 0.01 / 0.002, torus 256 ->
 #: 216 and 1,104 -> 1,080 at 0.05 / 0.01, bullet 2,328 -> 2,272 at 0.002, a few rows up by
 #: 1-5 %; the sphere unchanged. It also lets larger nominal offsets pay (:data:`CANDIDATES`)
