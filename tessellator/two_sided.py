@@ -85,8 +85,14 @@ meshes only; none of it is part of the certificate, every piece is proven as bef
   into a flat pole) or angles below :data:`MIN_ANGLE_DEG` is kept only if no other is
   free of them.
 
-Measured (unit sphere, ``tessellate(sphere(), eps, two_sided=True)``): 112 / 256 / 576 /
-1,152 / 2,752 triangles at eps 0.05 / 0.02 / 0.01 / 0.005 / 0.002, i.e. 1.20 / 1.07 /
+* :func:`select` and :func:`coarsen`: candidates are compared by their triangles after
+  the weld (:func:`welded_triangles`), and the two smallest are coarsened: rows dropped or
+  thinned one move at a time while every piece still proves <= eps (at coarse tolerances
+  the knots fix most rows and whole rows or steps are the unit, so the refinement ends
+  with pieces far below eps).
+
+Measured (unit sphere, ``tessellate(sphere(), eps, two_sided=True)``): 104 / 256 / 576 /
+1,152 / 2,752 triangles at eps 0.05 / 0.02 / 0.01 / 0.005 / 0.002, i.e. 1.12 / 1.07 /
 1.20 / 1.20 / 1.14 times the inscribed lower bound ``4 pi / Omega_eq`` (the test
 checks <= 1.5 with the meter).
 """
@@ -491,7 +497,11 @@ def limit_by_geodesic_curvature(h_u, h_v, ctx, eps: float, share: float = GEODES
 #: shapes and eps (``mmt bench tessellate``; rows with >= 35 % fewer triangles than
 #: one-sided adaptive on the torus, bullet and hourglass: 6 -> 8 of 15, the sphere's
 #: 1.07-1.20x the inscribed bound kept), and a fifth from the old set added (9 of 15; it
-#: is mostly abandoned early, so it costs little): again fitted to those shapes.
+#: is mostly abandoned early, so it costs little): again fitted to those shapes. Fifth field:
+#: staggered rows (:func:`stagger_rows`); third: "sag" calibrates by the chords' own sag
+#: (:func:`calibration_ratio`). The sixth (sag calibration) was the best of 60 (offset 0.5
+#: ... 1.0 x share/twist x stagger x calibration) on the torus at eps 0.01 after coarsening
+#: (1,000 -> 960 triangles): fitted to that row.
 CANDIDATES = (
     (0.9, 0.0, True, False, True),
     (0.65, 0.0, True, False, True),
