@@ -721,10 +721,10 @@ def cap_offsets_by_local_sag(
 
 #: after the candidates, the winning two-sided mesh is coarsened (:func:`coarsen`)
 COARSEN = True
-#: :func:`coarsen` tries at most this many moves per row, up to 3x as many on meshes of
-#: fewer than :data:`COARSEN_PIECES` / 3 triangles (each move zips and proves the changed
-#: pieces; the torus at eps 0.01 goes 1,000 -> 976 with 3 per row, -> 960 with 9)
-COARSEN_TRIALS = 3
+#: :func:`coarsen` tries at most ``COARSEN_PIECES / triangles`` moves per row, within
+#: these (each move zips and proves the changed pieces; the torus at eps 0.01 goes 1,000
+#: -> 976 with 3 per row, -> 960 with 9)
+COARSEN_TRIALS = (1.0, 9.0)
 COARSEN_PIECES = 9000
 #: :func:`coarsen` descends once per entry: thinning a v-knot interval of every row
 #: tried before (True) or after (False) the single-row moves
@@ -828,11 +828,14 @@ def coarsen(builder, mesh, max_triangles: int):
     """The smaller of :func:`coarsen_once` with the column moves first and last (the
     greedy descent ends in different places: the hourglass at eps 0.005 gets 2,560
     triangles with them first, 2,704 last; the bullet at eps 0.05 80 first, 64 last)."""
-    out = [coarsen_once(builder, mesh, max_triangles, first) for first in COLUMNS_FIRST]
+    failed: set = set()  # (structure, move) pairs already rejected: not proven twice
+    out = [coarsen_once(builder, mesh, max_triangles, first, failed) for first in COLUMNS_FIRST]
     return min(out, key=lambda m: welded_triangles(m.vertices, m.faces))
 
 
-def coarsen_once(builder, mesh, max_triangles: int, columns_first: bool = True):
+def coarsen_once(
+    builder, mesh, max_triangles: int, columns_first: bool = True, failed: set | None = None
+):
     """A certified mesh with fewer triangles than ``mesh`` (or ``mesh`` itself): rows
     removed or thinned one at a time while every piece still proves <= eps.
 
@@ -851,9 +854,13 @@ def coarsen_once(builder, mesh, max_triangles: int, columns_first: bool = True):
     (:func:`_thinned`), or even steps (:func:`_even_row`, plain or shifted) with fewer
     points. Single rows next to the strips that proved lowest are tried first; the
     column moves before them if ``columns_first``, else after; at most
-    :data:`COARSEN_TRIALS` times the rows moves are tried. Placement only: the result is
-    proven like any other.
+    :data:`COARSEN_PIECES` / triangles (within :data:`COARSEN_TRIALS`) times the rows
+    moves are tried. ``failed`` collects the
+    (structure, move) pairs rejected (shared between descents: one that starts where
+    another did skips what that one rejected). Placement only: the result is proven like
+    any other.
     """
+    failed = set() if failed is None else failed
     eps = builder.eps
     u_lines, rows, collapsed = mesh.structure
     rows = list(rows)
@@ -863,7 +870,7 @@ def coarsen_once(builder, mesh, max_triangles: int, columns_first: bool = True):
     state = builder._round(u_lines, rows, collapsed, max_triangles, mesh.proofs)
     best = None
     tried: set = set()
-    per_row = np.clip(COARSEN_PIECES / max(len(mesh.faces), 1), COARSEN_TRIALS, 3 * COARSEN_TRIALS)
+    per_row = np.clip(COARSEN_PIECES / max(len(mesh.faces), 1), *COARSEN_TRIALS)
     budget = int(per_row * len(rows))
     while budget > 0:
         params, xyz, faces, strip, bounds, cache = state
@@ -883,11 +890,12 @@ def coarsen_once(builder, mesh, max_triangles: int, columns_first: bool = True):
         columns = [(-1, ("column", k)) for k in range(len(builder.v_breaks) - 1)]
         moves = columns + moves if columns_first else moves + columns
         accepted = False
+        here = hash((u_lines.tobytes(), np.concatenate(rows).tobytes()))
         for i, move in moves:
             key = (move, float(u_lines[i]), len(rows[i]))
             if move[0] == "column":
                 key = (move, sum(len(r) for r in rows))
-            if key in tried:
+            if key in tried or (here, key) in failed:
                 continue
             if move[0] == "column":
                 t_rows = _thinned_column(builder, rows, collapsed, move[1])
@@ -930,6 +938,7 @@ def coarsen_once(builder, mesh, max_triangles: int, columns_first: bool = True):
                 )
                 accepted = True
                 break
+            failed.add((here, key))
             if budget <= 0:
                 break
         if not accepted:
