@@ -186,12 +186,13 @@ def test_two_sided_sphere_within_1_5_times_the_inscribed_lower_bound(eps):
 
 @pytest.mark.parametrize("name", ["sphere", "torus", "bullet", "hourglass"])
 def test_two_sided_is_below_one_sided_on_the_study_shapes_at_fine_eps(name):
-    """Where the band matters (eps 0.005), the two-sided mesh has fewer triangles than
-    the one-sided adaptive one (measured -21 % to -55 %, see the report)."""
+    """Issue 15's goal at eps 0.005: the two-sided mesh has >= 35 % fewer triangles than
+    the one-sided adaptive one (measured -37.1 % torus, -37.7 % hourglass, -55 % sphere,
+    -73 % bullet)."""
     s = STUDY_SHAPES[name]()
     one = tessellate(s, 0.005).triangles
     two = tessellate(STUDY_SHAPES[name](), 0.005, two_sided=True).triangles
-    assert two <= 0.85 * one
+    assert two <= 0.65 * one
 
 
 def test_stagger_rows_shifts_odd_interior_rows_by_half_a_step():
@@ -363,3 +364,22 @@ def test_welded_triangle_count_drops_the_pole_copies_like_trimesh():
     tm.update_faces(tm.nondegenerate_faces())
     count = two_sided.welded_triangles(rm.vertices, rm.faces)
     assert count == len(tm.faces) < len(rm.faces)
+
+
+def test_column_thinning_keeps_poles_forced_rows_and_seam_copies():
+    """One step fewer in one knot interval of every row: a pole row and a row carrying
+    another patch's points stay as they are, identical rows (a closed seam) stay identical,
+    and the other intervals are untouched."""
+    from types import SimpleNamespace
+
+    breaks = np.array([0.0, 0.5, 1.0])
+    row = np.array([0.0, 0.1, 0.3, 0.5, 0.6, 0.8, 1.0])
+    rows = [breaks.copy(), row.copy(), row.copy(), row.copy()]
+    collapsed = np.array([True, False, False, False])
+    builder = SimpleNamespace(v_breaks=breaks, forced={"u1": np.array([0.6])})
+    out = two_sided._thinned_column(builder, rows, collapsed, 0)
+    np.testing.assert_array_equal(out[0], breaks)  # the pole
+    np.testing.assert_array_equal(out[3], row)  # forced points on the last row
+    np.testing.assert_array_equal(out[1], out[2])
+    np.testing.assert_allclose(out[1], [0.0, 0.2, 0.5, 0.6, 0.8, 1.0])
+    assert two_sided._thinned_column(builder, [breaks, breaks], collapsed[:2], 1) is None
