@@ -874,6 +874,7 @@ def coarsen_once(
     budget = int(per_row * len(rows))
     while budget > 0:
         params, xyz, faces, strip, bounds, cache = state
+        count = welded_triangles(xyz, faces)
         per_strip = np.zeros(len(rows))
         np.maximum.at(per_strip, strip, bounds)
         score = np.maximum(np.concatenate([[0.0], per_strip[:-1]]), per_strip)
@@ -921,8 +922,8 @@ def coarsen_once(
             trial = builder._round(t_lines, t_rows, t_collapsed, max_triangles, cache)
             t_xyz, t_faces, t_bounds = trial[1], trial[2], trial[4]
             if (
-                welded_triangles(t_xyz, t_faces) < welded_triangles(xyz, faces)
-                and t_bounds.max() <= eps
+                t_bounds.max() <= eps
+                and welded_triangles(t_xyz, t_faces) < count
                 and not has_poor_triangles(t_xyz, t_faces)
             ):
                 u_lines, rows, collapsed, state = t_lines, t_rows, t_collapsed, trial
