@@ -73,7 +73,7 @@ meshes only; none of it is part of the certificate, every piece is proven as bef
   fails first there, and the refinement that follows is wasteful;
 * :func:`limit_by_twist`: rows next to a pole that rows run into get points close to
   it (a zipper diagonal there curves within the surface by ``h_v dphi / 4``);
-* :data:`CANDIDATES` (offset, bulge share, growing calibration, twist) x both row
+* :data:`CANDIDATES` (offset, bulge share, growing calibration, twist, stagger) x both row
   directions are built and the smallest certified mesh is kept
   (:data:`BOTH_DIRECTIONS`): the refinement after the first proofs reacts to these
   erratically;
@@ -85,17 +85,27 @@ meshes only; none of it is part of the certificate, every piece is proven as bef
   into a flat pole) or angles below :data:`MIN_ANGLE_DEG` is kept only if no other is
   free of them.
 
-Measured (unit sphere, ``tessellate(sphere(), eps, two_sided=True)``): 112 / 256 / 576 /
-1,152 / 2,752 triangles at eps 0.05 / 0.02 / 0.01 / 0.005 / 0.002, i.e. 1.20 / 1.07 /
+* :func:`select` and :func:`coarsen`: candidates are compared by their triangles after
+  the weld (:func:`welded_triangles`), and the two smallest are coarsened: rows dropped or
+  thinned one move at a time while every piece still proves <= eps (at coarse tolerances
+  the knots fix most rows and whole rows or steps are the unit, so the refinement ends
+  with pieces far below eps).
+
+Measured (unit sphere, ``tessellate(sphere(), eps, two_sided=True)``): 104 / 256 / 576 /
+1,152 / 2,752 triangles at eps 0.05 / 0.02 / 0.01 / 0.005 / 0.002, i.e. 1.12 / 1.07 /
 1.20 / 1.20 / 1.14 times the inscribed lower bound ``4 pi / Omega_eq`` (the test
 checks <= 1.5 with the meter).
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
+
+from tessellator.bezier_eval import patch_points
+from tessellator.certify import triangle_bounds
 
 #: vertex offset as a fraction of eps (the proof needs room: every bound is >= the offset,
 #: and near a vertex the tangential part of ``S - L o psi`` adds to it). Measured on the
@@ -201,14 +211,17 @@ def stagger_rows(rows: list[np.ndarray], breaks: np.ndarray, collapsed: np.ndarr
     piece is proven as before.
     """
     for i in range(1, len(rows) - 1, 2):
-        if collapsed[i]:
-            continue
-        r = rows[i]
-        mids = 0.5 * (r[1:] + r[:-1])
-        interval = np.searchsorted(breaks, mids)
-        steps = np.bincount(interval, minlength=len(breaks) + 1)
-        single = steps[interval] < 2
-        rows[i] = np.union1d(breaks, mids[~single])
+        if not collapsed[i]:
+            rows[i] = staggered(rows[i], breaks)
+
+
+def staggered(row: np.ndarray, breaks: np.ndarray) -> np.ndarray:
+    """One row shifted by half a step (:func:`stagger_rows`); row (k,), breaks (b,)."""
+    mids = 0.5 * (row[1:] + row[:-1])
+    interval = np.searchsorted(breaks, mids)
+    steps = np.bincount(interval, minlength=len(breaks) + 1)
+    single = steps[interval] < 2
+    return np.union1d(breaks, mids[~single])
 
 
 def share_at_poles(
@@ -223,12 +236,7 @@ def share_at_poles(
     the first (or last) point of every row is the same surface point; its normal is
     taken at a parameter nudged off the pole (:func:`tessellator.bezier_eval.patch_normals`),
     which differs from row to row by about 1e-7, so the moved copies would not weld.
-    First (with :data:`SAG_CAP`) every offset is capped by the local sag
-    (:func:`cap_offsets_by_local_sag`): this is the one hook that sees the placed rows'
-    offsets before they are applied.
     """
-    if SAG_CAP:
-        cap_offsets_by_local_sag(points, normals, delta, offsets, scale)
     for ends in (offsets[:-1], offsets[1:] - 1):
         if len(ends) > 1 and np.ptp(points[ends], axis=0).max() <= 1e-12 * scale:
             normals[ends] = normals[ends[0]]
@@ -489,13 +497,18 @@ def limit_by_geodesic_curvature(h_u, h_v, ctx, eps: float, share: float = GEODES
 #: shapes and eps (``mmt bench tessellate``; rows with >= 35 % fewer triangles than
 #: one-sided adaptive on the torus, bullet and hourglass: 6 -> 8 of 15, the sphere's
 #: 1.07-1.20x the inscribed bound kept), and a fifth from the old set added (9 of 15; it
-#: is mostly abandoned early, so it costs little): again fitted to those shapes.
+#: is mostly abandoned early, so it costs little): again fitted to those shapes. Fifth field:
+#: staggered rows (:func:`stagger_rows`); third: "sag" calibrates by the chords' own sag
+#: (:func:`calibration_ratio`). The sixth (sag calibration) was the best of 60 (offset 0.5
+#: ... 1.0 x share/twist x stagger x calibration) on the torus at eps 0.01 after coarsening
+#: (1,000 -> 960 triangles): fitted to that row.
 CANDIDATES = (
-    (0.9, 0.0, True, False),
-    (0.65, 0.0, True, False),
-    (0.5, 0.5, True, False),
-    (0.8, 0.5, True, True),
-    (0.65, 0.5, True, False),
+    (0.9, 0.0, True, False, True),
+    (0.65, 0.0, True, False, True),
+    (0.5, 0.5, True, False, True),
+    (0.8, 0.5, True, True, True),
+    (0.65, 0.5, True, False, True),
+    (0.65, 0.0, "sag", False, True),
 )
 #: a growing calibration acts only below this ratio (close to 1 it would only add noise)
 GROW_BELOW = 0.98
@@ -562,8 +575,9 @@ def limit_by_twist(density_v, u_lines, k, t, ctx, eps: float, share: float):
 
 
 #: vertex offsets capped by the centre of the local row triangle's error
-#: (:func:`cap_offsets_by_local_sag`, called through :func:`share_at_poles`). Measured
-#: (``mmt bench tessellate``, eps 0.05 ... 0.002, with the four candidates then in use):
+#: (:func:`cap_offsets_by_local_sag`, called by the placement before
+#: :func:`share_at_poles`). Measured (``mmt bench tessellate``, eps 0.05 ... 0.002, with
+#: the four candidates then in use):
 #: hourglass 1,456 -> 1,328 and 6,480 -> 6,000 triangles at eps 0.01 / 0.002, torus 256 ->
 #: 216 and 1,104 -> 1,080 at 0.05 / 0.01, bullet 2,328 -> 2,272 at 0.002, a few rows up by
 #: 1-5 %; the sphere unchanged. It also lets larger nominal offsets pay (:data:`CANDIDATES`)
@@ -703,3 +717,255 @@ def cap_offsets_by_local_sag(
     pole = (np.diff(offsets) > 1) & (extent.max(axis=1) <= 1e-12 * scale)
     cap = np.where(pole[row], np.minimum.reduceat(cap, starts)[row], cap)
     np.copyto(delta, np.sign(delta) * np.minimum(np.abs(delta), cap))
+
+
+#: after the candidates, the winning two-sided mesh is coarsened (:func:`coarsen`)
+COARSEN = True
+#: :func:`coarsen` tries at most ``COARSEN_PIECES / triangles`` moves per row, within
+#: these (each move zips and proves the changed pieces; the torus at eps 0.01 goes 1,000
+#: -> 976 with 3 per row, -> 960 with 9)
+COARSEN_TRIALS = (1.0, 9.0)
+COARSEN_PIECES = 9000
+#: :func:`coarsen` descends once per entry: thinning a v-knot interval of every row
+#: tried before (True) or after (False) the single-row moves
+COLUMNS_FIRST = (True, False)
+#: :func:`select` coarsens this many of the smallest candidates
+COARSEN_TOP = 2
+#: a two-sided candidate is abandoned once its placement predicts more than this times the
+#: smallest certified candidate's triangles (:func:`candidate_limit`): the calibration and
+#: the coarsening may still bring it below
+ABANDON_ABOVE = 1.25
+
+
+def welded_triangles(vertices: np.ndarray, faces: np.ndarray) -> int:
+    """Triangles left after the weld: those whose three corners are distinct points.
+
+    vertices : (n, 3); faces : (m, 3). Rows running into a pole (meridians) zip two copies
+    of the pole with a point of a row at either end of every strip; the weld drops those
+    (copies of a pole get identical positions, :func:`share_at_poles`). Comparing raw face
+    counts charged the meridian direction about two triangles per strip it does not have
+    (the unit sphere at eps 0.01: 624 faces, 576 triangles).
+    """
+    p = vertices[faces]
+    same = (
+        np.all(p[:, 0] == p[:, 1], axis=1)
+        | np.all(p[:, 1] == p[:, 2], axis=1)
+        | np.all(p[:, 2] == p[:, 0], axis=1)
+    )
+    return int(np.count_nonzero(~same))
+
+
+def candidate_limit(kept: list, max_triangles: int) -> int:
+    """The triangle budget of the next two-sided candidate: :data:`ABANDON_ABOVE` times
+    the smallest certified one in ``kept`` ((RowMesh, flip, builder) each), within
+    ``max_triangles``."""
+    if not kept:
+        return max_triangles
+    smallest = min(len(m.faces) for m, _, _ in kept)
+    return min(max_triangles, int(ABANDON_ABOVE * smallest))
+
+
+def select(kept: list, max_triangles: int) -> tuple:
+    """``(mesh, flip)`` with the fewest welded triangles (:func:`welded_triangles`) among
+    the certified two-sided candidates ``kept`` ((RowMesh, flip, builder) each, non-empty),
+    the :data:`COARSEN_TOP` smallest first coarsened (:func:`coarsen`, if :data:`COARSEN`)."""
+    ranked = sorted(kept, key=lambda k: welded_triangles(k[0].vertices, k[0].faces))
+    out = []
+    for i, (mesh, flip, builder) in enumerate(ranked):
+        if COARSEN and i < COARSEN_TOP:
+            mesh = coarsen(builder, mesh, max_triangles)
+        out.append((welded_triangles(mesh.vertices, mesh.faces), i, mesh, flip))
+    _, _, mesh, flip = min(out, key=lambda t: t[:2])
+    return mesh, flip
+
+
+def _thinned(row: np.ndarray, breaks: np.ndarray, only: int | None = None) -> np.ndarray | None:
+    """``row`` with one step fewer in every knot interval that has two or more, the
+    points redistributed like the old ones (the old points' index as a function of the
+    parameter, resampled at m - 1 even steps); None if no interval has two steps.
+
+    row : (k,) sorted v-values containing every break; breaks : (b,); only: thin knot
+    interval ``only`` alone (the others kept)."""
+    out = [breaks]
+    changed = False
+    where = np.searchsorted(row, breaks)
+    for k, (a, b) in enumerate(zip(where[:-1], where[1:], strict=True)):
+        m = b - a  # steps in this interval
+        if only is not None and k != only:
+            out.append(row[a + 1 : b])
+        elif m >= 2:
+            idx = np.arange(1, m - 1) * (m / (m - 1))
+            out.append(np.interp(idx, np.arange(m + 1), row[a : b + 1]))
+            changed = True
+    return np.unique(np.concatenate(out)) if changed else None
+
+
+def _even_row(breaks: np.ndarray, steps: int, shifted: bool) -> np.ndarray:
+    """A row of ``steps`` even parameter steps in every knot interval (breaks (b,)); with
+    ``shifted``, the midpoints of those steps instead (``steps + 1`` steps, the staggered
+    row of :func:`stagger_rows`)."""
+    t = (np.arange(steps) + 0.5) / steps if shifted else np.arange(1, steps) / steps
+    inner = breaks[:-1, None] + np.diff(breaks)[:, None] * t[None, :]
+    return np.union1d(breaks, inner.ravel())
+
+
+def _thinned_column(builder, rows: list, collapsed: np.ndarray, k: int) -> list | None:
+    """Every row with one step fewer in v-knot interval k (:func:`_thinned`), poles and
+    rows that carry forced points left alone; None if no row changes. Rows that are
+    copies of each other (a closed seam's first and last) stay copies."""
+    breaks = builder.v_breaks
+    out, changed = [], False
+    for i, r in enumerate(rows):
+        keep = collapsed[i] or (i == 0 and "u0" in builder.forced)
+        keep = keep or (i == len(rows) - 1 and "u1" in builder.forced)
+        thin = None if keep else _thinned(r, breaks, k)
+        changed |= thin is not None
+        out.append(r if thin is None else thin)
+    return out if changed else None
+
+
+def coarsen(builder, mesh, max_triangles: int):
+    """The smaller of :func:`coarsen_once` with the column moves first and last (the
+    greedy descent ends in different places: the hourglass at eps 0.005 gets 2,560
+    triangles with them first, 2,704 last; the bullet at eps 0.05 80 first, 64 last)."""
+    failed: set = set()  # (structure, move) pairs already rejected: not proven twice
+    out = [coarsen_once(builder, mesh, max_triangles, first, failed) for first in COLUMNS_FIRST]
+    return min(out, key=lambda m: welded_triangles(m.vertices, m.faces))
+
+
+def coarsen_once(
+    builder, mesh, max_triangles: int, columns_first: bool = True, failed: set | None = None
+):
+    """A certified mesh with fewer triangles than ``mesh`` (or ``mesh`` itself): rows
+    removed or thinned one at a time while every piece still proves <= eps.
+
+    builder : the :class:`tessellator.adaptive._RowBuilder` that built ``mesh`` (its
+    proofs, offsets and zipper are used unchanged); mesh : its RowMesh. The refinement
+    works in whole rows and steps: at coarse tolerances the knots fix most rows and a
+    strip either fits or takes another row, so the placement often ends with pieces
+    proven far below eps (the bullet at eps 0.05: rows at 0.5-0.7 eps). Each move is a
+    full zip and proof of the changed structure (unchanged pieces keep their proofs
+    through the builder's cache), accepted only if every piece proves <= eps and no
+    triangle is poor (:func:`has_poor_triangles`); the first accepted move is kept (a
+    greedy descent). Moves: for each v-knot interval, one step fewer there in every row
+    (:func:`_thinned_column`: on a surface of revolution with rows along the profile,
+    one ring fewer); for every row that is not a knot line, pole, boundary or forced
+    line: drop the row; for every interior row: one step fewer in each knot interval
+    (:func:`_thinned`), or even steps (:func:`_even_row`, plain or shifted) with fewer
+    points. Single rows next to the strips that proved lowest are tried first; the
+    column moves before them if ``columns_first``, else after; at most
+    :data:`COARSEN_PIECES` / triangles (within :data:`COARSEN_TRIALS`) times the rows
+    moves are tried. ``failed`` collects the
+    (structure, move) pairs rejected (shared between descents: one that starts where
+    another did skips what that one rejected). Placement only: the result is proven like
+    any other.
+    """
+    failed = set() if failed is None else failed
+    eps = builder.eps
+    u_lines, rows, collapsed = mesh.structure
+    rows = list(rows)
+    fixed_u = np.concatenate(
+        [builder.u_breaks, builder.forced.get("v0", []), builder.forced.get("v1", [])]
+    )
+    state = builder._round(u_lines, rows, collapsed, max_triangles, mesh.proofs)
+    best = None
+    tried: set = set()
+    per_row = np.clip(COARSEN_PIECES / max(len(mesh.faces), 1), *COARSEN_TRIALS)
+    budget = int(per_row * len(rows))
+    while budget > 0:
+        params, xyz, faces, strip, bounds, cache = state
+        count = welded_triangles(xyz, faces)
+        per_strip = np.zeros(len(rows))
+        np.maximum.at(per_strip, strip, bounds)
+        score = np.maximum(np.concatenate([[0.0], per_strip[:-1]]), per_strip)
+        moves = []
+        for i in np.argsort(score, kind="stable"):
+            if i == 0 or i >= len(rows) - 1 or collapsed[i]:
+                continue
+            if not np.isin(u_lines[i], fixed_u):
+                moves.append((i, "drop"))
+            moves.append((i, "thin"))
+            steps = int(np.diff(np.searchsorted(rows[i], builder.v_breaks)).max())
+            for m in range(steps - 1, 0, -1):
+                moves += [(i, ("even", m)), (i, ("shifted", m))]
+        columns = [(-1, ("column", k)) for k in range(len(builder.v_breaks) - 1)]
+        moves = columns + moves if columns_first else moves + columns
+        accepted = False
+        here = hash((u_lines.tobytes(), np.concatenate(rows).tobytes()))
+        for i, move in moves:
+            key = (move, float(u_lines[i]), len(rows[i]))
+            if move[0] == "column":
+                key = (move, sum(len(r) for r in rows))
+            if key in tried or (here, key) in failed:
+                continue
+            if move[0] == "column":
+                t_rows = _thinned_column(builder, rows, collapsed, move[1])
+                if t_rows is None:
+                    continue
+                t_lines, t_collapsed = u_lines, collapsed
+            elif move == "drop":
+                t_lines = np.delete(u_lines, i)
+                t_rows = rows[:i] + rows[i + 1 :]
+                t_collapsed = np.delete(collapsed, i)
+            else:
+                thin = (
+                    _thinned(rows[i], builder.v_breaks)
+                    if move == "thin"
+                    else _even_row(builder.v_breaks, *move[1:], shifted=move[0] == "shifted")
+                )
+                if thin is None or len(thin) >= len(rows[i]):
+                    continue
+                t_lines, t_collapsed = u_lines, collapsed
+                t_rows = rows[:i] + [thin] + rows[i + 1 :]
+            tried.add(key)
+            budget -= 1
+            trial = builder._round(t_lines, t_rows, t_collapsed, max_triangles, cache)
+            t_xyz, t_faces, t_bounds = trial[1], trial[2], trial[4]
+            if (
+                t_bounds.max() <= eps
+                and welded_triangles(t_xyz, t_faces) < count
+                and not has_poor_triangles(t_xyz, t_faces)
+            ):
+                u_lines, rows, collapsed, state = t_lines, t_rows, t_collapsed, trial
+                best = replace(
+                    mesh,
+                    params=trial[0],
+                    faces=t_faces,
+                    bounds=t_bounds,
+                    rows=len(rows),
+                    vertices=t_xyz,
+                    structure=(u_lines, rows, collapsed),
+                    proofs=trial[5],
+                )
+                accepted = True
+                break
+            failed.add((here, key))
+            if budget <= 0:
+                break
+        if not accepted:
+            break
+    return best if best is not None else mesh
+
+
+def calibration_ratio(builder, params, faces, patch_u, patch_v, quantile: float) -> float:
+    """The ``quantile`` of the ratios of proven to planned sag of a sample of a two-sided
+    placement's triangles.
+
+    params : (n, 2) vertex parameters; faces : (m, 3) the sample; patch_u, patch_v : (m,).
+    The size field plans every triangle to sag by ``(1 + offset |sigma|) eps`` between its
+    on-surface corners (:func:`tessellator.adaptive._size_field`); the sag is the
+    certified bound of the inscribed triangle (corners on the surface). The two-sided
+    bound is ``max(d, sag - d)`` plus the proof's tangential part, about the offset d
+    wherever the offset dominates: there ``(bound + d) / (eps + d)`` took the triangles
+    as full although they sagged 1.3 eps of the 1.8 eps the band allows (the torus's
+    outer half at eps 0.02: chord error range [-0.51, 0.81] eps). Placement only.
+    """
+    c = builder.ctx
+    corners = params[faces]  # (m, 3, 2)
+    on_surface = patch_points(builder.patches, corners.reshape(-1, 2)).reshape(-1, 3, 3)
+    sag = triangle_bounds(
+        builder.patches, patch_u, patch_v, corners, on_surface, threads=builder.threads
+    )
+    sigma = np.abs(interpolate(c.sigma, c.u_fine, c.v_fine, corners.reshape(-1, 2)))
+    planned = (1.0 + builder.offset * sigma.reshape(-1, 3).mean(axis=1)) * builder.eps
+    return float(np.quantile(sag / planned, quantile))

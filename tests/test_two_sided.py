@@ -186,12 +186,13 @@ def test_two_sided_sphere_within_1_5_times_the_inscribed_lower_bound(eps):
 
 @pytest.mark.parametrize("name", ["sphere", "torus", "bullet", "hourglass"])
 def test_two_sided_is_below_one_sided_on_the_study_shapes_at_fine_eps(name):
-    """Where the band matters (eps 0.005), the two-sided mesh has fewer triangles than
-    the one-sided adaptive one (measured -21 % to -55 %, see the report)."""
+    """Issue 15's goal at eps 0.005: the two-sided mesh has >= 35 % fewer triangles than
+    the one-sided adaptive one (measured -37.1 % torus, -37.7 % hourglass, -55 % sphere,
+    -73 % bullet)."""
     s = STUDY_SHAPES[name]()
     one = tessellate(s, 0.005).triangles
     two = tessellate(STUDY_SHAPES[name](), 0.005, two_sided=True).triangles
-    assert two <= 0.85 * one
+    assert two <= 0.65 * one
 
 
 def test_stagger_rows_shifts_odd_interior_rows_by_half_a_step():
@@ -314,3 +315,71 @@ def test_twist_of_polar_coordinates_closed_form():
     t = np.zeros((3, 1))
     dens = two_sided.limit_by_twist(np.zeros((3, 33)), lines, k, t, ctx, 0.01, 0.5)
     np.testing.assert_allclose(dens[:, 5], np.array([0.1, 0.2, 0.2]) / (8 * 0.5 * 0.01), rtol=2e-3)
+
+
+def test_thinned_and_even_rows_keep_the_breaks_and_drop_one_step_per_interval():
+    breaks = np.array([0.0, 0.5, 1.0])
+    row = np.array([0.0, 0.1, 0.3, 0.5, 0.75, 1.0])  # 3 steps, then 2 steps
+    thin = two_sided._thinned(row, breaks)
+    # 3 -> 2 steps: the old points' index resampled at 1.5 (between 0.1 and 0.3); 2 -> 1
+    np.testing.assert_allclose(thin, [0.0, 0.2, 0.5, 1.0])
+    assert two_sided._thinned(np.array([0.0, 0.5, 1.0]), breaks) is None  # nothing to drop
+    np.testing.assert_allclose(
+        two_sided._even_row(breaks, 2, shifted=False), [0, 0.25, 0.5, 0.75, 1.0]
+    )
+    np.testing.assert_allclose(
+        two_sided._even_row(breaks, 2, shifted=True), [0, 0.125, 0.375, 0.5, 0.625, 0.875, 1.0]
+    )
+
+
+def test_coarsening_meets_the_goal_on_the_bullet_at_coarse_eps(monkeypatch):
+    """Issue 15's goal on the row it missed by most (bullet, eps 0.05: no gain before):
+    the coarsened two-sided mesh has >= 35 % fewer triangles than the one-sided adaptive
+    one, stays certified, the meter agrees, and it is closed; without the coarsening the
+    candidates alone give no gain there."""
+    eps = 0.05
+    one = tessellate(STUDY_SHAPES["bullet"](), eps).triangles
+    s = STUDY_SHAPES["bullet"]()
+    mesh = tessellate(s, eps, two_sided=True)
+    assert mesh.triangles <= 0.65 * one
+    assert mesh.stats["certified"]
+    assert measure(s, mesh, samples=4000, grid=100).hausdorff <= mesh.stats["error_bound"] <= eps
+    tm = mesh.to_trimesh()
+    assert tm.is_watertight and tm.is_winding_consistent and tm.euler_number == 2
+    assert mesh.stats["min_angle_deg"] >= two_sided.MIN_ANGLE_DEG
+    monkeypatch.setattr(two_sided, "COARSEN", False)
+    assert tessellate(STUDY_SHAPES["bullet"](), eps, two_sided=True).triangles > 0.65 * one
+
+
+def test_welded_triangle_count_drops_the_pole_copies_like_trimesh():
+    """Meridian rows zip two copies of a pole into a triangle at both ends of every strip;
+    the count the candidates compare is the one after the weld (trimesh: merge vertices,
+    drop degenerate faces)."""
+    import trimesh
+
+    from tessellator.adaptive import adaptive_rows
+
+    rm, _ = adaptive_rows(STUDY_SHAPES["sphere"](), 0.02, 10**6, transposed=True, two_sided=True)
+    tm = trimesh.Trimesh(rm.vertices, rm.faces, process=True)
+    tm.update_faces(tm.nondegenerate_faces())
+    count = two_sided.welded_triangles(rm.vertices, rm.faces)
+    assert count == len(tm.faces) < len(rm.faces)
+
+
+def test_column_thinning_keeps_poles_forced_rows_and_seam_copies():
+    """One step fewer in one knot interval of every row: a pole row and a row carrying
+    another patch's points stay as they are, identical rows (a closed seam) stay identical,
+    and the other intervals are untouched."""
+    from types import SimpleNamespace
+
+    breaks = np.array([0.0, 0.5, 1.0])
+    row = np.array([0.0, 0.1, 0.3, 0.5, 0.6, 0.8, 1.0])
+    rows = [breaks.copy(), row.copy(), row.copy(), row.copy()]
+    collapsed = np.array([True, False, False, False])
+    builder = SimpleNamespace(v_breaks=breaks, forced={"u1": np.array([0.6])})
+    out = two_sided._thinned_column(builder, rows, collapsed, 0)
+    np.testing.assert_array_equal(out[0], breaks)  # the pole
+    np.testing.assert_array_equal(out[3], row)  # forced points on the last row
+    np.testing.assert_array_equal(out[1], out[2])
+    np.testing.assert_allclose(out[1], [0.0, 0.2, 0.5, 0.6, 0.8, 1.0])
+    assert two_sided._thinned_column(builder, [breaks, breaks], collapsed[:2], 1) is None
