@@ -631,6 +631,8 @@ class _Context:
         rows that are not single points is not one either in any surface we meet; if
         it were, it would be zipped instead of fanned and its proofs would say so).
         """
+        if not self.fine_collapsed.any():  # no pole anywhere (most patches): nothing to look up
+            return np.zeros(len(u_lines), bool)
         k = np.clip(np.searchsorted(self.u_fine, u_lines), 0, len(self.u_fine) - 1)
         exact = self.u_fine[k] == u_lines
         out = np.where(exact, self.fine_collapsed[k], False)
