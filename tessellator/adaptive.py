@@ -764,6 +764,15 @@ def _grade(h, du_len, dv_len, rate, periodic_v):  # pragma: no cover - compiled
     return h
 
 
+def _line_density(c: _Context, h_v: np.ndarray, u: float) -> np.ndarray:
+    """(len(v_fine),) density along v of the row at ``u`` (as :func:`_place_rows` makes it:
+    ``sqrt_g`` interpolated between the fine rows around u over the denser ``h_v``)."""
+    k = min(max(int(np.searchsorted(c.u_fine, u)) - 1, 0), len(c.u_fine) - 2)
+    t = (u - c.u_fine[k]) / (c.u_fine[k + 1] - c.u_fine[k])
+    g = (1 - t) * c.sqrt_g[k] + t * c.sqrt_g[k + 1]
+    return g / np.maximum(np.minimum(h_v[k], h_v[k + 1]), 1e-300)
+
+
 class _RowBuilder:
     """Rows (u-lines with their v-points) of one surface; places, zips and proves them.
 
@@ -839,9 +848,15 @@ class _RowBuilder:
         """u-lines, their rows of v-points and collapse flags from the current size field."""
         c = self.ctx
         h_u, h_v = self._sizes()
-        if not self.two_sided and not self.forced:
-            # one-sided, nothing forced: the same placement in two compiled passes
-            u_lines = _equidistribute(c.u_fine, _row_density(c.sqrt_e, h_u), self.u_breaks, 1.0)
+        if not self.two_sided:
+            # one-sided: the same placement as the route below in compiled passes
+            forced_u = [self.forced[k] for k in ("v0", "v1") if k in self.forced]
+            u_lines = _constrained(
+                c.u_fine,
+                _row_density(c.sqrt_e, h_u),
+                self.u_breaks,
+                np.concatenate(forced_u) if forced_u else np.empty(0),
+            )
             collapsed = c.collapsed(u_lines)
             v, offsets = _place_rows(
                 c.u_fine, c.v_fine, c.sqrt_g, h_v, u_lines, collapsed, self.v_breaks
@@ -849,6 +864,14 @@ class _RowBuilder:
             rows = np.split(v, offsets[1:-1])
             if self.turn:
                 rows = _periodic_rows(rows, collapsed, self.v_breaks, union=False)
+            for side, index in (("u0", 0), ("u1", -1)):
+                if side in self.forced and not collapsed[index]:
+                    rows[index] = _constrained(
+                        c.v_fine,
+                        _line_density(c, h_v, u_lines[index]),
+                        self.v_breaks,
+                        self.forced[side],
+                    )
             self._sync_seam(rows)
             return u_lines, rows, collapsed
         density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)

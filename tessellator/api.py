@@ -38,6 +38,10 @@ MIN_RELATIVE_EPS = 1e-6
 #: Multi-patch conformity refits insert a side's forced vertices in two halves
 #: (fewer triangles than all at once, see ``_adaptive_mesh``)
 STAGED_REFIT = True
+#: First builds of a multi-patch object run patch by patch, each taking the vertices its
+#: neighbours built before it have on their shared sides (``_build_in_turn``); False:
+#: independent builds (in parallel), then conformity refits
+SEQUENTIAL_FORCED = True
 
 
 class TessellationError(UserError):
@@ -173,7 +177,11 @@ def _adaptive_mesh(
 
     ``first`` maps a patch index to a function giving that patch's first result
     (an incremental update: unchanged patches keep theirs, changed ones refine
-    their previous rows); the others are built from scratch.
+    their previous rows); the others are built from scratch. Without ``first``, a
+    multi-patch object's patches are built in turn, each around its earlier
+    neighbours' boundary vertices (:func:`_build_in_turn`; sequential, but most of a
+    build is Python holding the GIL, so threads gained little there), then
+    :func:`_conform_boundaries` closes what is left on its thread pool.
     """
     pinned = len(surfaces) > 1  # two-sided: shared patch boundaries stay on the surface
     first = first or {}
@@ -231,7 +239,10 @@ def _adaptive_mesh(
             return build(s, forced, previous[1])
 
     with thread_pool(threads, len(surfaces)) as pool:
-        results = parallel_map(start, [(i,) for i in range(len(surfaces))], threads, pool)
+        if SEQUENTIAL_FORCED and len(surfaces) > 1 and not first:
+            results = _build_in_turn(surfaces, build)
+        else:
+            results = parallel_map(start, [(i,) for i in range(len(surfaces))], threads, pool)
         if len(surfaces) > 1:
             results = _conform_boundaries(surfaces, results, refit, threads=threads, pool=pool)
     verts, faces, norms, border = [], [], [], []
@@ -263,6 +274,32 @@ def _adaptive_mesh(
     mesh = Mesh(v, f, n)
     mesh.parts = AdaptiveParts(results, eps, two_sided, max_triangles)
     return mesh, {**extra, "two_sided": two_sided}
+
+
+def _build_in_turn(surfaces: list[NurbsSurface], build) -> list:
+    """Every patch built from scratch in turn (``build(surface, forced)``), each with
+    the boundary vertices that the patches built before it have on the sides it shares
+    with them exactly (:func:`shared_sides`, mapped by parameter) forced onto those
+    sides: its rows are placed around them from the start. A later patch only adds
+    boundary vertices where its own density needs more, so the refits of
+    :func:`_conform_boundaries` have little left to do, and a boundary carries about
+    the vertices one side needs instead of the union of both sides' own placements
+    (which the ring of patches then passed on around the object: patches32 at eps
+    0.01 had 4,676 triangles that way, 2,190 this way, and a third of the proofs)."""
+    partners = shared_sides(surfaces)
+    results: list = []
+    for i, s in enumerate(surfaces):
+        forced: dict[str, list] = {}
+        for side in SIDES:
+            for j, side_j, reverse, total in partners.get((i, side), []):
+                if j >= i:
+                    continue
+                pj = results[j][0].params
+                t = _side_param(pj[_on_side(surfaces[j], pj, side_j)], side_j)
+                forced.setdefault(side, []).append(total - t if reverse else t)
+        sides = {k: np.unique(np.concatenate(v)) for k, v in forced.items()}
+        results.append(build(s, sides or None))
+    return results
 
 
 @dataclass(frozen=True)

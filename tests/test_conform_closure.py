@@ -185,6 +185,9 @@ def _run(surfaces, eps, monkeypatch, old: bool, threads: int = 1):
 
     with monkeypatch.context() as m:
         m.setattr(api, "parallel_map", counting)
+        # the closure is compared on independently built patches (the path of updates;
+        # first builds take their neighbours' vertices in turn and need few refits)
+        m.setattr(api, "SEQUENTIAL_FORCED", False)
         if old:
             m.setattr(api, "STAGED_REFIT", False)
             m.setattr(
@@ -337,3 +340,40 @@ def test_side_boxes_match_numpy_on_rational_split_and_pole_surfaces():
             assert got_flat == flat
             collapsed += flat
     assert collapsed >= 8  # the poles of patches32's end rings and the sphere's
+
+
+@pytest.mark.parametrize(
+    "make, eps",
+    [
+        (lambda: FREEFORM_SHAPES["patches32"](), 0.02),
+        (lambda: list(split_surface(sphere(), 0.5, "v")), 0.005),
+    ],
+    ids=["patches32", "split-sphere"],
+)
+def test_builds_in_turn_conform_with_fewer_triangles_and_refits(make, eps, monkeypatch):
+    """Patches built in turn around their earlier neighbours' boundary vertices: closed,
+    every exactly shared side carries the same parameters from both patches, the
+    measured error is within the bound and eps, and no more triangles or refits than
+    independent builds followed by conformity refits."""
+    calls = []
+    original = adaptive.with_forced
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(adaptive, "with_forced", counting)
+    meshes, refits = {}, {}
+    for turn in (True, False):
+        calls.clear()
+        with monkeypatch.context() as m:
+            m.setattr(api, "SEQUENTIAL_FORCED", turn)
+            meshes[turn] = tessellate(make(), eps, threads=1)
+        refits[turn] = len(calls)
+    surfaces = make()
+    mesh = meshes[True]
+    assert _closed_and_oriented(mesh.faces)
+    assert _shared_sides_equal(surfaces, mesh.parts)
+    assert measure(surfaces, mesh).hausdorff <= mesh.stats["error_bound"] <= eps
+    assert mesh.triangles <= meshes[False].triangles
+    assert refits[True] <= refits[False]

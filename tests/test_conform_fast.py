@@ -81,6 +81,9 @@ def _side_sets(mesh_parts, surfaces, pairs):
 
 @pytest.mark.parametrize("eps", [0.02, 0.005])
 def test_shortcut_conforms_like_the_search(eps, monkeypatch):
+    # both conformity paths from independently built patches (first builds that take
+    # their neighbours' vertices in turn use the exact pairs too: not comparable)
+    monkeypatch.setattr(api, "SEQUENTIAL_FORCED", False)
     surfaces = FREEFORM_SHAPES["patches32"]()
     fast = tessellate(surfaces, eps, threads=1)
     pairs = api.shared_sides(surfaces)
