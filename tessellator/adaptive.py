@@ -83,6 +83,11 @@ CALIBRATION_SAMPLE = 256  # triangles of the first placement whose proofs calibr
 ESTIMATE_ABOVE = 1.15
 LOCAL_FRACTION = 0.05  # ... or earlier, once at most this share of the pieces fails
 _SAMPLES_PER_SPAN = 16  # fine samples per knot span along a row (4x as many across rows)
+#: a sub-interval between forced values (other patches' boundary vertices) gets no
+#: point of its own unless its density integral exceeds 1 + this (forced values are
+#: breaks: rounding up 1.01 steps to 2 doubled the points next to a shared side;
+#: patches32 at eps 0.002: 11,172 triangles, 11,956 with 1e-9)
+FORCED_SLACK = 0.1
 _CHOICE_SAMPLES = 16  # per knot span, both directions: the grid that picks the row direction
 
 
@@ -354,7 +359,7 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover -
 
 
 @nb.njit(cache=True, nogil=True)
-def _equidistribute(x, density, breaks, step):  # pragma: no cover - compiled
+def _equidistribute(x, density, breaks, step, slack=1e-9):  # pragma: no cover - compiled
     """Points between consecutive breaks, ``integral(density) <= step`` between neighbours.
 
     x : (m,) sorted samples containing every break; density : (m,) >= 0 at them.
@@ -373,7 +378,7 @@ def _equidistribute(x, density, breaks, step):  # pragma: no cover - compiled
             total += 0.5 * (density[k] + density[k + 1]) * (x[k + 1] - x[k])
         count = 1
         if total > 0:
-            count = max(1, int(math.ceil(total / step - 1e-9)))
+            count = max(1, int(math.ceil(total / step - slack)))
         if n + count + 1 > out.shape[0]:
             bigger = np.empty(2 * (n + count + 1))
             bigger[:n] = out[:n]
@@ -410,7 +415,9 @@ def _constrained(
         return _equidistribute(x, density, breaks, 1.0)
     extra = np.unique(np.clip(forced, breaks[0], breaks[-1]))
     xs = np.union1d(x, extra)
-    return _equidistribute(xs, np.interp(xs, x, density), np.union1d(breaks, extra), 1.0)
+    return _equidistribute(
+        xs, np.interp(xs, x, density), np.union1d(breaks, extra), 1.0, FORCED_SLACK
+    )
 
 
 @nb.njit(cache=True, nogil=True)
