@@ -560,9 +560,15 @@ class _Context:
             self.s, u[~old], self.v_fine
         )
 
+        blocks = len(cu) - 1
+
         def merge(have: np.ndarray, new: np.ndarray) -> np.ndarray:
+            # rows i k from ``have``, the k - 1 rows after each from ``new`` (strided copies)
             out = np.empty((len(u),) + have.shape[1:], have.dtype)
-            out[old], out[~old] = have, new
+            out[::k] = have
+            out[1:].reshape((blocks, k) + have.shape[1:])[:, :-1] = new.reshape(
+                (blocks, k - 1) + have.shape[1:]
+            )
             return out
 
         pts_all = merge(coarse.pts, pts)

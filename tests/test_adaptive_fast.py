@@ -10,6 +10,8 @@
 * congruent spans: on a surface of revolution whose four v-spans are exact quarter
   turns of each other, congruent pieces share one proof; fresh proofs of every piece
   agree with the shared bounds (to rounding) and are within eps.
+* context reuse: the full placement context takes the direction choice's coarse rows;
+  its arrays are bitwise those sampled from scratch.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tessellator import adaptive, certify, measure
+from tessellator import STUDY_SHAPES, adaptive, certify, measure
 from tessellator.freeform import FREEFORM_SHAPES
 
 
@@ -261,3 +263,17 @@ def test_shared_proofs_mesh_is_certified_by_the_meter():
     mesh = tessellate(s, 0.01)
     assert mesh.stats["certified"]
     assert measure(s, mesh, samples=4000).hausdorff <= mesh.stats["error_bound"]
+
+
+@pytest.mark.parametrize("name", ["bicubic", "rational53", "sphere", "hourglass"])
+def test_full_context_from_the_choice_grid_is_bitwise_the_sampled_one(name):
+    """The placement context that takes every 4th row from the direction choice's coarse
+    grid (``_Context._reuse``) holds bitwise the arrays of one sampled from scratch."""
+    make = {**STUDY_SHAPES, **FREEFORM_SHAPES}[name]
+    s = make()
+    s._cache["adaptive_choice"] = adaptive._Context(s, per_span=16, across=1)
+    reused = adaptive.surface_context(s)
+    fresh = adaptive._Context(make())
+    fields = ("pts", "sqrt_e", "sqrt_g", "_h_uu", "_h_vv", "_ok", "k1", "k2", "du_len")
+    for field in fields + ("dv_len", "fine_collapsed", "h_uu", "h_vv"):
+        np.testing.assert_array_equal(getattr(reused, field), getattr(fresh, field), field)
