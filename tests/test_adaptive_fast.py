@@ -277,3 +277,23 @@ def test_full_context_from_the_choice_grid_is_bitwise_the_sampled_one(name):
     fields = ("pts", "sqrt_e", "sqrt_g", "_h_uu", "_h_vv", "_ok", "k1", "k2", "du_len")
     for field in fields + ("dv_len", "fine_collapsed", "h_uu", "h_vv"):
         np.testing.assert_array_equal(getattr(reused, field), getattr(fresh, field), field)
+
+
+def test_constrained_placement_is_bitwise_the_numpy_route():
+    """The compiled forced-value placement (``_constrained``) gives bitwise the points
+    of the numpy route it replaced (unique, union1d, interp, then _equidistribute), on
+    random samples, densities, breaks and forced values (duplicates, values outside
+    the range and values equal to samples included)."""
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        breaks = np.union1d(np.round(rng.uniform(0, 3, rng.integers(1, 5)), 3), [0.0, 3.0])
+        x = np.union1d(np.linspace(0, 3, rng.integers(5, 60)), breaks)
+        density = rng.uniform(0, 20, len(x)) * (rng.random() < 0.9)
+        forced = rng.uniform(-0.5, 3.5, rng.integers(1, 12))
+        forced = np.concatenate([forced, x[rng.integers(0, len(x), 3)], forced[:2]])
+        extra = np.unique(np.clip(forced, breaks[0], breaks[-1]))
+        xs = np.union1d(x, extra)
+        want = adaptive._equidistribute(
+            xs, np.interp(xs, x, density), np.union1d(breaks, extra), 1.0, adaptive.FORCED_SLACK
+        )
+        np.testing.assert_array_equal(adaptive._constrained(x, density, breaks, forced), want)
