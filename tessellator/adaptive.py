@@ -550,11 +550,20 @@ class _Context:
             return
         self.s = surface
         self.patches = surface_patches(surface)
-        self.u_breaks = surface.breakpoints("u")
-        self.v_breaks = surface.breakpoints("v")
-        self.v_fine = span_params(self.v_breaks, per_span)
+        if (
+            coarse is not None
+            and coarse.s is surface
+            and len(coarse.v_fine) == (len(coarse.v_breaks) - 1) * per_span + 1
+        ):
+            # the same surface object: its breaks, scale and (per_span equal) v-samples
+            self.u_breaks, self.v_breaks = coarse.u_breaks, coarse.v_breaks
+            self.v_fine, self.scale = coarse.v_fine, coarse.scale
+        else:
+            self.u_breaks = surface.breakpoints("u")
+            self.v_breaks = surface.breakpoints("v")
+            self.v_fine = span_params(self.v_breaks, per_span)
+            self.scale = surface.scale()
         self.u_fine = span_params(self.u_breaks, across * per_span)
-        self.scale = surface.scale()
         samples = None if coarse is None else self._reuse(coarse)
         if samples is None:
             samples = grid_samples(surface, self.u_fine, self.v_fine)
