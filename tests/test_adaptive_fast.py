@@ -116,12 +116,13 @@ def test_row_edges_kernel_matches_the_numpy_route(shape, eps):
 
 
 def _place_numpy(b: adaptive._RowBuilder):
-    """The numpy route of :meth:`adaptive._RowBuilder.place` (one-sided, nothing forced)
-    that the compiled passes replaced (kept as the reference)."""
+    """The numpy route of :meth:`adaptive._RowBuilder.place` (one-sided) that the compiled
+    passes replaced (kept as the reference)."""
     c = b.ctx
     h_u, h_v = b._sizes()
     density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)
-    u_lines = adaptive._constrained(c.u_fine, density_u, b.u_breaks, np.empty(0))
+    forced_u = np.concatenate([b.forced.get("v0", []), b.forced.get("v1", [])])
+    u_lines = adaptive._constrained(c.u_fine, density_u, b.u_breaks, forced_u)
     collapsed = c.collapsed(u_lines)
     k = np.clip(np.searchsorted(c.u_fine, u_lines) - 1, 0, len(c.u_fine) - 2)
     t = ((u_lines - c.u_fine[k]) / (c.u_fine[k + 1] - c.u_fine[k]))[:, None]
@@ -132,18 +133,32 @@ def _place_numpy(b: adaptive._RowBuilder):
         b.v_breaks.copy() if col else adaptive._equidistribute(c.v_fine, d, b.v_breaks, 1.0)
         for col, d in zip(collapsed, density_v, strict=True)
     ]
+    for side, index in (("u0", 0), ("u1", -1)):
+        if side in b.forced and not collapsed[index]:
+            rows[index] = adaptive._constrained(
+                c.v_fine, density_v[index], b.v_breaks, b.forced[side]
+            )
     b._sync_seam(rows)
     return u_lines, rows, collapsed
 
 
 @pytest.mark.parametrize("shape", ["sphere", "torus", "hourglass", "bicubic", "unclamped"])
-def test_compiled_placement_matches_the_numpy_route(shape):
-    """Bit for bit, on the first placement and after a correction (a raised region)."""
+@pytest.mark.parametrize("forced", [False, True])
+def test_compiled_placement_matches_the_numpy_route(shape, forced):
+    """Bit for bit, on the first placement and after a correction (a raised region);
+    also with boundary vertices forced onto all four sides (other patches' vertices)."""
     from tessellator import STUDY_SHAPES
 
     surfaces = {**STUDY_SHAPES, **FREEFORM_SHAPES}
     for eps in (0.01, 0.002):
-        b = adaptive._RowBuilder(adaptive.surface_context(surfaces[shape]()), eps, 1.1)
+        ctx = adaptive.surface_context(surfaces[shape]())
+        sides = {}
+        if forced:
+            (u0, u1), (v0, v1) = ctx.s.domain_u, ctx.s.domain_v
+            rng = np.random.default_rng(1)
+            sides = {"u0": rng.uniform(v0, v1, 5), "u1": rng.uniform(v0, v1, 3)}
+            sides |= {"v0": rng.uniform(u0, u1, 4), "v1": rng.uniform(u0, u1, 2)}
+        b = adaptive._RowBuilder(ctx, eps, 1.1, sides)
         b.turn = 0  # the numpy route has no periodic spans (tested on their own)
         for _ in range(2):
             fast = b.place()
