@@ -205,15 +205,18 @@ def test_round_cache_gives_the_uncached_mesh_with_fewer_proofs(shape, eps, monke
     assert np.all(fast.bounds <= eps)
 
 
-def _fresh_bounds(builder, mesh, eps):
-    """Every non-fan piece of ``mesh`` proven afresh (no cache, no sharing)."""
+def _fresh_bounds(builder, mesh, eps, patches=None, flip=False):
+    """Every non-fan piece of ``mesh`` proven afresh (no cache, no sharing); ``patches``
+    (default the builder's) and ``flip``: a mesh returned in its surface's (u, v) after
+    a transposed build (its proofs keep the builder's patch indices)."""
     keys, _, pu, pv, _ = mesh.proofs
     tri = keys[:, 15] == 0.0
     corners = mesh.faces[tri]
+    iu, iv = (pv, pu) if flip else (pu, pv)
     return tri, certify.triangle_bounds(
-        builder.patches,
-        pu[tri],
-        pv[tri],
+        builder.patches if patches is None else patches,
+        iu[tri],
+        iv[tri],
         mesh.params[corners],
         mesh.vertices[corners],
         split_above=eps,

@@ -7,8 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_adaptive_fast import _fresh_bounds  # fresh proofs, no cache
 
-from tessellator import adaptive, api, certify, measure, tessellate
+from tessellator import adaptive, api, measure, tessellate
 from tessellator.api import (
     SIDES,
     WELD_TOLERANCE,
@@ -381,20 +382,7 @@ def test_builds_in_turn_conform_with_fewer_triangles_and_refits(make, eps, ratio
     assert measure(surfaces, mesh).hausdorff <= mesh.stats["error_bound"] <= eps
     # every patch's stored bounds are its triangles' bounds proven afresh (no cache)
     for s, (rm, flip) in zip(surfaces, mesh.parts.results, strict=True):
-        keys, _, pu, pv, _ = rm.proofs
-        tri = keys[:, 15] == 0.0  # fan cells at poles have their own proof
-        iu, iv = (pv, pu) if flip else (pu, pv)  # proofs keep the builder's orientation
-        corners = rm.faces[tri]
-        fresh = certify.triangle_bounds(
-            adaptive.surface_patches(s),
-            iu[tri],
-            iv[tri],
-            rm.params[corners],
-            rm.vertices[corners],
-            split_above=eps,
-            estimate_above=adaptive.ESTIMATE_ABOVE,
-            threads=1,
-        )
+        tri, fresh = _fresh_bounds(None, rm, eps, adaptive.surface_patches(s), flip)
         np.testing.assert_allclose(rm.bounds[tri], fresh, rtol=1e-9, atol=0)
         assert np.all(rm.bounds <= eps)
     assert mesh.triangles <= ratio * meshes[False].triangles
