@@ -83,6 +83,11 @@ CALIBRATION_SAMPLE = 256  # triangles of the first placement whose proofs calibr
 ESTIMATE_ABOVE = 1.15
 LOCAL_FRACTION = 0.05  # ... or earlier, once at most this share of the pieces fails
 _SAMPLES_PER_SPAN = 16  # fine samples per knot span along a row (4x as many across rows)
+#: a sub-interval between forced values (other patches' boundary vertices) gets no
+#: point of its own unless its density integral exceeds 1 + this (forced values are
+#: breaks: rounding up 1.01 steps to 2 doubled the points next to a shared side;
+#: patches32 at eps 0.002: 11,172 triangles, 11,956 with 1e-9)
+FORCED_SLACK = 0.1
 _CHOICE_SAMPLES = 16  # per knot span, both directions: the grid that picks the row direction
 
 
@@ -354,7 +359,7 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover -
 
 
 @nb.njit(cache=True, nogil=True)
-def _equidistribute(x, density, breaks, step):  # pragma: no cover - compiled
+def _equidistribute(x, density, breaks, step, slack=1e-9):  # pragma: no cover - compiled
     """Points between consecutive breaks, ``integral(density) <= step`` between neighbours.
 
     x : (m,) sorted samples containing every break; density : (m,) >= 0 at them.
@@ -373,7 +378,7 @@ def _equidistribute(x, density, breaks, step):  # pragma: no cover - compiled
             total += 0.5 * (density[k] + density[k + 1]) * (x[k + 1] - x[k])
         count = 1
         if total > 0:
-            count = max(1, int(math.ceil(total / step - 1e-9)))
+            count = max(1, int(math.ceil(total / step - slack)))
         if n + count + 1 > out.shape[0]:
             bigger = np.empty(2 * (n + count + 1))
             bigger[:n] = out[:n]
@@ -408,9 +413,51 @@ def _constrained(
     """:func:`_equidistribute` with extra values that must appear (they act as breaks)."""
     if len(forced) == 0:
         return _equidistribute(x, density, breaks, 1.0)
-    extra = np.unique(np.clip(forced, breaks[0], breaks[-1]))
-    xs = np.union1d(x, extra)
-    return _equidistribute(xs, np.interp(xs, x, density), np.union1d(breaks, extra), 1.0)
+    return _constrained_kernel(
+        x, density, breaks, np.ascontiguousarray(forced, np.float64), FORCED_SLACK
+    )
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _sorted_union(a, b):  # pragma: no cover - compiled
+    """The distinct values of the sorted arrays ``a`` and ``b`` (``np.union1d``)."""
+    out = np.empty(a.shape[0] + b.shape[0])
+    i = j = n = 0
+    while i < a.shape[0] or j < b.shape[0]:
+        if j == b.shape[0] or (i < a.shape[0] and a[i] <= b[j]):
+            x = a[i]
+            i += 1
+        else:
+            x = b[j]
+            j += 1
+        if n == 0 or x != out[n - 1]:
+            out[n] = x
+            n += 1
+    return out[:n]
+
+
+@nb.njit(cache=True, nogil=True)
+def _constrained_kernel(x, density, breaks, forced, slack):  # pragma: no cover - compiled
+    """:func:`_constrained` with values forced (sorted x and breaks): the forced values
+    clipped to the breaks' range join both the samples (their density interpolated
+    linearly as ``np.interp`` does: ``slope (t - x_j) + d_j``) and the breaks."""
+    extra = np.sort(np.minimum(np.maximum(forced, breaks[0]), breaks[-1]))
+    xs = _sorted_union(x, extra)
+    dens = np.empty(xs.shape[0])
+    j = 0
+    last = x.shape[0] - 1
+    for i in range(xs.shape[0]):
+        t = xs[i]
+        while j + 1 < last and x[j + 1] <= t:
+            j += 1
+        if t >= x[last]:
+            dens[i] = density[last]
+        elif t <= x[0]:
+            dens[i] = density[0]
+        else:
+            slope = (density[j + 1] - density[j]) / (x[j + 1] - x[j])
+            dens[i] = slope * (t - x[j]) + density[j]
+    return _equidistribute(xs, dens, _sorted_union(breaks, extra), 1.0, slack)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -503,11 +550,20 @@ class _Context:
             return
         self.s = surface
         self.patches = surface_patches(surface)
-        self.u_breaks = surface.breakpoints("u")
-        self.v_breaks = surface.breakpoints("v")
-        self.v_fine = span_params(self.v_breaks, per_span)
+        if (
+            coarse is not None
+            and coarse.s is surface
+            and len(coarse.v_fine) == (len(coarse.v_breaks) - 1) * per_span + 1
+        ):
+            # the same surface object: its breaks, scale and (per_span equal) v-samples
+            self.u_breaks, self.v_breaks = coarse.u_breaks, coarse.v_breaks
+            self.v_fine, self.scale = coarse.v_fine, coarse.scale
+        else:
+            self.u_breaks = surface.breakpoints("u")
+            self.v_breaks = surface.breakpoints("v")
+            self.v_fine = span_params(self.v_breaks, per_span)
+            self.scale = surface.scale()
         self.u_fine = span_params(self.u_breaks, across * per_span)
-        self.scale = surface.scale()
         samples = None if coarse is None else self._reuse(coarse)
         if samples is None:
             samples = grid_samples(surface, self.u_fine, self.v_fine)
@@ -553,9 +609,15 @@ class _Context:
             self.s, u[~old], self.v_fine
         )
 
+        blocks = len(cu) - 1
+
         def merge(have: np.ndarray, new: np.ndarray) -> np.ndarray:
+            # rows i k from ``have``, the k - 1 rows after each from ``new`` (strided copies)
             out = np.empty((len(u),) + have.shape[1:], have.dtype)
-            out[old], out[~old] = have, new
+            out[::k] = have
+            out[1:].reshape((blocks, k) + have.shape[1:])[:, :-1] = new.reshape(
+                (blocks, k - 1) + have.shape[1:]
+            )
             return out
 
         pts_all = merge(coarse.pts, pts)
@@ -631,6 +693,8 @@ class _Context:
         rows that are not single points is not one either in any surface we meet; if
         it were, it would be zipped instead of fanned and its proofs would say so).
         """
+        if not self.fine_collapsed.any():  # no pole anywhere (most patches): nothing to look up
+            return np.zeros(len(u_lines), bool)
         k = np.clip(np.searchsorted(self.u_fine, u_lines), 0, len(self.u_fine) - 1)
         exact = self.u_fine[k] == u_lines
         out = np.where(exact, self.fine_collapsed[k], False)
@@ -762,6 +826,15 @@ def _grade(h, du_len, dv_len, rate, periodic_v):  # pragma: no cover - compiled
     return h
 
 
+def _line_density(c: _Context, h_v: np.ndarray, u: float) -> np.ndarray:
+    """(len(v_fine),) density along v of the row at ``u`` (as :func:`_place_rows` makes it:
+    ``sqrt_g`` interpolated between the fine rows around u over the denser ``h_v``)."""
+    k = min(max(int(np.searchsorted(c.u_fine, u)) - 1, 0), len(c.u_fine) - 2)
+    t = (u - c.u_fine[k]) / (c.u_fine[k + 1] - c.u_fine[k])
+    g = (1 - t) * c.sqrt_g[k] + t * c.sqrt_g[k + 1]
+    return g / np.maximum(np.minimum(h_v[k], h_v[k + 1]), 1e-300)
+
+
 class _RowBuilder:
     """Rows (u-lines with their v-points) of one surface; places, zips and proves them.
 
@@ -840,9 +913,15 @@ class _RowBuilder:
         """u-lines, their rows of v-points and collapse flags from the current size field."""
         c = self.ctx
         h_u, h_v = self._sizes()
-        if not self.two_sided and not self.forced:
-            # one-sided, nothing forced: the same placement in two compiled passes
-            u_lines = _equidistribute(c.u_fine, _row_density(c.sqrt_e, h_u), self.u_breaks, 1.0)
+        if not self.two_sided:
+            # one-sided: the same placement as the route below in compiled passes
+            forced_u = [self.forced[k] for k in ("v0", "v1") if k in self.forced]
+            u_lines = _constrained(
+                c.u_fine,
+                _row_density(c.sqrt_e, h_u),
+                self.u_breaks,
+                np.concatenate(forced_u) if forced_u else np.empty(0),
+            )
             collapsed = c.collapsed(u_lines)
             v, offsets = _place_rows(
                 c.u_fine, c.v_fine, c.sqrt_g, h_v, u_lines, collapsed, self.v_breaks
@@ -850,6 +929,14 @@ class _RowBuilder:
             rows = np.split(v, offsets[1:-1])
             if self.turn:
                 rows = _periodic_rows(rows, collapsed, self.v_breaks, union=False)
+            for side, index in (("u0", 0), ("u1", -1)):
+                if side in self.forced and not collapsed[index]:
+                    rows[index] = _constrained(
+                        c.v_fine,
+                        _line_density(c, h_v, u_lines[index]),
+                        self.v_breaks,
+                        self.forced[side],
+                    )
             self._sync_seam(rows)
             return u_lines, rows, collapsed
         density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)

@@ -10,6 +10,8 @@
 * congruent spans: on a surface of revolution whose four v-spans are exact quarter
   turns of each other, congruent pieces share one proof; fresh proofs of every piece
   agree with the shared bounds (to rounding) and are within eps.
+* context reuse: the full placement context takes the direction choice's coarse rows;
+  its arrays are bitwise those sampled from scratch.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tessellator import adaptive, certify, measure
+from tessellator import STUDY_SHAPES, adaptive, certify, measure
 from tessellator.freeform import FREEFORM_SHAPES
 
 
@@ -114,12 +116,13 @@ def test_row_edges_kernel_matches_the_numpy_route(shape, eps):
 
 
 def _place_numpy(b: adaptive._RowBuilder):
-    """The numpy route of :meth:`adaptive._RowBuilder.place` (one-sided, nothing forced)
-    that the compiled passes replaced (kept as the reference)."""
+    """The numpy route of :meth:`adaptive._RowBuilder.place` (one-sided) that the compiled
+    passes replaced (kept as the reference)."""
     c = b.ctx
     h_u, h_v = b._sizes()
     density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)
-    u_lines = adaptive._constrained(c.u_fine, density_u, b.u_breaks, np.empty(0))
+    forced_u = np.concatenate([b.forced.get("v0", []), b.forced.get("v1", [])])
+    u_lines = adaptive._constrained(c.u_fine, density_u, b.u_breaks, forced_u)
     collapsed = c.collapsed(u_lines)
     k = np.clip(np.searchsorted(c.u_fine, u_lines) - 1, 0, len(c.u_fine) - 2)
     t = ((u_lines - c.u_fine[k]) / (c.u_fine[k + 1] - c.u_fine[k]))[:, None]
@@ -130,18 +133,32 @@ def _place_numpy(b: adaptive._RowBuilder):
         b.v_breaks.copy() if col else adaptive._equidistribute(c.v_fine, d, b.v_breaks, 1.0)
         for col, d in zip(collapsed, density_v, strict=True)
     ]
+    for side, index in (("u0", 0), ("u1", -1)):
+        if side in b.forced and not collapsed[index]:
+            rows[index] = adaptive._constrained(
+                c.v_fine, density_v[index], b.v_breaks, b.forced[side]
+            )
     b._sync_seam(rows)
     return u_lines, rows, collapsed
 
 
 @pytest.mark.parametrize("shape", ["sphere", "torus", "hourglass", "bicubic", "unclamped"])
-def test_compiled_placement_matches_the_numpy_route(shape):
-    """Bit for bit, on the first placement and after a correction (a raised region)."""
+@pytest.mark.parametrize("forced", [False, True])
+def test_compiled_placement_matches_the_numpy_route(shape, forced):
+    """Bit for bit, on the first placement and after a correction (a raised region);
+    also with boundary vertices forced onto all four sides (other patches' vertices)."""
     from tessellator import STUDY_SHAPES
 
     surfaces = {**STUDY_SHAPES, **FREEFORM_SHAPES}
     for eps in (0.01, 0.002):
-        b = adaptive._RowBuilder(adaptive.surface_context(surfaces[shape]()), eps, 1.1)
+        ctx = adaptive.surface_context(surfaces[shape]())
+        sides = {}
+        if forced:
+            (u0, u1), (v0, v1) = ctx.s.domain_u, ctx.s.domain_v
+            rng = np.random.default_rng(1)
+            sides = {"u0": rng.uniform(v0, v1, 5), "u1": rng.uniform(v0, v1, 3)}
+            sides |= {"v0": rng.uniform(u0, u1, 4), "v1": rng.uniform(u0, u1, 2)}
+        b = adaptive._RowBuilder(ctx, eps, 1.1, sides)
         b.turn = 0  # the numpy route has no periodic spans (tested on their own)
         for _ in range(2):
             fast = b.place()
@@ -188,15 +205,18 @@ def test_round_cache_gives_the_uncached_mesh_with_fewer_proofs(shape, eps, monke
     assert np.all(fast.bounds <= eps)
 
 
-def _fresh_bounds(builder, mesh, eps):
-    """Every non-fan piece of ``mesh`` proven afresh (no cache, no sharing)."""
+def _fresh_bounds(builder, mesh, eps, patches=None, flip=False):
+    """Every non-fan piece of ``mesh`` proven afresh (no cache, no sharing); ``patches``
+    (default the builder's) and ``flip``: a mesh returned in its surface's (u, v) after
+    a transposed build (its proofs keep the builder's patch indices)."""
     keys, _, pu, pv, _ = mesh.proofs
     tri = keys[:, 15] == 0.0
     corners = mesh.faces[tri]
+    iu, iv = (pv, pu) if flip else (pu, pv)
     return tri, certify.triangle_bounds(
-        builder.patches,
-        pu[tri],
-        pv[tri],
+        builder.patches if patches is None else patches,
+        iu[tri],
+        iv[tri],
         mesh.params[corners],
         mesh.vertices[corners],
         split_above=eps,
@@ -261,3 +281,37 @@ def test_shared_proofs_mesh_is_certified_by_the_meter():
     mesh = tessellate(s, 0.01)
     assert mesh.stats["certified"]
     assert measure(s, mesh, samples=4000).hausdorff <= mesh.stats["error_bound"]
+
+
+@pytest.mark.parametrize("name", ["bicubic", "rational53", "sphere", "hourglass"])
+def test_full_context_from_the_choice_grid_is_bitwise_the_sampled_one(name):
+    """The placement context that takes every 4th row from the direction choice's coarse
+    grid (``_Context._reuse``) holds bitwise the arrays of one sampled from scratch."""
+    make = {**STUDY_SHAPES, **FREEFORM_SHAPES}[name]
+    s = make()
+    s._cache["adaptive_choice"] = adaptive._Context(s, per_span=16, across=1)
+    reused = adaptive.surface_context(s)
+    fresh = adaptive._Context(make())
+    fields = ("pts", "sqrt_e", "sqrt_g", "_h_uu", "_h_vv", "_ok", "k1", "k2", "du_len")
+    for field in fields + ("dv_len", "fine_collapsed", "h_uu", "h_vv"):
+        np.testing.assert_array_equal(getattr(reused, field), getattr(fresh, field), field)
+
+
+def test_constrained_placement_is_bitwise_the_numpy_route():
+    """The compiled forced-value placement (``_constrained``) gives bitwise the points
+    of the numpy route it replaced (unique, union1d, interp, then _equidistribute), on
+    random samples, densities, breaks and forced values (duplicates, values outside
+    the range and values equal to samples included)."""
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        breaks = np.union1d(np.round(rng.uniform(0, 3, rng.integers(1, 5)), 3), [0.0, 3.0])
+        x = np.union1d(np.linspace(0, 3, rng.integers(5, 60)), breaks)
+        density = rng.uniform(0, 20, len(x)) * (rng.random() < 0.9)
+        forced = rng.uniform(-0.5, 3.5, rng.integers(1, 12))
+        forced = np.concatenate([forced, x[rng.integers(0, len(x), 3)], forced[:2]])
+        extra = np.unique(np.clip(forced, breaks[0], breaks[-1]))
+        xs = np.union1d(x, extra)
+        want = adaptive._equidistribute(
+            xs, np.interp(xs, x, density), np.union1d(breaks, extra), 1.0, adaptive.FORCED_SLACK
+        )
+        np.testing.assert_array_equal(adaptive._constrained(x, density, breaks, forced), want)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_adaptive_fast import _fresh_bounds  # fresh proofs, no cache
 
 from tessellator import adaptive, api, measure, tessellate
 from tessellator.api import (
@@ -185,6 +186,9 @@ def _run(surfaces, eps, monkeypatch, old: bool, threads: int = 1):
 
     with monkeypatch.context() as m:
         m.setattr(api, "parallel_map", counting)
+        # the closure is compared on independently built patches (the path of updates;
+        # first builds take their neighbours' vertices in turn and need few refits)
+        m.setattr(api, "SEQUENTIAL_FORCED", False)
         if old:
             m.setattr(api, "STAGED_REFIT", False)
             m.setattr(
@@ -337,3 +341,50 @@ def test_side_boxes_match_numpy_on_rational_split_and_pole_surfaces():
             assert got_flat == flat
             collapsed += flat
     assert collapsed >= 8  # the poles of patches32's end rings and the sphere's
+
+
+@pytest.mark.parametrize(
+    "make, eps, ratio",
+    [
+        (lambda: FREEFORM_SHAPES["patches32"](), 0.02, 0.6),
+        (lambda: list(split_surface(sphere(), 0.5, "v")), 0.005, 1.03),
+    ],
+    ids=["patches32", "split-sphere"],
+)
+def test_builds_in_turn_conform_with_fewer_triangles_and_refits(make, eps, ratio, monkeypatch):
+    """Patches built in turn around their earlier neighbours' boundary vertices: closed,
+    every exactly shared side carries the same parameters from both patches, the
+    measured error is within the bound and eps, and at most ``ratio`` times the
+    triangles (and no more refits, but 2) of independent builds followed by conformity refits.
+    patches32: 958 against 2,110 (the independent builds' boundary vertices are
+    passed on around each ring of patches); the two congruent sphere halves built
+    independently happen to conform at once (2,552), the second one built around the
+    first one's vertices gets 2 % more (2,604)."""
+    calls = []
+    original = adaptive.with_forced
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(adaptive, "with_forced", counting)
+    meshes, refits = {}, {}
+    for turn in (True, False):
+        calls.clear()
+        with monkeypatch.context() as m:
+            m.setattr(api, "SEQUENTIAL_FORCED", turn)
+            meshes[turn] = tessellate(make(), eps, threads=1)
+        refits[turn] = len(calls)
+    surfaces = make()
+    mesh = meshes[True]
+    assert _closed_and_oriented(mesh.faces)
+    assert _shared_sides_equal(surfaces, mesh.parts)
+    assert measure(surfaces, mesh).hausdorff <= mesh.stats["error_bound"] <= eps
+    # every patch's stored bounds are its triangles' bounds proven afresh (no cache)
+    for s, (rm, flip) in zip(surfaces, mesh.parts.results, strict=True):
+        tri, fresh = _fresh_bounds(None, rm, eps, adaptive.surface_patches(s), flip)
+        np.testing.assert_allclose(rm.bounds[tri], fresh, rtol=1e-9, atol=0)
+        assert np.all(rm.bounds <= eps)
+    assert mesh.triangles <= ratio * meshes[False].triangles
+    # (the sphere halves: 2 refits, the first half takes the second one's additions)
+    assert refits[True] <= max(refits[False], 2)
