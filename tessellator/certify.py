@@ -193,9 +193,82 @@ def subdivision(n: int) -> np.ndarray:
     return out
 
 
+_FAST = {"reassoc", "contract", "nsz"}  # reorder sums, fuse multiply-adds: see the rounding note
+_CHUNK = 64  # triangles per parallel task (each task has its own scratch arrays)
+#: the four midpoint sub-triangles of the reference triangle (barycentric corners)
+_SUBS = np.array(
+    [
+        [[1, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5]],
+        [[0.5, 0.5, 0], [0, 1, 0], [0, 0.5, 0.5]],
+        [[0.5, 0, 0.5], [0, 0.5, 0.5], [0, 0, 1]],
+        [[0.5, 0.5, 0], [0, 0.5, 0.5], [0.5, 0, 0.5]],
+    ]
+)
+_ULP = float(np.finfo(float).eps)
+#: multinomials m! / (i! j! k!) of psi's degrees m <= 3, lattice order
+_MULTINOMIAL = np.array(
+    [[1, 0, 0, 0, 0, 0, 0, 0, 0, 0], [1, 1, 1, 0, 0, 0, 0, 0, 0, 0], [1, 2, 2, 1, 2, 1, 0, 0, 0, 0]]
+    + [[1, 3, 3, 3, 6, 3, 1, 3, 3, 1]],
+    dtype=np.float64,
+)
+
+
+def _multi_indices(deg: int) -> list[tuple[int, int, int]]:
+    """Degree-``deg`` multi-indices in lattice order (:func:`lattice`)."""
+    return [(i, j, deg - i - j) for i in range(deg, -1, -1) for j in range(deg - i, -1, -1)]
+
+
+def _multinomial(a: tuple[int, int, int]) -> int:
+    return factorial(sum(a)) // (factorial(a[0]) * factorial(a[1]) * factorial(a[2]))
+
+
+@lru_cache(maxsize=32)
+def restriction_tables(p: int, q: int, m: int) -> tuple[np.ndarray, ...]:
+    """Constant weights of the blossom restriction: degrees (p, q), psi of degree m.
+
+    Returns ``(blossom_weight (K_p, K_q), blossom_target (K_p, K_q) int, product_weight
+    (K_d, K_m), product_target (K_d, K_m) int)`` with ``d = p + q``, ``K_k = (k + 1)(k + 2)
+    / 2``, indices in lattice order: the pair (beta, gamma) of u- and v-multi-indices
+    adds ``prod_k C(beta_k + gamma_k, beta_k) / C(d, p)`` of its tensor blossom to the
+    coefficient ``alpha = beta + gamma`` of degree d (the symmetrised blossom); the pair
+    (alpha, mu) of degrees d and m adds ``C(d; alpha) C(m; mu) / C(d + m; alpha + mu)``
+    (multinomials) of ``A_alpha - w_alpha M_mu`` to N's coefficient ``alpha + mu``
+    (Bernstein product; with ``M = 1`` it is degree elevation). For every target both
+    kinds of weights are >= 0 and sum to 1 (Vandermonde). Each weight is a ratio of
+    integers below 2^53, rounded once.
+    """
+    d = p + q
+    position = {a: k for k, a in enumerate(_multi_indices(d))}
+    us, vs = _multi_indices(p), _multi_indices(q)
+    blossom_weight = np.empty((len(us), len(vs)))
+    blossom_target = np.empty((len(us), len(vs)), np.int64)
+    for x, b in enumerate(us):
+        for y, g in enumerate(vs):
+            a = (b[0] + g[0], b[1] + g[1], b[2] + g[2])
+            blossom_target[x, y] = position[a]
+            ways = math.comb(a[0], b[0]) * math.comb(a[1], b[1]) * math.comb(a[2], b[2])
+            blossom_weight[x, y] = ways / math.comb(d, p)
+    target = {a: k for k, a in enumerate(_multi_indices(d + m))}
+    alphas, mus = _multi_indices(d), _multi_indices(m)
+    product_weight = np.empty((len(alphas), len(mus)))
+    product_target = np.empty((len(alphas), len(mus)), np.int64)
+    for x, a in enumerate(alphas):
+        for y, mu in enumerate(mus):
+            nu = (a[0] + mu[0], a[1] + mu[1], a[2] + mu[2])
+            product_target[x, y] = target[nu]
+            product_weight[x, y] = _multinomial(a) * _multinomial(mu) / _multinomial(nu)
+    return blossom_weight, blossom_target, product_weight, product_target
+
+
+def _rounding(p: int, q: int, m: int) -> float:
+    """Relative rounding allowance of the coefficients (module docstring)."""
+    chain = 5 * (p + q) + (p + 1) * (p + 2) // 2 + (q + 1) * (q + 2) // 2
+    return ROUNDING + (chain + (m + 1) * (m + 2) // 2 + 24) * _ULP
+
+
 def _subdivision_or_none(n: int) -> np.ndarray:
     """:func:`subdivision`, or a (4, 0, 0) placeholder where float64 cannot hold it
-    exactly (the kernel then re-collocates on each sub-triangle, as it always may)."""
+    exactly (the kernel then bounds the sub-triangles from the patch, as it always may)."""
     try:
         return subdivision(n)
     except ArithmeticError:
@@ -232,50 +305,16 @@ def _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv):  # pragma: no cover - comp
     return hx, hy, hz, hw
 
 
-_FAST = {"reassoc", "contract", "nsz"}  # reorder sums, fuse multiply-adds: see ROUNDING
-_CHUNK = 64  # triangles per parallel task (each task has its own scratch arrays)
-_WHOLE = np.eye(3)
-#: the four midpoint sub-triangles of the reference triangle (barycentric corners)
-_SUBS = np.array(
-    [
-        [[1, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5]],
-        [[0.5, 0.5, 0], [0, 1, 0], [0, 0.5, 0.5]],
-        [[0.5, 0, 0.5], [0, 0.5, 0.5], [0, 0, 1]],
-        [[0.5, 0.5, 0], [0, 0.5, 0.5], [0.5, 0, 0.5]],
-    ]
-)
+@nb.njit(cache=True, nogil=True, inline="always")
+def _position(d, i, j):  # pragma: no cover - compiled
+    """Index of the multi-index (i, j, d - i - j) in lattice order."""
+    return (d - i) * (d - i + 1) // 2 + (d - i - j)
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FAST)
-def _bound_one(
-    nets,
-    u_int,
-    v_int,
-    iu,
-    iv,
-    prm,
-    cor,
-    bary,
-    inverse,
-    inv_norm,
-    rounding,
-    reparam,
-    bubble,
-    split_above,
-    estimate_above,
-    subdivision,
-    cu,
-    cv,
-    bu,
-    bv,
-    values,
-    edge_t,
-    coef,
-    work,
-):  # pragma: no cover - compiled
-    """The bound of one triangle (see :func:`triangle_bounds`); scratch arrays passed in."""
-    u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
-    v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
+def _psi(nets, u0, du, v0, dv, iu, iv, prm, cor, reparam, bubble, cu, cv, bu, bv, edge_t, psi):
+    """Bernstein coefficients of psi (degree 1, 2 or 3; returned) into ``psi[:K_m]``:
+    row l is the barycentric point (in T) of coefficient l, lattice order."""
     # reparametrisation psi: where along each edge the surface point over the
     # parameter midpoint projects, clamped to [1/4, 3/4] (keeps psi inside T)
     for e in range(3):
@@ -298,158 +337,111 @@ def _bound_one(
                     + (hz / hw - cor[k, 2]) * ez
                 ) / ee
                 edge_t[e] = min(0.75, max(0.25, tt))
-    # cubic centroid bubble 27 b0 b1 b2 beta: psi(centroid) moves to the barycentric
-    # coordinates of the surface point over the centroid, projected on the triangle's
-    # plane; beta is scaled down until psi's cubic Bernstein coefficients are >= 0
-    beta0 = beta1 = beta2 = 0.0
-    if bubble:
-        x = (prm[0, 0] + prm[1, 0] + prm[2, 0]) / 3.0
-        y = (prm[0, 1] + prm[1, 1] + prm[2, 1]) / 3.0
-        s = min(1.0, max(0.0, (x - u0) / du))
-        r = min(1.0, max(0.0, (y - v0) / dv))
-        hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
-        e1x, e1y, e1z = cor[1, 0] - cor[0, 0], cor[1, 1] - cor[0, 1], cor[1, 2] - cor[0, 2]
-        e2x, e2y, e2z = cor[2, 0] - cor[0, 0], cor[2, 1] - cor[0, 1], cor[2, 2] - cor[0, 2]
-        dx, dy, dz = hx / hw - cor[0, 0], hy / hw - cor[0, 1], hz / hw - cor[0, 2]
-        a11 = e1x * e1x + e1y * e1y + e1z * e1z
-        a12 = e1x * e2x + e1y * e2y + e1z * e2z
-        a22 = e2x * e2x + e2y * e2y + e2z * e2z
-        r1 = dx * e1x + dy * e1y + dz * e1z
-        r2 = dx * e2x + dy * e2y + dz * e2z
-        det = a11 * a22 - a12 * a12
-        if det > 1e-12 * (a11 * a22 + 1e-300):
-            l1 = (r1 * a22 - r2 * a12) / det
-            l2 = (r2 * a11 - r1 * a12) / det
-            t0, t1, t2 = edge_t[0], edge_t[1], edge_t[2]
-            # psi at the centroid without the bubble, and psi's cubic B_111 coefficients
-            c0 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t0 + t2)
-            c1 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t1 + t0)
-            c2 = 1.0 - c0 - c1
-            beta0, beta1, beta2 = 1.0 - l1 - l2 - c0, l1 - c1, l2 - c2
-            m0 = ((3.0 - 4.0 * t0) + (4.0 * t2 - 1.0)) / 6.0
-            m1 = ((4.0 * t0 - 1.0) + (3.0 - 4.0 * t1)) / 6.0
-            m2 = ((4.0 * t1 - 1.0) + (3.0 - 4.0 * t2)) / 6.0
-            scale = 1.0
-            for beta, m in ((beta0, m0), (beta1, m1), (beta2, m2)):
-                if m + 4.5 * beta * scale < 0.0:
-                    scale = min(scale, m / (-4.5 * beta))
-            scale *= 0.999  # stay strictly inside: the check below is exact in reals
-            beta0, beta1, beta2 = beta0 * scale, beta1 * scale, -(beta0 + beta1) * scale
-    worst, sampled, slack, wslack = _hull(
-        nets,
-        iu,
-        iv,
-        u0,
-        du,
-        v0,
-        dv,
-        prm,
-        cor,
-        bary,
-        inverse,
-        inv_norm,
-        rounding,
-        cu,
-        cv,
-        bu,
-        bv,
-        values,
-        edge_t,
-        bubble,
-        beta0,
-        beta1,
-        beta2,
-        _WHOLE,
-        coef,
-        work,
-    )
-    if worst > split_above:
-        if worst < np.inf and estimate_above > 0.0:
-            # what the split below would give, about: the hull gap over the true error
-            # shrinks about 4x; far above the limit, the estimate is returned instead
-            # (the piece fails either way; only the size of its correction depends on it)
-            guess = sampled + 0.25 * (worst - sampled)
-            if guess > estimate_above * split_above:
-                return guess
-        # tighter: the same function on the four midpoint sub-triangles (the hull gap
-        # shrinks 4x); the sub-triangles cover T, so the largest of their bounds holds
-        if subdivision.shape[1] == coef.shape[1]:  # from T's coefficients
-            return _split_hull(coef, subdivision, slack, wslack)
-        worst = 0.0  # no exact matrices at this degree: collocation on each sub-triangle
-        for j in range(4):
-            worst = max(
-                worst,
-                _hull(
-                    nets,
-                    iu,
-                    iv,
-                    u0,
-                    du,
-                    v0,
-                    dv,
-                    prm,
-                    cor,
-                    bary,
-                    inverse,
-                    inv_norm,
-                    rounding,
-                    cu,
-                    cv,
-                    bu,
-                    bv,
-                    values,
-                    edge_t,
-                    bubble,
-                    beta0,
-                    beta1,
-                    beta2,
-                    _SUBS[j],
-                    coef,
-                    work,
-                )[0],
-            )
-    return worst
+    for l in range(10):
+        for c in range(3):
+            psi[l, c] = 0.0
+    if not reparam:  # the identity, degree 1
+        psi[0, 0] = psi[1, 1] = psi[2, 2] = 1.0
+        return 1
+    # quadratic: vertices fixed; the coefficient of edge (k, l) is 2 psi(midpoint) -
+    # (e_k + e_l) / 2 = (3/2 - 2 t) e_k + (2 t - 1/2) e_l (>= 0 for t in [1/4, 3/4])
+    t0, t1, t2 = edge_t[0], edge_t[1], edge_t[2]
+    quad = np.zeros((6, 3))
+    quad[0, 0] = quad[3, 1] = quad[5, 2] = 1.0
+    quad[1, 0], quad[1, 1] = 1.5 - 2.0 * t0, 2.0 * t0 - 0.5  # (1, 1, 0): edge 01
+    quad[4, 1], quad[4, 2] = 1.5 - 2.0 * t1, 2.0 * t1 - 0.5  # (0, 1, 1): edge 12
+    quad[2, 2], quad[2, 0] = 1.5 - 2.0 * t2, 2.0 * t2 - 0.5  # (1, 0, 1): edge 20
+    if not bubble:
+        for l in range(6):
+            for c in range(3):
+                psi[l, c] = quad[l, c]
+        return 2
+    # degree 3: the quadratic elevated, then the cubic centroid bubble 27 b0 b1 b2 beta =
+    # 4.5 beta B_111: psi(centroid) moves to the barycentric coordinates of the surface
+    # point over the centroid, projected on the triangle's plane; beta is scaled down
+    # until psi's cubic Bernstein coefficients are >= 0
+    for i in range(3, -1, -1):
+        for j in range(3 - i, -1, -1):
+            k = 3 - i - j
+            out = _position(3, i, j)
+            for c in range(3):
+                acc = 0.0
+                if i > 0:
+                    acc += i / 3.0 * quad[_position(2, i - 1, j), c]
+                if j > 0:
+                    acc += j / 3.0 * quad[_position(2, i, j - 1), c]
+                if k > 0:
+                    acc += k / 3.0 * quad[_position(2, i, j), c]
+                psi[out, c] = acc
+    x = (prm[0, 0] + prm[1, 0] + prm[2, 0]) / 3.0
+    y = (prm[0, 1] + prm[1, 1] + prm[2, 1]) / 3.0
+    s = min(1.0, max(0.0, (x - u0) / du))
+    r = min(1.0, max(0.0, (y - v0) / dv))
+    hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
+    e1x, e1y, e1z = cor[1, 0] - cor[0, 0], cor[1, 1] - cor[0, 1], cor[1, 2] - cor[0, 2]
+    e2x, e2y, e2z = cor[2, 0] - cor[0, 0], cor[2, 1] - cor[0, 1], cor[2, 2] - cor[0, 2]
+    dx, dy, dz = hx / hw - cor[0, 0], hy / hw - cor[0, 1], hz / hw - cor[0, 2]
+    a11 = e1x * e1x + e1y * e1y + e1z * e1z
+    a12 = e1x * e2x + e1y * e2y + e1z * e2z
+    a22 = e2x * e2x + e2y * e2y + e2z * e2z
+    r1 = dx * e1x + dy * e1y + dz * e1z
+    r2 = dx * e2x + dy * e2y + dz * e2z
+    det = a11 * a22 - a12 * a12
+    if det > 1e-12 * (a11 * a22 + 1e-300):
+        l1 = (r1 * a22 - r2 * a12) / det
+        l2 = (r2 * a11 - r1 * a12) / det
+        # psi at the centroid without the bubble
+        c0 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t0 + t2)
+        c1 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t1 + t0)
+        c2 = 1.0 - c0 - c1
+        beta0, beta1, beta2 = 1.0 - l1 - l2 - c0, l1 - c1, l2 - c2
+        scale = 1.0
+        for beta, m in ((beta0, psi[4, 0]), (beta1, psi[4, 1]), (beta2, psi[4, 2])):
+            if m + 4.5 * beta * scale < 0.0:
+                scale = min(scale, m / (-4.5 * beta))
+        scale *= 0.999  # stay strictly inside: the check below is exact in reals
+        beta0, beta1 = beta0 * scale, beta1 * scale
+        psi[4, 0] += 4.5 * beta0
+        psi[4, 1] += 4.5 * beta1
+        psi[4, 2] -= 4.5 * (beta0 + beta1)
+    return 3
+
+
+@nb.njit(cache=True, nogil=True)
+def _sub_psi(psi, m, sub, out, work):  # pragma: no cover - compiled
+    """psi's coefficients on the sub-triangle with barycentric corners ``sub`` (3, 3):
+    coefficient (i, j, k) is psi's blossom at (sub_0^i, sub_1^j, sub_2^k), by de
+    Casteljau steps in place (each step's target index is at most the ones it reads)."""
+    count = (m + 1) * (m + 2) // 2
+    for i in range(m, -1, -1):
+        for j in range(m - i, -1, -1):
+            for l in range(count):
+                for c in range(3):
+                    work[l, c] = psi[l, c]
+            for r in range(1, m + 1):
+                corner = 0 if r <= i else (1 if r <= i + j else 2)
+                a0, a1, a2 = sub[corner, 0], sub[corner, 1], sub[corner, 2]
+                d = m - r + 1
+                for a in range(d - 1, -1, -1):
+                    for b in range(d - 1 - a, -1, -1):
+                        x = _position(d, a + 1, b)
+                        y = _position(d, a, b + 1)
+                        z = _position(d, a, b)
+                        t = _position(d - 1, a, b)
+                        for c in range(3):
+                            work[t, c] = a0 * work[x, c] + a1 * work[y, c] + a2 * work[z, c]
+            for c in range(3):
+                out[_position(m, i, j), c] = work[0, c]
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FAST)
-def _hull(
-    nets,
-    iu,
-    iv,
-    u0,
-    du,
-    v0,
-    dv,
-    prm,
-    cor,
-    bary,
-    inverse,
-    inv_norm,
-    rounding,
-    cu,
-    cv,
-    bu,
-    bv,
-    values,
-    edge_t,
-    bubble,
-    beta0,
-    beta1,
-    beta2,
-    sub,
-    coef,
-    work,
+def _sampled_error(
+    nets, iu, iv, u0, du, v0, dv, prm, cor, bary, cu, cv, psi, m, work
 ):  # pragma: no cover - compiled
-    """``max_l |C_l| / W_l`` of ``N = A - w L o psi`` on the sub-triangle ``sub`` of T,
-    ``max_k |N / w|`` at its lattice points (the true error there, a lower bound) and
-    the rounding allowances of the coefficients (on ``|C_l|`` and on ``W_l``).
-
-    sub : (3, 3) barycentric coordinates (in T) of the sub-triangle's corners;
-    coef : (4, K) scratch, filled with the Bernstein coefficients of N and w;
-    work : (p + q + 12, K) scratch. A and w are evaluated at all K lattice points at
-    once (basis rows, then one pass per control point over the points: the same sums
-    in the same order as :func:`_homogeneous`, laid out so that they vectorise).
-    """
+    """``max_k |N / w|`` at T's lattice points: the true error there (a lower bound of the
+    sup, for the estimate). A and w are evaluated at all points at once (basis rows,
+    then one pass per control point: the sums of :func:`_homogeneous`, vectorised);
+    psi from its Bernstein coefficients (m <= 3)."""
     k_count = bary.shape[0]
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
@@ -457,24 +449,29 @@ def _hull(
     hxs, hys, hzs, hws, run = work[5], work[6], work[7], work[8], work[9]
     basis_u = work[10 : 11 + p]
     basis_v = work[11 + p : 12 + p + q]
+    basis = work[12 + p + q]
     for k in range(k_count):
-        b0 = bary[k, 0] * sub[0, 0] + bary[k, 1] * sub[1, 0] + bary[k, 2] * sub[2, 0]
-        b1 = bary[k, 0] * sub[0, 1] + bary[k, 1] * sub[1, 1] + bary[k, 2] * sub[2, 1]
-        b2 = bary[k, 0] * sub[0, 2] + bary[k, 1] * sub[1, 2] + bary[k, 2] * sub[2, 2]
+        b0, b1, b2 = bary[k, 0], bary[k, 1], bary[k, 2]
         x = b0 * prm[0, 0] + b1 * prm[1, 0] + b2 * prm[2, 0]
         y = b0 * prm[0, 1] + b1 * prm[1, 1] + b2 * prm[2, 1]
         ss[k] = min(1.0, max(0.0, (x - u0) / du))
         rr[k] = min(1.0, max(0.0, (y - v0) / dv))
-        # psi(b): quadratic map of the reference triangle, vertices fixed, edge
-        # midpoints sent to (1 - t) e_k + t e_l
-        g0 = b0 * (2 * b0 - 1) + 4 * b0 * b1 * (1 - edge_t[0]) + 4 * b2 * b0 * edge_t[2]
-        g1 = b1 * (2 * b1 - 1) + 4 * b0 * b1 * edge_t[0] + 4 * b1 * b2 * (1 - edge_t[1])
-        g2 = b2 * (2 * b2 - 1) + 4 * b1 * b2 * edge_t[1] + 4 * b2 * b0 * (1 - edge_t[2])
-        if bubble:
-            cube = 27.0 * b0 * b1 * b2
-            g0 += cube * beta0
-            g1 += cube * beta1
-            g2 += cube * beta2
+        # psi(b): its Bernstein sum, basis values written out (degree m <= 3)
+        if m == 1:
+            basis[0], basis[1], basis[2] = b0, b1, b2
+        elif m == 2:
+            basis[0], basis[1], basis[2] = b0 * b0, 2.0 * b0 * b1, 2.0 * b0 * b2
+            basis[3], basis[4], basis[5] = b1 * b1, 2.0 * b1 * b2, b2 * b2
+        else:
+            basis[0], basis[1], basis[2] = b0 * b0 * b0, 3.0 * b0 * b0 * b1, 3.0 * b0 * b0 * b2
+            basis[3], basis[4] = 3.0 * b0 * b1 * b1, 6.0 * b0 * b1 * b2
+            basis[5], basis[6] = 3.0 * b0 * b2 * b2, b1 * b1 * b1
+            basis[7], basis[8], basis[9] = 3.0 * b1 * b1 * b2, 3.0 * b1 * b2 * b2, b2 * b2 * b2
+        g0 = g1 = g2 = 0.0
+        for l in range((m + 1) * (m + 2) // 2):
+            g0 += basis[l] * psi[l, 0]
+            g1 += basis[l] * psi[l, 1]
+            g2 += basis[l] * psi[l, 2]
         lxs[k] = g0 * cor[0, 0] + g1 * cor[1, 0] + g2 * cor[2, 0]
         lys[k] = g0 * cor[0, 1] + g1 * cor[1, 1] + g2 * cor[2, 1]
         lzs[k] = g0 * cor[0, 2] + g1 * cor[1, 2] + g2 * cor[2, 2]
@@ -505,82 +502,178 @@ def _hull(
                 hys[k] += c * py
                 hzs[k] += c * pz
                 hws[k] += c * pw
-    magnitude = 0.0
-    wmax = 0.0
     sampled = 0.0
     for k in range(k_count):
-        hx, hy, hz, hw = hxs[k], hys[k], hzs[k], hws[k]
-        lx, ly, lz = lxs[k], lys[k], lzs[k]
-        values[0, k] = hx - hw * lx
-        values[1, k] = hy - hw * ly
-        values[2, k] = hz - hw * lz
-        values[3, k] = hw
-        if hw > 0.0:  # the true error at this lattice point (a lower bound of the sup)
-            sampled = max(
-                sampled,
-                np.sqrt(values[0, k] ** 2 + values[1, k] ** 2 + values[2, k] ** 2) / hw,
-            )
-        m = max(abs(hx), abs(hy), abs(hz)) + abs(hw) * max(abs(lx), abs(ly), abs(lz))
-        magnitude = max(magnitude, m)
-        wmax = max(wmax, abs(hw))
-    slack = rounding * inv_norm * magnitude
-    wslack = rounding * inv_norm * wmax
-    worst = 0.0
-    for l in range(k_count):
-        c0 = c1 = c2 = cw = 0.0
-        for k in range(k_count):
-            a = inverse[l, k]
-            c0 += a * values[0, k]
-            c1 += a * values[1, k]
-            c2 += a * values[2, k]
-            cw += a * values[3, k]
-        coef[0, l] = c0
-        coef[1, l] = c1
-        coef[2, l] = c2
-        coef[3, l] = cw
-        cw -= wslack
-        if cw <= 0.0:
-            worst = np.inf
-        elif worst < np.inf:
-            worst = max(worst, (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw)
-    return worst, sampled, slack, wslack
+        hw = hws[k]
+        if hw > 0.0:
+            ex = hxs[k] - hw * lxs[k]
+            ey = hys[k] - hw * lys[k]
+            ez = hzs[k] - hw * lzs[k]
+            sampled = max(sampled, np.sqrt(ex * ex + ey * ey + ez * ez) / hw)
+    return sampled
+
+
+_LANES = 32  # triangles per batched pass: the innermost loop of every batched sum
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FAST)
-def _split_hull(coef, subdivision, slack, wslack):  # pragma: no cover - compiled
-    """``max_l |C_l| / W_l`` over the four midpoint sub-triangles, from T's coefficients.
+def _restrict_lanes(
+    lanes,
+    nets,
+    lane_u,
+    lane_v,
+    corner_s,
+    corner_r,
+    mcoef,
+    rounding,
+    blossom_weight,
+    blossom_target,
+    product_weight,
+    product_target,
+    net,
+    pw_u,
+    pw_v,
+    basis_u,
+    basis_v,
+    hh,
+    wv,
+    acoef,
+    ncoef,
+    bound,
+):  # pragma: no cover - compiled
+    """:func:`triangle_bounds`' hull for the first ``lanes`` lanes at once (lane t: patch
+    ``(lane_u[t], lane_v[t])``, local corners ``corner_s[:, t], corner_r[:, t]``, M's
+    coefficients ``mcoef[:, :, t]``) into ``bound[t]``. The lane is the innermost axis
+    of every scratch array, so every sum is a loop over the lanes and vectorises.
 
-    coef : (4, K) Bernstein coefficients of N (3 components) and w on T;
-    subdivision : (4, K, K) the exact midpoint-subdivision matrices (:func:`subdivision`),
-    so ``subdivision[j] @ coef[c]`` are the coefficients on sub-triangle j. Their rows
-    are convex weights (de Casteljau), so the coefficients' own error (``slack``,
-    ``wslack``) carries over unamplified; the K-term sums add ``(K + 8) u`` of the
-    largest coefficient.
+    Steps (exact in reals, see the module docstring): the corners' Bernstein powers;
+    for each u-multi-index beta its blossomed basis ``U_beta`` and ``H_beta[j] = sum_i
+    U_beta[i] P_ij``; A's and w's degree-d coefficient ``beta + gamma`` gains
+    ``weight(beta, gamma) sum_j V_gamma[j] H_beta[j]`` (:func:`restriction_tables`);
+    N and w of degree n by the Bernstein product with M; the hull with the allowance.
     """
-    k_count = coef.shape[1]
-    cmax = 0.0
-    wcmax = 0.0
-    for l in range(k_count):
-        cmax = max(cmax, np.sqrt(coef[0, l] ** 2 + coef[1, l] ** 2 + coef[2, l] ** 2))
-        wcmax = max(wcmax, abs(coef[3, l]))
-    sums = (k_count + 8) * 2.220446049250313e-16
-    slack = slack + sums * cmax
-    wslack = wslack + sums * wcmax
-    worst = 0.0
-    for j in range(4):
-        for l in range(k_count):
-            c0 = c1 = c2 = cw = 0.0
-            for m in range(k_count):
-                a = subdivision[j, l, m]
-                c0 += a * coef[0, m]
-                c1 += a * coef[1, m]
-                c2 += a * coef[2, m]
-                cw += a * coef[3, m]
-            cw -= wslack
-            if cw <= 0.0:
-                return np.inf
-            worst = max(worst, (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw)
-    return worst
+    p = nets.shape[2] - 1
+    q = nets.shape[3] - 1
+    k_q = blossom_weight.shape[1]
+    for i in range(p + 1):
+        for j in range(q + 1):
+            for c in range(4):
+                for t in range(lanes):
+                    net[i, j, c, t] = nets[lane_u[t], lane_v[t], i, j, c]
+    # Bernstein powers C(e, i) (1 - s_k)^(e - i) s_k^i of each corner, e <= degree
+    for powers, corner, deg in ((pw_u, corner_s, p), (pw_v, corner_r, q)):
+        for k in range(3):
+            for t in range(lanes):
+                powers[k, 0, 0, t] = 1.0
+            for e in range(1, deg + 1):
+                for t in range(lanes):
+                    powers[k, e, e, t] = corner[k, t] * powers[k, e - 1, e - 1, t]
+                    powers[k, e, 0, t] = (1.0 - corner[k, t]) * powers[k, e - 1, 0, t]
+                for i in range(1, e):
+                    for t in range(lanes):
+                        powers[k, e, i, t] = (1.0 - corner[k, t]) * powers[k, e - 1, i, t] + corner[
+                            k, t
+                        ] * powers[k, e - 1, i - 1, t]
+    # blossomed v-bases of every gamma: coefficient j of prod_k (1 - r_k + r_k z)^gamma_k
+    y = 0
+    for g0 in range(q, -1, -1):
+        for g1 in range(q - g0, -1, -1):
+            _blossom_lanes(lanes, pw_v, g0, g1, q - g0 - g1, basis_v[y])
+            y += 1
+    for a in range(acoef.shape[0]):
+        for c in range(4):
+            for t in range(lanes):
+                acoef[a, c, t] = 0.0
+    x = 0
+    for b0 in range(p, -1, -1):
+        for b1 in range(p - b0, -1, -1):
+            _blossom_lanes(lanes, pw_u, b0, b1, p - b0 - b1, basis_u)
+            for j in range(q + 1):
+                for c in range(4):
+                    for t in range(lanes):
+                        hh[j, c, t] = basis_u[0, t] * net[0, j, c, t]
+                    for i in range(1, p + 1):
+                        for t in range(lanes):
+                            hh[j, c, t] += basis_u[i, t] * net[i, j, c, t]
+            for y in range(k_q):
+                a = blossom_target[x, y]
+                w = blossom_weight[x, y]
+                for j in range(q + 1):
+                    for t in range(lanes):
+                        wv[j, t] = w * basis_v[y, j, t]
+                for c in range(4):
+                    for j in range(q + 1):
+                        for t in range(lanes):
+                            acoef[a, c, t] += wv[j, t] * hh[j, c, t]
+            x += 1
+    for l in range(ncoef.shape[0]):
+        for c in range(4):
+            for t in range(lanes):
+                ncoef[l, c, t] = 0.0
+    for a in range(product_weight.shape[0]):
+        for mu in range(product_weight.shape[1]):
+            nu = product_target[a, mu]
+            om = product_weight[a, mu]
+            for c in range(3):
+                for t in range(lanes):
+                    ncoef[nu, c, t] += om * (acoef[a, c, t] - acoef[a, 3, t] * mcoef[mu, c, t])
+            for t in range(lanes):
+                ncoef[nu, 3, t] += om * acoef[a, 3, t]
+    # rounding allowance: every coefficient is a convex combination of the net's
+    # entries and of products w M: at most rounding * (amax + wmax mmax) off
+    # (wv[0], wv[1], hh[0, 0], hh[0, 1] are free now: they hold the per-lane maxima)
+    amax, wmax, mmax, slack = hh[0, 0], hh[0, 1], hh[0, 2], hh[0, 3]
+    for t in range(lanes):
+        amax[t] = 0.0
+        wmax[t] = 0.0
+        mmax[t] = 0.0
+    for c in range(3):
+        for t in range(lanes):
+            wv[0, t] = 0.0
+            wv[1, t] = 0.0
+        for i in range(p + 1):
+            for j in range(q + 1):
+                for t in range(lanes):
+                    wv[0, t] = max(wv[0, t], abs(net[i, j, c, t]))
+        for mu in range(mcoef.shape[0]):
+            for t in range(lanes):
+                wv[1, t] = max(wv[1, t], abs(mcoef[mu, c, t]))
+        for t in range(lanes):
+            amax[t] += wv[0, t]
+            mmax[t] += wv[1, t]
+    for i in range(p + 1):
+        for j in range(q + 1):
+            for t in range(lanes):
+                wmax[t] = max(wmax[t], abs(net[i, j, 3, t]))
+    for t in range(lanes):
+        slack[t] = rounding * (amax[t] + wmax[t] * mmax[t])
+        wmax[t] *= rounding  # now the allowance on the weights
+        bound[t] = 0.0
+    for l in range(ncoef.shape[0]):
+        for t in range(lanes):
+            cw = ncoef[l, 3, t] - wmax[t]
+            c0, c1, c2 = ncoef[l, 0, t], ncoef[l, 1, t], ncoef[l, 2, t]
+            ratio = (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack[t]) / cw
+            bound[t] = max(bound[t], ratio if cw > 0.0 else np.inf)
+    for t in range(lanes):  # the final factor covers the hull's own few roundings
+        bound[t] *= 1.0 + 8 * 2.220446049250313e-16
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _blossom_lanes(lanes, powers, e0, e1, e2, out):  # pragma: no cover - compiled
+    """``out[i, t]``, i <= e0 + e1 + e2: the coefficient of z^i in ``prod_k (1 - t_k +
+    t_k z)^e_k`` (lane t), i.e. the blossom of the Bernstein polynomial B_i of degree
+    e0 + e1 + e2 at (t_0^e0, t_1^e1, t_2^e2)."""
+    for i in range(e0 + e1 + e2 + 1):
+        for t in range(lanes):
+            out[i, t] = 0.0
+    for i0 in range(e0 + 1):
+        for i1 in range(e1 + 1):
+            for i2 in range(e2 + 1):
+                for t in range(lanes):
+                    out[i0 + i1 + i2, t] += (
+                        powers[0, e0, i0, t] * powers[1, e1, i1, t] * powers[2, e2, i2, t]
+                    )
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -591,6 +684,106 @@ def _binomials(n):  # pragma: no cover - compiled
         for j in range(i):
             out[i] = out[i] * (n - j) / (j + 1)
     return out
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FAST)
+def _split_bound(
+    nets,
+    iu,
+    iv,
+    acoef,
+    lane,
+    subdivision,
+    sub_psi,
+    psi,
+    cor,
+    rounding,
+    product_weight,
+    product_target,
+    own,
+    sub_coef,
+    psi_sub,
+    mcoef,
+    ncoef,
+):  # pragma: no cover - compiled
+    """The largest bound over T's four midpoint sub-triangles, from T's degree-d
+    coefficients of A and w (``acoef[:, :, lane]``): ``subdivision[j] @ coef`` are their
+    coefficients on sub-triangle j (:func:`subdivision`: exact dyadic weights, convex
+    rows, so the coefficients' own error carries over; the K_d-term sums add ``(K_d +
+    8) u``), psi's by ``sub_psi = subdivision(m)`` likewise; then the product with M
+    and the hull, as for T."""
+    k_d = acoef.shape[0]
+    k_m = product_weight.shape[1]
+    for a in range(k_d):
+        for c in range(4):
+            own[c, a] = acoef[a, c, lane]
+    p = nets.shape[2] - 1
+    q = nets.shape[3] - 1
+    amax = 0.0
+    for c in range(3):
+        top = 0.0
+        for i in range(p + 1):
+            for j in range(q + 1):
+                top = max(top, abs(nets[iu, iv, i, j, c]))
+        amax += top
+    wmax = 0.0
+    for i in range(p + 1):
+        for j in range(q + 1):
+            wmax = max(wmax, abs(nets[iu, iv, i, j, 3]))
+    rnd = rounding + (k_d + 8) * 2.220446049250313e-16
+    worst = 0.0
+    for part in range(4):
+        for l in range(k_d):
+            c0 = c1 = c2 = c3 = 0.0
+            for a in range(k_d):
+                x = subdivision[part, l, a]
+                c0 += x * own[0, a]
+                c1 += x * own[1, a]
+                c2 += x * own[2, a]
+                c3 += x * own[3, a]
+            sub_coef[l, 0] = c0
+            sub_coef[l, 1] = c1
+            sub_coef[l, 2] = c2
+            sub_coef[l, 3] = c3
+        for mu in range(k_m):  # psi on the sub-triangle: exact dyadic weights again
+            for c in range(3):
+                x = 0.0
+                for a in range(k_m):
+                    x += sub_psi[part, mu, a] * psi[a, c]
+                psi_sub[mu, c] = x
+        mmax = 0.0
+        for c in range(3):
+            top = 0.0
+            for mu in range(k_m):
+                x = (
+                    psi_sub[mu, 0] * cor[0, c]
+                    + psi_sub[mu, 1] * cor[1, c]
+                    + psi_sub[mu, 2] * cor[2, c]
+                )
+                mcoef[mu, c] = x
+                top = max(top, abs(x))
+            mmax += top
+        for l in range(ncoef.shape[0]):
+            for c in range(4):
+                ncoef[l, c] = 0.0
+        for a in range(k_d):
+            ax, ay, az, aw = sub_coef[a, 0], sub_coef[a, 1], sub_coef[a, 2], sub_coef[a, 3]
+            for mu in range(k_m):
+                nu = product_target[a, mu]
+                om = product_weight[a, mu]
+                ncoef[nu, 0] += om * (ax - aw * mcoef[mu, 0])
+                ncoef[nu, 1] += om * (ay - aw * mcoef[mu, 1])
+                ncoef[nu, 2] += om * (az - aw * mcoef[mu, 2])
+                ncoef[nu, 3] += om * aw
+        slack = rnd * (amax + wmax * mmax)
+        wslack = rnd * wmax
+        for l in range(ncoef.shape[0]):
+            cw = ncoef[l, 3] - wslack
+            if cw <= 0.0:
+                return np.inf
+            c0, c1, c2 = ncoef[l, 0], ncoef[l, 1], ncoef[l, 2]
+            worst = max(worst, (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw)
+    return worst * (1.0 + 8 * 2.220446049250313e-16)
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -606,53 +799,286 @@ def _bounds_range(
     params,
     corners,
     bary,
-    inverse,
-    inv_norm,
     rounding,
     reparam,
     bubble,
     split_above,
     estimate_above,
+    blossom_weight,
+    blossom_target,
+    product_weight,
+    product_target,
     subdivision,
+    sub_psi,
 ):  # pragma: no cover - compiled
-    """``out[t]`` for triangles ``first <= t < last`` (own scratch arrays)."""
+    """``out[t]`` for triangles ``first <= t < last`` (own scratch arrays), ``_LANES`` at
+    a time: psi per triangle, then the batched hull; the failing triangles get their
+    estimate or are queued, and the queue's midpoint sub-triangles are bounded at the
+    end, again ``_LANES`` at a time."""
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
+    k_q = blossom_weight.shape[1]
+    k_m = product_weight.shape[1]
+    m = 1 if k_m == 3 else (2 if k_m == 6 else 3)
+    lanes = _LANES
     cu = _binomials(p)
     cv = _binomials(q)
     bu = np.empty(p + 1)
     bv = np.empty(q + 1)
-    values = np.empty((4, bary.shape[0]))
-    coef = np.empty((4, bary.shape[0]))
     edge_t = np.empty(3)
-    work = np.empty((p + q + 12, bary.shape[0]))
-    for t in range(first, last):
-        out[t] = _bound_one(
+    psi = np.empty((lanes, 10, 3))  # psi of each lane's whole triangle
+    psi_sub = np.empty((10, 3))
+    psi_work = np.empty((10, 3))
+    lane_u = np.empty(lanes, np.int64)
+    lane_v = np.empty(lanes, np.int64)
+    corner_s = np.empty((3, lanes))
+    corner_r = np.empty((3, lanes))
+    mcoef = np.empty((k_m, 3, lanes))
+    net = np.empty((p + 1, q + 1, 4, lanes))
+    pw_u = np.empty((3, p + 1, p + 1, lanes))
+    pw_v = np.empty((3, q + 1, q + 1, lanes))
+    basis_u = np.empty((p + 1, lanes))
+    basis_v = np.empty((k_q, q + 1, lanes))
+    hh = np.empty((q + 1, 4, lanes))
+    wv = np.empty((max(q + 1, 2), lanes))
+    acoef = np.empty((product_weight.shape[0], 4, lanes))
+    ncoef = np.empty((bary.shape[0], 4, lanes))
+    bound = np.empty(lanes)
+    work = np.empty((p + q + 13, max(bary.shape[0], 10)))
+    queue = np.empty(last - first, np.int64)  # triangles to split from the patch
+    own = np.empty((4, acoef.shape[0]))
+    sub_coef = np.empty((acoef.shape[0], 4))
+    sub_m = np.empty((k_m, 3))
+    sub_n = np.empty((bary.shape[0], 4))
+    queued = 0
+    for start in range(first, last, lanes):
+        count = min(lanes, last - start)
+        for lane in range(count):
+            t = start + lane
+            iu, iv = patch_u[t], patch_v[t]
+            _lane_setup(
+                nets,
+                u_int,
+                v_int,
+                iu,
+                iv,
+                params[t],
+                corners[t],
+                reparam,
+                bubble,
+                cu,
+                cv,
+                bu,
+                bv,
+                edge_t,
+                psi[lane],
+                k_m,
+                lane,
+                lane_u,
+                lane_v,
+                corner_s,
+                corner_r,
+                mcoef,
+            )
+        _restrict_lanes(
+            count,
             nets,
-            u_int,
-            v_int,
-            patch_u[t],
-            patch_v[t],
-            params[t],
-            corners[t],
-            bary,
-            inverse,
-            inv_norm,
+            lane_u,
+            lane_v,
+            corner_s,
+            corner_r,
+            mcoef,
             rounding,
-            reparam,
-            bubble,
-            split_above,
-            estimate_above,
-            subdivision,
-            cu,
-            cv,
-            bu,
-            bv,
-            values,
-            edge_t,
-            coef,
-            work,
+            blossom_weight,
+            blossom_target,
+            product_weight,
+            product_target,
+            net,
+            pw_u,
+            pw_v,
+            basis_u,
+            basis_v,
+            hh,
+            wv,
+            acoef,
+            ncoef,
+            bound,
         )
+        for lane in range(count):
+            t = start + lane
+            b = bound[lane]
+            out[t] = b
+            if not b > split_above:
+                continue
+            if b < np.inf and estimate_above > 0.0:
+                # what the split below would give, about: the hull gap over the true
+                # error shrinks about 4x; far above the limit, the estimate is returned
+                # instead (the piece fails either way; only the size of its correction
+                # depends on it)
+                iu, iv = patch_u[t], patch_v[t]
+                u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
+                v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
+                sampled = _sampled_error(
+                    nets,
+                    iu,
+                    iv,
+                    u0,
+                    du,
+                    v0,
+                    dv,
+                    params[t],
+                    corners[t],
+                    bary,
+                    cu,
+                    cv,
+                    psi[lane],
+                    m,
+                    work,
+                )
+                guess = sampled + 0.25 * (b - sampled)
+                if guess > estimate_above * split_above:
+                    out[t] = guess
+                    continue
+            if subdivision.shape[1] == acoef.shape[0]:  # from T's coefficients
+                out[t] = _split_bound(
+                    nets,
+                    patch_u[t],
+                    patch_v[t],
+                    acoef,
+                    lane,
+                    subdivision,
+                    sub_psi,
+                    psi[lane],
+                    corners[t],
+                    rounding,
+                    product_weight,
+                    product_target,
+                    own,
+                    sub_coef,
+                    psi_sub,
+                    sub_m,
+                    sub_n,
+                )
+                continue
+            queue[queued] = t
+            queued += 1
+    # tighter: the same function on the four midpoint sub-triangles (the hull gap
+    # shrinks 4x); they cover T, so the largest of their bounds holds
+    total = 4 * queued
+    for start in range(0, total, lanes):
+        count = min(lanes, total - start)
+        for lane in range(count):
+            e = start + lane
+            t = queue[e // 4]
+            sub = _SUBS[e % 4]
+            iu, iv = patch_u[t], patch_v[t]
+            cor = corners[t]
+            _lane_setup(
+                nets,
+                u_int,
+                v_int,
+                iu,
+                iv,
+                params[t],
+                cor,
+                reparam,
+                bubble,
+                cu,
+                cv,
+                bu,
+                bv,
+                edge_t,
+                psi[0],
+                k_m,
+                lane,
+                lane_u,
+                lane_v,
+                corner_s,
+                corner_r,
+                mcoef,
+            )
+            s0, s1, s2 = corner_s[0, lane], corner_s[1, lane], corner_s[2, lane]
+            r0, r1, r2 = corner_r[0, lane], corner_r[1, lane], corner_r[2, lane]
+            for k in range(3):
+                corner_s[k, lane] = sub[k, 0] * s0 + sub[k, 1] * s1 + sub[k, 2] * s2
+                corner_r[k, lane] = sub[k, 0] * r0 + sub[k, 1] * r1 + sub[k, 2] * r2
+            _sub_psi(psi[0], m, sub, psi_sub, psi_work)
+            for mu in range(k_m):
+                for c in range(3):
+                    mcoef[mu, c, lane] = (
+                        psi_sub[mu, 0] * cor[0, c]
+                        + psi_sub[mu, 1] * cor[1, c]
+                        + psi_sub[mu, 2] * cor[2, c]
+                    )
+        _restrict_lanes(
+            count,
+            nets,
+            lane_u,
+            lane_v,
+            corner_s,
+            corner_r,
+            mcoef,
+            rounding,
+            blossom_weight,
+            blossom_target,
+            product_weight,
+            product_target,
+            net,
+            pw_u,
+            pw_v,
+            basis_u,
+            basis_v,
+            hh,
+            wv,
+            acoef,
+            ncoef,
+            bound,
+        )
+        for lane in range(count):
+            e = start + lane
+            t = queue[e // 4]
+            out[t] = bound[lane] if e % 4 == 0 else max(out[t], bound[lane])
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _lane_setup(
+    nets,
+    u_int,
+    v_int,
+    iu,
+    iv,
+    prm,
+    cor,
+    reparam,
+    bubble,
+    cu,
+    cv,
+    bu,
+    bv,
+    edge_t,
+    psi,
+    k_m,
+    lane,
+    lane_u,
+    lane_v,
+    corner_s,
+    corner_r,
+    mcoef,
+):  # pragma: no cover - compiled
+    """psi of one triangle (into ``psi``) and its lane's patch, local corners and M."""
+    u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
+    v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
+    _psi(nets, u0, du, v0, dv, iu, iv, prm, cor, reparam, bubble, cu, cv, bu, bv, edge_t, psi)
+    lane_u[lane] = iu
+    lane_v[lane] = iv
+    for k in range(3):
+        corner_s[k, lane] = min(1.0, max(0.0, (prm[k, 0] - u0) / du))
+        corner_r[k, lane] = min(1.0, max(0.0, (prm[k, 1] - v0) / dv))
+    for mu in range(k_m):
+        for c in range(3):
+            mcoef[mu, c, lane] = (
+                psi[mu, 0] * cor[0, c] + psi[mu, 1] * cor[1, c] + psi[mu, 2] * cor[2, c]
+            )
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
@@ -665,14 +1091,17 @@ def _bounds_parallel(
     params,
     corners,
     bary,
-    inverse,
-    inv_norm,
     rounding,
     reparam,
     bubble,
     split_above,
     estimate_above,
+    blossom_weight,
+    blossom_target,
+    product_weight,
+    product_target,
     subdivision,
+    sub_psi,
 ):  # pragma: no cover - compiled
     n = params.shape[0]
     out = np.empty(n)
@@ -690,14 +1119,17 @@ def _bounds_parallel(
             params,
             corners,
             bary,
-            inverse,
-            inv_norm,
             rounding,
             reparam,
             bubble,
             split_above,
             estimate_above,
+            blossom_weight,
+            blossom_target,
+            product_weight,
+            product_target,
             subdivision,
+            sub_psi,
         )
     return out
 
@@ -712,14 +1144,17 @@ def _bounds_serial(
     params,
     corners,
     bary,
-    inverse,
-    inv_norm,
     rounding,
     reparam,
     bubble,
     split_above,
     estimate_above,
+    blossom_weight,
+    blossom_target,
+    product_weight,
+    product_target,
     subdivision,
+    sub_psi,
 ):  # pragma: no cover - compiled
     out = np.empty(params.shape[0])
     _bounds_range(
@@ -734,14 +1169,17 @@ def _bounds_serial(
         params,
         corners,
         bary,
-        inverse,
-        inv_norm,
         rounding,
         reparam,
         bubble,
         split_above,
         estimate_above,
+        blossom_weight,
+        blossom_target,
+        product_weight,
+        product_target,
         subdivision,
+        sub_psi,
     )
     return out
 
@@ -752,6 +1190,26 @@ def _bounds_serial(
 #: 8192 triangles (hourglass proofs, median of 21: 1024: 2.6 ms serial / 12 ms on 2
 #: threads; 8192: 35 / 40 ms, CPU 23 / 26 ms), so only very large batches go parallel
 PARALLEL_MIN = 16384
+
+
+def _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble) -> tuple:
+    """The kernels' arguments up to ``bubble`` plus the degree-dependent tables."""
+    p, q = patches.degree_u, patches.degree_v
+    m = (2 if reparam else 1) + (1 if bubble else 0)
+    bary, _, _ = lattice(p + q + m)
+    return (
+        np.ascontiguousarray(patches.nets, np.float64),
+        np.ascontiguousarray(patches.u_intervals, np.float64),
+        np.ascontiguousarray(patches.v_intervals, np.float64),
+        np.ascontiguousarray(patch_u, np.int64),
+        np.ascontiguousarray(patch_v, np.int64),
+        np.ascontiguousarray(params, np.float64),
+        np.ascontiguousarray(corners, np.float64),
+        bary,
+        _rounding(p, q, m),
+        bool(reparam),
+        bool(bubble),
+    ), (*restriction_tables(p, q, m), _subdivision_or_none(p + q), subdivision(m))
 
 
 def triangle_bounds(
@@ -794,30 +1252,10 @@ def triangle_bounds(
     entries above ``estimate_above * split_above`` may be estimates (see above).
     """
     bubble = bool(bubble and reparam)
-    n = patches.degree_u + patches.degree_v + (2 if reparam else 1) + (1 if bubble else 0)
-    bary, inverse, inv_norm = lattice(n)
     if estimate_above and estimate_above < 1.0:
         raise ValueError(f"estimate_above: must be 0 or >= 1, got {estimate_above}")
-    # per-sample rounding plus the reordered K-term sums (module docstring)
-    rounding = ROUNDING + (bary.shape[0] + 8) * np.finfo(float).eps
-    args = (
-        np.ascontiguousarray(patches.nets),
-        np.ascontiguousarray(patches.u_intervals),
-        np.ascontiguousarray(patches.v_intervals),
-        np.ascontiguousarray(patch_u, np.int64),
-        np.ascontiguousarray(patch_v, np.int64),
-        np.ascontiguousarray(params, np.float64),
-        np.ascontiguousarray(corners, np.float64),
-        bary,
-        inverse,
-        inv_norm,
-        rounding,
-        reparam,
-        bubble,
-        float(split_above),
-        float(estimate_above),
-        _subdivision_or_none(n),
-    )
+    head, tables = _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble)
+    args = (*head, float(split_above), float(estimate_above), *tables)
     limit = nb.config.NUMBA_NUM_THREADS
     if threads is not None:
         limit = min(threads, limit)
