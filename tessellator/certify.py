@@ -311,9 +311,30 @@ def _position(d, i, j):  # pragma: no cover - compiled
     return (d - i) * (d - i + 1) // 2 + (d - i - j)
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FAST)
-def _psi(nets, u0, du, v0, dv, iu, iv, prm, cor, reparam, bubble, cu, cv, bu, bv, edge_t, psi):
-    """Bernstein coefficients of psi (degree 1, 2 or 3; returned) into ``psi[:K_m]``:
+@nb.njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+def _psi(
+    nets,
+    u0,
+    du,
+    v0,
+    dv,
+    iu,
+    iv,
+    params,
+    corners,
+    t,
+    reparam,
+    bubble,
+    cu,
+    cv,
+    bu,
+    bv,
+    edge_t,
+    psi,
+    lane,
+    quad,
+):
+    """Bernstein coefficients of psi (degree 1, 2 or 3; returned) into ``psi[lane, :K_m]``:
     row l is the barycentric point (in T) of coefficient l, lattice order."""
     # reparametrisation psi: where along each edge the surface point over the
     # parameter midpoint projects, clamped to [1/4, 3/4] (keeps psi inside T)
@@ -321,32 +342,34 @@ def _psi(nets, u0, du, v0, dv, iu, iv, prm, cor, reparam, bubble, cu, cv, bu, bv
         k, l = e, (e + 1) % 3
         edge_t[e] = 0.5
         if reparam:
-            x = 0.5 * (prm[k, 0] + prm[l, 0])
-            y = 0.5 * (prm[k, 1] + prm[l, 1])
+            x = 0.5 * (params[t, k, 0] + params[t, l, 0])
+            y = 0.5 * (params[t, k, 1] + params[t, l, 1])
             s = min(1.0, max(0.0, (x - u0) / du))
             r = min(1.0, max(0.0, (y - v0) / dv))
             hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
-            ex = cor[l, 0] - cor[k, 0]
-            ey = cor[l, 1] - cor[k, 1]
-            ez = cor[l, 2] - cor[k, 2]
+            ex = corners[t, l, 0] - corners[t, k, 0]
+            ey = corners[t, l, 1] - corners[t, k, 1]
+            ez = corners[t, l, 2] - corners[t, k, 2]
             ee = ex * ex + ey * ey + ez * ez
             if ee > 0.0:
                 tt = (
-                    (hx / hw - cor[k, 0]) * ex
-                    + (hy / hw - cor[k, 1]) * ey
-                    + (hz / hw - cor[k, 2]) * ez
+                    (hx / hw - corners[t, k, 0]) * ex
+                    + (hy / hw - corners[t, k, 1]) * ey
+                    + (hz / hw - corners[t, k, 2]) * ez
                 ) / ee
                 edge_t[e] = min(0.75, max(0.25, tt))
     for l in range(10):
         for c in range(3):
-            psi[l, c] = 0.0
+            psi[lane, l, c] = 0.0
     if not reparam:  # the identity, degree 1
-        psi[0, 0] = psi[1, 1] = psi[2, 2] = 1.0
+        psi[lane, 0, 0] = psi[lane, 1, 1] = psi[lane, 2, 2] = 1.0
         return 1
     # quadratic: vertices fixed; the coefficient of edge (k, l) is 2 psi(midpoint) -
     # (e_k + e_l) / 2 = (3/2 - 2 t) e_k + (2 t - 1/2) e_l (>= 0 for t in [1/4, 3/4])
     t0, t1, t2 = edge_t[0], edge_t[1], edge_t[2]
-    quad = np.zeros((6, 3))
+    for l in range(6):
+        for c in range(3):
+            quad[l, c] = 0.0
     quad[0, 0] = quad[3, 1] = quad[5, 2] = 1.0
     quad[1, 0], quad[1, 1] = 1.5 - 2.0 * t0, 2.0 * t0 - 0.5  # (1, 1, 0): edge 01
     quad[4, 1], quad[4, 2] = 1.5 - 2.0 * t1, 2.0 * t1 - 0.5  # (0, 1, 1): edge 12
@@ -354,7 +377,7 @@ def _psi(nets, u0, du, v0, dv, iu, iv, prm, cor, reparam, bubble, cu, cv, bu, bv
     if not bubble:
         for l in range(6):
             for c in range(3):
-                psi[l, c] = quad[l, c]
+                psi[lane, l, c] = quad[l, c]
         return 2
     # degree 3: the quadratic elevated, then the cubic centroid bubble 27 b0 b1 b2 beta =
     # 4.5 beta B_111: psi(centroid) moves to the barycentric coordinates of the surface
@@ -372,15 +395,23 @@ def _psi(nets, u0, du, v0, dv, iu, iv, prm, cor, reparam, bubble, cu, cv, bu, bv
                     acc += j / 3.0 * quad[_position(2, i, j - 1), c]
                 if k > 0:
                     acc += k / 3.0 * quad[_position(2, i, j), c]
-                psi[out, c] = acc
-    x = (prm[0, 0] + prm[1, 0] + prm[2, 0]) / 3.0
-    y = (prm[0, 1] + prm[1, 1] + prm[2, 1]) / 3.0
+                psi[lane, out, c] = acc
+    x = (params[t, 0, 0] + params[t, 1, 0] + params[t, 2, 0]) / 3.0
+    y = (params[t, 0, 1] + params[t, 1, 1] + params[t, 2, 1]) / 3.0
     s = min(1.0, max(0.0, (x - u0) / du))
     r = min(1.0, max(0.0, (y - v0) / dv))
     hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
-    e1x, e1y, e1z = cor[1, 0] - cor[0, 0], cor[1, 1] - cor[0, 1], cor[1, 2] - cor[0, 2]
-    e2x, e2y, e2z = cor[2, 0] - cor[0, 0], cor[2, 1] - cor[0, 1], cor[2, 2] - cor[0, 2]
-    dx, dy, dz = hx / hw - cor[0, 0], hy / hw - cor[0, 1], hz / hw - cor[0, 2]
+    e1x, e1y, e1z = (
+        corners[t, 1, 0] - corners[t, 0, 0],
+        corners[t, 1, 1] - corners[t, 0, 1],
+        corners[t, 1, 2] - corners[t, 0, 2],
+    )
+    e2x, e2y, e2z = (
+        corners[t, 2, 0] - corners[t, 0, 0],
+        corners[t, 2, 1] - corners[t, 0, 1],
+        corners[t, 2, 2] - corners[t, 0, 2],
+    )
+    dx, dy, dz = hx / hw - corners[t, 0, 0], hy / hw - corners[t, 0, 1], hz / hw - corners[t, 0, 2]
     a11 = e1x * e1x + e1y * e1y + e1z * e1z
     a12 = e1x * e2x + e1y * e2y + e1z * e2z
     a22 = e2x * e2x + e2y * e2y + e2z * e2z
@@ -396,14 +427,18 @@ def _psi(nets, u0, du, v0, dv, iu, iv, prm, cor, reparam, bubble, cu, cv, bu, bv
         c2 = 1.0 - c0 - c1
         beta0, beta1, beta2 = 1.0 - l1 - l2 - c0, l1 - c1, l2 - c2
         scale = 1.0
-        for beta, m in ((beta0, psi[4, 0]), (beta1, psi[4, 1]), (beta2, psi[4, 2])):
+        for beta, m in (
+            (beta0, psi[lane, 4, 0]),
+            (beta1, psi[lane, 4, 1]),
+            (beta2, psi[lane, 4, 2]),
+        ):
             if m + 4.5 * beta * scale < 0.0:
                 scale = min(scale, m / (-4.5 * beta))
         scale *= 0.999  # stay strictly inside: the check below is exact in reals
         beta0, beta1 = beta0 * scale, beta1 * scale
-        psi[4, 0] += 4.5 * beta0
-        psi[4, 1] += 4.5 * beta1
-        psi[4, 2] -= 4.5 * (beta0 + beta1)
+        psi[lane, 4, 0] += 4.5 * beta0
+        psi[lane, 4, 1] += 4.5 * beta1
+        psi[lane, 4, 2] -= 4.5 * (beta0 + beta1)
     return 3
 
 
@@ -829,6 +864,7 @@ def _bounds_range(
     psi = np.empty((lanes, 10, 3))  # psi of each lane's whole triangle
     psi_sub = np.empty((10, 3))
     psi_work = np.empty((10, 3))
+    quad = np.empty((6, 3))
     lane_u = np.empty(lanes, np.int64)
     lane_v = np.empty(lanes, np.int64)
     corner_s = np.empty((3, lanes))
@@ -860,10 +896,11 @@ def _bounds_range(
                 nets,
                 u_int,
                 v_int,
+                params,
+                corners,
+                t,
                 iu,
                 iv,
-                params[t],
-                corners[t],
                 reparam,
                 bubble,
                 cu,
@@ -871,7 +908,8 @@ def _bounds_range(
                 bu,
                 bv,
                 edge_t,
-                psi[lane],
+                psi,
+                quad,
                 k_m,
                 lane,
                 lane_u,
@@ -977,10 +1015,11 @@ def _bounds_range(
                 nets,
                 u_int,
                 v_int,
+                params,
+                corners,
+                t,
                 iu,
                 iv,
-                params[t],
-                cor,
                 reparam,
                 bubble,
                 cu,
@@ -988,7 +1027,8 @@ def _bounds_range(
                 bu,
                 bv,
                 edge_t,
-                psi[0],
+                psi,
+                quad,
                 k_m,
                 lane,
                 lane_u,
@@ -1002,7 +1042,7 @@ def _bounds_range(
             for k in range(3):
                 corner_s[k, lane] = sub[k, 0] * s0 + sub[k, 1] * s1 + sub[k, 2] * s2
                 corner_r[k, lane] = sub[k, 0] * r0 + sub[k, 1] * r1 + sub[k, 2] * r2
-            _sub_psi(psi[0], m, sub, psi_sub, psi_work)
+            _sub_psi(psi[lane], m, sub, psi_sub, psi_work)
             for mu in range(k_m):
                 for c in range(3):
                     mcoef[mu, c, lane] = (
@@ -1045,10 +1085,11 @@ def _lane_setup(
     nets,
     u_int,
     v_int,
+    params,
+    corners,
+    t,
     iu,
     iv,
-    prm,
-    cor,
     reparam,
     bubble,
     cu,
@@ -1057,6 +1098,7 @@ def _lane_setup(
     bv,
     edge_t,
     psi,
+    quad,
     k_m,
     lane,
     lane_u,
@@ -1065,19 +1107,42 @@ def _lane_setup(
     corner_r,
     mcoef,
 ):  # pragma: no cover - compiled
-    """psi of one triangle (into ``psi``) and its lane's patch, local corners and M."""
+    """psi of triangle t (into ``psi[lane]``) and the lane's patch, local corners and M."""
     u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
     v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
-    _psi(nets, u0, du, v0, dv, iu, iv, prm, cor, reparam, bubble, cu, cv, bu, bv, edge_t, psi)
+    _psi(
+        nets,
+        u0,
+        du,
+        v0,
+        dv,
+        iu,
+        iv,
+        params,
+        corners,
+        t,
+        reparam,
+        bubble,
+        cu,
+        cv,
+        bu,
+        bv,
+        edge_t,
+        psi,
+        lane,
+        quad,
+    )
     lane_u[lane] = iu
     lane_v[lane] = iv
     for k in range(3):
-        corner_s[k, lane] = min(1.0, max(0.0, (prm[k, 0] - u0) / du))
-        corner_r[k, lane] = min(1.0, max(0.0, (prm[k, 1] - v0) / dv))
+        corner_s[k, lane] = min(1.0, max(0.0, (params[t, k, 0] - u0) / du))
+        corner_r[k, lane] = min(1.0, max(0.0, (params[t, k, 1] - v0) / dv))
     for mu in range(k_m):
         for c in range(3):
             mcoef[mu, c, lane] = (
-                psi[mu, 0] * cor[0, c] + psi[mu, 1] * cor[1, c] + psi[mu, 2] * cor[2, c]
+                psi[lane, mu, 0] * corners[t, 0, c]
+                + psi[lane, mu, 1] * corners[t, 1, c]
+                + psi[lane, mu, 2] * corners[t, 2, c]
             )
 
 
