@@ -43,10 +43,31 @@ Proof
 1. *Degrees.* ``b`` and the patch's local coordinates are affine in ``x``, so A
    and w have total degree ``<= p + q`` on T and M (quadratic in b) degree 2:
    ``N`` has degree ``<= p + q + 2 = n`` and w degree ``<= n``. Both are exactly
-   polynomials of degree n, hence exactly ``sum C_l B_l`` and ``sum W_l B_l``, and
-   the coefficients are the solution of the collocation system at the K lattice
-   points ``b = (i, j, k) / n`` (unisolvent for degree n, so the matrix is
-   invertible; :func:`lattice`). For the affine map N has degree ``p + q + 1``.
+   polynomials of degree n, hence exactly ``sum C_l B_l`` and ``sum W_l B_l``
+   (unique coefficients: the degree-n Bernstein basis is a basis). For the affine
+   map N has degree ``p + q + 1``. The kernel computes them exactly (in reals)
+   from the control net (next item), not by collocation.
+1b. *Coefficients by blossoming.* Let ``(s_k, r_k)`` be the local coordinates of
+   T's corners and ``P_ij`` the homogeneous net. The degree-``d = p + q`` coefficient
+   alpha of ``A o (s, r)`` (and of w) is its blossom at the corners,
+   ``F(x_0^alpha_0, x_1^alpha_1, x_2^alpha_2)``; the blossom of a tensor polynomial
+   of bidegree (p, q) read as total degree d is its tensor blossom symmetrised over
+   which p of the d arguments go to s, so (``beta``, ``gamma``: multi-indices of
+   degrees p and q)
+
+       A_alpha = sum_{beta + gamma = alpha} prod_k C(alpha_k, beta_k) / C(d, p)
+                 * sum_ij P_ij U_beta[i] V_gamma[j],
+
+   ``U_beta[i]`` = coefficient of ``z^i`` in ``prod_k (1 - s_k + s_k z)^beta_k`` (the
+   blossom of the Bernstein polynomial ``B_i^p`` at ``(s_0^beta_0, s_1^beta_1,
+   s_2^beta_2)``), V likewise with the r_k. Then ``N = A - w M`` and w in degree n by
+   the Bernstein product ``(f g)_nu = sum_{alpha + mu = nu} C(d; alpha) C(m; mu) /
+   C(n; nu) f_alpha g_mu`` with M's degree-m coefficients (``g = 1``: degree
+   elevation). Every weight here is >= 0 and, per target, they sum to 1 (the
+   corners lie in the patch, so ``s_k, r_k`` are in [0, 1]; Vandermonde's identity):
+   each coefficient is a convex combination of net entries (of ``P_ij`` for A and
+   w, of ``P_ij - P_ij,w M_mu`` for N). :func:`restriction_tables` holds the
+   weights; the tests compare the result with a collocation solve.
 2. *Convex hull.* For x in T, ``w(x) = sum W_l B_l(x) > 0`` and
    ``S - M = N / w = sum_l lambda_l C_l / W_l`` with
    ``lambda_l = W_l B_l / sum_m W_m B_m >= 0``, ``sum lambda_l = 1``: a convex
@@ -91,32 +112,41 @@ Variants used by the kernel (each keeps the theorem):
   W_l``; psi onto T makes ``L o psi`` onto the flat triangle, which the
   mesh -> surface half of the Hausdorff bound needs (:mod:`tessellator.two_sided`).
 * Subdivision (``split_above``): on each of the four midpoint sub-triangles of T
-  the same N and w have their own Bernstein coefficients, obtained from T's by
-  de Casteljau subdivision (:func:`subdivision`: exact float64 matrices with convex
-  rows); the sub-triangles cover T, so the largest of their bounds bounds
+  the same A, w and psi have their own Bernstein coefficients, obtained from T's by
+  de Casteljau subdivision (:func:`subdivision` of degrees d and m: exact float64
+  matrices with convex rows; where degree d is too high for exact matrices, from the
+  net as in 1b with the sub-triangle's corners); N and w on the sub-triangle follow
+  as in 1b. The sub-triangles cover T, so the largest of their bounds bounds
   ``sup_T |S - L o psi|``. The hull gap shrinks about 4x.
 
-Floating point: not proven
---------------------------
-The theorem is in exact arithmetic. The kernel evaluates A, w and M at the
-lattice points in float64, multiplies by the float64 inverse of the collocation
-matrix, adds ``rounding * |inverse|_inf * m`` to every ``|C_l|`` (``m``: the
-largest ``max_i |A_i| + |w| max_i |M_i|`` over the samples) and subtracts
-``ROUNDING * |inverse|_inf * max |w|`` from every ``W_l``, with
-``rounding = ROUNDING + (K + 8) u`` (``ROUNDING = 64 * 2.2e-16``; the ``(K + 8) u``
-term, u the unit round-off, covers the K-term sums of the inverse multiplication
-computed in any order, as the kernel lets the compiler reorder and fuse them);
-sub-triangle coefficients (convex combinations of T's) carry T's allowance plus
-``(K + 8) u`` of the largest coefficient for their own sums.
-That allowance is an engineering margin, not part of
-the proof: it assumes every sample is within ``ROUNDING * m`` of its exact value,
-which is not shown (``m`` uses computed values, which can be smaller than the
-sum of the Bernstein terms when a large patch's control points cancel near T;
-the inverse matrix, the lattice points, ``t`` and ``g`` are rounded too). It is
-about 1e-14 of the object's size, below every tolerance the tessellator accepts
-(``tessellator.api.MIN_RELATIVE_EPS = 1e-6`` of the size); a bound that is
-rigorous in floating point would need interval arithmetic. :func:`fan_bounds`
-has the same status.
+Floating point: argued, not proven
+----------------------------------
+The theorem is in exact arithmetic. Every coefficient the kernel computes is a
+convex combination (weights >= 0 summing to 1, each weight itself a product of
+at most ``2 (p + q) + 4`` rounded factors) of net entries ``P_ij`` and of
+``P_ij,w M_mu``, formed by sums of at most ``(p + 1) + (q + 1) + K_p + K_m`` terms
+in any order (the kernel lets the compiler reorder and fuse them: a sum of k terms
+in any order and with fused multiply-adds is within ``(k - 1) u sum |terms|`` of
+its exact value). So, with ``amax = sum_c max_ij |P_ij,c|`` (c = 1..3), ``wmax =
+max_ij |P_ij,w|`` and ``mmax = sum_c max_mu |M_mu,c|``, every computed ``C_l`` is
+within ``rounding * (amax + wmax mmax)`` of the exact coefficient for the computed
+corners and every ``W_l`` within ``rounding * wmax``, where ``rounding = ROUNDING
++ (5 (p + q) + K_p + K_q + K_m + 24) u`` (:func:`_rounding`; ``ROUNDING = 64 *
+2.2e-16``, u = 2.2e-16 taken as the unit round-off, twice the true one). The
+kernel adds the first to every ``|C_l|``, subtracts the second from every
+``W_l`` and multiplies the hull by ``1 + 8 u`` for its own few operations;
+sub-triangle coefficients (exact convex matrices) carry the same allowance plus
+``(K_d + 8) u``. What is not covered: the corners' local coordinates ``(x -
+u0) / du`` are rounded (the bound is for the triangle with the rounded corners,
+about ``u |x| / du`` of the parameter span away), and M's coefficients are
+rounded combinations of the mesh vertices (``ROUNDING`` covers both at the usual
+scales). The allowance is about 1e-14 of the object's size, below every tolerance
+the tessellator accepts (``tessellator.api.MIN_RELATIVE_EPS = 1e-6`` of the size);
+a bound that is rigorous in floating point would need interval arithmetic. (The
+collocation route this replaces multiplied sampled values by the inverse
+collocation matrix, norm 1.1e3 at n = 8 and 2e4 at n = 11, and needed an
+allowance that much larger.) :func:`fan_bounds` evaluates and restricts by de
+Casteljau too, with the allowance ``4 ROUNDING``.
 """
 
 from __future__ import annotations
