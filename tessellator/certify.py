@@ -305,6 +305,27 @@ def _subdivision_or_none(n: int) -> np.ndarray:
         return np.zeros((4, 0, 0))
 
 
+@lru_cache(maxsize=32)
+def _sparse_subdivision(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`subdivision` (or its (4, 0, 0) placeholder) by rows: ``(rows (4, K + 1),
+    cols, vals)``, row l of sub-triangle j holding ``vals[rows[j, l] : rows[j, l + 1]]``
+    at columns ``cols[...]`` (its nonzeros: about a third of the matrix)."""
+    dense = _subdivision_or_none(n)
+    rows = np.zeros((4, dense.shape[1] + 1), np.int64)
+    cols, vals = [], []
+    for j in range(4):
+        for l in range(dense.shape[1]):
+            nonzero = np.nonzero(dense[j, l])[0]
+            cols.append(nonzero)
+            vals.append(dense[j, l, nonzero])
+            rows[j, l + 1] = rows[j, l] + len(nonzero)
+        if j < 3:
+            rows[j + 1, 0] = rows[j, -1]
+    flat_cols = np.concatenate(cols).astype(np.int64) if cols else np.zeros(0, np.int64)
+    flat_vals = np.concatenate(vals) if vals else np.zeros(0)
+    return rows, flat_cols, flat_vals
+
+
 @nb.njit(cache=True, nogil=True, inline="always")
 def _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv):  # pragma: no cover - compiled
     """A and w of patch (iu, iv) at local (s, r) in [0, 1]^2 (Bernstein sums)."""
@@ -578,7 +599,7 @@ def _sampled_error(
     return sampled
 
 
-_LANES = 32  # triangles per batched pass: the innermost loop of every batched sum
+_LANES = 64  # triangles per batched pass: the innermost loop of every batched sum
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FAST)
@@ -589,12 +610,8 @@ def _restrict_lanes(
     lane_v,
     corner_s,
     corner_r,
-    mcoef,
-    rounding,
     blossom_weight,
     blossom_target,
-    product_weight,
-    product_target,
     net,
     pw_u,
     pw_v,
@@ -603,19 +620,16 @@ def _restrict_lanes(
     hh,
     wv,
     acoef,
-    ncoef,
-    bound,
 ):  # pragma: no cover - compiled
-    """:func:`triangle_bounds`' hull for the first ``lanes`` lanes at once (lane t: patch
-    ``(lane_u[t], lane_v[t])``, local corners ``corner_s[:, t], corner_r[:, t]``, M's
-    coefficients ``mcoef[:, :, t]``) into ``bound[t]``. The lane is the innermost axis
-    of every scratch array, so every sum is a loop over the lanes and vectorises.
+    """``acoef[:, :, t]``, t < lanes: the degree-d coefficients of A and w on lane t's
+    triangle (patch ``(lane_u[t], lane_v[t])``, local corners ``corner_s[:, t],
+    corner_r[:, t]``). The lane is the innermost axis of every scratch array, so every
+    sum is a loop over the lanes and vectorises.
 
     Steps (exact in reals, see the module docstring): the corners' Bernstein powers;
     for each u-multi-index beta its blossomed basis ``U_beta`` and ``H_beta[j] = sum_i
     U_beta[i] P_ij``; A's and w's degree-d coefficient ``beta + gamma`` gains
-    ``weight(beta, gamma) sum_j V_gamma[j] H_beta[j]`` (:func:`restriction_tables`);
-    N and w of degree n by the Bernstein product with M; the hull with the allowance.
+    ``weight(beta, gamma) sum_j V_gamma[j] H_beta[j]`` (:func:`restriction_tables`).
     """
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
@@ -671,6 +685,27 @@ def _restrict_lanes(
                         for t in range(lanes):
                             acoef[a, c, t] += wv[j, t] * hh[j, c, t]
             x += 1
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FAST)
+def _hull_lanes(
+    lanes,
+    acoef,
+    mcoef,
+    amax,
+    wmax,
+    rounding,
+    product_weight,
+    product_target,
+    ncoef,
+    slack,
+    bound,
+):  # pragma: no cover - compiled
+    """``bound[t]``, t < lanes: N = A - w M and w in degree n (the Bernstein product of
+    ``acoef[:, :, t]``, degree d, with ``mcoef[:, :, t]``, degree m) and their hull
+    ``max_l (|C_l| + slack) / (W_l - wslack)`` (inf if some ``W_l <= wslack``), with the
+    allowance ``slack = rounding (amax + wmax mmax)``, ``wslack = rounding wmax``
+    (module docstring; ``amax[t], wmax[t]``: the net's magnitudes, ``mmax`` M's)."""
     for l in range(ncoef.shape[0]):
         for c in range(4):
             for t in range(lanes):
@@ -684,39 +719,22 @@ def _restrict_lanes(
                     ncoef[nu, c, t] += om * (acoef[a, c, t] - acoef[a, 3, t] * mcoef[mu, c, t])
             for t in range(lanes):
                 ncoef[nu, 3, t] += om * acoef[a, 3, t]
-    # rounding allowance: every coefficient is a convex combination of the net's
-    # entries and of products w M: at most rounding * (amax + wmax mmax) off
-    # (wv[0], wv[1], hh[0, 0], hh[0, 1] are free now: they hold the per-lane maxima)
-    amax, wmax, mmax, slack = hh[0, 0], hh[0, 1], hh[0, 2], hh[0, 3]
     for t in range(lanes):
-        amax[t] = 0.0
-        wmax[t] = 0.0
-        mmax[t] = 0.0
+        slack[t] = 0.0
     for c in range(3):
         for t in range(lanes):
-            wv[0, t] = 0.0
-            wv[1, t] = 0.0
-        for i in range(p + 1):
-            for j in range(q + 1):
-                for t in range(lanes):
-                    wv[0, t] = max(wv[0, t], abs(net[i, j, c, t]))
+            bound[t] = 0.0  # M's largest |component c| so far
         for mu in range(mcoef.shape[0]):
             for t in range(lanes):
-                wv[1, t] = max(wv[1, t], abs(mcoef[mu, c, t]))
+                bound[t] = max(bound[t], abs(mcoef[mu, c, t]))
         for t in range(lanes):
-            amax[t] += wv[0, t]
-            mmax[t] += wv[1, t]
-    for i in range(p + 1):
-        for j in range(q + 1):
-            for t in range(lanes):
-                wmax[t] = max(wmax[t], abs(net[i, j, 3, t]))
+            slack[t] += bound[t]
     for t in range(lanes):
-        slack[t] = rounding * (amax[t] + wmax[t] * mmax[t])
-        wmax[t] *= rounding  # now the allowance on the weights
+        slack[t] = rounding * (amax[t] + wmax[t] * slack[t])
         bound[t] = 0.0
     for l in range(ncoef.shape[0]):
         for t in range(lanes):
-            cw = ncoef[l, 3, t] - wmax[t]
+            cw = ncoef[l, 3, t] - rounding * wmax[t]
             c0, c1, c2 = ncoef[l, 0, t], ncoef[l, 1, t], ncoef[l, 2, t]
             ratio = (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack[t]) / cw
             bound[t] = max(bound[t], ratio if cw > 0.0 else np.inf)
@@ -751,106 +769,6 @@ def _binomials(n):  # pragma: no cover - compiled
     return out
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FAST)
-def _split_bound(
-    nets,
-    iu,
-    iv,
-    acoef,
-    lane,
-    subdivision,
-    sub_psi,
-    psi,
-    cor,
-    rounding,
-    product_weight,
-    product_target,
-    own,
-    sub_coef,
-    psi_sub,
-    mcoef,
-    ncoef,
-):  # pragma: no cover - compiled
-    """The largest bound over T's four midpoint sub-triangles, from T's degree-d
-    coefficients of A and w (``acoef[:, :, lane]``): ``subdivision[j] @ coef`` are their
-    coefficients on sub-triangle j (:func:`subdivision`: exact dyadic weights, convex
-    rows, so the coefficients' own error carries over; the K_d-term sums add ``(K_d +
-    8) u``), psi's by ``sub_psi = subdivision(m)`` likewise; then the product with M
-    and the hull, as for T."""
-    k_d = acoef.shape[0]
-    k_m = product_weight.shape[1]
-    for a in range(k_d):
-        for c in range(4):
-            own[c, a] = acoef[a, c, lane]
-    p = nets.shape[2] - 1
-    q = nets.shape[3] - 1
-    amax = 0.0
-    for c in range(3):
-        top = 0.0
-        for i in range(p + 1):
-            for j in range(q + 1):
-                top = max(top, abs(nets[iu, iv, i, j, c]))
-        amax += top
-    wmax = 0.0
-    for i in range(p + 1):
-        for j in range(q + 1):
-            wmax = max(wmax, abs(nets[iu, iv, i, j, 3]))
-    rnd = rounding + (k_d + 8) * 2.220446049250313e-16
-    worst = 0.0
-    for part in range(4):
-        for l in range(k_d):
-            c0 = c1 = c2 = c3 = 0.0
-            for a in range(k_d):
-                x = subdivision[part, l, a]
-                c0 += x * own[0, a]
-                c1 += x * own[1, a]
-                c2 += x * own[2, a]
-                c3 += x * own[3, a]
-            sub_coef[l, 0] = c0
-            sub_coef[l, 1] = c1
-            sub_coef[l, 2] = c2
-            sub_coef[l, 3] = c3
-        for mu in range(k_m):  # psi on the sub-triangle: exact dyadic weights again
-            for c in range(3):
-                x = 0.0
-                for a in range(k_m):
-                    x += sub_psi[part, mu, a] * psi[a, c]
-                psi_sub[mu, c] = x
-        mmax = 0.0
-        for c in range(3):
-            top = 0.0
-            for mu in range(k_m):
-                x = (
-                    psi_sub[mu, 0] * cor[0, c]
-                    + psi_sub[mu, 1] * cor[1, c]
-                    + psi_sub[mu, 2] * cor[2, c]
-                )
-                mcoef[mu, c] = x
-                top = max(top, abs(x))
-            mmax += top
-        for l in range(ncoef.shape[0]):
-            for c in range(4):
-                ncoef[l, c] = 0.0
-        for a in range(k_d):
-            ax, ay, az, aw = sub_coef[a, 0], sub_coef[a, 1], sub_coef[a, 2], sub_coef[a, 3]
-            for mu in range(k_m):
-                nu = product_target[a, mu]
-                om = product_weight[a, mu]
-                ncoef[nu, 0] += om * (ax - aw * mcoef[mu, 0])
-                ncoef[nu, 1] += om * (ay - aw * mcoef[mu, 1])
-                ncoef[nu, 2] += om * (az - aw * mcoef[mu, 2])
-                ncoef[nu, 3] += om * aw
-        slack = rnd * (amax + wmax * mmax)
-        wslack = rnd * wmax
-        for l in range(ncoef.shape[0]):
-            cw = ncoef[l, 3] - wslack
-            if cw <= 0.0:
-                return np.inf
-            c0, c1, c2 = ncoef[l, 0], ncoef[l, 1], ncoef[l, 2]
-            worst = max(worst, (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw)
-    return worst * (1.0 + 8 * 2.220446049250313e-16)
-
-
 @nb.njit(cache=True, nogil=True, inline="always")
 def _bounds_range(
     out,
@@ -873,19 +791,27 @@ def _bounds_range(
     blossom_target,
     product_weight,
     product_target,
-    subdivision,
+    sub_rows,
+    sub_cols,
+    sub_vals,
     sub_psi,
+    patch_amax,
+    patch_wmax,
 ):  # pragma: no cover - compiled
     """``out[t]`` for triangles ``first <= t < last`` (own scratch arrays), ``_LANES`` at
-    a time: psi per triangle, then the batched hull; the failing triangles get their
-    estimate or are queued, and the queue's midpoint sub-triangles are bounded at the
-    end, again ``_LANES`` at a time."""
+    a time: psi per triangle, the batched coefficients and hull; a failing triangle gets
+    its estimate or its four midpoint sub-triangles, whose coefficients come from T's by
+    the exact subdivision matrices and whose hulls are batched again (without exact
+    matrices: queued, and bounded from the patch at the end)."""
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
     k_q = blossom_weight.shape[1]
+    k_d = product_weight.shape[0]
     k_m = product_weight.shape[1]
     m = 1 if k_m == 3 else (2 if k_m == 6 else 3)
     lanes = _LANES
+    exact = sub_rows.shape[1] == k_d + 1
+    sub_rounding = rounding + (k_d + 8) * 2.220446049250313e-16
     cu = _binomials(p)
     cv = _binomials(q)
     bu = np.empty(p + 1)
@@ -897,6 +823,8 @@ def _bounds_range(
     quad = np.empty((6, 3))
     lane_u = np.empty(lanes, np.int64)
     lane_v = np.empty(lanes, np.int64)
+    amax = np.empty(lanes)
+    wmax = np.empty(lanes)
     corner_s = np.empty((3, lanes))
     corner_r = np.empty((3, lanes))
     mcoef = np.empty((k_m, 3, lanes))
@@ -907,21 +835,27 @@ def _bounds_range(
     basis_v = np.empty((k_q, q + 1, lanes))
     hh = np.empty((q + 1, 4, lanes))
     wv = np.empty((max(q + 1, 2), lanes))
-    acoef = np.empty((product_weight.shape[0], 4, lanes))
+    acoef = np.empty((k_d, 4, lanes))
     ncoef = np.empty((bary.shape[0], 4, lanes))
     bound = np.empty(lanes)
+    slack = np.empty(lanes)
     work = np.empty((p + q + 13, max(bary.shape[0], 10)))
-    queue = np.empty(last - first, np.int64)  # triangles to split from the patch
-    own = np.empty((4, acoef.shape[0]))
-    sub_coef = np.empty((acoef.shape[0], 4))
-    sub_m = np.empty((k_m, 3))
-    sub_n = np.empty((bary.shape[0], 4))
+    split = np.empty(lanes, np.int64)  # lanes of this batch to split
+    own = np.empty((k_d, 4))
+    sub_a = np.empty((k_d, 4, lanes))
+    sub_m = np.empty((k_m, 3, lanes))
+    sub_amax = np.empty(lanes)
+    sub_wmax = np.empty(lanes)
+    sub_bound = np.empty(lanes)
+    queue = np.empty(last - first, np.int64)  # without exact matrices: split at the end
     queued = 0
     for start in range(first, last, lanes):
         count = min(lanes, last - start)
         for lane in range(count):
             t = start + lane
             iu, iv = patch_u[t], patch_v[t]
+            amax[lane] = patch_amax[iu, iv]
+            wmax[lane] = patch_wmax[iu, iv]
             _lane_setup(
                 nets,
                 u_int,
@@ -955,12 +889,8 @@ def _bounds_range(
             lane_v,
             corner_s,
             corner_r,
-            mcoef,
-            rounding,
             blossom_weight,
             blossom_target,
-            product_weight,
-            product_target,
             net,
             pw_u,
             pw_v,
@@ -969,20 +899,33 @@ def _bounds_range(
             hh,
             wv,
             acoef,
+        )
+        _hull_lanes(
+            count,
+            acoef,
+            mcoef,
+            amax,
+            wmax,
+            rounding,
+            product_weight,
+            product_target,
             ncoef,
+            slack,
             bound,
         )
+        splits = 0
         for lane in range(count):
             t = start + lane
             b = bound[lane]
             out[t] = b
             if not b > split_above:
                 continue
-            if b < np.inf and estimate_above > 0.0:
+            if b < np.inf and estimate_above > 0.0 and b > estimate_above * split_above:
                 # what the split below would give, about: the hull gap over the true
                 # error shrinks about 4x; far above the limit, the estimate is returned
                 # instead (the piece fails either way; only the size of its correction
-                # depends on it)
+                # depends on it). The estimate is at most b: at or below the limit, the
+                # triangle is split without sampling.
                 iu, iv = patch_u[t], patch_v[t]
                 u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
                 v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
@@ -1007,31 +950,75 @@ def _bounds_range(
                 if guess > estimate_above * split_above:
                     out[t] = guess
                     continue
-            if subdivision.shape[1] == acoef.shape[0]:  # from T's coefficients
-                out[t] = _split_bound(
-                    nets,
-                    patch_u[t],
-                    patch_v[t],
-                    acoef,
-                    lane,
-                    subdivision,
-                    sub_psi,
-                    psi[lane],
-                    corners[t],
-                    rounding,
-                    product_weight,
-                    product_target,
-                    own,
-                    sub_coef,
-                    psi_sub,
-                    sub_m,
-                    sub_n,
-                )
-                continue
-            queue[queued] = t
-            queued += 1
-    # tighter: the same function on the four midpoint sub-triangles (the hull gap
-    # shrinks 4x); they cover T, so the largest of their bounds holds
+            if exact:
+                split[splits] = lane
+                splits += 1
+            else:
+                queue[queued] = t
+                queued += 1
+        # tighter: the same function on the four midpoint sub-triangles (the hull gap
+        # shrinks 4x); they cover T, so the largest of their bounds holds. Their A and
+        # w are subdivision(d) @ T's, their psi subdivision(m) @ T's (exact, convex)
+        total = 4 * splits
+        for first_sub in range(0, total, lanes):
+            subs = min(lanes, total - first_sub)
+            for e in range(subs):
+                src = split[(first_sub + e) // 4]
+                part = (first_sub + e) % 4
+                t = start + src
+                if part == 0 or e == 0:
+                    for a in range(k_d):
+                        for c in range(4):
+                            own[a, c] = acoef[a, c, src]
+                for l in range(k_d):  # the matrix's nonzeros only (row l of part)
+                    c0 = c1 = c2 = c3 = 0.0
+                    for z in range(sub_rows[part, l], sub_rows[part, l + 1]):
+                        a = sub_cols[z]
+                        x = sub_vals[z]
+                        c0 += x * own[a, 0]
+                        c1 += x * own[a, 1]
+                        c2 += x * own[a, 2]
+                        c3 += x * own[a, 3]
+                    sub_a[l, 0, e] = c0
+                    sub_a[l, 1, e] = c1
+                    sub_a[l, 2, e] = c2
+                    sub_a[l, 3, e] = c3
+                for mu in range(k_m):
+                    for c in range(3):
+                        x = 0.0
+                        for a in range(k_m):
+                            x += sub_psi[part, mu, a] * psi[src, a, c]
+                        psi_sub[mu, c] = x
+                for mu in range(k_m):
+                    for c in range(3):
+                        sub_m[mu, c, e] = (
+                            psi_sub[mu, 0] * corners[t, 0, c]
+                            + psi_sub[mu, 1] * corners[t, 1, c]
+                            + psi_sub[mu, 2] * corners[t, 2, c]
+                        )
+                sub_amax[e] = amax[src]
+                sub_wmax[e] = wmax[src]
+            _hull_lanes(
+                subs,
+                sub_a,
+                sub_m,
+                sub_amax,
+                sub_wmax,
+                sub_rounding,
+                product_weight,
+                product_target,
+                ncoef,
+                slack,
+                sub_bound,
+            )
+            for e in range(subs):
+                t = start + split[(first_sub + e) // 4]
+                if (first_sub + e) % 4 == 0:
+                    out[t] = sub_bound[e]
+                else:
+                    out[t] = max(out[t], sub_bound[e])
+    # without exact subdivision matrices: the queued triangles' sub-triangles from the
+    # patch (the blossoms of 1b at the sub-triangle's corners), _LANES at a time
     total = 4 * queued
     for start in range(0, total, lanes):
         count = min(lanes, total - start)
@@ -1040,7 +1027,8 @@ def _bounds_range(
             t = queue[e // 4]
             sub = _SUBS[e % 4]
             iu, iv = patch_u[t], patch_v[t]
-            cor = corners[t]
+            amax[lane] = patch_amax[iu, iv]
+            wmax[lane] = patch_wmax[iu, iv]
             _lane_setup(
                 nets,
                 u_int,
@@ -1076,9 +1064,9 @@ def _bounds_range(
             for mu in range(k_m):
                 for c in range(3):
                     mcoef[mu, c, lane] = (
-                        psi_sub[mu, 0] * cor[0, c]
-                        + psi_sub[mu, 1] * cor[1, c]
-                        + psi_sub[mu, 2] * cor[2, c]
+                        psi_sub[mu, 0] * corners[t, 0, c]
+                        + psi_sub[mu, 1] * corners[t, 1, c]
+                        + psi_sub[mu, 2] * corners[t, 2, c]
                     )
         _restrict_lanes(
             count,
@@ -1087,12 +1075,8 @@ def _bounds_range(
             lane_v,
             corner_s,
             corner_r,
-            mcoef,
-            rounding,
             blossom_weight,
             blossom_target,
-            product_weight,
-            product_target,
             net,
             pw_u,
             pw_v,
@@ -1101,7 +1085,18 @@ def _bounds_range(
             hh,
             wv,
             acoef,
+        )
+        _hull_lanes(
+            count,
+            acoef,
+            mcoef,
+            amax,
+            wmax,
+            rounding,
+            product_weight,
+            product_target,
             ncoef,
+            slack,
             bound,
         )
         for lane in range(count):
@@ -1195,8 +1190,12 @@ def _bounds_parallel(
     blossom_target,
     product_weight,
     product_target,
-    subdivision,
+    sub_rows,
+    sub_cols,
+    sub_vals,
     sub_psi,
+    patch_amax,
+    patch_wmax,
 ):  # pragma: no cover - compiled
     n = params.shape[0]
     out = np.empty(n)
@@ -1223,8 +1222,12 @@ def _bounds_parallel(
             blossom_target,
             product_weight,
             product_target,
-            subdivision,
+            sub_rows,
+            sub_cols,
+            sub_vals,
             sub_psi,
+            patch_amax,
+            patch_wmax,
         )
     return out
 
@@ -1248,8 +1251,12 @@ def _bounds_serial(
     blossom_target,
     product_weight,
     product_target,
-    subdivision,
+    sub_rows,
+    sub_cols,
+    sub_vals,
     sub_psi,
+    patch_amax,
+    patch_wmax,
 ):  # pragma: no cover - compiled
     out = np.empty(params.shape[0])
     _bounds_range(
@@ -1273,8 +1280,12 @@ def _bounds_serial(
         blossom_target,
         product_weight,
         product_target,
-        subdivision,
+        sub_rows,
+        sub_cols,
+        sub_vals,
         sub_psi,
+        patch_amax,
+        patch_wmax,
     )
     return out
 
@@ -1292,8 +1303,9 @@ def _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble) ->
     p, q = patches.degree_u, patches.degree_v
     m = (2 if reparam else 1) + (1 if bubble else 0)
     bary, _, _ = lattice(p + q + m)
+    nets = np.ascontiguousarray(patches.nets, np.float64)
     return (
-        np.ascontiguousarray(patches.nets, np.float64),
+        nets,
         np.ascontiguousarray(patches.u_intervals, np.float64),
         np.ascontiguousarray(patches.v_intervals, np.float64),
         np.ascontiguousarray(patch_u, np.int64),
@@ -1304,7 +1316,14 @@ def _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble) ->
         _rounding(p, q, m),
         bool(reparam),
         bool(bubble),
-    ), (*restriction_tables(p, q, m), _subdivision_or_none(p + q), subdivision(m))
+    ), (
+        *restriction_tables(p, q, m),
+        *_sparse_subdivision(p + q),
+        subdivision(m),
+        # the net's magnitudes per patch (the rounding allowance, module docstring)
+        np.abs(nets[..., :3]).max(axis=(2, 3)).sum(axis=-1),
+        np.abs(nets[..., 3]).max(axis=(2, 3)),
+    )
 
 
 def triangle_bounds(
