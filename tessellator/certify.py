@@ -252,6 +252,22 @@ def _multinomial(a: tuple[int, int, int]) -> int:
     return factorial(sum(a)) // (factorial(a[0]) * factorial(a[1]) * factorial(a[2]))
 
 
+def _pair_table(left: int, right: int, weight) -> tuple[np.ndarray, np.ndarray]:
+    """``(weight (K_left, K_right), target (K_left, K_right) int)`` over the pairs of
+    multi-indices of degrees left and right: target is the lattice index of their sum,
+    weight ``weight(x, y, x + y)``."""
+    position = {a: k for k, a in enumerate(_multi_indices(left + right))}
+    xs, ys = _multi_indices(left), _multi_indices(right)
+    weights = np.empty((len(xs), len(ys)))
+    targets = np.empty((len(xs), len(ys)), np.int64)
+    for i, x in enumerate(xs):
+        for j, y in enumerate(ys):
+            total = (x[0] + y[0], x[1] + y[1], x[2] + y[2])
+            targets[i, j] = position[total]
+            weights[i, j] = weight(x, y, total)
+    return weights, targets
+
+
 @lru_cache(maxsize=32)
 def restriction_tables(p: int, q: int, m: int) -> tuple[np.ndarray, ...]:
     """Constant weights of the blossom restriction: degrees (p, q), psi of degree m.
@@ -268,25 +284,12 @@ def restriction_tables(p: int, q: int, m: int) -> tuple[np.ndarray, ...]:
     integers below 2^53, rounded once.
     """
     d = p + q
-    position = {a: k for k, a in enumerate(_multi_indices(d))}
-    us, vs = _multi_indices(p), _multi_indices(q)
-    blossom_weight = np.empty((len(us), len(vs)))
-    blossom_target = np.empty((len(us), len(vs)), np.int64)
-    for x, b in enumerate(us):
-        for y, g in enumerate(vs):
-            a = (b[0] + g[0], b[1] + g[1], b[2] + g[2])
-            blossom_target[x, y] = position[a]
-            ways = math.comb(a[0], b[0]) * math.comb(a[1], b[1]) * math.comb(a[2], b[2])
-            blossom_weight[x, y] = ways / math.comb(d, p)
-    target = {a: k for k, a in enumerate(_multi_indices(d + m))}
-    alphas, mus = _multi_indices(d), _multi_indices(m)
-    product_weight = np.empty((len(alphas), len(mus)))
-    product_target = np.empty((len(alphas), len(mus)), np.int64)
-    for x, a in enumerate(alphas):
-        for y, mu in enumerate(mus):
-            nu = (a[0] + mu[0], a[1] + mu[1], a[2] + mu[2])
-            product_target[x, y] = target[nu]
-            product_weight[x, y] = _multinomial(a) * _multinomial(mu) / _multinomial(nu)
+    blossom_weight, blossom_target = _pair_table(
+        p, q, lambda b, g, a: math.prod(map(math.comb, a, b)) / math.comb(d, p)
+    )
+    product_weight, product_target = _pair_table(
+        d, m, lambda a, mu, nu: _multinomial(a) * _multinomial(mu) / _multinomial(nu)
+    )
     return blossom_weight, blossom_target, product_weight, product_target
 
 
@@ -364,29 +367,13 @@ def _position(d, i, j):  # pragma: no cover - compiled
 
 @nb.njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
 def _psi(
-    nets,
-    u0,
-    du,
-    v0,
-    dv,
-    iu,
-    iv,
-    params,
-    corners,
-    t,
-    reparam,
-    bubble,
-    cu,
-    cv,
-    bu,
-    bv,
-    edge_t,
-    psi,
-    lane,
-    quad,
-):
-    """Bernstein coefficients of psi (degree 1, 2 or 3; returned) into ``psi[lane, :K_m]``:
-    row l is the barycentric point (in T) of coefficient l, lattice order."""
+    nets, u0, du, v0, dv, iu, iv, params, corners, t, reparam, bubble, evaluation, psi, lane
+):  # pragma: no cover - compiled
+    """Bernstein coefficients of triangle t's psi (degree 1, 2 or 3; returned) into
+    ``psi[lane, :K_m]``: row l is the barycentric point (in T) of coefficient l, lattice
+    order. evaluation: scratch ``(cu, cv, bu, bv, edge_t, quad)`` (binomials and basis
+    values of :func:`_homogeneous`, the edge parameters t, the quadratic's coefficients)."""
+    cu, cv, bu, bv, edge_t, quad = evaluation
     # reparametrisation psi: where along each edge the surface point over the
     # parameter midpoint projects, clamped to [1/4, 3/4] (keeps psi inside T)
     for e in range(3):
@@ -604,33 +591,20 @@ _LANES = 64  # triangles per batched pass: the innermost loop of every batched s
 
 @nb.njit(cache=True, nogil=True, fastmath=_FAST)
 def _restrict_lanes(
-    lanes,
-    nets,
-    lane_u,
-    lane_v,
-    corner_s,
-    corner_r,
-    blossom_weight,
-    blossom_target,
-    net,
-    pw_u,
-    pw_v,
-    basis_u,
-    basis_v,
-    hh,
-    wv,
-    acoef,
+    lanes, nets, lane_u, lane_v, corner_s, corner_r, blossom_weight, blossom_target, scratch, acoef
 ):  # pragma: no cover - compiled
     """``acoef[:, :, t]``, t < lanes: the degree-d coefficients of A and w on lane t's
     triangle (patch ``(lane_u[t], lane_v[t])``, local corners ``corner_s[:, t],
     corner_r[:, t]``). The lane is the innermost axis of every scratch array, so every
-    sum is a loop over the lanes and vectorises.
+    sum is a loop over the lanes and vectorises. scratch: ``(net, pw_u, pw_v, basis_u,
+    basis_v, hh, wv)`` (shapes in :func:`_bounds_range`).
 
     Steps (exact in reals, see the module docstring): the corners' Bernstein powers;
     for each u-multi-index beta its blossomed basis ``U_beta`` and ``H_beta[j] = sum_i
     U_beta[i] P_ij``; A's and w's degree-d coefficient ``beta + gamma`` gains
     ``weight(beta, gamma) sum_j V_gamma[j] H_beta[j]`` (:func:`restriction_tables`).
     """
+    net, pw_u, pw_v, basis_u, basis_v, hh, wv = scratch
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
     k_q = blossom_weight.shape[1]
@@ -743,6 +717,23 @@ def _hull_lanes(
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
+def _prove_lanes(
+    lanes, nets, lane_u, lane_v, corner_s, corner_r, mcoef, amax, wmax, rounding, tables,
+    scratch, acoef, ncoef, slack, bound,
+):  # pragma: no cover - compiled  # fmt: skip
+    """:func:`_restrict_lanes` then :func:`_hull_lanes`: ``bound[t]`` for t < lanes."""
+    blossom_weight, blossom_target, product_weight, product_target = tables[:4]
+    _restrict_lanes(
+        lanes, nets, lane_u, lane_v, corner_s, corner_r, blossom_weight, blossom_target, scratch,
+        acoef,
+    )  # fmt: skip
+    _hull_lanes(
+        lanes, acoef, mcoef, amax, wmax, rounding, product_weight, product_target, ncoef, slack,
+        bound,
+    )  # fmt: skip
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
 def _blossom_lanes(lanes, powers, e0, e1, e2, out):  # pragma: no cover - compiled
     """``out[i, t]``, i <= e0 + e1 + e2: the coefficient of z^i in ``prod_k (1 - t_k +
     t_k z)^e_k`` (lane t), i.e. the blossom of the Bernstein polynomial B_i of degree
@@ -787,22 +778,25 @@ def _bounds_range(
     bubble,
     split_above,
     estimate_above,
-    blossom_weight,
-    blossom_target,
-    product_weight,
-    product_target,
-    sub_rows,
-    sub_cols,
-    sub_vals,
-    sub_psi,
-    patch_amax,
-    patch_wmax,
+    tables,
 ):  # pragma: no cover - compiled
     """``out[t]`` for triangles ``first <= t < last`` (own scratch arrays), ``_LANES`` at
     a time: psi per triangle, the batched coefficients and hull; a failing triangle gets
     its estimate or its four midpoint sub-triangles, whose coefficients come from T's by
     the exact subdivision matrices and whose hulls are batched again (without exact
     matrices: queued, and bounded from the patch at the end)."""
+    (
+        blossom_weight,
+        blossom_target,
+        product_weight,
+        product_target,
+        sub_rows,
+        sub_cols,
+        sub_vals,
+        sub_psi,
+        patch_amax,
+        patch_wmax,
+    ) = tables
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
     k_q = blossom_weight.shape[1]
@@ -836,6 +830,8 @@ def _bounds_range(
     hh = np.empty((q + 1, 4, lanes))
     wv = np.empty((max(q + 1, 2), lanes))
     acoef = np.empty((k_d, 4, lanes))
+    scratch = (net, pw_u, pw_v, basis_u, basis_v, hh, wv)
+    evaluation = (cu, cv, bu, bv, edge_t, quad)
     ncoef = np.empty((bary.shape[0], 4, lanes))
     bound = np.empty(lanes)
     slack = np.empty(lanes)
@@ -857,62 +853,13 @@ def _bounds_range(
             amax[lane] = patch_amax[iu, iv]
             wmax[lane] = patch_wmax[iu, iv]
             _lane_setup(
-                nets,
-                u_int,
-                v_int,
-                params,
-                corners,
-                t,
-                iu,
-                iv,
-                reparam,
-                bubble,
-                cu,
-                cv,
-                bu,
-                bv,
-                edge_t,
-                psi,
-                quad,
-                k_m,
-                lane,
-                lane_u,
-                lane_v,
-                corner_s,
-                corner_r,
-                mcoef,
-            )
-        _restrict_lanes(
-            count,
-            nets,
-            lane_u,
-            lane_v,
-            corner_s,
-            corner_r,
-            blossom_weight,
-            blossom_target,
-            net,
-            pw_u,
-            pw_v,
-            basis_u,
-            basis_v,
-            hh,
-            wv,
-            acoef,
-        )
-        _hull_lanes(
-            count,
-            acoef,
-            mcoef,
-            amax,
-            wmax,
-            rounding,
-            product_weight,
-            product_target,
-            ncoef,
-            slack,
-            bound,
-        )
+                nets, u_int, v_int, params, corners, t, iu, iv, reparam, bubble, evaluation, psi,
+                k_m, lane, lane_u, lane_v, corner_s, corner_r, mcoef,
+            )  # fmt: skip
+        _prove_lanes(
+            count, nets, lane_u, lane_v, corner_s, corner_r, mcoef, amax, wmax, rounding, tables,
+            scratch, acoef, ncoef, slack, bound,
+        )  # fmt: skip
         splits = 0
         for lane in range(count):
             t = start + lane
@@ -1030,31 +977,9 @@ def _bounds_range(
             amax[lane] = patch_amax[iu, iv]
             wmax[lane] = patch_wmax[iu, iv]
             _lane_setup(
-                nets,
-                u_int,
-                v_int,
-                params,
-                corners,
-                t,
-                iu,
-                iv,
-                reparam,
-                bubble,
-                cu,
-                cv,
-                bu,
-                bv,
-                edge_t,
-                psi,
-                quad,
-                k_m,
-                lane,
-                lane_u,
-                lane_v,
-                corner_s,
-                corner_r,
-                mcoef,
-            )
+                nets, u_int, v_int, params, corners, t, iu, iv, reparam, bubble, evaluation, psi,
+                k_m, lane, lane_u, lane_v, corner_s, corner_r, mcoef,
+            )  # fmt: skip
             s0, s1, s2 = corner_s[0, lane], corner_s[1, lane], corner_s[2, lane]
             r0, r1, r2 = corner_r[0, lane], corner_r[1, lane], corner_r[2, lane]
             for k in range(3):
@@ -1068,37 +993,10 @@ def _bounds_range(
                         + psi_sub[mu, 1] * corners[t, 1, c]
                         + psi_sub[mu, 2] * corners[t, 2, c]
                     )
-        _restrict_lanes(
-            count,
-            nets,
-            lane_u,
-            lane_v,
-            corner_s,
-            corner_r,
-            blossom_weight,
-            blossom_target,
-            net,
-            pw_u,
-            pw_v,
-            basis_u,
-            basis_v,
-            hh,
-            wv,
-            acoef,
-        )
-        _hull_lanes(
-            count,
-            acoef,
-            mcoef,
-            amax,
-            wmax,
-            rounding,
-            product_weight,
-            product_target,
-            ncoef,
-            slack,
-            bound,
-        )
+        _prove_lanes(
+            count, nets, lane_u, lane_v, corner_s, corner_r, mcoef, amax, wmax, rounding, tables,
+            scratch, acoef, ncoef, slack, bound,
+        )  # fmt: skip
         for lane in range(count):
             e = start + lane
             t = queue[e // 4]
@@ -1117,13 +1015,8 @@ def _lane_setup(
     iv,
     reparam,
     bubble,
-    cu,
-    cv,
-    bu,
-    bv,
-    edge_t,
+    evaluation,
     psi,
-    quad,
     k_m,
     lane,
     lane_u,
@@ -1132,31 +1025,11 @@ def _lane_setup(
     corner_r,
     mcoef,
 ):  # pragma: no cover - compiled
-    """psi of triangle t (into ``psi[lane]``) and the lane's patch, local corners and M."""
+    """psi of triangle t (into ``psi[lane]``) and the lane's patch, local corners and M.
+    evaluation: :func:`_psi`'s scratch."""
     u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
     v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
-    _psi(
-        nets,
-        u0,
-        du,
-        v0,
-        dv,
-        iu,
-        iv,
-        params,
-        corners,
-        t,
-        reparam,
-        bubble,
-        cu,
-        cv,
-        bu,
-        bv,
-        edge_t,
-        psi,
-        lane,
-        quad,
-    )
+    _psi(nets, u0, du, v0, dv, iu, iv, params, corners, t, reparam, bubble, evaluation, psi, lane)
     lane_u[lane] = iu
     lane_v[lane] = iv
     for k in range(3):
@@ -1186,16 +1059,7 @@ def _bounds_parallel(
     bubble,
     split_above,
     estimate_above,
-    blossom_weight,
-    blossom_target,
-    product_weight,
-    product_target,
-    sub_rows,
-    sub_cols,
-    sub_vals,
-    sub_psi,
-    patch_amax,
-    patch_wmax,
+    tables,
 ):  # pragma: no cover - compiled
     n = params.shape[0]
     out = np.empty(n)
@@ -1218,16 +1082,7 @@ def _bounds_parallel(
             bubble,
             split_above,
             estimate_above,
-            blossom_weight,
-            blossom_target,
-            product_weight,
-            product_target,
-            sub_rows,
-            sub_cols,
-            sub_vals,
-            sub_psi,
-            patch_amax,
-            patch_wmax,
+            tables,
         )
     return out
 
@@ -1247,16 +1102,7 @@ def _bounds_serial(
     bubble,
     split_above,
     estimate_above,
-    blossom_weight,
-    blossom_target,
-    product_weight,
-    product_target,
-    sub_rows,
-    sub_cols,
-    sub_vals,
-    sub_psi,
-    patch_amax,
-    patch_wmax,
+    tables,
 ):  # pragma: no cover - compiled
     out = np.empty(params.shape[0])
     _bounds_range(
@@ -1276,16 +1122,7 @@ def _bounds_serial(
         bubble,
         split_above,
         estimate_above,
-        blossom_weight,
-        blossom_target,
-        product_weight,
-        product_target,
-        sub_rows,
-        sub_cols,
-        sub_vals,
-        sub_psi,
-        patch_amax,
-        patch_wmax,
+        tables,
     )
     return out
 
@@ -1299,7 +1136,11 @@ PARALLEL_MIN = 16384
 
 
 def _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble) -> tuple:
-    """The kernels' arguments up to ``bubble`` plus the degree-dependent tables."""
+    """The kernels' arguments up to ``bubble``, and their last one: the degree-dependent
+    tables ``(blossom_weight, blossom_target, product_weight, product_target, sub_rows,
+    sub_cols, sub_vals, sub_psi, patch_amax, patch_wmax)`` (:func:`restriction_tables`,
+    :func:`_sparse_subdivision` of degree p + q, :func:`subdivision` of psi's degree, the
+    net's magnitudes per patch)."""
     p, q = patches.degree_u, patches.degree_v
     m = (2 if reparam else 1) + (1 if bubble else 0)
     bary, _, _ = lattice(p + q + m)
@@ -1369,7 +1210,7 @@ def triangle_bounds(
     if estimate_above and estimate_above < 1.0:
         raise ValueError(f"estimate_above: must be 0 or >= 1, got {estimate_above}")
     head, tables = _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble)
-    args = (*head, float(split_above), float(estimate_above), *tables)
+    args = (*head, float(split_above), float(estimate_above), tables)
     limit = nb.config.NUMBA_NUM_THREADS
     if threads is not None:
         limit = min(threads, limit)

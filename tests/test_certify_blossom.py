@@ -42,6 +42,14 @@ def _random_triangles(rng, count: int, size: float) -> np.ndarray:
     return np.clip(centre + size * (rng.random((count, 3, 2)) - 0.5), 0.0, 1.0)
 
 
+def _random_case(p: int, q: int, seed: int, count: int, size: float):
+    """A random patch, its Bezier patches, triangles on it, their corners, patch indices."""
+    s = _random_patch(p, q, seed)
+    prm = _random_triangles(np.random.default_rng(seed), count, size)
+    cor = points(s, prm[..., 0].ravel(), prm[..., 1].ravel()).reshape(-1, 3, 3)
+    return s, bezier_patches(s), prm, cor, np.zeros(count, np.int64)
+
+
 @pytest.mark.parametrize(("p", "q", "m"), [(2, 2, 2), (3, 3, 3), (5, 3, 2), (1, 4, 1)])
 def test_restriction_weights_are_convex(p, q, m):
     bw, bt, pw, pt = certify.restriction_tables(p, q, m)
@@ -70,12 +78,7 @@ def _collocation_coefficients(bp, prm, cor) -> np.ndarray:
 
 @pytest.mark.parametrize(("p", "q", "seed"), [(2, 2, 1), (3, 2, 2), (5, 3, 3)])
 def test_affine_bounds_whole_and_split_match_collocation(p, q, seed):
-    s = _random_patch(p, q, seed)
-    bp = bezier_patches(s)
-    rng = np.random.default_rng(seed)
-    prm = _random_triangles(rng, 30, 0.3)
-    cor = points(s, prm[..., 0].ravel(), prm[..., 1].ravel()).reshape(-1, 3, 3)
-    zero = np.zeros(len(prm), np.int64)
+    _, bp, prm, cor, zero = _random_case(p, q, seed, 30, 0.3)
     whole = certify.triangle_bounds(bp, zero, zero, prm, cor, reparam=False, threads=1)
     split = certify.triangle_bounds(
         bp, zero, zero, prm, cor, reparam=False, split_above=0.0, threads=1
@@ -135,12 +138,7 @@ def test_paraboloid_affine_bound_is_the_closed_form():
     ],
 )
 def test_bounds_cover_dense_samples_on_random_rational_patches(p, q, seed, bubble, split):
-    s = _random_patch(p, q, seed)
-    bp = bezier_patches(s)
-    rng = np.random.default_rng(seed)
-    prm = _random_triangles(rng, 60, 0.25)
-    cor = points(s, prm[..., 0].ravel(), prm[..., 1].ravel()).reshape(-1, 3, 3)
-    zero = np.zeros(len(prm), np.int64)
+    s, bp, prm, cor, zero = _random_case(p, q, seed, 60, 0.25)
     kw = {"bubble": bubble, "split_above": 0.0 if split else np.inf, "threads": 1}
     bound = certify.triangle_bounds(bp, zero, zero, prm, cor, **kw)
     affine = certify.triangle_bounds(bp, zero, zero, prm, cor, reparam=False, **kw)
