@@ -731,6 +731,10 @@ COARSEN_PIECES = 9000
 COLUMNS_FIRST = (True, False)
 #: :func:`select` coarsens this many of the smallest candidates
 COARSEN_TOP = 2
+#: ... if they have at most this many welded triangles: above it the moves cost 3-5x the
+#: candidates' time and gained <= 2 % on the study shapes (torus eps 0.002: 4,608 ->
+#: 4,528 in 4.5 s instead of 1.0 s; hourglass 0.002: none in 6.1 s instead of 1.9 s)
+COARSEN_MAX_TRIANGLES = 3000
 #: a two-sided candidate is abandoned once its placement predicts more than this times the
 #: smallest certified candidate's triangles (:func:`candidate_limit`): the calibration and
 #: the coarsening may still bring it below
@@ -768,11 +772,14 @@ def candidate_limit(kept: list, max_triangles: int) -> int:
 def select(kept: list, max_triangles: int) -> tuple:
     """``(mesh, flip)`` with the fewest welded triangles (:func:`welded_triangles`) among
     the certified two-sided candidates ``kept`` ((RowMesh, flip, builder) each, non-empty),
-    the :data:`COARSEN_TOP` smallest first coarsened (:func:`coarsen`, if :data:`COARSEN`)."""
-    ranked = sorted(kept, key=lambda k: welded_triangles(k[0].vertices, k[0].faces))
+    the :data:`COARSEN_TOP` smallest first coarsened (:func:`coarsen`, if :data:`COARSEN`)
+    when they have at most :data:`COARSEN_MAX_TRIANGLES`."""
+    counts = [welded_triangles(m.vertices, m.faces) for m, _, _ in kept]
+    order = np.argsort(counts, kind="stable")
     out = []
-    for i, (mesh, flip, builder) in enumerate(ranked):
-        if COARSEN and i < COARSEN_TOP:
+    for i, k in enumerate(order):
+        mesh, flip, builder = kept[k]
+        if COARSEN and i < COARSEN_TOP and counts[k] <= COARSEN_MAX_TRIANGLES:
             mesh = coarsen(builder, mesh, max_triangles)
         out.append((welded_triangles(mesh.vertices, mesh.faces), i, mesh, flip))
     _, _, mesh, flip = min(out, key=lambda t: t[:2])

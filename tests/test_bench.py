@@ -55,3 +55,24 @@ def test_bench_writes_json_rows(tmp_path, args, keys):
         for row in rows:
             if row["certified"]:
                 assert row["measured_error"] <= row["error_bound"] <= row["eps"]
+
+
+def test_two_sided_summary_counts_rows_against_the_35_percent_goal():
+    from mmt.bench.tessellate import two_sided_summary
+
+    def row(shape, eps, method, triangles):
+        return {"shape": shape, "eps": eps, "method": method, "triangles": triangles}
+
+    rows = [
+        row("torus", 0.01, "adaptive", 1000),
+        row("torus", 0.01, "two_sided", 650),  # exactly -35 %: met
+        row("bullet", 0.05, "adaptive", 100),
+        row("bullet", 0.05, "two_sided", 66),  # -34 %: unmet
+        row("sphere", 0.05, "adaptive", 224),
+        row("sphere", 0.05, "two_sided", 200),  # the sphere is judged by its LB ratio
+        row("hourglass", 0.01, "two_sided", 10),  # no adaptive row: not counted
+    ]
+    (line,) = two_sided_summary(rows)
+    assert "max = 0.660" in line and "met on 1 of 2 rows" in line
+    assert "unmet: bullet 0.05: 0.660" in line and "torus" not in line.split("unmet")[1]
+    assert two_sided_summary(rows[:1]) == []

@@ -272,6 +272,7 @@ def summary(rows: list[dict]) -> list[str]:
                 f"{method}: time / OCC on free-form shapes: max = {worst['vs_occ_time']:.3f} "
                 f"({worst['shape']} at eps {worst['eps']:g}; goal <= 1)"
             )
+    out += two_sided_summary(rows)
     upd = [r for r in rows if r["method"].startswith("upd:")]
     for kind in sorted({r["method"] for r in upd}):
         secs = [r["seconds"] for r in upd if r["method"] == kind]
@@ -302,6 +303,30 @@ def summary(rows: list[dict]) -> list[str]:
                 f"= {np.median(speed):,.0f}"
             )
     return out
+
+
+#: issue goal: two-sided meshes of the study shapes other than the sphere have at least
+#: 35 % fewer triangles than the one-sided adaptive mesh (same shape, eps, run)
+TWO_SIDED_GOAL = 0.65
+
+
+def two_sided_summary(rows: list[dict]) -> list[str]:
+    """Two-sided triangles / adaptive triangles per (shape, eps) of the same run, where
+    both were measured; the sphere is judged by its lower-bound ratio instead."""
+    count = {(r["shape"], r["eps"], r["method"]): r["triangles"] for r in rows}
+    ratios = [
+        (count[(shape, eps, TWO_SIDED)] / count[(shape, eps, "adaptive")], shape, eps)
+        for shape, eps, method in count
+        if method == TWO_SIDED and (shape, eps, "adaptive") in count and shape != "sphere"
+    ]
+    if not ratios:
+        return []
+    unmet = [f"{shape} {eps:g}: {q:.3f}" for q, shape, eps in ratios if q > TWO_SIDED_GOAL]
+    return [
+        f"two_sided: triangles / adaptive (non-sphere shapes): max = {max(ratios)[0]:.3f}, "
+        f"goal <= {TWO_SIDED_GOAL} met on {len(ratios) - len(unmet)} of {len(ratios)} rows"
+        + (f"; unmet: {', '.join(unmet)}" if unmet else "")
+    ]
 
 
 def plot(rows: list[dict], path: str) -> str:
