@@ -60,7 +60,7 @@ import numpy as np
 
 from tessellator import two_sided
 from tessellator import two_sided as _two_sided  # where a parameter shadows the name
-from tessellator.basis import basis_derivatives, find_spans
+from tessellator.basis import _basis_derivatives, _find_spans
 from tessellator.bezier_eval import patch_first_derivatives, patch_normals, patch_points
 from tessellator.certify import fan_bounds, triangle_bounds
 from tessellator.evaluate import grid_derivatives
@@ -196,21 +196,40 @@ def _raw_metric(d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def grid_samples(surface: NurbsSurface, u: np.ndarray, v: np.ndarray):
-    """:func:`_sample_kernel` on the tensor grid ``u x v`` (basis values by Cox-de Boor)."""
+    """:func:`_sample_kernel` on the tensor grid ``u x v`` (basis values by Cox-de Boor).
+
+    One compiled call: span search, basis derivatives and the kernel (the same
+    operations as :func:`find_spans` and :func:`basis_derivatives`, so bitwise the same).
+    """
     n_u, n_v = surface.shape
-    p, q = surface.degree_u, surface.degree_v
-    su = find_spans(surface.knots_u, p, n_u, u)
-    sv = find_spans(surface.knots_v, q, n_v, v)
-    bu = basis_derivatives(surface.knots_u, p, su, np.clip(u, *surface.domain_u), 2)
-    bv = basis_derivatives(surface.knots_v, q, sv, np.clip(v, *surface.domain_v), 2)
-    return _sample_kernel(
+    return _grid_kernel(
+        np.ascontiguousarray(surface.knots_u, dtype=np.float64),
+        surface.degree_u,
+        n_u,
+        np.ascontiguousarray(surface.knots_v, dtype=np.float64),
+        surface.degree_v,
+        n_v,
         np.ascontiguousarray(surface.homogeneous),
-        su - p,
-        sv - q,
-        np.ascontiguousarray(bu),
-        np.ascontiguousarray(bv),
+        np.ascontiguousarray(u, dtype=np.float64),
+        np.ascontiguousarray(v, dtype=np.float64),
         MAX_STRETCH,
     )
+
+
+@nb.njit(cache=True, nogil=True)
+def _grid_kernel(knots_u, p, n_u, knots_v, q, n_v, pw, u, v, stretch):  # pragma: no cover
+    """:func:`grid_samples` after the Python layer: spans, basis values, kernel."""
+    su = _find_spans(knots_u, p, n_u, u)
+    sv = _find_spans(knots_v, q, n_v, v)
+    cu = np.empty_like(u)  # parameters clamped into the valid spans (as np.clip)
+    for i in range(u.shape[0]):
+        cu[i] = min(max(u[i], knots_u[p]), knots_u[n_u])
+    cv = np.empty_like(v)
+    for j in range(v.shape[0]):
+        cv[j] = min(max(v[j], knots_v[q]), knots_v[n_v])
+    bu = _basis_derivatives(knots_u, p, su, cu, 2)
+    bv = _basis_derivatives(knots_v, q, sv, cv, 2)
+    return _sample_kernel(pw, su - p, sv - q, bu, bv, stretch)
 
 
 @nb.njit(cache=True, nogil=True)

@@ -25,15 +25,28 @@ def find_spans(knots: np.ndarray, degree: int, n_ctrl: int, params: np.ndarray) 
         ``knots[i] <= u < knots[i + 1]`` and a non-empty span; the right end of
         the valid span maps to the last non-empty span.
     """
-    lo, hi = knots[degree], knots[n_ctrl]
-    u = np.clip(np.asarray(params, dtype=np.float64), lo, hi)
-    spans = np.searchsorted(knots, u, side="right") - 1
-    spans = np.clip(spans, degree, n_ctrl - 1)
-    nonempty = np.nonzero(knots[degree:n_ctrl] < knots[degree + 1 : n_ctrl + 1])[0] + degree
-    last = nonempty[-1]
-    empty = knots[spans] == knots[spans + 1]
-    if np.any(empty):
-        spans = np.where(empty, last, spans)
+    return _find_spans(
+        np.ascontiguousarray(knots, dtype=np.float64),
+        int(degree),
+        int(n_ctrl),
+        np.ascontiguousarray(params, dtype=np.float64).reshape(-1),
+    ).reshape(np.shape(params))
+
+
+@nb.njit(cache=True, nogil=True)
+def _find_spans(knots, p, n, params):  # pragma: no cover - compiled
+    """:func:`find_spans` in one compiled pass (one call instead of a dozen numpy ones)."""
+    lo, hi = knots[p], knots[n]
+    last = p
+    for i in range(p, n):  # the last non-empty span of the valid range
+        if knots[i] < knots[i + 1]:
+            last = i
+    spans = np.empty(params.shape[0], np.int64)
+    for t in range(params.shape[0]):
+        x = min(max(params[t], lo), hi)
+        s = np.searchsorted(knots, x, side="right") - 1
+        s = min(max(s, p), n - 1)
+        spans[t] = last if knots[s] == knots[s + 1] else s
     return spans
 
 
