@@ -151,7 +151,10 @@ def placement_metric(
 
 
 def _fill_undefined(h: np.ndarray, ok: np.ndarray) -> np.ndarray:
-    """``h`` with its undefined entries replaced by the largest defined value of their row."""
+    """``h`` with its undefined entries replaced by the largest defined value of their row
+    (``h`` itself where every entry is defined: most patches)."""
+    if ok.all():
+        return h
     row_max = np.where(ok, h, 0.0).max(axis=1, keepdims=True)
     return np.where(ok, h, row_max)
 
@@ -544,6 +547,24 @@ def _zip_all(offsets, v, xyz, collapsed, v_breaks):  # pragma: no cover - compil
     return faces[:m], interval[:m], strip[:m], fan[:m]
 
 
+_FINE_PARAMS: dict[tuple[bytes, int], np.ndarray] = {}
+_FINE_PARAMS_KEEP = 256  # distinct (breaks, count) pairs kept (a model's patches share a few)
+
+
+def _fine_params(breaks: np.ndarray, count: int) -> np.ndarray:
+    """:func:`span_params` ``(breaks, count)``, read-only and kept for the next context
+    with the same breaks (patches of one model mostly share their knots)."""
+    key = (np.ascontiguousarray(breaks, dtype=np.float64).tobytes(), int(count))
+    out = _FINE_PARAMS.get(key)
+    if out is None:
+        if len(_FINE_PARAMS) >= _FINE_PARAMS_KEEP:
+            _FINE_PARAMS.clear()
+        out = span_params(breaks, count)
+        out.setflags(write=False)
+        _FINE_PARAMS[key] = out
+    return out
+
+
 class _Context:
     """What every candidate mesh of one surface orientation shares (fill-independent).
 
@@ -580,9 +601,9 @@ class _Context:
         else:
             self.u_breaks = surface.breakpoints("u")
             self.v_breaks = surface.breakpoints("v")
-            self.v_fine = span_params(self.v_breaks, per_span)
+            self.v_fine = _fine_params(self.v_breaks, per_span)
             self.scale = surface.scale()
-        self.u_fine = span_params(self.u_breaks, across * per_span)
+        self.u_fine = _fine_params(self.u_breaks, across * per_span)
         samples = None if coarse is None else self._reuse(coarse)
         if samples is None:
             samples = grid_samples(surface, self.u_fine, self.v_fine)
