@@ -260,7 +260,6 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover -
                     c = bv[j, l, b]
                     for k in range(4):
                         t[j, r, l, k] += c * pw[r, first_v[j] + b, k]
-    h = np.empty((6, 4))
     pts = np.empty((nu, nv, 3))
     sqrt_e = np.empty((nu, nv))
     sqrt_g = np.empty((nu, nv))
@@ -269,51 +268,79 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover -
     ok = np.empty((nu, nv), np.bool_)
     k_hi = np.zeros((nu, nv))
     k_lo = np.zeros((nu, nv))
-    p = np.empty(3)
-    su = np.empty(3)
-    sv = np.empty(3)
-    suu = np.empty(3)
-    suv = np.empty(3)
-    svv = np.empty(3)
     inv_s2 = 1.0 / (stretch * stretch)
     for i in range(nu):
         for j in range(nv):
             # the six homogeneous values of derivative orders (k, l) = (0, 0), (1, 0),
-            # (0, 1), (2, 0), (1, 1), (0, 2): sums over the p + 1 rows, in row order
-            for o in range(6):
-                for k in range(4):
-                    h[o, k] = 0.0
+            # (0, 1), (2, 0), (1, 1), (0, 2) (h<order><coordinate>): sums over the p + 1
+            # rows, in row order; scalars, not a scratch array, so that they stay in registers
+            h00 = h01 = h02 = h03 = 0.0
+            h10 = h11 = h12 = h13 = 0.0
+            h20 = h21 = h22 = h23 = 0.0
+            h30 = h31 = h32 = h33 = 0.0
+            h40 = h41 = h42 = h43 = 0.0
+            h50 = h51 = h52 = h53 = 0.0
             for a in range(p1):
                 r = first_u[i] + a
                 b0, b1, b2 = bu[i, 0, a], bu[i, 1, a], bu[i, 2, a]
-                for k in range(4):
-                    t0, t1, t2 = t[j, r, 0, k], t[j, r, 1, k], t[j, r, 2, k]
-                    h[0, k] += b0 * t0
-                    h[1, k] += b1 * t0
-                    h[2, k] += b0 * t1
-                    h[3, k] += b2 * t0
-                    h[4, k] += b1 * t1
-                    h[5, k] += b0 * t2
-            w = h[0, 3]
-            wu, wv = h[1, 3], h[2, 3]
-            wuu, wuv, wvv = h[3, 3], h[4, 3], h[5, 3]
-            for c in range(3):
-                p[c] = h[0, c] / w
-                su[c] = (h[1, c] - wu * p[c]) / w
-                sv[c] = (h[2, c] - wv * p[c]) / w
-            for c in range(3):
-                suu[c] = (h[3, c] - 2 * wu * su[c] - wuu * p[c]) / w
-                suv[c] = (h[4, c] - wu * sv[c] - wv * su[c] - wuv * p[c]) / w
-                svv[c] = (h[5, c] - 2 * wv * sv[c] - wvv * p[c]) / w
-                pts[i, j, c] = p[c]
-            e = su[0] * su[0] + su[1] * su[1] + su[2] * su[2]
-            f = su[0] * sv[0] + su[1] * sv[1] + su[2] * sv[2]
-            g = sv[0] * sv[0] + sv[1] * sv[1] + sv[2] * sv[2]
+                t0, t1, t2 = t[j, r, 0, 0], t[j, r, 1, 0], t[j, r, 2, 0]
+                h00 += b0 * t0
+                h10 += b1 * t0
+                h20 += b0 * t1
+                h30 += b2 * t0
+                h40 += b1 * t1
+                h50 += b0 * t2
+                t0, t1, t2 = t[j, r, 0, 1], t[j, r, 1, 1], t[j, r, 2, 1]
+                h01 += b0 * t0
+                h11 += b1 * t0
+                h21 += b0 * t1
+                h31 += b2 * t0
+                h41 += b1 * t1
+                h51 += b0 * t2
+                t0, t1, t2 = t[j, r, 0, 2], t[j, r, 1, 2], t[j, r, 2, 2]
+                h02 += b0 * t0
+                h12 += b1 * t0
+                h22 += b0 * t1
+                h32 += b2 * t0
+                h42 += b1 * t1
+                h52 += b0 * t2
+                t0, t1, t2 = t[j, r, 0, 3], t[j, r, 1, 3], t[j, r, 2, 3]
+                h03 += b0 * t0
+                h13 += b1 * t0
+                h23 += b0 * t1
+                h33 += b2 * t0
+                h43 += b1 * t1
+                h53 += b0 * t2
+            w = h03
+            wu, wv = h13, h23
+            wuu, wuv, wvv = h33, h43, h53
+            pt0 = h00 / w
+            pt1 = h01 / w
+            pt2 = h02 / w
+            su0 = (h10 - wu * pt0) / w
+            sv0 = (h20 - wv * pt0) / w
+            su1 = (h11 - wu * pt1) / w
+            sv1 = (h21 - wv * pt1) / w
+            su2 = (h12 - wu * pt2) / w
+            sv2 = (h22 - wv * pt2) / w
+            suu0 = (h30 - 2 * wu * su0 - wuu * pt0) / w
+            suv0 = (h40 - wu * sv0 - wv * su0 - wuv * pt0) / w
+            svv0 = (h50 - 2 * wv * sv0 - wvv * pt0) / w
+            suu1 = (h31 - 2 * wu * su1 - wuu * pt1) / w
+            suv1 = (h41 - wu * sv1 - wv * su1 - wuv * pt1) / w
+            svv1 = (h51 - 2 * wv * sv1 - wvv * pt1) / w
+            suu2 = (h32 - 2 * wu * su2 - wuu * pt2) / w
+            suv2 = (h42 - wu * sv2 - wv * su2 - wuv * pt2) / w
+            svv2 = (h52 - 2 * wv * sv2 - wvv * pt2) / w
+            pts[i, j, 0], pts[i, j, 1], pts[i, j, 2] = pt0, pt1, pt2
+            e = su0 * su0 + su1 * su1 + su2 * su2
+            f = su0 * sv0 + su1 * sv1 + su2 * sv2
+            g = sv0 * sv0 + sv1 * sv1 + sv2 * sv2
             sqrt_e[i, j] = math.sqrt(e)
             sqrt_g[i, j] = math.sqrt(g)
-            n0 = su[1] * sv[2] - su[2] * sv[1]
-            n1 = su[2] * sv[0] - su[0] * sv[2]
-            n2_ = su[0] * sv[1] - su[1] * sv[0]
+            n0 = su1 * sv2 - su2 * sv1
+            n1 = su2 * sv0 - su0 * sv2
+            n2_ = su0 * sv1 - su1 * sv0
             length = math.sqrt(n0 * n0 + n1 * n1 + n2_ * n2_)
             good = length > 1e-9 * (e + g + 1e-300)
             ok[i, j] = good
@@ -324,9 +351,9 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover -
             n0 /= length
             n1 /= length
             n2_ /= length
-            l2 = suu[0] * n0 + suu[1] * n1 + suu[2] * n2_
-            m2 = suv[0] * n0 + suv[1] * n1 + suv[2] * n2_
-            nn2 = svv[0] * n0 + svv[1] * n1 + svv[2] * n2_
+            l2 = suu0 * n0 + suu1 * n1 + suu2 * n2_
+            m2 = suv0 * n0 + suv1 * n1 + suv2 * n2_
+            nn2 = svv0 * n0 + svv1 * n1 + svv2 * n2_
             det = e * g - f * f
             w11 = (g * l2 - f * m2) / det
             w12 = (g * m2 - f * nn2) / det
