@@ -592,6 +592,21 @@ def _fine_params(breaks: np.ndarray, count: int) -> np.ndarray:
     return out
 
 
+@nb.njit(cache=True, nogil=True)
+def _interleave(have, new, k):  # pragma: no cover - compiled
+    """Rows ``i k`` from ``have`` (m, ...), the ``k - 1`` rows after each from ``new``
+    ((m - 1) (k - 1), ...): ((m - 1) k + 1, ...) copies, in one call."""
+    rows = (have.shape[0] - 1) * k + 1
+    out = np.empty((rows,) + have.shape[1:], have.dtype)
+    for i in range(rows):
+        b, r = divmod(i, k)
+        if r == 0:
+            out[i] = have[b]
+        else:
+            out[i] = new[b * (k - 1) + r - 1]
+    return out
+
+
 class _Context:
     """What every candidate mesh of one surface orientation shares (fill-independent).
 
@@ -676,16 +691,8 @@ class _Context:
             self.s, u[~old], self.v_fine
         )
 
-        blocks = len(cu) - 1
-
         def merge(have: np.ndarray, new: np.ndarray) -> np.ndarray:
-            # rows i k from ``have``, the k - 1 rows after each from ``new`` (strided copies)
-            out = np.empty((len(u),) + have.shape[1:], have.dtype)
-            out[::k] = have
-            out[1:].reshape((blocks, k) + have.shape[1:])[:, :-1] = new.reshape(
-                (blocks, k - 1) + have.shape[1:]
-            )
-            return out
+            return _interleave(have, new, k)
 
         pts_all = merge(coarse.pts, pts)
         d = pts_all[1:] - pts_all[:-1]
