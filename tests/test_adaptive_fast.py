@@ -11,7 +11,8 @@
   turns of each other, congruent pieces share one proof; fresh proofs of every piece
   agree with the shared bounds (to rounding) and are within eps.
 * context reuse: the full placement context takes the direction choice's coarse rows;
-  its arrays are bitwise those sampled from scratch.
+  its arrays are bitwise those sampled from scratch; the kept sample parameters are
+  bitwise span_params'.
 """
 
 from __future__ import annotations
@@ -295,6 +296,27 @@ def test_full_context_from_the_choice_grid_is_bitwise_the_sampled_one(name):
     fields = ("pts", "sqrt_e", "sqrt_g", "_h_uu", "_h_vv", "_ok", "k1", "k2", "du_len")
     for field in fields + ("dv_len", "fine_collapsed", "h_uu", "h_vv"):
         np.testing.assert_array_equal(getattr(reused, field), getattr(fresh, field), field)
+
+
+def test_kept_fine_params_are_span_params_and_read_only():
+    """The contexts' kept sample parameters (``_fine_params``) are bitwise
+    :func:`span_params` of the same breaks and count, one shared read-only array per
+    (breaks, count), a new one when either differs."""
+    from tessellator.knots import span_params
+
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        digits = int(rng.integers(1, 9))
+        breaks = np.unique(np.round(rng.uniform(-2, 5, rng.integers(2, 7)), digits))
+        if len(breaks) < 2:
+            continue
+        count = int(rng.integers(1, 70))
+        got = adaptive._fine_params(breaks, count)
+        assert got.tobytes() == span_params(breaks, count).tobytes()
+        assert adaptive._fine_params(breaks.copy(), count) is got
+        assert adaptive._fine_params(breaks, count + 1) is not got
+        with pytest.raises(ValueError):
+            got[0] = 1.0
 
 
 def test_constrained_placement_is_bitwise_the_numpy_route():

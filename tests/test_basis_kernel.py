@@ -57,3 +57,32 @@ def test_single_bezier_segment_shortcut_is_the_blossom_route():
             want[:, k] = _blossom(knots, p, spans, ctrl, args)
         assert np.array_equal(segments, want)
         assert np.array_equal(intervals, [[0.5, 2.0]])
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_find_spans_is_the_definition(seed):
+    """The compiled span search against its definition, checked one knot at a time:
+    the valid span containing the clamped parameter with ``knots[i] <= u < knots[i + 1]``,
+    non-empty; the right end (and beyond) in the last non-empty span."""
+    rng = np.random.default_rng(seed)
+    for trial in range(60):
+        p = int(rng.integers(1, 6))
+        n = int(rng.integers(p + 1, p + 9))
+        knots = np.sort(rng.uniform(-1.0, 2.0, n + p + 1))
+        if trial % 2:
+            knots = np.round(knots * 2) / 2  # repeated knots, empty spans
+        lo, hi = knots[p], knots[n]
+        if not lo < hi:
+            continue
+        u = np.concatenate([knots, [lo - 1.0, hi + 1.0], rng.uniform(lo - 0.5, hi + 0.5, 30)])
+        spans = find_spans(knots, p, n, u)
+        last = max(i for i in range(p, n) if knots[i] < knots[i + 1])
+        for x, s in zip(u, spans, strict=True):
+            x = min(max(x, lo), hi)
+            want = last
+            for i in range(p, n):
+                if knots[i] <= x < knots[i + 1]:
+                    want = i
+            assert s == want, (trial, x, s, want)
+        # any array shape, the same spans
+        assert np.array_equal(find_spans(knots, p, n, u.reshape(-1, 1)).ravel(), spans)
