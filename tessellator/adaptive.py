@@ -579,17 +579,17 @@ _FINE_PARAMS_KEEP = 256  # distinct (breaks, count) pairs kept (a model's patche
 
 
 def _fine_params(breaks: np.ndarray, count: int) -> np.ndarray:
-    """:func:`span_params` ``(breaks, count)``, read-only and kept for the next context
-    with the same breaks (patches of one model mostly share their knots)."""
+    """:func:`span_params` ``(breaks, count)``, kept for the next context with the same
+    breaks (patches of one model mostly share their knots). A writable copy each call:
+    read-only arrays are another numba type, and compiled callers then get a second
+    specialization (caches written with both gave ulp-different meshes)."""
     key = (np.ascontiguousarray(breaks, dtype=np.float64).tobytes(), int(count))
     out = _FINE_PARAMS.get(key)
     if out is None:
         if len(_FINE_PARAMS) >= _FINE_PARAMS_KEEP:
             _FINE_PARAMS.clear()
-        out = span_params(breaks, count)
-        out.setflags(write=False)
-        _FINE_PARAMS[key] = out
-    return out
+        out = _FINE_PARAMS[key] = span_params(breaks, count)
+    return out.copy()
 
 
 @nb.njit(cache=True, nogil=True)

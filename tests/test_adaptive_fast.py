@@ -12,7 +12,7 @@
   agree with the shared bounds (to rounding) and are within eps.
 * context reuse: the full placement context takes the direction choice's coarse rows;
   its arrays are bitwise those sampled from scratch; the kept sample parameters are
-  bitwise span_params'.
+  bitwise span_params' (copies).
 """
 
 from __future__ import annotations
@@ -300,8 +300,8 @@ def test_full_context_from_the_choice_grid_is_bitwise_the_sampled_one(name):
 
 def test_kept_fine_params_are_span_params_and_read_only():
     """The contexts' kept sample parameters (``_fine_params``) are bitwise
-    :func:`span_params` of the same breaks and count, one shared read-only array per
-    (breaks, count), a new one when either differs."""
+    :func:`span_params` of the same breaks and count, and writable copies (the kept
+    array is not changed through them)."""
     from tessellator.knots import span_params
 
     rng = np.random.default_rng(4)
@@ -313,10 +313,10 @@ def test_kept_fine_params_are_span_params_and_read_only():
         count = int(rng.integers(1, 70))
         got = adaptive._fine_params(breaks, count)
         assert got.tobytes() == span_params(breaks, count).tobytes()
-        assert adaptive._fine_params(breaks.copy(), count) is got
-        assert adaptive._fine_params(breaks, count + 1) is not got
-        with pytest.raises(ValueError):
-            got[0] = 1.0
+        assert got.flags.writeable and got.flags.c_contiguous
+        got[0] = np.nan  # a copy: the kept array is not changed through it
+        again = adaptive._fine_params(breaks.copy(), count)
+        assert again.tobytes() == span_params(breaks, count).tobytes()
 
 
 def test_constrained_placement_is_bitwise_the_numpy_route():
