@@ -467,46 +467,14 @@ def _constrained(
     )
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
-def _sorted_union(a, b):  # pragma: no cover - compiled
-    """The distinct values of the sorted arrays ``a`` and ``b`` (``np.union1d``)."""
-    out = np.empty(a.shape[0] + b.shape[0])
-    i = j = n = 0
-    while i < a.shape[0] or j < b.shape[0]:
-        if j == b.shape[0] or (i < a.shape[0] and a[i] <= b[j]):
-            x = a[i]
-            i += 1
-        else:
-            x = b[j]
-            j += 1
-        if n == 0 or x != out[n - 1]:
-            out[n] = x
-            n += 1
-    return out[:n]
-
-
 @nb.njit(cache=True, nogil=True)
 def _constrained_kernel(x, density, breaks, forced, slack):  # pragma: no cover - compiled
     """:func:`_constrained` with values forced (sorted x and breaks): the forced values
     clipped to the breaks' range join both the samples (their density interpolated
-    linearly as ``np.interp`` does: ``slope (t - x_j) + d_j``) and the breaks."""
-    extra = np.sort(np.minimum(np.maximum(forced, breaks[0]), breaks[-1]))
-    xs = _sorted_union(x, extra)
-    dens = np.empty(xs.shape[0])
-    j = 0
-    last = x.shape[0] - 1
-    for i in range(xs.shape[0]):
-        t = xs[i]
-        while j + 1 < last and x[j + 1] <= t:
-            j += 1
-        if t >= x[last]:
-            dens[i] = density[last]
-        elif t <= x[0]:
-            dens[i] = density[0]
-        else:
-            slope = (density[j + 1] - density[j]) / (x[j + 1] - x[j])
-            dens[i] = slope * (t - x[j]) + density[j]
-    return _equidistribute(xs, dens, _sorted_union(breaks, extra), 1.0, slack)
+    linearly) and the breaks; numba's ``np.union1d`` and ``np.interp``, one compiled call."""
+    extra = np.minimum(np.maximum(forced, breaks[0]), breaks[-1])
+    xs = np.union1d(x, extra)
+    return _equidistribute(xs, np.interp(xs, x, density), np.union1d(breaks, extra), 1.0, slack)
 
 
 @nb.njit(cache=True, nogil=True)

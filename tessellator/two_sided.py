@@ -779,9 +779,11 @@ def select(kept: list, max_triangles: int) -> tuple:
     out = []
     for i, k in enumerate(order):
         mesh, flip, builder = kept[k]
-        if COARSEN and i < COARSEN_TOP and counts[k] <= COARSEN_MAX_TRIANGLES:
+        count = counts[k]
+        if COARSEN and i < COARSEN_TOP and count <= COARSEN_MAX_TRIANGLES:
             mesh = coarsen(builder, mesh, max_triangles)
-        out.append((welded_triangles(mesh.vertices, mesh.faces), i, mesh, flip))
+            count = welded_triangles(mesh.vertices, mesh.faces)
+        out.append((count, i, mesh, flip))
     _, _, mesh, flip = min(out, key=lambda t: t[:2])
     return mesh, flip
 
