@@ -1063,7 +1063,9 @@ class _RowBuilder:
         ):
             n[offsets[-2] :], delta[offsets[-2] :] = n[: offsets[1]], delta[: offsets[1]]
         self._delta = np.abs(delta)
-        return xyz + delta[:, None] * n
+        # within the tangent plane too: the rows' in-plane bulge centred (two_sided.py)
+        shift = two_sided.in_plane_shift(self, uv, xyz, n, offsets, collapsed)
+        return xyz + delta[:, None] * n + shift
 
     def prove(self, params, xyz, faces, u_patch, v_patch, strip, fan, u_lines, collapsed):
         bounds = np.empty(len(faces))

@@ -1227,3 +1227,84 @@ def relayout(builder, mesh, max_triangles: int):
         for s in bad:
             barred.add((path[s][0], path[s][1], path[s + 1][0], path[s + 1][1]))
     return mesh
+
+
+#: vertices also move within the tangent plane, by this share of the in-plane bulge of their
+#: row edges (:func:`in_plane_shift`; 0: along the normal only)
+IN_PLANE = 0.5
+
+
+def in_plane_shift(builder, uv, points, normals, offsets, collapsed) -> np.ndarray:
+    """Tangential vertex shifts (n, 3) that centre the in-plane error of the row edges.
+
+    uv : (n, 2) vertex parameters; points : (n, 3) their surface points; normals : (n, 3)
+    the normals the offsets are taken along (one per copy of a pole or seam point, as the
+    offsets); offsets : (rows + 1,) start of each row; collapsed : (rows,) bool.
+
+    The proof pairs each parameter triangle with its flat triangle (``phi = L o psi``), so
+    a row edge whose parameter line curves *within* the surface (a ring with geodesic
+    curvature ``kappa_g``: every ring of a flat disk, the top and bottom circles of a torus)
+    costs its in-plane bulge ``b = kappa_g h^2 / 8`` even where the surface is flat: psi
+    reparametrises along the edge, not across it. The normal offset cannot take it (it is
+    tangential), but the same trick works in the plane: moving both ends of the edge by
+    ``b / 2`` towards the bulge leaves ``b / 2`` at the ends and ``b / 2`` at the middle
+    instead of ``0`` and ``b``. Each vertex moves by :data:`IN_PLANE` times the mean
+    in-plane part of ``S(mid) - (P_i + P_i+1) / 2`` across its row edges (``S(mid)``: the
+    surface at the edge's parameter midpoint; the parts along the normals' mean and along
+    the edge are removed), projected on its tangent plane. Measured (torus, eps 0.02, the
+    512-triangle mesh before this): the strip next to the tube's top circle proved 0.91 eps
+    with a true two-sided error of 0.39 eps.
+
+    Vertices that must stay where another copy or patch expects them do not move: poles
+    (collapsed rows and row ends that are copies of one point), crease lines (the tangent
+    plane jumps) and, for multi-patch objects (``builder.pinned``), the patch boundary;
+    copies across a closed seam take the first copy's shift (identical positions: the
+    mesh stays watertight). Placement only: every piece is proven for the vertices it
+    ends up with (the theorem allows any vertices).
+    """
+    m = len(uv)
+    if IN_PLANE <= 0 or m == 0:
+        return np.zeros((m, 3))
+    ctx, s = builder.ctx, builder.s
+    row = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+    e = np.nonzero(row[1:] == row[:-1])[0]  # row edges (e, e + 1)
+    mid = np.column_stack([uv[e, 0], 0.5 * (uv[e, 1] + uv[e + 1, 1])])
+    bulge = patch_points(builder.patches, mid) - 0.5 * (points[e] + points[e + 1])
+    axis = normals[e] + normals[e + 1]
+    axis /= np.maximum(np.linalg.norm(axis, axis=1), 1e-300)[:, None]
+    bulge -= np.einsum("ij,ij->i", bulge, axis)[:, None] * axis
+    # and the part along the edge: psi reparametrises along it (an uneven speed costs nothing)
+    chord = points[e + 1] - points[e]
+    chord -= np.einsum("ij,ij->i", chord, axis)[:, None] * axis
+    chord /= np.maximum(np.linalg.norm(chord, axis=1), 1e-300)[:, None]
+    bulge -= np.einsum("ij,ij->i", bulge, chord)[:, None] * chord
+    shift = np.zeros((m, 3))
+    count = np.zeros(m)
+    for end in (e, e + 1):
+        np.add.at(shift, end, bulge)
+        np.add.at(count, end, 1.0)
+    if ctx.closed_v:  # a row's first and last points are one point: both its end edges
+        first, last = offsets[:-1], offsets[1:] - 1
+        both = shift[first] + shift[last]
+        shift[first], shift[last] = both, both
+        count[first] = count[last] = count[first] + count[last]
+    shift *= IN_PLANE / np.maximum(count, 1.0)[:, None]
+    shift -= np.einsum("ij,ij->i", shift, normals)[:, None] * normals
+    keep = np.isin(uv[:, 0], ctx.creases_u) | np.isin(uv[:, 1], ctx.creases_v)
+    if builder.pinned:
+        (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+        keep |= (uv[:, 0] == u0) | (uv[:, 0] == u1) | (uv[:, 1] == v0) | (uv[:, 1] == v1)
+    keep |= np.repeat(collapsed, np.diff(offsets))
+    for ends in (offsets[:-1], offsets[1:] - 1):  # rows running into a pole
+        if len(ends) > 1 and np.ptp(points[ends], axis=0).max() <= 1e-12 * ctx.scale:
+            keep[ends] = True
+    shift[keep] = 0.0
+    if ctx.closed_v:
+        shift[offsets[1:] - 1] = shift[offsets[:-1]]
+    if (
+        ctx.closed_u
+        and len(offsets) > 2
+        and np.array_equal(uv[offsets[-2] :, 1], uv[: offsets[1], 1])
+    ):
+        shift[offsets[-2] :] = shift[: offsets[1]]
+    return shift
