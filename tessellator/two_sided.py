@@ -45,7 +45,9 @@ so the mesh closes exactly where the inscribed one does. Vertices on C0 knot
 lines (creases, where the normal jumps) and, for multi-patch objects, on
 patch boundaries stay on the surface (offset 0), so shared boundaries still
 conform. Normals are the exact surface normals at each vertex's parameters
-(the normal of the surface point the vertex was moved from).
+(the normal of the surface point the vertex was moved from). The in-plane shifts
+(:func:`in_plane_shift`) follow the same rules: copies take one shift, poles, creases
+and pinned boundaries none.
 
 ``sigma = -(k1 + k2) / (|k1| + |k2|)`` from the principal curvatures (signed along
 the normal ``S_u x S_v``): +1 / -1 where both bend the same way (the chord lies
@@ -84,6 +86,14 @@ meshes only; none of it is part of the certificate, every piece is proven as bef
   every copy of it one position, and a candidate with collinear triangles (rows zipped
   into a flat pole) or angles below :data:`MIN_ANGLE_DEG` is kept only if no other is
   free of them.
+
+* :func:`in_plane_shift`: vertices also move within the tangent plane, by half the
+  in-plane bulge of their row edges (a ring's geodesic curvature costs the proof its
+  bulge even where the surface is flat; centring it halves that), with the same rules
+  for poles, creases, seams and pinned boundaries as the offset. Measured (``mmt bench
+  tessellate``, eps 0.05 ... 0.002): torus 512 -> 448 at eps 0.02, 968 -> 856, 1,872 ->
+  1,584, 4,608 -> 4,576; bullet 416 -> 392, 1,736 -> 1,320 at 0.005 / 0.002; hourglass
+  640 -> 568, 2,560 -> 2,344 at 0.02 / 0.005; the other rows and the sphere unchanged.
 
 * :func:`select` and :func:`coarsen`: candidates are compared by their triangles after
   the weld (:func:`welded_triangles`), and the two smallest are coarsened: rows dropped or
@@ -781,8 +791,6 @@ def select(kept: list, max_triangles: int) -> tuple:
         mesh, flip, builder = kept[k]
         count = counts[k]
         if COARSEN and i < COARSEN_TOP and count <= COARSEN_MAX_TRIANGLES:
-            if RELAYOUT:
-                mesh = relayout(builder, mesh, max_triangles)
             mesh = coarsen(builder, mesh, max_triangles)
             count = welded_triangles(mesh.vertices, mesh.faces)
         out.append((count, i, mesh, flip))
@@ -980,253 +988,6 @@ def calibration_ratio(builder, params, faces, patch_u, patch_v, quantile: float)
     sigma = np.abs(interpolate(c.sigma, c.u_fine, c.v_fine, corners.reshape(-1, 2)))
     planned = (1.0 + builder.offset * sigma.reshape(-1, 3).mean(axis=1)) * builder.eps
     return float(np.quantile(sag / planned, quantile))
-
-
-#: :func:`select` re-lays the rows of the coarsened candidates out by a dynamic program over
-#: the rows per u-knot span (:func:`relayout`) before the greedy coarsening
-RELAYOUT = False
-#: strip counts per u-knot span the layout tries: the placed count plus these
-RELAYOUT_STRIPS = (-1, 0, 1, 2)
-#: steps per v-knot interval of a row the layout tries, around the span's placed rows
-#: (their fewest less the first, their most plus the second)
-RELAYOUT_STEPS = (2, 1)
-#: strips proven by one :func:`relayout` at most (each a zip and proof of two rows)
-RELAYOUT_MAX_STRIPS = 1500
-#: layouts proven as a whole at most (a strip that proves alone can fail between other rows:
-#: the local sag cap sees both neighbours of a row)
-RELAYOUT_ROUNDS = 6
-_DEBUG = __import__("os").environ.get("TS_DEBUG")
-
-
-def _resampled(template: np.ndarray, breaks: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """A row with ``counts[j]`` steps in v-knot interval j, spread like ``template``'s points
-    there (its points' index as a function of the parameter, resampled).
-
-    template : (k,) sorted v-values containing every break; breaks : (b,); counts : (b - 1,)
-    int >= 1."""
-    where = np.searchsorted(template, breaks)
-    out = [breaks]
-    for j, (a, b) in enumerate(zip(where[:-1], where[1:], strict=True)):
-        m = b - a
-        idx = np.linspace(0.0, m, int(counts[j]) + 1)[1:-1]
-        out.append(np.interp(idx, np.arange(m + 1), template[a : b + 1]))
-    return np.unique(np.concatenate(out))
-
-
-def _steps(row: np.ndarray, breaks: np.ndarray) -> np.ndarray:
-    """Steps of ``row`` in each v-knot interval; (b - 1,) int."""
-    return np.diff(np.searchsorted(row, breaks))
-
-
-def _span_patterns(rows: list, collapsed: np.ndarray, breaks: np.ndarray) -> list:
-    """Candidate rows of one u-knot span (:func:`relayout`): the densest placed row's
-    distribution with ``L`` steps in its densest interval (the others in proportion), L from
-    the fewest placed steps less ``RELAYOUT_STEPS[0]`` to the most plus ``RELAYOUT_STEPS[1]``,
-    each plain and staggered (:func:`staggered`); the placed rows themselves too."""
-    live = [r for r, c in zip(rows, collapsed, strict=True) if not c]
-    if not live:
-        return []
-    template = max(live, key=len)
-    base = _steps(template, breaks)
-    most = [int(_steps(r, breaks).max()) for r in live]
-    out = {r.tobytes(): r for r in live}
-    for level in range(max(1, min(most) - RELAYOUT_STEPS[0]), max(most) + RELAYOUT_STEPS[1] + 1):
-        counts = np.maximum(1, np.rint(base * level / base.max())).astype(int)
-        plain = _resampled(template, breaks, counts)
-        for r in (plain, staggered(plain, breaks)):
-            out.setdefault(r.tobytes(), r)
-    return list(out.values())
-
-
-def relayout(builder, mesh, max_triangles: int):
-    """A certified mesh with fewer triangles than ``mesh`` laid out anew row by row (or
-    ``mesh`` itself): a dynamic program over the strips per u-knot span and the points of
-    every row, each strip's cost its triangles, allowed only if all its pieces prove <= eps.
-
-    builder : the :class:`tessellator.adaptive._RowBuilder` that built ``mesh``; mesh : its
-    RowMesh. The knot lines stay rows (a piece lies in one Bezier patch); between two, a
-    span of ``n`` strips (the placed count plus :data:`RELAYOUT_STRIPS`) has its rows where
-    the placed ones' index as a function of u puts ``n`` even steps, each row one of the
-    span's candidates (:func:`_span_patterns`: even in the placement's own distribution,
-    plain or staggered). The refinement works in whole rows and steps, and the greedy
-    :func:`coarsen` removes one at a time: a wide strip of two-sided triangles (where the
-    offset pays most) is reached only by moving several rows at once.
-
-    Lazy: the cheapest layout is searched with every strip not yet proven taken as
-    feasible, its unproven strips are proven (two rows zipped alone), and the search runs
-    again until its cheapest layout is proven strip by strip (at most
-    :data:`RELAYOUT_MAX_STRIPS` strips). That layout is then zipped and proven whole (the
-    local sag cap of the offsets sees both neighbours of a row); strips failing there are
-    barred and the search repeats (:data:`RELAYOUT_ROUNDS`). Skipped with forced boundary
-    points (multi-patch objects) and poles inside a span. Placement only: the result is
-    proven like any other.
-    """
-    import copy
-
-    eps = builder.eps
-    u_lines, rows, collapsed = mesh.structure
-    ub, vb = builder.u_breaks, builder.v_breaks
-    if builder.forced or not np.all(np.isin(ub, u_lines)):
-        return mesh
-    knot_at = np.searchsorted(u_lines, ub)
-    if np.any(collapsed & ~np.isin(u_lines, ub)):
-        return mesh
-    closed = builder.ctx.closed_u
-    # strips proven alone: no seam copies between the two rows
-    alone = copy.copy(builder)
-    alone.ctx = copy.copy(builder.ctx)
-    alone.ctx.closed_u = False
-
-    patterns: list[np.ndarray] = []
-    index: dict[bytes, int] = {}
-
-    def pid(r: np.ndarray) -> int:
-        key = r.tobytes()
-        if key not in index:
-            index[key] = len(patterns)
-            patterns.append(r)
-        return index[key]
-
-    spans = []  # per span: (positions per strip count, pattern ids)
-    knot_pats = [set() for _ in ub]
-    for k in range(len(ub) - 1):
-        a, b = knot_at[k], knot_at[k + 1]
-        pats = [pid(r) for r in _span_patterns(rows[a : b + 1], collapsed[a : b + 1], vb)]
-        n0 = b - a
-        layouts = {}
-        for n in sorted({max(1, n0 + d) for d in RELAYOUT_STRIPS}):
-            layouts[n] = np.interp(np.linspace(0, n0, n + 1), np.arange(n0 + 1), u_lines[a : b + 1])
-        spans.append((layouts, pats))
-        for end in (k, k + 1):
-            i = knot_at[end]
-            knot_pats[end] = {pid(rows[i])} if collapsed[i] else knot_pats[end] | set(pats)
-    if closed:  # the seam's two copies: one row
-        both = knot_pats[0] & knot_pats[-1] or knot_pats[0] | knot_pats[-1]
-        knot_pats[0] = knot_pats[-1] = both
-    known: dict[tuple, tuple[bool, int]] = {}
-    barred: set = set()
-    proven = 0
-
-    def predicted(pa: int, pb: int, ca: bool, cb: bool) -> int:
-        la, lb = len(patterns[pa]), len(patterns[pb])
-        return (lb - 1 if ca else la - 1) if (ca or cb) else la + lb - 2
-
-    def strip_cost(ua, pa, ca, ubb, pb, cb):
-        key = (float(ua), pa, float(ubb), pb)
-        if key in barred:
-            return None
-        got = known.get(key)
-        if got is None:
-            return predicted(pa, pb, ca, cb), False
-        return (got[1], True) if got[0] else None
-
-    def search(first: int | None):
-        """Cheapest layout: list of (u, pattern, collapsed) rows, and its strips' keys."""
-        # value over the knot rows: pattern -> (cost, rows)
-        e0 = knot_pats[0] if first is None else {first}
-        c0 = bool(collapsed[knot_at[0]])
-        value = {p: (0, [(float(ub[0]), p, c0)]) for p in e0}
-        for k, (layouts, pats) in enumerate(spans):
-            ce = bool(collapsed[knot_at[k + 1]])
-            ends = (
-                knot_pats[k + 1]
-                if not (closed and k == len(spans) - 1 and first is not None)
-                else {first}
-            )
-            nxt = {}
-            for n, pos in layouts.items():
-                # chain DP through the n - 1 interior rows
-                layer = dict(value)
-                for j in range(1, n):
-                    new = {}
-                    for q in pats:
-                        best = None
-                        for p, (cost, path) in layer.items():
-                            pu, _, pc = path[-1]
-                            got = strip_cost(pu, p, pc, pos[j], q, False)
-                            if got is None:
-                                continue
-                            if best is None or cost + got[0] < best[0]:
-                                best = (cost + got[0], path + [(float(pos[j]), q, False)])
-                        if best is not None:
-                            new[q] = best
-                    layer = new
-                for q in ends:
-                    for p, (cost, path) in layer.items():
-                        pu, _, pc = path[-1]
-                        got = strip_cost(pu, p, pc, ub[k + 1], q, ce)
-                        if got is None:
-                            continue
-                        if q not in nxt or cost + got[0] < nxt[q][0]:
-                            nxt[q] = (cost + got[0], path + [(float(ub[k + 1]), q, ce)])
-            value = nxt
-        if not value:
-            return None
-        return min(value.values(), key=lambda t: t[0])
-
-    def best_layout():
-        starts = sorted(knot_pats[0]) if closed else [None]
-        found = [f for f in (search(s) for s in starts) if f is not None]
-        return min(found, key=lambda t: t[0]) if found else None
-
-    current = welded_triangles(mesh.vertices, mesh.faces)
-    for _ in range(RELAYOUT_ROUNDS):
-        while True:
-            found = best_layout()
-            if _DEBUG:
-                print("relayout", current, None if found is None else found[0], proven, len(barred))
-            if found is None or found[0] >= current:
-                return mesh
-            path = found[1]
-            todo = []
-            for (ua, pa, ca), (ubb, pb, cb) in zip(path[:-1], path[1:], strict=True):
-                key = (ua, pa, ubb, pb)
-                if key not in known:
-                    todo.append((key, ca, cb))
-            if not todo:
-                break
-            for key, ca, cb in todo:
-                ua, pa, ubb, pb = key
-                st = alone._round(
-                    np.array([ua, ubb]),
-                    [patterns[pa], patterns[pb]],
-                    np.array([ca, cb]),
-                    max_triangles,
-                    None,
-                )
-                ok = st[4].max() <= eps and not has_poor_triangles(st[1], st[2])
-                known[key] = (bool(ok), welded_triangles(st[1], st[2]))
-                proven += 1
-            if proven > RELAYOUT_MAX_STRIPS:
-                return mesh
-        t_lines = np.array([p[0] for p in path])
-        t_rows = [patterns[p[1]].copy() for p in path]
-        t_collapsed = np.array([p[2] for p in path])
-        trial = builder._round(t_lines, t_rows, t_collapsed, max_triangles, mesh.proofs)
-        t_xyz, t_faces, t_bounds, t_strip = trial[1], trial[2], trial[4], trial[3]
-        if (
-            t_bounds.max() <= eps
-            and welded_triangles(t_xyz, t_faces) < current
-            and not has_poor_triangles(t_xyz, t_faces)
-        ):
-            return replace(
-                mesh,
-                params=trial[0],
-                faces=t_faces,
-                bounds=t_bounds,
-                rows=len(t_rows),
-                vertices=t_xyz,
-                structure=(t_lines, t_rows, t_collapsed),
-                proofs=trial[5],
-            )
-        bad = np.unique(t_strip[t_bounds > eps])
-        if _DEBUG:
-            print("whole", welded_triangles(t_xyz, t_faces), t_bounds.max() / eps, bad)
-        if bad.size == 0:
-            return mesh
-        for s in bad:
-            barred.add((path[s][0], path[s][1], path[s + 1][0], path[s + 1][1]))
-    return mesh
 
 
 #: vertices also move within the tangent plane, by this share of the in-plane bulge of their
