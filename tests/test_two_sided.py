@@ -10,6 +10,7 @@ from strategies import nurbs_surfaces
 
 from tessellator import STUDY_SHAPES, TessellationError, bezier_patches, measure, tessellate
 from tessellator.aabb import build_aabb_tree, closest_points
+from tessellator.adaptive import adaptive_rows
 from tessellator.certify import triangle_bounds
 from tessellator.evaluate import normals, points
 from tessellator.freeform import FREEFORM_SHAPES
@@ -81,18 +82,26 @@ def test_two_sided_random_surfaces_measured_within_bound(surface):
     assert report.hausdorff <= mesh.stats["error_bound"] * (1 + 1e-9) + 1e-12 * surface.scale()
 
 
-def test_normals_are_the_exact_surface_normals_at_the_foot_points():
+def test_normals_are_the_exact_surface_normals_at_the_vertex_parameters():
+    """Each vertex's normal is the exact normal of the surface point S(x) it was moved from
+    (its parameters x: the point the certificate pairs it with). The in-plane shift
+    (two_sided.in_plane_shift) takes the vertex off that point's normal line, so against
+    the normal at its closest surface point S(x') the angle is at most
+    ``kappa_max |S(x) - S(x')| <= kappa_max 2 |V - S(x)| <= 2 kappa_max eps`` (as
+    ``|S(x') - V| <= |S(x) - V| <= eps``); kappa_max = 2 on the torus (tube radius 0.5)."""
+    eps = 0.02
     s = STUDY_SHAPES["torus"]()
-    mesh = tessellate(s, 0.02, two_sided=True)
-    # every vertex lies on the normal line of its foot point: (V - S(x)) parallel to n(x)
+    mesh = tessellate(s, eps, two_sided=True)
+    rm, _ = adaptive_rows(STUDY_SHAPES["torus"](), eps, 10**6, two_sided=True)
+    index = {tuple(p): i for i, p in enumerate(rm.vertices)}
+    k = np.array([index[tuple(p)] for p in mesh.vertices])  # the same vertex, by position
+    exact = normals(s, rm.params[k, 0], rm.params[k, 1])
+    assert np.abs(np.einsum("ij,ij->i", mesh.normals, exact)).min() >= 1 - 1e-12
     d, u, v = project(s, mesh.vertices, *_seeds(s, mesh.vertices))
-    foot = points(s, u, v)
-    n = normals(s, u, v)
-    offset = mesh.vertices - foot
-    tangential = offset - np.einsum("ij,ij->i", offset, n)[:, None] * n
-    assert np.abs(tangential).max() <= 1e-6
-    # the mesh normal is that exact normal
-    assert np.abs(np.einsum("ij,ij->i", mesh.normals, n)).min() >= 1 - 1e-6
+    foot = normals(s, u, v)
+    angle = np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", mesh.normals, foot)), 0, 1))
+    assert angle.max() <= 2 * 2.0 * eps
+    assert angle.max() >= 1e-3  # the vertices really left their normal lines
 
 
 def _seeds(s, pts):
