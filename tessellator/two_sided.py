@@ -1021,12 +1021,57 @@ def in_plane_shift(builder, uv, points, normals, offsets, collapsed) -> np.ndarr
     plane jumps) and, for multi-patch objects (``builder.pinned``), the patch boundary;
     copies across a closed seam take the first copy's shift (identical positions: the
     mesh stays watertight). Placement only: every piece is proven for the vertices it
-    ends up with (the theorem allows any vertices).
+    ends up with (the theorem allows any vertices). Called by
+    :meth:`tessellator.adaptive._RowBuilder._offset` (two-sided rows only), after the
+    offsets: the vertex is ``S(x) + delta n + shift``. Its normal stays the exact normal at
+    x; the vertex is no longer on that normal line, so the normal at its closest surface
+    point differs by at most ``kappa_max 2 |V - S(x)| <= 2 kappa_max eps``. Cost: the
+    coarsening zips the same rows many times, so each row's shifts are kept on the builder
+    (with the shift a two-sided mesh takes 1.2-1.5x its time without, measured at load 3-4).
     """
     m = len(uv)
     if IN_PLANE <= 0 or m == 0:
         return np.zeros((m, 3))
     ctx, s = builder.ctx, builder.s
+    # a row's shifts depend on the row alone: kept on the builder (the coarsening zips the
+    # same rows again and again)
+    cache = builder.__dict__.setdefault("_in_plane_rows", {})
+    ends = zip(offsets[:-1], offsets[1:], strict=True)
+    keys = [(float(uv[a, 0]), uv[a:b, 1].tobytes()) for a, b in ends]
+    todo = [r for r, k in enumerate(keys) if k not in cache]
+    if todo:
+        pick = np.concatenate([np.arange(offsets[r], offsets[r + 1]) for r in todo])
+        sizes = [offsets[r + 1] - offsets[r] for r in todo]
+        sub = np.concatenate([[0], np.cumsum(sizes)])
+        fresh = _row_shifts(builder, uv[pick], points[pick], normals[pick], sub)
+        for j, r in enumerate(todo):
+            cache[keys[r]] = fresh[sub[j] : sub[j + 1]]
+    shift = np.concatenate([cache[k] for k in keys])
+    keep = np.isin(uv[:, 0], ctx.creases_u) | np.isin(uv[:, 1], ctx.creases_v)
+    if builder.pinned:
+        (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+        keep |= (uv[:, 0] == u0) | (uv[:, 0] == u1) | (uv[:, 1] == v0) | (uv[:, 1] == v1)
+    keep |= np.repeat(collapsed, np.diff(offsets))
+    for ends in (offsets[:-1], offsets[1:] - 1):  # rows running into a pole
+        if len(ends) > 1 and np.ptp(points[ends], axis=0).max() <= 1e-12 * ctx.scale:
+            keep[ends] = True
+    shift[keep] = 0.0
+    if ctx.closed_v:
+        shift[offsets[1:] - 1] = shift[offsets[:-1]]
+    if (
+        ctx.closed_u
+        and len(offsets) > 2
+        and np.array_equal(uv[offsets[-2] :, 1], uv[: offsets[1], 1])
+    ):
+        shift[offsets[-2] :] = shift[: offsets[1]]
+    return shift
+
+
+def _row_shifts(builder, uv, points, normals, offsets) -> np.ndarray:
+    """:func:`in_plane_shift` of whole rows before the rules for copies, poles, creases and
+    boundaries (the same arguments; a row's shifts depend on that row alone)."""
+    m = len(uv)
+    ctx = builder.ctx
     row = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
     e = np.nonzero(row[1:] == row[:-1])[0]  # row edges (e, e + 1)
     mid = np.column_stack([uv[e, 0], 0.5 * (uv[e, 1] + uv[e + 1, 1])])
@@ -1051,21 +1096,4 @@ def in_plane_shift(builder, uv, points, normals, offsets, collapsed) -> np.ndarr
         count[first] = count[last] = count[first] + count[last]
     shift *= IN_PLANE / np.maximum(count, 1.0)[:, None]
     shift -= np.einsum("ij,ij->i", shift, normals)[:, None] * normals
-    keep = np.isin(uv[:, 0], ctx.creases_u) | np.isin(uv[:, 1], ctx.creases_v)
-    if builder.pinned:
-        (u0, u1), (v0, v1) = s.domain_u, s.domain_v
-        keep |= (uv[:, 0] == u0) | (uv[:, 0] == u1) | (uv[:, 1] == v0) | (uv[:, 1] == v1)
-    keep |= np.repeat(collapsed, np.diff(offsets))
-    for ends in (offsets[:-1], offsets[1:] - 1):  # rows running into a pole
-        if len(ends) > 1 and np.ptp(points[ends], axis=0).max() <= 1e-12 * ctx.scale:
-            keep[ends] = True
-    shift[keep] = 0.0
-    if ctx.closed_v:
-        shift[offsets[1:] - 1] = shift[offsets[:-1]]
-    if (
-        ctx.closed_u
-        and len(offsets) > 2
-        and np.array_equal(uv[offsets[-2] :, 1], uv[: offsets[1], 1])
-    ):
-        shift[offsets[-2] :] = shift[: offsets[1]]
     return shift
