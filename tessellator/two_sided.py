@@ -45,7 +45,9 @@ so the mesh closes exactly where the inscribed one does. Vertices on C0 knot
 lines (creases, where the normal jumps) and, for multi-patch objects, on
 patch boundaries stay on the surface (offset 0), so shared boundaries still
 conform. Normals are the exact surface normals at each vertex's parameters
-(the normal of the surface point the vertex was moved from).
+(the normal of the surface point the vertex was moved from). The in-plane shifts
+(:func:`in_plane_shift`) follow the same rules: copies take one shift, poles, creases
+and pinned boundaries none.
 
 ``sigma = -(k1 + k2) / (|k1| + |k2|)`` from the principal curvatures (signed along
 the normal ``S_u x S_v``): +1 / -1 where both bend the same way (the chord lies
@@ -84,6 +86,14 @@ meshes only; none of it is part of the certificate, every piece is proven as bef
   every copy of it one position, and a candidate with collinear triangles (rows zipped
   into a flat pole) or angles below :data:`MIN_ANGLE_DEG` is kept only if no other is
   free of them.
+
+* :func:`in_plane_shift`: vertices also move within the tangent plane, by half the
+  in-plane bulge of their row edges (a ring's geodesic curvature costs the proof its
+  bulge even where the surface is flat; centring it halves that), with the same rules
+  for poles, creases, seams and pinned boundaries as the offset. Measured (``mmt bench
+  tessellate``, eps 0.05 ... 0.002): torus 512 -> 448 at eps 0.02, 968 -> 856, 1,872 ->
+  1,584, 4,608 -> 4,576; bullet 416 -> 392, 1,736 -> 1,320 at 0.005 / 0.002; hourglass
+  640 -> 568, 2,560 -> 2,344 at 0.02 / 0.005; the other rows and the sphere unchanged.
 
 * :func:`select` and :func:`coarsen`: candidates are compared by their triangles after
   the weld (:func:`welded_triangles`), and the two smallest are coarsened: rows dropped or
@@ -978,3 +988,112 @@ def calibration_ratio(builder, params, faces, patch_u, patch_v, quantile: float)
     sigma = np.abs(interpolate(c.sigma, c.u_fine, c.v_fine, corners.reshape(-1, 2)))
     planned = (1.0 + builder.offset * sigma.reshape(-1, 3).mean(axis=1)) * builder.eps
     return float(np.quantile(sag / planned, quantile))
+
+
+#: vertices also move within the tangent plane, by this share of the in-plane bulge of their
+#: row edges (:func:`in_plane_shift`; 0: along the normal only)
+IN_PLANE = 0.5
+
+
+def in_plane_shift(builder, uv, points, normals, offsets, collapsed) -> np.ndarray:
+    """Tangential vertex shifts (n, 3) that centre the in-plane error of the row edges.
+
+    uv : (n, 2) vertex parameters; points : (n, 3) their surface points; normals : (n, 3)
+    the normals the offsets are taken along (one per copy of a pole or seam point, as the
+    offsets); offsets : (rows + 1,) start of each row; collapsed : (rows,) bool.
+
+    The proof pairs each parameter triangle with its flat triangle (``phi = L o psi``), so
+    a row edge whose parameter line curves *within* the surface (a ring with geodesic
+    curvature ``kappa_g``: every ring of a flat disk, the top and bottom circles of a torus)
+    costs its in-plane bulge ``b = kappa_g h^2 / 8`` even where the surface is flat: psi
+    reparametrises along the edge, not across it. The normal offset cannot take it (it is
+    tangential), but the same trick works in the plane: moving both ends of the edge by
+    ``b / 2`` towards the bulge leaves ``b / 2`` at the ends and ``b / 2`` at the middle
+    instead of ``0`` and ``b``. Each vertex moves by :data:`IN_PLANE` times the mean
+    in-plane part of ``S(mid) - (P_i + P_i+1) / 2`` across its row edges (``S(mid)``: the
+    surface at the edge's parameter midpoint; the parts along the normals' mean and along
+    the edge are removed), projected on its tangent plane. Measured (torus, eps 0.02, the
+    512-triangle mesh before this): the strip next to the tube's top circle proved 0.91 eps
+    with a true two-sided error of 0.39 eps.
+
+    Vertices that must stay where another copy or patch expects them do not move: poles
+    (collapsed rows and row ends that are copies of one point), crease lines (the tangent
+    plane jumps) and, for multi-patch objects (``builder.pinned``), the patch boundary;
+    copies across a closed seam take the first copy's shift (identical positions: the
+    mesh stays watertight). Placement only: every piece is proven for the vertices it
+    ends up with (the theorem allows any vertices). Called by
+    :meth:`tessellator.adaptive._RowBuilder._offset` (two-sided rows only), after the
+    offsets: the vertex is ``S(x) + delta n + shift``. Its normal stays the exact normal at
+    x; the vertex is no longer on that normal line, so the normal at its closest surface
+    point differs by at most ``kappa_max 2 |V - S(x)| <= 2 kappa_max eps``. Cost: the
+    coarsening zips the same rows many times, so each row's shifts are kept on the builder
+    (with the shift a two-sided mesh takes 1.2-1.5x its time without, measured at load 3-4).
+    """
+    m = len(uv)
+    if IN_PLANE <= 0 or m == 0:
+        return np.zeros((m, 3))
+    ctx, s = builder.ctx, builder.s
+    # a row's shifts depend on the row alone: kept on the builder (the coarsening zips the
+    # same rows again and again)
+    cache = builder.__dict__.setdefault("_in_plane_rows", {})
+    ends = zip(offsets[:-1], offsets[1:], strict=True)
+    keys = [(float(uv[a, 0]), uv[a:b, 1].tobytes()) for a, b in ends]
+    todo = [r for r, k in enumerate(keys) if k not in cache]
+    if todo:
+        pick = np.concatenate([np.arange(offsets[r], offsets[r + 1]) for r in todo])
+        sizes = [offsets[r + 1] - offsets[r] for r in todo]
+        sub = np.concatenate([[0], np.cumsum(sizes)])
+        fresh = _row_shifts(builder, uv[pick], points[pick], normals[pick], sub)
+        for j, r in enumerate(todo):
+            cache[keys[r]] = fresh[sub[j] : sub[j + 1]]
+    shift = np.concatenate([cache[k] for k in keys])
+    keep = np.isin(uv[:, 0], ctx.creases_u) | np.isin(uv[:, 1], ctx.creases_v)
+    if builder.pinned:
+        (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+        keep |= (uv[:, 0] == u0) | (uv[:, 0] == u1) | (uv[:, 1] == v0) | (uv[:, 1] == v1)
+    keep |= np.repeat(collapsed, np.diff(offsets))
+    for ends in (offsets[:-1], offsets[1:] - 1):  # rows running into a pole
+        if len(ends) > 1 and np.ptp(points[ends], axis=0).max() <= 1e-12 * ctx.scale:
+            keep[ends] = True
+    shift[keep] = 0.0
+    if ctx.closed_v:
+        shift[offsets[1:] - 1] = shift[offsets[:-1]]
+    if (
+        ctx.closed_u
+        and len(offsets) > 2
+        and np.array_equal(uv[offsets[-2] :, 1], uv[: offsets[1], 1])
+    ):
+        shift[offsets[-2] :] = shift[: offsets[1]]
+    return shift
+
+
+def _row_shifts(builder, uv, points, normals, offsets) -> np.ndarray:
+    """:func:`in_plane_shift` of whole rows before the rules for copies, poles, creases and
+    boundaries (the same arguments; a row's shifts depend on that row alone)."""
+    m = len(uv)
+    ctx = builder.ctx
+    row = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+    e = np.nonzero(row[1:] == row[:-1])[0]  # row edges (e, e + 1)
+    mid = np.column_stack([uv[e, 0], 0.5 * (uv[e, 1] + uv[e + 1, 1])])
+    bulge = patch_points(builder.patches, mid) - 0.5 * (points[e] + points[e + 1])
+    axis = normals[e] + normals[e + 1]
+    axis /= np.maximum(np.linalg.norm(axis, axis=1), 1e-300)[:, None]
+    bulge -= np.einsum("ij,ij->i", bulge, axis)[:, None] * axis
+    # and the part along the edge: psi reparametrises along it (an uneven speed costs nothing)
+    chord = points[e + 1] - points[e]
+    chord -= np.einsum("ij,ij->i", chord, axis)[:, None] * axis
+    chord /= np.maximum(np.linalg.norm(chord, axis=1), 1e-300)[:, None]
+    bulge -= np.einsum("ij,ij->i", bulge, chord)[:, None] * chord
+    shift = np.zeros((m, 3))
+    count = np.zeros(m)
+    for end in (e, e + 1):
+        np.add.at(shift, end, bulge)
+        np.add.at(count, end, 1.0)
+    if ctx.closed_v:  # a row's first and last points are one point: both its end edges
+        first, last = offsets[:-1], offsets[1:] - 1
+        both = shift[first] + shift[last]
+        shift[first], shift[last] = both, both
+        count[first] = count[last] = count[first] + count[last]
+    shift *= IN_PLANE / np.maximum(count, 1.0)[:, None]
+    shift -= np.einsum("ij,ij->i", shift, normals)[:, None] * normals
+    return shift
