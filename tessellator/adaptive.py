@@ -53,6 +53,7 @@ vertex-welding tolerance) <= eps.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numba as nb
@@ -63,10 +64,12 @@ from tessellator import two_sided as _two_sided  # where a parameter shadows the
 from tessellator.basis import _basis_derivatives, _find_spans
 from tessellator.bezier_eval import patch_first_derivatives, patch_normals, patch_points
 from tessellator.certify import fan_bounds, triangle_bounds
+from tessellator.estimate import triangle_estimates
 from tessellator.evaluate import grid_derivatives
 from tessellator.knots import BezierPatches, bezier_patches, span_params
 from tessellator.surface import NurbsSurface
 
+_DEBUG = os.environ.get("FEWER_DEBUG")
 MAX_STRETCH = 3.0
 GRADATION = 0.4
 CORRECTION_MARGIN = 1.1
@@ -81,7 +84,17 @@ CALIBRATION_SAMPLE = 256  # triangles of the first placement whose proofs calibr
 #: a failing triangle whose split bound is estimated above this times eps is not split
 #: (certify.triangle_bounds' estimate_above: it fails either way; measured within 5 %)
 ESTIMATE_ABOVE = 1.15
+#: one-sided, no congruent spans: at most this many global rounds steered by estimates
+#: of the bounds (tessellator.estimate) before the first round of proofs; 0: proofs only
+ESTIMATE_ROUNDS = int(os.environ.get("F_ER", 5))
+ESTIMATE_SAMPLE = 64  # triangles of the first placement proven to calibrate the estimates
+ESTIMATE_QUANTILE = 0.9  # of the sample's proven bound / estimate ratios
+ESTIMATE_RATIO = 1.2  # bound / estimate when the sample has too few real bounds
 LOCAL_FRACTION = 0.05  # ... or earlier, once at most this share of the pieces fails
+ESTIMATE_FRACTION = float(os.environ.get("F_EF", 0.005))
+PROVEN_GLOBAL_ROUNDS = int(os.environ.get("F_PG", 1))
+PROVEN_LOCAL_FRACTION = float(os.environ.get("F_PL", 0.01))
+PROVEN_LOCAL_COUNT = int(os.environ.get("F_PC", 8))
 _SAMPLES_PER_SPAN = 16  # fine samples per knot span along a row (4x as many across rows)
 #: a sub-interval between forced values (other patches' boundary vertices) gets no
 #: point of its own unless its density integral exceeds 1 + this (forced values are
@@ -1163,8 +1176,19 @@ class _RowBuilder:
         """
         rounds = 0
         local = start is not None
+        global_until = GLOBAL_ROUNDS
+        local_fraction = LOCAL_FRACTION
+        local_count = 0
         u_lines, rows, collapsed = self.place() if start is None else start
         calibrate = CALIBRATE and not local
+        if calibrate and self._estimated():
+            rounds, (u_lines, rows, collapsed) = self._estimate_rounds(
+                u_lines, rows, collapsed, max_triangles
+            )
+            global_until = rounds + PROVEN_GLOBAL_ROUNDS
+            local_fraction = PROVEN_LOCAL_FRACTION
+            local_count = PROVEN_LOCAL_COUNT
+            calibrate = False
         if calibrate:
             rescaled, sample = self._calibrate(u_lines, rows, collapsed, max_triangles)
             if rescaled:
@@ -1180,6 +1204,8 @@ class _RowBuilder:
                 u_lines, rows, collapsed, max_triangles, cache
             )
             bad = bounds > self.eps
+            if _DEBUG:
+                print("proof round", rounds, len(faces), "bad", bad.sum(), "local", local)
             if not bad.any() or rounds >= MAX_ROUNDS:
                 return RowMesh(
                     params,
@@ -1195,7 +1221,12 @@ class _RowBuilder:
                 )
             rounds += 1
             along, row_of_edge, edge_v = _row_edges(u_lines, params, xyz, faces[bad], strip[bad])
-            local = local or rounds > GLOBAL_ROUNDS or bad.sum() <= LOCAL_FRACTION * len(faces)
+            local = (
+                local
+                or rounds > global_until
+                or bad.sum() <= local_fraction * len(faces)
+                or bad.sum() <= local_count
+            )
             if local:
                 u_lines, rows, collapsed = self._insert(
                     u_lines, rows, collapsed, along, strip[bad], row_of_edge, edge_v
@@ -1203,6 +1234,81 @@ class _RowBuilder:
             else:
                 self._correct(u_lines, params, faces[bad], strip[bad], bounds[bad], along)
                 u_lines, rows, collapsed = self.place()
+
+    def _estimated(self) -> bool:
+        """Whether the global rounds are steered by estimates (:meth:`_estimate_rounds`):
+        one-sided surfaces without congruent v-spans (those share most proofs anyway)."""
+        return ESTIMATE_ROUNDS > 0 and not self.two_sided and not self.turn
+
+    def _estimate_rounds(self, u_lines, rows, collapsed, max_triangles: int):
+        """Calibration and global rounds steered by estimates; returns ``(rounds, placement)``.
+
+        Every round zips the whole placement and *estimates* each triangle's bound
+        (:func:`tessellator.estimate.triangle_estimates` times ``ratio``, the
+        :data:`ESTIMATE_QUANTILE` of proven bound / estimate over a strided sample of
+        :data:`ESTIMATE_SAMPLE` triangles of the first placement): the first round
+        rescales the size field by the median predicted-to-intended sag (as
+        :meth:`_calibrate` by proofs), later ones raise the density where the
+        prediction exceeds eps (:meth:`_correct`), until at most
+        :data:`LOCAL_FRACTION` is predicted to fail or after :data:`ESTIMATE_ROUNDS`.
+        Fan cells (poles) are proven, not estimated (few, and no estimate for them).
+        Nothing here is returned as a bound: the caller proves the final placement.
+        """
+        params, xyz, faces, pu, pv, strip, fan = self._zipped(
+            u_lines, rows, collapsed, max_triangles
+        )
+        tri = np.nonzero(~fan)[0]
+        if tri.size == 0:
+            return 0, (u_lines, rows, collapsed)
+        pick = tri[np.linspace(0, tri.size - 1, min(tri.size, ESTIMATE_SAMPLE)).astype(int)]
+        proven = self.prove(
+            params, xyz, faces[pick], pu[pick], pv[pick], strip[pick], fan[pick], u_lines, collapsed
+        )
+        est = triangle_estimates(
+            self.patches, pu[tri], pv[tri], params[faces[tri]], xyz[faces[tri]]
+        )
+        sample_est = triangle_estimates(
+            self.patches, pu[pick], pv[pick], params[faces[pick]], xyz[faces[pick]]
+        )
+        real = (proven <= ESTIMATE_ABOVE * self.eps) & (sample_est > 0) & np.isfinite(proven)
+        ratio = ESTIMATE_RATIO
+        if real.sum() >= 8:
+            ratio = float(np.quantile(proven[real] / sample_est[real], ESTIMATE_QUANTILE))
+        self.estimate_ratio = ratio
+        sag = float(np.quantile(est * ratio / self.eps, CALIBRATION_QUANTILE))
+        if sag > 1.0:
+            self.radius /= math.sqrt(sag) * CALIBRATION_MARGIN
+        elif not sag > 0.0:
+            return 0, (u_lines, rows, collapsed)
+        else:
+            self.radius /= math.sqrt(sag * CALIBRATION_MARGIN)
+        rounds = 1
+        u_lines, rows, collapsed = self.place()
+        while rounds <= ESTIMATE_ROUNDS:
+            params, xyz, faces, pu, pv, strip, fan = self._zipped(
+                u_lines, rows, collapsed, max_triangles
+            )
+            predicted = np.zeros(len(faces))
+            tri = ~fan
+            predicted[tri] = ratio * triangle_estimates(
+                self.patches, pu[tri], pv[tri], params[faces[tri]], xyz[faces[tri]]
+            )
+            bad = predicted > self.eps
+            if _DEBUG:
+                print("est round", rounds, len(faces), "pred bad", bad.sum(), "ratio", ratio)
+            if bad.sum() <= ESTIMATE_FRACTION * len(faces):
+                break
+            rounds += 1
+            along, _, _ = _row_edges(u_lines, params, xyz, faces[bad], strip[bad])
+            self._correct(u_lines, params, faces[bad], strip[bad], predicted[bad], along)
+            u_lines, rows, collapsed = self.place()
+        return rounds, (u_lines, rows, collapsed)
+
+    def _zipped(self, u_lines, rows, collapsed, max_triangles: int):
+        """:meth:`zip_rows` after the budget check (before the zipper allocates anything)."""
+        if predicted_triangles(rows) > max_triangles:
+            raise OverBudget(predicted_triangles(rows))
+        return self.zip_rows(u_lines, rows, collapsed)
 
     def _calibrate(self, u_lines, rows, collapsed, max_triangles: int) -> tuple[bool, tuple | None]:
         """Rescale the size field once by the first placement's error.

@@ -19,9 +19,12 @@ accepting a triangle (:mod:`tessellator.adaptive`).
 
 from __future__ import annotations
 
+import math
+
+import numba as nb
 import numpy as np
 
-from tessellator.bezier_eval import patch_points
+from tessellator.bezier_eval import _bernstein
 from tessellator.knots import BezierPatches
 
 #: barycentric sample points (s, 3): the three edge midpoints first (they also give t)
@@ -36,39 +39,89 @@ SAMPLE_BARY = np.array(
         [1 / 6, 1 / 6, 2 / 3],
     ]
 )
-_EDGES = ((0, 1), (1, 2), (2, 0))
 
 
 def triangle_estimates(
-    patches: BezierPatches, params: np.ndarray, corners: np.ndarray
+    patches: BezierPatches,
+    patch_u: np.ndarray,
+    patch_v: np.ndarray,
+    params: np.ndarray,
+    corners: np.ndarray,
 ) -> np.ndarray:
     """(T,) estimated ``sup |S - M|`` of each triangle (module docstring; not a bound).
 
     Parameters
     ----------
     patches : the surface's Bezier patches
+    patch_u, patch_v : (T,) int, the patch that contains each triangle
     params : (T, 3, 2) float, parameter corners (u, v) of each triangle
     corners : (T, 3, 3) float, the flat triangle's vertices
     """
-    t_count = params.shape[0]
-    if t_count == 0:
-        return np.empty(0)
-    uv = np.einsum("sc,tcd->std", SAMPLE_BARY, params)  # (s, T, 2)
-    surf = patch_points(patches, uv.reshape(-1, 2)).reshape(len(SAMPLE_BARY), t_count, 3)
-    # each edge's t: S at the edge's midpoint projected onto its chord, clamped (as certify)
-    t = np.empty((3, t_count))
-    for e, (k, l) in enumerate(_EDGES):
-        chord = corners[:, l] - corners[:, k]
-        along = np.einsum("tj,tj->t", surf[e] - corners[:, k], chord)
-        t[e] = np.clip(along / np.maximum(np.einsum("tj,tj->t", chord, chord), 1e-300), 0.25, 0.75)
-    b0, b1, b2 = (SAMPLE_BARY[:, i, None] for i in range(3))  # (s, 1) each
-    t01, t12, t20 = t
-    g0 = b0 * (2 * b0 - 1) + 4 * b0 * b1 * (1 - t01) + 4 * b2 * b0 * t20
-    g1 = b1 * (2 * b1 - 1) + 4 * b0 * b1 * t01 + 4 * b1 * b2 * (1 - t12)
-    g2 = b2 * (2 * b2 - 1) + 4 * b1 * b2 * t12 + 4 * b2 * b0 * (1 - t20)
-    mapped = (
-        g0[..., None] * corners[None, :, 0]
-        + g1[..., None] * corners[None, :, 1]
-        + g2[..., None] * corners[None, :, 2]
+    return _estimates(
+        np.ascontiguousarray(patches.nets),
+        np.ascontiguousarray(patches.u_intervals),
+        np.ascontiguousarray(patches.v_intervals),
+        np.ascontiguousarray(patch_u, np.int64),
+        np.ascontiguousarray(patch_v, np.int64),
+        np.ascontiguousarray(params, np.float64),
+        np.ascontiguousarray(corners, np.float64),
+        SAMPLE_BARY,
     )
-    return np.sqrt(((surf - mapped) ** 2).sum(axis=2)).max(axis=0)
+
+
+@nb.njit(cache=True, nogil=True)
+def _estimates(nets, u_int, v_int, patch_u, patch_v, params, corners, bary):  # pragma: no cover
+    """:func:`triangle_estimates` in one pass: per triangle, S at the sample points (the
+    first three: edge midpoints), each edge's clamped t, then ``max |S - M|``."""
+    p = nets.shape[2] - 1
+    q = nets.shape[3] - 1
+    m = params.shape[0]
+    n_s = bary.shape[0]
+    bu = np.empty(p + 1)
+    bv = np.empty(q + 1)
+    surf = np.empty((n_s, 3))
+    t = np.empty(3)
+    out = np.empty(m)
+    for f in range(m):
+        iu, iv = patch_u[f], patch_v[f]
+        u0, hu = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
+        v0, hv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
+        for s in range(n_s):
+            u = bary[s, 0] * params[f, 0, 0] + bary[s, 1] * params[f, 1, 0]
+            u += bary[s, 2] * params[f, 2, 0]
+            v = bary[s, 0] * params[f, 0, 1] + bary[s, 1] * params[f, 1, 1]
+            v += bary[s, 2] * params[f, 2, 1]
+            _bernstein(p, min(1.0, max(0.0, (u - u0) / hu)), bu)
+            _bernstein(q, min(1.0, max(0.0, (v - v0) / hv)), bv)
+            a0 = a1 = a2 = a3 = 0.0
+            for i in range(p + 1):
+                for j in range(q + 1):
+                    c = bu[i] * bv[j]
+                    a0 += c * nets[iu, iv, i, j, 0]
+                    a1 += c * nets[iu, iv, i, j, 1]
+                    a2 += c * nets[iu, iv, i, j, 2]
+                    a3 += c * nets[iu, iv, i, j, 3]
+            surf[s, 0], surf[s, 1], surf[s, 2] = a0 / a3, a1 / a3, a2 / a3
+        for e in range(3):  # edges (0, 1), (1, 2), (2, 0)
+            k, l = e, (e + 1) % 3
+            along = 0.0
+            length2 = 0.0
+            for d in range(3):
+                chord = corners[f, l, d] - corners[f, k, d]
+                along += (surf[e, d] - corners[f, k, d]) * chord
+                length2 += chord * chord
+            t[e] = min(0.75, max(0.25, along / max(length2, 1e-300)))
+        best = 0.0
+        for s in range(n_s):
+            b0, b1, b2 = bary[s, 0], bary[s, 1], bary[s, 2]
+            g0 = b0 * (2 * b0 - 1) + 4 * b0 * b1 * (1 - t[0]) + 4 * b2 * b0 * t[2]
+            g1 = b1 * (2 * b1 - 1) + 4 * b0 * b1 * t[0] + 4 * b1 * b2 * (1 - t[1])
+            g2 = b2 * (2 * b2 - 1) + 4 * b1 * b2 * t[1] + 4 * b2 * b0 * (1 - t[2])
+            dist2 = 0.0
+            for d in range(3):
+                r = surf[s, d] - (g0 * corners[f, 0, d] + g1 * corners[f, 1, d])
+                r -= g2 * corners[f, 2, d]
+                dist2 += r * r
+            best = max(best, dist2)
+        out[f] = math.sqrt(best)
+    return out

@@ -39,6 +39,9 @@ def _counting(monkeypatch) -> list[int]:
 
 @pytest.mark.parametrize(("shape", "eps"), [("rational53", 0.01), ("rational53", 0.002)])
 def test_calibration_sample_keeps_its_proofs(shape, eps, monkeypatch):
+    # the calibration by proofs (two-sided and congruent-span builds; one-sided free-form
+    # builds calibrate by estimates, tests/test_adaptive_rounds.py)
+    monkeypatch.setattr(adaptive, "ESTIMATE_ROUNDS", 0)
     counts = _counting(monkeypatch)
     kept = []
     real_calibrate = adaptive._RowBuilder._calibrate
@@ -268,6 +271,7 @@ def test_congruent_pieces_share_proofs_that_fresh_proofs_confirm(shape, eps, mon
     assert np.all(fresh <= eps)
     assert np.all(mesh.bounds <= eps)
     monkeypatch.setattr(adaptive, "quarter_turn", lambda *args: 0)
+    monkeypatch.setattr(adaptive, "ESTIMATE_ROUNDS", 0)  # the same rounds, only unshared
     counts.clear()
     plain = adaptive._RowBuilder(adaptive.surface_context(STUDY_SHAPES[shape]()), eps, 1.1)
     unshared = plain.build(10**6)
