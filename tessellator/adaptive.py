@@ -53,7 +53,6 @@ vertex-welding tolerance) <= eps.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
 import numba as nb
@@ -69,7 +68,6 @@ from tessellator.evaluate import grid_derivatives
 from tessellator.knots import BezierPatches, bezier_patches, span_params
 from tessellator.surface import NurbsSurface
 
-_DEBUG = os.environ.get("FEWER_DEBUG")
 MAX_STRETCH = 3.0
 GRADATION = 0.4
 CORRECTION_MARGIN = 1.1
@@ -84,17 +82,25 @@ CALIBRATION_SAMPLE = 256  # triangles of the first placement whose proofs calibr
 #: a failing triangle whose split bound is estimated above this times eps is not split
 #: (certify.triangle_bounds' estimate_above: it fails either way; measured within 5 %)
 ESTIMATE_ABOVE = 1.15
-#: one-sided, no congruent spans: at most this many global rounds steered by estimates
-#: of the bounds (tessellator.estimate) before the first round of proofs; 0: proofs only
-ESTIMATE_ROUNDS = int(os.environ.get("F_ER", 5))
-ESTIMATE_SAMPLE = 64  # triangles of the first placement proven to calibrate the estimates
-ESTIMATE_QUANTILE = 0.9  # of the sample's proven bound / estimate ratios
-ESTIMATE_RATIO = 1.2  # bound / estimate when the sample has too few real bounds
 LOCAL_FRACTION = 0.05  # ... or earlier, once at most this share of the pieces fails
-ESTIMATE_FRACTION = float(os.environ.get("F_EF", 0.005))
-PROVEN_GLOBAL_ROUNDS = int(os.environ.get("F_PG", 1))
-PROVEN_LOCAL_FRACTION = float(os.environ.get("F_PL", 0.01))
-PROVEN_LOCAL_COUNT = int(os.environ.get("F_PC", 8))
+#: one-sided, no congruent v-spans: the calibration and up to this many global rounds
+#: are steered by *estimates* of the bounds (tessellator.estimate), and only the
+#: placement they converge to is proven (_RowBuilder._estimate_rounds); 0: by proofs
+ESTIMATE_ROUNDS = 10
+#: predicted bound = this times the estimate. A piece passes when its bound, split into
+#: four where the whole one exceeds eps (certify's split_above), is <= eps: the split
+#: bound / estimate measured 1.001-1.04 (10th-90th percentile; 1.14-1.17 unsplit, the
+#: Bernstein hull gap) on final bicubic, unclamped, rational53 and patches32 meshes;
+#: 1.00-1.04 swept: 1.02 the fewest triangles
+ESTIMATE_RATIO = 1.02
+ESTIMATE_FRACTION = 0.003  # estimate rounds stop once at most this share is predicted to fail
+#: after the estimate rounds: at most this many global rounds by proofs (the first proofs
+#: fail rarely: each global round proves almost every piece again), and local insertion
+#: (_insert) from the first round on once at most PROVEN_LOCAL_FRACTION or
+#: PROVEN_LOCAL_COUNT pieces fail
+PROVEN_GLOBAL_ROUNDS = 1
+PROVEN_LOCAL_FRACTION = 0.03
+PROVEN_LOCAL_COUNT = 8
 _SAMPLES_PER_SPAN = 16  # fine samples per knot span along a row (4x as many across rows)
 #: a sub-interval between forced values (other patches' boundary vertices) gets no
 #: point of its own unless its density integral exceeds 1 + this (forced values are
@@ -1185,10 +1191,9 @@ class _RowBuilder:
             rounds, (u_lines, rows, collapsed) = self._estimate_rounds(
                 u_lines, rows, collapsed, max_triangles
             )
-            global_until = rounds + PROVEN_GLOBAL_ROUNDS
-            local_fraction = PROVEN_LOCAL_FRACTION
-            local_count = PROVEN_LOCAL_COUNT
             calibrate = False
+            global_until = rounds + PROVEN_GLOBAL_ROUNDS
+            local_fraction, local_count = PROVEN_LOCAL_FRACTION, PROVEN_LOCAL_COUNT
         if calibrate:
             rescaled, sample = self._calibrate(u_lines, rows, collapsed, max_triangles)
             if rescaled:
@@ -1204,8 +1209,6 @@ class _RowBuilder:
                 u_lines, rows, collapsed, max_triangles, cache
             )
             bad = bounds > self.eps
-            if _DEBUG:
-                print("proof round", rounds, len(faces), "bad", bad.sum(), "local", local)
             if not bad.any() or rounds >= MAX_ROUNDS:
                 return RowMesh(
                     params,
@@ -1243,66 +1246,46 @@ class _RowBuilder:
     def _estimate_rounds(self, u_lines, rows, collapsed, max_triangles: int):
         """Calibration and global rounds steered by estimates; returns ``(rounds, placement)``.
 
-        Every round zips the whole placement and *estimates* each triangle's bound
-        (:func:`tessellator.estimate.triangle_estimates` times ``ratio``, the
-        :data:`ESTIMATE_QUANTILE` of proven bound / estimate over a strided sample of
-        :data:`ESTIMATE_SAMPLE` triangles of the first placement): the first round
-        rescales the size field by the median predicted-to-intended sag (as
-        :meth:`_calibrate` by proofs), later ones raise the density where the
-        prediction exceeds eps (:meth:`_correct`), until at most
-        :data:`LOCAL_FRACTION` is predicted to fail or after :data:`ESTIMATE_ROUNDS`.
-        Fan cells (poles) are proven, not estimated (few, and no estimate for them).
-        Nothing here is returned as a bound: the caller proves the final placement.
+        Every round zips the whole placement and *predicts* each triangle's bound:
+        :data:`ESTIMATE_RATIO` times its estimate
+        (:func:`tessellator.estimate.triangle_estimates`, ~0.4 us against 3-6 us for a
+        proof). The first placement rescales the size field by the median predicted
+        to intended sag (as :meth:`_calibrate` does by proofs: only when that is above
+        1); then every round raises the density where the prediction exceeds eps
+        (:meth:`_correct`, as the proof rounds do) and places all rows again, until at
+        most :data:`ESTIMATE_FRACTION` is predicted to fail or after
+        :data:`ESTIMATE_ROUNDS`. Fan cells (poles) get no estimate (the proof rounds
+        refine them).
+
+        Nothing here is a bound: the caller proves the returned placement piece by
+        piece (:meth:`_round`) and refines what fails as without estimates.
         """
-        params, xyz, faces, pu, pv, strip, fan = self._zipped(
-            u_lines, rows, collapsed, max_triangles
-        )
-        tri = np.nonzero(~fan)[0]
-        if tri.size == 0:
-            return 0, (u_lines, rows, collapsed)
-        pick = tri[np.linspace(0, tri.size - 1, min(tri.size, ESTIMATE_SAMPLE)).astype(int)]
-        proven = self.prove(
-            params, xyz, faces[pick], pu[pick], pv[pick], strip[pick], fan[pick], u_lines, collapsed
-        )
-        est = triangle_estimates(
-            self.patches, pu[tri], pv[tri], params[faces[tri]], xyz[faces[tri]]
-        )
-        sample_est = triangle_estimates(
-            self.patches, pu[pick], pv[pick], params[faces[pick]], xyz[faces[pick]]
-        )
-        real = (proven <= ESTIMATE_ABOVE * self.eps) & (sample_est > 0) & np.isfinite(proven)
-        ratio = ESTIMATE_RATIO
-        if real.sum() >= 8:
-            ratio = float(np.quantile(proven[real] / sample_est[real], ESTIMATE_QUANTILE))
-        self.estimate_ratio = ratio
-        sag = float(np.quantile(est * ratio / self.eps, CALIBRATION_QUANTILE))
-        if sag > 1.0:
-            self.radius /= math.sqrt(sag) * CALIBRATION_MARGIN
-        elif not sag > 0.0:
-            return 0, (u_lines, rows, collapsed)
-        else:
-            self.radius /= math.sqrt(sag * CALIBRATION_MARGIN)
-        rounds = 1
-        u_lines, rows, collapsed = self.place()
-        while rounds <= ESTIMATE_ROUNDS:
+        rounds = 0
+        while True:
             params, xyz, faces, pu, pv, strip, fan = self._zipped(
                 u_lines, rows, collapsed, max_triangles
             )
-            predicted = np.zeros(len(faces))
-            tri = ~fan
-            predicted[tri] = ratio * triangle_estimates(
+            tri = np.nonzero(~fan)[0]
+            if tri.size == 0:
+                return rounds, (u_lines, rows, collapsed)
+            predicted = ESTIMATE_RATIO * triangle_estimates(
                 self.patches, pu[tri], pv[tri], params[faces[tri]], xyz[faces[tri]]
             )
+            if rounds == 0:
+                rounds = 1
+                sag = float(np.quantile(predicted / self.eps, CALIBRATION_QUANTILE))
+                if sag > 1.0:  # else (finer than needed) keep the size field, as _calibrate
+                    self.radius /= math.sqrt(sag) * CALIBRATION_MARGIN
+                    u_lines, rows, collapsed = self.place()
+                    continue
             bad = predicted > self.eps
-            if _DEBUG:
-                print("est round", rounds, len(faces), "pred bad", bad.sum(), "ratio", ratio)
-            if bad.sum() <= ESTIMATE_FRACTION * len(faces):
-                break
+            if bad.sum() <= ESTIMATE_FRACTION * len(faces) or rounds > ESTIMATE_ROUNDS:
+                return rounds, (u_lines, rows, collapsed)
             rounds += 1
-            along, _, _ = _row_edges(u_lines, params, xyz, faces[bad], strip[bad])
-            self._correct(u_lines, params, faces[bad], strip[bad], predicted[bad], along)
+            f = tri[bad]
+            along, _, _ = _row_edges(u_lines, params, xyz, faces[f], strip[f])
+            self._correct(u_lines, params, faces[f], strip[f], predicted[bad], along)
             u_lines, rows, collapsed = self.place()
-        return rounds, (u_lines, rows, collapsed)
 
     def _zipped(self, u_lines, rows, collapsed, max_triangles: int):
         """:meth:`zip_rows` after the budget check (before the zipper allocates anything)."""
