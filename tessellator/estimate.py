@@ -9,12 +9,17 @@ projection of S at the edge's parameter midpoint onto the chord, clamped to
 surface's *normal* distance from the flat triangle underestimates ``|S - M|`` by up
 to 4x where the parametrisation is uneven (the tangential offset counts in the
 bound). So the estimate is ``max |S(x) - M(x)|`` over the sample points
-:data:`SAMPLE_BARY` (edge midpoints, the centroid and the three points halfway
-between it and the corners), the same M as the kernel's.
+:data:`SAMPLE_BARY` (the edge midpoints and the centroid), the same M as the
+kernel's. On the final meshes of bicubic, unclamped and rational53 the bound split
+in four (what a triangle near eps gets: certify's ``split_above``) is 1.001-1.05
+times the estimate (10th-90th percentile; three more interior points, halfway
+between centroid and corners, changed no percentile by more than 0.03 and cost
+75 % more).
 
-No guarantee: the estimate can be below or above the bound; callers calibrate
-the ratio bound / estimate on proven triangles and only ever *prove* before
-accepting a triangle (:mod:`tessellator.adaptive`).
+Guarantee: the estimate is a *lower* bound of certify's bound of the same triangle
+(that bound covers ``|S - M|`` everywhere on the triangle, the estimate samples it;
+up to rounding), never an upper bound: :mod:`tessellator.adaptive` uses it only to
+steer placement (times ``ESTIMATE_RATIO``) and proves every triangle it returns.
 """
 
 from __future__ import annotations
@@ -34,9 +39,6 @@ SAMPLE_BARY = np.array(
         [0.0, 0.5, 0.5],
         [0.5, 0.0, 0.5],
         [1 / 3, 1 / 3, 1 / 3],
-        [2 / 3, 1 / 6, 1 / 6],
-        [1 / 6, 2 / 3, 1 / 6],
-        [1 / 6, 1 / 6, 2 / 3],
     ]
 )
 
