@@ -29,7 +29,10 @@ Method ("adaptive rows")
    the target size is divided by ``1.1 sqrt(r)`` over that piece's parameter
    box (along the row if its row edge is its long side, else across the strip;
    the bound shrinks as h^2), every row is placed again, zipped and re-proven
-   (pieces that did not change keep their proof) until no piece fails.
+   (pieces that did not change keep their proof) until no piece fails. One-sided
+   surfaces without congruent spans run these rounds on *estimates* of the bounds
+   first (:mod:`tessellator.estimate`, ``_RowBuilder._estimate_rounds``) and prove
+   only the placement they settle on; the returned bounds are proofs either way.
 5. **Candidates.** Rows along v and, on the transposed surface, rows along u are
    both built; the certified mesh with fewer triangles is kept.
 
