@@ -29,7 +29,10 @@ Method ("adaptive rows")
    the target size is divided by ``1.1 sqrt(r)`` over that piece's parameter
    box (along the row if its row edge is its long side, else across the strip;
    the bound shrinks as h^2), every row is placed again, zipped and re-proven
-   (pieces that did not change keep their proof) until no piece fails.
+   (pieces that did not change keep their proof) until no piece fails. One-sided
+   surfaces without congruent spans run these rounds on *estimates* of the bounds
+   first (:mod:`tessellator.estimate`, ``_RowBuilder._estimate_rounds``) and prove
+   only the placement they settle on; the returned bounds are proofs either way.
 5. **Candidates.** Rows along v and, on the transposed surface, rows along u are
    both built; the certified mesh with fewer triangles is kept.
 
@@ -63,6 +66,7 @@ from tessellator import two_sided as _two_sided  # where a parameter shadows the
 from tessellator.basis import _basis_derivatives, _find_spans
 from tessellator.bezier_eval import patch_first_derivatives, patch_normals, patch_points
 from tessellator.certify import fan_bounds, triangle_bounds
+from tessellator.estimate import triangle_estimates
 from tessellator.evaluate import grid_derivatives
 from tessellator.knots import BezierPatches, bezier_patches, span_params
 from tessellator.surface import NurbsSurface
@@ -82,6 +86,24 @@ CALIBRATION_SAMPLE = 256  # triangles of the first placement whose proofs calibr
 #: (certify.triangle_bounds' estimate_above: it fails either way; measured within 5 %)
 ESTIMATE_ABOVE = 1.15
 LOCAL_FRACTION = 0.05  # ... or earlier, once at most this share of the pieces fails
+#: one-sided, no congruent v-spans: the calibration and up to this many global rounds
+#: are steered by *estimates* of the bounds (tessellator.estimate), and only the
+#: placement they converge to is proven (_RowBuilder._estimate_rounds); 0: by proofs
+ESTIMATE_ROUNDS = 10
+#: predicted bound = this times the estimate. A piece passes when its bound, split into
+#: four where the whole one exceeds eps (certify's split_above), is <= eps: the split
+#: bound / estimate measured 1.001-1.04 (10th-90th percentile; 1.14-1.17 unsplit, the
+#: Bernstein hull gap) on final bicubic, unclamped, rational53 and patches32 meshes;
+#: 1.00-1.04 swept: 1.02 the fewest triangles
+ESTIMATE_RATIO = 1.02
+ESTIMATE_FRACTION = 0.003  # estimate rounds stop once at most this share is predicted to fail
+#: after the estimate rounds: at most this many global rounds by proofs (the first proofs
+#: fail rarely: each global round proves almost every piece again), and local insertion
+#: (_insert) from the first round on once at most PROVEN_LOCAL_FRACTION or
+#: PROVEN_LOCAL_COUNT pieces fail
+PROVEN_GLOBAL_ROUNDS = 1
+PROVEN_LOCAL_FRACTION = 0.03
+PROVEN_LOCAL_COUNT = 8
 _SAMPLES_PER_SPAN = 16  # fine samples per knot span along a row (4x as many across rows)
 #: a sub-interval between forced values (other patches' boundary vertices) gets no
 #: point of its own unless its density integral exceeds 1 + this (forced values are
@@ -1165,8 +1187,18 @@ class _RowBuilder:
         """
         rounds = 0
         local = start is not None
+        global_until = GLOBAL_ROUNDS
+        local_fraction = LOCAL_FRACTION
+        local_count = 0
         u_lines, rows, collapsed = self.place() if start is None else start
         calibrate = CALIBRATE and not local
+        if calibrate and self._estimated():
+            rounds, (u_lines, rows, collapsed) = self._estimate_rounds(
+                u_lines, rows, collapsed, max_triangles
+            )
+            calibrate = False
+            global_until = rounds + PROVEN_GLOBAL_ROUNDS
+            local_fraction, local_count = PROVEN_LOCAL_FRACTION, PROVEN_LOCAL_COUNT
         if calibrate:
             rescaled, sample = self._calibrate(u_lines, rows, collapsed, max_triangles)
             if rescaled:
@@ -1197,7 +1229,12 @@ class _RowBuilder:
                 )
             rounds += 1
             along, row_of_edge, edge_v = _row_edges(u_lines, params, xyz, faces[bad], strip[bad])
-            local = local or rounds > GLOBAL_ROUNDS or bad.sum() <= LOCAL_FRACTION * len(faces)
+            local = (
+                local
+                or rounds > global_until
+                or bad.sum() <= local_fraction * len(faces)
+                or bad.sum() <= local_count
+            )
             if local:
                 u_lines, rows, collapsed = self._insert(
                     u_lines, rows, collapsed, along, strip[bad], row_of_edge, edge_v
@@ -1205,6 +1242,61 @@ class _RowBuilder:
             else:
                 self._correct(u_lines, params, faces[bad], strip[bad], bounds[bad], along)
                 u_lines, rows, collapsed = self.place()
+
+    def _estimated(self) -> bool:
+        """Whether the global rounds are steered by estimates (:meth:`_estimate_rounds`):
+        one-sided surfaces without congruent v-spans (those share most proofs anyway)."""
+        return ESTIMATE_ROUNDS > 0 and not self.two_sided and not self.turn
+
+    def _estimate_rounds(self, u_lines, rows, collapsed, max_triangles: int):
+        """Calibration and global rounds steered by estimates; returns ``(rounds, placement)``.
+
+        Every round zips the whole placement and *predicts* each triangle's bound:
+        :data:`ESTIMATE_RATIO` times its estimate
+        (:func:`tessellator.estimate.triangle_estimates`, ~0.4 us against 3-6 us for a
+        proof). The first placement rescales the size field by the median predicted
+        to intended sag (as :meth:`_calibrate` does by proofs: only when that is above
+        1); then every round raises the density where the prediction exceeds eps
+        (:meth:`_correct`, as the proof rounds do) and places all rows again, until at
+        most :data:`ESTIMATE_FRACTION` is predicted to fail or after
+        :data:`ESTIMATE_ROUNDS`. Fan cells (poles) get no estimate (the proof rounds
+        refine them).
+
+        Nothing here is a bound: the caller proves the returned placement piece by
+        piece (:meth:`_round`) and refines what fails as without estimates.
+        """
+        rounds = 0
+        while True:
+            params, xyz, faces, pu, pv, strip, fan = self._zipped(
+                u_lines, rows, collapsed, max_triangles
+            )
+            tri = np.nonzero(~fan)[0]
+            if tri.size == 0:
+                return rounds, (u_lines, rows, collapsed)
+            predicted = ESTIMATE_RATIO * triangle_estimates(
+                self.patches, pu[tri], pv[tri], params[faces[tri]], xyz[faces[tri]]
+            )
+            if rounds == 0:
+                rounds = 1
+                sag = float(np.quantile(predicted / self.eps, CALIBRATION_QUANTILE))
+                if sag > 1.0:  # else (finer than needed) keep the size field, as _calibrate
+                    self.radius /= math.sqrt(sag) * CALIBRATION_MARGIN
+                    u_lines, rows, collapsed = self.place()
+                    continue
+            bad = predicted > self.eps
+            if bad.sum() <= ESTIMATE_FRACTION * len(faces) or rounds > ESTIMATE_ROUNDS:
+                return rounds, (u_lines, rows, collapsed)
+            rounds += 1
+            f = tri[bad]
+            along, _, _ = _row_edges(u_lines, params, xyz, faces[f], strip[f])
+            self._correct(u_lines, params, faces[f], strip[f], predicted[bad], along)
+            u_lines, rows, collapsed = self.place()
+
+    def _zipped(self, u_lines, rows, collapsed, max_triangles: int):
+        """:meth:`zip_rows` after the budget check (before the zipper allocates anything)."""
+        if predicted_triangles(rows) > max_triangles:
+            raise OverBudget(predicted_triangles(rows))
+        return self.zip_rows(u_lines, rows, collapsed)
 
     def _calibrate(self, u_lines, rows, collapsed, max_triangles: int) -> tuple[bool, tuple | None]:
         """Rescale the size field once by the first placement's error.

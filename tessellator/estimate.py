@@ -1,0 +1,129 @@
+"""Cheap *estimate* of each triangle's certified bound (not a bound; it only steers placement).
+
+:func:`tessellator.certify.triangle_bounds` bounds ``|S - M|`` over a parameter
+triangle, M the quadratic edge reparametrisation of the flat triangle (certify's
+module docstring: ``M(x) = sum_i g_i(b(x)) c_i`` with each edge's ``t_kl`` the
+projection of S at the edge's parameter midpoint onto the chord, clamped to
+``[1/4, 3/4]``). Its bound exceeds ``sup |S - M|`` only by the Bernstein hull gap
+(measured 1.01-1.4x, median 1.14, on the free-form shapes' placements), whereas the
+surface's *normal* distance from the flat triangle underestimates ``|S - M|`` by up
+to 4x where the parametrisation is uneven (the tangential offset counts in the
+bound). So the estimate is ``max |S(x) - M(x)|`` over the sample points
+:data:`SAMPLE_BARY` (the edge midpoints and the centroid), the same M as the
+kernel's. On the final meshes of bicubic, unclamped and rational53 the bound split
+in four (what a triangle near eps gets: certify's ``split_above``) is 1.001-1.05
+times the estimate (10th-90th percentile; three more interior points, halfway
+between centroid and corners, changed no percentile by more than 0.03 and cost
+75 % more).
+
+Guarantee: the estimate is a *lower* bound of certify's bound of the same triangle
+(that bound covers ``|S - M|`` everywhere on the triangle, the estimate samples it;
+up to rounding), never an upper bound: :mod:`tessellator.adaptive` uses it only to
+steer placement (times ``ESTIMATE_RATIO``) and proves every triangle it returns.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from tessellator.bezier_eval import _bernstein
+from tessellator.knots import BezierPatches
+
+#: barycentric sample points (s, 3): the three edge midpoints first (they also give t)
+SAMPLE_BARY = np.array(
+    [
+        [0.5, 0.5, 0.0],
+        [0.0, 0.5, 0.5],
+        [0.5, 0.0, 0.5],
+        [1 / 3, 1 / 3, 1 / 3],
+    ]
+)
+
+
+def triangle_estimates(
+    patches: BezierPatches,
+    patch_u: np.ndarray,
+    patch_v: np.ndarray,
+    params: np.ndarray,
+    corners: np.ndarray,
+) -> np.ndarray:
+    """(T,) estimated ``sup |S - M|`` of each triangle (module docstring; not a bound).
+
+    Parameters
+    ----------
+    patches : the surface's Bezier patches
+    patch_u, patch_v : (T,) int, the patch that contains each triangle
+    params : (T, 3, 2) float, parameter corners (u, v) of each triangle
+    corners : (T, 3, 3) float, the flat triangle's vertices
+    """
+    return _estimates(
+        np.ascontiguousarray(patches.nets),
+        np.ascontiguousarray(patches.u_intervals),
+        np.ascontiguousarray(patches.v_intervals),
+        np.ascontiguousarray(patch_u, np.int64),
+        np.ascontiguousarray(patch_v, np.int64),
+        np.ascontiguousarray(params, np.float64),
+        np.ascontiguousarray(corners, np.float64),
+        SAMPLE_BARY,
+    )
+
+
+@nb.njit(cache=True, nogil=True)
+def _estimates(nets, u_int, v_int, patch_u, patch_v, params, corners, bary):  # pragma: no cover
+    """:func:`triangle_estimates` in one pass: per triangle, S at the sample points (the
+    first three: edge midpoints), each edge's clamped t, then ``max |S - M|``."""
+    p = nets.shape[2] - 1
+    q = nets.shape[3] - 1
+    m = params.shape[0]
+    n_s = bary.shape[0]
+    bu = np.empty(p + 1)
+    bv = np.empty(q + 1)
+    surf = np.empty((n_s, 3))
+    t = np.empty(3)
+    out = np.empty(m)
+    for f in range(m):
+        iu, iv = patch_u[f], patch_v[f]
+        u0, hu = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
+        v0, hv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
+        for s in range(n_s):
+            u = bary[s, 0] * params[f, 0, 0] + bary[s, 1] * params[f, 1, 0]
+            u += bary[s, 2] * params[f, 2, 0]
+            v = bary[s, 0] * params[f, 0, 1] + bary[s, 1] * params[f, 1, 1]
+            v += bary[s, 2] * params[f, 2, 1]
+            _bernstein(p, min(1.0, max(0.0, (u - u0) / hu)), bu)
+            _bernstein(q, min(1.0, max(0.0, (v - v0) / hv)), bv)
+            a0 = a1 = a2 = a3 = 0.0
+            for i in range(p + 1):
+                for j in range(q + 1):
+                    c = bu[i] * bv[j]
+                    a0 += c * nets[iu, iv, i, j, 0]
+                    a1 += c * nets[iu, iv, i, j, 1]
+                    a2 += c * nets[iu, iv, i, j, 2]
+                    a3 += c * nets[iu, iv, i, j, 3]
+            surf[s, 0], surf[s, 1], surf[s, 2] = a0 / a3, a1 / a3, a2 / a3
+        for e in range(3):  # edges (0, 1), (1, 2), (2, 0)
+            k, l = e, (e + 1) % 3
+            along = 0.0
+            length2 = 0.0
+            for d in range(3):
+                chord = corners[f, l, d] - corners[f, k, d]
+                along += (surf[e, d] - corners[f, k, d]) * chord
+                length2 += chord * chord
+            t[e] = min(0.75, max(0.25, along / max(length2, 1e-300)))
+        best = 0.0
+        for s in range(n_s):
+            b0, b1, b2 = bary[s, 0], bary[s, 1], bary[s, 2]
+            g0 = b0 * (2 * b0 - 1) + 4 * b0 * b1 * (1 - t[0]) + 4 * b2 * b0 * t[2]
+            g1 = b1 * (2 * b1 - 1) + 4 * b0 * b1 * t[0] + 4 * b1 * b2 * (1 - t[1])
+            g2 = b2 * (2 * b2 - 1) + 4 * b1 * b2 * t[1] + 4 * b2 * b0 * (1 - t[2])
+            dist2 = 0.0
+            for d in range(3):
+                r = surf[s, d] - (g0 * corners[f, 0, d] + g1 * corners[f, 1, d])
+                r -= g2 * corners[f, 2, d]
+                dist2 += r * r
+            best = max(best, dist2)
+        out[f] = math.sqrt(best)
+    return out
