@@ -43,10 +43,31 @@ Proof
 1. *Degrees.* ``b`` and the patch's local coordinates are affine in ``x``, so A
    and w have total degree ``<= p + q`` on T and M (quadratic in b) degree 2:
    ``N`` has degree ``<= p + q + 2 = n`` and w degree ``<= n``. Both are exactly
-   polynomials of degree n, hence exactly ``sum C_l B_l`` and ``sum W_l B_l``, and
-   the coefficients are the solution of the collocation system at the K lattice
-   points ``b = (i, j, k) / n`` (unisolvent for degree n, so the matrix is
-   invertible; :func:`lattice`). For the affine map N has degree ``p + q + 1``.
+   polynomials of degree n, hence exactly ``sum C_l B_l`` and ``sum W_l B_l``
+   (unique coefficients: the degree-n Bernstein basis is a basis). For the affine
+   map N has degree ``p + q + 1``. The kernel computes them exactly (in reals)
+   from the control net (next item), not by collocation.
+1b. *Coefficients by blossoming.* Let ``(s_k, r_k)`` be the local coordinates of
+   T's corners and ``P_ij`` the homogeneous net. The degree-``d = p + q`` coefficient
+   alpha of ``A o (s, r)`` (and of w) is its blossom at the corners,
+   ``F(x_0^alpha_0, x_1^alpha_1, x_2^alpha_2)``; the blossom of a tensor polynomial
+   of bidegree (p, q) read as total degree d is its tensor blossom symmetrised over
+   which p of the d arguments go to s, so (``beta``, ``gamma``: multi-indices of
+   degrees p and q)
+
+       A_alpha = sum_{beta + gamma = alpha} prod_k C(alpha_k, beta_k) / C(d, p)
+                 * sum_ij P_ij U_beta[i] V_gamma[j],
+
+   ``U_beta[i]`` = coefficient of ``z^i`` in ``prod_k (1 - s_k + s_k z)^beta_k`` (the
+   blossom of the Bernstein polynomial ``B_i^p`` at ``(s_0^beta_0, s_1^beta_1,
+   s_2^beta_2)``), V likewise with the r_k. Then ``N = A - w M`` and w in degree n by
+   the Bernstein product ``(f g)_nu = sum_{alpha + mu = nu} C(d; alpha) C(m; mu) /
+   C(n; nu) f_alpha g_mu`` with M's degree-m coefficients (``g = 1``: degree
+   elevation). Every weight here is >= 0 and, per target, they sum to 1 (the
+   corners lie in the patch, so ``s_k, r_k`` are in [0, 1]; Vandermonde's identity):
+   each coefficient is a convex combination of net entries (of ``P_ij`` for A and
+   w, of ``P_ij - P_ij,w M_mu`` for N). :func:`restriction_tables` holds the
+   weights; the tests compare the result with a collocation solve.
 2. *Convex hull.* For x in T, ``w(x) = sum W_l B_l(x) > 0`` and
    ``S - M = N / w = sum_l lambda_l C_l / W_l`` with
    ``lambda_l = W_l B_l / sum_m W_m B_m >= 0``, ``sum lambda_l = 1``: a convex
@@ -91,32 +112,41 @@ Variants used by the kernel (each keeps the theorem):
   W_l``; psi onto T makes ``L o psi`` onto the flat triangle, which the
   mesh -> surface half of the Hausdorff bound needs (:mod:`tessellator.two_sided`).
 * Subdivision (``split_above``): on each of the four midpoint sub-triangles of T
-  the same N and w have their own Bernstein coefficients, obtained from T's by
-  de Casteljau subdivision (:func:`subdivision`: exact float64 matrices with convex
-  rows); the sub-triangles cover T, so the largest of their bounds bounds
+  the same A, w and psi have their own Bernstein coefficients, obtained from T's by
+  de Casteljau subdivision (:func:`subdivision` of degrees d and m: exact float64
+  matrices with convex rows; where degree d is too high for exact matrices, from the
+  net as in 1b with the sub-triangle's corners); N and w on the sub-triangle follow
+  as in 1b. The sub-triangles cover T, so the largest of their bounds bounds
   ``sup_T |S - L o psi|``. The hull gap shrinks about 4x.
 
-Floating point: not proven
---------------------------
-The theorem is in exact arithmetic. The kernel evaluates A, w and M at the
-lattice points in float64, multiplies by the float64 inverse of the collocation
-matrix, adds ``rounding * |inverse|_inf * m`` to every ``|C_l|`` (``m``: the
-largest ``max_i |A_i| + |w| max_i |M_i|`` over the samples) and subtracts
-``ROUNDING * |inverse|_inf * max |w|`` from every ``W_l``, with
-``rounding = ROUNDING + (K + 8) u`` (``ROUNDING = 64 * 2.2e-16``; the ``(K + 8) u``
-term, u the unit round-off, covers the K-term sums of the inverse multiplication
-computed in any order, as the kernel lets the compiler reorder and fuse them);
-sub-triangle coefficients (convex combinations of T's) carry T's allowance plus
-``(K + 8) u`` of the largest coefficient for their own sums.
-That allowance is an engineering margin, not part of
-the proof: it assumes every sample is within ``ROUNDING * m`` of its exact value,
-which is not shown (``m`` uses computed values, which can be smaller than the
-sum of the Bernstein terms when a large patch's control points cancel near T;
-the inverse matrix, the lattice points, ``t`` and ``g`` are rounded too). It is
-about 1e-14 of the object's size, below every tolerance the tessellator accepts
-(``tessellator.api.MIN_RELATIVE_EPS = 1e-6`` of the size); a bound that is
-rigorous in floating point would need interval arithmetic. :func:`fan_bounds`
-has the same status.
+Floating point: argued, not proven
+----------------------------------
+The theorem is in exact arithmetic. Every coefficient the kernel computes is a
+convex combination (weights >= 0 summing to 1, each weight itself a product of
+at most ``2 (p + q) + 4`` rounded factors) of net entries ``P_ij`` and of
+``P_ij,w M_mu``, formed by sums of at most ``(p + 1) + (q + 1) + K_p + K_m`` terms
+in any order (the kernel lets the compiler reorder and fuse them: a sum of k terms
+in any order and with fused multiply-adds is within ``(k - 1) u sum |terms|`` of
+its exact value). So, with ``amax = sum_c max_ij |P_ij,c|`` (c = 1..3), ``wmax =
+max_ij |P_ij,w|`` and ``mmax = sum_c max_mu |M_mu,c|``, every computed ``C_l`` is
+within ``rounding * (amax + wmax mmax)`` of the exact coefficient for the computed
+corners and every ``W_l`` within ``rounding * wmax``, where ``rounding = ROUNDING
++ (5 (p + q) + K_p + K_q + K_m + 24) u`` (:func:`_rounding`; ``ROUNDING = 64 *
+2.2e-16``, u = 2.2e-16 taken as the unit round-off, twice the true one). The
+kernel adds the first to every ``|C_l|``, subtracts the second from every
+``W_l`` and multiplies the hull by ``1 + 8 u`` for its own few operations;
+sub-triangle coefficients (exact convex matrices) carry the same allowance plus
+``(K_d + 8) u``. What is not covered: the corners' local coordinates ``(x -
+u0) / du`` are rounded (the bound is for the triangle with the rounded corners,
+about ``u |x| / du`` of the parameter span away), and M's coefficients are
+rounded combinations of the mesh vertices (``ROUNDING`` covers both at the usual
+scales). The allowance is about 1e-14 of the object's size, below every tolerance
+the tessellator accepts (``tessellator.api.MIN_RELATIVE_EPS = 1e-6`` of the size);
+a bound that is rigorous in floating point would need interval arithmetic. (The
+collocation route this replaces multiplied sampled values by the inverse
+collocation matrix, norm 1.1e3 at n = 8 and 2e4 at n = 11, and needed an
+allowance that much larger.) :func:`fan_bounds` evaluates and restricts by de
+Casteljau too, with the allowance ``4 ROUNDING``.
 """
 
 from __future__ import annotations
@@ -193,13 +223,110 @@ def subdivision(n: int) -> np.ndarray:
     return out
 
 
+_FAST = {"reassoc", "contract", "nsz"}  # reorder sums, fuse multiply-adds: see the rounding note
+_CHUNK = 64  # triangles per parallel task (each task has its own scratch arrays)
+#: the four midpoint sub-triangles of the reference triangle (barycentric corners)
+_SUBS = np.array(
+    [
+        [[1, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5]],
+        [[0.5, 0.5, 0], [0, 1, 0], [0, 0.5, 0.5]],
+        [[0.5, 0, 0.5], [0, 0.5, 0.5], [0, 0, 1]],
+        [[0.5, 0.5, 0], [0, 0.5, 0.5], [0.5, 0, 0.5]],
+    ]
+)
+_ULP = float(np.finfo(float).eps)
+#: multinomials m! / (i! j! k!) of psi's degrees m <= 3, lattice order
+_MULTINOMIAL = np.array(
+    [[1, 0, 0, 0, 0, 0, 0, 0, 0, 0], [1, 1, 1, 0, 0, 0, 0, 0, 0, 0], [1, 2, 2, 1, 2, 1, 0, 0, 0, 0]]
+    + [[1, 3, 3, 3, 6, 3, 1, 3, 3, 1]],
+    dtype=np.float64,
+)
+
+
+def _multi_indices(deg: int) -> list[tuple[int, int, int]]:
+    """Degree-``deg`` multi-indices in lattice order (:func:`lattice`)."""
+    return [(i, j, deg - i - j) for i in range(deg, -1, -1) for j in range(deg - i, -1, -1)]
+
+
+def _multinomial(a: tuple[int, int, int]) -> int:
+    return factorial(sum(a)) // (factorial(a[0]) * factorial(a[1]) * factorial(a[2]))
+
+
+def _pair_table(left: int, right: int, weight) -> tuple[np.ndarray, np.ndarray]:
+    """``(weight (K_left, K_right), target (K_left, K_right) int)`` over the pairs of
+    multi-indices of degrees left and right: target is the lattice index of their sum,
+    weight ``weight(x, y, x + y)``."""
+    position = {a: k for k, a in enumerate(_multi_indices(left + right))}
+    xs, ys = _multi_indices(left), _multi_indices(right)
+    weights = np.empty((len(xs), len(ys)))
+    targets = np.empty((len(xs), len(ys)), np.int64)
+    for i, x in enumerate(xs):
+        for j, y in enumerate(ys):
+            total = (x[0] + y[0], x[1] + y[1], x[2] + y[2])
+            targets[i, j] = position[total]
+            weights[i, j] = weight(x, y, total)
+    return weights, targets
+
+
+@lru_cache(maxsize=32)
+def restriction_tables(p: int, q: int, m: int) -> tuple[np.ndarray, ...]:
+    """Constant weights of the blossom restriction: degrees (p, q), psi of degree m.
+
+    Returns ``(blossom_weight (K_p, K_q), blossom_target (K_p, K_q) int, product_weight
+    (K_d, K_m), product_target (K_d, K_m) int)`` with ``d = p + q``, ``K_k = (k + 1)(k + 2)
+    / 2``, indices in lattice order: the pair (beta, gamma) of u- and v-multi-indices
+    adds ``prod_k C(beta_k + gamma_k, beta_k) / C(d, p)`` of its tensor blossom to the
+    coefficient ``alpha = beta + gamma`` of degree d (the symmetrised blossom); the pair
+    (alpha, mu) of degrees d and m adds ``C(d; alpha) C(m; mu) / C(d + m; alpha + mu)``
+    (multinomials) of ``A_alpha - w_alpha M_mu`` to N's coefficient ``alpha + mu``
+    (Bernstein product; with ``M = 1`` it is degree elevation). For every target both
+    kinds of weights are >= 0 and sum to 1 (Vandermonde). Each weight is a ratio of
+    integers below 2^53, rounded once.
+    """
+    d = p + q
+    blossom_weight, blossom_target = _pair_table(
+        p, q, lambda b, g, a: math.prod(map(math.comb, a, b)) / math.comb(d, p)
+    )
+    product_weight, product_target = _pair_table(
+        d, m, lambda a, mu, nu: _multinomial(a) * _multinomial(mu) / _multinomial(nu)
+    )
+    return blossom_weight, blossom_target, product_weight, product_target
+
+
+def _rounding(p: int, q: int, m: int) -> float:
+    """Relative rounding allowance of the coefficients (module docstring)."""
+    chain = 5 * (p + q) + (p + 1) * (p + 2) // 2 + (q + 1) * (q + 2) // 2
+    return ROUNDING + (chain + (m + 1) * (m + 2) // 2 + 24) * _ULP
+
+
 def _subdivision_or_none(n: int) -> np.ndarray:
     """:func:`subdivision`, or a (4, 0, 0) placeholder where float64 cannot hold it
-    exactly (the kernel then re-collocates on each sub-triangle, as it always may)."""
+    exactly (the kernel then bounds the sub-triangles from the patch, as it always may)."""
     try:
         return subdivision(n)
     except ArithmeticError:
         return np.zeros((4, 0, 0))
+
+
+@lru_cache(maxsize=32)
+def _sparse_subdivision(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`subdivision` (or its (4, 0, 0) placeholder) by rows: ``(rows (4, K + 1),
+    cols, vals)``, row l of sub-triangle j holding ``vals[rows[j, l] : rows[j, l + 1]]``
+    at columns ``cols[...]`` (its nonzeros: about a third of the matrix)."""
+    dense = _subdivision_or_none(n)
+    rows = np.zeros((4, dense.shape[1] + 1), np.int64)
+    cols, vals = [], []
+    for j in range(4):
+        for l in range(dense.shape[1]):
+            nonzero = np.nonzero(dense[j, l])[0]
+            cols.append(nonzero)
+            vals.append(dense[j, l, nonzero])
+            rows[j, l + 1] = rows[j, l] + len(nonzero)
+        if j < 3:
+            rows[j + 1, 0] = rows[j, -1]
+    flat_cols = np.concatenate(cols).astype(np.int64) if cols else np.zeros(0, np.int64)
+    flat_vals = np.concatenate(vals) if vals else np.zeros(0)
+    return rows, flat_cols, flat_vals
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -232,224 +359,162 @@ def _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv):  # pragma: no cover - comp
     return hx, hy, hz, hw
 
 
-_FAST = {"reassoc", "contract", "nsz"}  # reorder sums, fuse multiply-adds: see ROUNDING
-_CHUNK = 64  # triangles per parallel task (each task has its own scratch arrays)
-_WHOLE = np.eye(3)
-#: the four midpoint sub-triangles of the reference triangle (barycentric corners)
-_SUBS = np.array(
-    [
-        [[1, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5]],
-        [[0.5, 0.5, 0], [0, 1, 0], [0, 0.5, 0.5]],
-        [[0.5, 0, 0.5], [0, 0.5, 0.5], [0, 0, 1]],
-        [[0.5, 0.5, 0], [0, 0.5, 0.5], [0.5, 0, 0.5]],
-    ]
-)
+@nb.njit(cache=True, nogil=True, inline="always")
+def _position(d, i, j):  # pragma: no cover - compiled
+    """Index of the multi-index (i, j, d - i - j) in lattice order."""
+    return (d - i) * (d - i + 1) // 2 + (d - i - j)
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FAST)
-def _bound_one(
-    nets,
-    u_int,
-    v_int,
-    iu,
-    iv,
-    prm,
-    cor,
-    bary,
-    inverse,
-    inv_norm,
-    rounding,
-    reparam,
-    bubble,
-    split_above,
-    estimate_above,
-    subdivision,
-    cu,
-    cv,
-    bu,
-    bv,
-    values,
-    edge_t,
-    coef,
-    work,
+@nb.njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+def _psi(
+    nets, u0, du, v0, dv, iu, iv, params, corners, t, reparam, bubble, evaluation, psi, lane
 ):  # pragma: no cover - compiled
-    """The bound of one triangle (see :func:`triangle_bounds`); scratch arrays passed in."""
-    u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
-    v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
+    """Bernstein coefficients of triangle t's psi (degree 1, 2 or 3; returned) into
+    ``psi[lane, :K_m]``: row l is the barycentric point (in T) of coefficient l, lattice
+    order. evaluation: scratch ``(cu, cv, bu, bv, edge_t, quad)`` (binomials and basis
+    values of :func:`_homogeneous`, the edge parameters t, the quadratic's coefficients)."""
+    cu, cv, bu, bv, edge_t, quad = evaluation
     # reparametrisation psi: where along each edge the surface point over the
     # parameter midpoint projects, clamped to [1/4, 3/4] (keeps psi inside T)
     for e in range(3):
         k, l = e, (e + 1) % 3
         edge_t[e] = 0.5
         if reparam:
-            x = 0.5 * (prm[k, 0] + prm[l, 0])
-            y = 0.5 * (prm[k, 1] + prm[l, 1])
+            x = 0.5 * (params[t, k, 0] + params[t, l, 0])
+            y = 0.5 * (params[t, k, 1] + params[t, l, 1])
             s = min(1.0, max(0.0, (x - u0) / du))
             r = min(1.0, max(0.0, (y - v0) / dv))
             hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
-            ex = cor[l, 0] - cor[k, 0]
-            ey = cor[l, 1] - cor[k, 1]
-            ez = cor[l, 2] - cor[k, 2]
+            ex = corners[t, l, 0] - corners[t, k, 0]
+            ey = corners[t, l, 1] - corners[t, k, 1]
+            ez = corners[t, l, 2] - corners[t, k, 2]
             ee = ex * ex + ey * ey + ez * ez
             if ee > 0.0:
                 tt = (
-                    (hx / hw - cor[k, 0]) * ex
-                    + (hy / hw - cor[k, 1]) * ey
-                    + (hz / hw - cor[k, 2]) * ez
+                    (hx / hw - corners[t, k, 0]) * ex
+                    + (hy / hw - corners[t, k, 1]) * ey
+                    + (hz / hw - corners[t, k, 2]) * ez
                 ) / ee
                 edge_t[e] = min(0.75, max(0.25, tt))
-    # cubic centroid bubble 27 b0 b1 b2 beta: psi(centroid) moves to the barycentric
-    # coordinates of the surface point over the centroid, projected on the triangle's
-    # plane; beta is scaled down until psi's cubic Bernstein coefficients are >= 0
-    beta0 = beta1 = beta2 = 0.0
-    if bubble:
-        x = (prm[0, 0] + prm[1, 0] + prm[2, 0]) / 3.0
-        y = (prm[0, 1] + prm[1, 1] + prm[2, 1]) / 3.0
-        s = min(1.0, max(0.0, (x - u0) / du))
-        r = min(1.0, max(0.0, (y - v0) / dv))
-        hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
-        e1x, e1y, e1z = cor[1, 0] - cor[0, 0], cor[1, 1] - cor[0, 1], cor[1, 2] - cor[0, 2]
-        e2x, e2y, e2z = cor[2, 0] - cor[0, 0], cor[2, 1] - cor[0, 1], cor[2, 2] - cor[0, 2]
-        dx, dy, dz = hx / hw - cor[0, 0], hy / hw - cor[0, 1], hz / hw - cor[0, 2]
-        a11 = e1x * e1x + e1y * e1y + e1z * e1z
-        a12 = e1x * e2x + e1y * e2y + e1z * e2z
-        a22 = e2x * e2x + e2y * e2y + e2z * e2z
-        r1 = dx * e1x + dy * e1y + dz * e1z
-        r2 = dx * e2x + dy * e2y + dz * e2z
-        det = a11 * a22 - a12 * a12
-        if det > 1e-12 * (a11 * a22 + 1e-300):
-            l1 = (r1 * a22 - r2 * a12) / det
-            l2 = (r2 * a11 - r1 * a12) / det
-            t0, t1, t2 = edge_t[0], edge_t[1], edge_t[2]
-            # psi at the centroid without the bubble, and psi's cubic B_111 coefficients
-            c0 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t0 + t2)
-            c1 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t1 + t0)
-            c2 = 1.0 - c0 - c1
-            beta0, beta1, beta2 = 1.0 - l1 - l2 - c0, l1 - c1, l2 - c2
-            m0 = ((3.0 - 4.0 * t0) + (4.0 * t2 - 1.0)) / 6.0
-            m1 = ((4.0 * t0 - 1.0) + (3.0 - 4.0 * t1)) / 6.0
-            m2 = ((4.0 * t1 - 1.0) + (3.0 - 4.0 * t2)) / 6.0
-            scale = 1.0
-            for beta, m in ((beta0, m0), (beta1, m1), (beta2, m2)):
-                if m + 4.5 * beta * scale < 0.0:
-                    scale = min(scale, m / (-4.5 * beta))
-            scale *= 0.999  # stay strictly inside: the check below is exact in reals
-            beta0, beta1, beta2 = beta0 * scale, beta1 * scale, -(beta0 + beta1) * scale
-    worst, sampled, slack, wslack = _hull(
-        nets,
-        iu,
-        iv,
-        u0,
-        du,
-        v0,
-        dv,
-        prm,
-        cor,
-        bary,
-        inverse,
-        inv_norm,
-        rounding,
-        cu,
-        cv,
-        bu,
-        bv,
-        values,
-        edge_t,
-        bubble,
-        beta0,
-        beta1,
-        beta2,
-        _WHOLE,
-        coef,
-        work,
+    for l in range(10):
+        for c in range(3):
+            psi[lane, l, c] = 0.0
+    if not reparam:  # the identity, degree 1
+        psi[lane, 0, 0] = psi[lane, 1, 1] = psi[lane, 2, 2] = 1.0
+        return 1
+    # quadratic: vertices fixed; the coefficient of edge (k, l) is 2 psi(midpoint) -
+    # (e_k + e_l) / 2 = (3/2 - 2 t) e_k + (2 t - 1/2) e_l (>= 0 for t in [1/4, 3/4])
+    t0, t1, t2 = edge_t[0], edge_t[1], edge_t[2]
+    for l in range(6):
+        for c in range(3):
+            quad[l, c] = 0.0
+    quad[0, 0] = quad[3, 1] = quad[5, 2] = 1.0
+    quad[1, 0], quad[1, 1] = 1.5 - 2.0 * t0, 2.0 * t0 - 0.5  # (1, 1, 0): edge 01
+    quad[4, 1], quad[4, 2] = 1.5 - 2.0 * t1, 2.0 * t1 - 0.5  # (0, 1, 1): edge 12
+    quad[2, 2], quad[2, 0] = 1.5 - 2.0 * t2, 2.0 * t2 - 0.5  # (1, 0, 1): edge 20
+    if not bubble:
+        for l in range(6):
+            for c in range(3):
+                psi[lane, l, c] = quad[l, c]
+        return 2
+    # degree 3: the quadratic elevated, then the cubic centroid bubble 27 b0 b1 b2 beta =
+    # 4.5 beta B_111: psi(centroid) moves to the barycentric coordinates of the surface
+    # point over the centroid, projected on the triangle's plane; beta is scaled down
+    # until psi's cubic Bernstein coefficients are >= 0
+    for i in range(3, -1, -1):
+        for j in range(3 - i, -1, -1):
+            k = 3 - i - j
+            out = _position(3, i, j)
+            for c in range(3):
+                acc = 0.0
+                if i > 0:
+                    acc += i / 3.0 * quad[_position(2, i - 1, j), c]
+                if j > 0:
+                    acc += j / 3.0 * quad[_position(2, i, j - 1), c]
+                if k > 0:
+                    acc += k / 3.0 * quad[_position(2, i, j), c]
+                psi[lane, out, c] = acc
+    x = (params[t, 0, 0] + params[t, 1, 0] + params[t, 2, 0]) / 3.0
+    y = (params[t, 0, 1] + params[t, 1, 1] + params[t, 2, 1]) / 3.0
+    s = min(1.0, max(0.0, (x - u0) / du))
+    r = min(1.0, max(0.0, (y - v0) / dv))
+    hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
+    e1x, e1y, e1z = (
+        corners[t, 1, 0] - corners[t, 0, 0],
+        corners[t, 1, 1] - corners[t, 0, 1],
+        corners[t, 1, 2] - corners[t, 0, 2],
     )
-    if worst > split_above:
-        if worst < np.inf and estimate_above > 0.0:
-            # what the split below would give, about: the hull gap over the true error
-            # shrinks about 4x; far above the limit, the estimate is returned instead
-            # (the piece fails either way; only the size of its correction depends on it)
-            guess = sampled + 0.25 * (worst - sampled)
-            if guess > estimate_above * split_above:
-                return guess
-        # tighter: the same function on the four midpoint sub-triangles (the hull gap
-        # shrinks 4x); the sub-triangles cover T, so the largest of their bounds holds
-        if subdivision.shape[1] == coef.shape[1]:  # from T's coefficients
-            return _split_hull(coef, subdivision, slack, wslack)
-        worst = 0.0  # no exact matrices at this degree: collocation on each sub-triangle
-        for j in range(4):
-            worst = max(
-                worst,
-                _hull(
-                    nets,
-                    iu,
-                    iv,
-                    u0,
-                    du,
-                    v0,
-                    dv,
-                    prm,
-                    cor,
-                    bary,
-                    inverse,
-                    inv_norm,
-                    rounding,
-                    cu,
-                    cv,
-                    bu,
-                    bv,
-                    values,
-                    edge_t,
-                    bubble,
-                    beta0,
-                    beta1,
-                    beta2,
-                    _SUBS[j],
-                    coef,
-                    work,
-                )[0],
-            )
-    return worst
+    e2x, e2y, e2z = (
+        corners[t, 2, 0] - corners[t, 0, 0],
+        corners[t, 2, 1] - corners[t, 0, 1],
+        corners[t, 2, 2] - corners[t, 0, 2],
+    )
+    dx, dy, dz = hx / hw - corners[t, 0, 0], hy / hw - corners[t, 0, 1], hz / hw - corners[t, 0, 2]
+    a11 = e1x * e1x + e1y * e1y + e1z * e1z
+    a12 = e1x * e2x + e1y * e2y + e1z * e2z
+    a22 = e2x * e2x + e2y * e2y + e2z * e2z
+    r1 = dx * e1x + dy * e1y + dz * e1z
+    r2 = dx * e2x + dy * e2y + dz * e2z
+    det = a11 * a22 - a12 * a12
+    if det > 1e-12 * (a11 * a22 + 1e-300):
+        l1 = (r1 * a22 - r2 * a12) / det
+        l2 = (r2 * a11 - r1 * a12) / det
+        # psi at the centroid without the bubble
+        c0 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t0 + t2)
+        c1 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t1 + t0)
+        c2 = 1.0 - c0 - c1
+        beta0, beta1, beta2 = 1.0 - l1 - l2 - c0, l1 - c1, l2 - c2
+        scale = 1.0
+        for beta, m in (
+            (beta0, psi[lane, 4, 0]),
+            (beta1, psi[lane, 4, 1]),
+            (beta2, psi[lane, 4, 2]),
+        ):
+            if m + 4.5 * beta * scale < 0.0:
+                scale = min(scale, m / (-4.5 * beta))
+        scale *= 0.999  # stay strictly inside: the check below is exact in reals
+        beta0, beta1 = beta0 * scale, beta1 * scale
+        psi[lane, 4, 0] += 4.5 * beta0
+        psi[lane, 4, 1] += 4.5 * beta1
+        psi[lane, 4, 2] -= 4.5 * (beta0 + beta1)
+    return 3
+
+
+@nb.njit(cache=True, nogil=True)
+def _sub_psi(psi, m, sub, out, work):  # pragma: no cover - compiled
+    """psi's coefficients on the sub-triangle with barycentric corners ``sub`` (3, 3):
+    coefficient (i, j, k) is psi's blossom at (sub_0^i, sub_1^j, sub_2^k), by de
+    Casteljau steps in place (each step's target index is at most the ones it reads)."""
+    count = (m + 1) * (m + 2) // 2
+    for i in range(m, -1, -1):
+        for j in range(m - i, -1, -1):
+            for l in range(count):
+                for c in range(3):
+                    work[l, c] = psi[l, c]
+            for r in range(1, m + 1):
+                corner = 0 if r <= i else (1 if r <= i + j else 2)
+                a0, a1, a2 = sub[corner, 0], sub[corner, 1], sub[corner, 2]
+                d = m - r + 1
+                for a in range(d - 1, -1, -1):
+                    for b in range(d - 1 - a, -1, -1):
+                        x = _position(d, a + 1, b)
+                        y = _position(d, a, b + 1)
+                        z = _position(d, a, b)
+                        t = _position(d - 1, a, b)
+                        for c in range(3):
+                            work[t, c] = a0 * work[x, c] + a1 * work[y, c] + a2 * work[z, c]
+            for c in range(3):
+                out[_position(m, i, j), c] = work[0, c]
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FAST)
-def _hull(
-    nets,
-    iu,
-    iv,
-    u0,
-    du,
-    v0,
-    dv,
-    prm,
-    cor,
-    bary,
-    inverse,
-    inv_norm,
-    rounding,
-    cu,
-    cv,
-    bu,
-    bv,
-    values,
-    edge_t,
-    bubble,
-    beta0,
-    beta1,
-    beta2,
-    sub,
-    coef,
-    work,
+def _sampled_error(
+    nets, iu, iv, u0, du, v0, dv, prm, cor, bary, cu, cv, psi, m, work
 ):  # pragma: no cover - compiled
-    """``max_l |C_l| / W_l`` of ``N = A - w L o psi`` on the sub-triangle ``sub`` of T,
-    ``max_k |N / w|`` at its lattice points (the true error there, a lower bound) and
-    the rounding allowances of the coefficients (on ``|C_l|`` and on ``W_l``).
-
-    sub : (3, 3) barycentric coordinates (in T) of the sub-triangle's corners;
-    coef : (4, K) scratch, filled with the Bernstein coefficients of N and w;
-    work : (p + q + 12, K) scratch. A and w are evaluated at all K lattice points at
-    once (basis rows, then one pass per control point over the points: the same sums
-    in the same order as :func:`_homogeneous`, laid out so that they vectorise).
-    """
+    """``max_k |N / w|`` at T's lattice points: the true error there (a lower bound of the
+    sup, for the estimate). A and w are evaluated at all points at once (basis rows,
+    then one pass per control point: the sums of :func:`_homogeneous`, vectorised);
+    psi from its Bernstein coefficients (m <= 3)."""
     k_count = bary.shape[0]
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
@@ -457,24 +522,29 @@ def _hull(
     hxs, hys, hzs, hws, run = work[5], work[6], work[7], work[8], work[9]
     basis_u = work[10 : 11 + p]
     basis_v = work[11 + p : 12 + p + q]
+    basis = work[12 + p + q]
     for k in range(k_count):
-        b0 = bary[k, 0] * sub[0, 0] + bary[k, 1] * sub[1, 0] + bary[k, 2] * sub[2, 0]
-        b1 = bary[k, 0] * sub[0, 1] + bary[k, 1] * sub[1, 1] + bary[k, 2] * sub[2, 1]
-        b2 = bary[k, 0] * sub[0, 2] + bary[k, 1] * sub[1, 2] + bary[k, 2] * sub[2, 2]
+        b0, b1, b2 = bary[k, 0], bary[k, 1], bary[k, 2]
         x = b0 * prm[0, 0] + b1 * prm[1, 0] + b2 * prm[2, 0]
         y = b0 * prm[0, 1] + b1 * prm[1, 1] + b2 * prm[2, 1]
         ss[k] = min(1.0, max(0.0, (x - u0) / du))
         rr[k] = min(1.0, max(0.0, (y - v0) / dv))
-        # psi(b): quadratic map of the reference triangle, vertices fixed, edge
-        # midpoints sent to (1 - t) e_k + t e_l
-        g0 = b0 * (2 * b0 - 1) + 4 * b0 * b1 * (1 - edge_t[0]) + 4 * b2 * b0 * edge_t[2]
-        g1 = b1 * (2 * b1 - 1) + 4 * b0 * b1 * edge_t[0] + 4 * b1 * b2 * (1 - edge_t[1])
-        g2 = b2 * (2 * b2 - 1) + 4 * b1 * b2 * edge_t[1] + 4 * b2 * b0 * (1 - edge_t[2])
-        if bubble:
-            cube = 27.0 * b0 * b1 * b2
-            g0 += cube * beta0
-            g1 += cube * beta1
-            g2 += cube * beta2
+        # psi(b): its Bernstein sum, basis values written out (degree m <= 3)
+        if m == 1:
+            basis[0], basis[1], basis[2] = b0, b1, b2
+        elif m == 2:
+            basis[0], basis[1], basis[2] = b0 * b0, 2.0 * b0 * b1, 2.0 * b0 * b2
+            basis[3], basis[4], basis[5] = b1 * b1, 2.0 * b1 * b2, b2 * b2
+        else:
+            basis[0], basis[1], basis[2] = b0 * b0 * b0, 3.0 * b0 * b0 * b1, 3.0 * b0 * b0 * b2
+            basis[3], basis[4] = 3.0 * b0 * b1 * b1, 6.0 * b0 * b1 * b2
+            basis[5], basis[6] = 3.0 * b0 * b2 * b2, b1 * b1 * b1
+            basis[7], basis[8], basis[9] = 3.0 * b1 * b1 * b2, 3.0 * b1 * b2 * b2, b2 * b2 * b2
+        g0 = g1 = g2 = 0.0
+        for l in range((m + 1) * (m + 2) // 2):
+            g0 += basis[l] * psi[l, 0]
+            g1 += basis[l] * psi[l, 1]
+            g2 += basis[l] * psi[l, 2]
         lxs[k] = g0 * cor[0, 0] + g1 * cor[1, 0] + g2 * cor[2, 0]
         lys[k] = g0 * cor[0, 1] + g1 * cor[1, 1] + g2 * cor[2, 1]
         lzs[k] = g0 * cor[0, 2] + g1 * cor[1, 2] + g2 * cor[2, 2]
@@ -505,82 +575,179 @@ def _hull(
                 hys[k] += c * py
                 hzs[k] += c * pz
                 hws[k] += c * pw
-    magnitude = 0.0
-    wmax = 0.0
     sampled = 0.0
     for k in range(k_count):
-        hx, hy, hz, hw = hxs[k], hys[k], hzs[k], hws[k]
-        lx, ly, lz = lxs[k], lys[k], lzs[k]
-        values[0, k] = hx - hw * lx
-        values[1, k] = hy - hw * ly
-        values[2, k] = hz - hw * lz
-        values[3, k] = hw
-        if hw > 0.0:  # the true error at this lattice point (a lower bound of the sup)
-            sampled = max(
-                sampled,
-                np.sqrt(values[0, k] ** 2 + values[1, k] ** 2 + values[2, k] ** 2) / hw,
-            )
-        m = max(abs(hx), abs(hy), abs(hz)) + abs(hw) * max(abs(lx), abs(ly), abs(lz))
-        magnitude = max(magnitude, m)
-        wmax = max(wmax, abs(hw))
-    slack = rounding * inv_norm * magnitude
-    wslack = rounding * inv_norm * wmax
-    worst = 0.0
-    for l in range(k_count):
-        c0 = c1 = c2 = cw = 0.0
-        for k in range(k_count):
-            a = inverse[l, k]
-            c0 += a * values[0, k]
-            c1 += a * values[1, k]
-            c2 += a * values[2, k]
-            cw += a * values[3, k]
-        coef[0, l] = c0
-        coef[1, l] = c1
-        coef[2, l] = c2
-        coef[3, l] = cw
-        cw -= wslack
-        if cw <= 0.0:
-            worst = np.inf
-        elif worst < np.inf:
-            worst = max(worst, (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw)
-    return worst, sampled, slack, wslack
+        hw = hws[k]
+        if hw > 0.0:
+            ex = hxs[k] - hw * lxs[k]
+            ey = hys[k] - hw * lys[k]
+            ez = hzs[k] - hw * lzs[k]
+            sampled = max(sampled, np.sqrt(ex * ex + ey * ey + ez * ez) / hw)
+    return sampled
+
+
+_LANES = 64  # triangles per batched pass: the innermost loop of every batched sum
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FAST)
-def _split_hull(coef, subdivision, slack, wslack):  # pragma: no cover - compiled
-    """``max_l |C_l| / W_l`` over the four midpoint sub-triangles, from T's coefficients.
+def _restrict_lanes(
+    lanes, nets, lane_u, lane_v, corner_s, corner_r, blossom_weight, blossom_target, scratch, acoef
+):  # pragma: no cover - compiled
+    """``acoef[:, :, t]``, t < lanes: the degree-d coefficients of A and w on lane t's
+    triangle (patch ``(lane_u[t], lane_v[t])``, local corners ``corner_s[:, t],
+    corner_r[:, t]``). The lane is the innermost axis of every scratch array, so every
+    sum is a loop over the lanes and vectorises. scratch: ``(net, pw_u, pw_v, basis_u,
+    basis_v, hh, wv)`` (shapes in :func:`_bounds_range`).
 
-    coef : (4, K) Bernstein coefficients of N (3 components) and w on T;
-    subdivision : (4, K, K) the exact midpoint-subdivision matrices (:func:`subdivision`),
-    so ``subdivision[j] @ coef[c]`` are the coefficients on sub-triangle j. Their rows
-    are convex weights (de Casteljau), so the coefficients' own error (``slack``,
-    ``wslack``) carries over unamplified; the K-term sums add ``(K + 8) u`` of the
-    largest coefficient.
+    Steps (exact in reals, see the module docstring): the corners' Bernstein powers;
+    for each u-multi-index beta its blossomed basis ``U_beta`` and ``H_beta[j] = sum_i
+    U_beta[i] P_ij``; A's and w's degree-d coefficient ``beta + gamma`` gains
+    ``weight(beta, gamma) sum_j V_gamma[j] H_beta[j]`` (:func:`restriction_tables`).
     """
-    k_count = coef.shape[1]
-    cmax = 0.0
-    wcmax = 0.0
-    for l in range(k_count):
-        cmax = max(cmax, np.sqrt(coef[0, l] ** 2 + coef[1, l] ** 2 + coef[2, l] ** 2))
-        wcmax = max(wcmax, abs(coef[3, l]))
-    sums = (k_count + 8) * 2.220446049250313e-16
-    slack = slack + sums * cmax
-    wslack = wslack + sums * wcmax
-    worst = 0.0
-    for j in range(4):
-        for l in range(k_count):
-            c0 = c1 = c2 = cw = 0.0
-            for m in range(k_count):
-                a = subdivision[j, l, m]
-                c0 += a * coef[0, m]
-                c1 += a * coef[1, m]
-                c2 += a * coef[2, m]
-                cw += a * coef[3, m]
-            cw -= wslack
-            if cw <= 0.0:
-                return np.inf
-            worst = max(worst, (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack) / cw)
-    return worst
+    net, pw_u, pw_v, basis_u, basis_v, hh, wv = scratch
+    p = nets.shape[2] - 1
+    q = nets.shape[3] - 1
+    k_q = blossom_weight.shape[1]
+    for i in range(p + 1):
+        for j in range(q + 1):
+            for c in range(4):
+                for t in range(lanes):
+                    net[i, j, c, t] = nets[lane_u[t], lane_v[t], i, j, c]
+    # Bernstein powers C(e, i) (1 - s_k)^(e - i) s_k^i of each corner, e <= degree
+    for powers, corner, deg in ((pw_u, corner_s, p), (pw_v, corner_r, q)):
+        for k in range(3):
+            for t in range(lanes):
+                powers[k, 0, 0, t] = 1.0
+            for e in range(1, deg + 1):
+                for t in range(lanes):
+                    powers[k, e, e, t] = corner[k, t] * powers[k, e - 1, e - 1, t]
+                    powers[k, e, 0, t] = (1.0 - corner[k, t]) * powers[k, e - 1, 0, t]
+                for i in range(1, e):
+                    for t in range(lanes):
+                        powers[k, e, i, t] = (1.0 - corner[k, t]) * powers[k, e - 1, i, t] + corner[
+                            k, t
+                        ] * powers[k, e - 1, i - 1, t]
+    # blossomed v-bases of every gamma: coefficient j of prod_k (1 - r_k + r_k z)^gamma_k
+    y = 0
+    for g0 in range(q, -1, -1):
+        for g1 in range(q - g0, -1, -1):
+            _blossom_lanes(lanes, pw_v, g0, g1, q - g0 - g1, basis_v[y])
+            y += 1
+    for a in range(acoef.shape[0]):
+        for c in range(4):
+            for t in range(lanes):
+                acoef[a, c, t] = 0.0
+    x = 0
+    for b0 in range(p, -1, -1):
+        for b1 in range(p - b0, -1, -1):
+            _blossom_lanes(lanes, pw_u, b0, b1, p - b0 - b1, basis_u)
+            for j in range(q + 1):
+                for c in range(4):
+                    for t in range(lanes):
+                        hh[j, c, t] = basis_u[0, t] * net[0, j, c, t]
+                    for i in range(1, p + 1):
+                        for t in range(lanes):
+                            hh[j, c, t] += basis_u[i, t] * net[i, j, c, t]
+            for y in range(k_q):
+                a = blossom_target[x, y]
+                w = blossom_weight[x, y]
+                for j in range(q + 1):
+                    for t in range(lanes):
+                        wv[j, t] = w * basis_v[y, j, t]
+                for c in range(4):
+                    for j in range(q + 1):
+                        for t in range(lanes):
+                            acoef[a, c, t] += wv[j, t] * hh[j, c, t]
+            x += 1
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FAST)
+def _hull_lanes(
+    lanes,
+    acoef,
+    mcoef,
+    amax,
+    wmax,
+    rounding,
+    product_weight,
+    product_target,
+    ncoef,
+    slack,
+    bound,
+):  # pragma: no cover - compiled
+    """``bound[t]``, t < lanes: N = A - w M and w in degree n (the Bernstein product of
+    ``acoef[:, :, t]``, degree d, with ``mcoef[:, :, t]``, degree m) and their hull
+    ``max_l (|C_l| + slack) / (W_l - wslack)`` (inf if some ``W_l <= wslack``), with the
+    allowance ``slack = rounding (amax + wmax mmax)``, ``wslack = rounding wmax``
+    (module docstring; ``amax[t], wmax[t]``: the net's magnitudes, ``mmax`` M's)."""
+    for l in range(ncoef.shape[0]):
+        for c in range(4):
+            for t in range(lanes):
+                ncoef[l, c, t] = 0.0
+    for a in range(product_weight.shape[0]):
+        for mu in range(product_weight.shape[1]):
+            nu = product_target[a, mu]
+            om = product_weight[a, mu]
+            for c in range(3):
+                for t in range(lanes):
+                    ncoef[nu, c, t] += om * (acoef[a, c, t] - acoef[a, 3, t] * mcoef[mu, c, t])
+            for t in range(lanes):
+                ncoef[nu, 3, t] += om * acoef[a, 3, t]
+    for t in range(lanes):
+        slack[t] = 0.0
+    for c in range(3):
+        for t in range(lanes):
+            bound[t] = 0.0  # M's largest |component c| so far
+        for mu in range(mcoef.shape[0]):
+            for t in range(lanes):
+                bound[t] = max(bound[t], abs(mcoef[mu, c, t]))
+        for t in range(lanes):
+            slack[t] += bound[t]
+    for t in range(lanes):
+        slack[t] = rounding * (amax[t] + wmax[t] * slack[t])
+        bound[t] = 0.0
+    for l in range(ncoef.shape[0]):
+        for t in range(lanes):
+            cw = ncoef[l, 3, t] - rounding * wmax[t]
+            c0, c1, c2 = ncoef[l, 0, t], ncoef[l, 1, t], ncoef[l, 2, t]
+            ratio = (np.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + slack[t]) / cw
+            bound[t] = max(bound[t], ratio if cw > 0.0 else np.inf)
+    for t in range(lanes):  # the final factor covers the hull's own few roundings
+        bound[t] *= 1.0 + 8 * 2.220446049250313e-16
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _prove_lanes(
+    lanes, nets, lane_u, lane_v, corner_s, corner_r, mcoef, amax, wmax, rounding, tables,
+    scratch, acoef, ncoef, slack, bound,
+):  # pragma: no cover - compiled  # fmt: skip
+    """:func:`_restrict_lanes` then :func:`_hull_lanes`: ``bound[t]`` for t < lanes."""
+    blossom_weight, blossom_target, product_weight, product_target = tables[:4]
+    _restrict_lanes(
+        lanes, nets, lane_u, lane_v, corner_s, corner_r, blossom_weight, blossom_target, scratch,
+        acoef,
+    )  # fmt: skip
+    _hull_lanes(
+        lanes, acoef, mcoef, amax, wmax, rounding, product_weight, product_target, ncoef, slack,
+        bound,
+    )  # fmt: skip
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _blossom_lanes(lanes, powers, e0, e1, e2, out):  # pragma: no cover - compiled
+    """``out[i, t]``, i <= e0 + e1 + e2: the coefficient of z^i in ``prod_k (1 - t_k +
+    t_k z)^e_k`` (lane t), i.e. the blossom of the Bernstein polynomial B_i of degree
+    e0 + e1 + e2 at (t_0^e0, t_1^e1, t_2^e2)."""
+    for i in range(e0 + e1 + e2 + 1):
+        for t in range(lanes):
+            out[i, t] = 0.0
+    for i0 in range(e0 + 1):
+        for i1 in range(e1 + 1):
+            for i2 in range(e2 + 1):
+                for t in range(lanes):
+                    out[i0 + i1 + i2, t] += (
+                        powers[0, e0, i0, t] * powers[1, e1, i1, t] * powers[2, e2, i2, t]
+                    )
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -606,53 +773,275 @@ def _bounds_range(
     params,
     corners,
     bary,
-    inverse,
-    inv_norm,
     rounding,
     reparam,
     bubble,
     split_above,
     estimate_above,
-    subdivision,
+    tables,
 ):  # pragma: no cover - compiled
-    """``out[t]`` for triangles ``first <= t < last`` (own scratch arrays)."""
+    """``out[t]`` for triangles ``first <= t < last`` (own scratch arrays), ``_LANES`` at
+    a time: psi per triangle, the batched coefficients and hull; a failing triangle gets
+    its estimate or its four midpoint sub-triangles, whose coefficients come from T's by
+    the exact subdivision matrices and whose hulls are batched again (without exact
+    matrices: queued, and bounded from the patch at the end)."""
+    (
+        blossom_weight,
+        blossom_target,
+        product_weight,
+        product_target,
+        sub_rows,
+        sub_cols,
+        sub_vals,
+        sub_psi,
+        patch_amax,
+        patch_wmax,
+    ) = tables
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
+    k_q = blossom_weight.shape[1]
+    k_d = product_weight.shape[0]
+    k_m = product_weight.shape[1]
+    m = 1 if k_m == 3 else (2 if k_m == 6 else 3)
+    lanes = _LANES
+    exact = sub_rows.shape[1] == k_d + 1
+    sub_rounding = rounding + (k_d + 8) * 2.220446049250313e-16
     cu = _binomials(p)
     cv = _binomials(q)
     bu = np.empty(p + 1)
     bv = np.empty(q + 1)
-    values = np.empty((4, bary.shape[0]))
-    coef = np.empty((4, bary.shape[0]))
     edge_t = np.empty(3)
-    work = np.empty((p + q + 12, bary.shape[0]))
-    for t in range(first, last):
-        out[t] = _bound_one(
-            nets,
-            u_int,
-            v_int,
-            patch_u[t],
-            patch_v[t],
-            params[t],
-            corners[t],
-            bary,
-            inverse,
-            inv_norm,
-            rounding,
-            reparam,
-            bubble,
-            split_above,
-            estimate_above,
-            subdivision,
-            cu,
-            cv,
-            bu,
-            bv,
-            values,
-            edge_t,
-            coef,
-            work,
-        )
+    psi = np.empty((lanes, 10, 3))  # psi of each lane's whole triangle
+    psi_sub = np.empty((10, 3))
+    psi_work = np.empty((10, 3))
+    quad = np.empty((6, 3))
+    lane_u = np.empty(lanes, np.int64)
+    lane_v = np.empty(lanes, np.int64)
+    amax = np.empty(lanes)
+    wmax = np.empty(lanes)
+    corner_s = np.empty((3, lanes))
+    corner_r = np.empty((3, lanes))
+    mcoef = np.empty((k_m, 3, lanes))
+    net = np.empty((p + 1, q + 1, 4, lanes))
+    pw_u = np.empty((3, p + 1, p + 1, lanes))
+    pw_v = np.empty((3, q + 1, q + 1, lanes))
+    basis_u = np.empty((p + 1, lanes))
+    basis_v = np.empty((k_q, q + 1, lanes))
+    hh = np.empty((q + 1, 4, lanes))
+    wv = np.empty((max(q + 1, 2), lanes))
+    acoef = np.empty((k_d, 4, lanes))
+    scratch = (net, pw_u, pw_v, basis_u, basis_v, hh, wv)
+    evaluation = (cu, cv, bu, bv, edge_t, quad)
+    ncoef = np.empty((bary.shape[0], 4, lanes))
+    bound = np.empty(lanes)
+    slack = np.empty(lanes)
+    work = np.empty((p + q + 13, max(bary.shape[0], 10)))
+    split = np.empty(lanes, np.int64)  # lanes of this batch to split
+    own = np.empty((k_d, 4))
+    sub_a = np.empty((k_d, 4, lanes))
+    sub_m = np.empty((k_m, 3, lanes))
+    sub_amax = np.empty(lanes)
+    sub_wmax = np.empty(lanes)
+    sub_bound = np.empty(lanes)
+    queue = np.empty(last - first, np.int64)  # without exact matrices: split at the end
+    queued = 0
+    for start in range(first, last, lanes):
+        count = min(lanes, last - start)
+        for lane in range(count):
+            t = start + lane
+            iu, iv = patch_u[t], patch_v[t]
+            amax[lane] = patch_amax[iu, iv]
+            wmax[lane] = patch_wmax[iu, iv]
+            _lane_setup(
+                nets, u_int, v_int, params, corners, t, iu, iv, reparam, bubble, evaluation, psi,
+                k_m, lane, lane_u, lane_v, corner_s, corner_r, mcoef,
+            )  # fmt: skip
+        _prove_lanes(
+            count, nets, lane_u, lane_v, corner_s, corner_r, mcoef, amax, wmax, rounding, tables,
+            scratch, acoef, ncoef, slack, bound,
+        )  # fmt: skip
+        splits = 0
+        for lane in range(count):
+            t = start + lane
+            b = bound[lane]
+            out[t] = b
+            if not b > split_above:
+                continue
+            if b < np.inf and estimate_above > 0.0 and b > estimate_above * split_above:
+                # what the split below would give, about: the hull gap over the true
+                # error shrinks about 4x; far above the limit, the estimate is returned
+                # instead (the piece fails either way; only the size of its correction
+                # depends on it). The estimate is at most b: at or below the limit, the
+                # triangle is split without sampling.
+                iu, iv = patch_u[t], patch_v[t]
+                u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
+                v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
+                sampled = _sampled_error(
+                    nets,
+                    iu,
+                    iv,
+                    u0,
+                    du,
+                    v0,
+                    dv,
+                    params[t],
+                    corners[t],
+                    bary,
+                    cu,
+                    cv,
+                    psi[lane],
+                    m,
+                    work,
+                )
+                guess = sampled + 0.25 * (b - sampled)
+                if guess > estimate_above * split_above:
+                    out[t] = guess
+                    continue
+            if exact:
+                split[splits] = lane
+                splits += 1
+            else:
+                queue[queued] = t
+                queued += 1
+        # tighter: the same function on the four midpoint sub-triangles (the hull gap
+        # shrinks 4x); they cover T, so the largest of their bounds holds. Their A and
+        # w are subdivision(d) @ T's, their psi subdivision(m) @ T's (exact, convex)
+        total = 4 * splits
+        for first_sub in range(0, total, lanes):
+            subs = min(lanes, total - first_sub)
+            for e in range(subs):
+                src = split[(first_sub + e) // 4]
+                part = (first_sub + e) % 4
+                t = start + src
+                if part == 0 or e == 0:
+                    for a in range(k_d):
+                        for c in range(4):
+                            own[a, c] = acoef[a, c, src]
+                for l in range(k_d):  # the matrix's nonzeros only (row l of part)
+                    c0 = c1 = c2 = c3 = 0.0
+                    for z in range(sub_rows[part, l], sub_rows[part, l + 1]):
+                        a = sub_cols[z]
+                        x = sub_vals[z]
+                        c0 += x * own[a, 0]
+                        c1 += x * own[a, 1]
+                        c2 += x * own[a, 2]
+                        c3 += x * own[a, 3]
+                    sub_a[l, 0, e] = c0
+                    sub_a[l, 1, e] = c1
+                    sub_a[l, 2, e] = c2
+                    sub_a[l, 3, e] = c3
+                for mu in range(k_m):
+                    for c in range(3):
+                        x = 0.0
+                        for a in range(k_m):
+                            x += sub_psi[part, mu, a] * psi[src, a, c]
+                        psi_sub[mu, c] = x
+                for mu in range(k_m):
+                    for c in range(3):
+                        sub_m[mu, c, e] = (
+                            psi_sub[mu, 0] * corners[t, 0, c]
+                            + psi_sub[mu, 1] * corners[t, 1, c]
+                            + psi_sub[mu, 2] * corners[t, 2, c]
+                        )
+                sub_amax[e] = amax[src]
+                sub_wmax[e] = wmax[src]
+            _hull_lanes(
+                subs,
+                sub_a,
+                sub_m,
+                sub_amax,
+                sub_wmax,
+                sub_rounding,
+                product_weight,
+                product_target,
+                ncoef,
+                slack,
+                sub_bound,
+            )
+            for e in range(subs):
+                t = start + split[(first_sub + e) // 4]
+                if (first_sub + e) % 4 == 0:
+                    out[t] = sub_bound[e]
+                else:
+                    out[t] = max(out[t], sub_bound[e])
+    # without exact subdivision matrices: the queued triangles' sub-triangles from the
+    # patch (the blossoms of 1b at the sub-triangle's corners), _LANES at a time
+    total = 4 * queued
+    for start in range(0, total, lanes):
+        count = min(lanes, total - start)
+        for lane in range(count):
+            e = start + lane
+            t = queue[e // 4]
+            sub = _SUBS[e % 4]
+            iu, iv = patch_u[t], patch_v[t]
+            amax[lane] = patch_amax[iu, iv]
+            wmax[lane] = patch_wmax[iu, iv]
+            _lane_setup(
+                nets, u_int, v_int, params, corners, t, iu, iv, reparam, bubble, evaluation, psi,
+                k_m, lane, lane_u, lane_v, corner_s, corner_r, mcoef,
+            )  # fmt: skip
+            s0, s1, s2 = corner_s[0, lane], corner_s[1, lane], corner_s[2, lane]
+            r0, r1, r2 = corner_r[0, lane], corner_r[1, lane], corner_r[2, lane]
+            for k in range(3):
+                corner_s[k, lane] = sub[k, 0] * s0 + sub[k, 1] * s1 + sub[k, 2] * s2
+                corner_r[k, lane] = sub[k, 0] * r0 + sub[k, 1] * r1 + sub[k, 2] * r2
+            _sub_psi(psi[lane], m, sub, psi_sub, psi_work)
+            for mu in range(k_m):
+                for c in range(3):
+                    mcoef[mu, c, lane] = (
+                        psi_sub[mu, 0] * corners[t, 0, c]
+                        + psi_sub[mu, 1] * corners[t, 1, c]
+                        + psi_sub[mu, 2] * corners[t, 2, c]
+                    )
+        _prove_lanes(
+            count, nets, lane_u, lane_v, corner_s, corner_r, mcoef, amax, wmax, rounding, tables,
+            scratch, acoef, ncoef, slack, bound,
+        )  # fmt: skip
+        for lane in range(count):
+            e = start + lane
+            t = queue[e // 4]
+            out[t] = bound[lane] if e % 4 == 0 else max(out[t], bound[lane])
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _lane_setup(
+    nets,
+    u_int,
+    v_int,
+    params,
+    corners,
+    t,
+    iu,
+    iv,
+    reparam,
+    bubble,
+    evaluation,
+    psi,
+    k_m,
+    lane,
+    lane_u,
+    lane_v,
+    corner_s,
+    corner_r,
+    mcoef,
+):  # pragma: no cover - compiled
+    """psi of triangle t (into ``psi[lane]``) and the lane's patch, local corners and M.
+    evaluation: :func:`_psi`'s scratch."""
+    u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
+    v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
+    _psi(nets, u0, du, v0, dv, iu, iv, params, corners, t, reparam, bubble, evaluation, psi, lane)
+    lane_u[lane] = iu
+    lane_v[lane] = iv
+    for k in range(3):
+        corner_s[k, lane] = min(1.0, max(0.0, (params[t, k, 0] - u0) / du))
+        corner_r[k, lane] = min(1.0, max(0.0, (params[t, k, 1] - v0) / dv))
+    for mu in range(k_m):
+        for c in range(3):
+            mcoef[mu, c, lane] = (
+                psi[lane, mu, 0] * corners[t, 0, c]
+                + psi[lane, mu, 1] * corners[t, 1, c]
+                + psi[lane, mu, 2] * corners[t, 2, c]
+            )
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
@@ -665,14 +1054,12 @@ def _bounds_parallel(
     params,
     corners,
     bary,
-    inverse,
-    inv_norm,
     rounding,
     reparam,
     bubble,
     split_above,
     estimate_above,
-    subdivision,
+    tables,
 ):  # pragma: no cover - compiled
     n = params.shape[0]
     out = np.empty(n)
@@ -690,14 +1077,12 @@ def _bounds_parallel(
             params,
             corners,
             bary,
-            inverse,
-            inv_norm,
             rounding,
             reparam,
             bubble,
             split_above,
             estimate_above,
-            subdivision,
+            tables,
         )
     return out
 
@@ -712,14 +1097,12 @@ def _bounds_serial(
     params,
     corners,
     bary,
-    inverse,
-    inv_norm,
     rounding,
     reparam,
     bubble,
     split_above,
     estimate_above,
-    subdivision,
+    tables,
 ):  # pragma: no cover - compiled
     out = np.empty(params.shape[0])
     _bounds_range(
@@ -734,14 +1117,12 @@ def _bounds_serial(
         params,
         corners,
         bary,
-        inverse,
-        inv_norm,
         rounding,
         reparam,
         bubble,
         split_above,
         estimate_above,
-        subdivision,
+        tables,
     )
     return out
 
@@ -752,6 +1133,38 @@ def _bounds_serial(
 #: 8192 triangles (hourglass proofs, median of 21: 1024: 2.6 ms serial / 12 ms on 2
 #: threads; 8192: 35 / 40 ms, CPU 23 / 26 ms), so only very large batches go parallel
 PARALLEL_MIN = 16384
+
+
+def _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble) -> tuple:
+    """The kernels' arguments up to ``bubble``, and their last one: the degree-dependent
+    tables ``(blossom_weight, blossom_target, product_weight, product_target, sub_rows,
+    sub_cols, sub_vals, sub_psi, patch_amax, patch_wmax)`` (:func:`restriction_tables`,
+    :func:`_sparse_subdivision` of degree p + q, :func:`subdivision` of psi's degree, the
+    net's magnitudes per patch)."""
+    p, q = patches.degree_u, patches.degree_v
+    m = (2 if reparam else 1) + (1 if bubble else 0)
+    bary, _, _ = lattice(p + q + m)
+    nets = np.ascontiguousarray(patches.nets, np.float64)
+    return (
+        nets,
+        np.ascontiguousarray(patches.u_intervals, np.float64),
+        np.ascontiguousarray(patches.v_intervals, np.float64),
+        np.ascontiguousarray(patch_u, np.int64),
+        np.ascontiguousarray(patch_v, np.int64),
+        np.ascontiguousarray(params, np.float64),
+        np.ascontiguousarray(corners, np.float64),
+        bary,
+        _rounding(p, q, m),
+        bool(reparam),
+        bool(bubble),
+    ), (
+        *restriction_tables(p, q, m),
+        *_sparse_subdivision(p + q),
+        subdivision(m),
+        # the net's magnitudes per patch (the rounding allowance, module docstring)
+        np.abs(nets[..., :3]).max(axis=(2, 3)).sum(axis=-1),
+        np.abs(nets[..., 3]).max(axis=(2, 3)),
+    )
 
 
 def triangle_bounds(
@@ -794,30 +1207,10 @@ def triangle_bounds(
     entries above ``estimate_above * split_above`` may be estimates (see above).
     """
     bubble = bool(bubble and reparam)
-    n = patches.degree_u + patches.degree_v + (2 if reparam else 1) + (1 if bubble else 0)
-    bary, inverse, inv_norm = lattice(n)
     if estimate_above and estimate_above < 1.0:
         raise ValueError(f"estimate_above: must be 0 or >= 1, got {estimate_above}")
-    # per-sample rounding plus the reordered K-term sums (module docstring)
-    rounding = ROUNDING + (bary.shape[0] + 8) * np.finfo(float).eps
-    args = (
-        np.ascontiguousarray(patches.nets),
-        np.ascontiguousarray(patches.u_intervals),
-        np.ascontiguousarray(patches.v_intervals),
-        np.ascontiguousarray(patch_u, np.int64),
-        np.ascontiguousarray(patch_v, np.int64),
-        np.ascontiguousarray(params, np.float64),
-        np.ascontiguousarray(corners, np.float64),
-        bary,
-        inverse,
-        inv_norm,
-        rounding,
-        reparam,
-        bubble,
-        float(split_above),
-        float(estimate_above),
-        _subdivision_or_none(n),
-    )
+    head, tables = _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble)
+    args = (*head, float(split_above), float(estimate_above), tables)
     limit = nb.config.NUMBA_NUM_THREADS
     if threads is not None:
         limit = min(threads, limit)

@@ -86,9 +86,10 @@ def test_subdivision_matrices_match_collocation_on_the_sub_triangles(n):
         assert np.all(subs[j] >= 0) and np.allclose(subs[j].sum(axis=1), 1.0, atol=0)
 
 
-def test_degrees_without_exact_matrices_fall_back_to_collocation(monkeypatch):
+def test_degrees_without_exact_matrices_fall_back_to_the_patch(monkeypatch):
     """Too high a degree for exact float64 matrices: refused by subdivision(), and the
-    kernel re-collocates on the sub-triangles instead, with the same bounds."""
+    kernel bounds the sub-triangles from the patch's blossoms instead (not from T's
+    coefficients), with the same bounds."""
     with pytest.raises(ArithmeticError, match="degree 25"):
         certify.subdivision(25)
     patches, pu, pv, prm, cor = _first_placement("hourglass", 0.01, True)
