@@ -152,6 +152,7 @@ Casteljau too, with the allowance ``4 ROUNDING``.
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 from math import factorial
 
@@ -224,7 +225,6 @@ def subdivision(n: int) -> np.ndarray:
 
 
 _FAST = {"reassoc", "contract", "nsz"}  # reorder sums, fuse multiply-adds: see the rounding note
-_CHUNK = 64  # triangles per parallel task (each task has its own scratch arrays)
 #: the four midpoint sub-triangles of the reference triangle (barycentric corners)
 _SUBS = np.array(
     [
@@ -308,6 +308,10 @@ def _subdivision_or_none(n: int) -> np.ndarray:
         return np.zeros((4, 0, 0))
 
 
+#: :func:`_sparse_subdivision` without exact matrices (no sub-triangle rows)
+_NO_SUBDIVISION = (np.zeros((4, 1), np.int64), np.zeros(0, np.int64), np.zeros(0))
+
+
 @lru_cache(maxsize=32)
 def _sparse_subdivision(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`subdivision` (or its (4, 0, 0) placeholder) by rows: ``(rows (4, K + 1),
@@ -329,7 +333,7 @@ def _sparse_subdivision(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return rows, flat_cols, flat_vals
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv):  # pragma: no cover - compiled
     """A and w of patch (iu, iv) at local (s, r) in [0, 1]^2 (Bernstein sums)."""
     p = bu.shape[0] - 1
@@ -359,13 +363,13 @@ def _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv):  # pragma: no cover - comp
     return hx, hy, hz, hw
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _position(d, i, j):  # pragma: no cover - compiled
     """Index of the multi-index (i, j, d - i - j) in lattice order."""
     return (d - i) * (d - i + 1) // 2 + (d - i - j)
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+@nb.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
 def _psi(
     nets, u0, du, v0, dv, iu, iv, params, corners, t, reparam, bubble, evaluation, psi, lane
 ):  # pragma: no cover - compiled
@@ -480,34 +484,7 @@ def _psi(
     return 3
 
 
-@nb.njit(cache=True, nogil=True)
-def _sub_psi(psi, m, sub, out, work):  # pragma: no cover - compiled
-    """psi's coefficients on the sub-triangle with barycentric corners ``sub`` (3, 3):
-    coefficient (i, j, k) is psi's blossom at (sub_0^i, sub_1^j, sub_2^k), by de
-    Casteljau steps in place (each step's target index is at most the ones it reads)."""
-    count = (m + 1) * (m + 2) // 2
-    for i in range(m, -1, -1):
-        for j in range(m - i, -1, -1):
-            for l in range(count):
-                for c in range(3):
-                    work[l, c] = psi[l, c]
-            for r in range(1, m + 1):
-                corner = 0 if r <= i else (1 if r <= i + j else 2)
-                a0, a1, a2 = sub[corner, 0], sub[corner, 1], sub[corner, 2]
-                d = m - r + 1
-                for a in range(d - 1, -1, -1):
-                    for b in range(d - 1 - a, -1, -1):
-                        x = _position(d, a + 1, b)
-                        y = _position(d, a, b + 1)
-                        z = _position(d, a, b)
-                        t = _position(d - 1, a, b)
-                        for c in range(3):
-                            work[t, c] = a0 * work[x, c] + a1 * work[y, c] + a2 * work[z, c]
-            for c in range(3):
-                out[_position(m, i, j), c] = work[0, c]
-
-
-@nb.njit(cache=True, nogil=True, fastmath=_FAST)
+@nb.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
 def _sampled_error(
     nets, iu, iv, u0, du, v0, dv, prm, cor, bary, cu, cv, psi, m, work
 ):  # pragma: no cover - compiled
@@ -589,7 +566,7 @@ def _sampled_error(
 _LANES = 64  # triangles per batched pass: the innermost loop of every batched sum
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FAST)
+@nb.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
 def _restrict_lanes(
     lanes, nets, lane_u, lane_v, corner_s, corner_r, blossom_weight, blossom_target, scratch, acoef
 ):  # pragma: no cover - compiled
@@ -661,7 +638,7 @@ def _restrict_lanes(
             x += 1
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FAST)
+@nb.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
 def _hull_lanes(
     lanes,
     acoef,
@@ -716,24 +693,7 @@ def _hull_lanes(
         bound[t] *= 1.0 + 8 * 2.220446049250313e-16
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
-def _prove_lanes(
-    lanes, nets, lane_u, lane_v, corner_s, corner_r, mcoef, amax, wmax, rounding, tables,
-    scratch, acoef, ncoef, slack, bound,
-):  # pragma: no cover - compiled  # fmt: skip
-    """:func:`_restrict_lanes` then :func:`_hull_lanes`: ``bound[t]`` for t < lanes."""
-    blossom_weight, blossom_target, product_weight, product_target = tables[:4]
-    _restrict_lanes(
-        lanes, nets, lane_u, lane_v, corner_s, corner_r, blossom_weight, blossom_target, scratch,
-        acoef,
-    )  # fmt: skip
-    _hull_lanes(
-        lanes, acoef, mcoef, amax, wmax, rounding, product_weight, product_target, ncoef, slack,
-        bound,
-    )  # fmt: skip
-
-
-@nb.njit(cache=True, nogil=True, inline="always")
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _blossom_lanes(lanes, powers, e0, e1, e2, out):  # pragma: no cover - compiled
     """``out[i, t]``, i <= e0 + e1 + e2: the coefficient of z^i in ``prod_k (1 - t_k +
     t_k z)^e_k`` (lane t), i.e. the blossom of the Bernstein polynomial B_i of degree
@@ -750,7 +710,84 @@ def _blossom_lanes(lanes, powers, e0, e1, e2, out):  # pragma: no cover - compil
                     )
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _setup_lanes(
+    count, tri, nets, u_int, v_int, patch_u, patch_v, params, corners, reparam, bubble,
+    patch_amax, patch_wmax, evaluation, psi, lanes,
+):  # pragma: no cover - compiled  # fmt: skip
+    """Lane ``e < count`` takes triangle ``tri[e]``: its psi (into ``psi[e]``), patch,
+    local corners, M's coefficients and the net's magnitudes. lanes: ``(lane_u, lane_v,
+    corner_s, corner_r, mcoef, amax, wmax)``; evaluation: :func:`_psi`'s scratch."""
+    lane_u, lane_v, corner_s, corner_r, mcoef, amax, wmax = lanes
+    for lane in range(count):
+        t = tri[lane]
+        iu, iv = patch_u[t], patch_v[t]
+        u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
+        v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
+        _psi(
+            nets, u0, du, v0, dv, iu, iv, params, corners, t, reparam, bubble, evaluation, psi,
+            lane,
+        )  # fmt: skip
+        lane_u[lane] = iu
+        lane_v[lane] = iv
+        amax[lane] = patch_amax[iu, iv]
+        wmax[lane] = patch_wmax[iu, iv]
+        for k in range(3):
+            corner_s[k, lane] = min(1.0, max(0.0, (params[t, k, 0] - u0) / du))
+            corner_r[k, lane] = min(1.0, max(0.0, (params[t, k, 1] - v0) / dv))
+        _flat_coefficients(psi[lane], corners[t], mcoef, lane)
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _flat_coefficients(psi, corners, mcoef, lane):  # pragma: no cover - compiled
+    """``mcoef[:, :, lane]``: M's coefficients, psi's (K_m, 3) barycentric points
+    mapped onto the flat triangle's corners (3, 3)."""
+    for mu in range(mcoef.shape[0]):
+        for c in range(3):
+            mcoef[mu, c, lane] = (
+                psi[mu, 0] * corners[0, c] + psi[mu, 1] * corners[1, c] + psi[mu, 2] * corners[2, c]
+            )
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
+def _split_lanes(
+    first, subs, start, split, acoef, psi, corners, amax, wmax, sub_rows, sub_cols, sub_vals,
+    sub_psi, psi_sub, sub_a, sub_m, sub_amax, sub_wmax,
+):  # pragma: no cover - compiled  # fmt: skip
+    """Lane e < subs of the sub-triangle batch is sub-triangle ``(first + e) % 4`` of the
+    batch lane ``split[(first + e) // 4]`` (triangle ``start`` + that lane): its A and w
+    are the sparse exact ``subdivision(d)`` rows times T's (``acoef``), its psi
+    ``subdivision(m)`` times T's, then M."""
+    k_d = acoef.shape[0]
+    k_m = sub_m.shape[0]
+    for e in range(subs):
+        src = split[(first + e) // 4]
+        part = (first + e) % 4
+        for l in range(k_d):  # the matrix's nonzeros only (row l of part)
+            c0 = c1 = c2 = c3 = 0.0
+            for z in range(sub_rows[part, l], sub_rows[part, l + 1]):
+                a = sub_cols[z]
+                x = sub_vals[z]
+                c0 += x * acoef[a, 0, src]
+                c1 += x * acoef[a, 1, src]
+                c2 += x * acoef[a, 2, src]
+                c3 += x * acoef[a, 3, src]
+            sub_a[l, 0, e] = c0
+            sub_a[l, 1, e] = c1
+            sub_a[l, 2, e] = c2
+            sub_a[l, 3, e] = c3
+        for mu in range(k_m):
+            for c in range(3):
+                x = 0.0
+                for a in range(k_m):
+                    x += sub_psi[part, mu, a] * psi[src, a, c]
+                psi_sub[mu, c] = x
+        _flat_coefficients(psi_sub, corners[start + src], sub_m, e)
+        sub_amax[e] = amax[src]
+        sub_wmax[e] = wmax[src]
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _binomials(n):  # pragma: no cover - compiled
     out = np.empty(n + 1)
     for i in range(n + 1):
@@ -760,43 +797,22 @@ def _binomials(n):  # pragma: no cover - compiled
     return out
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _bounds_range(
-    out,
-    first,
-    last,
-    nets,
-    u_int,
-    v_int,
-    patch_u,
-    patch_v,
-    params,
-    corners,
-    bary,
-    rounding,
-    reparam,
-    bubble,
-    split_above,
-    estimate_above,
-    tables,
-):  # pragma: no cover - compiled
+    out, first, last, nets, u_int, v_int, patch_u, patch_v, params, corners, bary, rounding,
+    reparam, bubble, split_above, estimate_above, tables,
+):  # pragma: no cover - compiled  # fmt: skip
     """``out[t]`` for triangles ``first <= t < last`` (own scratch arrays), ``_LANES`` at
     a time: psi per triangle, the batched coefficients and hull; a failing triangle gets
     its estimate or its four midpoint sub-triangles, whose coefficients come from T's by
     the exact subdivision matrices and whose hulls are batched again (without exact
-    matrices: queued, and bounded from the patch at the end)."""
-    (
-        blossom_weight,
-        blossom_target,
-        product_weight,
-        product_target,
-        sub_rows,
-        sub_cols,
-        sub_vals,
-        sub_psi,
-        patch_amax,
-        patch_wmax,
-    ) = tables
+    matrices: queued, and bounded from the patch at the end).
+
+    The only compiled entry point (serial; threads run it on disjoint ranges, it holds
+    no GIL): every step is its own small compiled function, called from here only, so
+    each is compiled once and optimised at most twice (alone and linked in here)."""
+    blossom_weight, blossom_target, product_weight, product_target = tables[:4]
+    sub_rows, sub_cols, sub_vals, sub_psi, patch_amax, patch_wmax = tables[4:]
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
     k_q = blossom_weight.shape[1]
@@ -808,62 +824,59 @@ def _bounds_range(
     sub_rounding = rounding + (k_d + 8) * 2.220446049250313e-16
     cu = _binomials(p)
     cv = _binomials(q)
-    bu = np.empty(p + 1)
-    bv = np.empty(q + 1)
-    edge_t = np.empty(3)
+    evaluation = (cu, cv, np.empty(p + 1), np.empty(q + 1), np.empty(3), np.empty((6, 3)))
     psi = np.empty((lanes, 10, 3))  # psi of each lane's whole triangle
     psi_sub = np.empty((10, 3))
-    psi_work = np.empty((10, 3))
-    quad = np.empty((6, 3))
-    lane_u = np.empty(lanes, np.int64)
-    lane_v = np.empty(lanes, np.int64)
-    amax = np.empty(lanes)
-    wmax = np.empty(lanes)
-    corner_s = np.empty((3, lanes))
-    corner_r = np.empty((3, lanes))
-    mcoef = np.empty((k_m, 3, lanes))
-    net = np.empty((p + 1, q + 1, 4, lanes))
-    pw_u = np.empty((3, p + 1, p + 1, lanes))
-    pw_v = np.empty((3, q + 1, q + 1, lanes))
-    basis_u = np.empty((p + 1, lanes))
-    basis_v = np.empty((k_q, q + 1, lanes))
-    hh = np.empty((q + 1, 4, lanes))
-    wv = np.empty((max(q + 1, 2), lanes))
+    tri = np.empty(lanes, np.int64)
+    lane = (
+        np.empty(lanes, np.int64),  # lane_u
+        np.empty(lanes, np.int64),  # lane_v
+        np.empty((3, lanes)),  # corner_s
+        np.empty((3, lanes)),  # corner_r
+        np.empty((k_m, 3, lanes)),  # mcoef
+        np.empty(lanes),  # amax
+        np.empty(lanes),  # wmax
+    )
+    scratch = (
+        np.empty((p + 1, q + 1, 4, lanes)),  # net
+        np.empty((3, p + 1, p + 1, lanes)),  # pw_u
+        np.empty((3, q + 1, q + 1, lanes)),  # pw_v
+        np.empty((p + 1, lanes)),  # basis_u
+        np.empty((k_q, q + 1, lanes)),  # basis_v
+        np.empty((q + 1, 4, lanes)),  # hh
+        np.empty((max(q + 1, 2), lanes)),  # wv
+    )
     acoef = np.empty((k_d, 4, lanes))
-    scratch = (net, pw_u, pw_v, basis_u, basis_v, hh, wv)
-    evaluation = (cu, cv, bu, bv, edge_t, quad)
     ncoef = np.empty((bary.shape[0], 4, lanes))
     bound = np.empty(lanes)
     slack = np.empty(lanes)
     work = np.empty((p + q + 13, max(bary.shape[0], 10)))
     split = np.empty(lanes, np.int64)  # lanes of this batch to split
-    own = np.empty((k_d, 4))
     sub_a = np.empty((k_d, 4, lanes))
     sub_m = np.empty((k_m, 3, lanes))
     sub_amax = np.empty(lanes)
     sub_wmax = np.empty(lanes)
     sub_bound = np.empty(lanes)
-    queue = np.empty(last - first, np.int64)  # without exact matrices: split at the end
-    queued = 0
     for start in range(first, last, lanes):
         count = min(lanes, last - start)
-        for lane in range(count):
-            t = start + lane
-            iu, iv = patch_u[t], patch_v[t]
-            amax[lane] = patch_amax[iu, iv]
-            wmax[lane] = patch_wmax[iu, iv]
-            _lane_setup(
-                nets, u_int, v_int, params, corners, t, iu, iv, reparam, bubble, evaluation, psi,
-                k_m, lane, lane_u, lane_v, corner_s, corner_r, mcoef,
-            )  # fmt: skip
-        _prove_lanes(
-            count, nets, lane_u, lane_v, corner_s, corner_r, mcoef, amax, wmax, rounding, tables,
-            scratch, acoef, ncoef, slack, bound,
+        for e in range(count):
+            tri[e] = start + e
+        _setup_lanes(
+            count, tri, nets, u_int, v_int, patch_u, patch_v, params, corners, reparam, bubble,
+            patch_amax, patch_wmax, evaluation, psi, lane,
+        )  # fmt: skip
+        _restrict_lanes(
+            count, nets, lane[0], lane[1], lane[2], lane[3], blossom_weight, blossom_target,
+            scratch, acoef,
+        )  # fmt: skip
+        _hull_lanes(
+            count, acoef, lane[4], lane[5], lane[6], rounding, product_weight, product_target,
+            ncoef, slack, bound,
         )  # fmt: skip
         splits = 0
-        for lane in range(count):
-            t = start + lane
-            b = bound[lane]
+        for e in range(count):
+            t = start + e
+            b = bound[e]
             out[t] = b
             if not b > split_above:
                 continue
@@ -877,254 +890,36 @@ def _bounds_range(
                 u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
                 v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
                 sampled = _sampled_error(
-                    nets,
-                    iu,
-                    iv,
-                    u0,
-                    du,
-                    v0,
-                    dv,
-                    params[t],
-                    corners[t],
-                    bary,
-                    cu,
-                    cv,
-                    psi[lane],
-                    m,
-                    work,
-                )
+                    nets, iu, iv, u0, du, v0, dv, params[t], corners[t], bary, cu, cv, psi[e],
+                    m, work,
+                )  # fmt: skip
                 guess = sampled + 0.25 * (b - sampled)
                 if guess > estimate_above * split_above:
                     out[t] = guess
                     continue
-            if exact:
-                split[splits] = lane
+            if exact:  # (else T's own bound stands: valid, only looser)
+                split[splits] = e
                 splits += 1
-            else:
-                queue[queued] = t
-                queued += 1
         # tighter: the same function on the four midpoint sub-triangles (the hull gap
         # shrinks 4x); they cover T, so the largest of their bounds holds. Their A and
         # w are subdivision(d) @ T's, their psi subdivision(m) @ T's (exact, convex)
         total = 4 * splits
         for first_sub in range(0, total, lanes):
             subs = min(lanes, total - first_sub)
-            for e in range(subs):
-                src = split[(first_sub + e) // 4]
-                part = (first_sub + e) % 4
-                t = start + src
-                if part == 0 or e == 0:
-                    for a in range(k_d):
-                        for c in range(4):
-                            own[a, c] = acoef[a, c, src]
-                for l in range(k_d):  # the matrix's nonzeros only (row l of part)
-                    c0 = c1 = c2 = c3 = 0.0
-                    for z in range(sub_rows[part, l], sub_rows[part, l + 1]):
-                        a = sub_cols[z]
-                        x = sub_vals[z]
-                        c0 += x * own[a, 0]
-                        c1 += x * own[a, 1]
-                        c2 += x * own[a, 2]
-                        c3 += x * own[a, 3]
-                    sub_a[l, 0, e] = c0
-                    sub_a[l, 1, e] = c1
-                    sub_a[l, 2, e] = c2
-                    sub_a[l, 3, e] = c3
-                for mu in range(k_m):
-                    for c in range(3):
-                        x = 0.0
-                        for a in range(k_m):
-                            x += sub_psi[part, mu, a] * psi[src, a, c]
-                        psi_sub[mu, c] = x
-                for mu in range(k_m):
-                    for c in range(3):
-                        sub_m[mu, c, e] = (
-                            psi_sub[mu, 0] * corners[t, 0, c]
-                            + psi_sub[mu, 1] * corners[t, 1, c]
-                            + psi_sub[mu, 2] * corners[t, 2, c]
-                        )
-                sub_amax[e] = amax[src]
-                sub_wmax[e] = wmax[src]
+            _split_lanes(
+                first_sub, subs, start, split, acoef, psi, corners, lane[5], lane[6], sub_rows,
+                sub_cols, sub_vals, sub_psi, psi_sub, sub_a, sub_m, sub_amax, sub_wmax,
+            )  # fmt: skip
             _hull_lanes(
-                subs,
-                sub_a,
-                sub_m,
-                sub_amax,
-                sub_wmax,
-                sub_rounding,
-                product_weight,
-                product_target,
-                ncoef,
-                slack,
-                sub_bound,
-            )
+                subs, sub_a, sub_m, sub_amax, sub_wmax, sub_rounding, product_weight,
+                product_target, ncoef, slack, sub_bound,
+            )  # fmt: skip
             for e in range(subs):
                 t = start + split[(first_sub + e) // 4]
                 if (first_sub + e) % 4 == 0:
                     out[t] = sub_bound[e]
                 else:
                     out[t] = max(out[t], sub_bound[e])
-    # without exact subdivision matrices: the queued triangles' sub-triangles from the
-    # patch (the blossoms of 1b at the sub-triangle's corners), _LANES at a time
-    total = 4 * queued
-    for start in range(0, total, lanes):
-        count = min(lanes, total - start)
-        for lane in range(count):
-            e = start + lane
-            t = queue[e // 4]
-            sub = _SUBS[e % 4]
-            iu, iv = patch_u[t], patch_v[t]
-            amax[lane] = patch_amax[iu, iv]
-            wmax[lane] = patch_wmax[iu, iv]
-            _lane_setup(
-                nets, u_int, v_int, params, corners, t, iu, iv, reparam, bubble, evaluation, psi,
-                k_m, lane, lane_u, lane_v, corner_s, corner_r, mcoef,
-            )  # fmt: skip
-            s0, s1, s2 = corner_s[0, lane], corner_s[1, lane], corner_s[2, lane]
-            r0, r1, r2 = corner_r[0, lane], corner_r[1, lane], corner_r[2, lane]
-            for k in range(3):
-                corner_s[k, lane] = sub[k, 0] * s0 + sub[k, 1] * s1 + sub[k, 2] * s2
-                corner_r[k, lane] = sub[k, 0] * r0 + sub[k, 1] * r1 + sub[k, 2] * r2
-            _sub_psi(psi[lane], m, sub, psi_sub, psi_work)
-            for mu in range(k_m):
-                for c in range(3):
-                    mcoef[mu, c, lane] = (
-                        psi_sub[mu, 0] * corners[t, 0, c]
-                        + psi_sub[mu, 1] * corners[t, 1, c]
-                        + psi_sub[mu, 2] * corners[t, 2, c]
-                    )
-        _prove_lanes(
-            count, nets, lane_u, lane_v, corner_s, corner_r, mcoef, amax, wmax, rounding, tables,
-            scratch, acoef, ncoef, slack, bound,
-        )  # fmt: skip
-        for lane in range(count):
-            e = start + lane
-            t = queue[e // 4]
-            out[t] = bound[lane] if e % 4 == 0 else max(out[t], bound[lane])
-
-
-@nb.njit(cache=True, nogil=True, inline="always")
-def _lane_setup(
-    nets,
-    u_int,
-    v_int,
-    params,
-    corners,
-    t,
-    iu,
-    iv,
-    reparam,
-    bubble,
-    evaluation,
-    psi,
-    k_m,
-    lane,
-    lane_u,
-    lane_v,
-    corner_s,
-    corner_r,
-    mcoef,
-):  # pragma: no cover - compiled
-    """psi of triangle t (into ``psi[lane]``) and the lane's patch, local corners and M.
-    evaluation: :func:`_psi`'s scratch."""
-    u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
-    v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
-    _psi(nets, u0, du, v0, dv, iu, iv, params, corners, t, reparam, bubble, evaluation, psi, lane)
-    lane_u[lane] = iu
-    lane_v[lane] = iv
-    for k in range(3):
-        corner_s[k, lane] = min(1.0, max(0.0, (params[t, k, 0] - u0) / du))
-        corner_r[k, lane] = min(1.0, max(0.0, (params[t, k, 1] - v0) / dv))
-    for mu in range(k_m):
-        for c in range(3):
-            mcoef[mu, c, lane] = (
-                psi[lane, mu, 0] * corners[t, 0, c]
-                + psi[lane, mu, 1] * corners[t, 1, c]
-                + psi[lane, mu, 2] * corners[t, 2, c]
-            )
-
-
-@nb.njit(cache=True, nogil=True, parallel=True)
-def _bounds_parallel(
-    nets,
-    u_int,
-    v_int,
-    patch_u,
-    patch_v,
-    params,
-    corners,
-    bary,
-    rounding,
-    reparam,
-    bubble,
-    split_above,
-    estimate_above,
-    tables,
-):  # pragma: no cover - compiled
-    n = params.shape[0]
-    out = np.empty(n)
-    chunks = (n + _CHUNK - 1) // _CHUNK
-    for c in nb.prange(chunks):
-        _bounds_range(
-            out,
-            c * _CHUNK,
-            min(n, (c + 1) * _CHUNK),
-            nets,
-            u_int,
-            v_int,
-            patch_u,
-            patch_v,
-            params,
-            corners,
-            bary,
-            rounding,
-            reparam,
-            bubble,
-            split_above,
-            estimate_above,
-            tables,
-        )
-    return out
-
-
-@nb.njit(cache=True, nogil=True)
-def _bounds_serial(
-    nets,
-    u_int,
-    v_int,
-    patch_u,
-    patch_v,
-    params,
-    corners,
-    bary,
-    rounding,
-    reparam,
-    bubble,
-    split_above,
-    estimate_above,
-    tables,
-):  # pragma: no cover - compiled
-    out = np.empty(params.shape[0])
-    _bounds_range(
-        out,
-        0,
-        params.shape[0],
-        nets,
-        u_int,
-        v_int,
-        patch_u,
-        patch_v,
-        params,
-        corners,
-        bary,
-        rounding,
-        reparam,
-        bubble,
-        split_above,
-        estimate_above,
-        tables,
-    )
-    return out
 
 
 #: batches smaller than this run on the calling thread: waking the thread pool costs
@@ -1214,14 +1009,22 @@ def triangle_bounds(
     limit = nb.config.NUMBA_NUM_THREADS
     if threads is not None:
         limit = min(threads, limit)
-    if limit <= 1 or len(params) < PARALLEL_MIN:
-        return _bounds_serial(*args)
-    previous = nb.get_num_threads()
-    nb.set_num_threads(limit)
-    try:
-        return _bounds_parallel(*args)
-    finally:
-        nb.set_num_threads(previous)
+    count = len(params)
+    out = np.empty(count)
+    if limit <= 1 or count < PARALLEL_MIN:
+        _bounds_range(out, 0, count, *args)
+        return out
+    # the same compiled function on disjoint ranges in threads (it releases the GIL):
+    # no second, parallel variant to compile
+    step = -(-count // (4 * limit))
+    with ThreadPoolExecutor(limit) as pool:
+        done = [
+            pool.submit(_bounds_range, out, first, min(count, first + step), *args)
+            for first in range(0, count, step)
+        ]
+        for future in done:
+            future.result()
+    return out
 
 
 def fan_bounds(
@@ -1273,7 +1076,7 @@ def fan_bounds(
     )
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _restrict_1d(c, a, b, out, work):  # pragma: no cover - compiled
     """Degree-m Bernstein coefficients ``c`` (m + 1,) on [0, 1] restricted to [a, b]:
     ``out[i]`` = the blossom ``P(a^(m - i), b^i)`` (de Casteljau)."""
@@ -1288,7 +1091,7 @@ def _restrict_1d(c, a, b, out, work):  # pragma: no cover - compiled
         out[i] = work[0]
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _fan_kernel(nets, patch_u, patch_v, su, sv, lo, hi, rounding):  # pragma: no cover
     """:func:`fan_bounds` per cell: restrict the patch to the cell (blossoms in u, then
     v), ``N = elevate(A) - w L`` and ``W = elevate(w)`` by the tensor Bernstein product

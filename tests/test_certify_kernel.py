@@ -86,15 +86,18 @@ def test_subdivision_matrices_match_collocation_on_the_sub_triangles(n):
         assert np.all(subs[j] >= 0) and np.allclose(subs[j].sum(axis=1), 1.0, atol=0)
 
 
-def test_degrees_without_exact_matrices_fall_back_to_the_patch(monkeypatch):
+def test_degrees_without_exact_matrices_keep_the_whole_triangle_bound(monkeypatch):
     """Too high a degree for exact float64 matrices: refused by subdivision(), and the
-    kernel bounds the sub-triangles from the patch's blossoms instead (not from T's
-    coefficients), with the same bounds."""
+    kernel does not split (T's own bound stands: valid, only looser; wire surfaces have
+    degree <= 10 per direction, so p + q <= 20 always has exact matrices)."""
     with pytest.raises(ArithmeticError, match="degree 25"):
         certify.subdivision(25)
     patches, pu, pv, prm, cor = _first_placement("hourglass", 0.01, True)
-    kw = {"bubble": True, "split_above": 0.0, "threads": 1}
-    fast = certify.triangle_bounds(patches, pu, pv, prm, cor, **kw)
-    monkeypatch.setattr(certify, "_subdivision_or_none", lambda n: np.zeros((4, 0, 0)))
-    slow = certify.triangle_bounds(patches, pu, pv, prm, cor, **kw)
-    np.testing.assert_allclose(fast, slow, rtol=1e-8)
+    kw = {"bubble": True, "threads": 1}
+    split = certify.triangle_bounds(patches, pu, pv, prm, cor, split_above=0.0, **kw)
+    whole = certify.triangle_bounds(patches, pu, pv, prm, cor, **kw)
+    # the tables are cached per degree: replace the cached lookup itself
+    monkeypatch.setattr(certify, "_sparse_subdivision", lambda n: certify._NO_SUBDIVISION)
+    unsplit = certify.triangle_bounds(patches, pu, pv, prm, cor, split_above=0.0, **kw)
+    np.testing.assert_array_equal(unsplit, whole)
+    assert np.all(split <= whole) and np.any(split < 0.5 * whole)
