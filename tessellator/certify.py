@@ -235,6 +235,8 @@ _SUBS = np.array(
     ]
 )
 _ULP = float(np.finfo(float).eps)
+#: compiled helpers called only from compiled code: no Python entry wrapper to build
+_LEAF = {"no_cpython_wrapper": True, "no_cfunc_wrapper": True}
 #: multinomials m! / (i! j! k!) of psi's degrees m <= 3, lattice order
 _MULTINOMIAL = np.array(
     [[1, 0, 0, 0, 0, 0, 0, 0, 0, 0], [1, 1, 1, 0, 0, 0, 0, 0, 0, 0], [1, 2, 2, 1, 2, 1, 0, 0, 0, 0]]
@@ -293,6 +295,21 @@ def restriction_tables(p: int, q: int, m: int) -> tuple[np.ndarray, ...]:
     return blossom_weight, blossom_target, product_weight, product_target
 
 
+def _elevation(deg: int) -> np.ndarray:
+    """(K_deg+1, K_deg) degree elevation deg -> deg + 1 of triangular Bernstein
+    coefficients (lattice order): target ``a + e_k`` gains ``(a_k + 1) / (deg + 1)`` of a."""
+    weight, target = _pair_table(deg, 1, lambda a, e, total: total[int(np.argmax(e))] / (deg + 1))
+    out = np.zeros(((deg + 2) * (deg + 3) // 2, len(weight)))
+    for x in range(len(weight)):
+        for k in range(3):
+            out[target[x, k], x] += weight[x, k]
+    return out
+
+
+#: psi's quadratic -> cubic elevation (the bubble is added to the cubic)
+_ELEVATE_2_3 = _elevation(2)
+
+
 def _rounding(p: int, q: int, m: int) -> float:
     """Relative rounding allowance of the coefficients (module docstring)."""
     chain = 5 * (p + q) + (p + 1) * (p + 2) // 2 + (q + 1) * (q + 2) // 2
@@ -333,7 +350,7 @@ def _sparse_subdivision(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return rows, flat_cols, flat_vals
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv):  # pragma: no cover - compiled
     """A and w of patch (iu, iv) at local (s, r) in [0, 1]^2 (Bernstein sums)."""
     p = bu.shape[0] - 1
@@ -363,20 +380,21 @@ def _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv):  # pragma: no cover - comp
     return hx, hy, hz, hw
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _position(d, i, j):  # pragma: no cover - compiled
     """Index of the multi-index (i, j, d - i - j) in lattice order."""
     return (d - i) * (d - i + 1) // 2 + (d - i - j)
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _psi(
-    nets, u0, du, v0, dv, iu, iv, params, corners, t, reparam, bubble, evaluation, psi, lane
+    nets, u0, du, v0, dv, iu, iv, prm, cor, reparam, bubble, evaluation, psi
 ):  # pragma: no cover - compiled
-    """Bernstein coefficients of triangle t's psi (degree 1, 2 or 3; returned) into
-    ``psi[lane, :K_m]``: row l is the barycentric point (in T) of coefficient l, lattice
-    order. evaluation: scratch ``(cu, cv, bu, bv, edge_t, quad)`` (binomials and basis
-    values of :func:`_homogeneous`, the edge parameters t, the quadratic's coefficients)."""
+    """Bernstein coefficients of the psi of the triangle with parameter corners prm (3, 2)
+    and flat corners cor (3, 3) (degree 1, 2 or 3; returned) into ``psi[:K_m]``: row l
+    is the barycentric point (in T) of coefficient l, lattice order. evaluation: scratch
+    ``(cu, cv, bu, bv, edge_t, quad)`` (binomials and basis values of
+    :func:`_homogeneous`, the edge parameters t, the quadratic's coefficients)."""
     cu, cv, bu, bv, edge_t, quad = evaluation
     # reparametrisation psi: where along each edge the surface point over the
     # parameter midpoint projects, clamped to [1/4, 3/4] (keeps psi inside T)
@@ -384,27 +402,27 @@ def _psi(
         k, l = e, (e + 1) % 3
         edge_t[e] = 0.5
         if reparam:
-            x = 0.5 * (params[t, k, 0] + params[t, l, 0])
-            y = 0.5 * (params[t, k, 1] + params[t, l, 1])
+            x = 0.5 * (prm[k, 0] + prm[l, 0])
+            y = 0.5 * (prm[k, 1] + prm[l, 1])
             s = min(1.0, max(0.0, (x - u0) / du))
             r = min(1.0, max(0.0, (y - v0) / dv))
             hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
-            ex = corners[t, l, 0] - corners[t, k, 0]
-            ey = corners[t, l, 1] - corners[t, k, 1]
-            ez = corners[t, l, 2] - corners[t, k, 2]
+            ex = cor[l, 0] - cor[k, 0]
+            ey = cor[l, 1] - cor[k, 1]
+            ez = cor[l, 2] - cor[k, 2]
             ee = ex * ex + ey * ey + ez * ez
             if ee > 0.0:
                 tt = (
-                    (hx / hw - corners[t, k, 0]) * ex
-                    + (hy / hw - corners[t, k, 1]) * ey
-                    + (hz / hw - corners[t, k, 2]) * ez
+                    (hx / hw - cor[k, 0]) * ex
+                    + (hy / hw - cor[k, 1]) * ey
+                    + (hz / hw - cor[k, 2]) * ez
                 ) / ee
                 edge_t[e] = min(0.75, max(0.25, tt))
     for l in range(10):
         for c in range(3):
-            psi[lane, l, c] = 0.0
+            psi[l, c] = 0.0
     if not reparam:  # the identity, degree 1
-        psi[lane, 0, 0] = psi[lane, 1, 1] = psi[lane, 2, 2] = 1.0
+        psi[0, 0] = psi[1, 1] = psi[2, 2] = 1.0
         return 1
     # quadratic: vertices fixed; the coefficient of edge (k, l) is 2 psi(midpoint) -
     # (e_k + e_l) / 2 = (3/2 - 2 t) e_k + (2 t - 1/2) e_l (>= 0 for t in [1/4, 3/4])
@@ -419,41 +437,34 @@ def _psi(
     if not bubble:
         for l in range(6):
             for c in range(3):
-                psi[lane, l, c] = quad[l, c]
+                psi[l, c] = quad[l, c]
         return 2
     # degree 3: the quadratic elevated, then the cubic centroid bubble 27 b0 b1 b2 beta =
     # 4.5 beta B_111: psi(centroid) moves to the barycentric coordinates of the surface
     # point over the centroid, projected on the triangle's plane; beta is scaled down
     # until psi's cubic Bernstein coefficients are >= 0
-    for i in range(3, -1, -1):
-        for j in range(3 - i, -1, -1):
-            k = 3 - i - j
-            out = _position(3, i, j)
-            for c in range(3):
-                acc = 0.0
-                if i > 0:
-                    acc += i / 3.0 * quad[_position(2, i - 1, j), c]
-                if j > 0:
-                    acc += j / 3.0 * quad[_position(2, i, j - 1), c]
-                if k > 0:
-                    acc += k / 3.0 * quad[_position(2, i, j), c]
-                psi[lane, out, c] = acc
-    x = (params[t, 0, 0] + params[t, 1, 0] + params[t, 2, 0]) / 3.0
-    y = (params[t, 0, 1] + params[t, 1, 1] + params[t, 2, 1]) / 3.0
+    for out in range(10):
+        for c in range(3):
+            acc = 0.0
+            for l in range(6):
+                acc += _ELEVATE_2_3[out, l] * quad[l, c]
+            psi[out, c] = acc
+    x = (prm[0, 0] + prm[1, 0] + prm[2, 0]) / 3.0
+    y = (prm[0, 1] + prm[1, 1] + prm[2, 1]) / 3.0
     s = min(1.0, max(0.0, (x - u0) / du))
     r = min(1.0, max(0.0, (y - v0) / dv))
     hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
     e1x, e1y, e1z = (
-        corners[t, 1, 0] - corners[t, 0, 0],
-        corners[t, 1, 1] - corners[t, 0, 1],
-        corners[t, 1, 2] - corners[t, 0, 2],
+        cor[1, 0] - cor[0, 0],
+        cor[1, 1] - cor[0, 1],
+        cor[1, 2] - cor[0, 2],
     )
     e2x, e2y, e2z = (
-        corners[t, 2, 0] - corners[t, 0, 0],
-        corners[t, 2, 1] - corners[t, 0, 1],
-        corners[t, 2, 2] - corners[t, 0, 2],
+        cor[2, 0] - cor[0, 0],
+        cor[2, 1] - cor[0, 1],
+        cor[2, 2] - cor[0, 2],
     )
-    dx, dy, dz = hx / hw - corners[t, 0, 0], hy / hw - corners[t, 0, 1], hz / hw - corners[t, 0, 2]
+    dx, dy, dz = hx / hw - cor[0, 0], hy / hw - cor[0, 1], hz / hw - cor[0, 2]
     a11 = e1x * e1x + e1y * e1y + e1z * e1z
     a12 = e1x * e2x + e1y * e2y + e1z * e2z
     a22 = e2x * e2x + e2y * e2y + e2z * e2z
@@ -469,96 +480,54 @@ def _psi(
         c2 = 1.0 - c0 - c1
         beta0, beta1, beta2 = 1.0 - l1 - l2 - c0, l1 - c1, l2 - c2
         scale = 1.0
-        for beta, m in (
-            (beta0, psi[lane, 4, 0]),
-            (beta1, psi[lane, 4, 1]),
-            (beta2, psi[lane, 4, 2]),
-        ):
-            if m + 4.5 * beta * scale < 0.0:
-                scale = min(scale, m / (-4.5 * beta))
+        if psi[4, 0] + 4.5 * beta0 * scale < 0.0:
+            scale = min(scale, psi[4, 0] / (-4.5 * beta0))
+        if psi[4, 1] + 4.5 * beta1 * scale < 0.0:
+            scale = min(scale, psi[4, 1] / (-4.5 * beta1))
+        if psi[4, 2] + 4.5 * beta2 * scale < 0.0:
+            scale = min(scale, psi[4, 2] / (-4.5 * beta2))
         scale *= 0.999  # stay strictly inside: the check below is exact in reals
         beta0, beta1 = beta0 * scale, beta1 * scale
-        psi[lane, 4, 0] += 4.5 * beta0
-        psi[lane, 4, 1] += 4.5 * beta1
-        psi[lane, 4, 2] -= 4.5 * (beta0 + beta1)
+        psi[4, 0] += 4.5 * beta0
+        psi[4, 1] += 4.5 * beta1
+        psi[4, 2] -= 4.5 * (beta0 + beta1)
     return 3
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _sampled_error(
-    nets, iu, iv, u0, du, v0, dv, prm, cor, bary, cu, cv, psi, m, work
+    nets, iu, iv, u0, du, v0, dv, prm, cor, bary, evaluation, psi, m
 ):  # pragma: no cover - compiled
     """``max_k |N / w|`` at T's lattice points: the true error there (a lower bound of the
-    sup, for the estimate). A and w are evaluated at all points at once (basis rows,
-    then one pass per control point: the sums of :func:`_homogeneous`, vectorised);
-    psi from its Bernstein coefficients (m <= 3)."""
-    k_count = bary.shape[0]
-    p = nets.shape[2] - 1
-    q = nets.shape[3] - 1
-    ss, rr, lxs, lys, lzs = work[0], work[1], work[2], work[3], work[4]
-    hxs, hys, hzs, hws, run = work[5], work[6], work[7], work[8], work[9]
-    basis_u = work[10 : 11 + p]
-    basis_v = work[11 + p : 12 + p + q]
-    basis = work[12 + p + q]
-    for k in range(k_count):
+    sup, for the estimate). A and w by :func:`_homogeneous` point by point, psi from its
+    Bernstein coefficients (degree m <= 3, lattice order; :data:`_MULTINOMIAL`)."""
+    cu, cv, bu, bv = evaluation[:4]
+    powers = np.empty((3, m + 1))  # b_c^e
+    sampled = 0.0
+    for k in range(bary.shape[0]):
         b0, b1, b2 = bary[k, 0], bary[k, 1], bary[k, 2]
+        for c in range(3):
+            powers[c, 0] = 1.0
+            for e in range(m):
+                powers[c, e + 1] = powers[c, e] * bary[k, c]
         x = b0 * prm[0, 0] + b1 * prm[1, 0] + b2 * prm[2, 0]
         y = b0 * prm[0, 1] + b1 * prm[1, 1] + b2 * prm[2, 1]
-        ss[k] = min(1.0, max(0.0, (x - u0) / du))
-        rr[k] = min(1.0, max(0.0, (y - v0) / dv))
-        # psi(b): its Bernstein sum, basis values written out (degree m <= 3)
-        if m == 1:
-            basis[0], basis[1], basis[2] = b0, b1, b2
-        elif m == 2:
-            basis[0], basis[1], basis[2] = b0 * b0, 2.0 * b0 * b1, 2.0 * b0 * b2
-            basis[3], basis[4], basis[5] = b1 * b1, 2.0 * b1 * b2, b2 * b2
-        else:
-            basis[0], basis[1], basis[2] = b0 * b0 * b0, 3.0 * b0 * b0 * b1, 3.0 * b0 * b0 * b2
-            basis[3], basis[4] = 3.0 * b0 * b1 * b1, 6.0 * b0 * b1 * b2
-            basis[5], basis[6] = 3.0 * b0 * b2 * b2, b1 * b1 * b1
-            basis[7], basis[8], basis[9] = 3.0 * b1 * b1 * b2, 3.0 * b1 * b2 * b2, b2 * b2 * b2
+        s = min(1.0, max(0.0, (x - u0) / du))
+        r = min(1.0, max(0.0, (y - v0) / dv))
+        hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
         g0 = g1 = g2 = 0.0
-        for l in range((m + 1) * (m + 2) // 2):
-            g0 += basis[l] * psi[l, 0]
-            g1 += basis[l] * psi[l, 1]
-            g2 += basis[l] * psi[l, 2]
-        lxs[k] = g0 * cor[0, 0] + g1 * cor[1, 0] + g2 * cor[2, 0]
-        lys[k] = g0 * cor[0, 1] + g1 * cor[1, 1] + g2 * cor[2, 1]
-        lzs[k] = g0 * cor[0, 2] + g1 * cor[1, 2] + g2 * cor[2, 2]
-    # Bernstein basis values at every point: s^i by running products, then times
-    # C(p, i) (1 - s)^(p - i) from the top (as _homogeneous does per point)
-    for basis, t, deg, binom in ((basis_u, ss, p, cu), (basis_v, rr, q, cv)):
-        for k in range(k_count):
-            basis[0, k] = 1.0
-            run[k] = 1.0
-        for i in range(1, deg + 1):
-            for k in range(k_count):
-                basis[i, k] = basis[i - 1, k] * t[k]
-        for i in range(deg, -1, -1):
-            for k in range(k_count):
-                basis[i, k] *= binom[i] * run[k]
-                run[k] *= 1.0 - t[k]
-    for k in range(k_count):
-        hxs[k] = hys[k] = hzs[k] = hws[k] = 0.0
-    for i in range(p + 1):
-        for j in range(q + 1):
-            px = nets[iu, iv, i, j, 0]
-            py = nets[iu, iv, i, j, 1]
-            pz = nets[iu, iv, i, j, 2]
-            pw = nets[iu, iv, i, j, 3]
-            for k in range(k_count):
-                c = basis_u[i, k] * basis_v[j, k]
-                hxs[k] += c * px
-                hys[k] += c * py
-                hzs[k] += c * pz
-                hws[k] += c * pw
-    sampled = 0.0
-    for k in range(k_count):
-        hw = hws[k]
+        l = 0
+        for i in range(m, -1, -1):
+            for j in range(m - i, -1, -1):
+                c = _MULTINOMIAL[m, l] * powers[0, i] * powers[1, j] * powers[2, m - i - j]
+                g0 += c * psi[l, 0]
+                g1 += c * psi[l, 1]
+                g2 += c * psi[l, 2]
+                l += 1
         if hw > 0.0:
-            ex = hxs[k] - hw * lxs[k]
-            ey = hys[k] - hw * lys[k]
-            ez = hzs[k] - hw * lzs[k]
+            ex = hx - hw * (g0 * cor[0, 0] + g1 * cor[1, 0] + g2 * cor[2, 0])
+            ey = hy - hw * (g0 * cor[0, 1] + g1 * cor[1, 1] + g2 * cor[2, 1])
+            ez = hz - hw * (g0 * cor[0, 2] + g1 * cor[1, 2] + g2 * cor[2, 2])
             sampled = max(sampled, np.sqrt(ex * ex + ey * ey + ez * ez) / hw)
     return sampled
 
@@ -566,7 +535,7 @@ def _sampled_error(
 _LANES = 64  # triangles per batched pass: the innermost loop of every batched sum
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _restrict_lanes(
     lanes, nets, lane_u, lane_v, corner_s, corner_r, blossom_weight, blossom_target, scratch, acoef
 ):  # pragma: no cover - compiled
@@ -590,16 +559,19 @@ def _restrict_lanes(
             for c in range(4):
                 for t in range(lanes):
                     net[i, j, c, t] = nets[lane_u[t], lane_v[t], i, j, c]
-    # Bernstein powers C(e, i) (1 - s_k)^(e - i) s_k^i of each corner, e <= degree
+    # Bernstein powers C(e, i) (1 - s_k)^(e - i) s_k^i of each corner, e <= degree, at
+    # powers[k, e, i + 1]: columns 0 and e + 2 of row e stay 0, so one recurrence
+    # covers the ends too (0 + x and 0 * y add nothing: the same numbers)
     for powers, corner, deg in ((pw_u, corner_s, p), (pw_v, corner_r, q)):
         for k in range(3):
+            for e in range(deg + 1):
+                for i in range(deg + 2):
+                    for t in range(lanes):
+                        powers[k, e, i, t] = 0.0
             for t in range(lanes):
-                powers[k, 0, 0, t] = 1.0
+                powers[k, 0, 1, t] = 1.0
             for e in range(1, deg + 1):
-                for t in range(lanes):
-                    powers[k, e, e, t] = corner[k, t] * powers[k, e - 1, e - 1, t]
-                    powers[k, e, 0, t] = (1.0 - corner[k, t]) * powers[k, e - 1, 0, t]
-                for i in range(1, e):
+                for i in range(1, e + 2):
                     for t in range(lanes):
                         powers[k, e, i, t] = (1.0 - corner[k, t]) * powers[k, e - 1, i, t] + corner[
                             k, t
@@ -638,7 +610,7 @@ def _restrict_lanes(
             x += 1
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _hull_lanes(
     lanes,
     acoef,
@@ -670,18 +642,14 @@ def _hull_lanes(
                     ncoef[nu, c, t] += om * (acoef[a, c, t] - acoef[a, 3, t] * mcoef[mu, c, t])
             for t in range(lanes):
                 ncoef[nu, 3, t] += om * acoef[a, 3, t]
-    for t in range(lanes):
-        slack[t] = 0.0
-    for c in range(3):
-        for t in range(lanes):
-            bound[t] = 0.0  # M's largest |component c| so far
-        for mu in range(mcoef.shape[0]):
-            for t in range(lanes):
-                bound[t] = max(bound[t], abs(mcoef[mu, c, t]))
-        for t in range(lanes):
-            slack[t] += bound[t]
-    for t in range(lanes):
-        slack[t] = rounding * (amax[t] + wmax[t] * slack[t])
+    for t in range(lanes):  # scalar per lane: a small loop, not worth vector code
+        mmax = 0.0
+        for c in range(3):
+            top = 0.0  # M's largest |component c|
+            for mu in range(mcoef.shape[0]):
+                top = max(top, abs(mcoef[mu, c, t]))
+            mmax += top
+        slack[t] = rounding * (amax[t] + wmax[t] * mmax)
         bound[t] = 0.0
     for l in range(ncoef.shape[0]):
         for t in range(lanes):
@@ -693,7 +661,7 @@ def _hull_lanes(
         bound[t] *= 1.0 + 8 * 2.220446049250313e-16
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _blossom_lanes(lanes, powers, e0, e1, e2, out):  # pragma: no cover - compiled
     """``out[i, t]``, i <= e0 + e1 + e2: the coefficient of z^i in ``prod_k (1 - t_k +
     t_k z)^e_k`` (lane t), i.e. the blossom of the Bernstein polynomial B_i of degree
@@ -706,11 +674,13 @@ def _blossom_lanes(lanes, powers, e0, e1, e2, out):  # pragma: no cover - compil
             for i2 in range(e2 + 1):
                 for t in range(lanes):
                     out[i0 + i1 + i2, t] += (
-                        powers[0, e0, i0, t] * powers[1, e1, i1, t] * powers[2, e2, i2, t]
+                        powers[0, e0, i0 + 1, t]
+                        * powers[1, e1, i1 + 1, t]
+                        * powers[2, e2, i2 + 1, t]
                     )
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _setup_lanes(
     count, tri, nets, u_int, v_int, patch_u, patch_v, params, corners, reparam, bubble,
     patch_amax, patch_wmax, evaluation, psi, lanes,
@@ -725,9 +695,20 @@ def _setup_lanes(
         u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
         v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
         _psi(
-            nets, u0, du, v0, dv, iu, iv, params, corners, t, reparam, bubble, evaluation, psi,
-            lane,
-        )  # fmt: skip
+            nets,
+            u0,
+            du,
+            v0,
+            dv,
+            iu,
+            iv,
+            params[t],
+            corners[t],
+            reparam,
+            bubble,
+            evaluation,
+            psi[lane],
+        )
         lane_u[lane] = iu
         lane_v[lane] = iv
         amax[lane] = patch_amax[iu, iv]
@@ -738,7 +719,7 @@ def _setup_lanes(
         _flat_coefficients(psi[lane], corners[t], mcoef, lane)
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _flat_coefficients(psi, corners, mcoef, lane):  # pragma: no cover - compiled
     """``mcoef[:, :, lane]``: M's coefficients, psi's (K_m, 3) barycentric points
     mapped onto the flat triangle's corners (3, 3)."""
@@ -749,7 +730,7 @@ def _flat_coefficients(psi, corners, mcoef, lane):  # pragma: no cover - compile
             )
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FAST, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _split_lanes(
     first, subs, start, split, acoef, psi, corners, amax, wmax, sub_rows, sub_cols, sub_vals,
     sub_psi, psi_sub, sub_a, sub_m, sub_amax, sub_wmax,
@@ -787,7 +768,7 @@ def _split_lanes(
         sub_wmax[e] = wmax[src]
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _binomials(n):  # pragma: no cover - compiled
     out = np.empty(n + 1)
     for i in range(n + 1):
@@ -839,8 +820,8 @@ def _bounds_range(
     )
     scratch = (
         np.empty((p + 1, q + 1, 4, lanes)),  # net
-        np.empty((3, p + 1, p + 1, lanes)),  # pw_u
-        np.empty((3, q + 1, q + 1, lanes)),  # pw_v
+        np.empty((3, p + 1, p + 2, lanes)),  # pw_u (a zero column first)
+        np.empty((3, q + 1, q + 2, lanes)),  # pw_v
         np.empty((p + 1, lanes)),  # basis_u
         np.empty((k_q, q + 1, lanes)),  # basis_v
         np.empty((q + 1, 4, lanes)),  # hh
@@ -850,7 +831,6 @@ def _bounds_range(
     ncoef = np.empty((bary.shape[0], 4, lanes))
     bound = np.empty(lanes)
     slack = np.empty(lanes)
-    work = np.empty((p + q + 13, max(bary.shape[0], 10)))
     split = np.empty(lanes, np.int64)  # lanes of this batch to split
     sub_a = np.empty((k_d, 4, lanes))
     sub_m = np.empty((k_m, 3, lanes))
@@ -890,8 +870,8 @@ def _bounds_range(
                 u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
                 v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
                 sampled = _sampled_error(
-                    nets, iu, iv, u0, du, v0, dv, params[t], corners[t], bary, cu, cv, psi[e],
-                    m, work,
+                    nets, iu, iv, u0, du, v0, dv, params[t], corners[t], bary, evaluation,
+                    psi[e], m,
                 )  # fmt: skip
                 guess = sampled + 0.25 * (b - sampled)
                 if guess > estimate_above * split_above:
@@ -1076,7 +1056,7 @@ def fan_bounds(
     )
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _restrict_1d(c, a, b, out, work):  # pragma: no cover - compiled
     """Degree-m Bernstein coefficients ``c`` (m + 1,) on [0, 1] restricted to [a, b]:
     ``out[i]`` = the blossom ``P(a^(m - i), b^i)`` (de Casteljau)."""
