@@ -9,7 +9,8 @@
   the bound a fresh proof of that triangle gives.
 * congruent spans: on a surface of revolution whose four v-spans are exact quarter
   turns of each other, congruent pieces share one proof; fresh proofs of every piece
-  agree with the shared bounds (to rounding) and are within eps.
+  agree with the shared bounds (to rounding) and are within eps; sharing saves proofs
+  and costs at most 10 % more triangles (the measured chaotic spread is 6.6 %).
 * context reuse: the full placement context takes the direction choice's coarse rows;
   its arrays are bitwise those sampled from scratch; the kept sample parameters are
   bitwise span_params' (copies).
@@ -262,8 +263,11 @@ def test_congruent_pieces_share_proofs_that_fresh_proofs_confirm(shape, eps, mon
             local = [row[(row >= b[k]) & (row < b[k + 1])] - b[k] for k in range(4)]
             for part in local[1:]:
                 np.testing.assert_array_equal(part, local[0])
+    # the claim itself: every piece's bound, shared or not, is the bound a fresh proof of
+    # that very piece gives (the kernel's own rounding, inside its allowance, differs
+    # between congruent copies), and every one is within eps: the mesh is certified
     tri, fresh = _fresh_bounds(builder, mesh, eps)
-    # the kernel's own rounding (inside its allowance) differs between congruent copies
+    assert tri.sum() > 0.9 * len(tri)  # (fan pieces have their own, unshared proof)
     np.testing.assert_allclose(mesh.bounds[tri], fresh, rtol=0, atol=1e-12 * builder.ctx.scale)
     assert np.all(fresh <= eps)
     assert np.all(mesh.bounds <= eps)
@@ -271,8 +275,13 @@ def test_congruent_pieces_share_proofs_that_fresh_proofs_confirm(shape, eps, mon
     counts.clear()
     plain = adaptive._RowBuilder(adaptive.surface_context(STUDY_SHAPES[shape]()), eps, 1.1)
     unshared = plain.build(10**6)
-    assert shared_proofs < 0.5 * sum(counts)
-    assert len(mesh.faces) <= 1.02 * len(unshared.faces)
+    assert shared_proofs < 0.5 * sum(counts)  # the sharing happens, and saves proofs
+    # and costs few triangles. Refinement is chaotic: eps * (1 + d), d = +-1e-7 .. 1e-3,
+    # moved the unshared torus (eps 0.01) between 1,404 and 1,510 triangles (shared:
+    # 1,432 .. 1,496), the ratio between 0.99 and 1.066 (torus eps 0.005: 0.94 .. 1.05;
+    # sphere, hourglass: 1.000 +- 0.001), so 1.02 failed on 1e-7 changes of a bound;
+    # 1.10 is above that spread and fails on real extra points (doubled rows: ~1.5-2x)
+    assert len(mesh.faces) <= 1.10 * len(unshared.faces)
 
 
 def test_shared_proofs_mesh_is_certified_by_the_meter():
