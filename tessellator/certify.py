@@ -554,11 +554,12 @@ def _restrict_lanes(
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
     k_q = blossom_weight.shape[1]
-    for i in range(p + 1):
-        for j in range(q + 1):
-            for c in range(4):
-                for t in range(lanes):
-                    net[i, j, c, t] = nets[lane_u[t], lane_v[t], i, j, c]
+    for t in range(lanes):  # lane by lane: a gather is no faster, and much more code
+        iu, iv = lane_u[t], lane_v[t]
+        for i in range(p + 1):
+            for j in range(q + 1):
+                for c in range(4):
+                    net[i, j, c, t] = nets[iu, iv, i, j, c]
     # Bernstein powers C(e, i) (1 - s_k)^(e - i) s_k^i of each corner, e <= degree, at
     # powers[k, e, i + 1]: columns 0 and e + 2 of row e stay 0, so one recurrence
     # covers the ends too (0 + x and 0 * y add nothing: the same numbers)
