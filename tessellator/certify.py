@@ -93,8 +93,11 @@ Proof
    matching piece. (Neighbouring triangles need not use the same ``t`` on their
    shared edge.) QED.
 
-The bound is local and converges to ``max_T |S - M|`` as T shrinks (Bernstein
-coefficients converge to function values at O(h^2)). The quadratic map is
+The bound is local and tends to 0 with the error itself: on triangles of size h
+both are O(h^2) (N's Bernstein coefficients differ from its values by O(h^2)
+times its second derivatives), so the bound stays within a fixed factor of
+``max_T |S - M|`` (measured: 1.21 .. 1.25 for the affine map on a paraboloid,
+1.02 .. 1.06 split once; ``tests/test_certify_blossom.py``). The quadratic map is
 tighter than the affine one because it pairs ``x`` with a flat point near the
 projection of ``S(x)`` along each edge, so a non-uniform parametrisation's
 tangential offset does not count as error. If some ``W_l <= 0`` (a large
@@ -114,25 +117,34 @@ Variants used by the kernel (each keeps the theorem):
 * Subdivision (``split_above``): on each of the four midpoint sub-triangles of T
   the same A, w and psi have their own Bernstein coefficients, obtained from T's by
   de Casteljau subdivision (:func:`subdivision` of degrees d and m: exact float64
-  matrices with convex rows; where degree d is too high for exact matrices, from the
-  net as in 1b with the sub-triangle's corners); N and w on the sub-triangle follow
-  as in 1b. The sub-triangles cover T, so the largest of their bounds bounds
-  ``sup_T |S - L o psi|``. The hull gap shrinks about 4x.
+  matrices with convex rows); N and w on the sub-triangle follow as in 1b. The
+  sub-triangles cover T, so the largest of their bounds bounds ``sup_T |S - L o
+  psi|``. The hull gap shrinks about 4x. Where degree d is too high for exact
+  matrices (``p + q > 24``; the wire format allows ``p, q <= 10``) T is not split:
+  its own bound stands (valid, only looser).
 
 Floating point: argued, not proven
 ----------------------------------
 The theorem is in exact arithmetic. Every coefficient the kernel computes is a
-convex combination (weights >= 0 summing to 1, each weight itself a product of
-at most ``2 (p + q) + 4`` rounded factors) of net entries ``P_ij`` and of
-``P_ij,w M_mu``, formed by sums of at most ``(p + 1) + (q + 1) + K_p + K_m`` terms
-in any order (the kernel lets the compiler reorder and fuse them: a sum of k terms
-in any order and with fused multiply-adds is within ``(k - 1) u sum |terms|`` of
-its exact value). So, with ``amax = sum_c max_ij |P_ij,c|`` (c = 1..3), ``wmax =
-max_ij |P_ij,w|`` and ``mmax = sum_c max_mu |M_mu,c|``, every computed ``C_l`` is
-within ``rounding * (amax + wmax mmax)`` of the exact coefficient for the computed
-corners and every ``W_l`` within ``rounding * wmax``, where ``rounding = ROUNDING
-+ (5 (p + q) + K_p + K_q + K_m + 24) u`` (:func:`_rounding`; ``ROUNDING = 64 *
-2.2e-16``, u = 2.2e-16 taken as the unit round-off, twice the true one). The
+convex combination (weights >= 0 summing to 1; each weight a constant of the
+tables, rounded once, times blossomed basis values ``U_beta[i] V_gamma[j]``, each
+a sum of at most ``K_p`` resp. ``K_q`` positive products of corner powers that
+took at most ``p`` resp. ``q`` two-term recurrence steps of rounded ``1 - s_k``,
+``s_k``) of net entries ``P_ij`` and of ``P_ij,w M_mu``, formed by sums of at most
+``(p + 1) + (q + 1) + K_p + K_m`` terms. A sum of k terms in any order (also with
+fused multiply-adds; the kernel is compiled without fast-math, so the order is the
+source's) is within ``(k - 1) u sum |terms|`` of its exact value, and a positive
+weight formed with j rounded operations is within ``j u`` of its exact value
+(relatively). Counted per coefficient: ``3 (p + q) + 4 + K_p + K_q`` operations in
+the basis values, 3 in the weight, ``(p + 1) + (q + 1) + K_p + K_m`` sums and 3 in
+the product with M, at most ``4 (p + q) + 2 K_p + K_q + K_m + 12`` in all. So, with
+``amax = sum_c max_ij |P_ij,c|`` (c = 1..3), ``wmax = max_ij |P_ij,w|`` and ``mmax
+= sum_c max_mu |M_mu,c|``, every computed ``C_l`` is within ``rounding * (amax +
+wmax mmax)`` of the exact coefficient for the computed corners and every ``W_l``
+within ``rounding * wmax``, where ``rounding = ROUNDING + (5 (p + q) + 2 (K_p +
+K_q) + K_m + 24) u`` (:func:`_rounding`: above that count for either order of p
+and q; ``ROUNDING = 64 * 2.2e-16``, u = 2.2e-16 taken as the unit round-off, twice
+the true one). The
 kernel adds the first to every ``|C_l|``, subtracts the second from every
 ``W_l`` and multiplies the hull by ``1 + 8 u`` for its own few operations;
 sub-triangle coefficients (exact convex matrices) carry the same allowance plus
@@ -312,7 +324,7 @@ _ELEVATE_2_3 = _elevation(2)
 
 def _rounding(p: int, q: int, m: int) -> float:
     """Relative rounding allowance of the coefficients (module docstring)."""
-    chain = 5 * (p + q) + (p + 1) * (p + 2) // 2 + (q + 1) * (q + 2) // 2
+    chain = 5 * (p + q) + 2 * ((p + 1) * (p + 2) // 2 + (q + 1) * (q + 2) // 2)
     return ROUNDING + (chain + (m + 1) * (m + 2) // 2 + 24) * _ULP
 
 

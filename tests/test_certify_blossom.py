@@ -151,3 +151,65 @@ def test_bounds_cover_dense_samples_on_random_rational_patches(p, q, seed, bubbl
     gap = np.linalg.norm(on_surface - np.einsum("sk,fkd->fsd", lam, cor), axis=2).max(axis=1)
     assert np.all(gap <= affine * (1 + 1e-9))
     assert np.max(gap / affine) >= 0.75
+
+
+@pytest.mark.parametrize(("p", "q", "seed"), [(3, 3, 3), (5, 3, 4)])
+def test_bounds_shrink_with_the_error_like_h_squared(p, q, seed):
+    """Triangles scaled about fixed centres by h = 0.05, 0.025, 0.0125: every bound
+    covers the densely sampled error, the affine bound stays within the hull factor of
+    it (measured 1.11 .. 1.16 here) and falls 3x .. 5x per halving (O(h^2)); split once,
+    the bound is within a few per cent of the sampled error (median)."""
+    s = _random_patch(p, q, seed)
+    bp = bezier_patches(s)
+    rng = np.random.default_rng(seed)
+    centre = 0.2 + 0.6 * rng.random((20, 1, 2))
+    shape = rng.random((20, 3, 2)) - 0.5
+    lam = barycentric_lattice(20)
+    zero = np.zeros(20, np.int64)
+    previous = None
+    for h in (0.05, 0.025, 0.0125):
+        prm = centre + h * shape
+        cor = points(s, prm[..., 0].ravel(), prm[..., 1].ravel()).reshape(-1, 3, 3)
+        x = np.einsum("sk,fkd->fsd", lam, prm)
+        on = points(s, x[..., 0].ravel(), x[..., 1].ravel()).reshape(x.shape[:2] + (3,))
+        gap = np.linalg.norm(on - np.einsum("sk,fkd->fsd", lam, cor), axis=2).max(axis=1)
+        to_flat = distance_to_own_triangles(on, cor).max(axis=1)
+        affine = certify.triangle_bounds(bp, zero, zero, prm, cor, reparam=False, threads=1)
+        split = certify.triangle_bounds(bp, zero, zero, prm, cor, split_above=0.0, threads=1)
+        assert np.all(gap <= affine) and np.all(to_flat <= split)
+        assert np.all(affine <= 1.3 * gap)
+        assert np.median(split / to_flat) <= 1.06
+        if previous is not None:
+            assert np.all((previous / affine > 3.0) & (previous / affine < 5.0))
+        previous = affine
+
+
+@pytest.mark.parametrize(
+    ("reparam", "bubble", "m"), [(False, False, 1), (True, False, 2), (True, True, 3)]
+)
+def test_plane_bound_is_exactly_the_stated_rounding_allowance(reparam, bubble, m):
+    """An affinely parametrised plane: S - L o psi is 0 in exact arithmetic, so the bound
+    is the module docstring's allowance itself, ``rounding (amax + wmax mmax) / (1 -
+    rounding wmax) (1 + 8 u)`` with ``rounding = 64 u' + (5 (p + q) + 2 (K_p + K_q) +
+    K_m + 24) u'`` (u' = 2.2e-16), plus the computed coefficients' own noise (a few u'
+    of the net: measured < 5 % of it). Halving any part of it fails this."""
+    p, q = 3, 2
+    origin, a, b = np.array([2.0, -1.0, 3.0]), np.array([1.0, 0.5, -0.3]), np.array([0.2, 1.5, 0.4])
+    gu, gv = np.meshgrid(np.linspace(0, 1, p + 1), np.linspace(0, 1, q + 1), indexing="ij")
+    ctrl = origin + gu[..., None] * a + gv[..., None] * b
+    ku = np.array([0.0] * (p + 1) + [1.0] * (p + 1))
+    kv = np.array([0.0] * (q + 1) + [1.0] * (q + 1))
+    s = NurbsSurface(p, q, ku, kv, ctrl, np.ones(gu.shape), "plane")
+    bp = bezier_patches(s)
+    prm = _random_triangles(np.random.default_rng(3), 40, 0.3)
+    cor = points(s, prm[..., 0].ravel(), prm[..., 1].ravel()).reshape(-1, 3, 3)
+    zero = np.zeros(len(prm), np.int64)
+    bound = certify.triangle_bounds(bp, zero, zero, prm, cor, reparam=reparam, bubble=bubble)
+    u = np.finfo(float).eps
+    k = [(e + 1) * (e + 2) // 2 for e in (p, q, m)]
+    rounding = 64 * u + (5 * (p + q) + 2 * (k[0] + k[1]) + k[2] + 24) * u
+    amax = np.abs(ctrl).max(axis=(0, 1)).sum()  # wmax = 1: every weight is 1
+    mmax = np.abs(cor).max(axis=1).sum(axis=1)  # M's coefficients: convex in the corners
+    allowance = rounding * (amax + mmax) / (1 - rounding) * (1 + 8 * u)
+    assert np.all(bound >= allowance * (1 - 1e-9))
+    assert np.all(bound <= allowance * 1.05)
