@@ -236,7 +236,6 @@ def subdivision(n: int) -> np.ndarray:
     return out
 
 
-_FAST = {"reassoc", "contract", "nsz"}  # reorder sums, fuse multiply-adds: see the rounding note
 #: the four midpoint sub-triangles of the reference triangle (barycentric corners)
 _SUBS = np.array(
     [
@@ -390,12 +389,6 @@ def _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv):  # pragma: no cover - comp
             hz += c * nets[iu, iv, i, j, 2]
             hw += c * nets[iu, iv, i, j, 3]
     return hx, hy, hz, hw
-
-
-@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
-def _position(d, i, j):  # pragma: no cover - compiled
-    """Index of the multi-index (i, j, d - i - j) in lattice order."""
-    return (d - i) * (d - i + 1) // 2 + (d - i - j)
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
@@ -800,11 +793,14 @@ def _bounds_range(
     a time: psi per triangle, the batched coefficients and hull; a failing triangle gets
     its estimate or its four midpoint sub-triangles, whose coefficients come from T's by
     the exact subdivision matrices and whose hulls are batched again (without exact
-    matrices: queued, and bounded from the patch at the end).
+    matrices: not split, T's bound stands).
 
     The only compiled entry point (serial; threads run it on disjoint ranges, it holds
-    no GIL): every step is its own small compiled function, called from here only, so
-    each is compiled once and optimised at most twice (alone and linked in here)."""
+    no GIL), for compile time: every step is its own small compiled function without a
+    Python wrapper, called from here only (numba compiles each once per signature, and
+    LLVM optimises it alone and again linked in here); no ``inline="always"`` (it
+    copies the callee's IR into every call site before typing) and no parallel variant
+    (``parallel=True`` would compile the whole kernel a second time)."""
     blossom_weight, blossom_target, product_weight, product_target = tables[:4]
     sub_rows, sub_cols, sub_vals, sub_psi, patch_amax, patch_wmax = tables[4:]
     p = nets.shape[2] - 1
@@ -985,8 +981,9 @@ def triangle_bounds(
         split_above`` is not split; its entry is that estimate, not a bound (it is
         only ever > ``split_above``: such a triangle fails a test against
         ``split_above`` either way). 0 (default): every entry is a bound.
-    threads : at most this many numba threads (default: numba's setting,
-        ``NUMBA_NUM_THREADS``); 1 or a batch under :data:`PARALLEL_MIN` runs serially
+    threads : at most this many threads (default: numba's setting,
+        ``NUMBA_NUM_THREADS``), each running the serial kernel on a quarter of its
+        share of the triangles; 1 or a batch under :data:`PARALLEL_MIN` runs serially
 
     Returns
     -------
