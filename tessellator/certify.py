@@ -919,6 +919,12 @@ def _bounds_range(
 PARALLEL_MIN = 16384
 
 
+def _writable(array, dtype) -> np.ndarray:
+    """C-contiguous, writable, of dtype (a copy only where needed): read-only or
+    strided inputs would be new numba signatures, each a full compile of the kernel."""
+    return np.require(array, dtype, ["C", "W"])
+
+
 def _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble) -> tuple:
     """The kernels' arguments up to ``bubble``, and their last one: the degree-dependent
     tables ``(blossom_weight, blossom_target, product_weight, product_target, sub_rows,
@@ -928,15 +934,15 @@ def _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble) ->
     p, q = patches.degree_u, patches.degree_v
     m = (2 if reparam else 1) + (1 if bubble else 0)
     bary, _, _ = lattice(p + q + m)
-    nets = np.ascontiguousarray(patches.nets, np.float64)
+    nets = _writable(patches.nets, np.float64)
     return (
         nets,
-        np.ascontiguousarray(patches.u_intervals, np.float64),
-        np.ascontiguousarray(patches.v_intervals, np.float64),
-        np.ascontiguousarray(patch_u, np.int64),
-        np.ascontiguousarray(patch_v, np.int64),
-        np.ascontiguousarray(params, np.float64),
-        np.ascontiguousarray(corners, np.float64),
+        _writable(patches.u_intervals, np.float64),
+        _writable(patches.v_intervals, np.float64),
+        _writable(patch_u, np.int64),
+        _writable(patch_v, np.int64),
+        _writable(params, np.float64),
+        _writable(corners, np.float64),
         bary,
         _rounding(p, q, m),
         bool(reparam),

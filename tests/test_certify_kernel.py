@@ -102,3 +102,20 @@ def test_degrees_without_exact_matrices_keep_the_whole_triangle_bound(monkeypatc
     np.testing.assert_array_equal(unsplit, whole)
     # splitting tightens (up to its own rounding allowance), so the fallback is looser
     assert np.all(split <= whole * (1 + 1e-9)) and np.any(split < 0.9 * whole)
+
+
+def test_read_only_and_strided_inputs_reuse_the_one_compiled_kernel():
+    """Every array reaches the kernel C-contiguous and writable, so read-only or strided
+    inputs (each a new numba signature: a full compile) give the same bounds from the
+    same compiled function."""
+    patches, pu, pv, prm, cor = _first_placement("torus", 0.01, False)
+    kw = {"split_above": 0.01, "estimate_above": 1.15, "threads": 1}
+    plain = certify.triangle_bounds(patches, pu, pv, prm, cor, **kw)
+    compiled = len(certify._bounds_range.signatures)
+    frozen = [np.array(x) for x in (pu, pv, prm, cor)]
+    for x in frozen:
+        x.flags.writeable = False
+    strided = np.asfortranarray(frozen[2])
+    again = certify.triangle_bounds(patches, frozen[0], frozen[1], strided, frozen[3], **kw)
+    np.testing.assert_array_equal(again, plain)
+    assert len(certify._bounds_range.signatures) == compiled == 1
