@@ -501,25 +501,32 @@ def _psi(
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _sampled_error(
-    nets, iu, iv, u0, du, v0, dv, prm, cor, bary, evaluation, psi, m
+    nets, iu, iv, u0, du, v0, dv, prm, cor, bary, cu, cv, psi, m, work
 ):  # pragma: no cover - compiled
     """``max_k |N / w|`` at T's lattice points: the true error there (a lower bound of the
-    sup, for the estimate). A and w by :func:`_homogeneous` point by point, psi from its
-    Bernstein coefficients (degree m <= 3, lattice order; :data:`_MULTINOMIAL`)."""
-    cu, cv, bu, bv = evaluation[:4]
-    powers = np.empty((3, m + 1))  # b_c^e
-    sampled = 0.0
-    for k in range(bary.shape[0]):
+    sup, for the estimate). A and w are evaluated at all points at once (basis rows,
+    then one pass per control point: the sums of :func:`_homogeneous`, vectorised over
+    the points: per point, this is ~10 % of a study shape's proof time slower); psi
+    from its Bernstein coefficients (m <= 3)."""
+    k_count = bary.shape[0]
+    p = nets.shape[2] - 1
+    q = nets.shape[3] - 1
+    ss, rr, lxs, lys, lzs = work[0], work[1], work[2], work[3], work[4]
+    hxs, hys, hzs, hws, run = work[5], work[6], work[7], work[8], work[9]
+    basis_u = work[10 : 11 + p]
+    basis_v = work[11 + p : 12 + p + q]
+    powers = np.empty((3, 4))  # b_c^e, e <= m
+    for k in range(k_count):
         b0, b1, b2 = bary[k, 0], bary[k, 1], bary[k, 2]
+        x = b0 * prm[0, 0] + b1 * prm[1, 0] + b2 * prm[2, 0]
+        y = b0 * prm[0, 1] + b1 * prm[1, 1] + b2 * prm[2, 1]
+        ss[k] = min(1.0, max(0.0, (x - u0) / du))
+        rr[k] = min(1.0, max(0.0, (y - v0) / dv))
+        # psi(b): its Bernstein sum (degree m <= 3, lattice order, :data:`_MULTINOMIAL`)
         for c in range(3):
             powers[c, 0] = 1.0
             for e in range(m):
                 powers[c, e + 1] = powers[c, e] * bary[k, c]
-        x = b0 * prm[0, 0] + b1 * prm[1, 0] + b2 * prm[2, 0]
-        y = b0 * prm[0, 1] + b1 * prm[1, 1] + b2 * prm[2, 1]
-        s = min(1.0, max(0.0, (x - u0) / du))
-        r = min(1.0, max(0.0, (y - v0) / dv))
-        hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
         g0 = g1 = g2 = 0.0
         l = 0
         for i in range(m, -1, -1):
@@ -529,10 +536,43 @@ def _sampled_error(
                 g1 += c * psi[l, 1]
                 g2 += c * psi[l, 2]
                 l += 1
+        lxs[k] = g0 * cor[0, 0] + g1 * cor[1, 0] + g2 * cor[2, 0]
+        lys[k] = g0 * cor[0, 1] + g1 * cor[1, 1] + g2 * cor[2, 1]
+        lzs[k] = g0 * cor[0, 2] + g1 * cor[1, 2] + g2 * cor[2, 2]
+    # Bernstein basis values at every point: s^i by running products, then times
+    # C(p, i) (1 - s)^(p - i) from the top (as _homogeneous does per point)
+    for basis, t, deg, binom in ((basis_u, ss, p, cu), (basis_v, rr, q, cv)):
+        for k in range(k_count):
+            basis[0, k] = 1.0
+            run[k] = 1.0
+        for i in range(1, deg + 1):
+            for k in range(k_count):
+                basis[i, k] = basis[i - 1, k] * t[k]
+        for i in range(deg, -1, -1):
+            for k in range(k_count):
+                basis[i, k] *= binom[i] * run[k]
+                run[k] *= 1.0 - t[k]
+    for k in range(k_count):
+        hxs[k] = hys[k] = hzs[k] = hws[k] = 0.0
+    for i in range(p + 1):
+        for j in range(q + 1):
+            px = nets[iu, iv, i, j, 0]
+            py = nets[iu, iv, i, j, 1]
+            pz = nets[iu, iv, i, j, 2]
+            pw = nets[iu, iv, i, j, 3]
+            for k in range(k_count):
+                c = basis_u[i, k] * basis_v[j, k]
+                hxs[k] += c * px
+                hys[k] += c * py
+                hzs[k] += c * pz
+                hws[k] += c * pw
+    sampled = 0.0
+    for k in range(k_count):
+        hw = hws[k]
         if hw > 0.0:
-            ex = hx - hw * (g0 * cor[0, 0] + g1 * cor[1, 0] + g2 * cor[2, 0])
-            ey = hy - hw * (g0 * cor[0, 1] + g1 * cor[1, 1] + g2 * cor[2, 1])
-            ez = hz - hw * (g0 * cor[0, 2] + g1 * cor[1, 2] + g2 * cor[2, 2])
+            ex = hxs[k] - hw * lxs[k]
+            ey = hys[k] - hw * lys[k]
+            ez = hzs[k] - hw * lzs[k]
             sampled = max(sampled, np.sqrt(ex * ex + ey * ey + ez * ez) / hw)
     return sampled
 
@@ -841,6 +881,7 @@ def _bounds_range(
     bound = np.empty(lanes)
     slack = np.empty(lanes)
     split = np.empty(lanes, np.int64)  # lanes of this batch to split
+    work = np.empty((p + q + 12, bary.shape[0]))  # the estimate's samples
     sub_a = np.empty((k_d, 4, lanes))
     sub_m = np.empty((k_m, 3, lanes))
     sub_amax = np.empty(lanes)
@@ -879,8 +920,8 @@ def _bounds_range(
                 u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
                 v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
                 sampled = _sampled_error(
-                    nets, iu, iv, u0, du, v0, dv, params[t], corners[t], bary, evaluation,
-                    psi[e], m,
+                    nets, iu, iv, u0, du, v0, dv, params[t], corners[t], bary, cu, cv, psi[e],
+                    m, work,
                 )  # fmt: skip
                 guess = sampled + 0.25 * (b - sampled)
                 if guess > estimate_above * split_above:
