@@ -86,14 +86,36 @@ def test_subdivision_matrices_match_collocation_on_the_sub_triangles(n):
         assert np.all(subs[j] >= 0) and np.allclose(subs[j].sum(axis=1), 1.0, atol=0)
 
 
-def test_degrees_without_exact_matrices_fall_back_to_collocation(monkeypatch):
+def test_degrees_without_exact_matrices_keep_the_whole_triangle_bound(monkeypatch):
     """Too high a degree for exact float64 matrices: refused by subdivision(), and the
-    kernel re-collocates on the sub-triangles instead, with the same bounds."""
+    kernel does not split (T's own bound stands: valid, only looser; wire surfaces have
+    degree <= 10 per direction, so p + q <= 20 always has exact matrices)."""
     with pytest.raises(ArithmeticError, match="degree 25"):
         certify.subdivision(25)
     patches, pu, pv, prm, cor = _first_placement("hourglass", 0.01, True)
-    kw = {"bubble": True, "split_above": 0.0, "threads": 1}
-    fast = certify.triangle_bounds(patches, pu, pv, prm, cor, **kw)
-    monkeypatch.setattr(certify, "_subdivision_or_none", lambda n: np.zeros((4, 0, 0)))
-    slow = certify.triangle_bounds(patches, pu, pv, prm, cor, **kw)
-    np.testing.assert_allclose(fast, slow, rtol=1e-8)
+    kw = {"bubble": True, "threads": 1}
+    split = certify.triangle_bounds(patches, pu, pv, prm, cor, split_above=0.0, **kw)
+    whole = certify.triangle_bounds(patches, pu, pv, prm, cor, **kw)
+    # the tables are cached per degree: replace the cached lookup itself
+    monkeypatch.setattr(certify, "_sparse_subdivision", lambda n: certify._NO_SUBDIVISION)
+    unsplit = certify.triangle_bounds(patches, pu, pv, prm, cor, split_above=0.0, **kw)
+    np.testing.assert_array_equal(unsplit, whole)
+    # splitting tightens (up to its own rounding allowance), so the fallback is looser
+    assert np.all(split <= whole * (1 + 1e-9)) and np.any(split < 0.9 * whole)
+
+
+def test_read_only_and_strided_inputs_reuse_the_one_compiled_kernel():
+    """Every array reaches the kernel C-contiguous and writable, so read-only or strided
+    inputs (each a new numba signature: a full compile) give the same bounds from the
+    same compiled function."""
+    patches, pu, pv, prm, cor = _first_placement("torus", 0.01, False)
+    kw = {"split_above": 0.01, "estimate_above": 1.15, "threads": 1}
+    plain = certify.triangle_bounds(patches, pu, pv, prm, cor, **kw)
+    compiled = len(certify._bounds_range.signatures)
+    frozen = [np.array(x) for x in (pu, pv, prm, cor)]
+    for x in frozen:
+        x.flags.writeable = False
+    strided = np.asfortranarray(frozen[2])
+    again = certify.triangle_bounds(patches, frozen[0], frozen[1], strided, frozen[3], **kw)
+    np.testing.assert_array_equal(again, plain)
+    assert len(certify._bounds_range.signatures) == compiled == 1
