@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import time
+import weakref
 from collections.abc import Callable
 from concurrent.futures import Executor, ThreadPoolExecutor
 from contextlib import AbstractContextManager, nullcontext
@@ -358,7 +359,25 @@ def shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tup
     the point of i's side at the mapped parameter (exact arithmetic). Sides whose
     control points all coincide (collapsed, a pole) are never listed: every parameter
     gives the same point there.
+
+    Kept on the first surface object for the same list of surface objects (a
+    tessellation asks twice: :func:`_build_in_turn`, :func:`_conform_boundaries`);
+    callers must not change the returned dict.
     """
+    key = tuple(id(s) for s in surfaces)
+    hit = surfaces[0]._cache.get("shared_sides") if surfaces else None
+    # ids identify objects only while they live: the weak references say they still do
+    if hit is not None and hit[0] == key:
+        if all(r() is s for r, s in zip(hit[1], surfaces, strict=True)):
+            return hit[2]
+    out = _find_shared_sides(surfaces)
+    if surfaces:
+        surfaces[0]._cache["shared_sides"] = (key, [weakref.ref(s) for s in surfaces], out)
+    return out
+
+
+def _find_shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tuple]]:
+    """:func:`shared_sides` without its cache."""
     keys: dict[bytes, list[tuple[int, str]]] = {}
     nets: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
     for i, s in enumerate(surfaces):

@@ -150,7 +150,64 @@ def patch_normals(
     Same rule as :func:`tessellator.evaluate.normals`: where the cross product
     vanishes (a collapsed boundary) the normal is taken at a parameter nudged by
     1e-7 of the span towards the interior; still undefined gives a zero vector.
+    One compiled call (:func:`_normals_kernel`); bitwise the numpy formulation
+    :func:`_patch_normals_numpy` except that the degeneracy threshold's scale
+    ``|S_u|^2 + |S_v|^2`` is summed in index order (numpy's einsum pairs the terms
+    its own way): the two differ by an ulp of a threshold ``1e-10`` of it.
     """
+    nets, u_int, v_int, u_breaks, v_breaks, uv = _args(patches, params)
+    (u0, u1), (v0, v1) = domain_u, domain_v
+    return _normals_kernel(nets, u_int, v_int, u_breaks, v_breaks, uv, u0, u1, v0, v1)
+
+
+@nb.njit(cache=True, nogil=True)
+def _unit_normal(du, dv, out):  # pragma: no cover - compiled
+    """``du x dv / |du x dv|`` into ``out`` (3,); returns False (and out unnormalised)
+    where ``|du x dv| <= 1e-10 (|du|^2 + |dv|^2) + 1e-300`` (undefined)."""
+    # the operations of np.cross and np.linalg.norm (squares summed in index order)
+    out[0] = du[1] * dv[2] - du[2] * dv[1]
+    out[1] = du[2] * dv[0] - du[0] * dv[2]
+    out[2] = du[0] * dv[1] - du[1] * dv[0]
+    length = np.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
+    scale = du[0] * du[0] + du[1] * du[1] + du[2] * du[2]
+    scale += dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2]
+    if length <= 1e-10 * scale + 1e-300:
+        return False
+    for d in range(3):
+        out[d] = out[d] / length
+    return True
+
+
+@nb.njit(cache=True, nogil=True)
+def _normals_kernel(
+    nets, u_int, v_int, u_breaks, v_breaks, params, u_lo, u_hi, v_lo, v_hi
+):  # pragma: no cover - compiled
+    """:func:`patch_normals` after the Python layer."""
+    m = params.shape[0]
+    _, du, dv = _evaluate(nets, u_int, v_int, u_breaks, v_breaks, params, 1)
+    out = np.empty((m, 3))
+    moved = np.empty((1, 2))
+    step_u, step_v = 1e-7 * (u_hi - u_lo), 1e-7 * (v_hi - v_lo)
+    mid_u, mid_v = 0.5 * (u_lo + u_hi), 0.5 * (v_lo + v_hi)
+    for k in range(m):
+        if _unit_normal(du[k], dv[k], out[k]):
+            continue
+        u, v = params[k, 0], params[k, 1]
+        moved[0, 0] = u + step_u if u < mid_u else u - step_u
+        moved[0, 1] = v + step_v if v < mid_v else v - step_v
+        _, du2, dv2 = _evaluate(nets, u_int, v_int, u_breaks, v_breaks, moved, 1)
+        if not _unit_normal(du2[0], dv2[0], out[k]):
+            out[k, 0] = out[k, 1] = out[k, 2] = 0.0
+    return out
+
+
+def _patch_normals_numpy(
+    patches: BezierPatches,
+    params: np.ndarray,
+    domain_u: tuple[float, float],
+    domain_v: tuple[float, float],
+) -> np.ndarray:
+    """:func:`patch_normals` in numpy (the reference its kernel is tested against)."""
     params = np.ascontiguousarray(params, np.float64).reshape(-1, 2)
     _, du, dv = patch_first_derivatives(patches, params)
     n, bad = _unit(du, dv)

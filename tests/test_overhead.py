@@ -1,0 +1,83 @@
+"""The orchestration shortcuts of multi-patch tessellation (branch ``overhead``): each
+one against the route it replaces, bitwise, and the meshes against brute-force checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tessellator import adaptive, api, tessellate
+from tessellator.bezier_eval import _patch_normals_numpy, patch_normals
+from tessellator.evaluate import normals
+from tessellator.freeform import FREEFORM_SHAPES
+from tessellator.shapes import sphere, torus
+
+
+def _surfaces():
+    return [sphere(), torus(), FREEFORM_SHAPES["bicubic"](), FREEFORM_SHAPES["rational53"]()] + (
+        FREEFORM_SHAPES["patches32"]()[:8]  # the top pole ring and the ring below it
+    )
+
+
+def _params(s, rng, n=600):
+    (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+    p = np.column_stack([rng.uniform(u0, u1, n), rng.uniform(v0, v1, n)])
+    q = n // 6  # on every boundary side (poles among them) and at the corners
+    p[:q, 0], p[q : 2 * q, 0], p[2 * q : 3 * q, 1], p[3 * q : 4 * q, 1] = u0, u1, v0, v1
+    p[4 * q : 4 * q + 4] = [[u0, v0], [u0, v1], [u1, v0], [u1, v1]]
+    return p
+
+
+def test_normals_kernel_is_bitwise_the_numpy_route_and_matches_the_bspline_normals():
+    rng = np.random.default_rng(3)
+    undefined = 0
+    for s in _surfaces():
+        bp = adaptive.surface_patches(s)
+        p = _params(s, rng)
+        fast = patch_normals(bp, p, s.domain_u, s.domain_v)
+        slow = _patch_normals_numpy(bp, p, s.domain_u, s.domain_v)
+        np.testing.assert_array_equal(fast.view(np.uint64), slow.view(np.uint64))
+        # independent: the B-spline form's normals (Cox-de Boor, numpy), same pole rule
+        ref = normals(s, p[:, 0], p[:, 1])
+        np.testing.assert_allclose(fast, ref, atol=1e-7)
+        undefined += int(np.sum(np.linalg.norm(fast, axis=1) < 0.5))
+        ok = np.linalg.norm(ref, axis=1) > 0.5
+        np.testing.assert_allclose(np.linalg.norm(fast[ok], axis=1), 1.0, atol=1e-12)
+    assert undefined == 0  # the nudge off the poles finds a normal everywhere here
+
+
+def test_shared_sides_cache_is_per_list_of_surface_objects():
+    surfaces = FREEFORM_SHAPES["patches32"]()
+    first = api.shared_sides(surfaces)
+    assert api.shared_sides(surfaces) is first  # same objects: the kept answer
+    assert first == api._find_shared_sides(surfaces)
+    # another list starting with the same object is answered afresh
+    fewer = surfaces[:2]
+    assert api.shared_sides(fewer) == api._find_shared_sides(fewer)
+    pairs = api.shared_sides(fewer).items()
+    assert all(i < 2 and j < 2 for (i, _), found in pairs for j, *_ in found)
+    # equal but new objects (fresh caches): the same answer, computed again
+    again = FREEFORM_SHAPES["patches32"]()
+    again[0]._cache["shared_sides"] = surfaces[0]._cache["shared_sides"]  # a stale entry
+    assert api.shared_sides(again) is not first
+    assert api.shared_sides(again) == first
+
+
+def _edge_counts_ok(faces: np.ndarray) -> bool:
+    """Brute force: every undirected edge is used by exactly two triangles, once in each
+    direction (closed, consistently oriented, no T-junction)."""
+    count: dict[tuple[int, int], int] = {}
+    for a, b, c in faces.tolist():
+        for e in ((a, b), (b, c), (c, a)):
+            count[e] = count.get(e, 0) + 1
+    return all(n == 1 and count.get((b, a)) == 1 for (a, b), n in count.items())
+
+
+@pytest.mark.parametrize("eps", [0.02])
+def test_patches32_mesh_is_watertight_and_certified(eps):
+    surfaces = FREEFORM_SHAPES["patches32"]()
+    mesh = tessellate(surfaces, eps, threads=1)
+    assert _edge_counts_ok(mesh.faces)
+    assert mesh.stats["certified"] and mesh.stats["error_bound"] <= eps
+    # every vertex has a unit normal (the pole vertices' normals are nudged off the pole)
+    assert np.all(np.abs(np.linalg.norm(mesh.normals, axis=1) - 1.0) < 1e-9)
