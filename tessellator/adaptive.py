@@ -609,10 +609,8 @@ class _Context:
             self.u_breaks, self.v_breaks = coarse.u_breaks, coarse.v_breaks
             self.v_fine, self.scale = coarse.v_fine, coarse.scale
         else:
-            self.u_breaks = surface.breakpoints("u")
-            self.v_breaks = surface.breakpoints("v")
+            self.u_breaks, self.v_breaks, self.scale = breaks_and_scale(surface)
             self.v_fine = _fine_params(self.v_breaks, per_span)
-            self.scale = surface.scale()
         self.u_fine = _fine_params(self.u_breaks, across * per_span)
         samples = None if coarse is None else self._reuse(coarse)
         if samples is None:
@@ -683,10 +681,13 @@ class _Context:
 
     def _init_transposed(self, surface: NurbsSurface, c: _Context) -> None:
         self.s = surface
-        nets = c.patches.nets.transpose(1, 0, 3, 2, 4)
-        self.patches = BezierPatches(
-            np.ascontiguousarray(nets), c.patches.v_intervals, c.patches.u_intervals
-        )
+        # transpose_of keeps these transposed nets on the transposed surface already
+        self.patches = surface._cache.get("bezier_patches")
+        if self.patches is None:
+            nets = c.patches.nets.transpose(1, 0, 3, 2, 4)
+            self.patches = BezierPatches(
+                np.ascontiguousarray(nets), c.patches.v_intervals, c.patches.u_intervals
+            )
         self.u_breaks, self.v_breaks = c.v_breaks, c.u_breaks
         self.u_fine, self.v_fine = c.v_fine, c.u_fine
         self.scale = c.scale
@@ -725,8 +726,12 @@ class _Context:
         return self._creases_v
 
     def transposed(self) -> _Context:
-        """The context of :func:`transpose` (surface) from the same samples."""
-        return _Context(transpose(self.s), _from=self)
+        """The context of :func:`transpose` (surface) from the same samples, kept (the
+        transposed surface is :func:`transpose_of`'s, with its Bezier nets)."""
+        view = getattr(self, "_transposed", None)
+        if view is None:
+            view = self._transposed = _Context(transpose_of(self.s), _from=self)
+        return view
 
     def collapsed(self, u_lines: np.ndarray) -> np.ndarray:
         """(len(u_lines),) True where the whole row maps to one point (a pole).
@@ -1783,7 +1788,20 @@ def transpose_of(surface: NurbsSurface) -> NurbsSurface:
         t._cache["bezier_patches"] = BezierPatches(
             np.ascontiguousarray(bp.nets.transpose(1, 0, 3, 2, 4)), bp.v_intervals, bp.u_intervals
         )
+        # the same knot values (the axes swapped) and control points: the same breaks, scale
+        u_breaks, v_breaks, scale = breaks_and_scale(surface)
+        t._cache["breaks_and_scale"] = (v_breaks, u_breaks, scale)
     return t
+
+
+def breaks_and_scale(surface: NurbsSurface) -> tuple[np.ndarray, np.ndarray, float]:
+    """``surface.breakpoints("u")``, ``surface.breakpoints("v")`` and ``surface.scale()``,
+    kept on the surface object (callers must not change the arrays)."""
+    got = surface._cache.get("breaks_and_scale")
+    if got is None:
+        got = (surface.breakpoints("u"), surface.breakpoints("v"), surface.scale())
+        surface._cache["breaks_and_scale"] = got
+    return got
 
 
 def surface_patches(surface: NurbsSurface) -> BezierPatches:
@@ -1823,7 +1841,7 @@ def _side_curve(surface: NurbsSurface, side: str):
 
     (u0, u1), (v0, v1) = surface.domain_u, surface.domain_v
     fixed = {"u0": u0, "u1": u1, "v0": v0, "v1": v1}[side]
-    breaks = surface.breakpoints("v" if side[0] == "u" else "u")
+    breaks = breaks_and_scale(surface)[1 if side[0] == "u" else 0]
     t = span_params(breaks, 64)
     patches = surface_patches(surface)
     along = 1 if side[0] == "u" else 0

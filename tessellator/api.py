@@ -472,7 +472,7 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     forced again. Refits only add vertices, so the rounds end; ``rounds`` bounds them.
     """
     n = len(surfaces)
-    scale = max(s.scale() for s in surfaces)
+    scale = max(adaptive.breaks_and_scale(s)[2] for s in surfaces)
     tol = WELD_TOLERANCE * scale
     partners = shared_sides(surfaces)
     pairs = [
