@@ -575,6 +575,13 @@ def _interleave(have, new, k):  # pragma: no cover - compiled
     return out
 
 
+#: Fine grids with fewer samples are sampled whole rather than merged with the direction
+#: choice's rows (:meth:`_Context._reuse`, bitwise the same arrays): merging costs more
+#: than the rows it saves there (one bicubic Bezier patch, 65 x 17: 190 us sampled whole,
+#: 216 us merged; 257 x 65: 2.06 ms whole, 1.92 ms merged)
+_REUSE_MIN_SAMPLES = 4096
+
+
 class _Context:
     """What every candidate mesh of one surface orientation shares (fill-independent).
 
@@ -612,7 +619,9 @@ class _Context:
             self.u_breaks, self.v_breaks, self.scale = breaks_and_scale(surface)
             self.v_fine = _fine_params(self.v_breaks, per_span)
         self.u_fine = _fine_params(self.u_breaks, across * per_span)
-        samples = None if coarse is None else self._reuse(coarse)
+        samples = None
+        if coarse is not None and len(self.u_fine) * len(self.v_fine) >= _REUSE_MIN_SAMPLES:
+            samples = self._reuse(coarse)
         if samples is None:
             samples = grid_samples(surface, self.u_fine, self.v_fine)
         (

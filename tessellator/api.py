@@ -43,6 +43,11 @@ STAGED_REFIT = True
 #: neighbours built before it have on their shared sides (``_build_in_turn``); False:
 #: independent builds (in parallel), then conformity refits
 SEQUENTIAL_FORCED = True
+#: The conformity refits of one round run on the ``threads`` of :func:`tessellate`; False:
+#: in turn. A refit is a row build, mostly Python holding the GIL: on 2 cores, patches32
+#: at eps 0.01 took 112.6 ms in turn against 116.1 ms on 2 threads (medians of 15,
+#: idle), 147 ms against 176 ms with the cores shared (of 21), bitwise the same mesh
+PARALLEL_REFITS = False
 
 
 class TessellationError(UserError):
@@ -69,12 +74,23 @@ class AdaptiveNotConverged(TessellationError):
     problem: the global method, which certifies by construction, is the fallback)."""
 
 
+#: too_close_knots by the knot vector's bytes (the patches of a model share a few vectors)
+_KNOT_GAPS: dict[bytes, float | None] = {}
+_KNOT_GAPS_KEEP = 256
+
+
 def check_knot_gaps(s: NurbsSurface, index: int | None = None) -> None:
     """The wire format's ``knots_gap`` rule for surfaces built in Python (which skip that
     validation): a 1e-16 span makes the sampled derivatives cancellation noise, and the
     adaptive placement then asks for millions of rows (memory runs out, not a bound)."""
     for name, knots in (("knots_u", s.knots_u), ("knots_v", s.knots_v)):
-        gap = too_close_knots(knots)
+        key = np.ascontiguousarray(knots, dtype=np.float64).tobytes()
+        if key in _KNOT_GAPS:
+            gap = _KNOT_GAPS[key]
+        else:
+            if len(_KNOT_GAPS) >= _KNOT_GAPS_KEEP:
+                _KNOT_GAPS.clear()
+            gap = _KNOT_GAPS[key] = too_close_knots(knots)
         if gap is not None:
             where = f"surfaces[{index}].{name}" if index is not None else name
             raise TessellationError(
@@ -542,8 +558,10 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             )
             for i in rebuild
         ]
-        # every refit of a round uses the boundaries from before it: independent
-        for i, r in zip(rebuild, parallel_map(refit, args, threads, pool), strict=True):
+        # every refit of a round uses the boundaries from before it: independent (but
+        # run in turn unless PARALLEL_REFITS: they are Python holding the GIL)
+        workers = threads if PARALLEL_REFITS else 1
+        for i, r in zip(rebuild, parallel_map(refit, args, workers, pool), strict=True):
             results[i] = r
         fresh = rebuild
     return results
@@ -912,7 +930,10 @@ def tessellate(
     threads : patches of a multi-patch object tessellated in parallel on this many
         threads, or a one-patch object's proofs on this many numba threads (default
         :func:`default_threads`, capped by ``NUMBA_NUM_THREADS``; 1 = sequential: the
-        service's one-core workers)
+        service's one-core workers). The first builds of a multi-patch object run in
+        turn (each around its built neighbours' boundary vertices), and so do the
+        conformity refits unless :data:`PARALLEL_REFITS`: the threads serve the
+        independent builds of an incremental update. The mesh does not depend on it.
 
     Returns
     -------
