@@ -11,8 +11,6 @@ from typing import Any
 
 import numba as nb
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from protocol.mesh import MeshModel
@@ -131,15 +129,11 @@ def weld(
     idx = np.arange(n) if candidates is None else np.nonzero(candidates)[0]
     pairs = cKDTree(vertices[idx]).query_pairs(tol, output_type="ndarray")
     if pairs.size:
-        # groups among the candidates only (the others are their own group)
-        m = idx.size
-        graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(m, m))
-        _, label = connected_components(graph, directed=False)
-        # representative = smallest index in each group (idx ascends: the first member),
-        # keeps vertex order stable
-        _, first = np.unique(label, return_index=True)
+        # groups among the candidates only (the others are their own group);
+        # representative = smallest index in each group (idx ascends: the first
+        # member), keeps vertex order stable
         rep = np.arange(n)
-        rep[idx] = idx[first[label]]
+        rep[idx] = idx[_smallest_in_group(idx.size, pairs.astype(np.int64))]
         keep = rep == np.arange(n)
         new_index = np.cumsum(keep) - 1
         remap = new_index[rep]
@@ -153,6 +147,30 @@ def weld(
         vertices, normals, faces = vertices[keep], merged_normals, remap[faces]
     ok = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     return vertices, faces[ok], normals
+
+
+@nb.njit(cache=True, nogil=True)
+def _smallest_in_group(m, pairs):  # pragma: no cover - compiled
+    """(m,) the smallest member of each node's connected component of the graph on
+    nodes 0..m-1 with edges ``pairs`` (k, 2) (union-find whose roots are always the
+    smallest member: the labels of ``scipy.sparse.csgraph.connected_components``
+    mapped to each group's first node, in one pass)."""
+    parent = np.arange(m)
+    for e in range(pairs.shape[0]):
+        a, b = pairs[e, 0], pairs[e, 1]
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        while parent[b] != b:
+            parent[b] = parent[parent[b]]
+            b = parent[b]
+        if a < b:
+            parent[b] = a
+        elif b < a:
+            parent[a] = b
+    for x in range(m):  # parents are smaller than their children: one forward pass
+        parent[x] = parent[parent[x]]
+    return parent
 
 
 def drop_unreferenced(
