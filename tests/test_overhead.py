@@ -56,10 +56,15 @@ def test_shared_sides_cache_is_per_list_of_surface_objects():
     assert api.shared_sides(fewer) == api._find_shared_sides(fewer)
     pairs = api.shared_sides(fewer).items()
     assert all(i < 2 and j < 2 for (i, _), found in pairs for j, *_ in found)
-    # equal but new objects (fresh caches): the same answer, computed again
+    # equal but new objects: the same answer, computed again
     again = FREEFORM_SHAPES["patches32"]()
-    again[0]._cache["shared_sides"] = surfaces[0]._cache["shared_sides"]  # a stale entry
     assert api.shared_sides(again) is not first
+    assert api.shared_sides(again) == first
+    # an entry whose ids match but whose objects are others (ids of dead objects are
+    # reused) is not taken: the weak references name the objects it was made for
+    again = FREEFORM_SHAPES["patches32"]()
+    _, refs, _ = surfaces[0]._cache["shared_sides"]
+    again[0]._cache["shared_sides"] = (tuple(id(s) for s in again), refs, {})
     assert api.shared_sides(again) == first
 
 
@@ -81,3 +86,26 @@ def test_patches32_mesh_is_watertight_and_certified(eps):
     assert mesh.stats["certified"] and mesh.stats["error_bound"] <= eps
     # every vertex has a unit normal (the pole vertices' normals are nudged off the pole)
     assert np.all(np.abs(np.linalg.norm(mesh.normals, axis=1) - 1.0) < 1e-9)
+
+
+def test_refits_in_turn_give_bitwise_the_mesh_of_refits_on_threads(monkeypatch):
+    """The conformity refits of a round are independent: in turn (the default) or on
+    the pool (the previous route), the same mesh, bit for bit."""
+    calls = []
+    original = api.parallel_map
+
+    def spy(fn, args, threads, pool=None):
+        calls.append((fn.__name__, threads, pool is not None))
+        return original(fn, args, threads, pool)
+
+    monkeypatch.setattr(api, "parallel_map", spy)
+    meshes = {}
+    for parallel in (False, True):
+        monkeypatch.setattr(api, "PARALLEL_REFITS", parallel)
+        calls.clear()
+        meshes[parallel] = tessellate(FREEFORM_SHAPES["patches32"](), 0.02, threads=2)
+        refits = [c for c in calls if c[0] == "refit"]
+        assert refits and all(c[1] == (2 if parallel else 1) and c[2] for c in refits)
+    for name in ("vertices", "faces", "normals"):
+        a, b = getattr(meshes[False], name), getattr(meshes[True], name)
+        assert a.tobytes() == b.tobytes(), name
