@@ -690,7 +690,7 @@ class _Context:
 
     def _init_transposed(self, surface: NurbsSurface, c: _Context) -> None:
         self.s = surface
-        # transpose_of keeps these transposed nets on the transposed surface already
+        # transposed() passes transpose_of's surface, which keeps these transposed nets
         self.patches = surface._cache.get("bezier_patches")
         if self.patches is None:
             nets = c.patches.nets.transpose(1, 0, 3, 2, 4)
