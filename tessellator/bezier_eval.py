@@ -150,10 +150,10 @@ def patch_normals(
     Same rule as :func:`tessellator.evaluate.normals`: where the cross product
     vanishes (a collapsed boundary) the normal is taken at a parameter nudged by
     1e-7 of the span towards the interior; still undefined gives a zero vector.
-    One compiled call (:func:`_normals_kernel`); bitwise the numpy formulation
-    :func:`_patch_normals_numpy` except that the degeneracy threshold's scale
-    ``|S_u|^2 + |S_v|^2`` is summed in index order (numpy's einsum pairs the terms
-    its own way): the two differ by an ulp of a threshold ``1e-10`` of it.
+    One compiled call (:func:`_normals_kernel`): bitwise the previous numpy route
+    (np.cross, np.linalg.norm; kept in tests/test_overhead.py) except that the
+    degeneracy threshold's scale ``|S_u|^2 + |S_v|^2`` is summed in index order
+    (numpy's einsum pairs the terms its own way): an ulp of a threshold 1e-10 of it.
     """
     nets, u_int, v_int, u_breaks, v_breaks, uv = _args(patches, params)
     (u0, u1), (v0, v1) = domain_u, domain_v
@@ -199,34 +199,3 @@ def _normals_kernel(
         if not _unit_normal(du2[0], dv2[0], out[k]):
             out[k, 0] = out[k, 1] = out[k, 2] = 0.0
     return out
-
-
-def _patch_normals_numpy(
-    patches: BezierPatches,
-    params: np.ndarray,
-    domain_u: tuple[float, float],
-    domain_v: tuple[float, float],
-) -> np.ndarray:
-    """:func:`patch_normals` in numpy (the reference its kernel is tested against)."""
-    params = np.ascontiguousarray(params, np.float64).reshape(-1, 2)
-    _, du, dv = patch_first_derivatives(patches, params)
-    n, bad = _unit(du, dv)
-    if np.any(bad):
-        moved = params[bad].copy()
-        for axis, (lo, hi) in enumerate((domain_u, domain_v)):
-            step = 1e-7 * (hi - lo)
-            x = moved[:, axis]
-            moved[:, axis] = np.where(x < 0.5 * (lo + hi), x + step, x - step)
-        _, du2, dv2 = patch_first_derivatives(patches, moved)
-        n2, bad2 = _unit(du2, dv2)
-        n2[bad2] = 0.0
-        n[bad] = n2
-    return n
-
-
-def _unit(su: np.ndarray, sv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    n = np.cross(su, sv)
-    length = np.linalg.norm(n, axis=-1)
-    scale = np.einsum("ij,ij->i", su, su) + np.einsum("ij,ij->i", sv, sv)
-    degenerate = length <= 1e-10 * scale + 1e-300
-    return n / np.where(degenerate, 1.0, length)[:, None], degenerate

@@ -7,10 +7,36 @@ import numpy as np
 import pytest
 
 from tessellator import adaptive, api, tessellate
-from tessellator.bezier_eval import _patch_normals_numpy, patch_normals
+from tessellator.bezier_eval import patch_first_derivatives, patch_normals
 from tessellator.evaluate import normals
 from tessellator.freeform import FREEFORM_SHAPES
 from tessellator.shapes import sphere, torus
+
+
+def _old_patch_normals(patches, params, domain_u, domain_v):
+    """The previous ``bezier_eval.patch_normals`` (numpy), verbatim."""
+    params = np.ascontiguousarray(params, np.float64).reshape(-1, 2)
+    _, du, dv = patch_first_derivatives(patches, params)
+    n, bad = _unit(du, dv)
+    if np.any(bad):
+        moved = params[bad].copy()
+        for axis, (lo, hi) in enumerate((domain_u, domain_v)):
+            step = 1e-7 * (hi - lo)
+            x = moved[:, axis]
+            moved[:, axis] = np.where(x < 0.5 * (lo + hi), x + step, x - step)
+        _, du2, dv2 = patch_first_derivatives(patches, moved)
+        n2, bad2 = _unit(du2, dv2)
+        n2[bad2] = 0.0
+        n[bad] = n2
+    return n
+
+
+def _unit(su: np.ndarray, sv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    n = np.cross(su, sv)
+    length = np.linalg.norm(n, axis=-1)
+    scale = np.einsum("ij,ij->i", su, su) + np.einsum("ij,ij->i", sv, sv)
+    degenerate = length <= 1e-10 * scale + 1e-300
+    return n / np.where(degenerate, 1.0, length)[:, None], degenerate
 
 
 def _surfaces():
@@ -28,14 +54,14 @@ def _params(s, rng, n=600):
     return p
 
 
-def test_normals_kernel_is_bitwise_the_numpy_route_and_matches_the_bspline_normals():
+def test_normals_kernel_is_bitwise_the_previous_numpy_route_and_the_bspline_normals():
     rng = np.random.default_rng(3)
     undefined = 0
     for s in _surfaces():
         bp = adaptive.surface_patches(s)
         p = _params(s, rng)
         fast = patch_normals(bp, p, s.domain_u, s.domain_v)
-        slow = _patch_normals_numpy(bp, p, s.domain_u, s.domain_v)
+        slow = _old_patch_normals(bp, p, s.domain_u, s.domain_v)
         np.testing.assert_array_equal(fast.view(np.uint64), slow.view(np.uint64))
         # independent: the B-spline form's normals (Cox-de Boor, numpy), same pole rule
         ref = normals(s, p[:, 0], p[:, 1])
