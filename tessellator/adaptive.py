@@ -61,7 +61,12 @@ import numpy as np
 from tessellator import two_sided
 from tessellator import two_sided as _two_sided  # where a parameter shadows the name
 from tessellator.basis import _basis_derivatives, _find_spans
-from tessellator.bezier_eval import patch_first_derivatives, patch_normals, patch_points
+from tessellator.bezier_eval import (
+    patch_first_derivatives,
+    patch_normals,
+    patch_normals_many,
+    patch_points,
+)
 from tessellator.certify import fan_bounds, triangle_bounds
 from tessellator.evaluate import grid_derivatives
 from tessellator.knots import BezierPatches, bezier_patches, span_params
@@ -1965,3 +1970,14 @@ def with_forced(
 def vertex_normals(surface: NurbsSurface, params: np.ndarray) -> np.ndarray:
     """(n, 3) exact unit normals at parameter pairs (pole-safe, see :func:`evaluate.normals`)."""
     return patch_normals(surface_patches(surface), params, surface.domain_u, surface.domain_v)
+
+
+def vertex_normals_many(surfaces: list[NurbsSurface], params: list[np.ndarray]) -> np.ndarray:
+    """(sum n_i, 3) :func:`vertex_normals` of every surface at its parameter pairs
+    ``params[i]`` (n_i, 2), concatenated (bitwise the same; one numpy pass for all)."""
+    return patch_normals_many(
+        [
+            (surface_patches(s), p, s.domain_u, s.domain_v)
+            for s, p in zip(surfaces, params, strict=True)
+        ]
+    )

@@ -262,13 +262,12 @@ def _adaptive_mesh(
             results = parallel_map(start, [(i,) for i in range(len(surfaces))], threads, pool)
         if len(surfaces) > 1:
             results = _conform_boundaries(surfaces, results, refit, threads=threads, pool=pool)
-    verts, faces, norms, border = [], [], [], []
+    verts, faces, border = [], [], []
     offset, bound, details = 0, 0.0, []
     for s, (rm, transposed) in zip(surfaces, results, strict=True):
         u, v = rm.params[:, 0], rm.params[:, 1]
         (u0, u1), (v0, v1) = s.domain_u, s.domain_v
         verts.append(rm.vertices)  # the positions the bounds were proven for
-        norms.append(adaptive.vertex_normals(s, rm.params))
         faces.append(rm.faces + offset)
         border.append((u == u0) | (u == u1) | (v == v0) | (v == v1))
         offset += len(u)
@@ -281,7 +280,8 @@ def _adaptive_mesh(
                 "rows_along": "u" if transposed else "v",
             }
         )
-    v, f, n = np.concatenate(verts), np.concatenate(faces), np.concatenate(norms)
+    v, f = np.concatenate(verts), np.concatenate(faces)
+    n = adaptive.vertex_normals_many(surfaces, [rm.params for rm, _ in results])
     scale = float(np.linalg.norm(v.max(0) - v.min(0))) or 1.0
     v, f, n = weld(v, f, n, np.concatenate(border), WELD_TOLERANCE * scale)
     v, f, n = drop_unreferenced(v, f, n)

@@ -150,52 +150,48 @@ def patch_normals(
     Same rule as :func:`tessellator.evaluate.normals`: where the cross product
     vanishes (a collapsed boundary) the normal is taken at a parameter nudged by
     1e-7 of the span towards the interior; still undefined gives a zero vector.
-    One compiled call (:func:`_normals_kernel`): bitwise the previous numpy route
-    (np.cross, np.linalg.norm; kept in tests/test_overhead.py) except that the
-    degeneracy threshold's scale ``|S_u|^2 + |S_v|^2`` is summed in index order
-    (numpy's einsum pairs the terms its own way): an ulp of a threshold 1e-10 of it.
     """
-    nets, u_int, v_int, u_breaks, v_breaks, uv = _args(patches, params)
-    (u0, u1), (v0, v1) = domain_u, domain_v
-    return _normals_kernel(nets, u_int, v_int, u_breaks, v_breaks, uv, u0, u1, v0, v1)
+    return patch_normals_many([(patches, params, domain_u, domain_v)])
 
 
-@nb.njit(cache=True, nogil=True)
-def _unit_normal(du, dv, out):  # pragma: no cover - compiled
-    """``du x dv / |du x dv|`` into ``out`` (3,); returns False (and out unnormalised)
-    where ``|du x dv| <= 1e-10 (|du|^2 + |dv|^2) + 1e-300`` (undefined)."""
-    # the operations of np.cross and np.linalg.norm (squares summed in index order)
-    out[0] = du[1] * dv[2] - du[2] * dv[1]
-    out[1] = du[2] * dv[0] - du[0] * dv[2]
-    out[2] = du[0] * dv[1] - du[1] * dv[0]
-    length = np.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
-    scale = du[0] * du[0] + du[1] * du[1] + du[2] * du[2]
-    scale += dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2]
-    if length <= 1e-10 * scale + 1e-300:
-        return False
-    for d in range(3):
-        out[d] = out[d] / length
-    return True
+def patch_normals_many(
+    items: list[tuple[BezierPatches, np.ndarray, tuple[float, float], tuple[float, float]]],
+) -> np.ndarray:
+    """:func:`patch_normals` of several surfaces at once: ``items`` are its arguments
+    ``(patches, params (m_i, 2), domain_u, domain_v)``; returns (sum m_i, 3), each
+    surface's normals in turn. The points and derivatives come from one compiled call
+    per surface, the rest in one numpy pass over all (row by row the same operations:
+    bitwise each surface's own :func:`patch_normals`) instead of one per surface."""
+    params = [np.ascontiguousarray(p, np.float64).reshape(-1, 2) for _, p, _, _ in items]
+    patches = [bp for bp, _, _, _ in items]
+    derivs = [patch_first_derivatives(bp, p) for bp, p in zip(patches, params, strict=True)]
+    if not derivs:
+        return np.empty((0, 3))
+    n, bad = _unit(np.concatenate([d[1] for d in derivs]), np.concatenate([d[2] for d in derivs]))
+    if np.any(bad):
+        first = np.cumsum([0] + [len(p) for p in params])
+        du2, dv2 = [], []
+        for k, ((bp, _, domain_u, domain_v), p) in enumerate(zip(items, params, strict=True)):
+            here = bad[first[k] : first[k + 1]]
+            if not here.any():
+                continue
+            moved = p[here].copy()
+            for axis, (lo, hi) in enumerate((domain_u, domain_v)):
+                step = 1e-7 * (hi - lo)
+                x = moved[:, axis]
+                moved[:, axis] = np.where(x < 0.5 * (lo + hi), x + step, x - step)
+            _, du, dv = patch_first_derivatives(bp, moved)
+            du2.append(du)
+            dv2.append(dv)
+        n2, bad2 = _unit(np.concatenate(du2), np.concatenate(dv2))
+        n2[bad2] = 0.0
+        n[bad] = n2
+    return n
 
 
-@nb.njit(cache=True, nogil=True)
-def _normals_kernel(
-    nets, u_int, v_int, u_breaks, v_breaks, params, u_lo, u_hi, v_lo, v_hi
-):  # pragma: no cover - compiled
-    """:func:`patch_normals` after the Python layer."""
-    m = params.shape[0]
-    _, du, dv = _evaluate(nets, u_int, v_int, u_breaks, v_breaks, params, 1)
-    out = np.empty((m, 3))
-    moved = np.empty((1, 2))
-    step_u, step_v = 1e-7 * (u_hi - u_lo), 1e-7 * (v_hi - v_lo)
-    mid_u, mid_v = 0.5 * (u_lo + u_hi), 0.5 * (v_lo + v_hi)
-    for k in range(m):
-        if _unit_normal(du[k], dv[k], out[k]):
-            continue
-        u, v = params[k, 0], params[k, 1]
-        moved[0, 0] = u + step_u if u < mid_u else u - step_u
-        moved[0, 1] = v + step_v if v < mid_v else v - step_v
-        _, du2, dv2 = _evaluate(nets, u_int, v_int, u_breaks, v_breaks, moved, 1)
-        if not _unit_normal(du2[0], dv2[0], out[k]):
-            out[k, 0] = out[k, 1] = out[k, 2] = 0.0
-    return out
+def _unit(su: np.ndarray, sv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    n = np.cross(su, sv)
+    length = np.linalg.norm(n, axis=-1)
+    scale = np.einsum("ij,ij->i", su, su) + np.einsum("ij,ij->i", sv, sv)
+    degenerate = length <= 1e-10 * scale + 1e-300
+    return n / np.where(degenerate, 1.0, length)[:, None], degenerate

@@ -7,36 +7,10 @@ import numpy as np
 import pytest
 
 from tessellator import adaptive, api, tessellate
-from tessellator.bezier_eval import patch_first_derivatives, patch_normals
+from tessellator.bezier_eval import patch_normals, patch_normals_many
 from tessellator.evaluate import normals
 from tessellator.freeform import FREEFORM_SHAPES
 from tessellator.shapes import sphere, torus
-
-
-def _old_patch_normals(patches, params, domain_u, domain_v):
-    """The previous ``bezier_eval.patch_normals`` (numpy), verbatim."""
-    params = np.ascontiguousarray(params, np.float64).reshape(-1, 2)
-    _, du, dv = patch_first_derivatives(patches, params)
-    n, bad = _unit(du, dv)
-    if np.any(bad):
-        moved = params[bad].copy()
-        for axis, (lo, hi) in enumerate((domain_u, domain_v)):
-            step = 1e-7 * (hi - lo)
-            x = moved[:, axis]
-            moved[:, axis] = np.where(x < 0.5 * (lo + hi), x + step, x - step)
-        _, du2, dv2 = patch_first_derivatives(patches, moved)
-        n2, bad2 = _unit(du2, dv2)
-        n2[bad2] = 0.0
-        n[bad] = n2
-    return n
-
-
-def _unit(su: np.ndarray, sv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    n = np.cross(su, sv)
-    length = np.linalg.norm(n, axis=-1)
-    scale = np.einsum("ij,ij->i", su, su) + np.einsum("ij,ij->i", sv, sv)
-    degenerate = length <= 1e-10 * scale + 1e-300
-    return n / np.where(degenerate, 1.0, length)[:, None], degenerate
 
 
 def _surfaces():
@@ -54,22 +28,23 @@ def _params(s, rng, n=600):
     return p
 
 
-def test_normals_kernel_is_bitwise_the_previous_numpy_route_and_the_bspline_normals():
+def test_batched_normals_are_bitwise_each_surfaces_own_and_the_bspline_normals():
     rng = np.random.default_rng(3)
-    undefined = 0
-    for s in _surfaces():
-        bp = adaptive.surface_patches(s)
-        p = _params(s, rng)
-        fast = patch_normals(bp, p, s.domain_u, s.domain_v)
-        slow = _old_patch_normals(bp, p, s.domain_u, s.domain_v)
-        np.testing.assert_array_equal(fast.view(np.uint64), slow.view(np.uint64))
+    surfaces = _surfaces()
+    items = [(adaptive.surface_patches(s), _params(s, rng)) for s in surfaces]
+    items = [(bp, p, s.domain_u, s.domain_v) for (bp, p), s in zip(items, surfaces, strict=True)]
+    batched = patch_normals_many(items)
+    alone = np.concatenate([patch_normals(*item) for item in items])
+    np.testing.assert_array_equal(batched.view(np.uint64), alone.view(np.uint64))
+    nudged = 0
+    for (bp, p, _, _), s in zip(items, surfaces, strict=True):
+        got = patch_normals(bp, p, s.domain_u, s.domain_v)
         # independent: the B-spline form's normals (Cox-de Boor, numpy), same pole rule
-        ref = normals(s, p[:, 0], p[:, 1])
-        np.testing.assert_allclose(fast, ref, atol=1e-7)
-        undefined += int(np.sum(np.linalg.norm(fast, axis=1) < 0.5))
-        ok = np.linalg.norm(ref, axis=1) > 0.5
-        np.testing.assert_allclose(np.linalg.norm(fast[ok], axis=1), 1.0, atol=1e-12)
-    assert undefined == 0  # the nudge off the poles finds a normal everywhere here
+        np.testing.assert_allclose(got, normals(s, p[:, 0], p[:, 1]), atol=1e-7)
+        np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-12)
+        nudged += int(np.sum(p[:, 0] == s.domain_u[0]))
+    assert nudged > 0
+    assert patch_normals_many([]).shape == (0, 3)
 
 
 def test_shared_sides_cache_is_per_list_of_surface_objects():
