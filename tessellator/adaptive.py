@@ -64,7 +64,12 @@ import numpy as np
 from tessellator import two_sided
 from tessellator import two_sided as _two_sided  # where a parameter shadows the name
 from tessellator.basis import _basis_derivatives, _find_spans
-from tessellator.bezier_eval import patch_first_derivatives, patch_normals, patch_points
+from tessellator.bezier_eval import (
+    patch_first_derivatives,
+    patch_normals,
+    patch_normals_many,
+    patch_points,
+)
 from tessellator.certify import fan_bounds, triangle_bounds
 from tessellator.estimate import triangle_estimates
 from tessellator.evaluate import grid_derivatives
@@ -597,6 +602,13 @@ def _interleave(have, new, k):  # pragma: no cover - compiled
     return out
 
 
+#: Fine grids with fewer samples are sampled whole rather than merged with the direction
+#: choice's rows (:meth:`_Context._reuse`, bitwise the same arrays): merging costs more
+#: than the rows it saves there (one bicubic Bezier patch, 65 x 17: 190 us sampled whole,
+#: 216 us merged; 257 x 65: 2.06 ms whole, 1.92 ms merged)
+_REUSE_MIN_SAMPLES = 4096
+
+
 class _Context:
     """What every candidate mesh of one surface orientation shares (fill-independent).
 
@@ -631,12 +643,12 @@ class _Context:
             self.u_breaks, self.v_breaks = coarse.u_breaks, coarse.v_breaks
             self.v_fine, self.scale = coarse.v_fine, coarse.scale
         else:
-            self.u_breaks = surface.breakpoints("u")
-            self.v_breaks = surface.breakpoints("v")
+            self.u_breaks, self.v_breaks, self.scale = breaks_and_scale(surface)
             self.v_fine = _fine_params(self.v_breaks, per_span)
-            self.scale = surface.scale()
         self.u_fine = _fine_params(self.u_breaks, across * per_span)
-        samples = None if coarse is None else self._reuse(coarse)
+        samples = None
+        if coarse is not None and len(self.u_fine) * len(self.v_fine) >= _REUSE_MIN_SAMPLES:
+            samples = self._reuse(coarse)
         if samples is None:
             samples = grid_samples(surface, self.u_fine, self.v_fine)
         (
@@ -705,10 +717,13 @@ class _Context:
 
     def _init_transposed(self, surface: NurbsSurface, c: _Context) -> None:
         self.s = surface
-        nets = c.patches.nets.transpose(1, 0, 3, 2, 4)
-        self.patches = BezierPatches(
-            np.ascontiguousarray(nets), c.patches.v_intervals, c.patches.u_intervals
-        )
+        # transposed() passes transpose_of's surface, which keeps these transposed nets
+        self.patches = surface._cache.get("bezier_patches")
+        if self.patches is None:
+            nets = c.patches.nets.transpose(1, 0, 3, 2, 4)
+            self.patches = BezierPatches(
+                np.ascontiguousarray(nets), c.patches.v_intervals, c.patches.u_intervals
+            )
         self.u_breaks, self.v_breaks = c.v_breaks, c.u_breaks
         self.u_fine, self.v_fine = c.v_fine, c.u_fine
         self.scale = c.scale
@@ -747,8 +762,12 @@ class _Context:
         return self._creases_v
 
     def transposed(self) -> _Context:
-        """The context of :func:`transpose` (surface) from the same samples."""
-        return _Context(transpose(self.s), _from=self)
+        """The context of :func:`transpose` (surface) from the same samples, kept (the
+        transposed surface is :func:`transpose_of`'s, with its Bezier nets)."""
+        view = getattr(self, "_transposed", None)
+        if view is None:
+            view = self._transposed = _Context(transpose_of(self.s), _from=self)
+        return view
 
     def collapsed(self, u_lines: np.ndarray) -> np.ndarray:
         """(len(u_lines),) True where the whole row maps to one point (a pole).
@@ -1877,7 +1896,20 @@ def transpose_of(surface: NurbsSurface) -> NurbsSurface:
         t._cache["bezier_patches"] = BezierPatches(
             np.ascontiguousarray(bp.nets.transpose(1, 0, 3, 2, 4)), bp.v_intervals, bp.u_intervals
         )
+        # the same knot values (the axes swapped) and control points: the same breaks, scale
+        u_breaks, v_breaks, scale = breaks_and_scale(surface)
+        t._cache["breaks_and_scale"] = (v_breaks, u_breaks, scale)
     return t
+
+
+def breaks_and_scale(surface: NurbsSurface) -> tuple[np.ndarray, np.ndarray, float]:
+    """``surface.breakpoints("u")``, ``surface.breakpoints("v")`` and ``surface.scale()``,
+    kept on the surface object (callers must not change the arrays)."""
+    got = surface._cache.get("breaks_and_scale")
+    if got is None:
+        got = (surface.breakpoints("u"), surface.breakpoints("v"), surface.scale())
+        surface._cache["breaks_and_scale"] = got
+    return got
 
 
 def surface_patches(surface: NurbsSurface) -> BezierPatches:
@@ -1917,7 +1949,7 @@ def _side_curve(surface: NurbsSurface, side: str):
 
     (u0, u1), (v0, v1) = surface.domain_u, surface.domain_v
     fixed = {"u0": u0, "u1": u1, "v0": v0, "v1": v1}[side]
-    breaks = surface.breakpoints("v" if side[0] == "u" else "u")
+    breaks = breaks_and_scale(surface)[1 if side[0] == "u" else 0]
     t = span_params(breaks, 64)
     patches = surface_patches(surface)
     along = 1 if side[0] == "u" else 0
@@ -2032,3 +2064,14 @@ def with_forced(
 def vertex_normals(surface: NurbsSurface, params: np.ndarray) -> np.ndarray:
     """(n, 3) exact unit normals at parameter pairs (pole-safe, see :func:`evaluate.normals`)."""
     return patch_normals(surface_patches(surface), params, surface.domain_u, surface.domain_v)
+
+
+def vertex_normals_many(surfaces: list[NurbsSurface], params: list[np.ndarray]) -> np.ndarray:
+    """(sum n_i, 3) :func:`vertex_normals` of every surface at its parameter pairs
+    ``params[i]`` (n_i, 2), concatenated (bitwise the same; one numpy pass for all)."""
+    return patch_normals_many(
+        [
+            (surface_patches(s), p, s.domain_u, s.domain_v)
+            for s, p in zip(surfaces, params, strict=True)
+        ]
+    )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import time
+import weakref
 from collections.abc import Callable
 from concurrent.futures import Executor, ThreadPoolExecutor
 from contextlib import AbstractContextManager, nullcontext
@@ -42,6 +43,11 @@ STAGED_REFIT = True
 #: neighbours built before it have on their shared sides (``_build_in_turn``); False:
 #: independent builds (in parallel), then conformity refits
 SEQUENTIAL_FORCED = True
+#: The conformity refits of one round run on the ``threads`` of :func:`tessellate`; False:
+#: in turn. A refit is a row build, mostly Python holding the GIL: on 2 cores, patches32
+#: at eps 0.01 took 112.6 ms in turn against 116.1 ms on 2 threads (medians of 15,
+#: idle), 147 ms against 176 ms with the cores shared (of 21), bitwise the same mesh
+PARALLEL_REFITS = False
 
 
 class TessellationError(UserError):
@@ -68,12 +74,23 @@ class AdaptiveNotConverged(TessellationError):
     problem: the global method, which certifies by construction, is the fallback)."""
 
 
+#: too_close_knots by the knot vector's bytes (the patches of a model share a few vectors)
+_KNOT_GAPS: dict[bytes, float | None] = {}
+_KNOT_GAPS_KEEP = 256
+
+
 def check_knot_gaps(s: NurbsSurface, index: int | None = None) -> None:
     """The wire format's ``knots_gap`` rule for surfaces built in Python (which skip that
     validation): a 1e-16 span makes the sampled derivatives cancellation noise, and the
     adaptive placement then asks for millions of rows (memory runs out, not a bound)."""
     for name, knots in (("knots_u", s.knots_u), ("knots_v", s.knots_v)):
-        gap = too_close_knots(knots)
+        key = np.ascontiguousarray(knots, dtype=np.float64).tobytes()
+        if key in _KNOT_GAPS:
+            gap = _KNOT_GAPS[key]
+        else:
+            if len(_KNOT_GAPS) >= _KNOT_GAPS_KEEP:
+                _KNOT_GAPS.clear()
+            gap = _KNOT_GAPS[key] = too_close_knots(knots)
         if gap is not None:
             where = f"surfaces[{index}].{name}" if index is not None else name
             raise TessellationError(
@@ -245,13 +262,12 @@ def _adaptive_mesh(
             results = parallel_map(start, [(i,) for i in range(len(surfaces))], threads, pool)
         if len(surfaces) > 1:
             results = _conform_boundaries(surfaces, results, refit, threads=threads, pool=pool)
-    verts, faces, norms, border = [], [], [], []
+    verts, faces, border = [], [], []
     offset, bound, details = 0, 0.0, []
     for s, (rm, transposed) in zip(surfaces, results, strict=True):
         u, v = rm.params[:, 0], rm.params[:, 1]
         (u0, u1), (v0, v1) = s.domain_u, s.domain_v
         verts.append(rm.vertices)  # the positions the bounds were proven for
-        norms.append(adaptive.vertex_normals(s, rm.params))
         faces.append(rm.faces + offset)
         border.append((u == u0) | (u == u1) | (v == v0) | (v == v1))
         offset += len(u)
@@ -264,7 +280,8 @@ def _adaptive_mesh(
                 "rows_along": "u" if transposed else "v",
             }
         )
-    v, f, n = np.concatenate(verts), np.concatenate(faces), np.concatenate(norms)
+    v, f = np.concatenate(verts), np.concatenate(faces)
+    n = adaptive.vertex_normals_many(surfaces, [rm.params for rm, _ in results])
     scale = float(np.linalg.norm(v.max(0) - v.min(0))) or 1.0
     v, f, n = weld(v, f, n, np.concatenate(border), WELD_TOLERANCE * scale)
     v, f, n = drop_unreferenced(v, f, n)
@@ -358,7 +375,25 @@ def shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tup
     the point of i's side at the mapped parameter (exact arithmetic). Sides whose
     control points all coincide (collapsed, a pole) are never listed: every parameter
     gives the same point there.
+
+    Kept on the first surface object for the same list of surface objects (a
+    tessellation asks twice: :func:`_build_in_turn`, :func:`_conform_boundaries`);
+    callers must not change the returned dict.
     """
+    key = tuple(id(s) for s in surfaces)
+    hit = surfaces[0]._cache.get("shared_sides") if surfaces else None
+    # ids identify objects only while they live: the weak references say they still do
+    if hit is not None and hit[0] == key:
+        if all(r() is s for r, s in zip(hit[1], surfaces, strict=True)):
+            return hit[2]
+    out = _find_shared_sides(surfaces)
+    if surfaces:
+        surfaces[0]._cache["shared_sides"] = (key, [weakref.ref(s) for s in surfaces], out)
+    return out
+
+
+def _find_shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tuple]]:
+    """:func:`shared_sides` without its cache."""
     keys: dict[bytes, list[tuple[int, str]]] = {}
     nets: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
     for i, s in enumerate(surfaces):
@@ -453,7 +488,7 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     forced again. Refits only add vertices, so the rounds end; ``rounds`` bounds them.
     """
     n = len(surfaces)
-    scale = max(s.scale() for s in surfaces)
+    scale = max(adaptive.breaks_and_scale(s)[2] for s in surfaces)
     tol = WELD_TOLERANCE * scale
     partners = shared_sides(surfaces)
     pairs = [
@@ -523,8 +558,10 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             )
             for i in rebuild
         ]
-        # every refit of a round uses the boundaries from before it: independent
-        for i, r in zip(rebuild, parallel_map(refit, args, threads, pool), strict=True):
+        # every refit of a round uses the boundaries from before it: independent (but
+        # run in turn unless PARALLEL_REFITS: they are Python holding the GIL)
+        workers = threads if PARALLEL_REFITS else 1
+        for i, r in zip(rebuild, parallel_map(refit, args, workers, pool), strict=True):
             results[i] = r
         fresh = rebuild
     return results
@@ -893,7 +930,10 @@ def tessellate(
     threads : patches of a multi-patch object tessellated in parallel on this many
         threads, or a one-patch object's proofs on this many numba threads (default
         :func:`default_threads`, capped by ``NUMBA_NUM_THREADS``; 1 = sequential: the
-        service's one-core workers)
+        service's one-core workers). The first builds of a multi-patch object run in
+        turn (each around its built neighbours' boundary vertices), and so do the
+        conformity refits unless :data:`PARALLEL_REFITS`: the threads serve the
+        independent builds of an incremental update. The mesh does not depend on it.
 
     Returns
     -------

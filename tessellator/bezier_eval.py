@@ -151,17 +151,39 @@ def patch_normals(
     vanishes (a collapsed boundary) the normal is taken at a parameter nudged by
     1e-7 of the span towards the interior; still undefined gives a zero vector.
     """
-    params = np.ascontiguousarray(params, np.float64).reshape(-1, 2)
-    _, du, dv = patch_first_derivatives(patches, params)
-    n, bad = _unit(du, dv)
+    return patch_normals_many([(patches, params, domain_u, domain_v)])
+
+
+def patch_normals_many(
+    items: list[tuple[BezierPatches, np.ndarray, tuple[float, float], tuple[float, float]]],
+) -> np.ndarray:
+    """:func:`patch_normals` of several surfaces at once: ``items`` are its arguments
+    ``(patches, params (m_i, 2), domain_u, domain_v)``; returns (sum m_i, 3), each
+    surface's normals in turn. The points and derivatives come from one compiled call
+    per surface, the rest in one numpy pass over all (row by row the same operations:
+    bitwise each surface's own :func:`patch_normals`) instead of one per surface."""
+    params = [np.ascontiguousarray(p, np.float64).reshape(-1, 2) for _, p, _, _ in items]
+    patches = [bp for bp, _, _, _ in items]
+    derivs = [patch_first_derivatives(bp, p) for bp, p in zip(patches, params, strict=True)]
+    if not derivs:
+        return np.empty((0, 3))
+    n, bad = _unit(np.concatenate([d[1] for d in derivs]), np.concatenate([d[2] for d in derivs]))
     if np.any(bad):
-        moved = params[bad].copy()
-        for axis, (lo, hi) in enumerate((domain_u, domain_v)):
-            step = 1e-7 * (hi - lo)
-            x = moved[:, axis]
-            moved[:, axis] = np.where(x < 0.5 * (lo + hi), x + step, x - step)
-        _, du2, dv2 = patch_first_derivatives(patches, moved)
-        n2, bad2 = _unit(du2, dv2)
+        first = np.cumsum([0] + [len(p) for p in params])
+        du2, dv2 = [], []
+        for k, ((bp, _, domain_u, domain_v), p) in enumerate(zip(items, params, strict=True)):
+            here = bad[first[k] : first[k + 1]]
+            if not here.any():
+                continue
+            moved = p[here].copy()
+            for axis, (lo, hi) in enumerate((domain_u, domain_v)):
+                step = 1e-7 * (hi - lo)
+                x = moved[:, axis]
+                moved[:, axis] = np.where(x < 0.5 * (lo + hi), x + step, x - step)
+            _, du, dv = patch_first_derivatives(bp, moved)
+            du2.append(du)
+            dv2.append(dv)
+        n2, bad2 = _unit(np.concatenate(du2), np.concatenate(dv2))
         n2[bad2] = 0.0
         n[bad] = n2
     return n
