@@ -839,28 +839,93 @@ def fan_bounds(
     pole: np.ndarray,
     rim: np.ndarray,
     pole_low: np.ndarray,
-) -> np.ndarray:
+    reparam: bool = True,
+    split_above: float = np.inf,
+    return_reparam: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Certified error of pole-fan triangles, one parameter *rectangle* each.
 
-    Next to a collapsed row (a pole P) the parameter cell
-    ``[u_a, u_b] x [v_j, v_j+1]`` is mapped onto the flat fan triangle
-    ``(P, B_j, B_j+1)`` by the collapsed bilinear map
-    ``L(s, t) = (1 - s) P + s ((1 - t) B_j + t B_j+1)`` (s measured from the pole
-    row). It covers the triangle, the cells tile the pole strip, and
-    ``N = A - w L`` is a tensor polynomial of degree ``(p + 1, q + 1)``; with the
-    patch restricted to the cell (exact blossoming) the rational convex hull gives
-    ``|S - L| <= max_ij |N_ij| / W_ij`` as for triangles. (An affine map would
-    send half of every pole cell onto a segment, whose parametric distance is
-    about half the rim chord however fine the mesh.)
+    Setting. Next to a collapsed row (a pole P) the parameter cell
+    ``[u_a, u_b] x [v_j, v_j+1]``, in local coordinates ``(a, b)`` in ``[0, 1]^2``
+    (a along u, b along v), lies in one rational patch ``S = A / w`` of bidegree
+    ``(p, q)`` and is paired with the flat fan triangle ``F = (P, B_j, B_j+1)`` by
+    ``M = L o phi``, where L is the collapsed bilinear map with corners
+    ``L(0, 0), L(0, 1), L(1, 0), L(1, 1)`` = (P, P, B_j, B_j+1) if the pole row is at
+    ``a = 0`` (``pole_low``), else (B_j, B_j+1, P, P), and ``phi(a, b) = (sigma(a),
+    tau(b))`` with quadratics ``sigma(a) = 2 c_s a (1 - a) + a^2`` and
+    ``tau(b) = 2 c_t b (1 - b) + b^2`` (Bernstein coefficients ``(0, c, 1)``), where
+    ``c_s, c_t`` are *any* numbers in ``[0, 1]``. The kernel picks
+    ``tau(1/2) = 1/4 + c_t / 2`` as the projection of S over the rim edge's middle
+    (``a`` at the rim, ``b = 1/2``) onto the chord ``B_j B_j+1`` and ``sigma(1/2)``
+    from the projection of ``S(1/2, 1/2)`` onto the radial line from P towards
+    ``L(rim, tau(1/2))``, both clamped to ``[1/4, 3/4]`` (i.e. ``c`` in ``[0, 1]``).
+    ``reparam=False`` is ``c_s = c_t = 1/2``, ``phi = id`` (the plain bilinear L).
+
+    Theorem. Write ``N = A - w M`` and w in the tensor Bernstein basis of degree
+    ``(p + 2, q + 2)`` on the cell (``(p + 1, q + 1)`` without reparam):
+    ``N = sum N_ij B_ij``, ``w = sum W_ij B_ij``. If every ``W_ij > 0`` then
+
+        |S(x) - M(x)| <= max_ij |N_ij| / W_ij =: bound      for every x in the cell,
+
+    ``M`` maps the cell into *and onto* F, so the Hausdorff distance between the
+    surface piece over the cell and F is at most ``bound``; with the triangle
+    proofs (:mod:`tessellator.certify`) the cells tile the domain, so the two-sided
+    Hausdorff bound of the mesh is the largest piece bound.
+
+    Proof. (1) Degrees: A, w have degree ``(p, q)`` in ``(a, b)`` (the cell is an
+    affine image of a sub-rectangle of the patch; its net is the patch net
+    restricted by blossoming); ``L o phi`` has degree ``(2, 2)`` (L bilinear, sigma
+    and tau quadratic), so N has degree ``(p + 2, q + 2)`` and its coefficients are
+    exactly the Bernstein product/elevation sums the kernel forms. (2) Convex hull:
+    ``S - M = N / w = sum lambda_ij N_ij / W_ij`` with ``lambda_ij = W_ij B_ij / w
+    >= 0`` summing to 1. (3) Into: sigma's Bernstein coefficients ``0, c_s, 1`` lie
+    in ``[0, 1]``, so ``sigma([0, 1])`` is in ``[0, 1]``, same for tau; so phi maps
+    the square into itself and L (corner weights ``(1 - s)(1 - t), ...`` >= 0, summing
+    to 1, on two coincident corners P) maps the square into ``conv(P, B_j, B_j+1) =
+    F``. (This is why c is clamped: at ``c_t = 1.4``, ``tau(0.9) > 1`` and
+    ``M`` leaves F past ``B_j+1``.) (4) Onto: sigma and tau are continuous with
+    ``sigma(0) = 0, sigma(1) = 1`` (same for tau), so by intermediate values each maps
+    ``[0, 1]`` onto ``[0, 1]`` and phi maps the square onto the square; L maps the
+    square onto F (the segment ``s -> (1 - s) P + s Q`` sweeps every point of F, for
+    ``Q = (1 - t) B_j + t B_j+1`` running over the rim edge). (5) Hausdorff: by (3)
+    every ``S(x)`` has ``M(x)`` in F within ``bound``; by (4) every point of F is some
+    ``M(x)`` within ``bound`` of ``S(x)``. QED. Neighbouring cells need not agree on
+    their shared edge's tau: each piece's own pairing suffices.
+
+    Why phi: the bilinear L pairs ``S(a, b)`` with the flat point at the *same*
+    parameter fractions, so a non-uniform speed along the meridian (a) or the rim (b)
+    counts as error although the flat point closest to ``S`` is elsewhere in F;
+    ``sigma, tau`` move the pairing to the projection at the cell's middle. The
+    bound converges to ``sup |S - M|`` as cells shrink (O(h^2) hull gap).
+    (An affine map would send half of every pole cell onto a segment, whose
+    parametric distance is about half the rim chord however fine the mesh.)
+
+    Subdivision (``split_above``): where the bound exceeds it, the same ``N`` and
+    ``w`` are restricted (de Casteljau, convex combinations) to the four half-by-half
+    sub-cells, which cover the cell: the largest sub-cell bound bounds ``sup |S - M|``
+    too, and M is unchanged (same into/onto).
+
+    Floating point (not proven, as for triangles): ``rounding = 4 * ROUNDING`` times
+    ``max |A| + max |G| max |w|`` (G: the Bernstein coefficients of ``L o phi``) is
+    added to every ``|N_ij|`` and ``rounding * max |w|`` subtracted from every
+    ``W_ij``; sub-cell coefficients add another ``rounding * max |N|`` (their de
+    Casteljau sums are convex, ``<= 2 (p + q + 4) u`` relative error).
 
     Parameters
     ----------
     cells : (F, 2, 2) float, ``[[u_a, u_b], [v_j, v_j1]]`` per cell
     pole : (F, 3) float, P; rim : (F, 2, 3) float, (B_j, B_j+1)
     pole_low : (F,) bool, True if the pole row is at ``u_a``
+    reparam : use ``phi`` (default); False: the bilinear L
+    split_above : bound the four sub-cells instead where the bound exceeds this
+    return_reparam : also return ``(F, 2)`` float ``(c_s, c_t)`` (for tests)
+
+    Returns
+    -------
+    (F,) float bounds (inf where a weight coefficient is not positive), and with
+    ``return_reparam`` the ``(c_s, c_t)`` used.
     """
-    if cells.shape[0] == 0:
-        return np.empty(0)
+    count = cells.shape[0]
     u0, u1 = patches.u_intervals[patch_u, 0], patches.u_intervals[patch_u, 1]
     v0, v1 = patches.v_intervals[patch_v, 0], patches.v_intervals[patch_v, 1]
     su = (cells[:, 0] - u0[:, None]) / (u1 - u0)[:, None]
@@ -868,16 +933,26 @@ def fan_bounds(
     # bilinear L in Bernstein form: coefficient [i, j] is the corner (s = i, t = j)
     lo = np.where(pole_low[:, None, None], pole[:, None, :], rim)  # row at s = 0
     hi = np.where(pole_low[:, None, None], rim, pole[:, None, :])  # row at s = 1
-    return _fan_kernel(
-        np.ascontiguousarray(patches.nets),
-        np.ascontiguousarray(patch_u, np.int64),
-        np.ascontiguousarray(patch_v, np.int64),
-        np.ascontiguousarray(np.clip(su, 0, 1)),
-        np.ascontiguousarray(np.clip(sv, 0, 1)),
-        np.ascontiguousarray(lo, np.float64),
-        np.ascontiguousarray(hi, np.float64),
-        ROUNDING * 4,
+    reparams = np.full((count, 2), 0.5)
+    out = (
+        np.empty(0)
+        if count == 0
+        else _fan_kernel(
+            np.ascontiguousarray(patches.nets),
+            np.ascontiguousarray(patch_u, np.int64),
+            np.ascontiguousarray(patch_v, np.int64),
+            np.ascontiguousarray(np.clip(su, 0, 1)),
+            np.ascontiguousarray(np.clip(sv, 0, 1)),
+            np.ascontiguousarray(lo, np.float64),
+            np.ascontiguousarray(hi, np.float64),
+            np.ascontiguousarray(pole_low, np.bool_),
+            ROUNDING * 4,
+            bool(reparam),
+            float(split_above),
+            reparams,
+        )
     )
+    return (out, reparams) if return_reparam else out
 
 
 @nb.njit(cache=True, nogil=True)
@@ -896,37 +971,140 @@ def _restrict_1d(c, a, b, out, work):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def _fan_kernel(nets, patch_u, patch_v, su, sv, lo, hi, rounding):  # pragma: no cover
+def _restrict_2d(net, a0, a1, b0, b1, out, col_in, col_out, work):  # pragma: no cover
+    """Tensor net (m + 1, n + 1, d) restricted to ``[a0, a1] x [b0, b1]`` into out."""
+    m, n, dims = net.shape[0] - 1, net.shape[1] - 1, net.shape[2]
+    for j in range(n + 1):  # along the first index
+        for d in range(dims):
+            for i in range(m + 1):
+                col_in[i] = net[i, j, d]
+            _restrict_1d(col_in[: m + 1], a0, a1, col_out[: m + 1], work[: m + 1])
+            for i in range(m + 1):
+                out[i, j, d] = col_out[i]
+    for i in range(m + 1):  # then along the second
+        for d in range(dims):
+            for j in range(n + 1):
+                col_in[j] = out[i, j, d]
+            _restrict_1d(col_in[: n + 1], b0, b1, col_out[: n + 1], work[: n + 1])
+            for j in range(n + 1):
+                out[i, j, d] = col_out[j]
+
+
+@nb.njit(cache=True, nogil=True)
+def _net_point(net, a, b, col_in, col_out, work):  # pragma: no cover - compiled
+    """S = A / w of a tensor net (m + 1, n + 1, 4) at local (a, b) (de Casteljau)."""
+    m, n = net.shape[0] - 1, net.shape[1] - 1
+    h = np.zeros(4)
+    for d in range(4):
+        for j in range(n + 1):
+            for i in range(m + 1):
+                col_in[i] = net[i, j, d]
+            _restrict_1d(col_in[: m + 1], a, a, col_out[: m + 1], work[: m + 1])
+            work[m + 1 + j] = col_out[0]
+        for j in range(n + 1):
+            col_in[j] = work[m + 1 + j]
+        _restrict_1d(col_in[: n + 1], b, b, col_out[: n + 1], work[: n + 1])
+        h[d] = col_out[0]
+    return h[0] / h[3], h[1] / h[3], h[2] / h[3]
+
+
+@nb.njit(cache=True, nogil=True)
+def _hull_ratio(coef, slack, wslack):  # pragma: no cover - compiled
+    """max |N_ij| / W_ij of a tensor net (.., .., 4) = (N, W), with the allowances."""
+    worst = 0.0
+    for i in range(coef.shape[0]):
+        for j in range(coef.shape[1]):
+            ww = coef[i, j, 3] - wslack
+            if ww <= 0.0:
+                return np.inf
+            n0, n1, n2 = coef[i, j, 0], coef[i, j, 1], coef[i, j, 2]
+            worst = max(worst, (math.sqrt(n0 * n0 + n1 * n1 + n2 * n2) + slack) / ww)
+    return worst
+
+
+@nb.njit(cache=True, nogil=True)
+def _fan_kernel(
+    nets, patch_u, patch_v, su, sv, lo, hi, pole_low, rounding, reparam, split_above, reparams
+):  # pragma: no cover - compiled
     """:func:`fan_bounds` per cell: restrict the patch to the cell (blossoms in u, then
-    v), ``N = elevate(A) - w L`` and ``W = elevate(w)`` by the tensor Bernstein product
-    with the bilinear L (weights ``(p + 1 - i) / (p + 1)`` or ``i / (p + 1)`` per
-    direction), then ``max |N_ij| / W_ij`` with the rounding allowance
-    ``rounding * (max |A| + max |L| max |w|)`` on N and ``rounding * max |w|`` on W."""
+    v), pick ``c_s, c_t`` (written to ``reparams``), form G = the degree-(r, r)
+    Bernstein coefficients of ``L o phi`` (r = 2, or 1 without reparam), then
+    ``N = A - w G`` and ``W = w`` at degree ``(p + r, q + r)`` by the tensor Bernstein
+    product (weights ``C(p, i - k) C(r, k) / C(p + r, i)`` per direction) and
+    ``max |N_ij| / W_ij`` with the allowances of :func:`fan_bounds`; optionally the
+    same on the four sub-cells."""
     count = patch_u.shape[0]
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
+    r = 2 if reparam else 1
     out = np.empty(count)
-    tmp = np.empty((p + 1, q + 1, 4))
+    big = max(p, q) + r + 1
+    binom = np.zeros((big + 1, big + 1))  # Pascal's triangle
+    for n in range(big + 1):
+        binom[n, 0] = 1.0
+        for k in range(1, n + 1):
+            binom[n, k] = binom[n - 1, k - 1] + binom[n - 1, k]
     net = np.empty((p + 1, q + 1, 4))
-    col_in = np.empty(max(p, q) + 1)
-    col_out = np.empty(max(p, q) + 1)
-    work = np.empty(max(p, q) + 1)
+    col_in = np.empty(2 * big + 2)
+    col_out = np.empty(2 * big + 2)
+    work = np.empty(2 * big + 2)
+    g = np.empty((r + 1, r + 1, 3))
+    shape_s = np.empty((2, r + 1))  # Bernstein coefficients of 1 - sigma and sigma
+    shape_t = np.empty((2, r + 1))
+    coef = np.empty((p + r + 1, q + r + 1, 4))
+    sub = np.empty((p + r + 1, q + r + 1, 4))
     for f in range(count):
         iu, iv = patch_u[f], patch_v[f]
-        for j in range(q + 1):  # restrict along u
-            for d in range(4):
-                for i in range(p + 1):
-                    col_in[i] = nets[iu, iv, i, j, d]
-                _restrict_1d(col_in[: p + 1], su[f, 0], su[f, 1], col_out[: p + 1], work)
-                for i in range(p + 1):
-                    tmp[i, j, d] = col_out[i]
-        for i in range(p + 1):  # then along v
-            for d in range(4):
-                for j in range(q + 1):
-                    col_in[j] = tmp[i, j, d]
-                _restrict_1d(col_in[: q + 1], sv[f, 0], sv[f, 1], col_out[: q + 1], work)
-                for j in range(q + 1):
-                    net[i, j, d] = col_out[j]
+        _restrict_2d(
+            nets[iu, iv], su[f, 0], su[f, 1], sv[f, 0], sv[f, 1], net, col_in, col_out, work
+        )
+        cs = ct = 0.5
+        if reparam:
+            rim_a = 1.0 if pole_low[f] else 0.0
+            b0 = hi[f, 0] if pole_low[f] else lo[f, 0]
+            b1 = hi[f, 1] if pole_low[f] else lo[f, 1]
+            pp = lo[f, 0] if pole_low[f] else hi[f, 0]
+            # tau: the rim-edge midpoint's surface point projected on the chord
+            x, y, z = _net_point(net, rim_a, 0.5, col_in, col_out, work)
+            ex, ey, ez = b1[0] - b0[0], b1[1] - b0[1], b1[2] - b0[2]
+            ee = ex * ex + ey * ey + ez * ez
+            tm = 0.5
+            if ee > 0.0:
+                tm = ((x - b0[0]) * ex + (y - b0[1]) * ey + (z - b0[2]) * ez) / ee
+                tm = min(0.75, max(0.25, tm))
+            # sigma: the middle's surface point projected on the radial line P -> Q
+            x, y, z = _net_point(net, 0.5, 0.5, col_in, col_out, work)
+            dx = (1.0 - tm) * b0[0] + tm * b1[0] - pp[0]
+            dy = (1.0 - tm) * b0[1] + tm * b1[1] - pp[1]
+            dz = (1.0 - tm) * b0[2] + tm * b1[2] - pp[2]
+            dd = dx * dx + dy * dy + dz * dz
+            sm = 0.5
+            if dd > 0.0:
+                sm = ((x - pp[0]) * dx + (y - pp[1]) * dy + (z - pp[2]) * dz) / dd
+                sm = min(0.75, max(0.25, sm))  # measured from the pole
+            if not pole_low[f]:
+                sm = 1.0 - sm
+            cs = 2.0 * sm - 0.5  # sigma(1/2) = 1/4 + c / 2; in [0, 1] by the clamps
+            ct = 2.0 * tm - 0.5
+            shape_s[0, 0], shape_s[0, 1], shape_s[0, 2] = 1.0, 1.0 - cs, 0.0
+            shape_s[1, 0], shape_s[1, 1], shape_s[1, 2] = 0.0, cs, 1.0
+            shape_t[0, 0], shape_t[0, 1], shape_t[0, 2] = 1.0, 1.0 - ct, 0.0
+            shape_t[1, 0], shape_t[1, 1], shape_t[1, 2] = 0.0, ct, 1.0
+        else:
+            shape_s[0, 0], shape_s[0, 1], shape_s[1, 0], shape_s[1, 1] = 1.0, 0.0, 0.0, 1.0
+            shape_t[0, 0], shape_t[0, 1], shape_t[1, 0], shape_t[1, 1] = 1.0, 0.0, 0.0, 1.0
+        reparams[f, 0], reparams[f, 1] = cs, ct
+        gmax = 0.0
+        for i in range(r + 1):
+            for j in range(r + 1):
+                for d in range(3):
+                    v = 0.0
+                    for k in range(2):
+                        row = lo[f] if k == 0 else hi[f]
+                        for m in range(2):
+                            v += shape_s[k, i] * shape_t[m, j] * row[m, d]
+                    g[i, j, d] = v
+                    gmax = max(gmax, abs(v))
         amax = 0.0
         wmax = 0.0
         for i in range(p + 1):
@@ -934,37 +1112,33 @@ def _fan_kernel(nets, patch_u, patch_v, su, sv, lo, hi, rounding):  # pragma: no
                 for d in range(3):
                     amax = max(amax, abs(net[i, j, d]))
                 wmax = max(wmax, abs(net[i, j, 3]))
-        lmax = 0.0
-        for j in range(2):
-            for d in range(3):
-                lmax = max(lmax, abs(lo[f, j, d]), abs(hi[f, j, d]))
-        slack = rounding * (amax + lmax * wmax)
+        slack = rounding * (amax + gmax * wmax)
         wslack = rounding * wmax
-        worst = 0.0
-        for i in range(p + 2):
-            for j in range(q + 2):
+        for i in range(p + r + 1):
+            for j in range(q + r + 1):
                 n0 = n1 = n2 = ww = 0.0
-                for a in range(2):
-                    ii = i - a
-                    if ii < 0 or ii > p:
-                        continue
-                    fa = (p + 1 - i) / (p + 1) if a == 0 else i / (p + 1)
-                    for b in range(2):
-                        jj = j - b
-                        if jj < 0 or jj > q:
-                            continue
-                        fb = (q + 1 - j) / (q + 1) if b == 0 else j / (q + 1)
-                        c = fa * fb
-                        w = net[ii, jj, 3]
-                        corner = lo[f, b] if a == 0 else hi[f, b]
-                        n0 += c * (net[ii, jj, 0] - w * corner[0])
-                        n1 += c * (net[ii, jj, 1] - w * corner[1])
-                        n2 += c * (net[ii, jj, 2] - w * corner[2])
+                for k in range(max(0, i - p), min(r, i) + 1):
+                    fa = binom[p, i - k] * binom[r, k] / binom[p + r, i]
+                    for m in range(max(0, j - q), min(r, j) + 1):
+                        c = fa * binom[q, j - m] * binom[r, m] / binom[q + r, j]
+                        w = net[i - k, j - m, 3]
+                        n0 += c * (net[i - k, j - m, 0] - w * g[k, m, 0])
+                        n1 += c * (net[i - k, j - m, 1] - w * g[k, m, 1])
+                        n2 += c * (net[i - k, j - m, 2] - w * g[k, m, 2])
                         ww += c * w
-                ww -= wslack
-                if ww <= 0.0:
-                    worst = np.inf
-                elif worst < np.inf:
-                    worst = max(worst, (math.sqrt(n0 * n0 + n1 * n1 + n2 * n2) + slack) / ww)
+                coef[i, j, 0], coef[i, j, 1], coef[i, j, 2], coef[i, j, 3] = n0, n1, n2, ww
+        worst = _hull_ratio(coef, slack, wslack)
+        if worst > split_above and worst < np.inf:
+            nmax = 0.0
+            for i in range(p + r + 1):
+                for j in range(q + r + 1):
+                    for d in range(3):
+                        nmax = max(nmax, abs(coef[i, j, d]))
+            worst = 0.0
+            for k in range(4):
+                a0 = 0.5 * (k // 2)
+                c0 = 0.5 * (k % 2)
+                _restrict_2d(coef, a0, a0 + 0.5, c0, c0 + 0.5, sub, col_in, col_out, work)
+                worst = max(worst, _hull_ratio(sub, slack + rounding * nmax, wslack))
         out[f] = worst
     return out

@@ -99,15 +99,15 @@ def test_fan_kernel_matches_the_bezier_route(shape, monkeypatch):
     calls = []
     real = adaptive.fan_bounds
 
-    def spy(*args):
+    def spy(*args, **kw):
         calls.append(args)
-        return real(*args)
+        return real(*args, **kw)
 
     monkeypatch.setattr(adaptive, "fan_bounds", spy)
     tessellate(STUDY_SHAPES[shape](), 0.01, threads=1)
     assert calls
     for args in calls:
-        fast = certify.fan_bounds(*args)
+        fast = certify.fan_bounds(*args, reparam=False)  # the bilinear L of the reference
         slow = _reference_fan(*args)
         np.testing.assert_allclose(fast, slow, rtol=1e-9)
         assert np.all(fast >= slow)  # plus the rounding allowance, never less
