@@ -1103,6 +1103,7 @@ class _RowBuilder:
                 xyz[pole_idx],
                 np.stack([xyz[rim0], xyz[rim1]], 1),
                 pole_low,
+                split_above=self.eps,
             )
         return bounds
 
