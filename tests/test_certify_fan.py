@@ -122,8 +122,6 @@ def test_flat_map_is_into_and_onto_the_fan_triangle(shape):
     rng = np.random.default_rng(21 + SHAPES.index(shape))
     iu, iv, cells, pole, rim, low = _pole_cells(s, bp, rng, 40, 0.6, 0.4)
     _, c = certify.fan_bounds(bp, iu, iv, cells, pole, rim, low, return_reparam=True)
-    # the sample exercises the clamps (a clamped c is 0 or 1), where "into" is tight
-    assert np.any((c == 0) | (c == 1))
     grid = np.linspace(0, 1, 41)
     a, b = (x.ravel() for x in np.meshgrid(grid, grid, indexing="ij"))
     for f in range(len(iu)):
@@ -150,6 +148,8 @@ def test_flat_map_is_into_and_onto_the_fan_triangle(shape):
         assert np.all((pa >= -1e-12) & (pa <= 1 + 1e-12) & (pb >= -1e-12) & (pb <= 1 + 1e-12))
         hit = _flat_map(pa, pb, c[f, 0], c[f, 1], pole[f], rim[f], low[f])
         np.testing.assert_allclose(hit, y @ tri, atol=1e-9 * size)
+    # the sample exercises the clamps (a clamped c is 0 or 1), where "into" is tight
+    assert np.any((c == 0) | (c == 1))
 
 
 @pytest.mark.parametrize("shape", SHAPES)
