@@ -896,7 +896,12 @@ def fan_bounds(
     parameter fractions, so a non-uniform speed along the meridian (a) or the rim (b)
     counts as error although the flat point closest to ``S`` is elsewhere in F;
     ``sigma, tau`` move the pairing to the projection at the cell's middle. The
-    bound converges to ``sup |S - M|`` as cells shrink (O(h^2) hull gap).
+    bound is O(h^2) and so is its hull gap: on random pole cells of the sphere,
+    bullet and hourglass (tests/test_certify_fan.py) it stays about 4/3 of the
+    sampled ``sup |S - M|`` as cells shrink, and the 2x2 split below brings it to
+    1.00-1.02 of it; it is at most the bilinear bound on every cell measured
+    (median ratio 0.93-0.97 on the sphere and bullet, 0.04-0.44 on the hourglass,
+    whose meridian speed vanishes at the poles).
     (An affine map would send half of every pole cell onto a segment, whose
     parametric distance is about half the rim chord however fine the mesh.)
 
