@@ -192,6 +192,9 @@ def test_round_cache_gives_the_uncached_mesh_with_fewer_proofs(shape, eps, monke
 
     counts = _counting(monkeypatch)
     monkeypatch.setattr(adaptive, "quarter_turn", lambda *args: 0)  # this cache alone
+    # proven global rounds (without congruent spans the rounds would run on estimates and
+    # prove only their last placement: nothing left for this cache to keep)
+    monkeypatch.setattr(adaptive, "ESTIMATE_ROUNDS", 0)
     builder = adaptive._RowBuilder(adaptive.surface_context(STUDY_SHAPES[shape]()), eps, 1.1)
     fast = builder.build(10**6)
     fast_proofs = sum(counts)
