@@ -1144,7 +1144,13 @@ class _RowBuilder:
                 xyz[pole_idx],
                 np.stack([xyz[rim0], xyz[rim1]], 1),
                 pole_low,
-                split_above=self.eps,
+                # the reparametrised, split fan proof for two-sided rows only: one-sided
+                # refinement ends with more triangles on it although every fan bound is
+                # tighter (the 20 study rows at eps 0.05 ... 0.002: 47,816 against 47,120
+                # with the bilinear map; sphere 0.01 +7 %, hourglass 0.002 +10 %), while
+                # two-sided pole fans need it (hourglass 0.05: 288 -> 192 triangles)
+                reparam=self.two_sided,
+                split_above=self.eps if self.two_sided else np.inf,
             )
         return bounds
 
