@@ -481,8 +481,8 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
       looked up once (later rounds query only the vertices refits added); a point
       outside the side's control-hull box cannot lie on it, and a point bitwise one of
       the patch's own boundary vertices is one of its vertices already (the search
-      could only add a second vertex at the same place, e.g. another parameter of a
-      collapsed pole side, which welding merges anyway).
+      could only add a second vertex at the same place, which welding merges anyway).
+      Collapsed sides (poles) carry nothing: they are one point, which the patch has.
 
     Values within ``1e-12`` of the side's parameter span of a vertex it has are not
     forced again. Refits only add vertices, so the rounds end; ``rounds`` bounds them.
@@ -508,6 +508,14 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     geometry = [_side_geometry(s) for s in surfaces]
     side_lo = np.array([[g[2] for g in row] for row in geometry]) - tol  # (patches, 4, 3)
     side_hi = np.array([[g[3] for g in row] for row in geometry]) + tol
+    # a collapsed side (a pole) is searched for nothing: every parameter gives its one
+    # point, so another patch's pole vertex got an arbitrary parameter there, and in a
+    # patch with rows along that side the refit made it a whole new line (patches32:
+    # 2,004 triangles with those lines at eps 0.01, 1,976 without; 11,224 and 11,196
+    # at 0.002); the patch has a vertex at the pole anyway, and welding merges the two
+    pole = np.array([[g[4] for g in row] for row in geometry], bool)  # (patches, 4)
+    side_lo[pole], side_hi[pole] = np.inf, -np.inf  # an empty box: no candidates
+    pole_node = pole.ravel()  # node 4 i + k
     # refits keep each patch's row direction: its lines (a u-line reaches both v-sides)
     lines = [(i, (0, 1) if results[i][1] else (2, 3)) for i in range(n)]
     frames = _side_frames(n, pairs, lines, close)
@@ -542,6 +550,8 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             extra[x] = np.concatenate([extra[x], t]) if x in extra else t
         rebuild = set()
         for x, t in extra.items():
+            if pole_node[x]:  # the closure passes a line's value to both its ends
+                continue
             if forced[x].size:  # asked for before (and not taken, e.g. on a pole row)
                 t = t[_distance_to_sorted(t, forced[x]) > close[x]]
             if t.size:

@@ -1,0 +1,70 @@
+"""Collapsed boundary sides (poles) get no forced vertices in the conformity rounds.
+
+Every parameter of a collapsed side gives its one point, so another patch's pole
+vertex found on it got an arbitrary parameter, which a patch with rows along that
+side turned into a whole new line. Checked on patches32 (whose end rings have eight
+pole sides) against the sides' control points (independent of the search) and by
+edge counting on the welded mesh.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from tessellator import adaptive, api, tessellate
+from tessellator.freeform import FREEFORM_SHAPES
+
+
+def _pole_sides(s) -> set[str]:
+    """Sides whose control points all coincide (numpy, not the compiled side boxes)."""
+    net = s.control_points
+    rows = {"u0": net[0], "u1": net[-1], "v0": net[:, 0], "v1": net[:, -1]}
+    return {k: r for k, r in rows.items() if np.all(r == r[0])}.keys()
+
+
+def test_pole_sides_get_no_forced_values_and_the_mesh_is_closed(monkeypatch):
+    surfaces = FREEFORM_SHAPES["patches32"]()
+    poles = {id(s): set(_pole_sides(s)) for s in surfaces}
+    assert sum(len(p) for p in poles.values()) == 8  # the top and bottom rings' poles
+    node_is_pole = np.array([side in poles[id(s)] for s in surfaces for side in api.SIDES])
+    forced, searched = [], []
+    with_forced, adaptive_rows, search = (
+        adaptive.with_forced,
+        adaptive.adaptive_rows,
+        api._search_sides,
+    )
+
+    def record_refit(surface, previous, flip, sides, *args, **kwargs):
+        forced.append((surface, sides))
+        return with_forced(surface, previous, flip, sides, *args, **kwargs)
+
+    def record_build(surface, eps, budget, sides=None, *args, **kwargs):
+        forced.append((surface, sides or {}))
+        return adaptive_rows(surface, eps, budget, sides, *args, **kwargs)
+
+    def record_search(*args):
+        out = search(*args)
+        searched.append(list(out))
+        return out
+
+    monkeypatch.setattr(adaptive, "with_forced", record_refit)
+    monkeypatch.setattr(adaptive, "adaptive_rows", record_build)
+    monkeypatch.setattr(api, "_search_sides", record_search)
+    mesh = tessellate(surfaces, 0.01, threads=1)
+    assert any(s for _, s in forced[32:])  # conformity refits happened
+    for s, sides in forced:
+        assert not any(len(sides.get(side, ())) for side in poles[id(s)])
+    found = np.array([x for call in searched for x in call], int)
+    # searched in every round, nothing on a pole (patches32: nothing at all, every side
+    # that is not a pole is exactly shared)
+    assert searched and not node_is_pole[found].any()
+    assert mesh.stats["certified"] and mesh.stats["error_bound"] <= 0.01
+    # watertight: every edge in exactly two triangles, once in each direction
+    edges = np.concatenate([mesh.faces[:, [0, 1]], mesh.faces[:, [1, 2]], mesh.faces[:, [2, 0]]])
+    directed = Counter(map(tuple, edges.tolist()))
+    assert max(directed.values()) == 1
+    assert all((b, a) in directed for a, b in directed)
+    # the pole-line fix's count (2,004 with the lines; within 2 % of that)
+    assert mesh.triangles <= 2004
