@@ -453,6 +453,12 @@ def _row_hash(points: np.ndarray) -> np.ndarray:
     return h ^ (h >> np.uint64(31))
 
 
+#: A boundary point of another patch this close to a side's end (times the search's
+#: weld tolerance) is the side's corner vertex: not searched for (Newton would give the
+#: end's parameter, or one the weld merges into the corner: 1e-3 leaves room for the
+#: weld's scale, the mesh's box, being smaller than the largest control net's)
+END_REACH = 1e-3
+
 #: Sweeps of the exact-side closure in one conformity round (each passes every exactly
 #: shared side's parameters to its partner and across each patch's lines); a closure
 #: left open only costs another round
@@ -516,6 +522,15 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     pole = np.array([[g[4] for g in row] for row in geometry], bool)  # (patches, 4)
     side_lo[pole], side_hi[pole] = np.inf, -np.inf  # an empty box: no candidates
     pole_node = pole.ravel()  # node 4 i + k
+    # the end points of every side (node 4 i + k: ends[4 i + k] (2, 3)), from the end
+    # control points (a Bezier curve interpolates them)
+    ends = np.array(
+        [
+            [g[0][0, 0, :3] / g[0][0, 0, 3], g[0][-1, -1, :3] / g[0][-1, -1, 3]]
+            for row in geometry
+            for g in row
+        ]
+    )
     # refits keep each patch's row direction: its lines (a u-line reaches both v-sides)
     lines = [(i, (0, 1) if results[i][1] else (2, 3)) for i in range(n)]
     frames = _side_frames(n, pairs, lines, close)
@@ -544,7 +559,20 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
         pts, owner, bits, rows = pts[unseen], owner[unseen], bits[unseen], rows[unseen]
         seen = seen.union(rows)
         extra = _search_sides(
-            surfaces, pts, owner, bits, covered, side_lo, side_hi, seen, tol, have, lo, hi, close
+            surfaces,
+            pts,
+            owner,
+            bits,
+            covered,
+            side_lo,
+            side_hi,
+            seen,
+            tol,
+            have,
+            lo,
+            hi,
+            close,
+            ends,
         )
         for x, t in _exact_closure(have, extra, frames, lo, hi, close).items():
             extra[x] = np.concatenate([extra[x], t]) if x in extra else t
@@ -735,13 +763,17 @@ def _not_near(
 
 
 def _search_sides(
-    surfaces, pts, owner, bits, covered, side_lo, side_hi, seen, tol, have, lo, hi, close
+    surfaces, pts, owner, bits, covered, side_lo, side_hi, seen, tol, have, lo, hi, close, ends
 ) -> dict[int, np.ndarray]:
     """The parameters ``{node 4 i + k: values}`` of the new boundary points ``pts``
     (p, 3) (of patch ``owner`` (p,), on its sides ``bits`` (p, 4)) that lie on side k
     of another patch i and are not within ``close`` of a value it has (``have``),
     except those the exact transfer brings (``covered``, see
-    :func:`_conform_boundaries`) and i's own vertices (``seen`` rows (x, y, z, i))."""
+    :func:`_conform_boundaries`), i's own vertices (``seen`` rows (x, y, z, i)) and
+    points within ``END_REACH tol`` of the side's end points ``ends[4 i + k]`` (2, 3):
+    those are i's corner vertex (every patch has its corners; with all sides shared
+    exactly, neighbours' corners are most of what the search finds: patches32 gets the
+    same meshes, bitwise, with 4 side searches instead of 10-12)."""
     out: dict[int, np.ndarray] = {}
     if not len(pts):
         return out
@@ -752,6 +784,9 @@ def _search_sides(
     own = seen.contains(np.column_stack([pts[q_all], i_all.astype(float)]))
     i_all, k_all, q_all = i_all[~own], k_all[~own], q_all[~own]
     x_all = 4 * i_all + k_all
+    gap = np.linalg.norm(pts[q_all][:, None] - ends[x_all], axis=2).min(axis=1)
+    corner = gap <= END_REACH * tol
+    x_all, q_all = x_all[~corner], q_all[~corner]
     for x in np.unique(x_all):
         i, k = divmod(int(x), 4)
         t = adaptive.boundary_side_params(surfaces[i], SIDES[k], pts[q_all[x_all == x]], tol)

@@ -68,3 +68,60 @@ def test_pole_sides_get_no_forced_values_and_the_mesh_is_closed(monkeypatch):
     assert all((b, a) in directed for a, b in directed)
     # the pole-line fix's count (2,004 with the lines; within 2 % of that)
     assert mesh.triangles <= 2004
+
+
+def test_corner_points_are_not_searched_and_the_mesh_is_the_same(monkeypatch):
+    """Points at a side's end are its corner vertex: skipping them changes nothing
+    (bitwise, against END_REACH = 0: every candidate searched by Newton) but the
+    number of side searches; a point inside a side is still found."""
+    calls = []
+    search = adaptive.boundary_side_params
+
+    def counting(*args):
+        calls.append(args[1])
+        return search(*args)
+
+    monkeypatch.setattr(adaptive, "boundary_side_params", counting)
+    meshes, searches = [], []
+    for reach in (0.0, api.END_REACH):
+        calls.clear()
+        monkeypatch.setattr(api, "END_REACH", reach)
+        meshes.append(tessellate(FREEFORM_SHAPES["patches32"](), 0.02, threads=1))
+        searches.append(len(calls))
+    for a in ("vertices", "faces", "normals"):
+        np.testing.assert_array_equal(getattr(meshes[0], a), getattr(meshes[1], a))
+    assert searches[1] < searches[0]
+    # one surface, its side v0 split in two patches' worth: a point at the side's
+    # middle is found, one at its end (within END_REACH tol) is not
+    s = FREEFORM_SHAPES["bicubic"]()
+    (u0, u1), (v0, _) = s.domain_u, s.domain_v
+    mid, end = adaptive.patch_points(
+        adaptive.surface_patches(s), np.array([[(u0 + u1) / 2, v0], [u0, v0]])
+    )
+    geometry = api._side_geometry(s)
+    lo, hi = api._side_box(s, "v0", 1e-9)
+    net = geometry[2][0]
+    ends = np.zeros((4, 2, 3))
+    ends[2] = [net[0, 0, :3] / net[0, 0, 3], net[-1, -1, :3] / net[-1, -1, 3]]
+    side_lo = np.full((2, 4, 3), np.inf)
+    side_hi = np.full((2, 4, 3), -np.inf)
+    side_lo[0, 2], side_hi[0, 2] = lo, hi
+    pts = np.array([mid, end + 1e-14])
+    got = api._search_sides(
+        [s, s],
+        pts,
+        np.array([1, 1]),
+        np.zeros((2, 4), bool),
+        np.zeros((2, 4, 2, 4), bool),
+        side_lo,
+        side_hi,
+        api._RowSet(np.empty((0, 4))),
+        1e-9,
+        [np.array([u0, u1])] * 8,
+        np.full(8, u0),
+        np.full(8, u1),
+        np.full(8, 1e-12),
+        np.concatenate([ends, np.zeros((4, 2, 3))]),
+    )
+    assert list(got) == [2]
+    np.testing.assert_allclose(got[2], [(u0 + u1) / 2], atol=1e-12)
