@@ -889,24 +889,64 @@ def _place_rows(u_fine, v_fine, sqrt_g, h_v, u_lines, collapsed, v_breaks):  # p
 def _grade(h, du_len, dv_len, rate, periodic_v):  # pragma: no cover - compiled
     """Limit size growth: ``h(x) <= h(y) + rate * |x - y|`` between grid neighbours (3-D)."""
     h = h.copy()
+    _grade_in_place(h, du_len, dv_len, rate, periodic_v)
+    return h
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _grade_in_place(h, du_len, dv_len, rate, periodic_v):  # pragma: no cover - compiled
+    """:func:`_grade` on ``h`` itself: two sweeps in both directions, the second skipped
+    when the first changed nothing (it would repeat the same operations on the same
+    values: the same bits)."""
     nu, nv = h.shape
     for _ in range(2):
+        changed = False
         for i in range(1, nu):
             for j in range(nv):
-                h[i, j] = min(h[i, j], h[i - 1, j] + rate * du_len[i - 1, j])
+                x = h[i - 1, j] + rate * du_len[i - 1, j]
+                if x < h[i, j]:
+                    h[i, j] = x
+                    changed = True
         for i in range(nu - 2, -1, -1):
             for j in range(nv):
-                h[i, j] = min(h[i, j], h[i + 1, j] + rate * du_len[i, j])
+                x = h[i + 1, j] + rate * du_len[i, j]
+                if x < h[i, j]:
+                    h[i, j] = x
+                    changed = True
         for i in range(nu):
             for j in range(1, nv):
-                h[i, j] = min(h[i, j], h[i, j - 1] + rate * dv_len[i, j - 1])
+                x = h[i, j - 1] + rate * dv_len[i, j - 1]
+                if x < h[i, j]:
+                    h[i, j] = x
+                    changed = True
             for j in range(nv - 2, -1, -1):
-                h[i, j] = min(h[i, j], h[i, j + 1] + rate * dv_len[i, j])
+                x = h[i, j + 1] + rate * dv_len[i, j]
+                if x < h[i, j]:
+                    h[i, j] = x
+                    changed = True
             if periodic_v:
                 m = min(h[i, 0], h[i, nv - 1])
+                if m != h[i, 0] or m != h[i, nv - 1]:
+                    changed = True
                 h[i, 0] = m
                 h[i, nv - 1] = m
-    return h
+        if not changed:
+            break
+
+
+@nb.njit(cache=True, nogil=True)
+def _graded_sizes(
+    sqrt_e, sqrt_g, h_uu, h_vv, radius, big, corr_u, corr_v, du_len, dv_len, rate, periodic, stretch
+):  # pragma: no cover - compiled
+    """One-sided sizes in one call: :func:`_size_field` (no offset), then :func:`_grade`
+    of both; returns the u-line density (:func:`_row_density` of the graded h_u) and the
+    graded h_v (nu, nv): the same operations as the three calls, so the same bits."""
+    h_u, h_v = _size_field(
+        sqrt_e, sqrt_g, h_uu, h_vv, radius, big, corr_u, corr_v, np.zeros((1, 1)), 0.0, stretch
+    )
+    _grade_in_place(h_u, du_len, dv_len, rate, periodic)
+    _grade_in_place(h_v, du_len, dv_len, rate, periodic)
+    return _row_density(sqrt_e, h_u), h_v
 
 
 def _line_density(c: _Context, h_v: np.ndarray, u: float) -> np.ndarray:
@@ -916,6 +956,20 @@ def _line_density(c: _Context, h_v: np.ndarray, u: float) -> np.ndarray:
     t = (u - c.u_fine[k]) / (c.u_fine[k + 1] - c.u_fine[k])
     g = (1 - t) * c.sqrt_g[k] + t * c.sqrt_g[k + 1]
     return g / np.maximum(np.minimum(h_v[k], h_v[k + 1]), 1e-300)
+
+
+@nb.njit(cache=True, nogil=True)
+def _forced_row(u_fine, v_fine, sqrt_g, h_v, u, v_breaks, forced, slack):  # pragma: no cover
+    """The v-points of the row at ``u`` with values ``forced`` (non-empty) in one call:
+    :func:`_constrained` of :func:`_line_density` (the same operations, the same bits)."""
+    n = u_fine.shape[0]
+    k = min(max(np.searchsorted(u_fine, u) - 1, 0), n - 2)
+    t = (u - u_fine[k]) / (u_fine[k + 1] - u_fine[k])
+    dens = np.empty(v_fine.shape[0])
+    for j in range(v_fine.shape[0]):
+        g = (1 - t) * sqrt_g[k, j] + t * sqrt_g[k + 1, j]
+        dens[j] = g / max(min(h_v[k, j], h_v[k + 1, j]), 1e-300)
+    return _constrained_kernel(v_fine, dens, v_breaks, forced, slack)
 
 
 class _RowBuilder:
@@ -995,13 +1049,28 @@ class _RowBuilder:
     def place(self) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
         """u-lines, their rows of v-points and collapse flags from the current size field."""
         c = self.ctx
-        h_u, h_v = self._sizes()
         if not self.two_sided:
             # one-sided: the same placement as the route below in compiled passes
+            # (_sizes, _row_density and _line_density fused: the same operations)
+            density_u, h_v = _graded_sizes(
+                c.sqrt_e,
+                c.sqrt_g,
+                c.h_uu,
+                c.h_vv,
+                self.radius,
+                c.scale,
+                self.corr_u,
+                self.corr_v,
+                c.du_len,
+                c.dv_len,
+                GRADATION,
+                c.closed_v,
+                MAX_STRETCH,
+            )
             forced_u = [self.forced[k] for k in ("v0", "v1") if k in self.forced]
             u_lines = _constrained(
                 c.u_fine,
-                _row_density(c.sqrt_e, h_u),
+                density_u,
                 self.u_breaks,
                 np.concatenate(forced_u) if forced_u else np.empty(0),
             )
@@ -1009,19 +1078,25 @@ class _RowBuilder:
             v, offsets = _place_rows(
                 c.u_fine, c.v_fine, c.sqrt_g, h_v, u_lines, collapsed, self.v_breaks
             )
-            rows = np.split(v, offsets[1:-1])
+            ends = offsets.tolist()
+            rows = [v[a:b] for a, b in zip(ends[:-1], ends[1:], strict=True)]
             if self.turn:
                 rows = _periodic_rows(rows, collapsed, self.v_breaks, union=False)
             for side, index in (("u0", 0), ("u1", -1)):
                 if side in self.forced and not collapsed[index]:
-                    rows[index] = _constrained(
+                    rows[index] = _forced_row(
+                        c.u_fine,
                         c.v_fine,
-                        _line_density(c, h_v, u_lines[index]),
+                        c.sqrt_g,
+                        h_v,
+                        u_lines[index],
                         self.v_breaks,
-                        self.forced[side],
+                        np.ascontiguousarray(self.forced[side], np.float64),
+                        FORCED_SLACK,
                     )
             self._sync_seam(rows)
             return u_lines, rows, collapsed
+        h_u, h_v = self._sizes()
         density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)
         u_lines = _constrained(
             c.u_fine,
@@ -1063,10 +1138,13 @@ class _RowBuilder:
             rows[0], rows[-1] = dense, dense.copy()
 
     def zip_rows(self, u_lines: np.ndarray, rows: list[np.ndarray], collapsed: np.ndarray):
-        offsets = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64)
+        sizes = np.fromiter(map(len, rows), np.int64, len(rows))
+        offsets = np.zeros(len(rows) + 1, np.int64)
+        np.cumsum(sizes, out=offsets[1:])
         v = np.concatenate(rows)
-        u = np.repeat(u_lines, [len(r) for r in rows])
-        uv = np.column_stack([u, v])
+        uv = np.empty((len(v), 2))
+        uv[:, 0] = np.repeat(u_lines, sizes)
+        uv[:, 1] = v
         xyz = patch_points(self.patches, uv)
         if self.two_sided:
             xyz = self._offset(uv, xyz, offsets, collapsed)
@@ -1290,11 +1368,14 @@ class _RowBuilder:
             params, xyz, faces, pu, pv, strip, fan = self._zipped(
                 u_lines, rows, collapsed, max_triangles
             )
-            tri = np.nonzero(~fan)[0]
-            if tri.size == 0:
-                return rounds, (u_lines, rows, collapsed)
+            pieces = len(faces)
+            if fan.any():  # fan cells get no estimate
+                tri = ~fan
+                if not tri.any():
+                    return rounds, (u_lines, rows, collapsed)
+                pu, pv, faces, strip = pu[tri], pv[tri], faces[tri], strip[tri]
             predicted = ESTIMATE_RATIO * triangle_estimates(
-                self.patches, pu[tri], pv[tri], params[faces[tri]], xyz[faces[tri]]
+                self.patches, pu, pv, params, xyz, faces=faces
             )
             if rounds == 0:
                 rounds = 1
@@ -1304,12 +1385,11 @@ class _RowBuilder:
                     u_lines, rows, collapsed = self.place()
                     continue
             bad = predicted > self.eps
-            if bad.sum() <= ESTIMATE_FRACTION * len(faces) or rounds > ESTIMATE_ROUNDS:
+            if bad.sum() <= ESTIMATE_FRACTION * pieces or rounds > ESTIMATE_ROUNDS:
                 return rounds, (u_lines, rows, collapsed)
             rounds += 1
-            f = tri[bad]
-            along, _, _ = _row_edges(u_lines, params, xyz, faces[f], strip[f])
-            self._correct(u_lines, params, faces[f], strip[f], predicted[bad], along)
+            along, _, _ = _row_edges(u_lines, params, xyz, faces[bad], strip[bad])
+            self._correct(u_lines, params, faces[bad], strip[bad], predicted[bad], along)
             u_lines, rows, collapsed = self.place()
 
     def _zipped(self, u_lines, rows, collapsed, max_triangles: int):
@@ -1392,16 +1472,19 @@ class _RowBuilder:
         # sag minus its vertices' offset d, so h must shrink by sqrt((b + d) / (eps + d))
         d = self._delta[faces].mean(axis=1) if self.two_sided else 0.0
         factor = np.minimum(np.sqrt((bounds + d) / (self.eps + d)), 1e3) * CORRECTION_MARGIN
-        corners = params[faces]  # (f, 3, 2)
-        iu0 = np.clip(np.searchsorted(c.u_fine, u_lines[strip]) - SPREAD, 0, None)
-        iu1 = np.searchsorted(c.u_fine, u_lines[strip + 1]) + SPREAD
-        iv0 = np.clip(np.searchsorted(c.v_fine, corners[:, :, 1].min(axis=1)) - SPREAD, 0, None)
-        iv1 = np.searchsorted(c.v_fine, corners[:, :, 1].max(axis=1)) + SPREAD
-        fu = np.ones(self.corr_u.shape)
-        fv = np.ones(self.corr_v.shape)
-        _raise_regions(fu, fv, along, iu0, iu1, iv0, iv1, factor)
-        self.corr_u *= fu
-        self.corr_v *= fv
+        _raise_corrections(
+            self.corr_u,
+            self.corr_v,
+            c.u_fine,
+            c.v_fine,
+            np.ascontiguousarray(u_lines, np.float64),
+            params,
+            np.ascontiguousarray(faces, np.int64),
+            np.ascontiguousarray(strip, np.int64),
+            along,
+            factor,
+            SPREAD,
+        )
 
 
 @nb.njit(cache=True, nogil=True)
@@ -1411,6 +1494,33 @@ def _raise_regions(fu, fv, along, iu0, iu1, iv0, iv1, factor):  # pragma: no cov
         for i in range(iu0[k], min(iu1[k], target.shape[0])):
             for j in range(iv0[k], min(iv1[k], target.shape[1])):
                 target[i, j] = max(target[i, j], factor[k])
+
+
+@nb.njit(cache=True, nogil=True)
+def _raise_corrections(
+    corr_u, corr_v, u_fine, v_fine, u_lines, params, faces, strip, along, factor, spread
+):  # pragma: no cover - compiled
+    """:meth:`_RowBuilder._correct`'s regions in one call: piece k covers the fine samples
+    from its strip's lines and its corners' v-range widened by ``spread`` samples; each
+    sample's factor is the largest of the pieces covering it (1 elsewhere), and
+    ``corr_v`` (row edge the long side: ``along``) or ``corr_u`` is multiplied by it."""
+    m = faces.shape[0]
+    iu0 = np.empty(m, np.int64)
+    iu1 = np.empty(m, np.int64)
+    iv0 = np.empty(m, np.int64)
+    iv1 = np.empty(m, np.int64)
+    for k in range(m):
+        lo = min(params[faces[k, 0], 1], params[faces[k, 1], 1], params[faces[k, 2], 1])
+        hi = max(params[faces[k, 0], 1], params[faces[k, 1], 1], params[faces[k, 2], 1])
+        iu0[k] = max(np.searchsorted(u_fine, u_lines[strip[k]]) - spread, 0)
+        iu1[k] = np.searchsorted(u_fine, u_lines[strip[k] + 1]) + spread
+        iv0[k] = max(np.searchsorted(v_fine, lo) - spread, 0)
+        iv1[k] = np.searchsorted(v_fine, hi) + spread
+    fu = np.ones(corr_u.shape)
+    fv = np.ones(corr_v.shape)
+    _raise_regions(fu, fv, along, iu0, iu1, iv0, iv1, factor)
+    corr_u *= fu
+    corr_v *= fv
 
 
 def _row_edges(u_lines, params, xyz, faces, strip):
@@ -1724,8 +1834,10 @@ def _append_congruent(have: tuple | None, keys, bounds, hashes) -> tuple:
 
 def predicted_triangles(rows: list[np.ndarray]) -> int:
     """Triangles the zipper makes from these rows (an upper bound: pole strips make fewer)."""
-    sizes = np.array([len(r) for r in rows])
-    return int(np.sum(sizes[:-1] + sizes[1:] - 2))
+    if len(rows) < 2:
+        return 0
+    # sum of (len(a) + len(b) - 2) over neighbouring rows a, b
+    return 2 * sum(map(len, rows)) - len(rows[0]) - len(rows[-1]) - 2 * (len(rows) - 1)
 
 
 _SWAP = {"u0": "v0", "u1": "v1", "v0": "u0", "v1": "u1"}

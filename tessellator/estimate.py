@@ -49,6 +49,7 @@ def triangle_estimates(
     patch_v: np.ndarray,
     params: np.ndarray,
     corners: np.ndarray,
+    faces: np.ndarray | None = None,
 ) -> np.ndarray:
     """(T,) estimated ``sup |S - M|`` of each triangle (module docstring; not a bound).
 
@@ -58,7 +59,14 @@ def triangle_estimates(
     patch_u, patch_v : (T,) int, the patch that contains each triangle
     params : (T, 3, 2) float, parameter corners (u, v) of each triangle
     corners : (T, 3, 3) float, the flat triangle's vertices
+    faces : (T, 3) int or None; if given, ``params`` (n, 2) and ``corners`` (n, 3) are
+        per vertex and each triangle's corners are these rows (no gathered copies; the
+        same numbers as ``params[faces], corners[faces]``)
     """
+    if faces is None:
+        params = np.ascontiguousarray(params, np.float64).reshape(-1, 2)
+        corners = np.ascontiguousarray(corners, np.float64).reshape(-1, 3)
+        faces = np.arange(len(params), dtype=np.int64).reshape(-1, 3)
     return _estimates(
         np.ascontiguousarray(patches.nets),
         np.ascontiguousarray(patches.u_intervals),
@@ -67,32 +75,40 @@ def triangle_estimates(
         np.ascontiguousarray(patch_v, np.int64),
         np.ascontiguousarray(params, np.float64),
         np.ascontiguousarray(corners, np.float64),
+        np.ascontiguousarray(faces, np.int64),
         SAMPLE_BARY,
     )
 
 
 @nb.njit(cache=True, nogil=True)
-def _estimates(nets, u_int, v_int, patch_u, patch_v, params, corners, bary):  # pragma: no cover
-    """:func:`triangle_estimates` in one pass: per triangle, S at the sample points (the
-    first three: edge midpoints), each edge's clamped t, then ``max |S - M|``."""
+def _estimates(nets, u_int, v_int, patch_u, patch_v, uv, xyz, faces, bary):  # pragma: no cover
+    """:func:`triangle_estimates` in one pass: per triangle (corners ``faces[f]`` of the
+    vertices ``uv`` (n, 2), ``xyz`` (n, 3)), S at the sample points (the first three:
+    edge midpoints), each edge's clamped t, then ``max |S - M|``."""
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
-    m = params.shape[0]
+    m = faces.shape[0]
     n_s = bary.shape[0]
+    params = np.empty((3, 2))
+    corners = np.empty((3, 3))
     bu = np.empty(p + 1)
     bv = np.empty(q + 1)
     surf = np.empty((n_s, 3))
     t = np.empty(3)
     out = np.empty(m)
     for f in range(m):
+        for a in range(3):
+            params[a, 0], params[a, 1] = uv[faces[f, a], 0], uv[faces[f, a], 1]
+            for d in range(3):
+                corners[a, d] = xyz[faces[f, a], d]
         iu, iv = patch_u[f], patch_v[f]
         u0, hu = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
         v0, hv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
         for s in range(n_s):
-            u = bary[s, 0] * params[f, 0, 0] + bary[s, 1] * params[f, 1, 0]
-            u += bary[s, 2] * params[f, 2, 0]
-            v = bary[s, 0] * params[f, 0, 1] + bary[s, 1] * params[f, 1, 1]
-            v += bary[s, 2] * params[f, 2, 1]
+            u = bary[s, 0] * params[0, 0] + bary[s, 1] * params[1, 0]
+            u += bary[s, 2] * params[2, 0]
+            v = bary[s, 0] * params[0, 1] + bary[s, 1] * params[1, 1]
+            v += bary[s, 2] * params[2, 1]
             _bernstein(p, min(1.0, max(0.0, (u - u0) / hu)), bu)
             _bernstein(q, min(1.0, max(0.0, (v - v0) / hv)), bv)
             a0 = a1 = a2 = a3 = 0.0
@@ -109,8 +125,8 @@ def _estimates(nets, u_int, v_int, patch_u, patch_v, params, corners, bary):  # 
             along = 0.0
             length2 = 0.0
             for d in range(3):
-                chord = corners[f, l, d] - corners[f, k, d]
-                along += (surf[e, d] - corners[f, k, d]) * chord
+                chord = corners[l, d] - corners[k, d]
+                along += (surf[e, d] - corners[k, d]) * chord
                 length2 += chord * chord
             t[e] = min(0.75, max(0.25, along / max(length2, 1e-300)))
         best = 0.0
@@ -121,8 +137,8 @@ def _estimates(nets, u_int, v_int, patch_u, patch_v, params, corners, bary):  # 
             g2 = b2 * (2 * b2 - 1) + 4 * b1 * b2 * t[1] + 4 * b2 * b0 * (1 - t[2])
             dist2 = 0.0
             for d in range(3):
-                r = surf[s, d] - (g0 * corners[f, 0, d] + g1 * corners[f, 1, d])
-                r -= g2 * corners[f, 2, d]
+                r = surf[s, d] - (g0 * corners[0, d] + g1 * corners[1, d])
+                r -= g2 * corners[2, d]
                 dist2 += r * r
             best = max(best, dist2)
         out[f] = math.sqrt(best)

@@ -1,0 +1,148 @@
+"""Fused compiled placement steps (adaptive._graded_sizes, _forced_row, _raise_corrections,
+estimate.triangle_estimates on shared vertices) against the routes they replaced,
+written out here in numpy: the same bits, on the free-form shapes' fine grids."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tessellator import adaptive
+from tessellator.estimate import triangle_estimates
+from tessellator.freeform import FREEFORM_SHAPES
+
+
+def _grade_reference(h, du_len, dv_len, rate, periodic_v):
+    """Two full sweeps of ``h <= neighbour + rate * distance`` (numpy rows, no early exit)."""
+    h = h.copy()
+    nu, nv = h.shape
+    for _ in range(2):
+        for i in range(1, nu):
+            h[i] = np.minimum(h[i], h[i - 1] + rate * du_len[i - 1])
+        for i in range(nu - 2, -1, -1):
+            h[i] = np.minimum(h[i], h[i + 1] + rate * du_len[i])
+        for i in range(nu):
+            for j in range(1, nv):
+                h[i, j] = min(h[i, j], h[i, j - 1] + rate * dv_len[i, j - 1])
+            for j in range(nv - 2, -1, -1):
+                h[i, j] = min(h[i, j], h[i, j + 1] + rate * dv_len[i, j])
+            if periodic_v:
+                h[i, 0] = h[i, -1] = min(h[i, 0], h[i, -1])
+    return h
+
+
+def _builder(name: str, eps: float, transposed: bool = False) -> adaptive._RowBuilder:
+    ctx = adaptive.surface_context(FREEFORM_SHAPES[name]())
+    return adaptive._RowBuilder(ctx.transposed() if transposed else ctx, eps, 1.1)
+
+
+@pytest.mark.parametrize("periodic", [False, True])
+def test_grade_matches_two_full_sweeps(periodic):
+    rng = np.random.default_rng(3)
+    h = rng.uniform(0.01, 1.0, (9, 7))
+    h[4, 3] = 1e-4  # one small size: its influence needs both sweeps
+    du, dv = rng.uniform(0.01, 0.1, (8, 7)), rng.uniform(0.01, 0.1, (9, 6))
+    out = adaptive._grade(h, du, dv, 0.4, periodic)
+    assert np.array_equal(out, _grade_reference(h, du, dv, 0.4, periodic))
+    # two sweeps need not reach the fixed point; once there, the early exit's case
+    for _ in range(50):
+        again = _grade_reference(out, du, dv, 0.4, periodic)
+        if np.array_equal(again, out):
+            break
+        out = again
+    assert np.array_equal(adaptive._grade(out, du, dv, 0.4, periodic), out)
+    assert not np.array_equal(out, h)
+
+
+@pytest.mark.parametrize(("name", "transposed"), [("bicubic", False), ("unclamped", True)])
+def test_graded_sizes_are_the_three_calls(name, transposed):
+    b = _builder(name, 0.01, transposed)
+    c = b.ctx
+    rng = np.random.default_rng(5)
+    b.corr_u = rng.uniform(1.0, 2.0, b.corr_u.shape)
+    b.corr_v = rng.uniform(1.0, 2.0, b.corr_v.shape)
+    h_u, h_v = adaptive._size_field(
+        c.sqrt_e, c.sqrt_g, c.h_uu, c.h_vv, b.radius, c.scale, b.corr_u, b.corr_v,
+        np.zeros((1, 1)), 0.0, adaptive.MAX_STRETCH,
+    )  # fmt: skip
+    h_u = _grade_reference(h_u, c.du_len, c.dv_len, adaptive.GRADATION, c.closed_v)
+    h_v = _grade_reference(h_v, c.du_len, c.dv_len, adaptive.GRADATION, c.closed_v)
+    density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)
+    got_u, got_v = adaptive._graded_sizes(
+        c.sqrt_e, c.sqrt_g, c.h_uu, c.h_vv, b.radius, c.scale, b.corr_u, b.corr_v,
+        c.du_len, c.dv_len, adaptive.GRADATION, c.closed_v, adaptive.MAX_STRETCH,
+    )  # fmt: skip
+    assert np.array_equal(got_u, density_u)
+    assert np.array_equal(got_v, h_v)
+    # and _sizes (the two-sided route's) agrees with it
+    assert np.array_equal(b._sizes()[1], h_v)
+
+
+def test_forced_row_is_constrained_line_density():
+    b = _builder("bicubic", 0.01)
+    c = b.ctx
+    _, h_v = b._sizes()
+    forced = np.array([0.013, 0.31, 0.5, 0.77])
+    for u in (c.u_fine[0], 0.37, c.u_fine[-1]):
+        want = adaptive._constrained(
+            c.v_fine, adaptive._line_density(c, h_v, u), b.v_breaks, forced
+        )
+        got = adaptive._forced_row(
+            c.u_fine, c.v_fine, c.sqrt_g, h_v, u, b.v_breaks, forced, adaptive.FORCED_SLACK
+        )
+        assert np.array_equal(got, want)
+        assert np.all(np.isin(forced, got))
+
+
+def _correct_reference(b, u_lines, params, faces, strip, factor, along):
+    """The numpy route of _RowBuilder._correct (before _raise_corrections)."""
+    c, spread = b.ctx, adaptive.SPREAD
+    corners = params[faces]
+    iu0 = np.clip(np.searchsorted(c.u_fine, u_lines[strip]) - spread, 0, None)
+    iu1 = np.searchsorted(c.u_fine, u_lines[strip + 1]) + spread
+    iv0 = np.clip(np.searchsorted(c.v_fine, corners[:, :, 1].min(axis=1)) - spread, 0, None)
+    iv1 = np.searchsorted(c.v_fine, corners[:, :, 1].max(axis=1)) + spread
+    fu, fv = np.ones(b.corr_u.shape), np.ones(b.corr_v.shape)
+    for k in range(len(faces)):
+        target = fv if along[k] else fu
+        box = target[iu0[k] : iu1[k], iv0[k] : iv1[k]]
+        box[...] = np.maximum(box, factor[k])
+    return b.corr_u * fu, b.corr_v * fv
+
+
+def test_raise_corrections_is_the_numpy_route():
+    b = _builder("rational53", 0.002)
+    u_lines, rows, collapsed = b.place()
+    params, xyz, faces, pu, pv, strip, fan = b.zip_rows(u_lines, rows, collapsed)
+    rng = np.random.default_rng(7)
+    pick = rng.choice(len(faces), 40, replace=False)
+    bounds = rng.uniform(0.002, 0.02, 40)
+    along = rng.random(40) < 0.5
+    b.corr_u = rng.uniform(1.0, 1.5, b.corr_u.shape)
+    want_u, want_v = _correct_reference(
+        b, u_lines, params, faces[pick], strip[pick],
+        np.minimum(np.sqrt(bounds / b.eps), 1e3) * adaptive.CORRECTION_MARGIN, along,
+    )  # fmt: skip
+    b._correct(u_lines, params, faces[pick], strip[pick], bounds, along)
+    assert np.array_equal(b.corr_u, want_u)
+    assert np.array_equal(b.corr_v, want_v)
+    assert (want_u > 1.5).any() and (want_v > 1.0).any()  # both directions were raised
+
+
+def test_estimates_on_shared_vertices_equal_gathered_corners():
+    b = _builder("unclamped", 0.01)
+    params, xyz, faces, pu, pv, strip, fan = b.zip_rows(*b.place())
+    gathered = triangle_estimates(b.patches, pu, pv, params[faces], xyz[faces])
+    shared = triangle_estimates(b.patches, pu, pv, params, xyz, faces=faces)
+    assert np.array_equal(shared, gathered)
+    assert np.all(gathered > 0)
+
+
+def test_predicted_triangles_counts_the_zipper():
+    b = _builder("bicubic", 0.01)
+    u_lines, rows, collapsed = b.place()
+    faces = b.zip_rows(u_lines, rows, collapsed)[2]
+    sizes = np.array([len(r) for r in rows])
+    assert adaptive.predicted_triangles(rows) == np.sum(sizes[:-1] + sizes[1:] - 2)
+    assert adaptive.predicted_triangles(rows) == len(faces)  # no pole: exactly the zipper's
+    assert adaptive.predicted_triangles(rows[:1]) == 0
