@@ -903,16 +903,16 @@ def _grade_in_place(h, du_len, dv_len, rate, periodic_v):  # pragma: no cover - 
         changed = False
         for i in range(1, nu):
             for j in range(nv):
-                x = h[i - 1, j] + rate * du_len[i - 1, j]
-                if x < h[i, j]:
-                    h[i, j] = x
-                    changed = True
+                y = h[i, j]
+                x = min(y, h[i - 1, j] + rate * du_len[i - 1, j])
+                changed |= x != y
+                h[i, j] = x
         for i in range(nu - 2, -1, -1):
             for j in range(nv):
-                x = h[i + 1, j] + rate * du_len[i, j]
-                if x < h[i, j]:
-                    h[i, j] = x
-                    changed = True
+                y = h[i, j]
+                x = min(y, h[i + 1, j] + rate * du_len[i, j])
+                changed |= x != y
+                h[i, j] = x
         for i in range(nu):
             for j in range(1, nv):
                 x = h[i, j - 1] + rate * dv_len[i, j - 1]
@@ -934,19 +934,48 @@ def _grade_in_place(h, du_len, dv_len, rate, periodic_v):  # pragma: no cover - 
             break
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _graded_sizes(
-    sqrt_e, sqrt_g, h_uu, h_vv, radius, big, corr_u, corr_v, du_len, dv_len, rate, periodic, stretch
+    sqrt_e,
+    sqrt_g,
+    root_uu,
+    root_vv,
+    radius,
+    big,
+    corr_u,
+    corr_v,
+    du_len,
+    dv_len,
+    rate,
+    periodic,
+    stretch,
 ):  # pragma: no cover - compiled
     """One-sided sizes in one call: :func:`_size_field` (no offset), then :func:`_grade`
     of both; returns the u-line density (:func:`_row_density` of the graded h_u) and the
-    graded h_v (nu, nv): the same operations as the three calls, so the same bits."""
-    h_u, h_v = _size_field(
-        sqrt_e, sqrt_g, h_uu, h_vv, radius, big, corr_u, corr_v, np.zeros((1, 1)), 0.0, stretch
-    )
+    graded h_v (nu, nv). ``root_uu``, ``root_vv`` are :func:`_metric_roots` (``sqrt(h)``
+    where ``h > 0``, else 0: a quotient ``inf`` that the cap at ``big`` replaces, as
+    _size_field's branch does); otherwise the same operations, so the same bits, in a
+    loop without branches (numpy's error model: no division check)."""
+    nu, nv = sqrt_e.shape
+    h_u = np.empty((nu, nv))
+    h_v = np.empty((nu, nv))
+    for i in range(nu):
+        for j in range(nv):
+            se, sg = sqrt_e[i, j], sqrt_g[i, j]
+            a = min(se * 1.5 * radius / root_uu[i, j], big) / corr_u[i, j]
+            b = min(sg * math.sqrt(3.0) * radius / root_vv[i, j], big) / corr_v[i, j]
+            if min(se, sg) <= 1e-9 * (se + sg + 1e-300):
+                a, b = big, big
+            h_u[i, j] = min(a, stretch * b)
+            h_v[i, j] = min(b, stretch * a)
     _grade_in_place(h_u, du_len, dv_len, rate, periodic)
     _grade_in_place(h_v, du_len, dv_len, rate, periodic)
     return _row_density(sqrt_e, h_u), h_v
+
+
+def _metric_roots(h: np.ndarray) -> np.ndarray:
+    """``sqrt(h)`` where ``h > 0``, else 0 (:func:`_graded_sizes`' input)."""
+    return np.where(h > 0, np.sqrt(np.maximum(h, 0.0)), 0.0)
 
 
 def _line_density(c: _Context, h_v: np.ndarray, u: float) -> np.ndarray:
@@ -1022,6 +1051,7 @@ class _RowBuilder:
         # one-sided, nothing forced: congruent v-spans share proofs (see _congruent_keys)
         self.turn = 0 if two_sided or self.forced else quarter_turn(self.patches, self.v_breaks)
         self._congruent: tuple | None = None  # (keys, bounds, hashes) proven this build
+        self._roots: tuple | None = None  # _metric_roots of the context's h_uu, h_vv
         self._pending: tuple | None = None
 
     def _sizes(self) -> tuple[np.ndarray, np.ndarray]:
@@ -1052,11 +1082,12 @@ class _RowBuilder:
         if not self.two_sided:
             # one-sided: the same placement as the route below in compiled passes
             # (_sizes, _row_density and _line_density fused: the same operations)
+            if self._roots is None:  # the context's metric: the same every placement
+                self._roots = _metric_roots(c.h_uu), _metric_roots(c.h_vv)
             density_u, h_v = _graded_sizes(
                 c.sqrt_e,
                 c.sqrt_g,
-                c.h_uu,
-                c.h_vv,
+                *self._roots,
                 self.radius,
                 c.scale,
                 self.corr_u,

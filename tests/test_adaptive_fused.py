@@ -68,8 +68,9 @@ def test_graded_sizes_are_the_three_calls(name, transposed):
     h_u = _grade_reference(h_u, c.du_len, c.dv_len, adaptive.GRADATION, c.closed_v)
     h_v = _grade_reference(h_v, c.du_len, c.dv_len, adaptive.GRADATION, c.closed_v)
     density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)
+    roots = adaptive._metric_roots(c.h_uu), adaptive._metric_roots(c.h_vv)
     got_u, got_v = adaptive._graded_sizes(
-        c.sqrt_e, c.sqrt_g, c.h_uu, c.h_vv, b.radius, c.scale, b.corr_u, b.corr_v,
+        c.sqrt_e, c.sqrt_g, *roots, b.radius, c.scale, b.corr_u, b.corr_v,
         c.du_len, c.dv_len, adaptive.GRADATION, c.closed_v, adaptive.MAX_STRETCH,
     )  # fmt: skip
     assert np.array_equal(got_u, density_u)
