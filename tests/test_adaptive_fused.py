@@ -147,3 +147,32 @@ def test_predicted_triangles_counts_the_zipper():
     assert adaptive.predicted_triangles(rows) == np.sum(sizes[:-1] + sizes[1:] - 2)
     assert adaptive.predicted_triangles(rows) == len(faces)  # no pole: exactly the zipper's
     assert adaptive.predicted_triangles(rows[:1]) == 0
+
+
+def test_graded_sizes_cap_and_degenerate_samples():
+    """Flat samples (h = 0: the cap at ``big``), sizes above the cap and collapsed
+    directions (sqrt_e = 0): the same bits as _size_field's branches."""
+    rng = np.random.default_rng(11)
+    shape = (12, 9)
+    sqrt_e, sqrt_g = rng.uniform(0.5, 2.0, shape), rng.uniform(0.5, 2.0, shape)
+    h_uu, h_vv = rng.uniform(1e-4, 4.0, shape), rng.uniform(1e-4, 4.0, shape)
+    h_uu[2, :4] = 0.0
+    h_vv[5, 3:] = 0.0
+    h_uu[7, 2] = 1e-12  # a size far above the cap
+    sqrt_e[9, :] = 0.0  # a pole row
+    corr = rng.uniform(1.0, 2.0, shape), rng.uniform(1.0, 2.0, shape)
+    du, dv = rng.uniform(0.01, 0.1, (11, 9)), rng.uniform(0.01, 0.1, (12, 8))
+    radius, big = 0.15, 3.0
+    h_u, h_v = adaptive._size_field(
+        sqrt_e, sqrt_g, h_uu, h_vv, radius, big, *corr, np.zeros((1, 1)), 0.0, 1e6
+    )
+    assert np.any(h_u == big)  # the pole row
+    assert np.sum(np.isclose(h_u * corr[0], big)) >= 4  # flat samples: the cap
+    assert np.any(np.isclose(h_v * corr[1], big))
+    h_u, h_v = _grade_reference(h_u, du, dv, 50.0, True), _grade_reference(h_v, du, dv, 50.0, True)
+    roots = adaptive._metric_roots(h_uu), adaptive._metric_roots(h_vv)
+    got_u, got_v = adaptive._graded_sizes(
+        sqrt_e, sqrt_g, *roots, radius, big, *corr, du, dv, 50.0, True, 1e6
+    )
+    assert np.array_equal(got_u, (sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1))
+    assert np.array_equal(got_v, h_v)
