@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_adaptive_fast import _counting  # the proof-kernel spy (tests/ is on sys.path)
 
 from tessellator import STUDY_SHAPES, adaptive, certify, measure, tessellate
 from tessellator.estimate import SAMPLE_BARY, triangle_estimates
@@ -93,21 +94,9 @@ def test_estimate_of_no_triangle_is_empty():
     assert out.shape == (0,)
 
 
-def _spy(monkeypatch) -> list[int]:
-    counts: list[int] = []
-    real = adaptive.triangle_bounds
-
-    def spy(*args, **kw):
-        counts.append(len(args[3]))
-        return real(*args, **kw)
-
-    monkeypatch.setattr(adaptive, "triangle_bounds", spy)
-    return counts
-
-
 @pytest.mark.parametrize(("name", "eps"), [(n, 0.01) for n in SINGLE] + [("bicubic", 0.002)])
 def test_returned_bounds_are_fresh_proofs_and_the_rounds_prove_less(name, eps, monkeypatch):
-    counts = _spy(monkeypatch)
+    counts = _counting(monkeypatch)
     surface = FREEFORM_SHAPES[name]()
     builder = adaptive._RowBuilder(adaptive.surface_context(surface), eps, 1.1)
     assert builder._estimated()
