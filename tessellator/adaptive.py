@@ -978,19 +978,11 @@ def _metric_roots(h: np.ndarray) -> np.ndarray:
     return np.where(h > 0, np.sqrt(np.maximum(h, 0.0)), 0.0)
 
 
-def _line_density(c: _Context, h_v: np.ndarray, u: float) -> np.ndarray:
-    """(len(v_fine),) density along v of the row at ``u`` (as :func:`_place_rows` makes it:
-    ``sqrt_g`` interpolated between the fine rows around u over the denser ``h_v``)."""
-    k = min(max(int(np.searchsorted(c.u_fine, u)) - 1, 0), len(c.u_fine) - 2)
-    t = (u - c.u_fine[k]) / (c.u_fine[k + 1] - c.u_fine[k])
-    g = (1 - t) * c.sqrt_g[k] + t * c.sqrt_g[k + 1]
-    return g / np.maximum(np.minimum(h_v[k], h_v[k + 1]), 1e-300)
-
-
 @nb.njit(cache=True, nogil=True)
 def _forced_row(u_fine, v_fine, sqrt_g, h_v, u, v_breaks, forced, slack):  # pragma: no cover
     """The v-points of the row at ``u`` with values ``forced`` (non-empty) in one call:
-    :func:`_constrained` of :func:`_line_density` (the same operations, the same bits)."""
+    :func:`_constrained` of the row's density along v (``sqrt_g`` interpolated between the
+    fine rows around u over the denser ``h_v``, as :func:`_place_rows` makes it)."""
     n = u_fine.shape[0]
     k = min(max(np.searchsorted(u_fine, u) - 1, 0), n - 2)
     t = (u - u_fine[k]) / (u_fine[k + 1] - u_fine[k])
@@ -1081,7 +1073,7 @@ class _RowBuilder:
         c = self.ctx
         if not self.two_sided:
             # one-sided: the same placement as the route below in compiled passes
-            # (_sizes, _row_density and _line_density fused: the same operations)
+            # (_sizes, _row_density and the row density of _forced_row fused: the same operations)
             if self._roots is None:  # the context's metric: the same every placement
                 self._roots = _metric_roots(c.h_uu), _metric_roots(c.h_vv)
             density_u, h_v = _graded_sizes(

@@ -79,15 +79,22 @@ def test_graded_sizes_are_the_three_calls(name, transposed):
     assert np.array_equal(b._sizes()[1], h_v)
 
 
+def _line_density(c, h_v: np.ndarray, u: float) -> np.ndarray:
+    """The numpy route _forced_row replaced: (len(v_fine),) density along v of the row at
+    ``u`` (``sqrt_g`` interpolated between the fine rows around u over the denser ``h_v``)."""
+    k = min(max(int(np.searchsorted(c.u_fine, u)) - 1, 0), len(c.u_fine) - 2)
+    t = (u - c.u_fine[k]) / (c.u_fine[k + 1] - c.u_fine[k])
+    g = (1 - t) * c.sqrt_g[k] + t * c.sqrt_g[k + 1]
+    return g / np.maximum(np.minimum(h_v[k], h_v[k + 1]), 1e-300)
+
+
 def test_forced_row_is_constrained_line_density():
     b = _builder("bicubic", 0.01)
     c = b.ctx
     _, h_v = b._sizes()
     forced = np.array([0.013, 0.31, 0.5, 0.77])
     for u in (c.u_fine[0], 0.37, c.u_fine[-1]):
-        want = adaptive._constrained(
-            c.v_fine, adaptive._line_density(c, h_v, u), b.v_breaks, forced
-        )
+        want = adaptive._constrained(c.v_fine, _line_density(c, h_v, u), b.v_breaks, forced)
         got = adaptive._forced_row(
             c.u_fine, c.v_fine, c.sqrt_g, h_v, u, b.v_breaks, forced, adaptive.FORCED_SLACK
         )
