@@ -794,9 +794,9 @@ class _Context:
         return out
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _size_field(
-    sqrt_e, sqrt_g, h_uu, h_vv, radius, big, corr_u, corr_v, sigma, offset, stretch
+    sqrt_e, sqrt_g, root_uu, root_vv, radius, big, corr_u, corr_v, sigma, offset, stretch
 ):  # pragma: no cover - compiled
     """Target 3-D sizes (h_u, h_v) on the fine grid before gradation, in one pass.
 
@@ -805,7 +805,9 @@ def _size_field(
     times ``sqrt(1 + offset |sigma|)`` (a straddling triangle may sag by that much
     more); where a parameter direction collapses (poles) the sizes mean nothing and
     are set to ``big`` (the gradation fills them in from the neighbours); finally
-    each is kept within ``stretch`` of the other (no slivers).
+    each is kept within ``stretch`` of the other (no slivers). ``root_uu``, ``root_vv``
+    are :func:`_metric_roots` of the metric (0 where it is not positive: the quotient
+    is ``inf``, which the cap at ``big`` replaces; numpy's error model, no branch).
     """
     nu, nv = sqrt_e.shape
     h_u = np.empty((nu, nv))
@@ -813,14 +815,12 @@ def _size_field(
     root3 = math.sqrt(3.0)
     for i in range(nu):
         for j in range(nv):
-            a = sqrt_e[i, j] * 1.5 * radius / math.sqrt(h_uu[i, j]) if h_uu[i, j] > 0 else big
-            b = sqrt_g[i, j] * root3 * radius / math.sqrt(h_vv[i, j]) if h_vv[i, j] > 0 else big
-            a = min(a, big) / corr_u[i, j]
-            b = min(b, big) / corr_v[i, j]
+            se, sg = sqrt_e[i, j], sqrt_g[i, j]
+            a = min(se * 1.5 * radius / root_uu[i, j], big) / corr_u[i, j]
+            b = min(sg * root3 * radius / root_vv[i, j], big) / corr_v[i, j]
             if offset > 0.0:
                 grow = math.sqrt(1.0 + offset * abs(sigma[i, j]))
                 a, b = a * grow, b * grow
-            se, sg = sqrt_e[i, j], sqrt_g[i, j]
             if min(se, sg) <= 1e-9 * (se + sg + 1e-300):
                 a, b = big, big
             h_u[i, j] = min(a, stretch * b)
@@ -934,6 +934,9 @@ def _grade_in_place(h, du_len, dv_len, rate, periodic_v):  # pragma: no cover - 
             break
 
 
+_NO_SIGMA = np.zeros((1, 1))  # one-sided: no offset, sigma is never read
+
+
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def _graded_sizes(
     sqrt_e,
@@ -952,22 +955,10 @@ def _graded_sizes(
 ):  # pragma: no cover - compiled
     """One-sided sizes in one call: :func:`_size_field` (no offset), then :func:`_grade`
     of both; returns the u-line density (:func:`_row_density` of the graded h_u) and the
-    graded h_v (nu, nv). ``root_uu``, ``root_vv`` are :func:`_metric_roots` (``sqrt(h)``
-    where ``h > 0``, else 0: a quotient ``inf`` that the cap at ``big`` replaces, as
-    _size_field's branch does); otherwise the same operations, so the same bits, in a
-    loop without branches (numpy's error model: no division check)."""
-    nu, nv = sqrt_e.shape
-    h_u = np.empty((nu, nv))
-    h_v = np.empty((nu, nv))
-    for i in range(nu):
-        for j in range(nv):
-            se, sg = sqrt_e[i, j], sqrt_g[i, j]
-            a = min(se * 1.5 * radius / root_uu[i, j], big) / corr_u[i, j]
-            b = min(sg * math.sqrt(3.0) * radius / root_vv[i, j], big) / corr_v[i, j]
-            if min(se, sg) <= 1e-9 * (se + sg + 1e-300):
-                a, b = big, big
-            h_u[i, j] = min(a, stretch * b)
-            h_v[i, j] = min(b, stretch * a)
+    graded h_v (nu, nv). ``root_uu``, ``root_vv`` are :func:`_metric_roots`."""
+    h_u, h_v = _size_field(
+        sqrt_e, sqrt_g, root_uu, root_vv, radius, big, corr_u, corr_v, _NO_SIGMA, 0.0, stretch
+    )
     _grade_in_place(h_u, du_len, dv_len, rate, periodic)
     _grade_in_place(h_v, du_len, dv_len, rate, periodic)
     return _row_density(sqrt_e, h_u), h_v
@@ -1046,14 +1037,19 @@ class _RowBuilder:
         self._roots: tuple | None = None  # _metric_roots of the context's h_uu, h_vv
         self._pending: tuple | None = None
 
+    def _metric_roots(self) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`_metric_roots` of the context's h_uu, h_vv (the same every placement)."""
+        if self._roots is None:
+            self._roots = _metric_roots(self.ctx.h_uu), _metric_roots(self.ctx.h_vv)
+        return self._roots
+
     def _sizes(self) -> tuple[np.ndarray, np.ndarray]:
         c = self.ctx
-        sigma = c.sigma if self.two_sided else np.zeros((1, 1))
+        sigma = c.sigma if self.two_sided else _NO_SIGMA
         h_u, h_v = _size_field(
             c.sqrt_e,
             c.sqrt_g,
-            c.h_uu,
-            c.h_vv,
+            *self._metric_roots(),
             self.radius,
             c.scale,
             self.corr_u,
@@ -1074,12 +1070,10 @@ class _RowBuilder:
         if not self.two_sided:
             # one-sided: the same placement as the route below in compiled passes
             # (_sizes, _row_density and the row density of _forced_row fused: the same operations)
-            if self._roots is None:  # the context's metric: the same every placement
-                self._roots = _metric_roots(c.h_uu), _metric_roots(c.h_vv)
             density_u, h_v = _graded_sizes(
                 c.sqrt_e,
                 c.sqrt_g,
-                *self._roots,
+                *self._metric_roots(),
                 self.radius,
                 c.scale,
                 self.corr_u,

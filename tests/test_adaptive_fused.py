@@ -61,14 +61,14 @@ def test_graded_sizes_are_the_three_calls(name, transposed):
     rng = np.random.default_rng(5)
     b.corr_u = rng.uniform(1.0, 2.0, b.corr_u.shape)
     b.corr_v = rng.uniform(1.0, 2.0, b.corr_v.shape)
+    roots = adaptive._metric_roots(c.h_uu), adaptive._metric_roots(c.h_vv)
     h_u, h_v = adaptive._size_field(
-        c.sqrt_e, c.sqrt_g, c.h_uu, c.h_vv, b.radius, c.scale, b.corr_u, b.corr_v,
+        c.sqrt_e, c.sqrt_g, *roots, b.radius, c.scale, b.corr_u, b.corr_v,
         np.zeros((1, 1)), 0.0, adaptive.MAX_STRETCH,
     )  # fmt: skip
     h_u = _grade_reference(h_u, c.du_len, c.dv_len, adaptive.GRADATION, c.closed_v)
     h_v = _grade_reference(h_v, c.du_len, c.dv_len, adaptive.GRADATION, c.closed_v)
     density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)
-    roots = adaptive._metric_roots(c.h_uu), adaptive._metric_roots(c.h_vv)
     got_u, got_v = adaptive._graded_sizes(
         c.sqrt_e, c.sqrt_g, *roots, b.radius, c.scale, b.corr_u, b.corr_v,
         c.du_len, c.dv_len, adaptive.GRADATION, c.closed_v, adaptive.MAX_STRETCH,
@@ -170,14 +170,14 @@ def test_graded_sizes_cap_and_degenerate_samples():
     corr = rng.uniform(1.0, 2.0, shape), rng.uniform(1.0, 2.0, shape)
     du, dv = rng.uniform(0.01, 0.1, (11, 9)), rng.uniform(0.01, 0.1, (12, 8))
     radius, big = 0.15, 3.0
+    roots = adaptive._metric_roots(h_uu), adaptive._metric_roots(h_vv)
     h_u, h_v = adaptive._size_field(
-        sqrt_e, sqrt_g, h_uu, h_vv, radius, big, *corr, np.zeros((1, 1)), 0.0, 1e6
+        sqrt_e, sqrt_g, *roots, radius, big, *corr, np.zeros((1, 1)), 0.0, 1e6
     )
     assert np.any(h_u == big)  # the pole row
     assert np.sum(np.isclose(h_u * corr[0], big)) >= 4  # flat samples: the cap
     assert np.any(np.isclose(h_v * corr[1], big))
     h_u, h_v = _grade_reference(h_u, du, dv, 50.0, True), _grade_reference(h_v, du, dv, 50.0, True)
-    roots = adaptive._metric_roots(h_uu), adaptive._metric_roots(h_vv)
     got_u, got_v = adaptive._graded_sizes(
         sqrt_e, sqrt_g, *roots, radius, big, *corr, du, dv, 50.0, True, 1e6
     )
