@@ -492,6 +492,11 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
 
     Values within ``1e-12`` of the side's parameter span of a vertex it has are not
     forced again. Refits only add vertices, so the rounds end; ``rounds`` bounds them.
+
+    The bookkeeping is arrays over the nodes ``4 i + k`` (side k of patch i): the
+    values a side has are one flat array with node offsets (:func:`_boundary_values`),
+    the side groups and the closure are compiled (:func:`_frames_kernel`,
+    :func:`_closure_kernel`); the Python loops are over the patches a round refits.
     """
     n = len(surfaces)
     scale = max(adaptive.breaks_and_scale(s)[2] for s in surfaces)
@@ -504,56 +509,44 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     ]
     # covered[i, k, j, m]: j's vertices on its side m reach side k of i by the exact transfer
     covered = np.zeros((n, 4, n, 4), bool)
-    for i, k, j, m, _, _ in pairs:
+    if pairs:
+        i, k, j, m = np.array([p[:4] for p in pairs]).T
         covered[i, k, j, m] = True
-    fixed = np.array([[*s.domain_u, *s.domain_v] for s in surfaces])  # (n, 4) side values
+    tables = [_side_table(s) for s in surfaces]
+    fixed = np.array([t[0] for t in tables])  # (n, 4) side values
     # node 4 i + k: side k of patch i; its parameter range and closeness
     lo = fixed[:, [2, 2, 0, 0]].ravel()
     hi = fixed[:, [3, 3, 1, 1]].ravel()
     close = np.repeat(1e-12 * np.maximum(fixed[:, 1] - fixed[:, 0], fixed[:, 3] - fixed[:, 2]), 4)
-    geometry = [_side_geometry(s) for s in surfaces]
-    side_lo = np.array([[g[2] for g in row] for row in geometry]) - tol  # (patches, 4, 3)
-    side_hi = np.array([[g[3] for g in row] for row in geometry]) + tol
+    side_lo = np.array([t[1] for t in tables]) - tol  # (patches, 4, 3)
+    side_hi = np.array([t[2] for t in tables]) + tol
     # a collapsed side (a pole) is searched for nothing: every parameter gives its one
     # point, so another patch's pole vertex got an arbitrary parameter there, and in a
     # patch with rows along that side the refit made it a whole new line (patches32:
     # 2,004 triangles with those lines at eps 0.01, 1,976 without; 11,224 and 11,196
     # at 0.002); the patch has a vertex at the pole anyway, and welding merges the two
-    pole = np.array([[g[4] for g in row] for row in geometry], bool)  # (patches, 4)
+    pole = np.array([t[3] for t in tables])  # (patches, 4)
     side_lo[pole], side_hi[pole] = np.inf, -np.inf  # an empty box: no candidates
     pole_node = pole.ravel()  # node 4 i + k
     # the end points of every side (node 4 i + k: ends[4 i + k] (2, 3)), from the end
     # control points (a Bezier curve interpolates them)
-    ends = np.array(
-        [
-            [g[0][0, 0, :3] / g[0][0, 0, 3], g[0][-1, -1, :3] / g[0][-1, -1, 3]]
-            for row in geometry
-            for g in row
-        ]
-    )
+    ends = np.concatenate([t[4] for t in tables])
     # refits keep each patch's row direction: its lines (a u-line reaches both v-sides)
     lines = [(i, (0, 1) if results[i][1] else (2, 3)) for i in range(n)]
     frames = _side_frames(n, pairs, lines, close)
     forced: list[np.ndarray] = [np.empty(0)] * (4 * n)  # every value forced so far
-    have: list[np.ndarray] = [np.empty(0)] * (4 * n)  # the vertices' values
     # every boundary vertex looked up so far, as rows (x, y, z, patch)
     seen = _RowSet(np.empty((0, 4)))
-    fresh = list(range(n))  # patches whose boundary vertices are new
+    fresh = np.ones(n, bool)  # patches whose boundary vertices are new
+    sizes = np.zeros(n + 1, np.int64)
     for _ in range(rounds):
-        pts, owner, bits = [], [], []
-        for i in fresh:
-            rm = results[i][0]
-            p = rm.params
-            on = p[:, [0, 0, 1, 1]] == fixed[i]  # (vertices, 4): on which side
-            for k in range(4):
-                have[4 * i + k] = np.sort(p[on[:, k], 1 - k // 2])
-            on_any = on.any(axis=1)
-            # boundary vertices lie on the surface (two-sided meshes of several patches
-            # pin them there): the proven positions are the surface points
-            pts.append(rm.vertices[on_any])
-            owner.append(np.full(int(on_any.sum()), i))
-            bits.append(on[on_any])
-        pts, owner, bits = np.concatenate(pts), np.concatenate(owner), np.concatenate(bits)
+        np.cumsum([len(r[0].params) for r in results], out=sizes[1:])
+        params = np.concatenate([r[0].params for r in results])
+        values, start, where, owner, bits = _boundary_values(params, sizes, fixed, fresh)
+        have = _Nodes(values, start)
+        # boundary vertices lie on the surface (two-sided meshes of several patches
+        # pin them there): the proven positions are the surface points
+        pts = np.concatenate([r[0].vertices for r in results])[where]
         rows = np.column_stack([pts, owner.astype(float)])
         unseen = ~seen.contains(rows)
         pts, owner, bits, rows = pts[unseen], owner[unseen], bits[unseen], rows[unseen]
@@ -574,7 +567,18 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             close,
             ends,
         )
-        for x, t in _exact_closure(have, extra, frames, lo, hi, close).items():
+        if extra:
+            keys = np.array(list(extra), np.int64)
+            more = [extra[x] for x in keys]
+            node = np.repeat(np.arange(4 * n), np.diff(start))
+            node = np.concatenate([node, np.repeat(keys, [len(t) for t in more])])
+            order = np.argsort(node, kind="stable")
+            flat = np.concatenate([values, *more])[order]
+            start = np.zeros(4 * n + 1, np.int64)
+            np.cumsum(np.bincount(node, minlength=4 * n), out=start[1:])
+        else:
+            flat = values
+        for x, t in _exact_closure_flat(flat, start, frames, lo, hi, close).items():
             extra[x] = np.concatenate([extra[x], t]) if x in extra else t
         rebuild = set()
         for x, t in extra.items():
@@ -601,8 +605,69 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
         workers = threads if PARALLEL_REFITS else 1
         for i, r in zip(rebuild, parallel_map(refit, args, workers, pool), strict=True):
             results[i] = r
-        fresh = rebuild
+        fresh = np.zeros(n, bool)
+        fresh[rebuild] = True
     return results
+
+
+class _Nodes:
+    """Per-node value arrays kept flat: ``nodes[x]`` is ``values[start[x]:start[x + 1]]``."""
+
+    def __init__(self, values: np.ndarray, start: np.ndarray):
+        self.values, self.start = values, start
+
+    def __getitem__(self, x: int) -> np.ndarray:
+        return self.values[self.start[x] : self.start[x + 1]]
+
+    def __len__(self) -> int:
+        return len(self.start) - 1
+
+
+@nb.njit(cache=True, nogil=True)
+def _boundary_values(params, sizes, fixed, fresh):  # pragma: no cover - compiled
+    """The boundary vertices of patches whose parameter pairs are
+    ``params[sizes[i]:sizes[i + 1]]`` (the patches' params (n_i, 2) one after another):
+    a pair is on side k of patch i (:data:`SIDES` order) when its u (k < 2) or v equals
+    ``fixed[i, k]`` (the domain's ends, exactly). Returns the values along each side
+    (node 4 i + k: v on the u-sides, u on the v-sides), sorted, as one array with node
+    offsets (4 n + 1,), and for the vertices of the ``fresh`` patches on some side their
+    indices into ``params``, their patch and their sides (b, 4) bool."""
+    n = len(sizes) - 1
+    count = np.zeros(4 * n + 1, np.int64)
+    boundary = 0
+    for i in range(n):
+        for q in range(sizes[i], sizes[i + 1]):
+            on = False
+            for k in range(4):
+                if params[q, k // 2] == fixed[i, k]:
+                    count[4 * i + k + 1] += 1
+                    on = True
+            if on and fresh[i]:
+                boundary += 1
+    start = np.cumsum(count)
+    values = np.empty(start[-1])
+    slot = start[:-1].copy()
+    where = np.empty(boundary, np.int64)
+    owner = np.empty(boundary, np.int64)
+    bits = np.zeros((boundary, 4), np.bool_)
+    b = 0
+    for i in range(n):
+        for q in range(sizes[i], sizes[i + 1]):
+            on = False
+            for k in range(4):
+                if params[q, k // 2] == fixed[i, k]:
+                    x = 4 * i + k
+                    values[slot[x]] = params[q, 1 - k // 2]
+                    slot[x] += 1
+                    on = True
+                    if fresh[i]:
+                        bits[b, k] = True
+            if on and fresh[i]:
+                where[b], owner[b] = q, i
+                b += 1
+    for x in range(4 * n):
+        values[start[x] : start[x + 1]] = np.sort(values[start[x] : start[x + 1]])
+    return values, start, where, owner, bits
 
 
 def _new_values(have: np.ndarray, t: np.ndarray, close: float) -> np.ndarray | None:
@@ -638,43 +703,117 @@ class _SideFrames:
 
 def _side_frames(n: int, pairs: list, lines: list, close: np.ndarray) -> _SideFrames:
     """Group the sides that :func:`_exact_closure` closes: exact partners (``pairs``,
-    see :func:`_conform_boundaries`) and a patch's two line sides (``lines``)."""
-    adjacent: list[list[tuple]] = [[] for _ in range(4 * n)]
-    for i, k, j, m, reverse, total in pairs:
-        s, c = (-1.0, total) if reverse else (1.0, 0.0)
-        # t on x = s t on y + c, and back: t on y = s t on x + c (s = -1 or c = 0)
-        adjacent[4 * i + k].append((4 * j + m, s, c))
-        adjacent[4 * j + m].append((4 * i + k, s, c))
-    for i, (a, b) in lines:
-        adjacent[4 * i + a].append((4 * i + b, 1.0, 0.0))
-        adjacent[4 * i + b].append((4 * i + a, 1.0, 0.0))
-    root = np.full(4 * n, -1)
-    sign, offset = np.ones(4 * n), np.zeros(4 * n)
+    see :func:`_conform_boundaries`) and a patch's two line sides (``lines``).
+
+    The walk is compiled (:func:`_frames_kernel`); this wrapper turns the lists into its
+    directed edges, in the order the adjacency of each node lists them."""
+    src, dst, sign, offset = _frame_edges(n, pairs, lines)
+    root, gsign, goffset, gclose, edges = _frames_kernel(
+        4 * n, src, dst, sign, offset, np.ascontiguousarray(close, dtype=np.float64)
+    )
+    listed = [(int(x), int(y), float(s), float(c)) for x, y, s, c in zip(*edges, strict=True)]
+    return _SideFrames(root, gsign, goffset, gclose, listed)
+
+
+def _frame_edges(n: int, pairs: list, lines: list) -> tuple[np.ndarray, ...]:
+    """The directed edges ``(src, dst, sign, offset)`` of the side graph: each exact
+    pair both ways (t on src = sign t on dst + offset), then each patch's two line
+    sides both ways (the identity), in that order."""
+    p = len(pairs)
+    src = np.empty(2 * p + 2 * len(lines), np.int64)
+    dst = np.empty_like(src)
+    sign = np.ones(len(src))
+    offset = np.zeros(len(src))
+    if p:
+        i, k, j, m, reverse, total = (np.array(c) for c in zip(*pairs, strict=True))
+        x, y = 4 * i + k, 4 * j + m
+        s = np.where(reverse, -1.0, 1.0)
+        c = np.where(reverse, total.astype(np.float64), 0.0)
+        src[0 : 2 * p : 2], dst[0 : 2 * p : 2] = x, y
+        src[1 : 2 * p : 2], dst[1 : 2 * p : 2] = y, x
+        sign[0 : 2 * p : 2] = sign[1 : 2 * p : 2] = s
+        offset[0 : 2 * p : 2] = offset[1 : 2 * p : 2] = c
+    if lines:
+        i = np.array([q for q, _ in lines], np.int64)
+        a = np.array([ab[0] for _, ab in lines], np.int64)
+        b = np.array([ab[1] for _, ab in lines], np.int64)
+        src[2 * p :: 2], dst[2 * p :: 2] = 4 * i + a, 4 * i + b
+        src[2 * p + 1 :: 2], dst[2 * p + 1 :: 2] = 4 * i + b, 4 * i + a
+    return src, dst, sign, offset
+
+
+@nb.njit(cache=True, nogil=True)
+def _frames_kernel(nodes, src, dst, esign, eoffset, close):  # pragma: no cover - compiled
+    """The walk of :func:`_side_frames` over directed edges (``src[e]``, ``dst[e]``; t on
+    src = ``esign[e]`` t on dst + ``eoffset[e]``): from each node in turn that has edges
+    and no group, a depth-first walk (a stack; each node's edges in their order) gives
+    every node it reaches the map to the start node; a group whose maps disagree around
+    a cycle gets root -1 and lists its edges ``(x, y, s, c)`` (and its nodes start walks
+    of their own later, as the Python walk did). Returns root, sign, offset, close and
+    the edges as four arrays."""
+    count = np.zeros(nodes + 1, np.int64)
+    for e in range(len(src)):
+        count[src[e] + 1] += 1
+    first = np.cumsum(count)
+    slot = first[:-1].copy()
+    adj = np.empty(len(src), np.int64)
+    for e in range(len(src)):
+        adj[slot[src[e]]] = e
+        slot[src[e]] += 1
+    root = np.full(nodes, -1, np.int64)
+    sign = np.ones(nodes)
+    offset = np.zeros(nodes)
     group_close = close.copy()
-    edges = []
-    for start in range(4 * n):
-        if root[start] >= 0 or not adjacent[start]:
+    group = np.empty(nodes, np.int64)
+    stack = np.empty(nodes, np.int64)
+    ex = np.empty(0, np.int64)
+    ey = np.empty(0, np.int64)
+    es = np.empty(0)
+    ec = np.empty(0)
+    for start in range(nodes):
+        if root[start] >= 0 or first[start + 1] == first[start]:
             continue
-        group, stack, agree = [start], [start], True
+        size, depth, agree = 1, 1, True
+        group[0] = stack[0] = start
         root[start] = start
-        while stack:
-            x = stack.pop()
-            for y, s, c in adjacent[x]:
-                # t_root = sign_x t_x + offset_x, t_x = s t_y + c
+        while depth:
+            depth -= 1
+            x = stack[depth]
+            for a in range(first[x], first[x + 1]):
+                e = adj[a]
+                y, s, c = dst[e], esign[e], eoffset[e]
                 sy, oy = sign[x] * s, sign[x] * c + offset[x]
                 if root[y] < 0:
                     root[y], sign[y], offset[y] = start, sy, oy
-                    group.append(y)
-                    stack.append(y)
+                    group[size] = y
+                    size += 1
+                    stack[depth] = y
+                    depth += 1
                 elif sign[y] != sy or abs(offset[y] - oy) > close[y]:
                     agree = False
-        members = np.array(group)
         if agree:
-            group_close[members] = close[members].max()
+            top = close[group[0]]
+            for g in range(1, size):
+                top = max(top, close[group[g]])
+            for g in range(size):
+                group_close[group[g]] = top
         else:
-            root[members] = -1
-            edges += [(x, y, s, c) for x in group for y, s, c in adjacent[x]]
-    return _SideFrames(root, sign, offset, group_close, edges)
+            total = 0
+            for g in range(size):
+                root[group[g]] = -1
+                total += first[group[g] + 1] - first[group[g]]
+            at = len(ex)
+            ex = np.concatenate((ex, np.empty(total, np.int64)))
+            ey = np.concatenate((ey, np.empty(total, np.int64)))
+            es = np.concatenate((es, np.empty(total)))
+            ec = np.concatenate((ec, np.empty(total)))
+            for g in range(size):
+                x = group[g]
+                for a in range(first[x], first[x + 1]):
+                    e = adj[a]
+                    ex[at], ey[at], es[at], ec[at] = x, dst[e], esign[e], eoffset[e]
+                    at += 1
+    return root, sign, offset, group_close, (ex, ey, es, ec)
 
 
 def _exact_closure(
@@ -690,39 +829,29 @@ def _exact_closure(
     groups whose maps disagree by sweeps over their edges (at most
     :data:`CLOSURE_SWEEPS`). Returns ``{node: new values}``."""
     values = [np.concatenate([h, extra[x]]) if x in extra else h for x, h in enumerate(have)]
-    node = np.repeat(np.arange(len(values)), [len(v) for v in values])
-    flat = np.concatenate(values)
-    grouped = frames.root[node] >= 0
-    node, flat = node[grouped], flat[grouped]
-    out: dict[int, np.ndarray] = {}
-    if node.size:
-        group = frames.root[node]
-        mapped = frames.sign[node] * flat + frames.offset[node]
-        order = np.lexsort((mapped, group))
-        group, mapped = group[order], mapped[order]
-        first = np.ones(len(mapped), bool)
-        first[1:] = (group[1:] != group[:-1]) | (np.diff(mapped) > frames.close[group[1:]])
-        group, mapped = group[first], mapped[first]
-        # every member of a group gets all the group's values
-        members = np.nonzero(frames.root >= 0)[0]
-        start = np.searchsorted(group, frames.root[members], side="left")
-        count = np.searchsorted(group, frames.root[members], side="right") - start
-        to = np.repeat(members, count)
-        pick = np.repeat(start - np.cumsum(count) + count, count) + np.arange(count.sum())
-        t = np.clip(frames.sign[to] * (mapped[pick] - frames.offset[to]), lo[to], hi[to])
-        new = _not_near(node, flat, to, t, close)
-        to, t = to[new], t[new]
-        order = np.lexsort((t, to))
-        to, t = to[order], t[order]
-        if to.size:
-            cuts = np.nonzero(np.diff(to))[0] + 1
-            heads = to[np.concatenate([[0], cuts]).astype(int)]
-            for x, part in zip(heads, np.split(t, cuts), strict=True):
-                out[int(x)] = part
+    start = np.zeros(len(values) + 1, np.int64)
+    np.cumsum([len(v) for v in values], out=start[1:])
+    flat = np.concatenate(values) if values else np.empty(0)
+    return _exact_closure_flat(flat, start, frames, lo, hi, close)
+
+
+def _exact_closure_flat(
+    flat: np.ndarray, start: np.ndarray, frames: _SideFrames, lo, hi, close
+) -> dict[int, np.ndarray]:
+    """:func:`_exact_closure` of the values ``flat[start[x]:start[x + 1]]`` of each node
+    x (what it has, then what it gets anyway): the groups in one compiled pass
+    (:func:`_closure_kernel`), the disagreeing ones by sweeps."""
+    got, got_start = _closure_kernel(
+        flat, start, frames.root, frames.sign, frames.offset, frames.close, lo, hi, close
+    )
+    out: dict[int, np.ndarray] = {
+        int(x): got[got_start[x] : got_start[x + 1]]
+        for x in np.nonzero(got_start[1:] > got_start[:-1])[0]
+    }
     if frames.edges:
-        want = {x: values[x] for e in frames.edges for x in e[:2]}
+        want = {x: flat[start[x] : start[x + 1]] for e in frames.edges for x in e[:2]}
         want = {x: np.unique(v) for x, v in want.items()}
-        start = {x: len(v) for x, v in want.items()}
+        size = {x: len(v) for x, v in want.items()}
         for _ in range(CLOSURE_SWEEPS):
             grew = False
             for x, y, s, c in frames.edges:
@@ -734,11 +863,80 @@ def _exact_closure(
             if not grew:
                 break
         for x, v in want.items():
-            if len(v) > start[x]:
-                got = _new_values(np.sort(values[x]), v, close[x])
-                if got is not None:
-                    out[x] = got
+            if len(v) > size[x]:
+                new = _new_values(np.sort(flat[start[x] : start[x + 1]]), v, close[x])
+                if new is not None:
+                    out[x] = new
     return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _closure_kernel(flat, start, root, sign, offset, gclose, lo, hi, close):  # pragma: no cover
+    """The agreeing groups of :func:`_exact_closure`: every value of a group's members
+    on the root's parameter (``sign[x] t + offset[x]``), sorted (stable), those farther
+    than the group's closeness from the previous one kept; each member gets each kept
+    value mapped back (``sign[x] (t - offset[x])``), clipped to ``[lo[x], hi[x]]`` as
+    ``np.clip`` does, if it is farther than ``close[x]`` from every value it has.
+    Returns the new values (sorted per node) and their node offsets (nodes + 1,)."""
+    nodes = len(start) - 1
+    count = np.zeros(nodes + 1, np.int64)
+    for x in range(nodes):
+        if root[x] >= 0:
+            count[root[x] + 1] += start[x + 1] - start[x]
+    first = np.cumsum(count)
+    mapped = np.empty(first[-1])
+    slot = first[:-1].copy()
+    for x in range(nodes):
+        r = root[x]
+        if r >= 0:
+            for q in range(start[x], start[x + 1]):
+                mapped[slot[r]] = sign[x] * flat[q] + offset[x]
+                slot[r] += 1
+    kept = np.empty(len(mapped))
+    kept_first = np.zeros(nodes + 1, np.int64)
+    m = 0
+    for r in range(nodes):
+        kept_first[r] = m
+        seg = mapped[first[r] : first[r + 1]]
+        order = np.argsort(seg, kind="mergesort")
+        for z in range(len(seg)):
+            v = seg[order[z]]
+            if z == 0 or v - seg[order[z - 1]] > gclose[r]:
+                kept[m] = v
+                m += 1
+    kept_first[nodes] = m
+    total = 0
+    for x in range(nodes):
+        if root[x] >= 0:
+            total += kept_first[root[x] + 1] - kept_first[root[x]]
+    out = np.empty(total)
+    out_start = np.zeros(nodes + 1, np.int64)
+    w = 0
+    for x in range(nodes):
+        out_start[x] = w
+        r = root[x]
+        if r < 0:
+            continue
+        own = np.sort(flat[start[x] : start[x + 1]])
+        a = w
+        for z in range(kept_first[r], kept_first[r + 1]):
+            t = sign[x] * (kept[z] - offset[x])
+            if not (t > lo[x] or np.isnan(t)):  # np.clip: max(t, lo) then min(., hi)
+                t = lo[x]
+            if not (t < hi[x] or np.isnan(t)):
+                t = hi[x]
+            k = np.searchsorted(own, t, side="right")
+            if k > 0 and not (t - own[k - 1] > close[x]):
+                continue
+            if k < len(own) and not (own[k] - t > close[x]):
+                continue
+            out[w] = t
+            w += 1
+        if w - a > 1:
+            seg = out[a:w].copy()
+            out[a:w] = seg[np.argsort(seg, kind="mergesort")]
+    out_start[nodes] = w
+    return out[:w], out_start
 
 
 def _not_near(
@@ -850,7 +1048,7 @@ def _side_geometry(s: NurbsSurface) -> list[tuple]:
     surface object (they depend on it only)."""
     cached = s._cache.get("side_geometry")
     if cached is None:
-        lo, hi, collapsed = _side_boxes(adaptive.surface_patches(s).nets)
+        lo, hi, collapsed, ends = _side_boxes(adaptive.surface_patches(s).nets)
         cached = []
         for k, side in enumerate(SIDES):
             net, iv = _side_net(s, side)
@@ -858,6 +1056,20 @@ def _side_geometry(s: NurbsSurface) -> list[tuple]:
                 (np.ascontiguousarray(net), np.ascontiguousarray(iv), lo[k], hi[k], collapsed[k])
             )
         s._cache["side_geometry"] = cached
+        domain = np.array([*s.domain_u, *s.domain_v], dtype=np.float64)
+        s._cache["side_table"] = (domain, lo, hi, collapsed, ends)
+    return cached
+
+
+def _side_table(s: NurbsSurface) -> tuple:
+    """Per surface, what :func:`_conform_boundaries` needs of its four sides
+    (:data:`SIDES` order), kept on the surface object: the domain's ends (4,) (the side
+    values), the side boxes lo, hi (4, 3) and collapsed (4,) of :func:`_side_geometry`,
+    and each side's end points (4, 2, 3) (its first and last control point)."""
+    cached = s._cache.get("side_table")
+    if cached is None:
+        _side_geometry(s)
+        cached = s._cache["side_table"]
     return cached
 
 
@@ -865,7 +1077,8 @@ def _side_geometry(s: NurbsSurface) -> list[tuple]:
 def _side_boxes(nets):  # pragma: no cover - compiled
     """Boxes (4, 3) lo, hi of the control points of the four boundary sides (SIDES
     order) of Bezier nets (s_u, s_v, p + 1, q + 1, 4), all of space where a weight is
-    not positive, and (4,) whether each side's control points all coincide."""
+    not positive, (4,) whether each side's control points all coincide, and (4, 2, 3)
+    each side's end points (its first and last control point, which it interpolates)."""
     su, sv, pu, pv = nets.shape[0], nets.shape[1], nets.shape[2], nets.shape[3]
     lo = np.full((4, 3), np.inf)
     hi = np.full((4, 3), -np.inf)
@@ -891,7 +1104,17 @@ def _side_boxes(nets):  # pragma: no cover - compiled
         if bad[k]:
             lo[k, :] = -np.inf
             hi[k, :] = np.inf
-    return lo, hi, collapsed
+    ends = np.empty((4, 2, 3))
+    last_u, last_v = (su - 1, pu - 1), (sv - 1, pv - 1)
+    for k in range(4):
+        for e in range(2):
+            # u0 / u1: v runs from the first to the last patch column; v0 / v1: u over rows
+            a, b = (0, 0) if k == 0 or (k >= 2 and e == 0) else last_u
+            c, d = (0, 0) if k == 2 or (k < 2 and e == 0) else last_v
+            w = nets[a, c, b, d]
+            for q in range(3):
+                ends[k, e, q] = w[q] / w[3]
+    return lo, hi, collapsed, ends
 
 
 def _side_box(s: NurbsSurface, side: str, tol: float) -> tuple[np.ndarray, np.ndarray]:
