@@ -987,11 +987,103 @@ def _search_sides(
     x_all, q_all = x_all[~corner], q_all[~corner]
     for x in np.unique(x_all):
         i, k = divmod(int(x), 4)
-        t = adaptive.boundary_side_params(surfaces[i], SIDES[k], pts[q_all[x_all == x]], tol)
+        query = pts[q_all[x_all == x]]
+        # the Newton search keeps only points within tol of the side: one farther than
+        # PIECE_REACH tol from every piece box is not (see _side_pieces), and a side
+        # none of whose points is near needs no search (nor its samples, nor KD-tree)
+        lo_x, hi_x = _side_pieces(surfaces[i])[k]
+        query = query[_near_boxes(query, lo_x, hi_x, PIECE_REACH * tol)]
+        if not len(query):
+            continue
+        t = adaptive.boundary_side_params(surfaces[i], SIDES[k], query, tol)
         if t.size:
             add = _new_values(have[x], np.clip(t, lo[x], hi[x]), close[x])
             if add is not None:
                 out[int(x)] = add
+    return out
+
+
+#: Pieces each Bezier segment of a side is cut into for the boxes that rule out points
+#: before the Newton search (:func:`_side_pieces`)
+SIDE_PIECES = 4
+#: A point farther than this many weld tolerances from every piece box of a side is
+#: not within one tolerance of the side: the boxes hold the exact curve, the evaluated
+#: curve and the computed boxes are within rounding (~1e-16 of the object's size) of it,
+#: and the tolerance is 1e-9 of that size
+PIECE_REACH = 2.0
+
+
+def _side_pieces(s: NurbsSurface) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per side (:data:`SIDES` order), boxes ``lo, hi`` (b, 3) whose union holds the side
+    curve: each Bezier segment cut into :data:`SIDE_PIECES` pieces by de Casteljau in
+    homogeneous coordinates, the box of each piece's control points (rational convex
+    hull property; a box of all of space where a weight is not positive). Tighter than
+    the side's one box of :func:`_side_geometry` (a quarter circle's box holds its
+    centre, a pole of the neighbouring patches: patches32). Kept on the surface."""
+    cached = s._cache.get("side_pieces")
+    if cached is None:
+        cached = [_piece_boxes(g[0], SIDE_PIECES) for g in _side_geometry(s)]
+        s._cache["side_pieces"] = cached
+    return cached
+
+
+@nb.njit(cache=True, nogil=True)
+def _piece_boxes(net, pieces):  # pragma: no cover - compiled
+    """Boxes lo, hi (segments * pieces, 3) of the control points of the pieces of the
+    homogeneous Bezier segments ``net`` (segments, degree + 1, 4), each segment cut at
+    equal parameter steps (de Casteljau on what is left of it)."""
+    segments, m = net.shape[0], net.shape[1]
+    lo = np.empty((segments * pieces, 3))
+    hi = np.empty((segments * pieces, 3))
+    left = np.empty((m, 4))
+    right = np.empty((m, 4))
+    b = np.empty((m, 4))
+    for g in range(segments):
+        rest = net[g].copy()
+        for p in range(pieces):
+            if p < pieces - 1:
+                f = 1.0 / (pieces - p)
+                b[:] = rest
+                left[0], right[m - 1] = b[0], b[m - 1]
+                for r in range(1, m):
+                    for j in range(m - r):
+                        b[j] = (1.0 - f) * b[j] + f * b[j + 1]
+                    left[r] = b[0]
+                    right[m - 1 - r] = b[m - 1 - r]
+            else:
+                left[:] = rest
+            box = g * pieces + p
+            lo[box], hi[box] = np.inf, -np.inf
+            bad = False
+            for r in range(m):
+                w = left[r, 3]
+                if w <= 0:
+                    bad = True
+                for d in range(3):
+                    lo[box, d] = min(lo[box, d], left[r, d] / w)
+                    hi[box, d] = max(hi[box, d], left[r, d] / w)
+            if bad:
+                lo[box], hi[box] = -np.inf, np.inf
+            rest[:] = right
+    return lo, hi
+
+
+@nb.njit(cache=True, nogil=True)
+def _near_boxes(points, lo, hi, reach):  # pragma: no cover - compiled
+    """(n,) bool: point (n, 3) within ``reach`` of box ``lo[b], hi[b]`` (b, 3), some b
+    (per coordinate: a point farther than reach from a box in any coordinate is
+    farther than reach from it)."""
+    out = np.zeros(len(points), np.bool_)
+    for q in range(len(points)):
+        for b in range(len(lo)):
+            inside = True
+            for d in range(3):
+                if points[q, d] < lo[b, d] - reach or points[q, d] > hi[b, d] + reach:
+                    inside = False
+                    break
+            if inside:
+                out[q] = True
+                break
     return out
 
 
