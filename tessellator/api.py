@@ -939,27 +939,6 @@ def _closure_kernel(flat, start, root, sign, offset, gclose, lo, hi, close):  # 
     return out[:w], out_start
 
 
-def _not_near(
-    node: np.ndarray, values: np.ndarray, to: np.ndarray, t: np.ndarray, close: np.ndarray
-) -> np.ndarray:
-    """(len(t),) bool: candidate ``t`` of node ``to`` is farther than ``close[to]`` from
-    every value that node has (``values`` of ``node``)."""
-    both_node = np.concatenate([node, to])
-    both = np.concatenate([values, t])
-    cand = np.concatenate([np.zeros(len(values), bool), np.ones(len(t), bool)])
-    order = np.lexsort((both, both_node))
-    bn, bv, bc = both_node[order], both[order], cand[order]
-    idx = np.arange(len(bv))
-    prev = np.maximum.accumulate(np.where(bc, -1, idx))
-    nxt = np.minimum.accumulate(np.where(bc, len(bv), idx)[::-1])[::-1]
-    p, q = np.maximum(prev, 0), np.minimum(nxt, len(bv) - 1)
-    far_prev = (prev < 0) | (bn[p] != bn) | (bv - bv[p] > close[bn])
-    far_next = (nxt >= len(bv)) | (bn[q] != bn) | (bv[q] - bv > close[bn])
-    out = np.empty(len(bv), bool)
-    out[order] = bc & far_prev & far_next
-    return out[len(values) :]
-
-
 def _search_sides(
     surfaces, pts, owner, bits, covered, side_lo, side_hi, seen, tol, have, lo, hi, close, ends
 ) -> dict[int, np.ndarray]:
