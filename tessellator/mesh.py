@@ -11,7 +11,6 @@ from typing import Any
 
 import numba as nb
 import numpy as np
-from scipy.spatial import cKDTree
 
 from protocol.mesh import MeshModel
 
@@ -127,7 +126,7 @@ def weld(
     """
     n = vertices.shape[0]
     idx = np.arange(n) if candidates is None else np.nonzero(candidates)[0]
-    pairs = cKDTree(vertices[idx]).query_pairs(tol, output_type="ndarray")
+    pairs = close_pairs(vertices[idx], tol)
     if pairs.size:
         # groups among the candidates only (the others are their own group);
         # representative = smallest index in each group (idx ascends: the first
@@ -147,6 +146,61 @@ def weld(
         vertices, normals, faces = vertices[keep], merged_normals, remap[faces]
     ok = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     return vertices, faces[ok], normals
+
+
+#: The direction :func:`close_pairs` sorts the points along: generic (no axis and no
+#: diagonal, where the points of a mesh line up), length below 1
+_SWEEP = np.array([0.5773, 0.5921, 0.5610])
+
+
+def close_pairs(points: np.ndarray, tol: float) -> np.ndarray:
+    """(k, 2) int64 index pairs ``i < j`` of the points (n, 3) at distance at most ``tol``
+    (the squared distance, summed over x, y, z in that order, ``<= tol * tol``: what
+    ``scipy.spatial.cKDTree.query_pairs`` finds, in another order).
+
+    The points are sorted by their projection on :data:`_SWEEP`; two points at
+    distance <= tol have projections within tol (|_SWEEP| < 1), so each point is
+    compared with the following ones until the projections differ by more than
+    ``2 tol + 1e-15 |p|`` (a margin for the projections' rounding); every compared
+    pair is decided by the distance itself. A weld's candidates are boundary
+    vertices, mostly in pairs at one place: nearly linear in their number."""
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    if len(pts) < 2:
+        return np.empty((0, 2), np.int64)
+    return _close_pairs(pts, float(tol), _SWEEP)
+
+
+@nb.njit(cache=True, nogil=True)
+def _close_pairs(points, tol, direction):  # pragma: no cover - compiled
+    """:func:`close_pairs` (sorted sweep along ``direction``)."""
+    n = points.shape[0]
+    proj = points @ direction
+    order = np.argsort(proj)
+    size = 0.0
+    for i in range(n):
+        for d in range(3):
+            size = max(size, abs(points[i, d]))
+    reach = 2.0 * tol + 1e-15 * size
+    limit = tol * tol
+    out = np.empty((max(n, 16), 2), np.int64)
+    m = 0
+    for a in range(n):
+        i = order[a]
+        for b in range(a + 1, n):
+            j = order[b]
+            if proj[j] - proj[i] > reach:
+                break
+            dx = points[i, 0] - points[j, 0]
+            dy = points[i, 1] - points[j, 1]
+            dz = points[i, 2] - points[j, 2]
+            if dx * dx + dy * dy + dz * dz <= limit:
+                if m == out.shape[0]:
+                    grown = np.empty((2 * m, 2), np.int64)
+                    grown[:m] = out
+                    out = grown
+                out[m, 0], out[m, 1] = min(i, j), max(i, j)
+                m += 1
+    return out[:m]
 
 
 @nb.njit(cache=True, nogil=True)

@@ -484,3 +484,28 @@ def test_near_boxes_is_the_broadcast_test():
         got = api._near_boxes(pts, lo, hi, reach)
         np.testing.assert_array_equal(got, want.any(axis=1))
         assert got.any() and not got.all()
+
+
+# ---- the weld's pairs against scipy's KD-tree ------------------------------------------
+@pytest.mark.parametrize("seed", range(6))
+def test_close_pairs_are_the_kd_tree_pairs(seed):
+    from scipy.spatial import cKDTree
+
+    from tessellator.mesh import close_pairs
+
+    rng = np.random.default_rng(seed)
+    tol = 1e-9 * 10.0 ** rng.integers(0, 8)
+    base = rng.uniform(-1, 1, (400, 3))
+    base[:100, 0] = 0.25  # a plane of equal x, a line of equal x and y (axis sweeps degrade)
+    base[100:150, :2] = -0.5
+    near = base[rng.integers(0, 400, 300)] + rng.uniform(-0.6, 0.6, (300, 3)) * tol
+    # pairs a hair inside and outside the tolerance, along a generic direction
+    d = rng.normal(size=(40, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    edge = base[:40] + d * tol * np.where(np.arange(40) % 2, 0.999999, 1.000001)[:, None]
+    pts = np.concatenate([base, near, edge])
+    want = cKDTree(pts).query_pairs(tol, output_type="ndarray")
+    got = close_pairs(pts, tol)
+    assert {tuple(p) for p in got.tolist()} == {tuple(p) for p in want.tolist()}
+    assert len(got) == len({tuple(p) for p in got.tolist()}) and (got[:, 0] < got[:, 1]).all()
+    assert len(want) > 300
