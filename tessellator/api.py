@@ -305,17 +305,19 @@ def _build_in_turn(surfaces: list[NurbsSurface], build) -> list:
     0.01 had 4,676 triangles that way, 2,190 this way, and a third of the proofs)."""
     partners = shared_sides(surfaces)
     results: list = []
+    on_sides: list[list[np.ndarray]] = []  # per built patch: its values on each side
     for i, s in enumerate(surfaces):
         forced: dict[str, list] = {}
         for side in SIDES:
-            for j, side_j, reverse, total in partners.get((i, side), []):
-                if j >= i:
-                    continue
-                pj = results[j][0].params
-                t = _side_param(pj[_on_side(surfaces[j], pj, side_j)], side_j)
-                forced.setdefault(side, []).append(total - t if reverse else t)
+            for j, side_j, reverse, total in partners.get((i, side), ()):
+                if j < i:
+                    t = on_sides[j][SIDES.index(side_j)]
+                    forced.setdefault(side, []).append(total - t if reverse else t)
         sides = {k: np.unique(np.concatenate(v)) for k, v in forced.items()}
         results.append(build(s, sides or None))
+        p = results[i][0].params
+        fixed = _side_table(s)[0]
+        on_sides.append([p[p[:, k // 2] == fixed[k], 1 - k // 2] for k in range(4)])
     return results
 
 
@@ -395,23 +397,22 @@ def shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tup
 def _find_shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tuple]]:
     """:func:`shared_sides` without its cache."""
     keys: dict[bytes, list[tuple[int, str]]] = {}
-    nets: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
+    sides = []
     for i, s in enumerate(surfaces):
         for side, (net, iv, _, _, collapsed) in zip(SIDES, _side_geometry(s), strict=True):
             if collapsed:
                 continue
-            nets[(i, side)] = (net, iv)
-            keys.setdefault(net.tobytes() + iv.tobytes(), []).append((i, side))
+            key = net.tobytes() + iv.tobytes()
+            sides.append((i, side, net, iv, key))
+            keys.setdefault(key, []).append((i, side))
     out: dict[tuple[int, str], list[tuple]] = {}
-    for (i, side), (net, iv) in nets.items():
+    for i, side, net, iv, key in sides:
         total = float(iv[0, 0] + iv[-1, 1])
-        mirrored = np.ascontiguousarray((total - iv)[::-1, ::-1])
-        rev = np.ascontiguousarray(net[::-1, ::-1])
-        same = keys.get(net.tobytes() + iv.tobytes(), [])
-        backwards = keys.get(rev.tobytes() + mirrored.tobytes(), [])
-        found = [(j, sj, False, total) for j, sj in same]
-        found += [(j, sj, True, total) for j, sj in backwards]
-        found = [f for f in found if f[0] != i]
+        # the side run backwards: its nets reversed, its intervals mirrored (tobytes of
+        # a reversed view is the bytes of its contiguous copy)
+        back = net[::-1, ::-1].tobytes() + (total - iv)[::-1, ::-1].tobytes()
+        found = [(j, sj, False, total) for j, sj in keys[key] if j != i]
+        found += [(j, sj, True, total) for j, sj in keys.get(back, ()) if j != i]
         if found:
             out[(i, side)] = found
     return out
