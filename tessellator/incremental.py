@@ -37,7 +37,6 @@ from tessellator.api import (
     proof_threads,
     tessellate,
 )
-from tessellator.knots import bezier_patches
 from tessellator.mesh import Mesh
 from tessellator.surface import NurbsSurface, as_surfaces
 
@@ -100,7 +99,9 @@ def changed_patches(old: NurbsSurface, new: NurbsSurface) -> np.ndarray | None:
         or not np.array_equal(old.knots_v, new.knots_v)
     ):
         return None
-    a, b = bezier_patches(old).nets, bezier_patches(new).nets
+    # the Bezier nets kept on the surface objects: the previous surfaces have theirs from
+    # their tessellation, and the rebuild of the new ones needs theirs
+    a, b = adaptive.surface_patches(old).nets, adaptive.surface_patches(new).nets
     return ~np.all(a == b, axis=(2, 3, 4))
 
 
