@@ -189,13 +189,18 @@ def _adaptive_mesh(
     two_sided: bool = False,
     threads: int = 1,
     first: dict[int, Callable[[], Any]] | None = None,
+    normals: dict[int, tuple[Any, np.ndarray]] | None = None,
 ) -> tuple[Mesh, dict[str, Any]]:
     """Adaptive rows per patch, conforming boundaries, one welded mesh.
 
     ``first`` maps a patch index to a function giving that patch's first result
     (an incremental update: unchanged patches keep theirs, changed ones refine
-    their previous rows); the others are built from scratch. Without ``first``, a
-    multi-patch object's patches are built in turn, each around its earlier
+    their previous rows); the others are built from scratch. ``normals`` maps a
+    patch index to ``(row mesh, its vertex normals)`` known from before (an update's
+    unchanged patches, :attr:`AdaptiveParts.normals`): a patch whose final result
+    is that very row mesh keeps them (the normals depend on the surface's Bezier
+    nets, domain and the parameters only, all the same), the others are computed.
+    Without ``first``, a multi-patch object's patches are built in turn, each around its earlier
     neighbours' boundary vertices (:func:`_build_in_turn`; sequential, but most of a
     build is Python holding the GIL, so threads gained little there), then
     :func:`_conform_boundaries` closes what is left on its thread pool.
@@ -281,7 +286,8 @@ def _adaptive_mesh(
             }
         )
     v, f = np.concatenate(verts), np.concatenate(faces)
-    n = adaptive.vertex_normals_many(surfaces, [rm.params for rm, _ in results])
+    per_patch = _patch_normals(surfaces, results, normals or {})
+    n = np.concatenate(per_patch)
     scale = float(np.linalg.norm(v.max(0) - v.min(0))) or 1.0
     v, f, n = weld(v, f, n, np.concatenate(border), WELD_TOLERANCE * scale)
     v, f, n = drop_unreferenced(v, f, n)
@@ -289,8 +295,29 @@ def _adaptive_mesh(
     bound += WELD_TOLERANCE * scale  # welding moves vertices by at most this much
     extra = {"error_bound": bound, "certified": bound <= eps, "surfaces": details}
     mesh = Mesh(v, f, n)
-    mesh.parts = AdaptiveParts(results, eps, two_sided, max_triangles)
+    mesh.parts = AdaptiveParts(results, eps, two_sided, max_triangles, per_patch)
     return mesh, {**extra, "two_sided": two_sided}
+
+
+def _patch_normals(
+    surfaces: list[NurbsSurface], results: list, known: dict[int, tuple[Any, np.ndarray]]
+) -> list[np.ndarray]:
+    """Per patch, the vertex normals (n_i, 3) of its row mesh ``results[i][0]``: those
+    of ``known[i]`` where it holds that same row mesh object, the others computed in
+    one :func:`adaptive.vertex_normals_many` pass (bitwise per surface)."""
+    out: list[np.ndarray | None] = [
+        known[i][1] if i in known and known[i][0] is rm else None
+        for i, (rm, _) in enumerate(results)
+    ]
+    todo = [i for i, got in enumerate(out) if got is None]
+    if todo:
+        computed = adaptive.vertex_normals_many(
+            [surfaces[i] for i in todo], [results[i][0].params for i in todo]
+        )
+        cuts = np.cumsum([len(results[i][0].params) for i in todo])[:-1]
+        for i, part in zip(todo, np.split(computed, cuts), strict=True):
+            out[i] = part
+    return out
 
 
 def _build_in_turn(surfaces: list[NurbsSurface], build) -> list:
@@ -324,12 +351,14 @@ def _build_in_turn(surfaces: list[NurbsSurface], build) -> list:
 @dataclass(frozen=True)
 class AdaptiveParts:
     """Per-patch row meshes behind an adaptive mesh (what :mod:`tessellator.incremental`
-    starts from): ``results[i] = (RowMesh, rows_along_u)`` for patch i."""
+    starts from): ``results[i] = (RowMesh, rows_along_u)`` for patch i, and its vertex
+    normals ``normals[i]`` (n_i, 3) before the weld (None: not kept)."""
 
     results: list
     eps: float
     two_sided: bool
     max_triangles: int
+    normals: list | None = None
 
 
 #: The tessellation methods: name -> builder ``(surfaces, eps, max_triangles) -> (Mesh, stats)``.
@@ -500,7 +529,12 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     :func:`_closure_kernel`); the Python loops are over the patches a round refits.
     """
     n = len(surfaces)
-    scale = max(adaptive.breaks_and_scale(s)[2] for s in surfaces)
+    # the scale of breaks_and_scale where the builds kept it, else computed alone (an
+    # update's unchanged patches are new objects that were not built)
+    scale = max(
+        got[2] if (got := s._cache.get("breaks_and_scale")) is not None else s.scale()
+        for s in surfaces
+    )
     tol = WELD_TOLERANCE * scale
     partners = shared_sides(surfaces)
     pairs = [

@@ -134,10 +134,13 @@ def after_control_points(
     start = time.perf_counter()
     pinned = len(new) > 1
     first: dict[int, Any] = {}
+    normals: dict[int, tuple[Any, np.ndarray]] = {}  # unchanged patches keep theirs
     touched = 0
     for i, (d, (rm, flip)) in enumerate(zip(diffs, parts.results, strict=True)):
         if not d.any():
             first[i] = lambda rm=rm, flip=flip: (rm, flip)
+            if parts.normals is not None:
+                normals[i] = (rm, parts.normals[i])
             continue
         touched += 1
 
@@ -154,7 +157,9 @@ def after_control_points(
         first[i] = refine
     if touched == 0:
         return previous_mesh
-    mesh, extra = _adaptive_mesh(new, eps, parts.max_triangles, two_sided, threads, first)
+    mesh, extra = _adaptive_mesh(
+        new, eps, parts.max_triangles, two_sided, threads, first, normals
+    )
     mesh = finish(mesh, extra, new, method, eps, time.perf_counter() - start)
     mesh.stats["update"] = "partial"
     mesh.stats["patches_rebuilt"] = touched

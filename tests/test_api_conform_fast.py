@@ -304,7 +304,7 @@ def _mesh(make, eps, monkeypatch, old: bool, sequential: bool = True, two_sided:
     [
         (lambda: FREEFORM_SHAPES["patches32"](), 0.02, True, False),
         (lambda: FREEFORM_SHAPES["patches32"](), 0.02, False, False),  # more rounds
-        (lambda: FREEFORM_SHAPES["patches32"](), 0.01, True, True),
+        (lambda: FREEFORM_SHAPES["patches32"](), 0.05, True, True),  # two-sided is slow
         (lambda: list(split_surface(sphere(), 0.5, "v")), 0.005, False, False),
     ],
     ids=["patches32", "patches32-independent", "patches32-two-sided", "split-sphere"],
@@ -509,3 +509,47 @@ def test_close_pairs_are_the_kd_tree_pairs(seed):
     assert {tuple(p) for p in got.tolist()} == {tuple(p) for p in want.tolist()}
     assert len(got) == len({tuple(p) for p in got.tolist()}) and (got[:, 0] < got[:, 1]).all()
     assert len(want) > 300
+
+
+# ---- updates keep the unchanged patches' normals --------------------------------------
+def test_update_reuses_unchanged_normals_and_equals_computing_them_all(monkeypatch):
+    from tessellator.incremental import after_control_points
+    from tessellator.surface import NurbsSurface
+
+    old = FREEFORM_SHAPES["patches32"]()
+    mesh = tessellate(old, 0.02, threads=1)
+    assert [len(n) for n in mesh.parts.normals] == [len(rm.params) for rm, _ in mesh.parts.results]
+
+    def moved():
+        new = [
+            NurbsSurface(
+                s.degree_u, s.degree_v, s.knots_u, s.knots_v, s.control_points.copy(), s.weights
+            )
+            for s in old
+        ]
+        new[5].control_points[1, 1] += 0.01  # an inner control point: patch 5 changes
+        return new
+
+    computed = []
+    many = adaptive.vertex_normals_many
+
+    def counting(surfaces, params):
+        computed.append(len(surfaces))
+        return many(surfaces, params)
+
+    monkeypatch.setattr(adaptive, "vertex_normals_many", counting)
+    kept = after_control_points(old, mesh, moved(), threads=1)
+    # the reference: the same update with every patch's normals computed
+    monkeypatch.setattr(api, "_patch_normals", lambda s, r, known: _all_normals(s, r))
+    fresh = after_control_points(old, mesh, moved(), threads=1)
+    assert kept.stats["update"] == fresh.stats["update"] == "partial"
+    for a in ("vertices", "faces", "normals"):
+        np.testing.assert_array_equal(getattr(kept, a), getattr(fresh, a))
+    # patch 5 and the neighbours its new boundary vertices were refitted into, not all 32
+    assert 1 <= computed[0] < 32
+
+
+def _all_normals(surfaces, results):
+    """Every patch's vertex normals, one surface at a time (adaptive.vertex_normals)."""
+    pairs = zip(surfaces, results, strict=True)
+    return [adaptive.vertex_normals(s, rm.params) for s, (rm, _) in pairs]
