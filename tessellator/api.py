@@ -43,6 +43,13 @@ STAGED_REFIT = True
 #: neighbours built before it have on their shared sides (``_build_in_turn``); False:
 #: independent builds (in parallel), then conformity refits
 SEQUENTIAL_FORCED = True
+#: True: those builds go from the patch expected densest to the sparsest
+#: (``_density_proxy``); False: in the order of the surfaces. The order moves the meshes
+#: a lot: patches32 one-sided has 1,774 triangles at eps 0.01 dense first (2,022 in
+#: order) with 13 refits (13), 8,828 at 0.002 (11,242) with 12 (32), all certified and
+#: closed, but two-sided 1,594 at 0.01 (1,190 in order) and 5,930 at 0.002 (5,842): off
+#: until an order is found that is no worse on both (random orders: 1,942-2,380 at 0.01)
+DENSE_FIRST = False
 #: The conformity refits of one round run on the ``threads`` of :func:`tessellate`; False:
 #: in turn. A refit is a row build, mostly Python holding the GIL: on 2 cores, patches32
 #: at eps 0.01 took 112.6 ms in turn against 116.1 ms on 2 threads (medians of 15,
@@ -331,21 +338,49 @@ def _build_in_turn(surfaces: list[NurbsSurface], build) -> list:
     (which the ring of patches then passed on around the object: patches32 at eps
     0.01 had 4,676 triangles that way, 2,190 this way, and a third of the proofs)."""
     partners = shared_sides(surfaces)
-    results: list = []
-    on_sides: list[list[np.ndarray]] = []  # per built patch: its values on each side
-    for i, s in enumerate(surfaces):
+    n = len(surfaces)
+    order = np.argsort(-_density_proxy(surfaces), kind="stable") if DENSE_FIRST else range(n)
+    results: list = [None] * n
+    on_sides: list = [None] * n  # per built patch: its values on each side
+    for i in (int(i) for i in order):
+        s = surfaces[i]
         forced: dict[str, list] = {}
         for side in SIDES:
             for j, side_j, reverse, total in partners.get((i, side), ()):
-                if j < i:
+                if on_sides[j] is not None:  # built before i
                     t = on_sides[j][SIDES.index(side_j)]
                     forced.setdefault(side, []).append(total - t if reverse else t)
         sides = {k: np.unique(np.concatenate(v)) for k, v in forced.items()}
-        results.append(build(s, sides or None))
+        results[i] = build(s, sides or None)
         p = results[i][0].params
         fixed = _side_table(s)[0]
-        on_sides.append([p[p[:, k // 2] == fixed[k], 1 - k // 2] for k in range(4)])
+        on_sides[i] = [p[p[:, k // 2] == fixed[k], 1 - k // 2] for k in range(4)]
     return results
+
+
+def _density_proxy(surfaces: list[NurbsSurface]) -> np.ndarray:
+    """(n,) how densely each patch will be tessellated, roughly, for the build order of
+    :func:`_build_in_turn` (a heuristic: it moves which patch goes first, never a
+    bound): ``sqrt(D_uu D_vv) + D_uv`` with ``D_uu = p (p - 1) max |second u-difference
+    of the control points|`` (the second derivative bound of a non-rational Bezier
+    patch over its own span; the span lengths cancel in the cell count) and likewise
+    D_vv, ``D_uv = p q max |mixed difference|``. On patches32 its rank correlation
+    with the global method's predicted cells is 0.994, at a few microseconds a patch
+    (the prediction: about 20 ms)."""
+    out = np.empty(len(surfaces))
+    for i, s in enumerate(surfaces):
+        net = s.control_points
+        p, q = s.degree_u, s.degree_v
+        d_uu = p * (p - 1) * _largest_norm(np.diff(net, 2, axis=0))
+        d_vv = q * (q - 1) * _largest_norm(np.diff(net, 2, axis=1))
+        d_uv = p * q * _largest_norm(np.diff(np.diff(net, axis=0), axis=1))
+        out[i] = math.sqrt(d_uu * d_vv) + d_uv
+    return out
+
+
+def _largest_norm(d: np.ndarray) -> float:
+    """The largest Euclidean norm of the vectors ``d`` (..., 3) (0 if there are none)."""
+    return float(np.sqrt((d * d).sum(axis=-1)).max()) if d.size else 0.0
 
 
 @dataclass(frozen=True)

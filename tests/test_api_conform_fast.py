@@ -553,3 +553,37 @@ def _all_normals(surfaces, results):
     """Every patch's vertex normals, one surface at a time (adaptive.vertex_normals)."""
     pairs = zip(surfaces, results, strict=True)
     return [adaptive.vertex_normals(s, rm.params) for s, (rm, _) in pairs]
+
+
+# ---- the dense-first build order (off by default) ---------------------------------------
+def test_density_proxy_ranks_patches_like_the_predicted_cells():
+    from scipy.stats import spearmanr
+
+    from tessellator import global_spacing
+    from tessellator.bounds import derivative_bounds
+
+    surfaces = FREEFORM_SHAPES["patches32"]()[:16]  # the predictions take ~20 ms a patch
+    cells = [
+        global_spacing.predicted_cells(s, 0.01, "global", derivative_bounds(s)) for s in surfaces
+    ]
+    assert spearmanr(api._density_proxy(surfaces), cells).statistic > 0.9
+
+
+def test_dense_first_builds_are_closed_certified_and_need_fewer_triangles(monkeypatch):
+    inorder = tessellate(FREEFORM_SHAPES["patches32"](), 0.02, threads=1)
+    monkeypatch.setattr(api, "DENSE_FIRST", True)
+    built = []
+    rows = adaptive.adaptive_rows
+
+    def recording(surface, *args, **kwargs):
+        built.append(surface.name)
+        return rows(surface, *args, **kwargs)
+
+    monkeypatch.setattr(adaptive, "adaptive_rows", recording)
+    surfaces = FREEFORM_SHAPES["patches32"]()
+    dense = tessellate(surfaces, 0.02, threads=1)
+    proxy = api._density_proxy(surfaces)
+    names = [s.name for s in surfaces]
+    assert [proxy[names.index(b)] for b in built] == sorted(proxy, reverse=True)
+    assert dense.stats["certified"] and dense.to_trimesh().is_watertight
+    assert dense.triangles < inorder.triangles
