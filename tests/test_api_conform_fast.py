@@ -527,7 +527,9 @@ def test_update_reuses_unchanged_normals_and_equals_computing_them_all(monkeypat
             )
             for s in old
         ]
-        new[5].control_points[1, 1] += 0.01  # an inner control point: patch 5 changes
+        # an inner control point: patch 5 changes, gains boundary vertices, and its
+        # neighbours p10, p12, p13 are refitted (new row meshes: their normals computed)
+        new[5].control_points[1, 1] += 0.05
         return new
 
     computed = []
@@ -546,7 +548,7 @@ def test_update_reuses_unchanged_normals_and_equals_computing_them_all(monkeypat
     for a in ("vertices", "faces", "normals"):
         np.testing.assert_array_equal(getattr(kept, a), getattr(fresh, a))
     # patch 5 and the neighbours its new boundary vertices were refitted into, not all 32
-    assert 1 <= computed[0] < 32
+    assert 4 <= computed[0] < 32
 
 
 def _all_normals(surfaces, results):
