@@ -157,9 +157,7 @@ def after_control_points(
         first[i] = refine
     if touched == 0:
         return previous_mesh
-    mesh, extra = _adaptive_mesh(
-        new, eps, parts.max_triangles, two_sided, threads, first, normals
-    )
+    mesh, extra = _adaptive_mesh(new, eps, parts.max_triangles, two_sided, threads, first, normals)
     mesh = finish(mesh, extra, new, method, eps, time.perf_counter() - start)
     mesh.stats["update"] = "partial"
     mesh.stats["patches_rebuilt"] = touched
