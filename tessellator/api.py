@@ -458,6 +458,25 @@ def shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tup
     return out
 
 
+def carry_shared_sides(old: list[NurbsSurface], new: list[NurbsSurface]) -> bool:
+    """Let :func:`shared_sides` of ``new`` answer with that of ``old`` (kept, or found
+    once) when every side of every patch has bitwise the same Bezier nets, intervals
+    and collapsed flag in both lists: :func:`_find_shared_sides` is a function of
+    those bytes alone. An update that moves inner control points keeps every side
+    (a patch whose Bezier nets are all unchanged keeps its sides), so it need not
+    match the sides again. Returns whether it carried them."""
+    if len(old) != len(new) or not new:
+        return False
+    for a, b in zip(old, new, strict=True):
+        for x, y in zip(_side_geometry(a), _side_geometry(b), strict=True):
+            if x[4] != y[4] or x[0].tobytes() != y[0].tobytes() or x[1].tobytes() != y[1].tobytes():
+                return False
+    found = shared_sides(old)
+    refs = [weakref.ref(s) for s in new]
+    new[0]._cache["shared_sides"] = (tuple(id(s) for s in new), refs, found)
+    return True
+
+
 def _find_shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tuple]]:
     """:func:`shared_sides` without its cache."""
     keys: dict[bytes, list[tuple[int, str]]] = {}

@@ -32,6 +32,7 @@ from tessellator import adaptive
 from tessellator.api import (
     AdaptiveParts,
     _adaptive_mesh,
+    carry_shared_sides,
     default_threads,
     finish,
     proof_threads,
@@ -157,6 +158,7 @@ def after_control_points(
         first[i] = refine
     if touched == 0:
         return previous_mesh
+    carry_shared_sides(old, new)  # the sides match as before unless some side moved
     mesh, extra = _adaptive_mesh(new, eps, parts.max_triangles, two_sided, threads, first, normals)
     mesh = finish(mesh, extra, new, method, eps, time.perf_counter() - start)
     mesh.stats["update"] = "partial"

@@ -589,3 +589,34 @@ def test_dense_first_builds_are_closed_certified_and_need_fewer_triangles(monkey
     assert [proxy[names.index(b)] for b in built] == sorted(proxy, reverse=True)
     assert dense.stats["certified"] and dense.to_trimesh().is_watertight
     assert dense.triangles < inorder.triangles
+
+
+def _copies(surfaces):
+    from tessellator.surface import NurbsSurface
+
+    return [
+        NurbsSurface(
+            s.degree_u, s.degree_v, s.knots_u, s.knots_v, s.control_points.copy(), s.weights
+        )
+        for s in surfaces
+    ]
+
+
+def test_carried_shared_sides_are_the_ones_found_and_moved_sides_are_found_again():
+    old = FREEFORM_SHAPES["patches32"]()
+    inner = _copies(old)
+    inner[5].control_points[1, 2] += 0.05  # inside the net: no side changes
+    assert api.carry_shared_sides(old, inner)
+    assert api.shared_sides(inner) is api.shared_sides(old)
+    assert api.shared_sides(inner) == api._find_shared_sides(_copies(inner))
+    side = _copies(old)
+    side[5].control_points[0, 1] += 0.05  # on side u0: its partner no longer matches
+    assert not api.carry_shared_sides(old, side)
+    assert api.shared_sides(side) == api._find_shared_sides(_copies(side))
+    assert api.shared_sides(side) != api.shared_sides(old)
+    # a zero turned into -0.0 on a side compares equal but its bytes differ: not carried
+    signed = _copies(old)
+    net = signed[0].control_points
+    k = np.argwhere(net[0] == 0.0)[0]
+    net[0][tuple(k)] = -0.0
+    assert not api.carry_shared_sides(old, signed)
