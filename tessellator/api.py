@@ -1208,7 +1208,7 @@ def _side_geometry(s: NurbsSurface) -> list[tuple]:
     surface object (they depend on it only)."""
     cached = s._cache.get("side_geometry")
     if cached is None:
-        lo, hi, collapsed, ends = _side_boxes(adaptive.surface_patches(s).nets)
+        _, lo, hi, collapsed, _ = _side_table(s)
         cached = []
         for k, side in enumerate(SIDES):
             net, iv = _side_net(s, side)
@@ -1216,20 +1216,20 @@ def _side_geometry(s: NurbsSurface) -> list[tuple]:
                 (np.ascontiguousarray(net), np.ascontiguousarray(iv), lo[k], hi[k], collapsed[k])
             )
         s._cache["side_geometry"] = cached
-        domain = np.array([*s.domain_u, *s.domain_v], dtype=np.float64)
-        s._cache["side_table"] = (domain, lo, hi, collapsed, ends)
     return cached
 
 
 def _side_table(s: NurbsSurface) -> tuple:
     """Per surface, what :func:`_conform_boundaries` needs of its four sides
     (:data:`SIDES` order), kept on the surface object: the domain's ends (4,) (the side
-    values), the side boxes lo, hi (4, 3) and collapsed (4,) of :func:`_side_geometry`,
-    and each side's end points (4, 2, 3) (its first and last control point)."""
+    values), the side boxes lo, hi (4, 3) and collapsed (4,) (:func:`_side_boxes`, as
+    in :func:`_side_geometry`), and each side's end points (4, 2, 3) (its first and
+    last control point)."""
     cached = s._cache.get("side_table")
     if cached is None:
-        _side_geometry(s)
-        cached = s._cache["side_table"]
+        lo, hi, collapsed, ends = _side_boxes(adaptive.surface_patches(s).nets)
+        domain = np.array([*s.domain_u, *s.domain_v], dtype=np.float64)
+        cached = s._cache["side_table"] = (domain, lo, hi, collapsed, ends)
     return cached
 
 
