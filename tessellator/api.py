@@ -43,6 +43,13 @@ STAGED_REFIT = True
 #: neighbours built before it have on their shared sides (``_build_in_turn``); False:
 #: independent builds (in parallel), then conformity refits
 SEQUENTIAL_FORCED = True
+#: True: those builds go from the patch expected densest to the sparsest
+#: (``_density_proxy``); False: in the order of the surfaces. The order moves the meshes
+#: a lot: patches32 one-sided has 1,774 triangles at eps 0.01 dense first (2,022 in
+#: order) with 13 refits (13), 8,828 at 0.002 (11,242) with 12 (32), all certified and
+#: closed, but two-sided 1,594 at 0.01 (1,190 in order) and 5,930 at 0.002 (5,842): off
+#: until an order is found that is no worse on both (random orders: 1,942-2,380 at 0.01)
+DENSE_FIRST = False
 #: The conformity refits of one round run on the ``threads`` of :func:`tessellate`; False:
 #: in turn. A refit is a row build, mostly Python holding the GIL: on 2 cores, patches32
 #: at eps 0.01 took 112.6 ms in turn against 116.1 ms on 2 threads (medians of 15,
@@ -189,13 +196,18 @@ def _adaptive_mesh(
     two_sided: bool = False,
     threads: int = 1,
     first: dict[int, Callable[[], Any]] | None = None,
+    normals: dict[int, tuple[Any, np.ndarray]] | None = None,
 ) -> tuple[Mesh, dict[str, Any]]:
     """Adaptive rows per patch, conforming boundaries, one welded mesh.
 
     ``first`` maps a patch index to a function giving that patch's first result
     (an incremental update: unchanged patches keep theirs, changed ones refine
-    their previous rows); the others are built from scratch. Without ``first``, a
-    multi-patch object's patches are built in turn, each around its earlier
+    their previous rows); the others are built from scratch. ``normals`` maps a
+    patch index to ``(row mesh, its vertex normals)`` known from before (an update's
+    unchanged patches, :attr:`AdaptiveParts.normals`): a patch whose final result
+    is that very row mesh keeps them (the normals depend on the surface's Bezier
+    nets, domain and the parameters only, all the same), the others are computed.
+    Without ``first``, a multi-patch object's patches are built in turn, each around its earlier
     neighbours' boundary vertices (:func:`_build_in_turn`; sequential, but most of a
     build is Python holding the GIL, so threads gained little there), then
     :func:`_conform_boundaries` closes what is left on its thread pool.
@@ -281,7 +293,8 @@ def _adaptive_mesh(
             }
         )
     v, f = np.concatenate(verts), np.concatenate(faces)
-    n = adaptive.vertex_normals_many(surfaces, [rm.params for rm, _ in results])
+    per_patch = _patch_normals(surfaces, results, normals or {})
+    n = np.concatenate(per_patch)
     scale = float(np.linalg.norm(v.max(0) - v.min(0))) or 1.0
     v, f, n = weld(v, f, n, np.concatenate(border), WELD_TOLERANCE * scale)
     v, f, n = drop_unreferenced(v, f, n)
@@ -289,8 +302,29 @@ def _adaptive_mesh(
     bound += WELD_TOLERANCE * scale  # welding moves vertices by at most this much
     extra = {"error_bound": bound, "certified": bound <= eps, "surfaces": details}
     mesh = Mesh(v, f, n)
-    mesh.parts = AdaptiveParts(results, eps, two_sided, max_triangles)
+    mesh.parts = AdaptiveParts(results, eps, two_sided, max_triangles, per_patch)
     return mesh, {**extra, "two_sided": two_sided}
+
+
+def _patch_normals(
+    surfaces: list[NurbsSurface], results: list, known: dict[int, tuple[Any, np.ndarray]]
+) -> list[np.ndarray]:
+    """Per patch, the vertex normals (n_i, 3) of its row mesh ``results[i][0]``: those
+    of ``known[i]`` where it holds that same row mesh object, the others computed in
+    one :func:`adaptive.vertex_normals_many` pass (bitwise per surface)."""
+    out: list[np.ndarray | None] = [
+        known[i][1] if i in known and known[i][0] is rm else None
+        for i, (rm, _) in enumerate(results)
+    ]
+    todo = [i for i, got in enumerate(out) if got is None]
+    if todo:
+        computed = adaptive.vertex_normals_many(
+            [surfaces[i] for i in todo], [results[i][0].params for i in todo]
+        )
+        cuts = np.cumsum([len(results[i][0].params) for i in todo])[:-1]
+        for i, part in zip(todo, np.split(computed, cuts), strict=True):
+            out[i] = part
+    return out
 
 
 def _build_in_turn(surfaces: list[NurbsSurface], build) -> list:
@@ -304,30 +338,62 @@ def _build_in_turn(surfaces: list[NurbsSurface], build) -> list:
     (which the ring of patches then passed on around the object: patches32 at eps
     0.01 had 4,676 triangles that way, 2,190 this way, and a third of the proofs)."""
     partners = shared_sides(surfaces)
-    results: list = []
-    for i, s in enumerate(surfaces):
+    n = len(surfaces)
+    order = np.argsort(-_density_proxy(surfaces), kind="stable") if DENSE_FIRST else range(n)
+    results: list = [None] * n
+    on_sides: list = [None] * n  # per built patch: its values on each side
+    for i in (int(i) for i in order):
+        s = surfaces[i]
         forced: dict[str, list] = {}
         for side in SIDES:
-            for j, side_j, reverse, total in partners.get((i, side), []):
-                if j >= i:
-                    continue
-                pj = results[j][0].params
-                t = _side_param(pj[_on_side(surfaces[j], pj, side_j)], side_j)
-                forced.setdefault(side, []).append(total - t if reverse else t)
+            for j, side_j, reverse, total in partners.get((i, side), ()):
+                if on_sides[j] is not None:  # built before i
+                    t = on_sides[j][SIDES.index(side_j)]
+                    forced.setdefault(side, []).append(total - t if reverse else t)
         sides = {k: np.unique(np.concatenate(v)) for k, v in forced.items()}
-        results.append(build(s, sides or None))
+        results[i] = build(s, sides or None)
+        p = results[i][0].params
+        fixed = _side_table(s)[0]
+        on_sides[i] = [p[p[:, k // 2] == fixed[k], 1 - k // 2] for k in range(4)]
     return results
+
+
+def _density_proxy(surfaces: list[NurbsSurface]) -> np.ndarray:
+    """(n,) how densely each patch will be tessellated, roughly, for the build order of
+    :func:`_build_in_turn` (a heuristic: it moves which patch goes first, never a
+    bound): ``sqrt(D_uu D_vv) + D_uv`` with ``D_uu = p (p - 1) max |second u-difference
+    of the control points|`` (the second derivative bound of a non-rational Bezier
+    patch over its own span; the span lengths cancel in the cell count) and likewise
+    D_vv, ``D_uv = p q max |mixed difference|``. On patches32 its rank correlation
+    with the global method's predicted cells is 0.994, at a few microseconds a patch
+    (the prediction: about 20 ms)."""
+    out = np.empty(len(surfaces))
+    for i, s in enumerate(surfaces):
+        net = s.control_points
+        p, q = s.degree_u, s.degree_v
+        d_uu = p * (p - 1) * _largest_norm(np.diff(net, 2, axis=0))
+        d_vv = q * (q - 1) * _largest_norm(np.diff(net, 2, axis=1))
+        d_uv = p * q * _largest_norm(np.diff(np.diff(net, axis=0), axis=1))
+        out[i] = math.sqrt(d_uu * d_vv) + d_uv
+    return out
+
+
+def _largest_norm(d: np.ndarray) -> float:
+    """The largest Euclidean norm of the vectors ``d`` (..., 3) (0 if there are none)."""
+    return float(np.sqrt((d * d).sum(axis=-1)).max()) if d.size else 0.0
 
 
 @dataclass(frozen=True)
 class AdaptiveParts:
     """Per-patch row meshes behind an adaptive mesh (what :mod:`tessellator.incremental`
-    starts from): ``results[i] = (RowMesh, rows_along_u)`` for patch i."""
+    starts from): ``results[i] = (RowMesh, rows_along_u)`` for patch i, and its vertex
+    normals ``normals[i]`` (n_i, 3) before the weld (None: not kept)."""
 
     results: list
     eps: float
     two_sided: bool
     max_triangles: int
+    normals: list | None = None
 
 
 #: The tessellation methods: name -> builder ``(surfaces, eps, max_triangles) -> (Mesh, stats)``.
@@ -392,26 +458,44 @@ def shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tup
     return out
 
 
+def carry_shared_sides(old: list[NurbsSurface], new: list[NurbsSurface]) -> bool:
+    """Let :func:`shared_sides` of ``new`` answer with that of ``old`` (kept, or found
+    once) when every side of every patch has bitwise the same Bezier nets, intervals
+    and collapsed flag in both lists: :func:`_find_shared_sides` is a function of
+    those bytes alone. An update that moves inner control points keeps every side
+    (a patch whose Bezier nets are all unchanged keeps its sides), so it need not
+    match the sides again. Returns whether it carried them."""
+    if len(old) != len(new) or not new:
+        return False
+    for a, b in zip(old, new, strict=True):
+        for x, y in zip(_side_geometry(a), _side_geometry(b), strict=True):
+            if x[4] != y[4] or x[0].tobytes() != y[0].tobytes() or x[1].tobytes() != y[1].tobytes():
+                return False
+    found = shared_sides(old)
+    refs = [weakref.ref(s) for s in new]
+    new[0]._cache["shared_sides"] = (tuple(id(s) for s in new), refs, found)
+    return True
+
+
 def _find_shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tuple]]:
     """:func:`shared_sides` without its cache."""
     keys: dict[bytes, list[tuple[int, str]]] = {}
-    nets: dict[tuple[int, str], tuple[np.ndarray, np.ndarray]] = {}
+    sides = []
     for i, s in enumerate(surfaces):
         for side, (net, iv, _, _, collapsed) in zip(SIDES, _side_geometry(s), strict=True):
             if collapsed:
                 continue
-            nets[(i, side)] = (net, iv)
-            keys.setdefault(net.tobytes() + iv.tobytes(), []).append((i, side))
+            key = net.tobytes() + iv.tobytes()
+            sides.append((i, side, net, iv, key))
+            keys.setdefault(key, []).append((i, side))
     out: dict[tuple[int, str], list[tuple]] = {}
-    for (i, side), (net, iv) in nets.items():
+    for i, side, net, iv, key in sides:
         total = float(iv[0, 0] + iv[-1, 1])
-        mirrored = np.ascontiguousarray((total - iv)[::-1, ::-1])
-        rev = np.ascontiguousarray(net[::-1, ::-1])
-        same = keys.get(net.tobytes() + iv.tobytes(), [])
-        backwards = keys.get(rev.tobytes() + mirrored.tobytes(), [])
-        found = [(j, sj, False, total) for j, sj in same]
-        found += [(j, sj, True, total) for j, sj in backwards]
-        found = [f for f in found if f[0] != i]
+        # the side run backwards: its nets reversed, its intervals mirrored (tobytes of
+        # a reversed view is the bytes of its contiguous copy)
+        back = net[::-1, ::-1].tobytes() + (total - iv)[::-1, ::-1].tobytes()
+        found = [(j, sj, False, total) for j, sj in keys[key] if j != i]
+        found += [(j, sj, True, total) for j, sj in keys.get(back, ()) if j != i]
         if found:
             out[(i, side)] = found
     return out
@@ -492,9 +576,19 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
 
     Values within ``1e-12`` of the side's parameter span of a vertex it has are not
     forced again. Refits only add vertices, so the rounds end; ``rounds`` bounds them.
+
+    The bookkeeping is arrays over the nodes ``4 i + k`` (side k of patch i): the
+    values a side has are one flat array with node offsets (:func:`_boundary_values`),
+    the side groups and the closure are compiled (:func:`_frames_kernel`,
+    :func:`_closure_kernel`); the Python loops are over the patches a round refits.
     """
     n = len(surfaces)
-    scale = max(adaptive.breaks_and_scale(s)[2] for s in surfaces)
+    # the scale of breaks_and_scale where the builds kept it, else computed alone (an
+    # update's unchanged patches are new objects that were not built)
+    scale = max(
+        got[2] if (got := s._cache.get("breaks_and_scale")) is not None else s.scale()
+        for s in surfaces
+    )
     tol = WELD_TOLERANCE * scale
     partners = shared_sides(surfaces)
     pairs = [
@@ -504,56 +598,44 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     ]
     # covered[i, k, j, m]: j's vertices on its side m reach side k of i by the exact transfer
     covered = np.zeros((n, 4, n, 4), bool)
-    for i, k, j, m, _, _ in pairs:
+    if pairs:
+        i, k, j, m = np.array([p[:4] for p in pairs]).T
         covered[i, k, j, m] = True
-    fixed = np.array([[*s.domain_u, *s.domain_v] for s in surfaces])  # (n, 4) side values
+    tables = [_side_table(s) for s in surfaces]
+    fixed = np.array([t[0] for t in tables])  # (n, 4) side values
     # node 4 i + k: side k of patch i; its parameter range and closeness
     lo = fixed[:, [2, 2, 0, 0]].ravel()
     hi = fixed[:, [3, 3, 1, 1]].ravel()
     close = np.repeat(1e-12 * np.maximum(fixed[:, 1] - fixed[:, 0], fixed[:, 3] - fixed[:, 2]), 4)
-    geometry = [_side_geometry(s) for s in surfaces]
-    side_lo = np.array([[g[2] for g in row] for row in geometry]) - tol  # (patches, 4, 3)
-    side_hi = np.array([[g[3] for g in row] for row in geometry]) + tol
+    side_lo = np.array([t[1] for t in tables]) - tol  # (patches, 4, 3)
+    side_hi = np.array([t[2] for t in tables]) + tol
     # a collapsed side (a pole) is searched for nothing: every parameter gives its one
     # point, so another patch's pole vertex got an arbitrary parameter there, and in a
     # patch with rows along that side the refit made it a whole new line (patches32:
     # 2,004 triangles with those lines at eps 0.01, 1,976 without; 11,224 and 11,196
     # at 0.002); the patch has a vertex at the pole anyway, and welding merges the two
-    pole = np.array([[g[4] for g in row] for row in geometry], bool)  # (patches, 4)
+    pole = np.array([t[3] for t in tables])  # (patches, 4)
     side_lo[pole], side_hi[pole] = np.inf, -np.inf  # an empty box: no candidates
     pole_node = pole.ravel()  # node 4 i + k
     # the end points of every side (node 4 i + k: ends[4 i + k] (2, 3)), from the end
     # control points (a Bezier curve interpolates them)
-    ends = np.array(
-        [
-            [g[0][0, 0, :3] / g[0][0, 0, 3], g[0][-1, -1, :3] / g[0][-1, -1, 3]]
-            for row in geometry
-            for g in row
-        ]
-    )
+    ends = np.concatenate([t[4] for t in tables])
     # refits keep each patch's row direction: its lines (a u-line reaches both v-sides)
     lines = [(i, (0, 1) if results[i][1] else (2, 3)) for i in range(n)]
     frames = _side_frames(n, pairs, lines, close)
     forced: list[np.ndarray] = [np.empty(0)] * (4 * n)  # every value forced so far
-    have: list[np.ndarray] = [np.empty(0)] * (4 * n)  # the vertices' values
     # every boundary vertex looked up so far, as rows (x, y, z, patch)
     seen = _RowSet(np.empty((0, 4)))
-    fresh = list(range(n))  # patches whose boundary vertices are new
+    fresh = np.ones(n, bool)  # patches whose boundary vertices are new
+    sizes = np.zeros(n + 1, np.int64)
     for _ in range(rounds):
-        pts, owner, bits = [], [], []
-        for i in fresh:
-            rm = results[i][0]
-            p = rm.params
-            on = p[:, [0, 0, 1, 1]] == fixed[i]  # (vertices, 4): on which side
-            for k in range(4):
-                have[4 * i + k] = np.sort(p[on[:, k], 1 - k // 2])
-            on_any = on.any(axis=1)
-            # boundary vertices lie on the surface (two-sided meshes of several patches
-            # pin them there): the proven positions are the surface points
-            pts.append(rm.vertices[on_any])
-            owner.append(np.full(int(on_any.sum()), i))
-            bits.append(on[on_any])
-        pts, owner, bits = np.concatenate(pts), np.concatenate(owner), np.concatenate(bits)
+        np.cumsum([len(r[0].params) for r in results], out=sizes[1:])
+        params = np.concatenate([r[0].params for r in results])
+        values, start, where, owner, bits = _boundary_values(params, sizes, fixed, fresh)
+        have = _Nodes(values, start)
+        # boundary vertices lie on the surface (two-sided meshes of several patches
+        # pin them there): the proven positions are the surface points
+        pts = np.concatenate([r[0].vertices for r in results])[where]
         rows = np.column_stack([pts, owner.astype(float)])
         unseen = ~seen.contains(rows)
         pts, owner, bits, rows = pts[unseen], owner[unseen], bits[unseen], rows[unseen]
@@ -574,7 +656,18 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             close,
             ends,
         )
-        for x, t in _exact_closure(have, extra, frames, lo, hi, close).items():
+        if extra:
+            keys = np.array(list(extra), np.int64)
+            more = [extra[x] for x in keys]
+            node = np.repeat(np.arange(4 * n), np.diff(start))
+            node = np.concatenate([node, np.repeat(keys, [len(t) for t in more])])
+            order = np.argsort(node, kind="stable")
+            flat = np.concatenate([values, *more])[order]
+            start = np.zeros(4 * n + 1, np.int64)
+            np.cumsum(np.bincount(node, minlength=4 * n), out=start[1:])
+        else:
+            flat = values
+        for x, t in _exact_closure_flat(flat, start, frames, lo, hi, close).items():
             extra[x] = np.concatenate([extra[x], t]) if x in extra else t
         rebuild = set()
         for x, t in extra.items():
@@ -601,8 +694,69 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
         workers = threads if PARALLEL_REFITS else 1
         for i, r in zip(rebuild, parallel_map(refit, args, workers, pool), strict=True):
             results[i] = r
-        fresh = rebuild
+        fresh = np.zeros(n, bool)
+        fresh[rebuild] = True
     return results
+
+
+class _Nodes:
+    """Per-node value arrays kept flat: ``nodes[x]`` is ``values[start[x]:start[x + 1]]``."""
+
+    def __init__(self, values: np.ndarray, start: np.ndarray):
+        self.values, self.start = values, start
+
+    def __getitem__(self, x: int) -> np.ndarray:
+        return self.values[self.start[x] : self.start[x + 1]]
+
+    def __len__(self) -> int:
+        return len(self.start) - 1
+
+
+@nb.njit(cache=True, nogil=True)
+def _boundary_values(params, sizes, fixed, fresh):  # pragma: no cover - compiled
+    """The boundary vertices of patches whose parameter pairs are
+    ``params[sizes[i]:sizes[i + 1]]`` (the patches' params (n_i, 2) one after another):
+    a pair is on side k of patch i (:data:`SIDES` order) when its u (k < 2) or v equals
+    ``fixed[i, k]`` (the domain's ends, exactly). Returns the values along each side
+    (node 4 i + k: v on the u-sides, u on the v-sides), sorted, as one array with node
+    offsets (4 n + 1,), and for the vertices of the ``fresh`` patches on some side their
+    indices into ``params``, their patch and their sides (b, 4) bool."""
+    n = len(sizes) - 1
+    count = np.zeros(4 * n + 1, np.int64)
+    boundary = 0
+    for i in range(n):
+        for q in range(sizes[i], sizes[i + 1]):
+            on = False
+            for k in range(4):
+                if params[q, k // 2] == fixed[i, k]:
+                    count[4 * i + k + 1] += 1
+                    on = True
+            if on and fresh[i]:
+                boundary += 1
+    start = np.cumsum(count)
+    values = np.empty(start[-1])
+    slot = start[:-1].copy()
+    where = np.empty(boundary, np.int64)
+    owner = np.empty(boundary, np.int64)
+    bits = np.zeros((boundary, 4), np.bool_)
+    b = 0
+    for i in range(n):
+        for q in range(sizes[i], sizes[i + 1]):
+            on = False
+            for k in range(4):
+                if params[q, k // 2] == fixed[i, k]:
+                    x = 4 * i + k
+                    values[slot[x]] = params[q, 1 - k // 2]
+                    slot[x] += 1
+                    on = True
+                    if fresh[i]:
+                        bits[b, k] = True
+            if on and fresh[i]:
+                where[b], owner[b] = q, i
+                b += 1
+    for x in range(4 * n):
+        values[start[x] : start[x + 1]] = np.sort(values[start[x] : start[x + 1]])
+    return values, start, where, owner, bits
 
 
 def _new_values(have: np.ndarray, t: np.ndarray, close: float) -> np.ndarray | None:
@@ -638,43 +792,117 @@ class _SideFrames:
 
 def _side_frames(n: int, pairs: list, lines: list, close: np.ndarray) -> _SideFrames:
     """Group the sides that :func:`_exact_closure` closes: exact partners (``pairs``,
-    see :func:`_conform_boundaries`) and a patch's two line sides (``lines``)."""
-    adjacent: list[list[tuple]] = [[] for _ in range(4 * n)]
-    for i, k, j, m, reverse, total in pairs:
-        s, c = (-1.0, total) if reverse else (1.0, 0.0)
-        # t on x = s t on y + c, and back: t on y = s t on x + c (s = -1 or c = 0)
-        adjacent[4 * i + k].append((4 * j + m, s, c))
-        adjacent[4 * j + m].append((4 * i + k, s, c))
-    for i, (a, b) in lines:
-        adjacent[4 * i + a].append((4 * i + b, 1.0, 0.0))
-        adjacent[4 * i + b].append((4 * i + a, 1.0, 0.0))
-    root = np.full(4 * n, -1)
-    sign, offset = np.ones(4 * n), np.zeros(4 * n)
+    see :func:`_conform_boundaries`) and a patch's two line sides (``lines``).
+
+    The walk is compiled (:func:`_frames_kernel`); this wrapper turns the lists into its
+    directed edges, in the order the adjacency of each node lists them."""
+    src, dst, sign, offset = _frame_edges(n, pairs, lines)
+    root, gsign, goffset, gclose, edges = _frames_kernel(
+        4 * n, src, dst, sign, offset, np.ascontiguousarray(close, dtype=np.float64)
+    )
+    listed = [(int(x), int(y), float(s), float(c)) for x, y, s, c in zip(*edges, strict=True)]
+    return _SideFrames(root, gsign, goffset, gclose, listed)
+
+
+def _frame_edges(n: int, pairs: list, lines: list) -> tuple[np.ndarray, ...]:
+    """The directed edges ``(src, dst, sign, offset)`` of the side graph: each exact
+    pair both ways (t on src = sign t on dst + offset), then each patch's two line
+    sides both ways (the identity), in that order."""
+    p = len(pairs)
+    src = np.empty(2 * p + 2 * len(lines), np.int64)
+    dst = np.empty_like(src)
+    sign = np.ones(len(src))
+    offset = np.zeros(len(src))
+    if p:
+        i, k, j, m, reverse, total = (np.array(c) for c in zip(*pairs, strict=True))
+        x, y = 4 * i + k, 4 * j + m
+        s = np.where(reverse, -1.0, 1.0)
+        c = np.where(reverse, total.astype(np.float64), 0.0)
+        src[0 : 2 * p : 2], dst[0 : 2 * p : 2] = x, y
+        src[1 : 2 * p : 2], dst[1 : 2 * p : 2] = y, x
+        sign[0 : 2 * p : 2] = sign[1 : 2 * p : 2] = s
+        offset[0 : 2 * p : 2] = offset[1 : 2 * p : 2] = c
+    if lines:
+        i = np.array([q for q, _ in lines], np.int64)
+        a = np.array([ab[0] for _, ab in lines], np.int64)
+        b = np.array([ab[1] for _, ab in lines], np.int64)
+        src[2 * p :: 2], dst[2 * p :: 2] = 4 * i + a, 4 * i + b
+        src[2 * p + 1 :: 2], dst[2 * p + 1 :: 2] = 4 * i + b, 4 * i + a
+    return src, dst, sign, offset
+
+
+@nb.njit(cache=True, nogil=True)
+def _frames_kernel(nodes, src, dst, esign, eoffset, close):  # pragma: no cover - compiled
+    """The walk of :func:`_side_frames` over directed edges (``src[e]``, ``dst[e]``; t on
+    src = ``esign[e]`` t on dst + ``eoffset[e]``): from each node in turn that has edges
+    and no group, a depth-first walk (a stack; each node's edges in their order) gives
+    every node it reaches the map to the start node; a group whose maps disagree around
+    a cycle gets root -1 and lists its edges ``(x, y, s, c)`` (and its nodes start walks
+    of their own later, as the Python walk did). Returns root, sign, offset, close and
+    the edges as four arrays."""
+    count = np.zeros(nodes + 1, np.int64)
+    for e in range(len(src)):
+        count[src[e] + 1] += 1
+    first = np.cumsum(count)
+    slot = first[:-1].copy()
+    adj = np.empty(len(src), np.int64)
+    for e in range(len(src)):
+        adj[slot[src[e]]] = e
+        slot[src[e]] += 1
+    root = np.full(nodes, -1, np.int64)
+    sign = np.ones(nodes)
+    offset = np.zeros(nodes)
     group_close = close.copy()
-    edges = []
-    for start in range(4 * n):
-        if root[start] >= 0 or not adjacent[start]:
+    group = np.empty(nodes, np.int64)
+    stack = np.empty(nodes, np.int64)
+    ex = np.empty(0, np.int64)
+    ey = np.empty(0, np.int64)
+    es = np.empty(0)
+    ec = np.empty(0)
+    for start in range(nodes):
+        if root[start] >= 0 or first[start + 1] == first[start]:
             continue
-        group, stack, agree = [start], [start], True
+        size, depth, agree = 1, 1, True
+        group[0] = stack[0] = start
         root[start] = start
-        while stack:
-            x = stack.pop()
-            for y, s, c in adjacent[x]:
-                # t_root = sign_x t_x + offset_x, t_x = s t_y + c
+        while depth:
+            depth -= 1
+            x = stack[depth]
+            for a in range(first[x], first[x + 1]):
+                e = adj[a]
+                y, s, c = dst[e], esign[e], eoffset[e]
                 sy, oy = sign[x] * s, sign[x] * c + offset[x]
                 if root[y] < 0:
                     root[y], sign[y], offset[y] = start, sy, oy
-                    group.append(y)
-                    stack.append(y)
+                    group[size] = y
+                    size += 1
+                    stack[depth] = y
+                    depth += 1
                 elif sign[y] != sy or abs(offset[y] - oy) > close[y]:
                     agree = False
-        members = np.array(group)
         if agree:
-            group_close[members] = close[members].max()
+            top = close[group[0]]
+            for g in range(1, size):
+                top = max(top, close[group[g]])
+            for g in range(size):
+                group_close[group[g]] = top
         else:
-            root[members] = -1
-            edges += [(x, y, s, c) for x in group for y, s, c in adjacent[x]]
-    return _SideFrames(root, sign, offset, group_close, edges)
+            total = 0
+            for g in range(size):
+                root[group[g]] = -1
+                total += first[group[g] + 1] - first[group[g]]
+            at = len(ex)
+            ex = np.concatenate((ex, np.empty(total, np.int64)))
+            ey = np.concatenate((ey, np.empty(total, np.int64)))
+            es = np.concatenate((es, np.empty(total)))
+            ec = np.concatenate((ec, np.empty(total)))
+            for g in range(size):
+                x = group[g]
+                for a in range(first[x], first[x + 1]):
+                    e = adj[a]
+                    ex[at], ey[at], es[at], ec[at] = x, dst[e], esign[e], eoffset[e]
+                    at += 1
+    return root, sign, offset, group_close, (ex, ey, es, ec)
 
 
 def _exact_closure(
@@ -690,39 +918,29 @@ def _exact_closure(
     groups whose maps disagree by sweeps over their edges (at most
     :data:`CLOSURE_SWEEPS`). Returns ``{node: new values}``."""
     values = [np.concatenate([h, extra[x]]) if x in extra else h for x, h in enumerate(have)]
-    node = np.repeat(np.arange(len(values)), [len(v) for v in values])
-    flat = np.concatenate(values)
-    grouped = frames.root[node] >= 0
-    node, flat = node[grouped], flat[grouped]
-    out: dict[int, np.ndarray] = {}
-    if node.size:
-        group = frames.root[node]
-        mapped = frames.sign[node] * flat + frames.offset[node]
-        order = np.lexsort((mapped, group))
-        group, mapped = group[order], mapped[order]
-        first = np.ones(len(mapped), bool)
-        first[1:] = (group[1:] != group[:-1]) | (np.diff(mapped) > frames.close[group[1:]])
-        group, mapped = group[first], mapped[first]
-        # every member of a group gets all the group's values
-        members = np.nonzero(frames.root >= 0)[0]
-        start = np.searchsorted(group, frames.root[members], side="left")
-        count = np.searchsorted(group, frames.root[members], side="right") - start
-        to = np.repeat(members, count)
-        pick = np.repeat(start - np.cumsum(count) + count, count) + np.arange(count.sum())
-        t = np.clip(frames.sign[to] * (mapped[pick] - frames.offset[to]), lo[to], hi[to])
-        new = _not_near(node, flat, to, t, close)
-        to, t = to[new], t[new]
-        order = np.lexsort((t, to))
-        to, t = to[order], t[order]
-        if to.size:
-            cuts = np.nonzero(np.diff(to))[0] + 1
-            heads = to[np.concatenate([[0], cuts]).astype(int)]
-            for x, part in zip(heads, np.split(t, cuts), strict=True):
-                out[int(x)] = part
+    start = np.zeros(len(values) + 1, np.int64)
+    np.cumsum([len(v) for v in values], out=start[1:])
+    flat = np.concatenate(values) if values else np.empty(0)
+    return _exact_closure_flat(flat, start, frames, lo, hi, close)
+
+
+def _exact_closure_flat(
+    flat: np.ndarray, start: np.ndarray, frames: _SideFrames, lo, hi, close
+) -> dict[int, np.ndarray]:
+    """:func:`_exact_closure` of the values ``flat[start[x]:start[x + 1]]`` of each node
+    x (what it has, then what it gets anyway): the groups in one compiled pass
+    (:func:`_closure_kernel`), the disagreeing ones by sweeps."""
+    got, got_start = _closure_kernel(
+        flat, start, frames.root, frames.sign, frames.offset, frames.close, lo, hi, close
+    )
+    out: dict[int, np.ndarray] = {
+        int(x): got[got_start[x] : got_start[x + 1]]
+        for x in np.nonzero(got_start[1:] > got_start[:-1])[0]
+    }
     if frames.edges:
-        want = {x: values[x] for e in frames.edges for x in e[:2]}
+        want = {x: flat[start[x] : start[x + 1]] for e in frames.edges for x in e[:2]}
         want = {x: np.unique(v) for x, v in want.items()}
-        start = {x: len(v) for x, v in want.items()}
+        size = {x: len(v) for x, v in want.items()}
         for _ in range(CLOSURE_SWEEPS):
             grew = False
             for x, y, s, c in frames.edges:
@@ -734,32 +952,80 @@ def _exact_closure(
             if not grew:
                 break
         for x, v in want.items():
-            if len(v) > start[x]:
-                got = _new_values(np.sort(values[x]), v, close[x])
-                if got is not None:
-                    out[x] = got
+            if len(v) > size[x]:
+                new = _new_values(np.sort(flat[start[x] : start[x + 1]]), v, close[x])
+                if new is not None:
+                    out[x] = new
     return out
 
 
-def _not_near(
-    node: np.ndarray, values: np.ndarray, to: np.ndarray, t: np.ndarray, close: np.ndarray
-) -> np.ndarray:
-    """(len(t),) bool: candidate ``t`` of node ``to`` is farther than ``close[to]`` from
-    every value that node has (``values`` of ``node``)."""
-    both_node = np.concatenate([node, to])
-    both = np.concatenate([values, t])
-    cand = np.concatenate([np.zeros(len(values), bool), np.ones(len(t), bool)])
-    order = np.lexsort((both, both_node))
-    bn, bv, bc = both_node[order], both[order], cand[order]
-    idx = np.arange(len(bv))
-    prev = np.maximum.accumulate(np.where(bc, -1, idx))
-    nxt = np.minimum.accumulate(np.where(bc, len(bv), idx)[::-1])[::-1]
-    p, q = np.maximum(prev, 0), np.minimum(nxt, len(bv) - 1)
-    far_prev = (prev < 0) | (bn[p] != bn) | (bv - bv[p] > close[bn])
-    far_next = (nxt >= len(bv)) | (bn[q] != bn) | (bv[q] - bv > close[bn])
-    out = np.empty(len(bv), bool)
-    out[order] = bc & far_prev & far_next
-    return out[len(values) :]
+@nb.njit(cache=True, nogil=True)
+def _closure_kernel(flat, start, root, sign, offset, gclose, lo, hi, close):  # pragma: no cover
+    """The agreeing groups of :func:`_exact_closure`: every value of a group's members
+    on the root's parameter (``sign[x] t + offset[x]``), sorted (stable), those farther
+    than the group's closeness from the previous one kept; each member gets each kept
+    value mapped back (``sign[x] (t - offset[x])``), clipped to ``[lo[x], hi[x]]`` as
+    ``np.clip`` does, if it is farther than ``close[x]`` from every value it has.
+    Returns the new values (sorted per node) and their node offsets (nodes + 1,)."""
+    nodes = len(start) - 1
+    count = np.zeros(nodes + 1, np.int64)
+    for x in range(nodes):
+        if root[x] >= 0:
+            count[root[x] + 1] += start[x + 1] - start[x]
+    first = np.cumsum(count)
+    mapped = np.empty(first[-1])
+    slot = first[:-1].copy()
+    for x in range(nodes):
+        r = root[x]
+        if r >= 0:
+            for q in range(start[x], start[x + 1]):
+                mapped[slot[r]] = sign[x] * flat[q] + offset[x]
+                slot[r] += 1
+    kept = np.empty(len(mapped))
+    kept_first = np.zeros(nodes + 1, np.int64)
+    m = 0
+    for r in range(nodes):
+        kept_first[r] = m
+        seg = mapped[first[r] : first[r + 1]]
+        order = np.argsort(seg, kind="mergesort")
+        for z in range(len(seg)):
+            v = seg[order[z]]
+            if z == 0 or v - seg[order[z - 1]] > gclose[r]:
+                kept[m] = v
+                m += 1
+    kept_first[nodes] = m
+    total = 0
+    for x in range(nodes):
+        if root[x] >= 0:
+            total += kept_first[root[x] + 1] - kept_first[root[x]]
+    out = np.empty(total)
+    out_start = np.zeros(nodes + 1, np.int64)
+    w = 0
+    for x in range(nodes):
+        out_start[x] = w
+        r = root[x]
+        if r < 0:
+            continue
+        own = np.sort(flat[start[x] : start[x + 1]])
+        a = w
+        for z in range(kept_first[r], kept_first[r + 1]):
+            t = sign[x] * (kept[z] - offset[x])
+            if not (t > lo[x] or np.isnan(t)):  # np.clip: max(t, lo) then min(., hi)
+                t = lo[x]
+            if not (t < hi[x] or np.isnan(t)):
+                t = hi[x]
+            k = np.searchsorted(own, t, side="right")
+            if k > 0 and not (t - own[k - 1] > close[x]):
+                continue
+            if k < len(own) and not (own[k] - t > close[x]):
+                continue
+            out[w] = t
+            w += 1
+        if w - a > 1:
+            seg = out[a:w].copy()
+            out[a:w] = seg[np.argsort(seg, kind="mergesort")]
+    out_start[nodes] = w
+    return out[:w], out_start
 
 
 def _search_sides(
@@ -789,11 +1055,103 @@ def _search_sides(
     x_all, q_all = x_all[~corner], q_all[~corner]
     for x in np.unique(x_all):
         i, k = divmod(int(x), 4)
-        t = adaptive.boundary_side_params(surfaces[i], SIDES[k], pts[q_all[x_all == x]], tol)
+        query = pts[q_all[x_all == x]]
+        # the Newton search keeps only points within tol of the side: one farther than
+        # PIECE_REACH tol from every piece box is not (see _side_pieces), and a side
+        # none of whose points is near needs no search (nor its samples, nor KD-tree)
+        lo_x, hi_x = _side_pieces(surfaces[i])[k]
+        query = query[_near_boxes(query, lo_x, hi_x, PIECE_REACH * tol)]
+        if not len(query):
+            continue
+        t = adaptive.boundary_side_params(surfaces[i], SIDES[k], query, tol)
         if t.size:
             add = _new_values(have[x], np.clip(t, lo[x], hi[x]), close[x])
             if add is not None:
                 out[int(x)] = add
+    return out
+
+
+#: Pieces each Bezier segment of a side is cut into for the boxes that rule out points
+#: before the Newton search (:func:`_side_pieces`)
+SIDE_PIECES = 4
+#: A point farther than this many weld tolerances from every piece box of a side is
+#: not within one tolerance of the side: the boxes hold the exact curve, the evaluated
+#: curve and the computed boxes are within rounding (~1e-16 of the object's size) of it,
+#: and the tolerance is 1e-9 of that size
+PIECE_REACH = 2.0
+
+
+def _side_pieces(s: NurbsSurface) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per side (:data:`SIDES` order), boxes ``lo, hi`` (b, 3) whose union holds the side
+    curve: each Bezier segment cut into :data:`SIDE_PIECES` pieces by de Casteljau in
+    homogeneous coordinates, the box of each piece's control points (rational convex
+    hull property; a box of all of space where a weight is not positive). Tighter than
+    the side's one box of :func:`_side_geometry` (a quarter circle's box holds its
+    centre, a pole of the neighbouring patches: patches32). Kept on the surface."""
+    cached = s._cache.get("side_pieces")
+    if cached is None:
+        cached = [_piece_boxes(g[0], SIDE_PIECES) for g in _side_geometry(s)]
+        s._cache["side_pieces"] = cached
+    return cached
+
+
+@nb.njit(cache=True, nogil=True)
+def _piece_boxes(net, pieces):  # pragma: no cover - compiled
+    """Boxes lo, hi (segments * pieces, 3) of the control points of the pieces of the
+    homogeneous Bezier segments ``net`` (segments, degree + 1, 4), each segment cut at
+    equal parameter steps (de Casteljau on what is left of it)."""
+    segments, m = net.shape[0], net.shape[1]
+    lo = np.empty((segments * pieces, 3))
+    hi = np.empty((segments * pieces, 3))
+    left = np.empty((m, 4))
+    right = np.empty((m, 4))
+    b = np.empty((m, 4))
+    for g in range(segments):
+        rest = net[g].copy()
+        for p in range(pieces):
+            if p < pieces - 1:
+                f = 1.0 / (pieces - p)
+                b[:] = rest
+                left[0], right[m - 1] = b[0], b[m - 1]
+                for r in range(1, m):
+                    for j in range(m - r):
+                        b[j] = (1.0 - f) * b[j] + f * b[j + 1]
+                    left[r] = b[0]
+                    right[m - 1 - r] = b[m - 1 - r]
+            else:
+                left[:] = rest
+            box = g * pieces + p
+            lo[box], hi[box] = np.inf, -np.inf
+            bad = False
+            for r in range(m):
+                w = left[r, 3]
+                if w <= 0:
+                    bad = True
+                for d in range(3):
+                    lo[box, d] = min(lo[box, d], left[r, d] / w)
+                    hi[box, d] = max(hi[box, d], left[r, d] / w)
+            if bad:
+                lo[box], hi[box] = -np.inf, np.inf
+            rest[:] = right
+    return lo, hi
+
+
+@nb.njit(cache=True, nogil=True)
+def _near_boxes(points, lo, hi, reach):  # pragma: no cover - compiled
+    """(n,) bool: point (n, 3) within ``reach`` of box ``lo[b], hi[b]`` (b, 3), some b
+    (per coordinate: a point farther than reach from a box in any coordinate is
+    farther than reach from it)."""
+    out = np.zeros(len(points), np.bool_)
+    for q in range(len(points)):
+        for b in range(len(lo)):
+            inside = True
+            for d in range(3):
+                if points[q, d] < lo[b, d] - reach or points[q, d] > hi[b, d] + reach:
+                    inside = False
+                    break
+            if inside:
+                out[q] = True
+                break
     return out
 
 
@@ -850,7 +1208,7 @@ def _side_geometry(s: NurbsSurface) -> list[tuple]:
     surface object (they depend on it only)."""
     cached = s._cache.get("side_geometry")
     if cached is None:
-        lo, hi, collapsed = _side_boxes(adaptive.surface_patches(s).nets)
+        _, lo, hi, collapsed, _ = _side_table(s)
         cached = []
         for k, side in enumerate(SIDES):
             net, iv = _side_net(s, side)
@@ -861,11 +1219,26 @@ def _side_geometry(s: NurbsSurface) -> list[tuple]:
     return cached
 
 
+def _side_table(s: NurbsSurface) -> tuple:
+    """Per surface, what :func:`_conform_boundaries` needs of its four sides
+    (:data:`SIDES` order), kept on the surface object: the domain's ends (4,) (the side
+    values), the side boxes lo, hi (4, 3) and collapsed (4,) (:func:`_side_boxes`, as
+    in :func:`_side_geometry`), and each side's end points (4, 2, 3) (its first and
+    last control point)."""
+    cached = s._cache.get("side_table")
+    if cached is None:
+        lo, hi, collapsed, ends = _side_boxes(adaptive.surface_patches(s).nets)
+        domain = np.array([*s.domain_u, *s.domain_v], dtype=np.float64)
+        cached = s._cache["side_table"] = (domain, lo, hi, collapsed, ends)
+    return cached
+
+
 @nb.njit(cache=True, nogil=True)
 def _side_boxes(nets):  # pragma: no cover - compiled
     """Boxes (4, 3) lo, hi of the control points of the four boundary sides (SIDES
     order) of Bezier nets (s_u, s_v, p + 1, q + 1, 4), all of space where a weight is
-    not positive, and (4,) whether each side's control points all coincide."""
+    not positive, (4,) whether each side's control points all coincide, and (4, 2, 3)
+    each side's end points (its first and last control point, which it interpolates)."""
     su, sv, pu, pv = nets.shape[0], nets.shape[1], nets.shape[2], nets.shape[3]
     lo = np.full((4, 3), np.inf)
     hi = np.full((4, 3), -np.inf)
@@ -891,7 +1264,17 @@ def _side_boxes(nets):  # pragma: no cover - compiled
         if bad[k]:
             lo[k, :] = -np.inf
             hi[k, :] = np.inf
-    return lo, hi, collapsed
+    ends = np.empty((4, 2, 3))
+    last_u, last_v = (su - 1, pu - 1), (sv - 1, pv - 1)
+    for k in range(4):
+        for e in range(2):
+            # u0 / u1: v runs from the first to the last patch column; v0 / v1: u over rows
+            a, b = (0, 0) if k == 0 or (k >= 2 and e == 0) else last_u
+            c, d = (0, 0) if k == 2 or (k < 2 and e == 0) else last_v
+            w = nets[a, c, b, d]
+            for q in range(3):
+                ends[k, e, q] = w[q] / w[3]
+    return lo, hi, collapsed, ends
 
 
 def _side_box(s: NurbsSurface, side: str, tol: float) -> tuple[np.ndarray, np.ndarray]:

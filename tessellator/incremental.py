@@ -32,12 +32,12 @@ from tessellator import adaptive
 from tessellator.api import (
     AdaptiveParts,
     _adaptive_mesh,
+    carry_shared_sides,
     default_threads,
     finish,
     proof_threads,
     tessellate,
 )
-from tessellator.knots import bezier_patches
 from tessellator.mesh import Mesh
 from tessellator.surface import NurbsSurface, as_surfaces
 
@@ -100,7 +100,9 @@ def changed_patches(old: NurbsSurface, new: NurbsSurface) -> np.ndarray | None:
         or not np.array_equal(old.knots_v, new.knots_v)
     ):
         return None
-    a, b = bezier_patches(old).nets, bezier_patches(new).nets
+    # the Bezier nets kept on the surface objects: the previous surfaces have theirs from
+    # their tessellation, and the rebuild of the new ones needs theirs
+    a, b = adaptive.surface_patches(old).nets, adaptive.surface_patches(new).nets
     return ~np.all(a == b, axis=(2, 3, 4))
 
 
@@ -133,10 +135,13 @@ def after_control_points(
     start = time.perf_counter()
     pinned = len(new) > 1
     first: dict[int, Any] = {}
+    normals: dict[int, tuple[Any, np.ndarray]] = {}  # unchanged patches keep theirs
     touched = 0
     for i, (d, (rm, flip)) in enumerate(zip(diffs, parts.results, strict=True)):
         if not d.any():
             first[i] = lambda rm=rm, flip=flip: (rm, flip)
+            if parts.normals is not None:
+                normals[i] = (rm, parts.normals[i])
             continue
         touched += 1
 
@@ -153,7 +158,8 @@ def after_control_points(
         first[i] = refine
     if touched == 0:
         return previous_mesh
-    mesh, extra = _adaptive_mesh(new, eps, parts.max_triangles, two_sided, threads, first)
+    carry_shared_sides(old, new)  # the sides match as before unless some side moved
+    mesh, extra = _adaptive_mesh(new, eps, parts.max_triangles, two_sided, threads, first, normals)
     mesh = finish(mesh, extra, new, method, eps, time.perf_counter() - start)
     mesh.stats["update"] = "partial"
     mesh.stats["patches_rebuilt"] = touched
