@@ -65,13 +65,14 @@ from tessellator import two_sided
 from tessellator import two_sided as _two_sided  # where a parameter shadows the name
 from tessellator.basis import _basis_derivatives, _find_spans
 from tessellator.bezier_eval import (
+    _evaluate,
+    eval_args,
     patch_first_derivatives,
     patch_normals,
     patch_normals_many,
-    patch_points,
 )
 from tessellator.certify import fan_bounds, triangle_bounds
-from tessellator.estimate import triangle_estimates
+from tessellator.estimate import SAMPLE_BARY, _estimates
 from tessellator.evaluate import grid_derivatives
 from tessellator.knots import BezierPatches, bezier_patches, span_params
 from tessellator.surface import NurbsSurface
@@ -774,24 +775,59 @@ class _Context:
 
         Only u-lines next to a collapsed fine sample are evaluated (a row between two
         rows that are not single points is not one either in any surface we meet; if
-        it were, it would be zipped instead of fanned and its proofs would say so).
+        it were, it would be zipped instead of fanned and its proofs would say so);
+        :func:`_line_collapsed`.
         """
-        if not self.fine_collapsed.any():  # no pole anywhere (most patches): nothing to look up
-            return np.zeros(len(u_lines), bool)
-        k = np.clip(np.searchsorted(self.u_fine, u_lines), 0, len(self.u_fine) - 1)
-        exact = self.u_fine[k] == u_lines
-        out = np.where(exact, self.fine_collapsed[k], False)
-        near = ~exact & (self.fine_collapsed[k] | self.fine_collapsed[np.maximum(k - 1, 0)])
-        if np.any(near):
-            lines = u_lines[near]
-            n = self.v_fine.size
-            pts = patch_points(
-                self.patches,
-                np.column_stack([np.repeat(lines, n), np.tile(self.v_fine, len(lines))]),
+        grid = self.grid()
+        return _line_collapsed(
+            grid[0][6],
+            grid[0][7],
+            grid[1][2],
+            np.ascontiguousarray(u_lines, np.float64),
+            grid[2][0],
+            self.eval_args(),
+        )
+
+    def eval_args(self) -> tuple:
+        """:func:`tessellator.bezier_eval.eval_args` of the patches, kept."""
+        if getattr(self, "_eval_args", None) is None:
+            self._eval_args = eval_args(self.patches)
+        return self._eval_args
+
+    def grid(self) -> tuple:
+        """The fine grid as :func:`_place_kernel` takes it, kept (fill-independent):
+        ``((sqrt_e, sqrt_g, roots_uu, roots_vv, du_len, dv_len, u_fine, v_fine), (u_breaks,
+        v_breaks, fine_collapsed), (scale, GRADATION, closed_v, closed_u, MAX_STRETCH,
+        FORCED_SLACK))``, every array C-contiguous (a transposed context's views are
+        copied: the same values, and one compiled specialization for both directions);
+        ``roots_*`` are :func:`_metric_roots` of h_uu, h_vv."""
+        if getattr(self, "_grid", None) is None:
+
+            def c(a: np.ndarray) -> np.ndarray:
+                return np.ascontiguousarray(a, np.float64)
+
+            self._grid = (
+                (
+                    c(self.sqrt_e),
+                    c(self.sqrt_g),
+                    c(_metric_roots(self.h_uu)),
+                    c(_metric_roots(self.h_vv)),
+                    c(self.du_len),
+                    c(self.dv_len),
+                    c(self.u_fine),
+                    c(self.v_fine),
+                ),
+                (c(self.u_breaks), c(self.v_breaks), np.ascontiguousarray(self.fine_collapsed)),
+                (
+                    float(self.scale),
+                    GRADATION,
+                    bool(self.closed_v),
+                    bool(self.closed_u),
+                    MAX_STRETCH,
+                    FORCED_SLACK,
+                ),
             )
-            spread = np.ptp(pts.reshape(len(lines), n, 3), axis=1).max(axis=1)
-            out[near] = spread <= 1e-12 * self.scale
-        return out
+        return self._grid
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
@@ -984,6 +1020,217 @@ def _forced_row(u_fine, v_fine, sqrt_g, h_v, u, v_breaks, forced, slack):  # pra
     return _constrained_kernel(v_fine, dens, v_breaks, forced, slack)
 
 
+@nb.njit(cache=True, nogil=True)
+def _line_collapsed(u_fine, v_fine, fine_collapsed, u_lines, scale, ev):  # pragma: no cover
+    """:meth:`_Context.collapsed` in one call (``ev``: :meth:`_Context.eval_args`):
+    a u-line on a fine row takes its flag; one next to a collapsed fine sample is
+    evaluated at every fine v and is collapsed where its points' largest coordinate range
+    is <= 1e-12 scale (the numpy route's ``np.ptp``: max - min, exact)."""
+    out = np.zeros(u_lines.shape[0], np.bool_)
+    if not fine_collapsed.any():  # no pole anywhere (most patches): nothing to look up
+        return out
+    n, nv = u_fine.shape[0], v_fine.shape[0]
+    uv = np.empty((nv, 2))
+    uv[:, 1] = v_fine
+    for r in range(u_lines.shape[0]):
+        k = min(max(np.searchsorted(u_fine, u_lines[r]), 0), n - 1)
+        if u_fine[k] == u_lines[r]:
+            out[r] = fine_collapsed[k]
+        elif fine_collapsed[k] or fine_collapsed[max(k - 1, 0)]:
+            uv[:, 0] = u_lines[r]
+            pts = _evaluate(ev[0], ev[1], ev[2], ev[3], ev[4], uv, 0)[0]
+            spread = 0.0
+            for c in range(3):
+                spread = max(spread, pts[:, c].max() - pts[:, c].min())
+            out[r] = spread <= 1e-12 * scale
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _with_end_rows(v, offsets, first, last):  # pragma: no cover - compiled
+    """The flat rows ``(v, offsets)`` with the first and last row replaced."""
+    n_rows = offsets.shape[0] - 1
+    middle = v[offsets[1] : offsets[n_rows - 1]]
+    out = np.empty(first.shape[0] + middle.shape[0] + last.shape[0])
+    out[: first.shape[0]] = first
+    out[first.shape[0] : first.shape[0] + middle.shape[0]] = middle
+    out[first.shape[0] + middle.shape[0] :] = last
+    new = offsets - offsets[1] + first.shape[0]
+    new[0] = 0
+    new[n_rows] = out.shape[0]
+    return out, new
+
+
+@nb.njit(cache=True, nogil=True)
+def _place_kernel(grid, ev, radius, corr_u, corr_v, forced, turn, quantum):  # pragma: no cover
+    """One-sided :meth:`_RowBuilder.place` in one call: :func:`_graded_sizes`, the u-lines
+    (:func:`_constrained` with the v-sides' forced values), :func:`_line_collapsed`,
+    :func:`_place_rows`, congruent spans (``turn``: :func:`_periodic_kernel`), the u-sides'
+    forced rows (:func:`_forced_row`) and the closed seam (:meth:`_RowBuilder._sync_seam`),
+    in that order. Returns ``(u_lines, v, offsets, collapsed)``: row r is
+    ``v[offsets[r]:offsets[r + 1]]``.
+
+    grid : :meth:`_Context.grid`; ev : :meth:`_Context.eval_args`; forced : (the v-sides'
+    u-values, side u0's v-values, u1's; empty: none)."""
+    (sqrt_e, sqrt_g, roots_uu, roots_vv, du_len, dv_len, u_fine, v_fine) = grid[0]
+    (u_breaks, v_breaks, fine_collapsed) = grid[1]
+    (scale, rate, closed_v, closed_u, stretch, slack) = grid[2]
+    forced_u, forced_u0, forced_u1 = forced
+    density_u, h_v = _graded_sizes(
+        sqrt_e,
+        sqrt_g,
+        roots_uu,
+        roots_vv,
+        radius,
+        scale,
+        corr_u,
+        corr_v,
+        du_len,
+        dv_len,
+        rate,
+        closed_v,
+        stretch,
+    )
+    if forced_u.shape[0] == 0:
+        u_lines = _equidistribute(u_fine, density_u, u_breaks, 1.0)
+    else:
+        u_lines = _constrained_kernel(u_fine, density_u, u_breaks, forced_u, slack)
+    collapsed = _line_collapsed(u_fine, v_fine, fine_collapsed, u_lines, scale, ev)
+    v, offsets = _place_rows(u_fine, v_fine, sqrt_g, h_v, u_lines, collapsed, v_breaks)
+    if turn != 0:
+        v, offsets = _periodic_kernel(v, offsets, collapsed, v_breaks, quantum, False)
+    n_rows = offsets.shape[0] - 1
+    first = v[offsets[0] : offsets[1]]
+    last = v[offsets[n_rows - 1] : offsets[n_rows]]
+    changed = False
+    if forced_u0.shape[0] and not collapsed[0]:
+        first = _forced_row(u_fine, v_fine, sqrt_g, h_v, u_lines[0], v_breaks, forced_u0, slack)
+        changed = True
+    if forced_u1.shape[0] and not collapsed[n_rows - 1]:
+        last = _forced_row(
+            u_fine, v_fine, sqrt_g, h_v, u_lines[n_rows - 1], v_breaks, forced_u1, slack
+        )
+        changed = True
+    if closed_u and n_rows > 1:
+        # the same curve twice: both get the denser set (see _RowBuilder._sync_seam)
+        dense = first if first.shape[0] >= last.shape[0] else last
+        first, last = dense, dense
+        changed = True
+    if changed:
+        v, offsets = _with_end_rows(v, offsets, first.copy(), last.copy())
+    return u_lines, v, offsets, collapsed
+
+
+@nb.njit(cache=True, nogil=True)
+def _row_params(u_lines, v, offsets):  # pragma: no cover - compiled
+    """(n, 2) parameters of the flat rows' points: ``(u_lines[r], v)`` along row r."""
+    uv = np.empty((v.shape[0], 2))
+    for r in range(u_lines.shape[0]):
+        for i in range(offsets[r], offsets[r + 1]):
+            uv[i, 0] = u_lines[r]
+            uv[i, 1] = v[i]
+    return uv
+
+
+@nb.njit(cache=True, nogil=True)
+def _strip_patches(u_breaks, u_lines, strip):  # pragma: no cover - compiled
+    """(m,) the u-patch of each strip's pieces (the knot span its lower line starts)."""
+    out = np.empty(strip.shape[0], np.int64)
+    last = u_breaks.shape[0] - 2
+    for f in range(strip.shape[0]):
+        out[f] = min(np.searchsorted(u_breaks, u_lines[strip[f]], side="right") - 1, last)
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _zip_kernel(u_lines, v, offsets, collapsed, ev, u_breaks, v_breaks):  # pragma: no cover
+    """One-sided :meth:`_RowBuilder.zip_rows` of the flat rows in one call."""
+    uv = _row_params(u_lines, v, offsets)
+    xyz = _evaluate(ev[0], ev[1], ev[2], ev[3], ev[4], uv, 0)[0]
+    faces, interval, strip, fan = _zip_all(offsets, v, xyz, collapsed, v_breaks)
+    return uv, xyz, faces, _strip_patches(u_breaks, u_lines, strip), interval, strip, fan
+
+
+@nb.njit(cache=True, nogil=True)
+def _predicted_count(offsets):  # pragma: no cover - compiled
+    """:func:`predicted_triangles` of the flat rows with these offsets."""
+    n_rows = offsets.shape[0] - 1
+    if n_rows < 2:
+        return 0
+    first, last = offsets[1] - offsets[0], offsets[n_rows] - offsets[n_rows - 1]
+    return 2 * offsets[n_rows] - first - last - 2 * (n_rows - 1)
+
+
+@nb.njit(cache=True, nogil=True)
+def _quantile(x, q):  # pragma: no cover - compiled
+    """``np.quantile(x, q)`` (its default "linear" method, the same operations)."""
+    s = np.sort(x)
+    virtual = (s.shape[0] - 1) * q
+    below = int(math.floor(virtual))
+    gamma = virtual - below
+    a, b = s[below], s[min(below + 1, s.shape[0] - 1)]
+    if gamma >= 0.5:
+        return b - (b - a) * (1 - gamma)
+    return a + (b - a) * gamma
+
+
+@nb.njit(cache=True, nogil=True)
+def _estimate_loop(
+    grid, ev, radius, corr_u, corr_v, forced, eps, max_triangles, consts, bary
+):  # pragma: no cover - compiled
+    """:meth:`_RowBuilder._estimate_rounds` in one call (one-sided, no congruent spans),
+    from the first placement on: place (:func:`_place_kernel`), zip (:func:`_zip_kernel`),
+    predict (:func:`tessellator.estimate._estimates` times the ratio), calibrate once
+    (:func:`_quantile`), raise the corrections (:func:`_row_edges_kernel`,
+    :func:`_raise_corrections`; ``corr_u``, ``corr_v`` in place) and place again until the
+    loop stops, as the Python route (tests/test_adaptive_loop.py keeps it) does.
+
+    consts : (ESTIMATE_RATIO, CALIBRATION_QUANTILE, CALIBRATION_MARGIN, ESTIMATE_FRACTION,
+    ESTIMATE_ROUNDS, CORRECTION_MARGIN, SPREAD). Returns ``(over, rounds, radius, u_lines,
+    v, offsets, collapsed, zipped)``: ``over`` > 0 is the triangle count of a placement over
+    ``max_triangles`` (the loop stopped there), and ``zipped`` the last placement's
+    :func:`_zip_kernel` (what the proof round zips again; empty if ``over``).
+    """
+    ratio, quantile, calibration_margin, fraction, max_rounds, margin, spread = consts
+    u_breaks, v_breaks = grid[1][0], grid[1][1]
+    u_fine, v_fine = grid[0][6], grid[0][7]
+    rounds = 0
+    while True:
+        u_lines, v, offsets, collapsed = _place_kernel(
+            grid, ev, radius, corr_u, corr_v, forced, 0, 0.0
+        )
+        count = _predicted_count(offsets)
+        if count > max_triangles:  # checked before the zipper allocates anything
+            empty = offsets[:1]
+            none = _zip_kernel(u_lines[:0], v[:0], empty, collapsed[:0], ev, u_breaks, v_breaks)
+            return count, rounds, radius, u_lines, v, offsets, collapsed, none
+        zipped = _zip_kernel(u_lines, v, offsets, collapsed, ev, u_breaks, v_breaks)
+        uv, xyz, faces, pu, pv, strip, fan = zipped
+        pieces = faces.shape[0]
+        if fan.any():  # fan cells get no estimate
+            tri = ~fan
+            if not tri.any():
+                return 0, rounds, radius, u_lines, v, offsets, collapsed, zipped
+            pu, pv, faces, strip = pu[tri], pv[tri], faces[tri], strip[tri]
+        predicted = ratio * _estimates(ev[0], ev[1], ev[2], pu, pv, uv, xyz, faces, bary)
+        if rounds == 0:
+            rounds = 1
+            sag = _quantile(predicted / eps, quantile)
+            if sag > 1.0:  # else (finer than needed) keep the size field, as _calibrate
+                radius /= math.sqrt(sag) * calibration_margin
+                continue
+        bad = predicted > eps
+        if bad.sum() <= fraction * pieces or rounds > max_rounds:
+            return 0, rounds, radius, u_lines, v, offsets, collapsed, zipped
+        rounds += 1
+        faces, strip, predicted = faces[bad], strip[bad], predicted[bad]
+        along = _row_edges_kernel(u_lines, uv, xyz, faces, strip)[0]
+        factor = np.minimum(np.sqrt(predicted / eps), 1e3) * margin
+        _raise_corrections(
+            corr_u, corr_v, u_fine, v_fine, u_lines, uv, faces, strip, along, factor, spread
+        )
+
+
 class _RowBuilder:
     """Rows (u-lines with their v-points) of one surface; places, zips and proves them.
 
@@ -1034,14 +1281,17 @@ class _RowBuilder:
         # one-sided, nothing forced: congruent v-spans share proofs (see _congruent_keys)
         self.turn = 0 if two_sided or self.forced else quarter_turn(self.patches, self.v_breaks)
         self._congruent: tuple | None = None  # (keys, bounds, hashes) proven this build
-        self._roots: tuple | None = None  # _metric_roots of the context's h_uu, h_vv
         self._pending: tuple | None = None
-
-    def _metric_roots(self) -> tuple[np.ndarray, np.ndarray]:
-        """:func:`_metric_roots` of the context's h_uu, h_vv (the same every placement)."""
-        if self._roots is None:
-            self._roots = _metric_roots(self.ctx.h_uu), _metric_roots(self.ctx.h_vv)
-        return self._roots
+        # _place_kernel's forced values: (v-sides' u-values, side u0's v-values, u1's)
+        f = self.forced
+        self._forced_arrays = tuple(
+            np.ascontiguousarray(np.concatenate(parts) if parts else np.empty(0), np.float64)
+            for parts in (
+                [f[k] for k in ("v0", "v1") if k in f],
+                [f["u0"]] if "u0" in f else [],
+                [f["u1"]] if "u1" in f else [],
+            )
+        )
 
     def _sizes(self) -> tuple[np.ndarray, np.ndarray]:
         c = self.ctx
@@ -1049,7 +1299,7 @@ class _RowBuilder:
         h_u, h_v = _size_field(
             c.sqrt_e,
             c.sqrt_g,
-            *self._metric_roots(),
+            *c.grid()[0][2:4],
             self.radius,
             c.scale,
             self.corr_u,
@@ -1068,51 +1318,19 @@ class _RowBuilder:
         """u-lines, their rows of v-points and collapse flags from the current size field."""
         c = self.ctx
         if not self.two_sided:
-            # one-sided: the same placement as the route below in compiled passes
-            # (_sizes, _row_density and the row density of _forced_row fused: the same operations)
-            density_u, h_v = _graded_sizes(
-                c.sqrt_e,
-                c.sqrt_g,
-                *self._metric_roots(),
+            # one-sided: the same placement as the route below in one compiled call
+            # (tests/test_adaptive_fast.py keeps that route for one-sided builders)
+            u_lines, v, offsets, collapsed = _place_kernel(
+                c.grid(),
+                c.eval_args(),
                 self.radius,
-                c.scale,
                 self.corr_u,
                 self.corr_v,
-                c.du_len,
-                c.dv_len,
-                GRADATION,
-                c.closed_v,
-                MAX_STRETCH,
+                self._forced_arrays,
+                self.turn,
+                float(np.spacing(self.v_breaks[-1])),
             )
-            forced_u = [self.forced[k] for k in ("v0", "v1") if k in self.forced]
-            u_lines = _constrained(
-                c.u_fine,
-                density_u,
-                self.u_breaks,
-                np.concatenate(forced_u) if forced_u else np.empty(0),
-            )
-            collapsed = c.collapsed(u_lines)
-            v, offsets = _place_rows(
-                c.u_fine, c.v_fine, c.sqrt_g, h_v, u_lines, collapsed, self.v_breaks
-            )
-            ends = offsets.tolist()
-            rows = [v[a:b] for a, b in zip(ends[:-1], ends[1:], strict=True)]
-            if self.turn:
-                rows = _periodic_rows(rows, collapsed, self.v_breaks, union=False)
-            for side, index in (("u0", 0), ("u1", -1)):
-                if side in self.forced and not collapsed[index]:
-                    rows[index] = _forced_row(
-                        c.u_fine,
-                        c.v_fine,
-                        c.sqrt_g,
-                        h_v,
-                        u_lines[index],
-                        self.v_breaks,
-                        np.ascontiguousarray(self.forced[side], np.float64),
-                        FORCED_SLACK,
-                    )
-            self._sync_seam(rows)
-            return u_lines, rows, collapsed
+            return u_lines, _split_rows(v, offsets), collapsed
         h_u, h_v = self._sizes()
         density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)
         u_lines = _constrained(
@@ -1155,21 +1373,16 @@ class _RowBuilder:
             rows[0], rows[-1] = dense, dense.copy()
 
     def zip_rows(self, u_lines: np.ndarray, rows: list[np.ndarray], collapsed: np.ndarray):
-        sizes = np.fromiter(map(len, rows), np.int64, len(rows))
-        offsets = np.zeros(len(rows) + 1, np.int64)
-        np.cumsum(sizes, out=offsets[1:])
-        v = np.concatenate(rows)
-        uv = np.empty((len(v), 2))
-        uv[:, 0] = np.repeat(u_lines, sizes)
-        uv[:, 1] = v
-        xyz = patch_points(self.patches, uv)
-        if self.two_sided:
-            xyz = self._offset(uv, xyz, offsets, collapsed)
+        v, offsets = _join_rows(rows)
+        u_lines = np.ascontiguousarray(u_lines, np.float64)
+        collapsed = np.ascontiguousarray(collapsed, np.bool_)
+        ev = self.ctx.eval_args()
+        if not self.two_sided:  # one compiled call: the same operations as below
+            return _zip_kernel(u_lines, v, offsets, collapsed, ev, self.u_breaks, self.v_breaks)
+        uv = _row_params(u_lines, v, offsets)
+        xyz = self._offset(uv, _evaluate(*ev, uv, 0)[0], offsets, collapsed)
         faces, interval, strip, fan = _zip_all(offsets, v, xyz, collapsed, self.v_breaks)
-        u_patch = np.minimum(
-            np.searchsorted(self.u_breaks, u_lines[strip], side="right") - 1, len(self.u_breaks) - 2
-        )
-        return uv, xyz, faces, u_patch, interval, strip, fan
+        return uv, xyz, faces, _strip_patches(self.u_breaks, u_lines, strip), interval, strip, fan
 
     def _offset(self, uv, xyz, offsets, collapsed) -> np.ndarray:
         """Vertices moved by ``OFFSET eps sigma`` along the exact normal (:mod:`two_sided`)."""
@@ -1249,12 +1462,15 @@ class _RowBuilder:
             )
         return bounds
 
-    def _round(self, u_lines, rows, collapsed, max_triangles, cache):
-        """Zip the rows and prove every piece that is not in ``cache`` (keys, bounds)."""
+    def _round(self, u_lines, rows, collapsed, max_triangles, cache, zipped=None):
+        """Zip the rows (unless ``zipped`` is their :meth:`zip_rows` already) and prove
+        every piece that is not in ``cache`` (keys, bounds)."""
         count = predicted_triangles(rows)
         if count > max_triangles:  # checked before the zipper allocates anything
             raise OverBudget(count)
-        params, xyz, faces, pu, pv, strip, fan = self.zip_rows(u_lines, rows, collapsed)
+        if zipped is None:
+            zipped = self.zip_rows(u_lines, rows, collapsed)
+        params, xyz, faces, pu, pv, strip, fan = zipped
         keys, hashes = _piece_keys(params, xyz, faces, fan)
         bounds = np.empty(len(faces))
         known = np.zeros(len(faces), dtype=bool)
@@ -1311,15 +1527,15 @@ class _RowBuilder:
         global_until = GLOBAL_ROUNDS
         local_fraction = LOCAL_FRACTION
         local_count = 0
-        u_lines, rows, collapsed = self.place() if start is None else start
         calibrate = CALIBRATE and not local
+        zipped = None  # the first round's placement zipped already (by the estimate rounds)
         if calibrate and self._estimated():
-            rounds, (u_lines, rows, collapsed) = self._estimate_rounds(
-                u_lines, rows, collapsed, max_triangles
-            )
+            rounds, (u_lines, rows, collapsed), zipped = self._estimate_rounds(max_triangles)
             calibrate = False
             global_until = rounds + PROVEN_GLOBAL_ROUNDS
             local_fraction, local_count = PROVEN_LOCAL_FRACTION, PROVEN_LOCAL_COUNT
+        else:
+            u_lines, rows, collapsed = self.place() if start is None else start
         if calibrate:
             rescaled, sample = self._calibrate(u_lines, rows, collapsed, max_triangles)
             if rescaled:
@@ -1332,8 +1548,9 @@ class _RowBuilder:
                 cache = sample
         while True:
             params, xyz, faces, strip, bounds, cache = self._round(
-                u_lines, rows, collapsed, max_triangles, cache
+                u_lines, rows, collapsed, max_triangles, cache, zipped
             )
+            zipped = None
             bad = bounds > self.eps
             if not bad.any() or rounds >= MAX_ROUNDS:
                 return RowMesh(
@@ -1369,8 +1586,9 @@ class _RowBuilder:
         one-sided surfaces without congruent v-spans (those share most proofs anyway)."""
         return ESTIMATE_ROUNDS > 0 and not self.two_sided and not self.turn
 
-    def _estimate_rounds(self, u_lines, rows, collapsed, max_triangles: int):
-        """Calibration and global rounds steered by estimates; returns ``(rounds, placement)``.
+    def _estimate_rounds(self, max_triangles: int):
+        """Calibration and global rounds steered by estimates, from the first placement;
+        returns ``(rounds, placement, zipped)`` (``zipped``: :meth:`zip_rows` of it).
 
         Every round zips the whole placement and *predicts* each triangle's bound:
         :data:`ESTIMATE_RATIO` times its estimate
@@ -1381,45 +1599,36 @@ class _RowBuilder:
         (:meth:`_correct`, as the proof rounds do) and places all rows again, until at
         most :data:`ESTIMATE_FRACTION` is predicted to fail or after
         :data:`ESTIMATE_ROUNDS`. Fan cells (poles) get no estimate (the proof rounds
-        refine them).
+        refine them). All in one compiled call (:func:`_estimate_loop`; the Python
+        route it replaced is tests/test_adaptive_loop.py's reference); raises
+        :class:`OverBudget` when a placement exceeds ``max_triangles``.
 
         Nothing here is a bound: the caller proves the returned placement piece by
         piece (:meth:`_round`) and refines what fails as without estimates.
         """
-        rounds = 0
-        while True:
-            params, xyz, faces, pu, pv, strip, fan = self._zipped(
-                u_lines, rows, collapsed, max_triangles
-            )
-            pieces = len(faces)
-            if fan.any():  # fan cells get no estimate
-                tri = ~fan
-                if not tri.any():
-                    return rounds, (u_lines, rows, collapsed)
-                pu, pv, faces, strip = pu[tri], pv[tri], faces[tri], strip[tri]
-            predicted = ESTIMATE_RATIO * triangle_estimates(
-                self.patches, pu, pv, params, xyz, faces=faces
-            )
-            if rounds == 0:
-                rounds = 1
-                sag = float(np.quantile(predicted / self.eps, CALIBRATION_QUANTILE))
-                if sag > 1.0:  # else (finer than needed) keep the size field, as _calibrate
-                    self.radius /= math.sqrt(sag) * CALIBRATION_MARGIN
-                    u_lines, rows, collapsed = self.place()
-                    continue
-            bad = predicted > self.eps
-            if bad.sum() <= ESTIMATE_FRACTION * pieces or rounds > ESTIMATE_ROUNDS:
-                return rounds, (u_lines, rows, collapsed)
-            rounds += 1
-            along, _, _ = _row_edges(u_lines, params, xyz, faces[bad], strip[bad])
-            self._correct(u_lines, params, faces[bad], strip[bad], predicted[bad], along)
-            u_lines, rows, collapsed = self.place()
-
-    def _zipped(self, u_lines, rows, collapsed, max_triangles: int):
-        """:meth:`zip_rows` after the budget check (before the zipper allocates anything)."""
-        if predicted_triangles(rows) > max_triangles:
-            raise OverBudget(predicted_triangles(rows))
-        return self.zip_rows(u_lines, rows, collapsed)
+        over, rounds, self.radius, u_lines, v, offsets, collapsed, zipped = _estimate_loop(
+            self.ctx.grid(),
+            self.ctx.eval_args(),
+            self.radius,
+            self.corr_u,
+            self.corr_v,
+            self._forced_arrays,
+            float(self.eps),
+            int(min(max_triangles, 2**62)),
+            (
+                ESTIMATE_RATIO,
+                CALIBRATION_QUANTILE,
+                CALIBRATION_MARGIN,
+                ESTIMATE_FRACTION,
+                ESTIMATE_ROUNDS,
+                CORRECTION_MARGIN,
+                SPREAD,
+            ),
+            SAMPLE_BARY,
+        )
+        if over:
+            raise OverBudget(over)
+        return rounds, (u_lines, _split_rows(v, offsets), collapsed), zipped
 
     def _calibrate(self, u_lines, rows, collapsed, max_triangles: int) -> tuple[bool, tuple | None]:
         """Rescale the size field once by the first placement's error.
@@ -1861,6 +2070,20 @@ def predicted_triangles(rows: list[np.ndarray]) -> int:
         return 0
     # sum of (len(a) + len(b) - 2) over neighbouring rows a, b
     return 2 * sum(map(len, rows)) - len(rows[0]) - len(rows[-1]) - 2 * (len(rows) - 1)
+
+
+def _split_rows(v: np.ndarray, offsets: np.ndarray) -> list[np.ndarray]:
+    """Flat rows (``v`` and row offsets, as the compiled kernels keep them) as a list."""
+    ends = offsets.tolist()
+    return [v[a:b] for a, b in zip(ends[:-1], ends[1:], strict=True)]
+
+
+def _join_rows(rows: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """``(v, offsets)``: the rows concatenated and each row's offset (len(rows) + 1,)."""
+    sizes = np.fromiter(map(len, rows), np.int64, len(rows))
+    offsets = np.zeros(len(rows) + 1, np.int64)
+    np.cumsum(sizes, out=offsets[1:])
+    return np.ascontiguousarray(np.concatenate(rows), np.float64), offsets
 
 
 _SWAP = {"u0": "v0", "u1": "v1", "v0": "u0", "v1": "u1"}

@@ -114,7 +114,10 @@ def _evaluate(nets, u_int, v_int, u_breaks, v_breaks, params, order):  # pragma:
     return pts, du, dv
 
 
-def _args(patches: BezierPatches, params: np.ndarray):
+def eval_args(patches: BezierPatches) -> tuple:
+    """The patches' arrays as the compiled evaluator takes them: ``(nets, u_intervals,
+    v_intervals, u_breaks, v_breaks)`` (callers that evaluate the same patches many
+    times keep this tuple)."""
     u_breaks = np.concatenate([patches.u_intervals[:, 0], patches.u_intervals[-1:, 1]])
     v_breaks = np.concatenate([patches.v_intervals[:, 0], patches.v_intervals[-1:, 1]])
     return (
@@ -123,8 +126,11 @@ def _args(patches: BezierPatches, params: np.ndarray):
         np.ascontiguousarray(patches.v_intervals),
         u_breaks,
         v_breaks,
-        np.ascontiguousarray(params, np.float64).reshape(-1, 2),
     )
+
+
+def _args(patches: BezierPatches, params: np.ndarray):
+    return (*eval_args(patches), np.ascontiguousarray(params, np.float64).reshape(-1, 2))
 
 
 def patch_points(patches: BezierPatches, params: np.ndarray) -> np.ndarray:
