@@ -788,6 +788,12 @@ class _Context:
             self.eval_args(),
         )
 
+    def quarter_turn(self) -> int:
+        """:func:`quarter_turn` of the patches and v-breaks, kept."""
+        if getattr(self, "_quarter_turn", None) is None:
+            self._quarter_turn = quarter_turn(self.patches, self.v_breaks)
+        return self._quarter_turn
+
     def eval_args(self) -> tuple:
         """:func:`tessellator.bezier_eval.eval_args` of the patches, kept."""
         if getattr(self, "_eval_args", None) is None:
@@ -869,10 +875,13 @@ def _row_density(sqrt_e, h_u):  # pragma: no cover - compiled
     """(nu,) largest ``sqrt_e / max(h_u, 1e-300)`` of each fine row (the u-line density)."""
     nu, nv = h_u.shape
     out = np.empty(nu)
+    q = np.empty(nv)  # a row's quotients first (independent divisions), then their max
     for i in range(nu):
-        best = sqrt_e[i, 0] / max(h_u[i, 0], 1e-300)
+        for j in range(nv):
+            q[j] = sqrt_e[i, j] / max(h_u[i, j], 1e-300)
+        best = q[0]
         for j in range(1, nv):
-            best = max(best, sqrt_e[i, j] / max(h_u[i, j], 1e-300))
+            best = max(best, q[j])
         out[i] = best
     return out
 
@@ -950,15 +959,21 @@ def _grade_in_place(h, du_len, dv_len, rate, periodic_v):  # pragma: no cover - 
                 changed |= x != y
                 h[i, j] = x
         for i in range(nu):
+            # along v: the running value stays in a register (the value just written
+            # or kept: what h[i, j -/+ 1] holds), the same operations as reading it back
+            prev = h[i, 0]
             for j in range(1, nv):
-                x = h[i, j - 1] + rate * dv_len[i, j - 1]
-                if x < h[i, j]:
-                    h[i, j] = x
+                x = prev + rate * dv_len[i, j - 1]
+                prev = h[i, j]
+                if x < prev:
+                    h[i, j] = prev = x
                     changed = True
+            prev = h[i, nv - 1]
             for j in range(nv - 2, -1, -1):
-                x = h[i, j + 1] + rate * dv_len[i, j]
-                if x < h[i, j]:
-                    h[i, j] = x
+                x = prev + rate * dv_len[i, j]
+                prev = h[i, j]
+                if x < prev:
+                    h[i, j] = prev = x
                     changed = True
             if periodic_v:
                 m = min(h[i, 0], h[i, nv - 1])
@@ -1195,9 +1210,10 @@ def _estimate_loop(
     u_breaks, v_breaks = grid[1][0], grid[1][1]
     u_fine, v_fine = grid[0][6], grid[0][7]
     rounds = 0
+    no_turn = np.int64(0)  # (not a literal: place()'s specialization of _place_kernel)
     while True:
         u_lines, v, offsets, collapsed = _place_kernel(
-            grid, ev, radius, corr_u, corr_v, forced, 0, 0.0
+            grid, ev, radius, corr_u, corr_v, forced, no_turn, 0.0
         )
         count = _predicted_count(offsets)
         if count > max_triangles:  # checked before the zipper allocates anything
@@ -1279,7 +1295,7 @@ class _RowBuilder:
         self.corr_u = np.ones(ctx.h_uu.shape)
         self.corr_v = np.ones(ctx.h_vv.shape)
         # one-sided, nothing forced: congruent v-spans share proofs (see _congruent_keys)
-        self.turn = 0 if two_sided or self.forced else quarter_turn(self.patches, self.v_breaks)
+        self.turn = 0 if two_sided or self.forced else ctx.quarter_turn()
         self._congruent: tuple | None = None  # (keys, bounds, hashes) proven this build
         self._pending: tuple | None = None
         # _place_kernel's forced values: (v-sides' u-values, side u0's v-values, u1's)
