@@ -1053,7 +1053,8 @@ def _line_collapsed(u_fine, v_fine, fine_collapsed, u_lines, scale, ev):  # prag
             out[r] = fine_collapsed[k]
         elif fine_collapsed[k] or fine_collapsed[max(k - 1, 0)]:
             uv[:, 0] = u_lines[r]
-            pts = _evaluate(ev[0], ev[1], ev[2], ev[3], ev[4], uv, 0)[0]
+            # order np.int64(0), not the literal 0: patch_points' compiled specialization
+            pts = _evaluate(ev[0], ev[1], ev[2], ev[3], ev[4], uv, np.int64(0))[0]
             spread = 0.0
             for c in range(3):
                 spread = max(spread, pts[:, c].max() - pts[:, c].min())
@@ -1161,7 +1162,7 @@ def _strip_patches(u_breaks, u_lines, strip):  # pragma: no cover - compiled
 def _zip_kernel(u_lines, v, offsets, collapsed, ev, u_breaks, v_breaks):  # pragma: no cover
     """One-sided :meth:`_RowBuilder.zip_rows` of the flat rows in one call."""
     uv = _row_params(u_lines, v, offsets)
-    xyz = _evaluate(ev[0], ev[1], ev[2], ev[3], ev[4], uv, 0)[0]
+    xyz = _evaluate(ev[0], ev[1], ev[2], ev[3], ev[4], uv, np.int64(0))[0]  # (not a literal)
     faces, interval, strip, fan = _zip_all(offsets, v, xyz, collapsed, v_breaks)
     return uv, xyz, faces, _strip_patches(u_breaks, u_lines, strip), interval, strip, fan
 
