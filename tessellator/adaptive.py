@@ -931,56 +931,83 @@ def _place_rows(u_fine, v_fine, sqrt_g, h_v, u_lines, collapsed, v_breaks):  # p
 
 
 @nb.njit(cache=True, nogil=True)
-def _grade(h, du_len, dv_len, rate, periodic_v):  # pragma: no cover - compiled
-    """Limit size growth: ``h(x) <= h(y) + rate * |x - y|`` between grid neighbours (3-D)."""
-    h = h.copy()
-    _grade_in_place(h, du_len, dv_len, rate, periodic_v)
-    return h
+def _grade(h_u, h_v, du_len, dv_len, rate, periodic_v):  # pragma: no cover - compiled
+    """Limit size growth: ``h(x) <= h(y) + rate * |x - y|`` between grid neighbours (3-D),
+    for both size fields (copies; :func:`_grade_in_place`)."""
+    h_u, h_v = h_u.copy(), h_v.copy()
+    _grade_in_place(h_u, h_v, du_len, dv_len, rate, periodic_v)
+    return h_u, h_v
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _grade_in_place(h, du_len, dv_len, rate, periodic_v):  # pragma: no cover - compiled
-    """:func:`_grade` on ``h`` itself: two sweeps in both directions, the second skipped
-    when the first changed nothing (it would repeat the same operations on the same
-    values: the same bits)."""
-    nu, nv = h.shape
+def _grade_in_place(a, b, du_len, dv_len, rate, periodic_v):  # pragma: no cover - compiled
+    """:func:`_grade` on the fields ``a`` and ``b`` themselves: two sweeps in both
+    directions, the second skipped when the first changed neither field (it would repeat
+    the same operations on the same values: the same bits). Both fields are swept in one
+    loop (each its own operations in its own order: as if graded one after the other,
+    a field the first sweep left unchanged stays so in the second), so that their
+    dependency chains along v overlap in the pipeline."""
+    nu, nv = a.shape
     for _ in range(2):
         changed = False
         for i in range(1, nu):
             for j in range(nv):
-                y = h[i, j]
-                x = min(y, h[i - 1, j] + rate * du_len[i - 1, j])
+                step = rate * du_len[i - 1, j]
+                y = a[i, j]
+                x = min(y, a[i - 1, j] + step)
                 changed |= x != y
-                h[i, j] = x
+                a[i, j] = x
+                y = b[i, j]
+                x = min(y, b[i - 1, j] + step)
+                changed |= x != y
+                b[i, j] = x
         for i in range(nu - 2, -1, -1):
             for j in range(nv):
-                y = h[i, j]
-                x = min(y, h[i + 1, j] + rate * du_len[i, j])
+                step = rate * du_len[i, j]
+                y = a[i, j]
+                x = min(y, a[i + 1, j] + step)
                 changed |= x != y
-                h[i, j] = x
+                a[i, j] = x
+                y = b[i, j]
+                x = min(y, b[i + 1, j] + step)
+                changed |= x != y
+                b[i, j] = x
         for i in range(nu):
-            # along v: the running value stays in a register (the value just written
-            # or kept: what h[i, j -/+ 1] holds), the same operations as reading it back
-            prev = h[i, 0]
+            # along v: the running values stay in registers (the value just written or
+            # kept: what [i, j -/+ 1] holds), the same operations as reading them back
+            pa, pb = a[i, 0], b[i, 0]
             for j in range(1, nv):
-                x = prev + rate * dv_len[i, j - 1]
-                prev = h[i, j]
-                if x < prev:
-                    h[i, j] = prev = x
+                step = rate * dv_len[i, j - 1]
+                x = pa + step
+                pa = a[i, j]
+                if x < pa:
+                    a[i, j] = pa = x
                     changed = True
-            prev = h[i, nv - 1]
+                x = pb + step
+                pb = b[i, j]
+                if x < pb:
+                    b[i, j] = pb = x
+                    changed = True
+            pa, pb = a[i, nv - 1], b[i, nv - 1]
             for j in range(nv - 2, -1, -1):
-                x = prev + rate * dv_len[i, j]
-                prev = h[i, j]
-                if x < prev:
-                    h[i, j] = prev = x
+                step = rate * dv_len[i, j]
+                x = pa + step
+                pa = a[i, j]
+                if x < pa:
+                    a[i, j] = pa = x
+                    changed = True
+                x = pb + step
+                pb = b[i, j]
+                if x < pb:
+                    b[i, j] = pb = x
                     changed = True
             if periodic_v:
-                m = min(h[i, 0], h[i, nv - 1])
-                if m != h[i, 0] or m != h[i, nv - 1]:
-                    changed = True
-                h[i, 0] = m
-                h[i, nv - 1] = m
+                for h in (a, b):
+                    m = min(h[i, 0], h[i, nv - 1])
+                    if m != h[i, 0] or m != h[i, nv - 1]:
+                        changed = True
+                    h[i, 0] = m
+                    h[i, nv - 1] = m
         if not changed:
             break
 
@@ -1010,8 +1037,7 @@ def _graded_sizes(
     h_u, h_v = _size_field(
         sqrt_e, sqrt_g, root_uu, root_vv, radius, big, corr_u, corr_v, _NO_SIGMA, 0.0, stretch
     )
-    _grade_in_place(h_u, du_len, dv_len, rate, periodic)
-    _grade_in_place(h_v, du_len, dv_len, rate, periodic)
+    _grade_in_place(h_u, h_v, du_len, dv_len, rate, periodic)
     return _row_density(sqrt_e, h_u), h_v
 
 
@@ -1327,8 +1353,7 @@ class _RowBuilder:
         )
         if self.two_sided:  # two-sided only: one-sided sizes unchanged
             h_u, h_v = two_sided.limit_by_geodesic_curvature(h_u, h_v, c, self.eps, self.geodesic)
-        h_u = _grade(h_u, c.du_len, c.dv_len, GRADATION, c.closed_v)
-        h_v = _grade(h_v, c.du_len, c.dv_len, GRADATION, c.closed_v)
+        h_u, h_v = _grade(h_u, h_v, c.du_len, c.dv_len, GRADATION, c.closed_v)
         return h_u, h_v
 
     def place(self) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:

@@ -38,19 +38,27 @@ def _builder(name: str, eps: float, transposed: bool = False) -> adaptive._RowBu
 
 @pytest.mark.parametrize("periodic", [False, True])
 def test_grade_matches_two_full_sweeps(periodic):
+    """Both fields graded in one loop, each as if graded alone (two full sweeps)."""
     rng = np.random.default_rng(3)
     h = rng.uniform(0.01, 1.0, (9, 7))
     h[4, 3] = 1e-4  # one small size: its influence needs both sweeps
+    g = rng.uniform(0.01, 1.0, (9, 7))
     du, dv = rng.uniform(0.01, 0.1, (8, 7)), rng.uniform(0.01, 0.1, (9, 6))
-    out = adaptive._grade(h, du, dv, 0.4, periodic)
+    out, out_g = adaptive._grade(h, g, du, dv, 0.4, periodic)
     assert np.array_equal(out, _grade_reference(h, du, dv, 0.4, periodic))
+    assert np.array_equal(out_g, _grade_reference(g, du, dv, 0.4, periodic))
     # two sweeps need not reach the fixed point; once there, the early exit's case
     for _ in range(50):
         again = _grade_reference(out, du, dv, 0.4, periodic)
         if np.array_equal(again, out):
             break
         out = again
-    assert np.array_equal(adaptive._grade(out, du, dv, 0.4, periodic), out)
+    fixed = adaptive._grade(out, out.copy(), du, dv, 0.4, periodic)
+    assert np.array_equal(fixed[0], out) and np.array_equal(fixed[1], out)
+    # one field at its fixed point, the other not: each as if graded alone
+    first, second = adaptive._grade(out, h, du, dv, 0.4, periodic)
+    assert np.array_equal(first, out)
+    assert np.array_equal(second, _grade_reference(h, du, dv, 0.4, periodic))
     assert not np.array_equal(out, h)
 
 
