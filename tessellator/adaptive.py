@@ -806,7 +806,8 @@ class _Context:
         v_breaks, fine_collapsed), (scale, GRADATION, closed_v, closed_u, MAX_STRETCH,
         FORCED_SLACK))``, every array C-contiguous (a transposed context's views are
         copied: the same values, and one compiled specialization for both directions);
-        ``roots_*`` are :func:`_metric_roots` of h_uu, h_vv."""
+        ``roots_*`` are :func:`_metric_roots` of h_uu, h_vv. The module constants are
+        read when the grid is first made (they are fixed for a run)."""
         if getattr(self, "_grid", None) is None:
 
             def c(a: np.ndarray) -> np.ndarray:
