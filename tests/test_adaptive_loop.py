@@ -132,6 +132,20 @@ def test_compiled_estimate_rounds_are_the_python_route(name, eps, transposed, fo
     assert fast_b.corr_v.max() > 1 or fast_b.corr_u.max() > 1 or fast[0] == 1
 
 
+@pytest.mark.parametrize("name", ["bicubic", "rational53"])
+def test_compiled_calibration_rescales_like_the_python_route(name):
+    """A size field three times too coarse: the first prediction's median sag exceeds 1
+    and the calibration rescales it (on the free-form shapes' own fields it never does:
+    their median predicted sag is below 1 at every eps 0.05 ... 0.001)."""
+    fast_b, slow_b = _pair(FREEFORM_SHAPES[name](), 0.01, False, False)
+    start = fast_b.radius
+    for b in (fast_b, slow_b):
+        b.radius *= 3.0
+    fast = fast_b._estimate_rounds(10**6)
+    assert fast_b.radius < 3.0 * start  # rescaled
+    _assert_same(fast_b, slow_b, fast, _estimate_rounds_reference(slow_b, 10**6))
+
+
 def test_compiled_estimate_rounds_with_poles_skip_fans():
     """The sphere (its congruent spans switched off, so it is estimated): pole fans."""
     fast_b, slow_b = _pair(STUDY_SHAPES["sphere"](), 0.01, False, False, no_turn=True)
