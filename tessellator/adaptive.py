@@ -1042,9 +1042,17 @@ def _graded_sizes(
     return _row_density(sqrt_e, h_u), h_v
 
 
-def _metric_roots(h: np.ndarray) -> np.ndarray:
-    """``sqrt(h)`` where ``h > 0``, else 0 (:func:`_graded_sizes`' input)."""
-    return np.where(h > 0, np.sqrt(np.maximum(h, 0.0)), 0.0)
+@nb.njit(cache=True, nogil=True)
+def _metric_roots(h):  # pragma: no cover - compiled
+    """(nu, nv) C-contiguous ``sqrt(h)`` where ``h > 0``, else 0 (:func:`_graded_sizes`'
+    input; correctly rounded square roots: numpy's ``np.sqrt`` bits)."""
+    nu, nv = h.shape
+    out = np.empty((nu, nv))
+    for i in range(nu):
+        for j in range(nv):
+            x = h[i, j]
+            out[i, j] = math.sqrt(x) if x > 0 else 0.0
+    return out
 
 
 @nb.njit(cache=True, nogil=True)
