@@ -1112,9 +1112,11 @@ def _with_end_rows(v, offsets, first, last):  # pragma: no cover - compiled
     return out, new
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _place_kernel(grid, ev, radius, corr_u, corr_v, forced, turn, quantum):  # pragma: no cover
-    """One-sided :meth:`_RowBuilder.place` in one call: :func:`_graded_sizes`, the u-lines
+    """One-sided placement (:meth:`_RowBuilder.place`; inlined into :func:`_estimate_loop`,
+    which places only, or then estimates: one compiled function, not two that each link the
+    placement's kernels): :func:`_graded_sizes`, the u-lines
     (:func:`_constrained` with the v-sides' forced values), :func:`_line_collapsed`,
     :func:`_place_rows`, congruent spans (``turn``: :func:`_periodic_kernel`), the u-sides'
     forced rows (:func:`_forced_row`) and the closed seam (:meth:`_RowBuilder._sync_seam`),
@@ -1227,7 +1229,7 @@ def _quantile(x, q):  # pragma: no cover - compiled
 
 @nb.njit(cache=True, nogil=True)
 def _estimate_loop(
-    grid, ev, radius, corr_u, corr_v, forced, eps, max_triangles, consts, bary
+    grid, ev, radius, corr_u, corr_v, forced, eps, max_triangles, consts, bary, turn, quantum
 ):  # pragma: no cover - compiled
     """:meth:`_RowBuilder._estimate_rounds` in one call (one-sided, no congruent spans),
     from the first placement on: place (:func:`_place_kernel`), zip (:func:`_zip_kernel`),
@@ -1237,25 +1239,27 @@ def _estimate_loop(
     loop stops, as the Python route (tests/test_adaptive_loop.py keeps it) does.
 
     consts : (ESTIMATE_RATIO, CALIBRATION_QUANTILE, CALIBRATION_MARGIN, ESTIMATE_FRACTION,
-    ESTIMATE_ROUNDS, CORRECTION_MARGIN, SPREAD). Returns ``(over, rounds, radius, u_lines,
+    ESTIMATE_ROUNDS (< 0: the first placement only, :meth:`_RowBuilder.place`), CORRECTION_MARGIN,
+    SPREAD); turn, quantum: :func:`_place_kernel`'s. Returns ``(over, rounds, radius, u_lines,
     v, offsets, collapsed, zipped)``: ``over`` > 0 is the triangle count of a placement over
     ``max_triangles`` (the loop stopped there), and ``zipped`` the last placement's
-    :func:`_zip_kernel` (what the proof round zips again; empty if ``over``).
+    :func:`_zip_kernel` (what the proof round zips again; empty if ``over`` or placing
+    only).
     """
     ratio, quantile, calibration_margin, fraction, max_rounds, margin, spread = consts
     u_breaks, v_breaks = grid[1][0], grid[1][1]
     u_fine, v_fine = grid[0][6], grid[0][7]
     rounds = 0
-    no_turn = np.int64(0)  # (not a literal: place()'s specialization of _place_kernel)
     while True:
         u_lines, v, offsets, collapsed = _place_kernel(
-            grid, ev, radius, corr_u, corr_v, forced, no_turn, 0.0
+            grid, ev, radius, corr_u, corr_v, forced, turn, quantum
         )
         count = _predicted_count(offsets)
-        if count > max_triangles:  # checked before the zipper allocates anything
+        if count > max_triangles or max_rounds < 0:  # (checked before the zipper allocates)
             empty = offsets[:1]
             none = _zip_kernel(u_lines[:0], v[:0], empty, collapsed[:0], ev, u_breaks, v_breaks)
-            return count, rounds, radius, u_lines, v, offsets, collapsed, none
+            over = count if count > max_triangles else 0
+            return over, rounds, radius, u_lines, v, offsets, collapsed, none
         zipped = _zip_kernel(u_lines, v, offsets, collapsed, ev, u_breaks, v_breaks)
         uv, xyz, faces, pu, pv, strip, fan = zipped
         pieces = faces.shape[0]
@@ -1371,16 +1375,9 @@ class _RowBuilder:
         if not self.two_sided:
             # one-sided: the same placement as the route below in one compiled call
             # (tests/test_adaptive_fast.py keeps that route for one-sided builders)
-            u_lines, v, offsets, collapsed = _place_kernel(
-                c.grid(),
-                c.eval_args(),
-                self.radius,
-                self.corr_u,
-                self.corr_v,
-                self._forced_arrays,
-                self.turn,
-                float(np.spacing(self.v_breaks[-1])),
-            )
+            u_lines, v, offsets, collapsed = self._loop(
+                2**62, float(np.spacing(self.v_breaks[-1])), place_only=True
+            )[3:7]
             return u_lines, _split_rows(v, offsets), collapsed
         h_u, h_v = self._sizes()
         density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)
@@ -1657,7 +1654,17 @@ class _RowBuilder:
         Nothing here is a bound: the caller proves the returned placement piece by
         piece (:meth:`_round`) and refines what fails as without estimates.
         """
-        over, rounds, self.radius, u_lines, v, offsets, collapsed, zipped = _estimate_loop(
+        over, rounds, self.radius, u_lines, v, offsets, collapsed, zipped = self._loop(
+            max_triangles, 0.0
+        )
+        if over:
+            raise OverBudget(over)
+        return rounds, (u_lines, _split_rows(v, offsets), collapsed), zipped
+
+    def _loop(self, max_triangles: int, quantum: float, place_only: bool = False) -> tuple:
+        """:func:`_estimate_loop` on this builder's state (``place_only``: its first
+        placement alone, congruent spans included; the estimate rounds have none)."""
+        return _estimate_loop(
             self.ctx.grid(),
             self.ctx.eval_args(),
             self.radius,
@@ -1671,15 +1678,14 @@ class _RowBuilder:
                 CALIBRATION_QUANTILE,
                 CALIBRATION_MARGIN,
                 ESTIMATE_FRACTION,
-                ESTIMATE_ROUNDS,
+                -1 if place_only else ESTIMATE_ROUNDS,
                 CORRECTION_MARGIN,
                 SPREAD,
             ),
             SAMPLE_BARY,
+            int(self.turn) if place_only else 0,
+            quantum,
         )
-        if over:
-            raise OverBudget(over)
-        return rounds, (u_lines, _split_rows(v, offsets), collapsed), zipped
 
     def _calibrate(self, u_lines, rows, collapsed, max_triangles: int) -> tuple[bool, tuple | None]:
         """Rescale the size field once by the first placement's error.

@@ -141,7 +141,7 @@ def test_two_sided_and_congruent_builds_never_estimate(monkeypatch):
     def fail(*args, **kw):
         raise AssertionError("estimated")
 
-    monkeypatch.setattr(adaptive, "_estimate_loop", fail)  # the estimate rounds' one call
+    monkeypatch.setattr(adaptive._RowBuilder, "_estimate_rounds", fail)
     ctx = adaptive.surface_context(FREEFORM_SHAPES["rational53"]())
     two = adaptive._RowBuilder(ctx, 0.01, 1.1, two_sided=True)
     assert not two._estimated()
