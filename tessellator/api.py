@@ -43,13 +43,13 @@ STAGED_REFIT = True
 #: neighbours built before it have on their shared sides (``_build_in_turn``); False:
 #: independent builds (in parallel), then conformity refits
 SEQUENTIAL_FORCED = True
-#: True: those builds go from the patch expected densest to the sparsest
-#: (``_density_proxy``); False: in the order of the surfaces. The order moves the meshes
-#: a lot: patches32 one-sided has 1,774 triangles at eps 0.01 dense first (2,022 in
-#: order) with 13 refits (13), 8,828 at 0.002 (11,242) with 12 (32), all certified and
-#: closed, but two-sided 1,594 at 0.01 (1,190 in order) and 5,930 at 0.002 (5,842): off
-#: until an order is found that is no worse on both (random orders: 1,942-2,380 at 0.01)
-DENSE_FIRST = False
+#: True: one-sided builds go from the patch expected densest to the sparsest
+#: (``_density_proxy``); two-sided ones (and all with False) in the order of the surfaces.
+#: The order moves the meshes a lot: patches32 one-sided has 1,774 triangles at eps 0.01
+#: dense first (2,022 in order) with 13 refits (13), 8,828 at 0.002 (11,242) with 12
+#: (32), all certified and closed (random orders: 1,942-2,380 at 0.01); two-sided it has
+#: 1,594 at 0.01 (1,190 in order) and 5,930 at 0.002 (5,842), hence one-sided only
+DENSE_FIRST = True
 #: The conformity refits of one round run on the ``threads`` of :func:`tessellate`; False:
 #: in turn. A refit is a row build, mostly Python holding the GIL: on 2 cores, patches32
 #: at eps 0.01 took 112.6 ms in turn against 116.1 ms on 2 threads (medians of 15,
@@ -269,7 +269,7 @@ def _adaptive_mesh(
 
     with thread_pool(threads, len(surfaces)) as pool:
         if SEQUENTIAL_FORCED and len(surfaces) > 1 and not first:
-            results = _build_in_turn(surfaces, build)
+            results = _build_in_turn(surfaces, build, DENSE_FIRST and not two_sided)
         else:
             results = parallel_map(start, [(i,) for i in range(len(surfaces))], threads, pool)
         if len(surfaces) > 1:
@@ -327,7 +327,7 @@ def _patch_normals(
     return out
 
 
-def _build_in_turn(surfaces: list[NurbsSurface], build) -> list:
+def _build_in_turn(surfaces: list[NurbsSurface], build, dense_first: bool = False) -> list:
     """Every patch built from scratch in turn (``build(surface, forced)``), each with
     the boundary vertices that the patches built before it have on the sides it shares
     with them exactly (:func:`shared_sides`, mapped by parameter) forced onto those
@@ -339,7 +339,7 @@ def _build_in_turn(surfaces: list[NurbsSurface], build) -> list:
     0.01 had 4,676 triangles that way, 2,190 this way, and a third of the proofs)."""
     partners = shared_sides(surfaces)
     n = len(surfaces)
-    order = np.argsort(-_density_proxy(surfaces), kind="stable") if DENSE_FIRST else range(n)
+    order = np.argsort(-_density_proxy(surfaces), kind="stable") if dense_first else range(n)
     results: list = [None] * n
     on_sides: list = [None] * n  # per built patch: its values on each side
     for i in (int(i) for i in order):

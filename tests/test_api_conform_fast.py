@@ -557,7 +557,7 @@ def _all_normals(surfaces, results):
     return [adaptive.vertex_normals(s, rm.params) for s, (rm, _) in pairs]
 
 
-# ---- the dense-first build order (off by default) ---------------------------------------
+# ---- the dense-first build order (one-sided default) -------------------------------------
 def test_density_proxy_ranks_patches_like_the_predicted_cells():
     from scipy.stats import spearmanr
 
@@ -572,7 +572,9 @@ def test_density_proxy_ranks_patches_like_the_predicted_cells():
 
 
 def test_dense_first_builds_are_closed_certified_and_need_fewer_triangles(monkeypatch):
+    monkeypatch.setattr(api, "DENSE_FIRST", False)
     inorder = tessellate(FREEFORM_SHAPES["patches32"](), 0.02, threads=1)
+    assert inorder.stats["certified"] and inorder.to_trimesh().is_watertight
     monkeypatch.setattr(api, "DENSE_FIRST", True)
     built = []
     rows = adaptive.adaptive_rows
@@ -589,6 +591,21 @@ def test_dense_first_builds_are_closed_certified_and_need_fewer_triangles(monkey
     assert [proxy[names.index(b)] for b in built] == sorted(proxy, reverse=True)
     assert dense.stats["certified"] and dense.to_trimesh().is_watertight
     assert dense.triangles < inorder.triangles
+
+
+@pytest.mark.parametrize("two_sided", [False, True])
+def test_dense_first_is_the_one_sided_order_only(monkeypatch, two_sided):
+    # two-sided, dense first costs triangles on patches32 (1,594 against 1,190 at eps 0.01)
+    seen = []
+
+    def stop(surfaces, build, dense_first=False):
+        seen.append(dense_first)
+        raise RuntimeError("stop")
+
+    monkeypatch.setattr(api, "_build_in_turn", stop)
+    with pytest.raises(RuntimeError, match="stop"):
+        tessellate(FREEFORM_SHAPES["patches32"](), 0.02, threads=1, two_sided=two_sided)
+    assert seen == [api.DENSE_FIRST and not two_sided] and (two_sided or seen == [True])
 
 
 def _copies(surfaces):

@@ -82,6 +82,9 @@ def test_corner_points_are_not_searched_and_the_mesh_is_the_same(monkeypatch):
         return search(*args)
 
     monkeypatch.setattr(adaptive, "boundary_side_params", counting)
+    # in surface order some corner points reach the Newton search past the side boxes
+    # (dense first, the boxes rule out every one, with END_REACH 0 too)
+    monkeypatch.setattr(api, "DENSE_FIRST", False)
     meshes, searches = [], []
     for reach in (0.0, api.END_REACH):
         calls.clear()
