@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tessellator import adaptive, api, tessellate
+from tessellator import adaptive, api, bezier_eval, tessellate
 from tessellator.freeform import FREEFORM_SHAPES
 from tessellator.knots import split_surface
 from tessellator.shapes import sphere
@@ -434,7 +434,7 @@ def _side_samples(s, k: int, count: int = 400) -> np.ndarray:
         2: np.column_stack([u0 + t * (u1 - u0), np.full(count, v0)]),
         3: np.column_stack([u0 + t * (u1 - u0), np.full(count, v1)]),
     }[k]
-    return adaptive.patch_points(adaptive.surface_patches(s), uv)
+    return bezier_eval.patch_points(adaptive.surface_patches(s), uv)
 
 
 def test_piece_boxes_hold_the_side_curves_and_are_tighter_than_the_side_box():

@@ -13,7 +13,7 @@ from collections import Counter
 
 import numpy as np
 
-from tessellator import adaptive, api, tessellate
+from tessellator import adaptive, api, bezier_eval, tessellate
 from tessellator.freeform import FREEFORM_SHAPES
 
 
@@ -98,7 +98,7 @@ def test_corner_points_are_not_searched_and_the_mesh_is_the_same(monkeypatch):
     # middle is found, one at its end (within END_REACH tol) is not
     s = FREEFORM_SHAPES["bicubic"]()
     (u0, u1), (v0, _) = s.domain_u, s.domain_v
-    mid, end = adaptive.patch_points(
+    mid, end = bezier_eval.patch_points(
         adaptive.surface_patches(s), np.array([[(u0 + u1) / 2, v0], [u0, v0]])
     )
     geometry = api._side_geometry(s)

@@ -618,15 +618,22 @@ def test_tessellating_a_large_object_does_not_starve_robot_reception(tmp_path):
         _, objects = link.model()
         big = objects["ball"].model_copy(update={"id": "big", "eps": 0.0004})
         c = link.counters
+        # this process's own CPU rate without a tessellation (its link and source threads
+        # receiving at 200 Hz): what it burns per wall second whatever the child does
+        idle0, wall0 = _cpu_s(os.getpid()), time.monotonic()
+        time.sleep(1.0)
+        idle_rate = (_cpu_s(os.getpid()) - idle0) / (time.monotonic() - wall0)
         received0, dropped0 = c["robot_states"], c["robot_dropped"]
-        here0, child0 = _cpu_s(os.getpid()), _cpu_s(child)
+        here0, child0, wall0 = _cpu_s(os.getpid()), _cpu_s(child), time.monotonic()
         link.changes.put(Change("upsert", "big", big))
         assert wait_until(lambda: not source._results.empty(), 120)
         here, there = _cpu_s(os.getpid()) - here0, _cpu_s(child) - child0
+        extra = here - idle_rate * (time.monotonic() - wall0)
         result = source._results.get(timeout=1)
         assert result[0] == "mesh" and result[2].triangles > 20_000
-        # (this process still unpickles the result and runs its own threads)
-        assert there >= 0.3 and here <= 0.5 * there, (here, there)
+        # (this process still unpickles the result); the tessellation ran in a thread here,
+        # this process would burn about the child's CPU time on top of its idle rate
+        assert there >= 0.3 and extra <= 0.5 * there, (here, extra, idle_rate, there)
         received, dropped = c["robot_states"] - received0, c["robot_dropped"] - dropped0
         assert received + dropped >= 60, (received, dropped)
         assert dropped <= 0.03 * (received + dropped), (received, dropped)
