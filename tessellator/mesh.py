@@ -285,14 +285,42 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float
             "degenerate_triangles": int(degenerate.sum()),
         }
     ok = aspect[good]
+    p50, p99, top = _order_stats(ok)
     return {
         # the smallest angle of a triangle is the arccos of its largest cosine
         "min_angle_deg": float(np.degrees(np.arccos(np.clip(max_cos[good].max(), -1, 1)))),
-        "aspect_ratio_p50": float(np.median(ok)),
-        "aspect_ratio_p99": float(np.percentile(ok, 99)),
-        "aspect_ratio_max": float(ok.max()),
+        "aspect_ratio_p50": p50,
+        "aspect_ratio_p99": p99,
+        "aspect_ratio_max": top,
         "degenerate_triangles": int(degenerate.sum()),
     }
+
+
+def _order_stats(x: np.ndarray) -> tuple[float, float, float]:
+    """``np.median(x)``, ``np.percentile(x, 99)`` and ``x.max()`` of ``x`` (n,) float, n >= 1,
+    bitwise, from one :func:`np.partition` at the few ranks they read (numpy's median and
+    percentile each partition a copy and cost ~50 us per call on a small mesh, most of a
+    small mesh's statistics). ``x`` is reordered. The formulas are numpy's: the median is
+    the middle value or the mean of the middle two; the 99th percentile interpolates
+    linearly at the virtual index ``(n - 1) 0.99`` (``b - (b - a)(1 - g)`` for fractions
+    ``g >= 0.5``, else ``a + (b - a) g``)."""
+    n = x.shape[0]
+    virtual = (n - 1) * 0.99  # numpy: (n - 1) * (99 / 100)
+    below = math.floor(virtual)
+    if virtual >= n - 1:  # numpy then reads the last value twice
+        below = n - 1
+    above = min(below + 1, n - 1)
+    half = n // 2
+    ranks = sorted({half - 1 if n % 2 == 0 else half, half, below, above, n - 1})
+    x.partition(ranks)
+    if np.isnan(x[n - 1]):  # NaN sorts last: numpy's own functions say what that gives
+        return float(np.median(x)), float(np.percentile(x, 99)), float(x.max())
+    p50 = float(x[half]) if n % 2 else (float(x[half - 1]) + float(x[half])) / 2.0
+    a, b = float(x[below]), float(x[above])
+    fraction = virtual - below if virtual < n - 1 else 0.0
+    diff = b - a
+    p99 = b - diff * (1 - fraction) if fraction >= 0.5 else a + diff * fraction
+    return p50, p99, float(x[n - 1])
 
 
 @nb.njit(cache=True, nogil=True)

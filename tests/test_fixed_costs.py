@@ -1,0 +1,45 @@
+"""The per-call fixed costs around the adaptive row builds (statistics, contexts,
+normals) against the routes they replace: numpy's own functions, sampling from scratch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tessellator.mesh import _order_stats, triangle_quality
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_order_stats_equal_numpy_median_percentile_max_bitwise(seed):
+    rng = np.random.default_rng(seed)
+    for n in [*range(1, 40), 99, 100, 101, 199, 200, 201, 1000, 1001]:
+        x = rng.lognormal(0.3, 0.5, n)
+        if seed % 2:  # ties (a mesh of equal triangles has many equal aspect ratios)
+            x = np.round(x, 1)
+        want = (np.median(x), np.percentile(x, 99), x.max())
+        got = _order_stats(x.copy())
+        assert [float(w).hex() for w in want] == [g.hex() for g in got], n
+
+
+def test_order_stats_with_nan_follow_numpy():
+    x = np.array([1.0, np.nan, 2.0, 3.0])
+    got = _order_stats(x.copy())
+    assert all(np.isnan(g) for g in got[:2])
+
+
+def test_triangle_quality_equals_numpy_statistics_on_a_random_mesh():
+    rng = np.random.default_rng(3)
+    vertices = rng.normal(size=(60, 3))
+    faces = rng.integers(0, 60, size=(301, 3))
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2])]
+    faces = faces[faces[:, 0] != faces[:, 2]]
+    stats = triangle_quality(vertices, faces)
+    tri = vertices[faces]
+    e = [tri[:, (k + 1) % 3] - tri[:, k] for k in range(3)]
+    length = np.stack([np.linalg.norm(x, axis=1) for x in e], 1)
+    area2 = np.linalg.norm(np.cross(e[0], -e[2]), axis=1)
+    longest = length.max(1)
+    aspect = longest**2 / area2 * np.sqrt(3) / 2
+    assert stats["aspect_ratio_p50"] == pytest.approx(np.median(aspect), rel=1e-12)
+    assert stats["aspect_ratio_p99"] == pytest.approx(np.percentile(aspect, 99), rel=1e-12)
+    assert stats["aspect_ratio_max"] == pytest.approx(aspect.max(), rel=1e-12)
