@@ -226,11 +226,26 @@ def _raw_metric(d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return h_uu, h_vv, ok
 
 
-def grid_samples(surface: NurbsSurface, u: np.ndarray, v: np.ndarray):
+_NO_ROWS = np.empty((0, 0, 3))  # grid_samples without known rows
+
+
+def grid_samples(
+    surface: NurbsSurface,
+    u: np.ndarray,
+    v: np.ndarray,
+    known_pts: np.ndarray = _NO_ROWS,
+    every: int = 0,
+):
     """:func:`_sample_kernel` on the tensor grid ``u x v`` (basis values by Cox-de Boor).
 
     One compiled call: span search, basis derivatives and the kernel (the same
     operations as :func:`find_spans` and :func:`basis_derivatives`, so bitwise the same).
+
+    With ``every = k > 0``, the rows ``i k`` are known already: their points are
+    ``known_pts[i]`` ((len(u) - 1) / k + 1, len(v), 3) and they are not evaluated;
+    the per-sample outputs of those rows (``|S_u|`` ... ``k2``, and the v-distances)
+    are left for the caller to fill, the u-distances and spreads are computed from
+    all points (:meth:`_Context._reuse`).
     """
     n_u, n_v = surface.shape
     return _grid_kernel(
@@ -244,11 +259,15 @@ def grid_samples(surface: NurbsSurface, u: np.ndarray, v: np.ndarray):
         np.ascontiguousarray(u, dtype=np.float64),
         np.ascontiguousarray(v, dtype=np.float64),
         MAX_STRETCH,
+        np.ascontiguousarray(known_pts, dtype=np.float64),
+        int(every),
     )
 
 
 @nb.njit(cache=True, nogil=True)
-def _grid_kernel(knots_u, p, n_u, knots_v, q, n_v, pw, u, v, stretch):  # pragma: no cover
+def _grid_kernel(
+    knots_u, p, n_u, knots_v, q, n_v, pw, u, v, stretch, known, every
+):  # pragma: no cover
     """:func:`grid_samples` after the Python layer: spans, basis values, kernel."""
     su = _find_spans(knots_u, p, n_u, u)
     sv = _find_spans(knots_v, q, n_v, v)
@@ -260,16 +279,17 @@ def _grid_kernel(knots_u, p, n_u, knots_v, q, n_v, pw, u, v, stretch):  # pragma
         cv[j] = min(max(v[j], knots_v[q]), knots_v[n_v])
     bu = _basis_derivatives(knots_u, p, su, cu, 2)
     bv = _basis_derivatives(knots_v, q, sv, cv, 2)
-    return _sample_kernel(pw, su - p, sv - q, bu, bv, stretch)
+    return _sample_kernel(pw, su - p, sv - q, bu, bv, stretch, known, every)
 
 
 @nb.njit(cache=True, nogil=True)
-def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover - compiled
+def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # pragma: no cover
     """Per grid sample ``(u_i, v_j)``: the placement metric and what the placement needs.
 
     pw : (n_u, n_v, 4) homogeneous control points; first_u (nu,), first_v (nv,):
     first control index of each sample's span; bu (nu, 3, p+1), bv (nv, 3, q+1):
-    basis functions and their first two derivatives.
+    basis functions and their first two derivatives. ``every > 0``: the points of the
+    rows ``i every`` are ``known[i]``, those rows are not evaluated (:func:`grid_samples`).
 
     Returns the points, ``|S_u|``, ``|S_v|``, ``H_uu``, ``H_vv`` and "normal defined"
     (as :func:`_raw_metric`), and the principal curvatures ``k1 >= k2`` (signed
@@ -298,6 +318,9 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover -
     k_lo = np.zeros((nu, nv))
     inv_s2 = 1.0 / (stretch * stretch)
     for i in range(nu):
+        if every > 0 and i % every == 0:
+            pts[i] = known[i // every]
+            continue
         for j in range(nv):
             # the six homogeneous values of derivative orders (k, l) = (0, 0), (1, 0),
             # (0, 1), (2, 0), (1, 1), (0, 2) (h<order><coordinate>): sums over the p + 1
@@ -588,28 +611,6 @@ def _fine_params(breaks: np.ndarray, count: int) -> np.ndarray:
     return out.copy()
 
 
-@nb.njit(cache=True, nogil=True)
-def _interleave(have, new, k):  # pragma: no cover - compiled
-    """Rows ``i k`` from ``have`` (m, ...), the ``k - 1`` rows after each from ``new``
-    ((m - 1) (k - 1), ...): ((m - 1) k + 1, ...) copies, in one call."""
-    rows = (have.shape[0] - 1) * k + 1
-    out = np.empty((rows,) + have.shape[1:], have.dtype)
-    for i in range(rows):
-        b, r = divmod(i, k)
-        if r == 0:
-            out[i] = have[b]
-        else:
-            out[i] = new[b * (k - 1) + r - 1]
-    return out
-
-
-#: Fine grids with fewer samples are sampled whole rather than merged with the direction
-#: choice's rows (:meth:`_Context._reuse`, bitwise the same arrays): merging costs more
-#: than the rows it saves there (one bicubic Bezier patch, 65 x 17: 190 us sampled whole,
-#: 216 us merged; 257 x 65: 2.06 ms whole, 1.92 ms merged)
-_REUSE_MIN_SAMPLES = 4096
-
-
 class _Context:
     """What every candidate mesh of one surface orientation shares (fill-independent).
 
@@ -648,7 +649,7 @@ class _Context:
             self.v_fine = _fine_params(self.v_breaks, per_span)
         self.u_fine = _fine_params(self.u_breaks, across * per_span)
         samples = None
-        if coarse is not None and len(self.u_fine) * len(self.v_fine) >= _REUSE_MIN_SAMPLES:
+        if coarse is not None:  # its rows are not evaluated again (bicubic: 2.9 -> 2.5 ms)
             samples = self._reuse(coarse)
         if samples is None:
             samples = grid_samples(surface, self.u_fine, self.v_fine)
@@ -678,8 +679,10 @@ class _Context:
         context of the same surface object) sampled already; None unless its grid is
         exactly every k-th row of this one with the same columns. Every sample depends
         only on its own (u, v) (the same operations, whichever rows are evaluated with
-        it), and the distances between rows are recomputed as the kernel computes them,
-        so the result is bitwise what :func:`grid_samples` gives on the whole grid."""
+        it): the kernel skips the coarse rows (their points given, so that it computes the
+        distances and spreads from all points as on the whole grid) and their other
+        values are copied in, so the result is bitwise what :func:`grid_samples` gives
+        on the whole grid."""
         cu, u = coarse.u_fine, self.u_fine
         if coarse.s is not self.s or not np.array_equal(coarse.v_fine, self.v_fine):
             return None
@@ -688,33 +691,24 @@ class _Context:
         k = (len(u) - 1) // (len(cu) - 1)
         if not np.array_equal(u[::k], cu):
             return None
-        old = np.zeros(len(u), bool)
-        old[::k] = True
-        (pts, se, sg, huu, hvv, ok, k1, k2, _, dv, spread) = grid_samples(
-            self.s, u[~old], self.v_fine
-        )
-
-        def merge(have: np.ndarray, new: np.ndarray) -> np.ndarray:
-            return _interleave(have, new, k)
-
-        pts_all = merge(coarse.pts, pts)
-        d = pts_all[1:] - pts_all[:-1]
-        du = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
-        # spread only matters through "collapsed": the coarse rows keep their flags
-        spread_all = merge(np.where(coarse.fine_collapsed, 0.0, np.inf), spread)
-        return (
-            pts_all,
-            merge(coarse.sqrt_e, se),
-            merge(coarse.sqrt_g, sg),
-            merge(coarse._h_uu, huu),
-            merge(coarse._h_vv, hvv),
-            merge(coarse._ok, ok),
-            merge(coarse.k1, k1),
-            merge(coarse.k2, k2),
-            du,
-            merge(coarse.dv_len, dv),
-            spread_all,
-        )
+        samples = grid_samples(self.s, u, self.v_fine, coarse.pts, k)
+        # the rows the kernel skipped: the coarse context's values of the same samples
+        for out, have in zip(
+            samples[1:8],
+            (
+                coarse.sqrt_e,
+                coarse.sqrt_g,
+                coarse._h_uu,
+                coarse._h_vv,
+                coarse._ok,
+                coarse.k1,
+                coarse.k2,
+            ),
+            strict=True,
+        ):
+            out[::k] = have
+        samples[9][::k] = coarse.dv_len
+        return samples
 
     def _init_transposed(self, surface: NurbsSurface, c: _Context) -> None:
         self.s = surface
