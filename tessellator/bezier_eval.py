@@ -9,6 +9,8 @@ give the same values to rounding (the Bezier patches are the B-spline's pieces).
 
 from __future__ import annotations
 
+import math
+
 import numba as nb
 import numpy as np
 
@@ -196,8 +198,35 @@ def patch_normals_many(
 
 
 def _unit(su: np.ndarray, sv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    n = np.cross(su, sv)
-    length = np.linalg.norm(n, axis=-1)
-    scale = np.einsum("ij,ij->i", su, su) + np.einsum("ij,ij->i", sv, sv)
-    degenerate = length <= 1e-10 * scale + 1e-300
-    return n / np.where(degenerate, 1.0, length)[:, None], degenerate
+    """Unit normals ``su x sv / |su x sv|`` (m, 3) and "degenerate" (m,) bool: ``|su x sv|
+    <= 1e-10 (|su|^2 + |sv|^2) + 1e-300`` (those rows are left as the cross product).
+
+    One compiled pass; bitwise numpy's ``np.cross``, ``np.linalg.norm(axis=-1)`` and
+    ``einsum("ij,ij->i")`` route (the same products, summed in the same order), which
+    cost ~90 us on a hundred rows in small passes.
+    """
+    return _unit_kernel(np.ascontiguousarray(su, np.float64), np.ascontiguousarray(sv, np.float64))
+
+
+@nb.njit(cache=True, nogil=True)
+def _unit_kernel(su, sv):  # pragma: no cover - compiled
+    """:func:`_unit` after the Python layer."""
+    m = su.shape[0]
+    n = np.empty((m, 3))
+    degenerate = np.empty(m, np.bool_)
+    for i in range(m):
+        a0, a1, a2 = su[i, 0], su[i, 1], su[i, 2]
+        b0, b1, b2 = sv[i, 0], sv[i, 1], sv[i, 2]
+        c0 = a1 * b2 - a2 * b1
+        c1 = a2 * b0 - a0 * b2
+        c2 = a0 * b1 - a1 * b0
+        length = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+        scale = (a0 * a0 + a1 * a1 + a2 * a2) + (b0 * b0 + b1 * b1 + b2 * b2)
+        bad = length <= 1e-10 * scale + 1e-300
+        degenerate[i] = bad
+        if bad:
+            length = 1.0
+        n[i, 0] = c0 / length
+        n[i, 1] = c1 / length
+        n[i, 2] = c2 / length
+    return n, degenerate

@@ -80,3 +80,60 @@ def test_fine_context_on_the_choice_rows_is_bitwise_the_one_sampled_whole(name):
         a, b = getattr(reused, field), getattr(fresh, field)
         assert a.shape == b.shape and a.tobytes() == b.tobytes(), field
     assert (reused.closed_u, reused.closed_v) == (fresh.closed_u, fresh.closed_v)
+
+
+def _unit_numpy(su, sv):
+    """The previous route of ``bezier_eval._unit`` (numpy passes), kept as the reference."""
+    n = np.cross(su, sv)
+    length = np.linalg.norm(n, axis=-1)
+    scale = np.einsum("ij,ij->i", su, su) + np.einsum("ij,ij->i", sv, sv)
+    degenerate = length <= 1e-10 * scale + 1e-300
+    return n / np.where(degenerate, 1.0, length)[:, None], degenerate
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_unit_normals_kernel_is_bitwise_the_numpy_route(seed):
+    from tessellator.bezier_eval import _unit
+
+    rng = np.random.default_rng(seed)
+    for m in (0, 1, 7, 1000):
+        su = rng.normal(size=(m, 3)) * 10.0 ** rng.integers(-8, 8, size=(m, 1))
+        sv = rng.normal(size=(m, 3)) * 10.0 ** rng.integers(-8, 8, size=(m, 1))
+        sv[::5] = 2.0 * su[::5]  # parallel: degenerate
+        sv[1::9] = 0.0  # a collapsed side: S_v = 0
+        want, want_bad = _unit_numpy(su, sv)
+        got, got_bad = _unit(su, sv)
+        assert got.tobytes() == want.tobytes()
+        np.testing.assert_array_equal(got_bad, want_bad)
+        assert m < 5 or got_bad.any()
+
+
+@pytest.mark.parametrize("name", ["rational53", "sphere", "bullet"])
+def test_vertex_normals_are_the_numpy_route_with_the_pole_nudge(name):
+    """Normals at a grid that includes the boundary (poles of the sphere and bullet)
+    equal the numpy route of the same rule (``bezier_eval.patch_normals`` docstring)."""
+    from tessellator import STUDY_SHAPES, adaptive
+    from tessellator.bezier_eval import patch_first_derivatives
+    from tessellator.freeform import FREEFORM_SHAPES
+
+    s = {**STUDY_SHAPES, **FREEFORM_SHAPES}[name]()
+    (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+    uu, vv = np.meshgrid(np.linspace(u0, u1, 13), np.linspace(v0, v1, 11), indexing="ij")
+    params = np.stack([uu.ravel(), vv.ravel()], 1)
+    got = adaptive.vertex_normals(s, params)
+    patches = adaptive.surface_patches(s)
+    _, du, dv = patch_first_derivatives(patches, params)
+    want, bad = _unit_numpy(du, dv)
+    assert bad.any() == (name != "rational53")  # the poles take the nudge
+    if bad.any():
+        moved = params[bad].copy()
+        for axis, (lo, hi) in enumerate((s.domain_u, s.domain_v)):
+            x = moved[:, axis]
+            moved[:, axis] = np.where(
+                x < 0.5 * (lo + hi), x + 1e-7 * (hi - lo), x - 1e-7 * (hi - lo)
+            )
+        _, du2, dv2 = patch_first_derivatives(patches, moved)
+        n2, bad2 = _unit_numpy(du2, dv2)
+        n2[bad2] = 0.0
+        want[bad] = n2
+    assert got.tobytes() == want.tobytes()
