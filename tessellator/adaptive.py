@@ -666,8 +666,13 @@ class _Context:
             self.dv_len,
             spread,
         ) = samples
-        self.h_uu = _fill_undefined(self._h_uu, self._ok)
-        self.h_vv = _fill_undefined(self._h_vv, self._ok)
+        # most surfaces have a normal everywhere: one test, no fill (_fill_undefined)
+        self.all_defined = bool(self._ok.all())
+        if self.all_defined:
+            self.h_uu, self.h_vv = self._h_uu, self._h_vv
+        else:
+            self.h_uu = _fill_undefined(self._h_uu, self._ok)
+            self.h_vv = _fill_undefined(self._h_vv, self._ok)
         self.pts = pts
         self.fine_collapsed = spread <= 1e-12 * self.scale
         # closed across the u boundary: first and last rows must be identical
@@ -726,11 +731,17 @@ class _Context:
         self._h_uu, self._h_vv, self._ok = c._h_vv.T, c._h_uu.T, c._ok.T
         # swapping u and v flips the normal, and with it the sign of the curvatures
         self.k1, self.k2 = -c.k2.T, -c.k1.T
-        self.h_uu = _fill_undefined(self._h_uu, self._ok)
-        self.h_vv = _fill_undefined(self._h_vv, self._ok)
-        self.pts = pts = c.pts.transpose(1, 0, 2)
+        self.all_defined = c.all_defined
+        if self.all_defined:
+            self.h_uu, self.h_vv = self._h_uu, self._h_vv
+        else:  # the largest value of each row here is that of a column there: filled anew
+            self.h_uu = _fill_undefined(self._h_uu, self._ok)
+            self.h_vv = _fill_undefined(self._h_vv, self._ok)
+        self.pts = c.pts.transpose(1, 0, 2)
         self.du_len, self.dv_len = c.dv_len.T, c.du_len.T
-        self.fine_collapsed = np.ptp(pts, axis=1).max(axis=1) <= 1e-12 * self.scale
+        # the coordinate ranges along this grid's rows are those along c's columns (the
+        # same exact min and max, reduced over c's contiguous axis 0)
+        self.fine_collapsed = np.ptp(c.pts, axis=0).max(axis=1) <= 1e-12 * self.scale
         self.closed_u, self.closed_v = c.closed_v, c.closed_u
 
     @property

@@ -137,3 +137,25 @@ def test_vertex_normals_are_the_numpy_route_with_the_pole_nudge(name):
         n2[bad2] = 0.0
         want[bad] = n2
     assert got.tobytes() == want.tobytes()
+
+
+@pytest.mark.parametrize("name", ["bicubic", "sphere", "bullet"])
+def test_transposed_view_is_bitwise_the_context_of_the_transposed_surface_arrays(name):
+    """The transposed view's filled metric and pole rows are those computed from its own
+    (transposed) arrays by the previous route (fill per row, ``np.ptp`` along its rows);
+    the sphere and bullet have poles (undefined normals, collapsed rows)."""
+    from tessellator import STUDY_SHAPES, adaptive
+    from tessellator.freeform import FREEFORM_SHAPES
+
+    s = {**STUDY_SHAPES, **FREEFORM_SHAPES}[name]()
+    for ctx in (adaptive._Context(s, per_span=16, across=1), adaptive.surface_context(s)):
+        view = ctx.transposed()
+        want_uu = adaptive._fill_undefined(view._h_uu, view._ok)
+        want_vv = adaptive._fill_undefined(view._h_vv, view._ok)
+        collapsed = np.ptp(view.pts, axis=1).max(axis=1) <= 1e-12 * view.scale
+        assert view.h_uu.tobytes() == np.ascontiguousarray(want_uu).tobytes()
+        assert view.h_vv.tobytes() == np.ascontiguousarray(want_vv).tobytes()
+        np.testing.assert_array_equal(view.fine_collapsed, collapsed)
+        assert ctx.all_defined == bool(ctx._ok.all()) == (name == "bicubic")
+        assert ctx.h_uu.tobytes() == adaptive._fill_undefined(ctx._h_uu, ctx._ok).tobytes()
+        assert (name == "bicubic") or collapsed.any() or ctx.fine_collapsed.any()
