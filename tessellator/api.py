@@ -1328,8 +1328,15 @@ def default_threads() -> int:
     """Threads for the patches of a multi-patch object: the machine's cores (at most 8).
 
     The HTTP service passes ``threads=1``: its worker processes take one core each.
+    Read once per process: ``os.cpu_count()`` reads sysfs, ~20-50 us, on every call.
     """
-    return max(1, min(8, os.cpu_count() or 1))
+    global _DEFAULT_THREADS
+    if _DEFAULT_THREADS is None:
+        _DEFAULT_THREADS = max(1, min(8, os.cpu_count() or 1))
+    return _DEFAULT_THREADS
+
+
+_DEFAULT_THREADS: int | None = None
 
 
 def tessellate(

@@ -159,3 +159,26 @@ def test_transposed_view_is_bitwise_the_context_of_the_transposed_surface_arrays
         assert ctx.all_defined == bool(ctx._ok.all()) == (name == "bicubic")
         assert ctx.h_uu.tobytes() == adaptive._fill_undefined(ctx._h_uu, ctx._ok).tobytes()
         assert (name == "bicubic") or collapsed.any() or ctx.fine_collapsed.any()
+
+
+def test_default_threads_reads_the_core_count_once(monkeypatch):
+    import os
+
+    from tessellator import api
+
+    calls = []
+
+    def count():
+        calls.append(1)
+        return 3
+
+    monkeypatch.setattr(api, "_DEFAULT_THREADS", None)
+    monkeypatch.setattr(os, "cpu_count", count)
+    assert [api.default_threads() for _ in range(3)] == [3, 3, 3]
+    assert len(calls) == 1
+    monkeypatch.setattr(api, "_DEFAULT_THREADS", None)
+    monkeypatch.setattr(os, "cpu_count", lambda: 64)
+    assert api.default_threads() == 8  # capped
+    monkeypatch.setattr(api, "_DEFAULT_THREADS", None)
+    monkeypatch.setattr(os, "cpu_count", lambda: None)
+    assert api.default_threads() == 1
