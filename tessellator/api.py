@@ -321,9 +321,12 @@ def _patch_normals(
         computed = adaptive.vertex_normals_many(
             [surfaces[i] for i in todo], [results[i][0].params for i in todo]
         )
-        cuts = np.cumsum([len(results[i][0].params) for i in todo])[:-1]
-        for i, part in zip(todo, np.split(computed, cuts), strict=True):
-            out[i] = part
+        if len(todo) == 1:  # one surface (most objects): the whole array, no split
+            out[todo[0]] = computed
+        else:
+            cuts = np.cumsum([len(results[i][0].params) for i in todo])[:-1]
+            for i, part in zip(todo, np.split(computed, cuts), strict=True):
+                out[i] = part
     return out
 
 
