@@ -2328,9 +2328,60 @@ def breaks_and_scale(surface: NurbsSurface) -> tuple[np.ndarray, np.ndarray, flo
     kept on the surface object (callers must not change the arrays)."""
     got = surface._cache.get("breaks_and_scale")
     if got is None:
-        got = (surface.breakpoints("u"), surface.breakpoints("v"), surface.scale())
+        (u0, u1), (v0, v1) = surface.domain_u, surface.domain_v
+        cp = surface.control_points
+        u_breaks, v_breaks, lo, hi, plain = _breaks_and_box(
+            np.ascontiguousarray(surface.knots_u, np.float64),
+            u0,
+            u1,
+            np.ascontiguousarray(surface.knots_v, np.float64),
+            v0,
+            v1,
+            np.ascontiguousarray(cp, np.float64).reshape(-1, 3),
+        )
+        if plain:  # the same values as the methods' numpy passes (~40 us less)
+            got = (u_breaks, v_breaks, float(np.linalg.norm(hi - lo)) or 1.0)
+        else:  # unsorted knots or a NaN: numpy's own rules
+            got = (surface.breakpoints("u"), surface.breakpoints("v"), surface.scale())
         surface._cache["breaks_and_scale"] = got
     return got
+
+
+@nb.njit(cache=True, nogil=True)
+def _breaks_and_box(knots_u, u0, u1, knots_v, v0, v1, points):  # pragma: no cover - compiled
+    """:meth:`NurbsSurface.breakpoints` of both directions and the control net's box
+    (``bbox``) in one pass: for sorted knots the distinct values (the first of each run,
+    as ``np.unique``) inside the span; ``plain`` False (use numpy) for unsorted knots or
+    a NaN anywhere."""
+    u_breaks, plain_u = _distinct_inside(knots_u, u0, u1)
+    v_breaks, plain_v = _distinct_inside(knots_v, v0, v1)
+    plain = plain_u and plain_v
+    box_lo = points[0].copy()
+    box_hi = points[0].copy()
+    for i in range(points.shape[0]):
+        for d in range(3):
+            x = points[i, d]
+            if x != x:
+                plain = False
+            box_lo[d] = min(box_lo[d], x)
+            box_hi[d] = max(box_hi[d], x)
+    return u_breaks, v_breaks, box_lo, box_hi, plain
+
+
+@nb.njit(cache=True, nogil=True)
+def _distinct_inside(knots, lo, hi):  # pragma: no cover - compiled
+    """(distinct knots in [lo, hi], the first of each run; sorted and NaN-free)."""
+    keep = np.empty(knots.shape[0])
+    plain = True
+    m = 0
+    for i in range(knots.shape[0]):
+        x = knots[i]
+        if x != x or (i > 0 and not knots[i - 1] <= x):
+            plain = False
+        if (i == 0 or x != knots[i - 1]) and x >= lo and x <= hi:
+            keep[m] = x
+            m += 1
+    return keep[:m].copy(), plain
 
 
 def surface_patches(surface: NurbsSurface) -> BezierPatches:

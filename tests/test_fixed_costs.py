@@ -182,3 +182,47 @@ def test_default_threads_reads_the_core_count_once(monkeypatch):
     monkeypatch.setattr(api, "_DEFAULT_THREADS", None)
     monkeypatch.setattr(os, "cpu_count", lambda: None)
     assert api.default_threads() == 1
+
+
+def test_breaks_and_scale_equal_the_surface_methods_bitwise():
+    """The compiled breaks-and-box pass against ``NurbsSurface.breakpoints`` and
+    ``scale`` (numpy) on every study and free-form shape, on random clamped and
+    unclamped knot vectors with repeats, and on unsorted knots (numpy's route)."""
+    from tessellator import STUDY_SHAPES, adaptive
+    from tessellator.freeform import FREEFORM_SHAPES
+    from tessellator.surface import NurbsSurface, as_surfaces
+
+    def check(s):
+        got = adaptive.breaks_and_scale(s)
+        want = (s.breakpoints("u"), s.breakpoints("v"), s.scale())
+        assert got[0].tobytes() == want[0].tobytes() and got[1].tobytes() == want[1].tobytes()
+        assert got[2].hex() == want[2].hex()
+
+    for make in {**STUDY_SHAPES, **FREEFORM_SHAPES}.values():
+        for s in as_surfaces(make()):
+            check(s)
+    rng = np.random.default_rng(7)
+    built = 0
+    for trial in range(40):
+        p, q = int(rng.integers(1, 4)), int(rng.integers(1, 4))
+        n_u, n_v = p + 1 + int(rng.integers(0, 5)), q + 1 + int(rng.integers(0, 5))
+        knots = []
+        for deg, n in ((p, n_u), (q, n_v)):
+            k = np.sort(np.round(rng.uniform(-1, 2, n + deg + 1), 1))  # repeats
+            if trial % 2:  # clamped
+                k[: deg + 1], k[-deg - 1 :] = k[deg], k[-deg - 1]
+            knots.append(k)
+        cp = rng.normal(size=(n_u, n_v, 3)) * 10.0 ** rng.integers(-3, 3)
+        try:
+            s = NurbsSurface(p, q, knots[0], knots[1], cp, np.ones((n_u, n_v)))
+        except Exception:  # e.g. an empty span: not a surface
+            continue
+        check(s)
+        built += 1
+    assert built >= 20
+    # unsorted knots or a NaN: the pass says so (numpy's route is taken)
+    one = np.array([0.0, 1.0])
+    box = np.zeros((2, 3))
+    assert not adaptive._breaks_and_box(np.array([0.0, 2.0, 1.0]), 0.0, 2.0, one, 0.0, 1.0, box)[4]
+    assert not adaptive._breaks_and_box(one, 0.0, 1.0, one, 0.0, 1.0, box + np.nan)[4]
+    assert adaptive._breaks_and_box(one, 0.0, 1.0, one, 0.0, 1.0, box)[4]
