@@ -243,9 +243,9 @@ def grid_samples(
 
     With ``every = k > 0``, the rows ``i k`` are known already: their points are
     ``known_pts[i]`` ((len(u) - 1) / k + 1, len(v), 3) and they are not evaluated;
-    the per-sample outputs of those rows (``|S_u|`` ... ``k2``, and the v-distances)
-    are left for the caller to fill, the u-distances and spreads are computed from
-    all points (:meth:`_Context._reuse`).
+    the per-sample outputs of those rows (``|S_u|`` ... ``k2``) are left for the caller
+    to fill; the distances and spreads are computed from all points
+    (:meth:`_Context._reuse`).
     """
     n_u, n_v = surface.shape
     return _grid_kernel(
@@ -712,7 +712,6 @@ class _Context:
             strict=True,
         ):
             out[::k] = have
-        samples[9][::k] = coarse.dv_len
         return samples
 
     def _init_transposed(self, surface: NurbsSurface, c: _Context) -> None:
