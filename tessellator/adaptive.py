@@ -226,11 +226,26 @@ def _raw_metric(d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return h_uu, h_vv, ok
 
 
-def grid_samples(surface: NurbsSurface, u: np.ndarray, v: np.ndarray):
+_NO_ROWS = np.empty((0, 0, 3))  # grid_samples without known rows
+
+
+def grid_samples(
+    surface: NurbsSurface,
+    u: np.ndarray,
+    v: np.ndarray,
+    known_pts: np.ndarray = _NO_ROWS,
+    every: int = 0,
+):
     """:func:`_sample_kernel` on the tensor grid ``u x v`` (basis values by Cox-de Boor).
 
     One compiled call: span search, basis derivatives and the kernel (the same
     operations as :func:`find_spans` and :func:`basis_derivatives`, so bitwise the same).
+
+    With ``every = k > 0``, the rows ``i k`` are known already: their points are
+    ``known_pts[i]`` ((len(u) - 1) / k + 1, len(v), 3) and they are not evaluated;
+    the per-sample outputs of those rows (``|S_u|`` ... ``k2``) are left for the caller
+    to fill; the distances and spreads are computed from all points
+    (:meth:`_Context._reuse`).
     """
     n_u, n_v = surface.shape
     return _grid_kernel(
@@ -244,11 +259,15 @@ def grid_samples(surface: NurbsSurface, u: np.ndarray, v: np.ndarray):
         np.ascontiguousarray(u, dtype=np.float64),
         np.ascontiguousarray(v, dtype=np.float64),
         MAX_STRETCH,
+        np.ascontiguousarray(known_pts, dtype=np.float64),
+        int(every),
     )
 
 
 @nb.njit(cache=True, nogil=True)
-def _grid_kernel(knots_u, p, n_u, knots_v, q, n_v, pw, u, v, stretch):  # pragma: no cover
+def _grid_kernel(
+    knots_u, p, n_u, knots_v, q, n_v, pw, u, v, stretch, known, every
+):  # pragma: no cover
     """:func:`grid_samples` after the Python layer: spans, basis values, kernel."""
     su = _find_spans(knots_u, p, n_u, u)
     sv = _find_spans(knots_v, q, n_v, v)
@@ -260,16 +279,17 @@ def _grid_kernel(knots_u, p, n_u, knots_v, q, n_v, pw, u, v, stretch):  # pragma
         cv[j] = min(max(v[j], knots_v[q]), knots_v[n_v])
     bu = _basis_derivatives(knots_u, p, su, cu, 2)
     bv = _basis_derivatives(knots_v, q, sv, cv, 2)
-    return _sample_kernel(pw, su - p, sv - q, bu, bv, stretch)
+    return _sample_kernel(pw, su - p, sv - q, bu, bv, stretch, known, every)
 
 
 @nb.njit(cache=True, nogil=True)
-def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover - compiled
+def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # pragma: no cover
     """Per grid sample ``(u_i, v_j)``: the placement metric and what the placement needs.
 
     pw : (n_u, n_v, 4) homogeneous control points; first_u (nu,), first_v (nv,):
     first control index of each sample's span; bu (nu, 3, p+1), bv (nv, 3, q+1):
-    basis functions and their first two derivatives.
+    basis functions and their first two derivatives. ``every > 0``: the points of the
+    rows ``i every`` are ``known[i]``, those rows are not evaluated (:func:`grid_samples`).
 
     Returns the points, ``|S_u|``, ``|S_v|``, ``H_uu``, ``H_vv`` and "normal defined"
     (as :func:`_raw_metric`), and the principal curvatures ``k1 >= k2`` (signed
@@ -298,6 +318,9 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch):  # pragma: no cover -
     k_lo = np.zeros((nu, nv))
     inv_s2 = 1.0 / (stretch * stretch)
     for i in range(nu):
+        if every > 0 and i % every == 0:
+            pts[i] = known[i // every]
+            continue
         for j in range(nv):
             # the six homogeneous values of derivative orders (k, l) = (0, 0), (1, 0),
             # (0, 1), (2, 0), (1, 1), (0, 2) (h<order><coordinate>): sums over the p + 1
@@ -588,28 +611,6 @@ def _fine_params(breaks: np.ndarray, count: int) -> np.ndarray:
     return out.copy()
 
 
-@nb.njit(cache=True, nogil=True)
-def _interleave(have, new, k):  # pragma: no cover - compiled
-    """Rows ``i k`` from ``have`` (m, ...), the ``k - 1`` rows after each from ``new``
-    ((m - 1) (k - 1), ...): ((m - 1) k + 1, ...) copies, in one call."""
-    rows = (have.shape[0] - 1) * k + 1
-    out = np.empty((rows,) + have.shape[1:], have.dtype)
-    for i in range(rows):
-        b, r = divmod(i, k)
-        if r == 0:
-            out[i] = have[b]
-        else:
-            out[i] = new[b * (k - 1) + r - 1]
-    return out
-
-
-#: Fine grids with fewer samples are sampled whole rather than merged with the direction
-#: choice's rows (:meth:`_Context._reuse`, bitwise the same arrays): merging costs more
-#: than the rows it saves there (one bicubic Bezier patch, 65 x 17: 190 us sampled whole,
-#: 216 us merged; 257 x 65: 2.06 ms whole, 1.92 ms merged)
-_REUSE_MIN_SAMPLES = 4096
-
-
 class _Context:
     """What every candidate mesh of one surface orientation shares (fill-independent).
 
@@ -648,7 +649,7 @@ class _Context:
             self.v_fine = _fine_params(self.v_breaks, per_span)
         self.u_fine = _fine_params(self.u_breaks, across * per_span)
         samples = None
-        if coarse is not None and len(self.u_fine) * len(self.v_fine) >= _REUSE_MIN_SAMPLES:
+        if coarse is not None:  # its rows are not evaluated again (bicubic: 2.9 -> 2.5 ms)
             samples = self._reuse(coarse)
         if samples is None:
             samples = grid_samples(surface, self.u_fine, self.v_fine)
@@ -665,8 +666,13 @@ class _Context:
             self.dv_len,
             spread,
         ) = samples
-        self.h_uu = _fill_undefined(self._h_uu, self._ok)
-        self.h_vv = _fill_undefined(self._h_vv, self._ok)
+        # most surfaces have a normal everywhere: one test, no fill (_fill_undefined)
+        self.all_defined = bool(self._ok.all())
+        if self.all_defined:
+            self.h_uu, self.h_vv = self._h_uu, self._h_vv
+        else:
+            self.h_uu = _fill_undefined(self._h_uu, self._ok)
+            self.h_vv = _fill_undefined(self._h_vv, self._ok)
         self.pts = pts
         self.fine_collapsed = spread <= 1e-12 * self.scale
         # closed across the u boundary: first and last rows must be identical
@@ -678,8 +684,10 @@ class _Context:
         context of the same surface object) sampled already; None unless its grid is
         exactly every k-th row of this one with the same columns. Every sample depends
         only on its own (u, v) (the same operations, whichever rows are evaluated with
-        it), and the distances between rows are recomputed as the kernel computes them,
-        so the result is bitwise what :func:`grid_samples` gives on the whole grid."""
+        it): the kernel skips the coarse rows (their points given, so that it computes the
+        distances and spreads from all points as on the whole grid) and their other
+        values are copied in, so the result is bitwise what :func:`grid_samples` gives
+        on the whole grid."""
         cu, u = coarse.u_fine, self.u_fine
         if coarse.s is not self.s or not np.array_equal(coarse.v_fine, self.v_fine):
             return None
@@ -688,33 +696,23 @@ class _Context:
         k = (len(u) - 1) // (len(cu) - 1)
         if not np.array_equal(u[::k], cu):
             return None
-        old = np.zeros(len(u), bool)
-        old[::k] = True
-        (pts, se, sg, huu, hvv, ok, k1, k2, _, dv, spread) = grid_samples(
-            self.s, u[~old], self.v_fine
-        )
-
-        def merge(have: np.ndarray, new: np.ndarray) -> np.ndarray:
-            return _interleave(have, new, k)
-
-        pts_all = merge(coarse.pts, pts)
-        d = pts_all[1:] - pts_all[:-1]
-        du = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
-        # spread only matters through "collapsed": the coarse rows keep their flags
-        spread_all = merge(np.where(coarse.fine_collapsed, 0.0, np.inf), spread)
-        return (
-            pts_all,
-            merge(coarse.sqrt_e, se),
-            merge(coarse.sqrt_g, sg),
-            merge(coarse._h_uu, huu),
-            merge(coarse._h_vv, hvv),
-            merge(coarse._ok, ok),
-            merge(coarse.k1, k1),
-            merge(coarse.k2, k2),
-            du,
-            merge(coarse.dv_len, dv),
-            spread_all,
-        )
+        samples = grid_samples(self.s, u, self.v_fine, coarse.pts, k)
+        # the rows the kernel skipped: the coarse context's values of the same samples
+        for out, have in zip(
+            samples[1:8],
+            (
+                coarse.sqrt_e,
+                coarse.sqrt_g,
+                coarse._h_uu,
+                coarse._h_vv,
+                coarse._ok,
+                coarse.k1,
+                coarse.k2,
+            ),
+            strict=True,
+        ):
+            out[::k] = have
+        return samples
 
     def _init_transposed(self, surface: NurbsSurface, c: _Context) -> None:
         self.s = surface
@@ -732,11 +730,17 @@ class _Context:
         self._h_uu, self._h_vv, self._ok = c._h_vv.T, c._h_uu.T, c._ok.T
         # swapping u and v flips the normal, and with it the sign of the curvatures
         self.k1, self.k2 = -c.k2.T, -c.k1.T
-        self.h_uu = _fill_undefined(self._h_uu, self._ok)
-        self.h_vv = _fill_undefined(self._h_vv, self._ok)
-        self.pts = pts = c.pts.transpose(1, 0, 2)
+        self.all_defined = c.all_defined
+        if self.all_defined:
+            self.h_uu, self.h_vv = self._h_uu, self._h_vv
+        else:  # the largest value of each row here is that of a column there: filled anew
+            self.h_uu = _fill_undefined(self._h_uu, self._ok)
+            self.h_vv = _fill_undefined(self._h_vv, self._ok)
+        self.pts = c.pts.transpose(1, 0, 2)
         self.du_len, self.dv_len = c.dv_len.T, c.du_len.T
-        self.fine_collapsed = np.ptp(pts, axis=1).max(axis=1) <= 1e-12 * self.scale
+        # the coordinate ranges along this grid's rows are those along c's columns (the
+        # same exact min and max, reduced over c's contiguous axis 0)
+        self.fine_collapsed = np.ptp(c.pts, axis=0).max(axis=1) <= 1e-12 * self.scale
         self.closed_u, self.closed_v = c.closed_v, c.closed_u
 
     @property
@@ -2323,9 +2327,60 @@ def breaks_and_scale(surface: NurbsSurface) -> tuple[np.ndarray, np.ndarray, flo
     kept on the surface object (callers must not change the arrays)."""
     got = surface._cache.get("breaks_and_scale")
     if got is None:
-        got = (surface.breakpoints("u"), surface.breakpoints("v"), surface.scale())
+        (u0, u1), (v0, v1) = surface.domain_u, surface.domain_v
+        cp = surface.control_points
+        u_breaks, v_breaks, lo, hi, plain = _breaks_and_box(
+            np.ascontiguousarray(surface.knots_u, np.float64),
+            u0,
+            u1,
+            np.ascontiguousarray(surface.knots_v, np.float64),
+            v0,
+            v1,
+            np.ascontiguousarray(cp, np.float64).reshape(-1, 3),
+        )
+        if plain:  # the same values as the methods' numpy passes (~40 us less)
+            got = (u_breaks, v_breaks, float(np.linalg.norm(hi - lo)) or 1.0)
+        else:  # unsorted knots or a NaN: numpy's own rules
+            got = (surface.breakpoints("u"), surface.breakpoints("v"), surface.scale())
         surface._cache["breaks_and_scale"] = got
     return got
+
+
+@nb.njit(cache=True, nogil=True)
+def _breaks_and_box(knots_u, u0, u1, knots_v, v0, v1, points):  # pragma: no cover - compiled
+    """:meth:`NurbsSurface.breakpoints` of both directions and the control net's box
+    (``bbox``) in one pass: for sorted knots the distinct values (the first of each run,
+    as ``np.unique``) inside the span; ``plain`` False (use numpy) for unsorted knots or
+    a NaN anywhere."""
+    u_breaks, plain_u = _distinct_inside(knots_u, u0, u1)
+    v_breaks, plain_v = _distinct_inside(knots_v, v0, v1)
+    plain = plain_u and plain_v
+    box_lo = points[0].copy()
+    box_hi = points[0].copy()
+    for i in range(points.shape[0]):
+        for d in range(3):
+            x = points[i, d]
+            if x != x:
+                plain = False
+            box_lo[d] = min(box_lo[d], x)
+            box_hi[d] = max(box_hi[d], x)
+    return u_breaks, v_breaks, box_lo, box_hi, plain
+
+
+@nb.njit(cache=True, nogil=True)
+def _distinct_inside(knots, lo, hi):  # pragma: no cover - compiled
+    """(distinct knots in [lo, hi], the first of each run; sorted and NaN-free)."""
+    keep = np.empty(knots.shape[0])
+    plain = True
+    m = 0
+    for i in range(knots.shape[0]):
+        x = knots[i]
+        if x != x or (i > 0 and not knots[i - 1] <= x):
+            plain = False
+        if (i == 0 or x != knots[i - 1]) and x >= lo and x <= hi:
+            keep[m] = x
+            m += 1
+    return keep[:m].copy(), plain
 
 
 def surface_patches(surface: NurbsSurface) -> BezierPatches:

@@ -321,9 +321,12 @@ def _patch_normals(
         computed = adaptive.vertex_normals_many(
             [surfaces[i] for i in todo], [results[i][0].params for i in todo]
         )
-        cuts = np.cumsum([len(results[i][0].params) for i in todo])[:-1]
-        for i, part in zip(todo, np.split(computed, cuts), strict=True):
-            out[i] = part
+        if len(todo) == 1:  # one surface (most objects): the whole array, no split
+            out[todo[0]] = computed
+        else:
+            cuts = np.cumsum([len(results[i][0].params) for i in todo])[:-1]
+            for i, part in zip(todo, np.split(computed, cuts), strict=True):
+                out[i] = part
     return out
 
 
@@ -1328,8 +1331,15 @@ def default_threads() -> int:
     """Threads for the patches of a multi-patch object: the machine's cores (at most 8).
 
     The HTTP service passes ``threads=1``: its worker processes take one core each.
+    Read once per process: ``os.cpu_count()`` reads sysfs, ~20-50 us, on every call.
     """
-    return max(1, min(8, os.cpu_count() or 1))
+    global _DEFAULT_THREADS
+    if _DEFAULT_THREADS is None:
+        _DEFAULT_THREADS = max(1, min(8, os.cpu_count() or 1))
+    return _DEFAULT_THREADS
+
+
+_DEFAULT_THREADS: int | None = None
 
 
 def tessellate(
