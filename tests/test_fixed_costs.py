@@ -45,43 +45,6 @@ def test_triangle_quality_equals_numpy_statistics_on_a_random_mesh():
     assert stats["aspect_ratio_max"] == pytest.approx(aspect.max(), rel=1e-12)
 
 
-_CONTEXT_FIELDS = (
-    "pts",
-    "sqrt_e",
-    "sqrt_g",
-    "_h_uu",
-    "_h_vv",
-    "_ok",
-    "k1",
-    "k2",
-    "du_len",
-    "dv_len",
-    "fine_collapsed",
-    "h_uu",
-    "h_vv",
-)
-
-
-@pytest.mark.parametrize("name", ["rational53", "bicubic", "unclamped", "sphere", "bullet"])
-def test_fine_context_on_the_choice_rows_is_bitwise_the_one_sampled_whole(name):
-    """The fine context that skips the direction choice's coarse rows in the sample
-    kernel (``_Context._reuse``) holds bitwise the arrays of one sampled from scratch on a
-    fresh surface object (small grids too: the reuse has no size threshold any more)."""
-    from tessellator import STUDY_SHAPES, adaptive
-    from tessellator.freeform import FREEFORM_SHAPES
-
-    make = {**STUDY_SHAPES, **FREEFORM_SHAPES}[name]
-    s = make()
-    coarse = adaptive._Context(s, per_span=adaptive._CHOICE_SAMPLES, across=1)
-    reused = adaptive._Context(s, coarse=coarse)
-    assert reused._reuse(coarse) is not None  # the coarse rows are every 4th fine row
-    fresh = adaptive._Context(make())
-    for field in _CONTEXT_FIELDS:
-        a, b = getattr(reused, field), getattr(fresh, field)
-        assert a.shape == b.shape and a.tobytes() == b.tobytes(), field
-    assert (reused.closed_u, reused.closed_v) == (fresh.closed_u, fresh.closed_v)
-
-
 def _unit_numpy(su, sv):
     """The previous route of ``bezier_eval._unit`` (numpy passes), kept as the reference."""
     n = np.cross(su, sv)

@@ -32,13 +32,19 @@ def test_grid_samples_match_matrix_evaluation(name):
     np.testing.assert_allclose(h_vv[ok], ref_vv[ok], rtol=1e-7, atol=1e-9 * np.abs(ref_vv).max())
 
 
-@pytest.mark.parametrize("name", ["sphere", "hourglass", "bicubic", "unclamped"])
+@pytest.mark.parametrize(
+    "name", ["sphere", "hourglass", "bullet", "bicubic", "unclamped", "rational53"]
+)
 def test_context_from_the_choice_samples_is_bitwise_the_direct_one(name):
+    """The fine context that skips the direction choice's coarse rows in the sample
+    kernel (``_Context._reuse``) holds bitwise the arrays of one sampled from scratch on a
+    fresh surface object (small grids too: the reuse has no size threshold)."""
     from tessellator.adaptive import _CHOICE_SAMPLES, _Context
 
     s = SHAPES[name]()
     coarse = _Context(s, per_span=_CHOICE_SAMPLES, across=1)
     reused = _Context(s, coarse=coarse)
+    assert reused._reuse(coarse) is not None  # the coarse rows are every 4th fine row
     direct = _Context(SHAPES[name]())
     for field in (
         "pts",
@@ -57,7 +63,8 @@ def test_context_from_the_choice_samples_is_bitwise_the_direct_one(name):
         "u_fine",
         "v_fine",
     ):
-        assert np.array_equal(getattr(reused, field), getattr(direct, field)), field
+        a, b = getattr(reused, field), getattr(direct, field)
+        assert a.shape == b.shape and a.tobytes() == b.tobytes(), field
     assert (reused.closed_u, reused.closed_v) == (direct.closed_u, direct.closed_v)
     # a coarse grid that is not every k-th row of the fine one is not reused
     odd = _Context(s, per_span=5, across=1)
