@@ -1288,18 +1288,6 @@ def _side_box(s: NurbsSurface, side: str, tol: float) -> tuple[np.ndarray, np.nd
     return lo - tol, hi + tol
 
 
-def _on_side(s: NurbsSurface, params: np.ndarray, side: str) -> np.ndarray:
-    """(n,) bool: which parameter pairs (n, 2) lie on boundary side ``side`` of ``s``."""
-    (u0, u1), (v0, v1) = s.domain_u, s.domain_v
-    fixed = {"u0": u0, "u1": u1, "v0": v0, "v1": v1}[side]
-    return params[:, 0 if side[0] == "u" else 1] == fixed
-
-
-def _side_param(params: np.ndarray, side: str) -> np.ndarray:
-    """The parameter along side ``side`` of parameter pairs (n, 2) on it."""
-    return params[:, 1] if side[0] == "u" else params[:, 0]
-
-
 def parallel_map(
     fn: Callable[..., Any], args: list[tuple], threads: int, pool: Executor | None = None
 ) -> list[Any]:

@@ -11,6 +11,9 @@
   icosahedron, vertices pushed onto the unit sphere), for the meter's closed forms.
 * :func:`revolution_distance` - distance to a surface of revolution from its
   profile curve (a plane problem), for the per-piece checks on the study shapes.
+* :func:`on_side`, :func:`side_param` - which parameter pairs lie on a boundary side of
+  a surface's domain and their parameter along it, by masking (the conformity tests'
+  reference for the compiled boundary bookkeeping of ``tessellator.api``).
 """
 
 from __future__ import annotations
@@ -270,3 +273,16 @@ def revolution_distance(points: np.ndarray, profile: np.ndarray) -> np.ndarray:
         t = np.clip(np.einsum("ij,ij->i", q - a, ab) / np.einsum("ij,ij->i", ab, ab), 0, 1)
         best = np.minimum(best, np.linalg.norm(a + t[:, None] * ab - q, axis=1))
     return best
+
+
+def on_side(surface, params: np.ndarray, side: str) -> np.ndarray:
+    """(n,) bool: which parameter pairs ``params`` (n, 2) lie on boundary side ``side``
+    ("u0", "u1", "v0", "v1") of ``surface``'s domain (``domain_u``, ``domain_v``)."""
+    (u0, u1), (v0, v1) = surface.domain_u, surface.domain_v
+    fixed = {"u0": u0, "u1": u1, "v0": v0, "v1": v1}[side]
+    return params[:, 0 if side[0] == "u" else 1] == fixed
+
+
+def side_param(params: np.ndarray, side: str) -> np.ndarray:
+    """The parameter along side ``side`` of parameter pairs ``params`` (n, 2) on it."""
+    return params[:, 1] if side[0] == "u" else params[:, 0]

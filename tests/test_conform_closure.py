@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from reference_geometry import on_side, side_param
 from test_adaptive_fast import _fresh_bounds  # fresh proofs, no cache
 
 from tessellator import adaptive, api, measure, tessellate
@@ -14,10 +15,8 @@ from tessellator.api import (
     SIDES,
     WELD_TOLERANCE,
     _distance_to_sorted,
-    _on_side,
     _RowSet,
     _side_box,
-    _side_param,
     shared_sides,
 )
 from tessellator.freeform import FREEFORM_SHAPES
@@ -86,7 +85,7 @@ def _old_conform_boundaries(surfaces, results, refit, rounds: int = 12, threads:
         owner = np.repeat(fresh, [len(new[j]) for j in fresh])
         bits = np.concatenate(
             [
-                sum(_on_side(surfaces[j], new_params[j], side) << k for k, side in enumerate(SIDES))
+                sum(on_side(surfaces[j], new_params[j], side) << k for k, side in enumerate(SIDES))
                 for j in fresh
             ]
         ).astype(np.int64)
@@ -116,8 +115,8 @@ def _old_conform_boundaries(surfaces, results, refit, rounds: int = 12, threads:
                 for j, side_j, reverse, total in partners.get((i, side), []):
                     if j not in fresh_set:
                         continue
-                    on_j = _on_side(surfaces[j], new_params[j], side_j)
-                    t = _side_param(new_params[j][on_j], side_j)
+                    on_j = on_side(surfaces[j], new_params[j], side_j)
+                    t = side_param(new_params[j][on_j], side_j)
                     found.append(total - t if reverse else t)
                     skip |= (owner == j) & ((bits >> SIDES.index(side_j)) & 1).astype(bool)
                 cand = inbox[i, k] & ~skip
@@ -165,10 +164,10 @@ def _shared_sides_equal(surfaces, parts) -> bool:
     """Every exactly shared side carries the same parameters from both patches."""
     for (i, side), found in shared_sides(surfaces).items():
         pi = parts.results[i][0].params
-        mine = np.sort(_side_param(pi[_on_side(surfaces[i], pi, side)], side))
+        mine = np.sort(side_param(pi[on_side(surfaces[i], pi, side)], side))
         for j, side_j, reverse, total in found:
             pj = parts.results[j][0].params
-            t = _side_param(pj[_on_side(surfaces[j], pj, side_j)], side_j)
+            t = side_param(pj[on_side(surfaces[j], pj, side_j)], side_j)
             theirs = np.sort(total - t if reverse else t)
             if len(mine) != len(theirs) or not np.allclose(mine, theirs, atol=1e-12, rtol=0):
                 return False

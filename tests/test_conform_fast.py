@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from reference_geometry import on_side, side_param
 
 from tessellator import api, measure, tessellate
 from tessellator.evaluate import points
@@ -71,10 +72,10 @@ def _side_sets(mesh_parts, surfaces, pairs):
     out = []
     for (i, side), found in pairs.items():
         pi = mesh_parts.results[i][0].params
-        mine = np.sort(api._side_param(pi[api._on_side(surfaces[i], pi, side)], side))
+        mine = np.sort(side_param(pi[on_side(surfaces[i], pi, side)], side))
         for j, side_j, reverse, total in found:
             pj = mesh_parts.results[j][0].params
-            t = api._side_param(pj[api._on_side(surfaces[j], pj, side_j)], side_j)
+            t = side_param(pj[on_side(surfaces[j], pj, side_j)], side_j)
             out.append((mine, np.sort(total - t if reverse else t)))
     return out
 
