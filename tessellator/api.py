@@ -55,6 +55,10 @@ DENSE_FIRST = True
 #: at eps 0.01 took 112.6 ms in turn against 116.1 ms on 2 threads (medians of 15,
 #: idle), 147 ms against 176 ms with the cores shared (of 21), bitwise the same mesh
 PARALLEL_REFITS = False
+#: One-sided first builds of a single Bezier patch with forced boundary values take
+#: their row direction from those values (:func:`forced_direction`) instead of
+#: adaptive_rows' choice (a coarse sampling and a placement in each direction)
+FORCED_DIRECTION = True
 
 
 class TessellationError(UserError):
@@ -216,11 +220,14 @@ def _adaptive_mesh(
     first = first or {}
     kernel = proof_threads(len(surfaces), threads)
 
+    def rows(s: NurbsSurface, forced=None, transposed=None):
+        return adaptive.adaptive_rows(
+            s, eps, max_triangles, forced, transposed, two_sided, pinned, kernel
+        )
+
     def build(s: NurbsSurface, forced=None, transposed=None):
         try:
-            return adaptive.adaptive_rows(
-                s, eps, max_triangles, forced, transposed, two_sided, pinned, kernel
-            )
+            return rows(s, forced, transposed)
         except adaptive.NotConverged:
             raise AdaptiveNotConverged(
                 f"eps: the adaptive method left pieces unproven after {adaptive.MAX_ROUNDS} "
@@ -267,9 +274,23 @@ def _adaptive_mesh(
         except adaptive.OverBudget:
             return build(s, forced, previous[1])
 
+    def build_in_direction(s: NurbsSurface, forced=None, transposed=None):
+        # a direction from the neighbours (forced_direction) that does not fit the
+        # budget or converge: adaptive_rows' own choice, which tries the other one too
+        if transposed is not None:
+            try:
+                return rows(s, forced, transposed)
+            except adaptive.OverBudget:  # NotConverged too
+                pass
+        return build(s, forced)
+
     with thread_pool(threads, len(surfaces)) as pool:
         if SEQUENTIAL_FORCED and len(surfaces) > 1 and not first:
-            results = _build_in_turn(surfaces, build, DENSE_FIRST and not two_sided)
+            one_sided = not two_sided
+            if one_sided and FORCED_DIRECTION:
+                results = _build_in_turn(surfaces, build_in_direction, DENSE_FIRST, True)
+            else:
+                results = _build_in_turn(surfaces, build, DENSE_FIRST and one_sided)
         else:
             results = parallel_map(start, [(i,) for i in range(len(surfaces))], threads, pool)
         if len(surfaces) > 1:
@@ -330,7 +351,9 @@ def _patch_normals(
     return out
 
 
-def _build_in_turn(surfaces: list[NurbsSurface], build, dense_first: bool = False) -> list:
+def _build_in_turn(
+    surfaces: list[NurbsSurface], build, dense_first: bool = False, directions: bool = False
+) -> list:
     """Every patch built from scratch in turn (``build(surface, forced)``), each with
     the boundary vertices that the patches built before it have on the sides it shares
     with them exactly (:func:`shared_sides`, mapped by parameter) forced onto those
@@ -339,7 +362,9 @@ def _build_in_turn(surfaces: list[NurbsSurface], build, dense_first: bool = Fals
     :func:`_conform_boundaries` have little left to do, and a boundary carries about
     the vertices one side needs instead of the union of both sides' own placements
     (which the ring of patches then passed on around the object: patches32 at eps
-    0.01 had 4,676 triangles that way, 2,190 this way, and a third of the proofs)."""
+    0.01 had 4,676 triangles that way, 2,190 this way, and a third of the proofs).
+    ``directions``: ``build(surface, forced, transposed)`` with the row direction of
+    :func:`forced_direction` (None: adaptive_rows chooses)."""
     partners = shared_sides(surfaces)
     n = len(surfaces)
     order = np.argsort(-_density_proxy(surfaces), kind="stable") if dense_first else range(n)
@@ -354,11 +379,41 @@ def _build_in_turn(surfaces: list[NurbsSurface], build, dense_first: bool = Fals
                     t = on_sides[j][SIDES.index(side_j)]
                     forced.setdefault(side, []).append(total - t if reverse else t)
         sides = {k: np.unique(np.concatenate(v)) for k, v in forced.items()}
-        results[i] = build(s, sides or None)
+        if directions:
+            results[i] = build(s, sides or None, forced_direction(s, sides))
+        else:
+            results[i] = build(s, sides or None)
         p = results[i][0].params
         fixed = _side_table(s)[0]
         on_sides[i] = [p[p[:, k // 2] == fixed[k], 1 - k // 2] for k in range(4)]
     return results
+
+
+def single_bezier(s: NurbsSurface) -> bool:
+    """Whether ``s`` has one knot span in each direction (``2 (degree + 1)`` knots)."""
+    return len(s.knots_u) == 2 * (s.degree_u + 1) and len(s.knots_v) == 2 * (s.degree_v + 1)
+
+
+def forced_direction(s: NurbsSurface, forced: dict[str, np.ndarray] | None) -> bool | None:
+    """The row direction (``transposed`` of :func:`adaptive.adaptive_rows`) for a patch
+    ``s`` built around ``forced`` boundary values, or None: adaptive_rows chooses (no
+    forced values, or ``s`` is not a single Bezier patch).
+
+    A forced v-value on a u-side ("u0", "u1") joins that side's boundary row when the
+    rows run along v (``transposed`` False), but a forced u-value on a v-side becomes a
+    whole new u-line there (the placement puts a line through it); with rows along u it
+    is the other way round. So the rows run along the sides that carry more forced values
+    (ties: along v). A heuristic: it moves triangle counts, never a bound. Measured
+    (one-sided, against adaptive_rows' choice): patches32 332-1,770-8,756 triangles at
+    eps 0.05-0.01-0.002 against 354-1,774-8,828, six wobbled copies 56,210 against 59,724
+    in all (tests/test_multi_direction.py); on patches of several spans (split sphere,
+    torus, bullet, hourglass) it lost up to 89 %, hence single Bezier patches only. It
+    skips the choice's coarse sampling and two placements (10-14 ms of 50-85 ms)."""
+    if not forced or not single_bezier(s):
+        return None
+    on_u = sum(len(forced[k]) for k in ("u0", "u1") if k in forced)
+    on_v = sum(len(forced[k]) for k in ("v0", "v1") if k in forced)
+    return on_v > on_u
 
 
 def _density_proxy(surfaces: list[NurbsSurface]) -> np.ndarray:

@@ -529,7 +529,7 @@ def test_update_reuses_unchanged_normals_and_equals_computing_them_all(monkeypat
         ]
         # an inner control point: patch 5 changes, gains boundary vertices, and its
         # neighbours p10, p12, p13 are refitted (new row meshes: their normals computed)
-        new[5].control_points[1, 1] += 0.05
+        new[5].control_points[1, 1] += 0.1
         return new
 
     computed = []
@@ -549,6 +549,9 @@ def test_update_reuses_unchanged_normals_and_equals_computing_them_all(monkeypat
         np.testing.assert_array_equal(getattr(kept, a), getattr(fresh, a))
     # patch 5 and the neighbours its new boundary vertices were refitted into, not all 32
     assert 4 <= computed[0] < 32
+    pairs = zip(kept.parts.results, mesh.parts.results, strict=True)
+    changed = [a[0] is not b[0] for a, b in pairs]
+    assert computed[0] == sum(changed)
 
 
 def _all_normals(surfaces, results):
@@ -598,8 +601,9 @@ def test_dense_first_is_the_one_sided_order_only(monkeypatch, two_sided):
     # two-sided, dense first costs triangles on patches32 (1,594 against 1,190 at eps 0.01)
     seen = []
 
-    def stop(surfaces, build, dense_first=False):
+    def stop(surfaces, build, dense_first=False, directions=False):
         seen.append(dense_first)
+        assert directions is (api.FORCED_DIRECTION and not two_sided)
         raise RuntimeError("stop")
 
     monkeypatch.setattr(api, "_build_in_turn", stop)
