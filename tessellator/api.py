@@ -426,14 +426,37 @@ def _density_proxy(surfaces: list[NurbsSurface]) -> np.ndarray:
     with the global method's predicted cells is 0.994, at a few microseconds a patch
     (the prediction: about 20 ms)."""
     out = np.empty(len(surfaces))
+    # patches of one shape and degrees (most objects: patches32's 32) in one numpy pass
+    groups: dict[tuple, list[int]] = {}
     for i, s in enumerate(surfaces):
-        net = s.control_points
-        p, q = s.degree_u, s.degree_v
-        d_uu = p * (p - 1) * _largest_norm(np.diff(net, 2, axis=0))
-        d_vv = q * (q - 1) * _largest_norm(np.diff(net, 2, axis=1))
-        d_uv = p * q * _largest_norm(np.diff(np.diff(net, axis=0), axis=1))
-        out[i] = math.sqrt(d_uu * d_vv) + d_uv
+        key = (s.control_points.shape, s.degree_u, s.degree_v)
+        groups.setdefault(key, []).append(i)
+    for (shape, p, q), members in groups.items():
+        if len(members) == 1 or min(shape[:2]) < 3:
+            for i in members:
+                out[i] = _density_of(surfaces[i])
+            continue
+        nets = np.stack([surfaces[i].control_points for i in members])
+        d_uu = p * (p - 1) * _largest_norms(np.diff(nets, 2, axis=1))
+        d_vv = q * (q - 1) * _largest_norms(np.diff(nets, 2, axis=2))
+        d_uv = p * q * _largest_norms(np.diff(np.diff(nets, axis=1), axis=2))
+        out[members] = np.sqrt(d_uu * d_vv) + d_uv
     return out
+
+
+def _density_of(s: NurbsSurface) -> float:
+    """:func:`_density_proxy` of one surface."""
+    net = s.control_points
+    p, q = s.degree_u, s.degree_v
+    d_uu = p * (p - 1) * _largest_norm(np.diff(net, 2, axis=0))
+    d_vv = q * (q - 1) * _largest_norm(np.diff(net, 2, axis=1))
+    d_uv = p * q * _largest_norm(np.diff(np.diff(net, axis=0), axis=1))
+    return math.sqrt(d_uu * d_vv) + d_uv
+
+
+def _largest_norms(d: np.ndarray) -> np.ndarray:
+    """(m,) :func:`_largest_norm` of each ``d[k]`` (m, ..., 3), none of them empty."""
+    return np.sqrt((d * d).sum(axis=-1)).reshape(len(d), -1).max(axis=1)
 
 
 def _largest_norm(d: np.ndarray) -> float:
