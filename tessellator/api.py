@@ -37,8 +37,14 @@ WELD_TOLERANCE = 1e-9
 #: Smallest eps relative to the object's size (1000 x the weld tolerance).
 MIN_RELATIVE_EPS = 1e-6
 #: Multi-patch conformity refits insert a side's forced vertices in two halves
-#: (fewer triangles than all at once, see ``_adaptive_mesh``)
+#: (fewer triangles than all at once, see ``_adaptive_mesh``) after independent first
+#: builds (updates, SEQUENTIAL_FORCED False); after builds in turn, whose refits add a
+#: few vertices a side, at once unless IN_TURN_STAGED (patches32 one- and two-sided at
+#: eps 0.05-0.002: bitwise the same meshes with half the refit calls, ~2 ms less at eps
+#: 0.01; six wobbled copies, tests/test_multi_direction.py, at 0.01 and 0.003: 8 of 12
+#: the same, the others 2-18 triangles more, 56,252 against 56,210 in all)
 STAGED_REFIT = True
+IN_TURN_STAGED = False
 #: First builds of a multi-patch object run patch by patch, each taking the vertices its
 #: neighbours built before it have on their shared sides (``_build_in_turn``); False:
 #: independent builds (in parallel), then conformity refits
@@ -263,7 +269,7 @@ def _adaptive_mesh(
             # dense boundary row to a sparse one and ends with more triangles: patches32
             # has 4,676 at eps 0.01 this way, 4,792 all at once, 4,740 with the previous
             # round-by-round conformity; it costs about 10 % more time than all at once)
-            if STAGED_REFIT and any(len(v) > 1 for v in forced.values()):
+            if staged and any(len(v) > 1 for v in forced.values()):
                 half = {k: v[::2] for k, v in forced.items()}
                 previous = adaptive.with_forced(
                     s, *previous, half, eps, max_triangles, two_sided, pinned, kernel
@@ -284,8 +290,10 @@ def _adaptive_mesh(
                 pass
         return build(s, forced)
 
+    staged = STAGED_REFIT
     with thread_pool(threads, len(surfaces)) as pool:
         if SEQUENTIAL_FORCED and len(surfaces) > 1 and not first:
+            staged = STAGED_REFIT and IN_TURN_STAGED
             one_sided = not two_sided
             if one_sided and FORCED_DIRECTION:
                 results = _build_in_turn(surfaces, build_in_direction, DENSE_FIRST, True)
@@ -404,7 +412,7 @@ def forced_direction(s: NurbsSurface, forced: dict[str, np.ndarray] | None) -> b
     whole new u-line there (the placement puts a line through it); with rows along u it
     is the other way round. So the rows run along the sides that carry more forced values
     (ties: along v). A heuristic: it moves triangle counts, never a bound. Measured
-    (one-sided, against adaptive_rows' choice): patches32 332-1,770-8,756 triangles at
+    (one-sided, against adaptive_rows' choice): patches32 342-1,770-8,756 triangles at
     eps 0.05-0.01-0.002 against 354-1,774-8,828, six wobbled copies 56,210 against 59,724
     in all (tests/test_multi_direction.py); on patches of several spans (split sphere,
     torus, bullet, hourglass) it lost up to 89 %, hence single Bezier patches only. It

@@ -79,7 +79,7 @@ def test_patches32_is_closed_certified_and_has_no_more_triangles(eps, monkeypatc
     for m in (choice, rule):
         assert m.stats["certified"] and m.stats["error_bound"] <= eps
         assert m.to_trimesh().is_watertight
-    assert rule.triangles <= choice.triangles  # 332 < 354 at 0.05, 846 < 862 at 0.02
+    assert rule.triangles <= choice.triangles  # 342 < 354 at 0.05, 854 < 862 at 0.02
     # every patch with forced values got the rule's direction, the others chose
     assert len(calls) == 32
     for _, transposed, flip, forced in calls:
