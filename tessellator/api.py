@@ -20,6 +20,7 @@ from protocol.surface import MIN_RELATIVE_SPAN, too_close_knots
 from protocol.tessellation import DEFAULT_METHOD, METHOD_NAMES, check_method
 from tessellator import adaptive, global_spacing
 from tessellator.bounds import derivative_bounds
+from tessellator.knots import BezierPatches
 from tessellator.mesh import (
     Mesh,
     boundary_mask,
@@ -61,6 +62,9 @@ DENSE_FIRST = True
 #: at eps 0.01 took 112.6 ms in turn against 116.1 ms on 2 threads (medians of 15,
 #: idle), 147 ms against 176 ms with the cores shared (of 21), bitwise the same mesh
 PARALLEL_REFITS = False
+#: Multi-patch objects: the Bezier nets of single clamped Bezier patches of one net shape
+#: in one pass (:func:`_single_bezier_nets`) instead of one surface at a time
+BATCH_NETS = True
 #: One-sided first builds of a single Bezier patch with forced boundary values take
 #: their row direction from those values (:func:`forced_direction`) instead of
 #: adaptive_rows' choice (a coarse sampling and a placement in each direction)
@@ -223,6 +227,8 @@ def _adaptive_mesh(
     :func:`_conform_boundaries` closes what is left on its thread pool.
     """
     pinned = len(surfaces) > 1  # two-sided: shared patch boundaries stay on the surface
+    if pinned and BATCH_NETS:
+        _single_bezier_nets(surfaces)
     first = first or {}
     kernel = proof_threads(len(surfaces), threads)
 
@@ -357,6 +363,37 @@ def _patch_normals(
             for i, part in zip(todo, np.split(computed, cuts), strict=True):
                 out[i] = part
     return out
+
+
+def _single_bezier_nets(surfaces: list[NurbsSurface]) -> None:
+    """Keep on each surface that is one clamped Bezier patch and has none yet its
+    homogeneous control points and :func:`adaptive.surface_patches`, for all patches of
+    one net shape in one numpy pass: the same arrays (bitwise) as
+    :attr:`NurbsSurface.homogeneous` and :func:`knots.bezier_patches` give one surface
+    at a time (whose clamped one-segment path copies the homogeneous points), ~40 us
+    a surface there (patches32: 32 of them in ~0.2 ms here)."""
+    groups: dict[tuple, list[NurbsSurface]] = {}
+    for s in surfaces:
+        p, q, ku, kv = s.degree_u, s.degree_v, s.knots_u, s.knots_v
+        if "bezier_patches" in s._cache or "pw" in s._cache:
+            continue
+        if s.control_points.shape[:2] != (p + 1, q + 1) or not single_bezier(s):
+            continue
+        if not (ku[0] == ku[p] < ku[p + 1] == ku[-1] and kv[0] == kv[q] < kv[q + 1] == kv[-1]):
+            continue
+        groups.setdefault(s.control_points.shape, []).append(s)
+    for members in groups.values():
+        points = np.stack([s.control_points for s in members])
+        w = np.stack([s.weights for s in members])[..., None]
+        pw = np.concatenate([points * w, w], axis=-1)
+        for s, net in zip(members, pw, strict=True):
+            p, q = s.degree_u, s.degree_v
+            s._cache["pw"] = net
+            s._cache["bezier_patches"] = BezierPatches(
+                np.ascontiguousarray(net[None, None], dtype=np.float64),
+                np.array([[s.knots_u[p], s.knots_u[p + 1]]]),
+                np.array([[s.knots_v[q], s.knots_v[q + 1]]]),
+            )
 
 
 def _build_in_turn(
