@@ -476,11 +476,7 @@ def _density_proxy(surfaces: list[NurbsSurface]) -> np.ndarray:
     for i, s in enumerate(surfaces):
         key = (s.control_points.shape, s.degree_u, s.degree_v)
         groups.setdefault(key, []).append(i)
-    for (shape, p, q), members in groups.items():
-        if len(members) == 1 or min(shape[:2]) < 3:
-            for i in members:
-                out[i] = _density_of(surfaces[i])
-            continue
+    for (_, p, q), members in groups.items():
         nets = np.stack([surfaces[i].control_points for i in members])
         d_uu = p * (p - 1) * _largest_norms(np.diff(nets, 2, axis=1))
         d_vv = q * (q - 1) * _largest_norms(np.diff(nets, 2, axis=2))
@@ -489,24 +485,9 @@ def _density_proxy(surfaces: list[NurbsSurface]) -> np.ndarray:
     return out
 
 
-def _density_of(s: NurbsSurface) -> float:
-    """:func:`_density_proxy` of one surface."""
-    net = s.control_points
-    p, q = s.degree_u, s.degree_v
-    d_uu = p * (p - 1) * _largest_norm(np.diff(net, 2, axis=0))
-    d_vv = q * (q - 1) * _largest_norm(np.diff(net, 2, axis=1))
-    d_uv = p * q * _largest_norm(np.diff(np.diff(net, axis=0), axis=1))
-    return math.sqrt(d_uu * d_vv) + d_uv
-
-
 def _largest_norms(d: np.ndarray) -> np.ndarray:
-    """(m,) :func:`_largest_norm` of each ``d[k]`` (m, ..., 3), none of them empty."""
-    return np.sqrt((d * d).sum(axis=-1)).reshape(len(d), -1).max(axis=1)
-
-
-def _largest_norm(d: np.ndarray) -> float:
-    """The largest Euclidean norm of the vectors ``d`` (..., 3) (0 if there are none)."""
-    return float(np.sqrt((d * d).sum(axis=-1)).max()) if d.size else 0.0
+    """(m,) the largest Euclidean norm of the vectors ``d[k]`` (m, ..., 3) (0 if none)."""
+    return np.sqrt((d * d).sum(axis=-1)).reshape(len(d), -1).max(axis=1, initial=0.0)
 
 
 @dataclass(frozen=True)
