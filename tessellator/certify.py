@@ -824,6 +824,32 @@ def _binomials(n):  # pragma: no cover - compiled
     return out
 
 
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+def _net_magnitudes(nets):  # pragma: no cover - compiled
+    """``(amax, wmax)`` (s_u, s_v) of the nets (s_u, s_v, p + 1, q + 1, 4): per patch
+    ``sum_c max_ij |P_ij,c|`` over the three coordinates (summed in order c = 0, 1, 2)
+    and ``max_ij |P_ij,w|``, the magnitudes of the rounding allowance (module
+    docstring)."""
+    amax = np.empty(nets.shape[:2])
+    wmax = np.empty(nets.shape[:2])
+    for iu in range(nets.shape[0]):
+        for iv in range(nets.shape[1]):
+            total = 0.0
+            for c in range(3):
+                top = 0.0
+                for i in range(nets.shape[2]):
+                    for j in range(nets.shape[3]):
+                        top = max(top, abs(nets[iu, iv, i, j, c]))
+                total += top
+            top = 0.0
+            for i in range(nets.shape[2]):
+                for j in range(nets.shape[3]):
+                    top = max(top, abs(nets[iu, iv, i, j, 3]))
+            amax[iu, iv] = total
+            wmax[iu, iv] = top
+    return amax, wmax
+
+
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def _bounds_range(
     out, first, last, nets, u_int, v_int, patch_u, patch_v, params, corners, bary, rounding,
@@ -842,7 +868,8 @@ def _bounds_range(
     copies the callee's IR into every call site before typing) and no parallel variant
     (``parallel=True`` would compile the whole kernel a second time)."""
     blossom_weight, blossom_target, product_weight, product_target = tables[:4]
-    sub_rows, sub_cols, sub_vals, sub_psi, patch_amax, patch_wmax = tables[4:]
+    sub_rows, sub_cols, sub_vals, sub_psi = tables[4:]
+    patch_amax, patch_wmax = _net_magnitudes(nets)
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
     k_q = blossom_weight.shape[1]
@@ -963,21 +990,39 @@ PARALLEL_MIN = 16384
 def _writable(array, dtype) -> np.ndarray:
     """C-contiguous, writable, of dtype (a copy only where needed): read-only or
     strided inputs would be new numba signatures, each a full compile of the kernel."""
+    if (
+        type(array) is np.ndarray
+        and array.dtype == dtype
+        and array.flags.c_contiguous
+        and array.flags.writeable
+    ):
+        return array  # what np.require returns here, without its ~1 us per array
     return np.require(array, dtype, ["C", "W"])
+
+
+@lru_cache(maxsize=32)
+def _degree_tables(p: int, q: int, m: int) -> tuple:
+    """``(bary, rounding, tables)`` of degrees (p, q) and psi's degree m: the lattice of
+    degree ``p + q + m``, :func:`_rounding` and the kernel's constant tables
+    ``(blossom_weight, blossom_target, product_weight, product_target, sub_rows,
+    sub_cols, sub_vals, sub_psi)`` (:func:`restriction_tables`,
+    :func:`_sparse_subdivision` of degree p + q, :func:`subdivision` of degree m),
+    formed once per degree instead of once per call."""
+    bary, _, _ = lattice(p + q + m)
+    tables = (*restriction_tables(p, q, m), *_sparse_subdivision(p + q), subdivision(m))
+    return bary, _rounding(p, q, m), tables
 
 
 def _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble) -> tuple:
     """The kernels' arguments up to ``bubble``, and their last one: the degree-dependent
-    tables ``(blossom_weight, blossom_target, product_weight, product_target, sub_rows,
-    sub_cols, sub_vals, sub_psi, patch_amax, patch_wmax)`` (:func:`restriction_tables`,
-    :func:`_sparse_subdivision` of degree p + q, :func:`subdivision` of psi's degree, the
-    net's magnitudes per patch)."""
+    tables of :func:`_degree_tables` (the net's magnitudes per patch, the rounding
+    allowance's ``amax`` and ``wmax``, are formed in the kernel: nothing about the
+    patches is kept between calls)."""
     p, q = patches.degree_u, patches.degree_v
     m = (2 if reparam else 1) + (1 if bubble else 0)
-    bary, _, _ = lattice(p + q + m)
-    nets = _writable(patches.nets, np.float64)
+    bary, rounding, tables = _degree_tables(p, q, m)
     return (
-        nets,
+        _writable(patches.nets, np.float64),
         _writable(patches.u_intervals, np.float64),
         _writable(patches.v_intervals, np.float64),
         _writable(patch_u, np.int64),
@@ -985,17 +1030,10 @@ def _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble) ->
         _writable(params, np.float64),
         _writable(corners, np.float64),
         bary,
-        _rounding(p, q, m),
+        rounding,
         bool(reparam),
         bool(bubble),
-    ), (
-        *restriction_tables(p, q, m),
-        *_sparse_subdivision(p + q),
-        subdivision(m),
-        # the net's magnitudes per patch (the rounding allowance, module docstring)
-        np.abs(nets[..., :3]).max(axis=(2, 3)).sum(axis=-1),
-        np.abs(nets[..., 3]).max(axis=(2, 3)),
-    )
+    ), tables
 
 
 def triangle_bounds(

@@ -96,8 +96,10 @@ def test_degrees_without_exact_matrices_keep_the_whole_triangle_bound(monkeypatc
     kw = {"bubble": True, "threads": 1}
     split = certify.triangle_bounds(patches, pu, pv, prm, cor, split_above=0.0, **kw)
     whole = certify.triangle_bounds(patches, pu, pv, prm, cor, **kw)
-    # the tables are cached per degree: replace the cached lookup itself
+    # the tables are cached per degree: replace the cached lookup itself, and form the
+    # degree's tables uncached (the cache never sees the placeholder)
     monkeypatch.setattr(certify, "_sparse_subdivision", lambda n: certify._NO_SUBDIVISION)
+    monkeypatch.setattr(certify, "_degree_tables", certify._degree_tables.__wrapped__)
     unsplit = certify.triangle_bounds(patches, pu, pv, prm, cor, split_above=0.0, **kw)
     np.testing.assert_array_equal(unsplit, whole)
     # splitting tightens (up to its own rounding allowance), so the fallback is looser
