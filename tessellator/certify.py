@@ -778,40 +778,60 @@ def _flat_coefficients(psi, corners, mcoef, lane):  # pragma: no cover - compile
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _split_lanes(
-    first, subs, start, split, acoef, psi, corners, amax, wmax, sub_rows, sub_cols, sub_vals,
-    sub_psi, psi_sub, sub_a, sub_m, sub_amax, sub_wmax,
+    part, subs, pend_tri, pend_a, pend_psi, corners, sub_rows, sub_cols, sub_vals, sub_psi,
+    psi_sub, sub_a, sub_m,
 ):  # pragma: no cover - compiled  # fmt: skip
-    """Lane e < subs of the sub-triangle batch is sub-triangle ``(first + e) % 4`` of the
-    batch lane ``split[(first + e) // 4]`` (triangle ``start`` + that lane): its A and w
-    are the sparse exact ``subdivision(d)`` rows times T's (``acoef``), its psi
-    ``subdivision(m)`` times T's, then M."""
-    k_d = acoef.shape[0]
+    """Lane e < subs: sub-triangle ``part`` of the pending triangle e (triangle
+    ``pend_tri[e]``, its A and w ``pend_a[:, :, e]``, its psi ``pend_psi[e]``): its A and
+    w are the sparse exact ``subdivision(d)`` rows of part times T's (one row pattern
+    for every lane: a loop over the lanes), its psi ``subdivision(m)`` times T's, then
+    M. Each coefficient is summed from 0 over the row's nonzeros in their order."""
+    k_d = pend_a.shape[0]
     k_m = sub_m.shape[0]
+    for l in range(k_d):  # the matrix's nonzeros only (row l of part)
+        for c in range(4):
+            for e in range(subs):
+                sub_a[l, c, e] = 0.0
+        for z in range(sub_rows[part, l], sub_rows[part, l + 1]):
+            a = sub_cols[z]
+            x = sub_vals[z]
+            for c in range(4):
+                for e in range(subs):
+                    sub_a[l, c, e] += x * pend_a[a, c, e]
     for e in range(subs):
-        src = split[(first + e) // 4]
-        part = (first + e) % 4
-        for l in range(k_d):  # the matrix's nonzeros only (row l of part)
-            c0 = c1 = c2 = c3 = 0.0
-            for z in range(sub_rows[part, l], sub_rows[part, l + 1]):
-                a = sub_cols[z]
-                x = sub_vals[z]
-                c0 += x * acoef[a, 0, src]
-                c1 += x * acoef[a, 1, src]
-                c2 += x * acoef[a, 2, src]
-                c3 += x * acoef[a, 3, src]
-            sub_a[l, 0, e] = c0
-            sub_a[l, 1, e] = c1
-            sub_a[l, 2, e] = c2
-            sub_a[l, 3, e] = c3
         for mu in range(k_m):
             for c in range(3):
                 x = 0.0
                 for a in range(k_m):
-                    x += sub_psi[part, mu, a] * psi[src, a, c]
+                    x += sub_psi[part, mu, a] * pend_psi[e, a, c]
                 psi_sub[mu, c] = x
-        _flat_coefficients(psi_sub, corners[start + src], sub_m, e)
-        sub_amax[e] = amax[src]
-        sub_wmax[e] = wmax[src]
+        _flat_coefficients(psi_sub, corners[pend_tri[e]], sub_m, e)
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+def _flush_splits(
+    out, pending, pend_tri, pend_a, pend_psi, pend_amax, pend_wmax, corners, sub_rows,
+    sub_cols, sub_vals, sub_psi, psi_sub, sub_a, sub_m, sub_rounding, product_weight,
+    product_target, ncoef, slack, sub_bound,
+):  # pragma: no cover - compiled  # fmt: skip
+    """``out[pend_tri[e]]``, e < pending: the largest bound of the triangle's four midpoint
+    sub-triangles (:func:`_split_lanes`, then the hull of each part over all pending
+    triangles at once; part 0 sets the entry, parts 1-3 raise it, in that order)."""
+    for part in range(4):
+        _split_lanes(
+            part, pending, pend_tri, pend_a, pend_psi, corners, sub_rows, sub_cols, sub_vals,
+            sub_psi, psi_sub, sub_a, sub_m,
+        )  # fmt: skip
+        _hull_lanes(
+            pending, sub_a, sub_m, pend_amax, pend_wmax, sub_rounding, product_weight,
+            product_target, ncoef, slack, sub_bound,
+        )  # fmt: skip
+        for e in range(pending):
+            t = pend_tri[e]
+            if part == 0:
+                out[t] = sub_bound[e]
+            else:
+                out[t] = max(out[t], sub_bound[e])
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
@@ -907,13 +927,18 @@ def _bounds_range(
     ncoef = np.empty((bary.shape[0], 4, lanes))
     bound = np.empty(lanes)
     slack = np.empty(lanes)
-    split = np.empty(lanes, np.int64)  # lanes of this batch to split
     work = np.empty((p + q + 12, bary.shape[0]))  # the estimate's samples
     sub_a = np.empty((k_d, 4, lanes))
     sub_m = np.empty((k_m, 3, lanes))
-    sub_amax = np.empty(lanes)
-    sub_wmax = np.empty(lanes)
     sub_bound = np.empty(lanes)
+    # triangles waiting to be split (collected over batches: their sub-triangles are
+    # bounded a full batch at a time), with copies of their A, w, psi and magnitudes
+    pend_tri = np.empty(lanes, np.int64)
+    pend_a = np.empty((k_d, 4, lanes))
+    pend_psi = np.empty((lanes, 10, 3))
+    pend_amax = np.empty(lanes)
+    pend_wmax = np.empty(lanes)
+    pending = 0
     for start in range(first, last, lanes):
         count = min(lanes, last - start)
         for e in range(count):
@@ -930,7 +955,6 @@ def _bounds_range(
             count, acoef, lane[4], lane[5], lane[6], rounding, product_weight, product_target,
             ncoef, slack, bound,
         )  # fmt: skip
-        splits = 0
         for e in range(count):
             t = start + e
             b = bound[e]
@@ -954,29 +978,35 @@ def _bounds_range(
                 if guess > estimate_above * split_above:
                     out[t] = guess
                     continue
-            if exact:  # (else T's own bound stands: valid, only looser)
-                split[splits] = e
-                splits += 1
-        # tighter: the same function on the four midpoint sub-triangles (the hull gap
-        # shrinks 4x); they cover T, so the largest of their bounds holds. Their A and
-        # w are subdivision(d) @ T's, their psi subdivision(m) @ T's (exact, convex)
-        total = 4 * splits
-        for first_sub in range(0, total, lanes):
-            subs = min(lanes, total - first_sub)
-            _split_lanes(
-                first_sub, subs, start, split, acoef, psi, corners, lane[5], lane[6], sub_rows,
-                sub_cols, sub_vals, sub_psi, psi_sub, sub_a, sub_m, sub_amax, sub_wmax,
-            )  # fmt: skip
-            _hull_lanes(
-                subs, sub_a, sub_m, sub_amax, sub_wmax, sub_rounding, product_weight,
-                product_target, ncoef, slack, sub_bound,
-            )  # fmt: skip
-            for e in range(subs):
-                t = start + split[(first_sub + e) // 4]
-                if (first_sub + e) % 4 == 0:
-                    out[t] = sub_bound[e]
-                else:
-                    out[t] = max(out[t], sub_bound[e])
+            if not exact:  # T's own bound stands: valid, only looser
+                continue
+            # tighter: the same function on the four midpoint sub-triangles (the hull
+            # gap shrinks 4x); they cover T, so the largest of their bounds holds. Their
+            # A and w are subdivision(d) @ T's, their psi subdivision(m) @ T's (exact,
+            # convex): queued with copies of T's, bounded when a batch is full
+            pend_tri[pending] = t
+            for a in range(k_d):
+                for c in range(4):
+                    pend_a[a, c, pending] = acoef[a, c, e]
+            for a in range(k_m):
+                for c in range(3):
+                    pend_psi[pending, a, c] = psi[e, a, c]
+            pend_amax[pending] = lane[5][e]
+            pend_wmax[pending] = lane[6][e]
+            pending += 1
+            if pending == lanes:
+                _flush_splits(
+                    out, pending, pend_tri, pend_a, pend_psi, pend_amax, pend_wmax, corners,
+                    sub_rows, sub_cols, sub_vals, sub_psi, psi_sub, sub_a, sub_m, sub_rounding,
+                    product_weight, product_target, ncoef, slack, sub_bound,
+                )  # fmt: skip
+                pending = 0
+    if pending > 0:
+        _flush_splits(
+            out, pending, pend_tri, pend_a, pend_psi, pend_amax, pend_wmax, corners, sub_rows,
+            sub_cols, sub_vals, sub_psi, psi_sub, sub_a, sub_m, sub_rounding, product_weight,
+            product_target, ncoef, slack, sub_bound,
+        )  # fmt: skip
 
 
 #: batches smaller than this run on the calling thread: waking the thread pool costs
