@@ -1231,33 +1231,23 @@ def fan_bounds(
     (F,) float bounds (inf where a weight coefficient is not positive), and with
     ``return_reparam`` the ``(c_s, c_t)`` used.
     """
-    count = cells.shape[0]
-    u0, u1 = patches.u_intervals[patch_u, 0], patches.u_intervals[patch_u, 1]
-    v0, v1 = patches.v_intervals[patch_v, 0], patches.v_intervals[patch_v, 1]
-    su = (cells[:, 0] - u0[:, None]) / (u1 - u0)[:, None]
-    sv = (cells[:, 1] - v0[:, None]) / (v1 - v0)[:, None]
-    # bilinear L in Bernstein form: coefficient [i, j] is the corner (s = i, t = j)
-    lo = np.where(pole_low[:, None, None], pole[:, None, :], rim)  # row at s = 0
-    hi = np.where(pole_low[:, None, None], rim, pole[:, None, :])  # row at s = 1
-    reparams = np.full((count, 2), 0.5)
-    out = (
-        np.empty(0)
-        if count == 0
-        else _fan_kernel(
-            np.ascontiguousarray(patches.nets),
-            np.ascontiguousarray(patch_u, np.int64),
-            np.ascontiguousarray(patch_v, np.int64),
-            np.ascontiguousarray(np.clip(su, 0, 1)),
-            np.ascontiguousarray(np.clip(sv, 0, 1)),
-            np.ascontiguousarray(lo, np.float64),
-            np.ascontiguousarray(hi, np.float64),
-            np.ascontiguousarray(pole_low, np.bool_),
+    if cells.shape[0] == 0:
+        out, reparams = np.empty(0), np.full((0, 2), 0.5)
+    else:  # the cells' local coordinates and L's rows are formed in the kernel
+        out, reparams = _fan_kernel(
+            _writable(patches.nets, np.float64),
+            _writable(patches.u_intervals, np.float64),
+            _writable(patches.v_intervals, np.float64),
+            _writable(patch_u, np.int64),
+            _writable(patch_v, np.int64),
+            _writable(cells, np.float64),
+            _writable(pole, np.float64),
+            _writable(rim, np.float64),
+            _writable(pole_low, np.bool_),
             ROUNDING * 4,
             bool(reparam),
             float(split_above),
-            reparams,
         )
-    )
     return (out, reparams) if return_reparam else out
 
 
@@ -1330,9 +1320,13 @@ def _hull_ratio(coef, slack, wslack):  # pragma: no cover - compiled
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def _fan_kernel(
-    nets, patch_u, patch_v, su, sv, lo, hi, pole_low, rounding, reparam, split_above, reparams
-):  # pragma: no cover - compiled
-    """:func:`fan_bounds` per cell: restrict the patch to the cell (blossoms in u, then
+    nets, u_int, v_int, patch_u, patch_v, cells, pole, rim, pole_low, rounding, reparam,
+    split_above,
+):  # pragma: no cover - compiled  # fmt: skip
+    """:func:`fan_bounds` per cell, returning ``(bounds, reparams)``: the cell's local
+    coordinates in its patch (clamped to [0, 1]) and the bilinear L's rows (``lo`` at
+    ``s = 0``, ``hi`` at ``s = 1``: the pole's row and the rim's, by ``pole_low``);
+    restrict the patch to the cell (blossoms in u, then
     v), pick ``c_s, c_t`` (written to ``reparams``), form G = the degree-(r, r)
     Bernstein coefficients of ``L o phi`` (r = 2, or 1 without reparam), then
     ``N = A - w G`` and ``W = w`` at degree ``(p + r, q + r)`` by the tensor Bernstein
@@ -1344,6 +1338,20 @@ def _fan_kernel(
     q = nets.shape[3] - 1
     r = 2 if reparam else 1
     out = np.empty(count)
+    reparams = np.full((count, 2), 0.5)
+    su = np.empty((count, 2))
+    sv = np.empty((count, 2))
+    lo = np.empty((count, 2, 3))  # L's Bernstein coefficients [i, j]: corner (s = i, t = j)
+    hi = np.empty((count, 2, 3))
+    for f in range(count):
+        u0, v0 = u_int[patch_u[f], 0], v_int[patch_v[f], 0]
+        du, dv = u_int[patch_u[f], 1] - u0, v_int[patch_v[f], 1] - v0
+        for k in range(2):
+            su[f, k] = min(1.0, max(0.0, (cells[f, 0, k] - u0) / du))
+            sv[f, k] = min(1.0, max(0.0, (cells[f, 1, k] - v0) / dv))
+            for d in range(3):
+                lo[f, k, d] = pole[f, d] if pole_low[f] else rim[f, k, d]
+                hi[f, k, d] = rim[f, k, d] if pole_low[f] else pole[f, d]
     big = max(p, q) + r + 1
     binom = np.zeros((big + 1, big + 1))  # Pascal's triangle
     for n in range(big + 1):
@@ -1447,4 +1455,4 @@ def _fan_kernel(
                 _restrict_2d(coef, a0, a0 + 0.5, c0, c0 + 0.5, sub, col_in, col_out, work)
                 worst = max(worst, _hull_ratio(sub, slack + rounding * nmax, wslack))
         out[f] = worst
-    return out
+    return out, reparams

@@ -53,3 +53,35 @@ def test_bounds_bitwise_as_main():
             one = [x[t : t + 1] for x in args[1:]]
             alone = certify.triangle_bounds(args[0], *one, **options, threads=1)
             assert alone[0] == expected[t], row
+
+
+def _fan_calls():
+    data = np.load(DATA)
+    nets_at = np.concatenate([[0], np.cumsum([np.prod(s) for s in data["fan_shapes"]])])
+    cell_at = np.concatenate([[0], np.cumsum(data["fan_sizes"])])
+    for k, shape in enumerate(data["fan_shapes"]):
+        nets = data["fan_nets"][nets_at[k] : nets_at[k + 1]].reshape(shape)
+        patches = BezierPatches(nets, data["fan_u_int"][k][None], data["fan_v_int"][k][None])
+        rows = slice(cell_at[k], cell_at[k + 1])
+        zeros = np.zeros(data["fan_sizes"][k], np.int64)
+        cells = [data[f"fan_{name}"][rows] for name in ("cells", "pole", "rim", "low")]
+        reparam, split = data["fan_options"][k]
+        options = {"reparam": bool(reparam), "split_above": split}
+        expected = data["fan_out"][rows], data["fan_reparams"][rows]
+        yield str(data["fan_rows"][k]), (patches, zeros, zeros, *cells), options, expected
+
+
+def test_fan_bounds_bitwise_as_main():
+    """Pole fans (sphere, bullet, hourglass, patches32; bilinear one-sided, reparametrised
+    and split two-sided): bounds and reparametrisations as main's."""
+    calls = list(_fan_calls())
+    assert len(calls) >= 20 and {o["reparam"] for _, _, o, _ in calls} == {False, True}
+    for row, args, options, (bounds, reparams) in calls:
+        got, got_reparams = certify.fan_bounds(*args, **options, return_reparam=True)
+        np.testing.assert_array_equal(got, bounds, err_msg=row)
+        np.testing.assert_array_equal(got_reparams, reparams, err_msg=row)
+        # strided and read-only inputs: the same numbers
+        frozen = [np.asfortranarray(x) for x in args[1:]]
+        for x in frozen:
+            x.flags.writeable = False
+        np.testing.assert_array_equal(certify.fan_bounds(args[0], *frozen, **options), bounds)
