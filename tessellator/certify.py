@@ -399,30 +399,9 @@ def _psi(
     and flat corners cor (3, 3) (degree 1, 2 or 3; returned) into ``psi[:K_m]``: row l
     is the barycentric point (in T) of coefficient l, lattice order. evaluation: scratch
     ``(cu, cv, bu, bv, edge_t, quad)`` (binomials and basis values of
-    :func:`_homogeneous`, the edge parameters t, the quadratic's coefficients)."""
+    :func:`_homogeneous`, the edge parameters t, the quadratic's coefficients); with
+    reparam, ``edge_t`` holds the edges' t on entry (:func:`_edge_lanes`)."""
     cu, cv, bu, bv, edge_t, quad = evaluation
-    # reparametrisation psi: where along each edge the surface point over the
-    # parameter midpoint projects, clamped to [1/4, 3/4] (keeps psi inside T)
-    for e in range(3):
-        k, l = e, (e + 1) % 3
-        edge_t[e] = 0.5
-        if reparam:
-            x = 0.5 * (prm[k, 0] + prm[l, 0])
-            y = 0.5 * (prm[k, 1] + prm[l, 1])
-            s = min(1.0, max(0.0, (x - u0) / du))
-            r = min(1.0, max(0.0, (y - v0) / dv))
-            hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
-            ex = cor[l, 0] - cor[k, 0]
-            ey = cor[l, 1] - cor[k, 1]
-            ez = cor[l, 2] - cor[k, 2]
-            ee = ex * ex + ey * ey + ez * ez
-            if ee > 0.0:
-                tt = (
-                    (hx / hw - cor[k, 0]) * ex
-                    + (hy / hw - cor[k, 1]) * ey
-                    + (hz / hw - cor[k, 2]) * ez
-                ) / ee
-                edge_t[e] = min(0.75, max(0.25, tt))
     for l in range(10):
         for c in range(3):
             psi[l, c] = 0.0
@@ -585,10 +564,11 @@ def _restrict_lanes(
     lanes, nets, lane_u, lane_v, corner_s, corner_r, blossom_weight, blossom_target, scratch, acoef
 ):  # pragma: no cover - compiled
     """``acoef[:, :, t]``, t < lanes: the degree-d coefficients of A and w on lane t's
-    triangle (patch ``(lane_u[t], lane_v[t])``, local corners ``corner_s[:, t],
-    corner_r[:, t]``). The lane is the innermost axis of every scratch array, so every
-    sum is a loop over the lanes and vectorises. scratch: ``(net, pw_u, pw_v, basis_u,
-    basis_v, hh, wv)`` (shapes in :func:`_bounds_range`).
+    triangle (patch ``(lane_u[t], lane_v[t])``, whose net :func:`_setup_lanes` put in
+    ``scratch[0][:, :, :, t]``; local corners ``corner_s[:, t], corner_r[:, t]``). The
+    lane is the innermost axis of every scratch array, so every sum is a loop over the
+    lanes and vectorises. scratch: ``(net, pw_u, pw_v, basis_u, basis_v, hh, wv)``
+    (shapes in :func:`_bounds_range`).
 
     Steps (exact in reals, see the module docstring): the corners' Bernstein powers;
     for each u-multi-index beta its blossomed basis ``U_beta`` and ``H_beta[j] = sum_i
@@ -599,12 +579,6 @@ def _restrict_lanes(
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
     k_q = blossom_weight.shape[1]
-    for t in range(lanes):  # lane by lane: a gather is no faster, and much more code
-        iu, iv = lane_u[t], lane_v[t]
-        for i in range(p + 1):
-            for j in range(q + 1):
-                for c in range(4):
-                    net[i, j, c, t] = nets[iu, iv, i, j, c]
     # Bernstein powers C(e, i) (1 - s_k)^(e - i) s_k^i of each corner, e <= degree, at
     # powers[k, e, i + 1]: columns 0 and e + 2 of row e stay 0, so one recurrence
     # covers the ends too (0 + x and 0 * y add nothing: the same numbers)
@@ -727,27 +701,113 @@ def _blossom_lanes(lanes, powers, e0, e1, e2, out):  # pragma: no cover - compil
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+def _edge_lanes(count, tri, params, corners, net, cu, cv, local, mid, edge_t):
+    # pragma: no cover - compiled
+    """``edge_t[e, lane]``, lane < count: the reparametrisation's t of edge e ``(k, l) =
+    (e, e + 1 mod 3)`` of triangle ``tri[lane]``: where along the chord ``c_k c_l`` the
+    surface point over the edge's parameter midpoint projects, clamped to [1/4, 3/4]
+    (keeps psi inside T; 1/2 on a chord of length 0). The surface point is A / w of the
+    lane's net ``net[:, :, :, lane]`` (the sums of :func:`_homogeneous`, in its order,
+    one pass per term over the lanes). local: ``(u0, du, v0, dv)`` per lane; mid:
+    scratch ``(ss, rr, run, basis_u (p + 1, lanes), basis_v (q + 1, lanes), h (4,
+    lanes))``."""
+    p = net.shape[0] - 1
+    q = net.shape[1] - 1
+    u0, du, v0, dv = local
+    ss, rr, run, basis_u, basis_v, h = mid
+    for e in range(3):
+        k, l = e, (e + 1) % 3
+        for lane in range(count):
+            t = tri[lane]
+            x = 0.5 * (params[t, k, 0] + params[t, l, 0])
+            y = 0.5 * (params[t, k, 1] + params[t, l, 1])
+            ss[lane] = min(1.0, max(0.0, (x - u0[lane]) / du[lane]))
+            rr[lane] = min(1.0, max(0.0, (y - v0[lane]) / dv[lane]))
+        # s^i by running products, then times C(p, i) (1 - s)^(p - i) from the top
+        for basis, z, deg, binom in ((basis_u, ss, p, cu), (basis_v, rr, q, cv)):
+            for lane in range(count):
+                basis[0, lane] = 1.0
+                run[lane] = 1.0
+            for i in range(1, deg + 1):
+                for lane in range(count):
+                    basis[i, lane] = basis[i - 1, lane] * z[lane]
+            for i in range(deg, -1, -1):
+                for lane in range(count):
+                    basis[i, lane] *= binom[i] * run[lane]
+                    run[lane] *= 1.0 - z[lane]
+        for c in range(4):
+            for lane in range(count):
+                h[c, lane] = 0.0
+        for i in range(p + 1):
+            for j in range(q + 1):
+                for lane in range(count):
+                    b = basis_u[i, lane] * basis_v[j, lane]
+                    h[0, lane] += b * net[i, j, 0, lane]
+                    h[1, lane] += b * net[i, j, 1, lane]
+                    h[2, lane] += b * net[i, j, 2, lane]
+                    h[3, lane] += b * net[i, j, 3, lane]
+        for lane in range(count):
+            cor = corners[tri[lane]]
+            edge_t[e, lane] = 0.5
+            ex = cor[l, 0] - cor[k, 0]
+            ey = cor[l, 1] - cor[k, 1]
+            ez = cor[l, 2] - cor[k, 2]
+            ee = ex * ex + ey * ey + ez * ez
+            if ee > 0.0:
+                hw = h[3, lane]
+                tt = (
+                    (h[0, lane] / hw - cor[k, 0]) * ex
+                    + (h[1, lane] / hw - cor[k, 1]) * ey
+                    + (h[2, lane] / hw - cor[k, 2]) * ez
+                ) / ee
+                edge_t[e, lane] = min(0.75, max(0.25, tt))
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _setup_lanes(
     count, tri, nets, u_int, v_int, patch_u, patch_v, params, corners, reparam, bubble,
-    patch_amax, patch_wmax, evaluation, psi, lanes,
+    patch_amax, patch_wmax, evaluation, psi, lanes, net, local, mid, edge_t,
 ):  # pragma: no cover - compiled  # fmt: skip
-    """Lane ``e < count`` takes triangle ``tri[e]``: its psi (into ``psi[e]``), patch,
-    local corners, M's coefficients and the net's magnitudes. lanes: ``(lane_u, lane_v,
-    corner_s, corner_r, mcoef, amax, wmax)``; evaluation: :func:`_psi`'s scratch."""
+    """Lane ``e < count`` takes triangle ``tri[e]``: its patch's net (into ``net[:, :, :,
+    e]``), local corners, the net's magnitudes, its psi (into ``psi[e]``; the edges'
+    t by :func:`_edge_lanes`, for all lanes at once) and M's coefficients. lanes:
+    ``(lane_u, lane_v, corner_s, corner_r, mcoef, amax, wmax)``; evaluation:
+    :func:`_psi`'s scratch; local, mid, edge_t: :func:`_edge_lanes`'."""
     lane_u, lane_v, corner_s, corner_r, mcoef, amax, wmax = lanes
+    u0, du, v0, dv = local
+    p = nets.shape[2] - 1
+    q = nets.shape[3] - 1
     for lane in range(count):
         t = tri[lane]
         iu, iv = patch_u[t], patch_v[t]
-        u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
-        v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
+        u0[lane], du[lane] = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
+        v0[lane], dv[lane] = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
+        lane_u[lane] = iu
+        lane_v[lane] = iv
+        amax[lane] = patch_amax[iu, iv]
+        wmax[lane] = patch_wmax[iu, iv]
+        for i in range(p + 1):  # lane by lane: a gather is no faster, and much more code
+            for j in range(q + 1):
+                for c in range(4):
+                    net[i, j, c, lane] = nets[iu, iv, i, j, c]
+        for k in range(3):
+            corner_s[k, lane] = min(1.0, max(0.0, (params[t, k, 0] - u0[lane]) / du[lane]))
+            corner_r[k, lane] = min(1.0, max(0.0, (params[t, k, 1] - v0[lane]) / dv[lane]))
+    if reparam:
+        _edge_lanes(count, tri, params, corners, net, evaluation[0], evaluation[1], local, mid,
+                    edge_t)  # fmt: skip
+    for lane in range(count):
+        t = tri[lane]
+        for e in range(3):
+            evaluation[4][e] = edge_t[e, lane] if reparam else 0.5
         _psi(
             nets,
-            u0,
-            du,
-            v0,
-            dv,
-            iu,
-            iv,
+            u0[lane],
+            du[lane],
+            v0[lane],
+            dv[lane],
+            lane_u[lane],
+            lane_v[lane],
             params[t],
             corners[t],
             reparam,
@@ -755,13 +815,6 @@ def _setup_lanes(
             evaluation,
             psi[lane],
         )
-        lane_u[lane] = iu
-        lane_v[lane] = iv
-        amax[lane] = patch_amax[iu, iv]
-        wmax[lane] = patch_wmax[iu, iv]
-        for k in range(3):
-            corner_s[k, lane] = min(1.0, max(0.0, (params[t, k, 0] - u0) / du))
-            corner_r[k, lane] = min(1.0, max(0.0, (params[t, k, 1] - v0) / dv))
         _flat_coefficients(psi[lane], corners[t], mcoef, lane)
 
 
@@ -923,6 +976,16 @@ def _bounds_range(
         np.empty((q + 1, 4, lanes)),  # hh
         np.empty((max(q + 1, 2), lanes)),  # wv
     )
+    local = (np.empty(lanes), np.empty(lanes), np.empty(lanes), np.empty(lanes))
+    mid = (
+        np.empty(lanes),  # ss
+        np.empty(lanes),  # rr
+        np.empty(lanes),  # run
+        np.empty((p + 1, lanes)),  # basis_u
+        np.empty((q + 1, lanes)),  # basis_v
+        np.empty((4, lanes)),  # h
+    )
+    edge_t = np.empty((3, lanes))
     acoef = np.empty((k_d, 4, lanes))
     ncoef = np.empty((bary.shape[0], 4, lanes))
     bound = np.empty(lanes)
@@ -945,7 +1008,7 @@ def _bounds_range(
             tri[e] = start + e
         _setup_lanes(
             count, tri, nets, u_int, v_int, patch_u, patch_v, params, corners, reparam, bubble,
-            patch_amax, patch_wmax, evaluation, psi, lane,
+            patch_amax, patch_wmax, evaluation, psi, lane, scratch[0], local, mid, edge_t,
         )  # fmt: skip
         _restrict_lanes(
             count, nets, lane[0], lane[1], lane[2], lane[3], blossom_weight, blossom_target,
