@@ -393,89 +393,97 @@ def _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv):  # pragma: no cover - comp
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _psi(
-    nets, u0, du, v0, dv, iu, iv, prm, cor, reparam, bubble, evaluation, psi
-):  # pragma: no cover - compiled
-    """Bernstein coefficients of the psi of the triangle with parameter corners prm (3, 2)
-    and flat corners cor (3, 3) (degree 1, 2 or 3; returned) into ``psi[:K_m]``: row l
-    is the barycentric point (in T) of coefficient l, lattice order. evaluation: scratch
-    ``(cu, cv, bu, bv, edge_t, quad)`` (binomials and basis values of
-    :func:`_homogeneous`, the edge parameters t, the quadratic's coefficients); with
-    reparam, ``edge_t`` holds the edges' t on entry (:func:`_edge_lanes`)."""
-    cu, cv, bu, bv, edge_t, quad = evaluation
-    for l in range(10):
-        for c in range(3):
-            psi[l, c] = 0.0
-    if not reparam:  # the identity, degree 1
-        psi[0, 0] = psi[1, 1] = psi[2, 2] = 1.0
-        return 1
-    # quadratic: vertices fixed; the coefficient of edge (k, l) is 2 psi(midpoint) -
-    # (e_k + e_l) / 2 = (3/2 - 2 t) e_k + (2 t - 1/2) e_l (>= 0 for t in [1/4, 3/4])
-    t0, t1, t2 = edge_t[0], edge_t[1], edge_t[2]
-    for l in range(6):
-        for c in range(3):
-            quad[l, c] = 0.0
-    quad[0, 0] = quad[3, 1] = quad[5, 2] = 1.0
-    quad[1, 0], quad[1, 1] = 1.5 - 2.0 * t0, 2.0 * t0 - 0.5  # (1, 1, 0): edge 01
-    quad[4, 1], quad[4, 2] = 1.5 - 2.0 * t1, 2.0 * t1 - 0.5  # (0, 1, 1): edge 12
-    quad[2, 2], quad[2, 0] = 1.5 - 2.0 * t2, 2.0 * t2 - 0.5  # (1, 0, 1): edge 20
-    if not bubble:
+    count, tri, nets, local, lane_u, lane_v, params, corners, reparam, bubble, cu, cv, bu, bv,
+    edge_t, quad, psi,
+):  # pragma: no cover - compiled  # fmt: skip
+    """``psi[lane, :K_m]``, lane < count: the Bernstein coefficients of the psi of
+    triangle ``t = tri[lane]`` (parameter corners ``params[t]`` (3, 2), flat corners
+    ``corners[t]`` (3, 3); degree 1, 2 or 3): row l is the barycentric point (in T) of
+    coefficient l, lattice order. ``edge_t[:, lane]``: the edges' t (:func:`_edge_lanes`;
+    with reparam); local: ``(u0, du, v0, dv)`` of the lane's patch. Scratch ``cu, cv, bu,
+    bv, quad`` (binomials and basis values of :func:`_homogeneous`, the quadratic's
+    coefficients). All lanes in one call, arrays one by one: a call per lane, a view or
+    a tuple costs atomic reference counts, a few % of the proof."""
+    u0, du, v0, dv = local
+    for lane in range(count):
+        t = tri[lane]
+        for l in range(10):
+            for c in range(3):
+                psi[lane, l, c] = 0.0
+        if not reparam:  # the identity, degree 1
+            psi[lane, 0, 0] = psi[lane, 1, 1] = psi[lane, 2, 2] = 1.0
+            continue
+        # quadratic: vertices fixed; the coefficient of edge (k, l) is 2 psi(midpoint) -
+        # (e_k + e_l) / 2 = (3/2 - 2 t) e_k + (2 t - 1/2) e_l (>= 0 for t in [1/4, 3/4])
+        t0, t1, t2 = edge_t[0, lane], edge_t[1, lane], edge_t[2, lane]
         for l in range(6):
             for c in range(3):
-                psi[l, c] = quad[l, c]
-        return 2
-    # degree 3: the quadratic elevated, then the cubic centroid bubble 27 b0 b1 b2 beta =
-    # 4.5 beta B_111: psi(centroid) moves to the barycentric coordinates of the surface
-    # point over the centroid, projected on the triangle's plane; beta is scaled down
-    # until psi's cubic Bernstein coefficients are >= 0
-    for out in range(10):
-        for c in range(3):
-            acc = 0.0
+                quad[l, c] = 0.0
+        quad[0, 0] = quad[3, 1] = quad[5, 2] = 1.0
+        quad[1, 0], quad[1, 1] = 1.5 - 2.0 * t0, 2.0 * t0 - 0.5  # (1, 1, 0): edge 01
+        quad[4, 1], quad[4, 2] = 1.5 - 2.0 * t1, 2.0 * t1 - 0.5  # (0, 1, 1): edge 12
+        quad[2, 2], quad[2, 0] = 1.5 - 2.0 * t2, 2.0 * t2 - 0.5  # (1, 0, 1): edge 20
+        if not bubble:
             for l in range(6):
-                acc += _ELEVATE_2_3[out, l] * quad[l, c]
-            psi[out, c] = acc
-    x = (prm[0, 0] + prm[1, 0] + prm[2, 0]) / 3.0
-    y = (prm[0, 1] + prm[1, 1] + prm[2, 1]) / 3.0
-    s = min(1.0, max(0.0, (x - u0) / du))
-    r = min(1.0, max(0.0, (y - v0) / dv))
-    hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
-    e1x, e1y, e1z = (
-        cor[1, 0] - cor[0, 0],
-        cor[1, 1] - cor[0, 1],
-        cor[1, 2] - cor[0, 2],
-    )
-    e2x, e2y, e2z = (
-        cor[2, 0] - cor[0, 0],
-        cor[2, 1] - cor[0, 1],
-        cor[2, 2] - cor[0, 2],
-    )
-    dx, dy, dz = hx / hw - cor[0, 0], hy / hw - cor[0, 1], hz / hw - cor[0, 2]
-    a11 = e1x * e1x + e1y * e1y + e1z * e1z
-    a12 = e1x * e2x + e1y * e2y + e1z * e2z
-    a22 = e2x * e2x + e2y * e2y + e2z * e2z
-    r1 = dx * e1x + dy * e1y + dz * e1z
-    r2 = dx * e2x + dy * e2y + dz * e2z
-    det = a11 * a22 - a12 * a12
-    if det > 1e-12 * (a11 * a22 + 1e-300):
-        l1 = (r1 * a22 - r2 * a12) / det
-        l2 = (r2 * a11 - r1 * a12) / det
-        # psi at the centroid without the bubble
-        c0 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t0 + t2)
-        c1 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t1 + t0)
-        c2 = 1.0 - c0 - c1
-        beta0, beta1, beta2 = 1.0 - l1 - l2 - c0, l1 - c1, l2 - c2
-        scale = 1.0
-        if psi[4, 0] + 4.5 * beta0 * scale < 0.0:
-            scale = min(scale, psi[4, 0] / (-4.5 * beta0))
-        if psi[4, 1] + 4.5 * beta1 * scale < 0.0:
-            scale = min(scale, psi[4, 1] / (-4.5 * beta1))
-        if psi[4, 2] + 4.5 * beta2 * scale < 0.0:
-            scale = min(scale, psi[4, 2] / (-4.5 * beta2))
-        scale *= 0.999  # stay strictly inside: the check below is exact in reals
-        beta0, beta1 = beta0 * scale, beta1 * scale
-        psi[4, 0] += 4.5 * beta0
-        psi[4, 1] += 4.5 * beta1
-        psi[4, 2] -= 4.5 * (beta0 + beta1)
-    return 3
+                for c in range(3):
+                    psi[lane, l, c] = quad[l, c]
+            continue
+        # degree 3: the quadratic elevated, then the cubic centroid bubble 27 b0 b1 b2 beta =
+        # 4.5 beta B_111: psi(centroid) moves to the barycentric coordinates of the surface
+        # point over the centroid, projected on the triangle's plane; beta is scaled down
+        # until psi's cubic Bernstein coefficients are >= 0
+        for out in range(10):
+            for c in range(3):
+                acc = 0.0
+                for l in range(6):
+                    acc += _ELEVATE_2_3[out, l] * quad[l, c]
+                psi[lane, out, c] = acc
+        x = (params[t, 0, 0] + params[t, 1, 0] + params[t, 2, 0]) / 3.0
+        y = (params[t, 0, 1] + params[t, 1, 1] + params[t, 2, 1]) / 3.0
+        s = min(1.0, max(0.0, (x - u0[lane]) / du[lane]))
+        r = min(1.0, max(0.0, (y - v0[lane]) / dv[lane]))
+        hx, hy, hz, hw = _homogeneous(nets, lane_u[lane], lane_v[lane], s, r, cu, cv, bu, bv)
+        e1x, e1y, e1z = (
+            corners[t, 1, 0] - corners[t, 0, 0],
+            corners[t, 1, 1] - corners[t, 0, 1],
+            corners[t, 1, 2] - corners[t, 0, 2],
+        )
+        e2x, e2y, e2z = (
+            corners[t, 2, 0] - corners[t, 0, 0],
+            corners[t, 2, 1] - corners[t, 0, 1],
+            corners[t, 2, 2] - corners[t, 0, 2],
+        )
+        dx, dy, dz = (
+            hx / hw - corners[t, 0, 0],
+            hy / hw - corners[t, 0, 1],
+            hz / hw - corners[t, 0, 2],
+        )
+        a11 = e1x * e1x + e1y * e1y + e1z * e1z
+        a12 = e1x * e2x + e1y * e2y + e1z * e2z
+        a22 = e2x * e2x + e2y * e2y + e2z * e2z
+        r1 = dx * e1x + dy * e1y + dz * e1z
+        r2 = dx * e2x + dy * e2y + dz * e2z
+        det = a11 * a22 - a12 * a12
+        if det > 1e-12 * (a11 * a22 + 1e-300):
+            l1 = (r1 * a22 - r2 * a12) / det
+            l2 = (r2 * a11 - r1 * a12) / det
+            # psi at the centroid without the bubble
+            c0 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t0 + t2)
+            c1 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t1 + t0)
+            c2 = 1.0 - c0 - c1
+            beta0, beta1, beta2 = 1.0 - l1 - l2 - c0, l1 - c1, l2 - c2
+            scale = 1.0
+            if psi[lane, 4, 0] + 4.5 * beta0 * scale < 0.0:
+                scale = min(scale, psi[lane, 4, 0] / (-4.5 * beta0))
+            if psi[lane, 4, 1] + 4.5 * beta1 * scale < 0.0:
+                scale = min(scale, psi[lane, 4, 1] / (-4.5 * beta1))
+            if psi[lane, 4, 2] + 4.5 * beta2 * scale < 0.0:
+                scale = min(scale, psi[lane, 4, 2] / (-4.5 * beta2))
+            scale *= 0.999  # stay strictly inside: the check below is exact in reals
+            beta0, beta1 = beta0 * scale, beta1 * scale
+            psi[lane, 4, 0] += 4.5 * beta0
+            psi[lane, 4, 1] += 4.5 * beta1
+            psi[lane, 4, 2] -= 4.5 * (beta0 + beta1)
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
@@ -747,18 +755,18 @@ def _edge_lanes(count, tri, params, corners, net, cu, cv, local, mid, edge_t):
                     h[2, lane] += b * net[i, j, 2, lane]
                     h[3, lane] += b * net[i, j, 3, lane]
         for lane in range(count):
-            cor = corners[tri[lane]]
+            t = tri[lane]
             edge_t[e, lane] = 0.5
-            ex = cor[l, 0] - cor[k, 0]
-            ey = cor[l, 1] - cor[k, 1]
-            ez = cor[l, 2] - cor[k, 2]
+            ex = corners[t, l, 0] - corners[t, k, 0]
+            ey = corners[t, l, 1] - corners[t, k, 1]
+            ez = corners[t, l, 2] - corners[t, k, 2]
             ee = ex * ex + ey * ey + ez * ez
             if ee > 0.0:
                 hw = h[3, lane]
                 tt = (
-                    (h[0, lane] / hw - cor[k, 0]) * ex
-                    + (h[1, lane] / hw - cor[k, 1]) * ey
-                    + (h[2, lane] / hw - cor[k, 2]) * ez
+                    (h[0, lane] / hw - corners[t, k, 0]) * ex
+                    + (h[1, lane] / hw - corners[t, k, 1]) * ey
+                    + (h[2, lane] / hw - corners[t, k, 2]) * ez
                 ) / ee
                 edge_t[e, lane] = min(0.75, max(0.25, tt))
 
@@ -775,6 +783,7 @@ def _setup_lanes(
     :func:`_psi`'s scratch; local, mid, edge_t: :func:`_edge_lanes`'."""
     lane_u, lane_v, corner_s, corner_r, mcoef, amax, wmax = lanes
     u0, du, v0, dv = local
+    cu, cv, bu, bv, quad = evaluation
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
     for lane in range(count):
@@ -793,40 +802,26 @@ def _setup_lanes(
         for k in range(3):
             corner_s[k, lane] = min(1.0, max(0.0, (params[t, k, 0] - u0[lane]) / du[lane]))
             corner_r[k, lane] = min(1.0, max(0.0, (params[t, k, 1] - v0[lane]) / dv[lane]))
-    if reparam:
-        _edge_lanes(count, tri, params, corners, net, evaluation[0], evaluation[1], local, mid,
-                    edge_t)  # fmt: skip
-    for lane in range(count):
-        t = tri[lane]
-        for e in range(3):
-            evaluation[4][e] = edge_t[e, lane] if reparam else 0.5
-        _psi(
-            nets,
-            u0[lane],
-            du[lane],
-            v0[lane],
-            dv[lane],
-            lane_u[lane],
-            lane_v[lane],
-            params[t],
-            corners[t],
-            reparam,
-            bubble,
-            evaluation,
-            psi[lane],
-        )
-        _flat_coefficients(psi[lane], corners[t], mcoef, lane)
+    if reparam:  # (without, psi is the identity: no edge parameters)
+        _edge_lanes(count, tri, params, corners, net, cu, cv, local, mid, edge_t)
+    _psi(count, tri, nets, local, lane_u, lane_v, params, corners, reparam, bubble, cu, cv,
+         bu, bv, edge_t, quad, psi)  # fmt: skip
+    _flat_coefficients(count, psi, tri, corners, mcoef)
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
-def _flat_coefficients(psi, corners, mcoef, lane):  # pragma: no cover - compiled
-    """``mcoef[:, :, lane]``: M's coefficients, psi's (K_m, 3) barycentric points
-    mapped onto the flat triangle's corners (3, 3)."""
-    for mu in range(mcoef.shape[0]):
-        for c in range(3):
-            mcoef[mu, c, lane] = (
-                psi[mu, 0] * corners[0, c] + psi[mu, 1] * corners[1, c] + psi[mu, 2] * corners[2, c]
-            )
+def _flat_coefficients(count, psi, tri, corners, mcoef):  # pragma: no cover - compiled
+    """``mcoef[:, :, lane]``, lane < count: M's coefficients, the (K_m, 3) barycentric
+    points ``psi[lane]`` mapped onto the flat triangle's corners ``corners[tri[lane]]``."""
+    for lane in range(count):
+        t = tri[lane]
+        for mu in range(mcoef.shape[0]):
+            for c in range(3):
+                mcoef[mu, c, lane] = (
+                    psi[lane, mu, 0] * corners[t, 0, c]
+                    + psi[lane, mu, 1] * corners[t, 1, c]
+                    + psi[lane, mu, 2] * corners[t, 2, c]
+                )
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
@@ -857,8 +852,8 @@ def _split_lanes(
                 x = 0.0
                 for a in range(k_m):
                     x += sub_psi[part, mu, a] * pend_psi[e, a, c]
-                psi_sub[mu, c] = x
-        _flat_coefficients(psi_sub, corners[pend_tri[e]], sub_m, e)
+                psi_sub[e, mu, c] = x
+    _flat_coefficients(subs, psi_sub, pend_tri, corners, sub_m)
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
@@ -954,9 +949,9 @@ def _bounds_range(
     sub_rounding = rounding + (k_d + 8) * 2.220446049250313e-16
     cu = _binomials(p)
     cv = _binomials(q)
-    evaluation = (cu, cv, np.empty(p + 1), np.empty(q + 1), np.empty(3), np.empty((6, 3)))
+    evaluation = (cu, cv, np.empty(p + 1), np.empty(q + 1), np.empty((6, 3)))
     psi = np.empty((lanes, 10, 3))  # psi of each lane's whole triangle
-    psi_sub = np.empty((10, 3))
+    psi_sub = np.empty((lanes, 10, 3))  # psi of each sub-triangle of a batch
     tri = np.empty(lanes, np.int64)
     lane = (
         np.empty(lanes, np.int64),  # lane_u
