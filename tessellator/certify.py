@@ -944,7 +944,7 @@ def _bounds_range(
     k_d = product_weight.shape[0]
     k_m = product_weight.shape[1]
     m = 1 if k_m == 3 else (2 if k_m == 6 else 3)
-    lanes = _LANES
+    lanes = max(1, min(_LANES, last - first))  # a small call: small scratch arrays
     exact = sub_rows.shape[1] == k_d + 1
     sub_rounding = rounding + (k_d + 8) * 2.220446049250313e-16
     cu = _binomials(p)
