@@ -393,110 +393,97 @@ def _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv):  # pragma: no cover - comp
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _psi(
-    nets, u0, du, v0, dv, iu, iv, prm, cor, reparam, bubble, evaluation, psi
-):  # pragma: no cover - compiled
-    """Bernstein coefficients of the psi of the triangle with parameter corners prm (3, 2)
-    and flat corners cor (3, 3) (degree 1, 2 or 3; returned) into ``psi[:K_m]``: row l
-    is the barycentric point (in T) of coefficient l, lattice order. evaluation: scratch
-    ``(cu, cv, bu, bv, edge_t, quad)`` (binomials and basis values of
-    :func:`_homogeneous`, the edge parameters t, the quadratic's coefficients)."""
-    cu, cv, bu, bv, edge_t, quad = evaluation
-    # reparametrisation psi: where along each edge the surface point over the
-    # parameter midpoint projects, clamped to [1/4, 3/4] (keeps psi inside T)
-    for e in range(3):
-        k, l = e, (e + 1) % 3
-        edge_t[e] = 0.5
-        if reparam:
-            x = 0.5 * (prm[k, 0] + prm[l, 0])
-            y = 0.5 * (prm[k, 1] + prm[l, 1])
-            s = min(1.0, max(0.0, (x - u0) / du))
-            r = min(1.0, max(0.0, (y - v0) / dv))
-            hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
-            ex = cor[l, 0] - cor[k, 0]
-            ey = cor[l, 1] - cor[k, 1]
-            ez = cor[l, 2] - cor[k, 2]
-            ee = ex * ex + ey * ey + ez * ez
-            if ee > 0.0:
-                tt = (
-                    (hx / hw - cor[k, 0]) * ex
-                    + (hy / hw - cor[k, 1]) * ey
-                    + (hz / hw - cor[k, 2]) * ez
-                ) / ee
-                edge_t[e] = min(0.75, max(0.25, tt))
-    for l in range(10):
-        for c in range(3):
-            psi[l, c] = 0.0
-    if not reparam:  # the identity, degree 1
-        psi[0, 0] = psi[1, 1] = psi[2, 2] = 1.0
-        return 1
-    # quadratic: vertices fixed; the coefficient of edge (k, l) is 2 psi(midpoint) -
-    # (e_k + e_l) / 2 = (3/2 - 2 t) e_k + (2 t - 1/2) e_l (>= 0 for t in [1/4, 3/4])
-    t0, t1, t2 = edge_t[0], edge_t[1], edge_t[2]
-    for l in range(6):
-        for c in range(3):
-            quad[l, c] = 0.0
-    quad[0, 0] = quad[3, 1] = quad[5, 2] = 1.0
-    quad[1, 0], quad[1, 1] = 1.5 - 2.0 * t0, 2.0 * t0 - 0.5  # (1, 1, 0): edge 01
-    quad[4, 1], quad[4, 2] = 1.5 - 2.0 * t1, 2.0 * t1 - 0.5  # (0, 1, 1): edge 12
-    quad[2, 2], quad[2, 0] = 1.5 - 2.0 * t2, 2.0 * t2 - 0.5  # (1, 0, 1): edge 20
-    if not bubble:
+    count, tri, nets, local, lane_u, lane_v, params, corners, reparam, bubble, cu, cv, bu, bv,
+    edge_t, quad, psi,
+):  # pragma: no cover - compiled  # fmt: skip
+    """``psi[lane, :K_m]``, lane < count: the Bernstein coefficients of the psi of
+    triangle ``t = tri[lane]`` (parameter corners ``params[t]`` (3, 2), flat corners
+    ``corners[t]`` (3, 3); degree 1, 2 or 3): row l is the barycentric point (in T) of
+    coefficient l, lattice order. ``edge_t[:, lane]``: the edges' t (:func:`_edge_lanes`;
+    with reparam); local: ``(u0, du, v0, dv)`` of the lane's patch. Scratch ``cu, cv, bu,
+    bv, quad`` (binomials and basis values of :func:`_homogeneous`, the quadratic's
+    coefficients). All lanes in one call, arrays one by one: a call per lane, a view or
+    a tuple costs atomic reference counts, a few % of the proof."""
+    u0, du, v0, dv = local
+    for lane in range(count):
+        t = tri[lane]
+        for l in range(10):
+            for c in range(3):
+                psi[lane, l, c] = 0.0
+        if not reparam:  # the identity, degree 1
+            psi[lane, 0, 0] = psi[lane, 1, 1] = psi[lane, 2, 2] = 1.0
+            continue
+        # quadratic: vertices fixed; the coefficient of edge (k, l) is 2 psi(midpoint) -
+        # (e_k + e_l) / 2 = (3/2 - 2 t) e_k + (2 t - 1/2) e_l (>= 0 for t in [1/4, 3/4])
+        t0, t1, t2 = edge_t[0, lane], edge_t[1, lane], edge_t[2, lane]
         for l in range(6):
             for c in range(3):
-                psi[l, c] = quad[l, c]
-        return 2
-    # degree 3: the quadratic elevated, then the cubic centroid bubble 27 b0 b1 b2 beta =
-    # 4.5 beta B_111: psi(centroid) moves to the barycentric coordinates of the surface
-    # point over the centroid, projected on the triangle's plane; beta is scaled down
-    # until psi's cubic Bernstein coefficients are >= 0
-    for out in range(10):
-        for c in range(3):
-            acc = 0.0
+                quad[l, c] = 0.0
+        quad[0, 0] = quad[3, 1] = quad[5, 2] = 1.0
+        quad[1, 0], quad[1, 1] = 1.5 - 2.0 * t0, 2.0 * t0 - 0.5  # (1, 1, 0): edge 01
+        quad[4, 1], quad[4, 2] = 1.5 - 2.0 * t1, 2.0 * t1 - 0.5  # (0, 1, 1): edge 12
+        quad[2, 2], quad[2, 0] = 1.5 - 2.0 * t2, 2.0 * t2 - 0.5  # (1, 0, 1): edge 20
+        if not bubble:
             for l in range(6):
-                acc += _ELEVATE_2_3[out, l] * quad[l, c]
-            psi[out, c] = acc
-    x = (prm[0, 0] + prm[1, 0] + prm[2, 0]) / 3.0
-    y = (prm[0, 1] + prm[1, 1] + prm[2, 1]) / 3.0
-    s = min(1.0, max(0.0, (x - u0) / du))
-    r = min(1.0, max(0.0, (y - v0) / dv))
-    hx, hy, hz, hw = _homogeneous(nets, iu, iv, s, r, cu, cv, bu, bv)
-    e1x, e1y, e1z = (
-        cor[1, 0] - cor[0, 0],
-        cor[1, 1] - cor[0, 1],
-        cor[1, 2] - cor[0, 2],
-    )
-    e2x, e2y, e2z = (
-        cor[2, 0] - cor[0, 0],
-        cor[2, 1] - cor[0, 1],
-        cor[2, 2] - cor[0, 2],
-    )
-    dx, dy, dz = hx / hw - cor[0, 0], hy / hw - cor[0, 1], hz / hw - cor[0, 2]
-    a11 = e1x * e1x + e1y * e1y + e1z * e1z
-    a12 = e1x * e2x + e1y * e2y + e1z * e2z
-    a22 = e2x * e2x + e2y * e2y + e2z * e2z
-    r1 = dx * e1x + dy * e1y + dz * e1z
-    r2 = dx * e2x + dy * e2y + dz * e2z
-    det = a11 * a22 - a12 * a12
-    if det > 1e-12 * (a11 * a22 + 1e-300):
-        l1 = (r1 * a22 - r2 * a12) / det
-        l2 = (r2 * a11 - r1 * a12) / det
-        # psi at the centroid without the bubble
-        c0 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t0 + t2)
-        c1 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t1 + t0)
-        c2 = 1.0 - c0 - c1
-        beta0, beta1, beta2 = 1.0 - l1 - l2 - c0, l1 - c1, l2 - c2
-        scale = 1.0
-        if psi[4, 0] + 4.5 * beta0 * scale < 0.0:
-            scale = min(scale, psi[4, 0] / (-4.5 * beta0))
-        if psi[4, 1] + 4.5 * beta1 * scale < 0.0:
-            scale = min(scale, psi[4, 1] / (-4.5 * beta1))
-        if psi[4, 2] + 4.5 * beta2 * scale < 0.0:
-            scale = min(scale, psi[4, 2] / (-4.5 * beta2))
-        scale *= 0.999  # stay strictly inside: the check below is exact in reals
-        beta0, beta1 = beta0 * scale, beta1 * scale
-        psi[4, 0] += 4.5 * beta0
-        psi[4, 1] += 4.5 * beta1
-        psi[4, 2] -= 4.5 * (beta0 + beta1)
-    return 3
+                for c in range(3):
+                    psi[lane, l, c] = quad[l, c]
+            continue
+        # degree 3: the quadratic elevated, then the cubic centroid bubble 27 b0 b1 b2 beta =
+        # 4.5 beta B_111: psi(centroid) moves to the barycentric coordinates of the surface
+        # point over the centroid, projected on the triangle's plane; beta is scaled down
+        # until psi's cubic Bernstein coefficients are >= 0
+        for out in range(10):
+            for c in range(3):
+                acc = 0.0
+                for l in range(6):
+                    acc += _ELEVATE_2_3[out, l] * quad[l, c]
+                psi[lane, out, c] = acc
+        x = (params[t, 0, 0] + params[t, 1, 0] + params[t, 2, 0]) / 3.0
+        y = (params[t, 0, 1] + params[t, 1, 1] + params[t, 2, 1]) / 3.0
+        s = min(1.0, max(0.0, (x - u0[lane]) / du[lane]))
+        r = min(1.0, max(0.0, (y - v0[lane]) / dv[lane]))
+        hx, hy, hz, hw = _homogeneous(nets, lane_u[lane], lane_v[lane], s, r, cu, cv, bu, bv)
+        e1x, e1y, e1z = (
+            corners[t, 1, 0] - corners[t, 0, 0],
+            corners[t, 1, 1] - corners[t, 0, 1],
+            corners[t, 1, 2] - corners[t, 0, 2],
+        )
+        e2x, e2y, e2z = (
+            corners[t, 2, 0] - corners[t, 0, 0],
+            corners[t, 2, 1] - corners[t, 0, 1],
+            corners[t, 2, 2] - corners[t, 0, 2],
+        )
+        dx, dy, dz = (
+            hx / hw - corners[t, 0, 0],
+            hy / hw - corners[t, 0, 1],
+            hz / hw - corners[t, 0, 2],
+        )
+        a11 = e1x * e1x + e1y * e1y + e1z * e1z
+        a12 = e1x * e2x + e1y * e2y + e1z * e2z
+        a22 = e2x * e2x + e2y * e2y + e2z * e2z
+        r1 = dx * e1x + dy * e1y + dz * e1z
+        r2 = dx * e2x + dy * e2y + dz * e2z
+        det = a11 * a22 - a12 * a12
+        if det > 1e-12 * (a11 * a22 + 1e-300):
+            l1 = (r1 * a22 - r2 * a12) / det
+            l2 = (r2 * a11 - r1 * a12) / det
+            # psi at the centroid without the bubble
+            c0 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t0 + t2)
+            c1 = -1.0 / 9.0 + 4.0 / 9.0 * (1.0 - t1 + t0)
+            c2 = 1.0 - c0 - c1
+            beta0, beta1, beta2 = 1.0 - l1 - l2 - c0, l1 - c1, l2 - c2
+            scale = 1.0
+            if psi[lane, 4, 0] + 4.5 * beta0 * scale < 0.0:
+                scale = min(scale, psi[lane, 4, 0] / (-4.5 * beta0))
+            if psi[lane, 4, 1] + 4.5 * beta1 * scale < 0.0:
+                scale = min(scale, psi[lane, 4, 1] / (-4.5 * beta1))
+            if psi[lane, 4, 2] + 4.5 * beta2 * scale < 0.0:
+                scale = min(scale, psi[lane, 4, 2] / (-4.5 * beta2))
+            scale *= 0.999  # stay strictly inside: the check below is exact in reals
+            beta0, beta1 = beta0 * scale, beta1 * scale
+            psi[lane, 4, 0] += 4.5 * beta0
+            psi[lane, 4, 1] += 4.5 * beta1
+            psi[lane, 4, 2] -= 4.5 * (beta0 + beta1)
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
@@ -585,10 +572,11 @@ def _restrict_lanes(
     lanes, nets, lane_u, lane_v, corner_s, corner_r, blossom_weight, blossom_target, scratch, acoef
 ):  # pragma: no cover - compiled
     """``acoef[:, :, t]``, t < lanes: the degree-d coefficients of A and w on lane t's
-    triangle (patch ``(lane_u[t], lane_v[t])``, local corners ``corner_s[:, t],
-    corner_r[:, t]``). The lane is the innermost axis of every scratch array, so every
-    sum is a loop over the lanes and vectorises. scratch: ``(net, pw_u, pw_v, basis_u,
-    basis_v, hh, wv)`` (shapes in :func:`_bounds_range`).
+    triangle (patch ``(lane_u[t], lane_v[t])``, whose net :func:`_setup_lanes` put in
+    ``scratch[0][:, :, :, t]``; local corners ``corner_s[:, t], corner_r[:, t]``). The
+    lane is the innermost axis of every scratch array, so every sum is a loop over the
+    lanes and vectorises. scratch: ``(net, pw_u, pw_v, basis_u, basis_v, hh, wv)``
+    (shapes in :func:`_bounds_range`).
 
     Steps (exact in reals, see the module docstring): the corners' Bernstein powers;
     for each u-multi-index beta its blossomed basis ``U_beta`` and ``H_beta[j] = sum_i
@@ -599,12 +587,6 @@ def _restrict_lanes(
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
     k_q = blossom_weight.shape[1]
-    for t in range(lanes):  # lane by lane: a gather is no faster, and much more code
-        iu, iv = lane_u[t], lane_v[t]
-        for i in range(p + 1):
-            for j in range(q + 1):
-                for c in range(4):
-                    net[i, j, c, t] = nets[iu, iv, i, j, c]
     # Bernstein powers C(e, i) (1 - s_k)^(e - i) s_k^i of each corner, e <= degree, at
     # powers[k, e, i + 1]: columns 0 and e + 2 of row e stay 0, so one recurrence
     # covers the ends too (0 + x and 0 * y add nothing: the same numbers)
@@ -727,91 +709,177 @@ def _blossom_lanes(lanes, powers, e0, e1, e2, out):  # pragma: no cover - compil
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+def _edge_lanes(count, tri, params, corners, net, cu, cv, local, mid, edge_t):
+    # pragma: no cover - compiled
+    """``edge_t[e, lane]``, lane < count: the reparametrisation's t of edge e ``(k, l) =
+    (e, e + 1 mod 3)`` of triangle ``tri[lane]``: where along the chord ``c_k c_l`` the
+    surface point over the edge's parameter midpoint projects, clamped to [1/4, 3/4]
+    (keeps psi inside T; 1/2 on a chord of length 0). The surface point is A / w of the
+    lane's net ``net[:, :, :, lane]`` (the sums of :func:`_homogeneous`, in its order,
+    one pass per term over the lanes). local: ``(u0, du, v0, dv)`` per lane; mid:
+    scratch ``(ss, rr, run, basis_u (p + 1, lanes), basis_v (q + 1, lanes), h (4,
+    lanes))``."""
+    p = net.shape[0] - 1
+    q = net.shape[1] - 1
+    u0, du, v0, dv = local
+    ss, rr, run, basis_u, basis_v, h = mid
+    for e in range(3):
+        k, l = e, (e + 1) % 3
+        for lane in range(count):
+            t = tri[lane]
+            x = 0.5 * (params[t, k, 0] + params[t, l, 0])
+            y = 0.5 * (params[t, k, 1] + params[t, l, 1])
+            ss[lane] = min(1.0, max(0.0, (x - u0[lane]) / du[lane]))
+            rr[lane] = min(1.0, max(0.0, (y - v0[lane]) / dv[lane]))
+        # s^i by running products, then times C(p, i) (1 - s)^(p - i) from the top
+        for basis, z, deg, binom in ((basis_u, ss, p, cu), (basis_v, rr, q, cv)):
+            for lane in range(count):
+                basis[0, lane] = 1.0
+                run[lane] = 1.0
+            for i in range(1, deg + 1):
+                for lane in range(count):
+                    basis[i, lane] = basis[i - 1, lane] * z[lane]
+            for i in range(deg, -1, -1):
+                for lane in range(count):
+                    basis[i, lane] *= binom[i] * run[lane]
+                    run[lane] *= 1.0 - z[lane]
+        for c in range(4):
+            for lane in range(count):
+                h[c, lane] = 0.0
+        for i in range(p + 1):
+            for j in range(q + 1):
+                for lane in range(count):
+                    b = basis_u[i, lane] * basis_v[j, lane]
+                    h[0, lane] += b * net[i, j, 0, lane]
+                    h[1, lane] += b * net[i, j, 1, lane]
+                    h[2, lane] += b * net[i, j, 2, lane]
+                    h[3, lane] += b * net[i, j, 3, lane]
+        for lane in range(count):
+            t = tri[lane]
+            edge_t[e, lane] = 0.5
+            ex = corners[t, l, 0] - corners[t, k, 0]
+            ey = corners[t, l, 1] - corners[t, k, 1]
+            ez = corners[t, l, 2] - corners[t, k, 2]
+            ee = ex * ex + ey * ey + ez * ez
+            if ee > 0.0:
+                hw = h[3, lane]
+                tt = (
+                    (h[0, lane] / hw - corners[t, k, 0]) * ex
+                    + (h[1, lane] / hw - corners[t, k, 1]) * ey
+                    + (h[2, lane] / hw - corners[t, k, 2]) * ez
+                ) / ee
+                edge_t[e, lane] = min(0.75, max(0.25, tt))
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _setup_lanes(
     count, tri, nets, u_int, v_int, patch_u, patch_v, params, corners, reparam, bubble,
-    patch_amax, patch_wmax, evaluation, psi, lanes,
+    patch_amax, patch_wmax, evaluation, psi, lanes, net, local, mid, edge_t,
 ):  # pragma: no cover - compiled  # fmt: skip
-    """Lane ``e < count`` takes triangle ``tri[e]``: its psi (into ``psi[e]``), patch,
-    local corners, M's coefficients and the net's magnitudes. lanes: ``(lane_u, lane_v,
-    corner_s, corner_r, mcoef, amax, wmax)``; evaluation: :func:`_psi`'s scratch."""
+    """Lane ``e < count`` takes triangle ``tri[e]``: its patch's net (into ``net[:, :, :,
+    e]``), local corners, the net's magnitudes, its psi (into ``psi[e]``; the edges'
+    t by :func:`_edge_lanes`, for all lanes at once) and M's coefficients. lanes:
+    ``(lane_u, lane_v, corner_s, corner_r, mcoef, amax, wmax)``; evaluation:
+    :func:`_psi`'s scratch; local, mid, edge_t: :func:`_edge_lanes`'."""
     lane_u, lane_v, corner_s, corner_r, mcoef, amax, wmax = lanes
+    u0, du, v0, dv = local
+    cu, cv, bu, bv, quad = evaluation
+    p = nets.shape[2] - 1
+    q = nets.shape[3] - 1
     for lane in range(count):
         t = tri[lane]
         iu, iv = patch_u[t], patch_v[t]
-        u0, du = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
-        v0, dv = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
-        _psi(
-            nets,
-            u0,
-            du,
-            v0,
-            dv,
-            iu,
-            iv,
-            params[t],
-            corners[t],
-            reparam,
-            bubble,
-            evaluation,
-            psi[lane],
-        )
+        u0[lane], du[lane] = u_int[iu, 0], u_int[iu, 1] - u_int[iu, 0]
+        v0[lane], dv[lane] = v_int[iv, 0], v_int[iv, 1] - v_int[iv, 0]
         lane_u[lane] = iu
         lane_v[lane] = iv
         amax[lane] = patch_amax[iu, iv]
         wmax[lane] = patch_wmax[iu, iv]
+        for i in range(p + 1):  # lane by lane: a gather is no faster, and much more code
+            for j in range(q + 1):
+                for c in range(4):
+                    net[i, j, c, lane] = nets[iu, iv, i, j, c]
         for k in range(3):
-            corner_s[k, lane] = min(1.0, max(0.0, (params[t, k, 0] - u0) / du))
-            corner_r[k, lane] = min(1.0, max(0.0, (params[t, k, 1] - v0) / dv))
-        _flat_coefficients(psi[lane], corners[t], mcoef, lane)
+            corner_s[k, lane] = min(1.0, max(0.0, (params[t, k, 0] - u0[lane]) / du[lane]))
+            corner_r[k, lane] = min(1.0, max(0.0, (params[t, k, 1] - v0[lane]) / dv[lane]))
+    if reparam:  # (without, psi is the identity: no edge parameters)
+        _edge_lanes(count, tri, params, corners, net, cu, cv, local, mid, edge_t)
+    _psi(count, tri, nets, local, lane_u, lane_v, params, corners, reparam, bubble, cu, cv,
+         bu, bv, edge_t, quad, psi)  # fmt: skip
+    _flat_coefficients(count, psi, tri, corners, mcoef)
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
-def _flat_coefficients(psi, corners, mcoef, lane):  # pragma: no cover - compiled
-    """``mcoef[:, :, lane]``: M's coefficients, psi's (K_m, 3) barycentric points
-    mapped onto the flat triangle's corners (3, 3)."""
-    for mu in range(mcoef.shape[0]):
-        for c in range(3):
-            mcoef[mu, c, lane] = (
-                psi[mu, 0] * corners[0, c] + psi[mu, 1] * corners[1, c] + psi[mu, 2] * corners[2, c]
-            )
+def _flat_coefficients(count, psi, tri, corners, mcoef):  # pragma: no cover - compiled
+    """``mcoef[:, :, lane]``, lane < count: M's coefficients, the (K_m, 3) barycentric
+    points ``psi[lane]`` mapped onto the flat triangle's corners ``corners[tri[lane]]``."""
+    for lane in range(count):
+        t = tri[lane]
+        for mu in range(mcoef.shape[0]):
+            for c in range(3):
+                mcoef[mu, c, lane] = (
+                    psi[lane, mu, 0] * corners[t, 0, c]
+                    + psi[lane, mu, 1] * corners[t, 1, c]
+                    + psi[lane, mu, 2] * corners[t, 2, c]
+                )
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _split_lanes(
-    first, subs, start, split, acoef, psi, corners, amax, wmax, sub_rows, sub_cols, sub_vals,
-    sub_psi, psi_sub, sub_a, sub_m, sub_amax, sub_wmax,
+    part, subs, pend_tri, pend_a, pend_psi, corners, sub_rows, sub_cols, sub_vals, sub_psi,
+    psi_sub, sub_a, sub_m,
 ):  # pragma: no cover - compiled  # fmt: skip
-    """Lane e < subs of the sub-triangle batch is sub-triangle ``(first + e) % 4`` of the
-    batch lane ``split[(first + e) // 4]`` (triangle ``start`` + that lane): its A and w
-    are the sparse exact ``subdivision(d)`` rows times T's (``acoef``), its psi
-    ``subdivision(m)`` times T's, then M."""
-    k_d = acoef.shape[0]
+    """Lane e < subs: sub-triangle ``part`` of the pending triangle e (triangle
+    ``pend_tri[e]``, its A and w ``pend_a[:, :, e]``, its psi ``pend_psi[e]``): its A and
+    w are the sparse exact ``subdivision(d)`` rows of part times T's (one row pattern
+    for every lane: a loop over the lanes), its psi ``subdivision(m)`` times T's, then
+    M. Each coefficient is summed from 0 over the row's nonzeros in their order."""
+    k_d = pend_a.shape[0]
     k_m = sub_m.shape[0]
+    for l in range(k_d):  # the matrix's nonzeros only (row l of part)
+        for c in range(4):
+            for e in range(subs):
+                sub_a[l, c, e] = 0.0
+        for z in range(sub_rows[part, l], sub_rows[part, l + 1]):
+            a = sub_cols[z]
+            x = sub_vals[z]
+            for c in range(4):
+                for e in range(subs):
+                    sub_a[l, c, e] += x * pend_a[a, c, e]
     for e in range(subs):
-        src = split[(first + e) // 4]
-        part = (first + e) % 4
-        for l in range(k_d):  # the matrix's nonzeros only (row l of part)
-            c0 = c1 = c2 = c3 = 0.0
-            for z in range(sub_rows[part, l], sub_rows[part, l + 1]):
-                a = sub_cols[z]
-                x = sub_vals[z]
-                c0 += x * acoef[a, 0, src]
-                c1 += x * acoef[a, 1, src]
-                c2 += x * acoef[a, 2, src]
-                c3 += x * acoef[a, 3, src]
-            sub_a[l, 0, e] = c0
-            sub_a[l, 1, e] = c1
-            sub_a[l, 2, e] = c2
-            sub_a[l, 3, e] = c3
         for mu in range(k_m):
             for c in range(3):
                 x = 0.0
                 for a in range(k_m):
-                    x += sub_psi[part, mu, a] * psi[src, a, c]
-                psi_sub[mu, c] = x
-        _flat_coefficients(psi_sub, corners[start + src], sub_m, e)
-        sub_amax[e] = amax[src]
-        sub_wmax[e] = wmax[src]
+                    x += sub_psi[part, mu, a] * pend_psi[e, a, c]
+                psi_sub[e, mu, c] = x
+    _flat_coefficients(subs, psi_sub, pend_tri, corners, sub_m)
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+def _flush_splits(
+    out, pending, pend_tri, pend_a, pend_psi, pend_amax, pend_wmax, corners, sub_rows,
+    sub_cols, sub_vals, sub_psi, psi_sub, sub_a, sub_m, sub_rounding, product_weight,
+    product_target, ncoef, slack, sub_bound,
+):  # pragma: no cover - compiled  # fmt: skip
+    """``out[pend_tri[e]]``, e < pending: the largest bound of the triangle's four midpoint
+    sub-triangles (:func:`_split_lanes`, then the hull of each part over all pending
+    triangles at once; part 0 sets the entry, parts 1-3 raise it, in that order)."""
+    for part in range(4):
+        _split_lanes(
+            part, pending, pend_tri, pend_a, pend_psi, corners, sub_rows, sub_cols, sub_vals,
+            sub_psi, psi_sub, sub_a, sub_m,
+        )  # fmt: skip
+        _hull_lanes(
+            pending, sub_a, sub_m, pend_amax, pend_wmax, sub_rounding, product_weight,
+            product_target, ncoef, slack, sub_bound,
+        )  # fmt: skip
+        for e in range(pending):
+            t = pend_tri[e]
+            if part == 0:
+                out[t] = sub_bound[e]
+            else:
+                out[t] = max(out[t], sub_bound[e])
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
@@ -822,6 +890,32 @@ def _binomials(n):  # pragma: no cover - compiled
         for j in range(i):
             out[i] = out[i] * (n - j) / (j + 1)
     return out
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+def _net_magnitudes(nets):  # pragma: no cover - compiled
+    """``(amax, wmax)`` (s_u, s_v) of the nets (s_u, s_v, p + 1, q + 1, 4): per patch
+    ``sum_c max_ij |P_ij,c|`` over the three coordinates (summed in order c = 0, 1, 2)
+    and ``max_ij |P_ij,w|``, the magnitudes of the rounding allowance (module
+    docstring)."""
+    amax = np.empty(nets.shape[:2])
+    wmax = np.empty(nets.shape[:2])
+    for iu in range(nets.shape[0]):
+        for iv in range(nets.shape[1]):
+            total = 0.0
+            for c in range(3):
+                top = 0.0
+                for i in range(nets.shape[2]):
+                    for j in range(nets.shape[3]):
+                        top = max(top, abs(nets[iu, iv, i, j, c]))
+                total += top
+            top = 0.0
+            for i in range(nets.shape[2]):
+                for j in range(nets.shape[3]):
+                    top = max(top, abs(nets[iu, iv, i, j, 3]))
+            amax[iu, iv] = total
+            wmax[iu, iv] = top
+    return amax, wmax
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
@@ -842,21 +936,22 @@ def _bounds_range(
     copies the callee's IR into every call site before typing) and no parallel variant
     (``parallel=True`` would compile the whole kernel a second time)."""
     blossom_weight, blossom_target, product_weight, product_target = tables[:4]
-    sub_rows, sub_cols, sub_vals, sub_psi, patch_amax, patch_wmax = tables[4:]
+    sub_rows, sub_cols, sub_vals, sub_psi = tables[4:]
+    patch_amax, patch_wmax = _net_magnitudes(nets)
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
     k_q = blossom_weight.shape[1]
     k_d = product_weight.shape[0]
     k_m = product_weight.shape[1]
     m = 1 if k_m == 3 else (2 if k_m == 6 else 3)
-    lanes = _LANES
+    lanes = max(1, min(_LANES, last - first))  # a small call: small scratch arrays
     exact = sub_rows.shape[1] == k_d + 1
     sub_rounding = rounding + (k_d + 8) * 2.220446049250313e-16
     cu = _binomials(p)
     cv = _binomials(q)
-    evaluation = (cu, cv, np.empty(p + 1), np.empty(q + 1), np.empty(3), np.empty((6, 3)))
+    evaluation = (cu, cv, np.empty(p + 1), np.empty(q + 1), np.empty((6, 3)))
     psi = np.empty((lanes, 10, 3))  # psi of each lane's whole triangle
-    psi_sub = np.empty((10, 3))
+    psi_sub = np.empty((lanes, 10, 3))  # psi of each sub-triangle of a batch
     tri = np.empty(lanes, np.int64)
     lane = (
         np.empty(lanes, np.int64),  # lane_u
@@ -876,24 +971,39 @@ def _bounds_range(
         np.empty((q + 1, 4, lanes)),  # hh
         np.empty((max(q + 1, 2), lanes)),  # wv
     )
+    local = (np.empty(lanes), np.empty(lanes), np.empty(lanes), np.empty(lanes))
+    mid = (
+        np.empty(lanes),  # ss
+        np.empty(lanes),  # rr
+        np.empty(lanes),  # run
+        np.empty((p + 1, lanes)),  # basis_u
+        np.empty((q + 1, lanes)),  # basis_v
+        np.empty((4, lanes)),  # h
+    )
+    edge_t = np.empty((3, lanes))
     acoef = np.empty((k_d, 4, lanes))
     ncoef = np.empty((bary.shape[0], 4, lanes))
     bound = np.empty(lanes)
     slack = np.empty(lanes)
-    split = np.empty(lanes, np.int64)  # lanes of this batch to split
     work = np.empty((p + q + 12, bary.shape[0]))  # the estimate's samples
     sub_a = np.empty((k_d, 4, lanes))
     sub_m = np.empty((k_m, 3, lanes))
-    sub_amax = np.empty(lanes)
-    sub_wmax = np.empty(lanes)
     sub_bound = np.empty(lanes)
+    # triangles waiting to be split (collected over batches: their sub-triangles are
+    # bounded a full batch at a time), with copies of their A, w, psi and magnitudes
+    pend_tri = np.empty(lanes, np.int64)
+    pend_a = np.empty((k_d, 4, lanes))
+    pend_psi = np.empty((lanes, 10, 3))
+    pend_amax = np.empty(lanes)
+    pend_wmax = np.empty(lanes)
+    pending = 0
     for start in range(first, last, lanes):
         count = min(lanes, last - start)
         for e in range(count):
             tri[e] = start + e
         _setup_lanes(
             count, tri, nets, u_int, v_int, patch_u, patch_v, params, corners, reparam, bubble,
-            patch_amax, patch_wmax, evaluation, psi, lane,
+            patch_amax, patch_wmax, evaluation, psi, lane, scratch[0], local, mid, edge_t,
         )  # fmt: skip
         _restrict_lanes(
             count, nets, lane[0], lane[1], lane[2], lane[3], blossom_weight, blossom_target,
@@ -903,7 +1013,6 @@ def _bounds_range(
             count, acoef, lane[4], lane[5], lane[6], rounding, product_weight, product_target,
             ncoef, slack, bound,
         )  # fmt: skip
-        splits = 0
         for e in range(count):
             t = start + e
             b = bound[e]
@@ -927,29 +1036,35 @@ def _bounds_range(
                 if guess > estimate_above * split_above:
                     out[t] = guess
                     continue
-            if exact:  # (else T's own bound stands: valid, only looser)
-                split[splits] = e
-                splits += 1
-        # tighter: the same function on the four midpoint sub-triangles (the hull gap
-        # shrinks 4x); they cover T, so the largest of their bounds holds. Their A and
-        # w are subdivision(d) @ T's, their psi subdivision(m) @ T's (exact, convex)
-        total = 4 * splits
-        for first_sub in range(0, total, lanes):
-            subs = min(lanes, total - first_sub)
-            _split_lanes(
-                first_sub, subs, start, split, acoef, psi, corners, lane[5], lane[6], sub_rows,
-                sub_cols, sub_vals, sub_psi, psi_sub, sub_a, sub_m, sub_amax, sub_wmax,
-            )  # fmt: skip
-            _hull_lanes(
-                subs, sub_a, sub_m, sub_amax, sub_wmax, sub_rounding, product_weight,
-                product_target, ncoef, slack, sub_bound,
-            )  # fmt: skip
-            for e in range(subs):
-                t = start + split[(first_sub + e) // 4]
-                if (first_sub + e) % 4 == 0:
-                    out[t] = sub_bound[e]
-                else:
-                    out[t] = max(out[t], sub_bound[e])
+            if not exact:  # T's own bound stands: valid, only looser
+                continue
+            # tighter: the same function on the four midpoint sub-triangles (the hull
+            # gap shrinks 4x); they cover T, so the largest of their bounds holds. Their
+            # A and w are subdivision(d) @ T's, their psi subdivision(m) @ T's (exact,
+            # convex): queued with copies of T's, bounded when a batch is full
+            pend_tri[pending] = t
+            for a in range(k_d):
+                for c in range(4):
+                    pend_a[a, c, pending] = acoef[a, c, e]
+            for a in range(k_m):
+                for c in range(3):
+                    pend_psi[pending, a, c] = psi[e, a, c]
+            pend_amax[pending] = lane[5][e]
+            pend_wmax[pending] = lane[6][e]
+            pending += 1
+            if pending == lanes:
+                _flush_splits(
+                    out, pending, pend_tri, pend_a, pend_psi, pend_amax, pend_wmax, corners,
+                    sub_rows, sub_cols, sub_vals, sub_psi, psi_sub, sub_a, sub_m, sub_rounding,
+                    product_weight, product_target, ncoef, slack, sub_bound,
+                )  # fmt: skip
+                pending = 0
+    if pending > 0:
+        _flush_splits(
+            out, pending, pend_tri, pend_a, pend_psi, pend_amax, pend_wmax, corners, sub_rows,
+            sub_cols, sub_vals, sub_psi, psi_sub, sub_a, sub_m, sub_rounding, product_weight,
+            product_target, ncoef, slack, sub_bound,
+        )  # fmt: skip
 
 
 #: batches smaller than this run on the calling thread: waking the thread pool costs
@@ -963,21 +1078,39 @@ PARALLEL_MIN = 16384
 def _writable(array, dtype) -> np.ndarray:
     """C-contiguous, writable, of dtype (a copy only where needed): read-only or
     strided inputs would be new numba signatures, each a full compile of the kernel."""
+    if (
+        type(array) is np.ndarray
+        and array.dtype == dtype
+        and array.flags.c_contiguous
+        and array.flags.writeable
+    ):
+        return array  # what np.require returns here, without its ~1 us per array
     return np.require(array, dtype, ["C", "W"])
+
+
+@lru_cache(maxsize=32)
+def _degree_tables(p: int, q: int, m: int) -> tuple:
+    """``(bary, rounding, tables)`` of degrees (p, q) and psi's degree m: the lattice of
+    degree ``p + q + m``, :func:`_rounding` and the kernel's constant tables
+    ``(blossom_weight, blossom_target, product_weight, product_target, sub_rows,
+    sub_cols, sub_vals, sub_psi)`` (:func:`restriction_tables`,
+    :func:`_sparse_subdivision` of degree p + q, :func:`subdivision` of degree m),
+    formed once per degree instead of once per call."""
+    bary, _, _ = lattice(p + q + m)
+    tables = (*restriction_tables(p, q, m), *_sparse_subdivision(p + q), subdivision(m))
+    return bary, _rounding(p, q, m), tables
 
 
 def _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble) -> tuple:
     """The kernels' arguments up to ``bubble``, and their last one: the degree-dependent
-    tables ``(blossom_weight, blossom_target, product_weight, product_target, sub_rows,
-    sub_cols, sub_vals, sub_psi, patch_amax, patch_wmax)`` (:func:`restriction_tables`,
-    :func:`_sparse_subdivision` of degree p + q, :func:`subdivision` of psi's degree, the
-    net's magnitudes per patch)."""
+    tables of :func:`_degree_tables` (the net's magnitudes per patch, the rounding
+    allowance's ``amax`` and ``wmax``, are formed in the kernel: nothing about the
+    patches is kept between calls)."""
     p, q = patches.degree_u, patches.degree_v
     m = (2 if reparam else 1) + (1 if bubble else 0)
-    bary, _, _ = lattice(p + q + m)
-    nets = _writable(patches.nets, np.float64)
+    bary, rounding, tables = _degree_tables(p, q, m)
     return (
-        nets,
+        _writable(patches.nets, np.float64),
         _writable(patches.u_intervals, np.float64),
         _writable(patches.v_intervals, np.float64),
         _writable(patch_u, np.int64),
@@ -985,17 +1118,10 @@ def _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble) ->
         _writable(params, np.float64),
         _writable(corners, np.float64),
         bary,
-        _rounding(p, q, m),
+        rounding,
         bool(reparam),
         bool(bubble),
-    ), (
-        *restriction_tables(p, q, m),
-        *_sparse_subdivision(p + q),
-        subdivision(m),
-        # the net's magnitudes per patch (the rounding allowance, module docstring)
-        np.abs(nets[..., :3]).max(axis=(2, 3)).sum(axis=-1),
-        np.abs(nets[..., 3]).max(axis=(2, 3)),
-    )
+    ), tables
 
 
 def triangle_bounds(
@@ -1163,33 +1289,23 @@ def fan_bounds(
     (F,) float bounds (inf where a weight coefficient is not positive), and with
     ``return_reparam`` the ``(c_s, c_t)`` used.
     """
-    count = cells.shape[0]
-    u0, u1 = patches.u_intervals[patch_u, 0], patches.u_intervals[patch_u, 1]
-    v0, v1 = patches.v_intervals[patch_v, 0], patches.v_intervals[patch_v, 1]
-    su = (cells[:, 0] - u0[:, None]) / (u1 - u0)[:, None]
-    sv = (cells[:, 1] - v0[:, None]) / (v1 - v0)[:, None]
-    # bilinear L in Bernstein form: coefficient [i, j] is the corner (s = i, t = j)
-    lo = np.where(pole_low[:, None, None], pole[:, None, :], rim)  # row at s = 0
-    hi = np.where(pole_low[:, None, None], rim, pole[:, None, :])  # row at s = 1
-    reparams = np.full((count, 2), 0.5)
-    out = (
-        np.empty(0)
-        if count == 0
-        else _fan_kernel(
-            np.ascontiguousarray(patches.nets),
-            np.ascontiguousarray(patch_u, np.int64),
-            np.ascontiguousarray(patch_v, np.int64),
-            np.ascontiguousarray(np.clip(su, 0, 1)),
-            np.ascontiguousarray(np.clip(sv, 0, 1)),
-            np.ascontiguousarray(lo, np.float64),
-            np.ascontiguousarray(hi, np.float64),
-            np.ascontiguousarray(pole_low, np.bool_),
+    if cells.shape[0] == 0:
+        out, reparams = np.empty(0), np.full((0, 2), 0.5)
+    else:  # the cells' local coordinates and L's rows are formed in the kernel
+        out, reparams = _fan_kernel(
+            _writable(patches.nets, np.float64),
+            _writable(patches.u_intervals, np.float64),
+            _writable(patches.v_intervals, np.float64),
+            _writable(patch_u, np.int64),
+            _writable(patch_v, np.int64),
+            _writable(cells, np.float64),
+            _writable(pole, np.float64),
+            _writable(rim, np.float64),
+            _writable(pole_low, np.bool_),
             ROUNDING * 4,
             bool(reparam),
             float(split_above),
-            reparams,
         )
-    )
     return (out, reparams) if return_reparam else out
 
 
@@ -1262,9 +1378,13 @@ def _hull_ratio(coef, slack, wslack):  # pragma: no cover - compiled
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def _fan_kernel(
-    nets, patch_u, patch_v, su, sv, lo, hi, pole_low, rounding, reparam, split_above, reparams
-):  # pragma: no cover - compiled
-    """:func:`fan_bounds` per cell: restrict the patch to the cell (blossoms in u, then
+    nets, u_int, v_int, patch_u, patch_v, cells, pole, rim, pole_low, rounding, reparam,
+    split_above,
+):  # pragma: no cover - compiled  # fmt: skip
+    """:func:`fan_bounds` per cell, returning ``(bounds, reparams)``: the cell's local
+    coordinates in its patch (clamped to [0, 1]) and the bilinear L's rows (``lo`` at
+    ``s = 0``, ``hi`` at ``s = 1``: the pole's row and the rim's, by ``pole_low``);
+    restrict the patch to the cell (blossoms in u, then
     v), pick ``c_s, c_t`` (written to ``reparams``), form G = the degree-(r, r)
     Bernstein coefficients of ``L o phi`` (r = 2, or 1 without reparam), then
     ``N = A - w G`` and ``W = w`` at degree ``(p + r, q + r)`` by the tensor Bernstein
@@ -1276,6 +1396,20 @@ def _fan_kernel(
     q = nets.shape[3] - 1
     r = 2 if reparam else 1
     out = np.empty(count)
+    reparams = np.full((count, 2), 0.5)
+    su = np.empty((count, 2))
+    sv = np.empty((count, 2))
+    lo = np.empty((count, 2, 3))  # L's Bernstein coefficients [i, j]: corner (s = i, t = j)
+    hi = np.empty((count, 2, 3))
+    for f in range(count):
+        u0, v0 = u_int[patch_u[f], 0], v_int[patch_v[f], 0]
+        du, dv = u_int[patch_u[f], 1] - u0, v_int[patch_v[f], 1] - v0
+        for k in range(2):
+            su[f, k] = min(1.0, max(0.0, (cells[f, 0, k] - u0) / du))
+            sv[f, k] = min(1.0, max(0.0, (cells[f, 1, k] - v0) / dv))
+            for d in range(3):
+                lo[f, k, d] = pole[f, d] if pole_low[f] else rim[f, k, d]
+                hi[f, k, d] = rim[f, k, d] if pole_low[f] else pole[f, d]
     big = max(p, q) + r + 1
     binom = np.zeros((big + 1, big + 1))  # Pascal's triangle
     for n in range(big + 1):
@@ -1379,4 +1513,4 @@ def _fan_kernel(
                 _restrict_2d(coef, a0, a0 + 0.5, c0, c0 + 0.5, sub, col_in, col_out, work)
                 worst = max(worst, _hull_ratio(sub, slack + rounding * nmax, wslack))
         out[f] = worst
-    return out
+    return out, reparams
