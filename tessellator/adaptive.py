@@ -298,16 +298,16 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # prag
     nu, nv = first_u.shape[0], first_v.shape[0]
     p1, q1 = bu.shape[2], bv.shape[2]
     n_rows = pw.shape[0]
-    # contract v first: t[j, r, l, :] = sum_b N_b^(l)(v_j) Pw[r, first_v[j] + b]
-    # (laid out so that the p + 1 rows a sample needs are one contiguous block)
-    t = np.zeros((nv, n_rows, 3, 4))
+    # contract v first: t[r, l, k, j] = sum_b N_b^(l)(v_j) Pw[r, first_v[j] + b, k]
+    # (laid out so that one coefficient's values along a whole row are contiguous)
+    t = np.zeros((n_rows, 3, 4, nv))
     for j in range(nv):
         for r in range(n_rows):
             for l in range(3):
                 for b in range(q1):
                     c = bv[j, l, b]
                     for k in range(4):
-                        t[j, r, l, k] += c * pw[r, first_v[j] + b, k]
+                        t[r, l, k, j] += c * pw[r, first_v[j] + b, k]
     pts = np.empty((nu, nv, 3))
     sqrt_e = np.empty((nu, nv))
     sqrt_g = np.empty((nu, nv))
@@ -317,51 +317,37 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # prag
     k_hi = np.zeros((nu, nv))
     k_lo = np.zeros((nu, nv))
     inv_s2 = 1.0 / (stretch * stretch)
+    # hs[4 o + k, j]: the homogeneous value of derivative order o = (0, 0), (1, 0),
+    # (0, 1), (2, 0), (1, 1), (0, 2) and coordinate k at (u_i, v_j): sums over the p + 1
+    # rows in row order, a whole row of samples at a time (the same sums in the same
+    # order as one sample at a time; ~20 % faster: contiguous independent updates)
+    hs = np.empty((24, nv))
     for i in range(nu):
         if every > 0 and i % every == 0:
             pts[i] = known[i // every]
             continue
+        hs[:] = 0.0
+        for a in range(p1):
+            r = first_u[i] + a
+            b0, b1, b2 = bu[i, 0, a], bu[i, 1, a], bu[i, 2, a]
+            for k in range(4):
+                x0, x1, x2 = t[r, 0, k], t[r, 1, k], t[r, 2, k]
+                y0, y1, y2 = hs[k], hs[4 + k], hs[8 + k]
+                y3, y4, y5 = hs[12 + k], hs[16 + k], hs[20 + k]
+                for j in range(nv):
+                    y0[j] += b0 * x0[j]
+                    y1[j] += b1 * x0[j]
+                    y2[j] += b0 * x1[j]
+                    y3[j] += b2 * x0[j]
+                    y4[j] += b1 * x1[j]
+                    y5[j] += b0 * x2[j]
         for j in range(nv):
-            # the six homogeneous values of derivative orders (k, l) = (0, 0), (1, 0),
-            # (0, 1), (2, 0), (1, 1), (0, 2) (h<order><coordinate>): sums over the p + 1
-            # rows, in row order; scalars, not a scratch array, so that they stay in registers
-            h00 = h01 = h02 = h03 = 0.0
-            h10 = h11 = h12 = h13 = 0.0
-            h20 = h21 = h22 = h23 = 0.0
-            h30 = h31 = h32 = h33 = 0.0
-            h40 = h41 = h42 = h43 = 0.0
-            h50 = h51 = h52 = h53 = 0.0
-            for a in range(p1):
-                r = first_u[i] + a
-                b0, b1, b2 = bu[i, 0, a], bu[i, 1, a], bu[i, 2, a]
-                t0, t1, t2 = t[j, r, 0, 0], t[j, r, 1, 0], t[j, r, 2, 0]
-                h00 += b0 * t0
-                h10 += b1 * t0
-                h20 += b0 * t1
-                h30 += b2 * t0
-                h40 += b1 * t1
-                h50 += b0 * t2
-                t0, t1, t2 = t[j, r, 0, 1], t[j, r, 1, 1], t[j, r, 2, 1]
-                h01 += b0 * t0
-                h11 += b1 * t0
-                h21 += b0 * t1
-                h31 += b2 * t0
-                h41 += b1 * t1
-                h51 += b0 * t2
-                t0, t1, t2 = t[j, r, 0, 2], t[j, r, 1, 2], t[j, r, 2, 2]
-                h02 += b0 * t0
-                h12 += b1 * t0
-                h22 += b0 * t1
-                h32 += b2 * t0
-                h42 += b1 * t1
-                h52 += b0 * t2
-                t0, t1, t2 = t[j, r, 0, 3], t[j, r, 1, 3], t[j, r, 2, 3]
-                h03 += b0 * t0
-                h13 += b1 * t0
-                h23 += b0 * t1
-                h33 += b2 * t0
-                h43 += b1 * t1
-                h53 += b0 * t2
+            h00, h01, h02, h03 = hs[0, j], hs[1, j], hs[2, j], hs[3, j]
+            h10, h11, h12, h13 = hs[4, j], hs[5, j], hs[6, j], hs[7, j]
+            h20, h21, h22, h23 = hs[8, j], hs[9, j], hs[10, j], hs[11, j]
+            h30, h31, h32, h33 = hs[12, j], hs[13, j], hs[14, j], hs[15, j]
+            h40, h41, h42, h43 = hs[16, j], hs[17, j], hs[18, j], hs[19, j]
+            h50, h51, h52, h53 = hs[20, j], hs[21, j], hs[22, j], hs[23, j]
             w = h03
             wu, wv = h13, h23
             wuu, wuv, wvv = h33, h43, h53
