@@ -116,6 +116,9 @@ _SAMPLES_PER_SPAN = 16  # fine samples per knot span along a row (4x as many acr
 #: breaks: rounding up 1.01 steps to 2 doubled the points next to a shared side;
 #: patches32 at eps 0.002: 11,172 triangles, 11,956 with 1e-9)
 FORCED_SLACK = 0.1
+#: rows of at least this many samples: _sample_kernel sums a whole row at a time (faster
+#: from ~32 samples on; shorter rows, e.g. one span of 16, one sample at a time)
+_ROW_SUMS_FROM = 32
 _CHOICE_SAMPLES = 16  # per knot span, both directions: the grid that picks the row direction
 
 
@@ -326,21 +329,38 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # prag
         if every > 0 and i % every == 0:
             pts[i] = known[i // every]
             continue
-        hs[:] = 0.0
-        for a in range(p1):
-            r = first_u[i] + a
-            b0, b1, b2 = bu[i, 0, a], bu[i, 1, a], bu[i, 2, a]
-            for k in range(4):
-                x0, x1, x2 = t[r, 0, k], t[r, 1, k], t[r, 2, k]
-                y0, y1, y2 = hs[k], hs[4 + k], hs[8 + k]
-                y3, y4, y5 = hs[12 + k], hs[16 + k], hs[20 + k]
-                for j in range(nv):
-                    y0[j] += b0 * x0[j]
-                    y1[j] += b1 * x0[j]
-                    y2[j] += b0 * x1[j]
-                    y3[j] += b2 * x0[j]
-                    y4[j] += b1 * x1[j]
-                    y5[j] += b0 * x2[j]
+        if nv >= _ROW_SUMS_FROM:
+            hs[:] = 0.0
+            for a in range(p1):
+                r = first_u[i] + a
+                b0, b1, b2 = bu[i, 0, a], bu[i, 1, a], bu[i, 2, a]
+                for k in range(4):
+                    x0, x1, x2 = t[r, 0, k], t[r, 1, k], t[r, 2, k]
+                    y0, y1, y2 = hs[k], hs[4 + k], hs[8 + k]
+                    y3, y4, y5 = hs[12 + k], hs[16 + k], hs[20 + k]
+                    for j in range(nv):
+                        y0[j] += b0 * x0[j]
+                        y1[j] += b1 * x0[j]
+                        y2[j] += b0 * x1[j]
+                        y3[j] += b2 * x0[j]
+                        y4[j] += b1 * x1[j]
+                        y5[j] += b0 * x2[j]
+        else:  # short rows: one sample at a time, its sums in registers
+            for j in range(nv):
+                for k in range(4):
+                    s0 = s1 = s2 = s3 = s4 = s5 = 0.0
+                    for a in range(p1):
+                        r = first_u[i] + a
+                        b0, b1, b2 = bu[i, 0, a], bu[i, 1, a], bu[i, 2, a]
+                        x0, x1, x2 = t[r, 0, k, j], t[r, 1, k, j], t[r, 2, k, j]
+                        s0 += b0 * x0
+                        s1 += b1 * x0
+                        s2 += b0 * x1
+                        s3 += b2 * x0
+                        s4 += b1 * x1
+                        s5 += b0 * x2
+                    hs[k, j], hs[4 + k, j], hs[8 + k, j] = s0, s1, s2
+                    hs[12 + k, j], hs[16 + k, j], hs[20 + k, j] = s3, s4, s5
         for j in range(nv):
             h00, h01, h02, h03 = hs[0, j], hs[1, j], hs[2, j], hs[3, j]
             h10, h11, h12, h13 = hs[4, j], hs[5, j], hs[6, j], hs[7, j]

@@ -207,8 +207,10 @@ def _kernel_args(s, u, v):
 
 
 @pytest.mark.parametrize("name", sorted(SHAPES))
-@pytest.mark.parametrize("every", [0, 3])
-def test_row_kernel_is_bitwise_the_one_sample_kernel(name, every):
+@pytest.mark.parametrize(("every", "n_v"), [(0, 18), (3, 18), (0, 43), (3, 43)])
+def test_row_kernel_is_bitwise_the_one_sample_kernel(name, every, n_v):
+    """Short rows (one sample at a time) and long ones (a row at a time)."""
+    assert 18 + 2 < adaptive._ROW_SUMS_FROM <= 43 + 2  # the cases take both routes
     s = SHAPES[name]()
     if isinstance(s, list):  # a multi-patch object: its first patch
         s = s[0]
@@ -216,7 +218,7 @@ def test_row_kernel_is_bitwise_the_one_sample_kernel(name, every):
     rng = np.random.default_rng(15)
     # the domain's ends (poles, seams) and random interior values, odd sizes
     u = np.sort(np.concatenate([[u0, u1], rng.uniform(u0, u1, 29)]))
-    v = np.sort(np.concatenate([[v0, v1], rng.uniform(v0, v1, 18)]))
+    v = np.sort(np.concatenate([[v0, v1], rng.uniform(v0, v1, n_v)]))
     pw, fu, fv, bu, bv = _kernel_args(s, u, v)
     known = adaptive._NO_ROWS
     if every:
