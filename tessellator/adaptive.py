@@ -1238,6 +1238,74 @@ def _quantile(x, q):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
+def _strip_starts(strip, n_strips):  # pragma: no cover - compiled
+    """(n_strips + 1,) where each strip's pieces start in ``strip`` (ascending, as zipped)."""
+    starts = np.zeros(n_strips + 1, np.int64)
+    for f in range(strip.shape[0]):
+        starts[strip[f] + 1] += 1
+    for r in range(n_strips):
+        starts[r + 1] += starts[r]
+    return starts
+
+
+@nb.njit(cache=True, nogil=True)
+def _same_row(v, offsets, r, w, w_offsets, k):  # pragma: no cover - compiled
+    """Whether row r of ``(v, offsets)`` holds exactly the values of row k of the other."""
+    a0, a1, b0, b1 = offsets[r], offsets[r + 1], w_offsets[k], w_offsets[k + 1]
+    if a1 - a0 != b1 - b0:
+        return False
+    for i in range(a1 - a0):
+        if v[a0 + i] != w[b0 + i]:
+            return False
+    return True
+
+
+@nb.njit(cache=True, nogil=True)
+def _predictions(
+    ev, pu, pv, uv, xyz, faces, bary, ratio, u_lines, v, offsets, collapsed, starts, kept
+):  # pragma: no cover - compiled
+    """``ratio * _estimates`` of every piece (no fans), the pieces of a strip whose two rows
+    (u-values, v-points, collapse flags) ``kept`` (the previous round's placement, strip
+    starts and predictions) has too taken from there: the zipper makes a strip's pieces
+    from its two rows alone, in the same order, and an estimate depends only on its piece
+    (estimate._estimates), so they are the same numbers."""
+    k_lines, k_v, k_offsets, k_collapsed, k_starts, k_pred = kept
+    n_strips = starts.shape[0] - 1
+    source = np.full(n_strips, -1, np.int64)
+    todo = np.ones(faces.shape[0], np.bool_)
+    for r in range(n_strips):
+        k = np.searchsorted(k_lines, u_lines[r])
+        if (
+            k + 1 >= k_lines.shape[0]
+            or k_lines[k] != u_lines[r]
+            or k_lines[k + 1] != u_lines[r + 1]
+        ):
+            continue
+        if collapsed[r] != k_collapsed[k] or collapsed[r + 1] != k_collapsed[k + 1]:
+            continue
+        if not (
+            _same_row(v, offsets, r, k_v, k_offsets, k)
+            and _same_row(v, offsets, r + 1, k_v, k_offsets, k + 1)
+        ):
+            continue
+        if starts[r + 1] - starts[r] != k_starts[k + 1] - k_starts[k]:
+            continue
+        source[r] = k
+        todo[starts[r] : starts[r + 1]] = False
+    out = np.empty(faces.shape[0])
+    pick = np.nonzero(todo)[0]
+    if pick.shape[0]:
+        est = _estimates(ev[0], ev[1], ev[2], pu[pick], pv[pick], uv, xyz, faces[pick], bary)
+        for i in range(pick.shape[0]):
+            out[pick[i]] = ratio * est[i]
+    for r in range(n_strips):
+        k = source[r]
+        if k >= 0:
+            out[starts[r] : starts[r + 1]] = k_pred[k_starts[k] : k_starts[k + 1]]
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
 def _estimate_loop(
     grid, ev, radius, corr_u, corr_v, forced, eps, max_triangles, consts, bary, turn, quantum
 ):  # pragma: no cover - compiled
@@ -1260,6 +1328,10 @@ def _estimate_loop(
     u_breaks, v_breaks = grid[1][0], grid[1][1]
     u_fine, v_fine = grid[0][6], grid[0][7]
     rounds = 0
+    # the last estimated round without fans: (u_lines, v, offsets, collapsed, strip starts,
+    # predictions) (_predictions); empty: none
+    none_kept = np.zeros(1, np.int64)
+    kept = (u_fine[:0], u_fine[:0], none_kept, np.zeros(0, np.bool_), none_kept, u_fine[:0])
     while True:
         u_lines, v, offsets, collapsed = _place_kernel(
             grid, ev, radius, corr_u, corr_v, forced, turn, quantum
@@ -1278,7 +1350,29 @@ def _estimate_loop(
             if not tri.any():
                 return 0, rounds, radius, u_lines, v, offsets, collapsed, zipped
             pu, pv, faces, strip = pu[tri], pv[tri], faces[tri], strip[tri]
-        predicted = ratio * _estimates(ev[0], ev[1], ev[2], pu, pv, uv, xyz, faces, bary)
+            predicted = ratio * _estimates(ev[0], ev[1], ev[2], pu, pv, uv, xyz, faces, bary)
+            kept = (u_lines[:0], v[:0], offsets[:1], collapsed[:0], offsets[:1], predicted[:0])
+        else:
+            # a strip whose two rows the last round placed alike has the same triangles
+            # (the zipper sees only them): their predictions are taken, not estimated
+            starts = _strip_starts(strip, offsets.shape[0] - 2)
+            predicted = _predictions(
+                ev,
+                pu,
+                pv,
+                uv,
+                xyz,
+                faces,
+                bary,
+                ratio,
+                u_lines,
+                v,
+                offsets,
+                collapsed,
+                starts,
+                kept,
+            )
+            kept = (u_lines, v, offsets, collapsed, starts, predicted)
         if rounds == 0:
             rounds = 1
             sag = _quantile(predicted / eps, quantile)
