@@ -116,6 +116,9 @@ _SAMPLES_PER_SPAN = 16  # fine samples per knot span along a row (4x as many acr
 #: breaks: rounding up 1.01 steps to 2 doubled the points next to a shared side;
 #: patches32 at eps 0.002: 11,172 triangles, 11,956 with 1e-9)
 FORCED_SLACK = 0.1
+#: rows of at least this many samples: _sample_kernel sums a whole row at a time (faster
+#: from ~32 samples on; shorter rows, e.g. one span of 16, one sample at a time)
+_ROW_SUMS_FROM = 32
 _CHOICE_SAMPLES = 16  # per knot span, both directions: the grid that picks the row direction
 
 
@@ -298,16 +301,16 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # prag
     nu, nv = first_u.shape[0], first_v.shape[0]
     p1, q1 = bu.shape[2], bv.shape[2]
     n_rows = pw.shape[0]
-    # contract v first: t[j, r, l, :] = sum_b N_b^(l)(v_j) Pw[r, first_v[j] + b]
-    # (laid out so that the p + 1 rows a sample needs are one contiguous block)
-    t = np.zeros((nv, n_rows, 3, 4))
+    # contract v first: t[r, l, k, j] = sum_b N_b^(l)(v_j) Pw[r, first_v[j] + b, k]
+    # (laid out so that one coefficient's values along a whole row are contiguous)
+    t = np.zeros((n_rows, 3, 4, nv))
     for j in range(nv):
         for r in range(n_rows):
             for l in range(3):
                 for b in range(q1):
                     c = bv[j, l, b]
                     for k in range(4):
-                        t[j, r, l, k] += c * pw[r, first_v[j] + b, k]
+                        t[r, l, k, j] += c * pw[r, first_v[j] + b, k]
     pts = np.empty((nu, nv, 3))
     sqrt_e = np.empty((nu, nv))
     sqrt_g = np.empty((nu, nv))
@@ -317,51 +320,54 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # prag
     k_hi = np.zeros((nu, nv))
     k_lo = np.zeros((nu, nv))
     inv_s2 = 1.0 / (stretch * stretch)
+    # hs[4 o + k, j]: the homogeneous value of derivative order o = (0, 0), (1, 0),
+    # (0, 1), (2, 0), (1, 1), (0, 2) and coordinate k at (u_i, v_j): sums over the p + 1
+    # rows in row order, a whole row of samples at a time (the same sums in the same
+    # order as one sample at a time; ~20 % faster: contiguous independent updates)
+    hs = np.empty((24, nv))
     for i in range(nu):
         if every > 0 and i % every == 0:
             pts[i] = known[i // every]
             continue
-        for j in range(nv):
-            # the six homogeneous values of derivative orders (k, l) = (0, 0), (1, 0),
-            # (0, 1), (2, 0), (1, 1), (0, 2) (h<order><coordinate>): sums over the p + 1
-            # rows, in row order; scalars, not a scratch array, so that they stay in registers
-            h00 = h01 = h02 = h03 = 0.0
-            h10 = h11 = h12 = h13 = 0.0
-            h20 = h21 = h22 = h23 = 0.0
-            h30 = h31 = h32 = h33 = 0.0
-            h40 = h41 = h42 = h43 = 0.0
-            h50 = h51 = h52 = h53 = 0.0
+        if nv >= _ROW_SUMS_FROM:
+            hs[:] = 0.0
             for a in range(p1):
                 r = first_u[i] + a
                 b0, b1, b2 = bu[i, 0, a], bu[i, 1, a], bu[i, 2, a]
-                t0, t1, t2 = t[j, r, 0, 0], t[j, r, 1, 0], t[j, r, 2, 0]
-                h00 += b0 * t0
-                h10 += b1 * t0
-                h20 += b0 * t1
-                h30 += b2 * t0
-                h40 += b1 * t1
-                h50 += b0 * t2
-                t0, t1, t2 = t[j, r, 0, 1], t[j, r, 1, 1], t[j, r, 2, 1]
-                h01 += b0 * t0
-                h11 += b1 * t0
-                h21 += b0 * t1
-                h31 += b2 * t0
-                h41 += b1 * t1
-                h51 += b0 * t2
-                t0, t1, t2 = t[j, r, 0, 2], t[j, r, 1, 2], t[j, r, 2, 2]
-                h02 += b0 * t0
-                h12 += b1 * t0
-                h22 += b0 * t1
-                h32 += b2 * t0
-                h42 += b1 * t1
-                h52 += b0 * t2
-                t0, t1, t2 = t[j, r, 0, 3], t[j, r, 1, 3], t[j, r, 2, 3]
-                h03 += b0 * t0
-                h13 += b1 * t0
-                h23 += b0 * t1
-                h33 += b2 * t0
-                h43 += b1 * t1
-                h53 += b0 * t2
+                for k in range(4):
+                    x0, x1, x2 = t[r, 0, k], t[r, 1, k], t[r, 2, k]
+                    y0, y1, y2 = hs[k], hs[4 + k], hs[8 + k]
+                    y3, y4, y5 = hs[12 + k], hs[16 + k], hs[20 + k]
+                    for j in range(nv):
+                        y0[j] += b0 * x0[j]
+                        y1[j] += b1 * x0[j]
+                        y2[j] += b0 * x1[j]
+                        y3[j] += b2 * x0[j]
+                        y4[j] += b1 * x1[j]
+                        y5[j] += b0 * x2[j]
+        else:  # short rows: one sample at a time, its sums in registers
+            for j in range(nv):
+                for k in range(4):
+                    s0 = s1 = s2 = s3 = s4 = s5 = 0.0
+                    for a in range(p1):
+                        r = first_u[i] + a
+                        b0, b1, b2 = bu[i, 0, a], bu[i, 1, a], bu[i, 2, a]
+                        x0, x1, x2 = t[r, 0, k, j], t[r, 1, k, j], t[r, 2, k, j]
+                        s0 += b0 * x0
+                        s1 += b1 * x0
+                        s2 += b0 * x1
+                        s3 += b2 * x0
+                        s4 += b1 * x1
+                        s5 += b0 * x2
+                    hs[k, j], hs[4 + k, j], hs[8 + k, j] = s0, s1, s2
+                    hs[12 + k, j], hs[16 + k, j], hs[20 + k, j] = s3, s4, s5
+        for j in range(nv):
+            h00, h01, h02, h03 = hs[0, j], hs[1, j], hs[2, j], hs[3, j]
+            h10, h11, h12, h13 = hs[4, j], hs[5, j], hs[6, j], hs[7, j]
+            h20, h21, h22, h23 = hs[8, j], hs[9, j], hs[10, j], hs[11, j]
+            h30, h31, h32, h33 = hs[12, j], hs[13, j], hs[14, j], hs[15, j]
+            h40, h41, h42, h43 = hs[16, j], hs[17, j], hs[18, j], hs[19, j]
+            h50, h51, h52, h53 = hs[20, j], hs[21, j], hs[22, j], hs[23, j]
             w = h03
             wu, wv = h13, h23
             wuu, wuv, wvv = h33, h43, h53
@@ -1232,6 +1238,74 @@ def _quantile(x, q):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
+def _strip_starts(strip, n_strips):  # pragma: no cover - compiled
+    """(n_strips + 1,) where each strip's pieces start in ``strip`` (ascending, as zipped)."""
+    starts = np.zeros(n_strips + 1, np.int64)
+    for f in range(strip.shape[0]):
+        starts[strip[f] + 1] += 1
+    for r in range(n_strips):
+        starts[r + 1] += starts[r]
+    return starts
+
+
+@nb.njit(cache=True, nogil=True)
+def _same_row(v, offsets, r, w, w_offsets, k):  # pragma: no cover - compiled
+    """Whether row r of ``(v, offsets)`` holds exactly the values of row k of the other."""
+    a0, a1, b0, b1 = offsets[r], offsets[r + 1], w_offsets[k], w_offsets[k + 1]
+    if a1 - a0 != b1 - b0:
+        return False
+    for i in range(a1 - a0):
+        if v[a0 + i] != w[b0 + i]:
+            return False
+    return True
+
+
+@nb.njit(cache=True, nogil=True)
+def _predictions(
+    ev, pu, pv, uv, xyz, faces, bary, ratio, u_lines, v, offsets, collapsed, starts, kept
+):  # pragma: no cover - compiled
+    """``ratio * _estimates`` of every piece (no fans), the pieces of a strip whose two rows
+    (u-values, v-points, collapse flags) ``kept`` (the previous round's placement, strip
+    starts and predictions) has too taken from there: the zipper makes a strip's pieces
+    from its two rows alone, in the same order, and an estimate depends only on its piece
+    (estimate._estimates), so they are the same numbers."""
+    k_lines, k_v, k_offsets, k_collapsed, k_starts, k_pred = kept
+    n_strips = starts.shape[0] - 1
+    source = np.full(n_strips, -1, np.int64)
+    todo = np.ones(faces.shape[0], np.bool_)
+    for r in range(n_strips):
+        k = np.searchsorted(k_lines, u_lines[r])
+        if (
+            k + 1 >= k_lines.shape[0]
+            or k_lines[k] != u_lines[r]
+            or k_lines[k + 1] != u_lines[r + 1]
+        ):
+            continue
+        if collapsed[r] != k_collapsed[k] or collapsed[r + 1] != k_collapsed[k + 1]:
+            continue
+        if not (
+            _same_row(v, offsets, r, k_v, k_offsets, k)
+            and _same_row(v, offsets, r + 1, k_v, k_offsets, k + 1)
+        ):
+            continue
+        if starts[r + 1] - starts[r] != k_starts[k + 1] - k_starts[k]:
+            continue
+        source[r] = k
+        todo[starts[r] : starts[r + 1]] = False
+    out = np.empty(faces.shape[0])
+    pick = np.nonzero(todo)[0]
+    if pick.shape[0]:
+        est = _estimates(ev[0], ev[1], ev[2], pu[pick], pv[pick], uv, xyz, faces[pick], bary)
+        for i in range(pick.shape[0]):
+            out[pick[i]] = ratio * est[i]
+    for r in range(n_strips):
+        k = source[r]
+        if k >= 0:
+            out[starts[r] : starts[r + 1]] = k_pred[k_starts[k] : k_starts[k + 1]]
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
 def _estimate_loop(
     grid, ev, radius, corr_u, corr_v, forced, eps, max_triangles, consts, bary, turn, quantum
 ):  # pragma: no cover - compiled
@@ -1254,6 +1328,10 @@ def _estimate_loop(
     u_breaks, v_breaks = grid[1][0], grid[1][1]
     u_fine, v_fine = grid[0][6], grid[0][7]
     rounds = 0
+    # the last estimated round without fans: (u_lines, v, offsets, collapsed, strip starts,
+    # predictions) (_predictions); empty: none
+    none_kept = np.zeros(1, np.int64)
+    kept = (u_fine[:0], u_fine[:0], none_kept, np.zeros(0, np.bool_), none_kept, u_fine[:0])
     while True:
         u_lines, v, offsets, collapsed = _place_kernel(
             grid, ev, radius, corr_u, corr_v, forced, turn, quantum
@@ -1272,7 +1350,29 @@ def _estimate_loop(
             if not tri.any():
                 return 0, rounds, radius, u_lines, v, offsets, collapsed, zipped
             pu, pv, faces, strip = pu[tri], pv[tri], faces[tri], strip[tri]
-        predicted = ratio * _estimates(ev[0], ev[1], ev[2], pu, pv, uv, xyz, faces, bary)
+            predicted = ratio * _estimates(ev[0], ev[1], ev[2], pu, pv, uv, xyz, faces, bary)
+            kept = (u_lines[:0], v[:0], offsets[:1], collapsed[:0], offsets[:1], predicted[:0])
+        else:
+            # a strip whose two rows the last round placed alike has the same triangles
+            # (the zipper sees only them): their predictions are taken, not estimated
+            starts = _strip_starts(strip, offsets.shape[0] - 2)
+            predicted = _predictions(
+                ev,
+                pu,
+                pv,
+                uv,
+                xyz,
+                faces,
+                bary,
+                ratio,
+                u_lines,
+                v,
+                offsets,
+                collapsed,
+                starts,
+                kept,
+            )
+            kept = (u_lines, v, offsets, collapsed, starts, predicted)
         if rounds == 0:
             rounds = 1
             sag = _quantile(predicted / eps, quantile)
