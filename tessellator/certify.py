@@ -487,6 +487,23 @@ def _psi(
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+def _bernstein_lanes(basis, t, deg, binom, count, run):  # pragma: no cover - compiled
+    """``basis[i, k] = C(deg, i) t_k^i (1 - t_k)^(deg - i)`` for k < count (the order of
+    :func:`_homogeneous`'s products: t^i by running products, then times C(deg, i)
+    (1 - t)^(deg - i) from the top); ``run`` (>= count,) is scratch."""
+    for k in range(count):
+        basis[0, k] = 1.0
+        run[k] = 1.0
+    for i in range(1, deg + 1):
+        for k in range(count):
+            basis[i, k] = basis[i - 1, k] * t[k]
+    for i in range(deg, -1, -1):
+        for k in range(count):
+            basis[i, k] *= binom[i] * run[k]
+            run[k] *= 1.0 - t[k]
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _sampled_error(
     nets, iu, iv, u0, du, v0, dv, prm, cor, bary, cu, cv, psi, m, work
 ):  # pragma: no cover - compiled
@@ -526,19 +543,9 @@ def _sampled_error(
         lxs[k] = g0 * cor[0, 0] + g1 * cor[1, 0] + g2 * cor[2, 0]
         lys[k] = g0 * cor[0, 1] + g1 * cor[1, 1] + g2 * cor[2, 1]
         lzs[k] = g0 * cor[0, 2] + g1 * cor[1, 2] + g2 * cor[2, 2]
-    # Bernstein basis values at every point: s^i by running products, then times
-    # C(p, i) (1 - s)^(p - i) from the top (as _homogeneous does per point)
-    for basis, t, deg, binom in ((basis_u, ss, p, cu), (basis_v, rr, q, cv)):
-        for k in range(k_count):
-            basis[0, k] = 1.0
-            run[k] = 1.0
-        for i in range(1, deg + 1):
-            for k in range(k_count):
-                basis[i, k] = basis[i - 1, k] * t[k]
-        for i in range(deg, -1, -1):
-            for k in range(k_count):
-                basis[i, k] *= binom[i] * run[k]
-                run[k] *= 1.0 - t[k]
+    # Bernstein basis values at every point (as _homogeneous does per point)
+    _bernstein_lanes(basis_u, ss, p, cu, k_count, run)
+    _bernstein_lanes(basis_v, rr, q, cv, k_count, run)
     for k in range(k_count):
         hxs[k] = hys[k] = hzs[k] = hws[k] = 0.0
     for i in range(p + 1):
@@ -731,18 +738,8 @@ def _edge_lanes(count, tri, params, corners, net, cu, cv, local, mid, edge_t):
             y = 0.5 * (params[t, k, 1] + params[t, l, 1])
             ss[lane] = min(1.0, max(0.0, (x - u0[lane]) / du[lane]))
             rr[lane] = min(1.0, max(0.0, (y - v0[lane]) / dv[lane]))
-        # s^i by running products, then times C(p, i) (1 - s)^(p - i) from the top
-        for basis, z, deg, binom in ((basis_u, ss, p, cu), (basis_v, rr, q, cv)):
-            for lane in range(count):
-                basis[0, lane] = 1.0
-                run[lane] = 1.0
-            for i in range(1, deg + 1):
-                for lane in range(count):
-                    basis[i, lane] = basis[i - 1, lane] * z[lane]
-            for i in range(deg, -1, -1):
-                for lane in range(count):
-                    basis[i, lane] *= binom[i] * run[lane]
-                    run[lane] *= 1.0 - z[lane]
+        _bernstein_lanes(basis_u, ss, p, cu, count, run)
+        _bernstein_lanes(basis_v, rr, q, cv, count, run)
         for c in range(4):
             for lane in range(count):
                 h[c, lane] = 0.0
