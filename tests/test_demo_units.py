@@ -12,6 +12,7 @@ import pytest
 
 from mmt.demo import settings as cfg
 from mmt.demo.container import service_argv
+from mmt.demo.launcher import wait_ready
 from mmt.demo.status import DemoStatus
 from mmt.demo.summary import contact_episodes, force_errors
 from mmt.demo.supervisor import ChildFailed, Supervisor, group_members
@@ -67,6 +68,34 @@ def test_a_child_stopped_by_sigint_is_not_a_crash():
     # Python ends on an uncaught KeyboardInterrupt by re-raising SIGINT
     assert child.signals == ["SIGINT"] and child.returncode == -signal.SIGINT
     assert sup.crashed() is None
+
+
+def test_a_slow_start_says_how_long_it_has_waited_and_a_quick_one_says_nothing():
+    sup = Supervisor(grace_int_s=2)
+    slow = (
+        "import time; print('compiling kernels', flush=True); time.sleep(1.6); "
+        "print('up at tcp://x', flush=True); time.sleep(60)"
+    )
+    quick = "import time; print('up at tcp://y', flush=True); time.sleep(60)"
+    try:
+        child = sup.start("slow", ["-c", slow], program=[sys.executable])
+        said: list[str] = []
+        m = wait_ready(sup, child, r"up at (\S+)", timeout=20, note_every=0.5, say=said.append)
+        assert m[1] == "tcp://x"
+        assert 1 <= len(said) <= 4, said  # one a loop turn (<= 1 s) once 0.5 s have passed
+        assert all(line.startswith("waiting for slow: ") for line in said)
+        assert said[0].endswith("its last line: compiling kernels")
+        other = sup.start("quick", ["-c", quick], program=[sys.executable])
+        heard: list[str] = []
+        assert wait_ready(sup, other, r"up at (\S+)", 20, note_every=5, say=heard.append)[1] == (
+            "tcp://y"
+        )
+        assert heard == []
+        with pytest.raises(ChildFailed, match="quick not ready after 1.5 s"):
+            wait_ready(sup, other, "never printed", timeout=1.5, note_every=0.5, say=heard.append)
+        assert heard and heard[0].startswith("waiting for quick: ")
+    finally:
+        sup.stop()
 
 
 # lines as mmt operator prints them (copied from a run)

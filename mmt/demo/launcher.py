@@ -17,9 +17,11 @@ after SIGTERM. Every child is stopped in every case
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +35,51 @@ START_TIMEOUT_S = 600.0
 #: Seconds a started service may take to answer its first request: its first steps
 #: compile kernels (on a loaded 2-core machine with cold caches that took over 10 s)
 HEALTH_TIMEOUT_S = 60.0
+#: Seconds between "waiting for ..." lines while a stage starts (a fresh install's first
+#: run compiles the numba kernels: minutes of silence otherwise)
+WAIT_NOTE_S = 15.0
+
+
+def wait_ready(
+    sup: Supervisor,
+    child: Child,
+    pattern: str,
+    timeout: float = START_TIMEOUT_S,
+    note_every: float = WAIT_NOTE_S,
+    say: Callable[[str], None] | None = None,
+) -> re.Match:
+    """The first match of ``pattern`` in ``child``'s output (a ``re.Match``).
+
+    Raises :class:`ChildFailed` if any of ``sup``'s children dies first or ``timeout``
+    passes. Every ``note_every`` seconds without the match it says (``say``, default
+    :func:`_say`) how long it has waited and the child's last line, so that a first
+    run's kernel compiles are not minutes of silence.
+    """
+    say = say or _say
+    start = time.monotonic()
+    deadline = start + timeout
+    next_note = start + note_every
+    while True:
+        crashed = sup.crashed()
+        if crashed is not None:
+            raise ChildFailed(crashed, f"exited with status {crashed.returncode}")
+        try:
+            return child.wait_for(pattern, min(1.0, max(deadline - time.monotonic(), 0.01)))
+        except ChildFailed:
+            if child.returncode is not None:
+                raise
+            if time.monotonic() >= deadline:  # (wait_for's own message names its last slice)
+                raise ChildFailed(child, f"not ready after {timeout:g} s") from None
+        # not yet: look at the others again
+        now = time.monotonic()
+        if now >= next_note:
+            last = child.tail(1)
+            said = f"; its last line: {last[0].strip()[:120]}" if last else ""
+            say(
+                f"waiting for {child.name}: {now - start:.0f} s (a first run compiles numba "
+                f"kernels; later runs load them from the cache){said}"
+            )
+            next_note = now + note_every
 
 
 class Interrupted(BaseException):
@@ -144,19 +191,9 @@ class Demo:
             self.status.services[name] = f"up {what}"
         _say(f"{name} up: {what}")
 
-    def _wait(self, child: Child, pattern: str, timeout: float = START_TIMEOUT_S) -> str:
-        """The first group of ``pattern`` in ``child``'s output; fails if any child dies."""
-        deadline = time.monotonic() + timeout
-        while True:
-            crashed = self.sup.crashed()
-            if crashed is not None:
-                raise ChildFailed(crashed, f"exited with status {crashed.returncode}")
-            try:
-                return child.wait_for(pattern, min(1.0, max(deadline - time.monotonic(), 0.01)))
-            except ChildFailed:
-                if child.returncode is not None or time.monotonic() >= deadline:
-                    raise
-            # not yet: look at the others again
+    def _wait(self, child: Child, pattern: str, timeout: float = START_TIMEOUT_S) -> re.Match:
+        """The first match of ``pattern`` in ``child``'s output; fails if any child dies."""
+        return wait_ready(self.sup, child, pattern, timeout)
 
     def start_all(self) -> None:
         a = self.args
