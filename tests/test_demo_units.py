@@ -59,12 +59,24 @@ def test_a_child_that_exits_by_itself_is_reported_with_its_last_lines():
     assert child.signals == []  # it was gone already
 
 
-def test_a_child_stopped_by_sigint_is_not_a_crash():
-    sup = Supervisor(grace_int_s=5)
-    child = sup.start("calm", ["-c", "import time; print('up', flush=True); time.sleep(60)"],
-                      program=[sys.executable])  # fmt: skip
-    child.wait_for("up", 20)
-    sup.stop()
+@pytest.mark.parametrize("parent_ignores_sigint", [False, True])
+def test_a_child_stopped_by_sigint_is_not_a_crash(parent_ignores_sigint):
+    # a shell's background job (a CI runner's, a script's `mmt demo &`) ignores SIGINT, and
+    # an ignored signal stays ignored in children: the supervisor must not pass that on
+    previous = signal.signal(
+        signal.SIGINT, signal.SIG_IGN if parent_ignores_sigint else signal.default_int_handler
+    )
+    try:
+        sup = Supervisor(grace_int_s=5)
+        child = sup.start("calm", ["-c", "import time; print('up', flush=True); time.sleep(60)"],
+                          program=[sys.executable])  # fmt: skip
+        assert signal.getsignal(signal.SIGINT) is (
+            signal.SIG_IGN if parent_ignores_sigint else signal.default_int_handler
+        )
+        child.wait_for("up", 20)
+        sup.stop()
+    finally:
+        signal.signal(signal.SIGINT, previous)
     # Python ends on an uncaught KeyboardInterrupt by re-raising SIGINT
     assert child.signals == ["SIGINT"] and child.returncode == -signal.SIGINT
     assert sup.crashed() is None

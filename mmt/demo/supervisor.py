@@ -26,6 +26,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -102,6 +103,30 @@ class Child:
                 self._cond.wait(min(left, 0.2))
 
 
+@contextmanager
+def _sigint_not_ignored():
+    """Children started inside get SIGINT's default action even if this process ignores it.
+
+    An ignored signal stays ignored across exec, and a shell's background job (a script's
+    ``mmt demo &``, a CI runner's) starts with SIGINT ignored: its children would then
+    shrug off the SIGINT that :meth:`Supervisor.stop` sends, and lose the grace period in
+    which they write their outputs. A *handled* signal is reset to the default by exec,
+    so Python's own handler is installed for the moment of the start (main thread only:
+    elsewhere signal dispositions cannot be changed; the children run in their own
+    sessions, so no terminal Ctrl-C reaches them either way)."""
+    ignored = (
+        threading.current_thread() is threading.main_thread()
+        and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    )
+    if ignored:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        if ignored:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class Supervisor:
     """Starts children, notices the first one that dies, stops them all."""
 
@@ -130,17 +155,18 @@ class Supervisor:
             child._log.write(f"$ {' '.join(argv)}\n")
         env = dict(os.environ if self.env is None else self.env)
         env["PYTHONUNBUFFERED"] = "1"  # status lines as they happen, not at exit
-        child.process = subprocess.Popen(
-            argv,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            start_new_session=True,
-            env=env,
-            text=True,
-            errors="replace",
-            bufsize=1,
-        )
+        with _sigint_not_ignored():
+            child.process = subprocess.Popen(
+                argv,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                start_new_session=True,
+                env=env,
+                text=True,
+                errors="replace",
+                bufsize=1,
+            )
         child.started_at = time.monotonic()
         for stream, kind in ((child.process.stdout, "out"), (child.process.stderr, "err")):
             t = threading.Thread(
