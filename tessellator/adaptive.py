@@ -2492,6 +2492,42 @@ def surface_patches(surface: NurbsSurface) -> BezierPatches:
     return bp
 
 
+def single_bezier(s: NurbsSurface) -> bool:
+    """Whether ``s`` has one knot span in each direction (``2 (degree + 1)`` knots)."""
+    return len(s.knots_u) == 2 * (s.degree_u + 1) and len(s.knots_v) == 2 * (s.degree_v + 1)
+
+
+def surface_patches_many(surfaces: list[NurbsSurface]) -> None:
+    """Keep on each surface that is one clamped Bezier patch and has none yet its
+    homogeneous control points and :func:`surface_patches`, for all patches of
+    one net shape in one numpy pass: the same arrays (bitwise) as
+    :attr:`NurbsSurface.homogeneous` and :func:`knots.bezier_patches` give one surface
+    at a time (whose clamped one-segment path copies the homogeneous points), ~40 us
+    a surface there (patches32: 32 of them in ~0.2 ms here; api.BATCH_NETS)."""
+    groups: dict[tuple, list[NurbsSurface]] = {}
+    for s in surfaces:
+        p, q, ku, kv = s.degree_u, s.degree_v, s.knots_u, s.knots_v
+        if "bezier_patches" in s._cache or "pw" in s._cache:
+            continue
+        if s.control_points.shape[:2] != (p + 1, q + 1) or not single_bezier(s):
+            continue
+        if not (ku[0] == ku[p] < ku[p + 1] == ku[-1] and kv[0] == kv[q] < kv[q + 1] == kv[-1]):
+            continue
+        groups.setdefault(s.control_points.shape, []).append(s)
+    for members in groups.values():
+        points = np.stack([s.control_points for s in members])
+        w = np.stack([s.weights for s in members])[..., None]
+        pw = np.concatenate([points * w, w], axis=-1)
+        for s, net in zip(members, pw, strict=True):
+            p, q = s.degree_u, s.degree_v
+            s._cache["pw"] = net
+            s._cache["bezier_patches"] = BezierPatches(
+                np.ascontiguousarray(net[None, None], dtype=np.float64),
+                np.array([[s.knots_u[p], s.knots_u[p + 1]]]),
+                np.array([[s.knots_v[q], s.knots_v[q + 1]]]),
+            )
+
+
 def surface_context(surface: NurbsSurface) -> _Context:
     """The placement context of ``surface``, kept on the surface object for later calls.
 

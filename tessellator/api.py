@@ -20,7 +20,6 @@ from protocol.surface import MIN_RELATIVE_SPAN, too_close_knots
 from protocol.tessellation import DEFAULT_METHOD, METHOD_NAMES, check_method
 from tessellator import adaptive, global_spacing
 from tessellator.bounds import derivative_bounds
-from tessellator.knots import BezierPatches
 from tessellator.mesh import (
     Mesh,
     boundary_mask,
@@ -63,7 +62,7 @@ DENSE_FIRST = True
 #: idle), 147 ms against 176 ms with the cores shared (of 21), bitwise the same mesh
 PARALLEL_REFITS = False
 #: Multi-patch objects: the Bezier nets of single clamped Bezier patches of one net shape
-#: in one pass (:func:`_single_bezier_nets`) instead of one surface at a time
+#: in one pass (:func:`adaptive.surface_patches_many`) instead of one surface at a time
 BATCH_NETS = True
 #: One-sided first builds of a single Bezier patch with forced boundary values take
 #: their row direction from those values (:func:`forced_direction`) instead of
@@ -228,7 +227,7 @@ def _adaptive_mesh(
     """
     pinned = len(surfaces) > 1  # two-sided: shared patch boundaries stay on the surface
     if pinned and BATCH_NETS:
-        _single_bezier_nets(surfaces)
+        adaptive.surface_patches_many(surfaces)
     first = first or {}
     kernel = proof_threads(len(surfaces), threads)
 
@@ -365,37 +364,6 @@ def _patch_normals(
     return out
 
 
-def _single_bezier_nets(surfaces: list[NurbsSurface]) -> None:
-    """Keep on each surface that is one clamped Bezier patch and has none yet its
-    homogeneous control points and :func:`adaptive.surface_patches`, for all patches of
-    one net shape in one numpy pass: the same arrays (bitwise) as
-    :attr:`NurbsSurface.homogeneous` and :func:`knots.bezier_patches` give one surface
-    at a time (whose clamped one-segment path copies the homogeneous points), ~40 us
-    a surface there (patches32: 32 of them in ~0.2 ms here)."""
-    groups: dict[tuple, list[NurbsSurface]] = {}
-    for s in surfaces:
-        p, q, ku, kv = s.degree_u, s.degree_v, s.knots_u, s.knots_v
-        if "bezier_patches" in s._cache or "pw" in s._cache:
-            continue
-        if s.control_points.shape[:2] != (p + 1, q + 1) or not single_bezier(s):
-            continue
-        if not (ku[0] == ku[p] < ku[p + 1] == ku[-1] and kv[0] == kv[q] < kv[q + 1] == kv[-1]):
-            continue
-        groups.setdefault(s.control_points.shape, []).append(s)
-    for members in groups.values():
-        points = np.stack([s.control_points for s in members])
-        w = np.stack([s.weights for s in members])[..., None]
-        pw = np.concatenate([points * w, w], axis=-1)
-        for s, net in zip(members, pw, strict=True):
-            p, q = s.degree_u, s.degree_v
-            s._cache["pw"] = net
-            s._cache["bezier_patches"] = BezierPatches(
-                np.ascontiguousarray(net[None, None], dtype=np.float64),
-                np.array([[s.knots_u[p], s.knots_u[p + 1]]]),
-                np.array([[s.knots_v[q], s.knots_v[q + 1]]]),
-            )
-
-
 def _build_in_turn(
     surfaces: list[NurbsSurface], build, dense_first: bool = False, directions: bool = False
 ) -> list:
@@ -434,11 +402,6 @@ def _build_in_turn(
     return results
 
 
-def single_bezier(s: NurbsSurface) -> bool:
-    """Whether ``s`` has one knot span in each direction (``2 (degree + 1)`` knots)."""
-    return len(s.knots_u) == 2 * (s.degree_u + 1) and len(s.knots_v) == 2 * (s.degree_v + 1)
-
-
 def forced_direction(s: NurbsSurface, forced: dict[str, np.ndarray] | None) -> bool | None:
     """The row direction (``transposed`` of :func:`adaptive.adaptive_rows`) for a patch
     ``s`` built around ``forced`` boundary values, or None: adaptive_rows chooses (no
@@ -454,7 +417,7 @@ def forced_direction(s: NurbsSurface, forced: dict[str, np.ndarray] | None) -> b
     in all (tests/test_multi_direction.py); on patches of several spans (split sphere,
     torus, bullet, hourglass) it lost up to 89 %, hence single Bezier patches only. It
     skips the choice's coarse sampling and two placements (10-14 ms of 50-85 ms)."""
-    if not forced or not single_bezier(s):
+    if not forced or not adaptive.single_bezier(s):
         return None
     on_u = sum(len(forced[k]) for k in ("u0", "u1") if k in forced)
     on_v = sum(len(forced[k]) for k in ("v0", "v1") if k in forced)

@@ -67,7 +67,7 @@ def test_rule_counts_the_values_on_each_kind_of_side():
     assert api.forced_direction(s, {"u0": two, "u1": two, "v1": three}) is False
     assert api.forced_direction(s, {"u1": two, "v0": two}) is False  # a tie: along v
     # several knot spans: adaptive_rows chooses
-    assert not api.single_bezier(torus())
+    assert not adaptive.single_bezier(torus())
     assert api.forced_direction(torus(), {"v1": three}) is None
 
 

@@ -1,4 +1,4 @@
-"""api._single_bezier_nets (the Bezier nets of a multi-patch object's single clamped
+"""adaptive.surface_patches_many (the Bezier nets of a multi-patch object's single clamped
 Bezier patches in one pass) against knots.bezier_patches and
 NurbsSurface.homogeneous one surface at a time; whole meshes bitwise the same."""
 
@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tessellator import api, tessellate
+from tessellator import adaptive, api, tessellate
 from tessellator.freeform import FREEFORM_SHAPES
 from tessellator.knots import bezier_patches, split_surface
 from tessellator.shapes import torus
@@ -44,7 +44,7 @@ def test_nets_are_bezier_patches_bitwise_and_others_are_left_alone():
         NurbsSurface(s.degree_u, s.degree_v, s.knots_u, s.knots_v, s.control_points, s.weights)
         for s in surfaces
     ]
-    api._single_bezier_nets(surfaces)
+    adaptive.surface_patches_many(surfaces)
     for s, t in zip(surfaces[:-2], twins[:-2], strict=True):
         got, want = s._cache["bezier_patches"], bezier_patches(t)
         for name in ("nets", "u_intervals", "v_intervals"):
@@ -53,7 +53,7 @@ def test_nets_are_bezier_patches_bitwise_and_others_are_left_alone():
     for s in surfaces[-2:]:
         assert "bezier_patches" not in s._cache and "pw" not in s._cache
     kept = surfaces[0]._cache["bezier_patches"]
-    api._single_bezier_nets(surfaces)  # a surface that has its nets keeps them
+    adaptive.surface_patches_many(surfaces)  # a surface that has its nets keeps them
     assert surfaces[0]._cache["bezier_patches"] is kept
 
 
