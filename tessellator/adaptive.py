@@ -116,8 +116,12 @@ _SAMPLES_PER_SPAN = 16  # fine samples per knot span along a row (4x as many acr
 #: breaks: rounding up 1.01 steps to 2 doubled the points next to a shared side;
 #: patches32 at eps 0.002: 11,172 triangles, 11,956 with 1e-9)
 FORCED_SLACK = 0.1
-#: rows of at least this many samples: _sample_kernel sums a whole row at a time (faster
-#: from ~32 samples on; shorter rows, e.g. one span of 16, one sample at a time)
+#: _sample_kernel takes a row in blocks of at most this many samples (its scratch rows
+#: are this far apart; 32 and 128 measured 2-10 % slower on 65, 81 and 17 samples a row)
+_SAMPLE_BLOCK = 64
+#: no longer a switch (every row goes through the blocks, short ones too, which was
+#: 122 -> 80 ns a sample on 17-sample rows); kept for tests/test_fine_sample.py, whose two
+#: row lengths straddle it (one block of 20 and one of 45 samples)
 _ROW_SUMS_FROM = 32
 _CHOICE_SAMPLES = 16  # per knot span, both directions: the grid that picks the row direction
 
@@ -285,7 +289,94 @@ def _grid_kernel(
     return _sample_kernel(pw, su - p, sv - q, bu, bv, stretch, known, every)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _sample_values(hs, j, inv_s2):  # pragma: no cover - compiled
+    """Sample ``j`` of :func:`_sample_kernel`'s block from its homogeneous sums
+    ``hs[(4 o + k) _SAMPLE_BLOCK + j]``: ``(point (3 values), |S_u|, |S_v|, 1.0 if the
+    normal is defined else 0.0, k1, k2, H_uu, H_vv)``. Branch-free (selects, so that the
+    caller's loop vectorizes): where the normal is undefined the curvature terms are
+    computed from a unit length and discarded (0.0 returned, as before)."""
+    n = _SAMPLE_BLOCK
+    h00, h01, h02, h03 = hs[j], hs[n + j], hs[2 * n + j], hs[3 * n + j]
+    h10, h11, h12, h13 = hs[4 * n + j], hs[5 * n + j], hs[6 * n + j], hs[7 * n + j]
+    h20, h21, h22, h23 = hs[8 * n + j], hs[9 * n + j], hs[10 * n + j], hs[11 * n + j]
+    h30, h31, h32, h33 = hs[12 * n + j], hs[13 * n + j], hs[14 * n + j], hs[15 * n + j]
+    h40, h41, h42, h43 = hs[16 * n + j], hs[17 * n + j], hs[18 * n + j], hs[19 * n + j]
+    h50, h51, h52, h53 = hs[20 * n + j], hs[21 * n + j], hs[22 * n + j], hs[23 * n + j]
+    w = h03
+    wu, wv = h13, h23
+    wuu, wuv, wvv = h33, h43, h53
+    pt0 = h00 / w
+    pt1 = h01 / w
+    pt2 = h02 / w
+    su0 = (h10 - wu * pt0) / w
+    sv0 = (h20 - wv * pt0) / w
+    su1 = (h11 - wu * pt1) / w
+    sv1 = (h21 - wv * pt1) / w
+    su2 = (h12 - wu * pt2) / w
+    sv2 = (h22 - wv * pt2) / w
+    suu0 = (h30 - 2 * wu * su0 - wuu * pt0) / w
+    suv0 = (h40 - wu * sv0 - wv * su0 - wuv * pt0) / w
+    svv0 = (h50 - 2 * wv * sv0 - wvv * pt0) / w
+    suu1 = (h31 - 2 * wu * su1 - wuu * pt1) / w
+    suv1 = (h41 - wu * sv1 - wv * su1 - wuv * pt1) / w
+    svv1 = (h51 - 2 * wv * sv1 - wvv * pt1) / w
+    suu2 = (h32 - 2 * wu * su2 - wuu * pt2) / w
+    suv2 = (h42 - wu * sv2 - wv * su2 - wuv * pt2) / w
+    svv2 = (h52 - 2 * wv * sv2 - wvv * pt2) / w
+    e = su0 * su0 + su1 * su1 + su2 * su2
+    f = su0 * sv0 + su1 * sv1 + su2 * sv2
+    g = sv0 * sv0 + sv1 * sv1 + sv2 * sv2
+    n0 = su1 * sv2 - su2 * sv1
+    n1 = su2 * sv0 - su0 * sv2
+    n2_ = su0 * sv1 - su1 * sv0
+    length = math.sqrt(n0 * n0 + n1 * n1 + n2_ * n2_)
+    good = length > 1e-9 * (e + g + 1e-300)
+    lsafe = length if good else 1.0
+    n0 /= lsafe
+    n1 /= lsafe
+    n2_ /= lsafe
+    l2 = suu0 * n0 + suu1 * n1 + suu2 * n2_
+    m2 = suv0 * n0 + suv1 * n1 + suv2 * n2_
+    nn2 = svv0 * n0 + svv1 * n1 + svv2 * n2_
+    det = e * g - f * f
+    w11 = (g * l2 - f * m2) / det
+    w12 = (g * m2 - f * nn2) / det
+    w21 = (e * m2 - f * l2) / det
+    w22 = (e * nn2 - f * m2) / det
+    tr = w11 + w22
+    dt = w11 * w22 - w12 * w21
+    disc = math.sqrt(max(tr * tr / 4 - dt, 0.0))
+    k1 = tr / 2 + disc
+    k2 = tr / 2 - disc
+    kmax = max(abs(k1), abs(k2))
+    a1 = abs(k1) + kmax * inv_s2
+    a2 = abs(k2) + kmax * inv_s2
+    split = (k1 - k2) > 1e-12 * (kmax + 1e-300)
+    den = k1 - k2 if split else 1.0
+    p11 = (w11 - k2) / den
+    p22 = (w22 - k2) / den
+    wa11 = a1 * p11 + a2 * (1 - p11) if split else a1
+    wa12 = (a1 - a2) * w12 / den if split else 0.0
+    wa21 = (a1 - a2) * w21 / den if split else 0.0
+    wa22 = a1 * p22 + a2 * (1 - p22) if split else a1
+    huu = abs(e * wa11 + f * wa21) if good else 0.0
+    hvv = abs(f * wa12 + g * wa22) if good else 0.0
+    return (
+        pt0,
+        pt1,
+        pt2,
+        math.sqrt(e),
+        math.sqrt(g),
+        1.0 if good else 0.0,
+        k1 if good else 0.0,
+        k2 if good else 0.0,
+        huu,
+        hvv,
+    )
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # pragma: no cover
     """Per grid sample ``(u_i, v_j)``: the placement metric and what the placement needs.
 
@@ -320,124 +411,56 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # prag
     k_hi = np.zeros((nu, nv))
     k_lo = np.zeros((nu, nv))
     inv_s2 = 1.0 / (stretch * stretch)
-    # hs[4 o + k, j]: the homogeneous value of derivative order o = (0, 0), (1, 0),
-    # (0, 1), (2, 0), (1, 1), (0, 2) and coordinate k at (u_i, v_j): sums over the p + 1
-    # rows in row order, a whole row of samples at a time (the same sums in the same
-    # order as one sample at a time; ~20 % faster: contiguous independent updates)
-    hs = np.empty((24, nv))
+    # a row in blocks of at most _SAMPLE_BLOCK samples (as equal as they come): hs[(4 o + k)
+    # _SAMPLE_BLOCK + jj] the homogeneous value of derivative order o = (0, 0), (1, 0),
+    # (0, 1), (2, 0), (1, 1), (0, 2) and coordinate k at (u_i, v_j0+jj), summed over the
+    # p + 1 rows in row order (the same sums in the same order as one sample at a time),
+    # res[c _SAMPLE_BLOCK + jj] the sample's outputs. One scratch array each, its rows a
+    # compile-time distance apart: the compiler sees that the updates do not overlap and
+    # vectorizes both loops (the same operations per value: bitwise the same results;
+    # bicubic's 257 x 65 grid 105 -> 65 ns a sample)
+    hs = np.empty(24 * _SAMPLE_BLOCK)
+    res = np.empty(10 * _SAMPLE_BLOCK)
+    n_blocks = (nv + _SAMPLE_BLOCK - 1) // _SAMPLE_BLOCK
     for i in range(nu):
         if every > 0 and i % every == 0:
             pts[i] = known[i // every]
             continue
-        if nv >= _ROW_SUMS_FROM:
-            hs[:] = 0.0
+        for block in range(n_blocks):
+            j0 = block * nv // n_blocks
+            m = (block + 1) * nv // n_blocks - j0
+            for c in range(24):
+                hs[c * _SAMPLE_BLOCK : c * _SAMPLE_BLOCK + m] = 0.0
             for a in range(p1):
                 r = first_u[i] + a
                 b0, b1, b2 = bu[i, 0, a], bu[i, 1, a], bu[i, 2, a]
                 for k in range(4):
-                    x0, x1, x2 = t[r, 0, k], t[r, 1, k], t[r, 2, k]
-                    y0, y1, y2 = hs[k], hs[4 + k], hs[8 + k]
-                    y3, y4, y5 = hs[12 + k], hs[16 + k], hs[20 + k]
-                    for j in range(nv):
-                        y0[j] += b0 * x0[j]
-                        y1[j] += b1 * x0[j]
-                        y2[j] += b0 * x1[j]
-                        y3[j] += b2 * x0[j]
-                        y4[j] += b1 * x1[j]
-                        y5[j] += b0 * x2[j]
-        else:  # short rows: one sample at a time, its sums in registers
-            for j in range(nv):
-                for k in range(4):
-                    s0 = s1 = s2 = s3 = s4 = s5 = 0.0
-                    for a in range(p1):
-                        r = first_u[i] + a
-                        b0, b1, b2 = bu[i, 0, a], bu[i, 1, a], bu[i, 2, a]
-                        x0, x1, x2 = t[r, 0, k, j], t[r, 1, k, j], t[r, 2, k, j]
-                        s0 += b0 * x0
-                        s1 += b1 * x0
-                        s2 += b0 * x1
-                        s3 += b2 * x0
-                        s4 += b1 * x1
-                        s5 += b0 * x2
-                    hs[k, j], hs[4 + k, j], hs[8 + k, j] = s0, s1, s2
-                    hs[12 + k, j], hs[16 + k, j], hs[20 + k, j] = s3, s4, s5
-        for j in range(nv):
-            h00, h01, h02, h03 = hs[0, j], hs[1, j], hs[2, j], hs[3, j]
-            h10, h11, h12, h13 = hs[4, j], hs[5, j], hs[6, j], hs[7, j]
-            h20, h21, h22, h23 = hs[8, j], hs[9, j], hs[10, j], hs[11, j]
-            h30, h31, h32, h33 = hs[12, j], hs[13, j], hs[14, j], hs[15, j]
-            h40, h41, h42, h43 = hs[16, j], hs[17, j], hs[18, j], hs[19, j]
-            h50, h51, h52, h53 = hs[20, j], hs[21, j], hs[22, j], hs[23, j]
-            w = h03
-            wu, wv = h13, h23
-            wuu, wuv, wvv = h33, h43, h53
-            pt0 = h00 / w
-            pt1 = h01 / w
-            pt2 = h02 / w
-            su0 = (h10 - wu * pt0) / w
-            sv0 = (h20 - wv * pt0) / w
-            su1 = (h11 - wu * pt1) / w
-            sv1 = (h21 - wv * pt1) / w
-            su2 = (h12 - wu * pt2) / w
-            sv2 = (h22 - wv * pt2) / w
-            suu0 = (h30 - 2 * wu * su0 - wuu * pt0) / w
-            suv0 = (h40 - wu * sv0 - wv * su0 - wuv * pt0) / w
-            svv0 = (h50 - 2 * wv * sv0 - wvv * pt0) / w
-            suu1 = (h31 - 2 * wu * su1 - wuu * pt1) / w
-            suv1 = (h41 - wu * sv1 - wv * su1 - wuv * pt1) / w
-            svv1 = (h51 - 2 * wv * sv1 - wvv * pt1) / w
-            suu2 = (h32 - 2 * wu * su2 - wuu * pt2) / w
-            suv2 = (h42 - wu * sv2 - wv * su2 - wuv * pt2) / w
-            svv2 = (h52 - 2 * wv * sv2 - wvv * pt2) / w
-            pts[i, j, 0], pts[i, j, 1], pts[i, j, 2] = pt0, pt1, pt2
-            e = su0 * su0 + su1 * su1 + su2 * su2
-            f = su0 * sv0 + su1 * sv1 + su2 * sv2
-            g = sv0 * sv0 + sv1 * sv1 + sv2 * sv2
-            sqrt_e[i, j] = math.sqrt(e)
-            sqrt_g[i, j] = math.sqrt(g)
-            n0 = su1 * sv2 - su2 * sv1
-            n1 = su2 * sv0 - su0 * sv2
-            n2_ = su0 * sv1 - su1 * sv0
-            length = math.sqrt(n0 * n0 + n1 * n1 + n2_ * n2_)
-            good = length > 1e-9 * (e + g + 1e-300)
-            ok[i, j] = good
-            if not good:
-                h_uu[i, j] = 0.0
-                h_vv[i, j] = 0.0
-                continue
-            n0 /= length
-            n1 /= length
-            n2_ /= length
-            l2 = suu0 * n0 + suu1 * n1 + suu2 * n2_
-            m2 = suv0 * n0 + suv1 * n1 + suv2 * n2_
-            nn2 = svv0 * n0 + svv1 * n1 + svv2 * n2_
-            det = e * g - f * f
-            w11 = (g * l2 - f * m2) / det
-            w12 = (g * m2 - f * nn2) / det
-            w21 = (e * m2 - f * l2) / det
-            w22 = (e * nn2 - f * m2) / det
-            tr = w11 + w22
-            dt = w11 * w22 - w12 * w21
-            disc = math.sqrt(max(tr * tr / 4 - dt, 0.0))
-            k1 = tr / 2 + disc
-            k2 = tr / 2 - disc
-            k_hi[i, j] = k1
-            k_lo[i, j] = k2
-            kmax = max(abs(k1), abs(k2))
-            a1 = abs(k1) + kmax * inv_s2
-            a2 = abs(k2) + kmax * inv_s2
-            if (k1 - k2) > 1e-12 * (kmax + 1e-300):
-                den = k1 - k2
-                p11 = (w11 - k2) / den
-                p22 = (w22 - k2) / den
-                wa11 = a1 * p11 + a2 * (1 - p11)
-                wa12 = (a1 - a2) * w12 / den
-                wa21 = (a1 - a2) * w21 / den
-                wa22 = a1 * p22 + a2 * (1 - p22)
-            else:
-                wa11, wa12, wa21, wa22 = a1, 0.0, 0.0, a1
-            h_uu[i, j] = abs(e * wa11 + f * wa21)
-            h_vv[i, j] = abs(f * wa12 + g * wa22)
+                    for jj in range(m):
+                        x0 = t[r, 0, k, j0 + jj]
+                        x1 = t[r, 1, k, j0 + jj]
+                        x2 = t[r, 2, k, j0 + jj]
+                        hs[k * _SAMPLE_BLOCK + jj] += b0 * x0
+                        hs[(4 + k) * _SAMPLE_BLOCK + jj] += b1 * x0
+                        hs[(8 + k) * _SAMPLE_BLOCK + jj] += b0 * x1
+                        hs[(12 + k) * _SAMPLE_BLOCK + jj] += b2 * x0
+                        hs[(16 + k) * _SAMPLE_BLOCK + jj] += b1 * x1
+                        hs[(20 + k) * _SAMPLE_BLOCK + jj] += b0 * x2
+            for jj in range(m):
+                out = _sample_values(hs, jj, inv_s2)
+                for c in range(10):
+                    res[c * _SAMPLE_BLOCK + jj] = out[c]
+            for jj in range(m):
+                j = j0 + jj
+                pts[i, j, 0] = res[jj]
+                pts[i, j, 1] = res[_SAMPLE_BLOCK + jj]
+                pts[i, j, 2] = res[2 * _SAMPLE_BLOCK + jj]
+                sqrt_e[i, j] = res[3 * _SAMPLE_BLOCK + jj]
+                sqrt_g[i, j] = res[4 * _SAMPLE_BLOCK + jj]
+                ok[i, j] = res[5 * _SAMPLE_BLOCK + jj] != 0.0
+                k_hi[i, j] = res[6 * _SAMPLE_BLOCK + jj]
+                k_lo[i, j] = res[7 * _SAMPLE_BLOCK + jj]
+                h_uu[i, j] = res[8 * _SAMPLE_BLOCK + jj]
+                h_vv[i, j] = res[9 * _SAMPLE_BLOCK + jj]
     du_len = np.empty((nu - 1, nv))
     dv_len = np.empty((nu, nv - 1))
     spread = np.zeros(nu)  # largest coordinate range along each row (0: a pole)
