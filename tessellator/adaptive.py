@@ -418,7 +418,7 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # prag
     # res[c _SAMPLE_BLOCK + jj] the sample's outputs. One scratch array each, its rows a
     # compile-time distance apart: the compiler sees that the updates do not overlap and
     # vectorizes both loops (the same operations per value: bitwise the same results;
-    # bicubic's 257 x 65 grid 105 -> 65 ns a sample)
+    # bicubic's 257 x 65 grid 105 -> 41 ns a sample, a patch's 65 x 17 122 -> 58)
     hs = np.empty(24 * _SAMPLE_BLOCK)
     res = np.empty(10 * _SAMPLE_BLOCK)
     n_blocks = (nv + _SAMPLE_BLOCK - 1) // _SAMPLE_BLOCK
@@ -431,7 +431,34 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # prag
             m = (block + 1) * nv // n_blocks - j0
             for c in range(24):
                 hs[c * _SAMPLE_BLOCK : c * _SAMPLE_BLOCK + m] = 0.0
-            for a in range(p1):
+            # two of the p + 1 rows a pass: hs += N_a x_a, then hs += N_a+1 x_a+1 (the same
+            # additions in the same order, half the loads and stores of hs)
+            for a in range(0, p1 - 1, 2):
+                r = first_u[i] + a
+                b0, b1, b2 = bu[i, 0, a], bu[i, 1, a], bu[i, 2, a]
+                c0, c1, c2 = bu[i, 0, a + 1], bu[i, 1, a + 1], bu[i, 2, a + 1]
+                for k in range(4):
+                    for jj in range(m):
+                        x0 = t[r, 0, k, j0 + jj]
+                        x1 = t[r, 1, k, j0 + jj]
+                        x2 = t[r, 2, k, j0 + jj]
+                        y0 = t[r + 1, 0, k, j0 + jj]
+                        y1 = t[r + 1, 1, k, j0 + jj]
+                        y2 = t[r + 1, 2, k, j0 + jj]
+                        o = k * _SAMPLE_BLOCK + jj
+                        hs[o] = (hs[o] + b0 * x0) + c0 * y0
+                        o = (4 + k) * _SAMPLE_BLOCK + jj
+                        hs[o] = (hs[o] + b1 * x0) + c1 * y0
+                        o = (8 + k) * _SAMPLE_BLOCK + jj
+                        hs[o] = (hs[o] + b0 * x1) + c0 * y1
+                        o = (12 + k) * _SAMPLE_BLOCK + jj
+                        hs[o] = (hs[o] + b2 * x0) + c2 * y0
+                        o = (16 + k) * _SAMPLE_BLOCK + jj
+                        hs[o] = (hs[o] + b1 * x1) + c1 * y1
+                        o = (20 + k) * _SAMPLE_BLOCK + jj
+                        hs[o] = (hs[o] + b0 * x2) + c0 * y2
+            if p1 % 2:
+                a = p1 - 1
                 r = first_u[i] + a
                 b0, b1, b2 = bu[i, 0, a], bu[i, 1, a], bu[i, 2, a]
                 for k in range(4):
@@ -464,20 +491,20 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # prag
     du_len = np.empty((nu - 1, nv))
     dv_len = np.empty((nu, nv - 1))
     spread = np.zeros(nu)  # largest coordinate range along each row (0: a pole)
-    for i in range(nu):
-        for j in range(nv):
-            if i + 1 < nu:
+    for i in range(nu):  # one output a loop: they vectorize
+        if i + 1 < nu:
+            for j in range(nv):
                 du_len[i, j] = math.sqrt(
                     (pts[i + 1, j, 0] - pts[i, j, 0]) ** 2
                     + (pts[i + 1, j, 1] - pts[i, j, 1]) ** 2
                     + (pts[i + 1, j, 2] - pts[i, j, 2]) ** 2
                 )
-            if j + 1 < nv:
-                dv_len[i, j] = math.sqrt(
-                    (pts[i, j + 1, 0] - pts[i, j, 0]) ** 2
-                    + (pts[i, j + 1, 1] - pts[i, j, 1]) ** 2
-                    + (pts[i, j + 1, 2] - pts[i, j, 2]) ** 2
-                )
+        for j in range(nv - 1):
+            dv_len[i, j] = math.sqrt(
+                (pts[i, j + 1, 0] - pts[i, j, 0]) ** 2
+                + (pts[i, j + 1, 1] - pts[i, j, 1]) ** 2
+                + (pts[i, j + 1, 2] - pts[i, j, 2]) ** 2
+            )
         for c in range(3):
             lo = hi = pts[i, 0, c]
             for j in range(nv):
