@@ -234,6 +234,7 @@ def _raw_metric(d: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 _NO_ROWS = np.empty((0, 0, 3))  # grid_samples without known rows
+_NO_VALUES = (*(np.empty((0, 0)),) * 4, np.empty((0, 0), np.bool_), *(np.empty((0, 0)),) * 2)
 
 
 def grid_samples(
@@ -242,17 +243,26 @@ def grid_samples(
     v: np.ndarray,
     known_pts: np.ndarray = _NO_ROWS,
     every: int = 0,
+    known_values: tuple = _NO_VALUES,
+    scale: float = 1.0,
 ):
-    """:func:`_sample_kernel` on the tensor grid ``u x v`` (basis values by Cox-de Boor).
+    """:func:`_sample_kernel` on the tensor grid ``u x v`` (basis values by Cox-de Boor),
+    and what :class:`_Context` derives from its samples.
 
     One compiled call: span search, basis derivatives and the kernel (the same
     operations as :func:`find_spans` and :func:`basis_derivatives`, so bitwise the same).
 
     With ``every = k > 0``, the rows ``i k`` are known already: their points are
-    ``known_pts[i]`` ((len(u) - 1) / k + 1, len(v), 3) and they are not evaluated;
-    the per-sample outputs of those rows (``|S_u|`` ... ``k2``) are left for the caller
-    to fill; the distances and spreads are computed from all points
-    (:meth:`_Context._reuse`).
+    ``known_pts[i]`` ((len(u) - 1) / k + 1, len(v), 3) and they are not evaluated; their
+    per-sample outputs (``|S_u|`` ... ``k2``) are copied from ``known_values`` (those 7
+    arrays of that coarse grid, :meth:`_Context._reuse`); the distances and spreads are
+    computed from all points.
+
+    Returns the kernel's 11 arrays, then ``H_uu``, ``H_vv`` with undefined entries filled
+    (:func:`_fill_undefined`; the same arrays where every normal is defined), whether
+    every normal is defined, the collapsed rows (``spread <= 1e-12 scale``) and whether
+    the first and last rows and columns coincide (within ``1e-9 scale``, as
+    ``np.abs(a - b).max() <= tol``).
     """
     n_u, n_v = surface.shape
     return _grid_kernel(
@@ -268,14 +278,17 @@ def grid_samples(
         MAX_STRETCH,
         np.ascontiguousarray(known_pts, dtype=np.float64),
         int(every),
+        known_values,
+        float(scale),
     )
 
 
 @nb.njit(cache=True, nogil=True)
 def _grid_kernel(
-    knots_u, p, n_u, knots_v, q, n_v, pw, u, v, stretch, known, every
+    knots_u, p, n_u, knots_v, q, n_v, pw, u, v, stretch, known, every, known_values, scale
 ):  # pragma: no cover
-    """:func:`grid_samples` after the Python layer: spans, basis values, kernel."""
+    """:func:`grid_samples` after the Python layer: spans, basis values, kernel, and the
+    context's derived values (in numpy they cost more than the kernel on a patch's grid)."""
     su = _find_spans(knots_u, p, n_u, u)
     sv = _find_spans(knots_v, q, n_v, v)
     cu = np.empty_like(u)  # parameters clamped into the valid spans (as np.clip)
@@ -286,7 +299,53 @@ def _grid_kernel(
         cv[j] = min(max(v[j], knots_v[q]), knots_v[n_v])
     bu = _basis_derivatives(knots_u, p, su, cu, 2)
     bv = _basis_derivatives(knots_v, q, sv, cv, 2)
-    return _sample_kernel(pw, su - p, sv - q, bu, bv, stretch, known, every)
+    samples = _sample_kernel(pw, su - p, sv - q, bu, bv, stretch, known, every)
+    pts, sqrt_e, sqrt_g, h_uu, h_vv, ok, k_hi, k_lo, du_len, dv_len, spread = samples
+    nu, nv = ok.shape
+    if every > 0:  # the rows the kernel skipped: the known values of the same samples
+        for i in range(0, nu, every):
+            c = i // every
+            for j in range(nv):
+                sqrt_e[i, j] = known_values[0][c, j]
+                sqrt_g[i, j] = known_values[1][c, j]
+                h_uu[i, j] = known_values[2][c, j]
+                h_vv[i, j] = known_values[3][c, j]
+                ok[i, j] = known_values[4][c, j]
+                k_hi[i, j] = known_values[5][c, j]
+                k_lo[i, j] = known_values[6][c, j]
+    all_ok = True
+    for i in range(nu):
+        for j in range(nv):
+            all_ok = all_ok and ok[i, j]
+    filled_uu, filled_vv = h_uu, h_vv
+    if not all_ok:
+        filled_uu, filled_vv = _filled_rows(h_uu, ok), _filled_rows(h_vv, ok)
+    fine_collapsed = spread <= 1e-12 * scale
+    tol = 1e-9 * scale
+    closed_u = closed_v = True
+    for c in range(3):
+        for j in range(nv):  # NaN compares False, as numpy's max of the differences
+            closed_u = closed_u and abs(pts[0, j, c] - pts[nu - 1, j, c]) <= tol
+        for i in range(nu):
+            closed_v = closed_v and abs(pts[i, 0, c] - pts[i, nv - 1, c]) <= tol
+    return (*samples, filled_uu, filled_vv, all_ok, fine_collapsed, closed_u, closed_v)
+
+
+@nb.njit(cache=True, nogil=True)
+def _filled_rows(h, ok):  # pragma: no cover - compiled
+    """:func:`_fill_undefined` (``h`` a new array): the largest of ``np.where(ok, h, 0.0)``
+    along each row, NaN if it holds one (numpy's max), where ``ok`` is False."""
+    out = h.copy()
+    for i in range(h.shape[0]):
+        top = h[i, 0] if ok[i, 0] else 0.0
+        for j in range(1, h.shape[1]):
+            x = h[i, j] if ok[i, j] else 0.0
+            if x > top or x != x:
+                top = x if top == top else top
+        for j in range(h.shape[1]):
+            if not ok[i, j]:
+                out[i, j] = top
+    return out
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -708,9 +767,9 @@ class _Context:
         if coarse is not None:  # its rows are not evaluated again (bicubic: 2.9 -> 2.5 ms)
             samples = self._reuse(coarse)
         if samples is None:
-            samples = grid_samples(surface, self.u_fine, self.v_fine)
+            samples = grid_samples(surface, self.u_fine, self.v_fine, scale=self.scale)
         (
-            pts,
+            self.pts,
             self.sqrt_e,
             self.sqrt_g,
             self._h_uu,
@@ -720,20 +779,16 @@ class _Context:
             self.k2,
             self.du_len,
             self.dv_len,
-            spread,
+            _,
+            # most surfaces have a normal everywhere: h_uu is _h_uu (_fill_undefined)
+            self.h_uu,
+            self.h_vv,
+            self.all_defined,
+            self.fine_collapsed,
+            # closed across the u boundary: first and last rows must be identical
+            self.closed_u,
+            self.closed_v,
         ) = samples
-        # most surfaces have a normal everywhere: one test, no fill (_fill_undefined)
-        self.all_defined = bool(self._ok.all())
-        if self.all_defined:
-            self.h_uu, self.h_vv = self._h_uu, self._h_vv
-        else:
-            self.h_uu = _fill_undefined(self._h_uu, self._ok)
-            self.h_vv = _fill_undefined(self._h_vv, self._ok)
-        self.pts = pts
-        self.fine_collapsed = spread <= 1e-12 * self.scale
-        # closed across the u boundary: first and last rows must be identical
-        self.closed_u = bool(np.abs(pts[0] - pts[-1]).max() <= 1e-9 * self.scale)
-        self.closed_v = bool(np.abs(pts[:, 0] - pts[:, -1]).max() <= 1e-9 * self.scale)
 
     def _reuse(self, coarse: _Context) -> tuple | None:
         """:func:`grid_samples` on this context's grid, taking the rows that ``coarse`` (a
@@ -741,9 +796,9 @@ class _Context:
         exactly every k-th row of this one with the same columns. Every sample depends
         only on its own (u, v) (the same operations, whichever rows are evaluated with
         it): the kernel skips the coarse rows (their points given, so that it computes the
-        distances and spreads from all points as on the whole grid) and their other
-        values are copied in, so the result is bitwise what :func:`grid_samples` gives
-        on the whole grid."""
+        distances and spreads from all points as on the whole grid) and copies their other
+        values in, so the result is bitwise what :func:`grid_samples` gives on the whole
+        grid."""
         cu, u = coarse.u_fine, self.u_fine
         if coarse.s is not self.s or not np.array_equal(coarse.v_fine, self.v_fine):
             return None
@@ -752,23 +807,9 @@ class _Context:
         k = (len(u) - 1) // (len(cu) - 1)
         if not np.array_equal(u[::k], cu):
             return None
-        samples = grid_samples(self.s, u, self.v_fine, coarse.pts, k)
-        # the rows the kernel skipped: the coarse context's values of the same samples
-        for out, have in zip(
-            samples[1:8],
-            (
-                coarse.sqrt_e,
-                coarse.sqrt_g,
-                coarse._h_uu,
-                coarse._h_vv,
-                coarse._ok,
-                coarse.k1,
-                coarse.k2,
-            ),
-            strict=True,
-        ):
-            out[::k] = have
-        return samples
+        have = (coarse.sqrt_e, coarse.sqrt_g, coarse._h_uu, coarse._h_vv, coarse._ok)
+        have = tuple(np.ascontiguousarray(a) for a in (*have, coarse.k1, coarse.k2))
+        return grid_samples(self.s, u, self.v_fine, coarse.pts, k, have, self.scale)
 
     def _init_transposed(self, surface: NurbsSurface, c: _Context) -> None:
         self.s = surface
