@@ -262,7 +262,7 @@ def grid_samples(
     (:func:`_fill_undefined`; the same arrays where every normal is defined), whether
     every normal is defined, the collapsed rows (``spread <= 1e-12 scale``) and whether
     the first and last rows and columns coincide (within ``1e-9 scale``, as
-    ``np.abs(a - b).max() <= tol``).
+    ``np.abs(a - b).max() <= tol``), and :func:`_metric_roots` of both filled metrics.
     """
     n_u, n_v = surface.shape
     return _grid_kernel(
@@ -320,6 +320,16 @@ def _grid_kernel(
     filled_uu, filled_vv = h_uu, h_vv
     if not all_ok:
         filled_uu, filled_vv = _filled_rows(h_uu, ok), _filled_rows(h_vv, ok)
+    # _metric_roots of both (the same correctly rounded square roots), a row at a time
+    roots_uu = np.empty((nu, nv))
+    roots_vv = np.empty((nu, nv))
+    for i in range(nu):
+        for j in range(nv):
+            x = filled_uu[i, j]
+            roots_uu[i, j] = math.sqrt(x) if x > 0 else 0.0
+        for j in range(nv):
+            x = filled_vv[i, j]
+            roots_vv[i, j] = math.sqrt(x) if x > 0 else 0.0
     fine_collapsed = spread <= 1e-12 * scale
     tol = 1e-9 * scale
     closed_u = closed_v = True
@@ -328,7 +338,8 @@ def _grid_kernel(
             closed_u = closed_u and abs(pts[0, j, c] - pts[nu - 1, j, c]) <= tol
         for i in range(nu):
             closed_v = closed_v and abs(pts[i, 0, c] - pts[i, nv - 1, c]) <= tol
-    return (*samples, filled_uu, filled_vv, all_ok, fine_collapsed, closed_u, closed_v)
+    derived = (filled_uu, filled_vv, all_ok, fine_collapsed, closed_u, closed_v, roots_uu, roots_vv)
+    return (*samples, *derived)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -788,6 +799,8 @@ class _Context:
             # closed across the u boundary: first and last rows must be identical
             self.closed_u,
             self.closed_v,
+            self._roots_uu,
+            self._roots_vv,
         ) = samples
 
     def _reuse(self, coarse: _Context) -> tuple | None:
@@ -835,6 +848,10 @@ class _Context:
             self.h_vv = _fill_undefined(self._h_vv, self._ok)
         self.pts = c.pts.transpose(1, 0, 2)
         self.du_len, self.dv_len = c.dv_len.T, c.du_len.T
+        # the roots of the same values (elementwise); filled along the other axis here
+        # where some normal is undefined: other values, computed by grid()
+        self._roots_uu = c._roots_vv.T if self.all_defined else None
+        self._roots_vv = c._roots_uu.T if self.all_defined else None
         # the coordinate ranges along this grid's rows are those along c's columns (the
         # same exact min and max, reduced over c's contiguous axis 0)
         self.fine_collapsed = np.ptp(c.pts, axis=0).max(axis=1) <= 1e-12 * self.scale
@@ -907,7 +924,8 @@ class _Context:
         v_breaks, fine_collapsed), (scale, GRADATION, closed_v, closed_u, MAX_STRETCH,
         FORCED_SLACK))``, every array C-contiguous (a transposed context's views are
         copied: the same values, and one compiled specialization for both directions);
-        ``roots_*`` are :func:`_metric_roots` of h_uu, h_vv. The module constants are
+        ``roots_*`` are :func:`_metric_roots` of h_uu, h_vv (from the sampling kernel,
+        :func:`grid_samples`, where it computed them). The module constants are
         read when the grid is first made (they are fixed for a run)."""
         if getattr(self, "_grid", None) is None:
 
@@ -918,8 +936,8 @@ class _Context:
                 (
                     c(self.sqrt_e),
                     c(self.sqrt_g),
-                    c(_metric_roots(self.h_uu)),
-                    c(_metric_roots(self.h_vv)),
+                    c(_metric_roots(self.h_uu) if self._roots_uu is None else self._roots_uu),
+                    c(_metric_roots(self.h_vv) if self._roots_vv is None else self._roots_vv),
                     c(self.du_len),
                     c(self.dv_len),
                     c(self.u_fine),

@@ -1,6 +1,8 @@
 """The context values adaptive._grid_kernel derives from its samples (filled metric, all
-normals defined, collapsed rows, closed rows and columns) against the numpy route
-_Context used before (kept here): bitwise the same, NaN included."""
+normals defined, collapsed rows, closed rows and columns, the metric's square roots)
+against the numpy route _Context used before (kept here): bitwise the same, NaN
+included; and the placement grid of every context (transposed views too) against
+_metric_roots of its metric."""
 
 from __future__ import annotations
 
@@ -16,13 +18,16 @@ SHAPES = {**STUDY_SHAPES, **FREEFORM_SHAPES}
 def _numpy_route(samples, scale):
     """What _Context.__init__ computed from the kernel's 11 arrays in numpy."""
     pts, _, _, h_uu, h_vv, ok, *_, spread = samples[:11]
+    filled_uu, filled_vv = adaptive._fill_undefined(h_uu, ok), adaptive._fill_undefined(h_vv, ok)
     return (
-        adaptive._fill_undefined(h_uu, ok),
-        adaptive._fill_undefined(h_vv, ok),
+        filled_uu,
+        filled_vv,
         bool(ok.all()),
         spread <= 1e-12 * scale,
         bool(np.abs(pts[0] - pts[-1]).max() <= 1e-9 * scale),
         bool(np.abs(pts[:, 0] - pts[:, -1]).max() <= 1e-9 * scale),
+        np.where(filled_uu > 0, np.sqrt(np.maximum(filled_uu, 0.0)), 0.0),  # _metric_roots
+        np.where(filled_vv > 0, np.sqrt(np.maximum(filled_vv, 0.0)), 0.0),
     )
 
 
@@ -34,7 +39,9 @@ def _check(samples, scale):
         assert g.shape == w.shape and g.tobytes() == w.tobytes()
     assert got[2] == want[2]
     assert got[3].tobytes() == want[3].tobytes()
-    assert got[4:] == want[4:]
+    assert got[4:6] == want[4:6]
+    for g, w in zip(got[6:], want[6:], strict=True):
+        assert g.shape == w.shape and g.tobytes() == w.tobytes()
     return want
 
 
@@ -67,7 +74,7 @@ def test_derived_values_are_the_numpy_route(name):
         u = adaptive._fine_params(u_breaks, across * 16)
         v = adaptive._fine_params(v_breaks, 16)
         want = _check(adaptive.grid_samples(s, u, v, scale=scale), scale)
-        closed.append(want[4:])
+        closed.append(want[4:6])
     assert closed[0] == closed[1]
     if name == "torus":  # the checks can fail: a closed surface is closed both ways
         assert closed[0] == (True, True)
@@ -103,4 +110,17 @@ def test_a_nan_point_opens_a_closed_surface_as_numpy_max_does():
     samples = adaptive.grid_samples(
         s, fine.u_fine, fine.v_fine, pts, 4, (*have, coarse.k1, coarse.k2), fine.scale
     )
-    assert _check(samples, fine.scale)[4:] == (False, False)
+    assert _check(samples, fine.scale)[4:6] == (False, False)
+
+
+@pytest.mark.parametrize("name", ["bicubic", "sphere", "bullet", "unclamped"])
+def test_grid_roots_are_metric_roots_of_each_context_and_view(name):
+    """_Context.grid() takes the kernel's roots (transposed for a view where every
+    normal is defined, else its own): bitwise _metric_roots of that context's metric."""
+    s = SHAPES[name]()
+    for ctx in (adaptive._Context(s, per_span=16, across=1), adaptive.surface_context(s)):
+        for c in (ctx, ctx.transposed()):
+            roots = c.grid()[0][2:4]
+            for got, h in zip(roots, (c.h_uu, c.h_vv), strict=True):
+                want = np.ascontiguousarray(adaptive._metric_roots(np.ascontiguousarray(h)))
+                assert got.flags.c_contiguous and got.tobytes() == want.tobytes()
