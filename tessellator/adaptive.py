@@ -865,20 +865,35 @@ def _size_field(
     nu, nv = sqrt_e.shape
     h_u = np.empty((nu, nv))
     h_v = np.empty((nu, nv))
-    root3 = math.sqrt(3.0)
     for i in range(nu):
         for j in range(nv):
-            se, sg = sqrt_e[i, j], sqrt_g[i, j]
-            a = min(se * 1.5 * radius / root_uu[i, j], big) / corr_u[i, j]
-            b = min(sg * root3 * radius / root_vv[i, j], big) / corr_v[i, j]
-            if offset > 0.0:
-                grow = math.sqrt(1.0 + offset * abs(sigma[i, j]))
-                a, b = a * grow, b * grow
-            if min(se, sg) <= 1e-9 * (se + sg + 1e-300):
-                a, b = big, big
-            h_u[i, j] = min(a, stretch * b)
-            h_v[i, j] = min(b, stretch * a)
+            h_u[i, j], h_v[i, j] = _cell_sizes(
+                sqrt_e[i, j],
+                sqrt_g[i, j],
+                root_uu[i, j],
+                root_vv[i, j],
+                radius,
+                big,
+                corr_u[i, j],
+                corr_v[i, j],
+                sigma[i, j] if offset > 0.0 else 0.0,
+                offset,
+                stretch,
+            )
     return h_u, h_v
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _cell_sizes(se, sg, ruu, rvv, radius, big, cu, cv, sigma, offset, stretch):  # pragma: no cover
+    """:func:`_size_field` at one fine sample: ``(h_u, h_v)``."""
+    a = min(se * 1.5 * radius / ruu, big) / cu
+    b = min(sg * math.sqrt(3.0) * radius / rvv, big) / cv
+    if offset > 0.0:
+        grow = math.sqrt(1.0 + offset * abs(sigma))
+        a, b = a * grow, b * grow
+    if min(se, sg) <= 1e-9 * (se + sg + 1e-300):
+        a, b = big, big
+    return min(a, stretch * b), min(b, stretch * a)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -888,13 +903,19 @@ def _row_density(sqrt_e, h_u):  # pragma: no cover - compiled
     out = np.empty(nu)
     q = np.empty(nv)  # a row's quotients first (independent divisions), then their max
     for i in range(nu):
-        for j in range(nv):
-            q[j] = sqrt_e[i, j] / max(h_u[i, j], 1e-300)
-        best = q[0]
-        for j in range(1, nv):
-            best = max(best, q[j])
-        out[i] = best
+        out[i] = _row_max(sqrt_e, h_u, i, q)
     return out
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _row_max(sqrt_e, h_u, i, q):  # pragma: no cover - compiled
+    """:func:`_row_density` of fine row i (``q``: (nv,) scratch)."""
+    for j in range(q.shape[0]):
+        q[j] = sqrt_e[i, j] / max(h_u[i, j], 1e-300)
+    best = q[0]
+    for j in range(1, q.shape[0]):
+        best = max(best, q[j])
+    return best
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -1024,6 +1045,11 @@ def _grade_in_place(a, b, du_len, dv_len, rate, periodic_v):  # pragma: no cover
 
 
 _NO_SIGMA = np.zeros((1, 1))  # one-sided: no offset, sigma is never read
+_NO_WORK = np.empty((0, 8, 0, 0))  # _estimate_loop placing only: no scratch
+# _estimate_loop regrades sparsely (_regrade) while at most this many values per sample
+# decreased, else all again: _regrade costs ~6x more per value it visits, and the first
+# correction rounds change most of the grid (measured on bicubic and unclamped at 0.01)
+_REGRADE_SHARE = 0.1
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
@@ -1050,6 +1076,235 @@ def _graded_sizes(
     )
     _grade_in_place(h_u, h_v, du_len, dv_len, rate, periodic)
     return _row_density(sqrt_e, h_u), h_v
+
+
+@nb.njit(cache=True, nogil=True)
+def _grade_levels(la, lb, su, sv, periodic_v):  # pragma: no cover - compiled
+    """:func:`_grade` of the fields ``la[0]``, ``lb[0]`` (both (7, nu, nv)) that keeps every
+    stage: level ``3 p + 1`` is the field after pass p's sweep down u, ``3 p + 2`` after its
+    sweep up u, ``3 p + 3`` after its sweeps along v (and the periodic seam), so level 6
+    is the graded field. ``su``, ``sv``: ``rate * du_len``, ``rate * dv_len``. Each value
+    gets the operations of :func:`_grade_in_place`, in the same order; as there, a first
+    pass that changes nothing ends the grading (the second would change nothing either:
+    its stages are copies); the stages are what :func:`_regrade` updates."""
+    nu, nv = la.shape[1], la.shape[2]
+    for p in range(2):
+        s = 3 * p
+        a0, a1, a2, a3 = la[s], la[s + 1], la[s + 2], la[s + 3]
+        b0, b1, b2, b3 = lb[s], lb[s + 1], lb[s + 2], lb[s + 3]
+        a1[0] = a0[0]
+        b1[0] = b0[0]
+        changed = False
+        for i in range(1, nu):
+            for j in range(nv):
+                step = su[i - 1, j]
+                x, y = a1[i - 1, j] + step, a0[i, j]
+                changed |= x < y
+                a1[i, j] = min(y, x)
+                x, y = b1[i - 1, j] + step, b0[i, j]
+                changed |= x < y
+                b1[i, j] = min(y, x)
+        a2[nu - 1] = a1[nu - 1]
+        b2[nu - 1] = b1[nu - 1]
+        for i in range(nu - 2, -1, -1):
+            for j in range(nv):
+                step = su[i, j]
+                x, y = a2[i + 1, j] + step, a1[i, j]
+                changed |= x < y
+                a2[i, j] = min(y, x)
+                x, y = b2[i + 1, j] + step, b1[i, j]
+                changed |= x < y
+                b2[i, j] = min(y, x)
+        for i in range(nu):
+            pa, pb = a2[i, 0], b2[i, 0]
+            a3[i, 0], b3[i, 0] = pa, pb
+            for j in range(1, nv):
+                step = sv[i, j - 1]
+                x, y = pa + step, a2[i, j]
+                changed |= x < y
+                pa = x if x < y else y
+                a3[i, j] = pa
+                x, y = pb + step, b2[i, j]
+                changed |= x < y
+                pb = x if x < y else y
+                b3[i, j] = pb
+            for j in range(nv - 2, -1, -1):
+                step = sv[i, j]
+                x, y = pa + step, a3[i, j]
+                changed |= x < y
+                pa = x if x < y else y
+                a3[i, j] = pa
+                x, y = pb + step, b3[i, j]
+                changed |= x < y
+                pb = x if x < y else y
+                b3[i, j] = pb
+            if periodic_v:
+                for h in (a3, b3):
+                    m = min(h[i, 0], h[i, nv - 1])
+                    changed |= m != h[i, 0] or m != h[i, nv - 1]
+                    h[i, 0] = m
+                    h[i, nv - 1] = m
+        if not changed:  # (pass 0: the input was graded; its stages are all copies)
+            for k in range(s + 4, 7):
+                la[k] = a3
+                lb[k] = b3
+            break
+
+
+@nb.njit(cache=True, nogil=True)
+def _regrade(levels, change, lo, hi, su, sv, periodic_v):  # pragma: no cover - compiled
+    """:func:`_grade_levels`' stages of one field (``levels`` (7, nu, nv)) after its level 0
+    *decreased* at some samples, updated in place without grading the whole field again.
+
+    ``change`` (nu, nv) holds the new level-0 values where they decreased and ``inf``
+    elsewhere; ``lo``, ``hi`` (nu,) bound each row's such columns (``lo >= hi``: none).
+    Every grading step ``x <- min(x, y + step)`` commutes with an elementwise min (the
+    rounded ``+`` is monotone), so grading ``min(old, change)`` gives at every stage
+    ``min(old stage, change graded by the same steps)``, bit for bit; and a changed
+    value not below the old stage's value there can become ``inf`` without changing that
+    min then or later (the old stage already is that small). So ``change`` is graded
+    alone, each value compared with the old stage as soon as it is final for it (after
+    its sweep), kept (and written into the stage) only where it is smaller: it stays
+    within the few samples whose sizes really change. On return the stages are those
+    of grading the new level 0, ``lo``, ``hi`` bound each row's changed level-6 values
+    and ``change`` is ``inf`` everywhere again."""
+    nu, nv = change.shape
+    row = np.empty(nv)
+    for p in range(2):
+        stage = levels[3 * p + 1]  # down u
+        plo, phi = nv, 0  # the previous row's finite columns
+        for i in range(nu):
+            a, b = min(lo[i], plo), max(hi[i], phi)
+            nlo, nhi = nv, 0
+            if i == 0:
+                a = b  # (row 0 has no step: its values are level 0's, kept below)
+                for j in range(lo[0], hi[0]):
+                    stage[0, j] = min(stage[0, j], change[0, j])
+                nlo, nhi = lo[0], hi[0]
+            for j in range(a, b):  # branch-free: the kept values are unpredictable
+                x = min(change[i, j], change[i - 1, j] + su[i - 1, j])
+                y = stage[i, j]
+                keep = x < y
+                stage[i, j] = x if keep else y
+                change[i, j] = x if keep else np.inf
+                nlo = min(nlo, j if keep else nv)
+                nhi = j + 1 if keep else nhi
+            lo[i], hi[i] = nlo, nhi
+            plo, phi = nlo, nhi
+        stage = levels[3 * p + 2]  # up u (written below: the sweeps along v compare with it)
+        plo, phi = nv, 0
+        for i in range(nu - 1, -1, -1):
+            a, b = min(lo[i], plo), max(hi[i], phi)
+            nlo, nhi = nv, 0
+            if i == nu - 1:
+                a = b  # (no step: the values of the stage before, kept)
+                nlo, nhi = lo[i], hi[i]
+            for j in range(a, b):
+                x = min(change[i, j], change[i + 1, j] + su[i, j])
+                keep = x < stage[i, j]
+                change[i, j] = x if keep else np.inf
+                nlo = min(nlo, j if keep else nv)
+                nhi = j + 1 if keep else nhi
+            lo[i], hi[i] = nlo, nhi
+            plo, phi = nlo, nhi
+        before, after = stage, levels[3 * p + 3]  # along v
+        for i in range(nu):
+            if lo[i] >= hi[i]:
+                continue
+            # a value not below the stage before these sweeps is not below the old one
+            # after them either: dropped as soon as made, it ends its chain
+            row[lo[i] : hi[i]] = change[i, lo[i] : hi[i]]
+            x = np.inf
+            first, last = nv, -1
+            for j in range(lo[i], nv):
+                x = x + (sv[i, j - 1] if j > lo[i] else 0.0)  # (inf: no chain)
+                y = change[i, j]
+                x = x if x < y else y
+                x = x if x < before[i, j] else np.inf
+                change[i, j] = x
+                keep = x < np.inf
+                first = min(first, j if keep else nv)
+                last = j if keep else last
+                if not keep and j >= hi[i]:
+                    break
+            x = np.inf
+            lowest = first
+            for j in range(last, -1, -1):
+                x = x + (sv[i, j] if j < last else 0.0)
+                y = change[i, j]
+                x = x if x < y else y
+                x = x if x < before[i, j] else np.inf
+                change[i, j] = x
+                keep = x < np.inf
+                lowest = j if keep else lowest
+                if not keep and j <= first:
+                    break
+            if periodic_v:
+                m = min(change[i, 0], change[i, nv - 1])
+                change[i, 0] = m
+                change[i, nv - 1] = m
+                if m < np.inf:
+                    lowest, last = 0, nv - 1
+            for j in range(lo[i], hi[i]):  # the up-u stage of the new field
+                if row[j] < before[i, j]:
+                    before[i, j] = row[j]
+            nlo, nhi = nv, 0
+            for j in range(lowest, last + 1):
+                x = change[i, j]
+                if x < after[i, j]:
+                    after[i, j] = x
+                    nlo, nhi = min(nlo, j), j + 1
+                else:
+                    change[i, j] = np.inf
+            lo[i], hi[i] = nlo, nhi
+    for i in range(nu):
+        for j in range(lo[i], hi[i]):
+            change[i, j] = np.inf
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _resize(
+    sqrt_e, sqrt_g, root_uu, root_vv, radius, big, corr_u, corr_v, stretch, la, lb, lo, hi, out
+):  # pragma: no cover - compiled
+    """Level 0 of :func:`_grade_levels` (:func:`_size_field`, one-sided) again at the
+    samples ``lo[i] <= j < hi[i]`` of each row i, whose corrections rose (the other samples
+    keep their sizes). ``out`` = (change_u, lo_u, hi_u, change_v, lo_v, hi_v): each
+    field's decreased values and their columns per row, as :func:`_regrade` takes them.
+    Returns how many values decreased, or -1 if a size grew (corrections only rise: never;
+    the caller then sizes and grades the whole field again)."""
+    ca, lo_a, hi_a, cb, lo_b, hi_b = out
+    nu, nv = sqrt_e.shape
+    lo_a[:] = nv
+    hi_a[:] = 0
+    lo_b[:] = nv
+    hi_b[:] = 0
+    ok = True
+    count = 0
+    for i in range(nu):
+        for j in range(lo[i], hi[i]):
+            h_u, h_v = _cell_sizes(
+                sqrt_e[i, j],
+                sqrt_g[i, j],
+                root_uu[i, j],
+                root_vv[i, j],
+                radius,
+                big,
+                corr_u[i, j],
+                corr_v[i, j],
+                0.0,
+                0.0,
+                stretch,
+            )
+            ok = ok and h_u <= la[0, i, j] and h_v <= lb[0, i, j]
+            if h_u < la[0, i, j]:
+                la[0, i, j] = ca[i, j] = h_u
+                lo_a[i], hi_a[i] = min(lo_a[i], j), j + 1
+                count += 1
+            if h_v < lb[0, i, j]:
+                lb[0, i, j] = cb[i, j] = h_v
+                lo_b[i], hi_b[i] = min(lo_b[i], j), j + 1
+                count += 1
+    return count if ok else -1
 
 
 @nb.njit(cache=True, nogil=True)
@@ -1124,21 +1379,14 @@ def _with_end_rows(v, offsets, first, last):  # pragma: no cover - compiled
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def _place_kernel(grid, ev, radius, corr_u, corr_v, forced, turn, quantum):  # pragma: no cover
-    """One-sided placement (:meth:`_RowBuilder.place`; inlined into :func:`_estimate_loop`,
-    which places only, or then estimates: one compiled function, not two that each link the
-    placement's kernels): :func:`_graded_sizes`, the u-lines
-    (:func:`_constrained` with the v-sides' forced values), :func:`_line_collapsed`,
-    :func:`_place_rows`, congruent spans (``turn``: :func:`_periodic_kernel`), the u-sides'
-    forced rows (:func:`_forced_row`) and the closed seam (:meth:`_RowBuilder._sync_seam`),
-    in that order. Returns ``(u_lines, v, offsets, collapsed)``: row r is
+    """One-sided placement (:meth:`_RowBuilder.place`): :func:`_graded_sizes`, then
+    :func:`_place_sized`. Returns ``(u_lines, v, offsets, collapsed)``: row r is
     ``v[offsets[r]:offsets[r + 1]]``.
 
     grid : :meth:`_Context.grid`; ev : :meth:`_Context.eval_args`; forced : (the v-sides'
     u-values, side u0's v-values, u1's; empty: none)."""
     (sqrt_e, sqrt_g, roots_uu, roots_vv, du_len, dv_len, u_fine, v_fine) = grid[0]
-    (u_breaks, v_breaks, fine_collapsed) = grid[1]
     (scale, rate, closed_v, closed_u, stretch, slack) = grid[2]
-    forced_u, forced_u0, forced_u1 = forced
     density_u, h_v = _graded_sizes(
         sqrt_e,
         sqrt_g,
@@ -1154,6 +1402,22 @@ def _place_kernel(grid, ev, radius, corr_u, corr_v, forced, turn, quantum):  # p
         closed_v,
         stretch,
     )
+    return _place_sized(grid, ev, density_u, h_v, forced, turn, quantum)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _place_sized(grid, ev, density_u, h_v, forced, turn, quantum):  # pragma: no cover
+    """One-sided placement from the graded sizes (``density_u``: :func:`_row_density` of
+    the graded h_u; ``h_v``: the graded h_v; inlined into :func:`_estimate_loop`, which
+    places only, or then estimates: one compiled function, not two that each link the
+    placement's kernels): the u-lines (:func:`_constrained` with the v-sides' forced
+    values), :func:`_line_collapsed`, :func:`_place_rows`, congruent spans (``turn``:
+    :func:`_periodic_kernel`), the u-sides' forced rows (:func:`_forced_row`) and the
+    closed seam (:meth:`_RowBuilder._sync_seam`), in that order (:func:`_place_kernel`)."""
+    (sqrt_e, sqrt_g, roots_uu, roots_vv, du_len, dv_len, u_fine, v_fine) = grid[0]
+    (u_breaks, v_breaks, fine_collapsed) = grid[1]
+    (scale, rate, closed_v, closed_u, stretch, slack) = grid[2]
+    forced_u, forced_u0, forced_u1 = forced
     if forced_u.shape[0] == 0:
         u_lines = _equidistribute(u_fine, density_u, u_breaks, 1.0)
     else:
@@ -1307,7 +1571,7 @@ def _predictions(
 
 @nb.njit(cache=True, nogil=True)
 def _estimate_loop(
-    grid, ev, radius, corr_u, corr_v, forced, eps, max_triangles, consts, bary, turn, quantum
+    grid, ev, radius, corr_u, corr_v, forced, eps, max_triangles, consts, bary, turn, quantum, work
 ):  # pragma: no cover - compiled
     """:meth:`_RowBuilder._estimate_rounds` in one call (one-sided, no congruent spans),
     from the first placement on: place (:func:`_place_kernel`), zip (:func:`_zip_kernel`),
@@ -1318,11 +1582,12 @@ def _estimate_loop(
 
     consts : (ESTIMATE_RATIO, CALIBRATION_QUANTILE, CALIBRATION_MARGIN, ESTIMATE_FRACTION,
     ESTIMATE_ROUNDS (< 0: the first placement only, :meth:`_RowBuilder.place`), CORRECTION_MARGIN,
-    SPREAD); turn, quantum: :func:`_place_kernel`'s. Returns ``(over, rounds, radius, u_lines,
-    v, offsets, collapsed, zipped)``: ``over`` > 0 is the triangle count of a placement over
-    ``max_triangles`` (the loop stopped there), and ``zipped`` the last placement's
-    :func:`_zip_kernel` (what the proof round zips again; empty if ``over`` or placing
-    only).
+    SPREAD); turn, quantum: :func:`_place_kernel`'s; work: (2, 8, nu, nv) scratch for the
+    sizes' stages (:func:`_workspace`; another shape: allocated here; not read when placing
+    only). Returns ``(over, rounds, radius, u_lines, v, offsets, collapsed, zipped)``:
+    ``over`` > 0 is the triangle count of a placement over ``max_triangles`` (the loop
+    stopped there), and ``zipped`` the last placement's :func:`_zip_kernel` (what the proof
+    round zips again; empty if ``over`` or placing only).
     """
     ratio, quantile, calibration_margin, fraction, max_rounds, margin, spread = consts
     u_breaks, v_breaks = grid[1][0], grid[1][1]
@@ -1332,9 +1597,72 @@ def _estimate_loop(
     # predictions) (_predictions); empty: none
     none_kept = np.zeros(1, np.int64)
     kept = (u_fine[:0], u_fine[:0], none_kept, np.zeros(0, np.bool_), none_kept, u_fine[:0])
+    # estimating, the sizes keep their grading's stages (_grade_levels): a round whose
+    # corrections rose at a few samples updates them there (_resize, _regrade), the same
+    # bits as sizing and grading the whole grid again (a new radius: all of it again)
+    (sqrt_e, sqrt_g, roots_uu, roots_vv, du_len, dv_len) = grid[0][:6]
+    (scale, rate, closed_v, closed_u, stretch, slack) = grid[2]
+    nu, nv = sqrt_e.shape
+    levels = False
+    la = lb = work[0]  # (8, nu, nv): levels 0-6, then the changes (_regrade)
+    su, sv = np.empty((0, 0)), np.empty((0, 0))
+    change = (la[7], none_kept, none_kept, la[7], none_kept, none_kept)
+    raised = (none_kept, none_kept)
+    density_u = np.empty(0)
+    q = np.empty(nv)
     while True:
-        u_lines, v, offsets, collapsed = _place_kernel(
-            grid, ev, radius, corr_u, corr_v, forced, turn, quantum
+        if levels:
+            count = _resize(
+                sqrt_e, sqrt_g, roots_uu, roots_vv, radius, scale, corr_u, corr_v, stretch,
+                la, lb, raised[0], raised[1], change,
+            )  # fmt: skip
+            ca, lo_a, hi_a, cb, lo_b, hi_b = change
+            if 0 <= count <= _REGRADE_SHARE * nu * nv:
+                _regrade(la, ca, lo_a, hi_a, su, sv, closed_v)
+                _regrade(lb, cb, lo_b, hi_b, su, sv, closed_v)
+                for i in range(nu):  # the rows whose graded h_u changed
+                    if lo_a[i] < hi_a[i]:
+                        density_u[i] = _row_max(sqrt_e, la[6], i, q)
+            else:  # many changes: grading all again is faster (level 0 is the new one)
+                ca[:] = np.inf
+                cb[:] = np.inf
+                if count >= 0:
+                    _grade_levels(la, lb, su, sv, closed_v)
+                    density_u = _row_density(sqrt_e, la[6])
+                else:
+                    levels = False
+        if not levels and max_rounds >= 0:
+            if su.shape[0] == 0:
+                if work.shape[0] < 2 or work.shape[2] != nu or work.shape[3] != nv:
+                    work = np.empty((2, 8, nu, nv))
+                la, lb = work[0], work[1]
+                la[7] = np.inf
+                lb[7] = np.inf
+                su, sv = rate * du_len, rate * dv_len
+                change = (
+                    la[7],
+                    np.empty(nu, np.int64),
+                    np.empty(nu, np.int64),
+                    lb[7],
+                    np.empty(nu, np.int64),
+                    np.empty(nu, np.int64),
+                )
+            la[0], lb[0] = _size_field(
+                sqrt_e, sqrt_g, roots_uu, roots_vv, radius, scale, corr_u, corr_v,
+                _NO_SIGMA, 0.0, stretch,
+            )  # fmt: skip
+            _grade_levels(la, lb, su, sv, closed_v)
+            density_u = _row_density(sqrt_e, la[6])
+            levels = True
+        if levels:
+            h_v = lb[6]
+        else:
+            density_u, h_v = _graded_sizes(
+                sqrt_e, sqrt_g, roots_uu, roots_vv, radius, scale, corr_u, corr_v,
+                du_len, dv_len, rate, closed_v, stretch,
+            )  # fmt: skip
+        u_lines, v, offsets, collapsed = _place_sized(
+            grid, ev, density_u, h_v, forced, turn, quantum
         )
         count = _predicted_count(offsets)
         if count > max_triangles or max_rounds < 0:  # (checked before the zipper allocates)
@@ -1378,6 +1706,7 @@ def _estimate_loop(
             sag = _quantile(predicted / eps, quantile)
             if sag > 1.0:  # else (finer than needed) keep the size field, as _calibrate
                 radius /= math.sqrt(sag) * calibration_margin
+                levels = False  # a new radius: every size changes
                 continue
         bad = predicted > eps
         if bad.sum() <= fraction * pieces or rounds > max_rounds:
@@ -1386,9 +1715,31 @@ def _estimate_loop(
         faces, strip, predicted = faces[bad], strip[bad], predicted[bad]
         along = _row_edges_kernel(u_lines, uv, xyz, faces, strip)[0]
         factor = np.minimum(np.sqrt(predicted / eps), 1e3) * margin
-        _raise_corrections(
+        raised = _raise_corrections(
             corr_u, corr_v, u_fine, v_fine, u_lines, uv, faces, strip, along, factor, spread
         )
+
+
+_WORK: dict[tuple[int, int], list[np.ndarray]] = {}  # idle _workspace arrays by grid shape
+_WORK_BYTES = 64 << 20  # idle ones kept at most (a grid's: 2 x 8 x its samples x 8 bytes)
+
+
+def _workspace(shape: tuple[int, int]) -> np.ndarray:
+    """(2, 8, nu, nv) scratch for :func:`_estimate_loop` on a fine grid of this shape: an
+    idle one (:func:`_release`) or a new one. Fresh memory of that size costs more page
+    faults than the loop's work (1.2 ms against 0.04 to fill it again, measured on
+    257 x 65); each thread takes its own (``list.pop`` is atomic)."""
+    try:
+        return _WORK.get(shape, []).pop()
+    except IndexError:
+        return np.empty((2, 8) + tuple(shape))
+
+
+def _release(work: np.ndarray) -> None:
+    """Keep ``work`` (from :func:`_workspace`) for the next loop on its grid shape."""
+    if sum(a.nbytes for arrays in list(_WORK.values()) for a in arrays) > _WORK_BYTES:
+        _WORK.clear()
+    _WORK.setdefault(work.shape[2:], []).append(work)
 
 
 class _RowBuilder:
@@ -1768,7 +2119,8 @@ class _RowBuilder:
     def _loop(self, max_triangles: int, quantum: float, place_only: bool = False) -> tuple:
         """:func:`_estimate_loop` on this builder's state (``place_only``: its first
         placement alone, congruent spans included; the estimate rounds have none)."""
-        return _estimate_loop(
+        work = _NO_WORK if place_only else _workspace(self.ctx.sqrt_e.shape)
+        out = _estimate_loop(
             self.ctx.grid(),
             self.ctx.eval_args(),
             self.radius,
@@ -1789,7 +2141,11 @@ class _RowBuilder:
             SAMPLE_BARY,
             int(self.turn) if place_only else 0,
             quantum,
+            work,
         )
+        if not place_only:
+            _release(work)
+        return out
 
     def _calibrate(self, u_lines, rows, collapsed, max_triangles: int) -> tuple[bool, tuple | None]:
         """Rescale the size field once by the first placement's error.
@@ -1896,7 +2252,9 @@ def _raise_corrections(
     """:meth:`_RowBuilder._correct`'s regions in one call: piece k covers the fine samples
     from its strip's lines and its corners' v-range widened by ``spread`` samples; each
     sample's factor is the largest of the pieces covering it (1 elsewhere), and
-    ``corr_v`` (row edge the long side: ``along``) or ``corr_u`` is multiplied by it."""
+    ``corr_v`` (row edge the long side: ``along``) or ``corr_u`` is multiplied by it.
+    Returns ``(lo, hi)`` (nu,): the columns ``lo[i] <= j < hi[i]`` of each fine row i hold
+    every sample raised (``lo >= hi``: none; :func:`_resize` takes them)."""
     m = faces.shape[0]
     iu0 = np.empty(m, np.int64)
     iu1 = np.empty(m, np.int64)
@@ -1909,11 +2267,22 @@ def _raise_corrections(
         iu1[k] = np.searchsorted(u_fine, u_lines[strip[k] + 1]) + spread
         iv0[k] = max(np.searchsorted(v_fine, lo) - spread, 0)
         iv1[k] = np.searchsorted(v_fine, hi) + spread
+    nu, nv = corr_u.shape
+    lo = np.full(nu, nv, np.int64)
+    hi = np.zeros(nu, np.int64)
+    for k in range(m):
+        if iv0[k] < min(iv1[k], nv):
+            for i in range(iu0[k], min(iu1[k], nu)):
+                lo[i] = min(lo[i], iv0[k])
+                hi[i] = max(hi[i], min(iv1[k], nv))
     fu = np.ones(corr_u.shape)
     fv = np.ones(corr_v.shape)
     _raise_regions(fu, fv, along, iu0, iu1, iv0, iv1, factor)
-    corr_u *= fu
-    corr_v *= fv
+    for i in range(nu):  # elsewhere the factors are 1 (x * 1 is x)
+        for j in range(lo[i], hi[i]):
+            corr_u[i, j] *= fu[i, j]
+            corr_v[i, j] *= fv[i, j]
+    return lo, hi
 
 
 def _row_edges(u_lines, params, xyz, faces, strip):
