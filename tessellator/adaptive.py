@@ -1050,6 +1050,10 @@ _NO_WORK = np.empty((0, 8, 0, 0))  # _estimate_loop placing only: no scratch
 # decreased, else all again: _regrade costs ~6x more per value it visits, and the first
 # correction rounds change most of the grid (measured on bicubic and unclamped at 0.01)
 _REGRADE_SHARE = 0.1
+# ... on fine grids of at least this many samples; on smaller ones (a patch of a model:
+# 65 x 17) the stages' extra memory costs more than the sparse rounds save (measured on
+# patches32: _grade_levels 16 us against 12 for grading in place; the loop 10 % slower)
+_LEVELS_FROM = 4096
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
@@ -1631,7 +1635,7 @@ def _estimate_loop(
                     density_u = _row_density(sqrt_e, la[6])
                 else:
                     levels = False
-        if not levels and max_rounds >= 0:
+        if not levels and max_rounds >= 0 and nu * nv >= _LEVELS_FROM:
             if su.shape[0] == 0:
                 if work.shape[0] < 2 or work.shape[2] != nu or work.shape[3] != nv:
                     work = np.empty((2, 8, nu, nv))
