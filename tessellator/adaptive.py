@@ -2518,14 +2518,47 @@ def surface_patches_many(surfaces: list[NurbsSurface]) -> None:
         points = np.stack([s.control_points for s in members])
         w = np.stack([s.weights for s in members])[..., None]
         pw = np.concatenate([points * w, w], axis=-1)
-        for s, net in zip(members, pw, strict=True):
+        boxes = _boxes_many(points, members)
+        for r, (s, net) in enumerate(zip(members, pw, strict=True)):
             p, q = s.degree_u, s.degree_v
             s._cache["pw"] = net
+            u_iv = np.array([[s.knots_u[p], s.knots_u[p + 1]]])
+            v_iv = np.array([[s.knots_v[q], s.knots_v[q + 1]]])
             s._cache["bezier_patches"] = BezierPatches(
-                np.ascontiguousarray(net[None, None], dtype=np.float64),
-                np.array([[s.knots_u[p], s.knots_u[p + 1]]]),
-                np.array([[s.knots_v[q], s.knots_v[q + 1]]]),
+                np.ascontiguousarray(net[None, None], dtype=np.float64), u_iv, v_iv
             )
+            if boxes is not None and boxes[2][r] and "breaks_and_scale" not in s._cache:
+                # breaks_and_scale's plain route: the distinct knots of a clamped span
+                # are its two ends; the scale is the norm of the box's diagonal
+                lo, hi = boxes[0][r], boxes[1][r]
+                s._cache["breaks_and_scale"] = (
+                    u_iv[0].astype(np.float64),
+                    v_iv[0].astype(np.float64),
+                    float(np.linalg.norm(hi - lo)) or 1.0,
+                )
+
+
+def _boxes_many(
+    points: np.ndarray, members: list[NurbsSurface]
+) -> tuple[np.ndarray, np.ndarray, list[bool]]:
+    """The control-net boxes ``lo, hi`` (K, 3) of the stacked nets ``points`` (K, n_u,
+    n_v, 3) of single Bezier patches ``members`` as :func:`_breaks_and_box` forms them
+    (a running min / max over the points in order: a tie of 0.0 and -0.0 keeps the
+    first, as numba's ``min``), and whether each takes its plain route: a NaN-free net
+    and knots ``p + 1`` times the first value, then ``p + 1`` times the last (sorted,
+    the domain's ends: the distinct knots inside it are those two)."""
+    flat = points.reshape(len(points), -1, 3)
+    lo, hi = flat[:, 0].copy(), flat[:, 0].copy()
+    for c in range(1, flat.shape[1]):
+        x = flat[:, c]
+        np.copyto(lo, x, where=x < lo)
+        np.copyto(hi, x, where=x > hi)
+    plain = ~np.isnan(flat).any(axis=(1, 2))
+    for knots, degree in (("knots_u", members[0].degree_u), ("knots_v", members[0].degree_v)):
+        k = np.stack([getattr(s, knots) for s in members])
+        n = degree + 1
+        plain &= (k[:, :n] == k[:, :1]).all(axis=1) & (k[:, n:] == k[:, -1:]).all(axis=1)
+    return lo, hi, plain.tolist()
 
 
 def surface_context(surface: NurbsSurface) -> _Context:

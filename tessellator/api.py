@@ -383,6 +383,7 @@ def _build_in_turn(
     order = np.argsort(-_density_proxy(surfaces), kind="stable") if dense_first else range(n)
     results: list = [None] * n
     on_sides: list = [None] * n  # per built patch: its values on each side
+    one = np.zeros(1, bool)  # _boundary_values' "fresh": no vertex lists wanted
     for i in (int(i) for i in order):
         s = surfaces[i]
         forced: dict[str, list] = {}
@@ -390,16 +391,28 @@ def _build_in_turn(
             for j, side_j, reverse, total in partners.get((i, side), ()):
                 if on_sides[j] is not None:  # built before i
                     t = on_sides[j][SIDES.index(side_j)]
-                    forced.setdefault(side, []).append(total - t if reverse else t)
-        sides = {k: np.unique(np.concatenate(v)) for k, v in forced.items()}
+                    # sorted; run backwards it stays sorted (non-decreasing after rounding)
+                    forced.setdefault(side, []).append((total - t)[::-1] if reverse else t)
+        sides = {k: _sorted_distinct(v) for k, v in forced.items()}
         if directions:
             results[i] = build(s, sides or None, forced_direction(s, sides))
         else:
             results[i] = build(s, sides or None)
         p = results[i][0].params
-        fixed = _side_table(s)[0]
-        on_sides[i] = [p[p[:, k // 2] == fixed[k], 1 - k // 2] for k in range(4)]
+        sizes = np.array([0, len(p)], np.int64)
+        values, start, _, _, _ = _boundary_values(p, sizes, _side_table(s)[0][None], one)
+        on_sides[i] = [values[start[k] : start[k + 1]] for k in range(4)]
     return results
+
+
+def _sorted_distinct(parts: list[np.ndarray]) -> np.ndarray:
+    """``np.unique(np.concatenate(parts))`` for parts that are each sorted: one part is
+    only thinned of repeats (the same sorted distinct values; NaN-free parameters)."""
+    t = parts[0] if len(parts) == 1 else np.sort(np.concatenate(parts))
+    keep = np.empty(len(t), bool)
+    keep[:1] = True
+    np.not_equal(t[1:], t[:-1], out=keep[1:])
+    return t[keep]  # a copy
 
 
 def forced_direction(s: NurbsSurface, forced: dict[str, np.ndarray] | None) -> bool | None:
@@ -548,22 +561,18 @@ def carry_shared_sides(old: list[NurbsSurface], new: list[NurbsSurface]) -> bool
 
 
 def _find_shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tuple]]:
-    """:func:`shared_sides` without its cache."""
+    """:func:`shared_sides` without its cache (the bytes of :func:`_side_keys`)."""
+    _side_tables_many(surfaces)
     keys: dict[bytes, list[tuple[int, str]]] = {}
     sides = []
     for i, s in enumerate(surfaces):
-        for side, (net, iv, _, _, collapsed) in zip(SIDES, _side_geometry(s), strict=True):
-            if collapsed:
+        for k, got in enumerate(_side_keys(s)):
+            if got is None:  # collapsed
                 continue
-            key = net.tobytes() + iv.tobytes()
-            sides.append((i, side, net, iv, key))
-            keys.setdefault(key, []).append((i, side))
+            sides.append((i, SIDES[k], got[2], got[0], got[1]))
+            keys.setdefault(got[0], []).append((i, SIDES[k]))
     out: dict[tuple[int, str], list[tuple]] = {}
-    for i, side, net, iv, key in sides:
-        total = float(iv[0, 0] + iv[-1, 1])
-        # the side run backwards: its nets reversed, its intervals mirrored (tobytes of
-        # a reversed view is the bytes of its contiguous copy)
-        back = net[::-1, ::-1].tobytes() + (total - iv)[::-1, ::-1].tobytes()
+    for i, side, total, key, back in sides:
         found = [(j, sj, False, total) for j, sj in keys[key] if j != i]
         found += [(j, sj, True, total) for j, sj in keys.get(back, ()) if j != i]
         if found:
@@ -671,6 +680,7 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     if pairs:
         i, k, j, m = np.array([p[:4] for p in pairs]).T
         covered[i, k, j, m] = True
+    _side_tables_many(surfaces)
     tables = [_side_table(s) for s in surfaces]
     fixed = np.array([t[0] for t in tables])  # (n, 4) side values
     # node 4 i + k: side k of patch i; its parameter range and closeness
@@ -1287,6 +1297,112 @@ def _side_geometry(s: NurbsSurface) -> list[tuple]:
             )
         s._cache["side_geometry"] = cached
     return cached
+
+
+def _side_keys(s: NurbsSurface) -> list[tuple[bytes, bytes, float] | None]:
+    """Per side (:data:`SIDES` order) the bytes :func:`_find_shared_sides` matches and
+    the sum of the interval ends: ``(nets + intervals, the same run backwards, lo +
+    hi)`` (None for a collapsed side), from :func:`_side_geometry`; kept on the surface
+    (or filled by :func:`_side_tables_many`)."""
+    cached = s._cache.get("side_keys")
+    if cached is None:
+        cached = []
+        for net, iv, _, _, collapsed in _side_geometry(s):
+            if collapsed:
+                cached.append(None)
+                continue
+            total = iv[0, 0] + iv[-1, 1]
+            # the side run backwards: its nets reversed, its intervals mirrored (tobytes
+            # of a reversed view is the bytes of its contiguous copy)
+            back = net[::-1, ::-1].tobytes() + (total - iv)[::-1, ::-1].tobytes()
+            cached.append((net.tobytes() + iv.tobytes(), back, float(total)))
+        s._cache["side_keys"] = cached
+    return cached
+
+
+def _side_tables_many(surfaces: list[NurbsSurface]) -> None:
+    """Fill :func:`_side_table` and :func:`_side_keys` of every
+    surface that is one Bezier patch (:func:`adaptive.single_bezier`) and has none yet,
+    for all patches of one net shape in numpy passes over their stacked nets (patches32:
+    32 patches in ~0.2 ms instead of ~0.8 ms one surface at a time; :func:`_side_geometry`
+    then forms its tuples from the table when asked).
+
+    The same values as the per-surface routes: the boxes are the running min / max of
+    the same quotients ``w[d] / w[3]`` in the same order (``_side_boxes``), the side
+    nets and intervals the same numbers in the same layout (so the same bytes), the
+    mirrored intervals the same subtractions. Groups with a non-finite or non-positive
+    weight, or a non-finite coordinate, take the per-surface route (NaN ordering and
+    the weight rule stay ``_side_boxes``' own)."""
+    groups: dict[tuple, list[NurbsSurface]] = {}
+    for s in surfaces:
+        if "side_table" in s._cache or not adaptive.single_bezier(s):
+            continue
+        shape = adaptive.surface_patches(s).nets.shape
+        if s.control_points.shape[:2] == shape[2:4]:  # n = p + 1 (a valid surface)
+            groups.setdefault(shape, []).append(s)
+    for shape, members in groups.items():
+        if shape[:2] != (1, 1):
+            continue
+        bps = [adaptive.surface_patches(s) for s in members]
+        nets = np.stack([bp.nets[0, 0] for bp in bps])  # (K, p + 1, q + 1, 4)
+        if not np.isfinite(nets).all() or not (nets[..., 3] > 0).all():
+            continue
+        u_iv = np.stack([bp.u_intervals for bp in bps])  # (K, 1, 2)
+        v_iv = np.stack([bp.v_intervals for bp in bps])
+        count = len(members)
+        # side nets (K, 1, m, 4) in SIDES order: the first / last row, column
+        side_nets = [
+            np.ascontiguousarray(nets[:, None, 0]),
+            np.ascontiguousarray(nets[:, None, -1]),
+            np.ascontiguousarray(nets[:, None, :, 0]),
+            np.ascontiguousarray(nets[:, None, :, -1]),
+        ]
+        side_iv = [v_iv, v_iv, u_iv, u_iv]
+        lo = np.empty((count, 4, 3))
+        hi = np.empty((count, 4, 3))
+        ends = np.empty((count, 4, 2, 3))
+        fwd, back, totals = [], [], []
+        for k in range(4):
+            sn, iv = side_nets[k], side_iv[k]
+            pts = sn[:, 0, :, :3] / sn[:, 0, :, 3:]
+            # the kernel's running min / max: a tie (0.0 and -0.0) keeps the first one
+            low, high = pts[:, 0].copy(), pts[:, 0].copy()
+            for c in range(1, pts.shape[1]):
+                x = pts[:, c]
+                np.copyto(low, x, where=x < low)
+                np.copyto(high, x, where=x > high)
+            lo[:, k], hi[:, k] = low, high
+            ends[:, k, 0], ends[:, k, 1] = pts[:, 0], pts[:, -1]
+            total = iv[:, 0, 0] + iv[:, -1, 1]
+            totals.append(total)
+            rows = np.concatenate([sn.reshape(count, -1), iv.reshape(count, -1)], axis=1)
+            mirrored = (total[:, None, None] - iv)[:, ::-1, ::-1]
+            rows_back = np.concatenate(
+                [sn[:, ::-1, ::-1].reshape(count, -1), mirrored.reshape(count, -1)], axis=1
+            )
+            fwd.append(_row_bytes(rows))
+            back.append(_row_bytes(rows_back))
+        collapsed = (lo == hi).all(axis=2)  # (K, 4)
+        p, q = shape[2] - 1, shape[3] - 1
+        # one Bezier patch: n = p + 1 control points, the domain [knots[p], knots[p + 1]]
+        ku = np.stack([s.knots_u for s in members])
+        kv = np.stack([s.knots_v for s in members])
+        domain = np.column_stack([ku[:, p], ku[:, p + 1], kv[:, q], kv[:, q + 1]])
+        domain = np.ascontiguousarray(domain, dtype=np.float64)
+        flat = collapsed.tolist()
+        totals = [t.tolist() for t in totals]
+        for r, s in enumerate(members):
+            s._cache["side_table"] = (domain[r], lo[r], hi[r], collapsed[r], ends[r])
+            s._cache["side_keys"] = [
+                None if flat[r][k] else (fwd[k][r], back[k][r], totals[k][r]) for k in range(4)
+            ]
+
+
+def _row_bytes(rows: np.ndarray) -> list[bytes]:
+    """The bytes of each row of a 2-D float array (as ``row.tobytes()``)."""
+    data = np.ascontiguousarray(rows).tobytes()
+    size = rows.shape[1] * rows.itemsize
+    return [data[a : a + size] for a in range(0, len(data), size)]
 
 
 def _side_table(s: NurbsSurface) -> tuple:
