@@ -1569,6 +1569,19 @@ class _RowBuilder:
         return xyz + delta[:, None] * n + shift
 
     def prove(self, params, xyz, faces, u_patch, v_patch, strip, fan, u_lines, collapsed):
+        has_fan = bool(fan.any())
+        if not has_fan:  # most surfaces: every piece a triangle, no masks
+            return triangle_bounds(
+                self.patches,
+                u_patch,
+                v_patch,
+                params[faces],
+                xyz[faces],
+                bubble=self.two_sided,
+                split_above=self.eps,
+                estimate_above=ESTIMATE_ABOVE,
+                threads=self.threads,
+            )
         bounds = np.empty(len(faces))
         tri = ~fan
         bounds[tri] = triangle_bounds(
@@ -1582,7 +1595,7 @@ class _RowBuilder:
             estimate_above=ESTIMATE_ABOVE,
             threads=self.threads,
         )
-        if fan.any():
+        if has_fan:
             f = faces[fan]
             # fan face: (pole, j, j+1) if the pole row is below, else (j, pole, j+1)
             pole_low = collapsed[strip[fan]]
@@ -1624,6 +1637,10 @@ class _RowBuilder:
             zipped = self.zip_rows(u_lines, rows, collapsed)
         params, xyz, faces, pu, pv, strip, fan = zipped
         keys, hashes = _piece_keys(params, xyz, faces, fan)
+        if not self.turn and (cache is None or not len(cache[0])):
+            # nothing known, nothing shared: every piece proven, no index arrays
+            bounds = self.prove(params, xyz, faces, pu, pv, strip, fan, u_lines, collapsed)
+            return params, xyz, faces, strip, bounds, (keys, bounds, pu, pv, hashes)
         bounds = np.empty(len(faces))
         known = np.zeros(len(faces), dtype=bool)
         if cache is not None and len(cache[0]):  # unchanged pieces keep their proof
@@ -2515,48 +2532,54 @@ def surface_patches_many(surfaces: list[NurbsSurface]) -> None:
             continue
         groups.setdefault(s.control_points.shape, []).append(s)
     for members in groups.values():
+        p, q = members[0].degree_u, members[0].degree_v  # one net shape: one degree pair
         points = np.stack([s.control_points for s in members])
         w = np.stack([s.weights for s in members])[..., None]
         pw = np.concatenate([points * w, w], axis=-1)
-        boxes = _boxes_many(points, members)
-        for r, (s, net) in enumerate(zip(members, pw, strict=True)):
-            p, q = s.degree_u, s.degree_v
-            s._cache["pw"] = net
-            u_iv = np.array([[s.knots_u[p], s.knots_u[p + 1]]])
-            v_iv = np.array([[s.knots_v[q], s.knots_v[q + 1]]])
+        ku = np.stack([s.knots_u for s in members])
+        kv = np.stack([s.knots_v for s in members])
+        u_iv = np.ascontiguousarray(ku[:, None, p : p + 2])  # (K, 1, 2) the span
+        v_iv = np.ascontiguousarray(kv[:, None, q : q + 2])
+        lo, hi, plain = _boxes_many(points, ku, kv, p, q)
+        diagonal = hi - lo
+        for r, s in enumerate(members):
+            s._cache["pw"] = pw[r]
             s._cache["bezier_patches"] = BezierPatches(
-                np.ascontiguousarray(net[None, None], dtype=np.float64), u_iv, v_iv
+                np.ascontiguousarray(pw[r][None, None], dtype=np.float64), u_iv[r], v_iv[r]
             )
-            if boxes is not None and boxes[2][r] and "breaks_and_scale" not in s._cache:
+            if plain[r] and "breaks_and_scale" not in s._cache:
                 # breaks_and_scale's plain route: the distinct knots of a clamped span
-                # are its two ends; the scale is the norm of the box's diagonal
-                lo, hi = boxes[0][r], boxes[1][r]
+                # are its two ends; the scale is the box diagonal's norm (np.linalg.norm
+                # of a vector is sqrt(x.dot(x)))
+                d = diagonal[r]
                 s._cache["breaks_and_scale"] = (
-                    u_iv[0].astype(np.float64),
-                    v_iv[0].astype(np.float64),
-                    float(np.linalg.norm(hi - lo)) or 1.0,
+                    u_iv[r, 0].astype(np.float64),
+                    v_iv[r, 0].astype(np.float64),
+                    math.sqrt(d.dot(d)) or 1.0,
                 )
 
 
 def _boxes_many(
-    points: np.ndarray, members: list[NurbsSurface]
+    points: np.ndarray, ku: np.ndarray, kv: np.ndarray, p: int, q: int
 ) -> tuple[np.ndarray, np.ndarray, list[bool]]:
     """The control-net boxes ``lo, hi`` (K, 3) of the stacked nets ``points`` (K, n_u,
-    n_v, 3) of single Bezier patches ``members`` as :func:`_breaks_and_box` forms them
-    (a running min / max over the points in order: a tie of 0.0 and -0.0 keeps the
-    first, as numba's ``min``), and whether each takes its plain route: a NaN-free net
-    and knots ``p + 1`` times the first value, then ``p + 1`` times the last (sorted,
-    the domain's ends: the distinct knots inside it are those two)."""
+    n_v, 3) of single Bezier patches (knots ``ku``, ``kv`` (K, 2 p + 2), (K, 2 q + 2))
+    as :func:`_breaks_and_box` forms them (a running min / max over the points in
+    order: a tie of 0.0 and -0.0 keeps the first, as numba's ``min``), and whether each
+    takes its plain route: a NaN-free net and knots ``p + 1`` times the first value,
+    then ``p + 1`` times the last (sorted, the domain's ends: the distinct knots inside
+    it are those two)."""
     flat = points.reshape(len(points), -1, 3)
-    lo, hi = flat[:, 0].copy(), flat[:, 0].copy()
-    for c in range(1, flat.shape[1]):
-        x = flat[:, c]
-        np.copyto(lo, x, where=x < lo)
-        np.copyto(hi, x, where=x > hi)
+    lo, hi = flat.min(axis=1), flat.max(axis=1)
+    # ties differ only in the sign of a zero: a zero min / max is the first zero (the
+    # running min / max keeps the first of equal values)
+    if (lo == 0).any() or (hi == 0).any():
+        first = (flat == 0).argmax(axis=1)[:, None, :]
+        zero = np.take_along_axis(flat, first, axis=1)[:, 0]
+        lo = np.where(lo == 0, zero, lo)
+        hi = np.where(hi == 0, zero, hi)
     plain = ~np.isnan(flat).any(axis=(1, 2))
-    for knots, degree in (("knots_u", members[0].degree_u), ("knots_v", members[0].degree_v)):
-        k = np.stack([getattr(s, knots) for s in members])
-        n = degree + 1
+    for k, n in ((ku, p + 1), (kv, q + 1)):
         plain &= (k[:, :n] == k[:, :1]).all(axis=1) & (k[:, n:] == k[:, -1:]).all(axis=1)
     return lo, hi, plain.tolist()
 

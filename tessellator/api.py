@@ -308,29 +308,20 @@ def _adaptive_mesh(
             results = parallel_map(start, [(i,) for i in range(len(surfaces))], threads, pool)
         if len(surfaces) > 1:
             results = _conform_boundaries(surfaces, results, refit, threads=threads, pool=pool)
-    verts, faces, border = [], [], []
-    offset, bound, details = 0, 0.0, []
-    for s, (rm, transposed) in zip(surfaces, results, strict=True):
-        u, v = rm.params[:, 0], rm.params[:, 1]
-        (u0, u1), (v0, v1) = s.domain_u, s.domain_v
-        verts.append(rm.vertices)  # the positions the bounds were proven for
-        faces.append(rm.faces + offset)
-        border.append((u == u0) | (u == u1) | (v == v0) | (v == v1))
-        offset += len(u)
-        bound = max(bound, float(rm.bounds.max()))
-        details.append(
-            {
-                "rows": rm.rows,
-                "refinement_rounds": rm.rounds,
-                "fill": rm.fill,
-                "rows_along": "u" if transposed else "v",
-            }
-        )
-    v, f = np.concatenate(verts), np.concatenate(faces)
+    v, f, border, bound = _joined(surfaces, [rm for rm, _ in results])
+    details = [
+        {
+            "rows": rm.rows,
+            "refinement_rounds": rm.rounds,
+            "fill": rm.fill,
+            "rows_along": "u" if transposed else "v",
+        }
+        for rm, transposed in results
+    ]
     per_patch = _patch_normals(surfaces, results, normals or {})
     n = np.concatenate(per_patch)
     scale = float(np.linalg.norm(v.max(0) - v.min(0))) or 1.0
-    v, f, n = weld(v, f, n, np.concatenate(border), WELD_TOLERANCE * scale)
+    v, f, n = weld(v, f, n, border, WELD_TOLERANCE * scale)
     v, f, n = drop_unreferenced(v, f, n)
     n = fill_missing_normals(v, f, n)
     bound += WELD_TOLERANCE * scale  # welding moves vertices by at most this much
@@ -338,6 +329,40 @@ def _adaptive_mesh(
     mesh = Mesh(v, f, n)
     mesh.parts = AdaptiveParts(results, eps, two_sided, max_triangles, per_patch)
     return mesh, {**extra, "two_sided": two_sided}
+
+
+def _joined(surfaces: list[NurbsSurface], meshes: list) -> tuple:
+    """The row meshes of all patches as one: vertices (the positions the bounds were
+    proven for), faces (offset per patch), which vertices lie on their patch's domain
+    boundary (the weld's candidates) and the largest bound (0 if none; the builds
+    accept only meshes whose bounds are all <= eps, so no NaN). Several patches in one
+    pass each (the domains repeated per vertex): the same arrays as patch by patch."""
+    if len(meshes) == 1:
+        rm, s = meshes[0], surfaces[0]
+        u, v = rm.params[:, 0], rm.params[:, 1]
+        (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+        border = (u == u0) | (u == u1) | (v == v0) | (v == v1)
+        bound = max(0.0, float(rm.bounds.max())) if len(rm.bounds) else 0.0
+        return rm.vertices.copy(), rm.faces.copy(), border, bound  # copies, as joined
+    counts = np.array([len(rm.params) for rm in meshes], np.int64)
+    face_counts = np.array([len(rm.faces) for rm in meshes], np.int64)
+    starts = np.zeros(len(meshes), np.int64)
+    np.cumsum(counts[:-1], out=starts[1:])
+    v = np.concatenate([rm.vertices for rm in meshes])
+    f = np.concatenate([rm.faces for rm in meshes]) + np.repeat(starts, face_counts)[:, None]
+    params = np.concatenate([rm.params for rm in meshes])
+    domain = np.repeat(np.array([_domain(s) for s in surfaces]), counts, axis=0)
+    u, w = params[:, 0], params[:, 1]
+    border = (u == domain[:, 0]) | (u == domain[:, 1]) | (w == domain[:, 2]) | (w == domain[:, 3])
+    bounds = np.concatenate([rm.bounds for rm in meshes])
+    bound = max(0.0, float(bounds.max())) if len(bounds) else 0.0
+    return v, f, border, bound
+
+
+def _domain(s: NurbsSurface) -> np.ndarray:
+    """(4,) ``u0, u1, v0, v1``: the side values of :func:`_side_table` where it is kept."""
+    got = s._cache.get("side_table")
+    return got[0] if got is not None else np.array([*s.domain_u, *s.domain_v])
 
 
 def _patch_normals(
