@@ -1391,6 +1391,9 @@ def _estimate_loop(
         )
 
 
+_NO_FORCED = (np.empty(0), np.empty(0), np.empty(0))  # _RowBuilder without forced values
+
+
 class _RowBuilder:
     """Rows (u-lines with their v-points) of one surface; places, zips and proves them.
 
@@ -1444,14 +1447,17 @@ class _RowBuilder:
         self._pending: tuple | None = None
         # _place_kernel's forced values: (v-sides' u-values, side u0's v-values, u1's)
         f = self.forced
-        self._forced_arrays = tuple(
-            np.ascontiguousarray(np.concatenate(parts) if parts else np.empty(0), np.float64)
-            for parts in (
-                [f[k] for k in ("v0", "v1") if k in f],
-                [f["u0"]] if "u0" in f else [],
-                [f["u1"]] if "u1" in f else [],
+        if not f:  # the kernels only read them: one shared triple of empty arrays
+            self._forced_arrays = _NO_FORCED
+        else:
+            self._forced_arrays = tuple(
+                np.ascontiguousarray(np.concatenate(parts) if parts else np.empty(0), np.float64)
+                for parts in (
+                    [f[k] for k in ("v0", "v1") if k in f],
+                    [f["u0"]] if "u0" in f else [],
+                    [f["u1"]] if "u1" in f else [],
+                )
             )
-        )
 
     def _sizes(self) -> tuple[np.ndarray, np.ndarray]:
         c = self.ctx
@@ -2366,7 +2372,7 @@ def adaptive_rows(
     mesh, flip = best
     if flip:  # back to the surface's (u, v); swapping the axes flips the orientation
         mesh.params = mesh.params[:, ::-1].copy()
-        mesh.faces = mesh.faces[:, [0, 2, 1]].copy()
+        mesh.faces = mesh.faces[:, [0, 2, 1]]  # a new array (fancy indexing)
     return mesh, flip
 
 
@@ -2420,7 +2426,7 @@ def _proven_in_surface_order(mesh: RowMesh, eps: float, flip: bool) -> tuple[Row
         raise NotConverged(len(mesh.faces))
     if flip:  # swapping the axes flips the orientation
         mesh.params = mesh.params[:, ::-1].copy()
-        mesh.faces = mesh.faces[:, [0, 2, 1]].copy()
+        mesh.faces = mesh.faces[:, [0, 2, 1]]  # a new array (fancy indexing)
     return mesh, flip
 
 

@@ -1538,6 +1538,23 @@ def default_threads() -> int:
 _DEFAULT_THREADS: int | None = None
 
 
+def _object_size(surfaces: list[NurbsSurface]) -> float:
+    """The largest control-net box diagonal ``|ptp(points)|`` of the surfaces (Python's
+    ``max`` over them in order, NaN included); the nets of one shape (a model's patches)
+    in one numpy pass (``np.linalg.norm`` of a vector is ``sqrt(x.dot(x))``: the same
+    values as one surface at a time)."""
+    groups: dict[tuple, list[int]] = {}
+    for i, s in enumerate(surfaces):
+        groups.setdefault(s.control_points.shape, []).append(i)
+    sizes = [0.0] * len(surfaces)
+    for members in groups.values():
+        nets = np.stack([surfaces[i].control_points for i in members])
+        extent = np.ptp(nets.reshape(len(members), -1, 3), axis=1)
+        for i, d in zip(members, extent, strict=True):
+            sizes[i] = math.sqrt(d.dot(d))
+    return max(sizes)
+
+
 def tessellate(
     surface: Any,
     eps: float,
@@ -1586,9 +1603,7 @@ def tessellate(
     if not isinstance(max_triangles, int) or max_triangles < 1:
         raise TessellationError(f"max_triangles: must be a positive integer, got {max_triangles!r}")
     surfaces = as_surfaces(surface)
-    size = max(
-        float(np.linalg.norm(np.ptp(s.control_points.reshape(-1, 3), axis=0))) for s in surfaces
-    )
+    size = _object_size(surfaces)
     if size == 0.0:
         raise TessellationError(
             "control_points: all control points coincide; the surface is "

@@ -191,3 +191,27 @@ def test_boundary_values_of_one_patch_are_its_side_values_sorted():
     for k in range(4):
         want = np.sort(p[p[:, k // 2] == fixed[k], 1 - k // 2])
         assert _same(values[start[k] : start[k + 1]], want) and len(want) > 1
+
+
+def _reference_size(surfaces: list[NurbsSurface]) -> float:
+    """tessellate's former size: one np.linalg.norm of np.ptp per surface, Python's max."""
+    return max(
+        float(np.linalg.norm(np.ptp(s.control_points.reshape(-1, 3), axis=0))) for s in surfaces
+    )
+
+
+def test_object_size_is_the_per_surface_maximum_nan_and_order_included():
+    objects = [FREEFORM_SHAPES["patches32"](), _wobbled(1), [FREEFORM_SHAPES["bicubic"]()]]
+    mixed = FREEFORM_SHAPES["patches32"]()[:3] + [FREEFORM_SHAPES["rational53"]()]
+    objects.append(mixed)
+    s = mixed[1]
+    cp = s.control_points.copy()
+    cp[1, 2, 0] = np.nan
+    nan_patch = NurbsSurface(s.degree_u, s.degree_v, s.knots_u, s.knots_v, cp, s.weights)
+    objects.append([nan_patch, *mixed])  # NaN first: max keeps it
+    objects.append([*mixed, nan_patch])  # NaN last: max ignores it
+    for surfaces in objects:
+        got, want = api._object_size(surfaces), _reference_size(surfaces)
+        assert type(got) is float
+        assert got == want or (np.isnan(got) and np.isnan(want))
+    assert np.isnan(api._object_size(objects[-2]))
