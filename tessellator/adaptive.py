@@ -265,7 +265,7 @@ def grid_samples(
     ``np.abs(a - b).max() <= tol``), and :func:`_metric_roots` of both filled metrics.
     """
     n_u, n_v = surface.shape
-    return _grid_kernel(
+    pts, f, ok, du_len, dv_len, spread, collapsed, (all_ok, closed_u, closed_v) = _grid_kernel(
         np.ascontiguousarray(surface.knots_u, dtype=np.float64),
         surface.degree_u,
         n_u,
@@ -281,6 +281,9 @@ def grid_samples(
         known_values,
         float(scale),
     )
+    h_uu, h_vv = (f[2], f[3]) if all_ok else (f[6], f[7])
+    samples = (pts, f[0], f[1], f[2], f[3], ok, f[4], f[5], du_len, dv_len, spread)
+    return (*samples, h_uu, h_vv, all_ok, collapsed, closed_u, closed_v, f[8], f[9])
 
 
 @nb.njit(cache=True, nogil=True)
@@ -299,30 +302,36 @@ def _grid_kernel(
         cv[j] = min(max(v[j], knots_v[q]), knots_v[n_v])
     bu = _basis_derivatives(knots_u, p, su, cu, 2)
     bv = _basis_derivatives(knots_v, q, sv, cv, 2)
-    samples = _sample_kernel(pw, su - p, sv - q, bu, bv, stretch, known, every)
-    pts, sqrt_e, sqrt_g, h_uu, h_vv, ok, k_hi, k_lo, du_len, dv_len, spread = samples
-    nu, nv = ok.shape
+    nu, nv = u.shape[0], v.shape[0]
+    # |S_u|, |S_v|, H_uu, H_vv, k1, k2, filled H_uu, H_vv (where some normal is undefined),
+    # the roots of the filled ones: one array to hand back
+    fields = np.empty((10, nu, nv))
+    pts, ok, du_len, dv_len, spread = _sample_into(
+        fields, pw, su - p, sv - q, bu, bv, stretch, known, every
+    )
     if every > 0:  # the rows the kernel skipped: the known values of the same samples
         for i in range(0, nu, every):
             c = i // every
             for j in range(nv):
-                sqrt_e[i, j] = known_values[0][c, j]
-                sqrt_g[i, j] = known_values[1][c, j]
-                h_uu[i, j] = known_values[2][c, j]
-                h_vv[i, j] = known_values[3][c, j]
+                fields[0, i, j] = known_values[0][c, j]
+                fields[1, i, j] = known_values[1][c, j]
+                fields[2, i, j] = known_values[2][c, j]
+                fields[3, i, j] = known_values[3][c, j]
                 ok[i, j] = known_values[4][c, j]
-                k_hi[i, j] = known_values[5][c, j]
-                k_lo[i, j] = known_values[6][c, j]
+                fields[4, i, j] = known_values[5][c, j]
+                fields[5, i, j] = known_values[6][c, j]
     all_ok = True
     for i in range(nu):
         for j in range(nv):
             all_ok = all_ok and ok[i, j]
-    filled_uu, filled_vv = h_uu, h_vv
-    if not all_ok:
-        filled_uu, filled_vv = _filled_rows(h_uu, ok), _filled_rows(h_vv, ok)
+    if all_ok:
+        filled_uu, filled_vv = fields[2], fields[3]
+    else:
+        filled_uu, filled_vv = fields[6], fields[7]
+        _filled_rows(fields[2], ok, filled_uu)
+        _filled_rows(fields[3], ok, filled_vv)
     # _metric_roots of both (the same correctly rounded square roots), a row at a time
-    roots_uu = np.empty((nu, nv))
-    roots_vv = np.empty((nu, nv))
+    roots_uu, roots_vv = fields[8], fields[9]
     for i in range(nu):
         for j in range(nv):
             x = filled_uu[i, j]
@@ -338,15 +347,15 @@ def _grid_kernel(
             closed_u = closed_u and abs(pts[0, j, c] - pts[nu - 1, j, c]) <= tol
         for i in range(nu):
             closed_v = closed_v and abs(pts[i, 0, c] - pts[i, nv - 1, c]) <= tol
-    derived = (filled_uu, filled_vv, all_ok, fine_collapsed, closed_u, closed_v, roots_uu, roots_vv)
-    return (*samples, *derived)
+    flags = (all_ok, closed_u, closed_v)
+    return pts, fields, ok, du_len, dv_len, spread, fine_collapsed, flags
 
 
 @nb.njit(cache=True, nogil=True)
-def _filled_rows(h, ok):  # pragma: no cover - compiled
-    """:func:`_fill_undefined` (``h`` a new array): the largest of ``np.where(ok, h, 0.0)``
-    along each row, NaN if it holds one (numpy's max), where ``ok`` is False."""
-    out = h.copy()
+def _filled_rows(h, ok, out):  # pragma: no cover - compiled
+    """:func:`_fill_undefined` into ``out`` (``h``'s shape): the largest of
+    ``np.where(ok, h, 0.0)`` along each row, NaN if it holds one (numpy's max), where
+    ``ok`` is False, else ``h``."""
     for i in range(h.shape[0]):
         top = h[i, 0] if ok[i, 0] else 0.0
         for j in range(1, h.shape[1]):
@@ -354,9 +363,7 @@ def _filled_rows(h, ok):  # pragma: no cover - compiled
             if x > top or x != x:
                 top = x if top == top else top
         for j in range(h.shape[1]):
-            if not ok[i, j]:
-                out[i, j] = top
-    return out
+            out[i, j] = h[i, j] if ok[i, j] else top
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -457,8 +464,23 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # prag
 
     Returns the points, ``|S_u|``, ``|S_v|``, ``H_uu``, ``H_vv`` and "normal defined"
     (as :func:`_raw_metric`), and the principal curvatures ``k1 >= k2`` (signed
-    along ``S_u x S_v``; 0 where the normal is undefined), in one pass.
+    along ``S_u x S_v``; 0 where the normal is undefined), in one pass; then the
+    distances between neighbouring samples along u and v and each row's spread.
     """
+    fields = np.empty((6, first_u.shape[0], first_v.shape[0]))
+    pts, ok, du_len, dv_len, spread = _sample_into(
+        fields, pw, first_u, first_v, bu, bv, stretch, known, every
+    )
+    f = fields
+    return pts, f[0], f[1], f[2], f[3], ok, f[4], f[5], du_len, dv_len, spread
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _sample_into(fields, pw, first_u, first_v, bu, bv, stretch, known, every):  # pragma: no cover
+    """:func:`_sample_kernel` with its per-sample values written into ``fields[0:6]``
+    (``|S_u|``, ``|S_v|``, ``H_uu``, ``H_vv``, k1, k2; (>= 6, nu, nv)): one array for the
+    caller to return (each returned array costs ~1 us to hand to Python). Returns the
+    points, "normal defined", the distances and spreads."""
     nu, nv = first_u.shape[0], first_v.shape[0]
     p1, q1 = bu.shape[2], bv.shape[2]
     n_rows = pw.shape[0]
@@ -473,13 +495,9 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # prag
                     for k in range(4):
                         t[r, l, k, j] += c * pw[r, first_v[j] + b, k]
     pts = np.empty((nu, nv, 3))
-    sqrt_e = np.empty((nu, nv))
-    sqrt_g = np.empty((nu, nv))
-    h_uu = np.empty((nu, nv))
-    h_vv = np.empty((nu, nv))
+    sqrt_e, sqrt_g, h_uu = fields[0], fields[1], fields[2]
+    h_vv, k_hi, k_lo = fields[3], fields[4], fields[5]
     ok = np.empty((nu, nv), np.bool_)
-    k_hi = np.zeros((nu, nv))
-    k_lo = np.zeros((nu, nv))
     inv_s2 = 1.0 / (stretch * stretch)
     # a row in blocks of at most _SAMPLE_BLOCK samples (as equal as they come): hs[(4 o + k)
     # _SAMPLE_BLOCK + jj] the homogeneous value of derivative order o = (0, 0), (1, 0),
@@ -581,7 +599,7 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # prag
                 lo = min(lo, pts[i, j, c])
                 hi = max(hi, pts[i, j, c])
             spread[i] = max(spread[i], hi - lo)
-    return pts, sqrt_e, sqrt_g, h_uu, h_vv, ok, k_hi, k_lo, du_len, dv_len, spread
+    return pts, ok, du_len, dv_len, spread
 
 
 @nb.njit(cache=True, nogil=True)

@@ -57,7 +57,8 @@ def test_filled_rows_is_fill_undefined_with_nan_and_whole_rows_undefined():
         ok[rng.integers(n)] = False  # a whole row undefined (a pole)
         if ok.all():
             continue
-        got = adaptive._filled_rows(h, ok)
+        got = np.full_like(h, -1.0)
+        adaptive._filled_rows(h, ok, got)
         assert got.tobytes() == adaptive._fill_undefined(h, ok).tobytes()
 
 
