@@ -2566,7 +2566,9 @@ def breaks_and_scale(surface: NurbsSurface) -> tuple[np.ndarray, np.ndarray, flo
             np.ascontiguousarray(cp, np.float64).reshape(-1, 3),
         )
         if plain:  # the same values as the methods' numpy passes (~40 us less)
-            got = (u_breaks, v_breaks, float(np.linalg.norm(hi - lo)) or 1.0)
+            # np.linalg.norm of a vector is sqrt(x.dot(x)): the same bits, ~1 us less
+            d = hi - lo
+            got = (u_breaks, v_breaks, math.sqrt(d.dot(d)) or 1.0)
         else:  # unsorted knots or a NaN: numpy's own rules
             got = (surface.breakpoints("u"), surface.breakpoints("v"), surface.scale())
         surface._cache["breaks_and_scale"] = got
