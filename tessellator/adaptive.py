@@ -1576,21 +1576,8 @@ class _RowBuilder:
 
     def prove(self, params, xyz, faces, u_patch, v_patch, strip, fan, u_lines, collapsed):
         has_fan = bool(fan.any())
-        if not has_fan:  # most surfaces: every piece a triangle, no masks
-            return triangle_bounds(
-                self.patches,
-                u_patch,
-                v_patch,
-                params[faces],
-                xyz[faces],
-                bubble=self.two_sided,
-                split_above=self.eps,
-                estimate_above=ESTIMATE_ABOVE,
-                threads=self.threads,
-            )
-        bounds = np.empty(len(faces))
-        tri = ~fan
-        bounds[tri] = triangle_bounds(
+        tri = ~fan if has_fan else slice(None)  # most surfaces: no fan piece, no masks
+        got = triangle_bounds(
             self.patches,
             u_patch[tri],
             v_patch[tri],
@@ -1601,36 +1588,39 @@ class _RowBuilder:
             estimate_above=ESTIMATE_ABOVE,
             threads=self.threads,
         )
-        if has_fan:
-            f = faces[fan]
-            # fan face: (pole, j, j+1) if the pole row is below, else (j, pole, j+1)
-            pole_low = collapsed[strip[fan]]
-            pole_idx = np.where(pole_low, f[:, 0], f[:, 1])
-            rim0 = np.where(pole_low, f[:, 1], f[:, 0])
-            rim1 = f[:, 2]
-            cells = np.stack(
-                [
-                    np.stack([u_lines[strip[fan]], u_lines[strip[fan] + 1]], 1),
-                    np.stack([params[rim0, 1], params[rim1, 1]], 1),
-                ],
-                1,
-            )
-            bounds[fan] = fan_bounds(
-                self.patches,
-                u_patch[fan],
-                v_patch[fan],
-                cells,
-                xyz[pole_idx],
-                np.stack([xyz[rim0], xyz[rim1]], 1),
-                pole_low,
-                # the reparametrised, split fan proof for two-sided rows only: one-sided
-                # refinement ends with more triangles on it although every fan bound is
-                # tighter (the 20 study rows at eps 0.05 ... 0.002: 47,816 against 47,120
-                # with the bilinear map; sphere 0.01 +7 %, hourglass 0.002 +10 %), while
-                # two-sided pole fans need it (hourglass 0.05: 288 -> 192 triangles)
-                reparam=self.two_sided,
-                split_above=self.eps if self.two_sided else np.inf,
-            )
+        if not has_fan:
+            return got
+        bounds = np.empty(len(faces))
+        bounds[tri] = got
+        f = faces[fan]
+        # fan face: (pole, j, j+1) if the pole row is below, else (j, pole, j+1)
+        pole_low = collapsed[strip[fan]]
+        pole_idx = np.where(pole_low, f[:, 0], f[:, 1])
+        rim0 = np.where(pole_low, f[:, 1], f[:, 0])
+        rim1 = f[:, 2]
+        cells = np.stack(
+            [
+                np.stack([u_lines[strip[fan]], u_lines[strip[fan] + 1]], 1),
+                np.stack([params[rim0, 1], params[rim1, 1]], 1),
+            ],
+            1,
+        )
+        bounds[fan] = fan_bounds(
+            self.patches,
+            u_patch[fan],
+            v_patch[fan],
+            cells,
+            xyz[pole_idx],
+            np.stack([xyz[rim0], xyz[rim1]], 1),
+            pole_low,
+            # the reparametrised, split fan proof for two-sided rows only: one-sided
+            # refinement ends with more triangles on it although every fan bound is
+            # tighter (the 20 study rows at eps 0.05 ... 0.002: 47,816 against 47,120
+            # with the bilinear map; sphere 0.01 +7 %, hourglass 0.002 +10 %), while
+            # two-sided pole fans need it (hourglass 0.05: 288 -> 192 triangles)
+            reparam=self.two_sided,
+            split_above=self.eps if self.two_sided else np.inf,
+        )
         return bounds
 
     def _round(self, u_lines, rows, collapsed, max_triangles, cache, zipped=None):

@@ -7,29 +7,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_multi_direction import _wobbled  # patches32 wobbled (tests/ is on sys.path)
 
 from tessellator import adaptive, api
 from tessellator.freeform import FREEFORM_SHAPES
 from tessellator.surface import NurbsSurface
-
-
-def _wobbled(seed: int, amp: float = 0.05) -> list[NurbsSurface]:
-    """patches32 with every control point moved by a fixed function of itself (shared
-    boundary points stay bitwise shared)."""
-    rng = np.random.default_rng(seed)
-    k, phase = rng.uniform(1, 4, (3, 3)), rng.uniform(0, 6, 3)
-    return [
-        NurbsSurface(
-            s.degree_u,
-            s.degree_v,
-            s.knots_u,
-            s.knots_v,
-            s.control_points + amp * np.sin(s.control_points @ k + phase),
-            s.weights,
-            s.name,
-        )
-        for s in FREEFORM_SHAPES["patches32"]()
-    ]
 
 
 def _signed_zeros() -> list[NurbsSurface]:
