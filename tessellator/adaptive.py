@@ -1391,9 +1391,6 @@ def _estimate_loop(
         )
 
 
-_NO_FORCED = (np.empty(0), np.empty(0), np.empty(0))  # _RowBuilder without forced values
-
-
 class _RowBuilder:
     """Rows (u-lines with their v-points) of one surface; places, zips and proves them.
 
@@ -1404,6 +1401,9 @@ class _RowBuilder:
     rings shrinking smoothly into a pole), and divided by correction factors
     that failed proofs raise locally.
     """
+
+    #: _place_kernel's forced values of a builder without any (the kernels only read them)
+    _NO_FORCED = (np.empty(0), np.empty(0), np.empty(0))
 
     def __init__(
         self,
@@ -1447,8 +1447,8 @@ class _RowBuilder:
         self._pending: tuple | None = None
         # _place_kernel's forced values: (v-sides' u-values, side u0's v-values, u1's)
         f = self.forced
-        if not f:  # the kernels only read them: one shared triple of empty arrays
-            self._forced_arrays = _NO_FORCED
+        if not f:  # one shared triple of empty arrays
+            self._forced_arrays = self._NO_FORCED
         else:
             self._forced_arrays = tuple(
                 np.ascontiguousarray(np.concatenate(parts) if parts else np.empty(0), np.float64)
