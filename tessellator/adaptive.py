@@ -1873,9 +1873,6 @@ def _release(work: np.ndarray) -> None:
     _WORK.setdefault(work.shape[2:], []).append(work)
 
 
-_NO_FORCED = (np.empty(0), np.empty(0), np.empty(0))  # _RowBuilder without forced values
-
-
 class _RowBuilder:
     """Rows (u-lines with their v-points) of one surface; places, zips and proves them.
 
