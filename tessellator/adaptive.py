@@ -56,6 +56,7 @@ vertex-welding tolerance) <= eps.
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numba as nb
@@ -765,7 +766,36 @@ class _Context:
     ``across = 1`` the same samples serve both row directions:
     :meth:`transposed` is the context of the transposed surface without
     evaluating anything again.
+
+    The context refers to its surface weakly (:attr:`s`): the surface keeps the
+    context in its cache, and a strong reference back would make a cycle that only
+    the garbage collector frees, with the context's sample arrays (megabytes on
+    fine grids) held until it runs (patches32 at eps 0.01: 978 objects in cycles a
+    build, ~1 ms of collections in each later build).
     """
+
+    def _refer(self, surface: NurbsSurface) -> None:
+        self._surface = weakref.ref(surface)
+        self._fields = (  # enough to rebuild an equal surface (arrays shared, not copied)
+            surface.degree_u,
+            surface.degree_v,
+            surface.knots_u,
+            surface.knots_v,
+            surface.control_points,
+            surface.weights,
+            surface.name,
+        )
+
+    @property
+    def s(self) -> NurbsSurface:
+        """The surface this context samples: the object it was made from while that
+        lives (contexts live in its cache), else an equal one rebuilt from the same
+        arrays and kept (a context of ``surface_context(temporary)``)."""
+        surface = self._surface()
+        if surface is None:
+            surface = NurbsSurface(*self._fields)
+            self._surface = lambda: surface
+        return surface
 
     def __init__(
         self,
@@ -778,7 +808,7 @@ class _Context:
         if _from is not None:
             self._init_transposed(surface, _from)
             return
-        self.s = surface
+        self._refer(surface)
         self.patches = surface_patches(surface)
         if (
             coarse is not None
@@ -843,7 +873,7 @@ class _Context:
         return grid_samples(self.s, u, self.v_fine, coarse.pts, k, have, self.scale)
 
     def _init_transposed(self, surface: NurbsSurface, c: _Context) -> None:
-        self.s = surface
+        self._refer(surface)
         # transposed() passes transpose_of's surface, which keeps these transposed nets
         self.patches = surface._cache.get("bezier_patches")
         if self.patches is None:
