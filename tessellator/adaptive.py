@@ -1045,7 +1045,7 @@ def _grade_in_place(a, b, du_len, dv_len, rate, periodic_v):  # pragma: no cover
 
 
 _NO_SIGMA = np.zeros((1, 1))  # one-sided: no offset, sigma is never read
-_NO_WORK = np.empty((0, 8, 0, 0))  # _estimate_loop placing only: no scratch
+_NO_WORK = np.empty((1, 8, 0, 0))  # _estimate_loop placing only: no scratch (work[0] valid)
 # _estimate_loop regrades sparsely (_regrade) while at most this many values per sample
 # decreased, else all again: _regrade costs ~6x more per value it visits, and the first
 # correction rounds change most of the grid (measured on bicubic and unclamped at 0.01)
@@ -1054,6 +1054,7 @@ _REGRADE_SHARE = 0.1
 # 65 x 17) the stages' extra memory costs more than the sparse rounds save (measured on
 # patches32: _grade_levels 16 us against 12 for grading in place; the loop 10 % slower)
 _LEVELS_FROM = 4096
+_LEVELS_UP_TO = 1 << 18  # ... and at most this many (their scratch: 128 bytes a sample)
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
@@ -1096,8 +1097,9 @@ def _grade_levels(la, lb, su, sv, periodic_v):  # pragma: no cover - compiled
         s = 3 * p
         a0, a1, a2, a3 = la[s], la[s + 1], la[s + 2], la[s + 3]
         b0, b1, b2, b3 = lb[s], lb[s + 1], lb[s + 2], lb[s + 3]
-        a1[0] = a0[0]
-        b1[0] = b0[0]
+        for j in range(nv):
+            a1[0, j] = a0[0, j]
+            b1[0, j] = b0[0, j]
         changed = False
         for i in range(1, nu):
             for j in range(nv):
@@ -1108,8 +1110,9 @@ def _grade_levels(la, lb, su, sv, periodic_v):  # pragma: no cover - compiled
                 x, y = b1[i - 1, j] + step, b0[i, j]
                 changed |= x < y
                 b1[i, j] = min(y, x)
-        a2[nu - 1] = a1[nu - 1]
-        b2[nu - 1] = b1[nu - 1]
+        for j in range(nv):
+            a2[nu - 1, j] = a1[nu - 1, j]
+            b2[nu - 1, j] = b1[nu - 1, j]
         for i in range(nu - 2, -1, -1):
             for j in range(nv):
                 step = su[i, j]
@@ -1143,15 +1146,18 @@ def _grade_levels(la, lb, su, sv, periodic_v):  # pragma: no cover - compiled
                 pb = x if x < y else y
                 b3[i, j] = pb
             if periodic_v:
-                for h in (a3, b3):
-                    m = min(h[i, 0], h[i, nv - 1])
-                    changed |= m != h[i, 0] or m != h[i, nv - 1]
-                    h[i, 0] = m
-                    h[i, nv - 1] = m
+                m = min(a3[i, 0], a3[i, nv - 1])
+                changed |= m != a3[i, 0] or m != a3[i, nv - 1]
+                a3[i, 0] = a3[i, nv - 1] = m
+                m = min(b3[i, 0], b3[i, nv - 1])
+                changed |= m != b3[i, 0] or m != b3[i, nv - 1]
+                b3[i, 0] = b3[i, nv - 1] = m
         if not changed:  # (pass 0: the input was graded; its stages are all copies)
             for k in range(s + 4, 7):
-                la[k] = a3
-                lb[k] = b3
+                for i in range(nu):
+                    for j in range(nv):
+                        la[k, i, j] = a3[i, j]
+                        lb[k, i, j] = b3[i, j]
             break
 
 
@@ -1217,7 +1223,8 @@ def _regrade(levels, change, lo, hi, su, sv, periodic_v):  # pragma: no cover - 
                 continue
             # a value not below the stage before these sweeps is not below the old one
             # after them either: dropped as soon as made, it ends its chain
-            row[lo[i] : hi[i]] = change[i, lo[i] : hi[i]]
+            for j in range(lo[i], hi[i]):
+                row[j] = change[i, j]
             x = np.inf
             first, last = nv, -1
             for j in range(lo[i], nv):
@@ -1278,13 +1285,10 @@ def _resize(
     the caller then sizes and grades the whole field again)."""
     ca, lo_a, hi_a, cb, lo_b, hi_b = out
     nu, nv = sqrt_e.shape
-    lo_a[:] = nv
-    hi_a[:] = 0
-    lo_b[:] = nv
-    hi_b[:] = 0
     ok = True
     count = 0
     for i in range(nu):
+        lo_a[i], hi_a[i], lo_b[i], hi_b[i] = nv, 0, nv, 0
         for j in range(lo[i], hi[i]):
             h_u, h_v = _cell_sizes(
                 sqrt_e[i, j],
@@ -1635,7 +1639,7 @@ def _estimate_loop(
                     density_u = _row_density(sqrt_e, la[6])
                 else:
                     levels = False
-        if not levels and max_rounds >= 0 and nu * nv >= _LEVELS_FROM:
+        if not levels and max_rounds >= 0 and _LEVELS_FROM <= nu * nv <= _LEVELS_UP_TO:
             if su.shape[0] == 0:
                 if work.shape[0] < 2 or work.shape[2] != nu or work.shape[3] != nv:
                     work = np.empty((2, 8, nu, nv))
