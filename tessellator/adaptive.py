@@ -1162,6 +1162,70 @@ def _grade_levels(la, lb, su, sv, periodic_v):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
+def _staged_sizes(
+    grid, radius, corr_u, corr_v, la, lb, su, sv, change, raised, density_u, update
+):  # pragma: no cover - compiled
+    """:func:`_estimate_loop`'s sizes kept as grading stages (``la``, ``lb``: the fields'
+    (8, nu, nv) levels; ``su``, ``sv``: the steps; ``change``: :func:`_resize`'s ``out``):
+    ``update``: after corrections rose in the row ranges ``raised`` (and nothing else
+    changed): :func:`_resize`, then :func:`_regrade` of both fields (or, when more than
+    :data:`_REGRADE_SHARE` of the values changed, :func:`_grade_levels` of all); else all
+    from scratch. ``density_u`` (nu,) becomes :func:`_row_density` of the graded h_u,
+    ``lb[6]`` is the graded h_v. Returns False if an update found a size that grew (then
+    the caller starts from scratch)."""
+    (sqrt_e, sqrt_g, roots_uu, roots_vv, du_len, dv_len) = grid[0][:6]
+    (scale, rate, closed_v, closed_u, stretch, slack) = grid[2]
+    nu, nv = sqrt_e.shape
+    ca, lo_a, hi_a, cb, lo_b, hi_b = change
+    if update:
+        count = _resize(
+            sqrt_e, sqrt_g, roots_uu, roots_vv, radius, scale, corr_u, corr_v, stretch,
+            la, lb, raised[0], raised[1], change,
+        )  # fmt: skip
+        if 0 <= count <= _REGRADE_SHARE * nu * nv:
+            _regrade(la, ca, lo_a, hi_a, su, sv, closed_v)
+            _regrade(lb, cb, lo_b, hi_b, su, sv, closed_v)
+            q = np.empty(nv)
+            for i in range(nu):  # the rows whose graded h_u changed
+                if lo_a[i] < hi_a[i]:
+                    density_u[i] = _row_max(sqrt_e, la[6], i, q)
+            return True
+        for i in range(nu):  # (loops: whole-array assignments compile slowly)
+            for j in range(nv):
+                ca[i, j] = cb[i, j] = np.inf
+        if count < 0:
+            return False
+        # many changes: grading all again is faster (level 0 is the new one)
+    else:
+        h_u, h_v = _size_field(
+            sqrt_e, sqrt_g, roots_uu, roots_vv, radius, scale, corr_u, corr_v,
+            _NO_SIGMA, 0.0, stretch,
+        )  # fmt: skip
+        _start_levels(la, lb, h_u, h_v, du_len, dv_len, rate, su, sv)
+    _grade_levels(la, lb, su, sv, closed_v)
+    q = np.empty(nv)
+    for i in range(nu):
+        density_u[i] = _row_max(sqrt_e, la[6], i, q)
+    return True
+
+
+@nb.njit(cache=True, nogil=True)
+def _start_levels(la, lb, h_u, h_v, du_len, dv_len, rate, su, sv):  # pragma: no cover
+    """Level 0 of :func:`_grade_levels` (``h_u``, ``h_v``), ``inf`` in the changes (level 7,
+    :func:`_regrade`'s scratch) and the steps ``su = rate * du_len``, ``sv = rate * dv_len``
+    (loops: whole-array assignments in :func:`_estimate_loop` doubled its compile time)."""
+    nu, nv = h_u.shape
+    for i in range(nu):
+        for j in range(nv):
+            la[0, i, j], lb[0, i, j] = h_u[i, j], h_v[i, j]
+            la[7, i, j] = lb[7, i, j] = np.inf
+            if i + 1 < nu:
+                su[i, j] = rate * du_len[i, j]
+            if j + 1 < nv:
+                sv[i, j] = rate * dv_len[i, j]
+
+
+@nb.njit(cache=True, nogil=True)
 def _regrade(levels, change, lo, hi, su, sv, periodic_v):  # pragma: no cover - compiled
     """:func:`_grade_levels`' stages of one field (``levels`` (7, nu, nv)) after its level 0
     *decreased* at some samples, updated in place without grading the whole field again.
@@ -1617,36 +1681,15 @@ def _estimate_loop(
     change = (la[7], none_kept, none_kept, la[7], none_kept, none_kept)
     raised = (none_kept, none_kept)
     density_u = np.empty(0)
-    q = np.empty(nv)
+    staged = max_rounds >= 0 and _LEVELS_FROM <= nu * nv <= _LEVELS_UP_TO
     while True:
-        if levels:
-            count = _resize(
-                sqrt_e, sqrt_g, roots_uu, roots_vv, radius, scale, corr_u, corr_v, stretch,
-                la, lb, raised[0], raised[1], change,
-            )  # fmt: skip
-            ca, lo_a, hi_a, cb, lo_b, hi_b = change
-            if 0 <= count <= _REGRADE_SHARE * nu * nv:
-                _regrade(la, ca, lo_a, hi_a, su, sv, closed_v)
-                _regrade(lb, cb, lo_b, hi_b, su, sv, closed_v)
-                for i in range(nu):  # the rows whose graded h_u changed
-                    if lo_a[i] < hi_a[i]:
-                        density_u[i] = _row_max(sqrt_e, la[6], i, q)
-            else:  # many changes: grading all again is faster (level 0 is the new one)
-                ca[:] = np.inf
-                cb[:] = np.inf
-                if count >= 0:
-                    _grade_levels(la, lb, su, sv, closed_v)
-                    density_u = _row_density(sqrt_e, la[6])
-                else:
-                    levels = False
-        if not levels and max_rounds >= 0 and _LEVELS_FROM <= nu * nv <= _LEVELS_UP_TO:
+        if staged:
             if su.shape[0] == 0:
                 if work.shape[0] < 2 or work.shape[2] != nu or work.shape[3] != nv:
                     work = np.empty((2, 8, nu, nv))
                 la, lb = work[0], work[1]
-                la[7] = np.inf
-                lb[7] = np.inf
-                su, sv = rate * du_len, rate * dv_len
+                su, sv = np.empty((nu - 1, nv)), np.empty((nu, nv - 1))
+                density_u = np.empty(nu)
                 change = (
                     la[7],
                     np.empty(nu, np.int64),
@@ -1655,14 +1698,13 @@ def _estimate_loop(
                     np.empty(nu, np.int64),
                     np.empty(nu, np.int64),
                 )
-            la[0], lb[0] = _size_field(
-                sqrt_e, sqrt_g, roots_uu, roots_vv, radius, scale, corr_u, corr_v,
-                _NO_SIGMA, 0.0, stretch,
-            )  # fmt: skip
-            _grade_levels(la, lb, su, sv, closed_v)
-            density_u = _row_density(sqrt_e, la[6])
+            if not _staged_sizes(
+                grid, radius, corr_u, corr_v, la, lb, su, sv, change, raised, density_u, levels
+            ):
+                _staged_sizes(
+                    grid, radius, corr_u, corr_v, la, lb, su, sv, change, raised, density_u, False
+                )
             levels = True
-        if levels:
             h_v = lb[6]
         else:
             density_u, h_v = _graded_sizes(
