@@ -1202,7 +1202,7 @@ def _grade_in_place(a, b, du_len, dv_len, rate, periodic_v):  # pragma: no cover
 
 
 _NO_SIGMA = np.zeros((1, 1))  # one-sided: no offset, sigma is never read
-_NO_WORK = np.empty((0, 8, 0, 0))  # _estimate_loop placing only: no scratch
+_NO_WORK = np.empty((1, 8, 0, 0))  # _estimate_loop placing only: no scratch (work[0] valid)
 # _estimate_loop regrades sparsely (_regrade) while at most this many values per sample
 # decreased, else all again: _regrade costs ~6x more per value it visits, and the first
 # correction rounds change most of the grid (measured on bicubic and unclamped at 0.01)
@@ -1211,6 +1211,7 @@ _REGRADE_SHARE = 0.1
 # 65 x 17) the stages' extra memory costs more than the sparse rounds save (measured on
 # patches32: _grade_levels 16 us against 12 for grading in place; the loop 10 % slower)
 _LEVELS_FROM = 4096
+_LEVELS_UP_TO = 1 << 18  # ... and at most this many (their scratch: 128 bytes a sample)
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
@@ -1253,8 +1254,9 @@ def _grade_levels(la, lb, su, sv, periodic_v):  # pragma: no cover - compiled
         s = 3 * p
         a0, a1, a2, a3 = la[s], la[s + 1], la[s + 2], la[s + 3]
         b0, b1, b2, b3 = lb[s], lb[s + 1], lb[s + 2], lb[s + 3]
-        a1[0] = a0[0]
-        b1[0] = b0[0]
+        for j in range(nv):
+            a1[0, j] = a0[0, j]
+            b1[0, j] = b0[0, j]
         changed = False
         for i in range(1, nu):
             for j in range(nv):
@@ -1265,8 +1267,9 @@ def _grade_levels(la, lb, su, sv, periodic_v):  # pragma: no cover - compiled
                 x, y = b1[i - 1, j] + step, b0[i, j]
                 changed |= x < y
                 b1[i, j] = min(y, x)
-        a2[nu - 1] = a1[nu - 1]
-        b2[nu - 1] = b1[nu - 1]
+        for j in range(nv):
+            a2[nu - 1, j] = a1[nu - 1, j]
+            b2[nu - 1, j] = b1[nu - 1, j]
         for i in range(nu - 2, -1, -1):
             for j in range(nv):
                 step = su[i, j]
@@ -1300,16 +1303,83 @@ def _grade_levels(la, lb, su, sv, periodic_v):  # pragma: no cover - compiled
                 pb = x if x < y else y
                 b3[i, j] = pb
             if periodic_v:
-                for h in (a3, b3):
-                    m = min(h[i, 0], h[i, nv - 1])
-                    changed |= m != h[i, 0] or m != h[i, nv - 1]
-                    h[i, 0] = m
-                    h[i, nv - 1] = m
+                m = min(a3[i, 0], a3[i, nv - 1])
+                changed |= m != a3[i, 0] or m != a3[i, nv - 1]
+                a3[i, 0] = a3[i, nv - 1] = m
+                m = min(b3[i, 0], b3[i, nv - 1])
+                changed |= m != b3[i, 0] or m != b3[i, nv - 1]
+                b3[i, 0] = b3[i, nv - 1] = m
         if not changed:  # (pass 0: the input was graded; its stages are all copies)
             for k in range(s + 4, 7):
-                la[k] = a3
-                lb[k] = b3
+                for i in range(nu):
+                    for j in range(nv):
+                        la[k, i, j] = a3[i, j]
+                        lb[k, i, j] = b3[i, j]
             break
+
+
+@nb.njit(cache=True, nogil=True)
+def _staged_sizes(
+    grid, radius, corr_u, corr_v, la, lb, su, sv, change, raised, density_u, update
+):  # pragma: no cover - compiled
+    """:func:`_estimate_loop`'s sizes kept as grading stages (``la``, ``lb``: the fields'
+    (8, nu, nv) levels; ``su``, ``sv``: the steps; ``change``: :func:`_resize`'s ``out``):
+    ``update``: after corrections rose in the row ranges ``raised`` (and nothing else
+    changed): :func:`_resize`, then :func:`_regrade` of both fields (or, when more than
+    :data:`_REGRADE_SHARE` of the values changed, :func:`_grade_levels` of all); else all
+    from scratch. ``density_u`` (nu,) becomes :func:`_row_density` of the graded h_u,
+    ``lb[6]`` is the graded h_v. Returns False if an update found a size that grew (then
+    the caller starts from scratch)."""
+    (sqrt_e, sqrt_g, roots_uu, roots_vv, du_len, dv_len) = grid[0][:6]
+    (scale, rate, closed_v, closed_u, stretch, slack) = grid[2]
+    nu, nv = sqrt_e.shape
+    ca, lo_a, hi_a, cb, lo_b, hi_b = change
+    if update:
+        count = _resize(
+            sqrt_e, sqrt_g, roots_uu, roots_vv, radius, scale, corr_u, corr_v, stretch,
+            la, lb, raised[0], raised[1], change,
+        )  # fmt: skip
+        if 0 <= count <= _REGRADE_SHARE * nu * nv:
+            _regrade(la, ca, lo_a, hi_a, su, sv, closed_v)
+            _regrade(lb, cb, lo_b, hi_b, su, sv, closed_v)
+            q = np.empty(nv)
+            for i in range(nu):  # the rows whose graded h_u changed
+                if lo_a[i] < hi_a[i]:
+                    density_u[i] = _row_max(sqrt_e, la[6], i, q)
+            return True
+        for i in range(nu):  # (loops: whole-array assignments compile slowly)
+            for j in range(nv):
+                ca[i, j] = cb[i, j] = np.inf
+        if count < 0:
+            return False
+        # many changes: grading all again is faster (level 0 is the new one)
+    else:
+        h_u, h_v = _size_field(
+            sqrt_e, sqrt_g, roots_uu, roots_vv, radius, scale, corr_u, corr_v,
+            _NO_SIGMA, 0.0, stretch,
+        )  # fmt: skip
+        _start_levels(la, lb, h_u, h_v, du_len, dv_len, rate, su, sv)
+    _grade_levels(la, lb, su, sv, closed_v)
+    q = np.empty(nv)
+    for i in range(nu):
+        density_u[i] = _row_max(sqrt_e, la[6], i, q)
+    return True
+
+
+@nb.njit(cache=True, nogil=True)
+def _start_levels(la, lb, h_u, h_v, du_len, dv_len, rate, su, sv):  # pragma: no cover
+    """Level 0 of :func:`_grade_levels` (``h_u``, ``h_v``), ``inf`` in the changes (level 7,
+    :func:`_regrade`'s scratch) and the steps ``su = rate * du_len``, ``sv = rate * dv_len``
+    (loops: whole-array assignments in :func:`_estimate_loop` doubled its compile time)."""
+    nu, nv = h_u.shape
+    for i in range(nu):
+        for j in range(nv):
+            la[0, i, j], lb[0, i, j] = h_u[i, j], h_v[i, j]
+            la[7, i, j] = lb[7, i, j] = np.inf
+            if i + 1 < nu:
+                su[i, j] = rate * du_len[i, j]
+            if j + 1 < nv:
+                sv[i, j] = rate * dv_len[i, j]
 
 
 @nb.njit(cache=True, nogil=True)
@@ -1374,7 +1444,8 @@ def _regrade(levels, change, lo, hi, su, sv, periodic_v):  # pragma: no cover - 
                 continue
             # a value not below the stage before these sweeps is not below the old one
             # after them either: dropped as soon as made, it ends its chain
-            row[lo[i] : hi[i]] = change[i, lo[i] : hi[i]]
+            for j in range(lo[i], hi[i]):
+                row[j] = change[i, j]
             x = np.inf
             first, last = nv, -1
             for j in range(lo[i], nv):
@@ -1435,13 +1506,10 @@ def _resize(
     the caller then sizes and grades the whole field again)."""
     ca, lo_a, hi_a, cb, lo_b, hi_b = out
     nu, nv = sqrt_e.shape
-    lo_a[:] = nv
-    hi_a[:] = 0
-    lo_b[:] = nv
-    hi_b[:] = 0
     ok = True
     count = 0
     for i in range(nu):
+        lo_a[i], hi_a[i], lo_b[i], hi_b[i] = nv, 0, nv, 0
         for j in range(lo[i], hi[i]):
             h_u, h_v = _cell_sizes(
                 sqrt_e[i, j],
@@ -1770,36 +1838,15 @@ def _estimate_loop(
     change = (la[7], none_kept, none_kept, la[7], none_kept, none_kept)
     raised = (none_kept, none_kept)
     density_u = np.empty(0)
-    q = np.empty(nv)
+    staged = max_rounds >= 0 and _LEVELS_FROM <= nu * nv <= _LEVELS_UP_TO
     while True:
-        if levels:
-            count = _resize(
-                sqrt_e, sqrt_g, roots_uu, roots_vv, radius, scale, corr_u, corr_v, stretch,
-                la, lb, raised[0], raised[1], change,
-            )  # fmt: skip
-            ca, lo_a, hi_a, cb, lo_b, hi_b = change
-            if 0 <= count <= _REGRADE_SHARE * nu * nv:
-                _regrade(la, ca, lo_a, hi_a, su, sv, closed_v)
-                _regrade(lb, cb, lo_b, hi_b, su, sv, closed_v)
-                for i in range(nu):  # the rows whose graded h_u changed
-                    if lo_a[i] < hi_a[i]:
-                        density_u[i] = _row_max(sqrt_e, la[6], i, q)
-            else:  # many changes: grading all again is faster (level 0 is the new one)
-                ca[:] = np.inf
-                cb[:] = np.inf
-                if count >= 0:
-                    _grade_levels(la, lb, su, sv, closed_v)
-                    density_u = _row_density(sqrt_e, la[6])
-                else:
-                    levels = False
-        if not levels and max_rounds >= 0 and nu * nv >= _LEVELS_FROM:
+        if staged:
             if su.shape[0] == 0:
                 if work.shape[0] < 2 or work.shape[2] != nu or work.shape[3] != nv:
                     work = np.empty((2, 8, nu, nv))
                 la, lb = work[0], work[1]
-                la[7] = np.inf
-                lb[7] = np.inf
-                su, sv = rate * du_len, rate * dv_len
+                su, sv = np.empty((nu - 1, nv)), np.empty((nu, nv - 1))
+                density_u = np.empty(nu)
                 change = (
                     la[7],
                     np.empty(nu, np.int64),
@@ -1808,14 +1855,13 @@ def _estimate_loop(
                     np.empty(nu, np.int64),
                     np.empty(nu, np.int64),
                 )
-            la[0], lb[0] = _size_field(
-                sqrt_e, sqrt_g, roots_uu, roots_vv, radius, scale, corr_u, corr_v,
-                _NO_SIGMA, 0.0, stretch,
-            )  # fmt: skip
-            _grade_levels(la, lb, su, sv, closed_v)
-            density_u = _row_density(sqrt_e, la[6])
+            if not _staged_sizes(
+                grid, radius, corr_u, corr_v, la, lb, su, sv, change, raised, density_u, levels
+            ):
+                _staged_sizes(
+                    grid, radius, corr_u, corr_v, la, lb, su, sv, change, raised, density_u, False
+                )
             levels = True
-        if levels:
             h_v = lb[6]
         else:
             density_u, h_v = _graded_sizes(
