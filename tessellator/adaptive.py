@@ -120,10 +120,6 @@ FORCED_SLACK = 0.1
 #: _sample_kernel takes a row in blocks of at most this many samples (its scratch rows
 #: are this far apart; 32 and 128 measured 2-10 % slower on 65, 81 and 17 samples a row)
 _SAMPLE_BLOCK = 64
-#: no longer a switch (every row goes through the blocks, short ones too, which was
-#: 122 -> 80 ns a sample on 17-sample rows); kept for tests/test_fine_sample.py, whose two
-#: row lengths straddle it (one block of 20 and one of 45 samples)
-_ROW_SUMS_FROM = 32
 _CHOICE_SAMPLES = 16  # per knot span, both directions: the grid that picks the row direction
 
 

@@ -209,8 +209,9 @@ def _kernel_args(s, u, v):
 @pytest.mark.parametrize("name", sorted(SHAPES))
 @pytest.mark.parametrize(("every", "n_v"), [(0, 18), (3, 18), (0, 43), (3, 43)])
 def test_row_kernel_is_bitwise_the_one_sample_kernel(name, every, n_v):
-    """Short rows (one sample at a time) and long ones (a row at a time)."""
-    assert 18 + 2 < adaptive._ROW_SUMS_FROM <= 43 + 2  # the cases take both routes
+    """Rows of 20 and 45 samples, one block each (tests/test_grid2_sample_blocks.py takes
+    rows across block boundaries)."""
+    assert 43 + 2 <= adaptive._SAMPLE_BLOCK
     s = SHAPES[name]()
     if isinstance(s, list):  # a multi-patch object: its first patch
         s = s[0]
