@@ -82,7 +82,12 @@ def test_subdivision_matrices_match_collocation_on_the_sub_triangles(n):
     for j, corners in enumerate(certify._SUBS):
         points = bary @ corners  # the sub-triangle's lattice, in T's barycentrics
         basis = multinomial * np.prod(points[:, None, :] ** idx[None, :, :], axis=2)
-        np.testing.assert_allclose(subs[j] @ coef, inverse @ (basis @ coef), atol=1e-9)
+        # the reference route's own rounding: the values' (powers of degree n, sums of
+        # len(idx) terms) amplified by |inverse|, ~3.7e5 at n = 14 (1e-9 flat failed there
+        # by 1.1e-9 on one machine); a wrong sub-triangle matrix is off by O(0.1)
+        values_error = (2 * n + len(idx)) * np.finfo(float).eps * (np.abs(basis) @ np.abs(coef))
+        atol = max(1e-12, float(np.abs(inverse).sum(axis=1).max() * values_error.max()))
+        np.testing.assert_allclose(subs[j] @ coef, inverse @ (basis @ coef), rtol=0, atol=atol)
         assert np.all(subs[j] >= 0) and np.allclose(subs[j].sum(axis=1), 1.0, atol=0)
 
 
