@@ -117,7 +117,7 @@ _SAMPLES_PER_SPAN = 16  # fine samples per knot span along a row (4x as many acr
 #: breaks: rounding up 1.01 steps to 2 doubled the points next to a shared side;
 #: patches32 at eps 0.002: 11,172 triangles, 11,956 with 1e-9)
 FORCED_SLACK = 0.1
-#: _sample_kernel takes a row in blocks of at most this many samples (its scratch rows
+#: _sample_into takes a row in blocks of at most this many samples (its scratch rows
 #: are this far apart; 32 and 128 measured 2-10 % slower on 65, 81 and 17 samples a row)
 _SAMPLE_BLOCK = 64
 _CHOICE_SAMPLES = 16  # per knot span, both directions: the grid that picks the row direction
@@ -365,7 +365,7 @@ def _filled_rows(h, ok, out):  # pragma: no cover - compiled
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _sample_values(hs, j, inv_s2):  # pragma: no cover - compiled
-    """Sample ``j`` of :func:`_sample_kernel`'s block from its homogeneous sums
+    """Sample ``j`` of :func:`_sample_into`'s block from its homogeneous sums
     ``hs[(4 o + k) _SAMPLE_BLOCK + j]``: ``(point (3 values), |S_u|, |S_v|, 1.0 if the
     normal is defined else 0.0, k1, k2, H_uu, H_vv)``. Branch-free (selects, so that the
     caller's loop vectorizes): where the normal is undefined the curvature terms are
@@ -451,7 +451,7 @@ def _sample_values(hs, j, inv_s2):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
-def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # pragma: no cover
+def _sample_into(fields, pw, first_u, first_v, bu, bv, stretch, known, every):  # pragma: no cover
     """Per grid sample ``(u_i, v_j)``: the placement metric and what the placement needs.
 
     pw : (n_u, n_v, 4) homogeneous control points; first_u (nu,), first_v (nv,):
@@ -459,25 +459,12 @@ def _sample_kernel(pw, first_u, first_v, bu, bv, stretch, known, every):  # prag
     basis functions and their first two derivatives. ``every > 0``: the points of the
     rows ``i every`` are ``known[i]``, those rows are not evaluated (:func:`grid_samples`).
 
-    Returns the points, ``|S_u|``, ``|S_v|``, ``H_uu``, ``H_vv`` and "normal defined"
-    (as :func:`_raw_metric`), and the principal curvatures ``k1 >= k2`` (signed
-    along ``S_u x S_v``; 0 where the normal is undefined), in one pass; then the
-    distances between neighbouring samples along u and v and each row's spread.
-    """
-    fields = np.empty((6, first_u.shape[0], first_v.shape[0]))
-    pts, ok, du_len, dv_len, spread = _sample_into(
-        fields, pw, first_u, first_v, bu, bv, stretch, known, every
-    )
-    f = fields
-    return pts, f[0], f[1], f[2], f[3], ok, f[4], f[5], du_len, dv_len, spread
-
-
-@nb.njit(cache=True, nogil=True, error_model="numpy")
-def _sample_into(fields, pw, first_u, first_v, bu, bv, stretch, known, every):  # pragma: no cover
-    """:func:`_sample_kernel` with its per-sample values written into ``fields[0:6]``
-    (``|S_u|``, ``|S_v|``, ``H_uu``, ``H_vv``, k1, k2; (>= 6, nu, nv)): one array for the
-    caller to return (each returned array costs ~1 us to hand to Python). Returns the
-    points, "normal defined", the distances and spreads."""
+    Writes ``|S_u|``, ``|S_v|``, ``H_uu``, ``H_vv`` (as :func:`_raw_metric`) and the
+    principal curvatures ``k1 >= k2`` (signed along ``S_u x S_v``; 0 where the normal is
+    undefined) into ``fields[0:6]`` ((>= 6, nu, nv): one array for the caller to return,
+    each returned array costs ~1 us to hand to Python). Returns the points (nu, nv, 3),
+    "normal defined" (nu, nv) bool, the distances between neighbouring samples along u
+    and v and each row's spread."""
     nu, nv = first_u.shape[0], first_v.shape[0]
     p1, q1 = bu.shape[2], bv.shape[2]
     n_rows = pw.shape[0]

@@ -12,15 +12,20 @@ from tessellator.estimate import triangle_estimates
 from tessellator.freeform import FREEFORM_SHAPES
 
 
-def _grade_reference(h, du_len, dv_len, rate, periodic_v):
-    """Two full sweeps of ``h <= neighbour + rate * distance`` (numpy rows, no early exit)."""
+def grade_stages_reference(h, du_len, dv_len, rate, periodic_v):
+    """(7, nu, nv): ``h`` and the field after each stage of two full sweeps of
+    ``h <= neighbour + rate * distance`` (numpy rows, no early exit): down u, up u, then
+    along v both ways (and the periodic seam) row by row; twice."""
     h = h.copy()
+    out = [h.copy()]
     nu, nv = h.shape
     for _ in range(2):
         for i in range(1, nu):
             h[i] = np.minimum(h[i], h[i - 1] + rate * du_len[i - 1])
+        out.append(h.copy())
         for i in range(nu - 2, -1, -1):
             h[i] = np.minimum(h[i], h[i + 1] + rate * du_len[i])
+        out.append(h.copy())
         for i in range(nu):
             for j in range(1, nv):
                 h[i, j] = min(h[i, j], h[i, j - 1] + rate * dv_len[i, j - 1])
@@ -28,7 +33,13 @@ def _grade_reference(h, du_len, dv_len, rate, periodic_v):
                 h[i, j] = min(h[i, j], h[i, j + 1] + rate * dv_len[i, j])
             if periodic_v:
                 h[i, 0] = h[i, -1] = min(h[i, 0], h[i, -1])
-    return h
+        out.append(h.copy())
+    return np.array(out)
+
+
+def _grade_reference(h, du_len, dv_len, rate, periodic_v):
+    """The graded field: the last stage of :func:`grade_stages_reference`."""
+    return grade_stages_reference(h, du_len, dv_len, rate, periodic_v)[-1]
 
 
 def _builder(name: str, eps: float, transposed: bool = False) -> adaptive._RowBuilder:

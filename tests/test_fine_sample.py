@@ -1,4 +1,4 @@
-"""The placement sample kernel (adaptive._sample_kernel, a row of samples at a time)
+"""The placement sample kernel (adaptive._sample_into, a row of samples at a time)
 against the kernel it replaced (one sample at a time), kept here verbatim as the
 reference: bitwise the same outputs on every shape, on grids of odd sizes, with and
 without known rows (the direction choice's rows, ``every`` > 0)."""
@@ -206,6 +206,17 @@ def _kernel_args(s, u, v):
     return np.ascontiguousarray(s.homogeneous), su - p, sv - q, bu, bv
 
 
+def sample_in_blocks(pw, first_u, first_v, bu, bv, stretch, known, every):
+    """adaptive._sample_into's outputs in the reference kernel's order: points,
+    |S_u|, |S_v|, H_uu, H_vv, ok, k1, k2, the distances along u and v, the spreads."""
+    fields = np.empty((6, first_u.shape[0], first_v.shape[0]))
+    pts, ok, du_len, dv_len, spread = adaptive._sample_into(
+        fields, pw, first_u, first_v, bu, bv, stretch, known, every
+    )
+    f = fields
+    return pts, f[0], f[1], f[2], f[3], ok, f[4], f[5], du_len, dv_len, spread
+
+
 @pytest.mark.parametrize("name", sorted(SHAPES))
 @pytest.mark.parametrize(("every", "n_v"), [(0, 18), (3, 18), (0, 43), (3, 43)])
 def test_row_kernel_is_bitwise_the_one_sample_kernel(name, every, n_v):
@@ -227,7 +238,7 @@ def test_row_kernel_is_bitwise_the_one_sample_kernel(name, every, n_v):
             pw, fu, fv, bu, bv, adaptive.MAX_STRETCH, adaptive._NO_ROWS, 0
         )[0][::every].copy()
     want = _sample_kernel_one_at_a_time(pw, fu, fv, bu, bv, adaptive.MAX_STRETCH, known, every)
-    got = adaptive._sample_kernel(pw, fu, fv, bu, bv, adaptive.MAX_STRETCH, known, every)
+    got = sample_in_blocks(pw, fu, fv, bu, bv, adaptive.MAX_STRETCH, known, every)
     assert len(got) == len(want)
     for g, w in zip(got, want, strict=True):
         if every and g.ndim == 2 and g.shape[0] == len(u) and g.shape[1] == len(v):

@@ -1,4 +1,4 @@
-"""adaptive._sample_kernel in blocks of samples (vectorized, branch-free per sample)
+"""adaptive._sample_into in blocks of samples (vectorized, branch-free per sample)
 against the one-sample-at-a-time kernel kept in tests/test_fine_sample.py: bitwise the
 same outputs for rows at and around the block length, with and without known rows, on
 every shape (poles and seams included), and on the fine grids the builds use."""
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_fine_sample import SHAPES, _kernel_args, _sample_kernel_one_at_a_time
+from test_fine_sample import SHAPES, _kernel_args, _sample_kernel_one_at_a_time, sample_in_blocks
 
 from tessellator import adaptive
 
@@ -42,7 +42,7 @@ def test_blocks_are_bitwise_one_sample_at_a_time(name, every, n_v):
             pw, fu, fv, bu, bv, adaptive.MAX_STRETCH, adaptive._NO_ROWS, 0
         )[0][::every].copy()
     want = _sample_kernel_one_at_a_time(pw, fu, fv, bu, bv, adaptive.MAX_STRETCH, known, every)
-    got = adaptive._sample_kernel(pw, fu, fv, bu, bv, adaptive.MAX_STRETCH, known, every)
+    got = sample_in_blocks(pw, fu, fv, bu, bv, adaptive.MAX_STRETCH, known, every)
     _same(got, want, every, len(u), len(v))
 
 
@@ -58,7 +58,7 @@ def test_fine_grids_of_the_builds_are_bitwise_one_sample_at_a_time(name):
         v = adaptive._fine_params(v_breaks, adaptive._SAMPLES_PER_SPAN)
         args = _kernel_args(s, u, v)
         want = _sample_kernel_one_at_a_time(*args, adaptive.MAX_STRETCH, adaptive._NO_ROWS, 0)
-        got = adaptive._sample_kernel(*args, adaptive.MAX_STRETCH, adaptive._NO_ROWS, 0)
+        got = sample_in_blocks(*args, adaptive.MAX_STRETCH, adaptive._NO_ROWS, 0)
         _same(got, want, 0, len(u), len(v))
         if name in ("sphere", "bullet"):
             assert not want[5].all()  # the pole samples are there: the select path ran

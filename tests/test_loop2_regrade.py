@@ -6,32 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_adaptive_fused import grade_stages_reference
 
 from tessellator import adaptive
 from tessellator.freeform import FREEFORM_SHAPES
-
-
-def _stages_reference(h, du_len, dv_len, rate, periodic_v):
-    """(7, nu, nv): h and the field after each stage of two full grading passes (numpy)."""
-    h = h.copy()
-    out = [h.copy()]
-    nu, nv = h.shape
-    for _ in range(2):
-        for i in range(1, nu):
-            h[i] = np.minimum(h[i], h[i - 1] + rate * du_len[i - 1])
-        out.append(h.copy())
-        for i in range(nu - 2, -1, -1):
-            h[i] = np.minimum(h[i], h[i + 1] + rate * du_len[i])
-        out.append(h.copy())
-        for i in range(nu):
-            for j in range(1, nv):
-                h[i, j] = min(h[i, j], h[i, j - 1] + rate * dv_len[i, j - 1])
-            for j in range(nv - 2, -1, -1):
-                h[i, j] = min(h[i, j], h[i, j + 1] + rate * dv_len[i, j])
-            if periodic_v:
-                h[i, 0] = h[i, -1] = min(h[i, 0], h[i, -1])
-        out.append(h.copy())
-    return np.array(out)
 
 
 def _levels(a, b, du, dv, rate, periodic):
@@ -67,7 +45,7 @@ def test_regrade_is_grading_again(periodic, seed):
     g = rng.uniform(0.05, 1.0, (nu, nv))
     du, dv = rng.uniform(0.01, 0.2, (nu - 1, nv)), rng.uniform(0.01, 0.2, (nu, nv - 1))
     work = _levels(h, g, du, dv, rate, periodic)
-    want = _stages_reference(h, du, dv, rate, periodic)
+    want = grade_stages_reference(h, du, dv, rate, periodic)
     assert np.array_equal(work[0, :7], want)
     assert np.array_equal(work[1, 6], adaptive._grade(h, g, du, dv, rate, periodic)[1])
     total_changed = 0
@@ -79,7 +57,7 @@ def test_regrade_is_grading_again(periodic, seed):
             for i, j in cells:
                 field[i, j] *= rng.uniform(0.2, 0.95)
             old6, lo, hi = _decrease(work[f], field, rate, du, dv, periodic)
-            want = _stages_reference(field, du, dv, rate, periodic)
+            want = grade_stages_reference(field, du, dv, rate, periodic)
             assert np.array_equal(work[f, :7], want)
             diff = old6 != work[f, 6]
             total_changed += diff.sum()
@@ -98,13 +76,13 @@ def test_levels_of_a_graded_field_then_decreased():
     h = rng.uniform(0.05, 1.0, (15, 11))
     du, dv = rng.uniform(0.01, 0.2, (14, 11)), rng.uniform(0.01, 0.2, (15, 10))
     for _ in range(60):
-        h = _stages_reference(h, du, dv, 0.4, True)[-1]
-    assert np.array_equal(_stages_reference(h, du, dv, 0.4, True)[-1], h)  # fixed point
+        h = grade_stages_reference(h, du, dv, 0.4, True)[-1]
+    assert np.array_equal(grade_stages_reference(h, du, dv, 0.4, True)[-1], h)  # fixed point
     work = _levels(h, h.copy(), du, dv, 0.4, True)
     assert all(np.array_equal(work[0, k], h) for k in range(7))
     h[7, 0] *= 0.1
     _decrease(work[0], h, 0.4, du, dv, True)
-    assert np.array_equal(work[0, :7], _stages_reference(h, du, dv, 0.4, True))
+    assert np.array_equal(work[0, :7], grade_stages_reference(h, du, dv, 0.4, True))
     assert work[0, 6, 7, -1] == h[7, 0]  # the periodic seam
 
 
