@@ -18,15 +18,23 @@ def test_a_build_leaves_no_reference_cycles(name):
     tessellate(SHAPES[name](), 0.01)  # kernels compiled, module caches filled
     gc.collect()
     gc.disable()
+    gc.set_debug(gc.DEBUG_SAVEALL)  # what the collector finds stays in gc.garbage
     try:
         for _ in range(2):
             mesh = tessellate(SHAPES[name](), 0.01)
             assert mesh.stats["certified"]
             del mesh
-        found = gc.collect()
+        gc.collect()
+        # only the tessellator's own objects: threads other tests left in this process
+        # (servers, loops) may make garbage of their own meanwhile
+        ours = [
+            type(x).__name__ for x in gc.garbage if type(x).__module__.startswith("tessellator")
+        ]
     finally:
+        gc.set_debug(0)
+        gc.garbage.clear()
         gc.enable()
-    assert found == 0
+    assert ours == []
 
 
 def test_a_context_outlives_its_temporary_surface():
