@@ -3270,7 +3270,8 @@ def with_forced(
         if key in side and not collapsed[index]:
             rows[index] = np.union1d(rows[index], np.clip(side[key], v0, v1))
     new_u = np.concatenate([side.get("v0", np.empty(0)), side.get("v1", np.empty(0))])
-    new_u = np.setdiff1d(np.clip(new_u, u0, u1), u_lines)
+    if new_u.size:  # (refits of sides along the rows only, most of them, have none)
+        new_u = np.setdiff1d(np.clip(new_u, u0, u1), u_lines)
     if new_u.size:
         lines, flags = list(u_lines), list(collapsed)
         for u in new_u:

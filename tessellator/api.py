@@ -610,24 +610,30 @@ class _RowSet:
     for rows bitwise equal to a member (a 64-bit hash of the bits finds candidates,
     then the rows are compared; a hash collision can only give a False)."""
 
-    def __init__(self, points: np.ndarray):
+    def __init__(self, points: np.ndarray, hashes: np.ndarray | None = None):
         self.points = np.ascontiguousarray(points, dtype=np.float64)
-        h = _row_hash(self.points)
-        self.order = np.argsort(h, kind="stable")
-        self.hashes = h[self.order]
+        # per row, in the points' order (``hashes``: their _row_hash, known already)
+        self.row_hashes = _row_hash(self.points) if hashes is None else hashes
+        self.order = np.argsort(self.row_hashes, kind="stable")
+        self.hashes = self.row_hashes[self.order]
 
-    def contains(self, queries: np.ndarray) -> np.ndarray:
+    def contains(self, queries: np.ndarray, hashes: np.ndarray | None = None) -> np.ndarray:
+        """(q,) bool per row of ``queries`` (q, c) (``hashes``: their _row_hash if known)."""
         q = np.ascontiguousarray(queries, dtype=np.float64)
         if len(self.hashes) == 0 or len(q) == 0:
             return np.zeros(len(q), bool)
-        h = _row_hash(q)
+        h = _row_hash(q) if hashes is None else hashes
         k = np.minimum(np.searchsorted(self.hashes, h), len(self.hashes) - 1)
         hit = self.hashes[k] == h
         hit[hit] = np.all(self.points[self.order[k[hit]]] == q[hit], axis=1)
         return hit
 
-    def union(self, points: np.ndarray) -> _RowSet:
-        return _RowSet(np.concatenate([self.points, points]))
+    def union(self, points: np.ndarray, hashes: np.ndarray | None = None) -> _RowSet:
+        """The set with the rows ``points`` added (``hashes``: their _row_hash if known;
+        the members' own are not computed again)."""
+        p = np.ascontiguousarray(points, dtype=np.float64)
+        h = _row_hash(p) if hashes is None else hashes
+        return _RowSet(np.concatenate([self.points, p]), np.concatenate([self.row_hashes, h]))
 
 
 def _row_hash(points: np.ndarray) -> np.ndarray:
@@ -703,7 +709,7 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     # covered[i, k, j, m]: j's vertices on its side m reach side k of i by the exact transfer
     covered = np.zeros((n, 4, n, 4), bool)
     if pairs:
-        i, k, j, m = np.array([p[:4] for p in pairs]).T
+        i, k, j, m = _pair_columns(pairs)[:4]
         covered[i, k, j, m] = True
     _side_tables_many(surfaces)
     tables = [_side_table(s) for s in surfaces]
@@ -742,9 +748,10 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
         # pin them there): the proven positions are the surface points
         pts = np.concatenate([r[0].vertices for r in results])[where]
         rows = np.column_stack([pts, owner.astype(float)])
-        unseen = ~seen.contains(rows)
+        hashes = _row_hash(rows)
+        unseen = ~seen.contains(rows, hashes)
         pts, owner, bits, rows = pts[unseen], owner[unseen], bits[unseen], rows[unseen]
-        seen = seen.union(rows)
+        seen = seen.union(rows, hashes[unseen])
         extra = _search_sides(
             surfaces,
             pts,
@@ -919,10 +926,10 @@ def _frame_edges(n: int, pairs: list, lines: list) -> tuple[np.ndarray, ...]:
     sign = np.ones(len(src))
     offset = np.zeros(len(src))
     if p:
-        i, k, j, m, reverse, total = (np.array(c) for c in zip(*pairs, strict=True))
+        i, k, j, m, reverse, total = _pair_columns(pairs)
         x, y = 4 * i + k, 4 * j + m
         s = np.where(reverse, -1.0, 1.0)
-        c = np.where(reverse, total.astype(np.float64), 0.0)
+        c = np.where(reverse, total, 0.0)
         src[0 : 2 * p : 2], dst[0 : 2 * p : 2] = x, y
         src[1 : 2 * p : 2], dst[1 : 2 * p : 2] = y, x
         sign[0 : 2 * p : 2] = sign[1 : 2 * p : 2] = s
@@ -934,6 +941,15 @@ def _frame_edges(n: int, pairs: list, lines: list) -> tuple[np.ndarray, ...]:
         src[2 * p :: 2], dst[2 * p :: 2] = 4 * i + a, 4 * i + b
         src[2 * p + 1 :: 2], dst[2 * p + 1 :: 2] = 4 * i + b, 4 * i + a
     return src, dst, sign, offset
+
+
+def _pair_columns(pairs: list) -> tuple[np.ndarray, ...]:
+    """The columns of the exact pairs ``(i, k, j, m, reversed, lo + hi)`` (see
+    :func:`_conform_boundaries`): four int64 arrays, a bool one and a float64 one, from
+    one conversion of the list (the indices are small integers: exact in float64)."""
+    table = np.array(pairs, dtype=np.float64).reshape(len(pairs), 6)
+    i, k, j, m = table[:, :4].astype(np.int64).T
+    return i, k, j, m, table[:, 4] != 0.0, table[:, 5]
 
 
 @nb.njit(cache=True, nogil=True)
