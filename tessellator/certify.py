@@ -830,19 +830,23 @@ def _split_lanes(
     ``pend_tri[e]``, its A and w ``pend_a[:, :, e]``, its psi ``pend_psi[e]``): its A and
     w are the sparse exact ``subdivision(d)`` rows of part times T's (one row pattern
     for every lane: a loop over the lanes), its psi ``subdivision(m)`` times T's, then
-    M. Each coefficient is summed from 0 over the row's nonzeros in their order."""
+    M. Each coefficient is summed from 0 over the row's nonzeros in their order.
+    ``pend_a`` and ``sub_a`` are (K_d, 4, subs) exactly: the four components of a row
+    are one run of ``4 subs`` numbers, one loop per nonzero (not four: the loops' own
+    cost was most of a small queue's time; 2520 nonzeros at d = 8)."""
     k_d = pend_a.shape[0]
     k_m = sub_m.shape[0]
+    run = 4 * subs
+    flat_in = pend_a.reshape((k_d, run))
+    flat_out = sub_a.reshape((k_d, run))
     for l in range(k_d):  # the matrix's nonzeros only (row l of part)
-        for c in range(4):
-            for e in range(subs):
-                sub_a[l, c, e] = 0.0
+        for f in range(run):
+            flat_out[l, f] = 0.0
         for z in range(sub_rows[part, l], sub_rows[part, l + 1]):
             a = sub_cols[z]
             x = sub_vals[z]
-            for c in range(4):
-                for e in range(subs):
-                    sub_a[l, c, e] += x * pend_a[a, c, e]
+            for f in range(run):
+                flat_out[l, f] += x * flat_in[a, f]
     for e in range(subs):
         for mu in range(k_m):
             for c in range(3):
@@ -856,15 +860,24 @@ def _split_lanes(
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
 def _flush_splits(
     out, pending, pend_tri, pend_a, pend_psi, pend_amax, pend_wmax, corners, sub_rows,
-    sub_cols, sub_vals, sub_psi, psi_sub, sub_a, sub_m, sub_rounding, product_weight,
+    sub_cols, sub_vals, sub_psi, psi_sub, sub_m, sub_rounding, product_weight,
     product_target, ncoef, slack, sub_bound,
 ):  # pragma: no cover - compiled  # fmt: skip
     """``out[pend_tri[e]]``, e < pending: the largest bound of the triangle's four midpoint
     sub-triangles (:func:`_split_lanes`, then the hull of each part over all pending
     triangles at once; part 0 sets the entry, parts 1-3 raise it, in that order)."""
+    k_d = pend_a.shape[0]
+    whole = pend_a
+    if pending < pend_a.shape[2]:  # (K_d, 4, pending) for _split_lanes: a copy
+        whole = np.empty((k_d, 4, pending))
+        for a in range(k_d):
+            for c in range(4):
+                for e in range(pending):
+                    whole[a, c, e] = pend_a[a, c, e]
+    sub_a = np.empty((k_d, 4, pending))
     for part in range(4):
         _split_lanes(
-            part, pending, pend_tri, pend_a, pend_psi, corners, sub_rows, sub_cols, sub_vals,
+            part, pending, pend_tri, whole, pend_psi, corners, sub_rows, sub_cols, sub_vals,
             sub_psi, psi_sub, sub_a, sub_m,
         )  # fmt: skip
         _hull_lanes(
@@ -941,7 +954,10 @@ def _bounds_range(
     k_d = product_weight.shape[0]
     k_m = product_weight.shape[1]
     m = 1 if k_m == 3 else (2 if k_m == 6 else 3)
-    lanes = max(1, min(_LANES, last - first))  # a small call: small scratch arrays
+    # a call of up to 2 _LANES triangles in one batch: the loops' cost per pass (not per
+    # lane) is paid once (rational53's 118: 64 + 54 lanes before); larger calls in
+    # batches of _LANES, whose scratch stays in the cache
+    lanes = max(1, last - first if last - first <= 2 * _LANES else _LANES)
     exact = sub_rows.shape[1] == k_d + 1
     sub_rounding = rounding + (k_d + 8) * 2.220446049250313e-16
     cu = _binomials(p)
@@ -983,7 +999,6 @@ def _bounds_range(
     bound = np.empty(lanes)
     slack = np.empty(lanes)
     work = np.empty((p + q + 12, bary.shape[0]))  # the estimate's samples
-    sub_a = np.empty((k_d, 4, lanes))
     sub_m = np.empty((k_m, 3, lanes))
     sub_bound = np.empty(lanes)
     # triangles waiting to be split (collected over batches: their sub-triangles are
@@ -1052,14 +1067,14 @@ def _bounds_range(
             if pending == lanes:
                 _flush_splits(
                     out, pending, pend_tri, pend_a, pend_psi, pend_amax, pend_wmax, corners,
-                    sub_rows, sub_cols, sub_vals, sub_psi, psi_sub, sub_a, sub_m, sub_rounding,
+                    sub_rows, sub_cols, sub_vals, sub_psi, psi_sub, sub_m, sub_rounding,
                     product_weight, product_target, ncoef, slack, sub_bound,
                 )  # fmt: skip
                 pending = 0
     if pending > 0:
         _flush_splits(
             out, pending, pend_tri, pend_a, pend_psi, pend_amax, pend_wmax, corners, sub_rows,
-            sub_cols, sub_vals, sub_psi, psi_sub, sub_a, sub_m, sub_rounding, product_weight,
+            sub_cols, sub_vals, sub_psi, psi_sub, sub_m, sub_rounding, product_weight,
             product_target, ncoef, slack, sub_bound,
         )  # fmt: skip
 
