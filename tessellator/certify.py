@@ -572,6 +572,11 @@ def _sampled_error(
 
 
 _LANES = 64  # triangles per batched pass: the innermost loop of every batched sum
+#: batches are padded to a multiple of this many lanes (copies of their last triangle,
+#: whose results are not used): LLVM runs the lane loops 8 doubles a vector (AVX-512; 4
+#: with AVX2) and the rest one lane at a time, which is slow (bicubic's 907 triangles in
+#: 15 batches of 61 lanes: 1.12 us a triangle, in batches of 64: 0.83)
+_VECTOR = 8
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
@@ -958,6 +963,7 @@ def _bounds_range(
     # lane) is paid once (rational53's 118: 64 + 54 lanes before); larger calls in
     # batches of _LANES, whose scratch stays in the cache
     lanes = max(1, last - first if last - first <= 2 * _LANES else _LANES)
+    lanes = -(-lanes // _VECTOR) * _VECTOR  # whole vectors (_VECTOR)
     exact = sub_rows.shape[1] == k_d + 1
     sub_rounding = rounding + (k_d + 8) * 2.220446049250313e-16
     cu = _binomials(p)
@@ -1011,18 +1017,19 @@ def _bounds_range(
     pending = 0
     for start in range(first, last, lanes):
         count = min(lanes, last - start)
-        for e in range(count):
-            tri[e] = start + e
+        width = min(lanes, -(-count // _VECTOR) * _VECTOR)  # count and the padding
+        for e in range(width):
+            tri[e] = start + min(e, count - 1)
         _setup_lanes(
-            count, tri, nets, u_int, v_int, patch_u, patch_v, params, corners, reparam, bubble,
+            width, tri, nets, u_int, v_int, patch_u, patch_v, params, corners, reparam, bubble,
             patch_amax, patch_wmax, evaluation, psi, lane, scratch[0], local, mid, edge_t,
         )  # fmt: skip
         _restrict_lanes(
-            count, nets, lane[0], lane[1], lane[2], lane[3], blossom_weight, blossom_target,
+            width, nets, lane[0], lane[1], lane[2], lane[3], blossom_weight, blossom_target,
             scratch, acoef,
         )  # fmt: skip
         _hull_lanes(
-            count, acoef, lane[4], lane[5], lane[6], rounding, product_weight, product_target,
+            width, acoef, lane[4], lane[5], lane[6], rounding, product_weight, product_target,
             ncoef, slack, bound,
         )  # fmt: skip
         for e in range(count):
