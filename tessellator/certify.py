@@ -938,8 +938,10 @@ def _bounds_range(
     out, first, last, nets, u_int, v_int, patch_u, patch_v, params, corners, bary, rounding,
     reparam, bubble, split_above, estimate_above, tables,
 ):  # pragma: no cover - compiled  # fmt: skip
-    """``out[t]`` for triangles ``first <= t < last`` (own scratch arrays), ``_LANES`` at
-    a time: psi per triangle, the batched coefficients and hull; a failing triangle gets
+    """``out[t]`` for triangles ``first <= t < last`` (own scratch arrays), in batches of
+    lanes (all at once up to ``2 _LANES``, else ``_LANES`` at a time; padded to whole
+    vectors, :data:`_VECTOR`; every lane's numbers are the same in any batch): psi per
+    triangle, the batched coefficients and hull; a failing triangle gets
     its estimate or its four midpoint sub-triangles, whose coefficients come from T's by
     the exact subdivision matrices and whose hulls are batched again (without exact
     matrices: not split, T's bound stands).
@@ -960,8 +962,9 @@ def _bounds_range(
     k_m = product_weight.shape[1]
     m = 1 if k_m == 3 else (2 if k_m == 6 else 3)
     # a call of up to 2 _LANES triangles in one batch: the loops' cost per pass (not per
-    # lane) is paid once (rational53's 118: 64 + 54 lanes before); larger calls in
-    # batches of _LANES, whose scratch stays in the cache
+    # lane) is paid once (rational53's 118: 64 + 54 lanes before; calls of 70 / 100
+    # bicubic triangles: 14 / 18 % less time); larger calls in batches of _LANES (one
+    # batch of 128 was no faster than two of 64: the scratch outgrows the cache)
     lanes = max(1, last - first if last - first <= 2 * _LANES else _LANES)
     lanes = -(-lanes // _VECTOR) * _VECTOR  # whole vectors (_VECTOR)
     exact = sub_rows.shape[1] == k_d + 1
