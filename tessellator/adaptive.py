@@ -242,6 +242,7 @@ def grid_samples(
     every: int = 0,
     known_values: tuple = _NO_VALUES,
     scale: float = 1.0,
+    columns: bool = False,
 ):
     """:func:`_sample_kernel` on the tensor grid ``u x v`` (basis values by Cox-de Boor),
     and what :class:`_Context` derives from its samples.
@@ -259,10 +260,13 @@ def grid_samples(
     (:func:`_fill_undefined`; the same arrays where every normal is defined), whether
     every normal is defined, the collapsed rows (``spread <= 1e-12 scale``) and whether
     the first and last rows and columns coincide (within ``1e-9 scale``, as
-    ``np.abs(a - b).max() <= tol``), and :func:`_metric_roots` of both filled metrics.
+    ``np.abs(a - b).max() <= tol``), and :func:`_metric_roots` of both filled metrics;
+    with ``columns``, then also the collapsed columns (len(v),): ``np.ptp(pts, axis=0)
+    .max(axis=1) <= 1e-12 scale``, the collapsed rows of the transposed grid
+    (:meth:`_Context.transposed`).
     """
     n_u, n_v = surface.shape
-    pts, f, ok, du_len, dv_len, spread, collapsed, (all_ok, closed_u, closed_v) = _grid_kernel(
+    pts, f, ok, du_len, dv_len, spread, collapsed, flags, across = _grid_kernel(
         np.ascontiguousarray(surface.knots_u, dtype=np.float64),
         surface.degree_u,
         n_u,
@@ -278,9 +282,11 @@ def grid_samples(
         known_values,
         float(scale),
     )
+    all_ok, closed_u, closed_v = flags
     h_uu, h_vv = (f[2], f[3]) if all_ok else (f[6], f[7])
     samples = (pts, f[0], f[1], f[2], f[3], ok, f[4], f[5], du_len, dv_len, spread)
-    return (*samples, h_uu, h_vv, all_ok, collapsed, closed_u, closed_v, f[8], f[9])
+    out = (*samples, h_uu, h_vv, all_ok, collapsed, closed_u, closed_v, f[8], f[9])
+    return (*out, across) if columns else out
 
 
 @nb.njit(cache=True, nogil=True)
@@ -288,7 +294,8 @@ def _grid_kernel(
     knots_u, p, n_u, knots_v, q, n_v, pw, u, v, stretch, known, every, known_values, scale
 ):  # pragma: no cover
     """:func:`grid_samples` after the Python layer: spans, basis values, kernel, and the
-    context's derived values (in numpy they cost more than the kernel on a patch's grid)."""
+    context's derived values (in numpy they cost more than the kernel on a patch's grid:
+    ``np.ptp`` of the columns alone ~9 us on 17 x 17, 21 on 81 x 81)."""
     su = _find_spans(knots_u, p, n_u, u)
     sv = _find_spans(knots_v, q, n_v, v)
     cu = np.empty_like(u)  # parameters clamped into the valid spans (as np.clip)
@@ -337,6 +344,19 @@ def _grid_kernel(
             x = filled_vv[i, j]
             roots_vv[i, j] = math.sqrt(x) if x > 0 else 0.0
     fine_collapsed = spread <= 1e-12 * scale
+    # the columns' coordinate ranges, as np.ptp (max - min, exact) and then the largest
+    # of the three: a NaN anywhere in a column makes both NaN (False here)
+    across = np.empty(nv, np.bool_)
+    for j in range(nv):
+        keep = True
+        for c in range(3):
+            lo = hi = pts[0, j, c]
+            for i in range(nu):
+                x = pts[i, j, c]
+                keep = keep and x == x
+                lo, hi = min(lo, x), max(hi, x)
+            keep = keep and hi - lo <= 1e-12 * scale
+        across[j] = keep
     tol = 1e-9 * scale
     closed_u = closed_v = True
     for c in range(3):
@@ -345,7 +365,7 @@ def _grid_kernel(
         for i in range(nu):
             closed_v = closed_v and abs(pts[i, 0, c] - pts[i, nv - 1, c]) <= tol
     flags = (all_ok, closed_u, closed_v)
-    return pts, fields, ok, du_len, dv_len, spread, fine_collapsed, flags
+    return pts, fields, ok, du_len, dv_len, spread, fine_collapsed, flags, across
 
 
 @nb.njit(cache=True, nogil=True)
@@ -820,9 +840,11 @@ class _Context:
         self.u_fine = _fine_params(self.u_breaks, across * per_span)
         samples = None
         if coarse is not None:  # its rows are not evaluated again (bicubic: 2.9 -> 2.5 ms)
-            samples = self._reuse(coarse)
+            samples = self._reuse(coarse, columns=True)
         if samples is None:
-            samples = grid_samples(surface, self.u_fine, self.v_fine, scale=self.scale)
+            samples = grid_samples(
+                surface, self.u_fine, self.v_fine, scale=self.scale, columns=True
+            )
         (
             self.pts,
             self.sqrt_e,
@@ -845,9 +867,11 @@ class _Context:
             self.closed_v,
             self._roots_uu,
             self._roots_vv,
+            # the transposed view's collapsed rows (transposed)
+            self._collapsed_columns,
         ) = samples
 
-    def _reuse(self, coarse: _Context) -> tuple | None:
+    def _reuse(self, coarse: _Context, columns: bool = False) -> tuple | None:
         """:func:`grid_samples` on this context's grid, taking the rows that ``coarse`` (a
         context of the same surface object) sampled already; None unless its grid is
         exactly every k-th row of this one with the same columns. Every sample depends
@@ -855,7 +879,7 @@ class _Context:
         it): the kernel skips the coarse rows (their points given, so that it computes the
         distances and spreads from all points as on the whole grid) and copies their other
         values in, so the result is bitwise what :func:`grid_samples` gives on the whole
-        grid."""
+        grid (``columns``: its column flags too)."""
         cu, u = coarse.u_fine, self.u_fine
         if coarse.s is not self.s or not np.array_equal(coarse.v_fine, self.v_fine):
             return None
@@ -866,7 +890,7 @@ class _Context:
             return None
         have = (coarse.sqrt_e, coarse.sqrt_g, coarse._h_uu, coarse._h_vv, coarse._ok)
         have = tuple(np.ascontiguousarray(a) for a in (*have, coarse.k1, coarse.k2))
-        return grid_samples(self.s, u, self.v_fine, coarse.pts, k, have, self.scale)
+        return grid_samples(self.s, u, self.v_fine, coarse.pts, k, have, self.scale, columns)
 
     def _init_transposed(self, surface: NurbsSurface, c: _Context) -> None:
         self._refer(surface)
@@ -896,9 +920,8 @@ class _Context:
         # where some normal is undefined: other values, computed by grid()
         self._roots_uu = c._roots_vv.T if self.all_defined else None
         self._roots_vv = c._roots_uu.T if self.all_defined else None
-        # the coordinate ranges along this grid's rows are those along c's columns (the
-        # same exact min and max, reduced over c's contiguous axis 0)
-        self.fine_collapsed = np.ptp(c.pts, axis=0).max(axis=1) <= 1e-12 * self.scale
+        # the coordinate ranges along this grid's rows are those along c's columns
+        self.fine_collapsed, self._collapsed_columns = c._collapsed_columns, c.fine_collapsed
         self.closed_u, self.closed_v = c.closed_v, c.closed_u
 
     @property
@@ -951,10 +974,13 @@ class _Context:
         )
 
     def quarter_turn(self) -> int:
-        """:func:`quarter_turn` of the patches and v-breaks, kept."""
-        if getattr(self, "_quarter_turn", None) is None:
-            self._quarter_turn = quarter_turn(self.patches, self.v_breaks)
-        return self._quarter_turn
+        """:func:`quarter_turn` of the patches and v-breaks, kept on the surface: every
+        context of one surface object has its patches and v-breaks (the direction
+        choice's and the placement's; bicubic: ~30 us a call)."""
+        turn = self.s._cache.get("quarter_turn")
+        if turn is None:
+            turn = self.s._cache["quarter_turn"] = quarter_turn(self.patches, self.v_breaks)
+        return turn
 
     def eval_args(self) -> tuple:
         """:func:`tessellator.bezier_eval.eval_args` of the patches, kept."""
@@ -2039,9 +2065,7 @@ class _RowBuilder:
         if not self.two_sided:
             # one-sided: the same placement as the route below in one compiled call
             # (tests/test_adaptive_fast.py keeps that route for one-sided builders)
-            u_lines, v, offsets, collapsed = self._loop(
-                2**62, float(np.spacing(self.v_breaks[-1])), place_only=True
-            )[3:7]
+            u_lines, v, offsets, collapsed = self._loop(2**62, place_only=True)[3:7]
             return u_lines, _split_rows(v, offsets), collapsed
         h_u, h_v = self._sizes()
         density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)
@@ -2326,15 +2350,17 @@ class _RowBuilder:
         piece (:meth:`_round`) and refines what fails as without estimates.
         """
         over, rounds, self.radius, u_lines, v, offsets, collapsed, zipped = self._loop(
-            max_triangles, 0.0
+            max_triangles
         )
         if over:
             raise OverBudget(over)
         return rounds, (u_lines, _split_rows(v, offsets), collapsed), zipped
 
-    def _loop(self, max_triangles: int, quantum: float, place_only: bool = False) -> tuple:
+    def _loop(self, max_triangles: int, place_only: bool = False) -> tuple:
         """:func:`_estimate_loop` on this builder's state (``place_only``: its first
-        placement alone, congruent spans included; the estimate rounds have none)."""
+        placement alone, congruent spans included; the estimate rounds have none).
+        Placing only with ``max_triangles = -1``, the first value returned (``over``) is
+        the placement's :func:`predicted_triangles` (any count is over -1)."""
         work = _NO_WORK if place_only else _workspace(self.ctx.sqrt_e.shape)
         out = _estimate_loop(
             self.ctx.grid(),
@@ -2356,7 +2382,8 @@ class _RowBuilder:
             ),
             SAMPLE_BARY,
             int(self.turn) if place_only else 0,
-            quantum,
+            # congruent spans: offsets from a break are rounded to multiples of this
+            float(np.spacing(self.v_breaks[-1])) if place_only else 0.0,
             work,
         )
         if not place_only:
@@ -2874,12 +2901,13 @@ def adaptive_rows(
             coarse = _Context(surface, per_span=_CHOICE_SAMPLES, across=1)
             surface._cache["adaptive_choice"] = coarse
         views = {False: coarse, True: coarse.transposed()}
-        guess = {
-            flip: predicted_triangles(
-                _RowBuilder(views[flip], eps, fill, sides(flip), two_sided, pinned).place()[1]
-            )
-            for flip in (False, True)
-        }
+        guess = {}
+        for flip in (False, True):
+            b = _RowBuilder(views[flip], eps, fill, sides(flip), two_sided, pinned)
+            if two_sided:
+                guess[flip] = predicted_triangles(b.place()[1])
+            else:  # place()'s count from the kernel itself (its rows not split into a list)
+                guess[flip] = int(b._loop(-1, place_only=True)[0])
         order = sorted((False, True), key=lambda f: guess[f])
     else:
         order = [transposed]
