@@ -2019,8 +2019,11 @@ class _RowBuilder:
         self.eps = eps
         self.fill = fill
         self.radius = math.sqrt(2.0 * eps * fill)
-        self.corr_u = np.ones(ctx.h_uu.shape)
-        self.corr_v = np.ones(ctx.h_vv.shape)
+        # (np.empty and fill: ~1 us less a builder than np.ones, three builders a build)
+        self.corr_u = np.empty(ctx.h_uu.shape)
+        self.corr_u.fill(1.0)
+        self.corr_v = np.empty(ctx.h_vv.shape)
+        self.corr_v.fill(1.0)
         # one-sided, nothing forced: congruent v-spans share proofs (see _congruent_keys)
         self.turn = 0 if two_sided or self.forced else ctx.quarter_turn()
         self._congruent: tuple | None = None  # (keys, bounds, hashes) proven this build
