@@ -244,7 +244,7 @@ def grid_samples(
     scale: float = 1.0,
     columns: bool = False,
 ):
-    """:func:`_sample_kernel` on the tensor grid ``u x v`` (basis values by Cox-de Boor),
+    """:func:`_sample_into` on the tensor grid ``u x v`` (basis values by Cox-de Boor),
     and what :class:`_Context` derives from its samples.
 
     One compiled call: span search, basis derivatives and the kernel (the same
