@@ -220,7 +220,7 @@ def sample_in_blocks(pw, first_u, first_v, bu, bv, stretch, known, every):
 @pytest.mark.parametrize("name", sorted(SHAPES))
 @pytest.mark.parametrize(("every", "n_v"), [(0, 18), (3, 18), (0, 43), (3, 43)])
 def test_row_kernel_is_bitwise_the_one_sample_kernel(name, every, n_v):
-    """Rows of 20 and 45 samples, one block each (tests/test_grid2_sample_blocks.py takes
+    """Rows of 20 and 45 samples, one block each (tests/test_sample_blocks.py takes
     rows across block boundaries)."""
     assert 43 + 2 <= adaptive._SAMPLE_BLOCK
     s = SHAPES[name]()

@@ -1,4 +1,4 @@
-"""The conformity bookkeeping of the multi3 helper: ``api._RowSet`` with hashes handed
+"""The conformity bookkeeping: ``api._RowSet`` with hashes handed
 in (a union hashes only the rows it adds) against a Python set of the rows' bytes,
 ``api._pair_columns`` against the per-column conversion it replaced, and
 ``adaptive.with_forced`` with values on row sides only (no v-side values, which it no
