@@ -47,7 +47,7 @@ from services.tessellation.formats import (
     encode_mesh,
     negotiate,
 )
-from services.tessellation.pool import ping, run_job
+from services.tessellation.pool import _dead_jobs, ping, run_job
 from tessellator import sphere, tessellate, torus
 
 REPO = Path(__file__).resolve().parents[1]
@@ -769,6 +769,40 @@ def _running_on(service, pid: int) -> bool:
     """Whether worker ``pid`` has a job id in its slot (pairs of pid, job id)."""
     values = list(service.pool._slots[:])
     return any(values[i] == pid and values[i + 1] for i in range(0, len(values), 2))
+
+
+class _ReapedElsewhere:
+    """A worker process that another thread reaps: ``exitcode`` reads None ``none_reads``
+    times after ``join`` returned (that thread has not stored the status yet), then ``code``."""
+
+    def __init__(self, pid: int, code: int, none_reads: int):
+        self.pid, self.code, self.none_reads = pid, code, none_reads
+
+    def join(self, timeout=None):
+        pass
+
+    @property
+    def exitcode(self):
+        if self.none_reads > 0:
+            self.none_reads -= 1
+            return None
+        return self.code
+
+
+def test_a_killed_worker_reaped_by_the_executor_thread_still_names_its_job():
+    """The executor's thread and the pool both wait for the dead worker; when the executor's
+    waitpid wins, the pool reads exitcode None for a moment: it waits for the status
+    instead of calling the job innocent (the flake this test pins: 422 expected, 200 seen)."""
+    slots = [101, 7, 102, 8, 103, 0]  # (pid, job id) pairs; 103 idle
+    killed = _ReapedElsewhere(101, -signal.SIGKILL, none_reads=3)
+    terminated = _ReapedElsewhere(102, -signal.SIGTERM, none_reads=2)  # by the executor
+    idle = _ReapedElsewhere(103, -signal.SIGKILL, none_reads=0)
+    assert _dead_jobs([killed, terminated, idle], slots) == {7}
+    # a worker that has not exited when the time is up names no job (and costs no more)
+    alive = _ReapedElsewhere(101, -signal.SIGKILL, none_reads=10**9)
+    start = time.monotonic()
+    assert _dead_jobs([alive], slots, timeout=0.05) == set()
+    assert time.monotonic() - start < 1.0
 
 
 def test_a_worker_that_dies_gives_422_and_the_pool_recovers(gated_app, gate):

@@ -23,6 +23,7 @@ import multiprocessing
 import signal
 import time
 import warnings
+import weakref
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
@@ -376,7 +377,11 @@ class TessellationPool:
         self._executor: ProcessPoolExecutor | None = None
         self._slots: Any = None
         self._job_ids = itertools.count(1)
-        self._broken: dict[int, asyncio.Future[set[int] | None]] = {}
+        # per broken executor, its culprits (weakly keyed: an executor's id() may be a
+        # later one's once it is freed, and a stale verdict would answer that one)
+        self._broken: weakref.WeakKeyDictionary[ProcessPoolExecutor, asyncio.Future] = (
+            weakref.WeakKeyDictionary()
+        )
         self._started: dict[int, float] = {}  # job id -> start time, for Retry-After
         self._mean_seconds = 0.5  # running estimate of job time, for Retry-After
 
@@ -447,11 +452,10 @@ class TessellationPool:
         """Job ids that were running on workers that died by themselves (not
         terminated by the executor); None if that cannot be told. Computed once per
         broken executor, which is then replaced by a new one, warmed in the background."""
-        key = id(executor)
-        future = self._broken.get(key)
+        future = self._broken.get(executor)
         if future is None:
             future = asyncio.get_running_loop().create_future()
-            self._broken[key] = future
+            self._broken[executor] = future
             if self._executor is executor:
                 log.error("a tessellation worker died; restarting the pool")
                 self._executor = None
@@ -501,10 +505,19 @@ class TessellationPool:
         raise AssertionError("unreachable")
 
 
-def _dead_jobs(processes: list[Any], slots: Any) -> set[int]:
+def _dead_jobs(processes: list[Any], slots: Any, timeout: float = 5.0) -> set[int]:
     """Job ids in ``slots`` of the processes that exited other than by SIGTERM."""
+    deadline = time.monotonic() + timeout
     for p in processes:
-        p.join(5.0)
+        p.join(max(0.0, deadline - time.monotonic()))
+        # The executor's own thread reaps the same children: when its waitpid wins, this
+        # thread's fails (ECHILD), join returns and exitcode reads None until that thread
+        # has stored the status, a moment later. A worker killed by its job was then taken
+        # for one that had not exited and the job for innocent (retried, not answered
+        # 'crashed': 1 in 3-6 runs of tests/test_service.py's killed-worker test). A join
+        # that timed out used the deadline up: no wait here for a live process.
+        while p.exitcode is None and time.monotonic() < deadline:
+            time.sleep(0.001)
     dead = {p.pid for p in processes if p.exitcode not in (None, _TERMINATED)}
     if slots is None:
         return set()
