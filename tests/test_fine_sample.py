@@ -217,6 +217,30 @@ def sample_in_blocks(pw, first_u, first_v, bu, bv, stretch, known, every):
     return pts, f[0], f[1], f[2], f[3], ok, f[4], f[5], du_len, dv_len, spread
 
 
+def reference_and_blocks(args: tuple, every: int) -> tuple:
+    """(want, got): the one-sample reference kernel and :func:`sample_in_blocks` on the
+    kernel arguments ``args`` (:func:`_kernel_args`); with ``every > 0`` the points of
+    every ``every``-th row are known (the reference's own) and not evaluated."""
+    known = adaptive._NO_ROWS
+    if every:
+        known = _sample_kernel_one_at_a_time(*args, adaptive.MAX_STRETCH, adaptive._NO_ROWS, 0)[0][
+            ::every
+        ].copy()
+    want = _sample_kernel_one_at_a_time(*args, adaptive.MAX_STRETCH, known, every)
+    return want, sample_in_blocks(*args, adaptive.MAX_STRETCH, known, every)
+
+
+def assert_same_samples(got, want, every: int, n_u: int, n_v: int) -> None:
+    """Every output bitwise equal, but for the known rows of the (n_u, n_v) fields."""
+    assert len(got) == len(want)
+    for g, w in zip(got, want, strict=True):
+        if every and g.ndim == 2 and g.shape == (n_u, n_v):
+            # rows the kernel skips are the caller's to fill (_Context._reuse)
+            g, w = np.delete(g, np.s_[::every], 0), np.delete(w, np.s_[::every], 0)
+        assert g.dtype == w.dtype and g.shape == w.shape
+        assert g.tobytes() == w.tobytes()
+
+
 @pytest.mark.parametrize("name", sorted(SHAPES))
 @pytest.mark.parametrize(("every", "n_v"), [(0, 18), (3, 18), (0, 43), (3, 43)])
 def test_row_kernel_is_bitwise_the_one_sample_kernel(name, every, n_v):
@@ -231,18 +255,5 @@ def test_row_kernel_is_bitwise_the_one_sample_kernel(name, every, n_v):
     # the domain's ends (poles, seams) and random interior values, odd sizes
     u = np.sort(np.concatenate([[u0, u1], rng.uniform(u0, u1, 29)]))
     v = np.sort(np.concatenate([[v0, v1], rng.uniform(v0, v1, n_v)]))
-    pw, fu, fv, bu, bv = _kernel_args(s, u, v)
-    known = adaptive._NO_ROWS
-    if every:
-        known = _sample_kernel_one_at_a_time(
-            pw, fu, fv, bu, bv, adaptive.MAX_STRETCH, adaptive._NO_ROWS, 0
-        )[0][::every].copy()
-    want = _sample_kernel_one_at_a_time(pw, fu, fv, bu, bv, adaptive.MAX_STRETCH, known, every)
-    got = sample_in_blocks(pw, fu, fv, bu, bv, adaptive.MAX_STRETCH, known, every)
-    assert len(got) == len(want)
-    for g, w in zip(got, want, strict=True):
-        if every and g.ndim == 2 and g.shape[0] == len(u) and g.shape[1] == len(v):
-            # rows the kernel skips are the caller's to fill (_Context._reuse)
-            g, w = np.delete(g, np.s_[::every], 0), np.delete(w, np.s_[::every], 0)
-        assert g.dtype == w.dtype and g.shape == w.shape
-        assert g.tobytes() == w.tobytes()
+    want, got = reference_and_blocks(_kernel_args(s, u, v), every)
+    assert_same_samples(got, want, every, len(u), len(v))

@@ -7,21 +7,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_fine_sample import SHAPES, _kernel_args, _sample_kernel_one_at_a_time, sample_in_blocks
+from test_fine_sample import SHAPES, _kernel_args, assert_same_samples, reference_and_blocks
 
 from tessellator import adaptive
 
 B = adaptive._SAMPLE_BLOCK
-
-
-def _same(got, want, every, n_u, n_v):
-    assert len(got) == len(want)
-    for g, w in zip(got, want, strict=True):
-        if every and g.ndim == 2 and g.shape == (n_u, n_v):
-            # rows the kernel skips are the caller's to fill (_Context._reuse)
-            g, w = np.delete(g, np.s_[::every], 0), np.delete(w, np.s_[::every], 0)
-        assert g.dtype == w.dtype and g.shape == w.shape
-        assert g.tobytes() == w.tobytes()
 
 
 @pytest.mark.parametrize("name", sorted(SHAPES))
@@ -35,15 +25,8 @@ def test_blocks_are_bitwise_one_sample_at_a_time(name, every, n_v):
     rng = np.random.default_rng(16)
     u = np.sort(np.concatenate([[u0, u1], rng.uniform(u0, u1, 9)]))
     v = np.sort(np.concatenate([[v0, v1], rng.uniform(v0, v1, n_v - 2)]))
-    pw, fu, fv, bu, bv = _kernel_args(s, u, v)
-    known = adaptive._NO_ROWS
-    if every:
-        known = _sample_kernel_one_at_a_time(
-            pw, fu, fv, bu, bv, adaptive.MAX_STRETCH, adaptive._NO_ROWS, 0
-        )[0][::every].copy()
-    want = _sample_kernel_one_at_a_time(pw, fu, fv, bu, bv, adaptive.MAX_STRETCH, known, every)
-    got = sample_in_blocks(pw, fu, fv, bu, bv, adaptive.MAX_STRETCH, known, every)
-    _same(got, want, every, len(u), len(v))
+    want, got = reference_and_blocks(_kernel_args(s, u, v), every)
+    assert_same_samples(got, want, every, len(u), len(v))
 
 
 @pytest.mark.parametrize("name", ["bicubic", "unclamped", "sphere", "bullet"])
@@ -56,9 +39,7 @@ def test_fine_grids_of_the_builds_are_bitwise_one_sample_at_a_time(name):
         u_breaks, v_breaks, _ = adaptive.breaks_and_scale(s)
         u = adaptive._fine_params(u_breaks, 4 * adaptive._SAMPLES_PER_SPAN)
         v = adaptive._fine_params(v_breaks, adaptive._SAMPLES_PER_SPAN)
-        args = _kernel_args(s, u, v)
-        want = _sample_kernel_one_at_a_time(*args, adaptive.MAX_STRETCH, adaptive._NO_ROWS, 0)
-        got = sample_in_blocks(*args, adaptive.MAX_STRETCH, adaptive._NO_ROWS, 0)
-        _same(got, want, 0, len(u), len(v))
+        want, got = reference_and_blocks(_kernel_args(s, u, v), 0)
+        assert_same_samples(got, want, 0, len(u), len(v))
         if name in ("sphere", "bullet"):
             assert not want[5].all()  # the pole samples are there: the select path ran
