@@ -868,7 +868,9 @@ class _Context:
         values in, so the result is bitwise what :func:`grid_samples` gives on the whole
         grid (``columns``: its column flags too)."""
         cu, u = coarse.u_fine, self.u_fine
-        if coarse.s is not self.s or not np.array_equal(coarse.v_fine, self.v_fine):
+        if coarse.s is not self.s:
+            return None
+        if coarse.v_fine is not self.v_fine and not np.array_equal(coarse.v_fine, self.v_fine):
             return None
         if len(cu) < 2 or (len(u) - 1) % (len(cu) - 1):
             return None
@@ -970,10 +972,16 @@ class _Context:
         return turn
 
     def eval_args(self) -> tuple:
-        """:func:`tessellator.bezier_eval.eval_args` of the patches, kept."""
-        if getattr(self, "_eval_args", None) is None:
-            self._eval_args = eval_args(self.patches)
-        return self._eval_args
+        """:func:`tessellator.bezier_eval.eval_args` of the patches, kept on the surface:
+        the contexts of one surface object (the direction choice's coarse one and the
+        fine one) have the same patches."""
+        args = getattr(self, "_eval_args", None)
+        if args is None:
+            got = self.s._cache.get("eval_args")
+            if got is None or got[0] is not self.patches:
+                got = self.s._cache["eval_args"] = (self.patches, eval_args(self.patches))
+            args = self._eval_args = got[1]
+        return args
 
     def grid(self) -> tuple:
         """The fine grid as :func:`_place_kernel` takes it, kept (fill-independent):
@@ -2006,11 +2014,11 @@ class _RowBuilder:
         self.eps = eps
         self.fill = fill
         self.radius = math.sqrt(2.0 * eps * fill)
-        # (np.empty and fill: ~1 us less a builder than np.ones, three builders a build)
-        self.corr_u = np.empty(ctx.h_uu.shape)
-        self.corr_u.fill(1.0)
-        self.corr_v = np.empty(ctx.h_vv.shape)
-        self.corr_v.fill(1.0)
+        # both in one allocation (np.empty and fill: less than np.ones; three builders a
+        # build); h_uu and h_vv have the grid's shape, so each is a C-contiguous view
+        corr = np.empty((2, *ctx.h_uu.shape))
+        corr.fill(1.0)
+        self.corr_u, self.corr_v = corr
         # one-sided, nothing forced: congruent v-spans share proofs (see _congruent_keys)
         self.turn = 0 if two_sided or self.forced else ctx.quarter_turn()
         self._congruent: tuple | None = None  # (keys, bounds, hashes) proven this build
@@ -2144,13 +2152,17 @@ class _RowBuilder:
 
     def prove(self, params, xyz, faces, u_patch, v_patch, strip, fan, u_lines, collapsed):
         has_fan = bool(fan.any())
-        tri = ~fan if has_fan else slice(None)  # most surfaces: no fan piece, no masks
+        if has_fan:
+            tri = ~fan
+            u_tri, v_tri, f_tri = u_patch[tri], v_patch[tri], faces[tri]
+        else:  # most surfaces: no fan piece, no masks
+            u_tri, v_tri, f_tri = u_patch, v_patch, faces
         got = triangle_bounds(
             self.patches,
-            u_patch[tri],
-            v_patch[tri],
-            params[faces[tri]],
-            xyz[faces[tri]],
+            u_tri,
+            v_tri,
+            params[f_tri],
+            xyz[f_tri],
             bubble=self.two_sided,
             split_above=self.eps,
             estimate_above=ESTIMATE_ABOVE,
@@ -2284,8 +2296,11 @@ class _RowBuilder:
                 u_lines, rows, collapsed, max_triangles, cache, zipped
             )
             zipped = None
-            bad = bounds > self.eps
-            if not bad.any() or rounds >= MAX_ROUNDS:
+            # all proven: the largest bound is <= eps (one reduction, no mask); a NaN
+            # maximum takes the masks (NaN fails no test against eps, as before)
+            top = bounds.max() if len(bounds) else -np.inf
+            bad = None if top <= self.eps else bounds > self.eps
+            if bad is None or not bad.any() or rounds >= MAX_ROUNDS:
                 return RowMesh(
                     params,
                     faces,
@@ -2898,7 +2913,7 @@ def adaptive_rows(
                 guess[flip] = predicted_triangles(b.place()[1])
             else:  # place()'s count from the kernel itself (its rows not split into a list)
                 guess[flip] = int(b._loop(-1, place_only=True)[0])
-        order = sorted((False, True), key=lambda f: guess[f])
+        order = [True, False] if guess[True] < guess[False] else [False, True]  # ties: rows along v
     else:
         order = [transposed]
     best: tuple[RowMesh, bool] | None = None
@@ -2931,7 +2946,8 @@ def adaptive_rows(
                 if best is None:
                     over = exc if over is None or exc.triangles < over.triangles else over
                 continue
-            if not np.all(mesh.bounds <= eps):
+            # every bound <= eps (np.all(bounds <= eps): a NaN maximum fails too)
+            if len(mesh.bounds) and not mesh.bounds.max() <= eps:
                 continue
             if two_sided and _two_sided.has_poor_triangles(mesh.vertices, mesh.faces):
                 # collinear or sliver triangles: kept only if no candidate is free of them
@@ -2952,7 +2968,7 @@ def adaptive_rows(
     mesh, flip = best
     if flip:  # back to the surface's (u, v); swapping the axes flips the orientation
         mesh.params = mesh.params[:, ::-1].copy()
-        mesh.faces = mesh.faces[:, [0, 2, 1]]  # a new array (fancy indexing)
+        mesh.faces = mesh.faces.take([0, 2, 1], axis=1)  # a new C-contiguous array
     return mesh, flip
 
 
@@ -3015,6 +3031,8 @@ def transpose_of(surface: NurbsSurface) -> NurbsSurface:
     t = surface._cache.get("transposed")
     if t is None:
         t = surface._cache["transposed"] = transpose(surface)
+        # its homogeneous net: the same products w * P, transposed (one copy)
+        t._cache["pw"] = np.ascontiguousarray(surface.homogeneous.transpose(1, 0, 2))
         bp = surface_patches(surface)  # the same Bezier nets with their axes swapped
         t._cache["bezier_patches"] = BezierPatches(
             np.ascontiguousarray(bp.nets.transpose(1, 0, 3, 2, 4)), bp.v_intervals, bp.u_intervals
@@ -3093,7 +3111,23 @@ def surface_patches(surface: NurbsSurface) -> BezierPatches:
     boundary curves need only these, not the whole placement context)."""
     bp = surface._cache.get("bezier_patches")
     if bp is None:
-        bp = surface._cache["bezier_patches"] = bezier_patches(surface)
+        p, q, ku, kv = surface.degree_u, surface.degree_v, surface.knots_u, surface.knots_v
+        if (
+            surface.control_points.shape[:2] == (p + 1, q + 1)
+            and single_bezier(surface)
+            and ku[0] == ku[p] < ku[p + 1] == ku[-1]
+            and kv[0] == kv[q] < kv[q + 1] == kv[-1]
+        ):
+            # one clamped Bezier patch: bezier_patches' one-segment path copies the
+            # homogeneous net twice and transposes it back (the same bits; ~8 us less)
+            bp = BezierPatches(
+                surface.homogeneous[None, None].copy(),
+                np.array([[ku[p], ku[p + 1]]]),
+                np.array([[kv[q], kv[q + 1]]]),
+            )
+        else:
+            bp = bezier_patches(surface)
+        surface._cache["bezier_patches"] = bp
     return bp
 
 
