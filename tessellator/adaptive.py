@@ -1961,7 +1961,9 @@ def _workspace(shape: tuple[int, int]) -> np.ndarray:
 
 def _release(work: np.ndarray) -> None:
     """Keep ``work`` (from :func:`_workspace`) for the next loop on its grid shape."""
-    if sum(a.nbytes for arrays in list(_WORK.values()) for a in arrays) > _WORK_BYTES:
+    # (mostly the pool is empty here: its one array is this one, popped for the loop)
+    kept = list(_WORK.values())
+    if any(kept) and sum(a.nbytes for arrays in kept for a in arrays) > _WORK_BYTES:
         _WORK.clear()
     _WORK.setdefault(work.shape[2:], []).append(work)
 
@@ -2018,7 +2020,7 @@ class _RowBuilder:
         # build); h_uu and h_vv have the grid's shape, so each is a C-contiguous view
         corr = np.empty((2, *ctx.h_uu.shape))
         corr.fill(1.0)
-        self.corr_u, self.corr_v = corr
+        self.corr_u, self.corr_v = corr[0], corr[1]
         # one-sided, nothing forced: congruent v-spans share proofs (see _congruent_keys)
         self.turn = 0 if two_sided or self.forced else ctx.quarter_turn()
         self._congruent: tuple | None = None  # (keys, bounds, hashes) proven this build
@@ -2027,14 +2029,13 @@ class _RowBuilder:
         f = self.forced
         if not f:  # one shared triple of empty arrays
             self._forced_arrays = self._NO_FORCED
-        else:
+        else:  # (one side's values as they are: the kernels only read them)
+            none = self._NO_FORCED[0]
+            sides = [f[k] for k in ("v0", "v1") if k in f]
+            v_sides = np.concatenate(sides) if len(sides) > 1 else sides[0] if sides else none
             self._forced_arrays = tuple(
-                np.ascontiguousarray(np.concatenate(parts) if parts else np.empty(0), np.float64)
-                for parts in (
-                    [f[k] for k in ("v0", "v1") if k in f],
-                    [f["u0"]] if "u0" in f else [],
-                    [f["u1"]] if "u1" in f else [],
-                )
+                np.ascontiguousarray(a, np.float64)
+                for a in (v_sides, f.get("u0", none), f.get("u1", none))
             )
 
     def _sizes(self) -> tuple[np.ndarray, np.ndarray]:
@@ -2172,15 +2173,15 @@ class _RowBuilder:
             return got
         bounds = np.empty(len(faces))
         bounds[tri] = got
-        f = faces[fan]
+        f, s = faces[fan], strip[fan]
         # fan face: (pole, j, j+1) if the pole row is below, else (j, pole, j+1)
-        pole_low = collapsed[strip[fan]]
+        pole_low = collapsed[s]
         pole_idx = np.where(pole_low, f[:, 0], f[:, 1])
         rim0 = np.where(pole_low, f[:, 1], f[:, 0])
         rim1 = f[:, 2]
         cells = np.stack(
             [
-                np.stack([u_lines[strip[fan]], u_lines[strip[fan] + 1]], 1),
+                np.stack([u_lines[s], u_lines[s + 1]], 1),
                 np.stack([params[rim0, 1], params[rim1, 1]], 1),
             ],
             1,
