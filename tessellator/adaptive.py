@@ -2033,9 +2033,10 @@ class _RowBuilder:
             none = self._NO_FORCED[0]
             sides = [f[k] for k in ("v0", "v1") if k in f]
             v_sides = np.concatenate(sides) if len(sides) > 1 else sides[0] if sides else none
-            self._forced_arrays = tuple(
-                np.ascontiguousarray(a, np.float64)
-                for a in (v_sides, f.get("u0", none), f.get("u1", none))
+            self._forced_arrays = (
+                np.ascontiguousarray(v_sides, np.float64),
+                np.ascontiguousarray(f.get("u0", none), np.float64),
+                np.ascontiguousarray(f.get("u1", none), np.float64),
             )
 
     def _sizes(self) -> tuple[np.ndarray, np.ndarray]:
