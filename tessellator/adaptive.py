@@ -670,10 +670,34 @@ def _constrained(
 def _constrained_kernel(x, density, breaks, forced, slack):  # pragma: no cover - compiled
     """:func:`_constrained` with values forced (sorted x and breaks): the forced values
     clipped to the breaks' range join both the samples (their density interpolated
-    linearly) and the breaks; numba's ``np.union1d`` and ``np.interp``, one compiled call."""
+    linearly) and the breaks (:func:`_forced_union`); numba's ``np.interp``, one call."""
+    xs, joined = _forced_union(x, breaks, forced)
+    return _equidistribute(xs, np.interp(xs, x, density), joined, 1.0, slack)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _forced_union(x, breaks, forced):  # pragma: no cover - compiled
+    """:func:`_constrained_kernel`'s samples and breaks with the forced values (clipped to
+    the breaks' range) joined, ``(xs, joined)`` (numba's ``np.union1d``); no forced values:
+    both empty. They depend on the forced values alone: :func:`_estimate_loop` joins them
+    once, not every round (the sorts cost more than the rest of the placement's row)."""
+    if forced.shape[0] == 0:
+        return x[:0], x[:0]
     extra = np.minimum(np.maximum(forced, breaks[0]), breaks[-1])
-    xs = np.union1d(x, extra)
-    return _equidistribute(xs, np.interp(xs, x, density), np.union1d(breaks, extra), 1.0, slack)
+    return np.union1d(x, extra), np.union1d(breaks, extra)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _forced_unions(grid, forced):  # pragma: no cover - compiled
+    """:func:`_forced_union` of each forced set of :func:`_place_sized` (``forced``: the
+    v-sides' u-values, side u0's v-values, u1's): ``(xs_u, joined_u, xs_0, joined_0, xs_1,
+    joined_1)``, empty where nothing is forced."""
+    u_breaks, v_breaks = grid[1][0], grid[1][1]
+    u_fine, v_fine = grid[0][6], grid[0][7]
+    xs_u, joined_u = _forced_union(u_fine, u_breaks, forced[0])
+    xs_0, joined_0 = _forced_union(v_fine, v_breaks, forced[1])
+    xs_1, joined_1 = _forced_union(v_fine, v_breaks, forced[2])
+    return xs_u, joined_u, xs_0, joined_0, xs_1, joined_1
 
 
 @nb.njit(cache=True, nogil=True)
@@ -1139,16 +1163,28 @@ def _grade(h_u, h_v, du_len, dv_len, rate, periodic_v):  # pragma: no cover - co
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def _grade_in_place(a, b, du_len, dv_len, rate, periodic_v):  # pragma: no cover - compiled
-    """:func:`_grade` on the fields ``a`` and ``b`` themselves: two sweeps in both
-    directions, the second skipped when the first changed neither field (it would repeat
-    the same operations on the same values: the same bits). Both fields are swept in one
-    loop (each its own operations in its own order: as if graded one after the other,
-    a field the first sweep left unchanged stays so in the second), so that their
-    dependency chains along v overlap in the pipeline."""
+    """:func:`_grade` on the fields ``a`` and ``b`` themselves: two passes of sweeps (down
+    u, up u, then along v both ways and the periodic seam, row by row). Both fields are
+    swept in one loop (each its own operations in its own order: as if graded one after
+    the other), so that their dependency chains along v overlap in the pipeline.
+
+    The second pass visits only what it could change (skipping the rest skips operations
+    that leave every value as it is: the same bits). After the first pass's two u-sweeps
+    every pair of u-neighbours meets its bound (``x <= fl(y + step)``; a sweep up keeps
+    what the sweep down made: adding a step >= 0 never rounds below the value), and after
+    a row's v-sweeps its v-neighbours do; only values that decreased since can break
+    that. So the second pass sweeps a row in u only next to a row that changed since the
+    first pass's u-sweeps (``dirty``), and along v only a row that changed after its own
+    first v-sweeps (``redo``: the seam, or this pass's u-sweeps); a first pass that
+    changed nothing ends the grading (nothing is dirty)."""
     nu, nv = a.shape
-    for _ in range(2):
-        changed = False
+    dirty = np.zeros(nu, np.bool_)
+    redo = np.zeros(nu, np.bool_)
+    for second in (False, True):
         for i in range(1, nu):
+            if second and not dirty[i - 1]:
+                continue
+            changed = False
             for j in range(nv):
                 step = rate * du_len[i - 1, j]
                 y = a[i, j]
@@ -1159,7 +1195,12 @@ def _grade_in_place(a, b, du_len, dv_len, rate, periodic_v):  # pragma: no cover
                 x = min(y, b[i - 1, j] + step)
                 changed |= x != y
                 b[i, j] = x
+            if changed and second:
+                dirty[i] = redo[i] = True
         for i in range(nu - 2, -1, -1):
+            if second and not dirty[i + 1]:
+                continue
+            changed = False
             for j in range(nv):
                 step = rate * du_len[i, j]
                 y = a[i, j]
@@ -1170,9 +1211,14 @@ def _grade_in_place(a, b, du_len, dv_len, rate, periodic_v):  # pragma: no cover
                 x = min(y, b[i + 1, j] + step)
                 changed |= x != y
                 b[i, j] = x
+            if changed and second:
+                dirty[i] = redo[i] = True
         for i in range(nu):
+            if second and not redo[i]:
+                continue
             # along v: the running values stay in registers (the value just written or
             # kept: what [i, j -/+ 1] holds), the same operations as reading them back
+            changed = False
             pa, pb = a[i, 0], b[i, 0]
             for j in range(1, nv):
                 step = rate * dv_len[i, j - 1]
@@ -1199,14 +1245,18 @@ def _grade_in_place(a, b, du_len, dv_len, rate, periodic_v):  # pragma: no cover
                 if x < pb:
                     b[i, j] = pb = x
                     changed = True
+            seam = False
             if periodic_v:
                 for h in (a, b):
                     m = min(h[i, 0], h[i, nv - 1])
                     if m != h[i, 0] or m != h[i, nv - 1]:
-                        changed = True
+                        seam = True
                     h[i, 0] = m
                     h[i, nv - 1] = m
-        if not changed:
+            if not second:
+                dirty[i] = changed or seam
+                redo[i] = seam
+        if not dirty.any():
             break
 
 
@@ -1559,10 +1609,11 @@ def _metric_roots(h):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def _forced_row(u_fine, v_fine, sqrt_g, h_v, u, v_breaks, forced, slack):  # pragma: no cover
-    """The v-points of the row at ``u`` with values ``forced`` (non-empty) in one call:
-    :func:`_constrained` of the row's density along v (``sqrt_g`` interpolated between the
-    fine rows around u over the denser ``h_v``, as :func:`_place_rows` makes it)."""
+def _forced_row(u_fine, v_fine, sqrt_g, h_v, u, xs, joined, slack):  # pragma: no cover
+    """The v-points of the row at ``u`` with values forced in one call: :func:`_constrained`
+    of the row's density along v (``sqrt_g`` interpolated between the fine rows around u
+    over the denser ``h_v``, as :func:`_place_rows` makes it); ``xs``, ``joined``:
+    :func:`_forced_union` of ``v_fine``, the v-breaks and the (non-empty) forced values."""
     n = u_fine.shape[0]
     k = min(max(np.searchsorted(u_fine, u) - 1, 0), n - 2)
     t = (u - u_fine[k]) / (u_fine[k + 1] - u_fine[k])
@@ -1570,7 +1621,7 @@ def _forced_row(u_fine, v_fine, sqrt_g, h_v, u, v_breaks, forced, slack):  # pra
     for j in range(v_fine.shape[0]):
         g = (1 - t) * sqrt_g[k, j] + t * sqrt_g[k + 1, j]
         dens[j] = g / max(min(h_v[k, j], h_v[k + 1, j]), 1e-300)
-    return _constrained_kernel(v_fine, dens, v_breaks, forced, slack)
+    return _equidistribute(xs, np.interp(xs, v_fine, dens), joined, 1.0, slack)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -1622,7 +1673,7 @@ def _place_kernel(grid, ev, radius, corr_u, corr_v, forced, turn, quantum):  # p
     ``v[offsets[r]:offsets[r + 1]]``.
 
     grid : :meth:`_Context.grid`; ev : :meth:`_Context.eval_args`; forced : (the v-sides'
-    u-values, side u0's v-values, u1's; empty: none)."""
+    u-values, side u0's v-values, u1's; empty: none; :func:`_forced_unions`)."""
     (sqrt_e, sqrt_g, roots_uu, roots_vv, du_len, dv_len, u_fine, v_fine) = grid[0]
     (scale, rate, closed_v, closed_u, stretch, slack) = grid[2]
     density_u, h_v = _graded_sizes(
@@ -1640,13 +1691,14 @@ def _place_kernel(grid, ev, radius, corr_u, corr_v, forced, turn, quantum):  # p
         closed_v,
         stretch,
     )
-    return _place_sized(grid, ev, density_u, h_v, forced, turn, quantum)
+    return _place_sized(grid, ev, density_u, h_v, _forced_unions(grid, forced), turn, quantum)
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _place_sized(grid, ev, density_u, h_v, forced, turn, quantum):  # pragma: no cover
+def _place_sized(grid, ev, density_u, h_v, unions, turn, quantum):  # pragma: no cover
     """One-sided placement from the graded sizes (``density_u``: :func:`_row_density` of
-    the graded h_u; ``h_v``: the graded h_v; inlined into :func:`_estimate_loop`, which
+    the graded h_u; ``h_v``: the graded h_v; ``unions``: :func:`_forced_unions` of the
+    forced values; inlined into :func:`_estimate_loop`, which
     places only, or then estimates: one compiled function, not two that each link the
     placement's kernels): the u-lines (:func:`_constrained` with the v-sides' forced
     values), :func:`_line_collapsed`, :func:`_place_rows`, congruent spans (``turn``:
@@ -1655,11 +1707,11 @@ def _place_sized(grid, ev, density_u, h_v, forced, turn, quantum):  # pragma: no
     (sqrt_e, sqrt_g, roots_uu, roots_vv, du_len, dv_len, u_fine, v_fine) = grid[0]
     (u_breaks, v_breaks, fine_collapsed) = grid[1]
     (scale, rate, closed_v, closed_u, stretch, slack) = grid[2]
-    forced_u, forced_u0, forced_u1 = forced
-    if forced_u.shape[0] == 0:
+    xs_u, joined_u, xs_0, joined_0, xs_1, joined_1 = unions
+    if xs_u.shape[0] == 0:
         u_lines = _equidistribute(u_fine, density_u, u_breaks, 1.0)
-    else:
-        u_lines = _constrained_kernel(u_fine, density_u, u_breaks, forced_u, slack)
+    else:  # (_constrained_kernel, the union joined once)
+        u_lines = _equidistribute(xs_u, np.interp(xs_u, u_fine, density_u), joined_u, 1.0, slack)
     collapsed = _line_collapsed(u_fine, v_fine, fine_collapsed, u_lines, scale, ev)
     v, offsets = _place_rows(u_fine, v_fine, sqrt_g, h_v, u_lines, collapsed, v_breaks)
     if turn != 0:
@@ -1668,13 +1720,11 @@ def _place_sized(grid, ev, density_u, h_v, forced, turn, quantum):  # pragma: no
     first = v[offsets[0] : offsets[1]]
     last = v[offsets[n_rows - 1] : offsets[n_rows]]
     changed = False
-    if forced_u0.shape[0] and not collapsed[0]:
-        first = _forced_row(u_fine, v_fine, sqrt_g, h_v, u_lines[0], v_breaks, forced_u0, slack)
+    if xs_0.shape[0] and not collapsed[0]:
+        first = _forced_row(u_fine, v_fine, sqrt_g, h_v, u_lines[0], xs_0, joined_0, slack)
         changed = True
-    if forced_u1.shape[0] and not collapsed[n_rows - 1]:
-        last = _forced_row(
-            u_fine, v_fine, sqrt_g, h_v, u_lines[n_rows - 1], v_breaks, forced_u1, slack
-        )
+    if xs_1.shape[0] and not collapsed[n_rows - 1]:
+        last = _forced_row(u_fine, v_fine, sqrt_g, h_v, u_lines[n_rows - 1], xs_1, joined_1, slack)
         changed = True
     if closed_u and n_rows > 1:
         # the same curve twice: both get the denser set (see _RowBuilder._sync_seam)
@@ -1848,6 +1898,7 @@ def _estimate_loop(
     raised = (none_kept, none_kept)
     density_u = np.empty(0)
     staged = max_rounds >= 0 and _LEVELS_FROM <= nu * nv <= _LEVELS_UP_TO
+    unions = _forced_unions(grid, forced)  # the same every round
     while True:
         if staged:
             if su.shape[0] == 0:
@@ -1878,7 +1929,7 @@ def _estimate_loop(
                 du_len, dv_len, rate, closed_v, stretch,
             )  # fmt: skip
         u_lines, v, offsets, collapsed = _place_sized(
-            grid, ev, density_u, h_v, forced, turn, quantum
+            grid, ev, density_u, h_v, unions, turn, quantum
         )
         count = _predicted_count(offsets)
         if count > max_triangles or max_rounds < 0:  # (checked before the zipper allocates)

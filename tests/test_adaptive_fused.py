@@ -42,6 +42,28 @@ def _grade_reference(h, du_len, dv_len, rate, periodic_v):
     return grade_stages_reference(h, du_len, dv_len, rate, periodic_v)[-1]
 
 
+@pytest.mark.parametrize("periodic", [False, True])
+def test_grade_second_pass_skips_only_rows_it_cannot_change(periodic):
+    """_grade's second pass sweeps only rows next to (u) or at (v) values that decreased
+    after the first pass's sweeps: fields that change in few rows (a few small sizes on
+    a field graded already, along v only, along u only) and random ones, each the bits
+    of two full sweeps (the reference has no early exit and skips nothing)."""
+    rng = np.random.default_rng(11)
+    nu, nv = 23, 9
+    for trial in range(60):
+        du, dv = rng.uniform(0.01, 0.2, (nu - 1, nv)), rng.uniform(0.01, 0.2, (nu, nv - 1))
+        h = rng.uniform(0.01, 1.0, (nu, nv))
+        if trial % 4:
+            h = _grade_reference(h, du, dv, 0.4, periodic)
+            for _ in range(trial % 4):  # small sizes at a few samples of a graded field
+                h[rng.integers(nu), rng.integers(nv)] *= rng.uniform(0.01, 0.5)
+        g = rng.uniform(0.5, 1.0) * np.ones((nu, nv))
+        g[rng.integers(nu)] *= 0.1 + np.arange(nv) / nv  # one row ramped along v
+        out, out_g = adaptive._grade(h, g, du, dv, 0.4, periodic)
+        assert np.array_equal(out, _grade_reference(h, du, dv, 0.4, periodic))
+        assert np.array_equal(out_g, _grade_reference(g, du, dv, 0.4, periodic))
+
+
 def _builder(name: str, eps: float, transposed: bool = False) -> adaptive._RowBuilder:
     ctx = adaptive.surface_context(FREEFORM_SHAPES[name]())
     return adaptive._RowBuilder(ctx.transposed() if transposed else ctx, eps, 1.1)
@@ -114,8 +136,9 @@ def test_forced_row_is_constrained_line_density():
     forced = np.array([0.013, 0.31, 0.5, 0.77])
     for u in (c.u_fine[0], 0.37, c.u_fine[-1]):
         want = adaptive._constrained(c.v_fine, _line_density(c, h_v, u), b.v_breaks, forced)
+        xs, joined = adaptive._forced_union(c.v_fine, b.v_breaks, forced)
         got = adaptive._forced_row(
-            c.u_fine, c.v_fine, c.sqrt_g, h_v, u, b.v_breaks, forced, adaptive.FORCED_SLACK
+            c.u_fine, c.v_fine, c.sqrt_g, h_v, u, xs, joined, adaptive.FORCED_SLACK
         )
         assert np.array_equal(got, want)
         assert np.all(np.isin(forced, got))
