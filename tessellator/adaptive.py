@@ -678,11 +678,9 @@ def _constrained_kernel(x, density, breaks, forced, slack):  # pragma: no cover 
 @nb.njit(cache=True, nogil=True, inline="always")
 def _forced_union(x, breaks, forced):  # pragma: no cover - compiled
     """:func:`_constrained_kernel`'s samples and breaks with the forced values (clipped to
-    the breaks' range) joined, ``(xs, joined)`` (numba's ``np.union1d``); no forced values:
-    both empty. They depend on the forced values alone: :func:`_estimate_loop` joins them
-    once, not every round (the sorts cost more than the rest of the placement's row)."""
-    if forced.shape[0] == 0:
-        return x[:0], x[:0]
+    the breaks' range) joined, ``(xs, joined)`` (numba's ``np.union1d``). They depend on
+    the forced values alone: :func:`_estimate_loop` joins them once, not every round (the
+    sorts cost more than the rest of the placement's row)."""
     extra = np.minimum(np.maximum(forced, breaks[0]), breaks[-1])
     return np.union1d(x, extra), np.union1d(breaks, extra)
 
@@ -694,9 +692,10 @@ def _forced_unions(grid, forced):  # pragma: no cover - compiled
     joined_1)``, empty where nothing is forced."""
     u_breaks, v_breaks = grid[1][0], grid[1][1]
     u_fine, v_fine = grid[0][6], grid[0][7]
-    xs_u, joined_u = _forced_union(u_fine, u_breaks, forced[0])
-    xs_0, joined_0 = _forced_union(v_fine, v_breaks, forced[1])
-    xs_1, joined_1 = _forced_union(v_fine, v_breaks, forced[2])
+    none = (u_fine[:0], u_fine[:0])
+    xs_u, joined_u = _forced_union(u_fine, u_breaks, forced[0]) if forced[0].shape[0] else none
+    xs_0, joined_0 = _forced_union(v_fine, v_breaks, forced[1]) if forced[1].shape[0] else none
+    xs_1, joined_1 = _forced_union(v_fine, v_breaks, forced[2]) if forced[2].shape[0] else none
     return xs_u, joined_u, xs_0, joined_0, xs_1, joined_1
 
 
