@@ -320,7 +320,10 @@ def _adaptive_mesh(
     ]
     per_patch = _patch_normals(surfaces, results, normals or {})
     n = np.concatenate(per_patch)
-    scale = float(np.linalg.norm(v.max(0) - v.min(0))) or 1.0
+    # v.max(0) - v.min(0) from a row per coordinate (numpy's reduction across the 3
+    # columns costs ~30 ns a vertex: ~75 us for patches32's 1,321, ~6 us this way)
+    xyz = np.ascontiguousarray(v.T)
+    scale = float(np.linalg.norm(xyz.max(1) - xyz.min(1))) or 1.0
     v, f, n = weld(v, f, n, border, WELD_TOLERANCE * scale)
     v, f, n = drop_unreferenced(v, f, n)
     n = fill_missing_normals(v, f, n)
@@ -350,10 +353,11 @@ def _joined(surfaces: list[NurbsSurface], meshes: list) -> tuple:
     np.cumsum(counts[:-1], out=starts[1:])
     v = np.concatenate([rm.vertices for rm in meshes])
     f = np.concatenate([rm.faces for rm in meshes]) + np.repeat(starts, face_counts)[:, None]
-    params = np.concatenate([rm.params for rm in meshes])
-    domain = np.repeat(np.array([_domain(s) for s in surfaces]), counts, axis=0)
-    u, w = params[:, 0], params[:, 1]
-    border = (u == domain[:, 0]) | (u == domain[:, 1]) | (w == domain[:, 2]) | (w == domain[:, 3])
+    # the parameters and the domains repeated per vertex a row each (u, w; u0, u1, v0,
+    # v1): the comparisons run along contiguous rows, not down strided columns
+    u, w = np.ascontiguousarray(np.concatenate([rm.params for rm in meshes]).T)
+    sides = np.repeat(np.array([_domain(s) for s in surfaces]).T, counts, axis=1)
+    border = (u == sides[0]) | (u == sides[1]) | (w == sides[2]) | (w == sides[3])
     bounds = np.concatenate([rm.bounds for rm in meshes])
     bound = max(0.0, float(bounds.max())) if len(bounds) else 0.0
     return v, f, border, bound
@@ -380,12 +384,11 @@ def _patch_normals(
         computed = adaptive.vertex_normals_many(
             [surfaces[i] for i in todo], [results[i][0].params for i in todo]
         )
-        if len(todo) == 1:  # one surface (most objects): the whole array, no split
-            out[todo[0]] = computed
-        else:
-            cuts = np.cumsum([len(results[i][0].params) for i in todo])[:-1]
-            for i, part in zip(todo, np.split(computed, cuts), strict=True):
-                out[i] = part
+        at = 0
+        for i in todo:  # views, as np.split gives (one surface: the whole array)
+            size = len(results[i][0].params)
+            out[i] = computed if len(todo) == 1 else computed[at : at + size]
+            at += size
     return out
 
 
@@ -1556,19 +1559,16 @@ _DEFAULT_THREADS: int | None = None
 
 def _object_size(surfaces: list[NurbsSurface]) -> float:
     """The largest control-net box diagonal ``|ptp(points)|`` of the surfaces (Python's
-    ``max`` over them in order, NaN included); the nets of one shape (a model's patches)
-    in one numpy pass (``np.linalg.norm`` of a vector is ``sqrt(x.dot(x))``: the same
-    values as one surface at a time)."""
-    groups: dict[tuple, list[int]] = {}
-    for i, s in enumerate(surfaces):
-        groups.setdefault(s.control_points.shape, []).append(i)
-    sizes = [0.0] * len(surfaces)
-    for members in groups.values():
-        nets = np.stack([surfaces[i].control_points for i in members])
-        extent = np.ptp(nets.reshape(len(members), -1, 3), axis=1)
-        for i, d in zip(members, extent, strict=True):
-            sizes[i] = math.sqrt(d.dot(d))
-    return max(sizes)
+    ``max`` over them in order, NaN included). All nets in one numpy pass: a row per
+    coordinate, each surface's stretch of it reduced (``reduceat``), and the norms
+    ``sqrt((dx dx + dy dy) + dz dz)``, the sum in the order of ``np.linalg.norm``'s
+    ``sqrt(d.dot(d))`` for a 3-vector: the same values as one surface at a time."""
+    nets = [s.control_points.reshape(-1, 3) for s in surfaces]
+    xyz = np.ascontiguousarray((nets[0] if len(nets) == 1 else np.concatenate(nets)).T)
+    starts = np.zeros(len(nets), np.intp)
+    np.cumsum([len(p) for p in nets[:-1]], out=starts[1:])
+    dx, dy, dz = np.maximum.reduceat(xyz, starts, 1) - np.minimum.reduceat(xyz, starts, 1)
+    return max(np.sqrt(dx * dx + dy * dy + dz * dz).tolist())
 
 
 def tessellate(

@@ -167,50 +167,91 @@ def patch_normals_many(
 ) -> np.ndarray:
     """:func:`patch_normals` of several surfaces at once: ``items`` are its arguments
     ``(patches, params (m_i, 2), domain_u, domain_v)``; returns (sum m_i, 3), each
-    surface's normals in turn. The points and derivatives come from one compiled call
-    per surface, the rest in one numpy pass over all (row by row the same operations:
-    bitwise each surface's own :func:`patch_normals`) instead of one per surface."""
-    params = [np.ascontiguousarray(p, np.float64).reshape(-1, 2) for _, p, _, _ in items]
-    patches = [bp for bp, _, _, _ in items]
-    derivs = [patch_first_derivatives(bp, p) for bp, p in zip(patches, params, strict=True)]
-    if not derivs:
+    surface's normals in turn. One compiled call for all (:func:`_normals_kernel`: per
+    surface the evaluator's derivatives, :func:`_unit_kernel` and the nudge, the
+    operations of one :func:`patch_normals` each: bitwise the same) instead of two or
+    three calls a surface (~20 us each, most of patches32's normals)."""
+    if not items:
         return np.empty((0, 3))
-    n, bad = _unit(np.concatenate([d[1] for d in derivs]), np.concatenate([d[2] for d in derivs]))
-    if np.any(bad):
-        first = np.cumsum([0] + [len(p) for p in params])
-        du2, dv2 = [], []
-        for k, ((bp, _, domain_u, domain_v), p) in enumerate(zip(items, params, strict=True)):
-            here = bad[first[k] : first[k + 1]]
-            if not here.any():
-                continue
-            moved = p[here].copy()
-            for axis, (lo, hi) in enumerate((domain_u, domain_v)):
-                step = 1e-7 * (hi - lo)
-                x = moved[:, axis]
-                moved[:, axis] = np.where(x < 0.5 * (lo + hi), x + step, x - step)
-            _, du, dv = patch_first_derivatives(bp, moved)
-            du2.append(du)
-            dv2.append(dv)
-        n2, bad2 = _unit(np.concatenate(du2), np.concatenate(dv2))
-        n2[bad2] = 0.0
-        n[bad] = n2
-    return n
+    f8 = np.float64
+    nets = np.concatenate([bp.nets.ravel() for bp, _, _, _ in items], dtype=f8)
+    shapes = np.array([bp.nets.shape[:4] for bp, _, _, _ in items], np.int64)
+    intervals = np.concatenate(
+        [x for bp, _, _, _ in items for x in (bp.u_intervals.ravel(), bp.v_intervals.ravel())],
+        dtype=f8,
+    )
+    params = [np.reshape(p, (-1, 2)) for _, p, _, _ in items]
+    sizes = np.array([len(p) for p in params], np.int64)
+    domains = np.array([(*du, *dv) for _, _, du, dv in items], f8)
+    flat = np.concatenate(params, dtype=f8)
+    return _normals_kernel(nets, shapes, intervals, flat, sizes, domains)
 
 
-def _unit(su: np.ndarray, sv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals ``su x sv / |su x sv|`` (m, 3) and "degenerate" (m,) bool: ``|su x sv|
-    <= 1e-10 (|su|^2 + |sv|^2) + 1e-300`` (those rows are left as the cross product).
-
-    One compiled pass; bitwise numpy's ``np.cross``, ``np.linalg.norm(axis=-1)`` and
-    ``einsum("ij,ij->i")`` route (the same products, summed in the same order), which
-    cost ~90 us on a hundred rows in small passes.
-    """
-    return _unit_kernel(np.ascontiguousarray(su, np.float64), np.ascontiguousarray(sv, np.float64))
+@nb.njit(cache=True, nogil=True)
+def _normals_kernel(nets, shapes, intervals, params, sizes, domains):  # pragma: no cover
+    """:func:`patch_normals_many` after the Python layer. Surface k has ``shapes[k] =
+    (s_u, s_v, p + 1, q + 1)``; its nets are the next ``4 prod(shapes[k])`` values of
+    ``nets`` (C order), its u then v intervals the next ``2 (s_u + s_v)`` of
+    ``intervals``, its parameters the next ``sizes[k]`` rows of ``params`` and its
+    domain ``domains[k] = (u0, u1, v0, v1)``. Per surface: :func:`_evaluate` with the
+    arguments :func:`eval_args` forms, :func:`_unit_kernel`, and for the degenerate
+    rows the same at parameters nudged 1e-7 of the span inwards (still degenerate: 0)."""
+    out = np.empty((params.shape[0], 3))
+    at_net = at_iv = at_p = 0
+    for k in range(shapes.shape[0]):
+        s_u, s_v, p1, q1 = shapes[k, 0], shapes[k, 1], shapes[k, 2], shapes[k, 3]
+        size = s_u * s_v * p1 * q1 * 4
+        net = nets[at_net : at_net + size].reshape((s_u, s_v, p1, q1, 4))
+        u_int = intervals[at_iv : at_iv + 2 * s_u].reshape((s_u, 2))
+        v_int = intervals[at_iv + 2 * s_u : at_iv + 2 * (s_u + s_v)].reshape((s_v, 2))
+        at_net += size
+        at_iv += 2 * (s_u + s_v)
+        u_breaks = np.empty(s_u + 1)
+        u_breaks[:s_u] = u_int[:, 0]
+        u_breaks[s_u] = u_int[s_u - 1, 1]
+        v_breaks = np.empty(s_v + 1)
+        v_breaks[:s_v] = v_int[:, 0]
+        v_breaks[s_v] = v_int[s_v - 1, 1]
+        m = sizes[k]
+        here = params[at_p : at_p + m]
+        _, du, dv = _evaluate(net, u_int, v_int, u_breaks, v_breaks, here, 1)
+        n, bad = _unit_kernel(du, dv)
+        count = 0
+        for i in range(m):
+            count += bad[i]
+        if count:
+            moved = np.empty((count, 2))
+            j = 0
+            for i in range(m):
+                if bad[i]:
+                    for axis in range(2):
+                        lo, hi = domains[k, 2 * axis], domains[k, 2 * axis + 1]
+                        step = 1e-7 * (hi - lo)
+                        x = here[i, axis]
+                        moved[j, axis] = x + step if x < 0.5 * (lo + hi) else x - step
+                    j += 1
+            _, du, dv = _evaluate(net, u_int, v_int, u_breaks, v_breaks, moved, 1)
+            n2, bad2 = _unit_kernel(du, dv)
+            j = 0
+            for i in range(m):
+                if bad[i]:
+                    for d in range(3):
+                        n[i, d] = 0.0 if bad2[j] else n2[j, d]
+                    j += 1
+        out[at_p : at_p + m] = n
+        at_p += m
+    return out
 
 
 @nb.njit(cache=True, nogil=True)
 def _unit_kernel(su, sv):  # pragma: no cover - compiled
-    """:func:`_unit` after the Python layer."""
+    """Unit normals ``su x sv / |su x sv|`` (m, 3) and "degenerate" (m,) bool: ``|su x sv|
+    <= 1e-10 (|su|^2 + |sv|^2) + 1e-300`` (those rows are left as the cross product).
+
+    Bitwise numpy's ``np.cross``, ``np.linalg.norm(axis=-1)`` and ``einsum("ij,ij->i")``
+    route (the same products, summed in the same order), which cost ~90 us on a hundred
+    rows in small passes.
+    """
     m = su.shape[0]
     n = np.empty((m, 3))
     degenerate = np.empty(m, np.bool_)

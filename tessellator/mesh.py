@@ -136,13 +136,15 @@ def weld(
         keep = rep == np.arange(n)
         new_index = np.cumsum(keep) - 1
         remap = new_index[rep]
-        # the members' normals summed in index order (as np.add.at would)
-        count = int(keep.sum())
-        summed = np.column_stack(
-            [np.bincount(remap, weights=normals[:, c], minlength=count) for c in range(3)]
-        )
-        length = np.linalg.norm(summed, axis=1, keepdims=True)
-        merged_normals = np.where(length > 1e-12, summed / np.maximum(length, 1e-300), 0.0)
+        # the members' normals summed in index order (as np.add.at would), a column each;
+        # their lengths as np.linalg.norm(axis=1) sums the squares (x, y, z in turn),
+        # without its slow reduction across the rows' 3 columns
+        count = int(new_index[-1]) + 1
+        x, y, z = (np.bincount(remap, weights=normals[:, c], minlength=count) for c in range(3))
+        length = np.sqrt(x * x + y * y + z * z)
+        unit = length > 1e-12
+        length = np.maximum(length, 1e-300)
+        merged_normals = np.column_stack([np.where(unit, c / length, 0.0) for c in (x, y, z)])
         vertices, normals, faces = vertices[keep], merged_normals, remap[faces]
     ok = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     return vertices, faces[ok], normals
@@ -243,8 +245,11 @@ def fill_missing_normals(
     vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray
 ) -> np.ndarray:
     """Replace zero normals (undefined on the surface) by area-weighted face normals."""
-    bad = np.linalg.norm(normals, axis=1) < 0.5
-    if not np.any(bad):
+    # np.linalg.norm(normals, axis=1) < 0.5: the squares summed x, y, z in turn, a
+    # contiguous row each (numpy's reduction across 3 columns costs ~30 ns a vertex)
+    x, y, z = np.ascontiguousarray(normals.T)
+    bad = np.sqrt(x * x + y * y + z * z) < 0.5
+    if not bad.any():
         return normals
     tri = vertices[faces]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -272,27 +277,25 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float
             "aspect_ratio_max": 0.0,
             "degenerate_triangles": 0,
         }
-    max_cos, aspect, degenerate = _quality_kernel(
+    largest_cos, aspect, degenerate = _quality_kernel(
         np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int64)
     )
-    good = ~degenerate
-    if not good.any():
+    if not len(aspect):
         return {
             "min_angle_deg": 0.0,
             "aspect_ratio_p50": 0.0,
             "aspect_ratio_p99": 0.0,
             "aspect_ratio_max": 0.0,
-            "degenerate_triangles": int(degenerate.sum()),
+            "degenerate_triangles": degenerate,
         }
-    ok = aspect[good]
-    p50, p99, top = _order_stats(ok)
+    p50, p99, top = _order_stats(aspect)
     return {
         # the smallest angle of a triangle is the arccos of its largest cosine
-        "min_angle_deg": float(np.degrees(np.arccos(np.clip(max_cos[good].max(), -1, 1)))),
+        "min_angle_deg": float(np.degrees(np.arccos(np.clip(largest_cos, -1, 1)))),
         "aspect_ratio_p50": p50,
         "aspect_ratio_p99": p99,
         "aspect_ratio_max": top,
-        "degenerate_triangles": int(degenerate.sum()),
+        "degenerate_triangles": degenerate,
     }
 
 
@@ -325,12 +328,14 @@ def _order_stats(x: np.ndarray) -> tuple[float, float, float]:
 
 @nb.njit(cache=True, nogil=True)
 def _quality_kernel(vertices, faces):  # pragma: no cover - compiled
-    """Per triangle: the largest cosine of its angles, its aspect ratio and "degenerate"
-    (see :func:`triangle_quality`)."""
+    """Over the triangles that are not degenerate (see :func:`triangle_quality`): the
+    largest cosine of their angles (what ``max`` of numpy gives: NaN if one is NaN,
+    -inf if there are none) and their aspect ratios (k,) in order; and how many are
+    degenerate (what the statistics read, without a numpy pass per mask and value)."""
     m = faces.shape[0]
-    max_cos = np.empty(m)
+    largest_cos = -np.inf
     aspect = np.empty(m)
-    degenerate = np.empty(m, np.bool_)
+    kept = 0
     e = np.empty((3, 3))
     length = np.empty(3)
     root3_2 = math.sqrt(3.0) / 2.0
@@ -346,15 +351,18 @@ def _quality_kernel(vertices, faces):  # pragma: no cover - compiled
         cz = e[0, 0] * -e[2, 1] - e[0, 1] * -e[2, 0]
         area2 = math.sqrt(cx * cx + cy * cy + cz * cz)
         longest = max(length[0], length[1], length[2])
-        degenerate[t] = area2 <= 1e-12 * longest * longest
+        if area2 <= 1e-12 * longest * longest:  # degenerate
+            continue
         best = -1.0
         for k in range(3):  # the angle at vertex k, between -e[k - 1] and e[k]
             j = (k + 2) % 3
             dot = -(e[j, 0] * e[k, 0] + e[j, 1] * e[k, 1] + e[j, 2] * e[k, 2])
             best = max(best, dot / max(length[j] * length[k], 1e-300))
-        max_cos[t] = best
-        aspect[t] = longest * longest / max(area2, 1e-300) * root3_2
-    return max_cos, aspect, degenerate
+        if largest_cos == largest_cos and not best <= largest_cos:  # NaN sticks, as in numpy
+            largest_cos = best
+        aspect[kept] = longest * longest / max(area2, 1e-300) * root3_2
+        kept += 1
+    return largest_cos, aspect[:kept], m - kept
 
 
 def grid_faces(n_rows: int, n_cols: int, points: np.ndarray, offset: int = 0) -> np.ndarray:

@@ -56,7 +56,7 @@ def _unit_numpy(su, sv):
 
 @pytest.mark.parametrize("seed", range(4))
 def test_unit_normals_kernel_is_bitwise_the_numpy_route(seed):
-    from tessellator.bezier_eval import _unit
+    from tessellator.bezier_eval import _unit_kernel
 
     rng = np.random.default_rng(seed)
     for m in (0, 1, 7, 1000):
@@ -65,7 +65,7 @@ def test_unit_normals_kernel_is_bitwise_the_numpy_route(seed):
         sv[::5] = 2.0 * su[::5]  # parallel: degenerate
         sv[1::9] = 0.0  # a collapsed side: S_v = 0
         want, want_bad = _unit_numpy(su, sv)
-        got, got_bad = _unit(su, sv)
+        got, got_bad = _unit_kernel(su, sv)
         assert got.tobytes() == want.tobytes()
         np.testing.assert_array_equal(got_bad, want_bad)
         assert m < 5 or got_bad.any()
@@ -76,7 +76,6 @@ def test_vertex_normals_are_the_numpy_route_with_the_pole_nudge(name):
     """Normals at a grid that includes the boundary (poles of the sphere and bullet)
     equal the numpy route of the same rule (``bezier_eval.patch_normals`` docstring)."""
     from tessellator import STUDY_SHAPES, adaptive
-    from tessellator.bezier_eval import patch_first_derivatives
     from tessellator.freeform import FREEFORM_SHAPES
 
     s = {**STUDY_SHAPES, **FREEFORM_SHAPES}[name]()
@@ -84,10 +83,21 @@ def test_vertex_normals_are_the_numpy_route_with_the_pole_nudge(name):
     uu, vv = np.meshgrid(np.linspace(u0, u1, 13), np.linspace(v0, v1, 11), indexing="ij")
     params = np.stack([uu.ravel(), vv.ravel()], 1)
     got = adaptive.vertex_normals(s, params)
+    want, nudged = _normals_numpy(s, params)
+    assert nudged == (name != "rational53")  # the poles take the nudge
+    assert got.tobytes() == want.tobytes()
+
+
+def _normals_numpy(s, params):
+    """The normals of ``patch_normals``' rule by the route it replaced: the evaluator's
+    derivatives of one surface, :func:`_unit_numpy`, the nudged parameters in numpy;
+    and whether any row took the nudge."""
+    from tessellator import adaptive
+    from tessellator.bezier_eval import patch_first_derivatives
+
     patches = adaptive.surface_patches(s)
     _, du, dv = patch_first_derivatives(patches, params)
     want, bad = _unit_numpy(du, dv)
-    assert bad.any() == (name != "rational53")  # the poles take the nudge
     if bad.any():
         moved = params[bad].copy()
         for axis, (lo, hi) in enumerate((s.domain_u, s.domain_v)):
@@ -99,7 +109,106 @@ def test_vertex_normals_are_the_numpy_route_with_the_pole_nudge(name):
         n2, bad2 = _unit_numpy(du2, dv2)
         n2[bad2] = 0.0
         want[bad] = n2
-    assert got.tobytes() == want.tobytes()
+    return want, bool(bad.any())
+
+
+def test_batched_normals_are_bitwise_the_numpy_route_of_each_surface():
+    """One compiled call for several surfaces (nets of different shapes and spans, a
+    pole and a collapsed side among them, rows on every side) against each surface's
+    numpy route."""
+    from tessellator import STUDY_SHAPES, adaptive
+    from tessellator.freeform import FREEFORM_SHAPES
+
+    shapes = {**STUDY_SHAPES, **FREEFORM_SHAPES}
+    surfaces = [shapes[k]() for k in ("sphere", "rational53", "torus", "bullet")]
+    surfaces += shapes["patches32"]()[:6]
+    rng = np.random.default_rng(5)
+    params = []
+    for s in surfaces:
+        (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+        p = np.column_stack([rng.uniform(u0, u1, 90), rng.uniform(v0, v1, 90)])
+        p[:10, 0], p[10:20, 0], p[20:30, 1], p[30:40, 1] = u0, u1, v0, v1
+        params.append(p)
+    got = adaptive.vertex_normals_many(surfaces, params)
+    pairs = [_normals_numpy(s, p) for s, p in zip(surfaces, params, strict=True)]
+    assert got.tobytes() == np.concatenate([n for n, _ in pairs]).tobytes()
+    assert sum(nudged for _, nudged in pairs) >= 3
+    assert adaptive.vertex_normals_many([], []).shape == (0, 3)
+
+
+def _quality_per_triangle(vertices, faces):
+    """The former quality kernel's per-triangle values in numpy (its operations in its
+    order): the largest cosine, the aspect ratio and "degenerate" of each triangle."""
+    e = [vertices[faces[:, (k + 1) % 3]] - vertices[faces[:, k]] for k in range(3)]
+    length = [np.sqrt(x[:, 0] ** 2 + x[:, 1] ** 2 + x[:, 2] ** 2) for x in e]
+    a, b = e[0], -e[2]
+    cx = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    cy = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    cz = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    area2 = np.sqrt(cx * cx + cy * cy + cz * cz)
+    longest = np.maximum(np.maximum(length[0], length[1]), length[2])
+    best = np.full(len(faces), -1.0)
+    for k in range(3):
+        j = (k + 2) % 3
+        dot = -(e[j][:, 0] * e[k][:, 0] + e[j][:, 1] * e[k][:, 1] + e[j][:, 2] * e[k][:, 2])
+        best = np.maximum(best, dot / np.maximum(length[j] * length[k], 1e-300))
+    aspect = longest * longest / np.maximum(area2, 1e-300) * (np.sqrt(3.0) / 2.0)
+    return best, aspect, area2 <= 1e-12 * longest * longest
+
+
+def _quality_numpy(vertices, faces):
+    """triangle_quality's statistics by numpy's own functions."""
+    best, aspect, degenerate = _quality_per_triangle(vertices, faces)
+    good = ~degenerate
+    if not good.any():
+        zero = dict.fromkeys(("min_angle_deg", "aspect_ratio_p50", "aspect_ratio_p99"), 0.0)
+        return {**zero, "aspect_ratio_max": 0.0, "degenerate_triangles": int(degenerate.sum())}
+    ok = aspect[good]
+    return {
+        "min_angle_deg": float(np.degrees(np.arccos(np.clip(best[good].max(), -1, 1)))),
+        "aspect_ratio_p50": float(np.median(ok)),
+        "aspect_ratio_p99": float(np.percentile(ok, 99)),
+        "aspect_ratio_max": float(ok.max()),
+        "degenerate_triangles": int(degenerate.sum()),
+    }
+
+
+def test_triangle_quality_is_bitwise_numpys_statistics_of_the_kept_triangles():
+    from tessellator import STUDY_SHAPES, tessellate
+
+    rng = np.random.default_rng(7)
+    vertices = rng.normal(size=(80, 3))
+    vertices[5] = 0.5 * (vertices[6] + vertices[7])
+    faces = rng.integers(0, 80, size=(400, 3))
+    faces[:15, 2] = faces[:15, 1]  # zero area: left out of the statistics
+    faces[15] = [5, 6, 7]  # collinear
+    mesh = tessellate(STUDY_SHAPES["sphere"](), 0.05)
+    cases = [(vertices, faces), (vertices, faces[:16]), (vertices, faces[14:17])]
+    for v, f in [*cases, (mesh.vertices, mesh.faces)]:
+        got, want = triangle_quality(v, f), _quality_numpy(v, f)
+        assert repr(got) == repr(want)
+        assert type(got["degenerate_triangles"]) is int
+    assert triangle_quality(vertices, faces[:16])["degenerate_triangles"] == 16
+
+
+def test_missing_normals_are_the_rows_shorter_than_a_half_by_numpys_norm():
+    from tessellator.mesh import fill_missing_normals
+
+    rng = np.random.default_rng(1)
+    vertices = rng.normal(size=(200, 3))
+    faces = rng.integers(0, 200, size=(500, 3))
+    normals = rng.normal(size=(200, 3))
+    # lengths a hair either side of the threshold, and undefined (zero) rows
+    normals *= (0.5 + rng.uniform(-1e-15, 1e-15, (200, 1))) / np.linalg.norm(
+        normals, axis=1, keepdims=True
+    )
+    normals[::7] = 0.0
+    got = fill_missing_normals(vertices, faces, normals)
+    bad = np.linalg.norm(normals, axis=1) < 0.5
+    assert 0 < bad.sum() < 150
+    np.testing.assert_array_equal(got[~bad], normals[~bad])
+    assert not np.array_equal(got[bad], normals[bad])
+    np.testing.assert_allclose(np.linalg.norm(got[bad], axis=1), 1.0)
 
 
 @pytest.mark.parametrize("name", ["bicubic", "sphere", "bullet"])

@@ -62,11 +62,13 @@ def _cloud(seed: int, candidates: bool):
     rng = np.random.default_rng(seed)
     base = rng.uniform(-1, 1, (300, 3))
     # copies within the tolerance, some chained (a ~ b ~ c but a, c farther apart)
-    copies = base[rng.integers(0, 300, 200)] + rng.uniform(-4e-10, 4e-10, (200, 3))
+    pick = rng.integers(0, 300, 200)
+    copies = base[pick] + rng.uniform(-4e-10, 4e-10, (200, 3))
     chain = copies[:20] + np.array([7e-10, 0, 0])
     v = np.concatenate([base, copies, chain])
     n = rng.normal(size=v.shape)
     n /= np.linalg.norm(n, axis=1, keepdims=True)
+    n[320:340] = -n[pick[20:40]]  # copies facing away: merged sums that cancel (zero)
     n[rng.integers(0, len(v), 10)] = 0.0  # undefined normals stay summable
     f = rng.integers(0, len(v), (900, 3))
     mask = rng.random(len(v)) < 0.8 if candidates else None
