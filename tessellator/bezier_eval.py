@@ -197,6 +197,7 @@ def _normals_kernel(nets, shapes, intervals, params, sizes, domains):  # pragma:
     arguments :func:`eval_args` forms, :func:`_unit_kernel`, and for the degenerate
     rows the same at parameters nudged 1e-7 of the span inwards (still degenerate: 0)."""
     out = np.empty((params.shape[0], 3))
+    first = np.int64(1)  # not the literal 1: patch_first_derivatives' specialization
     at_net = at_iv = at_p = 0
     for k in range(shapes.shape[0]):
         s_u, s_v, p1, q1 = shapes[k, 0], shapes[k, 1], shapes[k, 2], shapes[k, 3]
@@ -214,7 +215,7 @@ def _normals_kernel(nets, shapes, intervals, params, sizes, domains):  # pragma:
         v_breaks[s_v] = v_int[s_v - 1, 1]
         m = sizes[k]
         here = params[at_p : at_p + m]
-        _, du, dv = _evaluate(net, u_int, v_int, u_breaks, v_breaks, here, 1)
+        _, du, dv = _evaluate(net, u_int, v_int, u_breaks, v_breaks, here, first)
         n, bad = _unit_kernel(du, dv)
         count = 0
         for i in range(m):
@@ -230,7 +231,7 @@ def _normals_kernel(nets, shapes, intervals, params, sizes, domains):  # pragma:
                         x = here[i, axis]
                         moved[j, axis] = x + step if x < 0.5 * (lo + hi) else x - step
                     j += 1
-            _, du, dv = _evaluate(net, u_int, v_int, u_breaks, v_breaks, moved, 1)
+            _, du, dv = _evaluate(net, u_int, v_int, u_breaks, v_breaks, moved, first)
             n2, bad2 = _unit_kernel(du, dv)
             j = 0
             for i in range(m):

@@ -128,24 +128,8 @@ def weld(
     idx = np.arange(n) if candidates is None else np.nonzero(candidates)[0]
     pairs = close_pairs(vertices[idx], tol)
     if pairs.size:
-        # groups among the candidates only (the others are their own group);
-        # representative = smallest index in each group (idx ascends: the first
-        # member), keeps vertex order stable
-        rep = np.arange(n)
-        rep[idx] = idx[_smallest_in_group(idx.size, pairs.astype(np.int64))]
-        keep = rep == np.arange(n)
-        new_index = np.cumsum(keep) - 1
-        remap = new_index[rep]
-        # the members' normals summed in index order (as np.add.at would), a column each;
-        # their lengths as np.linalg.norm(axis=1) sums the squares (x, y, z in turn),
-        # without its slow reduction across the rows' 3 columns
-        count = int(new_index[-1]) + 1
-        x, y, z = (np.bincount(remap, weights=normals[:, c], minlength=count) for c in range(3))
-        length = np.sqrt(x * x + y * y + z * z)
-        unit = length > 1e-12
-        length = np.maximum(length, 1e-300)
-        merged_normals = np.column_stack([np.where(unit, c / length, 0.0) for c in (x, y, z)])
-        vertices, normals, faces = vertices[keep], merged_normals, remap[faces]
+        arrays = (np.ascontiguousarray(a) for a in (vertices, faces, normals))
+        return _merged(idx.astype(np.int64), pairs, *arrays)
     ok = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     return vertices, faces[ok], normals
 
@@ -206,11 +190,18 @@ def _close_pairs(points, tol, direction):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def _smallest_in_group(m, pairs):  # pragma: no cover - compiled
-    """(m,) the smallest member of each node's connected component of the graph on
-    nodes 0..m-1 with edges ``pairs`` (k, 2) (union-find whose roots are always the
-    smallest member: the labels of ``scipy.sparse.csgraph.connected_components``
-    mapped to each group's first node, in one pass)."""
+def _merged(idx, pairs, vertices, faces, normals):  # pragma: no cover - compiled
+    """:func:`weld` once the close pairs ``pairs`` (k, 2) of the candidates ``idx``
+    (ascending vertex indices) are known. Groups: the connected components among the
+    candidates (union-find whose roots are always the smallest member: the labels of
+    ``scipy.sparse.csgraph.connected_components`` mapped to each group's first node),
+    the others their own group; each group is represented by its smallest index (the
+    vertex order stays). Its normal is the members' normals summed in index order (as
+    ``np.bincount`` / ``np.add.at``), over ``sqrt((x x + y y) + z z)`` (the sum of
+    ``np.linalg.norm(axis=1)``) where that is > 1e-12, else 0. Faces are remapped and
+    those with a repeated vertex dropped. Returns vertices (count, 3), faces (f, 3)
+    int64, normals (count, 3): what the former numpy passes gave, in one pass each."""
+    m = idx.shape[0]
     parent = np.arange(m)
     for e in range(pairs.shape[0]):
         a, b = pairs[e, 0], pairs[e, 1]
@@ -226,7 +217,39 @@ def _smallest_in_group(m, pairs):  # pragma: no cover - compiled
             parent[a] = b
     for x in range(m):  # parents are smaller than their children: one forward pass
         parent[x] = parent[parent[x]]
-    return parent
+    n = vertices.shape[0]
+    rep = np.arange(n)
+    for x in range(m):
+        rep[idx[x]] = idx[parent[x]]
+    remap = np.empty(n, np.int64)  # a representative's rank, given to its members
+    count = 0
+    for i in range(n):
+        if rep[i] == i:
+            remap[i] = count
+            count += 1
+        else:
+            remap[i] = remap[rep[i]]  # rep[i] < i: ranked already
+    kept = np.empty((count, 3), vertices.dtype)
+    merged = np.zeros((count, 3))
+    for i in range(n):
+        r = remap[i]
+        for d in range(3):
+            if rep[i] == i:
+                kept[r, d] = vertices[i, d]
+            merged[r, d] += normals[i, d]
+    for r in range(count):
+        x, y, z = merged[r, 0], merged[r, 1], merged[r, 2]
+        length = math.sqrt(x * x + y * y + z * z)
+        for d in range(3):  # (a length > 1e-12 is its own max with 1e-300)
+            merged[r, d] = merged[r, d] / length if length > 1e-12 else 0.0
+    out = np.empty((faces.shape[0], 3), np.int64)
+    k = 0
+    for t in range(faces.shape[0]):
+        a, b, c = remap[faces[t, 0]], remap[faces[t, 1]], remap[faces[t, 2]]
+        if a != b and b != c and a != c:
+            out[k, 0], out[k, 1], out[k, 2] = a, b, c
+            k += 1
+    return kept, out[:k], merged
 
 
 def drop_unreferenced(
