@@ -3320,10 +3320,14 @@ def vertex_normals(surface: NurbsSurface, params: np.ndarray) -> np.ndarray:
 
 def vertex_normals_many(surfaces: list[NurbsSurface], params: list[np.ndarray]) -> np.ndarray:
     """(sum n_i, 3) :func:`vertex_normals` of every surface at its parameter pairs
-    ``params[i]`` (n_i, 2), concatenated (bitwise the same; one numpy pass for all)."""
-    return patch_normals_many(
-        [
-            (surface_patches(s), p, s.domain_u, s.domain_v)
-            for s, p in zip(surfaces, params, strict=True)
-        ]
-    )
+    ``params[i]`` (n_i, 2), concatenated (bitwise the same; one compiled call for all).
+    The domains are read off the Bezier patches' intervals: their first start and last
+    end are the knots ``u_p``, ``u_n`` (the first and last non-empty spans of the valid
+    range), the values ``domain_u`` gives, without its Python properties (~0.7 us a
+    surface)."""
+    items = []
+    for s, p in zip(surfaces, params, strict=True):
+        bp = surface_patches(s)
+        u, v = bp.u_intervals, bp.v_intervals
+        items.append((bp, p, (u[0, 0], u[-1, 1]), (v[0, 0], v[-1, 1])))
+    return patch_normals_many(items)

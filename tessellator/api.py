@@ -352,7 +352,8 @@ def _joined(surfaces: list[NurbsSurface], meshes: list) -> tuple:
     starts = np.zeros(len(meshes), np.int64)
     np.cumsum(counts[:-1], out=starts[1:])
     v = np.concatenate([rm.vertices for rm in meshes])
-    f = np.concatenate([rm.faces for rm in meshes]) + np.repeat(starts, face_counts)[:, None]
+    f = np.concatenate([rm.faces for rm in meshes], dtype=np.int64)
+    f += np.repeat(starts, face_counts)[:, None]  # (in place: a fresh array)
     # the parameters and the domains repeated per vertex a row each (u, w; u0, u1, v0,
     # v1): the comparisons run along contiguous rows, not down strided columns
     u, w = np.ascontiguousarray(np.concatenate([rm.params for rm in meshes]).T)
@@ -1564,9 +1565,13 @@ def _object_size(surfaces: list[NurbsSurface]) -> float:
     ``sqrt((dx dx + dy dy) + dz dz)``, the sum in the order of ``np.linalg.norm``'s
     ``sqrt(d.dot(d))`` for a 3-vector: the same values as one surface at a time."""
     nets = [s.control_points.reshape(-1, 3) for s in surfaces]
-    xyz = np.ascontiguousarray((nets[0] if len(nets) == 1 else np.concatenate(nets)).T)
-    starts = np.zeros(len(nets), np.intp)
-    np.cumsum([len(p) for p in nets[:-1]], out=starts[1:])
+    if len(nets) == 1:
+        xyz = np.ascontiguousarray(nets[0].T)
+        dx, dy, dz = xyz.max(1) - xyz.min(1)
+        return math.sqrt(dx * dx + dy * dy + dz * dz)
+    xyz = np.ascontiguousarray(np.concatenate(nets).T)
+    sizes = np.fromiter((len(p) for p in nets), np.intp, len(nets))
+    starts = np.cumsum(sizes) - sizes
     dx, dy, dz = np.maximum.reduceat(xyz, starts, 1) - np.minimum.reduceat(xyz, starts, 1)
     return max(np.sqrt(dx * dx + dy * dy + dz * dz).tolist())
 

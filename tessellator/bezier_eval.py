@@ -174,46 +174,50 @@ def patch_normals_many(
     if not items:
         return np.empty((0, 3))
     f8 = np.float64
+    params = [np.reshape(p, (-1, 2)) for _, p, _, _ in items]
     nets = np.concatenate([bp.nets.ravel() for bp, _, _, _ in items], dtype=f8)
-    shapes = np.array([bp.nets.shape[:4] for bp, _, _, _ in items], np.int64)
-    intervals = np.concatenate(
-        [x for bp, _, _, _ in items for x in (bp.u_intervals.ravel(), bp.v_intervals.ravel())],
+    sizes = np.array(
+        [(*bp.nets.shape[:4], len(p)) for (bp, _, _, _), p in zip(items, params, strict=True)],
+        np.int64,
+    )
+    spans = np.concatenate(
+        [
+            x
+            for bp, _, du, dv in items
+            for x in (bp.u_intervals.ravel(), bp.v_intervals.ravel(), du, dv)
+        ],
         dtype=f8,
     )
-    params = [np.reshape(p, (-1, 2)) for _, p, _, _ in items]
-    sizes = np.array([len(p) for p in params], np.int64)
-    domains = np.array([(*du, *dv) for _, _, du, dv in items], f8)
-    flat = np.concatenate(params, dtype=f8)
-    return _normals_kernel(nets, shapes, intervals, flat, sizes, domains)
+    return _normals_kernel(nets, sizes, spans, np.concatenate(params, dtype=f8))
 
 
 @nb.njit(cache=True, nogil=True)
-def _normals_kernel(nets, shapes, intervals, params, sizes, domains):  # pragma: no cover
-    """:func:`patch_normals_many` after the Python layer. Surface k has ``shapes[k] =
-    (s_u, s_v, p + 1, q + 1)``; its nets are the next ``4 prod(shapes[k])`` values of
-    ``nets`` (C order), its u then v intervals the next ``2 (s_u + s_v)`` of
-    ``intervals``, its parameters the next ``sizes[k]`` rows of ``params`` and its
-    domain ``domains[k] = (u0, u1, v0, v1)``. Per surface: :func:`_evaluate` with the
-    arguments :func:`eval_args` forms, :func:`_unit_kernel`, and for the degenerate
-    rows the same at parameters nudged 1e-7 of the span inwards (still degenerate: 0)."""
+def _normals_kernel(nets, sizes, spans, params):  # pragma: no cover - compiled
+    """:func:`patch_normals_many` after the Python layer. Surface k has ``sizes[k] =
+    (s_u, s_v, p + 1, q + 1, m)``; its nets are the next ``4 s_u s_v (p + 1) (q + 1)``
+    values of ``nets`` (C order), its u then v intervals and its domain ``u0, u1, v0,
+    v1`` the next ``2 (s_u + s_v) + 4`` of ``spans``, its parameters the next ``m``
+    rows of ``params``. Per surface: :func:`_evaluate` with the arguments
+    :func:`eval_args` forms, :func:`_unit_kernel`, and for the degenerate rows the same
+    at parameters nudged 1e-7 of the span inwards (still degenerate: 0)."""
     out = np.empty((params.shape[0], 3))
     first = np.int64(1)  # not the literal 1: patch_first_derivatives' specialization
     at_net = at_iv = at_p = 0
-    for k in range(shapes.shape[0]):
-        s_u, s_v, p1, q1 = shapes[k, 0], shapes[k, 1], shapes[k, 2], shapes[k, 3]
+    for k in range(sizes.shape[0]):
+        s_u, s_v, p1, q1, m = sizes[k, 0], sizes[k, 1], sizes[k, 2], sizes[k, 3], sizes[k, 4]
         size = s_u * s_v * p1 * q1 * 4
         net = nets[at_net : at_net + size].reshape((s_u, s_v, p1, q1, 4))
-        u_int = intervals[at_iv : at_iv + 2 * s_u].reshape((s_u, 2))
-        v_int = intervals[at_iv + 2 * s_u : at_iv + 2 * (s_u + s_v)].reshape((s_v, 2))
+        u_int = spans[at_iv : at_iv + 2 * s_u].reshape((s_u, 2))
+        v_int = spans[at_iv + 2 * s_u : at_iv + 2 * (s_u + s_v)].reshape((s_v, 2))
+        domain = spans[at_iv + 2 * (s_u + s_v) : at_iv + 2 * (s_u + s_v) + 4]
         at_net += size
-        at_iv += 2 * (s_u + s_v)
+        at_iv += 2 * (s_u + s_v) + 4
         u_breaks = np.empty(s_u + 1)
         u_breaks[:s_u] = u_int[:, 0]
         u_breaks[s_u] = u_int[s_u - 1, 1]
         v_breaks = np.empty(s_v + 1)
         v_breaks[:s_v] = v_int[:, 0]
         v_breaks[s_v] = v_int[s_v - 1, 1]
-        m = sizes[k]
         here = params[at_p : at_p + m]
         _, du, dv = _evaluate(net, u_int, v_int, u_breaks, v_breaks, here, first)
         n, bad = _unit_kernel(du, dv)
@@ -226,7 +230,7 @@ def _normals_kernel(nets, shapes, intervals, params, sizes, domains):  # pragma:
             for i in range(m):
                 if bad[i]:
                     for axis in range(2):
-                        lo, hi = domains[k, 2 * axis], domains[k, 2 * axis + 1]
+                        lo, hi = domain[2 * axis], domain[2 * axis + 1]
                         step = 1e-7 * (hi - lo)
                         x = here[i, axis]
                         moved[j, axis] = x + step if x < 0.5 * (lo + hi) else x - step

@@ -314,7 +314,8 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float
     p50, p99, top = _order_stats(aspect)
     return {
         # the smallest angle of a triangle is the arccos of its largest cosine
-        "min_angle_deg": float(np.degrees(np.arccos(np.clip(largest_cos, -1, 1)))),
+        # (np.clip's bounds on the kernel's float, NaN kept, without its wrapper's cost)
+        "min_angle_deg": float(np.degrees(np.arccos(min(max(largest_cos, -1.0), 1.0)))),
         "aspect_ratio_p50": p50,
         "aspect_ratio_p99": p99,
         "aspect_ratio_max": top,

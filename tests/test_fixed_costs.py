@@ -136,6 +136,20 @@ def test_batched_normals_are_bitwise_the_numpy_route_of_each_surface():
     assert adaptive.vertex_normals_many([], []).shape == (0, 3)
 
 
+def test_the_patch_intervals_span_the_domain_exactly():
+    """vertex_normals_many reads the domains off the Bezier patches' intervals."""
+    from tessellator import STUDY_SHAPES, adaptive
+    from tessellator.freeform import FREEFORM_SHAPES
+
+    batched = FREEFORM_SHAPES["patches32"]()
+    adaptive.surface_patches_many(batched)  # the one-pass route of multi-patch objects
+    shapes = {**STUDY_SHAPES, **FREEFORM_SHAPES}
+    for s in [*(shapes[k]() for k in sorted(shapes) if k != "patches32"), *batched]:
+        bp = adaptive.surface_patches(s)
+        ends = (bp.u_intervals[0, 0], bp.u_intervals[-1, 1], *bp.v_intervals[[0, -1], [0, 1]])
+        assert [float(x).hex() for x in ends] == [x.hex() for x in (*s.domain_u, *s.domain_v)]
+
+
 def _quality_per_triangle(vertices, faces):
     """The former quality kernel's per-triangle values in numpy (its operations in its
     order): the largest cosine, the aspect ratio and "degenerate" of each triangle."""
