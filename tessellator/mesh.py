@@ -128,22 +128,8 @@ def weld(
     idx = np.arange(n) if candidates is None else np.nonzero(candidates)[0]
     pairs = close_pairs(vertices[idx], tol)
     if pairs.size:
-        # groups among the candidates only (the others are their own group);
-        # representative = smallest index in each group (idx ascends: the first
-        # member), keeps vertex order stable
-        rep = np.arange(n)
-        rep[idx] = idx[_smallest_in_group(idx.size, pairs.astype(np.int64))]
-        keep = rep == np.arange(n)
-        new_index = np.cumsum(keep) - 1
-        remap = new_index[rep]
-        # the members' normals summed in index order (as np.add.at would)
-        count = int(keep.sum())
-        summed = np.column_stack(
-            [np.bincount(remap, weights=normals[:, c], minlength=count) for c in range(3)]
-        )
-        length = np.linalg.norm(summed, axis=1, keepdims=True)
-        merged_normals = np.where(length > 1e-12, summed / np.maximum(length, 1e-300), 0.0)
-        vertices, normals, faces = vertices[keep], merged_normals, remap[faces]
+        arrays = (np.ascontiguousarray(a) for a in (vertices, faces, normals))
+        return _merged(idx.astype(np.int64), pairs, *arrays)
     ok = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
     return vertices, faces[ok], normals
 
@@ -204,11 +190,18 @@ def _close_pairs(points, tol, direction):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def _smallest_in_group(m, pairs):  # pragma: no cover - compiled
-    """(m,) the smallest member of each node's connected component of the graph on
-    nodes 0..m-1 with edges ``pairs`` (k, 2) (union-find whose roots are always the
-    smallest member: the labels of ``scipy.sparse.csgraph.connected_components``
-    mapped to each group's first node, in one pass)."""
+def _merged(idx, pairs, vertices, faces, normals):  # pragma: no cover - compiled
+    """:func:`weld` once the close pairs ``pairs`` (k, 2) of the candidates ``idx``
+    (ascending vertex indices) are known. Groups: the connected components among the
+    candidates (union-find whose roots are always the smallest member: the labels of
+    ``scipy.sparse.csgraph.connected_components`` mapped to each group's first node),
+    the others their own group; each group is represented by its smallest index (the
+    vertex order stays). Its normal is the members' normals summed in index order (as
+    ``np.bincount`` / ``np.add.at``), over ``sqrt((x x + y y) + z z)`` (the sum of
+    ``np.linalg.norm(axis=1)``) where that is > 1e-12, else 0. Faces are remapped and
+    those with a repeated vertex dropped. Returns vertices (count, 3), faces (f, 3)
+    int64, normals (count, 3): what the former numpy passes gave, in one pass each."""
+    m = idx.shape[0]
     parent = np.arange(m)
     for e in range(pairs.shape[0]):
         a, b = pairs[e, 0], pairs[e, 1]
@@ -224,7 +217,39 @@ def _smallest_in_group(m, pairs):  # pragma: no cover - compiled
             parent[a] = b
     for x in range(m):  # parents are smaller than their children: one forward pass
         parent[x] = parent[parent[x]]
-    return parent
+    n = vertices.shape[0]
+    rep = np.arange(n)
+    for x in range(m):
+        rep[idx[x]] = idx[parent[x]]
+    remap = np.empty(n, np.int64)  # a representative's rank, given to its members
+    count = 0
+    for i in range(n):
+        if rep[i] == i:
+            remap[i] = count
+            count += 1
+        else:
+            remap[i] = remap[rep[i]]  # rep[i] < i: ranked already
+    kept = np.empty((count, 3), vertices.dtype)
+    merged = np.zeros((count, 3))
+    for i in range(n):
+        r = remap[i]
+        for d in range(3):
+            if rep[i] == i:
+                kept[r, d] = vertices[i, d]
+            merged[r, d] += normals[i, d]
+    for r in range(count):
+        x, y, z = merged[r, 0], merged[r, 1], merged[r, 2]
+        length = math.sqrt(x * x + y * y + z * z)
+        for d in range(3):  # (a length > 1e-12 is its own max with 1e-300)
+            merged[r, d] = merged[r, d] / length if length > 1e-12 else 0.0
+    out = np.empty((faces.shape[0], 3), np.int64)
+    k = 0
+    for t in range(faces.shape[0]):
+        a, b, c = remap[faces[t, 0]], remap[faces[t, 1]], remap[faces[t, 2]]
+        if a != b and b != c and a != c:
+            out[k, 0], out[k, 1], out[k, 2] = a, b, c
+            k += 1
+    return kept, out[:k], merged
 
 
 def drop_unreferenced(
@@ -243,8 +268,11 @@ def fill_missing_normals(
     vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray
 ) -> np.ndarray:
     """Replace zero normals (undefined on the surface) by area-weighted face normals."""
-    bad = np.linalg.norm(normals, axis=1) < 0.5
-    if not np.any(bad):
+    # np.linalg.norm(normals, axis=1) < 0.5: the squares summed x, y, z in turn, a
+    # contiguous row each (numpy's reduction across 3 columns costs ~30 ns a vertex)
+    x, y, z = np.ascontiguousarray(normals.T)
+    bad = np.sqrt(x * x + y * y + z * z) < 0.5
+    if not bad.any():
         return normals
     tri = vertices[faces]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -272,27 +300,26 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float
             "aspect_ratio_max": 0.0,
             "degenerate_triangles": 0,
         }
-    max_cos, aspect, degenerate = _quality_kernel(
+    largest_cos, aspect, degenerate = _quality_kernel(
         np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int64)
     )
-    good = ~degenerate
-    if not good.any():
+    if not len(aspect):
         return {
             "min_angle_deg": 0.0,
             "aspect_ratio_p50": 0.0,
             "aspect_ratio_p99": 0.0,
             "aspect_ratio_max": 0.0,
-            "degenerate_triangles": int(degenerate.sum()),
+            "degenerate_triangles": degenerate,
         }
-    ok = aspect[good]
-    p50, p99, top = _order_stats(ok)
+    p50, p99, top = _order_stats(aspect)
     return {
         # the smallest angle of a triangle is the arccos of its largest cosine
-        "min_angle_deg": float(np.degrees(np.arccos(np.clip(max_cos[good].max(), -1, 1)))),
+        # (np.clip's bounds on the kernel's float, NaN kept, without its wrapper's cost)
+        "min_angle_deg": float(np.degrees(np.arccos(min(max(largest_cos, -1.0), 1.0)))),
         "aspect_ratio_p50": p50,
         "aspect_ratio_p99": p99,
         "aspect_ratio_max": top,
-        "degenerate_triangles": int(degenerate.sum()),
+        "degenerate_triangles": degenerate,
     }
 
 
@@ -325,12 +352,14 @@ def _order_stats(x: np.ndarray) -> tuple[float, float, float]:
 
 @nb.njit(cache=True, nogil=True)
 def _quality_kernel(vertices, faces):  # pragma: no cover - compiled
-    """Per triangle: the largest cosine of its angles, its aspect ratio and "degenerate"
-    (see :func:`triangle_quality`)."""
+    """Over the triangles that are not degenerate (see :func:`triangle_quality`): the
+    largest cosine of their angles (what ``max`` of numpy gives: NaN if one is NaN,
+    -inf if there are none) and their aspect ratios (k,) in order; and how many are
+    degenerate (what the statistics read, without a numpy pass per mask and value)."""
     m = faces.shape[0]
-    max_cos = np.empty(m)
+    largest_cos = -np.inf
     aspect = np.empty(m)
-    degenerate = np.empty(m, np.bool_)
+    kept = 0
     e = np.empty((3, 3))
     length = np.empty(3)
     root3_2 = math.sqrt(3.0) / 2.0
@@ -346,15 +375,18 @@ def _quality_kernel(vertices, faces):  # pragma: no cover - compiled
         cz = e[0, 0] * -e[2, 1] - e[0, 1] * -e[2, 0]
         area2 = math.sqrt(cx * cx + cy * cy + cz * cz)
         longest = max(length[0], length[1], length[2])
-        degenerate[t] = area2 <= 1e-12 * longest * longest
+        if area2 <= 1e-12 * longest * longest:  # degenerate
+            continue
         best = -1.0
         for k in range(3):  # the angle at vertex k, between -e[k - 1] and e[k]
             j = (k + 2) % 3
             dot = -(e[j, 0] * e[k, 0] + e[j, 1] * e[k, 1] + e[j, 2] * e[k, 2])
             best = max(best, dot / max(length[j] * length[k], 1e-300))
-        max_cos[t] = best
-        aspect[t] = longest * longest / max(area2, 1e-300) * root3_2
-    return max_cos, aspect, degenerate
+        if largest_cos == largest_cos and not best <= largest_cos:  # NaN sticks, as in numpy
+            largest_cos = best
+        aspect[kept] = longest * longest / max(area2, 1e-300) * root3_2
+        kept += 1
+    return largest_cos, aspect[:kept], m - kept
 
 
 def grid_faces(n_rows: int, n_cols: int, points: np.ndarray, offset: int = 0) -> np.ndarray:
