@@ -3102,13 +3102,20 @@ def single_bezier(s: NurbsSurface) -> bool:
     return len(s.knots_u) == 2 * (s.degree_u + 1) and len(s.knots_v) == 2 * (s.degree_v + 1)
 
 
-def surface_patches_many(surfaces: list[NurbsSurface]) -> None:
+def surface_patches_many(surfaces: list[NurbsSurface]) -> list[tuple]:
     """Keep on each surface that is one clamped Bezier patch and has none yet its
     homogeneous control points and :func:`surface_patches`, for all patches of
     one net shape in one numpy pass: the same arrays (bitwise) as
     :attr:`NurbsSurface.homogeneous` and :func:`knots.bezier_patches` give one surface
     at a time (whose clamped one-segment path copies the homogeneous points), ~40 us
-    a surface there (patches32: 32 of them in ~0.2 ms here; api.BATCH_NETS)."""
+    a surface there (patches32: 32 of them in ~0.2 ms here; api.BATCH_NETS).
+
+    Returns the stacks per net shape, ``(members, pw (K, p + 1, q + 1, 4), u_iv
+    (K, 1, 2), v_iv, knots_u (K, 2 p + 2), knots_v)`` (member r's ``nets[0, 0]``,
+    intervals and knots), for the side tables (``api._side_tables_many``): not
+    stacked twice. The caller must not change them (the kept ``pw``, nets and
+    intervals are views of them)."""
+    out: list[tuple] = []
     groups: dict[tuple, list[NurbsSurface]] = {}
     for s in surfaces:
         p, q, ku, kv = s.degree_u, s.degree_v, s.knots_u, s.knots_v
@@ -3130,6 +3137,7 @@ def surface_patches_many(surfaces: list[NurbsSurface]) -> None:
         v_iv = np.ascontiguousarray(kv[:, None, q : q + 2])
         lo, hi, plain = _boxes_many(points, ku, kv, p, q)
         diagonal = hi - lo
+        out.append((members, pw, u_iv, v_iv, ku, kv))
         for r, s in enumerate(members):
             s._cache["pw"] = pw[r]
             s._cache["bezier_patches"] = BezierPatches(
@@ -3145,6 +3153,7 @@ def surface_patches_many(surfaces: list[NurbsSurface]) -> None:
                     v_iv[r, 0].astype(np.float64),
                     math.sqrt(d.dot(d)) or 1.0,
                 )
+    return out
 
 
 def _boxes_many(
@@ -3284,12 +3293,22 @@ def with_forced(
     u_lines, rows, collapsed = previous.structure
     rows = list(rows)
     (u0, u1), (v0, v1) = s.domain_u, s.domain_v
+    # np.union1d and np.setdiff1d as their np.unique does it (a sort, then the first of
+    # each run of equal values; parameters are never NaN, its one special case), without
+    # their overhead (~20 and ~50 us a call; a refit has one or two)
     for key, index in (("u0", 0), ("u1", -1)):
         if key in side and not collapsed[index]:
-            rows[index] = np.union1d(rows[index], np.clip(side[key], v0, v1))
+            both = np.concatenate((rows[index], np.clip(side[key], v0, v1)))
+            both.sort()
+            rows[index] = both[np.concatenate(([True], both[1:] != both[:-1]))]
     new_u = np.concatenate([side.get("v0", np.empty(0)), side.get("v1", np.empty(0))])
     if new_u.size:  # (refits of sides along the rows only, most of them, have none)
-        new_u = np.setdiff1d(np.clip(new_u, u0, u1), u_lines)
+        new_u = np.clip(new_u, u0, u1)
+        new_u.sort()
+        new_u = new_u[np.concatenate(([True], new_u[1:] != new_u[:-1]))]
+        # not on a line already (u_lines is sorted: the nearest one at or above)
+        at = np.minimum(np.searchsorted(u_lines, new_u), len(u_lines) - 1)
+        new_u = new_u[u_lines[at] != new_u]
     if new_u.size:
         lines, flags = list(u_lines), list(collapsed)
         for u in new_u:

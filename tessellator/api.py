@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import time
@@ -227,7 +228,8 @@ def _adaptive_mesh(
     """
     pinned = len(surfaces) > 1  # two-sided: shared patch boundaries stay on the surface
     if pinned and BATCH_NETS:
-        adaptive.surface_patches_many(surfaces)
+        # the side tables from the same stacks (shared_sides and the conformity use them)
+        _side_tables_many(surfaces, adaptive.surface_patches_many(surfaces))
     first = first or {}
     kernel = proof_threads(len(surfaces), threads)
 
@@ -407,26 +409,34 @@ def _build_in_turn(
     n = len(surfaces)
     order = np.argsort(-_density_proxy(surfaces), kind="stable") if dense_first else range(n)
     results: list = [None] * n
-    on_sides: list = [None] * n  # per built patch: its values on each side
+    # per built patch whose values a later one asked for: its values on each side, flat
+    # with node offsets (a patch all of whose partners were built before it has none)
+    on_sides: list = [None] * n
+    fixed = [_side_table(s)[0][None] for s in surfaces]  # (1, 4) side values
     one = np.zeros(1, bool)  # _boundary_values' "fresh": no vertex lists wanted
+    index = {side: k for k, side in enumerate(SIDES)}
     for i in (int(i) for i in order):
         s = surfaces[i]
         forced: dict[str, list] = {}
         for side in SIDES:
             for j, side_j, reverse, total in partners.get((i, side), ()):
-                if on_sides[j] is not None:  # built before i
-                    t = on_sides[j][SIDES.index(side_j)]
-                    # sorted; run backwards it stays sorted (non-decreasing after rounding)
-                    forced.setdefault(side, []).append((total - t)[::-1] if reverse else t)
+                if results[j] is None:  # not built before i
+                    continue
+                if on_sides[j] is None:
+                    p = results[j][0].params
+                    sizes = np.array([0, len(p)], np.int64)
+                    values, start = _boundary_values(p, sizes, fixed[j], one)[:2]
+                    on_sides[j] = values, start.tolist()  # Python ints: quicker slices
+                values, start = on_sides[j]
+                m = index[side_j]
+                t = values[start[m] : start[m + 1]]
+                # sorted; run backwards it stays sorted (non-decreasing after rounding)
+                forced.setdefault(side, []).append((total - t)[::-1] if reverse else t)
         sides = {k: _sorted_distinct(v) for k, v in forced.items()}
         if directions:
             results[i] = build(s, sides or None, forced_direction(s, sides))
         else:
             results[i] = build(s, sides or None)
-        p = results[i][0].params
-        sizes = np.array([0, len(p)], np.int64)
-        values, start, _, _, _ = _boundary_values(p, sizes, _side_table(s)[0][None], one)
-        on_sides[i] = [values[start[k] : start[k + 1]] for k in range(4)]
     return results
 
 
@@ -701,16 +711,16 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     )
     tol = WELD_TOLERANCE * scale
     partners = shared_sides(surfaces)
+    index = {side: k for k, side in enumerate(SIDES)}
     pairs = [
-        (i, SIDES.index(side), j, SIDES.index(side_j), reverse, total)
+        (i, index[side], j, index[side_j], reverse, total)
         for (i, side), found in partners.items()
         for j, side_j, reverse, total in found
     ]
+    columns = _pair_columns(pairs)  # once: the covered flags and the side frames
     # covered[i, k, j, m]: j's vertices on its side m reach side k of i by the exact transfer
     covered = np.zeros((n, 4, n, 4), bool)
-    if pairs:
-        i, k, j, m = _pair_columns(pairs)[:4]
-        covered[i, k, j, m] = True
+    covered[columns[:4]] = True
     _side_tables_many(surfaces)
     tables = [_side_table(s) for s in surfaces]
     fixed = np.array([t[0] for t in tables])  # (n, 4) side values
@@ -733,10 +743,10 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     ends = np.concatenate([t[4] for t in tables])
     # refits keep each patch's row direction: its lines (a u-line reaches both v-sides)
     lines = [(i, (0, 1) if results[i][1] else (2, 3)) for i in range(n)]
-    frames = _side_frames(n, pairs, lines, close)
+    frames = _side_frames(n, pairs, lines, close, columns)
     forced: list[np.ndarray] = [np.empty(0)] * (4 * n)  # every value forced so far
-    # every boundary vertex looked up so far, as rows (x, y, z, patch)
-    seen = _RowSet(np.empty((0, 4)))
+    # every boundary vertex looked up so far, as rows (x, y, z, patch) (None: none yet)
+    seen: _RowSet | None = None
     fresh = np.ones(n, bool)  # patches whose boundary vertices are new
     sizes = np.zeros(n + 1, np.int64)
     for _ in range(rounds):
@@ -749,9 +759,12 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
         pts = np.concatenate([r[0].vertices for r in results])[where]
         rows = np.column_stack([pts, owner.astype(float)])
         hashes = _row_hash(rows)
-        unseen = ~seen.contains(rows, hashes)
-        pts, owner, bits, rows = pts[unseen], owner[unseen], bits[unseen], rows[unseen]
-        seen = seen.union(rows, hashes[unseen])
+        if seen is None:  # the first round: every vertex is new
+            seen = _RowSet(rows, hashes)
+        else:
+            unseen = ~seen.contains(rows, hashes)
+            pts, owner, bits, rows = pts[unseen], owner[unseen], bits[unseen], rows[unseen]
+            seen = seen.union(rows, hashes[unseen])
         extra = _search_sides(
             surfaces,
             pts,
@@ -788,7 +801,7 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             if forced[x].size:  # asked for before (and not taken, e.g. on a pole row)
                 t = t[_distance_to_sorted(t, forced[x]) > close[x]]
             if t.size:
-                forced[x] = np.union1d(forced[x], t)
+                forced[x] = _sorted_distinct([forced[x], t])  # np.union1d (no NaN)
                 rebuild.add(x // 4)
         if not rebuild:
             break
@@ -902,13 +915,16 @@ class _SideFrames:
     edges: list
 
 
-def _side_frames(n: int, pairs: list, lines: list, close: np.ndarray) -> _SideFrames:
+def _side_frames(
+    n: int, pairs: list, lines: list, close: np.ndarray, columns: tuple | None = None
+) -> _SideFrames:
     """Group the sides that :func:`_exact_closure` closes: exact partners (``pairs``,
-    see :func:`_conform_boundaries`) and a patch's two line sides (``lines``).
+    see :func:`_conform_boundaries`; ``columns``: their :func:`_pair_columns` if known)
+    and a patch's two line sides (``lines``).
 
     The walk is compiled (:func:`_frames_kernel`); this wrapper turns the lists into its
     directed edges, in the order the adjacency of each node lists them."""
-    src, dst, sign, offset = _frame_edges(n, pairs, lines)
+    src, dst, sign, offset = _frame_edges(n, pairs, lines, columns)
     root, gsign, goffset, gclose, edges = _frames_kernel(
         4 * n, src, dst, sign, offset, np.ascontiguousarray(close, dtype=np.float64)
     )
@@ -916,17 +932,20 @@ def _side_frames(n: int, pairs: list, lines: list, close: np.ndarray) -> _SideFr
     return _SideFrames(root, gsign, goffset, gclose, listed)
 
 
-def _frame_edges(n: int, pairs: list, lines: list) -> tuple[np.ndarray, ...]:
+def _frame_edges(
+    n: int, pairs: list, lines: list, columns: tuple | None = None
+) -> tuple[np.ndarray, ...]:
     """The directed edges ``(src, dst, sign, offset)`` of the side graph: each exact
     pair both ways (t on src = sign t on dst + offset), then each patch's two line
-    sides both ways (the identity), in that order."""
+    sides both ways (the identity), in that order (``columns``: the pairs'
+    :func:`_pair_columns` if known)."""
     p = len(pairs)
     src = np.empty(2 * p + 2 * len(lines), np.int64)
     dst = np.empty_like(src)
     sign = np.ones(len(src))
     offset = np.zeros(len(src))
     if p:
-        i, k, j, m, reverse, total = _pair_columns(pairs)
+        i, k, j, m, reverse, total = _pair_columns(pairs) if columns is None else columns
         x, y = 4 * i + k, 4 * j + m
         s = np.where(reverse, -1.0, 1.0)
         c = np.where(reverse, total, 0.0)
@@ -946,8 +965,10 @@ def _frame_edges(n: int, pairs: list, lines: list) -> tuple[np.ndarray, ...]:
 def _pair_columns(pairs: list) -> tuple[np.ndarray, ...]:
     """The columns of the exact pairs ``(i, k, j, m, reversed, lo + hi)`` (see
     :func:`_conform_boundaries`): four int64 arrays, a bool one and a float64 one, from
-    one conversion of the list (the indices are small integers: exact in float64)."""
-    table = np.array(pairs, dtype=np.float64).reshape(len(pairs), 6)
+    one conversion of the flattened list (the indices are small integers: exact in
+    float64; ``np.fromiter`` of the flat values is the ``np.array`` of the tuples)."""
+    flat = np.fromiter(itertools.chain.from_iterable(pairs), np.float64, 6 * len(pairs))
+    table = flat.reshape(len(pairs), 6)
     i, k, j, m = table[:, :4].astype(np.int64).T
     return i, k, j, m, table[:, 4] != 0.0, table[:, 5]
 
@@ -1164,16 +1185,15 @@ def _search_sides(
     out: dict[int, np.ndarray] = {}
     if not len(pts):
         return out
-    triples = _side_candidates(pts, owner, bits, covered, side_lo, side_hi)
+    # the corners go in the kernel (most candidates: patches32 at eps 0.01 has 882, 714 of
+    # them corners), the own vertices (a hash set) on what is left; both are per (point,
+    # side) tests, so their order does not change the set
+    triples = _side_candidates(pts, owner, bits, covered, side_lo, side_hi, ends, END_REACH * tol)
     if not len(triples):
         return out
     i_all, k_all, q_all = triples.T
     own = seen.contains(np.column_stack([pts[q_all], i_all.astype(float)]))
-    i_all, k_all, q_all = i_all[~own], k_all[~own], q_all[~own]
-    x_all = 4 * i_all + k_all
-    gap = np.linalg.norm(pts[q_all][:, None] - ends[x_all], axis=2).min(axis=1)
-    corner = gap <= END_REACH * tol
-    x_all, q_all = x_all[~corner], q_all[~corner]
+    x_all, q_all = 4 * i_all[~own] + k_all[~own], q_all[~own]
     for x in np.unique(x_all):
         i, k = divmod(int(x), 4)
         query = pts[q_all[x_all == x]]
@@ -1277,14 +1297,19 @@ def _near_boxes(points, lo, hi, reach):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def _side_candidates(pts, owner, bits, covered, side_lo, side_hi):  # pragma: no cover - compiled
+def _side_candidates(pts, owner, bits, covered, side_lo, side_hi, ends, reach):  # pragma: no cover
     """(c, 3) int64 triples (i, k, p): point p lies in the box of side k of patch i, is
     not i's own and not brought to (i, k) by the exact transfer (``covered[i, k, owner,
-    m]`` for a side m of its owner that it is on, ``bits[p, m]``); sorted by (i, k).
-    Each box looks only at the points in its x-range (binary search on the sorted x)."""
+    m]`` for a side m of its owner that it is on, ``bits[p, m]``) and is farther than
+    ``reach`` from both end points ``ends[4 i + k]`` (2, 3) of the side (the distance as
+    ``np.linalg.norm``: ``sqrt((dx^2 + dy^2) + dz^2)``; a NaN one is not near); sorted
+    by (i, k). Each box looks only at the points in its x-range (binary search on the
+    sorted x; the other coordinates copied in that order: no gathers in the scan)."""
     n = side_lo.shape[0]
     order = np.argsort(pts[:, 0])
     xs = pts[order, 0]
+    ys = pts[order, 1]
+    zs = pts[order, 2]
     out = np.empty((64, 3), np.int64)
     m = 0
     for i in range(n):
@@ -1292,18 +1317,26 @@ def _side_candidates(pts, owner, bits, covered, side_lo, side_hi):  # pragma: no
             lo, hi = side_lo[i, k], side_hi[i, k]
             first = np.searchsorted(xs, lo[0], side="left")
             last = np.searchsorted(xs, hi[0], side="right")
+            e = ends[4 * i + k]
             for r in range(first, last):
+                if ys[r] < lo[1] or ys[r] > hi[1] or zs[r] < lo[2] or zs[r] > hi[2]:
+                    continue
                 q = order[r]
                 j = owner[q]
-                if j == i or pts[q, 1] < lo[1] or pts[q, 1] > hi[1]:
-                    continue
-                if pts[q, 2] < lo[2] or pts[q, 2] > hi[2]:
+                if j == i:
                     continue
                 brought = False
                 for side in range(4):
                     if bits[q, side] and covered[i, k, j, side]:
                         brought = True
                 if brought:
+                    continue
+                gap = np.inf
+                for c in range(2):
+                    dx, dy, dz = xs[r] - e[c, 0], ys[r] - e[c, 1], zs[r] - e[c, 2]
+                    g = np.sqrt(dx * dx + dy * dy + dz * dz)
+                    gap = np.nan if np.isnan(g) or np.isnan(gap) else min(gap, g)
+                if gap <= reach:
                     continue
                 if m == out.shape[0]:
                     grown = np.empty((2 * m, 3), np.int64)
@@ -1361,12 +1394,15 @@ def _side_keys(s: NurbsSurface) -> list[tuple[bytes, bytes, float] | None]:
     return cached
 
 
-def _side_tables_many(surfaces: list[NurbsSurface]) -> None:
+def _side_tables_many(surfaces: list[NurbsSurface], stacks: list[tuple] | None = None) -> None:
     """Fill :func:`_side_table` and :func:`_side_keys` of every
     surface that is one Bezier patch (:func:`adaptive.single_bezier`) and has none yet,
     for all patches of one net shape in numpy passes over their stacked nets (patches32:
     32 patches in ~0.2 ms instead of ~0.8 ms one surface at a time; :func:`_side_geometry`
-    then forms its tuples from the table when asked).
+    then forms its tuples from the table when asked). ``stacks``: what
+    :func:`adaptive.surface_patches_many` returned for (some of) them, its groups'
+    nets, intervals and knots as stacked there (the same numbers as stacking them
+    again from the kept nets), used for the groups none of whose members has a table.
 
     The same values as the per-surface routes: the boxes are the running min / max of
     the same quotients ``w[d] / w[3]`` in the same order (``_side_boxes``), the side
@@ -1374,9 +1410,15 @@ def _side_tables_many(surfaces: list[NurbsSurface]) -> None:
     mirrored intervals the same subtractions. Groups with a non-finite or non-positive
     weight, or a non-finite coordinate, take the per-surface route (NaN ordering and
     the weight rule stay ``_side_boxes``' own)."""
+    given: list[tuple] = []
+    done: set[int] = set()
+    for members, *arrays in stacks or ():
+        if not any("side_table" in s._cache for s in members):
+            given.append((members, *arrays))
+            done.update(id(s) for s in members)
     groups: dict[tuple, list[NurbsSurface]] = {}
     for s in surfaces:
-        if "side_table" in s._cache or not adaptive.single_bezier(s):
+        if id(s) in done or "side_table" in s._cache or not adaptive.single_bezier(s):
             continue
         shape = adaptive.surface_patches(s).nets.shape
         if s.control_points.shape[:2] == shape[2:4]:  # n = p + 1 (a valid surface)
@@ -1386,10 +1428,14 @@ def _side_tables_many(surfaces: list[NurbsSurface]) -> None:
             continue
         bps = [adaptive.surface_patches(s) for s in members]
         nets = np.stack([bp.nets[0, 0] for bp in bps])  # (K, p + 1, q + 1, 4)
-        if not np.isfinite(nets).all() or not (nets[..., 3] > 0).all():
-            continue
         u_iv = np.stack([bp.u_intervals for bp in bps])  # (K, 1, 2)
         v_iv = np.stack([bp.v_intervals for bp in bps])
+        ku = np.stack([s.knots_u for s in members])
+        kv = np.stack([s.knots_v for s in members])
+        given.append((members, nets, u_iv, v_iv, ku, kv))
+    for members, nets, u_iv, v_iv, ku, kv in given:
+        if not np.isfinite(nets).all() or not (nets[..., 3] > 0).all():
+            continue
         count = len(members)
         # side nets (K, 1, m, 4) in SIDES order: the first / last row, column
         side_nets = [
@@ -1424,10 +1470,8 @@ def _side_tables_many(surfaces: list[NurbsSurface]) -> None:
             fwd.append(_row_bytes(rows))
             back.append(_row_bytes(rows_back))
         collapsed = (lo == hi).all(axis=2)  # (K, 4)
-        p, q = shape[2] - 1, shape[3] - 1
+        p, q = nets.shape[1] - 1, nets.shape[2] - 1
         # one Bezier patch: n = p + 1 control points, the domain [knots[p], knots[p + 1]]
-        ku = np.stack([s.knots_u for s in members])
-        kv = np.stack([s.knots_v for s in members])
         domain = np.column_stack([ku[:, p], ku[:, p + 1], kv[:, q], kv[:, q + 1]])
         domain = np.ascontiguousarray(domain, dtype=np.float64)
         flat = collapsed.tolist()

@@ -304,16 +304,30 @@ def test_side_candidates_match_the_broadcast_box_test():
     side_lo = rng.uniform(-1, 0.5, (n, 4, 3))
     side_hi = side_lo + rng.uniform(0, 1.5, (n, 4, 3))
     side_lo[0, 1], side_hi[0, 1] = -np.inf, np.inf  # a side with a non-positive weight
-    triples = api._side_candidates(pts, owner, bits, covered, side_lo, side_hi)
-    got = np.zeros((n, 4, p), bool)
-    got[tuple(triples.T)] = True
-    assert len(np.unique(triples, axis=0)) == len(triples)  # each once
     inbox = np.all(
         (pts[None, None] >= side_lo[:, :, None]) & (pts[None, None] <= side_hi[:, :, None]), axis=3
     )
     inbox &= owner[None, None, :] != np.arange(n)[:, None, None]
     inbox &= ~np.any(covered[:, :, owner, :] & bits[None, None], axis=3)
+    # side ends: random, and for every other side one at (near) a candidate of it, the
+    # other end exactly at another (corners within reach)
+    ends = rng.uniform(-1, 1, (4 * n, 2, 3))
+    reach = 2e-4
+    for x in range(0, 4 * n, 2):
+        q = np.nonzero(inbox.reshape(4 * n, p)[x])[0]
+        if len(q) > 1:
+            ends[x, 0], ends[x, 1] = pts[q[0]] + [1e-4, 0, 0], pts[q[-1]]
+    triples = api._side_candidates(pts, owner, bits, covered, side_lo, side_hi, ends, reach)
+    got = np.zeros((n, 4, p), bool)
+    got[tuple(triples.T)] = True
+    assert len(np.unique(triples, axis=0)) == len(triples)  # each once
+    # the search's corner test as it was (numpy, after the kernel): not near either end
+    gap = np.linalg.norm(pts[None, :, None] - ends[:, None], axis=3).min(axis=2)
+    corner = (gap <= reach).reshape(n, 4, p)
+    assert (inbox & corner).any()
+    inbox &= ~corner
     np.testing.assert_array_equal(got, inbox)
+    assert (np.diff(triples[:, 0] * 4 + triples[:, 1]) >= 0).all()  # sorted by (i, k)
     assert got.any() and not got.all()
 
 
