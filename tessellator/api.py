@@ -418,6 +418,7 @@ def _build_in_turn(
     for i in (int(i) for i in order):
         s = surfaces[i]
         forced: dict[str, list] = {}
+        mapped: set[str] = set()  # sides with a part run backwards
         for side in SIDES:
             for j, side_j, reverse, total in partners.get((i, side), ()):
                 if results[j] is None:  # not built before i
@@ -429,10 +430,16 @@ def _build_in_turn(
                     on_sides[j] = values, start.tolist()  # Python ints: quicker slices
                 values, start = on_sides[j]
                 m = index[side_j]
-                t = values[start[m] : start[m + 1]]
-                # sorted; run backwards it stays sorted (non-decreasing after rounding)
-                forced.setdefault(side, []).append((total - t)[::-1] if reverse else t)
-        sides = {k: _sorted_distinct(v) for k, v in forced.items()}
+                t = values[start[m] : start[m + 1]]  # sorted, distinct
+                if reverse:  # run backwards it stays sorted (non-decreasing after rounding)
+                    t = (total - t)[::-1]
+                    mapped.add(side)
+                forced.setdefault(side, []).append(t)
+        # one part as it is (sorted, distinct: _sorted_distinct would only copy it)
+        sides = {
+            k: v[0].copy() if len(v) == 1 and k not in mapped else _sorted_distinct(v)
+            for k, v in forced.items()
+        }
         if directions:
             results[i] = build(s, sides or None, forced_direction(s, sides))
         else:
@@ -843,9 +850,12 @@ def _boundary_values(params, sizes, fixed, fresh):  # pragma: no cover - compile
     ``params[sizes[i]:sizes[i + 1]]`` (the patches' params (n_i, 2) one after another):
     a pair is on side k of patch i (:data:`SIDES` order) when its u (k < 2) or v equals
     ``fixed[i, k]`` (the domain's ends, exactly). Returns the values along each side
-    (node 4 i + k: v on the u-sides, u on the v-sides), sorted, as one array with node
+    (node 4 i + k: v on the u-sides, u on the v-sides), sorted and distinct (the first of
+    each run of equal values, as :func:`_sorted_distinct`), as one array with node
     offsets (4 n + 1,), and for the vertices of the ``fresh`` patches on some side their
-    indices into ``params``, their patch and their sides (b, 4) bool."""
+    indices into ``params``, their patch and their sides (b, 4) bool. (Repeats were only
+    ever measured against: the conformity takes distances to a side's values, and its
+    closure keeps a value only farther than its closeness from the one before.)"""
     n = len(sizes) - 1
     count = np.zeros(4 * n + 1, np.int64)
     boundary = 0
@@ -879,9 +889,17 @@ def _boundary_values(params, sizes, fixed, fresh):  # pragma: no cover - compile
             if on and fresh[i]:
                 where[b], owner[b] = q, i
                 b += 1
+    distinct = np.empty(4 * n + 1, np.int64)
+    w = 0
     for x in range(4 * n):
-        values[start[x] : start[x + 1]] = np.sort(values[start[x] : start[x + 1]])
-    return values, start, where, owner, bits
+        distinct[x] = w
+        run = np.sort(values[start[x] : start[x + 1]])
+        for z in range(len(run)):
+            if z == 0 or run[z] != run[z - 1]:
+                values[w] = run[z]
+                w += 1
+    distinct[4 * n] = w
+    return values[:w], distinct, where, owner, bits
 
 
 def _new_values(have: np.ndarray, t: np.ndarray, close: float) -> np.ndarray | None:

@@ -407,12 +407,15 @@ def test_boundary_values_match_numpy_per_patch():
     flat = np.concatenate(params)
     values, start, where, owner, bits = api._boundary_values(flat, np.array(sizes), fixed, fresh)
     rows = []
+    repeats = False
     for i, p in enumerate(params):
         on = p[:, [0, 0, 1, 1]] == fixed[i]
         for k in range(4):
-            np.testing.assert_array_equal(
-                values[start[4 * i + k] : start[4 * i + k + 1]], np.sort(p[on[:, k], 1 - k // 2])
-            )
+            # sorted and distinct (the integer grid repeats values on a side)
+            got = values[start[4 * i + k] : start[4 * i + k + 1]]
+            want = np.unique(p[on[:, k], 1 - k // 2])
+            assert got.tobytes() == want.tobytes()
+            repeats |= len(want) < on[:, k].sum()
         if fresh[i]:
             q = np.nonzero(on.any(axis=1))[0]
             rows += [(sizes[i] + a, i, *on[a]) for a in q]
@@ -420,7 +423,7 @@ def test_boundary_values_match_numpy_per_patch():
     np.testing.assert_array_equal(where, want[:, 0])
     np.testing.assert_array_equal(owner, want[:, 1])
     np.testing.assert_array_equal(bits, want[:, 2:].astype(bool))
-    assert len(where) and not fresh.all()
+    assert len(where) and not fresh.all() and repeats
 
 
 # ---- the side piece boxes against dense samples of the side curves ----------------------
