@@ -407,7 +407,9 @@ def _build_in_turn(
     :func:`forced_direction` (None: adaptive_rows chooses)."""
     partners = shared_sides(surfaces)
     n = len(surfaces)
-    order = np.argsort(-_density_proxy(surfaces), kind="stable") if dense_first else range(n)
+    order = (
+        np.argsort(-_density_proxy(surfaces), kind="stable").tolist() if dense_first else range(n)
+    )
     results: list = [None] * n
     # per built patch whose values a later one asked for: its values on each side, flat
     # with node offsets (a patch all of whose partners were built before it has none)
@@ -415,7 +417,7 @@ def _build_in_turn(
     fixed = [_side_table(s)[0][None] for s in surfaces]  # (1, 4) side values
     one = np.zeros(1, bool)  # _boundary_values' "fresh": no vertex lists wanted
     index = {side: k for k, side in enumerate(SIDES)}
-    for i in (int(i) for i in order):
+    for i in order:
         s = surfaces[i]
         forced: dict[str, list] = {}
         mapped: set[str] = set()  # sides with a part run backwards
@@ -474,8 +476,12 @@ def forced_direction(s: NurbsSurface, forced: dict[str, np.ndarray] | None) -> b
     skips the choice's coarse sampling and two placements (10-14 ms of 50-85 ms)."""
     if not forced or not adaptive.single_bezier(s):
         return None
-    on_u = sum(len(forced[k]) for k in ("u0", "u1") if k in forced)
-    on_v = sum(len(forced[k]) for k in ("v0", "v1") if k in forced)
+    on_u = on_v = 0
+    for side, values in forced.items():  # keys: SIDES
+        if side[0] == "u":
+            on_u += len(values)
+        else:
+            on_v += len(values)
     return on_v > on_u
 
 
@@ -1218,7 +1224,7 @@ def _search_sides(
         # the Newton search keeps only points within tol of the side: one farther than
         # PIECE_REACH tol from every piece box is not (see _side_pieces), and a side
         # none of whose points is near needs no search (nor its samples, nor KD-tree)
-        lo_x, hi_x = _side_pieces(surfaces[i])[k]
+        lo_x, hi_x = _side_pieces(surfaces[i], k)
         query = query[_near_boxes(query, lo_x, hi_x, PIECE_REACH * tol)]
         if not len(query):
             continue
@@ -1240,18 +1246,20 @@ SIDE_PIECES = 4
 PIECE_REACH = 2.0
 
 
-def _side_pieces(s: NurbsSurface) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per side (:data:`SIDES` order), boxes ``lo, hi`` (b, 3) whose union holds the side
-    curve: each Bezier segment cut into :data:`SIDE_PIECES` pieces by de Casteljau in
+def _side_pieces(s: NurbsSurface, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes ``lo, hi`` (b, 3) whose union holds side k (:data:`SIDES` order) of ``s``:
+    each Bezier segment cut into :data:`SIDE_PIECES` pieces by de Casteljau in
     homogeneous coordinates, the box of each piece's control points (rational convex
     hull property; a box of all of space where a weight is not positive). Tighter than
     the side's one box of :func:`_side_geometry` (a quarter circle's box holds its
-    centre, a pole of the neighbouring patches: patches32). Kept on the surface."""
-    cached = s._cache.get("side_pieces")
-    if cached is None:
-        cached = [_piece_boxes(g[0], SIDE_PIECES) for g in _side_geometry(s)]
-        s._cache["side_pieces"] = cached
-    return cached
+    centre, a pole of the neighbouring patches: patches32). Kept on the surface, side by
+    side (a search asks for a few sides of a few patches: patches32 4 of 128), from the
+    side's net (:func:`_side_net`, as in :func:`_side_geometry`)."""
+    cached = s._cache.setdefault("side_pieces", [None] * 4)
+    if cached[k] is None:
+        net = np.ascontiguousarray(_side_net(s, SIDES[k])[0])
+        cached[k] = _piece_boxes(net, SIDE_PIECES)
+    return cached[k]
 
 
 @nb.njit(cache=True, nogil=True)

@@ -447,7 +447,7 @@ def test_piece_boxes_hold_the_side_curves_and_are_tighter_than_the_side_box():
     for s in shapes:
         scale = adaptive.breaks_and_scale(s)[2]
         for k in range(4):
-            lo, hi = api._side_pieces(s)[k]
+            lo, hi = api._side_pieces(s, k)
             pts = _side_samples(s, k)
             # every sample in some box, within rounding (1e-12 of the size, far below
             # the PIECE_REACH weld tolerances the search grants)
@@ -467,7 +467,7 @@ def test_piece_boxes_hold_the_side_curves_and_are_tighter_than_the_side_box():
 
 def test_pole_is_ruled_out_and_points_on_the_side_are_not():
     s = FREEFORM_SHAPES["patches32"]()[24]  # a quarter circle around the pole (0, 0, 0)
-    lo, hi = api._side_pieces(s)[1]
+    lo, hi = api._side_pieces(s, 1)
     tol = api.WELD_TOLERANCE * adaptive.breaks_and_scale(s)[2]
     on = _side_samples(s, 1, 50)
     off = np.array([[0.0, 0.0, 0.0], on[25] * 0.9])
