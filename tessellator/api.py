@@ -227,9 +227,10 @@ def _adaptive_mesh(
     :func:`_conform_boundaries` closes what is left on its thread pool.
     """
     pinned = len(surfaces) > 1  # two-sided: shared patch boundaries stay on the surface
+    stacked = None  # the side tables of all patches as arrays, if one group had them all
     if pinned and BATCH_NETS:
         # the side tables from the same stacks (shared_sides and the conformity use them)
-        _side_tables_many(surfaces, adaptive.surface_patches_many(surfaces))
+        stacked = _side_tables_many(surfaces, adaptive.surface_patches_many(surfaces))
     first = first or {}
     kernel = proof_threads(len(surfaces), threads)
 
@@ -309,7 +310,9 @@ def _adaptive_mesh(
         else:
             results = parallel_map(start, [(i,) for i in range(len(surfaces))], threads, pool)
         if len(surfaces) > 1:
-            results = _conform_boundaries(surfaces, results, refit, threads=threads, pool=pool)
+            results = _conform_boundaries(
+                surfaces, results, refit, threads=threads, pool=pool, stacked=stacked
+            )
     v, f, border, bound = _joined(surfaces, [rm for rm, _ in results])
     details = [
         {
@@ -682,7 +685,9 @@ END_REACH = 1e-3
 CLOSURE_SWEEPS = 16
 
 
-def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int = 1, pool=None):
+def _conform_boundaries(
+    surfaces, results, refit, rounds: int = 12, threads: int = 1, pool=None, stacked=None
+):
     """Make patches that share boundary curves share their boundary vertices.
 
     A round gathers, for every boundary side, the parameters its vertices must have,
@@ -714,6 +719,8 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     values a side has are one flat array with node offsets (:func:`_boundary_values`),
     the side groups and the closure are compiled (:func:`_frames_kernel`,
     :func:`_closure_kernel`); the Python loops are over the patches a round refits.
+    ``stacked``: the patches' :func:`_side_table` entries stacked, as
+    :func:`_side_tables_many` returns them (None: gathered from the tables here).
     """
     n = len(surfaces)
     # the scale of breaks_and_scale where the builds kept it, else computed alone (an
@@ -735,25 +742,27 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     covered = np.zeros((n, 4, n, 4), bool)
     covered[columns[:4]] = True
     _side_tables_many(surfaces)
-    tables = [_side_table(s) for s in surfaces]
-    fixed = np.array([t[0] for t in tables])  # (n, 4) side values
+    if stacked is None:
+        tables = [_side_table(s) for s in surfaces]
+        stacked = tuple(np.array([t[c] for t in tables]) for c in range(5))
+    fixed = stacked[0]  # (n, 4) side values
     # node 4 i + k: side k of patch i; its parameter range and closeness
     lo = fixed[:, [2, 2, 0, 0]].ravel()
     hi = fixed[:, [3, 3, 1, 1]].ravel()
     close = np.repeat(1e-12 * np.maximum(fixed[:, 1] - fixed[:, 0], fixed[:, 3] - fixed[:, 2]), 4)
-    side_lo = np.array([t[1] for t in tables]) - tol  # (patches, 4, 3)
-    side_hi = np.array([t[2] for t in tables]) + tol
+    side_lo = stacked[1] - tol  # (patches, 4, 3)
+    side_hi = stacked[2] + tol
     # a collapsed side (a pole) is searched for nothing: every parameter gives its one
     # point, so another patch's pole vertex got an arbitrary parameter there, and in a
     # patch with rows along that side the refit made it a whole new line (patches32:
     # 2,004 triangles with those lines at eps 0.01, 1,976 without; 11,224 and 11,196
     # at 0.002); the patch has a vertex at the pole anyway, and welding merges the two
-    pole = np.array([t[3] for t in tables])  # (patches, 4)
+    pole = stacked[3]  # (patches, 4)
     side_lo[pole], side_hi[pole] = np.inf, -np.inf  # an empty box: no candidates
     pole_node = pole.ravel()  # node 4 i + k
     # the end points of every side (node 4 i + k: ends[4 i + k] (2, 3)), from the end
     # control points (a Bezier curve interpolates them)
-    ends = np.concatenate([t[4] for t in tables])
+    ends = stacked[4].reshape(4 * n, 2, 3)
     # refits keep each patch's row direction: its lines (a u-line reaches both v-sides)
     lines = [(i, (0, 1) if results[i][1] else (2, 3)) for i in range(n)]
     frames = _side_frames(n, pairs, lines, close, columns)
@@ -1420,7 +1429,9 @@ def _side_keys(s: NurbsSurface) -> list[tuple[bytes, bytes, float] | None]:
     return cached
 
 
-def _side_tables_many(surfaces: list[NurbsSurface], stacks: list[tuple] | None = None) -> None:
+def _side_tables_many(
+    surfaces: list[NurbsSurface], stacks: list[tuple] | None = None
+) -> tuple[np.ndarray, ...] | None:
     """Fill :func:`_side_table` and :func:`_side_keys` of every
     surface that is one Bezier patch (:func:`adaptive.single_bezier`) and has none yet,
     for all patches of one net shape in numpy passes over their stacked nets (patches32:
@@ -1435,7 +1446,11 @@ def _side_tables_many(surfaces: list[NurbsSurface], stacks: list[tuple] | None =
     nets and intervals the same numbers in the same layout (so the same bytes), the
     mirrored intervals the same subtractions. Groups with a non-finite or non-positive
     weight, or a non-finite coordinate, take the per-surface route (NaN ordering and
-    the weight rule stay ``_side_boxes``' own)."""
+    the weight rule stay ``_side_boxes``' own).
+
+    Returns the tables of all ``surfaces`` stacked (``domain`` (n, 4), ``lo``, ``hi``
+    (n, 4, 3), ``collapsed`` (n, 4), ``ends`` (n, 4, 2, 3): the arrays the surfaces'
+    tables are views of) when one group filled them all, in order; else None."""
     given: list[tuple] = []
     done: set[int] = set()
     for members, *arrays in stacks or ():
@@ -1459,6 +1474,7 @@ def _side_tables_many(surfaces: list[NurbsSurface], stacks: list[tuple] | None =
         ku = np.stack([s.knots_u for s in members])
         kv = np.stack([s.knots_v for s in members])
         given.append((members, nets, u_iv, v_iv, ku, kv))
+    whole = None
     for members, nets, u_iv, v_iv, ku, kv in given:
         if not np.isfinite(nets).all() or not (nets[..., 3] > 0).all():
             continue
@@ -1507,6 +1523,11 @@ def _side_tables_many(surfaces: list[NurbsSurface], stacks: list[tuple] | None =
             s._cache["side_keys"] = [
                 None if flat[r][k] else (fwd[k][r], back[k][r], totals[k][r]) for k in range(4)
             ]
+        if len(members) == len(surfaces) and all(
+            a is b for a, b in zip(members, surfaces, strict=True)
+        ):
+            whole = (domain, lo, hi, collapsed, ends)
+    return whole
 
 
 def _row_bytes(rows: np.ndarray) -> list[bytes]:

@@ -292,7 +292,7 @@ def _mesh(make, eps, monkeypatch, old: bool, sequential: bool = True, two_sided:
             m.setattr(
                 api,
                 "_conform_boundaries",
-                lambda s, r, f, rounds=12, threads=1, pool=None: _old_conform_boundaries(
+                lambda s, r, f, rounds=12, threads=1, pool=None, **_: _old_conform_boundaries(
                     s, r, f, rounds, threads, pool
                 ),
             )

@@ -193,7 +193,7 @@ def _run(surfaces, eps, monkeypatch, old: bool, threads: int = 1):
             m.setattr(
                 api,
                 "_conform_boundaries",
-                lambda s, r, f, rounds=12, threads=1, pool=None: _old_conform_boundaries(
+                lambda s, r, f, rounds=12, threads=1, pool=None, **_: _old_conform_boundaries(
                     s, r, f, rounds, threads
                 ),
             )

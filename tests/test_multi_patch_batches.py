@@ -80,12 +80,19 @@ OBJECTS = {
 }
 
 
+@pytest.mark.parametrize("given", [False, True], ids=["stacked_here", "nets_stacks"])
 @pytest.mark.parametrize("name", sorted(OBJECTS))
-def test_batched_side_tables_and_keys_are_bitwise_the_per_surface_ones(name):
+def test_batched_side_tables_and_keys_are_bitwise_the_per_surface_ones(name, given):
+    # given: from surface_patches_many's stacks (as _adaptive_mesh), else stacked again
     surfaces = OBJECTS[name]()
-    adaptive.surface_patches_many(surfaces)
-    api._side_tables_many(surfaces)
+    stacks = adaptive.surface_patches_many(surfaces)
+    whole = api._side_tables_many(surfaces, stacks if given else None)
     assert all("side_table" in s._cache for s in surfaces)  # the batch did them all
+    # all in one group: the stacked tables, as _conform_boundaries gathered them
+    for c in range(5):
+        want = np.array([s._cache["side_table"][c] for s in surfaces])
+        assert _same(whole[c], want)
+    assert api._side_tables_many(surfaces, stacks) is None  # all kept: nothing done
     for s in surfaces:
         got, want = s._cache["side_table"], _reference_side_table(s)
         assert all(_same(x, y) for x, y in zip(got, want, strict=True))
