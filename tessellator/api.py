@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import time
@@ -226,8 +227,10 @@ def _adaptive_mesh(
     :func:`_conform_boundaries` closes what is left on its thread pool.
     """
     pinned = len(surfaces) > 1  # two-sided: shared patch boundaries stay on the surface
+    stacked = None  # the side tables of all patches as arrays, if one group had them all
     if pinned and BATCH_NETS:
-        adaptive.surface_patches_many(surfaces)
+        # the side tables from the same stacks (shared_sides and the conformity use them)
+        stacked = _side_tables_many(surfaces, adaptive.surface_patches_many(surfaces))
     first = first or {}
     kernel = proof_threads(len(surfaces), threads)
 
@@ -307,7 +310,9 @@ def _adaptive_mesh(
         else:
             results = parallel_map(start, [(i,) for i in range(len(surfaces))], threads, pool)
         if len(surfaces) > 1:
-            results = _conform_boundaries(surfaces, results, refit, threads=threads, pool=pool)
+            results = _conform_boundaries(
+                surfaces, results, refit, threads=threads, pool=pool, stacked=stacked
+            )
     v, f, border, bound = _joined(surfaces, [rm for rm, _ in results])
     details = [
         {
@@ -409,28 +414,45 @@ def _build_in_turn(
     :func:`forced_direction` (None: adaptive_rows chooses)."""
     partners = shared_sides(surfaces)
     n = len(surfaces)
-    order = np.argsort(-_density_proxy(surfaces), kind="stable") if dense_first else range(n)
+    order = (
+        np.argsort(-_density_proxy(surfaces), kind="stable").tolist() if dense_first else range(n)
+    )
     results: list = [None] * n
-    on_sides: list = [None] * n  # per built patch: its values on each side
+    # per built patch whose values a later one asked for: its values on each side, flat
+    # with node offsets (a patch all of whose partners were built before it has none)
+    on_sides: list = [None] * n
+    fixed = [_side_table(s)[0][None] for s in surfaces]  # (1, 4) side values
     one = np.zeros(1, bool)  # _boundary_values' "fresh": no vertex lists wanted
-    for i in (int(i) for i in order):
+    index = {side: k for k, side in enumerate(SIDES)}
+    for i in order:
         s = surfaces[i]
         forced: dict[str, list] = {}
+        mapped: set[str] = set()  # sides with a part run backwards
         for side in SIDES:
             for j, side_j, reverse, total in partners.get((i, side), ()):
-                if on_sides[j] is not None:  # built before i
-                    t = on_sides[j][SIDES.index(side_j)]
-                    # sorted; run backwards it stays sorted (non-decreasing after rounding)
-                    forced.setdefault(side, []).append((total - t)[::-1] if reverse else t)
-        sides = {k: _sorted_distinct(v) for k, v in forced.items()}
+                if results[j] is None:  # not built before i
+                    continue
+                if on_sides[j] is None:
+                    p = results[j][0].params
+                    sizes = np.array([0, len(p)], np.int64)
+                    values, start = _boundary_values(p, sizes, fixed[j], one)[:2]
+                    on_sides[j] = values, start.tolist()  # Python ints: quicker slices
+                values, start = on_sides[j]
+                m = index[side_j]
+                t = values[start[m] : start[m + 1]]  # sorted, distinct
+                if reverse:  # run backwards it stays sorted (non-decreasing after rounding)
+                    t = (total - t)[::-1]
+                    mapped.add(side)
+                forced.setdefault(side, []).append(t)
+        # one part as it is (sorted, distinct: _sorted_distinct would only copy it)
+        sides = {
+            k: v[0].copy() if len(v) == 1 and k not in mapped else _sorted_distinct(v)
+            for k, v in forced.items()
+        }
         if directions:
             results[i] = build(s, sides or None, forced_direction(s, sides))
         else:
             results[i] = build(s, sides or None)
-        p = results[i][0].params
-        sizes = np.array([0, len(p)], np.int64)
-        values, start, _, _, _ = _boundary_values(p, sizes, _side_table(s)[0][None], one)
-        on_sides[i] = [values[start[k] : start[k + 1]] for k in range(4)]
     return results
 
 
@@ -461,8 +483,12 @@ def forced_direction(s: NurbsSurface, forced: dict[str, np.ndarray] | None) -> b
     skips the choice's coarse sampling and two placements (10-14 ms of 50-85 ms)."""
     if not forced or not adaptive.single_bezier(s):
         return None
-    on_u = sum(len(forced[k]) for k in ("u0", "u1") if k in forced)
-    on_v = sum(len(forced[k]) for k in ("v0", "v1") if k in forced)
+    on_u = on_v = 0
+    for side, values in forced.items():  # keys: SIDES
+        if side[0] == "u":
+            on_u += len(values)
+        else:
+            on_v += len(values)
     return on_v > on_u
 
 
@@ -663,7 +689,9 @@ END_REACH = 1e-3
 CLOSURE_SWEEPS = 16
 
 
-def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int = 1, pool=None):
+def _conform_boundaries(
+    surfaces, results, refit, rounds: int = 12, threads: int = 1, pool=None, stacked=None
+):
     """Make patches that share boundary curves share their boundary vertices.
 
     A round gathers, for every boundary side, the parameters its vertices must have,
@@ -695,6 +723,8 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     values a side has are one flat array with node offsets (:func:`_boundary_values`),
     the side groups and the closure are compiled (:func:`_frames_kernel`,
     :func:`_closure_kernel`); the Python loops are over the patches a round refits.
+    ``stacked``: the patches' :func:`_side_table` entries stacked, as
+    :func:`_side_tables_many` returns them (None: gathered from the tables here).
     """
     n = len(surfaces)
     # the scale of breaks_and_scale where the builds kept it, else computed alone (an
@@ -705,42 +735,44 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
     )
     tol = WELD_TOLERANCE * scale
     partners = shared_sides(surfaces)
+    index = {side: k for k, side in enumerate(SIDES)}
     pairs = [
-        (i, SIDES.index(side), j, SIDES.index(side_j), reverse, total)
+        (i, index[side], j, index[side_j], reverse, total)
         for (i, side), found in partners.items()
         for j, side_j, reverse, total in found
     ]
+    columns = _pair_columns(pairs)  # once: the covered flags and the side frames
     # covered[i, k, j, m]: j's vertices on its side m reach side k of i by the exact transfer
     covered = np.zeros((n, 4, n, 4), bool)
-    if pairs:
-        i, k, j, m = _pair_columns(pairs)[:4]
-        covered[i, k, j, m] = True
+    covered[columns[:4]] = True
     _side_tables_many(surfaces)
-    tables = [_side_table(s) for s in surfaces]
-    fixed = np.array([t[0] for t in tables])  # (n, 4) side values
+    if stacked is None:
+        tables = [_side_table(s) for s in surfaces]
+        stacked = tuple(np.array([t[c] for t in tables]) for c in range(5))
+    fixed = stacked[0]  # (n, 4) side values
     # node 4 i + k: side k of patch i; its parameter range and closeness
     lo = fixed[:, [2, 2, 0, 0]].ravel()
     hi = fixed[:, [3, 3, 1, 1]].ravel()
     close = np.repeat(1e-12 * np.maximum(fixed[:, 1] - fixed[:, 0], fixed[:, 3] - fixed[:, 2]), 4)
-    side_lo = np.array([t[1] for t in tables]) - tol  # (patches, 4, 3)
-    side_hi = np.array([t[2] for t in tables]) + tol
+    side_lo = stacked[1] - tol  # (patches, 4, 3)
+    side_hi = stacked[2] + tol
     # a collapsed side (a pole) is searched for nothing: every parameter gives its one
     # point, so another patch's pole vertex got an arbitrary parameter there, and in a
     # patch with rows along that side the refit made it a whole new line (patches32:
     # 2,004 triangles with those lines at eps 0.01, 1,976 without; 11,224 and 11,196
     # at 0.002); the patch has a vertex at the pole anyway, and welding merges the two
-    pole = np.array([t[3] for t in tables])  # (patches, 4)
+    pole = stacked[3]  # (patches, 4)
     side_lo[pole], side_hi[pole] = np.inf, -np.inf  # an empty box: no candidates
     pole_node = pole.ravel()  # node 4 i + k
     # the end points of every side (node 4 i + k: ends[4 i + k] (2, 3)), from the end
     # control points (a Bezier curve interpolates them)
-    ends = np.concatenate([t[4] for t in tables])
+    ends = stacked[4].reshape(4 * n, 2, 3)
     # refits keep each patch's row direction: its lines (a u-line reaches both v-sides)
     lines = [(i, (0, 1) if results[i][1] else (2, 3)) for i in range(n)]
-    frames = _side_frames(n, pairs, lines, close)
+    frames = _side_frames(n, pairs, lines, close, columns)
     forced: list[np.ndarray] = [np.empty(0)] * (4 * n)  # every value forced so far
-    # every boundary vertex looked up so far, as rows (x, y, z, patch)
-    seen = _RowSet(np.empty((0, 4)))
+    # every boundary vertex looked up so far, as rows (x, y, z, patch) (None: none yet)
+    seen: _RowSet | None = None
     fresh = np.ones(n, bool)  # patches whose boundary vertices are new
     sizes = np.zeros(n + 1, np.int64)
     for _ in range(rounds):
@@ -753,9 +785,12 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
         pts = np.concatenate([r[0].vertices for r in results])[where]
         rows = np.column_stack([pts, owner.astype(float)])
         hashes = _row_hash(rows)
-        unseen = ~seen.contains(rows, hashes)
-        pts, owner, bits, rows = pts[unseen], owner[unseen], bits[unseen], rows[unseen]
-        seen = seen.union(rows, hashes[unseen])
+        if seen is None:  # the first round: every vertex is new
+            seen = _RowSet(rows, hashes)
+        else:
+            unseen = ~seen.contains(rows, hashes)
+            pts, owner, bits, rows = pts[unseen], owner[unseen], bits[unseen], rows[unseen]
+            seen = seen.union(rows, hashes[unseen])
         extra = _search_sides(
             surfaces,
             pts,
@@ -792,7 +827,7 @@ def _conform_boundaries(surfaces, results, refit, rounds: int = 12, threads: int
             if forced[x].size:  # asked for before (and not taken, e.g. on a pole row)
                 t = t[_distance_to_sorted(t, forced[x]) > close[x]]
             if t.size:
-                forced[x] = np.union1d(forced[x], t)
+                forced[x] = _sorted_distinct([forced[x], t])  # np.union1d (no NaN)
                 rebuild.add(x // 4)
         if not rebuild:
             break
@@ -834,9 +869,12 @@ def _boundary_values(params, sizes, fixed, fresh):  # pragma: no cover - compile
     ``params[sizes[i]:sizes[i + 1]]`` (the patches' params (n_i, 2) one after another):
     a pair is on side k of patch i (:data:`SIDES` order) when its u (k < 2) or v equals
     ``fixed[i, k]`` (the domain's ends, exactly). Returns the values along each side
-    (node 4 i + k: v on the u-sides, u on the v-sides), sorted, as one array with node
+    (node 4 i + k: v on the u-sides, u on the v-sides), sorted and distinct (the first of
+    each run of equal values, as :func:`_sorted_distinct`), as one array with node
     offsets (4 n + 1,), and for the vertices of the ``fresh`` patches on some side their
-    indices into ``params``, their patch and their sides (b, 4) bool."""
+    indices into ``params``, their patch and their sides (b, 4) bool. (Repeats were only
+    ever measured against: the conformity takes distances to a side's values, and its
+    closure keeps a value only farther than its closeness from the one before.)"""
     n = len(sizes) - 1
     count = np.zeros(4 * n + 1, np.int64)
     boundary = 0
@@ -870,9 +908,17 @@ def _boundary_values(params, sizes, fixed, fresh):  # pragma: no cover - compile
             if on and fresh[i]:
                 where[b], owner[b] = q, i
                 b += 1
+    distinct = np.empty(4 * n + 1, np.int64)
+    w = 0
     for x in range(4 * n):
-        values[start[x] : start[x + 1]] = np.sort(values[start[x] : start[x + 1]])
-    return values, start, where, owner, bits
+        distinct[x] = w
+        run = np.sort(values[start[x] : start[x + 1]])
+        for z in range(len(run)):
+            if z == 0 or run[z] != run[z - 1]:
+                values[w] = run[z]
+                w += 1
+    distinct[4 * n] = w
+    return values[:w], distinct, where, owner, bits
 
 
 def _new_values(have: np.ndarray, t: np.ndarray, close: float) -> np.ndarray | None:
@@ -906,13 +952,16 @@ class _SideFrames:
     edges: list
 
 
-def _side_frames(n: int, pairs: list, lines: list, close: np.ndarray) -> _SideFrames:
+def _side_frames(
+    n: int, pairs: list, lines: list, close: np.ndarray, columns: tuple | None = None
+) -> _SideFrames:
     """Group the sides that :func:`_exact_closure` closes: exact partners (``pairs``,
-    see :func:`_conform_boundaries`) and a patch's two line sides (``lines``).
+    see :func:`_conform_boundaries`; ``columns``: their :func:`_pair_columns` if known)
+    and a patch's two line sides (``lines``).
 
     The walk is compiled (:func:`_frames_kernel`); this wrapper turns the lists into its
     directed edges, in the order the adjacency of each node lists them."""
-    src, dst, sign, offset = _frame_edges(n, pairs, lines)
+    src, dst, sign, offset = _frame_edges(n, pairs, lines, columns)
     root, gsign, goffset, gclose, edges = _frames_kernel(
         4 * n, src, dst, sign, offset, np.ascontiguousarray(close, dtype=np.float64)
     )
@@ -920,17 +969,20 @@ def _side_frames(n: int, pairs: list, lines: list, close: np.ndarray) -> _SideFr
     return _SideFrames(root, gsign, goffset, gclose, listed)
 
 
-def _frame_edges(n: int, pairs: list, lines: list) -> tuple[np.ndarray, ...]:
+def _frame_edges(
+    n: int, pairs: list, lines: list, columns: tuple | None = None
+) -> tuple[np.ndarray, ...]:
     """The directed edges ``(src, dst, sign, offset)`` of the side graph: each exact
     pair both ways (t on src = sign t on dst + offset), then each patch's two line
-    sides both ways (the identity), in that order."""
+    sides both ways (the identity), in that order (``columns``: the pairs'
+    :func:`_pair_columns` if known)."""
     p = len(pairs)
     src = np.empty(2 * p + 2 * len(lines), np.int64)
     dst = np.empty_like(src)
     sign = np.ones(len(src))
     offset = np.zeros(len(src))
     if p:
-        i, k, j, m, reverse, total = _pair_columns(pairs)
+        i, k, j, m, reverse, total = _pair_columns(pairs) if columns is None else columns
         x, y = 4 * i + k, 4 * j + m
         s = np.where(reverse, -1.0, 1.0)
         c = np.where(reverse, total, 0.0)
@@ -950,8 +1002,10 @@ def _frame_edges(n: int, pairs: list, lines: list) -> tuple[np.ndarray, ...]:
 def _pair_columns(pairs: list) -> tuple[np.ndarray, ...]:
     """The columns of the exact pairs ``(i, k, j, m, reversed, lo + hi)`` (see
     :func:`_conform_boundaries`): four int64 arrays, a bool one and a float64 one, from
-    one conversion of the list (the indices are small integers: exact in float64)."""
-    table = np.array(pairs, dtype=np.float64).reshape(len(pairs), 6)
+    one conversion of the flattened list (the indices are small integers: exact in
+    float64; ``np.fromiter`` of the flat values is the ``np.array`` of the tuples)."""
+    flat = np.fromiter(itertools.chain.from_iterable(pairs), np.float64, 6 * len(pairs))
+    table = flat.reshape(len(pairs), 6)
     i, k, j, m = table[:, :4].astype(np.int64).T
     return i, k, j, m, table[:, 4] != 0.0, table[:, 5]
 
@@ -1168,23 +1222,22 @@ def _search_sides(
     out: dict[int, np.ndarray] = {}
     if not len(pts):
         return out
-    triples = _side_candidates(pts, owner, bits, covered, side_lo, side_hi)
+    # the corners go in the kernel (most candidates: patches32 at eps 0.01 has 882, 714 of
+    # them corners), the own vertices (a hash set) on what is left; both are per (point,
+    # side) tests, so their order does not change the set
+    triples = _side_candidates(pts, owner, bits, covered, side_lo, side_hi, ends, END_REACH * tol)
     if not len(triples):
         return out
     i_all, k_all, q_all = triples.T
     own = seen.contains(np.column_stack([pts[q_all], i_all.astype(float)]))
-    i_all, k_all, q_all = i_all[~own], k_all[~own], q_all[~own]
-    x_all = 4 * i_all + k_all
-    gap = np.linalg.norm(pts[q_all][:, None] - ends[x_all], axis=2).min(axis=1)
-    corner = gap <= END_REACH * tol
-    x_all, q_all = x_all[~corner], q_all[~corner]
+    x_all, q_all = 4 * i_all[~own] + k_all[~own], q_all[~own]
     for x in np.unique(x_all):
         i, k = divmod(int(x), 4)
         query = pts[q_all[x_all == x]]
         # the Newton search keeps only points within tol of the side: one farther than
         # PIECE_REACH tol from every piece box is not (see _side_pieces), and a side
         # none of whose points is near needs no search (nor its samples, nor KD-tree)
-        lo_x, hi_x = _side_pieces(surfaces[i])[k]
+        lo_x, hi_x = _side_pieces(surfaces[i], k)
         query = query[_near_boxes(query, lo_x, hi_x, PIECE_REACH * tol)]
         if not len(query):
             continue
@@ -1206,18 +1259,20 @@ SIDE_PIECES = 4
 PIECE_REACH = 2.0
 
 
-def _side_pieces(s: NurbsSurface) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per side (:data:`SIDES` order), boxes ``lo, hi`` (b, 3) whose union holds the side
-    curve: each Bezier segment cut into :data:`SIDE_PIECES` pieces by de Casteljau in
+def _side_pieces(s: NurbsSurface, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes ``lo, hi`` (b, 3) whose union holds side k (:data:`SIDES` order) of ``s``:
+    each Bezier segment cut into :data:`SIDE_PIECES` pieces by de Casteljau in
     homogeneous coordinates, the box of each piece's control points (rational convex
     hull property; a box of all of space where a weight is not positive). Tighter than
     the side's one box of :func:`_side_geometry` (a quarter circle's box holds its
-    centre, a pole of the neighbouring patches: patches32). Kept on the surface."""
-    cached = s._cache.get("side_pieces")
-    if cached is None:
-        cached = [_piece_boxes(g[0], SIDE_PIECES) for g in _side_geometry(s)]
-        s._cache["side_pieces"] = cached
-    return cached
+    centre, a pole of the neighbouring patches: patches32). Kept on the surface, side by
+    side (a search asks for a few sides of a few patches: patches32 4 of 128), from the
+    side's net (:func:`_side_net`, as in :func:`_side_geometry`)."""
+    cached = s._cache.setdefault("side_pieces", [None] * 4)
+    if cached[k] is None:
+        net = np.ascontiguousarray(_side_net(s, SIDES[k])[0])
+        cached[k] = _piece_boxes(net, SIDE_PIECES)
+    return cached[k]
 
 
 @nb.njit(cache=True, nogil=True)
@@ -1281,14 +1336,19 @@ def _near_boxes(points, lo, hi, reach):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def _side_candidates(pts, owner, bits, covered, side_lo, side_hi):  # pragma: no cover - compiled
+def _side_candidates(pts, owner, bits, covered, side_lo, side_hi, ends, reach):  # pragma: no cover
     """(c, 3) int64 triples (i, k, p): point p lies in the box of side k of patch i, is
     not i's own and not brought to (i, k) by the exact transfer (``covered[i, k, owner,
-    m]`` for a side m of its owner that it is on, ``bits[p, m]``); sorted by (i, k).
-    Each box looks only at the points in its x-range (binary search on the sorted x)."""
+    m]`` for a side m of its owner that it is on, ``bits[p, m]``) and is farther than
+    ``reach`` from both end points ``ends[4 i + k]`` (2, 3) of the side (the distance as
+    ``np.linalg.norm``: ``sqrt((dx^2 + dy^2) + dz^2)``; a NaN one is not near); sorted
+    by (i, k). Each box looks only at the points in its x-range (binary search on the
+    sorted x; the other coordinates copied in that order: no gathers in the scan)."""
     n = side_lo.shape[0]
     order = np.argsort(pts[:, 0])
     xs = pts[order, 0]
+    ys = pts[order, 1]
+    zs = pts[order, 2]
     out = np.empty((64, 3), np.int64)
     m = 0
     for i in range(n):
@@ -1296,18 +1356,26 @@ def _side_candidates(pts, owner, bits, covered, side_lo, side_hi):  # pragma: no
             lo, hi = side_lo[i, k], side_hi[i, k]
             first = np.searchsorted(xs, lo[0], side="left")
             last = np.searchsorted(xs, hi[0], side="right")
+            e = ends[4 * i + k]
             for r in range(first, last):
+                if ys[r] < lo[1] or ys[r] > hi[1] or zs[r] < lo[2] or zs[r] > hi[2]:
+                    continue
                 q = order[r]
                 j = owner[q]
-                if j == i or pts[q, 1] < lo[1] or pts[q, 1] > hi[1]:
-                    continue
-                if pts[q, 2] < lo[2] or pts[q, 2] > hi[2]:
+                if j == i:
                     continue
                 brought = False
                 for side in range(4):
                     if bits[q, side] and covered[i, k, j, side]:
                         brought = True
                 if brought:
+                    continue
+                gap = np.inf
+                for c in range(2):
+                    dx, dy, dz = xs[r] - e[c, 0], ys[r] - e[c, 1], zs[r] - e[c, 2]
+                    g = np.sqrt(dx * dx + dy * dy + dz * dz)
+                    gap = np.nan if np.isnan(g) or np.isnan(gap) else min(gap, g)
+                if gap <= reach:
                     continue
                 if m == out.shape[0]:
                     grown = np.empty((2 * m, 3), np.int64)
@@ -1365,22 +1433,37 @@ def _side_keys(s: NurbsSurface) -> list[tuple[bytes, bytes, float] | None]:
     return cached
 
 
-def _side_tables_many(surfaces: list[NurbsSurface]) -> None:
+def _side_tables_many(
+    surfaces: list[NurbsSurface], stacks: list[tuple] | None = None
+) -> tuple[np.ndarray, ...] | None:
     """Fill :func:`_side_table` and :func:`_side_keys` of every
     surface that is one Bezier patch (:func:`adaptive.single_bezier`) and has none yet,
     for all patches of one net shape in numpy passes over their stacked nets (patches32:
     32 patches in ~0.2 ms instead of ~0.8 ms one surface at a time; :func:`_side_geometry`
-    then forms its tuples from the table when asked).
+    then forms its tuples from the table when asked). ``stacks``: what
+    :func:`adaptive.surface_patches_many` returned for (some of) them, its groups'
+    nets, intervals and knots as stacked there (the same numbers as stacking them
+    again from the kept nets), used for the groups none of whose members has a table.
 
     The same values as the per-surface routes: the boxes are the running min / max of
     the same quotients ``w[d] / w[3]`` in the same order (``_side_boxes``), the side
     nets and intervals the same numbers in the same layout (so the same bytes), the
     mirrored intervals the same subtractions. Groups with a non-finite or non-positive
     weight, or a non-finite coordinate, take the per-surface route (NaN ordering and
-    the weight rule stay ``_side_boxes``' own)."""
+    the weight rule stay ``_side_boxes``' own).
+
+    Returns the tables of all ``surfaces`` stacked (``domain`` (n, 4), ``lo``, ``hi``
+    (n, 4, 3), ``collapsed`` (n, 4), ``ends`` (n, 4, 2, 3): the arrays the surfaces'
+    tables are views of) when one group filled them all, in order; else None."""
+    given: list[tuple] = []
+    done: set[int] = set()
+    for members, *arrays in stacks or ():
+        if not any("side_table" in s._cache for s in members):
+            given.append((members, *arrays))
+            done.update(id(s) for s in members)
     groups: dict[tuple, list[NurbsSurface]] = {}
     for s in surfaces:
-        if "side_table" in s._cache or not adaptive.single_bezier(s):
+        if id(s) in done or "side_table" in s._cache or not adaptive.single_bezier(s):
             continue
         shape = adaptive.surface_patches(s).nets.shape
         if s.control_points.shape[:2] == shape[2:4]:  # n = p + 1 (a valid surface)
@@ -1390,10 +1473,15 @@ def _side_tables_many(surfaces: list[NurbsSurface]) -> None:
             continue
         bps = [adaptive.surface_patches(s) for s in members]
         nets = np.stack([bp.nets[0, 0] for bp in bps])  # (K, p + 1, q + 1, 4)
-        if not np.isfinite(nets).all() or not (nets[..., 3] > 0).all():
-            continue
         u_iv = np.stack([bp.u_intervals for bp in bps])  # (K, 1, 2)
         v_iv = np.stack([bp.v_intervals for bp in bps])
+        ku = np.stack([s.knots_u for s in members])
+        kv = np.stack([s.knots_v for s in members])
+        given.append((members, nets, u_iv, v_iv, ku, kv))
+    whole = None
+    for members, nets, u_iv, v_iv, ku, kv in given:
+        if not np.isfinite(nets).all() or not (nets[..., 3] > 0).all():
+            continue
         count = len(members)
         # side nets (K, 1, m, 4) in SIDES order: the first / last row, column
         side_nets = [
@@ -1428,10 +1516,8 @@ def _side_tables_many(surfaces: list[NurbsSurface]) -> None:
             fwd.append(_row_bytes(rows))
             back.append(_row_bytes(rows_back))
         collapsed = (lo == hi).all(axis=2)  # (K, 4)
-        p, q = shape[2] - 1, shape[3] - 1
+        p, q = nets.shape[1] - 1, nets.shape[2] - 1
         # one Bezier patch: n = p + 1 control points, the domain [knots[p], knots[p + 1]]
-        ku = np.stack([s.knots_u for s in members])
-        kv = np.stack([s.knots_v for s in members])
         domain = np.column_stack([ku[:, p], ku[:, p + 1], kv[:, q], kv[:, q + 1]])
         domain = np.ascontiguousarray(domain, dtype=np.float64)
         flat = collapsed.tolist()
@@ -1441,6 +1527,11 @@ def _side_tables_many(surfaces: list[NurbsSurface]) -> None:
             s._cache["side_keys"] = [
                 None if flat[r][k] else (fwd[k][r], back[k][r], totals[k][r]) for k in range(4)
             ]
+        if len(members) == len(surfaces) and all(
+            a is b for a, b in zip(members, surfaces, strict=True)
+        ):
+            whole = (domain, lo, hi, collapsed, ends)
+    return whole
 
 
 def _row_bytes(rows: np.ndarray) -> list[bytes]:

@@ -292,7 +292,7 @@ def _mesh(make, eps, monkeypatch, old: bool, sequential: bool = True, two_sided:
             m.setattr(
                 api,
                 "_conform_boundaries",
-                lambda s, r, f, rounds=12, threads=1, pool=None: _old_conform_boundaries(
+                lambda s, r, f, rounds=12, threads=1, pool=None, **_: _old_conform_boundaries(
                     s, r, f, rounds, threads, pool
                 ),
             )
@@ -407,12 +407,15 @@ def test_boundary_values_match_numpy_per_patch():
     flat = np.concatenate(params)
     values, start, where, owner, bits = api._boundary_values(flat, np.array(sizes), fixed, fresh)
     rows = []
+    repeats = False
     for i, p in enumerate(params):
         on = p[:, [0, 0, 1, 1]] == fixed[i]
         for k in range(4):
-            np.testing.assert_array_equal(
-                values[start[4 * i + k] : start[4 * i + k + 1]], np.sort(p[on[:, k], 1 - k // 2])
-            )
+            # sorted and distinct (the integer grid repeats values on a side)
+            got = values[start[4 * i + k] : start[4 * i + k + 1]]
+            want = np.unique(p[on[:, k], 1 - k // 2])
+            assert got.tobytes() == want.tobytes()
+            repeats |= len(want) < on[:, k].sum()
         if fresh[i]:
             q = np.nonzero(on.any(axis=1))[0]
             rows += [(sizes[i] + a, i, *on[a]) for a in q]
@@ -420,7 +423,7 @@ def test_boundary_values_match_numpy_per_patch():
     np.testing.assert_array_equal(where, want[:, 0])
     np.testing.assert_array_equal(owner, want[:, 1])
     np.testing.assert_array_equal(bits, want[:, 2:].astype(bool))
-    assert len(where) and not fresh.all()
+    assert len(where) and not fresh.all() and repeats
 
 
 # ---- the side piece boxes against dense samples of the side curves ----------------------
@@ -444,7 +447,7 @@ def test_piece_boxes_hold_the_side_curves_and_are_tighter_than_the_side_box():
     for s in shapes:
         scale = adaptive.breaks_and_scale(s)[2]
         for k in range(4):
-            lo, hi = api._side_pieces(s)[k]
+            lo, hi = api._side_pieces(s, k)
             pts = _side_samples(s, k)
             # every sample in some box, within rounding (1e-12 of the size, far below
             # the PIECE_REACH weld tolerances the search grants)
@@ -464,7 +467,7 @@ def test_piece_boxes_hold_the_side_curves_and_are_tighter_than_the_side_box():
 
 def test_pole_is_ruled_out_and_points_on_the_side_are_not():
     s = FREEFORM_SHAPES["patches32"]()[24]  # a quarter circle around the pole (0, 0, 0)
-    lo, hi = api._side_pieces(s)[1]
+    lo, hi = api._side_pieces(s, 1)
     tol = api.WELD_TOLERANCE * adaptive.breaks_and_scale(s)[2]
     on = _side_samples(s, 1, 50)
     off = np.array([[0.0, 0.0, 0.0], on[25] * 0.9])
