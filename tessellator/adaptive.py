@@ -3163,23 +3163,7 @@ def surface_patches(surface: NurbsSurface) -> BezierPatches:
     boundary curves need only these, not the whole placement context)."""
     bp = surface._cache.get("bezier_patches")
     if bp is None:
-        p, q, ku, kv = surface.degree_u, surface.degree_v, surface.knots_u, surface.knots_v
-        if (
-            surface.control_points.shape[:2] == (p + 1, q + 1)
-            and single_bezier(surface)
-            and ku[0] == ku[p] < ku[p + 1] == ku[-1]
-            and kv[0] == kv[q] < kv[q + 1] == kv[-1]
-        ):
-            # one clamped Bezier patch: bezier_patches' one-segment path copies the
-            # homogeneous net twice and transposes it back (the same bits; ~8 us less)
-            bp = BezierPatches(
-                surface.homogeneous[None, None].copy(),
-                np.array([[ku[p], ku[p + 1]]]),
-                np.array([[kv[q], kv[q + 1]]]),
-            )
-        else:
-            bp = bezier_patches(surface)
-        surface._cache["bezier_patches"] = bp
+        bp = surface._cache["bezier_patches"] = bezier_patches(surface)
     return bp
 
 
@@ -3386,12 +3370,12 @@ def with_forced(
         if key in side and not collapsed[index]:
             both = np.concatenate((rows[index], np.clip(side[key], v0, v1)))
             both.sort()
-            rows[index] = both[np.concatenate(([True], both[1:] != both[:-1]))]
+            rows[index] = first_of_runs(both)
     new_u = np.concatenate([side.get("v0", np.empty(0)), side.get("v1", np.empty(0))])
     if new_u.size:  # (refits of sides along the rows only, most of them, have none)
         new_u = np.clip(new_u, u0, u1)
         new_u.sort()
-        new_u = new_u[np.concatenate(([True], new_u[1:] != new_u[:-1]))]
+        new_u = first_of_runs(new_u)
         # not on a line already (u_lines is sorted: the nearest one at or above)
         at = np.minimum(np.searchsorted(u_lines, new_u), len(u_lines) - 1)
         new_u = new_u[u_lines[at] != new_u]
@@ -3416,6 +3400,16 @@ def with_forced(
     )
     mesh = builder.build(max_triangles, start=(u_lines, rows, collapsed), cache=previous.proofs)
     return _proven_in_surface_order(mesh, eps, flip)
+
+
+def first_of_runs(t: np.ndarray) -> np.ndarray:
+    """``t`` (n,) float, sorted and NaN-free, without repeats: the first value of each run
+    of equal ones (the step of ``np.unique`` after its sort, without its overhead); a
+    copy."""
+    keep = np.empty(len(t), bool)
+    keep[:1] = True
+    np.not_equal(t[1:], t[:-1], out=keep[1:])
+    return t[keep]
 
 
 def vertex_normals(surface: NurbsSurface, params: np.ndarray) -> np.ndarray:

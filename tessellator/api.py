@@ -460,10 +460,7 @@ def _sorted_distinct(parts: list[np.ndarray]) -> np.ndarray:
     """``np.unique(np.concatenate(parts))`` for parts that are each sorted: one part is
     only thinned of repeats (the same sorted distinct values; NaN-free parameters)."""
     t = parts[0] if len(parts) == 1 else np.sort(np.concatenate(parts))
-    keep = np.empty(len(t), bool)
-    keep[:1] = True
-    np.not_equal(t[1:], t[:-1], out=keep[1:])
-    return t[keep]  # a copy
+    return adaptive.first_of_runs(t)  # a copy
 
 
 def forced_direction(s: NurbsSurface, forced: dict[str, np.ndarray] | None) -> bool | None:

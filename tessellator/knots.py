@@ -273,7 +273,30 @@ class BezierPatches:
 
 
 def bezier_patches(surface: NurbsSurface) -> BezierPatches:
-    """Bezier extraction of a surface: split at every interior knot in u and v."""
+    """Bezier extraction of a surface: split at every interior knot in u and v.
+
+    A surface that is one clamped Bezier patch (``p + 1`` by ``q + 1`` control points,
+    knots ``a^(p+1) b^(p+1)`` with ``a < b``, the same in v) is its own net: the
+    homogeneous points copied once, the bits :func:`_extracted` gives (its one-segment
+    path copies them twice and transposes them back; ~8 us a surface)."""
+    p, q, ku, kv = surface.degree_u, surface.degree_v, surface.knots_u, surface.knots_v
+    if (
+        surface.control_points.shape[:2] == (p + 1, q + 1)
+        and len(ku) == 2 * (p + 1)
+        and len(kv) == 2 * (q + 1)
+        and ku[0] == ku[p] < ku[p + 1] == ku[-1]
+        and kv[0] == kv[q] < kv[q + 1] == kv[-1]
+    ):
+        return BezierPatches(
+            surface.homogeneous[None, None].copy(),
+            np.array([[ku[p], ku[p + 1]]]),
+            np.array([[kv[q], kv[q + 1]]]),
+        )
+    return _extracted(surface)
+
+
+def _extracted(surface: NurbsSurface) -> BezierPatches:
+    """:func:`bezier_patches` by knot insertion in u, then in v (any surface)."""
     pw = surface.homogeneous  # (n_u, n_v, 4)
     seg_u, iu = bezier_segments(surface.knots_u, surface.degree_u, pw)  # (su, p+1, n_v, 4)
     moved = np.moveaxis(seg_u, 2, 0)  # (n_v, su, p+1, 4)

@@ -1,9 +1,10 @@
 """The Python steps around one patch's adaptive build that skip or share work give what
-the plain routes give: a single clamped Bezier patch's patches (against
-knots.bezier_patches), the transposed surface's homogeneous net (against computing it),
-the eval_args shared by one surface's contexts (against bezier_eval.eval_args), the
-builder's forced arrays (against the concatenation), the flip back (against fancy
-indexing) and the all-proven tests (NaN bounds fail as with ``np.all(bounds <= eps)``)."""
+the plain routes give: a single clamped Bezier patch's patches (against the general
+knot-insertion extraction, knots._extracted), the transposed surface's homogeneous net
+(against computing it), the eval_args shared by one surface's contexts (against
+bezier_eval.eval_args), the builder's forced arrays (against the concatenation), the
+flip back (against fancy indexing) and the all-proven tests (NaN bounds fail as with
+``np.all(bounds <= eps)``)."""
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ import pytest
 from tessellator import STUDY_SHAPES, adaptive
 from tessellator.bezier_eval import eval_args
 from tessellator.freeform import FREEFORM_SHAPES
-from tessellator.knots import bezier_patches
+from tessellator.knots import _extracted
 from tessellator.surface import NurbsSurface
 
 SHAPES = {**STUDY_SHAPES, **FREEFORM_SHAPES}
@@ -38,7 +39,7 @@ def _surfaces() -> list[NurbsSurface]:
 
 def test_surface_patches_are_bezier_patches_bitwise():
     for s in _surfaces():
-        want = bezier_patches(s)
+        want = _extracted(s)  # the general extraction, knot insertion
         got = adaptive.surface_patches(s)
         for a, b in zip(
             (want.nets, want.u_intervals, want.v_intervals),
