@@ -1827,7 +1827,8 @@ def _predictions(
     (u-values, v-points, collapse flags) ``kept`` (the previous round's placement, strip
     starts and predictions) has too taken from there: the zipper makes a strip's pieces
     from its two rows alone, in the same order, and an estimate depends only on its piece
-    (estimate._estimates), so they are the same numbers."""
+    (estimate._estimates: not on the other pieces, their order or what its caches hold),
+    so they are the same numbers."""
     k_lines, k_v, k_offsets, k_collapsed, k_starts, k_pred = kept
     n_strips = starts.shape[0] - 1
     source = np.full(n_strips, -1, np.int64)

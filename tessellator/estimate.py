@@ -42,6 +42,11 @@ SAMPLE_BARY = np.array(
     ]
 )
 
+#: u-contractions of the net kept by :func:`_estimates` (a ring; a strip of triangles
+#: between two rows u = const needs 4 in a patch: its upper row, the diagonals' midpoint
+#: and the centroids' two u values; its lower row's edges the strip below evaluated)
+_SLOTS = 8
+
 
 def triangle_estimates(
     patches: BezierPatches,
@@ -90,8 +95,15 @@ def _estimates(nets, u_int, v_int, patch_u, patch_v, uv, xyz, faces, bary):  # p
     parameters ``0.5 a + 0.5 b``: the same sum in either order), so a triangle takes it
     from a neighbour that evaluated it in the same patch: edges between consecutive
     vertices (a row's edges) from a table by their lower vertex, others (the zipper's
-    diagonals) from the previous triangle. The same values as evaluating every sample
-    (tests/test_fine_estimate.py keeps that kernel); ~35 % fewer evaluations."""
+    diagonals) from the previous triangle (~35 % fewer evaluations).
+
+    Each evaluation sums the homogeneous net over u first, ``N_j = sum_i B_i(u) P_ij``
+    ((q + 1, 4) numbers, kept in a ring of :data:`_SLOTS` by (u, patch): the samples of
+    triangles between two rows u = const take a few u values), then over v, ``S = sum_j
+    B_j(v) N_j``: a degree-q Bernstein and 4 (q + 1) multiply-adds where the u-value is
+    kept. The value depends only on (u, v, patch), not on what the ring holds; it is the
+    plain double sum's up to rounding (tests/test_fine_estimate.py keeps that kernel:
+    within 1e-12 of the surface's size)."""
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
     m = faces.shape[0]
@@ -115,6 +127,10 @@ def _estimates(nets, u_int, v_int, patch_u, patch_v, uv, xyz, faces, bary):  # p
     prev_edges = np.full((3, 4), -1, np.int64)  # the previous triangle's (lo, hi, iu, iv)
     prev_pt = np.empty((3, 3))
     cur_edges = np.empty((3, 4), np.int64)
+    ring = np.empty((_SLOTS, q + 1, 4))  # the net summed over i at ring_u (patch ring_patch)
+    ring_u = np.zeros(_SLOTS)
+    ring_patch = np.full((_SLOTS, 2), -1, np.int64)  # (-1: empty)
+    fill = 0  # the slot a new u takes (the oldest)
     for f in range(m):
         for a in range(3):
             params[a, 0], params[a, 1] = uv[faces[f, a], 0], uv[faces[f, a], 1]
@@ -151,16 +167,31 @@ def _estimates(nets, u_int, v_int, patch_u, patch_v, uv, xyz, faces, bary):  # p
             u += bary[s, 2] * params[2, 0]
             v = bary[s, 0] * params[0, 1] + bary[s, 1] * params[1, 1]
             v += bary[s, 2] * params[2, 1]
-            _bernstein(p, min(1.0, max(0.0, (u - u0) / hu)), bu)
+            w = -1  # the ring's slot of (u, iu, iv)
+            for c in range(_SLOTS):
+                if ring_u[c] == u and ring_patch[c, 0] == iu and ring_patch[c, 1] == iv:
+                    w = c
+                    break
+            if w < 0:
+                w = fill
+                fill = (fill + 1) % _SLOTS
+                ring_u[w], ring_patch[w, 0], ring_patch[w, 1] = u, iu, iv
+                _bernstein(p, min(1.0, max(0.0, (u - u0) / hu)), bu)
+                for j in range(q + 1):
+                    a0 = a1 = a2 = a3 = 0.0
+                    for i in range(p + 1):
+                        a0 += bu[i] * nets[iu, iv, i, j, 0]
+                        a1 += bu[i] * nets[iu, iv, i, j, 1]
+                        a2 += bu[i] * nets[iu, iv, i, j, 2]
+                        a3 += bu[i] * nets[iu, iv, i, j, 3]
+                    ring[w, j, 0], ring[w, j, 1], ring[w, j, 2], ring[w, j, 3] = a0, a1, a2, a3
             _bernstein(q, min(1.0, max(0.0, (v - v0) / hv)), bv)
             a0 = a1 = a2 = a3 = 0.0
-            for i in range(p + 1):
-                for j in range(q + 1):
-                    c = bu[i] * bv[j]
-                    a0 += c * nets[iu, iv, i, j, 0]
-                    a1 += c * nets[iu, iv, i, j, 1]
-                    a2 += c * nets[iu, iv, i, j, 2]
-                    a3 += c * nets[iu, iv, i, j, 3]
+            for j in range(q + 1):
+                a0 += bv[j] * ring[w, j, 0]
+                a1 += bv[j] * ring[w, j, 1]
+                a2 += bv[j] * ring[w, j, 2]
+                a3 += bv[j] * ring[w, j, 3]
             surf[s, 0], surf[s, 1], surf[s, 2] = a0 / a3, a1 / a3, a2 / a3
             if shared and s < 3 and hi == lo + 1:
                 row_pt[lo, 0], row_pt[lo, 1], row_pt[lo, 2] = surf[s, 0], surf[s, 1], surf[s, 2]

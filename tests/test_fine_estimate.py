@@ -1,9 +1,11 @@
-"""adaptive's estimate kernel (estimate._estimates, edge midpoints shared between
-neighbouring triangles) against the kernel it replaced (every sample of every triangle
-evaluated), kept here verbatim as the reference: bitwise the same estimates on the
-placements the estimate rounds see (both row directions, poles' fans left out as the
-loop does, the 32-patch object's patches, forced sides), and on triangles in random
-order and with other sample points (nothing shared: the plain route)."""
+"""adaptive's estimate kernel (estimate._estimates: edge midpoints shared between
+neighbouring triangles, the net summed over u once per u value) against the kernel it
+replaced (every sample of every triangle evaluated by the plain double sum), kept here
+verbatim as the reference: the same estimates up to rounding (1e-12 of the surface's
+size) on the placements the estimate rounds see (both row directions, poles' fans left
+out as the loop does, the 32-patch object's patches), and on triangles in random order
+and with other sample points (nothing shared: the plain route). A wrongly shared
+midpoint or u-sum moves an estimate by far more (a sample elsewhere)."""
 
 from __future__ import annotations
 
@@ -96,9 +98,15 @@ def _placement(surface, eps: float, transposed: bool):
     return ctx.eval_args(), uv, xyz, faces[~fan], pu[~fan], pv[~fan]
 
 
-def _both(ev, uv, xyz, faces, pu, pv, bary=SAMPLE_BARY):
+def _check(ev, uv, xyz, faces, pu, pv, bary=SAMPLE_BARY) -> None:
+    """The kernel's estimates are the reference's up to rounding: 1e-12 of the surface's
+    size (an estimate is a small difference of surface points; measured up to 6.4e-16 of
+    the size, 2e-13 of the largest estimate, on CASES)."""
     args = (ev[0], ev[1], ev[2], pu, pv, uv, xyz, faces, bary)
-    return _estimates(*args), _estimates_every_sample(*args)
+    got, want = _estimates(*args), _estimates_every_sample(*args)
+    size = np.ptp(xyz, axis=0).max()
+    assert len(faces) and np.abs(got - want).max() <= 1e-12 * size
+    assert np.abs(got - want).max() <= 1e-11 * want.max()
 
 
 CASES = [
@@ -112,26 +120,27 @@ CASES = [
 @pytest.mark.parametrize(("name", "eps", "transposed"), CASES)
 def test_shared_midpoints_give_the_estimates_of_every_sample(name, eps, transposed):
     ev, uv, xyz, faces, pu, pv = _placement(SHAPES[name](), eps, transposed)
-    got, want = _both(ev, uv, xyz, faces, pu, pv)
-    assert len(faces) > 50 and got.tobytes() == want.tobytes()
+    assert len(faces) > 50
+    _check(ev, uv, xyz, faces, pu, pv)
 
 
 def test_shared_midpoints_on_the_patches_of_a_multi_patch_object():
     for surface in SHAPES["patches32"]()[:8]:
-        got, want = _both(*_placement(surface, 0.005, False))
-        assert got.tobytes() == want.tobytes()
+        _check(*_placement(surface, 0.005, False))
 
 
 def test_shuffled_triangles_and_other_samples_give_the_same_estimates():
-    """Any triangle order (the caches only ever hit on the same edge in the same patch),
-    and sample points that are not the edge midpoints (nothing shared)."""
+    """Any triangle order (the caches only ever hit on the same edge in the same patch,
+    the u-sums on the same u in the same patch: in another order, bit for bit the same
+    estimates), and sample points that are not the edge midpoints (nothing shared)."""
     ev, uv, xyz, faces, pu, pv = _placement(SHAPES["bicubic"](), 0.002, False)
     rng = np.random.default_rng(15)
     order = rng.permutation(len(faces))
+    args = (ev[0], ev[1], ev[2], pu, pv, uv, xyz, faces, SAMPLE_BARY)
+    shuffled = (ev[0], ev[1], ev[2], pu[order], pv[order], uv, xyz, faces[order], SAMPLE_BARY)
+    assert _estimates(*shuffled).tobytes() == _estimates(*args)[order].tobytes()
     rot = rng.integers(0, 3, len(faces))  # each triangle's corners rotated
     f = np.stack([np.roll(faces[k], rot[i]) for i, k in enumerate(order)])
-    got, want = _both(ev, uv, xyz, f, pu[order], pv[order])
-    assert got.tobytes() == want.tobytes()
+    _check(ev, uv, xyz, f, pu[order], pv[order])
     other = np.array([[0.6, 0.4, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5], [0.2, 0.3, 0.5]])
-    got, want = _both(ev, uv, xyz, faces, pu, pv, other)
-    assert got.tobytes() == want.tobytes()
+    _check(ev, uv, xyz, faces, pu, pv, other)
