@@ -587,15 +587,18 @@ def _restrict_lanes(
     triangle (patch ``(lane_u[t], lane_v[t])``, whose net :func:`_setup_lanes` put in
     ``scratch[0][:, :, :, t]``; local corners ``corner_s[:, t], corner_r[:, t]``). The
     lane is the innermost axis of every scratch array, so every sum is a loop over the
-    lanes and vectorises. scratch: ``(net, pw_u, pw_v, basis_u, basis_v, hh, wv)``
+    lanes and vectorises. scratch: ``(net, pw_u, pw_v, basis_u, basis_v, hh)``
     (shapes in :func:`_bounds_range`).
 
     Steps (exact in reals, see the module docstring): the corners' Bernstein powers;
     for each u-multi-index beta its blossomed basis ``U_beta`` and ``H_beta[j] = sum_i
     U_beta[i] P_ij``; A's and w's degree-d coefficient ``beta + gamma`` gains
     ``weight(beta, gamma) sum_j V_gamma[j] H_beta[j]`` (:func:`restriction_tables`).
+    The four components of a sum are four statements of one lane loop (not a loop
+    each: a lane loop's entry costs about as much as a few passes of its body; the
+    same operations in the same order per number; bicubic 907 triangles: -30 %).
     """
-    net, pw_u, pw_v, basis_u, basis_v, hh, wv = scratch
+    net, pw_u, pw_v, basis_u, basis_v, hh = scratch
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
     k_q = blossom_weight.shape[1]
@@ -631,22 +634,29 @@ def _restrict_lanes(
         for b1 in range(p - b0, -1, -1):
             _blossom_lanes(lanes, pw_u, b0, b1, p - b0 - b1, basis_u)
             for j in range(q + 1):
-                for c in range(4):
+                for t in range(lanes):
+                    u = basis_u[0, t]
+                    hh[j, 0, t] = u * net[0, j, 0, t]
+                    hh[j, 1, t] = u * net[0, j, 1, t]
+                    hh[j, 2, t] = u * net[0, j, 2, t]
+                    hh[j, 3, t] = u * net[0, j, 3, t]
+                for i in range(1, p + 1):
                     for t in range(lanes):
-                        hh[j, c, t] = basis_u[0, t] * net[0, j, c, t]
-                    for i in range(1, p + 1):
-                        for t in range(lanes):
-                            hh[j, c, t] += basis_u[i, t] * net[i, j, c, t]
+                        u = basis_u[i, t]
+                        hh[j, 0, t] += u * net[i, j, 0, t]
+                        hh[j, 1, t] += u * net[i, j, 1, t]
+                        hh[j, 2, t] += u * net[i, j, 2, t]
+                        hh[j, 3, t] += u * net[i, j, 3, t]
             for y in range(k_q):
                 a = blossom_target[x, y]
                 w = blossom_weight[x, y]
                 for j in range(q + 1):
                     for t in range(lanes):
-                        wv[j, t] = w * basis_v[y, j, t]
-                for c in range(4):
-                    for j in range(q + 1):
-                        for t in range(lanes):
-                            acoef[a, c, t] += wv[j, t] * hh[j, c, t]
+                        wv = w * basis_v[y, j, t]
+                        acoef[a, 0, t] += wv * hh[j, 0, t]
+                        acoef[a, 1, t] += wv * hh[j, 1, t]
+                        acoef[a, 2, t] += wv * hh[j, 2, t]
+                        acoef[a, 3, t] += wv * hh[j, 3, t]
             x += 1
 
 
@@ -677,11 +687,12 @@ def _hull_lanes(
         for mu in range(product_weight.shape[1]):
             nu = product_target[a, mu]
             om = product_weight[a, mu]
-            for c in range(3):
-                for t in range(lanes):
-                    ncoef[nu, c, t] += om * (acoef[a, c, t] - acoef[a, 3, t] * mcoef[mu, c, t])
-            for t in range(lanes):
-                ncoef[nu, 3, t] += om * acoef[a, 3, t]
+            for t in range(lanes):  # the four components in one lane loop (_restrict_lanes)
+                w = acoef[a, 3, t]
+                ncoef[nu, 0, t] += om * (acoef[a, 0, t] - w * mcoef[mu, 0, t])
+                ncoef[nu, 1, t] += om * (acoef[a, 1, t] - w * mcoef[mu, 1, t])
+                ncoef[nu, 2, t] += om * (acoef[a, 2, t] - w * mcoef[mu, 2, t])
+                ncoef[nu, 3, t] += om * w
     for t in range(lanes):  # scalar per lane: a small loop, not worth vector code
         mmax = 0.0
         for c in range(3):
@@ -991,7 +1002,6 @@ def _bounds_range(
         np.empty((p + 1, lanes)),  # basis_u
         np.empty((k_q, q + 1, lanes)),  # basis_v
         np.empty((q + 1, 4, lanes)),  # hh
-        np.empty((max(q + 1, 2), lanes)),  # wv
     )
     local = (np.empty(lanes), np.empty(lanes), np.empty(lanes), np.empty(lanes))
     mid = (
