@@ -687,12 +687,11 @@ def _hull_lanes(
         for mu in range(product_weight.shape[1]):
             nu = product_target[a, mu]
             om = product_weight[a, mu]
-            for t in range(lanes):  # the four components in one lane loop (_restrict_lanes)
-                w = acoef[a, 3, t]
-                ncoef[nu, 0, t] += om * (acoef[a, 0, t] - w * mcoef[mu, 0, t])
-                ncoef[nu, 1, t] += om * (acoef[a, 1, t] - w * mcoef[mu, 1, t])
-                ncoef[nu, 2, t] += om * (acoef[a, 2, t] - w * mcoef[mu, 2, t])
-                ncoef[nu, 3, t] += om * w
+            for c in range(3):
+                for t in range(lanes):
+                    ncoef[nu, c, t] += om * (acoef[a, c, t] - acoef[a, 3, t] * mcoef[mu, c, t])
+            for t in range(lanes):
+                ncoef[nu, 3, t] += om * acoef[a, 3, t]
     for t in range(lanes):  # scalar per lane: a small loop, not worth vector code
         mmax = 0.0
         for c in range(3):
@@ -877,12 +876,15 @@ def _split_lanes(
 def _flush_splits(
     out, pending, pend_tri, pend_a, pend_psi, pend_amax, pend_wmax, corners, sub_rows,
     sub_cols, sub_vals, sub_psi, psi_sub, sub_m, sub_rounding, product_weight,
-    product_target, ncoef, slack, sub_bound,
+    product_target, n_count,
 ):  # pragma: no cover - compiled  # fmt: skip
     """``out[pend_tri[e]]``, e < pending: the largest bound of the triangle's four midpoint
-    sub-triangles (:func:`_split_lanes`, then the hull of each part over all pending
-    triangles at once; part 0 sets the entry, parts 1-3 raise it, in that order)."""
+    sub-triangles (:func:`_split_lanes` per part, then one hull over all pending
+    triangles of up to four parts at once, ``_LANES`` lanes at most: a hull's loops
+    cost about as much per pass as per lane at a few lanes (rational53: 10 pending);
+    part 0 sets the entry, parts 1-3 raise it, in that order). ``n_count``: K_n."""
     k_d = pend_a.shape[0]
+    k_m = sub_m.shape[0]
     whole = pend_a
     if pending < pend_a.shape[2]:  # (K_d, 4, pending) for _split_lanes: a copy
         whole = np.empty((k_d, 4, pending))
@@ -891,21 +893,45 @@ def _flush_splits(
                 for e in range(pending):
                     whole[a, c, e] = pend_a[a, c, e]
     sub_a = np.empty((k_d, 4, pending))
-    for part in range(4):
-        _split_lanes(
-            part, pending, pend_tri, whole, pend_psi, corners, sub_rows, sub_cols, sub_vals,
-            sub_psi, psi_sub, sub_a, sub_m,
-        )  # fmt: skip
+    group = min(4, max(1, _LANES // pending))  # parts per hull
+    width = group * pending
+    acoef = np.empty((k_d, 4, width))  # the group's parts side by side (lane k pending + e)
+    mcoef = np.empty((k_m, 3, width))
+    amax = np.empty(width)
+    wmax = np.empty(width)
+    ncoef = np.empty((n_count, 4, width))
+    slack = np.empty(width)
+    bound = np.empty(width)
+    for first in range(0, 4, group):
+        parts = min(group, 4 - first)
+        for k in range(parts):
+            _split_lanes(
+                first + k, pending, pend_tri, whole, pend_psi, corners, sub_rows, sub_cols,
+                sub_vals, sub_psi, psi_sub, sub_a, sub_m,
+            )  # fmt: skip
+            off = k * pending
+            for a in range(k_d):
+                for c in range(4):
+                    for e in range(pending):
+                        acoef[a, c, off + e] = sub_a[a, c, e]
+            for mu in range(k_m):
+                for c in range(3):
+                    for e in range(pending):
+                        mcoef[mu, c, off + e] = sub_m[mu, c, e]
+            for e in range(pending):
+                amax[off + e] = pend_amax[e]
+                wmax[off + e] = pend_wmax[e]
         _hull_lanes(
-            pending, sub_a, sub_m, pend_amax, pend_wmax, sub_rounding, product_weight,
-            product_target, ncoef, slack, sub_bound,
+            parts * pending, acoef, mcoef, amax, wmax, sub_rounding, product_weight,
+            product_target, ncoef, slack, bound,
         )  # fmt: skip
-        for e in range(pending):
-            t = pend_tri[e]
-            if part == 0:
-                out[t] = sub_bound[e]
-            else:
-                out[t] = max(out[t], sub_bound[e])
+        for k in range(parts):
+            for e in range(pending):
+                t = pend_tri[e]
+                if first + k == 0:
+                    out[t] = bound[e]
+                else:
+                    out[t] = max(out[t], bound[k * pending + e])
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
@@ -978,6 +1004,10 @@ def _bounds_range(
     # batch of 128 was no faster than two of 64: the scratch outgrows the cache)
     lanes = max(1, last - first if last - first <= 2 * _LANES else _LANES)
     lanes = -(-lanes // _VECTOR) * _VECTOR  # whole vectors (_VECTOR)
+    # the scratch arrays' lane axis: not a multiple of 128 doubles (1 KiB rows put the
+    # lane loops' many streams on the same cache sets: 128 bicubic triangles 109 us in
+    # one batch of 128 lanes, 77 us with rows of 136)
+    room = lanes + _VECTOR if lanes % 128 == 0 else lanes
     exact = sub_rows.shape[1] == k_d + 1
     sub_rounding = rounding + (k_d + 8) * 2.220446049250313e-16
     cu = _binomials(p)
@@ -989,41 +1019,40 @@ def _bounds_range(
     lane = (
         np.empty(lanes, np.int64),  # lane_u
         np.empty(lanes, np.int64),  # lane_v
-        np.empty((3, lanes)),  # corner_s
-        np.empty((3, lanes)),  # corner_r
-        np.empty((k_m, 3, lanes)),  # mcoef
+        np.empty((3, room)),  # corner_s
+        np.empty((3, room)),  # corner_r
+        np.empty((k_m, 3, room)),  # mcoef
         np.empty(lanes),  # amax
         np.empty(lanes),  # wmax
     )
     scratch = (
-        np.empty((p + 1, q + 1, 4, lanes)),  # net
-        np.empty((3, p + 1, p + 2, lanes)),  # pw_u (a zero column first)
-        np.empty((3, q + 1, q + 2, lanes)),  # pw_v
-        np.empty((p + 1, lanes)),  # basis_u
-        np.empty((k_q, q + 1, lanes)),  # basis_v
-        np.empty((q + 1, 4, lanes)),  # hh
+        np.empty((p + 1, q + 1, 4, room)),  # net
+        np.empty((3, p + 1, p + 2, room)),  # pw_u (a zero column first)
+        np.empty((3, q + 1, q + 2, room)),  # pw_v
+        np.empty((p + 1, room)),  # basis_u
+        np.empty((k_q, q + 1, room)),  # basis_v
+        np.empty((q + 1, 4, room)),  # hh
     )
     local = (np.empty(lanes), np.empty(lanes), np.empty(lanes), np.empty(lanes))
     mid = (
         np.empty(lanes),  # ss
         np.empty(lanes),  # rr
         np.empty(lanes),  # run
-        np.empty((p + 1, lanes)),  # basis_u
-        np.empty((q + 1, lanes)),  # basis_v
-        np.empty((4, lanes)),  # h
+        np.empty((p + 1, room)),  # basis_u
+        np.empty((q + 1, room)),  # basis_v
+        np.empty((4, room)),  # h
     )
-    edge_t = np.empty((3, lanes))
-    acoef = np.empty((k_d, 4, lanes))
-    ncoef = np.empty((bary.shape[0], 4, lanes))
+    edge_t = np.empty((3, room))
+    acoef = np.empty((k_d, 4, room))
+    ncoef = np.empty((bary.shape[0], 4, room))
     bound = np.empty(lanes)
     slack = np.empty(lanes)
     work = np.empty((p + q + 12, bary.shape[0]))  # the estimate's samples
-    sub_m = np.empty((k_m, 3, lanes))
-    sub_bound = np.empty(lanes)
+    sub_m = np.empty((k_m, 3, room))
     # triangles waiting to be split (collected over batches: their sub-triangles are
     # bounded a full batch at a time), with copies of their A, w, psi and magnitudes
     pend_tri = np.empty(lanes, np.int64)
-    pend_a = np.empty((k_d, 4, lanes))
+    pend_a = np.empty((k_d, 4, room))
     pend_psi = np.empty((lanes, 10, 3))
     pend_amax = np.empty(lanes)
     pend_wmax = np.empty(lanes)
@@ -1088,14 +1117,14 @@ def _bounds_range(
                 _flush_splits(
                     out, pending, pend_tri, pend_a, pend_psi, pend_amax, pend_wmax, corners,
                     sub_rows, sub_cols, sub_vals, sub_psi, psi_sub, sub_m, sub_rounding,
-                    product_weight, product_target, ncoef, slack, sub_bound,
+                    product_weight, product_target, bary.shape[0],
                 )  # fmt: skip
                 pending = 0
     if pending > 0:
         _flush_splits(
             out, pending, pend_tri, pend_a, pend_psi, pend_amax, pend_wmax, corners, sub_rows,
             sub_cols, sub_vals, sub_psi, psi_sub, sub_m, sub_rounding, product_weight,
-            product_target, ncoef, slack, sub_bound,
+            product_target, bary.shape[0],
         )  # fmt: skip
 
 
