@@ -248,6 +248,30 @@ _SUBS = np.array(
 _ULP = float(np.finfo(float).eps)
 #: compiled helpers called only from compiled code: no Python entry wrapper to build
 _LEAF = {"no_cpython_wrapper": True, "no_cfunc_wrapper": True}
+
+
+def _register_noalias() -> bool:
+    """Make numba's internal ``noalias`` flag (LLVM ``noalias`` on every pointer argument;
+    numba's parfors set it for their gufunc kernels) a decorator option; False where this
+    numba has no such flag (the kernels then run as before, only slower)."""
+    from numba.core import compiler, cpu
+    from numba.core.options import TargetOptions
+
+    if not hasattr(compiler.Flags, "noalias"):
+        return False
+    cpu.CPUTargetOptions.noalias = TargetOptions.Mapping("noalias")
+    return True
+
+
+#: :data:`_LEAF` for the lane kernels whose array arguments never share memory (each a
+#: separate allocation, or rows of one that the kernel does not write through another):
+#: LLVM may then vectorise their lane loops without first comparing every written
+#: array with every other one at run time (~30 comparisons a loop entry for 8 streams,
+#: more than the loop's own work at a few lanes: 8 bicubic triangles 23.5 -> 16.6 us,
+#: patches32's 38 calls -12 %). Not for helpers that get views of one array
+#: (:func:`_bernstein_lanes` from :func:`_sampled_error`). The arithmetic is unchanged:
+#: no fast-math, the same operations in the same order.
+_DISTINCT = {**_LEAF, "noalias": True} if _register_noalias() else _LEAF
 #: multinomials m! / (i! j! k!) of psi's degrees m <= 3, lattice order
 _MULTINOMIAL = np.array(
     [[1, 0, 0, 0, 0, 0, 0, 0, 0, 0], [1, 1, 1, 0, 0, 0, 0, 0, 0, 0], [1, 2, 2, 1, 2, 1, 0, 0, 0, 0]]
@@ -579,7 +603,7 @@ _LANES = 64  # triangles per batched pass: the innermost loop of every batched s
 _VECTOR = 8
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_DISTINCT)
 def _restrict_lanes(
     lanes, nets, lane_u, lane_v, corner_s, corner_r, blossom_weight, blossom_target, scratch, acoef
 ):  # pragma: no cover - compiled
@@ -660,7 +684,7 @@ def _restrict_lanes(
             x += 1
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_DISTINCT)
 def _hull_lanes(
     lanes,
     acoef,
@@ -711,7 +735,7 @@ def _hull_lanes(
         bound[t] *= 1.0 + 8 * 2.220446049250313e-16
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_DISTINCT)
 def _blossom_lanes(lanes, powers, e0, e1, e2, out):  # pragma: no cover - compiled
     """``out[i, t]``, i <= e0 + e1 + e2: the coefficient of z^i in ``prod_k (1 - t_k +
     t_k z)^e_k`` (lane t), i.e. the blossom of the Bernstein polynomial B_i of degree
@@ -730,7 +754,7 @@ def _blossom_lanes(lanes, powers, e0, e1, e2, out):  # pragma: no cover - compil
                     )
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_DISTINCT)
 def _edge_lanes(count, tri, params, corners, net, cu, cv, local, mid, edge_t):
     # pragma: no cover - compiled
     """``edge_t[e, lane]``, lane < count: the reparametrisation's t of edge e ``(k, l) =
@@ -821,7 +845,7 @@ def _setup_lanes(
     _flat_coefficients(count, psi, tri, corners, mcoef)
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_DISTINCT)
 def _flat_coefficients(count, psi, tri, corners, mcoef):  # pragma: no cover - compiled
     """``mcoef[:, :, lane]``, lane < count: M's coefficients, the (K_m, 3) barycentric
     points ``psi[lane]`` mapped onto the flat triangle's corners ``corners[tri[lane]]``."""
@@ -836,7 +860,7 @@ def _flat_coefficients(count, psi, tri, corners, mcoef):  # pragma: no cover - c
                 )
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_DISTINCT)
 def _split_lanes(
     part, subs, pend_tri, pend_a, pend_psi, corners, sub_rows, sub_cols, sub_vals, sub_psi,
     psi_sub, sub_a, sub_m,
