@@ -263,9 +263,10 @@ def _register_noalias() -> bool:
     return True
 
 
-#: :data:`_LEAF` for the lane kernels whose array arguments never share memory (each a
-#: separate allocation, or rows of one that the kernel does not write through another):
-#: LLVM may then vectorise their lane loops without first comparing every written
+#: :data:`_LEAF` for the lane kernels whose written array arguments never share memory
+#: with another argument (each is its own allocation of :func:`_bounds_range` or
+#: :func:`_flush_splits`; the inputs they only read may overlap, as nothing is written
+#: through them): LLVM may then vectorise their lane loops without first comparing every written
 #: array with every other one at run time (~30 comparisons a loop entry for 8 streams,
 #: more than the loop's own work at a few lanes: 8 bicubic triangles 23.5 -> 16.6 us,
 #: patches32's 38 calls -12 %). Not for helpers that get views of one array
@@ -619,8 +620,9 @@ def _restrict_lanes(
     U_beta[i] P_ij``; A's and w's degree-d coefficient ``beta + gamma`` gains
     ``weight(beta, gamma) sum_j V_gamma[j] H_beta[j]`` (:func:`restriction_tables`).
     The four components of a sum are four statements of one lane loop (not a loop
-    each: a lane loop's entry costs about as much as a few passes of its body; the
-    same operations in the same order per number; bicubic 907 triangles: -30 %).
+    each: a quarter of the loop entries, one load of each basis value; the same
+    operations in the same order per number; in-process A/B, both with
+    :data:`_DISTINCT`: rational53's 118 triangles 249 -> 204 us, bicubic's 907 -10 %).
     """
     net, pw_u, pw_v, basis_u, basis_v, hh = scratch
     p = nets.shape[2] - 1
