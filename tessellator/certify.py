@@ -248,6 +248,31 @@ _SUBS = np.array(
 _ULP = float(np.finfo(float).eps)
 #: compiled helpers called only from compiled code: no Python entry wrapper to build
 _LEAF = {"no_cpython_wrapper": True, "no_cfunc_wrapper": True}
+
+
+def _register_noalias() -> bool:
+    """Make numba's internal ``noalias`` flag (LLVM ``noalias`` on every pointer argument;
+    numba's parfors set it for their gufunc kernels) a decorator option; False where this
+    numba has no such flag (the kernels then run as before, only slower)."""
+    from numba.core import compiler, cpu
+    from numba.core.options import TargetOptions
+
+    if not hasattr(compiler.Flags, "noalias"):
+        return False
+    cpu.CPUTargetOptions.noalias = TargetOptions.Mapping("noalias")
+    return True
+
+
+#: :data:`_LEAF` for the lane kernels whose written array arguments never share memory
+#: with another argument (each is its own allocation of :func:`_bounds_range` or
+#: :func:`_flush_splits`; the inputs they only read may overlap, as nothing is written
+#: through them): LLVM may then vectorise their lane loops without first comparing every written
+#: array with every other one at run time (~30 comparisons a loop entry for 8 streams,
+#: more than the loop's own work at a few lanes: 8 bicubic triangles 23.5 -> 16.6 us,
+#: patches32's 38 calls -12 %). Not for helpers that get views of one array
+#: (:func:`_bernstein_lanes` from :func:`_sampled_error`). The arithmetic is unchanged:
+#: no fast-math, the same operations in the same order.
+_DISTINCT = {**_LEAF, "noalias": True} if _register_noalias() else _LEAF
 #: multinomials m! / (i! j! k!) of psi's degrees m <= 3, lattice order
 _MULTINOMIAL = np.array(
     [[1, 0, 0, 0, 0, 0, 0, 0, 0, 0], [1, 1, 1, 0, 0, 0, 0, 0, 0, 0], [1, 2, 2, 1, 2, 1, 0, 0, 0, 0]]
@@ -579,7 +604,7 @@ _LANES = 64  # triangles per batched pass: the innermost loop of every batched s
 _VECTOR = 8
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_DISTINCT)
 def _restrict_lanes(
     lanes, nets, lane_u, lane_v, corner_s, corner_r, blossom_weight, blossom_target, scratch, acoef
 ):  # pragma: no cover - compiled
@@ -587,15 +612,19 @@ def _restrict_lanes(
     triangle (patch ``(lane_u[t], lane_v[t])``, whose net :func:`_setup_lanes` put in
     ``scratch[0][:, :, :, t]``; local corners ``corner_s[:, t], corner_r[:, t]``). The
     lane is the innermost axis of every scratch array, so every sum is a loop over the
-    lanes and vectorises. scratch: ``(net, pw_u, pw_v, basis_u, basis_v, hh, wv)``
+    lanes and vectorises. scratch: ``(net, pw_u, pw_v, basis_u, basis_v, hh)``
     (shapes in :func:`_bounds_range`).
 
     Steps (exact in reals, see the module docstring): the corners' Bernstein powers;
     for each u-multi-index beta its blossomed basis ``U_beta`` and ``H_beta[j] = sum_i
     U_beta[i] P_ij``; A's and w's degree-d coefficient ``beta + gamma`` gains
     ``weight(beta, gamma) sum_j V_gamma[j] H_beta[j]`` (:func:`restriction_tables`).
+    The four components of a sum are four statements of one lane loop (not a loop
+    each: a quarter of the loop entries, one load of each basis value; the same
+    operations in the same order per number; in-process A/B, both with
+    :data:`_DISTINCT`: rational53's 118 triangles 249 -> 204 us, bicubic's 907 -10 %).
     """
-    net, pw_u, pw_v, basis_u, basis_v, hh, wv = scratch
+    net, pw_u, pw_v, basis_u, basis_v, hh = scratch
     p = nets.shape[2] - 1
     q = nets.shape[3] - 1
     k_q = blossom_weight.shape[1]
@@ -631,26 +660,33 @@ def _restrict_lanes(
         for b1 in range(p - b0, -1, -1):
             _blossom_lanes(lanes, pw_u, b0, b1, p - b0 - b1, basis_u)
             for j in range(q + 1):
-                for c in range(4):
+                for t in range(lanes):
+                    u = basis_u[0, t]
+                    hh[j, 0, t] = u * net[0, j, 0, t]
+                    hh[j, 1, t] = u * net[0, j, 1, t]
+                    hh[j, 2, t] = u * net[0, j, 2, t]
+                    hh[j, 3, t] = u * net[0, j, 3, t]
+                for i in range(1, p + 1):
                     for t in range(lanes):
-                        hh[j, c, t] = basis_u[0, t] * net[0, j, c, t]
-                    for i in range(1, p + 1):
-                        for t in range(lanes):
-                            hh[j, c, t] += basis_u[i, t] * net[i, j, c, t]
+                        u = basis_u[i, t]
+                        hh[j, 0, t] += u * net[i, j, 0, t]
+                        hh[j, 1, t] += u * net[i, j, 1, t]
+                        hh[j, 2, t] += u * net[i, j, 2, t]
+                        hh[j, 3, t] += u * net[i, j, 3, t]
             for y in range(k_q):
                 a = blossom_target[x, y]
                 w = blossom_weight[x, y]
                 for j in range(q + 1):
                     for t in range(lanes):
-                        wv[j, t] = w * basis_v[y, j, t]
-                for c in range(4):
-                    for j in range(q + 1):
-                        for t in range(lanes):
-                            acoef[a, c, t] += wv[j, t] * hh[j, c, t]
+                        wv = w * basis_v[y, j, t]
+                        acoef[a, 0, t] += wv * hh[j, 0, t]
+                        acoef[a, 1, t] += wv * hh[j, 1, t]
+                        acoef[a, 2, t] += wv * hh[j, 2, t]
+                        acoef[a, 3, t] += wv * hh[j, 3, t]
             x += 1
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_DISTINCT)
 def _hull_lanes(
     lanes,
     acoef,
@@ -701,7 +737,7 @@ def _hull_lanes(
         bound[t] *= 1.0 + 8 * 2.220446049250313e-16
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_DISTINCT)
 def _blossom_lanes(lanes, powers, e0, e1, e2, out):  # pragma: no cover - compiled
     """``out[i, t]``, i <= e0 + e1 + e2: the coefficient of z^i in ``prod_k (1 - t_k +
     t_k z)^e_k`` (lane t), i.e. the blossom of the Bernstein polynomial B_i of degree
@@ -720,7 +756,7 @@ def _blossom_lanes(lanes, powers, e0, e1, e2, out):  # pragma: no cover - compil
                     )
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_DISTINCT)
 def _edge_lanes(count, tri, params, corners, net, cu, cv, local, mid, edge_t):
     # pragma: no cover - compiled
     """``edge_t[e, lane]``, lane < count: the reparametrisation's t of edge e ``(k, l) =
@@ -811,7 +847,7 @@ def _setup_lanes(
     _flat_coefficients(count, psi, tri, corners, mcoef)
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_DISTINCT)
 def _flat_coefficients(count, psi, tri, corners, mcoef):  # pragma: no cover - compiled
     """``mcoef[:, :, lane]``, lane < count: M's coefficients, the (K_m, 3) barycentric
     points ``psi[lane]`` mapped onto the flat triangle's corners ``corners[tri[lane]]``."""
@@ -826,7 +862,7 @@ def _flat_coefficients(count, psi, tri, corners, mcoef):  # pragma: no cover - c
                 )
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
+@nb.njit(cache=True, nogil=True, error_model="numpy", **_DISTINCT)
 def _split_lanes(
     part, subs, pend_tri, pend_a, pend_psi, corners, sub_rows, sub_cols, sub_vals, sub_psi,
     psi_sub, sub_a, sub_m,
@@ -866,12 +902,15 @@ def _split_lanes(
 def _flush_splits(
     out, pending, pend_tri, pend_a, pend_psi, pend_amax, pend_wmax, corners, sub_rows,
     sub_cols, sub_vals, sub_psi, psi_sub, sub_m, sub_rounding, product_weight,
-    product_target, ncoef, slack, sub_bound,
+    product_target, n_count,
 ):  # pragma: no cover - compiled  # fmt: skip
     """``out[pend_tri[e]]``, e < pending: the largest bound of the triangle's four midpoint
-    sub-triangles (:func:`_split_lanes`, then the hull of each part over all pending
-    triangles at once; part 0 sets the entry, parts 1-3 raise it, in that order)."""
+    sub-triangles (:func:`_split_lanes` per part, then one hull over all pending
+    triangles of up to four parts at once, ``_LANES`` lanes at most: a hull's loops
+    cost about as much per pass as per lane at a few lanes (rational53: 10 pending);
+    part 0 sets the entry, parts 1-3 raise it, in that order). ``n_count``: K_n."""
     k_d = pend_a.shape[0]
+    k_m = sub_m.shape[0]
     whole = pend_a
     if pending < pend_a.shape[2]:  # (K_d, 4, pending) for _split_lanes: a copy
         whole = np.empty((k_d, 4, pending))
@@ -880,21 +919,45 @@ def _flush_splits(
                 for e in range(pending):
                     whole[a, c, e] = pend_a[a, c, e]
     sub_a = np.empty((k_d, 4, pending))
-    for part in range(4):
-        _split_lanes(
-            part, pending, pend_tri, whole, pend_psi, corners, sub_rows, sub_cols, sub_vals,
-            sub_psi, psi_sub, sub_a, sub_m,
-        )  # fmt: skip
+    group = min(4, max(1, _LANES // pending))  # parts per hull
+    width = group * pending
+    acoef = np.empty((k_d, 4, width))  # the group's parts side by side (lane k pending + e)
+    mcoef = np.empty((k_m, 3, width))
+    amax = np.empty(width)
+    wmax = np.empty(width)
+    ncoef = np.empty((n_count, 4, width))
+    slack = np.empty(width)
+    bound = np.empty(width)
+    for first in range(0, 4, group):
+        parts = min(group, 4 - first)
+        for k in range(parts):
+            _split_lanes(
+                first + k, pending, pend_tri, whole, pend_psi, corners, sub_rows, sub_cols,
+                sub_vals, sub_psi, psi_sub, sub_a, sub_m,
+            )  # fmt: skip
+            off = k * pending
+            for a in range(k_d):
+                for c in range(4):
+                    for e in range(pending):
+                        acoef[a, c, off + e] = sub_a[a, c, e]
+            for mu in range(k_m):
+                for c in range(3):
+                    for e in range(pending):
+                        mcoef[mu, c, off + e] = sub_m[mu, c, e]
+            for e in range(pending):
+                amax[off + e] = pend_amax[e]
+                wmax[off + e] = pend_wmax[e]
         _hull_lanes(
-            pending, sub_a, sub_m, pend_amax, pend_wmax, sub_rounding, product_weight,
-            product_target, ncoef, slack, sub_bound,
+            parts * pending, acoef, mcoef, amax, wmax, sub_rounding, product_weight,
+            product_target, ncoef, slack, bound,
         )  # fmt: skip
-        for e in range(pending):
-            t = pend_tri[e]
-            if part == 0:
-                out[t] = sub_bound[e]
-            else:
-                out[t] = max(out[t], sub_bound[e])
+        for k in range(parts):
+            for e in range(pending):
+                t = pend_tri[e]
+                if first + k == 0:
+                    out[t] = bound[e]
+                else:
+                    out[t] = max(out[t], bound[k * pending + e])
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", **_LEAF)
@@ -967,6 +1030,10 @@ def _bounds_range(
     # batch of 128 was no faster than two of 64: the scratch outgrows the cache)
     lanes = max(1, last - first if last - first <= 2 * _LANES else _LANES)
     lanes = -(-lanes // _VECTOR) * _VECTOR  # whole vectors (_VECTOR)
+    # the scratch arrays' lane axis: not a multiple of 128 doubles (1 KiB rows put the
+    # lane loops' many streams on the same cache sets: 128 bicubic triangles 109 us in
+    # one batch of 128 lanes, 77 us with rows of 136)
+    room = lanes + _VECTOR if lanes % 128 == 0 else lanes
     exact = sub_rows.shape[1] == k_d + 1
     sub_rounding = rounding + (k_d + 8) * 2.220446049250313e-16
     cu = _binomials(p)
@@ -978,42 +1045,40 @@ def _bounds_range(
     lane = (
         np.empty(lanes, np.int64),  # lane_u
         np.empty(lanes, np.int64),  # lane_v
-        np.empty((3, lanes)),  # corner_s
-        np.empty((3, lanes)),  # corner_r
-        np.empty((k_m, 3, lanes)),  # mcoef
+        np.empty((3, room)),  # corner_s
+        np.empty((3, room)),  # corner_r
+        np.empty((k_m, 3, room)),  # mcoef
         np.empty(lanes),  # amax
         np.empty(lanes),  # wmax
     )
     scratch = (
-        np.empty((p + 1, q + 1, 4, lanes)),  # net
-        np.empty((3, p + 1, p + 2, lanes)),  # pw_u (a zero column first)
-        np.empty((3, q + 1, q + 2, lanes)),  # pw_v
-        np.empty((p + 1, lanes)),  # basis_u
-        np.empty((k_q, q + 1, lanes)),  # basis_v
-        np.empty((q + 1, 4, lanes)),  # hh
-        np.empty((max(q + 1, 2), lanes)),  # wv
+        np.empty((p + 1, q + 1, 4, room)),  # net
+        np.empty((3, p + 1, p + 2, room)),  # pw_u (a zero column first)
+        np.empty((3, q + 1, q + 2, room)),  # pw_v
+        np.empty((p + 1, room)),  # basis_u
+        np.empty((k_q, q + 1, room)),  # basis_v
+        np.empty((q + 1, 4, room)),  # hh
     )
     local = (np.empty(lanes), np.empty(lanes), np.empty(lanes), np.empty(lanes))
     mid = (
         np.empty(lanes),  # ss
         np.empty(lanes),  # rr
         np.empty(lanes),  # run
-        np.empty((p + 1, lanes)),  # basis_u
-        np.empty((q + 1, lanes)),  # basis_v
-        np.empty((4, lanes)),  # h
+        np.empty((p + 1, room)),  # basis_u
+        np.empty((q + 1, room)),  # basis_v
+        np.empty((4, room)),  # h
     )
-    edge_t = np.empty((3, lanes))
-    acoef = np.empty((k_d, 4, lanes))
-    ncoef = np.empty((bary.shape[0], 4, lanes))
+    edge_t = np.empty((3, room))
+    acoef = np.empty((k_d, 4, room))
+    ncoef = np.empty((bary.shape[0], 4, room))
     bound = np.empty(lanes)
     slack = np.empty(lanes)
     work = np.empty((p + q + 12, bary.shape[0]))  # the estimate's samples
-    sub_m = np.empty((k_m, 3, lanes))
-    sub_bound = np.empty(lanes)
+    sub_m = np.empty((k_m, 3, room))
     # triangles waiting to be split (collected over batches: their sub-triangles are
     # bounded a full batch at a time), with copies of their A, w, psi and magnitudes
     pend_tri = np.empty(lanes, np.int64)
-    pend_a = np.empty((k_d, 4, lanes))
+    pend_a = np.empty((k_d, 4, room))
     pend_psi = np.empty((lanes, 10, 3))
     pend_amax = np.empty(lanes)
     pend_wmax = np.empty(lanes)
@@ -1078,14 +1143,14 @@ def _bounds_range(
                 _flush_splits(
                     out, pending, pend_tri, pend_a, pend_psi, pend_amax, pend_wmax, corners,
                     sub_rows, sub_cols, sub_vals, sub_psi, psi_sub, sub_m, sub_rounding,
-                    product_weight, product_target, ncoef, slack, sub_bound,
+                    product_weight, product_target, bary.shape[0],
                 )  # fmt: skip
                 pending = 0
     if pending > 0:
         _flush_splits(
             out, pending, pend_tri, pend_a, pend_psi, pend_amax, pend_wmax, corners, sub_rows,
             sub_cols, sub_vals, sub_psi, psi_sub, sub_m, sub_rounding, product_weight,
-            product_target, ncoef, slack, sub_bound,
+            product_target, bary.shape[0],
         )  # fmt: skip
 
 
