@@ -904,8 +904,12 @@ class _Context:
         have = tuple(np.ascontiguousarray(a) for a in (*have, coarse.k1, coarse.k2))
         return grid_samples(self.s, u, self.v_fine, coarse.pts, k, have, self.scale, columns)
 
+    #: whether this context is a transposed view (:meth:`transposed`) of another one's samples
+    _view = False
+
     def _init_transposed(self, surface: NurbsSurface, c: _Context) -> None:
         self._refer(surface)
+        self._view = True
         # transposed() passes transpose_of's surface, which keeps these transposed nets
         self.patches = surface._cache.get("bezier_patches")
         if self.patches is None:
@@ -913,6 +917,16 @@ class _Context:
             self.patches = BezierPatches(
                 np.ascontiguousarray(nets), c.patches.v_intervals, c.patches.u_intervals
             )
+        bp = self.patches
+        if (
+            bp.u_intervals is c.patches.v_intervals
+            and bp.v_intervals is c.patches.u_intervals
+            and surface._cache.get("eval_args") is None
+        ):
+            # eval_args of the same intervals with u and v swapped: c's arrays in the other
+            # order (the same values; c's are needed too, by the direction choice)
+            ev = c.eval_args()
+            surface._cache["eval_args"] = (bp, (bp.nets, ev[2], ev[1], ev[4], ev[3]))
         self.u_breaks, self.v_breaks = c.v_breaks, c.u_breaks
         self.u_fine, self.v_fine = c.v_fine, c.u_fine
         self.scale = c.scale
@@ -1016,22 +1030,25 @@ class _Context:
         :func:`grid_samples`, where it computed them). The module constants are
         read when the grid is first made (they are fixed for a run)."""
         if getattr(self, "_grid", None) is None:
-
-            def c(a: np.ndarray) -> np.ndarray:
-                return np.ascontiguousarray(a, np.float64)
-
+            fine = (
+                self.sqrt_e,
+                self.sqrt_g,
+                _metric_roots(self.h_uu) if self._roots_uu is None else self._roots_uu,
+                _metric_roots(self.h_vv) if self._roots_vv is None else self._roots_vv,
+                self.du_len,
+                self.dv_len,
+                self.u_fine,
+                self.v_fine,
+            )
+            if self._view:
+                # a transposed view's samples are transposes (F-ordered): copied. Those of
+                # a sampled context are the sampling kernel's C-contiguous float64 arrays
+                # and _fine_params' copies, taken as they are (~2 us of calls less)
+                fine = tuple(np.ascontiguousarray(a, np.float64) for a in fine)
+            c, f8 = np.ascontiguousarray, np.float64
             self._grid = (
-                (
-                    c(self.sqrt_e),
-                    c(self.sqrt_g),
-                    c(_metric_roots(self.h_uu) if self._roots_uu is None else self._roots_uu),
-                    c(_metric_roots(self.h_vv) if self._roots_vv is None else self._roots_vv),
-                    c(self.du_len),
-                    c(self.dv_len),
-                    c(self.u_fine),
-                    c(self.v_fine),
-                ),
-                (c(self.u_breaks), c(self.v_breaks), np.ascontiguousarray(self.fine_collapsed)),
+                fine,
+                (c(self.u_breaks, f8), c(self.v_breaks, f8), c(self.fine_collapsed)),
                 (
                     float(self.scale),
                     GRADATION,
@@ -2203,7 +2220,7 @@ class _RowBuilder:
         return xyz + delta[:, None] * n + shift
 
     def prove(self, params, xyz, faces, u_patch, v_patch, strip, fan, u_lines, collapsed):
-        has_fan = bool(fan.any())
+        has_fan = np.count_nonzero(fan) > 0  # (fan.any() through its wrapper: ~0.6 us more)
         if has_fan:
             tri = ~fan
             u_tri, v_tri, f_tri = u_patch[tri], v_patch[tri], faces[tri]
@@ -2352,7 +2369,8 @@ class _RowBuilder:
             # maximum takes the masks (NaN fails no test against eps, as before)
             top = bounds.max() if len(bounds) else -np.inf
             bad = None if top <= self.eps else bounds > self.eps
-            if bad is None or not bad.any() or rounds >= MAX_ROUNDS:
+            failed = 0 if bad is None else np.count_nonzero(bad)  # (bad.sum(), once)
+            if not failed or rounds >= MAX_ROUNDS:
                 return RowMesh(
                     params,
                     faces,
@@ -2370,8 +2388,8 @@ class _RowBuilder:
             local = (
                 local
                 or rounds > global_until
-                or bad.sum() <= local_fraction * len(faces)
-                or bad.sum() <= local_count
+                or failed <= local_fraction * len(faces)
+                or failed <= local_count
             )
             if local:
                 u_lines, rows, collapsed = self._insert(
@@ -2439,8 +2457,9 @@ class _RowBuilder:
             ),
             SAMPLE_BARY,
             int(self.turn) if place_only else 0,
-            # congruent spans: offsets from a break are rounded to multiples of this
-            float(np.spacing(self.v_breaks[-1])) if place_only else 0.0,
+            # congruent spans: offsets from a break are rounded to multiples of this (read
+            # only with a turn)
+            float(np.spacing(self.v_breaks[-1])) if place_only and self.turn else 0.0,
             work,
         )
         if not place_only:

@@ -326,9 +326,12 @@ def _adaptive_mesh(
     per_patch = _patch_normals(surfaces, results, normals or {})
     n = np.concatenate(per_patch)
     # v.max(0) - v.min(0) from a row per coordinate (numpy's reduction across the 3
-    # columns costs ~30 ns a vertex: ~75 us for patches32's 1,321, ~6 us this way)
+    # columns costs ~30 ns a vertex: ~75 us for patches32's 1,321, ~6 us this way), the
+    # ufuncs' reductions without ndarray.max's wrapper, and np.linalg.norm of a vector as
+    # what it computes, sqrt(d.dot(d)) (the same bits, ~1.5 us less)
     xyz = np.ascontiguousarray(v.T)
-    scale = float(np.linalg.norm(xyz.max(1) - xyz.min(1))) or 1.0
+    d = np.maximum.reduce(xyz, axis=1) - np.minimum.reduce(xyz, axis=1)
+    scale = math.sqrt(d.dot(d)) or 1.0
     v, f, n = weld(v, f, n, border, WELD_TOLERANCE * scale)
     v, f, n = drop_unreferenced(v, f, n)
     n = fill_missing_normals(v, f, n)

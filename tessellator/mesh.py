@@ -125,7 +125,7 @@ def weld(
     normal on a seam). Faces with a repeated vertex are removed.
     """
     n = vertices.shape[0]
-    idx = np.arange(n) if candidates is None else np.nonzero(candidates)[0]
+    idx = np.arange(n) if candidates is None else candidates.nonzero()[0]
     pairs = close_pairs(vertices[idx], tol)
     if pairs.size:
         arrays = (np.ascontiguousarray(a) for a in (vertices, faces, normals))
@@ -258,7 +258,7 @@ def drop_unreferenced(
     """Remove vertices no face uses (e.g. the spare points of a collapsed pole row)."""
     used = np.zeros(vertices.shape[0], dtype=bool)
     used[faces.ravel()] = True
-    if used.all():
+    if np.count_nonzero(used) == len(used):  # (used.all() through its wrapper: ~1 us more)
         return vertices, faces, normals
     remap = np.cumsum(used) - 1
     return vertices[used], remap[faces], normals[used]
@@ -272,7 +272,7 @@ def fill_missing_normals(
     # contiguous row each (numpy's reduction across 3 columns costs ~30 ns a vertex)
     x, y, z = np.ascontiguousarray(normals.T)
     bad = np.sqrt(x * x + y * y + z * z) < 0.5
-    if not bad.any():
+    if not np.count_nonzero(bad):  # (bad.any() through its wrapper: ~1 us more)
         return normals
     tri = vertices[faces]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -340,7 +340,7 @@ def _order_stats(x: np.ndarray) -> tuple[float, float, float]:
     half = n // 2
     ranks = sorted({half - 1 if n % 2 == 0 else half, half, below, above, n - 1})
     x.partition(ranks)
-    if np.isnan(x[n - 1]):  # NaN sorts last: numpy's own functions say what that gives
+    if math.isnan(x[n - 1]):  # NaN sorts last: numpy's own functions say what that gives
         return float(np.median(x)), float(np.percentile(x, 99)), float(x.max())
     p50 = float(x[half]) if n % 2 else (float(x[half - 1]) + float(x[half])) / 2.0
     a, b = float(x[below]), float(x[above])
