@@ -1,8 +1,9 @@
 """The Python steps around one patch's adaptive build that skip or share work give what
 the plain routes give: a single clamped Bezier patch's patches (against the general
 knot-insertion extraction, knots._extracted), the transposed surface's homogeneous net
-(against computing it), the eval_args shared by one surface's contexts (against
-bezier_eval.eval_args), the builder's forced arrays (against the concatenation), the
+(against computing it), the eval_args shared by one surface's contexts and derived for
+its transposed views (against bezier_eval.eval_args), the contexts' grids (against their
+samples), the builder's forced arrays (against the concatenation), the
 flip back (against fancy indexing) and the all-proven tests (NaN bounds fail as with
 ``np.all(bounds <= eps)``)."""
 
@@ -70,6 +71,23 @@ def test_contexts_of_one_surface_share_eval_args():
     other = adaptive.surface_context(SHAPES["bicubic"]())
     assert other.eval_args() is not coarse.eval_args()
     assert other.eval_args()[0] is other.patches.nets
+
+
+def test_transposed_views_derive_eval_args_and_grids_bitwise():
+    # a view's eval_args are its source's arrays swapped; its grid copies its transposed
+    # samples, a sampled context's grid holds its own arrays (all C-contiguous float64)
+    for s in _surfaces():
+        coarse = adaptive._Context(s, per_span=adaptive._CHOICE_SAMPLES, across=1)
+        view = coarse.transposed()
+        for a, b in zip(eval_args(view.patches), view.eval_args(), strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+            assert b.flags.c_contiguous
+        for ctx in (coarse, view, adaptive.surface_context(s)):
+            got = ctx.grid()[0]
+            want = (ctx.sqrt_e, ctx.sqrt_g, ctx.du_len, ctx.dv_len, ctx.u_fine, ctx.v_fine)
+            for a, b in zip(want, (*got[:2], *got[4:]), strict=True):
+                _same(np.ascontiguousarray(a, np.float64), b)
+                assert ctx._view or b is a
 
 
 def test_forced_arrays_are_the_concatenated_sides():
