@@ -423,6 +423,7 @@ def _build_in_turn(
     on_sides: list = [None] * n
     fixed = [_side_table(s)[0][None] for s in surfaces]  # (1, 4) side values
     one = np.zeros(1, bool)  # _boundary_values' "fresh": no vertex lists wanted
+    none = np.empty((0, 3))  # (nor vertices)
     index = {side: k for k, side in enumerate(SIDES)}
     for i in order:
         s = surfaces[i]
@@ -435,7 +436,7 @@ def _build_in_turn(
                 if on_sides[j] is None:
                     p = results[j][0].params
                     sizes = np.array([0, len(p)], np.int64)
-                    values, start = _boundary_values(p, sizes, fixed[j], one)[:2]
+                    values, start = _boundary_values(p, sizes, fixed[j], one, none)[:2]
                     on_sides[j] = values, start.tolist()  # Python ints: quicker slices
                 values, start = on_sides[j]
                 m = index[side_j]
@@ -506,16 +507,24 @@ def _density_proxy(surfaces: list[NurbsSurface]) -> np.ndarray:
         groups.setdefault(key, []).append(i)
     for (_, p, q), members in groups.items():
         nets = np.stack([surfaces[i].control_points for i in members])
-        d_uu = p * (p - 1) * _largest_norms(np.diff(nets, 2, axis=1))
-        d_vv = q * (q - 1) * _largest_norms(np.diff(nets, 2, axis=2))
-        d_uv = p * q * _largest_norms(np.diff(np.diff(nets, axis=1), axis=2))
+        # the first differences once for all three (np.diff's steps: the same numbers)
+        du = nets[:, 1:] - nets[:, :-1]
+        dv = nets[:, :, 1:] - nets[:, :, :-1]
+        d_uu = p * (p - 1) * _largest_norms(du[:, 1:] - du[:, :-1])
+        d_vv = q * (q - 1) * _largest_norms(dv[:, :, 1:] - dv[:, :, :-1])
+        d_uv = p * q * _largest_norms(du[:, :, 1:] - du[:, :, :-1])
         out[members] = np.sqrt(d_uu * d_vv) + d_uv
     return out
 
 
 def _largest_norms(d: np.ndarray) -> np.ndarray:
-    """(m,) the largest Euclidean norm of the vectors ``d[k]`` (m, ..., 3) (0 if none)."""
-    return np.sqrt((d * d).sum(axis=-1)).reshape(len(d), -1).max(axis=1, initial=0.0)
+    """(m,) the largest Euclidean norm of the vectors ``d[k]`` (m, ..., 3) (0 if none):
+    the square root of the largest squared norm (sqrt is monotonic and correctly
+    rounded: the same number as the largest root), the squares summed as
+    ``sum(axis=-1)`` sums three, ``(x + y) + z``."""
+    sq = d * d
+    total = sq[..., 0] + sq[..., 1] + sq[..., 2]
+    return np.sqrt(total.reshape(len(d), -1).max(axis=1, initial=0.0))
 
 
 @dataclass(frozen=True)
@@ -635,20 +644,24 @@ def _find_shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], li
 class _RowSet:
     """A set of rows (n, c) for exact membership tests: ``contains(q)`` is True only
     for rows bitwise equal to a member (a 64-bit hash of the bits finds candidates,
-    then the rows are compared; a hash collision can only give a False)."""
+    then the rows are compared; a hash collision can only give a False). The hashes
+    are sorted at the first test (a set that is only grown, as the conformity's last
+    round does, never sorts them)."""
 
     def __init__(self, points: np.ndarray, hashes: np.ndarray | None = None):
         self.points = np.ascontiguousarray(points, dtype=np.float64)
         # per row, in the points' order (``hashes``: their _row_hash, known already)
         self.row_hashes = _row_hash(self.points) if hashes is None else hashes
-        self.order = np.argsort(self.row_hashes, kind="stable")
-        self.hashes = self.row_hashes[self.order]
+        self.order: np.ndarray | None = None  # argsort of row_hashes, once asked
 
     def contains(self, queries: np.ndarray, hashes: np.ndarray | None = None) -> np.ndarray:
         """(q,) bool per row of ``queries`` (q, c) (``hashes``: their _row_hash if known)."""
         q = np.ascontiguousarray(queries, dtype=np.float64)
-        if len(self.hashes) == 0 or len(q) == 0:
+        if len(self.row_hashes) == 0 or len(q) == 0:
             return np.zeros(len(q), bool)
+        if self.order is None:
+            self.order = np.argsort(self.row_hashes, kind="stable")
+            self.hashes = self.row_hashes[self.order]
         h = _row_hash(q) if hashes is None else hashes
         k = np.minimum(np.searchsorted(self.hashes, h), len(self.hashes) - 1)
         hit = self.hashes[k] == h
@@ -742,8 +755,8 @@ def _conform_boundaries(
     # covered[i, k, j, m]: j's vertices on its side m reach side k of i by the exact transfer
     covered = np.zeros((n, 4, n, 4), bool)
     covered[columns[:4]] = True
-    _side_tables_many(surfaces)
-    if stacked is None:
+    if stacked is None:  # (given: every surface has its table already)
+        _side_tables_many(surfaces)
         tables = [_side_table(s) for s in surfaces]
         stacked = tuple(np.array([t[c] for t in tables]) for c in range(5))
     fixed = stacked[0]  # (n, 4) side values
@@ -775,13 +788,13 @@ def _conform_boundaries(
     for _ in range(rounds):
         np.cumsum([len(r[0].params) for r in results], out=sizes[1:])
         params = np.concatenate([r[0].params for r in results])
-        values, start, where, owner, bits = _boundary_values(params, sizes, fixed, fresh)
-        have = _Nodes(values, start)
         # boundary vertices lie on the surface (two-sided meshes of several patches
         # pin them there): the proven positions are the surface points
-        pts = np.concatenate([r[0].vertices for r in results])[where]
-        rows = np.column_stack([pts, owner.astype(float)])
-        hashes = _row_hash(rows)
+        vertices = np.concatenate([r[0].vertices for r in results])
+        values, start, owner, bits, pts, rows, hashes = _boundary_values(
+            params, sizes, fixed, fresh, vertices
+        )
+        have = _Nodes(values, start)
         if seen is None:  # the first round: every vertex is new
             seen = _RowSet(rows, hashes)
         else:
@@ -861,17 +874,21 @@ class _Nodes:
 
 
 @nb.njit(cache=True, nogil=True)
-def _boundary_values(params, sizes, fixed, fresh):  # pragma: no cover - compiled
+def _boundary_values(params, sizes, fixed, fresh, vertices):  # pragma: no cover - compiled
     """The boundary vertices of patches whose parameter pairs are
     ``params[sizes[i]:sizes[i + 1]]`` (the patches' params (n_i, 2) one after another):
     a pair is on side k of patch i (:data:`SIDES` order) when its u (k < 2) or v equals
     ``fixed[i, k]`` (the domain's ends, exactly). Returns the values along each side
     (node 4 i + k: v on the u-sides, u on the v-sides), sorted and distinct (the first of
     each run of equal values, as :func:`_sorted_distinct`), as one array with node
-    offsets (4 n + 1,), and for the vertices of the ``fresh`` patches on some side their
-    indices into ``params``, their patch and their sides (b, 4) bool. (Repeats were only
-    ever measured against: the conformity takes distances to a side's values, and its
-    closure keeps a value only farther than its closeness from the one before.)"""
+    offsets (4 n + 1,), and for the b vertices of the ``fresh`` patches on some side
+    their patch (b,), their sides (b, 4) bool, their positions ``vertices[q]`` (b, 3)
+    (``vertices`` (len(params), 3); read only for fresh patches: (0, 3) if none is),
+    the rows (x, y, z, patch) (b, 4) the conformity looks up and their
+    :func:`_row_hash` (the same operations on the same bits: the same hashes). (Repeats
+    were only ever measured against: the conformity takes distances to a side's values,
+    and its closure keeps a value only farther than its closeness from the one
+    before.)"""
     n = len(sizes) - 1
     count = np.zeros(4 * n + 1, np.int64)
     boundary = 0
@@ -887,9 +904,10 @@ def _boundary_values(params, sizes, fixed, fresh):  # pragma: no cover - compile
     start = np.cumsum(count)
     values = np.empty(start[-1])
     slot = start[:-1].copy()
-    where = np.empty(boundary, np.int64)
     owner = np.empty(boundary, np.int64)
     bits = np.zeros((boundary, 4), np.bool_)
+    pts = np.empty((boundary, 3))
+    rows = np.empty((boundary, 4))
     b = 0
     for i in range(n):
         for q in range(sizes[i], sizes[i + 1]):
@@ -903,7 +921,10 @@ def _boundary_values(params, sizes, fixed, fresh):  # pragma: no cover - compile
                     if fresh[i]:
                         bits[b, k] = True
             if on and fresh[i]:
-                where[b], owner[b] = q, i
+                owner[b] = i
+                for d in range(3):
+                    pts[b, d] = rows[b, d] = vertices[q, d]
+                rows[b, 3] = float(i)
                 b += 1
     distinct = np.empty(4 * n + 1, np.int64)
     w = 0
@@ -915,7 +936,16 @@ def _boundary_values(params, sizes, fixed, fresh):  # pragma: no cover - compile
                 values[w] = run[z]
                 w += 1
     distinct[4 * n] = w
-    return values[:w], distinct, where, owner, bits
+    # _row_hash, row by row (uint64 arithmetic wraps as numpy's does)
+    word = rows.view(np.uint64)
+    hashes = np.empty(boundary, np.uint64)
+    for r in range(boundary):
+        h = word[r, 0] * np.uint64(0x9E3779B97F4A7C15)
+        for c in range(1, 4):
+            h ^= (word[r, c] + np.uint64(0x632BE59BD9B4E019 + c)) * np.uint64(0xBF58476D1CE4E5B9)
+            h ^= h >> np.uint64(29)
+        hashes[r] = h ^ (h >> np.uint64(31))
+    return values[:w], distinct, owner, bits, pts, rows, hashes
 
 
 def _new_values(have: np.ndarray, t: np.ndarray, close: float) -> np.ndarray | None:

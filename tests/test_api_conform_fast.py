@@ -405,7 +405,10 @@ def test_boundary_values_match_numpy_per_patch():
         sizes.append(sizes[-1] + len(p))
     fresh = rng.random(n) < 0.6
     flat = np.concatenate(params)
-    values, start, where, owner, bits = api._boundary_values(flat, np.array(sizes), fixed, fresh)
+    vertices = rng.normal(size=(len(flat), 3))
+    vertices[::5, 1] = -0.0  # the hash is of the bits: -0.0 is not 0.0
+    got = api._boundary_values(flat, np.array(sizes), fixed, fresh, vertices)
+    values, start, owner, bits, pts, found, hashes = got
     rows = []
     repeats = False
     for i, p in enumerate(params):
@@ -420,9 +423,14 @@ def test_boundary_values_match_numpy_per_patch():
             q = np.nonzero(on.any(axis=1))[0]
             rows += [(sizes[i] + a, i, *on[a]) for a in q]
     want = np.array(rows).reshape(-1, 6)
-    np.testing.assert_array_equal(where, want[:, 0])
+    where = want[:, 0].astype(np.int64)
     np.testing.assert_array_equal(owner, want[:, 1])
     np.testing.assert_array_equal(bits, want[:, 2:].astype(bool))
+    # the positions, the looked-up rows and their hashes: numpy's gather and _row_hash
+    assert pts.tobytes() == vertices[where].tobytes()
+    table = np.column_stack([vertices[where], owner.astype(float)])
+    assert found.tobytes() == table.tobytes()
+    assert hashes.tobytes() == api._row_hash(table).tobytes()
     assert len(where) and not fresh.all() and repeats
 
 

@@ -36,7 +36,7 @@ def test_row_set_with_known_hashes_is_exact_membership():
     assert _bytes_set(seen.points) == members
     # a union without hashes equals one with them
     other = api._RowSet(pool[:10]).union(pool[10:20])
-    assert np.array_equal(other.hashes, api._RowSet(pool[:20]).hashes)
+    assert np.array_equal(other.row_hashes, api._RowSet(pool[:20]).row_hashes)
 
 
 def test_pair_columns_are_the_per_column_arrays():

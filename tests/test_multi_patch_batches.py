@@ -176,7 +176,9 @@ def test_boundary_values_of_one_patch_are_its_side_values_sorted():
     p = mesh.params
     fixed = api._side_table(s)[0]
     one = np.zeros(1, bool)
-    values, start, *_ = api._boundary_values(p, np.array([0, len(p)]), fixed[None], one)
+    values, start, *_ = api._boundary_values(
+        p, np.array([0, len(p)]), fixed[None], one, np.empty((0, 3))
+    )
     for k in range(4):
         want = np.sort(p[p[:, k // 2] == fixed[k], 1 - k // 2])
         assert _same(values[start[k] : start[k + 1]], want) and len(want) > 1
