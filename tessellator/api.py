@@ -1250,24 +1250,33 @@ def _search_sides(
     if not len(pts):
         return out
     # the corners go in the kernel (most candidates: patches32 at eps 0.01 has 882, 714 of
-    # them corners), the own vertices (a hash set) on what is left; both are per (point,
-    # side) tests, so their order does not change the set
+    # them corners), the piece boxes and the own vertices (a hash set) on what is left:
+    # all are per (point, side) tests, so their order does not change the set
     triples = _side_candidates(pts, owner, bits, covered, side_lo, side_hi, ends, END_REACH * tol)
     if not len(triples):
         return out
     i_all, k_all, q_all = triples.T
+    x_all = 4 * i_all + k_all  # non-decreasing: the kernel lists them by (i, k)
+    # the Newton search keeps only points within tol of the side: one farther than
+    # PIECE_REACH tol from every piece box is not (see _side_pieces), and a side none of
+    # whose points is near needs no search (nor its samples, nor KD-tree); the boxes of
+    # all sides with candidates in one pass, each point tested against its side's
+    # (patches32: 168 candidates on 8 sides, none near; the own vertices then test none)
+    cut = np.flatnonzero(x_all[1:] != x_all[:-1]) + 1
+    at = np.concatenate([[0], cut, [len(x_all)]])
+    lo_b, hi_b, box_start = _side_pieces_many(surfaces, x_all[at[:-1]].tolist())
+    side_of = np.repeat(np.arange(len(at) - 1), np.diff(at))
+    near = _near_boxes(
+        pts[q_all], lo_b, hi_b, PIECE_REACH * tol, box_start[side_of], box_start[side_of + 1]
+    )
+    if not near.any():
+        return out
+    i_all, x_all, q_all = i_all[near], x_all[near], q_all[near]
     own = seen.contains(np.column_stack([pts[q_all], i_all.astype(float)]))
-    x_all, q_all = 4 * i_all[~own] + k_all[~own], q_all[~own]
+    x_all, q_all = x_all[~own], q_all[~own]
     for x in np.unique(x_all):
         i, k = divmod(int(x), 4)
         query = pts[q_all[x_all == x]]
-        # the Newton search keeps only points within tol of the side: one farther than
-        # PIECE_REACH tol from every piece box is not (see _side_pieces), and a side
-        # none of whose points is near needs no search (nor its samples, nor KD-tree)
-        lo_x, hi_x = _side_pieces(surfaces[i], k)
-        query = query[_near_boxes(query, lo_x, hi_x, PIECE_REACH * tol)]
-        if not len(query):
-            continue
         t = adaptive.boundary_side_params(surfaces[i], SIDES[k], query, tol)
         if t.size:
             add = _new_values(have[x], np.clip(t, lo[x], hi[x]), close[x])
@@ -1300,6 +1309,34 @@ def _side_pieces(s: NurbsSurface, k: int) -> tuple[np.ndarray, np.ndarray]:
         net = np.ascontiguousarray(_side_net(s, SIDES[k])[0])
         cached[k] = _piece_boxes(net, SIDE_PIECES)
     return cached[k]
+
+
+def _side_pieces_many(surfaces: list[NurbsSurface], nodes: list[int]) -> tuple[np.ndarray, ...]:
+    """The :func:`_side_pieces` boxes of the sides ``nodes`` (node 4 i + k: side k of
+    patch i) one after another, ``lo, hi`` (b, 3) and each side's offsets (len(nodes) + 1,);
+    those not kept yet in one :func:`_piece_boxes` pass per net degree (its segments are
+    cut one by one: the same boxes as side by side), then kept."""
+    todo: dict[tuple, list] = {}
+    for x in nodes:
+        i, k = divmod(x, 4)
+        cached = surfaces[i]._cache.setdefault("side_pieces", [None] * 4)
+        if cached[k] is None:
+            net = np.ascontiguousarray(_side_net(surfaces[i], SIDES[k])[0])
+            todo.setdefault(net.shape[1:], []).append((cached, k, net))
+    for group in todo.values():
+        nets = group[0][2] if len(group) == 1 else np.concatenate([g[2] for g in group])
+        lo, hi = _piece_boxes(nets, SIDE_PIECES)
+        at = 0
+        for cached, k, net in group:
+            size = len(net) * SIDE_PIECES
+            cached[k] = lo[at : at + size], hi[at : at + size]
+            at += size
+    boxes = [surfaces[x // 4]._cache["side_pieces"][x % 4] for x in nodes]
+    start = np.zeros(len(boxes) + 1, np.int64)
+    np.cumsum([len(b[0]) for b in boxes], out=start[1:])
+    if len(boxes) == 1:
+        return boxes[0][0], boxes[0][1], start
+    return np.concatenate([b[0] for b in boxes]), np.concatenate([b[1] for b in boxes]), start
 
 
 @nb.njit(cache=True, nogil=True)
@@ -1344,13 +1381,13 @@ def _piece_boxes(net, pieces):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def _near_boxes(points, lo, hi, reach):  # pragma: no cover - compiled
-    """(n,) bool: point (n, 3) within ``reach`` of box ``lo[b], hi[b]`` (b, 3), some b
-    (per coordinate: a point farther than reach from a box in any coordinate is
-    farther than reach from it)."""
+def _near_boxes(points, lo, hi, reach, first, last):  # pragma: no cover - compiled
+    """(n,) bool: point q (n, 3) within ``reach`` of box ``lo[b], hi[b]`` (b, 3), some
+    b in ``first[q] <= b < last[q]`` (n,) (per coordinate: a point farther than reach
+    from a box in any coordinate is farther than reach from it)."""
     out = np.zeros(len(points), np.bool_)
     for q in range(len(points)):
-        for b in range(len(lo)):
+        for b in range(first[q], last[q]):
             inside = True
             for d in range(3):
                 if points[q, d] < lo[b, d] - reach or points[q, d] > hi[b, d] + reach:

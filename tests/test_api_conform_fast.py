@@ -469,7 +469,7 @@ def test_piece_boxes_hold_the_side_curves_and_are_tighter_than_the_side_box():
             assert np.all(lo >= box_lo - 1e-12 * scale) and np.all(hi <= box_hi + 1e-12 * scale)
             # the one box's centre off a curved side is in no piece box
             centre = (box_lo + box_hi) / 2
-            tighter += not api._near_boxes(centre[None], lo, hi, 0.0)[0]
+            tighter += not _near_any(centre[None], lo, hi, 0.0)[0]
     assert tighter >= 100  # of 164 sides (123 when written)
 
 
@@ -479,10 +479,16 @@ def test_pole_is_ruled_out_and_points_on_the_side_are_not():
     tol = api.WELD_TOLERANCE * adaptive.breaks_and_scale(s)[2]
     on = _side_samples(s, 1, 50)
     off = np.array([[0.0, 0.0, 0.0], on[25] * 0.9])
-    assert api._near_boxes(on, lo, hi, api.PIECE_REACH * tol).all()
-    assert not api._near_boxes(off, lo, hi, api.PIECE_REACH * tol).any()
+    assert _near_any(on, lo, hi, api.PIECE_REACH * tol).all()
+    assert not _near_any(off, lo, hi, api.PIECE_REACH * tol).any()
     big_lo, big_hi = api._side_box(s, "u1", tol)
     assert np.all((off[0] >= big_lo) & (off[0] <= big_hi))  # in the side's one box
+
+
+def _near_any(pts: np.ndarray, lo: np.ndarray, hi: np.ndarray, reach: float) -> np.ndarray:
+    """_near_boxes with every box for every point."""
+    n = len(pts)
+    return api._near_boxes(pts, lo, hi, reach, np.zeros(n, np.int64), np.full(n, len(lo)))
 
 
 def test_near_boxes_is_the_broadcast_test():
@@ -490,11 +496,35 @@ def test_near_boxes_is_the_broadcast_test():
     pts = rng.uniform(-1, 1, (500, 3))
     lo = rng.uniform(-1, 0.6, (7, 3))
     hi = lo + rng.uniform(0, 0.5, (7, 3))
+    # per point a range of the boxes (some empty)
+    first = rng.integers(0, 7, 500)
+    last = np.minimum(first + rng.integers(0, 4, 500), 7)
     for reach in (0.0, 0.05):
         want = np.all((pts[:, None] >= lo - reach) & (pts[:, None] <= hi + reach), axis=2)
-        got = api._near_boxes(pts, lo, hi, reach)
+        got = _near_any(pts, lo, hi, reach)
         np.testing.assert_array_equal(got, want.any(axis=1))
         assert got.any() and not got.all()
+        ranged = np.arange(7) >= first[:, None]
+        ranged &= np.arange(7) < last[:, None]
+        got = api._near_boxes(pts, lo, hi, reach, first, last)
+        np.testing.assert_array_equal(got, (want & ranged).any(axis=1))
+        assert got.any() and not got.all()
+
+
+def test_side_pieces_many_are_the_side_by_side_boxes():
+    # several sides of patches32 and of a split sphere (sides of several segments), in
+    # one pass each, against _side_pieces on fresh copies (one side at a time)
+    shapes = FREEFORM_SHAPES["patches32"]()[:6] + list(split_surface(sphere(), 0.5, "v"))
+    nodes = [1, 2, 5, 9, 10, 15, 17, 20, 23, 24, 25, 27, 30]
+    lo, hi, start = api._side_pieces_many(shapes, nodes)
+    fresh = FREEFORM_SHAPES["patches32"]()[:6] + list(split_surface(sphere(), 0.5, "v"))
+    for r, x in enumerate(nodes):
+        want_lo, want_hi = api._side_pieces(fresh[x // 4], x % 4)
+        assert lo[start[r] : start[r + 1]].tobytes() == want_lo.tobytes()
+        assert hi[start[r] : start[r + 1]].tobytes() == want_hi.tobytes()
+    # kept: asked again (some kept, some not), the same boxes
+    again = api._side_pieces_many(shapes, [3, 9, 24])
+    assert again[0][again[2][1] : again[2][2]].tobytes() == lo[start[3] : start[4]].tobytes()
 
 
 # ---- the weld's pairs against scipy's KD-tree ------------------------------------------
