@@ -424,7 +424,8 @@ def _build_in_turn(
     fixed = [_side_table(s)[0][None] for s in surfaces]  # (1, 4) side values
     one = np.zeros(1, bool)  # _boundary_values' "fresh": no vertex lists wanted
     none = np.empty((0, 3))  # (nor vertices)
-    index = {side: k for k, side in enumerate(SIDES)}
+    sizes = np.zeros(2, np.int64)  # one patch's params: [0, len]
+    index = SIDE_INDEX
     for i in order:
         s = surfaces[i]
         forced: dict[str, list] = {}
@@ -435,7 +436,7 @@ def _build_in_turn(
                     continue
                 if on_sides[j] is None:
                     p = results[j][0].params
-                    sizes = np.array([0, len(p)], np.int64)
+                    sizes[1] = len(p)
                     values, start = _boundary_values(p, sizes, fixed[j], one, none)[:2]
                     on_sides[j] = values, start.tolist()  # Python ints: quicker slices
                 values, start = on_sides[j]
@@ -556,6 +557,8 @@ if METHODS != METHOD_NAMES or METHODS[0] != DEFAULT_METHOD:
     )
 
 SIDES = ("u0", "u1", "v0", "v1")
+#: A side's position in :data:`SIDES`
+SIDE_INDEX = {side: k for k, side in enumerate(SIDES)}
 
 
 def _side_net(s: NurbsSurface, side: str) -> tuple[np.ndarray, np.ndarray]:
@@ -745,7 +748,7 @@ def _conform_boundaries(
     )
     tol = WELD_TOLERANCE * scale
     partners = shared_sides(surfaces)
-    index = {side: k for k, side in enumerate(SIDES)}
+    index = SIDE_INDEX
     pairs = [
         (i, index[side], j, index[side_j], reverse, total)
         for (i, side), found in partners.items()
@@ -1212,7 +1215,11 @@ def _closure_kernel(flat, start, root, sign, offset, gclose, lo, hi, close):  # 
         r = root[x]
         if r < 0:
             continue
-        own = np.sort(flat[start[x] : start[x + 1]])
+        own = flat[start[x] : start[x + 1]]
+        for z in range(1, len(own)):  # a node's own values come sorted unless extras joined
+            if not own[z] >= own[z - 1]:  # (or a NaN: np.sort's order then)
+                own = np.sort(own)
+                break
         a = w
         for z in range(kept_first[r], kept_first[r + 1]):
             t = sign[x] * (kept[z] - offset[x])
