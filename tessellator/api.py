@@ -1309,13 +1309,11 @@ def _side_pieces(s: NurbsSurface, k: int) -> tuple[np.ndarray, np.ndarray]:
     hull property; a box of all of space where a weight is not positive). Tighter than
     the side's one box of :func:`_side_geometry` (a quarter circle's box holds its
     centre, a pole of the neighbouring patches: patches32). Kept on the surface, side by
-    side (a search asks for a few sides of a few patches: patches32 4 of 128), from the
-    side's net (:func:`_side_net`, as in :func:`_side_geometry`)."""
-    cached = s._cache.setdefault("side_pieces", [None] * 4)
-    if cached[k] is None:
-        net = np.ascontiguousarray(_side_net(s, SIDES[k])[0])
-        cached[k] = _piece_boxes(net, SIDE_PIECES)
-    return cached[k]
+    side (a search asks for a few sides of a few patches: patches32 8 of 128), from the
+    side's net (:func:`_side_net`, as in :func:`_side_geometry`); see
+    :func:`_side_pieces_many`."""
+    lo, hi, _ = _side_pieces_many([s], [k])
+    return lo, hi
 
 
 def _side_pieces_many(surfaces: list[NurbsSurface], nodes: list[int]) -> tuple[np.ndarray, ...]:

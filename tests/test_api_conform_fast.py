@@ -513,13 +513,13 @@ def test_near_boxes_is_the_broadcast_test():
 
 def test_side_pieces_many_are_the_side_by_side_boxes():
     # several sides of patches32 and of a split sphere (sides of several segments), in
-    # one pass each, against _side_pieces on fresh copies (one side at a time)
+    # one pass each, against _piece_boxes of each side's own net (one side at a time)
     shapes = FREEFORM_SHAPES["patches32"]()[:6] + list(split_surface(sphere(), 0.5, "v"))
     nodes = [1, 2, 5, 9, 10, 15, 17, 20, 23, 24, 25, 27, 30]
     lo, hi, start = api._side_pieces_many(shapes, nodes)
-    fresh = FREEFORM_SHAPES["patches32"]()[:6] + list(split_surface(sphere(), 0.5, "v"))
     for r, x in enumerate(nodes):
-        want_lo, want_hi = api._side_pieces(fresh[x // 4], x % 4)
+        net = np.ascontiguousarray(api._side_net(shapes[x // 4], api.SIDES[x % 4])[0])
+        want_lo, want_hi = api._piece_boxes(net, api.SIDE_PIECES)
         assert lo[start[r] : start[r + 1]].tobytes() == want_lo.tobytes()
         assert hi[start[r] : start[r + 1]].tobytes() == want_hi.tobytes()
     # kept: asked again (some kept, some not), the same boxes
