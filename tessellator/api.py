@@ -426,7 +426,9 @@ def _build_in_turn(
     on_sides: list = [None] * n
     fixed = [_side_table(s)[0][None] for s in surfaces]  # (1, 4) side values
     one = np.zeros(1, bool)  # _boundary_values' "fresh": no vertex lists wanted
-    index = {side: k for k, side in enumerate(SIDES)}
+    none = np.empty((0, 3))  # (nor vertices)
+    sizes = np.zeros(2, np.int64)  # one patch's params: [0, len]
+    index = SIDE_INDEX
     for i in order:
         s = surfaces[i]
         forced: dict[str, list] = {}
@@ -437,8 +439,8 @@ def _build_in_turn(
                     continue
                 if on_sides[j] is None:
                     p = results[j][0].params
-                    sizes = np.array([0, len(p)], np.int64)
-                    values, start = _boundary_values(p, sizes, fixed[j], one)[:2]
+                    sizes[1] = len(p)
+                    values, start = _boundary_values(p, sizes, fixed[j], one, none)[:2]
                     on_sides[j] = values, start.tolist()  # Python ints: quicker slices
                 values, start = on_sides[j]
                 m = index[side_j]
@@ -509,16 +511,24 @@ def _density_proxy(surfaces: list[NurbsSurface]) -> np.ndarray:
         groups.setdefault(key, []).append(i)
     for (_, p, q), members in groups.items():
         nets = np.stack([surfaces[i].control_points for i in members])
-        d_uu = p * (p - 1) * _largest_norms(np.diff(nets, 2, axis=1))
-        d_vv = q * (q - 1) * _largest_norms(np.diff(nets, 2, axis=2))
-        d_uv = p * q * _largest_norms(np.diff(np.diff(nets, axis=1), axis=2))
+        # the first differences once for all three (np.diff's steps: the same numbers)
+        du = nets[:, 1:] - nets[:, :-1]
+        dv = nets[:, :, 1:] - nets[:, :, :-1]
+        d_uu = p * (p - 1) * _largest_norms(du[:, 1:] - du[:, :-1])
+        d_vv = q * (q - 1) * _largest_norms(dv[:, :, 1:] - dv[:, :, :-1])
+        d_uv = p * q * _largest_norms(du[:, :, 1:] - du[:, :, :-1])
         out[members] = np.sqrt(d_uu * d_vv) + d_uv
     return out
 
 
 def _largest_norms(d: np.ndarray) -> np.ndarray:
-    """(m,) the largest Euclidean norm of the vectors ``d[k]`` (m, ..., 3) (0 if none)."""
-    return np.sqrt((d * d).sum(axis=-1)).reshape(len(d), -1).max(axis=1, initial=0.0)
+    """(m,) the largest Euclidean norm of the vectors ``d[k]`` (m, ..., 3) (0 if none):
+    the square root of the largest squared norm (sqrt is monotonic and correctly
+    rounded: the same number as the largest root), the squares summed as
+    ``sum(axis=-1)`` sums three, ``(x + y) + z``."""
+    sq = d * d
+    total = sq[..., 0] + sq[..., 1] + sq[..., 2]
+    return np.sqrt(total.reshape(len(d), -1).max(axis=1, initial=0.0))
 
 
 @dataclass(frozen=True)
@@ -550,6 +560,8 @@ if METHODS != METHOD_NAMES or METHODS[0] != DEFAULT_METHOD:
     )
 
 SIDES = ("u0", "u1", "v0", "v1")
+#: A side's position in :data:`SIDES`
+SIDE_INDEX = {side: k for k, side in enumerate(SIDES)}
 
 
 def _side_net(s: NurbsSurface, side: str) -> tuple[np.ndarray, np.ndarray]:
@@ -638,20 +650,24 @@ def _find_shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], li
 class _RowSet:
     """A set of rows (n, c) for exact membership tests: ``contains(q)`` is True only
     for rows bitwise equal to a member (a 64-bit hash of the bits finds candidates,
-    then the rows are compared; a hash collision can only give a False)."""
+    then the rows are compared; a hash collision can only give a False). The hashes
+    are sorted at the first test (a set that is only grown, as the conformity's last
+    round does, never sorts them)."""
 
     def __init__(self, points: np.ndarray, hashes: np.ndarray | None = None):
         self.points = np.ascontiguousarray(points, dtype=np.float64)
         # per row, in the points' order (``hashes``: their _row_hash, known already)
         self.row_hashes = _row_hash(self.points) if hashes is None else hashes
-        self.order = np.argsort(self.row_hashes, kind="stable")
-        self.hashes = self.row_hashes[self.order]
+        self.order: np.ndarray | None = None  # argsort of row_hashes, once asked
 
     def contains(self, queries: np.ndarray, hashes: np.ndarray | None = None) -> np.ndarray:
         """(q,) bool per row of ``queries`` (q, c) (``hashes``: their _row_hash if known)."""
         q = np.ascontiguousarray(queries, dtype=np.float64)
-        if len(self.hashes) == 0 or len(q) == 0:
+        if len(self.row_hashes) == 0 or len(q) == 0:
             return np.zeros(len(q), bool)
+        if self.order is None:
+            self.order = np.argsort(self.row_hashes, kind="stable")
+            self.hashes = self.row_hashes[self.order]
         h = _row_hash(q) if hashes is None else hashes
         k = np.minimum(np.searchsorted(self.hashes, h), len(self.hashes) - 1)
         hit = self.hashes[k] == h
@@ -735,7 +751,7 @@ def _conform_boundaries(
     )
     tol = WELD_TOLERANCE * scale
     partners = shared_sides(surfaces)
-    index = {side: k for k, side in enumerate(SIDES)}
+    index = SIDE_INDEX
     pairs = [
         (i, index[side], j, index[side_j], reverse, total)
         for (i, side), found in partners.items()
@@ -745,8 +761,8 @@ def _conform_boundaries(
     # covered[i, k, j, m]: j's vertices on its side m reach side k of i by the exact transfer
     covered = np.zeros((n, 4, n, 4), bool)
     covered[columns[:4]] = True
-    _side_tables_many(surfaces)
-    if stacked is None:
+    if stacked is None:  # (given: every surface has its table already)
+        _side_tables_many(surfaces)
         tables = [_side_table(s) for s in surfaces]
         stacked = tuple(np.array([t[c] for t in tables]) for c in range(5))
     fixed = stacked[0]  # (n, 4) side values
@@ -778,13 +794,13 @@ def _conform_boundaries(
     for _ in range(rounds):
         np.cumsum([len(r[0].params) for r in results], out=sizes[1:])
         params = np.concatenate([r[0].params for r in results])
-        values, start, where, owner, bits = _boundary_values(params, sizes, fixed, fresh)
-        have = _Nodes(values, start)
         # boundary vertices lie on the surface (two-sided meshes of several patches
         # pin them there): the proven positions are the surface points
-        pts = np.concatenate([r[0].vertices for r in results])[where]
-        rows = np.column_stack([pts, owner.astype(float)])
-        hashes = _row_hash(rows)
+        vertices = np.concatenate([r[0].vertices for r in results])
+        values, start, owner, bits, pts, rows, hashes = _boundary_values(
+            params, sizes, fixed, fresh, vertices
+        )
+        have = _Nodes(values, start)
         if seen is None:  # the first round: every vertex is new
             seen = _RowSet(rows, hashes)
         else:
@@ -864,17 +880,21 @@ class _Nodes:
 
 
 @nb.njit(cache=True, nogil=True)
-def _boundary_values(params, sizes, fixed, fresh):  # pragma: no cover - compiled
+def _boundary_values(params, sizes, fixed, fresh, vertices):  # pragma: no cover - compiled
     """The boundary vertices of patches whose parameter pairs are
     ``params[sizes[i]:sizes[i + 1]]`` (the patches' params (n_i, 2) one after another):
     a pair is on side k of patch i (:data:`SIDES` order) when its u (k < 2) or v equals
     ``fixed[i, k]`` (the domain's ends, exactly). Returns the values along each side
     (node 4 i + k: v on the u-sides, u on the v-sides), sorted and distinct (the first of
     each run of equal values, as :func:`_sorted_distinct`), as one array with node
-    offsets (4 n + 1,), and for the vertices of the ``fresh`` patches on some side their
-    indices into ``params``, their patch and their sides (b, 4) bool. (Repeats were only
-    ever measured against: the conformity takes distances to a side's values, and its
-    closure keeps a value only farther than its closeness from the one before.)"""
+    offsets (4 n + 1,), and for the b vertices of the ``fresh`` patches on some side
+    their patch (b,), their sides (b, 4) bool, their positions ``vertices[q]`` (b, 3)
+    (``vertices`` (len(params), 3); read only for fresh patches: (0, 3) if none is),
+    the rows (x, y, z, patch) (b, 4) the conformity looks up and their
+    :func:`_row_hash` (the same operations on the same bits: the same hashes). (Repeats
+    were only ever measured against: the conformity takes distances to a side's values,
+    and its closure keeps a value only farther than its closeness from the one
+    before.)"""
     n = len(sizes) - 1
     count = np.zeros(4 * n + 1, np.int64)
     boundary = 0
@@ -890,9 +910,10 @@ def _boundary_values(params, sizes, fixed, fresh):  # pragma: no cover - compile
     start = np.cumsum(count)
     values = np.empty(start[-1])
     slot = start[:-1].copy()
-    where = np.empty(boundary, np.int64)
     owner = np.empty(boundary, np.int64)
     bits = np.zeros((boundary, 4), np.bool_)
+    pts = np.empty((boundary, 3))
+    rows = np.empty((boundary, 4))
     b = 0
     for i in range(n):
         for q in range(sizes[i], sizes[i + 1]):
@@ -906,7 +927,10 @@ def _boundary_values(params, sizes, fixed, fresh):  # pragma: no cover - compile
                     if fresh[i]:
                         bits[b, k] = True
             if on and fresh[i]:
-                where[b], owner[b] = q, i
+                owner[b] = i
+                for d in range(3):
+                    pts[b, d] = rows[b, d] = vertices[q, d]
+                rows[b, 3] = float(i)
                 b += 1
     distinct = np.empty(4 * n + 1, np.int64)
     w = 0
@@ -918,7 +942,16 @@ def _boundary_values(params, sizes, fixed, fresh):  # pragma: no cover - compile
                 values[w] = run[z]
                 w += 1
     distinct[4 * n] = w
-    return values[:w], distinct, where, owner, bits
+    # _row_hash, row by row (uint64 arithmetic wraps as numpy's does)
+    word = rows.view(np.uint64)
+    hashes = np.empty(boundary, np.uint64)
+    for r in range(boundary):
+        h = word[r, 0] * np.uint64(0x9E3779B97F4A7C15)
+        for c in range(1, 4):
+            h ^= (word[r, c] + np.uint64(0x632BE59BD9B4E019 + c)) * np.uint64(0xBF58476D1CE4E5B9)
+            h ^= h >> np.uint64(29)
+        hashes[r] = h ^ (h >> np.uint64(31))
+    return values[:w], distinct, owner, bits, pts, rows, hashes
 
 
 def _new_values(have: np.ndarray, t: np.ndarray, close: float) -> np.ndarray | None:
@@ -1185,7 +1218,11 @@ def _closure_kernel(flat, start, root, sign, offset, gclose, lo, hi, close):  # 
         r = root[x]
         if r < 0:
             continue
-        own = np.sort(flat[start[x] : start[x + 1]])
+        own = flat[start[x] : start[x + 1]]
+        for z in range(1, len(own)):  # a node's own values come sorted unless extras joined
+            if not own[z] >= own[z - 1]:  # (or a NaN: np.sort's order then)
+                own = np.sort(own)
+                break
         a = w
         for z in range(kept_first[r], kept_first[r + 1]):
             t = sign[x] * (kept[z] - offset[x])
@@ -1223,24 +1260,33 @@ def _search_sides(
     if not len(pts):
         return out
     # the corners go in the kernel (most candidates: patches32 at eps 0.01 has 882, 714 of
-    # them corners), the own vertices (a hash set) on what is left; both are per (point,
-    # side) tests, so their order does not change the set
+    # them corners), the piece boxes and the own vertices (a hash set) on what is left:
+    # all are per (point, side) tests, so their order does not change the set
     triples = _side_candidates(pts, owner, bits, covered, side_lo, side_hi, ends, END_REACH * tol)
     if not len(triples):
         return out
     i_all, k_all, q_all = triples.T
+    x_all = 4 * i_all + k_all  # non-decreasing: the kernel lists them by (i, k)
+    # the Newton search keeps only points within tol of the side: one farther than
+    # PIECE_REACH tol from every piece box is not (see _side_pieces), and a side none of
+    # whose points is near needs no search (nor its samples, nor KD-tree); the boxes of
+    # all sides with candidates in one pass, each point tested against its side's
+    # (patches32: 168 candidates on 8 sides, none near; the own vertices then test none)
+    cut = np.flatnonzero(x_all[1:] != x_all[:-1]) + 1
+    at = np.concatenate([[0], cut, [len(x_all)]])
+    lo_b, hi_b, box_start = _side_pieces_many(surfaces, x_all[at[:-1]].tolist())
+    side_of = np.repeat(np.arange(len(at) - 1), np.diff(at))
+    near = _near_boxes(
+        pts[q_all], lo_b, hi_b, PIECE_REACH * tol, box_start[side_of], box_start[side_of + 1]
+    )
+    if not near.any():
+        return out
+    i_all, x_all, q_all = i_all[near], x_all[near], q_all[near]
     own = seen.contains(np.column_stack([pts[q_all], i_all.astype(float)]))
-    x_all, q_all = 4 * i_all[~own] + k_all[~own], q_all[~own]
+    x_all, q_all = x_all[~own], q_all[~own]
     for x in np.unique(x_all):
         i, k = divmod(int(x), 4)
         query = pts[q_all[x_all == x]]
-        # the Newton search keeps only points within tol of the side: one farther than
-        # PIECE_REACH tol from every piece box is not (see _side_pieces), and a side
-        # none of whose points is near needs no search (nor its samples, nor KD-tree)
-        lo_x, hi_x = _side_pieces(surfaces[i], k)
-        query = query[_near_boxes(query, lo_x, hi_x, PIECE_REACH * tol)]
-        if not len(query):
-            continue
         t = adaptive.boundary_side_params(surfaces[i], SIDES[k], query, tol)
         if t.size:
             add = _new_values(have[x], np.clip(t, lo[x], hi[x]), close[x])
@@ -1266,13 +1312,39 @@ def _side_pieces(s: NurbsSurface, k: int) -> tuple[np.ndarray, np.ndarray]:
     hull property; a box of all of space where a weight is not positive). Tighter than
     the side's one box of :func:`_side_geometry` (a quarter circle's box holds its
     centre, a pole of the neighbouring patches: patches32). Kept on the surface, side by
-    side (a search asks for a few sides of a few patches: patches32 4 of 128), from the
-    side's net (:func:`_side_net`, as in :func:`_side_geometry`)."""
-    cached = s._cache.setdefault("side_pieces", [None] * 4)
-    if cached[k] is None:
-        net = np.ascontiguousarray(_side_net(s, SIDES[k])[0])
-        cached[k] = _piece_boxes(net, SIDE_PIECES)
-    return cached[k]
+    side (a search asks for a few sides of a few patches: patches32 8 of 128), from the
+    side's net (:func:`_side_net`, as in :func:`_side_geometry`); see
+    :func:`_side_pieces_many`."""
+    lo, hi, _ = _side_pieces_many([s], [k])
+    return lo, hi
+
+
+def _side_pieces_many(surfaces: list[NurbsSurface], nodes: list[int]) -> tuple[np.ndarray, ...]:
+    """The :func:`_side_pieces` boxes of the sides ``nodes`` (node 4 i + k: side k of
+    patch i) one after another, ``lo, hi`` (b, 3) and each side's offsets (len(nodes) + 1,);
+    those not kept yet in one :func:`_piece_boxes` pass per net degree (its segments are
+    cut one by one: the same boxes as side by side), then kept."""
+    todo: dict[tuple, list] = {}
+    for x in nodes:
+        i, k = divmod(x, 4)
+        cached = surfaces[i]._cache.setdefault("side_pieces", [None] * 4)
+        if cached[k] is None:
+            net = np.ascontiguousarray(_side_net(surfaces[i], SIDES[k])[0])
+            todo.setdefault(net.shape[1:], []).append((cached, k, net))
+    for group in todo.values():
+        nets = group[0][2] if len(group) == 1 else np.concatenate([g[2] for g in group])
+        lo, hi = _piece_boxes(nets, SIDE_PIECES)
+        at = 0
+        for cached, k, net in group:
+            size = len(net) * SIDE_PIECES
+            cached[k] = lo[at : at + size], hi[at : at + size]
+            at += size
+    boxes = [surfaces[x // 4]._cache["side_pieces"][x % 4] for x in nodes]
+    start = np.zeros(len(boxes) + 1, np.int64)
+    np.cumsum([len(b[0]) for b in boxes], out=start[1:])
+    if len(boxes) == 1:
+        return boxes[0][0], boxes[0][1], start
+    return np.concatenate([b[0] for b in boxes]), np.concatenate([b[1] for b in boxes]), start
 
 
 @nb.njit(cache=True, nogil=True)
@@ -1317,13 +1389,13 @@ def _piece_boxes(net, pieces):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def _near_boxes(points, lo, hi, reach):  # pragma: no cover - compiled
-    """(n,) bool: point (n, 3) within ``reach`` of box ``lo[b], hi[b]`` (b, 3), some b
-    (per coordinate: a point farther than reach from a box in any coordinate is
-    farther than reach from it)."""
+def _near_boxes(points, lo, hi, reach, first, last):  # pragma: no cover - compiled
+    """(n,) bool: point q (n, 3) within ``reach`` of box ``lo[b], hi[b]`` (b, 3), some
+    b in ``first[q] <= b < last[q]`` (n,) (per coordinate: a point farther than reach
+    from a box in any coordinate is farther than reach from it)."""
     out = np.zeros(len(points), np.bool_)
     for q in range(len(points)):
-        for b in range(len(lo)):
+        for b in range(first[q], last[q]):
             inside = True
             for d in range(3):
                 if points[q, d] < lo[b, d] - reach or points[q, d] > hi[b, d] + reach:
