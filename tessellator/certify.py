@@ -253,13 +253,19 @@ _LEAF = {"no_cpython_wrapper": True, "no_cfunc_wrapper": True}
 def _register_noalias() -> bool:
     """Make numba's internal ``noalias`` flag (LLVM ``noalias`` on every pointer argument;
     numba's parfors set it for their gufunc kernels) a decorator option; False where this
-    numba has no such flag (the kernels then run as before, only slower)."""
-    from numba.core import compiler, cpu
-    from numba.core.options import TargetOptions
+    numba has no such flag or option machinery (the kernels then run as before, only
+    slower: internals may move between numba versions, so any failure here only turns
+    the option off, it never stops the import)."""
+    try:
+        from numba.core import compiler, cpu
+        from numba.core.options import TargetOptions
 
-    if not hasattr(compiler.Flags, "noalias"):
+        if not hasattr(compiler.Flags, "noalias"):
+            return False
+        if not hasattr(cpu.CPUTargetOptions, "noalias"):
+            cpu.CPUTargetOptions.noalias = TargetOptions.Mapping("noalias")
+    except Exception:  # noqa: BLE001 - any numba-internal change: the option is off
         return False
-    cpu.CPUTargetOptions.noalias = TargetOptions.Mapping("noalias")
     return True
 
 
