@@ -602,10 +602,31 @@ def shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tup
     if hit is not None and hit[0] == key:
         if all(r() is s for r, s in zip(hit[1], surfaces, strict=True)):
             return hit[2]
-    out = _find_shared_sides(surfaces)
+    out, columns = _match_sides(surfaces)
     if surfaces:
         surfaces[0]._cache["shared_sides"] = (key, [weakref.ref(s) for s in surfaces], out)
+        surfaces[0]._cache["shared_pairs"] = (out, columns)  # (see _shared_pairs)
     return out
+
+
+def _shared_pairs(surfaces: list[NurbsSurface]) -> tuple[dict, tuple[np.ndarray, ...]]:
+    """:func:`shared_sides` of ``surfaces`` and the :func:`_pair_columns` of its pairs
+    ``(i, SIDE_INDEX[side], j, SIDE_INDEX[side_j], reversed, lo + hi)`` in its order
+    (its items, each one's list), kept with the dict they were formed from (formed
+    here only if :func:`shared_sides` did not form them with it)."""
+    partners = shared_sides(surfaces)
+    hit = surfaces[0]._cache.get("shared_pairs")
+    if hit is not None and hit[0] is partners:
+        return partners, hit[1]
+    index = SIDE_INDEX
+    pairs = [
+        (i, index[side], j, index[side_j], reverse, total)
+        for (i, side), found in partners.items()
+        for j, side_j, reverse, total in found
+    ]
+    columns = _pair_columns(pairs)
+    surfaces[0]._cache["shared_pairs"] = (partners, columns)
+    return partners, columns
 
 
 def carry_shared_sides(old: list[NurbsSurface], new: list[NurbsSurface]) -> bool:
@@ -624,27 +645,46 @@ def carry_shared_sides(old: list[NurbsSurface], new: list[NurbsSurface]) -> bool
     found = shared_sides(old)
     refs = [weakref.ref(s) for s in new]
     new[0]._cache["shared_sides"] = (tuple(id(s) for s in new), refs, found)
+    pairs = old[0]._cache.get("shared_pairs")
+    if pairs is not None and pairs[0] is found:  # its columns: a function of the dict
+        new[0]._cache["shared_pairs"] = pairs
     return True
 
 
 def _find_shared_sides(surfaces: list[NurbsSurface]) -> dict[tuple[int, str], list[tuple]]:
     """:func:`shared_sides` without its cache (the bytes of :func:`_side_keys`)."""
+    return _match_sides(surfaces)[0]
+
+
+def _match_sides(surfaces: list[NurbsSurface]) -> tuple[dict, tuple[np.ndarray, ...]]:
+    """:func:`_find_shared_sides` and the :func:`_pair_columns` of its pairs (see
+    :func:`_shared_pairs`), from the same loop: the pairs' values are gathered flat as
+    the dict's lists are formed (floats: the indices are small integers, exact)."""
     _side_tables_many(surfaces)
-    keys: dict[bytes, list[tuple[int, str]]] = {}
+    keys: dict[bytes, list[tuple[int, str, int]]] = {}
     sides = []
     for i, s in enumerate(surfaces):
         for k, got in enumerate(_side_keys(s)):
             if got is None:  # collapsed
                 continue
-            sides.append((i, SIDES[k], got[2], got[0], got[1]))
-            keys.setdefault(got[0], []).append((i, SIDES[k]))
+            sides.append((i, SIDES[k], k, got[2], got[0], got[1]))
+            keys.setdefault(got[0], []).append((i, SIDES[k], k))
     out: dict[tuple[int, str], list[tuple]] = {}
-    for i, side, total, key, back in sides:
-        found = [(j, sj, False, total) for j, sj in keys[key] if j != i]
-        found += [(j, sj, True, total) for j, sj in keys.get(back, ()) if j != i]
+    flat: list[float] = []  # per pair (i, k, j, m, reversed, lo + hi), in out's order
+    none: list = []
+    for i, side, k, total, key, back in sides:
+        found = []
+        for j, sj, m in keys[key]:
+            if j != i:
+                found.append((j, sj, False, total))
+                flat += (i, k, j, m, 0.0, total)
+        for j, sj, m in keys.get(back, none):
+            if j != i:
+                found.append((j, sj, True, total))
+                flat += (i, k, j, m, 1.0, total)
         if found:
             out[(i, side)] = found
-    return out
+    return out, _flat_pair_columns(np.array(flat, np.float64))
 
 
 class _RowSet:
@@ -750,14 +790,8 @@ def _conform_boundaries(
         for s in surfaces
     )
     tol = WELD_TOLERANCE * scale
-    partners = shared_sides(surfaces)
-    index = SIDE_INDEX
-    pairs = [
-        (i, index[side], j, index[side_j], reverse, total)
-        for (i, side), found in partners.items()
-        for j, side_j, reverse, total in found
-    ]
-    columns = _pair_columns(pairs)  # once: the covered flags and the side frames
+    # the exact pairs' columns (once, with shared_sides): the covered flags, the frames
+    _, columns = _shared_pairs(surfaces)
     # covered[i, k, j, m]: j's vertices on its side m reach side k of i by the exact transfer
     covered = np.zeros((n, 4, n, 4), bool)
     covered[columns[:4]] = True
@@ -785,7 +819,7 @@ def _conform_boundaries(
     ends = stacked[4].reshape(4 * n, 2, 3)
     # refits keep each patch's row direction: its lines (a u-line reaches both v-sides)
     lines = [(i, (0, 1) if results[i][1] else (2, 3)) for i in range(n)]
-    frames = _side_frames(n, pairs, lines, close, columns)
+    frames = _side_frames(n, None, lines, close, columns)
     forced: list[np.ndarray] = [np.empty(0)] * (4 * n)  # every value forced so far
     # every boundary vertex looked up so far, as rows (x, y, z, patch) (None: none yet)
     seen: _RowSet | None = None
@@ -986,11 +1020,11 @@ class _SideFrames:
 
 
 def _side_frames(
-    n: int, pairs: list, lines: list, close: np.ndarray, columns: tuple | None = None
+    n: int, pairs: list | None, lines: list, close: np.ndarray, columns: tuple | None = None
 ) -> _SideFrames:
     """Group the sides that :func:`_exact_closure` closes: exact partners (``pairs``,
-    see :func:`_conform_boundaries`; ``columns``: their :func:`_pair_columns` if known)
-    and a patch's two line sides (``lines``).
+    see :func:`_shared_pairs`; ``columns``: their :func:`_pair_columns` if known, then
+    ``pairs`` is not read) and a patch's two line sides (``lines``).
 
     The walk is compiled (:func:`_frames_kernel`); this wrapper turns the lists into its
     directed edges, in the order the adjacency of each node lists them."""
@@ -1003,13 +1037,13 @@ def _side_frames(
 
 
 def _frame_edges(
-    n: int, pairs: list, lines: list, columns: tuple | None = None
+    n: int, pairs: list | None, lines: list, columns: tuple | None = None
 ) -> tuple[np.ndarray, ...]:
     """The directed edges ``(src, dst, sign, offset)`` of the side graph: each exact
     pair both ways (t on src = sign t on dst + offset), then each patch's two line
     sides both ways (the identity), in that order (``columns``: the pairs'
-    :func:`_pair_columns` if known)."""
-    p = len(pairs)
+    :func:`_pair_columns` if known, then ``pairs`` is not read)."""
+    p = len(pairs) if columns is None else len(columns[0])
     src = np.empty(2 * p + 2 * len(lines), np.int64)
     dst = np.empty_like(src)
     sign = np.ones(len(src))
@@ -1037,8 +1071,14 @@ def _pair_columns(pairs: list) -> tuple[np.ndarray, ...]:
     :func:`_conform_boundaries`): four int64 arrays, a bool one and a float64 one, from
     one conversion of the flattened list (the indices are small integers: exact in
     float64; ``np.fromiter`` of the flat values is the ``np.array`` of the tuples)."""
-    flat = np.fromiter(itertools.chain.from_iterable(pairs), np.float64, 6 * len(pairs))
-    table = flat.reshape(len(pairs), 6)
+    return _flat_pair_columns(
+        np.fromiter(itertools.chain.from_iterable(pairs), np.float64, 6 * len(pairs))
+    )
+
+
+def _flat_pair_columns(flat: np.ndarray) -> tuple[np.ndarray, ...]:
+    """:func:`_pair_columns` of the pairs' values one after another (6 p,) float64."""
+    table = flat.reshape(len(flat) // 6, 6)
     i, k, j, m = table[:, :4].astype(np.int64).T
     return i, k, j, m, table[:, 4] != 0.0, table[:, 5]
 

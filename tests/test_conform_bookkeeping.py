@@ -1,6 +1,7 @@
 """The conformity bookkeeping: ``api._RowSet`` with hashes handed
 in (a union hashes only the rows it adds) against a Python set of the rows' bytes,
-``api._pair_columns`` against the per-column conversion it replaced, and
+``api._pair_columns`` against the per-column conversion it replaced (and
+``api._shared_pairs``' columns, formed with the dict, against those of the dict), and
 ``adaptive.with_forced`` with values on row sides only (no v-side values, which it no
 longer takes a set difference for): the lines kept, the row taking the values."""
 
@@ -10,6 +11,7 @@ import numpy as np
 
 from tessellator import adaptive, api
 from tessellator.freeform import patches32
+from tessellator.surface import NurbsSurface
 
 
 def _bytes_set(rows: np.ndarray) -> set[bytes]:
@@ -55,6 +57,50 @@ def test_pair_columns_are_the_per_column_arrays():
         assert g.dtype == w.dtype or (g.dtype == np.int64 and w.dtype.kind == "i")
         assert np.array_equal(g, w)
     assert got[5].tobytes() == want[5].astype(np.float64).tobytes()
+
+
+def _columns_of_dict(partners: dict) -> list[np.ndarray]:
+    """The per-column arrays of the pairs of a shared_sides dict, in its order."""
+    pairs = [
+        (i, api.SIDES.index(side), j, api.SIDES.index(side_j), reverse, total)
+        for (i, side), found in partners.items()
+        for j, side_j, reverse, total in found
+    ]
+    return [np.array(c) for c in zip(*pairs, strict=True)]
+
+
+def _same_columns(got: tuple, want: list[np.ndarray]) -> None:
+    assert len(got) == len(want) == 6
+    for g, w in zip(got, want, strict=True):
+        assert np.array_equal(g, w)
+    assert got[4].dtype == np.bool_ and got[5].tobytes() == want[5].tobytes()
+
+
+def test_shared_pairs_are_the_columns_of_the_dict():
+    # patches32 (forward pairs only) and the same patches with every third one's v
+    # direction reversed (38 of its 120 pairs reversed: mirrored interval sums)
+    flipped = []
+    for k, s in enumerate(patches32()):
+        if k % 3 == 1:
+            s = NurbsSurface(
+                degree_u=s.degree_u,
+                degree_v=s.degree_v,
+                knots_u=s.knots_u,
+                knots_v=(s.knots_v[-1] + s.knots_v[0] - s.knots_v)[::-1].copy(),
+                control_points=s.control_points[:, ::-1].copy(),
+                weights=s.weights[:, ::-1].copy(),
+            )
+        flipped.append(s)
+    reversed_pairs = 0
+    for surfaces in (patches32(), flipped):
+        partners, got = api._shared_pairs(surfaces)  # formed with the dict
+        assert partners is api.shared_sides(surfaces)
+        assert partners == api._find_shared_sides(surfaces)
+        _same_columns(got, _columns_of_dict(partners))
+        reversed_pairs += int(got[4].sum())
+        del surfaces[0]._cache["shared_pairs"]  # formed from the dict
+        _same_columns(api._shared_pairs(surfaces)[1], _columns_of_dict(partners))
+    assert reversed_pairs > 0
 
 
 def test_refit_on_row_sides_only_keeps_the_lines_and_takes_the_values():
