@@ -1894,13 +1894,17 @@ def _estimate_loop(
     loop stops, as the Python route (tests/test_adaptive_loop.py keeps it) does.
 
     consts : (ESTIMATE_RATIO, CALIBRATION_QUANTILE, CALIBRATION_MARGIN, ESTIMATE_FRACTION,
-    ESTIMATE_ROUNDS (< 0: the first placement only, :meth:`_RowBuilder.place`), CORRECTION_MARGIN,
-    SPREAD); turn, quantum: :func:`_place_kernel`'s; work: (2, 8, nu, nv) scratch for the
-    sizes' stages (:func:`_workspace`; another shape: allocated here; not read when placing
-    only). Returns ``(over, rounds, radius, u_lines, v, offsets, collapsed, zipped)``:
-    ``over`` > 0 is the triangle count of a placement over ``max_triangles`` (the loop
-    stopped there), and ``zipped`` the last placement's :func:`_zip_kernel` (what the proof
-    round zips again; empty if ``over`` or placing only).
+    ESTIMATE_ROUNDS (-1: the first placement only, :meth:`_RowBuilder.place`; -2: only its
+    triangle count, the direction choice), CORRECTION_MARGIN, SPREAD); turn, quantum:
+    :func:`_place_kernel`'s; work: (2, 8, nu, nv) scratch for the sizes' stages
+    (:func:`_workspace`; another shape: allocated here; not read when placing only).
+    Returns ``(over, rounds, radius, placement, zipped)``: ``over`` > 0 is the triangle
+    count of a placement over ``max_triangles`` (the loop stopped there), ``placement``
+    the last one's ``(u_lines, v, offsets, collapsed)`` and ``zipped`` its
+    :func:`_zip_kernel` (what the proof round zips again). Both are None where no caller
+    reads them (``zipped``: if ``over`` or placing only; ``placement``: if ``over`` or
+    the count only): returning an array costs ~0.5-0.8 us (numba boxes each one), the
+    11 of both ~2/5 of a direction choice's placement on rational53.
     """
     ratio, quantile, calibration_margin, fraction, max_rounds, margin, spread = consts
     u_breaks, v_breaks = grid[1][0], grid[1][1]
@@ -1957,18 +1961,18 @@ def _estimate_loop(
             grid, ev, density_u, h_v, unions, turn, quantum
         )
         count = _predicted_count(offsets)
-        if count > max_triangles or max_rounds < 0:  # (checked before the zipper allocates)
-            empty = offsets[:1]
-            none = _zip_kernel(u_lines[:0], v[:0], empty, collapsed[:0], ev, u_breaks, v_breaks)
-            over = count if count > max_triangles else 0
-            return over, rounds, radius, u_lines, v, offsets, collapsed, none
+        if count > max_triangles or max_rounds < -1:  # (checked before the zipper allocates)
+            return (count if count > max_triangles else 0), rounds, radius, None, None
+        placement = (u_lines, v, offsets, collapsed)
+        if max_rounds < 0:
+            return 0, rounds, radius, placement, None
         zipped = _zip_kernel(u_lines, v, offsets, collapsed, ev, u_breaks, v_breaks)
         uv, xyz, faces, pu, pv, strip, fan = zipped
         pieces = faces.shape[0]
         if fan.any():  # fan cells get no estimate
             tri = ~fan
             if not tri.any():
-                return 0, rounds, radius, u_lines, v, offsets, collapsed, zipped
+                return 0, rounds, radius, placement, zipped
             pu, pv, faces, strip = pu[tri], pv[tri], faces[tri], strip[tri]
             predicted = ratio * _estimates(ev[0], ev[1], ev[2], pu, pv, uv, xyz, faces, bary)
             kept = (u_lines[:0], v[:0], offsets[:1], collapsed[:0], offsets[:1], predicted[:0])
@@ -2002,7 +2006,7 @@ def _estimate_loop(
                 continue
         bad = predicted > eps
         if bad.sum() <= fraction * pieces or rounds > max_rounds:
-            return 0, rounds, radius, u_lines, v, offsets, collapsed, zipped
+            return 0, rounds, radius, placement, zipped
         rounds += 1
         faces, strip, predicted = faces[bad], strip[bad], predicted[bad]
         along = _row_edges_kernel(u_lines, uv, xyz, faces, strip)[0]
@@ -2133,7 +2137,7 @@ class _RowBuilder:
         if not self.two_sided:
             # one-sided: the same placement as the route below in one compiled call
             # (tests/test_adaptive_fast.py keeps that route for one-sided builders)
-            u_lines, v, offsets, collapsed = self._loop(2**62, place_only=True)[3:7]
+            u_lines, v, offsets, collapsed = self._loop(2**62, place_only=True)[3]
             return u_lines, _split_rows(v, offsets), collapsed
         h_u, h_v = self._sizes()
         density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)
@@ -2425,18 +2429,22 @@ class _RowBuilder:
         Nothing here is a bound: the caller proves the returned placement piece by
         piece (:meth:`_round`) and refines what fails as without estimates.
         """
-        over, rounds, self.radius, u_lines, v, offsets, collapsed, zipped = self._loop(
-            max_triangles
-        )
+        over, rounds, self.radius, placement, zipped = self._loop(max_triangles)
         if over:
             raise OverBudget(over)
+        u_lines, v, offsets, collapsed = placement
         return rounds, (u_lines, _split_rows(v, offsets), collapsed), zipped
 
-    def _loop(self, max_triangles: int, place_only: bool = False) -> tuple:
-        """:func:`_estimate_loop` on this builder's state (``place_only``: its first
-        placement alone, congruent spans included; the estimate rounds have none).
-        Placing only with ``max_triangles = -1``, the first value returned (``over``) is
-        the placement's :func:`predicted_triangles` (any count is over -1)."""
+    def _loop(
+        self, max_triangles: int, place_only: bool = False, count_only: bool = False
+    ) -> tuple:
+        """:func:`_estimate_loop` on this builder's state: ``(over, rounds, radius,
+        placement, zipped)`` (``place_only``: its first placement alone, congruent spans
+        included; the estimate rounds have none). Placing only with ``max_triangles =
+        -1``, the first value returned (``over``) is the placement's
+        :func:`predicted_triangles` (any count is over -1); ``count_only`` (placing only)
+        returns no placement, only that count."""
+        place_only = place_only or count_only
         work = _NO_WORK if place_only else _workspace(self.ctx.sqrt_e.shape)
         out = _estimate_loop(
             self.ctx.grid(),
@@ -2452,7 +2460,7 @@ class _RowBuilder:
                 CALIBRATION_QUANTILE,
                 CALIBRATION_MARGIN,
                 ESTIMATE_FRACTION,
-                -1 if place_only else ESTIMATE_ROUNDS,
+                (-2 if count_only else -1) if place_only else ESTIMATE_ROUNDS,
                 CORRECTION_MARGIN,
                 SPREAD,
             ),
@@ -2984,7 +2992,7 @@ def adaptive_rows(
             if two_sided:
                 guess[flip] = predicted_triangles(b.place()[1])
             else:  # place()'s count from the kernel itself (its rows not split into a list)
-                guess[flip] = int(b._loop(-1, place_only=True)[0])
+                guess[flip] = int(b._loop(-1, count_only=True)[0])
         order = [True, False] if guess[True] < guess[False] else [False, True]  # ties: rows along v
     else:
         order = [transposed]
