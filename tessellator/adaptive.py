@@ -281,6 +281,7 @@ def grid_samples(
         int(every),
         known_values,
         float(scale),
+        bool(columns),
     )
     all_ok, closed_u, closed_v = flags
     h_uu, h_vv = (f[2], f[3]) if all_ok else (f[6], f[7])
@@ -291,11 +292,13 @@ def grid_samples(
 
 @nb.njit(cache=True, nogil=True)
 def _grid_kernel(
-    knots_u, p, n_u, knots_v, q, n_v, pw, u, v, stretch, known, every, known_values, scale
+    knots_u, p, n_u, knots_v, q, n_v, pw, u, v, stretch, known, every, known_values, scale, columns
 ):  # pragma: no cover
     """:func:`grid_samples` after the Python layer: spans, basis values, kernel, and the
     context's derived values (in numpy they cost more than the kernel on a patch's grid:
-    ``np.ptp`` of the columns alone ~9 us on 17 x 17, 21 on 81 x 81)."""
+    ``np.ptp`` of the columns alone ~9 us on 17 x 17, 21 on 81 x 81). The collapsed
+    columns only with ``columns`` (else None: no caller reads them, and an array handed
+    back costs ~0.5 us to box)."""
     su = _find_spans(knots_u, p, n_u, u)
     sv = _find_spans(knots_v, q, n_v, v)
     cu = np.empty_like(u)  # parameters clamped into the valid spans (as np.clip)
@@ -346,8 +349,8 @@ def _grid_kernel(
     fine_collapsed = spread <= 1e-12 * scale
     # the columns' coordinate ranges, as np.ptp (max - min, exact) and then the largest
     # of the three: a NaN anywhere in a column makes both NaN (False here)
-    across = np.empty(nv, np.bool_)
-    for j in range(nv):
+    across = np.empty(nv if columns else 0, np.bool_)
+    for j in range(across.shape[0]):
         keep = True
         for c in range(3):
             lo = hi = pts[0, j, c]
@@ -365,7 +368,17 @@ def _grid_kernel(
         for i in range(nu):
             closed_v = closed_v and abs(pts[i, 0, c] - pts[i, nv - 1, c]) <= tol
     flags = (all_ok, closed_u, closed_v)
-    return pts, fields, ok, du_len, dv_len, spread, fine_collapsed, flags, across
+    return (
+        pts,
+        fields,
+        ok,
+        du_len,
+        dv_len,
+        spread,
+        fine_collapsed,
+        flags,
+        (across if columns else None),
+    )
 
 
 @nb.njit(cache=True, nogil=True)
