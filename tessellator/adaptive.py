@@ -1916,8 +1916,8 @@ def _estimate_loop(
     the last one's ``(u_lines, v, offsets, collapsed)`` and ``zipped`` its
     :func:`_zip_kernel` (what the proof round zips again). Both are None where no caller
     reads them (``zipped``: if ``over`` or placing only; ``placement``: if ``over`` or
-    the count only): returning an array costs ~0.5-0.8 us (numba boxes each one), the
-    11 of both ~2/5 of a direction choice's placement on rational53.
+    the count only): numba boxes each array it returns (~0.5-0.8 us): a direction
+    choice's call on rational53 took ~14 us with all 11 of them, ~10 with none.
     """
     ratio, quantile, calibration_margin, fraction, max_rounds, margin, spread = consts
     u_breaks, v_breaks = grid[1][0], grid[1][1]
