@@ -281,6 +281,7 @@ def grid_samples(
         int(every),
         known_values,
         float(scale),
+        bool(columns),
     )
     all_ok, closed_u, closed_v = flags
     h_uu, h_vv = (f[2], f[3]) if all_ok else (f[6], f[7])
@@ -291,11 +292,13 @@ def grid_samples(
 
 @nb.njit(cache=True, nogil=True)
 def _grid_kernel(
-    knots_u, p, n_u, knots_v, q, n_v, pw, u, v, stretch, known, every, known_values, scale
+    knots_u, p, n_u, knots_v, q, n_v, pw, u, v, stretch, known, every, known_values, scale, columns
 ):  # pragma: no cover
     """:func:`grid_samples` after the Python layer: spans, basis values, kernel, and the
     context's derived values (in numpy they cost more than the kernel on a patch's grid:
-    ``np.ptp`` of the columns alone ~9 us on 17 x 17, 21 on 81 x 81)."""
+    ``np.ptp`` of the columns alone ~9 us on 17 x 17, 21 on 81 x 81). The collapsed
+    columns only with ``columns`` (else None: no caller reads them, and an array handed
+    back costs ~0.5 us to box)."""
     su = _find_spans(knots_u, p, n_u, u)
     sv = _find_spans(knots_v, q, n_v, v)
     cu = np.empty_like(u)  # parameters clamped into the valid spans (as np.clip)
@@ -346,8 +349,8 @@ def _grid_kernel(
     fine_collapsed = spread <= 1e-12 * scale
     # the columns' coordinate ranges, as np.ptp (max - min, exact) and then the largest
     # of the three: a NaN anywhere in a column makes both NaN (False here)
-    across = np.empty(nv, np.bool_)
-    for j in range(nv):
+    across = np.empty(nv if columns else 0, np.bool_)
+    for j in range(across.shape[0]):
         keep = True
         for c in range(3):
             lo = hi = pts[0, j, c]
@@ -365,7 +368,17 @@ def _grid_kernel(
         for i in range(nu):
             closed_v = closed_v and abs(pts[i, 0, c] - pts[i, nv - 1, c]) <= tol
     flags = (all_ok, closed_u, closed_v)
-    return pts, fields, ok, du_len, dv_len, spread, fine_collapsed, flags, across
+    return (
+        pts,
+        fields,
+        ok,
+        du_len,
+        dv_len,
+        spread,
+        fine_collapsed,
+        flags,
+        (across if columns else None),
+    )
 
 
 @nb.njit(cache=True, nogil=True)
@@ -1894,13 +1907,17 @@ def _estimate_loop(
     loop stops, as the Python route (tests/test_adaptive_loop.py keeps it) does.
 
     consts : (ESTIMATE_RATIO, CALIBRATION_QUANTILE, CALIBRATION_MARGIN, ESTIMATE_FRACTION,
-    ESTIMATE_ROUNDS (< 0: the first placement only, :meth:`_RowBuilder.place`), CORRECTION_MARGIN,
-    SPREAD); turn, quantum: :func:`_place_kernel`'s; work: (2, 8, nu, nv) scratch for the
-    sizes' stages (:func:`_workspace`; another shape: allocated here; not read when placing
-    only). Returns ``(over, rounds, radius, u_lines, v, offsets, collapsed, zipped)``:
-    ``over`` > 0 is the triangle count of a placement over ``max_triangles`` (the loop
-    stopped there), and ``zipped`` the last placement's :func:`_zip_kernel` (what the proof
-    round zips again; empty if ``over`` or placing only).
+    ESTIMATE_ROUNDS (-1: the first placement only, :meth:`_RowBuilder.place`; -2: only its
+    triangle count, the direction choice), CORRECTION_MARGIN, SPREAD); turn, quantum:
+    :func:`_place_kernel`'s; work: (2, 8, nu, nv) scratch for the sizes' stages
+    (:func:`_workspace`; another shape: allocated here; not read when placing only).
+    Returns ``(over, rounds, radius, placement, zipped)``: ``over`` > 0 is the triangle
+    count of a placement over ``max_triangles`` (the loop stopped there), ``placement``
+    the last one's ``(u_lines, v, offsets, collapsed)`` and ``zipped`` its
+    :func:`_zip_kernel` (what the proof round zips again). Both are None where no caller
+    reads them (``zipped``: if ``over`` or placing only; ``placement``: if ``over`` or
+    the count only): numba boxes each array it returns (~0.5-0.8 us): a direction
+    choice's call on rational53 took ~14 us with all 11 of them, ~10 with none.
     """
     ratio, quantile, calibration_margin, fraction, max_rounds, margin, spread = consts
     u_breaks, v_breaks = grid[1][0], grid[1][1]
@@ -1957,18 +1974,18 @@ def _estimate_loop(
             grid, ev, density_u, h_v, unions, turn, quantum
         )
         count = _predicted_count(offsets)
-        if count > max_triangles or max_rounds < 0:  # (checked before the zipper allocates)
-            empty = offsets[:1]
-            none = _zip_kernel(u_lines[:0], v[:0], empty, collapsed[:0], ev, u_breaks, v_breaks)
-            over = count if count > max_triangles else 0
-            return over, rounds, radius, u_lines, v, offsets, collapsed, none
+        if count > max_triangles or max_rounds < -1:  # (checked before the zipper allocates)
+            return (count if count > max_triangles else 0), rounds, radius, None, None
+        placement = (u_lines, v, offsets, collapsed)
+        if max_rounds < 0:
+            return 0, rounds, radius, placement, None
         zipped = _zip_kernel(u_lines, v, offsets, collapsed, ev, u_breaks, v_breaks)
         uv, xyz, faces, pu, pv, strip, fan = zipped
         pieces = faces.shape[0]
         if fan.any():  # fan cells get no estimate
             tri = ~fan
             if not tri.any():
-                return 0, rounds, radius, u_lines, v, offsets, collapsed, zipped
+                return 0, rounds, radius, placement, zipped
             pu, pv, faces, strip = pu[tri], pv[tri], faces[tri], strip[tri]
             predicted = ratio * _estimates(ev[0], ev[1], ev[2], pu, pv, uv, xyz, faces, bary)
             kept = (u_lines[:0], v[:0], offsets[:1], collapsed[:0], offsets[:1], predicted[:0])
@@ -2002,7 +2019,7 @@ def _estimate_loop(
                 continue
         bad = predicted > eps
         if bad.sum() <= fraction * pieces or rounds > max_rounds:
-            return 0, rounds, radius, u_lines, v, offsets, collapsed, zipped
+            return 0, rounds, radius, placement, zipped
         rounds += 1
         faces, strip, predicted = faces[bad], strip[bad], predicted[bad]
         along = _row_edges_kernel(u_lines, uv, xyz, faces, strip)[0]
@@ -2133,7 +2150,7 @@ class _RowBuilder:
         if not self.two_sided:
             # one-sided: the same placement as the route below in one compiled call
             # (tests/test_adaptive_fast.py keeps that route for one-sided builders)
-            u_lines, v, offsets, collapsed = self._loop(2**62, place_only=True)[3:7]
+            u_lines, v, offsets, collapsed = self._loop(2**62, place_only=True)[3]
             return u_lines, _split_rows(v, offsets), collapsed
         h_u, h_v = self._sizes()
         density_u = (c.sqrt_e / np.maximum(h_u, 1e-300)).max(axis=1)
@@ -2425,18 +2442,22 @@ class _RowBuilder:
         Nothing here is a bound: the caller proves the returned placement piece by
         piece (:meth:`_round`) and refines what fails as without estimates.
         """
-        over, rounds, self.radius, u_lines, v, offsets, collapsed, zipped = self._loop(
-            max_triangles
-        )
+        over, rounds, self.radius, placement, zipped = self._loop(max_triangles)
         if over:
             raise OverBudget(over)
+        u_lines, v, offsets, collapsed = placement
         return rounds, (u_lines, _split_rows(v, offsets), collapsed), zipped
 
-    def _loop(self, max_triangles: int, place_only: bool = False) -> tuple:
-        """:func:`_estimate_loop` on this builder's state (``place_only``: its first
-        placement alone, congruent spans included; the estimate rounds have none).
-        Placing only with ``max_triangles = -1``, the first value returned (``over``) is
-        the placement's :func:`predicted_triangles` (any count is over -1)."""
+    def _loop(
+        self, max_triangles: int, place_only: bool = False, count_only: bool = False
+    ) -> tuple:
+        """:func:`_estimate_loop` on this builder's state: ``(over, rounds, radius,
+        placement, zipped)`` (``place_only``: its first placement alone, congruent spans
+        included; the estimate rounds have none). Placing only with ``max_triangles =
+        -1``, the first value returned (``over``) is the placement's
+        :func:`predicted_triangles` (any count is over -1); ``count_only`` (placing only)
+        returns no placement, only that count."""
+        place_only = place_only or count_only
         work = _NO_WORK if place_only else _workspace(self.ctx.sqrt_e.shape)
         out = _estimate_loop(
             self.ctx.grid(),
@@ -2452,7 +2473,7 @@ class _RowBuilder:
                 CALIBRATION_QUANTILE,
                 CALIBRATION_MARGIN,
                 ESTIMATE_FRACTION,
-                -1 if place_only else ESTIMATE_ROUNDS,
+                (-2 if count_only else -1) if place_only else ESTIMATE_ROUNDS,
                 CORRECTION_MARGIN,
                 SPREAD,
             ),
@@ -2984,7 +3005,7 @@ def adaptive_rows(
             if two_sided:
                 guess[flip] = predicted_triangles(b.place()[1])
             else:  # place()'s count from the kernel itself (its rows not split into a list)
-                guess[flip] = int(b._loop(-1, place_only=True)[0])
+                guess[flip] = int(b._loop(-1, count_only=True)[0])
         order = [True, False] if guess[True] < guess[False] else [False, True]  # ties: rows along v
     else:
         order = [transposed]
