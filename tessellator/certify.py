@@ -1168,15 +1168,16 @@ def _bounds_range(
 PARALLEL_MIN = 16384
 
 
-def _writable(array, dtype) -> np.ndarray:
+_F64 = np.dtype(np.float64)
+_I64 = np.dtype(np.int64)
+_BOOL = np.dtype(np.bool_)
+
+
+def _writable(array, dtype: np.dtype) -> np.ndarray:
     """C-contiguous, writable, of dtype (a copy only where needed): read-only or
     strided inputs would be new numba signatures, each a full compile of the kernel."""
-    if (
-        type(array) is np.ndarray
-        and array.dtype == dtype
-        and array.flags.c_contiguous
-        and array.flags.writeable
-    ):
+    if type(array) is np.ndarray and array.dtype == dtype and array.flags.carray:
+        # (carray: C-contiguous, writable and aligned; a dtype instance compares faster)
         return array  # what np.require returns here, without its ~1 us per array
     return np.require(array, dtype, ["C", "W"])
 
@@ -1203,13 +1204,13 @@ def _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble) ->
     m = (2 if reparam else 1) + (1 if bubble else 0)
     bary, rounding, tables = _degree_tables(p, q, m)
     return (
-        _writable(patches.nets, np.float64),
-        _writable(patches.u_intervals, np.float64),
-        _writable(patches.v_intervals, np.float64),
-        _writable(patch_u, np.int64),
-        _writable(patch_v, np.int64),
-        _writable(params, np.float64),
-        _writable(corners, np.float64),
+        _writable(patches.nets, _F64),
+        _writable(patches.u_intervals, _F64),
+        _writable(patches.v_intervals, _F64),
+        _writable(patch_u, _I64),
+        _writable(patch_v, _I64),
+        _writable(params, _F64),
+        _writable(corners, _F64),
         bary,
         rounding,
         bool(reparam),
@@ -1260,16 +1261,18 @@ def triangle_bounds(
     bubble = bool(bubble and reparam)
     if estimate_above and estimate_above < 1.0:
         raise ValueError(f"estimate_above: must be 0 or >= 1, got {estimate_above}")
+    count = len(params)
+    out = np.empty(count)
+    if count == 0:  # no kernel call: its arguments and scratch cost ~7 us
+        return out
     head, tables = _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble)
-    args = (*head, float(split_above), float(estimate_above), tables)
     limit = nb.config.NUMBA_NUM_THREADS
     if threads is not None:
         limit = min(threads, limit)
-    count = len(params)
-    out = np.empty(count)
     if limit <= 1 or count < PARALLEL_MIN:
-        _bounds_range(out, 0, count, *args)
+        _bounds_range(out, 0, count, *head, float(split_above), float(estimate_above), tables)
         return out
+    args = (*head, float(split_above), float(estimate_above), tables)
     # the same compiled function on disjoint ranges in threads (it releases the GIL):
     # no second, parallel variant to compile
     step = -(-count // (4 * limit))
@@ -1386,15 +1389,15 @@ def fan_bounds(
         out, reparams = np.empty(0), np.full((0, 2), 0.5)
     else:  # the cells' local coordinates and L's rows are formed in the kernel
         out, reparams = _fan_kernel(
-            _writable(patches.nets, np.float64),
-            _writable(patches.u_intervals, np.float64),
-            _writable(patches.v_intervals, np.float64),
-            _writable(patch_u, np.int64),
-            _writable(patch_v, np.int64),
-            _writable(cells, np.float64),
-            _writable(pole, np.float64),
-            _writable(rim, np.float64),
-            _writable(pole_low, np.bool_),
+            _writable(patches.nets, _F64),
+            _writable(patches.u_intervals, _F64),
+            _writable(patches.v_intervals, _F64),
+            _writable(patch_u, _I64),
+            _writable(patch_v, _I64),
+            _writable(cells, _F64),
+            _writable(pole, _F64),
+            _writable(rim, _F64),
+            _writable(pole_low, _BOOL),
             ROUNDING * 4,
             bool(reparam),
             float(split_above),
