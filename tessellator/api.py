@@ -726,11 +726,17 @@ def _row_hash(points: np.ndarray) -> np.ndarray:
     """(n,) uint64 hash of the bit patterns of each row (n, c) (equal rows, equal hash;
     -0.0 and 0.0 differ, which only makes a membership test say False)."""
     bits = points.view(np.uint64)
-    h = bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)
+    h = bits[:, 0] * _HASH_FIRST
     for c in range(1, bits.shape[1]):
-        h ^= (bits[:, c] + np.uint64(0x632BE59BD9B4E019 + c)) * np.uint64(0xBF58476D1CE4E5B9)
+        h ^= (bits[:, c] + np.uint64(_HASH_STEP + c)) * _HASH_MIX
         h ^= h >> np.uint64(29)
     return h ^ (h >> np.uint64(31))
+
+
+#: :func:`_row_hash`'s constants (also :func:`_boundary_values`' compiled copy of it)
+_HASH_FIRST = np.uint64(0x9E3779B97F4A7C15)
+_HASH_STEP = 0x632BE59BD9B4E019
+_HASH_MIX = np.uint64(0xBF58476D1CE4E5B9)
 
 
 #: A boundary point of another patch this close to a side's end (times the search's
@@ -976,13 +982,13 @@ def _boundary_values(params, sizes, fixed, fresh, vertices):  # pragma: no cover
                 values[w] = run[z]
                 w += 1
     distinct[4 * n] = w
-    # _row_hash, row by row (uint64 arithmetic wraps as numpy's does)
+    # _row_hash, row by row, with its constants (uint64 arithmetic wraps as numpy's does)
     word = rows.view(np.uint64)
     hashes = np.empty(boundary, np.uint64)
     for r in range(boundary):
-        h = word[r, 0] * np.uint64(0x9E3779B97F4A7C15)
+        h = word[r, 0] * _HASH_FIRST
         for c in range(1, 4):
-            h ^= (word[r, c] + np.uint64(0x632BE59BD9B4E019 + c)) * np.uint64(0xBF58476D1CE4E5B9)
+            h ^= (word[r, c] + np.uint64(_HASH_STEP + c)) * _HASH_MIX
             h ^= h >> np.uint64(29)
         hashes[r] = h ^ (h >> np.uint64(31))
     return values[:w], distinct, owner, bits, pts, rows, hashes
