@@ -174,15 +174,6 @@ def patch_normals_many(
     if not items:
         return np.empty((0, 3))
     f8 = np.float64
-    if len(items) == 1:  # (a one-patch object) the same arrays without the lists: ~3 us less
-        bp, p, du, dv = items[0]
-        params = np.array(p, f8, order="C").reshape(-1, 2)  # a copy, as concatenated
-        return _normals_kernel(
-            np.array(bp.nets, f8, order="C").reshape(-1),
-            np.array([(*bp.nets.shape[:4], len(params))], np.int64),
-            np.concatenate((bp.u_intervals.ravel(), bp.v_intervals.ravel(), du, dv), dtype=f8),
-            params,
-        )
     params = [np.reshape(p, (-1, 2)) for _, p, _, _ in items]
     nets = np.concatenate([bp.nets.ravel() for bp, _, _, _ in items], dtype=f8)
     sizes = np.array(

@@ -1266,13 +1266,13 @@ def triangle_bounds(
     if count == 0:  # no kernel call: its arguments and scratch cost ~7 us
         return out
     head, tables = _kernel_args(patches, patch_u, patch_v, params, corners, reparam, bubble)
+    args = (*head, float(split_above), float(estimate_above), tables)
     limit = nb.config.NUMBA_NUM_THREADS
     if threads is not None:
         limit = min(threads, limit)
     if limit <= 1 or count < PARALLEL_MIN:
-        _bounds_range(out, 0, count, *head, float(split_above), float(estimate_above), tables)
+        _bounds_range(out, 0, count, *args)
         return out
-    args = (*head, float(split_above), float(estimate_above), tables)
     # the same compiled function on disjoint ranges in threads (it releases the GIL):
     # no second, parallel variant to compile
     step = -(-count // (4 * limit))
